@@ -1,0 +1,57 @@
+"""Shared pytest set-up: ROS 2 isolation defaults, the ``slow`` marker, rclpy fixtures.
+
+The environment defaults are set at import time, before any test module can import rclpy, and
+child processes inherit them:
+
+- ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (no DDS traffic leaves loopback);
+- ``ROS_DOMAIN_ID``: one per test session (40-99, derived from the PID) so parallel sessions on
+  one machine do not see each other.
+
+Both are left alone when already set (``.ci/run`` and ``scripts/test`` set them). rclpy itself
+is imported only inside the fixtures, so the core tests never load it.
+"""
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("ROS_DOMAIN_ID", str(40 + os.getpid() % 60))
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # Also declared in pytest.ini; repeated here so the marker exists under any ini file.
+    config.addinivalue_line(
+        "markers", "slow: long scenario runs, excluded from the default suite (select with -m slow)"
+    )
+
+
+@pytest.fixture(scope="session")
+def ros_domain_id() -> int:
+    """The ROS 2 domain id of this test session (int, from ``ROS_DOMAIN_ID``)."""
+    value = os.environ["ROS_DOMAIN_ID"]
+    try:
+        domain_id = int(value)
+    except ValueError:
+        raise ValueError(f"ROS_DOMAIN_ID={value!r} is not an integer") from None
+    if not 0 <= domain_id <= 232:
+        raise ValueError(f"ROS_DOMAIN_ID={domain_id} is outside 0-232")
+    return domain_id
+
+
+@pytest.fixture(scope="session")
+def ros_context(ros_domain_id: int):
+    """A fresh ``rclpy.Context`` initialised on ``ros_domain_id``; shut down after the session.
+
+    Build nodes with ``context=ros_context`` and spin them with
+    ``SingleThreadedExecutor(context=ros_context)``. The default global context is never touched.
+    """
+    import rclpy  # lazily: only tests that ask for a context load rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain_id)
+    try:
+        yield context
+    finally:
+        context.try_shutdown()
