@@ -1,0 +1,667 @@
+"""Earth-Moon CR3BP dynamics and a batch propagator for particle clouds.
+
+Equations of motion: the circular restricted three-body problem in the synodic (rotating,
+barycentric) frame, nondimensional units (paper, section 2, Eq. 1; ``REFERENCE.md``,
+"Constants").  Earth sits at ``(-mu, 0, 0)``, the Moon at ``(1 - mu, 0, 0)``:
+
+    x'' =  x + 2 y' - (1 - mu)(x + mu) / r1^3 - mu (x - 1 + mu) / r2^3
+    y'' =  y - 2 x' - (1 - mu) y / r1^3       - mu y / r2^3
+    z'' =           - (1 - mu) z / r1^3       - mu z / r2^3
+
+(The paper's Eq. 1c prints ``+(1 - mu) z / r1^3``; the sign is a typo, gravity attracts.)
+
+:func:`propagate` carries N particles (N up to 1e5 and beyond) with the Dormand-Prince 8(5,3)
+pair (DOP853, Hairer, Norsett & Wanner, *Solving ODEs I*, sec. II.10; the same tableau and step
+controller as ``scipy.integrate.solve_ivp(method="DOP853")``).  Every particle has its own time
+and adaptive step; each iteration advances the still-active particles in one vectorised
+sweep over structure-of-arrays buffers ``(D, n)`` (D = 6, or 42 with the STM) that are
+allocated once.  Particles that finish or stop leave the active set (compaction), so a few
+slow particles (close passes, very fast particles) cost only their own steps plus a small
+per-iteration overhead.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# DOP853 tableau, exactly the coefficients scipy's solve_ivp(method="DOP853") uses.
+from scipy.integrate._ivp import dop853_coefficients as _dop853
+
+from .constants import EARTH_MOON
+
+__all__ = [
+    "STATUS_OK",
+    "STATUS_EARTH_IMPACT",
+    "STATUS_MOON_IMPACT",
+    "STATUS_MAX_STEPS",
+    "STATUS_NAMES",
+    "PropagationResult",
+    "cr3bp_rhs",
+    "cr3bp_jacobian",
+    "jacobi_constant",
+    "propagate",
+]
+
+#: Particle reached every output time.
+STATUS_OK = 0
+#: Particle came closer than ``earth_min_radius_nd`` to the Earth's centre and was stopped.
+STATUS_EARTH_IMPACT = 1
+#: Particle came closer than ``moon_min_radius_nd`` to the Moon's centre and was stopped.
+STATUS_MOON_IMPACT = 2
+#: Particle used ``max_steps`` step attempts (or its step size underflowed) and was stopped.
+STATUS_MAX_STEPS = 3
+#: Status code -> name, for reports.
+STATUS_NAMES = {STATUS_OK: "ok", STATUS_EARTH_IMPACT: "earth_impact",
+                STATUS_MOON_IMPACT: "moon_impact", STATUS_MAX_STEPS: "max_steps"}
+
+#: Default impact radii, nondimensional: Earth equatorial radius and Moon mean radius over L.
+EARTH_RADIUS_ND = EARTH_MOON.earth_radius_km / EARTH_MOON.length_km
+MOON_RADIUS_ND = EARTH_MOON.moon_radius_km / EARTH_MOON.length_km
+
+# ---- DOP853 tableau ------------------------------------------------------------------------
+_NS = _dop853.N_STAGES  # 12 stages; the 13th row of K holds f(y_new) (FSAL)
+_A = np.ascontiguousarray(_dop853.A[:_NS, :_NS])
+_B = np.ascontiguousarray(_dop853.B)
+_E35 = np.ascontiguousarray(np.vstack([_dop853.E3, _dop853.E5]))  # (2, 13): 3rd/5th-order errors
+_ERR_EXP = -1.0 / 8.0  # error estimator order 7 -> exponent -1/(7+1)
+_SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0  # scipy's controller constants
+# Stage rows: A[s, :s] has leading zeros for several stages; keep only from the first nonzero.
+_A_ROWS = []
+for _s in range(1, _NS):
+    _nz = np.flatnonzero(_A[_s, :_s])
+    _A_ROWS.append((_s, int(_nz[0]), np.ascontiguousarray(_A[_s, _nz[0]:_s])))
+
+
+# ---- right-hand side -------------------------------------------------------------------------
+def _as_batch(states_nd, name="states_nd"):
+    """Validate ``(N, 6)`` or ``(6,)`` input; return ``(float64 (N, 6), was_single)``."""
+    arr = np.asarray(states_nd, dtype=float)
+    if arr.ndim == 1 and arr.shape[0] == 6:
+        return arr[None, :], True
+    if arr.ndim != 2 or arr.shape[1] != 6:
+        raise ValueError(f"{name} must have shape (N, 6) or (6,), got {arr.shape}")
+    return arr, False
+
+
+class _Workspace:
+    """Scratch vectors of length ``nmax`` for the structure-of-arrays RHS (allocated once)."""
+
+    def __init__(self, nmax: int, stm: bool):
+        names = ["dx1", "dx2", "rho", "r1s", "r2s", "c1", "c2", "t0", "t1"]
+        if stm:
+            names += ["d1", "d2", "g0", "g1", "g2", "g3", "g4", "g5", "q"]
+        for name in names:
+            setattr(self, name, np.empty(nmax))
+        # Running minima of r1^2 and r2^2 over the stages of the current step (impact checks).
+        self.r1min = np.empty(nmax)
+        self.r2min = np.empty(nmax)
+        self.stm_tmp = np.empty((6, nmax)) if stm else None
+
+
+def _rhs_soa(Y, out, mu, ws, n, stm):
+    """CR3BP (+ variational) derivative of a structure-of-arrays block, in place.
+
+    Parameters
+    ----------
+    Y : ndarray, shape (6, n) or (42, n)
+        Rows 0-5: synodic state [x, y, z, vx, vy, vz] (nondim); rows 6-41 (``stm``): the STM,
+        row ``6 + 6 i + j`` = Phi[i, j].
+    out : ndarray, same shape as Y
+        Receives dY/dt (Eq. 1, and Phi' = A Phi).
+    ws : _Workspace
+        Scratch space; ``ws.r1min``/``ws.r2min`` are lowered to the squared distances seen here.
+    """
+    x, y, z = Y[0], Y[1], Y[2]
+    dx1 = np.add(x, mu, out=ws.dx1[:n])                 # x + mu (Earth)
+    dx2 = np.subtract(x, 1.0 - mu, out=ws.dx2[:n])      # x - 1 + mu (Moon)
+    rho = np.multiply(y, y, out=ws.rho[:n])
+    t0 = np.multiply(z, z, out=ws.t0[:n])
+    rho += t0                                           # y^2 + z^2, shared by r1 and r2
+    r1s = np.multiply(dx1, dx1, out=ws.r1s[:n])
+    r1s += rho
+    r2s = np.multiply(dx2, dx2, out=ws.r2s[:n])
+    r2s += rho
+    np.minimum(ws.r1min[:n], r1s, out=ws.r1min[:n])
+    np.minimum(ws.r2min[:n], r2s, out=ws.r2min[:n])
+    c1 = np.sqrt(r1s, out=ws.c1[:n])
+    c1 *= r1s
+    np.divide(1.0 - mu, c1, out=c1)                     # (1 - mu) / r1^3
+    c2 = np.sqrt(r2s, out=ws.c2[:n])
+    c2 *= r2s
+    np.divide(mu, c2, out=c2)                           # mu / r2^3
+    np.copyto(out[0:3], Y[3:6])                         # position' = velocity
+    ax, ay, az = out[3], out[4], out[5]
+    t1 = ws.t1[:n]
+    # x'' = x + 2 vy - c1 (x + mu) - c2 (x - 1 + mu)
+    np.multiply(c1, dx1, out=ax)
+    np.multiply(c2, dx2, out=t1)
+    ax += t1
+    np.subtract(x, ax, out=ax)
+    np.add(ax, Y[4], out=ax)
+    np.add(ax, Y[4], out=ax)
+    csum = np.add(c1, c2, out=t0)                       # c1 + c2 (t0 reused)
+    # y'' = y - 2 vx - (c1 + c2) y ;  z'' = -(c1 + c2) z
+    np.multiply(csum, y, out=ay)
+    np.subtract(y, ay, out=ay)
+    np.subtract(ay, Y[3], out=ay)
+    np.subtract(ay, Y[3], out=ay)
+    np.multiply(csum, z, out=az)
+    np.negative(az, out=az)
+    if not stm:
+        return
+    # Gravity-gradient block G = d(accel)/d(position) (pseudo-potential Hessian):
+    #   G = I_xy - (c1 + c2) I + 3 c1 / r1^2 d1 d1^T + 3 c2 / r2^2 d2 d2^T.
+    d1 = np.divide(c1, r1s, out=ws.d1[:n])
+    d1 *= 3.0
+    d2 = np.divide(c2, r2s, out=ws.d2[:n])
+    d2 *= 3.0
+    dsum = np.add(d1, d2, out=ws.q[:n])
+    gxx, gyy, gzz = ws.g0[:n], ws.g1[:n], ws.g2[:n]
+    gxy, gxz, gyz = ws.g3[:n], ws.g4[:n], ws.g5[:n]
+    np.multiply(dx1, dx1, out=gxx)
+    gxx *= d1
+    np.multiply(dx2, dx2, out=t1)
+    t1 *= d2
+    gxx += t1
+    gxx -= csum
+    gxx += 1.0
+    np.multiply(y, y, out=gyy)
+    gyy *= dsum
+    gyy -= csum
+    gyy += 1.0
+    np.multiply(z, z, out=gzz)
+    gzz *= dsum
+    gzz -= csum
+    np.multiply(d1, dx1, out=t1)                        # d1 (x + mu) + d2 (x - 1 + mu)
+    np.multiply(d2, dx2, out=gxz)
+    t1 += gxz
+    np.multiply(t1, y, out=gxy)
+    np.multiply(t1, z, out=gxz)
+    np.multiply(dsum, y, out=gyz)
+    gyz *= z
+    # Phi' = A Phi, A = [[0, I], [G, W]], W = [[0, 2, 0], [-2, 0, 0], [0, 0, 0]].
+    P = Y[6:24].reshape(3, 6, n)
+    Q = Y[24:42].reshape(3, 6, n)
+    dQ = out[24:42].reshape(3, 6, n)
+    np.copyto(out[6:24], Y[24:42])
+    tmp = ws.stm_tmp[:, :n]
+    for i, (ga, gb, gc) in enumerate(((gxx, gxy, gxz), (gxy, gyy, gyz), (gxz, gyz, gzz))):
+        row = dQ[i]
+        np.multiply(P[0], ga, out=row)
+        np.multiply(P[1], gb, out=tmp)
+        row += tmp
+        np.multiply(P[2], gc, out=tmp)
+        row += tmp
+    dQ[0] += Q[1]
+    dQ[0] += Q[1]
+    dQ[1] -= Q[0]
+    dQ[1] -= Q[0]
+
+
+def cr3bp_rhs(states_nd, mu: float = EARTH_MOON.mu):
+    """CR3BP state derivative (paper Eq. 1), vectorised over particles.
+
+    Parameters
+    ----------
+    states_nd : array_like, shape (N, 6) or (6,)
+        Synodic barycentric states [x, y, z, vx, vy, vz], nondimensional.
+    mu : float
+        Mass parameter.
+
+    Returns
+    -------
+    ndarray, shape (N, 6) or (6,)
+        [vx, vy, vz, ax, ay, az], nondimensional.
+    """
+    arr, single = _as_batch(states_nd)
+    n = arr.shape[0]
+    Y = np.ascontiguousarray(arr.T)
+    out = np.empty_like(Y)
+    ws = _Workspace(n, stm=False)
+    ws.r1min[:] = np.inf
+    ws.r2min[:] = np.inf
+    _rhs_soa(Y, out, float(mu), ws, n, stm=False)
+    res = out.T.copy()
+    return res[0] if single else res
+
+
+def cr3bp_jacobian(states_nd, mu: float = EARTH_MOON.mu):
+    """Jacobian A = d(rhs)/d(state) of the CR3BP, vectorised over particles.
+
+    Parameters
+    ----------
+    states_nd : array_like, shape (N, 6) or (6,)
+        Synodic states, nondimensional.
+    mu : float
+        Mass parameter.
+
+    Returns
+    -------
+    ndarray, shape (N, 6, 6) or (6, 6)
+        ``A = [[0, I], [G, W]]`` with G the pseudo-potential Hessian and
+        ``W = [[0, 2, 0], [-2, 0, 0], [0, 0, 0]]`` (Coriolis).
+    """
+    arr, single = _as_batch(states_nd)
+    mu = float(mu)
+    d = arr[:, :3] - np.array([-mu, 0.0, 0.0])          # from the Earth
+    m = arr[:, :3] - np.array([1.0 - mu, 0.0, 0.0])     # from the Moon
+    r1 = np.linalg.norm(d, axis=1)
+    r2 = np.linalg.norm(m, axis=1)
+    c1 = (1.0 - mu) / r1**3
+    c2 = mu / r2**3
+    G = (3.0 * (1.0 - mu) / r1**5)[:, None, None] * d[:, :, None] * d[:, None, :]
+    G += (3.0 * mu / r2**5)[:, None, None] * m[:, :, None] * m[:, None, :]
+    G -= (c1 + c2)[:, None, None] * np.eye(3)
+    G[:, 0, 0] += 1.0
+    G[:, 1, 1] += 1.0
+    A = np.zeros((arr.shape[0], 6, 6))
+    A[:, 0:3, 3:6] = np.eye(3)
+    A[:, 3:6, 0:3] = G
+    A[:, 3, 4] = 2.0
+    A[:, 4, 3] = -2.0
+    return A[0] if single else A
+
+
+def jacobi_constant(states_nd, mu: float = EARTH_MOON.mu):
+    """Jacobi constant ``C = x^2 + y^2 + 2 (1 - mu) / r1 + 2 mu / r2 - v^2``.
+
+    Parameters
+    ----------
+    states_nd : array_like, shape (N, 6) or (6,)
+        Synodic states, nondimensional.
+    mu : float
+        Mass parameter.
+
+    Returns
+    -------
+    ndarray, shape (N,), or float for (6,) input
+        Nondimensional Jacobi constant (C(L1) = 3.188341, C(L2) = 3.172160; REFERENCE.md).
+    """
+    arr, single = _as_batch(states_nd)
+    mu = float(mu)
+    x, y, z = arr[:, 0], arr[:, 1], arr[:, 2]
+    r1 = np.sqrt((x + mu) ** 2 + y**2 + z**2)
+    r2 = np.sqrt((x - 1.0 + mu) ** 2 + y**2 + z**2)
+    v2 = np.sum(arr[:, 3:6] ** 2, axis=1)
+    c = x**2 + y**2 + 2.0 * (1.0 - mu) / r1 + 2.0 * mu / r2 - v2
+    return float(c[0]) if single else c
+
+
+# ---- batch propagator ------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class PropagationResult:
+    """Output of :func:`propagate`.
+
+    Attributes
+    ----------
+    t_nd : float or ndarray, shape (M,)
+        The requested output times (nondim), as given.
+    states : ndarray, shape (N, 6) or (M, N, 6)
+        Synodic states at the output times (for (6,) input the particle axis is dropped:
+        (6,) or (M, 6)).  A stopped particle keeps its last state in every later output.
+    stm : ndarray or None, shape (N, 6, 6) or (M, N, 6, 6)
+        State transition matrices d x(t) / d x(t0) when ``stm=True``.
+    status : ndarray of int8, shape (N,)
+        ``STATUS_OK``, ``STATUS_EARTH_IMPACT``, ``STATUS_MOON_IMPACT`` or ``STATUS_MAX_STEPS``.
+    t_stop_nd : ndarray, shape (N,)
+        Time each particle reached (the last output time for ``STATUS_OK``).
+    n_steps, n_rejected : ndarray of int64, shape (N,)
+        Step attempts and rejected attempts per particle.
+    n_rhs_evals : int
+        Particle-RHS evaluations in total (one per particle per stage; with ``stm=True`` each
+        includes the 36 variational equations).
+    n_iterations : int
+        Vectorised sweeps (batch steps) the propagator made.
+    """
+
+    t_nd: object
+    states: np.ndarray
+    stm: np.ndarray | None
+    status: np.ndarray
+    t_stop_nd: np.ndarray
+    n_steps: np.ndarray
+    n_rejected: np.ndarray
+    n_rhs_evals: int
+    n_iterations: int
+
+
+def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: float = 1e-10,
+              atol: float = 1e-12, stm: bool = False,
+              earth_min_radius_nd: float = EARTH_RADIUS_ND,
+              moon_min_radius_nd: float = MOON_RADIUS_ND,
+              max_steps: int = 100_000, first_step_nd: float | None = None,
+              chunk_size: int | None = None) -> PropagationResult:
+    """Propagate a batch of CR3BP states (optionally with STMs) to one or many output times.
+
+    DOP853 with scipy's error norm and step controller, per particle: the error of a step is
+    the RMS over the six *state* components of ``err / (atol + rtol max(|y|, |y_new|))``; the
+    STM (when requested) is integrated with the same steps but does not enter the error
+    control.  Steps are clipped so that each particle lands exactly on every output time.
+
+    Parameters
+    ----------
+    states_nd : array_like, shape (N, 6) or (6,)
+        Initial synodic states at ``t0_nd``, nondimensional.
+    t0_nd : float
+        Initial time, nondimensional.
+    t_out_nd : float or array_like, shape (M,)
+        Output times, all on the same side of ``t0_nd`` (backward integration when below it);
+        any order, repeats allowed; times equal to ``t0_nd`` return the initial state.
+    mu : float
+        Mass parameter.
+    rtol, atol : float
+        Relative and absolute tolerances (as in ``solve_ivp``).
+    stm : bool
+        Also integrate the 6x6 state transition matrix (Phi' = A Phi, Phi(t0) = I).
+    earth_min_radius_nd, moon_min_radius_nd : float
+        Impact radii (nondim); a particle whose accepted step (any stage or the end point)
+        comes closer to the Earth's / Moon's centre is stopped.  Use 0 to disable.
+    max_steps : int
+        Step attempts allowed per particle before it is stopped with ``STATUS_MAX_STEPS``.
+    first_step_nd : float, optional
+        Initial step magnitude for every particle; default: Hairer's per-particle estimate
+        (as ``solve_ivp``).
+    chunk_size : int, optional
+        Particles integrated together as one vectorised block (default 16384, 4096 with
+        ``stm``); blocks run one after the other.  Results agree to rounding for any value.
+
+    Returns
+    -------
+    PropagationResult
+    """
+    arr, single = _as_batch(states_nd)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("states_nd contains non-finite values")
+    if not (np.isscalar(t0_nd) or np.ndim(t0_nd) == 0) or not np.isfinite(t0_nd):
+        raise ValueError("t0_nd must be a finite scalar")
+    t0 = float(t0_nd)
+    scalar_out = np.ndim(t_out_nd) == 0
+    t_out = np.atleast_1d(np.asarray(t_out_nd, dtype=float))
+    if t_out.ndim != 1 or t_out.size == 0:
+        raise ValueError(f"t_out_nd must be a scalar or a non-empty 1-D array, got shape {np.shape(t_out_nd)}")
+    if not np.all(np.isfinite(t_out)):
+        raise ValueError("t_out_nd contains non-finite values")
+    if not (rtol > 0 and atol > 0):
+        raise ValueError(f"rtol and atol must be positive, got rtol={rtol}, atol={atol}")
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if np.any(t_out > t0) and np.any(t_out < t0):
+        raise ValueError("t_out_nd has times on both sides of t0_nd; call propagate once per direction")
+    direction = -1.0 if np.any(t_out < t0) else 1.0
+    mu = float(mu)
+    max_steps = int(max_steps)
+
+    N = arr.shape[0]
+    M = t_out.size
+    D = 42 if stm else 6
+    # Distinct targets beyond t0 in integration order; outputs are expanded at the end.
+    beyond = t_out[t_out != t0]
+    targets = np.unique(beyond)
+    if direction < 0:
+        targets = targets[::-1]
+    L = targets.size
+
+    out_states = np.empty((L, N, 6))
+    out_stm = np.empty((L, N, 6, 6)) if stm else None
+    status = np.zeros(N, dtype=np.int8)
+    t_stop = np.full(N, t0)
+    n_steps_all = np.zeros(N, dtype=np.int64)
+    n_rej_all = np.zeros(N, dtype=np.int64)
+    n_rhs = 0
+    n_iter = 0
+
+    re2 = float(earth_min_radius_nd) ** 2
+    rm2 = float(moon_min_radius_nd) ** 2
+    if first_step_nd is not None and not first_step_nd > 0:
+        raise ValueError(f"first_step_nd must be positive, got {first_step_nd}")
+    if chunk_size is None:
+        chunk_size = _DEFAULT_CHUNK_STM if stm else _DEFAULT_CHUNK
+    chunk_size = int(chunk_size)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    nmax = min(N, chunk_size)
+    bufs = _Buffers(nmax, D, stm) if N > 0 else None
+    ctx = dict(mu=mu, rtol=float(rtol), atol=float(atol), stm=stm, re2=re2, rm2=rm2,
+               max_steps=max_steps, first_step=first_step_nd, t0=t0, targets=targets,
+               direction=direction, out_states=out_states, out_stm=out_stm, status=status,
+               t_stop=t_stop, n_steps=n_steps_all, n_rej=n_rej_all)
+    for c0 in range(0, N, chunk_size):
+        c_rhs, c_iter = _integrate_chunk(arr[c0:c0 + chunk_size], c0, bufs, ctx)
+        n_rhs += c_rhs
+        n_iter += c_iter
+
+    # ---- assemble outputs in the requested order ----
+    at_t0 = t_out == t0
+    pos = None
+    if L > 0:
+        pos = np.searchsorted(targets[::-1] if direction < 0 else targets, t_out[~at_t0])
+        if direction < 0:
+            pos = L - 1 - pos
+    if not at_t0.any() and np.array_equal(pos, np.arange(L)):
+        states_out, stm_out = out_states, out_stm      # already in order: no copy
+    else:
+        states_out = np.empty((M, N, 6))
+        stm_out = np.empty((M, N, 6, 6)) if stm else None
+        states_out[at_t0] = arr
+        if stm:
+            stm_out[at_t0] = np.eye(6)
+        if L > 0:
+            states_out[~at_t0] = out_states[pos]
+            if stm:
+                stm_out[~at_t0] = out_stm[pos]
+    if scalar_out:
+        states_out = states_out[0]
+        stm_out = stm_out[0] if stm else None
+    if single:
+        states_out = states_out[..., 0, :]
+        if stm:
+            stm_out = stm_out[..., 0, :, :]
+        status, t_stop, n_steps_all, n_rej_all = status[0], t_stop[0], n_steps_all[0], n_rej_all[0]
+    t_report = float(t_out[0]) if scalar_out else t_out.copy()
+    return PropagationResult(t_nd=t_report, states=states_out, stm=stm_out, status=status,
+                             t_stop_nd=t_stop, n_steps=n_steps_all, n_rejected=n_rej_all,
+                             n_rhs_evals=int(n_rhs), n_iterations=int(n_iter))
+
+
+def _fill_stopped(out_states, out_stm, jn, gidx, Y, L):
+    """Write the last state of stopped particles into every output slot from ``jn`` on.
+
+    ``jn`` (m,) next output index, ``gidx`` (m,) global particle index, ``Y`` (D, m) SoA.
+    """
+    mask = np.arange(L)[:, None] >= jn[None, :]
+    jj, ii = np.nonzero(mask)
+    if jj.size == 0:
+        return
+    out_states[jj, gidx[ii]] = Y[:6, ii].T
+    if out_stm is not None:
+        out_stm[jj, gidx[ii]] = Y[6:, ii].T.reshape(-1, 6, 6)
+
+
+# Particles per vectorised block: small enough that the 13 stage rows stay in cache and that
+# the buffers are reused across calls, large enough to amortise the per-call numpy overhead.
+_DEFAULT_CHUNK = 16384
+_DEFAULT_CHUNK_STM = 4096
+
+
+class _Buffers:
+    """Buffers of one block of up to ``nmax`` particles, reused for every block and step."""
+
+    def __init__(self, nmax: int, D: int, stm: bool):
+        self.ws = _Workspace(nmax, stm)
+        self.k = np.empty(13 * D * nmax)      # stage derivatives K, (13, D, n) prefix views
+        self.tmp = np.empty(D * nmax)         # stage state
+        self.ynew = np.empty(D * nmax)        # candidate state at t + h
+        self.D = D
+
+
+def _integrate_chunk(arr, c0, bufs, ctx):
+    """Integrate particles ``c0 .. c0 + len(arr)`` to all targets; write into ``ctx`` outputs.
+
+    Returns ``(particle-RHS evaluations, iterations)``.
+    """
+    mu, rtol, atol, stm = ctx["mu"], ctx["rtol"], ctx["atol"], ctx["stm"]
+    re2, rm2, max_steps = ctx["re2"], ctx["rm2"], ctx["max_steps"]
+    t0, targets, direction = ctx["t0"], ctx["targets"], ctx["direction"]
+    out_states, out_stm, status = ctx["out_states"], ctx["out_stm"], ctx["status"]
+    D = bufs.D
+    ws = bufs.ws
+    L = targets.size
+    n = arr.shape[0]
+    n_rhs = 0
+    n_iter = 0
+
+    y = np.empty((D, n))
+    y[:6] = arr.T
+    if stm:
+        y[6:] = np.eye(6).reshape(36, 1)
+    idx = np.arange(c0, c0 + n)
+
+    # Initial derivative (also tells whether a particle starts inside a body).
+    f = np.empty((D, n))
+    ws.r1min[:n] = np.inf
+    ws.r2min[:n] = np.inf
+    _rhs_soa(y, f, mu, ws, n, stm)
+    n_rhs += n
+    inside_e = ws.r1min[:n] < re2
+    inside_m = (ws.r2min[:n] < rm2) & ~inside_e
+    status[idx[inside_e]] = STATUS_EARTH_IMPACT
+    status[idx[inside_m]] = STATUS_MOON_IMPACT
+    if L == 0:
+        return n_rhs, n_iter
+
+    t = np.full(n, t0)
+    span = abs(targets[-1] - t0)
+    # ---- initial step (Hairer, Norsett & Wanner II.4, as scipy's select_initial_step) ----
+    if ctx["first_step"] is not None:
+        h_abs = np.full(n, min(float(ctx["first_step"]), span))
+    else:
+        scale = atol + np.abs(y[:6]) * rtol
+        d0 = np.sqrt(np.mean((y[:6] / scale) ** 2, axis=0))
+        d1 = np.sqrt(np.mean((f[:6] / scale) ** 2, axis=0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h0 = np.where((d0 < 1e-5) | (d1 < 1e-5), 1e-6, 0.01 * d0 / d1)
+        h0 = np.minimum(h0, span)
+        y1 = y + (h0 * direction) * f
+        f1 = np.empty_like(f)
+        ws.r1min[:n] = np.inf
+        ws.r2min[:n] = np.inf
+        _rhs_soa(y1, f1, mu, ws, n, stm)
+        n_rhs += n
+        d2 = np.sqrt(np.mean(((f1[:6] - f[:6]) / scale) ** 2, axis=0)) / h0
+        dmax = np.maximum(d1, d2)
+        with np.errstate(divide="ignore"):
+            h1 = np.where(dmax <= 1e-15, np.maximum(1e-6, h0 * 1e-3), (0.01 / dmax) ** (1.0 / 8.0))
+        h_abs = np.minimum(np.minimum(100 * h0, h1), span)
+        del y1, f1
+    h = direction * h_abs
+    jn = np.zeros(n, dtype=np.int64)
+    steps = np.zeros(n, dtype=np.int64)
+    nrej = np.zeros(n, dtype=np.int64)
+    rejected_last = np.zeros(n, dtype=bool)
+
+    # Particles that start inside a body are stopped before the first step.
+    first_stop = inside_e | inside_m
+    if first_stop.any():
+        _fill_stopped(out_states, out_stm, jn[first_stop], idx[first_stop], y[:, first_stop], L)
+        keep = ~first_stop
+        y, f = np.ascontiguousarray(y[:, keep]), np.ascontiguousarray(f[:, keep])
+        t, h, idx = t[keep], h[keep], idx[keep]
+        jn, steps, nrej, rejected_last = jn[keep], steps[keep], nrej[keep], rejected_last[keep]
+        n = idx.size
+
+    while n > 0:
+        n_iter += 1
+        K = bufs.k[: 13 * D * n].reshape(13, D, n)
+        K2 = K.reshape(13, D * n)
+        tmp = bufs.tmp[: D * n].reshape(D, n)
+        tmp_flat = tmp.reshape(D * n)
+        ynew = bufs.ynew[: D * n].reshape(D, n)
+        r1min, r2min = ws.r1min[:n], ws.r2min[:n]
+        r1min.fill(np.inf)
+        r2min.fill(np.inf)
+
+        target = targets[jn]
+        t_new = t + h
+        clip = direction * (t_new - target) >= 0.0
+        hs = np.where(clip, target - t, h)
+        t_new = np.where(clip, target, t_new)
+
+        # ---- the 12 DOP853 stages over the active set ----
+        np.copyto(K[0], f)
+        for s, j0, a in _A_ROWS:
+            np.dot(a, K2[j0:s], out=tmp_flat)          # sum_j a_sj k_j (one BLAS gemv)
+            tmp *= hs
+            tmp += y
+            _rhs_soa(tmp, K[s], mu, ws, n, stm)
+        np.dot(_B, K2[:_NS], out=ynew.reshape(D * n))
+        ynew *= hs
+        ynew += y
+        _rhs_soa(ynew, K[_NS], mu, ws, n, stm)          # f(y_new): error estimate and FSAL
+        n_rhs += _NS * n
+
+        # ---- error norm on the 6 state rows (scipy's DOP853 estimate, 5th/3rd-order blend) ----
+        e35 = np.dot(_E35, K2[:, : 6 * n]).reshape(2, 6, n)
+        scale = np.maximum(np.abs(y[:6]), np.abs(ynew[:6]))
+        scale *= rtol
+        scale += atol
+        e35 /= scale
+        e35 *= e35
+        e3sq = e35[0].sum(axis=0)
+        e5sq = e35[1].sum(axis=0)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            err = np.abs(hs) * e5sq / np.sqrt((e5sq + 0.01 * e3sq) * 6.0)
+            err = np.where((e5sq == 0) & (e3sq == 0), 0.0, err)
+            err = np.where(np.isfinite(err), err, np.inf)
+            fac = np.where(err == 0, _MAX_FACTOR, _SAFETY * err**_ERR_EXP)
+        acc = err < 1.0
+        fac_acc = np.minimum(_MAX_FACTOR, fac)
+        fac_acc = np.where(rejected_last, np.minimum(1.0, fac_acc), fac_acc)
+        fac_rej = np.maximum(_MIN_FACTOR, fac)
+        h_next = hs * np.where(acc, fac_acc, fac_rej)
+        # A clipped, accepted step keeps the step it would have taken unclipped.
+        h_next = np.where(acc & clip & (np.abs(h) > np.abs(h_next)), h, h_next)
+        rejected_last = ~acc
+        steps += 1
+        nrej += ~acc
+
+        np.copyto(y, ynew, where=acc)
+        np.copyto(f, K[_NS], where=acc)
+        t = np.where(acc, t_new, t)
+
+        # ---- impacts (closest stage of an accepted step), outputs, stopping ----
+        hit_e = acc & (r1min < re2)
+        hit_m = acc & (r2min < rm2) & ~hit_e
+        hit = hit_e | hit_m
+        reached = acc & clip & ~hit
+        if reached.any():
+            ri = np.flatnonzero(reached)
+            out_states[jn[ri], idx[ri]] = y[:6, ri].T
+            if stm:
+                out_stm[jn[ri], idx[ri]] = y[6:, ri].T.reshape(-1, 6, 6)
+            jn[ri] += 1
+        done = reached & (jn == L)
+        with np.errstate(invalid="ignore"):
+            tiny = np.abs(h_next) < 10.0 * np.abs(np.spacing(t))
+        stall = ~done & ~hit & ((steps >= max_steps) | tiny | ~np.isfinite(h_next))
+        stop = done | hit | stall
+        h = h_next
+        if stop.any():
+            si = np.flatnonzero(stop)
+            gi = idx[si]
+            status[gi[hit_e[si]]] = STATUS_EARTH_IMPACT
+            status[gi[hit_m[si]]] = STATUS_MOON_IMPACT
+            status[gi[stall[si]]] = STATUS_MAX_STEPS
+            ctx["t_stop"][gi] = t[si]
+            ctx["n_steps"][gi] = steps[si]
+            ctx["n_rej"][gi] = nrej[si]
+            early = si[~done[si]]
+            if early.size:
+                _fill_stopped(out_states, out_stm, jn[early], idx[early], y[:, early], L)
+            keep = ~stop
+            y = np.ascontiguousarray(y[:, keep])
+            f = np.ascontiguousarray(f[:, keep])
+            t, h, idx, jn = t[keep], h[keep], idx[keep], jn[keep]
+            steps, nrej, rejected_last = steps[keep], nrej[keep], rejected_last[keep]
+            n = idx.size
+    return n_rhs, n_iter
