@@ -1,0 +1,299 @@
+"""The clustering step C of both PGM filters: particles -> Gaussian mixture (paper section 3).
+
+"Similarities between the PGM filters": the propagated particle ensemble is partitioned by
+k-means++ into M clusters, and each cluster's weight, mean and covariance define one component
+of the prior mixture (Eq. 6); PGM-II clusters each MCMC ensemble A_i the same way (Eq. 15).
+The authors' KF-PGM code uses 6 k-means++ clusters on separately scaled positions and
+velocities and reduces the count until every cluster has enough points (``REFERENCE.md``,
+"KF-PGM baseline").  :func:`cluster_particles` does that with scikit-learn's ``KMeans``.
+
+Inputs are ECI particles ``(N, 6)`` in km and km/s (``docs/ARCHITECTURE.md``), but any
+dimension works with ``scaling="diagonal"``/``"none"`` or explicit ``blocks``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from sklearn.cluster import KMeans
+
+from .mixture import GaussianMixture, regularize_covariance
+
+__all__ = ["ClusterResult", "cluster_particles", "scale_factors", "POSITION_VELOCITY_BLOCKS"]
+
+#: Default blocks of a 6-D state for ``scaling="block"``: ECI position (km), velocity (km/s).
+POSITION_VELOCITY_BLOCKS: tuple[tuple[int, ...], ...] = ((0, 1, 2), (3, 4, 5))
+
+_SCALINGS = ("block", "diagonal", "none")
+
+
+@dataclass(frozen=True, eq=False)
+class ClusterResult:
+    """Outcome of :func:`cluster_particles`.
+
+    Attributes
+    ----------
+    mixture : GaussianMixture
+        Components ordered by decreasing weight: weights = weighted cluster fractions, means =
+        weighted cluster means, covariances = weighted (reliability-weights unbiased) cluster
+        covariances, regularised relative to each axis only where numerically singular.
+    labels : (N,) int array
+        Component index of every input particle (duplicates share a label).
+    n_components : int
+        Number of components K actually used (<= the requested ``n_components``).
+    n_distinct : (K,) int array
+        Distinct positive-weight points in each cluster (each >= ``max(min_points, d + 1)``
+        unless K = 1).
+    scales : (d,) array
+        Divisor applied to each coordinate before k-means (units of that coordinate).
+    reg_eps : (K,) array
+        Relative jitter added to each cluster's correlation matrix (0 = untouched).
+    tried : tuple of int
+        Component counts for which k-means was run, in order.
+    """
+
+    mixture: GaussianMixture
+    labels: np.ndarray
+    n_components: int
+    n_distinct: np.ndarray
+    scales: np.ndarray
+    reg_eps: np.ndarray
+    tried: tuple[int, ...]
+
+
+def _check_blocks(blocks: Sequence[Sequence[int]], d: int) -> tuple[tuple[int, ...], ...]:
+    try:
+        out = tuple(tuple(int(i) for i in b) for b in blocks)
+    except TypeError:
+        raise ValueError(f"blocks must be a sequence of index sequences, got {blocks!r}") from None
+    flat = sorted(i for b in out for i in b)
+    if any(len(b) == 0 for b in out) or flat != list(range(d)):
+        raise ValueError(f"blocks must partition the coordinates 0..{d - 1}, got {blocks!r}")
+    return out
+
+
+def scale_factors(
+    x: np.ndarray,
+    w: np.ndarray,
+    scaling: str = "block",
+    blocks: Sequence[Sequence[int]] | None = None,
+) -> np.ndarray:
+    """Per-coordinate divisors used to make coordinates comparable before k-means.
+
+    Parameters
+    ----------
+    x : (N, d) array
+        Points (ECI km, km/s for the filter).
+    w : (N,) array
+        Non-negative weights summing to a positive value.
+    scaling : {"block", "diagonal", "none"}
+        "block": every coordinate of a block is divided by the block's RMS spread about the
+        weighted mean, ``sqrt(mean_{j in block} Var_w[x_j])`` (positions by one factor,
+        velocities by another, like the authors' code); "diagonal": each coordinate by its
+        own weighted standard deviation; "none": ones.
+    blocks : sequence of index sequences, optional
+        Partition of the coordinates for "block"; default position/velocity for d = 6.
+
+    Returns
+    -------
+    (d,) array
+        Positive factors (a zero spread gives 1, i.e. that block/coordinate is left as is).
+    """
+    if scaling not in _SCALINGS:
+        raise ValueError(f"scaling must be one of {_SCALINGS}, got {scaling!r}")
+    d = x.shape[1]
+    if scaling == "none":
+        return np.ones(d)
+    wn = w / np.sum(w)
+    m = wn @ x
+    var = wn @ (x - m) ** 2                                    # (d,) weighted ML variances
+    if scaling == "diagonal":
+        s = np.sqrt(var)
+    else:
+        if blocks is None:
+            if d != 6:
+                raise ValueError(
+                    f"scaling='block' needs `blocks` for d = {d} (default blocks are the "
+                    "6-D position/velocity split); or use scaling='diagonal'")
+            blocks = POSITION_VELOCITY_BLOCKS
+        s = np.empty(d)
+        for b in _check_blocks(blocks, d):
+            idx = list(b)
+            s[idx] = np.sqrt(np.mean(var[idx]))
+    return np.where(s > 0.0, s, 1.0)
+
+
+def cluster_particles(
+    particles: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    weights: np.ndarray | None = None,
+    n_components: int = 6,
+    min_points: int = 20,
+    scaling: str = "block",
+    blocks: Sequence[Sequence[int]] | None = None,
+    reg_rel_eps: float = 1e-10,
+    n_init: int = 1,
+    max_iter: int = 300,
+    tol: float = 1e-4,
+) -> ClusterResult:
+    """Cluster particles with k-means++ and fit one Gaussian per cluster (clustering C).
+
+    Parameters
+    ----------
+    particles : (N, d) array
+        Particles; for the filter ECI ``[x, y, z, vx, vy, vz]`` in km and km/s.
+    rng : numpy.random.Generator
+        One integer is drawn from it as ``KMeans(random_state=...)``, so the same generator
+        state gives the same result and the generator always advances by exactly one draw.
+    weights : (N,) array, optional
+        Non-negative particle weights (importance/reliability weights, need not be
+        normalised); default equal.  Zero-weight particles do not shape the clusters or count
+        as points; they still get a label (nearest centre).
+    n_components : int
+        Starting number of clusters (6, the authors' choice).
+    min_points : int
+        Minimum number of *distinct* positive-weight points per cluster.  A full 6-D
+        covariance needs at least d + 1 = 7 points in general position just to be non-singular
+        (the authors' code reduces until every cluster has more than 6); its sampling error
+        is of relative size ~sqrt(2 / n), so the default 20 (about 30 % error per variance) is
+        the smallest count giving a usable estimate.  The rule uses ``max(min_points, d + 1)``.
+    scaling : {"block", "diagonal", "none"}
+        How coordinates are made comparable before k-means (see :func:`scale_factors`).
+    blocks : sequence of index sequences, optional
+        Coordinate blocks for ``scaling="block"``; default ((0, 1, 2), (3, 4, 5)).
+    reg_rel_eps : float
+        First relative jitter of :func:`~hpgm_ros.core.mixture.regularize_covariance`, used
+        only for numerically singular cluster covariances.
+    n_init, max_iter, tol : int, int, float
+        Passed to ``sklearn.cluster.KMeans`` (``init="k-means++"``, ``algorithm="lloyd"``).
+
+    Returns
+    -------
+    ClusterResult
+
+    Notes
+    -----
+    *Component-count rule.*  Start at ``K = n_components``; run k-means++; if some cluster has
+    fewer than ``max(min_points, d + 1)`` distinct points, set ``K -= 1`` and repeat.  Counts
+    with ``K * max(min_points, d + 1) >`` (distinct points) are skipped without running k-means.
+    ``K = 1`` is always accepted when at least d + 1 distinct points exist (even if fewer than
+    ``min_points``: there is nothing left to reduce); with fewer, ``ValueError``.
+
+    *Why not full Mahalanobis whitening.*  After an angles-only update the cloud is a pencil
+    ~3 km (1.5 arcsec) wide and up to 1e6 km long.  Whitening by the overall covariance would
+    give the thin directions the same weight as the long one, so k-means would cut across the
+    3-km width (the directions in which the cloud is Gaussian and well described by one
+    component) and produce half-Gaussian slivers, instead of splitting the long, non-Gaussian
+    range direction where extra components are actually needed.  Scaling per block (or per
+    axis) only removes the unit mismatch (km against km/s, which would otherwise make
+    velocities irrelevant) and keeps the geometry within a block.
+
+    *Duplicates.*  Resampling with replacement repeats rows.  KMeans on the expanded set warns
+    and wastes work, so the distinct rows are clustered with their summed weights as
+    ``sample_weight`` (``np.unique(axis=0, return_inverse, return_counts)``).  The k-means
+    objective is then identical to that of the expanded set, and the cluster moments are
+    computed with the expanded-set sums (``V1 = sum w``, ``V2 = sum w^2`` over all rows), so
+    the mixture equals the one fitted to the expanded set.  Multiplicity does not count
+    toward ``min_points``: distinct points do (they determine the covariance rank).
+
+    *Covariances* use the reliability-weights unbiased estimator (``weighted_mean_cov``):
+    ``sum w (x - m)(x - m)^T / (V1 - V2 / V1)``; for equal weights the usual ``1 / (n - 1)``.
+
+    *Warnings.*  None are suppressed.  Clustering distinct rows and skipping ``K`` larger than
+    the distinct-point budget avoids scikit-learn's "Number of distinct clusters found smaller
+    than n_clusters" ``ConvergenceWarning``.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError("rng must be a numpy.random.Generator")
+    X = np.asarray(particles, dtype=float)
+    if X.ndim != 2 or X.shape[0] == 0 or X.shape[1] == 0:
+        raise ValueError(f"particles must have shape (N, d) with N >= 1, got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise ValueError("particles contain non-finite values")
+    N, d = X.shape
+    if weights is None:
+        w = np.ones(N)
+    else:
+        w = np.asarray(weights, dtype=float)
+        if w.shape != (N,):
+            raise ValueError(f"weights must have shape ({N},), got {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0.0):
+            raise ValueError("weights must be finite and non-negative")
+        if not np.sum(w) > 0.0:
+            raise ValueError("weights are all zero")
+    if int(n_components) != n_components or n_components < 1:
+        raise ValueError(f"n_components must be a positive integer, got {n_components}")
+    if int(min_points) != min_points or min_points < 1:
+        raise ValueError(f"min_points must be a positive integer, got {min_points}")
+    n_components, min_points = int(n_components), int(min_points)
+    need = max(min_points, d + 1)
+
+    # Distinct rows with summed weights (Duplicates, see Notes).
+    uniq, inverse = np.unique(X, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    uw = np.bincount(inverse, weights=w, minlength=uniq.shape[0])        # sum w per row
+    uw2 = np.bincount(inverse, weights=w * w, minlength=uniq.shape[0])   # sum w^2 per row
+    pos = uw > 0.0
+    n_distinct_total = int(np.count_nonzero(pos))
+    if n_distinct_total < d + 1:
+        raise ValueError(
+            f"{n_distinct_total} distinct positive-weight particles cannot define a full "
+            f"{d}-D covariance (need >= {d + 1})")
+
+    scales = scale_factors(uniq[pos], uw[pos], scaling, blocks)
+    center = (uw[pos] / uw[pos].sum()) @ uniq[pos]
+    Z = (uniq - center) / scales                                        # (U, d) scaled
+    seed = int(rng.integers(0, 2**31 - 1))
+
+    tried: list[int] = []
+    lab_u = np.zeros(uniq.shape[0], dtype=np.intp)
+    K = 1
+    for K in range(n_components, 0, -1):
+        if K == 1:
+            lab_u = np.zeros(uniq.shape[0], dtype=np.intp)
+            break
+        if K * need > n_distinct_total:
+            continue
+        tried.append(K)
+        km = KMeans(n_clusters=K, init="k-means++", n_init=n_init, max_iter=max_iter, tol=tol,
+                    random_state=seed, algorithm="lloyd")
+        km.fit(Z[pos], sample_weight=uw[pos])
+        counts = np.bincount(km.labels_, minlength=K)
+        if np.all(counts >= need):
+            lab_u = np.empty(uniq.shape[0], dtype=np.intp)
+            lab_u[pos] = km.labels_
+            if not np.all(pos):
+                lab_u[~pos] = km.predict(Z[~pos])
+            break
+
+    # Cluster moments from expanded-set sums (identical to clustering every row).
+    wsum = np.bincount(lab_u, weights=uw, minlength=K)
+    w2sum = np.bincount(lab_u, weights=uw2, minlength=K)
+    means = np.empty((K, d))
+    covs = np.empty((K, d, d))
+    n_distinct = np.bincount(lab_u[pos], minlength=K)
+    for k in range(K):                     # loop over clusters, vectorised over particles
+        sel = (lab_u == k) & pos
+        xk, wk = uniq[sel], uw[sel] / wsum[k]
+        means[k] = wk @ xk
+        dx = xk - means[k]
+        denom = 1.0 - w2sum[k] / wsum[k] ** 2
+        S = (dx * wk[:, None]).T @ dx / denom
+        covs[k] = 0.5 * (S + S.T)
+    covs, reg_eps = regularize_covariance(covs, rel_eps=reg_rel_eps, return_eps=True)
+
+    order = np.argsort(-wsum, kind="stable")                  # decreasing weight
+    rank = np.empty(K, dtype=np.intp)
+    rank[order] = np.arange(K)
+    mixture = GaussianMixture.from_components(wsum[order], means[order], covs[order])
+    return ClusterResult(
+        mixture=mixture,
+        labels=rank[lab_u][inverse],
+        n_components=K,
+        n_distinct=n_distinct[order],
+        scales=scales,
+        reg_eps=reg_eps[order],
+        tried=tuple(tried),
+    )
