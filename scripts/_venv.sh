@@ -41,17 +41,21 @@ if [ -e "$HPGM_VENV" ] && ! { [ -x "$HPGM_PY" ] && hpgm_py_supported "$HPGM_PY" 
         hpgm_die "$HPGM_VENV exists but is not a Python venv; move it away (or set HPGM_VENV)."
     fi
 fi
-if [ -n "${PYTHON:-}" ] && [ -x "$HPGM_PY" ] \
-    && [ "$(hpgm_py_version "$PYTHON")" != "$(hpgm_py_version "$HPGM_PY")" ]; then
-    echo "hpgm_ros setup: PYTHON=$PYTHON differs from the venv's Python $(hpgm_py_version "$HPGM_PY"); recreating $HPGM_VENV" >&2
-    rm -rf "$HPGM_VENV"
+if [ -n "${PYTHON:-}" ]; then
+    hpgm_want="$(hpgm_py_version "$PYTHON" || true)"
+    [ -n "$hpgm_want" ] || hpgm_die "PYTHON=$PYTHON does not run. Install Python 3.10-3.13 or point PYTHON at one."
+    hpgm_have="$( { [ -x "$HPGM_PY" ] && hpgm_py_version "$HPGM_PY"; } || true)"
+    if [ -n "$hpgm_have" ] && [ "$hpgm_want" != "$hpgm_have" ]; then
+        echo "hpgm_ros setup: PYTHON=$PYTHON is Python $hpgm_want, the venv has $hpgm_have; recreating $HPGM_VENV" >&2
+        rm -rf "$HPGM_VENV"
+    fi
 fi
 
 if [ ! -x "$HPGM_PY" ]; then
     hpgm_base="${PYTHON:-python3}"
     command -v "$hpgm_base" >/dev/null 2>&1 \
         || hpgm_die "no '$hpgm_base' found. Install Python 3.10-3.13 (Debian/Ubuntu: apt-get install python3 python3-venv)."
-    hpgm_ver="$(hpgm_py_version "$hpgm_base")"
+    hpgm_ver="$(hpgm_py_version "$hpgm_base" || true)"
     hpgm_py_supported "$hpgm_base" \
         || hpgm_die "'$hpgm_base' is Python ${hpgm_ver:-?}; the ROS 2 wheels on PyPI exist for CPython 3.10-3.13 only.
   Point PYTHON at a supported interpreter, e.g. PYTHON=python3.12 $0"
