@@ -1,0 +1,506 @@
+"""The paper's three tracking scenarios (section 5): truth trajectory plus observation schedule.
+
+Each :class:`Scenario` holds the truth (CR3BP, integrated once with scipy ``solve_ivp``
+DOP853, rtol = atol = 1e-12, dense output, from t = 0 = the epoch, in synodic nondimensional
+coordinates; cached per initial state and span) and the noisy az/el observations of it from
+the site. ``REFERENCE.md``, "Paper scenarios":
+
+=========  ==========================  ==============================================  ==========================
+name       trajectory                  schedule                                        horizon
+=========  ==========================  ==============================================  ==========================
+nrho       9:2 southern NRHO           every 40 min during the first pass              end of the first pass
+l2         L2 approach trajectory      every 24 h at the next visible time             12 days after L2 passage
+butterfly  southern butterfly          every 3 h in pass 1, then 1 random per pass     one period (~12.19 d)
+=========  ==========================  ==============================================  ==========================
+
+Default visibility (:data:`DEFAULT_VISIBILITY`), the same for all three scenarios: elevation
+mask 5 deg, lunar occultation on, at least 0.3 deg from the Moon's centre, no Sun condition.
+
+* **Elevation mask 5 deg.** It gives the NRHO a first pass of 10.6 h and, at 40 min, 16
+  observations: the paper's Example 1 ("stays above the local horizon ... for roughly 10
+  hours"; 16 observations, REFERENCE.md). Measured first-pass lengths (default frame model):
+  0 deg 11.4 h (18 obs), 5 deg 10.6 h (16), 10 deg 9.8 h (15), 15 deg 8.9 h (14).
+* **Minimum Moon angle 0.3 deg.** The lunar disk has an angular radius of about 0.26 deg;
+  0.3 deg keeps the target a little clear of the bright limb (occultation alone is 0.26 deg).
+  Measured on the L2 approach trajectory (passes above 5 deg, angle to the Moon's centre
+  within each pass, deg): 8-19 h 0.38-0.76, 32-37 h 0.26-0.40 (ends in occultation), 62-69 h
+  0.26-0.51, 82-94 h 0.46-0.82, 107-119 h 0.63-0.85, 132-143 h 0.44-0.52, 160-168 h 0.26-0.36,
+  181-193 h 1.35-1.74, growing after that. The target swings across the lunar disk twice (near
+  t = 48 h and t = 156 h, geocentric in-plane angle -0.70 -> +0.75 -> -1 deg), so it stays
+  within ~1 deg of the Moon for its first ~180 h, but the angle is NOT monotonic: every
+  threshold was tried (0 to 1 deg in steps, masks 5 and 10 deg) and none leaves >= 3 daily
+  observations before a >= 4 day gap (the longest gap any threshold gives is 3.4 days, with
+  0.53-0.7 deg and 1-3 observations before it; >= 0.86 deg gives no observation before
+  t = 181 h). Up to 0.35 deg the passes at ~8, ~32 and ~62 h all stay observable.
+* **The Example 2 gap is therefore a tasking blackout** (:data:`L2_BLACKOUT_START_S` to the
+  time the truth leaves the 1 deg cone around the Moon for good, about 180 h): the daily
+  schedule requests nothing in it. Its start, 80 h, is where the authors' own data generator
+  for this trajectory (thejmadi/PAR-PGM, ``OrbitDataBuilder.py``: measurement segments
+  0-80 h, none 80-250 h) stops measuring; its end is the geometry above. Result with the
+  defaults: observations at ~7.6, ~32.5, ~62.5 h (H-PGM has done its 2 PGM-II updates and
+  switched to PGM-I), none until ~181.5 h (a ~5.0 day gap, the paper's "roughly a five-day
+  period"), then one every ~24.7 h to the horizon. The blackout is reported in
+  ``Scenario.summary()['blackouts_s']``; ``visible()`` stays purely geometric.
+* The Sun is ignored by default (the paper does not mention day/night): with the default
+  frame model the Moon and target sit 17-47 deg from the Sun during the first week, in daylight
+  at College Station, so ``night_only`` would leave a single observation before t = 160 h.
+
+The seed drives two independent child streams (``numpy.random.SeedSequence(seed).spawn(2)``):
+the first for random schedule times (butterfly), the second for the measurement noise, so
+changing ``noise_arcsec`` never moves the observation times.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+from datetime import timedelta
+from typing import Callable
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq, minimize_scalar
+
+from hpgm_ros.core import orbits
+from hpgm_ros.core.constants import ARCSEC_RAD, EARTH_MOON
+from hpgm_ros.core.dynamics import jacobi_constant
+from hpgm_ros.core.frames import COLLEGE_STATION, FrameModel, Site, synodic_to_eci
+from hpgm_ros.core.telescope import (
+    Daily,
+    Observation,
+    Schedule,
+    VisibilityConfig,
+    every_during_first_pass,
+    find_passes,
+    first_pass_then_random,
+    simulate_observations,
+    visibility_masks,
+)
+
+__all__ = [
+    "SCENARIO_NAMES",
+    "DEFAULT_VISIBILITY",
+    "L2_BLACKOUT_START_S",
+    "L2_BLACKOUT_MOON_CONE_DEG",
+    "Scenario",
+    "build_scenario",
+    "propagate_truth",
+    "l2_x_nd",
+]
+
+SCENARIO_NAMES: tuple[str, ...] = ("nrho", "l2", "butterfly")
+
+#: Default visibility of all three scenarios; see the module docstring for the reasons.
+DEFAULT_VISIBILITY = VisibilityConfig(elevation_mask_deg=5.0, moon_occultation=True,
+                                      min_moon_angle_deg=0.3)
+
+#: Start of the Example 2 tasking blackout, s (80 h: end of the authors' measured segment).
+L2_BLACKOUT_START_S = 80.0 * 3600.0
+#: The blackout ends when the truth last leaves this cone around the Moon's centre, deg.
+L2_BLACKOUT_MOON_CONE_DEG = 1.0
+
+_DAY_S = 86400.0
+_HOUR_S = 3600.0
+#: Grid step used to find passes and to evaluate summaries, s.
+_GRID_STEP_S = 60.0
+#: Extra truth span beyond the horizon, s (so visibility searches at the horizon are defined).
+_TRUTH_MARGIN_S = _DAY_S
+
+
+# --------------------------------------------------------------------------------------------
+# Truth propagation
+# --------------------------------------------------------------------------------------------
+def _rhs(mu: float) -> Callable[[float, np.ndarray], np.ndarray]:
+    """Single-state CR3BP rhs (paper Eq. 1) for solve_ivp; scalar arithmetic because solve_ivp
+    calls it one state at a time (test_scenarios checks it against ``dynamics.cr3bp_rhs``)."""
+    one_m = 1.0 - mu
+
+    def f(_t: float, y: np.ndarray) -> np.ndarray:
+        x, yy, z, vx, vy, vz = y
+        r1_3 = ((x + mu) ** 2 + yy * yy + z * z) ** 1.5
+        r2_3 = ((x - one_m) ** 2 + yy * yy + z * z) ** 1.5
+        c1, c2 = one_m / r1_3, mu / r2_3
+        return np.array([vx, vy, vz,
+                         2.0 * vy + x - c1 * (x + mu) - c2 * (x - one_m),
+                         -2.0 * vx + yy - (c1 + c2) * yy,
+                         -(c1 + c2) * z])
+
+    return f
+
+
+@functools.lru_cache(maxsize=32)
+def _truth_solution(state0: tuple[float, ...], t_end_nd: float, mu: float):
+    sol = solve_ivp(_rhs(mu), (0.0, t_end_nd), np.array(state0), method="DOP853",
+                    rtol=1e-12, atol=1e-12, dense_output=True)
+    if sol.status != 0:
+        raise RuntimeError(f"truth propagation failed: {sol.message}")
+    return sol.sol
+
+
+def propagate_truth(state0_nd, t_end_nd: float, *, mu: float = EARTH_MOON.mu):
+    """Dense CR3BP solution from t = 0 (cached).
+
+    Parameters
+    ----------
+    state0_nd : array_like, shape (6,)
+        Synodic nondimensional state at t = 0.
+    t_end_nd : float
+        End of the span, nondimensional time (> 0).
+    mu : float
+        Mass parameter.
+
+    Returns
+    -------
+    scipy.integrate.OdeSolution
+        ``sol(t_nd)`` -> (6,) or (6, M); DOP853, rtol = atol = 1e-12.
+    """
+    x0 = np.asarray(state0_nd, dtype=float).reshape(-1)
+    if x0.shape != (6,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"state0_nd must be 6 finite numbers, got shape {x0.shape}")
+    if not (math.isfinite(t_end_nd) and t_end_nd > 0.0):
+        raise ValueError(f"t_end_nd must be > 0, got {t_end_nd!r}")
+    return _truth_solution(tuple(float(v) for v in x0), float(t_end_nd), float(mu))
+
+
+def l2_x_nd(mu: float = EARTH_MOON.mu) -> float:
+    """x of the L2 point, synodic nondimensional (root of dU/dx = 0 beyond the Moon)."""
+
+    def dudx(x: float) -> float:
+        return x - (1.0 - mu) * (x + mu) / abs(x + mu) ** 3 - mu * (x - 1.0 + mu) / abs(x - 1.0 + mu) ** 3
+
+    return brentq(dudx, 1.0 - mu + 1e-6, 2.0, xtol=1e-15)
+
+
+# --------------------------------------------------------------------------------------------
+# Scenario
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A paper scenario: truth trajectory, site, frame model and observations.
+
+    Attributes
+    ----------
+    name : str
+        ``'nrho'``, ``'l2'`` or ``'butterfly'``.
+    model : FrameModel
+        Synodic <-> ECI model (epoch = t 0).
+    site : Site
+        Observer.
+    truth_initial_nd : numpy.ndarray, shape (6,)
+        Synodic nondimensional truth at t = 0 (read-only).
+    period_nd : float or None
+        Orbit period, nondimensional (None for the non-periodic L2 trajectory).
+    horizon_s : float
+        End of the scenario, s from the epoch.
+    observations : tuple of Observation
+        Noisy az/el measurements, in time order, all within [0, horizon_s].
+    first_pass : tuple of float
+        (start, end) of the first visible pass, s.
+    visibility : VisibilityConfig
+        Conditions used for the schedule.
+    seed : int
+        Seed of the schedule and noise streams.
+    noise_arcsec : float
+        One-sigma measurement noise per angle, arcsec.
+    truth_span_s : float
+        The truth is defined on [0, truth_span_s] (>= horizon_s).
+    events : dict
+        Extra named times, s (``'t_l2_s'`` for the L2 trajectory).
+    blackouts_s : tuple of (float, float)
+        Tasking blackouts [start, end) s of the schedule (Example 2's gap), else empty.
+    """
+
+    name: str
+    model: FrameModel
+    site: Site
+    truth_initial_nd: np.ndarray
+    period_nd: float | None
+    horizon_s: float
+    observations: tuple[Observation, ...]
+    first_pass: tuple[float, float]
+    visibility: VisibilityConfig
+    seed: int
+    noise_arcsec: float
+    truth_span_s: float
+    events: dict = field(default_factory=dict)
+    blackouts_s: tuple[tuple[float, float], ...] = ()
+    _solution: object = field(default=None, repr=False)
+
+    # ---- truth --------------------------------------------------------------------------
+    def _times(self, t_s) -> tuple[np.ndarray, bool]:
+        t = np.asarray(t_s, dtype=float)
+        scalar = t.ndim == 0
+        t = np.atleast_1d(t)
+        if t.ndim != 1:
+            raise ValueError(f"t_s must be a scalar or 1-D, got shape {t.shape}")
+        if not np.all(np.isfinite(t)):
+            raise ValueError("t_s must be finite")
+        if t.size and (t.min() < -1e-6 or t.max() > self.truth_span_s + 1e-6):
+            raise ValueError(f"t_s outside the truth span [0, {self.truth_span_s:.1f}] s: "
+                             f"[{t.min():.1f}, {t.max():.1f}]")
+        return t, scalar
+
+    def truth_nd(self, t_s) -> np.ndarray:
+        """Synodic nondimensional truth at ``t_s`` (scalar -> (6,), (M,) -> (M, 6))."""
+        t, scalar = self._times(t_s)
+        if t.size == 0:
+            return np.empty((0, 6))
+        x = np.asarray(self._solution(t / self.model.constants.time_s), dtype=float).reshape(6, -1).T
+        return x[0] if scalar else x
+
+    def truth_eci(self, t_s) -> np.ndarray:
+        """ECI truth (km, km/s) at ``t_s`` (scalar -> (6,), (M,) -> (M, 6))."""
+        t, scalar = self._times(t_s)
+        x = np.asarray(synodic_to_eci(self.truth_nd(t), t, self.model), dtype=float).reshape(-1, 6)
+        return x[0] if scalar else x
+
+    # ---- observations -------------------------------------------------------------------
+    @property
+    def observation_times_s(self) -> np.ndarray:
+        """Observation times, s (M,)."""
+        return np.array([o.t_s for o in self.observations], dtype=float)
+
+    @property
+    def z(self) -> np.ndarray:
+        """Observations [az, el], rad (M, 2)."""
+        return np.array([[o.az_rad, o.el_rad] for o in self.observations], dtype=float).reshape(-1, 2)
+
+    def visibility_masks(self, t_s):
+        """Per-reason visibility (:class:`~hpgm_ros.core.telescope.VisibilityMasks`) of the truth."""
+        t, _ = self._times(t_s)
+        return visibility_masks(t, self.truth_eci(t), self.site, self.model, self.visibility)
+
+    def visible(self, t_s) -> np.ndarray:
+        """bool (M,): is the truth visible at ``t_s`` under this scenario's visibility?"""
+        return self.visibility_masks(t_s).visible
+
+    # ---- summary ------------------------------------------------------------------------
+    def summary(self) -> dict:
+        """JSON-ready description (the ``python -m hpgm_ros scenario NAME --json`` contract).
+
+        Keys: ``name, mu, period_days, jacobi_initial, jacobi_max_drift, closure_error,
+        n_observations, first_pass_hours, max_gap_hours, epoch_utc, site, frame_model,
+        truth_initial_synodic, observations`` plus ``horizon_s, horizon_days, first_pass_s,
+        period_nd, noise_arcsec, sigma_rad, seed, visibility, events, blackouts_s, n_passes``.
+        ``jacobi_max_drift`` is max |C(t) - C(0)| of the truth over [0, horizon] (1-min grid);
+        ``closure_error`` is max |x(T) - x(0)| (nondimensional) of the truth for periodic
+        orbits, else None; ``max_gap_hours`` is the largest spacing of consecutive
+        observations.
+        """
+        mu = self.model.constants.mu
+        grid = np.unique(np.concatenate([np.arange(0.0, self.horizon_s, _GRID_STEP_S),
+                                         [self.horizon_s], self.observation_times_s]))
+        c = np.asarray(jacobi_constant(self.truth_nd(grid), mu), dtype=float)
+        c0 = float(np.asarray(jacobi_constant(self.truth_initial_nd[None, :], mu)).reshape(-1)[0])
+        closure = None
+        if self.period_nd is not None:
+            x_t = self.truth_nd(self.period_nd * self.model.constants.time_s)
+            closure = float(np.max(np.abs(x_t - self.truth_initial_nd)))
+        t_obs = self.observation_times_s
+        gaps = np.diff(t_obs)
+        passes = find_passes(self.visible, 0.0, self.horizon_s, step_s=_GRID_STEP_S)
+        site = {"lat_deg": float(self.site.lat_deg), "lon_deg": float(self.site.lon_deg),
+                "h_m": float(self.site.h_m)}
+        sigma = self.noise_arcsec * ARCSEC_RAD
+        return {
+            "name": self.name,
+            "mu": float(mu),
+            "period_days": None if self.period_nd is None else float(self.period_nd * self.model.constants.time_s / _DAY_S),
+            "period_nd": None if self.period_nd is None else float(self.period_nd),
+            "jacobi_initial": c0,
+            "jacobi_max_drift": float(np.max(np.abs(c - c0))),
+            "closure_error": closure,
+            "n_observations": len(self.observations),
+            "first_pass_hours": float((self.first_pass[1] - self.first_pass[0]) / _HOUR_S),
+            "first_pass_s": [float(self.first_pass[0]), float(self.first_pass[1])],
+            "n_passes": int(passes.shape[0]),
+            "max_gap_hours": float(gaps.max() / _HOUR_S) if gaps.size else 0.0,
+            "horizon_s": float(self.horizon_s),
+            "horizon_days": float(self.horizon_s / _DAY_S),
+            "epoch_utc": self.model.epoch_utc.isoformat(),
+            "site": site,
+            "frame_model": _frame_model_dict(self.model),
+            "visibility": self.visibility.as_dict(),
+            "seed": int(self.seed),
+            "noise_arcsec": float(self.noise_arcsec),
+            "sigma_rad": float(sigma),
+            "events": {k: float(v) for k, v in self.events.items()},
+            "blackouts_s": [[float(a), float(b)] for a, b in self.blackouts_s],
+            "truth_initial_synodic": [float(v) for v in self.truth_initial_nd],
+            "observations": [{"t_s": o.t_s, "az_rad": o.az_rad, "el_rad": o.el_rad}
+                             for o in self.observations],
+        }
+
+    def utc(self, t_s: float):
+        """UTC datetime of ``t_s`` seconds after the epoch."""
+        return self.model.epoch_utc + timedelta(seconds=float(t_s))
+
+
+def _frame_model_dict(model) -> dict:
+    d = dict(model.as_dict()) if hasattr(model, "as_dict") else {}
+    out = {}
+    for k, v in d.items():  # make it JSON-safe whatever as_dict returns
+        if isinstance(v, (bool, int, float, str)) or v is None:
+            out[k] = v
+        elif hasattr(v, "isoformat"):
+            out[k] = v.isoformat()
+        elif isinstance(v, dict):
+            out[k] = {kk: (vv if isinstance(vv, (bool, int, float, str)) or vv is None else str(vv))
+                      for kk, vv in v.items()}
+        else:
+            out[k] = str(v)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Builders
+# --------------------------------------------------------------------------------------------
+def _orbit_for(name: str):
+    """(state0_nd (6,), period_nd or None) of a scenario's trajectory."""
+    if name == "nrho":
+        orb = orbits.nrho_9_2_south()
+        return np.asarray(orb.state0_nd, dtype=float), float(orb.period_nd)
+    if name == "butterfly":
+        orb = orbits.butterfly_south()
+        return np.asarray(orb.state0_nd, dtype=float), float(orb.period_nd)
+    if name == "l2":
+        return np.asarray(orbits.l2_approach_state(), dtype=float), None
+    raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
+
+
+def _default_schedule(name: str, blackouts_s=()) -> Schedule:
+    if name == "nrho":
+        return every_during_first_pass(40.0 * 60.0, step_s=_GRID_STEP_S)  # Example 1
+    if name == "l2":
+        return Daily(_DAY_S, search_step_s=_GRID_STEP_S, blackouts_s=tuple(blackouts_s))  # Example 2
+    return first_pass_then_random(3.0 * _HOUR_S, step_s=_GRID_STEP_S)  # Example 3
+
+
+def _l2_passage_s(sol, span_nd: float, mu: float, tu: float) -> float:
+    """Time of closest approach to L2, s (searched on a 10-min grid, then refined)."""
+    xl2 = np.array([l2_x_nd(mu), 0.0, 0.0])
+    t = np.linspace(0.0, span_nd, int(span_nd * tu / 600.0) + 1)
+    d = np.linalg.norm(sol(t)[:3].T - xl2, axis=1)
+    i = int(np.argmin(d))
+    lo, hi = t[max(i - 1, 0)], t[min(i + 1, t.size - 1)]
+    res = minimize_scalar(lambda s: float(np.linalg.norm(sol(s)[:3] - xl2)),
+                          bounds=(lo, hi), method="bounded", options={"xatol": 1e-10})
+    return float(res.x * tu)
+
+
+def _last_exit_from_moon_cone_s(t_grid: np.ndarray, moon_angle_rad: np.ndarray, cone_deg: float) -> float:
+    """Last grid time at which the Moon angle is still inside ``cone_deg`` (then it stays out)."""
+    inside = np.flatnonzero(moon_angle_rad < math.radians(cone_deg))
+    if inside.size == 0:
+        return float(t_grid[0])
+    return float(t_grid[min(inside[-1] + 1, t_grid.size - 1)])
+
+
+def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
+                   site: Site = COLLEGE_STATION, model: FrameModel | None = None,
+                   visibility: VisibilityConfig | None = None,
+                   schedule: Schedule | None = None) -> Scenario:
+    """Build one of the paper's scenarios (truth, schedule, noisy observations).
+
+    Parameters
+    ----------
+    name : {'nrho', 'l2', 'butterfly'}
+        Scenario (paper section 5, Examples 1-3).
+    seed : int
+        Seed of the random schedule times and of the measurement noise (independent streams).
+    noise_arcsec : float
+        One-sigma noise per angle, arcsec (0 = noiseless model predictions).
+    site : Site
+        Observer (default College Station, TX).
+    model : FrameModel, optional
+        Frame model; default ``FrameModel()`` (epoch 2024-05-03 02:41:15 UTC, authors' axes).
+    visibility : VisibilityConfig, optional
+        Default :data:`DEFAULT_VISIBILITY` (5 deg mask, occultation, 0.3 deg from the Moon).
+    schedule : Schedule, optional
+        Override the scenario's schedule (see :mod:`hpgm_ros.core.telescope`); the default
+        ``l2`` schedule carries the Example 2 blackout (module docstring).
+
+    Returns
+    -------
+    Scenario
+        ``nrho``: horizon = end of the first pass; ``l2``: horizon = L2 passage + 12 days;
+        ``butterfly``: horizon = one period.
+    """
+    if name not in SCENARIO_NAMES:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    if not (isinstance(noise_arcsec, (int, float, np.floating, np.integer))
+            and math.isfinite(noise_arcsec) and noise_arcsec >= 0.0):
+        raise ValueError(f"noise_arcsec must be finite and >= 0, got {noise_arcsec!r}")
+    if not isinstance(site, Site):
+        raise ValueError(f"site must be a Site, got {type(site).__name__}")
+    model = FrameModel() if model is None else model
+    if not isinstance(model, FrameModel):
+        raise ValueError(f"model must be a FrameModel, got {type(model).__name__}")
+    cfg = DEFAULT_VISIBILITY if visibility is None else visibility
+    mu = model.constants.mu
+    tu = model.constants.time_s
+
+    state0, period_nd = _orbit_for(name)
+    events: dict[str, float] = {}
+    if name == "nrho":
+        # horizon = end of the first pass (found below); truth over one period for the closure
+        span_s = max(period_nd * tu, 3.0 * _DAY_S)
+        search_end_s = span_s
+    elif name == "l2":
+        span_s = 16.0 * _DAY_S + _TRUTH_MARGIN_S
+        sol = propagate_truth(state0, span_s / tu, mu=mu)
+        events["t_l2_s"] = _l2_passage_s(sol, span_s / tu, mu, tu)
+        search_end_s = events["t_l2_s"] + 12.0 * _DAY_S  # Example 2 horizon
+        if search_end_s > span_s:
+            raise RuntimeError("L2 passage later than expected; truth span too short")
+    else:
+        span_s = period_nd * tu + _TRUTH_MARGIN_S
+        search_end_s = period_nd * tu  # Example 3: one full orbit
+    sol = propagate_truth(state0, span_s / tu, mu=mu)
+
+    def truth_eci(t: np.ndarray) -> np.ndarray:
+        return np.asarray(synodic_to_eci(np.asarray(sol(t / tu)).reshape(6, -1).T, t, model),
+                          dtype=float).reshape(-1, 6)
+
+    def masks(t):
+        return visibility_masks(t, truth_eci(t), site, model, cfg)
+
+    def visible_fn(t) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if t.size == 0:
+            return np.zeros(0, dtype=bool)
+        return masks(t).visible
+
+    blackouts: tuple[tuple[float, float], ...] = ()
+    if name == "l2":
+        grid = np.arange(0.0, search_end_s, _GRID_STEP_S)
+        t_exit = _last_exit_from_moon_cone_s(grid, masks(grid).moon_angle_rad, L2_BLACKOUT_MOON_CONE_DEG)
+        events["t_moon_cone_exit_s"] = t_exit
+        if t_exit > L2_BLACKOUT_START_S:
+            blackouts = ((L2_BLACKOUT_START_S, t_exit),)
+    if schedule is None:
+        sched = _default_schedule(name, blackouts)
+    else:
+        sched = schedule
+        blackouts = tuple(getattr(schedule, "blackouts_s", ()))
+
+    passes = find_passes(visible_fn, 0.0, search_end_s, step_s=_GRID_STEP_S)
+    if passes.shape[0] == 0:
+        raise RuntimeError(f"scenario {name!r}: the target is never visible with {cfg}")
+    first_pass = (float(passes[0, 0]), float(passes[0, 1]))
+    horizon_s = first_pass[1] if name == "nrho" else search_end_s
+
+    ss_sched, ss_noise = np.random.SeedSequence(int(seed)).spawn(2)
+    times = sched.times(visible_fn, 0.0, horizon_s, np.random.default_rng(ss_sched))
+    times = np.sort(np.asarray(times, dtype=float))
+    obs = simulate_observations(times, truth_eci(times), site, model, np.random.default_rng(ss_noise),
+                                sigma_rad=noise_arcsec * ARCSEC_RAD) if times.size else ()
+
+    x0 = np.array(state0, dtype=float)
+    x0.setflags(write=False)
+    return Scenario(name=name, model=model, site=site, truth_initial_nd=x0, period_nd=period_nd,
+                    horizon_s=float(horizon_s), observations=tuple(obs), first_pass=first_pass,
+                    visibility=cfg, seed=int(seed), noise_arcsec=float(noise_arcsec),
+                    truth_span_s=float(span_s), events=events, blackouts_s=blackouts, _solution=sol)
