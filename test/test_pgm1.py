@@ -1,0 +1,82 @@
+"""PGM-I update variants against the Kalman closed form in the linear regime."""
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+
+from hpgm_ros.core.constants import ARCSEC_RAD
+from hpgm_ros.core.measurements import AzElModel
+from hpgm_ros.core.mixture import GaussianMixture
+from hpgm_ros.core.pgm1 import kalman_update_gaussian, pgm1_update
+from hpgm_ros.core.pgm2 import AnglesMeasurement
+
+SENSOR = AzElModel()
+T_S = 7200.0
+TRUTH = np.array([-250000.0, 200000.0, 90000.0, -0.4, 0.6, 0.1])
+SIG = np.array([1.5, 1.5]) * ARCSEC_RAD
+
+
+def _prior(rng):
+    mean = TRUTH + np.array([25.0, -15.0, 10.0, 0.002, -0.001, 0.001])
+    A = rng.standard_normal((6, 6)) * 0.3 + np.eye(6)
+    D = np.diag([30.0, 25.0, 20.0, 0.01, 0.01, 0.01])
+    return mean, D @ A @ A.T @ D
+
+
+def _meas():
+    return AnglesMeasurement(T_S, SENSOR.predict(TRUTH, T_S), SIG)
+
+
+@pytest.mark.parametrize("variant", ["ukf", "enkf"])
+def test_variants_match_the_kalman_update_when_linear(variant):
+    rng = np.random.default_rng(11)
+    mean, cov = _prior(rng)
+    meas = _meas()
+    m_ref, P_ref, l_ref, _, _ = kalman_update_gaussian(mean, cov, meas, SENSOR, "ekf")
+    parts = None
+    if variant == "enkf":
+        n = 200_000
+        parts = mean + rng.standard_normal((n, 6)) @ np.linalg.cholesky(cov).T
+        # the EnKF uses the particles' own mean/cov; feed it their sample moments
+        mean, cov = parts.mean(axis=0), np.cov(parts, rowvar=False)
+        m_ref, P_ref, l_ref, _, _ = kalman_update_gaussian(mean, cov, meas, SENSOR, "ekf")
+    m, P, l, nu, S = kalman_update_gaussian(mean, cov, meas, SENSOR, variant, parts)
+    sd = np.sqrt(np.diag(P_ref))
+    assert np.all(np.abs(m - m_ref) < 0.02 * sd)
+    assert np.allclose(np.sqrt(np.diag(P)), sd, rtol=0.02)
+    assert abs(l - l_ref) < 0.02
+
+
+def test_azimuth_wraps_across_north():
+    # a target due North: azimuths near 0 and 2 pi must not average to pi
+    site = SENSOR.site_eci(0.0)
+    north = SENSOR.eci_from_range_azel(4.0e5, np.array([1e-7, 0.3]), 0.0)
+    x = np.concatenate([north, [0.0, 0.0, 0.0]])
+    z = SENSOR.predict(x + np.array([0, 0, 0, 0, 0, 0]), 0.0)
+    rng = np.random.default_rng(2)
+    parts = x + rng.standard_normal((5000, 6)) * np.array([20, 20, 20, 0.01, 0.01, 0.01])
+    meas = AnglesMeasurement(0.0, np.array([2 * np.pi - 1e-7, z[1]]), SIG)
+    m, P, l, nu, S = kalman_update_gaussian(x, np.cov(parts, rowvar=False), meas, SENSOR, "enkf", parts)
+    assert abs(nu[0]) < 1e-3
+    assert np.isfinite(l)
+    assert np.linalg.norm(m[:3] - site) > 3e5
+
+
+def test_mixture_weights_follow_the_evidence():
+    rng = np.random.default_rng(12)
+    m1, P = _prior(rng)
+    m2 = m1 + np.array([80.0, 0.0, -40.0, 0.0, 0.0, 0.0])
+    prior = GaussianMixture.from_components([0.5, 0.5], np.stack([m1, m2]), np.stack([P, P]))
+    meas = _meas()
+    post, log_l = pgm1_update(prior, meas, SENSOR, variant="ekf")
+    ref = np.array([kalman_update_gaussian(m, P, meas, SENSOR, "ekf")[2] for m in (m1, m2)])
+    assert np.allclose(log_l, ref)
+    w = np.exp(ref - logsumexp(ref))
+    assert np.allclose(post.weights, w)
+
+
+def test_unknown_variant_is_refused():
+    rng = np.random.default_rng(0)
+    mean, cov = _prior(rng)
+    prior = GaussianMixture.from_components([1.0], mean[None], cov[None])
+    with pytest.raises(ValueError, match="variant"):
+        pgm1_update(prior, _meas(), SENSOR, variant="magic")
