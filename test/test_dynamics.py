@@ -6,6 +6,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
+from hpgm_ros.core import dynamics
 from hpgm_ros.core.constants import EARTH_MOON
 from hpgm_ros.core.dynamics import (
     STATUS_EARTH_IMPACT,
@@ -146,11 +147,23 @@ def test_nonzero_t0_unsorted_and_repeated_output_times(test_states):
     np.testing.assert_array_equal(res.states[4], test_states)  # t_out == t0 -> initial state
 
 
-def test_blocks_give_the_same_answer(test_states):
-    a = propagate(test_states, 0.0, [0.3, 1.2], **TIGHT)
-    b = propagate(test_states, 0.0, [0.3, 1.2], chunk_size=2, **TIGHT)
+@pytest.mark.parametrize("chunk_size", [2, 16])
+def test_blocks_and_straggler_pool_give_the_same_answer(test_states, chunk_size, monkeypatch):
+    # 50 particles, two slow ones (NRHO, butterfly) in different blocks of 16: with
+    # chunk_size=16 each block hands its slow particle to the shared straggler pool.
+    X = np.insert(np.tile(test_states[2:], (16, 1)), [3, 29], test_states[:2], axis=0)
+    pooled = []
+    concat = dynamics._Active.concat
+    monkeypatch.setattr(dynamics._Active, "concat", staticmethod(lambda parts: pooled.append(
+        sum(p.n for p in parts)) or concat(parts)))
+    a = propagate(X, 0.0, [0.3, 1.2], chunk_size=len(X), **TIGHT)
+    b = propagate(X, 0.0, [0.3, 1.2], chunk_size=chunk_size, **TIGHT)
+    if chunk_size == 16:
+        assert len(pooled) == 1 and 2 <= pooled[0] < 10  # the slow ones (and a few others)
     np.testing.assert_allclose(a.states, b.states, rtol=0, atol=1e-13)
     np.testing.assert_array_equal(a.n_steps, b.n_steps)
+    np.testing.assert_array_equal(a.t_stop_nd, b.t_stop_nd)
+    assert a.n_rhs_evals == b.n_rhs_evals
 
 
 def test_rhs_evaluation_count(test_states):

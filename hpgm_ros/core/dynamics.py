@@ -426,10 +426,29 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
                max_steps=max_steps, first_step=first_step_nd, t0=t0, targets=targets,
                direction=direction, out_states=out_states, out_stm=out_stm, status=status,
                t_stop=t_stop, n_steps=n_steps_all, n_rej=n_rej_all)
+    # Blocks run one after the other until only stragglers (slow particles: close passes,
+    # tight orbits) are left; the stragglers of all blocks are then pooled and finished
+    # together, so the per-iteration overhead of a long tail is paid once, not per block.
+    min_active = max(1, chunk_size // _STRAGGLER_FRACTION) if N > chunk_size else 0
+    stragglers = []
     for c0 in range(0, N, chunk_size):
-        c_rhs, c_iter = _integrate_chunk(arr[c0:c0 + chunk_size], c0, bufs, ctx)
+        act, c_rhs = _start_chunk(arr[c0:c0 + chunk_size], c0, bufs, ctx)
+        n_rhs += c_rhs
+        if act is None:
+            continue
+        c_rhs, c_iter = _advance(act, bufs, ctx, min_active)
         n_rhs += c_rhs
         n_iter += c_iter
+        if act.n:
+            stragglers.append(act)
+    while stragglers:
+        pool = _Active.concat(stragglers)
+        stragglers = []
+        for c0 in range(0, pool.n, chunk_size):
+            part = pool.subset(slice(c0, c0 + chunk_size))
+            c_rhs, c_iter = _advance(part, bufs, ctx, 0)
+            n_rhs += c_rhs
+            n_iter += c_iter
 
     # ---- assemble outputs in the requested order ----
     at_t0 = t_out == t0
@@ -482,6 +501,8 @@ def _fill_stopped(out_states, out_stm, jn, gidx, Y, L):
 # the buffers are reused across calls, large enough to amortise the per-call numpy overhead.
 _DEFAULT_CHUNK = 16384
 _DEFAULT_CHUNK_STM = 4096
+# A block hands its particles to the straggler pool once fewer than chunk / this remain.
+_STRAGGLER_FRACTION = 8
 
 
 class _Buffers:
@@ -495,10 +516,35 @@ class _Buffers:
         self.D = D
 
 
-def _integrate_chunk(arr, c0, bufs, ctx):
-    """Integrate particles ``c0 .. c0 + len(arr)`` to all targets; write into ``ctx`` outputs.
+class _Active:
+    """Per-particle integration state of a set of active particles (structure of arrays)."""
 
-    Returns ``(particle-RHS evaluations, iterations)``.
+    FIELDS = ("t", "h", "idx", "jn", "steps", "nrej", "rejected_last")
+
+    def __init__(self, y, f, **fields):
+        self.y, self.f = y, f
+        for k in self.FIELDS:
+            setattr(self, k, fields[k])
+
+    @property
+    def n(self) -> int:
+        return self.idx.size
+
+    def subset(self, keep):
+        return _Active(np.ascontiguousarray(self.y[:, keep]), np.ascontiguousarray(self.f[:, keep]),
+                       **{k: getattr(self, k)[keep] for k in self.FIELDS})
+
+    @staticmethod
+    def concat(parts):
+        return _Active(np.concatenate([p.y for p in parts], axis=1),
+                       np.concatenate([p.f for p in parts], axis=1),
+                       **{k: np.concatenate([getattr(p, k) for p in parts]) for k in _Active.FIELDS})
+
+
+def _start_chunk(arr, c0, bufs, ctx):
+    """Initial derivative, impact-at-start check and initial steps of particles ``c0 ..``.
+
+    Returns ``(_Active or None, particle-RHS evaluations)``.
     """
     mu, rtol, atol, stm = ctx["mu"], ctx["rtol"], ctx["atol"], ctx["stm"]
     re2, rm2, max_steps = ctx["re2"], ctx["rm2"], ctx["max_steps"]
@@ -509,7 +555,6 @@ def _integrate_chunk(arr, c0, bufs, ctx):
     L = targets.size
     n = arr.shape[0]
     n_rhs = 0
-    n_iter = 0
 
     y = np.empty((D, n))
     y[:6] = arr.T
@@ -528,7 +573,7 @@ def _integrate_chunk(arr, c0, bufs, ctx):
     status[idx[inside_e]] = STATUS_EARTH_IMPACT
     status[idx[inside_m]] = STATUS_MOON_IMPACT
     if L == 0:
-        return n_rhs, n_iter
+        return None, n_rhs
 
     t = np.full(n, t0)
     span = abs(targets[-1] - t0)
@@ -561,16 +606,35 @@ def _integrate_chunk(arr, c0, bufs, ctx):
     rejected_last = np.zeros(n, dtype=bool)
 
     # Particles that start inside a body are stopped before the first step.
+    act = _Active(y, f, t=t, h=h, idx=idx, jn=jn, steps=steps, nrej=nrej, rejected_last=rejected_last)
     first_stop = inside_e | inside_m
     if first_stop.any():
         _fill_stopped(out_states, out_stm, jn[first_stop], idx[first_stop], y[:, first_stop], L)
-        keep = ~first_stop
-        y, f = np.ascontiguousarray(y[:, keep]), np.ascontiguousarray(f[:, keep])
-        t, h, idx = t[keep], h[keep], idx[keep]
-        jn, steps, nrej, rejected_last = jn[keep], steps[keep], nrej[keep], rejected_last[keep]
-        n = idx.size
+        act = act.subset(~first_stop)
+    return act, n_rhs
 
-    while n > 0:
+
+def _advance(act, bufs, ctx, min_active=0):
+    """Step the active particles until fewer than ``min_active`` (or none) remain.
+
+    Finished and stopped particles are written into the ``ctx`` outputs and dropped; the
+    survivors stay in ``act`` (updated in place).  Returns ``(particle-RHS evaluations,
+    iterations)``.
+    """
+    mu, rtol, atol, stm = ctx["mu"], ctx["rtol"], ctx["atol"], ctx["stm"]
+    re2, rm2, max_steps = ctx["re2"], ctx["rm2"], ctx["max_steps"]
+    targets, direction = ctx["targets"], ctx["direction"]
+    out_states, out_stm, status = ctx["out_states"], ctx["out_stm"], ctx["status"]
+    D = bufs.D
+    ws = bufs.ws
+    L = targets.size
+    y, f = act.y, act.f
+    t, h, idx, jn = act.t, act.h, act.idx, act.jn
+    steps, nrej, rejected_last = act.steps, act.nrej, act.rejected_last
+    n = idx.size
+    n_rhs = 0
+    n_iter = 0
+    while n > 0 and n >= min_active:
         n_iter += 1
         K = bufs.k[: 13 * D * n].reshape(13, D, n)
         K2 = K.reshape(13, D * n)
@@ -664,4 +728,7 @@ def _integrate_chunk(arr, c0, bufs, ctx):
             t, h, idx, jn = t[keep], h[keep], idx[keep], jn[keep]
             steps, nrej, rejected_last = steps[keep], nrej[keep], rejected_last[keep]
             n = idx.size
+    act.y, act.f = y, f
+    act.t, act.h, act.idx, act.jn = t, h, idx, jn
+    act.steps, act.nrej, act.rejected_last = steps, nrej, rejected_last
     return n_rhs, n_iter
