@@ -11,10 +11,10 @@ string stage              # filter stage: pgm2 | pgm1 | prior | predict | kfpgm 
 uint32 update_index       # measurement updates so far
 uint32 n_components       # Gaussian-mixture components K, >= 1
 float64 entropy           # differential entropy, nats (state in km, km/s)
-float64 ess               # effective sample size of the particle weights (particles); NaN: not computed
-float64 mcmc_acceptance   # MCMC acceptance rate, in [0, 1]; NaN when the stage runs no MCMC
+float64 ess               # effective sample size of the particle weights, in particles; NaN: not computed
+float64 mcmc_acceptance   # MCMC acceptance rate (dimensionless), in [0, 1]; NaN when the stage runs no MCMC
 float64 nees              # normalised estimation error squared vs the truth (dimensionless); NaN: truth unknown
-float64 truth_hpd_level   # posterior mass of the HPD region whose boundary passes through the truth, [0, 1]; NaN: truth unknown
+float64 truth_hpd_level   # posterior mass (dimensionless) of the HPD region whose boundary passes through the truth, [0, 1]; NaN: truth unknown
 float64 runtime_s         # wall-clock time of this step, s
 uint32 n_obs_accepted     # observations accepted so far
 uint32 n_obs_rejected     # observations rejected so far (gated, out of order, invalid)

@@ -8,7 +8,7 @@ uint8 SCHEMA_VERSION=1
 # stamp: epoch of the mixture (s). frame_id: filter frame, Earth-centred inertial ("eci").
 std_msgs/Header header
 
-float64[] weights   # K component weights, >= 0, summing to 1 (within 1e-9 relative)
+float64[] weights   # K component weights (dimensionless), >= 0, summing to 1 (within 1e-9 relative)
 # K x 6 component means [x, y, z (km), vx, vy, vz (km/s)], ECI, row-major (6 per component)
 float64[] means
 # K x 21 component covariances of [x, y, z, vx, vy, vz], ECI: each the row-major upper

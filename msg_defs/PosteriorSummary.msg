@@ -15,10 +15,11 @@ float64 entropy                   # differential entropy of the posterior, nats 
 
 float64[3] mean_position_km       # posterior mean position, km, ECI (header.frame_id)
 float64[3] mean_velocity_km_s     # posterior mean velocity, km/s, ECI
-# 6x6 covariance of [x, y, z, vx, vy, vz], ECI, row-major, symmetric PSD; units km^2 (position
-# block), km^2/s (position-velocity cross block), km^2/s^2 (velocity block).
-float64[36] covariance
 
 string enu_frame_id               # site frame whose East-North-Up axes the two sigmas below use
 float64[3] sigma_position_enu_km  # position std devs along (E, N, U) of enu_frame_id, km
 float64[3] sigma_velocity_enu_m_s # inertial-velocity std devs along (E, N, U), m/s (note: m/s)
+
+# 6x6 covariance of [x, y, z, vx, vy, vz], ECI, row-major, symmetric PSD; units km^2 (position
+# block), km^2/s (position-velocity cross block), km^2/s^2 (velocity block).
+float64[36] covariance

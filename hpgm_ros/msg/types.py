@@ -297,9 +297,6 @@ class PosteriorSummary:
         ECI position of the mean, km.
     mean_velocity_km_s : (3,) array
         ECI velocity of the mean, km/s.
-    covariance : (6, 6) array
-        Covariance of [x, y, z, vx, vy, vz] (km^2, km^2/s, km^2/s^2), symmetric PSD, with the
-        position-velocity cross terms.
     enu_frame_id : str
         The site frame whose East-North-Up axes ``sigma_*_enu`` use.
     sigma_position_enu_km : (3,) array
@@ -308,6 +305,9 @@ class PosteriorSummary:
         Inertial-velocity standard deviations along E, N, U, m/s. Both must agree with
         ``covariance``: sum of squares = trace of the block (checked to 1e-6 relative; see
         :func:`enu_sigmas`).
+    covariance : (6, 6) array
+        Covariance of [x, y, z, vx, vy, vz] (km^2, km^2/s, km^2/s^2), symmetric PSD, with the
+        position-velocity cross terms.
     """
 
     SCHEMA_VERSION: ClassVar[int] = 1
@@ -320,10 +320,10 @@ class PosteriorSummary:
     entropy: float
     mean_position_km: np.ndarray
     mean_velocity_km_s: np.ndarray
-    covariance: np.ndarray
     enu_frame_id: str
     sigma_position_enu_km: np.ndarray
     sigma_velocity_enu_m_s: np.ndarray
+    covariance: np.ndarray
 
     def __post_init__(self) -> None:
         o = type(self).__name__
