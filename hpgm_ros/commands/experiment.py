@@ -1,0 +1,107 @@
+"""``python -m hpgm_ros experiment --scenario S --method M --particles N --seed K [--json FILE] [--fuse ...]``.
+
+Runs one filter method over one paper scenario offline
+(:func:`hpgm_ros.core.experiment.run_experiment`), writes the per-update records as one JSON
+object to FILE (the contract documented there) and prints a short table: update, stage,
+components K, position and velocity sigma in the site's ENU axes (RSS of the three axes, km and
+m/s), the Cramer-Rao bound on the position (RSS, km), NEES, truth HPD level, MCMC acceptance
+rate and the update's runtime.  A failed update (custody lost) is reported and recorded, and
+the exit code is then 1.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from hpgm_ros.core.experiment import run_experiment
+from hpgm_ros.core.hpgm import METHODS
+from hpgm_ros.core.measurements import CHARACTERISTICS
+from hpgm_ros.core.scenarios import SCENARIO_NAMES
+
+
+def _fuse_list(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in CHARACTERISTICS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown characteristics {bad}; choose from {', '.join(CHARACTERISTICS)}")
+    return names
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the command's options on ``parser``."""
+    parser.add_argument("--scenario", choices=SCENARIO_NAMES, default="nrho", help="paper scenario (default nrho)")
+    parser.add_argument("--method", choices=METHODS, default="hpgm", help="filter method (default hpgm)")
+    parser.add_argument("--particles", type=int, default=20000, help="filter particles (default 20000)")
+    parser.add_argument("--seed", type=int, default=1, help="scenario and filter seed (default 1)")
+    parser.add_argument("--json", metavar="FILE", help="write the per-update records to FILE ('-' = stdout)")
+    parser.add_argument("--fuse", type=_fuse_list, default=(),
+                        help="characteristics fused after the first update, comma-separated: "
+                             + ",".join(CHARACTERISTICS))
+    parser.add_argument("--max-observations", type=int, default=None, metavar="M",
+                        help="use only the first M observations")
+    parser.add_argument("--metric-samples", type=int, default=20000,
+                        help="posterior draws per update for Monte Carlo entropy and HPD (default 20000)")
+    parser.add_argument("--margin", type=float, default=0.1,
+                        help="relative widening of the characteristic bands (default 0.1)")
+    parser.add_argument("--quiet", action="store_true", help="no table")
+
+
+def _rss(v, lo: int, hi: int, scale: float = 1.0) -> str:
+    if v is None:
+        return "-"
+    return f"{scale * math.sqrt(sum(x * x for x in v[lo:hi])):.4g}"
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def table_header() -> str:
+    return (f"{'step':>4} {'stage':<9} {'K':>3} {'pos sig km':>10} {'vel sig m/s':>11} {'crlb pos km':>11} "
+            f"{'NEES':>8} {'HPD':>6} {'accept':>6} {'time s':>7}")
+
+
+def table_row(s: dict) -> str:
+    """One line of the table: sigmas are RSS over the three ENU axes."""
+    return (f"{s['index']:>4} {s['stage']:<9} {_fmt(s['n_components'], 'd'):>3} {_rss(s['std_enu'], 0, 3):>10} "
+            f"{_rss(s['std_enu'], 3, 6, 1000.0):>11} {_rss(s['crlb_std_enu'], 0, 3):>11} "
+            f"{_fmt(s['nees'], '.2f'):>8} {_fmt(s['truth_hpd'], '.3f'):>6} {_fmt(s['accept_rate'], '.3f'):>6} "
+            f"{s['runtime_s']:7.2f}")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the experiment, write the JSON, print the table; returns the exit code."""
+    if args.particles < 100:
+        print("python -m hpgm_ros experiment: --particles must be >= 100", file=sys.stderr)
+        return 2
+    to_stdout = args.json == "-"
+    show = not args.quiet and not to_stdout
+    if show:
+        print(f"{args.method} on {args.scenario}, {args.particles} particles, seed {args.seed}"
+              + (f", fusing {','.join(args.fuse)}" if args.fuse else ""))
+        print(table_header(), flush=True)
+    try:
+        result = run_experiment(args.scenario, args.method, args.particles, args.seed, fuse=args.fuse,
+                                progress=(lambda s: print(table_row(s), flush=True)) if show else None,
+                                max_observations=args.max_observations, metric_samples=args.metric_samples,
+                                bounds_margin=args.margin)
+    except ValueError as exc:
+        print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(result, allow_nan=False)
+    if to_stdout:
+        print(text)
+    elif args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+    if show:
+        if result["failed_at_step"] is not None:
+            print(f"FAILED at update {result['failed_at_step']}: {result['error']}")
+        f = result["final"]
+        if f is not None and f["std_enu"] is not None:
+            print("final std ENU: " + " ".join(f"{v:.4g}" for v in f["std_enu"][:3]) + " km, "
+                  + " ".join(f"{v:.4g}" for v in f["std_enu"][3:]) + " km/s; consistent "
+                  + str(f["consistent"]) + f"; total {result['total_runtime_s']:.1f} s")
+    return 1 if result["failed_at_step"] is not None else 0

@@ -1,0 +1,281 @@
+"""Offline experiment runner: one scenario, one filter method, one seed -> per-update records.
+
+:func:`run_experiment` builds a paper scenario, runs :class:`hpgm_ros.core.hpgm.Filter` through
+its observations and evaluates, after every update, the metrics of
+:mod:`hpgm_ros.core.metrics` against the truth and the Cramer-Rao bound of
+:mod:`hpgm_ros.core.crlb`.  The result is a JSON-ready dict (the ``experiment --json``
+contract, see :func:`run_experiment`).
+
+Randomness: ``seed`` seeds the scenario (schedule and noise streams, as
+``build_scenario(name, seed=seed)``) and, through ``numpy.random.SeedSequence(seed).spawn(2)``,
+two independent generators: the filter's and the metrics' (posterior draws for the Monte Carlo
+entropy and HPD), so evaluating metrics never changes the filter's random stream.
+
+:func:`bounds_from_orbit` derives the characteristic bounds of paper section 4.3 from the
+scenario truth ("knowing that a target exists within this orbit regime may be abstracted ...
+into a set of valid observer-target distances or potential energies over time by a simple
+simulation", paper section 2.3).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import fields, is_dataclass, replace
+from typing import Callable, Iterable, Mapping
+
+import numpy as np
+
+from hpgm_ros.core.crlb import crlb_along_truth
+from hpgm_ros.core.hpgm import METHODS, Filter, FilterConfig
+from hpgm_ros.core.measurements import CHARACTERISTICS, AzElModel, characteristic
+from hpgm_ros.core.metrics import is_consistent, step_metrics
+from hpgm_ros.core.pgm2 import PGM2Config
+from hpgm_ros.core.priors import CharacteristicBounds
+from hpgm_ros.core.scenarios import SCENARIO_NAMES, Scenario, build_scenario
+
+__all__ = ["STEP_KEYS", "bounds_from_orbit", "run_experiment", "summarize_final"]
+
+#: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
+STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
+             "crlb_std_inertial", "crlb_std_enu", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
+             "log_evidence", "n_particles", "n_lost", "fused", "fused_fraction", "error_inertial",
+             "error_enu", "runtime_s", "metrics_runtime_s")
+
+#: Default relative widening of a characteristic band (fraction of its width, each side).
+DEFAULT_MARGIN = 0.1
+#: Smallest half-width of a band, relative to the band's centre (a constant of motion such as
+#: the Jacobi constant has a zero-width band along the truth).
+DEFAULT_REL_FLOOR = 1e-3
+
+
+# --------------------------------------------------------------------------------------------
+def bounds_from_orbit(scenario: Scenario, names: Iterable[str], margin: float = DEFAULT_MARGIN, *,
+                      rel_floor: float = DEFAULT_REL_FLOOR, span_s: float | None = None,
+                      step_s: float = 600.0) -> CharacteristicBounds:
+    """Characteristic bounds of "the target is in this orbit", from the scenario truth.
+
+    Every characteristic in ``names`` (``range`` km from the site, ``rates`` rad/s as the
+    telescope sees them, ``energy`` U*, ``jacobi``; :data:`measurements.CHARACTERISTICS`) is
+    evaluated on the truth every ``step_s`` over one orbit period from the scenario epoch (or
+    ``span_s``; the truth span for the non-periodic L2 trajectory), from this site (the site
+    rotates with the Earth, so the range and rate bands include the daily geometry).  The band
+    [min, max] of each column is widened on each side by ``margin`` times its width, and to at
+    least ``rel_floor * |centre|`` (the Jacobi constant is constant along the truth).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    names : characteristic names (a comma-separated string is accepted too)
+    margin : relative widening (>= 0)
+    rel_floor : smallest half-width relative to the band centre (>= 0)
+    span_s : time span of the simulation, s (default: one period, else the truth span)
+    step_s : grid spacing, s
+
+    Returns
+    -------
+    CharacteristicBounds
+    """
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    names = list(dict.fromkeys(names))
+    bad = [n for n in names if n not in CHARACTERISTICS]
+    if bad:
+        raise ValueError(f"unknown characteristics {bad}; choose from {', '.join(CHARACTERISTICS)}")
+    if not (margin >= 0.0 and math.isfinite(margin)) or not (rel_floor >= 0.0 and math.isfinite(rel_floor)):
+        raise ValueError("margin and rel_floor must be finite and >= 0")
+    if not step_s > 0.0:
+        raise ValueError("step_s must be positive")
+    if span_s is None:
+        span_s = (scenario.period_nd * scenario.model.constants.time_s if scenario.period_nd is not None
+                  else scenario.truth_span_s)
+    span_s = min(float(span_s), float(scenario.truth_span_s))
+    t = np.linspace(0.0, span_s, max(int(math.ceil(span_s / step_s)) + 1, 2))
+    x = scenario.truth_eci(t)
+    out = {}
+    for name in names:
+        v = np.asarray(characteristic(name, x, t, scenario.site, scenario.model), dtype=float).reshape(t.size, -1)
+        v = v[np.all(np.isfinite(v), axis=1)]
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        half = 0.5 * (hi - lo)
+        mid = 0.5 * (hi + lo)
+        pad = np.maximum(margin * (hi - lo), np.maximum(rel_floor * np.abs(mid) - half, 0.0))
+        out[name] = (lo - pad, hi + pad)
+    return CharacteristicBounds(out)
+
+
+# --------------------------------------------------------------------------------------------
+def _build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
+    kw = dict(overrides or {})
+    pgm2_kw = kw.pop("pgm2", None)
+    names = {f.name for f in fields(FilterConfig)}
+    bad = [k for k in kw if k not in names]
+    if bad:
+        raise ValueError(f"unknown FilterConfig fields {bad}")
+    cfg = FilterConfig(method=method, n_particles=int(particles), fuse=tuple(fuse), **kw)
+    if pgm2_kw:
+        p2 = pgm2_kw if isinstance(pgm2_kw, PGM2Config) else replace(cfg.pgm2, **dict(pgm2_kw))
+        cfg = replace(cfg, pgm2=p2)
+    return cfg
+
+
+def _floats(a) -> list | None:
+    if a is None:
+        return None
+    return [float(v) if math.isfinite(float(v)) else None for v in np.asarray(a, dtype=float).reshape(-1)]
+
+
+def _num(v) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def run_experiment(scenario_name: str, method: str, particles: int, seed: int, fuse: Iterable[str] = (),
+                   config_overrides: Mapping | None = None, progress: Callable[[dict], None] | None = None, *,
+                   max_observations: int | None = None, metric_samples: int = 20000,
+                   bounds_margin: float = DEFAULT_MARGIN, scenario: Scenario | None = None) -> dict:
+    """Run one filter method over a scenario and record every update.
+
+    Parameters
+    ----------
+    scenario_name : 'nrho', 'l2' or 'butterfly'
+    method : one of :data:`hpgm_ros.core.hpgm.METHODS`
+    particles : filter particles N
+    seed : scenario seed and root of the filter/metrics generators (module docstring)
+    fuse : characteristics fused once after the first update (bounds from
+        :func:`bounds_from_orbit` with ``bounds_margin``)
+    config_overrides : extra :class:`FilterConfig` fields (``{"pgm2": {...}}`` for PGM-II ones)
+    progress : called with each step record as it is made
+    max_observations : use only the first observations (tests, quick looks)
+    metric_samples : posterior draws per step for the Monte Carlo entropy and HPD
+    scenario : an already built scenario (must match ``scenario_name`` and ``seed``)
+
+    Returns
+    -------
+    dict (JSON-ready; km, km/s, s, nats; null where a value does not exist)
+        ``scenario, method, particles, seed, fuse, n_observations, config, bounds, steps,
+        final, failed_at_step, error, first_inconsistent_step, total_runtime_s``.
+        Each step (keys :data:`STEP_KEYS`): ``index`` (1-based update), ``t_s``, ``stage``
+        (``pgm2``, ``pgm1``, ``ukf``, ``enkf``, ``kf-buffer``, ``kf-iod``), ``n_components``,
+        ``entropy`` (nats; closed form for one component, Monte Carlo Eq. 28 otherwise),
+        ``std_inertial`` (6, ECI), ``std_enu`` (6, site ENU axes, inertial velocity),
+        ``crlb_std_inertial`` (6), ``crlb_std_enu`` (6), ``nees``, ``truth_hpd``,
+        ``consistent`` (NEES <= 22.46 and HPD <= 0.999), ``accept_rate`` and ``ess`` (PGM-II
+        MCMC only), ``log_evidence``, ``n_particles``, ``n_lost``, ``fused``,
+        ``fused_fraction``, ``error_inertial`` / ``error_enu`` (mean - truth, 6),
+        ``runtime_s`` (filter update) and ``metrics_runtime_s``.  ``final`` is the last
+        step's record (None if there is none); ``failed_at_step`` / ``error`` record an update
+        that raised (RuntimeError: custody lost; also ValueError / LinAlgError from a
+        degenerate estimate) instead of propagating it.
+    """
+    if scenario_name not in SCENARIO_NAMES:
+        raise ValueError(f"unknown scenario {scenario_name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    if isinstance(fuse, str):
+        fuse = [n.strip() for n in fuse.split(",") if n.strip()]
+    fuse = tuple(dict.fromkeys(fuse))
+    if max_observations is not None and max_observations < 1:
+        raise ValueError("max_observations must be >= 1")
+    t_total = time.perf_counter()
+    sc = scenario if scenario is not None else build_scenario(scenario_name, seed=int(seed))
+    if sc.name != scenario_name:
+        raise ValueError(f"scenario {sc.name!r} given for {scenario_name!r}")
+    cfg = _build_config(method, particles, fuse, config_overrides)
+    observations = list(sc.observations[:max_observations] if max_observations else sc.observations)
+    sensor = AzElModel(sc.site, sc.model, sigma_rad=observations[0].sigma_rad if observations else AzElModel().sigma_rad)
+    bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None
+    filt = Filter(cfg, sensor, bounds)
+    filter_ss, metrics_ss = np.random.SeedSequence(int(seed)).spawn(2)
+    rng = np.random.default_rng(filter_ss)
+    metrics_rng = np.random.default_rng(metrics_ss)
+
+    t_obs = np.array([o.t_s for o in observations], dtype=float)
+    truth = sc.truth_eci(t_obs) if t_obs.size else np.empty((0, 6))
+    crlb = crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, rtol=cfg.rtol, atol=cfg.atol) if t_obs.size else None
+
+    steps: list[dict] = []
+    failed_at, error = None, None
+    state = filt.initial_state()
+    for k, obs in enumerate(observations):
+        try:
+            state, info = filt.update(state, obs, rng)
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
+            failed_at, error = k + 1, f"{type(exc).__name__}: {exc}"
+            break
+        t_m = time.perf_counter()
+        rec = {
+            "index": int(info.index), "t_s": float(info.t_s), "stage": info.stage,
+            "n_components": None, "entropy": None, "entropy_method": None, "std_inertial": None, "std_enu": None,
+            "crlb_std_inertial": _floats(crlb["std_inertial"][k]), "crlb_std_enu": _floats(crlb["std_enu"][k]),
+            "nees": None, "truth_hpd": None, "consistent": None,
+            "accept_rate": _num(info.accept_rate), "ess": _num(info.ess), "log_evidence": _num(info.log_evidence),
+            "n_particles": int(info.n_particles), "n_lost": int(info.n_lost), "fused": list(info.fused),
+            "fused_fraction": _num(info.fused_fraction), "error_inertial": None, "error_enu": None,
+            "runtime_s": float(info.runtime_s),
+        }
+        if state.mixture is not None:
+            try:
+                m = step_metrics(state.mixture, info.t_s, sensor.site, sensor.model, metrics_rng, truth[k],
+                                 n_samples=metric_samples)
+            except ValueError as exc:   # a degenerate covariance: record, keep the run going
+                m = {"metrics_error": f"{type(exc).__name__}: {exc}"}
+            for key, val in m.items():
+                rec[key] = _floats(val) if isinstance(val, list) else (_num(val) if isinstance(val, float) else val)
+            rec["consistent"] = is_consistent(rec["nees"], rec["truth_hpd"]) if rec["nees"] is not None else None
+        rec["metrics_runtime_s"] = float(time.perf_counter() - t_m)
+        steps.append(rec)
+        if progress is not None:
+            progress(rec)
+
+    first_bad = next((s["index"] for s in steps if s["consistent"] is False), None)
+    return {
+        "scenario": scenario_name,
+        "method": method,
+        "particles": int(particles),
+        "seed": int(seed),
+        "fuse": list(fuse),
+        "n_observations": len(observations),
+        "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",
+                  "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U"},
+        "config": _config_dict(cfg),
+        "bounds": bounds.as_dict() if bounds is not None else None,
+        "steps": steps,
+        "final": dict(steps[-1]) if steps else None,
+        "failed_at_step": failed_at,
+        "error": error,
+        "first_inconsistent_step": first_bad,
+        "total_runtime_s": float(time.perf_counter() - t_total),
+    }
+
+
+def _config_dict(cfg: FilterConfig) -> dict:
+    return _jsonable(cfg)
+
+
+def _jsonable(v):
+    if is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _jsonable(getattr(v, f.name)) for f in fields(v)}
+    if isinstance(v, (bool, int, str)) or v is None:
+        return v
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, (tuple, list)):
+        return [_jsonable(a) for a in v]
+    if isinstance(v, np.generic):
+        return _jsonable(v.item())
+    return str(v)
+
+
+def summarize_final(result: dict) -> dict:
+    """Final-step headline numbers of one run: ``std_enu``, ``consistent``, runtime, failure."""
+    f = result.get("final") or {}
+    return {"seed": result["seed"], "method": result["method"], "stage": f.get("stage"),
+            "std_enu": f.get("std_enu"), "nees": f.get("nees"), "truth_hpd": f.get("truth_hpd"),
+            "consistent": bool(f.get("consistent")) and result.get("failed_at_step") is None,
+            "failed_at_step": result.get("failed_at_step"),
+            "first_inconsistent_step": result.get("first_inconsistent_step"),
+            "total_runtime_s": result.get("total_runtime_s")}
