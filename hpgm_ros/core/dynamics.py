@@ -379,7 +379,8 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
     scalar_out = np.ndim(t_out_nd) == 0
     t_out = np.atleast_1d(np.asarray(t_out_nd, dtype=float))
     if t_out.ndim != 1 or t_out.size == 0:
-        raise ValueError(f"t_out_nd must be a scalar or a non-empty 1-D array, got shape {np.shape(t_out_nd)}")
+        raise ValueError("t_out_nd must be a scalar or a non-empty 1-D array, "
+                         f"got shape {np.shape(t_out_nd)}")
     if not np.all(np.isfinite(t_out)):
         raise ValueError("t_out_nd contains non-finite values")
     if not (rtol > 0 and atol > 0):

@@ -246,8 +246,8 @@ def butterfly_south() -> PeriodicOrbit:
     south = north.state0_nd.copy()
     south[2] = -south[2]
     south[5] = 0.0 - south[5]  # 0.0 - x avoids a negative zero
-    return PeriodicOrbit(state0_nd=south, period_nd=north.period_nd,
-                         jacobi=jacobi_constant(south), closure_error=_closure(south, north.period_nd, EARTH_MOON.mu))
+    return PeriodicOrbit(state0_nd=south, period_nd=north.period_nd, jacobi=jacobi_constant(south),
+                         closure_error=_closure(south, north.period_nd, EARTH_MOON.mu))
 
 
 @functools.lru_cache(maxsize=None)

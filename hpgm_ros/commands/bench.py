@@ -1,0 +1,274 @@
+"""``python -m hpgm_ros bench [NAME ...] [--json [FILE|-]]``: named benchmarks.
+
+Benchmarks live in :data:`BENCHMARKS` (name -> function(args) -> dict with a ``results`` list
+and any summary keys); ``bench`` with no NAME runs them all.  ``--json`` alone prints the
+JSON document to stdout (and the human-readable table to stderr); ``--json FILE`` writes it
+to FILE.  Put NAMEs before ``--json`` (``bench propagate --json``).
+
+``propagate``: the batch CR3BP propagator (:func:`hpgm_ros.core.dynamics.propagate`, DOP853,
+rtol 1e-10, atol 1e-12) against the same particles carried one by one with
+``scipy.integrate.solve_ivp`` (the authors' way), for two clouds:
+
+* ``tracking``: the 9:2 NRHO truth (apolune) with a Gaussian spread of 1,000 km per position
+  axis and 10 m/s per velocity axis (synodic axes): the regime the tracker lives in;
+* ``prior``: the paper's uniform prior, positions U[-550000, 550000] km and velocities
+  U[-100, 100] km/s per axis in Earth-centred inertial axes aligned with the synodic axes at
+  t = 0, converted with r_syn = r_eci / L - mu x_hat and v_syn = v_eci / V - omega x r_eci / L
+  (omega = z_hat in nondimensional units; V = L / T the velocity unit).
+
+Each cloud is carried across 40 min and 24 h.  Reported per case: wall and CPU time (median of
+``--repeats``), particle-RHS evaluations per second, the per-particle speed ratio against
+one-by-one ``solve_ivp`` (DOP853 at the same rtol 1e-10 / atol 1e-12, on a subsample), the
+maximum position error of both against a tight reference (``solve_ivp`` DOP853, rtol = atol =
+1e-13, at most 1/32 of the horizon per step) on that subsample, and the process's peak RSS.
+The subsample is drawn among particles the batch run finished with ``STATUS_OK``
+(solve_ivp has no impact stopping).  Result names: ``propagate_40min`` / ``propagate_24h``
+(tracking cloud) and ``propagate_40min_prior`` / ``propagate_24h_prior`` (prior cloud).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["BENCHMARKS", "add_arguments", "run", "bench_propagate", "tracking_cloud", "prior_cloud"]
+
+#: Horizons of the propagation benchmark: result name -> seconds.
+HORIZONS_S = {"40min": 40 * 60.0, "24h": 24 * 3600.0}
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident set size of this process so far, MB (``ru_maxrss`` is KiB on Linux)."""
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
+
+
+def _timed(fn, repeats: int):
+    """Run ``fn`` ``repeats`` times; return (median wall s, median CPU s, last result)."""
+    walls, cpus, out = [], [], None
+    for _ in range(max(1, repeats)):
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        walls.append(time.perf_counter() - w0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus), out
+
+
+def tracking_cloud(n: int, rng: np.random.Generator, *, sigma_pos_km: float = 1000.0,
+                   sigma_vel_km_s: float = 0.010) -> np.ndarray:
+    """Gaussian cloud around the 9:2 NRHO initial state, synodic nondim, shape (n, 6)."""
+    from hpgm_ros.core.constants import EARTH_MOON as C
+    from hpgm_ros.core.orbits import nrho_9_2_south
+
+    x0 = nrho_9_2_south().state0_nd
+    d = np.empty((n, 6))
+    d[:, :3] = rng.normal(0.0, sigma_pos_km / C.length_km, (n, 3))
+    d[:, 3:] = rng.normal(0.0, sigma_vel_km_s / C.velocity_km_s, (n, 3))
+    return x0 + d
+
+
+def prior_cloud(n: int, rng: np.random.Generator, *, half_width_km: float = 550000.0,
+                half_width_km_s: float = 100.0) -> np.ndarray:
+    """The paper's uniform prior box (inertial, Earth-centred) as synodic nondim states (n, 6).
+
+    Inertial axes coincide with the synodic axes at t = 0; ``v_syn = v_in - omega x r``.
+    """
+    from hpgm_ros.core.constants import EARTH_MOON as C
+
+    r = rng.uniform(-half_width_km, half_width_km, (n, 3)) / C.length_km
+    v = rng.uniform(-half_width_km_s, half_width_km_s, (n, 3)) / C.velocity_km_s
+    X = np.empty((n, 6))
+    X[:, :3] = r
+    X[:, 0] -= C.mu                                  # Earth at (-mu, 0, 0)
+    X[:, 3:] = v - np.cross([0.0, 0.0, 1.0], r)      # rotating-frame velocity
+    return X
+
+
+def _solve_ivp_each(X: np.ndarray, t_end: float, method: str, rtol: float, atol: float,
+                    max_step: float = np.inf):
+    """Carry each row of X alone with solve_ivp; returns final states (n, 6)."""
+    from scipy.integrate import solve_ivp
+
+    from hpgm_ros.core.dynamics import cr3bp_rhs
+
+    out = np.empty_like(X)
+    fun = lambda _t, s: cr3bp_rhs(s)  # noqa: E731
+    for i, x in enumerate(X):
+        sol = solve_ivp(fun, (0.0, t_end), x, method=method, rtol=rtol, atol=atol, max_step=max_step)
+        out[i] = sol.y[:, -1] if sol.success else np.nan
+    return out
+
+
+def _rhs_kernel_rate(n: int = 100_000, reps: int = 20) -> float:
+    """Particle-RHS evaluations per second of the bare vectorised RHS kernel."""
+    from hpgm_ros.core import dynamics as dyn
+
+    rng = np.random.default_rng(0)
+    Y = np.ascontiguousarray(rng.uniform(-1.5, 1.5, (6, n)))
+    out = np.empty_like(Y)
+    ws = dyn._Workspace(n, stm=False)
+    ws.r1min[:] = np.inf
+    ws.r2min[:] = np.inf
+    dyn._rhs_soa(Y, out, dyn.EARTH_MOON.mu, ws, n, False)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        dyn._rhs_soa(Y, out, dyn.EARTH_MOON.mu, ws, n, False)
+    return n * reps / (time.perf_counter() - t0)
+
+
+def bench_propagate(args: argparse.Namespace) -> dict:
+    """Batch propagator vs one-by-one solve_ivp: time, RHS rate, accuracy, memory."""
+    from hpgm_ros.core.constants import EARTH_MOON as C
+    from hpgm_ros.core.dynamics import STATUS_NAMES, STATUS_OK, propagate
+
+    rng = np.random.default_rng(args.seed)
+    n = args.particles
+    rtol, atol = 1e-10, 1e-12
+    clouds = {"tracking": tracking_cloud(n, rng), "prior": prior_cloud(n, rng)}
+    results = []
+    for cloud, X in clouds.items():
+        ref_sub = None
+        for label, horizon_s in HORIZONS_S.items():
+            T = horizon_s / C.time_s
+            wall, cpu, res = _timed(lambda: propagate(X, 0.0, T, rtol=rtol, atol=atol), args.repeats)
+            rss = _peak_rss_mb()
+            if ref_sub is None:
+                # Subsample among particles that finished (no impacts), same for both horizons.
+                ok = np.flatnonzero(res.status == STATUS_OK)
+                sub = np.sort(rng.choice(ok, size=min(args.subsample, ok.size), replace=False))
+                ref_sub = {}
+            m = sub.size
+            w_ivp, c_ivp, ivp = _timed(lambda: _solve_ivp_each(X[sub], T, args.ivp_method, rtol, atol), 1)
+            # max_step forces a step sequence unlike the tested runs' (which may be one step).
+            ref = _solve_ivp_each(X[sub], T, "DOP853", 1e-13, 1e-13, max_step=T / 32)
+            ref_sub[label] = ref
+            err_batch = np.max(np.linalg.norm(res.states[sub, :3] - ref[:, :3], axis=1)) * C.length_km
+            err_ivp = np.max(np.linalg.norm(ivp[:, :3] - ref[:, :3], axis=1)) * C.length_km
+            per_batch = wall / n
+            per_ivp = w_ivp / m
+            counts = np.bincount(res.status, minlength=len(STATUS_NAMES))
+            name = f"propagate_{label}" + ("" if cloud == "tracking" else "_prior")
+            results.append({
+                "name": name,
+                "cloud": cloud,
+                "horizon_s": horizon_s,
+                "particles": n,
+                "wall_s": wall,
+                "cpu_s": cpu,
+                "peak_rss_mb": rss,
+                "repeats": args.repeats,
+                "rtol": rtol,
+                "atol": atol,
+                "rhs_evals": res.n_rhs_evals,
+                "rhs_evals_per_s": res.n_rhs_evals / wall,
+                "iterations": res.n_iterations,
+                "steps_mean": float(res.n_steps.mean()),
+                "steps_max": int(res.n_steps.max()),
+                "status_counts": {STATUS_NAMES[k]: int(v) for k, v in enumerate(counts)},
+                "solve_ivp_method": args.ivp_method,
+                "solve_ivp_particles": int(m),
+                "solve_ivp_wall_s": w_ivp,
+                "solve_ivp_cpu_s": c_ivp,
+                "solve_ivp_wall_per_particle_s": per_ivp,
+                "batch_wall_per_particle_s": per_batch,
+                "speedup_per_particle": per_ivp / per_batch,
+                "max_pos_err_km_batch": float(err_batch),
+                "max_pos_err_km_solve_ivp": float(err_ivp),
+                "reference": "solve_ivp DOP853 rtol=atol=1e-13, max_step=horizon/32",
+            })
+    speedups = [r["speedup_per_particle"] for r in results]
+    return {
+        "results": results,
+        # Conservative summary: the smallest per-particle speed ratio over the four cases.
+        "propagation_speedup_vs_solve_ivp": float(min(speedups)),
+        "propagation_speedup_by_case": {r["name"]: r["speedup_per_particle"] for r in results},
+        "rhs_kernel_evals_per_s": _rhs_kernel_rate(),
+    }
+
+
+#: name -> benchmark function(args) -> {"results": [...], <summary keys>}.
+BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
+    "propagate": bench_propagate,
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("names", nargs="*", metavar="NAME",
+                        help=f"benchmarks to run (default: all of {', '.join(BENCHMARKS)})")
+    parser.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
+                        help="write the results as JSON to FILE ('-' or no FILE: stdout; put NAMEs first)")
+    parser.add_argument("--particles", type=int, default=100_000, help="cloud size (default 1e5)")
+    parser.add_argument("--repeats", type=int, default=3, help="timing repeats; the median is reported")
+    parser.add_argument("--subsample", type=int, default=50,
+                        help="particles carried one by one with solve_ivp (default 50)")
+    parser.add_argument("--ivp-method", default="DOP853", choices=["DOP853", "RK45"],
+                        help="solve_ivp method of the one-by-one baseline (rtol 1e-10, atol 1e-12)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the particle clouds")
+
+
+def _table(doc: dict) -> str:
+    head = (f"{'name':<24}{'N':>8}{'wall s':>9}{'cpu s':>9}{'Mrhs/s':>8}{'steps':>7}"
+            f"{'ivp s/ptcl':>12}{'speedup':>9}{'err km':>10}{'ivp err km':>11}{'RSS MB':>8}")
+    lines = [head, "-" * len(head)]
+    for r in doc["results"]:
+        if "speedup_per_particle" in r:
+            lines.append(
+                f"{r['name']:<24}{r['particles']:>8}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}"
+                f"{r['rhs_evals_per_s'] / 1e6:>8.1f}{r['steps_mean']:>7.1f}"
+                f"{r['solve_ivp_wall_per_particle_s']:>12.2e}{r['speedup_per_particle']:>9.0f}"
+                f"{r['max_pos_err_km_batch']:>10.1e}{r['max_pos_err_km_solve_ivp']:>11.1e}"
+                f"{r['peak_rss_mb']:>8.0f}")
+        else:
+            lines.append(f"{r['name']:<24}{r.get('particles', ''):>8}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}")
+    if "propagation_speedup_vs_solve_ivp" in doc:
+        lines.append(f"propagation speed-up vs one-by-one solve_ivp (min over cases): "
+                     f"{doc['propagation_speedup_vs_solve_ivp']:.0f}x; bare RHS kernel "
+                     f"{doc['rhs_kernel_evals_per_s'] / 1e6:.1f} M particle-RHS/s")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    names = args.names or list(BENCHMARKS)
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        print(f"bench: unknown benchmark(s) {', '.join(unknown)}; choose from {', '.join(BENCHMARKS)}",
+              file=sys.stderr)
+        return 2
+    if args.particles < 1 or args.subsample < 1 or args.repeats < 1:
+        print("bench: --particles, --subsample and --repeats must be >= 1", file=sys.stderr)
+        return 2
+    doc: dict = {
+        "benchmarks": names,
+        "machine": {
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "cpus": os.cpu_count(),
+            "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+            "platform": platform.platform(),
+        },
+        "command": " ".join(["python -m hpgm_ros bench", *sys.argv[2:]]) if len(sys.argv) > 1 else None,
+        "results": [],
+    }
+    for name in names:
+        out = BENCHMARKS[name](args)
+        doc["results"].extend(out.pop("results", []))
+        doc.update(out)
+    table = _table(doc)
+    if args.json == "-":
+        print(json.dumps(doc, indent=2))
+        print(table, file=sys.stderr)
+    else:
+        if args.json:
+            with open(args.json, "w", encoding="utf-8") as fh:
+                json.dump(doc, fh, indent=2)
+                fh.write("\n")
+        print(table)
+    return 0
