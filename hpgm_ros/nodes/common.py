@@ -1,0 +1,319 @@
+"""Shared pieces of the hpgm_ros nodes: QoS profiles, topic names, declared parameters,
+diagnostics, the truth carrier, epochs and the ``main()`` wrapper.
+
+Everything here is a thin rclpy adapter; the numerics stay in :mod:`hpgm_ros.core`.
+
+Topics are **relative** (``hpgm/observations``), so ``--ros-args -r __ns:=/target_7`` puts a
+whole simulator/characteristics/tracker chain under ``/target_7``; only ``/diagnostics`` is
+absolute (the ROS convention, one aggregated health topic). QoS follows ``ROS2.md``:
+
+==========================  ==========================  ========================================
+topic                       profile                     why
+==========================  ==========================  ========================================
+hpgm/observations           reliable, volatile, 1000    nothing dropped while the tracker computes
+hpgm/truth                  reliable, volatile, 1000    evaluation only (same as observations)
+hpgm/characteristics        reliable, transient_local,  latched: a tracker started later still
+                            depth 1                     receives the bounds
+hpgm/posterior(/info,       reliable, transient_local,  latched: ``echo`` started after an update
+/mixture, /odometry)        depth 1                     prints the current estimate
+hpgm/posterior/markers      reliable, volatile, 10      rviz default subscriber QoS matches
+/diagnostics                reliable, volatile, 10      the ROS default (diagnostic_aggregator)
+==========================  ==========================  ========================================
+
+A *transient_local* subscriber to a *volatile* publisher is incompatible (nothing arrives):
+subscribe to the latched topics with :data:`LATCHED_QOS` or plain volatile QoS, never the
+reverse.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from hpgm_ros.core.frames import AUTHORS_EPOCH_UTC, FrameModel, Site
+
+__all__ = [
+    "OBSERVATION_QOS", "TRUTH_QOS", "LATCHED_QOS", "MARKER_QOS", "DIAGNOSTICS_QOS",
+    "TOPIC_OBSERVATIONS", "TOPIC_TRUTH", "TOPIC_CHARACTERISTICS", "TOPIC_POSTERIOR",
+    "TOPIC_POSTERIOR_INFO", "TOPIC_MIXTURE", "TOPIC_MARKERS", "TOPIC_ODOMETRY", "TOPIC_DIAGNOSTICS",
+    "ECI_FRAME_ID", "ParamSpec", "declare_parameters", "diagnostic_status", "diagnostic_array",
+    "encode_truth_odometry", "decode_truth_odometry", "epoch_unix_s", "parse_epoch_utc",
+    "frame_model_from", "site_from", "site_frame_id", "steady_clock", "run_node", "level_name",
+]
+
+# ----------------------------------------------------------------------------------------- QoS
+#: Observations: reliable + volatile, deep queue so a burst (a fast replay, a bag) is never dropped
+#: while the tracker is busy (the subscription callback only enqueues).
+OBSERVATION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+#: Truth (evaluation only): same as the observations.
+TRUTH_QOS = OBSERVATION_QOS
+#: Latched topics: the last message is delivered to subscribers that join later.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: rviz markers: reliable + volatile (rviz's default subscription QoS is compatible).
+MARKER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                        reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+#: /diagnostics: the ROS default profile (depth 10).
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+# -------------------------------------------------------------------------------------- topics
+TOPIC_OBSERVATIONS = "hpgm/observations"
+TOPIC_TRUTH = "hpgm/truth"
+TOPIC_CHARACTERISTICS = "hpgm/characteristics"
+TOPIC_POSTERIOR = "hpgm/posterior"
+TOPIC_POSTERIOR_INFO = "hpgm/posterior/info"
+TOPIC_MIXTURE = "hpgm/posterior/mixture"
+TOPIC_MARKERS = "hpgm/posterior/markers"
+TOPIC_ODOMETRY = "hpgm/posterior/odometry"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+
+#: frame_id of every Earth-centred inertial quantity (the filter frame).
+ECI_FRAME_ID = "eci"
+
+
+# ---------------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class ParamSpec:
+    """One declared parameter: name, default, description (with the unit) and optional range.
+
+    ``default`` fixes the type (bool, int, float, str, list of str / float). ``lo``/``hi`` give
+    an inclusive ``floating_point_range`` (float) or ``integer_range`` (int); ``read_only``
+    parameters can only be set at start-up (params file, ``-p``).
+    """
+
+    name: str
+    default: Any
+    description: str
+    lo: float | int | None = None
+    hi: float | int | None = None
+    read_only: bool = False
+    choices: tuple[str, ...] = ()
+
+
+def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """Declare ``specs`` on ``node`` with ParameterDescriptors; return ``{name: value}``.
+
+    Out-of-range values (from a params file or ``-p``) raise at start-up
+    (``InvalidParameterValueException``) and are refused at runtime by rclpy itself; a string
+    outside ``choices`` raises :class:`ValueError` naming the allowed values.
+    """
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+    from rclpy.parameter import Parameter
+
+    out: dict[str, Any] = {}
+    for s in specs:
+        text = s.description
+        if s.choices:
+            text += f" One of: {', '.join(s.choices)}."
+        desc = ParameterDescriptor(name=s.name, description=text, read_only=s.read_only)
+        if isinstance(s.default, bool):
+            desc.type = ParameterType.PARAMETER_BOOL
+        elif isinstance(s.default, int):
+            desc.type = ParameterType.PARAMETER_INTEGER
+            if s.lo is not None or s.hi is not None:
+                desc.integer_range = [IntegerRange(from_value=int(s.lo), to_value=int(s.hi), step=0)]
+        elif isinstance(s.default, float):
+            desc.type = ParameterType.PARAMETER_DOUBLE
+            if s.lo is not None or s.hi is not None:
+                desc.floating_point_range = [FloatingPointRange(from_value=float(s.lo), to_value=float(s.hi), step=0.0)]
+        elif isinstance(s.default, str):
+            desc.type = ParameterType.PARAMETER_STRING
+        elif isinstance(s.default, (list, tuple)):
+            is_float = bool(s.default) and isinstance(s.default[0], float)
+            desc.type = ParameterType.PARAMETER_DOUBLE_ARRAY if is_float else ParameterType.PARAMETER_STRING_ARRAY
+        else:  # pragma: no cover - programming error
+            raise TypeError(f"unsupported default for parameter {s.name!r}: {s.default!r}")
+        if isinstance(s.default, (list, tuple)) and not s.default:
+            # An empty list would be declared as BYTE_ARRAY; declare typed and set [] if unset.
+            p = node.declare_parameter(s.name, Parameter.Type.STRING_ARRAY, desc)
+            if p.value is None:
+                node.set_parameters([Parameter(s.name, Parameter.Type.STRING_ARRAY, [])])
+            value = list(node.get_parameter(s.name).value)
+        else:
+            value = node.declare_parameter(s.name, list(s.default) if isinstance(s.default, tuple) else s.default,
+                                           desc).value
+        if s.choices and value not in s.choices:
+            raise ValueError(f"parameter {s.name!r} = {value!r}; choose one of {', '.join(s.choices)}")
+        out[s.name] = list(value) if isinstance(value, (list, tuple)) else value
+    return out
+
+
+def site_params(prefix: str = "site_") -> list[ParamSpec]:
+    """Site latitude/longitude/height parameters (defaults: College Station, TX)."""
+    from hpgm_ros.core.frames import COLLEGE_STATION as cs
+
+    return [
+        ParamSpec(prefix + "lat_deg", float(cs.lat_deg), "Site geodetic latitude, deg (WGS-84).", -90.0, 90.0, True),
+        ParamSpec(prefix + "lon_deg", float(cs.lon_deg), "Site longitude, deg, east positive (WGS-84).", -180.0, 360.0, True),
+        ParamSpec(prefix + "height_m", float(cs.h_m), "Site height above the WGS-84 ellipsoid, m.", -11000.0, 100000.0, True),
+        ParamSpec(prefix + "frame_id", "college_station_enu",
+                  "frame_id of the site's topocentric East-North-Up frame (observations, ENU sigmas).", read_only=True),
+    ]
+
+
+def frame_params() -> list[ParamSpec]:
+    """Epoch and synodic-plane tilt of the frame model (must agree between nodes)."""
+    return [
+        ParamSpec("epoch_utc", AUTHORS_EPOCH_UTC.isoformat(),
+                  "UTC instant of scenario time t = 0 (ISO 8601). Observation stamps are this epoch + t_s.",
+                  read_only=True),
+        ParamSpec("moon_plane_tilt_deg", 0.0, "Tilt of the synodic x-y plane to the equator, deg (0 = authors).",
+                  0.0, 180.0, True),
+    ]
+
+
+def parse_epoch_utc(text: str) -> datetime:
+    """ISO 8601 text -> aware UTC datetime (naive text is taken as UTC)."""
+    try:
+        when = datetime.fromisoformat(str(text).replace("Z", "+00:00"))
+    except ValueError:
+        raise ValueError(f"epoch_utc {text!r} is not ISO 8601 (e.g. 2024-05-03T02:41:15+00:00)") from None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=timezone.utc)
+    return when.astimezone(timezone.utc)
+
+
+def frame_model_from(params: dict) -> FrameModel:
+    return FrameModel(epoch_utc=parse_epoch_utc(params["epoch_utc"]),
+                      moon_plane_tilt_rad=math.radians(params["moon_plane_tilt_deg"]))
+
+
+def site_from(params: dict, prefix: str = "site_") -> Site:
+    return Site(params[prefix + "lat_deg"], params[prefix + "lon_deg"], params[prefix + "height_m"])
+
+
+def site_frame_id(params: dict, prefix: str = "site_") -> str:
+    return params[prefix + "frame_id"]
+
+
+def epoch_unix_s(model: FrameModel) -> float:
+    """Unix time (s since 1970-01-01 UTC) of the model's t = 0; stamps are this + t_s."""
+    return model.epoch_utc.timestamp()
+
+
+# --------------------------------------------------------------------------------- diagnostics
+_LEVELS = {"OK": b"\x00", "WARN": b"\x01", "ERROR": b"\x02", "STALE": b"\x03"}
+
+
+def level_name(level: bytes) -> str:
+    return {v: k for k, v in _LEVELS.items()}.get(bytes(level), "?")
+
+
+def diagnostic_status(node_name: str, task: str, level: str, message: str, values: dict, hardware_id: str = ""):
+    """``DiagnosticStatus`` named ``"<node>: <task>"`` with ``values`` as KeyValues (str(v))."""
+    from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+    if level not in _LEVELS:
+        raise ValueError(f"level must be one of {list(_LEVELS)}, got {level!r}")
+
+    def text(v) -> str:
+        if isinstance(v, float):
+            return "nan" if math.isnan(v) else f"{v:.6g}"
+        return str(v)
+
+    return DiagnosticStatus(level=_LEVELS[level], name=f"{node_name}: {task}", message=message,
+                            hardware_id=hardware_id,
+                            values=[KeyValue(key=str(k), value=text(v)) for k, v in values.items()])
+
+
+def diagnostic_array(node, statuses: list):
+    """``DiagnosticArray`` stamped with the node's clock (ROS time; sim time with use_sim_time)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    msg = DiagnosticArray(status=statuses)
+    msg.header.stamp = node.get_clock().now().to_msg()
+    return msg
+
+
+def steady_clock():
+    """A steady clock for timers that must tick even with ``use_sim_time`` and no ``/clock``."""
+    from rclpy.clock import Clock, ClockType
+
+    return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+# ------------------------------------------------------------------------------------ the truth
+def encode_truth_odometry(stamp_s: float, state_eci: np.ndarray, child_frame_id: str = "hpgm_truth"):
+    """The true ECI state as ``nav_msgs/Odometry`` in SI units (m, m/s), like the posterior's
+    Odometry view (:func:`hpgm_ros.msg.encode_posterior_odometry`): identity orientation, zero
+    covariances, ``frame_id`` ``"eci"``. Decode with :func:`decode_truth_odometry`.
+    """
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Header
+
+    from hpgm_ros.msg import seconds_to_time
+
+    x = np.asarray(state_eci, dtype=float).reshape(6) * 1e3
+    msg = Odometry(header=Header(stamp=seconds_to_time(stamp_s, "truth.stamp"), frame_id=ECI_FRAME_ID),
+                   child_frame_id=child_frame_id)
+    p, v = msg.pose.pose.position, msg.twist.twist.linear
+    p.x, p.y, p.z = map(float, x[:3])
+    v.x, v.y, v.z = map(float, x[3:])
+    msg.pose.pose.orientation.w = 1.0
+    return msg
+
+
+def decode_truth_odometry(msg) -> tuple[float, np.ndarray]:
+    """(stamp s, ECI state (6,) km and km/s) of a truth Odometry (validated by the msg layer)."""
+    from hpgm_ros.msg import decode_posterior_odometry
+
+    stamp, frame_id, mean, _ = decode_posterior_odometry(msg)
+    if frame_id != ECI_FRAME_ID:
+        from hpgm_ros.msg import MessageError
+
+        raise MessageError(f"truth Odometry: frame_id {frame_id!r} is not {ECI_FRAME_ID!r}")
+    return stamp, mean
+
+
+# ---------------------------------------------------------------------------------------- main
+def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> int:
+    """``rclpy.init(args=argv)``, build the node, spin until Ctrl-C / SIGTERM, clean up.
+
+    ``argv`` is the full argument vector (``sys.argv`` when None), so ``--ros-args -p ...``,
+    ``--params-file``, remaps (``-r __ns:=/target_7``) and ``--log-level`` all work. Returns the
+    exit code: 0 after Ctrl-C or SIGTERM, 1 when the node failed to start (bad parameters).
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    args = list(sys.argv if argv is None else argv)
+    rclpy.init(args=args)
+    node = None
+    done = threading.Event()
+
+    def _term(_signum, _frame):  # SIGTERM (process managers, the tests): shut down like Ctrl-C
+        done.set()
+        rclpy.try_shutdown()
+
+    try:
+        signal.signal(signal.SIGTERM, _term)
+    except ValueError:  # not the main thread
+        pass
+    code = 0
+    try:
+        try:
+            node = factory()
+        except Exception as exc:  # bad parameters etc.: one clear line, exit 1
+            print(f"{args[0] if args else 'hpgm_ros'}: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return 1
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,0 +1,518 @@
+"""``tracker``: the H-PGM filter (or a section-5 baseline) as a ROS 2 node.
+
+What happens when
+-----------------
+* An observation arrives on ``hpgm/observations``: the subscription callback only decodes it,
+  checks it (site, finite epoch) and puts it into a queue ordered by its epoch
+  (``header.stamp``, not arrival). The executor thread never runs the filter, so the
+  subscriptions keep receiving while an update computes and nothing is dropped.
+* A worker thread takes the earliest queued observation (after ``reorder_delay_s`` of wall
+  time, which lets late-arriving earlier epochs overtake), propagates the estimate to its epoch
+  and updates it (:meth:`hpgm_ros.core.hpgm.Filter.update`), then publishes the posterior. An
+  observation older than the estimate is rejected (counted in ``/diagnostics``) unless it is
+  more than ``reset_on_time_jump_s`` older (> 0), which restarts the filter from the prior (a
+  looping bag).
+* Characteristic bounds (latched, ``hpgm/characteristics``) named in ``fuse`` are fused exactly
+  once: at the first update if they have arrived by then (inside the PGM-II update, paper
+  section 4.3), otherwise at the next update after they arrive, on that update's posterior
+  ensemble (:meth:`Filter.fuse_characteristics`). Bounds received after fusing are ignored.
+* The truth (``hpgm/truth``, evaluation only) is matched to an update by its epoch; with it
+  ``hpgm/posterior/info`` carries NEES and the truth's HPD level, otherwise NaN.
+
+Publishes (relative names; QoS in :mod:`hpgm_ros.nodes.common`): ``hpgm/posterior``
+(PosteriorSummary, latched), ``hpgm/posterior/mixture`` (GaussianMixture, latched),
+``hpgm/posterior/info`` (FilterInfo, latched), ``hpgm/posterior/odometry`` (nav_msgs/Odometry
+view in m, m/s, latched), ``hpgm/posterior/markers`` (one ellipsoid per component),
+``/diagnostics`` (about 1 Hz, steady clock, so it ticks with ``use_sim_time`` too).
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from rclpy.node import Node
+
+from hpgm_ros.core import metrics
+from hpgm_ros.core.frames import eci_to_enu_matrix
+from hpgm_ros.core.hpgm import METHODS, Filter, FilterConfig, FilterState, StepInfo
+from hpgm_ros.core.measurements import AzElModel
+from hpgm_ros.core.pgm1 import PGM1_VARIANTS
+from hpgm_ros.core.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
+from hpgm_ros.msg import (
+    FilterInfo,
+    MessageError,
+    MixtureMsg,
+    PosteriorSummary,
+    carrier_type,
+    decode_angles_observation,
+    decode_characteristic_bounds,
+    encode_filter_info,
+    encode_mixture,
+    encode_posterior_odometry,
+    encode_posterior_summary,
+    enu_sigmas,
+)
+from hpgm_ros.nodes.characteristics import from_message
+from hpgm_ros.nodes.common import (
+    DIAGNOSTICS_QOS,
+    ECI_FRAME_ID,
+    LATCHED_QOS,
+    MARKER_QOS,
+    OBSERVATION_QOS,
+    TOPIC_CHARACTERISTICS,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_MARKERS,
+    TOPIC_MIXTURE,
+    TOPIC_OBSERVATIONS,
+    TOPIC_ODOMETRY,
+    TOPIC_POSTERIOR,
+    TOPIC_POSTERIOR_INFO,
+    TOPIC_TRUTH,
+    TRUTH_QOS,
+    ParamSpec,
+    declare_parameters,
+    decode_truth_odometry,
+    diagnostic_array,
+    diagnostic_status,
+    epoch_unix_s,
+    frame_model_from,
+    frame_params,
+    run_node,
+    site_frame_id,
+    site_from,
+    site_params,
+    steady_clock,
+)
+
+__all__ = ["TrackerNode", "UpdateRecord", "PARAMETERS", "filter_config_from", "ellipsoid_markers", "main"]
+
+_D = FilterConfig()
+PARAMETERS = [
+    ParamSpec("method", _D.method, "Filter: hpgm (PGM-II for n_pgm2 updates, then PGM-I) or a baseline.",
+              read_only=True, choices=METHODS),
+    ParamSpec("particles", _D.n_particles, "Particles propagated between updates.", 100, 10_000_000, True),
+    ParamSpec("n_pgm2", _D.n_pgm2, "n_k: PGM-II updates before switching to PGM-I (paper: 2).", 1, 1000, True),
+    ParamSpec("components", _D.n_components, "Mixture components from clustering the propagated particles.",
+              1, 1000, True),
+    ParamSpec("min_points", _D.min_points, "Smallest cluster the clustering rule allows, particles.", 2, 100000, True),
+    ParamSpec("chains", _D.pgm2.mcmc.n_chains, "MCMC chains per PGM-II component.", 1, 1_000_000, True),
+    ParamSpec("burn_in", _D.pgm2.mcmc.burn_in, "MCMC burn-in steps per chain.", 0, 100000, True),
+    ParamSpec("pgm1_variant", _D.pgm1_variant, "Kalman-type update of PGM-I.", read_only=True,
+              choices=PGM1_VARIANTS),
+    ParamSpec("prior_position_km", _D.prior_position_km, "Half-width of the uniform prior box, ECI position, km.",
+              1.0, 1e8, True),
+    ParamSpec("prior_velocity_km_s", _D.prior_velocity_km_s, "Half-width of the uniform prior box, ECI velocity, km/s.",
+              1e-3, 1e4, True),
+    ParamSpec("fuse", [], "Characteristics to fuse once (range, rates, energy, jacobi); empty = none.",
+              read_only=True),
+    ParamSpec("fuse_order", _D.fuse_order, "Fuse the bounds after or before the angles at that update.",
+              read_only=True, choices=("after", "before")),
+    ParamSpec("seed", 1, "Seed of the filter's random generator.", 0, 2**31 - 1, True),
+    *site_params(),
+    *frame_params(),
+    ParamSpec("reorder_delay_s", 0.0,
+              "Wall seconds an observation waits in the queue before it is used (lets late earlier epochs in).",
+              0.0, 3600.0),
+    ParamSpec("reset_on_time_jump_s", 0.0,
+              "Restart from the prior when an observation is this much older than the estimate, s (0 = never).",
+              0.0, 1e9),
+    ParamSpec("truth_wait_s", 0.5, "Wall seconds to wait for the truth of an epoch before NEES = NaN.", 0.0, 60.0),
+    ParamSpec("metrics_samples", 5000, "Posterior samples for the entropy and the truth's HPD level.", 100, 10_000_000),
+    ParamSpec("site_tolerance_deg", 1e-6, "Largest site lat/lon difference accepted from an observation, deg.",
+              0.0, 360.0),
+    ParamSpec("eci_frame_id", ECI_FRAME_ID, "frame_id of the posterior, mixture and markers (ECI).", read_only=True),
+    ParamSpec("marker_km_per_unit", 1000.0, "Marker scale: km per rviz unit (1000 = one unit per 1000 km).",
+              1e-6, 1e9),
+    ParamSpec("marker_sigma", 3.0, "Ellipsoid size, standard deviations (semi-axes = marker_sigma * sigma).",
+              0.1, 100.0),
+    ParamSpec("stale_after_s", 0.0, "Diagnostics report STALE when no update for this long, wall s (0 = off).",
+              0.0, 1e6),
+]
+
+
+def filter_config_from(p: dict) -> FilterConfig:
+    """FilterConfig from the node's parameters (the names are documented in NODES.md)."""
+    return FilterConfig(
+        method=p["method"], n_particles=p["particles"], n_pgm2=p["n_pgm2"], n_components=p["components"],
+        min_points=p["min_points"], pgm1_variant=p["pgm1_variant"],
+        pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=p["chains"], burn_in=p["burn_in"]), min_points=p["min_points"]),
+        prior_position_km=p["prior_position_km"], prior_velocity_km_s=p["prior_velocity_km_s"],
+        fuse=tuple(p["fuse"]), fuse_order=p["fuse_order"])
+
+
+@dataclass(frozen=True)
+class UpdateRecord:
+    """What one update produced (kept in :attr:`TrackerNode.history`, for tests and the demo)."""
+
+    info: StepInfo
+    stamp: float
+    mean: np.ndarray
+    cov: np.ndarray
+    std_enu: np.ndarray
+    entropy: float
+    nees: float
+    truth_hpd: float
+
+
+def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a proper rotation matrix (3, 3) (Shepperd's method)."""
+    t = np.trace(R)
+    if t > 0:
+        s = 2.0 * math.sqrt(1.0 + t)
+        return ((R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s)
+    i = int(np.argmax(np.diag(R)))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+    q = [0.0, 0.0, 0.0, 0.0]
+    q[i] = 0.25 * s
+    q[j] = (R[j, i] + R[i, j]) / s
+    q[k] = (R[k, i] + R[i, k]) / s
+    q[3] = (R[k, j] - R[j, k]) / s
+    return tuple(q)
+
+
+def ellipsoid_markers(mixture, stamp_msg, frame_id: str, km_per_unit: float, n_sigma: float, namespace: str = "hpgm"):
+    """MarkerArray: DELETEALL, then one SPHERE per component (position covariance ellipsoid).
+
+    Position = component mean / ``km_per_unit``; axes along the eigenvectors of the 3x3
+    position covariance; full axis lengths (Marker.scale) = 2 * n_sigma * sqrt(eigenvalue) /
+    ``km_per_unit``; alpha grows with the component weight.
+    """
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    out = [Marker(action=Marker.DELETEALL, ns=namespace)]
+    out[0].header.frame_id = frame_id
+    out[0].header.stamp = stamp_msg
+    wmax = float(np.max(mixture.weights))
+    for k in range(mixture.n_components):
+        P = 0.5 * (mixture.covs[k, :3, :3] + mixture.covs[k, :3, :3].T)
+        lam, V = np.linalg.eigh(P)
+        if np.linalg.det(V) < 0:
+            V[:, 2] = -V[:, 2]
+        m = Marker(ns=namespace, id=k, type=Marker.SPHERE, action=Marker.ADD)
+        m.header.frame_id = frame_id
+        m.header.stamp = stamp_msg
+        pos = mixture.means[k, :3] / km_per_unit
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, pos)
+        qx, qy, qz, qw = _quaternion(V)
+        m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w = qx, qy, qz, qw
+        size = 2.0 * n_sigma * np.sqrt(np.clip(lam, 0.0, None)) / km_per_unit
+        m.scale.x, m.scale.y, m.scale.z = (float(max(s, 1e-9)) for s in size)
+        w = float(mixture.weights[k]) / wmax
+        m.color.r, m.color.g, m.color.b, m.color.a = 0.1, 0.6 + 0.4 * w, 1.0 - 0.6 * w, float(0.15 + 0.65 * w)
+        out.append(m)
+    return MarkerArray(markers=out)
+
+
+class TrackerNode(Node):
+    """H-PGM tracker (see the module docstring).
+
+    Attributes read by tests and the demo: ``history`` (list of :class:`UpdateRecord`),
+    ``n_received``, ``n_rejected``, ``fused_at`` (update index the bounds were fused at, or None),
+    ``state`` (the current :class:`FilterState`).
+    """
+
+    def __init__(self, node_name: str = "tracker", **kwargs):
+        super().__init__(node_name, **kwargs)
+        p = self.params = declare_parameters(self, PARAMETERS)
+        self.config = filter_config_from(p)
+        self.model = frame_model_from(p)
+        self.site = site_from(p)
+        self.site_frame = site_frame_id(p)
+        self.eci_frame = p["eci_frame_id"]
+        self.filter = Filter(self.config, AzElModel(self.site, self.model))
+        self.state: FilterState = self.filter.initial_state()
+        self.rng = np.random.default_rng(p["seed"])
+        self._metrics_rng = np.random.default_rng([p["seed"], 0x6D])  # never touches the filter's stream
+        self._epoch_unix = epoch_unix_s(self.model)
+
+        self._lock = threading.Condition()
+        self._queue: list = []
+        self._seq = itertools.count()
+        self._truth: dict[int, np.ndarray] = {}
+        self.bounds = None
+        self.history: list[UpdateRecord] = []
+        self.n_received = 0
+        self.n_rejected = 0
+        self.n_failed = 0
+        self.n_bounds_received = 0
+        self.fused_at: int | None = None
+        self.last_reject = ""
+        self._last_update_wall: float | None = None
+        self._busy = False
+        self._stop = False
+
+        self.pub_summary = self.create_publisher(carrier_type("PosteriorSummary"), TOPIC_POSTERIOR, LATCHED_QOS)
+        self.pub_mixture = self.create_publisher(carrier_type("GaussianMixture"), TOPIC_MIXTURE, LATCHED_QOS)
+        self.pub_info = self.create_publisher(carrier_type("FilterInfo"), TOPIC_POSTERIOR_INFO, LATCHED_QOS)
+        from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
+        from visualization_msgs.msg import MarkerArray
+
+        self.pub_odom = self.create_publisher(Odometry, TOPIC_ODOMETRY, LATCHED_QOS)
+        self.pub_markers = self.create_publisher(MarkerArray, TOPIC_MARKERS, MARKER_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
+        self.sub_obs = self.create_subscription(carrier_type("AnglesObservation"), TOPIC_OBSERVATIONS,
+                                                self._on_observation, OBSERVATION_QOS)
+        # Volatile subscriptions are compatible with latched and volatile publishers alike, but
+        # only a transient_local one receives bounds published before the tracker started.
+        self.sub_bounds = self.create_subscription(carrier_type("CharacteristicBounds"), TOPIC_CHARACTERISTICS,
+                                                   self._on_bounds, LATCHED_QOS)
+        self.sub_truth = self.create_subscription(Odometry, TOPIC_TRUTH, self._on_truth, TRUTH_QOS)
+        self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
+        self._worker = threading.Thread(target=self._work, name=f"{node_name}-filter", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"{p['method']} with {p['particles']} particles, n_pgm2 = {p['n_pgm2']}, fuse = {list(p['fuse']) or 'none'}; "
+            f"site ({self.site.lat_deg:.6f}, {self.site.lon_deg:.6f}, {self.site.h_m:.1f} m), epoch {self.model.epoch_utc.isoformat()}")
+
+    # ---------------------------------------------------------------------- subscriptions
+    def _reject(self, why: str) -> None:
+        with self._lock:
+            self.n_rejected += 1
+            self.last_reject = why
+        self.get_logger().warning(f"observation rejected: {why}")
+
+    def _on_observation(self, msg) -> None:
+        with self._lock:
+            self.n_received += 1
+        try:
+            ob = decode_angles_observation(msg)
+        except MessageError as exc:
+            self._reject(str(exc))
+            return
+        tol = self.params["site_tolerance_deg"]
+        if (abs(ob.site_lat_deg - self.site.lat_deg) > tol or abs(ob.site_lon_deg - self.site.lon_deg) > tol
+                or abs(ob.site_height_m - self.site.h_m) > 1.0):
+            self._reject(f"site ({ob.site_lat_deg}, {ob.site_lon_deg}, {ob.site_height_m} m) is not the tracker's "
+                         f"site ({self.site.lat_deg}, {self.site.lon_deg}, {self.site.h_m} m); set site_* parameters")
+            return
+        t_s = ob.stamp - self._epoch_unix
+        meas = AnglesMeasurement(t_s, np.array([ob.az_rad, ob.el_rad]), np.array([ob.sigma_az_rad, ob.sigma_el_rad]))
+        with self._lock:
+            heapq.heappush(self._queue, (t_s, next(self._seq), time.monotonic(), ob.stamp, meas))
+            self._lock.notify_all()
+
+    def _on_truth(self, msg) -> None:
+        try:
+            stamp, x = decode_truth_odometry(msg)
+        except MessageError as exc:
+            self.get_logger().warning(f"truth ignored: {exc}")
+            return
+        with self._lock:
+            self._truth[round(stamp * 1e6)] = x
+            self._lock.notify_all()
+
+    def _on_bounds(self, msg) -> None:
+        try:
+            bounds = from_message(decode_characteristic_bounds(msg))
+        except (MessageError, ValueError) as exc:
+            self.get_logger().warning(f"characteristic bounds ignored: {exc}")
+            return
+        missing = [n for n in self.config.fuse if n not in bounds.names]
+        with self._lock:
+            self.n_bounds_received += 1
+            if missing:
+                self.get_logger().warning(f"characteristic bounds lack {missing} (fuse = {list(self.config.fuse)}); ignored")
+                return
+            if self.fused_at is not None:
+                self.get_logger().info("characteristic bounds received after fusing them; ignored (fused once)")
+                return
+            self.bounds = bounds.subset(self.config.fuse) if self.config.fuse else bounds
+        self.get_logger().info(f"characteristic bounds received: {', '.join(bounds.names)}")
+
+    # ---------------------------------------------------------------------- worker
+    @property
+    def queue_depth(self) -> int:
+        with self._lock:
+            return len(self._queue)
+
+    @property
+    def idle(self) -> bool:
+        """No queued observation and no update running."""
+        with self._lock:
+            return not self._queue and not self._busy
+
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                while not self._stop:
+                    if self._queue:
+                        wait = self._queue[0][2] + self.params["reorder_delay_s"] - time.monotonic()
+                        if wait <= 0:
+                            break
+                        self._lock.wait(wait)
+                    else:
+                        self._lock.wait(0.5)
+                if self._stop:
+                    return
+                t_s, _, _, stamp, meas = heapq.heappop(self._queue)
+                self._busy = True
+            try:
+                self._process(t_s, stamp, meas)
+            except Exception as exc:  # keep the worker alive; report and count
+                with self._lock:
+                    self.n_failed += 1
+                    self.last_reject = f"update failed: {type(exc).__name__}: {exc}"
+                self.get_logger().error(f"update at t = {t_s:.1f} s failed: {type(exc).__name__}: {exc}")
+            finally:
+                with self._lock:
+                    self._busy = False
+
+    def _process(self, t_s: float, stamp: float, meas: AnglesMeasurement) -> None:
+        st = self.state
+        if st.t_s is not None and t_s < st.t_s:
+            jump = self.params["reset_on_time_jump_s"]
+            if jump > 0 and st.t_s - t_s > jump:
+                self.get_logger().warning(f"time jumped back {st.t_s - t_s:.1f} s: restarting from the prior")
+                with self._lock:
+                    self.fused_at = None
+                st = self.filter.initial_state()
+            else:
+                self._reject(f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)")
+                return
+        with self._lock:
+            bounds = self.bounds if self.config.fuse and self.fused_at is None else None
+        new, info = self.filter.update(st, meas, self.rng, bounds=bounds)
+        self.state = new
+        if info.fused:
+            with self._lock:
+                self.fused_at = info.index
+            self.get_logger().info(f"fused characteristics {list(info.fused)} at update {info.index} "
+                                   f"(fraction inside {info.fused_fraction if info.fused_fraction is not None else 'n/a'})")
+        self._last_update_wall = time.monotonic()
+        if new.mixture is None:
+            self.get_logger().info(f"update {info.index} ({info.stage}): buffering, no estimate yet")
+            return
+        self._publish(new, info, stamp)
+
+    def _truth_at(self, stamp: float) -> np.ndarray | None:
+        key = round(stamp * 1e6)
+        deadline = time.monotonic() + self.params["truth_wait_s"]
+        with self._lock:
+            while key not in self._truth and not self._stop:
+                left = deadline - time.monotonic()
+                if left <= 0 or (not self._truth and self.count_publishers(self.sub_truth.topic_name) == 0):
+                    break  # waited long enough, or nobody publishes a truth
+                self._lock.wait(left)
+            return self._truth.get(key)
+
+    def _publish(self, st: FilterState, info: StepInfo, stamp: float) -> None:
+        mix = st.mixture
+        truth = self._truth_at(stamp)
+        m = metrics.step_metrics(mix, st.t_s, self.site, self.model, self._metrics_rng, truth_eci=truth,
+                                 n_samples=self.params["metrics_samples"])
+        mean, cov = mix.moment_match()
+        cov = 0.5 * (cov + cov.T)
+        nees = math.nan if m["nees"] is None else float(m["nees"])
+        hpd = math.nan if m["truth_hpd"] is None else float(m["truth_hpd"])
+        stage = info.stage.replace("-", "_")
+        sig_p, sig_v = enu_sigmas(cov, eci_to_enu_matrix(self.site, st.t_s, self.model))
+        summary = PosteriorSummary(
+            stamp=stamp, frame_id=self.eci_frame, stage=stage, update_index=info.index,
+            n_components=mix.n_components, entropy=float(m["entropy"]), mean_position_km=mean[:3],
+            mean_velocity_km_s=mean[3:], covariance=cov, enu_frame_id=self.site_frame,
+            sigma_position_enu_km=sig_p, sigma_velocity_enu_m_s=sig_v)
+        with self._lock:
+            accepted, rejected = len(self.history) + 1, self.n_rejected
+        finfo = FilterInfo(
+            stamp=stamp, frame_id=self.eci_frame, stage=stage, update_index=info.index,
+            n_components=mix.n_components, entropy=float(m["entropy"]),
+            ess=math.nan if info.ess is None else float(info.ess),
+            mcmc_acceptance=math.nan if info.accept_rate is None else float(min(max(info.accept_rate, 0.0), 1.0)),
+            nees=nees, truth_hpd_level=hpd, runtime_s=float(info.runtime_s),
+            n_obs_accepted=accepted, n_obs_rejected=rejected)
+        rec = UpdateRecord(info=info, stamp=stamp, mean=mean, cov=cov, std_enu=np.asarray(m["std_enu"]),
+                           entropy=float(m["entropy"]), nees=nees, truth_hpd=hpd)
+        with self._lock:
+            self.history.append(rec)
+        mixture_msg = MixtureMsg(stamp=stamp, frame_id=self.eci_frame, weights=mix.weights, means=mix.means,
+                                 covs=0.5 * (mix.covs + np.swapaxes(mix.covs, -1, -2)))
+        summary_carrier = encode_posterior_summary(summary)
+        self.pub_mixture.publish(encode_mixture(mixture_msg))
+        self.pub_odom.publish(encode_posterior_odometry(summary, child_frame_id=self.get_namespace().strip("/") or "hpgm_target"))
+        self.pub_markers.publish(ellipsoid_markers(mix, summary_carrier.header.stamp, self.eci_frame,
+                                                   self.params["marker_km_per_unit"], self.params["marker_sigma"]))
+        self.pub_info.publish(encode_filter_info(finfo))
+        self.pub_summary.publish(summary_carrier)
+        self.get_logger().info(
+            f"update {info.index} ({stage}) t = {st.t_s / 3600:.3f} h: K = {mix.n_components}, sigma ENU "
+            f"[{', '.join(f'{v:.4g}' for v in sig_p)}] km, [{', '.join(f'{v:.4g}' for v in sig_v)}] m/s, "
+            f"NEES {nees:.3g}, {info.runtime_s:.2f} s")
+
+    # ---------------------------------------------------------------------- diagnostics
+    def publish_diagnostics(self) -> None:
+        name = self.get_fully_qualified_name()
+        with self._lock:
+            depth, received, rejected, failed = len(self._queue), self.n_received, self.n_rejected, self.n_failed
+            n_up = len(self.history)
+            last = self.history[-1] if self.history else None
+            fused_at, have_bounds, n_bounds = self.fused_at, self.bounds is not None, self.n_bounds_received
+            n_truth, why = len(self._truth), self.last_reject
+        age = math.nan if self._last_update_wall is None else time.monotonic() - self._last_update_wall
+        n_pub = self.count_publishers(self.sub_obs.topic_name)
+        if received == 0:
+            obs_level, obs_msg = ("WARN", f"no observation received; {n_pub} publisher(s) on {self.sub_obs.topic_name}")
+        elif rejected or failed:
+            obs_level, obs_msg = "WARN", f"{rejected} rejected, {failed} failed; last: {why}"
+        else:
+            obs_level, obs_msg = "OK", f"{received} received"
+        stale = self.params["stale_after_s"]
+        if last is None:
+            f_level, f_msg = "OK", "waiting for the first observation"
+        elif stale > 0 and age > stale:
+            f_level, f_msg = "STALE", f"no update for {age:.1f} s"
+        else:
+            f_level, f_msg = "OK", f"update {last.info.index} ({last.info.stage}), K = {last.info.n_components}"
+        statuses = [
+            diagnostic_status(name, "observations", obs_level, obs_msg,
+                              {"queue_depth": depth, "received": received, "updates": n_up, "rejected": rejected,
+                               "failed": failed, "publishers": n_pub}),
+            diagnostic_status(name, "filter", f_level, f_msg,
+                              {"method": self.config.method, "particles": self.config.n_particles,
+                               "updates": n_up, "stage": last.info.stage if last else "prior",
+                               "components": last.info.n_components if last else 0,
+                               "last_update_age_s": age, "last_runtime_s": last.info.runtime_s if last else math.nan,
+                               "busy": self._busy}),
+        ]
+        if self.config.fuse:
+            if fused_at is not None:
+                c_level, c_msg = "OK", f"fused at update {fused_at}"
+            elif have_bounds:
+                c_level, c_msg = "OK", "received; fused at the next update"
+            else:
+                c_level, c_msg = ("WARN" if n_up else "OK"), f"waiting for {TOPIC_CHARACTERISTICS}"
+            statuses.append(diagnostic_status(name, "characteristics", c_level, c_msg,
+                                              {"fuse": ",".join(self.config.fuse), "received": n_bounds,
+                                               "fused_at_update": -1 if fused_at is None else fused_at}))
+        statuses.append(diagnostic_status(name, "truth", "OK", f"{n_truth} truth epoch(s) received",
+                                          {"received": n_truth, "last_nees": last.nees if last else math.nan,
+                                           "last_truth_hpd": last.truth_hpd if last else math.nan}))
+        self.pub_diag.publish(diagnostic_array(self, statuses))
+
+    # ---------------------------------------------------------------------- shutdown
+    def close(self) -> None:
+        """Stop the worker thread (waits for a running update to finish)."""
+        with self._lock:
+            self._stop = True
+            self._lock.notify_all()
+        if self._worker.is_alive():
+            self._worker.join(timeout=120.0)
+
+    def destroy_node(self):
+        self.close()
+        return super().destroy_node()
+
+
+def main(argv=None) -> int:
+    """``ros2 run hpgm_ros tracker [--ros-args ...]``."""
+    return run_node(TrackerNode, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
