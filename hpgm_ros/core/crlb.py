@@ -111,9 +111,13 @@ def _inv_spd(M: np.ndarray) -> np.ndarray:
 
 
 def crlb_covariances(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
-                     prior_box: UniformBox | None, **tol) -> np.ndarray:
-    """Bound ``J_k^-1`` at each epoch t_k, ECI km, km/s, (M, 6, 6)."""
-    M, phi = fisher_information(truth_eci, t_s, sensor, prior_box, **tol)
+                     prior_box: UniformBox | None, phi: np.ndarray | None = None, **tol) -> np.ndarray:
+    """Bound ``J_k^-1`` at each epoch t_k, ECI km, km/s, (M, 6, 6).
+
+    ``phi`` (M, 6, 6) = ``Phi(t_k, t_1)`` may be given (e.g. a linear model); else it is
+    computed along the truth with :func:`stms_along_truth`.
+    """
+    M, phi = fisher_information(truth_eci, t_s, sensor, prior_box, phi=phi, **tol)
     P1 = np.stack([_inv_spd(Mk) for Mk in M])                    # covariance of x(t_1) given z_1..z_k
     P = phi @ P1 @ np.swapaxes(phi, 1, 2)
     return 0.5 * (P + np.swapaxes(P, 1, 2))
