@@ -194,9 +194,77 @@ def bench_propagate(args: argparse.Namespace) -> dict:
     }
 
 
+def bench_filter(args: argparse.Namespace) -> dict:
+    """Filter steps on the NRHO baseline (seed ``--seed``) at each of ``--sizes`` particle counts.
+
+    * ``pgm2_first_update``: the extended PGM-II update of the uniform prior box with the first
+      observation (LOS proposal + MCMC + clustering of the ensemble + resampling);
+    * ``pgm2_second_update``: propagation over 40 min + clustering + PGM-II update (observation 2);
+    * ``cluster``: k-means++ clustering of the propagated particles before observation 3;
+    * ``pgm1_update``: propagation over 40 min + clustering + PGM-I (EnKF-type) update (observation 3);
+    * ``nrho_pass_hpgm``: the whole 16-observation first pass with H-PGM (one repeat).
+
+    Sizes run in increasing order, so each row's ``peak_rss_mb`` (the process's peak so far) is
+    the peak of the largest run up to that row.
+    """
+    from hpgm_ros.core.clustering import cluster_particles
+    from hpgm_ros.core.hpgm import Filter, FilterConfig
+    from hpgm_ros.core.measurements import AzElModel
+    from hpgm_ros.core.propagation import propagate_eci
+    from hpgm_ros.core.scenarios import build_scenario
+
+    sc = build_scenario("nrho", seed=max(args.seed, 1))
+    sensor = AzElModel(sc.site, sc.model)
+    obs = sc.observations
+    results = []
+    for n in sorted(args.sizes):
+        filt = Filter(FilterConfig(n_particles=n), sensor)
+
+        def rng(k):
+            return np.random.default_rng([args.seed, n, k])
+
+        def first():
+            return filt.update(filt.initial_state(), obs[0], rng(1))[0]
+
+        wall, cpu, s1 = _timed(first, args.repeats)
+        results.append({"name": "pgm2_first_update", "particles": n, "wall_s": wall, "cpu_s": cpu,
+                        "peak_rss_mb": _peak_rss_mb()})
+        wall, cpu, s2 = _timed(lambda: filt.update(s1, obs[1], rng(2))[0], args.repeats)
+        results.append({"name": "pgm2_second_update", "particles": n, "wall_s": wall, "cpu_s": cpu,
+                        "peak_rss_mb": _peak_rss_mb()})
+        prop = propagate_eci(s2.particles, s2.t_s, obs[2].t_s, sc.model).states_eci
+        wall, cpu, _ = _timed(lambda: cluster_particles(prop, rng(3), n_components=6, min_points=20), args.repeats)
+        results.append({"name": "cluster", "particles": n, "wall_s": wall, "cpu_s": cpu,
+                        "peak_rss_mb": _peak_rss_mb()})
+        wall, cpu, _ = _timed(lambda: filt.update(s2, obs[2], rng(4))[0], args.repeats)
+        results.append({"name": "pgm1_update", "particles": n, "wall_s": wall, "cpu_s": cpu,
+                        "peak_rss_mb": _peak_rss_mb()})
+
+        def whole_pass():
+            st, r = filt.initial_state(), rng(5)
+            for o in obs:
+                st, _ = filt.update(st, o, r)
+            return st
+
+        wall, cpu, st = _timed(whole_pass, 1)
+        m, P = st.mixture.moment_match()
+        e = m - sc.truth_eci(st.t_s)
+        results.append({"name": "nrho_pass_hpgm", "particles": n, "wall_s": wall, "cpu_s": cpu,
+                        "peak_rss_mb": _peak_rss_mb(), "n_observations": len(obs),
+                        "final_sigma_pos_km": np.sqrt(np.diag(P)[:3]).tolist(),
+                        "final_nees": float(e @ np.linalg.solve(P, e))})
+    by = {(r["name"], r["particles"]): r["wall_s"] for r in results}
+    scaling = {}
+    if 10_000 in args.sizes and 100_000 in args.sizes:
+        for name in ("pgm2_first_update", "pgm2_second_update", "cluster", "pgm1_update", "nrho_pass_hpgm"):
+            scaling[name] = by[(name, 100_000)] / by[(name, 10_000)]
+    return {"results": results, "time_ratio_1e5_vs_1e4": scaling}
+
+
 #: name -> benchmark function(args) -> {"results": [...], <summary keys>}.
 BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "propagate": bench_propagate,
+    "filter": bench_filter,
 }
 
 
@@ -211,7 +279,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="particles carried one by one with solve_ivp (default 50)")
     parser.add_argument("--ivp-method", default="DOP853", choices=["DOP853", "RK45"],
                         help="solve_ivp method of the one-by-one baseline (rtol 1e-10, atol 1e-12)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the particle clouds")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the particle clouds / filter runs")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000],
+                        help="particle counts of the 'filter' benchmark (default 1e3 1e4 1e5)")
 
 
 def _table(doc: dict) -> str:
@@ -227,11 +297,14 @@ def _table(doc: dict) -> str:
                 f"{r['max_pos_err_km_batch']:>10.1e}{r['max_pos_err_km_solve_ivp']:>11.1e}"
                 f"{r['peak_rss_mb']:>8.0f}")
         else:
-            lines.append(f"{r['name']:<24}{r.get('particles', ''):>8}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}")
+            lines.append(f"{r['name']:<24}{r.get('particles', ''):>8}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}"
+                         f"{'':>8}{'':>7}{'':>12}{'':>9}{'':>10}{'':>11}{r['peak_rss_mb']:>8.0f}")
     if "propagation_speedup_vs_solve_ivp" in doc:
         lines.append(f"propagation speed-up vs one-by-one solve_ivp (min over cases): "
                      f"{doc['propagation_speedup_vs_solve_ivp']:.0f}x; bare RHS kernel "
                      f"{doc['rhs_kernel_evals_per_s'] / 1e6:.1f} M particle-RHS/s")
+    if doc.get("time_ratio_1e5_vs_1e4"):
+        lines.append("time(1e5) / time(1e4): " + ", ".join(f"{k} {v:.1f}x" for k, v in doc["time_ratio_1e5_vs_1e4"].items()))
     return "\n".join(lines)
 
 
