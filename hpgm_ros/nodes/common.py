@@ -134,7 +134,9 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
         else:  # pragma: no cover - programming error
             raise TypeError(f"unsupported default for parameter {s.name!r}: {s.default!r}")
         if isinstance(s.default, (list, tuple)) and not s.default:
-            # An empty list would be declared as BYTE_ARRAY; declare typed and set [] if unset.
+            # A plain [] would be declared as BYTE_ARRAY: declare it typed, then set [] when unset
+            # (so such a spec cannot be read_only; the node refuses runtime changes itself).
+            desc.read_only = False
             p = node.declare_parameter(s.name, Parameter.Type.STRING_ARRAY, desc)
             if p.value is None:
                 node.set_parameters([Parameter(s.name, Parameter.Type.STRING_ARRAY, [])])

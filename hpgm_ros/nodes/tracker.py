@@ -108,8 +108,8 @@ PARAMETERS = [
               1.0, 1e8, True),
     ParamSpec("prior_velocity_km_s", _D.prior_velocity_km_s, "Half-width of the uniform prior box, ECI velocity, km/s.",
               1e-3, 1e4, True),
-    ParamSpec("fuse", [], "Characteristics to fuse once (range, rates, energy, jacobi); empty = none.",
-              read_only=True),
+    ParamSpec("fuse", [], "Characteristics to fuse once (range, rates, energy, jacobi); empty = none. "
+              "Start-up only (runtime changes are refused)."),
     ParamSpec("fuse_order", _D.fuse_order, "Fuse the bounds after or before the angles at that update.",
               read_only=True, choices=("after", "before")),
     ParamSpec("seed", 1, "Seed of the filter's random generator.", 0, 2**31 - 1, True),
@@ -265,11 +265,23 @@ class TrackerNode(Node):
                                                    self._on_bounds, LATCHED_QOS)
         self.sub_truth = self.create_subscription(Odometry, TOPIC_TRUTH, self._on_truth, TRUTH_QOS)
         self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
+        self.add_on_set_parameters_callback(self._on_set)
         self._worker = threading.Thread(target=self._work, name=f"{node_name}-filter", daemon=True)
         self._worker.start()
         self.get_logger().info(
             f"{p['method']} with {p['particles']} particles, n_pgm2 = {p['n_pgm2']}, fuse = {list(p['fuse']) or 'none'}; "
             f"site ({self.site.lat_deg:.6f}, {self.site.lon_deg:.6f}, {self.site.h_m:.1f} m), epoch {self.model.epoch_utc.isoformat()}")
+
+    def _on_set(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+
+        for prm in params:
+            if prm.name == "fuse":
+                return SetParametersResult(successful=False, reason="fuse is set at start-up only")
+        for prm in params:
+            if prm.name in self.params:
+                self.params[prm.name] = prm.value
+        return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------------- subscriptions
     def _reject(self, why: str) -> None:
@@ -356,6 +368,8 @@ class TrackerNode(Node):
             try:
                 self._process(t_s, stamp, meas)
             except Exception as exc:  # keep the worker alive; report and count
+                if not self.context.ok():  # shutting down (Ctrl-C during an update): nothing to report
+                    return
                 with self._lock:
                     self.n_failed += 1
                     self.last_reject = f"update failed: {type(exc).__name__}: {exc}"
@@ -498,6 +512,8 @@ class TrackerNode(Node):
     # ---------------------------------------------------------------------- shutdown
     def close(self) -> None:
         """Stop the worker thread (waits for a running update to finish)."""
+        if not hasattr(self, "_worker"):  # the constructor failed before starting it
+            return
         with self._lock:
             self._stop = True
             self._lock.notify_all()
