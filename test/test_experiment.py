@@ -147,3 +147,35 @@ def test_cli_writes_json_and_prints_a_table(tmp_path, capsys):
     assert d["steps"][-1]["n_components"] == 1 and d["steps"][-1]["entropy_method"] == "closed-form"
     with pytest.raises(SystemExit):
         main(["experiment", "--fuse", "mass"])
+
+
+def test_summarize_runs_medians_and_custody(tmp_path, capsys):
+    def run(method, seed, sds, flags, failed=None):
+        steps = [{"index": i + 1, "stage": "pgm1", "consistent": c, "std_enu": sds, "crlb_std_enu": [1.0] * 6,
+                  "std_inertial": sds} for i, c in enumerate(flags)]
+        final = dict(steps[-1]) if steps else None
+        return {"method": method, "seed": seed, "particles": 100, "steps": steps, "final": final,
+                "failed_at_step": failed, "total_runtime_s": float(seed),
+                "first_inconsistent_step": next((s["index"] for s in steps if s["consistent"] is False), None)}
+
+    runs = [run("hpgm", 1, [100.0] * 3 + [0.01] * 3, [True, False, True]),
+            run("hpgm", 2, [300.0] * 3 + [0.03] * 3, [True, True, True]),
+            run("hpgm", 3, [2000.0] * 3 + [0.01] * 3, [True, True, True]),
+            run("pgm1", 1, [1.0] * 6, [True, False, False]),
+            run("pgm1", 2, [1.0] * 6, [True], failed=2)]
+    s = experiment.summarize_runs(runs)
+    h, p = s["hpgm"], s["pgm1"]
+    assert h["median_final_std_enu"] == [300.0] * 3 + [0.01] * 3
+    assert h["consistent"] == [True, True, True] and h["n_meeting_limits"] == 2   # seed 3 too wide
+    assert h["first_inconsistent_step"] == [2, None, None] and h["lost_from_step"] == [None, None, None]
+    assert p["lost_from_step"] == [2, None] and p["n_failed"] == 1 and p["consistent"] == [False, False]
+    assert h["median_runtime_s"] == 2.0
+    files = []
+    for i, r in enumerate(runs):
+        f = tmp_path / f"r{i}.json"
+        f.write_text(json.dumps(r))
+        files.append(str(f))
+    assert main(["experiment", "--summarize", *files, "--json", str(tmp_path / "sum.json")]) == 0
+    out = capsys.readouterr().out
+    assert "| hpgm | 3 | 300, 300, 300 |" in out and "| pgm1 | 2 (1 raised) |" in out
+    assert json.loads((tmp_path / "sum.json").read_text())["hpgm"]["n_runs"] == 3

@@ -15,7 +15,7 @@ import json
 import math
 import sys
 
-from hpgm_ros.core.experiment import run_experiment
+from hpgm_ros.core.experiment import run_experiment, summarize_runs
 from hpgm_ros.core.hpgm import METHODS
 from hpgm_ros.core.measurements import CHARACTERISTICS
 from hpgm_ros.core.scenarios import SCENARIO_NAMES
@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--margin", type=float, default=0.1,
                         help="relative widening of the characteristic bands (default 0.1)")
     parser.add_argument("--quiet", action="store_true", help="no table")
+    parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
+                        help="instead of running: aggregate JSON files of earlier runs per method and print "
+                             "the acceptance table (markdown); --json FILE writes the aggregate")
 
 
 def _rss(v, lo: int, hi: int, scale: float = 1.0) -> str:
@@ -71,8 +74,46 @@ def table_row(s: dict) -> str:
             f"{s['runtime_s']:7.2f}")
 
 
+#: Row order of the summary table.
+_ORDER = ("hpgm", "kfpgm", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf")
+
+
+def summary_markdown(summary: dict) -> str:
+    """Markdown table of :func:`summarize_runs` output: medians over seeds of the final ENU sigmas."""
+    head = ("| method | runs | sigma E, N, U (km) | sigma vE, vN, vU (km/s) | CRLB E, N, U (km) | consistent "
+            "| custody lost from update (per seed) | median runtime (s) |")
+    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    for m in sorted(summary, key=lambda k: _ORDER.index(k) if k in _ORDER else len(_ORDER)):
+        d = summary[m]
+        med = d["median_final_std_enu"]
+        crl = d["median_final_crlb_std_enu"]
+        pos = ", ".join(f"{v:.4g}" for v in med[:3]) if med else "-"
+        vel = ", ".join(f"{v:.4g}" for v in med[3:]) if med else "-"
+        cb = ", ".join(f"{v:.4g}" for v in crl[:3]) if crl else "-"
+        lost = ", ".join("-" if v is None else str(v) for v in d["lost_from_step"])
+        fail = f" ({d['n_failed']} raised)" if d["n_failed"] else ""
+        lines.append(f"| {m} | {d['n_runs']}{fail} | {pos} | {vel} | {cb} | "
+                     f"{sum(d['consistent'])}/{d['n_runs']} | {lost} | {d['median_runtime_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def _summarize(args: argparse.Namespace) -> int:
+    results = []
+    for path in args.summarize:
+        with open(path, encoding="utf-8") as fh:
+            results.append(json.load(fh))
+    summary = summarize_runs(results)
+    print(summary_markdown(summary))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(summary, fh, indent=1)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the experiment, write the JSON, print the table; returns the exit code."""
+    if args.summarize:
+        return _summarize(args)
     if args.particles < 100:
         print("python -m hpgm_ros experiment: --particles must be >= 100", file=sys.stderr)
         return 2

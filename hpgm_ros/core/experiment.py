@@ -33,7 +33,7 @@ from hpgm_ros.core.pgm2 import PGM2Config
 from hpgm_ros.core.priors import CharacteristicBounds
 from hpgm_ros.core.scenarios import SCENARIO_NAMES, Scenario, build_scenario
 
-__all__ = ["STEP_KEYS", "bounds_from_orbit", "run_experiment", "summarize_final"]
+__all__ = ["STEP_KEYS", "bounds_from_orbit", "run_experiment", "summarize_final", "summarize_runs"]
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
 STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
@@ -279,3 +279,61 @@ def summarize_final(result: dict) -> dict:
             "failed_at_step": result.get("failed_at_step"),
             "first_inconsistent_step": result.get("first_inconsistent_step"),
             "total_runtime_s": result.get("total_runtime_s")}
+
+
+def _lost_from(steps: list[dict]) -> int | None:
+    """First update from which every later update fails the consistency gate (custody lost)."""
+    k = None
+    for s in steps:
+        if s.get("consistent") is False:
+            k = s["index"] if k is None else k
+        elif s.get("consistent") is True:
+            k = None
+    return k
+
+
+def summarize_runs(results: Iterable[dict], *, pos_limit_km: float = 1000.0,
+                   vel_limit_km_s: float = 0.05) -> dict:
+    """Aggregate runs of :func:`run_experiment` per method (the acceptance table).
+
+    For each method: ``seeds``, ``n_runs``, ``n_failed`` (an update raised), per-seed
+    ``final_std_enu`` and ``consistent`` (final NEES <= 22.46 and HPD <= 0.999, no failure),
+    ``median_final_std_enu`` (6, median over the runs that produced a final estimate),
+    ``median_final_crlb_std_enu`` (6), ``median_final_std_inertial`` (6, ECI), ``fraction_consistent``, ``median_runtime_s``,
+    ``first_inconsistent_step`` and ``lost_from_step`` per seed (the update from which the
+    truth stays outside the gate), and ``n_meeting_limits``: runs ending consistent with every
+    ENU position sigma <= ``pos_limit_km`` and velocity sigma <= ``vel_limit_km_s``.
+    """
+    by: dict[str, list[dict]] = {}
+    for r in results:
+        by.setdefault(r["method"], []).append(r)
+    out = {}
+    for method, runs in by.items():
+        runs = sorted(runs, key=lambda r: r["seed"])
+        finals = [r["final"] for r in runs]
+        enu = [f["std_enu"] for f in finals if f is not None and f.get("std_enu") is not None]
+        crlb_enu = [f["crlb_std_enu"] for f in finals if f is not None and f.get("crlb_std_enu") is not None]
+        eci = [f["std_inertial"] for f in finals if f is not None and f.get("std_inertial") is not None]
+        cons = [bool(f and f.get("consistent")) and r["failed_at_step"] is None for r, f in zip(runs, finals)]
+        meets = [c and f is not None and f.get("std_enu") is not None
+                 and max(f["std_enu"][:3]) <= pos_limit_km and max(f["std_enu"][3:]) <= vel_limit_km_s
+                 for c, f in zip(cons, finals)]
+        out[method] = {
+            "seeds": [r["seed"] for r in runs],
+            "n_runs": len(runs),
+            "n_failed": sum(r["failed_at_step"] is not None for r in runs),
+            "failed_at_step": [r["failed_at_step"] for r in runs],
+            "final_stage": [f["stage"] if f else None for f in finals],
+            "final_std_enu": [f["std_enu"] if f else None for f in finals],
+            "consistent": cons,
+            "median_final_std_enu": np.median(np.array(enu), axis=0).tolist() if enu else None,
+            "median_final_crlb_std_enu": np.median(np.array(crlb_enu), axis=0).tolist() if crlb_enu else None,
+            "median_final_std_inertial": np.median(np.array(eci), axis=0).tolist() if eci else None,
+            "fraction_consistent": float(np.mean(cons)) if cons else None,
+            "n_meeting_limits": int(sum(meets)),
+            "median_runtime_s": float(np.median([r["total_runtime_s"] for r in runs])),
+            "first_inconsistent_step": [r.get("first_inconsistent_step") for r in runs],
+            "lost_from_step": [_lost_from(r["steps"]) for r in runs],
+            "particles": sorted({r["particles"] for r in runs}),
+        }
+    return out
