@@ -1,16 +1,63 @@
-# Parameters for the 'butterfly' paper scenario, keyed by node name (ros2 run hpgm_ros <exe>
-# --ros-args --params-file $(ros2 pkg prefix hpgm_ros)/share/hpgm_ros/config/butterfly.yaml).
-# Initial version: the nodes' full parameter sets are added with the nodes.
+# Parameters for the 'butterfly' paper scenario -- Example 3: southern butterfly, every 3 h in pass 1, then one per pass.
+# Keyed by node name; pass to each executable:
+#   ros2 run hpgm_ros <exe> --ros-args --params-file $(ros2 pkg prefix hpgm_ros)/share/hpgm_ros/config/butterfly.yaml
+#   python -m hpgm_ros <exe> --ros-args --params-file config/butterfly.yaml
+# Under a namespace (one chain per target) the keys still match: rclpy matches the node name,
+# or use '/**:' to apply a block to every node. Every parameter, unit and default: docs/NODES.md.
+# The site and epoch must agree between the three nodes (they are the same defaults here).
 telescope_sim:
   ros__parameters:
     scenario: butterfly
     seed: 1
-    noise_arcsec: 1.5
-tracker:
-  ros__parameters:
-    scenario: butterfly
-    seed: 1
-    noise_arcsec: 1.5
+    noise_arcsec: 1.5             # 1-sigma per angle, arcsec
+    time_scale: 1.0e6               # simulated s per wall s
+    publish_truth: true           # hpgm/truth for NEES / HPD (evaluation only)
+    start_delay_s: 1.0            # s
+    min_subscribers: 1            # wait for the tracker before the first observation
+    max_observations: 0           # 0 = all
+    site_lat_deg: 30.618963       # College Station, TX (WGS-84)
+    site_lon_deg: -96.339214
+    site_height_m: 103.8
+    site_frame_id: college_station_enu
+    epoch_utc: "2024-05-03T02:41:15+00:00"
+    moon_plane_tilt_deg: 0.0
 characteristics:
   ros__parameters:
-    scenario: butterfly
+    regime: butterfly_south
+    quantities: [range, rates, energy, jacobi]
+    margin: 0.1                   # widening, fraction of each band's width per side
+    rel_floor: 0.001              # smallest half-width / |centre|
+    step_s: 600.0                 # truth grid, s
+    site_lat_deg: 30.618963
+    site_lon_deg: -96.339214
+    site_height_m: 103.8
+    site_frame_id: college_station_enu
+    epoch_utc: "2024-05-03T02:41:15+00:00"
+    moon_plane_tilt_deg: 0.0
+tracker:
+  ros__parameters:
+    method: hpgm
+    particles: 20000
+    n_pgm2: 2                     # n_k: PGM-II updates, then PGM-I
+    components: 6
+    min_points: 20
+    chains: 200                   # MCMC chains per PGM-II component
+    burn_in: 5
+    pgm1_variant: enkf
+    prior_position_km: 550000.0   # uniform prior box half-widths (ECI)
+    prior_velocity_km_s: 100.0
+    fuse: [range]                 # fused once (remove the line to fuse nothing; [] is not valid YAML for rcl)
+    fuse_order: after
+    seed: 1
+    reorder_delay_s: 0.0          # wall s an observation waits for earlier epochs
+    reset_on_time_jump_s: 0.0     # 0 = reject older observations; > 0: restart on a jump back (looping bag)
+    truth_wait_s: 0.5
+    metrics_samples: 5000
+    marker_km_per_unit: 1000.0    # rviz: 1 unit = 1000 km
+    marker_sigma: 3.0
+    site_lat_deg: 30.618963
+    site_lon_deg: -96.339214
+    site_height_m: 103.8
+    site_frame_id: college_station_enu
+    epoch_utc: "2024-05-03T02:41:15+00:00"
+    moon_plane_tilt_deg: 0.0
