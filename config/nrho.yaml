@@ -46,7 +46,7 @@ tracker:
     pgm1_variant: enkf
     prior_position_km: 550000.0   # uniform prior box half-widths (ECI)
     prior_velocity_km_s: 100.0
-    fuse: [range]                 # fused once (remove the line to fuse nothing; [] is not valid YAML for rcl)
+    fuse: [range]                 # fused once after the first update; [] = none
     fuse_order: after
     seed: 1
     reorder_delay_s: 0.0          # wall s an observation waits for earlier epochs
