@@ -105,3 +105,16 @@ def test_bad_parameter_fails_at_start_up():
                          env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 1
     assert "particles" in out.stderr
+
+
+def test_demo_command_runs_a_short_slice():
+    """``python -m hpgm_ros demo`` on the first 3 NRHO observations: lines, table, exit 0."""
+    env = _env(_own_domain_id())
+    out = subprocess.run([sys.executable, "-m", "hpgm_ros", "demo", "--particles", "1000", "--max-observations", "3",
+                          "--domain-id", env["ROS_DOMAIN_ID"], "--timeout", "60"],
+                         env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    lines = [ln.split() for ln in out.stdout.splitlines()]
+    updates = [ln for ln in lines if ln and ln[0] in ("1", "2", "3") and ln[1].startswith("2024-05-03T")]
+    assert [u[2] for u in updates] == ["pgm2", "pgm2", "pgm1"]
+    assert "406.47" in out.stdout and "consistent; 3/3 observations used" in out.stdout

@@ -44,8 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="characteristics fused once, comma-separated (range,rates,energy,jacobi), "
                              "or 'none' (default range)")
     parser.add_argument("--max-observations", type=int, default=0, help="use only the first N observations (0 = all)")
-    parser.add_argument("--time-scale", type=float, default=1.0e4,
-                        help="replay speed, simulated s per wall s (default 1e4: the NRHO pass in ~4 s)")
+    parser.add_argument("--time-scale", type=float, default=None,
+                        help="replay speed, simulated s per wall s (default: max(1e4, span / 5 s), so the "
+                             "NRHO pass replays in ~4 s and the 2-week scenarios in ~5 s)")
     parser.add_argument("--timeout", type=float, default=110.0, help="give up after this many wall seconds (default 110)")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random 40-99)")
     parser.add_argument("--log-level", default="warn", choices=("debug", "info", "warn", "error"),
@@ -109,10 +110,13 @@ def run(args) -> int:
             tracker_params.append(Parameter("fuse", value=fuse))
         tracker = TrackerNode(context=context, parameter_overrides=tracker_params)
         nodes.append(tracker)
-        sim = TelescopeSimNode(context=context, parameter_overrides=[
-            Parameter("scenario", value=args.scenario), Parameter("seed", value=args.seed),
-            Parameter("time_scale", value=args.time_scale), Parameter("start_delay_s", value=0.2),
-            Parameter("max_observations", value=args.max_observations)])
+        sim_params = [Parameter("scenario", value=args.scenario), Parameter("seed", value=args.seed),
+                      Parameter("start_delay_s", value=0.2), Parameter("max_observations", value=args.max_observations)]
+        if args.time_scale is not None:
+            sim_params.append(Parameter("time_scale", value=args.time_scale))
+        sim = TelescopeSimNode(context=context, parameter_overrides=sim_params)
+        if args.time_scale is None:
+            sim.set_parameters([Parameter("time_scale", value=max(1.0e4, sim.replay_span_s / 5.0))])
         nodes.append(sim)
         n_obs = len(sim.observations)
         listener = rclpy.create_node("demo_listener", context=context)
@@ -154,7 +158,8 @@ def run(args) -> int:
         last = tracker.history[-1]
         sd = last.std_enu
         print(f"\nfinal standard deviations after {len(tracker.history)} updates ({wall:.1f} s wall):")
-        print(f"  {'component':10} {'this run (ENU)':>16} {'paper Table 2, H-PGM end':>26}")
+        paper_head = "paper Table 2, H-PGM end" if args.scenario == "nrho" else "(Table 2: NRHO only)"
+        print(f"  {'component':10} {'this run (ENU)':>16} {paper_head:>26}")
         for j, (ax, key) in enumerate(zip("ENU", ("x", "y", "z"))):
             print(f"  {ax + ' (km)':10} {sd[j]:16.5g} {key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
         for j, (ax, key) in enumerate(zip("ENU", ("vx", "vy", "vz"))):

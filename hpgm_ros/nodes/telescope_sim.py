@@ -111,6 +111,11 @@ class TelescopeSimNode(Node):
             f"{len(self.observations)} observations over {self._span_s() / 3600:.2f} h, replay x{p['time_scale']:g}")
 
     # ------------------------------------------------------------------------------------
+    @property
+    def replay_span_s(self) -> float:
+        """Simulated seconds from the first to the last observation replayed."""
+        return self._span_s()
+
     def _span_s(self) -> float:
         if not self.observations:
             return 0.0
