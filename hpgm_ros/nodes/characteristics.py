@@ -18,7 +18,6 @@ frame model's epoch (t = 0).
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from rclpy.node import Node

@@ -44,7 +44,7 @@ __all__ = [
     "OBSERVATION_QOS", "TRUTH_QOS", "LATCHED_QOS", "MARKER_QOS", "DIAGNOSTICS_QOS",
     "TOPIC_OBSERVATIONS", "TOPIC_TRUTH", "TOPIC_CHARACTERISTICS", "TOPIC_POSTERIOR",
     "TOPIC_POSTERIOR_INFO", "TOPIC_MIXTURE", "TOPIC_MARKERS", "TOPIC_ODOMETRY", "TOPIC_DIAGNOSTICS",
-    "ECI_FRAME_ID", "ParamSpec", "declare_parameters", "diagnostic_status", "diagnostic_array",
+    "ECI_FRAME_ID", "ParamSpec", "declare_parameters", "site_params", "frame_params", "diagnostic_status", "diagnostic_array",
     "encode_truth_odometry", "decode_truth_odometry", "epoch_unix_s", "parse_epoch_utc",
     "frame_model_from", "site_from", "site_frame_id", "steady_clock", "run_node", "level_name",
 ]
