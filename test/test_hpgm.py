@@ -32,7 +32,7 @@ def test_stage_sequences():
     assert FilterConfig(method="pgm1").stage_for(1) == "pgm1"
     assert FilterConfig(method="pgm2").stage_for(9) == "pgm2"
     kf = FilterConfig(method="kfpgm")
-    assert [kf.stage_for(k) for k in (7, 8, 9)] == ["kf-iod", "kf-iod", "pgm1"]
+    assert [kf.stage_for(k) for k in (7, 8, 9)] == ["kf-buffer", "kf-iod", "pgm1"]
 
 
 def _run(sc, sensor, cfg, n_obs, seed, bounds=None):
@@ -73,6 +73,10 @@ def test_characteristics_fused_once_after_first_update(nrho):
     rho = float(characteristic("range", sc.truth_eci(t1), t1, sc.site, sc.model))
     bounds = CharacteristicBounds({"range": (rho - 50000.0, rho + 50000.0)})
     cfg = FilterConfig(n_particles=3000, fuse=("range",))
+    st1, infos1 = _run(sc, sensor, cfg, 1, seed=4, bounds=bounds)
+    # the bounds were applied: every particle at t1 is inside, and only a fraction of the pencil was
+    assert np.all(bounds.indicator(st1.particles, t1, sc.site, sc.model))
+    assert 0.05 < infos1[0].fused_fraction < 0.9
     st, infos = _run(sc, sensor, cfg, 2, seed=4, bounds=bounds)
     assert infos[0].fused == ("range",)
     assert infos[1].fused == ()

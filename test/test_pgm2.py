@@ -154,3 +154,45 @@ def test_ess_of_independent_and_correlated_chains():
         ar[:, t] = 0.9 * ar[:, t - 1] + e[:, t]
     # AR(1) with phi = 0.9: tau = (1 + phi) / (1 - phi) = 19
     assert 10000 / 40 < effective_sample_size(ar) < 10000 / 10
+
+
+def test_wide_prior_conditional_is_stable_at_small_range():
+    """A 5e5 km / 100 km/s correlated prior: the conditional factor stays positive definite at tiny rho."""
+    from hpgm_ros.core.los import _GaussianLineModel
+    from hpgm_ros.core.pgm2 import line_of_sight
+
+    rng = np.random.default_rng(13)
+    A = rng.standard_normal((6, 6)) * 0.5 + np.eye(6)
+    D = np.diag([5e5, 5e5, 5e5, 100.0, 100.0, 100.0])
+    cov = D @ A @ A.T @ D / np.mean(np.diag(A @ A.T))
+    los = line_of_sight(_meas(), SENSOR)
+    model = _GaussianLineModel.from_prior(TRUTH, cov, los)
+    rho = np.geomspace(1.0, 2e6, 400)
+    mean, chol = model.conditional_posterior(rho, los)
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(chol))
+    diag = np.einsum("nii->ni", chol)
+    assert np.all(diag > 0)
+    # the cross-track posterior variance never exceeds the noise variance D(rho) nor the prior's
+    var_xi = np.einsum("nij,nij->ni", chol[:, :2, :2], chol[:, :2, :2])
+    assert np.all(var_xi <= los.noise_var_km2(rho) * (1 + 1e-9))
+
+
+def test_zero_weight_component_never_takes_the_weight():
+    rng = np.random.default_rng(14)
+    m1, P = _small_prior(rng)
+    m2 = m1 + np.array([3000.0, 0, 0, 0, 0, 0])
+    prior = GaussianMixture.from_components([1.0, 0.0], np.stack([m1, m2]), np.stack([P, P]))
+    res = pgm2_update(prior, _meas(), SENSOR, 2000, rng, PGM2Config(components_per_ensemble=1))
+    assert res.ensemble_log_weights.shape == (1,)
+    assert np.allclose(res.posterior.weights.sum(), 1.0)
+
+
+def test_zenith_measurement_is_refused_with_a_clear_error():
+    meas = AnglesMeasurement(T_S, np.array([0.3, np.pi / 2 - 1e-7]), SIG)
+    with pytest.raises(ValueError, match="zenith"):
+        sample_component_posterior(PAPER_PRIOR, meas, SENSOR, 100, np.random.default_rng(0))
+
+
+def test_measurement_sigma_shape_is_checked():
+    with pytest.raises(ValueError, match="sigma"):
+        AnglesMeasurement(0.0, np.array([0.1, 0.2]), np.ones(3) * SIG[0])

@@ -124,7 +124,9 @@ class FilterConfig:
         if m == "pgm1":
             return "pgm1"
         if m == "kfpgm":
-            return "kf-iod" if k < self.kf_fit_observations else ("kf-iod" if k == self.kf_fit_observations else "pgm1")
+            if k < self.kf_fit_observations:
+                return "kf-buffer"
+            return "kf-iod" if k == self.kf_fit_observations else "pgm1"
         if k <= self.n_pgm2:
             return "pgm2"
         return {"hpgm": "pgm1", "pgm2-ukf": "ukf", "pgm2-enkf": "enkf"}[m]
@@ -237,7 +239,7 @@ class Filter:
         # ---- predict: propagate particles (not at the first update: the prior box lives at t_1)
         n_lost = 0
         particles = state.particles
-        if particles is not None and meas.t_s != state.t_s:
+        if particles is not None and meas.t_s != state.t_s and stage != "ukf":
             prop = propagate_eci(particles, state.t_s, meas.t_s, self.sensor.model, rtol=cfg.rtol, atol=cfg.atol)
             n_lost = int(np.count_nonzero(~prop.ok))
             particles = prop.states_eci[prop.ok]
@@ -259,6 +261,8 @@ class Filter:
                               state.characteristics_fused or fuse_now)
             info_extra = dict(accept_rate=res.acceptance_rate, ess=res.ess, log_evidence=res.log_evidence,
                               fused=cfg.fuse if fuse_now else ())
+            if fuse_now:
+                info_extra["fused_fraction"] = res.indicator_fraction
             fuse_now = False
         elif stage in ("pgm1", "enkf"):
             if particles is None:  # pure PGM-I: cluster the uniform prior box (Fig. 12a)
@@ -267,7 +271,8 @@ class Filter:
             post, log_l = pgm1_update(cr.mixture, meas, self.sensor, variant=cfg.pgm1_variant if stage == "pgm1" else "enkf",
                                       particles=particles, labels=cr.labels)
             new_particles, labels = post.sample(cfg.n_particles, rng, return_labels=True)
-            log_ev = float(logsumexp(np.log(np.clip(cr.mixture.weights, 1e-300, None)) + log_l))
+            with np.errstate(divide="ignore"):
+                log_ev = float(logsumexp(np.log(cr.mixture.weights) + log_l))
             new = FilterState(meas.t_s, k, new_particles, labels, post, state.characteristics_fused)
             info_extra = dict(log_evidence=log_ev)
         elif stage == "ukf":
@@ -275,11 +280,13 @@ class Filter:
                 raise RuntimeError("the UKF stage needs a previous estimate")
             mean, cov = state.mixture.moment_match()
             mean_p, cov_p = self._ukf_predict(mean, cov, state.t_s, meas.t_s)
-            m_post, P_post, log_l, _, _ = kalman_update_gaussian(mean_p, cov_p, meas, self.sensor, "ukf")
+            m_post, P_post, log_l, _, _ = kalman_update_gaussian(
+                mean_p, cov_p, meas, self.sensor, "ukf", ukf_params=(cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa))
             post = GaussianMixture.from_components([1.0], m_post[None], P_post[None], regularize=True)
             new_particles, labels = post.sample(cfg.n_particles, rng, return_labels=True)
             new = FilterState(meas.t_s, k, new_particles, labels, post, state.characteristics_fused)
             info_extra = dict(log_evidence=log_l)
+            n_lost = self._ukf_lost
         else:  # pragma: no cover - stage_for covers every method
             raise RuntimeError(f"unhandled stage {stage}")
 
@@ -343,6 +350,8 @@ class Filter:
         cfg = self.config
         n = mean.size
         lam = cfg.ukf_alpha**2 * (n + cfg.ukf_kappa) - n
+        if n + lam <= 0:
+            raise ValueError(f"UKF parameters give n + lambda = {n + lam} <= 0")
         L = np.linalg.cholesky((n + lam) * cov)
         pts = np.concatenate([mean[None], mean + L.T, mean - L.T])
         wm = np.full(2 * n + 1, 1.0 / (2 * (n + lam)))
@@ -350,6 +359,10 @@ class Filter:
         wm[0] = lam / (n + lam)
         wc[0] = wm[0] + 1 - cfg.ukf_alpha**2 + cfg.ukf_beta
         prop = propagate_eci(pts, t0_s, t1_s, self.sensor.model, rtol=cfg.rtol, atol=cfg.atol)
+        # A sigma point that hits the Earth or the Moon keeps its last state (the propagator stops
+        # it there); the count is reported as StepInfo.n_lost: the single Gaussian of this baseline
+        # is then far too wide to be trusted, which is the paper's point about PGM-II + UKF.
+        self._ukf_lost = int(np.count_nonzero(~prop.ok))
         Y = prop.states_eci
         m = wm @ Y
         d = Y - m

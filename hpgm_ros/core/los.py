@@ -13,7 +13,7 @@ with ``c = (site position, 0)`` and ``B = blockdiag([u, e_az, e_el], I3)`` ortho
 the unit vector of the *measured* (az, el) in ECI, ``e_az`` and ``e_el`` the unit vectors of
 increasing azimuth and elevation.  ``rho`` is the distance along the measured LOS (km),
 ``xi`` the cross-track offsets (km) and ``v`` the ECI velocity (km/s); the map is a rotation,
-so its Jacobian is 1.
+so the absolute value of its Jacobian is 1 (orthonormal).
 
 For a target at range ~rho the angle residuals are, to first order in xi / rho (1e-5 here),
 ``d_az = xi_az / (rho cos el)`` and ``d_el = xi_el / rho``, so the Gaussian angles likelihood is
@@ -53,7 +53,8 @@ def los_basis_enu(az_rad: float, el_rad: float) -> np.ndarray:
     Returns
     -------
     (3, 3) array whose rows are u (pointing), e_az (increasing azimuth, horizontal) and
-    e_el (increasing elevation); right-handed orthonormal.
+    e_el (increasing elevation); orthonormal (left-handed: u x e_az = -e_el, which does not
+    matter for densities since |det| = 1).
     """
     sa, ca = np.sin(az_rad), np.cos(az_rad)
     se, ce = np.sin(el_rad), np.cos(el_rad)
@@ -193,6 +194,8 @@ class _GaussianLineModel:
     a: np.ndarray  # (5,) conditional mean of eta = (xi, v) given rho: a + b rho
     b: np.ndarray  # (5,)
     C: np.ndarray  # (5, 5) conditional covariance of eta given rho
+    G: np.ndarray  # (3, 2) regression of v on xi within C
+    L22: np.ndarray  # (3, 3) Cholesky factor of the covariance of v given xi (and rho)
 
     @classmethod
     def from_prior(cls, mean_eci: np.ndarray, cov_eci: np.ndarray, los: LineOfSight) -> "_GaussianLineModel":
@@ -204,9 +207,11 @@ class _GaussianLineModel:
         L = np.linalg.cholesky(S)
         l00 = L[0, 0]
         b = L[1:, 0] / l00
-        C = L[1:, 1:] @ L[1:, 1:].T
+        Lc = L[1:, 1:]  # Cholesky factor of C, order (xi_az, xi_el, vx, vy, vz)
+        C = Lc @ Lc.T
+        G = np.linalg.solve(Lc[:2, :2].T, Lc[2:, :2].T).T  # L21 L11^-1
         a = m[1:] - b * m[0]
-        return cls(float(m[0]), float(l00**2), a, b, C)
+        return cls(float(m[0]), float(l00**2), a, b, C, G, Lc[2:, 2:].copy())
 
     def log_marginal(self, rho: np.ndarray, los: LineOfSight) -> np.ndarray:
         """log f(rho) (module docstring), vectorised over rho (G,)."""
@@ -235,26 +240,43 @@ class _GaussianLineModel:
     def conditional_posterior(self, rho: np.ndarray, los: LineOfSight) -> tuple[np.ndarray, np.ndarray]:
         """Posterior of eta = (xi, v) given rho and the angles (xi = 0 observed with noise D(rho)).
 
-        Returns mean (n, 5) and Cholesky factor (n, 5, 5) of the covariance.
+        Factorised as p(xi | rho, z) p(v | xi, rho) to avoid the cancellation of ``C - K C H^T``
+        when the prior is 1e11 km^2 wide and D(rho) is 1e-11 km^2: with the Cholesky factor
+        [[L11, 0], [L21, L22]] of the conditional prior C of (xi, v),
+        ``P_xi = D (C_xx + D)^-1 C_xx``, ``m_xi = D (C_xx + D)^-1 xi_bar``,
+        ``v = v_bar + G (xi - xi_bar) + L22 w`` with ``G = L21 L11^-1``, so the joint Cholesky
+        factor is [[chol(P_xi), 0], [G chol(P_xi), L22]] exactly.
+
+        Returns mean (n, 5) and lower Cholesky factor (n, 5, 5) of the covariance.
         """
         rho = np.asarray(rho, dtype=float)
         n = rho.size
         eta_bar = self.a[None, :] + self.b[None, :] * rho[:, None]  # (n, 5)
-        D = los.noise_var_km2(rho)
-        Sig = np.broadcast_to(self.C[:2, :2], (n, 2, 2)).copy()
-        Sig[:, 0, 0] += D[:, 0]
-        Sig[:, 1, 1] += D[:, 1]
-        CH = self.C[:, :2]  # (5, 2) = C H^T
-        Sig_inv = np.linalg.inv(Sig)  # (n, 2, 2)
-        K = np.einsum("ij,njk->nik", CH, Sig_inv)  # (n, 5, 2)
-        mean = eta_bar - np.einsum("nik,nk->ni", K, eta_bar[:, :2])
-        cov = self.C[None] - np.einsum("nik,jk->nij", K, CH)
-        cov = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
-        scale = np.sqrt(np.clip(np.einsum("nii->ni", cov), 1e-300, None))
-        corr = cov / (scale[:, :, None] * scale[:, None, :])
-        corr += 1e-12 * np.eye(5)
-        chol = np.linalg.cholesky(corr) * scale[:, :, None]
-        return mean, chol
+        Cxx = self.C[:2, :2]
+        D = los.noise_var_km2(rho)  # (n, 2)
+        S = np.broadcast_to(Cxx, (n, 2, 2)).copy()
+        S[:, 0, 0] += D[:, 0]
+        S[:, 1, 1] += D[:, 1]
+        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+        Sinv = np.empty_like(S)
+        Sinv[:, 0, 0] = S[:, 1, 1] / det
+        Sinv[:, 1, 1] = S[:, 0, 0] / det
+        Sinv[:, 0, 1] = Sinv[:, 1, 0] = -S[:, 0, 1] / det
+        DS = D[:, :, None] * Sinv  # D (C_xx + D)^-1
+        P_xi = DS @ Cxx
+        P_xi = 0.5 * (P_xi + np.transpose(P_xi, (0, 2, 1)))
+        m_xi = np.einsum("nij,nj->ni", DS, eta_bar[:, :2])
+        m_v = eta_bar[:, 2:] + (m_xi - eta_bar[:, :2]) @ self.G.T
+        l00 = np.sqrt(np.clip(P_xi[:, 0, 0], 1e-300, None))
+        l10 = P_xi[:, 1, 0] / l00
+        l11 = np.sqrt(np.clip(P_xi[:, 1, 1] - l10**2, 1e-300 + 1e-15 * P_xi[:, 1, 1], None))
+        chol = np.zeros((n, 5, 5))
+        chol[:, 0, 0] = l00
+        chol[:, 1, 0] = l10
+        chol[:, 1, 1] = l11
+        chol[:, 2:, :2] = np.einsum("ij,njk->nik", self.G, chol[:, :2, :2])
+        chol[:, 2:, 2:] = self.L22
+        return np.concatenate([m_xi, m_v], axis=1), chol
 
 
 def _rho_grid(model: _GaussianLineModel, los: LineOfSight, rho_max_km: float,

@@ -211,7 +211,7 @@ def effective_sample_size(chains: np.ndarray) -> float:
     out = []
     for j in range(d):
         if var_plus[j] <= 0 or not np.isfinite(var_plus[j]):
-            out.append(float(m * n))
+            out.append(1.0)  # every draw identical: one effective sample
             continue
         rho = 1.0 - (W[j] - acov[:, :, j].mean(axis=0)) / var_plus[j]
         rho[0] = 1.0

@@ -44,7 +44,8 @@ def _log_gauss2(nu: np.ndarray, S: np.ndarray) -> float:
 
 def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasurement, sensor: AzElModel,
                            variant: str = "ukf", particles: np.ndarray | None = None,
-                           particle_weights: np.ndarray | None = None):
+                           particle_weights: np.ndarray | None = None,
+                           ukf_params: tuple[float, float, float] = (1.0, 2.0, 0.0)):
     """Kalman-type update of one Gaussian (ECI km, km/s) with an az/el measurement.
 
     Parameters
@@ -53,6 +54,7 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
     variant : ``"enkf"`` (needs ``particles``), ``"ekf"`` or ``"ukf"``.
     particles : (n, 6) the component's particles (EnKF variant).
     particle_weights : optional (n,) weights of those particles.
+    ukf_params : (alpha, beta, kappa) of the unscented transform (UKF variant).
 
     Returns
     -------
@@ -69,12 +71,16 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
     elif variant in ("ukf", "enkf"):
         if variant == "ukf":
             n = mean.size
-            L = np.linalg.cholesky(cov)
-            pts = np.concatenate([mean[None], mean + math.sqrt(n) * L.T, mean - math.sqrt(n) * L.T])
-            wm = np.full(2 * n + 1, 1.0 / (2 * n))
-            wm[0] = 0.0
+            alpha, beta, kappa = ukf_params
+            lam = alpha**2 * (n + kappa) - n
+            if n + lam <= 0:
+                raise ValueError(f"UKF parameters give n + lambda = {n + lam} <= 0")
+            L = np.linalg.cholesky((n + lam) * cov)
+            pts = np.concatenate([mean[None], mean + L.T, mean - L.T])
+            wm = np.full(2 * n + 1, 1.0 / (2 * (n + lam)))
             wc = wm.copy()
-            wc[0] = 2.0  # beta = 2 with alpha = 1, kappa = 0
+            wm[0] = lam / (n + lam)
+            wc[0] = wm[0] + 1.0 - alpha**2 + beta
             xm = mean
         else:
             if particles is None or particles.shape[0] < 2:
@@ -90,9 +96,6 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
         dx = pts - xm
         Pzz = (wc[:, None] * dz).T @ dz + R
         Pxz = (wc[:, None] * dx).T @ dz
-        if variant == "enkf":
-            # particle sample covariances (unbiased weights correction omitted: n is large)
-            pass
     else:
         raise ValueError(f"unknown PGM-I variant {variant!r}; choose one of {PGM1_VARIANTS}")
     Pzz = 0.5 * (Pzz + Pzz.T)
@@ -140,7 +143,8 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AzElMod
             pw = None if particle_weights is None else particle_weights[sel]
         means[i], covs[i], log_l[i], _, _ = kalman_update_gaussian(prior.means[i], prior.covs[i], meas, sensor,
                                                                      variant, pts, pw)
-    log_w = np.log(np.clip(prior.weights, 1e-300, None)) + log_l
+    with np.errstate(divide="ignore"):
+        log_w = np.log(prior.weights) + log_l  # a zero prior weight stays zero
     if not np.any(np.isfinite(log_w)):
         raise RuntimeError("PGM-I: every component has zero likelihood")
     w = np.exp(log_w - np.max(log_w))

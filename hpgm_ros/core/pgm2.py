@@ -85,6 +85,8 @@ class AnglesMeasurement:
         s = np.asarray(self.sigma_rad, dtype=float).reshape(-1)
         if s.size == 1:
             s = np.repeat(s, 2)
+        if s.size != 2:
+            raise ValueError(f"sigma_rad needs 1 or 2 values (az, el), got {s.size}")
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(s)) and np.all(s > 0)):
             raise ValueError(f"measurement needs finite angles and positive sigmas, got z={z}, sigma={s}")
         if not -math.pi / 2 <= z[1] <= math.pi / 2:
@@ -123,7 +125,9 @@ class PGM2Config:
     ----------
     mcmc : chain settings.
     evidence : ``"is"`` (importance sampling with the MCMC proposal; default) or ``"harmonic"``
-        (the paper's Eq. 20 with pi = the prior component).
+        (the paper's Eq. 20 with pi = the prior component).  The harmonic-mean form is kept for
+        comparison only: with a 1.5-arcsec likelihood its estimates are off by nats and can put
+        the weight on the wrong component (test_pgm2 shows it); do not use it for tracking.
     components_per_ensemble : upper bound on N_i, the clusters per ensemble A_i (Eq. 15).
     min_points : minimum cluster size for the clustering rule.
     min_samples_per_component : floor of the ensemble size for low-weight prior components.
@@ -157,6 +161,9 @@ def angles_log_likelihood(x_eci: np.ndarray, meas: AnglesMeasurement, sensor: Az
 
 def line_of_sight(meas: AnglesMeasurement, sensor: AzElModel) -> LineOfSight:
     """The measured line of sight of ``meas`` from ``sensor``'s site, in ECI."""
+    if math.cos(meas.z[1]) < 100.0 * float(meas.sigma_rad[0]):
+        raise ValueError(f"elevation {math.degrees(meas.z[1]):.5f} deg is too close to the zenith for the "
+                         "line-of-sight proposal (azimuth is undefined there); cos(el) must exceed 100 sigma")
     rot = eci_to_enu_matrix(sensor.site, meas.t_s, sensor.model)
     return LineOfSight.from_measurement(meas.z[0], meas.z[1], meas.sigma_rad[0], meas.sigma_rad[1],
                                         sensor.site_eci(meas.t_s), rot)
@@ -300,6 +307,7 @@ class PGM2Result:
     acceptance_rate: float
     ess: float
     log_evidence: float
+    indicator_fraction: float | None = None
 
 
 def _allocate(n_total: int, log_w: np.ndarray, floor: int) -> np.ndarray:
@@ -332,8 +340,10 @@ def pgm2_update(
         components: Sequence = [prior]
         log_w_prior = np.zeros(1)
     elif isinstance(prior, GaussianMixture):
-        components = [(prior.means[i], prior.covs[i]) for i in range(prior.n_components)]
-        log_w_prior = np.log(np.clip(prior.weights, 1e-300, None))
+        # zero-weight components carry no prior mass: skip them (never let them win the weights)
+        keep = np.flatnonzero(prior.weights > 0)
+        components = [(prior.means[i], prior.covs[i]) for i in keep]
+        log_w_prior = np.log(prior.weights[keep])
     else:
         raise ValueError("prior must be a GaussianMixture or a UniformBox")
 
@@ -355,7 +365,10 @@ def pgm2_update(
     log_l_h = np.array([p.log_l("harmonic") for p in posts])
     log_l = log_l_is if cfg.evidence == "is" else log_l_h
     log_post = log_w_prior + log_l
-    usable = np.isfinite(log_post) & np.array([p.samples.shape[0] >= 2 for p in posts])
+    # a usable ensemble has enough distinct samples for the clustering's full covariances
+    min_distinct = max(cfg.min_points, 7)
+    usable = np.isfinite(log_post) & np.array(
+        [p.samples.shape[0] >= min_distinct and np.unique(p.samples, axis=0).shape[0] >= min_distinct for p in posts])
     if not np.any(usable):
         raise RuntimeError("PGM-II: every component has zero likelihood (no sample consistent with the "
                            "measurement and bounds); the estimate has lost the target")
@@ -407,6 +420,10 @@ def pgm2_update(
         acceptance_rate=float(np.sum(acc * n_s) / np.sum(n_s)),
         ess=float(sum(p.ess for p in posts)),
         log_evidence=log_evidence,
+        # fraction of the angles-only posterior inside the bounds: sum_i w_i^z l_i^Theta / sum_i w_i^z
+        indicator_fraction=(float(np.exp(logsumexp(log_w_prior + log_l_is)
+                                         - logsumexp(log_w_prior + log_l_is - np.array([p.log_l_indicator for p in posts]))))
+                            if indicator is not None else None),
     )
 
 
