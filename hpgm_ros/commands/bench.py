@@ -129,12 +129,14 @@ def bench_propagate(args: argparse.Namespace) -> dict:
     from hpgm_ros.core.constants import EARTH_MOON as C
     from hpgm_ros.core.dynamics import STATUS_NAMES, STATUS_OK, propagate
 
-    rng = np.random.default_rng(args.seed)
-    n = args.particles
+    sizes = [args.particles] if args.particles else sorted(args.sizes)
     rtol, atol = 1e-10, 1e-12
-    clouds = {"tracking": tracking_cloud(n, rng), "prior": prior_cloud(n, rng)}
     results = []
-    for cloud, X in clouds.items():
+    cases = []
+    for n in sizes:
+        rng = np.random.default_rng([args.seed, n])
+        cases += [(n, "tracking", tracking_cloud(n, rng), rng), (n, "prior", prior_cloud(n, rng), rng)]
+    for n, cloud, X, rng in cases:
         ref_sub = None
         for label, horizon_s in HORIZONS_S.items():
             T = horizon_s / C.time_s
@@ -184,12 +186,13 @@ def bench_propagate(args: argparse.Namespace) -> dict:
                 "max_pos_err_km_solve_ivp": float(err_ivp),
                 "reference": "solve_ivp DOP853 rtol=atol=1e-13, max_step=horizon/32",
             })
-    speedups = [r["speedup_per_particle"] for r in results]
+    # the per-particle ratio is quoted at the largest size (batch overheads amortised)
+    speedups = [r["speedup_per_particle"] for r in results if r["particles"] == max(sizes)]
     return {
         "results": results,
         # Conservative summary: the smallest per-particle speed ratio over the four cases.
         "propagation_speedup_vs_solve_ivp": float(min(speedups)),
-        "propagation_speedup_by_case": {r["name"]: r["speedup_per_particle"] for r in results},
+        "propagation_speedup_by_case": {f'{r["name"]}@{r["particles"]}': r["speedup_per_particle"] for r in results},
         "rhs_kernel_evals_per_s": _rhs_kernel_rate(),
     }
 
@@ -273,7 +276,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"benchmarks to run (default: all of {', '.join(BENCHMARKS)})")
     parser.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
                         help="write the results as JSON to FILE ('-' or no FILE: stdout; put NAMEs first)")
-    parser.add_argument("--particles", type=int, default=100_000, help="cloud size (default 1e5)")
+    parser.add_argument("--particles", type=int, default=None,
+                        help="one cloud size for 'propagate' (default: each of --sizes)")
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats; the median is reported")
     parser.add_argument("--subsample", type=int, default=50,
                         help="particles carried one by one with solve_ivp (default 50)")
@@ -281,7 +285,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="solve_ivp method of the one-by-one baseline (rtol 1e-10, atol 1e-12)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the particle clouds / filter runs")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000],
-                        help="particle counts of the 'filter' benchmark (default 1e3 1e4 1e5)")
+                        help="particle counts of the benchmarks (default 1e3 1e4 1e5)")
 
 
 def _table(doc: dict) -> str:
@@ -315,8 +319,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"bench: unknown benchmark(s) {', '.join(unknown)}; choose from {', '.join(BENCHMARKS)}",
               file=sys.stderr)
         return 2
-    if args.particles < 1 or args.subsample < 1 or args.repeats < 1:
-        print("bench: --particles, --subsample and --repeats must be >= 1", file=sys.stderr)
+    if (args.particles is not None and args.particles < 1) or args.subsample < 1 or args.repeats < 1 \
+            or any(n < 100 for n in args.sizes):
+        print("bench: --particles, --subsample and --repeats must be >= 1 and --sizes >= 100", file=sys.stderr)
         return 2
     doc: dict = {
         "benchmarks": names,

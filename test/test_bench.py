@@ -1,0 +1,21 @@
+"""The benchmark command runs end to end on tiny sizes and writes the JSON contract (no timing asserted)."""
+import json
+
+from hpgm_ros.cli import main
+
+
+def test_bench_filter_and_propagate_json(tmp_path):
+    out = tmp_path / "bench.json"
+    rc = main(["bench", "propagate", "filter", "--sizes", "300", "--repeats", "1", "--subsample", "3",
+               "--json", str(out)])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    names = {r["name"] for r in doc["results"]}
+    assert {"propagate_40min", "propagate_24h", "cluster", "pgm1_update", "pgm2_first_update",
+            "pgm2_second_update", "nrho_pass_hpgm"} <= names
+    for r in doc["results"]:
+        assert r["particles"] == 300
+        assert r["wall_s"] > 0 and r["cpu_s"] >= 0 and r["peak_rss_mb"] > 0
+    assert doc["propagation_speedup_vs_solve_ivp"] > 0
+    # accuracy of the batch propagator against the tight reference, on the subsample
+    assert all(r["max_pos_err_km_batch"] < 1.0 for r in doc["results"] if "max_pos_err_km_batch" in r)
