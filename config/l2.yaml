@@ -39,7 +39,7 @@ tracker:
     method: hpgm
     particles: 20000
     n_pgm2: 2                     # n_k: PGM-II updates, then PGM-I
-    components: 6
+    components: 20                # 6 (the authors) loses custody after the day-long gaps here (README)
     min_points: 20
     chains: 200                   # MCMC chains per PGM-II component
     burn_in: 5
