@@ -145,7 +145,11 @@ class AzElModel:
         return site_state_eci(self.site, t_s, self.model)[..., :3]
 
     def _enu(self, states_eci: Any, t_s: Any) -> tuple[np.ndarray, np.ndarray]:
-        x, t = _broadcast(_states(states_eci, name="states_eci"), _times(t_s))
+        x, t = _states(states_eci, name="states_eci"), _times(t_s)
+        if t.ndim == 0:  # one epoch for every state (the filter's case): one rotation, one site
+            rot = eci_to_enu_matrix(self.site, t, self.model)
+            return (x[..., :3] - self.site_eci(t)) @ rot.T, rot
+        x, t = _broadcast(x, t)
         rot = eci_to_enu_matrix(self.site, t, self.model)
         rel = x[..., :3] - self.site_eci(t)
         return np.einsum("...ij,...j->...i", rot, rel), rot
