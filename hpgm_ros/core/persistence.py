@@ -1,0 +1,539 @@
+"""Crash-safe persistence of a filter run: state snapshots and a journal of accepted observations.
+
+Pure Python/numpy (no rclpy): :mod:`hpgm_ros.nodes.tracker` uses it when its ``state_file``
+parameter is set; ``docs/NODES.md`` ("Persistence and restarts") describes the node's policy.
+
+Two files per run
+-----------------
+*Snapshot* (``state_file``, binary, written after every committed update): the whole
+:class:`~hpgm_ros.core.hpgm.FilterState` (epoch, update count, particles, labels, the mixture's
+weights/means/covariances and their cached Cholesky factors, the characteristics-fused flag,
+the KF-PGM buffer), the filter RNG's ``bit_generator.state`` (so a resumed run draws exactly the
+numbers an uninterrupted run would: bit-identical estimates), a config fingerprint, a format
+version and a JSON dict of node-level extras. Layout::
+
+    MAGIC (10 B) | version u32 LE | header length u64 LE | header JSON (utf-8) | array bytes | SHA-256 (32 B)
+
+The SHA-256 covers every preceding byte, so truncation and bit flips are detected. Arrays are
+raw little-endian bytes described in the header (name, dtype, shape, offset); no pickle.
+
+*Journal* (``state_file + ".journal"``, text, one line per accepted observation, fsync'd
+before the observation is queued): ``<json>\\t<crc32 hex>\\n``. The first line is a header with
+the fingerprint. An observation is **accepted** once its line is durable; it leaves the journal
+only after a snapshot that contains it *and* the snapshot after that have been written (the
+previous snapshot is kept as ``state_file + ".prev"``, the fallback when the newest one is
+unreadable), so whichever snapshot is resumed from, every accepted observation it does not
+contain is still in the journal. Observations are identified by a content hash
+(:func:`observation_id`); a snapshot records the ids of the recently processed ones, so a
+journal entry (or a re-sent message) that the snapshot already contains is never fused twice.
+
+Atomic writes (:func:`atomic_write`): temporary file in the same directory, ``flush`` +
+``fsync``, ``os.replace`` over the target, ``fsync`` of the directory. A crash at any point
+leaves either the old or the new file, complete.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import struct
+import threading
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from typing import Any, Iterable
+
+import numpy as np
+
+from hpgm_ros.core.hpgm import FilterConfig, FilterState
+from hpgm_ros.core.measurements import AzElModel
+from hpgm_ros.core.mixture import GaussianMixture
+from hpgm_ros.core.pgm2 import AnglesMeasurement
+
+__all__ = [
+    "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError",
+    "Snapshot", "JournalEntry", "ObservationJournal", "config_fingerprint", "observation_id",
+    "encode_snapshot", "decode_snapshot", "save_snapshot", "load_snapshot", "load_latest",
+    "rng_from_state", "atomic_write", "quarantine", "remove_stale_temporaries", "describe_epoch", "TMP_MARK",
+]
+
+FORMAT_VERSION = 1
+MAGIC = b"HPGMSTATE\x00"
+JOURNAL_VERSION = 1
+#: Marker in the names of temporary files (``<name>.<TMP_MARK>.<pid>``), removed on start.
+TMP_MARK = "tmp-hpgm"
+_DIGEST = 32
+_PREFIX = struct.Struct("<IQ")
+_DTYPES = {"<f8", "<i8", "<i4", "<u1"}
+
+
+class PersistenceError(RuntimeError):
+    """A snapshot or journal cannot be used (the message says which file and why)."""
+
+
+class CorruptStateError(PersistenceError):
+    """The file is truncated, altered or not a snapshot/journal of this format."""
+
+
+class ConfigMismatchError(PersistenceError):
+    """The file was written with another filter/site/frame configuration."""
+
+
+# --------------------------------------------------------------------------------- identities
+def _canonical(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _canonical(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj)
+    if isinstance(obj, (np.integer, int)) and not isinstance(obj, bool):
+        return int(obj)
+    return obj
+
+
+def config_fingerprint(config: FilterConfig, sensor: AzElModel) -> str:
+    """SHA-256 (hex) of everything that gives a saved estimate its meaning.
+
+    Covers every :class:`FilterConfig` field (nested PGM-II/MCMC settings included), the site
+    (deg, deg, m), the frame model (epoch, tilt, phase, node, constants) and the sensor's default
+    sigma (rad), plus :data:`FORMAT_VERSION`. Not covered: the node's ``seed`` (a resumed run
+    continues the saved random stream) and the runtime parameters (delays, markers, ...).
+    """
+    payload = {"format": FORMAT_VERSION, "filter": asdict(config), "site": sensor.site.as_dict(),
+               "frame": sensor.model.as_dict(), "sensor_sigma_rad": sensor.sigma_rad}
+    text = json.dumps(_canonical(payload), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def observation_id(stamp_unix_s: float, z_rad: Iterable[float], sigma_rad: Iterable[float]) -> str:
+    """Content id (16 hex digits) of an observation: its epoch (Unix s), [az, el] and sigmas (rad).
+
+    Two messages with the same epoch, angles and sigmas carry the same information: fusing both
+    would count it twice, so they share an id.
+    """
+    vals = [float(stamp_unix_s), *map(float, z_rad), *map(float, sigma_rad)]
+    return hashlib.sha256("|".join(repr(v) for v in vals).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------------------- atomic write
+def _fsync_dir(directory: str) -> None:
+    try:
+        fd = os.open(directory or ".", os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: str, data: bytes, keep_previous: str | None = None) -> None:
+    """Write ``data`` to ``path`` so that a crash leaves the old or the new file, never a mix.
+
+    Temporary file ``<path>.<TMP_MARK>.<pid>`` in the same directory, write, flush, fsync,
+    then (``keep_previous``: the old ``path`` is first renamed to it) ``os.replace`` and an fsync
+    of the directory. On an exception the temporary file is removed and the old file is intact.
+    """
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    tmp = f"{path}.{TMP_MARK}.{os.getpid()}"
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if keep_previous is not None and os.path.exists(path):
+            os.replace(path, keep_previous)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    _fsync_dir(directory)
+
+
+def remove_stale_temporaries(path: str) -> list[str]:
+    """Delete ``<path>*.<TMP_MARK>.*`` left by a crash during a write; returns the removed names."""
+    path = os.path.abspath(os.fspath(path))
+    directory, base = os.path.split(path)
+    removed = []
+    try:
+        names = os.listdir(directory)
+    except OSError:
+        return removed
+    for name in names:
+        if name.startswith(base) and f".{TMP_MARK}." in name:
+            try:
+                os.unlink(os.path.join(directory, name))
+                removed.append(name)
+            except OSError:
+                pass
+    return removed
+
+
+def quarantine(path: str, reason: str) -> str:
+    """Rename an unusable file to ``<path>.<reason>-<UTC time>`` (kept for inspection); returns the new name."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    new = f"{path}.{reason}-{stamp}"
+    n = 1
+    while os.path.exists(new):
+        n += 1
+        new = f"{path}.{reason}-{stamp}-{n}"
+    os.replace(path, new)
+    _fsync_dir(os.path.dirname(os.path.abspath(path)))
+    return new
+
+
+# ---------------------------------------------------------------------------------- snapshots
+@dataclass(frozen=True)
+class Snapshot:
+    """What a snapshot file holds.
+
+    Attributes
+    ----------
+    state : the filter estimate (every field of :class:`FilterState`).
+    rng_state : ``Generator.bit_generator.state`` of the filter's random generator (dict).
+    fingerprint : :func:`config_fingerprint` of the run that wrote it.
+    extra : JSON-ready dict of node-level data (counters, processed ids, ...).
+    saved_unix_s : wall time of the write, Unix s.
+    """
+
+    state: FilterState
+    rng_state: dict
+    fingerprint: str
+    extra: dict = field(default_factory=dict)
+    saved_unix_s: float = 0.0
+
+
+def _meas_to_json(m: AnglesMeasurement) -> dict:
+    return {"t_s": float(m.t_s), "z": [float(v) for v in m.z], "sigma": [float(v) for v in m.sigma_rad]}
+
+
+def encode_snapshot(snap: Snapshot) -> bytes:
+    """Snapshot -> bytes (layout in the module docstring)."""
+    st = snap.state
+    arrays: dict[str, np.ndarray] = {}
+    if st.particles is not None:
+        arrays["particles"] = np.ascontiguousarray(st.particles, dtype="<f8")
+    if st.labels is not None:
+        lab = np.asarray(st.labels)
+        arrays["labels"] = np.ascontiguousarray(lab, dtype="<i8" if lab.dtype.itemsize == 8 else "<i4")
+    mix = st.mixture
+    if mix is not None:
+        for name in ("weights", "means", "covs", "chol", "chol_inv", "log_dets"):
+            arrays[f"mixture.{name}"] = np.ascontiguousarray(getattr(mix, name), dtype="<f8")
+    table, blobs, offset = [], [], 0
+    for name, a in arrays.items():
+        b = a.tobytes()
+        table.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "offset": offset,
+                      "nbytes": len(b)})
+        blobs.append(b)
+        offset += len(b)
+    header = {
+        "format": "hpgm_ros filter snapshot", "version": FORMAT_VERSION, "fingerprint": snap.fingerprint,
+        "saved_unix_s": float(snap.saved_unix_s),
+        "rng": _canonical(snap.rng_state),
+        "state": {"t_s": None if st.t_s is None else float(st.t_s), "n_updates": int(st.n_updates),
+                  "characteristics_fused": bool(st.characteristics_fused),
+                  "pending": [_meas_to_json(m) for m in st.pending]},
+        "extra": _canonical(snap.extra), "arrays": table,
+    }
+    hbytes = json.dumps(header, sort_keys=True).encode()
+    body = MAGIC + _PREFIX.pack(FORMAT_VERSION, len(hbytes)) + hbytes + b"".join(blobs)
+    return body + hashlib.sha256(body).digest()
+
+
+def decode_snapshot(data: bytes, source: str = "snapshot") -> Snapshot:
+    """Bytes -> Snapshot; raises :class:`CorruptStateError` naming ``source`` and the defect."""
+    n0 = len(MAGIC) + _PREFIX.size
+    if len(data) < n0 + _DIGEST:
+        raise CorruptStateError(f"{source}: {len(data)} bytes, too short for a snapshot (truncated?)")
+    if data[: len(MAGIC)] != MAGIC:
+        raise CorruptStateError(f"{source}: not an hpgm_ros snapshot (bad magic bytes)")
+    body, digest = data[:-_DIGEST], data[-_DIGEST:]
+    if hashlib.sha256(body).digest() != digest:
+        raise CorruptStateError(f"{source}: SHA-256 mismatch ({len(data)} bytes): truncated or altered")
+    version, hlen = _PREFIX.unpack_from(data, len(MAGIC))
+    if version != FORMAT_VERSION:
+        raise CorruptStateError(f"{source}: format version {version}, this hpgm_ros reads {FORMAT_VERSION}")
+    try:
+        header = json.loads(body[n0: n0 + hlen].decode())
+        blob = body[n0 + hlen:]
+        arrays = {}
+        for e in header["arrays"]:
+            if e["dtype"] not in _DTYPES:
+                raise ValueError(f"array {e['name']} has dtype {e['dtype']}")
+            raw = blob[e["offset"]: e["offset"] + e["nbytes"]]
+            if len(raw) != e["nbytes"]:
+                raise ValueError(f"array {e['name']} is cut short")
+            arrays[e["name"]] = np.frombuffer(raw, dtype=np.dtype(e["dtype"])).reshape(e["shape"]).copy()
+        s = header["state"]
+        mixture = None
+        if "mixture.weights" in arrays:
+            mixture = _restore_mixture(arrays)
+        pending = tuple(AnglesMeasurement(p["t_s"], np.array(p["z"]), np.array(p["sigma"])) for p in s["pending"])
+        state = FilterState(t_s=s["t_s"], n_updates=int(s["n_updates"]), particles=arrays.get("particles"),
+                            labels=arrays.get("labels"), mixture=mixture,
+                            characteristics_fused=bool(s["characteristics_fused"]), pending=pending)
+        return Snapshot(state=state, rng_state=header["rng"], fingerprint=str(header["fingerprint"]),
+                        extra=dict(header.get("extra", {})), saved_unix_s=float(header["saved_unix_s"]))
+    except CorruptStateError:
+        raise
+    except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:
+        raise CorruptStateError(f"{source}: unreadable content ({type(exc).__name__}: {exc})") from None
+
+
+def _restore_mixture(arrays: dict) -> GaussianMixture:
+    """Validate through the constructor, then install the saved arrays bit for bit.
+
+    The constructor renormalises the weights (``w / w.sum()`` can move the last bit); the
+    saved arrays are what the uninterrupted run holds, so those are kept.
+    """
+    mix = GaussianMixture(arrays["mixture.weights"], arrays["mixture.means"], arrays["mixture.covs"])
+    for name in ("weights", "means", "covs", "chol", "chol_inv", "log_dets"):
+        a = arrays[f"mixture.{name}"]
+        ref = getattr(mix, name)
+        if a.shape != ref.shape or not np.allclose(a, ref, rtol=1e-9, atol=0.0):
+            raise ValueError(f"saved mixture.{name} disagrees with the one rebuilt from weights/means/covs")
+        a.setflags(write=False)
+        object.__setattr__(mix, name, a)
+    return mix
+
+
+def rng_from_state(rng_state: dict) -> np.random.Generator:
+    """A ``numpy.random.Generator`` in exactly the saved ``bit_generator.state``."""
+    name = rng_state.get("bit_generator")
+    bitgen_cls = getattr(np.random, str(name), None)
+    if bitgen_cls is None or not isinstance(bitgen_cls, type) or not issubclass(bitgen_cls, np.random.BitGenerator):
+        raise CorruptStateError(f"unknown bit generator {name!r} in the snapshot")
+    bg = bitgen_cls()
+    bg.state = rng_state
+    return np.random.Generator(bg)
+
+
+def save_snapshot(path: str, snap: Snapshot, keep_previous: bool = True) -> int:
+    """Atomically write ``snap`` to ``path`` (the old file becomes ``path + ".prev"``); returns bytes written."""
+    data = encode_snapshot(snap)
+    atomic_write(path, data, keep_previous=f"{path}.prev" if keep_previous else None)
+    return len(data)
+
+
+def load_snapshot(path: str, fingerprint: str | None = None) -> Snapshot:
+    """Read and verify a snapshot file.
+
+    Raises :class:`CorruptStateError` (unreadable) or :class:`ConfigMismatchError` (written by
+    another configuration, when ``fingerprint`` is given); ``FileNotFoundError`` when absent.
+    """
+    with open(path, "rb") as fh:
+        data = fh.read()
+    snap = decode_snapshot(data, source=str(path))
+    if fingerprint is not None and snap.fingerprint != fingerprint:
+        raise ConfigMismatchError(
+            f"{path} was written by another configuration (fingerprint {snap.fingerprint[:12]}, this run "
+            f"{fingerprint[:12]}): filter, site or frame parameters changed")
+    return snap
+
+
+def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | None, str | None, list[str]]:
+    """The newest usable snapshot: ``path``, else ``path + ".prev"``.
+
+    Returns ``(snapshot or None, file it came from, problems)`` where ``problems`` lists one
+    line per unreadable file (:class:`CorruptStateError`). A :class:`ConfigMismatchError` is
+    raised, not skipped: resuming an older snapshot of the same run would be wrong too.
+    """
+    problems = []
+    for candidate in (path, f"{path}.prev"):
+        try:
+            return load_snapshot(candidate, fingerprint), candidate, problems
+        except FileNotFoundError:
+            continue
+        except CorruptStateError as exc:
+            problems.append(str(exc))
+    return None, None, problems
+
+
+# ------------------------------------------------------------------------------------ journal
+@dataclass(frozen=True)
+class JournalEntry:
+    """One accepted observation: id, epoch (filter s and Unix s), [az, el] and sigmas (rad)."""
+
+    obs_id: str
+    t_s: float
+    stamp_unix_s: float
+    z_rad: tuple[float, float]
+    sigma_rad: tuple[float, float]
+
+    @classmethod
+    def of(cls, t_s: float, stamp_unix_s: float, meas: AnglesMeasurement) -> "JournalEntry":
+        z = (float(meas.z[0]), float(meas.z[1]))
+        s = (float(meas.sigma_rad[0]), float(meas.sigma_rad[1]))
+        return cls(observation_id(stamp_unix_s, z, s), float(t_s), float(stamp_unix_s), z, s)
+
+    def measurement(self) -> AnglesMeasurement:
+        return AnglesMeasurement(self.t_s, np.array(self.z_rad), np.array(self.sigma_rad))
+
+    def to_json(self) -> dict:
+        return {"id": self.obs_id, "t_s": self.t_s, "stamp": self.stamp_unix_s, "z": list(self.z_rad),
+                "sigma": list(self.sigma_rad)}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "JournalEntry":
+        e = cls(str(d["id"]), float(d["t_s"]), float(d["stamp"]), (float(d["z"][0]), float(d["z"][1])),
+                (float(d["sigma"][0]), float(d["sigma"][1])))
+        if observation_id(e.stamp_unix_s, e.z_rad, e.sigma_rad) != e.obs_id:
+            raise ValueError("id does not match the content")
+        return e
+
+
+def _line(obj: dict) -> bytes:
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"))
+    return f"{text}\t{zlib.crc32(text.encode()):08x}\n".encode()
+
+
+def _parse_line(raw: bytes) -> dict:
+    text, _, crc = raw.rstrip(b"\n").decode().rpartition("\t")
+    if not text or f"{zlib.crc32(text.encode()):08x}" != crc:
+        raise ValueError("CRC mismatch")
+    return json.loads(text)
+
+
+class ObservationJournal:
+    """Append-only, fsync'd record of accepted observations not yet safely in a snapshot.
+
+    ``path=None`` keeps the entries in memory only (no persistence), with the same interface.
+    Thread-safe (one lock): appends come from the subscription thread, removals from the worker.
+
+    Parameters
+    ----------
+    path : journal file, or None.
+    fingerprint : :func:`config_fingerprint` of the run (written in the header line, checked on load).
+    """
+
+    def __init__(self, path: str | None, fingerprint: str):
+        self.path = None if path is None else os.fspath(path)
+        self.fingerprint = fingerprint
+        self._lock = threading.Lock()
+        self._entries: dict[str, JournalEntry] = {}
+        self._fh = None
+        self.n_bad_lines = 0
+        self.torn_tail = False
+
+    # ---- start-up
+    def load(self) -> list[JournalEntry]:
+        """Read the file (if any) into memory; return its entries in file order.
+
+        A last line without its newline, or whose CRC fails, is a torn write from a crash and is
+        dropped (``torn_tail``); an invalid line elsewhere is counted in ``n_bad_lines`` and
+        skipped. A header of another configuration raises :class:`ConfigMismatchError`; a file
+        that is not a journal raises :class:`CorruptStateError`.
+        """
+        if self.path is None or not os.path.exists(self.path):
+            return []
+        with open(self.path, "rb") as fh:
+            lines = fh.read().split(b"\n")
+        tail_complete = lines[-1] == b""
+        lines = [ln + b"\n" for ln in lines[:-1]] + ([] if tail_complete else [lines[-1]])
+        if not lines:
+            return []
+        try:
+            head = _parse_line(lines[0])
+            if head.get("journal") != "hpgm_ros observations":
+                raise ValueError("not a journal header")
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CorruptStateError(f"{self.path}: not an hpgm_ros journal ({exc})") from None
+        if head.get("fingerprint") != self.fingerprint:
+            raise ConfigMismatchError(f"{self.path} was written by another configuration "
+                                      f"(fingerprint {str(head.get('fingerprint'))[:12]}, this run {self.fingerprint[:12]})")
+        out = []
+        for i, raw in enumerate(lines[1:], start=1):
+            last = i == len(lines) - 1
+            try:
+                if last and not tail_complete:
+                    raise ValueError("no newline")
+                e = JournalEntry.from_json(_parse_line(raw))
+            except (ValueError, KeyError, TypeError, IndexError, UnicodeDecodeError):
+                if last:
+                    self.torn_tail = True
+                else:
+                    self.n_bad_lines += 1
+                continue
+            if e.obs_id not in self._entries:
+                self._entries[e.obs_id] = e
+                out.append(e)
+        return out
+
+    def open(self, keep_ids: Iterable[str] | None = None) -> None:
+        """Rewrite the file with the loaded entries (those in ``keep_ids`` if given) and open it for appending."""
+        with self._lock:
+            if keep_ids is not None:
+                keep = set(keep_ids)
+                self._entries = {k: v for k, v in self._entries.items() if k in keep}
+            self._rewrite_locked()
+
+    # ---- running
+    def __contains__(self, obs_id: str) -> bool:
+        with self._lock:
+            return obs_id in self._entries
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+    def entries(self) -> list[JournalEntry]:
+        with self._lock:
+            return list(self._entries.values())
+
+    def append(self, entry: JournalEntry) -> bool:
+        """Record ``entry`` durably (write, flush, fsync). False (nothing written) if its id is already held."""
+        with self._lock:
+            if entry.obs_id in self._entries:
+                return False
+            if self._fh is not None:
+                self._fh.write(_line(entry.to_json()))
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+            self._entries[entry.obs_id] = entry
+            return True
+
+    def remove(self, ids: Iterable[str]) -> int:
+        """Forget ``ids`` and rewrite the file atomically (only if something changed); returns how many."""
+        with self._lock:
+            n = 0
+            for i in ids:
+                if self._entries.pop(i, None) is not None:
+                    n += 1
+            if n:
+                self._rewrite_locked()
+            return n
+
+    def close(self) -> None:
+        with self._lock:
+            if self._fh is not None:
+                self._fh.close()
+                self._fh = None
+
+    def _rewrite_locked(self) -> None:
+        if self.path is None:
+            return
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+        data = _line({"journal": "hpgm_ros observations", "version": JOURNAL_VERSION,
+                      "fingerprint": self.fingerprint})
+        data += b"".join(_line(e.to_json()) for e in self._entries.values())
+        atomic_write(self.path, data)
+        self._fh = open(self.path, "ab")
+
+
+def describe_epoch(t_s: float | None, epoch_unix_s: float) -> str:
+    """``t = 1234.5 s (2024-05-03T03:01:49Z)`` for log lines (``prior`` when None)."""
+    if t_s is None or not math.isfinite(t_s):
+        return "prior (no update yet)"
+    iso = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(epoch_unix_s + t_s))
+    return f"t = {t_s:.3f} s ({iso}Z)"
