@@ -343,9 +343,10 @@ def load_snapshot(path: str, fingerprint: str | None = None) -> Snapshot:
 def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | None, str | None, list[str]]:
     """The newest usable snapshot: ``path``, else ``path + ".prev"``.
 
-    Returns ``(snapshot or None, file it came from, problems)`` where ``problems`` lists one
-    line per unreadable file (:class:`CorruptStateError`). A :class:`ConfigMismatchError` is
-    raised, not skipped: resuming an older snapshot of the same run would be wrong too.
+    Returns ``(snapshot or None, file it came from, problems)`` where ``problems`` holds one
+    ``(file, message)`` per unreadable file (:class:`CorruptStateError`). A
+    :class:`ConfigMismatchError` is raised, not skipped: resuming an older snapshot of another
+    configuration would be wrong too.
     """
     problems = []
     for candidate in (path, f"{path}.prev"):
@@ -354,7 +355,7 @@ def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | N
         except FileNotFoundError:
             continue
         except CorruptStateError as exc:
-            problems.append(str(exc))
+            problems.append((candidate, str(exc)))
     return None, None, problems
 
 

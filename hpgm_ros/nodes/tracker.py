@@ -18,6 +18,11 @@ What happens when
   ensemble (:meth:`Filter.fuse_characteristics`). Bounds received after fusing are ignored.
 * The truth (``hpgm/truth``, evaluation only) is matched to an update by its epoch; with it
   ``hpgm/posterior/info`` carries NEES and the truth's HPD level, otherwise NaN.
+* With ``state_file`` set, every accepted observation is journaled (fsync'd) before it is
+  queued, the estimate is snapshotted atomically after every update, and a restarted tracker
+  resumes from the snapshot and replays the journal (:mod:`hpgm_ros.core.persistence`; docs/NODES.md,
+  "Persistence and restarts"). An observation identical to one already queued or processed is a
+  duplicate: counted, never fused twice.
 
 Publishes (relative names; QoS in :mod:`hpgm_ros.nodes.common`): ``hpgm/posterior``
 (PosteriorSummary, latched), ``hpgm/posterior/mixture`` (GaussianMixture, latched),
@@ -30,6 +35,7 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -42,6 +48,22 @@ from hpgm_ros.core.frames import eci_to_enu_matrix
 from hpgm_ros.core.hpgm import METHODS, Filter, FilterConfig, FilterState, StepInfo
 from hpgm_ros.core.measurements import AzElModel
 from hpgm_ros.core.pgm1 import PGM1_VARIANTS
+from hpgm_ros.core.persistence import (
+    ConfigMismatchError,
+    CorruptStateError,
+    JournalEntry,
+    ObservationJournal,
+    PersistenceError,
+    Snapshot,
+    config_fingerprint,
+    describe_epoch,
+    load_latest,
+    observation_id,
+    quarantine,
+    remove_stale_temporaries,
+    rng_from_state,
+    save_snapshot,
+)
 from hpgm_ros.core.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
 from hpgm_ros.msg import (
     FilterInfo,
@@ -145,6 +167,18 @@ def filter_config_from(p: dict) -> FilterConfig:
         fuse=tuple(p["fuse"]), fuse_order=p["fuse_order"])
 
 
+#: Persistence parameters (docs/NODES.md, "Persistence and restarts").
+PERSISTENCE_PARAMETERS = [
+    ParamSpec("state_file", "", "Snapshot file written atomically after every update and resumed from at start "
+              "(journal: state_file + '.journal'); empty = no persistence.", read_only=True),
+    ParamSpec("state_on_mismatch", "refuse", "A state_file written by another configuration: refuse to start, or "
+              "move it aside and start fresh.", read_only=True, choices=("refuse", "fresh")),
+]
+PARAMETERS.extend(PERSISTENCE_PARAMETERS)
+#: Processed observation ids remembered (and saved) to recognise duplicates.
+RECENT_IDS = 4096
+
+
 @dataclass(frozen=True)
 class UpdateRecord:
     """What one update produced (kept in :attr:`TrackerNode.history`, for tests and the demo)."""
@@ -246,6 +280,7 @@ class TrackerNode(Node):
         self._last_update_wall: float | None = None
         self._busy = False
         self._stop = False
+        self._init_persistence()
 
         self.pub_summary = self.create_publisher(carrier_type("PosteriorSummary"), TOPIC_POSTERIOR, LATCHED_QOS)
         self.pub_mixture = self.create_publisher(carrier_type("GaussianMixture"), TOPIC_MIXTURE, LATCHED_QOS)
@@ -306,6 +341,8 @@ class TrackerNode(Node):
             return
         t_s = ob.stamp - self._epoch_unix
         meas = AnglesMeasurement(t_s, np.array([ob.az_rad, ob.el_rad]), np.array([ob.sigma_az_rad, ob.sigma_el_rad]))
+        if not self._journal_accept(t_s, ob.stamp, meas):
+            return
         with self._lock:
             heapq.heappush(self._queue, (t_s, next(self._seq), time.monotonic(), ob.stamp, meas))
             self._lock.notify_all()
@@ -375,6 +412,7 @@ class TrackerNode(Node):
                     self.last_reject = f"update failed: {type(exc).__name__}: {exc}"
                 self.get_logger().error(f"update at t = {t_s:.1f} s failed: {type(exc).__name__}: {exc}")
             finally:
+                self._mark_processed(stamp, meas)
                 with self._lock:
                     self._busy = False
 
@@ -399,6 +437,7 @@ class TrackerNode(Node):
                 self.fused_at = info.index
             self.get_logger().info(f"fused characteristics {list(info.fused)} at update {info.index} "
                                    f"(fraction inside {info.fused_fraction if info.fused_fraction is not None else 'n/a'})")
+        self._commit(new, info, stamp, meas)
         self._last_update_wall = time.monotonic()
         if new.mixture is None:
             self.get_logger().info(f"update {info.index} ({info.stage}): buffering, no estimate yet")
@@ -433,7 +472,7 @@ class TrackerNode(Node):
             mean_velocity_km_s=mean[3:], covariance=cov, enu_frame_id=self.site_frame,
             sigma_position_enu_km=sig_p, sigma_velocity_enu_m_s=sig_v)
         with self._lock:
-            accepted, rejected = len(self.history) + 1, self.n_rejected
+            accepted, rejected = self._resumed_updates + len(self.history) + 1, self.n_rejected
         finfo = FilterInfo(
             stamp=stamp, frame_id=self.eci_frame, stage=stage, update_index=info.index,
             n_components=mix.n_components, entropy=float(m["entropy"]),
@@ -507,7 +546,190 @@ class TrackerNode(Node):
         statuses.append(diagnostic_status(name, "truth", "OK", f"{n_truth} truth epoch(s) received",
                                           {"received": n_truth, "last_nees": last.nees if last else math.nan,
                                            "last_truth_hpd": last.truth_hpd if last else math.nan}))
+        statuses.append(self._persistence_status(name))
         self.pub_diag.publish(diagnostic_array(self, statuses))
+
+    # ---------------------------------------------------------------------- persistence
+    def _init_persistence(self) -> None:
+        """Set up duplicate detection and, with ``state_file``, resume from the snapshot + journal.
+
+        Policy (docs/NODES.md, "Persistence and restarts"): an unreadable snapshot is renamed
+        ``.corrupt-<time>`` with an ERROR and the previous one (``.prev``) is used, else the
+        prior; a snapshot of another configuration stops the node (``state_on_mismatch =
+        refuse``) or is renamed ``.mismatch-<time>`` and the run starts from the prior (``fresh``).
+        """
+        p = self.params
+        log = self.get_logger()
+        self.state_file = os.path.abspath(os.path.expanduser(p["state_file"])) if p["state_file"] else None
+        self.fingerprint = config_fingerprint(self.config, self.filter.sensor)
+        self._accept_lock = threading.Lock()  # serialises journal appends and removals
+        self._recent_ids: dict[str, None] = {}  # processed observation ids, oldest first
+        self._done_now: list[str] = []  # processed since the last snapshot
+        self._done_prev: list[str] = []  # processed before it (still needed by the .prev snapshot)
+        self._resumed_updates = 0  # published updates before this process started
+        self.n_duplicates = 0
+        self.n_save_failed = 0
+        self.n_journal_failed = 0
+        self.last_save: dict | None = None
+        self.resumed_from: dict | None = None
+        self.persist_error = ""
+        journal_path = None if self.state_file is None else self.state_file + ".journal"
+        self.journal = ObservationJournal(journal_path, self.fingerprint)
+        if self.state_file is None:
+            return
+        os.makedirs(os.path.dirname(self.state_file), exist_ok=True)
+        for name in remove_stale_temporaries(self.state_file):
+            log.warning(f"removed {name}, left by a write interrupted by a crash")
+        files = [self.state_file, self.state_file + ".prev", journal_path]
+        try:
+            snap, source, problems = load_latest(self.state_file, self.fingerprint)
+            entries = self.journal.load()
+        except ConfigMismatchError as exc:
+            if p["state_on_mismatch"] != "fresh":
+                raise PersistenceError(f"{exc}; refusing to resume (move the files away or set "
+                                       f"state_on_mismatch:=fresh)") from None
+            moved = [quarantine(f, "mismatch") for f in files if os.path.exists(f)]
+            log.warning(f"{exc}: starting from the prior (state_on_mismatch = fresh); old files kept as {moved}")
+            self.journal = ObservationJournal(journal_path, self.fingerprint)
+            snap, source, problems, entries = None, None, [], []
+        except CorruptStateError as exc:  # the journal header (load_latest reports, never raises this)
+            moved = quarantine(journal_path, "corrupt")
+            log.error(f"{exc}: journal kept as {moved}; queued observations it held are lost")
+            self.persist_error = str(exc)
+            self.journal = ObservationJournal(journal_path, self.fingerprint)
+            snap, source, problems = load_latest(self.state_file, self.fingerprint)
+            entries = []
+        for bad, problem in problems:
+            self.persist_error = problem
+            moved = quarantine(bad, "corrupt") if os.path.exists(bad) else bad
+            log.error(f"state file unusable: {problem}; kept as {moved}; "
+                      f"{'resuming from ' + source if snap else 'starting from the prior'}")
+        if self.journal.torn_tail or self.journal.n_bad_lines:
+            log.warning(f"journal {journal_path}: dropped {'a torn last line' if self.journal.torn_tail else 'no torn line'}"
+                        f" and {self.journal.n_bad_lines} invalid line(s)")
+        if snap is not None:
+            ex = snap.extra
+            self.state = snap.state
+            self.rng = rng_from_state(snap.rng_state)
+            self.fused_at = ex.get("fused_at")
+            self.n_received = int(ex.get("n_received", 0))
+            self.n_rejected = int(ex.get("n_rejected", 0))
+            self.n_failed = int(ex.get("n_failed", 0))
+            self.n_duplicates = int(ex.get("n_duplicates", 0))
+            self._resumed_updates = int(ex.get("published_updates", 0))
+            self._recent_ids = dict.fromkeys(ex.get("recent_ids", []))
+        replay = [e for e in entries if e.obs_id not in self._recent_ids]
+        # already in the snapshot: kept until the next snapshot is written (the .prev fallback needs them)
+        self._done_prev = [e.obs_id for e in entries if e.obs_id in self._recent_ids]
+        self.journal.open()
+        now = time.monotonic()
+        with self._lock:
+            for e in replay:
+                heapq.heappush(self._queue, (e.t_s, next(self._seq), now, e.stamp_unix_s, e.measurement()))
+            self._lock.notify_all()
+        if snap is not None:
+            self.resumed_from = {"file": source, "update": snap.state.n_updates, "t_s": snap.state.t_s}
+            log.info(f"resumed from {source} at update {snap.state.n_updates}, epoch "
+                     f"{describe_epoch(snap.state.t_s, self._epoch_unix)}; {len(replay)} journaled observation(s) "
+                     f"to replay, {len(self._done_prev)} already fused")
+        else:
+            log.info(f"no usable state in {self.state_file}: starting from the prior; "
+                     f"{len(replay)} journaled observation(s) to replay")
+
+    def _duplicate(self, why: str) -> None:
+        with self._lock:
+            self.n_duplicates += 1
+        self.get_logger().warning(f"observation ignored: duplicate of one {why}")
+
+    def _journal_accept(self, t_s: float, stamp: float, meas: AnglesMeasurement) -> bool:
+        """Record an observation before it is queued; False for a duplicate (counted, not queued)."""
+        entry = JournalEntry.of(t_s, stamp, meas)
+        with self._accept_lock:
+            with self._lock:
+                seen = entry.obs_id in self._recent_ids
+            if seen:
+                self._duplicate(f"already processed (epoch t = {t_s:.3f} s)")
+                return False
+            try:
+                fresh = self.journal.append(entry)
+            except OSError as exc:  # disk full, ...: still use it, but it is not crash-safe
+                with self._lock:
+                    self.n_journal_failed += 1
+                self.persist_error = f"journal write failed: {exc}"
+                self.get_logger().error(f"journal write failed ({exc}): observation at t = {t_s:.3f} s queued "
+                                        "in memory only (lost if the process dies before its update)")
+                return True
+        if not fresh:
+            self._duplicate(f"already queued (epoch t = {t_s:.3f} s)")
+        return fresh
+
+    def _remember(self, obs_id: str) -> None:
+        with self._lock:
+            if obs_id in self._recent_ids:
+                return
+            self._recent_ids[obs_id] = None
+            self._done_now.append(obs_id)
+            while len(self._recent_ids) > RECENT_IDS:
+                del self._recent_ids[next(iter(self._recent_ids))]
+
+    def _mark_processed(self, stamp: float, meas: AnglesMeasurement) -> None:
+        """After ``_process`` (fused, rejected or failed): the observation leaves the journal later.
+
+        An update interrupted by shutdown is not marked: its observation stays journaled.
+        """
+        obs_id = observation_id(stamp, meas.z, meas.sigma_rad)
+        if self.context.ok() or obs_id in self._recent_ids:
+            self._remember(obs_id)
+
+    def _commit(self, st: FilterState, info: StepInfo, stamp: float, meas: AnglesMeasurement) -> None:
+        """After an update: snapshot it (``state_file``), then drop journal entries no snapshot still needs."""
+        self._remember(observation_id(stamp, meas.z, meas.sigma_rad))
+        if self.state_file is not None:
+            with self._lock:
+                extra = {"fused_at": self.fused_at, "n_received": self.n_received, "n_rejected": self.n_rejected,
+                         "n_failed": self.n_failed, "n_duplicates": self.n_duplicates,
+                         "published_updates": self._resumed_updates + len(self.history) + (st.mixture is not None),
+                         "recent_ids": list(self._recent_ids), "stamp_unix_s": stamp}
+            t0 = time.perf_counter()
+            try:
+                size = save_snapshot(self.state_file, Snapshot(st, self.rng.bit_generator.state, self.fingerprint,
+                                                               extra, time.time()))
+            except OSError as exc:  # the estimate stays in memory and the journal keeps its observations
+                self.n_save_failed += 1
+                self.persist_error = f"snapshot write failed: {exc}"
+                self.get_logger().error(f"update {info.index}: writing {self.state_file} failed ({exc}); "
+                                        "journal kept, will retry at the next update")
+                return
+            self.last_save = {"update": info.index, "bytes": size, "seconds": time.perf_counter() - t0}
+            self.get_logger().debug(f"update {info.index} saved to {self.state_file}: {size} B in "
+                                    f"{self.last_save['seconds'] * 1e3:.1f} ms")
+        with self._lock:
+            done, self._done_prev, self._done_now = self._done_prev, self._done_now, []
+        try:
+            with self._accept_lock:
+                self.journal.remove(done)
+        except OSError as exc:
+            self.persist_error = f"journal rewrite failed: {exc}"
+            self.get_logger().error(f"rewriting {self.journal.path} failed ({exc}); entries kept")
+            with self._lock:
+                self._done_prev = done + self._done_prev
+
+    def _persistence_status(self, name: str):
+        with self._lock:
+            dup, failed_s, failed_j = self.n_duplicates, self.n_save_failed, self.n_journal_failed
+        last = self.last_save or {}
+        if self.state_file is None:
+            level, msg = "OK", f"off (state_file empty); {dup} duplicate(s) ignored"
+        elif failed_s or failed_j:
+            level, msg = "ERROR", f"{failed_s} snapshot and {failed_j} journal write failure(s); last: {self.persist_error}"
+        else:
+            level, msg = "OK", (f"saved update {last.get('update', '-')} to {self.state_file}" if last
+                                else f"nothing saved yet ({self.state_file})")
+        return diagnostic_status(name, "persistence", level, msg, {
+            "state_file": self.state_file or "", "resumed_at_update": (self.resumed_from or {}).get("update", -1),
+            "saved_update": last.get("update", -1), "save_bytes": last.get("bytes", 0),
+            "save_ms": last.get("seconds", math.nan) * 1e3, "save_failures": failed_s,
+            "journal_failures": failed_j, "journal_pending": len(self.journal), "duplicates": dup})
 
     # ---------------------------------------------------------------------- shutdown
     def close(self) -> None:
@@ -519,6 +741,7 @@ class TrackerNode(Node):
             self._lock.notify_all()
         if self._worker.is_alive():
             self._worker.join(timeout=120.0)
+        self.journal.close()
 
     def destroy_node(self):
         self.close()

@@ -1,0 +1,440 @@
+"""Persistence of the filter (hpgm_ros.core.persistence) and of the tracker node across crashes.
+
+Tiers:
+
+* core, offline: bit-identical resume after a save/load at every point of a 5-update NRHO run
+  (also with fused characteristics and the KF-PGM buffer), corrupt/truncated/foreign files,
+  config fingerprints, atomic writes (monkeypatched failures and a writer process killed with
+  SIGKILL mid-write), the observation journal;
+* node, in-process: the start-up policy (corrupt -> quarantined + .prev or prior; other
+  configuration -> refused, or fresh with ``state_on_mismatch``), duplicates;
+* node, processes: ``python -m hpgm_ros tracker`` killed with SIGKILL between two updates and in
+  the middle of one, restarted on the same ``state_file``, fed again; the final snapshot must be
+  bit-identical to an uninterrupted run's (same seed), with every observation fused once.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from hpgm_ros.core import persistence as P
+from hpgm_ros.core.hpgm import Filter, FilterConfig
+from hpgm_ros.core.measurements import AzElModel
+from hpgm_ros.core.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
+from hpgm_ros.core.scenarios import build_scenario
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+N_OBS = 5
+
+
+@pytest.fixture(scope="module")
+def nrho():
+    sc = build_scenario("nrho", seed=1)
+    return sc, AzElModel(sc.site, sc.model), [AnglesMeasurement.from_observation(o) for o in sc.observations]
+
+
+def _config(**kw) -> FilterConfig:
+    return FilterConfig(n_particles=kw.pop("n_particles", 1000), pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=50)), **kw)
+
+
+def _run(cfg, sensor, meas, seed=3, cut=None, tmp_path=None, bounds=None):
+    """Run the filter over ``meas``; with ``cut`` save after that many updates and continue from the file."""
+    filt, rng = Filter(cfg, sensor), np.random.default_rng(seed)
+    st = filt.initial_state()
+    fp = P.config_fingerprint(cfg, sensor)
+    for i, m in enumerate(meas):
+        if i == cut:
+            path = str(tmp_path / f"cut{cut}.state")
+            P.save_snapshot(path, P.Snapshot(st, rng.bit_generator.state, fp, {"k": i}, time.time()))
+            del st, rng, filt
+            snap = P.load_snapshot(path, fp)
+            assert snap.extra == {"k": i}
+            st, rng, filt = snap.state, P.rng_from_state(snap.rng_state), Filter(cfg, sensor)
+        st, _ = filt.update(st, m, rng, bounds=bounds)
+    return st, rng
+
+
+def _assert_same(a, b):
+    assert (a.t_s, a.n_updates, a.characteristics_fused) == (b.t_s, b.n_updates, b.characteristics_fused)
+    for name in ("particles", "labels"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None)
+        if x is not None:
+            assert np.array_equal(x, y), name
+    assert (a.mixture is None) == (b.mixture is None)
+    if a.mixture is not None:
+        for name in ("weights", "means", "covs", "chol", "log_dets"):
+            assert np.array_equal(getattr(a.mixture, name), getattr(b.mixture, name)), name
+    assert len(a.pending) == len(b.pending)
+    for p, q in zip(a.pending, b.pending):
+        assert p.t_s == q.t_s and np.array_equal(p.z, q.z) and np.array_equal(p.sigma_rad, q.sigma_rad)
+
+
+# ------------------------------------------------------------------------------- core: resume
+@pytest.fixture(scope="module")
+def reference(nrho):
+    _, sensor, meas = nrho
+    return _run(_config(), sensor, meas[:N_OBS])
+
+
+@pytest.mark.parametrize("cut", [0, 1, 2, 3, 4])
+def test_resume_is_bit_identical(nrho, reference, cut, tmp_path):
+    """Save after `cut` updates (0 = the prior; 2 = PGM-II -> PGM-I switch), load, continue: identical."""
+    _, sensor, meas = nrho
+    st, rng = _run(_config(), sensor, meas[:N_OBS], cut=cut, tmp_path=tmp_path)
+    ref_st, ref_rng = reference
+    assert st.n_updates == N_OBS
+    _assert_same(st, ref_st)
+    assert rng.bit_generator.state == ref_rng.bit_generator.state
+
+
+def test_resume_keeps_fused_characteristics(nrho, tmp_path):
+    from hpgm_ros.core.experiment import bounds_from_orbit
+
+    sc, sensor, meas = nrho
+    bounds = bounds_from_orbit(sc, ("range",))
+    cfg = _config(fuse=("range",))
+    ref, _ = _run(cfg, sensor, meas[:3], bounds=bounds)
+    got, _ = _run(cfg, sensor, meas[:3], cut=1, tmp_path=tmp_path, bounds=bounds)
+    assert ref.characteristics_fused and got.characteristics_fused
+    _assert_same(got, ref)
+
+
+def test_resume_keeps_the_kfpgm_buffer(nrho, tmp_path):
+    _, sensor, meas = nrho
+    cfg = _config(method="kfpgm", kf_fit_observations=3, kf_poly_degree=2)
+    ref, _ = _run(cfg, sensor, meas[:4])
+    got, _ = _run(cfg, sensor, meas[:4], cut=2, tmp_path=tmp_path)  # 2 observations buffered, no estimate
+    _assert_same(got, ref)
+    snap_state = P.decode_snapshot(P.encode_snapshot(P.Snapshot(
+        _run(cfg, sensor, meas[:2])[0], {"bit_generator": "PCG64"}, "x"))).state
+    assert len(snap_state.pending) == 2 and snap_state.mixture is None
+
+
+# ------------------------------------------------------------------- core: corrupt and foreign
+@pytest.fixture(scope="module")
+def snapshot_bytes(reference, nrho):
+    _, sensor, _ = nrho
+    st, rng = reference
+    return P.encode_snapshot(P.Snapshot(st, rng.bit_generator.state, P.config_fingerprint(_config(), sensor)))
+
+
+@pytest.mark.parametrize("cut", [0, 5, 20, 1000, -33, -1])
+def test_truncated_snapshot_is_refused(snapshot_bytes, cut, tmp_path):
+    path = tmp_path / "s.state"
+    path.write_bytes(snapshot_bytes[:cut])
+    with pytest.raises(P.CorruptStateError, match="s.state") as exc:
+        P.load_snapshot(str(path))
+    assert "too short" in str(exc.value) or "SHA-256" in str(exc.value) or "magic" in str(exc.value)
+
+
+@pytest.mark.parametrize("where", ["magic", "header", "arrays", "digest"])
+def test_flipped_byte_is_refused(snapshot_bytes, where, tmp_path):
+    data = bytearray(snapshot_bytes)
+    i = {"magic": 2, "header": 40, "arrays": len(data) // 2, "digest": len(data) - 3}[where]
+    data[i] ^= 0x10
+    path = tmp_path / "s.state"
+    path.write_bytes(bytes(data))
+    with pytest.raises(P.CorruptStateError, match="magic" if where == "magic" else "SHA-256"):
+        P.load_snapshot(str(path))
+
+
+def _rehash(body: bytes) -> bytes:
+    import hashlib
+
+    return body + hashlib.sha256(body).digest()
+
+
+def test_future_version_and_bad_content_are_refused(snapshot_bytes):
+    body = bytearray(snapshot_bytes[:-32])
+    body[len(P.MAGIC)] = P.FORMAT_VERSION + 1  # version field, little-endian u32
+    with pytest.raises(P.CorruptStateError, match="format version 2"):
+        P.decode_snapshot(_rehash(bytes(body)))
+    # a consistent checksum over nonsense (a different writer's bug): still refused, clearly
+    n0 = len(P.MAGIC) + 12
+    hdr = b'{"arrays": [{"name": "particles", "dtype": "|O", "shape": [1], "offset": 0, "nbytes": 8}]}'
+    bad = P.MAGIC + bytes(snapshot_bytes[len(P.MAGIC):len(P.MAGIC) + 4]) + len(hdr).to_bytes(8, "little") + hdr
+    assert len(bad) == n0 + len(hdr)
+    with pytest.raises(P.CorruptStateError, match="unreadable content.*dtype"):
+        P.decode_snapshot(_rehash(bad))
+
+
+def test_fingerprint_detects_configuration_changes(nrho, reference, tmp_path):
+    from dataclasses import replace
+
+    from hpgm_ros.core.frames import FrameModel, Site
+
+    sc, sensor, _ = nrho
+    fp = P.config_fingerprint(_config(), sensor)
+    assert fp == P.config_fingerprint(_config(), AzElModel(sc.site, sc.model))  # equal configs, equal prints
+    others = [P.config_fingerprint(_config(n_particles=1001), sensor),
+              P.config_fingerprint(replace(_config(), pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=51))), sensor),
+              P.config_fingerprint(_config(fuse=("range",)), sensor),
+              P.config_fingerprint(_config(), AzElModel(Site(30.0, -96.339214, 103.8), sc.model)),
+              P.config_fingerprint(_config(), AzElModel(sc.site, FrameModel(moon_plane_tilt_rad=0.1)))]
+    assert len({fp, *others}) == 6
+    st, rng = reference
+    path = str(tmp_path / "s.state")
+    P.save_snapshot(path, P.Snapshot(st, rng.bit_generator.state, fp))
+    assert P.load_snapshot(path, fp).state.n_updates == N_OBS
+    with pytest.raises(P.ConfigMismatchError, match="another configuration"):
+        P.load_snapshot(path, others[0])
+
+
+# ------------------------------------------------------------------------- core: atomic writes
+def test_failed_write_leaves_the_old_file(reference, tmp_path, monkeypatch):
+    st, rng = reference
+    path = str(tmp_path / "s.state")
+    old = P.Snapshot(st, rng.bit_generator.state, "fp", {"gen": 1})
+    P.save_snapshot(path, old)
+    before = open(path, "rb").read()
+
+    real_fsync = os.fsync
+
+    def failing_fsync(fd):  # the crash point: data written to the temporary file, not yet durable
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", failing_fsync)
+    with pytest.raises(OSError, match="No space"):
+        P.save_snapshot(path, P.Snapshot(st, rng.bit_generator.state, "fp", {"gen": 2}))
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    assert open(path, "rb").read() == before
+    assert P.load_snapshot(path).extra == {"gen": 1}
+    assert [n for n in os.listdir(tmp_path) if P.TMP_MARK in n] == []
+
+    # crash between "old -> .prev" and "temporary -> file": the file is missing, .prev is used
+    real_replace, calls = os.replace, []
+
+    def replace_then_die(src, dst):
+        calls.append((src, dst))
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        P.save_snapshot(path, P.Snapshot(st, rng.bit_generator.state, "fp", {"gen": 3}))
+    monkeypatch.setattr(os, "replace", real_replace)
+    assert not os.path.exists(path)
+    snap, source, problems = P.load_latest(path)
+    assert source == path + ".prev" and snap.extra == {"gen": 1} and problems == []
+
+
+_WRITER = r"""
+import sys, numpy as np
+from hpgm_ros.core import persistence as P
+from hpgm_ros.core.hpgm import FilterState
+from hpgm_ros.core.mixture import GaussianMixture
+rng = np.random.default_rng(0)
+mix = GaussianMixture(np.ones(6) / 6, rng.normal(size=(6, 6)), np.tile(np.eye(6), (6, 1, 1)))
+k = 0
+while True:
+    k += 1
+    st = FilterState(float(k), k, np.full((20000, 6), float(k)), np.zeros(20000, dtype=np.int64), mix)
+    P.save_snapshot(sys.argv[1], P.Snapshot(st, rng.bit_generator.state, "fp", {"k": k}))
+    print(k, flush=True)
+"""
+
+
+def test_writer_killed_mid_write_leaves_a_valid_snapshot(tmp_path):
+    """SIGKILL a process that rewrites a 20000-particle snapshot in a loop, at 3 arbitrary moments."""
+    path = str(tmp_path / "s.state")
+    env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+    seen = []
+    for i in range(3):
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, path], env=env, stdout=subprocess.PIPE, text=True)
+        try:
+            first = int(proc.stdout.readline())  # at least one complete write in this life
+            time.sleep(0.013 * (i + 1))  # then kill at a moment unrelated to the write cycle
+        finally:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=10)
+        remaining = proc.stdout.read().split()
+        last_done = int(remaining[-1]) if remaining else first
+        snap, source, problems = P.load_latest(path)
+        k = snap.extra["k"]
+        assert problems == [] and k >= last_done - 1 and k <= last_done + 1, (k, last_done, source)
+        assert np.all(snap.state.particles == float(k)) and snap.state.n_updates == k
+        seen.append(k)
+        P.remove_stale_temporaries(path)
+    assert [n for n in os.listdir(tmp_path) if P.TMP_MARK in n] == []
+
+
+# ------------------------------------------------------------------------------ core: journal
+def _entry(k: int) -> P.JournalEntry:
+    return P.JournalEntry.of(100.0 * k, 1.7e9 + 100.0 * k, AnglesMeasurement(100.0 * k, np.array([0.1 * k, 0.2]),
+                                                                            np.array([1e-5, 1e-5])))
+
+
+def test_journal_round_trip_and_damage(tmp_path):
+    path = str(tmp_path / "j")
+    j = P.ObservationJournal(path, "fp")
+    assert j.load() == []
+    j.open()
+    assert j.append(_entry(1)) and j.append(_entry(2)) and j.append(_entry(3))
+    assert not j.append(_entry(2))  # same content = same id: not appended twice
+    j.close()
+    back = P.ObservationJournal(path, "fp")
+    got = back.load()
+    assert [e.obs_id for e in got] == [_entry(k).obs_id for k in (1, 2, 3)]
+    assert got[1] == _entry(2) and got[1].measurement().t_s == 200.0
+    back.open()
+    assert back.remove([_entry(1).obs_id, "nope"]) == 1
+    back.close()
+    assert [e.obs_id for e in P.ObservationJournal(path, "fp").load()] == [_entry(2).obs_id, _entry(3).obs_id]
+
+    raw = open(path, "rb").read()
+    lines = raw.split(b"\n")
+    # torn last line (crash during an append): dropped, flagged
+    open(path, "wb").write(raw[:-20])
+    j2 = P.ObservationJournal(path, "fp")
+    assert [e.obs_id for e in j2.load()] == [_entry(2).obs_id] and j2.torn_tail and j2.n_bad_lines == 0
+    # an altered line in the middle: skipped, counted
+    altered = lines[1].replace(b'"t_s":200.0', b'"t_s":201.0')
+    open(path, "wb").write(b"\n".join([lines[0], altered, lines[2], b""]))
+    j3 = P.ObservationJournal(path, "fp")
+    assert [e.obs_id for e in j3.load()] == [_entry(3).obs_id] and j3.n_bad_lines == 1 and not j3.torn_tail
+    # another configuration, or not a journal at all
+    open(path, "wb").write(raw)
+    with pytest.raises(P.ConfigMismatchError, match="another configuration"):
+        P.ObservationJournal(path, "other").load()
+    open(path, "wb").write(b"hello\n")
+    with pytest.raises(P.CorruptStateError, match="not an hpgm_ros journal"):
+        P.ObservationJournal(path, "fp").load()
+
+
+def test_observation_id_is_content():
+    a = P.observation_id(1.7e9, [0.1, 0.2], [1e-5, 1e-5])
+    assert a == P.observation_id(1.7e9, np.array([0.1, 0.2]), (1e-5, 1e-5))
+    assert a != P.observation_id(1.7e9 + 1e-6, [0.1, 0.2], [1e-5, 1e-5])
+    assert a != P.observation_id(1.7e9, [0.1, 0.2 + 1e-15], [1e-5, 1e-5])
+
+
+# ------------------------------------------------------------------------ node, in-process
+def _tracker(ros_context, state_file, namespace="/persist_test", **params):
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.nodes.tracker import TrackerNode
+
+    base = {"particles": 1000, "chains": 50, "seed": 3, "state_file": str(state_file)}
+    base.update(params)
+    return TrackerNode(context=ros_context, namespace=namespace,
+                       parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
+
+
+@pytest.fixture()
+def saved_run(nrho, tmp_path):
+    """A snapshot (+ .prev) of 2 updates written with the tracker's configuration, and that config."""
+    pytest.importorskip("rclpy")
+    from hpgm_ros.nodes.tracker import PARAMETERS, filter_config_from
+
+    sc, sensor, meas = nrho
+    p = {s.name: s.default for s in PARAMETERS}
+    p.update(particles=1000, chains=50)
+    cfg = filter_config_from(p)
+    fp = P.config_fingerprint(cfg, sensor)
+    filt, rng = Filter(cfg, sensor), np.random.default_rng(3)
+    st = filt.initial_state()
+    path = str(tmp_path / "run" / "s.state")
+    os.makedirs(os.path.dirname(path))
+    for k, m in enumerate(meas[:2], start=1):
+        st, _ = filt.update(st, m, rng)
+        P.save_snapshot(path, P.Snapshot(st, rng.bit_generator.state, fp, {"published_updates": k}))
+    return path, st
+
+
+def test_node_resumes_and_quarantines_a_corrupt_file(ros_context, saved_run):
+    path, st = saved_run
+    node = _tracker(ros_context, path)
+    try:
+        assert node.resumed_from == {"file": path, "update": 2, "t_s": st.t_s}
+        _assert_same(node.state, st)
+    finally:
+        node.destroy_node()
+    data = open(path, "rb").read()
+    open(path, "wb").write(data[: len(data) // 2])  # truncated newest: quarantined, .prev (update 1) used
+    node = _tracker(ros_context, path)
+    try:
+        assert node.resumed_from["file"] == path + ".prev" and node.state.n_updates == 1
+        assert "SHA-256" in node.persist_error
+        assert any(n.startswith("s.state.corrupt-") for n in os.listdir(os.path.dirname(path)))
+        assert not os.path.exists(path)
+    finally:
+        node.destroy_node()
+    open(path + ".prev", "wb").write(b"garbage")  # nothing usable: quarantined, prior
+    node = _tracker(ros_context, path)
+    try:
+        assert node.resumed_from is None and node.state.n_updates == 0 and node.state.t_s is None
+        assert "too short" in node.persist_error
+        assert any(n.startswith("s.state.prev.corrupt-") for n in os.listdir(os.path.dirname(path)))
+    finally:
+        node.destroy_node()
+
+
+def test_node_refuses_another_configuration(ros_context, saved_run):
+    from hpgm_ros.core.persistence import PersistenceError
+
+    path, _ = saved_run
+    with pytest.raises(PersistenceError, match="refusing to resume.*state_on_mismatch:=fresh"):
+        _tracker(ros_context, path, particles=1200)
+    assert os.path.exists(path)  # untouched
+    node = _tracker(ros_context, path, particles=1200, state_on_mismatch="fresh")
+    try:
+        assert node.resumed_from is None and node.state.n_updates == 0
+        names = os.listdir(os.path.dirname(path))
+        assert any(n.startswith("s.state.mismatch-") for n in names)
+        assert any(n.startswith("s.state.prev.mismatch-") for n in names)
+    finally:
+        node.destroy_node()
+
+
+def test_node_counts_duplicates_and_fuses_once(ros_context, nrho, tmp_path):
+    from rclpy.executors import SingleThreadedExecutor
+
+    from hpgm_ros.msg import carrier_type, encode_angles_observation
+    from hpgm_ros.nodes.common import OBSERVATION_QOS
+
+    sc, _, _ = nrho
+    node = _tracker(ros_context, "", namespace="/dup_test")
+    pub_node = __import__("rclpy").create_node("dup_pub", namespace="/dup_test", context=ros_context)
+    pub = pub_node.create_publisher(carrier_type("AnglesObservation"), "hpgm/observations", OBSERVATION_QOS)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    ex.add_node(pub_node)
+    try:
+        deadline = time.monotonic() + 10
+        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        msgs = [encode_angles_observation(_obs_message(sc, o)) for o in sc.observations[:2]]
+        for m in (msgs[0], msgs[0], msgs[1], msgs[0], msgs[1]):
+            pub.publish(m)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (node.n_duplicates == 3 and node.idle and node.state.n_updates == 2):
+            ex.spin_once(timeout_sec=0.05)
+        assert node.state.n_updates == 2 and node.n_duplicates == 3 and node.n_rejected == 0
+        # in memory only; the last fused observation is held until the next update (as with a file)
+        assert node.state_file is None and node.journal.path is None and len(node.journal) == 1
+        status = node._persistence_status("t")
+        assert "3 duplicate(s)" in status.message
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        pub_node.destroy_node()
+
+
+def _obs_message(sc, ob):
+    from hpgm_ros.msg import AnglesObservation
+    from hpgm_ros.nodes.common import epoch_unix_s
+
+    return AnglesObservation(
+        stamp=epoch_unix_s(sc.model) + float(ob.t_s), frame_id="college_station_enu", sensor_id="test",
+        az_rad=float(ob.az_rad), el_rad=float(ob.el_rad), sigma_az_rad=float(ob.sigma_rad),
+        sigma_el_rad=float(ob.sigma_rad), site_lat_deg=sc.site.lat_deg, site_lon_deg=sc.site.lon_deg,
+        site_height_m=sc.site.h_m)
