@@ -438,3 +438,208 @@ def _obs_message(sc, ob):
         az_rad=float(ob.az_rad), el_rad=float(ob.el_rad), sigma_az_rad=float(ob.sigma_rad),
         sigma_el_rad=float(ob.sigma_rad), site_lat_deg=sc.site.lat_deg, site_lon_deg=sc.site.lon_deg,
         site_height_m=sc.site.h_m)
+
+
+# ---------------------------------------------------------------- node, processes, SIGKILL
+PROC_NS = "/persist_proc"
+#: Small but slow enough to be killed inside update 2 (a PGM-II update, ~1-3 s with burn_in 150).
+PROC_PARAMS = ["-p", "particles:=1000", "-p", "burn_in:=150", "-p", "seed:=3"]
+
+
+class _Feeder:
+    """In-process publisher of NRHO observations on ``PROC_NS/hpgm/observations``."""
+
+    def __init__(self, ros_context):
+        import rclpy
+
+        from hpgm_ros.msg import carrier_type, encode_angles_observation
+        from hpgm_ros.nodes.common import OBSERVATION_QOS
+
+        self.sc = build_scenario("nrho", seed=1)
+        self.node = rclpy.create_node("persist_feeder", namespace=PROC_NS, context=ros_context)
+        self.pub = self.node.create_publisher(carrier_type("AnglesObservation"), "hpgm/observations", OBSERVATION_QOS)
+        self.msgs = [encode_angles_observation(_obs_message(self.sc, o)) for o in self.sc.observations]
+        self.ids = [P.observation_id(_obs_message(self.sc, o).stamp, [o.az_rad, o.el_rad], [o.sigma_rad] * 2)
+                    for o in self.sc.observations]
+
+        self.seen_gids: set = set()
+
+    def _gids(self) -> set:
+        return {bytes(i.endpoint_gid) for i in self.node.get_subscriptions_info_by_topic(self.pub.topic_name)}
+
+    def publish(self, indices, proc, new_subscriber=True, timeout=30.0):
+        """Publish observations ``indices`` (0-based); first wait for the subscription of a *new* process.
+
+        A SIGKILLed tracker's subscription stays in the graph until its DDS lease expires, so a
+        subscription count >= 1 does not mean that the restarted tracker is listening.
+        """
+        deadline = time.monotonic() + timeout
+        while new_subscriber and not (self._gids() - self.seen_gids):
+            assert proc.poll() is None, "tracker exited"
+            assert time.monotonic() < deadline, "tracker never subscribed"
+            time.sleep(0.05)
+        if new_subscriber:
+            self.seen_gids |= self._gids()
+            time.sleep(0.2)  # let the reliable writer match the new reader
+        for i in indices:
+            self.pub.publish(self.msgs[i])
+
+
+@pytest.fixture(scope="module")
+def feeder(ros_context):
+    pytest.importorskip("rclpy")
+    f = _Feeder(ros_context)
+    yield f
+    f.node.destroy_node()
+
+
+def _proc_env(domain_id: int) -> dict:
+    env = dict(os.environ)
+    env.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain_id), OMP_NUM_THREADS="1",
+               PYTHONPATH=REPO + os.pathsep + env.get("PYTHONPATH", ""), PYTHONUNBUFFERED="1")
+    return env
+
+
+def _start_tracker(state_file, log_path, domain_id):
+    log = open(log_path, "a")
+    log.write(f"---- start {time.time():.3f}\n")
+    log.flush()
+    proc = subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-r", f"__ns:={PROC_NS}",
+                             "-p", f"state_file:={state_file}", *PROC_PARAMS],
+                            env=_proc_env(domain_id), cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    log.close()
+    return proc
+
+
+def _updates(state_file) -> int:
+    snap, _, _ = P.load_latest(str(state_file))
+    return -1 if snap is None else snap.state.n_updates
+
+
+def _wait_updates(state_file, n, proc, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while _updates(state_file) < n:
+        assert proc.poll() is None, "tracker exited"
+        assert time.monotonic() < deadline, f"update {n} not saved within {timeout} s"
+        time.sleep(0.02)
+
+
+def _journal_ids(state_file) -> list[str]:
+    j = P.ObservationJournal(str(state_file) + ".journal", fingerprint=None)
+    try:
+        with open(j.path, "rb") as fh:
+            lines = fh.read().split(b"\n")[1:]
+    except FileNotFoundError:
+        return []
+    out = []
+    for ln in lines:
+        try:
+            out.append(json.loads(ln.rsplit(b"\t", 1)[0])["id"])
+        except (ValueError, IndexError):
+            pass
+    return out
+
+
+def _kill(proc):
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert proc.returncode == -signal.SIGKILL
+
+
+def _terminate(proc):
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def _final(state_file):
+    snap = P.load_snapshot(str(state_file))
+    return snap
+
+
+def _compare(got, ref) -> dict:
+    """Exact comparison of two final snapshots, and the figures for the record."""
+    a, b = got.state, ref.state
+    diff = {"mean_km": float(np.max(np.abs(a.mixture.means - b.mixture.means))),
+            "cov": float(np.max(np.abs(a.mixture.covs - b.mixture.covs))),
+            "particles": float(np.max(np.abs(a.particles - b.particles)))}
+    print(f"\nfinal estimate vs uninterrupted run: max |d mean| {diff['mean_km']:.3g} km, max |d cov| {diff['cov']:.3g}, "
+          f"max |d particle| {diff['particles']:.3g}")
+    _assert_same(a, b)
+    assert got.rng_state == ref.rng_state
+    return diff
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(feeder, ros_domain_id, tmp_path_factory):
+    """The reference: one tracker process, N_OBS observations, no interruption."""
+    d = tmp_path_factory.mktemp("uninterrupted")
+    state = d / "s.state"
+    proc = _start_tracker(state, d / "tracker.log", ros_domain_id)
+    try:
+        feeder.publish(range(N_OBS), proc)
+        _wait_updates(state, N_OBS, proc)
+    finally:
+        _terminate(proc)
+    assert proc.returncode == 0, (d / "tracker.log").read_text()
+    snap = _final(state)
+    assert snap.extra["published_updates"] == N_OBS and snap.extra["n_duplicates"] == 0
+    return snap
+
+
+def test_sigkill_between_updates_then_replay_all(feeder, uninterrupted, ros_domain_id, tmp_path):
+    """Kill right after update 3 is saved; restart; the publisher replays all 5 observations."""
+    state, log = tmp_path / "s.state", tmp_path / "tracker.log"
+    proc = _start_tracker(state, log, ros_domain_id)
+    try:
+        feeder.publish(range(3), proc)
+        _wait_updates(state, 3, proc)
+        _kill(proc)
+        assert _updates(state) == 3
+        proc = _start_tracker(state, log, ros_domain_id)
+        feeder.publish(range(N_OBS), proc)  # all: 3 are duplicates of fused ones
+        _wait_updates(state, N_OBS, proc)
+    finally:
+        _terminate(proc)
+    text = log.read_text()
+    assert "resumed from" in text and "at update 3" in text, text
+    assert text.count("duplicate of one already processed") == 3, text
+    got = _final(state)
+    assert got.extra["published_updates"] == N_OBS and got.extra["n_duplicates"] == 3
+    _compare(got, uninterrupted)
+
+
+def test_sigkill_in_the_middle_of_an_update_then_replay_the_rest(feeder, uninterrupted, ros_domain_id, tmp_path):
+    """Kill while update 2 runs (observation 2 journaled, not fused); restart; publish only 3..5.
+
+    Observation 2 reaches the filter only through the journal: the final estimate equals the
+    uninterrupted one only if it was neither lost nor fused twice.
+    """
+    state, log = tmp_path / "s.state", tmp_path / "tracker.log"
+    proc = _start_tracker(state, log, ros_domain_id)
+    try:
+        feeder.publish([0], proc)
+        _wait_updates(state, 1, proc)
+        feeder.publish([1], proc, new_subscriber=False)
+        deadline = time.monotonic() + 20
+        while feeder.ids[1] not in _journal_ids(state):
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.005)
+        time.sleep(0.3)  # update 2 (PGM-II, burn_in 150) is running now
+        _kill(proc)
+        assert _updates(state) == 1, "update 2 finished before the kill: make it slower"
+        assert feeder.ids[1] in _journal_ids(state)
+        proc = _start_tracker(state, log, ros_domain_id)
+        feeder.publish(range(2, N_OBS), proc)
+        _wait_updates(state, N_OBS, proc)
+    finally:
+        _terminate(proc)
+    text = log.read_text()
+    assert "at update 1" in text and "1 journaled observation(s) to replay" in text, text
+    got = _final(state)
+    assert got.extra["published_updates"] == N_OBS and got.extra["n_duplicates"] == 0
+    _compare(got, uninterrupted)
