@@ -643,3 +643,62 @@ def test_sigkill_in_the_middle_of_an_update_then_replay_the_rest(feeder, uninter
     got = _final(state)
     assert got.extra["published_updates"] == N_OBS and got.extra["n_duplicates"] == 0
     _compare(got, uninterrupted)
+
+
+@pytest.mark.slow
+def test_sigkill_at_random_moments_until_done(feeder, ros_domain_id, tmp_path):
+    """12 observations; every life publishes all of them and is SIGKILLed after a random 0.02-0.8 s,
+    until the tracker has fused all 12; compare with an uninterrupted 12-observation run."""
+    n_obs = 12
+    ref_state = tmp_path / "ref" / "s.state"
+    ref_state.parent.mkdir()
+    proc = _start_tracker(ref_state, tmp_path / "ref.log", ros_domain_id)
+    try:
+        feeder.publish(range(n_obs), proc)
+        _wait_updates(ref_state, n_obs, proc)
+    finally:
+        _terminate(proc)
+    ref = _final(ref_state)
+    state, log = tmp_path / "s.state", tmp_path / "tracker.log"
+    rng = np.random.default_rng(11)
+    lives, done_before = [], -1
+    while _updates(state) < n_obs:
+        assert len(lives) < 40, lives
+        proc = _start_tracker(state, log, ros_domain_id)
+        feeder.publish(range(n_obs), proc)
+        wait = float(rng.uniform(0.02, 0.8))
+        time.sleep(wait)
+        if proc.poll() is None:
+            _kill(proc)
+        snap, source, problems = P.load_latest(str(state))
+        assert problems == [], problems
+        k = -1 if snap is None else snap.state.n_updates
+        assert k >= done_before  # never goes back
+        done_before = k
+        lives.append((round(wait, 2), k, len(_journal_ids(state))))
+    print(f"\nlives (kill after s, updates saved, journal entries): {lives}")
+    proc = _start_tracker(state, log, ros_domain_id)  # a last life: nothing left to do, exits cleanly
+    try:
+        feeder.publish(range(n_obs), proc)
+        time.sleep(1.0)
+    finally:
+        _terminate(proc)
+    assert proc.returncode == 0
+    assert log.read_text().rsplit("---- start", 1)[1].count("duplicate of one already processed") == n_obs
+    assert len(lives) >= 3, lives
+    got = _final(state)
+    assert got.state.n_updates == n_obs and got.extra["published_updates"] == n_obs
+    _compare(got, ref)
+
+
+def test_bench_persist_runs(tmp_path):
+    from hpgm_ros.cli import main
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "persist", "--sizes", "300", "--repeats", "1", "--persist-dir", str(tmp_path),
+                 "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    rows = {r["name"]: r for r in doc["results"]}
+    assert set(rows) == {"persist_save", "persist_load", "journal_append"}
+    assert rows["persist_save"]["bytes"] > 300 * 56 and rows["persist_save"]["wall_s"] > 0
+    assert [n for n in os.listdir(tmp_path) if n.startswith("bench-persist-")] == []

@@ -5,6 +5,8 @@ and any summary keys); ``bench`` with no NAME runs them all.  ``--json`` alone p
 JSON document to stdout (and the human-readable table to stderr); ``--json FILE`` writes it
 to FILE.  Put NAMEs before ``--json`` (``bench propagate --json``).
 
+``persist``: snapshot write/load and journal append costs (see :func:`bench_persist`).
+
 ``propagate``: the batch CR3BP propagator (:func:`hpgm_ros.core.dynamics.propagate`, DOP853,
 rtol 1e-10, atol 1e-12) against the same particles carried one by one with
 ``scipy.integrate.solve_ivp`` (the authors' way), for two clouds:
@@ -264,10 +266,61 @@ def bench_filter(args: argparse.Namespace) -> dict:
     return {"results": results, "time_ratio_1e5_vs_1e4": scaling}
 
 
+def bench_persist(args: argparse.Namespace) -> dict:
+    """Tracker persistence (:mod:`hpgm_ros.core.persistence`) at each of ``--sizes`` particle counts.
+
+    * ``persist_save``: one snapshot write (encode + SHA-256 + temporary file + fsync + rename of
+      the old file to ``.prev`` + rename + directory fsync), the tracker's cost per update;
+    * ``persist_load``: read + verify + rebuild the FilterState (start-up);
+    * ``journal_append``: one accepted observation appended and fsync'd (cost per observation).
+
+    The state is a posterior ensemble of N particles (N, 6) with int64 labels and a 6-component
+    mixture (the PGM-I stage; file size ~ 56 N + 1.1 kB per component bytes). Files go to a
+    temporary directory under ``--persist-dir`` (default: the current directory, so the fsync
+    cost is the disk's, not a tmpfs's).
+    """
+    import shutil
+    import tempfile
+
+    from hpgm_ros.core import persistence as P
+    from hpgm_ros.core.hpgm import FilterState
+    from hpgm_ros.core.mixture import GaussianMixture
+    from hpgm_ros.core.pgm2 import AnglesMeasurement
+
+    work = tempfile.mkdtemp(prefix="bench-persist-", dir=args.persist_dir)
+    results = []
+    try:
+        for n in sorted(args.sizes):
+            rng = np.random.default_rng([args.seed, n])
+            mix = GaussianMixture(np.full(6, 1 / 6), rng.normal(size=(6, 6)) * 1e5,
+                                  np.tile(np.diag([1e8, 1e8, 1e8, 1e-2, 1e-2, 1e-2]), (6, 1, 1)))
+            st = FilterState(3600.0, 3, rng.normal(size=(n, 6)) * 1e5, rng.integers(0, 6, n), mix)
+            snap = P.Snapshot(st, rng.bit_generator.state, "0" * 64, {"recent_ids": ["0" * 16] * 100})
+            path = os.path.join(work, f"state-{n}")
+            wall, cpu, size = _timed(lambda: P.save_snapshot(path, snap), max(args.repeats, 5))
+            results.append({"name": "persist_save", "particles": n, "wall_s": wall, "cpu_s": cpu, "bytes": size,
+                            "peak_rss_mb": _peak_rss_mb()})
+            wall, cpu, _ = _timed(lambda: P.load_snapshot(path), max(args.repeats, 5))
+            results.append({"name": "persist_load", "particles": n, "wall_s": wall, "cpu_s": cpu, "bytes": size,
+                            "peak_rss_mb": _peak_rss_mb()})
+        journal = P.ObservationJournal(os.path.join(work, "journal"), "0" * 64)
+        journal.open()
+        entries = iter([P.JournalEntry.of(60.0 * k, 1.7e9 + 60.0 * k,
+                                          AnglesMeasurement(60.0 * k, np.array([1.0, 0.5]), np.array([7e-6, 7e-6])))
+                        for k in range(1000)])
+        wall, cpu, _ = _timed(lambda: journal.append(next(entries)), max(args.repeats, 20))
+        journal.close()
+        results.append({"name": "journal_append", "wall_s": wall, "cpu_s": cpu, "peak_rss_mb": _peak_rss_mb()})
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return {"results": results}
+
+
 #: name -> benchmark function(args) -> {"results": [...], <summary keys>}.
 BENCHMARKS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "propagate": bench_propagate,
     "filter": bench_filter,
+    "persist": bench_persist,
 }
 
 
@@ -286,6 +339,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the particle clouds / filter runs")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000],
                         help="particle counts of the benchmarks (default 1e3 1e4 1e5)")
+    parser.add_argument("--persist-dir", default=".",
+                        help="directory for the 'persist' benchmark's files (default: current directory)")
 
 
 def _table(doc: dict) -> str:
