@@ -702,3 +702,28 @@ def test_bench_persist_runs(tmp_path):
     assert set(rows) == {"persist_save", "persist_load", "journal_append"}
     assert rows["persist_save"]["bytes"] > 300 * 56 and rows["persist_save"]["wall_s"] > 0
     assert [n for n in os.listdir(tmp_path) if n.startswith("bench-persist-")] == []
+
+
+def test_two_trackers_cannot_share_a_state_file(ros_context, tmp_path):
+    from hpgm_ros.core.persistence import PersistenceError
+
+    path = tmp_path / "s.state"
+    first = _tracker(ros_context, path)
+    try:
+        with pytest.raises(PersistenceError, match=f"locked by another process \\(pid {os.getpid()}\\)"):
+            _tracker(ros_context, path, namespace="/persist_test_2")
+    finally:
+        first.destroy_node()
+    second = _tracker(ros_context, path)  # released by destroy_node (and by the kernel on SIGKILL)
+    second.destroy_node()
+
+
+def test_process_refuses_a_state_file_of_another_configuration(uninterrupted, ros_domain_id, tmp_path):
+    state = tmp_path / "s.state"
+    state.write_bytes(P.encode_snapshot(uninterrupted))
+    out = subprocess.run([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-r", f"__ns:={PROC_NS}",
+                          "-p", f"state_file:={state}", *PROC_PARAMS, "-p", "particles:=1200"],
+                         env=_proc_env(ros_domain_id), cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "another configuration" in out.stderr and "state_on_mismatch:=fresh" in out.stderr, out.stderr
+    assert state.read_bytes() == P.encode_snapshot(uninterrupted)  # left as it was

@@ -55,7 +55,7 @@ __all__ = [
     "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError",
     "Snapshot", "JournalEntry", "ObservationJournal", "config_fingerprint", "observation_id",
     "encode_snapshot", "decode_snapshot", "save_snapshot", "load_snapshot", "load_latest",
-    "rng_from_state", "atomic_write", "quarantine", "remove_stale_temporaries", "describe_epoch", "TMP_MARK",
+    "rng_from_state", "atomic_write", "quarantine", "remove_stale_temporaries", "describe_epoch", "acquire_lock", "TMP_MARK",
 ]
 
 FORMAT_VERSION = 1
@@ -188,6 +188,30 @@ def quarantine(path: str, reason: str) -> str:
     os.replace(path, new)
     _fsync_dir(os.path.dirname(os.path.abspath(path)))
     return new
+
+
+def acquire_lock(path: str):
+    """Hold an exclusive ``flock`` on ``path`` (created) so that one process at a time uses a state file.
+
+    Returns the open file (close it to release; the kernel releases it when the process dies,
+    SIGKILL included). Raises :class:`PersistenceError` naming the holder's pid if it is taken.
+    """
+    import fcntl
+
+    fh = open(path, "a+")
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        holder = fh.read().strip() or "?"
+        fh.close()
+        raise PersistenceError(f"{path} is locked by another process (pid {holder}): "
+                               "two trackers cannot share one state_file") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(str(os.getpid()))
+    fh.flush()
+    return fh
 
 
 # ---------------------------------------------------------------------------------- snapshots

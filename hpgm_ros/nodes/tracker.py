@@ -56,6 +56,7 @@ from hpgm_ros.core.persistence import (
     PersistenceError,
     Snapshot,
     config_fingerprint,
+    acquire_lock,
     describe_epoch,
     load_latest,
     observation_id,
@@ -573,32 +574,50 @@ class TrackerNode(Node):
         self.last_save: dict | None = None
         self.resumed_from: dict | None = None
         self.persist_error = ""
+        self._state_lock = None
         journal_path = None if self.state_file is None else self.state_file + ".journal"
         self.journal = ObservationJournal(journal_path, self.fingerprint)
         if self.state_file is None:
             return
         os.makedirs(os.path.dirname(self.state_file), exist_ok=True)
-        for name in remove_stale_temporaries(self.state_file):
-            log.warning(f"removed {name}, left by a write interrupted by a crash")
-        files = [self.state_file, self.state_file + ".prev", journal_path]
+        self._state_lock = acquire_lock(self.state_file + ".lock")  # one tracker per state_file
         try:
-            snap, source, problems = load_latest(self.state_file, self.fingerprint)
-            entries = self.journal.load()
-        except ConfigMismatchError as exc:
-            if p["state_on_mismatch"] != "fresh":
+            for name in remove_stale_temporaries(self.state_file):
+                log.warning(f"removed {name}, left by a write interrupted by a crash")
+            self._resume(journal_path)
+        except BaseException:
+            self._state_lock.close()
+            self._state_lock = None
+            raise
+
+    def _resume(self, journal_path: str) -> None:
+        """Load snapshot and journal (policy in :meth:`_init_persistence`), queue what is to replay."""
+        p = self.params
+        log = self.get_logger()
+        fresh = p["state_on_mismatch"] == "fresh"
+
+        def mismatch(exc, paths):
+            if not fresh:
                 raise PersistenceError(f"{exc}; refusing to resume (move the files away or set "
                                        f"state_on_mismatch:=fresh)") from None
-            moved = [quarantine(f, "mismatch") for f in files if os.path.exists(f)]
-            log.warning(f"{exc}: starting from the prior (state_on_mismatch = fresh); old files kept as {moved}")
-            self.journal = ObservationJournal(journal_path, self.fingerprint)
-            snap, source, problems, entries = None, None, [], []
-        except CorruptStateError as exc:  # the journal header (load_latest reports, never raises this)
-            moved = quarantine(journal_path, "corrupt")
-            log.error(f"{exc}: journal kept as {moved}; queued observations it held are lost")
-            self.persist_error = str(exc)
-            self.journal = ObservationJournal(journal_path, self.fingerprint)
+            moved = [quarantine(f, "mismatch") for f in paths if os.path.exists(f)]
+            log.warning(f"{exc}: starting without it (state_on_mismatch = fresh); kept as {moved}")
+
+        try:
             snap, source, problems = load_latest(self.state_file, self.fingerprint)
-            entries = []
+        except ConfigMismatchError as exc:  # the journal belongs to the same old run: set aside too
+            mismatch(exc, [self.state_file, self.state_file + ".prev", journal_path])
+            snap, source, problems = None, None, []
+        try:
+            entries = self.journal.load()
+        except ConfigMismatchError as exc:
+            mismatch(exc, [journal_path])
+            self.journal, entries = ObservationJournal(journal_path, self.fingerprint), []
+        except CorruptStateError as exc:
+            moved = quarantine(journal_path, "corrupt")
+            log.error(f"{exc}: kept as {moved}; observations queued in it are lost")
+            self.persist_error = str(exc)
+            self.journal, entries = ObservationJournal(journal_path, self.fingerprint), []
         for bad, problem in problems:
             self.persist_error = problem
             moved = quarantine(bad, "corrupt") if os.path.exists(bad) else bad
@@ -742,6 +761,9 @@ class TrackerNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=120.0)
         self.journal.close()
+        if getattr(self, "_state_lock", None) is not None:
+            self._state_lock.close()  # releases the flock
+            self._state_lock = None
 
     def destroy_node(self):
         self.close()
