@@ -525,9 +525,9 @@ def _wait_updates(state_file, n, proc, timeout=60.0):
 
 
 def _journal_ids(state_file) -> list[str]:
-    j = P.ObservationJournal(str(state_file) + ".journal", fingerprint=None)
+    """Ids in the journal file as it is on disk now (read without taking it over)."""
     try:
-        with open(j.path, "rb") as fh:
+        with open(str(state_file) + ".journal", "rb") as fh:
             lines = fh.read().split(b"\n")[1:]
     except FileNotFoundError:
         return []
@@ -557,8 +557,7 @@ def _terminate(proc):
 
 
 def _final(state_file):
-    snap = P.load_snapshot(str(state_file))
-    return snap
+    return P.load_snapshot(str(state_file))
 
 
 def _compare(got, ref) -> dict:
