@@ -726,3 +726,91 @@ def test_process_refuses_a_state_file_of_another_configuration(uninterrupted, ro
     assert out.returncode == 1, out.stdout + out.stderr
     assert "another configuration" in out.stderr and "state_on_mismatch:=fresh" in out.stderr, out.stderr
     assert state.read_bytes() == P.encode_snapshot(uninterrupted)  # left as it was
+
+
+def test_node_replays_the_journal_skipping_fused_and_torn_entries(ros_context, nrho, saved_run):
+    """Snapshot after update 2; journal: observation 2 (fused), 3 (pending), a torn copy of 4."""
+    from hpgm_ros.nodes.tracker import PARAMETERS, filter_config_from
+
+    sc, sensor, meas = nrho
+    path, st2 = saved_run
+    base = __import__("hpgm_ros.nodes.common", fromlist=["epoch_unix_s"]).epoch_unix_s(sc.model)
+    p = {s.name: s.default for s in PARAMETERS}
+    p.update(particles=1000, chains=50)
+    fp = P.config_fingerprint(filter_config_from(p), sensor)
+    entries = [P.JournalEntry.of(m.t_s, base + m.t_s, m) for m in meas[1:4]]
+    # the snapshot's processed ids must contain observation 2 (as the tracker writes them)
+    snap = P.load_snapshot(path)
+    P.save_snapshot(path, P.Snapshot(snap.state, snap.rng_state, snap.fingerprint,
+                                     {**snap.extra, "recent_ids": [P.JournalEntry.of(m.t_s, base + m.t_s, m).obs_id
+                                                                   for m in meas[:2]]}))
+    j = P.ObservationJournal(path + ".journal", fp)
+    j.open()
+    j.append(entries[0])
+    j.append(entries[1])
+    j.close()
+    with open(path + ".journal", "ab") as fh:  # a crash in the middle of appending observation 4
+        fh.write(P._line(entries[2].to_json())[:-30])
+    node = _tracker(ros_context, path)
+    try:
+        deadline = time.monotonic() + 30
+        while not (node.state.n_updates == 3 and node.idle) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert node.resumed_from["update"] == 2 and node.state.n_updates == 3 and node.journal.torn_tail
+    finally:
+        node.destroy_node()
+    # the same as updating the saved state with observation 3 directly
+    filt = Filter(filter_config_from(p), sensor)
+    expect, _ = filt.update(snap.state, meas[2], P.rng_from_state(snap.rng_state))
+    _assert_same(P.load_snapshot(path).state, expect)
+    left = [e.obs_id for e in P.ObservationJournal(path + ".journal", fp).load()]
+    assert entries[2].obs_id not in left  # the torn one was never accepted
+    assert entries[1].obs_id in left  # kept until the next snapshot (the .prev one lacks it)
+
+
+def test_node_keeps_the_journal_when_the_snapshot_cannot_be_written(ros_context, nrho, tmp_path, monkeypatch):
+    """Disk full at update 1: ERROR + counted, observation stays journaled; update 2 saves both."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    import hpgm_ros.nodes.tracker as tracker_mod
+    from hpgm_ros.msg import carrier_type, encode_angles_observation
+    from hpgm_ros.nodes.common import OBSERVATION_QOS
+
+    sc, _, _ = nrho
+    real_save, calls = tracker_mod.save_snapshot, []
+
+    def flaky_save(path, snap, keep_previous=True):
+        calls.append(snap.state.n_updates)
+        if len(calls) == 1:
+            raise OSError(28, "No space left on device")
+        return real_save(path, snap, keep_previous)
+
+    monkeypatch.setattr(tracker_mod, "save_snapshot", flaky_save)
+    state = tmp_path / "s.state"
+    node = _tracker(ros_context, state, namespace="/persist_full")
+    pub_node = __import__("rclpy").create_node("full_pub", namespace="/persist_full", context=ros_context)
+    pub = pub_node.create_publisher(carrier_type("AnglesObservation"), "hpgm/observations", OBSERVATION_QOS)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    ex.add_node(pub_node)
+    msgs = [encode_angles_observation(_obs_message(sc, o)) for o in sc.observations[:2]]
+    try:
+        deadline = time.monotonic() + 10
+        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        pub.publish(msgs[0])
+        deadline = time.monotonic() + 30
+        while not (node.state.n_updates == 1 and node.idle) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        assert node.n_save_failed == 1 and not state.exists() and len(node.journal) == 1
+        status = node._persistence_status("t")
+        assert status.level == b"\x02" and "No space left" in status.message
+        pub.publish(msgs[1])
+        deadline = time.monotonic() + 30
+        while not (node.state.n_updates == 2 and node.idle) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        assert calls == [1, 2] and P.load_snapshot(str(state)).state.n_updates == 2
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        pub_node.destroy_node()
