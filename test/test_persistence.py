@@ -741,9 +741,8 @@ def test_node_replays_the_journal_skipping_fused_and_torn_entries(ros_context, n
     entries = [P.JournalEntry.of(m.t_s, base + m.t_s, m) for m in meas[1:4]]
     # the snapshot's processed ids must contain observation 2 (as the tracker writes them)
     snap = P.load_snapshot(path)
-    P.save_snapshot(path, P.Snapshot(snap.state, snap.rng_state, snap.fingerprint,
-                                     {**snap.extra, "recent_ids": [P.JournalEntry.of(m.t_s, base + m.t_s, m).obs_id
-                                                                   for m in meas[:2]]}))
+    P.save_snapshot(path, P.Snapshot(snap.state, snap.rng_state, snap.fingerprint, snap.extra, time.time(),
+                                     tuple(P.JournalEntry.of(m.t_s, base + m.t_s, m).obs_id for m in meas[:2])))
     j = P.ObservationJournal(path + ".journal", fp)
     j.open()
     j.append(entries[0])
@@ -814,3 +813,11 @@ def test_node_keeps_the_journal_when_the_snapshot_cannot_be_written(ros_context,
         ex.shutdown()
         node.destroy_node()
         pub_node.destroy_node()
+
+
+def test_processed_ids_round_trip(reference):
+    st, rng = reference
+    ids = ("0000000000000001", "ffffffffffffffff", P.observation_id(1.7e9, [0.1, 0.2], [1e-5, 1e-5]))
+    back = P.decode_snapshot(P.encode_snapshot(P.Snapshot(st, rng.bit_generator.state, "fp", {}, 0.0, ids)))
+    assert back.processed_ids == ids
+    assert P.decode_snapshot(P.encode_snapshot(P.Snapshot(st, rng.bit_generator.state, "fp"))).processed_ids == ()

@@ -275,7 +275,8 @@ def bench_persist(args: argparse.Namespace) -> dict:
     * ``journal_append``: one accepted observation appended and fsync'd (cost per observation).
 
     The state is a posterior ensemble of N particles (N, 6) with int64 labels and a 6-component
-    mixture (the PGM-I stage; file size ~ 56 N + 1.1 kB per component bytes). Files go to a
+    mixture (the PGM-I stage) and 4096 processed-observation ids (a long run's window): file
+    size ~ 56 N bytes + 1.1 kB per component + 32 kB. Files go to a
     temporary directory under ``--persist-dir`` (default: the current directory, so the fsync
     cost is the disk's, not a tmpfs's).
     """
@@ -295,7 +296,8 @@ def bench_persist(args: argparse.Namespace) -> dict:
             mix = GaussianMixture(np.full(6, 1 / 6), rng.normal(size=(6, 6)) * 1e5,
                                   np.tile(np.diag([1e8, 1e8, 1e8, 1e-2, 1e-2, 1e-2]), (6, 1, 1)))
             st = FilterState(3600.0, 3, rng.normal(size=(n, 6)) * 1e5, rng.integers(0, 6, n), mix)
-            snap = P.Snapshot(st, rng.bit_generator.state, "0" * 64, {"recent_ids": ["0" * 16] * 100})
+            ids = tuple(f"{k:016x}" for k in range(4096))  # the tracker's full window of processed ids
+            snap = P.Snapshot(st, rng.bit_generator.state, "0" * 64, {"n_received": 4096}, time.time(), ids)
             path = os.path.join(work, f"state-{n}")
             wall, cpu, size = _timed(lambda: P.save_snapshot(path, snap), max(args.repeats, 5))
             results.append({"name": "persist_save", "particles": n, "wall_s": wall, "cpu_s": cpu, "bytes": size,

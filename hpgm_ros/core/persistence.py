@@ -65,7 +65,7 @@ JOURNAL_VERSION = 1
 TMP_MARK = "tmp-hpgm"
 _DIGEST = 32
 _PREFIX = struct.Struct("<IQ")
-_DTYPES = {"<f8", "<i8", "<i4", "<u1"}
+_DTYPES = {"<f8", "<i8", "<i4", "<u8"}
 
 
 class PersistenceError(RuntimeError):
@@ -224,8 +224,10 @@ class Snapshot:
     state : the filter estimate (every field of :class:`FilterState`).
     rng_state : ``Generator.bit_generator.state`` of the filter's random generator (dict).
     fingerprint : :func:`config_fingerprint` of the run that wrote it.
-    extra : JSON-ready dict of node-level data (counters, processed ids, ...).
+    extra : JSON-ready dict of node-level data (counters, ...).
     saved_unix_s : wall time of the write, Unix s.
+    processed_ids : :func:`observation_id` of recently processed observations, oldest first
+        (stored as a uint64 array: 8 bytes each).
     """
 
     state: FilterState
@@ -233,6 +235,7 @@ class Snapshot:
     fingerprint: str
     extra: dict = field(default_factory=dict)
     saved_unix_s: float = 0.0
+    processed_ids: tuple[str, ...] = ()
 
 
 def _meas_to_json(m: AnglesMeasurement) -> dict:
@@ -252,6 +255,8 @@ def encode_snapshot(snap: Snapshot) -> bytes:
     if mix is not None:
         for name in ("weights", "means", "covs", "chol", "chol_inv", "log_dets"):
             arrays[f"mixture.{name}"] = np.ascontiguousarray(getattr(mix, name), dtype="<f8")
+    if snap.processed_ids:
+        arrays["processed_ids"] = np.array([int(i, 16) for i in snap.processed_ids], dtype="<u8")
     table, blobs, offset = [], [], 0
     for name, a in arrays.items():
         b = a.tobytes()
@@ -305,8 +310,10 @@ def decode_snapshot(data: bytes, source: str = "snapshot") -> Snapshot:
         state = FilterState(t_s=s["t_s"], n_updates=int(s["n_updates"]), particles=arrays.get("particles"),
                             labels=arrays.get("labels"), mixture=mixture,
                             characteristics_fused=bool(s["characteristics_fused"]), pending=pending)
+        ids = tuple(f"{int(v):016x}" for v in arrays.get("processed_ids", ()))
         return Snapshot(state=state, rng_state=header["rng"], fingerprint=str(header["fingerprint"]),
-                        extra=dict(header.get("extra", {})), saved_unix_s=float(header["saved_unix_s"]))
+                        extra=dict(header.get("extra", {})), saved_unix_s=float(header["saved_unix_s"]),
+                        processed_ids=ids)
     except CorruptStateError:
         raise
     except (KeyError, TypeError, ValueError, UnicodeDecodeError) as exc:

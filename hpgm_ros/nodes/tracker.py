@@ -636,7 +636,7 @@ class TrackerNode(Node):
             self.n_failed = int(ex.get("n_failed", 0))
             self.n_duplicates = int(ex.get("n_duplicates", 0))
             self._resumed_updates = int(ex.get("published_updates", 0))
-            self._recent_ids = dict.fromkeys(ex.get("recent_ids", []))
+            self._recent_ids = dict.fromkeys(snap.processed_ids)
         replay = [e for e in entries if e.obs_id not in self._recent_ids]
         # already in the snapshot: kept until the next snapshot is written (the .prev fallback needs them)
         self._done_prev = [e.obs_id for e in entries if e.obs_id in self._recent_ids]
@@ -708,11 +708,12 @@ class TrackerNode(Node):
                 extra = {"fused_at": self.fused_at, "n_received": self.n_received, "n_rejected": self.n_rejected,
                          "n_failed": self.n_failed, "n_duplicates": self.n_duplicates,
                          "published_updates": self._resumed_updates + len(self.history) + (st.mixture is not None),
-                         "recent_ids": list(self._recent_ids), "stamp_unix_s": stamp}
+                         "stamp_unix_s": stamp}
+                ids = tuple(self._recent_ids)
             t0 = time.perf_counter()
             try:
                 size = save_snapshot(self.state_file, Snapshot(st, self.rng.bit_generator.state, self.fingerprint,
-                                                               extra, time.time()))
+                                                               extra, time.time(), ids))
             except OSError as exc:  # the estimate stays in memory and the journal keeps its observations
                 self.n_save_failed += 1
                 self.persist_error = f"snapshot write failed: {exc}"
