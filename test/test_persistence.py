@@ -646,9 +646,14 @@ def test_sigkill_in_the_middle_of_an_update_then_replay_the_rest(feeder, uninter
 
 @pytest.mark.slow
 def test_sigkill_at_random_moments_until_done(feeder, ros_domain_id, tmp_path):
-    """12 observations; every life publishes all of them and is SIGKILLed after a random 0.02-0.8 s,
-    until the tracker has fused all 12; compare with an uninterrupted 12-observation run."""
-    n_obs = 12
+    """16 observations (the NRHO pass); every life publishes all of them and is SIGKILLed, until
+    the tracker has fused all 16; compare with an uninterrupted 16-observation run.
+
+    Odd lives die a random 0.02-0.3 s after the feed starts (during the receipt/journaling of
+    the burst, or inside the slow PGM-II update 2), even lives as soon as the snapshot reaches a
+    target 1-3 updates ahead (so also inside the PGM-I phase, between or early in an update).
+    """
+    n_obs = 16
     ref_state = tmp_path / "ref" / "s.state"
     ref_state.parent.mkdir()
     proc = _start_tracker(ref_state, tmp_path / "ref.log", ros_domain_id)
@@ -665,8 +670,15 @@ def test_sigkill_at_random_moments_until_done(feeder, ros_domain_id, tmp_path):
         assert len(lives) < 40, lives
         proc = _start_tracker(state, log, ros_domain_id)
         feeder.publish(range(n_obs), proc)
-        wait = float(rng.uniform(0.02, 0.8))
-        time.sleep(wait)
+        if len(lives) % 2 == 0 or done_before >= n_obs - 1:
+            how = round(float(rng.uniform(0.02, 0.3)), 3)
+            time.sleep(how)
+        else:
+            how = f"at update {min(n_obs - 1, max(done_before, 0) + int(rng.integers(1, 4)))}"
+            target = int(how.split()[-1])
+            deadline = time.monotonic() + 60
+            while _updates(state) < target and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.002)
         if proc.poll() is None:
             _kill(proc)
         snap, source, problems = P.load_latest(str(state))
@@ -674,8 +686,8 @@ def test_sigkill_at_random_moments_until_done(feeder, ros_domain_id, tmp_path):
         k = -1 if snap is None else snap.state.n_updates
         assert k >= done_before  # never goes back
         done_before = k
-        lives.append((round(wait, 2), k, len(_journal_ids(state))))
-    print(f"\nlives (kill after s, updates saved, journal entries): {lives}")
+        lives.append((how, k, len(_journal_ids(state))))
+    print(f"\nlives (kill after s / at update, updates saved, journal entries): {lives}")
     proc = _start_tracker(state, log, ros_domain_id)  # a last life: nothing left to do, exits cleanly
     try:
         feeder.publish(range(n_obs), proc)
