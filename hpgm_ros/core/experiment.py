@@ -39,7 +39,7 @@ __all__ = ["STEP_KEYS", "bounds_from_orbit", "run_experiment", "summarize_final"
 STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
              "crlb_std_inertial", "crlb_std_enu", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
              "log_evidence", "n_particles", "n_lost", "fused", "fused_fraction", "error_inertial",
-             "error_enu", "runtime_s", "metrics_runtime_s")
+             "error_enu", "runtime_s", "metrics_runtime_s", "gate_d2", "gated")
 
 #: Default relative widening of a characteristic band (fraction of its width, each side).
 DEFAULT_MARGIN = 0.1
@@ -164,7 +164,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``consistent`` (NEES <= 22.46 and HPD <= 0.999), ``accept_rate`` and ``ess`` (PGM-II
         MCMC only), ``log_evidence``, ``n_particles``, ``n_lost``, ``fused``,
         ``fused_fraction``, ``error_inertial`` / ``error_enu`` (mean - truth, 6),
-        ``runtime_s`` (filter update) and ``metrics_runtime_s``.  ``final`` is the last
+        ``runtime_s`` (filter update) and ``metrics_runtime_s``; ``gate_d2`` (smallest innovation
+        d2 over the predicted components, PGM-I/UKF/EnKF stages, else null) and ``gated`` (the
+        gate of ``config_overrides={"gate_probability": p}`` refused the observation: no metrics).  ``final`` is the last
         step's record (None if there is none); ``failed_at_step`` / ``error`` record an update
         that raised (RuntimeError: custody lost; also ValueError / LinAlgError from a
         degenerate estimate) instead of propagating it.
@@ -216,8 +218,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
             "n_particles": int(info.n_particles), "n_lost": int(info.n_lost), "fused": list(info.fused),
             "fused_fraction": _num(info.fused_fraction), "error_inertial": None, "error_enu": None,
             "runtime_s": float(info.runtime_s),
+            "gate_d2": _num(info.gate_d2), "gated": bool(info.gated),
         }
-        if state.mixture is not None:
+        if state.mixture is not None and not info.gated:  # a gated step kept the previous estimate
             try:
                 m = step_metrics(state.mixture, info.t_s, sensor.site, sensor.model, metrics_rng, truth[k],
                                  n_samples=metric_samples)

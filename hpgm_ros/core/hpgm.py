@@ -36,6 +36,8 @@ import numpy as np
 from scipy.special import logsumexp
 
 from hpgm_ros.core.clustering import cluster_particles
+from hpgm_ros.core.faults import BoundsInconsistent, CustodyLost
+from hpgm_ros.core.gating import gate_threshold, innovation_test
 from hpgm_ros.core.measurements import AzElModel
 from hpgm_ros.core.mixture import GaussianMixture
 from hpgm_ros.core.pgm1 import PGM1_VARIANTS, kalman_update_gaussian, pgm1_update
@@ -67,6 +69,10 @@ class FilterConfig:
     rtol, atol : propagator tolerances (nondimensional states).
     kf_fit_observations, kf_poly_degree, kf_range_km : KF-PGM IOD settings.
     ukf_alpha, ukf_beta, ukf_kappa : sigma-point parameters of the pgm2-ukf baseline.
+    gate_probability : innovation gate of the PGM-I / UKF / EnKF stages (:mod:`hpgm_ros.core.gating`):
+        an observation whose smallest component d2 exceeds the chi-square(2) quantile of this
+        probability is not fused (the state is returned unchanged, ``StepInfo.gated``); 0 = no
+        gate (d2 is still computed and reported as ``StepInfo.gate_d2``).
     """
 
     method: str = "hpgm"
@@ -88,8 +94,11 @@ class FilterConfig:
     ukf_alpha: float = 1.0
     ukf_beta: float = 2.0
     ukf_kappa: float = 0.0
+    gate_probability: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.gate_probability < 1.0:
+            raise ValueError(f"gate_probability must lie in [0, 1) (0 = no gate), got {self.gate_probability}")
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
         if self.n_particles < 100:
@@ -170,6 +179,11 @@ class StepInfo:
     n_lost: int = 0
     fused: tuple[str, ...] = ()
     fused_fraction: float | None = None
+    #: smallest squared Mahalanobis distance of the innovation over the predicted components
+    #: (PGM-I, UKF and EnKF stages; None where no predicted mixture exists, e.g. PGM-II)
+    gate_d2: float | None = None
+    #: True when the gate refused the observation: the returned state is the input state
+    gated: bool = False
 
 
 class Filter:
@@ -203,7 +217,8 @@ class Filter:
 
     # ------------------------------------------------------------------------------------
     def update(self, state: FilterState, observation, rng: np.random.Generator,
-               bounds: CharacteristicBounds | None = None) -> tuple[FilterState, StepInfo]:
+               bounds: CharacteristicBounds | None = None, *,
+               use_bounds: bool = True) -> tuple[FilterState, StepInfo]:
         """Propagate the estimate to the observation epoch and update it.
 
         Parameters
@@ -213,6 +228,13 @@ class Filter:
             sigma_rad``.
         rng : the one random generator of the run.
         bounds : characteristic bounds to use instead of the filter's own (e.g. received later).
+        use_bounds : False: fuse no characteristics at this update (after refusing bounds).
+
+        Gating (``config.gate_probability`` > 0, PGM-I/UKF/EnKF stages): a refused observation
+        returns ``(state, info)`` with the *input* state (nothing propagated is committed) and
+        ``info.gated`` True.  Raises :class:`~hpgm_ros.core.faults.CustodyLost` when the
+        estimate cannot explain the observation at all (every likelihood zero, particles lost),
+        :class:`~hpgm_ros.core.faults.BoundsInconsistent` when no particle satisfies the bounds.
         """
         cfg = self.config
         meas = observation if isinstance(observation, AnglesMeasurement) else AnglesMeasurement.from_observation(observation)
@@ -221,7 +243,7 @@ class Filter:
         k = state.n_updates + 1
         stage = cfg.stage_for(k)
         bounds = bounds if bounds is not None else self.bounds
-        fuse_now = bool(cfg.fuse) and bounds is not None and not state.characteristics_fused
+        fuse_now = use_bounds and bool(cfg.fuse) and bounds is not None and not state.characteristics_fused
         t_start = time.perf_counter()
 
         if cfg.method == "kfpgm" and k <= cfg.kf_fit_observations:
@@ -244,7 +266,7 @@ class Filter:
             n_lost = int(np.count_nonzero(~prop.ok))
             particles = prop.states_eci[prop.ok]
             if particles.shape[0] < 2 * cfg.min_points:
-                raise RuntimeError(f"only {particles.shape[0]} particles survived propagation")
+                raise CustodyLost(f"only {particles.shape[0]} particles survived propagation")
 
         info_extra: dict = {}
         if stage == "pgm2":
@@ -268,24 +290,34 @@ class Filter:
             if particles is None:  # pure PGM-I: cluster the uniform prior box (Fig. 12a)
                 particles = cfg.prior_box.sample(cfg.n_particles, rng)
             cr = self._cluster(particles, rng, 1 if stage == "enkf" else None)
+            if state.particles is not None:  # a predicted mixture exists: innovation gate
+                gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, self.sensor, particles, cr.labels)
+                gated = self._gated(state, meas.t_s, k, stage, gate.d2_min, n_lost, t_start)
+                if gated is not None:
+                    return gated
+                info_extra["gate_d2"] = gate.d2_min
             post, log_l = pgm1_update(cr.mixture, meas, self.sensor, variant=cfg.pgm1_variant if stage == "pgm1" else "enkf",
                                       particles=particles, labels=cr.labels)
             new_particles, labels = post.sample(cfg.n_particles, rng, return_labels=True)
             with np.errstate(divide="ignore"):
                 log_ev = float(logsumexp(np.log(cr.mixture.weights) + log_l))
             new = FilterState(meas.t_s, k, new_particles, labels, post, state.characteristics_fused)
-            info_extra = dict(log_evidence=log_ev)
+            info_extra = dict(log_evidence=log_ev, gate_d2=info_extra.get("gate_d2"))
         elif stage == "ukf":
             if state.mixture is None:
                 raise RuntimeError("the UKF stage needs a previous estimate")
             mean, cov = state.mixture.moment_match()
             mean_p, cov_p = self._ukf_predict(mean, cov, state.t_s, meas.t_s)
-            m_post, P_post, log_l, _, _ = kalman_update_gaussian(
+            m_post, P_post, log_l, nu, Pzz = kalman_update_gaussian(
                 mean_p, cov_p, meas, self.sensor, "ukf", ukf_params=(cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa))
+            d2 = float(nu @ np.linalg.solve(Pzz, nu))
+            gated = self._gated(state, meas.t_s, k, stage, d2, self._ukf_lost, t_start)
+            if gated is not None:
+                return gated
             post = GaussianMixture.from_components([1.0], m_post[None], P_post[None], regularize=True)
             new_particles, labels = post.sample(cfg.n_particles, rng, return_labels=True)
             new = FilterState(meas.t_s, k, new_particles, labels, post, state.characteristics_fused)
-            info_extra = dict(log_evidence=log_l)
+            info_extra = dict(log_evidence=log_l, gate_d2=d2)
             n_lost = self._ukf_lost
         else:  # pragma: no cover - stage_for covers every method
             raise RuntimeError(f"unhandled stage {stage}")
@@ -296,6 +328,16 @@ class Filter:
             new, frac = self.fuse_characteristics(new, bounds.subset(cfg.fuse), rng)
             info = replace(info, fused=cfg.fuse, fused_fraction=frac, n_components=new.mixture.n_components)
         return new, replace(info, runtime_s=time.perf_counter() - t_start)
+
+    def _gated(self, state: FilterState, t_s: float, k: int, stage: str, d2: float, n_lost: int,
+               t_start: float) -> tuple[FilterState, StepInfo] | None:
+        """``(state, info)`` refusing the observation when the gate is on and d2 exceeds it; else None."""
+        p = self.config.gate_probability
+        if p <= 0.0 or (math.isfinite(d2) and d2 <= gate_threshold(p)):
+            return None
+        n_comp = state.mixture.n_components if state.mixture is not None else 0
+        return state, StepInfo(t_s, k, stage, n_comp,
+                               time.perf_counter() - t_start, n_lost=n_lost, gate_d2=d2, gated=True)
 
     # ------------------------------------------------------------------------------------
     def fuse_characteristics(self, state: FilterState, bounds: CharacteristicBounds,
@@ -312,7 +354,7 @@ class Filter:
         inside = bounds.indicator(state.particles, state.t_s, self.sensor.site, self.sensor.model)
         frac_total = float(inside.mean())
         if not inside.any():
-            raise RuntimeError("no particle satisfies the characteristic bounds: refusing to fuse them")
+            raise BoundsInconsistent("no particle satisfies the characteristic bounds: refusing to fuse them")
         weights, means, covs, parts = [], [], [], []
         old_w = state.mixture.weights
         for i in np.unique(state.labels):
@@ -329,7 +371,7 @@ class Filter:
             covs.append(cr.mixture.covs)
             parts.append((w_i, state.particles[keep], cr.labels))
         if not weights:
-            raise RuntimeError("too few particles inside the characteristic bounds to fuse them")
+            raise BoundsInconsistent("too few particles inside the characteristic bounds to fuse them")
         post = GaussianMixture.from_components(np.concatenate(weights), np.concatenate(means), np.concatenate(covs),
                                                regularize=True)
         w = np.array([p[0] for p in parts])

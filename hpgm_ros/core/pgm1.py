@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from hpgm_ros.core.faults import CustodyLost
 from hpgm_ros.core.measurements import AzElModel, wrap_angle
 from hpgm_ros.core.mixture import GaussianMixture, regularize_covariance
 from hpgm_ros.core.pgm2 import AnglesMeasurement
@@ -146,7 +147,7 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AzElMod
     with np.errstate(divide="ignore"):
         log_w = np.log(prior.weights) + log_l  # a zero prior weight stays zero
     if not np.any(np.isfinite(log_w)):
-        raise RuntimeError("PGM-I: every component has zero likelihood")
+        raise CustodyLost("PGM-I: every component has zero likelihood")
     w = np.exp(log_w - np.max(log_w))
     covs = regularize_covariance(covs)
     post = GaussianMixture.from_components(w / w.sum(), means, covs, regularize=True)

@@ -35,6 +35,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from hpgm_ros.core.clustering import cluster_particles
+from hpgm_ros.core.faults import BoundsInconsistent, CustodyLost, NumericalFault
 from hpgm_ros.core.frames import eci_to_enu_matrix
 from hpgm_ros.core.los import LineOfSight, box_los_proposal, gaussian_los_proposal
 from hpgm_ros.core.mcmc import run_chains
@@ -370,8 +371,16 @@ def pgm2_update(
     usable = np.isfinite(log_post) & np.array(
         [p.samples.shape[0] >= min_distinct and np.unique(p.samples, axis=0).shape[0] >= min_distinct for p in posts])
     if not np.any(usable):
-        raise RuntimeError("PGM-II: every component has zero likelihood (no sample consistent with the "
-                           "measurement and bounds); the estimate has lost the target")
+        inside = np.array([p.log_l_indicator for p in posts]) > -np.inf
+        if indicator is not None and not np.any(inside):
+            raise BoundsInconsistent("PGM-II: no sample consistent with the measurement satisfies the "
+                                     "characteristic bounds (fraction inside 0 for every component)")
+        if np.any(np.isfinite(log_post)):
+            raise NumericalFault(f"PGM-II: every ensemble with a finite likelihood has fewer than {min_distinct} "
+                                 "distinct samples (zero MCMC acceptance with too few chains?); cannot fit "
+                                 "6-D covariances")
+        raise CustodyLost("PGM-II: every component has zero likelihood (no sample consistent with the "
+                          "measurement and bounds); the estimate has lost the target")
     log_post = np.where(usable, log_post, -np.inf)
     log_evidence = float(logsumexp(log_post))
     log_post = log_post - log_evidence

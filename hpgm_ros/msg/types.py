@@ -60,7 +60,7 @@ ENU_TRACE_RTOL = 1e-6
 
 # --------------------------------------------------------------------------- checkers
 def _err(owner: str, name: str, text: str) -> MessageError:
-    return MessageError(f"{owner}.{name}: {text}")
+    return MessageError(f"{owner}.{name}: {text}", field=name, kind="value")
 
 
 def _float(owner: str, name: str, value, *, allow_nan: bool = False, allow_inf: bool = False) -> float:

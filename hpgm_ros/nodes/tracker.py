@@ -44,6 +44,8 @@ import numpy as np
 from rclpy.node import Node
 
 from hpgm_ros.core import metrics
+from hpgm_ros.core.custody import CustodyConfig, CustodyState, guarded_update
+from hpgm_ros.core.gating import gate_threshold
 from hpgm_ros.core.frames import eci_to_enu_matrix
 from hpgm_ros.core.hpgm import METHODS, Filter, FilterConfig, FilterState, StepInfo
 from hpgm_ros.core.measurements import AzElModel
@@ -81,6 +83,14 @@ from hpgm_ros.msg import (
     enu_sigmas,
 )
 from hpgm_ros.nodes.characteristics import from_message
+from hpgm_ros.nodes.validation import (
+    BOUNDS_REASONS,
+    OBSERVATION_REASONS,
+    bounds_reason,
+    check_bounds_frames,
+    check_observation,
+    observation_reason,
+)
 from hpgm_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     ECI_FRAME_ID,
@@ -155,6 +165,21 @@ PARAMETERS = [
               0.1, 100.0),
     ParamSpec("stale_after_s", 0.0, "Diagnostics report STALE when no update for this long, wall s (0 = off).",
               0.0, 1e6),
+    # ---- validation, gating and custody (docs/NODES.md, "Validation, gating and custody")
+    ParamSpec("gate_probability", 0.9999,
+              "Innovation gate of the PGM-I stage: refuse an observation whose smallest component d2 exceeds the "
+              "chi-square(2) quantile of this probability (0.9999 -> d2 > 18.4); 0 = no gate.",
+              0.0, 0.999999999, True),
+    ParamSpec("custody_loss_streak", 3,
+              "Consecutive unusable observations (gated or numerical fault) that declare custody lost and "
+              "re-initialise from the uniform prior with the last one; 0 = never.", 0, 1000, True),
+    ParamSpec("duplicate_tolerance_s", 1e-3,
+              "An observation within this many s of the epoch of the last observation used or gated is a "
+              "duplicate, s.", 0.0, 3600.0),
+    ParamSpec("sigma_min_arcsec", 1e-3, "Smallest accepted observation sigma (az or el), arcsec.", 0.0, 3600.0),
+    ParamSpec("sigma_max_arcsec", 3600.0, "Largest accepted observation sigma (az or el), arcsec.", 1e-6, 648000.0),
+    ParamSpec("epoch_window_s", 1e9,
+              "Largest |epoch - epoch_utc| accepted, s (refuses unset stamps, e.g. 1970).", 1.0, 1e10),
 ]
 
 
@@ -165,7 +190,7 @@ def filter_config_from(p: dict) -> FilterConfig:
         min_points=p["min_points"], pgm1_variant=p["pgm1_variant"],
         pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=p["chains"], burn_in=p["burn_in"]), min_points=p["min_points"]),
         prior_position_km=p["prior_position_km"], prior_velocity_km_s=p["prior_velocity_km_s"],
-        fuse=tuple(p["fuse"]), fuse_order=p["fuse_order"])
+        fuse=tuple(p["fuse"]), fuse_order=p["fuse_order"], gate_probability=p.get("gate_probability", 0.0))
 
 
 #: Persistence parameters (docs/NODES.md, "Persistence and restarts").
@@ -281,6 +306,7 @@ class TrackerNode(Node):
         self._last_update_wall: float | None = None
         self._busy = False
         self._stop = False
+        self._init_validation()
         self._init_persistence()
 
         self.pub_summary = self.create_publisher(carrier_type("PosteriorSummary"), TOPIC_POSTERIOR, LATCHED_QOS)
@@ -320,11 +346,12 @@ class TrackerNode(Node):
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------------- subscriptions
-    def _reject(self, why: str) -> None:
+    def _reject(self, why: str, reason: str = "contract") -> None:
         with self._lock:
             self.n_rejected += 1
-            self.last_reject = why
-        self.get_logger().warning(f"observation rejected: {why}")
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            self.last_reject = f"{reason}: {why}"
+        self.get_logger().warning(f"observation rejected ({reason}): {why}")
 
     def _on_observation(self, msg) -> None:
         with self._lock:
@@ -332,13 +359,14 @@ class TrackerNode(Node):
         try:
             ob = decode_angles_observation(msg)
         except MessageError as exc:
-            self._reject(str(exc))
+            self._reject(str(exc), observation_reason(exc))
             return
-        tol = self.params["site_tolerance_deg"]
-        if (abs(ob.site_lat_deg - self.site.lat_deg) > tol or abs(ob.site_lon_deg - self.site.lon_deg) > tol
-                or abs(ob.site_height_m - self.site.h_m) > 1.0):
-            self._reject(f"site ({ob.site_lat_deg}, {ob.site_lon_deg}, {ob.site_height_m} m) is not the tracker's "
-                         f"site ({self.site.lat_deg}, {self.site.lon_deg}, {self.site.h_m} m); set site_* parameters")
+        p = self.params
+        bad = check_observation(ob, site_frame=self.site_frame, site=self.site, site_tolerance_deg=p["site_tolerance_deg"],
+                                sigma_min_arcsec=p["sigma_min_arcsec"], sigma_max_arcsec=p["sigma_max_arcsec"],
+                                epoch_unix_s=self._epoch_unix, epoch_window_s=p["epoch_window_s"])
+        if bad is not None:
+            self._reject(bad[1], bad[0])
             return
         t_s = ob.stamp - self._epoch_unix
         meas = AnglesMeasurement(t_s, np.array([ob.az_rad, ob.el_rad]), np.array([ob.sigma_az_rad, ob.sigma_el_rad]))
@@ -360,15 +388,21 @@ class TrackerNode(Node):
 
     def _on_bounds(self, msg) -> None:
         try:
-            bounds = from_message(decode_characteristic_bounds(msg))
+            decoded = decode_characteristic_bounds(msg)
+            bad = check_bounds_frames(decoded, self.site_frame)
+            if bad is not None:
+                self._reject_bounds(bad[1], bad[0])
+                return
+            bounds = from_message(decoded)
         except (MessageError, ValueError) as exc:
-            self.get_logger().warning(f"characteristic bounds ignored: {exc}")
+            self._reject_bounds(str(exc), bounds_reason(exc))
             return
         missing = [n for n in self.config.fuse if n not in bounds.names]
+        if missing:
+            self._reject_bounds(f"they lack {missing} (fuse = {list(self.config.fuse)})", "missing")
         with self._lock:
             self.n_bounds_received += 1
             if missing:
-                self.get_logger().warning(f"characteristic bounds lack {missing} (fuse = {list(self.config.fuse)}); ignored")
                 return
             if self.fused_at is not None:
                 self.get_logger().info("characteristic bounds received after fusing them; ignored (fused once)")
@@ -419,6 +453,8 @@ class TrackerNode(Node):
 
     def _process(self, t_s: float, stamp: float, meas: AnglesMeasurement) -> None:
         st = self.state
+        if self._is_duplicate(t_s):
+            return
         if st.t_s is not None and t_s < st.t_s:
             jump = self.params["reset_on_time_jump_s"]
             if jump > 0 and st.t_s - t_s > jump:
@@ -426,12 +462,16 @@ class TrackerNode(Node):
                 with self._lock:
                     self.fused_at = None
                 st = self.filter.initial_state()
+                self._reset_custody_on_time_jump()
             else:
-                self._reject(f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)")
+                self._reject(f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)", "old")
                 return
         with self._lock:
             bounds = self.bounds if self.config.fuse and self.fused_at is None else None
-        new, info = self.filter.update(st, meas, self.rng, bounds=bounds)
+        step = self._guarded_update(st, meas, bounds)
+        if step is None:
+            return
+        new, info = step
         self.state = new
         if info.fused:
             with self._lock:
@@ -526,7 +566,7 @@ class TrackerNode(Node):
         statuses = [
             diagnostic_status(name, "observations", obs_level, obs_msg,
                               {"queue_depth": depth, "received": received, "updates": n_up, "rejected": rejected,
-                               "failed": failed, "publishers": n_pub}),
+                               "failed": failed, "publishers": n_pub, **self._rejection_values()}),
             diagnostic_status(name, "filter", f_level, f_msg,
                               {"method": self.config.method, "particles": self.config.n_particles,
                                "updates": n_up, "stage": last.info.stage if last else "prior",
@@ -548,6 +588,7 @@ class TrackerNode(Node):
                                           {"received": n_truth, "last_nees": last.nees if last else math.nan,
                                            "last_truth_hpd": last.truth_hpd if last else math.nan}))
         statuses.append(self._persistence_status(name))
+        statuses.append(self._custody_status(name))
         self.pub_diag.publish(diagnostic_array(self, statuses))
 
     # ---------------------------------------------------------------------- persistence
@@ -750,6 +791,95 @@ class TrackerNode(Node):
             "saved_update": last.get("update", -1), "save_bytes": last.get("bytes", 0),
             "save_ms": last.get("seconds", math.nan) * 1e3, "save_failures": failed_s,
             "journal_failures": failed_j, "journal_pending": len(self.journal), "duplicates": dup})
+
+    # ---------------------------------------------------------------------- validation, gating, custody
+    def _init_validation(self) -> None:
+        """Counters and custody bookkeeping (docs/NODES.md, "Validation, gating and custody")."""
+        self.rejected: dict[str, int] = {r: 0 for r in OBSERVATION_REASONS}
+        self.bounds_rejected: dict[str, int] = {r: 0 for r in BOUNDS_REASONS}
+        self.last_bounds_reject = ""
+        self.custody_config = CustodyConfig(max_streak=self.params["custody_loss_streak"])
+        self.custody = CustodyState()
+        self.last_custody_loss = ""
+        self.reacquiring = False  # custody was lost and the filter has not yet left PGM-II again
+        self.last_gate_d2 = math.nan
+        self._last_seen_t: float | None = None  # epoch of the last observation used or gated
+
+    def _reject_bounds(self, why: str, reason: str) -> None:
+        with self._lock:
+            self.bounds_rejected[reason] = self.bounds_rejected.get(reason, 0) + 1
+            self.last_bounds_reject = f"{reason}: {why}"
+        self.get_logger().warning(f"characteristic bounds rejected ({reason}): {why}")
+
+    def _is_duplicate(self, t_s: float) -> bool:
+        """Same epoch (within duplicate_tolerance_s) as the last observation used or gated: rejected."""
+        last = self._last_seen_t
+        if last is None or abs(t_s - last) > self.params["duplicate_tolerance_s"]:
+            return False
+        self._reject(f"epoch t = {t_s:.6f} s repeats the epoch of the last observation processed ({last:.6f} s)",
+                     "duplicate")
+        return True
+
+    def _reset_custody_on_time_jump(self) -> None:
+        with self._lock:
+            self.custody = CustodyState(resets=self.custody.resets, last_loss=self.custody.last_loss)
+            self.reacquiring = False
+            self._last_seen_t = None
+
+    def _guarded_update(self, st: FilterState, meas: AnglesMeasurement, bounds):
+        """Filter.update under the gate and custody policy; (new state, info) to commit, or None."""
+        with self._lock:
+            reinit_bounds = self.bounds if self.config.fuse else None
+            custody = self.custody
+        step = guarded_update(self.filter, st, meas, self.rng, custody, self.custody_config,
+                              bounds=bounds, reinit_bounds=reinit_bounds)
+        with self._lock:
+            self.custody = step.custody
+            self._last_seen_t = meas.t_s
+            if step.info is not None and step.info.gate_d2 is not None:
+                self.last_gate_d2 = float(step.info.gate_d2)
+        if step.bounds_refused:
+            with self._lock:
+                self.bounds = None  # never retried; new bounds may still arrive
+            self._reject_bounds(step.bounds_refused, "inconsistent")
+        if step.outcome in ("gated", "refused"):
+            self._reject(f"t = {meas.t_s:.3f} s: {step.message}", step.reason)
+            return None
+        if step.reason == "custody":
+            self.get_logger().error(step.message)
+            with self._lock:
+                self.fused_at = None
+                self.reacquiring = True
+                self.last_custody_loss = step.message
+            if step.outcome == "reset":
+                self.state = step.state
+                return None
+        if self.reacquiring and step.state.n_updates > self.config.n_pgm2:
+            with self._lock:
+                self.reacquiring = False
+        return step.state, step.info
+
+    def _rejection_values(self) -> dict:
+        with self._lock:
+            out = {f"rejected_{k}": v for k, v in self.rejected.items()}
+            out.update({f"bounds_rejected_{k}": v for k, v in self.bounds_rejected.items()})
+            out["bounds_rejected"] = sum(self.bounds_rejected.values())
+        return out
+
+    def _custody_status(self, name: str):
+        with self._lock:
+            c, lost, reacq, d2 = self.custody, self.last_custody_loss, self.reacquiring, self.last_gate_d2
+        p = self.params["gate_probability"]
+        if reacq:
+            level, text = "ERROR", f"custody lost, re-acquiring from the uniform prior: {lost}"
+        elif c.streak:
+            level, text = "WARN", f"{c.streak} unusable observation(s) in a row (custody lost at {self.custody_config.max_streak})"
+        else:
+            level, text = "OK", "tracking" if self.history else "no estimate yet"
+        return diagnostic_status(name, "custody", level, text, {
+            "custody_resets": c.resets, "unusable_streak": c.streak, "custody_loss_streak": self.custody_config.max_streak,
+            "gate_probability": p, "gate_threshold_d2": gate_threshold(p) if p > 0 else math.inf,
+            "last_gate_d2": d2, "last_loss": c.last_loss})
 
     # ---------------------------------------------------------------------- shutdown
     def close(self) -> None:

@@ -1,0 +1,162 @@
+"""Custody of the target: one filter step that never raises on a bad observation or a fault.
+
+:func:`guarded_update` wraps :meth:`hpgm_ros.core.hpgm.Filter.update` with the policies of the
+tracker (docs/NODES.md, "Validation, gating and custody"):
+
+=============================  ================================================================
+what happened                  outcome
+=============================  ================================================================
+update succeeded               ``updated``: the new estimate; the unusable streak restarts at 0
+gate refused the observation   ``gated``: the estimate is unchanged (nothing propagated is
+                               committed); streak + 1
+numerical fault                ``refused``: degenerate ensemble, covariance not positive
+(NumericalFault, ValueError,   definite, zero MCMC acceptance, ...: the estimate is unchanged;
+LinAlgError, FloatingPoint)    streak + 1
+bounds inconsistent            the bounds are refused (``bounds_refused`` says why) and the
+                               same observation is fused without them
+custody lost                   ``reinitialised``: the estimate restarts from the uniform prior
+(CustodyLost, or the streak    box and the observation that triggered the loss is its first
+reaches ``max_streak``)        PGM-II update (so the filter re-acquires through PGM-II);
+                               ``custody.resets`` + 1.  If even that update fails the outcome is
+                               ``reset``: the state is the prior, the next observation starts it
+=============================  ================================================================
+
+"Negligible likelihood" of every component is what the gate measures (d2 of the best component
+above the chi-square threshold); an exactly zero likelihood (``CustodyLost`` from PGM-I/II) or
+a propagation that loses the particles is custody loss at once.  The observations of the
+unusable streak are not re-used for the re-initialisation (they may be what caused the loss);
+only the one that completed the streak is.
+
+Pure Python/numpy; the state objects are immutable, so the caller simply keeps the returned
+``GuardedStep.state``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from hpgm_ros.core.faults import BoundsInconsistent, CustodyLost, NumericalFault
+from hpgm_ros.core.hpgm import Filter, FilterState, StepInfo
+
+__all__ = ["OUTCOMES", "CustodyConfig", "CustodyState", "GuardedStep", "guarded_update"]
+
+OUTCOMES = ("updated", "gated", "refused", "reinitialised", "reset")
+#: Exceptions of an update treated as a numerical fault (the observation is refused).
+NUMERICAL_ERRORS = (NumericalFault, ValueError, np.linalg.LinAlgError, FloatingPointError, ZeroDivisionError)
+
+
+@dataclass(frozen=True)
+class CustodyConfig:
+    """``max_streak``: consecutive unusable observations (gated or refused by a numerical fault)
+    after which custody is declared lost and the filter re-initialised; 0 = never."""
+
+    max_streak: int = 3
+
+    def __post_init__(self) -> None:
+        if int(self.max_streak) != self.max_streak or self.max_streak < 0:
+            raise ValueError(f"max_streak must be a non-negative integer, got {self.max_streak}")
+
+
+@dataclass(frozen=True)
+class CustodyState:
+    """``streak``: consecutive unusable observations; ``resets``: custody losses so far;
+    ``last_loss``: why custody was last lost ("" = never)."""
+
+    streak: int = 0
+    resets: int = 0
+    last_loss: str = ""
+
+
+@dataclass(frozen=True)
+class GuardedStep:
+    """Result of :func:`guarded_update`.
+
+    Attributes
+    ----------
+    outcome : one of :data:`OUTCOMES`.
+    state : the estimate to keep (the input state for ``gated`` / ``refused``).
+    info : the StepInfo of the update (``gated``: the gate's; None for ``refused`` / ``reset``).
+    custody : the new custody bookkeeping.
+    reason : "" (updated), "gated", "numerical" or "custody".
+    message : one line saying what happened and why ("" when updated).
+    bounds_refused : why characteristic bounds were refused at this step ("" = not refused).
+    """
+
+    outcome: str
+    state: FilterState
+    info: StepInfo | None
+    custody: CustodyState
+    reason: str = ""
+    message: str = ""
+    bounds_refused: str = ""
+
+    @property
+    def committed(self) -> bool:
+        """True when ``state`` is a new estimate (updated or re-initialised)."""
+        return self.outcome in ("updated", "reinitialised")
+
+
+def _update(filt: Filter, state: FilterState, meas, rng, bounds):
+    """``Filter.update``; bounds that no particle satisfies are refused and the update repeated without them."""
+    try:
+        new, info = filt.update(state, meas, rng, bounds=bounds)
+        return new, info, ""
+    except BoundsInconsistent as exc:
+        new, info = filt.update(state, meas, rng, bounds=bounds, use_bounds=False)
+        return new, info, str(exc)
+
+
+def _reinitialise(filt: Filter, meas, rng, custody: CustodyState, why: str, bounds, bounds_msg: str) -> GuardedStep:
+    lost = CustodyState(streak=0, resets=custody.resets + 1, last_loss=why)
+    fresh = filt.initial_state()
+    try:
+        new, info, msg = _update(filt, fresh, meas, rng, bounds)
+    except (CustodyLost, *NUMERICAL_ERRORS) as exc:
+        return GuardedStep("reset", fresh, None, lost, "custody",
+                           f"custody lost ({why}); re-initialising with this observation failed too "
+                           f"({type(exc).__name__}: {exc}): back to the uniform prior", bounds_msg)
+    return GuardedStep("reinitialised", new, info, lost, "custody",
+                       f"custody lost ({why}): re-initialised from the uniform prior with this observation "
+                       f"({info.stage})", msg or bounds_msg)
+
+
+def guarded_update(filt: Filter, state: FilterState, meas, rng: np.random.Generator,
+                   custody: CustodyState = CustodyState(), config: CustodyConfig = CustodyConfig(), *,
+                   bounds=None, reinit_bounds=None) -> GuardedStep:
+    """One filter step under the custody policy (module docstring); never raises for a fault.
+
+    Parameters
+    ----------
+    filt, state, meas, rng : as :meth:`Filter.update` (``meas`` an AnglesMeasurement).
+    custody, config : bookkeeping so far and the policy.
+    bounds : characteristic bounds to fuse at this update (None: the filter's own, if any).
+    reinit_bounds : bounds to fuse when custody is lost and the filter restarts from the prior.
+
+    Raises
+    ------
+    ValueError
+        Only for an observation older than the estimate (the caller's ordering policy decides
+        about those before calling).
+    """
+    if state.t_s is not None and meas.t_s < state.t_s:
+        raise ValueError(f"observation epoch {meas.t_s} s is older than the estimate ({state.t_s} s)")
+    try:
+        new, info, bounds_msg = _update(filt, state, meas, rng, bounds)
+    except CustodyLost as exc:
+        return _reinitialise(filt, meas, rng, custody, str(exc), reinit_bounds, "")
+    except NUMERICAL_ERRORS as exc:
+        streak = custody.streak + 1
+        why = f"numerical fault: {type(exc).__name__}: {exc}"
+        if config.max_streak and streak >= config.max_streak:
+            return _reinitialise(filt, meas, rng, custody, f"{streak} consecutive unusable observations, last a {why}",
+                                 reinit_bounds, "")
+        return GuardedStep("refused", state, None, replace(custody, streak=streak), "numerical", why)
+    if info.gated:
+        streak = custody.streak + 1
+        why = f"innovation d2 = {info.gate_d2:.4g} above the gate"
+        if config.max_streak and streak >= config.max_streak:
+            return _reinitialise(filt, meas, rng, custody, f"{streak} consecutive gated observations, last {why}",
+                                 reinit_bounds, bounds_msg)
+        return GuardedStep("gated", state, info, replace(custody, streak=streak), "gated", why, bounds_msg)
+    return GuardedStep("updated", new, info, replace(custody, streak=0), "", "", bounds_msg)
