@@ -137,6 +137,9 @@ def _format_value(cls: type, name: str, value) -> str:
 
 
 def _parse_float(owner: str, key: str, text: str) -> float:
+    # float() also reads "1_000" (PEP 515 underscores), which no writer of the layout produces
+    if not isinstance(text, str) or "_" in text:
+        raise MessageError(f"{owner}.{key}: value {text!r} is not a number (Python repr text expected)")
     try:
         return float(text)
     except (TypeError, ValueError):
@@ -150,6 +153,8 @@ def _parse_value(owner: str, cls: type, key: str, text: str):
     if kind == "float":
         return _parse_float(owner, key, text)
     if kind == "int":
+        if "_" in text:
+            raise MessageError(f"{owner}.{key}: value {text!r} is not a decimal integer")
         try:
             return int(text.strip(), 10)
         except (TypeError, ValueError):
@@ -211,6 +216,10 @@ def _statuses(msg, what: str) -> list:
 
 def _values(status, owner: str, cls: type, keys: tuple[str, ...]) -> dict:
     """KeyValues of one status -> {key: parsed value}, after the schema and layout checks."""
+    level = status.level
+    if (level if isinstance(level, int) else int.from_bytes(bytes(level), "little")) != 0:
+        raise MessageError(f"{owner}: status {status.name!r} has level {bytes(level)!r}; an hpgm_ros carrier "
+                           "is always level OK (0)")
     raw: dict[str, str] = {}
     for kv in status.values:
         if kv.key in raw:

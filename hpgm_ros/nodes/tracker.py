@@ -453,7 +453,7 @@ class TrackerNode(Node):
 
     def _process(self, t_s: float, stamp: float, meas: AnglesMeasurement) -> None:
         st = self.state
-        if self._is_duplicate(t_s):
+        if self._is_duplicate(t_s, meas):
             return
         if st.t_s is not None and t_s < st.t_s:
             jump = self.params["reset_on_time_jump_s"]
@@ -803,7 +803,7 @@ class TrackerNode(Node):
         self.last_custody_loss = ""
         self.reacquiring = False  # custody was lost and the filter has not yet left PGM-II again
         self.last_gate_d2 = math.nan
-        self._last_seen_t: float | None = None  # epoch of the last observation used or gated
+        self._last_refused: tuple[float, np.ndarray] | None = None  # (t_s, z) of the last gated/refused one
 
     def _reject_bounds(self, why: str, reason: str) -> None:
         with self._lock:
@@ -811,20 +811,26 @@ class TrackerNode(Node):
             self.last_bounds_reject = f"{reason}: {why}"
         self.get_logger().warning(f"characteristic bounds rejected ({reason}): {why}")
 
-    def _is_duplicate(self, t_s: float) -> bool:
-        """Same epoch (within duplicate_tolerance_s) as the last observation used or gated: rejected."""
-        last = self._last_seen_t
-        if last is None or abs(t_s - last) > self.params["duplicate_tolerance_s"]:
-            return False
-        self._reject(f"epoch t = {t_s:.6f} s repeats the epoch of the last observation processed ({last:.6f} s)",
-                     "duplicate")
-        return True
+    def _is_duplicate(self, t_s: float, meas: AnglesMeasurement) -> bool:
+        """An epoch already fused (within duplicate_tolerance_s of the estimate's), or the same epoch and
+        angles as the last observation the gate or a fault refused: rejected as a duplicate."""
+        tol = self.params["duplicate_tolerance_s"]
+        fused_t = self.state.t_s
+        if fused_t is not None and abs(t_s - fused_t) <= tol:
+            self._reject(f"epoch t = {t_s:.6f} s is the epoch already fused ({fused_t:.6f} s)", "duplicate")
+            return True
+        last = self._last_refused
+        if last is not None and abs(t_s - last[0]) <= tol and np.allclose(meas.z, last[1], rtol=0.0, atol=1e-12):
+            self._reject(f"epoch t = {t_s:.6f} s and angles repeat the observation refused at {last[0]:.6f} s",
+                         "duplicate")
+            return True
+        return False
 
     def _reset_custody_on_time_jump(self) -> None:
         with self._lock:
             self.custody = CustodyState(resets=self.custody.resets, last_loss=self.custody.last_loss)
             self.reacquiring = False
-            self._last_seen_t = None
+            self._last_refused = None
 
     def _guarded_update(self, st: FilterState, meas: AnglesMeasurement, bounds):
         """Filter.update under the gate and custody policy; (new state, info) to commit, or None."""
@@ -835,7 +841,8 @@ class TrackerNode(Node):
                               bounds=bounds, reinit_bounds=reinit_bounds)
         with self._lock:
             self.custody = step.custody
-            self._last_seen_t = meas.t_s
+            if not step.committed:
+                self._last_refused = (meas.t_s, np.array(meas.z))
             if step.info is not None and step.info.gate_d2 is not None:
                 self.last_gate_d2 = float(step.info.gate_d2)
         if step.bounds_refused:

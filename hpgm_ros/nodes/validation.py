@@ -28,8 +28,9 @@ reason                    refused when
                           other content error (negative stamp, empty frame_id, site latitude
                           outside [-90, 90])
 ``old``                   the epoch is older than the estimate (beyond the reorder window)
-``duplicate``             the epoch is within ``duplicate_tolerance_s`` of the last observation
-                          the filter used or gated
+``duplicate``             the epoch is within ``duplicate_tolerance_s`` of the epoch already
+                          fused (the estimate's), or it repeats epoch and angles of the last
+                          observation the gate (or a fault) refused
 ``gated``                 the innovation gate refused it (another object, an outlier)
 ``numerical``             the update hit a numerical fault; the estimate was kept
 ========================  ==========================================================================
@@ -80,7 +81,7 @@ def bounds_reason(exc: Exception) -> str:
     """Reason code of characteristic bounds the decoder (or the core) refused."""
     field = getattr(exc, "field", None)
     if isinstance(exc, MessageError) and exc.kind == "value":
-        if field == "lower":
+        if field == "lower" and "> upper" in str(exc):
             return "order"
         if field == "quantity" or (field == "bounds" and "appears twice" in str(exc)):
             return "quantity"
