@@ -16,6 +16,13 @@ What happens when
   once: at the first update if they have arrived by then (inside the PGM-II update, paper
   section 4.3), otherwise at the next update after they arrive, on that update's posterior
   ensemble (:meth:`Filter.fuse_characteristics`). Bounds received after fusing are ignored.
+* Validation, gating and custody (docs/NODES.md): every refused observation or set of bounds is
+  one warning and one count under its reason (:mod:`hpgm_ros.nodes.validation`) in the
+  "observations" status; duplicates (an epoch already fused) are refused; in PGM-I the
+  innovation gate (``gate_probability``) refuses observations of another object without touching
+  the estimate; ``custody_loss_streak`` unusable observations in a row, or an estimate that
+  explains nothing, lose custody (a "custody" status, ERROR) and re-initialise from the uniform
+  prior with PGM-II (:func:`hpgm_ros.core.custody.guarded_update`).
 * The truth (``hpgm/truth``, evaluation only) is matched to an update by its epoch; with it
   ``hpgm/posterior/info`` carries NEES and the truth's HPD level, otherwise NaN.
 * With ``state_file`` set, every accepted observation is journaled (fsync'd) before it is
