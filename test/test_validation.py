@@ -185,6 +185,18 @@ def test_boundary_refusals_are_counted_by_reason_and_leave_the_estimate(tracker,
     assert tracker.queue_depth == 0 and tracker.state is state
 
 
+def test_an_empty_sigma_range_is_refused_at_runtime(tracker):
+    from rclpy.parameter import Parameter
+
+    assert tracker.set_parameters([Parameter("sigma_max_arcsec", value=60.0)])[0].successful
+    assert tracker.params["sigma_max_arcsec"] == 60.0
+    res = tracker.set_parameters([Parameter("sigma_min_arcsec", value=100.0)])
+    assert not res[0].successful and "sigma_max_arcsec" in res[0].reason
+    assert tracker.params["sigma_min_arcsec"] == pytest.approx(1e-3)
+    assert tracker.get_parameter("sigma_min_arcsec").value == pytest.approx(1e-3)
+    assert tracker.set_parameters([Parameter("sigma_max_arcsec", value=3600.0)])[0].successful
+
+
 def test_every_reason_is_a_diagnostics_key(tracker):
     values = tracker._rejection_values()
     assert {f"rejected_{r}" for r in OBSERVATION_REASONS} | {f"bounds_rejected_{r}" for r in BOUNDS_REASONS} \
@@ -319,6 +331,7 @@ BOUNDS_CASES = [
     ("range in m", lambda: _bounds_carrier([_range()], values={(0, "unit"): "m"}), "units"),
     ("energy in J", lambda: _bounds_carrier([_range(), _energy()], values={(1, "unit"): "J"}), "units"),
     ("range for another site", lambda: _bounds_carrier([_range(frame="paris_enu")]), "frame"),
+    ("computed for another site", lambda: _bounds_carrier([_range()], frame_id="paris_enu"), "frame"),
     ("no range (fuse = range)", lambda: _bounds_carrier([_energy()]), "missing"),
     ("schema version 7", lambda: _bounds_carrier([_range()], values={(0, "schema_version"): "7"}), "contract"),
     ("lower NaN", lambda: _bounds_carrier([_range()], values={(0, "lower"): "[nan]"}), "contract"),

@@ -335,6 +335,7 @@ class TrackerNode(Node):
         self.sub_truth = self.create_subscription(Odometry, TOPIC_TRUTH, self._on_truth, TRUTH_QOS)
         self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
         self.add_on_set_parameters_callback(self._on_set)
+        self.add_on_set_parameters_callback(self._on_set_validation)  # runs before _on_set (rclpy prepends)
         self._worker = threading.Thread(target=self._work, name=f"{node_name}-filter", daemon=True)
         self._worker.start()
         self.get_logger().info(
@@ -811,6 +812,24 @@ class TrackerNode(Node):
         self.reacquiring = False  # custody was lost and the filter has not yet left PGM-II again
         self.last_gate_d2 = math.nan
         self._last_refused: tuple[float, np.ndarray] | None = None  # (t_s, z) of the last gated/refused one
+        self._check_sigma_range(self.params)
+
+    @staticmethod
+    def _check_sigma_range(p: dict) -> None:
+        if p["sigma_min_arcsec"] > p["sigma_max_arcsec"]:
+            raise ValueError(f"sigma_min_arcsec = {p['sigma_min_arcsec']} > sigma_max_arcsec = "
+                             f"{p['sigma_max_arcsec']}: every observation would be refused")
+
+    def _on_set_validation(self, params):
+        """Refuse a runtime change that makes the sigma range empty."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        trial = dict(self.params, **{prm.name: prm.value for prm in params})
+        try:
+            self._check_sigma_range(trial)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
 
     def _reject_bounds(self, why: str, reason: str) -> None:
         with self._lock:

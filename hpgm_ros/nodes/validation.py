@@ -36,8 +36,8 @@ reason                    refused when
 ========================  ==========================================================================
 
 Bounds reasons: ``order`` (lower > upper), ``quantity`` (unknown quantity, or one repeated),
-``units`` (the unit is not the quantity's), ``frame`` (range/rates not for the tracker's site
-frame), ``missing`` (lacks a quantity named in ``fuse``), ``inconsistent`` (no particle
+``units`` (the unit is not the quantity's), ``frame`` (header.frame_id, or the frame of range /
+rates, is not the tracker's site frame), ``missing`` (lacks a quantity named in ``fuse``), ``inconsistent`` (no particle
 satisfies them), ``contract`` (anything else the decoder refuses).
 """
 from __future__ import annotations
@@ -122,6 +122,8 @@ def check_observation(ob, *, site_frame: str, site, site_tolerance_deg: float, s
 def check_bounds_frames(msg, site_frame: str) -> tuple[str, str] | None:
     """``("frame", text)`` when site-frame quantities (range, rates) of a decoded
     :class:`~hpgm_ros.msg.CharacteristicBounds` were computed for another site frame."""
+    if msg.frame_id != site_frame:
+        return "frame", (f"bounds computed for site frame {msg.frame_id!r}, not the tracker's {site_frame!r}")
     for b in msg.bounds:
         if b.quantity in SITE_FRAME_QUANTITIES and b.frame != site_frame:
             return "frame", (f"{b.quantity} bounds are for frame {b.frame!r}, not the tracker's site frame "
