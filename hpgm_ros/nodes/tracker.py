@@ -181,8 +181,8 @@ PARAMETERS = [
               "Consecutive unusable observations (gated or numerical fault) that declare custody lost and "
               "re-initialise from the uniform prior with the last one; 0 = never.", 0, 1000, True),
     ParamSpec("duplicate_tolerance_s", 1e-3,
-              "An observation within this many s of the epoch of the last observation used or gated is a "
-              "duplicate, s.", 0.0, 3600.0),
+              "Epochs this close are the same epoch, s: an observation at the epoch already fused (or repeating "
+              "epoch and angles of the last refused one) is a duplicate.", 0.0, 3600.0),
     ParamSpec("sigma_min_arcsec", 1e-3, "Smallest accepted observation sigma (az or el), arcsec.", 0.0, 3600.0),
     ParamSpec("sigma_max_arcsec", 3600.0, "Largest accepted observation sigma (az or el), arcsec.", 1e-6, 648000.0),
     ParamSpec("epoch_window_s", 1e9,
