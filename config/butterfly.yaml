@@ -51,8 +51,7 @@ tracker:
     seed: 1
     reorder_delay_s: 0.0          # wall s an observation waits for earlier epochs
     reset_on_time_jump_s: 0.0     # 0 = reject older observations; > 0: restart on a jump back (looping bag)
-    gate_probability: 0.9999      # chi2(2) d2 > 18.42 refused; 0 = off. Butterfly: 13 of 130 true
-                                  # observations exceed it (10 seeds, overconfident later passes): docs/NODES.md
+    gate_probability: 0.9999      # innovation gate of PGM-I: chi2(2) d2 > 18.42 refused; 0 = off
     custody_loss_streak: 3        # consecutive gated/faulty observations -> custody lost, re-init (0 = never)
     duplicate_tolerance_s: 0.001  # an epoch already fused (or a refused one repeated) is a duplicate, s
     sigma_min_arcsec: 0.001       # accepted observation sigmas, arcsec

@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", nargs="+", default=["nrho"], choices=["nrho", "l2", "butterfly"])
     ap.add_argument("--seeds", type=_seeds, default=_seeds("1-10"), help="e.g. 1-10 or 1,3,5")
     ap.add_argument("--particles", type=int, default=20000)
+    ap.add_argument("--components", type=int, default=None,
+                    help="prior mixture components (default: FilterConfig's 6; config/l2.yaml and butterfly.yaml use 20)")
     ap.add_argument("--probabilities", type=float, nargs="+", default=[0.99, 0.999, 0.9999, 0.99999])
     ap.add_argument("--json", metavar="FILE")
     a = ap.parse_args(argv)
@@ -41,7 +43,8 @@ def main(argv=None) -> int:
     for sc in a.scenario:
         d2, failed = [], []
         for seed in a.seeds:
-            r = run_experiment(sc, "hpgm", a.particles, seed, metric_samples=1000)
+            over = {"n_components": a.components} if a.components else None
+            r = run_experiment(sc, "hpgm", a.particles, seed, config_overrides=over, metric_samples=1000)
             vals = [s["gate_d2"] for s in r["steps"] if s["gate_d2"] is not None]
             d2 += vals
             record[f"{sc}/{seed}"] = vals
@@ -55,7 +58,7 @@ def main(argv=None) -> int:
             n = int(np.count_nonzero(d2 > thr))
             print(f"{sc}: p = {p} (d2 > {thr:.2f}): {n} of {d2.size} true observations would be refused "
                   f"({n / max(d2.size, 1):.4f}; expected {1 - p:.1e}); seeds {a.seeds[0]}-{a.seeds[-1]}, "
-                  f"{a.particles} particles; median d2 {np.median(d2):.3g} (chi2(2): 1.39), max {d2.max():.3g}"
+                  f"{a.particles} particles, {a.components or 6} components; median d2 {np.median(d2):.3g} (chi2(2): 1.39), max {d2.max():.3g}"
                   + (f"; failed runs {failed}" if failed else ""))
     if a.json:
         with open(a.json, "w") as fh:
