@@ -221,6 +221,18 @@ def test_bounds_no_particle_satisfies_are_refused_and_the_angles_fused(nrho):
         f.fuse_characteristics(step.state, wrong, np.random.default_rng(0))
 
 
+def test_late_bounds_no_particle_satisfies_are_refused_at_a_pgm1_update(nrho, tracked):
+    """Bounds arriving after update 1 are fused on a later posterior; if no particle satisfies them
+    the update is redone without them (same observation), the estimate is not lost."""
+    sc, sensor = nrho
+    _, st = tracked
+    f = Filter(FilterConfig(n_particles=2000, gate_probability=GATE_P, fuse=("range",)), sensor)
+    wrong = CharacteristicBounds({"range": (1.0, 2.0)})
+    step = guarded_update(f, st, _m(sc.observations[3]), np.random.default_rng(0), bounds=wrong)
+    assert step.outcome == "updated" and step.info.stage == "pgm1" and "characteristic bounds" in step.bounds_refused
+    assert not step.state.characteristics_fused and step.state.n_updates == st.n_updates + 1
+
+
 def test_old_observation_is_not_swallowed(nrho, tracked):
     """Ordering is the caller's policy: guarded_update raises for an epoch older than the estimate."""
     sc, _ = nrho

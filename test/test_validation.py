@@ -244,6 +244,10 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     assert delta() == {"duplicate": 3, "old": 1, "gated": 3}  # 1 + 2: the third re-initialised
     assert tr.custody.resets == 1 and tr.reacquiring and tr.history[-1].info.index == 1
     assert tr.history[-1].info.stage == "pgm2" and tr.state.t_s == pytest.approx(sc.observations[6].t_s)
+    from hpgm_ros.nodes.common import level_name
+
+    status = tr._custody_status(tr.get_fully_qualified_name())
+    assert level_name(status.level) == "ERROR" and "custody lost" in status.message
     # a looping bag: allow restarts on a jump back of more than 60 s
     assert tr.set_parameters([Parameter("reset_on_time_jump_s", value=60.0)])[0].successful
     feed(_carrier(sc, 0), 6)
