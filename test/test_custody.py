@@ -1,7 +1,6 @@
 """Custody loss and numerical faults (hpgm_ros.core.custody, hpgm_ros.core.faults): detected, reported, recovered."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -246,4 +245,4 @@ def test_custody_config_validation():
         CustodyConfig(-1)
     with pytest.raises(ValueError):
         CustodyConfig(1.5)
-    assert not math.isnan(CustodyConfig().max_streak)
+    assert CustodyConfig().max_streak == 3 and CustodyConfig(0).max_streak == 0

@@ -88,19 +88,17 @@ def test_d2_linearised_and_from_particles_match_hand_computation(nrho):
 
 
 def test_azimuth_innovation_is_wrapped(nrho):
-    """A component predicting az just below 2 pi and a measurement just above 0 are 2e-5 rad apart."""
+    """A measured azimuth one full turn away (z_hat + 2e-5 - 2 pi) is 2e-5 rad from the prediction."""
     sc, sensor = nrho
     t = sc.observations[0].t_s
     x = sc.truth_eci(t)
-    az, el = sensor.predict(x, t)
-    # rotate the measurement so that the predicted azimuth sits at 2 pi - 1e-5
     mix = GaussianMixture.from_components([1.0], x[None], np.diag([1.0, 1, 1, 1e-6, 1e-6, 1e-6])[None])
-    z_hat, S = predicted_measurements(mix, t, np.array([1e-5, 1e-5]), sensor)
-    z_meas = np.array([z_hat[0, 0] + 2e-5 - 2 * math.pi if z_hat[0, 0] > math.pi else z_hat[0, 0] + 2e-5,
-                       z_hat[0, 1]])
-    d2 = innovation_test(mix, t, z_meas, np.array([1e-5, 1e-5]), sensor).d2[0]
-    assert d2 < 10.0  # 2e-5 rad with S ~ (1e-5)^2 + tiny: d2 ~ 4, not (2 pi / 1e-5)^2
-    assert az == pytest.approx(z_hat[0, 0]) and el == pytest.approx(z_hat[0, 1])
+    sig = np.array([1e-5, 1e-5])
+    z_hat, S = predicted_measurements(mix, t, sig, sensor)
+    np.testing.assert_allclose(z_hat[0], sensor.predict(x, t), atol=1e-12)
+    near = innovation_test(mix, t, z_hat[0] + np.array([2e-5, 0.0]), sig, sensor).d2[0]
+    turned = innovation_test(mix, t, z_hat[0] + np.array([2e-5 - 2 * math.pi, 0.0]), sig, sensor).d2[0]
+    assert turned == pytest.approx(near, rel=1e-6) and 1.0 < near < 10.0  # (2e-5)^2 / (1e-5)^2 ~ 4
 
 
 def test_mixture_gate_takes_the_closest_component(nrho):
