@@ -1,7 +1,6 @@
 """Custody loss and numerical faults (hpgm_ros.core.custody, hpgm_ros.core.faults): detected, reported, recovered."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
