@@ -57,6 +57,7 @@ tracker:
     sigma_min_arcsec: 0.001       # accepted observation sigmas, arcsec
     sigma_max_arcsec: 3600.0
     epoch_window_s: 1.0e9         # largest |epoch - epoch_utc| accepted, s (refuses unset stamps)
+    max_gap_s: 2.592e6            # largest estimate-to-observation time, s (30 days); 0 = no limit
     truth_wait_s: 0.5
     metrics_samples: 5000
     marker_km_per_unit: 1000.0    # rviz: 1 unit = 1000 km

@@ -231,6 +231,27 @@ def test_late_bounds_no_particle_satisfies_are_refused_at_a_pgm1_update(nrho, tr
     assert not step.state.characteristics_fused and step.state.n_updates == st.n_updates + 1
 
 
+def test_far_future_epoch_is_refused_without_propagating(nrho, tracked):
+    """A stamp years ahead (corrupted) is refused as a gap in no time, the estimate kept; a streak of
+    them (a real long gap) re-initialises from the prior with the last one, again without propagating."""
+    import time as _time
+
+    sc, _ = nrho
+    f, st = tracked
+    o = sc.observations[3]
+    far = AnglesMeasurement(o.t_s + 4.0e8, np.array([o.az_rad, o.el_rad]), np.full(2, o.sigma_rad))
+    cfg = CustodyConfig(3, max_gap_s=30 * 86400.0)
+    t0 = _time.perf_counter()
+    step = guarded_update(f, st, far, np.random.default_rng(0), CustodyState(), cfg)
+    assert step.outcome == "refused" and step.reason == "gap" and step.state is st and step.custody.streak == 1
+    assert "max_gap_s" in step.message and _time.perf_counter() - t0 < 0.5
+    # a true observation inside the gap limit is used and clears the streak
+    step = guarded_update(f, st, _m(o), np.random.default_rng(0), step.custody, cfg)
+    assert step.outcome == "updated" and step.custody.streak == 0
+    step = guarded_update(f, st, far, np.random.default_rng(0), CustodyState(streak=2), cfg)
+    assert step.outcome == "reinitialised" and step.state.t_s == far.t_s and step.state.n_updates == 1
+
+
 def test_old_observation_is_not_swallowed(nrho, tracked):
     """Ordering is the caller's policy: guarded_update raises for an epoch older than the estimate."""
     sc, _ = nrho
@@ -244,4 +265,6 @@ def test_custody_config_validation():
         CustodyConfig(-1)
     with pytest.raises(ValueError):
         CustodyConfig(1.5)
+    with pytest.raises(ValueError):
+        CustodyConfig(3, max_gap_s=0.0)
     assert CustodyConfig().max_streak == 3 and CustodyConfig(0).max_streak == 0

@@ -392,3 +392,54 @@ def test_inconsistent_bounds_are_refused_at_the_update_and_the_angles_fused(ros_
         assert tr.history[0].info.fused == () and tr.n_rejected == 0 and tr.n_failed == 0
     finally:
         tr.destroy_node()
+
+
+def test_random_carrier_mutations_are_each_counted_once(ros_context, scenario):
+    """400 seeded random corruptions of true observations (values, keys, level, frame, stamp): no
+    exception leaves the callback and every observation is accounted for exactly once
+    (received == rejected + used), with no update failing."""
+    import random
+
+    from diagnostic_msgs.msg import KeyValue
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.nodes.tracker import TrackerNode
+
+    tr = TrackerNode(node_name="tracker", namespace="/validation_fuzz", context=ros_context, parameter_overrides=[
+        Parameter("particles", value=200), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100)])
+    from rclpy.logging import LoggingSeverity
+
+    tr.get_logger().set_level(LoggingSeverity.ERROR)  # keep the 400 warnings out of the log
+    rnd = random.Random(0)
+    texts = ["nan", "inf", "-inf", "", " ", "1e400", "-0.0", "0", "1", "3.2", "7", "-1", "1_0", "0x10", "[1, 2]",
+             "abc", "1e-300", repr(2 * math.pi), repr(math.pi / 2), "1.5707963267948968", "True", "None"]
+    try:
+        for _ in range(400):
+            msg = _carrier(scenario, rnd.randrange(len(scenario.observations)))
+            st = msg.status[0]
+            for _ in range(rnd.randrange(1, 4)):
+                r = rnd.random()
+                if r < 0.6:
+                    rnd.choice(st.values).value = rnd.choice(texts)
+                elif r < 0.7:
+                    drop = rnd.choice(st.values)
+                    st.values = [v for v in st.values if v is not drop]
+                elif r < 0.8:
+                    st.values.append(KeyValue(key=rnd.choice(["az_rad", "x", "schema_version", ""]), value=rnd.choice(texts)))
+                elif r < 0.85:
+                    st.level = rnd.choice([b"\x01", b"\x02", b"\x03"])
+                elif r < 0.9:
+                    msg.header.frame_id = rnd.choice(["", "eci", SITE_FRAME])
+                else:
+                    msg.header.stamp.sec = rnd.choice([0, 1, 2**31 - 1, msg.header.stamp.sec + 1])
+            t0 = time.monotonic()  # a corrupted stamp must not make the worker propagate for years
+            tr._on_observation(msg)
+            deadline = time.monotonic() + 30.0
+            while not tr.idle and time.monotonic() < deadline:
+                time.sleep(0.001)
+            assert time.monotonic() - t0 < 5.0, f"one observation held the worker {time.monotonic() - t0:.1f} s"
+        assert tr.n_received == 400 and tr.n_failed == 0
+        assert tr.n_rejected + len(tr.history) == 400 and tr.n_rejected == sum(tr.rejected.values())
+        assert sum(1 for v in tr.rejected.values() if v) >= 8  # the corruptions reach most reasons
+    finally:
+        tr.destroy_node()

@@ -6,6 +6,10 @@ tracker (docs/NODES.md, "Validation, gating and custody"):
 =============================  ================================================================
 what happened                  outcome
 =============================  ================================================================
+epoch more than ``max_gap_s``  ``refused`` (reason ``gap``): a stamp years ahead (corrupted) would
+after the estimate             otherwise drag the estimate there and make every true observation
+                               "old"; streak + 1, so a real long gap re-initialises after
+                               ``max_streak`` such observations (from the prior: no propagation)
 update succeeded               ``updated``: the new estimate; the unusable streak restarts at 0
 gate refused the observation   ``gated``: the estimate is unchanged (nothing propagated is
                                committed); streak + 1
@@ -34,6 +38,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import math
+
 import numpy as np
 
 from hpgm_ros.core.faults import BoundsInconsistent, CustodyLost, NumericalFault
@@ -48,14 +54,18 @@ NUMERICAL_ERRORS = (NumericalFault, ValueError, np.linalg.LinAlgError, FloatingP
 
 @dataclass(frozen=True)
 class CustodyConfig:
-    """``max_streak``: consecutive unusable observations (gated or refused by a numerical fault)
-    after which custody is declared lost and the filter re-initialised; 0 = never."""
+    """``max_streak``: consecutive unusable observations (gated, refused by a numerical fault, or
+    too far ahead) after which custody is declared lost and the filter re-initialised; 0 = never.
+    ``max_gap_s``: largest time from the estimate to an observation it is propagated to, s."""
 
     max_streak: int = 3
+    max_gap_s: float = math.inf
 
     def __post_init__(self) -> None:
         if int(self.max_streak) != self.max_streak or self.max_streak < 0:
             raise ValueError(f"max_streak must be a non-negative integer, got {self.max_streak}")
+        if not self.max_gap_s > 0:
+            raise ValueError(f"max_gap_s must be positive (inf = no limit), got {self.max_gap_s}")
 
 
 @dataclass(frozen=True)
@@ -78,7 +88,7 @@ class GuardedStep:
     state : the estimate to keep (the input state for ``gated`` / ``refused``).
     info : the StepInfo of the update (``gated``: the gate's; None for ``refused`` / ``reset``).
     custody : the new custody bookkeeping.
-    reason : "" (updated), "gated", "numerical" or "custody".
+    reason : "" (updated), "gated", "numerical", "gap" or "custody".
     message : one line saying what happened and why ("" when updated).
     bounds_refused : why characteristic bounds were refused at this step ("" = not refused).
     """
@@ -141,6 +151,14 @@ def guarded_update(filt: Filter, state: FilterState, meas, rng: np.random.Genera
     """
     if state.t_s is not None and meas.t_s < state.t_s:
         raise ValueError(f"observation epoch {meas.t_s} s is older than the estimate ({state.t_s} s)")
+    if state.t_s is not None and meas.t_s - state.t_s > config.max_gap_s:
+        streak = custody.streak + 1
+        why = (f"epoch {meas.t_s - state.t_s:.4g} s after the estimate, more than max_gap_s = {config.max_gap_s:.4g} s "
+               "(corrupted stamp, or a gap too long to propagate)")
+        if config.max_streak and streak >= config.max_streak:
+            return _reinitialise(filt, meas, rng, custody, f"{streak} consecutive unusable observations, last an {why}",
+                                 reinit_bounds, "")
+        return GuardedStep("refused", state, None, replace(custody, streak=streak), "gap", why)
     try:
         new, info, bounds_msg = _update(filt, state, meas, rng, bounds)
     except CustodyLost as exc:

@@ -185,6 +185,9 @@ PARAMETERS = [
               "epoch and angles of the last refused one) is a duplicate.", 0.0, 3600.0),
     ParamSpec("sigma_min_arcsec", 1e-3, "Smallest accepted observation sigma (az or el), arcsec.", 0.0, 3600.0),
     ParamSpec("sigma_max_arcsec", 3600.0, "Largest accepted observation sigma (az or el), arcsec.", 1e-6, 648000.0),
+    ParamSpec("max_gap_s", 2.592e6,
+              "Largest time from the estimate to an observation, s (30 days): one further ahead is refused "
+              "(gap), custody_loss_streak of them re-initialise from the prior; 0 = no limit.", 0.0, 1e10, True),
     ParamSpec("epoch_window_s", 1e9,
               "Largest |epoch - epoch_utc| accepted, s (refuses unset stamps, e.g. 1970).", 1.0, 1e10),
 ]
@@ -806,7 +809,8 @@ class TrackerNode(Node):
         self.rejected: dict[str, int] = {r: 0 for r in OBSERVATION_REASONS}
         self.bounds_rejected: dict[str, int] = {r: 0 for r in BOUNDS_REASONS}
         self.last_bounds_reject = ""
-        self.custody_config = CustodyConfig(max_streak=self.params["custody_loss_streak"])
+        self.custody_config = CustodyConfig(max_streak=self.params["custody_loss_streak"],
+                                            max_gap_s=self.params["max_gap_s"] or math.inf)
         self.custody = CustodyState()
         self.last_custody_loss = ""
         self.reacquiring = False  # custody was lost and the filter has not yet left PGM-II again

@@ -31,6 +31,8 @@ reason                    refused when
 ``duplicate``             the epoch is within ``duplicate_tolerance_s`` of the epoch already
                           fused (the estimate's), or it repeats epoch and angles of the last
                           observation the gate (or a fault) refused
+``gap``                   the epoch is more than ``max_gap_s`` after the estimate (a corrupted
+                          stamp; a real long gap re-initialises after ``custody_loss_streak``)
 ``gated``                 the innovation gate refused it (another object, an outlier)
 ``numerical``             the update hit a numerical fault; the estimate was kept
 ========================  ==========================================================================
@@ -51,7 +53,7 @@ __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bound
            "check_bounds_frames"]
 
 OBSERVATION_REASONS = ("nonfinite", "elevation", "azimuth", "sigma", "frame", "site", "epoch", "contract", "old",
-                       "duplicate", "gated", "numerical")
+                       "duplicate", "gap", "gated", "numerical")
 BOUNDS_REASONS = ("order", "quantity", "units", "frame", "missing", "inconsistent", "contract")
 
 #: Characteristic quantities expressed in the site's frame (their bounds are only valid there).
