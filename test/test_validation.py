@@ -200,7 +200,7 @@ def test_an_empty_sigma_range_is_refused_at_runtime(tracker):
 def test_every_reason_is_a_diagnostics_key(tracker):
     values = tracker._rejection_values()
     assert {f"rejected_{r}" for r in OBSERVATION_REASONS} | {f"bounds_rejected_{r}" for r in BOUNDS_REASONS} \
-        | {"bounds_rejected"} <= set(values)
+        | {"bounds_rejected", "duplicates"} <= set(values)
 
 
 def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros_context):
@@ -212,6 +212,7 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     sc = scenario
     tr = tracker
     base = dict(tr.rejected)
+    dup0 = tr.n_duplicates
 
     def delta():
         return {k: v - base[k] for k, v in tr.rejected.items() if v != base[k]}
@@ -224,24 +225,26 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
         feed(_carrier(sc, k), k + 1)
     assert [r.info.stage for r in tr.history] == ["pgm2", "pgm2", "pgm1"]
     assert delta() == {}
-    feed(_carrier(sc, 2))                                   # the same observation again
+    feed(_carrier(sc, 2))                                   # the same observation again (exact copy)
     feed(_carrier(sc, 2, stamp=_obs(sc, 2).stamp + 2e-4))   # same epoch within duplicate_tolerance_s
-    assert delta() == {"duplicate": 2}
-    feed(_carrier(sc, 0))                                   # older than the estimate, no time-jump reset
-    assert delta() == {"duplicate": 2, "old": 1} and "older than the estimate" in tr.last_reject
+    feed(_carrier(sc, 2, az_rad=sc.observations[2].az_rad + 1e-5))  # another detection at the fused epoch
+    assert delta() == {} and tr.n_duplicates == dup0 + 3 and len(tr.history) == 3  # ignored, not rejected
+    feed(_carrier(sc, 0, sigma_az_rad=2 * sc.observations[0].sigma_rad))  # older than the estimate
+    assert delta() == {"old": 1} and "older than the estimate" in tr.last_reject
     st = tr.state
     other = _carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi))
     feed(other)
     assert delta()["gated"] == 1 and tr.state is st and len(tr.history) == 3 and tr.custody.streak == 1
     assert tr.last_gate_d2 > 18.42
-    feed(_carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi)))  # again
-    assert delta() == {"duplicate": 3, "old": 1, "gated": 1} and tr.custody.streak == 1
+    feed(_carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi),
+                  sigma_el_rad=2 * sc.observations[3].sigma_rad))  # same epoch and angles as the gated one
+    assert delta() == {"old": 1, "gated": 1} and tr.custody.streak == 1 and tr.n_duplicates == dup0 + 4
     feed(_carrier(sc, 3), 4)                                # the true one at that epoch: fused, streak reset
     assert tr.custody.streak == 0 and tr.history[-1].info.index == 4
     for k in (4, 5, 6):
         feed(_carrier(sc, k, el_rad=sc.observations[k].el_rad - math.radians(1.0)))
     assert _wait(lambda: len(tr.history) == 5)
-    assert delta() == {"duplicate": 3, "old": 1, "gated": 3}  # 1 + 2: the third re-initialised
+    assert delta() == {"old": 1, "gated": 3}  # 1 + 2: the third re-initialised
     assert tr.custody.resets == 1 and tr.reacquiring and tr.history[-1].info.index == 1
     assert tr.history[-1].info.stage == "pgm2" and tr.state.t_s == pytest.approx(sc.observations[6].t_s)
     from hpgm_ros.nodes.common import level_name
@@ -250,13 +253,14 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     assert level_name(status.level) == "ERROR" and "custody lost" in status.message
     # a looping bag: allow restarts on a jump back of more than 60 s
     assert tr.set_parameters([Parameter("reset_on_time_jump_s", value=60.0)])[0].successful
-    feed(_carrier(sc, 0), 6)
-    assert delta() == {"duplicate": 3, "old": 1, "gated": 3}
+    # (not an exact copy of observation 1: those are duplicates by content id, see Persistence)
+    feed(_carrier(sc, 0, sigma_el_rad=1.1 * sc.observations[0].sigma_rad), 6)
+    assert delta() == {"old": 1, "gated": 3}
     assert tr.history[-1].info.index == 1 and tr.state.t_s == pytest.approx(sc.observations[0].t_s)
     # every counter on /diagnostics
     diag = _diagnostics(tr, ros_context)
     obs = diag["/validation/tracker: observations"]
-    assert obs["rejected_gated"] == str(tr.rejected["gated"]) and obs["rejected_duplicate"] == str(tr.rejected["duplicate"])
+    assert obs["rejected_gated"] == str(tr.rejected["gated"]) and obs["duplicates"] == str(tr.n_duplicates)
     assert obs["rejected"] == str(tr.n_rejected) and obs["rejected_old"] == str(tr.rejected["old"])
     cust = diag["/validation/tracker: custody"]
     assert cust["custody_resets"] == "1" and float(cust["gate_threshold_d2"]) == pytest.approx(18.4207, abs=1e-3)
@@ -397,7 +401,7 @@ def test_inconsistent_bounds_are_refused_at_the_update_and_the_angles_fused(ros_
 def test_random_carrier_mutations_are_each_counted_once(ros_context, scenario):
     """400 seeded random corruptions of true observations (values, keys, level, frame, stamp): no
     exception leaves the callback and every observation is accounted for exactly once
-    (received == rejected + used), with no update failing."""
+    (received == rejected + duplicates + used), with no update failing."""
     import random
 
     from diagnostic_msgs.msg import KeyValue
@@ -439,7 +443,42 @@ def test_random_carrier_mutations_are_each_counted_once(ros_context, scenario):
                 time.sleep(0.001)
             assert time.monotonic() - t0 < 5.0, f"one observation held the worker {time.monotonic() - t0:.1f} s"
         assert tr.n_received == 400 and tr.n_failed == 0
-        assert tr.n_rejected + len(tr.history) == 400 and tr.n_rejected == sum(tr.rejected.values())
+        assert tr.n_rejected + tr.n_duplicates + len(tr.history) == 400
+        assert tr.n_rejected == sum(tr.rejected.values())
         assert sum(1 for v in tr.rejected.values() if v) >= 8  # the corruptions reach most reasons
+    finally:
+        tr.destroy_node()
+
+
+def test_counters_and_custody_survive_a_restart(ros_context, scenario, tmp_path):
+    """With state_file, the per-reason counters and the custody bookkeeping are in the snapshot:
+    a restarted tracker continues them (rejected == sum of rejected_<reason> still holds)."""
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.nodes.tracker import TrackerNode
+
+    sc = scenario
+    params = [Parameter("particles", value=500), Parameter("truth_wait_s", value=0.0),
+              Parameter("metrics_samples", value=100), Parameter("custody_loss_streak", value=1),
+              Parameter("state_file", value=str(tmp_path / "t.state"))]
+    tr = TrackerNode(node_name="tracker", namespace="/validation_restart", context=ros_context,
+                     parameter_overrides=params)
+    try:
+        for k in range(3):
+            tr._on_observation(_carrier(sc, k))
+        assert _wait(lambda: tr.idle and len(tr.history) == 3)
+        tr._on_observation(_carrier(sc, 3, values={"el_rad": "nan"}))  # refused at the boundary
+        tr._on_observation(_carrier(sc, 3, el_rad=sc.observations[3].el_rad - math.radians(1.0)))  # custody lost
+        assert _wait(lambda: tr.idle and len(tr.history) == 4)
+        assert tr.custody.resets == 1 and tr.reacquiring and tr.rejected["nonfinite"] == 1
+        rejected, custody = dict(tr.rejected), tr.custody
+    finally:
+        tr.destroy_node()
+    tr = TrackerNode(node_name="tracker", namespace="/validation_restart", context=ros_context,
+                     parameter_overrides=params)
+    try:
+        assert tr.resumed_from is not None and tr.state.n_updates == 1
+        assert tr.rejected == rejected and tr.custody == custody and tr.reacquiring
+        assert tr.n_rejected == sum(tr.rejected.values())
     finally:
         tr.destroy_node()

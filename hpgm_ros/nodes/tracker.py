@@ -689,6 +689,7 @@ class TrackerNode(Node):
             self.n_duplicates = int(ex.get("n_duplicates", 0))
             self._resumed_updates = int(ex.get("published_updates", 0))
             self._recent_ids = dict.fromkeys(snap.processed_ids)
+            self._restore_validation(ex.get("validation"))
         replay = [e for e in entries if e.obs_id not in self._recent_ids]
         # already in the snapshot: kept until the next snapshot is written (the .prev fallback needs them)
         self._done_prev = [e.obs_id for e in entries if e.obs_id in self._recent_ids]
@@ -760,7 +761,7 @@ class TrackerNode(Node):
                 extra = {"fused_at": self.fused_at, "n_received": self.n_received, "n_rejected": self.n_rejected,
                          "n_failed": self.n_failed, "n_duplicates": self.n_duplicates,
                          "published_updates": self._resumed_updates + len(self.history) + (st.mixture is not None),
-                         "stamp_unix_s": stamp}
+                         "stamp_unix_s": stamp, "validation": self._validation_extra()}
                 ids = tuple(self._recent_ids)
             t0 = time.perf_counter()
             try:
@@ -843,16 +844,17 @@ class TrackerNode(Node):
 
     def _is_duplicate(self, t_s: float, meas: AnglesMeasurement) -> bool:
         """An epoch already fused (within duplicate_tolerance_s of the estimate's), or the same epoch and
-        angles as the last observation the gate or a fault refused: rejected as a duplicate."""
+        angles as the last observation the gate or a fault refused: a duplicate (counted with the exact
+        copies of :meth:`_journal_accept` in ``n_duplicates``, never fused)."""
         tol = self.params["duplicate_tolerance_s"]
         fused_t = self.state.t_s
         if fused_t is not None and abs(t_s - fused_t) <= tol:
-            self._reject(f"epoch t = {t_s:.6f} s is the epoch already fused ({fused_t:.6f} s)", "duplicate")
+            self._duplicate(f"already fused at this epoch (t = {t_s:.6f} s, estimate at {fused_t:.6f} s, "
+                            f"duplicate_tolerance_s = {tol:g})")
             return True
         last = self._last_refused
         if last is not None and abs(t_s - last[0]) <= tol and np.allclose(meas.z, last[1], rtol=0.0, atol=1e-12):
-            self._reject(f"epoch t = {t_s:.6f} s and angles repeat the observation refused at {last[0]:.6f} s",
-                         "duplicate")
+            self._duplicate(f"refused with the same epoch and angles (t = {last[0]:.6f} s)")
             return True
         return False
 
@@ -890,17 +892,41 @@ class TrackerNode(Node):
                 self.last_custody_loss = step.message
             if step.outcome == "reset":
                 self.state = step.state
+                self._reject(step.message, "numerical")  # the observation could not be used either
                 return None
         if self.reacquiring and step.state.n_updates > self.config.n_pgm2:
             with self._lock:
                 self.reacquiring = False
         return step.state, step.info
 
+    def _validation_extra(self) -> dict:
+        """Counters and custody bookkeeping for the snapshot (called under ``self._lock``)."""
+        c = self.custody
+        return {"rejected": dict(self.rejected), "bounds_rejected": dict(self.bounds_rejected),
+                "custody": {"streak": c.streak, "resets": c.resets, "last_loss": c.last_loss},
+                "reacquiring": self.reacquiring, "last_custody_loss": self.last_custody_loss,
+                "last_refused": None if self._last_refused is None else
+                [self._last_refused[0], [float(v) for v in self._last_refused[1]]]}
+
+    def _restore_validation(self, extra: dict | None) -> None:
+        """Inverse of :meth:`_validation_extra` (a snapshot without it leaves the fresh values)."""
+        if not extra:
+            return
+        self.rejected.update({k: int(v) for k, v in extra.get("rejected", {}).items()})
+        self.bounds_rejected.update({k: int(v) for k, v in extra.get("bounds_rejected", {}).items()})
+        c = extra.get("custody", {})
+        self.custody = CustodyState(int(c.get("streak", 0)), int(c.get("resets", 0)), str(c.get("last_loss", "")))
+        self.reacquiring = bool(extra.get("reacquiring", False))
+        self.last_custody_loss = str(extra.get("last_custody_loss", ""))
+        last = extra.get("last_refused")
+        self._last_refused = None if not last else (float(last[0]), np.array(last[1], dtype=float))
+
     def _rejection_values(self) -> dict:
         with self._lock:
             out = {f"rejected_{k}": v for k, v in self.rejected.items()}
             out.update({f"bounds_rejected_{k}": v for k, v in self.bounds_rejected.items()})
             out["bounds_rejected"] = sum(self.bounds_rejected.values())
+            out["duplicates"] = self.n_duplicates
         return out
 
     def _custody_status(self, name: str):

@@ -28,14 +28,16 @@ reason                    refused when
                           other content error (negative stamp, empty frame_id, site latitude
                           outside [-90, 90])
 ``old``                   the epoch is older than the estimate (beyond the reorder window)
-``duplicate``             the epoch is within ``duplicate_tolerance_s`` of the epoch already
-                          fused (the estimate's), or it repeats epoch and angles of the last
-                          observation the gate (or a fault) refused
 ``gap``                   the epoch is more than ``max_gap_s`` after the estimate (a corrupted
                           stamp; a real long gap re-initialises after ``custody_loss_streak``)
 ``gated``                 the innovation gate refused it (another object, an outlier)
 ``numerical``             the update hit a numerical fault; the estimate was kept
 ========================  ==========================================================================
+
+Duplicates are not refusals but ignored copies, counted apart (``duplicates``): an exact copy of
+an observation already queued or processed (its content id, the tracker's persistence layer), an
+epoch within ``duplicate_tolerance_s`` of the epoch already fused, or the epoch and angles of the
+last observation the gate (or a fault) refused.
 
 Bounds reasons: ``order`` (lower > upper), ``quantity`` (unknown quantity, or one repeated),
 ``units`` (the unit is not the quantity's), ``frame`` (header.frame_id, or the frame of range /
@@ -53,7 +55,7 @@ __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bound
            "check_bounds_frames"]
 
 OBSERVATION_REASONS = ("nonfinite", "elevation", "azimuth", "sigma", "frame", "site", "epoch", "contract", "old",
-                       "duplicate", "gap", "gated", "numerical")
+                       "gap", "gated", "numerical")
 BOUNDS_REASONS = ("order", "quantity", "units", "frame", "missing", "inconsistent", "contract")
 
 #: Characteristic quantities expressed in the site's frame (their bounds are only valid there).
