@@ -185,6 +185,21 @@ def test_boundary_refusals_are_counted_by_reason_and_leave_the_estimate(tracker,
     assert tracker.queue_depth == 0 and tracker.state is state
 
 
+def test_site_longitude_in_either_convention_is_the_same_site(scenario):
+    """Longitudes are accepted in [-180, 360] deg: -96.34 and 263.66 deg east are one meridian, so an
+    observation stating the tracker's site the other way round is for this tracker (0.5 deg off is not)."""
+    from hpgm_ros.nodes.common import epoch_unix_s
+    from hpgm_ros.nodes.validation import check_observation
+
+    sc = scenario
+    kw = dict(site_frame=SITE_FRAME, site=sc.site, site_tolerance_deg=1e-6, sigma_min_arcsec=1e-3,
+              sigma_max_arcsec=3600.0, epoch_unix_s=epoch_unix_s(sc.model), epoch_window_s=1e9)
+    assert sc.site.lon_deg < 0.0
+    assert check_observation(_obs(sc, site_lon_deg=sc.site.lon_deg + 360.0), **kw) is None
+    assert check_observation(_obs(sc, site_lon_deg=sc.site.lon_deg + 360.5), **kw)[0] == "site"
+    assert check_observation(_obs(sc, site_lon_deg=sc.site.lon_deg + 0.5), **kw)[0] == "site"
+
+
 def test_an_empty_sigma_range_is_refused_at_runtime(tracker):
     from rclpy.parameter import Parameter
 

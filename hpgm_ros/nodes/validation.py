@@ -107,7 +107,9 @@ def check_observation(ob, *, site_frame: str, site, site_tolerance_deg: float, s
         return "frame", (f"frame_id {ob.frame_id!r} is not the tracker's site frame {site_frame!r} "
                          "(set site_frame_id, or remap the sensor)")
     tol = site_tolerance_deg
-    if (abs(ob.site_lat_deg - site.lat_deg) > tol or abs(ob.site_lon_deg - site.lon_deg) > tol
+    # longitudes in [-180, 360]: -96.34 and 263.66 deg east are the same meridian
+    dlon = (ob.site_lon_deg - site.lon_deg + 180.0) % 360.0 - 180.0
+    if (abs(ob.site_lat_deg - site.lat_deg) > tol or abs(dlon) > tol
             or abs(ob.site_height_m - site.h_m) > 1.0):
         return "site", (f"site ({ob.site_lat_deg}, {ob.site_lon_deg}, {ob.site_height_m} m) is not the tracker's "
                         f"site ({site.lat_deg}, {site.lon_deg}, {site.h_m} m); set site_* parameters")
