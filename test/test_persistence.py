@@ -833,3 +833,71 @@ def test_processed_ids_round_trip(reference):
     back = P.decode_snapshot(P.encode_snapshot(P.Snapshot(st, rng.bit_generator.state, "fp", {}, 0.0, ids)))
     assert back.processed_ids == ids
     assert P.decode_snapshot(P.encode_snapshot(P.Snapshot(st, rng.bit_generator.state, "fp"))).processed_ids == ()
+
+
+def _bounds_msg(sc):
+    from hpgm_ros.core.experiment import bounds_from_orbit
+    from hpgm_ros.msg import CharacteristicBound, CharacteristicBounds, encode_characteristic_bounds
+
+    b = bounds_from_orbit(sc, ("range",))
+    lo, hi = b.bounds["range"]
+    return encode_characteristic_bounds(CharacteristicBounds(stamp=1.7e9, frame_id="college_station_enu", bounds=(
+        CharacteristicBound(quantity="range", lower=list(lo), upper=list(hi), unit="km", frame="college_station_enu"),)))
+
+
+def _wait_for(pred, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while not pred() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return pred()
+
+
+def test_resume_replays_the_first_update_with_the_bounds_received_before_the_crash(ros_context, nrho, tmp_path):
+    """fuse = [range] (the shipped configs): bounds, then observation 1 journaled; the tracker dies before
+    update 1. The restarted tracker replays observation 1 from its constructor, before the latched
+    bounds can be delivered again (the node is not spinning yet): it must fuse them at update 1 as the
+    uninterrupted run does (bounds saved in ``state_file.bounds``), not at update 2. Also the resumed
+    tracker keeps the bounds after fusing them (used again by a custody re-initialisation)."""
+    sc, _, _ = nrho
+    common = dict(fuse=["range"], particles=500, truth_wait_s=0.0, metrics_samples=100)
+    obs = [encode_angles(sc, k) for k in range(2)]
+    ref = _tracker(ros_context, tmp_path / "ref" / "s.state", namespace="/bounds_ref", **common)
+    try:
+        ref._on_bounds(_bounds_msg(sc))
+        for m in obs:
+            ref._on_observation(m)
+        assert _wait_for(lambda: ref.idle and len(ref.history) == 2)
+        assert ref.history[0].info.fused == ("range",)
+        ref_state = ref.state
+    finally:
+        ref.destroy_node()
+    state = tmp_path / "crash" / "s.state"
+    life1 = _tracker(ros_context, state, namespace="/bounds_crash", reorder_delay_s=3600.0, **common)
+    try:  # bounds, then observation 1 journaled and held in the queue: "killed" before update 1
+        life1._on_bounds(_bounds_msg(sc))
+        life1._on_observation(obs[0])
+        assert life1.queue_depth == 1 and len(life1.journal) == 1
+    finally:
+        life1.destroy_node()
+    assert not os.path.exists(state) and os.path.exists(str(state) + ".journal")
+    life2 = _tracker(ros_context, state, namespace="/bounds_crash", **common)
+    try:
+        assert _wait_for(lambda: life2.idle and len(life2.history) == 1)
+        assert life2.history[0].info.fused == ("range",) and life2.fused_at == 1
+        life2._on_bounds(_bounds_msg(sc))  # the latched copy, after fusing: ignored
+    finally:
+        life2.destroy_node()
+    life3 = _tracker(ros_context, state, namespace="/bounds_crash", **common)
+    try:
+        assert life3.resumed_from["update"] == 1 and life3.fused_at == 1 and life3.bounds is not None
+        life3._on_observation(obs[1])
+        assert _wait_for(lambda: life3.idle and len(life3.history) == 1)
+        _assert_same(life3.state, ref_state)
+    finally:
+        life3.destroy_node()
+
+
+def encode_angles(sc, k):
+    from hpgm_ros.msg import encode_angles_observation
+
+    return encode_angles_observation(_obs_message(sc, sc.observations[k]))

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import json
 import math
 import os
 import threading
@@ -50,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from rclpy.node import Node
 
-from hpgm_ros.core import metrics
+from hpgm_ros.core import metrics, priors
 from hpgm_ros.core.custody import CustodyConfig, CustodyState, guarded_update
 from hpgm_ros.core.gating import gate_threshold
 from hpgm_ros.core.frames import eci_to_enu_matrix
@@ -66,6 +67,7 @@ from hpgm_ros.core.persistence import (
     Snapshot,
     config_fingerprint,
     acquire_lock,
+    atomic_write,
     describe_epoch,
     load_latest,
     observation_id,
@@ -419,7 +421,9 @@ class TrackerNode(Node):
                 self.get_logger().info("characteristic bounds received after fusing them; ignored (fused once)")
                 return
             self.bounds = bounds.subset(self.config.fuse) if self.config.fuse else bounds
+            kept = self.bounds
         self.get_logger().info(f"characteristic bounds received: {', '.join(bounds.names)}")
+        self._save_bounds(kept)
 
     # ---------------------------------------------------------------------- worker
     @property
@@ -658,7 +662,7 @@ class TrackerNode(Node):
         try:
             snap, source, problems = load_latest(self.state_file, self.fingerprint)
         except ConfigMismatchError as exc:  # the journal belongs to the same old run: set aside too
-            mismatch(exc, [self.state_file, self.state_file + ".prev", journal_path])
+            mismatch(exc, [self.state_file, self.state_file + ".prev", journal_path, self.state_file + ".bounds"])
             snap, source, problems = None, None, []
         try:
             entries = self.journal.load()
@@ -690,6 +694,7 @@ class TrackerNode(Node):
             self._resumed_updates = int(ex.get("published_updates", 0))
             self._recent_ids = dict.fromkeys(snap.processed_ids)
             self._restore_validation(ex.get("validation"))
+        self._load_bounds()
         replay = [e for e in entries if e.obs_id not in self._recent_ids]
         # already in the snapshot: kept until the next snapshot is written (the .prev fallback needs them)
         self._done_prev = [e.obs_id for e in entries if e.obs_id in self._recent_ids]
@@ -707,6 +712,45 @@ class TrackerNode(Node):
         else:
             log.info(f"no usable state in {self.state_file}: starting from the prior; "
                      f"{len(replay)} journaled observation(s) to replay")
+
+    def _save_bounds(self, bounds) -> None:
+        """Keep the bounds to fuse in ``state_file + ".bounds"`` (None: remove it), so that a restarted
+        tracker has them before it replays the journal (the latched topic delivers them again only
+        once the node spins, after the replay has started) and for re-initialisations."""
+        if self.state_file is None or not self.config.fuse:
+            return
+        path = self.state_file + ".bounds"
+        try:
+            if bounds is None:
+                if os.path.exists(path):
+                    os.unlink(path)
+                return
+            doc = {"fingerprint": self.fingerprint, "bounds": bounds.as_dict()}
+            atomic_write(path, json.dumps(doc, sort_keys=True).encode())
+        except OSError as exc:
+            self.persist_error = f"bounds write failed: {exc}"
+            self.get_logger().error(f"writing {path} failed ({exc}): after a restart the bounds wait for "
+                                    f"{TOPIC_CHARACTERISTICS}")
+
+    def _load_bounds(self) -> None:
+        """Inverse of :meth:`_save_bounds` at start-up (an unusable file: one ERROR, set aside)."""
+        path = self.state_file + ".bounds"
+        if not self.config.fuse or not os.path.exists(path):
+            return
+        try:
+            with open(path, "rb") as fh:
+                doc = json.loads(fh.read().decode())
+            if doc.get("fingerprint") != self.fingerprint:
+                raise ValueError("written by another configuration")
+            b = priors.CharacteristicBounds({n: (v["lower"], v["upper"]) for n, v in doc["bounds"].items()})
+            self.bounds = b.subset(self.config.fuse)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            moved = quarantine(path, "corrupt")
+            self.persist_error = f"{path}: {exc}"
+            self.get_logger().error(f"saved bounds {path} unusable ({type(exc).__name__}: {exc}); kept as {moved}; "
+                                    f"waiting for {TOPIC_CHARACTERISTICS}")
+            return
+        self.get_logger().info(f"characteristic bounds restored from {path}: {', '.join(self.bounds.names)}")
 
     def _duplicate(self, why: str) -> None:
         with self._lock:
@@ -880,6 +924,7 @@ class TrackerNode(Node):
         if step.bounds_refused:
             with self._lock:
                 self.bounds = None  # never retried; new bounds may still arrive
+            self._save_bounds(None)
             self._reject_bounds(step.bounds_refused, "inconsistent")
         if step.outcome in ("gated", "refused"):
             self._reject(f"t = {meas.t_s:.3f} s: {step.message}", step.reason)
