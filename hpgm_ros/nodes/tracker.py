@@ -10,8 +10,9 @@ What happens when
   time, which lets late-arriving earlier epochs overtake), propagates the estimate to its epoch
   and updates it (:meth:`hpgm_ros.core.hpgm.Filter.update`), then publishes the posterior. An
   observation older than the estimate is rejected (counted in ``/diagnostics``) unless it is
-  more than ``reset_on_time_jump_s`` older (> 0), which restarts the filter from the prior (a
-  looping bag).
+  more than ``reset_on_time_jump_s`` older (> 0), which restarts the filter from the prior (an
+  exact copy of a recently processed observation, e.g. a bag looping the same messages, is a
+  duplicate instead).
 * Characteristic bounds (latched, ``hpgm/characteristics``) named in ``fuse`` are fused exactly
   once: at the first update if they have arrived by then (inside the PGM-II update, paper
   section 4.3), otherwise at the next update after they arrive, on that update's posterior
