@@ -497,3 +497,41 @@ def test_counters_and_custody_survive_a_restart(ros_context, scenario, tmp_path)
         assert tr.n_rejected == sum(tr.rejected.values())
     finally:
         tr.destroy_node()
+
+
+def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ros_context, scenario):
+    """Three observations stamped 10 years ahead (a broken clock; inside epoch_window_s) are a gap streak:
+    two refused (gap), the third re-initialises there. The true observations that follow are then more
+    than max_gap_s *before* the estimate: they are a streak too (refused as old), and the third
+    re-initialises from the prior at its true epoch, instead of every true observation being refused
+    for ever."""
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.nodes.tracker import TrackerNode
+
+    sc = scenario
+    tr = TrackerNode(node_name="tracker", namespace="/validation_future", context=ros_context, parameter_overrides=[
+        Parameter("particles", value=500), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100)])
+    ten_years = 10 * 365.25 * 86400.0
+    try:
+        def feed(msg):
+            tr._on_observation(msg)
+            assert _wait(lambda: tr.idle)
+
+        for k in range(3):
+            feed(_carrier(sc, k))
+        assert len(tr.history) == 3
+        for k in (3, 4, 5):
+            feed(_carrier(sc, k, stamp=_obs(sc, k).stamp + ten_years))
+        assert tr.rejected["gap"] == 2 and tr.custody.resets == 1
+        assert tr.state.t_s == pytest.approx(sc.observations[5].t_s + ten_years)
+        for k in (6, 7, 8):
+            feed(_carrier(sc, k))
+        assert tr.rejected["old"] == 2 and tr.custody.resets == 2 and tr.reacquiring
+        assert "before the estimate" in tr.custody.last_loss
+        assert tr.state.t_s == pytest.approx(sc.observations[8].t_s) and tr.state.n_updates == 1
+        feed(_carrier(sc, 9))
+        assert tr.state.n_updates == 2 and tr.history[-1].info.stage == "pgm2"
+        assert tr.n_rejected == sum(tr.rejected.values()) == 4 and tr.n_failed == 0
+    finally:
+        tr.destroy_node()

@@ -479,6 +479,8 @@ class TrackerNode(Node):
                     self.fused_at = None
                 st = self.filter.initial_state()
                 self._reset_custody_on_time_jump()
+            elif self._old_streak_lost(st, t_s):
+                st = self.filter.initial_state()
             else:
                 self._reject(f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)", "old")
                 return
@@ -902,6 +904,35 @@ class TrackerNode(Node):
             self._duplicate(f"refused with the same epoch and angles (t = {last[0]:.6f} s)")
             return True
         return False
+
+    def _old_streak_lost(self, st: FilterState, t_s: float) -> bool:
+        """An observation more than ``max_gap_s`` *before* the estimate is unusable like one that far
+        after it (streak + 1; still refused as ``old``): after a re-initialisation at a corrupted epoch
+        years ahead every true observation is that old, and without this the tracker refused them all,
+        for ever. True when the streak reaches ``custody_loss_streak``: custody is lost and the caller
+        restarts from the prior with this observation."""
+        cc = self.custody_config
+        if not st.t_s - t_s > cc.max_gap_s:
+            return False
+        why = (f"epoch t = {t_s:.3f} s is {st.t_s - t_s:.4g} s before the estimate, more than max_gap_s = "
+               f"{cc.max_gap_s:.4g} s")
+        with self._lock:
+            c = self.custody
+            streak = c.streak + 1
+            lost = bool(cc.max_streak) and streak >= cc.max_streak
+            if lost:
+                msg = (f"custody lost ({streak} consecutive unusable observations, last an {why}): "
+                       "re-initialising from the uniform prior with this observation")
+                self.custody = CustodyState(0, c.resets + 1, msg)
+                self.fused_at = None
+                self.reacquiring = True
+                self.last_custody_loss = msg
+                self._last_refused = None
+            else:
+                self.custody = CustodyState(streak, c.resets, c.last_loss)
+        if lost:
+            self.get_logger().error(msg)
+        return lost
 
     def _reset_custody_on_time_jump(self) -> None:
         with self._lock:
