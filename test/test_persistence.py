@@ -901,3 +901,56 @@ def encode_angles(sc, k):
     from hpgm_ros.msg import encode_angles_observation
 
     return encode_angles_observation(_obs_message(sc, sc.observations[k]))
+
+
+def test_a_gated_observation_is_replayed_after_a_restart_and_the_run_stays_bit_identical(ros_context, nrho, tmp_path):
+    """A gated observation leaves the estimate but advances the filter's random stream (propagation and
+    clustering ran) and the custody streak; no snapshot is written for it. A tracker stopped right after
+    it resumes from update 3, replays it from the journal (gated again, same draws, streak 1), and after
+    the next true observation is bit-identical to a run that never stopped."""
+    import math as _math
+
+    sc, _, _ = nrho
+    common = dict(particles=500, truth_wait_s=0.0, metrics_samples=100)
+    other = encode_angles_other(sc, 3, _math.radians(1.0))
+    obs = [encode_angles(sc, k) for k in range(4)]
+    ref = _tracker(ros_context, tmp_path / "ref" / "s.state", namespace="/gated_ref", **common)
+    try:
+        for m in (*obs[:3], other, obs[3]):
+            ref._on_observation(m)
+            assert _wait_for(lambda: ref.idle)
+        assert ref.rejected["gated"] == 1 and ref.state.n_updates == 4
+        ref_state, ref_rng = ref.state, ref.rng.bit_generator.state
+    finally:
+        ref.destroy_node()
+    state = tmp_path / "stop" / "s.state"
+    life1 = _tracker(ros_context, state, namespace="/gated_stop", **common)
+    try:
+        for m in (*obs[:3], other):
+            life1._on_observation(m)
+            assert _wait_for(lambda: life1.idle)
+        assert life1.rejected["gated"] == 1 and life1.custody.streak == 1 and life1.state.n_updates == 3
+    finally:
+        life1.destroy_node()
+    life2 = _tracker(ros_context, state, namespace="/gated_stop", **common)
+    try:
+        assert life2.resumed_from["update"] == 3
+        assert _wait_for(lambda: life2.idle)
+        assert life2.rejected["gated"] == 1 and life2.custody.streak == 1 and life2.n_rejected == 1
+        life2._on_observation(obs[3])
+        assert _wait_for(lambda: life2.idle and life2.state.n_updates == 4)
+        _assert_same(life2.state, ref_state)
+        assert life2.rng.bit_generator.state == ref_rng and life2.custody.streak == 0
+    finally:
+        life2.destroy_node()
+
+
+def encode_angles_other(sc, k, daz_rad):
+    """Observation k with its azimuth turned by ``daz_rad``: another object, for the gate."""
+    import dataclasses
+    import math as _math
+
+    from hpgm_ros.msg import encode_angles_observation
+
+    m = _obs_message(sc, sc.observations[k])
+    return encode_angles_observation(dataclasses.replace(m, az_rad=(m.az_rad + daz_rad) % (2 * _math.pi)))
