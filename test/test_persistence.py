@@ -691,11 +691,18 @@ def test_sigkill_at_random_moments_until_done(feeder, ros_domain_id, tmp_path):
     proc = _start_tracker(state, log, ros_domain_id)  # a last life: nothing left to do, exits cleanly
     try:
         feeder.publish(range(n_obs), proc)
-        time.sleep(1.0)
+
+        def last_life_duplicates() -> int:
+            return log.read_text().rsplit("---- start", 1)[1].count("duplicate of one already processed")
+
+        deadline = time.monotonic() + 20.0  # a fixed 1 s was too short on a loaded machine (0 of 16 logged)
+        while last_life_duplicates() < n_obs and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)  # a 17th line would show here
     finally:
         _terminate(proc)
     assert proc.returncode == 0
-    assert log.read_text().rsplit("---- start", 1)[1].count("duplicate of one already processed") == n_obs
+    assert last_life_duplicates() == n_obs
     assert len(lives) >= 3, lives
     got = _final(state)
     assert got.state.n_updates == n_obs and got.extra["published_updates"] == n_obs
