@@ -378,6 +378,39 @@ def test_node_resumes_and_quarantines_a_corrupt_file(ros_context, saved_run):
         node.destroy_node()
 
 
+def test_node_republishes_the_resumed_estimate_on_the_latched_posterior(ros_context, saved_run):
+    """A subscriber that joins after a restart gets the saved estimate before any new observation."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from hpgm_ros.msg import carrier_type, decode_posterior_summary
+    from hpgm_ros.nodes.common import LATCHED_QOS
+
+    path, st = saved_run
+    node = _tracker(ros_context, path, namespace="/republish_test")
+    got = []
+    listener = rclpy.create_node("late_listener", context=ros_context)
+    listener.create_subscription(carrier_type("PosteriorSummary"), "/republish_test/hpgm/posterior",
+                                 got.append, LATCHED_QOS)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(listener)
+    try:
+        deadline = time.monotonic() + 10.0
+        while not got and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)
+        assert got, "no latched posterior after the resume"
+        post = decode_posterior_summary(got[0])
+        mean, _ = st.mixture.moment_match()
+        assert post.update_index == 2 and post.stage == "pgm2"
+        np.testing.assert_allclose(post.mean_position_km, mean[:3], rtol=0, atol=1e-6)
+        assert node.history == []  # the republish is not an update of this process
+    finally:
+        ex.remove_node(listener)
+        listener.destroy_node()
+        ex.shutdown()
+        node.destroy_node()
+
+
 def test_node_refuses_another_configuration(ros_context, saved_run):
     from hpgm_ros.core.persistence import PersistenceError
 

@@ -342,6 +342,7 @@ class TrackerNode(Node):
         self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
         self.add_on_set_parameters_callback(self._on_set)
         self.add_on_set_parameters_callback(self._on_set_validation)  # runs before _on_set (rclpy prepends)
+        self._republish_resumed()  # before the worker starts: no race with its first update
         self._worker = threading.Thread(target=self._work, name=f"{node_name}-filter", daemon=True)
         self._worker.start()
         self.get_logger().info(
@@ -514,6 +515,43 @@ class TrackerNode(Node):
                 self._lock.wait(left)
             return self._truth.get(key)
 
+    def _publish_estimate(self, st: FilterState, stage: str, index: int, stamp: float, entropy: float):
+        """Publish the mixture, odometry and markers of ``st``; return (summary carrier, sigma ENU
+        position km, sigma ENU velocity m/s). The caller publishes the summary last."""
+        mix = st.mixture
+        mean, cov = mix.moment_match()
+        cov = 0.5 * (cov + cov.T)
+        sig_p, sig_v = enu_sigmas(cov, eci_to_enu_matrix(self.site, st.t_s, self.model))
+        summary = PosteriorSummary(
+            stamp=stamp, frame_id=self.eci_frame, stage=stage, update_index=index,
+            n_components=mix.n_components, entropy=entropy, mean_position_km=mean[:3],
+            mean_velocity_km_s=mean[3:], covariance=cov, enu_frame_id=self.site_frame,
+            sigma_position_enu_km=sig_p, sigma_velocity_enu_m_s=sig_v)
+        mixture_msg = MixtureMsg(stamp=stamp, frame_id=self.eci_frame, weights=mix.weights, means=mix.means,
+                                 covs=0.5 * (mix.covs + np.swapaxes(mix.covs, -1, -2)))
+        summary_carrier = encode_posterior_summary(summary)
+        self.pub_mixture.publish(encode_mixture(mixture_msg))
+        self.pub_odom.publish(encode_posterior_odometry(summary, child_frame_id=self.get_namespace().strip("/") or "hpgm_target"))
+        self.pub_markers.publish(ellipsoid_markers(mix, summary_carrier.header.stamp, self.eci_frame,
+                                                   self.params["marker_km_per_unit"], self.params["marker_sigma"]))
+        return summary_carrier, sig_p, sig_v
+
+    def _republish_resumed(self) -> None:
+        """After a resume, publish the saved estimate on the latched ``hpgm/posterior``, mixture,
+        odometry and marker topics, so subscribers have it before the next observation (which may
+        be hours away). ``hpgm/posterior/info`` and :attr:`history` are left to this process's
+        own updates."""
+        st = self.state
+        if not self.resumed_from or st.mixture is None:
+            return
+        m = metrics.step_metrics(st.mixture, st.t_s, self.site, self.model, self._metrics_rng, truth_eci=None,
+                                 n_samples=self.params["metrics_samples"])
+        stage = self.config.stage_for(max(st.n_updates, 1)).replace("-", "_")
+        carrier, _, _ = self._publish_estimate(st, stage, st.n_updates, self._epoch_unix + st.t_s,
+                                               float(m["entropy"]))
+        self.pub_summary.publish(carrier)
+        self.get_logger().info(f"republished the resumed estimate of update {st.n_updates} on {TOPIC_POSTERIOR}")
+
     def _publish(self, st: FilterState, info: StepInfo, stamp: float) -> None:
         mix = st.mixture
         truth = self._truth_at(stamp)
@@ -524,12 +562,6 @@ class TrackerNode(Node):
         nees = math.nan if m["nees"] is None else float(m["nees"])
         hpd = math.nan if m["truth_hpd"] is None else float(m["truth_hpd"])
         stage = info.stage.replace("-", "_")
-        sig_p, sig_v = enu_sigmas(cov, eci_to_enu_matrix(self.site, st.t_s, self.model))
-        summary = PosteriorSummary(
-            stamp=stamp, frame_id=self.eci_frame, stage=stage, update_index=info.index,
-            n_components=mix.n_components, entropy=float(m["entropy"]), mean_position_km=mean[:3],
-            mean_velocity_km_s=mean[3:], covariance=cov, enu_frame_id=self.site_frame,
-            sigma_position_enu_km=sig_p, sigma_velocity_enu_m_s=sig_v)
         with self._lock:
             accepted, rejected = self._resumed_updates + len(self.history) + 1, self.n_rejected
         finfo = FilterInfo(
@@ -543,13 +575,7 @@ class TrackerNode(Node):
                            entropy=float(m["entropy"]), nees=nees, truth_hpd=hpd)
         with self._lock:
             self.history.append(rec)
-        mixture_msg = MixtureMsg(stamp=stamp, frame_id=self.eci_frame, weights=mix.weights, means=mix.means,
-                                 covs=0.5 * (mix.covs + np.swapaxes(mix.covs, -1, -2)))
-        summary_carrier = encode_posterior_summary(summary)
-        self.pub_mixture.publish(encode_mixture(mixture_msg))
-        self.pub_odom.publish(encode_posterior_odometry(summary, child_frame_id=self.get_namespace().strip("/") or "hpgm_target"))
-        self.pub_markers.publish(ellipsoid_markers(mix, summary_carrier.header.stamp, self.eci_frame,
-                                                   self.params["marker_km_per_unit"], self.params["marker_sigma"]))
+        summary_carrier, sig_p, sig_v = self._publish_estimate(st, stage, info.index, stamp, float(m["entropy"]))
         self.pub_info.publish(encode_filter_info(finfo))
         self.pub_summary.publish(summary_carrier)
         self.get_logger().info(
