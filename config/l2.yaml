@@ -50,6 +50,7 @@ tracker:
     fuse_order: after
     seed: 1
     reorder_delay_s: 0.0          # wall s an observation waits for earlier epochs
+    observation_depth: 5000       # history of hpgm/observations + hpgm/truth: the largest burst held (Fast DDS max 5000)
     reset_on_time_jump_s: 0.0     # 0 = reject older observations; > 0: restart on a jump back (exact repeats are duplicates)
     gate_probability: 0.9999      # innovation gate of PGM-I: chi2(2) d2 > 18.42 refused; 0 = off
     custody_loss_streak: 3        # consecutive gated/faulty observations -> custody lost, re-init (0 = never)

@@ -10,8 +10,9 @@ absolute (the ROS convention, one aggregated health topic). QoS follows ``ROS2.m
 ==========================  ==========================  ========================================
 topic                       profile                     why
 ==========================  ==========================  ========================================
-hpgm/observations           reliable, volatile, 1000    nothing dropped while the tracker computes
-hpgm/truth                  reliable, volatile, 1000    evaluation only (same as observations)
+hpgm/observations           reliable, volatile, 5000    nothing dropped while the tracker computes
+                                                        (tracker parameter ``observation_depth``)
+hpgm/truth                  reliable, volatile, 5000    evaluation only (same as observations)
 hpgm/characteristics        reliable, transient_local,  latched: a tracker started later still
                             depth 1                     receives the bounds
 hpgm/posterior(/info,       reliable, transient_local,  latched: ``echo`` started after an update
@@ -41,7 +42,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from hpgm_ros.core.frames import AUTHORS_EPOCH_UTC, FrameModel, Site
 
 __all__ = [
-    "OBSERVATION_QOS", "TRUTH_QOS", "LATCHED_QOS", "MARKER_QOS", "DIAGNOSTICS_QOS",
+    "OBSERVATION_QOS", "OBSERVATION_DEPTH", "observation_qos", "TRUTH_QOS", "LATCHED_QOS", "MARKER_QOS",
+    "DIAGNOSTICS_QOS",
     "TOPIC_OBSERVATIONS", "TOPIC_TRUTH", "TOPIC_CHARACTERISTICS", "TOPIC_POSTERIOR",
     "TOPIC_POSTERIOR_INFO", "TOPIC_MIXTURE", "TOPIC_MARKERS", "TOPIC_ODOMETRY", "TOPIC_DIAGNOSTICS",
     "ECI_FRAME_ID", "ParamSpec", "declare_parameters", "site_params", "frame_params", "diagnostic_status", "diagnostic_array",
@@ -50,10 +52,26 @@ __all__ = [
 ]
 
 # ----------------------------------------------------------------------------------------- QoS
+#: Default history depth of the observation (and truth) topics, messages.
+#:
+#: Measured (test/test_load.py): a KEEP_LAST reader whose executor has not yet taken a burst keeps
+#: only the newest ``depth`` samples and silently drops the older ones (a 1500-message burst into
+#: depth 1000 lost the first 500), so the depth must hold the largest burst. 5000 is Fast DDS's
+#: default ``resource_limits.max_samples``: a deeper KEEP_LAST (or KEEP_ALL) history still stops at
+#: 5000 unread samples unless a Fast DDS XML profile raises that limit. An unused depth costs no
+#: memory (the history allocates per sample).
+OBSERVATION_DEPTH = 5000
+
+
+def observation_qos(depth: int = OBSERVATION_DEPTH) -> QoSProfile:
+    """Reliable + volatile, KEEP_LAST ``depth`` (messages): the observation/truth profile."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
 #: Observations: reliable + volatile, deep queue so a burst (a fast replay, a bag) is never dropped
 #: while the tracker is busy (the subscription callback only enqueues).
-OBSERVATION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+OBSERVATION_QOS = observation_qos()
 #: Truth (evaluation only): same as the observations.
 TRUTH_QOS = OBSERVATION_QOS
 #: Latched topics: the last message is delivered to subscribers that join later.

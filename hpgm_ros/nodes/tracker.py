@@ -106,7 +106,7 @@ from hpgm_ros.nodes.common import (
     ECI_FRAME_ID,
     LATCHED_QOS,
     MARKER_QOS,
-    OBSERVATION_QOS,
+    OBSERVATION_DEPTH,
     TOPIC_CHARACTERISTICS,
     TOPIC_DIAGNOSTICS,
     TOPIC_MARKERS,
@@ -116,7 +116,6 @@ from hpgm_ros.nodes.common import (
     TOPIC_POSTERIOR,
     TOPIC_POSTERIOR_INFO,
     TOPIC_TRUTH,
-    TRUTH_QOS,
     ParamSpec,
     declare_parameters,
     decode_truth_odometry,
@@ -125,6 +124,7 @@ from hpgm_ros.nodes.common import (
     epoch_unix_s,
     frame_model_from,
     frame_params,
+    observation_qos,
     run_node,
     site_frame_id,
     site_from,
@@ -164,6 +164,10 @@ PARAMETERS = [
     ParamSpec("reset_on_time_jump_s", 0.0,
               "Restart from the prior when an observation is this much older than the estimate, s (0 = never).",
               0.0, 1e9),
+    ParamSpec("observation_depth", OBSERVATION_DEPTH,
+              "History depth of the hpgm/observations and hpgm/truth subscriptions, messages: the largest burst "
+              "held before the oldest unread ones are dropped (Fast DDS holds at most 5000 without an XML profile).",
+              1, 1_000_000, True),
     ParamSpec("truth_wait_s", 0.5, "Wall seconds to wait for the truth of an epoch before NEES = NaN.", 0.0, 60.0),
     ParamSpec("metrics_samples", 5000, "Posterior samples for the entropy and the truth's HPD level.", 100, 10_000_000),
     ParamSpec("site_tolerance_deg", 1e-6, "Largest site lat/lon difference accepted from an observation, deg.",
@@ -332,13 +336,14 @@ class TrackerNode(Node):
         self.pub_odom = self.create_publisher(Odometry, TOPIC_ODOMETRY, LATCHED_QOS)
         self.pub_markers = self.create_publisher(MarkerArray, TOPIC_MARKERS, MARKER_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
+        obs_qos = observation_qos(p["observation_depth"])
         self.sub_obs = self.create_subscription(carrier_type("AnglesObservation"), TOPIC_OBSERVATIONS,
-                                                self._on_observation, OBSERVATION_QOS)
+                                                self._on_observation, obs_qos)
         # Volatile subscriptions are compatible with latched and volatile publishers alike, but
         # only a transient_local one receives bounds published before the tracker started.
         self.sub_bounds = self.create_subscription(carrier_type("CharacteristicBounds"), TOPIC_CHARACTERISTICS,
                                                    self._on_bounds, LATCHED_QOS)
-        self.sub_truth = self.create_subscription(Odometry, TOPIC_TRUTH, self._on_truth, TRUTH_QOS)
+        self.sub_truth = self.create_subscription(Odometry, TOPIC_TRUTH, self._on_truth, obs_qos)
         self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
         self.add_on_set_parameters_callback(self._on_set)
         self.add_on_set_parameters_callback(self._on_set_validation)  # runs before _on_set (rclpy prepends)
