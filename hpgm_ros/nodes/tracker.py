@@ -363,6 +363,8 @@ class TrackerNode(Node):
         for prm in params:
             if prm.name in self.params:
                 self.params[prm.name] = prm.value
+        with self._lock:  # the worker may be waiting out the old reorder_delay_s: let it re-read
+            self._lock.notify_all()
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------------- subscriptions
