@@ -2,7 +2,7 @@
 
 * A burst of 1000 observations published at once (shuffled epochs, nothing spun while
   publishing, so the whole burst waits in the DDS reader history): all received, none rejected,
-  queued, then used in epoch order (default suite: the first updates; ``slow``: all 1000).
+  queued, then all 1000 used in epoch order (~25 s); ``slow``: a 5000 burst received whole.
 * A burst larger than ``observation_depth``: the loss the default depth exists to prevent
   (KEEP_LAST keeps the newest ``depth`` unread samples).
 * A steady 10 Hz stream from two sensors at the same site whose epochs interleave and arrive
@@ -123,9 +123,17 @@ def _publish_burst(pub, obs, rng) -> tuple[list[float], float]:
 
 
 # --------------------------------------------------------------------------------- bursts
-def test_burst_of_1000_is_received_queued_and_used_in_epoch_order(ros_context):
+def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_context):
     """1000 shuffled observations in one burst: all received and queued (none dropped, none
-    rejected); released, the worker takes them earliest epoch first."""
+    rejected, each epoch once); released, the worker makes 1000 updates, epochs strictly
+    increasing, none rejected or failed, RSS growth bounded. Prints the figures (``-s``).
+
+    The small filter loses consistency over 1000 updates (NEES ~1e18 at the end, also offline
+    with 1000 particles; 3000 particles/6 components reach NEES ~130-180 after 700+ updates):
+    a filter finding, not a load one, so the estimate itself is not asserted here.
+    """
+    from rclpy.parameter import Parameter
+
     obs, sc = dense_observations(1000)
     base = sc.model.epoch_utc.timestamp()
     rig = _Rig(ros_context, "/burst1000", reorder_delay_s=3600.0)  # hold everything in the queue
@@ -141,20 +149,40 @@ def test_burst_of_1000_is_received_queued_and_used_in_epoch_order(ros_context):
         queued = _queued_t_s(tr)
         want = sorted(s - base for s in stamps)
         assert queued == pytest.approx(want, abs=1e-6)  # every epoch exactly once
-        assert np.all(np.diff(queued) > 0)
-        grow = rss_mb() - rss0
-        assert grow < 50.0, f"queueing 1000 observations grew the RSS by {grow:.1f} MB"
-        # release the queue: the first updates use the earliest epochs, in order
-        from rclpy.parameter import Parameter
+        grow_queue = rss_mb() - rss0
+        assert grow_queue < 50.0, f"queueing 1000 observations grew the RSS by {grow_queue:.1f} MB"
 
+        # release the queue (a runtime parameter change wakes the worker)
         assert tr.set_parameters([Parameter("reorder_delay_s", value=0.0)])[0].successful
-        n_check = 8
-        assert _spin_until(rig.ex, lambda: len(tr.history) >= n_check, 60.0), f"{len(tr.history)} updates"
-        used = [r.info.t_s for r in tr.history[:n_check]]
-        assert used == pytest.approx(want[:n_check], abs=1e-6)
-        assert tr.n_rejected == 0 and tr.n_failed == 0
-        print(f"\nburst 1000: publish {t_pub:.3f} s, all received in {t_recv:.2f} s, RSS +{grow:.1f} MB, "
-              f"first {n_check} updates in epoch order")
+        peak, rss_at = [rss_mb()], {}
+
+        def sample():
+            peak.append(rss_mb())
+            for mark in (500, 1000):
+                if len(tr.history) >= mark and mark not in rss_at:
+                    rss_at[mark] = peak[-1]
+
+        t1 = time.monotonic()
+        ok = _spin_until(rig.ex, lambda: len(tr.history) >= 1000 and tr.idle, 300.0, every=sample)
+        wall = time.monotonic() - t1
+        sample()
+        assert ok, f"{len(tr.history)} of 1000 updates in {wall:.0f} s"
+        t_s = np.array([r.info.t_s for r in tr.history])
+        assert len(t_s) == 1000 and np.all(np.diff(t_s) > 0)
+        np.testing.assert_allclose(t_s, want, rtol=0, atol=1e-6)
+        assert tr.n_received == 1000 and tr.n_rejected == 0 and tr.n_failed == 0 and tr.queue_depth == 0
+        runtimes = np.array([r.info.runtime_s for r in tr.history])
+        grow = max(peak) - rss0
+        slope = (rss_at[1000] - rss_at[500]) / 500 * 1024  # kB per update, second half
+        e = sc.truth_eci(t_s[-1]) - tr.history[-1].mean
+        nees = float(e @ np.linalg.solve(tr.history[-1].cov, e))
+        print(f"\nburst 1000: publish {t_pub:.3f} s, all received and queued in {t_recv:.2f} s "
+              f"(RSS +{grow_queue:.1f} MB); 1000 updates in {wall:.1f} s, update runtime mean "
+              f"{runtimes.mean():.4f} s (max {runtimes.max():.3f}), RSS {rss0:.0f} -> peak {max(peak):.0f} MB "
+              f"(+{grow:.1f}), {slope:.1f} kB/update over updates 500-1000, final NEES {nees:.3g}, "
+              f"rejected {tr.n_rejected}, failed {tr.n_failed}")
+        assert grow < 150.0, f"RSS grew {grow:.1f} MB over 1000 updates"
+        assert slope < 50.0, f"RSS grows {slope:.1f} kB per update (updates 500-1000)"
     finally:
         rig.close()
 
@@ -182,58 +210,6 @@ def test_burst_beyond_the_depth_loses_the_oldest(ros_context):
             assert _queued_t_s(rig.tracker) == pytest.approx(expect, abs=1e-6)
         finally:
             rig.close()
-
-
-@pytest.mark.slow
-def test_burst_of_1000_fully_processed_in_epoch_order(ros_context):
-    """The whole 1000-observation burst processed: 1000 updates, epochs strictly increasing,
-    none rejected or failed, RSS growth bounded. Prints the figures (``-s``)."""
-    obs, sc = dense_observations(1000)
-    base = sc.model.epoch_utc.timestamp()
-    # every observation has arrived long before the first leaves the queue (the burst takes ~1-2 s)
-    rig = _Rig(ros_context, "/burst1000full", reorder_delay_s=5.0)
-    tr = rig.tracker
-    try:
-        rss0 = rss_mb()
-        peak, depth_max = [rss0], [0]
-
-        def sample():
-            peak.append(rss_mb())
-            depth_max[0] = max(depth_max[0], tr.queue_depth)
-
-        stamps, t_pub = _publish_burst(rig.pubs[0], obs, np.random.default_rng(6))
-        t0 = time.monotonic()
-        rss_at = {}
-
-        def sample_and_mark():
-            sample()
-            n = len(tr.history)
-            for mark in (100, 500, 1000):
-                if n >= mark and mark not in rss_at:
-                    rss_at[mark] = rss_mb()
-
-        ok = _spin_until(rig.ex, lambda: len(tr.history) >= 1000 and tr.idle, 900.0, every=sample_and_mark)
-        wall = time.monotonic() - t0
-        assert ok, f"{len(tr.history)} of 1000 updates in {wall:.0f} s"
-        t_s = np.array([r.info.t_s for r in tr.history])
-        assert len(t_s) == 1000 and np.all(np.diff(t_s) > 0)
-        np.testing.assert_allclose(t_s, sorted(s - base for s in stamps), rtol=0, atol=1e-6)
-        assert tr.n_received == 1000 and tr.n_rejected == 0 and tr.n_failed == 0 and tr.queue_depth == 0
-        runtimes = np.array([r.info.runtime_s for r in tr.history])
-        grow = max(peak) - rss0
-        slope = (rss_at[1000] - rss_at[500]) / 500 * 1024  # kB per update, second half
-        truth = sc.truth_eci(t_s[-1])
-        e = truth - tr.history[-1].mean
-        nees = float(e @ np.linalg.solve(tr.history[-1].cov, e))
-        print(f"\nburst 1000 processed: publish {t_pub:.3f} s, wall {wall:.1f} s, updates {len(t_s)}, "
-              f"update runtime mean {runtimes.mean():.3f} s (PGM-I median {np.median(runtimes[2:]):.3f}, "
-              f"max {runtimes.max():.3f}), max queue {depth_max[0]}, RSS {rss0:.0f} -> peak {max(peak):.0f} MB "
-              f"(+{grow:.1f}), {slope:.1f} kB/update over updates 500-1000, final NEES {nees:.2f}, "
-              f"rejected {tr.n_rejected}, failed {tr.n_failed}")
-        assert grow < 150.0, f"RSS grew {grow:.1f} MB over 1000 updates"
-        assert slope < 50.0, f"RSS grows {slope:.1f} kB per update (updates 500-1000)"
-    finally:
-        rig.close()
 
 
 @pytest.mark.slow
