@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("hpgm_ros.commands.reproduce", "reproduce the paper's section 5"),
     "demo": ("hpgm_ros.commands.demo", "run the three ROS 2 nodes on a scenario and print each update"),
     "echo": ("hpgm_ros.commands.echo", "print posterior summaries like 'ros2 topic echo'"),
+    "bag": ("hpgm_ros.commands.bag", "record, play or inspect rosbag2 files of the hpgm topics (no ros2 CLI needed)"),
 }
 
 #: ROS executables, also reachable as ``python -m hpgm_ros <exe> [--ros-args ...]``.

@@ -1,0 +1,441 @@
+"""``python -m hpgm_ros bag record|play|info FILE``: rosbag2 files without the ``ros2`` CLI.
+
+The PyPI wheels ship no ``ros2 bag``; this command records and replays the hpgm topics with
+`rosbags <https://gitlab.com/ternaris/rosbags>`_ (pure Python), in the standard rosbag2 format
+(``sqlite3`` or ``mcap`` storage, metadata version 9), so ``ros2 bag info/play`` on a full ROS 2
+install reads the same files and the other way round.
+
+``record FILE`` subscribes (serialized, ``raw=True``: the bytes are stored as received) to
+``hpgm/observations``, ``hpgm/truth`` and ``hpgm/characteristics`` (relative names resolve
+under ``--namespace``; ``--topics`` chooses others), each with the durability and reliability
+its publishers offer (so the latched bounds are recorded even if published before recording
+started), and stores each message with its receive time (ns, node clock) and the offered QoS.
+It stops after ``--duration`` s, after ``--count`` messages on the first topic, or on
+Ctrl-C/SIGTERM, and closes the bag properly in each case.
+
+``play FILE`` publishes every stored message in receive-time order at ``--rate`` times the
+recorded speed (``--rate 0``: all at once, a burst), after at least ``--wait-subscribers``
+subscribers matched each topic (up to ``--wait-timeout`` s). Topics recorded as transient_local
+are played latched (reliable, transient_local, depth 1); the others reliable, volatile, depth
+5000 (the tracker's ``observation_depth``). ``--remap /old_ns:=/new_ns`` renames topics by
+prefix. The tracker orders by ``header.stamp`` (the observation epoch), so the replay speed
+changes nothing in the estimate: a bag replayed at any rate gives the estimate of the live run.
+Replaying a bag twice into one tracker makes the epochs jump back: set the tracker's
+``reset_on_time_jump_s``.
+
+``info FILE`` prints the duration, and per topic its type, count and offered durability.
+
+Exit codes: ``record`` 0 when at least one message was recorded, else 1; ``play`` 0 when every
+message was published, 1 for an empty selection or an interrupted replay.
+
+Uses ``ROS_DOMAIN_ID`` and (default ``LOCALHOST``) ``ROS_AUTOMATIC_DISCOVERY_RANGE``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = ["DEFAULT_TOPICS", "BagMessage", "Recorder", "Player", "read_bag", "write_bag", "add_arguments", "run"]
+
+#: Topics recorded by default (relative: resolved under --namespace).
+DEFAULT_TOPICS = ("hpgm/observations", "hpgm/truth", "hpgm/characteristics")
+#: Depth of the volatile topics on replay (the tracker's default observation_depth).
+PLAY_DEPTH = 5000
+_INFINITE = (2147483647, 4294967295)  # rosbag2's "infinite" QoS duration (sec, nsec)
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    """One stored message: topic, type ("pkg/msg/Type"), receive time (ns), CDR bytes, latched?"""
+
+    topic: str
+    type_name: str
+    t_ns: int
+    data: bytes
+    latched: bool = False
+
+    def deserialize(self):
+        """The rclpy message object (``rclpy.serialization.deserialize_message``)."""
+        from rclpy.serialization import deserialize_message
+
+        return deserialize_message(self.data, message_class(self.type_name))
+
+
+def message_class(type_name: str) -> type:
+    """rclpy message class of ``"pkg/msg/Type"`` (or ``"pkg/Type"``)."""
+    parts = type_name.split("/")
+    try:
+        return getattr(importlib.import_module(f"{parts[0]}.msg"), parts[-1])
+    except (ImportError, AttributeError):
+        raise ValueError(f"message type {type_name!r} is not installed (pip install ros-<pkg>)") from None
+
+
+def type_name_of(msg) -> str:
+    """``"pkg/msg/Type"`` of an rclpy message object."""
+    return f"{type(msg).__module__.split('.')[0]}/msg/{type(msg).__name__}"
+
+
+def resolve(topic: str, namespace: str) -> str:
+    """Absolute topic name of ``topic`` under ``namespace``."""
+    if topic.startswith("/"):
+        return topic
+    ns = "/" + namespace.strip("/")
+    return (ns.rstrip("/") + "/" + topic) if ns != "/" else "/" + topic
+
+
+def _typestore():
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_KILTED)
+
+
+def _bag_qos(latched: bool, best_effort: bool = False):
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    inf = QosTime(*_INFINITE)
+    return Qos(history=QosHistory.KEEP_LAST, depth=1 if latched else PLAY_DEPTH,
+               reliability=QosReliability.BEST_EFFORT if best_effort else QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL if latched else QosDurability.VOLATILE,
+               deadline=inf, lifespan=inf, liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=inf,
+               avoid_ros_namespace_conventions=False)
+
+
+def _storage(name: str):
+    from rosbags.rosbag2 import StoragePlugin
+
+    try:
+        return {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[name]
+    except KeyError:
+        raise ValueError(f"storage {name!r}: choose sqlite3 or mcap") from None
+
+
+class _BagWriter:
+    """A rosbags Writer plus one connection per topic (added on first use)."""
+
+    def __init__(self, path: str | Path, storage: str = "sqlite3"):
+        from rosbags.rosbag2 import Writer
+
+        self.path = Path(path)
+        self._writer = Writer(self.path, version=9, storage_plugin=_storage(storage))
+        self._writer.open()
+        self._store = _typestore()
+        self._conns: dict[str, object] = {}
+        self.counts: dict[str, int] = {}
+
+    def add(self, topic: str, type_name: str, latched: bool, best_effort: bool = False) -> None:
+        if topic in self._conns:
+            return
+        self._conns[topic] = self._writer.add_connection(
+            topic, type_name, typestore=self._store, offered_qos_profiles=[_bag_qos(latched, best_effort)])
+        self.counts[topic] = 0
+
+    def write(self, topic: str, t_ns: int, data: bytes) -> None:
+        self._writer.write(self._conns[topic], int(t_ns), data)
+        self.counts[topic] += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+
+def write_bag(path: str | Path, messages, storage: str = "sqlite3") -> dict[str, int]:
+    """Write ``messages`` to a new rosbag2 at ``path``; return the count per topic.
+
+    ``messages``: iterable of :class:`BagMessage`, or of ``(topic, t_ns, rclpy message[,
+    latched])`` tuples (serialized with ``rclpy.serialization.serialize_message``).
+    """
+    w = _BagWriter(path, storage)
+    try:
+        for m in messages:
+            if not isinstance(m, BagMessage):
+                from rclpy.serialization import serialize_message
+
+                topic, t_ns, msg, *rest = m
+                m = BagMessage(topic, type_name_of(msg), int(t_ns), serialize_message(msg), bool(rest and rest[0]))
+            w.add(m.topic, m.type_name, m.latched)
+            w.write(m.topic, m.t_ns, m.data)
+    finally:
+        w.close()
+    return dict(w.counts)
+
+
+def read_bag(path: str | Path, topics=None) -> list[BagMessage]:
+    """Every message of the rosbag2 at ``path`` (optionally only ``topics``), in time order."""
+    from rosbags.interfaces import QosDurability
+    from rosbags.rosbag2 import Reader
+
+    out = []
+    with Reader(Path(path)) as reader:
+        conns = [c for c in reader.connections if topics is None or c.topic in topics]
+        if not conns:  # (rosbags reads every connection when given none)
+            return out
+        latched = {}
+        for c in conns:
+            profiles = getattr(c.ext, "offered_qos_profiles", None) or []
+            latched[c.id] = bool(profiles) and all(q.durability == QosDurability.TRANSIENT_LOCAL for q in profiles)
+        for conn, t_ns, data in reader.messages(connections=conns):
+            out.append(BagMessage(conn.topic, conn.msgtype, int(t_ns), bytes(data), latched[conn.id]))
+    out.sort(key=lambda m: m.t_ns)  # stable: equal times keep the stored order
+    return out
+
+
+# ------------------------------------------------------------------------------------ recorder
+class Recorder:
+    """Records ``topics`` seen by ``node`` into a new bag; call :meth:`poll` while spinning.
+
+    Topics are subscribed once a publisher appears (type and QoS from the graph), raw, and each
+    message is written with the node clock's receive time. ``counts`` = messages per topic.
+    """
+
+    def __init__(self, node, path: str | Path, topics=DEFAULT_TOPICS, namespace: str = "/", storage: str = "sqlite3"):
+        self.node = node
+        self.topics = [resolve(t, namespace) for t in topics]
+        self._bag = _BagWriter(path, storage)
+        self._subs: dict[str, object] = {}
+        self.poll()
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {t: self._bag.counts.get(t, 0) for t in self.topics}
+
+    @property
+    def subscribed(self) -> list[str]:
+        return list(self._subs)
+
+    def poll(self) -> None:
+        """Subscribe to the topics whose publishers have appeared since the last call."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        missing = [t for t in self.topics if t not in self._subs]
+        if not missing or self._bag is None:
+            return
+        types = dict(self.node.get_topic_names_and_types())
+        for topic in missing:
+            infos = self.node.get_publishers_info_by_topic(topic)
+            if topic not in types or not infos:
+                continue
+            type_name = types[topic][0]
+            latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+            best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos)
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1 if latched else PLAY_DEPTH,
+                             reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+            self._bag.add(topic, type_name, latched, best_effort)
+            self._subs[topic] = self.node.create_subscription(
+                message_class(type_name), topic, lambda data, t=topic: self._write(t, data), qos, raw=True)
+
+    def _write(self, topic: str, data: bytes) -> None:
+        if self._bag is not None:
+            self._bag.write(topic, self.node.get_clock().now().nanoseconds, data)
+
+    def close(self) -> None:
+        """Stop recording and finish the bag (writes metadata.yaml)."""
+        for sub in self._subs.values():
+            self.node.destroy_subscription(sub)
+        self._subs.clear()
+        if self._bag is not None:
+            self._bag.close()
+            self._bag = None
+
+
+# ------------------------------------------------------------------------------------ player
+class Player:
+    """Publishes a bag's messages from ``node`` at ``rate`` x recorded speed (0: at once).
+
+    Call :meth:`start` (after :meth:`ready`), then :meth:`step` while spinning until
+    :attr:`finished`. ``remap``: ``{old_prefix: new_prefix}`` applied to topic names.
+    """
+
+    def __init__(self, node, path: str | Path, topics=None, remap: dict[str, str] | None = None, rate: float = 1.0):
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        if rate < 0:
+            raise ValueError(f"rate must be >= 0 (0 = as fast as possible), got {rate}")
+        self.node = node
+        self.rate = float(rate)
+        self.messages = read_bag(path, topics)
+        self.remap = dict(remap or {})
+        self._pubs: dict[str, object] = {}
+        for m in self.messages:
+            name = self.rename(m.topic)
+            if name in self._pubs:
+                continue
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1 if m.latched else PLAY_DEPTH,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL if m.latched else DurabilityPolicy.VOLATILE)
+            self._pubs[name] = node.create_publisher(message_class(m.type_name), name, qos)
+        self.published = 0
+        self._t0_wall: float | None = None
+
+    def rename(self, topic: str) -> str:
+        for old, new in self.remap.items():
+            if topic == old or topic.startswith(old.rstrip("/") + "/"):
+                return new.rstrip("/") + topic[len(old.rstrip("/")):]
+        return topic
+
+    @property
+    def topics(self) -> list[str]:
+        return list(self._pubs)
+
+    def ready(self, n_subscribers: int = 1) -> bool:
+        """Every played topic has at least ``n_subscribers`` matched subscriptions."""
+        return all(p.get_subscription_count() >= n_subscribers for p in self._pubs.values())
+
+    def start(self) -> None:
+        self._t0_wall = time.monotonic()
+
+    @property
+    def finished(self) -> bool:
+        return self.published >= len(self.messages)
+
+    def step(self) -> int:
+        """Publish every message whose (scaled) time has come; return how many were published."""
+        if self._t0_wall is None:
+            self.start()
+        if not self.messages:
+            return 0
+        t_first = self.messages[0].t_ns
+        elapsed_ns = (time.monotonic() - self._t0_wall) * 1e9
+        n = 0
+        while not self.finished:
+            m = self.messages[self.published]
+            if self.rate > 0 and (m.t_ns - t_first) / self.rate > elapsed_ns:
+                break
+            self._pubs[self.rename(m.topic)].publish(m.data)
+            self.published += 1
+            n += 1
+        return n
+
+    def next_due_s(self) -> float:
+        """Wall seconds until the next message is due (0 when due or finished)."""
+        if self.finished or self.rate == 0 or self._t0_wall is None:
+            return 0.0
+        m = self.messages[self.published]
+        due = self._t0_wall + (m.t_ns - self.messages[0].t_ns) / self.rate / 1e9
+        return max(0.0, due - time.monotonic())
+
+
+# ------------------------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    rec = sub.add_parser("record", help="record topics into a new rosbag2")
+    rec.add_argument("file", help="bag directory to create (must not exist)")
+    rec.add_argument("--topics", nargs="+", default=list(DEFAULT_TOPICS),
+                     help=f"topics (default: {' '.join(DEFAULT_TOPICS)}; relative names resolve under --namespace)")
+    rec.add_argument("--namespace", default="/", help="namespace of relative topics (default /)")
+    rec.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="storage plugin (default sqlite3)")
+    rec.add_argument("--duration", type=float, default=0.0, help="stop after S wall seconds (default 0: no limit)")
+    rec.add_argument("--count", type=int, default=0, help="stop after N messages on the first topic (default 0: no limit)")
+    play = sub.add_parser("play", help="publish a rosbag2's messages")
+    play.add_argument("file", help="bag directory (or .db3/.mcap file)")
+    play.add_argument("--rate", type=float, default=1.0, help="speed factor of the recorded timing (0: all at once)")
+    play.add_argument("--topics", nargs="+", default=None, help="play only these (recorded, absolute) topics")
+    play.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW",
+                      help="rename topics by prefix, e.g. /target_a:=/target_b (repeatable)")
+    play.add_argument("--wait-subscribers", type=int, default=1,
+                      help="wait until each topic has N subscribers before playing (default 1; 0: do not wait)")
+    play.add_argument("--wait-timeout", type=float, default=10.0, help="give up waiting after S s and play (default 10)")
+    info = sub.add_parser("info", help="print a rosbag2's topics, types and counts")
+    info.add_argument("file", help="bag directory")
+
+
+def _remaps(items) -> dict[str, str]:
+    out = {}
+    for item in items:
+        old, sep, new = item.partition(":=")
+        if not sep or not old.startswith("/") or not new.startswith("/"):
+            raise SystemExit(f"bag play: --remap {item!r} is not /OLD:=/NEW")
+        out[old] = new
+    return out
+
+
+def _info(path: str) -> int:
+    from rosbags.rosbag2 import Reader
+
+    with Reader(Path(path)) as reader:
+        print(f"bag: {path}")
+        print(f"duration: {reader.duration / 1e9:.3f} s, messages: {reader.message_count}")
+        for c in reader.connections:
+            profiles = getattr(c.ext, "offered_qos_profiles", None) or []
+            dur = ", ".join(sorted({q.durability.name.lower() for q in profiles})) or "?"
+            print(f"  {c.topic}: {c.msgtype}, {c.msgcount} message(s), {dur}")
+    return 0
+
+
+def run(args) -> int:
+    if args.action == "info":
+        return _info(args.file)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    context = rclpy.Context()
+    rclpy.init(context=context, args=[])
+    stop = {"flag": False}
+
+    def _term(_signum, _frame):
+        stop["flag"] = True
+
+    try:
+        signal.signal(signal.SIGTERM, _term)
+    except ValueError:  # not the main thread
+        pass
+    node = None
+    try:
+        node = rclpy.create_node(f"hpgm_bag_{args.action}", context=context, start_parameter_services=False)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        if args.action == "record":
+            rec = Recorder(node, args.file, args.topics, args.namespace, args.storage)
+            first = rec.topics[0]
+            t_end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
+            print(f"bag record: {args.file} <- {', '.join(rec.topics)} (ROS_DOMAIN_ID="
+                  f"{os.environ.get('ROS_DOMAIN_ID', '0')})", file=sys.stderr, flush=True)
+            try:
+                while not stop["flag"] and time.monotonic() < t_end and not (args.count and rec.counts[first] >= args.count):
+                    executor.spin_once(timeout_sec=0.05)
+                    rec.poll()
+            except KeyboardInterrupt:
+                pass
+            finally:
+                counts = rec.counts
+                rec.close()
+            print("bag record: " + ", ".join(f"{t} {n}" for t, n in counts.items()), file=sys.stderr)
+            return 0 if any(counts.values()) else 1
+        # play
+        player = Player(node, args.file, args.topics, _remaps(args.remap), args.rate)
+        if not player.messages:
+            print(f"bag play: {args.file} holds no message{' on ' + ', '.join(args.topics) if args.topics else ''}",
+                  file=sys.stderr)
+            return 1
+        deadline = time.monotonic() + args.wait_timeout
+        while args.wait_subscribers and not player.ready(args.wait_subscribers) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        if args.wait_subscribers and not player.ready(args.wait_subscribers):
+            print(f"bag play: fewer than {args.wait_subscribers} subscriber(s) on some topic after "
+                  f"{args.wait_timeout:g} s; playing anyway", file=sys.stderr)
+        player.start()
+        try:
+            while not stop["flag"] and not player.finished:
+                player.step()
+                executor.spin_once(timeout_sec=min(0.05, player.next_due_s()))
+            # let reliable delivery finish before the publishers go away
+            t_flush = time.monotonic() + 1.0
+            while time.monotonic() < t_flush:
+                executor.spin_once(timeout_sec=0.05)
+        except KeyboardInterrupt:
+            pass
+        print(f"bag play: {player.published} of {len(player.messages)} message(s) published on "
+              f"{', '.join(player.topics)}", file=sys.stderr)
+        return 0 if player.finished else 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        context.try_shutdown()
