@@ -89,6 +89,8 @@ def _int(owner: str, name: str, value, *, minimum: int = 0, maximum: int = 2**32
 def _str(owner: str, name: str, value, *, nonempty: bool = True) -> str:
     if not isinstance(value, str):
         raise _err(owner, name, f"{value!r} is not a string")
+    if "\x00" in value:  # ROS strings are NUL-terminated: the carrier would cut the text there
+        raise _err(owner, name, f"{value!r} contains a NUL character, which a ROS string cannot carry")
     if nonempty and not value.strip():
         raise _err(owner, name, "is empty")
     return value
