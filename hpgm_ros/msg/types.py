@@ -131,6 +131,10 @@ def _check_covariances(owner: str, name: str, covs: np.ndarray, *, indexed: bool
     def where(k) -> str:
         return f"[{int(k)}]" if indexed else ""
 
+    finite = np.isfinite(covs).all(axis=(-2, -1))
+    if not finite.all():  # NaN/inf would slip through the comparisons below and stall eigvalsh
+        k = int(np.argmin(finite))
+        raise _err(owner, f"{name}{where(k)}", "contains NaN or inf (must be finite)")
     diag = np.diagonal(covs, axis1=-2, axis2=-1)
     bad = np.argwhere(diag < 0.0)
     if bad.size:
@@ -138,12 +142,22 @@ def _check_covariances(owner: str, name: str, covs: np.ndarray, *, indexed: bool
         raise _err(owner, f"{name}{where(k)}", f"variance [{i},{i}] = {float(diag[k, i])!r} is negative")
     scale = np.sqrt(diag)
     scale = np.where(scale > 0.0, scale, 1.0)
-    corr = covs / (scale[:, :, None] * scale[:, None, :])
-    asym = np.abs(corr - np.swapaxes(corr, -1, -2)).max(axis=(-2, -1))
-    if (asym > SYMMETRY_RTOL).any():
-        k = int(np.argmax(asym))
+    with np.errstate(over="ignore", invalid="ignore"):
+        corr = covs / (scale[:, :, None] * scale[:, None, :])
+        asym = np.abs(corr - np.swapaxes(corr, -1, -2)).max(axis=(-2, -1))
+    # a correlation beyond 1 (or one that overflowed) already makes a 2x2 minor negative; testing
+    # it first keeps the eigenvalue problem finite (1e308 off-diagonals used to pass as NaN)
+    big = np.where(np.isfinite(corr), np.abs(corr), np.inf).max(axis=(-2, -1))
+    if (np.isfinite(asym) & (asym > SYMMETRY_RTOL)).any():  # (non-finite: overflowed, caught below)
+        k = int(np.argmax(np.where(np.isfinite(asym), asym, 0.0)))
         raise _err(owner, f"{name}{where(k)}", f"is not symmetric (relative asymmetry {asym[k]:.3g} > {SYMMETRY_RTOL:g})")
-    low = np.linalg.eigvalsh(0.5 * (corr + np.swapaxes(corr, -1, -2)))[:, 0]
+    if (big > 1.0 + PSD_TOL).any():
+        k = int(np.argmax(big))
+        raise _err(owner, f"{name}{where(k)}", f"is not positive semi-definite (a correlation of {big[k]:.3g} > 1)")
+    try:
+        low = np.linalg.eigvalsh(0.5 * (corr + np.swapaxes(corr, -1, -2)))[:, 0]
+    except np.linalg.LinAlgError as exc:  # pragma: no cover - finite, bounded input converges
+        raise _err(owner, name, f"eigenvalues could not be computed ({exc})") from None
     if (low < -PSD_TOL).any():
         k = int(np.argmin(low))
         raise _err(owner, f"{name}{where(k)}", f"is not positive semi-definite (smallest correlation-matrix "
