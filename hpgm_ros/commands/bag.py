@@ -2,8 +2,8 @@
 
 The PyPI wheels ship no ``ros2 bag``; this command records and replays the hpgm topics with
 `rosbags <https://gitlab.com/ternaris/rosbags>`_ (pure Python), in the standard rosbag2 format
-(``sqlite3`` or ``mcap`` storage, metadata version 9), so ``ros2 bag info/play`` on a full ROS 2
-install reads the same files and the other way round.
+(``sqlite3`` or ``mcap`` storage, metadata version 9): the layout ``ros2 bag`` on a full ROS 2
+install reads and writes (not checked here: these machines have no ``ros2`` CLI).
 
 ``record FILE`` subscribes (serialized, ``raw=True``: the bytes are stored as received) to
 ``hpgm/observations``, ``hpgm/truth`` and ``hpgm/characteristics`` (relative names resolve
