@@ -276,16 +276,18 @@ def test_steady_10hz_from_two_sensors_all_used_in_epoch_order(ros_context):
         assert ok, f"{len(tr.history)} of {2 * n_ticks} updates ({len(sent['a'])}+{len(sent['b'])} sent) in {wall:.0f} s"
         inversions = sum(1 for x, y in zip(arrival, arrival[1:]) if y < x)
         assert inversions >= n_ticks - 2  # the stream really was out of order across the sensors
-        for name in ("a", "b"):
-            rate = (len(sent[name]) - 1) / (sent[name][-1] - sent[name][0])
-            assert rate > 7.0, f"sensor {name} published at {rate:.1f} Hz"
+        rates = {}
+        for name in ("a", "b"):  # the timers held about 10 Hz (a check that the test did what it says)
+            rates[name] = (len(sent[name]) - 1) / (sent[name][-1] - sent[name][0])
+            assert rates[name] > 7.0, f"sensor {name} published at {rates[name]:.1f} Hz"
         t_s = [r.info.t_s for r in tr.history]
         assert t_s == pytest.approx(sorted(s - base for s in arrival), abs=1e-6)
         assert np.all(np.diff(t_s) > 0)
         assert tr.n_received == 2 * n_ticks and tr.n_rejected == 0 and tr.n_failed == 0
         grow = rss_mb() - rss0
         assert grow < 50.0, f"RSS grew {grow:.1f} MB"
-        print(f"\nsteady 2 x 10 Hz: {len(t_s)} observations ({inversions} arrived after a later epoch), "
+        print(f"\nsteady 2 x 10 Hz (measured {rates['a']:.1f} / {rates['b']:.1f} Hz): {len(t_s)} observations "
+              f"({inversions} arrived after a later epoch), "
               f"all used in epoch order in {wall:.1f} s, max queue {depth_max[0]}, RSS +{grow:.1f} MB")
     finally:
         rig.close()
