@@ -91,6 +91,10 @@ def _str(owner: str, name: str, value, *, nonempty: bool = True) -> str:
         raise _err(owner, name, f"{value!r} is not a string")
     if "\x00" in value:  # ROS strings are NUL-terminated: the carrier would cut the text there
         raise _err(owner, name, f"{value!r} contains a NUL character, which a ROS string cannot carry")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:  # a lone surrogate: serializing the carrier would raise
+        raise _err(owner, name, f"{value!r} is not valid Unicode (lone surrogate); ROS strings are UTF-8") from None
     if nonempty and not value.strip():
         raise _err(owner, name, "is empty")
     return value
