@@ -111,8 +111,9 @@ finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 
 
 def ros_text(**kw):
-    """Text a ROS string can carry (no NUL: the carrier would cut it there; MessageError refuses it)."""
-    return st.text(alphabet=st.characters(exclude_characters="\x00"), **kw)
+    """Text a ROS string can carry: UTF-8 without NUL (the carrier would cut the text at a NUL and
+    cannot serialize a lone surrogate; the logical messages refuse both with MessageError)."""
+    return st.text(alphabet=st.characters(codec="utf-8", exclude_characters="\x00"), **kw)
 
 
 NASTY_TEXT = ["nan", "NaN", "-nan", "inf", "-inf", "+inf", "Infinity", "1e400", "-1e400", "1e308", "-1e308",
