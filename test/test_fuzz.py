@@ -573,7 +573,8 @@ def _snapshot(tr):
         return dict(state=st_, t_s=st_.t_s, n=st_.n_updates, means=st_.mixture.means.copy(),
                     weights=st_.mixture.weights.copy(), particles=st_.particles.copy(), history=len(tr.history),
                     last=tr.history[-1], queue=len(tr._queue), bounds=tr.bounds, truth=dict(tr._truth),
-                    rejected=tr.n_rejected, received=tr.n_received, failed=tr.n_failed)
+                    rejected=tr.n_rejected, received=tr.n_received, failed=tr.n_failed,
+                    duplicates=getattr(tr, "n_duplicates", 0))
 
 
 def _assert_estimate_unchanged(tr, snap) -> None:
@@ -625,9 +626,13 @@ def test_observation_callback_never_raises_nor_changes_the_estimate(tracker_with
         _wait_idle(tr)
         after = _snapshot(tr)
         assert after["received"] == before["received"] + 1
-        assert after["rejected"] == before["rejected"] + 1  # refused at decode, at the site check, or as stale
+        # refused at decode, at the site check or as stale, or ignored as a duplicate of an earlier case
+        refused = after["rejected"] - before["rejected"]
+        duplicate = after["duplicates"] - before["duplicates"]
+        assert (refused, duplicate) in ((1, 0), (0, 1))
         assert after["queue"] == 0 and after["failed"] == before["failed"]
-        _count("tracker._on_observation", "refused (decode)" if ob is None else "refused (site or stale epoch)")
+        _count("tracker._on_observation", "refused (decode)" if ob is None else
+               ("duplicate" if duplicate else "refused (site or stale epoch)"))
         _assert_estimate_unchanged(tr, snap0)
 
     run()
