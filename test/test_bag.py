@@ -266,3 +266,51 @@ def test_play_refuses_a_bad_remap_and_an_empty_selection(live, tmp_path):
     empty = subprocess.run(_cli("play", str(live["path"]), "--topics", "/nothing", "--wait-subscribers", "0"),
                            env=_env(), capture_output=True, text=True, timeout=60)
     assert empty.returncode == 1 and "holds no message on /nothing" in empty.stderr
+
+
+def test_latched_bounds_are_recorded_late_and_replayed_latched(ros_context, tmp_path):
+    """Bounds latched before recording starts are still recorded (transient_local), stored as
+    latched, and replayed latched: a tracker started after the replay still receives them."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.nodes.characteristics import CharacteristicsNode
+    from hpgm_ros.nodes.tracker import TrackerNode
+
+    ex = SingleThreadedExecutor(context=ros_context)
+    chars = CharacteristicsNode(namespace="/bag_latched", context=ros_context,
+                                parameter_overrides=[Parameter("quantities", value=["range"])])
+    ex.add_node(chars)
+    _spin_until(ex, lambda: chars.n_published >= 1, 5.0)
+    rec_node = rclpy.create_node("latched_recorder", context=ros_context)
+    ex.add_node(rec_node)
+    rec = Recorder(rec_node, tmp_path / "latched", namespace="/bag_latched")  # after the bounds were published
+    nodes = [chars, rec_node]
+    try:
+        def recorded():
+            rec.poll()
+            return rec.counts["/bag_latched/hpgm/characteristics"] >= 1
+
+        assert _spin_until(ex, recorded, 10.0)
+        rec.close()
+        chars.destroy_node()
+        nodes.remove(chars)
+        msgs = read_bag(tmp_path / "latched")
+        assert [(m.topic, m.latched) for m in msgs] == [("/bag_latched/hpgm/characteristics", True)]
+        play_node = rclpy.create_node("latched_player", context=ros_context)
+        ex.add_node(play_node)
+        nodes.append(play_node)
+        player = Player(play_node, tmp_path / "latched", remap={"/bag_latched": "/bag_latched_play"}, rate=0.0)
+        player.step()
+        assert player.finished
+        tracker = TrackerNode(namespace="/bag_latched_play", context=ros_context, parameter_overrides=[
+            Parameter("particles", value=300), Parameter("fuse", value=["range"])])
+        ex.add_node(tracker)
+        nodes.append(tracker)
+        assert _spin_until(ex, lambda: tracker.bounds is not None, 10.0)
+        assert list(tracker.bounds.names) == ["range"]
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        ex.shutdown()
