@@ -128,15 +128,20 @@ def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_conte
     rejected, each epoch once); released, the worker makes 1000 updates, epochs strictly
     increasing, none rejected or failed, RSS growth bounded. Prints the figures (``-s``).
 
-    The small filter loses consistency over 1000 updates (NEES ~1e18 at the end, also offline
-    with 1000 particles; 3000 particles/6 components reach NEES ~130-180 after 700+ updates):
-    a filter finding, not a load one, so the estimate itself is not asserted here.
+    The small filter loses consistency over 1000 dense updates without process noise (NEES
+    ~1e18 at the end; offline also with 1000 particles; 3000 particles/6 components reach NEES
+    ~130-180 after 700+ updates): a filter finding, not a load one, so the estimate is not
+    asserted here, and the innovation gate and custody re-initialisation are off
+    (``gate_probability`` 0, ``custody_loss_streak`` 0): with them the overconfident estimate
+    refuses observations and restarts from the prior (PGM-II, ~30x the work per observation),
+    which tests the gate, not the queue (with the defaults: 957 of 1000 updates in 300 s).
     """
     from rclpy.parameter import Parameter
 
     obs, sc = dense_observations(1000)
     base = sc.model.epoch_utc.timestamp()
-    rig = _Rig(ros_context, "/burst1000", reorder_delay_s=3600.0)  # hold everything in the queue
+    rig = _Rig(ros_context, "/burst1000", reorder_delay_s=3600.0,  # hold everything in the queue
+               gate_probability=0.0, custody_loss_streak=0)
     tr = rig.tracker
     try:
         rss0 = rss_mb()
