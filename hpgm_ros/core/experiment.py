@@ -28,9 +28,10 @@ import numpy as np
 from hpgm_ros.core.crlb import crlb_along_truth
 from hpgm_ros.core.hpgm import METHODS, Filter, FilterConfig
 from hpgm_ros.core.measurements import CHARACTERISTICS, AzElModel, characteristic
-from hpgm_ros.core.metrics import is_consistent, step_metrics
+from hpgm_ros.core.metrics import enu_rotation_6, is_consistent, rotate_covariance, step_metrics
 from hpgm_ros.core.pgm2 import PGM2Config
 from hpgm_ros.core.priors import CharacteristicBounds
+from hpgm_ros.core.propagation import propagate_eci
 from hpgm_ros.core.scenarios import SCENARIO_NAMES, Scenario, build_scenario
 
 __all__ = ["STEP_KEYS", "bounds_from_orbit", "run_experiment", "summarize_final", "summarize_runs"]
@@ -134,7 +135,9 @@ def _num(v) -> float | None:
 def run_experiment(scenario_name: str, method: str, particles: int, seed: int, fuse: Iterable[str] = (),
                    config_overrides: Mapping | None = None, progress: Callable[[dict], None] | None = None, *,
                    max_observations: int | None = None, metric_samples: int = 20000,
-                   bounds_margin: float = DEFAULT_MARGIN, scenario: Scenario | None = None) -> dict:
+                   bounds_margin: float = DEFAULT_MARGIN, scenario: Scenario | None = None,
+                   snapshot_steps: Iterable[int] = (), snapshot_particles: int = 1000,
+                   snapshot_keep_particles: bool = True) -> dict:
     """Run one filter method over a scenario and record every update.
 
     Parameters
@@ -150,6 +153,13 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     max_observations : use only the first observations (tests, quick looks)
     metric_samples : posterior draws per step for the Monte Carlo entropy and HPD
     scenario : an already built scenario (must match ``scenario_name`` and ``seed``)
+    snapshot_steps : 1-based update indices (negative: from the end, -1 = last) at which to
+        record a snapshot: ``snapshot_particles`` draws of the posterior ensemble and, when there
+        is an earlier estimate, the same number of the previous posterior's particles propagated
+        to this epoch (the a priori cloud the update starts from), with their sample sigmas
+        (ECI and ENU).  Drawn from a third generator (``SeedSequence(seed).spawn(3)[2]``), so
+        snapshots never change the filter's or the metrics' streams.
+    snapshot_keep_particles : keep the particle arrays in the snapshot (else sigmas only)
 
     Returns
     -------
@@ -164,9 +174,14 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``consistent`` (NEES <= 22.46 and HPD <= 0.999), ``accept_rate`` and ``ess`` (PGM-II
         MCMC only), ``log_evidence``, ``n_particles``, ``n_lost``, ``fused``,
         ``fused_fraction``, ``error_inertial`` / ``error_enu`` (mean - truth, 6),
-        ``runtime_s`` (filter update) and ``metrics_runtime_s``; ``gate_d2`` (smallest innovation
-        d2 over the predicted components, PGM-I/UKF/EnKF stages, else null) and ``gated`` (the
-        gate of ``config_overrides={"gate_probability": p}`` refused the observation: no metrics).  ``final`` is the last
+        ``runtime_s`` (filter update), ``metrics_runtime_s`` and ``n_eff_components`` (1 / sum w^2 of
+        the mixture weights); ``gate_d2`` (smallest innovation d2 over the predicted components,
+        PGM-I/UKF/EnKF stages, else null) and ``gated`` (the gate of
+        ``config_overrides={"gate_probability": p}`` refused the observation: no metrics).
+        ``snapshots`` maps the update index (a string) to
+        ``{"t_s", "truth" (6), "posterior" (M, 6) | None, "posterior_std_inertial",
+        "posterior_std_enu", "prior" (M, 6) | None, "prior_std_inertial", "prior_std_enu",
+        "weights"}`` (ECI km, km/s).  ``final`` is the last
         step's record (None if there is none); ``failed_at_step`` / ``error`` record an update
         that raised (RuntimeError: custody lost; also ValueError / LinAlgError from a
         degenerate estimate) instead of propagating it.
@@ -191,9 +206,13 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     sensor = AzElModel(sc.site, sc.model, sigma_rad=observations[0].sigma_rad if observations else AzElModel().sigma_rad)
     bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None
     filt = Filter(cfg, sensor, bounds)
-    filter_ss, metrics_ss = np.random.SeedSequence(int(seed)).spawn(2)
+    filter_ss, metrics_ss, snap_ss = np.random.SeedSequence(int(seed)).spawn(3)
     rng = np.random.default_rng(filter_ss)
     metrics_rng = np.random.default_rng(metrics_ss)
+    snap_rng = np.random.default_rng(snap_ss)
+    n_obs = len(observations)
+    snap_at = {int(k) + n_obs + 1 if int(k) < 0 else int(k) for k in snapshot_steps}
+    snapshots: dict[str, dict] = {}
 
     t_obs = np.array([o.t_s for o in observations], dtype=float)
     truth = sc.truth_eci(t_obs) if t_obs.size else np.empty((0, 6))
@@ -203,6 +222,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     failed_at, error = None, None
     state = filt.initial_state()
     for k, obs in enumerate(observations):
+        prior_cloud = None
+        if k + 1 in snap_at and state.particles is not None:
+            prior_cloud = _propagated_cloud(state, obs.t_s, sensor, cfg, snap_rng, snapshot_particles)
         try:
             state, info = filt.update(state, obs, rng)
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
@@ -229,6 +251,11 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
             for key, val in m.items():
                 rec[key] = _floats(val) if isinstance(val, list) else (_num(val) if isinstance(val, float) else val)
             rec["consistent"] = is_consistent(rec["nees"], rec["truth_hpd"]) if rec["nees"] is not None else None
+        rec["n_eff_components"] = (float(1.0 / np.sum(np.asarray(state.mixture.weights) ** 2))
+                                   if state.mixture is not None else None)
+        if k + 1 in snap_at:
+            snapshots[str(k + 1)] = _snapshot(state, prior_cloud, truth[k], info.t_s, sensor, snap_rng,
+                                              snapshot_particles, snapshot_keep_particles)
         rec["metrics_runtime_s"] = float(time.perf_counter() - t_m)
         steps.append(rec)
         if progress is not None:
@@ -247,12 +274,48 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "config": _config_dict(cfg),
         "bounds": bounds.as_dict() if bounds is not None else None,
         "steps": steps,
+        "snapshots": snapshots,
         "final": dict(steps[-1]) if steps else None,
         "failed_at_step": failed_at,
         "error": error,
         "first_inconsistent_step": first_bad,
         "total_runtime_s": float(time.perf_counter() - t_total),
     }
+
+
+def _propagated_cloud(state, t1_s: float, sensor: AzElModel, cfg: FilterConfig, rng: np.random.Generator,
+                      m: int) -> np.ndarray | None:
+    """``m`` particles of the current ensemble propagated to ``t1_s`` (the next a priori cloud)."""
+    p = state.particles
+    idx = rng.choice(p.shape[0], size=min(int(m), p.shape[0]), replace=False)
+    if t1_s == state.t_s:
+        return p[idx].copy()
+    prop = propagate_eci(p[idx], state.t_s, t1_s, sensor.model, rtol=cfg.rtol, atol=cfg.atol)
+    return prop.states_eci[prop.ok]
+
+
+def _cloud_stats(x: np.ndarray | None, t_s: float, sensor: AzElModel) -> tuple[list | None, list | None]:
+    if x is None or x.shape[0] < 2:
+        return None, None
+    P = np.cov(x, rowvar=False)
+    P_enu = rotate_covariance(P, enu_rotation_6(sensor.site, t_s, sensor.model))
+    return _floats(np.sqrt(np.diag(P))), _floats(np.sqrt(np.clip(np.diag(P_enu), 0.0, None)))
+
+
+def _snapshot(state, prior_cloud, truth_k, t_s: float, sensor: AzElModel, rng: np.random.Generator, m: int,
+              keep: bool) -> dict:
+    post = None
+    if state.particles is not None:
+        p = state.particles
+        post = p[rng.choice(p.shape[0], size=min(int(m), p.shape[0]), replace=False)]
+    ps_i, ps_e = _cloud_stats(post, t_s, sensor)
+    pr_i, pr_e = _cloud_stats(prior_cloud, t_s, sensor)
+    return {"t_s": float(t_s), "truth": _floats(truth_k),
+            "posterior": post.tolist() if keep and post is not None else None,
+            "posterior_std_inertial": ps_i, "posterior_std_enu": ps_e,
+            "prior": prior_cloud.tolist() if keep and prior_cloud is not None else None,
+            "prior_std_inertial": pr_i, "prior_std_enu": pr_e,
+            "weights": _floats(state.mixture.weights) if state.mixture is not None else None}
 
 
 def _config_dict(cfg: FilterConfig) -> dict:
