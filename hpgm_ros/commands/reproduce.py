@@ -37,7 +37,7 @@ BEGIN, END = "<!-- BEGIN GENERATED -->", "<!-- END GENERATED -->"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created; reused runs are skipped)")
-    parser.add_argument("--quick", action="store_true", help="quick profile: 2 seeds, fewer particles (<= 3 min)")
+    parser.add_argument("--quick", action="store_true", help="quick profile: 3 seeds, fewer particles and posterior draws (<= 3 min)")
     parser.add_argument("--profile", choices=("full", "quick", "tiny"), default=None,
                         help="run size (default full; --quick = quick; tiny is for tests)")
     parser.add_argument("--seeds", type=int, default=None, metavar="N", help="seeds 1..N per result (default: profile's)")

@@ -106,8 +106,8 @@ class Profile:
 
 
 PROFILES = {
-    "full": Profile("full", 10, {"nrho": 20000, "l2": 10000, "butterfly": 10000}, 10000, 1000),
-    "quick": Profile("quick", 2, {"nrho": 5000, "l2": 3000, "butterfly": 3000}, 2000, 500),
+    "full": Profile("full", 10, {"nrho": 20000, "l2": 20000, "butterfly": 20000}, 20000, 1000),
+    "quick": Profile("quick", 3, {"nrho": 10000, "l2": 5000, "butterfly": 5000}, 5000, 500),
     "tiny": Profile("tiny", 1, {"nrho": 600, "l2": 600, "butterfly": 600}, 300, 50,
                     {"nrho": 9, "l2": 4, "butterfly": 3}),
 }
@@ -176,7 +176,7 @@ def build_plan(studies: Iterable[str] = STUDIES, profile: Profile | str = "full"
 # --------------------------------------------------------------------------------------------
 #: Step keys kept in results.json (the rest of run_experiment's records is dropped to keep it small).
 KEEP_STEP_KEYS = ("index", "t_s", "stage", "n_components", "n_eff_components", "entropy", "std_inertial",
-                  "std_enu", "crlb_std_enu", "nees", "truth_hpd", "consistent", "accept_rate", "fused",
+                  "std_enu", "crlb_std_enu", "error_enu", "nees", "truth_hpd", "consistent", "accept_rate", "fused",
                   "fused_fraction", "runtime_s", "metrics_runtime_s", "n_lost")
 
 
