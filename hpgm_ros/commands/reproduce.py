@@ -31,6 +31,7 @@ import time
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS")
+_SPEC_DEFAULTS: dict = {}
 BEGIN, END = "<!-- BEGIN GENERATED -->", "<!-- END GENERATED -->"
 
 
@@ -168,9 +169,17 @@ def _load_done(run_dir: str, plan) -> dict:
                 rec = json.load(fh)
         except (OSError, ValueError):
             continue
-        if rec.get("spec") == json.loads(json.dumps(spec.as_dict())):
+        want = json.loads(json.dumps(spec.as_dict()))
+        have = {**_SPEC_DEFAULTS, **rec.get("spec", {})}   # files from before a field was added
+        if all(have.get(k) == v for k, v in want.items()):
             done[spec.run_id] = rec
     return done
+
+
+def _spec_defaults() -> dict:
+    from dataclasses import MISSING, fields
+    from hpgm_ros.core.reproduce import RunSpec
+    return {f.name: f.default for f in fields(RunSpec) if f.default is not MISSING}
 
 
 def _write_json(path: str, obj) -> None:
@@ -215,6 +224,8 @@ def run(args: argparse.Namespace) -> int:
     run_dir = os.path.join(out, "runs")
     os.makedirs(run_dir, exist_ok=True)
     t0 = time.perf_counter()
+    global _SPEC_DEFAULTS
+    _SPEC_DEFAULTS = _spec_defaults()
     done = {} if args.fresh else _load_done(run_dir, plan)
     todo = [s for s in plan if s.run_id not in done]
     n_skipped = len(done)
@@ -289,6 +300,18 @@ def run(args: argparse.Namespace) -> int:
         "analysis": analyze(runs, studies),
         "runs": {r["run_id"]: r for r in runs},
     }
+    old_path = os.path.join(out, "results.json")
+    if args.report_only and os.path.exists(old_path):
+        # keep the timing and command of the invocation that ran the runs
+        try:
+            with open(old_path, encoding="utf-8") as fh:
+                old = json.load(fh)["meta"]
+            for k in ("command", "jobs", "wall_s", "n_skipped", "finished_utc"):
+                if k in old:
+                    results["meta"][k] = old[k]
+            results["meta"]["report_regenerated_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        except (OSError, ValueError, KeyError):
+            pass
     figures: dict[str, str] = {}
     fig_dir = os.path.join(out, "figures")
     if not args.no_plots:

@@ -137,7 +137,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
                    max_observations: int | None = None, metric_samples: int = 20000,
                    bounds_margin: float = DEFAULT_MARGIN, scenario: Scenario | None = None,
                    snapshot_steps: Iterable[int] = (), snapshot_particles: int = 1000,
-                   snapshot_keep_particles: bool = True) -> dict:
+                   snapshot_keep_particles: bool = True, fuse_at_update: int = 1) -> dict:
     """Run one filter method over a scenario and record every update.
 
     Parameters
@@ -160,6 +160,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         (ECI and ENU).  Drawn from a third generator (``SeedSequence(seed).spawn(3)[2]``), so
         snapshots never change the filter's or the metrics' streams.
     snapshot_keep_particles : keep the particle arrays in the snapshot (else sigmas only)
+    fuse_at_update : the 1-based update at which the ``fuse`` bounds are fused (the paper: 1;
+        later = the bounds are handed to the filter only from that update on, see
+        :meth:`Filter.update`; at a PGM-I update they are fused into the posterior ensemble)
 
     Returns
     -------
@@ -204,8 +207,10 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     cfg = _build_config(method, particles, fuse, config_overrides)
     observations = list(sc.observations[:max_observations] if max_observations else sc.observations)
     sensor = AzElModel(sc.site, sc.model, sigma_rad=observations[0].sigma_rad if observations else AzElModel().sigma_rad)
+    if isinstance(fuse_at_update, bool) or not isinstance(fuse_at_update, (int, np.integer)) or fuse_at_update < 1:
+        raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
     bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None
-    filt = Filter(cfg, sensor, bounds)
+    filt = Filter(cfg, sensor, bounds if fuse_at_update == 1 else None)
     filter_ss, metrics_ss, snap_ss = np.random.SeedSequence(int(seed)).spawn(3)
     rng = np.random.default_rng(filter_ss)
     metrics_rng = np.random.default_rng(metrics_ss)
@@ -226,7 +231,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         if k + 1 in snap_at and state.particles is not None:
             prior_cloud = _propagated_cloud(state, obs.t_s, sensor, cfg, snap_rng, snapshot_particles)
         try:
-            state, info = filt.update(state, obs, rng)
+            state, info = filt.update(state, obs, rng,
+                                      bounds=bounds if (fuse_at_update > 1 and k + 1 >= fuse_at_update) else None)
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
             failed_at, error = k + 1, f"{type(exc).__name__}: {exc}"
             break
@@ -268,6 +274,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "particles": int(particles),
         "seed": int(seed),
         "fuse": list(fuse),
+        "fuse_at_update": int(fuse_at_update),
         "n_observations": len(observations),
         "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",
                   "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U"},

@@ -33,6 +33,9 @@ STUDIES = ("example1", "example2", "example3", "limitations", "fig13", "fig14")
 FUSIONS = {"range": ("range",), "rates": ("rates",), "range+rates": ("range", "rates"),
            "energy": ("energy",), "jacobi": ("jacobi",)}
 
+#: Update at which the extra Fig. 14 variant fuses the Jacobi constant (see GROUPS).
+JACOBI_LATE_UPDATE = 4
+
 #: Fig. 13 methods, in the paper's legend order.
 FIG13_METHODS = ("kfpgm", "hpgm", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf")
 
@@ -54,6 +57,11 @@ def _groups() -> dict[str, dict]:
     for name, fuse in FUSIONS.items():
         g[f"nrho:hpgm+{name}"] = {"scenario": "nrho", "method": "hpgm", "overrides": {}, "fuse": fuse,
                                   "title": f"H-PGM + {name}"}
+    # Not in the paper: the Jacobi band is a ~3 m/s thin shell in velocity that no particle of the
+    # +-100 km/s box hits after update 1; fused at update 4 (velocity sigma ~0.5-1 km/s) it can be.
+    g[f"nrho:hpgm+jacobi@{JACOBI_LATE_UPDATE}"] = {"scenario": "nrho", "method": "hpgm", "overrides": {},
+                                                    "fuse": ("jacobi",), "fuse_at_update": JACOBI_LATE_UPDATE,
+                                                    "title": f"H-PGM + jacobi fused at update {JACOBI_LATE_UPDATE}"}
     for sc in ("l2", "butterfly"):
         snaps = ("before_gap", "after_gap", -1) if sc == "l2" else (-1,)
         g[f"{sc}:hpgm"] = {"scenario": sc, "method": "hpgm", "overrides": {"n_components": 20}, "fuse": (),
@@ -64,6 +72,7 @@ def _groups() -> dict[str, dict]:
                               "snapshots": snaps, "title": "H-PGM (6 comp., the authors' count)"}
     for v in g.values():
         v.setdefault("snapshots", ())
+        v.setdefault("fuse_at_update", 1)
     return g
 
 
@@ -77,7 +86,7 @@ STUDY_GROUPS: dict[str, tuple[str, ...]] = {
     "example3": ("butterfly:hpgm", "butterfly:pgm2", "butterfly:hpgm-K6"),
     "limitations": ("nrho:kfpgm-linear", "nrho:pgm1"),
     "fig13": tuple(f"nrho:{m}" for m in FIG13_METHODS),
-    "fig14": ("nrho:hpgm",) + tuple(f"nrho:hpgm+{n}" for n in FUSIONS),
+    "fig14": ("nrho:hpgm",) + tuple(f"nrho:hpgm+{n}" for n in FUSIONS) + (f"nrho:hpgm+jacobi@{JACOBI_LATE_UPDATE}",),
 }
 
 #: The paper's numbers (Table 2; REFERENCE.md), axes x, y, z, vx, vy, vz, km and km/s.
@@ -123,6 +132,7 @@ class RunSpec:
     seed: int
     particles: int
     fuse: tuple = ()
+    fuse_at_update: int = 1
     overrides: dict = field(default_factory=dict)
     metric_samples: int = 20000
     snapshots: tuple = ()
@@ -132,7 +142,8 @@ class RunSpec:
 
     @property
     def run_id(self) -> str:
-        return f"{self.group.replace(':', '__').replace('+', '_')}__N{self.particles}__s{self.seed}"
+        g = self.group.replace(":", "__").replace("+", "_").replace("@", "_at")
+        return f"{g}__N{self.particles}__s{self.seed}"
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -166,6 +177,7 @@ def build_plan(studies: Iterable[str] = STUDIES, profile: Profile | str = "full"
         for seed in range(first_seed, first_seed + n_seeds):
             plan.append(RunSpec(group=label, scenario=g["scenario"], method=g["method"], seed=seed,
                                 particles=int(prof.particles[g["scenario"]]), fuse=tuple(g["fuse"]),
+                                fuse_at_update=int(g["fuse_at_update"]),
                                 overrides=dict(g["overrides"]), metric_samples=prof.metric_samples,
                                 snapshots=tuple(g["snapshots"]), snapshot_particles=prof.snapshot_particles,
                                 keep_particles=seed == first_seed,
@@ -208,7 +220,8 @@ def execute(spec: RunSpec, scenario=None) -> dict:
     r = run_experiment(spec.scenario, spec.method, spec.particles, spec.seed, fuse=spec.fuse,
                        config_overrides=spec.overrides or None, max_observations=spec.max_observations,
                        metric_samples=spec.metric_samples, scenario=sc, snapshot_steps=steps,
-                       snapshot_particles=spec.snapshot_particles, snapshot_keep_particles=spec.keep_particles)
+                       snapshot_particles=spec.snapshot_particles, snapshot_keep_particles=spec.keep_particles,
+                       fuse_at_update=spec.fuse_at_update)
     gaps = np.diff([o.t_s for o in sc.observations[:n_obs]])
     return {
         "spec": spec.as_dict(),
@@ -415,11 +428,12 @@ def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
     if "fig14" in studies and "nrho:hpgm" in by:
         base = {r["spec"]["seed"]: r for r in by["nrho:hpgm"]}
         res = {}
-        for name in FUSIONS:
-            g = f"nrho:hpgm+{name}"
+        for g in STUDY_GROUPS["fig14"][1:]:
+            name = g.split("+", 1)[1]
             if g not in by:
                 continue
             rs = by[g]
+            at = GROUPS[g]["fuse_at_update"]
             n = max((r["n_observations"] for r in rs), default=0)
             diffs = []
             for k in range(1, n + 1):
@@ -430,8 +444,8 @@ def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
                     if a and c and a["entropy"] is not None and c["entropy"] is not None:
                         vals.append(a["entropy"] - c["entropy"])
                 diffs.append(_stat(vals))
-            fused = [(_step(r, 1) or {}).get("fused_fraction") for r in rs]
-            res[name] = {"entropy_diff": diffs, "failed_at_step": groups[g]["failed_at_step"],
+            fused = [(_step(r, at) or {}).get("fused_fraction") for r in rs]
+            res[name] = {"entropy_diff": diffs, "fuse_at_update": at, "failed_at_step": groups[g]["failed_at_step"],
                          "errors": groups[g]["errors"], "n_failed": groups[g]["n_failed"],
                          "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
                          "fused_fraction": _stat(fused),
@@ -620,12 +634,12 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
         for k in range(n):
             add(f"| {k + 1} | " + " | ".join(_ms(d["entropy_diff"][k], ".3g") if k < len(d["entropy_diff"]) else "-"
                                             for d in f14.values()) + " |")
-        add("\n| fused | fraction of particles inside the band at update 1 | runs failed (at update) | "
+        add("\n| fused | at update | fraction of particles inside the band there | runs failed (at update) | "
             "final consistent | final sigma E, N, U (km) |")
-        add("|---|---|---|---|---|")
+        add("|---|---|---|---|---|---|")
         for name, d in f14.items():
             v6 = d["final_std_enu"]
-            add(f"| {name} | {_ms(d['fused_fraction'], '.3g')} | {d['n_failed']} ({_seeds(d['failed_at_step'])}) "
+            add(f"| {name} | {d['fuse_at_update']} | {_ms(d['fused_fraction'], '.3g')} | {d['n_failed']} ({_seeds(d['failed_at_step'])}) "
                 f"| {d['n_final_consistent']}/{d['n_runs']} | {'-' if v6 is None else '; '.join(_ms(s) for s in v6[:3])} |")
         errs = sorted({e for d in f14.values() for e in d["errors"]})
         if errs:
