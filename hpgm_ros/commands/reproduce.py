@@ -131,6 +131,18 @@ def _batches(todo) -> list[list[dict]]:
     return [[s.as_dict() for s in by[k]] for k in keys]
 
 
+def _command_line(args: argparse.Namespace) -> str:
+    parts = ["python -m hpgm_ros reproduce", "--out", args.out]
+    for flag, val in (("--quick", args.quick), ("--profile", args.profile), ("--seeds", args.seeds),
+                      ("--only", args.only), ("--jobs", args.jobs), ("--no-plots", args.no_plots),
+                      ("--fresh", args.fresh), ("--report-only", args.report_only), ("--doc", args.doc)):
+        if val is True:
+            parts.append(flag)
+        elif val not in (None, False):
+            parts += [flag, str(val)]
+    return " ".join(parts)
+
+
 def _versions() -> dict:
     import numpy
     import scipy
@@ -286,8 +298,7 @@ def run(args: argparse.Namespace) -> int:
     prof = PROFILES[profile]
     results = {
         "meta": {
-            "command": "python -m hpgm_ros reproduce " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and
-                                                                  sys.argv[1] == "reproduce" else []),
+            "command": _command_line(args),
             "profile": profile, "studies": list(studies), "seeds": args.seeds or prof.seeds,
             "particles": dict(prof.particles), "metric_samples": prof.metric_samples, "jobs": args.jobs,
             "n_runs": len(plan), "n_skipped": n_skipped, "n_missing": len(plan) - len(runs),

@@ -116,7 +116,7 @@ class Profile:
 
 PROFILES = {
     "full": Profile("full", 10, {"nrho": 20000, "l2": 20000, "butterfly": 20000}, 20000, 1000),
-    "quick": Profile("quick", 3, {"nrho": 10000, "l2": 5000, "butterfly": 5000}, 5000, 500),
+    "quick": Profile("quick", 3, {"nrho": 6000, "l2": 4000, "butterfly": 4000}, 3000, 500),
     "tiny": Profile("tiny", 1, {"nrho": 600, "l2": 600, "butterfly": 600}, 300, 50,
                     {"nrho": 9, "l2": 4, "butterfly": 3}),
 }
@@ -378,7 +378,8 @@ def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
             d = {"final_std_enu": groups[g]["final_std_enu"], "final_n_eff_components": groups[g]["final_n_eff_components"],
                  "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
                  "lost_from_step": groups[g]["lost_from_step"], "failed_at_step": groups[g]["failed_at_step"],
-                 "final_entropy": groups[g]["final_entropy"]}
+                 "final_entropy": groups[g]["final_entropy"],
+                 "n_updates": max((len(r["steps"]) for r in rs), default=0)}
             if sc == "l2":
                 for mk in ("before_gap", "after_gap"):
                     ks = [r["snapshot_steps"].get(mk) for r in rs]
@@ -559,26 +560,34 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
             continue
         add(f"\n### {title}\n")
         if name == "example2":
-            add("| method | before the gap: update, sigma E, N, U (km) | a priori after the gap: sigma E, N, U (km) "
-                "| after the gap: sigma E, N, U (km), eff. components | final (~12 d after L2): sigma E, N, U (km) "
-                "| final sigma vE, vN, vU (km/s) | final consistent | custody lost from (per seed) |")
-            add("|---|---|---|---|---|---|---|---|")
+            add("| method | estimate | update (t, h) | sigma E; N; U (km) | sigma vE; vN; vU (km/s) "
+                "| eff. components | consistent |")
+            add("|---|---|---|---|---|---|---|")
+
+            def vec(v, lo, hi):
+                return "-" if v is None else "; ".join(_ms(x) for x in v[lo:hi])
             for g, d in e.items():
                 bg, ag = d["before_gap"], d["after_gap"]
+                t = GROUPS[g]["title"]
 
-                def pos(v):
-                    return "-" if v is None else "; ".join(_ms(s) for s in v[:3])
-                add(f"| {GROUPS[g]['title']} | {_g(bg['update'] and bg['update']['median'], '.0f')} "
-                    f"(t {_g(bg['t_h'] and bg['t_h']['median'], '.1f')} h): {pos(bg['std_enu'])} "
-                    f"| {pos(ag['prior_std_enu'])} | {_g(ag['update'] and ag['update']['median'], '.0f')} "
-                    f"(t {_g(ag['t_h'] and ag['t_h']['median'], '.1f')} h): {pos(ag['std_enu'])}; "
-                    f"{_ms(ag['n_eff_components'], '.2g')} | {pos(d['final_std_enu'])} "
-                    f"| {'-' if d['final_std_enu'] is None else '; '.join(_ms(s) for s in d['final_std_enu'][3:])} "
-                    f"| {d['n_final_consistent']}/{d['n_runs']} | {_seeds(d['lost_from_step'])} |")
+                def when(x):
+                    return (f"{_g(x['update'] and x['update']['median'], '.0f')} "
+                            f"({_g(x['t_h'] and x['t_h']['median'], '.1f')})")
+                add(f"| {t} | last before the gap | {when(bg)} | {vec(bg['std_enu'], 0, 3)} | {vec(bg['std_enu'], 3, 6)} "
+                    f"| {_ms(bg['n_eff_components'], '.2g')} | {_g(bg['fraction_consistent'], '.0%')} |")
+                add(f"| {t} | a priori after the gap (propagated particles) | {when(ag)} | {vec(ag['prior_std_enu'], 0, 3)} "
+                    f"| {vec(ag['prior_std_enu'], 3, 6)} | - | - |")
+                add(f"| {t} | first update after the gap | {when(ag)} | {vec(ag['std_enu'], 0, 3)} "
+                    f"| {vec(ag['std_enu'], 3, 6)} | {_ms(ag['n_eff_components'], '.2g')} "
+                    f"| {_g(ag['fraction_consistent'], '.0%')} |")
+                add(f"| {t} | final (~12 d after L2) | {d['n_updates']} ({_ms(d.get('final_t_h'), '.1f')}) "
+                    f"| {vec(d['final_std_enu'], 0, 3)} | {vec(d['final_std_enu'], 3, 6)} "
+                    f"| {_ms(d['final_n_eff_components'], '.2g')} | {d['n_final_consistent']}/{d['n_runs']} |")
+            add("\nCustody lost from update (per seed): " + "; ".join(
+                f"{GROUPS[g]['title']}: {_seeds(d['lost_from_step'])}" for g, d in e.items()) + ".")
             any_d = next(iter(e.values()))
-            add(f"\nL2 passage at t = {_ms(any_d.get('t_l2_h'), '.1f')} h, last observation at "
-                f"{_ms(any_d.get('final_t_h'), '.1f')} h.  The a priori sigmas are sample sigmas of "
-                "propagated posterior particles (1000 per seed in the full profile).")
+            add(f"\nL2 passage at t = {_g(any_d['t_l2_h'] and any_d['t_l2_h']['median'], '.1f')} h.  The a priori "
+                "sigmas are sample sigmas of posterior particles propagated over the gap (the snapshot draws).")
             fig("fig6_8", "Figs. 6-8: L2 approach, a priori and posterior after the gap, final estimate")
         else:
             add("| method | final sigma E, N, U (km) | final sigma vE, vN, vU (km/s) | final entropy (nats) "
@@ -645,4 +654,14 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
         if errs:
             add("\nErrors: " + "; ".join(f"`{e}`" for e in errs))
         fig("fig14", "Fig. 14: entropy difference to the baseline")
+
+    if groups:
+        add("\n### Runtime per run (s, filter + metrics, one single-threaded worker)\n")
+        add("| group | particles | runs | runtime median [p25, p75] | max |")
+        add("|---|---|---|---|---|")
+        for g, d in groups.items():
+            rt = d["runtime_s"]
+            add(f"| {g} | {', '.join(str(p) for p in d['particles'])} | {d['n_runs']} | {_ms(rt, '.1f')} "
+                f"| {_g(rt and rt['max'], '.1f')} |")
+        add(f"\nSum over runs: {_g(meta.get('cpu_s_sum'), '.0f')} s.")
     return "\n".join(L) + "\n"
