@@ -17,6 +17,7 @@ import numpy as np
 __all__ = ["PlotsUnavailable", "make_all"]
 
 _DPI = 80
+_MAX_POINTS = 700    # scatter points per panel (snapshots are random draws, so the first ones are too)
 
 
 class PlotsUnavailable(RuntimeError):
@@ -49,7 +50,7 @@ def _projection_rows(plt, rows: list[tuple[str, np.ndarray | None, np.ndarray]],
         return None
     fig, axes = plt.subplots(len(rows), 4, figsize=(11, 2.5 * len(rows) + 0.6), squeeze=False)
     for i, (label, p, truth) in enumerate(rows):
-        d = np.asarray(p, dtype=float) - np.asarray(truth, dtype=float)
+        d = (np.asarray(p, dtype=float) - np.asarray(truth, dtype=float))[:_MAX_POINTS]
         for j, (a, b, na, nb, unit) in enumerate(_PAIRS):
             ax = axes[i, j]
             ax.scatter(d[:, a], d[:, b], s=1.5, alpha=0.5, color="tab:blue", rasterized=True, linewidths=0)
@@ -64,7 +65,8 @@ def _projection_rows(plt, rows: list[tuple[str, np.ndarray | None, np.ndarray]],
                 ax.set_title(label, fontsize=8, loc="left")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=_DPI)
+    # many rows: fewer dots per inch, so every figure stays < ~150 KB for docs/figures
+    fig.savefig(path, dpi=_DPI if len(rows) <= 3 else 66, pil_kwargs={"optimize": True})
     plt.close(fig)
     return path
 
@@ -125,10 +127,13 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         rows = []
         for g, t in (("l2:hpgm", "H-PGM"), ("l2:pgm2", "PGM-II")):
             rows += _rows_for(_first_seed_run(results, g), t, ("after_gap",), prior_for=("after_gap",))
+        keep("fig6_7", _projection_rows(plt, rows, "Figs. 6-7: L2 approach, before and after the first update "
+                                        "after the multi-day gap", os.path.join(out_dir, "fig6_7_l2_gap.png")))
+        rows = []
         for g, t in (("l2:hpgm", "H-PGM"), ("l2:pgm2", "PGM-II")):
             rows += _rows_for(_first_seed_run(results, g), t, (-1,))
-        keep("fig6_8", _projection_rows(plt, rows, "Figs. 6-8: L2 approach, after the multi-day gap and at the end",
-                                        os.path.join(out_dir, "fig6_8_l2.png")))
+        keep("fig8", _projection_rows(plt, rows, "Fig. 8: L2 approach, final estimates (~12 d after L2)",
+                                      os.path.join(out_dir, "fig8_l2_final.png")))
     if "example3" in st:
         rows = []
         for g, t in (("butterfly:hpgm", "H-PGM"), ("butterfly:pgm2", "PGM-II")):
@@ -147,7 +152,7 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         ax.grid(alpha=0.3)
         fig.tight_layout()
         p = os.path.join(out_dir, "fig10_butterfly_entropy.png")
-        fig.savefig(p, dpi=_DPI)
+        fig.savefig(p, dpi=_DPI, pil_kwargs={"optimize": True})
         plt.close(fig)
         made["fig10"] = p
     if "limitations" in st:
@@ -167,7 +172,7 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         ax.grid(alpha=0.3)
         fig.tight_layout()
         p = os.path.join(out_dir, "fig13_entropy_methods.png")
-        fig.savefig(p, dpi=_DPI)
+        fig.savefig(p, dpi=_DPI, pil_kwargs={"optimize": True})
         plt.close(fig)
         made["fig13"] = p
     if "fig14" in st:
@@ -183,7 +188,7 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         ax.grid(alpha=0.3)
         fig.tight_layout()
         p = os.path.join(out_dir, "fig14_fusion_entropy_diff.png")
-        fig.savefig(p, dpi=_DPI)
+        fig.savefig(p, dpi=_DPI, pil_kwargs={"optimize": True})
         plt.close(fig)
         made["fig14"] = p
     return made

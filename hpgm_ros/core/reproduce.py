@@ -588,7 +588,8 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
             any_d = next(iter(e.values()))
             add(f"\nL2 passage at t = {_g(any_d['t_l2_h'] and any_d['t_l2_h']['median'], '.1f')} h.  The a priori "
                 "sigmas are sample sigmas of posterior particles propagated over the gap (the snapshot draws).")
-            fig("fig6_8", "Figs. 6-8: L2 approach, a priori and posterior after the gap, final estimate")
+            fig("fig6_7", "Figs. 6-7: L2 approach, a priori and posterior at the first update after the gap")
+            fig("fig8", "Fig. 8: L2 approach, final estimates")
         else:
             add("| method | final sigma E, N, U (km) | final sigma vE, vN, vU (km/s) | final entropy (nats) "
                 "| final eff. components | final consistent | custody lost from (per seed) |")
