@@ -361,6 +361,7 @@ def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
                 ratio_seed.append(_ratio(b["steps"][-1]["std_enu"], a["steps"][-1]["std_enu"]))
         st["example1"] = {
             "table2": table, "kfpgm_iod_update": kf_iod,
+            "prior_box_sigma": _box_sigma(h[0]["config"]) if h and h[0].get("config") else None,
             "kfpgm_over_hpgm_final_enu": _vec_stat(ratio_seed),
             "paper_kfpgm_over_hpgm_final": _ratio(PAPER["table2"]["kfpgm_end"], PAPER["table2"]["hpgm_end"]),
             "hpgm_over_crlb_final_enu": _ratio(_med(groups["nrho:hpgm"]["final_std_enu"]),
@@ -455,6 +456,12 @@ def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
     return out
 
 
+def _box_sigma(config: dict) -> list[float]:
+    """Sigma of the uniform prior box (half-widths a: sigma = a / sqrt(3)), km and km/s."""
+    a, b = float(config["prior_position_km"]), float(config["prior_velocity_km_s"])
+    return [a / math.sqrt(3.0)] * 3 + [b / math.sqrt(3.0)] * 3
+
+
 def _d(run: dict, k: int, j: int) -> float | None:
     a, b = _step(run, k), _step(run, j)
     if a is None or b is None or a["entropy"] is None or b["entropy"] is None:
@@ -529,15 +536,23 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
             for key in ("kfpgm_start", "kfpgm_end", "hpgm_start", "hpgm_end"):
                 cells += [_g(P[key][i], ".5g"), _ms(t[key][i] if t[key] else None)]
             add(f"| {ax} ({unit[i]}) | " + " | ".join(cells) + " |")
-        add("\nThe same in the site's ENU axes (inertial velocity on E, N, U):\n")
-        add("| component | KF-PGM start | KF-PGM end | H-PGM start | H-PGM end | CRLB end |")
-        add("|---|---|---|---|---|---|")
+        add("\nThe same in the site's ENU axes (inertial velocity on E, N, U), beside the paper's "
+            "\"topocentric\" numbers:\n")
+        add("| component | paper KF-PGM start | ours | paper KF-PGM end | ours | paper H-PGM start | ours "
+            "| paper H-PGM end | ours | CRLB end |")
+        add("|---|---|---|---|---|---|---|---|---|---|")
         crlb = groups.get("nrho:hpgm", {}).get("final_crlb_std_enu")
         for i, ax in enumerate(_AX_ENU):
-            cells = [_ms(t[k][i] if t[k] else None) for k in ("kfpgm_start_enu", "kfpgm_end_enu", "hpgm_start_enu",
-                                                               "hpgm_end_enu")]
+            cells = []
+            for key in ("kfpgm_start", "kfpgm_end", "hpgm_start", "hpgm_end"):
+                v = t[key + "_enu"]
+                cells += [_g(P[key][i], ".5g"), _ms(v[i] if v else None)]
             cells.append(_ms(crlb[i] if crlb else None))
             add(f"| {ax} ({unit[i]}) | " + " | ".join(cells) + " |")
+        box = e1.get("prior_box_sigma")
+        if box:
+            add(f"\nThe paper's H-PGM \"start\" is the IOD stage, i.e. the uniform prior box, whose sigma is "
+                f"{box[0]:.6g} km and {box[3]:.5g} km/s on every axis of any rotated frame; ours is after update 1.")
         r = e1.get("kfpgm_over_hpgm_final_enu")
         pr = e1.get("paper_kfpgm_over_hpgm_final")
         if r:
