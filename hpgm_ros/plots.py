@@ -180,6 +180,11 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         for name, d in st["fig14"].items():
             lab = name + (f" ({d['n_failed']}/{d['n_runs']} runs failed)" if d["n_failed"] else "")
             _curve(ax, d["entropy_diff"], lab)
+        failed = [f"{n}: {d['n_failed']}/{d['n_runs']} runs failed at update "
+                  + ",".join(sorted({str(k) for k in d["failed_at_step"] if k is not None}))
+                  for n, d in st["fig14"].items() if d["n_failed"] == d["n_runs"]]
+        if failed:
+            ax.text(0.98, 0.97, "\n".join(failed), transform=ax.transAxes, ha="right", va="top", fontsize=7)
         ax.axhline(0.0, color="black", lw=0.8)
         ax.set_xlabel("update")
         ax.set_ylabel("entropy - baseline entropy (nats)")

@@ -236,6 +236,7 @@ def run(args: argparse.Namespace) -> int:
     run_dir = os.path.join(out, "runs")
     os.makedirs(run_dir, exist_ok=True)
     t0 = time.perf_counter()
+    versions = _versions()   # of the code that runs (before anything can change the checkout)
     global _SPEC_DEFAULTS
     _SPEC_DEFAULTS = _spec_defaults()
     done = {} if args.fresh else _load_done(run_dir, plan)
@@ -304,7 +305,7 @@ def run(args: argparse.Namespace) -> int:
             "n_runs": len(plan), "n_skipped": n_skipped, "n_missing": len(plan) - len(runs),
             "run_errors": failures, "wall_s": time.perf_counter() - t0,
             "cpu_s_sum": float(sum(r["total_runtime_s"] for r in runs)),
-            "versions": _versions(), "machine": _machine(),
+            "versions": versions, "machine": _machine(),
             "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         },
         "plan": [s.as_dict() for s in plan],
