@@ -158,7 +158,9 @@ def _versions() -> dict:
         here = os.path.dirname(os.path.abspath(__file__))
         rev = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                              timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
+        root = os.path.dirname(here)
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no", "--",
+                                "hpgm_ros", "config", "setup.py", "setup.cfg", "requirements.txt"],
                                capture_output=True, text=True, timeout=10).stdout.strip()
         v["hpgm_ros"] = (rev + ("+dirty" if dirty else "")) if rev else "unknown"
     except (OSError, subprocess.SubprocessError):
@@ -305,7 +307,7 @@ def run(args: argparse.Namespace) -> int:
             "n_runs": len(plan), "n_skipped": n_skipped, "n_missing": len(plan) - len(runs),
             "run_errors": failures, "wall_s": time.perf_counter() - t0,
             "cpu_s_sum": float(sum(r["total_runtime_s"] for r in runs)),
-            "versions": versions, "machine": _machine(),
+            "versions": versions, "versions_recorded": "at the start of the run", "machine": _machine(),
             "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         },
         "plan": [s.as_dict() for s in plan],
@@ -318,7 +320,11 @@ def run(args: argparse.Namespace) -> int:
         try:
             with open(old_path, encoding="utf-8") as fh:
                 old = json.load(fh)["meta"]
-            for k in ("command", "jobs", "wall_s", "n_skipped", "finished_utc"):
+            keys = ["command", "jobs", "wall_s", "n_skipped", "finished_utc"]
+            if old.get("versions_recorded") == "at the start of the run":
+                results["meta"]["report_versions"] = results["meta"]["versions"]
+                keys += ["versions", "versions_recorded"]
+            for k in keys:
                 if k in old:
                     results["meta"][k] = old[k]
             results["meta"]["report_regenerated_utc"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())

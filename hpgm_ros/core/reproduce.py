@@ -514,7 +514,10 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
         f"{meta.get('n_runs')} runs ({meta.get('n_skipped', 0)} reused from an earlier invocation), "
         f"{meta.get('jobs')} jobs, wall time {_g(meta.get('wall_s'), '.0f')} s.  ")
     v = meta.get("versions", {})
-    add("Versions: " + ", ".join(f"{k} {val}" for k, val in v.items()) + ".  ")
+    add("Versions: " + ", ".join(f"{k} {val}" for k, val in v.items())
+        + (" (of the runs)" if meta.get("report_versions") else "") + ".  ")
+    if meta.get("report_versions"):
+        add("Report rendered with: " + ", ".join(f"{k} {val}" for k, val in meta["report_versions"].items()) + ".  ")
     add(f"Machine: {meta.get('machine', '?')}.")
     add("")
     add("Every number is the median over seeds, with the interquartile range [p25, p75] in brackets; "
