@@ -145,3 +145,22 @@ def test_cli_refuses_bad_arguments(tmp_path, capsys):
     assert cmd.run(_args(tmp_path / "o", only="nonsense")) == 2
     assert "unknown studies" in capsys.readouterr().err
     assert cmd.run(_args(tmp_path / "o", jobs=0)) == 2
+
+
+def test_without_matplotlib_the_plots_are_skipped_and_said_so(tmp_path, capsys, monkeypatch):
+    from hpgm_ros import plots
+
+    def no_mpl():
+        raise plots.PlotsUnavailable("matplotlib is not installed; pip install -r requirements-plot.txt")
+    monkeypatch.setattr(plots, "_plt", no_mpl)
+    out = tmp_path / "o"
+    assert cmd.run(_args(out, profile="tiny", only="limitations", jobs=1)) == 0
+    err = capsys.readouterr().err
+    assert "plots skipped (matplotlib is not installed" in err
+    res = json.loads((out / "results.json").read_text())
+    assert res["meta"]["plots"].startswith("skipped") and not (out / "figures").exists()
+    assert set(res["analysis"]["studies"]) == {"limitations"}
+    lim = res["analysis"]["studies"]["limitations"]
+    assert set(lim) == {"nrho:kfpgm-linear", "nrho:pgm1"} and all(d["n_runs"] == 1 for d in lim.values())
+    md = (out / "RESULTS.md").read_text()
+    assert "Limitations" in md and "![" not in md and "Example 2" not in md
