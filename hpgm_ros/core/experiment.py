@@ -34,7 +34,8 @@ from hpgm_ros.core.priors import CharacteristicBounds
 from hpgm_ros.core.propagation import propagate_eci
 from hpgm_ros.core.scenarios import SCENARIO_NAMES, Scenario, build_scenario
 
-__all__ = ["STEP_KEYS", "bounds_from_orbit", "run_experiment", "summarize_final", "summarize_runs"]
+__all__ = ["STEP_KEYS", "bounds_from_orbit", "lost_custody_from", "run_experiment", "summarize_final",
+           "summarize_runs"]
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
 STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
@@ -354,7 +355,7 @@ def summarize_final(result: dict) -> dict:
             "total_runtime_s": result.get("total_runtime_s")}
 
 
-def _lost_from(steps: list[dict]) -> int | None:
+def lost_custody_from(steps: list[dict]) -> int | None:
     """First update from which every later update fails the consistency gate (custody lost)."""
     k = None
     for s in steps:
@@ -406,7 +407,7 @@ def summarize_runs(results: Iterable[dict], *, pos_limit_km: float = 1000.0,
             "n_meeting_limits": int(sum(meets)),
             "median_runtime_s": float(np.median([r["total_runtime_s"] for r in runs])),
             "first_inconsistent_step": [r.get("first_inconsistent_step") for r in runs],
-            "lost_from_step": [_lost_from(r["steps"]) for r in runs],
+            "lost_from_step": [lost_custody_from(r["steps"]) for r in runs],
             "particles": sorted({r["particles"] for r in runs}),
         }
     return out

@@ -260,14 +260,11 @@ def _vec_stat(vectors) -> list | None:
 
 
 def _lost_from(steps: list[dict]) -> int | None:
-    """First update from which every later update fails the consistency gate."""
-    k = None
-    for s in steps:
-        if s.get("consistent") is False:
-            k = s["index"] if k is None else k
-        elif s.get("consistent") is True:
-            k = None
-    return k
+    """First update from which every later update fails the consistency gate (lazy import: planning
+    a study does not load the filter)."""
+    from hpgm_ros.core.experiment import lost_custody_from
+
+    return lost_custody_from(steps)
 
 
 def _step(run: dict, index: int) -> dict | None:
