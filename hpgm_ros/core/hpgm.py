@@ -45,9 +45,10 @@ from hpgm_ros.core.pgm2 import AnglesMeasurement, PGM2Config, pgm2_update
 from hpgm_ros.core.priors import CharacteristicBounds, UniformBox
 from hpgm_ros.core.propagation import propagate_eci
 
-__all__ = ["METHODS", "FilterConfig", "FilterState", "StepInfo", "Filter"]
+__all__ = ["METHODS", "PGM1_POSTERIORS", "FilterConfig", "FilterState", "StepInfo", "Filter"]
 
 METHODS = ("hpgm", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpgm")
+PGM1_POSTERIORS = ("transform", "resample")
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,14 @@ class FilterConfig:
         an observation whose smallest component d2 exceeds the chi-square(2) quantile of this
         probability is not fused (the state is returned unchanged, ``StepInfo.gated``); 0 = no
         gate (d2 is still computed and reported as ``StepInfo.gate_d2``).
+    pgm1_posterior : posterior particles of H-PGM's PGM-I updates: "transform" (default) maps
+        each component's own propagated particles onto its Kalman posterior
+        (:func:`transform_particles`, keeps the cloud's non-Gaussian shape); "resample" draws
+        all particles afresh from the posterior mixture (the earlier behaviour, which loses
+        custody over many closely spaced updates: ``scripts/dense_consistency.py``).  Method
+        "hpgm" only: the baselines (pgm1, kfpgm, pgm2-enkf) keep "resample", as measured in
+        docs/ACCEPTANCE.md (with "transform" the single-Gaussian pgm2-enkf, whose one component
+        spans the whole curved cloud, was consistent in 5/10 seeds instead of 10/10).
     """
 
     method: str = "hpgm"
@@ -95,8 +104,11 @@ class FilterConfig:
     ukf_beta: float = 2.0
     ukf_kappa: float = 0.0
     gate_probability: float = 0.0
+    pgm1_posterior: str = "transform"
 
     def __post_init__(self) -> None:
+        if self.pgm1_posterior not in PGM1_POSTERIORS:
+            raise ValueError(f"pgm1_posterior must be one of {PGM1_POSTERIORS}, got {self.pgm1_posterior!r}")
         if not 0.0 <= self.gate_probability < 1.0:
             raise ValueError(f"gate_probability must lie in [0, 1) (0 = no gate), got {self.gate_probability}")
         if self.method not in METHODS:
@@ -298,7 +310,11 @@ class Filter:
                 info_extra["gate_d2"] = gate.d2_min
             post, log_l = pgm1_update(cr.mixture, meas, self.sensor, variant=cfg.pgm1_variant if stage == "pgm1" else "enkf",
                                       particles=particles, labels=cr.labels)
-            new_particles, labels = post.sample(cfg.n_particles, rng, return_labels=True)
+            if cfg.pgm1_posterior == "transform" and cfg.method == "hpgm":
+                new_particles, labels = transform_particles(cr.mixture, post, particles, cr.labels,
+                                                            cfg.n_particles, rng)
+            else:
+                new_particles, labels = post.sample(cfg.n_particles, rng, return_labels=True)
             with np.errstate(divide="ignore"):
                 log_ev = float(logsumexp(np.log(cr.mixture.weights) + log_l))
             new = FilterState(meas.t_s, k, new_particles, labels, post, state.characteristics_fused)
@@ -410,6 +426,44 @@ class Filter:
         d = Y - m
         P = (wc[:, None] * d).T @ d
         return m, 0.5 * (P + P.T)
+
+
+def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles: np.ndarray,
+                        labels: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior particles of a PGM-I update by mapping each component's own particles.
+
+    Component i's particles ``x`` (ECI km, km/s; ``labels == i``) are moved by the affine map
+    ``y = mu+ + L+ L^-1 (x - mu)`` (``L``, ``L+`` Cholesky factors of the prior and posterior
+    covariances ``P``, ``P+``), which takes (mu, P) to (mu+, P+) and keeps every other feature
+    of the cloud (its curvature along the range, its tails): a square-root ensemble update.
+    Component counts follow the posterior weights (one multinomial draw of ``n``); a
+    component keeps a random subset (without replacement) of its mapped particles and is topped
+    up with draws from its posterior Gaussian only when it needs more than it has.
+
+    Redrawing all ``n`` particles from the posterior Gaussians instead (``pgm1_posterior =
+    "resample"``) throws the non-Gaussian shape away at every update; while the estimate is
+    still ~1e5 km long along the line of sight that error compounds over many closely spaced
+    updates into a collapsed, wrong estimate (``scripts/dense_consistency.py``).
+
+    Returns
+    -------
+    (n, 6) particles, (n,) int component labels.
+    """
+    counts = rng.multinomial(n, post.weights)
+    out_x, out_l = [], []
+    for i, c in enumerate(counts):
+        if c == 0:
+            continue
+        X = particles[labels == i]
+        Y = np.linalg.solve(prior.chol[i], (X - prior.means[i]).T).T @ post.chol[i].T + post.means[i]
+        if c <= Y.shape[0]:
+            Y = Y[rng.choice(Y.shape[0], size=c, replace=False)]
+        else:
+            extra = post.means[i] + rng.standard_normal((c - Y.shape[0], post.dim)) @ post.chol[i].T
+            Y = np.concatenate([Y, extra])
+        out_x.append(Y)
+        out_l.append(np.full(c, i, dtype=np.intp))
+    return np.concatenate(out_x), np.concatenate(out_l)
 
 
 def kinematic_fit_iod(observations, sensor: AzElModel, n_particles: int, rng: np.random.Generator,
