@@ -25,8 +25,8 @@ particles  n      transform (default)             resample
 5000       40     3.2                             3.8
 20000      40     4.1                             4.3
 20000      400    4.6, sigma ~110 km              2.1, sigma ~100 km
-20000      1000   2.8 (seed 1), 2.1 (seed 7),     custody lost between updates 100 and 200
-                  sigma ~63 km                    (NEES 97-574 at 200, error ~1e5 km) for
+20000      1000   2.8, 3.6, 3.0, 2.1 (seeds 1,    custody lost between updates 100 and 200
+                  2, 3, 7), sigma ~55-65 km       (NEES 97-574 at 200, error ~1e5 km) for
                                                   seeds 1 and 7, and with n_pgm2 = 60 too
 =========  =====  ==============================  ==========================================
 
