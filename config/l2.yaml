@@ -44,6 +44,7 @@ tracker:
     chains: 200                   # MCMC chains per PGM-II component
     burn_in: 5
     pgm1_variant: enkf
+    pgm1_posterior: transform     # PGM-I posterior particles: transform (default) or resample
     prior_position_km: 550000.0   # uniform prior box half-widths (ECI)
     prior_velocity_km_s: 100.0
     fuse: [range]                 # fused once after the first update; [] = none

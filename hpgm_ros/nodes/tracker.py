@@ -56,7 +56,7 @@ from hpgm_ros.core import metrics, priors
 from hpgm_ros.core.custody import CustodyConfig, CustodyState, guarded_update
 from hpgm_ros.core.gating import gate_threshold
 from hpgm_ros.core.frames import eci_to_enu_matrix
-from hpgm_ros.core.hpgm import METHODS, Filter, FilterConfig, FilterState, StepInfo
+from hpgm_ros.core.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig, FilterState, StepInfo
 from hpgm_ros.core.measurements import AzElModel
 from hpgm_ros.core.pgm1 import PGM1_VARIANTS
 from hpgm_ros.core.persistence import (
@@ -147,6 +147,10 @@ PARAMETERS = [
     ParamSpec("burn_in", _D.pgm2.mcmc.burn_in, "MCMC burn-in steps per chain.", 0, 100000, True),
     ParamSpec("pgm1_variant", _D.pgm1_variant, "Kalman-type update of PGM-I.", read_only=True,
               choices=PGM1_VARIANTS),
+    ParamSpec("pgm1_posterior", _D.pgm1_posterior,
+              "H-PGM's PGM-I posterior particles: transform (map each component's own particles onto its "
+              "Kalman posterior; keeps custody over many dense updates) or resample (redraw from the Gaussians).",
+              read_only=True, choices=PGM1_POSTERIORS),
     ParamSpec("prior_position_km", _D.prior_position_km, "Half-width of the uniform prior box, ECI position, km.",
               1.0, 1e8, True),
     ParamSpec("prior_velocity_km_s", _D.prior_velocity_km_s, "Half-width of the uniform prior box, ECI velocity, km/s.",
@@ -204,7 +208,7 @@ def filter_config_from(p: dict) -> FilterConfig:
     """FilterConfig from the node's parameters (the names are documented in NODES.md)."""
     return FilterConfig(
         method=p["method"], n_particles=p["particles"], n_pgm2=p["n_pgm2"], n_components=p["components"],
-        min_points=p["min_points"], pgm1_variant=p["pgm1_variant"],
+        min_points=p["min_points"], pgm1_variant=p["pgm1_variant"], pgm1_posterior=p["pgm1_posterior"],
         pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=p["chains"], burn_in=p["burn_in"]), min_points=p["min_points"]),
         prior_position_km=p["prior_position_km"], prior_velocity_km_s=p["prior_velocity_km_s"],
         fuse=tuple(p["fuse"]), fuse_order=p["fuse_order"], gate_probability=p.get("gate_probability", 0.0))
