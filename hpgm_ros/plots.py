@@ -104,6 +104,19 @@ def _curve(ax, stats: list, label: str, color=None, x0: int = 1):
     ax.fill_between(x, lo, hi, alpha=0.2, color=line.get_color())
 
 
+def _save_curves(plt, fig, ax, xlabel: str, ylabel: str, title: str, path: str) -> str:
+    """Label, legend and grid a figure of :func:`_curve` lines, save it to ``path``, close it."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=_DPI, pil_kwargs={"optimize": True})
+    plt.close(fig)
+    return path
+
+
 def make_all(results: dict, out_dir: str) -> dict[str, str]:
     """Make every figure whose data is in ``results``; returns {figure key: path}."""
     plt = _plt()
@@ -141,20 +154,14 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         keep("fig9", _projection_rows(plt, rows, "Fig. 9: southern butterfly after one orbit",
                                       os.path.join(out_dir, "fig9_butterfly.png")))
         fig, ax = plt.subplots(figsize=(6, 3.6))
+        from hpgm_ros.core.reproduce import GROUPS
+
         for g in ("butterfly:hpgm", "butterfly:pgm2", "butterfly:hpgm-K6"):
             if g in groups:
-                from hpgm_ros.core.reproduce import GROUPS
                 _curve(ax, [s["entropy"] for s in groups[g]["per_step"]], GROUPS[g]["title"])
-        ax.set_xlabel("update")
-        ax.set_ylabel("entropy (nats)")
-        ax.set_title("Fig. 10: butterfly entropy (median, 25-75 % over seeds)", fontsize=9)
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        p = os.path.join(out_dir, "fig10_butterfly_entropy.png")
-        fig.savefig(p, dpi=_DPI, pil_kwargs={"optimize": True})
-        plt.close(fig)
-        made["fig10"] = p
+        made["fig10"] = _save_curves(plt, fig, ax, "update", "entropy (nats)",
+                                     "Fig. 10: butterfly entropy (median, 25-75 % over seeds)",
+                                     os.path.join(out_dir, "fig10_butterfly_entropy.png"))
     if "limitations" in st:
         rows = _rows_for(_first_seed_run(results, "nrho:kfpgm-linear"), "KF-PGM linear", (3,), prior_for=(3,))
         rows += _rows_for(_first_seed_run(results, "nrho:pgm1"), "pure PGM-I", (4,))
@@ -165,16 +172,9 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         fig, ax = plt.subplots(figsize=(6.5, 4))
         for m, d in st["fig13"].items():
             _curve(ax, d["entropy"], GROUPS[f"nrho:{m}"]["title"])
-        ax.set_xlabel("update (filter step)")
-        ax.set_ylabel("entropy (nats)")
-        ax.set_title("Fig. 13: entropy per update, NRHO first pass (median, 25-75 %)", fontsize=9)
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        p = os.path.join(out_dir, "fig13_entropy_methods.png")
-        fig.savefig(p, dpi=_DPI, pil_kwargs={"optimize": True})
-        plt.close(fig)
-        made["fig13"] = p
+        made["fig13"] = _save_curves(plt, fig, ax, "update (filter step)", "entropy (nats)",
+                                     "Fig. 13: entropy per update, NRHO first pass (median, 25-75 %)",
+                                     os.path.join(out_dir, "fig13_entropy_methods.png"))
     if "fig14" in st:
         fig, ax = plt.subplots(figsize=(6.5, 4))
         for name, d in st["fig14"].items():
@@ -186,14 +186,7 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         if failed:
             ax.text(0.98, 0.97, "\n".join(failed), transform=ax.transAxes, ha="right", va="top", fontsize=7)
         ax.axhline(0.0, color="black", lw=0.8)
-        ax.set_xlabel("update")
-        ax.set_ylabel("entropy - baseline entropy (nats)")
-        ax.set_title("Fig. 14: characteristics fused after update 1 (median, 25-75 %)", fontsize=9)
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        p = os.path.join(out_dir, "fig14_fusion_entropy_diff.png")
-        fig.savefig(p, dpi=_DPI, pil_kwargs={"optimize": True})
-        plt.close(fig)
-        made["fig14"] = p
+        made["fig14"] = _save_curves(plt, fig, ax, "update", "entropy - baseline entropy (nats)",
+                                     "Fig. 14: characteristics fused after update 1 (median, 25-75 %)",
+                                     os.path.join(out_dir, "fig14_fusion_entropy_diff.png"))
     return made

@@ -488,6 +488,16 @@ _AX = ("x", "y", "z", "vx", "vy", "vz")
 _AX_ENU = ("E", "N", "U", "vE", "vN", "vU")
 
 
+def _per_update_rows(names: Sequence[str], series: Sequence[list]) -> list[str]:
+    """Markdown rows of a table with one row per update and one column per series of stats
+    (``"-"`` where a series is shorter)."""
+    n = max(len(v) for v in series)
+    rows = ["| update | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for k in range(n):
+        rows.append(f"| {k + 1} | " + " | ".join(_ms(v[k], ".3g") if k < len(v) else "-" for v in series) + " |")
+    return rows
+
+
 def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> str:
     """The generated part of docs/RESULTS.md from ``results.json`` (tables, verdicts, figures).
 
@@ -635,12 +645,8 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
     f13 = st.get("fig13")
     if f13:
         add("\n### Fig. 13: entropy per update, six methods, Example 1 observations\n")
-        n = max(len(d["entropy"]) for d in f13.values())
-        add("| update | " + " | ".join(GROUPS[f'nrho:{m}']['title'] for m in f13) + " |")
-        add("|---|" + "---|" * len(f13))
-        for k in range(n):
-            add(f"| {k + 1} | " + " | ".join(_ms(d["entropy"][k], ".3g") if k < len(d["entropy"]) else "-"
-                                            for d in f13.values()) + " |")
+        for row in _per_update_rows([GROUPS[f"nrho:{m}"]["title"] for m in f13], [d["entropy"] for d in f13.values()]):
+            add(row)
         add("\n| method | H(2) - H(1) (nats; > 0 = the paper's uptick) | final consistent | custody lost from "
             "(per seed) | runtime (s) |")
         add("|---|---|---|---|---|")
@@ -653,12 +659,8 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
     if f14:
         add("\n### Fig. 14: entropy difference to the baseline (H-PGM, no fusion) when characteristics are "
             "fused after update 1\n")
-        n = max(len(d["entropy_diff"]) for d in f14.values())
-        add("| update | " + " | ".join(f14) + " |")
-        add("|---|" + "---|" * len(f14))
-        for k in range(n):
-            add(f"| {k + 1} | " + " | ".join(_ms(d["entropy_diff"][k], ".3g") if k < len(d["entropy_diff"]) else "-"
-                                            for d in f14.values()) + " |")
+        for row in _per_update_rows(list(f14), [d["entropy_diff"] for d in f14.values()]):
+            add(row)
         add("\n| fused | at update | fraction of particles inside the band there | runs failed (at update) | "
             "final consistent | final sigma E, N, U (km) |")
         add("|---|---|---|---|---|---|")
