@@ -55,3 +55,31 @@ def ros_context(ros_domain_id: int):
         yield context
     finally:
         context.try_shutdown()
+
+
+@pytest.fixture(scope="module")
+def nrho():
+    """(scenario, AzElModel) of the NRHO scenario, seed 1. Modules that need another NRHO set-up
+    define their own ``nrho`` fixture, which takes precedence."""
+    from hpgm_ros.core.measurements import AzElModel
+    from hpgm_ros.core.scenarios import build_scenario
+
+    sc = build_scenario("nrho", seed=1)
+    return sc, AzElModel(sc.site, sc.model)
+
+
+@pytest.fixture(scope="module")
+def tracked(nrho):
+    """(Filter, FilterState): the NRHO estimate after 3 updates (pgm2, pgm2, pgm1) with the
+    innovation gate on (probability 0.9999), 2000 particles, filter seed 3; none of the 3 is gated."""
+    import numpy as np
+
+    from hpgm_ros.core.hpgm import Filter, FilterConfig
+
+    sc, sensor = nrho
+    f = Filter(FilterConfig(n_particles=2000, gate_probability=0.9999), sensor)
+    st, rng = f.initial_state(), np.random.default_rng(3)
+    for o in sc.observations[:3]:
+        st, info = f.update(st, o, rng)
+        assert not info.gated
+    return f, st

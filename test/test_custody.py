@@ -20,21 +20,7 @@ from hpgm_ros.core.scenarios import build_scenario
 GATE_P = 0.9999
 
 
-@pytest.fixture(scope="module")
-def nrho():
-    sc = build_scenario("nrho", seed=1)
-    return sc, AzElModel(sc.site, sc.model)
-
-
-@pytest.fixture(scope="module")
-def tracked(nrho):
-    """NRHO estimate after 3 updates (pgm2, pgm2, pgm1) with the gate on, 2000 particles."""
-    sc, sensor = nrho
-    f = Filter(FilterConfig(n_particles=2000, gate_probability=GATE_P), sensor)
-    st, rng = f.initial_state(), np.random.default_rng(3)
-    for o in sc.observations[:3]:
-        st, _ = f.update(st, o, rng)
-    return f, st
+# ``nrho`` (scenario, sensor) and ``tracked`` (filter, estimate after 3 gated updates): test/conftest.py
 
 
 def _m(o) -> AnglesMeasurement:

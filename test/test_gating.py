@@ -11,7 +11,6 @@ from hpgm_ros.core.clustering import cluster_particles
 from hpgm_ros.core.constants import ARCSEC_RAD
 from hpgm_ros.core.gating import gate_threshold, innovation_test, predicted_measurements
 from hpgm_ros.core.hpgm import Filter, FilterConfig
-from hpgm_ros.core.measurements import AzElModel
 from hpgm_ros.core.metrics import NEES_999_6DOF
 from hpgm_ros.core.mixture import GaussianMixture
 from hpgm_ros.core.pgm2 import AnglesMeasurement
@@ -20,22 +19,7 @@ from hpgm_ros.core.scenarios import build_scenario
 GATE_P = 0.9999
 
 
-@pytest.fixture(scope="module")
-def nrho():
-    sc = build_scenario("nrho", seed=1)
-    return sc, AzElModel(sc.site, sc.model)
-
-
-@pytest.fixture(scope="module")
-def tracked(nrho):
-    """The NRHO estimate after 3 updates (pgm2, pgm2, pgm1), gate on, 2000 particles."""
-    sc, sensor = nrho
-    f = Filter(FilterConfig(n_particles=2000, gate_probability=GATE_P), sensor)
-    st, rng = f.initial_state(), np.random.default_rng(3)
-    for o in sc.observations[:3]:
-        st, info = f.update(st, o, rng)
-        assert not info.gated
-    return f, st
+# ``nrho`` (scenario, sensor) and ``tracked`` (filter, estimate after 3 gated updates): test/conftest.py
 
 
 def _meas(t_s, az, el, sigma=1.5 * ARCSEC_RAD):
