@@ -1,8 +1,9 @@
 """Command-line entry point: ``python -m hpgm_ros <command> [options]``.
 
-Each command lives in its own module under :mod:`hpgm_ros.commands` (or, for the ROS
-executables, :mod:`hpgm_ros.nodes`) and is imported only when used, so ``scenario`` never
-pays for ``import rclpy``.
+Each command lives in its own module, under :mod:`hpgm_ros.commands` for the offline ones and
+under :mod:`hpgm_ros.nodes` for those that talk to a ROS graph (demo, echo, bag, and the ROS
+executables), and is imported only when used, so ``scenario`` never pays for the ROS 2 client
+library.
 """
 from __future__ import annotations
 
@@ -17,9 +18,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("hpgm_ros.commands.bench", "benchmarks (propagation, clustering, updates, full pass)"),
     "experiment": ("hpgm_ros.commands.experiment", "run one filter method on one scenario offline"),
     "reproduce": ("hpgm_ros.commands.reproduce", "reproduce the paper's section 5"),
-    "demo": ("hpgm_ros.commands.demo", "run the three ROS 2 nodes on a scenario and print each update"),
-    "echo": ("hpgm_ros.commands.echo", "print posterior summaries like 'ros2 topic echo'"),
-    "bag": ("hpgm_ros.commands.bag", "record, play or inspect rosbag2 files of the hpgm topics (no ros2 CLI needed)"),
+    "demo": ("hpgm_ros.nodes.demo", "run the three ROS 2 nodes on a scenario and print each update"),
+    "echo": ("hpgm_ros.nodes.echo", "print posterior summaries like 'ros2 topic echo'"),
+    "bag": ("hpgm_ros.nodes.bag", "record, play or inspect rosbag2 files of the hpgm topics (no ros2 CLI needed)"),
 }
 
 #: ROS executables, also reachable as ``python -m hpgm_ros <exe> [--ros-args ...]``.

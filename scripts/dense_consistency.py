@@ -2,7 +2,7 @@
 """Truth consistency of a filter over many dense updates (NRHO first pass).
 
 ``n`` observations evenly spaced over the first pass of the 9:2 NRHO scenario (1.5 arcsec noise,
-seeded), fed to :class:`hpgm_ros.core.hpgm.Filter` one by one; prints, at a few update counts,
+seeded), fed to :class:`hpgm_ros.filters.hpgm.Filter` one by one; prints, at a few update counts,
 the NEES of the truth under the moment-matched posterior, the position standard deviations and
 the position error (ECI axes, km).
 
@@ -59,12 +59,12 @@ import time
 
 import numpy as np
 
-from hpgm_ros.core.constants import ARCSEC_RAD
-from hpgm_ros.core.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.pgm1 import PGM1_VARIANTS
-from hpgm_ros.core.pgm2 import AnglesMeasurement
-from hpgm_ros.core.scenarios import build_scenario
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
+from hpgm_ros.filters.pgm2 import AnglesMeasurement
+from hpgm_ros.scenarios.paper import build_scenario
 
 REPORT_AT = (2, 5, 10, 16, 30, 50, 100, 150, 200, 300, 500, 700, 1000)
 

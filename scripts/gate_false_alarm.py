@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """False-alarm rate of the innovation gate on true observations (docs/NODES.md, "Validation, gating and custody").
 
-Runs the offline experiment runner (:func:`hpgm_ros.core.experiment.run_experiment`) with the gate
+Runs the offline experiment runner (:func:`hpgm_ros.analysis.experiment.run_experiment`) with the gate
 off, so every PGM-I update records its innovation d2 (``gate_d2``) without being refused, and
 counts the true observations a gate of probability p would have refused.
 
@@ -17,8 +17,8 @@ import sys
 
 import numpy as np
 
-from hpgm_ros.core.experiment import run_experiment
-from hpgm_ros.core.gating import gate_threshold
+from hpgm_ros.analysis.experiment import run_experiment
+from hpgm_ros.filters.gating import gate_threshold
 
 
 def _seeds(text: str) -> list[int]:

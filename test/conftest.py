@@ -61,8 +61,8 @@ def ros_context(ros_domain_id: int):
 def nrho():
     """(scenario, AzElModel) of the NRHO scenario, seed 1. Modules that need another NRHO set-up
     define their own ``nrho`` fixture, which takes precedence."""
-    from hpgm_ros.core.measurements import AzElModel
-    from hpgm_ros.core.scenarios import build_scenario
+    from hpgm_ros.sensors.measurements import AzElModel
+    from hpgm_ros.scenarios.paper import build_scenario
 
     sc = build_scenario("nrho", seed=1)
     return sc, AzElModel(sc.site, sc.model)
@@ -74,7 +74,7 @@ def tracked(nrho):
     innovation gate on (probability 0.9999), 2000 particles, filter seed 3; none of the 3 is gated."""
     import numpy as np
 
-    from hpgm_ros.core.hpgm import Filter, FilterConfig
+    from hpgm_ros.filters.hpgm import Filter, FilterConfig
 
     sc, sensor = nrho
     f = Filter(FilterConfig(n_particles=2000, gate_probability=0.9999), sensor)

@@ -21,7 +21,7 @@ import pytest
 pytest.importorskip("rclpy")
 pytest.importorskip("rosbags")
 
-from hpgm_ros.commands.bag import Player, Recorder, read_bag, write_bag  # noqa: E402
+from hpgm_ros.nodes.bag import Player, Recorder, read_bag, write_bag  # noqa: E402
 from hpgm_ros.msg import decode_angles_observation  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -174,7 +174,7 @@ def test_mcap_bag_serialized_by_rosbags_replays_to_the_same_estimate(live, ros_c
 
     ts = get_typestore(Stores.ROS2_KILTED)
     sim = live["sim"]
-    from hpgm_ros.commands.bag import BagMessage
+    from hpgm_ros.nodes.bag import BagMessage
 
     msgs = []
     for i, ob in enumerate(sim.observations):

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from sklearn.cluster import KMeans
 
-from hpgm_ros.core.clustering import cluster_particles, scale_factors
-from hpgm_ros.core.mixture import GaussianMixture, weighted_mean_cov
+from hpgm_ros.filters.clustering import cluster_particles, scale_factors
+from hpgm_ros.filters.mixture import GaussianMixture, weighted_mean_cov
 
 SIG_POS, SIG_VEL = 2000.0, 0.5          # km, km/s
 

@@ -4,11 +4,11 @@ import math
 import numpy as np
 import pytest
 
-from hpgm_ros.core import crlb
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.priors import PAPER_PRIOR, UniformBox
-from hpgm_ros.core.propagation import propagate_eci
-from hpgm_ros.core.scenarios import build_scenario
+from hpgm_ros.analysis import crlb
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.priors import PAPER_PRIOR, UniformBox
+from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.scenarios.paper import build_scenario
 
 
 @pytest.fixture(scope="module")

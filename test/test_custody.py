@@ -1,21 +1,21 @@
-"""Custody loss and numerical faults (hpgm_ros.core.custody, hpgm_ros.core.faults): detected, reported, recovered."""
+"""Custody loss and numerical faults (hpgm_ros.tracking.custody, hpgm_ros.filters.faults): detected, reported, recovered."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from hpgm_ros.core.clustering import cluster_particles
-from hpgm_ros.core.custody import CustodyConfig, CustodyState, guarded_update
-from hpgm_ros.core.faults import BoundsInconsistent, CustodyLost, NumericalFault
-from hpgm_ros.core.hpgm import Filter, FilterConfig, FilterState
-from hpgm_ros.core.mcmc import run_chains
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.metrics import NEES_999_6DOF
-from hpgm_ros.core.mixture import GaussianMixture, regularize_covariance
-from hpgm_ros.core.pgm1 import pgm1_update
-from hpgm_ros.core.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
-from hpgm_ros.core.priors import CharacteristicBounds
-from hpgm_ros.core.scenarios import build_scenario
+from hpgm_ros.filters.clustering import cluster_particles
+from hpgm_ros.tracking.custody import CustodyConfig, CustodyState, guarded_update
+from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFault
+from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState
+from hpgm_ros.filters.mcmc import run_chains
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.metrics import NEES_999_6DOF
+from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
+from hpgm_ros.filters.pgm1 import pgm1_update
+from hpgm_ros.filters.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
+from hpgm_ros.filters.priors import CharacteristicBounds
+from hpgm_ros.scenarios.paper import build_scenario
 
 GATE_P = 0.9999
 

@@ -7,12 +7,12 @@ each component's own particles onto its Kalman posterior ("transform") keeps it.
 import numpy as np
 import pytest
 
-from hpgm_ros.core.constants import ARCSEC_RAD
-from hpgm_ros.core.hpgm import Filter, FilterConfig, transform_particles
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.mixture import GaussianMixture
-from hpgm_ros.core.pgm2 import AnglesMeasurement
-from hpgm_ros.core.scenarios import build_scenario
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.filters.hpgm import Filter, FilterConfig, transform_particles
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm2 import AnglesMeasurement
+from hpgm_ros.scenarios.paper import build_scenario
 
 CHI2_6_999 = 22.46
 

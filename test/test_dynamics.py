@@ -6,9 +6,9 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from hpgm_ros.core import dynamics
-from hpgm_ros.core.constants import EARTH_MOON
-from hpgm_ros.core.dynamics import (
+from hpgm_ros.astro import dynamics
+from hpgm_ros.astro.constants import EARTH_MOON
+from hpgm_ros.astro.dynamics import (
     STATUS_EARTH_IMPACT,
     STATUS_MAX_STEPS,
     STATUS_MOON_IMPACT,
@@ -18,7 +18,7 @@ from hpgm_ros.core.dynamics import (
     jacobi_constant,
     propagate,
 )
-from hpgm_ros.core.orbits import butterfly_south, l2_approach_state, nrho_9_2_south
+from hpgm_ros.astro.orbits import butterfly_south, l2_approach_state, nrho_9_2_south
 
 MU = EARTH_MOON.mu
 TIGHT = dict(rtol=1e-12, atol=1e-12)

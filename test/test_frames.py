@@ -8,8 +8,8 @@ from datetime import datetime, timedelta, timezone
 import numpy as np
 import pytest
 
-from hpgm_ros.core.constants import EARTH_MOON
-from hpgm_ros.core.frames import (
+from hpgm_ros.astro.constants import EARTH_MOON
+from hpgm_ros.astro.frames import (
     AUTHORS_EPOCH_UTC,
     COLLEGE_STATION,
     FrameModel,

@@ -543,7 +543,7 @@ def tracker_with_estimate(ros_context):
     """A tracker (fuse range) that has made 3 updates from NRHO observations; not spun."""
     from rclpy.parameter import Parameter
 
-    from hpgm_ros.core.scenarios import build_scenario
+    from hpgm_ros.scenarios.paper import build_scenario
     from hpgm_ros.nodes.telescope_sim import TelescopeSimNode
     from hpgm_ros.nodes.tracker import TrackerNode
 

@@ -1,4 +1,4 @@
-"""Innovation gate (hpgm_ros.core.gating) and its use in Filter.update: other objects refused, truth accepted."""
+"""Innovation gate (hpgm_ros.filters.gating) and its use in Filter.update: other objects refused, truth accepted."""
 from __future__ import annotations
 
 import math
@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from hpgm_ros.core.clustering import cluster_particles
-from hpgm_ros.core.constants import ARCSEC_RAD
-from hpgm_ros.core.gating import gate_threshold, innovation_test, predicted_measurements
-from hpgm_ros.core.hpgm import Filter, FilterConfig
-from hpgm_ros.core.metrics import NEES_999_6DOF
-from hpgm_ros.core.mixture import GaussianMixture
-from hpgm_ros.core.pgm2 import AnglesMeasurement
-from hpgm_ros.core.scenarios import build_scenario
+from hpgm_ros.filters.clustering import cluster_particles
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.filters.gating import gate_threshold, innovation_test, predicted_measurements
+from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.filters.metrics import NEES_999_6DOF
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm2 import AnglesMeasurement
+from hpgm_ros.scenarios.paper import build_scenario
 
 GATE_P = 0.9999
 

@@ -23,9 +23,9 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from hpgm_ros.core.constants import ARCSEC_RAD  # noqa: E402
-from hpgm_ros.core.measurements import AzElModel  # noqa: E402
-from hpgm_ros.core.scenarios import build_scenario  # noqa: E402
+from hpgm_ros.astro.constants import ARCSEC_RAD  # noqa: E402
+from hpgm_ros.sensors.measurements import AzElModel  # noqa: E402
+from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
 from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation  # noqa: E402
 
 NOISE_RAD = 1.5 * ARCSEC_RAD

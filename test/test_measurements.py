@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from hpgm_ros.core.constants import ARCSEC_RAD, EARTH_MOON
-from hpgm_ros.core.frames import (
+from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
+from hpgm_ros.astro.frames import (
     COLLEGE_STATION,
     FrameModel,
     Site,
@@ -16,7 +16,7 @@ from hpgm_ros.core.frames import (
     site_ecef_km,
     synodic_to_eci,
 )
-from hpgm_ros.core.measurements import (
+from hpgm_ros.sensors.measurements import (
     CHARACTERISTICS,
     AzElModel,
     angular_rates,

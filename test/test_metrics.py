@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from hpgm_ros.core import metrics
-from hpgm_ros.core.frames import COLLEGE_STATION, FrameModel, eci_to_enu_matrix
-from hpgm_ros.core.mixture import GaussianMixture
+from hpgm_ros.filters import metrics
+from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, eci_to_enu_matrix
+from hpgm_ros.filters.mixture import GaussianMixture
 
 MODEL = FrameModel()
 

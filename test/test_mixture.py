@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal, norm
 
-from hpgm_ros.core import mixture as mx
-from hpgm_ros.core.mixture import (
+from hpgm_ros.filters import mixture as mx
+from hpgm_ros.filters.mixture import (
     GaussianMixture,
     gaussian_entropy,
     gaussian_logpdf,

@@ -13,9 +13,9 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from hpgm_ros.core.metrics import NEES_999_6DOF  # noqa: E402
-from hpgm_ros.core.mixture import GaussianMixture  # noqa: E402
-from hpgm_ros.core.scenarios import build_scenario  # noqa: E402
+from hpgm_ros.filters.metrics import NEES_999_6DOF  # noqa: E402
+from hpgm_ros.filters.mixture import GaussianMixture  # noqa: E402
+from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
 from hpgm_ros.msg import (  # noqa: E402
     carrier_type,
     decode_characteristic_bounds,

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hpgm_ros.core.constants import EARTH_MOON
-from hpgm_ros.core.dynamics import jacobi_constant, propagate
-from hpgm_ros.core.orbits import (
+from hpgm_ros.astro.constants import EARTH_MOON
+from hpgm_ros.astro.dynamics import jacobi_constant, propagate
+from hpgm_ros.astro.orbits import (
     BUTTERFLY_NORTH_SEED,
     NRHO_9_2_SOUTH_SEED,
     PeriodicOrbit,

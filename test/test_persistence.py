@@ -1,4 +1,4 @@
-"""Persistence of the filter (hpgm_ros.core.persistence) and of the tracker node across crashes.
+"""Persistence of the filter (hpgm_ros.tracking.persistence) and of the tracker node across crashes.
 
 Tiers:
 
@@ -24,11 +24,11 @@ import time
 import numpy as np
 import pytest
 
-from hpgm_ros.core import persistence as P
-from hpgm_ros.core.hpgm import Filter, FilterConfig
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
-from hpgm_ros.core.scenarios import build_scenario
+from hpgm_ros.tracking import persistence as P
+from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
+from hpgm_ros.scenarios.paper import build_scenario
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N_OBS = 5
@@ -96,7 +96,7 @@ def test_resume_is_bit_identical(nrho, reference, cut, tmp_path):
 
 
 def test_resume_keeps_fused_characteristics(nrho, tmp_path):
-    from hpgm_ros.core.experiment import bounds_from_orbit
+    from hpgm_ros.analysis.experiment import bounds_from_orbit
 
     sc, sensor, meas = nrho
     bounds = bounds_from_orbit(sc, ("range",))
@@ -169,7 +169,7 @@ def test_future_version_and_bad_content_are_refused(snapshot_bytes):
 def test_fingerprint_detects_configuration_changes(nrho, reference, tmp_path):
     from dataclasses import replace
 
-    from hpgm_ros.core.frames import FrameModel, Site
+    from hpgm_ros.astro.frames import FrameModel, Site
 
     sc, sensor, _ = nrho
     fp = P.config_fingerprint(_config(), sensor)
@@ -229,9 +229,9 @@ def test_failed_write_leaves_the_old_file(reference, tmp_path, monkeypatch):
 
 _WRITER = r"""
 import sys, numpy as np
-from hpgm_ros.core import persistence as P
-from hpgm_ros.core.hpgm import FilterState
-from hpgm_ros.core.mixture import GaussianMixture
+from hpgm_ros.tracking import persistence as P
+from hpgm_ros.filters.hpgm import FilterState
+from hpgm_ros.filters.mixture import GaussianMixture
 rng = np.random.default_rng(0)
 mix = GaussianMixture(np.ones(6) / 6, rng.normal(size=(6, 6)), np.tile(np.eye(6), (6, 1, 1)))
 k = 0
@@ -412,7 +412,7 @@ def test_node_republishes_the_resumed_estimate_on_the_latched_posterior(ros_cont
 
 
 def test_node_refuses_another_configuration(ros_context, saved_run):
-    from hpgm_ros.core.persistence import PersistenceError
+    from hpgm_ros.tracking.persistence import PersistenceError
 
     path, _ = saved_run
     with pytest.raises(PersistenceError, match="refusing to resume.*state_on_mismatch:=fresh"):
@@ -756,7 +756,7 @@ def test_bench_persist_runs(tmp_path):
 
 
 def test_two_trackers_cannot_share_a_state_file(ros_context, tmp_path):
-    from hpgm_ros.core.persistence import PersistenceError
+    from hpgm_ros.tracking.persistence import PersistenceError
 
     path = tmp_path / "s.state"
     first = _tracker(ros_context, path)
@@ -876,7 +876,7 @@ def test_processed_ids_round_trip(reference):
 
 
 def _bounds_msg(sc):
-    from hpgm_ros.core.experiment import bounds_from_orbit
+    from hpgm_ros.analysis.experiment import bounds_from_orbit
     from hpgm_ros.msg import CharacteristicBound, CharacteristicBounds, encode_characteristic_bounds
 
     b = bounds_from_orbit(sc, ("range",))

@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from hpgm_ros.core.constants import ARCSEC_RAD
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.mixture import GaussianMixture
-from hpgm_ros.core.pgm1 import kalman_update_gaussian, pgm1_update
-from hpgm_ros.core.pgm2 import AnglesMeasurement
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm1 import kalman_update_gaussian, pgm1_update
+from hpgm_ros.filters.pgm2 import AnglesMeasurement
 
 SENSOR = AzElModel()
 T_S = 7200.0

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from hpgm_ros.core.constants import ARCSEC_RAD
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.mixture import GaussianMixture
-from hpgm_ros.core.mcmc import effective_sample_size, run_chains
-from hpgm_ros.core.pgm1 import kalman_update_gaussian
-from hpgm_ros.core.pgm2 import (AnglesMeasurement, PGM2Config, angles_log_likelihood, pgm2_update,
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.mcmc import effective_sample_size, run_chains
+from hpgm_ros.filters.pgm1 import kalman_update_gaussian
+from hpgm_ros.filters.pgm2 import (AnglesMeasurement, PGM2Config, angles_log_likelihood, pgm2_update,
                                 sample_component_posterior)
-from hpgm_ros.core.priors import PAPER_PRIOR, CharacteristicBounds
+from hpgm_ros.filters.priors import PAPER_PRIOR, CharacteristicBounds
 
 SENSOR = AzElModel()
 T_S = 3600.0
@@ -158,8 +158,8 @@ def test_ess_of_independent_and_correlated_chains():
 
 def test_wide_prior_conditional_is_stable_at_small_range():
     """A 5e5 km / 100 km/s correlated prior: the conditional factor stays positive definite at tiny rho."""
-    from hpgm_ros.core.los import _GaussianLineModel
-    from hpgm_ros.core.pgm2 import line_of_sight
+    from hpgm_ros.filters.los import _GaussianLineModel
+    from hpgm_ros.filters.pgm2 import line_of_sight
 
     rng = np.random.default_rng(13)
     A = rng.standard_normal((6, 6)) * 0.5 + np.eye(6)

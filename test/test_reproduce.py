@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from hpgm_ros.commands import reproduce as cmd
-from hpgm_ros.core.experiment import run_experiment
-from hpgm_ros.core.reproduce import (GROUPS, PROFILES, STUDIES, STUDY_GROUPS, _stat, analyze, build_plan,
+from hpgm_ros.analysis.experiment import run_experiment
+from hpgm_ros.analysis.reproduce import (GROUPS, PROFILES, STUDIES, STUDY_GROUPS, _stat, analyze, build_plan,
                                      render_markdown)
 
 
@@ -148,7 +148,7 @@ def test_cli_refuses_bad_arguments(tmp_path, capsys):
 
 
 def test_without_matplotlib_the_plots_are_skipped_and_said_so(tmp_path, capsys, monkeypatch):
-    from hpgm_ros import plots
+    from hpgm_ros.analysis import plots
 
     def no_mpl():
         raise plots.PlotsUnavailable("matplotlib is not installed; pip install -r requirements-plot.txt")

@@ -16,12 +16,12 @@ import pytest
 from scipy import stats
 
 from hpgm_ros import cli
-from hpgm_ros.core.constants import ARCSEC_RAD, EARTH_MOON
-from hpgm_ros.core.dynamics import cr3bp_rhs, propagate
-from hpgm_ros.core.frames import synodic_to_eci
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.scenarios import DEFAULT_VISIBILITY, Scenario, _rhs, build_scenario, l2_x_nd
-from hpgm_ros.core.telescope import VisibilityConfig, find_passes
+from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
+from hpgm_ros.astro.dynamics import cr3bp_rhs, propagate
+from hpgm_ros.astro.frames import synodic_to_eci
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.scenarios.paper import DEFAULT_VISIBILITY, Scenario, _rhs, build_scenario, l2_x_nd
+from hpgm_ros.sensors.telescope import VisibilityConfig, find_passes
 
 DAY = 86400.0
 HOUR = 3600.0
@@ -124,7 +124,7 @@ def test_l2_pure_moon_angle_cannot_make_the_gap():
     """Documents why the Example 2 gap is a blackout: no Moon-angle threshold alone gives it."""
     for th in (0.3, 0.5, 0.6, 0.7, 0.9):
         cfg = VisibilityConfig(5.0, True, th)
-        from hpgm_ros.core.telescope import Daily
+        from hpgm_ros.sensors.telescope import Daily
 
         sc = build_scenario("l2", visibility=cfg, schedule=Daily(DAY))
         t = _t(sc)

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hpgm_ros.core.constants import ARCSEC_RAD, EARTH_MOON
-from hpgm_ros.core.frames import COLLEGE_STATION, FrameModel, moon_position_eci, site_state_eci, sun_direction_eci
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.telescope import (
+from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
+from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, moon_position_eci, site_state_eci, sun_direction_eci
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.telescope import (
     DEFAULT_SIGMA_RAD,
     Daily,
     Observation,

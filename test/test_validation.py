@@ -15,8 +15,8 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from hpgm_ros.core.constants import ARCSEC_RAD  # noqa: E402
-from hpgm_ros.core.scenarios import build_scenario  # noqa: E402
+from hpgm_ros.astro.constants import ARCSEC_RAD  # noqa: E402
+from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
 from hpgm_ros.msg import (  # noqa: E402
     AnglesObservation,
     CharacteristicBound,

@@ -7,7 +7,7 @@ to FILE.  Put NAMEs before ``--json`` (``bench propagate --json``).
 
 ``persist``: snapshot write/load and journal append costs (see :func:`bench_persist`).
 
-``propagate``: the batch CR3BP propagator (:func:`hpgm_ros.core.dynamics.propagate`, DOP853,
+``propagate``: the batch CR3BP propagator (:func:`hpgm_ros.astro.dynamics.propagate`, DOP853,
 rtol 1e-10, atol 1e-12) against the same particles carried one by one with
 ``scipy.integrate.solve_ivp`` (the authors' way), for two clouds:
 
@@ -67,8 +67,8 @@ def _timed(fn, repeats: int):
 def tracking_cloud(n: int, rng: np.random.Generator, *, sigma_pos_km: float = 1000.0,
                    sigma_vel_km_s: float = 0.010) -> np.ndarray:
     """Gaussian cloud around the 9:2 NRHO initial state, synodic nondim, shape (n, 6)."""
-    from hpgm_ros.core.constants import EARTH_MOON as C
-    from hpgm_ros.core.orbits import nrho_9_2_south
+    from hpgm_ros.astro.constants import EARTH_MOON as C
+    from hpgm_ros.astro.orbits import nrho_9_2_south
 
     x0 = nrho_9_2_south().state0_nd
     d = np.empty((n, 6))
@@ -83,7 +83,7 @@ def prior_cloud(n: int, rng: np.random.Generator, *, half_width_km: float = 5500
 
     Inertial axes coincide with the synodic axes at t = 0; ``v_syn = v_in - omega x r``.
     """
-    from hpgm_ros.core.constants import EARTH_MOON as C
+    from hpgm_ros.astro.constants import EARTH_MOON as C
 
     r = rng.uniform(-half_width_km, half_width_km, (n, 3)) / C.length_km
     v = rng.uniform(-half_width_km_s, half_width_km_s, (n, 3)) / C.velocity_km_s
@@ -99,7 +99,7 @@ def _solve_ivp_each(X: np.ndarray, t_end: float, method: str, rtol: float, atol:
     """Carry each row of X alone with solve_ivp; returns final states (n, 6)."""
     from scipy.integrate import solve_ivp
 
-    from hpgm_ros.core.dynamics import cr3bp_rhs
+    from hpgm_ros.astro.dynamics import cr3bp_rhs
 
     out = np.empty_like(X)
     fun = lambda _t, s: cr3bp_rhs(s)  # noqa: E731
@@ -111,7 +111,7 @@ def _solve_ivp_each(X: np.ndarray, t_end: float, method: str, rtol: float, atol:
 
 def _rhs_kernel_rate(n: int = 100_000, reps: int = 20) -> float:
     """Particle-RHS evaluations per second of the bare vectorised RHS kernel."""
-    from hpgm_ros.core import dynamics as dyn
+    from hpgm_ros.astro import dynamics as dyn
 
     rng = np.random.default_rng(0)
     Y = np.ascontiguousarray(rng.uniform(-1.5, 1.5, (6, n)))
@@ -128,8 +128,8 @@ def _rhs_kernel_rate(n: int = 100_000, reps: int = 20) -> float:
 
 def bench_propagate(args: argparse.Namespace) -> dict:
     """Batch propagator vs one-by-one solve_ivp: time, RHS rate, accuracy, memory."""
-    from hpgm_ros.core.constants import EARTH_MOON as C
-    from hpgm_ros.core.dynamics import STATUS_NAMES, STATUS_OK, propagate
+    from hpgm_ros.astro.constants import EARTH_MOON as C
+    from hpgm_ros.astro.dynamics import STATUS_NAMES, STATUS_OK, propagate
 
     sizes = [args.particles] if args.particles else sorted(args.sizes)
     rtol, atol = 1e-10, 1e-12
@@ -212,11 +212,11 @@ def bench_filter(args: argparse.Namespace) -> dict:
     Sizes run in increasing order, so each row's ``peak_rss_mb`` (the process's peak so far) is
     the peak of the largest run up to that row.
     """
-    from hpgm_ros.core.clustering import cluster_particles
-    from hpgm_ros.core.hpgm import Filter, FilterConfig
-    from hpgm_ros.core.measurements import AzElModel
-    from hpgm_ros.core.propagation import propagate_eci
-    from hpgm_ros.core.scenarios import build_scenario
+    from hpgm_ros.filters.clustering import cluster_particles
+    from hpgm_ros.filters.hpgm import Filter, FilterConfig
+    from hpgm_ros.sensors.measurements import AzElModel
+    from hpgm_ros.astro.propagation import propagate_eci
+    from hpgm_ros.scenarios.paper import build_scenario
 
     sc = build_scenario("nrho", seed=max(args.seed, 1))
     sensor = AzElModel(sc.site, sc.model)
@@ -267,7 +267,7 @@ def bench_filter(args: argparse.Namespace) -> dict:
 
 
 def bench_persist(args: argparse.Namespace) -> dict:
-    """Tracker persistence (:mod:`hpgm_ros.core.persistence`) at each of ``--sizes`` particle counts.
+    """Tracker persistence (:mod:`hpgm_ros.tracking.persistence`) at each of ``--sizes`` particle counts.
 
     * ``persist_save``: one snapshot write (encode + SHA-256 + temporary file + fsync + rename of
       the old file to ``.prev`` + rename + directory fsync), the tracker's cost per update;
@@ -283,10 +283,10 @@ def bench_persist(args: argparse.Namespace) -> dict:
     import shutil
     import tempfile
 
-    from hpgm_ros.core import persistence as P
-    from hpgm_ros.core.hpgm import FilterState
-    from hpgm_ros.core.mixture import GaussianMixture
-    from hpgm_ros.core.pgm2 import AnglesMeasurement
+    from hpgm_ros.tracking import persistence as P
+    from hpgm_ros.filters.hpgm import FilterState
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.filters.pgm2 import AnglesMeasurement
 
     work = tempfile.mkdtemp(prefix="bench-persist-", dir=args.persist_dir)
     results = []

@@ -1,7 +1,7 @@
 """``python -m hpgm_ros experiment --scenario S --method M --particles N --seed K [--json FILE] [--fuse ...]``.
 
 Runs one filter method over one paper scenario offline
-(:func:`hpgm_ros.core.experiment.run_experiment`), writes the per-update records as one JSON
+(:func:`hpgm_ros.analysis.experiment.run_experiment`), writes the per-update records as one JSON
 object to FILE (the contract documented there) and prints a short table: update, stage,
 components K, position and velocity sigma in the site's ENU axes (RSS of the three axes, km and
 m/s), the Cramer-Rao bound on the position (RSS, km), NEES, truth HPD level, MCMC acceptance
@@ -15,10 +15,10 @@ import json
 import math
 import sys
 
-from hpgm_ros.core.experiment import run_experiment, summarize_runs
-from hpgm_ros.core.hpgm import METHODS
-from hpgm_ros.core.measurements import CHARACTERISTICS
-from hpgm_ros.core.scenarios import SCENARIO_NAMES
+from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
+from hpgm_ros.filters.hpgm import METHODS
+from hpgm_ros.sensors.measurements import CHARACTERISTICS
+from hpgm_ros.scenarios.paper import SCENARIO_NAMES
 
 
 def _fuse_list(text: str) -> tuple[str, ...]:

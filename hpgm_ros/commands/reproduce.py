@@ -1,6 +1,6 @@
 """``python -m hpgm_ros reproduce --out DIR [--quick] [--seeds N] [--only S,...] [--jobs J]``.
 
-Runs the paper's section 5 (:mod:`hpgm_ros.core.reproduce`): Example 1 (Table 2, Figs. 4-5),
+Runs the paper's section 5 (:mod:`hpgm_ros.analysis.reproduce`): Example 1 (Table 2, Figs. 4-5),
 Example 2 (L2 approach, Figs. 6-8), Example 3 (butterfly, Figs. 9-10), the limitations
 (Figs. 11-12), Fig. 13 (six methods) and Fig. 14 (characteristic fusion), every result over
 several seeds.  Writes
@@ -71,8 +71,8 @@ def _work_batch(spec_dicts: list[dict], run_dir: str, queue) -> int:
     """Run specs sharing one (scenario, seed) in a worker (the scenario is built once); each
     record goes to ``run_dir/<run_id>.json`` and a message ``(spec, run_id, record summary or
     None, error text or None)`` to ``queue``.  Returns the number of runs done."""
-    from hpgm_ros.core.reproduce import RunSpec, execute
-    from hpgm_ros.core.scenarios import build_scenario
+    from hpgm_ros.analysis.reproduce import RunSpec, execute
+    from hpgm_ros.scenarios.paper import build_scenario
     sc = None
     n = 0
     for sd in spec_dicts:
@@ -192,7 +192,7 @@ def _load_done(run_dir: str, plan) -> dict:
 
 def _spec_defaults() -> dict:
     from dataclasses import MISSING, fields
-    from hpgm_ros.core.reproduce import RunSpec
+    from hpgm_ros.analysis.reproduce import RunSpec
     return {f.name: f.default for f in fields(RunSpec) if f.default is not MISSING}
 
 
@@ -222,7 +222,7 @@ def _replace_block(path: str, block: str) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the study; returns the exit code (0 also when some filter runs lost custody)."""
     _limit_threads()   # before numpy is imported in this process, inherited by the workers
-    from hpgm_ros.core.reproduce import STUDIES, analyze, build_plan, render_markdown, PROFILES
+    from hpgm_ros.analysis.reproduce import STUDIES, analyze, build_plan, render_markdown, PROFILES
 
     profile = args.profile or ("quick" if args.quick else "full")
     studies = STUDIES if not args.only else tuple(s.strip() for s in args.only.split(",") if s.strip())
@@ -333,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
     figures: dict[str, str] = {}
     fig_dir = os.path.join(out, "figures")
     if not args.no_plots:
-        from hpgm_ros import plots
+        from hpgm_ros.analysis import plots
         try:
             figures = plots.make_all(results, fig_dir)
         except plots.PlotsUnavailable as exc:

@@ -1,6 +1,6 @@
 """``python -m hpgm_ros scenario NAME [--json] [--seed K] [--noise-arcsec S]``.
 
-Builds one of the paper's scenarios (:func:`hpgm_ros.core.scenarios.build_scenario`) and prints
+Builds one of the paper's scenarios (:func:`hpgm_ros.scenarios.paper.build_scenario`) and prints
 either its JSON summary (one object, the contract of :meth:`Scenario.summary`) or a short
 human-readable report with the observation table (UTC, azimuth/elevation in degrees).
 """
@@ -11,7 +11,7 @@ import json
 import math
 import sys
 
-from hpgm_ros.core.scenarios import SCENARIO_NAMES, build_scenario
+from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

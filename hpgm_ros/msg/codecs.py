@@ -47,7 +47,7 @@ from hpgm_ros.msg.types import (
     cov_from_upper,
     cov_upper,
 )
-from hpgm_ros.core.constants import ARCSEC_RAD
+from hpgm_ros.astro.constants import ARCSEC_RAD
 
 __all__ = [
     "CARRIERS",

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from hpgm_ros.core.constants import ARCSEC_RAD
+from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg.types import (
     QUANTITY_SIZES,
     QUANTITY_UNITS,

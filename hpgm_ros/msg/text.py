@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from hpgm_ros.core.constants import ARCSEC_RAD
+from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg.errors import MessageError
 from hpgm_ros.msg.stamps import stamp_iso
 from hpgm_ros.msg.types import (

@@ -37,7 +37,7 @@ __all__ = [
 ]
 
 #: Characteristic quantity -> the one unit string it is carried in (paper section 4, and
-#: ``hpgm_ros.core.measurements.characteristic``): topocentric range, ENU angular rates
+#: ``hpgm_ros.sensors.measurements.characteristic``): topocentric range, ENU angular rates
 #: (d az/dt, d el/dt), synodic pseudo-potential energy U* and Jacobi constant (nondimensional).
 QUANTITY_UNITS: dict[str, str] = {"range": "km", "rates": "rad/s", "energy": "nd", "jacobi": "nd"}
 #: Characteristic quantity -> number of components of its lower/upper arrays.
@@ -209,7 +209,7 @@ def enu_sigmas(cov_eci: np.ndarray, r_eci_to_enu: np.ndarray) -> tuple[np.ndarra
         Covariance of [x, y, z, vx, vy, vz] in ECI (km, km/s).
     r_eci_to_enu : (3, 3) array
         Rotation taking ECI components to (E, N, U) at the epoch (e.g.
-        ``hpgm_ros.core.frames.eci_to_enu_matrix(site, t_s, model)``); the velocity is the
+        ``hpgm_ros.astro.frames.eci_to_enu_matrix(site, t_s, model)``); the velocity is the
         inertial one, only re-expressed in ENU axes.
 
     Returns

@@ -7,7 +7,7 @@ rad/s as the site sees them, ``energy`` U* and ``jacobi`` nondimensional) the ba
   ``l2_approach`` or the scenario names ``nrho``, ``butterfly``, ``l2``): the [min, max] of the
   characteristic along the scenario truth over one orbit period (the L2 trajectory: its truth
   span), seen from this site, widened by ``margin`` times its width on each side and to at least
-  ``rel_floor`` times its centre (:func:`hpgm_ros.core.experiment.bounds_from_orbit`);
+  ``rel_floor`` times its centre (:func:`hpgm_ros.analysis.experiment.bounds_from_orbit`);
 * or **explicit**: ``<name>_lower`` / ``<name>_upper`` (NaN = not given). An explicit value
   replaces the derived one; with ``regime: none`` every requested quantity needs both.
 
@@ -22,9 +22,9 @@ from __future__ import annotations
 import numpy as np
 from rclpy.node import Node
 
-from hpgm_ros.core import priors
-from hpgm_ros.core.measurements import CHARACTERISTICS
-from hpgm_ros.core.scenarios import build_scenario
+from hpgm_ros.filters import priors
+from hpgm_ros.sensors.measurements import CHARACTERISTICS
+from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.msg import (
     QUANTITY_SIZES,
     QUANTITY_UNITS,
@@ -102,7 +102,7 @@ def derive_bounds(params: dict, site, model, cache: dict | None = None) -> prior
     scenario_name = REGIMES[params["regime"]]
     derived: dict = {}
     if scenario_name:
-        from hpgm_ros.core.experiment import bounds_from_orbit
+        from hpgm_ros.analysis.experiment import bounds_from_orbit
 
         key = (scenario_name, site, model)
         cache = {} if cache is None else cache

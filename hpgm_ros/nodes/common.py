@@ -1,7 +1,7 @@
 """Shared pieces of the hpgm_ros nodes: QoS profiles, topic names, declared parameters,
 diagnostics, the truth carrier, epochs and the ``main()`` wrapper.
 
-Everything here is a thin rclpy adapter; the numerics stay in :mod:`hpgm_ros.core`.
+Everything here is a thin rclpy adapter; the numerics stay in the core layers (docs/ARCHITECTURE.md).
 
 Topics are **relative** (``hpgm/observations``), so ``--ros-args -r __ns:=/target_7`` puts a
 whole simulator/characteristics/tracker chain under ``/target_7``; only ``/diagnostics`` is
@@ -39,7 +39,7 @@ import numpy as np
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from hpgm_ros.core.frames import AUTHORS_EPOCH_UTC, FrameModel, Site
+from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel, Site
 
 __all__ = [
     "OBSERVATION_QOS", "OBSERVATION_DEPTH", "observation_qos", "TRUTH_QOS", "LATCHED_QOS", "MARKER_QOS",
@@ -170,7 +170,7 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
 
 def site_params(prefix: str = "site_") -> list[ParamSpec]:
     """Site latitude/longitude/height parameters (defaults: College Station, TX)."""
-    from hpgm_ros.core.frames import COLLEGE_STATION as cs
+    from hpgm_ros.astro.frames import COLLEGE_STATION as cs
 
     return [
         ParamSpec(prefix + "lat_deg", float(cs.lat_deg), "Site geodetic latitude, deg (WGS-84).", -90.0, 90.0, True),

@@ -1,6 +1,6 @@
 """``telescope_sim``: replays a paper scenario's angles-only observations (and its truth).
 
-The scenario (truth + schedule + seeded noise, :func:`hpgm_ros.core.scenarios.build_scenario`)
+The scenario (truth + schedule + seeded noise, :func:`hpgm_ros.scenarios.paper.build_scenario`)
 is built once at start-up. After ``start_delay_s`` and once ``min_subscribers`` subscribers
 have matched ``hpgm/observations``, the observations are published in epoch order, each at
 wall time ``start + (t_s - t_first) / time_scale``; every observation carries its own epoch in
@@ -17,8 +17,8 @@ import time
 
 from rclpy.node import Node
 
-from hpgm_ros.core.constants import ARCSEC_RAD
-from hpgm_ros.core.scenarios import SCENARIO_NAMES, build_scenario
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
 from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation
 from hpgm_ros.nodes.common import (
     DIAGNOSTICS_QOS,

@@ -8,7 +8,7 @@ What happens when
   subscriptions keep receiving while an update computes and nothing is dropped.
 * A worker thread takes the earliest queued observation (after ``reorder_delay_s`` of wall
   time, which lets late-arriving earlier epochs overtake), propagates the estimate to its epoch
-  and updates it (:meth:`hpgm_ros.core.hpgm.Filter.update`), then publishes the posterior. An
+  and updates it (:meth:`hpgm_ros.filters.hpgm.Filter.update`), then publishes the posterior. An
   observation older than the estimate is rejected (counted in ``/diagnostics``) unless it is
   more than ``reset_on_time_jump_s`` older (> 0), which restarts the filter from the prior (an
   exact copy of a recently processed observation, e.g. a bag looping the same messages, is a
@@ -23,12 +23,12 @@ What happens when
   innovation gate (``gate_probability``) refuses observations of another object without touching
   the estimate; ``custody_loss_streak`` unusable observations in a row, or an estimate that
   explains nothing, lose custody (a "custody" status, ERROR) and re-initialise from the uniform
-  prior with PGM-II (:func:`hpgm_ros.core.custody.guarded_update`).
+  prior with PGM-II (:func:`hpgm_ros.tracking.custody.guarded_update`).
 * The truth (``hpgm/truth``, evaluation only) is matched to an update by its epoch; with it
   ``hpgm/posterior/info`` carries NEES and the truth's HPD level, otherwise NaN.
 * With ``state_file`` set, every accepted observation is journaled (fsync'd) before it is
   queued, the estimate is snapshotted atomically after every update, and a restarted tracker
-  resumes from the snapshot and replays the journal (:mod:`hpgm_ros.core.persistence`; docs/NODES.md,
+  resumes from the snapshot and replays the journal (:mod:`hpgm_ros.tracking.persistence`; docs/NODES.md,
   "Persistence and restarts"). An observation identical to one already queued or processed is a
   duplicate: counted, never fused twice.
 
@@ -52,14 +52,15 @@ from dataclasses import dataclass
 import numpy as np
 from rclpy.node import Node
 
-from hpgm_ros.core import metrics, priors
-from hpgm_ros.core.custody import CustodyConfig, CustodyState, guarded_update
-from hpgm_ros.core.gating import gate_threshold
-from hpgm_ros.core.frames import eci_to_enu_matrix
-from hpgm_ros.core.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig, FilterState, StepInfo
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.pgm1 import PGM1_VARIANTS
-from hpgm_ros.core.persistence import (
+from hpgm_ros.filters import metrics
+from hpgm_ros.filters import priors
+from hpgm_ros.tracking.custody import CustodyConfig, CustodyState, guarded_update
+from hpgm_ros.filters.gating import gate_threshold
+from hpgm_ros.astro.frames import eci_to_enu_matrix
+from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig, FilterState, StepInfo
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
+from hpgm_ros.tracking.persistence import (
     ConfigMismatchError,
     CorruptStateError,
     JournalEntry,
@@ -77,7 +78,7 @@ from hpgm_ros.core.persistence import (
     rng_from_state,
     save_snapshot,
 )
-from hpgm_ros.core.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
+from hpgm_ros.filters.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
 from hpgm_ros.msg import (
     FilterInfo,
     MessageError,

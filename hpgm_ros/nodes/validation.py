@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 
-from hpgm_ros.core.constants import ARCSEC_RAD
+from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg import MessageError
 
 __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bounds_reason", "check_observation",

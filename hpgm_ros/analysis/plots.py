@@ -154,7 +154,7 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         keep("fig9", _projection_rows(plt, rows, "Fig. 9: southern butterfly after one orbit",
                                       os.path.join(out_dir, "fig9_butterfly.png")))
         fig, ax = plt.subplots(figsize=(6, 3.6))
-        from hpgm_ros.core.reproduce import GROUPS
+        from hpgm_ros.analysis.reproduce import GROUPS
 
         for g in ("butterfly:hpgm", "butterfly:pgm2", "butterfly:hpgm-K6"):
             if g in groups:
@@ -168,7 +168,7 @@ def make_all(results: dict, out_dir: str) -> dict[str, str]:
         keep("fig11_12", _projection_rows(plt, rows, "Figs. 11-12: KF-PGM with a linear 2-observation fit; pure PGM-I",
                                           os.path.join(out_dir, "fig11_12_limitations.png")))
     if "fig13" in st:
-        from hpgm_ros.core.reproduce import GROUPS
+        from hpgm_ros.analysis.reproduce import GROUPS
         fig, ax = plt.subplots(figsize=(6.5, 4))
         for m, d in st["fig13"].items():
             _curve(ax, d["entropy"], GROUPS[f"nrho:{m}"]["title"])

@@ -6,7 +6,7 @@ parameter is set; ``docs/NODES.md`` ("Persistence and restarts") describes the n
 Two files per run
 -----------------
 *Snapshot* (``state_file``, binary, written after every committed update): the whole
-:class:`~hpgm_ros.core.hpgm.FilterState` (epoch, update count, particles, labels, the mixture's
+:class:`~hpgm_ros.filters.hpgm.FilterState` (epoch, update count, particles, labels, the mixture's
 weights/means/covariances and their cached Cholesky factors, the characteristics-fused flag,
 the KF-PGM buffer), the filter RNG's ``bit_generator.state`` (so a resumed run draws exactly the
 numbers an uninterrupted run would: bit-identical estimates), a config fingerprint, a format
@@ -46,10 +46,10 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from hpgm_ros.core.hpgm import FilterConfig, FilterState
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.mixture import GaussianMixture
-from hpgm_ros.core.pgm2 import AnglesMeasurement
+from hpgm_ros.filters.hpgm import FilterConfig, FilterState
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm2 import AnglesMeasurement
 
 __all__ = [
     "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError",

@@ -19,8 +19,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from hpgm_ros.core.constants import ARCSEC_RAD
-from hpgm_ros.core.frames import (
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.astro.frames import (
     COLLEGE_STATION,
     FrameModel,
     Site,

@@ -4,8 +4,8 @@ For each prior component i (a Gaussian N(mu_i, P_i), or the uniform prior box of
 the update
 
 1. samples the component posterior ``P_i(x) = N(x; mu_i, P_i) p(z | x)`` (Eq. 14) with
-   vectorised Metropolis-Hastings chains (:mod:`hpgm_ros.core.mcmc`); the proposal is the
-   line-of-sight construction of :mod:`hpgm_ros.core.los`, which is nearly the exact component
+   vectorised Metropolis-Hastings chains (:mod:`hpgm_ros.filters.mcmc`); the proposal is the
+   line-of-sight construction of :mod:`hpgm_ros.filters.los`, which is nearly the exact component
    posterior, so the chains accept almost every move (reported as ``acceptance_rate``) and the
    samples are nearly independent (``ess``);
 2. estimates the component likelihood ``l_i(z)`` (Eq. 8) either by the paper's Eq. 20 with
@@ -34,14 +34,14 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.special import logsumexp
 
-from hpgm_ros.core.clustering import cluster_particles
-from hpgm_ros.core.faults import BoundsInconsistent, CustodyLost, NumericalFault
-from hpgm_ros.core.frames import eci_to_enu_matrix
-from hpgm_ros.core.los import LineOfSight, box_los_proposal, gaussian_los_proposal
-from hpgm_ros.core.mcmc import run_chains
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.mixture import GaussianMixture, gaussian_logpdf
-from hpgm_ros.core.priors import UniformBox
+from hpgm_ros.filters.clustering import cluster_particles
+from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFault
+from hpgm_ros.astro.frames import eci_to_enu_matrix
+from hpgm_ros.filters.los import LineOfSight, box_los_proposal, gaussian_los_proposal
+from hpgm_ros.filters.mcmc import run_chains
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.mixture import GaussianMixture, gaussian_logpdf
+from hpgm_ros.filters.priors import UniformBox
 
 __all__ = [
     "MCMCConfig",

@@ -1,9 +1,9 @@
 """Offline experiment runner: one scenario, one filter method, one seed -> per-update records.
 
-:func:`run_experiment` builds a paper scenario, runs :class:`hpgm_ros.core.hpgm.Filter` through
+:func:`run_experiment` builds a paper scenario, runs :class:`hpgm_ros.filters.hpgm.Filter` through
 its observations and evaluates, after every update, the metrics of
-:mod:`hpgm_ros.core.metrics` against the truth and the Cramer-Rao bound of
-:mod:`hpgm_ros.core.crlb`.  The result is a JSON-ready dict (the ``experiment --json``
+:mod:`hpgm_ros.filters.metrics` against the truth and the Cramer-Rao bound of
+:mod:`hpgm_ros.analysis.crlb`.  The result is a JSON-ready dict (the ``experiment --json``
 contract, see :func:`run_experiment`).
 
 Randomness: ``seed`` seeds the scenario (schedule and noise streams, as
@@ -25,14 +25,14 @@ from typing import Callable, Iterable, Mapping
 
 import numpy as np
 
-from hpgm_ros.core.crlb import crlb_along_truth
-from hpgm_ros.core.hpgm import METHODS, Filter, FilterConfig
-from hpgm_ros.core.measurements import CHARACTERISTICS, AzElModel, characteristic
-from hpgm_ros.core.metrics import enu_rotation_6, is_consistent, rotate_covariance, step_metrics
-from hpgm_ros.core.pgm2 import PGM2Config
-from hpgm_ros.core.priors import CharacteristicBounds
-from hpgm_ros.core.propagation import propagate_eci
-from hpgm_ros.core.scenarios import SCENARIO_NAMES, Scenario, build_scenario
+from hpgm_ros.analysis.crlb import crlb_along_truth
+from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
+from hpgm_ros.sensors.measurements import CHARACTERISTICS, AzElModel, characteristic
+from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance, step_metrics
+from hpgm_ros.filters.pgm2 import PGM2Config
+from hpgm_ros.filters.priors import CharacteristicBounds
+from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.scenarios.paper import SCENARIO_NAMES, Scenario, build_scenario
 
 __all__ = ["STEP_KEYS", "bounds_from_orbit", "lost_custody_from", "run_experiment", "summarize_final",
            "summarize_runs"]
@@ -144,7 +144,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     Parameters
     ----------
     scenario_name : 'nrho', 'l2' or 'butterfly'
-    method : one of :data:`hpgm_ros.core.hpgm.METHODS`
+    method : one of :data:`hpgm_ros.filters.hpgm.METHODS`
     particles : filter particles N
     seed : scenario seed and root of the filter/metrics generators (module docstring)
     fuse : characteristics fused once after the first update (bounds from

@@ -1,11 +1,11 @@
 """Per-update filter metrics: entropy (paper Eqs. 27-28), standard deviations, NEES, truth HPD.
 
-Every function takes the posterior as a :class:`~hpgm_ros.core.mixture.GaussianMixture` over
+Every function takes the posterior as a :class:`~hpgm_ros.filters.mixture.GaussianMixture` over
 Earth-centred inertial states ``[x, y, z, vx, vy, vz]`` in km and km/s (the filter frame,
 ``docs/ARCHITECTURE.md``).  Monte Carlo quantities draw their samples with an explicit
 ``numpy.random.Generator``; callers should pass a generator *separate* from the filter's, so
 evaluating metrics never changes the filter's random stream (see
-:func:`hpgm_ros.core.experiment.run_experiment`).
+:func:`hpgm_ros.analysis.experiment.run_experiment`).
 
 Frames of the reported standard deviations
 ------------------------------------------
@@ -15,7 +15,7 @@ Frames of the reported standard deviations
 ``std_enu``
     the same covariance rotated into the site's East-North-Up axes at the epoch of the
     estimate: ``P_enu = T P T^T`` with ``T = blockdiag(C, C)`` and ``C`` the ECI -> ENU rotation
-    (:func:`hpgm_ros.core.frames.eci_to_enu_matrix`).  Both the position *and the inertial
+    (:func:`hpgm_ros.astro.frames.eci_to_enu_matrix`).  Both the position *and the inertial
     velocity* are rotated with the same ``C``: the velocity components are the inertial
     velocity expressed along E, N, U, not the velocity relative to the rotating Earth (that
     would add ``-w x r``, a bias that does not change the covariance of the position block but
@@ -28,8 +28,8 @@ import math
 import numpy as np
 from scipy.stats import chi2
 
-from hpgm_ros.core.frames import FrameModel, Site, eci_to_enu_matrix
-from hpgm_ros.core.mixture import GaussianMixture, cholesky_correlation, gaussian_entropy
+from hpgm_ros.astro.frames import FrameModel, Site, eci_to_enu_matrix
+from hpgm_ros.filters.mixture import GaussianMixture, cholesky_correlation, gaussian_entropy
 
 __all__ = [
     "NEES_999_6DOF",

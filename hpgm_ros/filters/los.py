@@ -30,7 +30,7 @@ We tabulate f on an adaptive grid, draw rho cell by cell, then draw the other fi
 coordinates from the exact conditional: an independence proposal that differs from the exact
 posterior only through the small-angle approximation and the grid, so a Metropolis-Hastings
 chain using it accepts almost every move and importance weights against it give a
-low-variance evidence estimate (see :mod:`hpgm_ros.core.pgm2`).
+low-variance evidence estimate (see :mod:`hpgm_ros.filters.pgm2`).
 
 The same coordinates give the exact posterior of the uniform prior box (section 4 of the
 paper): rho has density proportional to rho^2 on [0, rho_max], xi is N(0, D(rho)) and the

@@ -164,7 +164,7 @@ def cluster_particles(
     blocks : sequence of index sequences, optional
         Coordinate blocks for ``scaling="block"``; default ((0, 1, 2), (3, 4, 5)).
     reg_rel_eps : float
-        First relative jitter of :func:`~hpgm_ros.core.mixture.regularize_covariance`, used
+        First relative jitter of :func:`~hpgm_ros.filters.mixture.regularize_covariance`, used
         only for numerically singular cluster covariances.
     n_init, max_iter, tol : int, int, float
         Passed to ``sklearn.cluster.KMeans`` (``init="k-means++"``, ``algorithm="lloyd"``).

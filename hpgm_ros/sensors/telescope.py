@@ -34,9 +34,9 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from hpgm_ros.core.constants import ARCSEC_RAD, EARTH_MOON
-from hpgm_ros.core.frames import eci_to_enu_matrix, moon_position_eci, site_state_eci, sun_direction_eci
-from hpgm_ros.core.measurements import AzElModel
+from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
+from hpgm_ros.astro.frames import eci_to_enu_matrix, moon_position_eci, site_state_eci, sun_direction_eci
+from hpgm_ros.sensors.measurements import AzElModel
 
 __all__ = [
     "Observation",
@@ -426,7 +426,7 @@ class Daily:
     blackouts_s : tuple of (float, float)
         Tasking blackouts [start, end) s: no observation is requested inside them even if the
         target is visible (e.g. the paper's "no observations while near/behind the Moon"
-        interval of Example 2; see :mod:`hpgm_ros.core.scenarios`).
+        interval of Example 2; see :mod:`hpgm_ros.scenarios.paper`).
     """
 
     period_s: float = 86400.0

@@ -13,7 +13,7 @@ With x0 fixed, the corrector solves
 by Newton's method, the Jacobian built from the state transition matrix Phi(T/2) and the
 state derivative at T/2:  dF = [Phi[(1, 3, 5), (2, 4)], f(x(T/2))[(1, 3, 5)]] d[z0, vy0, T/2].
 The trajectories are integrated with ``scipy.integrate.solve_ivp(method="DOP853")`` at
-rtol = atol = 1e-12, independently of :func:`hpgm_ros.core.dynamics.propagate`.
+rtol = atol = 1e-12, independently of :func:`hpgm_ros.astro.dynamics.propagate`.
 """
 from __future__ import annotations
 

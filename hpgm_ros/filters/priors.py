@@ -14,8 +14,8 @@ from typing import Mapping
 
 import numpy as np
 
-from hpgm_ros.core.frames import FrameModel, Site
-from hpgm_ros.core.measurements import CHARACTERISTICS, characteristic
+from hpgm_ros.astro.frames import FrameModel, Site
+from hpgm_ros.sensors.measurements import CHARACTERISTICS, characteristic
 
 __all__ = ["UniformBox", "CharacteristicBounds", "PAPER_PRIOR"]
 
@@ -85,7 +85,7 @@ PAPER_PRIOR = UniformBox.symmetric(550000.0, 100.0)
 class CharacteristicBounds:
     """Uniform bounds on Table-1 characteristics: ``{name: (lower, upper)}``.
 
-    Units per :data:`hpgm_ros.core.measurements.CHARACTERISTICS`: range km (site to target),
+    Units per :data:`hpgm_ros.sensors.measurements.CHARACTERISTICS`: range km (site to target),
     rates rad/s (d az/dt, d el/dt as the telescope sees them; two columns), energy U* and Jacobi
     constant nondimensional (synodic).  A missing name is unconstrained.
     """

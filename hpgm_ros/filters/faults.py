@@ -1,12 +1,12 @@
 """Typed failures of a filter update, so that a caller can tell *why* an update did not happen.
 
-Every class derives from :class:`RuntimeError` (what :meth:`hpgm_ros.core.hpgm.Filter.update`
+Every class derives from :class:`RuntimeError` (what :meth:`hpgm_ros.filters.hpgm.Filter.update`
 raised before they existed), so ``except RuntimeError`` keeps working.  An update that raises
-one of them has changed nothing: :class:`~hpgm_ros.core.hpgm.FilterState` is immutable and the
+one of them has changed nothing: :class:`~hpgm_ros.filters.hpgm.FilterState` is immutable and the
 caller still holds the previous estimate.
 
 =========================  ====================================================================
-class                      meaning, and what :func:`hpgm_ros.core.custody.guarded_update` does
+class                      meaning, and what :func:`hpgm_ros.tracking.custody.guarded_update` does
 =========================  ====================================================================
 CustodyLost                the estimate no longer explains the target: every component has a
                            negligible likelihood, or (almost) every particle was lost in the

@@ -61,11 +61,11 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq, minimize_scalar
 
-from hpgm_ros.core import orbits
-from hpgm_ros.core.constants import ARCSEC_RAD, EARTH_MOON
-from hpgm_ros.core.dynamics import jacobi_constant
-from hpgm_ros.core.frames import COLLEGE_STATION, FrameModel, Site, synodic_to_eci
-from hpgm_ros.core.telescope import (
+from hpgm_ros.astro import orbits
+from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
+from hpgm_ros.astro.dynamics import jacobi_constant
+from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, Site, synodic_to_eci
+from hpgm_ros.sensors.telescope import (
     Daily,
     Observation,
     Schedule,
@@ -266,7 +266,7 @@ class Scenario:
         return np.array([[o.az_rad, o.el_rad] for o in self.observations], dtype=float).reshape(-1, 2)
 
     def visibility_masks(self, t_s):
-        """Per-reason visibility (:class:`~hpgm_ros.core.telescope.VisibilityMasks`) of the truth."""
+        """Per-reason visibility (:class:`~hpgm_ros.sensors.telescope.VisibilityMasks`) of the truth."""
         t, _ = self._times(t_s)
         return visibility_masks(t, self.truth_eci(t), self.site, self.model, self.visibility)
 
@@ -417,7 +417,7 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
     visibility : VisibilityConfig, optional
         Default :data:`DEFAULT_VISIBILITY` (5 deg mask, occultation, 0.3 deg from the Moon).
     schedule : Schedule, optional
-        Override the scenario's schedule (see :mod:`hpgm_ros.core.telescope`); the default
+        Override the scenario's schedule (see :mod:`hpgm_ros.sensors.telescope`); the default
         ``l2`` schedule carries the Example 2 blackout (module docstring).
 
     Returns

@@ -35,15 +35,15 @@ from typing import Callable
 import numpy as np
 from scipy.special import logsumexp
 
-from hpgm_ros.core.clustering import cluster_particles
-from hpgm_ros.core.faults import BoundsInconsistent, CustodyLost
-from hpgm_ros.core.gating import gate_threshold, innovation_test
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.mixture import GaussianMixture
-from hpgm_ros.core.pgm1 import PGM1_VARIANTS, kalman_update_gaussian, pgm1_update
-from hpgm_ros.core.pgm2 import AnglesMeasurement, PGM2Config, pgm2_update
-from hpgm_ros.core.priors import CharacteristicBounds, UniformBox
-from hpgm_ros.core.propagation import propagate_eci
+from hpgm_ros.filters.clustering import cluster_particles
+from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost
+from hpgm_ros.filters.gating import gate_threshold, innovation_test
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm1 import PGM1_VARIANTS, kalman_update_gaussian, pgm1_update
+from hpgm_ros.filters.pgm2 import AnglesMeasurement, PGM2Config, pgm2_update
+from hpgm_ros.filters.priors import CharacteristicBounds, UniformBox
+from hpgm_ros.astro.propagation import propagate_eci
 
 __all__ = ["METHODS", "PGM1_POSTERIORS", "FilterConfig", "FilterState", "StepInfo", "Filter"]
 
@@ -70,7 +70,7 @@ class FilterConfig:
     rtol, atol : propagator tolerances (nondimensional states).
     kf_fit_observations, kf_poly_degree, kf_range_km : KF-PGM IOD settings.
     ukf_alpha, ukf_beta, ukf_kappa : sigma-point parameters of the pgm2-ukf baseline.
-    gate_probability : innovation gate of the PGM-I / UKF / EnKF stages (:mod:`hpgm_ros.core.gating`):
+    gate_probability : innovation gate of the PGM-I / UKF / EnKF stages (:mod:`hpgm_ros.filters.gating`):
         an observation whose smallest component d2 exceeds the chi-square(2) quantile of this
         probability is not fused (the state is returned unchanged, ``StepInfo.gated``); 0 = no
         gate (d2 is still computed and reported as ``StepInfo.gate_d2``).
@@ -244,9 +244,9 @@ class Filter:
 
         Gating (``config.gate_probability`` > 0, PGM-I/UKF/EnKF stages): a refused observation
         returns ``(state, info)`` with the *input* state (nothing propagated is committed) and
-        ``info.gated`` True.  Raises :class:`~hpgm_ros.core.faults.CustodyLost` when the
+        ``info.gated`` True.  Raises :class:`~hpgm_ros.filters.faults.CustodyLost` when the
         estimate cannot explain the observation at all (every likelihood zero, particles lost),
-        :class:`~hpgm_ros.core.faults.BoundsInconsistent` when no particle satisfies the bounds.
+        :class:`~hpgm_ros.filters.faults.BoundsInconsistent` when no particle satisfies the bounds.
         """
         cfg = self.config
         meas = observation if isinstance(observation, AnglesMeasurement) else AnglesMeasurement.from_observation(observation)

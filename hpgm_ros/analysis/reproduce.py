@@ -1,11 +1,11 @@
 """The paper's section 5 as data: a plan of experiment runs -> one results dict.
 
 Pure core of ``python -m hpgm_ros reproduce`` (no matplotlib, no multiprocessing; those live in
-:mod:`hpgm_ros.commands.reproduce` and :mod:`hpgm_ros.plots`).
+:mod:`hpgm_ros.commands.reproduce` and :mod:`hpgm_ros.analysis.plots`).
 
 * :func:`build_plan` lists the runs (:class:`RunSpec`) of the chosen studies (:data:`STUDIES`):
   one *group* per (scenario, method, variant), each over the same seeds.
-* :func:`execute` runs one spec with :func:`hpgm_ros.core.experiment.run_experiment` and keeps
+* :func:`execute` runs one spec with :func:`hpgm_ros.analysis.experiment.run_experiment` and keeps
   the per-update records the analysis needs (plus particle snapshots for the first seed).
 * :func:`analyze` turns the runs into the study results: medians and spreads over seeds, never
   one run; :func:`render_markdown` renders them as the tables of ``docs/RESULTS.md``.
@@ -210,8 +210,8 @@ def _resolve_markers(markers: Sequence, scenario) -> list[int]:
 
 def execute(spec: RunSpec, scenario=None) -> dict:
     """Run one spec; returns the compact run record stored in ``runs/<run_id>.json``."""
-    from hpgm_ros.core.experiment import run_experiment
-    from hpgm_ros.core.scenarios import build_scenario
+    from hpgm_ros.analysis.experiment import run_experiment
+    from hpgm_ros.scenarios.paper import build_scenario
 
     sc = scenario if scenario is not None else build_scenario(spec.scenario, seed=spec.seed)
     n_obs = len(sc.observations[:spec.max_observations] if spec.max_observations else sc.observations)
@@ -262,7 +262,7 @@ def _vec_stat(vectors) -> list | None:
 def _lost_from(steps: list[dict]) -> int | None:
     """First update from which every later update fails the consistency gate (lazy import: planning
     a study does not load the filter)."""
-    from hpgm_ros.core.experiment import lost_custody_from
+    from hpgm_ros.analysis.experiment import lost_custody_from
 
     return lost_custody_from(steps)
 
@@ -501,7 +501,7 @@ def _per_update_rows(names: Sequence[str], series: Sequence[list]) -> list[str]:
 def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> str:
     """The generated part of docs/RESULTS.md from ``results.json`` (tables, verdicts, figures).
 
-    ``figures`` maps a figure key (see :mod:`hpgm_ros.plots`) to a relative path to embed.
+    ``figures`` maps a figure key (see :mod:`hpgm_ros.analysis.plots`) to a relative path to embed.
     """
     figures = dict(figures or {})
     meta = results.get("meta", {})

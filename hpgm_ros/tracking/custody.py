@@ -1,6 +1,6 @@
 """Custody of the target: one filter step that never raises on a bad observation or a fault.
 
-:func:`guarded_update` wraps :meth:`hpgm_ros.core.hpgm.Filter.update` with the policies of the
+:func:`guarded_update` wraps :meth:`hpgm_ros.filters.hpgm.Filter.update` with the policies of the
 tracker (docs/NODES.md, "Validation, gating and custody"):
 
 =============================  ================================================================
@@ -42,8 +42,8 @@ import math
 
 import numpy as np
 
-from hpgm_ros.core.faults import BoundsInconsistent, CustodyLost, NumericalFault
-from hpgm_ros.core.hpgm import Filter, FilterState, StepInfo
+from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFault
+from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
 
 __all__ = ["OUTCOMES", "CustodyConfig", "CustodyState", "GuardedStep", "guarded_update"]
 

@@ -3,7 +3,7 @@
 After the estimate has been propagated to the measurement epoch, every prior component i
 predicts the measurement as a Gaussian ``N(z_hat_i, S_i)`` with ``S_i = Pzz_i + R``:
 
-* from the component's own particles (the EnKF moments of :mod:`hpgm_ros.core.pgm1`):
+* from the component's own particles (the EnKF moments of :mod:`hpgm_ros.filters.pgm1`):
   ``z_hat_i = mean h(X_i)``, ``Pzz_i = cov h(X_i)`` with the predicted azimuths unwrapped
   about the azimuth of the component mean;
 * without particles (or fewer than 3 of them), linearised at the mean:
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hpgm_ros.core.measurements import AzElModel, wrap_angle
-from hpgm_ros.core.mixture import GaussianMixture
+from hpgm_ros.sensors.measurements import AzElModel, wrap_angle
+from hpgm_ros.filters.mixture import GaussianMixture
 
 __all__ = ["GateResult", "gate_threshold", "predicted_measurements", "innovation_test"]
 

@@ -7,7 +7,7 @@ target per step for all chains at once.
 Two kernels are offered and may be mixed within one run:
 
 * **independence** moves: a proposal ``q`` that does not depend on the current state
-  (:mod:`hpgm_ros.core.los` builds one that is nearly the exact posterior, so almost every move
+  (:mod:`hpgm_ros.filters.los` builds one that is nearly the exact posterior, so almost every move
   is accepted and consecutive samples are nearly independent);
 * **random-walk** moves: Gaussian steps with covariance ``scale^2 * Sigma``; ``scale`` adapts
   during burn-in (Robbins-Monro on log scale) towards a target acceptance rate (default 0.25, in
@@ -15,7 +15,7 @@ Two kernels are offered and may be mixed within one run:
   add local exploration; with a poor one they carry the mixing.
 
 Every proposal's importance log-weight ``log target - log q`` is kept so that the component
-evidence can be estimated by importance sampling (see :func:`hpgm_ros.core.pgm2.log_evidence_is`).
+evidence can be estimated by importance sampling (see :func:`hpgm_ros.filters.pgm2.log_evidence_is`).
 """
 from __future__ import annotations
 

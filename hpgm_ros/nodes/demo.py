@@ -32,7 +32,7 @@ _REGIME = {"nrho": "nrho_9_2", "butterfly": "butterfly_south", "l2": "l2_approac
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hpgm_ros.core.hpgm import METHODS
+    from hpgm_ros.filters.hpgm import METHODS
 
     parser.add_argument("--scenario", default="nrho", choices=("nrho", "l2", "butterfly"),
                         help="paper scenario (default nrho: Example 1, 16 observations)")
@@ -77,7 +77,7 @@ def run(args) -> int:
     from rclpy.logging import LoggingSeverity, set_logger_level
     from rclpy.parameter import Parameter
 
-    from hpgm_ros.core.metrics import NEES_999_6DOF, is_consistent
+    from hpgm_ros.filters.metrics import NEES_999_6DOF, is_consistent
     from hpgm_ros.msg import carrier_type, decode_filter_info, decode_posterior_summary
     from hpgm_ros.msg.stamps import stamp_iso
     from hpgm_ros.nodes.characteristics import CharacteristicsNode

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from hpgm_ros.core.constants import EARTH_MOON, SystemConstants
+from hpgm_ros.astro.constants import EARTH_MOON, SystemConstants
 
 __all__ = [
     "Site",

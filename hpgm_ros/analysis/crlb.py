@@ -17,7 +17,7 @@ Implementation: ``Phi(t_j, t_k) = Phi(t_j, t_1) Phi(t_k, t_1)^-1``, so with the 
 accumulated at the first epoch, ``M_k = J_0 + sum_{j <= k} Phi_j1^T H_j^T R^-1 H_j Phi_j1``,
 the bound at ``t_k`` is ``J_k^-1 = Phi_k1 M_k^-1 Phi_k1^T``: one inversion (of a matrix that
 only gains information), no inverse STM.  ``Phi_j1`` are composed from the one-interval STMs of
-:func:`hpgm_ros.core.propagation.propagate_eci` (``stm=True``) started on the truth at each
+:func:`hpgm_ros.astro.propagation.propagate_eci` (``stm=True``) started on the truth at each
 epoch.  ``M_k`` spans 1e-11 km^-2 (prior) to 1e-1 km^-2 (one line of sight), so it is
 inverted through its correlation-scaled Cholesky factor.
 """
@@ -26,10 +26,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from hpgm_ros.core.measurements import AzElModel
-from hpgm_ros.core.metrics import enu_rotation_6, rotate_covariance
-from hpgm_ros.core.priors import UniformBox
-from hpgm_ros.core.propagation import propagate_eci
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.metrics import enu_rotation_6, rotate_covariance
+from hpgm_ros.filters.priors import UniformBox
+from hpgm_ros.astro.propagation import propagate_eci
 
 __all__ = ["CRLBResult", "stms_along_truth", "measurement_information", "fisher_information", "crlb_covariances", "crlb_along_truth"]
 
@@ -126,7 +126,7 @@ def crlb_covariances(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
 class CRLBResult(dict):
     """Per-epoch bound: ``t_s`` (M,), ``cov_inertial`` (M, 6, 6), ``std_inertial`` (M, 6),
     ``cov_enu`` (M, 6, 6), ``std_enu`` (M, 6) (site ENU axes, inertial velocity, as
-    :func:`hpgm_ros.core.metrics.std_enu`).  A dict of arrays."""
+    :func:`hpgm_ros.filters.metrics.std_enu`).  A dict of arrays."""
 
 
 def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,

@@ -1,7 +1,7 @@
 """Particle propagation in the filter frame (ECI km, km/s) through the CR3BP.
 
 Particles are mapped to synodic nondimensional coordinates at ``t0_s``, carried by the batch
-propagator of :mod:`hpgm_ros.core.dynamics`, and mapped back to ECI at ``t1_s``.  The map
+propagator of :mod:`hpgm_ros.astro.dynamics`, and mapped back to ECI at ``t1_s``.  The map
 synodic -> ECI is affine at a fixed time, so state-transition matrices convert with its
 Jacobian: ``Phi_eci = J(t1) Phi_nd J(t0)^-1``.
 """
@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hpgm_ros.core.dynamics import STATUS_OK, propagate
-from hpgm_ros.core.frames import FrameModel, eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
+from hpgm_ros.astro.dynamics import STATUS_OK, propagate
+from hpgm_ros.astro.frames import FrameModel, eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
 
 __all__ = ["PropagatedParticles", "propagate_eci"]
 
@@ -25,7 +25,7 @@ class PropagatedParticles:
     ----------
     states_eci : (N, 6) km, km/s at t1_s (stopped particles keep their last state).
     ok : (N,) bool, False for particles stopped by an Earth/Moon impact or the step guard.
-    status : (N,) int8 status codes of :mod:`hpgm_ros.core.dynamics`.
+    status : (N,) int8 status codes of :mod:`hpgm_ros.astro.dynamics`.
     stm_eci : (N, 6, 6) ECI state-transition matrices, or None.
     n_rhs_evals : particle right-hand-side evaluations spent.
     """
