@@ -13,7 +13,8 @@ from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.metrics import NEES_999_6DOF
 from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
 from hpgm_ros.filters.pgm1 import pgm1_update
-from hpgm_ros.filters.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
+from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.priors import CharacteristicBounds
 from hpgm_ros.scenarios.paper import build_scenario
 
@@ -24,7 +25,7 @@ GATE_P = 0.9999
 
 
 def _m(o) -> AnglesMeasurement:
-    return AnglesMeasurement.from_observation(o)
+    return o
 
 
 def _nees(st, truth):
@@ -86,7 +87,7 @@ def test_custody_streak_zero_never_resets(nrho, tracked):
     rng = np.random.default_rng(1)
     cu = CustodyState()
     for k in range(4):
-        bad = AnglesMeasurement(o.t_s + k, np.array([o.az_rad + 0.05, o.el_rad]), np.full(2, o.sigma_rad))
+        bad = AnglesMeasurement(o.t_s + k, np.array([o.az_rad + 0.05, o.el_rad]), o.sigma_rad)
         step = guarded_update(f, st, bad, rng, cu, CustodyConfig(0))
         assert step.outcome == "gated" and step.state is st
         cu = step.custody
@@ -225,7 +226,7 @@ def test_far_future_epoch_is_refused_without_propagating(nrho, tracked):
     sc, _ = nrho
     f, st = tracked
     o = sc.observations[3]
-    far = AnglesMeasurement(o.t_s + 4.0e8, np.array([o.az_rad, o.el_rad]), np.full(2, o.sigma_rad))
+    far = AnglesMeasurement(o.t_s + 4.0e8, np.array([o.az_rad, o.el_rad]), o.sigma_rad)
     cfg = CustodyConfig(3, max_gap_s=30 * 86400.0)
     t0 = _time.perf_counter()
     step = guarded_update(f, st, far, np.random.default_rng(0), CustodyState(), cfg)

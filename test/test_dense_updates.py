@@ -11,7 +11,7 @@ from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.filters.hpgm import Filter, FilterConfig, transform_particles
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.filters.pgm2 import AnglesMeasurement
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.scenarios.paper import build_scenario
 
 CHI2_6_999 = 22.46

@@ -13,7 +13,7 @@ from hpgm_ros.filters.gating import gate_threshold, innovation_test, predicted_m
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.filters.metrics import NEES_999_6DOF
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.filters.pgm2 import AnglesMeasurement
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.scenarios.paper import build_scenario
 
 GATE_P = 0.9999

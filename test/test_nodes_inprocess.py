@@ -16,6 +16,8 @@ pytest.importorskip("rclpy")
 from hpgm_ros.filters.metrics import NEES_999_6DOF  # noqa: E402
 from hpgm_ros.filters.mixture import GaussianMixture  # noqa: E402
 from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
+from hpgm_ros.sensors.measurement import AnglesMeasurement  # noqa: E402
+from hpgm_ros.msg.convert import observation_from_measurement  # noqa: E402
 from hpgm_ros.msg import (  # noqa: E402
     carrier_type,
     decode_characteristic_bounds,
@@ -220,21 +222,17 @@ def test_observations_are_used_in_epoch_order_not_arrival(ros_context):
         assert _spin_until(ex, lambda: pub.get_subscription_count() >= 1, 5.0)
         base = epoch_unix_s(scenario.model)
         for ob in reversed(scenario.observations[:3]):
-            pub.publish(encode_angles_observation(AnglesObservation(
-                stamp=base + ob.t_s, frame_id="college_station_enu", sensor_id="test", az_rad=ob.az_rad,
-                el_rad=ob.el_rad, sigma_az_rad=ob.sigma_rad, sigma_el_rad=ob.sigma_rad,
-                site_lat_deg=scenario.site.lat_deg, site_lon_deg=scenario.site.lon_deg,
-                site_height_m=scenario.site.h_m)))
+            pub.publish(encode_angles_observation(observation_from_measurement(
+                ob, base, frame_id="college_station_enu", sensor_id="test")))
         assert _spin_until(ex, lambda: len(tracker.history) >= 3 and tracker.idle, 30.0)
         assert [r.info.t_s for r in tracker.history] == pytest.approx([o.t_s for o in scenario.observations[:3]])
         assert tracker.n_rejected == 0
         # an observation older than the estimate is rejected, not used (az moved by 0.02 arcsec: an
         # exact copy of observation 1 would be ignored as a duplicate, test_persistence.py)
         ob = scenario.observations[0]
-        pub.publish(encode_angles_observation(AnglesObservation(
-            stamp=base + ob.t_s, frame_id="college_station_enu", sensor_id="test", az_rad=ob.az_rad + 1e-7, el_rad=ob.el_rad,
-            sigma_az_rad=ob.sigma_rad, sigma_el_rad=ob.sigma_rad, site_lat_deg=scenario.site.lat_deg,
-            site_lon_deg=scenario.site.lon_deg, site_height_m=scenario.site.h_m)))
+        moved = AnglesMeasurement(ob.t_s, (ob.az_rad + 1e-7, ob.el_rad), ob.sigma_rad, site=ob.site)
+        pub.publish(encode_angles_observation(observation_from_measurement(
+            moved, base, frame_id="college_station_enu", sensor_id="test")))
         assert _spin_until(ex, lambda: tracker.n_rejected == 1 and tracker.idle, 10.0)
         assert len(tracker.history) == 3 and "older than the estimate" in tracker.last_reject
     finally:

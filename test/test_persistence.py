@@ -27,7 +27,8 @@ import pytest
 from hpgm_ros.tracking import persistence as P
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.sensors.measurements import AzElModel
-from hpgm_ros.filters.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
+from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.scenarios.paper import build_scenario
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -37,7 +38,7 @@ N_OBS = 5
 @pytest.fixture(scope="module")
 def nrho():
     sc = build_scenario("nrho", seed=1)
-    return sc, AzElModel(sc.site, sc.model), [AnglesMeasurement.from_observation(o) for o in sc.observations]
+    return sc, AzElModel(sc.site, sc.model), list(sc.observations)
 
 
 def _config(**kw) -> FilterConfig:
@@ -463,14 +464,10 @@ def test_node_counts_duplicates_and_fuses_once(ros_context, nrho, tmp_path):
 
 
 def _obs_message(sc, ob):
-    from hpgm_ros.msg import AnglesObservation
+    from hpgm_ros.msg.convert import observation_from_measurement
     from hpgm_ros.nodes.common import epoch_unix_s
 
-    return AnglesObservation(
-        stamp=epoch_unix_s(sc.model) + float(ob.t_s), frame_id="college_station_enu", sensor_id="test",
-        az_rad=float(ob.az_rad), el_rad=float(ob.el_rad), sigma_az_rad=float(ob.sigma_rad),
-        sigma_el_rad=float(ob.sigma_rad), site_lat_deg=sc.site.lat_deg, site_lon_deg=sc.site.lon_deg,
-        site_height_m=sc.site.h_m)
+    return observation_from_measurement(ob, epoch_unix_s(sc.model), frame_id="college_station_enu", sensor_id="test")
 
 
 # ---------------------------------------------------------------- node, processes, SIGKILL
@@ -492,7 +489,7 @@ class _Feeder:
         self.node = rclpy.create_node("persist_feeder", namespace=PROC_NS, context=ros_context)
         self.pub = self.node.create_publisher(carrier_type("AnglesObservation"), "hpgm/observations", OBSERVATION_QOS)
         self.msgs = [encode_angles_observation(_obs_message(self.sc, o)) for o in self.sc.observations]
-        self.ids = [P.observation_id(_obs_message(self.sc, o).stamp, [o.az_rad, o.el_rad], [o.sigma_rad] * 2)
+        self.ids = [P.observation_id(_obs_message(self.sc, o).stamp, [o.az_rad, o.el_rad], list(o.sigma_rad))
                     for o in self.sc.observations]
 
         self.seen_gids: set = set()

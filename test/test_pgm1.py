@@ -7,7 +7,7 @@ from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm1 import kalman_update_gaussian, pgm1_update
-from hpgm_ros.filters.pgm2 import AnglesMeasurement
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 SENSOR = AzElModel()
 T_S = 7200.0

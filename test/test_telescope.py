@@ -14,11 +14,11 @@ from scipy import stats
 
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, moon_position_eci, site_state_eci, sun_direction_eci
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.sensors.telescope import (
     DEFAULT_SIGMA_RAD,
     Daily,
-    Observation,
     VisibilityConfig,
     every_during_first_pass,
     find_passes,
@@ -49,17 +49,26 @@ def _perp_unit(u: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-def test_observation_validation_and_views():
-    o = Observation(10.0, 1.0, 0.5)
-    assert o.sigma_rad == pytest.approx(1.5 * ARCSEC_RAD)
+def test_measurement_validation_and_views():
+    o = AnglesMeasurement(10.0, (1.0, 0.5), DEFAULT_SIGMA_RAD)
+    assert o.sigma_az_rad == o.sigma_el_rad == pytest.approx(1.5 * ARCSEC_RAD)
+    assert (o.az_rad, o.el_rad, o.kind, o.site) == (1.0, 0.5, "azel", None)
     np.testing.assert_array_equal(o.z, [1.0, 0.5])
-    np.testing.assert_allclose(o.R, np.eye(2) * o.sigma_rad**2)
+    np.testing.assert_allclose(o.R, np.eye(2) * DEFAULT_SIGMA_RAD**2)
     with pytest.raises(ValueError):
-        Observation(float("nan"), 0.0, 0.0)
+        AnglesMeasurement(float("nan"), (0.0, 0.0), 1e-5)
     with pytest.raises(ValueError):
-        Observation(0.0, 0.0, 0.0, -1.0)
+        AnglesMeasurement(0.0, (0.0, 0.0), -1.0)
+    with pytest.raises(ValueError):
+        AnglesMeasurement(0.0, (0.0, 2.0), 1e-5)  # second angle outside [-pi/2, pi/2]
+    with pytest.raises(ValueError):
+        AnglesMeasurement(0.0, (0.0, 0.0), 1e-5, kind="xyz")
     with pytest.raises(dataclass_error()):
         o.t_s = 3.0  # frozen
+    with pytest.raises(ValueError):
+        o.z[0] = 2.0  # read-only arrays: a measurement cannot change after it was journaled
+    assert o == AnglesMeasurement(10.0, np.array([1.0, 0.5]), [DEFAULT_SIGMA_RAD] * 2)
+    assert o.at(11.0).t_s == 11.0 and o.t_s == 10.0
 
 
 def dataclass_error():
@@ -258,7 +267,7 @@ def test_noiseless_observations_equal_model_prediction():
     np.testing.assert_allclose(got, np.column_stack([np.mod(z[:, 0], 2 * np.pi), z[:, 1]]), atol=1e-9)
     np.testing.assert_allclose(got, np.mod(AZEL.predict(x, t), [2 * np.pi, 10.0]), atol=1e-12)
     assert [o.t_s for o in obs] == list(t)
-    assert all(o.sigma_rad == 0.0 for o in obs)
+    assert all(np.all(o.sigma_rad == 0.0) and o.site == SITE for o in obs)
 
 
 def test_noise_standard_deviation_chi_square():

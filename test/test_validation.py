@@ -39,7 +39,7 @@ def _obs(sc, k=0, **over) -> AnglesObservation:
 
     o = sc.observations[k]
     kw = dict(stamp=epoch_unix_s(sc.model) + o.t_s, frame_id=SITE_FRAME, sensor_id="test", az_rad=o.az_rad,
-              el_rad=o.el_rad, sigma_az_rad=o.sigma_rad, sigma_el_rad=o.sigma_rad, site_lat_deg=sc.site.lat_deg,
+              el_rad=o.el_rad, sigma_az_rad=o.sigma_az_rad, sigma_el_rad=o.sigma_el_rad, site_lat_deg=sc.site.lat_deg,
               site_lon_deg=sc.site.lon_deg, site_height_m=sc.site.h_m)
     kw.update(over)
     return AnglesObservation(**kw)
@@ -244,7 +244,7 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     feed(_carrier(sc, 2, stamp=_obs(sc, 2).stamp + 2e-4))   # same epoch within duplicate_tolerance_s
     feed(_carrier(sc, 2, az_rad=sc.observations[2].az_rad + 1e-5))  # another detection at the fused epoch
     assert delta() == {} and tr.n_duplicates == dup0 + 3 and len(tr.history) == 3  # ignored, not rejected
-    feed(_carrier(sc, 0, sigma_az_rad=2 * sc.observations[0].sigma_rad))  # older than the estimate
+    feed(_carrier(sc, 0, sigma_az_rad=2 * sc.observations[0].sigma_az_rad))  # older than the estimate
     assert delta() == {"old": 1} and "older than the estimate" in tr.last_reject
     st = tr.state
     other = _carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi))
@@ -252,7 +252,7 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     assert delta()["gated"] == 1 and tr.state is st and len(tr.history) == 3 and tr.custody.streak == 1
     assert tr.last_gate_d2 > 18.42
     feed(_carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi),
-                  sigma_el_rad=2 * sc.observations[3].sigma_rad))  # same epoch and angles as the gated one
+                  sigma_el_rad=2 * sc.observations[3].sigma_el_rad))  # same epoch and angles as the gated one
     assert delta() == {"old": 1, "gated": 1} and tr.custody.streak == 1 and tr.n_duplicates == dup0 + 4
     feed(_carrier(sc, 3), 4)                                # the true one at that epoch: fused, streak reset
     assert tr.custody.streak == 0 and tr.history[-1].info.index == 4
@@ -269,7 +269,7 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     # a looping bag: allow restarts on a jump back of more than 60 s
     assert tr.set_parameters([Parameter("reset_on_time_jump_s", value=60.0)])[0].successful
     # (not an exact copy of observation 1: those are duplicates by content id, see Persistence)
-    feed(_carrier(sc, 0, sigma_el_rad=1.1 * sc.observations[0].sigma_rad), 6)
+    feed(_carrier(sc, 0, sigma_el_rad=1.1 * sc.observations[0].sigma_az_rad), 6)
     assert delta() == {"old": 1, "gated": 3}
     assert tr.history[-1].info.index == 1 and tr.state.t_s == pytest.approx(sc.observations[0].t_s)
     # every counter on /diagnostics

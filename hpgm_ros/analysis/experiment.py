@@ -207,7 +207,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         raise ValueError(f"scenario {sc.name!r} given for {scenario_name!r}")
     cfg = _build_config(method, particles, fuse, config_overrides)
     observations = list(sc.observations[:max_observations] if max_observations else sc.observations)
-    sensor = AzElModel(sc.site, sc.model, sigma_rad=observations[0].sigma_rad if observations else AzElModel().sigma_rad)
+    sensor = AzElModel(sc.site, sc.model, sigma_rad=float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad)
     if isinstance(fuse_at_update, bool) or not isinstance(fuse_at_update, (int, np.integer)) or fuse_at_update < 1:
         raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
     bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None

@@ -286,7 +286,7 @@ def bench_persist(args: argparse.Namespace) -> dict:
     from hpgm_ros.tracking import persistence as P
     from hpgm_ros.filters.hpgm import FilterState
     from hpgm_ros.filters.mixture import GaussianMixture
-    from hpgm_ros.filters.pgm2 import AnglesMeasurement
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
 
     work = tempfile.mkdtemp(prefix="bench-persist-", dir=args.persist_dir)
     results = []

@@ -41,7 +41,8 @@ from hpgm_ros.filters.gating import gate_threshold, innovation_test
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm1 import PGM1_VARIANTS, kalman_update_gaussian, pgm1_update
-from hpgm_ros.filters.pgm2 import AnglesMeasurement, PGM2Config, pgm2_update
+from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.priors import CharacteristicBounds, UniformBox
 from hpgm_ros.astro.propagation import propagate_eci
 
@@ -249,7 +250,11 @@ class Filter:
         :class:`~hpgm_ros.filters.faults.BoundsInconsistent` when no particle satisfies the bounds.
         """
         cfg = self.config
-        meas = observation if isinstance(observation, AnglesMeasurement) else AnglesMeasurement.from_observation(observation)
+        if not isinstance(observation, AnglesMeasurement):
+            raise TypeError(f"Filter.update takes an AnglesMeasurement, got {type(observation).__name__}")
+        meas = observation
+        if not np.all(meas.sigma_rad > 0.0):
+            raise ValueError(f"measurement sigmas must be positive, got {meas.sigma_rad} rad")
         if state.t_s is not None and meas.t_s < state.t_s:
             raise ValueError(f"observation epoch {meas.t_s} s is older than the estimate ({state.t_s} s)")
         k = state.n_updates + 1
@@ -489,9 +494,7 @@ def kinematic_fit_iod(observations, sensor: AzElModel, n_particles: int, rng: np
     pinv = np.linalg.pinv(V)  # (degree+1, m)
     pos = np.empty((n_particles, m, 3))
     for j, o in enumerate(obs):
-        z = np.array([o.z[0], o.z[1]]) if hasattr(o, "z") else np.array([o.az_rad, o.el_rad])
-        sig = o.sigma_rad if np.ndim(o.sigma_rad) else np.array([o.sigma_rad, o.sigma_rad])
-        zz = z + rng.standard_normal((n_particles, 2)) * sig
+        zz = o.z + rng.standard_normal((n_particles, 2)) * o.sigma_rad
         zz[:, 1] = np.clip(zz[:, 1], -np.pi / 2, np.pi / 2)
         rho = rng.uniform(range_km[0], range_km[1], n_particles)
         pos[:, j] = sensor.eci_from_range_azel(rho, zz, o.t_s)

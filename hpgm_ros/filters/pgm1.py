@@ -23,7 +23,7 @@ import numpy as np
 from hpgm_ros.filters.faults import CustodyLost
 from hpgm_ros.sensors.measurements import AzElModel, wrap_angle
 from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
-from hpgm_ros.filters.pgm2 import AnglesMeasurement
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = ["PGM1_VARIANTS", "pgm1_update", "kalman_update_gaussian"]
 

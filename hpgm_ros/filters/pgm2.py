@@ -40,6 +40,7 @@ from hpgm_ros.astro.frames import eci_to_enu_matrix
 from hpgm_ros.filters.los import LineOfSight, box_los_proposal, gaussian_los_proposal
 from hpgm_ros.filters.mcmc import run_chains
 from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.mixture import GaussianMixture, gaussian_logpdf
 from hpgm_ros.filters.priors import UniformBox
 
@@ -57,44 +58,6 @@ __all__ = [
 
 Indicator = Callable[[np.ndarray], np.ndarray]
 _LOG_2PI = math.log(2.0 * math.pi)
-
-
-@dataclass(frozen=True)
-class AnglesMeasurement:
-    """One angles-only measurement as the filter consumes it.
-
-    Attributes
-    ----------
-    t_s : epoch, seconds from the frame model's epoch.
-    z : (2,) measured [az, el], rad (az from North toward East).
-    sigma_rad : (2,) noise standard deviations of az and el, rad.
-    """
-
-    t_s: float
-    z: np.ndarray
-    sigma_rad: np.ndarray
-
-    @classmethod
-    def from_observation(cls, obs) -> "AnglesMeasurement":
-        """From any object with ``t_s, az_rad, el_rad`` and ``sigma_rad`` (or sigma_az/el_rad)."""
-        s_az = getattr(obs, "sigma_az_rad", None) or obs.sigma_rad
-        s_el = getattr(obs, "sigma_el_rad", None) or obs.sigma_rad
-        return cls(float(obs.t_s), np.array([obs.az_rad, obs.el_rad], dtype=float), np.array([s_az, s_el], dtype=float))
-
-    def __post_init__(self) -> None:
-        z = np.asarray(self.z, dtype=float).reshape(2)
-        s = np.asarray(self.sigma_rad, dtype=float).reshape(-1)
-        if s.size == 1:
-            s = np.repeat(s, 2)
-        if s.size != 2:
-            raise ValueError(f"sigma_rad needs 1 or 2 values (az, el), got {s.size}")
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(s)) and np.all(s > 0)):
-            raise ValueError(f"measurement needs finite angles and positive sigmas, got z={z}, sigma={s}")
-        if not -math.pi / 2 <= z[1] <= math.pi / 2:
-            raise ValueError(f"elevation {z[1]} rad outside [-pi/2, pi/2]")
-        object.__setattr__(self, "z", z)
-        object.__setattr__(self, "sigma_rad", s)
-        object.__setattr__(self, "t_s", float(self.t_s))
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from rclpy.node import Node
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
 from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation
+from hpgm_ros.msg.convert import observation_from_measurement
 from hpgm_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     OBSERVATION_QOS,
@@ -138,11 +139,8 @@ class TelescopeSimNode(Node):
         return self._epoch_unix + float(t_s)
 
     def to_message(self, ob) -> AnglesObservation:
-        return AnglesObservation(
-            stamp=self.stamp_of(ob.t_s), frame_id=self.frame_id, sensor_id=self.params["sensor_id"],
-            az_rad=float(ob.az_rad), el_rad=float(ob.el_rad),
-            sigma_az_rad=float(ob.sigma_rad), sigma_el_rad=float(ob.sigma_rad),
-            site_lat_deg=self.site.lat_deg, site_lon_deg=self.site.lon_deg, site_height_m=self.site.h_m)
+        return observation_from_measurement(ob, self._epoch_unix, frame_id=self.frame_id,
+                                            sensor_id=self.params["sensor_id"], site=self.site)
 
     def _tick(self) -> None:
         if self.finished:

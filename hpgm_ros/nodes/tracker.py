@@ -78,7 +78,8 @@ from hpgm_ros.tracking.persistence import (
     rng_from_state,
     save_snapshot,
 )
-from hpgm_ros.filters.pgm2 import AnglesMeasurement, MCMCConfig, PGM2Config
+from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.msg import (
     FilterInfo,
     MessageError,
@@ -93,6 +94,7 @@ from hpgm_ros.msg import (
     encode_posterior_summary,
     enu_sigmas,
 )
+from hpgm_ros.msg.convert import measurement_from_observation
 from hpgm_ros.nodes.characteristics import from_message
 from hpgm_ros.nodes.validation import (
     BOUNDS_REASONS,
@@ -395,8 +397,8 @@ class TrackerNode(Node):
         if bad is not None:
             self._reject(bad[1], bad[0])
             return
-        t_s = ob.stamp - self._epoch_unix
-        meas = AnglesMeasurement(t_s, np.array([ob.az_rad, ob.el_rad]), np.array([ob.sigma_az_rad, ob.sigma_el_rad]))
+        meas = measurement_from_observation(ob, self._epoch_unix)
+        t_s = meas.t_s
         if not self._journal_accept(t_s, ob.stamp, meas):
             return
         with self._lock:

@@ -65,9 +65,9 @@ from hpgm_ros.astro import orbits
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.dynamics import jacobi_constant
 from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, Site, synodic_to_eci
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.telescope import (
     Daily,
-    Observation,
     Schedule,
     VisibilityConfig,
     every_during_first_pass,
@@ -192,7 +192,7 @@ class Scenario:
         Orbit period, nondimensional (None for the non-periodic L2 trajectory).
     horizon_s : float
         End of the scenario, s from the epoch.
-    observations : tuple of Observation
+    observations : tuple of AnglesMeasurement
         Noisy az/el measurements, in time order, all within [0, horizon_s].
     first_pass : tuple of float
         (start, end) of the first visible pass, s.
@@ -216,7 +216,7 @@ class Scenario:
     truth_initial_nd: np.ndarray
     period_nd: float | None
     horizon_s: float
-    observations: tuple[Observation, ...]
+    observations: tuple[AnglesMeasurement, ...]
     first_pass: tuple[float, float]
     visibility: VisibilityConfig
     seed: int

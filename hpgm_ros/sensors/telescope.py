@@ -37,9 +37,9 @@ import numpy as np
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.frames import eci_to_enu_matrix, moon_position_eci, site_state_eci, sun_direction_eci
 from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = [
-    "Observation",
     "VisibilityConfig",
     "VisibilityMasks",
     "visibility_masks",
@@ -53,7 +53,6 @@ __all__ = [
     "daily",
     "first_pass_then_random",
     "simulate_observations",
-    "observations_to_arrays",
     "DEFAULT_SIGMA_RAD",
 ]
 
@@ -66,58 +65,6 @@ TWO_PI = 2.0 * math.pi
 # --------------------------------------------------------------------------------------------
 # Observations
 # --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Observation:
-    """One angles-only measurement from the site.
-
-    Attributes
-    ----------
-    t_s : float
-        Time, s from the scenario epoch.
-    az_rad : float
-        Azimuth, rad, from North toward East, in [0, 2 pi).
-    el_rad : float
-        Elevation above the local horizon, rad.
-    sigma_rad : float
-        One-sigma noise of each angle, rad (R = diag(sigma^2, sigma^2)).
-    """
-
-    t_s: float
-    az_rad: float
-    el_rad: float
-    sigma_rad: float = DEFAULT_SIGMA_RAD
-
-    def __post_init__(self) -> None:
-        for name in ("t_s", "az_rad", "el_rad", "sigma_rad"):
-            if not math.isfinite(getattr(self, name)):
-                raise ValueError(f"Observation.{name} must be finite, got {getattr(self, name)!r}")
-        if self.sigma_rad < 0.0:
-            raise ValueError(f"Observation.sigma_rad must be >= 0, got {self.sigma_rad!r}")
-
-    @property
-    def z(self) -> np.ndarray:
-        """The measurement vector [az, el], rad, shape (2,)."""
-        return np.array([self.az_rad, self.el_rad])
-
-    @property
-    def R(self) -> np.ndarray:
-        """Measurement noise covariance diag(sigma^2, sigma^2), rad^2, shape (2, 2)."""
-        return np.eye(2) * self.sigma_rad**2
-
-    def as_dict(self) -> dict:
-        """JSON-ready ``{t_s, az_rad, el_rad, sigma_rad}``."""
-        return {"t_s": self.t_s, "az_rad": self.az_rad, "el_rad": self.el_rad,
-                "sigma_rad": self.sigma_rad}
-
-
-def observations_to_arrays(observations) -> tuple[np.ndarray, np.ndarray]:
-    """Stack observations into ``t_s (M,)`` and ``z (M, 2)`` = [az, el] rad."""
-    obs = tuple(observations)
-    t = np.array([o.t_s for o in obs], dtype=float)
-    z = np.array([[o.az_rad, o.el_rad] for o in obs], dtype=float).reshape(len(obs), 2)
-    return t, z
-
-
 # --------------------------------------------------------------------------------------------
 # Visibility
 # --------------------------------------------------------------------------------------------
@@ -521,7 +468,7 @@ def first_pass_then_random(cadence_s: float = 3.0 * 3600.0, **kw) -> FirstPassTh
 # Noisy observations
 # --------------------------------------------------------------------------------------------
 def simulate_observations(t_s, truth_eci, site, model, rng: np.random.Generator, *,
-                          sigma_rad: float = DEFAULT_SIGMA_RAD) -> tuple[Observation, ...]:
+                          sigma_rad: float = DEFAULT_SIGMA_RAD) -> tuple[AnglesMeasurement, ...]:
     """Noisy az/el of the truth: z = h(x) + N(0, diag(sigma^2, sigma^2)).
 
     Parameters
@@ -539,8 +486,8 @@ def simulate_observations(t_s, truth_eci, site, model, rng: np.random.Generator,
 
     Returns
     -------
-    tuple of Observation
-        Azimuth wrapped into [0, 2 pi); elevation unwrapped.
+    tuple of AnglesMeasurement
+        ``kind="azel"``, ``site`` = the observing site; azimuth wrapped into [0, 2 pi); elevation unwrapped.
     """
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
@@ -553,5 +500,5 @@ def simulate_observations(t_s, truth_eci, site, model, rng: np.random.Generator,
     z = z + sigma_rad * rng.standard_normal(z.shape)
     az = np.mod(z[:, 0], TWO_PI)
     az = np.where(az >= TWO_PI, 0.0, az)  # mod can round up to exactly 2 pi
-    return tuple(Observation(float(ti), float(a), float(e), float(sigma_rad))
+    return tuple(AnglesMeasurement(float(ti), (float(a), float(e)), float(sigma_rad), "azel", site)
                  for ti, a, e in zip(t, az, z[:, 1]))

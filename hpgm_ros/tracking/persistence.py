@@ -49,7 +49,7 @@ import numpy as np
 from hpgm_ros.filters.hpgm import FilterConfig, FilterState
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.filters.pgm2 import AnglesMeasurement
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = [
     "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError",
