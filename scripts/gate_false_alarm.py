@@ -58,7 +58,8 @@ def main(argv=None) -> int:
             n = int(np.count_nonzero(d2 > thr))
             print(f"{sc}: p = {p} (d2 > {thr:.2f}): {n} of {d2.size} true observations would be refused "
                   f"({n / max(d2.size, 1):.4f}; expected {1 - p:.1e}); seeds {a.seeds[0]}-{a.seeds[-1]}, "
-                  f"{a.particles} particles, {a.components or 6} components; median d2 {np.median(d2):.3g} (chi2(2): 1.39), max {d2.max():.3g}"
+                  f"{a.particles} particles, {a.components or 6} components; "
+                  f"median d2 {np.median(d2):.3g} (chi2(2): 1.39), max {d2.max():.3g}"
                   + (f"; failed runs {failed}" if failed else ""))
     if a.json:
         with open(a.json, "w") as fh:

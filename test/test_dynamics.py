@@ -188,9 +188,15 @@ def test_stm_matches_central_finite_differences(test_states):
                       - propagate(X - d, 0.0, t_out, **tol).states) / (2 * eps)
     scale = np.abs(res.stm).max(axis=(-2, -1), keepdims=True)
     assert np.max(np.abs(fd - res.stm) / scale) < 1e-7
-    # The state part is unaffected by carrying the STM along (state-only error control).
+    # The state part is unaffected by carrying the STM along: error control looks at the state only,
+    # so the step sequence is the same, step for step. The arithmetic is not bit-identical (the
+    # state is integrated inside a (42, N) buffer instead of (6, N), and numpy's SIMD kernels round
+    # differently on AVX2 and AVX-512 machines: 1.05e-14 seen on an AVX2 EPYC), so the states are
+    # compared at rounding level: 1e-12 on O(1) nondimensional values after ~60 steps at rtol 1e-13.
     plain = propagate(X, 0.0, t_out, **tol)
-    np.testing.assert_allclose(res.states, plain.states, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(res.n_steps, plain.n_steps)
+    np.testing.assert_array_equal(res.n_rejected, plain.n_rejected)
+    np.testing.assert_allclose(res.states, plain.states, rtol=0, atol=1e-12)
 
 
 def test_stm_symplectic_structure():

@@ -228,7 +228,8 @@ def test_site_state_eci():
     rot = eci_to_enu_matrix(COLLEGE_STATION, t_s, model)
     up_eci = rot[:, 2, :]
     np.testing.assert_allclose(np.einsum("ni,ni->n", up_eci, state[:, :3] / np.linalg.norm(state[:, :3], axis=1)[:, None]),
-                               np.dot(enu_matrix(COLLEGE_STATION)[2], site_ecef_km(COLLEGE_STATION)) / np.linalg.norm(site_ecef_km(COLLEGE_STATION)),
+                               np.dot(enu_matrix(COLLEGE_STATION)[2], site_ecef_km(COLLEGE_STATION))
+                               / np.linalg.norm(site_ecef_km(COLLEGE_STATION)),
                                atol=1e-14)
     assert site_state_eci(COLLEGE_STATION, 0.0, model).shape == (6,)
 

@@ -373,7 +373,8 @@ def test_bounds_content_errors():
     msg, idx = _bounds_msg()
     set_value(msg, "quantity", "speed", idx["range"])
     msg.status[idx["range"]].name = "hpgm/CharacteristicBounds/speed"
-    with pytest.raises(hm.MessageError, match=r"CharacteristicBound.quantity: 'speed' is not one of range, rates, energy, jacobi"):
+    with pytest.raises(hm.MessageError,
+                       match=r"CharacteristicBound.quantity: 'speed' is not one of range, rates, energy, jacobi"):
         hm.decode_characteristic_bounds(msg)
 
     msg, idx = _bounds_msg()
@@ -491,7 +492,8 @@ def test_diagnostic_layout_errors(kind):
         with pytest.raises(hm.MessageError, match=match):
             dec(msg)
 
-    check(lambda m: set_value(m, "schema_version", "2"), rf"{kind}: unknown schema version '2' \(this hpgm_ros decodes version 1\)")
+    check(lambda m: set_value(m, "schema_version", "2"),
+          rf"{kind}: unknown schema version '2' \(this hpgm_ros decodes version 1\)")
     check(lambda m: drop_key(m, "schema_version"), "has no 'schema_version' key")
     check(lambda m: drop_key(m, first_key), rf"lacks key\(s\) {first_key}")
     check(lambda m: m.status[0].values.append(KeyValue(key="colour", value="red")), r"unknown key\(s\) colour")
@@ -563,7 +565,8 @@ def test_format_summary_of_each_message():
 
 # --------------------------------------------------------------------------- no ROS runtime
 def test_importing_hpgm_ros_msg_loads_no_ros_and_nothing_calls_rclpy_init():
-    code = "import sys, hpgm_ros.msg; print(sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'diagnostic_msgs', 'sensor_msgs')))"
+    code = ("import sys, hpgm_ros.msg; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'diagnostic_msgs', 'sensor_msgs')))")
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
     for path in (REPO / "hpgm_ros" / "msg").glob("*.py"):

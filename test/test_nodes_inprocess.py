@@ -206,7 +206,6 @@ def test_observations_are_used_in_epoch_order_not_arrival(ros_context):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from hpgm_ros.msg import AnglesObservation
     from hpgm_ros.nodes.common import OBSERVATION_QOS, epoch_unix_s
     from hpgm_ros.nodes.tracker import TrackerNode
 

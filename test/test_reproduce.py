@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 
 import numpy as np
 import pytest
@@ -113,13 +112,11 @@ def test_tiny_reproduce_end_to_end(tmp_path, capsys):
     # the Example 2 gap is found between the 3rd and 4th observations (the ~5-day blackout)
     l2 = res["analysis"]["studies"]["example2"]["l2:hpgm"]
     assert l2["before_gap"]["update"]["median"] == 3 and l2["after_gap"]["update"]["median"] == 4
-    # plots produced (matplotlib installed) or reported as skipped
+    # plots produced: matplotlib is a default requirement, so a fresh clone writes the figures
     plots = res["meta"]["plots"]
-    if isinstance(plots, list):
-        assert plots and all((out / "figures" / p).stat().st_size < 400_000 for p in plots)
-        assert (tmp_path / "figures" / plots[0]).exists()
-    else:
-        assert plots.startswith("skipped") and "plots skipped" in err
+    assert isinstance(plots, list), f"plots not made: {plots} ({err[-300:]})"
+    assert plots and all((out / "figures" / p).stat().st_size < 400_000 for p in plots)
+    assert (tmp_path / "figures" / plots[0]).exists()
     md = (out / "RESULTS.md").read_text()
     assert "Table 2" in md and "Fig. 14" in md and "| x (km) | 15370 |" in md
     text = doc.read_text()
@@ -151,7 +148,7 @@ def test_without_matplotlib_the_plots_are_skipped_and_said_so(tmp_path, capsys, 
     from hpgm_ros.analysis import plots
 
     def no_mpl():
-        raise plots.PlotsUnavailable("matplotlib is not installed; pip install -r requirements-plot.txt")
+        raise plots.PlotsUnavailable("matplotlib is not installed (simulated)")
     monkeypatch.setattr(plots, "_plt", no_mpl)
     out = tmp_path / "o"
     assert cmd.run(_args(out, profile="tiny", only="limitations", jobs=1)) == 0

@@ -31,7 +31,8 @@ from hpgm_ros.filters.metrics import enu_rotation_6, rotate_covariance
 from hpgm_ros.filters.priors import UniformBox
 from hpgm_ros.astro.propagation import propagate_eci
 
-__all__ = ["CRLBResult", "stms_along_truth", "measurement_information", "fisher_information", "crlb_covariances", "crlb_along_truth"]
+__all__ = ["CRLBResult", "stms_along_truth", "measurement_information", "fisher_information", "crlb_covariances",
+           "crlb_along_truth"]
 
 
 def _validate(truth_eci, t_s) -> tuple[np.ndarray, np.ndarray]:

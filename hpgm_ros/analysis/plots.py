@@ -1,6 +1,6 @@
 """PNG figures of ``python -m hpgm_ros reproduce`` from its ``results.json`` dict.
 
-matplotlib is an optional extra (``pip install -r requirements-plot.txt``) and is imported only
+matplotlib is in requirements.txt; it is still imported only
 inside :func:`make_all`; without it :class:`PlotsUnavailable` is raised and the command says
 the plots were skipped.  Figures are small (about 80 dpi, rasterised scatter) so they can be
 committed under ``docs/figures/``.
@@ -30,7 +30,8 @@ def _plt():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as exc:
-        raise PlotsUnavailable("matplotlib is not installed; pip install -r requirements-plot.txt") from exc
+        raise PlotsUnavailable("matplotlib is not installed (it is in requirements.txt: "
+                               "pip install -r requirements.txt)") from exc
     return plt
 
 

@@ -666,7 +666,8 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
         add("|---|---|---|---|---|---|")
         for name, d in f14.items():
             v6 = d["final_std_enu"]
-            add(f"| {name} | {d['fuse_at_update']} | {_ms(d['fused_fraction'], '.3g')} | {d['n_failed']} ({_seeds(d['failed_at_step'])}) "
+            add(f"| {name} | {d['fuse_at_update']} | {_ms(d['fused_fraction'], '.3g')} "
+                f"| {d['n_failed']} ({_seeds(d['failed_at_step'])}) "
                 f"| {d['n_final_consistent']}/{d['n_runs']} | {'-' if v6 is None else '; '.join(_ms(s) for s in v6[:3])} |")
         errs = sorted({e for d in f14.values() for e in d["errors"]})
         if errs:

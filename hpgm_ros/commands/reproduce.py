@@ -9,8 +9,8 @@ several seeds.  Writes
   spec, so an interrupted run resumes where it stopped);
 * ``DIR/results.json``: metadata (command, versions, timings), the plan and every run's
   per-update records, and the analysis (medians and spreads over seeds);
-* ``DIR/RESULTS.md``: the generated tables; ``DIR/figures/*.png`` when matplotlib is installed
-  (``pip install -r requirements-plot.txt``), otherwise a note that plots were skipped;
+* ``DIR/RESULTS.md``: the generated tables; ``DIR/figures/*.png`` (matplotlib, in requirements.txt;
+  without it, or with ``--no-plots``, a note that plots were skipped);
 * with ``--doc PATH``: the generated block of PATH (between the markers
   ``<!-- BEGIN GENERATED -->`` / ``<!-- END GENERATED -->``) is replaced and the figures are
   copied to ``dirname(PATH)/figures/``; the rest of PATH (the discussion) is kept.
@@ -38,7 +38,8 @@ BEGIN, END = "<!-- BEGIN GENERATED -->", "<!-- END GENERATED -->"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (created; reused runs are skipped)")
-    parser.add_argument("--quick", action="store_true", help="quick profile: 3 seeds, fewer particles and posterior draws (<= 3 min)")
+    parser.add_argument("--quick", action="store_true",
+                        help="quick profile: 3 seeds, fewer particles and posterior draws (<= 3 min)")
     parser.add_argument("--profile", choices=("full", "quick", "tiny"), default=None,
                         help="run size (default full; --quick = quick; tiny is for tests)")
     parser.add_argument("--seeds", type=int, default=None, metavar="N", help="seeds 1..N per result (default: profile's)")
