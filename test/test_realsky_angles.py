@@ -224,3 +224,41 @@ def test_light_time_solution_rejects_superluminal_and_is_exact_for_static_object
     np.testing.assert_allclose(A, np.eye(3))
     with pytest.raises(ValueError):
         light_time_solution(np.array([1.0, 0.0, 0.0]), np.array([4e5, 0.0, 0.0]))
+
+
+def test_pgm1_gate_and_crlb_information_take_radec():
+    from hpgm_ros.analysis.crlb import fisher_information, measurement_information
+    from hpgm_ros.filters.gating import innovation_test
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.filters.pgm1 import kalman_update_gaussian
+
+    sensor = SENSORS["radec-astrometric"]
+    rng = np.random.default_rng(21)
+    truth = _cislunar(1, seed=13)[0]
+    cov = np.diag([200.0**2] * 3 + [0.01**2] * 3)
+    mean = truth + rng.multivariate_normal(np.zeros(6), cov)
+    z = sensor.predict(truth, 0.0)
+    meas = AnglesMeasurement(t_s=0.0, z=z, sigma_rad=1.5 * ARCSEC_RAD, kind="radec")
+    u = vector_from_radec(z)
+
+    def cross_track(x):
+        d = x[:3] - truth[:3]
+        return np.linalg.norm(d - (d @ u) * u)
+
+    for variant in ("ekf", "ukf"):
+        m_post, P_post, ll, nu, _ = kalman_update_gaussian(mean, cov, meas, sensor, variant=variant)
+        assert np.isfinite(ll) and nu.shape == (2,)
+        assert cross_track(m_post) < 0.05 * cross_track(mean)  # pulled onto the line of sight
+        assert np.all(np.linalg.eigvalsh(P_post) > 0.0)
+    mix = GaussianMixture(np.array([0.5, 0.5]), np.stack([mean, mean + np.array([3e4, 0, 0, 0, 0, 0])]),
+                          np.stack([cov, cov]))
+    gate = innovation_test(mix, 0.0, z, meas.sigma_rad, sensor)
+    assert gate.best == 0 and gate.d2[0] < 30.0 and gate.d2[1] > 1e3
+    t = np.array([0.0, 600.0, 1200.0])
+    x = np.stack([truth + np.concatenate([truth[3:] * tk, np.zeros(3)]) for tk in t])
+    info = measurement_information(x, t, sensor)
+    assert info.shape == (3, 6, 6) and np.all(np.linalg.eigvalsh(info[:, :3, :3])[:, -1] > 0.0)
+    M, _ = fisher_information(x, t, sensor, None, phi=np.broadcast_to(np.eye(6), (3, 6, 6)).copy())
+    assert np.all(np.isfinite(M))
+    np.testing.assert_allclose(sensor.retardation_velocity_km_s(0.0), MODEL.earth_velocity_bcrs(0.0))
+    assert np.all(SENSORS["azel-iers"].retardation_velocity_km_s(np.zeros(2)) == 0.0)

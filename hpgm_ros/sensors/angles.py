@@ -238,6 +238,17 @@ class _AnglesModelBase:
         tau, p, A = light_time_solution(rel, w, with_jacobian=with_jacobian)
         return p, tau, A, t
 
+    def retardation_velocity_km_s(self, t_s: Any) -> np.ndarray:
+        """The known velocity added to the object's in the light-time equation, km/s, (3,) or (N, 3).
+
+        V_E (the Earth's barycentric velocity) for astrometric RA/Dec, zeros otherwise. With light
+        time on, the object at t lies at ``s + p + (|p|/c) (v + this)``: the line-of-sight
+        proposal's line should be sheared by ``(rho/c) * this`` (docs/REALSKY.md).
+        """
+        t = _times(t_s)
+        offset = self._retardation_velocity_offset(t) if self.light_time else None
+        return np.zeros(t.shape + (3,)) if offset is None else np.asarray(offset, dtype=float)
+
     def light_time_s(self, states_eci: Any, t_s: Any) -> np.ndarray:
         """Light time tau (s) of the modelled direction; zeros when ``light_time`` is off."""
         return self._los_vectors(states_eci, t_s)[1]
