@@ -85,7 +85,7 @@ def test_tt_minus_utc_is_69_184_s_2025_to_2030_with_a_warning_past_the_leap_seco
     # The warning is issued once per process; reset its memo so this test sees it.
     from hpgm_ros.astro import timescales
 
-    timescales._warn_expired.cache_clear()
+    timescales.warn_once.cache_clear()
     with pytest.warns(LeapSecondExpiredWarning):
         dt = float(Epochs.from_utc_datetime(_utc(2030, 6, 1)).tt_minus_utc_s())
     assert dt == pytest.approx(69.184, abs=1e-12)  # documented fallback: no new leap second
@@ -115,17 +115,19 @@ def test_tdb_minus_tt_matches_its_bound_and_erfa():
     np.testing.assert_allclose(d, erfa.dtdb(tt1, tt2, 0.0, 0.0, 0.0, 0.0), rtol=0, atol=2e-8)
 
 
+@pytest.mark.filterwarnings("ignore::hpgm_ros.astro.timescales.LeapSecondExpiredWarning")
 def test_ut1_minus_utc_within_0_9_s_and_extrapolation_is_explicit():
     table = eop_table()
+    # (2025-2027.9 reaches past the leap-second file's expiry: that warning is tested above.)
     e = Epochs.from_utc_datetime(_utc(2025, 1, 1), np.linspace(0.0, 2.9 * 365.25 * 86400.0, 400))
     inside = e.tai_mjd <= table.mjd_tai[-1]
     eop = table.at(e.tai_mjd[inside])
     assert np.all(np.abs(eop.ut1_minus_utc_s) < 0.9)
     assert np.all(np.abs(eop.ut1_rate - 1.0) < 5e-8)  # |LOD excess| < 4 ms
     assert math.isfinite(table.first_prediction_mjd_utc) and table.first_prediction_mjd_utc < table.end_mjd_utc
-    from hpgm_ros.astro import earth_orientation
+    from hpgm_ros.astro import timescales
 
-    earth_orientation._warn_extrapolation.cache_clear()
+    timescales.warn_once.cache_clear()
     late = table.mjd_tai[-1] + np.array([10.0, 400.0])
     with pytest.warns(EopExtrapolationWarning):
         held = table.at(late)

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import functools
 import math
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,7 +39,7 @@ import erfa
 import numpy as np
 
 from hpgm_ros.astro.frames import Site, _apply, _apply_t, _states
-from hpgm_ros.astro.timescales import SECONDS_PER_DAY, Epochs, leap_second_table
+from hpgm_ros.astro.timescales import SECONDS_PER_DAY, Epochs, leap_second_table, warn_once
 
 __all__ = [
     "ARCSEC_RAD",
@@ -180,14 +179,10 @@ class EopTable:
                          col(self.yp_arcsec, 0.0) * ARCSEC_RAD, dx, dy, beyond)
 
 
-@functools.lru_cache(maxsize=None)
 def _warn_extrapolation(source: str, end_mjd_utc: float) -> None:
-    warnings.warn(
-        f"epoch past the end (UTC MJD {end_mjd_utc:.0f}) of the IERS EOP table {source}: holding the last "
-        "UT1-UTC and polar motion (UT1 error grows ~1 ms/day; upgrade astropy-iers-data)",
-        EopExtrapolationWarning,
-        stacklevel=3,
-    )
+    warn_once(f"epoch past the end (UTC MJD {end_mjd_utc:.0f}) of the IERS EOP table {source}: holding the "
+              "last UT1-UTC and polar motion (UT1 error grows ~1 ms/day; upgrade astropy-iers-data)",
+              EopExtrapolationWarning)
 
 
 @functools.lru_cache(maxsize=None)

@@ -36,7 +36,7 @@ import math
 import re
 import warnings
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,7 @@ __all__ = [
     "TT_MINUS_TAI_S",
     "LeapSecondExpiredWarning",
     "LeapSecondTable",
+    "warn_once",
     "leap_second_table",
     "Epochs",
     "utc_datetime_to_jd",
@@ -154,14 +155,16 @@ class LeapSecondTable:
             _warn_expired(self.source, self.expires_mjd_utc)
 
 
-@functools.lru_cache(maxsize=None)
 def _warn_expired(source: str, expires_mjd: float) -> None:
-    warnings.warn(
-        f"epoch past the expiry (MJD {expires_mjd:.0f} UTC) of the leap-second table {source}: "
-        "assuming no leap second after it (UTC may be off by whole seconds; upgrade astropy-iers-data)",
-        LeapSecondExpiredWarning,
-        stacklevel=3,
-    )
+    warn_once(f"epoch past the expiry (MJD {expires_mjd:.0f} UTC) of the leap-second table {source}: "
+              "assuming no leap second after it (UTC may be off by whole seconds; upgrade astropy-iers-data)",
+              LeapSecondExpiredWarning)
+
+
+@functools.lru_cache(maxsize=None)
+def warn_once(message: str, category: type[Warning]) -> None:
+    """Issue ``message`` once per process (the table fallbacks; ``warn_once.cache_clear()`` re-arms)."""
+    warnings.warn(message, category, stacklevel=4)
 
 
 @functools.lru_cache(maxsize=None)
@@ -190,8 +193,6 @@ def utc_jd_to_datetime(utc_jd1: float, utc_jd2: float) -> datetime:
     mjd = float(_mjd(np.float64(utc_jd1), np.float64(utc_jd2)))
     day = math.floor(mjd)
     us = round((mjd - day) * SECONDS_PER_DAY * 1e6)
-    from datetime import timedelta
-
     return datetime(1858, 11, 17, tzinfo=timezone.utc) + timedelta(days=day, microseconds=us)
 
 

@@ -64,14 +64,14 @@ from hpgm_ros.astro.frames import (
     site_state_eci,
 )
 from hpgm_ros.astro.iers_frames import IersFrameModel
-from hpgm_ros.sensors.measurements import _azel_and_gradient, azel_from_enu, enu_from_azel, wrap_angle
+from hpgm_ros.sensors.measurements import AzElModel, _azel_and_gradient, azel_from_enu, enu_from_azel
 
 __all__ = [
     "SPEED_OF_LIGHT_KM_S",
     "ANGLE_MODEL_NAMES",
     "radec_from_vector",
     "vector_from_radec",
-    "radec_gradient",
+    "radec_and_gradient",
     "light_time_solution",
     "TopocentricAzElModel",
     "AstrometricRaDecModel",
@@ -90,41 +90,29 @@ AnyFrameModel = Union[FrameModel, IersFrameModel]
 # --------------------------------------------------------------------------------------------
 # Geometry helpers
 # --------------------------------------------------------------------------------------------
+_XYZ_AS_ENU = [1, 0, 2]  # RA/Dec of (x, y, z) are the az/el of (E, N, U) = (y, x, z)
+
+
 def radec_from_vector(p: Any) -> np.ndarray:
     """RA in [0, 2 pi) and Dec in [-pi/2, pi/2] (rad) of vectors (..., 3) -> (..., 2)."""
-    p = np.asarray(p, dtype=float)
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    return np.stack([np.mod(np.arctan2(y, x), _TWO_PI), np.arctan2(z, np.hypot(x, y))], -1)
+    return azel_from_enu(np.asarray(p, dtype=float)[..., _XYZ_AS_ENU])
 
 
 def vector_from_radec(z: Any) -> np.ndarray:
     """Unit vectors of ``[ra, dec]`` pairs (rad), (2,) or (N, 2) -> (3,) or (N, 3)."""
-    zz = _states(z, width=2, name="z")
-    ra, dec = zz[..., 0], zz[..., 1]
-    cd = np.cos(dec)
-    return np.stack([cd * np.cos(ra), cd * np.sin(ra), np.sin(dec)], -1)
+    return enu_from_azel(z)[..., _XYZ_AS_ENU]
 
 
-def radec_gradient(p: np.ndarray) -> np.ndarray:
-    """d(ra, dec)/dp of vectors (..., 3) -> (..., 2, 3).
+def radec_and_gradient(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RA/Dec (..., 2) and d(ra, dec)/dp (..., 2, 3) of vectors (..., 3).
 
     ``d ra = (x dy - y dx) / s^2``, ``d dec = (s^2 dz - z (x dx + y dy)) / (rho^2 s)`` with
-    ``s = sqrt(x^2 + y^2)`` (floored at 1e-12 rho at the celestial poles, where RA is undefined).
+    ``s = sqrt(x^2 + y^2)`` (floored at 1e-12 rho at the celestial poles, where RA is undefined):
+    the az/el formulas of :func:`~hpgm_ros.sensors.measurements._azel_and_gradient` with
+    (E, N, U) = (y, x, z).
     """
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    s2 = x * x + y * y
-    rho2 = s2 + z * z
-    if np.any(rho2 == 0.0):
-        raise ValueError("target coincides with the site (zero line-of-sight vector)")
-    s = np.maximum(np.sqrt(s2), 1e-12 * np.sqrt(rho2))
-    s2 = s * s
-    g = np.zeros(p.shape[:-1] + (2, 3))
-    g[..., 0, 0] = -y / s2
-    g[..., 0, 1] = x / s2
-    g[..., 1, 0] = -z * x / (rho2 * s)
-    g[..., 1, 1] = -z * y / (rho2 * s)
-    g[..., 1, 2] = s / rho2
-    return g
+    angles, grad = _azel_and_gradient(np.asarray(p, dtype=float)[..., _XYZ_AS_ENU])
+    return angles, grad[..., _XYZ_AS_ENU]
 
 
 def light_time_solution(rel_km: np.ndarray, w_km_s: np.ndarray, c_km_s: float = SPEED_OF_LIGHT_KM_S,
@@ -175,6 +163,8 @@ def _to_enu(model: AnyFrameModel, site: Site, t: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class _AnglesModelBase:
+    """Shared parameters and machinery of the two angle models (the subclasses document them)."""
+
     site: Site = COLLEGE_STATION
     model: AnyFrameModel = field(default_factory=IersFrameModel)
     sigma_rad: float = 1.5 * ARCSEC_RAD
@@ -206,14 +196,9 @@ class _AnglesModelBase:
         """Site position in the inertial frame (GCRS for ``iers``), km: (3,) or (N, 3)."""
         return self.site_state(t_s)[..., :3]
 
-    def residual(self, z: Any, z_pred: Any) -> np.ndarray:
-        """``z - z_pred`` with the first angle (az or RA) wrapped to (-pi, pi]; broadcasts, (..., 2)."""
-        d = np.asarray(z, dtype=float) - np.asarray(z_pred, dtype=float)
-        if d.shape[-1:] != (2,):
-            raise ValueError(f"angle arrays must end in 2 columns, got shape {d.shape}")
-        d = d.copy()
-        d[..., 0] = wrap_angle(d[..., 0])
-        return d
+    #: ``z - z_pred`` with the first angle (az or RA) wrapped to (-pi, pi]; broadcasts, (..., 2).
+    #: The same function as ``AzElModel.residual`` (it does not use the model).
+    residual = AzElModel.residual
 
     # ----- subclass hooks
     def _retardation_velocity_offset(self, t: np.ndarray) -> np.ndarray | None:
@@ -390,7 +375,7 @@ class AstrometricRaDecModel(_AnglesModelBase):
         return self.model.earth_velocity_bcrs(t)
 
     def _angles_and_gradient(self, p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return radec_from_vector(p), radec_gradient(p)
+        return radec_and_gradient(p)
 
     def los_eci(self, z: Any, t_s: Any) -> np.ndarray:
         """Unit vectors of measured ``[ra, dec]`` on GCRS axes, (3,) or (N, 3) (the retarded direction)."""
@@ -413,8 +398,6 @@ def make_angles_model(angles: str, site: Site = COLLEGE_STATION, model: AnyFrame
     with ``iers`` frames a :class:`TopocentricAzElModel`. ``radec`` is an
     :class:`AstrometricRaDecModel` (astrometric with ``iers``; geocentric light time with ``paper``).
     """
-    from hpgm_ros.sensors.measurements import AzElModel
-
     if angles not in ANGLE_MODEL_NAMES:
         raise ValueError(f"angles must be one of {ANGLE_MODEL_NAMES}, got {angles!r}")
     model = model if model is not None else IersFrameModel()
