@@ -212,10 +212,18 @@ def test_filters_consume_radec_measurements():
     off = x + np.array([5.0, -5.0, 5.0, 0.0, 0.0, 0.0])
     ll = angles_log_likelihood(np.stack([near, off]), meas, sensor)
     assert ll[0] > ll[1] + 1.0
-    los = LineOfSight.from_measurement(math.pi / 2 - z[0], z[1], 1.5 * ARCSEC_RAD, 1.5 * ARCSEC_RAD,
-                                       sensor.site_eci(0.0), np.eye(3))
+    los = LineOfSight.from_measurement(*sensor.line_of_sight_args(meas.z, meas.sigma_rad, meas.t_s))
     np.testing.assert_allclose(los.basis_eci[0], vector_from_radec(z), atol=1e-15)
     assert los.basis_eci[1] @ np.array([-math.sin(z[0]), math.cos(z[0]), 0.0]) == pytest.approx(-1.0)
+    # Cross-track noise: rho cos(dec) sigma_ra along e_ra, as the RA/Dec likelihood has it.
+    np.testing.assert_allclose(los.noise_var_km2(np.array([4e5]))[0],
+                               (4e5 * 1.5 * ARCSEC_RAD) ** 2 * np.array([math.cos(z[1]) ** 2, 1.0]), rtol=1e-12)
+    # The az/el model's arguments build the same line (through its ENU rotation) as PGM-II does today.
+    azel = SENSORS["azel-iers"]
+    z_ae = azel.predict(x, 0.0)
+    los_ae = LineOfSight.from_measurement(*azel.line_of_sight_args(z_ae, meas.sigma_rad, 0.0))
+    np.testing.assert_allclose(los_ae.basis_eci[0], azel.los_eci(z_ae, 0.0), atol=1e-14)
+    np.testing.assert_allclose(los_ae.basis_eci[0], los.basis_eci[0], atol=2e-4)  # same object, <= ~25" apart
 
 
 def test_light_time_solution_rejects_superluminal_and_is_exact_for_static_objects():

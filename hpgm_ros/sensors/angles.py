@@ -332,6 +332,14 @@ class TopocentricAzElModel(_AnglesModelBase):
         rot = _to_enu(self.model, self.site, t)
         return np.einsum("...ji,...j->...i", rot, u)
 
+    def line_of_sight_args(self, z: Any, sigma_rad: Any, t_s: float) -> tuple:
+        """Arguments of ``filters.los.LineOfSight.from_measurement`` for a measured ``[az, el]``:
+        ``(az, el, sigma_az, sigma_el, site_eci (3,), eci_to_enu (3, 3))``."""
+        zz, sig = np.asarray(z, dtype=float), np.broadcast_to(np.asarray(sigma_rad, dtype=float), (2,))
+        t = float(t_s)
+        return (float(zz[0]), float(zz[1]), float(sig[0]), float(sig[1]), self.site_eci(t),
+                _to_enu(self.model, self.site, np.asarray(t)))
+
     def eci_from_range_azel(self, range_km: Any, z: Any, t_s: Any, velocity_km_s: Any = None) -> np.ndarray:
         """Positions at ``range_km`` along the lines of sight of ``z = [az, el]`` (see
         :meth:`eci_from_range_angles`); same signature as ``AzElModel.eci_from_range_azel``."""
@@ -381,6 +389,18 @@ class AstrometricRaDecModel(_AnglesModelBase):
         """Unit vectors of measured ``[ra, dec]`` on GCRS axes, (3,) or (N, 3) (the retarded direction)."""
         u, _ = _broadcast(vector_from_radec(z), _times(t_s))
         return np.array(u)
+
+    def line_of_sight_args(self, z: Any, sigma_rad: Any, t_s: float) -> tuple:
+        """Arguments of ``filters.los.LineOfSight.from_measurement`` for a measured ``[ra, dec]``.
+
+        ``(pi/2 - ra, dec, sigma_ra, sigma_dec, site_eci (3,), I3)``: with the identity as the
+        "ENU" rotation, the az/el basis of ``(pi/2 - ra, dec)`` is ``(u, -e_ra, e_dec)`` on GCRS
+        axes and its cross-track noise scale ``cos(dec) sigma_ra`` -- the RA/Dec line of sight.
+        With light time this is the retarded line (see :meth:`retardation_velocity_km_s`).
+        """
+        zz, sig = np.asarray(z, dtype=float), np.broadcast_to(np.asarray(sigma_rad, dtype=float), (2,))
+        return (math.pi / 2 - float(zz[0]), float(zz[1]), float(sig[0]), float(sig[1]),
+                self.site_eci(float(t_s)), np.eye(3))
 
     def eci_from_range_radec(self, range_km: Any, z: Any, t_s: Any, velocity_km_s: Any = None) -> np.ndarray:
         """Positions seen at ``z = [ra, dec]`` at light-time range ``range_km`` (:meth:`eci_from_range_angles`)."""
