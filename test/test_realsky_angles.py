@@ -212,11 +212,22 @@ def test_filters_consume_radec_measurements():
     off = x + np.array([5.0, -5.0, 5.0, 0.0, 0.0, 0.0])
     ll = angles_log_likelihood(np.stack([near, off]), meas, sensor)
     assert ll[0] > ll[1] + 1.0
+    plain = AstrometricRaDecModel(model=MODEL, astrometric=False, light_time=False)
+    los0 = LineOfSight.from_measurement(*plain.line_of_sight_args(meas.z, meas.sigma_rad, meas.t_s))
+    np.testing.assert_allclose(los0.basis_eci[0], vector_from_radec(z), atol=1e-15)
+    assert los0.basis_eci[1] @ np.array([-math.sin(z[0]), math.cos(z[0]), 0.0]) == pytest.approx(-1.0)
+    # Astrometric: the line carries the known V_E retardation, so an object at rest in the GCRS
+    # seen at z lies on it (to rounding) although z is ~20 arcsec off its geometric direction.
+    rest = np.concatenate([x[:3], np.zeros(3)])[None]
+    z_rest = sensor.predict(rest, 0.0)[0]
+    los_rest = LineOfSight.from_measurement(*sensor.line_of_sight_args(z_rest, meas.sigma_rad, 0.0))
+    theta = los_rest.to_theta(rest)[0]
+    assert theta[0] > 3e5 and np.hypot(theta[1], theta[2]) < 1e-6 * theta[0]
+    plain_rest = LineOfSight.from_measurement(*plain.line_of_sight_args(z_rest, meas.sigma_rad, 0.0))
+    assert np.hypot(*plain_rest.to_theta(rest)[0, 1:3]) > 2.0  # km: the unsheared line misses it
     los = LineOfSight.from_measurement(*sensor.line_of_sight_args(meas.z, meas.sigma_rad, meas.t_s))
-    np.testing.assert_allclose(los.basis_eci[0], vector_from_radec(z), atol=1e-15)
-    assert los.basis_eci[1] @ np.array([-math.sin(z[0]), math.cos(z[0]), 0.0]) == pytest.approx(-1.0)
     # Cross-track noise: rho cos(dec) sigma_ra along e_ra, as the RA/Dec likelihood has it.
-    np.testing.assert_allclose(los.noise_var_km2(np.array([4e5]))[0],
+    np.testing.assert_allclose(los0.noise_var_km2(np.array([4e5]))[0],
                                (4e5 * 1.5 * ARCSEC_RAD) ** 2 * np.array([math.cos(z[1]) ** 2, 1.0]), rtol=1e-12)
     # The az/el model's arguments build the same line (through its ENU rotation) as PGM-II does today.
     azel = SENSORS["azel-iers"]

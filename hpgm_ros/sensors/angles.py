@@ -393,14 +393,19 @@ class AstrometricRaDecModel(_AnglesModelBase):
     def line_of_sight_args(self, z: Any, sigma_rad: Any, t_s: float) -> tuple:
         """Arguments of ``filters.los.LineOfSight.from_measurement`` for a measured ``[ra, dec]``.
 
-        ``(pi/2 - ra, dec, sigma_ra, sigma_dec, site_eci (3,), I3)``: with the identity as the
-        "ENU" rotation, the az/el basis of ``(pi/2 - ra, dec)`` is ``(u, -e_ra, e_dec)`` on GCRS
-        axes and its cross-track noise scale ``cos(dec) sigma_ra`` -- the RA/Dec line of sight.
-        With light time this is the retarded line (see :meth:`retardation_velocity_km_s`).
+        ``(pi/2 - ra', dec', sigma_ra, sigma_dec, site_eci (3,), I3)``: with the identity as the
+        "ENU" rotation, the az/el basis of ``(pi/2 - ra', dec')`` is ``(u', -e_ra, e_dec)`` on GCRS
+        axes and its cross-track noise scale ``cos(dec) sigma_ra``. ``u'`` is the measured
+        direction ``u`` plus the known retardation, ``u + V_E/c`` normalised (astrometric; ``u``
+        otherwise): objects at rest in the geocentric frame seen at ``z`` lie exactly on that
+        line (``s + rho (u + V_E/c)``); a moving one is off it by ``(rho/c) v`` (~0.7 arcsec per
+        km/s), which the exact likelihood in the filter's weights accounts for.
         """
         zz, sig = np.asarray(z, dtype=float), np.broadcast_to(np.asarray(sigma_rad, dtype=float), (2,))
-        return (math.pi / 2 - float(zz[0]), float(zz[1]), float(sig[0]), float(sig[1]),
-                self.site_eci(float(t_s)), np.eye(3))
+        t = float(t_s)
+        u = vector_from_radec(zz) + self.retardation_velocity_km_s(t) / SPEED_OF_LIGHT_KM_S
+        ra, dec = radec_from_vector(u)
+        return (math.pi / 2 - float(ra), float(dec), float(sig[0]), float(sig[1]), self.site_eci(t), np.eye(3))
 
     def eci_from_range_radec(self, range_km: Any, z: Any, t_s: Any, velocity_km_s: Any = None) -> np.ndarray:
         """Positions seen at ``z = [ra, dec]`` at light-time range ``range_km`` (:meth:`eci_from_range_angles`)."""
