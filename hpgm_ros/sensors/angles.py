@@ -115,8 +115,24 @@ def radec_and_gradient(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return angles, grad[..., _XYZ_AS_ENU]
 
 
-def light_time_solution(rel_km: np.ndarray, w_km_s: np.ndarray, c_km_s: float = SPEED_OF_LIGHT_KM_S,
-                        with_jacobian: bool = True):
+def _light_time(rel: np.ndarray, w: np.ndarray, c_km_s: float):
+    """tau (…), p (…, 3) of ``|rel - tau w| = c tau`` (closed form, module docstring)."""
+    rr = np.einsum("...i,...i->...", rel, rel)
+    b = np.einsum("...i,...i->...", rel, w)
+    a = c_km_s * c_km_s - np.einsum("...i,...i->...", w, w)
+    if np.any(a <= 0.0):
+        raise ValueError("retardation velocity must be below the speed of light")
+    tau = rr / (b + np.sqrt(b * b + a * rr))
+    return tau, rel - tau[..., None] * w
+
+
+def _rank_one_row(p: np.ndarray, w: np.ndarray, c_km_s: float) -> np.ndarray:
+    """``k = p̂ / (c + p̂.w)`` (…, 3), so that ``A = dp/d rel = I - w k^T``."""
+    unit = p / np.linalg.norm(p, axis=-1, keepdims=True)
+    return unit / (c_km_s + np.einsum("...i,...i->...", unit, w))[..., None]
+
+
+def light_time_solution(rel_km: np.ndarray, w_km_s: np.ndarray, c_km_s: float = SPEED_OF_LIGHT_KM_S):
     """Solve ``|rel - tau w| = c tau`` in closed form (module docstring).
 
     Parameters
@@ -127,23 +143,13 @@ def light_time_solution(rel_km: np.ndarray, w_km_s: np.ndarray, c_km_s: float = 
     Returns
     -------
     (tau_s (...,), p_km (..., 3), A (..., 3, 3)): light time, retarded line-of-sight vector
-    ``p = rel - tau w`` and ``A = dp/d rel = I - w p̂^T / (c + p̂.w)`` (None unless ``with_jacobian``).
+    ``p = rel - tau w`` and ``A = dp/d rel = I - w p̂^T / (c + p̂.w)``.
     """
     rel = np.asarray(rel_km, dtype=float)
-    w = np.asarray(w_km_s, dtype=float)
-    rr = np.sum(rel * rel, axis=-1)
-    b = np.sum(rel * w, axis=-1)
-    a = c_km_s * c_km_s - np.sum(w * w, axis=-1)
-    if np.any(a <= 0.0):
-        raise ValueError("retardation velocity must be below the speed of light")
-    tau = rr / (b + np.sqrt(b * b + a * rr))
-    p = rel - tau[..., None] * w
-    if not with_jacobian:
-        return tau, p, None
-    unit = p / np.linalg.norm(p, axis=-1, keepdims=True)
-    denom = c_km_s + np.sum(unit * w, axis=-1)
-    A = np.eye(3) - w[..., :, None] * unit[..., None, :] / denom[..., None, None]
-    return tau, p, A
+    w = np.broadcast_to(np.asarray(w_km_s, dtype=float), rel.shape)
+    tau, p = _light_time(rel, w, c_km_s)
+    k = _rank_one_row(p, w, c_km_s)
+    return tau, p, np.eye(3) - w[..., :, None] * k[..., None, :]
 
 
 def _site_state(model: AnyFrameModel, site: Site, t: np.ndarray) -> np.ndarray:
@@ -205,23 +211,24 @@ class _AnglesModelBase:
         """Velocity added to the object's in the light-time equation (V_E when astrometric)."""
         return None
 
+    def _angles(self, p: np.ndarray, t: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
     def _angles_and_gradient(self, p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
-    # ----- geometry
-    def _los_vectors(self, states_eci: Any, t_s: Any, with_jacobian: bool = False):
-        """(p (…, 3), tau (…), A (…, 3, 3) or None, t) for states against epochs."""
+    def _los_vectors(self, states_eci: Any, t_s: Any):
+        """(p (…, 3), tau (…) or None, w (…, 3) or None, t): the modelled line-of-sight vectors."""
         x, t = _states(states_eci, name="states_eci"), _times(t_s)
         if t.ndim != 0:
             x, t = _broadcast(x, t)
-        site = self.site_state(t)
-        rel = x[..., :3] - site[..., :3]
-        offset = self._retardation_velocity_offset(t)
+        rel = x[..., :3] - self.site_state(t)[..., :3]
         if not self.light_time:
-            return rel, np.zeros(rel.shape[:-1]), None, t
+            return rel, None, None, t
+        offset = self._retardation_velocity_offset(t)
         w = x[..., 3:] if offset is None else x[..., 3:] + offset
-        tau, p, A = light_time_solution(rel, w, with_jacobian=with_jacobian)
-        return p, tau, A, t
+        tau, p = _light_time(rel, w, SPEED_OF_LIGHT_KM_S)
+        return p, tau, w, t
 
     def retardation_velocity_km_s(self, t_s: Any) -> np.ndarray:
         """The known velocity added to the object's in the light-time equation, km/s, (3,) or (N, 3).
@@ -236,7 +243,8 @@ class _AnglesModelBase:
 
     def light_time_s(self, states_eci: Any, t_s: Any) -> np.ndarray:
         """Light time tau (s) of the modelled direction; zeros when ``light_time`` is off."""
-        return self._los_vectors(states_eci, t_s)[1]
+        p, tau, _, _ = self._los_vectors(states_eci, t_s)
+        return np.zeros(p.shape[:-1]) if tau is None else tau
 
     def predict(self, states_eci: Any, t_s: Any) -> np.ndarray:
         """Noise-free angles (rad) of inertial states (km, km/s): (2,) or (N, 2).
@@ -250,17 +258,19 @@ class _AnglesModelBase:
             Seconds from the frame model's epoch (SI seconds for ``iers``).
         """
         p, _, _, t = self._los_vectors(states_eci, t_s)
-        return self._angles_and_gradient(p, t)[0]
+        return self._angles(p, t)
 
     def jacobian(self, states_eci: Any, t_s: Any) -> np.ndarray:
         """Analytic d(angles)/d(state), rad/km and rad/(km/s): (2, 6) or (N, 2, 6) (module docstring)."""
-        p, tau, A, t = self._los_vectors(states_eci, t_s, with_jacobian=True)
+        p, tau, w, t = self._los_vectors(states_eci, t_s)
         _, g = self._angles_and_gradient(p, t)
         jac = np.zeros(p.shape[:-1] + (2, 6))
-        if A is None:
+        if tau is None:
             jac[..., :3] = g
         else:
-            ga = g @ A
+            # G A = G - (G w) k^T with A = I - w k^T (rank one: no batched 3x3 products).
+            k = _rank_one_row(p, w, SPEED_OF_LIGHT_KM_S)
+            ga = g - np.einsum("...ij,...j->...i", g, w)[..., :, None] * k[..., None, :]
             jac[..., :3] = ga
             jac[..., 3:] = -tau[..., None, None] * ga
         return jac
@@ -320,11 +330,21 @@ class TopocentricAzElModel(_AnglesModelBase):
 
     kind = "azel"
 
-    def _angles_and_gradient(self, p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _enu(self, p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rot = _to_enu(self.model, self.site, t)
-        enu = np.einsum("...ij,...j->...i", rot, p)
-        _, g = _azel_and_gradient(enu)
-        return azel_from_enu(enu), g @ rot
+        if rot.ndim == 2:  # one epoch for every state (the filter's case): one BLAS product
+            return p @ rot.T, rot
+        return np.einsum("...ij,...j->...i", rot, p), rot
+
+    def _angles(self, p: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return azel_from_enu(self._enu(p, t)[0])
+
+    def _angles_and_gradient(self, p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        enu, rot = self._enu(p, t)
+        angles, g = _azel_and_gradient(enu)
+        if rot.ndim == 2:
+            return angles, (g.reshape(-1, 3) @ rot).reshape(g.shape)
+        return angles, g @ rot
 
     def los_eci(self, z: Any, t_s: Any) -> np.ndarray:
         """Unit inertial line-of-sight vectors of measured ``[az, el]``: (3,) or (N, 3)."""
@@ -381,6 +401,9 @@ class AstrometricRaDecModel(_AnglesModelBase):
         if not self.astrometric:
             return None
         return self.model.earth_velocity_bcrs(t)
+
+    def _angles(self, p: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return radec_from_vector(p)
 
     def _angles_and_gradient(self, p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return radec_and_gradient(p)
