@@ -76,7 +76,9 @@ def test_sofa_cookbook_example_2007_april_5():
 # --------------------------------------------------------------------------------------------
 def test_tt_minus_utc_is_69_184_s_2025_to_2030_with_a_warning_past_the_leap_second_table():
     table = leap_second_table()
-    inside = [_utc(2025, 1, 1), _utc(2026, 7, 1, 6), _utc(2027, 6, 1)]
+    assert table.expires_mjd_utc > 61131.0  # the pinned files state an expiry after 2026-04-01
+    last_day = _utc(1858, 11, 17) + timedelta(days=table.expires_mjd_utc - 1.0)
+    inside = [_utc(2025, 1, 1), _utc(2026, 3, 1, 6), last_day]
     with warnings.catch_warnings():
         warnings.simplefilter("error", LeapSecondExpiredWarning)
         for when in inside:
