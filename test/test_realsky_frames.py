@@ -20,6 +20,7 @@ from hpgm_ros.astro.earth_orientation import (
     gcrs_to_itrs_state,
     geodetic_to_itrs_km,
     itrs_to_gcrs_state,
+    ut1_jd,
 )
 from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, geodetic_to_ecef_km
 from hpgm_ros.astro.iers_frames import FRAME_MODEL_NAMES, IersFrameModel, frame_model_name, make_frame_model
@@ -125,6 +126,9 @@ def test_ut1_minus_utc_within_0_9_s_and_extrapolation_is_explicit():
     inside = e.tai_mjd <= table.mjd_tai[-1]
     eop = table.at(e.tai_mjd[inside])
     assert np.all(np.abs(eop.ut1_minus_utc_s) < 0.9)
+    u1, u2 = ut1_jd(Epochs(e.tai_jd1[inside], e.tai_jd2[inside]))
+    c1, c2 = Epochs(e.tai_jd1[inside], e.tai_jd2[inside]).utc_jd()
+    np.testing.assert_allclose(((u1 - c1) + (u2 - c2)) * 86400.0, eop.ut1_minus_utc_s, atol=1e-6)
     assert np.all(np.abs(eop.ut1_rate - 1.0) < 5e-8)  # |LOD excess| < 4 ms
     assert math.isfinite(table.first_prediction_mjd_utc) and table.first_prediction_mjd_utc < table.end_mjd_utc
     from hpgm_ros.astro import timescales

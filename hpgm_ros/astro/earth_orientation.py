@@ -51,6 +51,7 @@ __all__ = [
     "celestial_to_terrestrial_matrix",
     "EarthRotation",
     "earth_rotation",
+    "ut1_jd",
     "gcrs_to_itrs_matrix",
     "gcrs_to_itrs_state",
     "itrs_to_gcrs_state",
@@ -227,6 +228,12 @@ class EarthRotation:
     era_rad: np.ndarray
     omega_rad_s: np.ndarray
     eop: EopValues
+
+
+def ut1_jd(epochs: Epochs, table: EopTable | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """UT1 two-part Julian dates of ``epochs``: ``UT1 = TAI + (UT1 - TAI)`` from the IERS table."""
+    eop = (table or eop_table()).at(epochs.tai_mjd)
+    return epochs.tai_jd1.copy(), epochs.tai_jd2 + eop.ut1_minus_tai_s / SECONDS_PER_DAY
 
 
 def earth_rotation(epochs: Epochs, table: EopTable | None = None) -> EarthRotation:
