@@ -138,8 +138,9 @@ def test_step_metrics_keys_and_determinism():
     means = np.array([[4e5, 0, 0, 0, 1, 0], [4.001e5, 10, 0, 0, 1, 0]], float)
     mix = GaussianMixture(np.array([0.4, 0.6]), means, np.stack([P, P]))
     truth = means[0] + 1.0
-    a = metrics.step_metrics(mix, 1e4, COLLEGE_STATION, MODEL, np.random.default_rng(14), truth, n_samples=2000)
-    b = metrics.step_metrics(mix, 1e4, COLLEGE_STATION, MODEL, np.random.default_rng(14), truth, n_samples=2000)
+    m = metrics.step_metrics(mix, 1e4, COLLEGE_STATION, MODEL, np.random.default_rng(14), truth, n_samples=2000)
+    a = m.as_json()
+    b = metrics.step_metrics(mix, 1e4, COLLEGE_STATION, MODEL, np.random.default_rng(14), truth, n_samples=2000).as_json()
     assert a == b
     assert set(a) >= {"n_components", "entropy", "std_inertial", "std_enu", "nees", "truth_hpd"}
     assert a["n_components"] == 2 and a["entropy_method"] == "monte-carlo"
@@ -147,7 +148,11 @@ def test_step_metrics_keys_and_determinism():
     assert 0.0 <= a["truth_hpd"] <= 1.0
     assert a["nees"] == pytest.approx(metrics.nees(mix, truth))
     c = metrics.step_metrics(mix, 1e4, COLLEGE_STATION, MODEL, np.random.default_rng(14), None, n_samples=2000)
-    assert c["nees"] is None and c["truth_hpd"] is None and c["entropy"] == a["entropy"]
+    assert np.isnan(c.nees) and np.isnan(c.truth_hpd) and c.entropy == m.entropy
+    cj = c.as_json()
+    assert cj["nees"] is None and cj["truth_hpd"] is None and cj["error_enu"] is None and cj["entropy"] == a["entropy"]
+    # the arrays are what the JSON lists hold
+    assert m.std_enu.shape == (6,) and a["std_enu"] == [float(v) for v in m.std_enu]
 
 
 def test_consistency_gate_and_validation():

@@ -820,7 +820,7 @@ def test_node_keeps_the_journal_when_the_snapshot_cannot_be_written(ros_context,
     """Disk full at update 1: ERROR + counted, observation stays journaled; update 2 saves both."""
     from rclpy.executors import SingleThreadedExecutor
 
-    import hpgm_ros.nodes.tracker as tracker_mod
+    import hpgm_ros.tracking.store as tracker_mod  # the file store writes the snapshots
     from hpgm_ros.msg import carrier_type, encode_angles_observation
     from hpgm_ros.nodes.common import OBSERVATION_QOS
 

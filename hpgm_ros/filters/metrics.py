@@ -24,6 +24,7 @@ Frames of the reported standard deviations
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.stats import chi2
@@ -44,6 +45,7 @@ __all__ = [
     "n_components",
     "is_consistent",
     "step_metrics",
+    "StepMetrics",
 ]
 
 #: 99.9 % quantile of chi-square with 6 degrees of freedom (= 22.458): NEES consistency gate.
@@ -205,15 +207,71 @@ def is_consistent(nees_value: float | None, hpd_value: float | None, *, nees_gat
     return bool(nees_value <= nees_gate and hpd_value <= hpd_gate)
 
 
+@dataclass(frozen=True)
+class StepMetrics:
+    """The metrics of one posterior (:func:`step_metrics`), as data: arrays, NaN where unknown.
+
+    Attributes
+    ----------
+    n_components : mixture components.
+    entropy : nats (NaN if not finite); ``entropy_method`` "closed-form" (one component) or
+        "monte-carlo" (paper Eq. 28).
+    std_inertial, std_enu : (6,) standard deviations, ECI axes / site ENU axes (km, km/s).
+    nees, truth_hpd : of the truth (NaN without a truth, or not finite).
+    error_inertial, error_enu : (6,) mean - truth, ECI / ENU (NaN without a truth).
+    has_truth : a truth was given.
+    error : why the metrics could not be computed ("" = they were; then every number is NaN).
+    """
+
+    n_components: int
+    entropy: float
+    entropy_method: str
+    std_inertial: np.ndarray
+    std_enu: np.ndarray
+    nees: float = math.nan
+    truth_hpd: float = math.nan
+    error_inertial: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
+    error_enu: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
+    has_truth: bool = False
+    error: str = ""
+
+    @classmethod
+    def unavailable(cls, mixture: GaussianMixture | None, error: str) -> "StepMetrics":
+        """All NaN, with ``error`` saying why (a degenerate covariance, ...)."""
+        nan6 = np.full(6, np.nan)
+        return cls(n_components(mixture), math.nan, "", nan6, nan6.copy(), error=error)
+
+    def as_json(self) -> dict:
+        """The JSON-ready dict of the ``experiment`` contract: floats and lists, None where undefined.
+
+        Keys: ``n_components``, ``entropy``, ``entropy_method``, ``std_inertial`` (6), ``std_enu``
+        (6), ``nees``, ``truth_hpd``, ``error_inertial`` (6), ``error_enu`` (6); the truth-based
+        ones are None without a truth (and ``entropy``/``nees``/``truth_hpd`` when not finite).
+        """
+        def num(v: float):
+            return float(v) if math.isfinite(v) else None
+
+        return {
+            "n_components": int(self.n_components),
+            "entropy": num(self.entropy),
+            "entropy_method": self.entropy_method,
+            "std_inertial": [float(v) for v in self.std_inertial],
+            "std_enu": [float(v) for v in self.std_enu],
+            "nees": num(self.nees) if self.has_truth else None,
+            "truth_hpd": num(self.truth_hpd) if self.has_truth else None,
+            "error_inertial": [float(v) for v in self.error_inertial] if self.has_truth else None,
+            "error_enu": [float(v) for v in self.error_enu] if self.has_truth else None,
+        }
+
+
 def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: FrameModel,
                  rng: np.random.Generator, truth_eci: np.ndarray | None = None,
-                 n_samples: int = DEFAULT_SAMPLES) -> dict:
-    """All metrics of one posterior, as a JSON-ready dict (floats and lists; None if undefined).
+                 n_samples: int = DEFAULT_SAMPLES) -> StepMetrics:
+    """All metrics of one posterior (:class:`StepMetrics`; ``.as_json()`` for the JSON form).
 
-    Keys: ``n_components``, ``entropy``, ``entropy_method`` ("closed-form" / "monte-carlo"),
-    ``std_inertial`` (6), ``std_enu`` (6), ``nees``, ``truth_hpd``, ``error_inertial`` (6,
-    mean - truth, ECI km, km/s), ``error_enu`` (6).  The truth-based keys are None without a
-    truth.  One set of ``n_samples`` draws from ``rng`` serves the entropy and the HPD.
+    One set of ``n_samples`` draws from ``rng`` serves the entropy and the HPD; pass a generator
+    separate from the filter's.  ``truth_eci`` (6,) ECI km, km/s, or None (the truth-based
+    fields stay NaN).  Raises ValueError for a covariance that is not positive definite.
     """
     _check_mixture(mixture)
     _check_rng(rng)
@@ -221,25 +279,13 @@ def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: FrameM
     m, P = mixture.moment_match()
     T = enu_rotation_6(site, t_s, model)
     P_enu = rotate_covariance(P, T)
-    out = {
-        "n_components": int(mixture.n_components),
-        "entropy": entropy(mixture, samples=samples),
-        "entropy_method": "closed-form" if mixture.n_components == 1 else "monte-carlo",
-        "std_inertial": np.sqrt(np.diag(P)).tolist(),
-        "std_enu": np.sqrt(np.diag(P_enu)).tolist(),
-        "nees": None,
-        "truth_hpd": None,
-        "error_inertial": None,
-        "error_enu": None,
-    }
+    ent = entropy(mixture, samples=samples)
+    out = dict(n_components=int(mixture.n_components), entropy=ent if math.isfinite(ent) else math.nan,
+               entropy_method="closed-form" if mixture.n_components == 1 else "monte-carlo",
+               std_inertial=np.sqrt(np.diag(P)), std_enu=np.sqrt(np.diag(P_enu)))
     if truth_eci is not None:
         x = _state(truth_eci, mixture.dim, "truth_eci")
         e = m - x
-        out["nees"] = _mahalanobis2(-e, P)
-        out["truth_hpd"] = truth_hpd(mixture, x, samples=samples)
-        out["error_inertial"] = e.tolist()
-        out["error_enu"] = (T @ e).tolist()
-    for k in ("entropy", "nees", "truth_hpd"):
-        if out[k] is not None and not math.isfinite(out[k]):
-            out[k] = None
-    return out
+        out.update(nees=_mahalanobis2(-e, P), truth_hpd=truth_hpd(mixture, x, samples=samples),
+                   error_inertial=e, error_enu=T @ e, has_truth=True)
+    return StepMetrics(**out)

@@ -9,10 +9,15 @@ the frame model's epoch, whose Unix time the caller passes as ``epoch_unix_s``.
 """
 from __future__ import annotations
 
-from hpgm_ros.astro.frames import Site
-from hpgm_ros.msg.types import AnglesObservation
+import math
 
-__all__ = ["measurement_from_observation", "observation_from_measurement", "site_of"]
+import numpy as np
+
+from hpgm_ros.astro.frames import FrameModel, Site, eci_to_enu_matrix
+from hpgm_ros.msg.types import AnglesObservation, FilterInfo, MixtureMsg, PosteriorSummary, enu_sigmas
+
+__all__ = ["measurement_from_observation", "observation_from_measurement", "site_of", "posterior_summary_of",
+           "mixture_msg_of", "filter_info_of", "message_stage"]
 
 
 def site_of(ob: AnglesObservation) -> Site:
@@ -40,3 +45,40 @@ def observation_from_measurement(meas, epoch_unix_s: float, *, frame_id: str, se
         stamp=epoch_unix_s + float(meas.t_s), frame_id=frame_id, sensor_id=sensor_id,
         az_rad=meas.az_rad, el_rad=meas.el_rad, sigma_az_rad=meas.sigma_az_rad, sigma_el_rad=meas.sigma_el_rad,
         site_lat_deg=site.lat_deg, site_lon_deg=site.lon_deg, site_height_m=site.h_m)
+
+
+def message_stage(stage: str) -> str:
+    """A filter stage name as the messages spell it (``kf-iod`` -> ``kf_iod``)."""
+    return stage.replace("-", "_")
+
+
+def posterior_summary_of(mixture, t_s: float, stamp: float, *, frame_id: str, stage: str, update_index: int,
+                         entropy: float, site: Site, model: FrameModel, enu_frame_id: str) -> PosteriorSummary:
+    """The moment-matched summary of a posterior mixture (ECI km, km/s) at epoch ``t_s`` (s from the frame
+    epoch; ``stamp`` its UTC Unix s), with the sigmas along the site's ENU axes (velocity inertial, m/s)."""
+    mean, cov = mixture.moment_match()
+    cov = 0.5 * (cov + cov.T)
+    sig_p, sig_v = enu_sigmas(cov, eci_to_enu_matrix(site, t_s, model))
+    return PosteriorSummary(
+        stamp=stamp, frame_id=frame_id, stage=message_stage(stage), update_index=update_index,
+        n_components=mixture.n_components, entropy=entropy, mean_position_km=mean[:3],
+        mean_velocity_km_s=mean[3:], covariance=cov, enu_frame_id=enu_frame_id,
+        sigma_position_enu_km=sig_p, sigma_velocity_enu_m_s=sig_v)
+
+
+def mixture_msg_of(mixture, stamp: float, frame_id: str) -> MixtureMsg:
+    """The whole mixture (covariances symmetrised) as the GaussianMixture message."""
+    return MixtureMsg(stamp=stamp, frame_id=frame_id, weights=mixture.weights, means=mixture.means,
+                      covs=0.5 * (mixture.covs + np.swapaxes(mixture.covs, -1, -2)))
+
+
+def filter_info_of(info, n_components: int, entropy: float, nees: float, truth_hpd: float, stamp: float, *,
+                   frame_id: str, n_obs_accepted: int, n_obs_rejected: int) -> FilterInfo:
+    """A filter StepInfo and its metrics (NaN where unknown) -> the FilterInfo message."""
+    acc = info.accept_rate
+    return FilterInfo(
+        stamp=stamp, frame_id=frame_id, stage=message_stage(info.stage), update_index=info.index,
+        n_components=n_components, entropy=float(entropy), ess=math.nan if info.ess is None else float(info.ess),
+        mcmc_acceptance=math.nan if acc is None else float(min(max(acc, 0.0), 1.0)),
+        nees=float(nees), truth_hpd_level=float(truth_hpd), runtime_s=float(info.runtime_s),
+        n_obs_accepted=n_obs_accepted, n_obs_rejected=n_obs_rejected)

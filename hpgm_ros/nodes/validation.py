@@ -50,13 +50,12 @@ import math
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg import MessageError
+from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS
 
 __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bounds_reason", "check_observation",
            "check_bounds_frames"]
 
-OBSERVATION_REASONS = ("nonfinite", "elevation", "azimuth", "sigma", "frame", "site", "epoch", "contract", "old",
-                       "gap", "gated", "numerical")
-BOUNDS_REASONS = ("order", "quantity", "units", "frame", "missing", "inconsistent", "contract")
+# OBSERVATION_REASONS, BOUNDS_REASONS: the tables live with the session (hpgm_ros.tracking.reasons)
 
 #: Characteristic quantities expressed in the site's frame (their bounds are only valid there).
 SITE_FRAME_QUANTITIES = ("range", "rates")

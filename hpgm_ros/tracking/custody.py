@@ -31,6 +31,11 @@ a propagation that loses the particles is custody loss at once.  The observation
 unusable streak are not re-used for the re-initialisation (they may be what caused the loss);
 only the one that completed the streak is.
 
+Two rules act around :func:`guarded_update` (the session calls them; they live here so custody
+has one home): :func:`old_observation` (an observation more than ``max_gap_s`` *before* the
+estimate is unusable like one that far after it) and :func:`still_reacquiring` (after a custody
+loss the target is "re-acquiring" until the filter has left PGM-II again).
+
 Pure Python/numpy; the state objects are immutable, so the caller simply keeps the returned
 ``GuardedStep.state``.
 """
@@ -45,7 +50,8 @@ import numpy as np
 from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFault
 from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
 
-__all__ = ["OUTCOMES", "CustodyConfig", "CustodyState", "GuardedStep", "guarded_update"]
+__all__ = ["OUTCOMES", "CustodyConfig", "CustodyState", "GuardedStep", "guarded_update", "old_observation",
+           "still_reacquiring"]
 
 OUTCOMES = ("updated", "gated", "refused", "reinitialised", "reset")
 #: Exceptions of an update treated as a numerical fault (the observation is refused).
@@ -178,3 +184,39 @@ def guarded_update(filt: Filter, state: FilterState, meas, rng: np.random.Genera
                                  reinit_bounds, bounds_msg)
         return GuardedStep("gated", state, info, replace(custody, streak=streak), "gated", why, bounds_msg)
     return GuardedStep("updated", new, info, replace(custody, streak=0), "", "", bounds_msg)
+
+
+def old_observation(custody: CustodyState, config: CustodyConfig, estimate_t_s: float,
+                    t_s: float) -> tuple[CustodyState, str] | None:
+    """The streak rule for an observation far *older* than the estimate.
+
+    An observation more than ``max_gap_s`` before the estimate is unusable like one that far
+    after it (streak + 1; the caller still refuses it as ``old``): after a re-initialisation at a
+    corrupted epoch years ahead every true observation is that old, and without this rule the
+    tracker refused them all, for ever.
+
+    Returns None when the rule does not apply (``estimate_t_s - t_s <= max_gap_s``), else
+    ``(new custody, message)``: ``message`` is "" while the streak is below ``max_streak``, else
+    the custody-loss line (custody lost: the caller restarts from the prior with this
+    observation; the streak is reset and ``resets`` + 1).
+    """
+    if not estimate_t_s - t_s > config.max_gap_s:
+        return None
+    why = (f"epoch t = {t_s:.3f} s is {estimate_t_s - t_s:.4g} s before the estimate, more than max_gap_s = "
+           f"{config.max_gap_s:.4g} s")
+    streak = custody.streak + 1
+    if config.max_streak and streak >= config.max_streak:
+        msg = (f"custody lost ({streak} consecutive unusable observations, last an {why}): "
+               "re-initialising from the uniform prior with this observation")
+        return CustodyState(0, custody.resets + 1, msg), msg
+    return CustodyState(streak, custody.resets, custody.last_loss), ""
+
+
+def still_reacquiring(reacquiring: bool, step: GuardedStep, n_pgm2: int) -> bool:
+    """The ``reacquiring`` flag after ``step``: set by a custody loss (``step.reason == "custody"``),
+    cleared once a committed update has left PGM-II again (``n_updates > n_pgm2``)."""
+    if step.reason == "custody":
+        reacquiring = True
+    if reacquiring and step.committed and step.state.n_updates > n_pgm2:
+        return False
+    return reacquiring

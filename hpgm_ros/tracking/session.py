@@ -1,0 +1,696 @@
+"""One tracking loop, transport-free: what the ``tracker`` node and the offline studies both run.
+
+A :class:`TrackingSession` owns everything around :meth:`hpgm_ros.filters.hpgm.Filter.update`
+(docs/NODES.md, "Validation, gating and custody" and "Persistence and restarts"):
+
+* **Ordering.** :meth:`~TrackingSession.submit` journals an accepted observation and queues it by
+  its *epoch* (a heap), not by arrival; :meth:`~TrackingSession.process_next` takes the earliest
+  one once it has waited ``reorder_delay_s`` (so a late earlier epoch overtakes).
+* **Duplicates** (counted in ``n_duplicates``, never fused): an exact copy (same content id,
+  :func:`~hpgm_ros.tracking.persistence.observation_id`) of an observation queued or recently
+  processed, at receipt; an epoch within ``duplicate_tolerance_s`` of the epoch already fused; a
+  repeat of the epoch and angles of the last observation the gate or a fault refused.
+* **Time.** An observation older than the estimate is refused (``old``) unless it is more than
+  ``reset_on_time_jump_s`` (> 0) older, which restarts from the prior; far older than
+  ``max_gap_s`` it also counts toward custody loss (:func:`~hpgm_ros.tracking.custody.old_observation`).
+* **Gating and custody**: :func:`~hpgm_ros.tracking.custody.guarded_update`; after a custody loss
+  the session is ``reacquiring`` until it leaves PGM-II again.
+* **Characteristic bounds** (:meth:`~TrackingSession.submit_bounds`) named in ``fuse`` are fused
+  exactly once: at the first update if they are there, otherwise at the next update after they
+  arrive; bounds no particle satisfies are refused (``inconsistent``) and dropped; bounds arriving
+  after fusing are ignored (but kept while none were: a custody re-initialisation fuses them again).
+* **Counters** by refusal reason (:mod:`hpgm_ros.tracking.reasons`).
+* **Persistence** behind a :class:`~hpgm_ros.tracking.store.Store`: the journal before queueing,
+  a snapshot after every committed update (with the counters, custody bookkeeping and recent
+  ids), journal entries dropped once two snapshots contain them, resume + replay at start.
+* **Metrics**, once per update with a posterior (:class:`~hpgm_ros.filters.metrics.StepMetrics`),
+  from a generator separate from the filter's; the truth, when known, comes from ``truth_at``.
+
+Threads: :meth:`submit` / :meth:`submit_bounds` / :meth:`refuse` may be called from one thread
+(subscription callbacks) while another calls :meth:`process_next` (the worker); one condition
+lock (:attr:`lock`) guards the state and is notified whenever something is queued. The filter
+update itself runs outside the lock.
+
+Pure numpy (no rclpy, no message types): logging goes to any object with ``debug``, ``info``,
+``warning`` and ``error`` (an rclpy logger, a :mod:`logging` logger).
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import Callable, Iterable
+
+import numpy as np
+
+from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
+from hpgm_ros.filters.metrics import StepMetrics, step_metrics
+from hpgm_ros.filters.priors import CharacteristicBounds
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.tracking.custody import (
+    CustodyConfig,
+    CustodyState,
+    GuardedStep,
+    guarded_update,
+    old_observation,
+    still_reacquiring,
+)
+from hpgm_ros.tracking.persistence import (
+    JournalEntry,
+    Snapshot,
+    config_fingerprint,
+    describe_epoch,
+    observation_id,
+    rng_from_state,
+)
+from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS
+from hpgm_ros.tracking.store import MemoryStore, Store
+
+__all__ = ["SessionConfig", "Receipt", "UpdateRecord", "StepResult", "SessionStatus", "TrackingSession",
+           "RECENT_IDS"]
+
+#: Processed observation ids remembered (and saved) to recognise duplicates.
+RECENT_IDS = 4096
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """The session's policies (the node's parameters of the same names, docs/NODES.md).
+
+    ``duplicate_tolerance_s``: epochs this close are the same epoch, s. ``reset_on_time_jump_s``:
+    restart from the prior for an observation this much older than the estimate, s (0 = never).
+    ``custody``: streak and gap limits of :func:`guarded_update`. ``metrics_samples``: posterior
+    draws for the Monte Carlo entropy and the truth's HPD level.
+    """
+
+    duplicate_tolerance_s: float = 1e-3
+    reset_on_time_jump_s: float = 0.0
+    custody: CustodyConfig = CustodyConfig()
+    metrics_samples: int = 5000
+
+    def __post_init__(self) -> None:
+        if not self.duplicate_tolerance_s >= 0.0 or not self.reset_on_time_jump_s >= 0.0:
+            raise ValueError("duplicate_tolerance_s and reset_on_time_jump_s must be >= 0")
+        if int(self.metrics_samples) != self.metrics_samples or self.metrics_samples < 2:
+            raise ValueError(f"metrics_samples must be an int >= 2, got {self.metrics_samples}")
+
+
+@dataclass(frozen=True)
+class Receipt:
+    """What :meth:`TrackingSession.submit` did: ``status`` "accepted" (queued), "duplicate" or
+    "refused"; ``reason`` (a refusal reason, or "" ) and one line saying why."""
+
+    status: str
+    reason: str = ""
+    message: str = ""
+
+    @property
+    def accepted(self) -> bool:
+        return self.status == "accepted"
+
+
+@dataclass(frozen=True)
+class UpdateRecord:
+    """What one update with a posterior produced (kept in :attr:`TrackingSession.history`)."""
+
+    info: StepInfo
+    stamp: float
+    mean: np.ndarray
+    cov: np.ndarray
+    std_enu: np.ndarray
+    entropy: float
+    nees: float
+    truth_hpd: float
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """The outcome of one :meth:`TrackingSession.process_next`.
+
+    ``outcome``: "updated" / "reinitialised" (a new estimate), "gated", "refused" (numerical or
+    gap), "reset" (custody lost and the re-initialisation failed: the prior), "old", "duplicate",
+    "failed" (the update raised) or "interrupted" (it raised while shutting down).
+    ``state``: the session's estimate after the step; ``info`` the update's StepInfo (None when no
+    update ran); ``metrics`` (None without a posterior); ``record``: set when there is something
+    to publish; ``n_obs_accepted`` / ``n_obs_rejected``: counts for the published FilterInfo.
+    """
+
+    outcome: str
+    t_s: float
+    stamp_unix_s: float
+    state: FilterState
+    info: StepInfo | None = None
+    metrics: StepMetrics | None = None
+    record: UpdateRecord | None = None
+    reason: str = ""
+    message: str = ""
+    n_obs_accepted: int = 0
+    n_obs_rejected: int = 0
+    metrics_runtime_s: float = math.nan
+
+    @property
+    def publish(self) -> bool:
+        return self.record is not None
+
+
+@dataclass(frozen=True)
+class SessionStatus:
+    """A consistent copy of the counters and custody state (for diagnostics)."""
+
+    queue_depth: int
+    busy: bool
+    n_received: int
+    n_rejected: int
+    n_failed: int
+    n_duplicates: int
+    n_bounds_received: int
+    n_updates: int
+    last: UpdateRecord | None
+    fused_at: int | None
+    have_bounds: bool
+    last_reject: str
+    rejected: dict
+    bounds_rejected: dict
+    last_bounds_reject: str
+    custody: CustodyState
+    custody_config: CustodyConfig
+    reacquiring: bool
+    last_custody_loss: str
+    last_gate_d2: float
+    last_update_monotonic: float | None
+    state_file: str | None
+    resumed_from: dict | None
+    last_save: dict | None
+    n_save_failed: int
+    n_journal_failed: int
+    persist_error: str
+    journal_pending: int
+
+
+class TrackingSession:
+    """The tracking loop around one :class:`Filter` (module docstring).
+
+    Parameters
+    ----------
+    filt : the filter (its sensor gives the site and frame model).
+    rng : the filter's random generator (replaced by the saved one on a resume).
+    config : the session's policies.
+    metrics_rng : generator of the metrics' draws (keep it apart from ``rng``); None = no metrics.
+    store : persistence (default :class:`MemoryStore`: nothing on disk).
+    log : logger (``debug/info/warning/error``); default the ``hpgm_ros.session`` logging logger.
+    is_alive : False while the process shuts down (an update that raises then is not counted and
+        its observation stays journaled); default always True.
+    epoch_unix_s : Unix time (UTC) of the frame model's t = 0, for log lines.
+    """
+
+    def __init__(self, filt: Filter, rng: np.random.Generator, *, config: SessionConfig = SessionConfig(),
+                 metrics_rng: np.random.Generator | None = None, store: Store | None = None, log=None,
+                 is_alive: Callable[[], bool] | None = None, epoch_unix_s: float = 0.0):
+        self.filter = filt
+        self.rng = rng
+        self.metrics_rng = metrics_rng
+        self.config = config
+        self.log = log if log is not None else logging.getLogger("hpgm_ros.session")
+        self._alive = is_alive if is_alive is not None else (lambda: True)
+        self.epoch_unix_s = float(epoch_unix_s)
+        self.store = store if store is not None else MemoryStore()
+        self.fingerprint = config_fingerprint(filt.config, filt.sensor)
+        self.lock = threading.Condition()
+        self._accept_lock = threading.Lock()  # serialises journal appends and removals
+        self.state: FilterState = filt.initial_state()
+        self._queue: list = []
+        self._seq = itertools.count()
+        self.bounds: CharacteristicBounds | None = None
+        self.history: list[UpdateRecord] = []
+        self.n_received = self.n_rejected = self.n_failed = self.n_duplicates = self.n_bounds_received = 0
+        self.fused_at: int | None = None
+        self.last_reject = ""
+        self.rejected: dict[str, int] = {r: 0 for r in OBSERVATION_REASONS}
+        self.bounds_rejected: dict[str, int] = {r: 0 for r in BOUNDS_REASONS}
+        self.last_bounds_reject = ""
+        self.custody = CustodyState()
+        self.reacquiring = False  # custody was lost and the filter has not yet left PGM-II again
+        self.last_custody_loss = ""
+        self.last_gate_d2 = math.nan
+        self._last_refused: tuple[float, np.ndarray] | None = None  # (t_s, z) of the last gated/refused one
+        self.last_update_monotonic: float | None = None
+        self._busy = False
+        self._recent_ids: dict[str, None] = {}  # processed observation ids, oldest first
+        self._done_now: list[str] = []  # processed since the last snapshot
+        self._done_prev: list[str] = []  # processed before it (still needed by the .prev snapshot)
+        self._resumed_updates = 0  # published updates before this session started
+        self.n_save_failed = self.n_journal_failed = 0
+        self.last_save: dict | None = None
+        self.resumed_from: dict | None = None
+        self.persist_error = ""
+        self._resume()
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def fuse(self) -> tuple[str, ...]:
+        return self.filter.config.fuse
+
+    @property
+    def journal(self):
+        return self.store.journal
+
+    @property
+    def state_file(self) -> str | None:
+        return self.store.state_file
+
+    @property
+    def queue_depth(self) -> int:
+        with self.lock:
+            return len(self._queue)
+
+    @property
+    def idle(self) -> bool:
+        """No queued observation and no update running."""
+        with self.lock:
+            return not self._queue and not self._busy
+
+    def configure(self, **changes) -> None:
+        """Change policies at run time (fields of :class:`SessionConfig`)."""
+        with self.lock:
+            self.config = replace(self.config, **changes)
+            self.lock.notify_all()
+
+    # ------------------------------------------------------------------ input
+    def refuse(self, reason: str, why: str) -> Receipt:
+        """Count an observation refused before it reached the session (decoder, site, frame, ...)."""
+        with self.lock:
+            self.n_received += 1
+        self._reject(why, reason)
+        return Receipt("refused", reason, why)
+
+    def submit(self, meas: AnglesMeasurement, stamp_unix_s: float, now_monotonic: float | None = None) -> Receipt:
+        """Journal and queue an observation (``meas.t_s``: s from the frame epoch; ``stamp_unix_s``: its
+        UTC epoch as Unix s, part of its content id); an exact copy of one queued or processed is a
+        duplicate."""
+        with self.lock:
+            self.n_received += 1
+        t_s = float(meas.t_s)
+        entry = JournalEntry.of(t_s, stamp_unix_s, meas)
+        with self._accept_lock:
+            with self.lock:
+                seen = entry.obs_id in self._recent_ids
+            if seen:
+                return self._duplicate(f"already processed (epoch t = {t_s:.3f} s)")
+            try:
+                fresh = self.journal.append(entry)
+            except OSError as exc:  # disk full, ...: still use it, but it is not crash-safe
+                with self.lock:
+                    self.n_journal_failed += 1
+                self.persist_error = f"journal write failed: {exc}"
+                self.log.error(f"journal write failed ({exc}): observation at t = {t_s:.3f} s queued "
+                               "in memory only (lost if the process dies before its update)")
+                fresh = True
+        if not fresh:
+            return self._duplicate(f"already queued (epoch t = {t_s:.3f} s)")
+        self._push(t_s, stamp_unix_s, meas, time.monotonic() if now_monotonic is None else now_monotonic)
+        return Receipt("accepted")
+
+    def _push(self, t_s: float, stamp: float, meas: AnglesMeasurement, now: float) -> None:
+        with self.lock:
+            heapq.heappush(self._queue, (t_s, next(self._seq), now, stamp, meas))
+            self.lock.notify_all()
+
+    def refuse_bounds(self, reason: str, why: str) -> None:
+        """Count a set of characteristic bounds refused (``reason`` one of BOUNDS_REASONS)."""
+        with self.lock:
+            self.bounds_rejected[reason] = self.bounds_rejected.get(reason, 0) + 1
+            self.last_bounds_reject = f"{reason}: {why}"
+        self.log.warning(f"characteristic bounds rejected ({reason}): {why}")
+
+    def submit_bounds(self, bounds: CharacteristicBounds) -> Receipt:
+        """Characteristic bounds to fuse once (the names in ``fuse``); kept (and saved) until fused."""
+        missing = [n for n in self.fuse if n not in bounds.names]
+        if missing:
+            self.refuse_bounds(f"they lack {missing} (fuse = {list(self.fuse)})", "missing")
+        with self.lock:
+            self.n_bounds_received += 1
+            if missing:
+                return Receipt("refused", "missing", f"lack {missing}")
+            if self.fused_at is not None:
+                self.log.info("characteristic bounds received after fusing them; ignored (fused once)")
+                return Receipt("duplicate", "", "fused once")
+            self.bounds = bounds.subset(self.fuse) if self.fuse else bounds
+            kept = self.bounds
+        self.log.info(f"characteristic bounds received: {', '.join(bounds.names)}")
+        self._save_bounds(kept)
+        return Receipt("accepted")
+
+    # ------------------------------------------------------------------ processing
+    def next_ready(self, now_monotonic: float, reorder_delay_s: float = 0.0) -> float | None:
+        """Seconds until the earliest queued observation may be used (<= 0: now); None: queue empty."""
+        with self.lock:
+            if not self._queue:
+                return None
+            return self._queue[0][2] + reorder_delay_s - now_monotonic
+
+    def process_next(self, now_monotonic: float | None = None, reorder_delay_s: float = 0.0, *,
+                     truth_at: Callable[[float], np.ndarray | None] | None = None,
+                     on_result: Callable[[StepResult], None] | None = None) -> StepResult | None:
+        """Use the earliest queued observation if it has waited ``reorder_delay_s``; None otherwise.
+
+        ``truth_at(stamp_unix_s)``: the true ECI state (6,) at that epoch, or None (evaluation
+        only: NEES and HPD). ``on_result``: called with the result before the session counts as
+        idle again (the node publishes there). An exception of the update (or of ``on_result``)
+        is counted in ``n_failed`` and returned as outcome "failed", never raised.
+        """
+        now = time.monotonic() if now_monotonic is None else now_monotonic
+        with self.lock:
+            if not self._queue or self._queue[0][2] + reorder_delay_s - now > 0:
+                return None
+            t_s, _, _, stamp, meas = heapq.heappop(self._queue)
+            self._busy = True
+        try:
+            result = self._process(t_s, stamp, meas, truth_at)
+            if on_result is not None:
+                on_result(result)
+        except Exception as exc:  # keep the loop alive; report and count
+            if not self._alive():  # shutting down (Ctrl-C during an update): nothing to report
+                result = StepResult("interrupted", t_s, stamp, self.state, message=str(exc))
+            else:
+                msg = f"update failed: {type(exc).__name__}: {exc}"
+                with self.lock:
+                    self.n_failed += 1
+                    self.last_reject = msg
+                self.log.error(f"update at t = {t_s:.1f} s failed: {type(exc).__name__}: {exc}")
+                result = StepResult("failed", t_s, stamp, self.state, reason="failed", message=msg)
+        finally:
+            self._mark_processed(stamp, meas)
+            with self.lock:
+                self._busy = False
+                self.lock.notify_all()
+        return result
+
+    def run(self, measurements: Iterable[AnglesMeasurement], *, epoch_unix_s: float | None = None,
+            truth_at: Callable[[float], np.ndarray | None] | None = None,
+            on_result: Callable[[StepResult], None] | None = None) -> list[StepResult]:
+        """Offline: submit every measurement, then process the queue (epoch order, no reorder delay).
+
+        ``stamp_unix_s = epoch_unix_s + t_s`` (default: the session's ``epoch_unix_s``). Returns
+        one :class:`StepResult` per processed observation (duplicates at receipt have none).
+        """
+        base = self.epoch_unix_s if epoch_unix_s is None else float(epoch_unix_s)
+        for m in measurements:
+            self.submit(m, base + float(m.t_s), now_monotonic=-math.inf)
+        out = []
+        while True:
+            r = self.process_next(math.inf, truth_at=truth_at, on_result=on_result)
+            if r is None:
+                return out
+            out.append(r)
+
+    def metrics_of(self, st: FilterState, truth: np.ndarray | None = None) -> StepMetrics | None:
+        """:class:`StepMetrics` of ``st`` from the session's metrics generator (None without a
+        posterior or a metrics generator); a degenerate covariance gives NaNs and ``error``."""
+        if st.mixture is None or self.metrics_rng is None:
+            return None
+        sensor = self.filter.sensor
+        try:
+            return step_metrics(st.mixture, st.t_s, sensor.site, sensor.model, self.metrics_rng, truth_eci=truth,
+                                n_samples=self.config.metrics_samples)
+        except ValueError as exc:
+            return StepMetrics.unavailable(st.mixture, f"{type(exc).__name__}: {exc}")
+
+    def _process(self, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> StepResult:
+        st = self.state
+        dup = self._is_duplicate(t_s, meas)
+        if dup is not None:
+            return StepResult("duplicate", t_s, stamp, st, message=dup.message)
+        if st.t_s is not None and t_s < st.t_s:
+            jump = self.config.reset_on_time_jump_s
+            if jump > 0 and st.t_s - t_s > jump:
+                self.log.warning(f"time jumped back {st.t_s - t_s:.1f} s: restarting from the prior")
+                with self.lock:
+                    self.fused_at = None
+                    self.custody = CustodyState(resets=self.custody.resets, last_loss=self.custody.last_loss)
+                    self.reacquiring = False
+                    self._last_refused = None
+                st = self.filter.initial_state()
+            elif self._old_streak_lost(st, t_s):
+                st = self.filter.initial_state()
+            else:
+                why = f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)"
+                self._reject(why, "old")
+                return StepResult("old", t_s, stamp, st, reason="old", message=why)
+        with self.lock:
+            bounds = self.bounds if self.fuse and self.fused_at is None else None
+        step = self._guarded(st, meas, bounds)
+        if not step.committed:
+            return StepResult(step.outcome, t_s, stamp, self.state, step.info, reason=step.reason,
+                              message=step.message)
+        new, info = step.state, step.info
+        self.state = new
+        if info.fused:
+            with self.lock:
+                self.fused_at = info.index
+            self.log.info(f"fused characteristics {list(info.fused)} at update {info.index} (fraction inside "
+                          f"{info.fused_fraction if info.fused_fraction is not None else 'n/a'})")
+        self._commit(new, info, stamp, meas)
+        self.last_update_monotonic = time.monotonic()
+        if new.mixture is None:
+            self.log.info(f"update {info.index} ({info.stage}): buffering, no estimate yet")
+            return StepResult(step.outcome, t_s, stamp, new, info, reason=step.reason, message=step.message)
+        t_m = time.perf_counter()
+        truth = truth_at(stamp) if truth_at is not None else None
+        m = self.metrics_of(new, truth)
+        mean, cov = new.mixture.moment_match()
+        cov = 0.5 * (cov + cov.T)
+        nan6 = np.full(6, np.nan)
+        rec = UpdateRecord(info=info, stamp=stamp, mean=mean, cov=cov,
+                           std_enu=m.std_enu if m is not None else nan6,
+                           entropy=m.entropy if m is not None else math.nan,
+                           nees=m.nees if m is not None else math.nan,
+                           truth_hpd=m.truth_hpd if m is not None else math.nan)
+        with self.lock:
+            accepted, rejected = self._resumed_updates + len(self.history) + 1, self.n_rejected
+            self.history.append(rec)
+        return StepResult(step.outcome, t_s, stamp, new, info, m, rec, step.reason, step.message, accepted, rejected,
+                          time.perf_counter() - t_m)
+
+    # ------------------------------------------------------------------ policies
+    def _reject(self, why: str, reason: str = "contract") -> None:
+        with self.lock:
+            self.n_rejected += 1
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            self.last_reject = f"{reason}: {why}"
+        self.log.warning(f"observation rejected ({reason}): {why}")
+
+    def _duplicate(self, why: str) -> Receipt:
+        with self.lock:
+            self.n_duplicates += 1
+        self.log.warning(f"observation ignored: duplicate of one {why}")
+        return Receipt("duplicate", "", why)
+
+    def _is_duplicate(self, t_s: float, meas: AnglesMeasurement) -> Receipt | None:
+        """An epoch already fused (within duplicate_tolerance_s of the estimate's), or the same epoch and
+        angles as the last observation the gate or a fault refused: a duplicate (counted, never fused)."""
+        tol = self.config.duplicate_tolerance_s
+        fused_t = self.state.t_s
+        if fused_t is not None and abs(t_s - fused_t) <= tol:
+            return self._duplicate(f"already fused at this epoch (t = {t_s:.6f} s, estimate at {fused_t:.6f} s, "
+                                   f"duplicate_tolerance_s = {tol:g})")
+        last = self._last_refused
+        if last is not None and abs(t_s - last[0]) <= tol and np.allclose(meas.z, last[1], rtol=0.0, atol=1e-12):
+            return self._duplicate(f"refused with the same epoch and angles (t = {last[0]:.6f} s)")
+        return None
+
+    def _old_streak_lost(self, st: FilterState, t_s: float) -> bool:
+        """:func:`old_observation` applied; True when custody is lost (restart from the prior)."""
+        with self.lock:
+            got = old_observation(self.custody, self.config.custody, st.t_s, t_s)
+            if got is None:
+                return False
+            self.custody, msg = got
+            if msg:
+                self.fused_at = None
+                self.reacquiring = True
+                self.last_custody_loss = msg
+                self._last_refused = None
+        if msg:
+            self.log.error(msg)
+        return bool(msg)
+
+    def _guarded(self, st: FilterState, meas: AnglesMeasurement, bounds) -> GuardedStep:
+        """Filter.update under the gate and custody policy, with the session's bookkeeping."""
+        with self.lock:
+            reinit_bounds = self.bounds if self.fuse else None
+            custody = self.custody
+        step = guarded_update(self.filter, st, meas, self.rng, custody, self.config.custody,
+                              bounds=bounds, reinit_bounds=reinit_bounds)
+        with self.lock:
+            self.custody = step.custody
+            if not step.committed:
+                self._last_refused = (meas.t_s, np.array(meas.z))
+            if step.info is not None and step.info.gate_d2 is not None:
+                self.last_gate_d2 = float(step.info.gate_d2)
+        if step.bounds_refused:
+            with self.lock:
+                self.bounds = None  # never retried; new bounds may still arrive
+            self._save_bounds(None)
+            self.refuse_bounds(step.bounds_refused, "inconsistent")
+        if step.outcome in ("gated", "refused"):
+            self._reject(f"t = {meas.t_s:.3f} s: {step.message}", step.reason)
+            return step
+        if step.reason == "custody":
+            self.log.error(step.message)
+            with self.lock:
+                self.fused_at = None
+                self.last_custody_loss = step.message
+            if step.outcome == "reset":
+                self.state = step.state
+                self._reject(step.message, "numerical")  # the observation could not be used either
+        with self.lock:
+            self.reacquiring = still_reacquiring(self.reacquiring, step, self.filter.config.n_pgm2)
+        return step
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> SessionStatus:
+        with self.lock:
+            return SessionStatus(
+                queue_depth=len(self._queue), busy=self._busy, n_received=self.n_received,
+                n_rejected=self.n_rejected, n_failed=self.n_failed, n_duplicates=self.n_duplicates,
+                n_bounds_received=self.n_bounds_received, n_updates=len(self.history),
+                last=self.history[-1] if self.history else None, fused_at=self.fused_at,
+                have_bounds=self.bounds is not None, last_reject=self.last_reject, rejected=dict(self.rejected),
+                bounds_rejected=dict(self.bounds_rejected), last_bounds_reject=self.last_bounds_reject,
+                custody=self.custody, custody_config=self.config.custody, reacquiring=self.reacquiring,
+                last_custody_loss=self.last_custody_loss, last_gate_d2=self.last_gate_d2,
+                last_update_monotonic=self.last_update_monotonic, state_file=self.state_file,
+                resumed_from=self.resumed_from, last_save=self.last_save, n_save_failed=self.n_save_failed,
+                n_journal_failed=self.n_journal_failed, persist_error=self.persist_error,
+                journal_pending=len(self.journal))
+
+    # ------------------------------------------------------------------ persistence
+    def _remember(self, obs_id: str) -> None:
+        with self.lock:
+            if obs_id in self._recent_ids:
+                return
+            self._recent_ids[obs_id] = None
+            self._done_now.append(obs_id)
+            while len(self._recent_ids) > RECENT_IDS:
+                del self._recent_ids[next(iter(self._recent_ids))]
+
+    def _mark_processed(self, stamp: float, meas: AnglesMeasurement) -> None:
+        """After an update (fused, rejected or failed): the observation leaves the journal later.
+        An update interrupted by shutdown is not marked: its observation stays journaled."""
+        obs_id = observation_id(stamp, meas.z, meas.sigma_rad)
+        if self._alive() or obs_id in self._recent_ids:
+            self._remember(obs_id)
+
+    def _validation_extra(self) -> dict:
+        """Counters and custody bookkeeping for the snapshot (called under the lock)."""
+        c = self.custody
+        return {"rejected": dict(self.rejected), "bounds_rejected": dict(self.bounds_rejected),
+                "custody": {"streak": c.streak, "resets": c.resets, "last_loss": c.last_loss},
+                "reacquiring": self.reacquiring, "last_custody_loss": self.last_custody_loss,
+                "last_refused": None if self._last_refused is None else
+                [self._last_refused[0], [float(v) for v in self._last_refused[1]]]}
+
+    def _restore_validation(self, extra: dict | None) -> None:
+        """Inverse of :meth:`_validation_extra` (a snapshot without it leaves the fresh values)."""
+        if not extra:
+            return
+        self.rejected.update({k: int(v) for k, v in extra.get("rejected", {}).items()})
+        self.bounds_rejected.update({k: int(v) for k, v in extra.get("bounds_rejected", {}).items()})
+        c = extra.get("custody", {})
+        self.custody = CustodyState(int(c.get("streak", 0)), int(c.get("resets", 0)), str(c.get("last_loss", "")))
+        self.reacquiring = bool(extra.get("reacquiring", False))
+        self.last_custody_loss = str(extra.get("last_custody_loss", ""))
+        last = extra.get("last_refused")
+        self._last_refused = None if not last else (float(last[0]), np.array(last[1], dtype=float))
+
+    def _commit(self, st: FilterState, info: StepInfo, stamp: float, meas: AnglesMeasurement) -> None:
+        """After an update: snapshot it, then drop journal entries no snapshot still needs."""
+        self._remember(observation_id(stamp, meas.z, meas.sigma_rad))
+        if self.state_file is not None:
+            with self.lock:
+                extra = {"fused_at": self.fused_at, "n_received": self.n_received, "n_rejected": self.n_rejected,
+                         "n_failed": self.n_failed, "n_duplicates": self.n_duplicates,
+                         "published_updates": self._resumed_updates + len(self.history) + (st.mixture is not None),
+                         "stamp_unix_s": stamp, "validation": self._validation_extra()}
+                ids = tuple(self._recent_ids)
+            t0 = time.perf_counter()
+            try:
+                size = self.store.save(Snapshot(st, self.rng.bit_generator.state, self.fingerprint, extra,
+                                                time.time(), ids))
+            except OSError as exc:  # the estimate stays in memory and the journal keeps its observations
+                self.n_save_failed += 1
+                self.persist_error = f"snapshot write failed: {exc}"
+                self.log.error(f"update {info.index}: writing {self.state_file} failed ({exc}); "
+                               "journal kept, will retry at the next update")
+                return
+            self.last_save = {"update": info.index, "bytes": size, "seconds": time.perf_counter() - t0}
+            self.log.debug(f"update {info.index} saved to {self.state_file}: {size} B in "
+                           f"{self.last_save['seconds'] * 1e3:.1f} ms")
+        with self.lock:
+            done, self._done_prev, self._done_now = self._done_prev, self._done_now, []
+        try:
+            with self._accept_lock:
+                self.journal.remove(done)
+        except OSError as exc:
+            self.persist_error = f"journal rewrite failed: {exc}"
+            self.log.error(f"rewriting {self.journal.path} failed ({exc}); entries kept")
+            with self.lock:
+                self._done_prev = done + self._done_prev
+
+    def _save_bounds(self, bounds) -> None:
+        """Keep the bounds to fuse in the store (None: forget them), so that a restarted session has
+        them before it replays the journal, and for re-initialisations."""
+        if self.state_file is None or not self.fuse:
+            return
+        try:
+            self.store.save_bounds(bounds, self.fingerprint)
+        except OSError as exc:
+            self.persist_error = f"bounds write failed: {exc}"
+            self.log.error(f"writing {self.state_file}.bounds failed ({exc}): after a restart the bounds wait "
+                           "for hpgm/characteristics")
+
+    def _resume(self) -> None:
+        """Load what the store holds (its start-up policy) and queue the journal entries to replay."""
+        got = self.store.open(self.fingerprint, self.fuse, self.log)
+        if got.persist_error:
+            self.persist_error = got.persist_error
+        snap = got.snapshot
+        if snap is not None:
+            ex = snap.extra
+            self.state = snap.state
+            self.rng = rng_from_state(snap.rng_state)
+            self.fused_at = ex.get("fused_at")
+            self.n_received = int(ex.get("n_received", 0))
+            self.n_rejected = int(ex.get("n_rejected", 0))
+            self.n_failed = int(ex.get("n_failed", 0))
+            self.n_duplicates = int(ex.get("n_duplicates", 0))
+            self._resumed_updates = int(ex.get("published_updates", 0))
+            self._recent_ids = dict.fromkeys(snap.processed_ids)
+            self._restore_validation(ex.get("validation"))
+        if got.bounds is not None:
+            self.bounds = got.bounds
+        entries = got.entries
+        replay = [e for e in entries if e.obs_id not in self._recent_ids]
+        # already in the snapshot: kept until the next snapshot is written (the .prev fallback needs them)
+        self._done_prev = [e.obs_id for e in entries if e.obs_id in self._recent_ids]
+        now = time.monotonic()
+        for e in replay:
+            self._push(e.t_s, e.stamp_unix_s, e.measurement(), now)
+        if self.state_file is None:
+            return
+        if snap is not None:
+            self.resumed_from = {"file": got.source, "update": snap.state.n_updates, "t_s": snap.state.t_s}
+            self.log.info(f"resumed from {got.source} at update {snap.state.n_updates}, epoch "
+                          f"{describe_epoch(snap.state.t_s, self.epoch_unix_s)}; {len(replay)} journaled "
+                          f"observation(s) to replay, {len(self._done_prev)} already fused")
+        else:
+            self.log.info(f"no usable state in {self.state_file}: starting from the prior; "
+                          f"{len(replay)} journaled observation(s) to replay")
+
+    def close(self) -> None:
+        """Close the journal and release the store's lock (call once processing has stopped)."""
+        self.store.close()
