@@ -1,10 +1,12 @@
 """Offline experiment runner: one scenario, one filter method, one seed -> per-update records.
 
-:func:`run_experiment` builds a paper scenario, runs :class:`hpgm_ros.filters.hpgm.Filter` through
-its observations and evaluates, after every update, the metrics of
-:mod:`hpgm_ros.filters.metrics` against the truth and the Cramer-Rao bound of
-:mod:`hpgm_ros.analysis.crlb`.  The result is a JSON-ready dict (the ``experiment --json``
-contract, see :func:`run_experiment`).
+:func:`run_experiment` builds a paper scenario, feeds its observations through the tracking
+session the ``tracker`` node runs (:class:`hpgm_ros.tracking.session.TrackingSession`: epoch
+order, duplicates, the gate and custody policy, the fuse-once bounds policy; its defaults unless
+``session_config`` says otherwise) and records, after every update, the metrics the session
+computed (:class:`hpgm_ros.filters.metrics.StepMetrics`) against the truth and the Cramer-Rao
+bound of :mod:`hpgm_ros.analysis.crlb`.  The result is a JSON-ready dict (the ``experiment
+--json`` contract, see :func:`run_experiment`).
 
 Randomness: ``seed`` seeds the scenario (schedule and noise streams, as
 ``build_scenario(name, seed=seed)``) and, through ``numpy.random.SeedSequence(seed).spawn(2)``,
@@ -18,6 +20,7 @@ simulation", paper section 2.3).
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import fields, is_dataclass, replace
@@ -28,11 +31,16 @@ import numpy as np
 from hpgm_ros.analysis.crlb import crlb_along_truth
 from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
 from hpgm_ros.sensors.measurements import CHARACTERISTICS, AzElModel, characteristic
-from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance, step_metrics
+from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.filters.priors import CharacteristicBounds
 from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, Scenario, build_scenario
+from hpgm_ros.tracking.session import SessionConfig, TrackingSession
+
+#: The session's log lines are the node's; an offline run keeps them below WARNING.
+_QUIET = logging.getLogger("hpgm_ros.experiment.session")
+_QUIET.setLevel(logging.ERROR)
 
 __all__ = ["STEP_KEYS", "bounds_from_orbit", "lost_custody_from", "run_experiment", "summarize_final",
            "summarize_runs"]
@@ -138,7 +146,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
                    max_observations: int | None = None, metric_samples: int = 20000,
                    bounds_margin: float = DEFAULT_MARGIN, scenario: Scenario | None = None,
                    snapshot_steps: Iterable[int] = (), snapshot_particles: int = 1000,
-                   snapshot_keep_particles: bool = True, fuse_at_update: int = 1) -> dict:
+                   snapshot_keep_particles: bool = True, fuse_at_update: int = 1,
+                   session_config: SessionConfig | None = None) -> dict:
     """Run one filter method over a scenario and record every update.
 
     Parameters
@@ -162,8 +171,11 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         snapshots never change the filter's or the metrics' streams.
     snapshot_keep_particles : keep the particle arrays in the snapshot (else sigmas only)
     fuse_at_update : the 1-based update at which the ``fuse`` bounds are fused (the paper: 1;
-        later = the bounds are handed to the filter only from that update on, see
+        later = the bounds are handed to the session just before that update, see
         :meth:`Filter.update`; at a PGM-I update they are fused into the posterior ensemble)
+    session_config : the session's policies (default :class:`SessionConfig`: custody lost after
+        3 unusable observations in a row, no gap limit, duplicates within 1 ms); its
+        ``metrics_samples`` is replaced by ``metric_samples``
 
     Returns
     -------
@@ -187,8 +199,13 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "posterior_std_enu", "prior" (M, 6) | None, "prior_std_inertial", "prior_std_enu",
         "weights"}`` (ECI km, km/s).  ``final`` is the last
         step's record (None if there is none); ``failed_at_step`` / ``error`` record an update
-        that raised (RuntimeError: custody lost; also ValueError / LinAlgError from a
-        degenerate estimate) instead of propagating it.
+        that raised an error the custody policy does not handle (it stops the run) instead of
+        propagating it.  Numerical faults (ValueError, LinAlgError, ...) and custody losses are
+        handled by the session as in the node (the observation is refused, or the filter is
+        re-initialised from the prior: that update's ``index`` restarts at 1); ``session``
+        counts them: ``outcomes`` (per :class:`~hpgm_ros.tracking.session.StepResult` outcome),
+        ``rejected`` / ``bounds_rejected`` (non-zero reasons), ``duplicates``,
+        ``custody_resets``, ``last_custody_loss``.
     """
     if scenario_name not in SCENARIO_NAMES:
         raise ValueError(f"unknown scenario {scenario_name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
@@ -211,7 +228,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     if isinstance(fuse_at_update, bool) or not isinstance(fuse_at_update, (int, np.integer)) or fuse_at_update < 1:
         raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
     bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None
-    filt = Filter(cfg, sensor, bounds if fuse_at_update == 1 else None)
+    filt = Filter(cfg, sensor)
     filter_ss, metrics_ss, snap_ss = np.random.SeedSequence(int(seed)).spawn(3)
     rng = np.random.default_rng(filter_ss)
     metrics_rng = np.random.default_rng(metrics_ss)
@@ -224,20 +241,38 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     truth = sc.truth_eci(t_obs) if t_obs.size else np.empty((0, 6))
     crlb = crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, rtol=cfg.rtol, atol=cfg.atol) if t_obs.size else None
 
+    # the tracking session: epoch queue, duplicates, gating + custody, the fuse-once bounds policy
+    session = TrackingSession(filt, rng, config=replace(session_config or SessionConfig(),
+                                                        metrics_samples=int(metric_samples)),
+                              metrics_rng=metrics_rng, log=_QUIET)
+    stamps = [session.epoch_unix_s + float(o.t_s) for o in observations]
+    index_of = {s: k for k, s in enumerate(stamps)}
+    if bounds is not None and fuse_at_update == 1:
+        session.submit_bounds(bounds)
+    for obs, stamp in zip(observations, stamps):
+        session.submit(obs, stamp, now_monotonic=-math.inf)
+
     steps: list[dict] = []
+    outcomes: dict[str, int] = {}
     failed_at, error = None, None
-    state = filt.initial_state()
-    for k, obs in enumerate(observations):
-        prior_cloud = None
-        if k + 1 in snap_at and state.particles is not None:
-            prior_cloud = _propagated_cloud(state, obs.t_s, sensor, cfg, snap_rng, snapshot_particles)
-        try:
-            state, info = filt.update(state, obs, rng,
-                                      bounds=bounds if (fuse_at_update > 1 and k + 1 >= fuse_at_update) else None)
-        except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
-            failed_at, error = k + 1, f"{type(exc).__name__}: {exc}"
+    for n in range(1, n_obs + 1):
+        nxt = session.peek()
+        if nxt is None:
             break
-        t_m = time.perf_counter()
+        if bounds is not None and n == fuse_at_update > 1:
+            session.submit_bounds(bounds)  # handed over before this update (fused at it, or at the next)
+        prior_cloud = None
+        if n in snap_at and session.state.particles is not None:
+            prior_cloud = _propagated_cloud(session.state, nxt.t_s, sensor, cfg, snap_rng, snapshot_particles)
+        r = session.process_next(math.inf, truth_at=lambda stamp: truth[index_of[stamp]])
+        outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+        if r.outcome == "failed":
+            failed_at, error = n, r.message.removeprefix("update failed: ")
+            break
+        info = r.info
+        if info is None:  # refused before or without an update (old, duplicate, numerical fault, gap)
+            continue
+        k = index_of[r.stamp_unix_s]
         rec = {
             "index": int(info.index), "t_s": float(info.t_s), "stage": info.stage,
             "n_components": None, "entropy": None, "entropy_method": None, "std_inertial": None, "std_enu": None,
@@ -249,24 +284,27 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
             "runtime_s": float(info.runtime_s),
             "gate_d2": _num(info.gate_d2), "gated": bool(info.gated),
         }
-        if state.mixture is not None and not info.gated:  # a gated step kept the previous estimate
-            try:
-                m = step_metrics(state.mixture, info.t_s, sensor.site, sensor.model, metrics_rng, truth[k],
-                                 n_samples=metric_samples)
-            except ValueError as exc:   # a degenerate covariance: record, keep the run going
-                m = {"metrics_error": f"{type(exc).__name__}: {exc}"}
-            for key, val in m.items():
+        t_m = time.perf_counter()
+        m = r.metrics  # None for a gated step (the previous estimate is kept) and without a posterior
+        if m is not None and m.error:  # a degenerate covariance: record, keep the run going
+            rec["metrics_error"] = m.error
+        elif m is not None:
+            for key, val in m.as_json().items():
                 rec[key] = _floats(val) if isinstance(val, list) else (_num(val) if isinstance(val, float) else val)
             rec["consistent"] = is_consistent(rec["nees"], rec["truth_hpd"]) if rec["nees"] is not None else None
+        state = r.state
         rec["n_eff_components"] = (float(1.0 / np.sum(np.asarray(state.mixture.weights) ** 2))
                                    if state.mixture is not None else None)
-        if k + 1 in snap_at:
-            snapshots[str(k + 1)] = _snapshot(state, prior_cloud, truth[k], info.t_s, sensor, snap_rng,
-                                              snapshot_particles, snapshot_keep_particles)
-        rec["metrics_runtime_s"] = float(time.perf_counter() - t_m)
+        if n in snap_at:
+            snapshots[str(n)] = _snapshot(state, prior_cloud, truth[k], info.t_s, sensor, snap_rng,
+                                          snapshot_particles, snapshot_keep_particles)
+        metrics_s = r.metrics_runtime_s if math.isfinite(r.metrics_runtime_s) else 0.0
+        rec["metrics_runtime_s"] = float(metrics_s + time.perf_counter() - t_m)
         steps.append(rec)
         if progress is not None:
             progress(rec)
+    status = session.status()
+    session.close()
 
     first_bad = next((s["index"] for s in steps if s["consistent"] is False), None)
     return {
@@ -287,6 +325,10 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "failed_at_step": failed_at,
         "error": error,
         "first_inconsistent_step": first_bad,
+        "session": {"outcomes": outcomes, "rejected": {k: v for k, v in status.rejected.items() if v},
+                    "bounds_rejected": {k: v for k, v in status.bounds_rejected.items() if v},
+                    "duplicates": status.n_duplicates, "custody_resets": status.custody.resets,
+                    "last_custody_loss": status.last_custody_loss},
         "total_runtime_s": float(time.perf_counter() - t_total),
     }
 

@@ -207,7 +207,8 @@ def bench_filter(args: argparse.Namespace) -> dict:
     * ``pgm2_second_update``: propagation over 40 min + clustering + PGM-II update (observation 2);
     * ``cluster``: k-means++ clustering of the propagated particles before observation 3;
     * ``pgm1_update``: propagation over 40 min + clustering + PGM-I (EnKF-type) update (observation 3);
-    * ``nrho_pass_hpgm``: the whole 16-observation first pass with H-PGM (one repeat).
+    * ``nrho_pass_hpgm``: the whole 16-observation first pass with H-PGM through the tracking
+      session (:class:`~hpgm_ros.tracking.session.TrackingSession`, no metrics; one repeat).
 
     Sizes run in increasing order, so each row's ``peak_rss_mb`` (the process's peak so far) is
     the peak of the largest run up to that row.
@@ -217,6 +218,7 @@ def bench_filter(args: argparse.Namespace) -> dict:
     from hpgm_ros.sensors.measurements import AzElModel
     from hpgm_ros.astro.propagation import propagate_eci
     from hpgm_ros.scenarios.paper import build_scenario
+    from hpgm_ros.tracking.session import TrackingSession
 
     sc = build_scenario("nrho", seed=max(args.seed, 1))
     sensor = AzElModel(sc.site, sc.model)
@@ -245,11 +247,11 @@ def bench_filter(args: argparse.Namespace) -> dict:
         results.append({"name": "pgm1_update", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb()})
 
-        def whole_pass():
-            st, r = filt.initial_state(), rng(5)
-            for o in obs:
-                st, _ = filt.update(st, o, r)
-            return st
+        def whole_pass():  # the tracking loop the node and the studies run (no metrics)
+            session = TrackingSession(filt, rng(5))
+            session.run(obs)
+            session.close()
+            return session.state
 
         wall, cpu, st = _timed(whole_pass, 1)
         m, P = st.mixture.moment_match()

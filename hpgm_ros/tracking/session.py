@@ -204,19 +204,20 @@ class TrackingSession:
     log : logger (``debug/info/warning/error``); default the ``hpgm_ros.session`` logging logger.
     is_alive : False while the process shuts down (an update that raises then is not counted and
         its observation stays journaled); default always True.
-    epoch_unix_s : Unix time (UTC) of the frame model's t = 0, for log lines.
+    epoch_unix_s : Unix time (UTC) of the frame model's t = 0 (default: the sensor model's
+        ``epoch_utc``); stamps are this + t_s.
     """
 
     def __init__(self, filt: Filter, rng: np.random.Generator, *, config: SessionConfig = SessionConfig(),
                  metrics_rng: np.random.Generator | None = None, store: Store | None = None, log=None,
-                 is_alive: Callable[[], bool] | None = None, epoch_unix_s: float = 0.0):
+                 is_alive: Callable[[], bool] | None = None, epoch_unix_s: float | None = None):
         self.filter = filt
         self.rng = rng
         self.metrics_rng = metrics_rng
         self.config = config
         self.log = log if log is not None else logging.getLogger("hpgm_ros.session")
         self._alive = is_alive if is_alive is not None else (lambda: True)
-        self.epoch_unix_s = float(epoch_unix_s)
+        self.epoch_unix_s = float(filt.sensor.model.epoch_utc.timestamp() if epoch_unix_s is None else epoch_unix_s)
         self.store = store if store is not None else MemoryStore()
         self.fingerprint = config_fingerprint(filt.config, filt.sensor)
         self.lock = threading.Condition()
@@ -330,7 +331,7 @@ class TrackingSession:
         """Characteristic bounds to fuse once (the names in ``fuse``); kept (and saved) until fused."""
         missing = [n for n in self.fuse if n not in bounds.names]
         if missing:
-            self.refuse_bounds(f"they lack {missing} (fuse = {list(self.fuse)})", "missing")
+            self.refuse_bounds("missing", f"they lack {missing} (fuse = {list(self.fuse)})")
         with self.lock:
             self.n_bounds_received += 1
             if missing:
@@ -345,6 +346,11 @@ class TrackingSession:
         return Receipt("accepted")
 
     # ------------------------------------------------------------------ processing
+    def peek(self) -> AnglesMeasurement | None:
+        """The earliest queued measurement (the next one :meth:`process_next` uses), or None."""
+        with self.lock:
+            return self._queue[0][4] if self._queue else None
+
     def next_ready(self, now_monotonic: float, reorder_delay_s: float = 0.0) -> float | None:
         """Seconds until the earliest queued observation may be used (<= 0: now); None: queue empty."""
         with self.lock:
@@ -535,7 +541,7 @@ class TrackingSession:
             with self.lock:
                 self.bounds = None  # never retried; new bounds may still arrive
             self._save_bounds(None)
-            self.refuse_bounds(step.bounds_refused, "inconsistent")
+            self.refuse_bounds("inconsistent", step.bounds_refused)
         if step.outcome in ("gated", "refused"):
             self._reject(f"t = {meas.t_s:.3f} s: {step.message}", step.reason)
             return step
