@@ -33,9 +33,10 @@ BAD_AZ = 2.5    # ... and raises a numerical fault for az in (BAD_AZ, GATED_AZ]
 
 
 class ScriptedFilter(Filter):
-    """``update`` moves the estimate to the observation's epoch (one Gaussian at [k]*6 after update k),
-    gates az > GATED_AZ once there is an estimate, faults for az in (BAD_AZ, GATED_AZ], refuses bounds with ``"bad"`` lower bounds,
-    and records what it was called with. Draws one number from ``rng`` per update (a stream to check)."""
+    """``update`` moves the estimate to the observation's epoch (one Gaussian at [k]*6 after update
+    k), gates az > GATED_AZ once there is an estimate, faults for az in (BAD_AZ, GATED_AZ], refuses
+    range bounds with a negative lower bound, and records what it was called with. Draws one number
+    from ``rng`` per update (a stream to check)."""
 
     def __init__(self, fuse=()):
         super().__init__(FilterConfig(n_particles=100, fuse=tuple(fuse)), AzElModel(Site(30.6, -96.3, 100.0),

@@ -183,8 +183,9 @@ _SESSION_ATTRS = ("state", "history", "n_received", "n_rejected", "n_failed", "n
 
 def session_config_from(p: dict) -> SessionConfig:
     """SessionConfig from the node's parameters (duplicates, time jumps, custody, metrics)."""
-    return SessionConfig(duplicate_tolerance_s=p["duplicate_tolerance_s"], reset_on_time_jump_s=p["reset_on_time_jump_s"],
-                         custody=CustodyConfig(max_streak=p["custody_loss_streak"], max_gap_s=p["max_gap_s"] or math.inf),
+    custody = CustodyConfig(max_streak=p["custody_loss_streak"], max_gap_s=p["max_gap_s"] or math.inf)
+    return SessionConfig(duplicate_tolerance_s=p["duplicate_tolerance_s"],
+                         reset_on_time_jump_s=p["reset_on_time_jump_s"], custody=custody,
                          metrics_samples=p["metrics_samples"])
 
 

@@ -1,7 +1,8 @@
 """Crash-safe persistence of a filter run: state snapshots and a journal of accepted observations.
 
-Pure Python/numpy (no rclpy): :mod:`hpgm_ros.nodes.tracker` uses it when its ``state_file``
-parameter is set; ``docs/NODES.md`` ("Persistence and restarts") describes the node's policy.
+Pure Python/numpy (no rclpy): :class:`hpgm_ros.tracking.store.FileStore` uses it for the tracking
+session (the tracker's ``state_file`` parameter); ``docs/NODES.md`` ("Persistence and restarts")
+describes the policy.
 
 Two files per run
 -----------------
