@@ -23,7 +23,7 @@ from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.priors import CharacteristicBounds
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
-from hpgm_ros.tracking.custody import CustodyConfig
+from hpgm_ros.tracking.custody import CustodyConfig, CustodyState, GuardedStep, old_observation, still_reacquiring
 from hpgm_ros.tracking.persistence import PersistenceError
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 from hpgm_ros.tracking.store import FileStore
@@ -155,6 +155,22 @@ def test_far_too_old_observations_count_toward_custody_loss():
     assert [r.outcome for r in out] == ["old", "updated"]
     assert s.rejected["old"] == 1 and s.custody.resets == 1 and s.reacquiring
     assert s.state.t_s == 110.0 and s.state.n_updates == 1
+
+
+def test_custody_rules_old_observation_and_reacquiring():
+    cfg = CustodyConfig(max_streak=2, max_gap_s=10.0)
+    assert old_observation(CustodyState(), cfg, 100.0, 95.0) is None  # within max_gap_s: only "old"
+    c, msg = old_observation(CustodyState(0, 4, "before"), cfg, 100.0, 80.0)
+    assert c == CustodyState(1, 4, "before") and msg == ""
+    c, msg = old_observation(c, cfg, 100.0, 85.0)
+    assert c == CustodyState(0, 5, msg) and msg.startswith("custody lost (2 consecutive unusable")
+    c, msg = old_observation(CustodyState(7), CustodyConfig(max_streak=0, max_gap_s=10.0), 100.0, 0.0)
+    assert c.streak == 8 and msg == ""  # max_streak 0: never lost
+    lost = GuardedStep("reinitialised", FilterState(1.0, 1), None, CustodyState(0, 1), "custody", "lost")
+    assert still_reacquiring(False, lost, n_pgm2=2)
+    assert still_reacquiring(True, GuardedStep("updated", FilterState(2.0, 2), None, CustodyState()), 2)
+    assert not still_reacquiring(True, GuardedStep("updated", FilterState(3.0, 3), None, CustodyState()), 2)
+    assert still_reacquiring(True, GuardedStep("gated", FilterState(3.0, 3), None, CustodyState(1)), 2)
 
 
 def test_bounds_fused_once_at_the_first_update_or_the_next_after_they_arrive():

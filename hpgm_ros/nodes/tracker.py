@@ -83,7 +83,8 @@ from hpgm_ros.nodes.common import (
     steady_clock,
 )
 
-__all__ = ["TrackerNode", "UpdateRecord", "PARAMETERS", "filter_config_from", "ellipsoid_markers", "main"]
+__all__ = ["TrackerNode", "UpdateRecord", "PARAMETERS", "filter_config_from", "session_config_from", "ellipsoid_markers",
+           "main"]
 
 _D = FilterConfig()
 PARAMETERS = [

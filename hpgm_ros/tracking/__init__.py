@@ -1,4 +1,5 @@
-"""Tracking runtime: custody, persistence (journal, snapshots) and the tracking session.
+"""Tracking runtime: the tracking session (session.py), custody, refusal reasons, persistence
+(journal and snapshot formats in persistence.py; the Store interface in store.py).
 
 Imports only :mod:`hpgm_ros.astro`, :mod:`hpgm_ros.sensors` and :mod:`hpgm_ros.filters`.
 """
