@@ -1,0 +1,135 @@
+"""The stage refactor of the filter driver reproduces the pre-refactor numbers.
+
+``data/filter_stages_reference.json`` was written by ``python test/test_filter_stages.py --write``
+on the *pre-refactor* driver (string dispatch in ``filters/hpgm.py``, commit 41245b2): for each
+method (and the PGM-I variants, posteriors, fusion orders and the gate) a short NRHO run, 2000
+particles, the first 4 observations, seed 3.  The refactored driver must draw the same random
+numbers in the same order, so every number agrees to ``rtol=1e-9`` (not bit-level: a CPU with
+another SIMD path or BLAS may differ in the last bits; on the recording machine the runs are
+bit-identical, see the ``sha256`` entries, which are printed, not asserted).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurements import AzElModel
+
+try:
+    from hpgm_ros.scenarios.bounds import bounds_from_orbit
+except ImportError:  # the pre-refactor layout, used to record the reference
+    from hpgm_ros.analysis.experiment import bounds_from_orbit
+
+REFERENCE = Path(__file__).parent / "data" / "filter_stages_reference.json"
+N_OBS = 4
+SEED = 3
+_FAST = dict(n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)))
+
+#: name -> (FilterConfig keywords, characteristics to bound or None)
+CASES = {
+    "hpgm": (dict(method="hpgm"), None),
+    "hpgm-ekf": (dict(method="hpgm", pgm1_variant="ekf"), None),
+    "hpgm-ukf": (dict(method="hpgm", pgm1_variant="ukf"), None),
+    "hpgm-resample": (dict(method="hpgm", pgm1_posterior="resample"), None),
+    "hpgm-fuse-after": (dict(method="hpgm", fuse=("range",)), ("range",)),
+    "hpgm-fuse-before": (dict(method="hpgm", fuse=("range", "rates"), fuse_order="before"), ("range", "rates")),
+    "hpgm-gate": (dict(method="hpgm", gate_probability=0.9999), None),
+    "hpgm-gate-refuses": (dict(method="hpgm", gate_probability=0.05), None),
+    "pgm1": (dict(method="pgm1"), None),
+    "pgm1-ukf": (dict(method="pgm1", pgm1_variant="ukf", n_components=3), None),
+    "pgm2": (dict(method="pgm2"), None),
+    "pgm2-ukf": (dict(method="pgm2-ukf", ukf_alpha=0.9, ukf_kappa=0.5), None),
+    "pgm2-ukf-gate-refuses": (dict(method="pgm2-ukf", gate_probability=0.05), None),
+    "pgm2-enkf": (dict(method="pgm2-enkf", n_pgm2=1), None),
+    "kfpgm": (dict(method="kfpgm", kf_fit_observations=3, kf_poly_degree=2, kf_range_km=(9.0e4, 5.0e5)), None),
+    "kfpgm-fuse": (dict(method="kfpgm", kf_fit_observations=2, kf_poly_degree=1, fuse=("range",)), ("range",)),
+}
+
+
+def _num(v):
+    return None if v is None else float(v)
+
+
+def run_case(name: str) -> dict:
+    """Run one case; numbers per step and a summary of the final state (JSON-ready)."""
+    kw, bounded = CASES[name]
+    sc = build_scenario("nrho", seed=SEED)
+    sensor = AzElModel(sc.site, sc.model)
+    bounds = bounds_from_orbit(sc, list(bounded)) if bounded else None
+    filt = Filter(FilterConfig(**{**_FAST, **kw}), sensor, bounds)
+    st = filt.initial_state()
+    rng = np.random.default_rng(SEED)
+    steps, digest = [], hashlib.sha256()
+    for o in sc.observations[:N_OBS]:
+        st, info = filt.update(st, o, rng)
+        steps.append(dict(stage=info.stage, index=info.index, n_components=info.n_components,
+                          n_particles=info.n_particles, n_lost=info.n_lost, fused=list(info.fused),
+                          gated=info.gated, accept_rate=_num(info.accept_rate), ess=_num(info.ess),
+                          log_evidence=_num(info.log_evidence), fused_fraction=_num(info.fused_fraction),
+                          gate_d2=_num(info.gate_d2)))
+        if st.particles is not None:
+            digest.update(np.ascontiguousarray(st.particles).tobytes())
+            digest.update(np.ascontiguousarray(st.mixture.weights).tobytes())
+    out = dict(steps=steps, sha256=digest.hexdigest(), n_updates=st.n_updates,
+               characteristics_fused=st.characteristics_fused)
+    if st.particles is not None:
+        m, P = st.mixture.moment_match()
+        out.update(particle_mean=st.particles.mean(axis=0).tolist(), particle_std=st.particles.std(axis=0).tolist(),
+                   mixture_mean=m.tolist(), mixture_cov_diag=np.diag(P).tolist(),
+                   weights=sorted(st.mixture.weights.tolist()), label_counts=np.bincount(st.labels).tolist())
+    # the next draw of the generator: the same number of draws were taken
+    out["next_draw"] = float(rng.random())
+    return out
+
+
+def _close(a, b, path: str) -> None:
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        for k in a:
+            if k != "sha256":
+                _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-300), path
+    else:
+        assert a == b, path
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return json.loads(REFERENCE.read_text())
+
+
+def test_reference_covers_every_method(reference):
+    from hpgm_ros.filters.hpgm import METHODS
+    assert set(reference) == set(CASES)
+    assert {CASES[c][0]["method"] for c in CASES} == set(METHODS)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_refactored_driver_reproduces_reference(reference, name):
+    got = run_case(name)
+    if got["sha256"] != reference[name]["sha256"]:  # allowed (other CPU), the tolerance check decides
+        print(f"{name}: not bit-identical to the recording machine")
+    _close(reference[name], got, name)
+
+
+if __name__ == "__main__":  # pragma: no cover - records the reference (run on the pre-refactor driver)
+    if "--write" in sys.argv:
+        REFERENCE.parent.mkdir(exist_ok=True)
+        REFERENCE.write_text(json.dumps({n: run_case(n) for n in CASES}, indent=1) + "\n")
+    else:
+        ref = json.loads(REFERENCE.read_text())
+        for n in CASES:
+            print(n, "bit-identical" if run_case(n)["sha256"] == ref[n]["sha256"] else "DIFFERS")
