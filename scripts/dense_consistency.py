@@ -76,7 +76,7 @@ def main() -> int:
     ap.add_argument("--n-pgm2", type=int, default=2, help="PGM-II updates before PGM-I")
     ap.add_argument("--method", default="hpgm", choices=METHODS)
     ap.add_argument("--pgm1-variant", default="enkf", choices=PGM1_VARIANTS)
-    ap.add_argument("--pgm1-posterior", default=FilterConfig.pgm1_posterior, choices=PGM1_POSTERIORS,
+    ap.add_argument("--pgm1-posterior", default=FilterConfig().pgm1_posterior, choices=PGM1_POSTERIORS,
                     help="PGM-I posterior particles: transform (map each component's own) or resample")
     ap.add_argument("--seed", type=int, default=1, help="filter seed")
     ap.add_argument("--noise-seed", type=int, default=11, help="measurement noise seed")

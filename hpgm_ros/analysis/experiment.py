@@ -109,7 +109,7 @@ def bounds_from_orbit(scenario: Scenario, names: Iterable[str], margin: float = 
 def _build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
     kw = dict(overrides or {})
     pgm2_kw = kw.pop("pgm2", None)
-    names = {f.name for f in fields(FilterConfig)}
+    names = set(FilterConfig.keyword_names())
     bad = [k for k in kw if k not in names]
     if bad:
         raise ValueError(f"unknown FilterConfig fields {bad}")
@@ -327,12 +327,14 @@ def _snapshot(state, prior_cloud, truth_k, t_s: float, sensor: AzElModel, rng: n
 
 
 def _config_dict(cfg: FilterConfig) -> dict:
-    return _jsonable(cfg)
+    return _jsonable(cfg.as_flat_dict())  # the flat keys of the JSON ("pgm1_variant", ...)
 
 
 def _jsonable(v):
     if is_dataclass(v) and not isinstance(v, type):
         return {f.name: _jsonable(getattr(v, f.name)) for f in fields(v)}
+    if isinstance(v, dict):
+        return {str(k): _jsonable(a) for k, a in v.items()}
     if isinstance(v, (bool, int, str)) or v is None:
         return v
     if isinstance(v, float):

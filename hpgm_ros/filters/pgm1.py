@@ -9,7 +9,11 @@ Variants (``variant=``):
   Using mean h(X) (rather than the authors' h(mu)) keeps the innovation consistent with the
   sample covariances; the difference is second order for a compact component.
 * ``"ekf"``: linearisation at the component mean, ``H = dh/dx(mu)``, Joseph-form covariance.
-* ``"ukf"``: unscented transform of (mu, P) with 2n+1 sigma points (alpha = 1, beta = 2, kappa = 0).
+* ``"ukf"``: unscented transform of (mu, P) with 2n+1 sigma points (alpha = 1, beta = 2, kappa = 0;
+  :mod:`hpgm_ros.filters.sigma_points`).
+
+Each variant is a class (:class:`EnKF`, :class:`EKF`, :class:`UKF`) whose ``moments`` gives the
+predicted angles, innovation and cross covariances; :func:`kalman_update_gaussian` does the rest.
 
 Innovations wrap the azimuth to (-pi, pi]; predicted azimuths of a component's particles or
 sigma points are unwrapped about the azimuth of its mean before averaging.
@@ -17,6 +21,7 @@ sigma points are unwrapped about the azimuth of its mean before averaging.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,10 +29,13 @@ from hpgm_ros.filters.faults import CustodyLost
 from hpgm_ros.sensors.measurements import AzElModel, wrap_angle
 from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
 from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points
 
-__all__ = ["PGM1_VARIANTS", "pgm1_update", "kalman_update_gaussian"]
+__all__ = ["PGM1_VARIANTS", "PGM1_POSTERIORS", "PGM1Config", "EnKF", "EKF", "UKF", "VARIANTS", "kalman_variant",
+           "pgm1_update", "kalman_update_gaussian", "transform_particles"]
 
 PGM1_VARIANTS = ("enkf", "ekf", "ukf")
+PGM1_POSTERIORS = ("transform", "resample")
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -43,68 +51,123 @@ def _log_gauss2(nu: np.ndarray, S: np.ndarray) -> float:
     return float(-0.5 * y @ y - np.sum(np.log(np.diag(L))) - _LOG_2PI)
 
 
+@dataclass(frozen=True)
+class PGM1Config:
+    """Settings of the PGM-I stage (paper Algorithm 1).
+
+    Attributes
+    ----------
+    variant : Kalman-type update of each component: ``"enkf"`` (default), ``"ekf"``, ``"ukf"``
+        (the classes :class:`EnKF`, :class:`EKF`, :class:`UKF`).
+    posterior : posterior particles of H-PGM's PGM-I updates: ``"transform"`` (default; map each
+        component's own propagated particles onto its Kalman posterior, :func:`transform_particles`)
+        or ``"resample"`` (draw them afresh from the posterior mixture).  The baselines (pgm1,
+        kfpgm, pgm2-enkf) always resample (docs/ACCEPTANCE.md).
+    """
+
+    variant: str = "enkf"
+    posterior: str = "transform"
+
+    def __post_init__(self) -> None:
+        if self.variant not in PGM1_VARIANTS:
+            raise ValueError(f"pgm1_variant must be one of {PGM1_VARIANTS}, got {self.variant!r}")
+        if self.posterior not in PGM1_POSTERIORS:
+            raise ValueError(f"pgm1_posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
+
+
+@dataclass(frozen=True)
+class EKF:
+    """Linearisation at the component mean, ``H = dh/dx(mu)``; Joseph-form covariance."""
+
+    name = "ekf"
+
+    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None):
+        """(z_hat (2,), Pzz (2, 2) with R, Pxz (6, 2), H (2, 6) or None) of the predicted angles."""
+        H = sensor.jacobian(mean, meas.t_s)
+        return sensor.predict(mean, meas.t_s), H @ cov @ H.T + R, cov @ H.T, H
+
+
+def _sample_moments(pts, wm, wc, ref_az, xm, meas, sensor, R):
+    Z = _unwrap_about(sensor.predict(pts, meas.t_s), ref_az)
+    z_hat = wm @ Z
+    dz = Z - z_hat
+    dx = pts - xm
+    return z_hat, (wc[:, None] * dz).T @ dz + R, (wc[:, None] * dx).T @ dz
+
+
+@dataclass(frozen=True)
+class UKF:
+    """Unscented transform of (mu, P) with 2n+1 sigma points (:mod:`hpgm_ros.filters.sigma_points`)."""
+
+    params: UnscentedParams = UnscentedParams()
+    name = "ukf"
+
+    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None):
+        sp = sigma_points(mean, cov, self.params)
+        ref = float(sensor.predict(mean, meas.t_s)[0])
+        return (*_sample_moments(sp.points, sp.wm, sp.wc, ref, mean, meas, sensor, R), None)
+
+
+@dataclass(frozen=True)
+class EnKF:
+    """Sample cross and innovation covariances from the component's own particles (needs >= 2)."""
+
+    name = "enkf"
+
+    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None):
+        if particles is None or particles.shape[0] < 2:
+            raise ValueError("the EnKF variant needs the component's particles (>= 2)")
+        pts = np.asarray(particles, dtype=float)
+        wm = np.full(pts.shape[0], 1.0 / pts.shape[0]) if particle_weights is None else (
+            np.asarray(particle_weights, float) / np.sum(particle_weights))
+        ref = float(sensor.predict(mean, meas.t_s)[0])
+        return (*_sample_moments(pts, wm, wm, ref, wm @ pts, meas, sensor, R), None)
+
+
+#: the Kalman-type component updates by name
+VARIANTS = {"enkf": EnKF(), "ekf": EKF(), "ukf": UKF()}
+
+
+def kalman_variant(variant) -> "EnKF | EKF | UKF":
+    """The component update named ``variant`` (an instance is returned unchanged)."""
+    if isinstance(variant, (EnKF, EKF, UKF)):
+        return variant
+    try:
+        return VARIANTS[variant]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown PGM-I variant {variant!r}; choose one of {PGM1_VARIANTS}") from None
+
+
 def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasurement, sensor: AzElModel,
-                           variant: str = "ukf", particles: np.ndarray | None = None,
+                           variant="ukf", particles: np.ndarray | None = None,
                            particle_weights: np.ndarray | None = None,
-                           ukf_params: tuple[float, float, float] = (1.0, 2.0, 0.0)):
+                           ukf_params: tuple[float, float, float] | None = None):
     """Kalman-type update of one Gaussian (ECI km, km/s) with an az/el measurement.
 
     Parameters
     ----------
     mean, cov : (6,), (6, 6) prior component.
-    variant : ``"enkf"`` (needs ``particles``), ``"ekf"`` or ``"ukf"``.
+    variant : ``"enkf"`` (needs ``particles``), ``"ekf"`` or ``"ukf"``, or an :class:`EnKF`,
+        :class:`EKF`, :class:`UKF` instance.
     particles : (n, 6) the component's particles (EnKF variant).
     particle_weights : optional (n,) weights of those particles.
-    ukf_params : (alpha, beta, kappa) of the unscented transform (UKF variant).
+    ukf_params : (alpha, beta, kappa) of the unscented transform (``variant="ukf"``; default
+        (1, 2, 0)).
 
     Returns
     -------
     (mean+ (6,), cov+ (6, 6), log_likelihood float, innovation (2,) rad, Pzz (2, 2))
     """
+    upd = kalman_variant(variant)
+    if ukf_params is not None and isinstance(upd, UKF):
+        upd = UKF(UnscentedParams(*ukf_params))
     R = np.diag(meas.sigma_rad**2)
-    z_mean_h = sensor.predict(mean, meas.t_s)
-    ref = float(z_mean_h[0])
-    if variant == "ekf":
-        H = sensor.jacobian(mean, meas.t_s)
-        z_hat = z_mean_h
-        Pzz = H @ cov @ H.T + R
-        Pxz = cov @ H.T
-    elif variant in ("ukf", "enkf"):
-        if variant == "ukf":
-            n = mean.size
-            alpha, beta, kappa = ukf_params
-            lam = alpha**2 * (n + kappa) - n
-            if n + lam <= 0:
-                raise ValueError(f"UKF parameters give n + lambda = {n + lam} <= 0")
-            L = np.linalg.cholesky((n + lam) * cov)
-            pts = np.concatenate([mean[None], mean + L.T, mean - L.T])
-            wm = np.full(2 * n + 1, 1.0 / (2 * (n + lam)))
-            wc = wm.copy()
-            wm[0] = lam / (n + lam)
-            wc[0] = wm[0] + 1.0 - alpha**2 + beta
-            xm = mean
-        else:
-            if particles is None or particles.shape[0] < 2:
-                raise ValueError("the EnKF variant needs the component's particles (>= 2)")
-            pts = np.asarray(particles, dtype=float)
-            wm = np.full(pts.shape[0], 1.0 / pts.shape[0]) if particle_weights is None else (
-                np.asarray(particle_weights, float) / np.sum(particle_weights))
-            wc = wm
-            xm = wm @ pts
-        Z = _unwrap_about(sensor.predict(pts, meas.t_s), ref)
-        z_hat = wm @ Z
-        dz = Z - z_hat
-        dx = pts - xm
-        Pzz = (wc[:, None] * dz).T @ dz + R
-        Pxz = (wc[:, None] * dx).T @ dz
-    else:
-        raise ValueError(f"unknown PGM-I variant {variant!r}; choose one of {PGM1_VARIANTS}")
+    z_hat, Pzz, Pxz, H = upd.moments(mean, cov, meas, sensor, R, particles, particle_weights)
     Pzz = 0.5 * (Pzz + Pzz.T)
     nu = sensor.residual(meas.z, z_hat)
     K = np.linalg.solve(Pzz, Pxz.T).T
     mean_post = mean + K @ nu
-    if variant == "ekf":
-        H = sensor.jacobian(mean, meas.t_s)
+    if H is not None:
         I_KH = np.eye(mean.size) - K @ H
         cov_post = I_KH @ cov @ I_KH.T + K @ R @ K.T
     else:
@@ -113,7 +176,7 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
     return mean_post, cov_post, _log_gauss2(nu, Pzz), nu, Pzz
 
 
-def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AzElModel, *, variant: str = "enkf",
+def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AzElModel, *, variant="enkf",
                 particles: np.ndarray | None = None, labels: np.ndarray | None = None,
                 particle_weights: np.ndarray | None = None) -> tuple[GaussianMixture, np.ndarray]:
     """Update every component of ``prior`` (Eq. 11) and the weights (Eq. 10a).
@@ -121,29 +184,28 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AzElMod
     Parameters
     ----------
     prior : prior mixture (ECI km, km/s).
-    variant : ``"enkf"`` | ``"ekf"`` | ``"ukf"``.
+    variant : ``"enkf"`` | ``"ekf"`` | ``"ukf"`` or an :class:`EnKF` / :class:`EKF` / :class:`UKF`.
     particles, labels : (N, 6) propagated particles and their component index (EnKF variant).
 
     Returns
     -------
     (posterior mixture, log likelihoods l_i (K,)).
     """
-    if variant not in PGM1_VARIANTS:
-        raise ValueError(f"unknown PGM-I variant {variant!r}; choose one of {PGM1_VARIANTS}")
+    upd = kalman_variant(variant)
     K = prior.n_components
     means = np.empty((K, prior.dim))
     covs = np.empty((K, prior.dim, prior.dim))
     log_l = np.empty(K)
     for i in range(K):
         pts = pw = None
-        if variant == "enkf":
+        if isinstance(upd, EnKF):
             if particles is None or labels is None:
                 raise ValueError("the EnKF variant needs particles and labels")
             sel = labels == i
             pts = particles[sel]
             pw = None if particle_weights is None else particle_weights[sel]
         means[i], covs[i], log_l[i], _, _ = kalman_update_gaussian(prior.means[i], prior.covs[i], meas, sensor,
-                                                                     variant, pts, pw)
+                                                                     upd, pts, pw)
     with np.errstate(divide="ignore"):
         log_w = np.log(prior.weights) + log_l  # a zero prior weight stays zero
     if not np.any(np.isfinite(log_w)):
@@ -152,3 +214,41 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AzElMod
     covs = regularize_covariance(covs)
     post = GaussianMixture.from_components(w / w.sum(), means, covs, regularize=True)
     return post, log_l
+
+
+def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles: np.ndarray,
+                        labels: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior particles of a PGM-I update by mapping each component's own particles.
+
+    Component i's particles ``x`` (ECI km, km/s; ``labels == i``) are moved by the affine map
+    ``y = mu+ + L+ L^-1 (x - mu)`` (``L``, ``L+`` Cholesky factors of the prior and posterior
+    covariances ``P``, ``P+``), which takes (mu, P) to (mu+, P+) and keeps every other feature
+    of the cloud (its curvature along the range, its tails): a square-root ensemble update.
+    Component counts follow the posterior weights (one multinomial draw of ``n``); a
+    component keeps a random subset (without replacement) of its mapped particles and is topped
+    up with draws from its posterior Gaussian only when it needs more than it has.
+
+    Redrawing all ``n`` particles from the posterior Gaussians instead (``pgm1_posterior =
+    "resample"``) throws the non-Gaussian shape away at every update; while the estimate is
+    still ~1e5 km long along the line of sight that error compounds over many closely spaced
+    updates into a collapsed, wrong estimate (``scripts/dense_consistency.py``).
+
+    Returns
+    -------
+    (n, 6) particles, (n,) int component labels.
+    """
+    counts = rng.multinomial(n, post.weights)
+    out_x, out_l = [], []
+    for i, c in enumerate(counts):
+        if c == 0:
+            continue
+        X = particles[labels == i]
+        Y = np.linalg.solve(prior.chol[i], (X - prior.means[i]).T).T @ post.chol[i].T + post.means[i]
+        if c <= Y.shape[0]:
+            Y = Y[rng.choice(Y.shape[0], size=c, replace=False)]
+        else:
+            extra = post.means[i] + rng.standard_normal((c - Y.shape[0], post.dim)) @ post.chol[i].T
+            Y = np.concatenate([Y, extra])
+        out_x.append(Y)
+        out_l.append(np.full(c, i, dtype=np.intp))
+    return np.concatenate(out_x), np.concatenate(out_l)

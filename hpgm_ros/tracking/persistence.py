@@ -96,12 +96,13 @@ def _canonical(obj: Any) -> Any:
 def config_fingerprint(config: FilterConfig, sensor: AzElModel) -> str:
     """SHA-256 (hex) of everything that gives a saved estimate its meaning.
 
-    Covers every :class:`FilterConfig` field (nested PGM-II/MCMC settings included), the site
+    Covers every :class:`FilterConfig` setting in its flat layout (:meth:`FilterConfig.as_flat_dict`,
+    nested PGM-II/MCMC settings included; stable across the nesting of the settings), the site
     (deg, deg, m), the frame model (epoch, tilt, phase, node, constants) and the sensor's default
     sigma (rad), plus :data:`FORMAT_VERSION`. Not covered: the node's ``seed`` (a resumed run
     continues the saved random stream) and the runtime parameters (delays, markers, ...).
     """
-    payload = {"format": FORMAT_VERSION, "filter": asdict(config), "site": sensor.site.as_dict(),
+    payload = {"format": FORMAT_VERSION, "filter": config.as_flat_dict(), "site": sensor.site.as_dict(),
                "frame": sensor.model.as_dict(), "sensor_sigma_rad": sensor.sigma_rad}
     text = json.dumps(_canonical(payload), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()

@@ -1,0 +1,411 @@
+"""The stages of the filter driver: one class per update variant, a method is a schedule of them.
+
+A *stage* turns the estimate before an observation into the estimate after it::
+
+    stage.update(state, measurement, rng, ctx) -> (FilterState, StepInfo)
+
+(:class:`Stage`).  Each stage is a frozen dataclass holding its own settings:
+
+=====================  =========  ==============================================================
+class                  ``name``   what it does
+=====================  =========  ==============================================================
+:class:`PGM2Stage`     pgm2       extended PGM-II (paper Algorithm 2, section 4): from the uniform
+                                  prior box, or from the clustered propagated particles
+:class:`PGM1Stage`     pgm1/enkf  PGM-I (Algorithm 1) with an EnKF, EKF or UKF component update
+                                  (:mod:`hpgm_ros.filters.pgm1`); ``enkf`` = one component
+:class:`UKFStage`      ukf        one Gaussian, sigma points propagated through the CR3BP (the
+                                  PGM-II + UKF baseline)
+:class:`KFBufferStage` kf-buffer  KF-PGM: holds an observation until the IOD has enough of them
+:class:`KFIODStage`    kf-iod     KF-PGM's kinematic-fit IOD (:mod:`hpgm_ros.filters.kfpgm`)
+=====================  =========  ==============================================================
+
+What every stage shares (particle count, clustering, the prior box, propagator tolerances, the
+innovation gate) is in :class:`EnsembleSettings`; what changes per update (index, sensor, the
+characteristic bounds to fuse at this update) is in :class:`StepContext`.  The stages draw from
+``rng`` in exactly the order the string-dispatch driver did before them (test_filter_stages pins
+the numbers), so a seeded run is reproducible across the refactor.
+
+Characteristic bounds (``ctx.bounds``, already restricted to the names to fuse; None = fuse
+nothing now): PGM-II fuses them inside its update (``fuse_order``); PGM-I and the UKF fuse them
+into their posterior ensemble (:func:`fuse_characteristics`); the KF-PGM stages leave them for
+the first PGM-I update.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import numpy as np
+from scipy.special import logsumexp
+
+from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.filters.clustering import cluster_particles
+from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost
+from hpgm_ros.filters.gating import gate_threshold, innovation_test
+from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm1 import UKF, EnKF, kalman_update_gaussian, kalman_variant, pgm1_update, transform_particles
+from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
+from hpgm_ros.filters.priors import CharacteristicBounds, UniformBox
+from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
+
+__all__ = [
+    "FilterState", "StepInfo", "EnsembleSettings", "StepContext", "Stage", "Schedule",
+    "PGM2Stage", "PGM1Stage", "UKFStage", "KFBufferStage", "KFIODStage",
+    "propagate_particles", "gate_refusal", "fuse_characteristics",
+]
+
+
+@dataclass(frozen=True)
+class FilterState:
+    """The estimate at epoch ``t_s`` (ECI km, km/s).
+
+    ``particles`` (N, 6) and ``mixture`` describe the posterior after ``n_updates`` updates;
+    for the ``ukf`` stage ``mixture`` holds one component and ``particles`` are draws from it.
+    ``pending`` buffers the first observations of KF-PGM before its IOD.
+    """
+
+    t_s: float | None = None
+    n_updates: int = 0
+    particles: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    mixture: GaussianMixture | None = None
+    characteristics_fused: bool = False
+    pending: tuple = ()
+
+    @property
+    def has_estimate(self) -> bool:
+        return self.mixture is not None
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """Diagnostics of one update."""
+
+    t_s: float
+    index: int
+    stage: str
+    n_components: int
+    runtime_s: float
+    accept_rate: float | None = None
+    ess: float | None = None
+    log_evidence: float | None = None
+    n_particles: int = 0
+    n_lost: int = 0
+    fused: tuple[str, ...] = ()
+    fused_fraction: float | None = None
+    #: smallest squared Mahalanobis distance of the innovation over the predicted components
+    #: (PGM-I, UKF and EnKF stages; None where no predicted mixture exists, e.g. PGM-II)
+    gate_d2: float | None = None
+    #: True when the gate refused the observation: the returned state is the input state
+    gated: bool = False
+
+
+@dataclass(frozen=True)
+class EnsembleSettings:
+    """What the particle stages share (from :class:`~hpgm_ros.filters.hpgm.FilterConfig`).
+
+    Attributes
+    ----------
+    n_particles : particles propagated between updates.
+    n_components : components of the prior mixture from clustering propagated particles.
+    min_points : smallest cluster allowed by the clustering rule.
+    prior_box : the uniform prior (ECI km, km/s) of the first update.
+    rtol, atol : propagator tolerances (nondimensional states).
+    gate_probability : innovation gate (0 = none; :mod:`hpgm_ros.filters.gating`).
+    fuse_components : clusters per component when fusing characteristic bounds.
+    """
+
+    n_particles: int
+    n_components: int
+    min_points: int
+    prior_box: UniformBox
+    rtol: float
+    atol: float
+    gate_probability: float = 0.0
+    fuse_components: int = 6
+
+    def cluster(self, particles: np.ndarray, rng: np.random.Generator, n_components: int | None = None):
+        return cluster_particles(particles, rng, n_components=n_components or self.n_components,
+                                 min_points=self.min_points)
+
+
+@dataclass(frozen=True)
+class StepContext:
+    """One update's context: its 1-based ``index``, the sensor, the shared settings and the
+    characteristic bounds to fuse now (``bounds``, restricted to the names to fuse; None = none)."""
+
+    index: int
+    sensor: AzElModel
+    ensemble: EnsembleSettings
+    bounds: CharacteristicBounds | None = None
+
+
+class Stage(Protocol):
+    """One update variant; ``name`` is what :attr:`StepInfo.stage` reports."""
+
+    name: str
+
+    def update(self, state: FilterState, measurement: AnglesMeasurement, rng: np.random.Generator,
+               ctx: StepContext) -> tuple[FilterState, StepInfo]:
+        """The estimate after ``measurement``; ``StepInfo.runtime_s`` is left to the driver."""
+        ...
+
+
+# ------------------------------------------------------------------------------ shared steps
+def propagate_particles(state: FilterState, t_s: float, ctx: StepContext) -> tuple[np.ndarray | None, int]:
+    """The state's particles propagated to ``t_s`` (ECI) and the number lost on the way.
+
+    None before the first update (the prior lives at the first epoch); the particles unchanged at
+    the same epoch.  Raises :class:`CustodyLost` when fewer than ``2 min_points`` survive.
+    """
+    particles = state.particles
+    if particles is None or t_s == state.t_s:
+        return particles, 0
+    ens = ctx.ensemble
+    prop = propagate_eci(particles, state.t_s, t_s, ctx.sensor.model, rtol=ens.rtol, atol=ens.atol)
+    n_lost = int(np.count_nonzero(~prop.ok))
+    particles = prop.states_eci[prop.ok]
+    if particles.shape[0] < 2 * ens.min_points:
+        raise CustodyLost(f"only {particles.shape[0]} particles survived propagation")
+    return particles, n_lost
+
+
+def gate_refusal(state: FilterState, t_s: float, ctx: StepContext, stage: str, d2: float,
+                 n_lost: int) -> tuple[FilterState, StepInfo] | None:
+    """``(state, info)`` refusing the observation when the gate is on and d2 exceeds it; else None."""
+    p = ctx.ensemble.gate_probability
+    if p <= 0.0 or (math.isfinite(d2) and d2 <= gate_threshold(p)):
+        return None
+    n_comp = state.mixture.n_components if state.mixture is not None else 0
+    return state, StepInfo(t_s, ctx.index, stage, n_comp, 0.0, n_lost=n_lost, gate_d2=d2, gated=True)
+
+
+def fuse_characteristics(state: FilterState, bounds: CharacteristicBounds, sensor: AzElModel,
+                         ensemble: EnsembleSettings, rng: np.random.Generator) -> tuple[FilterState, float]:
+    """Fuse uniform characteristic bounds into the posterior ensemble (Eqs. 24-25).
+
+    Each posterior component's particles are tested against I_F; the component likelihood
+    is the fraction inside (Eq. 25), the weights are multiplied by it, and the particles
+    inside are re-clustered per component.  Returns the new state and the overall fraction
+    of particles inside.
+    """
+    if state.particles is None or state.labels is None:
+        raise ValueError("no posterior ensemble to fuse characteristics into")
+    inside = bounds.indicator(state.particles, state.t_s, sensor.site, sensor.model)
+    frac_total = float(inside.mean())
+    if not inside.any():
+        raise BoundsInconsistent("no particle satisfies the characteristic bounds: refusing to fuse them")
+    weights, means, covs, parts = [], [], [], []
+    old_w = state.mixture.weights
+    for i in np.unique(state.labels):
+        sel = state.labels == i
+        keep = sel & inside
+        if np.count_nonzero(keep) < ensemble.min_points:
+            continue
+        frac_i = np.count_nonzero(keep) / np.count_nonzero(sel)
+        w_i = (old_w[i] if i < old_w.size else 0.0) * frac_i
+        cr = cluster_particles(state.particles[keep], rng, n_components=ensemble.fuse_components,
+                               min_points=ensemble.min_points)
+        weights.append(w_i * cr.mixture.weights)
+        means.append(cr.mixture.means)
+        covs.append(cr.mixture.covs)
+        parts.append((w_i, state.particles[keep], cr.labels))
+    if not weights:
+        raise BoundsInconsistent("too few particles inside the characteristic bounds to fuse them")
+    post = GaussianMixture.from_components(np.concatenate(weights), np.concatenate(means), np.concatenate(covs),
+                                           regularize=True)
+    w = np.array([p[0] for p in parts])
+    counts = rng.multinomial(ensemble.n_particles, w / w.sum())
+    new_p, new_l, off = [], [], 0
+    for (wi, A, lab), c in zip(parts, counts):
+        if c:
+            idx = rng.choice(A.shape[0], size=c, replace=c > A.shape[0])
+            new_p.append(A[idx])
+            new_l.append(lab[idx] + off)
+        off += int(lab.max()) + 1
+    new = replace(state, particles=np.concatenate(new_p), labels=np.concatenate(new_l), mixture=post,
+                  characteristics_fused=True)
+    return new, frac_total
+
+
+def _fuse_after(new: FilterState, info: StepInfo, rng: np.random.Generator,
+                ctx: StepContext) -> tuple[FilterState, StepInfo]:
+    """Fuse ``ctx.bounds`` (if any) into a posterior ensemble, after the angles."""
+    if ctx.bounds is None:
+        return new, info
+    new, frac = fuse_characteristics(new, ctx.bounds, ctx.sensor, ctx.ensemble, rng)
+    return new, replace(info, fused=ctx.bounds.names, fused_fraction=frac, n_components=new.mixture.n_components)
+
+
+# ------------------------------------------------------------------------------------ stages
+@dataclass(frozen=True)
+class PGM2Stage:
+    """Extended PGM-II: from the prior box at the first update, else from the clustered
+    propagated particles; fuses ``ctx.bounds`` inside the update (``fuse_order`` "after":
+    angles then bounds; "before": bounds then angles)."""
+
+    config: PGM2Config = field(default_factory=PGM2Config)
+    fuse_order: str = "after"
+    name = "pgm2"
+
+    def update(self, state, measurement, rng, ctx):
+        meas, ens, bounds = measurement, ctx.ensemble, ctx.bounds
+        particles, n_lost = propagate_particles(state, meas.t_s, ctx)
+        prior = ens.prior_box if particles is None else ens.cluster(particles, rng).mixture
+        indicator = None
+        if bounds is not None:
+            site, model, t_s = ctx.sensor.site, ctx.sensor.model, meas.t_s
+            indicator = lambda x: bounds.indicator(x, t_s, site, model)  # noqa: E731
+        res = pgm2_update(prior, meas, ctx.sensor, ens.n_particles, rng, self.config, indicator=indicator,
+                          order=self.fuse_order)
+        new = FilterState(meas.t_s, ctx.index, res.particles, res.labels, res.posterior,
+                          state.characteristics_fused or bounds is not None)
+        info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0,
+                        accept_rate=res.acceptance_rate, ess=res.ess, log_evidence=res.log_evidence,
+                        n_particles=int(new.particles.shape[0]), n_lost=n_lost,
+                        fused=bounds.names if bounds is not None else (),
+                        fused_fraction=res.indicator_fraction if bounds is not None else None)
+        return new, info
+
+
+@dataclass(frozen=True)
+class PGM1Stage:
+    """PGM-I: cluster the propagated particles (the prior box sampled at a first update), gate the
+    innovation, update every component with ``variant`` (:class:`~hpgm_ros.filters.pgm1.EnKF`,
+    ``EKF``, ``UKF``), then map (``posterior="transform"``) or redraw (``"resample"``) the
+    particles.  ``n_components`` overrides the shared clustering (1: the pgm2-enkf baseline)."""
+
+    variant: object = field(default_factory=EnKF)
+    posterior: str = "resample"
+    n_components: int | None = None
+    name: str = "pgm1"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "variant", kalman_variant(self.variant))
+        if self.posterior not in ("transform", "resample"):
+            raise ValueError(f"pgm1_posterior must be 'transform' or 'resample', got {self.posterior!r}")
+
+    def update(self, state, measurement, rng, ctx):
+        meas, ens, sensor = measurement, ctx.ensemble, ctx.sensor
+        particles, n_lost = propagate_particles(state, meas.t_s, ctx)
+        if particles is None:  # pure PGM-I: cluster the uniform prior box (Fig. 12a)
+            particles = ens.prior_box.sample(ens.n_particles, rng)
+        cr = ens.cluster(particles, rng, self.n_components)
+        gate_d2 = None
+        if state.particles is not None:  # a predicted mixture exists: innovation gate
+            gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, sensor, particles, cr.labels)
+            refused = gate_refusal(state, meas.t_s, ctx, self.name, gate.d2_min, n_lost)
+            if refused is not None:
+                return refused
+            gate_d2 = gate.d2_min
+        post, log_l = pgm1_update(cr.mixture, meas, sensor, variant=self.variant, particles=particles,
+                                  labels=cr.labels)
+        if self.posterior == "transform":
+            new_particles, labels = transform_particles(cr.mixture, post, particles, cr.labels,
+                                                        ens.n_particles, rng)
+        else:
+            new_particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
+        with np.errstate(divide="ignore"):
+            log_ev = float(logsumexp(np.log(cr.mixture.weights) + log_l))
+        new = FilterState(meas.t_s, ctx.index, new_particles, labels, post, state.characteristics_fused)
+        info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0, log_evidence=log_ev,
+                        n_particles=int(new.particles.shape[0]), n_lost=n_lost, gate_d2=gate_d2)
+        return _fuse_after(new, info, rng, ctx)
+
+
+def ukf_predict(mean: np.ndarray, cov: np.ndarray, t0_s: float, t1_s: float, ctx: StepContext,
+                params: UnscentedParams) -> tuple[np.ndarray, np.ndarray, int]:
+    """Sigma points of N(mean, cov) (ECI km, km/s) propagated from ``t0_s`` to ``t1_s`` through the
+    CR3BP: predicted mean (6,), covariance (6, 6) and the number of points that hit a body."""
+    sp = sigma_points(mean, cov, params)
+    prop = propagate_eci(sp.points, t0_s, t1_s, ctx.sensor.model, rtol=ctx.ensemble.rtol, atol=ctx.ensemble.atol)
+    # A sigma point that hits the Earth or the Moon keeps its last state (the propagator stops
+    # it there); the count is reported as StepInfo.n_lost: the single Gaussian of this baseline
+    # is then far too wide to be trusted, which is the paper's point about PGM-II + UKF.
+    m, P = weighted_moments(prop.states_eci, sp.wm, sp.wc)
+    return m, 0.5 * (P + P.T), int(np.count_nonzero(~prop.ok))
+
+
+@dataclass(frozen=True)
+class UKFStage:
+    """One Gaussian (the moment-matched estimate) tracked by a UKF whose sigma points are propagated
+    through the CR3BP; particles are drawn from the posterior Gaussian for the record."""
+
+    params: UnscentedParams = field(default_factory=UnscentedParams)
+    name = "ukf"
+
+    def update(self, state, measurement, rng, ctx):
+        meas = measurement
+        if state.mixture is None:
+            raise RuntimeError("the UKF stage needs a previous estimate")
+        mean, cov = state.mixture.moment_match()
+        mean_p, cov_p, n_lost = ukf_predict(mean, cov, state.t_s, meas.t_s, ctx, self.params)
+        m_post, P_post, log_l, nu, Pzz = kalman_update_gaussian(mean_p, cov_p, meas, ctx.sensor, UKF(self.params))
+        d2 = float(nu @ np.linalg.solve(Pzz, nu))
+        refused = gate_refusal(state, meas.t_s, ctx, self.name, d2, n_lost)
+        if refused is not None:
+            return refused
+        post = GaussianMixture.from_components([1.0], m_post[None], P_post[None], regularize=True)
+        new_particles, labels = post.sample(ctx.ensemble.n_particles, rng, return_labels=True)
+        new = FilterState(meas.t_s, ctx.index, new_particles, labels, post, state.characteristics_fused)
+        info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0, log_evidence=log_l,
+                        n_particles=int(new.particles.shape[0]), n_lost=n_lost, gate_d2=d2)
+        return _fuse_after(new, info, rng, ctx)
+
+
+@dataclass(frozen=True)
+class KFBufferStage:
+    """KF-PGM before its IOD: the observation is kept (``FilterState.pending``), no estimate yet."""
+
+    config: KFPGMConfig = field(default_factory=KFPGMConfig)
+    name = "kf-buffer"
+
+    def update(self, state, measurement, rng, ctx):
+        new = replace(state, n_updates=ctx.index, pending=state.pending + (measurement,), t_s=measurement.t_s)
+        return new, StepInfo(measurement.t_s, ctx.index, self.name, 0, 0.0)
+
+
+@dataclass(frozen=True)
+class KFIODStage:
+    """KF-PGM's kinematic-fit IOD through the buffered observations and this one, clustered into the
+    first mixture.  Characteristic bounds are left for the next (PGM-I) update."""
+
+    config: KFPGMConfig = field(default_factory=KFPGMConfig)
+    name = "kf-iod"
+
+    def update(self, state, measurement, rng, ctx):
+        meas, ens = measurement, ctx.ensemble
+        particles = kinematic_fit_iod(state.pending + (meas,), ctx.sensor, ens.n_particles, rng,
+                                      self.config.poly_degree, self.config.range_km)
+        cr = ens.cluster(particles, rng)
+        new = FilterState(meas.t_s, ctx.index, particles, cr.labels, cr.mixture, state.characteristics_fused, ())
+        return new, StepInfo(meas.t_s, ctx.index, self.name, cr.mixture.n_components, 0.0,
+                             n_particles=particles.shape[0])
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """A method as a sequence of stages: ``phases`` = ((count, stage), ...), ``count`` updates of
+    each in turn; the last phase's count is None (it runs for ever)."""
+
+    phases: tuple[tuple[int | None, Stage], ...]
+
+    def __post_init__(self) -> None:
+        if not self.phases or self.phases[-1][0] is not None:
+            raise ValueError("a schedule needs phases and its last phase must be open-ended (count None)")
+        if any(c is None or c < 1 for c, _ in self.phases[:-1]):
+            raise ValueError("every phase but the last needs a count >= 1")
+
+    def stage(self, k: int) -> Stage:
+        """The stage of the k-th update (1-based)."""
+        if k < 1:
+            raise ValueError(f"updates are numbered from 1, got {k}")
+        for count, stage in self.phases:
+            if count is None or k <= count:
+                return stage
+            k -= count
+        raise AssertionError("unreachable: the last phase is open-ended")  # pragma: no cover
