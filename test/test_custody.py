@@ -15,7 +15,7 @@ from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
 from hpgm_ros.filters.pgm1 import pgm1_update
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.filters.priors import CharacteristicBounds
+from hpgm_ros.filters.priors import UniformCharacteristics
 from hpgm_ros.scenarios.paper import build_scenario
 
 GATE_P = 0.9999
@@ -193,7 +193,7 @@ def test_bounds_no_particle_satisfies_are_refused_and_the_angles_fused(nrho):
     """All particles outside the characteristic bounds: BoundsInconsistent, the bounds are refused
     and the observation fused without them (the estimate is not lost to wrong bounds)."""
     sc, sensor = nrho
-    wrong = CharacteristicBounds({"range": (1.0, 2.0)})  # 1-2 km from the site: nothing up there
+    wrong = UniformCharacteristics({"range": (1.0, 2.0)})  # 1-2 km from the site: nothing up there
     f = Filter(FilterConfig(n_particles=800, fuse=("range",)), sensor)
     st = f.initial_state()
     with pytest.raises(BoundsInconsistent):
@@ -212,7 +212,7 @@ def test_late_bounds_no_particle_satisfies_are_refused_at_a_pgm1_update(nrho, tr
     sc, sensor = nrho
     _, st = tracked
     f = Filter(FilterConfig(n_particles=2000, gate_probability=GATE_P, fuse=("range",)), sensor)
-    wrong = CharacteristicBounds({"range": (1.0, 2.0)})
+    wrong = UniformCharacteristics({"range": (1.0, 2.0)})
     step = guarded_update(f, st, _m(sc.observations[3]), np.random.default_rng(0), bounds=wrong)
     assert step.outcome == "updated" and step.info.stage == "pgm1" and "characteristic bounds" in step.bounds_refused
     assert not step.state.characteristics_fused and step.state.n_updates == st.n_updates + 1

@@ -8,7 +8,7 @@ import pytest
 from hpgm_ros.cli import main
 from hpgm_ros.analysis import experiment
 from hpgm_ros.analysis.experiment import STEP_KEYS, bounds_from_orbit, run_experiment
-from hpgm_ros.sensors.measurements import characteristic
+from hpgm_ros.sensors.characteristics import characteristic
 from hpgm_ros.scenarios.paper import build_scenario
 
 SMALL = dict(max_observations=3, metric_samples=1000)

@@ -4,7 +4,7 @@ import pytest
 
 from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig, kinematic_fit_iod
 from hpgm_ros.sensors.measurements import AzElModel
-from hpgm_ros.filters.priors import CharacteristicBounds
+from hpgm_ros.filters.priors import UniformCharacteristics
 from hpgm_ros.scenarios.paper import build_scenario
 
 CHI2_6_999 = 22.46
@@ -68,10 +68,10 @@ def test_short_hpgm_slice_is_consistent_and_deterministic(nrho):
 def test_characteristics_fused_once_after_first_update(nrho):
     sc, sensor = nrho
     t1 = sc.observations[0].t_s
-    from hpgm_ros.sensors.measurements import characteristic
+    from hpgm_ros.sensors.characteristics import characteristic
 
     rho = float(characteristic("range", sc.truth_eci(t1), t1, sc.site, sc.model))
-    bounds = CharacteristicBounds({"range": (rho - 50000.0, rho + 50000.0)})
+    bounds = UniformCharacteristics({"range": (rho - 50000.0, rho + 50000.0)})
     cfg = FilterConfig(n_particles=3000, fuse=("range",))
     st1, infos1 = _run(sc, sensor, cfg, 1, seed=4, bounds=bounds)
     # the bounds were applied: every particle at t1 is inside, and only a fraction of the pencil was

@@ -16,12 +16,11 @@ from hpgm_ros.astro.frames import (
     site_ecef_km,
     synodic_to_eci,
 )
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS, characteristic
 from hpgm_ros.sensors.measurements import (
-    CHARACTERISTICS,
     AzElModel,
     angular_rates,
     azel_from_enu,
-    characteristic,
     wrap_angle,
 )
 
@@ -232,8 +231,7 @@ def test_characteristics_registry_and_shapes():
         assert value.shape == ((5,) if info.columns == 1 else (5, info.columns))
         single = characteristic(name, x[0], 100.0, COLLEGE_STATION, FrameModel())
         assert single.shape == (() if info.columns == 1 else (info.columns,))
-        unit, columns, frame = info
-        assert isinstance(unit, str) and isinstance(frame, str) and columns == info.columns
+        assert isinstance(info.unit, str) and info.frame in ("site", "synodic") and info.size == info.columns
     assert CHARACTERISTICS["range"].unit == "km" and CHARACTERISTICS["rates"].columns == 2
     with pytest.raises(ValueError):
         characteristic("speed", x, 0.0, COLLEGE_STATION, FrameModel())

@@ -97,7 +97,7 @@ def test_resume_is_bit_identical(nrho, reference, cut, tmp_path):
 
 
 def test_resume_keeps_fused_characteristics(nrho, tmp_path):
-    from hpgm_ros.analysis.experiment import bounds_from_orbit
+    from hpgm_ros.scenarios.bounds import bounds_from_orbit
 
     sc, sensor, meas = nrho
     bounds = bounds_from_orbit(sc, ("range",))
@@ -873,7 +873,7 @@ def test_processed_ids_round_trip(reference):
 
 
 def _bounds_msg(sc):
-    from hpgm_ros.analysis.experiment import bounds_from_orbit
+    from hpgm_ros.scenarios.bounds import bounds_from_orbit
     from hpgm_ros.msg import CharacteristicBound, CharacteristicBounds, encode_characteristic_bounds
 
     b = bounds_from_orbit(sc, ("range",))

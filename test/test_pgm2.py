@@ -12,7 +12,7 @@ from hpgm_ros.filters.mcmc import effective_sample_size, run_chains
 from hpgm_ros.filters.pgm1 import kalman_update_gaussian
 from hpgm_ros.filters.pgm2 import PGM2Config, angles_log_likelihood, pgm2_update, sample_component_posterior
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.filters.priors import PAPER_PRIOR, CharacteristicBounds
+from hpgm_ros.filters.priors import PAPER_PRIOR, UniformCharacteristics
 
 SENSOR = AzElModel()
 T_S = 3600.0
@@ -99,7 +99,7 @@ def test_indicator_fraction_and_either_order_agree():
     rng = np.random.default_rng(5)
     meas = _meas()
     rho_true = float(np.linalg.norm(TRUTH[:3] - SENSOR.site_eci(T_S)))
-    bounds = CharacteristicBounds({"range": (rho_true - 100000.0, rho_true + 100000.0)})
+    bounds = UniformCharacteristics({"range": (rho_true - 100000.0, rho_true + 100000.0)})
     ind = lambda x: bounds.indicator(x, T_S, SENSOR.site, SENSOR.model)  # noqa: E731
     after = sample_component_posterior(PAPER_PRIOR, meas, SENSOR, 20000, rng, indicator=ind, order="after")
     # closed form for the box: fraction of a rho^2 law on [0, rho_max] inside [a, b]

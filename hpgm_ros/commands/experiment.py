@@ -17,7 +17,7 @@ import sys
 
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
 from hpgm_ros.filters.hpgm import METHODS
-from hpgm_ros.sensors.measurements import CHARACTERISTICS
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES
 
 

@@ -40,7 +40,7 @@ import numpy as np
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1_VARIANTS, PGM1Config, kalman_variant, transform_particles
 from hpgm_ros.filters.pgm2 import PGM2Config
-from hpgm_ros.filters.priors import CharacteristicBounds, UniformBox
+from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.sigma_points import UnscentedParams
 from hpgm_ros.filters.stages import (
     EnsembleSettings,
@@ -55,7 +55,7 @@ from hpgm_ros.filters.stages import (
     UKFStage,
     fuse_characteristics,
 )
-from hpgm_ros.sensors.measurements import CHARACTERISTICS
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
 
@@ -257,7 +257,7 @@ class Filter:
     bounds : optional characteristic bounds; the names in ``config.fuse`` are used.
     """
 
-    def __init__(self, config: FilterConfig, sensor: AzElModel, bounds: CharacteristicBounds | None = None):
+    def __init__(self, config: FilterConfig, sensor: AzElModel, bounds: UniformCharacteristics | None = None):
         self.config = config
         self.sensor = sensor
         self.bounds = bounds
@@ -271,7 +271,7 @@ class Filter:
         return FilterState()
 
     def update(self, state: FilterState, observation, rng: np.random.Generator,
-               bounds: CharacteristicBounds | None = None, *,
+               bounds: UniformCharacteristics | None = None, *,
                use_bounds: bool = True) -> tuple[FilterState, StepInfo]:
         """Propagate the estimate to the observation epoch and update it.
 
@@ -306,7 +306,7 @@ class Filter:
         return new, replace(info, runtime_s=time.perf_counter() - t_start)
 
     # ------------------------------------------------------------------------------------
-    def fuse_characteristics(self, state: FilterState, bounds: CharacteristicBounds,
+    def fuse_characteristics(self, state: FilterState, bounds: UniformCharacteristics,
                              rng: np.random.Generator) -> tuple[FilterState, float]:
         """Fuse uniform characteristic bounds into the posterior ensemble (Eqs. 24-25).
 

@@ -2,22 +2,21 @@
 
 * :class:`UniformBox` is the paper's "new cislunar IOD" (section 4.2): positions uniform in
   +-550000 km and velocities in +-100 km/s per ECI axis.
-* :class:`CharacteristicBounds` is a multivariate uniform ``p(Theta | x)`` on Table-1
-  characteristics (range, angular rates, orbit energy, Jacobi constant): its likelihood is the
-  indicator I_F(x) of Eq. 24, and a component's likelihood is the fraction of its samples inside
-  (Eq. 25).
+* :class:`UniformCharacteristics` (defined in :mod:`hpgm_ros.sensors.characteristics`, beside
+  the registry of the quantities, and re-exported here) is a multivariate uniform ``p(Theta | x)``
+  on Table-1 characteristics (range, angular rates, orbit energy, Jacobi constant): its
+  likelihood is the indicator I_F(x) of Eq. 24, and a component's likelihood is the fraction of
+  its samples inside (Eq. 25).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
-from hpgm_ros.astro.frames import FrameModel, Site
-from hpgm_ros.sensors.measurements import CHARACTERISTICS, characteristic
+from hpgm_ros.sensors.characteristics import UniformCharacteristics
 
-__all__ = ["UniformBox", "CharacteristicBounds", "PAPER_PRIOR"]
+__all__ = ["UniformBox", "UniformCharacteristics", "PAPER_PRIOR"]
 
 
 @dataclass(frozen=True)
@@ -79,61 +78,3 @@ class UniformBox:
 
 #: The uniform prior of the paper's section 5 (+-550000 km, +-100 km/s, ECI).
 PAPER_PRIOR = UniformBox.symmetric(550000.0, 100.0)
-
-
-@dataclass(frozen=True)
-class CharacteristicBounds:
-    """Uniform bounds on Table-1 characteristics: ``{name: (lower, upper)}``.
-
-    Units per :data:`hpgm_ros.sensors.measurements.CHARACTERISTICS`: range km (site to target),
-    rates rad/s (d az/dt, d el/dt as the telescope sees them; two columns), energy U* and Jacobi
-    constant nondimensional (synodic).  A missing name is unconstrained.
-    """
-
-    bounds: Mapping[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        clean: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for name, pair in dict(self.bounds).items():
-            if name not in CHARACTERISTICS:
-                raise ValueError(f"unknown characteristic {name!r}; choose from {', '.join(CHARACTERISTICS)}")
-            cols = CHARACTERISTICS[name].columns
-            lo = np.asarray(pair[0], dtype=float).reshape(-1)
-            hi = np.asarray(pair[1], dtype=float).reshape(-1)
-            if lo.size == 1 and cols > 1:
-                lo = np.repeat(lo, cols)
-            if hi.size == 1 and cols > 1:
-                hi = np.repeat(hi, cols)
-            if lo.shape != (cols,) or hi.shape != (cols,):
-                raise ValueError(f"{name} bounds need {cols} value(s) each, got {lo.size} and {hi.size}")
-            if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
-                raise ValueError(f"{name} bounds must satisfy lower <= upper, got {lo} > {hi}")
-            lo.setflags(write=False)
-            hi.setflags(write=False)
-            clean[name] = (lo, hi)
-        object.__setattr__(self, "bounds", clean)
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        return tuple(self.bounds)
-
-    def subset(self, names) -> "CharacteristicBounds":
-        """Bounds restricted to ``names`` (unknown or absent names raise)."""
-        names = list(names)
-        missing = [n for n in names if n not in self.bounds]
-        if missing:
-            raise ValueError(f"no bounds for {missing}; have {list(self.bounds)}")
-        return CharacteristicBounds({n: self.bounds[n] for n in names})
-
-    def indicator(self, states_eci: np.ndarray, t_s: float, site: Site, model: FrameModel) -> np.ndarray:
-        """I_F(x) of paper Eq. 24: (N,) bool, True where every bounded characteristic is inside."""
-        x = np.atleast_2d(states_eci)
-        ok = np.ones(x.shape[0], dtype=bool)
-        for name, (lo, hi) in self.bounds.items():
-            val = characteristic(name, x, t_s, site, model).reshape(x.shape[0], -1)
-            ok &= np.all((val >= lo) & (val <= hi), axis=1)
-        return ok
-
-    def as_dict(self) -> dict:
-        return {n: {"lower": lo.tolist(), "upper": hi.tolist(), "unit": CHARACTERISTICS[n].unit}
-                for n, (lo, hi) in self.bounds.items()}

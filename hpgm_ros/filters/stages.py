@@ -47,7 +47,7 @@ from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm1 import UKF, EnKF, kalman_update_gaussian, kalman_variant, pgm1_update, transform_particles
 from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
-from hpgm_ros.filters.priors import CharacteristicBounds, UniformBox
+from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
@@ -141,7 +141,7 @@ class StepContext:
     index: int
     sensor: AzElModel
     ensemble: EnsembleSettings
-    bounds: CharacteristicBounds | None = None
+    bounds: UniformCharacteristics | None = None
 
 
 class Stage(Protocol):
@@ -184,7 +184,7 @@ def gate_refusal(state: FilterState, t_s: float, ctx: StepContext, stage: str, d
     return state, StepInfo(t_s, ctx.index, stage, n_comp, 0.0, n_lost=n_lost, gate_d2=d2, gated=True)
 
 
-def fuse_characteristics(state: FilterState, bounds: CharacteristicBounds, sensor: AzElModel,
+def fuse_characteristics(state: FilterState, bounds: UniformCharacteristics, sensor: AzElModel,
                          ensemble: EnsembleSettings, rng: np.random.Generator) -> tuple[FilterState, float]:
     """Fuse uniform characteristic bounds into the posterior ensemble (Eqs. 24-25).
 

@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.msg.types import (
     QUANTITY_SIZES,
     QUANTITY_UNITS,
@@ -86,7 +87,6 @@ def random_message(kind: str, rng: np.random.Generator, *, n_components: int | N
             covs=random_covariance(rng, size=k),
         )
     if kind == "CharacteristicBounds":
-        frames = {"range": "college_station_enu", "rates": "college_station_enu", "energy": "synodic", "jacobi": "synodic"}
         bounds = []
         for q in rng.permutation(list(QUANTITY_UNITS)):
             n = QUANTITY_SIZES[q]
@@ -94,7 +94,8 @@ def random_message(kind: str, rng: np.random.Generator, *, n_components: int | N
             hi = lo + rng.uniform(0.0, 1.0, n)
             if q == "energy":
                 lo = np.array([-np.inf])  # one-sided bound
-            bounds.append(CharacteristicBound(quantity=str(q), lower=lo, upper=hi, unit=QUANTITY_UNITS[q], frame=frames[q]))
+            bounds.append(CharacteristicBound(quantity=str(q), lower=lo, upper=hi, unit=QUANTITY_UNITS[q],
+                                              frame=CHARACTERISTICS[q].message_frame("college_station_enu")))
         return CharacteristicBounds(stamp=stamp, frame_id="college_station_enu", bounds=tuple(bounds))
     if kind == "FilterInfo":
         truth = bool(rng.integers(2))

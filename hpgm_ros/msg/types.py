@@ -19,6 +19,7 @@ from typing import ClassVar
 import numpy as np
 
 from hpgm_ros.msg.errors import MessageError
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 
 __all__ = [
     "AnglesObservation",
@@ -36,12 +37,13 @@ __all__ = [
     "enu_sigmas",
 ]
 
-#: Characteristic quantity -> the one unit string it is carried in (paper section 4, and
-#: ``hpgm_ros.sensors.measurements.characteristic``): topocentric range, ENU angular rates
-#: (d az/dt, d el/dt), synodic pseudo-potential energy U* and Jacobi constant (nondimensional).
-QUANTITY_UNITS: dict[str, str] = {"range": "km", "rates": "rad/s", "energy": "nd", "jacobi": "nd"}
-#: Characteristic quantity -> number of components of its lower/upper arrays.
-QUANTITY_SIZES: dict[str, int] = {"range": 1, "rates": 2, "energy": 1, "jacobi": 1}
+#: Characteristic quantity -> the one unit string it is carried in, from the registry
+#: :data:`hpgm_ros.sensors.characteristics.CHARACTERISTICS` (paper section 4): topocentric range
+#: ``km``, ENU angular rates (d az/dt, d el/dt) ``rad/s``, synodic pseudo-potential energy U* and
+#: Jacobi constant ``nd`` (nondimensional).
+QUANTITY_UNITS: dict[str, str] = {n: c.unit for n, c in CHARACTERISTICS.items()}
+#: Characteristic quantity -> number of components of its lower/upper arrays (from the registry).
+QUANTITY_SIZES: dict[str, int] = {n: c.size for n, c in CHARACTERISTICS.items()}
 #: Filter stages the tracker is expected to report. Any lower-case identifier is accepted
 #: (``[a-z][a-z0-9_]*``), so a new baseline needs no schema change.
 KNOWN_STAGES: tuple[str, ...] = ("prior", "pgm2", "pgm1", "kfpgm", "enkf", "ukf", "predict")

@@ -7,7 +7,7 @@ rad/s as the site sees them, ``energy`` U* and ``jacobi`` nondimensional) the ba
   ``l2_approach`` or the scenario names ``nrho``, ``butterfly``, ``l2``): the [min, max] of the
   characteristic along the scenario truth over one orbit period (the L2 trajectory: its truth
   span), seen from this site, widened by ``margin`` times its width on each side and to at least
-  ``rel_floor`` times its centre (:func:`hpgm_ros.analysis.experiment.bounds_from_orbit`);
+  ``rel_floor`` times its centre (:func:`hpgm_ros.scenarios.bounds.bounds_from_orbit`);
 * or **explicit**: ``<name>_lower`` / ``<name>_upper`` (NaN = not given). An explicit value
   replaces the derived one; with ``regime: none`` every requested quantity needs both.
 
@@ -22,17 +22,11 @@ from __future__ import annotations
 import numpy as np
 from rclpy.node import Node
 
-from hpgm_ros.filters import priors
-from hpgm_ros.sensors.measurements import CHARACTERISTICS
+from hpgm_ros.msg import carrier_type, encode_characteristic_bounds
+from hpgm_ros.msg.convert import bounds_from_message, message_from_bounds
+from hpgm_ros.scenarios.bounds import bounds_from_orbit
 from hpgm_ros.scenarios.paper import build_scenario
-from hpgm_ros.msg import (
-    QUANTITY_SIZES,
-    QUANTITY_UNITS,
-    CharacteristicBound,
-    CharacteristicBounds,
-    carrier_type,
-    encode_characteristic_bounds,
-)
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS, UniformCharacteristics
 from hpgm_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     LATCHED_QOS,
@@ -63,31 +57,33 @@ REGIMES: dict[str, str] = {
 }
 _NAN = float("nan")
 
+def _explicit_bound_params() -> list[ParamSpec]:
+    """``<name>_lower`` / ``<name>_upper`` for every registered quantity (NaN = derive)."""
+    out = []
+    for name, c in CHARACTERISTICS.items():
+        for side in ("lower", "upper"):
+            plural = "s" if c.size > 1 else ""
+            default = [_NAN] * c.size if c.size > 1 else _NAN
+            out.append(ParamSpec(f"{name}_{side}", default,
+                                 f"Explicit {side} bound{plural} of {c.label}, {c.unit_name} (NaN = derive)."))
+    return out
+
+
 PARAMETERS = [
     ParamSpec("regime", "nrho_9_2", "Orbit regime the bands are derived from ('none': explicit bounds only).",
               choices=tuple(REGIMES)),
-    ParamSpec("quantities", ["range", "rates", "energy", "jacobi"],
+    ParamSpec("quantities", list(CHARACTERISTICS),
               "Characteristics to publish: range (km), rates (rad/s, az and el), energy (U*, nd), jacobi (nd)."),
     ParamSpec("margin", 0.1, "Widening of each derived band, fraction of its width on each side.", 0.0, 100.0),
     ParamSpec("rel_floor", 1e-3, "Smallest derived half-width relative to the band centre (|centre|).", 0.0, 1.0),
     ParamSpec("step_s", 600.0, "Grid spacing of the truth used to derive the bands, s.", 1.0, 86400.0),
-    ParamSpec("range_lower", _NAN, "Explicit lower bound of the range, km (NaN = derive)."),
-    ParamSpec("range_upper", _NAN, "Explicit upper bound of the range, km (NaN = derive)."),
-    ParamSpec("rates_lower", [_NAN, _NAN], "Explicit lower bounds of (d az/dt, d el/dt), rad/s (NaN = derive)."),
-    ParamSpec("rates_upper", [_NAN, _NAN], "Explicit upper bounds of (d az/dt, d el/dt), rad/s (NaN = derive)."),
-    ParamSpec("energy_lower", _NAN, "Explicit lower bound of U*, nondimensional (NaN = derive)."),
-    ParamSpec("energy_upper", _NAN, "Explicit upper bound of U*, nondimensional (NaN = derive)."),
-    ParamSpec("jacobi_lower", _NAN, "Explicit lower bound of the Jacobi constant, nondimensional (NaN = derive)."),
-    ParamSpec("jacobi_upper", _NAN, "Explicit upper bound of the Jacobi constant, nondimensional (NaN = derive)."),
+    *_explicit_bound_params(),
     *site_params(),
     *frame_params(),
 ]
 
-#: Frame each quantity is expressed in ("site" = the site's ENU frame id).
-_FRAMES = {"range": "site", "rates": "site", "energy": "synodic", "jacobi": "synodic"}
 
-
-def derive_bounds(params: dict, site, model, cache: dict | None = None) -> priors.CharacteristicBounds:
+def derive_bounds(params: dict, site, model, cache: dict | None = None) -> UniformCharacteristics:
     """Core bounds ``{name: (lo, hi)}`` from the parameters (see the module docstring).
 
     Raises
@@ -102,8 +98,6 @@ def derive_bounds(params: dict, site, model, cache: dict | None = None) -> prior
     scenario_name = REGIMES[params["regime"]]
     derived: dict = {}
     if scenario_name:
-        from hpgm_ros.analysis.experiment import bounds_from_orbit
-
         key = (scenario_name, site, model)
         cache = {} if cache is None else cache
         if key not in cache:
@@ -112,7 +106,7 @@ def derive_bounds(params: dict, site, model, cache: dict | None = None) -> prior
                                     step_s=params["step_s"]).bounds
     out = {}
     for name in names:
-        n = QUANTITY_SIZES[name]
+        n = CHARACTERISTICS[name].size
         lo = np.array(np.broadcast_to(np.asarray(params[f"{name}_lower"], dtype=float), (n,)))
         hi = np.array(np.broadcast_to(np.asarray(params[f"{name}_upper"], dtype=float), (n,)))
         if name in derived:
@@ -121,20 +115,12 @@ def derive_bounds(params: dict, site, model, cache: dict | None = None) -> prior
         if np.isnan(lo).any() or np.isnan(hi).any():
             raise ValueError(f"no bounds for {name!r}: set {name}_lower and {name}_upper or choose a regime")
         out[name] = (lo, hi)
-    return priors.CharacteristicBounds(out)
+    return UniformCharacteristics(out)
 
 
-def to_message(bounds: priors.CharacteristicBounds, stamp: float, site_frame: str) -> CharacteristicBounds:
-    """Core bounds -> the logical message (units of :data:`hpgm_ros.msg.QUANTITY_UNITS`)."""
-    items = tuple(CharacteristicBound(quantity=name, lower=lo, upper=hi, unit=QUANTITY_UNITS[name],
-                                      frame=site_frame if _FRAMES[name] == "site" else _FRAMES[name])
-                  for name, (lo, hi) in bounds.bounds.items())
-    return CharacteristicBounds(stamp=stamp, frame_id=site_frame, bounds=items)
-
-
-def from_message(msg: CharacteristicBounds) -> priors.CharacteristicBounds:
-    """The logical message -> core bounds (what the tracker fuses)."""
-    return priors.CharacteristicBounds({b.quantity: (b.lower, b.upper) for b in msg.bounds})
+#: the core <-> message conversions live in the message layer (kept here under their old names)
+to_message = message_from_bounds
+from_message = bounds_from_message
 
 
 class CharacteristicsNode(Node):
@@ -163,7 +149,7 @@ class CharacteristicsNode(Node):
         self.pub.publish(encode_characteristic_bounds(msg))
         self.n_published += 1
         text = "; ".join(f"{n} [{', '.join(f'{a:.6g}' for a in lo)}] .. [{', '.join(f'{b:.6g}' for b in hi)}] "
-                         f"{QUANTITY_UNITS[n]}" for n, (lo, hi) in self.bounds.bounds.items())
+                         f"{CHARACTERISTICS[n].unit}" for n, (lo, hi) in self.bounds.bounds.items())
         self.get_logger().info(f"bounds ({self.params['regime']}): {text}")
 
     def _validate(self, params):

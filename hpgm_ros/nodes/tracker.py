@@ -785,7 +785,7 @@ class TrackerNode(Node):
                 doc = json.loads(fh.read().decode())
             if doc.get("fingerprint") != self.fingerprint:
                 raise ValueError("written by another configuration")
-            b = priors.CharacteristicBounds({n: (v["lower"], v["upper"]) for n, v in doc["bounds"].items()})
+            b = priors.UniformCharacteristics({n: (v["lower"], v["upper"]) for n, v in doc["bounds"].items()})
             self.bounds = b.subset(self.config.fuse)
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             moved = quarantine(path, "corrupt")

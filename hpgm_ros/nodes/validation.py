@@ -50,6 +50,7 @@ import math
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg import MessageError
+from hpgm_ros.sensors.characteristics import SITE_FRAME_QUANTITIES
 
 __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bounds_reason", "check_observation",
            "check_bounds_frames"]
@@ -57,9 +58,6 @@ __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bound
 OBSERVATION_REASONS = ("nonfinite", "elevation", "azimuth", "sigma", "frame", "site", "epoch", "contract", "old",
                        "gap", "gated", "numerical")
 BOUNDS_REASONS = ("order", "quantity", "units", "frame", "missing", "inconsistent", "contract")
-
-#: Characteristic quantities expressed in the site's frame (their bounds are only valid there).
-SITE_FRAME_QUANTITIES = ("range", "rates")
 
 
 def observation_reason(exc: MessageError) -> str:
@@ -94,7 +92,7 @@ def bounds_reason(exc: Exception) -> str:
         if field == "frame_id":
             return "frame"
         return "contract"
-    if not isinstance(exc, MessageError) and "lower <= upper" in str(exc):  # core CharacteristicBounds
+    if not isinstance(exc, MessageError) and "lower <= upper" in str(exc):  # core UniformCharacteristics
         return "order"
     return "contract"
 

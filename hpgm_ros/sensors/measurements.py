@@ -1,4 +1,7 @@
-"""Angles-only measurement model (paper Eq. 2) and the target characteristics of paper Table 1.
+"""Angles-only measurement model (paper Eq. 2) and the kernels of the Table-1 characteristics.
+
+The characteristics themselves (registry, evaluation, bounds) are in
+:mod:`hpgm_ros.sensors.characteristics`.
 
 Convention (REFERENCE.md, "Observer, epoch and frames"): right-handed topocentric
 East-North-Up axes at the site; azimuth from North toward East in [0, 2 pi), elevation from
@@ -15,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +32,6 @@ from hpgm_ros.astro.frames import (
     _times,
     eci_to_ecef,
     eci_to_enu_matrix,
-    eci_to_synodic,
     enu_matrix,
     site_ecef_km,
     site_state_eci,
@@ -42,9 +44,6 @@ __all__ = [
     "AzElModel",
     "angular_rates",
     "pseudo_potential",
-    "characteristic",
-    "CharacteristicInfo",
-    "CHARACTERISTICS",
 ]
 
 _TWO_PI = 2.0 * math.pi
@@ -257,53 +256,3 @@ def pseudo_potential(states_nd: Any, mu: float) -> np.ndarray:
     r1 = np.sqrt((x[..., 0] + mu) ** 2 + x[..., 1] ** 2 + x[..., 2] ** 2)
     r2 = np.sqrt((x[..., 0] - 1.0 + mu) ** 2 + x[..., 1] ** 2 + x[..., 2] ** 2)
     return 0.5 * (x[..., 0] ** 2 + x[..., 1] ** 2) + (1.0 - mu) / r1 + mu / r2
-
-
-class CharacteristicInfo(NamedTuple):
-    """Unit, number of columns and frame of one Table-1 characteristic."""
-
-    unit: str
-    columns: int
-    frame: str
-
-
-#: Table-1 characteristics: name -> (unit, number of columns, frame the value is computed in).
-CHARACTERISTICS: dict[str, CharacteristicInfo] = {
-    "range": CharacteristicInfo("km", 1, "topocentric (site to target)"),
-    "rates": CharacteristicInfo("rad/s", 2, "topocentric ENU, Earth-fixed (d az/dt, d el/dt)"),
-    "energy": CharacteristicInfo("nondimensional", 1, "synodic (U*)"),
-    "jacobi": CharacteristicInfo("nondimensional", 1, "synodic (2 U* - v^2)"),
-}
-
-
-def characteristic(name: str, states_eci: Any, t_s: Any, site: Site, model: FrameModel) -> np.ndarray:
-    """Evaluate a paper Table-1 characteristic ``theta(x)`` of ECI states.
-
-    Parameters
-    ----------
-    name : {'range', 'rates', 'energy', 'jacobi'}
-        See :data:`CHARACTERISTICS` for units and frames.
-    states_eci : (6,) or (N, 6) array
-        ECI states, km and km/s.
-    t_s : float or (N,) array
-        Seconds from the epoch.
-    site : Site
-    model : FrameModel
-
-    Returns
-    -------
-    ndarray
-        ``()`` / ``(N,)`` for one-column characteristics, ``(2,)`` / ``(N, 2)`` for ``rates``.
-    """
-    if name not in CHARACTERISTICS:
-        raise ValueError(f"unknown characteristic {name!r}; choose one of {', '.join(CHARACTERISTICS)}")
-    x, t = _broadcast(_states(states_eci, name="states_eci"), _times(t_s))
-    if name == "range":
-        return np.linalg.norm(x[..., :3] - site_state_eci(site, t, model)[..., :3], axis=-1)
-    if name == "rates":
-        return angular_rates(x, t, site, model)
-    syn = eci_to_synodic(x, t, model)
-    u_star = pseudo_potential(syn, model.constants.mu)
-    if name == "energy":
-        return u_star
-    return 2.0 * u_star - np.sum(syn[..., 3:] ** 2, axis=-1)
