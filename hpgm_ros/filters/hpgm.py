@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
-from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1_VARIANTS, PGM1Config, kalman_variant, transform_particles
+from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1Config, kalman_variant, transform_particles
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.sigma_points import UnscentedParams

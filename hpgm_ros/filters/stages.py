@@ -45,7 +45,15 @@ from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost
 from hpgm_ros.filters.gating import gate_threshold, innovation_test
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.filters.pgm1 import UKF, EnKF, kalman_update_gaussian, kalman_variant, pgm1_update, transform_particles
+from hpgm_ros.filters.pgm1 import (
+    PGM1_POSTERIORS,
+    UKF,
+    EnKF,
+    kalman_update_gaussian,
+    kalman_variant,
+    pgm1_update,
+    transform_particles,
+)
 from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
@@ -286,8 +294,8 @@ class PGM1Stage:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "variant", kalman_variant(self.variant))
-        if self.posterior not in ("transform", "resample"):
-            raise ValueError(f"pgm1_posterior must be 'transform' or 'resample', got {self.posterior!r}")
+        if self.posterior not in PGM1_POSTERIORS:
+            raise ValueError(f"pgm1_posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
 
     def update(self, state, measurement, rng, ctx):
         meas, ens, sensor = measurement, ctx.ensemble, ctx.sensor

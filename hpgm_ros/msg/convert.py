@@ -2,7 +2,8 @@
 
 The message layer's dataclasses (:mod:`hpgm_ros.msg.types`) are the wire forms; the core types
 (:class:`hpgm_ros.sensors.measurement.AnglesMeasurement`, the characteristic bounds
-:class:`hpgm_ros.sensors.characteristics.UniformCharacteristics`, the mixture) are what the algorithms use. Nodes, tests and tools convert only through these functions.
+:class:`hpgm_ros.sensors.characteristics.UniformCharacteristics`, the mixture) are what the
+algorithms use. Nodes, tests and tools convert only through these functions.
 
 Time: a message's ``stamp`` is a UTC instant as Unix seconds; a core epoch ``t_s`` is seconds from
 the frame model's epoch, whose Unix time the caller passes as ``epoch_unix_s``.
