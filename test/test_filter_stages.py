@@ -10,6 +10,7 @@ bit-identical, see the ``sha256`` entries, which are printed, not asserted).
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import sys
@@ -58,10 +59,15 @@ def _num(v):
     return None if v is None else float(v)
 
 
+@functools.lru_cache(maxsize=1)
+def _scenario():
+    return build_scenario("nrho", seed=SEED)
+
+
 def run_case(name: str) -> dict:
     """Run one case; numbers per step and a summary of the final state (JSON-ready)."""
     kw, bounded = CASES[name]
-    sc = build_scenario("nrho", seed=SEED)
+    sc = _scenario()
     sensor = AzElModel(sc.site, sc.model)
     bounds = bounds_from_orbit(sc, list(bounded)) if bounded else None
     filt = Filter(FilterConfig(**{**_FAST, **kw}), sensor, bounds)
