@@ -20,7 +20,7 @@ from hpgm_ros.astro.frames import FrameModel, Site
 from hpgm_ros.filters.faults import BoundsInconsistent
 from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.filters.priors import CharacteristicBounds
+from hpgm_ros.filters.priors import UniformCharacteristics
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.custody import CustodyConfig, CustodyState, GuardedStep, old_observation, still_reacquiring
@@ -80,7 +80,7 @@ def _drain(s):
 
 
 def _range_bounds(lo=1e5):
-    return CharacteristicBounds({"range": (np.array([lo]), np.array([5e5]))})
+    return UniformCharacteristics({"range": (np.array([lo]), np.array([5e5]))})
 
 
 # ------------------------------------------------------------------------------------------ policies
@@ -187,7 +187,7 @@ def test_bounds_fused_once_at_the_first_update_or_the_next_after_they_arrive():
     assert out[0].info.fused == ("range",) and s.fused_at == 2 and filt.calls[2][1] is None
 
     s, filt = _session(fuse=("range",))
-    assert s.submit_bounds(CharacteristicBounds({"energy": (np.array([-1.0]), np.array([1.0]))})).reason == "missing"
+    assert s.submit_bounds(UniformCharacteristics({"energy": (np.array([-1.0]), np.array([1.0]))})).reason == "missing"
     s.submit_bounds(_range_bounds(lo=-1.0))  # no particle satisfies them: refused at the update, dropped
     r = s.run([_meas(100.0)])[0]
     assert r.outcome == "updated" and r.info.fused == () and s.bounds is None

@@ -1,8 +1,9 @@
 """Every conversion between the core's types and the logical messages, in one place.
 
 The message layer's dataclasses (:mod:`hpgm_ros.msg.types`) are the wire forms; the core types
-(:class:`hpgm_ros.sensors.measurement.AnglesMeasurement`, the filter's characteristic bounds, the
-mixture) are what the algorithms use. Nodes, tests and tools convert only through these functions.
+(:class:`hpgm_ros.sensors.measurement.AnglesMeasurement`, the characteristic bounds
+:class:`hpgm_ros.sensors.characteristics.UniformCharacteristics`, the mixture) are what the
+algorithms use. Nodes, tests and tools convert only through these functions.
 
 Time: a message's ``stamp`` is a UTC instant as Unix seconds; a core epoch ``t_s`` is seconds from
 the frame model's epoch, whose Unix time the caller passes as ``epoch_unix_s``.
@@ -14,10 +15,12 @@ import math
 import numpy as np
 
 from hpgm_ros.astro.frames import FrameModel, Site, eci_to_enu_matrix
-from hpgm_ros.msg.types import AnglesObservation, FilterInfo, MixtureMsg, PosteriorSummary, enu_sigmas
+from hpgm_ros.msg.types import (AnglesObservation, CharacteristicBound, CharacteristicBounds, FilterInfo, MixtureMsg,
+                                PosteriorSummary, enu_sigmas)
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS, UniformCharacteristics
 
 __all__ = ["measurement_from_observation", "observation_from_measurement", "site_of", "posterior_summary_of",
-           "mixture_msg_of", "filter_info_of", "message_stage"]
+           "mixture_msg_of", "filter_info_of", "message_stage", "bounds_from_message", "message_from_bounds"]
 
 
 def site_of(ob: AnglesObservation) -> Site:
@@ -82,3 +85,19 @@ def filter_info_of(info, n_components: int, entropy: float, nees: float, truth_h
         mcmc_acceptance=math.nan if acc is None else float(min(max(acc, 0.0), 1.0)),
         nees=float(nees), truth_hpd_level=float(truth_hpd), runtime_s=float(info.runtime_s),
         n_obs_accepted=n_obs_accepted, n_obs_rejected=n_obs_rejected)
+
+
+def message_from_bounds(bounds: UniformCharacteristics, stamp: float, site_frame: str) -> CharacteristicBounds:
+    """Core bounds -> the logical message: units and frames from the registry
+    (:data:`~hpgm_ros.sensors.characteristics.CHARACTERISTICS`; range and rates in ``site_frame``,
+    energy and jacobi ``synodic``), ``stamp`` (Unix s) and ``frame_id = site_frame``."""
+    items = tuple(CharacteristicBound(quantity=name, lower=lo, upper=hi, unit=CHARACTERISTICS[name].unit,
+                                      frame=CHARACTERISTICS[name].message_frame(site_frame))
+                  for name, (lo, hi) in bounds.bounds.items())
+    return CharacteristicBounds(stamp=stamp, frame_id=site_frame, bounds=items)
+
+
+def bounds_from_message(msg: CharacteristicBounds) -> UniformCharacteristics:
+    """The logical message -> core bounds (what the tracker fuses); the message's frames are checked by
+    the tracker (:func:`hpgm_ros.nodes.validation.check_bounds_frames`), not here."""
+    return UniformCharacteristics({b.quantity: (b.lower, b.upper) for b in msg.bounds})

@@ -50,7 +50,7 @@ from hpgm_ros.msg import (
 )
 from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
 from hpgm_ros.nodes import tracker_diagnostics as diag
-from hpgm_ros.nodes.characteristics import from_message
+from hpgm_ros.msg.convert import bounds_from_message
 from hpgm_ros.nodes.markers import ellipsoid_markers
 from hpgm_ros.nodes.validation import bounds_reason, check_bounds_frames, check_observation, observation_reason
 from hpgm_ros.nodes.common import (
@@ -317,7 +317,7 @@ class TrackerNode(Node):
             if bad is not None:
                 self.session.refuse_bounds(bad[0], bad[1])
                 return
-            bounds = from_message(decoded)
+            bounds = bounds_from_message(decoded)
         except (MessageError, ValueError) as exc:
             self.session.refuse_bounds(bounds_reason(exc), str(exc))
             return

@@ -51,14 +51,12 @@ import math
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg import MessageError
 from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS
+from hpgm_ros.sensors.characteristics import SITE_FRAME_QUANTITIES
 
 __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bounds_reason", "check_observation",
            "check_bounds_frames"]
 
 # OBSERVATION_REASONS, BOUNDS_REASONS: the tables live with the session (hpgm_ros.tracking.reasons)
-
-#: Characteristic quantities expressed in the site's frame (their bounds are only valid there).
-SITE_FRAME_QUANTITIES = ("range", "rates")
 
 
 def observation_reason(exc: MessageError) -> str:
@@ -93,7 +91,7 @@ def bounds_reason(exc: Exception) -> str:
         if field == "frame_id":
             return "frame"
         return "contract"
-    if not isinstance(exc, MessageError) and "lower <= upper" in str(exc):  # core CharacteristicBounds
+    if not isinstance(exc, MessageError) and "lower <= upper" in str(exc):  # core UniformCharacteristics
         return "order"
     return "contract"
 

@@ -49,7 +49,7 @@ import numpy as np
 
 from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
 from hpgm_ros.filters.metrics import StepMetrics, step_metrics
-from hpgm_ros.filters.priors import CharacteristicBounds
+from hpgm_ros.filters.priors import UniformCharacteristics
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.tracking.custody import (
     CustodyConfig,
@@ -225,7 +225,7 @@ class TrackingSession:
         self.state: FilterState = filt.initial_state()
         self._queue: list = []
         self._seq = itertools.count()
-        self.bounds: CharacteristicBounds | None = None
+        self.bounds: UniformCharacteristics | None = None
         self.history: list[UpdateRecord] = []
         self.n_received = self.n_rejected = self.n_failed = self.n_duplicates = self.n_bounds_received = 0
         self.fused_at: int | None = None
@@ -327,7 +327,7 @@ class TrackingSession:
             self.last_bounds_reject = f"{reason}: {why}"
         self.log.warning(f"characteristic bounds rejected ({reason}): {why}")
 
-    def submit_bounds(self, bounds: CharacteristicBounds) -> Receipt:
+    def submit_bounds(self, bounds: UniformCharacteristics) -> Receipt:
         """Characteristic bounds to fuse once (the names in ``fuse``); kept (and saved) until fused."""
         missing = [n for n in self.fuse if n not in bounds.names]
         if missing:

@@ -47,7 +47,7 @@ class Resumed:
     snapshot: Snapshot | None = None
     source: str | None = None
     entries: list[JournalEntry] = field(default_factory=list)
-    bounds: priors.CharacteristicBounds | None = None
+    bounds: priors.UniformCharacteristics | None = None
     persist_error: str = ""
 
 
@@ -65,7 +65,7 @@ class Store(Protocol):
     def save(self, snapshot: Snapshot) -> int | None:
         """Write the snapshot (atomic); bytes written, or None when nothing is written. Raises OSError."""
 
-    def save_bounds(self, bounds: priors.CharacteristicBounds | None, fingerprint: str) -> None:
+    def save_bounds(self, bounds: priors.UniformCharacteristics | None, fingerprint: str) -> None:
         """Keep the bounds to fuse (None: forget them). Raises OSError."""
 
     def close(self) -> None:
@@ -179,7 +179,7 @@ class FileStore:
                 doc = json.loads(fh.read().decode())
             if doc.get("fingerprint") != fingerprint:
                 raise ValueError("written by another configuration")
-            b = priors.CharacteristicBounds({n: (v["lower"], v["upper"]) for n, v in doc["bounds"].items()})
+            b = priors.UniformCharacteristics({n: (v["lower"], v["upper"]) for n, v in doc["bounds"].items()})
             bounds = b.subset(fuse)
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             moved = quarantine(path, "corrupt")
