@@ -24,6 +24,7 @@ ALLOWED = {
     "scenarios": {"astro", "sensors"},
     "tracking": {"astro", "sensors", "filters"},
     "analysis": {"astro", "sensors", "filters", "scenarios", "tracking"},
+    "formats": {"astro", "sensors", "filters"},
 }
 #: Packages that may import rclpy (the adapters); everything else must not.
 RCLPY_ALLOWED = {"nodes", "msg"}

@@ -1,0 +1,204 @@
+"""What every reader returns: observations with exact UTC epochs, and the account of what was refused.
+
+An :class:`Observation` is an :class:`~hpgm_ros.sensors.measurement.AnglesMeasurement` without its
+time origin: the UTC epoch (:class:`~hpgm_ros.formats.utc.UtcEpoch`, exact) plus the angles, sigmas,
+kind and site. :func:`to_measurements` makes the project's measurements from them once the frame
+epoch is known (``t_s`` = SI seconds from that epoch, leap seconds counted).
+
+A reader refuses a malformed file with :class:`FormatError` (line number and reason). A file that is
+half good gives the good half: :class:`ReadResult` holds the observations and counts the refused
+ones by reason (``rejected``), with the first few problems kept for the message (``problems``).
+"""
+from __future__ import annotations
+
+import math
+import re
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+
+from hpgm_ros.astro.frames import Site
+from hpgm_ros.sensors.measurement import ANGLE_KINDS, AnglesMeasurement
+from hpgm_ros.formats.utc import UtcEpoch, epoch_of
+
+__all__ = ["FormatError", "Observation", "ReadResult", "to_measurements", "merge", "parse_real"]
+
+_REAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+
+
+def parse_real(text: str) -> float:
+    """A decimal real as the formats write them (no nan/inf, hex, '_' or non-ASCII digits); ValueError otherwise."""
+    t = text.strip()
+    if len(t) > 64 or not _REAL.fullmatch(t):
+        raise ValueError(f"{text[:40]!r} is not a number")
+    v = float(t)
+    if not math.isfinite(v):
+        raise ValueError(f"{text[:40]!r} is not finite")
+    return v
+
+
+#: How many problems a ReadResult keeps verbatim (all are counted).
+MAX_PROBLEMS = 50
+
+
+class FormatError(ValueError):
+    """A file (or one line of it) that does not follow its format.
+
+    Attributes
+    ----------
+    line : int or None
+        1-based line number in the file (None: the file as a whole).
+    reason : str
+        Short machine-readable reason code (e.g. ``"bad_epoch"``), used to count rejections.
+    detail : str
+        Human-readable explanation.
+    source : str
+        File name (or ``"<string>"``).
+    """
+
+    def __init__(self, reason: str, detail: str = "", line: int | None = None, source: str = "<string>"):
+        self.reason = reason
+        self.detail = detail or reason
+        self.line = line
+        self.source = source
+        where = f"{source}:{line}" if line is not None else source
+        super().__init__(f"{where}: {self.detail} [{reason}]")
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One angles observation read from a file, with its exact UTC epoch.
+
+    Attributes
+    ----------
+    epoch_utc : UtcEpoch
+        When (UTC, exact to 1 ns).
+    kind : str
+        ``"azel"`` (topocentric azimuth from North toward East, elevation) or ``"radec"``
+        (topocentric right ascension and declination in ``frame``).
+    z_rad : ndarray (2,)
+        The angles, rad (azimuth / RA wrapped into [0, 2 pi)).
+    sigma_rad : ndarray (2,)
+        One-sigma noise of each angle, rad (for RADEC the sigma of RA itself, not of RA cos(dec)).
+    site : Site
+        Observer (geodetic WGS-84).
+    station : str
+        Station name as the file gives it (TDM ``PARTICIPANT_1``, ADES ``stn``).
+    frame : str
+        ``"TOPOCENTRIC"`` for AZEL; the RA/Dec reference frame (``"EME2000"``, ``"ICRF"``, ``"GCRF"``).
+    object_id : str
+        The observed object as the file names it ("" if none).
+    line : int
+        1-based line of the file it came from (of the first angle for a TDM pair).
+    sigma_from_file : bool
+        True if the file gave the uncertainty, False if the reader's default was used.
+    """
+
+    epoch_utc: UtcEpoch
+    kind: str
+    z_rad: np.ndarray
+    sigma_rad: np.ndarray
+    site: Site
+    station: str = ""
+    frame: str = "TOPOCENTRIC"
+    object_id: str = ""
+    line: int = 0
+    sigma_from_file: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in ANGLE_KINDS:
+            raise ValueError(f"Observation.kind must be one of {ANGLE_KINDS}, got {self.kind!r}")
+        z = np.array(self.z_rad, dtype=float).reshape(2)
+        s = np.array(self.sigma_rad, dtype=float).reshape(-1)
+        s = np.repeat(s, 2) if s.size == 1 else s.reshape(2)
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(s)) and np.all(s > 0.0)):
+            raise ValueError(f"Observation needs finite angles and sigmas > 0, got z={z}, sigma={s}")
+        if not -math.pi / 2 <= z[1] <= math.pi / 2:
+            raise ValueError(f"Observation second angle {z[1]} rad is outside [-pi/2, pi/2]")
+        z.setflags(write=False)
+        s.setflags(write=False)
+        object.__setattr__(self, "z_rad", z)
+        object.__setattr__(self, "sigma_rad", s)
+
+    def measurement(self, epoch) -> AnglesMeasurement:
+        """The project's measurement, ``t_s`` = SI seconds from ``epoch`` (UtcEpoch or aware datetime)."""
+        t_s = self.epoch_utc.seconds_since(epoch_of(epoch))
+        return AnglesMeasurement(t_s=t_s, z=self.z_rad, sigma_rad=self.sigma_rad, kind=self.kind, site=self.site)
+
+    def as_dict(self) -> dict:
+        return {"epoch_utc": str(self.epoch_utc), "kind": self.kind, "z_rad": [float(v) for v in self.z_rad],
+                "sigma_rad": [float(v) for v in self.sigma_rad], "site": self.site.as_dict(),
+                "station": self.station, "frame": self.frame, "object_id": self.object_id, "line": self.line}
+
+
+@dataclass
+class ReadResult:
+    """Observations read from one file and the account of what was refused.
+
+    Attributes
+    ----------
+    observations : list of Observation
+        In file order (use :func:`merge` for epoch order across files).
+    rejected : Counter
+        Refused observations (data lines) by reason code.
+    problems : list of FormatError
+        The first :data:`MAX_PROBLEMS` refusals, with line numbers.
+    ignored : Counter
+        Data keywords that are valid in the format but carry nothing we use (e.g. TDM ``RANGE``).
+    source : str
+        File name.
+    format : str
+        ``"tdm-kvn"``, ``"tdm-xml"``, ``"ades-psv"`` or ``"ades-xml"``.
+    """
+
+    source: str = "<string>"
+    format: str = ""
+    observations: list = field(default_factory=list)
+    rejected: Counter = field(default_factory=Counter)
+    problems: list = field(default_factory=list)
+    ignored: Counter = field(default_factory=Counter)
+
+    def refuse(self, reason: str, detail: str, line: int | None, count: int = 1) -> None:
+        """Count ``count`` refused observations for ``reason`` (and keep the first problems)."""
+        self.rejected[reason] += count
+        if len(self.problems) < MAX_PROBLEMS:
+            self.problems.append(FormatError(reason, detail, line, self.source))
+
+    @property
+    def n_rejected(self) -> int:
+        return int(sum(self.rejected.values()))
+
+    def measurements(self, epoch) -> list[AnglesMeasurement]:
+        """:func:`to_measurements` of these observations."""
+        return to_measurements(self.observations, epoch)
+
+    def summary(self) -> dict:
+        """JSON-ready counts: ``n_observations`` (read + refused), ``n_read``, ``n_rejected``, ``rejected``."""
+        return {"source": self.source, "format": self.format,
+                "n_observations": len(self.observations) + self.n_rejected, "n_read": len(self.observations),
+                "n_rejected": self.n_rejected, "rejected": dict(sorted(self.rejected.items())),
+                "ignored": dict(sorted(self.ignored.items()))}
+
+    def finish(self, require: bool = True) -> "ReadResult":
+        """Refuse the whole file if nothing usable was read (raise the first problem, or "empty")."""
+        if require and not self.observations:
+            if self.problems:
+                first = self.problems[0]
+                raise FormatError(first.reason, f"no usable observation; first problem: {first.detail}",
+                                  first.line, self.source)
+            raise FormatError("no_observations", "the file holds no angle observation", None, self.source)
+        return self
+
+
+def to_measurements(observations: Iterable[Observation], epoch) -> list[AnglesMeasurement]:
+    """Measurements relative to ``epoch`` (UtcEpoch or aware datetime): ``t_s`` = SI seconds after it."""
+    e = epoch_of(epoch)
+    return [o.measurement(e) for o in observations]
+
+
+def merge(*results: ReadResult) -> list[Observation]:
+    """Observations of several files in epoch order (stable: equal epochs keep file order)."""
+    obs = [o for r in results for o in r.observations]
+    return sorted(obs, key=lambda o: o.epoch_utc)

@@ -1,0 +1,436 @@
+"""CCSDS Tracking Data Message (TDM, CCSDS 503.0-B-2) angles: read KVN and XML, write KVN.
+
+What we read (everything else in a valid TDM is counted in ``ReadResult.ignored``):
+
+* ``TIME_SYSTEM`` UTC, TAI, TT or GPS (epochs are converted to UTC exactly, :mod:`.utc`).
+* ``ANGLE_TYPE = AZEL``: ``ANGLE_1`` azimuth (deg, from North toward East), ``ANGLE_2`` elevation
+  (deg); topocentric at the station. ``ANGLE_TYPE = RADEC``: ``ANGLE_1`` right ascension,
+  ``ANGLE_2`` declination (deg), topocentric, in ``REFERENCE_FRAME`` EME2000, ICRF or GCRF.
+  ``XEYN``/``XSYE`` (antenna X/Y angles) are refused.
+* ``PARTICIPANT_1`` is the station. Its position comes from the site table given to the reader
+  (name -> geodetic WGS-84), else from a metadata comment ``COMMENT SITE lat_deg=.. lon_deg=..
+  h_m=..`` (our writer puts one there; a CCSDS comment is free text, so the file stays standard).
+* The TDM has no keyword for the measurement noise; a metadata comment ``COMMENT SIGMA
+  angle_1_arcsec=.. angle_2_arcsec=..`` (the noise of each angle itself) gives it, else the
+  reader's ``sigma_rad``.
+* ``CORRECTION_ANGLE_1/2`` (deg) are added to the angles unless ``CORRECTIONS_APPLIED = YES``.
+* An observation is an ``ANGLE_1`` and an ``ANGLE_2`` line with the same epoch in one segment.
+
+Refusals: a file that is not a TDM, or whose block structure is broken (``META_START`` without
+``META_STOP``, data outside a segment, a bad header), raises :class:`FormatError` with the line.
+A segment whose metadata we cannot use (unknown station, unsupported frame or time system)
+refuses its observations; a data line we cannot use (bad epoch, bad number, angle out of range,
+unpaired angle, duplicate) refuses that observation. Both are counted by reason.
+"""
+from __future__ import annotations
+
+import math
+import pathlib
+import re
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.astro.frames import Site
+from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
+from hpgm_ros.formats.records import FormatError, Observation, ReadResult, parse_real as _number
+from hpgm_ros.formats.sites import site_table
+from hpgm_ros.formats.utc import TIME_SYSTEMS, UtcEpoch, parse_epoch
+from hpgm_ros.formats.xmltree import XmlError, parse_xml
+
+__all__ = ["read_tdm", "read_tdm_text", "write_tdm", "RADEC_FRAMES"]
+
+#: RA/Dec reference frames we accept (the inertial ones, equal to ~20 mas frame bias).
+RADEC_FRAMES = ("EME2000", "ICRF", "GCRF")
+
+_N = r"[1-5]"
+_META_KEYS = re.compile(
+    r"COMMENT|TRACK_ID|DATA_TYPES|TIME_SYSTEM|START_TIME|STOP_TIME|PARTICIPANT_" + _N + r"|MODE|PATH|PATH_[12]"
+    r"|EPHEMERIS_NAME_" + _N + r"|TRANSMIT_BAND|RECEIVE_BAND|TURNAROUND_NUMERATOR|TURNAROUND_DENOMINATOR"
+    r"|TIMETAG_REF|INTEGRATION_INTERVAL|INTEGRATION_REF|FREQ_OFFSET|RANGE_MODE|RANGE_MODULUS|RANGE_UNITS"
+    r"|ANGLE_TYPE|REFERENCE_FRAME|INTERPOLATION|INTERPOLATION_DEGREE|DOPPLER_COUNT_BIAS|DOPPLER_COUNT_SCALE"
+    r"|DOPPLER_COUNT_ROLLOVER|TRANSMIT_DELAY_" + _N + r"|RECEIVE_DELAY_" + _N + r"|DATA_QUALITY"
+    r"|CORRECTION_(?:ANGLE_[12]|DOPPLER|MAG|RANGE|RCS|RECEIVE|TRANSMIT|ABERRATION_YEARLY|ABERRATION_DIURNAL)"
+    r"|CORRECTIONS_APPLIED")
+_DATA_KEYS = re.compile(
+    r"ANGLE_[12]|CARRIER_POWER|CLOCK_BIAS|CLOCK_DRIFT|DOPPLER_COUNT|DOPPLER_INSTANTANEOUS|DOPPLER_INTEGRATED"
+    r"|DOR|MAG|PC_N0|PR_N0|PRESSURE|RANGE|RCS|RECEIVE_FREQ|RECEIVE_FREQ_" + _N + r"|RECEIVE_PHASE_CT_" + _N
+    + r"|RHUMIDITY|STEC|TEMPERATURE|TRANSMIT_FREQ_" + _N + r"|TRANSMIT_FREQ_RATE_" + _N
+    + r"|TRANSMIT_PHASE_CT_" + _N + r"|TROPO_DRY|TROPO_WET|VLBI_DELAY")
+_HEADER_KEYS = ("CREATION_DATE", "ORIGINATOR", "MESSAGE_ID", "COMMENT")
+_COMMENT_SITE = re.compile(r"SITE\s+lat_deg\s*=\s*(\S+)\s+lon_deg\s*=\s*(\S+)(?:\s+h_m\s*=\s*(\S+))?\s*$")
+_COMMENT_SIGMA = re.compile(r"SIGMA\s+angle_1_arcsec\s*=\s*(\S+)\s+angle_2_arcsec\s*=\s*(\S+)\s*$")
+
+
+# ---------------------------------------------------------------------------------- parsed form
+@dataclass
+class _Segment:
+    """One segment as read, before interpretation: metadata and data entries with line numbers."""
+
+    meta_line: int
+    meta: list = field(default_factory=list)   # (key, value, line)
+    data: list = field(default_factory=list)   # (key, epoch_text, value_text, line)
+
+
+def _kvn_segments(text: str, source: str) -> list[_Segment]:
+    """Split a KVN TDM into segments; FormatError on a broken structure (not on bad values)."""
+    segments: list[_Segment] = []
+    state = "start"  # start -> header -> meta -> after_meta -> data -> header (between segments)
+    seg: _Segment | None = None
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line:
+            continue
+        if line.startswith("COMMENT"):
+            if state == "start":
+                raise FormatError("not_tdm", "a TDM starts with CCSDS_TDM_VERS", lineno, source)
+            if state == "meta":
+                seg.meta.append(("COMMENT", line[7:].strip(), lineno))
+            continue
+        if state == "start":
+            key, _, value = line.partition("=")
+            if key.strip() != "CCSDS_TDM_VERS" or value.strip() not in ("1.0", "2.0"):
+                raise FormatError("not_tdm", f"a TDM starts with CCSDS_TDM_VERS = 1.0 or 2.0, got {line[:60]!r}",
+                                  lineno, source)
+            state = "header"
+            continue
+        if line == "META_START":
+            if state not in ("header", "between"):
+                raise FormatError("structure", f"META_START in {state}", lineno, source)
+            seg = _Segment(lineno)
+            state = "meta"
+            continue
+        if line == "META_STOP":
+            if state != "meta":
+                raise FormatError("structure", "META_STOP without META_START", lineno, source)
+            state = "after_meta"
+            continue
+        if line == "DATA_START":
+            if state != "after_meta":
+                raise FormatError("structure", "DATA_START must follow META_STOP", lineno, source)
+            state = "data"
+            continue
+        if line == "DATA_STOP":
+            if state != "data":
+                raise FormatError("structure", "DATA_STOP without DATA_START", lineno, source)
+            segments.append(seg)
+            seg = None
+            state = "between"
+            continue
+        key, eq, value = line.partition("=")
+        key = key.strip()
+        if state == "header":
+            if not eq or key not in _HEADER_KEYS:
+                raise FormatError("bad_header", f"unexpected header line {line[:60]!r}", lineno, source)
+            continue
+        if state == "meta":
+            if not eq:
+                raise FormatError("structure", f"metadata line without '=': {line[:60]!r}", lineno, source)
+            seg.meta.append((key, value.strip(), lineno))
+            continue
+        if state == "data":
+            parts = value.split()
+            if not eq or len(parts) < 2:
+                seg.data.append(("?", "", line, lineno))
+            else:
+                seg.data.append((key, parts[0], " ".join(parts[1:]), lineno))
+            continue
+        raise FormatError("structure", f"{line[:60]!r} outside a META or DATA block", lineno, source)
+    if state == "start":
+        raise FormatError("not_tdm", "empty file: a TDM starts with CCSDS_TDM_VERS", None, source)
+    if state in ("meta", "after_meta", "data"):
+        raise FormatError("structure", f"file ends inside a segment ({state}) opened on line "
+                          f"{seg.meta_line}", None, source)
+    return segments
+
+
+def _xml_segments(text: str, source: str) -> list[_Segment]:
+    """The segments of an XML TDM (CCSDS 505.0, NDM/XML); FormatError on a broken structure."""
+    try:
+        root = parse_xml(text)
+    except XmlError as exc:
+        raise FormatError("bad_xml", exc.detail, exc.line, source) from None
+    if root.tag != "tdm":
+        raise FormatError("not_tdm", f"root element is <{root.tag}>, not <tdm>", root.line, source)
+    body = root.find("body")
+    if body is None:
+        raise FormatError("structure", "<tdm> has no <body>", root.line, source)
+    segments = []
+    for s in body.findall("segment"):
+        meta, data = s.find("metadata"), s.find("data")
+        if meta is None or data is None:
+            raise FormatError("structure", "<segment> needs <metadata> and <data>", s.line, source)
+        seg = _Segment(meta.line, meta=[(c.tag, c.text, c.line) for c in meta.children])
+        for ob in data.children:
+            if ob.tag == "COMMENT":
+                continue
+            if ob.tag != "observation":
+                seg.data.append(("?", "", f"<{ob.tag}>", ob.line))
+                continue
+            ep = ob.find("EPOCH")
+            vals = [c for c in ob.children if c.tag not in ("EPOCH", "COMMENT")]
+            if ep is None or len(vals) != 1:
+                seg.data.append(("?", "", "<observation> needs EPOCH and one value", ob.line))
+                continue
+            seg.data.append((vals[0].tag, ep.text, vals[0].text, vals[0].line))
+        segments.append(seg)
+    if not segments:
+        raise FormatError("no_observations", "the TDM has no <segment>", body.line, source)
+    return segments
+
+
+# ---------------------------------------------------------------------------------- interpretation
+class _SegmentRefused(Exception):
+    def __init__(self, reason: str, detail: str, line: int):
+        self.reason, self.detail, self.line = reason, detail, line
+
+
+def _interpret_meta(seg: _Segment, sites: dict, sigma_rad: float) -> dict:
+    """Validated metadata of a segment: time system, kind, frame, site, sigmas, corrections."""
+    meta: dict[str, tuple[str, int]] = {}
+    comments = []
+    for key, value, line in seg.meta:
+        if key == "COMMENT":
+            comments.append((value, line))
+            continue
+        if not _META_KEYS.fullmatch(key):
+            raise _SegmentRefused("unknown_keyword", f"unknown TDM metadata keyword {key[:40]!r}", line)
+        if key in meta:
+            raise _SegmentRefused("duplicate_keyword", f"metadata keyword {key} given twice", line)
+        meta[key] = (value.strip(), line)
+
+    def get(key, required=True):
+        if key not in meta:
+            if required:
+                raise _SegmentRefused("missing_keyword", f"metadata lacks {key}", seg.meta_line)
+            return None, seg.meta_line
+        return meta[key]
+
+    system, line = get("TIME_SYSTEM")
+    if system.upper() not in TIME_SYSTEMS:
+        raise _SegmentRefused("unsupported_time_system", f"TIME_SYSTEM {system[:20]!r} is not one of "
+                              f"{sorted(TIME_SYSTEMS)}", line)
+    station, sline = get("PARTICIPANT_1")
+    angle_type, aline = get("ANGLE_TYPE", required=False)
+    kind = frame = None
+    if angle_type is not None:
+        at = angle_type.upper()
+        if at == "AZEL":
+            kind, frame = "azel", "TOPOCENTRIC"
+        elif at == "RADEC":
+            kind = "radec"
+            ref, rline = get("REFERENCE_FRAME", required=False)
+            if ref is None:
+                raise _SegmentRefused("missing_keyword", "ANGLE_TYPE = RADEC needs REFERENCE_FRAME", aline)
+            if ref.upper() not in RADEC_FRAMES:
+                raise _SegmentRefused("unsupported_frame", f"REFERENCE_FRAME {ref[:20]!r} is not one of "
+                                      f"{RADEC_FRAMES}", rline)
+            frame = ref.upper()
+        else:
+            raise _SegmentRefused("unsupported_angle_type", f"ANGLE_TYPE {angle_type[:20]!r} (only AZEL, RADEC)",
+                                  aline)
+    site = sites.get(station)
+    sigmas = (sigma_rad, sigma_rad)
+    from_file = False
+    for text, cline in comments:
+        m = _COMMENT_SITE.match(text)
+        if m and site is None:
+            try:
+                site = Site(_number(m.group(1)), _number(m.group(2)), _number(m.group(3) or "0"))
+            except ValueError as exc:
+                raise _SegmentRefused("bad_site", f"COMMENT SITE: {exc}", cline) from None
+        m = _COMMENT_SIGMA.match(text)
+        if m:
+            try:
+                s1, s2 = _number(m.group(1)) * ARCSEC_RAD, _number(m.group(2)) * ARCSEC_RAD
+            except ValueError as exc:
+                raise _SegmentRefused("bad_uncertainty", f"COMMENT SIGMA: {exc}", cline) from None
+            if not (s1 > 0 and s2 > 0):
+                raise _SegmentRefused("bad_uncertainty", "COMMENT SIGMA needs sigmas > 0", cline)
+            sigmas, from_file = (s1, s2), True
+    if site is None:
+        raise _SegmentRefused("unknown_station", f"station {station[:40]!r} (PARTICIPANT_1) is in no site table "
+                              "and the metadata has no COMMENT SITE", sline)
+    corrections = [0.0, 0.0]
+    applied, _ = get("CORRECTIONS_APPLIED", required=False)
+    for i in (1, 2):
+        value, cline = get(f"CORRECTION_ANGLE_{i}", required=False)
+        if value is not None:
+            try:
+                corrections[i - 1] = _number(value.split("[")[0])
+            except ValueError as exc:
+                raise _SegmentRefused("bad_number", f"CORRECTION_ANGLE_{i}: {exc}", cline) from None
+    if applied is not None and applied.upper() == "YES":
+        corrections = [0.0, 0.0]
+    obj, _ = get("PARTICIPANT_2", required=False)
+    return {"system": system.upper(), "kind": kind, "frame": frame, "station": station, "site": site,
+            "sigmas": sigmas, "sigma_from_file": from_file, "corrections": corrections, "object": obj or ""}
+
+
+def _read_segments(segments: list[_Segment], result: ReadResult, sites: dict, sigma_rad: float,
+                   strict: bool) -> ReadResult:
+    def refuse(reason, detail, line, count=1):
+        if strict:
+            raise FormatError(reason, detail, line, result.source)
+        result.refuse(reason, detail, line, count)
+
+    for seg in segments:
+        angle_lines = [d for d in seg.data if d[0] in ("ANGLE_1", "ANGLE_2")]
+        try:
+            meta = _interpret_meta(seg, sites, sigma_rad)
+            if angle_lines and meta["kind"] is None:
+                raise _SegmentRefused("missing_keyword", "angle data need ANGLE_TYPE", seg.meta_line)
+        except _SegmentRefused as exc:
+            n = len({d[1] for d in angle_lines})
+            if n:
+                refuse(exc.reason, exc.detail, exc.line, n)
+            for key, *_ in seg.data:
+                if key not in ("ANGLE_1", "ANGLE_2", "?") and _DATA_KEYS.fullmatch(key):
+                    result.ignored[key] += 1
+            continue
+        pairs: dict[UtcEpoch, dict[int, tuple[float, int]]] = {}
+        spoiled: set[UtcEpoch] = set()  # epochs whose one angle was refused: the other is not counted again
+        for key, ep_text, val_text, line in seg.data:
+            if key == "?":
+                refuse("bad_line", f"data line is not 'KEYWORD = EPOCH VALUE': {val_text[:60]!r}", line)
+                continue
+            if key not in ("ANGLE_1", "ANGLE_2"):
+                if _DATA_KEYS.fullmatch(key):
+                    result.ignored[key] += 1
+                else:
+                    refuse("unknown_keyword", f"unknown TDM data keyword {key[:40]!r}", line)
+                continue
+            try:
+                epoch = parse_epoch(ep_text, meta["system"])
+            except ValueError as exc:
+                refuse("bad_epoch", str(exc), line)
+                continue
+            try:
+                value = _number(val_text.split("[")[0])
+            except ValueError as exc:
+                refuse("bad_number", f"{key}: {exc}", line)
+                spoiled.add(epoch)
+                continue
+            i = int(key[-1])
+            value += meta["corrections"][i - 1]
+            lo, hi = (-180.0, 360.0) if i == 1 else (-90.0, 90.0)
+            if not (lo <= value < hi or (i == 2 and value == hi)):
+                refuse("angle_out_of_range", f"{key} = {value} deg is outside [{lo}, {hi}]", line)
+                spoiled.add(epoch)
+                continue
+            slot = pairs.setdefault(epoch, {})
+            if i in slot:
+                refuse("duplicate", f"second {key} at {epoch}", line)
+                continue
+            slot[i] = (value, line)
+        for epoch, slot in pairs.items():
+            if len(slot) != 2 and epoch in spoiled:
+                continue
+            if len(slot) != 2:
+                (i, (_, line)), = slot.items()
+                refuse("unpaired_angle", f"ANGLE_{i} at {epoch} has no ANGLE_{3 - i}", line)
+                continue
+            a1, a2 = slot[1][0], slot[2][0]
+            result.observations.append(Observation(
+                epoch_utc=epoch, kind=meta["kind"], z_rad=(math.radians(a1 % 360.0), math.radians(a2)),
+                sigma_rad=meta["sigmas"], site=meta["site"], station=meta["station"], frame=meta["frame"],
+                object_id=meta["object"], line=min(slot[1][1], slot[2][1]), sigma_from_file=meta["sigma_from_file"]))
+    result.observations.sort(key=lambda o: o.line)
+    return result
+
+
+def read_tdm_text(text: str, *, sites=None, sigma_rad: float = DEFAULT_SIGMA_RAD, strict: bool = False,
+                  source: str = "<string>", require: bool = True) -> ReadResult:
+    """Read a TDM (KVN, or XML if it starts with '<') from a string. See the module doc.
+
+    Parameters
+    ----------
+    sites : mapping or path, optional
+        Station name -> Site (or ``{lat_deg, lon_deg, h_m}``), or a JSON/YAML table; overlaid on
+        the built-in MPC sites.
+    sigma_rad : float
+        Noise of each angle, rad, where the file gives none.
+    strict : bool
+        Raise on the first refused observation instead of counting it.
+    require : bool
+        Raise if no observation is usable.
+    """
+    if not (isinstance(sigma_rad, (int, float)) and math.isfinite(sigma_rad) and sigma_rad > 0):
+        raise ValueError(f"sigma_rad must be a finite number > 0, got {sigma_rad!r}")
+    table = site_table(sites)
+    is_xml = text.lstrip().startswith("<")
+    result = ReadResult(source=source, format="tdm-xml" if is_xml else "tdm-kvn")
+    segments = _xml_segments(text, source) if is_xml else _kvn_segments(text, source)
+    return _read_segments(segments, result, table, float(sigma_rad), strict).finish(require)
+
+
+def read_tdm(path, **kw) -> ReadResult:
+    """Read a TDM file (KVN or XML); keywords as :func:`read_tdm_text`."""
+    p = pathlib.Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise FormatError("not_text", f"not UTF-8 text: {exc}", None, str(p)) from None
+    return read_tdm_text(text, source=str(p), **kw)
+
+
+# ---------------------------------------------------------------------------------- writer
+def _deg(rad: float) -> str:
+    return repr(float(math.degrees(rad)))
+
+
+def write_tdm(observations, path=None, *, object_name: str = "UNKNOWN", originator: str = "HPGM_ROS",
+              creation_date: datetime | None = None, comments=(), decimals: int = 9) -> str:
+    """Write observations as a KVN TDM (version 2.0); return the text (and write it to ``path``).
+
+    Consecutive observations of the same station, kind, frame, site and sigmas share a segment.
+    Each segment carries ``COMMENT SITE`` and ``COMMENT SIGMA`` (see the module doc), so the file
+    reads back without a site table. Angles are written in degrees with the shortest repr that
+    reproduces the degree value; epochs in UTC with ``decimals`` digits (truncated).
+    """
+    obs = list(observations)
+    if not obs:
+        raise ValueError("write_tdm needs at least one observation")
+    created = (creation_date or datetime.now(timezone.utc)).astimezone(timezone.utc)
+    out = ["CCSDS_TDM_VERS = 2.0"]
+    out += [f"COMMENT {c}" for c in comments]
+    out += [f"CREATION_DATE = {created.strftime('%Y-%m-%dT%H:%M:%S')}", f"ORIGINATOR = {originator}", ""]
+
+    def key(o):
+        return (o.station or "SITE", o.kind, o.frame, o.site, tuple(o.sigma_rad))
+
+    groups: list[list[Observation]] = []
+    for o in obs:
+        if groups and key(groups[-1][-1]) == key(o):
+            groups[-1].append(o)
+        else:
+            groups.append([o])
+    for g in groups:
+        first = g[0]
+        station = first.station or "SITE"
+        if not re.fullmatch(r"[A-Za-z0-9_.\-+ ]+", station) or "=" in station:
+            raise ValueError(f"station name {station!r} cannot be written in KVN")
+        epochs = [o.epoch_utc for o in g]
+        s = first.sigma_rad / ARCSEC_RAD
+        out += ["META_START",
+                f"COMMENT SITE lat_deg={first.site.lat_deg!r} lon_deg={first.site.lon_deg!r} h_m={first.site.h_m!r}",
+                f"COMMENT SIGMA angle_1_arcsec={float(s[0])!r} angle_2_arcsec={float(s[1])!r}",
+                "TIME_SYSTEM = UTC",
+                f"START_TIME = {min(epochs).iso(decimals)}", f"STOP_TIME = {max(epochs).iso(decimals)}",
+                f"PARTICIPANT_1 = {station}", f"PARTICIPANT_2 = {object_name}",
+                "MODE = SEQUENTIAL", "PATH = 2,1"]
+        if first.kind == "radec":
+            if first.frame not in RADEC_FRAMES:
+                raise ValueError(f"RA/Dec frame {first.frame!r} is not one of {RADEC_FRAMES}")
+            out += ["ANGLE_TYPE = RADEC", f"REFERENCE_FRAME = {first.frame}"]
+        else:
+            out += ["ANGLE_TYPE = AZEL"]
+        out += ["META_STOP", "", "DATA_START"]
+        for o in g:
+            t = o.epoch_utc.iso(decimals)
+            out += [f"ANGLE_1 = {t} {_deg(o.z_rad[0])}", f"ANGLE_2 = {t} {_deg(o.z_rad[1])}"]
+        out += ["DATA_STOP", ""]
+    text = "\n".join(out)
+    if path is not None:
+        pathlib.Path(path).write_text(text, encoding="utf-8")
+    return text
