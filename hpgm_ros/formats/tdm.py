@@ -312,12 +312,15 @@ def _read_segments(segments: list[_Segment], result: ReadResult, sites: dict, si
                 spoiled.add(epoch)
                 continue
             i = int(key[-1])
-            value += meta["corrections"][i - 1]
             lo, hi = (-180.0, 360.0) if i == 1 else (-90.0, 90.0)
+            if i == 2:  # the elevation / declination must stay in range once corrected
+                value += meta["corrections"][1]
             if not (lo <= value < hi or (i == 2 and value == hi)):
                 refuse("angle_out_of_range", f"{key} = {value} deg is outside [{lo}, {hi}]", line)
                 spoiled.add(epoch)
                 continue
+            if i == 1:  # azimuth / RA: corrected, then wrapped into [0, 360)
+                value = (value + meta["corrections"][0]) % 360.0
             slot = pairs.setdefault(epoch, {})
             if i in slot:
                 refuse("duplicate", f"second {key} at {epoch}", line)
@@ -332,7 +335,7 @@ def _read_segments(segments: list[_Segment], result: ReadResult, sites: dict, si
                 continue
             a1, a2 = slot[1][0], slot[2][0]
             result.observations.append(Observation(
-                epoch_utc=epoch, kind=meta["kind"], z_rad=(math.radians(a1 % 360.0), math.radians(a2)),
+                epoch_utc=epoch, kind=meta["kind"], z_rad=(math.radians(a1), math.radians(a2)),
                 sigma_rad=meta["sigmas"], site=meta["site"], station=meta["station"], frame=meta["frame"],
                 object_id=meta["object"], line=min(slot[1][1], slot[2][1]), sigma_from_file=meta["sigma_from_file"]))
     result.observations.sort(key=lambda o: o.line)
