@@ -338,3 +338,36 @@ def test_ades_psv_and_xml():
                          ("# version=2017\nobsTime|ra|dec|stn\n2024-05-03T10:02:11Z|1|2|ZZZ\n", "unknown_station")]:
         with pytest.raises(FormatError, match=reason):
             read_ades_text(text)
+
+
+def test_observations_and_measurements_convert_both_ways():
+    from hpgm_ros.formats.records import Observation
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+
+    t0 = datetime(2024, 5, 3, 2, 41, 15, tzinfo=timezone.utc)
+    site = Site(30.618963, -96.339214, 103.8)
+    ms = [AnglesMeasurement(t_s=29083.59375, z=(-0.5, 0.75), sigma_rad=7e-6, kind="azel", site=site),
+          AnglesMeasurement(t_s=31483.59375, z=(1.25, -0.25), sigma_rad=(7e-6, 8e-6), kind="radec", site=site)]
+    obs = [Observation.from_measurement(m, t0, station="COLLEGE_STATION") for m in ms]
+    assert obs[0].z_rad[0] == -0.5 + 2 * math.pi and obs[1].frame == "GCRF" and obs[0].frame == "TOPOCENTRIC"
+    assert obs[0].epoch_utc == parse_epoch("2024-05-03T10:45:58.59375")
+    back = read_tdm_text(write_tdm(obs)).measurements(t0)
+    assert [m.t_s for m in back] == [m.t_s for m in ms]  # exact: the epochs are exact in the file
+    assert np.allclose([m.z for m in back], [o.z_rad for o in obs], rtol=4e-16, atol=0.0)
+    assert [m.kind for m in back] == ["azel", "radec"] and back[1].sigma_rad[1] == pytest.approx(8e-6, rel=1e-15)
+    assert obs[0] == Observation.from_measurement(ms[0], t0, station="COLLEGE_STATION") and obs[0] != obs[1]
+
+
+def test_read_observations_dispatches_on_content(tmp_path):
+    files = {"a.tdm": BLUE_BOOK_E16, "b.xml": ADES_XML, "c.psv": ADES_PSV}
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    assert read_observations(tmp_path / "a.tdm", sites=BOOK_SITES).format == "tdm-kvn"
+    assert read_observations(tmp_path / "b.xml").format == "ades-xml"
+    assert read_observations(tmp_path / "c.psv").format == "ades-psv"
+    (tmp_path / "d.txt").write_text("hello\nworld\n")
+    with pytest.raises(FormatError, match="unknown_format"):
+        read_observations(tmp_path / "d.txt")
+    (tmp_path / "e.bin").write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(FormatError, match="not_text"):
+        read_observations(tmp_path / "e.bin")

@@ -67,7 +67,7 @@ class FormatError(ValueError):
         super().__init__(f"{where}: {self.detail} [{reason}]")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Observation:
     """One angles observation read from a file, with its exact UTC epoch.
 
@@ -121,6 +121,33 @@ class Observation:
         s.setflags(write=False)
         object.__setattr__(self, "z_rad", z)
         object.__setattr__(self, "sigma_rad", s)
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, Observation):
+            return NotImplemented
+        return (self.epoch_utc == other.epoch_utc and self.kind == other.kind and self.site == other.site
+                and np.array_equal(self.z_rad, other.z_rad) and np.array_equal(self.sigma_rad, other.sigma_rad)
+                and (self.station, self.frame, self.object_id) == (other.station, other.frame, other.object_id))
+
+    def __hash__(self) -> int:
+        return hash((self.epoch_utc, self.kind, self.z_rad.tobytes(), self.station))
+
+    @classmethod
+    def from_measurement(cls, m: AnglesMeasurement, epoch, *, site: Site | None = None, station: str = "",
+                         frame: str | None = None, object_id: str = "") -> "Observation":
+        """The observation of a measurement whose ``t_s`` counts SI seconds from ``epoch`` (rounded to 1 ns).
+
+        ``site`` defaults to the measurement's own; ``frame`` to ``"TOPOCENTRIC"`` (azel) or
+        ``"GCRF"`` (radec). The inverse of :meth:`measurement` up to that rounding.
+        """
+        where = site if site is not None else m.site
+        if where is None:
+            raise ValueError("the measurement has no site: pass site=")
+        z = np.array(m.z, dtype=float)
+        z[0] = z[0] % (2.0 * math.pi)
+        return cls(epoch_utc=epoch_of(epoch).plus_seconds(m.t_s), kind=m.kind, z_rad=z, sigma_rad=m.sigma_rad,
+                   site=where, station=station,
+                   frame=frame or ("TOPOCENTRIC" if m.kind == "azel" else "GCRF"), object_id=object_id)
 
     def measurement(self, epoch) -> AnglesMeasurement:
         """The project's measurement, ``t_s`` = SI seconds from ``epoch`` (UtcEpoch or aware datetime)."""
