@@ -371,3 +371,46 @@ def test_read_observations_dispatches_on_content(tmp_path):
     (tmp_path / "e.bin").write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(FormatError, match="not_text"):
         read_observations(tmp_path / "e.bin")
+
+
+# Records of the ADES project's own example (IAU-ADES/ADES-Master, tests/input/obs.xml and its PSV
+# rendering by the ADES tools, tests/output/obs.psv): two of the 2022 KW records, fields as printed.
+ADES_MASTER_PSV = """# version=2017
+# observatory
+! mpcCode T12
+! name Mauna Kea-UH/Tholen NEO Follow-Up (2.24-m)
+provID     |mode|stn |obsTime                |ra          |dec         |rmsRA  |rmsDec |astCat|mag   |rmsMag|band|notes|remarks
+2022 KW    | CCD|T12 |2023-06-15T13:44:30.18Z|325.589699  | +0.560433  |0.033  |0.033  | Gaia2|22.458|0.069 |   G|     |S: 0.0018 0.0031 O: 0.0328 0.0328
+2015 LQ20  | CCD|T12 |2023-06-15T13:51:56.54Z|325.5843270 | +0.591102  |0.021  |0.041  | Gaia2|21.369|0.039 |   G|K    |From a stack of three 420 sec exposures.
+"""
+ADES_MASTER_XML = """<?xml version='1.0' encoding='UTF-8'?>
+<ades version="2017">
+  <obsBlock>
+    <obsContext><observatory><mpcCode>T12</mpcCode></observatory></obsContext>
+    <obsData>
+      <optical><provID>2022 KW</provID><mode>CCD</mode><stn>T12</stn><obsTime>2023-06-15T13:44:30.18Z</obsTime>
+        <ra>325.589699</ra><dec>+0.560433</dec><rmsRA>0.033</rmsRA><rmsDec>0.033</rmsDec><astCat>Gaia2</astCat></optical>
+      <optical><provID>2015 LQ20</provID><mode>CCD</mode><stn>T12</stn><obsTime>2023-06-15T13:51:56.54Z</obsTime>
+        <ra>325.5843270</ra><dec>+0.591102</dec><rmsRA>0.021</rmsRA><rmsDec>0.041</rmsDec><notes>K</notes></optical>
+    </obsData>
+  </obsBlock>
+</ades>
+"""
+
+
+def test_the_ades_projects_own_example_reads_alike_in_psv_and_xml():
+    t12 = {"T12": {"lat_deg": 19.8, "lon_deg": -155.47, "h_m": 4200.0}}  # not built in: the user's table
+    psv = read_ades_text(ADES_MASTER_PSV, sites=t12).observations
+    xml = read_ades_text(ADES_MASTER_XML, sites=t12).observations
+    assert [o.object_id for o in psv] == ["2022 KW", "2015 LQ20"] == [o.object_id for o in xml]
+    for a, b in zip(psv, xml):
+        assert a.epoch_utc == b.epoch_utc and np.array_equal(a.z_rad, b.z_rad) and np.array_equal(a.sigma_rad, b.sigma_rad)
+    kw = psv[0]
+    assert kw.epoch_utc == parse_epoch("2023-06-15T13:44:30.180") and kw.z_rad[1] == math.radians(0.560433)
+    assert kw.sigma_rad[0] == pytest.approx(0.033 * ARCSEC_RAD / math.cos(math.radians(0.560433)), rel=1e-15)
+    with pytest.raises(FormatError, match="unknown_station"):
+        read_ades_text(ADES_MASTER_PSV)
+    # A declination of exactly 90 deg with an rmsRA (the ADES project's goodradec1 case) is refused, not divided by 0.
+    pole = ADES_MASTER_PSV.replace("| +0.560433  |", "| 90         |")
+    r = read_ades_text(pole, sites=t12)
+    assert r.rejected == {"pole": 1} and len(r.observations) == 1

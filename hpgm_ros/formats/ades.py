@@ -6,7 +6,9 @@ Fields we use, per observation (``optical`` record):
 * ``ra``, ``dec`` (deg): astrometric topocentric right ascension and declination, ICRF
   (``frame = "ICRF"`` on the observation).
 * ``rmsRA``, ``rmsDec`` (arcsec): one-sigma random uncertainty. **ADES ``rmsRA`` is the
-  uncertainty of RA cos(dec)** (an arc on the sky), so the sigma of the RA angle itself, which
+  uncertainty of RA cos(dec)** (an arc on the sky; ADES Description, IAU-ADES/ADES-Master
+  ``doc/ADES_Description_02May2024``, low-level elements: "the random component of the RA*COS(DEC)
+  and DEC uncertainty (1 sigma) in arcsec"), so the sigma of the RA angle itself, which
   :class:`~hpgm_ros.sensors.measurement.AnglesMeasurement` holds, is ``rmsRA / cos(dec)``. A missing
   value takes the reader's ``sigma_rad`` (then the sigma of each angle itself). ``rmsCorr`` is not
   used (the measurement noise is diagonal) and counted in ``ignored``.
