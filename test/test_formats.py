@@ -414,3 +414,71 @@ def test_the_ades_projects_own_example_reads_alike_in_psv_and_xml():
     pole = ADES_MASTER_PSV.replace("| +0.560433  |", "| 90         |")
     r = read_ades_text(pole, sites=t12)
     assert r.rejected == {"pole": 1} and len(r.observations) == 1
+
+
+# CCSDS 502.0-B-3, Annex G, Figure G-13: the OEM example with covariance (records as printed; the
+# header and comments abbreviated). Two covariance blocks, one at an epoch without a state.
+BLUE_BOOK_G13 = """CCSDS_OEM_VERS = 3.0
+CREATION_DATE = 2019-11-04T17:22:31
+ORIGINATOR = NASA/JPL
+MESSAGE_ID = OEM 201113719185
+META_START
+OBJECT_NAME           = MARS GLOBAL SURVEYOR
+OBJECT_ID             = 1996-062A
+CENTER_NAME           = MARS BARYCENTER
+REF_FRAME             = EME2000
+TIME_SYSTEM           = UTC
+START_TIME            = 2019-12-28T21:29:07.267
+USEABLE_START_TIME    = 2019-12-28T22:08:02.5
+USEABLE_STOP_TIME     = 2019-12-30T01:18:02.5
+STOP_TIME             = 2019-12-30T01:28:02.267
+INTERPOLATION         = HERMITE
+INTERPOLATION_DEGREE = 7
+META_STOP
+
+
+COMMENT This block begins after trajectory correction maneuver TCM-3.
+
+2019-12-28T21:29:07.267 -2432.166 -063.042 1742.754     7.33702 -3.495867 -1.041945
+2019-12-28T21:59:02.267 -2445.234 -878.141 1873.073     1.86043 -3.421256 -0.996366
+2019-12-28T22:00:02.267 -2458.079 -683.858 2007.684     6.36786 -3.339563 -0.946654
+2019-12-30T01:28:02.267 2164.375 1115.811 -688.131     -3.53328 -2.88452 0.88535
+
+
+COVARIANCE_START
+EPOCH = 2019-12-28T21:29:07.267
+COV_REF_FRAME = EME2000
+ 3.3313494e-04
+ 4.6189273e-04 6.7824216e-04
+-3.0700078e-04 -4.2212341e-04 3.2319319e-04
+-3.3493650e-07 -4.6860842e-07 2.4849495e-07       4.2960228e-10
+-2.2118325e-07 -2.8641868e-07 1.7980986e-07       2.6088992e-10   1.7675147e-10
+-3.0413460e-07 -4.9894969e-07 3.5403109e-07       1.8692631e-10   1.0088625e-10   6.2244443e-10
+
+EPOCH = 2019-12-29T21:00:00
+COV_REF_FRAME = EME2000
+ 3.4424505e-04
+ 4.5078162e-04 6.8935327e-04
+-3.0600067e-04 -4.1101230e-04   3.3420420e-04
+-3.2382549e-07 -4.5750731e-07   2.3738384e-07     4.3071339e-10
+-2.1007214e-07 -2.7530757e-07   1.6870875e-07     2.5077881e-10   1.8786258e-10
+-3.0302350e-07 -4.8783858e-07   3.4302008e-07     1.7581520e-10   1.0077514e-10   6.2244443e-10
+COVARIANCE_STOP
+"""
+
+
+def test_the_blue_book_oem_example_reads():
+    from hpgm_ros.formats.odm import read_oem
+
+    (seg,) = read_oem(text=BLUE_BOOK_G13)
+    assert seg.metadata["CENTER_NAME"] == "MARS BARYCENTER" and len(seg.epochs) == 4
+    assert np.array_equal(seg.states_km[0], [-2432.166, -63.042, 1742.754, 7.33702, -3.495867, -1.041945])
+    assert seg.epochs[0] == parse_epoch("2019-12-28T21:29:07.267")
+    c1 = seg.covs[seg.epochs[0]]
+    assert c1[0, 0] == 3.3313494e-04 and c1[5, 0] == c1[0, 5] == -3.0413460e-07 and c1[5, 5] == 6.2244443e-10
+    late = parse_epoch("2019-12-29T21:00:00")
+    assert seg.covs[late][2, 2] == 3.3420420e-04 and seg.cov_frames == {seg.epochs[0]: "EME2000", late: "EME2000"}
+    cut = BLUE_BOOK_G13.replace(" 4.6189273e-04 6.7824216e-04\n", " 4.6189273e-04\n")
+    with pytest.raises(FormatError) as exc:
+        read_oem(text=cut)
+    assert exc.value.reason == "bad_oem" and exc.value.line == cut.splitlines().index(" 4.6189273e-04") + 1

@@ -205,12 +205,18 @@ def read_mixture_json(path) -> dict:
 # ------------------------------------------------------------------------------------- OEM reader
 @dataclass(frozen=True)
 class OemSegment:
-    """One OEM segment: metadata, epochs (UTC), states (M, 6) km, km/s, covariances by epoch."""
+    """One OEM segment: metadata, epochs (UTC), states (M, 6) km, km/s, covariances by epoch.
+
+    ``covs[epoch]`` is the (6, 6) matrix as printed (km**2, km**2/s, km**2/s**2) in the frame
+    ``cov_frames[epoch]`` (``COV_REF_FRAME``, else the segment's ``REF_FRAME``): a local frame
+    such as ``RTN`` is reported, not rotated.
+    """
 
     metadata: dict
     epochs: tuple
     states_km: np.ndarray
     covs: dict  # UtcEpoch -> (6, 6) array
+    cov_frames: dict = None  # UtcEpoch -> frame name
 
     def state_at(self, epoch) -> np.ndarray:
         """The state at exactly this epoch (KeyError if the segment has none there)."""
@@ -229,13 +235,13 @@ def read_oem(path=None, *, text: str | None = None) -> list[OemSegment]:
     segments: list[OemSegment] = []
     state = "start"
     meta: dict = {}
-    epochs, rows, covs = [], [], {}
-    cov_epoch, cov_rows = None, []
+    epochs, rows, covs, cov_frames = [], [], {}, {}
+    cov_epoch, cov_rows, cov_frame = None, [], None
 
     def flush():
         if meta or epochs:
             segments.append(OemSegment(dict(meta), tuple(epochs), np.array(rows, dtype=float).reshape(-1, 6),
-                                       dict(covs)))
+                                       dict(covs), dict(cov_frames)))
 
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
@@ -252,7 +258,7 @@ def read_oem(path=None, *, text: str | None = None) -> list[OemSegment]:
                     raise ValueError("META_START out of place")
                 if state == "data":
                     flush()
-                meta, epochs, rows, covs = {}, [], [], {}
+                meta, epochs, rows, covs, cov_frames = {}, [], [], {}, {}
                 state = "meta"
             elif line == "META_STOP":
                 if state != "meta":
@@ -264,7 +270,7 @@ def read_oem(path=None, *, text: str | None = None) -> list[OemSegment]:
             elif line == "COVARIANCE_START":
                 if state != "data":
                     raise ValueError("COVARIANCE_START out of place")
-                state, cov_epoch, cov_rows = "cov", None, []
+                state, cov_epoch, cov_rows, cov_frame = "cov", None, [], None
             elif line == "COVARIANCE_STOP":
                 if state != "cov" or (cov_rows and cov_epoch is not None):
                     raise ValueError("COVARIANCE_STOP out of place or after an incomplete matrix")
@@ -290,8 +296,11 @@ def read_oem(path=None, *, text: str | None = None) -> list[OemSegment]:
                     if cov_rows:
                         raise ValueError("EPOCH inside a covariance matrix")
                     cov_epoch = parse_epoch(v.strip(), meta["TIME_SYSTEM"])
+                    cov_frame = meta["REF_FRAME"]
                 elif eq and k.strip() == "COV_REF_FRAME":
-                    pass
+                    if cov_epoch is None or cov_rows:
+                        raise ValueError("COV_REF_FRAME must follow EPOCH")
+                    cov_frame = v.strip()
                 else:
                     vals = [parse_real(p) for p in line.split()]
                     if cov_epoch is None or len(vals) != len(cov_rows) + 1:
@@ -302,6 +311,7 @@ def read_oem(path=None, *, text: str | None = None) -> list[OemSegment]:
                         for i, r in enumerate(cov_rows):
                             c[i, : i + 1] = r
                         covs[cov_epoch] = c + np.tril(c, -1).T
+                        cov_frames[cov_epoch] = cov_frame
                         cov_epoch, cov_rows = None, []
         except (ValueError, KeyError) as exc:
             raise FormatError("bad_oem", str(exc), lineno, source) from None
