@@ -195,9 +195,7 @@ def test_tdm_time_systems_corrections_and_segments():
     assert ms[1].site == b.site and np.array_equal(ms[1].z, b.z_rad)
 
 
-def test_tdm_xml_reads_like_kvn():
-    kvn = _tdm(AZEL_META, "ANGLE_1 = 2024-05-03T02:42:24.184 10.5\nANGLE_2 = 2024-05-03T02:42:24.184 45.0\n")
-    xml = """<?xml version="1.0" encoding="UTF-8"?>
+TDM_XML_NS = """<?xml version="1.0" encoding="UTF-8"?>
 <ndm:tdm xmlns:ndm="urn:ccsds:recommendation:navigation:schema:ndmxml" id="CCSDS_TDM_VERS" version="2.0">
  <header><CREATION_DATE>2024-05-03T00:00:00</CREATION_DATE><ORIGINATOR>TEST</ORIGINATOR></header>
  <body><segment>
@@ -207,7 +205,11 @@ def test_tdm_xml_reads_like_kvn():
    <observation><EPOCH>2024-05-03T02:42:24.184</EPOCH><ANGLE_1>10.5</ANGLE_1></observation>
    <observation><EPOCH>2024-05-03T02:42:24.184</EPOCH><ANGLE_2>45.0</ANGLE_2></observation>
   </data></segment></body></ndm:tdm>"""
-    a, b = read_tdm_text(kvn).observations[0], read_tdm_text(xml).observations[0]
+
+
+def test_tdm_xml_reads_like_kvn():
+    kvn = _tdm(AZEL_META, "ANGLE_1 = 2024-05-03T02:42:24.184 10.5\nANGLE_2 = 2024-05-03T02:42:24.184 45.0\n")
+    a, b = read_tdm_text(kvn).observations[0], read_tdm_text(TDM_XML_NS).observations[0]
     assert a.epoch_utc == b.epoch_utc and np.array_equal(a.z_rad, b.z_rad) and a.site == b.site
     assert b.line == 8  # the line of <ANGLE_1>
     with pytest.raises(FormatError, match="DOCTYPE"):
@@ -359,12 +361,13 @@ def test_observations_and_measurements_convert_both_ways():
 
 
 def test_read_observations_dispatches_on_content(tmp_path):
-    files = {"a.tdm": BLUE_BOOK_E16, "b.xml": ADES_XML, "c.psv": ADES_PSV}
+    files = {"a.tdm": BLUE_BOOK_E16, "b.xml": ADES_XML, "c.psv": ADES_PSV, "f.xml": TDM_XML_NS}
     for name, text in files.items():
         (tmp_path / name).write_text(text)
     assert read_observations(tmp_path / "a.tdm", sites=BOOK_SITES).format == "tdm-kvn"
     assert read_observations(tmp_path / "b.xml").format == "ades-xml"
     assert read_observations(tmp_path / "c.psv").format == "ades-psv"
+    assert read_observations(tmp_path / "f.xml").format == "tdm-xml"  # a namespace prefix on <tdm>
     (tmp_path / "d.txt").write_text("hello\nworld\n")
     with pytest.raises(FormatError, match="unknown_format"):
         read_observations(tmp_path / "d.txt")

@@ -59,13 +59,16 @@ def test_our_tdm_parses_with_ccsds_ndm_and_its_renderings_read_back(ndm):
     tdm = ndm.NdmIo().from_string(text)
     segs = tdm.body.segment
     assert len(segs) == 8  # kind alternates: one segment each
+    printed = [float(line.split()[-1]) for line in text.splitlines() if line.startswith(("ANGLE_1 ", "ANGLE_2 "))]
+    theirs = []
     for seg, o in zip(segs, obs):
         assert seg.metadata.participant_1 == "COLLEGE_STATION"
         assert seg.metadata.angle_type.value == o.kind.upper()
         a1, a2 = (ob for ob in seg.data.observation)
-        assert a1.angle_1.value == float(repr(math.degrees(o.z_rad[0])))  # the printed value itself
-        assert a2.angle_2.value == math.degrees(o.z_rad[1])
+        theirs += [a1.angle_1.value, a2.angle_2.value]
         assert parse_epoch(a1.epoch) == o.epoch_utc
+        assert np.allclose([a1.angle_1.value, a2.angle_2.value], np.degrees(o.z_rad), rtol=5e-16, atol=0.0)
+    assert theirs == printed  # the printed values themselves
     ours = read_tdm_text(text).observations
     for fmt in (ndm.NDMFileFormats.KVN, ndm.NDMFileFormats.XML):
         theirs = read_tdm_text(ndm.NdmIo().to_string(tdm, fmt)).observations
@@ -152,3 +155,22 @@ def test_example_files_read(tmp_path):
     assert r.n_rejected == 0 and len(r.observations) >= 4 and {o.kind for o in r.observations} == {"radec"}
     a = read_observations(ex / "nrho.ades.psv", sites=sites)
     assert a.n_rejected == 0 and len(a.observations) >= 4 and all(o.sigma_from_file for o in a.observations)
+
+
+def test_an_appended_oem_is_one_valid_oem_per_update(tmp_path, ndm):
+    from hpgm_ros.formats.odm import OemAppender
+
+    eps, x, P = _states(3)
+    path = tmp_path / "live.oem"
+    app = OemAppender(path, object_name="NRHO")
+    for e, s, c in zip(eps, x, [P[0], None, P[2]]):
+        app.append(e, s, c)
+    with pytest.raises(ValueError):
+        app.append(eps[1], x[1], P[1])  # epochs must increase
+    OemAppender(path, object_name="NRHO", last_epoch=eps[-1]).append(eps[-1].plus_seconds(60.0), x[0])  # resumed
+    segs = read_oem(path)
+    assert [s.epochs[0] for s in segs] == [*eps, eps[-1].plus_seconds(60.0)]
+    assert np.array_equal(np.vstack([s.states_km for s in segs]), np.vstack([x, x[:1]]))
+    assert [len(s.covs) for s in segs] == [1, 0, 1, 0]
+    doc = ndm.NdmIo().from_path(str(path))
+    assert len(doc.body.segment) == 4 and doc.body.segment[2].data.covariance_matrix[0].cx_x.value == P[2][0, 0]

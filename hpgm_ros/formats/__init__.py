@@ -6,12 +6,20 @@ only; no rclpy. Readers return :class:`~hpgm_ros.formats.records.ReadResult` (ob
 exact UTC epochs, plus the refused ones counted by reason); :func:`to_measurements` makes the
 project's :class:`~hpgm_ros.sensors.measurement.AnglesMeasurement` from them for a frame epoch.
 """
+import pathlib
+import re
+
 from hpgm_ros.formats.records import FormatError, Observation, ReadResult, merge, to_measurements
 from hpgm_ros.formats.sites import MPC_SITES, load_sites, site_table
 from hpgm_ros.formats.utc import UtcEpoch, parse_epoch
+from hpgm_ros.formats.tdm import read_tdm, read_tdm_text, write_tdm
+from hpgm_ros.formats.ades import read_ades, read_ades_text
+from hpgm_ros.formats.odm import OemAppender, read_mixture_json, read_oem, write_mixture_json, write_oem, write_opm
 
 __all__ = ["FormatError", "Observation", "ReadResult", "merge", "to_measurements", "MPC_SITES", "load_sites",
-           "site_table", "UtcEpoch", "parse_epoch", "read_observations"]
+           "site_table", "UtcEpoch", "parse_epoch", "read_observations", "read_tdm", "read_tdm_text", "write_tdm",
+           "read_ades", "read_ades_text", "OemAppender", "read_mixture_json", "read_oem", "write_mixture_json",
+           "write_oem", "write_opm"]
 
 
 def read_observations(path, **kw) -> ReadResult:
@@ -20,10 +28,6 @@ def read_observations(path, **kw) -> ReadResult:
     Keywords are those of :func:`hpgm_ros.formats.tdm.read_tdm_text` (``sites``, ``sigma_rad``,
     ``strict``, ``require``).
     """
-    import pathlib
-
-    from hpgm_ros.formats import ades, tdm
-
     p = pathlib.Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -31,9 +35,9 @@ def read_observations(path, **kw) -> ReadResult:
         raise FormatError("not_text", f"not UTF-8 text: {exc}", None, str(p)) from None
     head = text.lstrip()[:4096]
     first = head.splitlines()[0] if head else ""
-    if first.startswith("CCSDS_TDM_VERS") or (head.startswith("<") and "<tdm" in head):
-        return tdm.read_tdm_text(text, source=str(p), **kw)
-    if first.startswith(("#", "!")) or "|" in first or (head.startswith("<") and "<ades" in head):
-        return ades.read_ades_text(text, source=str(p), **kw)
+    if first.startswith("CCSDS_TDM_VERS") or (head.startswith("<") and re.search(r"<(\w+:)?tdm\b", head)):
+        return read_tdm_text(text, source=str(p), **kw)
+    if first.startswith(("#", "!")) or "|" in first or (head.startswith("<") and re.search(r"<(\w+:)?ades\b", head)):
+        return read_ades_text(text, source=str(p), **kw)
     raise FormatError("unknown_format", "neither a TDM (CCSDS_TDM_VERS / <tdm>) nor an ADES file (PSV or <ades>)",
                       1, str(p))

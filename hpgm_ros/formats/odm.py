@@ -6,6 +6,8 @@ beside them as JSON; an OEM reader (for truth files and round trips).
   at that epoch (lower triangle, km**2, km**2/s, km**2/s**2). The state and covariance are the
   moment-matched Gaussian of the posterior mixture (mean and covariance arrays in, so any
   estimator can use it).
+* :class:`OemAppender`: the same OEM grown one update at a time (one segment per epoch, each
+  appended and flushed whole), for a tracker that writes as it goes (the ``oem_file`` parameter).
 * :func:`write_opm`: one epoch, state and covariance (the latest estimate).
 * :func:`write_mixture_json`: the full Gaussian mixture at each epoch (weights, means, covariances).
   CCSDS has no slot for a mixture. We chose **one JSON file beside the OEM** over one OPM per
@@ -23,6 +25,7 @@ a reader gets back the very float written.
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import re
 from dataclasses import dataclass
@@ -33,7 +36,7 @@ import numpy as np
 from hpgm_ros.formats.records import FormatError, parse_real
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of, parse_epoch
 
-__all__ = ["OEM_FRAMES", "write_oem", "write_opm", "write_mixture_json", "read_mixture_json", "read_oem",
+__all__ = ["OEM_FRAMES", "OemAppender", "write_oem", "write_opm", "write_mixture_json", "read_mixture_json", "read_oem",
            "OemSegment", "MIXTURE_SCHEMA"]
 
 #: Inertial frames an OEM/OPM may name for our ECI states.
@@ -124,6 +127,54 @@ def write_oem(epochs, means_km, covs=None, path=None, *, object_name: str = "UNK
     if path is not None:
         pathlib.Path(path).write_text(text, encoding="utf-8")
     return text
+
+
+def _oem_segment(e: UtcEpoch, x: np.ndarray, c: np.ndarray | None, *, object_name: str, object_id: str,
+                 ref_frame: str, decimals: int) -> list[str]:
+    out = ["META_START", f"OBJECT_NAME = {object_name}", f"OBJECT_ID = {object_id}", "CENTER_NAME = EARTH",
+           f"REF_FRAME = {ref_frame}", "TIME_SYSTEM = UTC", f"START_TIME = {e.iso(decimals)}",
+           f"STOP_TIME = {e.iso(decimals)}", "META_STOP", "", f"{e.iso(decimals)} " + " ".join(_f(v) for v in x)]
+    if c is not None:
+        out += ["", "COVARIANCE_START", f"EPOCH = {e.iso(decimals)}", f"COV_REF_FRAME = {ref_frame}"]
+        out += _cov_lines(c) + ["COVARIANCE_STOP"]
+    return out + [""]
+
+
+class OemAppender:
+    """An OEM file grown one estimate at a time: each :meth:`append` adds one segment (metadata, the
+    state at that epoch, its COVARIANCE block), written whole, flushed and fsynced, so a crash leaves
+    a valid OEM of the updates so far (at most the last segment cut, which a reader refuses).
+
+    The header is written when the file is new or empty; an existing OEM is continued (epochs must
+    keep increasing across appends of one appender; a resumed tracker passes ``last_epoch``).
+    """
+
+    def __init__(self, path, *, object_name: str = "UNKNOWN", object_id: str = "UNKNOWN", ref_frame: str = "GCRF",
+                 originator: str = "HPGM_ROS", decimals: int = 9, last_epoch=None):
+        if ref_frame not in OEM_FRAMES:
+            raise ValueError(f"ref_frame must be one of {OEM_FRAMES}, got {ref_frame!r}")
+        self.path = pathlib.Path(path)
+        self.object_name = _check_name("OBJECT_NAME", object_name)
+        self.object_id = _check_name("OBJECT_ID", object_id)
+        self.originator = _check_name("ORIGINATOR", originator)
+        self.ref_frame, self.decimals = ref_frame, decimals
+        self.last_epoch = None if last_epoch is None else epoch_of(last_epoch)
+
+    def append(self, epoch, mean_km, cov=None) -> None:
+        """Append the state (km, km/s) and covariance (km**2, ...; None: no block) at ``epoch``."""
+        eps, x, cs = _states_covs([epoch], mean_km, None if cov is None else [cov])
+        if self.last_epoch is not None and eps[0] <= self.last_epoch:
+            raise ValueError(f"OEM epochs must increase: {eps[0]} after {self.last_epoch}")
+        lines = []
+        if not self.path.exists() or self.path.stat().st_size == 0:
+            lines += _header("OEM", self.originator, None, ()) + [""]
+        lines += _oem_segment(eps[0], x[0], cs[0], object_name=self.object_name, object_id=self.object_id,
+                              ref_frame=self.ref_frame, decimals=self.decimals)
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write("\n".join(lines) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        self.last_epoch = eps[0]
 
 
 def write_opm(epoch, mean_km, cov=None, path=None, *, object_name: str = "UNKNOWN", object_id: str = "UNKNOWN",

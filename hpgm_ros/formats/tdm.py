@@ -379,7 +379,17 @@ def read_tdm(path, **kw) -> ReadResult:
 
 # ---------------------------------------------------------------------------------- writer
 def _deg(rad: float) -> str:
-    return repr(float(math.degrees(rad)))
+    """Degrees as text that reads back to the very radians: the shortest repr of ``degrees(rad)`` or of
+    a neighbouring float (a few ulps away) whose ``math.radians`` is ``rad`` bit for bit; else the
+    shortest repr of ``degrees(rad)`` (then exact to the printed 17 digits)."""
+    x = float(rad)
+    d = math.degrees(x)
+    for c in (d, math.nextafter(d, math.inf), math.nextafter(d, -math.inf),
+              math.nextafter(math.nextafter(d, math.inf), math.inf),
+              math.nextafter(math.nextafter(d, -math.inf), -math.inf)):
+        if math.radians(float(repr(c))) == x:
+            return repr(c)
+    return repr(d)
 
 
 def write_tdm(observations, path=None, *, object_name: str = "UNKNOWN", originator: str = "HPGM_ROS",
@@ -388,8 +398,9 @@ def write_tdm(observations, path=None, *, object_name: str = "UNKNOWN", originat
 
     Consecutive observations of the same station, kind, frame, site and sigmas share a segment.
     Each segment carries ``COMMENT SITE`` and ``COMMENT SIGMA`` (see the module doc), so the file
-    reads back without a site table. Angles are written in degrees with the shortest repr that
-    reproduces the degree value; epochs in UTC with ``decimals`` digits (truncated).
+    reads back without a site table. Angles are written in degrees as the shortest text whose
+    ``math.radians`` gives back the very radians where such a float exists (about 9 angles in 10:
+    ``math.radians`` does not reach every float), else within 1 ulp; epochs in UTC with ``decimals`` digits (truncated; 9 keeps an exact ns epoch).
     """
     obs = list(observations)
     if not obs:
