@@ -392,11 +392,12 @@ def _deg(rad: float) -> str:
     return repr(d)
 
 
-def write_tdm(observations, path=None, *, object_name: str = "UNKNOWN", originator: str = "HPGM_ROS",
+def write_tdm(observations, path=None, *, object_name: str | None = None, originator: str = "HPGM_ROS",
               creation_date: datetime | None = None, comments=(), decimals: int = 9) -> str:
     """Write observations as a KVN TDM (version 2.0); return the text (and write it to ``path``).
 
-    Consecutive observations of the same station, kind, frame, site and sigmas share a segment.
+    Consecutive observations of the same station, kind, frame, site and sigmas share a segment;
+    ``PARTICIPANT_2`` is ``object_name``, else the first observation's ``object_id``, else UNKNOWN.
     Each segment carries ``COMMENT SITE`` and ``COMMENT SIGMA`` (see the module doc), so the file
     reads back without a site table. Angles are written in degrees as the shortest text whose
     ``math.radians`` gives back the very radians where such a float exists (about 9 angles in 10:
@@ -405,6 +406,9 @@ def write_tdm(observations, path=None, *, object_name: str = "UNKNOWN", originat
     obs = list(observations)
     if not obs:
         raise ValueError("write_tdm needs at least one observation")
+    object_name = object_name or obs[0].object_id or "UNKNOWN"
+    if not re.fullmatch(r"[A-Za-z0-9_.\-+ ()/]+", object_name) or object_name != object_name.strip():
+        raise ValueError(f"object name {object_name!r} cannot be written in KVN")
     created = (creation_date or datetime.now(timezone.utc)).astimezone(timezone.utc)
     out = ["CCSDS_TDM_VERS = 2.0"]
     out += [f"COMMENT {c}" for c in comments]
