@@ -18,6 +18,13 @@ sweep over structure-of-arrays buffers ``(D, n)`` (D = 6, or 42 with the STM) th
 allocated once.  Particles that finish or stop leave the active set (compaction), so a few
 slow particles (close passes, very fast particles) cost only their own steps plus a small
 per-iteration overhead.
+
+The integrator core, :func:`propagate_with`, is generic in the right-hand side: any object
+with the small :class:`SoARHS` interface (a workspace factory and an in-place evaluation of
+a structure-of-arrays block at per-particle stage times) is carried with the same error
+control, output clipping, STM handling and impact checks.  :func:`propagate` is the CR3BP
+instance (:class:`CR3BPRHS`); :mod:`hpgm_ros.astro.ephemeris_dynamics` supplies the
+ephemeris (Earth, Moon, Sun point masses) one.
 """
 from __future__ import annotations
 
@@ -41,6 +48,9 @@ __all__ = [
     "cr3bp_jacobian",
     "jacobi_constant",
     "propagate",
+    "propagate_with",
+    "SoARHS",
+    "CR3BPRHS",
 ]
 
 #: Particle reached every output time.
@@ -71,6 +81,7 @@ _A_ROWS = []
 for _s in range(1, _NS):
     _nz = np.flatnonzero(_A[_s, :_s])
     _A_ROWS.append((_s, int(_nz[0]), np.ascontiguousarray(_A[_s, _nz[0]:_s])))
+_C = np.asarray(_dop853.C[:_NS], dtype=float)  # stage nodes: stage s is evaluated at t + c_s h
 
 
 # ---- right-hand side -------------------------------------------------------------------------
@@ -197,6 +208,47 @@ def _rhs_soa(Y, out, mu, ws, n, stm):
     dQ[0] += Q[1]
     dQ[1] -= Q[0]
     dQ[1] -= Q[0]
+
+
+class SoARHS:
+    """Interface of a right-hand side the generic integrator (:func:`propagate_with`) carries.
+
+    Subclasses set :attr:`time_dependent` and implement :meth:`workspace` and
+    :meth:`__call__`; :meth:`prepare` is called once per propagation with its time span.
+    """
+
+    #: True when the derivative depends on time: the integrator then passes each particle's
+    #: stage time; False lets it pass ``None`` (and skip computing stage times).
+    time_dependent: bool = False
+
+    def prepare(self, t0: float, t_end: float) -> None:
+        """Called once before integrating from ``t0`` to ``t_end`` (integration time units)."""
+
+    def workspace(self, nmax: int, stm: bool):
+        """Scratch space for blocks of up to ``nmax`` particles; must expose ``r1min`` and
+        ``r2min`` (length ``nmax``), the running minima of the squared distances to the
+        Earth's and the Moon's centres that the impact checks read."""
+        raise NotImplementedError
+
+    def __call__(self, t, Y, out, ws, n: int, stm: bool) -> None:
+        """Write dY/dt of the ``(6, n)`` or ``(42, n)`` block ``Y`` into ``out`` and lower
+        ``ws.r1min[:n]``/``ws.r2min[:n]``; ``t`` is the (n,) time of each column, or None."""
+        raise NotImplementedError
+
+
+class CR3BPRHS(SoARHS):
+    """The CR3BP (+ variational equations) as a :class:`SoARHS`, synodic nondim units."""
+
+    time_dependent = False
+
+    def __init__(self, mu: float = EARTH_MOON.mu):
+        self.mu = float(mu)
+
+    def workspace(self, nmax: int, stm: bool):
+        return _Workspace(nmax, stm)
+
+    def __call__(self, t, Y, out, ws, n, stm):
+        _rhs_soa(Y, out, self.mu, ws, n, stm)
 
 
 def cr3bp_rhs(states_nd, mu: float = EARTH_MOON.mu):
@@ -370,6 +422,22 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
     -------
     PropagationResult
     """
+    return propagate_with(CR3BPRHS(mu), states_nd, t0_nd, t_out_nd, rtol=rtol, atol=atol, stm=stm,
+                          earth_min_radius_nd=earth_min_radius_nd,
+                          moon_min_radius_nd=moon_min_radius_nd, max_steps=max_steps,
+                          first_step_nd=first_step_nd, chunk_size=chunk_size)
+
+
+def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-10,
+                   atol: float = 1e-12, stm: bool = False, earth_min_radius_nd: float = 0.0,
+                   moon_min_radius_nd: float = 0.0, max_steps: int = 100_000,
+                   first_step_nd: float | None = None,
+                   chunk_size: int | None = None) -> PropagationResult:
+    """The generic batch DOP853 core: :func:`propagate` with any :class:`SoARHS`.
+
+    Same parameters, semantics and result as :func:`propagate`, in the units of ``rhs`` (its
+    states, times and impact radii); ``rhs.prepare(t0, t_end)`` is called first.
+    """
     arr, single = _as_batch(states_nd)
     if not np.all(np.isfinite(arr)):
         raise ValueError("states_nd contains non-finite values")
@@ -390,7 +458,6 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
     if np.any(t_out > t0) and np.any(t_out < t0):
         raise ValueError("t_out_nd has times on both sides of t0_nd; call propagate once per direction")
     direction = -1.0 if np.any(t_out < t0) else 1.0
-    mu = float(mu)
     max_steps = int(max_steps)
 
     N = arr.shape[0]
@@ -402,6 +469,7 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
     if direction < 0:
         targets = targets[::-1]
     L = targets.size
+    rhs.prepare(t0, float(targets[-1]) if L else t0)
 
     out_states = np.empty((L, N, 6))
     out_stm = np.empty((L, N, 6, 6)) if stm else None
@@ -422,8 +490,8 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     nmax = min(N, chunk_size)
-    bufs = _Buffers(nmax, D, stm) if N > 0 else None
-    ctx = dict(mu=mu, rtol=float(rtol), atol=float(atol), stm=stm, re2=re2, rm2=rm2,
+    bufs = _Buffers(nmax, D, stm, rhs) if N > 0 else None
+    ctx = dict(rhs=rhs, rtol=float(rtol), atol=float(atol), stm=stm, re2=re2, rm2=rm2,
                max_steps=max_steps, first_step=first_step_nd, t0=t0, targets=targets,
                direction=direction, out_states=out_states, out_stm=out_stm, status=status,
                t_stop=t_stop, n_steps=n_steps_all, n_rej=n_rej_all)
@@ -509,8 +577,9 @@ _STRAGGLER_FRACTION = 8
 class _Buffers:
     """Buffers of one block of up to ``nmax`` particles, reused for every block and step."""
 
-    def __init__(self, nmax: int, D: int, stm: bool):
-        self.ws = _Workspace(nmax, stm)
+    def __init__(self, nmax: int, D: int, stm: bool, rhs: SoARHS):
+        self.ws = rhs.workspace(nmax, stm)
+        self.ts = np.empty(nmax) if rhs.time_dependent else None   # stage times
         self.k = np.empty(13 * D * nmax)      # stage derivatives K, (13, D, n) prefix views
         self.tmp = np.empty(D * nmax)         # stage state
         self.ynew = np.empty(D * nmax)        # candidate state at t + h
@@ -547,7 +616,7 @@ def _start_chunk(arr, c0, bufs, ctx):
 
     Returns ``(_Active or None, particle-RHS evaluations)``.
     """
-    mu, rtol, atol, stm = ctx["mu"], ctx["rtol"], ctx["atol"], ctx["stm"]
+    rhs, rtol, atol, stm = ctx["rhs"], ctx["rtol"], ctx["atol"], ctx["stm"]
     re2, rm2, max_steps = ctx["re2"], ctx["rm2"], ctx["max_steps"]
     t0, targets, direction = ctx["t0"], ctx["targets"], ctx["direction"]
     out_states, out_stm, status = ctx["out_states"], ctx["out_stm"], ctx["status"]
@@ -567,7 +636,8 @@ def _start_chunk(arr, c0, bufs, ctx):
     f = np.empty((D, n))
     ws.r1min[:n] = np.inf
     ws.r2min[:n] = np.inf
-    _rhs_soa(y, f, mu, ws, n, stm)
+    t_start = np.full(n, t0) if rhs.time_dependent else None
+    rhs(t_start, y, f, ws, n, stm)
     n_rhs += n
     inside_e = ws.r1min[:n] < re2
     inside_m = (ws.r2min[:n] < rm2) & ~inside_e
@@ -592,7 +662,7 @@ def _start_chunk(arr, c0, bufs, ctx):
         f1 = np.empty_like(f)
         ws.r1min[:n] = np.inf
         ws.r2min[:n] = np.inf
-        _rhs_soa(y1, f1, mu, ws, n, stm)
+        rhs(t_start + h0 * direction if rhs.time_dependent else None, y1, f1, ws, n, stm)
         n_rhs += n
         d2 = np.sqrt(np.mean(((f1[:6] - f[:6]) / scale) ** 2, axis=0)) / h0
         dmax = np.maximum(d1, d2)
@@ -622,7 +692,7 @@ def _advance(act, bufs, ctx, min_active=0):
     survivors stay in ``act`` (updated in place).  Returns ``(particle-RHS evaluations,
     iterations)``.
     """
-    mu, rtol, atol, stm = ctx["mu"], ctx["rtol"], ctx["atol"], ctx["stm"]
+    rhs, rtol, atol, stm = ctx["rhs"], ctx["rtol"], ctx["atol"], ctx["stm"]
     re2, rm2, max_steps = ctx["re2"], ctx["rm2"], ctx["max_steps"]
     targets, direction = ctx["targets"], ctx["direction"]
     out_states, out_stm, status = ctx["out_states"], ctx["out_stm"], ctx["status"]
@@ -635,6 +705,7 @@ def _advance(act, bufs, ctx, min_active=0):
     n = idx.size
     n_rhs = 0
     n_iter = 0
+    timed = rhs.time_dependent
     while n > 0 and n >= min_active:
         n_iter += 1
         K = bufs.k[: 13 * D * n].reshape(13, D, n)
@@ -654,15 +725,19 @@ def _advance(act, bufs, ctx, min_active=0):
 
         # ---- the 12 DOP853 stages over the active set ----
         np.copyto(K[0], f)
+        ts = bufs.ts[:n] if timed else None
         for s, j0, a in _A_ROWS:
             np.dot(a, K2[j0:s], out=tmp_flat)          # sum_j a_sj k_j (one BLAS gemv)
             tmp *= hs
             tmp += y
-            _rhs_soa(tmp, K[s], mu, ws, n, stm)
+            if timed:
+                np.multiply(hs, _C[s], out=ts)
+                ts += t
+            rhs(ts, tmp, K[s], ws, n, stm)
         np.dot(_B, K2[:_NS], out=ynew.reshape(D * n))
         ynew *= hs
         ynew += y
-        _rhs_soa(ynew, K[_NS], mu, ws, n, stm)          # f(y_new): error estimate and FSAL
+        rhs(t_new if timed else None, ynew, K[_NS], ws, n, stm)  # f(y_new): error estimate, FSAL
         n_rhs += _NS * n
 
         # ---- error norm on the 6 state rows (scipy's DOP853 estimate, 5th/3rd-order blend) ----
