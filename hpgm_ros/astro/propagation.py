@@ -1,9 +1,16 @@
-"""Particle propagation in the filter frame (ECI km, km/s) through the CR3BP.
+"""Particle propagation in the filter frame (ECI km, km/s): CR3BP or ephemeris dynamics.
 
-Particles are mapped to synodic nondimensional coordinates at ``t0_s``, carried by the batch
-propagator of :mod:`hpgm_ros.astro.dynamics`, and mapped back to ECI at ``t1_s``.  The map
-synodic -> ECI is affine at a fixed time, so state-transition matrices convert with its
+CR3BP: particles are mapped to synodic nondimensional coordinates at ``t0_s``, carried by the
+batch propagator of :mod:`hpgm_ros.astro.dynamics`, and mapped back to ECI at ``t1_s``.  The
+map synodic -> ECI is affine at a fixed time, so state-transition matrices convert with its
 Jacobian: ``Phi_eci = J(t1) Phi_nd J(t0)^-1``.
+
+The dynamics are a small model object the filter side can hold (``dynamics: cr3bp |
+ephemeris``): :class:`CR3BPModel` (the paper's model in the frame model's ECI) and
+:class:`EphemerisModel` (Earth, Moon and Sun point masses from DE421, optional J2 and SRP;
+ECI = GCRS, times = TDB seconds from the model's epoch; :mod:`hpgm_ros.astro.ephemeris_dynamics`).
+Both expose ``propagate_eci(states_km, t0_s, t_out_s, stm=...)``; :func:`propagate_eci` accepts
+either model object in place of a :class:`FrameModel`.
 """
 from __future__ import annotations
 
@@ -11,10 +18,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.dynamics import STATUS_OK, propagate
 from hpgm_ros.astro.frames import FrameModel, eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
 
-__all__ = ["PropagatedParticles", "propagate_eci"]
+__all__ = ["PropagatedParticles", "propagate_eci", "CR3BPModel", "EphemerisModel", "DYNAMICS",
+           "dynamics_model"]
+
+#: Names of the dynamics models (``dynamics:`` parameter values).
+DYNAMICS = ("cr3bp", "ephemeris")
 
 
 @dataclass(frozen=True)
@@ -23,10 +35,11 @@ class PropagatedParticles:
 
     Attributes
     ----------
-    states_eci : (N, 6) km, km/s at t1_s (stopped particles keep their last state).
+    states_eci : (N, 6) km, km/s at t1_s (stopped particles keep their last state); (M, N, 6)
+        when the model objects' ``propagate_eci`` is given M output times.
     ok : (N,) bool, False for particles stopped by an Earth/Moon impact or the step guard.
     status : (N,) int8 status codes of :mod:`hpgm_ros.astro.dynamics`.
-    stm_eci : (N, 6, 6) ECI state-transition matrices, or None.
+    stm_eci : (N, 6, 6) (or (M, N, 6, 6)) ECI state-transition matrices, or None.
     n_rhs_evals : particle right-hand-side evaluations spent.
     """
 
@@ -37,12 +50,16 @@ class PropagatedParticles:
     n_rhs_evals: int
 
 
-def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model: FrameModel, *,
+def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model, *,
                   rtol: float = 1e-10, atol: float = 1e-12, stm: bool = False) -> PropagatedParticles:
     """Carry ECI states (N, 6) km, km/s from ``t0_s`` to ``t1_s`` (seconds from the epoch).
 
+    ``model`` is a :class:`FrameModel` (CR3BP dynamics in its ECI frame, as always) or a
+    dynamics model object (:class:`CR3BPModel`, :class:`EphemerisModel`).
     ``rtol``/``atol`` are the propagator's tolerances on nondimensional states.
     """
+    if not isinstance(model, FrameModel):
+        return model.propagate_eci(states_eci, t0_s, t1_s, rtol=rtol, atol=atol, stm=stm)
     x = np.atleast_2d(np.asarray(states_eci, dtype=float))
     if t1_s == t0_s:
         return PropagatedParticles(x.copy(), np.ones(x.shape[0], bool), np.zeros(x.shape[0], np.int8),
@@ -58,3 +75,95 @@ def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model: Frame
         phi = np.einsum("ij,njk,kl->nil", J1, res.stm, J0inv)
     status = np.asarray(res.status)
     return PropagatedParticles(out, status == STATUS_OK, status, phi, int(getattr(res, "n_rhs_evals", 0)))
+
+
+class CR3BPModel:
+    """The paper's dynamics (CR3BP) seen from the ECI frame of a :class:`FrameModel`."""
+
+    name = "cr3bp"
+
+    def __init__(self, frame_model: FrameModel):
+        self.frame_model = frame_model
+
+    def propagate_eci(self, states_km, t0_s: float, t_out_s, *, stm: bool = False,
+                      rtol: float = 1e-10, atol: float = 1e-12) -> PropagatedParticles:
+        """ECI (N, 6) km, km/s at ``t0_s`` -> ``t_out_s`` (scalar, or (M,) -> (M, N, 6))."""
+        if np.ndim(t_out_s) == 0:
+            return propagate_eci(states_km, t0_s, float(t_out_s), self.frame_model, rtol=rtol,
+                                 atol=atol, stm=stm)
+        t_out = np.asarray(t_out_s, dtype=float)
+        parts = [propagate_eci(states_km, t0_s, float(t1), self.frame_model, rtol=rtol, atol=atol,
+                               stm=stm) for t1 in t_out]
+        return _stack(parts, stm, int(np.argmax(np.abs(t_out - t0_s))))
+
+
+def _stack(parts, stm, last):
+    status = parts[last].status                 # the run to the farthest time has the final status
+    return PropagatedParticles(np.stack([p.states_eci for p in parts]), status == STATUS_OK, status,
+                               np.stack([p.stm_eci for p in parts]) if stm else None,
+                               int(sum(p.n_rhs_evals for p in parts)))
+
+
+class EphemerisModel:
+    """Ephemeris dynamics (Earth, Moon, Sun point masses on DE421; optional J2, SRP).
+
+    ECI here is the GCRS (Earth centre, ICRF axes); times ``t_s`` are TDB seconds from
+    ``epoch_jd_tdb`` (the caller converts UTC -> TDB).  Keywords as
+    :class:`hpgm_ros.astro.ephemeris_dynamics.EphemerisRHS`.
+    """
+
+    name = "ephemeris"
+
+    def __init__(self, epoch_jd_tdb: float, *, j2: bool = False, area_to_mass_m2_kg: float = 0.0,
+                 reflectivity_cr: float = 1.0, ephemeris=None, **kw):
+        self.rhs = _eph.EphemerisRHS(epoch_jd_tdb, ephemeris=ephemeris, j2=j2,
+                                     area_to_mass_m2_kg=area_to_mass_m2_kg,
+                                     reflectivity_cr=reflectivity_cr, **kw)
+        self.epoch_jd_tdb = self.rhs.epoch_jd_tdb
+
+    @property
+    def ephemeris_name(self) -> str:
+        """File name of the ephemeris (``de421.bsp``)."""
+        return self.rhs.ephemeris.name
+
+    def moon_gcrs(self, t_s):
+        """Geocentric Moon (position km, velocity km/s), GCRS, at TDB seconds ``t_s``."""
+        return self.rhs.ephemeris.moon_gcrs(self.epoch_jd_tdb, np.asarray(t_s, float) / 86400.0)
+
+    def sun_gcrs(self, t_s):
+        """Geocentric Sun (position km, velocity km/s), GCRS, at TDB seconds ``t_s``."""
+        return self.rhs.ephemeris.sun_gcrs(self.epoch_jd_tdb, np.asarray(t_s, float) / 86400.0)
+
+    def propagate_eci(self, states_km, t0_s: float, t_out_s, *, stm: bool = False,
+                      rtol: float = 1e-10, atol: float = 1e-12, **kw) -> PropagatedParticles:
+        """GCRS (N, 6) km, km/s at ``t0_s`` -> ``t_out_s`` (scalar -> (N, 6), (M,) -> (M, N, 6)).
+
+        ``rtol``/``atol`` apply to the nondimensional states (L = 384400 km, V = L / T), as
+        for the CR3BP; other keywords go to :func:`hpgm_ros.astro.ephemeris_dynamics.propagate`.
+        """
+        L, T, V = _eph.LENGTH_UNIT_KM, _eph.TIME_UNIT_S, _eph.VELOCITY_UNIT_KM_S
+        x = np.atleast_2d(np.asarray(states_km, dtype=float))
+        unit = np.array([L, L, L, V, V, V])
+        res = _eph.propagate(x / unit, float(t0_s) / T, np.asarray(t_out_s, dtype=float) / T,
+                             model=self.rhs, rtol=rtol, atol=atol, stm=stm, **kw)
+        phi = res.stm * (unit[:, None] / unit[None, :]) if stm else None
+        status = np.asarray(res.status)
+        return PropagatedParticles(res.states * unit, status == STATUS_OK, status, phi, int(res.n_rhs_evals))
+
+
+def dynamics_model(name: str, *, frame_model: FrameModel | None = None,
+                   epoch_jd_tdb: float | None = None, **kw):
+    """Build the dynamics model ``name`` (one of :data:`DYNAMICS`).
+
+    ``cr3bp`` needs ``frame_model``; ``ephemeris`` needs ``epoch_jd_tdb`` (JD TDB of t = 0) and
+    takes the :class:`EphemerisModel` keywords.
+    """
+    if name == "cr3bp":
+        if frame_model is None:
+            raise ValueError("dynamics 'cr3bp' needs frame_model")
+        return CR3BPModel(frame_model)
+    if name == "ephemeris":
+        if epoch_jd_tdb is None:
+            raise ValueError("dynamics 'ephemeris' needs epoch_jd_tdb (Julian date, TDB)")
+        return EphemerisModel(epoch_jd_tdb, **kw)
+    raise ValueError(f"unknown dynamics {name!r}; choose from {', '.join(DYNAMICS)}")
