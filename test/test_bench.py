@@ -12,7 +12,13 @@ def test_bench_filter_and_propagate_json(tmp_path):
     doc = json.loads(out.read_text())
     names = {r["name"] for r in doc["results"]}
     assert {"propagate_40min", "propagate_24h", "cluster", "pgm1_update", "pgm2_first_update",
-            "pgm2_second_update", "nrho_pass_hpgm"} <= names
+            "pgm2_second_update", "nrho_pass_hpgm", "propagate_40min_ephemeris",
+            "propagate_24h_ephemeris"} <= names
+    # the ephemeris-dynamics cases sit beside the CR3BP ones, measured in the same run
+    assert set(doc["ephemeris_vs_cr3bp_wall_ratio"]) == {"propagate_40min@300", "propagate_24h@300"}
+    assert doc["ephemeris_rhs_kernel_evals_per_s"] > 0 and doc["rhs_kernel_evals_per_s"] > 0
+    body = doc["ephemeris_body_evals_per_s"]
+    assert body["interpolant"] > body["jplephem"] > 0 and body["interpolant_max_error_km"]["moon"] < 1e-3
     for r in doc["results"]:
         assert r["particles"] == 300
         assert r["wall_s"] > 0 and r["cpu_s"] >= 0 and r["peak_rss_mb"] > 0

@@ -26,6 +26,18 @@ maximum position error of both against a tight reference (``solve_ivp`` DOP853, 
 The subsample is drawn among particles the batch run finished with ``STATUS_OK``
 (solve_ivp has no impact stopping).  Result names: ``propagate_40min`` / ``propagate_24h``
 (tracking cloud) and ``propagate_40min_prior`` / ``propagate_24h_prior`` (prior cloud).
+
+In the same run, the tracking cloud is also carried with ephemeris dynamics
+(:mod:`hpgm_ros.astro.ephemeris_dynamics`: Earth, Moon, Sun point masses on DE421, GCRS,
+same tolerances on the same nondimensional scale): the synodic cloud is placed in the
+instantaneous Earth-Moon rotating, pulsating frame of the DE421 Moon at
+:data:`EPHEMERIS_EPOCH_JD_TDB` (2027-03-01T00:00 TDB) and carried across 40 min and 24 h
+(``propagate_40min_ephemeris`` / ``propagate_24h_ephemeris``), with the same one-by-one
+``solve_ivp`` comparison (the tight reference reads the ephemeris file directly instead of the
+per-span interpolant).  Summary keys: ``ephemeris_vs_cr3bp_wall_ratio`` (ephemeris wall over
+CR3BP wall, per horizon and size; the target is <= 2 at 24 h, 1e5), the bare RHS kernel rates
+of both models, and ``ephemeris_body_evals_per_s``: Moon+Sun positions at 1e5 distinct times per
+second from ``jplephem`` directly and from the per-span interpolant the RHS uses.
 """
 from __future__ import annotations
 
@@ -45,6 +57,8 @@ __all__ = ["BENCHMARKS", "add_arguments", "run", "bench_propagate", "tracking_cl
 
 #: Horizons of the propagation benchmark: result name -> seconds.
 HORIZONS_S = {"40min": 40 * 60.0, "24h": 24 * 3600.0}
+#: Epoch (JD TDB) of the ephemeris-dynamics cases: 2027-03-01T00:00 TDB.
+EPHEMERIS_EPOCH_JD_TDB = 2461465.5
 
 
 def _peak_rss_mb() -> float:
@@ -94,15 +108,42 @@ def prior_cloud(n: int, rng: np.random.Generator, *, half_width_km: float = 5500
     return X
 
 
+def synodic_to_gcrs_nd(X: np.ndarray, moon_pos_km: np.ndarray, moon_vel_km_s: np.ndarray) -> np.ndarray:
+    """Synodic nondim CR3BP states -> GCRS states in the ephemeris integration units.
+
+    The instantaneous rotating, pulsating Earth-Moon frame of the given Moon state: x along the
+    Moon, z along its orbital angular momentum, length unit l = |r_M|, angular rate
+    w = |r_M x v_M| / l^2; ``r = l R (rho + mu x_hat)``,
+    ``v = R (l w (rho' + z_hat x (rho + mu x_hat)) + l' (rho + mu x_hat))``.
+    """
+    from hpgm_ros.astro.constants import EARTH_MOON as C
+    from hpgm_ros.astro import ephemeris_dynamics as ed
+
+    l = float(np.linalg.norm(moon_pos_km))
+    h = np.cross(moon_pos_km, moon_vel_km_s)
+    xh = moon_pos_km / l
+    zh = h / np.linalg.norm(h)
+    R = np.stack([xh, np.cross(zh, xh), zh], axis=1)     # columns: frame axes in GCRS
+    w = float(np.linalg.norm(h)) / l**2
+    ldot = float(moon_pos_km @ moon_vel_km_s) / l
+    rho = X[:, :3] + np.array([C.mu, 0.0, 0.0])          # Earth-centred, rotating axes
+    v_rot = X[:, 3:] + np.cross([0.0, 0.0, 1.0], rho)
+    out = np.empty_like(X)
+    out[:, :3] = (l * rho) @ R.T / ed.LENGTH_UNIT_KM
+    out[:, 3:] = (l * w * v_rot + ldot * rho) @ R.T / ed.VELOCITY_UNIT_KM_S
+    return out
+
+
 def _solve_ivp_each(X: np.ndarray, t_end: float, method: str, rtol: float, atol: float,
-                    max_step: float = np.inf):
-    """Carry each row of X alone with solve_ivp; returns final states (n, 6)."""
+                    max_step: float = np.inf, fun=None):
+    """Carry each row of X alone with solve_ivp (CR3BP unless ``fun(t, s)``); final states (n, 6)."""
     from scipy.integrate import solve_ivp
 
     from hpgm_ros.astro.dynamics import cr3bp_rhs
 
     out = np.empty_like(X)
-    fun = lambda _t, s: cr3bp_rhs(s)  # noqa: E731
+    if fun is None:
+        fun = lambda _t, s: cr3bp_rhs(s)  # noqa: E731
     for i, x in enumerate(X):
         sol = solve_ivp(fun, (0.0, t_end), x, method=method, rtol=rtol, atol=atol, max_step=max_step)
         out[i] = sol.y[:, -1] if sol.success else np.nan
@@ -126,23 +167,75 @@ def _rhs_kernel_rate(n: int = 100_000, reps: int = 20) -> float:
     return n * reps / (time.perf_counter() - t0)
 
 
+def _ephemeris_kernel_rate(n: int = 100_000, reps: int = 20) -> float:
+    """Particle-RHS evaluations per second of the bare ephemeris RHS kernel (distinct times)."""
+    from hpgm_ros.astro import ephemeris_dynamics as ed
+
+    rng = np.random.default_rng(0)
+    m = ed.EphemerisRHS(EPHEMERIS_EPOCH_JD_TDB)
+    t_end = 86400.0 / ed.TIME_UNIT_S
+    m.prepare(0.0, t_end)
+    Y = np.ascontiguousarray(rng.uniform(-1.5, 1.5, (6, n)))
+    t = rng.uniform(0.0, t_end, n)
+    out = np.empty_like(Y)
+    ws = m.workspace(n, False)
+    ws.r1min[:] = np.inf
+    ws.r2min[:] = np.inf
+    m(t, Y, out, ws, n, False)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        m(t, Y, out, ws, n, False)
+    return n * reps / (time.perf_counter() - t0)
+
+
+def _ephemeris_body_rates(n: int = 100_000) -> dict:
+    """Moon+Sun positions per second at n distinct epochs: jplephem directly vs the interpolant."""
+    from hpgm_ros.astro.ephemeris import SpanInterpolant, de421
+
+    eph = de421()
+    t = np.random.default_rng(1).uniform(0.0, 86400.0, n)
+    w, _, _ = _timed(lambda: eph.moon_sun_gcrs_km(EPHEMERIS_EPOCH_JD_TDB, t), 3)
+    it = SpanInterpolant(eph, EPHEMERIS_EPOCH_JD_TDB, 0.0, 86400.0)
+    out, basis = np.empty((6, n)), np.empty((it.degree + 1, n))
+    wi, _, _ = _timed(lambda: [it.positions(t, out, basis) for _ in range(10)], 3)
+    return {"jplephem": n / w, "interpolant": 10 * n / wi, "interpolant_degree": it.degree,
+            "interpolant_max_error_km": it.max_error_km}
+
+
 def bench_propagate(args: argparse.Namespace) -> dict:
-    """Batch propagator vs one-by-one solve_ivp: time, RHS rate, accuracy, memory."""
+    """Batch propagator vs one-by-one solve_ivp: time, RHS rate, accuracy, memory (CR3BP and
+    ephemeris dynamics)."""
+    from hpgm_ros.astro import ephemeris_dynamics as ed
     from hpgm_ros.astro.constants import EARTH_MOON as C
     from hpgm_ros.astro.dynamics import STATUS_NAMES, STATUS_OK, propagate
+    from hpgm_ros.astro.ephemeris import de421
 
     sizes = [args.particles] if args.particles else sorted(args.sizes)
     rtol, atol = 1e-10, 1e-12
     results = []
     cases = []
+    moon = de421().moon_gcrs(EPHEMERIS_EPOCH_JD_TDB)
+    eph_model = ed.EphemerisRHS(EPHEMERIS_EPOCH_JD_TDB)
+    eph_direct = ed.EphemerisRHS(EPHEMERIS_EPOCH_JD_TDB, bodies="jplephem")
+    eph_fun = lambda t, s: ed.ephemeris_rhs(s, t, eph_model)  # noqa: E731
+    eph_ref_fun = lambda t, s: ed.ephemeris_rhs(s, t, eph_direct)  # noqa: E731
     for n in sizes:
         rng = np.random.default_rng([args.seed, n])
-        cases += [(n, "tracking", tracking_cloud(n, rng), rng), (n, "prior", prior_cloud(n, rng), rng)]
-    for n, cloud, X, rng in cases:
+        Xt = tracking_cloud(n, rng)
+        cases += [(n, "tracking", Xt, rng, "cr3bp"), (n, "prior", prior_cloud(n, rng), rng, "cr3bp"),
+                  (n, "tracking", synodic_to_gcrs_nd(Xt, *moon), np.random.default_rng([args.seed, n, 1]),
+                   "ephemeris")]
+    for n, cloud, X, rng, dyn in cases:
         ref_sub = None
         for label, horizon_s in HORIZONS_S.items():
             T = horizon_s / C.time_s
-            wall, cpu, res = _timed(lambda: propagate(X, 0.0, T, rtol=rtol, atol=atol), args.repeats)
+            if dyn == "cr3bp":
+                run_batch = lambda: propagate(X, 0.0, T, rtol=rtol, atol=atol)  # noqa: E731
+                fun = ref_fun = None
+            else:
+                run_batch = lambda: ed.propagate(X, 0.0, T, model=eph_model, rtol=rtol, atol=atol)  # noqa: E731
+                fun, ref_fun = eph_fun, eph_ref_fun
+            wall, cpu, res = _timed(run_batch, args.repeats)
             rss = _peak_rss_mb()
             if ref_sub is None:
                 # Subsample among particles that finished (no impacts), same for both horizons.
@@ -150,18 +243,20 @@ def bench_propagate(args: argparse.Namespace) -> dict:
                 sub = np.sort(rng.choice(ok, size=min(args.subsample, ok.size), replace=False))
                 ref_sub = {}
             m = sub.size
-            w_ivp, c_ivp, ivp = _timed(lambda: _solve_ivp_each(X[sub], T, args.ivp_method, rtol, atol), 1)
+            w_ivp, c_ivp, ivp = _timed(lambda: _solve_ivp_each(X[sub], T, args.ivp_method, rtol, atol, fun=fun), 1)
             # max_step forces a step sequence unlike the tested runs' (which may be one step).
-            ref = _solve_ivp_each(X[sub], T, "DOP853", 1e-13, 1e-13, max_step=T / 32)
+            ref = _solve_ivp_each(X[sub], T, "DOP853", 1e-13, 1e-13, max_step=T / 32, fun=ref_fun)
             ref_sub[label] = ref
             err_batch = np.max(np.linalg.norm(res.states[sub, :3] - ref[:, :3], axis=1)) * C.length_km
             err_ivp = np.max(np.linalg.norm(ivp[:, :3] - ref[:, :3], axis=1)) * C.length_km
             per_batch = wall / n
             per_ivp = w_ivp / m
             counts = np.bincount(res.status, minlength=len(STATUS_NAMES))
-            name = f"propagate_{label}" + ("" if cloud == "tracking" else "_prior")
+            name = f"propagate_{label}" + ("" if cloud == "tracking" else "_prior") \
+                + ("_ephemeris" if dyn == "ephemeris" else "")
             results.append({
                 "name": name,
+                "dynamics": dyn,
                 "cloud": cloud,
                 "horizon_s": horizon_s,
                 "particles": n,
@@ -186,16 +281,27 @@ def bench_propagate(args: argparse.Namespace) -> dict:
                 "speedup_per_particle": per_ivp / per_batch,
                 "max_pos_err_km_batch": float(err_batch),
                 "max_pos_err_km_solve_ivp": float(err_ivp),
-                "reference": "solve_ivp DOP853 rtol=atol=1e-13, max_step=horizon/32",
+                "reference": "solve_ivp DOP853 rtol=atol=1e-13, max_step=horizon/32"
+                             + (" (ephemeris read directly with jplephem)" if dyn == "ephemeris" else ""),
             })
+            if dyn == "ephemeris":
+                results[-1]["epoch_jd_tdb"] = EPHEMERIS_EPOCH_JD_TDB
+                results[-1]["ephemeris"] = de421().name
     # the per-particle ratio is quoted at the largest size (batch overheads amortised)
-    speedups = [r["speedup_per_particle"] for r in results if r["particles"] == max(sizes)]
+    speedups = [r["speedup_per_particle"] for r in results
+                if r["particles"] == max(sizes) and r["dynamics"] == "cr3bp"]
+    by = {(r["name"], r["particles"]): r for r in results}
+    ratio = {f"propagate_{h}@{n}": by[(f"propagate_{h}_ephemeris", n)]["wall_s"] / by[(f"propagate_{h}", n)]["wall_s"]
+             for n in sizes for h in HORIZONS_S}
     return {
         "results": results,
-        # Conservative summary: the smallest per-particle speed ratio over the four cases.
+        # Conservative summary: the smallest per-particle speed ratio over the four CR3BP cases.
         "propagation_speedup_vs_solve_ivp": float(min(speedups)),
         "propagation_speedup_by_case": {f'{r["name"]}@{r["particles"]}': r["speedup_per_particle"] for r in results},
         "rhs_kernel_evals_per_s": _rhs_kernel_rate(),
+        "ephemeris_rhs_kernel_evals_per_s": _ephemeris_kernel_rate(),
+        "ephemeris_vs_cr3bp_wall_ratio": ratio,
+        "ephemeris_body_evals_per_s": _ephemeris_body_rates(),
     }
 
 
@@ -346,24 +452,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _table(doc: dict) -> str:
-    head = (f"{'name':<24}{'N':>8}{'wall s':>9}{'cpu s':>9}{'Mrhs/s':>8}{'steps':>7}"
+    head = (f"{'name':<28}{'N':>8}{'wall s':>9}{'cpu s':>9}{'Mrhs/s':>8}{'steps':>7}"
             f"{'ivp s/ptcl':>12}{'speedup':>9}{'err km':>10}{'ivp err km':>11}{'RSS MB':>8}")
     lines = [head, "-" * len(head)]
     for r in doc["results"]:
         if "speedup_per_particle" in r:
             lines.append(
-                f"{r['name']:<24}{r['particles']:>8}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}"
+                f"{r['name']:<28}{r['particles']:>8}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}"
                 f"{r['rhs_evals_per_s'] / 1e6:>8.1f}{r['steps_mean']:>7.1f}"
                 f"{r['solve_ivp_wall_per_particle_s']:>12.2e}{r['speedup_per_particle']:>9.0f}"
                 f"{r['max_pos_err_km_batch']:>10.1e}{r['max_pos_err_km_solve_ivp']:>11.1e}"
                 f"{r['peak_rss_mb']:>8.0f}")
         else:
-            lines.append(f"{r['name']:<24}{r.get('particles', ''):>8}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}"
+            lines.append(f"{r['name']:<28}{r.get('particles', ''):>8}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}"
                          f"{'':>8}{'':>7}{'':>12}{'':>9}{'':>10}{'':>11}{r['peak_rss_mb']:>8.0f}")
     if "propagation_speedup_vs_solve_ivp" in doc:
         lines.append(f"propagation speed-up vs one-by-one solve_ivp (min over cases): "
                      f"{doc['propagation_speedup_vs_solve_ivp']:.0f}x; bare RHS kernel "
                      f"{doc['rhs_kernel_evals_per_s'] / 1e6:.1f} M particle-RHS/s")
+    if "ephemeris_vs_cr3bp_wall_ratio" in doc:
+        lines.append("ephemeris / CR3BP wall: " + ", ".join(
+            f"{k} {v:.2f}x" for k, v in doc["ephemeris_vs_cr3bp_wall_ratio"].items())
+            + f"; bare ephemeris RHS kernel {doc['ephemeris_rhs_kernel_evals_per_s'] / 1e6:.1f} M particle-RHS/s")
+        b = doc["ephemeris_body_evals_per_s"]
+        lines.append(f"Moon+Sun at distinct epochs: jplephem {b['jplephem'] / 1e6:.2f} M/s, "
+                     f"interpolant {b['interpolant'] / 1e6:.1f} M/s (degree {b['interpolant_degree']})")
     if doc.get("time_ratio_1e5_vs_1e4"):
         lines.append("time(1e5) / time(1e4): " + ", ".join(f"{k} {v:.1f}x" for k, v in doc["time_ratio_1e5_vs_1e4"].items()))
     return "\n".join(lines)
