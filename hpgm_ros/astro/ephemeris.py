@@ -193,18 +193,27 @@ class SpanInterpolant:
     with the file at twice as many check points within ``tol_km``.  If no degree meets the
     bound the piece length is halved (ValueError if that cannot help).
 
+    ``derived = (fn, tol)`` fits extra rows too: ``fn`` maps the (6, m) Moon/Sun positions in
+    km to (k, m) quantities of the same epochs (e.g. the Earth's acceleration by the Moon and
+    the Sun), checked to the absolute bound ``tol`` in their own units; :meth:`positions` then
+    returns ``6 + k`` rows.
+
     Attributes
     ----------
     degree : int
         Common degree of every piece.
     n_pieces : int
+    n_rows : int
+        Rows returned by :meth:`positions` (6, plus the derived ones).
     max_error_km : dict
-        Largest check-point error found at build time, ``{"moon": km, "sun": km}``.
+        Largest check-point error found at build time, ``{"moon": km, "sun": km}`` (and
+        ``"derived"``, in the derived rows' units).
     """
 
     def __init__(self, ephemeris: Ephemeris, epoch_jd_tdb: float, t_a: float, t_b: float, *,
                  time_unit_s: float = 1.0, length_unit_km: float = 1.0, tol_km: float = 1e-3,
-                 max_piece_days: float = 1.0, min_degree: int = 3, max_degree: int = 24):
+                 max_piece_days: float = 1.0, min_degree: int = 3, max_degree: int = 24,
+                 derived=None):
         lo, hi = (float(t_a), float(t_b)) if t_b >= t_a else (float(t_b), float(t_a))
         if hi == lo:
             hi = lo + 60.0 / time_unit_s                    # one minute for a zero span
@@ -215,6 +224,7 @@ class SpanInterpolant:
         day = SECONDS_PER_DAY / self.time_unit_s
         eph.check_coverage(self.epoch_jd_tdb, np.array([lo, hi]) / day)
         n_pieces = max(1, math.ceil((hi - lo) / (max_piece_days * day) - 1e-12))
+        self._derived = derived
         for _ in range(12):
             fit = self._fit(eph, lo, hi, n_pieces, tol_km, min_degree, max_degree)
             if fit is not None:
@@ -223,6 +233,7 @@ class SpanInterpolant:
         else:  # pragma: no cover
             raise ValueError("SpanInterpolant: Chebyshev fit did not reach the error bound")
         self.coef, self.degree, self.max_error_km = fit
+        self.n_rows = self.coef.shape[1]
         self.n_pieces = n_pieces
         self.t_lo, self.t_hi = lo, hi
         self.piece = (hi - lo) / n_pieces
@@ -240,33 +251,47 @@ class SpanInterpolant:
             tc = (centres[:, None] + 0.5 * piece * xc[None, :]).ravel()
             vn = eph.moon_sun_gcrs_km(self.epoch_jd_tdb, tn * self.time_unit_s)
             vc = eph.moon_sun_gcrs_km(self.epoch_jd_tdb, tc * self.time_unit_s)
+            if self._derived is not None:
+                fn, dtol = self._derived
+                vn = np.vstack([vn / self.length_unit_km, fn(vn)])
+                vc = np.vstack([vc / self.length_unit_km, fn(vc)])
+            else:
+                vn = vn / self.length_unit_km
+                vc = vc / self.length_unit_km
+            rows = vn.shape[0]
             # Interpolation coefficients by the discrete orthogonality of T_j at the nodes.
             T = np.cos(np.outer(k, np.arccos(xn)))           # (deg+1, deg+1): T_j(x_i)
-            c = 2.0 / (deg + 1) * np.einsum("ji,cpi->pcj", T, vn.reshape(6, n_pieces, deg + 1))
-            c[:, :, 0] *= 0.5                                # (pieces, 6, deg+1), km
+            c = 2.0 / (deg + 1) * np.einsum("ji,cpi->pcj", T, vn.reshape(rows, n_pieces, deg + 1))
+            c[:, :, 0] *= 0.5                                # (pieces, rows, deg+1)
             Tc = np.cos(np.outer(k, np.arccos(xc)))
-            approx = np.einsum("pcj,ji->cpi", c, Tc).reshape(6, -1)
+            approx = np.einsum("pcj,ji->cpi", c, Tc).reshape(rows, -1)
             err = np.abs(approx - vc)
-            e_moon = float(np.max(np.linalg.norm(err[0:3].reshape(3, -1), axis=0)))
-            e_sun = float(np.max(np.linalg.norm(err[3:6].reshape(3, -1), axis=0)))
-            if e_moon <= tol_km and e_sun <= tol_km:
-                best = (np.ascontiguousarray(c / self.length_unit_km), deg,
-                        {"moon": e_moon, "sun": e_sun})
+            err[:6] *= self.length_unit_km                  # km
+            e_moon = float(np.max(np.linalg.norm(err[0:3], axis=0)))
+            e_sun = float(np.max(np.linalg.norm(err[3:6], axis=0)))
+            e = {"moon": e_moon, "sun": e_sun}
+            ok = e_moon <= tol_km and e_sun <= tol_km
+            if self._derived is not None:
+                e["derived"] = float(np.max(err[6:]))
+                ok = ok and e["derived"] <= self._derived[1]
+            if ok:
+                best = (np.ascontiguousarray(c), deg, e)
                 break
         return best
 
     # ---- evaluation ----
     def positions(self, t, out=None, basis=None):
-        """Moon (rows 0-2) and Sun (rows 3-5) at times ``t`` (n,), length units, (6, n).
+        """Moon (rows 0-2) and Sun (rows 3-5) at times ``t`` (n,), length units, (6, n)
+        (then the derived rows, if any: ``(n_rows, n)``).
 
-        ``out`` (6, n) and ``basis`` (degree + 1, n) are optional preallocated buffers.
+        ``out`` (n_rows, n) and ``basis`` (degree + 1, n) are optional preallocated buffers.
         Times outside the fitted span are clipped to it (the propagator never asks for them).
         """
         t = np.asarray(t, dtype=float)
         n = t.size
         d1 = self.degree + 1
         if out is None:
-            out = np.empty((6, n))
+            out = np.empty((self.n_rows, n))
         if basis is None:
             basis = np.empty((d1, n))
         x = basis[1]

@@ -81,10 +81,12 @@ SOLAR_PRESSURE_1AU_N_M2 = 1361.0 / 299792458.0
 
 
 class _EphWorkspace:
-    """Scratch rows for blocks of up to ``nmax`` particles."""
+    """Scratch space for blocks of up to ``nmax`` particles.
 
-    _VEC = ("r2", "dm2", "ds2", "mm2", "ss2", "ce", "cm", "cs", "km", "ks", "t0", "t1",
-            "dx", "dy", "dz", "ex", "ey", "ez")
+    Flat buffers: the (rows, n) prefix views stay C-contiguous (BLAS outputs need that).
+    """
+
+    _VEC = ("r2", "dm2", "ds2", "ce", "cm", "cs", "t0", "t1")
     _STM = ("g0", "g1", "g2", "g3", "g4", "g5", "p5", "w", "q")
 
     def __init__(self, nmax: int, stm: bool, n_basis: int):
@@ -92,18 +94,14 @@ class _EphWorkspace:
             setattr(self, name, np.empty(nmax))
         self.r1min = np.empty(nmax)
         self.r2min = np.empty(nmax)
-        # Flat buffers: (rows, n) prefix views stay C-contiguous for BLAS outputs.
-        self._bodies = np.empty(6 * nmax)
-        self._nb = max(n_basis, 2)
-        self._basis = np.empty(self._nb * nmax)
+        self._flat = {name: np.empty(rows * nmax) for name, rows in
+                      (("bodies", 9), ("basis", max(n_basis, 2)), ("D", 3), ("E", 3), ("T3", 3))}
+        self._rows = {"bodies": 9, "basis": max(n_basis, 2), "D": 3, "E": 3, "T3": 3}
         self.stm_tmp = np.empty((6, nmax)) if stm else None
 
-    def bodies(self, n):
-        return self._bodies[: 6 * n].reshape(6, n)
-
-    def basis(self, n):
-        return self._basis[: self._nb * n].reshape(self._nb, n)
-        self.stm_tmp = np.empty((6, nmax)) if stm else None
+    def block(self, name: str, n: int) -> np.ndarray:
+        rows = self._rows[name]
+        return self._flat[name][: rows * n].reshape(rows, n)
 
 
 class EphemerisRHS(SoARHS):
@@ -170,20 +168,32 @@ class EphemerisRHS(SoARHS):
             it = self.interp
             lo, hi = min(t0, t_end), max(t0, t_end)
             if it is None or lo < it.t_lo or hi > it.t_hi:
-                self.interp = SpanInterpolant(self.ephemeris, self.epoch_jd_tdb, lo, hi,
-                                              time_unit_s=TIME_UNIT_S, length_unit_km=LENGTH_UNIT_KM,
-                                              tol_km=self.interp_tol_km)
+                # The indirect term is fitted with the bodies, to 1e-13 (nondim acceleration,
+                # ~4e-16 km/s^2; the Sun's term is ~2.2, so that is ~5e-14 relative).
+                self.interp = SpanInterpolant(
+                    self.ephemeris, self.epoch_jd_tdb, lo, hi, time_unit_s=TIME_UNIT_S,
+                    length_unit_km=LENGTH_UNIT_KM, tol_km=self.interp_tol_km,
+                    derived=(lambda v: self.earth_acceleration(v / LENGTH_UNIT_KM), 1e-13))
 
     def workspace(self, nmax: int, stm: bool):
         deg = self.interp.degree + 1 if self.interp is not None else 2
         return _EphWorkspace(nmax, stm, deg)
 
+    def earth_acceleration(self, bodies_nd):
+        """The Earth's acceleration by the Moon and the Sun, nondim, (3, m), from the (6, m)
+        nondim Moon/Sun positions: GM_M r_M / |r_M|^3 + GM_S r_S / |r_S|^3 (the indirect term)."""
+        m, s = bodies_nd[0:3], bodies_nd[3:6]
+        return (self.gm_m * m / np.sum(m * m, axis=0) ** 1.5
+                + self.gm_s * s / np.sum(s * s, axis=0) ** 1.5)
+
     def body_positions(self, t, out, basis=None):
-        """Moon (rows 0-2) and Sun (rows 3-5) at nondim times ``t`` (n,), nondim, into ``out``."""
+        """Rows 0-2 Moon, 3-5 Sun (nondim positions), 6-8 the Earth's acceleration by them
+        (nondim), at nondim TDB times ``t`` (n,), into ``out`` (9, n)."""
         if self.bodies == "interpolant":
             return self.interp.positions(t, out, basis)
-        out[:] = self.ephemeris.moon_sun_gcrs_km(self.epoch_jd_tdb, t * TIME_UNIT_S)
-        out /= LENGTH_UNIT_KM
+        out[:6] = self.ephemeris.moon_sun_gcrs_km(self.epoch_jd_tdb, t * TIME_UNIT_S)
+        out[:6] /= LENGTH_UNIT_KM
+        out[6:9] = self.earth_acceleration(out[:6])
         return out
 
     def __call__(self, t, Y, out, ws, n, stm):
@@ -192,60 +202,45 @@ class EphemerisRHS(SoARHS):
 
 def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
     """Ephemeris (+ variational) derivative of a structure-of-arrays block, in place."""
-    B = m.body_positions(t, ws.bodies(n), ws.basis(n))
-    x, y, z = Y[0], Y[1], Y[2]
+    B = m.body_positions(t, ws.block("bodies", n), ws.block("basis", n))
+    R = Y[0:3]
     t0, t1 = ws.t0[:n], ws.t1[:n]
-    # Earth
-    r2 = np.multiply(x, x, out=ws.r2[:n])
-    np.multiply(y, y, out=t0)
-    r2 += t0
-    np.multiply(z, z, out=t0)
-    r2 += t0
+    D = np.subtract(R, B[0:3], out=ws.block("D", n))     # r - r_M
+    E = np.subtract(R, B[3:6], out=ws.block("E", n))     # r - r_S
+    r2 = _norm2(R, ws.r2[:n], t0)
     np.minimum(ws.r1min[:n], r2, out=ws.r1min[:n])
-    ce = np.sqrt(r2, out=ws.ce[:n])
-    ce *= r2
-    np.divide(m.gm_e, ce, out=ce)                        # GM_E / r^3
-    # Moon (direct) and Sun (direct): d = r - r_M, e = r - r_S
-    d = (np.subtract(x, B[0], out=ws.dx[:n]), np.subtract(y, B[1], out=ws.dy[:n]),
-         np.subtract(z, B[2], out=ws.dz[:n]))
-    e = (np.subtract(x, B[3], out=ws.ex[:n]), np.subtract(y, B[4], out=ws.ey[:n]),
-         np.subtract(z, B[5], out=ws.ez[:n]))
-    dm2 = _norm2(d, ws.dm2[:n], t0)
+    dm2 = _norm2(D, ws.dm2[:n], t0)
     np.minimum(ws.r2min[:n], dm2, out=ws.r2min[:n])
+    ds2 = _norm2(E, ws.ds2[:n], t0)
+    ce = _inv_cube(r2, m.gm_e, ws.ce[:n])                # GM_E / r^3
     cm = _inv_cube(dm2, m.gm_m, ws.cm[:n])
-    ds2 = _norm2(e, ws.ds2[:n], t0)
     cs = _inv_cube(ds2, m.gm_s_direct, ws.cs[:n])
-    # Indirect: the Earth's acceleration GM_M r_M / |r_M|^3 + GM_S r_S / |r_S|^3
-    km = _inv_cube(_norm2((B[0], B[1], B[2]), ws.mm2[:n], t0), m.gm_m, ws.km[:n])
-    ks = _inv_cube(_norm2((B[3], B[4], B[5]), ws.ss2[:n], t0), m.gm_s, ws.ks[:n])
     np.copyto(out[0:3], Y[3:6])
-    pos = (x, y, z)
-    for i in range(3):
-        a = out[3 + i]
-        np.multiply(ce, pos[i], out=a)
-        np.multiply(cm, d[i], out=t1)
-        a += t1
-        np.multiply(cs, e[i], out=t1)
-        a += t1
-        np.multiply(km, B[i], out=t1)
-        a += t1
-        np.multiply(ks, B[3 + i], out=t1)
-        a += t1
-        np.negative(a, out=a)
+    A = out[3:6]
+    T3 = ws.block("T3", n)
+    # a = -(ce r + cm d + cs e) - a_Earth(t)
+    np.multiply(R, ce, out=A)
+    np.multiply(D, cm, out=T3)
+    A += T3
+    np.multiply(E, cs, out=T3)
+    A += T3
+    A += B[6:9]
+    np.negative(A, out=A)
     if m.j2:
-        _j2_accel(m, x, y, z, r2, out, ws, n, stm)
+        _j2_accel(m, R[0], R[1], R[2], r2, out, ws, n, stm)
     if not stm:
         return
+    pos, d, e = R, D, E
     # Gravity gradient G = -(ce + cm + cs) I + 3 ce r r^T / r^2 + 3 cm d d^T / dm^2 + 3 cs e e^T / ds^2
     csum = np.add(ce, cm, out=t0)
     csum += cs
-    np.divide(ce, r2, out=ws.r2[:n])                     # 3 c / |.|^2 (r2, dm2, ds2 reused)
-    ws.r2[:n] *= 3.0
+    np.divide(ce, r2, out=r2)                            # 3 c / |.|^2 (r2, dm2, ds2 reused)
+    r2 *= 3.0
     np.divide(cm, dm2, out=dm2)
     dm2 *= 3.0
     np.divide(cs, ds2, out=ds2)
     ds2 *= 3.0
-    fe, fm, fs = ws.r2[:n], dm2, ds2
+    fe, fm, fs = r2, dm2, ds2
     g = (ws.g0[:n], ws.g1[:n], ws.g2[:n], ws.g3[:n], ws.g4[:n], ws.g5[:n])
     pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
     for gk, (i, j) in zip(g, pairs):
@@ -260,7 +255,7 @@ def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
         if i == j:
             gk -= csum
     if m.j2:
-        _j2_gradient(m, x, y, z, ws, n, g)
+        _j2_gradient(m, pos[0], pos[1], pos[2], ws, n, g)
     gxx, gyy, gzz, gxy, gxz, gyz = g
     P = Y[6:24].reshape(3, 6, n)
     dQ = out[24:42].reshape(3, 6, n)
@@ -365,6 +360,14 @@ def ephemeris_jacobian(states_nd, t_nd, model: EphemerisRHS):
     return A[0] if single else A
 
 
+# Particles per vectorised block (``chunk_size`` default): smaller than the CR3BP's 16384
+# because each particle carries ~120 doubles of buffers here (bodies, Chebyshev basis, three
+# (3, n) blocks); on the 2-core test machine 2048-8192 ran 10-30 % faster than 16384 (noisy,
+# shared machine).  Results agree to rounding for any value.
+_DEFAULT_CHUNK = 4096
+_DEFAULT_CHUNK_STM = 2048
+
+
 def propagate(states_nd, t0_nd, t_out_nd, *, epoch_jd_tdb: float | None = None,
               model: EphemerisRHS | None = None, rtol: float = 1e-10, atol: float = 1e-12,
               stm: bool = False, earth_min_radius_nd: float = EARTH_RADIUS_ND,
@@ -385,6 +388,8 @@ def propagate(states_nd, t0_nd, t_out_nd, *, epoch_jd_tdb: float | None = None,
         model = EphemerisRHS(epoch_jd_tdb, **model_kw)
     elif model_kw or epoch_jd_tdb is not None:
         raise ValueError("give either model or epoch_jd_tdb/model keywords, not both")
+    if chunk_size is None:
+        chunk_size = _DEFAULT_CHUNK_STM if stm else _DEFAULT_CHUNK
     return propagate_with(model, states_nd, t0_nd, t_out_nd, rtol=rtol, atol=atol, stm=stm,
                           earth_min_radius_nd=earth_min_radius_nd,
                           moon_min_radius_nd=moon_min_radius_nd, max_steps=max_steps,
