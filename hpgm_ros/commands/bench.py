@@ -189,15 +189,20 @@ def _ephemeris_kernel_rate(n: int = 100_000, reps: int = 20) -> float:
 
 
 def _ephemeris_body_rates(n: int = 100_000) -> dict:
-    """Moon+Sun positions per second at n distinct epochs: jplephem directly vs the interpolant."""
-    from hpgm_ros.astro.ephemeris import SpanInterpolant, de421
+    """Moon+Sun positions per second at n distinct epochs across 24 h: jplephem directly vs
+    the per-span interpolant the ephemeris RHS uses (which also carries the indirect term)."""
+    from hpgm_ros.astro import ephemeris_dynamics as ed
+    from hpgm_ros.astro.ephemeris import de421
 
     eph = de421()
     t = np.random.default_rng(1).uniform(0.0, 86400.0, n)
     w, _, _ = _timed(lambda: eph.moon_sun_gcrs_km(EPHEMERIS_EPOCH_JD_TDB, t), 3)
-    it = SpanInterpolant(eph, EPHEMERIS_EPOCH_JD_TDB, 0.0, 86400.0)
-    out, basis = np.empty((6, n)), np.empty((it.degree + 1, n))
-    wi, _, _ = _timed(lambda: [it.positions(t, out, basis) for _ in range(10)], 3)
+    m = ed.EphemerisRHS(EPHEMERIS_EPOCH_JD_TDB)
+    m.prepare(0.0, 86400.0 / ed.TIME_UNIT_S)
+    it = m.interp
+    tn = t / ed.TIME_UNIT_S
+    out, basis = np.empty((it.n_rows, n)), np.empty((it.degree + 1, n))
+    wi, _, _ = _timed(lambda: [it.positions(tn, out, basis) for _ in range(10)], 3)
     return {"jplephem": n / w, "interpolant": 10 * n / wi, "interpolant_degree": it.degree,
             "interpolant_max_error_km": it.max_error_km}
 
