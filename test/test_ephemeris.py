@@ -136,3 +136,12 @@ def test_span_interpolant_error_bound(eph, span_days):
     t = np.random.default_rng(3).uniform(0.0, span_days * 86400.0, 5000)
     err = np.abs(it.positions(t) - eph.moon_sun_gcrs_km(JD_2025, t))
     assert err[:3].max() < 1e-3 and err[3:].max() < 1e-3
+
+
+def test_span_interpolant_fits_derived_rows_to_their_bound(eph):
+    dist = lambda v: np.linalg.norm(v[0:3], axis=0)[None]  # noqa: E731 - the Moon's distance, km
+    it = SpanInterpolant(eph, JD_2025, 0.0, 86400.0, derived=(dist, 1e-5))
+    assert it.n_rows == 7 and it.max_error_km["derived"] < 1e-5
+    t = np.random.default_rng(4).uniform(0.0, 86400.0, 2000)
+    got = it.positions(t)
+    np.testing.assert_allclose(got[6], dist(eph.moon_sun_gcrs_km(JD_2025, t))[0], rtol=0, atol=1e-5)

@@ -190,7 +190,8 @@ class SpanInterpolant:
     nondimensional units).  The span ``[t_a, t_b]`` is cut into equal pieces of at most
     ``max_piece_days``; each piece gets the lowest Chebyshev degree (from ``min_degree`` up to
     ``max_degree``) whose fit, interpolating at Chebyshev points of the first kind, agrees
-    with the file at twice as many check points within ``tol_km``.  If no degree meets the
+    with the file within ``tol_km`` at 4 (degree + 1) check points per piece (Chebyshev extrema,
+    piece ends included).  If no degree meets the
     bound the piece length is halved (ValueError if that cannot help).
 
     ``derived = (fn, tol)`` fits extra rows too: ``fn`` maps the (6, m) Moon/Sun positions in
@@ -245,7 +246,8 @@ class SpanInterpolant:
         for deg in range(dmin, dmax + 1):
             k = np.arange(deg + 1)
             xn = np.cos(np.pi * (k + 0.5) / (deg + 1))     # Chebyshev nodes (first kind)
-            xc = np.cos(np.pi * (np.arange(2 * deg + 2) + 0.5) / (2 * deg + 2))  # checks
+            # Checks: 4 (deg + 1) Chebyshev extrema, ends included (the error peaks there).
+            xc = np.cos(np.pi * np.arange(4 * deg + 4) / (4 * deg + 3))
             centres = lo + piece * (np.arange(n_pieces) + 0.5)
             tn = (centres[:, None] + 0.5 * piece * xn[None, :]).ravel()
             tc = (centres[:, None] + 0.5 * piece * xc[None, :]).ravel()
