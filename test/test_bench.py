@@ -16,6 +16,7 @@ def test_bench_filter_and_propagate_json(tmp_path):
             "propagate_24h_ephemeris"} <= names
     # the ephemeris-dynamics cases sit beside the CR3BP ones, measured in the same run
     assert set(doc["ephemeris_vs_cr3bp_wall_ratio"]) == {"propagate_40min@300", "propagate_24h@300"}
+    assert set(doc["ephemeris_vs_cr3bp_cpu_ratio"]) == set(doc["ephemeris_vs_cr3bp_wall_ratio"])
     assert doc["ephemeris_rhs_kernel_evals_per_s"] > 0 and doc["rhs_kernel_evals_per_s"] > 0
     body = doc["ephemeris_body_evals_per_s"]
     assert body["interpolant"] > body["jplephem"] > 0 and body["interpolant_max_error_km"]["moon"] < 1e-3

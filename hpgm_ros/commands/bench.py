@@ -35,7 +35,8 @@ instantaneous Earth-Moon rotating, pulsating frame of the DE421 Moon at
 (``propagate_40min_ephemeris`` / ``propagate_24h_ephemeris``), with the same one-by-one
 ``solve_ivp`` comparison (the tight reference reads the ephemeris file directly instead of the
 per-span interpolant).  Summary keys: ``ephemeris_vs_cr3bp_wall_ratio`` (ephemeris wall over
-CR3BP wall, per horizon and size; the target is <= 2 at 24 h, 1e5), the bare RHS kernel rates
+CR3BP wall, per horizon and size; the target is <= 2 at 24 h, 1e5) and
+``ephemeris_vs_cr3bp_cpu_ratio`` (the same in CPU time), the bare RHS kernel rates
 of both models, and ``ephemeris_body_evals_per_s``: Moon+Sun positions at 1e5 distinct times per
 second from ``jplephem`` directly and from the per-span interpolant the RHS uses.
 """
@@ -298,6 +299,8 @@ def bench_propagate(args: argparse.Namespace) -> dict:
     by = {(r["name"], r["particles"]): r for r in results}
     ratio = {f"propagate_{h}@{n}": by[(f"propagate_{h}_ephemeris", n)]["wall_s"] / by[(f"propagate_{h}", n)]["wall_s"]
              for n in sizes for h in HORIZONS_S}
+    cpu_ratio = {f"propagate_{h}@{n}": by[(f"propagate_{h}_ephemeris", n)]["cpu_s"] / by[(f"propagate_{h}", n)]["cpu_s"]
+                 for n in sizes for h in HORIZONS_S}
     return {
         "results": results,
         # Conservative summary: the smallest per-particle speed ratio over the four CR3BP cases.
@@ -306,6 +309,8 @@ def bench_propagate(args: argparse.Namespace) -> dict:
         "rhs_kernel_evals_per_s": _rhs_kernel_rate(),
         "ephemeris_rhs_kernel_evals_per_s": _ephemeris_kernel_rate(),
         "ephemeris_vs_cr3bp_wall_ratio": ratio,
+        # CPU time too: on a shared machine the wall ratio mostly measures the neighbours.
+        "ephemeris_vs_cr3bp_cpu_ratio": cpu_ratio,
         "ephemeris_body_evals_per_s": _ephemeris_body_rates(),
     }
 
@@ -476,8 +481,9 @@ def _table(doc: dict) -> str:
                      f"{doc['propagation_speedup_vs_solve_ivp']:.0f}x; bare RHS kernel "
                      f"{doc['rhs_kernel_evals_per_s'] / 1e6:.1f} M particle-RHS/s")
     if "ephemeris_vs_cr3bp_wall_ratio" in doc:
-        lines.append("ephemeris / CR3BP wall: " + ", ".join(
-            f"{k} {v:.2f}x" for k, v in doc["ephemeris_vs_cr3bp_wall_ratio"].items())
+        cpu = doc.get("ephemeris_vs_cr3bp_cpu_ratio", {})
+        lines.append("ephemeris / CR3BP wall (cpu): " + ", ".join(
+            f"{k} {v:.2f}x ({cpu.get(k, float('nan')):.2f}x)" for k, v in doc["ephemeris_vs_cr3bp_wall_ratio"].items())
             + f"; bare ephemeris RHS kernel {doc['ephemeris_rhs_kernel_evals_per_s'] / 1e6:.1f} M particle-RHS/s")
         b = doc["ephemeris_body_evals_per_s"]
         lines.append(f"Moon+Sun at distinct epochs: jplephem {b['jplephem'] / 1e6:.2f} M/s, "
