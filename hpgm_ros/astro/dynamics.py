@@ -192,18 +192,8 @@ def _rhs_soa(Y, out, mu, ws, n, stm):
     np.multiply(dsum, y, out=gyz)
     gyz *= z
     # Phi' = A Phi, A = [[0, I], [G, W]], W = [[0, 2, 0], [-2, 0, 0], [0, 0, 0]].
-    P = Y[6:24].reshape(3, 6, n)
     Q = Y[24:42].reshape(3, 6, n)
-    dQ = out[24:42].reshape(3, 6, n)
-    np.copyto(out[6:24], Y[24:42])
-    tmp = ws.stm_tmp[:, :n]
-    for i, (ga, gb, gc) in enumerate(((gxx, gxy, gxz), (gxy, gyy, gyz), (gxz, gyz, gzz))):
-        row = dQ[i]
-        np.multiply(P[0], ga, out=row)
-        np.multiply(P[1], gb, out=tmp)
-        row += tmp
-        np.multiply(P[2], gc, out=tmp)
-        row += tmp
+    dQ = _stm_gradient_rows(Y, out, (gxx, gyy, gzz, gxy, gxz, gyz), ws.stm_tmp[:, :n], n)
     dQ[0] += Q[1]
     dQ[0] += Q[1]
     dQ[1] -= Q[0]
@@ -249,6 +239,27 @@ class CR3BPRHS(SoARHS):
 
     def __call__(self, t, Y, out, ws, n, stm):
         _rhs_soa(Y, out, self.mu, ws, n, stm)
+
+
+def _stm_gradient_rows(Y, out, g, tmp, n):
+    """Variational rows of a second-order system: ``Phi_r' = Phi_v`` and ``Phi_v' = G Phi_r``.
+
+    ``G`` is the symmetric 3x3 gravity gradient per particle, given as its six distinct rows
+    ``g = (gxx, gyy, gzz, gxy, gxz, gyz)`` of shape (n,); ``Y``/``out`` are (42, n) blocks
+    (STM rows 6..41).  Returns the (3, 6, n) view of ``Phi_v'`` for velocity-dependent terms.
+    """
+    gxx, gyy, gzz, gxy, gxz, gyz = g
+    P = Y[6:24].reshape(3, 6, n)
+    dQ = out[24:42].reshape(3, 6, n)
+    np.copyto(out[6:24], Y[24:42])
+    for i, (ga, gb, gc) in enumerate(((gxx, gxy, gxz), (gxy, gyy, gyz), (gxz, gyz, gzz))):
+        row = dQ[i]
+        np.multiply(P[0], ga, out=row)
+        np.multiply(P[1], gb, out=tmp)
+        row += tmp
+        np.multiply(P[2], gc, out=tmp)
+        row += tmp
+    return dQ
 
 
 def cr3bp_rhs(states_nd, mu: float = EARTH_MOON.mu):

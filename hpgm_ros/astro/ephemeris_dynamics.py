@@ -49,6 +49,7 @@ from .dynamics import (
     PropagationResult,
     SoARHS,
     _as_batch,
+    _stm_gradient_rows,
     propagate_with,
 )
 from .ephemeris import DE421_GM_KM3_S2, SECONDS_PER_DAY, Ephemeris, SpanInterpolant, de421
@@ -256,18 +257,7 @@ def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
             gk -= csum
     if m.j2:
         _j2_gradient(m, pos[0], pos[1], pos[2], ws, n, g)
-    gxx, gyy, gzz, gxy, gxz, gyz = g
-    P = Y[6:24].reshape(3, 6, n)
-    dQ = out[24:42].reshape(3, 6, n)
-    np.copyto(out[6:24], Y[24:42])
-    tmp = ws.stm_tmp[:, :n]
-    for i, (ga, gb, gc) in enumerate(((gxx, gxy, gxz), (gxy, gyy, gyz), (gxz, gyz, gzz))):
-        row = dQ[i]
-        np.multiply(P[0], ga, out=row)
-        np.multiply(P[1], gb, out=tmp)
-        row += tmp
-        np.multiply(P[2], gc, out=tmp)
-        row += tmp
+    _stm_gradient_rows(Y, out, g, ws.stm_tmp[:, :n], n)   # Phi' = [[0, I], [G, 0]] Phi
 
 
 def _norm2(v, out, tmp):
