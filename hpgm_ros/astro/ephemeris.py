@@ -22,7 +22,7 @@ records, 13 coefficients); geocentric Sun = (SSB -> Sun) - (SSB -> EMB) - (EMB -
 :class:`SpanInterpolant` fits the Moon and Sun over one propagation span with piecewise
 Chebyshev series (error-checked against the file at build time, default bound 1 m for the
 Moon and the Sun) and evaluates them for arrays of distinct per-particle times.  It is the
-fast path inside the propagator's right-hand side: 10^5 distinct epochs cost ~15x less
+fast path inside the propagator's right-hand side: 10^5 distinct epochs cost ~100x less
 than ``jplephem`` directly (numbers in docs/REALSKY.md, "Ephemeris and dynamics").
 """
 from __future__ import annotations
