@@ -64,16 +64,38 @@ def stms_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, model, *, rtol: flo
     return phi
 
 
-def measurement_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel) -> np.ndarray:
-    """``H_j^T R^-1 H_j`` at each epoch, (M, 6, 6), km^-2 in the position block."""
+def _site_list(sites, n: int):
+    if sites is None:
+        return None
+    sites = list(sites)
+    if len(sites) != n:
+        raise ValueError(f"sites must give one Site (or None) per epoch: {len(sites)} for {n} epochs")
+    return sites
+
+
+def measurement_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
+                            sites=None) -> np.ndarray:
+    """``H_j^T R^-1 H_j`` at each epoch, (M, 6, 6), km^-2 in the position block.
+
+    ``sites``: optional sequence of one :class:`~hpgm_ros.astro.frames.Site` (or None = the
+    sensor's own) per epoch, for observations from a network; ``H_j`` is then the Jacobian of
+    ``sensor.for_site(sites[j])``.
+    """
     x, t = _validate(truth_eci, t_s)
-    H = sensor.jacobian(x, t)                                   # (M, 2, 6) rad/km
+    sites = _site_list(sites, t.size)
+    if sites is None:
+        H = sensor.jacobian(x, t)                               # (M, 2, 6) rad/km
+    else:
+        H = np.empty((t.size, 2, 6))
+        for site in dict.fromkeys(sites):                       # one vectorised call per site
+            sel = np.array([s == site for s in sites])
+            H[sel] = sensor.for_site(site).jacobian(x[sel], t[sel]).reshape(-1, 2, 6)
     Rinv = np.linalg.inv(sensor.R)
     return np.einsum("mai,ab,mbj->mij", H, Rinv, H)
 
 
 def fisher_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel, prior_box: UniformBox | None,
-                       phi: np.ndarray | None = None, **tol) -> tuple[np.ndarray, np.ndarray]:
+                       phi: np.ndarray | None = None, sites=None, **tol) -> tuple[np.ndarray, np.ndarray]:
     """Cumulative information referred to the first epoch, and the STMs.
 
     Returns
@@ -86,7 +108,7 @@ def fisher_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel
     x, t = _validate(truth_eci, t_s)
     if phi is None:
         phi = stms_along_truth(x, t, sensor.model, **tol)
-    I = measurement_information(x, t, sensor)
+    I = measurement_information(x, t, sensor, sites)
     contrib = np.einsum("mki,mkl,mlj->mij", phi, I, phi)
     M = np.cumsum(contrib, axis=0)
     if prior_box is not None:
@@ -111,13 +133,15 @@ def _inv_spd(M: np.ndarray) -> np.ndarray:
 
 
 def crlb_covariances(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
-                     prior_box: UniformBox | None, phi: np.ndarray | None = None, **tol) -> np.ndarray:
+                     prior_box: UniformBox | None, phi: np.ndarray | None = None, sites=None,
+                     **tol) -> np.ndarray:
     """Bound ``J_k^-1`` at each epoch t_k, ECI km, km/s, (M, 6, 6).
 
     ``phi`` (M, 6, 6) = ``Phi(t_k, t_1)`` may be given (e.g. a linear model); else it is
-    computed along the truth with :func:`stms_along_truth`.
+    computed along the truth with :func:`stms_along_truth`.  ``sites``: one Site (or None) per
+    epoch (:func:`measurement_information`).
     """
-    M, phi = fisher_information(truth_eci, t_s, sensor, prior_box, phi=phi, **tol)
+    M, phi = fisher_information(truth_eci, t_s, sensor, prior_box, phi=phi, sites=sites, **tol)
     P1 = np.stack([_inv_spd(Mk) for Mk in M])                    # covariance of x(t_1) given z_1..z_k
     P = phi @ P1 @ np.swapaxes(phi, 1, 2)
     return 0.5 * (P + np.swapaxes(P, 1, 2))
@@ -130,7 +154,7 @@ class CRLBResult(dict):
 
 
 def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
-                     prior_box: UniformBox | None, **tol) -> CRLBResult:
+                     prior_box: UniformBox | None, sites=None, **tol) -> CRLBResult:
     """The CRLB of every prefix of the observations, ECI and site ENU.
 
     Parameters
@@ -140,10 +164,13 @@ def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
     sensor : AzElModel (site, frame model, sigma).
     prior_box : the uniform prior at the first epoch (``diag(12 / width^2)`` information), or
         None (then the bound exists only once the observations make the information regular).
+    sites : optional sequence of one Site (or None = ``sensor.site``) per epoch: observations
+        from several sites (each epoch's Jacobian from its own site); the ENU axes of
+        ``cov_enu`` stay those of ``sensor.site``.
     tol : ``rtol``, ``atol`` of the STM propagation.
     """
     x, t = _validate(truth_eci, t_s)
-    P = crlb_covariances(x, t, sensor, prior_box, **tol)
+    P = crlb_covariances(x, t, sensor, prior_box, sites=sites, **tol)
     T = np.stack([enu_rotation_6(sensor.site, tk, sensor.model) for tk in t])
     P_enu = rotate_covariance(P, T)
     return CRLBResult(t_s=t, cov_inertial=P, std_inertial=np.sqrt(np.diagonal(P, axis1=1, axis2=2)),

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hpgm_ros.astro.frames import Site
 from hpgm_ros.sensors.measurements import AzElModel, wrap_angle
 from hpgm_ros.filters.mixture import GaussianMixture
 
@@ -75,7 +76,8 @@ class GateResult:
 
 def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.ndarray, sensor: AzElModel,
                            particles: np.ndarray | None = None,
-                           labels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                           labels: np.ndarray | None = None, *,
+                           site: Site | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Predicted measurement Gaussians of every component at ``t_s``.
 
     Parameters
@@ -84,11 +86,13 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
     t_s : measurement epoch, s from the frame model's epoch.
     sigma_rad : (2,) measurement noise of az and el, rad (R = diag(sigma^2)).
     particles, labels : optional (N, 6) propagated particles and their component index.
+    site : observing site (None: ``sensor.site``; :meth:`AzElModel.for_site`).
 
     Returns
     -------
     z_hat (K, 2) rad, S (K, 2, 2) rad^2 (= Pzz + R).
     """
+    sensor = sensor.for_site(site)
     K = mixture.n_components
     R = np.diag(np.asarray(sigma_rad, dtype=float) ** 2)
     z_mu = np.atleast_2d(sensor.predict(mixture.means, t_s))          # (K, 2) at the means
@@ -115,12 +119,14 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
 
 def innovation_test(mixture: GaussianMixture, t_s: float, z: np.ndarray, sigma_rad: np.ndarray,
                     sensor: AzElModel, particles: np.ndarray | None = None,
-                    labels: np.ndarray | None = None) -> GateResult:
+                    labels: np.ndarray | None = None, *, site: Site | None = None) -> GateResult:
     """Squared Mahalanobis distance of the measurement ``z`` (az, el rad) to every component.
 
     See the module docstring; ``d2`` is inf where a component's prediction is not finite or its
     ``S`` is not positive definite (so such a component never lets an observation through).
+    ``site``: the observing site (None: ``sensor.site``).
     """
+    sensor = sensor.for_site(site)
     z_hat, S = predicted_measurements(mixture, t_s, sigma_rad, sensor, particles, labels)
     nu = np.atleast_2d(sensor.residual(np.asarray(z, dtype=float), z_hat))   # wrapped azimuth
     a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]

@@ -205,7 +205,9 @@ class Filter:
     Parameters
     ----------
     config : FilterConfig
-    sensor : AzElModel (site, frame model, default sigma).
+    sensor : AzElModel (site, frame model, default sigma).  An observation whose ``site`` is set
+        is modelled from that site (:meth:`AzElModel.for_site`; the same sensor otherwise), so one
+        filter fuses a network; characteristic bounds stay relative to ``sensor.site``.
     bounds : optional characteristic bounds; the names in ``config.fuse`` are used.
     """
 
@@ -223,6 +225,10 @@ class Filter:
     def _indicator(self, bounds: CharacteristicBounds, t_s: float) -> Callable[[np.ndarray], np.ndarray]:
         site, model = self.sensor.site, self.sensor.model
         return lambda x: bounds.indicator(x, t_s, site, model)
+
+    def _sensor_for(self, meas: AnglesMeasurement) -> AzElModel:
+        """The measurement model of ``meas``: this filter's sensor seen from ``meas.site`` (own site if None)."""
+        return self.sensor.for_site(meas.site)
 
     def _cluster(self, particles: np.ndarray, rng: np.random.Generator, n_components: int | None = None):
         return cluster_particles(particles, rng, n_components=n_components or self.config.n_components,
@@ -294,7 +300,8 @@ class Filter:
             indicator = None
             if fuse_now:
                 indicator = self._indicator(bounds.subset(cfg.fuse), meas.t_s)
-            res = pgm2_update(prior, meas, self.sensor, cfg.n_particles, rng, cfg.pgm2, indicator=indicator,
+            sensor = self._sensor_for(meas)
+            res = pgm2_update(prior, meas, sensor, cfg.n_particles, rng, cfg.pgm2, indicator=indicator,
                               order=cfg.fuse_order)
             new = FilterState(meas.t_s, k, res.particles, res.labels, res.posterior,
                               state.characteristics_fused or fuse_now)
@@ -307,13 +314,14 @@ class Filter:
             if particles is None:  # pure PGM-I: cluster the uniform prior box (Fig. 12a)
                 particles = cfg.prior_box.sample(cfg.n_particles, rng)
             cr = self._cluster(particles, rng, 1 if stage == "enkf" else None)
+            sensor = self._sensor_for(meas)
             if state.particles is not None:  # a predicted mixture exists: innovation gate
-                gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, self.sensor, particles, cr.labels)
+                gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, sensor, particles, cr.labels)
                 gated = self._gated(state, meas.t_s, k, stage, gate.d2_min, n_lost, t_start)
                 if gated is not None:
                     return gated
                 info_extra["gate_d2"] = gate.d2_min
-            post, log_l = pgm1_update(cr.mixture, meas, self.sensor, variant=cfg.pgm1_variant if stage == "pgm1" else "enkf",
+            post, log_l = pgm1_update(cr.mixture, meas, sensor, variant=cfg.pgm1_variant if stage == "pgm1" else "enkf",
                                       particles=particles, labels=cr.labels)
             if cfg.pgm1_posterior == "transform" and cfg.method == "hpgm":
                 new_particles, labels = transform_particles(cr.mixture, post, particles, cr.labels,
@@ -329,8 +337,9 @@ class Filter:
                 raise RuntimeError("the UKF stage needs a previous estimate")
             mean, cov = state.mixture.moment_match()
             mean_p, cov_p = self._ukf_predict(mean, cov, state.t_s, meas.t_s)
+            sensor = self._sensor_for(meas)
             m_post, P_post, log_l, nu, Pzz = kalman_update_gaussian(
-                mean_p, cov_p, meas, self.sensor, "ukf", ukf_params=(cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa))
+                mean_p, cov_p, meas, sensor, "ukf", ukf_params=(cfg.ukf_alpha, cfg.ukf_beta, cfg.ukf_kappa))
             d2 = float(nu @ np.linalg.solve(Pzz, nu))
             gated = self._gated(state, meas.t_s, k, stage, d2, self._ukf_lost, t_start)
             if gated is not None:
@@ -497,7 +506,7 @@ def kinematic_fit_iod(observations, sensor: AzElModel, n_particles: int, rng: np
         zz = o.z + rng.standard_normal((n_particles, 2)) * o.sigma_rad
         zz[:, 1] = np.clip(zz[:, 1], -np.pi / 2, np.pi / 2)
         rho = rng.uniform(range_km[0], range_km[1], n_particles)
-        pos[:, j] = sensor.eci_from_range_azel(rho, zz, o.t_s)
+        pos[:, j] = sensor.for_site(o.site).eci_from_range_azel(rho, zz, o.t_s)   # each from its own site
     coef = np.einsum("cm,nmk->nck", pinv, pos)  # (n, degree+1, 3)
     r_last = coef[:, 0]
     v_last = coef[:, 1] / scale

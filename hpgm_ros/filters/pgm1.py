@@ -60,7 +60,10 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
     Returns
     -------
     (mean+ (6,), cov+ (6, 6), log_likelihood float, innovation (2,) rad, Pzz (2, 2))
+
+    ``h`` is ``sensor`` seen from ``meas.site`` when that is set (:meth:`AzElModel.for_site`).
     """
+    sensor = sensor.for_site(meas.site)
     R = np.diag(meas.sigma_rad**2)
     z_mean_h = sensor.predict(mean, meas.t_s)
     ref = float(z_mean_h[0])

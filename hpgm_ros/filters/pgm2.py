@@ -117,14 +117,19 @@ class PGM2Config:
 
 
 def angles_log_likelihood(x_eci: np.ndarray, meas: AnglesMeasurement, sensor: AzElModel) -> np.ndarray:
-    """log N(z; h(x), diag(sigma^2)) with the azimuth residual wrapped; (N,) for (N, 6) ECI states."""
+    """log N(z; h(x), diag(sigma^2)) with the azimuth residual wrapped; (N,) for (N, 6) ECI states.
+
+    ``h`` is ``sensor`` seen from ``meas.site`` when that is set (:meth:`AzElModel.for_site`).
+    """
+    sensor = sensor.for_site(meas.site)
     zp = sensor.predict(np.atleast_2d(x_eci), meas.t_s)
     r = sensor.residual(meas.z, zp) / meas.sigma_rad
     return -0.5 * np.sum(r * r, axis=-1) - _LOG_2PI - float(np.sum(np.log(meas.sigma_rad)))
 
 
 def line_of_sight(meas: AnglesMeasurement, sensor: AzElModel) -> LineOfSight:
-    """The measured line of sight of ``meas`` from ``sensor``'s site, in ECI."""
+    """The measured line of sight of ``meas`` from its site (``meas.site``, else ``sensor``'s), in ECI."""
+    sensor = sensor.for_site(meas.site)
     if math.cos(meas.z[1]) < 100.0 * float(meas.sigma_rad[0]):
         raise ValueError(f"elevation {math.degrees(meas.z[1]):.5f} deg is too close to the zenith for the "
                          "line-of-sight proposal (azimuth is undefined there); cos(el) must exceed 100 sigma")

@@ -13,8 +13,9 @@ Measurement noise: zero-mean Gaussian, ``sigma = 1.5 arcsec`` per angle (paper s
 """
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -140,6 +141,21 @@ class AzElModel:
         """Measurement noise covariance ``diag(sigma^2, sigma^2)``, rad^2, (2, 2)."""
         return np.eye(2) * self.sigma_rad**2
 
+    def for_site(self, site: Site | None) -> "AzElModel":
+        """The same model (frame model, sigma) observed from ``site``.
+
+        Returns ``self`` itself when ``site`` is None or equals this model's site, so a
+        single-site caller gets bit-identical results; another site gives a new model
+        (memoised per (model, site): a network has a handful of sites).
+        """
+        if site is None or site == self.site:
+            return self
+        return _model_at_site(self, site)
+
+    def for_measurement(self, meas) -> "AzElModel":
+        """:meth:`for_site` of ``meas.site`` (an :class:`AnglesMeasurement`; None = own site)."""
+        return self.for_site(getattr(meas, "site", None))
+
     def site_eci(self, t_s: Any) -> np.ndarray:
         """Site position in ECI, km: (3,) or (N, 3) per ``t_s``."""
         return site_state_eci(self.site, t_s, self.model)[..., :3]
@@ -219,6 +235,13 @@ class AzElModel:
         los = self.los_eci(z, t)
         lead = np.broadcast_shapes(los.shape[:-1], rho.shape, t.shape)
         return np.broadcast_to(self.site_eci(t), lead + (3,)) + rho[..., None] * los
+
+
+@functools.lru_cache(maxsize=64)
+def _model_at_site(model: AzElModel, site: Site) -> AzElModel:
+    if not isinstance(site, Site):
+        raise ValueError(f"site must be a Site or None, got {type(site).__name__}")
+    return replace(model, site=site)
 
 
 def angular_rates(states_eci: Any, t_s: Any, site: Site, model: FrameModel) -> np.ndarray:
