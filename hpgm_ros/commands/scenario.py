@@ -1,8 +1,11 @@
-"""``python -m hpgm_ros scenario NAME [--json] [--seed K] [--noise-arcsec S]``.
+"""``python -m hpgm_ros scenario NAME [--json] [--seed K] [--noise-arcsec S] [--clutter-rate R]``.
 
 Builds one of the paper's scenarios (:func:`hpgm_ros.scenarios.paper.build_scenario`) and prints
 either its JSON summary (one object, the contract of :meth:`Scenario.summary`) or a short
 human-readable report with the observation table (UTC, azimuth/elevation in degrees).
+``multi`` is the multi-object, multi-site scenario (:func:`hpgm_ros.scenarios.multi.
+build_multi_scenario`): its JSON is the labelled truth of :meth:`MultiScenario.summary`;
+``--clutter-rate`` (false detections per true one) and ``--fov-deg`` apply to it only.
 """
 from __future__ import annotations
 
@@ -11,16 +14,22 @@ import json
 import math
 import sys
 
+from hpgm_ros.scenarios.multi import build_multi_scenario
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
-    parser.add_argument("name", choices=SCENARIO_NAMES, help="paper scenario (section 5, Examples 1-3)")
+    parser.add_argument("name", choices=SCENARIO_NAMES + ("multi",),
+                        help="paper scenario (section 5, Examples 1-3), or multi (3 objects, 2 sites)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     parser.add_argument("--seed", type=int, default=0, help="seed of the schedule and noise streams (default 0)")
     parser.add_argument("--noise-arcsec", type=float, default=1.5,
                         help="one-sigma noise per angle, arcsec (default 1.5; 0 = noiseless)")
+    parser.add_argument("--clutter-rate", type=float, default=0.0,
+                        help="multi only: mean false detections per true detection (default 0)")
+    parser.add_argument("--fov-deg", type=float, default=1.0,
+                        help="multi only: half-width of the clutter field of view around each object, deg (default 1)")
 
 
 def _text(sc, d: dict) -> str:
@@ -45,8 +54,33 @@ def _text(sc, d: dict) -> str:
     return "\n".join(lines)
 
 
+def _multi_text(d: dict) -> str:
+    lines = [f"scenario multi: epoch {d['epoch_utc']}, {len(d['objects'])} objects, sites "
+             + ", ".join(f"{k} ({v['lat_deg']:.2f}, {v['lon_deg']:.2f}, {v['h_m']:.0f} m)" for k, v in d["sites"].items()),
+             f"  horizon {d['horizon_s'] / 3600:.2f} h, cadence {d['cadence_s'] / 60:g} min, {d['n_batches']} batches, "
+             f"{d['n_observations']} observations ({d['n_false']} false), clutter rate {d['clutter_rate']:g}, "
+             f"seed {d['seed']}"]
+    for k, v in d["objects"].items():
+        first = "-" if v["first_detection_s"] is None else f"{v['first_detection_s'] / 3600:.2f} h"
+        lines.append(f"  {k:<10} {v['n_detections']:>3} detections, first at {first}")
+    lines.append(f"  {'#':>3} {'t (h)':>7} {'site':<16} labels")
+    for b in d["batches"]:
+        labs = " ".join("-" if o["label"] is None else o["label"] for o in b["observations"])
+        lines.append(f"  {b['index']:>3} {b['t_s'] / 3600:7.3f} {b['site']:<16} {labs}")
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
     """Build the scenario and print it; returns the exit code."""
+    if args.name == "multi":
+        try:
+            d = build_multi_scenario(seed=args.seed, noise_arcsec=args.noise_arcsec, clutter_rate=args.clutter_rate,
+                                     fov_half_width_deg=args.fov_deg).summary()
+        except ValueError as exc:
+            print(f"python -m hpgm_ros scenario: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(d) if args.json else _multi_text(d))
+        return 0
     try:
         sc = build_scenario(args.name, seed=args.seed, noise_arcsec=args.noise_arcsec)
     except ValueError as exc:
