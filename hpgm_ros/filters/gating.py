@@ -30,7 +30,7 @@ from hpgm_ros.astro.frames import Site
 from hpgm_ros.sensors.measurements import AzElModel, wrap_angle
 from hpgm_ros.filters.mixture import GaussianMixture
 
-__all__ = ["GateResult", "gate_threshold", "predicted_measurements", "innovation_test"]
+__all__ = ["GateResult", "gate_threshold", "predicted_measurements", "innovation_d2", "innovation_test"]
 
 
 def gate_threshold(probability: float) -> float:
@@ -129,10 +129,20 @@ def innovation_test(mixture: GaussianMixture, t_s: float, z: np.ndarray, sigma_r
     sensor = sensor.for_site(site)
     z_hat, S = predicted_measurements(mixture, t_s, sigma_rad, sensor, particles, labels)
     nu = np.atleast_2d(sensor.residual(np.asarray(z, dtype=float), z_hat))   # wrapped azimuth
-    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    return GateResult(d2=innovation_d2(nu, S), z_hat=z_hat, S=S)
+
+
+def innovation_d2(nu: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances ``nu^T S^-1 nu`` of 2-D innovations, closed-form 2x2 inverse.
+
+    ``nu`` (..., 2) rad (azimuth already wrapped), ``S`` (..., 2, 2) rad^2, broadcasting; inf
+    where ``S`` is not positive definite or the result is not finite.
+    """
+    nu = np.asarray(nu, dtype=float)
+    S = np.asarray(S, dtype=float)
+    a, b, c = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
     det = a * c - b * b
     with np.errstate(invalid="ignore", divide="ignore"):
-        d2 = (c * nu[:, 0] ** 2 - 2.0 * b * nu[:, 0] * nu[:, 1] + a * nu[:, 1] ** 2) / det
+        d2 = (c * nu[..., 0] ** 2 - 2.0 * b * nu[..., 0] * nu[..., 1] + a * nu[..., 1] ** 2) / det
     bad = ~(np.isfinite(d2) & (det > 0.0) & (a > 0.0)) | (d2 < 0.0)
-    d2 = np.where(bad, np.inf, d2)
-    return GateResult(d2=d2, z_hat=z_hat, S=S)
+    return np.where(bad, np.inf, d2)

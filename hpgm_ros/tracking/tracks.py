@@ -1,0 +1,312 @@
+"""Multi-target track bookkeeping: initiation, M-of-N confirmation, deletion, one UUID per track.
+
+:class:`TrackManager` is pure: it owns no filter.  Each track's estimate lives in an object
+made by the ``factory`` it is given (``factory(track_id, seed_sequence) -> TrackEstimator``),
+so the per-track filter can be :class:`FilterTrack` (the H-PGM :class:`~hpgm_ros.filters.hpgm.
+Filter` driven directly: the offline stand-in) or, once it exists, one tracking session per
+track.  A :class:`TrackEstimator` has ``update(measurement)`` (raises on a custody loss) and
+``predict_measurement(t_s, site)`` (-> :class:`~hpgm_ros.tracking.association.
+PredictedMeasurement` or None when it has no estimate).
+
+Per batch (:meth:`TrackManager.process`): the live tracks whose predicted mean elevation from
+the batch's site is above ``min_elevation_deg`` are *expected* (an opportunity to be seen);
+they are associated with the batch by :func:`hpgm_ros.tracking.association.associate`; an
+expected track that takes an observation is updated (a hit), one that takes none misses;
+every observation no track takes starts a **tentative** track from the uniform prior (its
+first update is PGM-II from the prior box: the initiation no Kalman tracker can do).
+
+* Confirmation: a tentative track is **confirmed** once ``confirm_m`` of its last ``confirm_n``
+  opportunities are hits (its birth counts as one); it is deleted when its first
+  ``confirm_n`` opportunities end without that.
+* Deletion of a confirmed track after ``max_misses`` consecutive missed opportunities; of any
+  track when its update raises (custody lost: :class:`~hpgm_ros.filters.faults.CustodyLost`,
+  or a degenerate estimate: ``RuntimeError`` / ``ValueError`` / ``LinAlgError``).
+* Identity: every track gets a version-4 UUID drawn from the manager's seeded generator
+  (16 bytes, version and variant bits set by :class:`uuid.UUID`), so a run is reproducible;
+  ``Track.uuid_bytes`` is what a ``unique_identifier_msgs/UUID`` carries (``uint8[16]``; the
+  ``ros-unique-identifier-msgs`` wheel exists on PyPI for the node layer), ``Track.id`` its
+  canonical string.  Each track's estimator gets its own child of the manager's SeedSequence.
+"""
+from __future__ import annotations
+
+import math
+import uuid
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from hpgm_ros.astro.frames import Site
+from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.filters.gating import predicted_measurements
+from hpgm_ros.filters.hpgm import Filter, FilterState
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.tracking.association import AssociationConfig, Assignment, PredictedMeasurement, associate
+
+__all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "TrackManager",
+           "FilterTrack"]
+
+TRACK_STATUSES = ("tentative", "confirmed", "deleted")
+
+
+class TrackEstimator(Protocol):
+    """What :class:`TrackManager` needs of a per-track filter."""
+
+    def update(self, measurement: AnglesMeasurement) -> None: ...
+
+    def predict_measurement(self, t_s: float, site: Site | None) -> PredictedMeasurement | None: ...
+
+
+@dataclass(frozen=True)
+class TrackManagerConfig:
+    """Confirmation, deletion and association settings (module docstring)."""
+
+    confirm_m: int = 3
+    confirm_n: int = 4
+    max_misses: int = 4
+    min_elevation_deg: float = 5.0
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.confirm_m <= self.confirm_n:
+            raise ValueError(f"need 1 <= confirm_m <= confirm_n, got {self.confirm_m}, {self.confirm_n}")
+        if self.max_misses < 1:
+            raise ValueError(f"max_misses must be >= 1, got {self.max_misses}")
+        if not -90.0 <= self.min_elevation_deg < 90.0:
+            raise ValueError(f"min_elevation_deg must be in [-90, 90), got {self.min_elevation_deg}")
+
+
+@dataclass
+class Track:
+    """One track (mutable bookkeeping; the estimate is ``estimator``'s).
+
+    ``hits`` holds one bool per opportunity (True = associated), the birth first;
+    ``observations`` the (batch number, index in the batch) of every associated observation.
+    Batch numbers are 1-based (the manager's update count).
+    """
+
+    id: str
+    uuid_bytes: bytes
+    estimator: object
+    created_at_update: int
+    status: str = "tentative"
+    confirmed_at_update: int | None = None
+    deleted_at_update: int | None = None
+    deleted_reason: str | None = None
+    hits: list = field(default_factory=list)
+    observations: list = field(default_factory=list)
+    consecutive_misses: int = 0
+    last_update_t_s: float | None = None
+
+    @property
+    def n_associated(self) -> int:
+        return len(self.observations)
+
+    @property
+    def alive(self) -> bool:
+        return self.status != "deleted"
+
+    def summary(self) -> dict:
+        """JSON-ready bookkeeping of the track (no estimate)."""
+        return {"id": self.id, "status": self.status, "created_at_update": self.created_at_update,
+                "confirmed_at_update": self.confirmed_at_update, "deleted_at_update": self.deleted_at_update,
+                "deleted_reason": self.deleted_reason, "n_associated": self.n_associated,
+                "n_opportunities": len(self.hits), "last_update_t_s": self.last_update_t_s}
+
+
+@dataclass(frozen=True)
+class BatchReport:
+    """What one :meth:`TrackManager.process` did.
+
+    ``obs_track``: per observation, the id of the track it updated or started (None when it
+    started a track whose first update failed); ``started``: ids of the new tracks;
+    ``confirmed`` / ``deleted``: ids changed at this batch; ``assignment``: the raw
+    :class:`Assignment` over the expected tracks (``expected`` ids, in its column order).
+    """
+
+    update: int
+    t_s: float
+    obs_track: tuple
+    expected: tuple
+    started: tuple
+    confirmed: tuple
+    deleted: tuple
+    assignment: Assignment
+
+
+Factory = Callable[[str, np.random.SeedSequence], TrackEstimator]
+
+
+class TrackManager:
+    """Tracks of many objects over batches of angles observations (module docstring).
+
+    Parameters
+    ----------
+    factory : ``factory(track_id, seed_sequence)`` -> a fresh :class:`TrackEstimator` with no estimate.
+    config : :class:`TrackManagerConfig`.
+    seed : ``numpy.random.SeedSequence`` (or int) of the run: UUIDs come from a generator on
+        its first child, each track's estimator gets a further child.
+    """
+
+    _FAILURES = (RuntimeError, ValueError, np.linalg.LinAlgError)
+
+    def __init__(self, factory: Factory, config: TrackManagerConfig = TrackManagerConfig(),
+                 seed: np.random.SeedSequence | int = 0):
+        self.factory = factory
+        self.config = config
+        ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
+        id_ss, self._track_ss = ss.spawn(2)
+        self._id_rng = np.random.default_rng(id_ss)
+        self.tracks: list[Track] = []
+        self.n_updates = 0
+
+    # ------------------------------------------------------------------------------------
+    def _new_id(self) -> tuple[str, bytes]:
+        u = uuid.UUID(bytes=self._id_rng.bytes(16), version=4)
+        return str(u), u.bytes
+
+    def live(self, status: str | None = None) -> list[Track]:
+        """Live tracks (optionally of one status), in creation order."""
+        return [t for t in self.tracks if t.alive and (status is None or t.status == status)]
+
+    def get(self, track_id: str) -> Track:
+        for t in self.tracks:
+            if t.id == track_id:
+                return t
+        raise KeyError(track_id)
+
+    def _delete(self, tr: Track, reason: str) -> None:
+        tr.status, tr.deleted_at_update, tr.deleted_reason = "deleted", self.n_updates, reason
+
+    def _score(self, tr: Track, hit: bool) -> str | None:
+        """Record an opportunity; returns "confirmed" / "deleted" on a status change."""
+        cfg = self.config
+        tr.hits.append(bool(hit))
+        tr.consecutive_misses = 0 if hit else tr.consecutive_misses + 1
+        if tr.status == "tentative":
+            if sum(tr.hits[-cfg.confirm_n:]) >= cfg.confirm_m:
+                tr.status, tr.confirmed_at_update = "confirmed", self.n_updates
+                return "confirmed"
+            if len(tr.hits) >= cfg.confirm_n:
+                self._delete(tr, "not-confirmed")
+                return "deleted"
+        elif tr.consecutive_misses >= cfg.max_misses:
+            self._delete(tr, "misses")
+            return "deleted"
+        return None
+
+    # ------------------------------------------------------------------------------------
+    def process(self, measurements, t_s: float, site: Site | None = None, clutter_density=0.0) -> BatchReport:
+        """Associate one batch (one sensor epoch) and update, start, confirm and delete tracks.
+
+        Parameters
+        ----------
+        measurements : the batch's :class:`AnglesMeasurement` (unlabelled), all at ``t_s``.
+        t_s : the batch epoch, s.
+        site : the observing site (None: the estimators' own).
+        clutter_density : false-detection density per rad^2 of (az, el), scalar or one per observation.
+        """
+        ms = tuple(measurements)
+        if any(abs(m.t_s - t_s) > 1e-9 for m in ms):
+            raise ValueError("every measurement of a batch must be at the batch epoch")
+        self.n_updates += 1
+        k = self.n_updates
+        mask = math.radians(self.config.min_elevation_deg)
+        expected, preds = [], []
+        for tr in self.live():
+            try:
+                pm = tr.estimator.predict_measurement(t_s, site)
+            except self._FAILURES:
+                self._delete(tr, "custody")
+                continue
+            if pm is not None and pm.mean_elevation_rad >= mask:
+                expected.append(tr)
+                preds.append(pm)
+        a = associate(preds, ms, clutter_density, self.config.association)
+        obs_track: list = [None] * len(ms)
+        confirmed, deleted, started = [], [], []
+        for j, tr in enumerate(expected):
+            i = int(a.track_to_obs[j])
+            hit = False
+            if i >= 0:
+                obs_track[i] = tr.id
+                try:
+                    tr.estimator.update(ms[i])
+                    hit = True
+                    tr.observations.append((k, i))
+                    tr.last_update_t_s = ms[i].t_s
+                except self._FAILURES:
+                    self._delete(tr, "custody")
+                    deleted.append(tr.id)
+                    continue
+            change = self._score(tr, hit)
+            (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
+        for i in np.flatnonzero(a.obs_to_track < 0):
+            tid, ub = self._new_id()
+            tr = Track(tid, ub, self.factory(tid, self._track_ss.spawn(1)[0]), created_at_update=k)
+            try:
+                tr.estimator.update(ms[i])
+            except self._FAILURES:
+                continue
+            tr.observations.append((k, int(i)))
+            tr.last_update_t_s = ms[i].t_s
+            self.tracks.append(tr)
+            started.append(tid)
+            obs_track[i] = tid
+            if self._score(tr, True) == "confirmed":   # confirm_m == 1
+                confirmed.append(tid)
+        return BatchReport(k, float(t_s), tuple(obs_track), tuple(t.id for t in expected), tuple(started),
+                           tuple(confirmed), tuple(deleted), a)
+
+
+class FilterTrack:
+    """A :class:`TrackEstimator` over :class:`~hpgm_ros.filters.hpgm.Filter` driven directly.
+
+    The offline stand-in for one tracking session per track (to be switched to the session
+    when it lands).  ``update`` is :meth:`Filter.update` with the track's own generator;
+    ``predict_measurement`` propagates a random subset of ``predict_particles`` of the
+    posterior particles (drawn from a second generator, so prediction never moves the
+    filter's stream) to the batch epoch and forms each component's predicted measurement from
+    its propagated particles (:func:`hpgm_ros.filters.gating.predicted_measurements`), from
+    the batch's site.
+    """
+
+    def __init__(self, filt: Filter, seed: np.random.SeedSequence, predict_particles: int = 1000):
+        if predict_particles < 50:
+            raise ValueError(f"predict_particles must be >= 50, got {predict_particles}")
+        self.filter = filt
+        f_ss, p_ss = seed.spawn(2)
+        self.rng = np.random.default_rng(f_ss)
+        self._predict_rng = np.random.default_rng(p_ss)
+        self.predict_particles = int(predict_particles)
+        self.state: FilterState = filt.initial_state()
+        self.infos: list = []
+
+    def update(self, measurement: AnglesMeasurement) -> None:
+        self.state, info = self.filter.update(self.state, measurement, self.rng)
+        self.infos.append(info)
+
+    def predict_measurement(self, t_s: float, site: Site | None) -> PredictedMeasurement | None:
+        st = self.state
+        if st.particles is None or st.labels is None or st.mixture is None:
+            return None
+        n = st.particles.shape[0]
+        idx = self._predict_rng.choice(n, size=min(n, self.predict_particles), replace=False)
+        X, lab = st.particles[idx], st.labels[idx]
+        cfg, sensor = self.filter.config, self.filter.sensor
+        if t_s != st.t_s:
+            prop = propagate_eci(X, st.t_s, t_s, sensor.model, rtol=cfg.rtol, atol=cfg.atol)
+            X, lab = prop.states_eci[prop.ok], lab[prop.ok]
+        comps, counts = np.unique(lab, return_counts=True)
+        comps = comps[counts >= 7]                      # enough for a 2x2 spread and a mean
+        w = np.array([st.mixture.weights[c] if c < st.mixture.n_components else 0.0 for c in comps])
+        if comps.size == 0 or not w.sum() > 0.0:
+            return None
+        keep = np.isin(lab, comps)
+        X, lab = X[keep], np.searchsorted(comps, lab[keep])
+        means = np.stack([X[lab == i].mean(axis=0) for i in range(comps.size)])
+        covs = np.stack([np.cov(X[lab == i].T) for i in range(comps.size)])
+        mix = GaussianMixture.from_components(w / w.sum(), means, covs, regularize=True)
+        z_hat, Pzz = predicted_measurements(mix, t_s, np.zeros(2), sensor, X, lab, site=site)
+        return PredictedMeasurement(mix.weights, z_hat, Pzz)
