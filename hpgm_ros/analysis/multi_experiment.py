@@ -76,6 +76,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
                          gospa_c_km: float = DEFAULT_GOSPA_C_KM, gospa_p: float = DEFAULT_GOSPA_P,
                          metric_samples: int = 5000, predict_particles: int = 1000,
                          max_batches: int | None = None, scenario: MultiScenario | None = None,
+                         single_target_reference: bool = False,
                          progress: Callable[[dict], None] | None = None, **scenario_kw) -> dict:
     """Run the multi-target tracker over the multi-object scenario and score it.
 
@@ -95,6 +96,9 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     max_batches : use only the first batches (tests).
     scenario : an already built multi scenario; else built with ``seed``, ``clutter_rate`` and
         ``scenario_kw`` (:func:`build_multi_scenario`).
+    single_target_reference : also run, per object, one filter of the same configuration over
+        that object's own (labelled) detections, no association: ``single_target`` (label ->
+        ``final`` as in ``tracks``), the precision a perfect association would give.
 
     Returns
     -------
@@ -134,7 +138,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     overrides.setdefault("gate_probability", 0.0)
     cfg = _build_config(method, particles, (), overrides)
     sensor = AzElModel(COLLEGE_STATION, sc.model, sigma_rad=sc.noise_arcsec * math.pi / 180.0 / 3600.0)
-    tracker_ss, metrics_ss = np.random.SeedSequence(int(seed)).spawn(2)
+    tracker_ss, metrics_ss, reference_ss = np.random.SeedSequence(int(seed)).spawn(3)
     metrics_rng = np.random.default_rng(metrics_ss)
     mcfg = manager_config or TrackManagerConfig(association=AssociationConfig())
 
@@ -223,6 +227,28 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         cands = [confirm_t[tid] for ep in gospa_matches for tid, l2 in ep.items() if l2 == lab and tid in confirm_t]
         if cands and lab in first_det:
             ttc[lab] = float(min(cands) - first_det[lab])
+    single = None
+    if single_target_reference:
+        single = {}
+        for lab, ss in zip(sc.labels, reference_ss.spawn(len(sc.labels))):
+            est = FilterTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
+            try:
+                for b in batches:
+                    for m, l2 in zip(b.measurements, b.labels):
+                        if l2 == lab:
+                            est.update(m)
+            except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
+                single[lab] = {"error": f"{type(exc).__name__}: {exc}"}
+                continue
+            st = est.state
+            if st.mixture is None:
+                single[lab] = None
+                continue
+            m = step_metrics(st.mixture, st.t_s, sensor.site, sc.model, metrics_rng, sc.truth_eci(lab, st.t_s),
+                             n_samples=metric_samples)
+            single[lab] = {"t_s": float(st.t_s), "n_updates": int(st.n_updates), "std_enu": _floats(m["std_enu"]),
+                           "nees": _num(m["nees"]), "truth_hpd": _num(m["truth_hpd"]),
+                           "consistent": bool(is_consistent(m["nees"], m["truth_hpd"]))}
     deleted: dict = {}
     for tr in mgr.tracks:
         if tr.deleted_reason:
@@ -240,6 +266,6 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         "gospa": gospa_list, "gospa_params": {"c_km": float(gospa_c_km), "p": float(gospa_p), "alpha": 2.0},
         "n_tracks_started": len(mgr.tracks), "deleted": deleted,
         "clutter_rate": float(sc.clutter_rate), "objects": list(sc.labels), "sites": list(sc.sites),
-        "manager_config": _config_dict(mcfg),
+        "manager_config": _config_dict(mcfg), "single_target": single,
         "total_runtime_s": time.perf_counter() - t_total,
     }

@@ -7,6 +7,12 @@ components K, position and velocity sigma in the site's ENU axes (RSS of the thr
 m/s), the Cramer-Rao bound on the position (RSS, km), NEES, truth HPD level, MCMC acceptance
 rate and the update's runtime.  A failed update (custody lost) is reported and recorded, and
 the exit code is then 1.
+
+``--scenario multi`` runs the multi-object, multi-site scenario through the multi-target tracker
+(:func:`hpgm_ros.analysis.multi_experiment.run_multi_experiment`; ``--clutter-rate`` false
+detections per true one) and prints one line per batch (tracks tentative / confirmed, GOSPA)
+and one per confirmed track; the JSON adds ``tracks``, ``false_tracks``, ``swaps``,
+``missed_objects`` and ``gospa`` to the keys above.
 """
 from __future__ import annotations
 
@@ -16,6 +22,7 @@ import math
 import sys
 
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
+from hpgm_ros.analysis.multi_experiment import run_multi_experiment
 from hpgm_ros.filters.hpgm import METHODS
 from hpgm_ros.sensors.measurements import CHARACTERISTICS
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES
@@ -31,7 +38,8 @@ def _fuse_list(text: str) -> tuple[str, ...]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
-    parser.add_argument("--scenario", choices=SCENARIO_NAMES, default="nrho", help="paper scenario (default nrho)")
+    parser.add_argument("--scenario", choices=SCENARIO_NAMES + ("multi",), default="nrho",
+                        help="paper scenario (default nrho), or multi (3 objects, 2 sites, multi-target tracker)")
     parser.add_argument("--method", choices=METHODS, default="hpgm", help="filter method (default hpgm)")
     parser.add_argument("--particles", type=int, default=20000, help="filter particles (default 20000)")
     parser.add_argument("--seed", type=int, default=1, help="scenario and filter seed (default 1)")
@@ -45,6 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="posterior draws per update for Monte Carlo entropy and HPD (default 20000)")
     parser.add_argument("--margin", type=float, default=0.1,
                         help="relative widening of the characteristic bands (default 0.1)")
+    parser.add_argument("--clutter-rate", type=float, default=0.0,
+                        help="--scenario multi: mean false detections per true detection (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no table")
     parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
                         help="instead of running: aggregate JSON files of earlier runs per method and print "
@@ -110,6 +120,45 @@ def _summarize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _multi_row(s: dict) -> str:
+    g = s["gospa"]
+    return (f"{s['index']:>4} {s['t_s'] / 3600:7.3f} {s['site']:<16} {s['n_observations']:>4} "
+            f"{s['n_tracks_tentative']:>5} {s['n_tracks_confirmed']:>5} {g['distance']:>10.1f} "
+            f"{g['n_missed']:>3} {g['n_false']:>3} {s['runtime_s']:7.2f}")
+
+
+def _run_multi(args: argparse.Namespace, show: bool, to_stdout: bool) -> int:
+    if show:
+        print(f"{args.method} multi-target, {args.particles} particles per track, seed {args.seed}, "
+              f"clutter rate {args.clutter_rate:g}")
+        print(f"{'upd':>4} {'t (h)':>7} {'site':<16} {'obs':>4} {'tent':>5} {'conf':>5} {'GOSPA km':>10} "
+              f"{'mis':>3} {'fal':>3} {'time s':>7}", flush=True)
+    try:
+        result = run_multi_experiment(args.particles, args.seed, args.clutter_rate, method=args.method,
+                                      metric_samples=args.metric_samples,
+                                      progress=(lambda s: print(_multi_row(s), flush=True)) if show else None)
+    except ValueError as exc:
+        print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
+        return 2
+    text = json.dumps(result, allow_nan=False)
+    if to_stdout:
+        print(text)
+    elif args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+    if show:
+        for t in result["tracks"]:
+            f = t["final"] or {}
+            sig = f.get("std_enu")
+            print(f"track {t['id']} -> {t['truth_label']} (confirmed at update {t['confirmed_at_update']}, "
+                  f"{t['n_associated']} observations): "
+                  + ("pos sigma ENU " + " ".join(f"{v:.4g}" for v in sig[:3]) + " km, NEES "
+                     + _fmt(f.get("nees"), ".2f") + ", HPD " + _fmt(f.get("truth_hpd"), ".3f") if sig else "no truth match"))
+        print(f"false tracks {result['false_tracks']}, swaps {result['swaps']}, missed objects "
+              f"{result['missed_objects'] or 'none'}; total {result['total_runtime_s']:.1f} s")
+    return 1 if result["failed_at_step"] is not None else 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the experiment, write the JSON, print the table; returns the exit code."""
     if args.summarize:
@@ -119,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     to_stdout = args.json == "-"
     show = not args.quiet and not to_stdout
+    if args.scenario == "multi":
+        return _run_multi(args, show, to_stdout)
     if show:
         print(f"{args.method} on {args.scenario}, {args.particles} particles, seed {args.seed}"
               + (f", fusing {','.join(args.fuse)}" if args.fuse else ""))
