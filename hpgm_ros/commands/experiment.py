@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="characteristics fused after the first update, comma-separated: "
                              + ",".join(CHARACTERISTICS))
     parser.add_argument("--max-observations", type=int, default=None, metavar="M",
-                        help="use only the first M observations")
+                        help="use only the first M observations (--scenario multi: the first M batches)")
     parser.add_argument("--metric-samples", type=int, default=20000,
                         help="posterior draws per update for Monte Carlo entropy and HPD (default 20000)")
     parser.add_argument("--margin", type=float, default=0.1,
@@ -135,7 +135,7 @@ def _run_multi(args: argparse.Namespace, show: bool, to_stdout: bool) -> int:
               f"{'mis':>3} {'fal':>3} {'time s':>7}", flush=True)
     try:
         result = run_multi_experiment(args.particles, args.seed, args.clutter_rate, method=args.method,
-                                      metric_samples=args.metric_samples,
+                                      metric_samples=args.metric_samples, max_batches=args.max_observations,
                                       progress=(lambda s: print(_multi_row(s), flush=True)) if show else None)
     except ValueError as exc:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)

@@ -1,7 +1,8 @@
 """A multi-object, multi-site scenario (issue 13): three cislunar objects, two telescopes, clutter.
 
 Objects: the three paper trajectories of :mod:`hpgm_ros.scenarios.paper` flown at the same time
-(same epoch and frame model): the 9:2 southern NRHO, the southern butterfly and the L2 approach
+(same epoch and frame model; each paper scenario serves for its truth only, its own schedule
+and observations are not used): the 9:2 southern NRHO, the southern butterfly and the L2 approach
 (labels ``"nrho"``, ``"butterfly"``, ``"l2"``).  Seen from the default frame model's epoch, the
 NRHO and the butterfly stay 0.6-0.8 deg apart on the sky during the first day and the L2
 object 8-10 deg from both (measured on a 10-min grid; a close pair is the hard case for
@@ -36,6 +37,7 @@ the shuffle, each its own stream.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -180,6 +182,12 @@ class MultiScenario:
         }
 
 
+@functools.lru_cache(maxsize=16)
+def _object_truth(name: str, model: FrameModel) -> Scenario:
+    """The paper scenario of one object, used for its truth only (which no seed changes)."""
+    return build_scenario(name, seed=0, model=model)
+
+
 def _check_rate(name: str, v: float, lo: float, hi: float | None = None) -> float:
     v = float(v)
     if not math.isfinite(v) or v < lo or (hi is not None and v > hi):
@@ -231,7 +239,7 @@ def build_multi_scenario(*, seed: int = 0, objects=MULTI_OBJECTS, sites=("colleg
         offsets = {s: float(site_offsets_minutes.get(s, 0.0)) * 60.0 for s in sites}
     model = FrameModel() if model is None else model
     vis = DEFAULT_VISIBILITY if visibility is None else visibility
-    scs = {name: build_scenario(name, seed=int(seed), model=model) for name in objects}
+    scs = {name: _object_truth(name, model) for name in objects}
     for name, sc in scs.items():
         if sc.truth_span_s < horizon_s:
             raise ValueError(f"horizon {horizon_hours} h is beyond the truth span of {name!r} "
