@@ -199,3 +199,26 @@ def test_custody_loss_deletes_and_below_horizon_is_no_opportunity():
     assert tr.status == "deleted" and tr.deleted_reason == "custody"
     with pytest.raises(ValueError):
         mgr.process([_obs(61.0, 1.0)], 60.0)
+
+
+class WideTrack(FakeTrack):
+    """A track whose prediction stays degrees wide (as one born of a false detection does)."""
+
+    def predict_measurement(self, t_s, site):
+        pm = super().predict_measurement(t_s, site)
+        return None if pm is None else PredictedMeasurement([1.0], pm.z_hat, (np.eye(2) * 1e-4)[None])
+
+
+def test_track_score_keeps_a_diffuse_track_tentative():
+    """Hits that are no likelier than clutter never reach the score; M-of-N alone confirms them."""
+    batches = [(60.0 * k, [_obs(60.0 * k, 1.0 + RATE * 60 * k)]) for k in range(10)]
+    mgr = TrackManager(WideTrack, TrackManagerConfig(), 0)
+    reps = [mgr.process(ms, t, clutter_density=1000.0) for t, ms in batches]
+    first = mgr.tracks[0]
+    assert first.hits[:8] == [True] * 8 and 0.0 < first.score < 14.0
+    assert first.status == "deleted" and first.deleted_reason == "not-confirmed" and first.deleted_at_update == 8
+    assert reps[8].started                                   # the next observation starts a new one
+    loose = TrackManager(WideTrack, TrackManagerConfig(confirm_score=-math.inf), 0)
+    for t, ms in batches[:3]:
+        loose.process(ms, t, clutter_density=1000.0)
+    assert loose.tracks[0].status == "confirmed" and loose.tracks[0].confirmed_at_update == 3

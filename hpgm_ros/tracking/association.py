@@ -163,6 +163,8 @@ class Assignment:
     gated : (T, M) bool, pair inside the gate.
     score : total log-likelihood ratio of the chosen assignment (against "all tracks missed,
         all observations false").
+    log_new : (M,) ``log(lambda_FA(z_i) + lambda_NT)``, the new-or-false log density of each
+        observation (per rad^2).
     """
 
     track_to_obs: np.ndarray
@@ -171,6 +173,15 @@ class Assignment:
     d2: np.ndarray
     gated: np.ndarray
     score: float
+    log_new: np.ndarray | None = None
+
+    def hit_log_ratio(self, track: int, p_d: float) -> float:
+        """Track-score increment of track ``track`` taking its observation:
+        ``log P_D + log p(z | track) - log(lambda_FA + lambda_NT)`` (Blackman's track score)."""
+        i = int(self.track_to_obs[track])
+        if i < 0:
+            return math.log1p(-p_d)
+        return math.log(p_d) + float(self.log_likelihood[track, i]) - float(self.log_new[i])
 
 
 def association_scores(predictions, z: np.ndarray, sigma_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -223,7 +234,7 @@ def assign(log_likelihood: np.ndarray, d2: np.ndarray, clutter_density, cfg: Ass
             score += float(pair[c, r])
         elif r < M:
             score += float(new[r])
-    return Assignment(track_to_obs, obs_to_track, ll, d2, gated, score)
+    return Assignment(track_to_obs, obs_to_track, ll, d2, gated, score, new)
 
 
 def associate(predictions, measurements, clutter_density=0.0, cfg: AssociationConfig = AssociationConfig()

@@ -16,8 +16,18 @@ every observation no track takes starts a **tentative** track from the uniform p
 first update is PGM-II from the prior box: the initiation no Kalman tracker can do).
 
 * Confirmation: a tentative track is **confirmed** once ``confirm_m`` of its last ``confirm_n``
-  opportunities are hits (its birth counts as one); it is deleted when its first
-  ``confirm_n`` opportunities end without that.
+  opportunities are hits (its birth counts as one) *and* its track score (the cumulative
+  log-likelihood ratio of "a target" against "false detections", Blackman's score: per hit
+  ``log P_D + log p(z | track) - log(lambda_FA + lambda_NT)``, per miss ``log(1 - P_D)``,
+  0 at birth) has reached ``confirm_score`` (default 14 nats ~ ln((1 - beta) / alpha) of a
+  sequential test with a false-confirmation probability alpha ~ 1e-6).  The score is what
+  keeps clutter out: a track born of a false detection has a prediction degrees wide, no
+  denser than the clutter, so taking further false detections earns it ~0 nats each (three
+  lines of sight always fit some trajectory), while a true track's prediction narrows to
+  arcseconds and earns 7-15 nats per hit.  M-of-N alone (``confirm_score = -inf``) confirmed
+  a false track on 3 of the first 4 seeds at 1 false detection per true one.
+  A tentative track is deleted when its last ``confirm_n`` opportunities hold fewer than
+  ``confirm_m`` hits, or after ``max_tentative`` opportunities unconfirmed.
 * Deletion of a confirmed track after ``max_misses`` consecutive missed opportunities; of any
   track when its update raises (custody lost: :class:`~hpgm_ros.filters.faults.CustodyLost`,
   or a degenerate estimate: ``RuntimeError`` / ``ValueError`` / ``LinAlgError``).
@@ -64,6 +74,8 @@ class TrackManagerConfig:
 
     confirm_m: int = 3
     confirm_n: int = 4
+    confirm_score: float = 14.0
+    max_tentative: int = 8
     max_misses: int = 4
     min_elevation_deg: float = 5.0
     association: AssociationConfig = field(default_factory=AssociationConfig)
@@ -71,6 +83,10 @@ class TrackManagerConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.confirm_m <= self.confirm_n:
             raise ValueError(f"need 1 <= confirm_m <= confirm_n, got {self.confirm_m}, {self.confirm_n}")
+        if self.max_tentative < self.confirm_n:
+            raise ValueError(f"max_tentative must be >= confirm_n, got {self.max_tentative}")
+        if math.isnan(self.confirm_score):
+            raise ValueError("confirm_score must be a number (-inf: M-of-N only)")
         if self.max_misses < 1:
             raise ValueError(f"max_misses must be >= 1, got {self.max_misses}")
         if not -90.0 <= self.min_elevation_deg < 90.0:
@@ -98,6 +114,7 @@ class Track:
     observations: list = field(default_factory=list)
     consecutive_misses: int = 0
     last_update_t_s: float | None = None
+    score: float = 0.0
 
     @property
     def n_associated(self) -> int:
@@ -112,7 +129,8 @@ class Track:
         return {"id": self.id, "status": self.status, "created_at_update": self.created_at_update,
                 "confirmed_at_update": self.confirmed_at_update, "deleted_at_update": self.deleted_at_update,
                 "deleted_reason": self.deleted_reason, "n_associated": self.n_associated,
-                "n_opportunities": len(self.hits), "last_update_t_s": self.last_update_t_s}
+                "n_opportunities": len(self.hits), "last_update_t_s": self.last_update_t_s,
+                "score": self.score}
 
 
 @dataclass(frozen=True)
@@ -179,16 +197,19 @@ class TrackManager:
     def _delete(self, tr: Track, reason: str) -> None:
         tr.status, tr.deleted_at_update, tr.deleted_reason = "deleted", self.n_updates, reason
 
-    def _score(self, tr: Track, hit: bool) -> str | None:
-        """Record an opportunity; returns "confirmed" / "deleted" on a status change."""
+    def _score(self, tr: Track, hit: bool, log_ratio: float = 0.0) -> str | None:
+        """Record an opportunity (and its track-score increment); returns "confirmed" / "deleted"
+        on a status change."""
         cfg = self.config
         tr.hits.append(bool(hit))
+        tr.score += float(log_ratio)
         tr.consecutive_misses = 0 if hit else tr.consecutive_misses + 1
         if tr.status == "tentative":
-            if sum(tr.hits[-cfg.confirm_n:]) >= cfg.confirm_m:
+            window = sum(tr.hits[-cfg.confirm_n:])
+            if window >= cfg.confirm_m and tr.score >= cfg.confirm_score:
                 tr.status, tr.confirmed_at_update = "confirmed", self.n_updates
                 return "confirmed"
-            if len(tr.hits) >= cfg.confirm_n:
+            if (len(tr.hits) >= cfg.confirm_n and window < cfg.confirm_m) or len(tr.hits) >= cfg.max_tentative:
                 self._delete(tr, "not-confirmed")
                 return "deleted"
         elif tr.consecutive_misses >= cfg.max_misses:
@@ -240,7 +261,7 @@ class TrackManager:
                     self._delete(tr, "custody")
                     deleted.append(tr.id)
                     continue
-            change = self._score(tr, hit)
+            change = self._score(tr, hit, a.hit_log_ratio(j, self.config.association.detection_probability))
             (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
         for i in np.flatnonzero(a.obs_to_track < 0):
             tid, ub = self._new_id()
