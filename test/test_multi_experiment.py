@@ -43,6 +43,7 @@ def test_contract_keys(result):
     assert isinstance(result["false_tracks"], int) and isinstance(result["swaps"], int)
     assert set(result["missed_objects"]) <= {"nrho", "butterfly", "l2"}
     assert result["config"]["prior_velocity_km_s"] == 3.0 and result["config"]["gate_probability"] == 0.0
+    assert result["tracks"]                       # something is confirmed within the first 6 batches
     for t in result["tracks"]:
         assert uuid.UUID(t["id"]).version == 4
         assert t["confirmed_at_update"] is not None and 1 <= t["confirmed_at_update"] <= 6
