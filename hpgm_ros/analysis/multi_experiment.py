@@ -15,13 +15,12 @@ below any clutter density, and could not claim its second observation.  The filt
 is off (the association gates).  The clutter density the association uses is the scenario's
 sensor characteristic (:meth:`MultiScenario.clutter_density`), never its labels.
 
-Randomness: ``SeedSequence(seed).spawn(2)``: the tracker (UUIDs, every track's filter and
-prediction streams) and the metrics (posterior draws of the final HPD); the scenario has its
-own streams from ``seed``.
+Randomness: ``SeedSequence(seed).spawn(3)``: the tracker (UUIDs, every track's filter and
+prediction streams), the metrics (posterior draws of the final HPD) and the optional
+single-target reference; the scenario has its own streams from ``seed``.
 """
 from __future__ import annotations
 
-import math
 import time
 from typing import Callable
 
@@ -29,6 +28,7 @@ import numpy as np
 
 from hpgm_ros.analysis.experiment import _build_config, _config_dict, _floats, _num
 from hpgm_ros.analysis.multitarget import DEFAULT_GOSPA_C_KM, DEFAULT_GOSPA_P, count_swaps, gospa, track_purity
+from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import COLLEGE_STATION
 from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.filters.hpgm import METHODS, Filter
@@ -137,7 +137,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     overrides.setdefault("prior_velocity_km_s", float(prior_velocity_km_s))
     overrides.setdefault("gate_probability", 0.0)
     cfg = _build_config(method, particles, (), overrides)
-    sensor = AzElModel(COLLEGE_STATION, sc.model, sigma_rad=sc.noise_arcsec * math.pi / 180.0 / 3600.0)
+    sensor = AzElModel(COLLEGE_STATION, sc.model, sigma_rad=sc.noise_arcsec * ARCSEC_RAD)
     tracker_ss, metrics_ss, reference_ss = np.random.SeedSequence(int(seed)).spawn(3)
     metrics_rng = np.random.default_rng(metrics_ss)
     mcfg = manager_config or TrackManagerConfig(association=AssociationConfig())
