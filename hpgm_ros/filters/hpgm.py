@@ -253,7 +253,9 @@ class Filter:
     Parameters
     ----------
     config : FilterConfig
-    sensor : AzElModel (site, frame model, default sigma).
+    sensor : AzElModel (site, frame model, default sigma).  An observation whose ``site`` is set
+        is modelled from that site (:meth:`AzElModel.for_site`; the same sensor otherwise), so one
+        filter fuses a network; characteristic bounds stay relative to ``sensor.site``.
     bounds : optional characteristic bounds; the names in ``config.fuse`` are used.
     """
 

@@ -69,7 +69,7 @@ def kinematic_fit_iod(observations, sensor: AzElModel, n_particles: int, rng: np
         zz = o.z + rng.standard_normal((n_particles, 2)) * o.sigma_rad
         zz[:, 1] = np.clip(zz[:, 1], -np.pi / 2, np.pi / 2)
         rho = rng.uniform(range_km[0], range_km[1], n_particles)
-        pos[:, j] = sensor.eci_from_range_azel(rho, zz, o.t_s)
+        pos[:, j] = sensor.for_site(o.site).eci_from_range_azel(rho, zz, o.t_s)  # each from its own site
     coef = np.einsum("cm,nmk->nck", pinv, pos)  # (n, degree+1, 3)
     r_last = coef[:, 0]
     v_last = coef[:, 1] / scale

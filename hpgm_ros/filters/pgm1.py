@@ -157,7 +157,10 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
     Returns
     -------
     (mean+ (6,), cov+ (6, 6), log_likelihood float, innovation (2,) rad, Pzz (2, 2))
+
+    ``h`` is ``sensor`` seen from ``meas.site`` when that is set (:meth:`AzElModel.for_site`).
     """
+    sensor = sensor.for_site(meas.site)
     upd = kalman_variant(variant)
     if ukf_params is not None and isinstance(upd, UKF):
         upd = UKF(UnscentedParams(*ukf_params))

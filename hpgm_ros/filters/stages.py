@@ -305,7 +305,8 @@ class PGM1Stage:
         cr = ens.cluster(particles, rng, self.n_components)
         gate_d2 = None
         if state.particles is not None:  # a predicted mixture exists: innovation gate
-            gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, sensor, particles, cr.labels)
+            gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, sensor, particles, cr.labels,
+                                   site=meas.site)
             refused = gate_refusal(state, meas.t_s, ctx, self.name, gate.d2_min, n_lost)
             if refused is not None:
                 return refused
