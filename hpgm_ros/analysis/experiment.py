@@ -6,10 +6,11 @@ its observations and evaluates, after every update, the metrics of
 :mod:`hpgm_ros.analysis.crlb`.  The result is a JSON-ready dict (the ``experiment --json``
 contract, see :func:`run_experiment`).
 
-Randomness: ``seed`` seeds the scenario (schedule and noise streams, as
-``build_scenario(name, seed=seed)``) and, through ``numpy.random.SeedSequence(seed).spawn(2)``,
-two independent generators: the filter's and the metrics' (posterior draws for the Monte Carlo
-entropy and HPD), so evaluating metrics never changes the filter's random stream.
+Randomness: ``seed`` is the one parent of every stream of the run
+(:func:`hpgm_ros.astro.random.run_streams`): the scenario's ``schedule`` and ``noise`` (as
+``build_scenario(name, seed=seed)``), the ``filter``'s, the ``metrics``' (posterior draws for
+the Monte Carlo entropy and HPD) and the ``snapshots``', all independent, so evaluating metrics
+never changes the filter's random stream.
 
 :func:`bounds_from_orbit` derives the characteristic bounds of paper section 4.3 from the
 scenario truth ("knowing that a target exists within this orbit regime may be abstracted ...
@@ -32,6 +33,7 @@ from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covar
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.filters.priors import CharacteristicBounds
 from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.astro.random import run_streams
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, Scenario, build_scenario
 
 __all__ = ["STEP_KEYS", "bounds_from_orbit", "lost_custody_from", "run_experiment", "summarize_final",
@@ -158,7 +160,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         record a snapshot: ``snapshot_particles`` draws of the posterior ensemble and, when there
         is an earlier estimate, the same number of the previous posterior's particles propagated
         to this epoch (the a priori cloud the update starts from), with their sample sigmas
-        (ECI and ENU).  Drawn from a third generator (``SeedSequence(seed).spawn(3)[2]``), so
+        (ECI and ENU).  Drawn from the ``snapshots`` stream of :func:`run_streams`, so
         snapshots never change the filter's or the metrics' streams.
     snapshot_keep_particles : keep the particle arrays in the snapshot (else sigmas only)
     fuse_at_update : the 1-based update at which the ``fuse`` bounds are fused (the paper: 1;
@@ -212,10 +214,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
     bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None
     filt = Filter(cfg, sensor, bounds if fuse_at_update == 1 else None)
-    filter_ss, metrics_ss, snap_ss = np.random.SeedSequence(int(seed)).spawn(3)
-    rng = np.random.default_rng(filter_ss)
-    metrics_rng = np.random.default_rng(metrics_ss)
-    snap_rng = np.random.default_rng(snap_ss)
+    streams = run_streams(int(seed))
+    rng, metrics_rng, snap_rng = streams["filter"], streams["metrics"], streams["snapshots"]
     n_obs = len(observations)
     snap_at = {int(k) + n_obs + 1 if int(k) < 0 else int(k) for k in snapshot_steps}
     snapshots: dict[str, dict] = {}

@@ -45,9 +45,10 @@ mask 5 deg, lunar occultation on, at least 0.3 deg from the Moon's centre, no Su
   frame model the Moon and target sit 17-47 deg from the Sun during the first week, in daylight
   at College Station, so ``night_only`` would leave a single observation before t = 160 h.
 
-The seed drives two independent child streams (``numpy.random.SeedSequence(seed).spawn(2)``):
-the first for random schedule times (butterfly), the second for the measurement noise, so
-changing ``noise_arcsec`` never moves the observation times.
+The seed drives two of the run's named streams (:func:`hpgm_ros.astro.random.run_streams`):
+``schedule`` for random schedule times (butterfly), ``noise`` for the measurement noise, so
+changing ``noise_arcsec`` never moves the observation times, and neither is a stream the
+filter or the metrics of an experiment with the same seed draw from.
 """
 from __future__ import annotations
 
@@ -65,6 +66,7 @@ from hpgm_ros.astro import orbits
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.dynamics import jacobi_constant
 from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, Site, synodic_to_eci
+from hpgm_ros.astro.random import run_streams
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.telescope import (
     Daily,
@@ -492,10 +494,10 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
     first_pass = (float(passes[0, 0]), float(passes[0, 1]))
     horizon_s = first_pass[1] if name == "nrho" else search_end_s
 
-    ss_sched, ss_noise = np.random.SeedSequence(int(seed)).spawn(2)
-    times = sched.times(visible_fn, 0.0, horizon_s, np.random.default_rng(ss_sched))
+    streams = run_streams(int(seed))
+    times = sched.times(visible_fn, 0.0, horizon_s, streams["schedule"])
     times = np.sort(np.asarray(times, dtype=float))
-    obs = simulate_observations(times, truth_eci(times), site, model, np.random.default_rng(ss_noise),
+    obs = simulate_observations(times, truth_eci(times), site, model, streams["noise"],
                                 sigma_rad=noise_arcsec * ARCSEC_RAD) if times.size else ()
 
     x0 = np.array(state0, dtype=float)
