@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("hpgm_ros.commands.bench", "benchmarks (propagation, clustering, updates, full pass)"),
     "experiment": ("hpgm_ros.commands.experiment", "run one filter method on one scenario offline"),
     "reproduce": ("hpgm_ros.commands.reproduce", "reproduce the paper's section 5"),
+    "study": ("hpgm_ros.commands.study", "scenario x method x particles x seeds grid on Dask (local cluster or scheduler)"),
     "demo": ("hpgm_ros.nodes.demo", "run the three ROS 2 nodes on a scenario and print each update"),
     "echo": ("hpgm_ros.nodes.echo", "print posterior summaries like 'ros2 topic echo'"),
     "bag": ("hpgm_ros.nodes.bag", "record, play or inspect rosbag2 files of the hpgm topics (no ros2 CLI needed)"),
@@ -61,4 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cmd_parser = argparse.ArgumentParser(prog=f"python -m hpgm_ros {name}", description=help_text)
     module.add_arguments(cmd_parser)
     args = cmd_parser.parse_args(argv[1:])
+    if getattr(args, "blas_threads", None) is not None:   # commands with --blas-threads (hpgm_ros.threads)
+        from hpgm_ros.threads import limit_threads
+        limit_threads(args.blas_threads)
     return int(module.run(args) or 0)

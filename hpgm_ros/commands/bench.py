@@ -341,8 +341,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the particle clouds / filter runs")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000],
                         help="particle counts of the benchmarks (default 1e3 1e4 1e5)")
+    from hpgm_ros.threads import add_blas_threads_argument
+    add_blas_threads_argument(parser)
     parser.add_argument("--persist-dir", default=".",
                         help="directory for the 'persist' benchmark's files (default: current directory)")
+
+
+def _pools() -> list[dict]:
+    """The BLAS/OpenMP pools in force (library, API, threads): what the timings ran with."""
+    from hpgm_ros.threads import thread_pools
+    return [{k: p.get(k) for k in ("internal_api", "prefix", "num_threads")} for p in thread_pools()]
 
 
 def _table(doc: dict) -> str:
@@ -387,6 +395,8 @@ def run(args: argparse.Namespace) -> int:
             "numpy": np.__version__,
             "cpus": os.cpu_count(),
             "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+            "blas_threads": getattr(args, "blas_threads", None),
+            "thread_pools": _pools(),
             "platform": platform.platform(),
         },
         "command": " ".join(["python -m hpgm_ros bench", *sys.argv[2:]]) if len(sys.argv) > 1 else None,

@@ -19,6 +19,7 @@ from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
 from hpgm_ros.filters.hpgm import METHODS
 from hpgm_ros.sensors.measurements import CHARACTERISTICS
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES
+from hpgm_ros.threads import add_blas_threads_argument
 
 
 def _fuse_list(text: str) -> tuple[str, ...]:
@@ -46,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--margin", type=float, default=0.1,
                         help="relative widening of the characteristic bands (default 0.1)")
     parser.add_argument("--quiet", action="store_true", help="no table")
+    add_blas_threads_argument(parser)
     parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
                         help="instead of running: aggregate JSON files of earlier runs per method and print "
                              "the acceptance table (markdown); --json FILE writes the aggregate")

@@ -46,7 +46,7 @@ __all__ = [
     "DIAGNOSTICS_QOS",
     "TOPIC_OBSERVATIONS", "TOPIC_TRUTH", "TOPIC_CHARACTERISTICS", "TOPIC_POSTERIOR",
     "TOPIC_POSTERIOR_INFO", "TOPIC_MIXTURE", "TOPIC_MARKERS", "TOPIC_ODOMETRY", "TOPIC_DIAGNOSTICS",
-    "ECI_FRAME_ID", "ParamSpec", "declare_parameters", "site_params", "frame_params", "diagnostic_status", "diagnostic_array",
+    "ECI_FRAME_ID", "ParamSpec", "blas_threads_param", "declare_parameters", "site_params", "frame_params", "diagnostic_status", "diagnostic_array",
     "encode_truth_odometry", "decode_truth_odometry", "epoch_unix_s", "parse_epoch_utc",
     "frame_model_from", "site_from", "site_frame_id", "steady_clock", "run_node", "level_name",
 ]
@@ -118,8 +118,23 @@ class ParamSpec:
     choices: tuple[str, ...] = ()
 
 
+def blas_threads_param() -> ParamSpec:
+    """The read-only ``blas_threads`` parameter every node has (:func:`declare_parameters`)."""
+    from hpgm_ros.threads import DEFAULT_BLAS_THREADS
+
+    return ParamSpec("blas_threads", DEFAULT_BLAS_THREADS,
+                     "Threads of each BLAS/OpenMP pool (numpy, scipy, scikit-learn) of this process, set at "
+                     f"start-up (default {DEFAULT_BLAS_THREADS}, the fastest for the filter; docs/RESULTS.md). "
+                     "Nodes sharing a process share the pools: the last one started sets them.",
+                     1, 256, True)
+
+
 def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
     """Declare ``specs`` on ``node`` with ParameterDescriptors; return ``{name: value}``.
+
+    Every node also gets :func:`blas_threads_param` (unless ``specs`` has its own), applied at
+    once with :func:`hpgm_ros.threads.limit_threads`, so the thread pools are the program's
+    choice, not an environment variable's.
 
     Out-of-range values (from a params file or ``-p``) raise at start-up
     (``InvalidParameterValueException``) and are refused at runtime by rclpy itself; a string
@@ -128,7 +143,11 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
     from rclpy.parameter import Parameter
 
+    from hpgm_ros.threads import limit_threads
+
     out: dict[str, Any] = {}
+    if not any(s.name == "blas_threads" for s in specs):
+        specs = [*specs, blas_threads_param()]
     for s in specs:
         text = s.description
         if s.choices:
@@ -165,6 +184,7 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
         if s.choices and value not in s.choices:
             raise ValueError(f"parameter {s.name!r} = {value!r}; choose one of {', '.join(s.choices)}")
         out[s.name] = list(value) if isinstance(value, (list, tuple)) else value
+    limit_threads(int(out["blas_threads"]))
     return out
 
 

@@ -49,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "NRHO pass replays in ~4 s and the 2-week scenarios in ~5 s)")
     parser.add_argument("--timeout", type=float, default=110.0, help="give up after this many wall seconds (default 110)")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random 40-99)")
+    from hpgm_ros.threads import add_blas_threads_argument
+    add_blas_threads_argument(parser)
     parser.add_argument("--log-level", default="warn", choices=("debug", "info", "warn", "error"),
                         help="rclpy log level of the nodes (default warn)")
 
@@ -101,17 +103,19 @@ def run(args) -> int:
     try:
         for name in ("telescope_sim", "tracker", "characteristics", "demo_listener"):
             set_logger_level(name, level)
+        threads = Parameter("blas_threads", value=args.blas_threads)   # the nodes share this process's pools
         if fuse:
             nodes.append(CharacteristicsNode(context=context, parameter_overrides=[
-                Parameter("regime", value=_REGIME[args.scenario]), Parameter("quantities", value=fuse)]))
+                Parameter("regime", value=_REGIME[args.scenario]), Parameter("quantities", value=fuse), threads]))
         tracker_params = [Parameter("method", value=args.method), Parameter("particles", value=args.particles),
-                          Parameter("n_pgm2", value=args.n_pgm2), Parameter("seed", value=args.seed)]
+                          Parameter("n_pgm2", value=args.n_pgm2), Parameter("seed", value=args.seed), threads]
         if fuse:
             tracker_params.append(Parameter("fuse", value=fuse))
         tracker = TrackerNode(context=context, parameter_overrides=tracker_params)
         nodes.append(tracker)
         sim_params = [Parameter("scenario", value=args.scenario), Parameter("seed", value=args.seed),
-                      Parameter("start_delay_s", value=0.2), Parameter("max_observations", value=args.max_observations)]
+                      Parameter("start_delay_s", value=0.2), Parameter("max_observations", value=args.max_observations),
+                      threads]
         if args.time_scale is not None:
             sim_params.append(Parameter("time_scale", value=args.time_scale))
         sim = TelescopeSimNode(context=context, parameter_overrides=sim_params)

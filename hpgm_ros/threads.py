@@ -1,0 +1,85 @@
+"""The program's BLAS / OpenMP thread pools, set by the program itself (no environment variable
+a user has to know about).
+
+numpy and scipy call OpenBLAS, scikit-learn's KMeans runs OpenMP; by default each pool starts
+one thread per core.  The filter's linear algebra is many small (6 x 6, N x 6) operations, for
+which a second thread costs more in synchronisation than it gains, and every command that runs
+several processes (``study``, ``reproduce``) wants one thread per process anyway.
+
+Measured on the 2-core development machine (``docs/RESULTS.md``, "Thread pools"): the NRHO
+first pass of ``python -m hpgm_ros bench filter`` at 10^4 particles took 2.9 s with the default
+pools and 1.14 s with one thread (issue 14); the re-measurement, alternating 1 and 2 threads
+under the same load, is in ``docs/RESULTS.md``.  Hence :data:`DEFAULT_BLAS_THREADS` = 1.
+
+Every entry point calls :func:`limit_threads` at start-up: the offline commands through their
+``--blas-threads N`` option (``experiment``, ``bench``, ``reproduce``, ``study``, ``demo``), the
+ROS nodes through the read-only ``blas_threads`` parameter that
+:func:`hpgm_ros.nodes.common.declare_parameters` adds to every node.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+
+__all__ = ["DEFAULT_BLAS_THREADS", "THREAD_ENV_VARS", "limit_threads", "thread_pools", "add_blas_threads_argument"]
+
+#: Threads per BLAS / OpenMP pool unless told otherwise (the fast setting, module docstring).
+DEFAULT_BLAS_THREADS = 1
+
+#: Variables read by OpenBLAS, MKL, OpenMP, numexpr, Accelerate when they load: set too, so a
+#: library loaded later and every child process start with the same limit.
+THREAD_ENV_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
+                   "VECLIB_MAXIMUM_THREADS")
+
+#: Modules whose native thread pools the program uses: imported before the limit is applied,
+#: because threadpoolctl limits only the libraries already loaded.
+_POOL_MODULES = ("numpy", "scipy.linalg", "sklearn.cluster")
+
+_limiter = None   # the threadpoolctl controller in force (kept alive for the process's life)
+
+
+def limit_threads(n: int | None = None) -> int:
+    """Set every BLAS and OpenMP pool of this process (and of its future children) to ``n``
+    threads (default :data:`DEFAULT_BLAS_THREADS`); returns ``n``.
+
+    Sets :data:`THREAD_ENV_VARS` to ``n``, imports numpy, scipy.linalg and sklearn.cluster (so
+    their OpenBLAS / OpenMP libraries are loaded) and applies ``threadpoolctl.threadpool_limits(n)``
+    for the rest of the process.  Calling it again replaces the limit.
+    """
+    global _limiter
+    n = DEFAULT_BLAS_THREADS if n is None else n
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"blas threads must be an int >= 1, got {n!r}")
+    for var in THREAD_ENV_VARS:
+        os.environ[var] = str(n)
+    for name in _POOL_MODULES:
+        try:
+            importlib.import_module(name)
+        except ImportError:   # pragma: no cover - scikit-learn is a requirement
+            pass
+    from threadpoolctl import threadpool_limits
+
+    _limiter = threadpool_limits(limits=n)
+    return n
+
+
+def thread_pools() -> list[dict]:
+    """``threadpoolctl.threadpool_info()``: one dict per loaded pool (``num_threads`` etc.)."""
+    from threadpoolctl import threadpool_info
+
+    return threadpool_info()
+
+
+def add_blas_threads_argument(parser) -> None:
+    """Register ``--blas-threads N`` on an argparse parser (default :data:`DEFAULT_BLAS_THREADS`)."""
+    def _positive(text: str) -> int:
+        v = int(text)
+        if v < 1:
+            import argparse
+            raise argparse.ArgumentTypeError("must be >= 1")
+        return v
+
+    parser.add_argument("--blas-threads", type=_positive, default=DEFAULT_BLAS_THREADS, metavar="N",
+                        help=f"threads of each BLAS/OpenMP pool (numpy, scipy, scikit-learn), set by the "
+                             f"program at start-up (default {DEFAULT_BLAS_THREADS}: the fastest here, "
+                             f"see docs/RESULTS.md)")
