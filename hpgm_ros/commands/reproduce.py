@@ -16,11 +16,15 @@ several seeds.  Writes
   copied to ``dirname(PATH)/figures/``; the rest of PATH (the discussion) is kept.
 
 Progress goes to stderr (one line per finished run, or a bar redrawn in place on a terminal).
-Each worker is single-threaded (``OMP_NUM_THREADS=1`` and friends, set before numpy loads).
+The runs go through :func:`hpgm_ros.commands.runner.run_tasks` (the runner of ``study``): a local
+Dask cluster of ``--jobs`` single-threaded worker processes, or ``--scheduler``'s workers, or
+in-process with ``--jobs 1``; each run's file is written here as it finishes, and the BLAS/OpenMP
+pools of every worker are set to ``--blas-threads`` (default 1).
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -29,8 +33,8 @@ import subprocess
 import sys
 import time
 
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS",
-                "VECLIB_MAXIMUM_THREADS")
+from hpgm_ros.threads import add_blas_threads_argument
+
 _SPEC_DEFAULTS: dict = {}
 BEGIN, END = "<!-- BEGIN GENERATED -->", "<!-- END GENERATED -->"
 
@@ -44,7 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=None, metavar="N", help="seeds 1..N per result (default: profile's)")
     parser.add_argument("--only", default=None, metavar="S,...",
                         help="subset of studies: example1,example2,example3,limitations,fig13,fig14")
-    parser.add_argument("--jobs", type=int, default=2, help="parallel worker processes (default 2)")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="local Dask cluster of J worker processes, 1 thread each (default 2; 1 = serial in-process)")
+    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                        help="run on the workers of this Dask scheduler instead of a local cluster")
+    add_blas_threads_argument(parser)
     parser.add_argument("--no-plots", action="store_true", help="do not make PNG plots")
     parser.add_argument("--fresh", action="store_true", help="ignore runs already in DIR/runs")
     parser.add_argument("--report-only", action="store_true",
@@ -53,41 +61,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also replace the generated block of PATH (e.g. docs/RESULTS.md) and copy the figures")
 
 
-def _limit_threads() -> None:
-    for v in _THREAD_VARS:
-        os.environ[v] = "1"
-
-
-def _worker_init() -> None:
-    _limit_threads()
-    try:
-        from threadpoolctl import threadpool_limits
-        threadpool_limits(1)
-    except Exception:  # noqa: BLE001 - optional
-        pass
-
-
-def _work_batch(spec_dicts: list[dict], run_dir: str, queue) -> int:
-    """Run specs sharing one (scenario, seed) in a worker (the scenario is built once); each
-    record goes to ``run_dir/<run_id>.json`` and a message ``(spec, run_id, record summary or
-    None, error text or None)`` to ``queue``.  Returns the number of runs done."""
+def _execute(spec_dict: dict) -> dict:
+    """One run in a worker (or in-process): its record (:func:`hpgm_ros.analysis.reproduce.execute`);
+    the scenario of a (scenario, seed) is built once per process."""
     from hpgm_ros.analysis.reproduce import RunSpec, execute
+    spec = RunSpec(**{**spec_dict, "fuse": tuple(spec_dict["fuse"]), "snapshots": tuple(spec_dict["snapshots"])})
+    return execute(spec, _scenario(spec.scenario, spec.seed))
+
+
+@functools.lru_cache(maxsize=4)
+def _scenario(name: str, seed: int):
     from hpgm_ros.scenarios.paper import build_scenario
-    sc = None
-    n = 0
-    for sd in spec_dicts:
-        spec = RunSpec(**{**sd, "fuse": tuple(sd["fuse"]), "snapshots": tuple(sd["snapshots"])})
-        try:
-            if sc is None:
-                sc = build_scenario(spec.scenario, seed=spec.seed)
-            rec = execute(spec, sc)
-            _write_json(os.path.join(run_dir, spec.run_id + ".json"), rec)
-            queue.put((sd, spec.run_id, {"total_runtime_s": rec["total_runtime_s"],
-                                         "failed_at_step": rec["failed_at_step"]}, None))
-            n += 1
-        except Exception as exc:  # noqa: BLE001 - reported per run, the study goes on
-            queue.put((sd, spec.run_id, None, f"{type(exc).__name__}: {exc}"))
-    return n
+    return build_scenario(name, seed=seed)
 
 
 class _Progress:
@@ -120,7 +105,7 @@ class _Progress:
 
 def _batches(todo) -> list[list[dict]]:
     """Specs grouped by (scenario, seed), most expensive batch first (PGM-II and the long
-    scenarios dominate), so the workers end together."""
+    scenarios dominate), so the workers end together; the runs are submitted in this order."""
     weight = {"pgm2": 4.0}
     by: dict = {}
     for s in todo:
@@ -134,7 +119,9 @@ def _batches(todo) -> list[list[dict]]:
 def _command_line(args: argparse.Namespace) -> str:
     parts = ["python -m hpgm_ros reproduce", "--out", args.out]
     for flag, val in (("--quick", args.quick), ("--profile", args.profile), ("--seeds", args.seeds),
-                      ("--only", args.only), ("--jobs", args.jobs), ("--no-plots", args.no_plots),
+                      ("--only", args.only), ("--jobs", args.jobs), ("--scheduler", args.scheduler),
+                      ("--blas-threads", args.blas_threads if args.blas_threads != 1 else None),
+                      ("--no-plots", args.no_plots),
                       ("--fresh", args.fresh), ("--report-only", args.report_only), ("--doc", args.doc)):
         if val is True:
             parts.append(flag)
@@ -221,7 +208,6 @@ def _replace_block(path: str, block: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the study; returns the exit code (0 also when some filter runs lost custody)."""
-    _limit_threads()   # before numpy is imported in this process, inherited by the workers
     from hpgm_ros.analysis.reproduce import STUDIES, analyze, build_plan, render_markdown, PROFILES
 
     profile = args.profile or ("quick" if args.quick else "full")
@@ -261,41 +247,21 @@ def run(args: argparse.Namespace) -> int:
             lost = f", failed at update {summary['failed_at_step']}" if summary["failed_at_step"] else ""
             bar.update(f"{spec_d['group']} seed {spec_d['seed']} {summary['total_runtime_s']:.1f} s{lost}")
 
-        batches = _batches(todo)
-        if args.jobs == 1:
-            import queue as _queue
-            _worker_init()
-            q = _queue.SimpleQueue()
-            for b in batches:
-                _work_batch(b, run_dir, q)
-                while not q.empty():
-                    finish(q.get())
-        else:
-            import multiprocessing as mp
-            import queue as _queue
-            ctx = mp.get_context("spawn")
-            with ctx.Manager() as mgr:
-                q = mgr.Queue()
-                with ctx.Pool(min(args.jobs, len(batches)), initializer=_worker_init) as pool:
-                    pending = [pool.apply_async(_work_batch, (b, run_dir, q)) for b in batches]
-                    n_msg = 0
-                    while n_msg < len(todo):
-                        try:
-                            finish(q.get(timeout=2.0))
-                            n_msg += 1
-                        except _queue.Empty:
-                            if all(a.ready() for a in pending):
-                                break
-                    for a in pending:
-                        try:
-                            a.get()
-                        except Exception as exc:  # noqa: BLE001 - a worker died
-                            failures.append(f"worker: {type(exc).__name__}: {exc}")
-                    while True:
-                        try:
-                            finish(q.get_nowait())
-                        except _queue.Empty:
-                            break
+        def on_result(_i, spec_d, rec, err):
+            if rec is not None:
+                _write_json(os.path.join(run_dir, rec["run_id"] + ".json"), rec)
+                finish((spec_d, rec["run_id"], {"total_runtime_s": rec["total_runtime_s"],
+                                                "failed_at_step": rec["failed_at_step"]}, None))
+            else:
+                from hpgm_ros.analysis.reproduce import RunSpec
+                rid = RunSpec(**{**spec_d, "fuse": tuple(spec_d["fuse"]), "snapshots": tuple(spec_d["snapshots"])}).run_id
+                finish((spec_d, rid, None, err))
+
+        from hpgm_ros.commands.runner import run_tasks
+        ordered = [sd for b in _batches(todo) for sd in b]
+        run_tasks(_execute, ordered, on_result, jobs=0 if (args.jobs == 1 and not args.scheduler) else args.jobs,
+                  scheduler=args.scheduler, blas_threads=args.blas_threads,
+                  keys=[f"reproduce-{i}-{sd['group']}-{sd['seed']}" for i, sd in enumerate(ordered)])
         done.update(_load_done(run_dir, [s for s in todo]))
     runs = [done[s.run_id] for s in plan if s.run_id in done]
     prof = PROFILES[profile]

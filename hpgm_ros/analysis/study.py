@@ -1,0 +1,141 @@
+"""Pure core of ``python -m hpgm_ros study``: a scenario x method x particles x seeds grid of
+:func:`hpgm_ros.analysis.experiment.run_experiment` runs and its summary.
+
+* :func:`build_study_plan` lists the runs (:class:`StudyRun`, one per grid point);
+* :func:`execute_study_run` runs one (the scenario is built once per process and reused);
+* :func:`study_entry` is the per-run record of ``study --json``: the ``final`` block of
+  ``experiment --json`` plus ``scenario``, ``method``, ``particles``, ``seed``;
+* :func:`summarize_study` aggregates the runs per (scenario, method, particles): the median over
+  seeds of the final sigma / CRLB ratio per axis (site ENU, inertial velocity; and Earth-fixed
+  velocity), and the consistency count (final NEES <= 22.46 and HPD <= 0.999, no failed update).
+
+Each run depends only on its grid point (its seed is the parent of all its random streams,
+:func:`hpgm_ros.astro.random.run_streams`), so the order and the machine it runs on do not
+change its numbers.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import asdict, dataclass
+from typing import Iterable
+
+import numpy as np
+
+__all__ = ["StudyRun", "build_study_plan", "execute_study_run", "study_entry", "summarize_study", "RUNTIME_KEYS"]
+
+#: Keys that hold wall-clock times (the only values that differ between two runs of one grid point).
+RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "total_runtime_s")
+
+
+@dataclass(frozen=True)
+class StudyRun:
+    """One grid point: a filter method on a scenario with N particles and one seed."""
+
+    scenario: str
+    method: str
+    particles: int
+    seed: int
+    max_observations: int | None = None
+    metric_samples: int = 20000
+
+    @property
+    def run_id(self) -> str:
+        tail = f"__M{self.max_observations}" if self.max_observations else ""
+        return f"{self.scenario}__{self.method}__N{self.particles}__s{self.seed}{tail}"
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def build_study_plan(scenarios: Iterable[str], methods: Iterable[str], particles: Iterable[int],
+                     seeds: Iterable[int], *, max_observations: int | None = None,
+                     metric_samples: int = 20000) -> list[StudyRun]:
+    """Every (scenario, method, particles, seed), scenario-major then seed (duplicates dropped)."""
+    from hpgm_ros.filters.hpgm import METHODS
+    from hpgm_ros.scenarios.paper import SCENARIO_NAMES
+
+    scenarios, methods = list(dict.fromkeys(scenarios)), list(dict.fromkeys(methods))
+    particles, seeds = list(dict.fromkeys(int(n) for n in particles)), list(dict.fromkeys(int(s) for s in seeds))
+    bad = [s for s in scenarios if s not in SCENARIO_NAMES] + [m for m in methods if m not in METHODS]
+    if bad:
+        raise ValueError(f"unknown scenarios/methods {bad}; scenarios {', '.join(SCENARIO_NAMES)}, "
+                         f"methods {', '.join(METHODS)}")
+    if not (scenarios and methods and particles and seeds):
+        raise ValueError("the grid is empty: give at least one scenario, method, particle count and seed")
+    if min(particles) < 100:
+        raise ValueError("particles must be >= 100")
+    if min(seeds) < 0:
+        raise ValueError("seeds must be >= 0")
+    if max_observations is not None and max_observations < 1:
+        raise ValueError("max_observations must be >= 1")
+    return [StudyRun(sc, m, n, s, max_observations, int(metric_samples))
+            for sc in scenarios for m in methods for n in particles for s in seeds]
+
+
+@functools.lru_cache(maxsize=4)
+def _scenario(name: str, seed: int):
+    from hpgm_ros.scenarios.paper import build_scenario
+    return build_scenario(name, seed=seed)
+
+
+def execute_study_run(run: StudyRun) -> dict:
+    """Run one grid point; returns the ``experiment --json`` document plus ``"run": run.as_dict()``."""
+    from hpgm_ros.analysis.experiment import run_experiment
+
+    r = run_experiment(run.scenario, run.method, run.particles, run.seed,
+                       max_observations=run.max_observations, metric_samples=run.metric_samples,
+                       scenario=_scenario(run.scenario, run.seed))
+    r["run"] = run.as_dict()
+    return r
+
+
+def study_entry(record: dict) -> dict:
+    """The per-run entry of ``study --json``: ``scenario, method, particles, seed, final`` (the
+    ``experiment --json`` final block), plus ``n_observations, failed_at_step, error,
+    total_runtime_s``."""
+    return {"scenario": record["scenario"], "method": record["method"], "particles": record["particles"],
+            "seed": record["seed"], "final": record["final"], "n_observations": record["n_observations"],
+            "failed_at_step": record["failed_at_step"], "error": record["error"],
+            "total_runtime_s": record["total_runtime_s"]}
+
+
+def _median_ratio(finals: list[dict], key: str, bound_key: str) -> list | None:
+    rows = [np.asarray(f[key], float) / np.asarray(f[bound_key], float) for f in finals
+            if f.get(key) is not None and f.get(bound_key) is not None and None not in f[key] + f[bound_key]]
+    return np.median(np.array(rows), axis=0).tolist() if rows else None
+
+
+def summarize_study(entries: Iterable[dict]) -> list[dict]:
+    """Per (scenario, method, particles), over seeds: ``n_runs``, ``n_failed``, ``n_consistent``
+    (final NEES <= 22.46 and HPD <= 0.999, no failure), ``seeds_inconsistent``,
+    ``median_ratio_std_enu_to_crlb`` (6: E, N, U, vE, vN, vU; inertial velocity),
+    ``median_ratio_std_enu_fixed_to_crlb`` (6; Earth-fixed velocity), ``median_final_std_enu``,
+    ``median_final_crlb_std_enu``, ``median_final_std_enu_fixed``, ``median_final_crlb_std_enu_fixed``
+    (6 each, km and km/s) and ``median_runtime_s``."""
+    groups: dict[tuple, list[dict]] = {}
+    for e in entries:
+        groups.setdefault((e["scenario"], e["method"], int(e["particles"])), []).append(e)
+    out = []
+    for (sc, m, n), runs in sorted(groups.items()):
+        runs = sorted(runs, key=lambda e: e["seed"])
+        finals = [e["final"] for e in runs if e["final"] is not None]
+        ok = [bool(e["final"] and e["final"].get("consistent")) and e["failed_at_step"] is None for e in runs]
+
+        def med(key):
+            rows = [f[key] for f in finals if f.get(key) is not None and None not in f[key]]
+            return np.median(np.array(rows, float), axis=0).tolist() if rows else None
+
+        out.append({
+            "scenario": sc, "method": m, "particles": n, "n_runs": len(runs),
+            "seeds": [e["seed"] for e in runs],
+            "n_failed": sum(e["failed_at_step"] is not None for e in runs),
+            "n_consistent": int(sum(ok)),
+            "seeds_inconsistent": [e["seed"] for e, c in zip(runs, ok) if not c],
+            "median_ratio_std_enu_to_crlb": _median_ratio(finals, "std_enu", "crlb_std_enu"),
+            "median_ratio_std_enu_fixed_to_crlb": _median_ratio(finals, "std_enu_fixed", "crlb_std_enu_fixed"),
+            "median_final_std_enu": med("std_enu"), "median_final_crlb_std_enu": med("crlb_std_enu"),
+            "median_final_std_enu_fixed": med("std_enu_fixed"),
+            "median_final_crlb_std_enu_fixed": med("crlb_std_enu_fixed"),
+            "median_runtime_s": float(np.median([e["total_runtime_s"] for e in runs])),
+        })
+    return out

@@ -1,0 +1,167 @@
+"""``python -m hpgm_ros study --out DIR [--scenario S,..] [--method M,..] [--particles N,..]
+[--seeds K | --seed-list A,B,..] [--jobs J | --scheduler tcp://HOST:PORT] [--json F]``.
+
+Runs a scenario x method x particles x seeds grid of offline experiments
+(:func:`hpgm_ros.analysis.experiment.run_experiment`, :mod:`hpgm_ros.analysis.study`) on Dask
+distributed (:mod:`hpgm_ros.commands.runner`): by default a local cluster of ``--jobs`` worker
+processes (one thread each), or the workers of a running scheduler (``--scheduler``);
+``--jobs 0`` runs serially in this process.  The results are bit-identical whichever way they
+ran (only the wall-clock ``*runtime_s`` values differ).
+
+* ``DIR/runs/<run_id>.json``: each run's ``experiment --json`` document (plus its grid point
+  under ``"run"``), written atomically as the run finishes; a later invocation skips the runs
+  already there (resumable; ``--fresh`` re-runs them);
+* ``--json F`` (``-`` = stdout): ``{"meta", "runs": [per run: scenario, method, particles, seed,
+  final (the experiment --json final block), ...], "summary": [per scenario/method/particles:
+  median sigma/CRLB ratio per axis, consistency count, ...]}``.
+
+A table of the summary is printed (stderr when ``--json -``); progress goes to stderr.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from hpgm_ros.threads import add_blas_threads_argument
+
+
+def _csv(kind):
+    def parse(text: str):
+        try:
+            return [kind(v.strip()) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list of {kind.__name__}") from None
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the command's options on ``parser``."""
+    parser.add_argument("--out", required=True, metavar="DIR", help="output directory (runs/ inside; reused runs are skipped)")
+    parser.add_argument("--scenario", type=_csv(str), default=["nrho"], metavar="S,..",
+                        help="scenarios, comma-separated (nrho, l2, butterfly; default nrho)")
+    parser.add_argument("--method", type=_csv(str), default=["hpgm"], metavar="M,..",
+                        help="filter methods, comma-separated (default hpgm)")
+    parser.add_argument("--particles", type=_csv(int), default=[20000], metavar="N,..",
+                        help="particle counts, comma-separated (default 20000)")
+    parser.add_argument("--seeds", type=int, default=10, metavar="K", help="seeds first-seed .. first-seed+K-1 (default 10)")
+    parser.add_argument("--first-seed", type=int, default=1, help="first seed (default 1)")
+    parser.add_argument("--seed-list", type=_csv(int), default=None, metavar="A,B,..", help="explicit seeds (instead of --seeds)")
+    parser.add_argument("--max-observations", type=int, default=None, metavar="M", help="use only the first M observations")
+    parser.add_argument("--metric-samples", type=int, default=20000,
+                        help="posterior draws per update for Monte Carlo entropy and HPD (default 20000)")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="local Dask cluster of J worker processes, 1 thread each (default 2; 0 = serial in-process)")
+    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                        help="run on the workers of this Dask scheduler instead of a local cluster")
+    parser.add_argument("--json", metavar="FILE", default=None, help="write per-run final blocks and the summary ('-' = stdout)")
+    parser.add_argument("--fresh", action="store_true", help="ignore runs already in DIR/runs")
+    add_blas_threads_argument(parser)
+
+
+def write_json_atomic(path: str, obj) -> None:
+    """Write ``obj`` as JSON to ``path`` through a temporary file in the same directory + rename."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(obj, fh, allow_nan=False)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def load_done(run_dir: str, plan) -> dict:
+    """Records in ``run_dir`` of the runs of ``plan`` (matching grid point), by run_id."""
+    done = {}
+    for run in plan:
+        path = os.path.join(run_dir, run.run_id + ".json")
+        try:
+            with open(path, encoding="utf-8") as fh:
+                rec = json.load(fh)
+        except (OSError, ValueError):
+            continue
+        if rec.get("run") == run.as_dict():
+            done[run.run_id] = rec
+    return done
+
+
+def _f(v, spec=".3g") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def summary_table(summary: list[dict]) -> str:
+    """Markdown table: sigma / CRLB median ratios (ENU, inertial and Earth-fixed velocity), consistency."""
+    lines = ["| scenario | method | N | runs | sigma/CRLB E, N, U | vE, vN, vU (inertial) | vE, vN, vU (Earth-fixed) "
+             "| consistent | median runtime (s) |", "|---|---|---|---|---|---|---|---|---|"]
+    for g in summary:
+        r, rf = g["median_ratio_std_enu_to_crlb"], g["median_ratio_std_enu_fixed_to_crlb"]
+        pos = ", ".join(_f(v) for v in r[:3]) if r else "-"
+        vel = ", ".join(_f(v) for v in r[3:]) if r else "-"
+        velf = ", ".join(_f(v) for v in rf[3:]) if rf else "-"
+        fail = f" ({g['n_failed']} failed)" if g["n_failed"] else ""
+        lines.append(f"| {g['scenario']} | {g['method']} | {g['particles']} | {g['n_runs']}{fail} | {pos} | {vel} | "
+                     f"{velf} | {g['n_consistent']}/{g['n_runs']} | {g['median_runtime_s']:.1f} |")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the grid, write the files, print the summary; returns the exit code (1 if a run raised)."""
+    from hpgm_ros.analysis.study import build_study_plan, execute_study_run, study_entry, summarize_study
+    from hpgm_ros.commands.runner import run_tasks
+
+    if args.jobs < 0:
+        print("python -m hpgm_ros study: --jobs must be >= 0", file=sys.stderr)
+        return 2
+    seeds = args.seed_list if args.seed_list else list(range(args.first_seed, args.first_seed + args.seeds))
+    try:
+        plan = build_study_plan(args.scenario, args.method, args.particles, seeds,
+                                max_observations=args.max_observations, metric_samples=args.metric_samples)
+    except ValueError as exc:
+        print(f"python -m hpgm_ros study: {exc}", file=sys.stderr)
+        return 2
+    run_dir = os.path.join(args.out, "runs")
+    os.makedirs(run_dir, exist_ok=True)
+    done = {} if args.fresh else load_done(run_dir, plan)
+    todo = [r for r in plan if r.run_id not in done]
+    where = (f"scheduler {args.scheduler}" if args.scheduler else
+             "serial" if args.jobs == 0 else f"local cluster of {args.jobs} processes")
+    print(f"study: {len(plan)} runs ({len(done)} already in {run_dir}), {where}, "
+          f"{args.blas_threads} BLAS thread(s) each", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    errors: list[str] = []
+    n_done = [len(done)]
+
+    def on_result(_i, run, rec, err):
+        n_done[0] += 1
+        if err is not None:
+            errors.append(f"{run.run_id}: {err}")
+            print(f"[{n_done[0]}/{len(plan)}] {run.run_id}: ERROR {err}", file=sys.stderr, flush=True)
+            return
+        write_json_atomic(os.path.join(run_dir, run.run_id + ".json"), rec)
+        done[run.run_id] = rec
+        lost = f", failed at update {rec['failed_at_step']}" if rec["failed_at_step"] else ""
+        print(f"[{n_done[0]}/{len(plan)}] {run.run_id} {rec['total_runtime_s']:.1f} s{lost}", file=sys.stderr, flush=True)
+
+    try:
+        run_tasks(execute_study_run, todo, on_result, jobs=args.jobs, scheduler=args.scheduler,
+                  blas_threads=args.blas_threads, keys=[f"study-{r.run_id}" for r in todo])
+    except KeyboardInterrupt:
+        print("study: interrupted; finished runs are kept in " + run_dir, file=sys.stderr)
+        return 130
+    entries = [study_entry(done[r.run_id]) for r in plan if r.run_id in done]
+    summary = summarize_study(entries)
+    doc = {"meta": {"command": " ".join(["python -m hpgm_ros study", *sys.argv[2:]]) if len(sys.argv) > 1 else None,
+                    "n_runs": len(plan), "n_missing": len(plan) - len(entries), "where": where,
+                    "blas_threads": args.blas_threads, "wall_s": time.perf_counter() - t0, "run_errors": errors,
+                    "consistency": "final NEES <= 22.46 and truth HPD <= 0.999, no failed update"},
+           "runs": entries, "summary": summary}
+    text = json.dumps(doc, allow_nan=False)
+    if args.json == "-":
+        print(text)
+    elif args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+    print(summary_table(summary), file=sys.stderr if args.json == "-" else sys.stdout)
+    print(f"study: {len(entries)}/{len(plan)} runs, {doc['meta']['wall_s']:.1f} s wall", file=sys.stderr)
+    return 1 if errors else 0

@@ -1,0 +1,104 @@
+"""`study`: a grid of experiments on Dask distributed, bit-identical to the serial run, resumable."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+import pytest
+
+from hpgm_ros.analysis.study import RUNTIME_KEYS, build_study_plan, summarize_study
+from hpgm_ros.commands import study as cmd
+
+TINY = dict(seeds=2, particles="300", max_observations=3, metric_samples=300)
+
+
+def _args(out, **kw):
+    p = argparse.ArgumentParser()
+    cmd.add_arguments(p)
+    argv = ["--out", str(out)]
+    for k, v in {**TINY, **kw}.items():
+        argv += ["--" + k.replace("_", "-"), str(v)]
+    return p.parse_args(argv)
+
+
+def _strip(o):
+    """The record without wall-clock times (the only values allowed to differ)."""
+    if isinstance(o, dict):
+        return {k: _strip(v) for k, v in o.items() if k not in RUNTIME_KEYS + ("median_runtime_s",)}
+    if isinstance(o, list):
+        return [_strip(v) for v in o]
+    return o
+
+
+def _runs(out) -> dict:
+    return {p.name: json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))}
+
+
+def test_tiny_study_on_a_two_worker_local_cluster_is_bit_identical_to_the_serial_run(tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    serial = tmp_path / "serial"
+    assert cmd.run(_args(serial, jobs=0, json=tmp_path / "serial.json")) == 0
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+        dask_out = tmp_path / "dask"
+        assert cmd.run(_args(dask_out, scheduler=cluster.scheduler_address, json=tmp_path / "dask.json")) == 0
+    a, b = _runs(serial), _runs(dask_out)
+    assert sorted(a) == ["nrho__hpgm__N300__s1__M3.json", "nrho__hpgm__N300__s2__M3.json"]
+    assert sorted(b) == sorted(a)
+    for name in a:
+        assert a[name]["n_observations"] == 3 and len(a[name]["steps"]) == 3
+        assert _strip(a[name]) == _strip(b[name]), name          # every number, to the last bit
+    assert _strip(a["nrho__hpgm__N300__s1__M3.json"]["steps"]) != _strip(a["nrho__hpgm__N300__s2__M3.json"]["steps"])
+    ja, jb = json.loads((tmp_path / "serial.json").read_text()), json.loads((tmp_path / "dask.json").read_text())
+    assert _strip(ja["runs"]) == _strip(jb["runs"]) and _strip(ja["summary"]) == _strip(jb["summary"])
+    # the --json contract: per run the experiment --json final block plus the grid point
+    run = ja["runs"][0]
+    assert {"scenario", "method", "particles", "seed", "final"} <= set(run)
+    assert (run["scenario"], run["method"], run["particles"], run["seed"]) == ("nrho", "hpgm", 300, 1)
+    assert run["final"] == a["nrho__hpgm__N300__s1__M3.json"]["final"]
+    assert {"std_enu", "crlb_std_enu", "std_enu_fixed", "crlb_std_enu_fixed", "nees", "truth_hpd"} <= set(run["final"])
+    (g,) = ja["summary"]
+    assert g["n_runs"] == 2 and 0 <= g["n_consistent"] <= 2 and len(g["median_ratio_std_enu_to_crlb"]) == 6
+    capsys.readouterr()
+    # resumable: a second invocation (here on the default local cluster) finds both runs and runs nothing
+    assert cmd.run(_args(dask_out, jobs=2)) == 0
+    assert "2 runs (2 already in" in capsys.readouterr().err
+    assert _runs(dask_out) == b
+
+
+def test_local_cluster_of_the_command_matches_serial(tmp_path):
+    pytest.importorskip("distributed")
+    assert cmd.run(_args(tmp_path / "a", jobs=0, seeds=1)) == 0
+    assert cmd.run(_args(tmp_path / "b", jobs=2, seeds=1)) == 0
+    a, b = _runs(tmp_path / "a"), _runs(tmp_path / "b")
+    assert list(a) == list(b) and all(_strip(a[k]) == _strip(b[k]) for k in a)
+
+
+def _entry(seed, ratio, consistent=True, failed=None):
+    crlb = [10.0, 5.0, 2.0, 1e-3, 2e-3, 4e-3]
+    return {"scenario": "nrho", "method": "hpgm", "particles": 1000, "seed": seed, "failed_at_step": failed,
+            "total_runtime_s": 1.0,
+            "final": {"std_enu": [ratio * c for c in crlb], "crlb_std_enu": crlb,
+                      "std_enu_fixed": [2 * ratio * c for c in crlb], "crlb_std_enu_fixed": crlb,
+                      "consistent": consistent}}
+
+
+def test_summary_median_ratio_and_consistency_count():
+    s = summarize_study([_entry(1, 1.0), _entry(2, 3.0, consistent=False), _entry(3, 1.2),
+                         _entry(4, 1.1, failed=5)])
+    (g,) = s
+    assert g["n_runs"] == 4 and g["n_failed"] == 1
+    assert g["n_consistent"] == 2 and g["seeds_inconsistent"] == [2, 4]
+    assert g["median_ratio_std_enu_to_crlb"] == pytest.approx([1.15] * 6)
+    assert g["median_ratio_std_enu_fixed_to_crlb"] == pytest.approx([2.3] * 6)
+
+
+def test_plan_is_the_full_grid_and_refuses_nonsense():
+    plan = build_study_plan(["nrho", "l2"], ["hpgm", "pgm2"], [1000, 2000], range(1, 4))
+    assert len(plan) == 2 * 2 * 2 * 3 and len({r.run_id for r in plan}) == len(plan)
+    with pytest.raises(ValueError, match="unknown"):
+        build_study_plan(["moon"], ["hpgm"], [1000], [1])
+    with pytest.raises(ValueError, match="particles"):
+        build_study_plan(["nrho"], ["hpgm"], [10], [1])
+    assert cmd.run(_args("unused", jobs=-1)) == 2
