@@ -105,3 +105,19 @@ def test_validation(nrho):
         crlb.crlb_along_truth(x[::-1], t[::-1], sensor, PAPER_PRIOR)
     with pytest.raises(ValueError):   # one observation without a prior: singular information
         crlb.crlb_covariances(x[:1], t[:1], sensor, None)
+
+
+def test_earth_fixed_bound_at_the_end_of_the_nrho_pass_is_the_paper_table2_scale():
+    """REFERENCE.md: the CRLB at the last NRHO observation is 393.5/141.3/89.4 km (ENU) and, as
+    Earth-fixed topocentric velocity, 11.7/14.1/24.1 m/s (inertial: 3.35/1.22/0.85 m/s); the paper's
+    H-PGM end (Table 2) is 406/135/78 km, 10.6/14.7/25.0 m/s, within ~13 % of the Earth-fixed form."""
+    sc = build_scenario("nrho", seed=1)
+    t = sc.observation_times_s
+    res = crlb.crlb_along_truth(sc.truth_eci(t), t, AzElModel(sc.site, sc.model), PAPER_PRIOR)
+    fixed, enu = res["std_enu_fixed"][-1], res["std_enu"][-1]
+    assert np.allclose(fixed[:3], enu[:3])
+    assert fixed[:3] == pytest.approx([393.5, 141.3, 89.4], rel=0.01)
+    assert fixed[3:] * 1e3 == pytest.approx([11.7, 14.1, 24.1], rel=0.01)
+    assert enu[3:] * 1e3 == pytest.approx([3.35, 1.22, 0.85], rel=0.01)
+    paper = np.array([406.47, 135.18, 77.709, 10.630, 14.715, 25.009])
+    assert np.all(np.abs(np.concatenate([fixed[:3], fixed[3:] * 1e3]) / paper - 1) < 0.16)

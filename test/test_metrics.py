@@ -162,3 +162,30 @@ def test_consistency_gate_and_validation():
     with pytest.raises(ValueError):
         metrics.std_inertial(np.eye(6))
     assert metrics.n_components(None) == 0 and metrics.n_components(g) == 1
+
+
+def test_earth_fixed_topocentric_jacobian_matches_the_frames_transform_and_a_derivative():
+    """J x = [C r; C (v - w x r)]: against frames.eci_to_ecef (then the site's ENU rows) and against
+    the time derivative of the topocentric ENU position (central difference, the site fixed)."""
+    from hpgm_ros.astro.frames import eci_to_ecef, enu_matrix, site_state_eci
+
+    rng = np.random.default_rng(21)
+    t = 5000.0
+    x = np.concatenate([rng.normal(size=3) * 3e5, rng.normal(size=3)])
+    J = metrics.enu_fixed_jacobian_6(COLLEGE_STATION, t, MODEL)
+    fixed = eci_to_ecef(x, t, MODEL)
+    E = enu_matrix(COLLEGE_STATION)
+    assert np.allclose(J @ x, np.concatenate([E @ fixed[:3], E @ fixed[3:]]), rtol=1e-12, atol=1e-9)
+
+    def topo(dt):   # ENU position of the target (moving inertially) relative to the site
+        r = x[:3] + x[3:] * dt
+        return eci_to_enu_matrix(COLLEGE_STATION, t + dt, MODEL) @ (r - site_state_eci(COLLEGE_STATION, t + dt, MODEL)[:3])
+
+    h = 1.0
+    assert np.allclose((J @ x)[3:], (topo(h) - topo(-h)) / (2 * h), rtol=1e-6, atol=1e-9)
+    # position block as std_enu; velocity picks up the Earth's rotation
+    P = _random_spd(rng, [1e3, 1e2, 1e1, 1.0, 0.1, 0.01])
+    mix = GaussianMixture(np.array([1.0]), x[None], P[None])
+    m = metrics.step_metrics(mix, t, COLLEGE_STATION, MODEL, np.random.default_rng(3), None, n_samples=100)
+    assert np.allclose(m["std_enu_fixed"][:3], m["std_enu"][:3])
+    assert np.allclose(m["std_enu_fixed"], np.sqrt(np.diag(J @ P @ J.T)))

@@ -41,7 +41,7 @@ __all__ = ["STEP_KEYS", "bounds_from_orbit", "lost_custody_from", "run_experimen
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
 STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
-             "crlb_std_inertial", "crlb_std_enu", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
+             "std_enu_fixed", "crlb_std_inertial", "crlb_std_enu", "crlb_std_enu_fixed", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
              "log_evidence", "n_particles", "n_lost", "fused", "fused_fraction", "error_inertial",
              "error_enu", "runtime_s", "metrics_runtime_s", "gate_d2", "gated")
 
@@ -176,7 +176,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         (``pgm2``, ``pgm1``, ``ukf``, ``enkf``, ``kf-buffer``, ``kf-iod``), ``n_components``,
         ``entropy`` (nats; closed form for one component, Monte Carlo Eq. 28 otherwise),
         ``std_inertial`` (6, ECI), ``std_enu`` (6, site ENU axes, inertial velocity),
-        ``crlb_std_inertial`` (6), ``crlb_std_enu`` (6), ``nees``, ``truth_hpd``,
+        ``std_enu_fixed`` (6, site ENU axes, Earth-fixed velocity v - w_E x r: the paper's
+        Table 2 frame), ``crlb_std_inertial`` (6), ``crlb_std_enu`` (6), ``crlb_std_enu_fixed`` (6), ``nees``, ``truth_hpd``,
         ``consistent`` (NEES <= 22.46 and HPD <= 0.999), ``accept_rate`` and ``ess`` (PGM-II
         MCMC only), ``log_evidence``, ``n_particles``, ``n_lost``, ``fused``,
         ``fused_fraction``, ``error_inertial`` / ``error_enu`` (mean - truth, 6),
@@ -241,7 +242,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         rec = {
             "index": int(info.index), "t_s": float(info.t_s), "stage": info.stage,
             "n_components": None, "entropy": None, "entropy_method": None, "std_inertial": None, "std_enu": None,
+            "std_enu_fixed": None,
             "crlb_std_inertial": _floats(crlb["std_inertial"][k]), "crlb_std_enu": _floats(crlb["std_enu"][k]),
+            "crlb_std_enu_fixed": _floats(crlb["std_enu_fixed"][k]),
             "nees": None, "truth_hpd": None, "consistent": None,
             "accept_rate": _num(info.accept_rate), "ess": _num(info.ess), "log_evidence": _num(info.log_evidence),
             "n_particles": int(info.n_particles), "n_lost": int(info.n_lost), "fused": list(info.fused),
@@ -278,7 +281,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "fuse_at_update": int(fuse_at_update),
         "n_observations": len(observations),
         "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",
-                  "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U"},
+                  "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U",
+                  "std_enu_fixed": "site East-North-Up axes; velocity = Earth-fixed v - w_E x r on E, N, U"},
         "config": _config_dict(cfg),
         "bounds": bounds.as_dict() if bounds is not None else None,
         "steps": steps,

@@ -20,6 +20,12 @@ Frames of the reported standard deviations
     velocity expressed along E, N, U, not the velocity relative to the rotating Earth (that
     would add ``-w x r``, a bias that does not change the covariance of the position block but
     would mix position into velocity).  A rotation preserves the trace of each 3x3 block.
+``std_enu_fixed``
+    the Earth-fixed topocentric state in the same ENU axes: position as ``std_enu``, velocity
+    ``C (v - w_E x r)``, the velocity relative to the rotating Earth (what the site sees the
+    target move by), ``P = J P_eci J^T`` with :func:`enu_fixed_jacobian_6`.  The frame of the
+    paper's Table 2 velocities (REFERENCE.md, "Paper scenarios": the paper's H-PGM end matches our
+    Cramer-Rao bound in this frame within ~13 % on all six axes, not in the inertial one).
 """
 from __future__ import annotations
 
@@ -37,6 +43,7 @@ __all__ = [
     "moment_matched",
     "std_inertial",
     "enu_rotation_6",
+    "enu_fixed_jacobian_6",
     "rotate_covariance",
     "std_enu",
     "nees",
@@ -126,6 +133,23 @@ def enu_rotation_6(site: Site, t_s: float, model: FrameModel) -> np.ndarray:
     return T
 
 
+def enu_fixed_jacobian_6(site: Site, t_s: float, model: FrameModel) -> np.ndarray:
+    """(6, 6) ``J``: ECI state -> Earth-fixed topocentric state in the site's ENU axes at ``t_s``.
+
+    ``[C r; C (v - w_E x r)]`` with ``C`` the ECI -> ENU rotation and ``w_E`` the Earth's
+    rotation about the ECI z axis (:func:`hpgm_ros.astro.frames.eci_to_ecef`); linear, so the
+    site's offset (which does not change a covariance) is left out.  km and km/s.
+    """
+    C = np.asarray(eci_to_enu_matrix(site, float(t_s), model), dtype=float).reshape(3, 3)
+    w = float(model.constants.earth_rotation_rad_s)
+    W = np.array([[0.0, -w, 0.0], [w, 0.0, 0.0], [0.0, 0.0, 0.0]])   # W r = w_E x r
+    J = np.zeros((6, 6))
+    J[:3, :3] = C
+    J[3:, 3:] = C
+    J[3:, :3] = -C @ W
+    return J
+
+
 def rotate_covariance(P: np.ndarray, T: np.ndarray) -> np.ndarray:
     """``T P T^T`` symmetrised; P (6, 6) or (M, 6, 6), T (6, 6) or (M, 6, 6)."""
     P = np.asarray(P, dtype=float)
@@ -211,7 +235,7 @@ def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: FrameM
     """All metrics of one posterior, as a JSON-ready dict (floats and lists; None if undefined).
 
     Keys: ``n_components``, ``entropy``, ``entropy_method`` ("closed-form" / "monte-carlo"),
-    ``std_inertial`` (6), ``std_enu`` (6), ``nees``, ``truth_hpd``, ``error_inertial`` (6,
+    ``std_inertial`` (6), ``std_enu`` (6), ``std_enu_fixed`` (6, Earth-fixed velocity), ``nees``, ``truth_hpd``, ``error_inertial`` (6,
     mean - truth, ECI km, km/s), ``error_enu`` (6).  The truth-based keys are None without a
     truth.  One set of ``n_samples`` draws from ``rng`` serves the entropy and the HPD.
     """
@@ -227,6 +251,8 @@ def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: FrameM
         "entropy_method": "closed-form" if mixture.n_components == 1 else "monte-carlo",
         "std_inertial": np.sqrt(np.diag(P)).tolist(),
         "std_enu": np.sqrt(np.diag(P_enu)).tolist(),
+        "std_enu_fixed": np.sqrt(np.clip(np.diag(rotate_covariance(P, enu_fixed_jacobian_6(site, t_s, model))),
+                                         0.0, None)).tolist(),
         "nees": None,
         "truth_hpd": None,
         "error_inertial": None,
