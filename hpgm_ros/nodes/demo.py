@@ -79,7 +79,7 @@ def run(args) -> int:
     from rclpy.logging import LoggingSeverity, set_logger_level
     from rclpy.parameter import Parameter
 
-    from hpgm_ros.filters.metrics import NEES_999_6DOF, is_consistent
+    from hpgm_ros.filters.metrics import NEES_999_6DOF, enu_fixed_jacobian_6, is_consistent
     from hpgm_ros.msg import carrier_type, decode_filter_info, decode_posterior_summary
     from hpgm_ros.msg.stamps import stamp_iso
     from hpgm_ros.nodes.characteristics import CharacteristicsNode
@@ -161,13 +161,18 @@ def run(args) -> int:
             return 1
         last = tracker.history[-1]
         sd = last.std_enu
+        J = enu_fixed_jacobian_6(tracker.site, last.info.t_s, tracker.model)   # the paper's velocity frame
+        sd_fixed = np.sqrt(np.clip(np.diag(J @ last.cov @ J.T), 0.0, None))
         print(f"\nfinal standard deviations after {len(tracker.history)} updates ({wall:.1f} s wall):")
         paper_head = "paper Table 2, H-PGM end" if args.scenario == "nrho" else "(Table 2: NRHO only)"
-        print(f"  {'component':10} {'this run (ENU)':>16} {paper_head:>26}")
+        print(f"  {'component':10} {'this run (ENU)':>16} {'Earth-fixed':>12} {paper_head:>26}")
         for j, (ax, key) in enumerate(zip("ENU", ("x", "y", "z"))):
-            print(f"  {ax + ' (km)':10} {sd[j]:16.5g} {key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
+            print(f"  {ax + ' (km)':10} {sd[j]:16.5g} {sd_fixed[j]:12.5g} "
+                  f"{key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
         for j, (ax, key) in enumerate(zip("ENU", ("vx", "vy", "vz"))):
-            print(f"  {'v' + ax + ' (km/s)':10} {sd[3 + j]:16.5g} {key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
+            print(f"  {'v' + ax + ' (km/s)':10} {sd[3 + j]:16.5g} {sd_fixed[3 + j]:12.5g} "
+                  f"{key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
+        print("  (velocity: inertial on E, N, U, or Earth-fixed v - w_E x r: the paper's Table 2 frame)")
         sd_eci = np.sqrt(np.diag(last.cov))
         print(f"  inertial (ECI) axes: position {_fmt(sd_eci[:3], 5)} km, velocity {_fmt(sd_eci[3:], 5)} km/s")
         print("  (the paper reports 'topocentric' x, y, z without naming the axes; ours are the site's East, North, Up)")
