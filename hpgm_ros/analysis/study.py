@@ -21,7 +21,7 @@ from typing import Iterable
 
 import numpy as np
 
-__all__ = ["StudyRun", "build_study_plan", "execute_study_run", "study_entry", "summarize_study", "RUNTIME_KEYS"]
+__all__ = ["StudyRun", "build_study_plan", "cached_scenario", "execute_study_run", "study_entry", "summarize_study", "RUNTIME_KEYS"]
 
 #: Keys that hold wall-clock times (the only values that differ between two runs of one grid point).
 RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "total_runtime_s")
@@ -73,7 +73,9 @@ def build_study_plan(scenarios: Iterable[str], methods: Iterable[str], particles
 
 
 @functools.lru_cache(maxsize=4)
-def _scenario(name: str, seed: int):
+def cached_scenario(name: str, seed: int):
+    """``build_scenario(name, seed=seed)``, built once per process for the last few (name, seed)
+    (a worker runs many methods and particle counts on one scenario)."""
     from hpgm_ros.scenarios.paper import build_scenario
     return build_scenario(name, seed=seed)
 
@@ -84,7 +86,7 @@ def execute_study_run(run: StudyRun) -> dict:
 
     r = run_experiment(run.scenario, run.method, run.particles, run.seed,
                        max_observations=run.max_observations, metric_samples=run.metric_samples,
-                       scenario=_scenario(run.scenario, run.seed))
+                       scenario=cached_scenario(run.scenario, run.seed))
     r["run"] = run.as_dict()
     return r
 

@@ -24,7 +24,6 @@ pools of every worker are set to ``--blas-threads`` (default 1).
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import os
 import platform
@@ -65,14 +64,9 @@ def _execute(spec_dict: dict) -> dict:
     """One run in a worker (or in-process): its record (:func:`hpgm_ros.analysis.reproduce.execute`);
     the scenario of a (scenario, seed) is built once per process."""
     from hpgm_ros.analysis.reproduce import RunSpec, execute
+    from hpgm_ros.analysis.study import cached_scenario
     spec = RunSpec(**{**spec_dict, "fuse": tuple(spec_dict["fuse"]), "snapshots": tuple(spec_dict["snapshots"])})
-    return execute(spec, _scenario(spec.scenario, spec.seed))
-
-
-@functools.lru_cache(maxsize=4)
-def _scenario(name: str, seed: int):
-    from hpgm_ros.scenarios.paper import build_scenario
-    return build_scenario(name, seed=seed)
+    return execute(spec, cached_scenario(spec.scenario, spec.seed))
 
 
 class _Progress:
