@@ -41,9 +41,11 @@ __all__ = ["STEP_KEYS", "bounds_from_orbit", "lost_custody_from", "run_experimen
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
 STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
-             "std_enu_fixed", "crlb_std_inertial", "crlb_std_enu", "crlb_std_enu_fixed", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
+             "crlb_std_inertial", "crlb_std_enu", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
              "log_evidence", "n_particles", "n_lost", "fused", "fused_fraction", "error_inertial",
              "error_enu", "runtime_s", "metrics_runtime_s", "gate_d2", "gated")
+#: Earth-fixed topocentric sigmas (site ENU axes, velocity v - w_E x r: the paper's Table 2 frame).
+STEP_KEYS += ("std_enu_fixed", "crlb_std_enu_fixed")
 
 #: Default relative widening of a characteristic band (fraction of its width, each side).
 DEFAULT_MARGIN = 0.1
@@ -177,7 +179,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``entropy`` (nats; closed form for one component, Monte Carlo Eq. 28 otherwise),
         ``std_inertial`` (6, ECI), ``std_enu`` (6, site ENU axes, inertial velocity),
         ``std_enu_fixed`` (6, site ENU axes, Earth-fixed velocity v - w_E x r: the paper's
-        Table 2 frame), ``crlb_std_inertial`` (6), ``crlb_std_enu`` (6), ``crlb_std_enu_fixed`` (6), ``nees``, ``truth_hpd``,
+        Table 2 frame), ``crlb_std_inertial`` (6), ``crlb_std_enu`` (6),
+        ``crlb_std_enu_fixed`` (6), ``nees``, ``truth_hpd``,
         ``consistent`` (NEES <= 22.46 and HPD <= 0.999), ``accept_rate`` and ``ess`` (PGM-II
         MCMC only), ``log_evidence``, ``n_particles``, ``n_lost``, ``fused``,
         ``fused_fraction``, ``error_inertial`` / ``error_enu`` (mean - truth, 6),
