@@ -16,6 +16,7 @@ import time
 import numpy as np
 import pytest
 
+from hpgm_ros.astro.random import run_streams
 from hpgm_ros.astro.frames import FrameModel, Site
 from hpgm_ros.filters.faults import BoundsInconsistent
 from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
@@ -296,8 +297,8 @@ def test_scripted_stream_is_bit_identical_offline_and_through_the_node(ros_conte
     p.update(N_PART)
     cfg = filter_config_from(p)
     filt = Filter(cfg, AzElModel(site_from(p), frame_model_from(p)))
-    offline = TrackingSession(filt, np.random.default_rng(p["seed"]), config=session_config_from(p),
-                              metrics_rng=np.random.default_rng([p["seed"], 0x6D]))
+    streams = run_streams(p["seed"])
+    offline = TrackingSession(filt, streams["filter"], config=session_config_from(p), metrics_rng=streams["metrics"])
     for m in msgs:
         ob = decode_angles_observation(m)
         offline.submit(measurement_from_observation(ob, epoch), ob.stamp)

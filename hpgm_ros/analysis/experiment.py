@@ -8,10 +8,11 @@ computed (:class:`hpgm_ros.filters.metrics.StepMetrics`) against the truth and t
 bound of :mod:`hpgm_ros.analysis.crlb`.  The result is a JSON-ready dict (the ``experiment
 --json`` contract, see :func:`run_experiment`).
 
-Randomness: ``seed`` seeds the scenario (schedule and noise streams, as
-``build_scenario(name, seed=seed)``) and, through ``numpy.random.SeedSequence(seed).spawn(2)``,
-two independent generators: the filter's and the metrics' (posterior draws for the Monte Carlo
-entropy and HPD), so evaluating metrics never changes the filter's random stream.
+Randomness: ``seed`` is the one parent of every stream of the run
+(:func:`hpgm_ros.astro.random.run_streams`): the scenario's ``schedule`` and ``noise`` (as
+``build_scenario(name, seed=seed)``), the ``filter``'s, the ``metrics``' (posterior draws for
+the Monte Carlo entropy and HPD) and the ``snapshots``', all independent, so evaluating metrics
+never changes the filter's random stream.
 
 The characteristic bounds of paper section 4.3 come from
 :func:`hpgm_ros.scenarios.bounds.bounds_from_orbit` (re-exported here).
@@ -33,6 +34,7 @@ from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covar
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.scenarios.bounds import DEFAULT_MARGIN, DEFAULT_REL_FLOOR, bounds_from_orbit  # noqa: F401
 from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.astro.random import run_streams
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, Scenario, build_scenario
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
@@ -48,6 +50,8 @@ STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method
              "crlb_std_inertial", "crlb_std_enu", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
              "log_evidence", "n_particles", "n_lost", "fused", "fused_fraction", "error_inertial",
              "error_enu", "runtime_s", "metrics_runtime_s", "gate_d2", "gated")
+#: Earth-fixed topocentric sigmas (site ENU axes, velocity v - w_E x r: the paper's Table 2 frame).
+STEP_KEYS += ("std_enu_fixed", "crlb_std_enu_fixed")
 
 # --------------------------------------------------------------------------------------------
 def _build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -103,7 +107,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         record a snapshot: ``snapshot_particles`` draws of the posterior ensemble and, when there
         is an earlier estimate, the same number of the previous posterior's particles propagated
         to this epoch (the a priori cloud the update starts from), with their sample sigmas
-        (ECI and ENU).  Drawn from a third generator (``SeedSequence(seed).spawn(3)[2]``), so
+        (ECI and ENU).  Drawn from the ``snapshots`` stream of :func:`run_streams`, so
         snapshots never change the filter's or the metrics' streams.
     snapshot_keep_particles : keep the particle arrays in the snapshot (else sigmas only)
     fuse_at_update : the 1-based update at which the ``fuse`` bounds are fused (the paper: 1;
@@ -122,7 +126,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         (``pgm2``, ``pgm1``, ``ukf``, ``enkf``, ``kf-buffer``, ``kf-iod``), ``n_components``,
         ``entropy`` (nats; closed form for one component, Monte Carlo Eq. 28 otherwise),
         ``std_inertial`` (6, ECI), ``std_enu`` (6, site ENU axes, inertial velocity),
-        ``crlb_std_inertial`` (6), ``crlb_std_enu`` (6), ``nees``, ``truth_hpd``,
+        ``std_enu_fixed`` (6, site ENU axes, Earth-fixed velocity v - w_E x r: the paper's
+        Table 2 frame), ``crlb_std_inertial`` (6), ``crlb_std_enu`` (6),
+        ``crlb_std_enu_fixed`` (6), ``nees``, ``truth_hpd``,
         ``consistent`` (NEES <= 22.46 and HPD <= 0.999), ``accept_rate`` and ``ess`` (PGM-II
         MCMC only), ``log_evidence``, ``n_particles``, ``n_lost``, ``fused``,
         ``fused_fraction``, ``error_inertial`` / ``error_enu`` (mean - truth, 6),
@@ -165,10 +171,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
     bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None
     filt = Filter(cfg, sensor)
-    filter_ss, metrics_ss, snap_ss = np.random.SeedSequence(int(seed)).spawn(3)
-    rng = np.random.default_rng(filter_ss)
-    metrics_rng = np.random.default_rng(metrics_ss)
-    snap_rng = np.random.default_rng(snap_ss)
+    streams = run_streams(int(seed))
+    rng, metrics_rng, snap_rng = streams["filter"], streams["metrics"], streams["snapshots"]
     n_obs = len(observations)
     snap_at = {int(k) + n_obs + 1 if int(k) < 0 else int(k) for k in snapshot_steps}
     snapshots: dict[str, dict] = {}
@@ -212,7 +216,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         rec = {
             "index": int(info.index), "t_s": float(info.t_s), "stage": info.stage,
             "n_components": None, "entropy": None, "entropy_method": None, "std_inertial": None, "std_enu": None,
+            "std_enu_fixed": None,
             "crlb_std_inertial": _floats(crlb["std_inertial"][k]), "crlb_std_enu": _floats(crlb["std_enu"][k]),
+            "crlb_std_enu_fixed": _floats(crlb["std_enu_fixed"][k]),
             "nees": None, "truth_hpd": None, "consistent": None,
             "accept_rate": _num(info.accept_rate), "ess": _num(info.ess), "log_evidence": _num(info.log_evidence),
             "n_particles": int(info.n_particles), "n_lost": int(info.n_lost), "fused": list(info.fused),
@@ -252,7 +258,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "fuse_at_update": int(fuse_at_update),
         "n_observations": len(observations),
         "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",
-                  "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U"},
+                  "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U",
+                  "std_enu_fixed": "site East-North-Up axes; velocity = Earth-fixed v - w_E x r on E, N, U"},
         "config": _config_dict(cfg),
         "bounds": bounds.as_dict() if bounds is not None else None,
         "steps": steps,

@@ -26,6 +26,7 @@ from hpgm_ros.analysis.multi_experiment import run_multi_experiment
 from hpgm_ros.filters.hpgm import METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES
+from hpgm_ros.threads import add_blas_threads_argument
 
 
 def _fuse_list(text: str) -> tuple[str, ...]:
@@ -56,6 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clutter-rate", type=float, default=0.0,
                         help="--scenario multi: mean false detections per true detection (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no table")
+    add_blas_threads_argument(parser)
     parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
                         help="instead of running: aggregate JSON files of earlier runs per method and print "
                              "the acceptance table (markdown); --json FILE writes the aggregate")

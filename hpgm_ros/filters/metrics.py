@@ -20,6 +20,12 @@ Frames of the reported standard deviations
     velocity expressed along E, N, U, not the velocity relative to the rotating Earth (that
     would add ``-w x r``, a bias that does not change the covariance of the position block but
     would mix position into velocity).  A rotation preserves the trace of each 3x3 block.
+``std_enu_fixed``
+    the Earth-fixed topocentric state in the same ENU axes: position as ``std_enu``, velocity
+    ``C (v - w_E x r)``, the velocity relative to the rotating Earth (what the site sees the
+    target move by), ``P = J P_eci J^T`` with :func:`enu_fixed_jacobian_6`.  The frame of the
+    paper's Table 2 velocities (REFERENCE.md, "Paper scenarios": the paper's H-PGM end matches our
+    Cramer-Rao bound in this frame within ~13 % on all six axes, not in the inertial one).
 """
 from __future__ import annotations
 
@@ -38,6 +44,7 @@ __all__ = [
     "moment_matched",
     "std_inertial",
     "enu_rotation_6",
+    "enu_fixed_jacobian_6",
     "rotate_covariance",
     "std_enu",
     "nees",
@@ -126,6 +133,23 @@ def enu_rotation_6(site: Site, t_s: float, model: FrameModel) -> np.ndarray:
     T[:3, :3] = C
     T[3:, 3:] = C
     return T
+
+
+def enu_fixed_jacobian_6(site: Site, t_s: float, model: FrameModel) -> np.ndarray:
+    """(6, 6) ``J``: ECI state -> Earth-fixed topocentric state in the site's ENU axes at ``t_s``.
+
+    ``[C r; C (v - w_E x r)]`` with ``C`` the ECI -> ENU rotation and ``w_E`` the Earth's
+    rotation about the ECI z axis (:func:`hpgm_ros.astro.frames.eci_to_ecef`); linear, so the
+    site's offset (which does not change a covariance) is left out.  km and km/s.
+    """
+    C = np.asarray(eci_to_enu_matrix(site, float(t_s), model), dtype=float).reshape(3, 3)
+    w = float(model.constants.earth_rotation_rad_s)
+    W = np.array([[0.0, -w, 0.0], [w, 0.0, 0.0], [0.0, 0.0, 0.0]])   # W r = w_E x r
+    J = np.zeros((6, 6))
+    J[:3, :3] = C
+    J[3:, 3:] = C
+    J[3:, :3] = -C @ W
+    return J
 
 
 def rotate_covariance(P: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -217,6 +241,7 @@ class StepMetrics:
     entropy : nats (NaN if not finite); ``entropy_method`` "closed-form" (one component) or
         "monte-carlo" (paper Eq. 28).
     std_inertial, std_enu : (6,) standard deviations, ECI axes / site ENU axes (km, km/s).
+    std_enu_fixed : (6,) the same in the Earth-fixed topocentric frame (velocity v - w x r, ENU axes).
     nees, truth_hpd : of the truth (NaN without a truth, or not finite).
     error_inertial, error_enu : (6,) mean - truth, ECI / ENU (NaN without a truth).
     has_truth : a truth was given.
@@ -228,6 +253,7 @@ class StepMetrics:
     entropy_method: str
     std_inertial: np.ndarray
     std_enu: np.ndarray
+    std_enu_fixed: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
     nees: float = math.nan
     truth_hpd: float = math.nan
     error_inertial: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
@@ -245,7 +271,7 @@ class StepMetrics:
         """The JSON-ready dict of the ``experiment`` contract: floats and lists, None where undefined.
 
         Keys: ``n_components``, ``entropy``, ``entropy_method``, ``std_inertial`` (6), ``std_enu``
-        (6), ``nees``, ``truth_hpd``, ``error_inertial`` (6), ``error_enu`` (6); the truth-based
+        (6), ``std_enu_fixed`` (6), ``nees``, ``truth_hpd``, ``error_inertial`` (6), ``error_enu`` (6); the truth-based
         ones are None without a truth (and ``entropy``/``nees``/``truth_hpd`` when not finite).
         """
         def num(v: float):
@@ -257,6 +283,7 @@ class StepMetrics:
             "entropy_method": self.entropy_method,
             "std_inertial": [float(v) for v in self.std_inertial],
             "std_enu": [float(v) for v in self.std_enu],
+            "std_enu_fixed": [float(v) for v in self.std_enu_fixed],
             "nees": num(self.nees) if self.has_truth else None,
             "truth_hpd": num(self.truth_hpd) if self.has_truth else None,
             "error_inertial": [float(v) for v in self.error_inertial] if self.has_truth else None,
@@ -271,7 +298,9 @@ def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: FrameM
 
     One set of ``n_samples`` draws from ``rng`` serves the entropy and the HPD; pass a generator
     separate from the filter's.  ``truth_eci`` (6,) ECI km, km/s, or None (the truth-based
-    fields stay NaN).  Raises ValueError for a covariance that is not positive definite.
+    fields stay NaN).  ``std_enu_fixed``: the Earth-fixed topocentric sigmas (velocity v - w x r
+    in the ENU axes, the frame of the paper's Table 2).  Raises ValueError for a covariance that
+    is not positive definite.
     """
     _check_mixture(mixture)
     _check_rng(rng)
@@ -282,7 +311,9 @@ def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: FrameM
     ent = entropy(mixture, samples=samples)
     out = dict(n_components=int(mixture.n_components), entropy=ent if math.isfinite(ent) else math.nan,
                entropy_method="closed-form" if mixture.n_components == 1 else "monte-carlo",
-               std_inertial=np.sqrt(np.diag(P)), std_enu=np.sqrt(np.diag(P_enu)))
+               std_inertial=np.sqrt(np.diag(P)), std_enu=np.sqrt(np.diag(P_enu)),
+               std_enu_fixed=np.sqrt(np.clip(np.diag(rotate_covariance(P, enu_fixed_jacobian_6(site, t_s, model))),
+                                             0.0, None)))
     if truth_eci is not None:
         x = _state(truth_eci, mixture.dim, "truth_eci")
         e = m - x

@@ -49,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "NRHO pass replays in ~4 s and the 2-week scenarios in ~5 s)")
     parser.add_argument("--timeout", type=float, default=110.0, help="give up after this many wall seconds (default 110)")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID or random 40-99)")
+    from hpgm_ros.threads import add_blas_threads_argument
+    add_blas_threads_argument(parser)
     parser.add_argument("--log-level", default="warn", choices=("debug", "info", "warn", "error"),
                         help="rclpy log level of the nodes (default warn)")
 
@@ -77,7 +79,7 @@ def run(args) -> int:
     from rclpy.logging import LoggingSeverity, set_logger_level
     from rclpy.parameter import Parameter
 
-    from hpgm_ros.filters.metrics import NEES_999_6DOF, is_consistent
+    from hpgm_ros.filters.metrics import NEES_999_6DOF, enu_fixed_jacobian_6, is_consistent
     from hpgm_ros.msg import carrier_type, decode_filter_info, decode_posterior_summary
     from hpgm_ros.msg.stamps import stamp_iso
     from hpgm_ros.nodes.characteristics import CharacteristicsNode
@@ -101,17 +103,19 @@ def run(args) -> int:
     try:
         for name in ("telescope_sim", "tracker", "characteristics", "demo_listener"):
             set_logger_level(name, level)
+        threads = Parameter("blas_threads", value=args.blas_threads)   # the nodes share this process's pools
         if fuse:
             nodes.append(CharacteristicsNode(context=context, parameter_overrides=[
-                Parameter("regime", value=_REGIME[args.scenario]), Parameter("quantities", value=fuse)]))
+                Parameter("regime", value=_REGIME[args.scenario]), Parameter("quantities", value=fuse), threads]))
         tracker_params = [Parameter("method", value=args.method), Parameter("particles", value=args.particles),
-                          Parameter("n_pgm2", value=args.n_pgm2), Parameter("seed", value=args.seed)]
+                          Parameter("n_pgm2", value=args.n_pgm2), Parameter("seed", value=args.seed), threads]
         if fuse:
             tracker_params.append(Parameter("fuse", value=fuse))
         tracker = TrackerNode(context=context, parameter_overrides=tracker_params)
         nodes.append(tracker)
         sim_params = [Parameter("scenario", value=args.scenario), Parameter("seed", value=args.seed),
-                      Parameter("start_delay_s", value=0.2), Parameter("max_observations", value=args.max_observations)]
+                      Parameter("start_delay_s", value=0.2), Parameter("max_observations", value=args.max_observations),
+                      threads]
         if args.time_scale is not None:
             sim_params.append(Parameter("time_scale", value=args.time_scale))
         sim = TelescopeSimNode(context=context, parameter_overrides=sim_params)
@@ -157,13 +161,18 @@ def run(args) -> int:
             return 1
         last = tracker.history[-1]
         sd = last.std_enu
+        J = enu_fixed_jacobian_6(tracker.site, last.info.t_s, tracker.model)   # the paper's velocity frame
+        sd_fixed = np.sqrt(np.clip(np.diag(J @ last.cov @ J.T), 0.0, None))
         print(f"\nfinal standard deviations after {len(tracker.history)} updates ({wall:.1f} s wall):")
         paper_head = "paper Table 2, H-PGM end" if args.scenario == "nrho" else "(Table 2: NRHO only)"
-        print(f"  {'component':10} {'this run (ENU)':>16} {paper_head:>26}")
+        print(f"  {'component':10} {'this run (ENU)':>16} {'Earth-fixed':>12} {paper_head:>26}")
         for j, (ax, key) in enumerate(zip("ENU", ("x", "y", "z"))):
-            print(f"  {ax + ' (km)':10} {sd[j]:16.5g} {key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
+            print(f"  {ax + ' (km)':10} {sd[j]:16.5g} {sd_fixed[j]:12.5g} "
+                  f"{key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
         for j, (ax, key) in enumerate(zip("ENU", ("vx", "vy", "vz"))):
-            print(f"  {'v' + ax + ' (km/s)':10} {sd[3 + j]:16.5g} {key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
+            print(f"  {'v' + ax + ' (km/s)':10} {sd[3 + j]:16.5g} {sd_fixed[3 + j]:12.5g} "
+                  f"{key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
+        print("  (velocity: inertial on E, N, U, or Earth-fixed v - w_E x r: the paper's Table 2 frame)")
         sd_eci = np.sqrt(np.diag(last.cov))
         print(f"  inertial (ECI) axes: position {_fmt(sd_eci[:3], 5)} km, velocity {_fmt(sd_eci[3:], 5)} km/s")
         print("  (the paper reports 'topocentric' x, y, z without naming the axes; ours are the site's East, North, Up)")

@@ -31,6 +31,7 @@ import time
 import numpy as np
 from rclpy.node import Node
 
+from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig
 from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
@@ -210,9 +211,10 @@ class TrackerNode(Node):
         self.filter = Filter(self.config, AzElModel(self.site, self.model))
         self._epoch_unix = epoch_unix_s(self.model)
         store = FileStore(p["state_file"], p["state_on_mismatch"]) if p["state_file"] else MemoryStore()
+        streams = run_streams(p["seed"])  # the same streams as `experiment --seed`: the same numbers
         self.session = TrackingSession(
-            self.filter, np.random.default_rng(p["seed"]), config=session_config_from(p),
-            metrics_rng=np.random.default_rng([p["seed"], 0x6D]),  # never touches the filter's stream
+            self.filter, streams["filter"], config=session_config_from(p),
+            metrics_rng=streams["metrics"],  # never touches the filter's stream
             store=store, log=self.get_logger(), is_alive=lambda: self.context.ok(), epoch_unix_s=self._epoch_unix)
         self.custody_config = self.session.config.custody
         self._lock = self.session.lock  # one lock: the session's state, the truth table, the worker's wait
