@@ -401,7 +401,8 @@ def write_tdm(observations, path=None, *, object_name: str | None = None, origin
     Each segment carries ``COMMENT SITE`` and ``COMMENT SIGMA`` (see the module doc), so the file
     reads back without a site table. Angles are written in degrees as the shortest text whose
     ``math.radians`` gives back the very radians where such a float exists (about 9 angles in 10:
-    ``math.radians`` does not reach every float), else within 1 ulp; epochs in UTC with ``decimals`` digits (truncated; 9 keeps an exact ns epoch).
+    ``math.radians`` does not reach every float), else within 1 ulp; epochs in UTC with ``decimals`` digits
+    (truncated; 9 keeps an exact ns epoch).
     """
     obs = list(observations)
     if not obs:
