@@ -74,7 +74,7 @@ def measurement_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzEl
 
 
 def fisher_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel, prior_box: UniformBox | None,
-                       phi: np.ndarray | None = None, **tol) -> tuple[np.ndarray, np.ndarray]:
+                       phi: np.ndarray | None = None, dynamics=None, **tol) -> tuple[np.ndarray, np.ndarray]:
     """Cumulative information referred to the first epoch, and the STMs.
 
     Returns
@@ -86,7 +86,7 @@ def fisher_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel
     """
     x, t = _validate(truth_eci, t_s)
     if phi is None:
-        phi = stms_along_truth(x, t, sensor.model, **tol)
+        phi = stms_along_truth(x, t, sensor.model if dynamics is None else dynamics, **tol)
     I = measurement_information(x, t, sensor)
     contrib = np.einsum("mki,mkl,mlj->mij", phi, I, phi)
     M = np.cumsum(contrib, axis=0)
@@ -112,13 +112,14 @@ def _inv_spd(M: np.ndarray) -> np.ndarray:
 
 
 def crlb_covariances(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
-                     prior_box: UniformBox | None, phi: np.ndarray | None = None, **tol) -> np.ndarray:
+                     prior_box: UniformBox | None, phi: np.ndarray | None = None, dynamics=None,
+                     **tol) -> np.ndarray:
     """Bound ``J_k^-1`` at each epoch t_k, ECI km, km/s, (M, 6, 6).
 
     ``phi`` (M, 6, 6) = ``Phi(t_k, t_1)`` may be given (e.g. a linear model); else it is
     computed along the truth with :func:`stms_along_truth`.
     """
-    M, phi = fisher_information(truth_eci, t_s, sensor, prior_box, phi=phi, **tol)
+    M, phi = fisher_information(truth_eci, t_s, sensor, prior_box, phi=phi, dynamics=dynamics, **tol)
     P1 = np.stack([_inv_spd(Mk) for Mk in M])                    # covariance of x(t_1) given z_1..z_k
     P = phi @ P1 @ np.swapaxes(phi, 1, 2)
     return 0.5 * (P + np.swapaxes(P, 1, 2))
@@ -131,7 +132,7 @@ class CRLBResult(dict):
 
 
 def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
-                     prior_box: UniformBox | None, **tol) -> CRLBResult:
+                     prior_box: UniformBox | None, dynamics=None, **tol) -> CRLBResult:
     """The CRLB of every prefix of the observations, ECI and site ENU.
 
     Parameters
@@ -141,10 +142,13 @@ def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
     sensor : AzElModel (site, frame model, sigma).
     prior_box : the uniform prior at the first epoch (``diag(12 / width^2)`` information), or
         None (then the bound exists only once the observations make the information regular).
+    dynamics : the model of the STMs (:mod:`hpgm_ros.astro.propagation`: ``CR3BPModel``,
+        ``EphemerisModel``); None = the CR3BP in ``sensor.model`` (the paper's bound).  The
+        measurement Jacobians are ``sensor``'s (az/el or RA/Dec).
     tol : ``rtol``, ``atol`` of the STM propagation.
     """
     x, t = _validate(truth_eci, t_s)
-    P = crlb_covariances(x, t, sensor, prior_box, **tol)
+    P = crlb_covariances(x, t, sensor, prior_box, dynamics=dynamics, **tol)
     T = np.stack([enu_rotation_6(sensor.site, tk, sensor.model) for tk in t])
     P_enu = rotate_covariance(P, T)
     return CRLBResult(t_s=t, cov_inertial=P, std_inertial=np.sqrt(np.diagonal(P, axis1=1, axis2=2)),

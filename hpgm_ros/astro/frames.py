@@ -447,12 +447,21 @@ def enu_matrix(site: Site) -> np.ndarray:
 
 
 def eci_to_enu_matrix(site: Site, t_s: Any, model: FrameModel) -> np.ndarray:
-    """Rotation from ECI axes to the site's ENU axes, (3, 3) or (N, 3, 3)."""
+    """Rotation from ECI axes to the site's ENU axes, (3, 3) or (N, 3, 3).
+
+    ``model`` may also be another frame model (the ``iers`` one, GCRS axes): its own
+    ``eci_to_enu_matrix(site, t_s)`` answers (the same holds for :func:`site_state_eci`,
+    :func:`moon_position_eci` and :func:`sun_direction_eci`).
+    """
+    if not isinstance(model, FrameModel):
+        return model.eci_to_enu_matrix(site, t_s)
     return np.einsum("ij,...jk->...ik", enu_matrix(site), eci_to_ecef_rotation(t_s, model))
 
 
 def site_state_eci(site: Site, t_s: Any, model: FrameModel) -> np.ndarray:
     """Inertial state of the (Earth-fixed) site, km and km/s: (6,) or (N, 6) per ``t_s``."""
+    if not isinstance(model, FrameModel):
+        return model.site_state_eci(site, t_s)
     t = _times(t_s)
     fixed = np.concatenate([site_ecef_km(site, model.constants), np.zeros(3)])
     return ecef_to_eci(np.broadcast_to(fixed, t.shape + (6,)), t, model)
@@ -465,8 +474,10 @@ def moon_position_eci(t_s: Any, model: FrameModel) -> np.ndarray:
     """ECI position (km) of the model Moon (the CR3BP primary at (1 - mu, 0, 0)), (3,) or (N, 3).
 
     This is the Moon consistent with the dynamics (circular orbit of radius L in the synodic
-    plane), not an ephemeris.
+    plane), not an ephemeris.  Another frame model (``iers``) answers with its own Moon hook.
     """
+    if not isinstance(model, FrameModel):
+        return model.moon_position_eci(t_s)
     t = _times(t_s)
     moon_nd = np.array([1.0 - model.constants.mu, 0.0, 0.0, 0.0, 0.0, 0.0])
     return synodic_to_eci(np.broadcast_to(moon_nd, t.shape + (6,)), t, model)[..., :3]
@@ -483,8 +494,10 @@ def sun_direction_eci(t_s: Any, model: FrameModel) -> np.ndarray:
         u = [cos lambda, cos eps sin lambda, sin eps sin lambda]
 
     The axes are the mean equator and equinox of date, taken as the model's ECI axes (GMST is
-    measured from the same equinox).
+    measured from the same equinox).  Another frame model (``iers``) answers with its own Sun hook.
     """
+    if not isinstance(model, FrameModel):
+        return model.sun_direction_eci(t_s)
     n = julian_centuries_j2000(model.epoch_utc, t_s) * 36525.0
     lon_mean = np.radians(280.460 + 0.9856474 * n)
     anomaly = np.radians(357.528 + 0.9856003 * n)

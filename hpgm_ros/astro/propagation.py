@@ -22,7 +22,7 @@ from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.dynamics import STATUS_OK, propagate
 from hpgm_ros.astro.frames import FrameModel, eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
 
-__all__ = ["PropagatedParticles", "propagate_eci", "CR3BPModel", "EphemerisModel", "DYNAMICS",
+__all__ = ["PropagatedParticles", "propagate_eci", "CR3BPModel", "MoonFrameCR3BPModel", "EphemerisModel", "DYNAMICS",
            "dynamics_model"]
 
 #: Names of the dynamics models (``dynamics:`` parameter values).
@@ -77,17 +77,99 @@ def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model, *,
     return PropagatedParticles(out, status == STATUS_OK, status, phi, int(getattr(res, "n_rhs_evals", 0)))
 
 
+def _moon_frame_matrices(moon_state_gcrs_km, dt_s: np.ndarray):
+    """``(J (M, 6, 6), l_km, w_rad_s)``: synodic nondimensional -> GCRS Jacobians of the frame that
+    rotates rigidly at the Moon's instantaneous rate about its orbit pole, ``dt_s`` after the
+    Moon state (whose direction is the x axis at dt = 0; length unit ``l = |r_M|``, time unit
+    ``1 / w``, Earth-centred)."""
+    m = np.asarray(moon_state_gcrs_km, dtype=float)
+    r, v = m[:3], m[3:]
+    l_km = float(np.linalg.norm(r))
+    h = np.cross(r, v)
+    w = float(np.linalg.norm(h)) / l_km**2
+    ex, ez = r / l_km, h / np.linalg.norm(h)
+    C0 = np.stack([ex, np.cross(ez, ex), ez], axis=-1)
+    th = w * np.asarray(dt_s, dtype=float).reshape(-1)
+    c, s = np.cos(th), np.sin(th)
+    Rz = np.zeros((th.size, 3, 3))
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+    C = C0 @ Rz
+    spin = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # rho -> e_z x rho
+    J = np.zeros((th.size, 6, 6))
+    J[:, :3, :3] = l_km * C
+    J[:, 3:, :3] = l_km * w * C @ spin
+    J[:, 3:, 3:] = l_km * w * C
+    return J, l_km, w
+
+
+class MoonFrameCR3BPModel:
+    """The CR3BP in the Earth-Moon frame of a real Moon (the ``cr3bp`` choice with ``frames: iers``).
+
+    At the start ``t0_s`` of every propagation, the geocentric Moon state of the frame model's
+    hook (``frame_model.moon_state_gcrs(t0_s)``, GCRS km, km/s; the DE421 Moon in the real-sky
+    scenarios) fixes a CR3BP: x axis toward the Moon, z along its orbital angular momentum,
+    length unit ``|r_M|``, time unit ``1 / w`` (``w`` the Moon's instantaneous angular rate), mass
+    parameter ``mu`` of the paper; the frame then rotates rigidly at ``w``.  States are mapped in at
+    ``t0_s``, carried by the paper's batch CR3BP propagator and mapped out at the output times
+    (the map is affine, so STMs convert with its Jacobians).  This is the model error a
+    CR3BP-based tracker makes in the real sky: the Moon's eccentric, inclined, perturbed orbit and
+    the Sun are absent.  ``t_s`` is the frame model's time (TAI seconds from its epoch for ``iers``).
+    """
+
+    name = "cr3bp"
+
+    def __init__(self, frame_model, mu: float | None = None):
+        self.frame_model = frame_model
+        self.mu = float(frame_model.constants.mu if mu is None else mu)
+
+    def propagate_eci(self, states_km, t0_s: float, t_out_s, *, stm: bool = False,
+                      rtol: float = 1e-10, atol: float = 1e-12) -> PropagatedParticles:
+        """GCRS (N, 6) km, km/s at ``t0_s`` -> ``t_out_s`` (scalar -> (N, 6), (M,) -> (M, N, 6))."""
+        x = np.atleast_2d(np.asarray(states_km, dtype=float))
+        scalar = np.ndim(t_out_s) == 0
+        t_out = np.atleast_1d(np.asarray(t_out_s, dtype=float))
+        moon = np.asarray(self.frame_model.moon_state_gcrs(float(t0_s)), dtype=float).reshape(6)
+        J0 = _moon_frame_matrices(moon, np.zeros(1))[0][0]
+        J, _, w = _moon_frame_matrices(moon, t_out - float(t0_s))
+        J0inv = np.linalg.inv(J0)
+        syn = x @ J0inv.T - np.array([self.mu, 0.0, 0.0, 0.0, 0.0, 0.0])
+        states, phis, status, n_rhs = [], [], None, 0
+        far = int(np.argmax(np.abs(t_out - t0_s)))
+        for k, t1 in enumerate(t_out):     # loop over output times (one or a few), not particles
+            if t1 == t0_s:
+                out_nd, phi_nd, st = syn, np.broadcast_to(np.eye(6), (x.shape[0], 6, 6)), np.zeros(x.shape[0], np.int8)
+            else:
+                res = propagate(syn, 0.0, (t1 - t0_s) * w, mu=self.mu, rtol=rtol, atol=atol, stm=stm)
+                out_nd, phi_nd, st = res.states, res.stm, np.asarray(res.status)
+                n_rhs += int(getattr(res, "n_rhs_evals", 0))
+            rho = out_nd + np.array([self.mu, 0.0, 0.0, 0.0, 0.0, 0.0])
+            states.append(rho @ J[k].T)
+            if stm:
+                phis.append(np.einsum("ij,njk,kl->nil", J[k], phi_nd, J0inv))
+            if k == far:
+                status = st
+        sx = states[0] if scalar else np.stack(states)
+        phi = None if not stm else (phis[0] if scalar else np.stack(phis))
+        return PropagatedParticles(sx, status == STATUS_OK, status, phi, n_rhs)
+
+
 class CR3BPModel:
-    """The paper's dynamics (CR3BP) seen from the ECI frame of a :class:`FrameModel`."""
+    """The paper's dynamics (CR3BP) seen from the ECI frame of a :class:`FrameModel`.
+
+    With another frame model (``iers``) it delegates to :class:`MoonFrameCR3BPModel`.
+    """
 
     name = "cr3bp"
 
     def __init__(self, frame_model: FrameModel):
         self.frame_model = frame_model
+        self._real = None if isinstance(frame_model, FrameModel) else MoonFrameCR3BPModel(frame_model)
 
     def propagate_eci(self, states_km, t0_s: float, t_out_s, *, stm: bool = False,
                       rtol: float = 1e-10, atol: float = 1e-12) -> PropagatedParticles:
         """ECI (N, 6) km, km/s at ``t0_s`` -> ``t_out_s`` (scalar, or (M,) -> (M, N, 6))."""
+        if self._real is not None:
+            return self._real.propagate_eci(states_km, t0_s, t_out_s, stm=stm, rtol=rtol, atol=atol)
         if np.ndim(t_out_s) == 0:
             return propagate_eci(states_km, t0_s, float(t_out_s), self.frame_model, rtol=rtol,
                                  atol=atol, stm=stm)

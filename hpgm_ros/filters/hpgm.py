@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from hpgm_ros.astro.propagation import CR3BPModel
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1Config, kalman_variant, transform_particles
 from hpgm_ros.filters.pgm2 import PGM2Config
@@ -57,6 +58,7 @@ from hpgm_ros.filters.stages import (
 )
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.angles import make_angles_model
 from hpgm_ros.sensors.measurements import AzElModel
 
 __all__ = ["METHODS", "PGM1_POSTERIORS", "FilterConfig", "FilterState", "StepInfo", "Filter", "schedule_for",
@@ -253,18 +255,56 @@ class Filter:
     Parameters
     ----------
     config : FilterConfig
-    sensor : AzElModel (site, frame model, default sigma).
+    sensor : the filter's own measurement model (site, frame model, default sigma): an
+        ``AzElModel`` (paper frames) or a model of :mod:`hpgm_ros.sensors.angles` (``azel`` |
+        ``radec``, either frame model).
     bounds : optional characteristic bounds; the names in ``config.fuse`` are used.
+    dynamics : the model the particles, sigma points and the CRLB's STMs are propagated with
+        (``dynamics: cr3bp | ephemeris``; :func:`hpgm_ros.astro.propagation.dynamics_model`).
+        None = the paper's CR3BP in the sensor's frame model (:class:`CR3BPModel`), which
+        reproduces the paper runs bit for bit.
+
+    :meth:`sensor_for` is the one place that picks the measurement model of an observation
+    (its ``kind`` and ``site``); every stage, the gate, PGM-II's line-of-sight proposal and the
+    CRLB of :mod:`hpgm_ros.analysis.experiment` call it.
     """
 
-    def __init__(self, config: FilterConfig, sensor: AzElModel, bounds: UniformCharacteristics | None = None):
+    def __init__(self, config: FilterConfig, sensor: AzElModel, bounds: UniformCharacteristics | None = None,
+                 dynamics=None):
         self.config = config
         self.sensor = sensor
         self.bounds = bounds
+        self.dynamics = CR3BPModel(sensor.model) if dynamics is None else dynamics
         self.schedule = schedule_for(config)
         self._ensemble = config.ensemble()
+        self._sensors: dict = {}
         if config.fuse and bounds is not None:
             bounds.subset(config.fuse)  # validates that every requested bound exists
+
+    def sensor_for(self, measurement: AnglesMeasurement):
+        """The measurement model of ``measurement``: its angle pair (``kind``, "azel" | "radec") seen
+        from its ``site`` (None = the filter's own site), in the filter's frame model and with the
+        own sensor's sigma and light-time options; cached per (kind, site).
+
+        The own sensor itself answers observations of its own kind and site (so the paper runs
+        stay bit-identical).
+        """
+        own_kind = getattr(self.sensor, "kind", "azel")
+        site = self.sensor.site if measurement.site is None else measurement.site
+        kind = measurement.kind
+        if kind == own_kind and site == self.sensor.site:
+            return self.sensor
+        key = (kind, site)
+        model = self._sensors.get(key)
+        if model is None:
+            if kind == own_kind and hasattr(self.sensor, "kind"):
+                model = replace(self.sensor, site=site)
+            elif kind == own_kind:
+                model = type(self.sensor)(site, self.sensor.model, sigma_rad=self.sensor.sigma_rad)
+            else:
+                model = make_angles_model(kind, site, self.sensor.model, sigma_rad=self.sensor.sigma_rad)
+            self._sensors[key] = model
+        return model
 
     # ------------------------------------------------------------------------------------
     def initial_state(self) -> FilterState:
@@ -301,7 +341,8 @@ class Filter:
         k = state.n_updates + 1
         bounds = bounds if bounds is not None else self.bounds
         fuse_now = use_bounds and bool(cfg.fuse) and bounds is not None and not state.characteristics_fused
-        ctx = StepContext(k, self.sensor, self._ensemble, bounds.subset(cfg.fuse) if fuse_now else None)
+        ctx = StepContext(k, self.sensor, self._ensemble, bounds.subset(cfg.fuse) if fuse_now else None,
+                          dynamics=self.dynamics, sensor_for=self.sensor_for)
         new, info = self.schedule.stage(k).update(state, meas, rng, ctx)
         return new, replace(info, runtime_s=time.perf_counter() - t_start)
 

@@ -124,10 +124,19 @@ def angles_log_likelihood(x_eci: np.ndarray, meas: AnglesMeasurement, sensor: Az
 
 
 def line_of_sight(meas: AnglesMeasurement, sensor: AzElModel) -> LineOfSight:
-    """The measured line of sight of ``meas`` from ``sensor``'s site, in ECI."""
+    """The measured line of sight of ``meas`` from ``sensor``'s site, in ECI (GCRS for ``iers``).
+
+    A sensor with ``line_of_sight_args`` (:mod:`hpgm_ros.sensors.angles`: topocentric az/el,
+    astrometric RA/Dec) supplies the proposal's arguments itself (for RA/Dec the line on GCRS
+    axes with the known retardation, docs/REALSKY.md); the paper's ``AzElModel`` gives the
+    az/el line in its ENU axes, as always.
+    """
     if math.cos(meas.z[1]) < 100.0 * float(meas.sigma_rad[0]):
-        raise ValueError(f"elevation {math.degrees(meas.z[1]):.5f} deg is too close to the zenith for the "
-                         "line-of-sight proposal (azimuth is undefined there); cos(el) must exceed 100 sigma")
+        raise ValueError(f"elevation/declination {math.degrees(meas.z[1]):.5f} deg is too close to the zenith "
+                         "(pole) for the line-of-sight proposal (the first angle is undefined there); its cosine "
+                         "must exceed 100 sigma")
+    if hasattr(sensor, "line_of_sight_args"):
+        return LineOfSight.from_measurement(*sensor.line_of_sight_args(meas.z, meas.sigma_rad, meas.t_s))
     rot = eci_to_enu_matrix(sensor.site, meas.t_s, sensor.model)
     return LineOfSight.from_measurement(meas.z[0], meas.z[1], meas.sigma_rad[0], meas.sigma_rad[1],
                                         sensor.site_eci(meas.t_s), rot)

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 from scipy.special import logsumexp
@@ -143,13 +143,34 @@ class EnsembleSettings:
 
 @dataclass(frozen=True)
 class StepContext:
-    """One update's context: its 1-based ``index``, the sensor, the shared settings and the
-    characteristic bounds to fuse now (``bounds``, restricted to the names to fuse; None = none)."""
+    """One update's context: its 1-based ``index``, the filter's own sensor, the shared settings,
+    the characteristic bounds to fuse now (``bounds``, restricted to the names to fuse; None =
+    none), the dynamics model the particles are propagated with and the measurement-model hook.
+
+    ``dynamics`` is any object :func:`~hpgm_ros.astro.propagation.propagate_eci` accepts
+    (:class:`~hpgm_ros.astro.propagation.CR3BPModel`, ``EphemerisModel``, or a ``FrameModel``);
+    None = the CR3BP in the sensor's frame model (``sensor.model``), as before dynamics were a
+    choice.  ``sensor_for(measurement)`` returns the measurement model of that observation's
+    ``kind`` and ``site`` (:meth:`hpgm_ros.filters.hpgm.Filter.sensor_for`); None = ``sensor``
+    for every observation.  Every stage, the gate and PGM-II's line-of-sight proposal go
+    through :meth:`measurement_model`.
+    """
 
     index: int
     sensor: AzElModel
     ensemble: EnsembleSettings
     bounds: UniformCharacteristics | None = None
+    dynamics: object = None
+    sensor_for: Callable[[AnglesMeasurement], object] | None = None
+
+    @property
+    def propagator(self):
+        """The dynamics model of the propagation (``dynamics``, else the sensor's frame model)."""
+        return self.sensor.model if self.dynamics is None else self.dynamics
+
+    def measurement_model(self, measurement: AnglesMeasurement):
+        """The measurement model of ``measurement`` (its angle pair and site)."""
+        return self.sensor if self.sensor_for is None else self.sensor_for(measurement)
 
 
 class Stage(Protocol):
@@ -174,7 +195,7 @@ def propagate_particles(state: FilterState, t_s: float, ctx: StepContext) -> tup
     if particles is None or t_s == state.t_s:
         return particles, 0
     ens = ctx.ensemble
-    prop = propagate_eci(particles, state.t_s, t_s, ctx.sensor.model, rtol=ens.rtol, atol=ens.atol)
+    prop = propagate_eci(particles, state.t_s, t_s, ctx.propagator, rtol=ens.rtol, atol=ens.atol)
     n_lost = int(np.count_nonzero(~prop.ok))
     particles = prop.states_eci[prop.ok]
     if particles.shape[0] < 2 * ens.min_points:
@@ -268,7 +289,7 @@ class PGM2Stage:
         if bounds is not None:
             site, model, t_s = ctx.sensor.site, ctx.sensor.model, meas.t_s
             indicator = lambda x: bounds.indicator(x, t_s, site, model)  # noqa: E731
-        res = pgm2_update(prior, meas, ctx.sensor, ens.n_particles, rng, self.config, indicator=indicator,
+        res = pgm2_update(prior, meas, ctx.measurement_model(meas), ens.n_particles, rng, self.config, indicator=indicator,
                           order=self.fuse_order)
         new = FilterState(meas.t_s, ctx.index, res.particles, res.labels, res.posterior,
                           state.characteristics_fused or bounds is not None)
@@ -298,7 +319,7 @@ class PGM1Stage:
             raise ValueError(f"pgm1_posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
 
     def update(self, state, measurement, rng, ctx):
-        meas, ens, sensor = measurement, ctx.ensemble, ctx.sensor
+        meas, ens, sensor = measurement, ctx.ensemble, ctx.measurement_model(measurement)
         particles, n_lost = propagate_particles(state, meas.t_s, ctx)
         if particles is None:  # pure PGM-I: cluster the uniform prior box (Fig. 12a)
             particles = ens.prior_box.sample(ens.n_particles, rng)
@@ -330,7 +351,7 @@ def ukf_predict(mean: np.ndarray, cov: np.ndarray, t0_s: float, t1_s: float, ctx
     """Sigma points of N(mean, cov) (ECI km, km/s) propagated from ``t0_s`` to ``t1_s`` through the
     CR3BP: predicted mean (6,), covariance (6, 6) and the number of points that hit a body."""
     sp = sigma_points(mean, cov, params)
-    prop = propagate_eci(sp.points, t0_s, t1_s, ctx.sensor.model, rtol=ctx.ensemble.rtol, atol=ctx.ensemble.atol)
+    prop = propagate_eci(sp.points, t0_s, t1_s, ctx.propagator, rtol=ctx.ensemble.rtol, atol=ctx.ensemble.atol)
     # A sigma point that hits the Earth or the Moon keeps its last state (the propagator stops
     # it there); the count is reported as StepInfo.n_lost: the single Gaussian of this baseline
     # is then far too wide to be trusted, which is the paper's point about PGM-II + UKF.
@@ -352,7 +373,7 @@ class UKFStage:
             raise RuntimeError("the UKF stage needs a previous estimate")
         mean, cov = state.mixture.moment_match()
         mean_p, cov_p, n_lost = ukf_predict(mean, cov, state.t_s, meas.t_s, ctx, self.params)
-        m_post, P_post, log_l, nu, Pzz = kalman_update_gaussian(mean_p, cov_p, meas, ctx.sensor, UKF(self.params))
+        m_post, P_post, log_l, nu, Pzz = kalman_update_gaussian(mean_p, cov_p, meas, ctx.measurement_model(meas), UKF(self.params))
         d2 = float(nu @ np.linalg.solve(Pzz, nu))
         refused = gate_refusal(state, meas.t_s, ctx, self.name, d2, n_lost)
         if refused is not None:
@@ -387,7 +408,7 @@ class KFIODStage:
 
     def update(self, state, measurement, rng, ctx):
         meas, ens = measurement, ctx.ensemble
-        particles = kinematic_fit_iod(state.pending + (meas,), ctx.sensor, ens.n_particles, rng,
+        particles = kinematic_fit_iod(state.pending + (meas,), ctx.measurement_model(meas), ens.n_particles, rng,
                                       self.config.poly_degree, self.config.range_km)
         cr = ens.cluster(particles, rng)
         new = FilterState(meas.t_s, ctx.index, particles, cr.labels, cr.mixture, state.characteristics_fused, ())

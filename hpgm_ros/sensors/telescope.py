@@ -35,7 +35,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
-from hpgm_ros.astro.frames import eci_to_enu_matrix, moon_position_eci, site_state_eci, sun_direction_eci
+from hpgm_ros.astro.frames import FrameModel, eci_to_enu_matrix, moon_position_eci, site_state_eci, sun_direction_eci
+from hpgm_ros.sensors.angles import TopocentricAzElModel
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 
@@ -162,8 +163,10 @@ def _angle_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _azel_pairs(site, model, states_eci: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-    """az/el (M, 2) of state i at time i, through the shared measurement model."""
-    return np.asarray(AzElModel(site, model).predict(states_eci, t_s), dtype=float).reshape(-1, 2)
+    """az/el (M, 2) of state i at time i, through the shared measurement model (``AzElModel`` with the
+    paper frames, the geometric :class:`~hpgm_ros.sensors.angles.TopocentricAzElModel` with ``iers``)."""
+    sensor = AzElModel(site, model) if isinstance(model, FrameModel) else TopocentricAzElModel(site, model)
+    return np.asarray(sensor.predict(states_eci, t_s), dtype=float).reshape(-1, 2)
 
 
 def _check_times_states(t_s, truth_eci) -> tuple[np.ndarray, np.ndarray]:
