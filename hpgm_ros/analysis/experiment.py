@@ -28,7 +28,10 @@ import numpy as np
 
 from hpgm_ros.analysis.crlb import crlb_along_truth
 from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
+from hpgm_ros.sensors.angles import TopocentricAzElModel, make_angles_model
 from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.astro.propagation import DYNAMICS
+from hpgm_ros.scenarios.realsky import realsky_dynamics_model
 from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.scenarios.bounds import DEFAULT_MARGIN, DEFAULT_REL_FLOOR, bounds_from_orbit  # noqa: F401
@@ -83,7 +86,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
                    bounds_margin: float = DEFAULT_MARGIN, scenario: Scenario | None = None,
                    snapshot_steps: Iterable[int] = (), snapshot_particles: int = 1000,
                    snapshot_keep_particles: bool = True, fuse_at_update: int = 1,
-                   session_config: SessionConfig | None = None) -> dict:
+                   session_config: SessionConfig | None = None, epoch_utc=None, frames: str = "paper",
+                   dynamics: str = "cr3bp", truth_dynamics: str | None = None, angles: str = "azel") -> dict:
     """Run one filter method over a scenario and record every update.
 
     Parameters
@@ -112,6 +116,12 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     session_config : the session's policies (default :class:`SessionConfig`: custody lost after
         3 unusable observations in a row, no gap limit, duplicates within 1 ms); its
         ``metrics_samples`` is replaced by ``metric_samples``
+    epoch_utc, frames, angles : the scenario's epoch (datetime or ISO string), ``paper`` | ``iers``
+        frames and the angle pair (``azel`` | ``radec``) observed and filtered
+        (:func:`hpgm_ros.scenarios.paper.build_scenario`); the defaults are the paper's.
+    dynamics : the filter's dynamics (``cr3bp`` | ``ephemeris``); the CRLB uses the same model
+        (STMs of the filter's dynamics along the truth, Jacobians of the chosen angles).
+    truth_dynamics : the truth's dynamics (default: ``dynamics``).
 
     Returns
     -------
@@ -155,16 +165,34 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     if max_observations is not None and max_observations < 1:
         raise ValueError("max_observations must be >= 1")
     t_total = time.perf_counter()
-    sc = scenario if scenario is not None else build_scenario(scenario_name, seed=int(seed))
+    truth_dynamics = dynamics if truth_dynamics is None else truth_dynamics
+    realsky = frames != "paper"
+    if realsky or epoch_utc is not None or angles != "azel" or dynamics != "cr3bp" or truth_dynamics != "cr3bp":
+        sc = scenario if scenario is not None else build_scenario(
+            scenario_name, seed=int(seed), epoch_utc=epoch_utc, frames=frames, dynamics=truth_dynamics,
+            angles=angles)
+    else:
+        sc = scenario if scenario is not None else build_scenario(scenario_name, seed=int(seed))
+    if realsky and dynamics not in DYNAMICS:
+        raise ValueError(f"unknown dynamics {dynamics!r}; choose from {', '.join(DYNAMICS)}")
+    if not realsky and dynamics != "cr3bp":
+        raise ValueError(f"dynamics {dynamics!r} needs the real sky (frames 'iers')")
     if sc.name != scenario_name:
         raise ValueError(f"scenario {sc.name!r} given for {scenario_name!r}")
     cfg = _build_config(method, particles, fuse, config_overrides)
     observations = list(sc.observations[:max_observations] if max_observations else sc.observations)
-    sensor = AzElModel(sc.site, sc.model, sigma_rad=float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad)
+    sigma0 = float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad
+    if realsky:  # the scenario's own measurement models (geometric az/el, astrometric RA/Dec)
+        sensor = (TopocentricAzElModel(sc.site, sc.model, sigma_rad=sigma0) if angles == "azel"
+                  else make_angles_model(angles, sc.site, sc.model, sigma_rad=sigma0))
+        filter_dynamics = realsky_dynamics_model(dynamics, sc.model)
+    else:
+        sensor = AzElModel(sc.site, sc.model, sigma_rad=sigma0)
+        filter_dynamics = None
     if isinstance(fuse_at_update, bool) or not isinstance(fuse_at_update, (int, np.integer)) or fuse_at_update < 1:
         raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
     bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None
-    filt = Filter(cfg, sensor)
+    filt = Filter(cfg, sensor, dynamics=filter_dynamics)
     filter_ss, metrics_ss, snap_ss = np.random.SeedSequence(int(seed)).spawn(3)
     rng = np.random.default_rng(filter_ss)
     metrics_rng = np.random.default_rng(metrics_ss)
@@ -175,7 +203,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
 
     t_obs = np.array([o.t_s for o in observations], dtype=float)
     truth = sc.truth_eci(t_obs) if t_obs.size else np.empty((0, 6))
-    crlb = crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, rtol=cfg.rtol, atol=cfg.atol) if t_obs.size else None
+    crlb = (crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, dynamics=filt.dynamics, rtol=cfg.rtol,
+                             atol=cfg.atol) if t_obs.size else None)
 
     # the tracking session: epoch queue, duplicates, gating + custody, the fuse-once bounds policy
     session = TrackingSession(filt, rng, config=replace(session_config or SessionConfig(),
@@ -199,7 +228,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
             session.submit_bounds(bounds)  # handed over before this update (fused at it, or at the next)
         prior_cloud = None
         if n in snap_at and session.state.particles is not None:
-            prior_cloud = _propagated_cloud(session.state, nxt.t_s, sensor, cfg, snap_rng, snapshot_particles)
+            prior_cloud = _propagated_cloud(session.state, nxt.t_s, filt.dynamics, cfg, snap_rng, snapshot_particles)
         r = session.process_next(math.inf, truth_at=lambda stamp: truth[index_of[stamp]])
         outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
         if r.outcome == "failed":
@@ -250,6 +279,13 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "seed": int(seed),
         "fuse": list(fuse),
         "fuse_at_update": int(fuse_at_update),
+        "epoch_utc": sc.model.epoch_utc.isoformat(),
+        "frames": frames,
+        "dynamics": dynamics,
+        "truth_dynamics": truth_dynamics,
+        "angles": angles,
+        "crlb_model": {"dynamics": filt.dynamics.name, "angles": getattr(sensor, "kind", "azel"),
+                       "stm": "filter dynamics along the truth", "frames": frames},
         "n_observations": len(observations),
         "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",
                   "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U"},
@@ -269,14 +305,14 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     }
 
 
-def _propagated_cloud(state, t1_s: float, sensor: AzElModel, cfg: FilterConfig, rng: np.random.Generator,
+def _propagated_cloud(state, t1_s: float, dynamics, cfg: FilterConfig, rng: np.random.Generator,
                       m: int) -> np.ndarray | None:
     """``m`` particles of the current ensemble propagated to ``t1_s`` (the next a priori cloud)."""
     p = state.particles
     idx = rng.choice(p.shape[0], size=min(int(m), p.shape[0]), replace=False)
     if t1_s == state.t_s:
         return p[idx].copy()
-    prop = propagate_eci(p[idx], state.t_s, t1_s, sensor.model, rtol=cfg.rtol, atol=cfg.atol)
+    prop = propagate_eci(p[idx], state.t_s, t1_s, dynamics, rtol=cfg.rtol, atol=cfg.atol)
     return prop.states_eci[prop.ok]
 
 

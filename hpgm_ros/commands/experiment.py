@@ -46,6 +46,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--margin", type=float, default=0.1,
                         help="relative widening of the characteristic bands (default 0.1)")
     parser.add_argument("--quiet", action="store_true", help="no table")
+    parser.add_argument("--epoch", default=None,
+                        help="UTC of t = 0, ISO 8601 (e.g. 2027-01-21T22:00:00Z); default the authors' epoch")
+    parser.add_argument("--frames", choices=("paper", "iers"), default="paper",
+                        help="paper (default: the paper's simulated sky) or iers (the real sky: IERS Earth "
+                             "orientation, DE421 Sun and Moon, night-only visibility)")
+    parser.add_argument("--dynamics", choices=("cr3bp", "ephemeris"), default="cr3bp",
+                        help="the FILTER's dynamics (and the CRLB's STMs): cr3bp (default) or ephemeris "
+                             "(needs --frames iers); the truth uses --truth-dynamics")
+    parser.add_argument("--truth-dynamics", choices=("cr3bp", "ephemeris"), default=None,
+                        help="the truth's dynamics; default = --dynamics (give e.g. --dynamics cr3bp "
+                             "--truth-dynamics ephemeris to see the model error)")
+    parser.add_argument("--angles", choices=("azel", "radec"), default="azel",
+                        help="angle pair observed and filtered: azel (default, topocentric, refraction "
+                             "removed) or radec (astrometric, light-time corrected; needs --frames iers)")
     parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
                         help="instead of running: aggregate JSON files of earlier runs per method and print "
                              "the acceptance table (markdown); --json FILE writes the aggregate")
@@ -121,14 +135,18 @@ def run(args: argparse.Namespace) -> int:
     show = not args.quiet and not to_stdout
     if show:
         print(f"{args.method} on {args.scenario}, {args.particles} particles, seed {args.seed}"
-              + (f", fusing {','.join(args.fuse)}" if args.fuse else ""))
+              + (f", fusing {','.join(args.fuse)}" if args.fuse else "")
+              + (f"; frames {args.frames}, epoch {args.epoch}, filter dynamics {args.dynamics}, truth dynamics "
+                 f"{args.truth_dynamics or args.dynamics}, angles {args.angles}" if args.frames != "paper" else ""))
         print(table_header(), flush=True)
     try:
         result = run_experiment(args.scenario, args.method, args.particles, args.seed, fuse=args.fuse,
                                 progress=(lambda s: print(table_row(s), flush=True)) if show else None,
                                 max_observations=args.max_observations, metric_samples=args.metric_samples,
-                                bounds_margin=args.margin)
-    except ValueError as exc:
+                                bounds_margin=args.margin, epoch_utc=args.epoch, frames=args.frames,
+                                dynamics=args.dynamics, truth_dynamics=args.truth_dynamics,
+                                angles=args.angles)
+    except (ValueError, RuntimeError) as exc:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2
     text = json.dumps(result, allow_nan=False)

@@ -1,8 +1,14 @@
-"""``python -m hpgm_ros scenario NAME [--json] [--seed K] [--noise-arcsec S]``.
+"""``python -m hpgm_ros scenario NAME [--json] [--seed K] [--noise-arcsec S] [--epoch ISO]
+[--frames paper|iers] [--dynamics cr3bp|ephemeris] [--angles azel|radec]``.
 
 Builds one of the paper's scenarios (:func:`hpgm_ros.scenarios.paper.build_scenario`) and prints
 either its JSON summary (one object, the contract of :meth:`Scenario.summary`) or a short
-human-readable report with the observation table (UTC, azimuth/elevation in degrees).
+human-readable report with the observation table (UTC, azimuth/elevation in degrees).  Without
+the real-sky flags (``--frames paper --dynamics cr3bp``, the defaults) the output is the paper's,
+unchanged; ``--frames iers`` carries the trajectory into the real sky at ``--epoch``
+(:mod:`hpgm_ros.scenarios.realsky`) and adds per observation ``utc``, ``truth_gcrs_km``,
+``ra_rad``, ``dec_rad`` and the noiseless ``*_true_rad``, and at the top ``moon_gcrs_km``,
+``frames``, ``dynamics``, ``ephemeris``.
 """
 from __future__ import annotations
 
@@ -21,6 +27,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the schedule and noise streams (default 0)")
     parser.add_argument("--noise-arcsec", type=float, default=1.5,
                         help="one-sigma noise per angle, arcsec (default 1.5; 0 = noiseless)")
+    add_realsky_arguments(parser)
+
+
+def add_realsky_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--epoch --frames --dynamics --angles`` (shared with the experiment command)."""
+    parser.add_argument("--epoch", default=None,
+                        help="UTC of t = 0, ISO 8601 (e.g. 2027-03-01T00:00:00Z); default the authors' "
+                             "2024-05-03T02:41:15Z")
+    parser.add_argument("--frames", choices=("paper", "iers"), default="paper",
+                        help="paper: the paper's simulated sky (default); iers: the real sky (IERS Earth "
+                             "orientation, DE421 Sun and Moon, night-only visibility)")
+    parser.add_argument("--dynamics", choices=("cr3bp", "ephemeris"), default="cr3bp",
+                        help="truth dynamics: cr3bp (default) or ephemeris (Earth, Moon, Sun on DE421; "
+                             "needs --frames iers)")
+    parser.add_argument("--angles", choices=("azel", "radec"), default="azel",
+                        help="angle pair the observations hold: azel (default) or radec (astrometric; "
+                             "needs --frames iers)")
 
 
 def _text(sc, d: dict) -> str:
@@ -37,6 +60,16 @@ def _text(sc, d: dict) -> str:
     ]
     for a, b in d["blackouts_s"]:
         lines.append(f"  tasking blackout {a / 3600:.1f} h - {b / 3600:.1f} h")
+    if "frames" in d:
+        lines.append(f"  frames {d['frames']}, dynamics {d['dynamics']}, ephemeris {d['ephemeris']}, "
+                     f"observations hold {d['angles']}")
+        lines.append(f"  {'#':>3}  {'UTC':<23} {'t (h)':>9} {'az (deg)':>12} {'el (deg)':>11} "
+                     f"{'ra (deg)':>12} {'dec (deg)':>11}")
+        for k, o in enumerate(d["observations"], start=1):
+            lines.append(f"  {k:>3}  {o['utc'][:19]:<23} {o['t_s'] / 3600:9.3f} {math.degrees(o['az_rad']):12.6f} "
+                         f"{math.degrees(o['el_rad']):11.6f} {math.degrees(o['ra_rad']):12.6f} "
+                         f"{math.degrees(o['dec_rad']):11.6f}")
+        return "\n".join(lines)
     lines.append(f"  {'#':>3}  {'UTC':<23} {'t (h)':>9} {'az (deg)':>12} {'el (deg)':>11}")
     for k, o in enumerate(sc.observations, start=1):
         utc = sc.utc(o.t_s).strftime("%Y-%m-%d %H:%M:%S")
@@ -48,8 +81,10 @@ def _text(sc, d: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     """Build the scenario and print it; returns the exit code."""
     try:
-        sc = build_scenario(args.name, seed=args.seed, noise_arcsec=args.noise_arcsec)
-    except ValueError as exc:
+        sc = build_scenario(args.name, seed=args.seed, noise_arcsec=args.noise_arcsec,
+                            epoch_utc=args.epoch, frames=args.frames, dynamics=args.dynamics,
+                            angles=args.angles)
+    except (ValueError, RuntimeError) as exc:
         print(f"python -m hpgm_ros scenario: {exc}", file=sys.stderr)
         return 2
     d = sc.summary()

@@ -399,7 +399,8 @@ def _last_exit_from_moon_cone_s(t_grid: np.ndarray, moon_angle_rad: np.ndarray, 
 def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
                    site: Site = COLLEGE_STATION, model: FrameModel | None = None,
                    visibility: VisibilityConfig | None = None,
-                   schedule: Schedule | None = None) -> Scenario:
+                   schedule: Schedule | None = None, epoch_utc=None, frames: str = "paper",
+                   dynamics: str = "cr3bp", angles: str = "azel"):
     """Build one of the paper's scenarios (truth, schedule, noisy observations).
 
     Parameters
@@ -420,12 +421,41 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
         Override the scenario's schedule (see :mod:`hpgm_ros.sensors.telescope`); the default
         ``l2`` schedule carries the Example 2 blackout (module docstring).
 
+    epoch_utc : datetime or ISO 8601 string, optional
+        UTC of t = 0.  With the paper frames: ``FrameModel(epoch_utc=...)`` (the paper's world at
+        another epoch); with ``frames="iers"`` the real sky at that epoch (default: the authors').
+    frames : 'paper' (default) or 'iers'
+        'iers' builds :func:`hpgm_ros.scenarios.realsky.build_realsky_scenario` (the trajectory
+        carried to the DE421 Moon's frame at the epoch, night-only visibility by default).
+    dynamics : 'cr3bp' (default) or 'ephemeris' (the truth's; 'ephemeris' needs 'iers').
+    angles : 'azel' (default) or 'radec' (the pair in ``observations``; 'radec' needs 'iers').
+
     Returns
     -------
-    Scenario
+    Scenario (paper frames) or RealSkyScenario ('iers')
         ``nrho``: horizon = end of the first pass; ``l2``: horizon = L2 passage + 12 days;
         ``butterfly``: horizon = one period.
     """
+    if frames == "iers":
+        from hpgm_ros.scenarios.realsky import build_realsky_scenario
+        from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
+        if model is not None:
+            raise ValueError("frames='iers' builds its own frame model: do not pass model")
+        return build_realsky_scenario(name, epoch_utc=AUTHORS_EPOCH_UTC if epoch_utc is None else epoch_utc,
+                                      seed=seed, noise_arcsec=noise_arcsec, site=site, dynamics=dynamics,
+                                      angles=angles, visibility=visibility, schedule=schedule)
+    if frames != "paper":
+        raise ValueError(f"frames must be 'paper' or 'iers', got {frames!r}")
+    if dynamics != "cr3bp":
+        raise ValueError(f"dynamics {dynamics!r} needs the real sky: use frames='iers' (the paper frames "
+                         "are the CR3BP's own)")
+    if angles != "azel":
+        raise ValueError(f"angles {angles!r} needs the real sky: use frames='iers'")
+    if epoch_utc is not None:
+        if model is not None:
+            raise ValueError("give epoch_utc or model, not both")
+        from hpgm_ros.scenarios.realsky import parse_epoch_utc
+        model = FrameModel(epoch_utc=parse_epoch_utc(epoch_utc))
     if name not in SCENARIO_NAMES:
         raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:

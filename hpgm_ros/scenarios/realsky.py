@@ -1,0 +1,398 @@
+"""The paper's three trajectories carried into the real sky at a user-given UTC epoch.
+
+``build_realsky_scenario(name, epoch_utc=..., dynamics="ephemeris", angles="azel")`` (also
+reached as ``paper.build_scenario(name, epoch_utc=..., frames="iers", ...)`` and
+``python -m hpgm_ros scenario NAME --epoch ISO --frames iers --dynamics ephemeris``):
+
+1. **Frames** -- ``frames: iers`` (:class:`~hpgm_ros.astro.iers_frames.IersFrameModel` at the
+   epoch; GCRS axes, Earth centre, km and km/s; ``t_s`` = TAI seconds from the epoch) with the
+   Sun and Moon hooks on the JPL DE421 file (:mod:`hpgm_ros.astro.ephemeris`).
+2. **Initial state** -- the paper's synodic nondimensional state (9:2 southern NRHO, L2
+   approach, southern butterfly; :mod:`hpgm_ros.astro.orbits`) mapped through the instantaneous
+   rotating, pulsating Earth-Moon frame of the DE421 Moon at the epoch
+   (:func:`hpgm_ros.astro.rotating_frame.pulsating_to_gcrs`).  No differential correction: the
+   CR3BP orbit is not quasi-periodic in the ephemeris model, so it drifts away from the NRHO
+   over weeks (the scenario horizons are 0.5-16 days; test_realsky_scenarios bounds the
+   distance to the Moon over a week).
+3. **Truth** -- ``dynamics: ephemeris`` (Earth, Moon, Sun point masses on DE421,
+   :class:`~hpgm_ros.astro.propagation.EphemerisModel`, rtol = atol = 1e-12 on the
+   nondimensional states) or ``cr3bp`` (the CR3BP in the Moon's frame at the epoch,
+   :class:`~hpgm_ros.astro.propagation.MoonFrameCR3BPModel`), propagated from t = 0.  The
+   ephemeris model's time is TDB seconds from TDB(epoch); the scenario uses them as the frame
+   model's TAI seconds: TDB - TAI varies by < 3.4 ms over a year, so over a scenario the two
+   clocks differ by < 0.3 ms (< 0.3 m along the orbit).  Observation truths are propagated
+   exactly to the observation times; visibility searches use a cubic Hermite interpolant of
+   the truth on a 60 s grid (error < 1 m).
+4. **Visibility** -- :data:`REALSKY_VISIBILITY`: the paper's (5 deg elevation mask, lunar
+   occultation by the DE421 Moon, 0.3 deg from the Moon's centre) **plus night only** (the
+   DE421 Sun below -12 deg at the site).  Schedules as in the paper (every 40 min in the first
+   pass for ``nrho``; daily with the Example 2 blackout for ``l2``; every 3 h then one per pass
+   for ``butterfly``).
+5. **Observations** -- both angle pairs are simulated from the same truth: topocentric geometric
+   az/el (refraction removed, :class:`~hpgm_ros.sensors.angles.TopocentricAzElModel`) and
+   astrometric, light-time corrected RA/Dec (ICRF axes,
+   :class:`~hpgm_ros.sensors.angles.AstrometricRaDecModel`), each with its own independent
+   noise (noise stream: az/el first, then RA/Dec, (M, 2) each).  ``observations`` holds the pair
+   named by ``angles``; :meth:`RealSkyScenario.summary` reports both, noisy and noiseless.
+
+Epochs: anything inside DE421 (1899-07-29 .. 2053-10-09 TDB) and the IERS tables (from 1973;
+predictions, then held values with a warning, beyond the bundled table: docs/REALSKY.md); the
+tests run 2025-2035.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+
+import numpy as np
+from scipy.interpolate import CubicHermiteSpline
+
+from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
+from hpgm_ros.astro.dynamics import jacobi_constant
+from hpgm_ros.astro.ephemeris import de421
+from hpgm_ros.astro.frames import COLLEGE_STATION, Site
+from hpgm_ros.astro.iers_frames import IersFrameModel
+from hpgm_ros.astro.propagation import DYNAMICS, EphemerisModel, MoonFrameCR3BPModel
+from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating, pulsating_to_gcrs
+from hpgm_ros.astro.timescales import Epochs
+from hpgm_ros.scenarios import paper as _paper
+from hpgm_ros.sensors.angles import ANGLE_MODEL_NAMES, AstrometricRaDecModel, TopocentricAzElModel
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.telescope import TWO_PI, Schedule, VisibilityConfig, find_passes, visibility_masks
+
+__all__ = ["REALSKY_VISIBILITY", "RealSkyScenario", "build_realsky_scenario", "parse_epoch_utc",
+           "de421_frame_model", "realsky_dynamics_model"]
+
+#: Real-sky visibility: the paper's conditions plus night only (Sun below -12 deg).
+REALSKY_VISIBILITY = replace(_paper.DEFAULT_VISIBILITY, night_only=True, sun_max_elevation_deg=-12.0)
+
+_GRID_STEP_S = 60.0
+_DAY_S = 86400.0
+_TRUTH_RTOL = 1e-12
+_TRUTH_ATOL = 1e-12
+
+
+def parse_epoch_utc(epoch) -> datetime:
+    """A timezone-aware UTC datetime from a datetime or an ISO 8601 string (``Z`` accepted)."""
+    if isinstance(epoch, datetime):
+        when = epoch
+    else:
+        text = str(epoch).strip()
+        if text.endswith(("Z", "z")):
+            text = text[:-1] + "+00:00"
+        try:
+            when = datetime.fromisoformat(text)
+        except ValueError:
+            raise ValueError(f"epoch must be ISO 8601 UTC (e.g. 2027-03-01T00:00:00Z), got {epoch!r}") from None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=timezone.utc)
+    return when.astimezone(timezone.utc)
+
+
+def _de421_hook(which: str):
+    def hook(tdb_jd1, tdb_jd2):
+        r, v = getattr(de421(), which)(tdb_jd1, tdb_jd2)
+        return np.concatenate([r, v], axis=-1)
+    hook.__qualname__ = f"de421.{which}"
+    return hook
+
+
+@functools.lru_cache(maxsize=16)
+def de421_frame_model(epoch_utc: datetime) -> IersFrameModel:
+    """The ``iers`` frame model at ``epoch_utc`` with the DE421 Sun and Moon (cached per epoch)."""
+    return IersFrameModel(epoch_utc=epoch_utc, sun_gcrs_km=_de421_hook("sun_gcrs"),
+                          moon_gcrs_km=_de421_hook("moon_gcrs"))
+
+
+def epoch_jd_tdb(epoch_utc: datetime) -> float:
+    """JD (TDB) of a UTC instant, one float (resolution ~40 us, < 0.1 m along a lunar orbit)."""
+    a, b = Epochs.from_utc_datetime(epoch_utc).tdb_jd()
+    return float(np.asarray(a) + np.asarray(b))
+
+
+def realsky_dynamics_model(name: str, frame_model: IersFrameModel):
+    """``ephemeris`` (DE421 point masses, epoch = TDB of the frame model's epoch) or ``cr3bp``
+    (the CR3BP in the Moon's frame at each propagation start), for ``frames: iers``."""
+    if name == "ephemeris":
+        return EphemerisModel(epoch_jd_tdb(frame_model.epoch_utc))
+    if name == "cr3bp":
+        return MoonFrameCR3BPModel(frame_model)
+    raise ValueError(f"unknown dynamics {name!r}; choose from {', '.join(DYNAMICS)}")
+
+
+@dataclass(frozen=True, eq=False)
+class RealSkyScenario:
+    """A paper trajectory in the real sky (module docstring); the attributes of
+    :class:`~hpgm_ros.scenarios.paper.Scenario` plus the choices and the other angle pair.
+
+    ``observations`` are of kind ``angles``; ``obs_azel`` / ``obs_radec`` (M, 2) the noisy pairs
+    and ``true_azel`` / ``true_radec`` (M, 2) the noiseless ones, ``truth_obs_gcrs`` (M, 6) the
+    truth at the observation times (GCRS km, km/s).
+    """
+
+    name: str
+    model: IersFrameModel
+    site: Site
+    truth_initial_nd: np.ndarray
+    period_nd: float | None
+    horizon_s: float
+    observations: tuple[AnglesMeasurement, ...]
+    first_pass: tuple[float, float]
+    visibility: VisibilityConfig
+    seed: int
+    noise_arcsec: float
+    truth_span_s: float
+    frames: str
+    dynamics: str
+    angles: str
+    truth_model: object
+    truth_initial_gcrs: np.ndarray
+    truth_obs_gcrs: np.ndarray
+    obs_azel: np.ndarray
+    obs_radec: np.ndarray
+    true_azel: np.ndarray
+    true_radec: np.ndarray
+    events: dict = field(default_factory=dict)
+    blackouts_s: tuple[tuple[float, float], ...] = ()
+    _grid: object = field(default=None, repr=False)
+
+    # ---- truth --------------------------------------------------------------------------
+    def truth_eci(self, t_s) -> np.ndarray:
+        """GCRS truth (km, km/s) at ``t_s`` (scalar -> (6,), (M,) -> (M, 6)), propagated from t = 0."""
+        t = np.asarray(t_s, dtype=float)
+        scalar = t.ndim == 0
+        t = np.atleast_1d(t)
+        if t.size == 0:
+            return np.empty((0, 6))
+        if t.min() < -1e-6 or t.max() > self.truth_span_s + 1e-6:
+            raise ValueError(f"t_s outside the truth span [0, {self.truth_span_s:.1f}] s")
+        x = _propagate_truth(self.truth_model, self.truth_initial_gcrs, t)
+        return x[0] if scalar else x
+
+    truth_gcrs = truth_eci
+
+    def truth_interpolated(self, t_s) -> np.ndarray:
+        """Hermite-interpolated truth on the 60 s grid (visibility searches), (M, 6)."""
+        return self._grid(np.atleast_1d(np.asarray(t_s, dtype=float)))
+
+    @property
+    def observation_times_s(self) -> np.ndarray:
+        return np.array([o.t_s for o in self.observations], dtype=float)
+
+    @property
+    def z(self) -> np.ndarray:
+        return np.array([o.z for o in self.observations], dtype=float).reshape(-1, 2)
+
+    def visibility_masks(self, t_s):
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        return visibility_masks(t, self.truth_interpolated(t), self.site, self.model, self.visibility)
+
+    def visible(self, t_s) -> np.ndarray:
+        return self.visibility_masks(t_s).visible
+
+    def utc(self, t_s: float) -> datetime:
+        """UTC datetime of ``t_s`` SI seconds after the epoch."""
+        return self.model.utc_datetime(t_s)
+
+    def utc_iso(self, t_s: float) -> str:
+        return self.model.utc_iso(t_s)
+
+    # ---- summary ------------------------------------------------------------------------
+    def summary(self) -> dict:
+        """The paper scenario's JSON keys plus the real-sky ones (docs/REALSKY.md, "Scenarios").
+
+        Jacobi constant and closure are evaluated in the instantaneous pulsating frame of the
+        DE421 Moon at each time (they are not conserved in the real sky; their drift says how far
+        the truth is from the CR3BP orbit).
+        """
+        mu = EARTH_MOON.mu
+        grid = np.unique(np.concatenate([np.arange(0.0, self.horizon_s, _GRID_STEP_S),
+                                         [self.horizon_s], self.observation_times_s]))
+        moon = self.model.moon_state_gcrs(grid)
+        syn = gcrs_to_pulsating(self.truth_interpolated(grid), moon, mu)
+        c = np.asarray(jacobi_constant(syn, mu), dtype=float)
+        c0 = float(np.asarray(jacobi_constant(self.truth_initial_nd[None, :], mu)).reshape(-1)[0])
+        closure = None
+        if self.period_nd is not None:
+            t_p = self.period_nd * EARTH_MOON.time_s
+            if t_p <= self.truth_span_s:
+                x_t = gcrs_to_pulsating(self.truth_interpolated([t_p])[0], self.model.moon_state_gcrs(t_p), mu)
+                closure = float(np.max(np.abs(x_t - self.truth_initial_nd)))
+        t_obs = self.observation_times_s
+        gaps = np.diff(t_obs)
+        passes = find_passes(self.visible, 0.0, self.horizon_s, step_s=_GRID_STEP_S)
+        sigma = self.noise_arcsec * ARCSEC_RAD
+        first = float(t_obs[0]) if t_obs.size else 0.0
+        obs = []
+        for k, o in enumerate(self.observations):
+            obs.append({
+                "t_s": o.t_s, "utc": self.utc_iso(o.t_s),
+                "az_rad": float(self.obs_azel[k, 0]), "el_rad": float(self.obs_azel[k, 1]),
+                "ra_rad": float(self.obs_radec[k, 0]), "dec_rad": float(self.obs_radec[k, 1]),
+                "az_true_rad": float(self.true_azel[k, 0]), "el_true_rad": float(self.true_azel[k, 1]),
+                "ra_true_rad": float(self.true_radec[k, 0]), "dec_true_rad": float(self.true_radec[k, 1]),
+                "truth_gcrs_km": [float(v) for v in self.truth_obs_gcrs[k]],
+            })
+        return {
+            "name": self.name,
+            "mu": float(mu),
+            "period_days": None if self.period_nd is None else float(self.period_nd * EARTH_MOON.time_s / _DAY_S),
+            "period_nd": None if self.period_nd is None else float(self.period_nd),
+            "jacobi_initial": c0,
+            "jacobi_max_drift": float(np.max(np.abs(c - c0))),
+            "closure_error": closure,
+            "n_observations": len(self.observations),
+            "first_pass_hours": float((self.first_pass[1] - self.first_pass[0]) / 3600.0),
+            "first_pass_s": [float(self.first_pass[0]), float(self.first_pass[1])],
+            "n_passes": int(passes.shape[0]),
+            "max_gap_hours": float(gaps.max() / 3600.0) if gaps.size else 0.0,
+            "horizon_s": float(self.horizon_s),
+            "horizon_days": float(self.horizon_s / _DAY_S),
+            "epoch_utc": self.model.epoch_utc.isoformat(),
+            "site": {"lat_deg": float(self.site.lat_deg), "lon_deg": float(self.site.lon_deg),
+                     "h_m": float(self.site.h_m)},
+            "frame_model": _paper._frame_model_dict(self.model),
+            "visibility": self.visibility.as_dict(),
+            "seed": int(self.seed),
+            "noise_arcsec": float(self.noise_arcsec),
+            "sigma_rad": float(sigma),
+            "events": {k: float(v) for k, v in self.events.items()},
+            "blackouts_s": [[float(a), float(b)] for a, b in self.blackouts_s],
+            "truth_initial_synodic": [float(v) for v in self.truth_initial_nd],
+            "observations": obs,
+            "frames": self.frames,
+            "dynamics": self.dynamics,
+            "angles": self.angles,
+            "ephemeris": de421().name,
+            "moon_gcrs_km": [float(v) for v in self.model.moon_state_gcrs(first)],
+            "truth_initial_gcrs_km": [float(v) for v in self.truth_initial_gcrs],
+            "time_scale_of_t_s": "TAI (SI seconds from epoch_utc)",
+        }
+
+
+def _propagate_truth(model, x0: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Truth (M, 6) at sorted or unsorted times ``t`` >= 0 from ``x0`` at t = 0 (one particle)."""
+    order = np.argsort(t)
+    ts = t[order]
+    out = np.empty((t.size, 6))
+    pos = ts > 0.0
+    out[order[~pos]] = x0
+    if np.any(pos):
+        res = model.propagate_eci(x0[None], 0.0, ts[pos], rtol=_TRUTH_RTOL, atol=_TRUTH_ATOL)
+        if not bool(np.all(res.ok)):
+            raise RuntimeError(f"real-sky truth propagation stopped (status {res.status.tolist()})")
+        out[order[pos]] = res.states_eci[:, 0, :]
+    return out
+
+
+def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec: float = 1.5,
+                           site: Site = COLLEGE_STATION, dynamics: str = "ephemeris", angles: str = "azel",
+                           visibility: VisibilityConfig | None = None,
+                           schedule: Schedule | None = None) -> RealSkyScenario:
+    """Carry the paper trajectory ``name`` into the real sky at ``epoch_utc`` (module docstring).
+
+    Parameters
+    ----------
+    name : 'nrho', 'l2' or 'butterfly'
+    epoch_utc : datetime or ISO 8601 string (UTC) of t = 0.
+    seed, noise_arcsec, site, schedule : as :func:`hpgm_ros.scenarios.paper.build_scenario`.
+    dynamics : 'ephemeris' (default) or 'cr3bp': the truth's dynamics.
+    angles : 'azel' or 'radec': the pair held in ``observations``.
+    visibility : default :data:`REALSKY_VISIBILITY` (night only).
+    """
+    if name not in _paper.SCENARIO_NAMES:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(_paper.SCENARIO_NAMES)}")
+    if angles not in ANGLE_MODEL_NAMES:
+        raise ValueError(f"angles must be one of {ANGLE_MODEL_NAMES}, got {angles!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    if not (isinstance(noise_arcsec, (int, float)) and math.isfinite(noise_arcsec) and noise_arcsec >= 0.0):
+        raise ValueError(f"noise_arcsec must be finite and >= 0, got {noise_arcsec!r}")
+    epoch = parse_epoch_utc(epoch_utc)
+    model = de421_frame_model(epoch)
+    truth_model = realsky_dynamics_model(dynamics, model)
+    cfg = REALSKY_VISIBILITY if visibility is None else visibility
+    mu, tu = EARTH_MOON.mu, EARTH_MOON.time_s
+
+    state0, period_nd = _paper._orbit_for(name)
+    moon0 = np.asarray(model.moon_state_gcrs(0.0), dtype=float)
+    x0 = pulsating_to_gcrs(state0, moon0, mu)
+    events: dict[str, float] = {}
+    if name == "nrho":
+        span_s = max(period_nd * tu, 3.0 * _DAY_S)
+        search_end_s = span_s
+    elif name == "l2":
+        span_s = 16.0 * _DAY_S + _paper._TRUTH_MARGIN_S
+        sol = _paper.propagate_truth(state0, span_s / tu, mu=mu)
+        events["t_l2_s"] = _paper._l2_passage_s(sol, span_s / tu, mu, tu)  # nominal (CR3BP) passage
+        search_end_s = events["t_l2_s"] + 12.0 * _DAY_S
+    else:
+        span_s = period_nd * tu + _paper._TRUTH_MARGIN_S
+        search_end_s = period_nd * tu
+
+    grid = np.arange(0.0, span_s + _GRID_STEP_S, _GRID_STEP_S)
+    xg = _propagate_truth(truth_model, x0, grid)
+    interp = CubicHermiteSpline(grid, xg[:, :3], xg[:, 3:], axis=0)
+    vel = interp.derivative()
+
+    def truth_interp(t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        return np.concatenate([interp(t), vel(t)], axis=-1)
+
+    def masks(t):
+        return visibility_masks(t, truth_interp(t), site, model, cfg)
+
+    def visible_fn(t) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if t.size == 0:
+            return np.zeros(0, dtype=bool)
+        return masks(t).visible
+
+    blackouts: tuple[tuple[float, float], ...] = ()
+    if name == "l2":
+        g = np.arange(0.0, search_end_s, _GRID_STEP_S)
+        t_exit = _paper._last_exit_from_moon_cone_s(g, masks(g).moon_angle_rad, _paper.L2_BLACKOUT_MOON_CONE_DEG)
+        events["t_moon_cone_exit_s"] = t_exit
+        if t_exit > _paper.L2_BLACKOUT_START_S:
+            blackouts = ((_paper.L2_BLACKOUT_START_S, t_exit),)
+    if schedule is None:
+        sched = _paper._default_schedule(name, blackouts)
+    else:
+        sched = schedule
+        blackouts = tuple(getattr(schedule, "blackouts_s", ()))
+
+    passes = find_passes(visible_fn, 0.0, search_end_s, step_s=_GRID_STEP_S)
+    if passes.shape[0] == 0:
+        raise RuntimeError(f"scenario {name!r} at {epoch.isoformat()}: the target is never visible with {cfg}")
+    first_pass = (float(passes[0, 0]), float(passes[0, 1]))
+    horizon_s = first_pass[1] if name == "nrho" else search_end_s
+
+    ss_sched, ss_noise = np.random.SeedSequence(int(seed)).spawn(2)
+    times = np.sort(np.asarray(sched.times(visible_fn, 0.0, horizon_s, np.random.default_rng(ss_sched)), float))
+    sigma = noise_arcsec * ARCSEC_RAD
+    truth_obs = _propagate_truth(truth_model, x0, times) if times.size else np.empty((0, 6))
+    azel_model = TopocentricAzElModel(site, model, sigma_rad=max(sigma, 1e-12))
+    radec_model = AstrometricRaDecModel(site, model, sigma_rad=max(sigma, 1e-12))
+    true_azel = azel_model.predict(truth_obs, times).reshape(-1, 2)
+    true_radec = radec_model.predict(truth_obs, times).reshape(-1, 2)
+    noise_rng = np.random.default_rng(ss_noise)
+    obs_azel = true_azel + sigma * noise_rng.standard_normal(true_azel.shape)
+    obs_radec = true_radec + sigma * noise_rng.standard_normal(true_radec.shape)
+    for z in (obs_azel, obs_radec):
+        z[:, 0] = np.mod(z[:, 0], TWO_PI)
+        z[:, 0] = np.where(z[:, 0] >= TWO_PI, 0.0, z[:, 0])
+    chosen = obs_azel if angles == "azel" else obs_radec
+    obs = tuple(AnglesMeasurement(float(t), (float(a), float(b)), float(sigma), angles, site)
+                for t, (a, b) in zip(times, chosen))
+
+    s0 = np.array(state0, dtype=float)
+    s0.setflags(write=False)
+    return RealSkyScenario(name=name, model=model, site=site, truth_initial_nd=s0, period_nd=period_nd,
+                           horizon_s=float(horizon_s), observations=obs, first_pass=first_pass, visibility=cfg,
+                           seed=int(seed), noise_arcsec=float(noise_arcsec), truth_span_s=float(span_s),
+                           frames="iers", dynamics=dynamics, angles=angles, truth_model=truth_model,
+                           truth_initial_gcrs=x0, truth_obs_gcrs=truth_obs, obs_azel=obs_azel,
+                           obs_radec=obs_radec, true_azel=true_azel, true_radec=true_radec, events=events,
+                           blackouts_s=blackouts, _grid=truth_interp)
