@@ -20,9 +20,9 @@ reached as ``paper.build_scenario(name, epoch_utc=..., frames="iers", ...)`` and
    :class:`~hpgm_ros.astro.propagation.MoonFrameCR3BPModel`), propagated from t = 0.  The
    ephemeris model's time is TDB seconds from TDB(epoch); the scenario uses them as the frame
    model's TAI seconds: TDB - TAI varies by < 3.4 ms over a year, so over a scenario the two
-   clocks differ by < 0.3 ms (< 0.3 m along the orbit).  Observation truths are propagated
-   exactly to the observation times; visibility searches use a cubic Hermite interpolant of
-   the truth on a 60 s grid (error < 1 m).
+   clocks differ by < 0.3 ms (< 0.3 m along the orbit).  The truth is one dense solution
+   (scipy DOP853, rtol = atol = 1e-12, the ephemeris model's own right-hand side; see
+   ``_TruthSolution``), evaluated at the observation times and on the visibility grids.
 4. **Visibility** -- :data:`REALSKY_VISIBILITY`: the paper's (5 deg elevation mask, lunar
    occultation by the DE421 Moon, 0.3 deg from the Moon's centre) **plus night only** (the
    DE421 Sun below -12 deg at the site).  Schedules as in the paper (every 40 min in the first
@@ -47,14 +47,15 @@ from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 
 import numpy as np
-from scipy.interpolate import CubicHermiteSpline
+from scipy.integrate import solve_ivp
 
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.dynamics import jacobi_constant
 from hpgm_ros.astro.ephemeris import de421
 from hpgm_ros.astro.frames import COLLEGE_STATION, Site
 from hpgm_ros.astro.iers_frames import IersFrameModel
-from hpgm_ros.astro.propagation import DYNAMICS, EphemerisModel, MoonFrameCR3BPModel
+from hpgm_ros.astro import ephemeris_dynamics as _eph
+from hpgm_ros.astro.propagation import DYNAMICS, EphemerisModel, MoonFrameCR3BPModel, _moon_frame_matrices
 from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating, pulsating_to_gcrs
 from hpgm_ros.astro.timescales import Epochs
 from hpgm_ros.scenarios import paper as _paper
@@ -160,7 +161,7 @@ class RealSkyScenario:
 
     # ---- truth --------------------------------------------------------------------------
     def truth_eci(self, t_s) -> np.ndarray:
-        """GCRS truth (km, km/s) at ``t_s`` (scalar -> (6,), (M,) -> (M, 6)), propagated from t = 0."""
+        """GCRS truth (km, km/s) at ``t_s`` (scalar -> (6,), (M,) -> (M, 6)): the dense solution from t = 0."""
         t = np.asarray(t_s, dtype=float)
         scalar = t.ndim == 0
         t = np.atleast_1d(t)
@@ -168,13 +169,13 @@ class RealSkyScenario:
             return np.empty((0, 6))
         if t.min() < -1e-6 or t.max() > self.truth_span_s + 1e-6:
             raise ValueError(f"t_s outside the truth span [0, {self.truth_span_s:.1f}] s")
-        x = _propagate_truth(self.truth_model, self.truth_initial_gcrs, t)
+        x = self._grid(t)
         return x[0] if scalar else x
 
     truth_gcrs = truth_eci
 
     def truth_interpolated(self, t_s) -> np.ndarray:
-        """Hermite-interpolated truth on the 60 s grid (visibility searches), (M, 6)."""
+        """The dense truth (M, 6) (the same as :meth:`truth_eci`, always 2-D)."""
         return self._grid(np.atleast_1d(np.asarray(t_s, dtype=float)))
 
     @property
@@ -272,19 +273,43 @@ class RealSkyScenario:
         }
 
 
-def _propagate_truth(model, x0: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Truth (M, 6) at sorted or unsorted times ``t`` >= 0 from ``x0`` at t = 0 (one particle)."""
-    order = np.argsort(t)
-    ts = t[order]
-    out = np.empty((t.size, 6))
-    pos = ts > 0.0
-    out[order[~pos]] = x0
-    if np.any(pos):
-        res = model.propagate_eci(x0[None], 0.0, ts[pos], rtol=_TRUTH_RTOL, atol=_TRUTH_ATOL)
-        if not bool(np.all(res.ok)):
-            raise RuntimeError(f"real-sky truth propagation stopped (status {res.status.tolist()})")
-        out[order[pos]] = res.states_eci[:, 0, :]
-    return out
+class _TruthSolution:
+    """Dense truth from t = 0: ``sol(t_s (M,)) -> (M, 6)`` GCRS km, km/s.
+
+    ``ephemeris``: scipy ``solve_ivp`` DOP853 (rtol = atol = 1e-12, nondimensional states of the
+    ephemeris model, the same right-hand side as the filter's batch propagator) with dense
+    output; ``cr3bp``: the paper's dense CR3BP solution in the Moon's rigidly rotating frame at
+    the epoch (:class:`~hpgm_ros.astro.propagation.MoonFrameCR3BPModel` at t = 0), mapped out.
+    """
+
+    def __init__(self, model, x0: np.ndarray, span_s: float, moon0: np.ndarray):
+        self.model = model
+        self.span_s = float(span_s)
+        if isinstance(model, EphemerisModel):
+            L, T, V = _eph.LENGTH_UNIT_KM, _eph.TIME_UNIT_S, _eph.VELOCITY_UNIT_KM_S
+            self._unit = np.array([L, L, L, V, V, V])
+            rhs = model.rhs
+            rhs.prepare(0.0, self.span_s / T)
+            sol = solve_ivp(lambda t, y: _eph.ephemeris_rhs(y, t, rhs), (0.0, self.span_s / T), x0 / self._unit,
+                            method="DOP853", rtol=_TRUTH_RTOL, atol=_TRUTH_ATOL, dense_output=True)
+            if sol.status != 0:
+                raise RuntimeError(f"real-sky truth propagation failed: {sol.message}")
+            self._sol, self._T, self._moon = sol.sol, T, None
+        else:
+            J0 = _moon_frame_matrices(moon0, np.zeros(1))[0][0]
+            _, _, w = _moon_frame_matrices(moon0, np.zeros(1))
+            self._syn0 = np.linalg.solve(J0, x0) - np.array([model.mu, 0, 0, 0, 0, 0])
+            self._w, self._moon = w, moon0
+            self._sol = _paper.propagate_truth(self._syn0, self.span_s * w, mu=model.mu)
+
+    def __call__(self, t_s) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        if self._moon is None:
+            return np.asarray(self._sol(t / self._T), dtype=float).reshape(6, -1).T * self._unit
+        syn = np.asarray(self._sol(t * self._w), dtype=float).reshape(6, -1).T
+        J = _moon_frame_matrices(self._moon, t)[0]
+        rho = syn + np.array([self.model.mu, 0, 0, 0, 0, 0])
+        return np.einsum("mij,mj->mi", J, rho)
 
 
 def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec: float = 1.5,
@@ -332,14 +357,7 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
         span_s = period_nd * tu + _paper._TRUTH_MARGIN_S
         search_end_s = period_nd * tu
 
-    grid = np.arange(0.0, span_s + _GRID_STEP_S, _GRID_STEP_S)
-    xg = _propagate_truth(truth_model, x0, grid)
-    interp = CubicHermiteSpline(grid, xg[:, :3], xg[:, 3:], axis=0)
-    vel = interp.derivative()
-
-    def truth_interp(t):
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        return np.concatenate([interp(t), vel(t)], axis=-1)
+    truth_interp = _TruthSolution(truth_model, x0, span_s, moon0)
 
     def masks(t):
         return visibility_masks(t, truth_interp(t), site, model, cfg)
@@ -372,7 +390,7 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
     ss_sched, ss_noise = np.random.SeedSequence(int(seed)).spawn(2)
     times = np.sort(np.asarray(sched.times(visible_fn, 0.0, horizon_s, np.random.default_rng(ss_sched)), float))
     sigma = noise_arcsec * ARCSEC_RAD
-    truth_obs = _propagate_truth(truth_model, x0, times) if times.size else np.empty((0, 6))
+    truth_obs = truth_interp(times) if times.size else np.empty((0, 6))
     azel_model = TopocentricAzElModel(site, model, sigma_rad=max(sigma, 1e-12))
     radec_model = AstrometricRaDecModel(site, model, sigma_rad=max(sigma, 1e-12))
     true_azel = azel_model.predict(truth_obs, times).reshape(-1, 2)
