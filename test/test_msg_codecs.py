@@ -95,11 +95,34 @@ def test_diagnostic_layout_is_what_echo_shows():
     assert status.level == b"\x00"
     keys = [kv.key for kv in status.values]
     assert keys == ["schema_version", "az_rad", "el_rad", "sigma_az_rad", "sigma_el_rad",
-                    "site_lat_deg", "site_lon_deg", "site_height_m"]
-    assert status.values[0].value == "1"
+                    "site_lat_deg", "site_lon_deg", "site_height_m", "angles"]
+    assert status.values[0].value == "2"
     # repr text reads back to the identical float64
     assert float(status.values[1].value) == obs.az_rad
     assert "deg" in status.message and "arcsec" in status.message
+
+
+def test_angles_observation_says_its_pair_and_old_carriers_still_decode():
+    obs = dataclasses.replace(sample("AnglesObservation"), angles="radec")
+    msg = hm.encode_angles_observation(obs)
+    back = hm.decode_angles_observation(msg)
+    assert back.angles == "radec" and back.az_rad == obs.az_rad and "ra " in msg.status[0].message
+    # a version-1 carrier (as published before schema version 2): no 'angles' key -> "azel"
+    (status,) = msg.status
+    status.values = [kv for kv in status.values if kv.key != "angles"]
+    status.values[0].value = "1"
+    old = hm.decode_angles_observation(msg)
+    assert old.angles == "azel" and old.el_rad == obs.el_rad
+    # version 1 with a version-2 key, or an unknown version, is refused
+    from diagnostic_msgs.msg import KeyValue
+    status.values.append(KeyValue(key="angles", value="radec"))
+    with pytest.raises(hm.MessageError, match="version-2 key"):
+        hm.decode_angles_observation(msg)
+    status.values[0].value = "3"
+    with pytest.raises(hm.MessageError, match="unknown schema version"):
+        hm.decode_angles_observation(msg)
+    with pytest.raises(hm.MessageError, match="angle pair"):
+        dataclasses.replace(obs, angles="altaz")
 
 
 def test_posterior_covariance_travels_with_cross_terms():
@@ -492,8 +515,9 @@ def test_diagnostic_layout_errors(kind):
         with pytest.raises(hm.MessageError, match=match):
             dec(msg)
 
-    check(lambda m: set_value(m, "schema_version", "2"),
-          rf"{kind}: unknown schema version '2' \(this hpgm_ros decodes version 1\)")
+    decodes = "versions 1, 2" if kind == "AnglesObservation" else "version 1"
+    check(lambda m: set_value(m, "schema_version", "99"),
+          rf"{kind}: unknown schema version '99' \(this hpgm_ros decodes {decodes}\)")
     check(lambda m: drop_key(m, "schema_version"), "has no 'schema_version' key")
     check(lambda m: drop_key(m, first_key), rf"lacks key\(s\) {first_key}")
     check(lambda m: m.status[0].values.append(KeyValue(key="colour", value="red")), r"unknown key\(s\) colour")
@@ -551,7 +575,8 @@ def test_format_summary_of_each_message():
     obs = objs["AnglesObservation"]
     for kind, text in texts.items():
         head = "MixtureMsg" if kind == "GaussianMixture" else kind
-        assert text.startswith(f"{head}:  # schema 1\n  stamp: "), text
+        version = 2 if kind == "AnglesObservation" else 1
+        assert text.startswith(f"{head}:  # schema {version}\n  stamp: "), text
         assert "Z\n  frame_id: " in text  # ISO stamp comment
     assert f"{math.degrees(obs.az_rad):.7f} deg" in texts["AnglesObservation"]
     assert "arcsec" in texts["AnglesObservation"]

@@ -139,7 +139,7 @@ BOUNDARY_CASES = [
     ("site 5 m higher", lambda sc: _carrier(sc, site_height_m=sc.site.h_m + 5.0), "site"),
     ("unset stamp (1970)", lambda sc: _carrier(sc, stamp=0.0), "epoch"),
     ("stamp in 1990", lambda sc: _set_sec(_carrier(sc), 631152000), "epoch"),
-    ("schema version 2", lambda sc: _carrier(sc, values={"schema_version": "2"}), "contract"),
+    ("schema version 99", lambda sc: _carrier(sc, values={"schema_version": "99"}), "contract"),
     ("no schema version", lambda sc: _carrier(sc, values={"schema_version": None}), "contract"),
     ("missing key", lambda sc: _carrier(sc, values={"sigma_el_rad": None}), "contract"),
     ("unknown key (degrees)", lambda sc: _carrier(sc, values={"az_deg": "12.0"}), "contract"),

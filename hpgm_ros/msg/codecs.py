@@ -228,18 +228,25 @@ def _values(status, owner: str, cls: type, keys: tuple[str, ...]) -> dict:
     if SCHEMA_KEY not in raw:
         raise MessageError(f"{owner}: status {status.name!r} has no {SCHEMA_KEY!r} key; not an hpgm_ros carrier")
     version = raw.pop(SCHEMA_KEY).strip()
-    if version != str(cls.SCHEMA_VERSION):
+    accepted = tuple(str(v) for v in getattr(cls, "_accepted_schema_versions", (cls.SCHEMA_VERSION,)))
+    if version not in accepted:
         raise MessageError(
-            f"{owner}: unknown schema version {version!r} (this hpgm_ros decodes version "
-            f"{cls.SCHEMA_VERSION}); upgrade the decoder or the publisher"
+            f"{owner}: unknown schema version {version!r} (this hpgm_ros decodes "
+            f"{'version' if len(accepted) == 1 else 'versions'} {', '.join(accepted)}); upgrade the decoder "
+            "or the publisher"
         )
+    defaults = getattr(cls, "_version_1_defaults", {}) if version == "1" and version != str(cls.SCHEMA_VERSION) else {}
+    if defaults:  # an older carrier: the keys it lacks take their documented values
+        keys = tuple(k for k in keys if k not in defaults)
+        if any(k in raw for k in defaults):
+            raise MessageError(f"{owner}: a version-1 status carries version-2 key(s) {sorted(set(defaults) & set(raw))}")
     missing = [k for k in keys if k not in raw]
     if missing:
         raise MessageError(f"{owner}: status {status.name!r} lacks key(s) {', '.join(missing)}")
     extra = sorted(set(raw) - set(keys))
     if extra:
         raise MessageError(f"{owner}: status {status.name!r} has unknown key(s) {', '.join(extra)}")
-    return {k: _parse_value(owner, cls, k, raw[k]) for k in keys}
+    return {**defaults, **{k: _parse_value(owner, cls, k, raw[k]) for k in keys}}
 
 
 def _single_status(msg, cls: type, what: str):
@@ -275,12 +282,14 @@ def encode_angles_observation(obs: AnglesObservation):
     """``AnglesObservation`` -> ``diagnostic_msgs/DiagnosticArray`` (one status).
 
     ``hardware_id`` carries ``sensor_id``; keys ``schema_version, az_rad, el_rad, sigma_az_rad,
-    sigma_el_rad, site_lat_deg, site_lon_deg, site_height_m``.
+    sigma_el_rad, site_lat_deg, site_lon_deg, site_height_m, angles`` (version 2; a version-1
+    carrier without ``angles`` decodes as ``"azel"``).
     """
     what = "AnglesObservation"
     if not isinstance(obs, AnglesObservation):
         raise MessageError(f"{what}: cannot encode {type(obs).__name__}")
-    text = (f"az {math.degrees(obs.az_rad):.7f} deg, el {math.degrees(obs.el_rad):.7f} deg, "
+    a, b = ("az", "el") if obs.angles == "azel" else ("ra", "dec")
+    text = (f"{a} {math.degrees(obs.az_rad):.7f} deg, {b} {math.degrees(obs.el_rad):.7f} deg, "
             f"sigma {obs.sigma_az_rad / ARCSEC_RAD:.3g}/{obs.sigma_el_rad / ARCSEC_RAD:.3g} arcsec")
     status = _status(STATUS_PREFIX + what, text, obs.sensor_id, _items(obs, _OBS_KEYS))
     return _array_msg(obs.stamp, obs.frame_id, [status], what)

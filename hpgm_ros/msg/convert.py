@@ -29,11 +29,12 @@ def site_of(ob: AnglesObservation) -> Site:
 
 
 def measurement_from_observation(ob: AnglesObservation, epoch_unix_s: float) -> "AnglesMeasurement":  # noqa: F821
-    """Message -> the core measurement: ``t_s = stamp - epoch_unix_s``, z = [az, el] rad, the message's site."""
+    """Message -> the core measurement: ``t_s = stamp - epoch_unix_s``, z = the message's angle pair (rad;
+    ``kind`` = its ``angles``, "azel" or "radec"), the message's site."""
     from hpgm_ros.sensors.measurement import AnglesMeasurement
 
     return AnglesMeasurement(ob.stamp - epoch_unix_s, (ob.az_rad, ob.el_rad), (ob.sigma_az_rad, ob.sigma_el_rad),
-                             "azel", site_of(ob))
+                             ob.angles, site_of(ob))
 
 
 def observation_from_measurement(meas, epoch_unix_s: float, *, frame_id: str, sensor_id: str = "",
@@ -42,12 +43,11 @@ def observation_from_measurement(meas, epoch_unix_s: float, *, frame_id: str, se
     site = site if site is not None else meas.site
     if site is None:
         raise ValueError("the measurement names no site: pass site=")
-    if meas.kind != "azel":
-        raise ValueError(f"AnglesObservation carries az/el only, not {meas.kind!r}")
     return AnglesObservation(
         stamp=epoch_unix_s + float(meas.t_s), frame_id=frame_id, sensor_id=sensor_id,
-        az_rad=meas.az_rad, el_rad=meas.el_rad, sigma_az_rad=meas.sigma_az_rad, sigma_el_rad=meas.sigma_el_rad,
-        site_lat_deg=site.lat_deg, site_lon_deg=site.lon_deg, site_height_m=site.h_m)
+        az_rad=float(meas.z[0]), el_rad=float(meas.z[1]), sigma_az_rad=float(meas.sigma_rad[0]),
+        sigma_el_rad=float(meas.sigma_rad[1]), site_lat_deg=site.lat_deg, site_lon_deg=site.lon_deg,
+        site_height_m=site.h_m, angles=meas.kind)
 
 
 def message_stage(stage: str) -> str:

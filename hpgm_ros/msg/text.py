@@ -65,8 +65,12 @@ def format_summary(obj) -> str:
         body += _stamp_lines(obj)
         body += [
             f"sensor_id: {obj.sensor_id!r}",
-            f"az_rad: {obj.az_rad!r}  # {math.degrees(obj.az_rad):.7f} deg from North toward East",
-            f"el_rad: {obj.el_rad!r}  # {math.degrees(obj.el_rad):.7f} deg",
+            f"angles: {obj.angles!r}",
+            (f"az_rad: {obj.az_rad!r}  # {math.degrees(obj.az_rad):.7f} deg from North toward East"
+             if obj.angles == "azel" else
+             f"az_rad: {obj.az_rad!r}  # right ascension {math.degrees(obj.az_rad):.7f} deg (ICRF)"),
+            (f"el_rad: {obj.el_rad!r}  # {math.degrees(obj.el_rad):.7f} deg" if obj.angles == "azel" else
+             f"el_rad: {obj.el_rad!r}  # declination {math.degrees(obj.el_rad):.7f} deg (ICRF)"),
             f"sigma_az_rad: {obj.sigma_az_rad!r}  # {obj.sigma_az_rad / ARCSEC_RAD:.4g} arcsec",
             f"sigma_el_rad: {obj.sigma_el_rad!r}  # {obj.sigma_el_rad / ARCSEC_RAD:.4g} arcsec",
             f"site: {{lat_deg: {obj.site_lat_deg!r}, lon_deg: {obj.site_lon_deg!r}, height_m: {obj.site_height_m!r}}}",

@@ -251,9 +251,20 @@ class AnglesObservation:
     site_lat_deg, site_lon_deg, site_height_m : float
         Geodetic WGS-84 latitude (deg, [-90, 90]), longitude (deg, east positive, [-180, 360])
         and height above the ellipsoid (m) of the site.
+    angles : str
+        Which angle pair the two angle fields hold (schema version 2): ``"azel"`` (default;
+        topocentric azimuth/elevation in the site's ENU frame, refraction removed) or ``"radec"``
+        (astrometric right ascension in ``az_rad``, [0, 2 pi], and declination in ``el_rad``,
+        [-pi/2, pi/2], on ICRF/GCRS axes, light-time corrected; the sigmas are those of RA itself
+        and of Dec). ``header.frame_id`` still names the observing site's frame. Version-1
+        carriers (no ``angles`` key) decode as ``"azel"``.
     """
 
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
+    #: Schema versions the decoder reads (1: before ``angles``; it decodes as "azel").
+    _accepted_schema_versions: ClassVar[tuple[int, ...]] = (1, 2)
+    #: Keys a version-1 carrier lacks, with the value they decode to.
+    _version_1_defaults: ClassVar[dict] = {"angles": "azel"}
 
     stamp: float
     frame_id: str
@@ -265,12 +276,15 @@ class AnglesObservation:
     site_lat_deg: float
     site_lon_deg: float
     site_height_m: float
+    angles: str = "azel"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
         _set(self, "stamp", _stamp(o, self.stamp))
         _set(self, "frame_id", _str(o, "frame_id", self.frame_id))
         _set(self, "sensor_id", _str(o, "sensor_id", self.sensor_id, nonempty=False))
+        if self.angles not in ("azel", "radec"):
+            raise _err(o, "angles", f"{self.angles!r} is not an angle pair; choose 'azel' or 'radec'")
         az = _float(o, "az_rad", self.az_rad)
         if not 0.0 <= az <= 2.0 * math.pi:
             raise _err(o, "az_rad", f"{az!r} is outside [0, 2 pi] (radians from North toward East; "
