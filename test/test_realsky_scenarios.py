@@ -192,3 +192,24 @@ def test_experiment_realsky_records_the_models():
     assert r["crlb_model"]["angles"] == "radec" and r["failed_at_step"] is None
     assert len(r["steps"]) == 3 and all(len(s["crlb_std_enu"]) == 6 for s in r["steps"])
     assert r["epoch_utc"].startswith("2027-01-21T22:00:00")
+
+
+def test_characteristics_in_the_real_sky():
+    """rates in the iers model are the time derivative of the topocentric az/el (central
+    differences), and energy/jacobi are evaluated in the DE421 Moon's pulsating frame."""
+    from hpgm_ros.astro.frames import eci_to_synodic, synodic_to_eci
+    from hpgm_ros.sensors.measurements import angular_rates
+
+    iers = de421_frame_model(parse_epoch_utc(EPOCH))
+    x0 = pulsating_to_gcrs(nrho_9_2_south().state0_nd, iers.moon_state_gcrs(0.0))
+    dyn = EphemerisModel(epoch_jd_tdb(parse_epoch_utc(EPOCH)))
+    t = np.array([3600.0 - 1.0, 3600.0, 3600.0 + 1.0])
+    x = dyn.propagate_eci(x0[None], 0.0, t, rtol=1e-12, atol=1e-12).states_eci[:, 0]
+    z = TopocentricAzElModel(COLLEGE_STATION, iers).predict(x, t)
+    fd = (z[2] - z[0]) / 2.0
+    fd[0] = math.remainder(z[2, 0] - z[0, 0], 2 * math.pi) / 2.0
+    rates = angular_rates(x[1], t[1], COLLEGE_STATION, iers)
+    np.testing.assert_allclose(rates, fd, rtol=1e-5, atol=1e-12)
+    syn = eci_to_synodic(x0, 0.0, iers)
+    np.testing.assert_allclose(syn, nrho_9_2_south().state0_nd, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(synodic_to_eci(syn, 0.0, iers), x0, rtol=0, atol=1e-6)

@@ -344,8 +344,14 @@ def synodic_to_eci(states_nd: Any, t_s: Any, model: FrameModel) -> np.ndarray:
     ndarray, (6,) or (N, 6)
         ``[r_eci (km), v_eci (km/s)]``: ``r = L R (r_syn + mu e_x)``,
         ``v = V R (v_syn + e_z x (r_syn + mu e_x))``.
+
+    With another frame model (``iers``) the synodic frame is the instantaneous rotating,
+    pulsating frame of that model's Moon (:func:`hpgm_ros.astro.rotating_frame.pulsating_to_gcrs`).
     """
     x, t = _broadcast(_states(states_nd, name="states_nd"), _times(t_s))
+    if not isinstance(model, FrameModel):
+        from hpgm_ros.astro.rotating_frame import pulsating_to_gcrs
+        return pulsating_to_gcrs(x, model.moon_state_gcrs(t), model.constants.mu)
     c = model.constants
     rot = synodic_to_eci_rotation(t, model)
     r_e = x[..., :3] + np.array([c.mu, 0.0, 0.0])  # Earth-centred, rotating axes
@@ -359,8 +365,13 @@ def eci_to_synodic(states_eci: Any, t_s: Any, model: FrameModel) -> np.ndarray:
     Returns
     -------
     ndarray, (6,) or (N, 6)
+
+    With another frame model (``iers``): the instantaneous pulsating frame of its Moon.
     """
     x, t = _broadcast(_states(states_eci, name="states_eci"), _times(t_s))
+    if not isinstance(model, FrameModel):
+        from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating
+        return gcrs_to_pulsating(x, model.moon_state_gcrs(t), model.constants.mu)
     c = model.constants
     rot = synodic_to_eci_rotation(t, model)
     r_e = _apply_t(rot, x[..., :3]) / c.length_km

@@ -189,6 +189,16 @@ def frame_params() -> list[ParamSpec]:
                   read_only=True),
         ParamSpec("moon_plane_tilt_deg", 0.0, "Tilt of the synodic x-y plane to the equator, deg (0 = authors).",
                   0.0, 180.0, True),
+        ParamSpec("frames", "paper", "Frame model: paper (the paper's simulated sky) or iers (the real sky: IERS "
+                  "Earth orientation, DE421 Sun and Moon, GCRS; epoch_utc is then only the origin of t_s and a "
+                  "header stamp is the UTC instant).", read_only=True, choices=("paper", "iers")),
+        ParamSpec("dynamics", "cr3bp", "Dynamics: cr3bp (the paper's; with frames iers the CR3BP of the DE421 "
+                  "Moon at each propagation) or ephemeris (Earth, Moon, Sun point masses on DE421; frames iers).",
+                  read_only=True, choices=("cr3bp", "ephemeris")),
+        ParamSpec("angles", "azel", "Angle pair observed: azel (topocentric, refraction removed) or radec "
+                  "(astrometric, light-time corrected, ICRF; frames iers). Observations say their own pair "
+                  "(AnglesObservation.angles); this one is the simulator's output and the tracker's own sensor.",
+                  read_only=True, choices=("azel", "radec")),
     ]
 
 
@@ -203,9 +213,44 @@ def parse_epoch_utc(text: str) -> datetime:
     return when.astimezone(timezone.utc)
 
 
-def frame_model_from(params: dict) -> FrameModel:
-    return FrameModel(epoch_utc=parse_epoch_utc(params["epoch_utc"]),
-                      moon_plane_tilt_rad=math.radians(params["moon_plane_tilt_deg"]))
+def frame_model_from(params: dict):
+    """The frame model of the parameters: ``FrameModel`` (``frames: paper``, default) or the ``iers`` model
+    with the DE421 Sun and Moon (``frames: iers``; the tilt is then the real Moon's own)."""
+    when = parse_epoch_utc(params["epoch_utc"])
+    if params.get("frames", "paper") == "iers":
+        from hpgm_ros.scenarios.realsky import de421_frame_model
+        return de421_frame_model(when)
+    return FrameModel(epoch_utc=when, moon_plane_tilt_rad=math.radians(params["moon_plane_tilt_deg"]))
+
+
+def check_realsky_params(params: dict) -> None:
+    """ValueError for choices that need the real sky under ``frames: paper``."""
+    if params.get("frames", "paper") == "paper":
+        for name, paper_value in (("dynamics", "cr3bp"), ("angles", "azel")):
+            if params.get(name, paper_value) != paper_value:
+                raise ValueError(f"{name}: {params[name]!r} needs frames: iers (the paper frames are the CR3BP's "
+                                 "own and have no astrometric sky)")
+
+
+def sensor_and_dynamics_from(params: dict, site, model, sigma_rad: float | None = None):
+    """``(measurement model, dynamics model or None)`` of the parameters ``angles`` / ``dynamics``.
+
+    Paper frames: the paper's ``AzElModel`` and None (the filter's default CR3BP, bit-identical to
+    before). ``iers``: the scenario's own models (geometric topocentric az/el or astrometric RA/Dec,
+    :mod:`hpgm_ros.sensors.angles`) and ``ephemeris`` or the Moon-frame CR3BP.
+    """
+    from hpgm_ros.sensors.angles import TopocentricAzElModel, make_angles_model
+    from hpgm_ros.sensors.measurements import AzElModel
+
+    check_realsky_params(params)
+    kw = {} if sigma_rad is None else {"sigma_rad": sigma_rad}
+    if isinstance(model, FrameModel):
+        return AzElModel(site, model, **kw), None
+    from hpgm_ros.scenarios.realsky import realsky_dynamics_model
+    angles = params.get("angles", "azel")
+    sensor = (TopocentricAzElModel(site, model, **kw) if angles == "azel"
+              else make_angles_model(angles, site, model, **kw))
+    return sensor, realsky_dynamics_model(params.get("dynamics", "cr3bp"), model)
 
 
 def site_from(params: dict, prefix: str = "site_") -> Site:

@@ -6,7 +6,9 @@ have matched ``hpgm/observations``, the observations are published in epoch orde
 wall time ``start + (t_s - t_first) / time_scale``; every observation carries its own epoch in
 ``header.stamp`` (UTC of ``epoch_utc`` + ``t_s``). With ``publish_truth`` the true ECI state at
 that epoch is published on ``hpgm/truth`` just before the observation (``nav_msgs/Odometry``,
-m and m/s, frame ``eci``), for evaluation only.
+m and m/s, frame ``eci``), for evaluation only.  With ``frames: iers`` the scenario is the real sky
+at ``epoch_utc`` (truth with ``dynamics``, observations of the pair ``angles``, the carrier's
+``angles`` field says which; :mod:`hpgm_ros.scenarios.realsky`); the truth is then GCRS.
 
 Topics (relative; see :mod:`hpgm_ros.nodes.common` for QoS): ``hpgm/observations``
 (AnglesObservation carrier), ``hpgm/truth`` (Odometry), ``/diagnostics``.
@@ -34,6 +36,7 @@ from hpgm_ros.nodes.common import (
     diagnostic_status,
     encode_truth_odometry,
     epoch_unix_s,
+    check_realsky_params,
     frame_model_from,
     frame_params,
     run_node,
@@ -86,8 +89,15 @@ class TelescopeSimNode(Node):
         self.model = frame_model_from(p)
         self.site = site_from(p)
         self.frame_id = site_frame_id(p)
-        self.scenario = build_scenario(p["scenario"], seed=p["seed"], noise_arcsec=p["noise_arcsec"],
-                                       site=self.site, model=self.model)
+        check_realsky_params(p)
+        if p["frames"] == "iers":  # the real sky at epoch_utc (scenarios/realsky.py)
+            self.scenario = build_scenario(p["scenario"], seed=p["seed"], noise_arcsec=p["noise_arcsec"],
+                                           site=self.site, epoch_utc=self.model.epoch_utc, frames="iers",
+                                           dynamics=p["dynamics"], angles=p["angles"])
+            self.model = self.scenario.model
+        else:
+            self.scenario = build_scenario(p["scenario"], seed=p["seed"], noise_arcsec=p["noise_arcsec"],
+                                           site=self.site, model=self.model)
         obs = self.scenario.observations
         if p["max_observations"]:
             obs = obs[: p["max_observations"]]

@@ -34,7 +34,6 @@ from rclpy.node import Node
 from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig
 from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession, UpdateRecord
 from hpgm_ros.tracking.store import FileStore, MemoryStore
@@ -75,6 +74,7 @@ from hpgm_ros.nodes.common import (
     epoch_unix_s,
     frame_model_from,
     frame_params,
+    sensor_and_dynamics_from,
     observation_qos,
     run_node,
     site_frame_id,
@@ -207,7 +207,8 @@ class TrackerNode(Node):
         self.site = site_from(p)
         self.site_frame = site_frame_id(p)
         self.eci_frame = p["eci_frame_id"]
-        self.filter = Filter(self.config, AzElModel(self.site, self.model))
+        sensor, dynamics = sensor_and_dynamics_from(p, self.site, self.model)
+        self.filter = Filter(self.config, sensor, dynamics=dynamics)
         self._epoch_unix = epoch_unix_s(self.model)
         store = FileStore(p["state_file"], p["state_on_mismatch"]) if p["state_file"] else MemoryStore()
         self.session = TrackingSession(

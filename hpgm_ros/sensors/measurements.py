@@ -235,9 +235,14 @@ def angular_rates(states_eci: Any, t_s: Any, site: Site, model: FrameModel) -> n
     Both rates are undefined exactly at the zenith/nadir (E = N = 0) and come out inf/nan there.
     """
     x, t = _broadcast(_states(states_eci, name="states_eci"), _times(t_s))
-    fixed = eci_to_ecef(x, t, model)
+    if isinstance(model, FrameModel):
+        fixed = eci_to_ecef(x, t, model)
+        site_fixed = site_ecef_km(site, model.constants)
+    else:  # the iers model: ITRS (Earth-fixed velocity), WGS-84 site
+        fixed = model.gcrs_to_itrs(x, t)
+        site_fixed = model.site_itrs_km(site)
     rot = enu_matrix(site)
-    rel = (fixed[..., :3] - site_ecef_km(site, model.constants)) @ rot.T
+    rel = (fixed[..., :3] - site_fixed) @ rot.T
     vel = fixed[..., 3:] @ rot.T
     e, n, u = rel[..., 0], rel[..., 1], rel[..., 2]
     de, dn, du = vel[..., 0], vel[..., 1], vel[..., 2]
