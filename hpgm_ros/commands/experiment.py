@@ -18,6 +18,7 @@ import sys
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
 from hpgm_ros.filters.hpgm import METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
+from hpgm_ros.commands.scenario import add_realsky_arguments
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES
 
 
@@ -46,20 +47,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--margin", type=float, default=0.1,
                         help="relative widening of the characteristic bands (default 0.1)")
     parser.add_argument("--quiet", action="store_true", help="no table")
-    parser.add_argument("--epoch", default=None,
-                        help="UTC of t = 0, ISO 8601 (e.g. 2027-01-21T22:00:00Z); default the authors' epoch")
-    parser.add_argument("--frames", choices=("paper", "iers"), default="paper",
-                        help="paper (default: the paper's simulated sky) or iers (the real sky: IERS Earth "
-                             "orientation, DE421 Sun and Moon, night-only visibility)")
-    parser.add_argument("--dynamics", choices=("cr3bp", "ephemeris"), default="cr3bp",
-                        help="the FILTER's dynamics (and the CRLB's STMs): cr3bp (default) or ephemeris "
-                             "(needs --frames iers); the truth uses --truth-dynamics")
+    add_realsky_arguments(parser, epoch_example="2027-01-21T22:00:00Z",
+                          dynamics_help="the FILTER's dynamics (and the CRLB's STMs): cr3bp (default) or "
+                                        "ephemeris (needs --frames iers); the truth uses --truth-dynamics")
     parser.add_argument("--truth-dynamics", choices=("cr3bp", "ephemeris"), default=None,
                         help="the truth's dynamics; default = --dynamics (give e.g. --dynamics cr3bp "
                              "--truth-dynamics ephemeris to see the model error)")
-    parser.add_argument("--angles", choices=("azel", "radec"), default="azel",
-                        help="angle pair observed and filtered: azel (default, topocentric, refraction "
-                             "removed) or radec (astrometric, light-time corrected; needs --frames iers)")
     parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
                         help="instead of running: aggregate JSON files of earlier runs per method and print "
                              "the acceptance table (markdown); --json FILE writes the aggregate")

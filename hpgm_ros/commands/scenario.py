@@ -30,17 +30,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_realsky_arguments(parser)
 
 
-def add_realsky_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--epoch --frames --dynamics --angles`` (shared with the experiment command)."""
+def add_realsky_arguments(parser: argparse.ArgumentParser, *, dynamics_help: str | None = None,
+                          epoch_example: str = "2027-03-01T00:00:00Z") -> None:
+    """``--epoch --frames --dynamics --angles`` (shared with the experiment command, whose
+    ``--dynamics`` is the filter's: ``dynamics_help``)."""
     parser.add_argument("--epoch", default=None,
-                        help="UTC of t = 0, ISO 8601 (e.g. 2027-03-01T00:00:00Z); default the authors' "
+                        help=f"UTC of t = 0, ISO 8601 (e.g. {epoch_example}); default the authors' "
                              "2024-05-03T02:41:15Z")
     parser.add_argument("--frames", choices=("paper", "iers"), default="paper",
                         help="paper: the paper's simulated sky (default); iers: the real sky (IERS Earth "
                              "orientation, DE421 Sun and Moon, night-only visibility)")
     parser.add_argument("--dynamics", choices=("cr3bp", "ephemeris"), default="cr3bp",
-                        help="truth dynamics: cr3bp (default) or ephemeris (Earth, Moon, Sun on DE421; "
-                             "needs --frames iers)")
+                        help=dynamics_help or "truth dynamics: cr3bp (default) or ephemeris (Earth, Moon, Sun on "
+                                              "DE421; needs --frames iers)")
     parser.add_argument("--angles", choices=("azel", "radec"), default="azel",
                         help="angle pair the observations hold: azel (default) or radec (astrometric; "
                              "needs --frames iers)")

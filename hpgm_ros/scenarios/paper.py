@@ -396,6 +396,69 @@ def _last_exit_from_moon_cone_s(t_grid: np.ndarray, moon_angle_rad: np.ndarray, 
     return float(t_grid[min(inside[-1] + 1, t_grid.size - 1)])
 
 
+def _spans(name: str, state0, period_nd, mu: float, tu: float) -> tuple[float, float, dict]:
+    """``(truth span s, search end s, events)`` of a scenario (``events['t_l2_s']`` for l2, from the CR3BP)."""
+    events: dict[str, float] = {}
+    if name == "nrho":
+        # horizon = end of the first pass (found by _schedule); truth over one period for the closure
+        span_s = max(period_nd * tu, 3.0 * _DAY_S)
+        search_end_s = span_s
+    elif name == "l2":
+        span_s = 16.0 * _DAY_S + _TRUTH_MARGIN_S
+        sol = propagate_truth(state0, span_s / tu, mu=mu)
+        events["t_l2_s"] = _l2_passage_s(sol, span_s / tu, mu, tu)
+        search_end_s = events["t_l2_s"] + 12.0 * _DAY_S  # Example 2 horizon
+        if search_end_s > span_s:
+            raise RuntimeError("L2 passage later than expected; truth span too short")
+    else:
+        span_s = period_nd * tu + _TRUTH_MARGIN_S
+        search_end_s = period_nd * tu  # Example 3: one full orbit
+    return span_s, search_end_s, events
+
+
+def _schedule(name: str, truth_eci: Callable[[np.ndarray], np.ndarray], site: Site, model, cfg: VisibilityConfig,
+              search_end_s: float, events: dict, schedule: Schedule | None, seed: int):
+    """The observation times of a scenario whose truth is ``truth_eci(t (M,)) -> (M, 6)``.
+
+    Visibility under ``cfg``, the Example 2 blackout (l2), the first pass and horizon, then the
+    schedule's times drawn from the first child of ``SeedSequence(seed)``. Returns
+    ``(times (M,), first_pass, horizon_s, blackouts, noise SeedSequence)``; ``events`` gains
+    ``t_moon_cone_exit_s`` for l2. Shared by the paper and the real-sky builders.
+    """
+    def masks(t):
+        return visibility_masks(t, truth_eci(t), site, model, cfg)
+
+    def visible_fn(t) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if t.size == 0:
+            return np.zeros(0, dtype=bool)
+        return masks(t).visible
+
+    blackouts: tuple[tuple[float, float], ...] = ()
+    if name == "l2":
+        grid = np.arange(0.0, search_end_s, _GRID_STEP_S)
+        t_exit = _last_exit_from_moon_cone_s(grid, masks(grid).moon_angle_rad, L2_BLACKOUT_MOON_CONE_DEG)
+        events["t_moon_cone_exit_s"] = t_exit
+        if t_exit > L2_BLACKOUT_START_S:
+            blackouts = ((L2_BLACKOUT_START_S, t_exit),)
+    if schedule is None:
+        sched = _default_schedule(name, blackouts)
+    else:
+        sched = schedule
+        blackouts = tuple(getattr(schedule, "blackouts_s", ()))
+
+    passes = find_passes(visible_fn, 0.0, search_end_s, step_s=_GRID_STEP_S)
+    if passes.shape[0] == 0:
+        raise RuntimeError(f"scenario {name!r}: the target is never visible with {cfg}")
+    first_pass = (float(passes[0, 0]), float(passes[0, 1]))
+    horizon_s = first_pass[1] if name == "nrho" else search_end_s
+
+    ss_sched, ss_noise = np.random.SeedSequence(int(seed)).spawn(2)
+    times = sched.times(visible_fn, 0.0, horizon_s, np.random.default_rng(ss_sched))
+    times = np.sort(np.asarray(times, dtype=float))
+    return times, first_pass, horizon_s, blackouts, ss_noise
+
+
 def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
                    site: Site = COLLEGE_STATION, model: FrameModel | None = None,
                    visibility: VisibilityConfig | None = None,
@@ -473,58 +536,15 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
     tu = model.constants.time_s
 
     state0, period_nd = _orbit_for(name)
-    events: dict[str, float] = {}
-    if name == "nrho":
-        # horizon = end of the first pass (found below); truth over one period for the closure
-        span_s = max(period_nd * tu, 3.0 * _DAY_S)
-        search_end_s = span_s
-    elif name == "l2":
-        span_s = 16.0 * _DAY_S + _TRUTH_MARGIN_S
-        sol = propagate_truth(state0, span_s / tu, mu=mu)
-        events["t_l2_s"] = _l2_passage_s(sol, span_s / tu, mu, tu)
-        search_end_s = events["t_l2_s"] + 12.0 * _DAY_S  # Example 2 horizon
-        if search_end_s > span_s:
-            raise RuntimeError("L2 passage later than expected; truth span too short")
-    else:
-        span_s = period_nd * tu + _TRUTH_MARGIN_S
-        search_end_s = period_nd * tu  # Example 3: one full orbit
+    span_s, search_end_s, events = _spans(name, state0, period_nd, mu, tu)
     sol = propagate_truth(state0, span_s / tu, mu=mu)
 
     def truth_eci(t: np.ndarray) -> np.ndarray:
         return np.asarray(synodic_to_eci(np.asarray(sol(t / tu)).reshape(6, -1).T, t, model),
                           dtype=float).reshape(-1, 6)
 
-    def masks(t):
-        return visibility_masks(t, truth_eci(t), site, model, cfg)
-
-    def visible_fn(t) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        if t.size == 0:
-            return np.zeros(0, dtype=bool)
-        return masks(t).visible
-
-    blackouts: tuple[tuple[float, float], ...] = ()
-    if name == "l2":
-        grid = np.arange(0.0, search_end_s, _GRID_STEP_S)
-        t_exit = _last_exit_from_moon_cone_s(grid, masks(grid).moon_angle_rad, L2_BLACKOUT_MOON_CONE_DEG)
-        events["t_moon_cone_exit_s"] = t_exit
-        if t_exit > L2_BLACKOUT_START_S:
-            blackouts = ((L2_BLACKOUT_START_S, t_exit),)
-    if schedule is None:
-        sched = _default_schedule(name, blackouts)
-    else:
-        sched = schedule
-        blackouts = tuple(getattr(schedule, "blackouts_s", ()))
-
-    passes = find_passes(visible_fn, 0.0, search_end_s, step_s=_GRID_STEP_S)
-    if passes.shape[0] == 0:
-        raise RuntimeError(f"scenario {name!r}: the target is never visible with {cfg}")
-    first_pass = (float(passes[0, 0]), float(passes[0, 1]))
-    horizon_s = first_pass[1] if name == "nrho" else search_end_s
-
-    ss_sched, ss_noise = np.random.SeedSequence(int(seed)).spawn(2)
-    times = sched.times(visible_fn, 0.0, horizon_s, np.random.default_rng(ss_sched))
-    times = np.sort(np.asarray(times, dtype=float))
+    times, first_pass, horizon_s, blackouts, ss_noise = _schedule(
+        name, truth_eci, site, model, cfg, search_end_s, events, schedule, seed)
     obs = simulate_observations(times, truth_eci(times), site, model, np.random.default_rng(ss_noise),
                                 sigma_rad=noise_arcsec * ARCSEC_RAD) if times.size else ()
 

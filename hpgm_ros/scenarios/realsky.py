@@ -344,51 +344,13 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
     state0, period_nd = _paper._orbit_for(name)
     moon0 = np.asarray(model.moon_state_gcrs(0.0), dtype=float)
     x0 = pulsating_to_gcrs(state0, moon0, mu)
-    events: dict[str, float] = {}
-    if name == "nrho":
-        span_s = max(period_nd * tu, 3.0 * _DAY_S)
-        search_end_s = span_s
-    elif name == "l2":
-        span_s = 16.0 * _DAY_S + _paper._TRUTH_MARGIN_S
-        sol = _paper.propagate_truth(state0, span_s / tu, mu=mu)
-        events["t_l2_s"] = _paper._l2_passage_s(sol, span_s / tu, mu, tu)  # nominal (CR3BP) passage
-        search_end_s = events["t_l2_s"] + 12.0 * _DAY_S
-    else:
-        span_s = period_nd * tu + _paper._TRUTH_MARGIN_S
-        search_end_s = period_nd * tu
-
+    span_s, search_end_s, events = _paper._spans(name, state0, period_nd, mu, tu)  # t_l2_s: the CR3BP's
     truth_interp = _TruthSolution(truth_model, x0, span_s, moon0)
-
-    def masks(t):
-        return visibility_masks(t, truth_interp(t), site, model, cfg)
-
-    def visible_fn(t) -> np.ndarray:
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        if t.size == 0:
-            return np.zeros(0, dtype=bool)
-        return masks(t).visible
-
-    blackouts: tuple[tuple[float, float], ...] = ()
-    if name == "l2":
-        g = np.arange(0.0, search_end_s, _GRID_STEP_S)
-        t_exit = _paper._last_exit_from_moon_cone_s(g, masks(g).moon_angle_rad, _paper.L2_BLACKOUT_MOON_CONE_DEG)
-        events["t_moon_cone_exit_s"] = t_exit
-        if t_exit > _paper.L2_BLACKOUT_START_S:
-            blackouts = ((_paper.L2_BLACKOUT_START_S, t_exit),)
-    if schedule is None:
-        sched = _paper._default_schedule(name, blackouts)
-    else:
-        sched = schedule
-        blackouts = tuple(getattr(schedule, "blackouts_s", ()))
-
-    passes = find_passes(visible_fn, 0.0, search_end_s, step_s=_GRID_STEP_S)
-    if passes.shape[0] == 0:
-        raise RuntimeError(f"scenario {name!r} at {epoch.isoformat()}: the target is never visible with {cfg}")
-    first_pass = (float(passes[0, 0]), float(passes[0, 1]))
-    horizon_s = first_pass[1] if name == "nrho" else search_end_s
-
-    ss_sched, ss_noise = np.random.SeedSequence(int(seed)).spawn(2)
-    times = np.sort(np.asarray(sched.times(visible_fn, 0.0, horizon_s, np.random.default_rng(ss_sched)), float))
+    try:
+        times, first_pass, horizon_s, blackouts, ss_noise = _paper._schedule(
+            name, truth_interp, site, model, cfg, search_end_s, events, schedule, seed)
+    except RuntimeError as exc:
+        raise RuntimeError(f"{exc} (real sky at {epoch.isoformat()})") from None
     sigma = noise_arcsec * ARCSEC_RAD
     truth_obs = truth_interp(times) if times.size else np.empty((0, 6))
     azel_model = TopocentricAzElModel(site, model, sigma_rad=max(sigma, 1e-12))
