@@ -7,7 +7,7 @@ import contextlib
 import io
 import json
 import math
-from datetime import datetime, timezone
+from datetime import datetime
 
 import numpy as np
 import pytest

@@ -373,7 +373,8 @@ class UKFStage:
             raise RuntimeError("the UKF stage needs a previous estimate")
         mean, cov = state.mixture.moment_match()
         mean_p, cov_p, n_lost = ukf_predict(mean, cov, state.t_s, meas.t_s, ctx, self.params)
-        m_post, P_post, log_l, nu, Pzz = kalman_update_gaussian(mean_p, cov_p, meas, ctx.measurement_model(meas), UKF(self.params))
+        m_post, P_post, log_l, nu, Pzz = kalman_update_gaussian(mean_p, cov_p, meas, ctx.measurement_model(meas),
+                                                                 UKF(self.params))
         d2 = float(nu @ np.linalg.solve(Pzz, nu))
         refused = gate_refusal(state, meas.t_s, ctx, self.name, d2, n_lost)
         if refused is not None:

@@ -32,7 +32,7 @@ import signal
 import sys
 import threading
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import datetime
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -203,14 +203,13 @@ def frame_params() -> list[ParamSpec]:
 
 
 def parse_epoch_utc(text: str) -> datetime:
-    """ISO 8601 text -> aware UTC datetime (naive text is taken as UTC)."""
+    """ISO 8601 text -> aware UTC datetime (naive text is taken as UTC; ``Z`` accepted)."""
+    from hpgm_ros.scenarios.realsky import parse_epoch_utc as parse
+
     try:
-        when = datetime.fromisoformat(str(text).replace("Z", "+00:00"))
+        return parse(str(text))
     except ValueError:
         raise ValueError(f"epoch_utc {text!r} is not ISO 8601 (e.g. 2024-05-03T02:41:15+00:00)") from None
-    if when.tzinfo is None:
-        when = when.replace(tzinfo=timezone.utc)
-    return when.astimezone(timezone.utc)
 
 
 def frame_model_from(params: dict):
