@@ -28,6 +28,7 @@ reverse.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import threading
@@ -49,6 +50,7 @@ __all__ = [
     "ECI_FRAME_ID", "ParamSpec", "declare_parameters", "site_params", "frame_params", "diagnostic_status", "diagnostic_array",
     "encode_truth_odometry", "decode_truth_odometry", "epoch_unix_s", "parse_epoch_utc",
     "frame_model_from", "site_from", "site_frame_id", "steady_clock", "run_node", "level_name",
+    "graph_exposure", "log_graph_exposure", "SPIN_PERIOD_S",
 ]
 
 # ----------------------------------------------------------------------------------------- QoS
@@ -295,38 +297,108 @@ def decode_truth_odometry(msg) -> tuple[float, np.ndarray]:
     return stamp, mean
 
 
+# ----------------------------------------------------------------------------- graph exposure
+#: ``ROS_AUTOMATIC_DISCOVERY_RANGE`` values that keep discovery on this host.
+LOCAL_DISCOVERY_RANGES = ("LOCALHOST", "OFF")
+
+
+def graph_exposure(env: dict | None = None, domain_id: int | None = None) -> tuple[str, str | None]:
+    """(one INFO line, WARN text or None) about who can reach this node's ROS graph.
+
+    The environment decides (ROS's convention): ``ROS_AUTOMATIC_DISCOVERY_RANGE`` (Kilted's
+    default, unset, is SUBNET), the deprecated ``ROS_LOCALHOST_ONLY=1`` (LOCALHOST when the range
+    is unset), ``ROS_STATIC_PEERS`` (peers on other hosts even with LOCALHOST) and
+    ``ROS_SECURITY_ENABLE`` (SROS2: DDS authentication, access control, encryption). The warning
+    is returned when the graph is reachable from beyond this host and DDS security is off: then
+    any process on the network can publish observations or set the parameters.
+    """
+    env = dict(os.environ if env is None else env)
+    rng = env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "").strip().upper()
+    localhost_only = env.get("ROS_LOCALHOST_ONLY", "").strip() == "1"
+    peers = env.get("ROS_STATIC_PEERS", "").strip()
+    secure = env.get("ROS_SECURITY_ENABLE", "").strip().lower() == "true"
+    if rng:
+        effective = rng
+    else:
+        effective = "LOCALHOST (ROS_LOCALHOST_ONLY=1)" if localhost_only else "SUBNET (default)"
+    domain = env.get("ROS_DOMAIN_ID", "0") if domain_id is None else str(domain_id)
+    local = (rng in LOCAL_DISCOVERY_RANGES or (not rng and localhost_only)) and not peers
+    info = (f"ROS graph: domain {domain}, discovery range {effective}"
+            + (f", static peers {peers}" if peers else "")
+            + f", DDS security {'on (' + env.get('ROS_SECURITY_STRATEGY', 'Permissive') + ')' if secure else 'off'}")
+    warn = None
+    if not local and not secure:
+        warn = (f"the ROS graph (domain {domain}, discovery {effective}{', static peers ' + peers if peers else ''}) "
+                "is reachable from other hosts without DDS security: anyone on the network can publish "
+                "observations and set parameters. Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, or run under "
+                "SROS2 (ROS_SECURITY_ENABLE=true; README, 'Running under SROS2').")
+    return info, warn
+
+
+def log_graph_exposure(node) -> None:
+    """Log :func:`graph_exposure` for ``node`` (INFO, plus a WARN when the graph is open)."""
+    try:
+        domain = node.context.get_domain_id()
+    except Exception:  # pragma: no cover - older rclpy
+        domain = None
+    info, warn = graph_exposure(domain_id=domain)
+    node.get_logger().info(info)
+    if warn:
+        node.get_logger().warning(warn)
+
+
 # ---------------------------------------------------------------------------------------- main
+#: Longest the main loop blocks in one ``spin_once``, s: how late it notices a SIGTERM/SIGINT flag.
+SPIN_PERIOD_S = 0.1
+
+
 def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> int:
     """``rclpy.init(args=argv)``, build the node, spin until Ctrl-C / SIGTERM, clean up.
 
     ``argv`` is the full argument vector (``sys.argv`` when None), so ``--ros-args -p ...``,
     ``--params-file``, remaps (``-r __ns:=/target_7``) and ``--log-level`` all work. Returns the
     exit code: 0 after Ctrl-C or SIGTERM, 1 when the node failed to start (bad parameters).
+
+    Shutdown (issue 15, item 2): the SIGINT/SIGTERM handler only sets a flag. It runs in the main
+    thread between two bytecodes, possibly inside a subscription callback that holds a lock (the
+    tracker's journal append), so it must neither block nor take a lock; rclpy's own handlers
+    (which shut the context down from the signal) are not installed. The main loop spins in
+    steps of :data:`SPIN_PERIOD_S`, sees the flag, and then, in order: ``node.close()`` (the
+    tracker stops its worker), ``destroy_node()``, ``rclpy.try_shutdown()``. A second signal
+    during that ends the process at once (exit 128 + signal number; the journal is crash-safe).
     """
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     args = list(sys.argv if argv is None else argv)
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def _on_signal(signum, _frame):
+        if stop.is_set():  # the operator insists: no second clean-up
+            os._exit(128 + signum)
+        stop.set()
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[sig] = signal.signal(sig, _on_signal)
+        except ValueError:  # not the main thread: the caller handles signals
+            pass
     node = None
-    done = threading.Event()
-
-    def _term(_signum, _frame):  # SIGTERM (process managers, the tests): shut down like Ctrl-C
-        done.set()
-        rclpy.try_shutdown()
-
-    try:
-        signal.signal(signal.SIGTERM, _term)
-    except ValueError:  # not the main thread
-        pass
-    code = 0
+    executor = None
     try:
         try:
             node = factory()
         except Exception as exc:  # bad parameters etc.: one clear line, exit 1
             print(f"{args[0] if args else 'hpgm_ros'}: {type(exc).__name__}: {exc}", file=sys.stderr)
             return 1
-        rclpy.spin(node)
+        log_graph_exposure(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -334,6 +406,11 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> 
             close = getattr(node, "close", None)
             if close is not None:
                 close()
+            if executor is not None:
+                executor.remove_node(node)
+                executor.shutdown(timeout_sec=1.0)
             node.destroy_node()
         rclpy.try_shutdown()
-    return code
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

@@ -227,6 +227,10 @@ PERSISTENCE_PARAMETERS = [
 PARAMETERS.extend(PERSISTENCE_PARAMETERS)
 #: Processed observation ids remembered (and saved) to recognise duplicates.
 RECENT_IDS = 4096
+#: Longest wait of the worker thread before it looks at its stop event again, s.
+_POLL_S = 0.25
+#: Longest close() waits for a running update, s (SIGTERM must end the process within 5 s).
+CLOSE_JOIN_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -329,7 +333,7 @@ class TrackerNode(Node):
         self.last_reject = ""
         self._last_update_wall: float | None = None
         self._busy = False
-        self._stop = False
+        self._stop_event = threading.Event()  # set by close(); the worker polls it
         self._init_validation()
         self._init_persistence()
 
@@ -461,9 +465,9 @@ class TrackerNode(Node):
                         wait = self._queue[0][2] + self.params["reorder_delay_s"] - time.monotonic()
                         if wait <= 0:
                             break
-                        self._lock.wait(wait)
+                        self._lock.wait(min(wait, _POLL_S))
                     else:
-                        self._lock.wait(0.5)
+                        self._lock.wait(_POLL_S)
                 if self._stop:
                     return
                 t_s, _, _, stamp, meas = heapq.heappop(self._queue)
@@ -471,7 +475,7 @@ class TrackerNode(Node):
             try:
                 self._process(t_s, stamp, meas)
             except Exception as exc:  # keep the worker alive; report and count
-                if not self.context.ok():  # shutting down (Ctrl-C during an update): nothing to report
+                if self._stop or not self.context.ok():  # shutting down during an update: nothing to report
                     return
                 with self._lock:
                     self.n_failed += 1
@@ -526,7 +530,7 @@ class TrackerNode(Node):
                 left = deadline - time.monotonic()
                 if left <= 0 or (not self._truth and self.count_publishers(self.sub_truth.topic_name) == 0):
                     break  # waited long enough, or nobody publishes a truth
-                self._lock.wait(left)
+                self._lock.wait(min(left, _POLL_S))
             return self._truth.get(key)
 
     def _publish_estimate(self, st: FilterState, stage: str, index: int, stamp: float, entropy: float):
@@ -837,7 +841,7 @@ class TrackerNode(Node):
         An update interrupted by shutdown is not marked: its observation stays journaled.
         """
         obs_id = observation_id(stamp, meas.z, meas.sigma_rad)
-        if self.context.ok() or obs_id in self._recent_ids:
+        if (not self._stop and self.context.ok()) or obs_id in self._recent_ids:
             self._remember(obs_id)
 
     def _commit(self, st: FilterState, info: StepInfo, stamp: float, meas: AnglesMeasurement) -> None:
@@ -1062,19 +1066,32 @@ class TrackerNode(Node):
             "last_gate_d2": d2, "last_loss": c.last_loss})
 
     # ---------------------------------------------------------------------- shutdown
+    @property
+    def _stop(self) -> bool:
+        return self._stop_event.is_set()
+
     def close(self) -> None:
-        """Stop the worker thread (waits for a running update to finish)."""
+        """Stop the worker thread; idempotent and lock-free (issue 15, item 2).
+
+        Sets the worker's stop event (the worker's waits last at most ``_POLL_S``), waits up to
+        ``CLOSE_JOIN_S`` for a running update to end, then closes the journal and the state lock.
+        An update still running after that is abandoned (daemon thread): its observation stays
+        journaled and is replayed at the next start, like after a crash.
+        """
         if not hasattr(self, "_worker"):  # the constructor failed before starting it
             return
-        with self._lock:
-            self._stop = True
-            self._lock.notify_all()
-        if self._worker.is_alive():
-            self._worker.join(timeout=120.0)
+        self._stop_event.set()
+        if self._lock.acquire(blocking=False):  # wake an idle worker now; a busy one sees the event
+            try:
+                self._lock.notify_all()
+            finally:
+                self._lock.release()
+        if self._worker.is_alive() and self._worker is not threading.current_thread():
+            self._worker.join(timeout=CLOSE_JOIN_S)
         self.journal.close()
-        if getattr(self, "_state_lock", None) is not None:
-            self._state_lock.close()  # releases the flock
-            self._state_lock = None
+        lock, self._state_lock = getattr(self, "_state_lock", None), None
+        if lock is not None:
+            lock.close()  # releases the flock
 
     def destroy_node(self):
         self.close()

@@ -544,11 +544,18 @@ class ObservationJournal:
                 self._rewrite_locked()
             return n
 
-    def close(self) -> None:
-        with self._lock:
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Close the file; idempotent. Waits at most ``timeout_s`` for an append or rewrite in
+        another thread (then leaves the file to the process exit: each write is complete or torn,
+        and :meth:`load` drops a torn last line)."""
+        if not self._lock.acquire(timeout=timeout_s):
+            return
+        try:
             if self._fh is not None:
                 self._fh.close()
                 self._fh = None
+        finally:
+            self._lock.release()
 
     def _rewrite_locked(self) -> None:
         if self.path is None:
