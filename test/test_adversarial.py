@@ -152,3 +152,128 @@ def test_sigterm_exits_0_within_5_s_at_any_moment(feeder, ros_domain_id, tmp_pat
     assert "Traceback" not in log, log[-3000:]
     if moment != "idle":
         _journal_intact(state)
+
+
+# ------------------------------------------------------------------- item 3: loud journal failures
+def _entry(k: int) -> P.JournalEntry:
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+
+    return P.JournalEntry.of(100.0 * k, 1.7e9 + 100.0 * k,
+                             AnglesMeasurement(100.0 * k, np.array([0.1 * k, 0.2]), np.array([1e-5, 1e-5])))
+
+
+def _enospc(*_a, **_k):
+    raise OSError(28, "No space left on device")
+
+
+def _on_disk(path) -> list[str]:
+    return [e.obs_id for e in P.ObservationJournal(path, "fp").load()]
+
+
+def test_a_failed_journal_rewrite_does_not_end_journaling(tmp_path, monkeypatch):
+    """The review's case: one ENOSPC in the rewrite, then appends that returned True and stored nothing."""
+    path = str(tmp_path / "j")
+    j = P.ObservationJournal(path, "fp")
+    j.load()
+    j.open()
+    assert j.append(_entry(1)) and j.append(_entry(2))
+    with monkeypatch.context() as m:
+        m.setattr(P, "atomic_write", _enospc)
+        with pytest.raises(OSError):
+            j.remove([_entry(1).obs_id])
+    stored = []
+    for k in (3, 4, 5):
+        if j.append(_entry(k)):  # True must mean "on disk"
+            stored.append(_entry(k).obs_id)
+    assert stored and set(stored) <= set(_on_disk(path)), (stored, _on_disk(path))
+    assert j.n_write_failures == 1
+    # the next removal rewrites the stale file (entry 1 leaves it)
+    assert j.remove([_entry(2).obs_id]) == 1
+    assert _on_disk(path) == stored
+    j.close()
+
+
+def test_a_failed_append_raises_and_leaves_no_partial_line(tmp_path, monkeypatch):
+    path = str(tmp_path / "j")
+    j = P.ObservationJournal(path, "fp")
+    j.load()
+    j.open()
+    assert j.append(_entry(1))
+    with monkeypatch.context() as m:  # written, but the fsync fails (EIO/ENOSPC on a full disk)
+        m.setattr(P.os, "fsync", _enospc)
+        with pytest.raises(P.JournalWriteError):
+            j.append(_entry(2))
+    assert _entry(2).obs_id not in j and len(j) == 1
+    assert j.append(_entry(3))
+    back = P.ObservationJournal(path, "fp")
+    assert [e.obs_id for e in back.load()] == [_entry(1).obs_id, _entry(3).obs_id]
+    assert not back.torn_tail and back.n_bad_lines == 0
+    j.close()
+    with pytest.raises(P.JournalWriteError):  # a closed journal whose file cannot be rewritten: loud too
+        with monkeypatch.context() as m:
+            m.setattr(P, "atomic_write", _enospc)
+            j.append(_entry(4))
+
+
+def _tracker(ros_context, namespace, **params):
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.nodes.tracker import TrackerNode
+
+    base = {"particles": 1000, "chains": 50, "seed": 3}
+    base.update(params)
+    return TrackerNode(context=ros_context, namespace=namespace,
+                       parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
+
+
+def _observation_msgs(n: int = 3):
+    from hpgm_ros.msg import encode_angles_observation
+    from hpgm_ros.msg.convert import observation_from_measurement
+    from hpgm_ros.nodes.common import epoch_unix_s
+    from hpgm_ros.scenarios.paper import build_scenario
+
+    sc = build_scenario("nrho", seed=1)
+    e = epoch_unix_s(sc.model)
+    return [encode_angles_observation(observation_from_measurement(o, e, frame_id="college_station_enu",
+                                                                   sensor_id="adv")) for o in sc.observations[:n]]
+
+
+class _FullDisk:
+    """A journal file handle whose writes fail with ENOSPC (what a full disk does)."""
+
+    def __init__(self, fh):
+        self.fh = fh
+
+    def write(self, _data):
+        raise OSError(28, "No space left on device")
+
+    def __getattr__(self, name):
+        return getattr(self.fh, name)
+
+
+def test_tracker_refuses_an_observation_it_cannot_journal(ros_context, tmp_path, monkeypatch):
+    from hpgm_ros.nodes.common import level_name
+
+    state = tmp_path / "t.state"
+    node = _tracker(ros_context, "/adv_journal", state_file=str(state), reorder_delay_s=3600.0)
+    try:
+        msgs = _observation_msgs(3)
+        real = node.journal._fh
+        node.journal._fh = _FullDisk(real)
+        monkeypatch.setattr(P, "atomic_write", _enospc)  # nor can it be rewritten
+        node._on_observation(msgs[0])
+        name = node.get_fully_qualified_name()
+        assert node.rejected["journal"] == 1 and node.n_rejected == 1
+        assert node.queue_depth == 0  # not accepted: never "accepted but not stored"
+        assert level_name(node._persistence_status(name).level) == "ERROR"
+        values = {kv.key: kv.value for kv in node._persistence_status(name).values}
+        assert values["journal_failures"] == "1"
+        # the disk has room again: the next observation is journaled and accepted
+        node.journal._fh = real
+        monkeypatch.undo()
+        node._on_observation(msgs[1])
+        assert node.queue_depth == 1 and node.rejected["journal"] == 1
+        assert [e.t_s for e in P.ObservationJournal(str(state) + ".journal", node.fingerprint).load()] == \
+            [node.journal.entries()[0].t_s]
+    finally:
+        node.destroy_node()

@@ -815,13 +815,12 @@ class TrackerNode(Node):
                 return False
             try:
                 fresh = self.journal.append(entry)
-            except OSError as exc:  # disk full, ...: still use it, but it is not crash-safe
+            except OSError as exc:  # disk full, ...: refused, never "accepted but not stored" (issue 15)
                 with self._lock:
                     self.n_journal_failed += 1
-                self.persist_error = f"journal write failed: {exc}"
-                self.get_logger().error(f"journal write failed ({exc}): observation at t = {t_s:.3f} s queued "
-                                        "in memory only (lost if the process dies before its update)")
-                return True
+                    self.persist_error = f"journal write failed: {exc}"
+                self._reject(f"t = {t_s:.3f} s: journal write failed ({exc}); not accepted", "journal")
+                return False
         if not fresh:
             self._duplicate(f"already queued (epoch t = {t_s:.3f} s)")
         return fresh
@@ -873,6 +872,7 @@ class TrackerNode(Node):
             with self._accept_lock:
                 self.journal.remove(done)
         except OSError as exc:
+            self.n_journal_failed += 1
             self.persist_error = f"journal rewrite failed: {exc}"
             self.get_logger().error(f"rewriting {self.journal.path} failed ({exc}); entries kept")
             with self._lock:

@@ -32,6 +32,9 @@ reason                    refused when
                           stamp; a real long gap re-initialises after ``custody_loss_streak``)
 ``gated``                 the innovation gate refused it (another object, an outlier)
 ``numerical``             the update hit a numerical fault; the estimate was kept
+``journal``               with ``state_file``: its journal line could not be written (disk full,
+                          I/O error), so the observation is not accepted (it would not survive a
+                          restart); ``tracker: persistence`` is ERROR
 ========================  ==========================================================================
 
 Duplicates are not refusals but ignored copies, counted apart (``duplicates``): an exact copy of
@@ -55,7 +58,7 @@ __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bound
            "check_bounds_frames"]
 
 OBSERVATION_REASONS = ("nonfinite", "elevation", "azimuth", "sigma", "frame", "site", "epoch", "contract", "old",
-                       "gap", "gated", "numerical")
+                       "gap", "gated", "numerical", "journal")
 BOUNDS_REASONS = ("order", "quantity", "units", "frame", "missing", "inconsistent", "contract")
 
 #: Characteristic quantities expressed in the site's frame (their bounds are only valid there).

@@ -52,7 +52,7 @@ from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = [
-    "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError",
+    "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError", "JournalWriteError",
     "Snapshot", "JournalEntry", "ObservationJournal", "config_fingerprint", "observation_id",
     "encode_snapshot", "decode_snapshot", "save_snapshot", "load_snapshot", "load_latest",
     "rng_from_state", "atomic_write", "quarantine", "remove_stale_temporaries", "describe_epoch", "acquire_lock", "TMP_MARK",
@@ -78,6 +78,11 @@ class CorruptStateError(PersistenceError):
 
 class ConfigMismatchError(PersistenceError):
     """The file was written with another filter/site/frame configuration."""
+
+
+class JournalWriteError(OSError):
+    """An entry could not be made durable (disk full, I/O error, journal file unusable): it is
+    not in the journal, and the caller must not accept the observation."""
 
 
 # --------------------------------------------------------------------------------- identities
@@ -453,8 +458,10 @@ class ObservationJournal:
         self._lock = threading.Lock()
         self._entries: dict[str, JournalEntry] = {}
         self._fh = None
+        self._stale = False  # the file holds entries already removed (a rewrite failed): rewrite again
         self.n_bad_lines = 0
         self.torn_tail = False
+        self.n_write_failures = 0  # appends and rewrites that raised
 
     # ---- start-up
     def load(self) -> list[JournalEntry]:
@@ -522,16 +529,50 @@ class ObservationJournal:
             return list(self._entries.values())
 
     def append(self, entry: JournalEntry) -> bool:
-        """Record ``entry`` durably (write, flush, fsync). False (nothing written) if its id is already held."""
+        """Record ``entry`` durably (write, flush, fsync). False (nothing written) if its id is already held.
+
+        True means the line is on disk. A write that fails raises :class:`JournalWriteError` and
+        leaves neither the entry nor a partial line (the file is cut back to its previous length;
+        if even that fails the file is closed and the next append first rewrites it whole from
+        memory). A journal with a file that is not open (never opened, or closed) raises too:
+        never "accepted but not stored".
+        """
         with self._lock:
             if entry.obs_id in self._entries:
                 return False
-            if self._fh is not None:
-                self._fh.write(_line(entry.to_json()))
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
+            if self.path is not None:
+                try:
+                    if self._fh is None:  # a failed write or rewrite closed it: start over from memory
+                        self._rewrite_locked()
+                    fh = self._fh
+                    start = fh.tell()
+                    try:
+                        fh.write(_line(entry.to_json()))
+                        fh.flush()
+                        os.fsync(fh.fileno())
+                    except BaseException:
+                        self._cut_back_locked(start)
+                        raise
+                except OSError as exc:
+                    self.n_write_failures += 1
+                    raise JournalWriteError(exc.errno, f"journal {self.path}: entry {entry.obs_id} not "
+                                                       f"stored ({exc.strerror or exc})") from exc
             self._entries[entry.obs_id] = entry
             return True
+
+    def _cut_back_locked(self, length: int) -> None:
+        """After a failed append: remove the partial line (or close the file if that fails too)."""
+        try:
+            self._fh.truncate(length)
+            self._fh.seek(length)
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        except (OSError, ValueError):
+            try:
+                self._fh.close()
+            except OSError:
+                pass
+            self._fh = None
 
     def remove(self, ids: Iterable[str]) -> int:
         """Forget ``ids`` and rewrite the file atomically (only if something changed); returns how many."""
@@ -540,7 +581,7 @@ class ObservationJournal:
             for i in ids:
                 if self._entries.pop(i, None) is not None:
                     n += 1
-            if n:
+            if n or self._stale:
                 self._rewrite_locked()
             return n
 
@@ -558,16 +599,31 @@ class ObservationJournal:
             self._lock.release()
 
     def _rewrite_locked(self) -> None:
+        """Atomically replace the file with the entries in memory and reopen it for appending.
+
+        The old file handle is closed only once the new file is in place: if the write fails
+        (ENOSPC) the old, intact file stays open and appends go on into it (it still holds the
+        removed entries: ``_stale``, rewritten at the next :meth:`remove`); the OSError is raised.
+        """
         if self.path is None:
             return
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
         data = _line({"journal": "hpgm_ros observations", "version": JOURNAL_VERSION,
                       "fingerprint": self.fingerprint})
         data += b"".join(_line(e.to_json()) for e in self._entries.values())
-        atomic_write(self.path, data)
-        self._fh = open(self.path, "ab")
+        try:
+            atomic_write(self.path, data)
+            fh = open(self.path, "ab")
+        except OSError:
+            self.n_write_failures += 1
+            self._stale = True
+            raise
+        if self._fh is not None:
+            try:
+                self._fh.close()
+            except OSError:
+                pass
+        self._fh = fh
+        self._stale = False
 
 
 def describe_epoch(t_s: float | None, epoch_unix_s: float) -> str:
