@@ -277,3 +277,108 @@ def test_tracker_refuses_an_observation_it_cannot_journal(ros_context, tmp_path,
             [node.journal.entries()[0].t_s]
     finally:
         node.destroy_node()
+
+
+# --------------------------------------------------------------------- item 6: state-file paths
+def test_an_unrelated_file_given_as_state_file_is_refused_not_renamed(ros_context, tmp_path):
+    state = tmp_path / "thesis.tex"
+    state.write_bytes(b"\\documentclass{article} % years of work\n")
+    with pytest.raises(P.ForeignFileError, match="snapshot magic"):
+        _tracker(ros_context, "/adv_foreign", state_file=str(state))
+    assert state.read_bytes().startswith(b"\\documentclass") and sorted(os.listdir(tmp_path)) == ["thesis.tex"]
+    # with the flag it is moved aside (kept), and the tracker starts fresh
+    node = _tracker(ros_context, "/adv_foreign", state_file=str(state), state_replace_foreign=True)
+    try:
+        assert node.resumed_from is None
+        kept = [n for n in os.listdir(tmp_path) if n.startswith("thesis.tex.foreign-")]
+        assert len(kept) == 1 and (tmp_path / kept[0]).read_bytes().startswith(b"\\documentclass")
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize("kind", ["directory", "symlink_state", "symlink_lock", "hardlink_lock"])
+def test_a_state_path_that_is_not_a_regular_file_of_ours_is_refused(ros_context, tmp_path, kind):
+    state = tmp_path / "run" / "s.state"
+    state.parent.mkdir()
+    victim = tmp_path / "victim"
+    victim.write_bytes(b"precious")
+    if kind == "directory":
+        state.mkdir()
+    elif kind == "symlink_state":
+        state.symlink_to(victim)
+    elif kind == "symlink_lock":  # the review: a symlinked lock truncated its target
+        (state.parent / "s.state.lock").symlink_to(victim)
+    else:
+        os.link(victim, state.parent / "s.state.lock")
+    with pytest.raises(P.ForeignFileError, match="symbolic link|directory|hard link"):
+        _tracker(ros_context, "/adv_paths", state_file=str(state))
+    assert victim.read_bytes() == b"precious"
+
+
+def test_a_planted_temporary_symlink_is_never_written_through(tmp_path):
+    """The review: a symlink at ``<state>.tmp-hpgm.<pid>`` let the snapshot overwrite its target."""
+    victim = tmp_path / "victim"
+    victim.write_bytes(b"precious")
+    path = tmp_path / "s.state"
+    planted = tmp_path / f"s.state.{P.TMP_MARK}.{os.getpid()}"
+    planted.symlink_to(victim)
+    P.atomic_write(str(path), b"new content")
+    assert path.read_bytes() == b"new content" and victim.read_bytes() == b"precious"
+    assert not path.is_symlink()
+    # a symlink at the target itself is replaced (the directory entry), its target untouched
+    os.unlink(path)
+    path.symlink_to(victim)
+    P.atomic_write(str(path), b"newer")
+    assert not path.is_symlink() and path.read_bytes() == b"newer" and victim.read_bytes() == b"precious"
+    assert P.remove_stale_temporaries(str(path)) == [planted.name] and victim.read_bytes() == b"precious"
+    with pytest.raises(P.ForeignFileError, match="symbolic link"):
+        lock = tmp_path / "l.lock"
+        lock.symlink_to(victim)
+        P.acquire_lock(str(lock))
+    assert victim.read_bytes() == b"precious"
+
+
+def test_a_fifo_as_state_file_is_refused_at_once(ros_domain_id, tmp_path):
+    """The review: a FIFO as ``state_file`` blocked start-up for over 600 s and ignored SIGTERM."""
+    fifo = tmp_path / "s.state"
+    os.mkfifo(fifo)
+    t0 = time.monotonic()
+    try:
+        out = subprocess.run([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-r", "__ns:=/adv_fifo",
+                              "-p", f"state_file:={fifo}"], env=_proc_env(ros_domain_id), cwd=REPO,
+                             capture_output=True, text=True, timeout=30)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the tracker blocked on the FIFO for 30 s")
+    took = time.monotonic() - t0
+    print(f"\nFIFO state_file: exit {out.returncode} after {took:.1f} s")
+    assert out.returncode == 1 and "is a FIFO, not a regular file" in out.stderr, out.stderr[-2000:]
+    assert "state_replace_foreign" in out.stderr
+    assert fifo.is_fifo()  # untouched
+
+
+def test_a_fifo_is_moved_aside_with_the_flag(ros_context, tmp_path):
+    import threading
+
+    fifo = tmp_path / "s.state"
+    os.mkfifo(fifo)
+    done = threading.Event()
+
+    def unblock():  # should a regression open the FIFO for reading, give it a writer: fail, never hang
+        while not done.wait(0.05):
+            try:
+                os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:  # ENXIO: no reader (as it should be); ENOENT: moved aside
+                continue
+
+    guard = threading.Thread(target=unblock, daemon=True)
+    guard.start()
+    try:
+        node = _tracker(ros_context, "/adv_fifo2", state_file=str(fifo), state_replace_foreign=True)
+    finally:
+        done.set()
+    try:
+        assert node.resumed_from is None
+        kept = [n for n in os.listdir(tmp_path) if n.startswith("s.state.foreign-")]
+        assert len(kept) == 1 and (tmp_path / kept[0]).is_fifo()
+    finally:
+        node.destroy_node()

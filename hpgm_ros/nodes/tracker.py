@@ -70,6 +70,7 @@ from hpgm_ros.tracking.persistence import (
     config_fingerprint,
     acquire_lock,
     atomic_write,
+    check_state_paths,
     describe_epoch,
     load_latest,
     observation_id,
@@ -223,6 +224,9 @@ PERSISTENCE_PARAMETERS = [
               "(journal: state_file + '.journal'); empty = no persistence.", read_only=True),
     ParamSpec("state_on_mismatch", "refuse", "A state_file written by another configuration: refuse to start, or "
               "move it aside and start fresh.", read_only=True, choices=("refuse", "fresh")),
+    ParamSpec("state_replace_foreign", False, "A state_file (or .prev/.journal/.bounds/.lock) that is not ours (a FIFO, "
+              "directory, device, link, or a file without the snapshot magic): false = refuse to start; true = move it "
+              "aside as <name>.foreign-<time> and start fresh.", read_only=True),
 ]
 PARAMETERS.extend(PERSISTENCE_PARAMETERS)
 #: Processed observation ids remembered (and saved) to recognise duplicates.
@@ -682,7 +686,8 @@ class TrackerNode(Node):
         self.journal = ObservationJournal(journal_path, self.fingerprint)
         if self.state_file is None:
             return
-        os.makedirs(os.path.dirname(self.state_file), exist_ok=True)
+        for note in check_state_paths(self.state_file, p["state_replace_foreign"]):  # issue 15, item 6
+            log.warning(note)
         self._state_lock = acquire_lock(self.state_file + ".lock")  # one tracker per state_file
         try:
             for name in remove_stale_temporaries(self.state_file):

@@ -33,11 +33,14 @@ leaves either the old or the new file, complete.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
 import os
+import stat
 import struct
+import tempfile
 import threading
 import time
 import zlib
@@ -53,7 +56,7 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = [
     "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError", "JournalWriteError",
-    "Snapshot", "JournalEntry", "ObservationJournal", "config_fingerprint", "observation_id",
+    "ForeignFileError", "Snapshot", "JournalEntry", "check_state_paths", "open_regular", "ObservationJournal", "config_fingerprint", "observation_id",
     "encode_snapshot", "decode_snapshot", "save_snapshot", "load_snapshot", "load_latest",
     "rng_from_state", "atomic_write", "quarantine", "remove_stale_temporaries", "describe_epoch", "acquire_lock", "TMP_MARK",
 ]
@@ -78,6 +81,11 @@ class CorruptStateError(PersistenceError):
 
 class ConfigMismatchError(PersistenceError):
     """The file was written with another filter/site/frame configuration."""
+
+
+class ForeignFileError(PersistenceError):
+    """A state path holds something that is not ours (not a regular file, a symbolic link, a hard
+    link, or a file without our magic): refused, never read, followed, truncated or replaced."""
 
 
 class JournalWriteError(OSError):
@@ -139,19 +147,22 @@ def _fsync_dir(directory: str) -> None:
 def atomic_write(path: str, data: bytes, keep_previous: str | None = None) -> None:
     """Write ``data`` to ``path`` so that a crash leaves the old or the new file, never a mix.
 
-    Temporary file ``<path>.<TMP_MARK>.<pid>`` in the same directory, write, flush, fsync,
-    then (``keep_previous``: the old ``path`` is first renamed to it) ``os.replace`` and an fsync
-    of the directory. On an exception the temporary file is removed and the old file is intact.
+    Temporary file ``<path>.<TMP_MARK>.<pid>.<random>`` in the same directory, created by
+    :func:`tempfile.mkstemp` (``O_CREAT | O_EXCL``, mode 0600: a file or symbolic link planted
+    under that name is never opened or followed), write, flush, fsync, then (``keep_previous``: the
+    old ``path`` is first renamed to it) ``os.replace`` and an fsync of the directory. ``os.replace``
+    swaps directory entries: a symbolic link at ``path`` is replaced, its target never written.
+    On an exception the temporary file is removed and the old file is intact.
     """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
-    tmp = f"{path}.{TMP_MARK}.{os.getpid()}"
+    fd, tmp = tempfile.mkstemp(prefix=f"{os.path.basename(path)}.{TMP_MARK}.{os.getpid()}.", dir=directory)
     try:
-        with open(tmp, "wb") as fh:
+        with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        if keep_previous is not None and os.path.exists(path):
+        if keep_previous is not None and os.path.lexists(path):
             os.replace(path, keep_previous)
         os.replace(tmp, path)
     except BaseException:
@@ -161,6 +172,94 @@ def atomic_write(path: str, data: bytes, keep_previous: str | None = None) -> No
             pass
         raise
     _fsync_dir(directory)
+
+
+def _kind(mode: int) -> str | None:
+    """What a non-regular file is ("a FIFO", ...), None for a regular file."""
+    for test, name in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return None if stat.S_ISREG(mode) else "not a regular file"
+
+
+def open_regular(path: str, flags: int = os.O_RDONLY, mode: int = 0o600) -> int:
+    """``os.open`` that never blocks and never follows a symbolic link; the fd of a regular file.
+
+    ``O_NOFOLLOW | O_NONBLOCK | O_CLOEXEC`` are added (``O_NONBLOCK``: opening a FIFO does not
+    wait for a writer; it has no effect on a regular file), then ``fstat`` checks what was opened.
+    Raises :class:`ForeignFileError` for anything but a regular file (``FileNotFoundError`` when
+    absent and ``O_CREAT`` is not given).
+    """
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, mode)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ForeignFileError(f"{path} is a symbolic link: not followed") from None
+        if exc.errno in (errno.EISDIR, errno.ENXIO):
+            kind = "a directory" if exc.errno == errno.EISDIR else "a FIFO or socket"
+            raise ForeignFileError(f"{path} is {kind}, not a regular file") from None
+        raise
+    kind = _kind(os.fstat(fd).st_mode)
+    if kind is not None:
+        os.close(fd)
+        raise ForeignFileError(f"{path} is {kind}, not a regular file")
+    return fd
+
+
+def _foreign(path: str, magic: bytes | None) -> str | None:
+    """Why ``path`` is not ours (None if absent or ours), looked at without blocking or following."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    kind = _kind(st.st_mode)
+    if kind is not None:
+        return f"is {kind}, not a regular file"
+    if st.st_nlink > 1:
+        return f"has {st.st_nlink} hard links (a file of ours has one)"
+    if magic is not None:
+        fd = open_regular(path)
+        try:
+            head = os.read(fd, len(magic))
+        finally:
+            os.close(fd)
+        # shorter than the magic but a prefix of it: ours, cut short (the .corrupt-<time> policy)
+        if head != magic[: len(head)] or not head:
+            return "does not start with the hpgm_ros snapshot magic (not a state file of ours)"
+    return None
+
+
+def check_state_paths(state_file: str, replace_foreign: bool = False) -> list[str]:
+    """Before a tracker touches ``state_file`` and its companions: refuse what is not ours.
+
+    Creates the directory (mode 0700) if needed. ``state_file`` must be absent or a regular file
+    (one hard link) starting with :data:`MAGIC`; ``.prev``, ``.journal``, ``.bounds`` and ``.lock``
+    absent or regular files with one link (their content is judged when they are read: damaged
+    ones of ours are renamed ``.corrupt-<time>``). Anything else raises :class:`ForeignFileError`
+    naming the file, unless ``replace_foreign``: then it is renamed ``<name>.foreign-<UTC time>``
+    (the rename moves a FIFO, directory or link itself, never its target). Nothing is opened in
+    a way that blocks or follows a link. Returns warnings for the log (files moved aside, a
+    directory others can write into).
+    """
+    state_file = os.path.abspath(os.fspath(state_file))
+    directory = os.path.dirname(state_file)
+    os.makedirs(directory, mode=0o700, exist_ok=True)
+    notes = []
+    dmode = os.stat(directory).st_mode
+    if dmode & (stat.S_IWGRP | stat.S_IWOTH) and not dmode & stat.S_ISVTX:
+        notes.append(f"{directory} is writable by other users (mode {stat.S_IMODE(dmode):o}): they can plant or "
+                     "remove state files; use a directory of mode 0700")
+    for path in (state_file, *(state_file + s for s in (".prev", ".journal", ".bounds", ".lock"))):
+        why = _foreign(path, MAGIC if path == state_file else None)
+        if why is None:
+            continue
+        if not replace_foreign:
+            raise ForeignFileError(f"{path} {why}: refusing to read or replace it (choose another state_file, "
+                                   "remove it, or set state_replace_foreign:=true to move it aside)")
+        notes.append(f"{path} {why}: moved aside as {quarantine(path, 'foreign')} (state_replace_foreign)")
+    return notes
 
 
 def remove_stale_temporaries(path: str) -> list[str]:
@@ -187,7 +286,7 @@ def quarantine(path: str, reason: str) -> str:
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     new = f"{path}.{reason}-{stamp}"
     n = 1
-    while os.path.exists(new):
+    while os.path.lexists(new):
         n += 1
         new = f"{path}.{reason}-{stamp}-{n}"
     os.replace(path, new)
@@ -203,12 +302,16 @@ def acquire_lock(path: str):
     """
     import fcntl
 
-    fh = open(path, "a+")
+    # never through a symbolic link (a planted one would have us truncate its target), never a FIFO
+    fh = os.fdopen(open_regular(path, os.O_RDWR | os.O_CREAT), "r+")
+    if os.fstat(fh.fileno()).st_nlink > 1:  # a hard link to another file: truncating it would damage that one
+        fh.close()
+        raise ForeignFileError(f"{path} has more than one hard link: not ours, not truncated")
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         fh.seek(0)
-        holder = fh.read().strip() or "?"
+        holder = fh.read(64).strip() or "?"
         fh.close()
         raise PersistenceError(f"{path} is locked by another process (pid {holder}): "
                                "two trackers cannot share one state_file") from None
@@ -366,7 +469,7 @@ def load_snapshot(path: str, fingerprint: str | None = None) -> Snapshot:
     Raises :class:`CorruptStateError` (unreadable) or :class:`ConfigMismatchError` (written by
     another configuration, when ``fingerprint`` is given); ``FileNotFoundError`` when absent.
     """
-    with open(path, "rb") as fh:
+    with os.fdopen(open_regular(path), "rb") as fh:
         data = fh.read()
     snap = decode_snapshot(data, source=str(path))
     if fingerprint is not None and snap.fingerprint != fingerprint:
@@ -472,9 +575,9 @@ class ObservationJournal:
         skipped. A header of another configuration raises :class:`ConfigMismatchError`; a file
         that is not a journal raises :class:`CorruptStateError`.
         """
-        if self.path is None or not os.path.exists(self.path):
+        if self.path is None or not os.path.lexists(self.path):
             return []
-        with open(self.path, "rb") as fh:
+        with os.fdopen(open_regular(self.path), "rb") as fh:
             lines = fh.read().split(b"\n")
         tail_complete = lines[-1] == b""
         lines = [ln + b"\n" for ln in lines[:-1]] + ([] if tail_complete else [lines[-1]])
@@ -612,7 +715,7 @@ class ObservationJournal:
         data += b"".join(_line(e.to_json()) for e in self._entries.values())
         try:
             atomic_write(self.path, data)
-            fh = open(self.path, "ab")
+            fh = os.fdopen(open_regular(self.path, os.O_WRONLY | os.O_APPEND), "ab")
         except OSError:
             self.n_write_failures += 1
             self._stale = True
