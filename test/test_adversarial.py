@@ -382,3 +382,119 @@ def test_a_fifo_is_moved_aside_with_the_flag(ros_context, tmp_path):
         assert len(kept) == 1 and (tmp_path / kept[0]).is_fifo()
     finally:
         node.destroy_node()
+
+
+# ------------------------------------------------------------- item 4: echoes, sizes, floods
+def test_huge_fields_are_refused_before_decoding_and_never_echoed(ros_context, capfd):
+    """The review: a 4 MiB frame_id gave a 4 MiB WARN line and a 4 MiB /diagnostics message every
+    second (40 of them: 160 MB of log); 200,000 unknown keys gave a 2 MB message."""
+    from diagnostic_msgs.msg import KeyValue
+
+    from hpgm_ros.msg import MessageError, decode_angles_observation
+    from hpgm_ros.msg.codecs import MAX_ID_CHARS
+
+    good = _observation_msgs(1)[0]
+
+    def forged(**kw):
+        import copy
+
+        m = copy.deepcopy(good)
+        if "frame_id" in kw:
+            m.header.frame_id = kw["frame_id"]
+        if "sensor_id" in kw:
+            m.status[0].hardware_id = kw["sensor_id"]
+        if "keys" in kw:
+            m.status[0].values = list(m.status[0].values) + [KeyValue(key=f"k{i}", value="x") for i in range(kw["keys"])]
+        return m
+
+    big = "A" * (4 << 20)
+    for kw in ({"frame_id": big}, {"sensor_id": big}, {"keys": 200_000}):
+        with pytest.raises(MessageError) as info:
+            decode_angles_observation(forged(**kw))
+        assert info.value.kind == "size" and len(str(info.value)) < 300
+    # a frame_id inside the size bound but not the site's: refused as "frame", echoed clipped
+    node = _tracker(ros_context, "/adv_echo")
+    try:
+        captured = []
+        node.pub_diag.publish = captured.append
+        capfd.readouterr()
+        for _ in range(40):
+            node._on_observation(forged(frame_id=big))
+        node._on_observation(forged(frame_id="\x1b[2J" + "B" * (MAX_ID_CHARS - 4)))  # a terminal escape too
+        node._on_observation(forged(keys=200_000))
+        node.publish_diagnostics()
+        assert node.rejected["size"] == 41 and node.rejected["frame"] == 1 and node.n_rejected == 42
+        assert len(node.last_reject) < 400 and "\x1b" not in node.last_reject
+        texts = [s.message for s in captured[0].status] + [kv.value for s in captured[0].status for kv in s.values]
+        assert sum(map(len, texts)) < 20_000, sum(map(len, texts))
+        err = capfd.readouterr().err
+        lines = [ln for ln in err.splitlines() if "observation rejected" in ln]
+        print(f"\n42 forged observations: {len(lines)} warning line(s), {len(err)} bytes of log, longest "
+              f"{max(map(len, lines))} characters; /diagnostics {sum(map(len, texts))} characters")
+        assert 1 <= len([ln for ln in lines if "(size)" in ln]) <= 5  # throttled per reason
+        assert len([ln for ln in lines if "(frame)" in ln]) == 1  # another reason keeps its own allowance
+        assert len(err) < 10_000 and max(map(len, lines)) < 600
+    finally:
+        node.destroy_node()
+
+
+def test_warning_limiter_throttles_per_reason():
+    from hpgm_ros.nodes.validation import WarningLimiter
+
+    now = [0.0]
+    lim = WarningLimiter(burst=3, interval_s=10.0, clock=lambda: now[0])
+    got = [lim.allow("size") for _ in range(10)]
+    assert [g[0] for g in got] == [True] * 3 + [False] * 7
+    assert lim.allow("frame") == (True, 0)
+    now[0] = 10.0
+    assert lim.allow("size") == (True, 7)  # the next logged line says how many were not
+
+
+def test_clip_cuts_and_escapes():
+    from hpgm_ros.msg.errors import clip
+
+    assert clip("abc") == "abc"
+    assert clip("x" * 1000) == "x" * 200 + "...(+800 characters)"
+    assert clip("a\nb\x1b[2J") == "a\\nb\\x1b[2J"
+
+
+# -------------------------------------------------------------------- item 7: bag type allow-list
+def test_bag_play_never_imports_a_type_named_by_the_bag(ros_context, tmp_path, monkeypatch):
+    """The review: type ``this/msg/X`` ran ``import this``; a module placed beside the bag executed."""
+    import rclpy
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import get_types_from_msg
+
+    from hpgm_ros.nodes import bag
+
+    evil = tmp_path / "h4evilpkg"
+    (evil / "msg").mkdir(parents=True)
+    marker = tmp_path / "executed"
+    (evil / "__init__.py").write_text(f"open({str(marker)!r}, 'w').write('pwned')\n")
+    (evil / "msg" / "__init__.py").write_text("class X:\n    pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))  # as `python -m` puts the working directory first
+
+    store = bag._typestore()
+    store.register(get_types_from_msg("int32 a", "h4evilpkg/msg/X"))
+    path = tmp_path / "bag"
+    good = _observation_msgs(1)[0]
+    from rclpy.serialization import serialize_message
+
+    with Writer(path, version=9) as w:
+        c_evil = w.add_connection("/adv_bag/evil", "h4evilpkg/msg/X", typestore=store)
+        c_ok = w.add_connection("/adv_bag/hpgm/observations", "diagnostic_msgs/msg/DiagnosticArray", typestore=store)
+        w.write(c_evil, 1, store.serialize_cdr(store.types["h4evilpkg/msg/X"](a=1), "h4evilpkg/msg/X"))
+        w.write(c_ok, 2, serialize_message(good))
+    node = rclpy.create_node("adv_bag_player", context=ros_context, start_parameter_services=False)
+    try:
+        player = bag.Player(node, path, rate=0.0)
+        assert player.skipped == {"h4evilpkg/msg/X": 1}
+        assert [m.topic for m in player.messages] == ["/adv_bag/hpgm/observations"]
+        assert player.topics == ["/adv_bag/hpgm/observations"]
+    finally:
+        node.destroy_node()
+    assert not marker.exists() and "h4evilpkg" not in sys.modules
+    with pytest.raises(bag.UnknownTypeError, match="not imported"):
+        bag.message_class("this/msg/X")
+    assert "this" not in sys.modules
+    assert bag.message_class("nav_msgs/Odometry").__name__ == "Odometry"

@@ -34,7 +34,7 @@ from dataclasses import fields
 
 import numpy as np
 
-from hpgm_ros.msg.errors import MessageError
+from hpgm_ros.msg.errors import MessageError, clip
 from hpgm_ros.msg.stamps import seconds_to_time, time_to_seconds
 from hpgm_ros.msg.types import (
     AnglesObservation,
@@ -139,11 +139,11 @@ def _format_value(cls: type, name: str, value) -> str:
 def _parse_float(owner: str, key: str, text: str) -> float:
     # float() also reads "1_000" (PEP 515 underscores), which no writer of the layout produces
     if not isinstance(text, str) or "_" in text:
-        raise MessageError(f"{owner}.{key}: value {text!r} is not a number (Python repr text expected)")
+        raise MessageError(f"{owner}.{key}: value {clip(repr(text))} is not a number (Python repr text expected)")
     try:
         return float(text)
     except (TypeError, ValueError):
-        raise MessageError(f"{owner}.{key}: value {text!r} is not a number") from None
+        raise MessageError(f"{owner}.{key}: value {clip(repr(text))} is not a number") from None
 
 
 def _parse_value(owner: str, cls: type, key: str, text: str):
@@ -154,15 +154,15 @@ def _parse_value(owner: str, cls: type, key: str, text: str):
         return _parse_float(owner, key, text)
     if kind == "int":
         if "_" in text:
-            raise MessageError(f"{owner}.{key}: value {text!r} is not a decimal integer")
+            raise MessageError(f"{owner}.{key}: value {clip(repr(text))} is not a decimal integer")
         try:
             return int(text.strip(), 10)
         except (TypeError, ValueError):
-            raise MessageError(f"{owner}.{key}: value {text!r} is not a decimal integer") from None
+            raise MessageError(f"{owner}.{key}: value {clip(repr(text))} is not a decimal integer") from None
     if kind == "array":
         body = text.strip()
         if not (body.startswith("[") and body.endswith("]")):
-            raise MessageError(f"{owner}.{key}: value {text!r} is not a list '[a, b, ...]'")
+            raise MessageError(f"{owner}.{key}: value {clip(repr(text))} is not a list '[a, b, ...]'")
         body = body[1:-1].strip()
         items = [] if not body else body.split(",")
         return np.array([_parse_float(owner, key, item.strip()) for item in items], dtype=np.float64)
@@ -197,21 +197,60 @@ def _items(obj, keys: tuple[str, ...]) -> list[tuple[str, str]]:
     ]
 
 
+#: Size bounds of a carrier, checked before anything is parsed (issue 15, item 4): a message above
+#: one is refused as a whole (``MessageError`` of kind ``"size"``; the tracker's reason ``size``),
+#: so no decoder, log line or ``/diagnostics`` value ever handles megabytes of attacker text.
+#: Generous next to what hpgm_ros writes (an observation: 1 status, 8 keys, values < 30
+#: characters; a PosteriorSummary's covariance: ~900 characters).
+MAX_ID_CHARS = 256  # header.frame_id, DiagnosticStatus.name and .hardware_id (sensor_id)
+MAX_STATUSES = 64  # DiagnosticStatus per DiagnosticArray
+MAX_KEYS = 64  # KeyValues per DiagnosticStatus
+MAX_KEY_CHARS = 64
+MAX_VALUE_CHARS = 8192  # one KeyValue.value, and DiagnosticStatus.message
+SIZE_LIMITS = {"MAX_ID_CHARS": MAX_ID_CHARS, "MAX_STATUSES": MAX_STATUSES, "MAX_KEYS": MAX_KEYS,
+               "MAX_KEY_CHARS": MAX_KEY_CHARS, "MAX_VALUE_CHARS": MAX_VALUE_CHARS}
+
+
+def _too_big(what: str, field: str, n: int, limit: int, unit: str = "characters") -> MessageError:
+    return MessageError(f"{what}: {field} has {n} {unit}, more than {limit}; refused unread", field=field, kind="size")
+
+
 def _header(msg, what: str) -> tuple[float, str]:
     try:
         header = msg.header
         stamp, frame_id = header.stamp, header.frame_id
     except AttributeError:
         raise MessageError(f"{what}: carrier {type(msg).__name__} has no std_msgs/Header 'header'") from None
+    if isinstance(frame_id, str) and len(frame_id) > MAX_ID_CHARS:
+        raise _too_big(what, "frame_id", len(frame_id), MAX_ID_CHARS)
     return time_to_seconds(stamp, f"{what}.stamp"), frame_id
 
 
 def _statuses(msg, what: str) -> list:
     try:
-        statuses = list(msg.status)
+        statuses = msg.status
+        n = len(statuses)
     except (AttributeError, TypeError):
         raise MessageError(f"{what}: carrier {type(msg).__name__} is not a diagnostic_msgs/DiagnosticArray") from None
-    return statuses
+    if n > MAX_STATUSES:
+        raise _too_big(what, "status", n, MAX_STATUSES, "DiagnosticStatus entries")
+    for st in statuses:
+        for name in ("name", "hardware_id"):
+            text = getattr(st, name, "")
+            if isinstance(text, str) and len(text) > MAX_ID_CHARS:
+                raise _too_big(what, name, len(text), MAX_ID_CHARS)
+        message = getattr(st, "message", "")
+        if isinstance(message, str) and len(message) > MAX_VALUE_CHARS:
+            raise _too_big(what, "message", len(message), MAX_VALUE_CHARS)
+        values = getattr(st, "values", ())
+        if len(values) > MAX_KEYS:
+            raise _too_big(what, "values", len(values), MAX_KEYS, "KeyValues")
+        for kv in values:
+            if len(kv.key) > MAX_KEY_CHARS:
+                raise _too_big(what, "key", len(kv.key), MAX_KEY_CHARS)
+            if len(kv.value) > MAX_VALUE_CHARS:
+                raise _too_big(what, "value", len(kv.value), MAX_VALUE_CHARS)
+    return list(statuses)
 
 
 def _values(status, owner: str, cls: type, keys: tuple[str, ...]) -> dict:

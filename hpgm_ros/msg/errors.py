@@ -1,7 +1,25 @@
 """The one exception type of the message layer."""
 from __future__ import annotations
 
-__all__ = ["MessageError"]
+__all__ = ["MessageError", "clip", "ECHO_CHARS", "ERROR_CHARS"]
+
+#: Longest piece of received text echoed into a log line or ``/diagnostics`` (issue 15, item 4).
+ECHO_CHARS = 200
+#: Longest MessageError text: a few clipped values plus the explanation.
+ERROR_CHARS = 1000
+
+
+def clip(value, limit: int = ECHO_CHARS) -> str:
+    """``str(value)`` made safe to echo: control characters escaped (no forged log lines, no
+    terminal escapes) and cut to ``limit`` characters with the number cut, e.g.
+    ``'aaaa...(+4194100 characters)'``."""
+    text = value if isinstance(value, str) else str(value)
+    cut = len(text) - limit
+    if cut > 0:
+        text = text[:limit]
+    if not text.isprintable():
+        text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+    return text + (f"...(+{cut} characters)" if cut > 0 else "")
 
 
 class MessageError(ValueError):
@@ -21,10 +39,14 @@ class MessageError(ValueError):
         ``"value"``: the carrier follows the contract but a field's content is invalid (NaN,
         out of range, lower > upper, wrong unit); ``"contract"``: the carrier itself does not
         follow the documented layout (schema version, missing/unknown/repeated keys, a value
-        that does not parse as its type, wrong status names).
+        that does not parse as its type, wrong status names); ``"size"``: the carrier exceeds a
+        size bound (:data:`hpgm_ros.msg.codecs.SIZE_LIMITS`) and was refused before decoding.
+
+    The text is cut to :data:`ERROR_CHARS` characters with control characters escaped: it quotes
+    received values, and callers log it.
     """
 
     def __init__(self, text: str = "", *, field: str | None = None, kind: str = "contract"):
-        super().__init__(text)
+        super().__init__(clip(text, ERROR_CHARS))
         self.field = field
         self.kind = kind

@@ -67,11 +67,45 @@ class BagMessage:
         return deserialize_message(self.data, message_class(self.type_name))
 
 
+def _allowed_types() -> frozenset[str]:
+    from hpgm_ros.msg import CARRIERS
+
+    return frozenset({*CARRIERS.values(), "nav_msgs/msg/Odometry", "visualization_msgs/msg/Marker",
+                      "visualization_msgs/msg/MarkerArray", "diagnostic_msgs/msg/DiagnosticArray"})
+
+
+#: The only message types ``bag record`` subscribes to and ``bag play`` decodes (issue 15, item 7):
+#: the carriers of the logical messages (:data:`hpgm_ros.msg.CARRIERS`) and the Odometry, Marker,
+#: MarkerArray and DiagnosticArray types the nodes publish. Any other type name (a bag's, or a
+#: publisher's in the graph) is never imported: ``message_class("this/msg/X")`` would have run
+#: ``import this``, and a module planted beside the bag would have executed.
+ALLOWED_TYPES = _allowed_types()
+
+
+class UnknownTypeError(ValueError):
+    """A message type outside :data:`ALLOWED_TYPES` (not imported)."""
+
+
+def canonical_type(type_name: str) -> str:
+    """``"pkg/msg/Type"`` of ``"pkg/msg/Type"`` or ``"pkg/Type"`` (other forms are returned as given)."""
+    parts = str(type_name).split("/")
+    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else str(type_name)
+
+
 def message_class(type_name: str) -> type:
-    """rclpy message class of ``"pkg/msg/Type"`` (or ``"pkg/Type"``)."""
-    parts = type_name.split("/")
+    """rclpy message class of ``"pkg/msg/Type"`` (or ``"pkg/Type"``) in :data:`ALLOWED_TYPES`.
+
+    Raises :class:`UnknownTypeError` for any other name, before importing anything.
+    """
+    name = canonical_type(type_name)
+    if name not in ALLOWED_TYPES:
+        from hpgm_ros.msg.errors import clip
+
+        raise UnknownTypeError(f"message type {clip(type_name)!r} is not one hpgm_ros records or plays "
+                               f"({', '.join(sorted(ALLOWED_TYPES))}); not imported")
+    pkg, _, cls = name.split("/")
     try:
-        return getattr(importlib.import_module(f"{parts[0]}.msg"), parts[-1])
+        return getattr(importlib.import_module(f"{pkg}.msg"), cls)
     except (ImportError, AttributeError):
         raise ValueError(f"message type {type_name!r} is not installed (pip install ros-<pkg>)") from None
 
@@ -199,6 +233,8 @@ class Recorder:
         self.topics = [resolve(t, namespace) for t in topics]
         self._bag = _BagWriter(path, storage)
         self._subs: dict[str, object] = {}
+        #: topics not recorded because their type is outside ALLOWED_TYPES: {topic: type name}
+        self.skipped: dict[str, str] = {}
         self.poll()
 
     @property
@@ -222,6 +258,14 @@ class Recorder:
             if topic not in types or not infos:
                 continue
             type_name = types[topic][0]
+            if canonical_type(type_name) not in ALLOWED_TYPES:
+                if topic not in self.skipped:
+                    from hpgm_ros.msg.errors import clip
+
+                    self.skipped[topic] = type_name
+                    self.node.get_logger().warning(f"bag record: {topic} has type {clip(type_name)!r}, not one "
+                                                   "hpgm_ros records: not subscribed (never imported)")
+                continue
             latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
             best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos)
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1 if latched else PLAY_DEPTH,
@@ -260,7 +304,19 @@ class Player:
             raise ValueError(f"rate must be >= 0 (0 = as fast as possible), got {rate}")
         self.node = node
         self.rate = float(rate)
-        self.messages = read_bag(path, topics)
+        #: messages of a type outside ALLOWED_TYPES, per type name: skipped, never decoded or imported
+        self.skipped: dict[str, int] = {}
+        self.messages = []
+        for m in read_bag(path, topics):
+            if canonical_type(m.type_name) in ALLOWED_TYPES:
+                self.messages.append(m)
+            else:
+                self.skipped[m.type_name] = self.skipped.get(m.type_name, 0) + 1
+        for type_name, n in self.skipped.items():
+            from hpgm_ros.msg.errors import clip
+
+            node.get_logger().warning(f"bag play: {n} message(s) of type {clip(type_name)!r} skipped: not a type "
+                                      "hpgm_ros plays (never imported)")
         self.remap = dict(remap or {})
         self._pubs: dict[str, object] = {}
         for m in self.messages:
@@ -432,8 +488,10 @@ def run(args) -> int:
                 executor.spin_once(timeout_sec=0.05)
         except KeyboardInterrupt:
             pass
+        skipped = sum(player.skipped.values())
         print(f"bag play: {player.published} of {len(player.messages)} message(s) published on "
-              f"{', '.join(player.topics)}", file=sys.stderr)
+              f"{', '.join(player.topics)}" + (f"; {skipped} of an unknown type skipped" if skipped else ""),
+              file=sys.stderr)
         return 0 if player.finished else 1
     finally:
         if node is not None:

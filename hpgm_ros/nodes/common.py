@@ -41,6 +41,7 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel, Site
+from hpgm_ros.msg.errors import clip
 
 __all__ = [
     "OBSERVATION_QOS", "OBSERVATION_DEPTH", "observation_qos", "TRUTH_QOS", "LATCHED_QOS", "MARKER_QOS",
@@ -224,6 +225,8 @@ def epoch_unix_s(model: FrameModel) -> float:
 
 
 # --------------------------------------------------------------------------------- diagnostics
+#: Longest message or value of a /diagnostics status, characters.
+DIAGNOSTIC_CHARS = 2000
 _LEVELS = {"OK": b"\x00", "WARN": b"\x01", "ERROR": b"\x02", "STALE": b"\x03"}
 
 
@@ -243,9 +246,11 @@ def diagnostic_status(node_name: str, task: str, level: str, message: str, value
             return "nan" if math.isnan(v) else f"{v:.6g}"
         return str(v)
 
-    return DiagnosticStatus(level=_LEVELS[level], name=f"{node_name}: {task}", message=message,
+    # a backstop (issue 15, item 4): received text is clipped where it is quoted; nothing longer
+    # than DIAGNOSTIC_CHARS ever reaches /diagnostics
+    return DiagnosticStatus(level=_LEVELS[level], name=f"{node_name}: {task}", message=clip(message, DIAGNOSTIC_CHARS),
                             hardware_id=hardware_id,
-                            values=[KeyValue(key=str(k), value=text(v)) for k, v in values.items()])
+                            values=[KeyValue(key=str(k), value=clip(text(v), DIAGNOSTIC_CHARS)) for k, v in values.items()])
 
 
 def diagnostic_array(node, statuses: list):

@@ -100,6 +100,7 @@ from hpgm_ros.nodes.characteristics import from_message
 from hpgm_ros.nodes.validation import (
     BOUNDS_REASONS,
     OBSERVATION_REASONS,
+    WarningLimiter,
     bounds_reason,
     check_bounds_frames,
     check_observation,
@@ -388,7 +389,10 @@ class TrackerNode(Node):
             self.n_rejected += 1
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.last_reject = f"{reason}: {why}"
-        self.get_logger().warning(f"observation rejected ({reason}): {why}")
+        log_it, quiet = self._warn_limit.allow(reason)  # a few lines per reason and 10 s (issue 15, item 4)
+        if log_it:
+            self.get_logger().warning(f"observation rejected ({reason}): {why}"
+                                      + (f" ({quiet} more not logged)" if quiet else ""))
 
     def _on_observation(self, msg) -> None:
         with self._lock:
@@ -417,7 +421,8 @@ class TrackerNode(Node):
         try:
             stamp, x = decode_truth_odometry(msg)
         except MessageError as exc:
-            self.get_logger().warning(f"truth ignored: {exc}")
+            if self._warn_limit.allow("truth")[0]:
+                self.get_logger().warning(f"truth ignored: {exc}")
             return
         with self._lock:
             self._truth[round(stamp * 1e6)] = x
@@ -807,7 +812,8 @@ class TrackerNode(Node):
     def _duplicate(self, why: str) -> None:
         with self._lock:
             self.n_duplicates += 1
-        self.get_logger().warning(f"observation ignored: duplicate of one {why}")
+        if self._warn_limit.allow("duplicate")[0]:
+            self.get_logger().warning(f"observation ignored: duplicate of one {why}")
 
     def _journal_accept(self, t_s: float, stamp: float, meas: AnglesMeasurement) -> bool:
         """Record an observation before it is queued; False for a duplicate (counted, not queued)."""
@@ -904,6 +910,7 @@ class TrackerNode(Node):
     def _init_validation(self) -> None:
         """Counters and custody bookkeeping (docs/NODES.md, "Validation, gating and custody")."""
         self.rejected: dict[str, int] = {r: 0 for r in OBSERVATION_REASONS}
+        self._warn_limit = WarningLimiter()
         self.bounds_rejected: dict[str, int] = {r: 0 for r in BOUNDS_REASONS}
         self.last_bounds_reject = ""
         self.custody_config = CustodyConfig(max_streak=self.params["custody_loss_streak"],
@@ -936,7 +943,8 @@ class TrackerNode(Node):
         with self._lock:
             self.bounds_rejected[reason] = self.bounds_rejected.get(reason, 0) + 1
             self.last_bounds_reject = f"{reason}: {why}"
-        self.get_logger().warning(f"characteristic bounds rejected ({reason}): {why}")
+        if self._warn_limit.allow("bounds_" + reason)[0]:
+            self.get_logger().warning(f"characteristic bounds rejected ({reason}): {why}")
 
     def _is_duplicate(self, t_s: float, meas: AnglesMeasurement) -> bool:
         """An epoch already fused (within duplicate_tolerance_s of the estimate's), or the same epoch and

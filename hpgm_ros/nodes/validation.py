@@ -32,6 +32,9 @@ reason                    refused when
                           stamp; a real long gap re-initialises after ``custody_loss_streak``)
 ``gated``                 the innovation gate refused it (another object, an outlier)
 ``numerical``             the update hit a numerical fault; the estimate was kept
+``size``                  the carrier exceeds a size bound (frame_id, sensor_id or a key longer
+                          than its limit, too many statuses or keys: ``hpgm_ros.msg.codecs``
+                          ``SIZE_LIMITS``), refused before decoding
 ``journal``               with ``state_file``: its journal line could not be written (disk full,
                           I/O error), so the observation is not accepted (it would not survive a
                           restart); ``tracker: persistence`` is ERROR
@@ -45,21 +48,30 @@ last observation the gate (or a fault) refused.
 Bounds reasons: ``order`` (lower > upper), ``quantity`` (unknown quantity, or one repeated),
 ``units`` (the unit is not the quantity's), ``frame`` (header.frame_id, or the frame of range /
 rates, is not the tracker's site frame), ``missing`` (lacks a quantity named in ``fuse``), ``inconsistent`` (no particle
-satisfies them), ``contract`` (anything else the decoder refuses).
+satisfies them), ``size`` (above a size bound, refused before decoding), ``contract`` (anything
+else the decoder refuses).
+
+Echoes and floods (issue 15, item 4): every received value quoted in a refusal text goes through
+:func:`~hpgm_ros.msg.errors.clip` (200 characters, control characters escaped), and
+:class:`WarningLimiter` lets the tracker log at most a few warnings per reason and interval,
+then one line with the number suppressed (the counters count every refusal).
 """
 from __future__ import annotations
 
 import math
+import threading
+import time
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg import MessageError
+from hpgm_ros.msg.errors import clip
 
 __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bounds_reason", "check_observation",
-           "check_bounds_frames"]
+           "check_bounds_frames", "clip", "WarningLimiter"]
 
 OBSERVATION_REASONS = ("nonfinite", "elevation", "azimuth", "sigma", "frame", "site", "epoch", "contract", "old",
-                       "gap", "gated", "numerical", "journal")
-BOUNDS_REASONS = ("order", "quantity", "units", "frame", "missing", "inconsistent", "contract")
+                       "gap", "gated", "numerical", "size", "journal")
+BOUNDS_REASONS = ("order", "quantity", "units", "frame", "missing", "inconsistent", "size", "contract")
 
 #: Characteristic quantities expressed in the site's frame (their bounds are only valid there).
 SITE_FRAME_QUANTITIES = ("range", "rates")
@@ -68,6 +80,8 @@ SITE_FRAME_QUANTITIES = ("range", "rates")
 def observation_reason(exc: MessageError) -> str:
     """Reason code of an observation the decoder refused (see the module docstring)."""
     field = getattr(exc, "field", None)
+    if getattr(exc, "kind", "contract") == "size":
+        return "size"
     if getattr(exc, "kind", "contract") != "value":
         return "contract"
     text = str(exc)
@@ -87,6 +101,8 @@ def observation_reason(exc: MessageError) -> str:
 def bounds_reason(exc: Exception) -> str:
     """Reason code of characteristic bounds the decoder (or the core) refused."""
     field = getattr(exc, "field", None)
+    if isinstance(exc, MessageError) and exc.kind == "size":
+        return "size"
     if isinstance(exc, MessageError) and exc.kind == "value":
         if field == "lower" and "> upper" in str(exc):
             return "order"
@@ -107,7 +123,7 @@ def check_observation(ob, *, site_frame: str, site, site_tolerance_deg: float, s
     """``(reason, text)`` when a decoded :class:`~hpgm_ros.msg.AnglesObservation` is not for this
     tracker (frame, site, sigma range, epoch window), else None."""
     if ob.frame_id != site_frame:
-        return "frame", (f"frame_id {ob.frame_id!r} is not the tracker's site frame {site_frame!r} "
+        return "frame", (f"frame_id {clip(repr(ob.frame_id))} is not the tracker's site frame {site_frame!r} "
                          "(set site_frame_id, or remap the sensor)")
     tol = site_tolerance_deg
     # longitudes in [-180, 360]: -96.34 and 263.66 deg east are the same meridian
@@ -132,9 +148,36 @@ def check_bounds_frames(msg, site_frame: str) -> tuple[str, str] | None:
     """``("frame", text)`` when site-frame quantities (range, rates) of a decoded
     :class:`~hpgm_ros.msg.CharacteristicBounds` were computed for another site frame."""
     if msg.frame_id != site_frame:
-        return "frame", (f"bounds computed for site frame {msg.frame_id!r}, not the tracker's {site_frame!r}")
+        return "frame", (f"bounds computed for site frame {clip(repr(msg.frame_id))}, not the tracker's {site_frame!r}")
     for b in msg.bounds:
         if b.quantity in SITE_FRAME_QUANTITIES and b.frame != site_frame:
-            return "frame", (f"{b.quantity} bounds are for frame {b.frame!r}, not the tracker's site frame "
+            return "frame", (f"{clip(b.quantity)} bounds are for frame {clip(repr(b.frame))}, not the tracker's site frame "
                              f"{site_frame!r}")
     return None
+
+
+class WarningLimiter:
+    """At most ``burst`` warnings per reason in each ``interval_s`` (monotonic clock); thread-safe.
+
+    :meth:`allow` returns ``(log it?, suppressed since the last logged one)``: a flood of 40
+    refusals a second under one reason gives ``burst`` lines, then one line per interval that
+    says how many were not logged; other reasons keep their own allowance.
+    """
+
+    def __init__(self, burst: int = 5, interval_s: float = 10.0, clock=time.monotonic):
+        self.burst, self.interval_s, self._clock = int(burst), float(interval_s), clock
+        self._lock = threading.Lock()
+        self._state: dict[str, list] = {}  # reason -> [window start, logged in window, suppressed]
+
+    def allow(self, reason: str) -> tuple[bool, int]:
+        now = self._clock()
+        with self._lock:
+            st = self._state.setdefault(reason, [now, 0, 0])
+            if now - st[0] >= self.interval_s:
+                st[0], st[1] = now, 0
+            if st[1] < self.burst:
+                st[1] += 1
+                quiet, st[2] = st[2], 0
+                return True, quiet
+            st[2] += 1
+            return False, st[2]
