@@ -150,6 +150,8 @@ def test_sigterm_exits_0_within_5_s_at_any_moment(feeder, ros_domain_id, tmp_pat
     assert exit_s < SIGTERM_LIMIT_S, f"SIGTERM ({moment}) took {exit_s:.1f} s\n{log[-3000:]}"
     assert proc.returncode == 0, log[-3000:]
     assert "Traceback" not in log, log[-3000:]
+    # item 9: the graph in effect is logged at start-up (LOCALHOST here: no warning)
+    assert f"ROS graph: domain {ros_domain_id}, discovery range LOCALHOST" in log and "without DDS security" not in log
     if moment != "idle":
         _journal_intact(state)
 
@@ -498,3 +500,59 @@ def test_bag_play_never_imports_a_type_named_by_the_bag(ros_context, tmp_path, m
         bag.message_class("this/msg/X")
     assert "this" not in sys.modules
     assert bag.message_class("nav_msgs/Odometry").__name__ == "Odometry"
+
+
+# ----------------------------------------------------------------- item 9: a closed graph
+SAFETY = {"site_tolerance_deg": 360.0, "sigma_max_arcsec": 648000.0, "duplicate_tolerance_s": 3600.0,
+          "metrics_samples": 10_000_000, "sigma_min_arcsec": 0.0, "epoch_window_s": 1e10}
+
+
+def test_safety_parameters_are_read_only_at_run_time(ros_context):
+    """The review: the parameter service accepted site_tolerance_deg=360 (and the others) at run
+    time, after which the tracker fused an observation claiming site (0, 0)."""
+    from dataclasses import replace
+
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.msg import decode_angles_observation, encode_angles_observation
+
+    node = _tracker(ros_context, "/adv_params")
+    try:
+        for name, value in SAFETY.items():
+            res = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not res.successful, name
+            assert node.get_parameter(name).value != value
+        assert node.set_parameters([Parameter("reorder_delay_s", value=1.0)])[0].successful  # not safety
+        assert not node.set_parameters([Parameter("allow_runtime_reconfigure", value=True)])[0].successful
+        ob = decode_angles_observation(_observation_msgs(1)[0])
+        node._on_observation(encode_angles_observation(replace(ob, site_lat_deg=0.0, site_lon_deg=0.0)))
+        assert node.rejected["site"] == 1 and node.queue_depth == 0
+    finally:
+        node.destroy_node()
+    node = _tracker(ros_context, "/adv_params2", allow_runtime_reconfigure=True)
+    try:
+        for name, value in SAFETY.items():
+            assert node.set_parameters([Parameter(name, value=value)])[0].successful, name
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize("env, warns", [
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}, False),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "OFF"}, False),
+    ({"ROS_LOCALHOST_ONLY": "1"}, False),
+    ({}, True),  # Kilted's default: SUBNET
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}, True),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"}, True),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_STATIC_PEERS": "192.168.1.7"}, True),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_SECURITY_ENABLE": "true",
+      "ROS_SECURITY_STRATEGY": "Enforce"}, False),
+])
+def test_graph_exposure_warns_when_reachable_beyond_this_host_without_security(env, warns):
+    from hpgm_ros.nodes.common import graph_exposure
+
+    info, warn = graph_exposure(env, domain_id=45)
+    assert info.startswith("ROS graph: domain 45, discovery range ")
+    assert (warn is not None) == warns, (env, warn)
+    if warns:
+        assert "reachable from other hosts without DDS security" in warn

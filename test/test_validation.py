@@ -78,7 +78,9 @@ def tracker(ros_context):
 
     node = TrackerNode(node_name="tracker", namespace="/validation", context=ros_context, parameter_overrides=[
         Parameter("particles", value=600), Parameter("truth_wait_s", value=0.0),
-        Parameter("metrics_samples", value=200), Parameter("seed", value=2)])
+        Parameter("metrics_samples", value=200), Parameter("seed", value=2),
+        # the sigma range is changed at run time below (read-only without this: issue 15, item 9)
+        Parameter("allow_runtime_reconfigure", value=True)])
     yield node
     node.destroy_node()
 

@@ -48,7 +48,7 @@ __all__ = [
     "DIAGNOSTICS_QOS",
     "TOPIC_OBSERVATIONS", "TOPIC_TRUTH", "TOPIC_CHARACTERISTICS", "TOPIC_POSTERIOR",
     "TOPIC_POSTERIOR_INFO", "TOPIC_MIXTURE", "TOPIC_MARKERS", "TOPIC_ODOMETRY", "TOPIC_DIAGNOSTICS",
-    "ECI_FRAME_ID", "ParamSpec", "declare_parameters", "site_params", "frame_params", "diagnostic_status", "diagnostic_array",
+    "ECI_FRAME_ID", "ParamSpec", "RECONFIGURE_PARAM", "declare_parameters", "site_params", "frame_params", "diagnostic_status", "diagnostic_array",
     "encode_truth_odometry", "decode_truth_odometry", "epoch_unix_s", "parse_epoch_utc",
     "frame_model_from", "site_from", "site_frame_id", "steady_clock", "run_node", "level_name",
     "graph_exposure", "log_graph_exposure", "SPIN_PERIOD_S",
@@ -109,7 +109,9 @@ class ParamSpec:
 
     ``default`` fixes the type (bool, int, float, str, list of str / float). ``lo``/``hi`` give
     an inclusive ``floating_point_range`` (float) or ``integer_range`` (int); ``read_only``
-    parameters can only be set at start-up (params file, ``-p``).
+    parameters can only be set at start-up (params file, ``-p``). ``safety`` parameters (what
+    decides which observations are believed, or what an update costs) are read-only at run time
+    too, unless the start-up parameter ``allow_runtime_reconfigure`` is true (issue 15, item 9).
     """
 
     name: str
@@ -119,6 +121,16 @@ class ParamSpec:
     hi: float | int | None = None
     read_only: bool = False
     choices: tuple[str, ...] = ()
+    safety: bool = False
+
+
+#: Declared first by :func:`declare_parameters` on any node with a ``safety`` parameter.
+RECONFIGURE_PARAM = ParamSpec(
+    "allow_runtime_reconfigure", False,
+    "Start-up only. false (default): the safety-relevant parameters (site tolerance, sigma limits, duplicate "
+    "tolerance, epoch window, metrics samples) are read-only once the node runs, so nobody on the graph can "
+    "widen what is believed; true: they can be changed at run time through the parameter service.",
+    read_only=True)
 
 
 def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
@@ -131,12 +143,19 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
     from rclpy.parameter import Parameter
 
+    specs = list(specs)
+    if any(s.safety for s in specs) and all(s.name != RECONFIGURE_PARAM.name for s in specs):
+        specs.insert(0, RECONFIGURE_PARAM)
     out: dict[str, Any] = {}
     for s in specs:
         text = s.description
         if s.choices:
             text += f" One of: {', '.join(s.choices)}."
-        desc = ParameterDescriptor(name=s.name, description=text, read_only=s.read_only)
+        read_only = s.read_only
+        if s.safety and not s.read_only:
+            read_only = not out.get(RECONFIGURE_PARAM.name, False)
+            text += " Read-only at run time unless allow_runtime_reconfigure is true at start-up."
+        desc = ParameterDescriptor(name=s.name, description=text, read_only=read_only)
         if isinstance(s.default, bool):
             desc.type = ParameterType.PARAMETER_BOOL
         elif isinstance(s.default, int):

@@ -178,9 +178,9 @@ PARAMETERS = [
               "held before the oldest unread ones are dropped (Fast DDS holds at most 5000 without an XML profile).",
               1, 1_000_000, True),
     ParamSpec("truth_wait_s", 0.5, "Wall seconds to wait for the truth of an epoch before NEES = NaN.", 0.0, 60.0),
-    ParamSpec("metrics_samples", 5000, "Posterior samples for the entropy and the truth's HPD level.", 100, 10_000_000),
+    ParamSpec("metrics_samples", 5000, "Posterior samples for the entropy and the truth's HPD level.", 100, 10_000_000, safety=True),
     ParamSpec("site_tolerance_deg", 1e-6, "Largest site lat/lon difference accepted from an observation, deg.",
-              0.0, 360.0),
+              0.0, 360.0, safety=True),
     ParamSpec("eci_frame_id", ECI_FRAME_ID, "frame_id of the posterior, mixture and markers (ECI).", read_only=True),
     ParamSpec("marker_km_per_unit", 1000.0, "Marker scale: km per rviz unit (1000 = one unit per 1000 km).",
               1e-6, 1e9),
@@ -198,14 +198,14 @@ PARAMETERS = [
               "re-initialise from the uniform prior with the last one; 0 = never.", 0, 1000, True),
     ParamSpec("duplicate_tolerance_s", 1e-3,
               "Epochs this close are the same epoch, s: an observation at the epoch already fused (or repeating "
-              "epoch and angles of the last refused one) is a duplicate.", 0.0, 3600.0),
-    ParamSpec("sigma_min_arcsec", 1e-3, "Smallest accepted observation sigma (az or el), arcsec.", 0.0, 3600.0),
-    ParamSpec("sigma_max_arcsec", 3600.0, "Largest accepted observation sigma (az or el), arcsec.", 1e-6, 648000.0),
+              "epoch and angles of the last refused one) is a duplicate.", 0.0, 3600.0, safety=True),
+    ParamSpec("sigma_min_arcsec", 1e-3, "Smallest accepted observation sigma (az or el), arcsec.", 0.0, 3600.0, safety=True),
+    ParamSpec("sigma_max_arcsec", 3600.0, "Largest accepted observation sigma (az or el), arcsec.", 1e-6, 648000.0, safety=True),
     ParamSpec("max_gap_s", 2.592e6,
               "Largest time from the estimate to an observation, s (30 days): one further ahead is refused "
               "(gap), custody_loss_streak of them re-initialise from the prior; 0 = no limit.", 0.0, 1e10, True),
     ParamSpec("epoch_window_s", 1e9,
-              "Largest |epoch - epoch_utc| accepted, s (refuses unset stamps, e.g. 1970).", 1.0, 1e10),
+              "Largest |epoch - epoch_utc| accepted, s (refuses unset stamps, e.g. 1970).", 1.0, 1e10, safety=True),
 ]
 
 
