@@ -235,7 +235,7 @@ RECENT_IDS = 4096
 #: Longest wait of the worker thread before it looks at its stop event again, s.
 _POLL_S = 0.25
 #: Longest close() waits for a running update, s (SIGTERM must end the process within 5 s).
-CLOSE_JOIN_S = 3.0
+CLOSE_JOIN_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -1093,13 +1093,14 @@ class TrackerNode(Node):
         """
         if not hasattr(self, "_worker"):  # the constructor failed before starting it
             return
+        first = not self._stop_event.is_set()  # destroy_node() calls close() again: wait only once
         self._stop_event.set()
         if self._lock.acquire(blocking=False):  # wake an idle worker now; a busy one sees the event
             try:
                 self._lock.notify_all()
             finally:
                 self._lock.release()
-        if self._worker.is_alive() and self._worker is not threading.current_thread():
+        if first and self._worker.is_alive() and self._worker is not threading.current_thread():
             self._worker.join(timeout=CLOSE_JOIN_S)
         self.journal.close()
         lock, self._state_lock = getattr(self, "_state_lock", None), None
