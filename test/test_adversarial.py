@@ -400,6 +400,7 @@ def test_safety_parameters_are_read_only_at_run_time(ros_context):
     ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_STATIC_PEERS": "192.168.1.7"}, True),
     ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_SECURITY_ENABLE": "true",
       "ROS_SECURITY_STRATEGY": "Enforce"}, False),
+    ({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_SECURITY_ENABLE": "true"}, True),  # Permissive by default
 ])
 def test_graph_exposure_warns_when_reachable_beyond_this_host_without_security(env, warns):
     from hpgm_ros.nodes.common import graph_exposure
@@ -408,4 +409,4 @@ def test_graph_exposure_warns_when_reachable_beyond_this_host_without_security(e
     assert info.startswith("ROS graph: domain 45, discovery range ")
     assert (warn is not None) == warns, (env, warn)
     if warns:
-        assert "reachable from other hosts without DDS security" in warn
+        assert "reachable from other hosts without DDS security enforced" in warn

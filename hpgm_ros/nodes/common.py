@@ -332,15 +332,19 @@ def graph_exposure(env: dict | None = None, domain_id: int | None = None) -> tup
     The environment decides (ROS's convention): ``ROS_AUTOMATIC_DISCOVERY_RANGE`` (Kilted's
     default, unset, is SUBNET), the deprecated ``ROS_LOCALHOST_ONLY=1`` (LOCALHOST when the range
     is unset), ``ROS_STATIC_PEERS`` (peers on other hosts even with LOCALHOST) and
-    ``ROS_SECURITY_ENABLE`` (SROS2: DDS authentication, access control, encryption). The warning
-    is returned when the graph is reachable from beyond this host and DDS security is off: then
-    any process on the network can publish observations or set the parameters.
+    ``ROS_SECURITY_ENABLE`` with ``ROS_SECURITY_STRATEGY=Enforce`` (SROS2: DDS authentication,
+    access control, encryption; ``Permissive`` runs unsecured when an enclave is missing). The
+    warning is returned when the graph is reachable from beyond this host and security is not
+    enforced: then any process on the network can publish observations or set the parameters.
     """
     env = dict(os.environ if env is None else env)
     rng = env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "").strip().upper()
     localhost_only = env.get("ROS_LOCALHOST_ONLY", "").strip() == "1"
     peers = env.get("ROS_STATIC_PEERS", "").strip()
-    secure = env.get("ROS_SECURITY_ENABLE", "").strip().lower() == "true"
+    requested = env.get("ROS_SECURITY_ENABLE", "").strip().lower() == "true"
+    strategy = env.get("ROS_SECURITY_STRATEGY", "").strip() or "Permissive"
+    # Permissive runs unsecured when the enclave is missing: only Enforce guarantees security
+    secure = requested and strategy.lower() == "enforce"
     if rng:
         effective = rng
     else:
@@ -349,13 +353,14 @@ def graph_exposure(env: dict | None = None, domain_id: int | None = None) -> tup
     local = (rng in LOCAL_DISCOVERY_RANGES or (not rng and localhost_only)) and not peers
     info = (f"ROS graph: domain {domain}, discovery range {effective}"
             + (f", static peers {peers}" if peers else "")
-            + f", DDS security {'on (' + env.get('ROS_SECURITY_STRATEGY', 'Permissive') + ')' if secure else 'off'}")
+            + ", DDS security " + ("on (Enforce)" if secure else
+                                   f"requested ({strategy}: unsecured without an enclave)" if requested else "off"))
     warn = None
     if not local and not secure:
         warn = (f"the ROS graph (domain {domain}, discovery {effective}{', static peers ' + peers if peers else ''}) "
-                "is reachable from other hosts without DDS security: anyone on the network can publish "
+                "is reachable from other hosts without DDS security enforced: anyone on the network can publish "
                 "observations and set parameters. Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, or run under "
-                "SROS2 (ROS_SECURITY_ENABLE=true; README, 'Running under SROS2').")
+                "SROS2 (ROS_SECURITY_ENABLE=true, ROS_SECURITY_STRATEGY=Enforce; README, 'Running under SROS2').")
     return info, warn
 
 
