@@ -67,7 +67,7 @@ from hpgm_ros.tracking.persistence import (
     observation_id,
     rng_from_state,
 )
-from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS
+from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS, WarningLimiter
 from hpgm_ros.tracking.store import MemoryStore, Store
 
 __all__ = ["SessionConfig", "Receipt", "UpdateRecord", "StepResult", "SessionStatus", "TrackingSession",
@@ -233,6 +233,7 @@ class TrackingSession:
         self.rejected: dict[str, int] = {r: 0 for r in OBSERVATION_REASONS}
         self.bounds_rejected: dict[str, int] = {r: 0 for r in BOUNDS_REASONS}
         self.last_bounds_reject = ""
+        self._warn_limit = WarningLimiter()  # refusal warnings, per reason
         self.custody = CustodyState()
         self.reacquiring = False  # custody was lost and the filter has not yet left PGM-II again
         self.last_custody_loss = ""
@@ -303,13 +304,13 @@ class TrackingSession:
                 return self._duplicate(f"already processed (epoch t = {t_s:.3f} s)")
             try:
                 fresh = self.journal.append(entry)
-            except OSError as exc:  # disk full, ...: still use it, but it is not crash-safe
+            except OSError as exc:  # disk full, ...: refused, never "accepted but not stored" (issue 15)
                 with self.lock:
                     self.n_journal_failed += 1
-                self.persist_error = f"journal write failed: {exc}"
-                self.log.error(f"journal write failed ({exc}): observation at t = {t_s:.3f} s queued "
-                               "in memory only (lost if the process dies before its update)")
-                fresh = True
+                    self.persist_error = f"journal write failed: {exc}"
+                why = f"t = {t_s:.3f} s: journal write failed ({exc}); not accepted"
+                self._reject(why, "journal")
+                return Receipt("refused", "journal", why)
         if not fresh:
             return self._duplicate(f"already queued (epoch t = {t_s:.3f} s)")
         self._push(t_s, stamp_unix_s, meas, time.monotonic() if now_monotonic is None else now_monotonic)
@@ -325,7 +326,8 @@ class TrackingSession:
         with self.lock:
             self.bounds_rejected[reason] = self.bounds_rejected.get(reason, 0) + 1
             self.last_bounds_reject = f"{reason}: {why}"
-        self.log.warning(f"characteristic bounds rejected ({reason}): {why}")
+        if self._warn_limit.allow("bounds_" + reason)[0]:
+            self.log.warning(f"characteristic bounds rejected ({reason}): {why}")
 
     def submit_bounds(self, bounds: UniformCharacteristics) -> Receipt:
         """Characteristic bounds to fuse once (the names in ``fuse``); kept (and saved) until fused."""
@@ -487,12 +489,15 @@ class TrackingSession:
             self.n_rejected += 1
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.last_reject = f"{reason}: {why}"
-        self.log.warning(f"observation rejected ({reason}): {why}")
+        log_it, quiet = self._warn_limit.allow(reason)  # a few lines per reason and 10 s (issue 15, item 4)
+        if log_it:
+            self.log.warning(f"observation rejected ({reason}): {why}" + (f" ({quiet} more not logged)" if quiet else ""))
 
     def _duplicate(self, why: str) -> Receipt:
         with self.lock:
             self.n_duplicates += 1
-        self.log.warning(f"observation ignored: duplicate of one {why}")
+        if self._warn_limit.allow("duplicate")[0]:
+            self.log.warning(f"observation ignored: duplicate of one {why}")
         return Receipt("duplicate", "", why)
 
     def _is_duplicate(self, t_s: float, meas: AnglesMeasurement) -> Receipt | None:
@@ -642,6 +647,7 @@ class TrackingSession:
             with self._accept_lock:
                 self.journal.remove(done)
         except OSError as exc:
+            self.n_journal_failed += 1
             self.persist_error = f"journal rewrite failed: {exc}"
             self.log.error(f"rewriting {self.journal.path} failed ({exc}); entries kept")
             with self.lock:

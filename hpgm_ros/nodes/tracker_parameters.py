@@ -1,0 +1,125 @@
+"""The ``tracker`` node's parameter table and what is built from it (docs/NODES.md, "tracker").
+
+:data:`PARAMETERS` (with :data:`PERSISTENCE_PARAMETERS`) is declared by
+:class:`hpgm_ros.nodes.tracker.TrackerNode`; :func:`filter_config_from` and
+:func:`session_config_from` turn the values into the filter's and the session's configurations
+(the offline studies build the same ones). ``safety=True`` marks the parameters that decide which
+observations are believed or what an update costs: read-only at run time unless
+``allow_runtime_reconfigure`` is set at start-up (issue 15, item 9).
+"""
+from __future__ import annotations
+
+import math
+
+from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, FilterConfig
+from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
+from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.tracking.custody import CustodyConfig
+from hpgm_ros.tracking.session import SessionConfig
+from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, frame_params, site_params
+
+__all__ = ["PARAMETERS", "PERSISTENCE_PARAMETERS", "filter_config_from", "session_config_from"]
+
+_D = FilterConfig()
+PARAMETERS = [
+    ParamSpec("method", _D.method, "Filter: hpgm (PGM-II for n_pgm2 updates, then PGM-I) or a baseline.",
+              read_only=True, choices=METHODS),
+    ParamSpec("particles", _D.n_particles, "Particles propagated between updates.", 100, 10_000_000, True),
+    ParamSpec("n_pgm2", _D.n_pgm2, "n_k: PGM-II updates before switching to PGM-I (paper: 2).", 1, 1000, True),
+    ParamSpec("components", _D.n_components, "Mixture components from clustering the propagated particles.",
+              1, 1000, True),
+    ParamSpec("min_points", _D.min_points, "Smallest cluster the clustering rule allows, particles.", 2, 100000, True),
+    ParamSpec("chains", _D.pgm2.mcmc.n_chains, "MCMC chains per PGM-II component.", 1, 1_000_000, True),
+    ParamSpec("burn_in", _D.pgm2.mcmc.burn_in, "MCMC burn-in steps per chain.", 0, 100000, True),
+    ParamSpec("pgm1_variant", _D.pgm1_variant, "Kalman-type update of PGM-I.", read_only=True,
+              choices=PGM1_VARIANTS),
+    ParamSpec("pgm1_posterior", _D.pgm1_posterior,
+              "H-PGM's PGM-I posterior particles: transform (map each component's own particles onto its "
+              "Kalman posterior; keeps custody over many dense updates) or resample (redraw from the Gaussians).",
+              read_only=True, choices=PGM1_POSTERIORS),
+    ParamSpec("prior_position_km", _D.prior_position_km, "Half-width of the uniform prior box, ECI position, km.",
+              1.0, 1e8, True),
+    ParamSpec("prior_velocity_km_s", _D.prior_velocity_km_s, "Half-width of the uniform prior box, ECI velocity, km/s.",
+              1e-3, 1e4, True),
+    ParamSpec("fuse", [], "Characteristics to fuse once (range, rates, energy, jacobi); empty = none. "
+              "Start-up only (runtime changes are refused)."),
+    ParamSpec("fuse_order", _D.fuse_order, "Fuse the bounds after or before the angles at that update.",
+              read_only=True, choices=("after", "before")),
+    ParamSpec("seed", 1, "Seed of the filter's random generator.", 0, 2**31 - 1, True),
+    *site_params(),
+    *frame_params(),
+    ParamSpec("reorder_delay_s", 0.0,
+              "Wall seconds an observation waits in the queue before it is used (lets late earlier epochs in).",
+              0.0, 3600.0),
+    ParamSpec("reset_on_time_jump_s", 0.0,
+              "Restart from the prior when an observation is this much older than the estimate, s (0 = never).",
+              0.0, 1e9),
+    ParamSpec("observation_depth", OBSERVATION_DEPTH,
+              "History depth of the hpgm/observations and hpgm/truth subscriptions, messages: the largest burst "
+              "held before the oldest unread ones are dropped (Fast DDS holds at most 5000 without an XML profile).",
+              1, 1_000_000, True),
+    ParamSpec("truth_wait_s", 0.5, "Wall seconds to wait for the truth of an epoch before NEES = NaN.", 0.0, 60.0),
+    ParamSpec("metrics_samples", 5000, "Posterior samples for the entropy and the truth's HPD level.", 100, 10_000_000,
+              safety=True),
+    ParamSpec("site_tolerance_deg", 1e-6, "Largest site lat/lon difference accepted from an observation, deg.",
+              0.0, 360.0, safety=True),
+    ParamSpec("eci_frame_id", ECI_FRAME_ID, "frame_id of the posterior, mixture and markers (ECI).", read_only=True),
+    ParamSpec("marker_km_per_unit", 1000.0, "Marker scale: km per rviz unit (1000 = one unit per 1000 km).",
+              1e-6, 1e9),
+    ParamSpec("marker_sigma", 3.0, "Ellipsoid size, standard deviations (semi-axes = marker_sigma * sigma).",
+              0.1, 100.0),
+    ParamSpec("stale_after_s", 0.0, "Diagnostics report STALE when no update for this long, wall s (0 = off).",
+              0.0, 1e6),
+    # ---- validation, gating and custody (docs/NODES.md, "Validation, gating and custody")
+    ParamSpec("gate_probability", 0.9999,
+              "Innovation gate of the PGM-I stage: refuse an observation whose smallest component d2 exceeds the "
+              "chi-square(2) quantile of this probability (0.9999 -> d2 > 18.4); 0 = no gate.",
+              0.0, 0.999999999, True),
+    ParamSpec("custody_loss_streak", 3,
+              "Consecutive unusable observations (gated or numerical fault) that declare custody lost and "
+              "re-initialise from the uniform prior with the last one; 0 = never.", 0, 1000, True),
+    ParamSpec("duplicate_tolerance_s", 1e-3,
+              "Epochs this close are the same epoch, s: an observation at the epoch already fused (or repeating "
+              "epoch and angles of the last refused one) is a duplicate.", 0.0, 3600.0, safety=True),
+    ParamSpec("sigma_min_arcsec", 1e-3, "Smallest accepted observation sigma (az or el), arcsec.", 0.0, 3600.0,
+              safety=True),
+    ParamSpec("sigma_max_arcsec", 3600.0, "Largest accepted observation sigma (az or el), arcsec.", 1e-6, 648000.0,
+              safety=True),
+    ParamSpec("max_gap_s", 2.592e6,
+              "Largest time from the estimate to an observation, s (30 days): one further ahead is refused "
+              "(gap), custody_loss_streak of them re-initialise from the prior; 0 = no limit.", 0.0, 1e10, True),
+    ParamSpec("epoch_window_s", 1e9,
+              "Largest |epoch - epoch_utc| accepted, s (refuses unset stamps, e.g. 1970).", 1.0, 1e10,
+              safety=True),
+]
+
+
+def filter_config_from(p: dict) -> FilterConfig:
+    """FilterConfig from the node's parameters (the names are documented in NODES.md)."""
+    return FilterConfig(
+        method=p["method"], n_particles=p["particles"], n_pgm2=p["n_pgm2"], n_components=p["components"],
+        min_points=p["min_points"], pgm1_variant=p["pgm1_variant"], pgm1_posterior=p["pgm1_posterior"],
+        pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=p["chains"], burn_in=p["burn_in"]), min_points=p["min_points"]),
+        prior_position_km=p["prior_position_km"], prior_velocity_km_s=p["prior_velocity_km_s"],
+        fuse=tuple(p["fuse"]), fuse_order=p["fuse_order"], gate_probability=p.get("gate_probability", 0.0))
+
+
+#: Persistence parameters (docs/NODES.md, "Persistence and restarts").
+PERSISTENCE_PARAMETERS = [
+    ParamSpec("state_file", "", "Snapshot file written atomically after every update and resumed from at start "
+              "(journal: state_file + '.journal'); empty = no persistence.", read_only=True),
+    ParamSpec("state_on_mismatch", "refuse", "A state_file written by another configuration: refuse to start, or "
+              "move it aside and start fresh.", read_only=True, choices=("refuse", "fresh")),
+    ParamSpec("state_replace_foreign", False, "A state_file (or .prev/.journal/.bounds/.lock) that is not ours (a FIFO, "
+              "directory, device, link, or a file without the snapshot magic): false = refuse to start; true = move it "
+              "aside as <name>.foreign-<time> and start fresh.", read_only=True),
+]
+PARAMETERS.extend(PERSISTENCE_PARAMETERS)
+
+
+def session_config_from(p: dict) -> SessionConfig:
+    """SessionConfig from the node's parameters (duplicates, time jumps, custody, metrics)."""
+    custody = CustodyConfig(max_streak=p["custody_loss_streak"], max_gap_s=p["max_gap_s"] or math.inf)
+    return SessionConfig(duplicate_tolerance_s=p["duplicate_tolerance_s"],
+                         reset_on_time_jump_s=p["reset_on_time_jump_s"], custody=custody,
+                         metrics_samples=p["metrics_samples"])
