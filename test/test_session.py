@@ -148,13 +148,15 @@ def test_numerical_faults_are_refused_then_lose_custody():
 
 def test_far_too_old_observations_count_toward_custody_loss():
     """After a re-initialisation at a corrupted epoch far ahead, true observations are all "old":
-    custody_loss_streak of them more than max_gap_s before the estimate re-initialise (custody.old_observation)."""
+    custody_loss_streak of them, with consistent epochs, far before the estimate (more than
+    min(jump threshold, max_gap_s)) re-initialise from the prior at their epochs (issue 15, item 1)."""
     s, _ = _session(custody=CustodyConfig(max_streak=2, max_gap_s=1000.0))
     s.run([_meas(1e6)])
     out = s.run([_meas(100.0), _meas(110.0)])
-    assert [r.outcome for r in out] == ["old", "updated"]
+    assert [r.outcome for r in out] == ["old", "updated", "updated"]  # both fused, in epoch order
+    assert [r.t_s for r in out] == [100.0, 100.0, 110.0]
     assert s.rejected["old"] == 1 and s.custody.resets == 1 and s.reacquiring
-    assert s.state.t_s == 110.0 and s.state.n_updates == 1
+    assert s.state.t_s == 110.0 and s.state.n_updates == 2
 
 
 def test_custody_rules_old_observation_and_reacquiring():

@@ -251,11 +251,12 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     st = tr.state
     other = _carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi))
     feed(other)
-    assert delta()["gated"] == 1 and tr.state is st and len(tr.history) == 3 and tr.custody.streak == 1
+    # every old one counts in the streak (issue 15, item 1): old + gated = 2
+    assert delta()["gated"] == 1 and tr.state is st and len(tr.history) == 3 and tr.custody.streak == 2
     assert tr.last_gate_d2 > 18.42
     feed(_carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi),
                   sigma_el_rad=2 * sc.observations[3].sigma_el_rad))  # same epoch and angles as the gated one
-    assert delta() == {"old": 1, "gated": 1} and tr.custody.streak == 1 and tr.n_duplicates == dup0 + 4
+    assert delta() == {"old": 1, "gated": 1} and tr.custody.streak == 2 and tr.n_duplicates == dup0 + 4
     feed(_carrier(sc, 3), 4)                                # the true one at that epoch: fused, streak reset
     assert tr.custody.streak == 0 and tr.history[-1].info.index == 4
     for k in (4, 5, 6):
@@ -505,8 +506,8 @@ def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ro
     """Three observations stamped 10 years ahead (a broken clock; inside epoch_window_s) are a gap streak:
     two refused (gap), the third re-initialises there. The true observations that follow are then more
     than max_gap_s *before* the estimate: they are a streak too (refused as old), and the third
-    re-initialises from the prior at its true epoch, instead of every true observation being refused
-    for ever."""
+    re-initialises from the prior at the three true epochs (issue 15, item 1), instead of every true
+    observation being refused for ever."""
     from rclpy.parameter import Parameter
 
     from hpgm_ros.nodes.tracker import TrackerNode
@@ -529,11 +530,13 @@ def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ro
         assert tr.state.t_s == pytest.approx(sc.observations[5].t_s + ten_years)
         for k in (6, 7, 8):
             feed(_carrier(sc, k))
-        assert tr.rejected["old"] == 2 and tr.custody.resets == 2 and tr.reacquiring
+        # two refused as old; the third re-initialises and fuses all three (PGM-II, PGM-II, PGM-I)
+        assert tr.rejected["old"] == 2 and tr.custody.resets == 2 and not tr.reacquiring
         assert "before the estimate" in tr.custody.last_loss
-        assert tr.state.t_s == pytest.approx(sc.observations[8].t_s) and tr.state.n_updates == 1
+        assert tr.state.t_s == pytest.approx(sc.observations[8].t_s) and tr.state.n_updates == 3
+        assert [r.info.stage for r in tr.history[-3:]] == ["pgm2", "pgm2", "pgm1"]
         feed(_carrier(sc, 9))
-        assert tr.state.n_updates == 2 and tr.history[-1].info.stage == "pgm2"
+        assert tr.state.n_updates == 4 and tr.history[-1].info.stage == "pgm1"
         assert tr.n_rejected == sum(tr.rejected.values()) == 4 and tr.n_failed == 0
     finally:
         tr.destroy_node()

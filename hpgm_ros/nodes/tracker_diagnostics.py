@@ -92,6 +92,8 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
     c, max_streak = s.custody, s.custody_config.max_streak
     if s.reacquiring:
         level, text = "ERROR", f"custody lost, re-acquiring from the uniform prior: {s.last_custody_loss}"
+    elif s.jump_pending:
+        level, text = "WARN", f"forward jump pending: {s.jump_pending}"
     elif c.streak:
         level, text = "WARN", f"{c.streak} unusable observation(s) in a row (custody lost at {max_streak})"
     else:
@@ -100,7 +102,7 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
     return diagnostic_status(name, "custody", level, text, {
         "custody_resets": c.resets, "unusable_streak": c.streak, "custody_loss_streak": max_streak,
         "gate_probability": p, "gate_threshold_d2": gate_threshold(p) if p > 0 else math.inf,
-        "last_gate_d2": s.last_gate_d2, "last_loss": c.last_loss})
+        "last_gate_d2": s.last_gate_d2, "last_loss": c.last_loss, "jump_pending": s.jump_pending})
 
 
 def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: str, method: str, particles: int,

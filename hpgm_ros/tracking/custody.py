@@ -51,7 +51,7 @@ from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFa
 from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
 
 __all__ = ["OUTCOMES", "CustodyConfig", "CustodyState", "GuardedStep", "guarded_update", "old_observation",
-           "still_reacquiring"]
+           "still_reacquiring", "CADENCE_GAPS", "JUMP_MIN_GAPS", "jump_threshold_s", "consistent_epochs"]
 
 OUTCOMES = ("updated", "gated", "refused", "reinitialised", "reset")
 #: Exceptions of an update treated as a numerical fault (the observation is refused).
@@ -60,18 +60,25 @@ NUMERICAL_ERRORS = (NumericalFault, ValueError, np.linalg.LinAlgError, FloatingP
 
 @dataclass(frozen=True)
 class CustodyConfig:
-    """``max_streak``: consecutive unusable observations (gated, refused by a numerical fault, or
-    too far ahead) after which custody is declared lost and the filter re-initialised; 0 = never.
-    ``max_gap_s``: largest time from the estimate to an observation it is propagated to, s."""
+    """``max_streak``: consecutive unusable observations (gated, refused by a numerical fault, too
+    far ahead, an unconfirmed jump, or older than the estimate) after which custody is declared
+    lost and the filter re-initialised; 0 = never. ``max_gap_s``: largest time from the estimate
+    to an observation it is propagated to, s. ``jump_factor``, ``jump_min_s``: a forward jump of
+    more than max(jump_factor x cadence, jump_min_s) s is held until the next observation
+    confirms it (:func:`jump_threshold_s`; ``jump_factor`` 0 = never held)."""
 
     max_streak: int = 3
     max_gap_s: float = math.inf
+    jump_factor: float = 20.0
+    jump_min_s: float = 3600.0
 
     def __post_init__(self) -> None:
         if int(self.max_streak) != self.max_streak or self.max_streak < 0:
             raise ValueError(f"max_streak must be a non-negative integer, got {self.max_streak}")
         if not self.max_gap_s > 0:
             raise ValueError(f"max_gap_s must be positive (inf = no limit), got {self.max_gap_s}")
+        if not (self.jump_factor >= 0 and self.jump_min_s >= 0):
+            raise ValueError(f"jump_factor and jump_min_s must be >= 0, got {self.jump_factor}, {self.jump_min_s}")
 
 
 @dataclass(frozen=True)
@@ -220,3 +227,33 @@ def still_reacquiring(reacquiring: bool, step: GuardedStep, n_pgm2: int) -> bool
     if reacquiring and step.committed and step.state.n_updates > n_pgm2:
         return False
     return reacquiring
+
+
+#: Fused gaps whose median is the observation cadence.
+CADENCE_GAPS = 8
+#: Fewer fused gaps than this: the cadence is unknown and no jump is held.
+JUMP_MIN_GAPS = 3
+
+
+def jump_threshold_s(fused_gaps, jump_factor: float, jump_min_s: float) -> float | None:
+    """The forward-jump threshold, s: max(jump_factor x cadence, jump_min_s), the cadence being the
+    median of the last :data:`CADENCE_GAPS` gaps between fused epochs (s); None (no jump rule)
+    with ``jump_factor`` 0 or fewer than :data:`JUMP_MIN_GAPS` gaps.
+
+    A forged epoch days ahead, inside ``max_gap_s``, used to be fused: the long propagation
+    inflates the predicted covariance so much that the gate passes arbitrary angles, and every
+    true observation after it is "old". An observation beyond this threshold is therefore held
+    until the next one confirms it (issue 15, item 1). With the paper's schedules (NRHO every
+    40 min, L2 and butterfly day-long gaps after 3 h or 1 day spacing) nothing is ever held.
+    """
+    gaps = list(fused_gaps)[-CADENCE_GAPS:]
+    if not jump_factor > 0 or len(gaps) < JUMP_MIN_GAPS:
+        return None
+    return max(jump_factor * float(np.median(gaps)), jump_min_s)
+
+
+def consistent_epochs(epochs, tolerance_s: float) -> bool:
+    """True when the sorted epochs (s) follow each other within ``tolerance_s``: they look like one
+    sensor's stream (a run of old observations that re-initialises at its epochs)."""
+    t = np.sort(np.asarray(epochs, dtype=float))
+    return bool(t.size) and bool(np.all(np.diff(t) <= tolerance_s))

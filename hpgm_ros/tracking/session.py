@@ -37,6 +37,7 @@ Pure numpy (no rclpy, no message types): logging goes to any object with ``debug
 from __future__ import annotations
 
 import heapq
+from collections import deque
 import itertools
 import logging
 import math
@@ -56,7 +57,9 @@ from hpgm_ros.tracking.custody import (
     CustodyState,
     GuardedStep,
     guarded_update,
-    old_observation,
+    CADENCE_GAPS,
+    consistent_epochs,
+    jump_threshold_s,
     still_reacquiring,
 )
 from hpgm_ros.tracking.persistence import (
@@ -189,6 +192,7 @@ class SessionStatus:
     n_journal_failed: int
     persist_error: str
     journal_pending: int
+    jump_pending: str = ""
 
 
 class TrackingSession:
@@ -239,6 +243,10 @@ class TrackingSession:
         self.last_custody_loss = ""
         self.last_gate_d2 = math.nan
         self._last_refused: tuple[float, np.ndarray] | None = None  # (t_s, z) of the last gated/refused one
+        self._fused_gaps: deque[float] = deque(maxlen=CADENCE_GAPS)  # s between successive fused epochs
+        self._pending: tuple | None = None  # (t_s, stamp, meas) of a held forward jump
+        self.jump_pending = ""  # why it is held ("" = none)
+        self._old_run: list[tuple] = []  # consecutive observations refused as old, far before the estimate
         self.last_update_monotonic: float | None = None
         self._busy = False
         self._recent_ids: dict[str, None] = {}  # processed observation ids, oldest first
@@ -367,7 +375,10 @@ class TrackingSession:
 
         ``truth_at(stamp_unix_s)``: the true ECI state (6,) at that epoch, or None (evaluation
         only: NEES and HPD). ``on_result``: called with the result before the session counts as
-        idle again (the node publishes there). An exception of the update (or of ``on_result``)
+        idle again (the node publishes there); when this observation makes the session fuse
+        others with it (it confirms a held forward jump, or completes a run of old observations
+        that re-initialises at their epochs) ``on_result`` gets each update's result in epoch
+        order and the last one is returned. An exception of the update (or of ``on_result``)
         is counted in ``n_failed`` and returned as outcome "failed", never raised.
         """
         now = time.monotonic() if now_monotonic is None else now_monotonic
@@ -377,9 +388,11 @@ class TrackingSession:
             t_s, _, _, stamp, meas = heapq.heappop(self._queue)
             self._busy = True
         try:
-            result = self._process(t_s, stamp, meas, truth_at)
+            results = self._process(t_s, stamp, meas, truth_at)
+            result = results[-1]
             if on_result is not None:
-                on_result(result)
+                for r in results:  # a confirmed jump or a re-initialisation at old epochs: several updates
+                    on_result(r)
         except Exception as exc:  # keep the loop alive; report and count
             if not self._alive():  # shutting down (Ctrl-C during an update): nothing to report
                 result = StepResult("interrupted", t_s, stamp, self.state, message=str(exc))
@@ -408,12 +421,16 @@ class TrackingSession:
         base = self.epoch_unix_s if epoch_unix_s is None else float(epoch_unix_s)
         for m in measurements:
             self.submit(m, base + float(m.t_s), now_monotonic=-math.inf)
-        out = []
-        while True:
-            r = self.process_next(math.inf, truth_at=truth_at, on_result=on_result)
-            if r is None:
-                return out
+        out: list[StepResult] = []
+
+        def collect(r: StepResult) -> None:
             out.append(r)
+            if on_result is not None:
+                on_result(r)
+
+        while self.process_next(math.inf, truth_at=truth_at, on_result=collect) is not None:
+            pass
+        return out
 
     def metrics_of(self, st: FilterState, truth: np.ndarray | None = None) -> StepMetrics | None:
         """:class:`StepMetrics` of ``st`` from the session's metrics generator (None without a
@@ -427,27 +444,98 @@ class TrackingSession:
         except ValueError as exc:
             return StepMetrics.unavailable(st.mixture, f"{type(exc).__name__}: {exc}")
 
-    def _process(self, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> StepResult:
+    def _process(self, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> list[StepResult]:
         st = self.state
         dup = self._is_duplicate(t_s, meas)
         if dup is not None:
-            return StepResult("duplicate", t_s, stamp, st, message=dup.message)
+            return [StepResult("duplicate", t_s, stamp, st, message=dup.message)]
         if st.t_s is not None and t_s < st.t_s:
             jump = self.config.reset_on_time_jump_s
-            if jump > 0 and st.t_s - t_s > jump:
-                self.log.warning(f"time jumped back {st.t_s - t_s:.1f} s: restarting from the prior")
+            if not (jump > 0 and st.t_s - t_s > jump):
+                return self._old(st, t_s, stamp, meas, truth_at)
+            self.log.warning(f"time jumped back {st.t_s - t_s:.1f} s: restarting from the prior")
+            self._drop_pending("the time jumped back: restarting from the prior")
+            with self.lock:
+                self.fused_at = None
+                self.custody = CustodyState(resets=self.custody.resets, last_loss=self.custody.last_loss)
+                self.reacquiring = False
+                self._last_refused = None
+            st = self.filter.initial_state()
+        self._old_run = []
+        pending, thr = self._pending, self._jump_threshold()
+        ahead = thr is not None and st.t_s is not None and thr < t_s - st.t_s <= self.config.custody.max_gap_s
+        if pending is not None:
+            if ahead and abs(t_s - pending[0]) <= thr:  # consistent far epochs: a real gap, fuse both in order
                 with self.lock:
-                    self.fused_at = None
-                    self.custody = CustodyState(resets=self.custody.resets, last_loss=self.custody.last_loss)
-                    self.reacquiring = False
-                    self._last_refused = None
-                st = self.filter.initial_state()
-            elif self._old_streak_lost(st, t_s):
-                st = self.filter.initial_state()
-            else:
-                why = f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)"
-                self._reject(why, "old")
-                return StepResult("old", t_s, stamp, st, reason="old", message=why)
+                    self._pending, self.jump_pending = None, ""
+                self.log.warning(f"forward jump to t = {pending[0]:.3f} s confirmed by t = {t_s:.3f} s: fusing both")
+                first, second = sorted([pending, (t_s, stamp, meas)], key=lambda e: e[0])
+                out = [self._step(self.state, *first, truth_at)]
+                return out + [self._step(self.state, *second, truth_at)]
+            self._drop_pending(f"the next observation (t = {t_s:.3f} s) is "
+                               + ("another, inconsistent jump" if ahead else "consistent with the estimate"))
+        if ahead:  # tentative: held until the next observation confirms or contradicts it
+            why = (f"epoch t = {t_s:.3f} s is {t_s - st.t_s:.4g} s after the estimate, more than {thr:.4g} s "
+                   f"(max({self.config.custody.jump_factor:g} x cadence, {self.config.custody.jump_min_s:g} s)): "
+                   "held until the next observation confirms it")
+            with self.lock:
+                self._pending = (t_s, stamp, meas)
+                self.jump_pending = why
+            if self._warn_limit.allow("held")[0]:
+                self.log.warning(f"observation held: {why}")
+            return [StepResult("held", t_s, stamp, st, reason="jump", message=why)]
+        return [self._step(st, t_s, stamp, meas, truth_at)]
+
+    def _jump_threshold(self) -> float | None:
+        c = self.config.custody
+        return jump_threshold_s(self._fused_gaps, c.jump_factor, c.jump_min_s)
+
+    def _drop_pending(self, why: str) -> None:
+        """Refuse the held forward jump (if any) as ``jump``; streak + 1."""
+        with self.lock:
+            pending, self._pending, self.jump_pending = self._pending, None, ""
+            if pending is None:
+                return
+            self.custody = replace(self.custody, streak=self.custody.streak + 1)
+        self._reject(f"epoch t = {pending[0]:.3f} s jumped ahead of the estimate and was not confirmed: {why}", "jump")
+
+    def _old(self, st: FilterState, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> list[StepResult]:
+        """An observation older than the estimate: refused (``old``), streak + 1; a run of
+        ``max_streak`` far ones (more than min(jump threshold, max_gap_s) before the estimate)
+        with consistent epochs loses custody and re-initialises from the prior at their epochs."""
+        cfg = self.config.custody
+        thr = self._jump_threshold()
+        tol = cfg.jump_min_s if thr is None else thr
+        far = st.t_s - t_s > min(tol, cfg.max_gap_s)
+        self._old_run = (self._old_run + [(t_s, stamp, meas)])[-max(cfg.max_streak, 1):] if far else []
+        run = self._old_run if cfg.max_streak else []
+        with self.lock:
+            streak = self.custody.streak + 1
+            lost = (far and cfg.max_streak and len(run) >= cfg.max_streak
+                    and consistent_epochs([e[0] for e in run], tol))
+            if not lost:
+                self.custody = replace(self.custody, streak=streak)
+        if not lost:
+            why = f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)"
+            self._reject(why, "old")
+            return [StepResult("old", t_s, stamp, st, reason="old", message=why)]
+        msg = (f"custody lost ({streak} consecutive unusable observations, the last {len(run)} of them "
+               f"{min(st.t_s - e[0] for e in run):.4g} s or more before the estimate with consistent epochs): re-initialising from the "
+               "uniform prior at their epochs")
+        self.log.error(msg)
+        self._drop_pending("custody was lost")
+        with self.lock:
+            self.custody = CustodyState(0, self.custody.resets + 1, msg)
+            self.fused_at = None
+            self.reacquiring = True
+            self.last_custody_loss = msg
+            self._last_refused = None
+            self._old_run = []
+        self.state = self.filter.initial_state()
+        return [self._step(self.state, *e, truth_at) for e in sorted(run, key=lambda e: e[0])]
+
+    def _step(self, st: FilterState, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> StepResult:
+        """One guarded update of ``st`` with ``meas``, committed (snapshot, history) when it succeeds."""
         with self.lock:
             bounds = self.bounds if self.fuse and self.fused_at is None else None
         step = self._guarded(st, meas, bounds)
@@ -455,6 +543,9 @@ class TrackingSession:
             return StepResult(step.outcome, t_s, stamp, self.state, step.info, reason=step.reason,
                               message=step.message)
         new, info = step.state, step.info
+        if st.t_s is not None and new.t_s is not None and new.t_s > st.t_s:
+            with self.lock:
+                self._fused_gaps.append(new.t_s - st.t_s)
         self.state = new
         if info.fused:
             with self.lock:
@@ -513,29 +604,16 @@ class TrackingSession:
             return self._duplicate(f"refused with the same epoch and angles (t = {last[0]:.6f} s)")
         return None
 
-    def _old_streak_lost(self, st: FilterState, t_s: float) -> bool:
-        """:func:`old_observation` applied; True when custody is lost (restart from the prior)."""
-        with self.lock:
-            got = old_observation(self.custody, self.config.custody, st.t_s, t_s)
-            if got is None:
-                return False
-            self.custody, msg = got
-            if msg:
-                self.fused_at = None
-                self.reacquiring = True
-                self.last_custody_loss = msg
-                self._last_refused = None
-        if msg:
-            self.log.error(msg)
-        return bool(msg)
-
     def _guarded(self, st: FilterState, meas: AnglesMeasurement, bounds) -> GuardedStep:
         """Filter.update under the gate and custody policy, with the session's bookkeeping."""
         with self.lock:
             reinit_bounds = self.bounds if self.fuse else None
             custody = self.custody
+        drawn_from = self.rng.bit_generator.state
         step = guarded_update(self.filter, st, meas, self.rng, custody, self.config.custody,
                               bounds=bounds, reinit_bounds=reinit_bounds)
+        if not step.committed:  # a refusal never consumes the filter's stream (issue 15, item 8): replay
+            self.rng.bit_generator.state = drawn_from  # with junk added stays bit-identical to replay without
         with self.lock:
             self.custody = step.custody
             if not step.committed:
@@ -577,7 +655,7 @@ class TrackingSession:
                 last_update_monotonic=self.last_update_monotonic, state_file=self.state_file,
                 resumed_from=self.resumed_from, last_save=self.last_save, n_save_failed=self.n_save_failed,
                 n_journal_failed=self.n_journal_failed, persist_error=self.persist_error,
-                journal_pending=len(self.journal))
+                journal_pending=len(self.journal), jump_pending=self.jump_pending)
 
     # ------------------------------------------------------------------ persistence
     def _remember(self, obs_id: str) -> None:
@@ -602,6 +680,7 @@ class TrackingSession:
         return {"rejected": dict(self.rejected), "bounds_rejected": dict(self.bounds_rejected),
                 "custody": {"streak": c.streak, "resets": c.resets, "last_loss": c.last_loss},
                 "reacquiring": self.reacquiring, "last_custody_loss": self.last_custody_loss,
+                "fused_gaps": list(self._fused_gaps),
                 "last_refused": None if self._last_refused is None else
                 [self._last_refused[0], [float(v) for v in self._last_refused[1]]]}
 
@@ -615,6 +694,7 @@ class TrackingSession:
         self.custody = CustodyState(int(c.get("streak", 0)), int(c.get("resets", 0)), str(c.get("last_loss", "")))
         self.reacquiring = bool(extra.get("reacquiring", False))
         self.last_custody_loss = str(extra.get("last_custody_loss", ""))
+        self._fused_gaps.extend(float(g) for g in extra.get("fused_gaps", []))
         last = extra.get("last_refused")
         self._last_refused = None if not last else (float(last[0]), np.array(last[1], dtype=float))
 

@@ -1,0 +1,172 @@
+"""Adversarial reproductions of issue 15 that live in the tracking session (items 1, 5, 8).
+
+Offline, through :class:`hpgm_ros.tracking.session.TrackingSession` with the real H-PGM filter on
+the NRHO scenario (500 particles), so the node and the studies share the behaviour (the node ==
+offline bit-identity test is in test_session.py). Each test failed on the commit before its fix:
+
+* Item 1: one forged future-epoch observation (+1 day, inside max_gap_s) was fused and every
+  later true observation refused as ``old``; now a far forward jump is held until the next
+  observation confirms it, and a run of far ``old`` observations re-initialises at their epochs.
+* Item 8: a refused (gated) observation consumed the filter's random stream; now a run with one
+  gated junk observation is bit-identical to the run without it.
+* Item 5: cheap checks before journaling, a bounded queue (``overflow``), pruned caches.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hpgm_ros.astro.frames import FrameModel, Site
+from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.tracking.custody import CustodyConfig, jump_threshold_s
+from hpgm_ros.tracking.session import SessionConfig, TrackingSession
+
+PARTICLES = dict(particles=500, chains=50, seed=5, metrics_samples=100)
+DAY = 86400.0
+
+
+def _real_session(**session_changes):
+    from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
+    from hpgm_ros.nodes.common import frame_model_from, site_from
+
+    p = {s.name: s.default for s in PARAMETERS}
+    p.update(PARTICLES)
+    filt = Filter(filter_config_from(p), AzElModel(site_from(p), frame_model_from(p)))
+    cfg = replace(session_config_from(p), **session_changes)
+    return TrackingSession(filt, np.random.default_rng(p["seed"]), config=cfg,
+                           metrics_rng=np.random.default_rng([p["seed"], 0x6D]))
+
+
+@pytest.fixture(scope="module")
+def nrho_obs():
+    pytest.importorskip("rclpy")  # the parameter table lives with the node
+    from hpgm_ros.scenarios.paper import build_scenario
+
+    return build_scenario("nrho", seed=1).observations
+
+
+def _forged(t_s: float) -> AnglesMeasurement:
+    return AnglesMeasurement(float(t_s), np.array([1.0, 0.5]), np.array([1e-5, 1e-5]))  # the review's angles
+
+
+# ------------------------------------------------------------------ item 1: forged future epochs
+def test_a_forged_future_epoch_no_longer_blinds_the_tracker(nrho_obs):
+    """After 4 true updates, observations stamped +1 day and +20 days (inside max_gap_s = 30 days)
+    with arbitrary angles; then the 11 true ones. Before: the +1 day one was fused (the long
+    propagation passes the gate) and 11 of 11 true ones were refused as old."""
+    obs = list(nrho_obs)
+    s = _real_session()
+    s.run(obs[:4])
+    assert s.state.n_updates == 4
+    t4 = obs[3].t_s
+    out = s.run([_forged(t4 + DAY)])
+    assert [r.outcome for r in out] == ["held"] and s.status().jump_pending  # custody WARN meanwhile
+    assert s.state.t_s == t4
+    out = s.run([_forged(t4 + 20 * DAY)])  # inconsistent with the held one: that is refused, this held
+    assert [r.outcome for r in out] == ["held"] and s.rejected["jump"] == 1
+    out = s.run(obs[4:15])
+    assert [r.outcome for r in out] == ["updated"] * 11, [r.outcome for r in out]
+    assert s.state.n_updates == 15 and s.state.t_s == obs[14].t_s
+    assert s.rejected["jump"] == 2 and s.rejected["old"] == 0 and s.n_rejected == 2
+    assert s.custody.streak == 0 and s.custody.resets == 0 and not s.status().jump_pending
+
+
+def _diag_custody(s):
+    pytest.importorskip("rclpy")
+    from hpgm_ros.nodes import tracker_diagnostics as diag
+    from hpgm_ros.nodes.common import level_name
+
+    st = diag.custody_status("t", s.status(), 0.9999)
+    return level_name(st.level), st.message
+
+
+# a cheap scripted filter for the policy cases: the estimate moves to the observation's epoch
+class _Scripted(Filter):
+    def __init__(self):
+        super().__init__(FilterConfig(n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
+
+    def update(self, state, meas, rng, bounds=None, *, use_bounds=True):
+        rng.random()
+        k = state.n_updates + 1
+        mix = GaussianMixture(np.ones(1), np.full((1, 6), float(k)), np.eye(6)[None] * 1e4)
+        return (FilterState(meas.t_s, k, None, None, mix, False),
+                StepInfo(meas.t_s, k, self.config.stage_for(k), 1, 0.0))
+
+
+def _scripted(**custody):
+    return TrackingSession(_Scripted(), np.random.default_rng(1), config=SessionConfig(custody=CustodyConfig(**custody)))
+
+
+def _m(t_s, az=0.5):
+    return AnglesMeasurement(float(t_s), (az, 0.3), (1e-5, 1e-5))
+
+
+def test_two_consistent_far_observations_confirm_a_real_gap():
+    s = _scripted(max_gap_s=30 * DAY)
+    s.run([_m(100.0 * k) for k in range(1, 5)])  # cadence 100 s: threshold max(20 x 100, 3600) = 3600 s
+    assert jump_threshold_s(s._fused_gaps, 20.0, 3600.0) == 3600.0
+    assert [r.outcome for r in s.run([_m(DAY)])] == ["held"]
+    out = s.run([_m(DAY + 100.0)])  # consistent with the held one: a real gap, both fused in order
+    assert [(r.outcome, r.t_s) for r in out] == [("updated", DAY), ("updated", DAY + 100.0)]
+    assert s.state.n_updates == 6 and s.n_rejected == 0 and s.custody.streak == 0
+    # the confirming one may also come first in epoch order (out-of-order pair): still epoch order
+    s.run([_m(2 * DAY + 100.0)])
+    out = s.run([_m(2 * DAY)])
+    assert [r.t_s for r in out] == [2 * DAY, 2 * DAY + 100.0] and s.state.n_updates == 8
+    # the paper's cadences never hold anything (they are used in the thresholds' docstring)
+    for gaps, nxt in (([2400.0] * 3, 2400.0), ([89523.0, 110317.0, 426042.0], 88993.0),
+                      ([10800.0] * 3, 116705.0)):
+        assert nxt <= jump_threshold_s(gaps, 20.0, 3600.0)
+
+
+def test_a_pending_jump_is_a_custody_warning_and_the_track_refuses_it():
+    s = _scripted(max_gap_s=30 * DAY)
+    s.run([_m(100.0 * k) for k in range(1, 5)])
+    s.run([_m(DAY)])
+    level, msg = _diag_custody(s)
+    assert level == "WARN" and "forward jump pending" in msg
+    out = s.run([_m(500.0)])  # consistent with the estimate: the held one is refused as a jump
+    assert [r.outcome for r in out] == ["updated"] and s.rejected["jump"] == 1 and s.custody.streak == 0
+    assert _diag_custody(s)[0] == "OK"
+
+
+def test_a_run_of_far_old_observations_reinitialises_at_their_epochs():
+    """Every old one counts in the streak; custody_loss_streak consecutive far old ones with
+    consistent epochs lose custody and re-initialise with PGM-II at their epochs."""
+    s = _scripted(max_streak=3)
+    s.run([_m(100.0 * k) for k in range(1, 5)] + [_m(DAY), _m(DAY + 100.0)])  # a confirmed gap (forged pair)
+    assert s.state.t_s == DAY + 100.0
+    out = s.run([_m(500.0)])
+    assert out[0].outcome == "old" and s.custody.streak == 1
+    out = s.run([_m(600.0), _m(700.0)])
+    assert [(r.outcome, r.t_s) for r in out] == [("old", 600.0), ("updated", 500.0), ("updated", 600.0),
+                                                 ("updated", 700.0)]
+    assert s.custody.resets == 1 and s.state.n_updates == 3 and s.state.t_s == 700.0
+    assert s.rejected["old"] == 2
+    # late data near the estimate (within the threshold) counts in the streak but never re-initialises
+    s.run([_m(690.0), _m(695.0), _m(698.0)])
+    assert s.custody.resets == 1 and s.custody.streak == 3 and s.state.t_s == 700.0
+
+
+# ------------------------------------------------------------------ item 8: refusals draw nothing
+def test_a_gated_junk_observation_leaves_the_run_bit_identical(nrho_obs):
+    obs = list(nrho_obs)
+    junk = AnglesMeasurement(0.5 * (obs[4].t_s + obs[5].t_s),
+                             np.array([(obs[4].z[0] + math.radians(1.0)) % (2 * math.pi), obs[4].z[1]]),
+                             np.asarray(obs[4].sigma_rad))
+    clean, dirty = _real_session(), _real_session()
+    clean.run(obs[:7])
+    out = dirty.run(obs[:5] + [junk] + obs[5:7])
+    assert [r.outcome for r in out].count("gated") == 1 and dirty.rejected["gated"] == 1
+    a, b = clean.state, dirty.state
+    assert a.n_updates == b.n_updates == 7
+    assert np.array_equal(a.particles, b.particles)
+    for name in ("weights", "means", "covs"):
+        assert np.array_equal(getattr(a.mixture, name), getattr(b.mixture, name)), name
+    assert clean.rng.bit_generator.state == dirty.rng.bit_generator.state
