@@ -103,11 +103,12 @@ def test_duplicates_exact_copy_same_epoch_and_repeat_of_a_refused_one():
     assert s.submit(_meas(100.0), 100.0).status == "duplicate"  # exact copy, still queued
     _drain(s)
     assert s.submit(_meas(100.0), 100.0).status == "duplicate"  # exact copy, already processed
-    s.submit(_meas(100.0005, az=0.6), 100.0005)                  # another message, the fused epoch
+    # another message at the fused epoch: a duplicate at receipt (before the journal, issue 15 item 5)
+    assert s.submit(_meas(100.0005, az=0.6), 100.0005).status == "duplicate"
     s.submit(_meas(300.0, az=GATED_AZ + 0.1), 300.0)             # gated
     s.submit(_meas(300.0, az=GATED_AZ + 0.1), 300.0 + 1e-9)      # same epoch and angles as the gated one
     out = _drain(s)
-    assert [r.outcome for r in out] == ["duplicate", "gated", "duplicate"]
+    assert [r.outcome for r in out] == ["gated", "duplicate"]
     assert s.n_duplicates == 4 and len(filt.calls) == 2 and s.rejected["gated"] == 1 and s.n_rejected == 1
     assert s.status().n_duplicates == 4 and s.state.n_updates == 1
 
@@ -115,8 +116,9 @@ def test_duplicates_exact_copy_same_epoch_and_repeat_of_a_refused_one():
 def test_old_observations_and_time_jumps():
     s, _ = _session()
     s.run([_meas(100.0), _meas(200.0)])
-    s.submit(_meas(150.0), 150.0)
-    assert _drain(s)[0].outcome == "old" and s.rejected["old"] == 1 and s.state.t_s == 200.0
+    r = s.submit(_meas(150.0), 150.0)  # refused at receipt, before the journal (issue 15, item 5)
+    assert r.reason == "old" and s.queue_depth == 0 and len(s.journal) == 0
+    assert s.rejected["old"] == 1 and s.state.t_s == 200.0 and s.custody.streak == 1
     s.configure(reset_on_time_jump_s=50.0)
     s.submit(_meas(120.0), 120.0)
     r = _drain(s)[0]

@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 
 from hpgm_ros.filters.hpgm import Filter
 from hpgm_ros.sensors.measurements import AzElModel
@@ -48,6 +49,7 @@ from hpgm_ros.msg import (
 from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
 from hpgm_ros.nodes import tracker_diagnostics as diag
 from hpgm_ros.msg.convert import bounds_from_message
+from hpgm_ros.msg.errors import clip
 from hpgm_ros.nodes.markers import ellipsoid_markers
 from hpgm_ros.nodes.tracker_parameters import (  # noqa: F401  (re-exported: the table lives there)
     PARAMETERS, PERSISTENCE_PARAMETERS, filter_config_from, session_config_from)
@@ -136,8 +138,13 @@ class TrackerNode(Node):
         self.pub_markers = self.create_publisher(MarkerArray, TOPIC_MARKERS, MARKER_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
         obs_qos = observation_qos(p["observation_depth"])
-        self.sub_obs = self.create_subscription(carrier_type("AnglesObservation"), TOPIC_OBSERVATIONS,
-                                                self._on_observation, obs_qos)
+        # raw: malformed CDR reaches us (and is counted) instead of being dropped by the middleware;
+        # the MessageInfo's publication sequence numbers show what KEEP_LAST overwrote
+        self._obs_type = carrier_type("AnglesObservation")
+        self.n_lost = 0  # observations the middleware dropped (gaps in a sensor's publication sequence)
+        self._last_seq: dict[str, int] = {}
+        self.sub_obs = self.create_subscription(self._obs_type, TOPIC_OBSERVATIONS, self._on_observation_raw, obs_qos,
+                                                raw=True)
         # Volatile subscriptions are compatible with latched and volatile publishers alike, but
         # only a transient_local one receives bounds published before the tracker started.
         self.sub_bounds = self.create_subscription(carrier_type("CharacteristicBounds"), TOPIC_CHARACTERISTICS,
@@ -170,7 +177,8 @@ class TrackerNode(Node):
         p = self.params
         # the worker may be waiting out the old reorder_delay_s: configure() notifies it to re-read
         self.session.configure(duplicate_tolerance_s=p["duplicate_tolerance_s"],
-                               reset_on_time_jump_s=p["reset_on_time_jump_s"], metrics_samples=p["metrics_samples"])
+                               reset_on_time_jump_s=p["reset_on_time_jump_s"], metrics_samples=p["metrics_samples"],
+                               max_queue=p["max_queue"])
         return SetParametersResult(successful=True)
 
     @staticmethod
@@ -191,12 +199,36 @@ class TrackerNode(Node):
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------------- subscriptions
-    def _on_observation(self, msg) -> None:
+    def _on_observation_raw(self, data: bytes, info) -> None:
+        """The subscription's callback: deserialise (malformed CDR is refused as ``contract``), then
+        count the gaps in the publisher's sequence numbers per sensor_id (DDS history overflow)."""
+        try:
+            msg = deserialize_message(data, self._obs_type)
+        except Exception as exc:  # noqa: BLE001 - whatever the deserialiser raises for garbage
+            self.session.refuse("contract", f"malformed CDR ({len(data)} bytes): {type(exc).__name__}")
+            return
+        self._on_observation(msg, info.get("publication_sequence_number") if info else None)
+
+    def _count_lost(self, sensor_id: str, seq: int | None) -> None:
+        last = self._last_seq.get(sensor_id)
+        if seq is None:
+            return
+        if last is not None and seq > last + 1:
+            with self._lock:
+                self.n_lost += seq - last - 1
+            if self._warn_limit.allow("lost")[0]:
+                self.get_logger().warning(f"{seq - last - 1} observation(s) of {clip(sensor_id)!r} lost before "
+                                          f"reaching the tracker (DDS history full: raise observation_depth)")
+        if len(self._last_seq) < 1024 or sensor_id in self._last_seq:
+            self._last_seq[sensor_id] = seq
+
+    def _on_observation(self, msg, seq: int | None = None) -> None:
         try:
             ob = decode_angles_observation(msg)
         except MessageError as exc:
             self.session.refuse(observation_reason(exc), str(exc))
             return
+        self._count_lost(ob.sensor_id, seq)
         p = self.params
         bad = check_observation(ob, site_frame=self.site_frame, site=self.site, site_tolerance_deg=p["site_tolerance_deg"],
                                 sigma_min_arcsec=p["sigma_min_arcsec"], sigma_max_arcsec=p["sigma_max_arcsec"],
@@ -215,6 +247,8 @@ class TrackerNode(Node):
             return
         with self._lock:
             self._truth[round(stamp * 1e6)] = x
+            while len(self._truth) > self.params["max_queue"]:  # a flood of truths: keep the newest
+                del self._truth[next(iter(self._truth))]
             self._lock.notify_all()
 
     def _on_bounds(self, msg) -> None:
@@ -256,7 +290,12 @@ class TrackerNode(Node):
                 if left <= 0 or (not self._truth and self.count_publishers(self.sub_truth.topic_name) == 0):
                     break  # waited long enough, or nobody publishes a truth
                 self._lock.wait(min(left, _POLL_S))
-            return self._truth.get(key)
+            x = self._truth.get(key)
+            # the estimate is now at this epoch: earlier truths (beyond the reorder window) are not needed
+            keep = key - round(self.params["reorder_delay_s"] * 1e6)
+            for k in [k for k in self._truth if k < keep]:
+                del self._truth[k]
+            return x
 
     # ---------------------------------------------------------------------- publishing
     def _publish_estimate(self, st, stage: str, index: int, stamp: float, entropy: float):
@@ -320,7 +359,7 @@ class TrackerNode(Node):
             self.get_fully_qualified_name(), s, n_publishers=self.count_publishers(self.sub_obs.topic_name),
             topic=self.sub_obs.topic_name, method=self.config.method, particles=self.config.n_particles, age_s=age,
             stale_after_s=self.params["stale_after_s"], fuse=self.config.fuse, n_truth=n_truth,
-            gate_probability=self.params["gate_probability"])
+            gate_probability=self.params["gate_probability"], n_lost=self.n_lost)
         self.pub_diag.publish(diagnostic_array(self, statuses))
 
     # ---------------------------------------------------------------------- shutdown

@@ -26,16 +26,17 @@ def rejection_values(s: SessionStatus) -> dict:
     return out
 
 
-def observations_status(name: str, s: SessionStatus, n_publishers: int, topic: str):
+def observations_status(name: str, s: SessionStatus, n_publishers: int, topic: str, n_lost: int = 0):
     if s.n_received == 0:
         level, msg = "WARN", f"no observation received; {n_publishers} publisher(s) on {topic}"
-    elif s.n_rejected or s.n_failed:
-        level, msg = "WARN", f"{s.n_rejected} rejected, {s.n_failed} failed; last: {s.last_reject}"
+    elif s.n_rejected or s.n_failed or n_lost:
+        level, msg = "WARN", (f"{s.n_rejected} rejected, {s.n_failed} failed, {n_lost} lost in DDS; "
+                              f"last: {s.last_reject}")
     else:
         level, msg = "OK", f"{s.n_received} received"
     return diagnostic_status(name, "observations", level, msg, {
         "queue_depth": s.queue_depth, "received": s.n_received, "updates": s.n_updates, "rejected": s.n_rejected,
-        "failed": s.n_failed, "publishers": n_publishers, **rejection_values(s)})
+        "failed": s.n_failed, "publishers": n_publishers, "lost": n_lost, **rejection_values(s)})
 
 
 def filter_status(name: str, s: SessionStatus, method: str, particles: int, age_s: float, stale_after_s: float):
@@ -107,9 +108,9 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
 
 def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: str, method: str, particles: int,
                      age_s: float, stale_after_s: float, fuse: tuple[str, ...], n_truth: int,
-                     gate_probability: float) -> list:
+                     gate_probability: float, n_lost: int = 0) -> list:
     """Every status of one ``/diagnostics`` message, in the published order."""
-    out = [observations_status(name, s, n_publishers, topic),
+    out = [observations_status(name, s, n_publishers, topic, n_lost),
            filter_status(name, s, method, particles, age_s, stale_after_s)]
     if fuse:
         out.append(characteristics_status(name, s, fuse))

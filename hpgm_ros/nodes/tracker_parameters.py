@@ -58,6 +58,9 @@ PARAMETERS = [
               "History depth of the hpgm/observations and hpgm/truth subscriptions, messages: the largest burst "
               "held before the oldest unread ones are dropped (Fast DDS holds at most 5000 without an XML profile).",
               1, 1_000_000, True),
+    ParamSpec("max_queue", 10000,
+              "Observations held in the queue at most (accepted, not yet used); one more is refused as overflow "
+              "before it is journaled. The truth cache holds at most as many epochs.", 1, 10_000_000, True),
     ParamSpec("truth_wait_s", 0.5, "Wall seconds to wait for the truth of an epoch before NEES = NaN.", 0.0, 60.0),
     ParamSpec("metrics_samples", 5000, "Posterior samples for the entropy and the truth's HPD level.", 100, 10_000_000,
               safety=True),
@@ -122,4 +125,4 @@ def session_config_from(p: dict) -> SessionConfig:
     custody = CustodyConfig(max_streak=p["custody_loss_streak"], max_gap_s=p["max_gap_s"] or math.inf)
     return SessionConfig(duplicate_tolerance_s=p["duplicate_tolerance_s"],
                          reset_on_time_jump_s=p["reset_on_time_jump_s"], custody=custody,
-                         metrics_samples=p["metrics_samples"])
+                         metrics_samples=p["metrics_samples"], max_queue=p.get("max_queue", 10000))

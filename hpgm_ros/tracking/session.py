@@ -87,19 +87,23 @@ class SessionConfig:
     ``duplicate_tolerance_s``: epochs this close are the same epoch, s. ``reset_on_time_jump_s``:
     restart from the prior for an observation this much older than the estimate, s (0 = never).
     ``custody``: streak and gap limits of :func:`guarded_update`. ``metrics_samples``: posterior
-    draws for the Monte Carlo entropy and the truth's HPD level.
+    draws for the Monte Carlo entropy and the truth's HPD level. ``max_queue``: observations held
+    in the queue at most; one more is refused as ``overflow`` (not journaled).
     """
 
     duplicate_tolerance_s: float = 1e-3
     reset_on_time_jump_s: float = 0.0
     custody: CustodyConfig = CustodyConfig()
     metrics_samples: int = 5000
+    max_queue: int = 10000
 
     def __post_init__(self) -> None:
         if not self.duplicate_tolerance_s >= 0.0 or not self.reset_on_time_jump_s >= 0.0:
             raise ValueError("duplicate_tolerance_s and reset_on_time_jump_s must be >= 0")
         if int(self.metrics_samples) != self.metrics_samples or self.metrics_samples < 2:
             raise ValueError(f"metrics_samples must be an int >= 2, got {self.metrics_samples}")
+        if int(self.max_queue) != self.max_queue or self.max_queue < 1:
+            raise ValueError(f"max_queue must be an int >= 1, got {self.max_queue}")
 
 
 @dataclass(frozen=True)
@@ -247,6 +251,7 @@ class TrackingSession:
         self._pending: tuple | None = None  # (t_s, stamp, meas) of a held forward jump
         self.jump_pending = ""  # why it is held ("" = none)
         self._old_run: list[tuple] = []  # consecutive observations refused as old, far before the estimate
+        self._max_queued_t = -math.inf  # latest epoch ever queued (an upper bound of the estimate's next epochs)
         self.last_update_monotonic: float | None = None
         self._busy = False
         self._recent_ids: dict[str, None] = {}  # processed observation ids, oldest first
@@ -305,6 +310,9 @@ class TrackingSession:
             self.n_received += 1
         t_s = float(meas.t_s)
         entry = JournalEntry.of(t_s, stamp_unix_s, meas)
+        cheap = self._refused_at_receipt(t_s, meas, entry.obs_id)  # before any fsync (issue 15, item 5)
+        if cheap is not None:
+            return cheap
         with self._accept_lock:
             with self.lock:
                 seen = entry.obs_id in self._recent_ids
@@ -324,8 +332,53 @@ class TrackingSession:
         self._push(t_s, stamp_unix_s, meas, time.monotonic() if now_monotonic is None else now_monotonic)
         return Receipt("accepted")
 
+    def _refused_at_receipt(self, t_s: float, meas: AnglesMeasurement, obs_id: str) -> Receipt | None:
+        """The cheap checks, before the journal: a full queue (``overflow``), an exact copy of one
+        processed (duplicate), an epoch already fused
+        or repeating the last refused one (duplicate), an epoch certainly older than the estimate
+        when processed (near old: ``old``, streak + 1; far old ones still go through the queue, a
+        run of them re-initialises), an epoch certainly more than ``max_gap_s`` ahead (``gap``,
+        streak + 1, unless that completes the streak: then it goes through to re-initialise)."""
+        cfg = self.config
+        with self.lock:
+            if len(self._queue) >= cfg.max_queue:
+                why = f"t = {t_s:.3f} s: the queue holds max_queue = {cfg.max_queue} observations"
+                refused = "overflow"
+            else:
+                refused = None
+        if refused is not None:
+            self._reject(why, refused)
+            return Receipt("refused", refused, why)
+        with self.lock:
+            seen = obs_id in self._recent_ids
+        if seen:
+            return self._duplicate(f"already processed (epoch t = {t_s:.3f} s)")
+        dup = self._is_duplicate(t_s, meas)
+        if dup is not None:
+            return dup
+        c = cfg.custody
+        with self.lock:
+            st_t, streak = self.state.t_s, self.custody.streak
+            if st_t is None:
+                return None
+            thr = self._jump_threshold()
+            jump = cfg.reset_on_time_jump_s
+            ahead = max(st_t, self._max_queued_t, self._pending[0] if self._pending else -math.inf)
+            if t_s < st_t and st_t - t_s <= min(c.jump_min_s if thr is None else thr, c.max_gap_s) and not (
+                    jump > 0 and st_t - t_s > jump):
+                reason, why = "old", f"epoch t = {t_s:.3f} s is older than the estimate ({st_t:.3f} s)"
+            elif t_s - ahead > c.max_gap_s and not (c.max_streak and streak + 1 >= c.max_streak):
+                reason, why = "gap", (f"t = {t_s:.3f} s: epoch {t_s - ahead:.4g} s after the estimate (and the queue), "
+                                      f"more than max_gap_s = {c.max_gap_s:.4g} s")
+            else:
+                return None
+            self.custody = replace(self.custody, streak=streak + 1)
+        self._reject(why, reason)
+        return Receipt("refused", reason, why)
+
     def _push(self, t_s: float, stamp: float, meas: AnglesMeasurement, now: float) -> None:
         with self.lock:
+            self._max_queued_t = max(self._max_queued_t, t_s)
             heapq.heappush(self._queue, (t_s, next(self._seq), now, stamp, meas))
             self.lock.notify_all()
 
@@ -663,7 +716,8 @@ class TrackingSession:
             if obs_id in self._recent_ids:
                 return
             self._recent_ids[obs_id] = None
-            self._done_now.append(obs_id)
+            if self.state_file is not None:  # in memory the entry leaves the journal at once
+                self._done_now.append(obs_id)
             while len(self._recent_ids) > RECENT_IDS:
                 del self._recent_ids[next(iter(self._recent_ids))]
 
@@ -673,6 +727,9 @@ class TrackingSession:
         obs_id = observation_id(stamp, meas.z, meas.sigma_rad)
         if self._alive() or obs_id in self._recent_ids:
             self._remember(obs_id)
+            if self.state_file is None:  # no snapshot needs it: the in-memory journal keeps only queued ones
+                with self._accept_lock:
+                    self.journal.remove([obs_id])
 
     def _validation_extra(self) -> dict:
         """Counters and custody bookkeeping for the snapshot (called under the lock)."""
