@@ -170,3 +170,80 @@ def test_a_gated_junk_observation_leaves_the_run_bit_identical(nrho_obs):
     for name in ("weights", "means", "covs"):
         assert np.array_equal(getattr(a.mixture, name), getattr(b.mixture, name)), name
     assert clean.rng.bit_generator.state == dirty.rng.bit_generator.state
+
+
+# ------------------------------------------------------------------ item 5: floods
+def test_junk_is_refused_before_the_journal_and_the_queue_is_bounded(tmp_path, monkeypatch):
+    """With a FileStore, well-formed junk (an exact copy, the fused epoch, older than the estimate,
+    certainly beyond max_gap_s) costs no fsync; a full queue refuses as ``overflow``."""
+    import os
+
+    from hpgm_ros.tracking.store import FileStore
+
+    s = TrackingSession(_Scripted(), np.random.default_rng(1), store=FileStore(str(tmp_path / "s.state")),
+                        config=SessionConfig(max_queue=3, custody=CustodyConfig(max_gap_s=30 * DAY)))
+    try:
+        for k in range(1, 5):
+            s.run([_m(100.0 * k)])
+        assert s.state.t_s == 400.0
+        n0 = len(s.journal)  # the last fused one stays until two snapshots contain it
+        fsyncs = []
+        monkeypatch.setattr(os, "fsync", lambda fd: fsyncs.append(fd))
+        junk = [_m(100.0), _m(400.0, az=0.7), _m(250.0, az=0.1), _m(400.0 + 40 * DAY)]
+        got = [s.submit(m, s.epoch_unix_s + m.t_s) for m in junk]
+        assert [(r.status, r.reason) for r in got] == [("duplicate", ""), ("duplicate", ""), ("refused", "old"),
+                                                        ("refused", "gap")]
+        assert fsyncs == [] and len(s.journal) == n0 and s.queue_depth == 0
+        got = [s.submit(_m(500.0 + k), s.epoch_unix_s + 500.0 + k) for k in range(5)]
+        assert [r.reason for r in got] == ["", "", "", "overflow", "overflow"] and s.rejected["overflow"] == 2
+        assert s.queue_depth == 3 and len(s.journal) == n0 + 3  # only the accepted ones were journaled
+    finally:
+        s.close()
+
+
+def test_without_state_file_processed_entries_leave_the_journal():
+    s = _scripted()
+    s.run([_m(100.0 * k) for k in range(1, 200)])
+    assert len(s.journal) == 0 and s._done_now == [] and s.state.n_updates == 199
+
+
+def _node(ros_context, ns, **params):
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.nodes.tracker import TrackerNode
+
+    base = dict(particles=300, truth_wait_s=0.0, metrics_samples=100)
+    base.update(params)
+    return TrackerNode(context=ros_context, namespace=ns,
+                       parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
+
+
+def test_truth_cache_is_capped_and_pruned_and_dds_losses_are_counted(ros_context, nrho_obs):
+    from rclpy.serialization import serialize_message
+
+    from hpgm_ros.msg import encode_angles_observation
+    from hpgm_ros.msg.convert import observation_from_measurement
+    from hpgm_ros.nodes.common import encode_truth_odometry
+
+    node = _node(ros_context, "/adv_flood", max_queue=50)
+    try:
+        for k in range(200):  # a flood of truths: at most max_queue kept
+            node._on_truth(encode_truth_odometry(1.7e9 + k, np.arange(6.0), "eci"))
+        assert len(node._truth) == 50 and min(node._truth) == round((1.7e9 + 150) * 1e6)
+        node._truth_at(1.7e9 + 180)  # the estimate reached this epoch: earlier ones go
+        assert min(node._truth) == round((1.7e9 + 180) * 1e6)
+        # malformed CDR is counted, not dropped unseen; gaps in a sensor's sequence numbers are losses
+        node._on_observation_raw(b"\x00\x01\x00\x00garbage", {"publication_sequence_number": 1})
+        assert node.rejected["contract"] == 1 and "malformed CDR" in node.last_reject
+        epoch = node._epoch_unix
+        raw = [serialize_message(encode_angles_observation(observation_from_measurement(
+            o, epoch, frame_id="college_station_enu", sensor_id="cam"))) for o in nrho_obs[:3]]
+        for data, seq in zip(raw, (1, 2, 7)):
+            node._on_observation_raw(data, {"publication_sequence_number": seq})
+        assert node.n_lost == 4 and node.n_received == 4
+        from hpgm_ros.nodes import tracker_diagnostics as diag
+
+        st = diag.observations_status("t", node.session.status(), 1, "hpgm/observations", node.n_lost)
+        assert {kv.key: kv.value for kv in st.values}["lost"] == "4"
+    finally:
+        node.destroy_node()

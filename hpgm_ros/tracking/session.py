@@ -248,6 +248,8 @@ class TrackingSession:
         self.last_gate_d2 = math.nan
         self._last_refused: tuple[float, np.ndarray] | None = None  # (t_s, z) of the last gated/refused one
         self._fused_gaps: deque[float] = deque(maxlen=CADENCE_GAPS)  # s between successive fused epochs
+        self._gaps_seen = 0  # gaps appended so far (the threshold cache's key)
+        self._thr_cache: tuple = (None, None)
         self._pending: tuple | None = None  # (t_s, stamp, meas) of a held forward jump
         self.jump_pending = ""  # why it is held ("" = none)
         self._old_run: list[tuple] = []  # consecutive observations refused as old, far before the estimate
@@ -540,8 +542,12 @@ class TrackingSession:
         return [self._step(st, t_s, stamp, meas, truth_at)]
 
     def _jump_threshold(self) -> float | None:
+        """:func:`jump_threshold_s` of the fused gaps (cached: it is asked for every observation received)."""
         c = self.config.custody
-        return jump_threshold_s(self._fused_gaps, c.jump_factor, c.jump_min_s)
+        key = (self._gaps_seen, c.jump_factor, c.jump_min_s)
+        if self._thr_cache[0] != key:
+            self._thr_cache = (key, jump_threshold_s(self._fused_gaps, c.jump_factor, c.jump_min_s))
+        return self._thr_cache[1]
 
     def _drop_pending(self, why: str) -> None:
         """Refuse the held forward jump (if any) as ``jump``; streak + 1."""
@@ -599,6 +605,7 @@ class TrackingSession:
         if st.t_s is not None and new.t_s is not None and new.t_s > st.t_s:
             with self.lock:
                 self._fused_gaps.append(new.t_s - st.t_s)
+                self._gaps_seen += 1
         self.state = new
         if info.fused:
             with self.lock:
@@ -752,6 +759,7 @@ class TrackingSession:
         self.reacquiring = bool(extra.get("reacquiring", False))
         self.last_custody_loss = str(extra.get("last_custody_loss", ""))
         self._fused_gaps.extend(float(g) for g in extra.get("fused_gaps", []))
+        self._gaps_seen += len(self._fused_gaps)
         last = extra.get("last_refused")
         self._last_refused = None if not last else (float(last[0]), np.array(last[1], dtype=float))
 
