@@ -23,11 +23,13 @@ reason                    refused when
 ``site``                  site lat/lon/height differ from the tracker's site
 ``epoch``                 the epoch is more than ``epoch_window_s`` from the frame model's t = 0
                           (e.g. an unset stamp, 1970)
-``contract``              the carrier does not follow the documented layout (schema version,
+``contract``              malformed CDR (the tracker's raw subscription counts it), or the carrier
+                          does not follow the documented layout (schema version,
                           status name, missing/unknown/repeated keys, unparsable values), or any
                           other content error (negative stamp, empty frame_id, site latitude
                           outside [-90, 90])
-``old``                   the epoch is older than the estimate (beyond the reorder window)
+``old``                   the epoch is older than the estimate (beyond the reorder window); it
+                          counts in the custody streak
 ``gap``                   the epoch is more than ``max_gap_s`` after the estimate (a corrupted
                           stamp; a real long gap re-initialises after ``custody_loss_streak``)
 ``gated``                 the innovation gate refused it (another object, an outlier)
@@ -38,6 +40,10 @@ reason                    refused when
 ``journal``               with ``state_file``: its journal line could not be written (disk full,
                           I/O error), so the observation is not accepted (it would not survive a
                           restart); ``tracker: persistence`` is ERROR
+``jump``                  held as a forward jump (more than max(20 x cadence, 1 h) after the
+                          estimate) and not confirmed by the next observation (issue 15, item 1)
+``overflow``              the queue already held ``max_queue`` observations (refused before the
+                          journal; issue 15, item 5)
 ========================  ==========================================================================
 
 Duplicates are not refusals but ignored copies, counted apart (``duplicates``): an exact copy of

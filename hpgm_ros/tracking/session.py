@@ -10,9 +10,16 @@ A :class:`TrackingSession` owns everything around :meth:`hpgm_ros.filters.hpgm.F
   :func:`~hpgm_ros.tracking.persistence.observation_id`) of an observation queued or recently
   processed, at receipt; an epoch within ``duplicate_tolerance_s`` of the epoch already fused; a
   repeat of the epoch and angles of the last observation the gate or a fault refused.
-* **Time.** An observation older than the estimate is refused (``old``) unless it is more than
-  ``reset_on_time_jump_s`` (> 0) older, which restarts from the prior; far older than
-  ``max_gap_s`` it also counts toward custody loss (:func:`~hpgm_ros.tracking.custody.old_observation`).
+* **Time.** An observation older than the estimate is refused (``old``, streak + 1) unless it is
+  more than ``reset_on_time_jump_s`` (> 0) older, which restarts from the prior;
+  ``custody.max_streak`` consecutive far old ones (more than min(jump threshold, ``max_gap_s``)
+  before the estimate) with consistent epochs lose custody and re-initialise from the prior at
+  their epochs. A forward jump beyond :func:`~hpgm_ros.tracking.custody.jump_threshold_s` (20 x the
+  cadence, at least 1 h) is *held* until the next observation confirms it (both fused in epoch
+  order) or not (refused as ``jump``) (docs/NODES.md, "Forward jumps and old runs").
+* **Cheap checks at receipt** (before the journal's fsync): ``overflow`` (``max_queue``), exact
+  copies and the fused epoch (duplicates), certainly-old and certainly-gap epochs.
+* **Refusals draw nothing**: a step that is not committed restores the filter generator's state.
 * **Gating and custody**: :func:`~hpgm_ros.tracking.custody.guarded_update`; after a custody loss
   the session is ``reacquiring`` until it leaves PGM-II again.
 * **Characteristic bounds** (:meth:`~TrackingSession.submit_bounds`) named in ``fuse`` are fused
