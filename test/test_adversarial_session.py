@@ -247,3 +247,21 @@ def test_truth_cache_is_capped_and_pruned_and_dds_losses_are_counted(ros_context
         assert {kv.key: kv.value for kv in st.values}["lost"] == "4"
     finally:
         node.destroy_node()
+
+
+def test_the_cadence_survives_a_restart(tmp_path):
+    """The fused gaps (the jump rule's cadence) are part of the snapshot: a resumed session holds
+    the same jumps as one that never stopped."""
+    from hpgm_ros.tracking.store import FileStore
+
+    path = str(tmp_path / "s.state")
+    s = TrackingSession(_Scripted(), np.random.default_rng(1), store=FileStore(path))
+    s.run([_m(100.0 * k) for k in range(1, 6)])
+    gaps = list(s._fused_gaps)
+    s.close()
+    again = TrackingSession(_Scripted(), np.random.default_rng(1), store=FileStore(path))
+    try:
+        assert list(again._fused_gaps) == gaps == [100.0] * 4
+        assert [r.outcome for r in again.run([_m(DAY)])] == ["held"]
+    finally:
+        again.close()
