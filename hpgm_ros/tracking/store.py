@@ -26,6 +26,7 @@ from hpgm_ros.tracking.persistence import (
     Snapshot,
     acquire_lock,
     atomic_write,
+    check_state_paths,
     load_latest,
     quarantine,
     remove_stale_temporaries,
@@ -97,7 +98,10 @@ class MemoryStore:
 class FileStore:
     """Snapshot, journal, bounds and lock files next to ``state_file`` (docs/NODES.md).
 
-    Start-up policy (:meth:`open`): one process per ``state_file`` (``flock`` on ``S.lock``,
+    Start-up policy (:meth:`open`): :func:`~hpgm_ros.tracking.persistence.check_state_paths` first
+    (the directory is created mode 0700; a ``state_file`` that is not a regular file with the
+    snapshot magic, or companions that are not regular files, raise ForeignFileError unless
+    ``replace_foreign``: then they are renamed ``.foreign-<time>``); one process per ``state_file`` (``flock`` on ``S.lock``,
     :class:`PersistenceError` naming the holder otherwise); temporaries of an interrupted write
     are removed with a WARN; an unreadable snapshot is renamed ``.corrupt-<time>`` with an ERROR
     and ``.prev`` is used, else the prior; files of another configuration stop the run
@@ -106,11 +110,12 @@ class FileStore:
     (``.corrupt-<time>``: its observations are lost), a torn last line dropped with a WARN.
     """
 
-    def __init__(self, state_file: str, on_mismatch: str = "refuse"):
+    def __init__(self, state_file: str, on_mismatch: str = "refuse", replace_foreign: bool = False):
         if on_mismatch not in ("refuse", "fresh"):
             raise ValueError(f"on_mismatch must be 'refuse' or 'fresh', got {on_mismatch!r}")
         self.state_file = os.path.abspath(os.path.expanduser(state_file))
         self.on_mismatch = on_mismatch
+        self.replace_foreign = bool(replace_foreign)
         self.journal_path = self.state_file + ".journal"
         self.bounds_path = self.state_file + ".bounds"
         self.journal = ObservationJournal(self.journal_path, "")
@@ -118,7 +123,8 @@ class FileStore:
 
     def open(self, fingerprint: str, fuse: tuple[str, ...], log) -> Resumed:
         self.journal = ObservationJournal(self.journal_path, fingerprint)
-        os.makedirs(os.path.dirname(self.state_file), exist_ok=True)
+        for note in check_state_paths(self.state_file, self.replace_foreign):  # nothing foreign is read or replaced
+            log.warning(note)
         self._lock = acquire_lock(self.state_file + ".lock")  # one tracker per state_file
         try:
             for name in remove_stale_temporaries(self.state_file):
@@ -203,6 +209,6 @@ class FileStore:
 
     def close(self) -> None:
         self.journal.close()
-        if self._lock is not None:
-            self._lock.close()  # releases the flock
-            self._lock = None
+        lock, self._lock = self._lock, None  # idempotent (close() may run twice at shutdown)
+        if lock is not None:
+            lock.close()  # releases the flock
