@@ -51,7 +51,22 @@ __all__ = [
     "propagate_with",
     "SoARHS",
     "CR3BPRHS",
+    "BACKENDS",
+    "backend_available",
 ]
+
+#: Integrator backends: the vectorised numpy core (default) and the compiled per-particle twin.
+BACKENDS = ("numpy", "numba")
+
+
+def backend_available(backend: str) -> bool:
+    """True when ``backend`` (one of :data:`BACKENDS`) can run here (numba imports)."""
+    if backend == "numpy":
+        return True
+    if backend == "numba":
+        from .dynamics_jit import available
+        return available()
+    return False
 
 #: Particle reached every output time.
 STATUS_OK = 0
@@ -240,6 +255,11 @@ class CR3BPRHS(SoARHS):
     def __call__(self, t, Y, out, ws, n, stm):
         _rhs_soa(Y, out, self.mu, ws, n, stm)
 
+    def compiled(self):
+        """``(kind, params, coef)`` of the compiled twin (backend ``numba``)."""
+        from .dynamics_jit import KIND_CR3BP
+        return KIND_CR3BP, np.array([self.mu]), np.zeros((1, 1, 1))
+
 
 def _stm_gradient_rows(Y, out, g, tmp, n):
     """Variational rows of a second-order system: ``Phi_r' = Phi_v`` and ``Phi_v' = G Phi_r``.
@@ -394,7 +414,7 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
               earth_min_radius_nd: float = EARTH_RADIUS_ND,
               moon_min_radius_nd: float = MOON_RADIUS_ND,
               max_steps: int = 100_000, first_step_nd: float | None = None,
-              chunk_size: int | None = None) -> PropagationResult:
+              chunk_size: int | None = None, backend: str = "numpy") -> PropagationResult:
     """Propagate a batch of CR3BP states (optionally with STMs) to one or many output times.
 
     DOP853 with scipy's error norm and step controller, per particle: the error of a step is
@@ -428,6 +448,10 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
     chunk_size : int, optional
         Particles integrated together as one vectorised block (default 16384, 4096 with
         ``stm``); blocks run one after the other.  Results agree to rounding for any value.
+    backend : {"numpy", "numba"}
+        ``"numpy"`` (default): the vectorised structure-of-arrays core of this module;
+        ``"numba"``: the same DOP853 compiled per particle (:mod:`hpgm_ros.astro.dynamics_jit`;
+        agrees with numpy to the integration tolerance, not to the bit; ``chunk_size`` unused).
 
     Returns
     -------
@@ -436,19 +460,23 @@ def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: fl
     return propagate_with(CR3BPRHS(mu), states_nd, t0_nd, t_out_nd, rtol=rtol, atol=atol, stm=stm,
                           earth_min_radius_nd=earth_min_radius_nd,
                           moon_min_radius_nd=moon_min_radius_nd, max_steps=max_steps,
-                          first_step_nd=first_step_nd, chunk_size=chunk_size)
+                          first_step_nd=first_step_nd, chunk_size=chunk_size, backend=backend)
 
 
 def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-10,
                    atol: float = 1e-12, stm: bool = False, earth_min_radius_nd: float = 0.0,
                    moon_min_radius_nd: float = 0.0, max_steps: int = 100_000,
                    first_step_nd: float | None = None,
-                   chunk_size: int | None = None) -> PropagationResult:
+                   chunk_size: int | None = None, backend: str = "numpy") -> PropagationResult:
     """The generic batch DOP853 core: :func:`propagate` with any :class:`SoARHS`.
 
     Same parameters, semantics and result as :func:`propagate`, in the units of ``rhs`` (its
-    states, times and impact radii); ``rhs.prepare(t0, t_end)`` is called first.
+    states, times and impact radii); ``rhs.prepare(t0, t_end)`` is called first.  With
+    ``backend="numba"`` the right-hand side must have a compiled twin (``rhs.compiled()`` ->
+    ``(kind, params, coef)``, :mod:`hpgm_ros.astro.dynamics_jit`); ``n_iterations`` is then 0.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
     arr, single = _as_batch(states_nd)
     if not np.all(np.isfinite(arr)):
         raise ValueError("states_nd contains non-finite values")
@@ -500,6 +528,15 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
     chunk_size = int(chunk_size)
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    if backend == "numba":
+        from . import dynamics_jit
+
+        kind, params, coef = rhs.compiled()
+        (out_states, out_stm, status, t_stop, n_steps_all, n_rej_all,
+         n_rhs) = dynamics_jit.propagate_compiled(
+            kind, params, coef, arr, t0, targets, direction, rtol=rtol, atol=atol, stm=stm,
+            re2=re2, rm2=rm2, max_steps=max_steps, first_step=first_step_nd)
+        N = 0                                           # skip the numpy core below
     nmax = min(N, chunk_size)
     bufs = _Buffers(nmax, D, stm, rhs) if N > 0 else None
     ctx = dict(rhs=rhs, rtol=float(rtol), atol=float(atol), stm=stm, re2=re2, rm2=rm2,
@@ -530,6 +567,7 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
             n_rhs += c_rhs
             n_iter += c_iter
 
+    N = arr.shape[0]
     # ---- assemble outputs in the requested order ----
     at_t0 = t_out == t0
     pos = None

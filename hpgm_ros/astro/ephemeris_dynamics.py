@@ -200,6 +200,11 @@ class EphemerisRHS(SoARHS):
     def __call__(self, t, Y, out, ws, n, stm):
         _eph_rhs_soa(self, t, Y, out, ws, n, stm)
 
+    def compiled(self):
+        """``(kind, params, coef)`` of the compiled twin (backend ``numba``; after ``prepare``)."""
+        from .dynamics_jit import KIND_EPHEMERIS, ephemeris_params
+        return (KIND_EPHEMERIS, *ephemeris_params(self))
+
 
 def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
     """Ephemeris (+ variational) derivative of a structure-of-arrays block, in place."""
@@ -363,7 +368,7 @@ def propagate(states_nd, t0_nd, t_out_nd, *, epoch_jd_tdb: float | None = None,
               stm: bool = False, earth_min_radius_nd: float = EARTH_RADIUS_ND,
               moon_min_radius_nd: float = MOON_RADIUS_ND, max_steps: int = 100_000,
               first_step_nd: float | None = None, chunk_size: int | None = None,
-              **model_kw) -> PropagationResult:
+              backend: str = "numpy", **model_kw) -> PropagationResult:
     """Propagate nondim GCRS states with ephemeris dynamics; the interface of
     :func:`hpgm_ros.astro.dynamics.propagate`.
 
@@ -371,6 +376,7 @@ def propagate(states_nd, t0_nd, t_out_nd, *, epoch_jd_tdb: float | None = None,
     from ``epoch_jd_tdb``; give either ``epoch_jd_tdb`` (plus :class:`EphemerisRHS` keywords
     in ``model_kw``) or a ready ``model``.  The Moon impact radius is checked against the
     DE421 Moon.  Raises ValueError if the span leaves the ephemeris' coverage.
+    ``backend="numba"``: the compiled per-particle DOP853 (:mod:`hpgm_ros.astro.dynamics_jit`).
     """
     if model is None:
         if epoch_jd_tdb is None:
@@ -383,4 +389,4 @@ def propagate(states_nd, t0_nd, t_out_nd, *, epoch_jd_tdb: float | None = None,
     return propagate_with(model, states_nd, t0_nd, t_out_nd, rtol=rtol, atol=atol, stm=stm,
                           earth_min_radius_nd=earth_min_radius_nd,
                           moon_min_radius_nd=moon_min_radius_nd, max_steps=max_steps,
-                          first_step_nd=first_step_nd, chunk_size=chunk_size)
+                          first_step_nd=first_step_nd, chunk_size=chunk_size, backend=backend)
