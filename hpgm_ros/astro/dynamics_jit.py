@@ -44,11 +44,13 @@ _C = np.ascontiguousarray(_dop853.C[:_NS], dtype=np.float64)
 try:  # pragma: no cover - exercised where numba is installed
     import numba as _nb
     _HAVE_NUMBA = True
+    njit = _nb.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
 except ImportError:  # pragma: no cover
     _nb = None
     _HAVE_NUMBA = False
 
-_KERNEL = None
+    def njit(fn):
+        return fn
 
 
 def available() -> bool:
@@ -68,479 +70,474 @@ def ephemeris_params(rhs) -> tuple[np.ndarray, np.ndarray]:
     return params, np.ascontiguousarray(it.coef, dtype=np.float64)
 
 
-#: Particles advanced together in lockstep (one AVX-512 vector of doubles, two AVX2 vectors):
+#: Particles advanced together in lockstep (two AVX-512 vectors of doubles, four AVX2 ones;
+#: 16 ran ~15 % faster than 8 on the development machine, the extra lanes hide sqrt/div latency):
 #: every stage loop runs over the lanes, so LLVM vectorises the right-hand side (sqrt, division)
 #: across particles while each lane keeps its own time, step, controller and outputs.
-LANES = 8
+LANES = 16
 #: Particles whose initial derivative and first step are computed in one batch (memory bound).
 _INIT_CHUNK = 4096
 
 
-def _build():
-    """Compile (or load from the cache) the kernels; returns the batch driver."""
-    njit = _nb.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
-    A, B, E3, E5, C = _A, _B, _E3, _E5, _C
-    W = LANES
+# ---- kernels (module level, so numba can cache their machine code) ----
+A, B, E3, E5, C = _A, _B, _E3, _E5, _C   # frozen into the machine code as constants
+W = LANES
 
-    @njit
-    def stm_rows(Y, F, g, coriolis):
-        """Phi_r' = Phi_v, Phi_v' = G Phi_r (+ W Phi_v for the rotating frame), lane-wise."""
+@njit
+def stm_rows(Y, F, g, coriolis):
+    """Phi_r' = Phi_v, Phi_v' = G Phi_r (+ W Phi_v for the rotating frame), lane-wise."""
+    for j in range(6):
+        for w in range(W):
+            p0 = Y[6 + j, w]
+            p1 = Y[12 + j, w]
+            p2 = Y[18 + j, w]
+            F[6 + j, w] = Y[24 + j, w]
+            F[12 + j, w] = Y[30 + j, w]
+            F[18 + j, w] = Y[36 + j, w]
+            F[24 + j, w] = g[0, w] * p0 + g[3, w] * p1 + g[4, w] * p2
+            F[30 + j, w] = g[3, w] * p0 + g[1, w] * p1 + g[5, w] * p2
+            F[36 + j, w] = g[4, w] * p0 + g[5, w] * p1 + g[2, w] * p2
+    if coriolis:
         for j in range(6):
             for w in range(W):
-                p0 = Y[6 + j, w]
-                p1 = Y[12 + j, w]
-                p2 = Y[18 + j, w]
-                F[6 + j, w] = Y[24 + j, w]
-                F[12 + j, w] = Y[30 + j, w]
-                F[18 + j, w] = Y[36 + j, w]
-                F[24 + j, w] = g[0, w] * p0 + g[3, w] * p1 + g[4, w] * p2
-                F[30 + j, w] = g[3, w] * p0 + g[1, w] * p1 + g[5, w] * p2
-                F[36 + j, w] = g[4, w] * p0 + g[5, w] * p1 + g[2, w] * p2
-        if coriolis:
-            for j in range(6):
-                for w in range(W):
-                    F[24 + j, w] += 2.0 * Y[30 + j, w]
-                    F[30 + j, w] -= 2.0 * Y[24 + j, w]
+                F[24 + j, w] += 2.0 * Y[30 + j, w]
+                F[30 + j, w] -= 2.0 * Y[24 + j, w]
 
-    @njit
-    def cr3bp(t, Y, F, params, coef, stm, dist, scr, basis):
-        mu = params[0]
-        g = scr[9:15]
-        for w in range(W):
-            x = Y[0, w]
-            yy = Y[1, w]
-            z = Y[2, w]
-            dx1 = x + mu
-            dx2 = x - (1.0 - mu)
-            rho = yy * yy + z * z
-            r1s = dx1 * dx1 + rho
-            r2s = dx2 * dx2 + rho
-            c1 = (1.0 - mu) / (math.sqrt(r1s) * r1s)
-            c2 = mu / (math.sqrt(r2s) * r2s)
-            cs = c1 + c2
-            F[0, w] = Y[3, w]
-            F[1, w] = Y[4, w]
-            F[2, w] = Y[5, w]
-            F[3, w] = x - (c1 * dx1 + c2 * dx2) + 2.0 * Y[4, w]
-            F[4, w] = yy - cs * yy - 2.0 * Y[3, w]
-            F[5, w] = -cs * z
-            dist[0, w] = r1s
-            dist[1, w] = r2s
-            # gravity gradient (pseudo-potential Hessian), used only with the STM
-            d1 = 3.0 * c1 / r1s
-            d2 = 3.0 * c2 / r2s
-            ds = d1 + d2
-            tt = d1 * dx1 + d2 * dx2
-            g[0, w] = d1 * dx1 * dx1 + d2 * dx2 * dx2 - cs + 1.0
-            g[1, w] = ds * yy * yy - cs + 1.0
-            g[2, w] = ds * z * z - cs
-            g[3, w] = tt * yy
-            g[4, w] = tt * z
-            g[5, w] = ds * yy * z
-        if stm:
-            stm_rows(Y, F, g, True)
+@njit
+def cr3bp(t, Y, F, params, coef, stm, dist, scr, basis):
+    mu = params[0]
+    g = scr[9:15]
+    for w in range(W):
+        x = Y[0, w]
+        yy = Y[1, w]
+        z = Y[2, w]
+        dx1 = x + mu
+        dx2 = x - (1.0 - mu)
+        rho = yy * yy + z * z
+        r1s = dx1 * dx1 + rho
+        r2s = dx2 * dx2 + rho
+        c1 = (1.0 - mu) / (math.sqrt(r1s) * r1s)
+        c2 = mu / (math.sqrt(r2s) * r2s)
+        cs = c1 + c2
+        F[0, w] = Y[3, w]
+        F[1, w] = Y[4, w]
+        F[2, w] = Y[5, w]
+        F[3, w] = x - (c1 * dx1 + c2 * dx2) + 2.0 * Y[4, w]
+        F[4, w] = yy - cs * yy - 2.0 * Y[3, w]
+        F[5, w] = -cs * z
+        dist[0, w] = r1s
+        dist[1, w] = r2s
+        # gravity gradient (pseudo-potential Hessian), used only with the STM
+        d1 = 3.0 * c1 / r1s
+        d2 = 3.0 * c2 / r2s
+        ds = d1 + d2
+        tt = d1 * dx1 + d2 * dx2
+        g[0, w] = d1 * dx1 * dx1 + d2 * dx2 * dx2 - cs + 1.0
+        g[1, w] = ds * yy * yy - cs + 1.0
+        g[2, w] = ds * z * z - cs
+        g[3, w] = tt * yy
+        g[4, w] = tt * z
+        g[5, w] = ds * yy * z
+    if stm:
+        stm_rows(Y, F, g, True)
 
-    @njit
-    def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
-        gm_e, gm_m, gm_s = params[0], params[1], params[2]
-        has_j2, j2_a = params[3] != 0.0, params[4]
-        t_lo, piece, npc = params[5], params[6], int(params[7])
-        nb = coef.shape[2]
-        bd = scr[0:9]
-        g = scr[9:15]
-        seg = np.empty(W, dtype=np.int64)
-        # Chebyshev evaluation of Moon (rows 0-2), Sun (3-5), Earth's acceleration by them (6-8).
-        for w in range(W):
-            if npc == 1:
-                sg = 0
-                xc = (t[w] - t_lo) * (2.0 / piece) - 1.0
-            else:
-                u = (t[w] - t_lo) / piece
-                sf = min(max(math.floor(u), 0.0), npc - 1.0)
-                sg = int(sf)
-                xc = 2.0 * (u - sf) - 1.0
-            seg[w] = sg
-            basis[0, w] = 1.0
-            basis[1, w] = min(max(xc, -1.0), 1.0)
-        for j in range(2, nb):
-            for w in range(W):
-                basis[j, w] = 2.0 * basis[1, w] * basis[j - 1, w] - basis[j - 2, w]
-        for r in range(9):
-            for w in range(W):
-                acc = 0.0
-                for j in range(nb):
-                    acc += coef[seg[w], r, j] * basis[j, w]
-                bd[r, w] = acc
-        for w in range(W):
-            rx, ry, rz = Y[0, w], Y[1, w], Y[2, w]
-            dx, dy, dz = rx - bd[0, w], ry - bd[1, w], rz - bd[2, w]
-            ex, ey, ez = rx - bd[3, w], ry - bd[4, w], rz - bd[5, w]
-            r2 = rx * rx + ry * ry + rz * rz
-            dm2 = dx * dx + dy * dy + dz * dz
-            ds2 = ex * ex + ey * ey + ez * ez
-            ce = gm_e / (math.sqrt(r2) * r2)
-            cm = gm_m / (math.sqrt(dm2) * dm2)
-            cs = gm_s / (math.sqrt(ds2) * ds2)
-            F[0, w] = Y[3, w]
-            F[1, w] = Y[4, w]
-            F[2, w] = Y[5, w]
-            ax = -(ce * rx + cm * dx + cs * ex + bd[6, w])
-            ay = -(ce * ry + cm * dy + cs * ey + bd[7, w])
-            az = -(ce * rz + cm * dz + cs * ez + bd[8, w])
-            dist[0, w] = r2
-            dist[1, w] = dm2
-            csum = ce + cm + cs
-            fe = 3.0 * ce / r2
-            fm = 3.0 * cm / dm2
-            fs = 3.0 * cs / ds2
-            g[0, w] = fe * rx * rx + fm * dx * dx + fs * ex * ex - csum
-            g[1, w] = fe * ry * ry + fm * dy * dy + fs * ey * ey - csum
-            g[2, w] = fe * rz * rz + fm * dz * dz + fs * ez * ez - csum
-            g[3, w] = fe * rx * ry + fm * dx * dy + fs * ex * ey
-            g[4, w] = fe * rx * rz + fm * dx * dz + fs * ex * ez
-            g[5, w] = fe * ry * rz + fm * dy * dz + fs * ey * ez
-            if has_j2:
-                p5 = j2_a / (math.sqrt(r2) * r2 * r2)
-                wz = 15.0 * rz * rz / r2
-                t1 = (wz - 3.0) * p5
-                ax += t1 * rx
-                ay += t1 * ry
-                az += (t1 - 6.0 * p5) * rz
-                q = (15.0 - 7.0 * wz) / r2
-                h30 = 30.0 / r2
-                g[0, w] += p5 * ((wz - 3.0) + q * rx * rx)
-                g[1, w] += p5 * ((wz - 3.0) + q * ry * ry)
-                g[2, w] += p5 * ((5.0 * wz - 9.0) + q * rz * rz)
-                g[3, w] += p5 * q * rx * ry
-                g[4, w] += p5 * rx * rz * (q + h30)
-                g[5, w] += p5 * ry * rz * (q + h30)
-            F[3, w] = ax
-            F[4, w] = ay
-            F[5, w] = az
-        if stm:
-            stm_rows(Y, F, g, False)
-
-    @njit
-    def rhs(kind, t, Y, F, params, coef, stm, dist, scr, basis):
-        if kind == 0:
-            cr3bp(t, Y, F, params, coef, stm, dist, scr, basis)
+@njit
+def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
+    gm_e, gm_m, gm_s = params[0], params[1], params[2]
+    has_j2, j2_a = params[3] != 0.0, params[4]
+    t_lo, piece, npc = params[5], params[6], int(params[7])
+    nb = coef.shape[2]
+    bd = scr[0:9]
+    g = scr[9:15]
+    seg = np.empty(W, dtype=np.int64)
+    # Chebyshev evaluation of Moon (rows 0-2), Sun (3-5), Earth's acceleration by them (6-8).
+    for w in range(W):
+        if npc == 1:
+            sg = 0
+            xc = (t[w] - t_lo) * (2.0 / piece) - 1.0
         else:
-            ephem(t, Y, F, params, coef, stm, dist, scr, basis)
+            u = (t[w] - t_lo) / piece
+            sf = min(max(math.floor(u), 0.0), npc - 1.0)
+            sg = int(sf)
+            xc = 2.0 * (u - sf) - 1.0
+        seg[w] = sg
+        basis[0, w] = 1.0
+        basis[1, w] = min(max(xc, -1.0), 1.0)
+    for j in range(2, nb):
+        for w in range(W):
+            basis[j, w] = 2.0 * basis[1, w] * basis[j - 1, w] - basis[j - 2, w]
+    for r in range(9):
+        for w in range(W):
+            acc = 0.0
+            for j in range(nb):
+                acc += coef[seg[w], r, j] * basis[j, w]
+            bd[r, w] = acc
+    for w in range(W):
+        rx, ry, rz = Y[0, w], Y[1, w], Y[2, w]
+        dx, dy, dz = rx - bd[0, w], ry - bd[1, w], rz - bd[2, w]
+        ex, ey, ez = rx - bd[3, w], ry - bd[4, w], rz - bd[5, w]
+        r2 = rx * rx + ry * ry + rz * rz
+        dm2 = dx * dx + dy * dy + dz * dz
+        ds2 = ex * ex + ey * ey + ez * ez
+        ce = gm_e / (math.sqrt(r2) * r2)
+        cm = gm_m / (math.sqrt(dm2) * dm2)
+        cs = gm_s / (math.sqrt(ds2) * ds2)
+        F[0, w] = Y[3, w]
+        F[1, w] = Y[4, w]
+        F[2, w] = Y[5, w]
+        ax = -(ce * rx + cm * dx + cs * ex + bd[6, w])
+        ay = -(ce * ry + cm * dy + cs * ey + bd[7, w])
+        az = -(ce * rz + cm * dz + cs * ez + bd[8, w])
+        dist[0, w] = r2
+        dist[1, w] = dm2
+        csum = ce + cm + cs
+        fe = 3.0 * ce / r2
+        fm = 3.0 * cm / dm2
+        fs = 3.0 * cs / ds2
+        g[0, w] = fe * rx * rx + fm * dx * dx + fs * ex * ex - csum
+        g[1, w] = fe * ry * ry + fm * dy * dy + fs * ey * ey - csum
+        g[2, w] = fe * rz * rz + fm * dz * dz + fs * ez * ez - csum
+        g[3, w] = fe * rx * ry + fm * dx * dy + fs * ex * ey
+        g[4, w] = fe * rx * rz + fm * dx * dz + fs * ex * ez
+        g[5, w] = fe * ry * rz + fm * dy * dz + fs * ey * ez
+        if has_j2:
+            p5 = j2_a / (math.sqrt(r2) * r2 * r2)
+            wz = 15.0 * rz * rz / r2
+            t1 = (wz - 3.0) * p5
+            ax += t1 * rx
+            ay += t1 * ry
+            az += (t1 - 6.0 * p5) * rz
+            q = (15.0 - 7.0 * wz) / r2
+            h30 = 30.0 / r2
+            g[0, w] += p5 * ((wz - 3.0) + q * rx * rx)
+            g[1, w] += p5 * ((wz - 3.0) + q * ry * ry)
+            g[2, w] += p5 * ((5.0 * wz - 9.0) + q * rz * rz)
+            g[3, w] += p5 * q * rx * ry
+            g[4, w] += p5 * rx * rz * (q + h30)
+            g[5, w] += p5 * ry * rz * (q + h30)
+        F[3, w] = ax
+        F[4, w] = ay
+        F[5, w] = az
+    if stm:
+        stm_rows(Y, F, g, False)
 
-    @njit
-    def spacing(t):
-        a = abs(t)
-        if a == 0.0:
-            return 5e-324
-        m, e = math.frexp(a)
-        return math.ldexp(1.0, e - 53)
+@njit
+def rhs(kind, t, Y, F, params, coef, stm, dist, scr, basis):
+    if kind == 0:
+        cr3bp(t, Y, F, params, coef, stm, dist, scr, basis)
+    else:
+        ephem(t, Y, F, params, coef, stm, dist, scr, basis)
 
-    @njit
-    def write_out(out_states, out_stm, stm, j0, j1, p, Y, w):
-        for j in range(j0, j1):
+@njit
+def spacing(t):
+    a = abs(t)
+    if a == 0.0:
+        return 5e-324
+    m, e = math.frexp(a)
+    return math.ldexp(1.0, e - 53)
+
+@njit
+def write_out(out_states, out_stm, stm, j0, j1, p, Y, w):
+    for j in range(j0, j1):
+        for i in range(6):
+            out_states[j, p, i] = Y[i, w]
+        if stm:
+            for i in range(36):
+                out_stm[j, p, i // 6, i % 6] = Y[6 + i, w]
+
+@njit
+def init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm, re2, rm2, first_step,
+               params, coef, out_states, out_stm, status, t_stop, F0, H0, dist, scr, basis):
+    """Initial derivative (impact-at-start check) and first step of particles c0..c1-1."""
+    D = 42 if stm else 6
+    Yi = np.empty((D, W))
+    Fi = np.empty((D, W))
+    Ti = np.empty((D, W))
+    F1 = np.empty((D, W))
+    tv = np.empty(W)
+    n_rhs = 0
+    for b in range(c0, c1, W):
+        for w in range(W):
+            p = min(b + w, c1 - 1)
             for i in range(6):
-                out_states[j, p, i] = Y[i, w]
+                Yi[i, w] = X[p, i]
             if stm:
                 for i in range(36):
-                    out_stm[j, p, i // 6, i % 6] = Y[6 + i, w]
-
-    @njit
-    def init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm, re2, rm2, first_step,
-                   params, coef, out_states, out_stm, status, t_stop, F0, H0, dist, scr, basis):
-        """Initial derivative (impact-at-start check) and first step of particles c0..c1-1."""
-        D = 42 if stm else 6
-        Yi = np.empty((D, W))
-        Fi = np.empty((D, W))
-        Ti = np.empty((D, W))
-        F1 = np.empty((D, W))
-        tv = np.empty(W)
-        n_rhs = 0
-        for b in range(c0, c1, W):
+                    Yi[6 + i, w] = 1.0 if i % 7 == 0 else 0.0
+            tv[w] = t0
+        rhs(kind, tv, Yi, Fi, params, coef, stm, dist, scr, basis)
+        nv = min(W, c1 - b)
+        n_rhs += nv
+        if first_step <= 0.0 and L > 0:
             for w in range(W):
-                p = min(b + w, c1 - 1)
+                s0 = 0.0
+                s1 = 0.0
                 for i in range(6):
-                    Yi[i, w] = X[p, i]
-                if stm:
-                    for i in range(36):
-                        Yi[6 + i, w] = 1.0 if i % 7 == 0 else 0.0
-                tv[w] = t0
-            rhs(kind, tv, Yi, Fi, params, coef, stm, dist, scr, basis)
-            nv = min(W, c1 - b)
+                    sc = atol + abs(Yi[i, w]) * rtol
+                    s0 += (Yi[i, w] / sc) ** 2
+                    s1 += (Fi[i, w] / sc) ** 2
+                d0 = math.sqrt(s0 / 6.0)
+                d1 = math.sqrt(s1 / 6.0)
+                h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
+                h0 = min(h0, span)
+                scr[15, w] = h0
+                scr[16, w] = d1
+                for i in range(6):
+                    Ti[i, w] = Yi[i, w] + (h0 * direction) * Fi[i, w]
+                tv[w] = t0 + h0 * direction
+            rhs(kind, tv, Ti, F1, params, coef, False, dist[2:4], scr, basis)
             n_rhs += nv
-            if first_step <= 0.0 and L > 0:
-                for w in range(W):
-                    s0 = 0.0
-                    s1 = 0.0
-                    for i in range(6):
-                        sc = atol + abs(Yi[i, w]) * rtol
-                        s0 += (Yi[i, w] / sc) ** 2
-                        s1 += (Fi[i, w] / sc) ** 2
-                    d0 = math.sqrt(s0 / 6.0)
-                    d1 = math.sqrt(s1 / 6.0)
-                    h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
-                    h0 = min(h0, span)
-                    scr[15, w] = h0
-                    scr[16, w] = d1
-                    for i in range(6):
-                        Ti[i, w] = Yi[i, w] + (h0 * direction) * Fi[i, w]
-                    tv[w] = t0 + h0 * direction
-                rhs(kind, tv, Ti, F1, params, coef, False, dist[2:4], scr, basis)
-                n_rhs += nv
-            for w in range(nv):
-                p = b + w
-                st = 0
-                if dist[0, w] < re2:
-                    st = 1
-                elif dist[1, w] < rm2:
-                    st = 2
-                status[p] = st
-                t_stop[p] = t0
-                for i in range(D):
-                    F0[p - c0, i] = Fi[i, w]
-                if L == 0:
-                    continue
-                if st != 0:
-                    write_out(out_states, out_stm, stm, 0, L, p, Yi, w)
-                    continue
-                if first_step > 0.0:
-                    H0[p - c0] = direction * min(first_step, span)
-                else:
-                    h0 = scr[15, w]
-                    s2 = 0.0
-                    for i in range(6):
-                        sc = atol + abs(Yi[i, w]) * rtol
-                        s2 += ((F1[i, w] - Fi[i, w]) / sc) ** 2
-                    d2 = math.sqrt(s2 / 6.0) / h0
-                    dmax = max(scr[16, w], d2)
-                    h1 = max(1e-6, h0 * 1e-3) if dmax <= 1e-15 else (0.01 / dmax) ** (1.0 / 8.0)
-                    H0[p - c0] = direction * min(min(100.0 * h0, h1), span)
-        return n_rhs
-
-    @njit
-    def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps, first_step,
-              params, coef, out_states, out_stm, status, t_stop, n_steps, n_rej, n_rhs, chunk):
-        N = X.shape[0]
-        L = targets.shape[0]
-        D = 42 if stm else 6
-        span = abs(targets[L - 1] - t0) if L > 0 else 0.0
-        dist = np.empty((4, W))
-        scr = np.zeros((17, W))
-        basis = np.zeros((max(coef.shape[2], 2), W))
-        F0 = np.empty((chunk, D))
-        H0 = np.empty(chunk)
-        K = np.zeros((13, D, W))
-        y = np.zeros((D, W))
-        f = np.zeros((D, W))
-        tmp = np.empty((D, W))
-        ynew = np.empty((D, W))
-        t = np.full(W, t0)
-        h = np.zeros(W)
-        hs = np.zeros(W)
-        tn = np.zeros(W)
-        ts = np.zeros(W)
-        clip = np.zeros(W, dtype=np.bool_)
-        r1min = np.empty(W)
-        r2min = np.empty(W)
-        e3 = np.empty(W)
-        e5 = np.empty(W)
-        jn = np.zeros(W, dtype=np.int64)
-        steps = np.zeros(W, dtype=np.int64)
-        nrej = np.zeros(W, dtype=np.int64)
-        rej_last = np.zeros(W, dtype=np.bool_)
-        pid = np.full(W, -1, dtype=np.int64)
-        total = 0
-        # queue of particles: chunk [c0, c1) initialised, next candidate q
-        c0 = 0
-        c1 = 0
-        q = 0
-        if N > 0:
-            for w in range(W):
+        for w in range(nv):
+            p = b + w
+            st = 0
+            if dist[0, w] < re2:
+                st = 1
+            elif dist[1, w] < rm2:
+                st = 2
+            status[p] = st
+            t_stop[p] = t0
+            for i in range(D):
+                F0[p - c0, i] = Fi[i, w]
+            if L == 0:
+                continue
+            if st != 0:
+                write_out(out_states, out_stm, stm, 0, L, p, Yi, w)
+                continue
+            if first_step > 0.0:
+                H0[p - c0] = direction * min(first_step, span)
+            else:
+                h0 = scr[15, w]
+                s2 = 0.0
                 for i in range(6):
-                    y[i, w] = X[0, i]
-        while True:
-            # ---- refill idle lanes from the queue ----
-            for w in range(W):
-                if pid[w] >= 0:
-                    continue
-                while L > 0 and q < N:
-                    if q >= c1:
-                        c0 = c1
-                        c1 = min(N, c0 + chunk)
-                        total += init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm,
-                                            re2, rm2, first_step, params, coef, out_states, out_stm,
-                                            status, t_stop, F0, H0, dist, scr, basis)
-                    p = q
-                    q += 1
-                    if status[p] == 0:
-                        pid[w] = p
-                        for i in range(6):
-                            y[i, w] = X[p, i]
-                        if stm:
-                            for i in range(36):
-                                y[6 + i, w] = 1.0 if i % 7 == 0 else 0.0
-                        for i in range(D):
-                            f[i, w] = F0[p - c0, i]
-                        t[w] = t0
-                        h[w] = H0[p - c0]
-                        jn[w] = 0
-                        steps[w] = 0
-                        nrej[w] = 0
-                        rej_last[w] = False
-                        break
-            if L == 0 and q < N:       # no output times: only the start-up checks
-                while q < N:
-                    c0 = q
+                    sc = atol + abs(Yi[i, w]) * rtol
+                    s2 += ((F1[i, w] - Fi[i, w]) / sc) ** 2
+                d2 = math.sqrt(s2 / 6.0) / h0
+                dmax = max(scr[16, w], d2)
+                h1 = max(1e-6, h0 * 1e-3) if dmax <= 1e-15 else (0.01 / dmax) ** (1.0 / 8.0)
+                H0[p - c0] = direction * min(min(100.0 * h0, h1), span)
+    return n_rhs
+
+@njit
+def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps, first_step,
+          params, coef, out_states, out_stm, status, t_stop, n_steps, n_rej, n_rhs, chunk):
+    N = X.shape[0]
+    L = targets.shape[0]
+    D = 42 if stm else 6
+    span = abs(targets[L - 1] - t0) if L > 0 else 0.0
+    dist = np.empty((4, W))
+    scr = np.zeros((17, W))
+    basis = np.zeros((max(coef.shape[2], 2), W))
+    F0 = np.empty((chunk, D))
+    H0 = np.empty(chunk)
+    K = np.zeros((13, D, W))
+    y = np.zeros((D, W))
+    f = np.zeros((D, W))
+    tmp = np.empty((D, W))
+    ynew = np.empty((D, W))
+    t = np.full(W, t0)
+    h = np.zeros(W)
+    hs = np.zeros(W)
+    tn = np.zeros(W)
+    ts = np.zeros(W)
+    clip = np.zeros(W, dtype=np.bool_)
+    r1min = np.empty(W)
+    r2min = np.empty(W)
+    e3 = np.empty(W)
+    e5 = np.empty(W)
+    jn = np.zeros(W, dtype=np.int64)
+    steps = np.zeros(W, dtype=np.int64)
+    nrej = np.zeros(W, dtype=np.int64)
+    rej_last = np.zeros(W, dtype=np.bool_)
+    pid = np.full(W, -1, dtype=np.int64)
+    total = 0
+    # queue of particles: chunk [c0, c1) initialised, next candidate q
+    c0 = 0
+    c1 = 0
+    q = 0
+    if N > 0:
+        for w in range(W):
+            for i in range(6):
+                y[i, w] = X[0, i]
+    while True:
+        # ---- refill idle lanes from the queue ----
+        for w in range(W):
+            if pid[w] >= 0:
+                continue
+            while L > 0 and q < N:
+                if q >= c1:
+                    c0 = c1
                     c1 = min(N, c0 + chunk)
                     total += init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm,
                                         re2, rm2, first_step, params, coef, out_states, out_stm,
                                         status, t_stop, F0, H0, dist, scr, basis)
-                    q = c1
-            n_act = 0
+                p = q
+                q += 1
+                if status[p] == 0:
+                    pid[w] = p
+                    for i in range(6):
+                        y[i, w] = X[p, i]
+                    if stm:
+                        for i in range(36):
+                            y[6 + i, w] = 1.0 if i % 7 == 0 else 0.0
+                    for i in range(D):
+                        f[i, w] = F0[p - c0, i]
+                    t[w] = t0
+                    h[w] = H0[p - c0]
+                    jn[w] = 0
+                    steps[w] = 0
+                    nrej[w] = 0
+                    rej_last[w] = False
+                    break
+        if L == 0 and q < N:       # no output times: only the start-up checks
+            while q < N:
+                c0 = q
+                c1 = min(N, c0 + chunk)
+                total += init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm,
+                                    re2, rm2, first_step, params, coef, out_states, out_stm,
+                                    status, t_stop, F0, H0, dist, scr, basis)
+                q = c1
+        n_act = 0
+        for w in range(W):
+            if pid[w] >= 0:
+                n_act += 1
+        if n_act == 0:
+            break
+        # ---- one DOP853 step of every lane ----
+        for w in range(W):
+            target = targets[jn[w]]
+            tw = t[w] + h[w]
+            c = direction * (tw - target) >= 0.0
+            hw = h[w]
+            if c:
+                hw = target - t[w]
+                tw = target
+            if pid[w] < 0:
+                hw = 0.0
+                tw = t[w]
+            clip[w] = c
+            hs[w] = hw
+            tn[w] = tw
+            r1min[w] = np.inf
+            r2min[w] = np.inf
+        for i in range(D):
             for w in range(W):
-                if pid[w] >= 0:
-                    n_act += 1
-            if n_act == 0:
-                break
-            # ---- one DOP853 step of every lane ----
-            for w in range(W):
-                target = targets[jn[w]]
-                tw = t[w] + h[w]
-                c = direction * (tw - target) >= 0.0
-                hw = h[w]
-                if c:
-                    hw = target - t[w]
-                    tw = target
-                if pid[w] < 0:
-                    hw = 0.0
-                    tw = t[w]
-                clip[w] = c
-                hs[w] = hw
-                tn[w] = tw
-                r1min[w] = np.inf
-                r2min[w] = np.inf
+                K[0, i, w] = f[i, w]
+        for s in range(1, 12):
             for i in range(D):
                 for w in range(W):
-                    K[0, i, w] = f[i, w]
-            for s in range(1, 12):
-                for i in range(D):
-                    for w in range(W):
-                        tmp[i, w] = 0.0
-                    for j in range(s):
-                        a = A[s, j]
-                        if a != 0.0:
-                            for w in range(W):
-                                tmp[i, w] += a * K[j, i, w]
-                    for w in range(W):
-                        tmp[i, w] = y[i, w] + hs[w] * tmp[i, w]
-                for w in range(W):
-                    ts[w] = t[w] + C[s] * hs[w]
-                rhs(kind, ts, tmp, K[s], params, coef, stm, dist, scr, basis)
-                for w in range(W):
-                    r1min[w] = min(r1min[w], dist[0, w])
-                    r2min[w] = min(r2min[w], dist[1, w])
-            for i in range(D):
-                for w in range(W):
-                    ynew[i, w] = 0.0
-                for j in range(12):
-                    bj = B[j]
-                    if bj != 0.0:
+                    tmp[i, w] = 0.0
+                for j in range(s):
+                    a = A[s, j]
+                    if a != 0.0:
                         for w in range(W):
-                            ynew[i, w] += bj * K[j, i, w]
+                            tmp[i, w] += a * K[j, i, w]
                 for w in range(W):
-                    ynew[i, w] = y[i, w] + hs[w] * ynew[i, w]
-            rhs(kind, tn, ynew, K[12], params, coef, stm, dist, scr, basis)
-            total += 12 * n_act
+                    tmp[i, w] = y[i, w] + hs[w] * tmp[i, w]
+            for w in range(W):
+                ts[w] = t[w] + C[s] * hs[w]
+            rhs(kind, ts, tmp, K[s], params, coef, stm, dist, scr, basis)
             for w in range(W):
                 r1min[w] = min(r1min[w], dist[0, w])
                 r2min[w] = min(r2min[w], dist[1, w])
-                e3[w] = 0.0
-                e5[w] = 0.0
-            for i in range(6):
-                for w in range(W):
-                    a3 = 0.0
-                    a5 = 0.0
-                    for j in range(13):
-                        a3 += E3[j] * K[j, i, w]
-                        a5 += E5[j] * K[j, i, w]
-                    sc = max(abs(y[i, w]), abs(ynew[i, w])) * rtol + atol
-                    a3 /= sc
-                    a5 /= sc
-                    e3[w] += a3 * a3
-                    e5[w] += a5 * a5
-            # ---- per-lane control: accept / reject, outputs, impacts, stopping ----
+        for i in range(D):
             for w in range(W):
-                p = pid[w]
-                if p < 0:
-                    continue
-                e3sq = e3[w]
-                e5sq = e5[w]
-                if e5sq == 0.0 and e3sq == 0.0:
-                    err = 0.0
-                else:
-                    err = abs(hs[w]) * e5sq / math.sqrt((e5sq + 0.01 * e3sq) * 6.0)
-                    if not math.isfinite(err):
-                        err = np.inf
-                fac = 10.0 if err == 0.0 else 0.9 * err ** (-1.0 / 8.0)
-                acc = err < 1.0
-                if acc:
-                    fa = min(10.0, fac)
-                    if rej_last[w]:
-                        fa = min(1.0, fa)
-                    h_next = hs[w] * fa
-                    if clip[w] and abs(h[w]) > abs(h_next):
-                        h_next = h[w]
-                else:
-                    h_next = hs[w] * max(0.2, fac)
-                rej_last[w] = not acc
-                steps[w] += 1
-                if not acc:
-                    nrej[w] += 1
-                hit = 0
-                done = False
-                if acc:
-                    for i in range(D):
-                        y[i, w] = ynew[i, w]
-                        f[i, w] = K[12, i, w]
-                    t[w] = tn[w]
-                    if r1min[w] < re2:
-                        hit = 1
-                    elif r2min[w] < rm2:
-                        hit = 2
-                    if clip[w] and hit == 0:
-                        write_out(out_states, out_stm, stm, jn[w], jn[w] + 1, p, y, w)
-                        jn[w] += 1
-                        done = jn[w] == L
-                h[w] = h_next
-                stall = False
-                if not done and hit == 0:
-                    tiny = abs(h_next) < 10.0 * spacing(t[w])
-                    stall = steps[w] >= max_steps or tiny or not math.isfinite(h_next)
-                if done or hit != 0 or stall:
-                    if hit != 0:
-                        status[p] = hit
-                    elif stall:
-                        status[p] = 3
-                    t_stop[p] = t[w]
-                    n_steps[p] = steps[w]
-                    n_rej[p] = nrej[w]
-                    if not done:
-                        write_out(out_states, out_stm, stm, jn[w], L, p, y, w)
-                    pid[w] = -1
-                    h[w] = 0.0
-                    jn[w] = 0
-        n_rhs[0] = total
+                ynew[i, w] = 0.0
+            for j in range(12):
+                bj = B[j]
+                if bj != 0.0:
+                    for w in range(W):
+                        ynew[i, w] += bj * K[j, i, w]
+            for w in range(W):
+                ynew[i, w] = y[i, w] + hs[w] * ynew[i, w]
+        rhs(kind, tn, ynew, K[12], params, coef, stm, dist, scr, basis)
+        total += 12 * n_act
+        for w in range(W):
+            r1min[w] = min(r1min[w], dist[0, w])
+            r2min[w] = min(r2min[w], dist[1, w])
+            e3[w] = 0.0
+            e5[w] = 0.0
+        for i in range(6):
+            for w in range(W):
+                a3 = 0.0
+                a5 = 0.0
+                for j in range(13):
+                    a3 += E3[j] * K[j, i, w]
+                    a5 += E5[j] * K[j, i, w]
+                sc = max(abs(y[i, w]), abs(ynew[i, w])) * rtol + atol
+                a3 /= sc
+                a5 /= sc
+                e3[w] += a3 * a3
+                e5[w] += a5 * a5
+        # ---- per-lane control: accept / reject, outputs, impacts, stopping ----
+        for w in range(W):
+            p = pid[w]
+            if p < 0:
+                continue
+            e3sq = e3[w]
+            e5sq = e5[w]
+            if e5sq == 0.0 and e3sq == 0.0:
+                err = 0.0
+            else:
+                err = abs(hs[w]) * e5sq / math.sqrt((e5sq + 0.01 * e3sq) * 6.0)
+                if not math.isfinite(err):
+                    err = np.inf
+            fac = 10.0 if err == 0.0 else 0.9 * err ** (-1.0 / 8.0)
+            acc = err < 1.0
+            if acc:
+                fa = min(10.0, fac)
+                if rej_last[w]:
+                    fa = min(1.0, fa)
+                h_next = hs[w] * fa
+                if clip[w] and abs(h[w]) > abs(h_next):
+                    h_next = h[w]
+            else:
+                h_next = hs[w] * max(0.2, fac)
+            rej_last[w] = not acc
+            steps[w] += 1
+            if not acc:
+                nrej[w] += 1
+            hit = 0
+            done = False
+            if acc:
+                for i in range(D):
+                    y[i, w] = ynew[i, w]
+                    f[i, w] = K[12, i, w]
+                t[w] = tn[w]
+                if r1min[w] < re2:
+                    hit = 1
+                elif r2min[w] < rm2:
+                    hit = 2
+                if clip[w] and hit == 0:
+                    write_out(out_states, out_stm, stm, jn[w], jn[w] + 1, p, y, w)
+                    jn[w] += 1
+                    done = jn[w] == L
+            h[w] = h_next
+            stall = False
+            if not done and hit == 0:
+                tiny = abs(h_next) < 10.0 * spacing(t[w])
+                stall = steps[w] >= max_steps or tiny or not math.isfinite(h_next)
+            if done or hit != 0 or stall:
+                if hit != 0:
+                    status[p] = hit
+                elif stall:
+                    status[p] = 3
+                t_stop[p] = t[w]
+                n_steps[p] = steps[w]
+                n_rej[p] = nrej[w]
+                if not done:
+                    write_out(out_states, out_stm, stm, jn[w], L, p, y, w)
+                pid[w] = -1
+                h[w] = 0.0
+                jn[w] = 0
+    n_rhs[0] = total
 
-    return drive
 
 
 def kernel():
-    """The compiled batch driver (compiled or loaded from the cache on first use)."""
-    global _KERNEL
+    """The compiled batch driver (numba compiles it, or loads it from its cache, on first call)."""
     if not _HAVE_NUMBA:
         raise RuntimeError("backend 'numba' needs the numba package (pip install -r requirements.txt)")
-    if _KERNEL is None:
-        _KERNEL = _build()
-    return _KERNEL
+    return drive
 
 
 def propagate_compiled(kind: int, params, coef, arr, t0, targets, direction, *, rtol, atol, stm,

@@ -51,22 +51,25 @@ class PropagatedParticles:
 
 
 def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model, *,
-                  rtol: float = 1e-10, atol: float = 1e-12, stm: bool = False) -> PropagatedParticles:
+                  rtol: float = 1e-10, atol: float = 1e-12, stm: bool = False,
+                  backend: str = "numpy") -> PropagatedParticles:
     """Carry ECI states (N, 6) km, km/s from ``t0_s`` to ``t1_s`` (seconds from the epoch).
 
     ``model`` is a :class:`FrameModel` (CR3BP dynamics in its ECI frame, as always) or a
     dynamics model object (:class:`CR3BPModel`, :class:`EphemerisModel`).
-    ``rtol``/``atol`` are the propagator's tolerances on nondimensional states.
+    ``rtol``/``atol`` are the propagator's tolerances on nondimensional states; ``backend``
+    the integrator (``numpy`` default, ``numba``: :data:`hpgm_ros.astro.dynamics.BACKENDS`).
     """
     if not isinstance(model, FrameModel):
-        return model.propagate_eci(states_eci, t0_s, t1_s, rtol=rtol, atol=atol, stm=stm)
+        return model.propagate_eci(states_eci, t0_s, t1_s, rtol=rtol, atol=atol, stm=stm, backend=backend)
     x = np.atleast_2d(np.asarray(states_eci, dtype=float))
     if t1_s == t0_s:
         return PropagatedParticles(x.copy(), np.ones(x.shape[0], bool), np.zeros(x.shape[0], np.int8),
                                    np.broadcast_to(np.eye(6), (x.shape[0], 6, 6)).copy() if stm else None, 0)
     tu = model.constants.time_s
     syn = eci_to_synodic(x, t0_s, model)
-    res = propagate(syn, t0_s / tu, t1_s / tu, mu=model.constants.mu, rtol=rtol, atol=atol, stm=stm)
+    res = propagate(syn, t0_s / tu, t1_s / tu, mu=model.constants.mu, rtol=rtol, atol=atol, stm=stm,
+                    backend=backend)
     out = synodic_to_eci(res.states, t1_s, model)
     phi = None
     if stm:
@@ -86,14 +89,15 @@ class CR3BPModel:
         self.frame_model = frame_model
 
     def propagate_eci(self, states_km, t0_s: float, t_out_s, *, stm: bool = False,
-                      rtol: float = 1e-10, atol: float = 1e-12) -> PropagatedParticles:
+                      rtol: float = 1e-10, atol: float = 1e-12,
+                      backend: str = "numpy") -> PropagatedParticles:
         """ECI (N, 6) km, km/s at ``t0_s`` -> ``t_out_s`` (scalar, or (M,) -> (M, N, 6))."""
         if np.ndim(t_out_s) == 0:
             return propagate_eci(states_km, t0_s, float(t_out_s), self.frame_model, rtol=rtol,
-                                 atol=atol, stm=stm)
+                                 atol=atol, stm=stm, backend=backend)
         t_out = np.asarray(t_out_s, dtype=float)
         parts = [propagate_eci(states_km, t0_s, float(t1), self.frame_model, rtol=rtol, atol=atol,
-                               stm=stm) for t1 in t_out]
+                               stm=stm, backend=backend) for t1 in t_out]
         return _stack(parts, stm, int(np.argmax(np.abs(t_out - t0_s))))
 
 

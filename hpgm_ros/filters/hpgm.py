@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from hpgm_ros.astro.dynamics import BACKENDS
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1Config, kalman_variant, transform_particles
 from hpgm_ros.filters.pgm2 import PGM2Config
@@ -114,6 +115,10 @@ class FilterConfig:
     fuse : characteristic names (range, rates, energy, jacobi) fused after the first update.
     fuse_order : "after" (angles, then bounds) or "before".
     rtol, atol : propagator tolerances (nondimensional states).
+    propagator : integrator backend of the propagator, ``numpy`` (default: the vectorised DOP853)
+        or ``numba`` (the same DOP853 compiled per particle, ~2x faster; results agree to the
+        tolerance, not to the bit; :mod:`hpgm_ros.astro.dynamics_jit`).  Not part of
+        :meth:`as_flat_dict` (the persistence fingerprint), like a thread count.
     gate_probability : innovation gate of the PGM-I / UKF / EnKF stages (:mod:`hpgm_ros.filters.gating`):
         an observation whose smallest component d2 exceeds the chi-square(2) quantile of this
         probability is not fused (the state is returned unchanged, ``StepInfo.gated``); 0 = no
@@ -146,6 +151,7 @@ class FilterConfig:
     rtol: float = 1e-10
     atol: float = 1e-12
     gate_probability: float = 0.0
+    propagator: str = "numpy"
 
     def __init__(self, **kw: Any) -> None:
         own = {f.name: f for f in fields(self)}
@@ -189,6 +195,8 @@ class FilterConfig:
         bad = [n for n in self.fuse if n not in CHARACTERISTICS]
         if bad:
             raise ValueError(f"fuse: unknown characteristics to fuse: {bad}; choose from {', '.join(CHARACTERISTICS)}")
+        if self.propagator not in BACKENDS:
+            raise ValueError(f"propagator must be one of {', '.join(BACKENDS)}, got {self.propagator!r}")
         if not 0.0 <= self.gate_probability < 1.0:
             raise ValueError(f"gate_probability must lie in [0, 1) (0 = no gate), got {self.gate_probability}")
 
@@ -221,7 +229,8 @@ class FilterConfig:
     def ensemble(self) -> EnsembleSettings:
         """The settings every particle stage shares."""
         return EnsembleSettings(self.n_particles, self.n_components, self.min_points, self.prior_box, self.rtol,
-                                self.atol, self.gate_probability, self.pgm2.components_per_ensemble)
+                                self.atol, self.gate_probability, self.pgm2.components_per_ensemble,
+                                self.propagator)
 
     def stage_for(self, k: int) -> str:
         """Stage name of the k-th update (1-based)."""

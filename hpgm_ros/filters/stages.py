@@ -123,6 +123,7 @@ class EnsembleSettings:
     min_points : smallest cluster allowed by the clustering rule.
     prior_box : the uniform prior (ECI km, km/s) of the first update.
     rtol, atol : propagator tolerances (nondimensional states).
+    backend : propagator integrator (``numpy`` or ``numba``; :data:`hpgm_ros.astro.dynamics.BACKENDS`).
     gate_probability : innovation gate (0 = none; :mod:`hpgm_ros.filters.gating`).
     fuse_components : clusters per component when fusing characteristic bounds.
     """
@@ -135,6 +136,7 @@ class EnsembleSettings:
     atol: float
     gate_probability: float = 0.0
     fuse_components: int = 6
+    backend: str = "numpy"
 
     def cluster(self, particles: np.ndarray, rng: np.random.Generator, n_components: int | None = None):
         return cluster_particles(particles, rng, n_components=n_components or self.n_components,
@@ -174,7 +176,8 @@ def propagate_particles(state: FilterState, t_s: float, ctx: StepContext) -> tup
     if particles is None or t_s == state.t_s:
         return particles, 0
     ens = ctx.ensemble
-    prop = propagate_eci(particles, state.t_s, t_s, ctx.sensor.model, rtol=ens.rtol, atol=ens.atol)
+    prop = propagate_eci(particles, state.t_s, t_s, ctx.sensor.model, rtol=ens.rtol, atol=ens.atol,
+                         backend=ens.backend)
     n_lost = int(np.count_nonzero(~prop.ok))
     particles = prop.states_eci[prop.ok]
     if particles.shape[0] < 2 * ens.min_points:
@@ -331,7 +334,8 @@ def ukf_predict(mean: np.ndarray, cov: np.ndarray, t0_s: float, t1_s: float, ctx
     """Sigma points of N(mean, cov) (ECI km, km/s) propagated from ``t0_s`` to ``t1_s`` through the
     CR3BP: predicted mean (6,), covariance (6, 6) and the number of points that hit a body."""
     sp = sigma_points(mean, cov, params)
-    prop = propagate_eci(sp.points, t0_s, t1_s, ctx.sensor.model, rtol=ctx.ensemble.rtol, atol=ctx.ensemble.atol)
+    prop = propagate_eci(sp.points, t0_s, t1_s, ctx.sensor.model, rtol=ctx.ensemble.rtol, atol=ctx.ensemble.atol,
+                         backend=ctx.ensemble.backend)
     # A sigma point that hits the Earth or the Moon keeps its last state (the propagator stops
     # it there); the count is reported as StepInfo.n_lost: the single Gaussian of this baseline
     # is then far too wide to be trusted, which is the paper's point about PGM-II + UKF.

@@ -317,7 +317,8 @@ class FilterTrack:
         X, lab = st.particles[idx], st.labels[idx]
         cfg, sensor = self.filter.config, self.filter.sensor
         if t_s != st.t_s:
-            prop = propagate_eci(X, st.t_s, t_s, sensor.model, rtol=cfg.rtol, atol=cfg.atol)
+            prop = propagate_eci(X, st.t_s, t_s, sensor.model, rtol=cfg.rtol, atol=cfg.atol,
+                                 backend=cfg.propagator)
             X, lab = prop.states_eci[prop.ok], lab[prop.ok]
         comps, counts = np.unique(lab, return_counts=True)
         comps = comps[counts >= 7]                      # enough for a 2x2 spread and a mean
