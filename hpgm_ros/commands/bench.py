@@ -216,8 +216,18 @@ def bench_propagate(args: argparse.Namespace) -> dict:
     from hpgm_ros.astro.dynamics import STATUS_NAMES, STATUS_OK, propagate
     from hpgm_ros.astro.ephemeris import de421
 
+    from hpgm_ros.astro.dynamics import backend_available
+
     sizes = [args.particles] if args.particles else sorted(args.sizes)
     rtol, atol = 1e-10, 1e-12
+    # numpy (the default backend) always runs: the ephemeris/CR3BP ratios and old names use it
+    backends = [b for b in dict.fromkeys(["numpy", *args.backends]) if backend_available(b)]
+    warm = {}
+    for b in backends:   # first call: numba compiles its kernel (or loads it from the cache)
+        w0 = time.perf_counter()
+        propagate(tracking_cloud(4, np.random.default_rng(0)), 0.0, 0.01, backend=b, stm=False)
+        propagate(tracking_cloud(4, np.random.default_rng(0)), 0.0, 0.01, backend=b, stm=True)
+        warm[b] = time.perf_counter() - w0
     results = []
     cases = []
     moon = de421().moon_gcrs(EPHEMERIS_EPOCH_JD_TDB)
@@ -236,13 +246,16 @@ def bench_propagate(args: argparse.Namespace) -> dict:
         for label, horizon_s in HORIZONS_S.items():
             T = horizon_s / C.time_s
             if dyn == "cr3bp":
-                run_batch = lambda: propagate(X, 0.0, T, rtol=rtol, atol=atol)  # noqa: E731
+                def run_batch(b):
+                    return propagate(X, 0.0, T, rtol=rtol, atol=atol, backend=b)
                 fun = ref_fun = None
             else:
-                run_batch = lambda: ed.propagate(X, 0.0, T, model=eph_model, rtol=rtol, atol=atol)  # noqa: E731
+                def run_batch(b):
+                    return ed.propagate(X, 0.0, T, model=eph_model, rtol=rtol, atol=atol, backend=b)
                 fun, ref_fun = eph_fun, eph_ref_fun
-            wall, cpu, res = _timed(run_batch, args.repeats)
-            rss = _peak_rss_mb()
+            # every backend on the same cloud, one after the other (same load, same run)
+            timed = {b: _timed(lambda: run_batch(b), args.repeats) + (_peak_rss_mb(),) for b in backends}
+            wall, cpu, res, rss = timed[backends[0]]
             if ref_sub is None:
                 # Subsample among particles that finished (no impacts), same for both horizons.
                 ok = np.flatnonzero(res.status == STATUS_OK)
@@ -253,49 +266,56 @@ def bench_propagate(args: argparse.Namespace) -> dict:
             # max_step forces a step sequence unlike the tested runs' (which may be one step).
             ref = _solve_ivp_each(X[sub], T, "DOP853", 1e-13, 1e-13, max_step=T / 32, fun=ref_fun)
             ref_sub[label] = ref
-            err_batch = np.max(np.linalg.norm(res.states[sub, :3] - ref[:, :3], axis=1)) * C.length_km
             err_ivp = np.max(np.linalg.norm(ivp[:, :3] - ref[:, :3], axis=1)) * C.length_km
-            per_batch = wall / n
             per_ivp = w_ivp / m
-            counts = np.bincount(res.status, minlength=len(STATUS_NAMES))
-            name = f"propagate_{label}" + ("" if cloud == "tracking" else "_prior") \
-                + ("_ephemeris" if dyn == "ephemeris" else "")
-            results.append({
-                "name": name,
-                "dynamics": dyn,
-                "cloud": cloud,
-                "horizon_s": horizon_s,
-                "particles": n,
-                "wall_s": wall,
-                "cpu_s": cpu,
-                "peak_rss_mb": rss,
-                "repeats": args.repeats,
-                "rtol": rtol,
-                "atol": atol,
-                "rhs_evals": res.n_rhs_evals,
-                "rhs_evals_per_s": res.n_rhs_evals / wall,
-                "iterations": res.n_iterations,
-                "steps_mean": float(res.n_steps.mean()),
-                "steps_max": int(res.n_steps.max()),
-                "status_counts": {STATUS_NAMES[k]: int(v) for k, v in enumerate(counts)},
-                "solve_ivp_method": args.ivp_method,
-                "solve_ivp_particles": int(m),
-                "solve_ivp_wall_s": w_ivp,
-                "solve_ivp_cpu_s": c_ivp,
-                "solve_ivp_wall_per_particle_s": per_ivp,
-                "batch_wall_per_particle_s": per_batch,
-                "speedup_per_particle": per_ivp / per_batch,
-                "max_pos_err_km_batch": float(err_batch),
-                "max_pos_err_km_solve_ivp": float(err_ivp),
-                "reference": "solve_ivp DOP853 rtol=atol=1e-13, max_step=horizon/32"
-                             + (" (ephemeris read directly with jplephem)" if dyn == "ephemeris" else ""),
-            })
-            if dyn == "ephemeris":
-                results[-1]["epoch_jd_tdb"] = EPHEMERIS_EPOCH_JD_TDB
-                results[-1]["ephemeris"] = de421().name
+            for b in backends:
+                wall, cpu, res, rss = timed[b]
+                err_batch = np.max(np.linalg.norm(res.states[sub, :3] - ref[:, :3], axis=1)) * C.length_km
+                per_batch = wall / n
+                counts = np.bincount(res.status, minlength=len(STATUS_NAMES))
+                name = f"propagate_{label}" + ("" if cloud == "tracking" else "_prior") \
+                      + ("_ephemeris" if dyn == "ephemeris" else "") + ("" if b == "numpy" else f"_{b}")
+                results.append({
+                    "name": name,
+                    "backend": b,
+                    "dynamics": dyn,
+                    "cloud": cloud,
+                    "horizon_s": horizon_s,
+                    "particles": n,
+                    "wall_s": wall,
+                    "cpu_s": cpu,
+                    "peak_rss_mb": rss,
+                    "repeats": args.repeats,
+                    "rtol": rtol,
+                    "atol": atol,
+                    "rhs_evals": res.n_rhs_evals,
+                    "rhs_evals_per_s": res.n_rhs_evals / wall,
+                    "iterations": res.n_iterations,
+                    "steps_mean": float(res.n_steps.mean()),
+                    "steps_max": int(res.n_steps.max()),
+                    "status_counts": {STATUS_NAMES[k]: int(v) for k, v in enumerate(counts)},
+                    "solve_ivp_method": args.ivp_method,
+                    "solve_ivp_particles": int(m),
+                    "solve_ivp_wall_s": w_ivp,
+                    "solve_ivp_cpu_s": c_ivp,
+                    "solve_ivp_wall_per_particle_s": per_ivp,
+                    "batch_wall_per_particle_s": per_batch,
+                    "speedup_per_particle": per_ivp / per_batch,
+                    "max_pos_err_km_batch": float(err_batch),
+                    "max_pos_err_km_solve_ivp": float(err_ivp),
+                    "reference": "solve_ivp DOP853 rtol=atol=1e-13, max_step=horizon/32"
+                                 + (" (ephemeris read directly with jplephem)" if dyn == "ephemeris" else ""),
+                })
+                if dyn == "ephemeris":
+                    results[-1]["epoch_jd_tdb"] = EPHEMERIS_EPOCH_JD_TDB
+                    results[-1]["ephemeris"] = de421().name
     # the per-particle ratio is quoted at the largest size (batch overheads amortised)
-    speedups = [r["speedup_per_particle"] for r in results
-                if r["particles"] == max(sizes) and r["dynamics"] == "cr3bp"]
+    top = [r for r in results if r["particles"] == max(sizes)]
+    case = lambda r: r["name"][: -len(r["backend"]) - 1] if r["backend"] != "numpy" else r["name"]  # noqa: E731
+    best = {}
+    for r in top:
+        best[case(r)] = max(best.get(case(r), 0.0), r["speedup_per_particle"])
+    by_backend = {b: float(min(r["speedup_per_particle"] for r in top if r["backend"] == b)) for b in backends}
     by = {(r["name"], r["particles"]): r for r in results}
     ratio = {f"propagate_{h}@{n}": by[(f"propagate_{h}_ephemeris", n)]["wall_s"] / by[(f"propagate_{h}", n)]["wall_s"]
              for n in sizes for h in HORIZONS_S}
@@ -303,10 +323,19 @@ def bench_propagate(args: argparse.Namespace) -> dict:
                  for n in sizes for h in HORIZONS_S}
     return {
         "results": results,
-        # Conservative summary: the smallest per-particle speed ratio over the four CR3BP cases.
-        "propagation_speedup_vs_solve_ivp": float(min(speedups)),
+        # Conservative summary: the smallest per-particle speed ratio over the CR3BP cases at
+        # the largest size, each case with its fastest backend (the ``propagator`` to pick).
+        "propagation_speedup_vs_solve_ivp": float(min(v for k, v in best.items() if "ephemeris" not in k)),
+        # ... over every case (CR3BP and ephemeris), fastest backend per case; per backend.
+        "propagation_speedup_min_all_cases": float(min(best.values())),
+        "propagation_speedup_min_by_backend": by_backend,
+        "backends": backends,
+        "backend_first_call_s": warm,
         "propagation_speedup_by_case": {f'{r["name"]}@{r["particles"]}': r["speedup_per_particle"] for r in results},
         "rhs_kernel_evals_per_s": _rhs_kernel_rate(),
+        # whole-integration rates (RHS evaluations / wall, stage arithmetic included), per backend
+        "rhs_evals_per_s_by_backend": {b: {f'{case(r)}@{r["particles"]}': r["rhs_evals_per_s"]
+                                          for r in results if r["backend"] == b} for b in backends},
         "ephemeris_rhs_kernel_evals_per_s": _ephemeris_kernel_rate(),
         "ephemeris_vs_cr3bp_wall_ratio": ratio,
         # CPU time too: on a shared machine the wall ratio mostly measures the neighbours.
@@ -341,7 +370,7 @@ def bench_filter(args: argparse.Namespace) -> dict:
     obs = sc.observations
     results = []
     for n in sorted(args.sizes):
-        filt = Filter(FilterConfig(n_particles=n), sensor)
+        filt = Filter(FilterConfig(n_particles=n, propagator=args.propagator), sensor)
 
         def rng(k):
             return np.random.default_rng([args.seed, n, k])
@@ -367,13 +396,25 @@ def bench_filter(args: argparse.Namespace) -> dict:
             session = TrackingSession(filt, rng(5))
             session.run(obs)
             session.close()
-            return session.state
+            return session
 
-        wall, cpu, st = _timed(whole_pass, 1)
+        with StageProfile() as prof:
+            wall, cpu, session = _timed(whole_pass, 1)
+        st = session.state
         m, P = st.mixture.moment_match()
         e = m - sc.truth_eci(st.t_s)
+        # metrics are not part of the pass (no metrics generator): one evaluation of the final
+        # posterior, as `experiment` runs after every update, timed on its own
+        w0 = time.perf_counter()
+        msession = TrackingSession(filt, rng(6), metrics_rng=rng(7))
+        msession.metrics_of(st)
+        msession.close()
+        profile = prof.exclusive_s(wall)
+        profile["metrics_per_update"] = time.perf_counter() - w0
         results.append({"name": "nrho_pass_hpgm", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb(), "n_observations": len(obs),
+                        "propagator": args.propagator,
+                        "profile_s": profile, "profile_calls": dict(prof.calls),
                         "final_sigma_pos_km": np.sqrt(np.diag(P)[:3]).tolist(),
                         "final_nees": float(e @ np.linalg.solve(P, e))})
     by = {(r["name"], r["particles"]): r["wall_s"] for r in results}
@@ -381,7 +422,74 @@ def bench_filter(args: argparse.Namespace) -> dict:
     if 10_000 in args.sizes and 100_000 in args.sizes:
         for name in ("pgm2_first_update", "pgm2_second_update", "cluster", "pgm1_update", "nrho_pass_hpgm"):
             scaling[name] = by[(name, 100_000)] / by[(name, 10_000)]
-    return {"results": results, "time_ratio_1e5_vs_1e4": scaling}
+    return {"results": results, "time_ratio_1e5_vs_1e4": scaling,
+            "filter_profile_s": {f'nrho_pass_hpgm@{r["particles"]}': r["profile_s"]
+                                 for r in results if r["name"] == "nrho_pass_hpgm"}}
+
+
+class StageProfile:
+    """Wall time per filter stage over a block of code, by wrapping the stage functions where the
+    filter looks them up (module attributes), exclusive of nested stages.
+
+    Stages: ``propagation`` (:func:`~hpgm_ros.astro.propagation.propagate_eci` as the stages
+    call it), ``clustering`` (:func:`~hpgm_ros.filters.clustering.cluster_particles`),
+    ``mcmc`` (:func:`~hpgm_ros.filters.mcmc.run_chains`), ``pgm2_update`` (the rest of
+    :func:`~hpgm_ros.filters.pgm2.pgm2_update`: LOS proposals, likelihoods, evidence,
+    resampling), ``pgm1_update`` (:func:`~hpgm_ros.filters.pgm1.pgm1_update`) and ``metrics``
+    (:func:`~hpgm_ros.filters.metrics.step_metrics`); :meth:`exclusive_s` adds ``other``
+    (wall minus the stages: bookkeeping, custody, priors, fusion).
+    """
+
+    TARGETS = (("hpgm_ros.filters.stages", "propagate_eci", "propagation"),
+               ("hpgm_ros.filters.stages", "cluster_particles", "clustering"),
+               ("hpgm_ros.filters.pgm2", "cluster_particles", "clustering"),
+               ("hpgm_ros.filters.pgm2", "run_chains", "mcmc"),
+               ("hpgm_ros.filters.stages", "pgm2_update", "pgm2_update"),
+               ("hpgm_ros.filters.stages", "pgm1_update", "pgm1_update"),
+               ("hpgm_ros.tracking.session", "step_metrics", "metrics"))
+
+    def __init__(self):
+        self.total = {}
+        self.calls = {}
+        self._stack = []
+        self._saved = []
+
+    def _wrap(self, fn, stage):
+        def timed(*a, **kw):
+            self._stack.append(0.0)
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                dt = time.perf_counter() - t0
+                inner = self._stack.pop()
+                self.total[stage] = self.total.get(stage, 0.0) + dt - inner
+                self.calls[stage] = self.calls.get(stage, 0) + 1
+                if self._stack:
+                    self._stack[-1] += dt
+        return timed
+
+    def __enter__(self):
+        import importlib
+        for mod_name, attr, stage in self.TARGETS:
+            mod = importlib.import_module(mod_name)
+            fn = getattr(mod, attr)
+            self._saved.append((mod, attr, fn))
+            setattr(mod, attr, self._wrap(fn, stage))
+        return self
+
+    def __exit__(self, *exc):
+        for mod, attr, fn in reversed(self._saved):
+            setattr(mod, attr, fn)
+        self._saved.clear()
+        return False
+
+    def exclusive_s(self, wall_s: float) -> dict:
+        """Seconds per stage (exclusive of nested stages) and ``other`` = wall - their sum."""
+        out = {k: self.total.get(k, 0.0) for k in ("propagation", "clustering", "mcmc", "pgm2_update",
+                                                   "pgm1_update", "metrics")}
+        out["other"] = wall_s - sum(out.values())
+        return out
 
 
 def bench_persist(args: argparse.Namespace) -> dict:
@@ -457,6 +565,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ivp-method", default="DOP853", choices=["DOP853", "RK45"],
                         help="solve_ivp method of the one-by-one baseline (rtol 1e-10, atol 1e-12)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the particle clouds / filter runs")
+    from hpgm_ros.astro.dynamics import BACKENDS
+    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS,
+                        help="integrator backends 'propagate' times on the same clouds in one run "
+                             "(numpy always; numba where installed; default: all)")
+    parser.add_argument("--propagator", default="numpy", choices=BACKENDS,
+                        help="integrator backend of the filter in 'filter' (FilterConfig.propagator)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000],
                         help="particle counts of the benchmarks (default 1e3 1e4 1e5)")
     from hpgm_ros.threads import add_blas_threads_argument
@@ -498,6 +612,8 @@ def _table(doc: dict) -> str:
         b = doc["ephemeris_body_evals_per_s"]
         lines.append(f"Moon+Sun at distinct epochs: jplephem {b['jplephem'] / 1e6:.2f} M/s, "
                      f"interpolant {b['interpolant'] / 1e6:.1f} M/s (degree {b['interpolant_degree']})")
+    for key, prof in doc.get("filter_profile_s", {}).items():
+        lines.append(f"{key} per stage (s): " + ", ".join(f"{k} {v:.2f}" for k, v in prof.items()))
     if doc.get("time_ratio_1e5_vs_1e4"):
         lines.append("time(1e5) / time(1e4): " + ", ".join(f"{k} {v:.1f}x" for k, v in doc["time_ratio_1e5_vs_1e4"].items()))
     return "\n".join(lines)
