@@ -1,6 +1,8 @@
 """The benchmark command runs end to end on tiny sizes and writes the JSON contract (no timing asserted)."""
 import json
 
+import pytest
+
 from hpgm_ros.cli import main
 
 
@@ -26,3 +28,17 @@ def test_bench_filter_and_propagate_json(tmp_path):
     assert doc["propagation_speedup_vs_solve_ivp"] > 0
     # accuracy of the batch propagator against the tight reference, on the subsample
     assert all(r["max_pos_err_km_batch"] < 1.0 for r in doc["results"] if "max_pos_err_km_batch" in r)
+    # every backend ran on the same clouds; the NRHO pass carries a per-stage profile
+    from hpgm_ros.astro.dynamics import backend_available
+    backends = doc["backends"]
+    assert backends[0] == "numpy" and ("numba" in backends) == backend_available("numba")
+    for b in backends[1:]:
+        assert {f"propagate_40min_{b}", f"propagate_24h_prior_{b}", f"propagate_24h_ephemeris_{b}"} <= names
+        assert doc["propagation_speedup_min_by_backend"][b] > 0
+    assert doc["propagation_speedup_min_all_cases"] <= doc["propagation_speedup_vs_solve_ivp"]
+    prof = doc["filter_profile_s"]["nrho_pass_hpgm@300"]
+    assert {"propagation", "clustering", "mcmc", "pgm2_update", "pgm1_update", "metrics", "other"} <= set(prof)
+    assert prof["propagation"] > 0 and prof["mcmc"] > 0 and prof["metrics_per_update"] > 0
+    passes = [r for r in doc["results"] if r["name"] == "nrho_pass_hpgm"]
+    assert sum(v for k, v in passes[0]["profile_s"].items() if k != "metrics_per_update") \
+        == pytest.approx(passes[0]["wall_s"])
