@@ -127,9 +127,20 @@ def cr3bp(t, Y, F, params, coef, stm, dist, scr, basis):
         F[5, w] = -cs * z
         dist[0, w] = r1s
         dist[1, w] = r2s
-        # gravity gradient (pseudo-potential Hessian), used only with the STM
-        d1 = 3.0 * c1 / r1s
-        d2 = 3.0 * c2 / r2s
+        scr[17, w] = c1
+        scr[18, w] = c2
+    if not stm:
+        return
+    for w in range(W):   # gravity gradient (pseudo-potential Hessian) for the STM
+        dx1 = Y[0, w] + mu
+        dx2 = Y[0, w] - (1.0 - mu)
+        yy = Y[1, w]
+        z = Y[2, w]
+        c1 = scr[17, w]
+        c2 = scr[18, w]
+        cs = c1 + c2
+        d1 = 3.0 * c1 / dist[0, w]
+        d2 = 3.0 * c2 / dist[1, w]
         ds = d1 + d2
         tt = d1 * dx1 + d2 * dx2
         g[0, w] = d1 * dx1 * dx1 + d2 * dx2 * dx2 - cs + 1.0
@@ -138,8 +149,7 @@ def cr3bp(t, Y, F, params, coef, stm, dist, scr, basis):
         g[3, w] = tt * yy
         g[4, w] = tt * z
         g[5, w] = ds * yy * z
-    if stm:
-        stm_rows(Y, F, g, True)
+    stm_rows(Y, F, g, True)
 
 @njit
 def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
@@ -190,16 +200,6 @@ def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
         az = -(ce * rz + cm * dz + cs * ez + bd[8, w])
         dist[0, w] = r2
         dist[1, w] = dm2
-        csum = ce + cm + cs
-        fe = 3.0 * ce / r2
-        fm = 3.0 * cm / dm2
-        fs = 3.0 * cs / ds2
-        g[0, w] = fe * rx * rx + fm * dx * dx + fs * ex * ex - csum
-        g[1, w] = fe * ry * ry + fm * dy * dy + fs * ey * ey - csum
-        g[2, w] = fe * rz * rz + fm * dz * dz + fs * ez * ez - csum
-        g[3, w] = fe * rx * ry + fm * dx * dy + fs * ex * ey
-        g[4, w] = fe * rx * rz + fm * dx * dz + fs * ex * ez
-        g[5, w] = fe * ry * rz + fm * dy * dz + fs * ey * ez
         if has_j2:
             p5 = j2_a / (math.sqrt(r2) * r2 * r2)
             wz = 15.0 * rz * rz / r2
@@ -207,6 +207,35 @@ def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
             ax += t1 * rx
             ay += t1 * ry
             az += (t1 - 6.0 * p5) * rz
+            scr[21, w] = p5
+            scr[22, w] = wz
+        F[3, w] = ax
+        F[4, w] = ay
+        F[5, w] = az
+        scr[17, w] = ce
+        scr[18, w] = cm
+        scr[19, w] = cs
+        scr[20, w] = ds2
+    if not stm:
+        return
+    for w in range(W):   # gravity gradient for the STM
+        rx, ry, rz = Y[0, w], Y[1, w], Y[2, w]
+        dx, dy, dz = rx - bd[0, w], ry - bd[1, w], rz - bd[2, w]
+        ex, ey, ez = rx - bd[3, w], ry - bd[4, w], rz - bd[5, w]
+        r2 = dist[0, w]
+        ce, cm, cs = scr[17, w], scr[18, w], scr[19, w]
+        csum = ce + cm + cs
+        fe = 3.0 * ce / r2
+        fm = 3.0 * cm / dist[1, w]
+        fs = 3.0 * cs / scr[20, w]
+        g[0, w] = fe * rx * rx + fm * dx * dx + fs * ex * ex - csum
+        g[1, w] = fe * ry * ry + fm * dy * dy + fs * ey * ey - csum
+        g[2, w] = fe * rz * rz + fm * dz * dz + fs * ez * ez - csum
+        g[3, w] = fe * rx * ry + fm * dx * dy + fs * ex * ey
+        g[4, w] = fe * rx * rz + fm * dx * dz + fs * ex * ez
+        g[5, w] = fe * ry * rz + fm * dy * dz + fs * ey * ez
+        if has_j2:
+            p5, wz = scr[21, w], scr[22, w]
             q = (15.0 - 7.0 * wz) / r2
             h30 = 30.0 / r2
             g[0, w] += p5 * ((wz - 3.0) + q * rx * rx)
@@ -215,11 +244,7 @@ def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
             g[3, w] += p5 * q * rx * ry
             g[4, w] += p5 * rx * rz * (q + h30)
             g[5, w] += p5 * ry * rz * (q + h30)
-        F[3, w] = ax
-        F[4, w] = ay
-        F[5, w] = az
-    if stm:
-        stm_rows(Y, F, g, False)
+    stm_rows(Y, F, g, False)
 
 @njit
 def rhs(kind, t, Y, F, params, coef, stm, dist, scr, basis):
@@ -325,7 +350,7 @@ def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps,
     D = 42 if stm else 6
     span = abs(targets[L - 1] - t0) if L > 0 else 0.0
     dist = np.empty((4, W))
-    scr = np.zeros((17, W))
+    scr = np.zeros((24, W))   # rows 0-8 bodies, 9-14 G, 15-16 first step, 17-22 RHS terms
     basis = np.zeros((max(coef.shape[2], 2), W))
     F0 = np.empty((chunk, D))
     H0 = np.empty(chunk)
