@@ -414,7 +414,8 @@ def bench_filter(args: argparse.Namespace) -> dict:
         results.append({"name": "nrho_pass_hpgm", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb(), "n_observations": len(obs),
                         "propagator": args.propagator,
-                        "profile_s": profile, "profile_calls": dict(prof.calls),
+                        "profile_s": profile, "profile_cpu_s": prof.exclusive_s(cpu, cpu=True),
+                        "profile_calls": dict(prof.calls),
                         "final_sigma_pos_km": np.sqrt(np.diag(P)[:3]).tolist(),
                         "final_nees": float(e @ np.linalg.solve(P, e))})
     by = {(r["name"], r["particles"]): r["wall_s"] for r in results}
@@ -450,23 +451,26 @@ class StageProfile:
 
     def __init__(self):
         self.total = {}
+        self.total_cpu = {}
         self.calls = {}
         self._stack = []
         self._saved = []
 
     def _wrap(self, fn, stage):
         def timed(*a, **kw):
-            self._stack.append(0.0)
-            t0 = time.perf_counter()
+            self._stack.append([0.0, 0.0])
+            t0, c0 = time.perf_counter(), time.process_time()
             try:
                 return fn(*a, **kw)
             finally:
-                dt = time.perf_counter() - t0
+                dt, dc = time.perf_counter() - t0, time.process_time() - c0
                 inner = self._stack.pop()
-                self.total[stage] = self.total.get(stage, 0.0) + dt - inner
+                self.total[stage] = self.total.get(stage, 0.0) + dt - inner[0]
+                self.total_cpu[stage] = self.total_cpu.get(stage, 0.0) + dc - inner[1]
                 self.calls[stage] = self.calls.get(stage, 0) + 1
                 if self._stack:
-                    self._stack[-1] += dt
+                    self._stack[-1][0] += dt
+                    self._stack[-1][1] += dc
         return timed
 
     def __enter__(self):
@@ -484,10 +488,13 @@ class StageProfile:
         self._saved.clear()
         return False
 
-    def exclusive_s(self, wall_s: float) -> dict:
-        """Seconds per stage (exclusive of nested stages) and ``other`` = wall - their sum."""
-        out = {k: self.total.get(k, 0.0) for k in ("propagation", "clustering", "mcmc", "pgm2_update",
-                                                   "pgm1_update", "metrics")}
+    STAGES = ("propagation", "clustering", "mcmc", "pgm2_update", "pgm1_update", "metrics")
+
+    def exclusive_s(self, wall_s: float, cpu: bool = False) -> dict:
+        """Seconds per stage (exclusive of nested stages) and ``other`` = total - their sum;
+        ``cpu``: process CPU seconds instead of wall (``wall_s`` is then the CPU total)."""
+        total = self.total_cpu if cpu else self.total
+        out = {k: total.get(k, 0.0) for k in self.STAGES}
         out["other"] = wall_s - sum(out.values())
         return out
 
