@@ -301,6 +301,8 @@ def bench_propagate(args: argparse.Namespace) -> dict:
                     "solve_ivp_wall_per_particle_s": per_ivp,
                     "batch_wall_per_particle_s": per_batch,
                     "speedup_per_particle": per_ivp / per_batch,
+                    # the same in CPU time (on a shared machine the wall ratio carries the load)
+                    "speedup_per_particle_cpu": (c_ivp / m) / (cpu / n) if cpu > 0 else float("inf"),
                     "max_pos_err_km_batch": float(err_batch),
                     "max_pos_err_km_solve_ivp": float(err_ivp),
                     "reference": "solve_ivp DOP853 rtol=atol=1e-13, max_step=horizon/32"
@@ -329,6 +331,8 @@ def bench_propagate(args: argparse.Namespace) -> dict:
         # ... over every case (CR3BP and ephemeris), fastest backend per case; per backend.
         "propagation_speedup_min_all_cases": float(min(best.values())),
         "propagation_speedup_min_by_backend": by_backend,
+        "propagation_speedup_cpu_min_by_backend": {
+            b: float(min(r["speedup_per_particle_cpu"] for r in top if r["backend"] == b)) for b in backends},
         "backends": backends,
         "backend_first_call_s": warm,
         "propagation_speedup_by_case": {f'{r["name"]}@{r["particles"]}': r["speedup_per_particle"] for r in results},
