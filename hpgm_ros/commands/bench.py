@@ -39,6 +39,19 @@ CR3BP wall, per horizon and size; the target is <= 2 at 24 h, 1e5) and
 ``ephemeris_vs_cr3bp_cpu_ratio`` (the same in CPU time), the bare RHS kernel rates
 of both models, and ``ephemeris_body_evals_per_s``: Moon+Sun positions at 1e5 distinct times per
 second from ``jplephem`` directly and from the per-span interpolant the RHS uses.
+
+Backends (``--backends``, default all installed; numpy always): every case is timed with each
+integrator backend on the same cloud, one after the other, against the same ``solve_ivp``
+baseline; numpy rows keep the names above, the others add ``_<backend>``
+(``propagate_24h_numba``) and every row has ``backend`` and ``speedup_per_particle_cpu``.
+``propagation_speedup_vs_solve_ivp`` is the minimum over the CR3BP cases at the largest size of
+the fastest backend per case; ``propagation_speedup_min_all_cases`` includes the ephemeris
+cases; ``propagation_speedup_min_by_backend`` / ``..._cpu_min_by_backend`` per backend;
+``backend_first_call_s`` the first call (numba: compilation or loading its cache).
+
+``filter --propagator numba`` runs the filter with that backend; its ``nrho_pass_hpgm`` row has
+``profile_s`` / ``profile_cpu_s`` (seconds per stage, :class:`StageProfile`), also collected in
+``filter_profile_s``.
 """
 from __future__ import annotations
 
