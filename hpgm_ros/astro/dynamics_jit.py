@@ -8,19 +8,21 @@ numpy structure-of-arrays core, so results agree with it to the integration tole
 the bit: sums run in a different order; ``test/test_dynamics_jit.py`` checks them with relative
 tolerances, and the STMs against finite differences).
 
-Why per particle: the numpy core pays ~40 array passes per stage over the whole active set;
-here a step of one particle stays in registers (6 or 42 doubles x 13 stages), so a CR3BP stage
-costs ~20 flops and no memory traffic.  The loop over particles is serial: the program runs one
-thread per process (:mod:`hpgm_ros.threads`), and studies scale out over processes.
+Why compiled: the numpy core makes ~40 array passes per stage over the whole active set; here
+16 particles advance in lockstep lanes (each lane with its own time, step, controller, outputs;
+an idle lane is refilled from the queue at once), so a step stays in L1 cache and LLVM
+vectorises the right-hand side (sqrt, division) across the lanes.  Lanes never mix: a
+particle's result does not depend on which lane or neighbours it had.  The loop is serial: the
+program runs one thread per process (:mod:`hpgm_ros.threads`), studies scale out over processes.
 
 Right-hand sides (``kind``): 0 = CR3BP (synodic nondim; ``params[0] = mu``), 1 = ephemeris
 (Earth, Moon, Sun point masses, optional J2, nondim GCRS; ``params`` and the Chebyshev
 coefficients of :class:`hpgm_ros.astro.ephemeris.SpanInterpolant`, see
 :func:`ephemeris_params`).  Both with the variational equations (42 rows) on request.
 
-First call: numba compiles the kernel (~5-15 s on the 2-core development machine) and caches
-the machine code beside this file (``__pycache__``, ``cache=True``), so later processes load it
-in well under a second.  numba is optional: :func:`available` says whether it imports.
+First call: numba compiles the kernels (30-55 s measured at load average 8-14 on the 2-core
+development machine) and caches the machine code beside this file (``__pycache__``,
+``cache=True``), so later processes load it in ~0.5 s.  numba is optional: :func:`available` says whether it imports.
 """
 from __future__ import annotations
 
