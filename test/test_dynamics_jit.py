@@ -75,6 +75,17 @@ def test_cr3bp_numba_at_least_as_accurate_as_tolerance_against_tight_reference()
         assert np.linalg.norm(b.states[i, :3] - ref[:3]) * C.length_km < 1.0   # km, rtol 1e-10
 
 
+def test_result_of_a_particle_does_not_depend_on_its_lane_or_neighbours():
+    # lanes never mix (no cross-lane arithmetic, no fast-math), so this holds to the bit
+    X = _cloud(53, seed=9)
+    perm = np.random.default_rng(1).permutation(53)
+    a = propagate(X, 0.0, [0.2, 0.9], stm=True, backend="numba")
+    b = propagate(X[perm], 0.0, [0.2, 0.9], stm=True, backend="numba")
+    np.testing.assert_array_equal(b.states, a.states[:, perm])
+    np.testing.assert_array_equal(b.stm, a.stm[:, perm])
+    np.testing.assert_array_equal(b.n_steps, a.n_steps[perm])
+
+
 def test_backward_and_impacts_reported_like_numpy():
     rng = np.random.default_rng(7)
     # a box around the Earth and the Moon: many particles fall in within a day

@@ -22,7 +22,8 @@ coefficients of :class:`hpgm_ros.astro.ephemeris.SpanInterpolant`, see
 
 First call: numba compiles the kernels (30-55 s measured at load average 8-14 on the 2-core
 development machine) and caches the machine code beside this file (``__pycache__``,
-``cache=True``), so later processes load it in ~0.5 s.  numba is optional: :func:`available` says whether it imports.
+``cache=True``), so later processes load it in ~0.5 s.  numba is optional: :func:`available`
+says whether it imports.
 """
 from __future__ import annotations
 
