@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("hpgm_ros.commands.experiment", "run one filter method on one scenario offline"),
     "reproduce": ("hpgm_ros.commands.reproduce", "reproduce the paper's section 5"),
     "study": ("hpgm_ros.commands.study", "scenario x method x particles x seeds grid on Dask (local cluster or scheduler)"),
+    "track": ("hpgm_ros.commands.track", "track one object offline over TDM/ADES files; write OEM (+ OPM, mixture JSON)"),
+    "tdm": ("hpgm_ros.nodes.tdm", "tdm write: a scenario as a CCSDS TDM; tdm play: publish a file's observations (ROS)"),
     "demo": ("hpgm_ros.nodes.demo", "run the three ROS 2 nodes on a scenario and print each update"),
     "echo": ("hpgm_ros.nodes.echo", "print posterior summaries like 'ros2 topic echo'"),
     "bag": ("hpgm_ros.nodes.bag", "record, play or inspect rosbag2 files of the hpgm topics (no ros2 CLI needed)"),
