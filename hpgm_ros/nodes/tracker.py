@@ -49,9 +49,8 @@ from hpgm_ros.msg import (
     encode_posterior_odometry,
     encode_posterior_summary,
 )
-from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
-from hpgm_ros.nodes import tracker_diagnostics as diag
-from hpgm_ros.msg.convert import bounds_from_message
+from hpgm_ros.msg.convert import bounds_from_message, filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
+from hpgm_ros.nodes import tracker_diagnostics as diag, tracker_products as products
 from hpgm_ros.nodes.markers import ellipsoid_markers
 from hpgm_ros.nodes.validation import bounds_reason, check_bounds_frames, check_observation, observation_reason
 from hpgm_ros.nodes.common import (
@@ -174,7 +173,7 @@ PERSISTENCE_PARAMETERS = [
     ParamSpec("state_on_mismatch", "refuse", "A state_file written by another configuration: refuse to start, or "
               "move it aside and start fresh.", read_only=True, choices=("refuse", "fresh")),
 ]
-PARAMETERS.extend(PERSISTENCE_PARAMETERS)
+PARAMETERS.extend(PERSISTENCE_PARAMETERS + products.OEM_PARAMETERS)  # + orbit products (tracker_products)
 #: Session attributes the node exposes as its own (tests, the demo and tools read them).
 _SESSION_ATTRS = ("state", "history", "n_received", "n_rejected", "n_failed", "n_duplicates", "n_bounds_received",
                   "fused_at", "bounds", "last_reject", "rejected", "bounds_rejected", "last_bounds_reject", "custody",
@@ -217,6 +216,7 @@ class TrackerNode(Node):
             metrics_rng=streams["metrics"],  # never touches the filter's stream
             store=store, log=self.get_logger(), is_alive=lambda: self.context.ok(), epoch_unix_s=self._epoch_unix)
         self.custody_config = self.session.config.custody
+        self.products = products.OemProducts(p, self.model, self.get_logger())  # oem_file
         self._lock = self.session.lock  # one lock: the session's state, the truth table, the worker's wait
         self._truth: dict[int, np.ndarray] = {}
         self._stop = False
@@ -234,8 +234,7 @@ class TrackerNode(Node):
         obs_qos = observation_qos(p["observation_depth"])
         self.sub_obs = self.create_subscription(carrier_type("AnglesObservation"), TOPIC_OBSERVATIONS,
                                                 self._on_observation, obs_qos)
-        # Volatile subscriptions are compatible with latched and volatile publishers alike, but
-        # only a transient_local one receives bounds published before the tracker started.
+        # transient_local (volatile would not): receives bounds published before the tracker started
         self.sub_bounds = self.create_subscription(carrier_type("CharacteristicBounds"), TOPIC_CHARACTERISTICS,
                                                    self._on_bounds, LATCHED_QOS)
         self.sub_truth = self.create_subscription(Odometry, TOPIC_TRUTH, self._on_truth, obs_qos)
@@ -384,6 +383,7 @@ class TrackerNode(Node):
     def _publish(self, r: StepResult) -> None:
         if r.record is None:
             return
+        self.products.write(r)
         st, info, rec = r.state, r.info, r.record
         mix = st.mixture
         finfo = filter_info_of(info, mix.n_components, rec.entropy, rec.nees, rec.truth_hpd, r.stamp_unix_s,
