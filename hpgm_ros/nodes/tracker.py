@@ -49,8 +49,9 @@ from hpgm_ros.msg import (
     encode_posterior_odometry,
     encode_posterior_summary,
 )
-from hpgm_ros.msg.convert import bounds_from_message, filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
+from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
 from hpgm_ros.nodes import tracker_diagnostics as diag, tracker_products as products
+from hpgm_ros.msg.convert import bounds_from_message
 from hpgm_ros.nodes.markers import ellipsoid_markers
 from hpgm_ros.nodes.validation import bounds_reason, check_bounds_frames, check_observation, observation_reason
 from hpgm_ros.nodes.common import (
@@ -215,8 +216,7 @@ class TrackerNode(Node):
             self.filter, streams["filter"], config=session_config_from(p),
             metrics_rng=streams["metrics"],  # never touches the filter's stream
             store=store, log=self.get_logger(), is_alive=lambda: self.context.ok(), epoch_unix_s=self._epoch_unix)
-        self.custody_config = self.session.config.custody
-        self.products = products.OemProducts(p, self.model, self.get_logger())  # oem_file
+        self.custody_config, self.products = self.session.config.custody, products.OemProducts(p, self.model, self.get_logger())
         self._lock = self.session.lock  # one lock: the session's state, the truth table, the worker's wait
         self._truth: dict[int, np.ndarray] = {}
         self._stop = False
