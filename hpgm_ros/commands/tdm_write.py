@@ -63,4 +63,26 @@ def scenario_observations(name: str, *, kind: str = "azel", seed: int = 0, noise
         return _paper(name, kind, seed, noise_arcsec, epoch_utc, station, object_id, max_observations)
     if frames != "iers":
         raise ValueError(f"frames must be paper or iers, got {frames!r}")
-    raise ValueError("frames 'iers' (the real-sky scenarios) is not available in this version")
+    return _realsky(name, kind, seed, noise_arcsec, epoch_utc, dynamics, station, object_id, max_observations)
+
+
+def _realsky(name: str, kind: str, seed: int, noise_arcsec: float, epoch_utc, dynamics: str, station: str,
+             object_id: str, max_observations: int | None) -> ScenarioFile:
+    try:
+        from hpgm_ros.scenarios.realsky import build_realsky_scenario
+    except ImportError:
+        raise ValueError("frames 'iers' (the real-sky scenarios) is not available in this version") from None
+    if epoch_utc is None:
+        raise ValueError("--frames iers needs --epoch (UTC of the scenario's t = 0)")
+    sc = build_realsky_scenario(name, epoch_utc=epoch_utc, seed=seed, noise_arcsec=noise_arcsec, dynamics=dynamics,
+                                angles=kind)
+    n = len(sc.observations) if not max_observations else min(max_observations, len(sc.observations))
+    e0 = UtcEpoch.from_datetime(sc.model.epoch_utc)  # t_s: SI (TAI) seconds from it
+    obs = [Observation.from_measurement(m, e0, site=sc.site, station=station, object_id=object_id,
+                                        frame="GCRF" if kind == "radec" else None)
+           for m in sc.observations[:n]]
+    note = (f"real-sky scenario {name} (seed {seed}, {noise_arcsec:g} arcsec, {kind}, truth dynamics {dynamics}) at "
+            f"epoch {sc.model.epoch_utc.isoformat()}; RA/Dec astrometric (ICRF axes, light time), az/el geometric "
+            "topocentric (refraction removed)")
+    return ScenarioFile(obs, [o.epoch_utc for o in obs], np.asarray(sc.truth_obs_gcrs[:n], dtype=float).reshape(-1, 6),
+                        "GCRF", note)

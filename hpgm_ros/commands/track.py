@@ -4,7 +4,7 @@ Tracks one object offline over the observations of one or more files (CCSDS TDM,
 ADES, PSV or XML; chosen by content, :func:`hpgm_ros.formats.read_observations`), merged in epoch
 order (several sites allowed), through **one** :class:`~hpgm_ros.tracking.session.TrackingSession`,
 the loop the ``tracker`` node runs (epoch order, duplicates, the gate and custody policy), with the
-filter of :func:`hpgm_ros.tracking.models.build_models` (frames, angles and dynamics from one
+filter of :func:`hpgm_ros.analysis.models.build_models` (frames, angles and dynamics from one
 factory). No rclpy.
 
 Steps:
@@ -61,7 +61,7 @@ from hpgm_ros.filters.metrics import is_consistent
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
-from hpgm_ros.tracking.models import DYNAMICS_NAMES, FRAMES, build_models
+from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
 __all__ = ["JSON_KEYS", "TrackRun", "track_observations", "truth_table", "parse_epoch_arg", "add_arguments", "run"]

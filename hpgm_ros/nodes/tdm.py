@@ -37,7 +37,7 @@ __all__ = ["add_arguments", "run", "observation_messages", "TdmPlayer"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
-    from hpgm_ros.tracking.models import DYNAMICS_NAMES, FRAMES
+    from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES
 
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     w = sub.add_parser("write", help="write a scenario's observations as a TDM")

@@ -1,7 +1,8 @@
 """The one factory of a tracking run's models: frame model, angles (measurement) model, dynamics.
 
-``track`` (offline, :mod:`hpgm_ros.commands.track`), ``tdm write`` and the tests build the filter
-of a run through :func:`build_models`, so the three choices are made in one place:
+``track`` (offline, :mod:`hpgm_ros.commands.track`) and the tests build the filter of a run through
+:func:`build_models`, so the three choices are made in one place (it lives in ``analysis`` because
+the real-sky frame model with the DE421 Moon comes from :mod:`hpgm_ros.scenarios.realsky`):
 
 * ``frames``: ``paper`` (:class:`~hpgm_ros.astro.frames.FrameModel`, the paper's GMST-only ECI and
   circular Moon; its geometry depends on ``epoch_utc``, so a file simulated in it must be tracked
@@ -75,5 +76,14 @@ def build_models(*, frames: str, epoch_utc: datetime, site: Site, sigma_rad: flo
             raise ValueError("RA/Dec observations need the real-sky filter (frames 'iers'); the paper frames "
                              "track az/el")
         return TrackingModels(frames, angles, dynamics, model.epoch_utc, model, AzElModel(site, model, sigma_rad=sigma_rad))
-    raise ValueError("frames 'iers' is not wired into the filter in this version (needs Filter.sensor_for and "
-                     "an explicit dynamics model)")
+    try:
+        from hpgm_ros.scenarios.realsky import de421_frame_model, realsky_dynamics_model
+        from hpgm_ros.sensors.angles import TopocentricAzElModel, make_angles_model
+    except ImportError:
+        raise ValueError("frames 'iers' is not wired into the filter in this version (needs the real-sky "
+                         "scenarios and Filter.sensor_for)") from None
+    model = de421_frame_model(epoch_utc)  # the iers model with the DE421 Sun and Moon (as the nodes use)
+    sensor = (TopocentricAzElModel(site, model, sigma_rad=sigma_rad) if angles == "azel"
+              else make_angles_model(angles, site, model, sigma_rad=sigma_rad))
+    return TrackingModels(frames, angles, dynamics, model.epoch_utc, model, sensor,
+                          realsky_dynamics_model(dynamics, model))
