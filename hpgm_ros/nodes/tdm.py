@@ -18,8 +18,9 @@ tracker's ``site_frame_id``), ``hardware_id`` = the station, the observation's o
 epoch differences divided by ``--rate`` (default 1: real time; 0: all at once). The tracker checks
 the site against its own ``site_*`` parameters: set them to the file's station.
 
-RA/Dec observations need a carrier that says which angle pair it holds; this version's carrier holds
-az/el only, so ``play`` refuses a file with RA/Dec (exit 2).
+RA/Dec observations need a carrier that says which angle pair it holds (``AnglesObservation.angles``,
+schema version 2; the az/el fields then hold RA and Dec); with a carrier that has no such field
+``play`` refuses a file with RA/Dec (exit 2).
 
 Exit codes: 0 every observation published; 1 interrupted; 2 bad input. ``play`` uses
 ``ROS_DOMAIN_ID`` and (default ``LOCALHOST``) ``ROS_AUTOMATIC_DISCOVERY_RANGE``.
@@ -27,6 +28,7 @@ Exit codes: 0 every observation published; 1 interrupted; 2 bad input. ``play`` 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import signal
 import sys
@@ -103,16 +105,19 @@ def observation_messages(observations, epoch_utc, frame_id: str) -> list:
 
     when = epoch_of(epoch_utc).to_datetime()  # the tracker's epoch_utc is a datetime (1 us)
     e0, base = UtcEpoch.from_datetime(when), when.timestamp()
+    says_pair = "angles" in {f.name for f in dataclasses.fields(AnglesObservation)}  # schema 2: the pair it holds
     out = []
     first = observations[0].epoch_utc if observations else None
     for o in observations:
-        if o.kind != "azel":
+        if o.kind != "azel" and not says_pair:
             raise ValueError(f"line {o.line}: RA/Dec observations cannot be carried by this version's "
                              "AnglesObservation (az/el only)")
+        pair = {"angles": o.kind} if says_pair else {}
         msg = AnglesObservation(stamp=base + o.epoch_utc.seconds_since(e0), frame_id=frame_id,
                                 sensor_id=o.station or "tdm", az_rad=float(o.z_rad[0]), el_rad=float(o.z_rad[1]),
                                 sigma_az_rad=float(o.sigma_rad[0]), sigma_el_rad=float(o.sigma_rad[1]),
-                                site_lat_deg=o.site.lat_deg, site_lon_deg=o.site.lon_deg, site_height_m=o.site.h_m)
+                                site_lat_deg=o.site.lat_deg, site_lon_deg=o.site.lon_deg, site_height_m=o.site.h_m,
+                                **pair)
         out.append((o.epoch_utc.seconds_since(first), msg))
     return out
 
