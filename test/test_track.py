@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -199,3 +200,10 @@ def test_half_good_file_and_site_table(loop, tmp_path, capsys):
     assert doc["n_used"] == N_OBS - 1
     code, out, err = _run(["track", str(f), "--frames", "paper", "--oem", str(tmp_path / "o2.oem"), "--json"], capsys)
     assert code == 1  # without the site table the station is unknown: nothing usable
+
+
+def test_radec_with_paper_frames_is_refused(tmp_path, capsys):
+    example = pathlib.Path(__file__).resolve().parents[1] / "examples" / "nrho_radec.tdm"
+    code, out, err = _run(["track", str(example), "--frames", "paper", "--oem", str(tmp_path / "o.oem")],
+                          capsys)
+    assert code == 2 and "frames iers" in err

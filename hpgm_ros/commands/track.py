@@ -123,6 +123,8 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
     obs = list(observations)
     if not obs:
         return TrackRun()
+    if frames == "paper" and any(o.kind != "azel" for o in obs):
+        raise ValueError("RA/Dec observations need --frames iers (the paper frames track az/el)")
     models = build_models(frames=frames, epoch_utc=epoch_utc, site=obs[0].site, sigma_rad=sigma_rad,
                           angles=obs[0].kind, dynamics=dynamics)
     filt = models.make_filter(FilterConfig(method=method, n_particles=int(particles)))
