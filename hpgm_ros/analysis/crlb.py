@@ -96,7 +96,7 @@ def measurement_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzEl
 
 
 def fisher_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel, prior_box: UniformBox | None,
-                       phi: np.ndarray | None = None, sites=None, **tol) -> tuple[np.ndarray, np.ndarray]:
+                       phi: np.ndarray | None = None, sites=None, dynamics=None, **tol) -> tuple[np.ndarray, np.ndarray]:
     """Cumulative information referred to the first epoch, and the STMs.
 
     Returns
@@ -108,7 +108,7 @@ def fisher_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel
     """
     x, t = _validate(truth_eci, t_s)
     if phi is None:
-        phi = stms_along_truth(x, t, sensor.model, **tol)
+        phi = stms_along_truth(x, t, sensor.model if dynamics is None else dynamics, **tol)
     I = measurement_information(x, t, sensor, sites)
     contrib = np.einsum("mki,mkl,mlj->mij", phi, I, phi)
     M = np.cumsum(contrib, axis=0)
@@ -134,7 +134,7 @@ def _inv_spd(M: np.ndarray) -> np.ndarray:
 
 
 def crlb_covariances(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
-                     prior_box: UniformBox | None, phi: np.ndarray | None = None, sites=None,
+                     prior_box: UniformBox | None, phi: np.ndarray | None = None, sites=None, dynamics=None,
                      **tol) -> np.ndarray:
     """Bound ``J_k^-1`` at each epoch t_k, ECI km, km/s, (M, 6, 6).
 
@@ -142,7 +142,7 @@ def crlb_covariances(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
     computed along the truth with :func:`stms_along_truth`.  ``sites``: one Site (or None) per
     epoch (:func:`measurement_information`).
     """
-    M, phi = fisher_information(truth_eci, t_s, sensor, prior_box, phi=phi, sites=sites, **tol)
+    M, phi = fisher_information(truth_eci, t_s, sensor, prior_box, phi=phi, sites=sites, dynamics=dynamics, **tol)
     P1 = np.stack([_inv_spd(Mk) for Mk in M])                    # covariance of x(t_1) given z_1..z_k
     P = phi @ P1 @ np.swapaxes(phi, 1, 2)
     return 0.5 * (P + np.swapaxes(P, 1, 2))
@@ -156,7 +156,7 @@ class CRLBResult(dict):
 
 
 def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
-                     prior_box: UniformBox | None, sites=None, **tol) -> CRLBResult:
+                     prior_box: UniformBox | None, sites=None, dynamics=None, **tol) -> CRLBResult:
     """The CRLB of every prefix of the observations, ECI and site ENU.
 
     Parameters
@@ -169,10 +169,13 @@ def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
     sites : optional sequence of one Site (or None = ``sensor.site``) per epoch: observations
         from several sites (each epoch's Jacobian from its own site); the ENU axes of
         ``cov_enu`` stay those of ``sensor.site``.
+    dynamics : the model of the STMs (:mod:`hpgm_ros.astro.propagation`: ``CR3BPModel``,
+        ``EphemerisModel``); None = the CR3BP in ``sensor.model`` (the paper's bound).  The
+        measurement Jacobians are ``sensor``'s (az/el or RA/Dec).
     tol : ``rtol``, ``atol`` of the STM propagation.
     """
     x, t = _validate(truth_eci, t_s)
-    P = crlb_covariances(x, t, sensor, prior_box, sites=sites, **tol)
+    P = crlb_covariances(x, t, sensor, prior_box, sites=sites, dynamics=dynamics, **tol)
     T = np.stack([enu_rotation_6(sensor.site, tk, sensor.model) for tk in t])
     P_enu = rotate_covariance(P, T)
     P_fix = rotate_covariance(P, np.stack([enu_fixed_jacobian_6(sensor.site, tk, sensor.model) for tk in t]))

@@ -25,6 +25,7 @@ from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
 from hpgm_ros.filters.hpgm import METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
+from hpgm_ros.commands.scenario import add_realsky_arguments
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES
 from hpgm_ros.threads import add_blas_threads_argument
 
@@ -58,6 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--scenario multi: mean false detections per true detection (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no table")
     add_blas_threads_argument(parser)
+    add_realsky_arguments(parser, epoch_example="2027-01-21T22:00:00Z",
+                          dynamics_help="the FILTER's dynamics (and the CRLB's STMs): cr3bp (default) or "
+                                        "ephemeris (needs --frames iers); the truth uses --truth-dynamics")
+    parser.add_argument("--truth-dynamics", choices=("cr3bp", "ephemeris"), default=None,
+                        help="the truth's dynamics; default = --dynamics (give e.g. --dynamics cr3bp "
+                             "--truth-dynamics ephemeris to see the model error)")
     parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
                         help="instead of running: aggregate JSON files of earlier runs per method and print "
                              "the acceptance table (markdown); --json FILE writes the aggregate")
@@ -174,14 +181,18 @@ def run(args: argparse.Namespace) -> int:
         return _run_multi(args, show, to_stdout)
     if show:
         print(f"{args.method} on {args.scenario}, {args.particles} particles, seed {args.seed}"
-              + (f", fusing {','.join(args.fuse)}" if args.fuse else ""))
+              + (f", fusing {','.join(args.fuse)}" if args.fuse else "")
+              + (f"; frames {args.frames}, epoch {args.epoch}, filter dynamics {args.dynamics}, truth dynamics "
+                 f"{args.truth_dynamics or args.dynamics}, angles {args.angles}" if args.frames != "paper" else ""))
         print(table_header(), flush=True)
     try:
         result = run_experiment(args.scenario, args.method, args.particles, args.seed, fuse=args.fuse,
                                 progress=(lambda s: print(table_row(s), flush=True)) if show else None,
                                 max_observations=args.max_observations, metric_samples=args.metric_samples,
-                                bounds_margin=args.margin)
-    except ValueError as exc:
+                                bounds_margin=args.margin, epoch_utc=args.epoch, frames=args.frames,
+                                dynamics=args.dynamics, truth_dynamics=args.truth_dynamics,
+                                angles=args.angles)
+    except (ValueError, RuntimeError) as exc:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2
     text = json.dumps(result, allow_nan=False)

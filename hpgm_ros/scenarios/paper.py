@@ -398,56 +398,11 @@ def _last_exit_from_moon_cone_s(t_grid: np.ndarray, moon_angle_rad: np.ndarray, 
     return float(t_grid[min(inside[-1] + 1, t_grid.size - 1)])
 
 
-def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
-                   site: Site = COLLEGE_STATION, model: FrameModel | None = None,
-                   visibility: VisibilityConfig | None = None,
-                   schedule: Schedule | None = None) -> Scenario:
-    """Build one of the paper's scenarios (truth, schedule, noisy observations).
-
-    Parameters
-    ----------
-    name : {'nrho', 'l2', 'butterfly'}
-        Scenario (paper section 5, Examples 1-3).
-    seed : int
-        Seed of the random schedule times and of the measurement noise (independent streams).
-    noise_arcsec : float
-        One-sigma noise per angle, arcsec (0 = noiseless model predictions).
-    site : Site
-        Observer (default College Station, TX).
-    model : FrameModel, optional
-        Frame model; default ``FrameModel()`` (epoch 2024-05-03 02:41:15 UTC, authors' axes).
-    visibility : VisibilityConfig, optional
-        Default :data:`DEFAULT_VISIBILITY` (5 deg mask, occultation, 0.3 deg from the Moon).
-    schedule : Schedule, optional
-        Override the scenario's schedule (see :mod:`hpgm_ros.sensors.telescope`); the default
-        ``l2`` schedule carries the Example 2 blackout (module docstring).
-
-    Returns
-    -------
-    Scenario
-        ``nrho``: horizon = end of the first pass; ``l2``: horizon = L2 passage + 12 days;
-        ``butterfly``: horizon = one period.
-    """
-    if name not in SCENARIO_NAMES:
-        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    if not (isinstance(noise_arcsec, (int, float, np.floating, np.integer))
-            and math.isfinite(noise_arcsec) and noise_arcsec >= 0.0):
-        raise ValueError(f"noise_arcsec must be finite and >= 0, got {noise_arcsec!r}")
-    if not isinstance(site, Site):
-        raise ValueError(f"site must be a Site, got {type(site).__name__}")
-    model = FrameModel() if model is None else model
-    if not isinstance(model, FrameModel):
-        raise ValueError(f"model must be a FrameModel, got {type(model).__name__}")
-    cfg = DEFAULT_VISIBILITY if visibility is None else visibility
-    mu = model.constants.mu
-    tu = model.constants.time_s
-
-    state0, period_nd = _orbit_for(name)
+def _spans(name: str, state0, period_nd, mu: float, tu: float) -> tuple[float, float, dict]:
+    """``(truth span s, search end s, events)`` of a scenario (``events['t_l2_s']`` for l2, from the CR3BP)."""
     events: dict[str, float] = {}
     if name == "nrho":
-        # horizon = end of the first pass (found below); truth over one period for the closure
+        # horizon = end of the first pass (found by _schedule); truth over one period for the closure
         span_s = max(period_nd * tu, 3.0 * _DAY_S)
         search_end_s = span_s
     elif name == "l2":
@@ -460,12 +415,18 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
     else:
         span_s = period_nd * tu + _TRUTH_MARGIN_S
         search_end_s = period_nd * tu  # Example 3: one full orbit
-    sol = propagate_truth(state0, span_s / tu, mu=mu)
+    return span_s, search_end_s, events
 
-    def truth_eci(t: np.ndarray) -> np.ndarray:
-        return np.asarray(synodic_to_eci(np.asarray(sol(t / tu)).reshape(6, -1).T, t, model),
-                          dtype=float).reshape(-1, 6)
 
+def _schedule(name: str, truth_eci: Callable[[np.ndarray], np.ndarray], site: Site, model, cfg: VisibilityConfig,
+              search_end_s: float, events: dict, schedule: Schedule | None, seed: int):
+    """The observation times of a scenario whose truth is ``truth_eci(t (M,)) -> (M, 6)``.
+
+    Visibility under ``cfg``, the Example 2 blackout (l2), the first pass and horizon, then the
+    schedule's times drawn from the run's ``schedule`` stream (:func:`hpgm_ros.astro.random.run_streams`).
+    Returns ``(times (M,), first_pass, horizon_s, blackouts, the noise Generator)``; ``events`` gains
+    ``t_moon_cone_exit_s`` for l2. Shared by the paper and the real-sky builders.
+    """
     def masks(t):
         return visibility_masks(t, truth_eci(t), site, model, cfg)
 
@@ -497,7 +458,96 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
     streams = run_streams(int(seed))
     times = sched.times(visible_fn, 0.0, horizon_s, streams["schedule"])
     times = np.sort(np.asarray(times, dtype=float))
-    obs = simulate_observations(times, truth_eci(times), site, model, streams["noise"],
+    return times, first_pass, horizon_s, blackouts, streams["noise"]
+
+
+def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
+                   site: Site = COLLEGE_STATION, model: FrameModel | None = None,
+                   visibility: VisibilityConfig | None = None,
+                   schedule: Schedule | None = None, epoch_utc=None, frames: str = "paper",
+                   dynamics: str = "cr3bp", angles: str = "azel"):
+    """Build one of the paper's scenarios (truth, schedule, noisy observations).
+
+    Parameters
+    ----------
+    name : {'nrho', 'l2', 'butterfly'}
+        Scenario (paper section 5, Examples 1-3).
+    seed : int
+        Seed of the random schedule times and of the measurement noise (independent streams).
+    noise_arcsec : float
+        One-sigma noise per angle, arcsec (0 = noiseless model predictions).
+    site : Site
+        Observer (default College Station, TX).
+    model : FrameModel, optional
+        Frame model; default ``FrameModel()`` (epoch 2024-05-03 02:41:15 UTC, authors' axes).
+    visibility : VisibilityConfig, optional
+        Default :data:`DEFAULT_VISIBILITY` (5 deg mask, occultation, 0.3 deg from the Moon).
+    schedule : Schedule, optional
+        Override the scenario's schedule (see :mod:`hpgm_ros.sensors.telescope`); the default
+        ``l2`` schedule carries the Example 2 blackout (module docstring).
+
+    epoch_utc : datetime or ISO 8601 string, optional
+        UTC of t = 0.  With the paper frames: ``FrameModel(epoch_utc=...)`` (the paper's world at
+        another epoch); with ``frames="iers"`` the real sky at that epoch (default: the authors').
+    frames : 'paper' (default) or 'iers'
+        'iers' builds :func:`hpgm_ros.scenarios.realsky.build_realsky_scenario` (the trajectory
+        carried to the DE421 Moon's frame at the epoch, night-only visibility by default).
+    dynamics : 'cr3bp' (default) or 'ephemeris' (the truth's; 'ephemeris' needs 'iers').
+    angles : 'azel' (default) or 'radec' (the pair in ``observations``; 'radec' needs 'iers').
+
+    Returns
+    -------
+    Scenario (paper frames) or RealSkyScenario ('iers')
+        ``nrho``: horizon = end of the first pass; ``l2``: horizon = L2 passage + 12 days;
+        ``butterfly``: horizon = one period.
+    """
+    if frames == "iers":
+        from hpgm_ros.scenarios.realsky import build_realsky_scenario
+        from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
+        if model is not None:
+            raise ValueError("frames='iers' builds its own frame model: do not pass model")
+        return build_realsky_scenario(name, epoch_utc=AUTHORS_EPOCH_UTC if epoch_utc is None else epoch_utc,
+                                      seed=seed, noise_arcsec=noise_arcsec, site=site, dynamics=dynamics,
+                                      angles=angles, visibility=visibility, schedule=schedule)
+    if frames != "paper":
+        raise ValueError(f"frames must be 'paper' or 'iers', got {frames!r}")
+    if dynamics != "cr3bp":
+        raise ValueError(f"dynamics {dynamics!r} needs the real sky: use frames='iers' (the paper frames "
+                         "are the CR3BP's own)")
+    if angles != "azel":
+        raise ValueError(f"angles {angles!r} needs the real sky: use frames='iers'")
+    if epoch_utc is not None:
+        if model is not None:
+            raise ValueError("give epoch_utc or model, not both")
+        from hpgm_ros.scenarios.realsky import parse_epoch_utc
+        model = FrameModel(epoch_utc=parse_epoch_utc(epoch_utc))
+    if name not in SCENARIO_NAMES:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    if not (isinstance(noise_arcsec, (int, float, np.floating, np.integer))
+            and math.isfinite(noise_arcsec) and noise_arcsec >= 0.0):
+        raise ValueError(f"noise_arcsec must be finite and >= 0, got {noise_arcsec!r}")
+    if not isinstance(site, Site):
+        raise ValueError(f"site must be a Site, got {type(site).__name__}")
+    model = FrameModel() if model is None else model
+    if not isinstance(model, FrameModel):
+        raise ValueError(f"model must be a FrameModel, got {type(model).__name__}")
+    cfg = DEFAULT_VISIBILITY if visibility is None else visibility
+    mu = model.constants.mu
+    tu = model.constants.time_s
+
+    state0, period_nd = _orbit_for(name)
+    span_s, search_end_s, events = _spans(name, state0, period_nd, mu, tu)
+    sol = propagate_truth(state0, span_s / tu, mu=mu)
+
+    def truth_eci(t: np.ndarray) -> np.ndarray:
+        return np.asarray(synodic_to_eci(np.asarray(sol(t / tu)).reshape(6, -1).T, t, model),
+                          dtype=float).reshape(-1, 6)
+
+    times, first_pass, horizon_s, blackouts, noise_rng = _schedule(
+        name, truth_eci, site, model, cfg, search_end_s, events, schedule, seed)
+    obs = simulate_observations(times, truth_eci(times), site, model, noise_rng,
                                 sigma_rad=noise_arcsec * ARCSEC_RAD) if times.size else ()
 
     x0 = np.array(state0, dtype=float)

@@ -47,7 +47,7 @@ With ``p̂ = p/|p|``, the light-time solution gives ``dp/dr = A = I - w p̂^T / 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Union
 
 import numpy as np
@@ -193,6 +193,13 @@ class _AnglesModelBase:
     def R(self) -> np.ndarray:
         """Measurement noise covariance ``diag(sigma^2, sigma^2)``, rad^2, (2, 2)."""
         return np.eye(2) * self.sigma_rad**2
+
+    def for_site(self, site: Site | None):
+        """The same model observed from ``site`` (``self`` when None or the own site), as
+        :meth:`hpgm_ros.sensors.measurements.AzElModel.for_site`."""
+        if site is None or site == self.site:
+            return self
+        return replace(self, site=site)
 
     def site_state(self, t_s: Any) -> np.ndarray:
         """Site state in the inertial frame (GCRS for ``iers``), km and km/s: (6,) or (N, 6)."""
