@@ -151,3 +151,18 @@ def test_oem_products_continue_and_recover(tmp_path):
     OemProducts(params, model, log).write(_result(400.0, 5))
     assert (tmp_path / "p.oem.corrupt").exists() and len(read_oem(path)) == 1
     assert OemProducts({"oem_file": ""}, model, log).appender is None
+
+
+def test_radec_observations_say_their_pair_on_the_carrier():
+    from hpgm_ros.msg import decode_angles_observation, encode_angles_observation
+    from hpgm_ros.msg.convert import measurement_from_observation
+
+    example = os.path.join(REPO, "examples", "nrho_radec.tdm")
+    obs = read_observations(example).observations
+    msgs = observation_messages(obs, UtcEpoch.from_datetime(AUTHORS_EPOCH_UTC), "college_station_enu")
+    base = AUTHORS_EPOCH_UTC.timestamp()
+    for o, (_, m) in zip(obs, msgs):
+        back = decode_angles_observation(encode_angles_observation(m))
+        meas = measurement_from_observation(back, base)
+        assert back.angles == "radec" and meas.kind == "radec"
+        assert tuple(meas.z) == tuple(o.z_rad) and tuple(meas.sigma_rad) == tuple(o.sigma_rad)

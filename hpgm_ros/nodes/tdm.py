@@ -12,11 +12,13 @@ publishes a file's observations (any TDM or ADES file :func:`hpgm_ros.formats.re
 reads) on ``hpgm/observations`` as ``telescope_sim`` does: the AnglesObservation carrier, reliable +
 volatile, depth 5000 (:data:`hpgm_ros.nodes.common.OBSERVATION_QOS`), ``header.stamp`` = Unix time of
 the tracker's ``epoch_utc`` (``--epoch``, default the tracker's default) + the SI seconds from it to
-the observation (what the tracker subtracts to get ``t_s``), ``frame_id`` = ``--frame-id`` (the
+the observation (what the tracker subtracts to get ``t_s``, so its ``t_s`` is the model's SI seconds even
+across a leap second, where this stamp is 1 s after the Unix time of the UTC instant), ``frame_id`` = ``--frame-id`` (the
 tracker's ``site_frame_id``), ``hardware_id`` = the station, the observation's own site. It waits for
 ``--wait-subscribers`` subscribers (up to ``--wait-timeout`` s), then paces the observations by their
 epoch differences divided by ``--rate`` (default 1: real time; 0: all at once). The tracker checks
-the site against its own ``site_*`` parameters: set them to the file's station.
+the site against its own ``site_*`` parameters: set them to the file's station (and ``frames: iers``,
+``angles``, ``dynamics`` for a real-sky file).
 
 RA/Dec observations need a carrier that says which angle pair it holds (``AnglesObservation.angles``,
 schema version 2; the az/el fields then hold RA and Dec); with a carrier that has no such field
