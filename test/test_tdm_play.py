@@ -28,6 +28,7 @@ from hpgm_ros.formats import read_observations  # noqa: E402
 from hpgm_ros.formats.odm import read_oem  # noqa: E402
 from hpgm_ros.formats.utc import UtcEpoch  # noqa: E402
 from hpgm_ros.nodes.tdm import observation_messages  # noqa: E402
+from test_nodes_processes import _stop  # noqa: E402,F401  (also used by test_tracker_oem_file*)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N_OBS = 3
@@ -40,24 +41,34 @@ def _env() -> dict:
     return env
 
 
-def _stop(procs) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=10)
-
-
-@pytest.fixture(scope="module")
-def tdm_file(tmp_path_factory):
+def write_nrho_tdm(tmp_path_factory):
+    """``tdm write`` of the paper NRHO's first N_OBS observations (seed 5)."""
     f = tmp_path_factory.mktemp("play") / "nrho.tdm"
     assert cli.main(["tdm", "write", "--scenario", "nrho", "--out", str(f), "--seed", "5",
                      "--max-observations", str(N_OBS)]) == 0
     return f
+
+
+def wait_for_segments(oem, n: int, proc, log_path, timeout_s: float = 90.0) -> list:
+    """Poll ``oem`` until it holds ``n`` segments (the tracker process must stay alive)."""
+    deadline = time.monotonic() + timeout_s
+    segs = []
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, log_path.read_text()
+        if oem.exists():
+            try:
+                segs = read_oem(oem)
+            except ValueError:  # a segment being written
+                segs = []
+            if len(segs) >= n:
+                break
+        time.sleep(0.3)
+    return segs
+
+
+@pytest.fixture(scope="module")
+def tdm_file(tmp_path_factory):
+    return write_nrho_tdm(tmp_path_factory)
 
 
 def test_stamps_are_the_trackers_epoch_plus_si_seconds(tdm_file):

@@ -7,25 +7,19 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
 
-from hpgm_ros import cli  # noqa: E402
 from hpgm_ros.formats import read_observations  # noqa: E402
-from hpgm_ros.formats.odm import read_oem  # noqa: E402
-from test_tdm_play import N_OBS, REPO, _env, _stop  # noqa: E402
+from test_tdm_play import N_OBS, REPO, _env, _stop, wait_for_segments, write_nrho_tdm  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def tdm_file(tmp_path_factory):
-    f = tmp_path_factory.mktemp("oem_file") / "nrho.tdm"
-    assert cli.main(["tdm", "write", "--scenario", "nrho", "--out", str(f), "--seed", "5",
-                     "--max-observations", str(N_OBS)]) == 0
-    return f
+    return write_nrho_tdm(tmp_path_factory)
 
 
 def test_tracker_process_writes_oem_file_from_tdm_play(tdm_file, tmp_path):
@@ -39,18 +33,7 @@ def test_tracker_process_writes_oem_file_from_tdm_play(tdm_file, tmp_path):
         play = subprocess.run([sys.executable, "-m", "hpgm_ros", "tdm", "play", str(tdm_file), "--rate", "0",
                                "--wait-timeout", "30"], env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
         assert play.returncode == 0, play.stderr
-        deadline = time.monotonic() + 90.0
-        segs = []
-        while time.monotonic() < deadline:
-            assert procs[0].poll() is None, (tmp_path / "tracker.log").read_text()
-            if oem.exists():
-                try:
-                    segs = read_oem(oem)
-                except ValueError:
-                    segs = []
-                if len(segs) >= N_OBS:
-                    break
-            time.sleep(0.3)
+        segs = wait_for_segments(oem, N_OBS, procs[0], tmp_path / "tracker.log")
     finally:
         _stop(procs)
         log.close()

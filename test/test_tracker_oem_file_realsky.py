@@ -14,7 +14,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -25,7 +24,7 @@ pytest.importorskip("hpgm_ros.scenarios.realsky")
 from hpgm_ros import cli  # noqa: E402
 from hpgm_ros.formats import read_observations  # noqa: E402
 from hpgm_ros.formats.odm import read_oem  # noqa: E402
-from test_tdm_play import REPO, _env, _stop  # noqa: E402
+from test_tdm_play import REPO, _env, _stop, wait_for_segments  # noqa: E402
 
 EPOCH = "2027-03-01T00:00:00Z"
 EXAMPLE = os.path.join(REPO, "examples", "nrho_radec.tdm")
@@ -49,18 +48,7 @@ def test_live_real_sky_oem_equals_offline_track(tmp_path):
         with contextlib.redirect_stdout(buf):
             assert cli.main(["track", EXAMPLE, "--epoch", EPOCH, "--dynamics", "ephemeris", "--particles", "800",
                              "--seed", "2", "--oem", str(tmp_path / "offline.oem"), "--json"]) == 0
-        deadline = time.monotonic() + 90.0
-        segs = []
-        while time.monotonic() < deadline:
-            assert procs[0].poll() is None, (tmp_path / "tracker.log").read_text()
-            if oem.exists():
-                try:
-                    segs = read_oem(oem)
-                except ValueError:
-                    segs = []
-                if len(segs) >= n_obs:
-                    break
-            time.sleep(0.3)
+        segs = wait_for_segments(oem, n_obs, procs[0], tmp_path / "tracker.log")
     finally:
         _stop(procs)
         log.close()
