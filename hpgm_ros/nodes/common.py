@@ -28,6 +28,7 @@ reverse.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import threading
@@ -40,15 +41,18 @@ import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel, Site
+from hpgm_ros.msg.errors import clip
 
 __all__ = [
     "OBSERVATION_QOS", "OBSERVATION_DEPTH", "observation_qos", "TRUTH_QOS", "LATCHED_QOS", "MARKER_QOS",
     "DIAGNOSTICS_QOS",
     "TOPIC_OBSERVATIONS", "TOPIC_TRUTH", "TOPIC_CHARACTERISTICS", "TOPIC_POSTERIOR",
     "TOPIC_POSTERIOR_INFO", "TOPIC_MIXTURE", "TOPIC_MARKERS", "TOPIC_ODOMETRY", "TOPIC_DIAGNOSTICS",
-    "ECI_FRAME_ID", "ParamSpec", "blas_threads_param", "declare_parameters", "site_params", "frame_params", "diagnostic_status", "diagnostic_array",
+    "ECI_FRAME_ID", "ParamSpec", "RECONFIGURE_PARAM", "blas_threads_param", "declare_parameters", "site_params",
+    "frame_params", "diagnostic_status", "diagnostic_array",
     "encode_truth_odometry", "decode_truth_odometry", "epoch_unix_s", "parse_epoch_utc",
     "frame_model_from", "site_from", "site_frame_id", "steady_clock", "run_node", "level_name",
+    "graph_exposure", "log_graph_exposure", "SPIN_PERIOD_S",
 ]
 
 # ----------------------------------------------------------------------------------------- QoS
@@ -106,7 +110,9 @@ class ParamSpec:
 
     ``default`` fixes the type (bool, int, float, str, list of str / float). ``lo``/``hi`` give
     an inclusive ``floating_point_range`` (float) or ``integer_range`` (int); ``read_only``
-    parameters can only be set at start-up (params file, ``-p``).
+    parameters can only be set at start-up (params file, ``-p``). ``safety`` parameters (what
+    decides which observations are believed, or what an update costs) are read-only at run time
+    too, unless the start-up parameter ``allow_runtime_reconfigure`` is true (issue 15, item 9).
     """
 
     name: str
@@ -116,6 +122,16 @@ class ParamSpec:
     hi: float | int | None = None
     read_only: bool = False
     choices: tuple[str, ...] = ()
+    safety: bool = False
+
+
+#: Declared first by :func:`declare_parameters` on any node with a ``safety`` parameter.
+RECONFIGURE_PARAM = ParamSpec(
+    "allow_runtime_reconfigure", False,
+    "Start-up only. false (default): the safety-relevant parameters (site tolerance, sigma limits, duplicate "
+    "tolerance, epoch window, metrics samples) are read-only once the node runs, so nobody on the graph can "
+    "widen what is believed; true: they can be changed at run time through the parameter service.",
+    read_only=True)
 
 
 def blas_threads_param() -> ParamSpec:
@@ -145,6 +161,9 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
 
     from hpgm_ros.threads import limit_threads
 
+    specs = list(specs)
+    if any(s.safety for s in specs) and all(s.name != RECONFIGURE_PARAM.name for s in specs):
+        specs.insert(0, RECONFIGURE_PARAM)
     out: dict[str, Any] = {}
     if not any(s.name == "blas_threads" for s in specs):
         specs = [*specs, blas_threads_param()]
@@ -152,7 +171,11 @@ def declare_parameters(node, specs: Sequence[ParamSpec]) -> dict[str, Any]:
         text = s.description
         if s.choices:
             text += f" One of: {', '.join(s.choices)}."
-        desc = ParameterDescriptor(name=s.name, description=text, read_only=s.read_only)
+        read_only = s.read_only
+        if s.safety and not s.read_only:
+            read_only = not out.get(RECONFIGURE_PARAM.name, False)
+            text += " Read-only at run time unless allow_runtime_reconfigure is true at start-up."
+        desc = ParameterDescriptor(name=s.name, description=text, read_only=read_only)
         if isinstance(s.default, bool):
             desc.type = ParameterType.PARAMETER_BOOL
         elif isinstance(s.default, int):
@@ -286,6 +309,8 @@ def epoch_unix_s(model: FrameModel) -> float:
 
 
 # --------------------------------------------------------------------------------- diagnostics
+#: Longest message or value of a /diagnostics status, characters.
+DIAGNOSTIC_CHARS = 2000
 _LEVELS = {"OK": b"\x00", "WARN": b"\x01", "ERROR": b"\x02", "STALE": b"\x03"}
 
 
@@ -305,9 +330,11 @@ def diagnostic_status(node_name: str, task: str, level: str, message: str, value
             return "nan" if math.isnan(v) else f"{v:.6g}"
         return str(v)
 
-    return DiagnosticStatus(level=_LEVELS[level], name=f"{node_name}: {task}", message=message,
+    # a backstop (issue 15, item 4): received text is clipped where it is quoted; nothing longer
+    # than DIAGNOSTIC_CHARS ever reaches /diagnostics
+    return DiagnosticStatus(level=_LEVELS[level], name=f"{node_name}: {task}", message=clip(message, DIAGNOSTIC_CHARS),
                             hardware_id=hardware_id,
-                            values=[KeyValue(key=str(k), value=text(v)) for k, v in values.items()])
+                            values=[KeyValue(key=str(k), value=clip(text(v), DIAGNOSTIC_CHARS)) for k, v in values.items()])
 
 
 def diagnostic_array(node, statuses: list):
@@ -359,38 +386,113 @@ def decode_truth_odometry(msg) -> tuple[float, np.ndarray]:
     return stamp, mean
 
 
+# ----------------------------------------------------------------------------- graph exposure
+#: ``ROS_AUTOMATIC_DISCOVERY_RANGE`` values that keep discovery on this host.
+LOCAL_DISCOVERY_RANGES = ("LOCALHOST", "OFF")
+
+
+def graph_exposure(env: dict | None = None, domain_id: int | None = None) -> tuple[str, str | None]:
+    """(one INFO line, WARN text or None) about who can reach this node's ROS graph.
+
+    The environment decides (ROS's convention): ``ROS_AUTOMATIC_DISCOVERY_RANGE`` (Kilted's
+    default, unset, is SUBNET), the deprecated ``ROS_LOCALHOST_ONLY=1`` (LOCALHOST when the range
+    is unset), ``ROS_STATIC_PEERS`` (peers on other hosts even with LOCALHOST) and
+    ``ROS_SECURITY_ENABLE`` with ``ROS_SECURITY_STRATEGY=Enforce`` (SROS2: DDS authentication,
+    access control, encryption; ``Permissive`` runs unsecured when an enclave is missing). The
+    warning is returned when the graph is reachable from beyond this host and security is not
+    enforced: then any process on the network can publish observations or set the parameters.
+    """
+    env = dict(os.environ if env is None else env)
+    rng = env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "").strip().upper()
+    localhost_only = env.get("ROS_LOCALHOST_ONLY", "").strip() == "1"
+    peers = env.get("ROS_STATIC_PEERS", "").strip()
+    requested = env.get("ROS_SECURITY_ENABLE", "").strip().lower() == "true"
+    strategy = env.get("ROS_SECURITY_STRATEGY", "").strip() or "Permissive"
+    # Permissive runs unsecured when the enclave is missing: only Enforce guarantees security
+    secure = requested and strategy.lower() == "enforce"
+    if rng:
+        effective = rng
+    else:
+        effective = "LOCALHOST (ROS_LOCALHOST_ONLY=1)" if localhost_only else "SUBNET (default)"
+    domain = env.get("ROS_DOMAIN_ID", "0") if domain_id is None else str(domain_id)
+    local = (rng in LOCAL_DISCOVERY_RANGES or (not rng and localhost_only)) and not peers
+    info = (f"ROS graph: domain {domain}, discovery range {effective}"
+            + (f", static peers {peers}" if peers else "")
+            + ", DDS security " + ("on (Enforce)" if secure else
+                                   f"requested ({strategy}: unsecured without an enclave)" if requested else "off"))
+    warn = None
+    if not local and not secure:
+        warn = (f"the ROS graph (domain {domain}, discovery {effective}{', static peers ' + peers if peers else ''}) "
+                "is reachable from other hosts without DDS security enforced: anyone on the network can publish "
+                "observations and set parameters. Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, or run under "
+                "SROS2 (ROS_SECURITY_ENABLE=true, ROS_SECURITY_STRATEGY=Enforce; README, 'Running under SROS2').")
+    return info, warn
+
+
+def log_graph_exposure(node) -> None:
+    """Log :func:`graph_exposure` for ``node`` (INFO, plus a WARN when the graph is open)."""
+    try:
+        domain = node.context.get_domain_id()
+    except Exception:  # pragma: no cover - older rclpy
+        domain = None
+    info, warn = graph_exposure(domain_id=domain)
+    node.get_logger().info(info)
+    if warn:
+        node.get_logger().warning(warn)
+
+
 # ---------------------------------------------------------------------------------------- main
+#: Longest the main loop blocks in one ``spin_once``, s: how late it notices a SIGTERM/SIGINT flag.
+SPIN_PERIOD_S = 0.1
+
+
 def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> int:
     """``rclpy.init(args=argv)``, build the node, spin until Ctrl-C / SIGTERM, clean up.
 
     ``argv`` is the full argument vector (``sys.argv`` when None), so ``--ros-args -p ...``,
     ``--params-file``, remaps (``-r __ns:=/target_7``) and ``--log-level`` all work. Returns the
     exit code: 0 after Ctrl-C or SIGTERM, 1 when the node failed to start (bad parameters).
+
+    Shutdown (issue 15, item 2): the SIGINT/SIGTERM handler only sets a flag. It runs in the main
+    thread between two bytecodes, possibly inside a subscription callback that holds a lock (the
+    tracker's journal append), so it must neither block nor take a lock; rclpy's own handlers
+    (which shut the context down from the signal) are not installed. The main loop spins in
+    steps of :data:`SPIN_PERIOD_S`, sees the flag, and then, in order: ``node.close()`` (the
+    tracker stops its worker), ``destroy_node()``, ``rclpy.try_shutdown()``. A second signal
+    during that ends the process at once (exit 128 + signal number; the journal is crash-safe).
     """
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     args = list(sys.argv if argv is None else argv)
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def _on_signal(signum, _frame):
+        if stop.is_set():  # the operator insists: no second clean-up
+            os._exit(128 + signum)
+        stop.set()
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            previous[sig] = signal.signal(sig, _on_signal)
+        except ValueError:  # not the main thread: the caller handles signals
+            pass
     node = None
-    done = threading.Event()
-
-    def _term(_signum, _frame):  # SIGTERM (process managers, the tests): shut down like Ctrl-C
-        done.set()
-        rclpy.try_shutdown()
-
-    try:
-        signal.signal(signal.SIGTERM, _term)
-    except ValueError:  # not the main thread
-        pass
-    code = 0
+    executor = None
     try:
         try:
             node = factory()
         except Exception as exc:  # bad parameters etc.: one clear line, exit 1
             print(f"{args[0] if args else 'hpgm_ros'}: {type(exc).__name__}: {exc}", file=sys.stderr)
             return 1
-        rclpy.spin(node)
+        log_graph_exposure(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -398,6 +500,11 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> 
             close = getattr(node, "close", None)
             if close is not None:
                 close()
+            if executor is not None:
+                executor.remove_node(node)
+                executor.shutdown(timeout_sec=1.0)
             node.destroy_node()
         rclpy.try_shutdown()
-    return code
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

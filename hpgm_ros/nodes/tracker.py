@@ -30,13 +30,11 @@ import time
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 
 from hpgm_ros.astro.random import run_streams
-from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig
-from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
-from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
-from hpgm_ros.tracking.custody import CustodyConfig
-from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession, UpdateRecord
+from hpgm_ros.filters.hpgm import Filter
+from hpgm_ros.tracking.session import StepResult, TrackingSession, UpdateRecord
 from hpgm_ros.tracking.store import FileStore, MemoryStore
 from hpgm_ros.msg import (
     MessageError,
@@ -51,14 +49,16 @@ from hpgm_ros.msg import (
 from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
 from hpgm_ros.nodes import tracker_diagnostics as diag, tracker_products as products
 from hpgm_ros.msg.convert import bounds_from_message
+from hpgm_ros.msg.errors import clip
 from hpgm_ros.nodes.markers import ellipsoid_markers
-from hpgm_ros.nodes.validation import bounds_reason, check_bounds_frames, check_observation, observation_reason
+from hpgm_ros.nodes.tracker_parameters import (  # noqa: F401  (re-exported: the table lives there)
+    PARAMETERS, PERSISTENCE_PARAMETERS, filter_config_from, session_config_from)
+from hpgm_ros.nodes.validation import (WarningLimiter, bounds_reason, check_bounds_frames, check_observation,
+                                       observation_reason)
 from hpgm_ros.nodes.common import (
     DIAGNOSTICS_QOS,
-    ECI_FRAME_ID,
     LATCHED_QOS,
     MARKER_QOS,
-    OBSERVATION_DEPTH,
     TOPIC_CHARACTERISTICS,
     TOPIC_DIAGNOSTICS,
     TOPIC_MARKERS,
@@ -68,127 +68,32 @@ from hpgm_ros.nodes.common import (
     TOPIC_POSTERIOR,
     TOPIC_POSTERIOR_INFO,
     TOPIC_TRUTH,
-    ParamSpec,
     declare_parameters,
     decode_truth_odometry,
     diagnostic_array,
     epoch_unix_s,
     frame_model_from,
-    frame_params,
     sensor_and_dynamics_from,
     observation_qos,
     run_node,
     site_frame_id,
     site_from,
-    site_params,
     steady_clock,
 )
 
 __all__ = ["TrackerNode", "UpdateRecord", "PARAMETERS", "filter_config_from", "session_config_from", "ellipsoid_markers",
            "main"]
 
-_D = FilterConfig()
-PARAMETERS = [
-    ParamSpec("method", _D.method, "Filter: hpgm (PGM-II for n_pgm2 updates, then PGM-I) or a baseline.",
-              read_only=True, choices=METHODS),
-    ParamSpec("particles", _D.n_particles, "Particles propagated between updates.", 100, 10_000_000, True),
-    ParamSpec("n_pgm2", _D.n_pgm2, "n_k: PGM-II updates before switching to PGM-I (paper: 2).", 1, 1000, True),
-    ParamSpec("components", _D.n_components, "Mixture components from clustering the propagated particles.",
-              1, 1000, True),
-    ParamSpec("min_points", _D.min_points, "Smallest cluster the clustering rule allows, particles.", 2, 100000, True),
-    ParamSpec("chains", _D.pgm2.mcmc.n_chains, "MCMC chains per PGM-II component.", 1, 1_000_000, True),
-    ParamSpec("burn_in", _D.pgm2.mcmc.burn_in, "MCMC burn-in steps per chain.", 0, 100000, True),
-    ParamSpec("pgm1_variant", _D.pgm1_variant, "Kalman-type update of PGM-I.", read_only=True,
-              choices=PGM1_VARIANTS),
-    ParamSpec("pgm1_posterior", _D.pgm1_posterior,
-              "H-PGM's PGM-I posterior particles: transform (map each component's own particles onto its "
-              "Kalman posterior; keeps custody over many dense updates) or resample (redraw from the Gaussians).",
-              read_only=True, choices=PGM1_POSTERIORS),
-    ParamSpec("prior_position_km", _D.prior_position_km, "Half-width of the uniform prior box, ECI position, km.",
-              1.0, 1e8, True),
-    ParamSpec("prior_velocity_km_s", _D.prior_velocity_km_s, "Half-width of the uniform prior box, ECI velocity, km/s.",
-              1e-3, 1e4, True),
-    ParamSpec("fuse", [], "Characteristics to fuse once (range, rates, energy, jacobi); empty = none. "
-              "Start-up only (runtime changes are refused)."),
-    ParamSpec("fuse_order", _D.fuse_order, "Fuse the bounds after or before the angles at that update.",
-              read_only=True, choices=("after", "before")),
-    ParamSpec("seed", 1, "Seed of the filter's random generator.", 0, 2**31 - 1, True),
-    *site_params(),
-    *frame_params(),
-    ParamSpec("reorder_delay_s", 0.0,
-              "Wall seconds an observation waits in the queue before it is used (lets late earlier epochs in).",
-              0.0, 3600.0),
-    ParamSpec("reset_on_time_jump_s", 0.0,
-              "Restart from the prior when an observation is this much older than the estimate, s (0 = never).",
-              0.0, 1e9),
-    ParamSpec("observation_depth", OBSERVATION_DEPTH,
-              "History depth of the hpgm/observations and hpgm/truth subscriptions, messages: the largest burst "
-              "held before the oldest unread ones are dropped (Fast DDS holds at most 5000 without an XML profile).",
-              1, 1_000_000, True),
-    ParamSpec("truth_wait_s", 0.5, "Wall seconds to wait for the truth of an epoch before NEES = NaN.", 0.0, 60.0),
-    ParamSpec("metrics_samples", 5000, "Posterior samples for the entropy and the truth's HPD level.", 100, 10_000_000),
-    ParamSpec("site_tolerance_deg", 1e-6, "Largest site lat/lon difference accepted from an observation, deg.",
-              0.0, 360.0),
-    ParamSpec("eci_frame_id", ECI_FRAME_ID, "frame_id of the posterior, mixture and markers (ECI).", read_only=True),
-    ParamSpec("marker_km_per_unit", 1000.0, "Marker scale: km per rviz unit (1000 = one unit per 1000 km).",
-              1e-6, 1e9),
-    ParamSpec("marker_sigma", 3.0, "Ellipsoid size, standard deviations (semi-axes = marker_sigma * sigma).",
-              0.1, 100.0),
-    ParamSpec("stale_after_s", 0.0, "Diagnostics report STALE when no update for this long, wall s (0 = off).",
-              0.0, 1e6),
-    # ---- validation, gating and custody (docs/NODES.md, "Validation, gating and custody")
-    ParamSpec("gate_probability", 0.9999,
-              "Innovation gate of the PGM-I stage: refuse an observation whose smallest component d2 exceeds the "
-              "chi-square(2) quantile of this probability (0.9999 -> d2 > 18.4); 0 = no gate.",
-              0.0, 0.999999999, True),
-    ParamSpec("custody_loss_streak", 3,
-              "Consecutive unusable observations (gated or numerical fault) that declare custody lost and "
-              "re-initialise from the uniform prior with the last one; 0 = never.", 0, 1000, True),
-    ParamSpec("duplicate_tolerance_s", 1e-3,
-              "Epochs this close are the same epoch, s: an observation at the epoch already fused (or repeating "
-              "epoch and angles of the last refused one) is a duplicate.", 0.0, 3600.0),
-    ParamSpec("sigma_min_arcsec", 1e-3, "Smallest accepted observation sigma (az or el), arcsec.", 0.0, 3600.0),
-    ParamSpec("sigma_max_arcsec", 3600.0, "Largest accepted observation sigma (az or el), arcsec.", 1e-6, 648000.0),
-    ParamSpec("max_gap_s", 2.592e6,
-              "Largest time from the estimate to an observation, s (30 days): one further ahead is refused "
-              "(gap), custody_loss_streak of them re-initialise from the prior; 0 = no limit.", 0.0, 1e10, True),
-    ParamSpec("epoch_window_s", 1e9,
-              "Largest |epoch - epoch_utc| accepted, s (refuses unset stamps, e.g. 1970).", 1.0, 1e10),
-]
-
-
-def filter_config_from(p: dict) -> FilterConfig:
-    """FilterConfig from the node's parameters (the names are documented in NODES.md)."""
-    return FilterConfig(
-        method=p["method"], n_particles=p["particles"], n_pgm2=p["n_pgm2"], n_components=p["components"],
-        min_points=p["min_points"], pgm1_variant=p["pgm1_variant"], pgm1_posterior=p["pgm1_posterior"],
-        pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=p["chains"], burn_in=p["burn_in"]), min_points=p["min_points"]),
-        prior_position_km=p["prior_position_km"], prior_velocity_km_s=p["prior_velocity_km_s"],
-        fuse=tuple(p["fuse"]), fuse_order=p["fuse_order"], gate_probability=p.get("gate_probability", 0.0))
-
-
-#: Persistence parameters (docs/NODES.md, "Persistence and restarts").
-PERSISTENCE_PARAMETERS = [
-    ParamSpec("state_file", "", "Snapshot file written atomically after every update and resumed from at start "
-              "(journal: state_file + '.journal'); empty = no persistence.", read_only=True),
-    ParamSpec("state_on_mismatch", "refuse", "A state_file written by another configuration: refuse to start, or "
-              "move it aside and start fresh.", read_only=True, choices=("refuse", "fresh")),
-]
-PARAMETERS.extend(PERSISTENCE_PARAMETERS + products.OEM_PARAMETERS)  # + orbit products (tracker_products)
 #: Session attributes the node exposes as its own (tests, the demo and tools read them).
 _SESSION_ATTRS = ("state", "history", "n_received", "n_rejected", "n_failed", "n_duplicates", "n_bounds_received",
                   "fused_at", "bounds", "last_reject", "rejected", "bounds_rejected", "last_bounds_reject", "custody",
                   "reacquiring", "last_custody_loss", "last_gate_d2", "journal", "state_file", "resumed_from",
                   "persist_error", "last_save", "n_save_failed", "n_journal_failed", "rng", "fingerprint",
                   "queue_depth", "idle")
-
-
-def session_config_from(p: dict) -> SessionConfig:
-    """SessionConfig from the node's parameters (duplicates, time jumps, custody, metrics)."""
-    custody = CustodyConfig(max_streak=p["custody_loss_streak"], max_gap_s=p["max_gap_s"] or math.inf)
-    return SessionConfig(duplicate_tolerance_s=p["duplicate_tolerance_s"],
-                         reset_on_time_jump_s=p["reset_on_time_jump_s"], custody=custody,
-                         metrics_samples=p["metrics_samples"])
+#: Longest wait of the worker thread before it looks at its stop event again, s.
+_POLL_S = 0.25
+#: Longest close() waits for a running update, s (SIGTERM must end the process within 5 s).
+CLOSE_JOIN_S = 2.0
 
 
 class TrackerNode(Node):
@@ -211,16 +116,20 @@ class TrackerNode(Node):
         sensor, dynamics = sensor_and_dynamics_from(p, self.site, self.model)
         self.filter = Filter(self.config, sensor, dynamics=dynamics)
         self._epoch_unix = epoch_unix_s(self.model)
-        store = FileStore(p["state_file"], p["state_on_mismatch"]) if p["state_file"] else MemoryStore()
+        store = (FileStore(p["state_file"], p["state_on_mismatch"], p["state_replace_foreign"]) if p["state_file"]
+                 else MemoryStore())
+        self._stop_event = threading.Event()  # set by close(); the worker polls it
         streams = run_streams(p["seed"])  # the same streams as `experiment --seed`: the same numbers
         self.session = TrackingSession(
             self.filter, streams["filter"], config=session_config_from(p),
             metrics_rng=streams["metrics"],  # never touches the filter's stream
-            store=store, log=self.get_logger(), is_alive=lambda: self.context.ok(), epoch_unix_s=self._epoch_unix)
-        self.custody_config, self.products = self.session.config.custody, products.OemProducts(p, self.model, self.get_logger())
+            store=store, log=self.get_logger(), is_alive=lambda: not self._stop and self.context.ok(),
+            epoch_unix_s=self._epoch_unix)
+        self.custody_config = self.session.config.custody
+        self.products = products.OemProducts(p, self.model, self.get_logger())  # oem_file (tracker_products)
         self._lock = self.session.lock  # one lock: the session's state, the truth table, the worker's wait
         self._truth: dict[int, np.ndarray] = {}
-        self._stop = False
+        self._warn_limit = WarningLimiter()  # truth warnings (the session limits its own)
 
         self.pub_summary = self.create_publisher(carrier_type("PosteriorSummary"), TOPIC_POSTERIOR, LATCHED_QOS)
         self.pub_mixture = self.create_publisher(carrier_type("GaussianMixture"), TOPIC_MIXTURE, LATCHED_QOS)
@@ -233,9 +142,15 @@ class TrackerNode(Node):
         self.pub_markers = self.create_publisher(MarkerArray, TOPIC_MARKERS, MARKER_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
         obs_qos = observation_qos(p["observation_depth"])
-        self.sub_obs = self.create_subscription(carrier_type("AnglesObservation"), TOPIC_OBSERVATIONS,
-                                                self._on_observation, obs_qos)
-        # transient_local (volatile would not): receives bounds published before the tracker started
+        # raw: malformed CDR reaches us (and is counted) instead of being dropped by the middleware;
+        # the MessageInfo's publication sequence numbers show what KEEP_LAST overwrote
+        self._obs_type = carrier_type("AnglesObservation")
+        self.n_lost = 0  # observations the middleware dropped (gaps in a sensor's publication sequence)
+        self._last_seq: dict[str, int] = {}
+        self.sub_obs = self.create_subscription(self._obs_type, TOPIC_OBSERVATIONS, self._on_observation_raw, obs_qos,
+                                                raw=True)
+        # Volatile subscriptions are compatible with latched and volatile publishers alike, but
+        # only a transient_local one receives bounds published before the tracker started.
         self.sub_bounds = self.create_subscription(carrier_type("CharacteristicBounds"), TOPIC_CHARACTERISTICS,
                                                    self._on_bounds, LATCHED_QOS)
         self.sub_truth = self.create_subscription(Odometry, TOPIC_TRUTH, self._on_truth, obs_qos)
@@ -266,7 +181,8 @@ class TrackerNode(Node):
         p = self.params
         # the worker may be waiting out the old reorder_delay_s: configure() notifies it to re-read
         self.session.configure(duplicate_tolerance_s=p["duplicate_tolerance_s"],
-                               reset_on_time_jump_s=p["reset_on_time_jump_s"], metrics_samples=p["metrics_samples"])
+                               reset_on_time_jump_s=p["reset_on_time_jump_s"], metrics_samples=p["metrics_samples"],
+                               max_queue=p["max_queue"])
         return SetParametersResult(successful=True)
 
     @staticmethod
@@ -287,12 +203,36 @@ class TrackerNode(Node):
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------------- subscriptions
-    def _on_observation(self, msg) -> None:
+    def _on_observation_raw(self, data: bytes, info) -> None:
+        """The subscription's callback: deserialise (malformed CDR is refused as ``contract``), then
+        count the gaps in the publisher's sequence numbers per sensor_id (DDS history overflow)."""
+        try:
+            msg = deserialize_message(data, self._obs_type)
+        except Exception as exc:  # noqa: BLE001 - whatever the deserialiser raises for garbage
+            self.session.refuse("contract", f"malformed CDR ({len(data)} bytes): {type(exc).__name__}")
+            return
+        self._on_observation(msg, info.get("publication_sequence_number") if info else None)
+
+    def _count_lost(self, sensor_id: str, seq: int | None) -> None:
+        last = self._last_seq.get(sensor_id)
+        if seq is None:
+            return
+        if last is not None and seq > last + 1:
+            with self._lock:
+                self.n_lost += seq - last - 1
+            if self._warn_limit.allow("lost")[0]:
+                self.get_logger().warning(f"{seq - last - 1} observation(s) of {clip(sensor_id)!r} lost before "
+                                          f"reaching the tracker (DDS history full: raise observation_depth)")
+        if len(self._last_seq) < 1024 or sensor_id in self._last_seq:
+            self._last_seq[sensor_id] = seq
+
+    def _on_observation(self, msg, seq: int | None = None) -> None:
         try:
             ob = decode_angles_observation(msg)
         except MessageError as exc:
             self.session.refuse(observation_reason(exc), str(exc))
             return
+        self._count_lost(ob.sensor_id, seq)
         p = self.params
         bad = check_observation(ob, site_frame=self.site_frame, site=self.site, site_tolerance_deg=p["site_tolerance_deg"],
                                 sigma_min_arcsec=p["sigma_min_arcsec"], sigma_max_arcsec=p["sigma_max_arcsec"],
@@ -306,10 +246,13 @@ class TrackerNode(Node):
         try:
             stamp, x = decode_truth_odometry(msg)
         except MessageError as exc:
-            self.get_logger().warning(f"truth ignored: {exc}")
+            if self._warn_limit.allow("truth")[0]:
+                self.get_logger().warning(f"truth ignored: {exc}")
             return
         with self._lock:
             self._truth[round(stamp * 1e6)] = x
+            while len(self._truth) > self.params["max_queue"]:  # a flood of truths: keep the newest
+                del self._truth[next(iter(self._truth))]
             self._lock.notify_all()
 
     def _on_bounds(self, msg) -> None:
@@ -334,7 +277,7 @@ class TrackerNode(Node):
                     wait = s.next_ready(time.monotonic(), self.params["reorder_delay_s"])
                     if wait is not None and wait <= 0:
                         break
-                    self._lock.wait(0.5 if wait is None else wait)
+                    self._lock.wait(_POLL_S if wait is None else min(wait, _POLL_S))
                 if self._stop:
                     return
             result = s.process_next(time.monotonic(), self.params["reorder_delay_s"], truth_at=self._truth_at,
@@ -350,8 +293,13 @@ class TrackerNode(Node):
                 left = deadline - time.monotonic()
                 if left <= 0 or (not self._truth and self.count_publishers(self.sub_truth.topic_name) == 0):
                     break  # waited long enough, or nobody publishes a truth
-                self._lock.wait(left)
-            return self._truth.get(key)
+                self._lock.wait(min(left, _POLL_S))
+            x = self._truth.get(key)
+            # the estimate is now at this epoch: earlier truths (beyond the reorder window) are not needed
+            keep = key - round(self.params["reorder_delay_s"] * 1e6)
+            for k in [k for k in self._truth if k < keep]:
+                del self._truth[k]
+            return x
 
     # ---------------------------------------------------------------------- publishing
     def _publish_estimate(self, st, stage: str, index: int, stamp: float, entropy: float):
@@ -416,21 +364,35 @@ class TrackerNode(Node):
             self.get_fully_qualified_name(), s, n_publishers=self.count_publishers(self.sub_obs.topic_name),
             topic=self.sub_obs.topic_name, method=self.config.method, particles=self.config.n_particles, age_s=age,
             stale_after_s=self.params["stale_after_s"], fuse=self.config.fuse, n_truth=n_truth,
-            gate_probability=self.params["gate_probability"])
+            gate_probability=self.params["gate_probability"], n_lost=self.n_lost)
         self.pub_diag.publish(diagnostic_array(self, statuses))
 
     # ---------------------------------------------------------------------- shutdown
+    @property
+    def _stop(self) -> bool:
+        return self._stop_event.is_set()
+
     def close(self) -> None:
-        """Stop the worker thread (waits for a running update to finish), then close the session."""
+        """Stop the worker thread, then close the session; idempotent and lock-free (issue 15, item 2).
+
+        Sets the worker's stop event (its waits last at most ``_POLL_S``), waits up to
+        ``CLOSE_JOIN_S`` for a running update to end, then closes the session's store. An update
+        still running after that is abandoned (daemon thread): its observation stays journaled and
+        is replayed at the next start, like after a crash.
+        """
         if not hasattr(self, "_worker"):  # the constructor failed before starting it
             if hasattr(self, "session"):
                 self.session.close()
             return
-        with self._lock:
-            self._stop = True
-            self._lock.notify_all()
-        if self._worker.is_alive():
-            self._worker.join(timeout=120.0)
+        first = not self._stop_event.is_set()  # destroy_node() calls close() again: wait only once
+        self._stop_event.set()
+        if self._lock.acquire(blocking=False):  # wake an idle worker now; a busy one sees the event
+            try:
+                self._lock.notify_all()
+            finally:
+                self._lock.release()
+        if first and self._worker.is_alive() and self._worker is not threading.current_thread():
+            self._worker.join(timeout=CLOSE_JOIN_S)
         self.session.close()
 
     def destroy_node(self):

@@ -23,15 +23,27 @@ reason                    refused when
 ``site``                  site lat/lon/height differ from the tracker's site
 ``epoch``                 the epoch is more than ``epoch_window_s`` from the frame model's t = 0
                           (e.g. an unset stamp, 1970)
-``contract``              the carrier does not follow the documented layout (schema version,
+``contract``              malformed CDR (the tracker's raw subscription counts it), or the carrier
+                          does not follow the documented layout (schema version,
                           status name, missing/unknown/repeated keys, unparsable values), or any
                           other content error (negative stamp, empty frame_id, site latitude
                           outside [-90, 90])
-``old``                   the epoch is older than the estimate (beyond the reorder window)
+``old``                   the epoch is older than the estimate (beyond the reorder window); it
+                          counts in the custody streak
 ``gap``                   the epoch is more than ``max_gap_s`` after the estimate (a corrupted
                           stamp; a real long gap re-initialises after ``custody_loss_streak``)
 ``gated``                 the innovation gate refused it (another object, an outlier)
 ``numerical``             the update hit a numerical fault; the estimate was kept
+``size``                  the carrier exceeds a size bound (frame_id, sensor_id or a key longer
+                          than its limit, too many statuses or keys: ``hpgm_ros.msg.codecs``
+                          ``SIZE_LIMITS``), refused before decoding
+``journal``               with ``state_file``: its journal line could not be written (disk full,
+                          I/O error), so the observation is not accepted (it would not survive a
+                          restart); ``tracker: persistence`` is ERROR
+``jump``                  held as a forward jump (more than max(20 x cadence, 1 h) after the
+                          estimate) and not confirmed by the next observation (issue 15, item 1)
+``overflow``              the queue already held ``max_queue`` observations (refused before the
+                          journal; issue 15, item 5)
 ========================  ==========================================================================
 
 Duplicates are not refusals but ignored copies, counted apart (``duplicates``): an exact copy of
@@ -42,7 +54,13 @@ last observation the gate (or a fault) refused.
 Bounds reasons: ``order`` (lower > upper), ``quantity`` (unknown quantity, or one repeated),
 ``units`` (the unit is not the quantity's), ``frame`` (header.frame_id, or the frame of range /
 rates, is not the tracker's site frame), ``missing`` (lacks a quantity named in ``fuse``), ``inconsistent`` (no particle
-satisfies them), ``contract`` (anything else the decoder refuses).
+satisfies them), ``size`` (above a size bound, refused before decoding), ``contract`` (anything
+else the decoder refuses).
+
+Echoes and floods (issue 15, item 4): every received value quoted in a refusal text goes through
+:func:`~hpgm_ros.msg.errors.clip` (200 characters, control characters escaped), and
+:class:`WarningLimiter` lets the tracker log at most a few warnings per reason and interval,
+then one line with the number suppressed (the counters count every refusal).
 """
 from __future__ import annotations
 
@@ -50,18 +68,21 @@ import math
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg import MessageError
-from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS
+from hpgm_ros.msg.errors import clip
+from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS, WarningLimiter
 from hpgm_ros.sensors.characteristics import SITE_FRAME_QUANTITIES
 
 __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bounds_reason", "check_observation",
-           "check_bounds_frames"]
+           "check_bounds_frames", "clip", "WarningLimiter"]
 
-# OBSERVATION_REASONS, BOUNDS_REASONS: the tables live with the session (hpgm_ros.tracking.reasons)
+# OBSERVATION_REASONS, BOUNDS_REASONS, WarningLimiter: they live with the session (hpgm_ros.tracking.reasons)
 
 
 def observation_reason(exc: MessageError) -> str:
     """Reason code of an observation the decoder refused (see the module docstring)."""
     field = getattr(exc, "field", None)
+    if getattr(exc, "kind", "contract") == "size":
+        return "size"
     if getattr(exc, "kind", "contract") != "value":
         return "contract"
     text = str(exc)
@@ -81,6 +102,8 @@ def observation_reason(exc: MessageError) -> str:
 def bounds_reason(exc: Exception) -> str:
     """Reason code of characteristic bounds the decoder (or the core) refused."""
     field = getattr(exc, "field", None)
+    if isinstance(exc, MessageError) and exc.kind == "size":
+        return "size"
     if isinstance(exc, MessageError) and exc.kind == "value":
         if field == "lower" and "> upper" in str(exc):
             return "order"
@@ -101,7 +124,7 @@ def check_observation(ob, *, site_frame: str, site, site_tolerance_deg: float, s
     """``(reason, text)`` when a decoded :class:`~hpgm_ros.msg.AnglesObservation` is not for this
     tracker (frame, site, sigma range, epoch window), else None."""
     if ob.frame_id != site_frame:
-        return "frame", (f"frame_id {ob.frame_id!r} is not the tracker's site frame {site_frame!r} "
+        return "frame", (f"frame_id {clip(repr(ob.frame_id))} is not the tracker's site frame {site_frame!r} "
                          "(set site_frame_id, or remap the sensor)")
     tol = site_tolerance_deg
     # longitudes in [-180, 360]: -96.34 and 263.66 deg east are the same meridian
@@ -126,9 +149,10 @@ def check_bounds_frames(msg, site_frame: str) -> tuple[str, str] | None:
     """``("frame", text)`` when site-frame quantities (range, rates) of a decoded
     :class:`~hpgm_ros.msg.CharacteristicBounds` were computed for another site frame."""
     if msg.frame_id != site_frame:
-        return "frame", (f"bounds computed for site frame {msg.frame_id!r}, not the tracker's {site_frame!r}")
+        return "frame", (f"bounds computed for site frame {clip(repr(msg.frame_id))}, not the tracker's {site_frame!r}")
     for b in msg.bounds:
         if b.quantity in SITE_FRAME_QUANTITIES and b.frame != site_frame:
-            return "frame", (f"{b.quantity} bounds are for frame {b.frame!r}, not the tracker's site frame "
+            return "frame", (f"{clip(b.quantity)} bounds are for frame {clip(repr(b.frame))}, not the tracker's site frame "
                              f"{site_frame!r}")
     return None
+

@@ -34,11 +34,14 @@ leaves either the old or the new file, complete.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
 import os
+import stat
 import struct
+import tempfile
 import threading
 import time
 import zlib
@@ -53,8 +56,8 @@ from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = [
-    "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError",
-    "Snapshot", "JournalEntry", "ObservationJournal", "config_fingerprint", "observation_id",
+    "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError", "JournalWriteError",
+    "ForeignFileError", "Snapshot", "JournalEntry", "check_state_paths", "open_regular", "ObservationJournal", "config_fingerprint", "observation_id",
     "encode_snapshot", "decode_snapshot", "save_snapshot", "load_snapshot", "load_latest",
     "rng_from_state", "atomic_write", "quarantine", "remove_stale_temporaries", "describe_epoch", "acquire_lock", "TMP_MARK",
 ]
@@ -79,6 +82,16 @@ class CorruptStateError(PersistenceError):
 
 class ConfigMismatchError(PersistenceError):
     """The file was written with another filter/site/frame configuration."""
+
+
+class ForeignFileError(PersistenceError):
+    """A state path holds something that is not ours (not a regular file, a symbolic link, a hard
+    link, or a file without our magic): refused, never read, followed, truncated or replaced."""
+
+
+class JournalWriteError(OSError):
+    """An entry could not be made durable (disk full, I/O error, journal file unusable): it is
+    not in the journal, and the caller must not accept the observation."""
 
 
 # --------------------------------------------------------------------------------- identities
@@ -136,19 +149,22 @@ def _fsync_dir(directory: str) -> None:
 def atomic_write(path: str, data: bytes, keep_previous: str | None = None) -> None:
     """Write ``data`` to ``path`` so that a crash leaves the old or the new file, never a mix.
 
-    Temporary file ``<path>.<TMP_MARK>.<pid>`` in the same directory, write, flush, fsync,
-    then (``keep_previous``: the old ``path`` is first renamed to it) ``os.replace`` and an fsync
-    of the directory. On an exception the temporary file is removed and the old file is intact.
+    Temporary file ``<path>.<TMP_MARK>.<pid>.<random>`` in the same directory, created by
+    :func:`tempfile.mkstemp` (``O_CREAT | O_EXCL``, mode 0600: a file or symbolic link planted
+    under that name is never opened or followed), write, flush, fsync, then (``keep_previous``: the
+    old ``path`` is first renamed to it) ``os.replace`` and an fsync of the directory. ``os.replace``
+    swaps directory entries: a symbolic link at ``path`` is replaced, its target never written.
+    On an exception the temporary file is removed and the old file is intact.
     """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
-    tmp = f"{path}.{TMP_MARK}.{os.getpid()}"
+    fd, tmp = tempfile.mkstemp(prefix=f"{os.path.basename(path)}.{TMP_MARK}.{os.getpid()}.", dir=directory)
     try:
-        with open(tmp, "wb") as fh:
+        with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        if keep_previous is not None and os.path.exists(path):
+        if keep_previous is not None and os.path.lexists(path):
             os.replace(path, keep_previous)
         os.replace(tmp, path)
     except BaseException:
@@ -158,6 +174,94 @@ def atomic_write(path: str, data: bytes, keep_previous: str | None = None) -> No
             pass
         raise
     _fsync_dir(directory)
+
+
+def _kind(mode: int) -> str | None:
+    """What a non-regular file is ("a FIFO", ...), None for a regular file."""
+    for test, name in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return None if stat.S_ISREG(mode) else "not a regular file"
+
+
+def open_regular(path: str, flags: int = os.O_RDONLY, mode: int = 0o600) -> int:
+    """``os.open`` that never blocks and never follows a symbolic link; the fd of a regular file.
+
+    ``O_NOFOLLOW | O_NONBLOCK | O_CLOEXEC`` are added (``O_NONBLOCK``: opening a FIFO does not
+    wait for a writer; it has no effect on a regular file), then ``fstat`` checks what was opened.
+    Raises :class:`ForeignFileError` for anything but a regular file (``FileNotFoundError`` when
+    absent and ``O_CREAT`` is not given).
+    """
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, mode)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ForeignFileError(f"{path} is a symbolic link: not followed") from None
+        if exc.errno in (errno.EISDIR, errno.ENXIO):
+            kind = "a directory" if exc.errno == errno.EISDIR else "a FIFO or socket"
+            raise ForeignFileError(f"{path} is {kind}, not a regular file") from None
+        raise
+    kind = _kind(os.fstat(fd).st_mode)
+    if kind is not None:
+        os.close(fd)
+        raise ForeignFileError(f"{path} is {kind}, not a regular file")
+    return fd
+
+
+def _foreign(path: str, magic: bytes | None) -> str | None:
+    """Why ``path`` is not ours (None if absent or ours), looked at without blocking or following."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    kind = _kind(st.st_mode)
+    if kind is not None:
+        return f"is {kind}, not a regular file"
+    if st.st_nlink > 1:
+        return f"has {st.st_nlink} hard links (a file of ours has one)"
+    if magic is not None:
+        fd = open_regular(path)
+        try:
+            head = os.read(fd, len(magic))
+        finally:
+            os.close(fd)
+        # shorter than the magic but a prefix of it: ours, cut short (the .corrupt-<time> policy)
+        if head != magic[: len(head)] or not head:
+            return "does not start with the hpgm_ros snapshot magic (not a state file of ours)"
+    return None
+
+
+def check_state_paths(state_file: str, replace_foreign: bool = False) -> list[str]:
+    """Before a tracker touches ``state_file`` and its companions: refuse what is not ours.
+
+    Creates the directory (mode 0700) if needed. ``state_file`` must be absent or a regular file
+    (one hard link) starting with :data:`MAGIC`; ``.prev``, ``.journal``, ``.bounds`` and ``.lock``
+    absent or regular files with one link (their content is judged when they are read: damaged
+    ones of ours are renamed ``.corrupt-<time>``). Anything else raises :class:`ForeignFileError`
+    naming the file, unless ``replace_foreign``: then it is renamed ``<name>.foreign-<UTC time>``
+    (the rename moves a FIFO, directory or link itself, never its target). Nothing is opened in
+    a way that blocks or follows a link. Returns warnings for the log (files moved aside, a
+    directory others can write into).
+    """
+    state_file = os.path.abspath(os.fspath(state_file))
+    directory = os.path.dirname(state_file)
+    os.makedirs(directory, mode=0o700, exist_ok=True)
+    notes = []
+    dmode = os.stat(directory).st_mode
+    if dmode & (stat.S_IWGRP | stat.S_IWOTH) and not dmode & stat.S_ISVTX:
+        notes.append(f"{directory} is writable by other users (mode {stat.S_IMODE(dmode):o}): they can plant or "
+                     "remove state files; use a directory of mode 0700")
+    for path in (state_file, *(state_file + s for s in (".prev", ".journal", ".bounds", ".lock"))):
+        why = _foreign(path, MAGIC if path == state_file else None)
+        if why is None:
+            continue
+        if not replace_foreign:
+            raise ForeignFileError(f"{path} {why}: refusing to read or replace it (choose another state_file, "
+                                   "remove it, or set state_replace_foreign:=true to move it aside)")
+        notes.append(f"{path} {why}: moved aside as {quarantine(path, 'foreign')} (state_replace_foreign)")
+    return notes
 
 
 def remove_stale_temporaries(path: str) -> list[str]:
@@ -184,7 +288,7 @@ def quarantine(path: str, reason: str) -> str:
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     new = f"{path}.{reason}-{stamp}"
     n = 1
-    while os.path.exists(new):
+    while os.path.lexists(new):
         n += 1
         new = f"{path}.{reason}-{stamp}-{n}"
     os.replace(path, new)
@@ -200,12 +304,16 @@ def acquire_lock(path: str):
     """
     import fcntl
 
-    fh = open(path, "a+")
+    # never through a symbolic link (a planted one would have us truncate its target), never a FIFO
+    fh = os.fdopen(open_regular(path, os.O_RDWR | os.O_CREAT), "r+")
+    if os.fstat(fh.fileno()).st_nlink > 1:  # a hard link to another file: truncating it would damage that one
+        fh.close()
+        raise ForeignFileError(f"{path} has more than one hard link: not ours, not truncated")
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         fh.seek(0)
-        holder = fh.read().strip() or "?"
+        holder = fh.read(64).strip() or "?"
         fh.close()
         raise PersistenceError(f"{path} is locked by another process (pid {holder}): "
                                "two trackers cannot share one state_file") from None
@@ -363,7 +471,7 @@ def load_snapshot(path: str, fingerprint: str | None = None) -> Snapshot:
     Raises :class:`CorruptStateError` (unreadable) or :class:`ConfigMismatchError` (written by
     another configuration, when ``fingerprint`` is given); ``FileNotFoundError`` when absent.
     """
-    with open(path, "rb") as fh:
+    with os.fdopen(open_regular(path), "rb") as fh:
         data = fh.read()
     snap = decode_snapshot(data, source=str(path))
     if fingerprint is not None and snap.fingerprint != fingerprint:
@@ -455,8 +563,10 @@ class ObservationJournal:
         self._lock = threading.Lock()
         self._entries: dict[str, JournalEntry] = {}
         self._fh = None
+        self._stale = False  # the file holds entries already removed (a rewrite failed): rewrite again
         self.n_bad_lines = 0
         self.torn_tail = False
+        self.n_write_failures = 0  # appends and rewrites that raised
 
     # ---- start-up
     def load(self) -> list[JournalEntry]:
@@ -467,9 +577,9 @@ class ObservationJournal:
         skipped. A header of another configuration raises :class:`ConfigMismatchError`; a file
         that is not a journal raises :class:`CorruptStateError`.
         """
-        if self.path is None or not os.path.exists(self.path):
+        if self.path is None or not os.path.lexists(self.path):
             return []
-        with open(self.path, "rb") as fh:
+        with os.fdopen(open_regular(self.path), "rb") as fh:
             lines = fh.read().split(b"\n")
         tail_complete = lines[-1] == b""
         lines = [ln + b"\n" for ln in lines[:-1]] + ([] if tail_complete else [lines[-1]])
@@ -524,16 +634,50 @@ class ObservationJournal:
             return list(self._entries.values())
 
     def append(self, entry: JournalEntry) -> bool:
-        """Record ``entry`` durably (write, flush, fsync). False (nothing written) if its id is already held."""
+        """Record ``entry`` durably (write, flush, fsync). False (nothing written) if its id is already held.
+
+        True means the line is on disk. A write that fails raises :class:`JournalWriteError` and
+        leaves neither the entry nor a partial line (the file is cut back to its previous length;
+        if even that fails the file is closed and the next append first rewrites it whole from
+        memory). A journal with a file that is not open (never opened, or closed) raises too:
+        never "accepted but not stored".
+        """
         with self._lock:
             if entry.obs_id in self._entries:
                 return False
-            if self._fh is not None:
-                self._fh.write(_line(entry.to_json()))
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
+            if self.path is not None:
+                try:
+                    if self._fh is None:  # a failed write or rewrite closed it: start over from memory
+                        self._rewrite_locked()
+                    fh = self._fh
+                    start = fh.tell()
+                    try:
+                        fh.write(_line(entry.to_json()))
+                        fh.flush()
+                        os.fsync(fh.fileno())
+                    except BaseException:
+                        self._cut_back_locked(start)
+                        raise
+                except OSError as exc:
+                    self.n_write_failures += 1
+                    raise JournalWriteError(exc.errno, f"journal {self.path}: entry {entry.obs_id} not "
+                                                       f"stored ({exc.strerror or exc})") from exc
             self._entries[entry.obs_id] = entry
             return True
+
+    def _cut_back_locked(self, length: int) -> None:
+        """After a failed append: remove the partial line (or close the file if that fails too)."""
+        try:
+            self._fh.truncate(length)
+            self._fh.seek(length)
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        except (OSError, ValueError):
+            try:
+                self._fh.close()
+            except OSError:
+                pass
+            self._fh = None
 
     def remove(self, ids: Iterable[str]) -> int:
         """Forget ``ids`` and rewrite the file atomically (only if something changed); returns how many."""
@@ -542,27 +686,49 @@ class ObservationJournal:
             for i in ids:
                 if self._entries.pop(i, None) is not None:
                     n += 1
-            if n:
+            if n or self._stale:
                 self._rewrite_locked()
             return n
 
-    def close(self) -> None:
-        with self._lock:
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Close the file; idempotent. Waits at most ``timeout_s`` for an append or rewrite in
+        another thread (then leaves the file to the process exit: each write is complete or torn,
+        and :meth:`load` drops a torn last line)."""
+        if not self._lock.acquire(timeout=timeout_s):
+            return
+        try:
             if self._fh is not None:
                 self._fh.close()
                 self._fh = None
+        finally:
+            self._lock.release()
 
     def _rewrite_locked(self) -> None:
+        """Atomically replace the file with the entries in memory and reopen it for appending.
+
+        The old file handle is closed only once the new file is in place: if the write fails
+        (ENOSPC) the old, intact file stays open and appends go on into it (it still holds the
+        removed entries: ``_stale``, rewritten at the next :meth:`remove`); the OSError is raised.
+        """
         if self.path is None:
             return
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
         data = _line({"journal": "hpgm_ros observations", "version": JOURNAL_VERSION,
                       "fingerprint": self.fingerprint})
         data += b"".join(_line(e.to_json()) for e in self._entries.values())
-        atomic_write(self.path, data)
-        self._fh = open(self.path, "ab")
+        try:
+            atomic_write(self.path, data)
+            fh = os.fdopen(open_regular(self.path, os.O_WRONLY | os.O_APPEND), "ab")
+        except OSError:
+            self.n_write_failures += 1
+            self._stale = True
+            raise
+        if self._fh is not None:
+            try:
+                self._fh.close()
+            except OSError:
+                pass
+        self._fh = fh
+        self._stale = False
 
 
 def describe_epoch(t_s: float | None, epoch_unix_s: float) -> str:

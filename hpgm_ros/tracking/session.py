@@ -10,9 +10,16 @@ A :class:`TrackingSession` owns everything around :meth:`hpgm_ros.filters.hpgm.F
   :func:`~hpgm_ros.tracking.persistence.observation_id`) of an observation queued or recently
   processed, at receipt; an epoch within ``duplicate_tolerance_s`` of the epoch already fused; a
   repeat of the epoch and angles of the last observation the gate or a fault refused.
-* **Time.** An observation older than the estimate is refused (``old``) unless it is more than
-  ``reset_on_time_jump_s`` (> 0) older, which restarts from the prior; far older than
-  ``max_gap_s`` it also counts toward custody loss (:func:`~hpgm_ros.tracking.custody.old_observation`).
+* **Time.** An observation older than the estimate is refused (``old``, streak + 1) unless it is
+  more than ``reset_on_time_jump_s`` (> 0) older, which restarts from the prior;
+  ``custody.max_streak`` consecutive far old ones (more than min(jump threshold, ``max_gap_s``)
+  before the estimate) with consistent epochs lose custody and re-initialise from the prior at
+  their epochs. A forward jump beyond :func:`~hpgm_ros.tracking.custody.jump_threshold_s` (20 x the
+  cadence, at least 1 h) is *held* until the next observation confirms it (both fused in epoch
+  order) or not (refused as ``jump``) (docs/NODES.md, "Forward jumps and old runs").
+* **Cheap checks at receipt** (before the journal's fsync): ``overflow`` (``max_queue``), exact
+  copies and the fused epoch (duplicates), certainly-old and certainly-gap epochs.
+* **Refusals draw nothing**: a step that is not committed restores the filter generator's state.
 * **Gating and custody**: :func:`~hpgm_ros.tracking.custody.guarded_update`; after a custody loss
   the session is ``reacquiring`` until it leaves PGM-II again.
 * **Characteristic bounds** (:meth:`~TrackingSession.submit_bounds`) named in ``fuse`` are fused
@@ -37,6 +44,7 @@ Pure numpy (no rclpy, no message types): logging goes to any object with ``debug
 from __future__ import annotations
 
 import heapq
+from collections import deque
 import itertools
 import logging
 import math
@@ -56,7 +64,9 @@ from hpgm_ros.tracking.custody import (
     CustodyState,
     GuardedStep,
     guarded_update,
-    old_observation,
+    CADENCE_GAPS,
+    consistent_epochs,
+    jump_threshold_s,
     still_reacquiring,
 )
 from hpgm_ros.tracking.persistence import (
@@ -67,7 +77,7 @@ from hpgm_ros.tracking.persistence import (
     observation_id,
     rng_from_state,
 )
-from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS
+from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS, WarningLimiter
 from hpgm_ros.tracking.store import MemoryStore, Store
 
 __all__ = ["SessionConfig", "Receipt", "UpdateRecord", "StepResult", "SessionStatus", "TrackingSession",
@@ -84,19 +94,23 @@ class SessionConfig:
     ``duplicate_tolerance_s``: epochs this close are the same epoch, s. ``reset_on_time_jump_s``:
     restart from the prior for an observation this much older than the estimate, s (0 = never).
     ``custody``: streak and gap limits of :func:`guarded_update`. ``metrics_samples``: posterior
-    draws for the Monte Carlo entropy and the truth's HPD level.
+    draws for the Monte Carlo entropy and the truth's HPD level. ``max_queue``: observations held
+    in the queue at most; one more is refused as ``overflow`` (not journaled).
     """
 
     duplicate_tolerance_s: float = 1e-3
     reset_on_time_jump_s: float = 0.0
     custody: CustodyConfig = CustodyConfig()
     metrics_samples: int = 5000
+    max_queue: int = 10000
 
     def __post_init__(self) -> None:
         if not self.duplicate_tolerance_s >= 0.0 or not self.reset_on_time_jump_s >= 0.0:
             raise ValueError("duplicate_tolerance_s and reset_on_time_jump_s must be >= 0")
         if int(self.metrics_samples) != self.metrics_samples or self.metrics_samples < 2:
             raise ValueError(f"metrics_samples must be an int >= 2, got {self.metrics_samples}")
+        if int(self.max_queue) != self.max_queue or self.max_queue < 1:
+            raise ValueError(f"max_queue must be an int >= 1, got {self.max_queue}")
 
 
 @dataclass(frozen=True)
@@ -189,6 +203,7 @@ class SessionStatus:
     n_journal_failed: int
     persist_error: str
     journal_pending: int
+    jump_pending: str = ""
 
 
 class TrackingSession:
@@ -233,11 +248,19 @@ class TrackingSession:
         self.rejected: dict[str, int] = {r: 0 for r in OBSERVATION_REASONS}
         self.bounds_rejected: dict[str, int] = {r: 0 for r in BOUNDS_REASONS}
         self.last_bounds_reject = ""
+        self._warn_limit = WarningLimiter()  # refusal warnings, per reason
         self.custody = CustodyState()
         self.reacquiring = False  # custody was lost and the filter has not yet left PGM-II again
         self.last_custody_loss = ""
         self.last_gate_d2 = math.nan
         self._last_refused: tuple[float, np.ndarray] | None = None  # (t_s, z) of the last gated/refused one
+        self._fused_gaps: deque[float] = deque(maxlen=CADENCE_GAPS)  # s between successive fused epochs
+        self._gaps_seen = 0  # gaps appended so far (the threshold cache's key)
+        self._thr_cache: tuple = (None, None)
+        self._pending: tuple | None = None  # (t_s, stamp, meas) of a held forward jump
+        self.jump_pending = ""  # why it is held ("" = none)
+        self._old_run: list[tuple] = []  # consecutive observations refused as old, far before the estimate
+        self._max_queued_t = -math.inf  # latest epoch ever queued (an upper bound of the estimate's next epochs)
         self.last_update_monotonic: float | None = None
         self._busy = False
         self._recent_ids: dict[str, None] = {}  # processed observation ids, oldest first
@@ -296,6 +319,9 @@ class TrackingSession:
             self.n_received += 1
         t_s = float(meas.t_s)
         entry = JournalEntry.of(t_s, stamp_unix_s, meas)
+        cheap = self._refused_at_receipt(t_s, meas, entry.obs_id)  # before any fsync (issue 15, item 5)
+        if cheap is not None:
+            return cheap
         with self._accept_lock:
             with self.lock:
                 seen = entry.obs_id in self._recent_ids
@@ -303,20 +329,65 @@ class TrackingSession:
                 return self._duplicate(f"already processed (epoch t = {t_s:.3f} s)")
             try:
                 fresh = self.journal.append(entry)
-            except OSError as exc:  # disk full, ...: still use it, but it is not crash-safe
+            except OSError as exc:  # disk full, ...: refused, never "accepted but not stored" (issue 15)
                 with self.lock:
                     self.n_journal_failed += 1
-                self.persist_error = f"journal write failed: {exc}"
-                self.log.error(f"journal write failed ({exc}): observation at t = {t_s:.3f} s queued "
-                               "in memory only (lost if the process dies before its update)")
-                fresh = True
+                    self.persist_error = f"journal write failed: {exc}"
+                why = f"t = {t_s:.3f} s: journal write failed ({exc}); not accepted"
+                self._reject(why, "journal")
+                return Receipt("refused", "journal", why)
         if not fresh:
             return self._duplicate(f"already queued (epoch t = {t_s:.3f} s)")
         self._push(t_s, stamp_unix_s, meas, time.monotonic() if now_monotonic is None else now_monotonic)
         return Receipt("accepted")
 
+    def _refused_at_receipt(self, t_s: float, meas: AnglesMeasurement, obs_id: str) -> Receipt | None:
+        """The cheap checks, before the journal: a full queue (``overflow``), an exact copy of one
+        processed (duplicate), an epoch already fused
+        or repeating the last refused one (duplicate), an epoch certainly older than the estimate
+        when processed (near old: ``old``, streak + 1; far old ones still go through the queue, a
+        run of them re-initialises), an epoch certainly more than ``max_gap_s`` ahead (``gap``,
+        streak + 1, unless that completes the streak: then it goes through to re-initialise)."""
+        cfg = self.config
+        with self.lock:
+            if len(self._queue) >= cfg.max_queue:
+                why = f"t = {t_s:.3f} s: the queue holds max_queue = {cfg.max_queue} observations"
+                refused = "overflow"
+            else:
+                refused = None
+        if refused is not None:
+            self._reject(why, refused)
+            return Receipt("refused", refused, why)
+        with self.lock:
+            seen = obs_id in self._recent_ids
+        if seen:
+            return self._duplicate(f"already processed (epoch t = {t_s:.3f} s)")
+        dup = self._is_duplicate(t_s, meas)
+        if dup is not None:
+            return dup
+        c = cfg.custody
+        with self.lock:
+            st_t, streak = self.state.t_s, self.custody.streak
+            if st_t is None:
+                return None
+            thr = self._jump_threshold()
+            jump = cfg.reset_on_time_jump_s
+            ahead = max(st_t, self._max_queued_t, self._pending[0] if self._pending else -math.inf)
+            if t_s < st_t and st_t - t_s <= min(c.jump_min_s if thr is None else thr, c.max_gap_s) and not (
+                    jump > 0 and st_t - t_s > jump):
+                reason, why = "old", f"epoch t = {t_s:.3f} s is older than the estimate ({st_t:.3f} s)"
+            elif t_s - ahead > c.max_gap_s and not (c.max_streak and streak + 1 >= c.max_streak):
+                reason, why = "gap", (f"t = {t_s:.3f} s: epoch {t_s - ahead:.4g} s after the estimate (and the queue), "
+                                      f"more than max_gap_s = {c.max_gap_s:.4g} s")
+            else:
+                return None
+            self.custody = replace(self.custody, streak=streak + 1)
+        self._reject(why, reason)
+        return Receipt("refused", reason, why)
+
     def _push(self, t_s: float, stamp: float, meas: AnglesMeasurement, now: float) -> None:
         with self.lock:
+            self._max_queued_t = max(self._max_queued_t, t_s)
             heapq.heappush(self._queue, (t_s, next(self._seq), now, stamp, meas))
             self.lock.notify_all()
 
@@ -325,7 +396,8 @@ class TrackingSession:
         with self.lock:
             self.bounds_rejected[reason] = self.bounds_rejected.get(reason, 0) + 1
             self.last_bounds_reject = f"{reason}: {why}"
-        self.log.warning(f"characteristic bounds rejected ({reason}): {why}")
+        if self._warn_limit.allow("bounds_" + reason)[0]:
+            self.log.warning(f"characteristic bounds rejected ({reason}): {why}")
 
     def submit_bounds(self, bounds: UniformCharacteristics) -> Receipt:
         """Characteristic bounds to fuse once (the names in ``fuse``); kept (and saved) until fused."""
@@ -365,7 +437,10 @@ class TrackingSession:
 
         ``truth_at(stamp_unix_s)``: the true ECI state (6,) at that epoch, or None (evaluation
         only: NEES and HPD). ``on_result``: called with the result before the session counts as
-        idle again (the node publishes there). An exception of the update (or of ``on_result``)
+        idle again (the node publishes there); when this observation makes the session fuse
+        others with it (it confirms a held forward jump, or completes a run of old observations
+        that re-initialises at their epochs) ``on_result`` gets each update's result in epoch
+        order and the last one is returned. An exception of the update (or of ``on_result``)
         is counted in ``n_failed`` and returned as outcome "failed", never raised.
         """
         now = time.monotonic() if now_monotonic is None else now_monotonic
@@ -375,9 +450,11 @@ class TrackingSession:
             t_s, _, _, stamp, meas = heapq.heappop(self._queue)
             self._busy = True
         try:
-            result = self._process(t_s, stamp, meas, truth_at)
+            results = self._process(t_s, stamp, meas, truth_at)
+            result = results[-1]
             if on_result is not None:
-                on_result(result)
+                for r in results:  # a confirmed jump or a re-initialisation at old epochs: several updates
+                    on_result(r)
         except Exception as exc:  # keep the loop alive; report and count
             if not self._alive():  # shutting down (Ctrl-C during an update): nothing to report
                 result = StepResult("interrupted", t_s, stamp, self.state, message=str(exc))
@@ -406,12 +483,16 @@ class TrackingSession:
         base = self.epoch_unix_s if epoch_unix_s is None else float(epoch_unix_s)
         for m in measurements:
             self.submit(m, base + float(m.t_s), now_monotonic=-math.inf)
-        out = []
-        while True:
-            r = self.process_next(math.inf, truth_at=truth_at, on_result=on_result)
-            if r is None:
-                return out
+        out: list[StepResult] = []
+
+        def collect(r: StepResult) -> None:
             out.append(r)
+            if on_result is not None:
+                on_result(r)
+
+        while self.process_next(math.inf, truth_at=truth_at, on_result=collect) is not None:
+            pass
+        return out
 
     def metrics_of(self, st: FilterState, truth: np.ndarray | None = None) -> StepMetrics | None:
         """:class:`StepMetrics` of ``st`` from the session's metrics generator (None without a
@@ -425,27 +506,106 @@ class TrackingSession:
         except ValueError as exc:
             return StepMetrics.unavailable(st.mixture, f"{type(exc).__name__}: {exc}")
 
-    def _process(self, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> StepResult:
+    def _process(self, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> list[StepResult]:
         st = self.state
         dup = self._is_duplicate(t_s, meas)
         if dup is not None:
-            return StepResult("duplicate", t_s, stamp, st, message=dup.message)
+            return [StepResult("duplicate", t_s, stamp, st, message=dup.message)]
         if st.t_s is not None and t_s < st.t_s:
             jump = self.config.reset_on_time_jump_s
-            if jump > 0 and st.t_s - t_s > jump:
-                self.log.warning(f"time jumped back {st.t_s - t_s:.1f} s: restarting from the prior")
+            if not (jump > 0 and st.t_s - t_s > jump):
+                return self._old(st, t_s, stamp, meas, truth_at)
+            self.log.warning(f"time jumped back {st.t_s - t_s:.1f} s: restarting from the prior")
+            self._drop_pending("the time jumped back: restarting from the prior")
+            with self.lock:
+                self.fused_at = None
+                self.custody = CustodyState(resets=self.custody.resets, last_loss=self.custody.last_loss)
+                self.reacquiring = False
+                self._last_refused = None
+            st = self.filter.initial_state()
+        self._old_run = []
+        pending, thr = self._pending, self._jump_threshold()
+        ahead = thr is not None and st.t_s is not None and thr < t_s - st.t_s <= self.config.custody.max_gap_s
+        if pending is not None:
+            if ahead and abs(t_s - pending[0]) <= thr:  # consistent far epochs: a real gap, fuse both in order
                 with self.lock:
-                    self.fused_at = None
-                    self.custody = CustodyState(resets=self.custody.resets, last_loss=self.custody.last_loss)
-                    self.reacquiring = False
-                    self._last_refused = None
-                st = self.filter.initial_state()
-            elif self._old_streak_lost(st, t_s):
-                st = self.filter.initial_state()
-            else:
-                why = f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)"
-                self._reject(why, "old")
-                return StepResult("old", t_s, stamp, st, reason="old", message=why)
+                    self._pending, self.jump_pending = None, ""
+                self.log.warning(f"forward jump to t = {pending[0]:.3f} s confirmed by t = {t_s:.3f} s: fusing both")
+                first, second = sorted([pending, (t_s, stamp, meas)], key=lambda e: e[0])
+                out = [self._step(self.state, *first, truth_at)]
+                return out + [self._step(self.state, *second, truth_at)]
+            self._drop_pending(f"the next observation (t = {t_s:.3f} s) is "
+                               + ("another, inconsistent jump" if ahead else "consistent with the estimate"))
+        if ahead:  # tentative: held until the next observation confirms or contradicts it
+            why = (f"epoch t = {t_s:.3f} s is {t_s - st.t_s:.4g} s after the estimate, more than {thr:.4g} s "
+                   f"(max({self.config.custody.jump_factor:g} x cadence, {self.config.custody.jump_min_s:g} s)): "
+                   "held until the next observation confirms it")
+            with self.lock:
+                self._pending = (t_s, stamp, meas)
+                self.jump_pending = why
+            if self._warn_limit.allow("held")[0]:
+                self.log.warning(f"observation held: {why}")
+            return [StepResult("held", t_s, stamp, st, reason="jump", message=why)]
+        return [self._step(st, t_s, stamp, meas, truth_at)]
+
+    def _jump_threshold(self) -> float | None:
+        """:func:`jump_threshold_s` of the fused gaps (cached: it is asked for every observation received)."""
+        c = self.config.custody
+        key = (self._gaps_seen, c.jump_factor, c.jump_min_s)
+        if self._thr_cache[0] != key:
+            self._thr_cache = (key, jump_threshold_s(self._fused_gaps, c.jump_factor, c.jump_min_s))
+        return self._thr_cache[1]
+
+    def _drop_pending(self, why: str) -> None:
+        """Refuse the held forward jump (if any) as ``jump``; streak + 1."""
+        with self.lock:
+            pending, self._pending, self.jump_pending = self._pending, None, ""
+            if pending is None:
+                return
+            self.custody = replace(self.custody, streak=self.custody.streak + 1)
+        self._reject(f"epoch t = {pending[0]:.3f} s jumped ahead of the estimate and was not confirmed: {why}", "jump")
+
+    def _old(self, st: FilterState, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> list[StepResult]:
+        """An observation older than the estimate: refused (``old``), streak + 1; a run of
+        ``max_streak`` far ones (more than min(jump threshold, max_gap_s) before the estimate)
+        with consistent epochs loses custody and re-initialises from the prior at their epochs."""
+        cfg = self.config.custody
+        thr = self._jump_threshold()
+        tol = cfg.jump_min_s if thr is None else thr
+        far = st.t_s - t_s > min(tol, cfg.max_gap_s)
+        self._old_run = (self._old_run + [(t_s, stamp, meas)])[-max(cfg.max_streak, 1):] if far else []
+        run = self._old_run if cfg.max_streak else []
+        with self.lock:
+            streak = self.custody.streak + 1
+            lost = (far and cfg.max_streak and len(run) >= cfg.max_streak
+                    and consistent_epochs([e[0] for e in run], tol))
+            if not lost:
+                self.custody = replace(self.custody, streak=streak)
+        if not lost:
+            why = f"epoch t = {t_s:.3f} s is older than the estimate ({st.t_s:.3f} s)"
+            self._reject(why, "old")
+            return [StepResult("old", t_s, stamp, st, reason="old", message=why)]
+        msg = (f"custody lost ({streak} consecutive unusable observations, the last {len(run)} of them "
+               f"{min(st.t_s - e[0] for e in run):.4g} s or more before the estimate with consistent epochs): re-initialising from the "
+               "uniform prior at their epochs")
+        self.log.error(msg)
+        self._drop_pending("custody was lost")
+        with self.lock:
+            self.custody = CustodyState(0, self.custody.resets + 1, msg)
+            self.fused_at = None
+            self.reacquiring = True
+            self.last_custody_loss = msg
+            self._last_refused = None
+            self._old_run = []
+            # The earlier members of the run were counted as refused (old); they are used now, so
+            # each observation stays counted once (received == refused + duplicates + used).
+            self.n_rejected -= len(run) - 1
+            self.rejected["old"] = self.rejected.get("old", 0) - (len(run) - 1)
+        self.state = self.filter.initial_state()
+        return [self._step(self.state, *e, truth_at) for e in sorted(run, key=lambda e: e[0])]
+
+    def _step(self, st: FilterState, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> StepResult:
+        """One guarded update of ``st`` with ``meas``, committed (snapshot, history) when it succeeds."""
         with self.lock:
             bounds = self.bounds if self.fuse and self.fused_at is None else None
         step = self._guarded(st, meas, bounds)
@@ -453,6 +613,10 @@ class TrackingSession:
             return StepResult(step.outcome, t_s, stamp, self.state, step.info, reason=step.reason,
                               message=step.message)
         new, info = step.state, step.info
+        if st.t_s is not None and new.t_s is not None and new.t_s > st.t_s:
+            with self.lock:
+                self._fused_gaps.append(new.t_s - st.t_s)
+                self._gaps_seen += 1
         self.state = new
         if info.fused:
             with self.lock:
@@ -487,12 +651,15 @@ class TrackingSession:
             self.n_rejected += 1
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.last_reject = f"{reason}: {why}"
-        self.log.warning(f"observation rejected ({reason}): {why}")
+        log_it, quiet = self._warn_limit.allow(reason)  # a few lines per reason and 10 s (issue 15, item 4)
+        if log_it:
+            self.log.warning(f"observation rejected ({reason}): {why}" + (f" ({quiet} more not logged)" if quiet else ""))
 
     def _duplicate(self, why: str) -> Receipt:
         with self.lock:
             self.n_duplicates += 1
-        self.log.warning(f"observation ignored: duplicate of one {why}")
+        if self._warn_limit.allow("duplicate")[0]:
+            self.log.warning(f"observation ignored: duplicate of one {why}")
         return Receipt("duplicate", "", why)
 
     def _is_duplicate(self, t_s: float, meas: AnglesMeasurement) -> Receipt | None:
@@ -508,29 +675,16 @@ class TrackingSession:
             return self._duplicate(f"refused with the same epoch and angles (t = {last[0]:.6f} s)")
         return None
 
-    def _old_streak_lost(self, st: FilterState, t_s: float) -> bool:
-        """:func:`old_observation` applied; True when custody is lost (restart from the prior)."""
-        with self.lock:
-            got = old_observation(self.custody, self.config.custody, st.t_s, t_s)
-            if got is None:
-                return False
-            self.custody, msg = got
-            if msg:
-                self.fused_at = None
-                self.reacquiring = True
-                self.last_custody_loss = msg
-                self._last_refused = None
-        if msg:
-            self.log.error(msg)
-        return bool(msg)
-
     def _guarded(self, st: FilterState, meas: AnglesMeasurement, bounds) -> GuardedStep:
         """Filter.update under the gate and custody policy, with the session's bookkeeping."""
         with self.lock:
             reinit_bounds = self.bounds if self.fuse else None
             custody = self.custody
+        drawn_from = self.rng.bit_generator.state
         step = guarded_update(self.filter, st, meas, self.rng, custody, self.config.custody,
                               bounds=bounds, reinit_bounds=reinit_bounds)
+        if not step.committed:  # a refusal never consumes the filter's stream (issue 15, item 8): replay
+            self.rng.bit_generator.state = drawn_from  # with junk added stays bit-identical to replay without
         with self.lock:
             self.custody = step.custody
             if not step.committed:
@@ -572,7 +726,7 @@ class TrackingSession:
                 last_update_monotonic=self.last_update_monotonic, state_file=self.state_file,
                 resumed_from=self.resumed_from, last_save=self.last_save, n_save_failed=self.n_save_failed,
                 n_journal_failed=self.n_journal_failed, persist_error=self.persist_error,
-                journal_pending=len(self.journal))
+                journal_pending=len(self.journal), jump_pending=self.jump_pending)
 
     # ------------------------------------------------------------------ persistence
     def _remember(self, obs_id: str) -> None:
@@ -580,7 +734,8 @@ class TrackingSession:
             if obs_id in self._recent_ids:
                 return
             self._recent_ids[obs_id] = None
-            self._done_now.append(obs_id)
+            if self.state_file is not None:  # in memory the entry leaves the journal at once
+                self._done_now.append(obs_id)
             while len(self._recent_ids) > RECENT_IDS:
                 del self._recent_ids[next(iter(self._recent_ids))]
 
@@ -590,6 +745,9 @@ class TrackingSession:
         obs_id = observation_id(stamp, meas.z, meas.sigma_rad)
         if self._alive() or obs_id in self._recent_ids:
             self._remember(obs_id)
+            if self.state_file is None:  # no snapshot needs it: the in-memory journal keeps only queued ones
+                with self._accept_lock:
+                    self.journal.remove([obs_id])
 
     def _validation_extra(self) -> dict:
         """Counters and custody bookkeeping for the snapshot (called under the lock)."""
@@ -597,6 +755,7 @@ class TrackingSession:
         return {"rejected": dict(self.rejected), "bounds_rejected": dict(self.bounds_rejected),
                 "custody": {"streak": c.streak, "resets": c.resets, "last_loss": c.last_loss},
                 "reacquiring": self.reacquiring, "last_custody_loss": self.last_custody_loss,
+                "fused_gaps": list(self._fused_gaps),
                 "last_refused": None if self._last_refused is None else
                 [self._last_refused[0], [float(v) for v in self._last_refused[1]]]}
 
@@ -610,6 +769,8 @@ class TrackingSession:
         self.custody = CustodyState(int(c.get("streak", 0)), int(c.get("resets", 0)), str(c.get("last_loss", "")))
         self.reacquiring = bool(extra.get("reacquiring", False))
         self.last_custody_loss = str(extra.get("last_custody_loss", ""))
+        self._fused_gaps.extend(float(g) for g in extra.get("fused_gaps", []))
+        self._gaps_seen += len(self._fused_gaps)
         last = extra.get("last_refused")
         self._last_refused = None if not last else (float(last[0]), np.array(last[1], dtype=float))
 
@@ -642,6 +803,7 @@ class TrackingSession:
             with self._accept_lock:
                 self.journal.remove(done)
         except OSError as exc:
+            self.n_journal_failed += 1
             self.persist_error = f"journal rewrite failed: {exc}"
             self.log.error(f"rewriting {self.journal.path} failed ({exc}); entries kept")
             with self.lock:
