@@ -47,7 +47,7 @@ from hpgm_ros.msg import (
     encode_posterior_summary,
 )
 from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
-from hpgm_ros.nodes import tracker_diagnostics as diag
+from hpgm_ros.nodes import tracker_diagnostics as diag, tracker_products as products
 from hpgm_ros.msg.convert import bounds_from_message
 from hpgm_ros.msg.errors import clip
 from hpgm_ros.nodes.markers import ellipsoid_markers
@@ -126,6 +126,7 @@ class TrackerNode(Node):
             store=store, log=self.get_logger(), is_alive=lambda: not self._stop and self.context.ok(),
             epoch_unix_s=self._epoch_unix)
         self.custody_config = self.session.config.custody
+        self.products = products.OemProducts(p, self.model, self.get_logger())  # oem_file (tracker_products)
         self._lock = self.session.lock  # one lock: the session's state, the truth table, the worker's wait
         self._truth: dict[int, np.ndarray] = {}
         self._warn_limit = WarningLimiter()  # truth warnings (the session limits its own)
@@ -331,6 +332,7 @@ class TrackerNode(Node):
     def _publish(self, r: StepResult) -> None:
         if r.record is None:
             return
+        self.products.write(r)
         st, info, rec = r.state, r.info, r.record
         mix = st.mixture
         finfo = filter_info_of(info, mix.n_components, rec.entropy, rec.nees, rec.truth_hpd, r.stamp_unix_s,

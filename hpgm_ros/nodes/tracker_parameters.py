@@ -17,6 +17,7 @@ from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig
 from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, frame_params, site_params
+from hpgm_ros.nodes.tracker_products import OEM_PARAMETERS
 
 __all__ = ["PARAMETERS", "PERSISTENCE_PARAMETERS", "filter_config_from", "session_config_from"]
 
@@ -118,6 +119,7 @@ PERSISTENCE_PARAMETERS = [
               "aside as <name>.foreign-<time> and start fresh.", read_only=True),
 ]
 PARAMETERS.extend(PERSISTENCE_PARAMETERS)
+PARAMETERS.extend(OEM_PARAMETERS)  # orbit products (nodes/tracker_products.py, docs/NODES.md "Orbit products")
 
 
 def session_config_from(p: dict) -> SessionConfig:
