@@ -666,7 +666,7 @@ def _start_chunk(arr, c0, bufs, ctx):
     Returns ``(_Active or None, particle-RHS evaluations)``.
     """
     rhs, rtol, atol, stm = ctx["rhs"], ctx["rtol"], ctx["atol"], ctx["stm"]
-    re2, rm2, max_steps = ctx["re2"], ctx["rm2"], ctx["max_steps"]
+    re2, rm2 = ctx["re2"], ctx["rm2"]
     t0, targets, direction = ctx["t0"], ctx["targets"], ctx["direction"]
     out_states, out_stm, status = ctx["out_states"], ctx["out_stm"], ctx["status"]
     D = bufs.D

@@ -162,7 +162,8 @@ class TrackerNode(Node):
         self._worker.start()
         self.get_logger().info(
             f"{p['method']} with {p['particles']} particles, n_pgm2 = {p['n_pgm2']}, fuse = {list(p['fuse']) or 'none'}; "
-            f"site ({self.site.lat_deg:.6f}, {self.site.lon_deg:.6f}, {self.site.h_m:.1f} m), epoch {self.model.epoch_utc.isoformat()}")
+            f"site ({self.site.lat_deg:.6f}, {self.site.lon_deg:.6f}, {self.site.h_m:.1f} m), "
+            f"epoch {self.model.epoch_utc.isoformat()}")
 
     @property
     def _queue(self) -> list:

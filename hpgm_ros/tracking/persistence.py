@@ -57,7 +57,8 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = [
     "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError", "JournalWriteError",
-    "ForeignFileError", "Snapshot", "JournalEntry", "check_state_paths", "open_regular", "ObservationJournal", "config_fingerprint", "observation_id",
+    "ForeignFileError", "Snapshot", "JournalEntry", "check_state_paths", "open_regular", "ObservationJournal",
+    "config_fingerprint", "observation_id",
     "encode_snapshot", "decode_snapshot", "save_snapshot", "load_snapshot", "load_latest",
     "rng_from_state", "atomic_write", "quarantine", "remove_stale_temporaries", "describe_epoch", "acquire_lock", "TMP_MARK",
 ]

@@ -586,8 +586,8 @@ class TrackingSession:
             self._reject(why, "old")
             return [StepResult("old", t_s, stamp, st, reason="old", message=why)]
         msg = (f"custody lost ({streak} consecutive unusable observations, the last {len(run)} of them "
-               f"{min(st.t_s - e[0] for e in run):.4g} s or more before the estimate with consistent epochs): re-initialising from the "
-               "uniform prior at their epochs")
+               f"{min(st.t_s - e[0] for e in run):.4g} s or more before the estimate with consistent epochs): "
+               "re-initialising from the uniform prior at their epochs")
         self.log.error(msg)
         self._drop_pending("custody was lost")
         with self.lock:
