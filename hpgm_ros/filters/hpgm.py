@@ -11,7 +11,11 @@ A filter is a frozen :class:`FilterConfig` plus a measurement model; its estimat
 Methods (``FilterConfig.method``):
 
 ``hpgm``      extended PGM-II for the first ``n_pgm2`` updates (from the uniform prior box),
-              PGM-I after (Algorithm 3; default n_pgm2 = 2).
+              then PGM-I, each PGM-I posterior refined over the whole observation history
+              (:class:`~hpgm_ros.filters.stages.RefineStage`; the default: at the Cramer-Rao
+              bound, docs/RESULTS.md "Where the information goes").
+``hpgm-paper`` the paper's H-PGM (Algorithm 3): PGM-II for ``n_pgm2`` updates, PGM-I after,
+              no refinement (section 5 reproduces with it).
 ``pgm2``      extended PGM-II at every update.
 ``pgm1``      PGM-I at every update, starting from the uniform prior box clustered into a mixture
               (the paper's "purely recursive PGM-I", section 5, Fig. 12).
@@ -41,6 +45,7 @@ from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1Config, kalman_variant, transform_particles
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
+from hpgm_ros.filters.refine import RefineConfig
 from hpgm_ros.filters.sigma_points import UnscentedParams
 from hpgm_ros.filters.stages import (
     EnsembleSettings,
@@ -49,6 +54,7 @@ from hpgm_ros.filters.stages import (
     KFIODStage,
     PGM1Stage,
     PGM2Stage,
+    RefineStage,
     Schedule,
     StepContext,
     StepInfo,
@@ -62,7 +68,7 @@ from hpgm_ros.sensors.measurements import AzElModel
 __all__ = ["METHODS", "PGM1_POSTERIORS", "FilterConfig", "FilterState", "StepInfo", "Filter", "schedule_for",
            "kinematic_fit_iod", "transform_particles"]
 
-METHODS = ("hpgm", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpgm")
+METHODS = ("hpgm", "hpgm-paper", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpgm")
 
 #: the flat keyword names of the nested settings (accepted by :class:`FilterConfig` and readable
 #: as attributes, as before the settings were nested): name -> (nested field, its attribute)
@@ -76,7 +82,8 @@ FLAT_ALIASES: dict[str, tuple[str, str]] = {
     "ukf_beta": ("ukf", "beta"),
     "ukf_kappa": ("ukf", "kappa"),
 }
-_NESTED = {"pgm1": PGM1Config, "pgm2": PGM2Config, "kf": KFPGMConfig, "ukf": UnscentedParams}
+_NESTED = {"pgm1": PGM1Config, "pgm2": PGM2Config, "kf": KFPGMConfig, "ukf": UnscentedParams,
+           "refine": RefineConfig}
 #: the field order of the flat configuration before nesting (the persistence fingerprint's layout)
 _FLAT_ORDER = ("method", "n_particles", "n_pgm2", "n_components", "min_points", "pgm1_variant", "pgm2",
                "prior_position_km", "prior_velocity_km_s", "fuse", "fuse_order", "rtol", "atol",
@@ -107,6 +114,8 @@ class FilterConfig:
     pgm2 : PGM-II settings (chains, burn-in, thinning, evidence estimator, ...).
     kf : KF-PGM IOD settings (:class:`~hpgm_ros.filters.kfpgm.KFPGMConfig`); flat keywords
         ``kf_fit_observations``, ``kf_poly_degree``, ``kf_range_km``.
+    refine : the full-history refinement of ``hpgm``'s PGM-I updates
+        (:class:`~hpgm_ros.filters.refine.RefineConfig`; ``hpgm-paper`` has none).
     ukf : sigma-point parameters of the pgm2-ukf baseline
         (:class:`~hpgm_ros.filters.sigma_points.UnscentedParams`); flat ``ukf_alpha``,
         ``ukf_beta``, ``ukf_kappa``.
@@ -139,6 +148,7 @@ class FilterConfig:
     pgm2: PGM2Config = field(default_factory=PGM2Config)
     kf: KFPGMConfig = field(default_factory=KFPGMConfig)
     ukf: UnscentedParams = field(default_factory=UnscentedParams)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     prior_position_km: float = 550000.0
     prior_velocity_km_s: float = 100.0
     fuse: tuple[str, ...] = ()
@@ -207,12 +217,16 @@ class FilterConfig:
         return tuple(f.name for f in fields(cls)) + tuple(FLAT_ALIASES)
 
     def as_flat_dict(self) -> dict:
-        """The configuration in the flat layout of before the nesting (21 keys, ``pgm2`` nested).
+        """The configuration in the flat layout of before the nesting (21 keys, ``pgm2`` nested;
+        plus ``refine`` for the ``hpgm`` method).
 
         :func:`hpgm_ros.tracking.persistence.config_fingerprint` hashes this, so a saved state's
         fingerprint does not change with the nesting.
         """
-        return {name: asdict(self.pgm2) if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
+        flat = {name: asdict(self.pgm2) if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
+        if self.method == "hpgm":  # the only method that uses it (older fingerprints unchanged otherwise)
+            flat["refine"] = asdict(self.refine)
+        return flat
 
     @property
     def prior_box(self) -> UniformBox:
@@ -241,7 +255,8 @@ def schedule_for(config: FilterConfig) -> Schedule:
         n = config.kf.fit_observations
         return Schedule(((n - 1, KFBufferStage(config.kf)), (1, KFIODStage(config.kf)),
                          (None, PGM1Stage(variant, "resample"))))
-    after = {"hpgm": PGM1Stage(variant, config.pgm1.posterior),
+    after = {"hpgm": RefineStage(PGM1Stage(variant, config.pgm1.posterior), config.refine),
+             "hpgm-paper": PGM1Stage(variant, config.pgm1.posterior),
              "pgm2-ukf": UKFStage(config.ukf),
              "pgm2-enkf": PGM1Stage("enkf", "resample", n_components=1, name="enkf")}[m]
     return Schedule(((config.n_pgm2, pgm2), (None, after)))
@@ -305,6 +320,8 @@ class Filter:
         fuse_now = use_bounds and bool(cfg.fuse) and bounds is not None and not state.characteristics_fused
         ctx = StepContext(k, self.sensor, self._ensemble, bounds.subset(cfg.fuse) if fuse_now else None)
         new, info = self.schedule.stage(k).update(state, meas, rng, ctx)
+        if self.schedule.keeps_history and not info.gated:
+            new = replace(new, history=(state.history + (meas,))[-cfg.refine.max_history:])
         return new, replace(info, runtime_s=time.perf_counter() - t_start)
 
     # ------------------------------------------------------------------------------------

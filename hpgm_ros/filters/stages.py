@@ -17,6 +17,9 @@ class                  ``name``   what it does
                                   PGM-II + UKF baseline)
 :class:`KFBufferStage` kf-buffer  KF-PGM: holds an observation until the IOD has enough of them
 :class:`KFIODStage`    kf-iod     KF-PGM's kinematic-fit IOD (:mod:`hpgm_ros.filters.kfpgm`)
+:class:`RefineStage`   (inner's)  another stage, then a multi-start Levenberg-Marquardt fit of its
+                                  posterior over the whole observation history
+                                  (:mod:`hpgm_ros.filters.refine`)
 =====================  =========  ==============================================================
 
 What every stage shares (particle count, clustering, the prior box, propagator tolerances, the
@@ -56,13 +59,14 @@ from hpgm_ros.filters.pgm1 import (
 )
 from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
+from hpgm_ros.filters.refine import RefineConfig, refine_mixture
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
 
 __all__ = [
     "FilterState", "StepInfo", "EnsembleSettings", "StepContext", "Stage", "Schedule",
-    "PGM2Stage", "PGM1Stage", "UKFStage", "KFBufferStage", "KFIODStage",
+    "PGM2Stage", "PGM1Stage", "UKFStage", "KFBufferStage", "KFIODStage", "RefineStage",
     "propagate_particles", "gate_refusal", "fuse_characteristics",
 ]
 
@@ -83,6 +87,9 @@ class FilterState:
     mixture: GaussianMixture | None = None
     characteristics_fused: bool = False
     pending: tuple = ()
+    #: the observations fused so far (most recent last), kept only when the schedule has a
+    #: :class:`RefineStage` (``Filter.update`` appends them)
+    history: tuple = ()
 
     @property
     def has_estimate(self) -> bool:
@@ -110,6 +117,11 @@ class StepInfo:
     gate_d2: float | None = None
     #: True when the gate refused the observation: the returned state is the input state
     gated: bool = False
+    #: :class:`RefineStage`: True when the full-history fit replaced the posterior, False when it
+    #: was refused (``refine_reason`` says why), None for the other stages
+    refined: bool | None = None
+    refine_reason: str = ""
+    refine_chi2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -397,6 +409,44 @@ class KFIODStage:
 
 
 @dataclass(frozen=True)
+class RefineStage:
+    """Another stage's update, then a refinement of its posterior over the whole observation
+    history (:mod:`hpgm_ros.filters.refine`: multi-start Levenberg-Marquardt from every posterior
+    component mean, through the filter's own propagator and its STM).
+
+    When the fit is accepted (chi-square test of the residuals, quadratic chi2 at the sigma
+    points, the accepted starts carrying ``config.min_coverage`` of the weight) the posterior
+    becomes the refined Gaussian(s) and the particles are drawn from it; otherwise the inner
+    stage's posterior stands.  Reports the inner stage's ``name`` (``StepInfo.refined`` says
+    whether the fit replaced it).  Needs ``state.history`` (kept by ``Filter.update``).
+    """
+
+    inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
+    config: RefineConfig = field(default_factory=RefineConfig)
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    def update(self, state, measurement, rng, ctx):
+        new, info = self.inner.update(state, measurement, rng, ctx)
+        if info.gated or new.mixture is None:
+            return new, info
+        history = (state.history + (measurement,))[-self.config.max_history:]
+        ens, mix = ctx.ensemble, new.mixture
+        res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
+                             rtol=ens.rtol, atol=ens.atol)
+        chi2 = res.chi2 if math.isfinite(res.chi2) else None
+        if res.weights is None:
+            return new, replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
+        post = GaussianMixture.from_components(res.weights, res.means, res.covs, regularize=True)
+        particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
+        new = replace(new, particles=particles, labels=labels, mixture=post)
+        return new, replace(info, n_components=post.n_components, n_particles=int(particles.shape[0]),
+                            refined=True, refine_chi2=chi2)
+
+
+@dataclass(frozen=True)
 class Schedule:
     """A method as a sequence of stages: ``phases`` = ((count, stage), ...), ``count`` updates of
     each in turn; the last phase's count is None (it runs for ever)."""
@@ -408,6 +458,11 @@ class Schedule:
             raise ValueError("a schedule needs phases and its last phase must be open-ended (count None)")
         if any(c is None or c < 1 for c, _ in self.phases[:-1]):
             raise ValueError("every phase but the last needs a count >= 1")
+
+    @property
+    def keeps_history(self) -> bool:
+        """True when a stage refines over the observation history (``FilterState.history``)."""
+        return any(isinstance(st, RefineStage) for _, st in self.phases)
 
     def stage(self, k: int) -> Stage:
         """The stage of the k-th update (1-based)."""

@@ -272,7 +272,8 @@ def encode_snapshot(snap: Snapshot) -> bytes:
         "rng": _canonical(snap.rng_state),
         "state": {"t_s": None if st.t_s is None else float(st.t_s), "n_updates": int(st.n_updates),
                   "characteristics_fused": bool(st.characteristics_fused),
-                  "pending": [_meas_to_json(m) for m in st.pending]},
+                  "pending": [_meas_to_json(m) for m in st.pending],
+                  "history": [_meas_to_json(m) for m in st.history]},
         "extra": _canonical(snap.extra), "arrays": table,
     }
     hbytes = json.dumps(header, sort_keys=True).encode()
@@ -309,9 +310,12 @@ def decode_snapshot(data: bytes, source: str = "snapshot") -> Snapshot:
         if "mixture.weights" in arrays:
             mixture = _restore_mixture(arrays)
         pending = tuple(AnglesMeasurement(p["t_s"], np.array(p["z"]), np.array(p["sigma"])) for p in s["pending"])
+        history = tuple(AnglesMeasurement(p["t_s"], np.array(p["z"]), np.array(p["sigma"]))
+                        for p in s.get("history", ()))
         state = FilterState(t_s=s["t_s"], n_updates=int(s["n_updates"]), particles=arrays.get("particles"),
                             labels=arrays.get("labels"), mixture=mixture,
-                            characteristics_fused=bool(s["characteristics_fused"]), pending=pending)
+                            characteristics_fused=bool(s["characteristics_fused"]), pending=pending,
+                            history=history)
         ids = tuple(f"{int(v):016x}" for v in arrays.get("processed_ids", ()))
         return Snapshot(state=state, rng_state=header["rng"], fingerprint=str(header["fingerprint"]),
                         extra=dict(header.get("extra", {})), saved_unix_s=float(header["saved_unix_s"]),

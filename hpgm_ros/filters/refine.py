@@ -1,0 +1,251 @@
+"""Batch refinement over the whole observation history (multi-start Levenberg-Marquardt).
+
+A recursive mixture filter forgets: every update replaces the observations so far by a handful
+of Gaussian components fitted to particles, and where the measurement is nonlinear across a
+component (long arcs, the 4.9-day gap of the L2 scenario) the mixture ends far wider than the
+information the observations hold (docs/RESULTS.md, "Where the information goes").  This module
+recovers it: the state at the current epoch ``t_k`` is fitted to *all* observations so far,
+
+    chi2(x_k) = sum_j | (z_j - h_j(f(x_k; t_j, t_k))) / sigma_j |^2,
+
+by Levenberg-Marquardt (Marquardt's diagonal scaling), the Jacobian of each residual being
+``H_j Phi(t_j, t_k)`` with ``Phi`` the ECI state-transition matrix of the filter's own
+propagator (:func:`hpgm_ros.astro.propagation.propagate_eci`, ``stm=True``), so the fit uses the
+same dynamics and tolerances as the particles.  It starts from every component mean at once
+(one vectorised propagation per observation interval for all starts).  The fitted Gaussian of
+a start is ``N(x*, A^-1)`` with ``A = J^T J`` at ``x*`` (the Laplace approximation of the
+likelihood; the uniform prior box is flat), and it is *accepted* only if
+
+1. the fit converged and lowered chi2 below that of its start;
+2. ``chi2(x*)`` passes the chi-square test of the residuals, ``chi2 <= Q(accept_probability,
+   2M - 6)`` for M two-angle observations (a consistency check of the fit itself);
+3. the Gaussian is adequate, checked at its own sigma points: at ``x* +- c L e_i``
+   (``A^-1 = L L^T``) the *exact* chi2 must rise by ``c^2`` within ``linearity_tol`` relative
+   (a quadratic chi2 surface there means a Gaussian posterior; early in a pass, when the range
+   along the line of sight is still nonlinear, the check fails and the filter's particle
+   posterior is kept).
+
+Accepted solutions that coincide (Mahalanobis d2 below ``merge_d2``) are merged, and the rest
+weighted by their Laplace evidence ``exp(-chi2 / 2) sqrt(det A^-1)``.  Pure numpy/scipy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import chi2 as chi2_dist
+
+from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
+
+__all__ = ["RefineConfig", "HistoryFit", "history_residuals", "fit_history", "RefinedMixture", "refine_mixture"]
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Settings of the full-history refinement (module docstring).
+
+    Attributes
+    ----------
+    min_observations : refine only with at least this many observations in the history (>= 4:
+        the chi-square test needs 2M - 6 > 0 degrees of freedom).
+    max_iterations : Levenberg-Marquardt iterations per update.
+    accept_probability : chi-square quantile of the residual test (dof 2M - 6).
+    linearity_tol : largest relative error of the quadratic chi2 prediction at the sigma points.
+    sigma_scale : c, the sigma points' distance in standard deviations (predicted rise c^2).
+    min_coverage : the accepted starts must carry at least this share of the filter's posterior
+        weight, else the particle posterior is kept (a component that cannot be fitted may be
+        the one that holds the truth).
+    merge_d2 : solutions closer than this Mahalanobis d2 are one.
+    lambda0 : initial Levenberg-Marquardt damping.
+    max_history : observations kept (the most recent ones) in the filter state.
+    """
+
+    min_observations: int = 4
+    max_iterations: int = 20
+    accept_probability: float = 0.9999
+    linearity_tol: float = 0.3
+    sigma_scale: float = 3.0
+    min_coverage: float = 0.99
+    merge_d2: float = 1.0
+    lambda0: float = 1e-3
+    max_history: int = 256
+
+    def __post_init__(self) -> None:
+        if self.min_observations < 4:
+            raise ValueError(f"refine min_observations must be >= 4, got {self.min_observations}")
+        if self.max_iterations < 1 or self.max_history < self.min_observations:
+            raise ValueError("refine max_iterations must be >= 1 and max_history >= min_observations")
+        if not 0.0 < self.accept_probability < 1.0 or not 0.0 < self.min_coverage <= 1.0:
+            raise ValueError("refine accept_probability must lie in (0, 1) and min_coverage in (0, 1]")
+        if not (self.linearity_tol > 0.0 and self.sigma_scale > 0.0 and self.merge_d2 >= 0.0 and self.lambda0 > 0.0):
+            raise ValueError("refine linearity_tol, sigma_scale, lambda0 must be positive, merge_d2 >= 0")
+
+
+def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElModel, *, rtol: float,
+                      atol: float, jacobian: bool = True):
+    """Whitened residuals of every observation in ``history`` for ECI states (S, 6) at ``t_s``.
+
+    Returns ``(r, J, ok)``: ``r`` (S, 2M) = (z_j - h_j(x_j)) / sigma_j, ``J`` (S, 2M, 6) =
+    d h_j / d x(t_s) / sigma_j (None unless ``jacobian``), ``ok`` (S,) False where a propagation
+    hit a body.  One propagation call per observation interval for all S states, backwards from
+    ``t_s`` through the history (ascending epochs, the last <= ``t_s``).
+    """
+    x = np.atleast_2d(np.asarray(states_eci, dtype=float)).copy()
+    S, M = x.shape[0], len(history)
+    r = np.empty((S, M, 2))
+    J = np.empty((S, M, 2, 6)) if jacobian else None
+    phi = np.broadcast_to(np.eye(6), (S, 6, 6)).copy() if jacobian else None
+    ok = np.ones(S, bool)
+    t = float(t_s)
+    for j in range(M - 1, -1, -1):   # loop over observation epochs (tens), vectorised over starts
+        obs: AnglesMeasurement = history[j]
+        if obs.t_s != t:
+            p = propagate_eci(x, t, obs.t_s, sensor.model, rtol=rtol, atol=atol, stm=jacobian)
+            ok &= p.ok
+            x = p.states_eci
+            if jacobian:
+                phi = p.stm_eci @ phi
+            t = obs.t_s
+        m = sensor.for_measurement(obs)
+        r[:, j] = m.residual(obs.z, m.predict(x, t)) / obs.sigma_rad
+        if jacobian:
+            J[:, j] = (m.jacobian(x, t) @ phi) / obs.sigma_rad[:, None]
+    ok &= np.all(np.isfinite(r.reshape(S, -1)), axis=1)
+    return r.reshape(S, 2 * M), (J.reshape(S, 2 * M, 6) if jacobian else None), ok
+
+
+def _scaled_solve(A: np.ndarray, b: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """Solve (A + lam diag(A)) x = b per start, through the correlation scaling of A."""
+    d = np.sqrt(np.clip(np.diagonal(A, axis1=1, axis2=2), 1e-300, None))
+    As = A / (d[:, :, None] * d[:, None, :]) + lam[:, None, None] * np.eye(6)
+    return np.linalg.solve(As, (b / d)[..., None])[..., 0] / d
+
+
+def _scaled_inv(A: np.ndarray) -> np.ndarray:
+    d = np.sqrt(np.clip(np.diagonal(A, axis1=1, axis2=2), 1e-300, None))
+    inv = np.linalg.inv(A / (d[:, :, None] * d[:, None, :])) / (d[:, :, None] * d[:, None, :])
+    return 0.5 * (inv + np.swapaxes(inv, 1, 2))
+
+
+@dataclass(frozen=True)
+class HistoryFit:
+    """Per start: ``means`` (S, 6), ``covs`` (S, 6, 6) = A^-1, ``chi2`` (S,), ``chi2_start`` (S,),
+    ``converged`` / ``accepted`` (S,) and the chi-square ``threshold`` of the residual test."""
+
+    means: np.ndarray
+    covs: np.ndarray
+    chi2: np.ndarray
+    chi2_start: np.ndarray
+    converged: np.ndarray
+    accepted: np.ndarray
+    threshold: float
+    iterations: int
+
+
+def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, config: RefineConfig, *,
+                rtol: float, atol: float) -> HistoryFit:
+    """Levenberg-Marquardt from every start (S, 6) (ECI km, km/s at ``t_s``); module docstring."""
+    x = np.array(starts, dtype=float, ndmin=2)
+    S, M = x.shape[0], len(history)
+    dof = 2 * M - 6
+    threshold = float(chi2_dist.ppf(config.accept_probability, dof)) if dof > 0 else -np.inf
+    r, J, ok = history_residuals(x, t_s, history, sensor, rtol=rtol, atol=atol)
+    chi2 = np.where(ok, np.einsum("si,si->s", r, r), np.inf)
+    chi2_start = chi2.copy()
+    lam = np.full(S, config.lambda0)
+    converged = np.zeros(S, bool)
+    active = ok.copy()
+    it = 0
+    for it in range(1, config.max_iterations + 1):   # LM iterations, vectorised over the starts
+        if not active.any():
+            break
+        idx = np.flatnonzero(active)
+        A = np.einsum("sia,sib->sab", J[idx], J[idx])
+        g = np.einsum("sia,si->sa", J[idx], r[idx])
+        step = _scaled_solve(A, g, lam[idx])
+        r_n, J_n, ok_n = history_residuals(x[idx] + step, t_s, history, sensor, rtol=rtol, atol=atol)
+        chi2_n = np.where(ok_n, np.einsum("si,si->s", r_n, r_n), np.inf)
+        better = chi2_n < chi2[idx]
+        gain = np.einsum("sa,sa->s", g, step)          # predicted chi2 decrease / 2 (GN)
+        b = idx[better]
+        x[b] += step[better]
+        r[b], J[b], chi2_old = r_n[better], J_n[better], chi2[b].copy()
+        chi2[b] = chi2_n[better]
+        lam[b] = np.maximum(lam[b] / 10.0, 1e-12)
+        lam[idx[~better]] *= 10.0
+        done = np.zeros(S, bool)
+        done[b] = (chi2_old - chi2[b] < 1e-3) | (np.abs(gain[better]) < 1e-4)
+        done[idx[~better]] = lam[idx[~better]] > 1e8       # no descent left: stuck at a minimum
+        converged |= done & (chi2 < np.inf)
+        active &= ~done
+    A = np.einsum("sia,sib->sab", J, J)
+    covs = _scaled_inv(A)
+    accepted = converged & (chi2 <= threshold) & (chi2 <= chi2_start) & np.isfinite(chi2)
+    return HistoryFit(x, covs, chi2, chi2_start, converged, accepted, threshold, it)
+
+
+def _linear_enough(fit: HistoryFit, sel: np.ndarray, t_s: float, history, sensor: AzElModel,
+                   config: RefineConfig, rtol: float, atol: float) -> np.ndarray:
+    """Sigma-point check of the quadratic chi2 surface for the selected fits (bool per selected)."""
+    c = config.sigma_scale
+    L = np.linalg.cholesky(fit.covs[sel])                              # (K, 6, 6)
+    offsets = c * np.concatenate([np.swapaxes(L, 1, 2), -np.swapaxes(L, 1, 2)], axis=1)   # (K, 12, 6)
+    pts = (fit.means[sel][:, None, :] + offsets).reshape(-1, 6)
+    r, _, ok = history_residuals(pts, t_s, history, sensor, rtol=rtol, atol=atol, jacobian=False)
+    rise = (np.einsum("si,si->s", r, r) - np.repeat(fit.chi2[sel], 12)).reshape(-1, 12)
+    err = np.abs(rise - c * c) / (c * c)
+    return np.all(ok.reshape(-1, 12), axis=1) & np.all(err <= config.linearity_tol, axis=1)
+
+
+@dataclass(frozen=True)
+class RefinedMixture:
+    """Outcome of :func:`refine_mixture`: ``weights`` / ``means`` / ``covs`` of the refined
+    components (None when refused), ``reason`` (why refused, "" when accepted), the share of the
+    filter's weight whose starts were accepted, the best chi2 and its threshold."""
+
+    weights: np.ndarray | None
+    means: np.ndarray | None
+    covs: np.ndarray | None
+    reason: str
+    coverage: float
+    chi2: float
+    threshold: float
+    iterations: int
+
+
+def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AzElModel,
+                   config: RefineConfig, *, rtol: float, atol: float) -> RefinedMixture:
+    """Refine a mixture (weights (K,), means (K, 6), ECI at ``t_s``) over ``history``."""
+    if len(history) < config.min_observations:
+        return RefinedMixture(None, None, None, "too few observations", 0.0, np.nan, np.nan, 0)
+    w = np.asarray(weights, dtype=float)
+    w = w / w.sum()
+    fit = fit_history(means, t_s, history, sensor, config, rtol=rtol, atol=atol)
+    best = float(np.min(fit.chi2))
+    acc = fit.accepted.copy()
+    if acc.any():
+        acc[acc] = _linear_enough(fit, acc, t_s, history, sensor, config, rtol, atol)
+    coverage = float(w[acc].sum())
+    if not acc.any():
+        reason = "no start passed the chi-square test" if not fit.accepted.any() else "chi2 not quadratic (nonlinear)"
+        return RefinedMixture(None, None, None, reason, coverage, best, fit.threshold, fit.iterations)
+    if coverage < config.min_coverage:
+        return RefinedMixture(None, None, None, f"accepted starts carry {coverage:.3f} of the weight", coverage,
+                              best, fit.threshold, fit.iterations)
+    order = np.flatnonzero(acc)[np.argsort(fit.chi2[acc])]
+    kept: list[int] = []
+    for i in order:   # merge coincident solutions (a handful of starts)
+        if all(_d2(fit.means[i] - fit.means[k], fit.covs[k]) > config.merge_d2 for k in kept):
+            kept.append(int(i))
+    k = np.array(kept)
+    logdet = np.linalg.slogdet(fit.covs[k])[1]
+    logw = -0.5 * fit.chi2[k] + 0.5 * logdet
+    wk = np.exp(logw - logw.max())
+    return RefinedMixture(wk / wk.sum(), fit.means[k], fit.covs[k], "", coverage, best, fit.threshold,
+                          fit.iterations)
+
+
+def _d2(e: np.ndarray, P: np.ndarray) -> float:
+    return float(e @ np.linalg.solve(P, e))
