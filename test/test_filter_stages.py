@@ -36,14 +36,14 @@ _FAST = dict(n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)))
 
 #: name -> (FilterConfig keywords, characteristics to bound or None)
 CASES = {
-    "hpgm": (dict(method="hpgm"), None),
-    "hpgm-ekf": (dict(method="hpgm", pgm1_variant="ekf"), None),
-    "hpgm-ukf": (dict(method="hpgm", pgm1_variant="ukf"), None),
-    "hpgm-resample": (dict(method="hpgm", pgm1_posterior="resample"), None),
-    "hpgm-fuse-after": (dict(method="hpgm", fuse=("range",)), ("range",)),
-    "hpgm-fuse-before": (dict(method="hpgm", fuse=("range", "rates"), fuse_order="before"), ("range", "rates")),
-    "hpgm-gate": (dict(method="hpgm", gate_probability=0.9999), None),
-    "hpgm-gate-refuses": (dict(method="hpgm", gate_probability=0.05), None),
+    "hpgm": (dict(method="hpgm-paper"), None),
+    "hpgm-ekf": (dict(method="hpgm-paper", pgm1_variant="ekf"), None),
+    "hpgm-ukf": (dict(method="hpgm-paper", pgm1_variant="ukf"), None),
+    "hpgm-resample": (dict(method="hpgm-paper", pgm1_posterior="resample"), None),
+    "hpgm-fuse-after": (dict(method="hpgm-paper", fuse=("range",)), ("range",)),
+    "hpgm-fuse-before": (dict(method="hpgm-paper", fuse=("range", "rates"), fuse_order="before"), ("range", "rates")),
+    "hpgm-gate": (dict(method="hpgm-paper", gate_probability=0.9999), None),
+    "hpgm-gate-refuses": (dict(method="hpgm-paper", gate_probability=0.05), None),
     "pgm1": (dict(method="pgm1"), None),
     "pgm1-ukf": (dict(method="pgm1", pgm1_variant="ukf", n_components=3), None),
     "pgm2": (dict(method="pgm2"), None),
@@ -120,7 +120,9 @@ def reference():
 def test_reference_covers_every_method(reference):
     from hpgm_ros.filters.hpgm import METHODS
     assert set(reference) == set(CASES)
-    assert {CASES[c][0]["method"] for c in CASES} == set(METHODS)
+    # the "hpgm" cases pin the paper's H-PGM (now ``hpgm-paper``); the refined default ``hpgm``
+    # (RefineStage after PGM-I) is checked against the CRLB in test_refine.py
+    assert {CASES[c][0]["method"] for c in CASES} == set(METHODS) - {"hpgm"}
 
 
 @pytest.mark.parametrize("name", list(CASES))

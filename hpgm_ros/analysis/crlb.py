@@ -27,7 +27,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
 from hpgm_ros.sensors.measurements import AzElModel
-from hpgm_ros.filters.metrics import enu_fixed_jacobian_6, enu_rotation_6, rotate_covariance
+from hpgm_ros.filters.metrics import enu_fixed_jacobian_6, enu_rotation_6, los_rotation_6, rotate_covariance
 from hpgm_ros.filters.priors import UniformBox
 from hpgm_ros.astro.propagation import propagate_eci
 
@@ -152,7 +152,8 @@ class CRLBResult(dict):
     """Per-epoch bound: ``t_s`` (M,), ``cov_inertial`` (M, 6, 6), ``std_inertial`` (M, 6),
     ``cov_enu`` (M, 6, 6), ``std_enu`` (M, 6) (site ENU axes, inertial velocity, as
     :func:`hpgm_ros.filters.metrics.std_enu`), ``cov_enu_fixed`` / ``std_enu_fixed`` (the same
-    axes, Earth-fixed velocity ``v - w_E x r``: the frame of the paper's Table 2).  A dict of arrays."""
+    axes, Earth-fixed velocity ``v - w_E x r``: the frame of the paper's Table 2), ``std_los`` (M, 6) (along /
+    across the line of sight to the truth, :func:`~hpgm_ros.filters.metrics.los_rotation_6`).  A dict of arrays."""
 
 
 def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
@@ -176,6 +177,8 @@ def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
     T = np.stack([enu_rotation_6(sensor.site, tk, sensor.model) for tk in t])
     P_enu = rotate_covariance(P, T)
     P_fix = rotate_covariance(P, np.stack([enu_fixed_jacobian_6(sensor.site, tk, sensor.model) for tk in t]))
+    P_los = rotate_covariance(P, np.stack([los_rotation_6(sensor.site, tk, sensor.model, xk) for tk, xk in zip(t, x)]))
     return CRLBResult(t_s=t, cov_inertial=P, std_inertial=np.sqrt(np.diagonal(P, axis1=1, axis2=2)),
+                      std_los=np.sqrt(np.diagonal(P_los, axis1=1, axis2=2)),
                       cov_enu=P_enu, std_enu=np.sqrt(np.diagonal(P_enu, axis1=1, axis2=2)),
                       cov_enu_fixed=P_fix, std_enu_fixed=np.sqrt(np.diagonal(P_fix, axis1=1, axis2=2)))

@@ -35,11 +35,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2
 
-from hpgm_ros.astro.frames import FrameModel, Site, eci_to_enu_matrix
+from hpgm_ros.astro.frames import FrameModel, Site, eci_to_enu_matrix, site_state_eci
 from hpgm_ros.filters.mixture import GaussianMixture, cholesky_correlation, gaussian_entropy
 
 __all__ = [
     "NEES_999_6DOF",
+    "los_rotation_6",
     "entropy",
     "moment_matched",
     "std_inertial",
@@ -132,6 +133,25 @@ def enu_rotation_6(site: Site, t_s: float, model: FrameModel) -> np.ndarray:
     T = np.zeros((6, 6))
     T[:3, :3] = C
     T[3:, 3:] = C
+    return T
+
+
+def los_rotation_6(site: Site, t_s: float, model: FrameModel, position_eci: np.ndarray) -> np.ndarray:
+    """(6, 6) ``blockdiag(L, L)``: ECI -> line-of-sight axes of ``position_eci`` (km) seen from the site.
+
+    Rows of ``L``: along the line of sight (site -> object), across it horizontally
+    (``Up x u`` normalised: the azimuth direction) and across it in elevation (``u x e_az``).
+    Position and inertial velocity are rotated alike, as in :func:`enu_rotation_6`.
+    """
+    C = np.asarray(eci_to_enu_matrix(site, float(t_s), model), dtype=float).reshape(3, 3)
+    rel = C @ (np.asarray(position_eci, dtype=float)[:3] - site_state_eci(site, float(t_s), model)[:3])
+    u = rel / np.linalg.norm(rel)
+    e_az = np.array([-u[1], u[0], 0.0])
+    e_az /= np.linalg.norm(e_az)
+    L = np.stack([u, e_az, np.cross(u, e_az)]) @ C
+    T = np.zeros((6, 6))
+    T[:3, :3] = L
+    T[3:, 3:] = L
     return T
 
 
@@ -242,6 +262,8 @@ class StepMetrics:
         "monte-carlo" (paper Eq. 28).
     std_inertial, std_enu : (6,) standard deviations, ECI axes / site ENU axes (km, km/s).
     std_enu_fixed : (6,) the same in the Earth-fixed topocentric frame (velocity v - w x r, ENU axes).
+    std_los : (6,) along / across (azimuth, elevation) the line of sight to the mean
+        (:func:`los_rotation_6`), position then inertial velocity.
     nees, truth_hpd : of the truth (NaN without a truth, or not finite).
     error_inertial, error_enu : (6,) mean - truth, ECI / ENU (NaN without a truth).
     has_truth : a truth was given.
@@ -254,6 +276,7 @@ class StepMetrics:
     std_inertial: np.ndarray
     std_enu: np.ndarray
     std_enu_fixed: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
+    std_los: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
     nees: float = math.nan
     truth_hpd: float = math.nan
     error_inertial: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
@@ -271,7 +294,7 @@ class StepMetrics:
         """The JSON-ready dict of the ``experiment`` contract: floats and lists, None where undefined.
 
         Keys: ``n_components``, ``entropy``, ``entropy_method``, ``std_inertial`` (6), ``std_enu``
-        (6), ``std_enu_fixed`` (6), ``nees``, ``truth_hpd``, ``error_inertial`` (6), ``error_enu`` (6); the truth-based
+        (6), ``std_enu_fixed`` (6), ``std_los`` (6), ``nees``, ``truth_hpd``, ``error_inertial`` (6), ``error_enu`` (6); the truth-based
         ones are None without a truth (and ``entropy``/``nees``/``truth_hpd`` when not finite).
         """
         def num(v: float):
@@ -284,6 +307,7 @@ class StepMetrics:
             "std_inertial": [float(v) for v in self.std_inertial],
             "std_enu": [float(v) for v in self.std_enu],
             "std_enu_fixed": [float(v) for v in self.std_enu_fixed],
+            "std_los": [float(v) for v in self.std_los],
             "nees": num(self.nees) if self.has_truth else None,
             "truth_hpd": num(self.truth_hpd) if self.has_truth else None,
             "error_inertial": [float(v) for v in self.error_inertial] if self.has_truth else None,
@@ -313,7 +337,8 @@ def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: FrameM
                entropy_method="closed-form" if mixture.n_components == 1 else "monte-carlo",
                std_inertial=np.sqrt(np.diag(P)), std_enu=np.sqrt(np.diag(P_enu)),
                std_enu_fixed=np.sqrt(np.clip(np.diag(rotate_covariance(P, enu_fixed_jacobian_6(site, t_s, model))),
-                                             0.0, None)))
+                                             0.0, None)),
+               std_los=np.sqrt(np.clip(np.diag(rotate_covariance(P, los_rotation_6(site, t_s, model, m))), 0.0, None)))
     if truth_eci is not None:
         x = _state(truth_eci, mixture.dim, "truth_eci")
         e = m - x

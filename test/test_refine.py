@@ -1,0 +1,105 @@
+"""The full-history refinement (filters/refine.py) and the refined default H-PGM (RefineStage).
+
+Independent checks: the residual Jacobian against central finite differences of the residuals;
+the refined covariance against the CRLB of analysis/crlb.py (STMs along the *truth*, composed
+interval by interval; the fit's come from its own estimate, backwards from the last epoch).
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from hpgm_ros.analysis.crlb import crlb_along_truth
+from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.filters.refine import RefineConfig, fit_history, history_residuals, refine_mixture
+from hpgm_ros.filters.stages import RefineStage
+from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.tracking.persistence import Snapshot, decode_snapshot, encode_snapshot
+
+TOL = dict(rtol=1e-10, atol=1e-12)
+
+
+@functools.lru_cache(maxsize=1)
+def _nrho():
+    sc = build_scenario("nrho", seed=2)
+    obs = list(sc.observations)
+    t = np.array([o.t_s for o in obs])
+    return sc, obs, t, sc.truth_eci(t), AzElModel(sc.site, sc.model)
+
+
+def test_jacobian_matches_finite_differences():
+    sc, obs, t, truth, sensor = _nrho()
+    hist = obs[:6]
+    x = truth[5] + np.array([300.0, -200.0, 100.0, 1e-3, -2e-3, 1e-3])
+    r, J, ok = history_residuals(x[None], t[5], hist, sensor, **TOL)
+    assert ok.all() and r.shape == (1, 12) and J.shape == (1, 12, 6)
+    h = np.array([1.0, 1.0, 1.0, 1e-5, 1e-5, 1e-5])
+    pts = np.concatenate([x + np.diag(h), x - np.diag(h)])
+    rp, _, _ = history_residuals(pts, t[5], hist, sensor, jacobian=False, **TOL)
+    fd = -(rp[:6] - rp[6:]).T / (2.0 * h)          # r = (z - h(x)) / sigma, J = dh/dx / sigma
+    np.testing.assert_allclose(J[0], fd, rtol=2e-4, atol=1e-6 * np.abs(fd).max())
+
+
+def test_fit_reaches_the_crlb_of_the_whole_pass():
+    sc, obs, t, truth, sensor = _nrho()
+    crlb = crlb_along_truth(truth, t, sensor, FilterConfig().prior_box, **TOL)   # box: ~1e-11 km^-2
+    P_b = crlb["cov_inertial"][-1]
+    # starts 3 sigma (of the bound) off the truth along and across the line of sight
+    starts = truth[-1] + np.stack([3.0 * np.sqrt(np.diag(P_b)), -3.0 * np.sqrt(np.diag(P_b))])
+    fit = fit_history(starts, t[-1], obs, sensor, RefineConfig(), **TOL)
+    assert fit.converged.all() and fit.accepted.all()
+    assert np.all(fit.chi2 < fit.chi2_start)
+    dof = 2 * len(obs) - 6
+    assert fit.chi2[0] < fit.threshold and fit.threshold < dof + 6.0 * np.sqrt(2.0 * dof)
+    np.testing.assert_allclose(fit.means[0], fit.means[1], rtol=0, atol=1e-3 * np.sqrt(np.diag(P_b)).max())
+    # same minimum, the covariance is the bound (linearised at the estimate instead of the truth)
+    np.testing.assert_allclose(np.sqrt(np.diag(fit.covs[0])), np.sqrt(np.diag(P_b)), rtol=0.03)
+    e = fit.means[0] - truth[-1]
+    assert e @ np.linalg.solve(fit.covs[0], e) < 22.46
+
+
+def test_refusals():
+    sc, obs, t, truth, sensor = _nrho()
+    cfg = RefineConfig()
+    few = refine_mixture(np.ones(1), truth[2][None], t[2], obs[:3], sensor, cfg, **TOL)
+    assert few.weights is None and few.reason == "too few observations"
+    # an observation 1 degree off: no start passes the chi-square test of the residuals
+    bad = list(obs)
+    bad[4] = AnglesMeasurement(obs[4].t_s, obs[4].z + np.radians([1.0, 0.0]), obs[4].sigma_rad)
+    res = refine_mixture(np.ones(1), truth[-1][None], t[-1], bad, sensor, cfg, **TOL)
+    assert res.weights is None and "chi-square" in res.reason and res.chi2 > res.threshold
+    # a good one is accepted, one component, weight 1
+    ok = refine_mixture(np.ones(2) / 2, np.stack([truth[-1], truth[-1] + 50.0 * np.r_[1, 1, 1, 0, 0, 0]]),
+                        t[-1], obs, sensor, cfg, **TOL)
+    assert ok.reason == "" and ok.weights.shape == (1,) and ok.coverage == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="min_observations"):
+        RefineConfig(min_observations=3)
+
+
+def test_default_hpgm_refines_and_history_persists():
+    sc, obs, t, truth, sensor = _nrho()
+    cfg = FilterConfig(n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)))
+    assert cfg.method == "hpgm" and isinstance(Filter(cfg, sensor).schedule.stage(3), RefineStage)
+    assert not Filter(FilterConfig(method="hpgm-paper"), sensor).schedule.keeps_history
+    filt, st, rng = Filter(cfg, sensor), None, np.random.default_rng(5)
+    st = filt.initial_state()
+    infos = []
+    for o in obs[:9]:
+        st, info = filt.update(st, o, rng)
+        infos.append(info)
+    assert len(st.history) == 9 and st.history[-1] == obs[8]
+    assert [i.refined for i in infos[:2]] == [None, None] and infos[-1].refined is True
+    crlb = crlb_along_truth(truth[:9], t[:9], sensor, cfg.prior_box, **TOL)
+    m, P = st.mixture.moment_match()
+    ratio = np.sqrt(np.diag(P)) / crlb["std_inertial"][-1]
+    assert np.all(np.abs(ratio - 1.0) < 0.1), ratio
+    e = m - truth[8]
+    assert e @ np.linalg.solve(P, e) < 22.46
+    snap = decode_snapshot(encode_snapshot(Snapshot(st, {"x": 1}, "f" * 64, {}, 0.0)))
+    assert [h.t_s for h in snap.state.history] == [o.t_s for o in obs[:9]]
+    np.testing.assert_array_equal(snap.state.history[3].z, obs[3].z)
