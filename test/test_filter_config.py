@@ -8,17 +8,21 @@ from hpgm_ros.filters.hpgm import FLAT_ALIASES, Filter, FilterConfig, schedule_f
 from hpgm_ros.filters.kfpgm import KFPGMConfig
 from hpgm_ros.filters.pgm1 import EKF, PGM1Config
 from hpgm_ros.filters.sigma_points import UnscentedParams
-from hpgm_ros.filters.stages import KFBufferStage, KFIODStage, PGM1Stage, PGM2Stage, UKFStage
+from hpgm_ros.filters.stages import KFBufferStage, KFIODStage, PGM1Stage, PGM2Stage, RefineStage, UKFStage
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.persistence import config_fingerprint
 
-#: fingerprints written by the flat FilterConfig of commit 41245b2 (before the nesting)
+#: fingerprints written by the flat FilterConfig of commit 41245b2 (before the nesting); "default"
+#: and "node-defaults" changed when the default ``hpgm`` gained the full-history refinement (its
+#: settings are hashed: a state saved by the paper's filter is not resumed by the refined one).
 FINGERPRINTS = {
-    "default": "d706d47ea34e31903f348df2422a7bd99323600d9fde422d975b7f1e34c40181",
+    "default": "9fe8afeca6fb07b3ce67c990faa86ca53cbea585927af27d7e5916da6198c3aa",
     "custom": "58683a379a9f725506a7412b5bcc2266a58ad08b7ce477ba1e7d49f3815ab6c5",
-    "node-defaults": "01c3372db7ca68ff48a19e48b28a880e12b2d2922106a52367fed74ea37fbff9",
+    "node-defaults": "f7823df926e001488f8ec44cb14efe88b0e54fab55e537ccfdfc46c83b796a3a",
 }
+#: the defaults of commit 41245b2 (the paper's H-PGM, now ``hpgm-paper``)
+OLD_DEFAULT = "d706d47ea34e31903f348df2422a7bd99323600d9fde422d975b7f1e34c40181"
 CUSTOM = dict(method="kfpgm", kf_fit_observations=5, kf_poly_degree=3, kf_range_km=(1e5, 4e5), ukf_alpha=0.5,
               pgm1_variant="ekf", pgm1_posterior="resample", fuse=("range", "jacobi"))
 
@@ -34,6 +38,8 @@ def test_fingerprint_is_stable_across_the_nesting(sensor):
     node = filter_config_from({p.name: p.default for p in PARAMETERS})
     got = {"default": FilterConfig(), "custom": FilterConfig(**CUSTOM), "node-defaults": node}
     assert {k: config_fingerprint(c, sensor) for k, c in got.items()} == FINGERPRINTS
+    assert config_fingerprint(FilterConfig(refine=replace(FilterConfig().refine, max_iterations=5)), sensor) \
+        != FINGERPRINTS["default"] != OLD_DEFAULT
 
 
 def test_flat_and_nested_construction_agree():
@@ -82,7 +88,9 @@ def test_unknown_and_mistyped_keywords_are_refused():
 
 
 def test_each_method_is_a_schedule_of_stages(sensor):
-    sched = schedule_for(FilterConfig(n_pgm2=3, pgm1_variant="ekf"))
+    refined = schedule_for(FilterConfig(n_pgm2=3, pgm1_variant="ekf")).stage(4)
+    assert isinstance(refined, RefineStage) and isinstance(refined.inner.variant, EKF) and refined.name == "pgm1"
+    sched = schedule_for(FilterConfig(method="hpgm-paper", n_pgm2=3, pgm1_variant="ekf"))
     assert isinstance(sched.stage(3), PGM2Stage) and isinstance(sched.stage(4), PGM1Stage)
     assert isinstance(sched.stage(4).variant, EKF) and sched.stage(4).posterior == "transform"
     assert isinstance(schedule_for(FilterConfig(method="pgm2-ukf", ukf_kappa=1.0)).stage(3), UKFStage)

@@ -36,15 +36,19 @@ FUSIONS = {"range": ("range",), "rates": ("rates",), "range+rates": ("range", "r
 #: Update at which the extra Fig. 14 variant fuses the Jacobi constant (see GROUPS).
 JACOBI_LATE_UPDATE = 4
 
-#: Fig. 13 methods, in the paper's legend order.
+#: Fig. 13 methods, in the paper's legend order (the group labels; "hpgm" runs :data:`PAPER_HPGM`).
 FIG13_METHODS = ("kfpgm", "hpgm", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf")
+
+#: The method the "hpgm" groups run: the paper's H-PGM (Algorithm 3, no full-history refinement),
+#: so section 5 reproduces; the refined default ``hpgm`` is in docs/RESULTS.md.
+PAPER_HPGM = "hpgm-paper"
 
 
 def _groups() -> dict[str, dict]:
     """Group label -> scenario, method, FilterConfig overrides, fuse, snapshot markers, title."""
     g: dict[str, dict] = {}
     for m in FIG13_METHODS:
-        g[f"nrho:{m}"] = {"scenario": "nrho", "method": m, "overrides": {}, "fuse": (),
+        g[f"nrho:{m}"] = {"scenario": "nrho", "method": PAPER_HPGM if m == "hpgm" else m, "overrides": {}, "fuse": (),
                           "title": {"kfpgm": "KF-PGM (8 obs, degree 4)", "hpgm": "H-PGM", "pgm1": "pure PGM-I (6 comp.)",
                                     "pgm2": "pure PGM-II", "pgm2-ukf": "PGM-II + UKF",
                                     "pgm2-enkf": "PGM-II + EnKF"}[m]}
@@ -55,20 +59,20 @@ def _groups() -> dict[str, dict]:
                               "overrides": {"kf_fit_observations": 2, "kf_poly_degree": 1},
                               "snapshots": (2, 3), "title": "KF-PGM, linear fit through 2 obs"}   # Fig. 11
     for name, fuse in FUSIONS.items():
-        g[f"nrho:hpgm+{name}"] = {"scenario": "nrho", "method": "hpgm", "overrides": {}, "fuse": fuse,
+        g[f"nrho:hpgm+{name}"] = {"scenario": "nrho", "method": PAPER_HPGM, "overrides": {}, "fuse": fuse,
                                   "title": f"H-PGM + {name}"}
     # Not in the paper: the Jacobi band is a ~3 m/s thin shell in velocity that no particle of the
     # +-100 km/s box hits after update 1; fused at update 4 (velocity sigma ~0.5-1 km/s) it can be.
-    g[f"nrho:hpgm+jacobi@{JACOBI_LATE_UPDATE}"] = {"scenario": "nrho", "method": "hpgm", "overrides": {},
+    g[f"nrho:hpgm+jacobi@{JACOBI_LATE_UPDATE}"] = {"scenario": "nrho", "method": PAPER_HPGM, "overrides": {},
                                                     "fuse": ("jacobi",), "fuse_at_update": JACOBI_LATE_UPDATE,
                                                     "title": f"H-PGM + jacobi fused at update {JACOBI_LATE_UPDATE}"}
     for sc in ("l2", "butterfly"):
         snaps = ("before_gap", "after_gap", -1) if sc == "l2" else (-1,)
-        g[f"{sc}:hpgm"] = {"scenario": sc, "method": "hpgm", "overrides": {"n_components": 20}, "fuse": (),
+        g[f"{sc}:hpgm"] = {"scenario": sc, "method": PAPER_HPGM, "overrides": {"n_components": 20}, "fuse": (),
                            "snapshots": snaps, "title": "H-PGM (20 comp.)"}
         g[f"{sc}:pgm2"] = {"scenario": sc, "method": "pgm2", "overrides": {"n_components": 20}, "fuse": (),
                            "snapshots": snaps, "title": "pure PGM-II (20 comp.)"}
-        g[f"{sc}:hpgm-K6"] = {"scenario": sc, "method": "hpgm", "overrides": {"n_components": 6}, "fuse": (),
+        g[f"{sc}:hpgm-K6"] = {"scenario": sc, "method": PAPER_HPGM, "overrides": {"n_components": 6}, "fuse": (),
                               "snapshots": snaps, "title": "H-PGM (6 comp., the authors' count)"}
     for v in g.values():
         v.setdefault("snapshots", ())

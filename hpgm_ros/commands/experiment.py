@@ -87,7 +87,7 @@ def table_row(s: dict) -> str:
 
 
 #: Row order of the summary table.
-_ORDER = ("hpgm", "kfpgm", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf")
+_ORDER = ("hpgm", "hpgm-paper", "kfpgm", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf")
 
 
 def summary_markdown(summary: dict) -> str:

@@ -89,7 +89,8 @@ __all__ = ["TrackerNode", "UpdateRecord", "PARAMETERS", "filter_config_from", "s
 
 _D = FilterConfig()
 PARAMETERS = [
-    ParamSpec("method", _D.method, "Filter: hpgm (PGM-II for n_pgm2 updates, then PGM-I) or a baseline.",
+    ParamSpec("method", _D.method, "Filter: hpgm (PGM-II for n_pgm2 updates, then PGM-I refined over the whole "
+              "observation history: at the CRLB), hpgm-paper (the paper's Algorithm 3) or a baseline.",
               read_only=True, choices=METHODS),
     ParamSpec("particles", _D.n_particles, "Particles propagated between updates.", 100, 10_000_000, True),
     ParamSpec("n_pgm2", _D.n_pgm2, "n_k: PGM-II updates before switching to PGM-I (paper: 2).", 1, 1000, True),
