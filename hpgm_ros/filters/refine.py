@@ -54,9 +54,9 @@ class RefineConfig:
     accept_probability : chi-square quantile of the residual test (dof 2M - 6).
     linearity_tol : largest relative error of the quadratic chi2 prediction at the sigma points.
     sigma_scale : c, the sigma points' distance in standard deviations (predicted rise c^2).
-    min_coverage : the accepted starts must carry at least this share of the filter's posterior
-        weight, else the particle posterior is kept (a component that cannot be fitted may be
-        the one that holds the truth).
+    min_coverage : the decided starts (accepted, or converged to a chi2 the residual test rejects)
+        must carry at least this share of the filter's posterior weight, else the particle
+        posterior is kept (a start that has not converged may be the one that holds the truth).
     merge_d2 : solutions closer than this Mahalanobis d2 are one.
     lambda0 : initial Levenberg-Marquardt damping.
     max_history : observations kept (the most recent ones) in the filter state.
@@ -202,8 +202,8 @@ def _linear_enough(fit: HistoryFit, sel: np.ndarray, t_s: float, history, sensor
 @dataclass(frozen=True)
 class RefinedMixture:
     """Outcome of :func:`refine_mixture`: ``weights`` / ``means`` / ``covs`` of the refined
-    components (None when refused), ``reason`` (why refused, "" when accepted), the share of the
-    filter's weight whose starts were accepted, the best chi2 and its threshold."""
+    components (None when refused), ``reason`` (why refused, "" when accepted), ``coverage`` (the
+    share of the filter's weight whose starts were decided), the best chi2 and its threshold."""
 
     weights: np.ndarray | None
     means: np.ndarray | None
@@ -227,13 +227,17 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
     acc = fit.accepted.copy()
     if acc.any():
         acc[acc] = _linear_enough(fit, acc, t_s, history, sensor, config, rtol, atol)
-    coverage = float(w[acc].sum())
+    # starts the data reject (converged to a chi2 above the test) are decided: only the weight of the
+    # undecided ones (not converged in max_iterations, or lost on a body) can veto the refinement
+    rejected = fit.converged & ~fit.accepted
+    coverage = float(w[acc | rejected].sum())
     if not acc.any():
         reason = "no start passed the chi-square test" if not fit.accepted.any() else "chi2 not quadratic (nonlinear)"
         return RefinedMixture(None, None, None, reason, coverage, best, fit.threshold, fit.iterations)
     if coverage < config.min_coverage:
-        return RefinedMixture(None, None, None, f"accepted starts carry {coverage:.3f} of the weight", coverage,
-                              best, fit.threshold, fit.iterations)
+        return RefinedMixture(None, None, None, f"undecided starts carry {1.0 - coverage:.3f} of the weight "
+                              f"({int(acc.sum())} accepted, {int(rejected.sum())} rejected of {acc.size})",
+                              coverage, best, fit.threshold, fit.iterations)
     order = np.flatnonzero(acc)[np.argsort(fit.chi2[acc])]
     kept: list[int] = []
     for i in order:   # merge coincident solutions (a handful of starts)
