@@ -120,7 +120,8 @@ def reference():
 def test_reference_covers_every_method(reference):
     from hpgm_ros.filters.hpgm import METHODS
     assert set(reference) == set(CASES)
-    assert {CASES[c][0]["method"] for c in CASES} == set(METHODS)
+    # every method but hpgm-refine (RefineStage after PGM-I), which test_refine.py checks against the CRLB
+    assert {CASES[c][0]["method"] for c in CASES} == set(METHODS) - {"hpgm-refine"}
 
 
 @pytest.mark.parametrize("name", list(CASES))
