@@ -38,11 +38,13 @@ def main() -> int:
     ap.add_argument("--clutter-rate", type=float, default=0.0)
     ap.add_argument("--seeds", type=_seeds, default=_seeds("1-10"))
     ap.add_argument("--out", help="also write every run's JSON lines to this file")
+    ap.add_argument("--no-reference", action="store_true",
+                    help="skip the single-target reference runs (false-track counts only)")
     args = ap.parse_args()
     rows = []
     for seed in args.seeds:
         r = run_multi_experiment(args.particles, seed, args.clutter_rate, metric_samples=5000,
-                                 single_target_reference=True)
+                                 single_target_reference=not args.no_reference)
         row = {"seed": seed, "tracks": [(t["truth_label"], t["confirmed_at_update"], t["n_associated"],
                                          (t["final"] or {}).get("std_enu"), (t["final"] or {}).get("consistent"))
                                         for t in r["tracks"]],

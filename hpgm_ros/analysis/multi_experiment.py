@@ -2,9 +2,9 @@
 
 :func:`run_multi_experiment` builds :func:`hpgm_ros.scenarios.multi.build_multi_scenario`,
 feeds its batches (unlabelled) to a :class:`hpgm_ros.tracking.tracks.TrackManager` whose tracks
-are :class:`~hpgm_ros.tracking.tracks.FilterTrack` (the H-PGM :class:`~hpgm_ros.filters.hpgm.
-Filter` driven directly, one per track: **to be switched to one tracking session per track
-when the session lands**), and scores the result with the hidden labels and the truth
+are :class:`~hpgm_ros.tracking.tracks.SessionTrack` (one
+:class:`~hpgm_ros.tracking.session.TrackingSession` per track: the loop of the single-target
+``tracker`` node and ``experiment``), and scores the result with the hidden labels and the truth
 (:mod:`hpgm_ros.analysis.multitarget`).
 
 Tracker settings (beside the filter's defaults): the per-track prior box keeps the default
@@ -36,7 +36,7 @@ from hpgm_ros.filters.metrics import is_consistent, step_metrics
 from hpgm_ros.scenarios.multi import MultiScenario, build_multi_scenario
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.association import AssociationConfig
-from hpgm_ros.tracking.tracks import FilterTrack, TrackManager, TrackManagerConfig
+from hpgm_ros.tracking.tracks import SessionTrack, TrackManager, TrackManagerConfig
 
 __all__ = ["MULTI_STEP_KEYS", "run_multi_experiment"]
 
@@ -96,7 +96,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     max_batches : use only the first batches (tests).
     scenario : an already built multi scenario; else built with ``seed``, ``clutter_rate`` and
         ``scenario_kw`` (:func:`build_multi_scenario`).
-    single_target_reference : also run, per object, one filter of the same configuration over
+    single_target_reference : also run, per object, one tracking session of the same configuration over
         that object's own (labelled) detections, no association: ``single_target`` (label ->
         ``final`` as in ``tracks``), the precision a perfect association would give.
 
@@ -143,7 +143,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     mcfg = manager_config or TrackManagerConfig(association=AssociationConfig())
 
     def factory(track_id, ss):
-        return FilterTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
+        return SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
 
     mgr = TrackManager(factory, mcfg, tracker_ss)
     batches = sc.batches[:max_batches] if max_batches else sc.batches
@@ -230,7 +230,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     if single_target_reference:
         single = {}
         for lab, ss in zip(sc.labels, reference_ss.spawn(len(sc.labels))):
-            est = FilterTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
+            est = SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
             try:
                 for b in batches:
                     for m, l2 in zip(b.measurements, b.labels):

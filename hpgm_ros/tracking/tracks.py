@@ -2,10 +2,11 @@
 
 :class:`TrackManager` is pure: it owns no filter.  Each track's estimate lives in an object
 made by the ``factory`` it is given (``factory(track_id, seed_sequence) -> TrackEstimator``),
-so the per-track filter can be :class:`FilterTrack` (the H-PGM :class:`~hpgm_ros.filters.hpgm.
-Filter` driven directly: the offline stand-in) or, once it exists, one tracking session per
-track.  A :class:`TrackEstimator` has ``update(measurement)`` (raises on a custody loss) and
-``predict_measurement(t_s, site)`` (-> :class:`~hpgm_ros.tracking.association.
+so the per-track filter is :class:`SessionTrack`: one
+:class:`~hpgm_ros.tracking.session.TrackingSession` per track, the loop the single-target
+``tracker`` node runs (tests use fakes).  A :class:`TrackEstimator` has ``update(measurement)``
+(False: not used, a miss; raises on a custody loss; an optional ``close()`` is called when the
+track dies) and ``predict_measurement(t_s, site)`` (-> :class:`~hpgm_ros.tracking.association.
 PredictedMeasurement` or None when it has no estimate).
 
 Per batch (:meth:`TrackManager.process`): the live tracks whose predicted mean elevation from
@@ -39,6 +40,7 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
 """
 from __future__ import annotations
 
+import logging
 import math
 import uuid
 from dataclasses import dataclass, field
@@ -52,10 +54,12 @@ from hpgm_ros.filters.gating import predicted_measurements
 from hpgm_ros.filters.hpgm import Filter, FilterState
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.filters.faults import CustodyLost
 from hpgm_ros.tracking.association import AssociationConfig, Assignment, PredictedMeasurement, associate
+from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession
 
 __all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "TrackManager",
-           "FilterTrack"]
+           "SessionTrack", "predicted_measurement_of"]
 
 TRACK_STATUSES = ("tentative", "confirmed", "deleted")
 
@@ -196,6 +200,14 @@ class TrackManager:
 
     def _delete(self, tr: Track, reason: str) -> None:
         tr.status, tr.deleted_at_update, tr.deleted_reason = "deleted", self.n_updates, reason
+        self._discard(tr)
+
+    @staticmethod
+    def _discard(tr: Track) -> None:
+        """Release what a dead track's estimator holds (a session's store: files, lock)."""
+        close = getattr(tr.estimator, "close", None)
+        if close is not None:
+            close()
 
     def _score(self, tr: Track, hit: bool, log_ratio: float = 0.0) -> str | None:
         """Record an opportunity (and its track-score increment); returns "confirmed" / "deleted"
@@ -251,24 +263,28 @@ class TrackManager:
             i = int(a.track_to_obs[j])
             hit = False
             if i >= 0:
-                obs_track[i] = tr.id
                 try:
-                    tr.estimator.update(ms[i])
-                    hit = True
-                    tr.observations.append((k, i))
-                    tr.last_update_t_s = ms[i].t_s
+                    hit = tr.estimator.update(ms[i]) is not False
+                    if hit:
+                        obs_track[i] = tr.id
+                        tr.observations.append((k, i))
+                        tr.last_update_t_s = ms[i].t_s
                 except self._FAILURES:
                     self._delete(tr, "custody")
                     deleted.append(tr.id)
                     continue
-            change = self._score(tr, hit, a.hit_log_ratio(j, self.config.association.detection_probability))
+            p_d = self.config.association.detection_probability
+            change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit else math.log1p(-p_d))
             (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
         for i in np.flatnonzero(a.obs_to_track < 0):
             tid, ub = self._new_id()
             tr = Track(tid, ub, self.factory(tid, self._track_ss.spawn(1)[0]), created_at_update=k)
             try:
-                tr.estimator.update(ms[i])
+                if tr.estimator.update(ms[i]) is False:
+                    self._discard(tr)
+                    continue
             except self._FAILURES:
+                self._discard(tr)
                 continue
             tr.observations.append((k, int(i)))
             tr.last_update_t_s = ms[i].t_s
@@ -281,53 +297,121 @@ class TrackManager:
                            tuple(confirmed), tuple(deleted), a)
 
 
-class FilterTrack:
-    """A :class:`TrackEstimator` over :class:`~hpgm_ros.filters.hpgm.Filter` driven directly.
+def predicted_measurement_of(filt: Filter, st: FilterState, t_s: float, site: Site | None,
+                             rng: np.random.Generator, n_particles: int = 1000) -> PredictedMeasurement | None:
+    """A track's predicted measurement density at ``t_s`` (s) from ``site`` (None: the sensor's).
 
-    The offline stand-in for one tracking session per track (to be switched to the session
-    when it lands).  ``update`` is :meth:`Filter.update` with the track's own generator;
-    ``predict_measurement`` propagates a random subset of ``predict_particles`` of the
-    posterior particles (drawn from a second generator, so prediction never moves the
-    filter's stream) to the batch epoch and forms each component's predicted measurement from
-    its propagated particles (:func:`hpgm_ros.filters.gating.predicted_measurements`), from
-    the batch's site.
+    Propagates a random subset of ``n_particles`` posterior particles (drawn from ``rng``, keep it
+    apart from the filter's stream) to ``t_s`` and forms each component's predicted measurement
+    from its propagated particles (:func:`hpgm_ros.filters.gating.predicted_measurements`).
+    None without an estimate or when no component keeps 7 particles.
+    """
+    if st.particles is None or st.labels is None or st.mixture is None:
+        return None
+    n = st.particles.shape[0]
+    idx = rng.choice(n, size=min(n, int(n_particles)), replace=False)
+    X, lab = st.particles[idx], st.labels[idx]
+    cfg, sensor = filt.config, filt.sensor
+    if t_s != st.t_s:
+        prop = propagate_eci(X, st.t_s, t_s, sensor.model, rtol=cfg.rtol, atol=cfg.atol)
+        X, lab = prop.states_eci[prop.ok], lab[prop.ok]
+    comps, counts = np.unique(lab, return_counts=True)
+    comps = comps[counts >= 7]                      # enough for a 2x2 spread and a mean
+    w = np.array([st.mixture.weights[c] if c < st.mixture.n_components else 0.0 for c in comps])
+    if comps.size == 0 or not w.sum() > 0.0:
+        return None
+    keep = np.isin(lab, comps)
+    X, lab = X[keep], np.searchsorted(comps, lab[keep])
+    means = np.stack([X[lab == i].mean(axis=0) for i in range(comps.size)])
+    covs = np.stack([np.cov(X[lab == i].T) for i in range(comps.size)])
+    mix = GaussianMixture.from_components(w / w.sum(), means, covs, regularize=True)
+    z_hat, Pzz = predicted_measurements(mix, t_s, np.zeros(2), sensor, X, lab, site=site)
+    return PredictedMeasurement(mix.weights, z_hat, Pzz)
+
+
+class SessionTrack:
+    """A :class:`TrackEstimator` over one :class:`~hpgm_ros.tracking.session.TrackingSession`.
+
+    Every track runs the loop the single-target ``tracker`` node and ``experiment`` run (epoch
+    ordering, duplicates, the filter's gate when it has one, custody, persistence behind
+    ``store``).  ``update`` submits the observation (UTC stamp ``epoch_unix_s + t_s`` unless
+    given) and processes the session's queue (after a restart that also replays what its journal
+    held); it returns True when the observation was fused, False when the session did not use it
+    (duplicate, older than the estimate, gated, refused by a numerical fault: a miss for the
+    manager), and raises :class:`~hpgm_ros.filters.faults.CustodyLost` when the session lost
+    custody (re-initialised from the prior, reset, or the update failed): the manager deletes the
+    track and the observation may start a new one.  ``predict_measurement`` is
+    :func:`predicted_measurement_of` on the session's estimate with a generator of its own.
+
+    Streams: ``seed.spawn(2)``: the filter's generator (the session's; replaced by the saved one
+    on a resume) and the prediction's.
     """
 
-    def __init__(self, filt: Filter, seed: np.random.SeedSequence, predict_particles: int = 1000):
+    def __init__(self, filt: Filter, seed: np.random.SeedSequence, predict_particles: int = 1000, *,
+                 store=None, config: SessionConfig | None = None, log=None, epoch_unix_s: float | None = None,
+                 on_close: Callable[[], None] | None = None):
         if predict_particles < 50:
             raise ValueError(f"predict_particles must be >= 50, got {predict_particles}")
-        self.filter = filt
         f_ss, p_ss = seed.spawn(2)
-        self.rng = np.random.default_rng(f_ss)
+        self.session = TrackingSession(filt, np.random.default_rng(f_ss), config=config or SessionConfig(),
+                                       store=store, log=log if log is not None else _QUIET,
+                                       epoch_unix_s=epoch_unix_s)
         self._predict_rng = np.random.default_rng(p_ss)
         self.predict_particles = int(predict_particles)
-        self.state: FilterState = filt.initial_state()
-        self.infos: list = []
+        self.last: StepResult | None = None
+        self._on_close = on_close
 
-    def update(self, measurement: AnglesMeasurement) -> None:
-        self.state, info = self.filter.update(self.state, measurement, self.rng)
-        self.infos.append(info)
+    @property
+    def filter(self) -> Filter:
+        return self.session.filter
+
+    @property
+    def state(self) -> FilterState:
+        return self.session.state
+
+    def update(self, measurement: AnglesMeasurement, stamp_unix_s: float | None = None) -> bool:
+        s = self.session
+        stamp = s.epoch_unix_s + float(measurement.t_s) if stamp_unix_s is None else float(stamp_unix_s)
+        receipt = s.submit(measurement, stamp, now_monotonic=-math.inf)
+        used = False
+        while True:
+            r = s.process_next(math.inf)
+            if r is None:
+                break
+            self.last = r
+            if r.outcome in ("reinitialised", "reset", "failed"):
+                raise CustodyLost(f"track session: {r.outcome}: {r.message}")
+            used = r.outcome == "updated" and abs(r.t_s - float(measurement.t_s)) <= 1e-9
+        return receipt.accepted and used
 
     def predict_measurement(self, t_s: float, site: Site | None) -> PredictedMeasurement | None:
-        st = self.state
-        if st.particles is None or st.labels is None or st.mixture is None:
-            return None
-        n = st.particles.shape[0]
-        idx = self._predict_rng.choice(n, size=min(n, self.predict_particles), replace=False)
-        X, lab = st.particles[idx], st.labels[idx]
-        cfg, sensor = self.filter.config, self.filter.sensor
-        if t_s != st.t_s:
-            prop = propagate_eci(X, st.t_s, t_s, sensor.model, rtol=cfg.rtol, atol=cfg.atol)
-            X, lab = prop.states_eci[prop.ok], lab[prop.ok]
-        comps, counts = np.unique(lab, return_counts=True)
-        comps = comps[counts >= 7]                      # enough for a 2x2 spread and a mean
-        w = np.array([st.mixture.weights[c] if c < st.mixture.n_components else 0.0 for c in comps])
-        if comps.size == 0 or not w.sum() > 0.0:
-            return None
-        keep = np.isin(lab, comps)
-        X, lab = X[keep], np.searchsorted(comps, lab[keep])
-        means = np.stack([X[lab == i].mean(axis=0) for i in range(comps.size)])
-        covs = np.stack([np.cov(X[lab == i].T) for i in range(comps.size)])
-        mix = GaussianMixture.from_components(w / w.sum(), means, covs, regularize=True)
-        z_hat, Pzz = predicted_measurements(mix, t_s, np.zeros(2), sensor, X, lab, site=site)
-        return PredictedMeasurement(mix.weights, z_hat, Pzz)
+        return predicted_measurement_of(self.session.filter, self.session.state, t_s, site, self._predict_rng,
+                                        self.predict_particles)
+
+    def close(self) -> None:
+        """Close the session's store; then ``on_close`` (e.g. remove a deleted track's files)."""
+        self.session.close()
+        if self._on_close is not None:
+            self._on_close()
+            self._on_close = None
+
+
+class _Quiet:
+    """A logger that drops debug/info (a catalog of many tracks would flood the log) and keeps warnings."""
+
+    def __init__(self):
+        self._log = logging.getLogger("hpgm_ros.track")
+
+    def debug(self, msg):
+        pass
+
+    info = debug
+
+    def warning(self, msg):
+        self._log.debug(msg)
+
+    def error(self, msg):
+        self._log.warning(msg)
+
+
+_QUIET = _Quiet()
