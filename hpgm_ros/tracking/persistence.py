@@ -47,6 +47,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from hpgm_ros.astro.frames import Site
 from hpgm_ros.filters.hpgm import FilterConfig, FilterState
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
@@ -395,31 +396,42 @@ def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | N
 # ------------------------------------------------------------------------------------ journal
 @dataclass(frozen=True)
 class JournalEntry:
-    """One accepted observation: id, epoch (filter s and Unix s), [az, el] and sigmas (rad)."""
+    """One accepted observation: id, epoch (filter s and Unix s), [az, el] and sigmas (rad), and the
+    observing site (geodetic deg, deg, m) when the measurement names one (not part of the id;
+    journals written before sites were kept read as None: the sensor's own site)."""
 
     obs_id: str
     t_s: float
     stamp_unix_s: float
     z_rad: tuple[float, float]
     sigma_rad: tuple[float, float]
+    site: tuple[float, float, float] | None = None
 
     @classmethod
     def of(cls, t_s: float, stamp_unix_s: float, meas: AnglesMeasurement) -> "JournalEntry":
         z = (float(meas.z[0]), float(meas.z[1]))
         s = (float(meas.sigma_rad[0]), float(meas.sigma_rad[1]))
-        return cls(observation_id(stamp_unix_s, z, s), float(t_s), float(stamp_unix_s), z, s)
+        st = meas.site
+        site = None if st is None else (float(st.lat_deg), float(st.lon_deg), float(st.h_m))
+        return cls(observation_id(stamp_unix_s, z, s), float(t_s), float(stamp_unix_s), z, s, site)
 
     def measurement(self) -> AnglesMeasurement:
-        return AnglesMeasurement(self.t_s, np.array(self.z_rad), np.array(self.sigma_rad))
+        site = None if self.site is None else Site(*self.site)
+        return AnglesMeasurement(self.t_s, np.array(self.z_rad), np.array(self.sigma_rad), site=site)
 
     def to_json(self) -> dict:
-        return {"id": self.obs_id, "t_s": self.t_s, "stamp": self.stamp_unix_s, "z": list(self.z_rad),
-                "sigma": list(self.sigma_rad)}
+        out = {"id": self.obs_id, "t_s": self.t_s, "stamp": self.stamp_unix_s, "z": list(self.z_rad),
+               "sigma": list(self.sigma_rad)}
+        if self.site is not None:
+            out["site"] = list(self.site)
+        return out
 
     @classmethod
     def from_json(cls, d: dict) -> "JournalEntry":
+        site = d.get("site")
         e = cls(str(d["id"]), float(d["t_s"]), float(d["stamp"]), (float(d["z"][0]), float(d["z"][1])),
-                (float(d["sigma"][0]), float(d["sigma"][1])))
+                (float(d["sigma"][0]), float(d["sigma"][1])),
+                None if site is None else (float(site[0]), float(site[1]), float(site[2])))
         if observation_id(e.stamp_unix_s, e.z_rad, e.sigma_rad) != e.obs_id:
             raise ValueError("id does not match the content")
         return e
