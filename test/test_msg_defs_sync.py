@@ -156,6 +156,15 @@ def test_diagnostic_keys_are_the_idl_fields():
     for status, bound in zip(hm.encode(objs["CharacteristicBounds"]).status, objs["CharacteristicBounds"].bounds):
         assert [kv.key for kv in status.values] == ["schema_version"] + [f.name for f in IDLS["CharacteristicBound"].fields]
         assert status.name == f"hpgm/CharacteristicBounds/{bound.quantity}"
+    tl = samples.random_message("TrackList", np.random.default_rng(3))
+    while len(tl.tracks) < 2:
+        tl = samples.random_message("TrackList", np.random.default_rng(len(tl.tracks) + 7))
+    head, *rest = hm.encode(tl).status
+    assert head.name == "hpgm/TrackList" and [kv.key for kv in head.values] == ["schema_version"]
+    assert len(rest) == len(tl.tracks)
+    for status, t in zip(rest, tl.tracks):
+        assert [kv.key for kv in status.values] == ["schema_version"] + [f.name for f in IDLS["TrackSummary"].fields]
+        assert status.name == f"hpgm/TrackList/{t.track_id}"
 
 
 def test_pointcloud_fields_cover_the_mixture_idl():
@@ -180,8 +189,8 @@ def test_rosidl_parser_agrees():
 
 
 def test_carrier_table_covers_every_top_level_message():
-    # CharacteristicBound travels inside CharacteristicBounds, never alone
-    assert set(hm.CARRIERS) == set(hm.LOGICAL_MESSAGES) - {"CharacteristicBound"}
+    # CharacteristicBound travels inside CharacteristicBounds, TrackSummary inside TrackList, never alone
+    assert set(hm.CARRIERS) == set(hm.LOGICAL_MESSAGES) - {"CharacteristicBound", "TrackSummary"}
     readme = (MSG_DIR / "README.md").read_text()
     for stem in IDLS:
         assert f"{stem}.msg" in readme, f"msg_defs/README.md does not mention {stem}.msg"

@@ -21,6 +21,7 @@ from hpgm_ros.msg.codecs import (
     decode_mixture,
     decode_posterior_odometry,
     decode_posterior_summary,
+    decode_track_list,
     encode,
     encode_angles_observation,
     encode_characteristic_bounds,
@@ -28,6 +29,7 @@ from hpgm_ros.msg.codecs import (
     encode_mixture,
     encode_posterior_odometry,
     encode_posterior_summary,
+    encode_track_list,
 )
 from hpgm_ros.msg.errors import MessageError
 from hpgm_ros.msg.stamps import (
@@ -49,6 +51,8 @@ from hpgm_ros.msg.types import (
     FilterInfo,
     MixtureMsg,
     PosteriorSummary,
+    TrackList,
+    TrackSummary,
     cov_from_upper,
     cov_upper,
     enu_sigmas,
@@ -57,7 +61,7 @@ from hpgm_ros.msg.types import (
 __all__ = [
     "MessageError",
     "AnglesObservation", "PosteriorSummary", "MixtureMsg", "CharacteristicBound",
-    "CharacteristicBounds", "FilterInfo",
+    "CharacteristicBounds", "FilterInfo", "TrackSummary", "TrackList",
     "LOGICAL_MESSAGES", "KNOWN_STAGES", "QUANTITY_UNITS", "QUANTITY_SIZES",
     "cov_upper", "cov_from_upper", "enu_sigmas",
     "CARRIERS", "MIXTURE_FIELDS", "carrier_type", "encode", "decode",
@@ -66,6 +70,7 @@ __all__ = [
     "encode_mixture", "decode_mixture",
     "encode_characteristic_bounds", "decode_characteristic_bounds",
     "encode_filter_info", "decode_filter_info",
+    "encode_track_list", "decode_track_list",
     "encode_posterior_odometry", "decode_posterior_odometry",
     "seconds_to_time", "time_to_seconds", "ns_to_time", "time_to_ns", "MAX_STAMP_S",
     "format_summary",

@@ -11,6 +11,7 @@ PosteriorSummary         ``diagnostic_msgs/DiagnosticArray``    key ``schema_ver
 GaussianMixture          ``sensor_msgs/PointCloud2``            field ``schema_version``
 CharacteristicBounds     ``diagnostic_msgs/DiagnosticArray``    key ``schema_version``
 FilterInfo               ``diagnostic_msgs/DiagnosticArray``    key ``schema_version``
+TrackList                ``diagnostic_msgs/DiagnosticArray``    key ``schema_version``
 (posterior, tools view)  ``nav_msgs/Odometry`` (SI, lossy)      (plain REP-103 semantics)
 =======================  =====================================  ==========================
 
@@ -43,6 +44,8 @@ from hpgm_ros.msg.types import (
     FilterInfo,
     MixtureMsg,
     PosteriorSummary,
+    TrackList,
+    TrackSummary,
     _check_covariances,
     cov_from_upper,
     cov_upper,
@@ -63,6 +66,8 @@ __all__ = [
     "decode_characteristic_bounds",
     "encode_filter_info",
     "decode_filter_info",
+    "encode_track_list",
+    "decode_track_list",
     "encode_posterior_odometry",
     "decode_posterior_odometry",
     "encode",
@@ -76,6 +81,7 @@ CARRIERS: dict[str, str] = {
     "GaussianMixture": "sensor_msgs/msg/PointCloud2",
     "CharacteristicBounds": "diagnostic_msgs/msg/DiagnosticArray",
     "FilterInfo": "diagnostic_msgs/msg/DiagnosticArray",
+    "TrackList": "diagnostic_msgs/msg/DiagnosticArray",
 }
 #: DiagnosticStatus.name prefix of every hpgm_ros status.
 STATUS_PREFIX = "hpgm/"
@@ -394,6 +400,47 @@ def decode_characteristic_bounds(msg) -> CharacteristicBounds:
     return _build(CharacteristicBounds, what, stamp=stamp, frame_id=frame_id, bounds=tuple(bounds))
 
 
+# --------------------------------------------------------------------------- TrackList
+_TRACK_KEYS = _fields_except(TrackSummary)
+_TRACKS_NAME = STATUS_PREFIX + "TrackList"
+
+
+def encode_track_list(tl: TrackList):
+    """``TrackList`` -> ``diagnostic_msgs/DiagnosticArray``: a status ``hpgm/TrackList`` (key
+    ``schema_version``; its message counts the tracks), then one ``hpgm/TrackList/<track_id>`` per
+    track (``hardware_id`` = the id; keys ``schema_version`` + the TrackSummary fields)."""
+    what = "TrackList"
+    if not isinstance(tl, TrackList):
+        raise MessageError(f"{what}: cannot encode {type(tl).__name__}")
+    n_conf = sum(t.status == "confirmed" for t in tl.tracks)
+    head = _status(_TRACKS_NAME, f"{len(tl.tracks)} track(s), {n_conf} confirmed", "",
+                   [(SCHEMA_KEY, str(TrackList.SCHEMA_VERSION))])
+    statuses = [head]
+    for t in tl.tracks:
+        sp = ", ".join(f"{v:.4g}" for v in t.sigma_position_enu_km)
+        statuses.append(_status(f"{_TRACKS_NAME}/{t.track_id}", f"{t.status}, {t.n_associated} obs, {t.stage}: "
+                                f"sigma ENU [{sp}] km", t.track_id, _items(t, _TRACK_KEYS)))
+    return _array_msg(tl.stamp, tl.frame_id, statuses, what)
+
+
+def decode_track_list(msg) -> TrackList:
+    """``diagnostic_msgs/DiagnosticArray`` -> validated :class:`TrackList`."""
+    what = "TrackList"
+    stamp, frame_id = _header(msg, what)
+    statuses = _statuses(msg, what)
+    if not statuses or statuses[0].name != _TRACKS_NAME:
+        raise MessageError(f"{what}: the first status must be named {_TRACKS_NAME!r}, got "
+                           f"{[s.name for s in statuses[:1]]!r}")
+    _values(statuses[0], what, TrackList, ())
+    tracks = []
+    for status in statuses[1:]:
+        values = _values(status, f"{what}.tracks", TrackSummary, _TRACK_KEYS)
+        if status.name != f"{_TRACKS_NAME}/{values['track_id']}":
+            raise MessageError(f"{what}: status {status.name!r} carries track {values['track_id']!r}")
+        tracks.append(_build(TrackSummary, what, **values))
+    return _build(TrackList, what, stamp=stamp, frame_id=frame_id, tracks=tuple(tracks))
+
+
 # --------------------------------------------------------------------------- GaussianMixture
 #: PointCloud2 row layout of the mixture: (name, count, datatype). Offsets follow in order,
 #: little-endian; ``x..vz`` are the component mean (km, km/s), ``cov`` the 21-term upper triangle.
@@ -591,6 +638,7 @@ _ENCODERS = {
     MixtureMsg: encode_mixture,
     CharacteristicBounds: encode_characteristic_bounds,
     FilterInfo: encode_filter_info,
+    TrackList: encode_track_list,
 }
 
 
@@ -607,13 +655,15 @@ def decode(msg):
 
     A ``DiagnosticArray`` is dispatched on the name of its first status
     (``hpgm/AnglesObservation``, ``hpgm/PosteriorSummary``, ``hpgm/FilterInfo``,
-    ``hpgm/CharacteristicBounds/<quantity>``); a ``PointCloud2`` is a mixture.
+    ``hpgm/CharacteristicBounds/<quantity>``, ``hpgm/TrackList``); a ``PointCloud2`` is a mixture.
     """
     if hasattr(msg, "status"):
         statuses = _statuses(msg, "DiagnosticArray")
         name = statuses[0].name if statuses else ""
         if name.startswith(_BOUNDS_PREFIX):
             return decode_characteristic_bounds(msg)
+        if name == _TRACKS_NAME:
+            return decode_track_list(msg)
         decoder = {
             STATUS_PREFIX + "AnglesObservation": decode_angles_observation,
             STATUS_PREFIX + "PosteriorSummary": decode_posterior_summary,

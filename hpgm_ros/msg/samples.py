@@ -19,6 +19,8 @@ from hpgm_ros.msg.types import (
     FilterInfo,
     MixtureMsg,
     PosteriorSummary,
+    TrackList,
+    TrackSummary,
     enu_sigmas,
 )
 
@@ -108,10 +110,30 @@ def random_message(kind: str, rng: np.random.Generator, *, n_components: int | N
             runtime_s=float(rng.uniform(0.0, 30.0)), n_obs_accepted=int(rng.integers(0, 100)),
             n_obs_rejected=int(rng.integers(0, 5)),
         )
+    if kind in ("TrackList", "TrackSummary"):
+        import uuid
+
+        tracks = []
+        for i in range(int(rng.integers(0, 4)) if kind == "TrackList" else 1):
+            est = i != 1
+            nan3 = np.full(3, np.nan)
+            tracks.append(TrackSummary(
+                track_id=str(uuid.UUID(bytes=rng.bytes(16), version=4)), status=("confirmed", "tentative")[i % 2],
+                epoch_s=stamp if est else math.nan, last_update_s=stamp, n_associated=int(rng.integers(1, 40)),
+                update_index=int(rng.integers(1, 40)) if est else 0, score=float(rng.normal(20.0, 10.0)),
+                stage="pgm1" if est else "prior",
+                mean_position_km=rng.uniform(-4e5, 4e5, 3) if est else nan3,
+                mean_velocity_km_s=rng.uniform(-2.0, 2.0, 3) if est else nan3, enu_frame_id="college_station_enu",
+                sigma_position_enu_km=rng.uniform(1.0, 1e3, 3) if est else nan3,
+                sigma_velocity_enu_m_s=rng.uniform(0.1, 10.0, 3) if est else nan3))
+        if kind == "TrackSummary":
+            return tracks[0]
+        return TrackList(stamp=stamp, frame_id="eci", tracks=tuple(tracks))
     raise ValueError(f"unknown message kind {kind!r}")
 
 
 def random_messages(rng: np.random.Generator) -> dict[str, object]:
     """One random valid message of every carried logical message, keyed by IDL stem."""
     return {kind: random_message(kind, rng) for kind in
-            ("AnglesObservation", "PosteriorSummary", "GaussianMixture", "CharacteristicBounds", "FilterInfo")}
+            ("AnglesObservation", "PosteriorSummary", "GaussianMixture", "CharacteristicBounds", "FilterInfo",
+             "TrackList")}

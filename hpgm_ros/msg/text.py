@@ -19,6 +19,7 @@ from hpgm_ros.msg.types import (
     FilterInfo,
     MixtureMsg,
     PosteriorSummary,
+    TrackList,
 )
 
 __all__ = ["format_summary"]
@@ -51,7 +52,7 @@ def format_summary(obj) -> str:
 
     Parameters
     ----------
-    obj : AnglesObservation | PosteriorSummary | MixtureMsg | CharacteristicBounds | FilterInfo
+    obj : AnglesObservation | PosteriorSummary | MixtureMsg | CharacteristicBounds | FilterInfo | TrackList
 
     Raises
     ------
@@ -120,6 +121,26 @@ def format_summary(obj) -> str:
             f"n_obs_accepted: {obj.n_obs_accepted}",
             f"n_obs_rejected: {obj.n_obs_rejected}",
         ]
+    elif isinstance(obj, TrackList):
+        body += _stamp_lines(obj)
+        n_conf = sum(t.status == "confirmed" for t in obj.tracks)
+        body.append(f"tracks:  # {len(obj.tracks)} live, {n_conf} confirmed")
+        for t in obj.tracks:
+            age = (f"  # {stamp_iso(t.epoch_s)}" if math.isfinite(t.epoch_s) else "  # no estimate yet")
+            body += [
+                f"  - track_id: {t.track_id}",
+                f"    status: {t.status}",
+                f"    epoch_s: {_g(t.epoch_s, 15)}{age}",
+                f"    last_update_s: {_g(t.last_update_s, 15)}",
+                f"    n_associated: {t.n_associated}",
+                f"    update_index: {t.update_index}",
+                f"    score: {_g(t.score, 5)}  # nats",
+                f"    stage: {t.stage}",
+                f"    mean_position_km: {_vec(t.mean_position_km, 10)}",
+                f"    mean_velocity_km_s: {_vec(t.mean_velocity_km_s, 8)}",
+                f"    sigma_position_enu_km: {_vec(t.sigma_position_enu_km, 5)}  # E, N, U of {t.enu_frame_id}",
+                f"    sigma_velocity_enu_m_s: {_vec(t.sigma_velocity_enu_m_s, 5)}  # E, N, U of {t.enu_frame_id}",
+            ]
     else:
         raise MessageError(f"format_summary: {name} is not an hpgm_ros logical message")
     return "\n".join(lines + ["  " + line for line in body])

@@ -28,6 +28,9 @@ __all__ = [
     "CharacteristicBound",
     "CharacteristicBounds",
     "FilterInfo",
+    "TrackSummary",
+    "TrackList",
+    "TRACK_STATUSES",
     "QUANTITY_UNITS",
     "QUANTITY_SIZES",
     "KNOWN_STAGES",
@@ -580,6 +583,119 @@ class FilterInfo:
         _set(self, "n_obs_rejected", _int(o, "n_obs_rejected", self.n_obs_rejected))
 
 
+#: Statuses a TrackSummary may carry (a deleted track leaves the list).
+TRACK_STATUSES: tuple[str, ...] = ("tentative", "confirmed")
+_UUID_RE = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$")
+
+
+@dataclass(frozen=True, eq=False)
+class TrackSummary:
+    """One track of the catalog (``msg_defs/TrackSummary.msg``).
+
+    Attributes
+    ----------
+    track_id : str
+        UUID, canonical lower-case text.
+    status : str
+        One of :data:`TRACK_STATUSES`.
+    epoch_s, last_update_s : float
+        UTC epoch of the estimate and of the last associated observation, Unix s (NaN: none yet).
+    n_associated, update_index : int
+        Observations associated; measurement updates of the track's filter.
+    score : float
+        Track score, nats (finite).
+    stage : str
+        Filter stage of the estimate (``prior`` without one).
+    mean_position_km, mean_velocity_km_s : (3,) arrays
+        ECI mean, km and km/s; NaN without an estimate.
+    enu_frame_id : str
+        Site frame of the ENU sigmas.
+    sigma_position_enu_km, sigma_velocity_enu_m_s : (3,) arrays
+        Standard deviations along E, N, U, km and m/s (>= 0); NaN without an estimate.
+    """
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    track_id: str
+    status: str
+    epoch_s: float
+    last_update_s: float
+    n_associated: int
+    update_index: int
+    score: float
+    stage: str
+    mean_position_km: np.ndarray
+    mean_velocity_km_s: np.ndarray
+    enu_frame_id: str
+    sigma_position_enu_km: np.ndarray
+    sigma_velocity_enu_m_s: np.ndarray
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        tid = _str(o, "track_id", self.track_id)
+        if not _UUID_RE.match(tid):
+            raise _err(o, "track_id", f"{tid!r} is not a canonical lower-case UUID")
+        _set(self, "track_id", tid)
+        o = f"{o}[{tid[:8]}]"
+        st = _str(o, "status", self.status)
+        if st not in TRACK_STATUSES:
+            raise _err(o, "status", f"{st!r} is not one of {', '.join(TRACK_STATUSES)}")
+        _set(self, "status", st)
+        for name in ("epoch_s", "last_update_s"):
+            v = _float(o, name, getattr(self, name), allow_nan=True)
+            if v < 0.0:
+                raise _err(o, name, f"{v!r} is negative")
+            _set(self, name, v)
+        _set(self, "n_associated", _int(o, "n_associated", self.n_associated))
+        _set(self, "update_index", _int(o, "update_index", self.update_index))
+        _set(self, "score", _float(o, "score", self.score))
+        _set(self, "stage", _check_stage(o, self.stage))
+        for name in ("mean_position_km", "mean_velocity_km_s", "sigma_position_enu_km", "sigma_velocity_enu_m_s"):
+            a = _array(o, name, getattr(self, name), (3,), allow_nan=True)
+            if name.startswith("sigma") and (a < 0.0).any():
+                raise _err(o, name, f"has a negative standard deviation {a.tolist()}")
+            _set(self, name, a)
+        _set(self, "enu_frame_id", _str(o, "enu_frame_id", self.enu_frame_id))
+
+
+@dataclass(frozen=True, eq=False)
+class TrackList:
+    """Every live track of the catalog (``msg_defs/TrackList.msg``).
+
+    Attributes
+    ----------
+    stamp : float
+        Epoch of the last processed batch, s.
+    frame_id : str
+        Filter frame (ECI).
+    tracks : tuple of TrackSummary
+        Live tracks (may be empty), each id at most once.
+    """
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    stamp: float
+    frame_id: str
+    tracks: tuple[TrackSummary, ...]
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        _set(self, "stamp", _stamp(o, self.stamp))
+        _set(self, "frame_id", _str(o, "frame_id", self.frame_id))
+        try:
+            tracks = tuple(self.tracks)
+        except TypeError:
+            raise _err(o, "tracks", "is not a sequence of TrackSummary") from None
+        seen = set()
+        for t in tracks:
+            if not isinstance(t, TrackSummary):
+                raise _err(o, "tracks", f"{t!r} is not a TrackSummary")
+            if t.track_id in seen:
+                raise _err(o, "tracks", f"track {t.track_id} appears twice")
+            seen.add(t.track_id)
+        _set(self, "tracks", tracks)
+
+
 #: IDL file stem (``msg_defs/<stem>.msg``) -> logical dataclass.
 LOGICAL_MESSAGES: dict[str, type] = {
     "AnglesObservation": AnglesObservation,
@@ -588,6 +704,8 @@ LOGICAL_MESSAGES: dict[str, type] = {
     "CharacteristicBound": CharacteristicBound,
     "CharacteristicBounds": CharacteristicBounds,
     "FilterInfo": FilterInfo,
+    "TrackSummary": TrackSummary,
+    "TrackList": TrackList,
 }
 
 

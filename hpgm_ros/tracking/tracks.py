@@ -352,6 +352,7 @@ class SessionTrack:
                  on_close: Callable[[], None] | None = None):
         if predict_particles < 50:
             raise ValueError(f"predict_particles must be >= 50, got {predict_particles}")
+        self.seed = seed
         f_ss, p_ss = seed.spawn(2)
         self.session = TrackingSession(filt, np.random.default_rng(f_ss), config=config or SessionConfig(),
                                        store=store, log=log if log is not None else _QUIET,
