@@ -49,6 +49,10 @@ def main() -> int:
                                          (t["final"] or {}).get("std_enu"), (t["final"] or {}).get("consistent"))
                                         for t in r["tracks"]],
                "single": {k: (v or {}).get("std_enu") for k, v in (r["single_target"] or {}).items()},
+               "paired": {k: ((v or {}).get("paired") or {}).get("std_enu") for k, v in (r["single_target"] or {}).items()},
+               "paired_identical": {k: ((v or {}).get("paired") or {}).get("identical_to_track")
+                                    for k, v in (r["single_target"] or {}).items()},
+               "single_consistent": {k: (v or {}).get("consistent") for k, v in (r["single_target"] or {}).items()},
                "false_tracks": r["false_tracks"], "swaps": r["swaps"], "missed": r["missed_objects"],
                "time_to_confirm_s": r["time_to_confirm_s"], "runtime_s": r["total_runtime_s"],
                "max_batch_s": max(s["runtime_s"] for s in r["steps"])}
@@ -63,9 +67,13 @@ def main() -> int:
         mine = {r["seed"]: t for r in rows for t in r["tracks"] if t[0] == lab}
         ratios = [_rss(mine[r["seed"]][3]) / _rss(r["single"][lab]) for r in rows
                   if r["seed"] in mine and mine[r["seed"]][3] and r["single"].get(lab)]
+        pr = [_rss(mine[r["seed"]][3]) / _rss(r["paired"][lab]) for r in rows
+              if r["seed"] in mine and mine[r["seed"]][3] and (r.get("paired") or {}).get(lab)]
         ttc = [r["time_to_confirm_s"][lab] for r in rows if r["time_to_confirm_s"][lab] is not None]
         print(f"  {lab:<9} matched at the end {len(mine)}/{n}, consistent {sum(bool(t[4]) for t in mine.values())}, "
-              f"sigma ratio to the reference median {statistics.median(ratios) if ratios else float('nan'):.2f}, "
+              f"sigma ratio to the reference median {statistics.median(ratios) if ratios else float('nan'):.2f} "
+              f"(range {min(ratios, default=float('nan')):.2f}-{max(ratios, default=float('nan')):.2f}), to the paired "
+              f"reference {min(pr, default=float('nan')):.2f}-{max(pr, default=float('nan')):.2f}, "
               f"time to confirm median {statistics.median(ttc) / 60 if ttc else float('nan'):.0f} min")
     print(f"  false tracks per seed {[r['false_tracks'] for r in rows]}, swaps {[r['swaps'] for r in rows]}, "
           f"missed objects {sum(len(r['missed']) for r in rows)}")

@@ -70,6 +70,28 @@ def _epoch_gospa(mgr: TrackManager, sc: MultiScenario, t_s: float, known: list[s
     return g, match
 
 
+def _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles, keep_state=False):
+    """One tracking session over object ``lab``'s own (labelled) detections: its final metrics."""
+    est = SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
+    try:
+        for b in batches:
+            for m, l2 in zip(b.measurements, b.labels):
+                if l2 == lab:
+                    est.update(m)
+    except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    st = est.state
+    if st.mixture is None:
+        return None
+    m = step_metrics(st.mixture, st.t_s, sensor.site, sc.model, metrics_rng, sc.truth_eci(lab, st.t_s),
+                     n_samples=metric_samples).as_json()
+    out = {"t_s": float(st.t_s), "n_updates": int(st.n_updates), "std_enu": m["std_enu"],
+           "nees": m["nees"], "truth_hpd": m["truth_hpd"], "consistent": bool(is_consistent(m["nees"], m["truth_hpd"]))}
+    if keep_state:
+        out["state"] = st
+    return out
+
+
 def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *, method: str = "hpgm",
                          prior_velocity_km_s: float = 3.0, config_overrides=None,
                          manager_config: TrackManagerConfig | None = None,
@@ -98,7 +120,10 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         ``scenario_kw`` (:func:`build_multi_scenario`).
     single_target_reference : also run, per object, one tracking session of the same configuration over
         that object's own (labelled) detections, no association: ``single_target`` (label ->
-        ``final`` as in ``tracks``), the precision a perfect association would give.
+        ``final`` as in ``tracks``), the precision a perfect association would give; with
+        ``paired``: the same run on the random streams of the track matched to the object (it
+        differs from that track only through the association; ``identical_to_track``: the final
+        means are bit-identical).
 
     Returns
     -------
@@ -228,26 +253,28 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
             ttc[lab] = float(min(cands) - first_det[lab])
     single = None
     if single_target_reference:
+        # the streams of the track matched to each object at the end: a paired run with them
+        # differs from the track only through the association (same filter draws)
+        paired = {}
+        for tr in mgr.live("confirmed"):
+            lab = final_match.get(tr.id)
+            if lab is not None:
+                sd = tr.estimator.seed
+                paired[lab] = (tr, np.random.SeedSequence(sd.entropy, spawn_key=sd.spawn_key, pool_size=sd.pool_size))
         single = {}
         for lab, ss in zip(sc.labels, reference_ss.spawn(len(sc.labels))):
-            est = SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
-            try:
-                for b in batches:
-                    for m, l2 in zip(b.measurements, b.labels):
-                        if l2 == lab:
-                            est.update(m)
-            except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
-                single[lab] = {"error": f"{type(exc).__name__}: {exc}"}
-                continue
-            st = est.state
-            if st.mixture is None:
-                single[lab] = None
-                continue
-            m = step_metrics(st.mixture, st.t_s, sensor.site, sc.model, metrics_rng, sc.truth_eci(lab, st.t_s),
-                             n_samples=metric_samples).as_json()
-            single[lab] = {"t_s": float(st.t_s), "n_updates": int(st.n_updates), "std_enu": m["std_enu"],
-                           "nees": m["nees"], "truth_hpd": m["truth_hpd"],
-                           "consistent": bool(is_consistent(m["nees"], m["truth_hpd"]))}
+            single[lab] = _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles)
+            if lab in paired and single[lab] is not None and "error" not in single[lab]:
+                tr, pss = paired[lab]
+                ref = _reference(lab, pss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles,
+                                 keep_state=True)
+                if ref is not None and "error" not in ref:
+                    mine = tr.estimator.state
+                    rst = ref.pop("state")
+                    ref["identical_to_track"] = bool(
+                        mine.mixture is not None and rst.t_s == mine.t_s
+                        and np.array_equal(rst.mixture.moment_match()[0], mine.mixture.moment_match()[0]))
+                single[lab]["paired"] = ref
     deleted: dict = {}
     for tr in mgr.tracks:
         if tr.deleted_reason:
