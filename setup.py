@@ -54,6 +54,7 @@ setup(
             "telescope_sim = hpgm_ros.nodes.telescope_sim:main",
             "tracker = hpgm_ros.nodes.tracker:main",
             "characteristics = hpgm_ros.nodes.characteristics:main",
+            "catalog = hpgm_ros.nodes.catalog:main",
             "hpgm_ros = hpgm_ros.cli:main",
         ],
     },

@@ -29,6 +29,7 @@ NODE_EXECUTABLES: dict[str, str] = {
     "telescope_sim": "hpgm_ros.nodes.telescope_sim",
     "tracker": "hpgm_ros.nodes.tracker",
     "characteristics": "hpgm_ros.nodes.characteristics",
+    "catalog": "hpgm_ros.nodes.catalog",
 }
 
 

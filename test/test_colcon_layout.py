@@ -55,6 +55,7 @@ def test_setup_py_declares_the_executables():
         "telescope_sim": "hpgm_ros.nodes.telescope_sim:main",
         "tracker": "hpgm_ros.nodes.tracker:main",
         "characteristics": "hpgm_ros.nodes.characteristics:main",
+        "catalog": "hpgm_ros.nodes.catalog:main",
         "hpgm_ros": "hpgm_ros.cli:main",
     }
 

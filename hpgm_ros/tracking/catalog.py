@@ -73,11 +73,12 @@ __all__ = ["CatalogConfig", "Batch", "BatchResult", "TrackSummary", "Catalog", "
 CATALOG_FORMAT = 1
 
 
-def parse_site_table(text) -> dict[str, Site]:
-    """A site table from JSON or YAML text (or an already parsed mapping).
+def parse_site_table(text) -> tuple[dict[str, Site], dict[str, str]]:
+    """A site table from JSON or YAML text (or an already parsed mapping): ``(sites, frame_ids)``.
 
-    Each entry ``name: {lat_deg, lon_deg, h_m}`` (geodetic WGS-84, deg, deg, m) or
-    ``name: [lat_deg, lon_deg, h_m]``.  Raises ValueError on anything else (an empty table too).
+    Each entry ``name: {lat_deg, lon_deg, h_m[, frame_id]}`` (geodetic WGS-84, deg, deg, m;
+    ``frame_id`` of the site's ENU frame, default ``<name>_enu``) or ``name: [lat_deg, lon_deg,
+    h_m]``.  Raises ValueError on anything else (an empty table too).
     """
     if isinstance(text, str):
         try:
@@ -93,22 +94,26 @@ def parse_site_table(text) -> dict[str, Site]:
         doc = text
     if not isinstance(doc, dict) or not doc:
         raise ValueError("site table must be a non-empty mapping name -> {lat_deg, lon_deg, h_m}")
-    out = {}
+    sites, frames = {}, {}
     for name, v in doc.items():
         if not isinstance(name, str) or not name:
             raise ValueError(f"site name must be a non-empty string, got {name!r}")
         try:
             if isinstance(v, dict):
-                extra = set(v) - {"lat_deg", "lon_deg", "h_m"}
+                extra = set(v) - {"lat_deg", "lon_deg", "h_m", "frame_id"}
                 if extra:
                     raise ValueError(f"unknown keys {sorted(extra)}")
-                out[name] = Site(float(v["lat_deg"]), float(v["lon_deg"]), float(v.get("h_m", 0.0)))
+                sites[name] = Site(float(v["lat_deg"]), float(v["lon_deg"]), float(v.get("h_m", 0.0)))
+                frames[name] = str(v.get("frame_id") or f"{name}_enu")
             else:
-                lat, lon, h = (list(v) + [0.0])[:3] if len(v) == 2 else v
-                out[name] = Site(float(lat), float(lon), float(h))
+                v = list(v)
+                if len(v) not in (2, 3):
+                    raise ValueError(f"expected [lat_deg, lon_deg, h_m], got {v!r}")
+                sites[name] = Site(float(v[0]), float(v[1]), float(v[2]) if len(v) == 3 else 0.0)
+                frames[name] = f"{name}_enu"
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"site {name!r}: {type(exc).__name__}: {exc}") from None
-    return out
+    return sites, frames
 
 
 def match_site(sites: dict[str, Site], site: Site | None, tolerance_deg: float) -> str | None:
@@ -350,17 +355,16 @@ class Catalog:
         rep = self.manager.process(ms, b.t_s, site, clutter_density=self.config.clutter_density)
         with self.lock:
             self.last_processed_t_s = b.t_s if self.last_processed_t_s is None else max(self.last_processed_t_s, b.t_s)
+        for tid in rep.confirmed:
+            self.log.info(f"track {tid} confirmed at batch {rep.update} ({b.site_name}, t = {b.t_s / 3600:.3f} h)")
+        for tid in rep.deleted:
+            self.log.info(f"track {tid} deleted at batch {rep.update} ({self.manager.get(tid).deleted_reason})")
         self._save(b)
         dt = time.perf_counter() - t0
         res = BatchResult(b.site_name, b.stamp_unix_s, rep, dt, time.monotonic() - b.arrived_monotonic)
         with self.lock:
             self.results.append(res)
             del self.results[:-1000]
-        for tid in rep.confirmed:
-            self.log.info(f"track {tid} confirmed at batch {rep.update} ({b.site_name}, t = {b.t_s / 3600:.3f} h)")
-        for tid in rep.deleted:
-            tr = self.manager.get(tid)
-            self.log.info(f"track {tid} deleted at batch {rep.update} ({tr.deleted_reason})")
         return res
 
     # ------------------------------------------------------------------ summaries

@@ -1,0 +1,317 @@
+"""``catalog``: many objects from several sites as a ROS 2 node (issue 13).
+
+A thin adapter around :class:`hpgm_ros.tracking.catalog.Catalog` (batching per sensor epoch,
+association, track initiation / confirmation / deletion, one tracking session per track,
+persistence per track; the logic and its documentation live there):
+
+* ``hpgm/observations``: each observation is decoded, its site looked up in the ``sites`` table
+  by position (an unknown site is refused as ``site``, as by the tracker), checked against that
+  site's frame, the sigma range and the epoch window (:func:`hpgm_ros.nodes.validation.
+  check_observation`), and queued in its (site, epoch) batch. The subscription never runs a filter.
+* A worker thread processes every batch once it has waited ``batch_delay_s`` (wall s), earliest
+  epoch first, then publishes.
+
+Publishes (relative names): ``hpgm/tracks`` (TrackList: every live track, latched), per confirmed
+track ``hpgm/tracks/t<uuid hex>/posterior`` (PosteriorSummary, latched) and
+``hpgm/tracks/t<uuid hex>/mixture`` (GaussianMixture, latched), created at confirmation and
+destroyed at deletion; ``/diagnostics`` (about 1 Hz): the catalog's counters and latencies, one
+status per live track.
+
+Seeds: ``seed`` K gives the tracks of ``experiment --scenario multi --seed K`` (the manager's
+SeedSequence is the first child of ``SeedSequence(K).spawn(3)``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+
+import numpy as np
+from rclpy.node import Node
+
+from hpgm_ros.filters.mixture import gaussian_entropy
+from hpgm_ros.msg import (
+    MessageError,
+    TrackList,
+    TrackSummary,
+    carrier_type,
+    decode_angles_observation,
+    encode_mixture,
+    encode_posterior_summary,
+    encode_track_list,
+)
+from hpgm_ros.msg.convert import measurement_from_observation, mixture_msg_of, posterior_summary_of, site_of
+from hpgm_ros.nodes.common import (
+    DIAGNOSTICS_QOS,
+    LATCHED_QOS,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_OBSERVATIONS,
+    ParamSpec,
+    declare_parameters,
+    diagnostic_array,
+    diagnostic_status,
+    epoch_unix_s,
+    frame_model_from,
+    observation_qos,
+    run_node,
+    steady_clock,
+)
+from hpgm_ros.nodes.tracker import PARAMETERS as TRACKER_PARAMETERS
+from hpgm_ros.nodes.tracker import filter_config_from, session_config_from
+from hpgm_ros.nodes.validation import check_observation, observation_reason
+from hpgm_ros.tracking.association import AssociationConfig
+from hpgm_ros.tracking.catalog import Catalog, CatalogConfig, match_site, parse_site_table
+from hpgm_ros.tracking.tracks import TrackManagerConfig
+
+__all__ = ["CatalogNode", "PARAMETERS", "TOPIC_TRACKS", "DEFAULT_SITES", "track_topic", "main"]
+
+TOPIC_TRACKS = "hpgm/tracks"
+#: The default site table: College Station and Teide (JSON).
+DEFAULT_SITES = ('{"college_station": {"lat_deg": 30.618963, "lon_deg": -96.339214, "h_m": 103.8}, '
+                 '"teide": {"lat_deg": 28.3, "lon_deg": -16.51, "h_m": 2390.0}}')
+
+_FROM_TRACKER = ("method", "particles", "n_pgm2", "components", "min_points", "chains", "burn_in", "pgm1_variant",
+                 "pgm1_posterior", "prior_position_km", "prior_velocity_km_s", "seed", "epoch_utc",
+                 "moon_plane_tilt_deg", "observation_depth", "sigma_min_arcsec", "sigma_max_arcsec", "epoch_window_s",
+                 "site_tolerance_deg", "custody_loss_streak", "duplicate_tolerance_s", "max_gap_s", "eci_frame_id",
+                 "state_on_mismatch")
+_T = {s.name: s for s in TRACKER_PARAMETERS}
+_M, _A = TrackManagerConfig(), AssociationConfig()
+PARAMETERS = [
+    *(dataclasses.replace(_T[n], default=3.0, description=_T[n].description + " Catalog default 3 km/s: cislunar "
+                          "objects move < 2.5 km/s in ECI; wider and a one-observation track cannot claim its "
+                          "second observation.") if n == "prior_velocity_km_s" else _T[n] for n in _FROM_TRACKER),
+    ParamSpec("sites", DEFAULT_SITES, "Site table (JSON or YAML): name -> {lat_deg, lon_deg, h_m[, frame_id]} "
+              "(WGS-84 deg, deg, m; frame_id default <name>_enu). An observation from a site not in it is refused "
+              "(site).", read_only=True),
+    ParamSpec("enu_site", "", "Site whose ENU axes the tracks' sigmas use (default: the table's first).",
+              read_only=True),
+    ParamSpec("batch_delay_s", 0.5, "Wall seconds a batch waits for the rest of its sensor epoch before it is "
+              "associated.", 0.0, 3600.0),
+    ParamSpec("batch_tolerance_s", 1e-3, "Epochs of one site this close are one batch, s.", 0.0, 3600.0, True),
+    ParamSpec("predict_particles", 1000, "Particles per track propagated for its predicted measurement density.",
+              50, 10_000_000, True),
+    ParamSpec("confirm_m", _M.confirm_m, "Confirm after M hits of the last N opportunities ...", 1, 1000, True),
+    ParamSpec("confirm_n", _M.confirm_n, "... (N) and a track score of confirm_score.", 1, 1000, True),
+    ParamSpec("confirm_score", _M.confirm_score, "Track score (nats) a tentative track needs to be confirmed.",
+              -1e9, 1e9, True),
+    ParamSpec("max_tentative", _M.max_tentative, "Opportunities after which an unconfirmed track is deleted.",
+              1, 1000, True),
+    ParamSpec("max_misses", _M.max_misses, "Consecutive missed opportunities that delete a confirmed track.",
+              1, 1000, True),
+    ParamSpec("min_elevation_deg", _M.min_elevation_deg, "A track is expected in a batch when its predicted "
+              "elevation from the batch's site is above this, deg.", -90.0, 89.9, True),
+    ParamSpec("gate_probability", _A.gate_probability, "Association gate: chi-square(2) probability of a "
+              "(track, observation) pair (0.9999 -> d2 <= 18.4).", 1e-6, 0.999999999, True),
+    ParamSpec("detection_probability", _A.detection_probability, "P_D of an expected track.", 1e-6, 0.999999, True),
+    ParamSpec("birth_density", _A.birth_density, "Density of observations of new objects, per rad^2 of (az, el).",
+              1e-12, 1e12, True),
+    ParamSpec("clutter_density", 0.0, "False detections per rad^2 of (az, el) the association assumes.",
+              0.0, 1e12, True),
+    ParamSpec("state_dir", "", "Directory of the catalog's state (catalog.json, catalog.journal, one session's "
+              "files per track under tracks/); resumed at start; empty = no persistence.", read_only=True),
+]
+
+
+def track_topic(track_id: str, leaf: str) -> str:
+    """``hpgm/tracks/t<32 hex digits>/<leaf>``: a valid ROS name for a track (no '-', no leading digit)."""
+    return f"{TOPIC_TRACKS}/t{track_id.replace('-', '')}/{leaf}"
+
+
+class CatalogNode(Node):
+    """The catalog (module docstring). ``catalog``: the :class:`Catalog`; ``published``: count of
+    TrackList messages sent."""
+
+    def __init__(self, node_name: str = "catalog", **kwargs):
+        super().__init__(node_name, **kwargs)
+        p = self.params = declare_parameters(self, PARAMETERS)
+        if p["sigma_min_arcsec"] > p["sigma_max_arcsec"]:
+            raise ValueError("sigma_min_arcsec > sigma_max_arcsec: every observation would be refused")
+        self.sites, self.site_frames = parse_site_table(p["sites"])
+        self.enu_site = p["enu_site"] or next(iter(self.sites))
+        if self.enu_site not in self.sites:
+            raise ValueError(f"enu_site {self.enu_site!r} is not in the site table {sorted(self.sites)}")
+        self.model = frame_model_from(p)
+        self._epoch_unix = epoch_unix_s(self.model)
+        self.eci_frame = p["eci_frame_id"]
+        fc = filter_config_from(dict(p, fuse=[], fuse_order="after", gate_probability=0.0))  # the association gates
+        mcfg = TrackManagerConfig(
+            confirm_m=p["confirm_m"], confirm_n=p["confirm_n"], confirm_score=p["confirm_score"],
+            max_tentative=p["max_tentative"], max_misses=p["max_misses"], min_elevation_deg=p["min_elevation_deg"],
+            association=AssociationConfig(gate_probability=p["gate_probability"],
+                                          detection_probability=p["detection_probability"],
+                                          birth_density=p["birth_density"]))
+        scfg = session_config_from(dict(p, reset_on_time_jump_s=0.0, metrics_samples=100))
+        ccfg = CatalogConfig(manager=mcfg, session=scfg, predict_particles=p["predict_particles"],
+                             batch_tolerance_s=p["batch_tolerance_s"], clutter_density=p["clutter_density"],
+                             site_tolerance_deg=p["site_tolerance_deg"])
+        tracker_ss = np.random.SeedSequence(int(p["seed"])).spawn(3)[0]   # as run_multi_experiment
+        self.catalog = Catalog(fc, self.model, self.sites, config=ccfg, seed=tracker_ss,
+                               state_dir=p["state_dir"] or None, on_mismatch=p["state_on_mismatch"],
+                               log=self.get_logger())
+        self._lock = threading.Condition()
+        self._stop = False
+        self.published = 0
+        self._track_pubs: dict[str, tuple] = {}
+        self._published_at: dict[str, float] = {}   # track id -> epoch (s) of its last published estimate
+        self.pub_tracks = self.create_publisher(carrier_type("TrackList"), TOPIC_TRACKS, LATCHED_QOS)
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
+        self.sub_obs = self.create_subscription(carrier_type("AnglesObservation"), TOPIC_OBSERVATIONS,
+                                                self._on_observation, observation_qos(p["observation_depth"]))
+        self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
+        if self.catalog.resumed_from:
+            self._publish()
+        self._worker = threading.Thread(target=self._work, name=f"{node_name}-catalog", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"catalog: {p['method']} with {p['particles']} particles per track, sites "
+                               f"{', '.join(self.sites)}; {len(self.catalog.manager.live())} track(s) at start")
+
+    # ---------------------------------------------------------------------- input
+    def _on_observation(self, msg) -> None:
+        try:
+            ob = decode_angles_observation(msg)
+        except MessageError as exc:
+            self.catalog.refuse(observation_reason(exc), str(exc))
+            return
+        p = self.params
+        name = match_site(self.sites, site_of(ob), p["site_tolerance_deg"])
+        if name is None:
+            self.catalog.refuse("site", f"site ({ob.site_lat_deg}, {ob.site_lon_deg}, {ob.site_height_m} m) is not "
+                                        f"in the site table {sorted(self.sites)}")
+            return
+        bad = check_observation(ob, site_frame=self.site_frames[name], site=self.sites[name],
+                                site_tolerance_deg=p["site_tolerance_deg"], sigma_min_arcsec=p["sigma_min_arcsec"],
+                                sigma_max_arcsec=p["sigma_max_arcsec"], epoch_unix_s=self._epoch_unix,
+                                epoch_window_s=p["epoch_window_s"])
+        if bad is not None:
+            self.catalog.refuse(bad[0], bad[1])
+            return
+        self.catalog.submit(measurement_from_observation(ob, self._epoch_unix), ob.stamp)
+        with self._lock:
+            self._lock.notify_all()
+
+    # ---------------------------------------------------------------------- worker
+    def _work(self) -> None:
+        cat = self.catalog
+        while True:
+            with self._lock:
+                while not self._stop:
+                    wait = cat.next_ready(time.monotonic(), self.params["batch_delay_s"])
+                    if wait is not None and wait <= 0:
+                        break
+                    self._lock.wait(0.5 if wait is None else min(wait, 0.5))
+                if self._stop:
+                    return
+            try:
+                done = cat.process_ready(time.monotonic(), self.params["batch_delay_s"])
+            except Exception as exc:  # keep the node alive; the batch's observations stay journaled
+                self.get_logger().error(f"batch failed: {type(exc).__name__}: {exc}")
+                continue
+            if done and self.context.ok():
+                self._publish()
+
+    # ---------------------------------------------------------------------- publishing
+    def track_list(self) -> TrackList:
+        """The TrackList of the live tracks now."""
+        frame = self.site_frames[self.enu_site]
+        out = []
+        for s in self.catalog.summaries(self.enu_site):
+            out.append(TrackSummary(
+                track_id=s.id, status=s.status, epoch_s=s.epoch_unix_s, last_update_s=s.last_update_unix_s,
+                n_associated=s.n_associated, update_index=s.n_updates, score=s.score, stage=s.stage.replace("-", "_"),
+                mean_position_km=s.mean_position_km, mean_velocity_km_s=s.mean_velocity_km_s, enu_frame_id=frame,
+                sigma_position_enu_km=s.sigma_position_km, sigma_velocity_enu_m_s=s.sigma_velocity_m_s))
+        last = self.catalog.last_processed_t_s
+        stamp = self._epoch_unix + (last if last is not None else 0.0)
+        return TrackList(stamp=stamp, frame_id=self.eci_frame, tracks=tuple(out))
+
+    def _publish(self) -> None:
+        tl = self.track_list()
+        site = self.sites[self.enu_site]
+        confirmed = {t.id: t for t in self.catalog.manager.live("confirmed")}
+        for tid in [t for t in self._track_pubs if t not in confirmed]:
+            for pub in self._track_pubs.pop(tid):
+                self.destroy_publisher(pub)
+            self._published_at.pop(tid, None)
+        for tid, tr in confirmed.items():
+            st = tr.estimator.state
+            if st.mixture is None:
+                continue
+            if tid not in self._track_pubs:
+                self._track_pubs[tid] = (
+                    self.create_publisher(carrier_type("PosteriorSummary"), track_topic(tid, "posterior"), LATCHED_QOS),
+                    self.create_publisher(carrier_type("GaussianMixture"), track_topic(tid, "mixture"), LATCHED_QOS))
+            if self._published_at.get(tid) == st.t_s:
+                continue   # nothing new for this track
+            stamp = self._epoch_unix + st.t_s
+            cov = st.mixture.moment_match()[1]
+            # entropy: of the moment-matched Gaussian (closed form, an upper bound of the mixture's)
+            summary = posterior_summary_of(st.mixture, st.t_s, stamp, frame_id=self.eci_frame,
+                                           stage=self.catalog.filter_config.stage_for(max(st.n_updates, 1)),
+                                           update_index=st.n_updates, entropy=float(gaussian_entropy(cov)), site=site,
+                                           model=self.model, enu_frame_id=self.site_frames[self.enu_site])
+            pub_p, pub_m = self._track_pubs[tid]
+            pub_m.publish(encode_mixture(mixture_msg_of(st.mixture, stamp, self.eci_frame)))
+            pub_p.publish(encode_posterior_summary(summary))
+            self._published_at[tid] = st.t_s
+        self.pub_tracks.publish(encode_track_list(tl))
+        self.published += 1
+
+    # ---------------------------------------------------------------------- diagnostics
+    def publish_diagnostics(self) -> None:
+        name = self.get_fully_qualified_name()
+        s = self.catalog.status()
+        refused = {f"refused_{k}": v for k, v in sorted(s["refused"].items())}
+        level = "ERROR" if s["persist_error"] else "OK"
+        statuses = [diagnostic_status(name, "catalog", level,
+                                      f"{s['n_confirmed']} confirmed, {s['n_tentative']} tentative track(s); "
+                                      f"{s['pending_observations']} observation(s) pending",
+                                      {"n_received": s["n_received"], "n_refused": s["n_refused"],
+                                       "n_duplicates": s["n_duplicates"], **refused, "last_refusal": s["last_refusal"],
+                                       "pending_batches": s["pending_batches"], "n_batches": s["n_batches"],
+                                       "n_confirmed": s["n_confirmed"], "n_tentative": s["n_tentative"],
+                                       "n_deleted": s["n_deleted"], "latency_mean_s": s["latency_mean_s"],
+                                       "latency_max_s": s["latency_max_s"], "state_dir": self.params["state_dir"],
+                                       "persist_error": s["persist_error"]})]
+        for t in self.catalog.summaries(self.enu_site):
+            tr = self.catalog.manager.get(t.id)
+            ss = tr.estimator.session.status()
+            lvl = "OK" if t.status == "confirmed" else "WARN"
+            statuses.append(diagnostic_status(
+                name, f"track {t.id}", lvl, f"{t.status}, {t.n_associated} observation(s), {t.stage}",
+                {"status": t.status, "n_associated": t.n_associated, "n_updates": t.n_updates, "score": t.score,
+                 "consecutive_misses": tr.consecutive_misses, "sigma_position_enu_km": list(np.round(t.sigma_position_km, 3)),
+                 "n_rejected": ss.n_rejected, "n_duplicates": ss.n_duplicates, "custody_resets": ss.custody.resets,
+                 "state_file": ss.state_file or "", "last_save_bytes": (ss.last_save or {}).get("bytes", 0),
+                 "persist_error": ss.persist_error}, hardware_id=t.id))
+        self.pub_diag.publish(diagnostic_array(self, statuses))
+
+    # ---------------------------------------------------------------------- shutdown
+    def close(self) -> None:
+        """Stop the worker (waits for a running batch), then close the catalog."""
+        if not hasattr(self, "_worker"):
+            if hasattr(self, "catalog"):
+                self.catalog.close()
+            return
+        with self._lock:
+            self._stop = True
+            self._lock.notify_all()
+        if self._worker.is_alive():
+            self._worker.join(timeout=120.0)
+        self.catalog.close()
+
+    def destroy_node(self):
+        self.close()
+        return super().destroy_node()
+
+
+def main(argv=None) -> int:
+    """``ros2 run hpgm_ros catalog [--ros-args ...]``."""
+    return run_node(CatalogNode, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
