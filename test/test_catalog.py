@@ -11,7 +11,8 @@ from hpgm_ros.analysis.experiment import _build_config
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.scenarios.multi import SITES, build_multi_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.tracking.catalog import Catalog, match_site, parse_site_table
+from hpgm_ros.formats.sites import parse_site_table
+from hpgm_ros.tracking.catalog import Catalog, match_site
 from hpgm_ros.tracking.persistence import JournalEntry, PersistenceError
 from hpgm_ros.tracking.tracks import SessionTrack
 

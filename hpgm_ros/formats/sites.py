@@ -19,7 +19,8 @@ from typing import Mapping
 from hpgm_ros.astro.constants import EARTH_MOON
 from hpgm_ros.astro.frames import Site
 
-__all__ = ["MPC_PARALLAX", "MPC_SITES", "geodetic_from_parallax", "load_sites", "site_table", "sites_from_mapping"]
+__all__ = ["MPC_PARALLAX", "MPC_SITES", "geodetic_from_parallax", "load_sites", "site_table", "sites_from_mapping",
+           "parse_site_table"]
 
 #: MPC code -> (east longitude deg, rho cos phi', rho sin phi', name), as the MPC list prints them.
 MPC_PARALLAX: dict[str, tuple[float, float, float, str]] = {
@@ -113,3 +114,39 @@ def site_table(user=None, *, builtin: bool = True) -> dict[str, Site]:
         out.update({k: v for k, v in user.items() if isinstance(v, Site)})
         out.update(sites_from_mapping({k: v for k, v in user.items() if not isinstance(v, Site)}))
     return out
+
+
+def parse_site_table(text) -> tuple[dict[str, Site], dict[str, str]]:
+    """The ``catalog`` node's ``sites`` parameter: JSON or YAML text (or a parsed mapping) ->
+    ``(sites, frame_ids)``.
+
+    Each entry ``name: {lat_deg, lon_deg, h_m[, frame_id]}`` (as :func:`sites_from_mapping`, plus
+    the ``frame_id`` of the site's ENU frame, default ``<name>_enu``) or ``name: [lat_deg,
+    lon_deg, h_m]``.  Raises ValueError on anything else (an empty table too).
+    """
+    data = text
+    if isinstance(text, str):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError:
+            import yaml
+
+            try:
+                data = yaml.safe_load(text)
+            except yaml.YAMLError as exc:
+                raise ValueError(f"site table is neither JSON nor YAML: {exc}") from None
+    if not isinstance(data, Mapping) or not data:
+        raise ValueError("site table must be a non-empty mapping name -> {lat_deg, lon_deg, h_m}")
+    entries, frames = {}, {}
+    for name, entry in data.items():
+        if isinstance(entry, (list, tuple)):
+            if len(entry) not in (2, 3):
+                raise ValueError(f"site table: station {name!r}: expected [lat_deg, lon_deg, h_m], got {entry!r}")
+            entry = dict(zip(("lat_deg", "lon_deg", "h_m"), entry))
+        elif isinstance(entry, Mapping):
+            entry = dict(entry)
+        else:
+            raise ValueError(f"site table: station {name!r} needs {{lat_deg, lon_deg, h_m}}, got {entry!r}")
+        frames[str(name).strip() if isinstance(name, str) else name] = str(entry.pop("frame_id", "") or f"{name}_enu")
+        entries[name] = entry
+    return sites_from_mapping(entries), frames

@@ -61,7 +61,8 @@ from hpgm_ros.nodes.tracker import PARAMETERS as TRACKER_PARAMETERS
 from hpgm_ros.nodes.tracker import filter_config_from, session_config_from
 from hpgm_ros.nodes.validation import check_observation, observation_reason
 from hpgm_ros.tracking.association import AssociationConfig
-from hpgm_ros.tracking.catalog import Catalog, CatalogConfig, match_site, parse_site_table
+from hpgm_ros.formats.sites import parse_site_table
+from hpgm_ros.tracking.catalog import Catalog, CatalogConfig, match_site
 from hpgm_ros.tracking.tracks import TrackManagerConfig
 
 __all__ = ["CatalogNode", "PARAMETERS", "TOPIC_TRACKS", "DEFAULT_SITES", "track_topic", "main"]

@@ -3,8 +3,8 @@
 :class:`Catalog` is what the ``catalog`` node runs (transport-free, like
 :class:`~hpgm_ros.tracking.session.TrackingSession` for the ``tracker`` node):
 
-* **Sites.** A site table (name -> geodetic :class:`~hpgm_ros.astro.frames.Site`,
-  :func:`parse_site_table`); an observation names its site by position and is refused (reason
+* **Sites.** A site table (name -> geodetic :class:`~hpgm_ros.astro.frames.Site`; the node reads
+  it with :func:`hpgm_ros.formats.sites.parse_site_table`); an observation names its site by position and is refused (reason
   ``site``) unless it matches a table entry within ``site_tolerance_deg``.
 * **Batches.** :meth:`Catalog.submit` puts an accepted observation in the pending batch of its
   (site, sensor epoch): observations of one site whose epochs lie within ``batch_tolerance_s``
@@ -67,53 +67,10 @@ from hpgm_ros.tracking.session import Receipt, SessionConfig
 from hpgm_ros.tracking.store import FileStore
 from hpgm_ros.tracking.tracks import BatchReport, SessionTrack, Track, TrackManager, TrackManagerConfig
 
-__all__ = ["CatalogConfig", "Batch", "BatchResult", "TrackSummary", "Catalog", "parse_site_table", "match_site",
+__all__ = ["CatalogConfig", "Batch", "BatchResult", "TrackSummary", "Catalog", "match_site",
            "CATALOG_FORMAT"]
 
 CATALOG_FORMAT = 1
-
-
-def parse_site_table(text) -> tuple[dict[str, Site], dict[str, str]]:
-    """A site table from JSON or YAML text (or an already parsed mapping): ``(sites, frame_ids)``.
-
-    Each entry ``name: {lat_deg, lon_deg, h_m[, frame_id]}`` (geodetic WGS-84, deg, deg, m;
-    ``frame_id`` of the site's ENU frame, default ``<name>_enu``) or ``name: [lat_deg, lon_deg,
-    h_m]``.  Raises ValueError on anything else (an empty table too).
-    """
-    if isinstance(text, str):
-        try:
-            doc = json.loads(text)
-        except json.JSONDecodeError:
-            import yaml
-
-            try:
-                doc = yaml.safe_load(text)
-            except yaml.YAMLError as exc:
-                raise ValueError(f"site table is neither JSON nor YAML: {exc}") from None
-    else:
-        doc = text
-    if not isinstance(doc, dict) or not doc:
-        raise ValueError("site table must be a non-empty mapping name -> {lat_deg, lon_deg, h_m}")
-    sites, frames = {}, {}
-    for name, v in doc.items():
-        if not isinstance(name, str) or not name:
-            raise ValueError(f"site name must be a non-empty string, got {name!r}")
-        try:
-            if isinstance(v, dict):
-                extra = set(v) - {"lat_deg", "lon_deg", "h_m", "frame_id"}
-                if extra:
-                    raise ValueError(f"unknown keys {sorted(extra)}")
-                sites[name] = Site(float(v["lat_deg"]), float(v["lon_deg"]), float(v.get("h_m", 0.0)))
-                frames[name] = str(v.get("frame_id") or f"{name}_enu")
-            else:
-                v = list(v)
-                if len(v) not in (2, 3):
-                    raise ValueError(f"expected [lat_deg, lon_deg, h_m], got {v!r}")
-                sites[name] = Site(float(v[0]), float(v[1]), float(v[2]) if len(v) == 3 else 0.0)
-                frames[name] = f"{name}_enu"
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"site {name!r}: {type(exc).__name__}: {exc}") from None
-    return sites, frames
 
 
 def match_site(sites: dict[str, Site], site: Site | None, tolerance_deg: float) -> str | None:
