@@ -18,6 +18,7 @@ import math
 import statistics
 
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
+from hpgm_ros.tracking.tracks import TrackManagerConfig
 
 
 def _seeds(text: str) -> list[int]:
@@ -38,12 +39,17 @@ def main() -> int:
     ap.add_argument("--clutter-rate", type=float, default=0.0)
     ap.add_argument("--seeds", type=_seeds, default=_seeds("1-10"))
     ap.add_argument("--out", help="also write every run's JSON lines to this file")
+    ap.add_argument("--new-site-inflation", type=float, default=1.0,
+                    help="TrackManagerConfig.new_site_inflation (1 = off)")
+    ap.add_argument("--n-pgm2", type=int, default=None, help="PGM-II updates per track (default the filter's)")
     ap.add_argument("--no-reference", action="store_true",
                     help="skip the single-target reference runs (false-track counts only)")
     args = ap.parse_args()
     rows = []
     for seed in args.seeds:
         r = run_multi_experiment(args.particles, seed, args.clutter_rate, metric_samples=5000,
+                                 manager_config=TrackManagerConfig(new_site_inflation=args.new_site_inflation),
+                                 config_overrides={"n_pgm2": args.n_pgm2} if args.n_pgm2 else None,
                                  single_target_reference=not args.no_reference)
         row = {"seed": seed, "tracks": [(t["truth_label"], t["confirmed_at_update"], t["n_associated"],
                                          (t["final"] or {}).get("std_enu"), (t["final"] or {}).get("consistent"))

@@ -222,3 +222,25 @@ def test_track_score_keeps_a_diffuse_track_tentative():
     for t, ms in batches[:3]:
         loose.process(ms, t, clutter_density=1000.0)
     assert loose.tracks[0].status == "confirmed" and loose.tracks[0].confirmed_at_update == 3
+
+
+def test_new_site_inflation_widens_a_tracks_first_gate_from_a_new_site():
+    from hpgm_ros.astro.frames import COLLEGE_STATION, Site
+
+    teide = Site(28.30, -16.51, 2390.0)
+    off = 2e-3   # 20 sigma of the fake spread (1e-4 rad) off the prediction: d2 ~ 400, outside the 18.4 gate
+    def run(inflation):
+        mgr = TrackManager(FakeTrack, TrackManagerConfig(new_site_inflation=inflation), 0)
+        for k in range(3):
+            mgr.process([_obs(60.0 * k, 1.0 + RATE * 60 * k)], 60.0 * k, COLLEGE_STATION)
+        (tr,) = mgr.live()
+        rep = mgr.process([_obs(180.0, 1.0 + RATE * 180 + off)], 180.0, teide)
+        return mgr, tr, rep
+    mgr, tr, rep = run(1.0)
+    assert rep.obs_track[0] != tr.id and tr.hits[-1] is False
+    mgr, tr, rep = run(400.0)   # spread x 20: d2 ~ 1, inside the gate
+    assert rep.obs_track[0] == tr.id and tr.hits[-1] is True
+    assert len(tr.sites) == 2
+    # a second observation from Teide is not inflated any more
+    pm = tr.estimator.predict_measurement(240.0, teide)
+    assert pm.Pzz[0, 0, 0] == pytest.approx(1e-8)

@@ -382,7 +382,7 @@ class Catalog:
                            "status": tr.status, "confirmed_at_update": tr.confirmed_at_update,
                            "hits": [bool(h) for h in tr.hits], "observations": [list(o) for o in tr.observations],
                            "consecutive_misses": tr.consecutive_misses, "last_update_t_s": tr.last_update_t_s,
-                           "score": tr.score})
+                           "score": tr.score, "sites": [list(k) for k in tr.sites]})
         return {"format": CATALOG_FORMAT, "fingerprint": self.fingerprint, "n_updates": mgr.n_updates,
                 "id_rng": mgr._id_rng.bit_generator.state, "tracks_spawned": mgr._track_ss.n_children_spawned,
                 "n_tracks_ever": len(mgr.tracks), "last_processed_t_s": self.last_processed_t_s,
@@ -480,7 +480,7 @@ class Catalog:
                        confirmed_at_update=t["confirmed_at_update"], hits=list(t["hits"]),
                        observations=[tuple(o) for o in t["observations"]],
                        consecutive_misses=int(t["consecutive_misses"]), last_update_t_s=t["last_update_t_s"],
-                       score=float(t["score"]))
+                       score=float(t["score"]), sites=[tuple(k) for k in t.get("sites", [])])
             mgr.tracks.append(tr)
 
     def _close_lock(self) -> None:

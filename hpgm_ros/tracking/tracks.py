@@ -29,6 +29,10 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   a false track on 3 of the first 4 seeds at 1 false detection per true one.
   A tentative track is deleted when its last ``confirm_n`` opportunities hold fewer than
   ``confirm_m`` hits, or after ``max_tentative`` opportunities unconfirmed.
+* A track's first opportunity from a site it was never seen from: its predicted spread ``Pzz``
+  is multiplied by ``new_site_inflation`` (default 1: off), a wider gate and likelihood for the
+  one observation whose geometry the track's estimate has never been checked against (the L2
+  object's Teide-only estimate can be overconfident along the line of sight; README).
 * Deletion of a confirmed track after ``max_misses`` consecutive missed opportunities; of any
   track when its update raises (custody lost: :class:`~hpgm_ros.filters.faults.CustodyLost`,
   or a degenerate estimate: ``RuntimeError`` / ``ValueError`` / ``LinAlgError``).
@@ -83,6 +87,7 @@ class TrackManagerConfig:
     max_misses: int = 4
     min_elevation_deg: float = 5.0
     association: AssociationConfig = field(default_factory=AssociationConfig)
+    new_site_inflation: float = 1.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.confirm_m <= self.confirm_n:
@@ -93,6 +98,8 @@ class TrackManagerConfig:
             raise ValueError("confirm_score must be a number (-inf: M-of-N only)")
         if self.max_misses < 1:
             raise ValueError(f"max_misses must be >= 1, got {self.max_misses}")
+        if not (math.isfinite(self.new_site_inflation) and self.new_site_inflation >= 1.0):
+            raise ValueError(f"new_site_inflation must be >= 1, got {self.new_site_inflation}")
         if not -90.0 <= self.min_elevation_deg < 90.0:
             raise ValueError(f"min_elevation_deg must be in [-90, 90), got {self.min_elevation_deg}")
 
@@ -119,6 +126,7 @@ class Track:
     consecutive_misses: int = 0
     last_update_t_s: float | None = None
     score: float = 0.0
+    sites: list = field(default_factory=list)   # (lat_deg, lon_deg, h_m) of every site it was seen from
 
     @property
     def n_associated(self) -> int:
@@ -254,6 +262,8 @@ class TrackManager:
                 self._delete(tr, "custody")
                 continue
             if pm is not None and pm.mean_elevation_rad >= mask:
+                if self.config.new_site_inflation > 1.0 and site is not None and tr.sites and _key(site) not in tr.sites:
+                    pm = PredictedMeasurement(pm.weights, pm.z_hat, pm.Pzz * self.config.new_site_inflation)
                 expected.append(tr)
                 preds.append(pm)
         a = associate(preds, ms, clutter_density, self.config.association)
@@ -268,6 +278,8 @@ class TrackManager:
                     if hit:
                         obs_track[i] = tr.id
                         tr.observations.append((k, i))
+                        if site is not None and _key(site) not in tr.sites:
+                            tr.sites.append(_key(site))
                         tr.last_update_t_s = ms[i].t_s
                 except self._FAILURES:
                     self._delete(tr, "custody")
@@ -288,6 +300,8 @@ class TrackManager:
                 continue
             tr.observations.append((k, int(i)))
             tr.last_update_t_s = ms[i].t_s
+            if site is not None:
+                tr.sites.append(_key(site))
             self.tracks.append(tr)
             started.append(tid)
             obs_track[i] = tid
@@ -295,6 +309,10 @@ class TrackManager:
                 confirmed.append(tid)
         return BatchReport(k, float(t_s), tuple(obs_track), tuple(t.id for t in expected), tuple(started),
                            tuple(confirmed), tuple(deleted), a)
+
+
+def _key(site: Site) -> tuple[float, float, float]:
+    return (float(site.lat_deg), float(site.lon_deg), float(site.h_m))
 
 
 def predicted_measurement_of(filt: Filter, st: FilterState, t_s: float, site: Site | None,
