@@ -75,3 +75,22 @@ def test_experiment_command_multi(tmp_path, capsys):
     assert d["particles"] == 200 and d["seed"] == 3 and d["clutter_rate"] == 0.5 and len(d["gospa"]) == 3
     text = capsys.readouterr().out
     assert "multi-target" in text and "false tracks" in text
+
+
+@pytest.mark.slow
+def test_paired_reference_equals_a_track_that_took_every_detection():
+    """One tracking session per track: a track that took every detection of its object from the
+    first one is the single-target session on those detections, bit for bit, with its streams."""
+    sc = build_multi_scenario(seed=2)
+    r = run_multi_experiment(300, 2, scenario=sc, single_target_reference=True, metric_samples=300, max_batches=12)
+    n_det = {lab: sum(l == lab for b in sc.batches[:12] for l in b.labels) for lab in sc.labels}
+    checked = 0
+    for t in r["tracks"]:
+        lab = t["truth_label"]
+        if lab is None or t["purity"] != 1.0 or t["n_associated"] != n_det[lab]:
+            continue
+        paired = r["single_target"][lab]["paired"]
+        assert paired["identical_to_track"] is True, lab
+        assert paired["std_enu"] == pytest.approx(t["final"]["std_enu"], rel=1e-6)
+        checked += 1
+    assert checked >= 1
