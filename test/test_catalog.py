@@ -41,7 +41,8 @@ def _feed(cat, batches):
 
 
 def _means(cat):
-    return {s.id: (s.status, s.n_associated, np.r_[s.mean_position_km, s.mean_velocity_km_s]) for s in cat.summaries()}
+    return {s.id: (s.status, s.n_associated, s.score, np.r_[s.mean_position_km, s.mean_velocity_km_s])
+            for s in cat.summaries()}
 
 
 def test_site_table_json_yaml_and_refusals():
@@ -90,7 +91,7 @@ def test_catalog_equals_the_offline_manager_and_resumes_exactly(scenario, cfg, t
     ref = Catalog(cfg, scenario.model, _sites(scenario), seed=5)
     _feed(ref, batches)
     want = _means(ref)
-    assert len(want) >= 3 and sum(s == "confirmed" for s, _, _ in want.values()) == 3
+    assert len(want) >= 3 and sum(v[0] == "confirmed" for v in want.values()) == 3
     assert all(isinstance(t.estimator, SessionTrack) for t in ref.manager.live())
 
     d = str(tmp_path / "state")
@@ -107,9 +108,9 @@ def test_catalog_equals_the_offline_manager_and_resumes_exactly(scenario, cfg, t
     got = _means(b)
     b.close()
     assert set(got) == set(want)
-    for tid, (status, n, x) in want.items():
-        assert got[tid][:2] == (status, n)
-        np.testing.assert_array_equal(got[tid][2], x)
+    for tid, (status, n, score, x) in want.items():
+        assert got[tid][:3] == (status, n, score)       # the prediction generators are resumed too
+        np.testing.assert_array_equal(got[tid][3], x)
 
 
 def test_pending_observations_survive_a_crash(scenario, cfg, tmp_path):

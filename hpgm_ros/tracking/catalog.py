@@ -33,8 +33,9 @@
   track's directory is removed.
 
 Randomness: one ``SeedSequence`` (``seed``) for the manager (UUIDs and every track's streams);
-its position (the id generator's state, the number of tracks spawned) is in ``catalog.json``,
-so a resumed catalog draws what an uninterrupted one would.
+its position (the id generator's state, the number of tracks spawned, every track's prediction
+generator; the filter generators are in the tracks' snapshots) is in ``catalog.json``, so a
+resumed catalog draws what an uninterrupted one would.
 
 Pure numpy/scipy (no rclpy): logging to any ``debug/info/warning/error`` object.
 """
@@ -307,7 +308,8 @@ class Catalog:
     def _process(self, b: Batch) -> BatchResult:
         t0 = time.perf_counter()
         ms = [e.measurement() for e in b.entries]
-        ms = [AnglesMeasurement(b.t_s, m.z, m.sigma_rad, site=m.site) for m in ms]  # one epoch per batch
+        # one epoch per batch: epochs within batch_tolerance_s of the batch's first are set to it
+        ms = [AnglesMeasurement(b.t_s, m.z, m.sigma_rad, site=m.site) for m in ms]
         site = self.sites[b.site_name]
         rep = self.manager.process(ms, b.t_s, site, clutter_density=self.config.clutter_density)
         with self.lock:
@@ -382,7 +384,8 @@ class Catalog:
                            "status": tr.status, "confirmed_at_update": tr.confirmed_at_update,
                            "hits": [bool(h) for h in tr.hits], "observations": [list(o) for o in tr.observations],
                            "consecutive_misses": tr.consecutive_misses, "last_update_t_s": tr.last_update_t_s,
-                           "score": tr.score, "sites": [list(k) for k in tr.sites]})
+                           "score": tr.score, "sites": [list(k) for k in tr.sites],
+                           "predict_rng": tr.estimator._predict_rng.bit_generator.state})
         return {"format": CATALOG_FORMAT, "fingerprint": self.fingerprint, "n_updates": mgr.n_updates,
                 "id_rng": mgr._id_rng.bit_generator.state, "tracks_spawned": mgr._track_ss.n_children_spawned,
                 "n_tracks_ever": len(mgr.tracks), "last_processed_t_s": self.last_processed_t_s,
@@ -476,6 +479,8 @@ class Catalog:
             child = np.random.SeedSequence(ss.entropy, spawn_key=tuple(ss.spawn_key) + (int(t["spawn"]),),
                                            pool_size=ss.pool_size)
             est = self._factory(t["id"], child)
+            if t.get("predict_rng"):
+                est._predict_rng.bit_generator.state = t["predict_rng"]
             tr = Track(t["id"], bytes.fromhex(t["uuid"]), est, int(t["created_at_update"]), status=t["status"],
                        confirmed_at_update=t["confirmed_at_update"], hits=list(t["hits"]),
                        observations=[tuple(o) for o in t["observations"]],
