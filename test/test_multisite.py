@@ -43,7 +43,8 @@ def test_for_site_returns_self_for_none_or_own_site():
     assert m.for_site(None) is m
     assert m.for_site(Site(*COLLEGE_STATION.as_dict().values())) is m
     t = m.for_site(TEIDE)
-    assert t.site == TEIDE and t.model is m.model and t.sigma_rad == m.sigma_rad
+    # == (not is): the memo is keyed by value, so an equal model built by an earlier test may be returned
+    assert t.site == TEIDE and t.model == m.model and t.sigma_rad == m.sigma_rad
     assert m.for_site(TEIDE) is t          # memoised
     with pytest.raises(ValueError):
         m.for_site("Teide")
