@@ -18,6 +18,7 @@ import math
 import statistics
 
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
+from hpgm_ros.tracking.tracks import TrackManagerConfig
 
 
 def _seeds(text: str) -> list[int]:
@@ -38,15 +39,26 @@ def main() -> int:
     ap.add_argument("--clutter-rate", type=float, default=0.0)
     ap.add_argument("--seeds", type=_seeds, default=_seeds("1-10"))
     ap.add_argument("--out", help="also write every run's JSON lines to this file")
+    ap.add_argument("--new-site-inflation", type=float, default=1.0,
+                    help="TrackManagerConfig.new_site_inflation (1 = off)")
+    ap.add_argument("--n-pgm2", type=int, default=None, help="PGM-II updates per track (default the filter's)")
+    ap.add_argument("--no-reference", action="store_true",
+                    help="skip the single-target reference runs (false-track counts only)")
     args = ap.parse_args()
     rows = []
     for seed in args.seeds:
         r = run_multi_experiment(args.particles, seed, args.clutter_rate, metric_samples=5000,
-                                 single_target_reference=True)
+                                 manager_config=TrackManagerConfig(new_site_inflation=args.new_site_inflation),
+                                 config_overrides={"n_pgm2": args.n_pgm2} if args.n_pgm2 else None,
+                                 single_target_reference=not args.no_reference)
         row = {"seed": seed, "tracks": [(t["truth_label"], t["confirmed_at_update"], t["n_associated"],
                                          (t["final"] or {}).get("std_enu"), (t["final"] or {}).get("consistent"))
                                         for t in r["tracks"]],
                "single": {k: (v or {}).get("std_enu") for k, v in (r["single_target"] or {}).items()},
+               "paired": {k: ((v or {}).get("paired") or {}).get("std_enu") for k, v in (r["single_target"] or {}).items()},
+               "paired_identical": {k: ((v or {}).get("paired") or {}).get("identical_to_track")
+                                    for k, v in (r["single_target"] or {}).items()},
+               "single_consistent": {k: (v or {}).get("consistent") for k, v in (r["single_target"] or {}).items()},
                "false_tracks": r["false_tracks"], "swaps": r["swaps"], "missed": r["missed_objects"],
                "time_to_confirm_s": r["time_to_confirm_s"], "runtime_s": r["total_runtime_s"],
                "max_batch_s": max(s["runtime_s"] for s in r["steps"])}
@@ -61,9 +73,13 @@ def main() -> int:
         mine = {r["seed"]: t for r in rows for t in r["tracks"] if t[0] == lab}
         ratios = [_rss(mine[r["seed"]][3]) / _rss(r["single"][lab]) for r in rows
                   if r["seed"] in mine and mine[r["seed"]][3] and r["single"].get(lab)]
+        pr = [_rss(mine[r["seed"]][3]) / _rss(r["paired"][lab]) for r in rows
+              if r["seed"] in mine and mine[r["seed"]][3] and (r.get("paired") or {}).get(lab)]
         ttc = [r["time_to_confirm_s"][lab] for r in rows if r["time_to_confirm_s"][lab] is not None]
         print(f"  {lab:<9} matched at the end {len(mine)}/{n}, consistent {sum(bool(t[4]) for t in mine.values())}, "
-              f"sigma ratio to the reference median {statistics.median(ratios) if ratios else float('nan'):.2f}, "
+              f"sigma ratio to the reference median {statistics.median(ratios) if ratios else float('nan'):.2f} "
+              f"(range {min(ratios, default=float('nan')):.2f}-{max(ratios, default=float('nan')):.2f}), to the paired "
+              f"reference {min(pr, default=float('nan')):.2f}-{max(pr, default=float('nan')):.2f}, "
               f"time to confirm median {statistics.median(ttc) / 60 if ttc else float('nan'):.0f} min")
     print(f"  false tracks per seed {[r['false_tracks'] for r in rows]}, swaps {[r['swaps'] for r in rows]}, "
           f"missed objects {sum(len(r['missed']) for r in rows)}")

@@ -2,9 +2,9 @@
 
 :func:`run_multi_experiment` builds :func:`hpgm_ros.scenarios.multi.build_multi_scenario`,
 feeds its batches (unlabelled) to a :class:`hpgm_ros.tracking.tracks.TrackManager` whose tracks
-are :class:`~hpgm_ros.tracking.tracks.FilterTrack` (the H-PGM :class:`~hpgm_ros.filters.hpgm.
-Filter` driven directly, one per track: **to be switched to one tracking session per track
-when the session lands**), and scores the result with the hidden labels and the truth
+are :class:`~hpgm_ros.tracking.tracks.SessionTrack` (one
+:class:`~hpgm_ros.tracking.session.TrackingSession` per track: the loop of the single-target
+``tracker`` node and ``experiment``), and scores the result with the hidden labels and the truth
 (:mod:`hpgm_ros.analysis.multitarget`).
 
 Tracker settings (beside the filter's defaults): the per-track prior box keeps the default
@@ -15,9 +15,10 @@ below any clutter density, and could not claim its second observation.  The filt
 is off (the association gates).  The clutter density the association uses is the scenario's
 sensor characteristic (:meth:`MultiScenario.clutter_density`), never its labels.
 
-Randomness: ``SeedSequence(seed).spawn(3)``: the tracker (UUIDs, every track's filter and
-prediction streams), the metrics (posterior draws of the final HPD) and the optional
-single-target reference; the scenario has its own streams from ``seed``.
+Randomness: the run's named streams ``tracker``, ``metrics`` and ``reference``
+(:func:`hpgm_ros.astro.random.stream_seed_sequences`): the tracker (UUIDs, every track's filter
+and prediction streams), the metrics (posterior draws of the final HPD) and the optional
+single-target reference; the scenario draws from other names of the same parent.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ from typing import Callable
 
 import numpy as np
 
+from hpgm_ros.astro.random import stream_seed_sequences
 from hpgm_ros.analysis.experiment import _build_config, _config_dict, _jsonable
 from hpgm_ros.analysis.multitarget import DEFAULT_GOSPA_C_KM, DEFAULT_GOSPA_P, count_swaps, gospa, track_purity
 from hpgm_ros.astro.constants import ARCSEC_RAD
@@ -36,7 +38,7 @@ from hpgm_ros.filters.metrics import is_consistent, step_metrics
 from hpgm_ros.scenarios.multi import MultiScenario, build_multi_scenario
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.association import AssociationConfig
-from hpgm_ros.tracking.tracks import FilterTrack, TrackManager, TrackManagerConfig
+from hpgm_ros.tracking.tracks import SessionTrack, TrackManager, TrackManagerConfig
 
 __all__ = ["MULTI_STEP_KEYS", "run_multi_experiment"]
 
@@ -70,6 +72,28 @@ def _epoch_gospa(mgr: TrackManager, sc: MultiScenario, t_s: float, known: list[s
     return g, match
 
 
+def _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles, keep_state=False):
+    """One tracking session over object ``lab``'s own (labelled) detections: its final metrics."""
+    est = SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
+    try:
+        for b in batches:
+            for m, l2 in zip(b.measurements, b.labels):
+                if l2 == lab:
+                    est.update(m)
+    except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    st = est.state
+    if st.mixture is None:
+        return None
+    m = step_metrics(st.mixture, st.t_s, sensor.site, sc.model, metrics_rng, sc.truth_eci(lab, st.t_s),
+                     n_samples=metric_samples).as_json()
+    out = {"t_s": float(st.t_s), "n_updates": int(st.n_updates), "std_enu": m["std_enu"],
+           "nees": m["nees"], "truth_hpd": m["truth_hpd"], "consistent": bool(is_consistent(m["nees"], m["truth_hpd"]))}
+    if keep_state:
+        out["state"] = st
+    return out
+
+
 def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *, method: str = "hpgm",
                          prior_velocity_km_s: float = 3.0, config_overrides=None,
                          manager_config: TrackManagerConfig | None = None,
@@ -96,9 +120,12 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     max_batches : use only the first batches (tests).
     scenario : an already built multi scenario; else built with ``seed``, ``clutter_rate`` and
         ``scenario_kw`` (:func:`build_multi_scenario`).
-    single_target_reference : also run, per object, one filter of the same configuration over
+    single_target_reference : also run, per object, one tracking session of the same configuration over
         that object's own (labelled) detections, no association: ``single_target`` (label ->
-        ``final`` as in ``tracks``), the precision a perfect association would give.
+        ``final`` as in ``tracks``), the precision a perfect association would give; with
+        ``paired``: the same run on the random streams of the track matched to the object (it
+        differs from that track only through the association; ``identical_to_track``: the final
+        means are bit-identical).
 
     Returns
     -------
@@ -138,12 +165,13 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     overrides.setdefault("gate_probability", 0.0)
     cfg = _build_config(method, particles, (), overrides)
     sensor = AzElModel(COLLEGE_STATION, sc.model, sigma_rad=sc.noise_arcsec * ARCSEC_RAD)
-    tracker_ss, metrics_ss, reference_ss = np.random.SeedSequence(int(seed)).spawn(3)
+    ss = stream_seed_sequences(int(seed))  # one parent for the scenario's and the tracker's streams
+    tracker_ss, metrics_ss, reference_ss = ss["tracker"], ss["metrics"], ss["reference"]
     metrics_rng = np.random.default_rng(metrics_ss)
     mcfg = manager_config or TrackManagerConfig(association=AssociationConfig())
 
     def factory(track_id, ss):
-        return FilterTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
+        return SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
 
     mgr = TrackManager(factory, mcfg, tracker_ss)
     batches = sc.batches[:max_batches] if max_batches else sc.batches
@@ -228,26 +256,28 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
             ttc[lab] = float(min(cands) - first_det[lab])
     single = None
     if single_target_reference:
+        # the streams of the track matched to each object at the end: a paired run with them
+        # differs from the track only through the association (same filter draws)
+        paired = {}
+        for tr in mgr.live("confirmed"):
+            lab = final_match.get(tr.id)
+            if lab is not None:
+                sd = tr.estimator.seed
+                paired[lab] = (tr, np.random.SeedSequence(sd.entropy, spawn_key=sd.spawn_key, pool_size=sd.pool_size))
         single = {}
         for lab, ss in zip(sc.labels, reference_ss.spawn(len(sc.labels))):
-            est = FilterTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
-            try:
-                for b in batches:
-                    for m, l2 in zip(b.measurements, b.labels):
-                        if l2 == lab:
-                            est.update(m)
-            except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
-                single[lab] = {"error": f"{type(exc).__name__}: {exc}"}
-                continue
-            st = est.state
-            if st.mixture is None:
-                single[lab] = None
-                continue
-            m = step_metrics(st.mixture, st.t_s, sensor.site, sc.model, metrics_rng, sc.truth_eci(lab, st.t_s),
-                             n_samples=metric_samples).as_json()
-            single[lab] = {"t_s": float(st.t_s), "n_updates": int(st.n_updates), "std_enu": m["std_enu"],
-                           "nees": m["nees"], "truth_hpd": m["truth_hpd"],
-                           "consistent": bool(is_consistent(m["nees"], m["truth_hpd"]))}
+            single[lab] = _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles)
+            if lab in paired and single[lab] is not None and "error" not in single[lab]:
+                tr, pss = paired[lab]
+                ref = _reference(lab, pss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles,
+                                 keep_state=True)
+                if ref is not None and "error" not in ref:
+                    mine = tr.estimator.state
+                    rst = ref.pop("state")
+                    ref["identical_to_track"] = bool(
+                        mine.mixture is not None and rst.t_s == mine.t_s
+                        and np.array_equal(rst.mixture.moment_match()[0], mine.mixture.moment_match()[0]))
+                single[lab]["paired"] = ref
     deleted: dict = {}
     for tr in mgr.tracks:
         if tr.deleted_reason:

@@ -32,7 +32,9 @@ import numpy as np
 __all__ = ["STREAMS", "run_streams", "stream_seed_sequences"]
 
 #: Names of the streams, in spawn order (append only: the position is the spawn key).
-STREAMS = ("schedule", "noise", "filter", "metrics", "snapshots")
+STREAMS = ("schedule", "noise", "filter", "metrics", "snapshots",
+           # the multi-object scenario and its tracker (scenarios/multi.py, analysis/multi_experiment.py)
+           "detections", "clutter", "shuffle", "tracker", "reference")
 
 
 def _check_seed(seed) -> int:

@@ -32,8 +32,8 @@ order (ties: site order), the detections of a batch shuffled: ``batch.measuremen
 tracker sees (unlabelled, each :class:`AnglesMeasurement` carrying its site), ``batch.labels``
 the hidden truth (object name, None for clutter) for checking only.
 
-Randomness: ``SeedSequence(seed).spawn(4)``: detection draws, measurement noise, clutter and
-the shuffle, each its own stream.
+Randomness: the run's named streams (:func:`hpgm_ros.astro.random.stream_seed_sequences`):
+detection draws, measurement noise, clutter and the shuffle, each its own stream.
 """
 from __future__ import annotations
 
@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hpgm_ros.astro.random import stream_seed_sequences
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, Site
 from hpgm_ros.scenarios.paper import DEFAULT_VISIBILITY, Scenario, build_scenario
@@ -244,7 +245,8 @@ def build_multi_scenario(*, seed: int = 0, objects=MULTI_OBJECTS, sites=("colleg
         if sc.truth_span_s < horizon_s:
             raise ValueError(f"horizon {horizon_hours} h is beyond the truth span of {name!r} "
                              f"({sc.truth_span_s / _HOUR_S:.1f} h)")
-    ss_det, ss_noise, ss_clutter, ss_shuffle = np.random.SeedSequence(int(seed)).spawn(4)
+    ss = stream_seed_sequences(int(seed))  # the run's named streams: disjoint from the tracker's
+    ss_det, ss_noise, ss_clutter, ss_shuffle = ss["detections"], ss["noise"], ss["clutter"], ss["shuffle"]
     rng_det, rng_noise = np.random.default_rng(ss_det), np.random.default_rng(ss_noise)
     rng_clutter, rng_shuffle = np.random.default_rng(ss_clutter), np.random.default_rng(ss_shuffle)
     sigma = noise * ARCSEC_RAD
