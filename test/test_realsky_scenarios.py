@@ -194,6 +194,24 @@ def test_experiment_realsky_records_the_models():
     assert r["epoch_utc"].startswith("2027-01-21T22:00:00")
 
 
+def test_hpgm_refine_in_the_real_sky_reaches_the_bound():
+    """The full-history refinement uses the filter's dynamics (ephemeris) and each observation's
+    measurement model (az/el in the IERS frames): at 2000 particles over the 2027 pass (18
+    observations) it ends within 10 % of the CRLB on every axis and consistent (the acceptance
+    of issue 11 is at the final epoch; mid-pass, before the fits are linear enough, it is not
+    always consistent: NEES 27 at update 9 of this seed, docs/REALSKY.md)."""
+    import numpy as np
+
+    from hpgm_ros.analysis.experiment import run_experiment
+    r = run_experiment("nrho", "hpgm-refine", 2000, 1, metric_samples=2000,
+                       epoch_utc="2027-01-21T22:00:00Z", frames="iers", dynamics="ephemeris", angles="azel")
+    assert r["failed_at_step"] is None
+    last = r["steps"][-1]
+    ratio = np.array(last["std_enu"]) / np.array(last["crlb_std_enu"])
+    assert np.all(np.abs(ratio - 1.0) < 0.1), ratio
+    assert last["consistent"], (last["nees"], last["truth_hpd"])
+
+
 def test_characteristics_in_the_real_sky():
     """rates in the iers model are the time derivative of the topocentric az/el (central
     differences), and energy/jacobi are evaluated in the DE421 Moon's pulsating frame."""

@@ -84,14 +84,19 @@ class RefineConfig:
 
 
 def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElModel, *, rtol: float,
-                      atol: float, jacobian: bool = True):
+                      atol: float, jacobian: bool = True, dynamics=None, model_for=None):
     """Whitened residuals of every observation in ``history`` for ECI states (S, 6) at ``t_s``.
 
     Returns ``(r, J, ok)``: ``r`` (S, 2M) = (z_j - h_j(x_j)) / sigma_j, ``J`` (S, 2M, 6) =
     d h_j / d x(t_s) / sigma_j (None unless ``jacobian``), ``ok`` (S,) False where a propagation
     hit a body.  One propagation call per observation interval for all S states, backwards from
-    ``t_s`` through the history (ascending epochs, the last <= ``t_s``).
+    ``t_s`` through the history (ascending epochs, the last <= ``t_s``).  ``dynamics``: the
+    filter's dynamics model (None: the CR3BP of ``sensor.model``); ``model_for(measurement)``: the
+    measurement model of an observation (None: ``sensor.for_measurement``), as the filter's
+    :meth:`~hpgm_ros.filters.hpgm.Filter.sensor_for`.
     """
+    dyn = sensor.model if dynamics is None else dynamics
+    model_for = sensor.for_measurement if model_for is None else model_for
     x = np.atleast_2d(np.asarray(states_eci, dtype=float)).copy()
     S, M = x.shape[0], len(history)
     r = np.empty((S, M, 2))
@@ -102,13 +107,13 @@ def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElM
     for j in range(M - 1, -1, -1):   # loop over observation epochs (tens), vectorised over starts
         obs: AnglesMeasurement = history[j]
         if obs.t_s != t:
-            p = propagate_eci(x, t, obs.t_s, sensor.model, rtol=rtol, atol=atol, stm=jacobian)
+            p = propagate_eci(x, t, obs.t_s, dyn, rtol=rtol, atol=atol, stm=jacobian)
             ok &= p.ok
             x = p.states_eci
             if jacobian:
                 phi = p.stm_eci @ phi
             t = obs.t_s
-        m = sensor.for_measurement(obs)
+        m = model_for(obs)
         r[:, j] = m.residual(obs.z, m.predict(x, t)) / obs.sigma_rad
         if jacobian:
             J[:, j] = (m.jacobian(x, t) @ phi) / obs.sigma_rad[:, None]
@@ -145,13 +150,14 @@ class HistoryFit:
 
 
 def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, config: RefineConfig, *,
-                rtol: float, atol: float) -> HistoryFit:
+                rtol: float, atol: float, dynamics=None, model_for=None) -> HistoryFit:
     """Levenberg-Marquardt from every start (S, 6) (ECI km, km/s at ``t_s``); module docstring."""
     x = np.array(starts, dtype=float, ndmin=2)
     S, M = x.shape[0], len(history)
     dof = 2 * M - 6
     threshold = float(chi2_dist.ppf(config.accept_probability, dof)) if dof > 0 else -np.inf
-    r, J, ok = history_residuals(x, t_s, history, sensor, rtol=rtol, atol=atol)
+    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    r, J, ok = history_residuals(x, t_s, history, sensor, **hr)
     chi2 = np.where(ok, np.einsum("si,si->s", r, r), np.inf)
     chi2_start = chi2.copy()
     lam = np.full(S, config.lambda0)
@@ -165,7 +171,7 @@ def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, conf
         A = np.einsum("sia,sib->sab", J[idx], J[idx])
         g = np.einsum("sia,si->sa", J[idx], r[idx])
         step = _scaled_solve(A, g, lam[idx])
-        r_n, J_n, ok_n = history_residuals(x[idx] + step, t_s, history, sensor, rtol=rtol, atol=atol)
+        r_n, J_n, ok_n = history_residuals(x[idx] + step, t_s, history, sensor, **hr)
         chi2_n = np.where(ok_n, np.einsum("si,si->s", r_n, r_n), np.inf)
         better = chi2_n < chi2[idx]
         gain = np.einsum("sa,sa->s", g, step)          # predicted chi2 decrease / 2 (GN)
@@ -187,13 +193,14 @@ def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, conf
 
 
 def _linear_enough(fit: HistoryFit, sel: np.ndarray, t_s: float, history, sensor: AzElModel,
-                   config: RefineConfig, rtol: float, atol: float) -> np.ndarray:
+                   config: RefineConfig, rtol: float, atol: float, dynamics=None, model_for=None) -> np.ndarray:
     """Sigma-point check of the quadratic chi2 surface for the selected fits (bool per selected)."""
     c = config.sigma_scale
     L = np.linalg.cholesky(fit.covs[sel])                              # (K, 6, 6)
     offsets = c * np.concatenate([np.swapaxes(L, 1, 2), -np.swapaxes(L, 1, 2)], axis=1)   # (K, 12, 6)
     pts = (fit.means[sel][:, None, :] + offsets).reshape(-1, 6)
-    r, _, ok = history_residuals(pts, t_s, history, sensor, rtol=rtol, atol=atol, jacobian=False)
+    r, _, ok = history_residuals(pts, t_s, history, sensor, rtol=rtol, atol=atol, jacobian=False,
+                                 dynamics=dynamics, model_for=model_for)
     rise = (np.einsum("si,si->s", r, r) - np.repeat(fit.chi2[sel], 12)).reshape(-1, 12)
     err = np.abs(rise - c * c) / (c * c)
     return np.all(ok.reshape(-1, 12), axis=1) & np.all(err <= config.linearity_tol, axis=1)
@@ -216,17 +223,20 @@ class RefinedMixture:
 
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AzElModel,
-                   config: RefineConfig, *, rtol: float, atol: float) -> RefinedMixture:
-    """Refine a mixture (weights (K,), means (K, 6), ECI at ``t_s``) over ``history``."""
+                   config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
+                   model_for=None) -> RefinedMixture:
+    """Refine a mixture (weights (K,), means (K, 6), ECI at ``t_s``) over ``history``
+    (``dynamics``, ``model_for``: as :func:`history_residuals`)."""
     if len(history) < config.min_observations:
         return RefinedMixture(None, None, None, "too few observations", 0.0, np.nan, np.nan, 0)
     w = np.asarray(weights, dtype=float)
     w = w / w.sum()
-    fit = fit_history(means, t_s, history, sensor, config, rtol=rtol, atol=atol)
+    fit = fit_history(means, t_s, history, sensor, config, rtol=rtol, atol=atol, dynamics=dynamics,
+                      model_for=model_for)
     best = float(np.min(fit.chi2))
     acc = fit.accepted.copy()
     if acc.any():
-        acc[acc] = _linear_enough(fit, acc, t_s, history, sensor, config, rtol, atol)
+        acc[acc] = _linear_enough(fit, acc, t_s, history, sensor, config, rtol, atol, dynamics, model_for)
     # starts the data reject (converged to a chi2 above the test) are decided: only the weight of the
     # undecided ones (not converged in max_iterations, or lost on a body) can veto the refinement
     rejected = fit.converged & ~fit.accepted
