@@ -149,12 +149,7 @@ def _run_multi(args: argparse.Namespace, show: bool, to_stdout: bool) -> int:
     except ValueError as exc:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2
-    text = json.dumps(result, allow_nan=False)
-    if to_stdout:
-        print(text)
-    elif args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
+    _write_json(result, args.json, to_stdout)
     if show:
         for t in result["tracks"]:
             f = t["final"] or {}
@@ -167,6 +162,16 @@ def _run_multi(args: argparse.Namespace, show: bool, to_stdout: bool) -> int:
               f"{result['missed_objects'] or 'none'}; total {result['total_runtime_s']:.1f} s")
     return 1 if result["failed_at_step"] is not None else 0
 
+
+
+def _write_json(result: dict, path: str | None, to_stdout: bool) -> None:
+    """The run's JSON (no NaN: None where undefined) on stdout (``--json -``) or into ``path``."""
+    text = json.dumps(result, allow_nan=False)
+    if to_stdout:
+        print(text)
+    elif path:
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
 
 def run(args: argparse.Namespace) -> int:
     """Run the experiment, write the JSON, print the table; returns the exit code."""
@@ -195,12 +200,7 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, RuntimeError) as exc:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2
-    text = json.dumps(result, allow_nan=False)
-    if to_stdout:
-        print(text)
-    elif args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
+    _write_json(result, args.json, to_stdout)
     if show:
         if result["failed_at_step"] is not None:
             print(f"FAILED at update {result['failed_at_step']}: {result['error']}")
