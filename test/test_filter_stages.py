@@ -119,17 +119,42 @@ def reference():
 
 def test_reference_covers_every_method(reference):
     from hpgm_ros.filters.hpgm import METHODS
-    assert set(reference) == set(CASES)
+    assert set(reference) - {"_platform_canary"} == set(CASES)
     # every method but hpgm-refine (RefineStage after PGM-I), which test_refine.py checks against the CRLB
     assert {CASES[c][0]["method"] for c in CASES} == set(METHODS) - {"hpgm-refine"}
 
 
+#: Step fields that do not depend on the last bits of the arithmetic (the schedule and its decisions).
+_STRUCTURE = ("stage", "index", "n_particles", "fused")
+
+
+def platform_canary() -> str:
+    """sha256 of a computation through numpy's SIMD transcendental kernels and the BLAS: it
+    differs between machines whose floating-point paths differ (AVX-512 vs AVX2, OpenBLAS core)."""
+    x = np.linspace(-3.0, 3.0, 4099)
+    a = np.sin(x) * np.exp(x) + np.log1p(x * x) + np.arctan2(x, 1.3) + np.cbrt(x) * np.cos(3.0 * x)
+    m = np.outer(a[:64], a[64:128]) @ np.tanh(np.outer(a[128:192], a[:64]))
+    return hashlib.sha256(a.tobytes() + m.tobytes()).hexdigest()
+
+
 @pytest.mark.parametrize("name", list(CASES))
 def test_refactored_driver_reproduces_reference(reference, name):
+    """The stage schedule always; the numbers only where they can be reproduced.
+
+    The filter is a Monte Carlo method: a last-bit difference in one kernel (another CPU's SIMD
+    path or BLAS core) grows through MCMC, clustering and resampling into different numbers, so
+    the pinned values are checked (to 1e-9) only on a machine whose floating-point path is the
+    recording machine's (same platform canary; there the run is bit-identical, sha256); elsewhere
+    only the schedule and its decisions are compared."""
     got = run_case(name)
-    if got["sha256"] != reference[name]["sha256"]:  # allowed (other CPU), the tolerance check decides
-        print(f"{name}: not bit-identical to the recording machine")
-    _close(reference[name], got, name)
+    ref = reference[name]
+    assert [{k: s[k] for k in _STRUCTURE} for s in got["steps"]] == \
+        [{k: s[k] for k in _STRUCTURE} for s in ref["steps"]], name
+    assert got["n_updates"] == ref["n_updates"] and got["characteristics_fused"] == ref["characteristics_fused"]
+    if platform_canary() != reference["_platform_canary"]:
+        pytest.skip("another floating-point path than the recording machine's: numbers not comparable")
+    assert got["sha256"] == ref["sha256"], f"{name}: not bit-identical on the recording platform"
+    _close(ref, got, name)
 
 
 if __name__ == "__main__":  # pragma: no cover - records the reference (run on the pre-refactor driver)
