@@ -57,6 +57,9 @@ STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method
 STEP_KEYS += ("std_enu_fixed", "crlb_std_enu_fixed")
 #: Line-of-sight axes (along, across in azimuth, across in elevation; position then velocity).
 STEP_KEYS += ("std_los", "crlb_std_los", "refined")
+#: The full-history refinement (``hpgm-refine``): why it was refused ("" when accepted or not
+#: tried) and the best chi2 of its fit (null when not tried).
+STEP_KEYS += ("refine_reason", "refine_chi2")
 
 # --------------------------------------------------------------------------------------------
 def _build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -251,6 +254,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
             "crlb_std_inertial": _floats(crlb["std_inertial"][k]), "crlb_std_enu": _floats(crlb["std_enu"][k]),
             "crlb_std_enu_fixed": _floats(crlb["std_enu_fixed"][k]),
             "std_los": None, "crlb_std_los": _floats(crlb["std_los"][k]), "refined": info.refined,
+            "refine_reason": info.refine_reason, "refine_chi2": _num(info.refine_chi2),
             "nees": None, "truth_hpd": None, "consistent": None,
             "accept_rate": _num(info.accept_rate), "ess": _num(info.ess), "log_evidence": _num(info.log_evidence),
             "n_particles": int(info.n_particles), "n_lost": int(info.n_lost), "fused": list(info.fused),
