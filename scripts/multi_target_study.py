@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Multi-target study: the multi-object scenario over seeds, one JSON line per run.
 
-    nice -n 10 python scripts/multi_target_study.py --particles 5000 --clutter-rate 1 --seeds 1-10 [--out F]
+    nice -n 10 python scripts/multi_target_study.py --particles 5000 --clutter-rate 1 --seeds 1-10 [--method M] [--out F]
 
 Each run is :func:`hpgm_ros.analysis.multi_experiment.run_multi_experiment` with the
 single-target reference (each object's own labelled detections through the same filter);
@@ -18,6 +18,7 @@ import math
 import statistics
 
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
+from hpgm_ros.filters.hpgm import METHODS
 from hpgm_ros.tracking.tracks import TrackManagerConfig
 
 
@@ -36,6 +37,8 @@ def _rss(v) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--particles", type=int, default=5000)
+    ap.add_argument("--method", choices=METHODS, default="hpgm",
+                    help="filter method of every track and of the single-target reference (default hpgm)")
     ap.add_argument("--clutter-rate", type=float, default=0.0)
     ap.add_argument("--seeds", type=_seeds, default=_seeds("1-10"))
     ap.add_argument("--out", help="also write every run's JSON lines to this file")
@@ -47,12 +50,13 @@ def main() -> int:
     args = ap.parse_args()
     rows = []
     for seed in args.seeds:
-        r = run_multi_experiment(args.particles, seed, args.clutter_rate, metric_samples=5000,
+        r = run_multi_experiment(args.particles, seed, args.clutter_rate, method=args.method, metric_samples=5000,
                                  manager_config=TrackManagerConfig(new_site_inflation=args.new_site_inflation),
                                  config_overrides={"n_pgm2": args.n_pgm2} if args.n_pgm2 else None,
                                  single_target_reference=not args.no_reference)
         row = {"seed": seed, "tracks": [(t["truth_label"], t["confirmed_at_update"], t["n_associated"],
-                                         (t["final"] or {}).get("std_enu"), (t["final"] or {}).get("consistent"))
+                                         (t["final"] or {}).get("std_enu"), (t["final"] or {}).get("consistent"),
+                                         (t["final"] or {}).get("nees"), (t["final"] or {}).get("truth_hpd"))
                                         for t in r["tracks"]],
                "single": {k: (v or {}).get("std_enu") for k, v in (r["single_target"] or {}).items()},
                "paired": {k: ((v or {}).get("paired") or {}).get("std_enu") for k, v in (r["single_target"] or {}).items()},
@@ -68,7 +72,7 @@ def main() -> int:
             with open(args.out, "a", encoding="utf-8") as fh:
                 fh.write(json.dumps(row) + "\n")
     n = len(rows)
-    print(f"\n{n} runs, {args.particles} particles per track, clutter rate {args.clutter_rate:g}")
+    print(f"\n{n} runs, {args.method}, {args.particles} particles per track, clutter rate {args.clutter_rate:g}")
     for lab in ("nrho", "butterfly", "l2"):
         mine = {r["seed"]: t for r in rows for t in r["tracks"] if t[0] == lab}
         ratios = [_rss(mine[r["seed"]][3]) / _rss(r["single"][lab]) for r in rows
