@@ -7,6 +7,7 @@ interval by interval; the fit's come from its own estimate, backwards from the l
 from __future__ import annotations
 
 import functools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -103,3 +104,40 @@ def test_hpgm_refine_refines_and_history_persists():
     snap = decode_snapshot(encode_snapshot(Snapshot(st, {"x": 1}, "f" * 64, {}, 0.0)))
     assert [h.t_s for h in snap.state.history] == [o.t_s for o in obs[:9]]
     np.testing.assert_array_equal(snap.state.history[3].z, obs[3].z)
+
+
+def test_undecided_starts_iterate_on_before_they_veto():
+    """A start that has not converged in ``max_iterations`` vetoes an accepted fit only after
+    ``max_iterations_undecided``; a start whose mean hits a body restarts from its component's
+    particles.  Both vetoes stand when the extension is switched off."""
+    sc, obs, t, truth, sensor = _nrho()
+    crlb = crlb_along_truth(truth, t, sensor, FilterConfig().prior_box, **TOL)
+    sig = np.sqrt(np.diag(crlb["cov_inertial"][-1]))
+    good = truth[-1] + 0.5 * sig
+    slow = truth[-1] + np.r_[20000.0, -15000.0, 10000.0, 0.0, 0.0, 0.0]     # needs 8 LM steps, good 5
+    w = np.array([0.5, 0.5])
+    short = RefineConfig(max_iterations=5, max_iterations_undecided=5)
+    vetoed = refine_mixture(w, np.stack([good, slow]), t[-1], obs, sensor, short, **TOL)
+    assert vetoed.weights is None and vetoed.reason.startswith("undecided starts carry 0.500")
+    ext = refine_mixture(w, np.stack([good, slow]), t[-1], obs, sensor, replace(short, max_iterations_undecided=60),
+                         **TOL)
+    assert ext.reason == "" and ext.coverage == pytest.approx(1.0) and ext.iterations > 5
+    np.testing.assert_allclose(ext.means[0], truth[-1], atol=5.0 * sig.max())
+    # a component whose mean is at the Earth's centre: lost on a body at once
+    inside = np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    rng = np.random.default_rng(3)
+    parts = np.concatenate([good + rng.normal(size=(50, 6)) * sig,
+                            inside + rng.normal(size=(50, 6)) * 1e3 * np.r_[1, 1, 1, 0, 0, 0]])
+    # the lost component's particles: mostly inside the Earth, a few on the truth's track
+    parts[50:55] = truth[-1] + rng.normal(size=(5, 6)) * sig
+    labels = np.repeat([0, 1], 50)
+    covs = np.stack([np.diag(sig ** 2), np.diag(np.r_[1e6, 1e6, 1e6, 1e-6, 1e-6, 1e-6])])
+    cfg = RefineConfig(fallback_starts=100)
+    lost = refine_mixture(w, np.stack([good, inside]), t[-1], obs, sensor, replace(cfg, fallback_starts=0), **TOL)
+    assert lost.weights is None and lost.reason.startswith("undecided starts carry 0.500")
+    fb = refine_mixture(w, np.stack([good, inside]), t[-1], obs, sensor, cfg, particles=parts, labels=labels,
+                        covs=covs, **TOL)
+    assert fb.reason == "" and fb.coverage == pytest.approx(1.0)
+    assert fb.weights.shape == (1,)                     # both starts end at the same minimum: merged
+    e = fb.means[0] - truth[-1]
+    assert e @ np.linalg.solve(fb.covs[0], e) < 22.46

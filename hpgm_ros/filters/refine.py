@@ -30,7 +30,7 @@ weighted by their Laplace evidence ``exp(-chi2 / 2) sqrt(det A^-1)``.  Pure nump
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
@@ -60,6 +60,12 @@ class RefineConfig:
     merge_d2 : solutions closer than this Mahalanobis d2 are one.
     lambda0 : initial Levenberg-Marquardt damping.
     max_history : observations kept (the most recent ones) in the filter state.
+    max_iterations_undecided : when the undecided starts would veto an otherwise accepted fit
+        (coverage below ``min_coverage``), they are iterated on to this many iterations in all
+        before the veto stands (only that case: a fit that was not vetoed is unchanged).
+    fallback_starts : in that case, a start whose component mean hits a body on the way through
+        the history is replaced by the best (lowest chi2) of this many of the component's
+        particles nearest its mean (Mahalanobis), when the caller provides particles.
     """
 
     min_observations: int = 4
@@ -71,12 +77,16 @@ class RefineConfig:
     merge_d2: float = 1.0
     lambda0: float = 1e-3
     max_history: int = 256
+    max_iterations_undecided: int = 100
+    fallback_starts: int = 16
 
     def __post_init__(self) -> None:
         if self.min_observations < 4:
             raise ValueError(f"refine min_observations must be >= 4, got {self.min_observations}")
         if self.max_iterations < 1 or self.max_history < self.min_observations:
             raise ValueError("refine max_iterations must be >= 1 and max_history >= min_observations")
+        if self.max_iterations_undecided < self.max_iterations or self.fallback_starts < 0:
+            raise ValueError("refine max_iterations_undecided must be >= max_iterations, fallback_starts >= 0")
         if not 0.0 < self.accept_probability < 1.0 or not 0.0 < self.min_coverage <= 1.0:
             raise ValueError("refine accept_probability must lie in (0, 1) and min_coverage in (0, 1]")
         if not (self.linearity_tol > 0.0 and self.sigma_scale > 0.0 and self.merge_d2 >= 0.0 and self.lambda0 > 0.0):
@@ -187,7 +197,13 @@ def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, conf
         converged |= done & (chi2 < np.inf)
         active &= ~done
     A = np.einsum("sia,sib->sab", J, J)
-    covs = _scaled_inv(A)
+    covs = np.full((S, 6, 6), np.nan)                 # NaN for starts lost on a body at once
+    fin = np.all(np.isfinite(A.reshape(S, -1)), axis=1)
+    if fin.any():
+        try:
+            covs[fin] = _scaled_inv(A[fin])
+        except np.linalg.LinAlgError:                 # a degenerate start (e.g. residuals that do not move)
+            covs[fin] = np.linalg.pinv(A[fin], hermitian=True)
     accepted = converged & (chi2 <= threshold) & (chi2 <= chi2_start) & np.isfinite(chi2)
     return HistoryFit(x, covs, chi2, chi2_start, converged, accepted, threshold, it)
 
@@ -224,16 +240,20 @@ class RefinedMixture:
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AzElModel,
                    config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
-                   model_for=None) -> RefinedMixture:
+                   model_for=None, particles: np.ndarray | None = None, labels: np.ndarray | None = None,
+                   covs: np.ndarray | None = None) -> RefinedMixture:
     """Refine a mixture (weights (K,), means (K, 6), ECI at ``t_s``) over ``history``
-    (``dynamics``, ``model_for``: as :func:`history_residuals`)."""
+    (``dynamics``, ``model_for``: as :func:`history_residuals`).
+
+    ``particles`` (N, 6, ECI at ``t_s``) with their component ``labels`` (N,) and the component
+    ``covs`` (K, 6, 6), when given, supply the fallback starts of components whose mean hits a
+    body (:class:`RefineConfig` ``fallback_starts``)."""
     if len(history) < config.min_observations:
         return RefinedMixture(None, None, None, "too few observations", 0.0, np.nan, np.nan, 0)
     w = np.asarray(weights, dtype=float)
     w = w / w.sum()
-    fit = fit_history(means, t_s, history, sensor, config, rtol=rtol, atol=atol, dynamics=dynamics,
-                      model_for=model_for)
-    best = float(np.min(fit.chi2))
+    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    fit = fit_history(means, t_s, history, sensor, config, **hr)
     acc = fit.accepted.copy()
     if acc.any():
         acc[acc] = _linear_enough(fit, acc, t_s, history, sensor, config, rtol, atol, dynamics, model_for)
@@ -241,6 +261,11 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
     # undecided ones (not converged in max_iterations, or lost on a body) can veto the refinement
     rejected = fit.converged & ~fit.accepted
     coverage = float(w[acc | rejected].sum())
+    if acc.any() and coverage < config.min_coverage and config.max_iterations_undecided > config.max_iterations:
+        fit, acc = _resolve_undecided(fit, acc, t_s, history, sensor, config, hr, particles, labels, covs)
+        rejected = fit.converged & ~fit.accepted
+        coverage = float(w[acc | rejected].sum())
+    best = float(np.min(fit.chi2))
     if not acc.any():
         reason = "no start passed the chi-square test" if not fit.accepted.any() else "chi2 not quadratic (nonlinear)"
         return RefinedMixture(None, None, None, reason, coverage, best, fit.threshold, fit.iterations)
@@ -259,6 +284,65 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
     wk = np.exp(logw - logw.max())
     return RefinedMixture(wk / wk.sum(), fit.means[k], fit.covs[k], "", coverage, best, fit.threshold,
                           fit.iterations)
+
+
+def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sensor: AzElModel,
+                     config: RefineConfig, hr: dict, particles, labels, covs) -> dict[int, np.ndarray]:
+    """For the starts ``bad`` (component indices) whose mean hits a body: the lowest-chi2 feasible
+    particle among the component's ``config.fallback_starts`` nearest its mean (Mahalanobis in the
+    component covariance).  Returns {component: start (6,)}; components with none feasible are absent."""
+    if particles is None or labels is None or covs is None or config.fallback_starts == 0 or bad.size == 0:
+        return {}
+    cands, owner = [], []
+    for i in bad:   # a handful of components; each selection is one vectorised expression over its particles
+        sel = np.flatnonzero(labels == i)
+        if sel.size == 0:
+            continue
+        d = particles[sel] - fit.means[i]   # a start lost on a body never moved: this is the component mean
+        d2 = np.einsum("na,na->n", d, np.linalg.solve(covs[i], d.T).T)
+        n = min(config.fallback_starts, sel.size)
+        near = sel[np.argpartition(d2, n - 1)[:n]] if n < sel.size else sel
+        cands.append(particles[near])
+        owner.append(np.full(near.size, i))
+    if not cands:
+        return {}
+    cand, owner = np.concatenate(cands), np.concatenate(owner)
+    r, _, ok = history_residuals(cand, t_s, history, sensor, jacobian=False, **hr)
+    chi2 = np.where(ok, np.einsum("si,si->s", r, r), np.inf)
+    out = {}
+    for i in np.unique(owner):
+        m = owner == i
+        j = int(np.argmin(np.where(m, chi2, np.inf)))
+        if np.isfinite(chi2[j]):
+            out[int(i)] = cand[j]
+    return out
+
+
+def _resolve_undecided(fit: HistoryFit, acc: np.ndarray, t_s: float, history, sensor: AzElModel,
+                       config: RefineConfig, hr: dict, particles, labels, covs) -> tuple[HistoryFit, np.ndarray]:
+    """Iterate the undecided starts (not converged, or lost on a body: those restart from a
+    fallback particle) on to ``max_iterations_undecided`` iterations in all; merge them back."""
+    undecided = ~fit.converged
+    lost = undecided & ~np.isfinite(fit.chi2)
+    starts = {int(i): fit.means[i] for i in np.flatnonzero(undecided & ~lost)}
+    starts.update(_fallback_starts(np.flatnonzero(lost), fit, t_s, history, sensor, config, hr,
+                                   particles, labels, covs))
+    if not starts:
+        return fit, acc
+    idx = np.array(sorted(starts))
+    more = replace(config, max_iterations=config.max_iterations_undecided - config.max_iterations)
+    sub = fit_history(np.array([starts[i] for i in idx]), t_s, history, sensor, more, **hr)
+    sub_acc = sub.accepted.copy()
+    if sub_acc.any():
+        sub_acc[sub_acc] = _linear_enough(sub, sub_acc, t_s, history, sensor, config, hr["rtol"], hr["atol"],
+                                          hr["dynamics"], hr["model_for"])
+    arrays = {name: getattr(fit, name).copy() for name in ("means", "covs", "chi2", "converged", "accepted")}
+    for name in arrays:
+        arrays[name][idx] = getattr(sub, name)
+    acc = acc.copy()
+    acc[idx] = sub_acc
+    merged = replace(fit, **arrays, iterations=fit.iterations + sub.iterations)
+    return merged, acc
 
 
 def _d2(e: np.ndarray, P: np.ndarray) -> float:

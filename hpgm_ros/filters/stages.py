@@ -461,7 +461,8 @@ class RefineStage:
         history = (state.history + (measurement,))[-self.config.max_history:]
         ens, mix = ctx.ensemble, new.mixture
         res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
-                             rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
+                             rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model,
+                             particles=new.particles, labels=new.labels, covs=mix.covs)
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
         if res.weights is None:
             return new, replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
