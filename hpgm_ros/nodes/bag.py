@@ -300,6 +300,8 @@ class Player:
     def __init__(self, node, path: str | Path, topics=None, remap: dict[str, str] | None = None, rate: float = 1.0):
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+        from hpgm_ros.nodes.common import Pacer
+
         if rate < 0:
             raise ValueError(f"rate must be >= 0 (0 = as fast as possible), got {rate}")
         self.node = node
@@ -328,7 +330,8 @@ class Player:
                              durability=DurabilityPolicy.TRANSIENT_LOCAL if m.latched else DurabilityPolicy.VOLATILE)
             self._pubs[name] = node.create_publisher(message_class(m.type_name), name, qos)
         self.published = 0
-        self._t0_wall: float | None = None
+        t_first = self.messages[0].t_ns if self.messages else 0
+        self.pacer = Pacer([(m.t_ns - t_first) / 1e9 for m in self.messages], self.rate)
 
     def rename(self, topic: str) -> str:
         for old, new in self.remap.items():
@@ -345,7 +348,7 @@ class Player:
         return all(p.get_subscription_count() >= n_subscribers for p in self._pubs.values())
 
     def start(self) -> None:
-        self._t0_wall = time.monotonic()
+        self.pacer.start()
 
     @property
     def finished(self) -> bool:
@@ -353,17 +356,9 @@ class Player:
 
     def step(self) -> int:
         """Publish every message whose (scaled) time has come; return how many were published."""
-        if self._t0_wall is None:
-            self.start()
-        if not self.messages:
-            return 0
-        t_first = self.messages[0].t_ns
-        elapsed_ns = (time.monotonic() - self._t0_wall) * 1e9
         n = 0
-        while not self.finished:
+        while not self.finished and self.pacer.due(self.published):
             m = self.messages[self.published]
-            if self.rate > 0 and (m.t_ns - t_first) / self.rate > elapsed_ns:
-                break
             self._pubs[self.rename(m.topic)].publish(m.data)
             self.published += 1
             n += 1
@@ -371,11 +366,7 @@ class Player:
 
     def next_due_s(self) -> float:
         """Wall seconds until the next message is due (0 when due or finished)."""
-        if self.finished or self.rate == 0 or self._t0_wall is None:
-            return 0.0
-        m = self.messages[self.published]
-        due = self._t0_wall + (m.t_ns - self.messages[0].t_ns) / self.rate / 1e9
-        return max(0.0, due - time.monotonic())
+        return self.pacer.wait_s(self.published)
 
 
 # ------------------------------------------------------------------------------------ CLI

@@ -32,6 +32,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, Callable, Sequence
@@ -508,3 +509,31 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> 
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
+
+
+class Pacer:
+    """Paced playback: item ``i`` is due ``offsets_s[i] / rate`` wall seconds (monotonic clock)
+    after :meth:`start` (``rate`` 0: every item at once).  ``offsets_s`` ascending, from the
+    first item's time; used by ``bag play`` and ``tdm play``."""
+
+    def __init__(self, offsets_s: Sequence[float], rate: float = 1.0):
+        if rate < 0:
+            raise ValueError(f"rate must be >= 0 (0 = all at once), got {rate}")
+        self.offsets_s = [float(o) for o in offsets_s]
+        self.rate = float(rate)
+        self.t0: float | None = None
+
+    def start(self) -> None:
+        self.t0 = time.monotonic()
+
+    def due(self, i: int) -> bool:
+        """Item ``i``'s (scaled) time has come (starts the clock on first use)."""
+        if self.t0 is None:
+            self.start()
+        return self.rate == 0 or self.offsets_s[i] / self.rate <= time.monotonic() - self.t0
+
+    def wait_s(self, i: int) -> float:
+        """Wall seconds until item ``i`` is due (0 when due, past the end, unpaced or not started)."""
+        if i >= len(self.offsets_s) or self.rate == 0 or self.t0 is None:
+            return 0.0
+        return max(0.0, self.t0 + self.offsets_s[i] / self.rate - time.monotonic())

@@ -129,14 +129,13 @@ class TdmPlayer:
 
     def __init__(self, node, messages, rate: float = 1.0, topic: str = "hpgm/observations"):
         from hpgm_ros.msg import carrier_type
-        from hpgm_ros.nodes.common import OBSERVATION_QOS
+        from hpgm_ros.nodes.common import OBSERVATION_QOS, Pacer
 
-        if rate < 0:
-            raise ValueError(f"rate must be >= 0 (0 = all at once), got {rate}")
-        self.messages, self.rate = list(messages), float(rate)
+        self.messages = list(messages)
+        self.pacer = Pacer([off for off, _ in self.messages], rate)
+        self.rate = self.pacer.rate
         self.pub = node.create_publisher(carrier_type("AnglesObservation"), topic, OBSERVATION_QOS)
         self.published = 0
-        self._t0: float | None = None
 
     @property
     def finished(self) -> bool:
@@ -146,22 +145,15 @@ class TdmPlayer:
         """Publish every observation whose (scaled) time has come; return how many."""
         from hpgm_ros.msg import encode_angles_observation
 
-        if self._t0 is None:
-            self._t0 = time.monotonic()
         n = 0
-        while not self.finished:
-            off, msg = self.messages[self.published]
-            if self.rate > 0 and off / self.rate > time.monotonic() - self._t0:
-                break
-            self.pub.publish(encode_angles_observation(msg))
+        while not self.finished and self.pacer.due(self.published):
+            self.pub.publish(encode_angles_observation(self.messages[self.published][1]))
             self.published += 1
             n += 1
         return n
 
     def next_due_s(self) -> float:
-        if self.finished or self.rate == 0 or self._t0 is None:
-            return 0.0
-        return max(0.0, self._t0 + self.messages[self.published][0] / self.rate - time.monotonic())
+        return self.pacer.wait_s(self.published)
 
 
 def _play(args) -> int:
