@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Load test of the catalog: many objects, several sites, one observation per object per site per minute.
 
-    nice -n 10 python scripts/catalog_load.py --particles 10000 --objects 10 --minutes 30 [--json F]
+    nice -n 10 python scripts/catalog_load.py --particles 10000 --objects 10 --minutes 30 [--method M] [--json F]
 
 Objects: the three paper trajectories' states at t = 0 (NRHO, butterfly, L2 approach), object i
 being trajectory i mod 3 displaced by N(0, 3000 km) per position axis and N(0, 5 m/s) per velocity
@@ -37,6 +37,7 @@ from hpgm_ros.analysis.experiment import _build_config
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import FrameModel
 from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.filters.hpgm import METHODS
 from hpgm_ros.scenarios.multi import SITES
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
@@ -79,8 +80,9 @@ def replay_latency(arrivals: np.ndarray, costs: np.ndarray) -> np.ndarray:
     return lat
 
 
-def run_one(particles: int, batches, model, seed: int, warmup_min: float, predict_particles: int) -> dict:
-    cfg = _build_config("hpgm", particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+def run_one(particles: int, batches, model, seed: int, warmup_min: float, predict_particles: int,
+            method: str = "hpgm-refine") -> dict:
+    cfg = _build_config(method, particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
     sites = {name: SITES[name] for name in SITE_OFFSETS_S}
     ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0), predict_particles=predict_particles)
     cat = Catalog(cfg, model, sites, config=ccfg, seed=np.random.SeedSequence(seed).spawn(3)[0])
@@ -100,7 +102,7 @@ def run_one(particles: int, batches, model, seed: int, warmup_min: float, predic
     lat_cpu, lat_wall = replay_latency(arr, cpu), replay_latency(arr, wall)
     per_min = float(cpu[steady].sum() / minutes_steady) if steady.any() else math.nan
     st = cat.status()
-    return {"particles": particles, "batches": len(batches), "observations": int(sum(len(b[2]) for b in batches)),
+    return {"method": method, "particles": particles, "batches": len(batches), "observations": int(sum(len(b[2]) for b in batches)),
             "confirmed": st["n_confirmed"], "tentative": st["n_tentative"],
             "tracks_started": cat.manager._track_ss.n_children_spawned,
             "cpu_total_s": float(cpu.sum()), "wall_total_s": float(wall.sum()),
@@ -124,16 +126,18 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=10.0, help="minutes left out of the steady state")
     ap.add_argument("--predict-particles", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--method", choices=METHODS, default="hpgm-refine",
+                    help="filter method of every track (default hpgm-refine, the catalog's)")
     ap.add_argument("--json", help="write the results to this file")
     args = ap.parse_args()
     model = FrameModel()
     batches, _ = load_batches(args.objects, args.minutes, args.seed, model)
     rows = []
     for n in (int(v) for v in args.particles.split(",")):
-        r = run_one(n, batches, model, args.seed, args.warmup, args.predict_particles)
+        r = run_one(n, batches, model, args.seed, args.warmup, args.predict_particles, args.method)
         rows.append(r)
         print(json.dumps(r), flush=True)
-    print(f"\n{args.objects} objects, 3 sites, 1 observation per object per site per minute, {args.minutes} min "
+    print(f"\n{args.method}, {args.objects} objects, 3 sites, 1 observation per object per site per minute, {args.minutes} min "
           f"({len(batches)} batches); steady state after {args.warmup:g} min")
     for r in rows:
         print(f"  {r['particles']:>6} particles/track: {r['confirmed']} confirmed, {r['tentative']} tentative; "

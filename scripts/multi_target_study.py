@@ -37,13 +37,13 @@ def _rss(v) -> float:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--particles", type=int, default=5000)
-    ap.add_argument("--method", choices=METHODS, default="hpgm",
-                    help="filter method of every track and of the single-target reference (default hpgm)")
+    ap.add_argument("--method", choices=METHODS, default="hpgm-refine",
+                    help="filter method of every track and of the single-target reference (default hpgm-refine)")
     ap.add_argument("--clutter-rate", type=float, default=0.0)
     ap.add_argument("--seeds", type=_seeds, default=_seeds("1-10"))
     ap.add_argument("--out", help="also write every run's JSON lines to this file")
-    ap.add_argument("--new-site-inflation", type=float, default=1.0,
-                    help="TrackManagerConfig.new_site_inflation (1 = off)")
+    ap.add_argument("--new-site-inflation", type=float, default=TrackManagerConfig().new_site_inflation,
+                    help="TrackManagerConfig.new_site_inflation (default %(default)g; 1 = off)")
     ap.add_argument("--n-pgm2", type=int, default=None, help="PGM-II updates per track (default the filter's)")
     ap.add_argument("--no-reference", action="store_true",
                     help="skip the single-target reference runs (false-track counts only)")

@@ -113,6 +113,16 @@ def test_three_tracks_confirmed_and_summarised(run):
     assert "track_id: " + run["confirmed"][0] in text and "sigma_position_enu_km" in text
 
 
+def test_catalog_defaults_refine_and_new_site_inflation(run):
+    """The catalog's tracks default to hpgm-refine and widen the association's prediction at a new
+    site (the multi-object acceptance, README)."""
+    from hpgm_ros.tracking.tracks import TrackManagerConfig
+
+    cat = run["node"].catalog
+    assert cat.filter_config.method == "hpgm-refine"
+    assert cat.config.manager.new_site_inflation == TrackManagerConfig().new_site_inflation > 1.0
+
+
 def test_per_track_posterior_topics(run):
     tl = {t.track_id: t for t in run["before"].tracks}
     for tid, post in run["posts"].items():

@@ -94,7 +94,7 @@ def _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, p
     return out
 
 
-def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *, method: str = "hpgm",
+def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *, method: str = "hpgm-refine",
                          prior_velocity_km_s: float = 3.0, config_overrides=None,
                          manager_config: TrackManagerConfig | None = None,
                          gospa_c_km: float = DEFAULT_GOSPA_C_KM, gospa_p: float = DEFAULT_GOSPA_P,
@@ -109,7 +109,8 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     particles : particles per track.
     seed : scenario seed and root of the tracker / metrics streams (module docstring).
     clutter_rate : mean false detections per true detection (scenario).
-    method : filter method of every track (:data:`METHODS`).
+    method : filter method of every track (:data:`METHODS`); default hpgm-refine (H-PGM with the
+        full-history refinement: the final tracks at the single-target precision, README).
     prior_velocity_km_s : ECI velocity half-width of every track's prior box (module docstring).
     config_overrides : further :class:`FilterConfig` fields.
     manager_config : confirmation / deletion / association settings (default

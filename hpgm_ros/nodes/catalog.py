@@ -79,10 +79,15 @@ _FROM_TRACKER = ("method", "particles", "n_pgm2", "components", "min_points", "c
                  "state_on_mismatch")
 _T = {s.name: s for s in TRACKER_PARAMETERS}
 _M, _A = TrackManagerConfig(), AssociationConfig()
+#: the catalog's own defaults of tracker parameters (the multi-object acceptance, README)
+_CATALOG_DEFAULTS = {
+    "prior_velocity_km_s": (3.0, " Catalog default 3 km/s: cislunar objects move < 2.5 km/s in ECI; wider and a "
+                                 "one-observation track cannot claim its second observation."),
+    "method": ("hpgm-refine", " Catalog default hpgm-refine: every track refined over its whole history."),
+}
 PARAMETERS = [
-    *(dataclasses.replace(_T[n], default=3.0, description=_T[n].description + " Catalog default 3 km/s: cislunar "
-                          "objects move < 2.5 km/s in ECI; wider and a one-observation track cannot claim its "
-                          "second observation.") if n == "prior_velocity_km_s" else _T[n] for n in _FROM_TRACKER),
+    *(dataclasses.replace(_T[n], default=_CATALOG_DEFAULTS[n][0], description=_T[n].description
+                          + _CATALOG_DEFAULTS[n][1]) if n in _CATALOG_DEFAULTS else _T[n] for n in _FROM_TRACKER),
     ParamSpec("sites", DEFAULT_SITES, "Site table (JSON or YAML): name -> {lat_deg, lon_deg, h_m[, frame_id]} "
               "(WGS-84 deg, deg, m; frame_id default <name>_enu). An observation from a site not in it is refused "
               "(site).", read_only=True),
@@ -101,6 +106,9 @@ PARAMETERS = [
               1, 1000, True),
     ParamSpec("max_misses", _M.max_misses, "Consecutive missed opportunities that delete a confirmed track.",
               1, 1000, True),
+    ParamSpec("new_site_inflation", _M.new_site_inflation, "The association multiplies a track's predicted measurement "
+              "spread by this at its opportunities from a site it has not been seen from yet (1 = off).",
+              1.0, 1e6, True),
     ParamSpec("min_elevation_deg", _M.min_elevation_deg, "A track is expected in a batch when its predicted "
               "elevation from the batch's site is above this, deg.", -90.0, 89.9, True),
     ParamSpec("gate_probability", _A.gate_probability, "Association gate: chi-square(2) probability of a "
@@ -140,6 +148,7 @@ class CatalogNode(Node):
         mcfg = TrackManagerConfig(
             confirm_m=p["confirm_m"], confirm_n=p["confirm_n"], confirm_score=p["confirm_score"],
             max_tentative=p["max_tentative"], max_misses=p["max_misses"], min_elevation_deg=p["min_elevation_deg"],
+            new_site_inflation=p["new_site_inflation"],
             association=AssociationConfig(gate_probability=p["gate_probability"],
                                           detection_probability=p["detection_probability"],
                                           birth_density=p["birth_density"]))

@@ -29,10 +29,16 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   a false track on 3 of the first 4 seeds at 1 false detection per true one.
   A tentative track is deleted when its last ``confirm_n`` opportunities hold fewer than
   ``confirm_m`` hits, or after ``max_tentative`` opportunities unconfirmed.
-* A track's first opportunity from a site it was never seen from: its predicted spread ``Pzz``
-  is multiplied by ``new_site_inflation`` (default 1: off), a wider gate and likelihood for the
-  one observation whose geometry the track's estimate has never been checked against (the L2
-  object's Teide-only estimate can be overconfident along the line of sight; README).
+* A track's opportunities from a site it was never seen from (until it takes one there): its
+  predicted spread ``Pzz`` is multiplied by ``new_site_inflation`` (default 9: the spread's
+  sigma x 3; 1 = off), a wider gate and likelihood for the observation whose geometry the
+  track's estimate has never been checked against.  Only the association sees it; the filter
+  updates with its own prediction.  Why: the L2 object's Teide-only estimate grows
+  overconfident along the line of sight (NEES 20-45 after 9 Teide updates, the refinement
+  refused as "not quadratic"); College Station's first observation then lay outside the gate
+  (d2 21-47 > 18.4), the track missed it, a second track started and the first died after 4
+  misses (hpgm-refine, 20,000 particles, no clutter: seeds 2 and 4 of 10, 24 and 21 of 34
+  detections).  With 9 both took all 34 (README, "Many objects, several sites").
 * Deletion of a confirmed track after ``max_misses`` consecutive missed opportunities; of any
   track when its update raises (custody lost: :class:`~hpgm_ros.filters.faults.CustodyLost`,
   or a degenerate estimate: ``RuntimeError`` / ``ValueError`` / ``LinAlgError``).
@@ -87,7 +93,7 @@ class TrackManagerConfig:
     max_misses: int = 4
     min_elevation_deg: float = 5.0
     association: AssociationConfig = field(default_factory=AssociationConfig)
-    new_site_inflation: float = 1.0
+    new_site_inflation: float = 9.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.confirm_m <= self.confirm_n:
