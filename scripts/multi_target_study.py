@@ -8,7 +8,9 @@ single-target reference (each object's own labelled detections through the same 
 the summary printed at the end is the README table ("Many objects, several sites"): objects
 confirmed, swaps, confirmed false tracks, final consistency, median time to confirm, the
 median ratio of the tracker's final position sigma (RSS of E, N, U) to the reference's, and
-the run times.  Measured 2026-12-17 at 5000 particles, seeds 1-10: see README.md.
+the run times.  Each row also holds every final track's (label, confirmed at update, detections
+taken, std_enu, consistent, NEES, truth HPD).  Acceptance (hpgm-refine, 20,000 particles, seeds
+1-10, clutter 0 and 1): README.md.
 """
 from __future__ import annotations
 
