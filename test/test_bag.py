@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -23,19 +22,11 @@ pytest.importorskip("rosbags")
 
 from hpgm_ros.nodes.bag import Player, Recorder, read_bag, write_bag  # noqa: E402
 from hpgm_ros.msg import decode_angles_observation  # noqa: E402
+from ros_helpers import spin_until  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 N_OBS = 4
 TRACKER = dict(particles=1000, components=3, chains=50, metrics_samples=200, truth_wait_s=0.5, seed=3)
-
-
-def _spin_until(executor, predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        executor.spin_once(timeout_sec=0.02)
-    return predicate()
 
 
 def _tracker(ros_context, namespace: str):
@@ -90,7 +81,7 @@ def live(ros_context, tmp_path_factory):
             return (len(tracker.history) >= N_OBS and tracker.idle and c["/bag_live/hpgm/observations"] >= N_OBS
                     and c["/bag_live/hpgm/truth"] >= N_OBS)
 
-        assert _spin_until(ex, done, 60.0), (len(tracker.history), rec.counts)
+        assert spin_until(ex, done, 60.0), (len(tracker.history), rec.counts)
         counts = rec.counts
         rec.close()
         yield dict(path=path, tracker=tracker, sim=sim, counts=counts, executor=ex)
@@ -137,10 +128,10 @@ def test_replay_reproduces_the_live_estimate(live, ros_context):
     for n in (tracker, node):
         ex.add_node(n)
     try:
-        assert _spin_until(ex, player.ready, 10.0)
+        assert spin_until(ex, player.ready, 10.0)
         player.step()
         assert player.finished and player.published == 2 * N_OBS
-        assert _spin_until(ex, lambda: len(tracker.history) >= N_OBS and tracker.idle, 60.0), len(tracker.history)
+        assert spin_until(ex, lambda: len(tracker.history) >= N_OBS and tracker.idle, 60.0), len(tracker.history)
         assert tracker.n_received == N_OBS and tracker.n_rejected == 0
         _assert_same_estimate(live["tracker"], tracker)
         # the truth came from the bag as well: the same NEES
@@ -196,10 +187,10 @@ def test_mcap_bag_serialized_by_rosbags_replays_to_the_same_estimate(live, ros_c
     for n in (tracker, node):
         ex.add_node(n)
     try:
-        assert _spin_until(ex, player.ready, 10.0)
+        assert spin_until(ex, player.ready, 10.0)
         player.start()
-        assert _spin_until(ex, lambda: player.step() >= 0 and player.finished, 10.0)
-        assert _spin_until(ex, lambda: len(tracker.history) >= N_OBS and tracker.idle, 60.0), len(tracker.history)
+        assert spin_until(ex, lambda: player.step() >= 0 and player.finished, 10.0)
+        assert spin_until(ex, lambda: len(tracker.history) >= N_OBS and tracker.idle, 60.0), len(tracker.history)
         _assert_same_estimate(live["tracker"], tracker)
         assert all(np.isnan(r.nees) for r in tracker.history)  # no truth in this bag
     finally:
@@ -229,7 +220,7 @@ def test_command_line_record_info_play(live, ros_context, tmp_path):
     sim = _sim(ros_context, "/bag_cli", min_subscribers=1)  # starts once the recorder subscribed
     ex.add_node(sim)
     try:
-        assert _spin_until(ex, lambda: rec.poll() is not None, 60.0), "bag record did not stop"
+        assert spin_until(ex, lambda: rec.poll() is not None, 60.0), "bag record did not stop"
         out, err = rec.communicate()
         assert rec.returncode == 0, err
         assert sim.published == N_OBS
@@ -248,7 +239,7 @@ def test_command_line_record_info_play(live, ros_context, tmp_path):
         play = subprocess.Popen(_cli("play", str(path), "--rate", "0", "--remap", "/bag_cli:=/bag_cli_play",
                                      "--topics", "/bag_cli/hpgm/observations"),
                                 env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        assert _spin_until(ex, lambda: play.poll() is not None and len(tracker.history) >= N_OBS and tracker.idle,
+        assert spin_until(ex, lambda: play.poll() is not None and len(tracker.history) >= N_OBS and tracker.idle,
                            90.0), (play.poll(), len(tracker.history))
         _, err = play.communicate()
         assert play.returncode == 0, err
@@ -282,7 +273,7 @@ def test_latched_bounds_are_recorded_late_and_replayed_latched(ros_context, tmp_
     chars = CharacteristicsNode(namespace="/bag_latched", context=ros_context,
                                 parameter_overrides=[Parameter("quantities", value=["range"])])
     ex.add_node(chars)
-    _spin_until(ex, lambda: chars.n_published >= 1, 5.0)
+    spin_until(ex, lambda: chars.n_published >= 1, 5.0)
     rec_node = rclpy.create_node("latched_recorder", context=ros_context)
     ex.add_node(rec_node)
     rec = Recorder(rec_node, tmp_path / "latched", namespace="/bag_latched")  # after the bounds were published
@@ -292,7 +283,7 @@ def test_latched_bounds_are_recorded_late_and_replayed_latched(ros_context, tmp_
             rec.poll()
             return rec.counts["/bag_latched/hpgm/characteristics"] >= 1
 
-        assert _spin_until(ex, recorded, 10.0)
+        assert spin_until(ex, recorded, 10.0)
         rec.close()
         chars.destroy_node()
         nodes.remove(chars)
@@ -308,7 +299,7 @@ def test_latched_bounds_are_recorded_late_and_replayed_latched(ros_context, tmp_
             Parameter("particles", value=300), Parameter("fuse", value=["range"])])
         ex.add_node(tracker)
         nodes.append(tracker)
-        assert _spin_until(ex, lambda: tracker.bounds is not None, 10.0)
+        assert spin_until(ex, lambda: tracker.bounds is not None, 10.0)
         assert list(tracker.bounds.names) == ["range"]
     finally:
         for n in nodes:

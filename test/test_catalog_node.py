@@ -7,7 +7,6 @@ unknown site; restarted on its state_dir it republishes the same tracks.
 """
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -26,17 +25,9 @@ from hpgm_ros.msg.convert import observation_from_measurement  # noqa: E402
 from hpgm_ros.scenarios.multi import build_multi_scenario  # noqa: E402
 from hpgm_ros.sensors.measurement import AnglesMeasurement  # noqa: E402
 from hpgm_ros.astro.frames import Site  # noqa: E402
+from ros_helpers import spin_until  # noqa: E402
 
 N_BATCHES = 8
-
-
-def _spin_until(executor, predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        executor.spin_once(timeout_sec=0.05)
-    return predicate()
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +53,7 @@ def run(ros_context, tmp_path_factory):
     ex = SingleThreadedExecutor(context=ros_context)
     for n in (node, io):
         ex.add_node(n)
-    assert _spin_until(ex, lambda: io.count_subscribers("hpgm/observations") > 0, 10.0)
+    assert spin_until(ex, lambda: io.count_subscribers("hpgm/observations") > 0, 10.0)
     epoch = node._epoch_unix
     frames = node.site_frames
     for b in sc.batches[:N_BATCHES]:
@@ -70,19 +61,19 @@ def run(ros_context, tmp_path_factory):
             pub.publish(encode_angles_observation(observation_from_measurement(
                 m, epoch, frame_id=frames[b.site_name], sensor_id=b.site_name)))
         want = b.index + 1
-        assert _spin_until(ex, lambda: node.catalog.manager.n_updates >= want and not node.catalog.pending, 60.0)
+        assert spin_until(ex, lambda: node.catalog.manager.n_updates >= want and not node.catalog.pending, 60.0)
     m0 = sc.batches[N_BATCHES].measurements[0]
     stray = AnglesMeasurement(m0.t_s, m0.z, m0.sigma_rad, site=Site(-31.27, 149.06, 1165.0))   # not in the table
     pub.publish(encode_angles_observation(observation_from_measurement(stray, epoch, frame_id="siding_spring_enu")))
     last_stamp = epoch + sc.batches[N_BATCHES - 1].t_s
-    assert _spin_until(ex, lambda: node.catalog.refused.get("site", 0) == 1 and len(diags) >= 2 and lists
+    assert spin_until(ex, lambda: node.catalog.refused.get("site", 0) == 1 and len(diags) >= 2 and lists
                        and decode_track_list(lists[-1]).stamp == pytest.approx(last_stamp, abs=1e-6), 30.0)
     confirmed = [t.id for t in node.catalog.manager.live("confirmed")]
     posts = {}
     for tid in confirmed:
         io.create_subscription(carrier_type("PosteriorSummary"), track_topic(tid, "posterior"),
                                lambda m, tid=tid: posts.setdefault(tid, decode_posterior_summary(m)), LATCHED_QOS)
-    assert _spin_until(ex, lambda: len(posts) == len(confirmed), 20.0)
+    assert spin_until(ex, lambda: len(posts) == len(confirmed), 20.0)
     before = decode_track_list(lists[-1])
     ex.remove_node(node)
     node.destroy_node()
@@ -90,7 +81,7 @@ def run(ros_context, tmp_path_factory):
     lists.clear()
     again = CatalogNode(context=ros_context, parameter_overrides=params)
     ex.add_node(again)
-    _spin_until(ex, lambda: bool(lists), 20.0)
+    spin_until(ex, lambda: bool(lists), 20.0)
     after = decode_track_list(lists[-1]) if lists else None
     try:
         yield dict(node=node, again=again, before=before, after=after, diags=diags, posts=posts, confirmed=confirmed,

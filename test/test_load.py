@@ -27,6 +27,7 @@ from hpgm_ros.astro.constants import ARCSEC_RAD  # noqa: E402
 from hpgm_ros.sensors.measurements import AzElModel  # noqa: E402
 from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
 from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation  # noqa: E402
+from ros_helpers import spin_until  # noqa: E402
 
 NOISE_RAD = 1.5 * ARCSEC_RAD
 #: Small, fast tracker: every load test uses it (PGM-II twice, then PGM-I).
@@ -40,17 +41,6 @@ def rss_mb() -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return math.nan
-
-
-def _spin_until(executor, predicate, timeout: float, every=None) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        executor.spin_once(timeout_sec=0.02)
-        if every is not None:
-            every()
-    return predicate()
 
 
 def dense_observations(n: int, seed: int = 11, sensor_id: str = "load") -> tuple[list[AnglesObservation], object]:
@@ -98,7 +88,7 @@ class _Rig:
         self.ex = SingleThreadedExecutor(context=ros_context)
         for n in (self.tracker, *self.feeders):
             self.ex.add_node(n)
-        assert _spin_until(self.ex, lambda: all(p.get_subscription_count() >= 1 for p in self.pubs), 10.0)
+        assert spin_until(self.ex, lambda: all(p.get_subscription_count() >= 1 for p in self.pubs), 10.0)
 
     def close(self) -> None:
         for n in (self.tracker, *self.feeders):
@@ -147,9 +137,9 @@ def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_conte
         rss0 = rss_mb()
         stamps, t_pub = _publish_burst(rig.pubs[0], obs, np.random.default_rng(5))
         t0 = time.monotonic()
-        assert _spin_until(rig.ex, lambda: tr.n_received >= 1000, 60.0), f"received {tr.n_received} of 1000"
+        assert spin_until(rig.ex, lambda: tr.n_received >= 1000, 60.0), f"received {tr.n_received} of 1000"
         t_recv = time.monotonic() - t0
-        _spin_until(rig.ex, lambda: False, 0.3)  # nothing more arrives (no duplicates)
+        spin_until(rig.ex, lambda: False, 0.3)  # nothing more arrives (no duplicates)
         assert tr.n_received == 1000 and tr.n_rejected == 0 and tr.queue_depth == 1000 and not tr.history
         queued = _queued_t_s(tr)
         want = sorted(s - base for s in stamps)
@@ -168,7 +158,7 @@ def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_conte
                     rss_at[mark] = peak[-1]
 
         t1 = time.monotonic()
-        ok = _spin_until(rig.ex, lambda: len(tr.history) >= 1000 and tr.idle, 300.0, every=sample)
+        ok = spin_until(rig.ex, lambda: len(tr.history) >= 1000 and tr.idle, 300.0, every=sample)
         wall = time.monotonic() - t1
         sample()
         assert ok, f"{len(tr.history)} of 1000 updates in {wall:.0f} s"
@@ -209,8 +199,8 @@ def test_burst_beyond_the_depth_loses_the_oldest(ros_context):
         try:
             for o in obs:
                 rig.pubs[0].publish(encode_angles_observation(o))
-            _spin_until(rig.ex, lambda: rig.tracker.n_received >= len(expect), 20.0)
-            _spin_until(rig.ex, lambda: False, 0.5)
+            spin_until(rig.ex, lambda: rig.tracker.n_received >= len(expect), 20.0)
+            spin_until(rig.ex, lambda: False, 0.5)
             assert rig.tracker.n_received == len(expect)
             assert _queued_t_s(rig.tracker) == pytest.approx(expect, abs=1e-6)
         finally:
@@ -225,8 +215,8 @@ def test_burst_of_5000_at_the_default_depth_is_received_whole(ros_context):
     try:
         stamps, t_pub = _publish_burst(rig.pubs[0], obs, np.random.default_rng(7))
         t0 = time.monotonic()
-        assert _spin_until(rig.ex, lambda: rig.tracker.n_received >= 5000, 120.0), rig.tracker.n_received
-        _spin_until(rig.ex, lambda: False, 0.5)
+        assert spin_until(rig.ex, lambda: rig.tracker.n_received >= 5000, 120.0), rig.tracker.n_received
+        spin_until(rig.ex, lambda: False, 0.5)
         base = sc.model.epoch_utc.timestamp()
         assert rig.tracker.n_received == 5000 and rig.tracker.n_rejected == 0
         assert _queued_t_s(rig.tracker) == pytest.approx(sorted(s - base for s in stamps), abs=1e-6)
@@ -275,7 +265,7 @@ def test_steady_10hz_from_two_sensors_all_used_in_epoch_order(ros_context):
             depth_max[0] = max(depth_max[0], tr.queue_depth)
 
         t0 = time.monotonic()
-        ok = _spin_until(rig.ex, lambda: len(sent["b"]) == n_ticks and len(tr.history) == 2 * n_ticks and tr.idle,
+        ok = spin_until(rig.ex, lambda: len(sent["b"]) == n_ticks and len(tr.history) == 2 * n_ticks and tr.idle,
                          90.0, every=sample)
         wall = time.monotonic() - t0
         assert ok, f"{len(tr.history)} of {2 * n_ticks} updates ({len(sent['a'])}+{len(sent['b'])} sent) in {wall:.0f} s"

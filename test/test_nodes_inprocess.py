@@ -26,17 +26,9 @@ from hpgm_ros.msg import (  # noqa: E402
     decode_posterior_summary,
     encode_angles_observation,
 )
+from ros_helpers import spin_until  # noqa: E402
 
 N_OBS = 4
-
-
-def _spin_until(executor, predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        executor.spin_once(timeout_sec=0.05)
-    return predicate()
 
 
 def _nees(mixture: GaussianMixture, truth: np.ndarray) -> float:
@@ -91,7 +83,7 @@ def nrho_run(ros_context):
     for n in nodes:
         executor.add_node(n)
     t0 = time.monotonic()
-    ok = _spin_until(executor, lambda: len(rec.summaries) >= N_OBS and len(rec.infos) >= N_OBS
+    ok = spin_until(executor, lambda: len(rec.summaries) >= N_OBS and len(rec.infos) >= N_OBS
                      and len(rec.mixtures) >= N_OBS and tracker.idle, 60.0)
     wall = time.monotonic() - t0
     try:
@@ -156,7 +148,7 @@ def test_posterior_is_latched_for_late_subscribers(nrho_run, ros_context):
     ex = nrho_run["executor"]
     ex.add_node(late)
     try:
-        assert _spin_until(ex, lambda: bool(got), 5.0)
+        assert spin_until(ex, lambda: bool(got), 5.0)
         assert got[0].update_index == N_OBS  # depth 1: only the current estimate
     finally:
         ex.remove_node(late)
@@ -175,7 +167,7 @@ def test_diagnostics_name_node_and_task(nrho_run):
                 return names
         return None
 
-    assert _spin_until(ex, lambda: tracker_status() is not None, 5.0)
+    assert spin_until(ex, lambda: tracker_status() is not None, 5.0)
     names = tracker_status()
     assert {"/tracker: observations", "/tracker: filter", "/tracker: characteristics", "/tracker: truth"} <= set(names)
     values = {kv.key: kv.value for kv in names["/tracker: observations"].values}
@@ -191,7 +183,7 @@ def test_characteristics_republished_on_parameter_change(nrho_run):
     old = rec.bounds[-1].bounds[0]
     res = chars.set_parameters([Parameter("margin", value=0.5)])
     assert res[0].successful
-    assert _spin_until(ex, lambda: len(rec.bounds) > before, 5.0)
+    assert spin_until(ex, lambda: len(rec.bounds) > before, 5.0)
     new = rec.bounds[-1].bounds[0]
     assert new.lower[0] < old.lower[0] and new.upper[0] > old.upper[0]  # wider band
     # a set that cannot produce bounds is refused and nothing is republished
@@ -218,12 +210,12 @@ def test_observations_are_used_in_epoch_order_not_arrival(ros_context):
     for n in (tracker, pub_node):
         ex.add_node(n)
     try:
-        assert _spin_until(ex, lambda: pub.get_subscription_count() >= 1, 5.0)
+        assert spin_until(ex, lambda: pub.get_subscription_count() >= 1, 5.0)
         base = epoch_unix_s(scenario.model)
         for ob in reversed(scenario.observations[:3]):
             pub.publish(encode_angles_observation(observation_from_measurement(
                 ob, base, frame_id="college_station_enu", sensor_id="test")))
-        assert _spin_until(ex, lambda: len(tracker.history) >= 3 and tracker.idle, 30.0)
+        assert spin_until(ex, lambda: len(tracker.history) >= 3 and tracker.idle, 30.0)
         assert [r.info.t_s for r in tracker.history] == pytest.approx([o.t_s for o in scenario.observations[:3]])
         assert tracker.n_rejected == 0
         # an observation older than the estimate is rejected, not used (az moved by 0.02 arcsec: an
@@ -232,7 +224,7 @@ def test_observations_are_used_in_epoch_order_not_arrival(ros_context):
         moved = AnglesMeasurement(ob.t_s, (ob.az_rad + 1e-7, ob.el_rad), ob.sigma_rad, site=ob.site)
         pub.publish(encode_angles_observation(observation_from_measurement(
             moved, base, frame_id="college_station_enu", sensor_id="test")))
-        assert _spin_until(ex, lambda: tracker.n_rejected == 1 and tracker.idle, 10.0)
+        assert spin_until(ex, lambda: tracker.n_rejected == 1 and tracker.idle, 10.0)
         assert len(tracker.history) == 3 and "older than the estimate" in tracker.last_reject
     finally:
         for n in (tracker, pub_node):
@@ -269,7 +261,7 @@ def test_two_targets_under_namespaces_do_not_cross_talk(ros_context):
         ex.add_node(n)
     trackers = {ns: n for n in nodes if isinstance(n, TrackerNode) for ns in [n.get_namespace()]}
     try:
-        assert _spin_until(ex, lambda: all(len(r.mixtures) >= n_obs and len(r.summaries) >= n_obs for r in recs.values())
+        assert spin_until(ex, lambda: all(len(r.mixtures) >= n_obs and len(r.summaries) >= n_obs for r in recs.values())
                            and all(t.idle for t in trackers.values()), 60.0)
         truth = {"/target_a": build_scenario("nrho", seed=1), "/target_b": build_scenario("butterfly", seed=1)}
         for ns, other in (("/target_a", "/target_b"), ("/target_b", "/target_a")):

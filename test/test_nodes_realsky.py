@@ -4,7 +4,6 @@ range band from the same real-sky orbit, and the tracker (ephemeris dynamics, RA
 the carriers say their angle pair (schema version 2). Short: 4 observations, 2000 particles."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -14,19 +13,11 @@ pytest.importorskip("rclpy")
 from hpgm_ros.filters.metrics import NEES_999_6DOF  # noqa: E402
 from hpgm_ros.filters.mixture import GaussianMixture  # noqa: E402
 from hpgm_ros.msg import carrier_type, decode_angles_observation, decode_mixture  # noqa: E402
+from ros_helpers import spin_until  # noqa: E402
 
 N_OBS = 4
 EPOCH = "2027-01-21T22:00:00+00:00"
 REALSKY = (("epoch_utc", EPOCH), ("frames", "iers"), ("dynamics", "ephemeris"), ("angles", "radec"))
-
-
-def _spin_until(executor, predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        executor.spin_once(timeout_sec=0.05)
-    return predicate()
 
 
 def test_realsky_pipeline_tracks_radec(ros_context):
@@ -60,7 +51,7 @@ def test_realsky_pipeline_tracks_radec(ros_context):
     for n in nodes:
         executor.add_node(n)
     try:
-        ok = _spin_until(executor, lambda: len(mixes) >= N_OBS and tracker.idle, 90.0)
+        ok = spin_until(executor, lambda: len(mixes) >= N_OBS and tracker.idle, 90.0)
         assert ok, f"pipeline did not finish ({len(obs)} observations, {len(mixes)} mixtures)"
         assert isinstance(tracker.filter.sensor, AstrometricRaDecModel)
         assert tracker.filter.dynamics.name == "ephemeris"
