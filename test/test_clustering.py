@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from sklearn.cluster import KMeans
 
-from hpgm_ros.filters.clustering import cluster_particles, scale_factors
+from hpgm_ros.filters.clustering import cluster_particles, scale_factors, unique_rows
 from hpgm_ros.filters.mixture import GaussianMixture, weighted_mean_cov
 
 SIG_POS, SIG_VEL = 2000.0, 0.5          # km, km/s
@@ -213,3 +213,29 @@ def test_zero_weights_and_validation():
         cluster_particles(x, 3)
     with pytest.raises(ValueError, match="non-finite"):
         cluster_particles(np.full((10, 6), np.nan), rng)
+
+
+@pytest.mark.parametrize("case", ["resampled", "ties", "signed_zeros", "coarse", "distinct", "one_column"])
+def test_unique_rows_is_np_unique(case):
+    """unique_rows returns exactly np.unique(axis=0, return_inverse=True): same rows, same order,
+    same inverse (the clustering, hence every seeded filter run, depends on that order)."""
+    rng = np.random.default_rng(7)
+    base = rng.normal(size=(3000, 6)) * [1e5, 1e3, 1e3, 1.0, 0.01, 0.01]
+    x = base[rng.integers(0, 3000, 5000)]                 # resampled with replacement
+    if case == "ties":                                    # distinct rows sharing columns 0 and 1
+        x[:, 0] = np.round(x[:, 0] / 1e5)
+        x[:, 1] = np.round(x[:, 1] / 1e3)
+    elif case == "signed_zeros":                          # -0.0 and 0.0 are one value
+        x[:, :2] = 0.0
+        x[::7, 0] = -0.0
+    elif case == "coarse":                                # few distinct rows
+        x = np.round(x / 1e4)
+    elif case == "distinct":
+        x = base
+    elif case == "one_column":
+        x = np.round(x[:, :1])
+    u_ref, inv_ref = np.unique(x, axis=0, return_inverse=True)
+    u, inv = unique_rows(x)
+    assert u.shape == u_ref.shape and np.array_equal(u, u_ref)
+    assert np.array_equal(inv, inv_ref.reshape(-1))
+    assert np.array_equal(u[inv], x)

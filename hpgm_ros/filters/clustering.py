@@ -20,12 +20,71 @@ from sklearn.cluster import KMeans
 
 from .mixture import GaussianMixture, regularize_covariance
 
-__all__ = ["ClusterResult", "cluster_particles", "scale_factors", "POSITION_VELOCITY_BLOCKS"]
+__all__ = ["ClusterResult", "cluster_particles", "scale_factors", "unique_rows", "POSITION_VELOCITY_BLOCKS"]
 
 #: Default blocks of a 6-D state for ``scaling="block"``: ECI position (km), velocity (km/s).
 POSITION_VELOCITY_BLOCKS: tuple[tuple[int, ...], ...] = ((0, 1, 2), (3, 4, 5))
 
 _SCALINGS = ("block", "diagonal", "none")
+
+#: odd 64-bit constants of the row hash of :func:`unique_rows` (splitmix / murmur finalisers)
+_HASH_MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0xD6E8FEB86659FD93,
+                      0xFF51AFD7ED558CCD, 0xC4CEB9FE1A85EC53, 0x94D049BB133111EB, 0xBF58476D1CE4E5B9],
+                     dtype=np.uint64)
+
+
+def unique_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(x, axis=0, return_inverse=True)`` for a finite float array (N, d), faster.
+
+    Returns the distinct rows in the same lexicographic order (column 0 first, compared as
+    floats) and the same inverse (N,), so callers get exactly what ``np.unique`` gives them
+    (rows differing only in the sign of a zero are one row, as there; its zero is +0.0).
+
+    How: ``np.unique(axis=0)`` sorts the rows as a structured dtype with a generic comparison
+    (~0.16 s for 10^5 x 6).  Here every row is hashed to 64 bits (its float bits, -0.0 folded to
+    +0.0, mixed per column) and the hashes are sorted (a SIMD quicksort); rows sharing a hash
+    are checked to be equal (a collision, never seen, falls back to ``np.unique``); the distinct
+    rows are then put in lexicographic order by sorting column 0 and ordering the rare runs of
+    equal column-0 values by the other columns (``np.lexsort``).  ~10x faster at 10^5 rows.
+    """
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2 or x.shape[0] < 2 or x.shape[1] == 0 or x.shape[1] > _HASH_MIX.size \
+            or not np.all(np.isfinite(x)):
+        uniq, inverse = np.unique(x, axis=0, return_inverse=True)
+        return uniq, inverse.reshape(-1)
+    n, d = x.shape
+    xc = np.ascontiguousarray(x) + 0.0                  # -0.0 -> +0.0: equal values, equal bits
+    m = xc.view(np.uint64) * _HASH_MIX[:d]              # uint64 arithmetic wraps (mod 2^64)
+    m ^= m >> np.uint64(29)
+    m *= _HASH_MIX[::-1][:d]
+    h = np.bitwise_xor.reduce(m, axis=1)
+    order = np.argsort(h)
+    hs = h[order]
+    new = np.empty(n, dtype=bool)
+    new[0] = True
+    np.not_equal(hs[1:], hs[:-1], out=new[1:])
+    inv = np.empty(n, dtype=np.intp)
+    inv[order] = np.cumsum(new) - 1
+    rows = xc[order[new]]
+    if not np.array_equal(rows[inv], xc):              # a hash collision: the exact, slow way
+        uniq, inverse = np.unique(x, axis=0, return_inverse=True)
+        return uniq, inverse.reshape(-1)
+    perm = np.argsort(rows[:, 0])
+    c0 = rows[perm, 0]
+    tie = c0[1:] == c0[:-1]
+    if d > 1 and tie.any():                             # distinct rows with equal column 0
+        in_run = np.zeros(perm.size, dtype=bool)
+        in_run[1:] |= tie
+        in_run[:-1] |= tie
+        idx = np.flatnonzero(in_run)
+        start = np.ones(idx.size, dtype=bool)
+        start[1:] = ~tie[idx[1:] - 1]
+        sub = rows[perm[idx]]
+        keys = tuple(sub[:, k] for k in range(d - 1, 0, -1)) + (np.cumsum(start),)
+        perm[idx] = perm[idx][np.lexsort(keys)]
+    rank = np.empty(perm.size, dtype=np.intp)
+    rank[perm] = np.arange(perm.size)
+    return rows[perm], rank[inv]
 
 
 @dataclass(frozen=True, eq=False)
@@ -231,8 +290,7 @@ def cluster_particles(
     need = max(min_points, d + 1)
 
     # Distinct rows with summed weights (Duplicates, see Notes).
-    uniq, inverse = np.unique(X, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
+    uniq, inverse = unique_rows(X)
     uw = np.bincount(inverse, weights=w, minlength=uniq.shape[0])        # sum w per row
     uw2 = np.bincount(inverse, weights=w * w, minlength=uniq.shape[0])   # sum w^2 per row
     pos = uw > 0.0

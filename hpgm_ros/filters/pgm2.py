@@ -34,7 +34,7 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.special import logsumexp
 
-from hpgm_ros.filters.clustering import cluster_particles
+from hpgm_ros.filters.clustering import cluster_particles, unique_rows
 from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFault
 from hpgm_ros.astro.frames import eci_to_enu_matrix
 from hpgm_ros.filters.los import LineOfSight, box_los_proposal, gaussian_los_proposal
@@ -347,7 +347,7 @@ def pgm2_update(
     # a usable ensemble has enough distinct samples for the clustering's full covariances
     min_distinct = max(cfg.min_points, 7)
     usable = np.isfinite(log_post) & np.array(
-        [p.samples.shape[0] >= min_distinct and np.unique(p.samples, axis=0).shape[0] >= min_distinct for p in posts])
+        [p.samples.shape[0] >= min_distinct and unique_rows(p.samples)[0].shape[0] >= min_distinct for p in posts])
     if not np.any(usable):
         inside = np.array([p.log_l_indicator for p in posts]) > -np.inf
         if indicator is not None and not np.any(inside):

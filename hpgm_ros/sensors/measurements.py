@@ -162,8 +162,8 @@ class AzElModel:
     def _enu(self, states_eci: Any, t_s: Any) -> tuple[np.ndarray, np.ndarray]:
         x, t = _states(states_eci, name="states_eci"), _times(t_s)
         if t.ndim == 0:  # one epoch for every state (the filter's case): one rotation, one site
-            rot = eci_to_enu_matrix(self.site, t, self.model)
-            return (x[..., :3] - self.site_eci(t)) @ rot.T, rot
+            rot, site = _site_frame(self.site, self.model, float(t))
+            return (x[..., :3] - site) @ rot.T, rot
         x, t = _broadcast(x, t)
         rot = eci_to_enu_matrix(self.site, t, self.model)
         rel = x[..., :3] - self.site_eci(t)
@@ -234,6 +234,23 @@ class AzElModel:
         los = self.los_eci(z, t)
         lead = np.broadcast_shapes(los.shape[:-1], rho.shape, t.shape)
         return np.broadcast_to(self.site_eci(t), lead + (3,)) + rho[..., None] * los
+
+
+@functools.lru_cache(maxsize=256)
+def _site_frame(site: Site, model: FrameModel, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(ECI -> ENU rotation (3, 3), site ECI position (3,) km) at one epoch ``t_s`` (s), read-only.
+
+    Memoised: the filter evaluates ``predict`` hundreds of times per observation epoch (every
+    MCMC step of PGM-II), and these two small products cost more than the prediction itself.
+    The values are exactly those of ``eci_to_enu_matrix`` / ``site_state_eci`` (same calls).
+    """
+    t = _times(t_s)
+    rot = eci_to_enu_matrix(site, t, model)
+    pos = site_state_eci(site, t, model)[..., :3]
+    rot.setflags(write=False)
+    pos = np.array(pos)
+    pos.setflags(write=False)
+    return rot, pos
 
 
 @functools.lru_cache(maxsize=64)
