@@ -67,5 +67,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = cmd_parser.parse_args(argv[1:])
     if getattr(args, "blas_threads", None) is not None:   # commands with --blas-threads (hpgm_ros.threads)
         from hpgm_ros.threads import limit_threads
-        limit_threads(args.blas_threads)
+        limit_threads(args.blas_threads, getattr(args, "propagator_threads", None))
     return int(module.run(args) or 0)

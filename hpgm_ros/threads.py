@@ -15,13 +15,20 @@ Every entry point calls :func:`limit_threads` at start-up: the offline commands 
 ``--blas-threads N`` option (``experiment``, ``bench``, ``reproduce``, ``study``, ``demo``), the
 ROS nodes through the read-only ``blas_threads`` parameter that
 :func:`hpgm_ros.nodes.common.declare_parameters` adds to every node.
+
+The compiled propagator (``propagator: numba``, :mod:`hpgm_ros.astro.dynamics_jit`) has its own
+threads: particles are independent there (no synchronisation inside a step), so a second
+thread pays off where a BLAS thread does not.  :func:`limit_threads` sets them too
+(``propagator_threads``, default: the same ``n``; the commands' ``--propagator-threads M``).
+Its results do not depend on the thread count (bit for bit).
 """
 from __future__ import annotations
 
 import importlib
 import os
 
-__all__ = ["DEFAULT_BLAS_THREADS", "THREAD_ENV_VARS", "limit_threads", "thread_pools", "add_blas_threads_argument"]
+__all__ = ["DEFAULT_BLAS_THREADS", "THREAD_ENV_VARS", "limit_threads", "thread_pools", "propagator_threads",
+           "add_blas_threads_argument"]
 
 #: Threads per BLAS / OpenMP pool unless told otherwise (the fast setting, module docstring).
 DEFAULT_BLAS_THREADS = 1
@@ -38,18 +45,23 @@ _POOL_MODULES = ("numpy", "scipy.linalg", "sklearn.cluster")
 _limiter = None   # the threadpoolctl controller in force (kept alive for the process's life)
 
 
-def limit_threads(n: int | None = None) -> int:
+def limit_threads(n: int | None = None, propagator_threads: int | None = None) -> int:
     """Set every BLAS and OpenMP pool of this process (and of its future children) to ``n``
     threads (default :data:`DEFAULT_BLAS_THREADS`); returns ``n``.
 
     Sets :data:`THREAD_ENV_VARS` to ``n``, imports numpy, scipy.linalg and sklearn.cluster (so
     their OpenBLAS / OpenMP libraries are loaded) and applies ``threadpoolctl.threadpool_limits(n)``
-    for the rest of the process.  Calling it again replaces the limit.
+    for the rest of the process.  The compiled propagator gets ``propagator_threads`` threads
+    (default ``n``; :func:`hpgm_ros.astro.dynamics.set_compiled_threads`).  Calling it again replaces
+    the limits.
     """
     global _limiter
     n = DEFAULT_BLAS_THREADS if n is None else n
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"blas threads must be an int >= 1, got {n!r}")
+    from hpgm_ros.astro.dynamics import set_compiled_threads
+
+    set_compiled_threads(n if propagator_threads is None else propagator_threads)
     for var in THREAD_ENV_VARS:
         os.environ[var] = str(n)
     for name in _POOL_MODULES:
@@ -61,6 +73,13 @@ def limit_threads(n: int | None = None) -> int:
 
     _limiter = threadpool_limits(limits=n)
     return n
+
+
+def propagator_threads() -> int:
+    """Threads of the compiled (numba) propagator in force (:func:`limit_threads`)."""
+    from hpgm_ros.astro.dynamics import compiled_threads
+
+    return compiled_threads()
 
 
 def thread_pools() -> list[dict]:
@@ -83,3 +102,6 @@ def add_blas_threads_argument(parser) -> None:
                         help=f"threads of each BLAS/OpenMP pool (numpy, scipy, scikit-learn), set by the "
                              f"program at start-up (default {DEFAULT_BLAS_THREADS}: the fastest here, "
                              f"see docs/RESULTS.md)")
+    parser.add_argument("--propagator-threads", type=_positive, default=None, metavar="M",
+                        help="threads of the compiled propagator (propagator: numba), which splits the "
+                             "particles into blocks (results identical for any M; default: --blas-threads)")

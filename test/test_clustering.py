@@ -239,3 +239,38 @@ def test_unique_rows_is_np_unique(case):
     assert u.shape == u_ref.shape and np.array_equal(u, u_ref)
     assert np.array_equal(inv, inv_ref.reshape(-1))
     assert np.array_equal(u[inv], x)
+
+
+def test_fit_points_subset_recovers_the_blobs_and_uses_every_particle():
+    """The large-ensemble shortcut: k-means fitted to 1000 of 6000 (+ 3000 repeated) particles,
+    then every particle assigned to its nearest centre; the partition is the generating one,
+    the moments are those of all particles, the generator advances by one draw."""
+    rng = np.random.default_rng(12)
+    gm, x, lab = _blobs(rng)
+    dup = rng.integers(0, len(x), 3000)
+    x, lab = np.concatenate([x, x[dup]]), np.concatenate([lab, lab[dup]])
+    r = np.random.default_rng(13)
+    res = cluster_particles(x, r, n_components=3, fit_points=1000)
+    ref = np.random.default_rng(13)
+    ref.integers(0, 2**31 - 1)
+    assert r.random() == ref.random()
+    assert res.n_components == 3
+    for k in range(3):
+        assert np.unique(res.labels[lab == k]).size == 1
+    full = cluster_particles(x, np.random.default_rng(13), n_components=3)
+    for a, b in zip(_sorted_by_first(res.mixture), _sorted_by_first(full.mixture)):
+        np.testing.assert_allclose(a, b, rtol=1e-9)          # same partition -> same moments
+    assert res.n_distinct.sum() == 6000
+    again = cluster_particles(x, np.random.default_rng(13), n_components=3, fit_points=1000)
+    np.testing.assert_array_equal(again.labels, res.labels)
+    with pytest.raises(ValueError, match="fit_points"):
+        cluster_particles(x, np.random.default_rng(1), fit_points=1)
+
+
+def test_unique_rows_unordered_has_the_same_rows():
+    rng = np.random.default_rng(14)
+    x = rng.normal(size=(500, 6))[rng.integers(0, 500, 2000)]
+    u, inv = unique_rows(x, lexicographic=False)
+    u_ref = np.unique(x, axis=0)
+    assert u.shape == u_ref.shape and np.array_equal(u[inv], x)
+    assert np.array_equal(np.unique(u, axis=0), u_ref)

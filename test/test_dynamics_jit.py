@@ -184,3 +184,26 @@ def test_filter_frame_and_config_carry_the_backend():
         FilterConfig(propagator="heyoka")
     with pytest.raises(ValueError, match="backend"):
         propagate(x[0] * 0 + 0.5, 0.0, 1.0, backend="fortran")
+
+
+def test_threads_give_bit_identical_results():
+    """The numba backend split over threads (blocks of >= MIN_BLOCK particles) returns exactly
+    the one-thread result: a particle's integration does not depend on its block."""
+    from hpgm_ros.astro import dynamics as dyn
+
+    X = np.concatenate([_cloud(3000), _cloud(1500, seed=4, pos_km=2e5, vel_km_s=0.3)])
+    T = 86400.0 / C.time_s
+    before = dyn.compiled_threads()
+    try:
+        dyn.set_compiled_threads(1)
+        a = propagate(X, 0.0, [0.5 * T, T], backend="numba", stm=True)
+        dyn.set_compiled_threads(3)
+        b = propagate(X, 0.0, [0.5 * T, T], backend="numba", stm=True)
+    finally:
+        dyn.set_compiled_threads(before)
+    for f in ("states", "stm", "status", "t_stop_nd", "n_steps", "n_rejected"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    assert a.n_rhs_evals == b.n_rhs_evals
+    assert np.any(a.status != 0)                       # the wide cloud has impacts: mixed costs
+    with pytest.raises(ValueError):
+        dyn.set_compiled_threads(0)

@@ -64,13 +64,14 @@ def _scenario():
     return build_scenario("nrho", seed=SEED)
 
 
-def run_case(name: str) -> dict:
-    """Run one case; numbers per step and a summary of the final state (JSON-ready)."""
+def run_case(name: str, **extra) -> dict:
+    """Run one case (``extra``: more FilterConfig keywords); numbers per step and a summary of the
+    final state (JSON-ready)."""
     kw, bounded = CASES[name]
     sc = _scenario()
     sensor = AzElModel(sc.site, sc.model)
     bounds = bounds_from_orbit(sc, list(bounded)) if bounded else None
-    filt = Filter(FilterConfig(**{**_FAST, **kw}), sensor, bounds)
+    filt = Filter(FilterConfig(**{**_FAST, **kw, **extra}), sensor, bounds)
     st = filt.initial_state()
     rng = np.random.default_rng(SEED)
     steps, digest = [], hashlib.sha256()
@@ -155,6 +156,29 @@ def test_refactored_driver_reproduces_reference(reference, name):
         pytest.skip("another floating-point path than the recording machine's: numbers not comparable")
     assert got["sha256"] == ref["sha256"], f"{name}: not bit-identical on the recording platform"
     _close(ref, got, name)
+
+
+@pytest.mark.parametrize("name", ["hpgm", "hpgm-fuse-after"])
+def test_large_ensemble_shortcuts_are_off_at_or_below_the_threshold(reference, name, monkeypatch):
+    """FilterConfig.large_n_threshold: with N = threshold (2000) the shortcuts are off and the run
+    is the pinned pre-shortcut run bit for bit (sha256, on the recording platform) and, on any
+    machine, array-equal to a run with the shortcuts out of reach; with the threshold one below N
+    they are on (here with a 500-point k-means fit, so that the subset is drawn at all) and the
+    run differs, with the same schedule and a comparable estimate."""
+    from hpgm_ros.filters import stages
+
+    at = run_case(name, large_n_threshold=2000)
+    never = run_case(name, large_n_threshold=10**9)
+    assert at == never                                       # every number, exactly
+    monkeypatch.setattr(stages, "LARGE_N_CLUSTER_FIT_POINTS", 500)
+    on = run_case(name, large_n_threshold=1999)
+    assert on["sha256"] != at["sha256"]
+    assert [s["stage"] for s in on["steps"]] == [s["stage"] for s in at["steps"]]
+    sd = np.sqrt(np.array(at["mixture_cov_diag"]))
+    assert np.all(np.abs(np.array(on["mixture_mean"]) - np.array(at["mixture_mean"])) < 3.0 * sd)
+    if platform_canary() != reference["_platform_canary"]:
+        pytest.skip("another floating-point path than the recording machine's: numbers not comparable")
+    assert at["sha256"] == reference[name]["sha256"]
 
 
 if __name__ == "__main__":  # pragma: no cover - records the reference (run on the pre-refactor driver)

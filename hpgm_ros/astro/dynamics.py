@@ -53,6 +53,8 @@ __all__ = [
     "CR3BPRHS",
     "BACKENDS",
     "backend_available",
+    "set_compiled_threads",
+    "compiled_threads",
 ]
 
 #: Integrator backends: the vectorised numpy core (default) and the compiled per-particle twin.
@@ -409,6 +411,25 @@ class PropagationResult:
     n_iterations: int
 
 
+_compiled_threads = 1
+
+
+def set_compiled_threads(n: int) -> int:
+    """Threads of the ``numba`` backend from now on (``n`` >= 1; it splits the particles into
+    blocks, results identical for any ``n``); returns ``n``.  :func:`hpgm_ros.threads.limit_threads`
+    calls it at start-up."""
+    global _compiled_threads
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"propagator threads must be an int >= 1, got {n!r}")
+    _compiled_threads = n
+    return n
+
+
+def compiled_threads() -> int:
+    """Threads the ``numba`` backend uses (:func:`set_compiled_threads`; default 1)."""
+    return _compiled_threads
+
+
 def propagate(states_nd, t0_nd, t_out_nd, *, mu: float = EARTH_MOON.mu, rtol: float = 1e-10,
               atol: float = 1e-12, stm: bool = False,
               earth_min_radius_nd: float = EARTH_RADIUS_ND,
@@ -535,7 +556,7 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
         (out_states, out_stm, status, t_stop, n_steps_all, n_rej_all,
          n_rhs) = dynamics_jit.propagate_compiled(
             kind, params, coef, arr, t0, targets, direction, rtol=rtol, atol=atol, stm=stm,
-            re2=re2, rm2=rm2, max_steps=max_steps, first_step=first_step_nd)
+            re2=re2, rm2=rm2, max_steps=max_steps, first_step=first_step_nd, n_threads=_compiled_threads)
         N = 0                                           # skip the numpy core below
     nmax = min(N, chunk_size)
     bufs = _Buffers(nmax, D, stm, rhs) if N > 0 else None

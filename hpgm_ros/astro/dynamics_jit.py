@@ -12,8 +12,14 @@ Why compiled: the numpy core makes ~40 array passes per stage over the whole act
 16 particles advance in lockstep lanes (each lane with its own time, step, controller, outputs;
 an idle lane is refilled from the queue at once), so a step stays in L1 cache and LLVM
 vectorises the right-hand side (sqrt, division) across the lanes.  Lanes never mix: a
-particle's result does not depend on which lane or neighbours it had.  The loop is serial: the
-program runs one thread per process (:mod:`hpgm_ros.threads`), studies scale out over processes.
+particle's result does not depend on which lane or neighbours it had.
+
+Threads: the compiled driver releases the GIL (``nogil``), so :func:`propagate_compiled` splits
+the particles into blocks that ``n_threads`` threads carry at once (default
+:func:`hpgm_ros.astro.dynamics.compiled_threads`, 1: the program runs one thread per pool and
+studies scale out over processes; :func:`hpgm_ros.threads.limit_threads` sets it from
+``--propagator-threads``).  A particle's result does not depend on its block, so
+the states are bit-identical for any thread count (``test/test_dynamics_jit.py``).
 
 Right-hand sides (``kind``): 0 = CR3BP (synodic nondim; ``params[0] = mu``), 1 = ephemeris
 (Earth, Moon, Sun point masses, optional J2, nondim GCRS; ``params`` and the Chebyshev
@@ -54,6 +60,24 @@ except ImportError:  # pragma: no cover
 
     def njit(fn):
         return fn
+
+
+_pool = None            # (threads, ThreadPoolExecutor) reused across calls
+#: Fewest particles per block of a threaded propagation (smaller sets run on one thread).
+MIN_BLOCK = 1024
+#: Blocks per thread: the pool hands them out as threads free up, which balances particles of
+#: very different cost (close passes, impacts) across the threads.
+BLOCKS_PER_THREAD = 8
+
+
+def _executor(n: int):
+    global _pool
+    if _pool is None or _pool[0] != n:
+        from concurrent.futures import ThreadPoolExecutor
+        if _pool is not None:
+            _pool[1].shutdown(wait=False)
+        _pool = (n, ThreadPoolExecutor(max_workers=n, thread_name_prefix="hpgm-propagate"))
+    return _pool[1]
 
 
 def available() -> bool:
@@ -569,29 +593,47 @@ def kernel():
 
 
 def propagate_compiled(kind: int, params, coef, arr, t0, targets, direction, *, rtol, atol, stm,
-                       re2, rm2, max_steps, first_step):
+                       re2, rm2, max_steps, first_step, n_threads: int | None = None):
     """Carry ``arr`` (N, 6) nondim states to each of ``targets`` (L,), in integration order.
+
+    ``n_threads``: threads (default 1); with more than one, blocks of at least :data:`MIN_BLOCK`
+    particles run concurrently (results identical to one thread).
 
     Returns ``(states (L, N, 6), stm (L, N, 6, 6) or None, status, t_stop, n_steps, n_rej,
     n_rhs_evals)`` with the meaning of :class:`hpgm_ros.astro.dynamics.PropagationResult`.
     """
     drive = kernel()
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
     N = arr.shape[0]
     L = targets.size
-    out_states = np.empty((L, N, 6))
-    out_stm = np.empty((L, N, 6, 6)) if stm else np.empty((0, 0, 6, 6))
     status = np.zeros(N, dtype=np.int8)
     t_stop = np.full(N, float(t0))
     n_steps = np.zeros(N, dtype=np.int64)
     n_rej = np.zeros(N, dtype=np.int64)
-    n_rhs = np.zeros(1, dtype=np.int64)
     coef = np.ascontiguousarray(coef, dtype=np.float64)
     if coef.ndim != 3:
         coef = np.zeros((1, 1, 1))
-    drive(int(kind), np.ascontiguousarray(arr, dtype=np.float64), float(t0),
-          np.ascontiguousarray(targets, dtype=np.float64), float(direction), float(rtol), float(atol),
-          bool(stm), float(re2), float(rm2), int(max_steps),
-          float(first_step) if first_step is not None else -1.0,
-          np.ascontiguousarray(params, dtype=np.float64), coef, out_states, out_stm, status, t_stop,
-          n_steps, n_rej, n_rhs, _INIT_CHUNK)
-    return out_states, (out_stm if stm else None), status, t_stop, n_steps, n_rej, int(n_rhs[0])
+    fixed = (float(t0), np.ascontiguousarray(targets, dtype=np.float64), float(direction), float(rtol),
+             float(atol), bool(stm), float(re2), float(rm2), int(max_steps),
+             float(first_step) if first_step is not None else -1.0,
+             np.ascontiguousarray(params, dtype=np.float64), coef)
+
+    def block(a: int, b: int):
+        """Particles a..b-1 on their own (contiguous views of the per-particle outputs)."""
+        out_states = np.empty((L, b - a, 6))
+        out_stm = np.empty((L, b - a, 6, 6)) if stm else np.empty((0, 0, 6, 6))
+        n_rhs = np.zeros(1, dtype=np.int64)
+        drive(int(kind), arr[a:b], *fixed, out_states, out_stm, status[a:b], t_stop[a:b], n_steps[a:b],
+              n_rej[a:b], n_rhs, _INIT_CHUNK)
+        return out_states, out_stm, int(n_rhs[0])
+
+    T = 1 if n_threads is None else int(n_threads)
+    n_blocks = min(T * BLOCKS_PER_THREAD, N // MIN_BLOCK) if T > 1 else 1
+    if n_blocks <= 1:
+        out_states, out_stm, n_rhs = block(0, N)
+        return out_states, (out_stm if stm else None), status, t_stop, n_steps, n_rej, n_rhs
+    edges = np.linspace(0, N, n_blocks + 1).astype(int)
+    parts = list(_executor(T).map(block, edges[:-1], edges[1:]))
+    out_states = np.concatenate([p[0] for p in parts], axis=1)
+    out_stm = np.concatenate([p[1] for p in parts], axis=1) if stm else None
+    return out_states, out_stm, status, t_stop, n_steps, n_rej, sum(p[2] for p in parts)

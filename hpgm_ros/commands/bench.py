@@ -51,7 +51,9 @@ cases; ``propagation_speedup_min_by_backend`` / ``..._cpu_min_by_backend`` per b
 
 ``filter --propagator numba`` runs the filter with that backend; its ``nrho_pass_hpgm`` row has
 ``profile_s`` / ``profile_cpu_s`` (seconds per stage, :class:`StageProfile`), also collected in
-``filter_profile_s``.
+``filter_profile_s``, and ``large_n_threshold`` / ``large_n_shortcuts`` (whether the
+large-ensemble shortcuts of ``FilterConfig.large_n_threshold`` were on; ``--large-n-threshold``).
+``--propagator-threads M`` runs the numba backend on M threads (``machine.propagator_threads``).
 """
 from __future__ import annotations
 
@@ -387,7 +389,9 @@ def bench_filter(args: argparse.Namespace) -> dict:
     obs = sc.observations
     results = []
     for n in sorted(args.sizes):
-        filt = Filter(FilterConfig(n_particles=n, propagator=args.propagator), sensor)
+        filt = Filter(FilterConfig(n_particles=n, propagator=args.propagator,
+                                   **({} if args.large_n_threshold is None else
+                                      {"large_n_threshold": args.large_n_threshold})), sensor)
 
         def rng(k):
             return np.random.default_rng([args.seed, n, k])
@@ -431,6 +435,8 @@ def bench_filter(args: argparse.Namespace) -> dict:
         results.append({"name": "nrho_pass_hpgm", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb(), "n_observations": len(obs),
                         "propagator": args.propagator,
+                        "large_n_threshold": filt.config.large_n_threshold,
+                        "large_n_shortcuts": filt.config.ensemble().large,
                         "profile_s": profile, "profile_cpu_s": prof.exclusive_s(cpu, cpu=True),
                         "profile_calls": dict(prof.calls),
                         "final_sigma_pos_km": np.sqrt(np.diag(P)[:3]).tolist(),
@@ -595,12 +601,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(numpy always; numba where installed; default: all)")
     parser.add_argument("--propagator", default="numpy", choices=BACKENDS,
                         help="integrator backend of the filter in 'filter' (FilterConfig.propagator)")
+    parser.add_argument("--large-n-threshold", type=int, default=None, metavar="N",
+                        help="FilterConfig.large_n_threshold of 'filter' (default: the FilterConfig default, "
+                             "50000; above it the large-ensemble shortcuts are on)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000],
                         help="particle counts of the benchmarks (default 1e3 1e4 1e5)")
     from hpgm_ros.threads import add_blas_threads_argument
     add_blas_threads_argument(parser)
     parser.add_argument("--persist-dir", default=".",
                         help="directory for the 'persist' benchmark's files (default: current directory)")
+
+
+def _propagator_threads() -> int:
+    """Threads of the compiled (numba) propagator in force (``--propagator-threads``)."""
+    from hpgm_ros.threads import propagator_threads
+    return propagator_threads()
 
 
 def _pools() -> list[dict]:
@@ -662,6 +677,7 @@ def run(args: argparse.Namespace) -> int:
             "cpus": os.cpu_count(),
             "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
             "blas_threads": getattr(args, "blas_threads", None),
+            "propagator_threads": _propagator_threads(),
             "thread_pools": _pools(),
             "platform": platform.platform(),
         },

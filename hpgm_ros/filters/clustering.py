@@ -33,7 +33,7 @@ _HASH_MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9
                      dtype=np.uint64)
 
 
-def unique_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def unique_rows(x: np.ndarray, lexicographic: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """``np.unique(x, axis=0, return_inverse=True)`` for a finite float array (N, d), faster.
 
     Returns the distinct rows in the same lexicographic order (column 0 first, compared as
@@ -45,7 +45,10 @@ def unique_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     +0.0, mixed per column) and the hashes are sorted (a SIMD quicksort); rows sharing a hash
     are checked to be equal (a collision, never seen, falls back to ``np.unique``); the distinct
     rows are then put in lexicographic order by sorting column 0 and ordering the rare runs of
-    equal column-0 values by the other columns (``np.lexsort``).  ~10x faster at 10^5 rows.
+    equal column-0 values by the other columns (``np.lexsort``).  ~5-10x faster at 10^5 rows.
+
+    ``lexicographic=False`` skips that last ordering: the same distinct rows and a consistent
+    inverse, in an arbitrary (hash) order that is a deterministic function of ``x``.
     """
     x = np.asarray(x, dtype=float)
     if x.ndim != 2 or x.shape[0] < 2 or x.shape[1] == 0 or x.shape[1] > _HASH_MIX.size \
@@ -53,38 +56,44 @@ def unique_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         uniq, inverse = np.unique(x, axis=0, return_inverse=True)
         return uniq, inverse.reshape(-1)
     n, d = x.shape
-    xc = np.ascontiguousarray(x) + 0.0                  # -0.0 -> +0.0: equal values, equal bits
-    m = xc.view(np.uint64) * _HASH_MIX[:d]              # uint64 arithmetic wraps (mod 2^64)
-    m ^= m >> np.uint64(29)
-    m *= _HASH_MIX[::-1][:d]
-    h = np.bitwise_xor.reduce(m, axis=1)
+    xf = np.ascontiguousarray(x) + 0.0                      # -0.0 -> +0.0: equal values, equal bits
+    v = xf.view(np.uint64)
+    h = v[:, 0] * _HASH_MIX[0]                             # uint64 arithmetic wraps (mod 2^64)
+    for k in range(1, d):
+        h = (h << np.uint64(23)) | (h >> np.uint64(41))
+        h ^= v[:, k] * _HASH_MIX[k]
+    h ^= h >> np.uint64(31)
     order = np.argsort(h)
     hs = h[order]
     new = np.empty(n, dtype=bool)
     new[0] = True
     np.not_equal(hs[1:], hs[:-1], out=new[1:])
-    inv = np.empty(n, dtype=np.intp)
-    inv[order] = np.cumsum(new) - 1
-    rows = xc[order[new]]
-    if not np.array_equal(rows[inv], xc):              # a hash collision: the exact, slow way
+    dup = np.flatnonzero(~new)                             # rows whose hash equals the previous row's
+    if dup.size and not np.array_equal(v[order[dup]], v[order[dup - 1]]):  # a collision: the slow way
         uniq, inverse = np.unique(x, axis=0, return_inverse=True)
         return uniq, inverse.reshape(-1)
-    perm = np.argsort(rows[:, 0])
-    c0 = rows[perm, 0]
+    inv = np.empty(n, dtype=np.intp)
+    inv[order] = np.cumsum(new) - 1                        # row -> its distinct row (hash order)
+    rep = order[new]                                       # one row index per distinct row
+    if not lexicographic:
+        return xf[rep], inv
+    c0 = xf[rep, 0]
+    perm = np.argsort(c0)                                  # lexicographic order: column 0 first ...
+    c0 = c0[perm]
     tie = c0[1:] == c0[:-1]
-    if d > 1 and tie.any():                             # distinct rows with equal column 0
+    if d > 1 and tie.any():                                # ... then distinct rows with equal column 0
         in_run = np.zeros(perm.size, dtype=bool)
         in_run[1:] |= tie
         in_run[:-1] |= tie
         idx = np.flatnonzero(in_run)
         start = np.ones(idx.size, dtype=bool)
         start[1:] = ~tie[idx[1:] - 1]
-        sub = rows[perm[idx]]
+        sub = xf[rep[perm[idx]]]
         keys = tuple(sub[:, k] for k in range(d - 1, 0, -1)) + (np.cumsum(start),)
         perm[idx] = perm[idx][np.lexsort(keys)]
     rank = np.empty(perm.size, dtype=np.intp)
     rank[perm] = np.arange(perm.size)
-    return rows[perm], rank[inv]
+    return xf[rep[perm]], rank[inv]
 
 
 @dataclass(frozen=True, eq=False)
@@ -196,6 +205,7 @@ def cluster_particles(
     n_init: int = 1,
     max_iter: int = 300,
     tol: float = 1e-4,
+    fit_points: int | None = None,
 ) -> ClusterResult:
     """Cluster particles with k-means++ and fit one Gaussian per cluster (clustering C).
 
@@ -227,6 +237,16 @@ def cluster_particles(
         only for numerically singular cluster covariances.
     n_init, max_iter, tol : int, int, float
         Passed to ``sklearn.cluster.KMeans`` (``init="k-means++"``, ``algorithm="lloyd"``).
+    fit_points : int, optional
+        Large-ensemble shortcut (None, the default: off).  When there are more distinct
+        positive-weight points than this, k-means is fitted to a uniform random subset of
+        ``fit_points`` of them (without replacement, with their summed weights), and then every
+        point is assigned to its nearest centre in one vectorised step (``KMeans.predict``);
+        the count rule and the cluster moments use that assignment of *all* points, as without
+        the shortcut.  The subset is drawn from a generator seeded by the one integer drawn
+        from ``rng``, so ``rng`` still advances by exactly one draw.  Costs O(fit_points) per
+        k-means iteration instead of O(N) (the filter turns it on above
+        ``FilterConfig.large_n_threshold`` particles).
 
     Returns
     -------
@@ -286,11 +306,14 @@ def cluster_particles(
         raise ValueError(f"n_components must be a positive integer, got {n_components}")
     if int(min_points) != min_points or min_points < 1:
         raise ValueError(f"min_points must be a positive integer, got {min_points}")
+    if fit_points is not None and (int(fit_points) != fit_points or fit_points < 2):
+        raise ValueError(f"fit_points must be an integer >= 2 or None, got {fit_points}")
     n_components, min_points = int(n_components), int(min_points)
     need = max(min_points, d + 1)
 
-    # Distinct rows with summed weights (Duplicates, see Notes).
-    uniq, inverse = unique_rows(X)
+    # Distinct rows with summed weights (Duplicates, see Notes); in lexicographic order unless the
+    # large-ensemble shortcut is on (k-means then fits a random subset: any fixed order will do).
+    uniq, inverse = unique_rows(X, lexicographic=fit_points is None)
     uw = np.bincount(inverse, weights=w, minlength=uniq.shape[0])        # sum w per row
     uw2 = np.bincount(inverse, weights=w * w, minlength=uniq.shape[0])   # sum w^2 per row
     pos = uw > 0.0
@@ -300,10 +323,17 @@ def cluster_particles(
             f"{n_distinct_total} distinct positive-weight particles cannot define a full "
             f"{d}-D covariance (need >= {d + 1})")
 
-    scales = scale_factors(uniq[pos], uw[pos], scaling, blocks)
-    center = (uw[pos] / uw[pos].sum()) @ uniq[pos]
+    all_pos = n_distinct_total == uniq.shape[0]       # the usual case: no zero weights, no copies
+    up, wp = (uniq, uw) if all_pos else (uniq[pos], uw[pos])
+    scales = scale_factors(up, wp, scaling, blocks)
+    center = (wp / wp.sum()) @ up
     Z = (uniq - center) / scales                                        # (U, d) scaled
     seed = int(rng.integers(0, 2**31 - 1))
+
+    Zp = Z if all_pos else Z[pos]
+    sub = None                                   # large-ensemble shortcut: fit on a subset
+    if fit_points is not None and n_distinct_total > fit_points:
+        sub = np.sort(np.random.default_rng(seed).choice(n_distinct_total, size=int(fit_points), replace=False))
 
     tried: list[int] = []
     lab_u = np.zeros(uniq.shape[0], dtype=np.intp)
@@ -317,11 +347,16 @@ def cluster_particles(
         tried.append(K)
         km = KMeans(n_clusters=K, init="k-means++", n_init=n_init, max_iter=max_iter, tol=tol,
                     random_state=seed, algorithm="lloyd")
-        km.fit(Z[pos], sample_weight=uw[pos])
-        counts = np.bincount(km.labels_, minlength=K)
+        if sub is None:
+            km.fit(Zp, sample_weight=wp)
+            lab_pos = km.labels_
+        else:
+            km.fit(Zp[sub], sample_weight=wp[sub])
+            lab_pos = km.predict(Zp)             # every point to its nearest fitted centre
+        counts = np.bincount(lab_pos, minlength=K)
         if np.all(counts >= need):
             lab_u = np.empty(uniq.shape[0], dtype=np.intp)
-            lab_u[pos] = km.labels_
+            lab_u[pos] = lab_pos
             if not np.all(pos):
                 lab_u[~pos] = km.predict(Z[~pos])
             break
@@ -332,8 +367,13 @@ def cluster_particles(
     means = np.empty((K, d))
     covs = np.empty((K, d, d))
     n_distinct = np.bincount(lab_u[pos], minlength=K)
+    # the positive-weight rows of each cluster in their original order (a stable sort by label:
+    # the same rows, in the same order, as the mask ``(lab_u == k) & pos``)
+    members = np.flatnonzero(pos)
+    members = members[np.argsort(lab_u[members].astype(np.uint16 if K < 2**16 else np.intp), kind="stable")]
+    bounds = np.concatenate([[0], np.cumsum(n_distinct)])
     for k in range(K):                     # loop over clusters, vectorised over particles
-        sel = (lab_u == k) & pos
+        sel = members[bounds[k]:bounds[k + 1]]
         xk, wk = uniq[sel], uw[sel] / wsum[k]
         means[k] = wk @ xk
         dx = xk - means[k]

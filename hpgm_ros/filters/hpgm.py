@@ -130,6 +130,13 @@ class FilterConfig:
         or ``numba`` (the same DOP853 compiled per particle, ~2x faster; results agree to the
         tolerance, not to the bit; :mod:`hpgm_ros.astro.dynamics_jit`).  Not part of
         :meth:`as_flat_dict` (the persistence fingerprint), like a thread count.
+    large_n_threshold : particle count above which the large-ensemble shortcuts apply (default
+        50,000; :class:`~hpgm_ros.filters.stages.EnsembleSettings`): every clustering fits k-means
+        to 20,000 distinct particles and assigns all of them to the nearest centre, and PGM-II
+        runs enough MCMC chains that none keeps more than 100 samples.  At or below the
+        threshold the filter runs exactly as before (bit for bit; ``test_filter_stages``).
+        Measured effect at 10^5 particles: docs/RESULTS.md "Speed at 10^5 particles".  Not part
+        of :meth:`as_flat_dict` (the persistence fingerprint), like ``propagator``.
     gate_probability : innovation gate of the PGM-I / UKF / EnKF stages (:mod:`hpgm_ros.filters.gating`):
         an observation whose smallest component d2 exceeds the chi-square(2) quantile of this
         probability is not fused (the state is returned unchanged, ``StepInfo.gated``); 0 = no
@@ -164,6 +171,7 @@ class FilterConfig:
     atol: float = 1e-12
     gate_probability: float = 0.0
     propagator: str = "numpy"
+    large_n_threshold: int = 50_000
 
     def __init__(self, **kw: Any) -> None:
         own = {f.name: f for f in fields(self)}
@@ -209,6 +217,9 @@ class FilterConfig:
             raise ValueError(f"fuse: unknown characteristics to fuse: {bad}; choose from {', '.join(CHARACTERISTICS)}")
         if self.propagator not in BACKENDS:
             raise ValueError(f"propagator must be one of {', '.join(BACKENDS)}, got {self.propagator!r}")
+        if isinstance(self.large_n_threshold, bool) or int(self.large_n_threshold) != self.large_n_threshold \
+                or self.large_n_threshold < 0:
+            raise ValueError(f"large_n_threshold must be an integer >= 0, got {self.large_n_threshold!r}")
         if not 0.0 <= self.gate_probability < 1.0:
             raise ValueError(f"gate_probability must lie in [0, 1) (0 = no gate), got {self.gate_probability}")
 
@@ -246,7 +257,7 @@ class FilterConfig:
         """The settings every particle stage shares."""
         return EnsembleSettings(self.n_particles, self.n_components, self.min_points, self.prior_box, self.rtol,
                                 self.atol, self.gate_probability, self.pgm2.components_per_ensemble,
-                                self.propagator)
+                                self.propagator, int(self.large_n_threshold))
 
     def stage_for(self, k: int) -> str:
         """Stage name of the k-th update (1-based)."""

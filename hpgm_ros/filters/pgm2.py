@@ -185,6 +185,7 @@ def sample_component_posterior(
     cfg: PGM2Config = PGM2Config(),
     indicator: Indicator | None = None,
     order: str = "after",
+    max_samples_per_chain: int | None = None,
 ) -> ComponentPosterior:
     """Sample one component's posterior (Eq. 14) and estimate its likelihood l_i (Eqs. 8, 20, 25).
 
@@ -195,6 +196,11 @@ def sample_component_posterior(
     n_samples : size of the returned ensemble A_i (before indicator rejection with order "after").
     indicator : optional I_F(x) -> bool (N,) of characteristic bounds (section 4.3).
     order : ``"after"`` (angles, then bounds) or ``"before"`` (bounds, then angles).
+    max_samples_per_chain : None (default) = ``cfg.mcmc.n_chains`` chains; else at least
+        ``ceil(n_samples / max_samples_per_chain)`` chains, so that no chain keeps more samples
+        (the large-ensemble shortcut: fewer lock-step moves of more chains, the same number of
+        target evaluations; the proposal is nearly the exact posterior, so the chains start
+        near stationarity and the burn-in stays ``cfg.mcmc.burn_in`` moves).
     """
     if order not in ("after", "before"):
         raise ValueError("order must be 'after' or 'before'")
@@ -232,7 +238,10 @@ def sample_component_posterior(
         log_l_ind_before = math.log(frac) if frac > 0 else -math.inf
 
     m = cfg.mcmc
-    res = run_chains(log_target, propose, log_q, n_chains=min(m.n_chains, max(n_samples, 1)), n_keep=n_samples,
+    n_chains = min(m.n_chains, max(n_samples, 1))
+    if max_samples_per_chain is not None:
+        n_chains = max(n_chains, -(-n_samples // int(max_samples_per_chain)))
+    res = run_chains(log_target, propose, log_q, n_chains=n_chains, n_keep=n_samples,
                      rng=rng, burn_in=m.burn_in, thin=m.thin, rw_fraction=m.rw_fraction,
                      target_acceptance=m.target_acceptance)
     samples = res.samples[:n_samples]
@@ -305,6 +314,9 @@ def pgm2_update(
     cfg: PGM2Config = PGM2Config(),
     indicator: Indicator | None = None,
     order: str = "after",
+    *,
+    cluster_fit_points: int | None = None,
+    max_samples_per_chain: int | None = None,
 ) -> PGM2Result:
     """One extended PGM-II update of a prior mixture (or the uniform box) with an angles measurement.
 
@@ -314,6 +326,10 @@ def pgm2_update(
     meas, sensor : measurement and model.
     n_particles : particles returned for the next propagation.
     indicator : optional characteristic-bounds indicator fused at this step (section 4.3).
+    cluster_fit_points, max_samples_per_chain : large-ensemble shortcuts (None = off, the
+        default): ``fit_points`` of the clustering of each ensemble
+        (:func:`~hpgm_ros.filters.clustering.cluster_particles`) and the cap on samples per MCMC
+        chain (:func:`sample_component_posterior`).
     """
     if isinstance(prior, UniformBox):
         components: Sequence = [prior]
@@ -338,7 +354,8 @@ def pgm2_update(
         frac = _pilot_fraction(components, meas, sensor, rng, cfg, indicator)
         sizes = np.ceil(sizes / max(frac, 0.05)).astype(int)
 
-    posts = [sample_component_posterior(c, meas, sensor, int(s), rng, cfg, indicator, order)
+    posts = [sample_component_posterior(c, meas, sensor, int(s), rng, cfg, indicator, order,
+                                        max_samples_per_chain=max_samples_per_chain)
              for c, s in zip(components, sizes)]
     log_l_is = np.array([p.log_l("is") for p in posts])
     log_l_h = np.array([p.log_l("harmonic") for p in posts])
@@ -368,7 +385,8 @@ def pgm2_update(
     for i, p in enumerate(posts):
         if not usable[i]:
             continue
-        cr = cluster_particles(p.samples, rng, n_components=cfg.components_per_ensemble, min_points=cfg.min_points)
+        cr = cluster_particles(p.samples, rng, n_components=cfg.components_per_ensemble, min_points=cfg.min_points,
+                               fit_points=cluster_fit_points)
         mix = cr.mixture
         weights.append(np.exp(log_post[i]) * mix.weights)
         means.append(mix.means)

@@ -124,6 +124,17 @@ class StepInfo:
     refine_chi2: float | None = None
 
 
+#: Large-ensemble shortcuts (on when ``n_particles > EnsembleSettings.large_n_threshold``, i.e.
+#: ``FilterConfig.large_n_threshold``): k-means of every clustering is fitted to this many
+#: distinct particles, then all particles are assigned to the nearest centre
+#: (:func:`~hpgm_ros.filters.clustering.cluster_particles` ``fit_points``) ...
+LARGE_N_CLUSTER_FIT_POINTS = 20_000
+#: ... and PGM-II's MCMC runs enough chains that none keeps more than this many samples
+#: (:func:`~hpgm_ros.filters.pgm2.pgm2_update` ``max_samples_per_chain``): the number of lock-step
+#: moves, each a dozen small numpy calls, then stays that of 20,000 particles.
+LARGE_N_SAMPLES_PER_CHAIN = 25
+
+
 @dataclass(frozen=True)
 class EnsembleSettings:
     """What the particle stages share (from :class:`~hpgm_ros.filters.hpgm.FilterConfig`).
@@ -138,6 +149,9 @@ class EnsembleSettings:
     backend : propagator integrator (``numpy`` or ``numba``; :data:`hpgm_ros.astro.dynamics.BACKENDS`).
     gate_probability : innovation gate (0 = none; :mod:`hpgm_ros.filters.gating`).
     fuse_components : clusters per component when fusing characteristic bounds.
+    large_n_threshold : above this many particles the large-ensemble shortcuts are on
+        (:attr:`large`; :data:`LARGE_N_CLUSTER_FIT_POINTS`, :data:`LARGE_N_SAMPLES_PER_CHAIN`); at
+        or below it every stage runs exactly as without them.
     """
 
     n_particles: int
@@ -149,10 +163,21 @@ class EnsembleSettings:
     gate_probability: float = 0.0
     fuse_components: int = 6
     backend: str = "numpy"
+    large_n_threshold: int = 50_000
+
+    @property
+    def large(self) -> bool:
+        """True when the large-ensemble shortcuts apply (``n_particles > large_n_threshold``)."""
+        return self.n_particles > self.large_n_threshold
+
+    @property
+    def cluster_fit_points(self) -> int | None:
+        """``fit_points`` of every clustering: :data:`LARGE_N_CLUSTER_FIT_POINTS` when :attr:`large`."""
+        return LARGE_N_CLUSTER_FIT_POINTS if self.large else None
 
     def cluster(self, particles: np.ndarray, rng: np.random.Generator, n_components: int | None = None):
         return cluster_particles(particles, rng, n_components=n_components or self.n_components,
-                                 min_points=self.min_points)
+                                 min_points=self.min_points, fit_points=self.cluster_fit_points)
 
 
 @dataclass(frozen=True)
@@ -253,7 +278,7 @@ def fuse_characteristics(state: FilterState, bounds: UniformCharacteristics, sen
         frac_i = np.count_nonzero(keep) / np.count_nonzero(sel)
         w_i = (old_w[i] if i < old_w.size else 0.0) * frac_i
         cr = cluster_particles(state.particles[keep], rng, n_components=ensemble.fuse_components,
-                               min_points=ensemble.min_points)
+                               min_points=ensemble.min_points, fit_points=ensemble.cluster_fit_points)
         weights.append(w_i * cr.mixture.weights)
         means.append(cr.mixture.means)
         covs.append(cr.mixture.covs)
@@ -305,7 +330,8 @@ class PGM2Stage:
             site, model, t_s = ctx.sensor.site, ctx.sensor.model, meas.t_s
             indicator = lambda x: bounds.indicator(x, t_s, site, model)  # noqa: E731
         res = pgm2_update(prior, meas, ctx.measurement_model(meas), ens.n_particles, rng, self.config, indicator=indicator,
-                          order=self.fuse_order)
+                          order=self.fuse_order, cluster_fit_points=ens.cluster_fit_points,
+                          max_samples_per_chain=LARGE_N_SAMPLES_PER_CHAIN if ens.large else None)
         new = FilterState(meas.t_s, ctx.index, res.particles, res.labels, res.posterior,
                           state.characteristics_fused or bounds is not None)
         info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0,
