@@ -133,7 +133,7 @@ class FilterConfig:
     large_n_threshold : particle count above which the large-ensemble shortcuts apply (default
         50,000; :class:`~hpgm_ros.filters.stages.EnsembleSettings`): every clustering fits k-means
         to 20,000 distinct particles and assigns all of them to the nearest centre, and PGM-II
-        runs enough MCMC chains that none keeps more than 100 samples.  At or below the
+        runs enough MCMC chains that none keeps more than 25 samples.  At or below the
         threshold the filter runs exactly as before (bit for bit; ``test_filter_stages``).
         Measured effect at 10^5 particles: docs/RESULTS.md "Speed at 10^5 particles".  Not part
         of :meth:`as_flat_dict` (the persistence fingerprint), like ``propagator``.

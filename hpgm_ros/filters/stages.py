@@ -130,8 +130,9 @@ class StepInfo:
 #: (:func:`~hpgm_ros.filters.clustering.cluster_particles` ``fit_points``) ...
 LARGE_N_CLUSTER_FIT_POINTS = 20_000
 #: ... and PGM-II's MCMC runs enough chains that none keeps more than this many samples
-#: (:func:`~hpgm_ros.filters.pgm2.pgm2_update` ``max_samples_per_chain``): the number of lock-step
-#: moves, each a dozen small numpy calls, then stays that of 20,000 particles.
+#: (:func:`~hpgm_ros.filters.pgm2.pgm2_update` ``max_samples_per_chain``): fewer lock-step moves
+#: (each a few dozen small numpy calls whatever the chain count) of more chains, the same number
+#: of target evaluations plus 5 burn-in moves per chain (``MCMCConfig.burn_in``).
 LARGE_N_SAMPLES_PER_CHAIN = 25
 
 
