@@ -183,6 +183,22 @@ def test_moon_frame_cr3bp_stm_matches_finite_differences():
     assert np.linalg.norm(e[:3] - c[:3]) > 20.0  # km, >> 1.5 arcsec at the Moon (~3 km)
 
 
+def test_cr3bp_in_the_real_sky_honours_the_backend(monkeypatch):
+    """CR3BPModel with IERS frames delegates to MoonFrameCR3BPModel and passes ``backend`` on."""
+    import hpgm_ros.astro.propagation as prop
+
+    seen = []
+    real = prop.propagate
+    monkeypatch.setattr(prop, "propagate", lambda *a, **k: seen.append(k.get("backend")) or real(*a, **k))
+    iers = de421_frame_model(parse_epoch_utc(EPOCH))
+    x0 = pulsating_to_gcrs(nrho_9_2_south().state0_nd, iers.moon_state_gcrs(100.0))
+    a = CR3BPModel(iers).propagate_eci(x0[None], 100.0, 3700.0, backend="numpy")
+    pytest.importorskip("numba")
+    b = CR3BPModel(iers).propagate_eci(x0[None], 100.0, 3700.0, backend="numba")
+    assert seen == ["numpy", "numba"]
+    np.testing.assert_allclose(b.states_eci, a.states_eci, rtol=0, atol=1e-6)   # km, km/s: tolerance-level
+
+
 def test_experiment_realsky_records_the_models():
     from hpgm_ros.analysis.experiment import run_experiment
     r = run_experiment("nrho", "hpgm", 300, 1, max_observations=3, metric_samples=400,

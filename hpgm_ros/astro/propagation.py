@@ -189,7 +189,7 @@ class CR3BPModel:
                       backend: str = "numpy") -> PropagatedParticles:
         """ECI (N, 6) km, km/s at ``t0_s`` -> ``t_out_s`` (scalar, or (M,) -> (M, N, 6))."""
         if self._real is not None:
-            return self._real.propagate_eci(states_km, t0_s, t_out_s, stm=stm, rtol=rtol, atol=atol)
+            return self._real.propagate_eci(states_km, t0_s, t_out_s, stm=stm, rtol=rtol, atol=atol, backend=backend)
         if np.ndim(t_out_s) == 0:
             return propagate_eci(states_km, t0_s, float(t_out_s), self.frame_model, rtol=rtol,
                                  atol=atol, stm=stm, backend=backend)
