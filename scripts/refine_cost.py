@@ -1,0 +1,217 @@
+#!/usr/bin/env python3
+"""Per-update cost of ``hpgm`` vs ``hpgm-refine`` at a dense cadence, through the tracking loop.
+
+The NRHO scenario's first pass observed every ``--cadence`` s (the scenario builder with
+:func:`hpgm_ros.sensors.telescope.every_during_first_pass`: the truth, its az/el model and the
+1.5 arcsec noise of the paper, seeded), fed through :class:`hpgm_ros.tracking.session.
+TrackingSession` as the ``tracker`` node runs it (its default session policies and metrics:
+5000 posterior samples, the node's 0.9999 innovation gate).  For every processed observation it
+records the wall and CPU time of ``process_next`` (filter update + metrics + snapshot), the
+filter's own ``runtime_s``, the length of the observation history the refinement fitted and
+whether it was accepted; it prints the median and largest per-update time per history-length
+bucket, and the final sigma / CRLB (site ENU) of each method.
+
+The refinement settings are the default filter's (``FilterConfig().refine``: ``max_history`` 64;
+the refit is no longer tried once the history is full). ``--warmup M`` (hpgm-refine only) sets
+``min_observations = M`` so the first refinement is tried with M observations in the history: a
+quick way to reach long histories (the earlier updates are plain H-PGM ones); ``--max-history``
+overrides ``max_history``. Run under ``nice`` on a shared machine::
+
+    OMP_NUM_THREADS=1 nice -n 10 python scripts/refine_cost.py --cadence 600 --particles 20000
+    OMP_NUM_THREADS=1 nice -n 10 python scripts/refine_cost.py --cadence 60 --particles 10000 \\
+        --methods hpgm-refine --updates 300 --warmup 200 --json /tmp/cost.json
+    ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST OMP_NUM_THREADS=1 nice -n 10 python scripts/refine_cost.py \\
+        --node --domain-id 62 --cadence 60 --updates 80 --particles 20000
+
+``--node`` publishes the observations to an in-process ``tracker`` node (the node's default
+configuration, its worker thread and metrics) and reports the filter's ``runtime_s`` per update
+and the process's wall and CPU time for all of them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from hpgm_ros.analysis.crlb import crlb_along_truth
+from hpgm_ros.astro.random import run_streams
+from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.filters.refine import RefineConfig
+from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.telescope import every_during_first_pass
+from hpgm_ros.tracking.session import SessionConfig, TrackingSession
+
+BUCKETS = ((1, 16), (17, 64), (65, 128), (129, 255), (256, 10**9))
+
+
+def run(method: str, sc, particles: int, seed: int, updates: int | None, refine: RefineConfig) -> dict:
+    sigma = float(sc.observations[0].sigma_rad[0])
+    sensor = AzElModel(sc.site, sc.model, sigma_rad=sigma)
+    cfg = FilterConfig(method=method, n_particles=particles, gate_probability=0.9999, refine=refine)
+    filt = Filter(cfg, sensor)
+    streams = run_streams(seed)
+    session = TrackingSession(filt, streams["filter"], config=SessionConfig(), metrics_rng=streams["metrics"])
+    obs = list(sc.observations[:updates] if updates else sc.observations)
+    t_obs = np.array([o.t_s for o in obs])
+    truth = sc.truth_eci(t_obs)
+    for o in obs:
+        session.submit(o, session.epoch_unix_s + o.t_s, now_monotonic=-math.inf)
+    index_of = {session.epoch_unix_s + o.t_s: k for k, o in enumerate(obs)}
+    rows = []
+    while True:
+        w0, c0 = time.perf_counter(), time.process_time()
+        r = session.process_next(math.inf, truth_at=lambda s: truth[index_of[s]])
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        if r is None:
+            break
+        info = r.info
+        hist = len(r.state.history) if cfg.method == "hpgm-refine" else index_of[r.stamp_unix_s] + 1
+        rows.append({"k": index_of[r.stamp_unix_s] + 1, "outcome": r.outcome, "history": hist, "wall_s": wall,
+                     "cpu_s": cpu, "filter_s": info.runtime_s if info else None,
+                     "stage": info.stage if info else None, "refined": info.refined if info else None,
+                     "reason": info.refine_reason if info else "", "nees": r.record.nees if r.record else None,
+                     "std_enu": r.record.std_enu.tolist() if r.record else None})
+    crlb = crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, rtol=cfg.rtol, atol=cfg.atol)
+    last = next(x for x in reversed(rows) if x["std_enu"] is not None)
+    ratio = (np.asarray(last["std_enu"]) / crlb["std_enu"][last["k"] - 1]).tolist()
+    return {"method": method, "particles": particles, "n_obs": len(obs), "rows": rows, "final_ratio": ratio,
+            "final_nees": last["nees"], "final_std_enu": last["std_enu"],
+            "final_crlb_std_enu": crlb["std_enu"][last["k"] - 1].tolist()}
+
+
+def run_node(method: str, sc, particles: int, seed: int, updates: int | None, domain_id: int) -> dict:
+    """The same observations published to an in-process ``tracker`` node (its defaults but ``method``,
+    ``particles``, ``seed``): per update the filter's ``runtime_s``; the process CPU time in total."""
+    import os
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from hpgm_ros.msg import carrier_type, encode_angles_observation
+    from hpgm_ros.msg.convert import observation_from_measurement
+    from hpgm_ros.nodes.common import OBSERVATION_QOS, epoch_unix_s
+    from hpgm_ros.nodes.tracker import TrackerNode
+
+    obs = list(sc.observations[:updates] if updates else sc.observations)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain_id, args=[])
+    tracker = TrackerNode(context=ctx, parameter_overrides=[
+        Parameter("method", value=method), Parameter("particles", value=particles), Parameter("seed", value=seed),
+        Parameter("truth_wait_s", value=0.0)])
+    feeder = rclpy.create_node("cost_feeder", context=ctx)
+    pub = feeder.create_publisher(carrier_type("AnglesObservation"), "hpgm/observations", OBSERVATION_QOS)
+    ex = SingleThreadedExecutor(context=ctx)
+    for n in (tracker, feeder):
+        ex.add_node(n)
+    try:
+        while pub.get_subscription_count() < 1:
+            ex.spin_once(timeout_sec=0.05)
+        base = epoch_unix_s(sc.model)
+        w0, c0 = time.perf_counter(), time.process_time()
+        for o in obs:
+            pub.publish(encode_angles_observation(observation_from_measurement(
+                o, base, frame_id="college_station_enu", sensor_id="cost")))
+        while not (len(tracker.history) + tracker.n_rejected + tracker.n_failed >= len(obs) and tracker.idle):
+            ex.spin_once(timeout_sec=0.05)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        rows = [{"k": i + 1, "filter_s": r.info.runtime_s, "refined": r.info.refined, "reason": r.info.refine_reason}
+                for i, r in enumerate(tracker.history)]
+        return {"method": method, "particles": particles, "n_obs": len(obs), "node_wall_s": wall, "node_cpu_s": cpu,
+                "n_updates": len(tracker.history), "n_rejected": tracker.n_rejected, "rows": rows,
+                "config": str(tracker.config.refine)}
+    finally:
+        for n in (tracker, feeder):
+            n.destroy_node()
+        ex.shutdown()
+        ctx.try_shutdown()
+
+
+def summarize_node(res: dict) -> None:
+    f = np.array([r["filter_s"] for r in res["rows"]])
+    print(f"\nnode: {res['method']}, {res['particles']} particles, {res['n_obs']} observations published at once; "
+          f"{res['n_updates']} updates, {res['n_rejected']} rejected; {res['config']}")
+    for lo, hi in BUCKETS:
+        sel = f[lo - 1:hi]
+        if sel.size:
+            print(f"  updates {lo}-{min(hi, f.size)}: filter runtime_s median {np.median(sel):.2f}, max {sel.max():.2f}")
+    print(f"  all updates: wall {res['node_wall_s']:.1f} s, process cpu {res['node_cpu_s']:.1f} s "
+          f"({res['node_wall_s'] / max(len(f), 1):.2f} s wall per update)")
+
+
+def summarize(res: dict) -> None:
+    rows = res["rows"]
+    print(f"\n{res['method']}, {res['particles']} particles, {res['n_obs']} observations")
+    print("  history     n  wall med  wall max   cpu med   cpu max  refined/tried")
+    for lo, hi in BUCKETS:
+        sel = [r for r in rows if lo <= r["history"] <= hi and r["stage"] is not None]
+        if not sel:
+            continue
+        w = np.array([r["wall_s"] for r in sel])
+        c = np.array([r["cpu_s"] for r in sel])
+        tried = [r for r in sel if r["refined"] is not None and r["reason"] != "too few observations"]
+        acc = sum(1 for r in tried if r["refined"])
+        label = f"{lo}-{hi}" if hi < 10**9 else f">={lo}"
+        print(f"  {label:>9} {len(sel):5d} {np.median(w):9.2f} {w.max():9.2f} {np.median(c):9.2f} {c.max():9.2f}"
+              f"  {acc}/{len(tried)}")
+    tot_w = sum(r["wall_s"] for r in rows)
+    tot_c = sum(r["cpu_s"] for r in rows)
+    reasons: dict[str, int] = {}
+    for r in rows:
+        if r["refined"] is False:
+            reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+    print(f"  total wall {tot_w:.1f} s, cpu {tot_c:.1f} s; outcomes "
+          f"{dict((o, sum(1 for r in rows if r['outcome'] == o)) for o in {r['outcome'] for r in rows})}")
+    if reasons:
+        print(f"  refusals: {reasons}")
+    print("  final sigma/CRLB (ENU e n u ve vn vu): " + " ".join(f"{v:.3f}" for v in res["final_ratio"])
+          + f"; NEES {res['final_nees']:.2f}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cadence", type=float, default=600.0, help="observation spacing in the first pass, s")
+    ap.add_argument("--particles", type=int, default=20000)
+    ap.add_argument("--methods", default="hpgm,hpgm-refine")
+    ap.add_argument("--updates", type=int, default=None, help="use only the first observations")
+    ap.add_argument("--seed", type=int, default=1, help="scenario and filter seed")
+    ap.add_argument("--warmup", type=int, default=None, help="RefineConfig.min_observations (hpgm-refine)")
+    ap.add_argument("--max-history", type=int, default=None, help="RefineConfig.max_history")
+    ap.add_argument("--json", default=None, help="write every per-update row here")
+    ap.add_argument("--node", action="store_true",
+                    help="run an in-process tracker node (its default parameters) instead of the session loop")
+    ap.add_argument("--domain-id", type=int, default=62, help="ROS_DOMAIN_ID of --node (default 62)")
+    a = ap.parse_args()
+    sc = build_scenario("nrho", seed=a.seed, schedule=every_during_first_pass(a.cadence, step_s=60.0))
+    print(f"nrho first pass every {a.cadence:.0f} s: {len(sc.observations)} observations over "
+          f"{(sc.observations[-1].t_s - sc.observations[0].t_s) / 3600:.1f} h; seed {a.seed}")
+    changes = {}
+    if a.warmup is not None:
+        changes["min_observations"] = a.warmup
+    if a.max_history is not None:
+        changes["max_history"] = a.max_history
+    refine = replace(FilterConfig().refine, **changes)  # the default filter's (max_history 64) unless changed
+    print(f"RefineConfig: {refine}")
+    out = []
+    for m in a.methods.split(","):
+        if a.node:  # the node's own configuration (changes above do not apply)
+            res = run_node(m, sc, a.particles, a.seed, a.updates, a.domain_id)
+            summarize_node(res)
+        else:
+            res = run(m, sc, a.particles, a.seed, a.updates, refine)
+            summarize(res)
+        out.append(res)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"cadence_s": a.cadence, "seed": a.seed, "refine": str(refine), "runs": out}, f)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
