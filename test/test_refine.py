@@ -103,3 +103,37 @@ def test_hpgm_refine_refines_and_history_persists():
     snap = decode_snapshot(encode_snapshot(Snapshot(st, {"x": 1}, "f" * 64, {}, 0.0)))
     assert [h.t_s for h in snap.state.history] == [o.t_s for o in obs[:9]]
     np.testing.assert_array_equal(snap.state.history[3].z, obs[3].z)
+
+
+def test_refinement_stops_once_the_history_is_full():
+    """A refit over only the latest max_history observations would drop the older ones' information (the
+    prior box is flat), so RefineStage stops refitting when the history is full and PGM-I carries on:
+    still at the bound of *all* the observations, and consistent."""
+    from dataclasses import replace
+
+    sc, obs, t, truth, sensor = _nrho()
+    cfg = FilterConfig(method="hpgm-refine", n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)),
+                       refine=replace(FilterConfig().refine, max_history=8))
+    filt, rng = Filter(cfg, sensor), np.random.default_rng(5)
+    st, infos = filt.initial_state(), []
+    for o in obs[:11]:
+        st, info = filt.update(st, o, rng)
+        infos.append(info)
+    assert len(st.history) == 8 and st.history[-1] == obs[10]
+    assert any(i.refined for i in infos[6:8])                        # refitted while the history held all
+    assert all(i.refined is False and i.refine_reason.startswith("history full") for i in infos[8:])
+    assert not any(i.refine_reason.startswith("history full") for i in infos[:8])
+    crlb = crlb_along_truth(truth[:11], t[:11], sensor, cfg.prior_box, **TOL)
+    m, P = st.mixture.moment_match()
+    ratio = np.sqrt(np.diag(P)) / crlb["std_inertial"][-1]
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+    e = m - truth[10]
+    assert e @ np.linalg.solve(P, e) < 22.46
+
+
+def test_default_history_cap_leaves_the_paper_scenarios_alone():
+    """The default filter's cap (64) is above every paper scenario's observation count (<= 16), so
+    hpgm-refine refits at every update there, as before the cap."""
+    cap = FilterConfig().refine.max_history
+    assert cap == 64 and FilterConfig().method == "hpgm-refine"
+    assert max(len(build_scenario(n, seed=1).observations) for n in ("nrho", "l2", "butterfly")) < cap

@@ -445,6 +445,14 @@ class RefineStage:
     becomes the refined Gaussian(s) and the particles are drawn from it; otherwise the inner
     stage's posterior stands.  Reports the inner stage's ``name`` (``StepInfo.refined`` says
     whether the fit replaced it).  Needs ``state.history`` (kept by ``Filter.update``).
+
+    Once the history holds ``config.max_history`` observations (the next one would push the oldest
+    out) the fit is no longer tried (``refine_reason`` "history full"): over a truncated history,
+    with the flat prior box, it would ignore the information of the dropped observations that the
+    inner stage's posterior still carries (measured: wider than the bound), and its cost, one
+    propagation per history interval per Levenberg-Marquardt iteration, stays bounded by that of
+    ``max_history`` observations (``scripts/refine_cost.py``).  From then on the inner stage's
+    dense, nearly linear updates carry the estimate.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -458,7 +466,10 @@ class RefineStage:
         new, info = self.inner.update(state, measurement, rng, ctx)
         if info.gated or new.mixture is None:
             return new, info
-        history = (state.history + (measurement,))[-self.config.max_history:]
+        if len(state.history) >= self.config.max_history:
+            return new, replace(info, refined=False, refine_reason=f"history full ({self.config.max_history} "
+                                "observations): a fit over fewer would discard information")
+        history = state.history + (measurement,)
         ens, mix = ctx.ensemble, new.mixture
         res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
                              rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
