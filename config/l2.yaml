@@ -36,7 +36,7 @@ characteristics:
     moon_plane_tilt_deg: 0.0
 tracker:
   ros__parameters:
-    method: hpgm
+    method: hpgm-refine          # H-PGM refined over the observation history (at the CRLB); hpgm = the paper's
     particles: 20000
     n_pgm2: 2                     # n_k: PGM-II updates, then PGM-I
     components: 20                # 6 (the authors) loses custody after the day-long gaps here (README)

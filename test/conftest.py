@@ -77,7 +77,7 @@ def tracked(nrho):
     from hpgm_ros.filters.hpgm import Filter, FilterConfig
 
     sc, sensor = nrho
-    f = Filter(FilterConfig(n_particles=2000, gate_probability=0.9999), sensor)
+    f = Filter(FilterConfig(method="hpgm", n_particles=2000, gate_probability=0.9999), sensor)
     st, rng = f.initial_state(), np.random.default_rng(3)
     for o in sc.observations[:3]:
         st, info = f.update(st, o, rng)

@@ -89,7 +89,7 @@ def _diag_custody(s):
 # a cheap scripted filter for the policy cases: the estimate moves to the observation's epoch
 class _Scripted(Filter):
     def __init__(self):
-        super().__init__(FilterConfig(n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
+        super().__init__(FilterConfig(method="hpgm", n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
 
     def update(self, state, meas, rng, bounds=None, *, use_bounds=True):
         rng.random()

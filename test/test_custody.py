@@ -53,7 +53,7 @@ def test_streak_of_gated_observations_loses_custody_and_reacquires(nrho):
     contains the NRHO truth."""
     sc, sensor = nrho
     bf = build_scenario("butterfly", seed=1)
-    f = Filter(FilterConfig(n_particles=2000, gate_probability=GATE_P), AzElModel(bf.site, bf.model))
+    f = Filter(FilterConfig(method="hpgm", n_particles=2000, gate_probability=GATE_P), AzElModel(bf.site, bf.model))
     st, rng = f.initial_state(), np.random.default_rng(9)
     for o in bf.observations[:3]:
         st, info = f.update(st, o, rng)
@@ -97,7 +97,7 @@ def test_custody_streak_zero_never_resets(nrho, tracked):
 def test_particles_lost_in_propagation_is_custody_loss(nrho):
     """An estimate inside the Earth (every particle stops at the impact): CustodyLost, re-initialised."""
     sc, sensor = nrho
-    f = Filter(FilterConfig(n_particles=500), sensor)
+    f = Filter(FilterConfig(method="hpgm", n_particles=500), sensor)
     rng = np.random.default_rng(2)
     t0 = sc.observations[0].t_s
     X = np.column_stack([rng.normal(0.0, 100.0, (500, 3)), rng.normal(0.0, 0.01, (500, 3))])  # ~100 km from the centre
@@ -167,7 +167,7 @@ def test_degenerate_pgm2_ensemble_is_a_numerical_fault_and_refused(nrho):
     """Too few distinct MCMC samples for a 6-D covariance (e.g. zero acceptance with few chains):
     NumericalFault, the observation refused, the (prior) estimate kept."""
     sc, sensor = nrho
-    cfg = FilterConfig(n_particles=300, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=50, burn_in=1), min_points=400))
+    cfg = FilterConfig(method="hpgm", n_particles=300, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=50, burn_in=1), min_points=400))
     f = Filter(cfg, sensor)
     st = f.initial_state()
     with pytest.raises(NumericalFault, match="distinct samples"):
@@ -194,7 +194,7 @@ def test_bounds_no_particle_satisfies_are_refused_and_the_angles_fused(nrho):
     and the observation fused without them (the estimate is not lost to wrong bounds)."""
     sc, sensor = nrho
     wrong = UniformCharacteristics({"range": (1.0, 2.0)})  # 1-2 km from the site: nothing up there
-    f = Filter(FilterConfig(n_particles=800, fuse=("range",)), sensor)
+    f = Filter(FilterConfig(method="hpgm", n_particles=800, fuse=("range",)), sensor)
     st = f.initial_state()
     with pytest.raises(BoundsInconsistent):
         f.update(st, sc.observations[0], np.random.default_rng(0), bounds=wrong)
@@ -211,7 +211,7 @@ def test_late_bounds_no_particle_satisfies_are_refused_at_a_pgm1_update(nrho, tr
     the update is redone without them (same observation), the estimate is not lost."""
     sc, sensor = nrho
     _, st = tracked
-    f = Filter(FilterConfig(n_particles=2000, gate_probability=GATE_P, fuse=("range",)), sensor)
+    f = Filter(FilterConfig(method="hpgm", n_particles=2000, gate_probability=GATE_P, fuse=("range",)), sensor)
     wrong = UniformCharacteristics({"range": (1.0, 2.0)})
     step = guarded_update(f, st, _m(sc.observations[3]), np.random.default_rng(0), bounds=wrong)
     assert step.outcome == "updated" and step.info.stage == "pgm1" and "characteristic bounds" in step.bounds_refused

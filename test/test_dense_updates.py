@@ -74,7 +74,7 @@ def _dense_final_nees(posterior: str, seed: int, n_obs: int = 40, n_particles: i
     sensor = AzElModel(sc.site, sc.model)
     sig = 1.5 * ARCSEC_RAD
     z = sensor.predict(sc.truth_eci(t), t) + np.random.default_rng(11).standard_normal((n_obs, 2)) * sig
-    filt = Filter(FilterConfig(n_particles=n_particles, pgm1_posterior=posterior), sensor)
+    filt = Filter(FilterConfig(method="hpgm", n_particles=n_particles, pgm1_posterior=posterior), sensor)
     st, rng = filt.initial_state(), np.random.default_rng(seed)
     for k in range(n_obs):
         st, _ = filt.update(st, AnglesMeasurement(float(t[k]), z[k], np.array([sig, sig])), rng)

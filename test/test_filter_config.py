@@ -31,9 +31,20 @@ def sensor():
 
 def test_fingerprint_is_stable_across_the_nesting(sensor):
     from hpgm_ros.nodes.tracker import PARAMETERS, filter_config_from
-    node = filter_config_from({p.name: p.default for p in PARAMETERS})
-    got = {"default": FilterConfig(), "custom": FilterConfig(**CUSTOM), "node-defaults": node}
+    # the fingerprints of 41245b2 are of its default method, the paper's hpgm (the default is now hpgm-refine)
+    node = filter_config_from({**{p.name: p.default for p in PARAMETERS}, "method": "hpgm"})
+    got = {"default": FilterConfig(method="hpgm"), "custom": FilterConfig(**CUSTOM), "node-defaults": node}
     assert {k: config_fingerprint(c, sensor) for k, c in got.items()} == FINGERPRINTS
+
+
+def test_the_default_method_is_hpgm_refine_with_its_own_fingerprint(sensor):
+    from hpgm_ros.filters.hpgm import DEFAULT_METHOD
+    from hpgm_ros.nodes.tracker import PARAMETERS, filter_config_from
+    node = filter_config_from({p.name: p.default for p in PARAMETERS})
+    assert DEFAULT_METHOD == "hpgm-refine" == FilterConfig().method == node.method
+    assert "refine" in FilterConfig().as_flat_dict() and "refine" not in FilterConfig(method="hpgm").as_flat_dict()
+    # a state saved by the paper's hpgm is not resumed by the default filter (nor the reverse)
+    assert config_fingerprint(FilterConfig(), sensor) != FINGERPRINTS["default"]
 
 
 def test_flat_and_nested_construction_agree():
@@ -82,7 +93,7 @@ def test_unknown_and_mistyped_keywords_are_refused():
 
 
 def test_each_method_is_a_schedule_of_stages(sensor):
-    sched = schedule_for(FilterConfig(n_pgm2=3, pgm1_variant="ekf"))
+    sched = schedule_for(FilterConfig(method="hpgm", n_pgm2=3, pgm1_variant="ekf"))
     assert isinstance(sched.stage(3), PGM2Stage) and isinstance(sched.stage(4), PGM1Stage)
     assert isinstance(sched.stage(4).variant, EKF) and sched.stage(4).posterior == "transform"
     assert isinstance(schedule_for(FilterConfig(method="pgm2-ukf", ukf_kappa=1.0)).stage(3), UKFStage)

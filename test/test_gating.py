@@ -130,7 +130,7 @@ def test_without_the_gate_the_other_object_is_fused(nrho, tracked):
     """Why the gate exists: with gate_probability 0 a 1-deg-off observation corrupts the estimate."""
     sc, sensor = nrho
     _, st = tracked
-    f0 = Filter(FilterConfig(n_particles=2000, gate_probability=0.0), sensor)
+    f0 = Filter(FilterConfig(method="hpgm", n_particles=2000, gate_probability=0.0), sensor)
     o = sc.observations[3]
     new, info = f0.update(st, _meas(o.t_s, o.az_rad, o.el_rad - math.radians(1.0)), np.random.default_rng(1))
     assert not info.gated and info.gate_d2 > gate_threshold(GATE_P)  # d2 is reported even with the gate off
@@ -141,7 +141,7 @@ def test_without_the_gate_the_other_object_is_fused(nrho, tracked):
 def test_no_false_alarm_over_the_nrho_pass(nrho):
     """Every true observation of the NRHO pass passes the default gate (seeded; 10-seed figures in NODES.md)."""
     sc, sensor = nrho
-    f = Filter(FilterConfig(n_particles=2000, gate_probability=GATE_P), sensor)
+    f = Filter(FilterConfig(method="hpgm", n_particles=2000, gate_probability=GATE_P), sensor)
     st, rng = f.initial_state(), np.random.default_rng(11)
     d2 = []
     for o in sc.observations:

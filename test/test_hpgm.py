@@ -54,7 +54,7 @@ def _nees(st, truth):
 
 def test_short_hpgm_slice_is_consistent_and_deterministic(nrho):
     sc, sensor = nrho
-    cfg = FilterConfig(n_particles=3000)
+    cfg = FilterConfig(method="hpgm", n_particles=3000)
     st, infos = _run(sc, sensor, cfg, 4, seed=3)
     assert [i.stage for i in infos] == ["pgm2", "pgm2", "pgm1", "pgm1"]
     assert all(i.accept_rate > 0.9 for i in infos[:2])
@@ -72,7 +72,7 @@ def test_characteristics_fused_once_after_first_update(nrho):
 
     rho = float(characteristic("range", sc.truth_eci(t1), t1, sc.site, sc.model))
     bounds = UniformCharacteristics({"range": (rho - 50000.0, rho + 50000.0)})
-    cfg = FilterConfig(n_particles=3000, fuse=("range",))
+    cfg = FilterConfig(method="hpgm", n_particles=3000, fuse=("range",))
     st1, infos1 = _run(sc, sensor, cfg, 1, seed=4, bounds=bounds)
     # the bounds were applied: every particle at t1 is inside, and only a fraction of the pencil was
     assert np.all(bounds.indicator(st1.particles, t1, sc.site, sc.model))
@@ -85,7 +85,7 @@ def test_characteristics_fused_once_after_first_update(nrho):
 
 def test_observation_older_than_estimate_is_refused(nrho):
     sc, sensor = nrho
-    f = Filter(FilterConfig(n_particles=1000), sensor)
+    f = Filter(FilterConfig(method="hpgm", n_particles=1000), sensor)
     st, _ = f.update(f.initial_state(), sc.observations[1], np.random.default_rng(0))
     with pytest.raises(ValueError, match="older"):
         f.update(st, sc.observations[0], np.random.default_rng(0))

@@ -29,8 +29,11 @@ from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
 from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation  # noqa: E402
 
 NOISE_RAD = 1.5 * ARCSEC_RAD
-#: Small, fast tracker: every load test uses it (PGM-II twice, then PGM-I).
-SMALL_TRACKER = dict(particles=300, components=2, chains=50, metrics_samples=100, truth_wait_s=0.0, seed=4)
+#: Small, fast tracker: every load test uses it (PGM-II twice, then PGM-I). The paper's hpgm, named: these
+#: tests measure transport and queueing, not the refinement of the default hpgm-refine (whose cost per
+#: update grows with the history, scripts/refine_cost.py).
+SMALL_TRACKER = dict(method="hpgm", particles=300, components=2, chains=50, metrics_samples=100, truth_wait_s=0.0,
+                     seed=4)
 
 
 def rss_mb() -> float:

@@ -42,6 +42,7 @@ def nrho():
 
 
 def _config(**kw) -> FilterConfig:
+    kw.setdefault("method", "hpgm")  # the paper's H-PGM unless a test names another
     return FilterConfig(n_particles=kw.pop("n_particles", 1000), pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=50)), **kw)
 
 

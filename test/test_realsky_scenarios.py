@@ -150,7 +150,7 @@ def test_flags_that_need_the_real_sky_are_refused():
 def test_sensor_for_is_the_one_cached_place():
     paper = FrameModel()
     own = AzElModel(COLLEGE_STATION, paper)
-    f = Filter(FilterConfig(n_particles=200), own)
+    f = Filter(FilterConfig(method="hpgm", n_particles=200), own)
     assert isinstance(f.dynamics, CR3BPModel) and f.dynamics.frame_model is paper
     z = AnglesMeasurement(0.0, (1.0, 0.5), 1e-5)
     assert f.sensor_for(z) is own
@@ -158,7 +158,7 @@ def test_sensor_for_is_the_one_cached_place():
     s1 = f.sensor_for(AnglesMeasurement(0.0, (1.0, 0.5), 1e-5, site=other))
     assert s1.site == other and s1.model is paper and s1 is f.sensor_for(AnglesMeasurement(5.0, (1.0, 0.4), 1e-5, site=other))
     iers = de421_frame_model(parse_epoch_utc(EPOCH))
-    g = Filter(FilterConfig(n_particles=200), TopocentricAzElModel(COLLEGE_STATION, iers))
+    g = Filter(FilterConfig(method="hpgm", n_particles=200), TopocentricAzElModel(COLLEGE_STATION, iers))
     assert isinstance(g.dynamics._real, MoonFrameCR3BPModel)
     rd = g.sensor_for(AnglesMeasurement(0.0, (1.0, 0.5), 1e-5, kind="radec"))
     assert isinstance(rd, AstrometricRaDecModel) and rd.astrometric and rd.model is iers

@@ -40,7 +40,7 @@ class ScriptedFilter(Filter):
     from ``rng`` per update (a stream to check)."""
 
     def __init__(self, fuse=()):
-        super().__init__(FilterConfig(n_particles=100, fuse=tuple(fuse)), AzElModel(Site(30.6, -96.3, 100.0),
+        super().__init__(FilterConfig(method="hpgm", n_particles=100, fuse=tuple(fuse)), AzElModel(Site(30.6, -96.3, 100.0),
                                                                                    FrameModel()))
         self.calls: list[tuple[float, object]] = []
 

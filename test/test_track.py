@@ -54,7 +54,8 @@ def tracked(loop, capsys_module=None):
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = cli.main(["track", str(tdm), "--frames", "paper", "--dynamics", "cr3bp", "--particles", str(PARTICLES),
-                         "--seed", str(SEED), "--oem", str(oem), "--opm", str(opm), "--truth-oem", str(truth), "--json"])
+                         "--method", "hpgm", "--seed", str(SEED), "--oem", str(oem), "--opm", str(opm),
+                         "--truth-oem", str(truth), "--json"])
     assert code == 0
     lines = [ln for ln in buf.getvalue().splitlines() if ln.strip()]
     assert len(lines) == 1, lines
@@ -119,7 +120,8 @@ def test_oem_parses_with_independent_libraries(loop):
 
 
 def _session_history(ms, site):
-    filt = Filter(FilterConfig(n_particles=PARTICLES), AzElModel(site, FrameModel(), sigma_rad=float(ms[0].sigma_rad[0])))
+    filt = Filter(FilterConfig(method="hpgm", n_particles=PARTICLES),
+                  AzElModel(site, FrameModel(), sigma_rad=float(ms[0].sigma_rad[0])))
     session = TrackingSession(filt, run_streams(SEED)["filter"])
     session.run(ms)
     session.close()

@@ -52,7 +52,8 @@ def make_run(kind: str, tmp_path_factory):
     assert cli.main(["tdm", "write", "--scenario", "nrho", "--kind", kind, "--frames", "iers", "--epoch", EPOCH,
                      "--dynamics", "ephemeris", "--seed", str(SCENARIO_SEED), "--out", str(tdm),
                      "--truth-oem", str(truth)]) == 0
-    doc = _json_of(["track", str(tdm), "--dynamics", "ephemeris", "--particles", str(PARTICLES), "--seed", str(SEED),
+    doc = _json_of(["track", str(tdm), "--dynamics", "ephemeris", "--particles", str(PARTICLES), "--method", "hpgm",
+                    "--seed", str(SEED),
                     "--oem", str(oem), "--truth-oem", str(truth), "--json"])
     return kind, tdm, truth, oem, doc
 
@@ -113,7 +114,8 @@ def _history(kind, ms, e0_datetime):
     model = de421_frame_model(e0_datetime)
     cls = TopocentricAzElModel if kind == "azel" else AstrometricRaDecModel
     sensor = cls(ms[0].site, model, sigma_rad=float(ms[0].sigma_rad[0]))
-    filt = Filter(FilterConfig(n_particles=PARTICLES), sensor, dynamics=EphemerisModel(epoch_jd_tdb(e0_datetime)))
+    filt = Filter(FilterConfig(method="hpgm", n_particles=PARTICLES), sensor,
+                  dynamics=EphemerisModel(epoch_jd_tdb(e0_datetime)))
     session = TrackingSession(filt, run_streams(SEED)["filter"], epoch_unix_s=e0_datetime.timestamp())
     session.run(ms)
     session.close()

@@ -387,7 +387,8 @@ def bench_filter(args: argparse.Namespace) -> dict:
     obs = sc.observations
     results = []
     for n in sorted(args.sizes):
-        filt = Filter(FilterConfig(n_particles=n, propagator=args.propagator), sensor)
+        # the paper's H-PGM pass (the timings the issues quote), not the default hpgm-refine
+        filt = Filter(FilterConfig(method="hpgm", n_particles=n, propagator=args.propagator), sensor)
 
         def rng(k):
             return np.random.default_rng([args.seed, n, k])

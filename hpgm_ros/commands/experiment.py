@@ -23,7 +23,7 @@ import sys
 
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
-from hpgm_ros.filters.hpgm import METHODS
+from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.commands.scenario import add_realsky_arguments
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES
@@ -42,7 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
     parser.add_argument("--scenario", choices=SCENARIO_NAMES + ("multi",), default="nrho",
                         help="paper scenario (default nrho), or multi (3 objects, 2 sites, multi-target tracker)")
-    parser.add_argument("--method", choices=METHODS, default="hpgm", help="filter method (default hpgm)")
+    parser.add_argument("--method", choices=METHODS, default=None,
+                        help=f"filter method (default {DEFAULT_METHOD}; the paper's H-PGM is hpgm; "
+                             "--scenario multi: default hpgm)")
     parser.add_argument("--particles", type=int, default=20000, help="filter particles (default 20000)")
     parser.add_argument("--seed", type=int, default=1, help="scenario and filter seed (default 1)")
     parser.add_argument("--json", metavar="FILE", help="write the per-update records to FILE ('-' = stdout)")
@@ -182,6 +184,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     to_stdout = args.json == "-"
     show = not args.quiet and not to_stdout
+    if args.method is None:  # the multi-target tracker keeps the paper's H-PGM per track
+        args.method = "hpgm" if args.scenario == "multi" else DEFAULT_METHOD
     if args.scenario == "multi":
         return _run_multi(args, show, to_stdout)
     if show:

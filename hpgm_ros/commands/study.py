@@ -25,6 +25,7 @@ import os
 import sys
 import time
 
+from hpgm_ros.filters.hpgm import DEFAULT_METHOD
 from hpgm_ros.threads import add_blas_threads_argument
 
 
@@ -42,8 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory (runs/ inside; reused runs are skipped)")
     parser.add_argument("--scenario", type=_csv(str), default=["nrho"], metavar="S,..",
                         help="scenarios, comma-separated (nrho, l2, butterfly; default nrho)")
-    parser.add_argument("--method", type=_csv(str), default=["hpgm"], metavar="M,..",
-                        help="filter methods, comma-separated (default hpgm)")
+    parser.add_argument("--method", type=_csv(str), default=[DEFAULT_METHOD], metavar="M,..",
+                        help=f"filter methods, comma-separated (default {DEFAULT_METHOD}; the paper's H-PGM is hpgm)")
     parser.add_argument("--particles", type=_csv(int), default=[20000], metavar="N,..",
                         help="particle counts, comma-separated (default 20000)")
     parser.add_argument("--seeds", type=int, default=10, metavar="K", help="seeds first-seed .. first-seed+K-1 (default 10)")

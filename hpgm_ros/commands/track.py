@@ -56,7 +56,7 @@ import numpy as np
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
 from hpgm_ros.astro.random import run_streams
-from hpgm_ros.filters.hpgm import METHODS, FilterConfig
+from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS, FilterConfig
 from hpgm_ros.filters.metrics import is_consistent
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
@@ -115,7 +115,7 @@ def _truth_lookup(epochs: list[UtcEpoch], states: np.ndarray):
 
 
 def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, particles: int, seed: int,
-                       method: str = "hpgm", sigma_rad: float = 1.5 * ARCSEC_RAD, truth_at=None,
+                       method: str = DEFAULT_METHOD, sigma_rad: float = 1.5 * ARCSEC_RAD, truth_at=None,
                        session_config: SessionConfig | None = None, log=None) -> TrackRun:
     """Run one :class:`TrackingSession` over ``observations`` (:class:`~hpgm_ros.formats.records.Observation`,
     epoch order) with the filter of :func:`build_models`; ``truth_at(UtcEpoch) -> (6,) | None`` adds
@@ -189,7 +189,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--particles", type=int, default=FilterConfig().n_particles, metavar="N",
                         help=f"filter particles (default {FilterConfig().n_particles})")
     parser.add_argument("--seed", type=int, default=0, metavar="K", help="the run's seed (default 0)")
-    parser.add_argument("--method", choices=METHODS, default="hpgm", help="filter method (default hpgm)")
+    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+                        help=f"filter method (default {DEFAULT_METHOD}; the paper's H-PGM is hpgm)")
     parser.add_argument("--oem", required=True, metavar="OUT.oem", help="OEM to write (state + covariance per update)")
     parser.add_argument("--opm", default=None, metavar="OUT.opm", help="also write an OPM of the last update")
     parser.add_argument("--mixture", default=None, metavar="OUT.json",

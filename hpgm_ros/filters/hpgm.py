@@ -10,12 +10,13 @@ A filter is a frozen :class:`FilterConfig` plus a measurement model; its estimat
 
 Methods (``FilterConfig.method``):
 
-``hpgm``      the paper's H-PGM (Algorithm 3; the default): extended PGM-II for the first
-              ``n_pgm2`` updates (from the uniform prior box), PGM-I after.
-``hpgm-refine`` H-PGM with each PGM-I posterior refined over the whole observation history
-              (:class:`~hpgm_ros.filters.stages.RefineStage`): at the Cramer-Rao bound,
-              docs/RESULTS.md "Where the information goes". Not yet the default (issue 14: the
-              100-seed validation and its cost at a dense cadence are still to be measured).
+``hpgm``      the paper's H-PGM (Algorithm 3): extended PGM-II for the first ``n_pgm2`` updates
+              (from the uniform prior box), PGM-I after. What reproduces the paper
+              (``reproduce``, docs/ACCEPTANCE.md) names it explicitly.
+``hpgm-refine`` the default (:data:`DEFAULT_METHOD`): H-PGM with each PGM-I posterior refined over
+              the whole observation history (:class:`~hpgm_ros.filters.stages.RefineStage`): at
+              the Cramer-Rao bound, docs/RESULTS.md "Where the information goes"; its cost at a
+              dense cadence is bounded by ``refine.max_history`` (``scripts/refine_cost.py``).
 ``pgm2``      extended PGM-II at every update.
 ``pgm1``      PGM-I at every update, starting from the uniform prior box clustered into a mixture
               (the paper's "purely recursive PGM-I", section 5, Fig. 12).
@@ -68,10 +69,21 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.angles import make_angles_model
 from hpgm_ros.sensors.measurements import AzElModel
 
-__all__ = ["METHODS", "PGM1_POSTERIORS", "FilterConfig", "FilterState", "StepInfo", "Filter", "schedule_for",
+__all__ = ["METHODS", "DEFAULT_METHOD", "PGM1_POSTERIORS", "FilterConfig", "FilterState", "StepInfo", "Filter", "schedule_for",
            "kinematic_fit_iod", "transform_particles"]
 
 METHODS = ("hpgm", "hpgm-refine", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpgm")
+#: The method a user gets by default (FilterConfig, the tracker node, the experiment / track / demo
+#: CLIs): H-PGM refined over the observation history, at the CRLB (issue 14). The paper's own
+#: H-PGM is ``"hpgm"``.
+DEFAULT_METHOD = "hpgm-refine"
+
+#: The refinement settings of a default :class:`FilterConfig`: :class:`RefineConfig`'s, but the fit stops
+#: once the history holds 64 observations (``max_history``; RefineConfig's own default is 256). The refit
+#: costs ~0.02 s of CPU per observation in the history per update (5 s at 256, ~1 s at 64; measured at
+#: a 60 s cadence, ``scripts/refine_cost.py``, docs/RESULTS.md "Cost at a dense cadence"), so 64 keeps
+#: every update within ~2 s of CPU; the paper's scenarios (<= 16 observations) never reach it.
+DEFAULT_REFINE = RefineConfig(max_history=64)
 
 #: the flat keyword names of the nested settings (accepted by :class:`FilterConfig` and readable
 #: as attributes, as before the settings were nested): name -> (nested field, its attribute)
@@ -106,7 +118,8 @@ class FilterConfig:
 
     Attributes
     ----------
-    method : one of :data:`METHODS`.
+    method : one of :data:`METHODS` (default :data:`DEFAULT_METHOD`, ``hpgm-refine``; the paper's
+        H-PGM is ``hpgm``).
     n_particles : particles propagated between updates.
     n_pgm2 : n_k, PGM-II updates before switching (hpgm, pgm2-ukf, pgm2-enkf).
     n_components : components of the prior mixture from clustering propagated particles.
@@ -118,7 +131,8 @@ class FilterConfig:
     kf : KF-PGM IOD settings (:class:`~hpgm_ros.filters.kfpgm.KFPGMConfig`); flat keywords
         ``kf_fit_observations``, ``kf_poly_degree``, ``kf_range_km``.
     refine : the full-history refinement of ``hpgm``'s PGM-I updates
-        (:class:`~hpgm_ros.filters.refine.RefineConfig`; only ``hpgm-refine`` uses it).
+        (:class:`~hpgm_ros.filters.refine.RefineConfig`; only ``hpgm-refine`` uses it); default
+        :data:`DEFAULT_REFINE` (``max_history`` 64: the refit stops once the history is full).
     ukf : sigma-point parameters of the pgm2-ukf baseline
         (:class:`~hpgm_ros.filters.sigma_points.UnscentedParams`); flat ``ukf_alpha``,
         ``ukf_beta``, ``ukf_kappa``.
@@ -146,7 +160,7 @@ class FilterConfig:
     one component spans the whole curved cloud, was consistent in 5/10 seeds instead of 10/10).
     """
 
-    method: str = "hpgm"
+    method: str = DEFAULT_METHOD
     n_particles: int = 20000
     n_pgm2: int = 2
     n_components: int = 6
@@ -155,7 +169,7 @@ class FilterConfig:
     pgm2: PGM2Config = field(default_factory=PGM2Config)
     kf: KFPGMConfig = field(default_factory=KFPGMConfig)
     ukf: UnscentedParams = field(default_factory=UnscentedParams)
-    refine: RefineConfig = field(default_factory=RefineConfig)
+    refine: RefineConfig = field(default_factory=lambda: DEFAULT_REFINE)
     prior_position_km: float = 550000.0
     prior_velocity_km_s: float = 100.0
     fuse: tuple[str, ...] = ()

@@ -1,14 +1,16 @@
 """``python -m hpgm_ros demo``: the three ROS 2 nodes on a paper scenario, in one process.
 
 ``telescope_sim`` replays the scenario, ``characteristics`` latches the orbit-regime bounds,
-``tracker`` runs H-PGM; all three live in one process on their own ``rclpy.Context``, their own
-``ROS_DOMAIN_ID`` (random in 40-99 unless ``--domain-id`` or ``ROS_DOMAIN_ID`` is given) and with
+``tracker`` runs ``--method`` (default ``hpgm-refine``); all three live in one process on their own
+``rclpy.Context``, their own ``ROS_DOMAIN_ID`` (random in 40-99 unless ``--domain-id`` or ``ROS_DOMAIN_ID`` is given) and with
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless set, so no traffic leaves the machine.
 
 One line per update (read from the published ``hpgm/posterior`` and ``hpgm/posterior/info``
 topics, like any subscriber would): epoch (UTC), stage, components, position and velocity
 standard deviations along the site's East-North-Up axes (km, m/s; inertial velocity), and the
-truth's NEES and HPD level. Then the final standard deviations beside the paper's Table 2.
+truth's NEES and HPD level. Then the final standard deviations beside the Cramer-Rao bound of
+the observations used (:func:`hpgm_ros.analysis.crlb.crlb_along_truth`, the limit the default
+``hpgm-refine`` reaches) and the paper's Table 2 (its H-PGM; compare in the Earth-fixed frame).
 
 Exit code 0 when every observation produced a posterior and the final estimate is consistent
 with the truth (NEES <= 22.46, the chi-square(6) 99.9 % quantile, and HPD level <= 0.999);
@@ -32,13 +34,14 @@ _REGIME = {"nrho": "nrho_9_2", "butterfly": "butterfly_south", "l2": "l2_approac
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hpgm_ros.filters.hpgm import METHODS
+    from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
 
     parser.add_argument("--scenario", default="nrho", choices=("nrho", "l2", "butterfly"),
                         help="paper scenario (default nrho: Example 1, 16 observations)")
     parser.add_argument("--particles", type=int, default=20000, help="particles (default 20000)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the scenario noise and of the filter (default 1)")
-    parser.add_argument("--method", default="hpgm", choices=METHODS, help="filter (default hpgm)")
+    parser.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS,
+                        help=f"filter (default {DEFAULT_METHOD}, at the CRLB; the paper's H-PGM is hpgm)")
     parser.add_argument("--n-pgm2", type=int, default=2, help="PGM-II updates before PGM-I (default 2)")
     parser.add_argument("--fuse", default="range",
                         help="characteristics fused once, comma-separated (range,rates,energy,jacobi), "
@@ -60,6 +63,17 @@ def _domain_id(args) -> int:
         return args.domain_id
     env = os.environ.get("ROS_DOMAIN_ID", "").strip()
     return int(env) if env else random.SystemRandom().randint(40, 99)
+
+
+def _final_crlb(tracker, scenario, t_used) -> tuple[np.ndarray, np.ndarray]:
+    """CRLB sigmas (6,) at the last used epoch, site ENU (inertial velocity) and Earth-fixed: the bound
+    of the observations the tracker used (its sensor, the filter's prior box and tolerances)."""
+    from hpgm_ros.analysis.crlb import crlb_along_truth
+
+    t = np.asarray(t_used, dtype=float)
+    cfg = tracker.config
+    c = crlb_along_truth(scenario.truth_eci(t), t, tracker.filter.sensor, cfg.prior_box, rtol=cfg.rtol, atol=cfg.atol)
+    return c["std_enu"][-1], c["std_enu_fixed"][-1]
 
 
 def _fmt(values, digits: int = 4) -> str:
@@ -163,16 +177,22 @@ def run(args) -> int:
         sd = last.std_enu
         J = enu_fixed_jacobian_6(tracker.site, last.info.t_s, tracker.model)   # the paper's velocity frame
         sd_fixed = np.sqrt(np.clip(np.diag(J @ last.cov @ J.T), 0.0, None))
-        print(f"\nfinal standard deviations after {len(tracker.history)} updates ({wall:.1f} s wall):")
+        crlb, crlb_fixed = _final_crlb(tracker, sim.scenario, [r.info.t_s for r in tracker.history])
+        print(f"\nfinal standard deviations after {len(tracker.history)} updates ({wall:.1f} s wall), "
+              f"{args.method}:")
         paper_head = "paper Table 2, H-PGM end" if args.scenario == "nrho" else "(Table 2: NRHO only)"
-        print(f"  {'component':10} {'this run (ENU)':>16} {'Earth-fixed':>12} {paper_head:>26}")
+        print(f"  {'component':10} {'this run (ENU)':>16} {'CRLB':>10} {'Earth-fixed':>12} {'CRLB':>10} "
+              f"{paper_head:>26}")
         for j, (ax, key) in enumerate(zip("ENU", ("x", "y", "z"))):
-            print(f"  {ax + ' (km)':10} {sd[j]:16.5g} {sd_fixed[j]:12.5g} "
+            print(f"  {ax + ' (km)':10} {sd[j]:16.5g} {crlb[j]:10.5g} {sd_fixed[j]:12.5g} {crlb_fixed[j]:10.5g} "
                   f"{key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
         for j, (ax, key) in enumerate(zip("ENU", ("vx", "vy", "vz"))):
-            print(f"  {'v' + ax + ' (km/s)':10} {sd[3 + j]:16.5g} {sd_fixed[3 + j]:12.5g} "
-                  f"{key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
-        print("  (velocity: inertial on E, N, U, or Earth-fixed v - w_E x r: the paper's Table 2 frame)")
+            print(f"  {'v' + ax + ' (km/s)':10} {sd[3 + j]:16.5g} {crlb[3 + j]:10.5g} {sd_fixed[3 + j]:12.5g} "
+                  f"{crlb_fixed[3 + j]:10.5g} {key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
+        print("  (velocity: inertial on E, N, U, or Earth-fixed v - w_E x r: the paper's Table 2 frame; CRLB: the "
+              "Cramer-Rao bound of the observations used, along the truth)")
+        ratio = sd / crlb
+        print(f"  sigma / CRLB (ENU): {_fmt(ratio, 3)}")
         sd_eci = np.sqrt(np.diag(last.cov))
         print(f"  inertial (ECI) axes: position {_fmt(sd_eci[:3], 5)} km, velocity {_fmt(sd_eci[3:], 5)} km/s")
         print("  (the paper reports 'topocentric' x, y, z without naming the axes; ours are the site's East, North, Up)")

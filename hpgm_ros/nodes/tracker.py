@@ -1,4 +1,4 @@
-"""``tracker``: the H-PGM filter (or a section-5 baseline) as a ROS 2 node.
+"""``tracker``: the H-PGM filter (default ``hpgm-refine``) or a section-5 baseline as a ROS 2 node.
 
 The node is an adapter around one :class:`hpgm_ros.tracking.session.TrackingSession`, the loop
 the offline studies run too (ordering by epoch, duplicates, time jumps, gating, custody, the
