@@ -137,3 +137,31 @@ def test_default_history_cap_leaves_the_paper_scenarios_alone():
     cap = FilterConfig().refine.max_history
     assert cap == 64 and FilterConfig().method == "hpgm-refine"
     assert max(len(build_scenario(n, seed=1).observations) for n in ("nrho", "l2", "butterfly")) < cap
+
+
+def test_a_numerically_failing_fit_keeps_the_inner_posterior(monkeypatch):
+    """A LinAlgError inside the refinement (seen at a 60 s cadence: a Laplace covariance that is not
+    positive definite on a short arc) must not refuse the observation the inner PGM-I stage fused: the
+    update returns exactly the plain hpgm posterior, flagged as not refined."""
+    import hpgm_ros.filters.stages as stages
+
+    sc, obs, t, truth, sensor = _nrho()
+    kw = dict(n_particles=500, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=30)))
+
+    def run(method):
+        filt, rng = Filter(FilterConfig(method=method, **kw), sensor), np.random.default_rng(9)
+        st = filt.initial_state()
+        for o in obs[:4]:
+            st, info = filt.update(st, o, rng)
+        return st, info
+
+    def singular(*a, **k):
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+
+    plain, _ = run("hpgm")
+    monkeypatch.setattr(stages, "refine_mixture", singular)
+    st, info = run("hpgm-refine")
+    assert info.refined is False and info.refine_reason.startswith("fit numerically singular")
+    np.testing.assert_array_equal(st.mixture.means, plain.mixture.means)
+    np.testing.assert_array_equal(st.particles, plain.particles)
+    assert len(st.history) == 4

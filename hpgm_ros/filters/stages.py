@@ -452,7 +452,9 @@ class RefineStage:
     inner stage's posterior still carries (measured: wider than the bound), and its cost, one
     propagation per history interval per Levenberg-Marquardt iteration, stays bounded by that of
     ``max_history`` observations (``scripts/refine_cost.py``).  From then on the inner stage's
-    dense, nearly linear updates carry the estimate.
+    dense, nearly linear updates carry the estimate.  A fit that fails numerically (``LinAlgError``,
+    e.g. an ill-conditioned ``J^T J`` over a short arc at a dense cadence) is refused the same way:
+    the observation the inner stage fused is never lost to the refinement.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -471,8 +473,12 @@ class RefineStage:
                                 "observations): a fit over fewer would discard information")
         history = state.history + (measurement,)
         ens, mix = ctx.ensemble, new.mixture
-        res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
-                             rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
+        try:
+            res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
+                                 rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
+                                 model_for=ctx.measurement_model)
+        except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
+            return new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})")
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
         if res.weights is None:
             return new, replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
