@@ -118,3 +118,5 @@ def test_demo_command_runs_a_short_slice():
     updates = [ln for ln in lines if ln and ln[0] in ("1", "2", "3") and ln[1].startswith("2024-05-03T")]
     assert [u[2] for u in updates] == ["pgm2", "pgm2", "pgm1"]
     assert "406.47" in out.stdout and "consistent; 3/3 observations used" in out.stdout
+    # the default filter (hpgm-refine) and the bound its final sigmas are printed beside
+    assert "hpgm-refine" in out.stdout and "sigma / CRLB (ENU)" in out.stdout

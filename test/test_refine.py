@@ -131,12 +131,36 @@ def test_refinement_stops_once_the_history_is_full():
     assert e @ np.linalg.solve(P, e) < 22.46
 
 
-def test_default_history_cap_leaves_the_paper_scenarios_alone():
-    """The default filter's cap (64) is above every paper scenario's observation count (<= 16), so
-    hpgm-refine refits at every update there, as before the cap."""
-    cap = FilterConfig().refine.max_history
-    assert cap == 64 and FilterConfig().method == "hpgm-refine"
-    assert max(len(build_scenario(n, seed=1).observations) for n in ("nrho", "l2", "butterfly")) < cap
+def test_default_bounds_leave_the_paper_scenarios_alone():
+    """The default filter's bounds on the refit (thinned from 2 refit_span = 64 observations, stopped at
+    max_history = 256) are above every paper scenario's observation count (<= 16), so hpgm-refine
+    refits at every update there, as before the bounds."""
+    cfg = FilterConfig()
+    stage = Filter(cfg, _nrho()[4]).schedule.stage(3)
+    assert cfg.method == "hpgm-refine" and isinstance(stage, RefineStage)
+    assert (stage.refit_span, stage.config.max_history) == (32, 256)
+    assert max(len(build_scenario(n, seed=1).observations) for n in ("nrho", "l2", "butterfly")) < 2 * stage.refit_span
+
+
+def test_refits_are_thinned_on_a_long_history():
+    """With M >= 2 refit_span observations the fit is tried only when M is a multiple of M // refit_span."""
+    from dataclasses import replace
+
+    from hpgm_ros.filters.stages import Schedule
+
+    sc, obs, t, truth, sensor = _nrho()
+    filt = Filter(FilterConfig(n_particles=500, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=30))), sensor)
+    (first, (_, stage)) = filt.schedule.phases
+    filt.schedule = Schedule((first, (None, replace(stage, refit_span=2))))
+    st, rng, infos = filt.initial_state(), np.random.default_rng(4), []
+    for o in obs[:9]:
+        st, info = filt.update(st, o, rng)
+        infos.append(info)
+    thinned = [i.index for i in infos if i.refine_reason.startswith("thinned")]
+    assert thinned == [5, 7, 9]              # M = 5, 7, 9: M // 2 = 2, 3, 4 does not divide M
+    assert len(st.history) == 9
+    with pytest.raises(ValueError, match="refit_span"):
+        RefineStage(refit_span=0)
 
 
 def test_a_numerically_failing_fit_keeps_the_inner_posterior(monkeypatch):

@@ -10,7 +10,7 @@ import pytest
 from hpgm_ros.analysis.study import RUNTIME_KEYS, build_study_plan, summarize_study
 from hpgm_ros.commands import study as cmd
 
-TINY = dict(seeds=2, particles="300", max_observations=3, metric_samples=300)
+TINY = dict(seeds=2, particles="300", max_observations=3, metric_samples=300, method="hpgm")  # the paper's, named
 
 
 def _args(out, **kw):

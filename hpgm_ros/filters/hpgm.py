@@ -16,7 +16,8 @@ Methods (``FilterConfig.method``):
 ``hpgm-refine`` the default (:data:`DEFAULT_METHOD`): H-PGM with each PGM-I posterior refined over
               the whole observation history (:class:`~hpgm_ros.filters.stages.RefineStage`): at
               the Cramer-Rao bound, docs/RESULTS.md "Where the information goes"; its cost at a
-              dense cadence is bounded by ``refine.max_history`` (``scripts/refine_cost.py``).
+              dense cadence is bounded (:class:`~hpgm_ros.filters.stages.RefineStage`: thinned
+              above 64 observations, stopped at ``refine.max_history``; ``scripts/refine_cost.py``).
 ``pgm2``      extended PGM-II at every update.
 ``pgm1``      PGM-I at every update, starting from the uniform prior box clustered into a mixture
               (the paper's "purely recursive PGM-I", section 5, Fig. 12).
@@ -78,13 +79,6 @@ METHODS = ("hpgm", "hpgm-refine", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpg
 #: H-PGM is ``"hpgm"``.
 DEFAULT_METHOD = "hpgm-refine"
 
-#: The refinement settings of a default :class:`FilterConfig`: :class:`RefineConfig`'s, but the fit stops
-#: once the history holds 64 observations (``max_history``; RefineConfig's own default is 256). The refit
-#: costs ~0.02 s of CPU per observation in the history per update (5 s at 256, ~1 s at 64; measured at
-#: a 60 s cadence, ``scripts/refine_cost.py``, docs/RESULTS.md "Cost at a dense cadence"), so 64 keeps
-#: every update within ~2 s of CPU; the paper's scenarios (<= 16 observations) never reach it.
-DEFAULT_REFINE = RefineConfig(max_history=64)
-
 #: the flat keyword names of the nested settings (accepted by :class:`FilterConfig` and readable
 #: as attributes, as before the settings were nested): name -> (nested field, its attribute)
 FLAT_ALIASES: dict[str, tuple[str, str]] = {
@@ -131,8 +125,9 @@ class FilterConfig:
     kf : KF-PGM IOD settings (:class:`~hpgm_ros.filters.kfpgm.KFPGMConfig`); flat keywords
         ``kf_fit_observations``, ``kf_poly_degree``, ``kf_range_km``.
     refine : the full-history refinement of ``hpgm``'s PGM-I updates
-        (:class:`~hpgm_ros.filters.refine.RefineConfig`; only ``hpgm-refine`` uses it); default
-        :data:`DEFAULT_REFINE` (``max_history`` 64: the refit stops once the history is full).
+        (:class:`~hpgm_ros.filters.refine.RefineConfig`; only ``hpgm-refine`` uses it; the refit
+        stops once the history holds ``max_history`` = 256 observations and is thinned above 64,
+        :class:`~hpgm_ros.filters.stages.RefineStage`).
     ukf : sigma-point parameters of the pgm2-ukf baseline
         (:class:`~hpgm_ros.filters.sigma_points.UnscentedParams`); flat ``ukf_alpha``,
         ``ukf_beta``, ``ukf_kappa``.
@@ -169,7 +164,7 @@ class FilterConfig:
     pgm2: PGM2Config = field(default_factory=PGM2Config)
     kf: KFPGMConfig = field(default_factory=KFPGMConfig)
     ukf: UnscentedParams = field(default_factory=UnscentedParams)
-    refine: RefineConfig = field(default_factory=lambda: DEFAULT_REFINE)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     prior_position_km: float = 550000.0
     prior_velocity_km_s: float = 100.0
     fuse: tuple[str, ...] = ()

@@ -446,19 +446,32 @@ class RefineStage:
     stage's posterior stands.  Reports the inner stage's ``name`` (``StepInfo.refined`` says
     whether the fit replaced it).  Needs ``state.history`` (kept by ``Filter.update``).
 
-    Once the history holds ``config.max_history`` observations (the next one would push the oldest
-    out) the fit is no longer tried (``refine_reason`` "history full"): over a truncated history,
-    with the flat prior box, it would ignore the information of the dropped observations that the
-    inner stage's posterior still carries (measured: wider than the bound), and its cost, one
-    propagation per history interval per Levenberg-Marquardt iteration, stays bounded by that of
-    ``max_history`` observations (``scripts/refine_cost.py``).  From then on the inner stage's
-    dense, nearly linear updates carry the estimate.  A fit that fails numerically (``LinAlgError``,
+    Cost (``scripts/refine_cost.py``, docs/RESULTS.md "Cost at a dense cadence"): one propagation
+    per history interval per Levenberg-Marquardt iteration, ~0.02-0.06 s of CPU per observation in
+    the history.  Two bounds, neither reached by the paper's scenarios (<= 16 observations):
+
+    * *thinning*: with M >= 2 ``refit_span`` observations in the history the fit is tried only
+      when M is a multiple of ``M // refit_span`` (``refine_reason`` "thinned"; the inner stage's
+      posterior stands in between), so its cost averaged over updates stays that of about
+      ``refit_span`` observations however long the history;
+    * *history full*: once the history holds ``config.max_history`` observations (the next one
+      would push the oldest out) the fit is no longer tried: over a truncated history, with the
+      flat prior box, it would ignore the information of the dropped observations that the inner
+      stage's posterior still carries (measured: 3-15x the bound), so the per-update cost is at
+      most that of ``max_history`` observations.  From then on the inner stage's dense, nearly
+      linear updates carry the estimate.  A fit that fails numerically (``LinAlgError``,
     e.g. an ill-conditioned ``J^T J`` over a short arc at a dense cadence) is refused the same way:
     the observation the inner stage fused is never lost to the refinement.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
     config: RefineConfig = field(default_factory=RefineConfig)
+    #: history length above which the fit is thinned (see above); >= 1
+    refit_span: int = 32
+
+    def __post_init__(self) -> None:
+        if self.refit_span < 1:
+            raise ValueError(f"refit_span must be >= 1, got {self.refit_span}")
 
     @property
     def name(self) -> str:
@@ -472,6 +485,11 @@ class RefineStage:
             return new, replace(info, refined=False, refine_reason=f"history full ({self.config.max_history} "
                                 "observations): a fit over fewer would discard information")
         history = state.history + (measurement,)
+        m = len(history)
+        every = m // self.refit_span if m >= 2 * self.refit_span else 1
+        if m % every:
+            return new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: refit every "
+                                f"{every}th)")
         ens, mix = ctx.ensemble, new.mixture
         try:
             res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
