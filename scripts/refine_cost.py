@@ -11,8 +11,9 @@ filter's own ``runtime_s``, the length of the observation history the refinement
 whether it was accepted; it prints the median and largest per-update time per history-length
 bucket, and the final sigma / CRLB (site ENU) of each method.
 
-The refinement settings are the default filter's (``FilterConfig().refine``: ``max_history`` 64;
-the refit is no longer tried once the history is full). ``--warmup M`` (hpgm-refine only) sets
+The refinement settings are the default filter's (``FilterConfig().refine``: ``max_history`` 256;
+:class:`~hpgm_ros.filters.stages.RefineStage` thins the refit from 64 observations and stops it
+once the history is full). ``--warmup M`` (hpgm-refine only) sets
 ``min_observations = M`` so the first refinement is tried with M observations in the history: a
 quick way to reach long histories (the earlier updates are plain H-PGM ones); ``--max-history``
 overrides ``max_history``. Run under ``nice`` on a shared machine::
@@ -196,7 +197,7 @@ def main() -> int:
         changes["min_observations"] = a.warmup
     if a.max_history is not None:
         changes["max_history"] = a.max_history
-    refine = replace(FilterConfig().refine, **changes)  # the default filter's (max_history 64) unless changed
+    refine = replace(FilterConfig().refine, **changes)  # the default filter's unless changed
     print(f"RefineConfig: {refine}")
     out = []
     for m in a.methods.split(","):
