@@ -36,13 +36,14 @@ docs/RESULTS.md, "Cost at a dense cadence":
 cadence    particles  updates (history M)    hpgm                       hpgm-refine (default bounds)
 =========  =========  =====================  =========================  ===========================
 600 s      20,000     1-16 / 17-64           0.14 (0.34) / 0.10 (0.18)  0.47 (1.12) / 0.81 (1.63)
-60 s       20,000     17-64 / 65-637         0.12 (0.28) / 0.10 (0.27)  1.88 (3.59) / - (see RESULTS)
+60 s       20,000     17-64 / 65-637         0.12 (0.28) / 0.10 (0.27)  1.68 (3.38) / 0.10-0.13 (6.0)
 60 s       20,000     M = 250-256 (warm-up)  0.10                       4.6-5.6 per refit
 120 s      10,000     17-64 / 65-255 / 256+  -                          2.12 (4.87) / 0.08-0.11 (5.2) / 0.06 (3.6)
 =========  =========  =====================  =========================  ===========================
 
-Final sigma/CRLB (ENU, worst axis): 600 s: hpgm 1.17, hpgm-refine 1.000; 60 s: hpgm 1.15;
-120 s: hpgm-refine 0.97 position, 1.09 velocity.  Before the "history full" rule a refit over the
+Final sigma/CRLB (ENU, worst axis; position, velocity): 600 s: hpgm 1.17, 1.17, hpgm-refine
+1.000, 1.000; 60 s: hpgm 1.03, 1.15, hpgm-refine 1.08, 1.24 (381 PGM-I updates after the last
+refit at M = 256); 120 s: hpgm-refine 0.97, 1.09.  Before the "history full" rule a refit over the
 latest 32 of 64 observations ended 8x (position) and 15x (velocity) above the bound.
 """
 from __future__ import annotations
