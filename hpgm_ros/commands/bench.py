@@ -389,7 +389,8 @@ def bench_filter(args: argparse.Namespace) -> dict:
     obs = sc.observations
     results = []
     for n in sorted(args.sizes):
-        filt = Filter(FilterConfig(n_particles=n, propagator=args.propagator,
+        # the paper's H-PGM pass (the timings the issues quote), not the default hpgm-refine
+        filt = Filter(FilterConfig(method="hpgm", n_particles=n, propagator=args.propagator,
                                    **({} if args.large_n_threshold is None else
                                       {"large_n_threshold": args.large_n_threshold})), sensor)
 
