@@ -150,7 +150,7 @@ def test_flags_that_need_the_real_sky_are_refused():
 def test_sensor_for_is_the_one_cached_place():
     paper = FrameModel()
     own = AzElModel(COLLEGE_STATION, paper)
-    f = Filter(FilterConfig(n_particles=200), own)
+    f = Filter(FilterConfig(method="hpgm", n_particles=200), own)
     assert isinstance(f.dynamics, CR3BPModel) and f.dynamics.frame_model is paper
     z = AnglesMeasurement(0.0, (1.0, 0.5), 1e-5)
     assert f.sensor_for(z) is own
@@ -158,7 +158,7 @@ def test_sensor_for_is_the_one_cached_place():
     s1 = f.sensor_for(AnglesMeasurement(0.0, (1.0, 0.5), 1e-5, site=other))
     assert s1.site == other and s1.model is paper and s1 is f.sensor_for(AnglesMeasurement(5.0, (1.0, 0.4), 1e-5, site=other))
     iers = de421_frame_model(parse_epoch_utc(EPOCH))
-    g = Filter(FilterConfig(n_particles=200), TopocentricAzElModel(COLLEGE_STATION, iers))
+    g = Filter(FilterConfig(method="hpgm", n_particles=200), TopocentricAzElModel(COLLEGE_STATION, iers))
     assert isinstance(g.dynamics._real, MoonFrameCR3BPModel)
     rd = g.sensor_for(AnglesMeasurement(0.0, (1.0, 0.5), 1e-5, kind="radec"))
     assert isinstance(rd, AstrometricRaDecModel) and rd.astrometric and rd.model is iers
@@ -181,6 +181,22 @@ def test_moon_frame_cr3bp_stm_matches_finite_differences():
     e = eph.propagate_eci(x0[None], 100.0, 100.0 + 12 * 3600.0, rtol=1e-12, atol=1e-12).states_eci[0]
     c = dyn.propagate_eci(x0[None], 100.0, 100.0 + 12 * 3600.0, rtol=1e-12, atol=1e-12).states_eci[0]
     assert np.linalg.norm(e[:3] - c[:3]) > 20.0  # km, >> 1.5 arcsec at the Moon (~3 km)
+
+
+def test_cr3bp_in_the_real_sky_honours_the_backend(monkeypatch):
+    """CR3BPModel with IERS frames delegates to MoonFrameCR3BPModel and passes ``backend`` on."""
+    import hpgm_ros.astro.propagation as prop
+
+    seen = []
+    real = prop.propagate
+    monkeypatch.setattr(prop, "propagate", lambda *a, **k: seen.append(k.get("backend")) or real(*a, **k))
+    iers = de421_frame_model(parse_epoch_utc(EPOCH))
+    x0 = pulsating_to_gcrs(nrho_9_2_south().state0_nd, iers.moon_state_gcrs(100.0))
+    a = CR3BPModel(iers).propagate_eci(x0[None], 100.0, 3700.0, backend="numpy")
+    pytest.importorskip("numba")
+    b = CR3BPModel(iers).propagate_eci(x0[None], 100.0, 3700.0, backend="numba")
+    assert seen == ["numpy", "numba"]
+    np.testing.assert_allclose(b.states_eci, a.states_eci, rtol=0, atol=1e-6)   # km, km/s: tolerance-level
 
 
 def test_experiment_realsky_records_the_models():

@@ -141,3 +141,105 @@ def test_undecided_starts_iterate_on_before_they_veto():
     assert fb.weights.shape == (1,)                     # both starts end at the same minimum: merged
     e = fb.means[0] - truth[-1]
     assert e @ np.linalg.solve(fb.covs[0], e) < 22.46
+
+
+def test_refinement_stops_once_the_history_is_full():
+    """A refit over only the latest max_history observations would drop the older ones' information (the
+    prior box is flat), so RefineStage stops refitting when the history is full and PGM-I carries on:
+    still at the bound of *all* the observations, and consistent."""
+    from dataclasses import replace
+
+    sc, obs, t, truth, sensor = _nrho()
+    cfg = FilterConfig(method="hpgm-refine", n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)),
+                       refine=replace(FilterConfig().refine, max_history=8))
+    filt, rng = Filter(cfg, sensor), np.random.default_rng(5)
+    st, infos = filt.initial_state(), []
+    for o in obs[:11]:
+        st, info = filt.update(st, o, rng)
+        infos.append(info)
+    assert len(st.history) == 8 and st.history[-1] == obs[10]
+    assert any(i.refined for i in infos[6:8])                        # refitted while the history held all
+    assert all(i.refined is False and i.refine_reason.startswith("history full") for i in infos[8:])
+    assert not any(i.refine_reason.startswith("history full") for i in infos[:8])
+    crlb = crlb_along_truth(truth[:11], t[:11], sensor, cfg.prior_box, **TOL)
+    m, P = st.mixture.moment_match()
+    ratio = np.sqrt(np.diag(P)) / crlb["std_inertial"][-1]
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+    e = m - truth[10]
+    assert e @ np.linalg.solve(P, e) < 22.46
+
+
+def test_default_bounds_leave_the_paper_scenarios_alone():
+    """The default filter's bounds on the refit (thinned from 2 refit_span = 64 observations, stopped at
+    max_history = 256) are above every paper scenario's observation count (<= 16), so hpgm-refine
+    refits at every update there, as before the bounds."""
+    cfg = FilterConfig()
+    stage = Filter(cfg, _nrho()[4]).schedule.stage(3)
+    assert cfg.method == "hpgm-refine" and isinstance(stage, RefineStage)
+    assert (stage.refit_span, stage.config.max_history) == (32, 256)
+    assert max(len(build_scenario(n, seed=1).observations) for n in ("nrho", "l2", "butterfly")) < 2 * stage.refit_span
+
+
+def test_refits_are_thinned_on_a_long_history():
+    """With M >= 2 refit_span observations the fit is tried only when M is a multiple of M // refit_span."""
+    from dataclasses import replace
+
+    from hpgm_ros.filters.stages import Schedule
+
+    sc, obs, t, truth, sensor = _nrho()
+    filt = Filter(FilterConfig(n_particles=500, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=30))), sensor)
+    (first, (_, stage)) = filt.schedule.phases
+    filt.schedule = Schedule((first, (None, replace(stage, refit_span=2))))
+    st, rng, infos = filt.initial_state(), np.random.default_rng(4), []
+    for o in obs[:9]:
+        st, info = filt.update(st, o, rng)
+        infos.append(info)
+    thinned = [i.index for i in infos if i.refine_reason.startswith("thinned")]
+    assert thinned == [5, 7, 9]              # M = 5, 7, 9: M // 2 = 2, 3, 4 does not divide M
+    assert len(st.history) == 9
+    with pytest.raises(ValueError, match="refit_span"):
+        RefineStage(refit_span=0)
+
+
+def test_a_numerically_failing_fit_keeps_the_inner_posterior(monkeypatch):
+    """A LinAlgError inside the refinement (seen at a 60 s cadence: a Laplace covariance that is not
+    positive definite on a short arc) must not refuse the observation the inner PGM-I stage fused: the
+    update returns exactly the plain hpgm posterior, flagged as not refined."""
+    import hpgm_ros.filters.stages as stages
+
+    sc, obs, t, truth, sensor = _nrho()
+    kw = dict(n_particles=500, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=30)))
+
+    def run(method):
+        filt, rng = Filter(FilterConfig(method=method, **kw), sensor), np.random.default_rng(9)
+        st = filt.initial_state()
+        for o in obs[:4]:
+            st, info = filt.update(st, o, rng)
+        return st, info
+
+    def singular(*a, **k):
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+
+    plain, _ = run("hpgm")
+    monkeypatch.setattr(stages, "refine_mixture", singular)
+    st, info = run("hpgm-refine")
+    assert info.refined is False and info.refine_reason.startswith("fit numerically singular")
+    np.testing.assert_array_equal(st.mixture.means, plain.mixture.means)
+    np.testing.assert_array_equal(st.particles, plain.particles)
+    assert len(st.history) == 4
+
+
+def test_a_covariance_that_is_not_positive_definite_is_not_linear_enough():
+    """The sigma-point check refuses (False), not raises, for a Laplace covariance that is not
+    numerically positive definite, and still checks the others of the batch."""
+    from hpgm_ros.filters.refine import _linear_enough
+
+    sc, obs, t, truth, sensor = _nrho()
+    fit = fit_history(truth[-1][None].repeat(2, 0), t[-1], obs, sensor, RefineConfig(), **TOL)
+    assert fit.accepted.all()
+    covs = fit.covs.copy()
+    covs[1] = -covs[1]
+    bad = replace(fit, covs=covs)
+    both = _linear_enough(bad, np.ones(2, bool), t[-1], obs, sensor, RefineConfig(), TOL["rtol"], TOL["atol"])
+    alone = _linear_enough(fit, np.array([True, False]), t[-1], obs, sensor, RefineConfig(), TOL["rtol"], TOL["atol"])
+    assert both.tolist() == [bool(alone[0]), False] and alone[0]

@@ -212,14 +212,27 @@ def _linear_enough(fit: HistoryFit, sel: np.ndarray, t_s: float, history, sensor
                    config: RefineConfig, rtol: float, atol: float, dynamics=None, model_for=None) -> np.ndarray:
     """Sigma-point check of the quadratic chi2 surface for the selected fits (bool per selected)."""
     c = config.sigma_scale
-    L = np.linalg.cholesky(fit.covs[sel])                              # (K, 6, 6)
+    covs = fit.covs[sel]
+    # a Laplace covariance that is not numerically positive definite (a short, ill-conditioned arc)
+    # cannot be a Gaussian posterior: not linear enough
+    pd = np.all(np.isfinite(covs.reshape(covs.shape[0], -1)), axis=1)
+    pd[pd] = np.linalg.eigvalsh(covs[pd])[:, 0] > 0.0
+    out = np.zeros(covs.shape[0], bool)
+    if not pd.any():
+        return out
+    try:
+        L = np.linalg.cholesky(covs[pd])                                # (K, 6, 6)
+    except np.linalg.LinAlgError:
+        return out
+    sel = np.flatnonzero(sel)[pd] if sel.dtype == bool else np.asarray(sel)[pd]
     offsets = c * np.concatenate([np.swapaxes(L, 1, 2), -np.swapaxes(L, 1, 2)], axis=1)   # (K, 12, 6)
     pts = (fit.means[sel][:, None, :] + offsets).reshape(-1, 6)
     r, _, ok = history_residuals(pts, t_s, history, sensor, rtol=rtol, atol=atol, jacobian=False,
                                  dynamics=dynamics, model_for=model_for)
     rise = (np.einsum("si,si->s", r, r) - np.repeat(fit.chi2[sel], 12)).reshape(-1, 12)
     err = np.abs(rise - c * c) / (c * c)
-    return np.all(ok.reshape(-1, 12), axis=1) & np.all(err <= config.linearity_tol, axis=1)
+    out[pd] = np.all(ok.reshape(-1, 12), axis=1) & np.all(err <= config.linearity_tol, axis=1)
+    return out
 
 
 @dataclass(frozen=True)

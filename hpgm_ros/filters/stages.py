@@ -124,6 +124,18 @@ class StepInfo:
     refine_chi2: float | None = None
 
 
+#: Large-ensemble shortcuts (on when ``n_particles > EnsembleSettings.large_n_threshold``, i.e.
+#: ``FilterConfig.large_n_threshold``): k-means of every clustering is fitted to this many
+#: distinct particles, then all particles are assigned to the nearest centre
+#: (:func:`~hpgm_ros.filters.clustering.cluster_particles` ``fit_points``) ...
+LARGE_N_CLUSTER_FIT_POINTS = 20_000
+#: ... and PGM-II's MCMC runs enough chains that none keeps more than this many samples
+#: (:func:`~hpgm_ros.filters.pgm2.pgm2_update` ``max_samples_per_chain``): fewer lock-step moves
+#: (each a few dozen small numpy calls whatever the chain count) of more chains, the same number
+#: of target evaluations plus 5 burn-in moves per chain (``MCMCConfig.burn_in``).
+LARGE_N_SAMPLES_PER_CHAIN = 25
+
+
 @dataclass(frozen=True)
 class EnsembleSettings:
     """What the particle stages share (from :class:`~hpgm_ros.filters.hpgm.FilterConfig`).
@@ -138,6 +150,9 @@ class EnsembleSettings:
     backend : propagator integrator (``numpy`` or ``numba``; :data:`hpgm_ros.astro.dynamics.BACKENDS`).
     gate_probability : innovation gate (0 = none; :mod:`hpgm_ros.filters.gating`).
     fuse_components : clusters per component when fusing characteristic bounds.
+    large_n_threshold : above this many particles the large-ensemble shortcuts are on
+        (:attr:`large`; :data:`LARGE_N_CLUSTER_FIT_POINTS`, :data:`LARGE_N_SAMPLES_PER_CHAIN`); at
+        or below it every stage runs exactly as without them.
     """
 
     n_particles: int
@@ -149,10 +164,21 @@ class EnsembleSettings:
     gate_probability: float = 0.0
     fuse_components: int = 6
     backend: str = "numpy"
+    large_n_threshold: int = 50_000
+
+    @property
+    def large(self) -> bool:
+        """True when the large-ensemble shortcuts apply (``n_particles > large_n_threshold``)."""
+        return self.n_particles > self.large_n_threshold
+
+    @property
+    def cluster_fit_points(self) -> int | None:
+        """``fit_points`` of every clustering: :data:`LARGE_N_CLUSTER_FIT_POINTS` when :attr:`large`."""
+        return LARGE_N_CLUSTER_FIT_POINTS if self.large else None
 
     def cluster(self, particles: np.ndarray, rng: np.random.Generator, n_components: int | None = None):
         return cluster_particles(particles, rng, n_components=n_components or self.n_components,
-                                 min_points=self.min_points)
+                                 min_points=self.min_points, fit_points=self.cluster_fit_points)
 
 
 @dataclass(frozen=True)
@@ -253,7 +279,7 @@ def fuse_characteristics(state: FilterState, bounds: UniformCharacteristics, sen
         frac_i = np.count_nonzero(keep) / np.count_nonzero(sel)
         w_i = (old_w[i] if i < old_w.size else 0.0) * frac_i
         cr = cluster_particles(state.particles[keep], rng, n_components=ensemble.fuse_components,
-                               min_points=ensemble.min_points)
+                               min_points=ensemble.min_points, fit_points=ensemble.cluster_fit_points)
         weights.append(w_i * cr.mixture.weights)
         means.append(cr.mixture.means)
         covs.append(cr.mixture.covs)
@@ -305,7 +331,8 @@ class PGM2Stage:
             site, model, t_s = ctx.sensor.site, ctx.sensor.model, meas.t_s
             indicator = lambda x: bounds.indicator(x, t_s, site, model)  # noqa: E731
         res = pgm2_update(prior, meas, ctx.measurement_model(meas), ens.n_particles, rng, self.config, indicator=indicator,
-                          order=self.fuse_order)
+                          order=self.fuse_order, cluster_fit_points=ens.cluster_fit_points,
+                          max_samples_per_chain=LARGE_N_SAMPLES_PER_CHAIN if ens.large else None)
         new = FilterState(meas.t_s, ctx.index, res.particles, res.labels, res.posterior,
                           state.characteristics_fused or bounds is not None)
         info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0,
@@ -445,10 +472,33 @@ class RefineStage:
     becomes the refined Gaussian(s) and the particles are drawn from it; otherwise the inner
     stage's posterior stands.  Reports the inner stage's ``name`` (``StepInfo.refined`` says
     whether the fit replaced it).  Needs ``state.history`` (kept by ``Filter.update``).
+
+    Cost (``scripts/refine_cost.py``, docs/RESULTS.md "Cost at a dense cadence"): one propagation
+    per history interval per Levenberg-Marquardt iteration, ~0.02-0.06 s of CPU per observation in
+    the history.  Two bounds, neither reached by the paper's scenarios (<= 16 observations):
+
+    * *thinning*: with M >= 2 ``refit_span`` observations in the history the fit is tried only
+      when M is a multiple of ``M // refit_span`` (``refine_reason`` "thinned"; the inner stage's
+      posterior stands in between), so its cost averaged over updates stays that of about
+      ``refit_span`` observations however long the history;
+    * *history full*: once the history holds ``config.max_history`` observations (the next one
+      would push the oldest out) the fit is no longer tried: over a truncated history, with the
+      flat prior box, it would ignore the information of the dropped observations that the inner
+      stage's posterior still carries (measured: 3-15x the bound), so the per-update cost is at
+      most that of ``max_history`` observations.  From then on the inner stage's dense, nearly
+      linear updates carry the estimate.  A fit that fails numerically (``LinAlgError``,
+    e.g. an ill-conditioned ``J^T J`` over a short arc at a dense cadence) is refused the same way:
+    the observation the inner stage fused is never lost to the refinement.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
     config: RefineConfig = field(default_factory=RefineConfig)
+    #: history length above which the fit is thinned (see above); >= 1
+    refit_span: int = 32
+
+    def __post_init__(self) -> None:
+        if self.refit_span < 1:
+            raise ValueError(f"refit_span must be >= 1, got {self.refit_span}")
 
     @property
     def name(self) -> str:
@@ -458,11 +508,23 @@ class RefineStage:
         new, info = self.inner.update(state, measurement, rng, ctx)
         if info.gated or new.mixture is None:
             return new, info
-        history = (state.history + (measurement,))[-self.config.max_history:]
+        if len(state.history) >= self.config.max_history:
+            return new, replace(info, refined=False, refine_reason=f"history full ({self.config.max_history} "
+                                "observations): a fit over fewer would discard information")
+        history = state.history + (measurement,)
+        m = len(history)
+        every = m // self.refit_span if m >= 2 * self.refit_span else 1
+        if m % every:
+            return new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: refit every "
+                                f"{every}th)")
         ens, mix = ctx.ensemble, new.mixture
-        res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
-                             rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model,
-                             particles=new.particles, labels=new.labels, covs=mix.covs)
+        try:
+            res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
+                                 rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
+                                 model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
+                                 covs=mix.covs)
+        except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
+            return new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})")
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
         if res.weights is None:
             return new, replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
