@@ -33,7 +33,7 @@ from hpgm_ros.analysis.multitarget import DEFAULT_GOSPA_C_KM, DEFAULT_GOSPA_P, c
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import COLLEGE_STATION
 from hpgm_ros.astro.propagation import propagate_eci
-from hpgm_ros.filters.hpgm import METHODS, Filter
+from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS, Filter
 from hpgm_ros.filters.metrics import is_consistent, step_metrics
 from hpgm_ros.scenarios.multi import MultiScenario, build_multi_scenario
 from hpgm_ros.sensors.measurements import AzElModel
@@ -94,7 +94,7 @@ def _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, p
     return out
 
 
-def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *, method: str = "hpgm-refine",
+def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *, method: str = DEFAULT_METHOD,
                          prior_velocity_km_s: float = 3.0, config_overrides=None,
                          manager_config: TrackManagerConfig | None = None,
                          gospa_c_km: float = DEFAULT_GOSPA_C_KM, gospa_p: float = DEFAULT_GOSPA_P,
@@ -109,8 +109,9 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     particles : particles per track.
     seed : scenario seed and root of the tracker / metrics streams (module docstring).
     clutter_rate : mean false detections per true detection (scenario).
-    method : filter method of every track (:data:`METHODS`); default hpgm-refine (H-PGM with the
-        full-history refinement: the final tracks at the single-target precision, README).
+    method : filter method of every track (:data:`METHODS`); default :data:`DEFAULT_METHOD`
+        (hpgm-refine: H-PGM with the full-history refinement; the final tracks at the
+        single-target precision, README).
     prior_velocity_km_s : ECI velocity half-width of every track's prior box (module docstring).
     config_overrides : further :class:`FilterConfig` fields.
     manager_config : confirmation / deletion / association settings (default

@@ -43,8 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=SCENARIO_NAMES + ("multi",), default="nrho",
                         help="paper scenario (default nrho), or multi (3 objects, 2 sites, multi-target tracker)")
     parser.add_argument("--method", choices=METHODS, default=None,
-                        help=f"filter method (default {DEFAULT_METHOD}; the paper's H-PGM is hpgm; "
-                             "--scenario multi: default hpgm)")
+                        help=f"filter method (default {DEFAULT_METHOD}, also of every --scenario multi track; "
+                             "the paper's H-PGM is hpgm)")
     parser.add_argument("--particles", type=int, default=20000, help="filter particles (default 20000)")
     parser.add_argument("--seed", type=int, default=1, help="scenario and filter seed (default 1)")
     parser.add_argument("--json", metavar="FILE", help="write the per-update records to FILE ('-' = stdout)")
@@ -184,8 +184,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     to_stdout = args.json == "-"
     show = not args.quiet and not to_stdout
-    if args.method is None:  # the multi-target tracker keeps the paper's H-PGM per track
-        args.method = "hpgm" if args.scenario == "multi" else DEFAULT_METHOD
+    if args.method is None:  # the multi-target tracker's tracks too (README, "Many objects, several sites")
+        args.method = DEFAULT_METHOD
     if args.scenario == "multi":
         return _run_multi(args, show, to_stdout)
     if show:

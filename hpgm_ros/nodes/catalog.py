@@ -83,7 +83,6 @@ _M, _A = TrackManagerConfig(), AssociationConfig()
 _CATALOG_DEFAULTS = {
     "prior_velocity_km_s": (3.0, " Catalog default 3 km/s: cislunar objects move < 2.5 km/s in ECI; wider and a "
                                  "one-observation track cannot claim its second observation."),
-    "method": ("hpgm-refine", " Catalog default hpgm-refine: every track refined over its whole history."),
 }
 PARAMETERS = [
     *(dataclasses.replace(_T[n], default=_CATALOG_DEFAULTS[n][0], description=_T[n].description
