@@ -102,7 +102,8 @@ def run_one(particles: int, batches, model, seed: int, warmup_min: float, predic
     lat_cpu, lat_wall = replay_latency(arr, cpu), replay_latency(arr, wall)
     per_min = float(cpu[steady].sum() / minutes_steady) if steady.any() else math.nan
     st = cat.status()
-    return {"method": method, "particles": particles, "batches": len(batches), "observations": int(sum(len(b[2]) for b in batches)),
+    return {"method": method, "particles": particles, "batches": len(batches),
+            "observations": int(sum(len(b[2]) for b in batches)),
             "confirmed": st["n_confirmed"], "tentative": st["n_tentative"],
             "tracks_started": cat.manager._track_ss.n_children_spawned,
             "cpu_total_s": float(cpu.sum()), "wall_total_s": float(wall.sum()),
