@@ -92,8 +92,11 @@ def test_truth_hpd_zero_at_mean_and_chi2_cdf_elsewhere():
     for r2 in (2.0, 6.0, 12.0):
         u = rng.standard_normal(6)
         x = m + L @ (u / np.linalg.norm(u) * math.sqrt(r2))
-        hpd = metrics.truth_hpd(g, x, np.random.default_rng(8), n_samples=n)
         p = chi2.cdf(r2, 6)
+        # one Gaussian: the exact level; the same Gaussian as two components: the Monte Carlo one
+        assert metrics.truth_hpd(g, x, np.random.default_rng(8), n_samples=n) == pytest.approx(p, abs=1e-5)
+        two = GaussianMixture(np.array([0.5, 0.5]), np.stack([m, m]), np.stack([P, P]))
+        hpd = metrics.truth_hpd(two, x, np.random.default_rng(8), n_samples=n)
         assert abs(hpd - p) < 4 * math.sqrt(p * (1 - p) / n)
     far = m + L @ np.full(6, 10.0)
     assert metrics.truth_hpd(g, far, np.random.default_rng(9), n_samples=n) == 1.0

@@ -216,7 +216,9 @@ def truth_hpd(mixture: GaussianMixture, truth_eci: np.ndarray, rng: np.random.Ge
     The fraction of posterior samples whose mixture density exceeds the density at the truth.
     It is uniform on [0, 1] over runs of a consistent filter, 0 when the truth sits at the mode,
     and near 1 when the truth lies in the tails (custody lost).  For one Gaussian it equals the
-    chi-square(6) CDF of the truth's Mahalanobis distance.
+    chi-square(6) CDF of the truth's Mahalanobis distance, and that exact value is returned (the
+    samples are not used): a Monte Carlo estimate from 20,000 draws scatters by ~2e-4 at the 0.999
+    gate, enough to call a truth at NEES 22.38 (exact level 0.99897) inconsistent.
 
     Parameters
     ----------
@@ -231,6 +233,9 @@ def truth_hpd(mixture: GaussianMixture, truth_eci: np.ndarray, rng: np.random.Ge
         _check_rng(rng)
         if n_samples < 1:
             raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+    if mixture.n_components == 1:
+        return float(chi2.cdf(_mahalanobis2(x - mixture.means[0], mixture.covs[0]), mixture.dim))
+    if samples is None:
         samples = mixture.sample(int(n_samples), rng)
     lp = mixture.logpdf(samples)
     return float(np.mean(lp > mixture.logpdf(x)))
