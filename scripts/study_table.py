@@ -4,8 +4,8 @@
     python scripts/study_table.py DIR [--max-seed K]
 
 DIR is a `python -m hpgm_ros study --out DIR ...` directory (its runs/*.json).  Per scenario and
-method: the seeds, the median sigma/CRLB per site-ENU axis (position, velocity), the worst ratio over
-runs and axes, the medians of sigma and of the CRLB, the Earth-fixed topocentric ratio (the paper's
+method: the seeds, the median sigma/CRLB per site-ENU axis (position, velocity), the range of the ratio over
+runs and axes (and its seed), the medians of sigma and of the CRLB, the Earth-fixed topocentric ratio (the paper's
 Table 2 frame), how many runs end truth-consistent (NEES <= 22.46 and HPD <= 0.999, no failure) and
 refined, and the median run time.  It only reads the run files (nothing is recomputed).
 """
@@ -30,7 +30,7 @@ def main() -> int:
             r = json.load(fh)
         if args.max_seed is None or r["seed"] <= args.max_seed:
             by.setdefault((r["scenario"], r["method"], r["particles"]), []).append(r)
-    print("| scenario | method | seeds | median sigma/CRLB E, N, U | vE, vN, vU | worst run, worst axis "
+    print("| scenario | method | seeds | median sigma/CRLB E, N, U | vE, vN, vU | range over runs and axes (worst seed) "
           "| median sigma E, N, U (km); vE, vN, vU (m/s) | median CRLB E, N, U (km); vE, vN, vU (m/s) "
           "| Earth-fixed: median sigma/CRLB, worst axis | truth consistent | refined at the end | median run time |")
     print("|---" * 12 + "|")
@@ -49,7 +49,7 @@ def main() -> int:
         unref = [r["seed"] for r in ok if r not in refined]
         print(f"| {sc} | {method} | {len(runs)} ({runs[0]['seed']}-{runs[-1]['seed']}) "
               f"| {med[0]:.3f}, {med[1]:.3f}, {med[2]:.3f} | {med[3]:.3f}, {med[4]:.3f}, {med[5]:.3f} "
-              f"| {rat.max():.4g} (seed {ok[worst]['seed']}) "
+              f"| {rat.min():.4f}-{rat.max():.4f} (seed {ok[worst]['seed']}) "
               f"| {sig[0]:.4g}, {sig[1]:.4g}, {sig[2]:.4g}; {1e3 * sig[3]:.3g}, {1e3 * sig[4]:.3g}, {1e3 * sig[5]:.3g} "
               f"| {crl[0]:.4g}, {crl[1]:.4g}, {crl[2]:.4g}; {1e3 * crl[3]:.3g}, {1e3 * crl[4]:.3g}, {1e3 * crl[5]:.3g} "
               f"| {np.median(ratf, 0).max():.3f} "
