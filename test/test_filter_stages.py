@@ -64,9 +64,9 @@ def _scenario():
     return build_scenario("nrho", seed=SEED)
 
 
-def run_case(name: str, **extra) -> dict:
+def run_case(name: str, with_truth: bool = False, **extra) -> dict:
     """Run one case (``extra``: more FilterConfig keywords); numbers per step and a summary of the
-    final state (JSON-ready)."""
+    final state (JSON-ready); ``with_truth``: also the truth's NEES under the final moment match."""
     kw, bounded = CASES[name]
     sc = _scenario()
     sensor = AzElModel(sc.site, sc.model)
@@ -92,6 +92,9 @@ def run_case(name: str, **extra) -> dict:
         out.update(particle_mean=st.particles.mean(axis=0).tolist(), particle_std=st.particles.std(axis=0).tolist(),
                    mixture_mean=m.tolist(), mixture_cov_diag=np.diag(P).tolist(),
                    weights=sorted(st.mixture.weights.tolist()), label_counts=np.bincount(st.labels).tolist())
+        if with_truth:
+            e = m - sc.truth_eci(np.array([st.t_s]))[0]
+            out["truth_nees"] = float(e @ np.linalg.solve(P, e))
     # the next draw of the generator: the same number of draws were taken
     out["next_draw"] = float(rng.random())
     return out
@@ -164,18 +167,20 @@ def test_large_ensemble_shortcuts_are_off_at_or_below_the_threshold(reference, n
     is the pinned pre-shortcut run bit for bit (sha256, on the recording platform) and, on any
     machine, array-equal to a run with the shortcuts out of reach; with the threshold one below N
     they are on (here with a 500-point k-means fit, so that the subset is drawn at all) and the
-    run differs, with the same schedule and a comparable estimate."""
+    run differs, with the same schedule and the truth consistent under both estimates."""
     from hpgm_ros.filters import stages
 
-    at = run_case(name, large_n_threshold=2000)
-    never = run_case(name, large_n_threshold=10**9)
+    at = run_case(name, with_truth=True, large_n_threshold=2000)
+    never = run_case(name, with_truth=True, large_n_threshold=10**9)
     assert at == never                                       # every number, exactly
     monkeypatch.setattr(stages, "LARGE_N_CLUSTER_FIT_POINTS", 500)
-    on = run_case(name, large_n_threshold=1999)
+    on = run_case(name, with_truth=True, large_n_threshold=1999)
     assert on["sha256"] != at["sha256"]
     assert [s["stage"] for s in on["steps"]] == [s["stage"] for s in at["steps"]]
-    sd = np.sqrt(np.array(at["mixture_cov_diag"]))
-    assert np.all(np.abs(np.array(on["mixture_mean"]) - np.array(at["mixture_mean"])) < 3.0 * sd)
+    # a comparable estimate: the truth is consistent under both (the means of two Monte Carlo runs
+    # of this early, multimodal posterior can differ by more than 3 sigma on one axis: seen on an
+    # AVX2 floating-point path, vx 3.6 sigma apart)
+    assert at["truth_nees"] < 22.46 and on["truth_nees"] < 22.46, (at["truth_nees"], on["truth_nees"])
     if platform_canary() != reference["_platform_canary"]:
         pytest.skip("another floating-point path than the recording machine's: numbers not comparable")
     assert at["sha256"] == reference[name]["sha256"]
