@@ -329,7 +329,6 @@ class Player:
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL if m.latched else DurabilityPolicy.VOLATILE)
             self._pubs[name] = node.create_publisher(message_class(m.type_name), name, qos)
-        self.published = 0
         t_first = self.messages[0].t_ns if self.messages else 0
         self.pacer = Pacer([(m.t_ns - t_first) / 1e9 for m in self.messages], self.rate)
 
@@ -351,22 +350,24 @@ class Player:
         self.pacer.start()
 
     @property
+    def published(self) -> int:
+        return self.pacer.released
+
+    @property
     def finished(self) -> bool:
-        return self.published >= len(self.messages)
+        return self.pacer.finished
 
     def step(self) -> int:
         """Publish every message whose (scaled) time has come; return how many were published."""
-        n = 0
-        while not self.finished and self.pacer.due(self.published):
-            m = self.messages[self.published]
+        due = self.pacer.release()
+        for i in due:
+            m = self.messages[i]
             self._pubs[self.rename(m.topic)].publish(m.data)
-            self.published += 1
-            n += 1
-        return n
+        return len(due)
 
     def next_due_s(self) -> float:
         """Wall seconds until the next message is due (0 when due or finished)."""
-        return self.pacer.wait_s(self.published)
+        return self.pacer.wait_s()
 
 
 # ------------------------------------------------------------------------------------ CLI

@@ -514,7 +514,8 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> 
 class Pacer:
     """Paced playback: item ``i`` is due ``offsets_s[i] / rate`` wall seconds (monotonic clock)
     after :meth:`start` (``rate`` 0: every item at once).  ``offsets_s`` ascending, from the
-    first item's time; used by ``bag play`` and ``tdm play``."""
+    first item's time.  The pacer keeps the cursor (:attr:`released`); used by ``bag play`` and
+    ``tdm play``."""
 
     def __init__(self, offsets_s: Sequence[float], rate: float = 1.0):
         if rate < 0:
@@ -522,18 +523,32 @@ class Pacer:
         self.offsets_s = [float(o) for o in offsets_s]
         self.rate = float(rate)
         self.t0: float | None = None
+        #: items released so far (the next one due is ``offsets_s[released]``)
+        self.released = 0
 
     def start(self) -> None:
         self.t0 = time.monotonic()
 
-    def due(self, i: int) -> bool:
-        """Item ``i``'s (scaled) time has come (starts the clock on first use)."""
+    @property
+    def finished(self) -> bool:
+        return self.released >= len(self.offsets_s)
+
+    def release(self) -> range:
+        """The indices of the items whose (scaled) time has come since the last call, now
+        released (the first call starts the clock)."""
         if self.t0 is None:
             self.start()
-        return self.rate == 0 or self.offsets_s[i] / self.rate <= time.monotonic() - self.t0
+        first, n = self.released, len(self.offsets_s)
+        if self.rate == 0:
+            self.released = n
+        else:
+            elapsed = time.monotonic() - self.t0
+            while self.released < n and self.offsets_s[self.released] / self.rate <= elapsed:
+                self.released += 1
+        return range(first, self.released)
 
-    def wait_s(self, i: int) -> float:
-        """Wall seconds until item ``i`` is due (0 when due, past the end, unpaced or not started)."""
-        if i >= len(self.offsets_s) or self.rate == 0 or self.t0 is None:
+    def wait_s(self) -> float:
+        """Wall seconds until the next item is due (0 when due, finished, unpaced or not started)."""
+        if self.finished or self.rate == 0 or self.t0 is None:
             return 0.0
-        return max(0.0, self.t0 + self.offsets_s[i] / self.rate - time.monotonic())
+        return max(0.0, self.t0 + self.offsets_s[self.released] / self.rate - time.monotonic())

@@ -135,25 +135,26 @@ class TdmPlayer:
         self.pacer = Pacer([off for off, _ in self.messages], rate)
         self.rate = self.pacer.rate
         self.pub = node.create_publisher(carrier_type("AnglesObservation"), topic, OBSERVATION_QOS)
-        self.published = 0
+
+    @property
+    def published(self) -> int:
+        return self.pacer.released
 
     @property
     def finished(self) -> bool:
-        return self.published >= len(self.messages)
+        return self.pacer.finished
 
     def step(self) -> int:
         """Publish every observation whose (scaled) time has come; return how many."""
         from hpgm_ros.msg import encode_angles_observation
 
-        n = 0
-        while not self.finished and self.pacer.due(self.published):
-            self.pub.publish(encode_angles_observation(self.messages[self.published][1]))
-            self.published += 1
-            n += 1
-        return n
+        due = self.pacer.release()
+        for i in due:
+            self.pub.publish(encode_angles_observation(self.messages[i][1]))
+        return len(due)
 
     def next_due_s(self) -> float:
-        return self.pacer.wait_s(self.published)
+        return self.pacer.wait_s()
 
 
 def _play(args) -> int:
