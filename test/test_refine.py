@@ -232,7 +232,7 @@ def test_a_numerically_failing_fit_keeps_the_inner_posterior(monkeypatch):
 def test_a_covariance_that_is_not_positive_definite_is_not_linear_enough():
     """The sigma-point check refuses (False), not raises, for a Laplace covariance that is not
     numerically positive definite, and still checks the others of the batch."""
-    from hpgm_ros.filters.refine import _linear_enough
+    from hpgm_ros.filters.refine import _gaussian_fits
 
     sc, obs, t, truth, sensor = _nrho()
     fit = fit_history(truth[-1][None].repeat(2, 0), t[-1], obs, sensor, RefineConfig(), **TOL)
@@ -240,6 +240,7 @@ def test_a_covariance_that_is_not_positive_definite_is_not_linear_enough():
     covs = fit.covs.copy()
     covs[1] = -covs[1]
     bad = replace(fit, covs=covs)
-    both = _linear_enough(bad, np.ones(2, bool), t[-1], obs, sensor, RefineConfig(), TOL["rtol"], TOL["atol"])
-    alone = _linear_enough(fit, np.array([True, False]), t[-1], obs, sensor, RefineConfig(), TOL["rtol"], TOL["atol"])
+    hr = dict(TOL, dynamics=None, model_for=None)
+    both = _gaussian_fits(bad, t[-1], obs, sensor, RefineConfig(), hr)
+    alone = _gaussian_fits(replace(fit, accepted=np.array([True, False])), t[-1], obs, sensor, RefineConfig(), hr)
     assert both.tolist() == [bool(alone[0]), False] and alone[0]

@@ -208,30 +208,29 @@ def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, conf
     return HistoryFit(x, covs, chi2, chi2_start, converged, accepted, threshold, it)
 
 
-def _linear_enough(fit: HistoryFit, sel: np.ndarray, t_s: float, history, sensor: AzElModel,
-                   config: RefineConfig, rtol: float, atol: float, dynamics=None, model_for=None) -> np.ndarray:
-    """Sigma-point check of the quadratic chi2 surface for the selected fits (bool per selected)."""
-    c = config.sigma_scale
-    covs = fit.covs[sel]
+def _gaussian_fits(fit: HistoryFit, t_s: float, history, sensor: AzElModel, config: RefineConfig,
+                   hr: dict) -> np.ndarray:
+    """The starts whose fit is accepted *and* whose chi2 surface is quadratic at its sigma points
+    (a bool mask over all starts; ``hr``: the keywords of :func:`history_residuals`)."""
+    out = np.zeros(fit.accepted.shape, bool)
     # a Laplace covariance that is not numerically positive definite (a short, ill-conditioned arc)
     # cannot be a Gaussian posterior: not linear enough
-    pd = np.all(np.isfinite(covs.reshape(covs.shape[0], -1)), axis=1)
-    pd[pd] = np.linalg.eigvalsh(covs[pd])[:, 0] > 0.0
-    out = np.zeros(covs.shape[0], bool)
-    if not pd.any():
+    idx = np.flatnonzero(fit.accepted & np.all(np.isfinite(fit.covs.reshape(fit.covs.shape[0], -1)), axis=1))
+    if idx.size:
+        idx = idx[np.linalg.eigvalsh(fit.covs[idx])[:, 0] > 0.0]
+    if idx.size == 0:
         return out
     try:
-        L = np.linalg.cholesky(covs[pd])                                # (K, 6, 6)
+        L = np.linalg.cholesky(fit.covs[idx])                           # (K, 6, 6)
     except np.linalg.LinAlgError:
         return out
-    sel = np.flatnonzero(sel)[pd] if sel.dtype == bool else np.asarray(sel)[pd]
+    c = config.sigma_scale
     offsets = c * np.concatenate([np.swapaxes(L, 1, 2), -np.swapaxes(L, 1, 2)], axis=1)   # (K, 12, 6)
-    pts = (fit.means[sel][:, None, :] + offsets).reshape(-1, 6)
-    r, _, ok = history_residuals(pts, t_s, history, sensor, rtol=rtol, atol=atol, jacobian=False,
-                                 dynamics=dynamics, model_for=model_for)
-    rise = (np.einsum("si,si->s", r, r) - np.repeat(fit.chi2[sel], 12)).reshape(-1, 12)
+    pts = (fit.means[idx][:, None, :] + offsets).reshape(-1, 6)
+    r, _, ok = history_residuals(pts, t_s, history, sensor, jacobian=False, **hr)
+    rise = (np.einsum("si,si->s", r, r) - np.repeat(fit.chi2[idx], 12)).reshape(-1, 12)
     err = np.abs(rise - c * c) / (c * c)
-    out[pd] = np.all(ok.reshape(-1, 12), axis=1) & np.all(err <= config.linearity_tol, axis=1)
+    out[idx] = np.all(ok.reshape(-1, 12), axis=1) & np.all(err <= config.linearity_tol, axis=1)
     return out
 
 
@@ -267,9 +266,7 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
     w = w / w.sum()
     hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
     fit = fit_history(means, t_s, history, sensor, config, **hr)
-    acc = fit.accepted.copy()
-    if acc.any():
-        acc[acc] = _linear_enough(fit, acc, t_s, history, sensor, config, rtol, atol, dynamics, model_for)
+    acc = _gaussian_fits(fit, t_s, history, sensor, config, hr)
     # starts the data reject (converged to a chi2 above the test) are decided: only the weight of the
     # undecided ones (not converged in max_iterations, or lost on a body) can veto the refinement
     rejected = fit.converged & ~fit.accepted
@@ -345,10 +342,7 @@ def _resolve_undecided(fit: HistoryFit, acc: np.ndarray, t_s: float, history, se
     idx = np.array(sorted(starts))
     more = replace(config, max_iterations=config.max_iterations_undecided - config.max_iterations)
     sub = fit_history(np.array([starts[i] for i in idx]), t_s, history, sensor, more, **hr)
-    sub_acc = sub.accepted.copy()
-    if sub_acc.any():
-        sub_acc[sub_acc] = _linear_enough(sub, sub_acc, t_s, history, sensor, config, hr["rtol"], hr["atol"],
-                                          hr["dynamics"], hr["model_for"])
+    sub_acc = _gaussian_fits(sub, t_s, history, sensor, config, hr)
     arrays = {name: getattr(fit, name).copy() for name in ("means", "covs", "chi2", "converged", "accepted")}
     for name in arrays:
         arrays[name][idx] = getattr(sub, name)
