@@ -32,6 +32,9 @@ setup(
     name=PACKAGE_NAME,
     version=_version(),
     packages=find_packages(exclude=["test", "test.*"]),
+    # The MPC observatory-code list (hpgm_ros/data/ObsCodes.htm, provenance in its README) is read
+    # at run time by hpgm_ros.formats.obscodes: it ships inside the package.
+    package_data={PACKAGE_NAME: ["data/ObsCodes.htm", "data/README.md"]},
     data_files=[
         # The ament index marker: makes ``ros2 pkg prefix hpgm_ros`` and
         # ``ament_index_python.get_package_share_directory('hpgm_ros')`` find the package.

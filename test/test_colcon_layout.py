@@ -128,3 +128,17 @@ def test_share_directory_found_through_ament_index(colcon_install, tmp_path):
                           stdin=subprocess.DEVNULL, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert pathlib.Path(proc.stdout.strip()) == colcon_install / "share" / PKG
+
+
+def test_obscodes_table_installed_and_read_from_the_install(colcon_install, tmp_path):
+    """The MPC observatory-code list is package data: installed beside the code, read from there."""
+    env = _installed_env(colcon_install)
+    installed = pathlib.Path(env["PYTHONPATH"]) / PKG / "data" / "ObsCodes.htm"
+    assert installed.read_bytes() == (REPO / PKG / "data" / "ObsCodes.htm").read_bytes()
+    code = ("from hpgm_ros.formats.obscodes import BUILTIN_PATH, builtin_obscodes; "
+            "t = builtin_obscodes(); print(BUILTIN_PATH, len(t), len(t.names))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                          stdin=subprocess.DEVNULL, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    path, n_sites, n_codes = proc.stdout.split()
+    assert pathlib.Path(path) == installed and int(n_codes) == 2712 and int(n_sites) == 2683

@@ -402,7 +402,7 @@ ADES_MASTER_XML = """<?xml version='1.0' encoding='UTF-8'?>
 
 
 def test_the_ades_projects_own_example_reads_alike_in_psv_and_xml():
-    t12 = {"T12": {"lat_deg": 19.8, "lon_deg": -155.47, "h_m": 4200.0}}  # not built in: the user's table
+    t12 = {"T12": {"lat_deg": 19.8, "lon_deg": -155.47, "h_m": 4200.0}}  # the user's table wins over the code
     psv = read_ades_text(ADES_MASTER_PSV, sites=t12).observations
     xml = read_ades_text(ADES_MASTER_XML, sites=t12).observations
     assert [o.object_id for o in psv] == ["2022 KW", "2015 LQ20"] == [o.object_id for o in xml]
@@ -411,8 +411,11 @@ def test_the_ades_projects_own_example_reads_alike_in_psv_and_xml():
     kw = psv[0]
     assert kw.epoch_utc == parse_epoch("2023-06-15T13:44:30.180") and kw.z_rad[1] == math.radians(0.560433)
     assert kw.sigma_rad[0] == pytest.approx(0.033 * ARCSEC_RAD / math.cos(math.radians(0.560433)), rel=1e-15)
+    assert kw.site == Site(19.8, -155.47, 4200.0)
+    builtin = read_ades_text(ADES_MASTER_PSV).observations[0].site  # T12 from the packaged MPC list
+    assert builtin == MPC_SITES["T12"] and abs(builtin.lat_deg - 19.83) < 0.01 and abs(builtin.h_m - 4200) < 100
     with pytest.raises(FormatError, match="unknown_station"):
-        read_ades_text(ADES_MASTER_PSV)
+        read_ades_text(ADES_MASTER_PSV, obscodes={})  # a replaced (here empty) code list: T12 unknown
     # A declination of exactly 90 deg with an rmsRA (the ADES project's goodradec1 case) is refused, not divided by 0.
     pole = ADES_MASTER_PSV.replace("| +0.560433  |", "| 90         |")
     r = read_ades_text(pole, sites=t12)

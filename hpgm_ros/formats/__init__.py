@@ -1,4 +1,4 @@
-"""Standard data formats in and out (issue 12): observations from CCSDS TDM and MPC ADES files,
+"""Standard data formats in and out: observations from CCSDS TDM, MPC ADES and MPC 80-column files,
 orbit products to CCSDS OEM/OPM (and the full mixture to a documented JSON beside them).
 
 A core layer: imports :mod:`hpgm_ros.astro`, :mod:`hpgm_ros.sensors` and :mod:`hpgm_ros.filters`
@@ -14,19 +14,30 @@ from hpgm_ros.formats.sites import MPC_SITES, load_sites, site_table
 from hpgm_ros.formats.utc import UtcEpoch, parse_epoch
 from hpgm_ros.formats.tdm import read_tdm, read_tdm_text, write_tdm
 from hpgm_ros.formats.ades import read_ades, read_ades_text
+from hpgm_ros.formats.mpc80 import looks_like_mpc80, read_mpc80, read_mpc80_text
+from hpgm_ros.formats.obscodes import ObsCodes, builtin_obscodes, load_obscodes
 from hpgm_ros.formats.odm import OemAppender, read_mixture_json, read_oem, write_mixture_json, write_oem, write_opm
 
 __all__ = ["FormatError", "Observation", "ReadResult", "merge", "to_measurements", "MPC_SITES", "load_sites",
            "site_table", "UtcEpoch", "parse_epoch", "read_observations", "read_tdm", "read_tdm_text", "write_tdm",
-           "read_ades", "read_ades_text", "OemAppender", "read_mixture_json", "read_oem", "write_mixture_json",
+           "read_ades", "read_ades_text", "read_mpc80", "read_mpc80_text", "ObsCodes", "builtin_obscodes",
+           "load_obscodes", "OemAppender", "read_mixture_json", "read_oem", "write_mixture_json",
            "write_oem", "write_opm"]
 
 
 def read_observations(path, **kw) -> ReadResult:
-    """Read any supported observation file, chosen by content: TDM (KVN or XML) or ADES (PSV or XML).
+    """Read any supported observation file, chosen by content: TDM (KVN or XML), ADES (PSV or XML)
+    or MPC 80-column.
 
-    Keywords are those of :func:`hpgm_ros.formats.tdm.read_tdm_text` (``sites``, ``sigma_rad``,
-    ``strict``, ``require``).
+    Keywords: ``sites`` (the user's station table, wins), ``obscodes`` (MPC code -> Site, replaces
+    the packaged MPC list), ``sigma_rad`` (rad; None = the file's own, else the MPC weighting
+    scheme, else 1.5"), ``strict``, ``require``; see :func:`hpgm_ros.formats.tdm.read_tdm_text`,
+    :func:`hpgm_ros.formats.ades.read_ades_text`, :func:`hpgm_ros.formats.mpc80.read_mpc80_text`.
+    Content rules, in order: ``CCSDS_TDM_VERS`` or ``<tdm>`` is a TDM; ``<ades>`` is ADES XML; a
+    first data line (after blank and ``#`` comment lines and MPC header records) that parses as an
+    80-column observation (date in columns 16-32, code in 78-80, no ``|``) is MPC; otherwise a
+    file starting with ``#``/``!`` or with ``|`` in its first line is ADES PSV (whose column line
+    has ``|``, so a commented MPC file and an ADES PSV file are told apart).
     """
     p = pathlib.Path(path)
     try:
@@ -37,7 +48,11 @@ def read_observations(path, **kw) -> ReadResult:
     first = head.splitlines()[0] if head else ""
     if first.startswith("CCSDS_TDM_VERS") or (head.startswith("<") and re.search(r"<(\w+:)?tdm\b", head)):
         return read_tdm_text(text, source=str(p), **kw)
-    if first.startswith(("#", "!")) or "|" in first or (head.startswith("<") and re.search(r"<(\w+:)?ades\b", head)):
+    if head.startswith("<") and re.search(r"<(\w+:)?ades\b", head):
         return read_ades_text(text, source=str(p), **kw)
-    raise FormatError("unknown_format", "neither a TDM (CCSDS_TDM_VERS / <tdm>) nor an ADES file (PSV or <ades>)",
-                      1, str(p))
+    if looks_like_mpc80(text):
+        return read_mpc80_text(text, source=str(p), **kw)
+    if first.startswith(("#", "!")) or "|" in first:
+        return read_ades_text(text, source=str(p), **kw)
+    raise FormatError("unknown_format", "neither a TDM (CCSDS_TDM_VERS / <tdm>), an ADES file (PSV or <ades>) nor "
+                      "MPC 80-column observations", 1, str(p))

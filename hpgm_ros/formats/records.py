@@ -94,6 +94,14 @@ class Observation:
         1-based line of the file it came from (of the first angle for a TDM pair).
     sigma_from_file : bool
         True if the file gave the uncertainty, False if the reader's default was used.
+    sigma_time_s : float
+        One-sigma uncertainty of the epoch, s (0: none stated). From ADES ``rmsTime``, or for an MPC
+        80-column line the rounding of its printed time (:mod:`hpgm_ros.formats.weights`). The
+        angle sigmas do not include it: a consumer adds (rate x sigma_time_s) with the object's
+        apparent angular rate.
+    sigma_source : str
+        Where ``sigma_rad`` came from: ``"file"`` (the file stated it), the name of the weighting
+        scheme that gave it (e.g. ``"veres2017"``), or ``"default"`` (the reader's ``sigma_rad``).
     """
 
     epoch_utc: UtcEpoch
@@ -106,6 +114,8 @@ class Observation:
     object_id: str = ""
     line: int = 0
     sigma_from_file: bool = False
+    sigma_time_s: float = 0.0
+    sigma_source: str = ""
 
     def __post_init__(self) -> None:
         if self.kind not in ANGLE_KINDS:
@@ -117,6 +127,12 @@ class Observation:
             raise ValueError(f"Observation needs finite angles and sigmas > 0, got z={z}, sigma={s}")
         if not -math.pi / 2 <= z[1] <= math.pi / 2:
             raise ValueError(f"Observation second angle {z[1]} rad is outside [-pi/2, pi/2]")
+        st = float(self.sigma_time_s)
+        if not (math.isfinite(st) and st >= 0.0):
+            raise ValueError(f"Observation.sigma_time_s must be finite and >= 0, got {self.sigma_time_s!r}")
+        object.__setattr__(self, "sigma_time_s", st)
+        if not self.sigma_source:
+            object.__setattr__(self, "sigma_source", "file" if self.sigma_from_file else "default")
         z.setflags(write=False)
         s.setflags(write=False)
         object.__setattr__(self, "z_rad", z)
@@ -157,7 +173,8 @@ class Observation:
     def as_dict(self) -> dict:
         return {"epoch_utc": str(self.epoch_utc), "kind": self.kind, "z_rad": [float(v) for v in self.z_rad],
                 "sigma_rad": [float(v) for v in self.sigma_rad], "site": self.site.as_dict(),
-                "station": self.station, "frame": self.frame, "object_id": self.object_id, "line": self.line}
+                "station": self.station, "frame": self.frame, "object_id": self.object_id, "line": self.line,
+                "sigma_time_s": self.sigma_time_s, "sigma_source": self.sigma_source}
 
 
 @dataclass
@@ -177,7 +194,7 @@ class ReadResult:
     source : str
         File name.
     format : str
-        ``"tdm-kvn"``, ``"tdm-xml"``, ``"ades-psv"`` or ``"ades-xml"``.
+        ``"tdm-kvn"``, ``"tdm-xml"``, ``"ades-psv"``, ``"ades-xml"`` or ``"mpc80"``.
     """
 
     source: str = "<string>"

@@ -3,64 +3,48 @@
 * :func:`load_sites` reads the user's table, a JSON or YAML object
   ``{"NAME": {"lat_deg": .., "lon_deg": .., "h_m": ..}, ...}`` (geodetic latitude, longitude east,
   height above the WGS-84 ellipsoid in m).
-* :data:`MPC_SITES` holds a few Minor Planet Center observatory codes. Their positions are the
-  MPC's own parallax constants (east longitude deg, rho cos phi', rho sin phi' in Earth equatorial
-  radii) from the MPC list of observatory codes (https://minorplanetcenter.net/iau/lists/ObsCodes.html),
-  turned into geodetic latitude and height on WGS-84 by :func:`geodetic_from_parallax`.
+* :data:`MPC_SITES` holds the Minor Planet Center observatory codes (the whole packaged MPC list,
+  :mod:`hpgm_ros.formats.obscodes`). Their positions are the MPC's own parallax constants (east
+  longitude deg, rho cos phi', rho sin phi' in Earth equatorial radii) from the MPC list of
+  observatory codes (https://minorplanetcenter.net/iau/lists/ObsCodes.html), turned into geodetic
+  latitude and height on WGS-84 by :func:`geodetic_from_parallax`.
 * :func:`site_table` merges them: the user's entries win over the built-in ones.
+* :func:`site_lookup` is what the readers use: the user's table, then the file's own position of
+  the station (a TDM ``COMMENT SITE``, an ADES observer position), then the observatory codes
+  (the packaged MPC list, or the list given with ``obscodes``). The file's own site wins over a
+  built-in code of the same name because it is the more specific statement (the file says where
+  *these* observations were made; a code table is a generic directory that may be older or name
+  another telescope), and the user's table wins over both because it is an explicit choice for
+  this run.
 """
 from __future__ import annotations
 
 import json
-import math
 import pathlib
 from typing import Mapping
 
-from hpgm_ros.astro.constants import EARTH_MOON
 from hpgm_ros.astro.frames import Site
+from hpgm_ros.formats.obscodes import ObsCodes, builtin_obscodes, geodetic_from_parallax
 
-__all__ = ["MPC_PARALLAX", "MPC_SITES", "geodetic_from_parallax", "load_sites", "site_table", "sites_from_mapping",
-           "parse_site_table"]
+__all__ = ["MPC_PARALLAX", "MPC_SITES", "geodetic_from_parallax", "load_sites", "site_table", "site_lookup",
+           "sites_from_mapping", "parse_site_table"]
 
-#: MPC code -> (east longitude deg, rho cos phi', rho sin phi', name), as the MPC list prints them.
+#: A few MPC codes -> (east longitude deg, rho cos phi', rho sin phi', name), as the MPC list prints them
+#: (kept as a hand check of the packaged table: test_formats compares them).
 MPC_PARALLAX: dict[str, tuple[float, float, float, str]] = {
     "568": (204.5278, 0.94171, +0.33725, "Maunakea"),
     "F51": (203.74409, 0.936241, +0.351543, "Pan-STARRS 1, Haleakala"),
     "G96": (249.21128, 0.845107, +0.533611, "Mt. Lemmon Survey"),
-    "703": (249.26736, 0.845315, +0.533213, "Catalina Sky Survey"),
+    "703": (249.26736, 0.845311, +0.533211, "Catalina Sky Survey"),  # the packaged list (older lists: 0.845315, +0.533213)
     "704": (253.34093, 0.831869, +0.553542, "Lincoln Laboratory ETS, New Mexico"),
     "I41": (243.14022, 0.836322, +0.546875, "Palomar Mountain--ZTF"),
 }
 
 
-def geodetic_from_parallax(lon_deg: float, rho_cos: float, rho_sin: float, *,
-                           a_km: float = EARTH_MOON.earth_radius_km,
-                           f: float = EARTH_MOON.earth_flattening) -> Site:
-    """Geodetic WGS-84 site from MPC parallax constants (in units of the equatorial radius ``a_km``).
-
-    The geocentric point is (a rho cos phi' cos lon, a rho cos phi' sin lon, a rho sin phi');
-    latitude and height follow by fixed-point iteration on the ellipsoid normal (converges to
-    < 1e-12 rad in a few steps for points near the surface).
-    """
-    p = a_km * rho_cos  # distance from the rotation axis, km
-    z = a_km * rho_sin
-    e2 = f * (2.0 - f)
-    lat = math.atan2(z, p * (1.0 - e2))
-    h = 0.0
-    for _ in range(20):
-        n = a_km / math.sqrt(1.0 - e2 * math.sin(lat) ** 2)
-        h = p / math.cos(lat) - n
-        new = math.atan2(z, p * (1.0 - e2 * n / (n + h)))
-        if abs(new - lat) < 1e-14:
-            lat = new
-            break
-        lat = new
-    lon = lon_deg - 360.0 if lon_deg >= 180.0 else lon_deg
-    return Site(math.degrees(lat), lon, h * 1000.0)
-
-
-#: The built-in MPC observatories as geodetic sites.
-MPC_SITES: dict[str, Site] = {code: geodetic_from_parallax(lon, c, s) for code, (lon, c, s, _) in MPC_PARALLAX.items()}
+#: The built-in MPC observatories as geodetic sites: the whole packaged MPC list
+#: (:func:`hpgm_ros.formats.obscodes.builtin_obscodes`, 2685 codes with a ground position),
+#: which includes the codes of :data:`MPC_PARALLAX` with the same constants.
+MPC_SITES: ObsCodes = builtin_obscodes()
 
 
 def sites_from_mapping(data: Mapping, source: str = "site table") -> dict[str, Site]:
@@ -114,6 +98,36 @@ def site_table(user=None, *, builtin: bool = True) -> dict[str, Site]:
         out.update({k: v for k, v in user.items() if isinstance(v, Site)})
         out.update(sites_from_mapping({k: v for k, v in user.items() if not isinstance(v, Site)}))
     return out
+
+
+def site_lookup(user=None, obscodes=None):
+    """A function ``lookup(name, file_site=None) -> (Site, None) | (None, (reason, detail))``.
+
+    Order: ``user`` (a mapping name -> Site/dict or a JSON/YAML path), then ``file_site`` (the
+    station's position as the file itself gives it), then ``obscodes`` (mapping code -> Site,
+    default :data:`MPC_SITES`; it replaces the packaged list when given). A code the list knows
+    without coordinates (its ``no_site``) is refused by name (``no_fixed_site``), any other missing
+    name as ``unknown_station``.
+    """
+    users = site_table(user, builtin=False) if user is not None else {}
+    codes = MPC_SITES if obscodes is None else obscodes
+    no_site = getattr(codes, "no_site", {})
+
+    def lookup(name: str, file_site: Site | None = None):
+        if name in users:
+            return users[name], None
+        if file_site is not None:
+            return file_site, None
+        site = codes.get(name)
+        if site is not None:
+            return site, None
+        if name in no_site:
+            return None, ("no_fixed_site", f"observatory code {name} ({no_site[name]}) has no fixed coordinates in "
+                          "the MPC list (space-based, roving or geocentric): not a ground site")
+        return None, ("unknown_station", f"station {name[:40]!r} is in no site table (neither --sites nor the "
+                      "observatory codes) and the file gives no position for it")
+
+    return lookup
 
 
 def parse_site_table(text) -> tuple[dict[str, Site], dict[str, str]]:

@@ -7,9 +7,11 @@ What we read (everything else in a valid TDM is counted in ``ReadResult.ignored`
   (deg); topocentric at the station. ``ANGLE_TYPE = RADEC``: ``ANGLE_1`` right ascension,
   ``ANGLE_2`` declination (deg), topocentric, in ``REFERENCE_FRAME`` EME2000, ICRF or GCRF.
   ``XEYN``/``XSYE`` (antenna X/Y angles) are refused.
-* ``PARTICIPANT_1`` is the station. Its position comes from the site table given to the reader
-  (name -> geodetic WGS-84), else from a metadata comment ``COMMENT SITE lat_deg=.. lon_deg=..
-  h_m=..`` (our writer puts one there; a CCSDS comment is free text, so the file stays standard).
+* ``PARTICIPANT_1`` is the station. Its position comes from the user's site table given to the
+  reader (name -> geodetic WGS-84), else from a metadata comment ``COMMENT SITE lat_deg=..
+  lon_deg=.. h_m=..`` (our writer puts one there; a CCSDS comment is free text, so the file stays
+  standard), else from the MPC observatory codes (a station named like a code). The file's own
+  ``COMMENT SITE`` wins over a code of the same name (:func:`~hpgm_ros.formats.sites.site_lookup`).
 * The TDM has no keyword for the measurement noise; a metadata comment ``COMMENT SIGMA
   angle_1_arcsec=.. angle_2_arcsec=..`` (the noise of each angle itself) gives it, else the
   reader's ``sigma_rad``.
@@ -34,7 +36,7 @@ from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
 from hpgm_ros.formats.records import FormatError, Observation, ReadResult, parse_real as _number
-from hpgm_ros.formats.sites import site_table
+from hpgm_ros.formats.sites import site_lookup
 from hpgm_ros.formats.utc import TIME_SYSTEMS, UtcEpoch, parse_epoch
 from hpgm_ros.formats.xmltree import XmlError, parse_xml
 
@@ -185,7 +187,7 @@ class _SegmentRefused(Exception):
         self.reason, self.detail, self.line = reason, detail, line
 
 
-def _interpret_meta(seg: _Segment, sites: dict, sigma_rad: float) -> dict:
+def _interpret_meta(seg: _Segment, sites, sigma_rad: float) -> dict:
     """Validated metadata of a segment: time system, kind, frame, site, sigmas, corrections."""
     meta: dict[str, tuple[str, int]] = {}
     comments = []
@@ -229,14 +231,16 @@ def _interpret_meta(seg: _Segment, sites: dict, sigma_rad: float) -> dict:
         else:
             raise _SegmentRefused("unsupported_angle_type", f"ANGLE_TYPE {angle_type[:20]!r} (only AZEL, RADEC)",
                                   aline)
-    site = sites.get(station)
+    file_site = None
     sigmas = (sigma_rad, sigma_rad)
     from_file = False
     for text, cline in comments:
         m = _COMMENT_SITE.match(text)
-        if m and site is None:
+        if m:
+            if file_site is not None:
+                raise _SegmentRefused("bad_site", "COMMENT SITE given twice", cline)
             try:
-                site = Site(_number(m.group(1)), _number(m.group(2)), _number(m.group(3) or "0"))
+                file_site = Site(_number(m.group(1)), _number(m.group(2)), _number(m.group(3) or "0"))
             except ValueError as exc:
                 raise _SegmentRefused("bad_site", f"COMMENT SITE: {exc}", cline) from None
         m = _COMMENT_SIGMA.match(text)
@@ -248,9 +252,9 @@ def _interpret_meta(seg: _Segment, sites: dict, sigma_rad: float) -> dict:
             if not (s1 > 0 and s2 > 0):
                 raise _SegmentRefused("bad_uncertainty", "COMMENT SIGMA needs sigmas > 0", cline)
             sigmas, from_file = (s1, s2), True
+    site, why = sites(station, file_site)  # the user's table, then COMMENT SITE, then the MPC codes
     if site is None:
-        raise _SegmentRefused("unknown_station", f"station {station[:40]!r} (PARTICIPANT_1) is in no site table "
-                              "and the metadata has no COMMENT SITE", sline)
+        raise _SegmentRefused(why[0], f"{why[1]} (PARTICIPANT_1; a TDM can state it with COMMENT SITE)", sline)
     corrections = [0.0, 0.0]
     applied, _ = get("CORRECTIONS_APPLIED", required=False)
     for i in (1, 2):
@@ -267,7 +271,7 @@ def _interpret_meta(seg: _Segment, sites: dict, sigma_rad: float) -> dict:
             "sigmas": sigmas, "sigma_from_file": from_file, "corrections": corrections, "object": obj or ""}
 
 
-def _read_segments(segments: list[_Segment], result: ReadResult, sites: dict, sigma_rad: float,
+def _read_segments(segments: list[_Segment], result: ReadResult, sites, sigma_rad: float,
                    strict: bool) -> ReadResult:
     def refuse(reason, detail, line, count=1):
         if strict:
@@ -342,25 +346,30 @@ def _read_segments(segments: list[_Segment], result: ReadResult, sites: dict, si
     return result
 
 
-def read_tdm_text(text: str, *, sites=None, sigma_rad: float = DEFAULT_SIGMA_RAD, strict: bool = False,
-                  source: str = "<string>", require: bool = True) -> ReadResult:
+def read_tdm_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | None = DEFAULT_SIGMA_RAD,
+                  strict: bool = False, source: str = "<string>", require: bool = True) -> ReadResult:
     """Read a TDM (KVN, or XML if it starts with '<') from a string. See the module doc.
 
     Parameters
     ----------
     sites : mapping or path, optional
-        Station name -> Site (or ``{lat_deg, lon_deg, h_m}``), or a JSON/YAML table; overlaid on
-        the built-in MPC sites.
-    sigma_rad : float
-        Noise of each angle, rad, where the file gives none.
+        Station name -> Site (or ``{lat_deg, lon_deg, h_m}``), or a JSON/YAML table: the user's
+        table, which wins over the file's ``COMMENT SITE``, which wins over the observatory codes
+        (:func:`~hpgm_ros.formats.sites.site_lookup`).
+    obscodes : mapping, optional
+        MPC code -> Site replacing the packaged MPC list.
+    sigma_rad : float or None
+        Noise of each angle, rad, where the file gives none (None: 1.5").
     strict : bool
         Raise on the first refused observation instead of counting it.
     require : bool
         Raise if no observation is usable.
     """
+    if sigma_rad is None:
+        sigma_rad = DEFAULT_SIGMA_RAD
     if not (isinstance(sigma_rad, (int, float)) and math.isfinite(sigma_rad) and sigma_rad > 0):
         raise ValueError(f"sigma_rad must be a finite number > 0, got {sigma_rad!r}")
-    table = site_table(sites)
+    table = site_lookup(sites, obscodes)
     is_xml = text.lstrip().startswith("<")
     result = ReadResult(source=source, format="tdm-xml" if is_xml else "tdm-kvn")
     segments = _xml_segments(text, source) if is_xml else _kvn_segments(text, source)
