@@ -18,6 +18,7 @@ from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.formats import FormatError, MPC_SITES, UtcEpoch, parse_epoch, read_observations
 from hpgm_ros.formats import obscodes as oc
+from hpgm_ros.formats.tdm import write_tdm
 from hpgm_ros.formats.mpc80 import looks_like_mpc80, parse_mpc80_date, read_mpc80_text, unpack_designation
 from hpgm_ros.formats.weights import mpc_sigma_arcsec
 
@@ -172,6 +173,14 @@ def test_detection_by_content(tmp_path):
     header = tmp_path / "with_header.txt"
     header.write_text("COD C95\nOBS A. Observer\nMEA A. Observer\nTEL 0.4-m\n" + rec() + "\n")
     assert read_observations(header).format == "mpc80"
+    assert read_observations(header, weighting=None).observations[0].sigma_source == "default"
+    first_bad = tmp_path / "first_bad.txt"  # the first data line is broken: the file is still MPC, the line refused
+    first_bad.write_text("# comment\n" + rec(date="2022 01 1x.5") + "\n" + rec() + "\n")
+    r = read_observations(first_bad)
+    assert r.format == "mpc80" and r.rejected == {"bad_epoch": 1} and len(r.observations) == 1
+    tdm = tmp_path / "a.tdm"
+    tdm.write_text(write_tdm(r.observations))
+    assert read_observations(tdm, weighting=None).format == "tdm-kvn"  # an MPC-only keyword is not passed on
     psv = tmp_path / "a.psv"
     psv.write_text("# version=2017\n# observatory\n! mpcCode 568\npermID|stn|obsTime|ra|dec\n"
                    "433|568|2024-01-01T00:00:00Z|10.0|20.0\n")

@@ -31,13 +31,14 @@ def read_observations(path, **kw) -> ReadResult:
 
     Keywords: ``sites`` (the user's station table, wins), ``obscodes`` (MPC code -> Site, replaces
     the packaged MPC list), ``sigma_rad`` (rad; None = the file's own, else the MPC weighting
-    scheme, else 1.5"), ``strict``, ``require``; see :func:`hpgm_ros.formats.tdm.read_tdm_text`,
+    scheme, else 1.5"), ``weighting`` (MPC files only: ``"veres2017"`` or None), ``strict``,
+    ``require``; see :func:`hpgm_ros.formats.tdm.read_tdm_text`,
     :func:`hpgm_ros.formats.ades.read_ades_text`, :func:`hpgm_ros.formats.mpc80.read_mpc80_text`.
-    Content rules, in order: ``CCSDS_TDM_VERS`` or ``<tdm>`` is a TDM; ``<ades>`` is ADES XML; a
-    first data line (after blank and ``#`` comment lines and MPC header records) that parses as an
-    80-column observation (date in columns 16-32, code in 78-80, no ``|``) is MPC; otherwise a
-    file starting with ``#``/``!`` or with ``|`` in its first line is ADES PSV (whose column line
-    has ``|``, so a commented MPC file and an ADES PSV file are told apart).
+    Content rules, in order (docs/FORMATS.md): ``CCSDS_TDM_VERS`` or ``<tdm>`` is a TDM; ``<ades>``
+    is ADES XML; data lines (after blank and ``#`` comment lines and MPC header records) without
+    ``|`` of which one parses as an 80-column observation are MPC; otherwise a file starting with
+    ``#``/``!`` or with ``|`` in its first line is ADES PSV (whose column line has ``|``, so a
+    commented MPC file and an ADES PSV file are told apart).
     """
     p = pathlib.Path(path)
     try:
@@ -46,12 +47,13 @@ def read_observations(path, **kw) -> ReadResult:
         raise FormatError("not_text", f"not UTF-8 text: {exc}", None, str(p)) from None
     head = text.lstrip()[:4096]
     first = head.splitlines()[0] if head else ""
+    mpc_only = {k: kw.pop(k) for k in ("weighting",) if k in kw}  # a keyword of the MPC reader only
     if first.startswith("CCSDS_TDM_VERS") or (head.startswith("<") and re.search(r"<(\w+:)?tdm\b", head)):
         return read_tdm_text(text, source=str(p), **kw)
     if head.startswith("<") and re.search(r"<(\w+:)?ades\b", head):
         return read_ades_text(text, source=str(p), **kw)
     if looks_like_mpc80(text):
-        return read_mpc80_text(text, source=str(p), **kw)
+        return read_mpc80_text(text, source=str(p), **kw, **mpc_only)
     if first.startswith(("#", "!")) or "|" in first:
         return read_ades_text(text, source=str(p), **kw)
     raise FormatError("unknown_format", "neither a TDM (CCSDS_TDM_VERS / <tdm>), an ADES file (PSV or <ades>) nor "

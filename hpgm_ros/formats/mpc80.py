@@ -258,26 +258,33 @@ def _is_skipped(line: str) -> bool:
     return not s or s.startswith("#") or bool(_HEADER.match(line))
 
 
-def looks_like_mpc80(text: str, max_lines: int = 200) -> bool:
-    """True if the first non-comment, non-header line of ``text`` parses as an 80-column observation
-    (its date in columns 16-32 and an observatory code in 78-80, after right-alignment)."""
-    for n, raw in enumerate(text.splitlines()):
-        if n >= max_lines:
-            return False
+def looks_like_mpc80(text: str, max_lines: int = 20) -> bool:
+    """True if ``text`` reads as MPC 80-column observations: among its first ``max_lines`` data lines
+    (not blank, not ``#`` comments, not MPC header records) none has a ``|`` (ADES PSV) and at least
+    one parses as an observation (a date in columns 16-32 and an observatory code in 78-80, after
+    right-alignment)."""
+    seen = 0
+    found = False
+    for raw in text.splitlines():
         if _is_skipped(raw):
             continue
+        seen += 1
+        if seen > max_lines:
+            break
         line = raw.rstrip()
-        if "|" in line or len(line) > 80 or len(line) < 40:
+        if "|" in line:
             return False
+        if found or len(line) > 80 or len(line) < 40:
+            continue
         line = line.rjust(80)
         if not _CODE.fullmatch(line[77:80]):
-            return False
+            continue
         try:
             parse_mpc80_date(line[15:32])
         except ValueError:
-            return False
-        return True
-    return False
+            continue
+        found = True
+    return found
 
 
 def _prepare(raw: str) -> tuple[str | None, str]:

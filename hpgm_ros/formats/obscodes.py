@@ -106,13 +106,6 @@ class ObsCodes(dict):
     def copy(self) -> "ObsCodes":
         return ObsCodes(self, names=self.names, no_site=self.no_site, source=self.source)
 
-    def why_not(self, code: str) -> str:
-        """Why ``code`` has no site here (for a refusal message)."""
-        if code in self.no_site:
-            return (f"observatory code {code} ({self.no_site[code]}) has no fixed coordinates in the MPC list "
-                    "(space-based, roving or geocentric): not a ground site")
-        return f"observatory code {code[:10]!r} is in no site table (nor in the MPC list {self.source or ''})".rstrip()
-
 
 def parse_obscodes(text: str, source: str = "<string>") -> ObsCodes:
     """Parse the MPC list (HTML page or plain text) -> :class:`ObsCodes`; ValueError naming the line.
