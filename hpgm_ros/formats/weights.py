@@ -15,9 +15,9 @@ implementation of the same table); :func:`mpc_sigma_arcsec` applies it:
   transit circle ``T``; micrometer ``M``): 3.0". The paper covers the CCD era only; this value is
   our conservative rule (old catalogues, plate measurement), not a published number.
 
-Vereš et al. also recommend relaxing the weights of large batches from one station in one night
-(their errors are correlated); that rule is not applied here: :func:`mpc_sigma_arcsec` is per
-observation, the caller (the orbit fit) sees the batches.
+Not applied: any relaxation for many observations from one station in one night (their errors
+are correlated, so N of them carry less than N times the information). :func:`mpc_sigma_arcsec` is
+per observation; the caller (the orbit fit) sees the batches and may add such a rule.
 
 The sigma of RA cos(dec) given by the table becomes the sigma of the RA angle itself (the
 convention of :class:`~hpgm_ros.formats.records.Observation`) by dividing by cos(dec).

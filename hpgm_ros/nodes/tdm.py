@@ -8,7 +8,7 @@ epochs as an OEM, so ``track F.tdm --truth-oem T.oem`` closes the loop
 (:mod:`hpgm_ros.commands.tdm_write`; no rclpy).
 
 ``tdm play FILE [--rate R] [--epoch ISO] [--frame-id ID] [--sites SITES] [--sigma-arcsec S]``
-publishes a file's observations (any TDM or ADES file :func:`hpgm_ros.formats.read_observations`
+publishes a file's observations (any TDM, ADES or MPC 80-column file :func:`hpgm_ros.formats.read_observations`
 reads) on ``hpgm/observations`` as ``telescope_sim`` does: the AnglesObservation carrier, reliable +
 volatile, depth 5000 (:data:`hpgm_ros.nodes.common.OBSERVATION_QOS`), ``header.stamp`` = Unix time of
 the tracker's ``epoch_utc`` (``--epoch``, default the tracker's default) + the SI seconds from it to
@@ -58,14 +58,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     w.add_argument("--object", default="", help="PARTICIPANT_2 (default NAME-1, e.g. NRHO-1)")
     w.add_argument("--max-observations", type=int, default=0, help="write only the first N (0 = all)")
     w.add_argument("--truth-oem", default=None, metavar="T.oem", help="also write the truth at the same epochs")
-    p = sub.add_parser("play", help="publish a TDM/ADES file's observations on hpgm/observations")
-    p.add_argument("file", help="observation file (TDM KVN/XML, ADES PSV/XML)")
+    p = sub.add_parser("play", help="publish a TDM/ADES/MPC file's observations on hpgm/observations")
+    p.add_argument("file", help="observation file (TDM KVN/XML, ADES PSV/XML, MPC 80-column)")
     p.add_argument("--rate", type=float, default=1.0, help="speed factor of the epochs' spacing (0: all at once)")
     p.add_argument("--epoch", default=AUTHORS_EPOCH_UTC.isoformat(), metavar="ISO",
                    help="the tracker's epoch_utc (stamps = its Unix time + SI seconds from it)")
     p.add_argument("--frame-id", default="college_station_enu", help="header.frame_id (the tracker's site_frame_id)")
     p.add_argument("--sites", default=None, help="site table (JSON/YAML {station: {lat_deg, lon_deg, h_m}})")
-    p.add_argument("--sigma-arcsec", type=float, default=1.5, help="sigma where the file gives none, arcsec")
+    p.add_argument("--sigma-arcsec", type=float, default=None,
+                   help="sigma where the file gives none, arcsec (default: MPC lines by the weighting scheme, "
+                        "else 1.5; docs/FORMATS.md)")
     p.add_argument("--topic", default="hpgm/observations", help="topic (default hpgm/observations, relative)")
     p.add_argument("--wait-subscribers", type=int, default=1, help="wait for N subscribers (default 1; 0: no wait)")
     p.add_argument("--wait-timeout", type=float, default=10.0, help="give up waiting after S s and play (default 10)")
@@ -163,7 +165,8 @@ def _play(args) -> int:
     from hpgm_ros.commands.track import parse_epoch_arg
 
     try:
-        res = read_observations(args.file, sites=args.sites, sigma_rad=args.sigma_arcsec * ARCSEC_RAD)
+        sigma_rad = None if args.sigma_arcsec is None else args.sigma_arcsec * ARCSEC_RAD
+        res = read_observations(args.file, sites=args.sites, sigma_rad=sigma_rad)
         obs = sorted(res.observations, key=lambda o: o.epoch_utc)
         messages = observation_messages(obs, parse_epoch_arg(args.epoch), args.frame_id)
     except FormatError as exc:
