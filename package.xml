@@ -9,8 +9,7 @@
     the characteristic-bounds publisher.
   </description>
   <maintainer email="maintainers@users.noreply.github.com">hpgm_ros maintainers</maintainer>
-  <!-- No license has been chosen for this repository yet; replace before publishing. -->
-  <license>TODO: License declaration</license>
+  <license>Apache-2.0</license>
 
   <buildtool_depend>python3-setuptools</buildtool_depend>
 

@@ -48,7 +48,7 @@ setup(
     maintainer="hpgm_ros maintainers",
     maintainer_email="maintainers@users.noreply.github.com",
     description="Angles-only cislunar tracking with the H-PGM filter, as ROS 2 (rclpy) nodes",
-    license="TODO: License declaration",
+    license="Apache-2.0",
     entry_points={
         "console_scripts": [
             "telescope_sim = hpgm_ros.nodes.telescope_sim:main",

@@ -108,7 +108,7 @@ def test_validation(nrho):
 
 
 def test_earth_fixed_bound_at_the_end_of_the_nrho_pass_is_the_paper_table2_scale():
-    """REFERENCE.md: the CRLB at the last NRHO observation is 393.5/141.3/89.4 km (ENU) and, as
+    """docs/REFERENCES.md: the CRLB at the last NRHO observation is 393.5/141.3/89.4 km (ENU) and, as
     Earth-fixed topocentric velocity, 11.7/14.1/24.1 m/s (inertial: 3.35/1.22/0.85 m/s); the paper's
     H-PGM end (Table 2) is 406/135/78 km, 10.6/14.7/25.0 m/s, within ~13 % of the Earth-fixed form."""
     sc = build_scenario("nrho", seed=1)

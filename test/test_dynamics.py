@@ -51,7 +51,7 @@ def test_rhs_vanishes_at_collinear_points_and_jacobi_matches_reference():
     l1 = brentq(ax, 0.7, 0.98, xtol=1e-15)
     l2 = brentq(ax, 1.01, 1.3, xtol=1e-15)
     l3 = brentq(ax, -1.2, -0.8, xtol=1e-15)
-    # REFERENCE.md: L1, L2, L3 x = 0.836915, 1.155682, -1.005063; C(L1) = 3.188341, C(L2) = 3.172160
+    # docs/REFERENCES.md: L1, L2, L3 x = 0.836915, 1.155682, -1.005063; C(L1) = 3.188341, C(L2) = 3.172160
     assert [round(v, 6) for v in (l1, l2, l3)] == [0.836915, 1.155682, -1.005063]
     assert round(jacobi_constant([l1, 0, 0, 0, 0, 0]), 6) == 3.188341
     assert round(jacobi_constant([l2, 0, 0, 0, 0, 0]), 6) == 3.172160

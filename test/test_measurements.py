@@ -212,7 +212,7 @@ def test_energy_and_jacobi_match_direct_formula(model):
 
 
 def test_jacobi_reference_values():
-    """REFERENCE.md: C(L2) = 3.172160 (at rest at L2), closed 9:2 NRHO C = 3.046501."""
+    """docs/REFERENCES.md: C(L2) = 3.172160 (at rest at L2), closed 9:2 NRHO C = 3.046501."""
     model = FrameModel()
     states_nd = np.array([[1.155682, 0, 0, 0, 0, 0],
                           [1.02202108343387, 0, -0.182096487798513, 0, -0.103255420206012, 0]])

@@ -1,4 +1,4 @@
-"""Periodic orbits: closure, REFERENCE.md periods/Jacobi constants, mirror symmetry, caching."""
+"""Periodic orbits: closure, docs/REFERENCES.md periods/Jacobi constants, mirror symmetry, caching."""
 from __future__ import annotations
 
 import numpy as np
@@ -22,7 +22,7 @@ MU = EARTH_MOON.mu
 def test_nrho_closes_and_matches_reference():
     o = nrho_9_2_south()
     assert o.closure_error < 1e-9
-    # REFERENCE.md: period 1.51110546287394 (given to 1e-14; ours agrees to ~5e-12, the level of
+    # docs/REFERENCES.md: period 1.51110546287394 (given to 1e-14; ours agrees to ~5e-12, the level of
     # the rtol = 1e-12 integrations both values come from), Jacobi 3.046501.
     assert abs(o.period_nd - 1.51110546287394) < 1e-10
     assert round(o.jacobi, 6) == 3.046501
@@ -32,7 +32,7 @@ def test_nrho_closes_and_matches_reference():
 
 
 def test_nrho_apsides_match_reference():
-    """Perilune about 3,200 km, apolune about 71,000 km (REFERENCE.md).
+    """Perilune about 3,200 km, apolune about 71,000 km (docs/REFERENCES.md).
 
     The orbit starts at apolune and, being x-z symmetric, reaches perilune at T/2."""
     o = nrho_9_2_south()
@@ -47,7 +47,7 @@ def test_nrho_apsides_match_reference():
 
 def test_butterfly_north_correction_matches_reference():
     north = correct_periodic_orbit(BUTTERFLY_NORTH_SEED, crossing=2)
-    # REFERENCE.md: z0 = 0.1735006299, vy0 = -0.0770822391, period 2.8074092, Jacobi 3.062636.
+    # docs/REFERENCES.md: z0 = 0.1735006299, vy0 = -0.0770822391, period 2.8074092, Jacobi 3.062636.
     assert abs(north.state0_nd[2] - 0.1735006299) < 1e-10
     assert abs(north.state0_nd[4] - (-0.0770822391)) < 1e-10
     assert abs(north.period_nd - 2.8074092) < 1e-7

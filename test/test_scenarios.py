@@ -1,6 +1,6 @@
 """The paper's three scenarios (section 5) and the ``scenario`` command.
 
-Schedules are checked against the paper's descriptions (REFERENCE.md, "Paper scenarios"), the
+Schedules are checked against the paper's descriptions (docs/REFERENCES.md, "Paper scenarios"), the
 truth against an independent integrator (``dynamics.propagate``) and the CR3BP invariants, the
 observations against the visibility model and the measurement model.
 """
@@ -45,7 +45,7 @@ def test_rhs_matches_dynamics_module():
 
 
 def test_l2_point():
-    assert l2_x_nd() == pytest.approx(1.155682, abs=1e-6)  # REFERENCE.md
+    assert l2_x_nd() == pytest.approx(1.155682, abs=1e-6)  # docs/REFERENCES.md
 
 
 def test_truth_against_independent_integrator(scenarios):

@@ -93,7 +93,7 @@ STUDY_GROUPS: dict[str, tuple[str, ...]] = {
     "fig14": ("nrho:hpgm",) + tuple(f"nrho:hpgm+{n}" for n in FUSIONS) + (f"nrho:hpgm+jacobi@{JACOBI_LATE_UPDATE}",),
 }
 
-#: The paper's numbers (Table 2; REFERENCE.md), axes x, y, z, vx, vy, vz, km and km/s.
+#: The paper's numbers (Table 2; docs/REFERENCES.md), axes x, y, z, vx, vy, vz, km and km/s.
 PAPER = {
     "table2": {
         "kfpgm_start": [15370, 82919, 95764, 54.047, 78.993, 88.644],

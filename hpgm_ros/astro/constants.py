@@ -1,7 +1,7 @@
 """Physical constants and unit system of the Earth-Moon CR3BP.
 
 One read-only object, :data:`EARTH_MOON`, is used by truth simulation and filter alike
-(``../shared/REFERENCE.md``, "Constants").  Nondimensional units: length = Earth-Moon
+(``docs/REFERENCES.md``, "Constants").  Nondimensional units: length = Earth-Moon
 distance, time = 1 / (mean motion), so the primaries rotate at 1 rad per time unit.
 """
 from __future__ import annotations

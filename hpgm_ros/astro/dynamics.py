@@ -1,7 +1,7 @@
 """Earth-Moon CR3BP dynamics and a batch propagator for particle clouds.
 
 Equations of motion: the circular restricted three-body problem in the synodic (rotating,
-barycentric) frame, nondimensional units (paper, section 2, Eq. 1; ``REFERENCE.md``,
+barycentric) frame, nondimensional units (paper, section 2, Eq. 1; ``docs/REFERENCES.md``,
 "Constants").  Earth sits at ``(-mu, 0, 0)``, the Moon at ``(1 - mu, 0, 0)``:
 
     x'' =  x + 2 y' - (1 - mu)(x + mu) / r1^3 - mu (x - 1 + mu) / r2^3
@@ -361,7 +361,7 @@ def jacobi_constant(states_nd, mu: float = EARTH_MOON.mu):
     Returns
     -------
     ndarray, shape (N,), or float for (6,) input
-        Nondimensional Jacobi constant (C(L1) = 3.188341, C(L2) = 3.172160; REFERENCE.md).
+        Nondimensional Jacobi constant (C(L1) = 3.188341, C(L2) = 3.172160; docs/REFERENCES.md).
     """
     arr, single = _as_batch(states_nd)
     mu = float(mu)

@@ -1,6 +1,6 @@
 """Reference frames: synodic (CR3BP) <-> Earth-centred inertial <-> Earth-fixed <-> topocentric.
 
-Frames (``../shared/REFERENCE.md``, "Observer, epoch and frames"; paper section 2):
+Frames (``docs/REFERENCES.md``, "Observer, epoch and frames"; paper section 2):
 
 * **synodic** -- barycentric, rotating with the Earth-Moon line, nondimensional (``_nd``);
   Earth at (-mu, 0, 0), Moon at (1 - mu, 0, 0), angular velocity (0, 0, 1).
@@ -65,7 +65,7 @@ __all__ = [
     "sun_direction_eci",
 ]
 
-#: Authors' epoch for t_s = 0 (REFERENCE.md, "Observer, epoch and frames").
+#: Authors' epoch for t_s = 0 (docs/REFERENCES.md, "Observer, epoch and frames").
 AUTHORS_EPOCH_UTC = datetime(2024, 5, 3, 2, 41, 15, tzinfo=timezone.utc)
 #: The J2000.0 instant, taken on the UTC/UT1 time scale (JD 2451545.0).
 J2000_UTC = datetime(2000, 1, 1, 12, 0, 0, tzinfo=timezone.utc)

@@ -2,7 +2,7 @@
 
 A single-shooting differential corrector for periodic orbits symmetric about the x-z plane
 (the 9:2 NRHO and the L2 butterfly), and the three initial states of the paper's examples
-(``REFERENCE.md``, "Orbits and trajectories").  All states are synodic, barycentric and
+(``docs/REFERENCES.md``, "Orbits and trajectories").  All states are synodic, barycentric and
 nondimensional ``[x, y, z, vx, vy, vz]``.
 
 Symmetric orbits cross y = 0 perpendicularly (vx = vz = 0) at t = 0 and at half a period.
@@ -37,11 +37,11 @@ __all__ = [
     "L2_APPROACH_STATE",
 ]
 
-#: Closed 9:2 southern L2 NRHO (Gateway-style) state, REFERENCE.md; period 1.51110546287394.
+#: Closed 9:2 southern L2 NRHO (Gateway-style) state, docs/REFERENCES.md; period 1.51110546287394.
 NRHO_9_2_SOUTH_SEED = (1.02202108343387, 0.0, -0.182096487798513, 0.0, -0.103255420206012, 0.0)
-#: Grebow (2006) northern L2 butterfly seed, REFERENCE.md; half period at the 2nd y = 0 crossing.
+#: Grebow (2006) northern L2 butterfly seed, docs/REFERENCES.md; half period at the 2nd y = 0 crossing.
 BUTTERFLY_NORTH_SEED = (1.0406, 0.0, 0.1735, 0.0, -0.0770, 0.0)
-#: The authors' "L2 Lagrange point approach" state (not periodic), REFERENCE.md.
+#: The authors' "L2 Lagrange point approach" state (not periodic), docs/REFERENCES.md.
 L2_APPROACH_STATE = (1.16429257222878, -0.0144369085836121, 0.0,
                      -0.0389308426824481, 0.0153488211249537, 0.0)
 
@@ -239,7 +239,7 @@ def butterfly_south() -> PeriodicOrbit:
     """The southern L2 butterfly: Grebow's northern member corrected, then mirrored z -> -z.
 
     The northern member corrects to z0 = 0.1735006299, vy0 = -0.0770822391, period
-    2.8074092 nd (12.19 d), Jacobi 3.062636 (REFERENCE.md).  The CR3BP is symmetric under
+    2.8074092 nd (12.19 d), Jacobi 3.062636 (docs/REFERENCES.md).  The CR3BP is symmetric under
     (z, vz) -> (-z, -vz), so the mirror is periodic too; its closure error is recomputed.
     """
     north = correct_periodic_orbit(BUTTERFLY_NORTH_SEED, crossing=2)
@@ -254,7 +254,7 @@ def butterfly_south() -> PeriodicOrbit:
 def l2_approach_state() -> np.ndarray:
     """The authors' L2 approach state as given (not corrected), read-only shape (6,).
 
-    Planar, Jacobi 3.170560; passes within about 7 km of L2 near t = 48 h (REFERENCE.md).
+    Planar, Jacobi 3.170560; passes within about 7 km of L2 near t = 48 h (docs/REFERENCES.md).
     """
     s = np.array(L2_APPROACH_STATE, dtype=float)
     s.setflags(write=False)

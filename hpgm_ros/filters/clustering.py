@@ -4,7 +4,7 @@
 k-means++ into M clusters, and each cluster's weight, mean and covariance define one component
 of the prior mixture (Eq. 6); PGM-II clusters each MCMC ensemble A_i the same way (Eq. 15).
 The authors' KF-PGM code uses 6 k-means++ clusters on separately scaled positions and
-velocities and reduces the count until every cluster has enough points (``REFERENCE.md``,
+velocities and reduces the count until every cluster has enough points (``docs/REFERENCES.md``,
 "KF-PGM baseline").  :func:`cluster_particles` does that with scikit-learn's ``KMeans``.
 
 Inputs are ECI particles ``(N, 6)`` in km and km/s (``docs/ARCHITECTURE.md``), but any

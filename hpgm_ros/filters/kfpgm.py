@@ -1,6 +1,6 @@
 """KF-PGM's initial orbit determination: a kinematic fit through the first observations.
 
-The authors' KF-PGM baseline (REFERENCE.md, "KF-PGM baseline") buffers the first
+The authors' KF-PGM baseline (docs/REFERENCES.md, "KF-PGM baseline") buffers the first
 ``fit_observations`` observations, draws for every particle a range uniform in ``range_km`` along
 each noisy line of sight, fits x, y, z (ECI) with polynomials of ``poly_degree`` in time and takes
 position and velocity (the derivative) at the last fitted epoch; PGM-I runs after that.
@@ -45,7 +45,7 @@ class KFPGMConfig:
 
 def kinematic_fit_iod(observations, sensor: AzElModel, n_particles: int, rng: np.random.Generator,
                       degree: int = 4, range_km: tuple[float, float] = (2 * 42164.0, 550000.0)) -> np.ndarray:
-    """KF-PGM's kinematic-fit IOD (REFERENCE.md, "KF-PGM baseline"), vectorised over particles.
+    """KF-PGM's kinematic-fit IOD (docs/REFERENCES.md, "KF-PGM baseline"), vectorised over particles.
 
     For every particle and every fitted observation: draw a noisy line of sight (az, el + N(0,
     sigma^2)) and a range uniform in ``range_km``; fit x, y, z (ECI) with polynomials of

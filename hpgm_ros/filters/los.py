@@ -3,7 +3,7 @@
 Why this module exists
 ----------------------
 With 1.5 arcsec noise against a prior that spans 10^6 km, a random-walk Metropolis sampler in
-Cartesian coordinates practically never accepts (REFERENCE.md, "Known pitfalls").  We sample
+Cartesian coordinates practically never accepts (docs/REFERENCES.md, "Known pitfalls").  We sample
 instead in coordinates aligned with the measured line of sight, in which the posterior of one
 Gaussian prior component is known almost in closed form:
 

@@ -24,7 +24,7 @@ Frames of the reported standard deviations
     the Earth-fixed topocentric state in the same ENU axes: position as ``std_enu``, velocity
     ``C (v - w_E x r)``, the velocity relative to the rotating Earth (what the site sees the
     target move by), ``P = J P_eci J^T`` with :func:`enu_fixed_jacobian_6`.  The frame of the
-    paper's Table 2 velocities (REFERENCE.md, "Paper scenarios": the paper's H-PGM end matches our
+    paper's Table 2 velocities (docs/REFERENCES.md, "Paper scenarios": the paper's H-PGM end matches our
     Cramer-Rao bound in this frame within ~13 % on all six axes, not in the inertial one).
 """
 from __future__ import annotations

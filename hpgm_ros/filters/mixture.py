@@ -7,7 +7,7 @@ A mixture ``p(x) = sum_k w_k N(x; mu_k, P_k)`` (paper Eq. 6) is stored as three 
 (``docs/ARCHITECTURE.md``); nothing here depends on the frame, so the same class serves any
 dimension (marginals, measurement space).
 
-Numerical setting (``REFERENCE.md``, "Known pitfalls").  After the first angles-only update the
+Numerical setting (``docs/REFERENCES.md``, "Known pitfalls").  After the first angles-only update the
 particles lie on a "pencil" about 1.5 arcsec (~3 km) wide and up to 1e6 km long, so component
 covariances have eigenvalue ratios of 1e-11 or worse.  Therefore
 

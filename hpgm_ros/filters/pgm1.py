@@ -2,7 +2,7 @@
 
 Variants (``variant=``):
 
-* ``"enkf"`` (default; the authors' choice, REFERENCE.md "KF-PGM baseline"): the cross and
+* ``"enkf"`` (default; the authors' choice, docs/REFERENCES.md "KF-PGM baseline"): the cross and
   innovation covariances come from the component's own particles,
   ``Pzz = cov(h(X)) + R``, ``Pxz = cov(X, h(X))``, ``K = Pxz Pzz^-1``,
   ``mu+ = mu + K (z - mean h(X))``, ``P+ = P - K Pzz K^T``, ``l_i = N(z; mean h(X), Pzz)``.

@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-#: Paper Table 2, H-PGM end of the first NRHO pass (REFERENCE.md): km and km/s.
+#: Paper Table 2, H-PGM end of the first NRHO pass (docs/REFERENCES.md): km and km/s.
 PAPER_TABLE2_END = {"x": 406.47, "y": 135.18, "z": 77.709, "vx": 0.010630, "vy": 0.014715, "vz": 0.025009}
 #: Characteristic regime of each scenario (hpgm_ros.nodes.characteristics.REGIMES).
 _REGIME = {"nrho": "nrho_9_2", "butterfly": "butterfly_south", "l2": "l2_approach"}

@@ -3,7 +3,7 @@
 Each :class:`Scenario` holds the truth (CR3BP, integrated once with scipy ``solve_ivp``
 DOP853, rtol = atol = 1e-12, dense output, from t = 0 = the epoch, in synodic nondimensional
 coordinates; cached per initial state and span) and the noisy az/el observations of it from
-the site. ``REFERENCE.md``, "Paper scenarios":
+the site. ``docs/REFERENCES.md``, "Paper scenarios":
 
 =========  ==========================  ==============================================  ==========================
 name       trajectory                  schedule                                        horizon
@@ -18,7 +18,7 @@ mask 5 deg, lunar occultation on, at least 0.3 deg from the Moon's centre, no Su
 
 * **Elevation mask 5 deg.** It gives the NRHO a first pass of 10.6 h and, at 40 min, 16
   observations: the paper's Example 1 ("stays above the local horizon ... for roughly 10
-  hours"; 16 observations, REFERENCE.md). Measured first-pass lengths (default frame model):
+  hours"; 16 observations, docs/REFERENCES.md). Measured first-pass lengths (default frame model):
   0 deg 11.4 h (18 obs), 5 deg 10.6 h (16), 10 deg 9.8 h (15), 15 deg 8.9 h (14).
 * **Minimum Moon angle 0.3 deg.** The lunar disk has an angular radius of about 0.26 deg;
   0.3 deg keeps the target a little clear of the bright limb (occultation alone is 0.26 deg).

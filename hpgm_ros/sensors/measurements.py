@@ -3,7 +3,7 @@
 The characteristics themselves (registry, evaluation, bounds) are in
 :mod:`hpgm_ros.sensors.characteristics`.
 
-Convention (REFERENCE.md, "Observer, epoch and frames"): right-handed topocentric
+Convention (docs/REFERENCES.md, "Observer, epoch and frames"): right-handed topocentric
 East-North-Up axes at the site; azimuth from North toward East in [0, 2 pi), elevation from
 the horizon in [-pi/2, pi/2].  The paper's Eq. 2 (``AZ = atan(y/x)``, ``EL = pi/2 -
 acos(z / rho)``) is implemented with ``atan2`` forms that are exact in every quadrant and at the

@@ -1,11 +1,11 @@
 """Simulated ground telescope: visibility, observation schedules and noisy az/el observations.
 
-The telescope is a single optical site (default College Station, TX; ``REFERENCE.md``,
+The telescope is a single optical site (default College Station, TX; ``docs/REFERENCES.md``,
 "Observer, epoch and frames") that measures azimuth/elevation of the target with additive
 zero-mean Gaussian noise of 1.5 arcsec per angle (paper section "Measurement Model",
 Eq. 2 and the text after it).
 
-Visibility (``REFERENCE.md``, "Visibility usually = ...") is the conjunction of
+Visibility (``docs/REFERENCES.md``, "Observer, epoch and frames") is the conjunction of
 
 * elevation above a mask (``elevation_mask_deg``),
 * not occulted by the Moon: the site -> target segment does not pass within the Moon's radius
