@@ -21,7 +21,7 @@ hpgm_arch="$(uname -m)"
 case "$hpgm_arch" in
     x86_64 | amd64) ;;
     *) hpgm_die "this machine is $hpgm_arch; the ROS 2 (rclpy) wheels on PyPI exist only for x86_64 Linux.
-  On $hpgm_arch use a ROS 2 distribution instead (see README.md, 'With a ROS 2 distribution')." ;;
+  On $hpgm_arch use a ROS 2 distribution instead (see docs/INSTALL.md, 'With a ROS 2 distribution')." ;;
 esac
 [ "$(uname -s)" = Linux ] || hpgm_die "this is $(uname -s); the ROS 2 wheels on PyPI are for Linux only."
 

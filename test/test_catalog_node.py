@@ -106,7 +106,7 @@ def test_three_tracks_confirmed_and_summarised(run):
 
 def test_catalog_defaults_refine_and_new_site_inflation(run):
     """The catalog's tracks default to hpgm-refine and widen the association's prediction at a new
-    site (the multi-object acceptance, README)."""
+    site (the multi-object acceptance, docs/CATALOG.md)."""
     from hpgm_ros.tracking.tracks import TrackManagerConfig
 
     cat = run["node"].catalog

@@ -184,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     to_stdout = args.json == "-"
     show = not args.quiet and not to_stdout
-    if args.method is None:  # the multi-target tracker's tracks too (README, "Many objects, several sites")
+    if args.method is None:  # the multi-target tracker's tracks too (docs/CATALOG.md)
         args.method = DEFAULT_METHOD
     if args.scenario == "multi":
         return _run_multi(args, show, to_stdout)

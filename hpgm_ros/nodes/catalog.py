@@ -79,7 +79,7 @@ _FROM_TRACKER = ("method", "particles", "n_pgm2", "components", "min_points", "c
                  "state_on_mismatch")
 _T = {s.name: s for s in TRACKER_PARAMETERS}
 _M, _A = TrackManagerConfig(), AssociationConfig()
-#: the catalog's own defaults of tracker parameters (the multi-object acceptance, README)
+#: the catalog's own defaults of tracker parameters (the multi-object acceptance, docs/CATALOG.md)
 _CATALOG_DEFAULTS = {
     "prior_velocity_km_s": (3.0, " Catalog default 3 km/s: cislunar objects move < 2.5 km/s in ECI; wider and a "
                                  "one-observation track cannot claim its second observation."),

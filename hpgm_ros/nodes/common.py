@@ -426,7 +426,7 @@ def graph_exposure(env: dict | None = None, domain_id: int | None = None) -> tup
         warn = (f"the ROS graph (domain {domain}, discovery {effective}{', static peers ' + peers if peers else ''}) "
                 "is reachable from other hosts without DDS security enforced: anyone on the network can publish "
                 "observations and set parameters. Set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, or run under "
-                "SROS2 (ROS_SECURITY_ENABLE=true, ROS_SECURITY_STRATEGY=Enforce; README, 'Running under SROS2').")
+                "SROS2 (ROS_SECURITY_ENABLE=true, ROS_SECURITY_STRATEGY=Enforce; docs/RELIABILITY.md, 'Running under SROS2').")
     return info, warn
 
 

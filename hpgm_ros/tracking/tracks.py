@@ -38,7 +38,7 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   refused as "not quadratic"); College Station's first observation then lay outside the gate
   (d2 21-47 > 18.4), the track missed it, a second track started and the first died after 4
   misses (hpgm-refine, 20,000 particles, no clutter: seeds 2 and 4 of 10, 24 and 21 of 34
-  detections).  With 9 both took all 34 (README, "Many objects, several sites").
+  detections).  With 9 both took all 34 (docs/CATALOG.md).
 * Deletion of a confirmed track after ``max_misses`` consecutive missed opportunities; of any
   track when its update raises (custody lost: :class:`~hpgm_ros.filters.faults.CustodyLost`,
   or a degenerate estimate: ``RuntimeError`` / ``ValueError`` / ``LinAlgError``).
