@@ -143,6 +143,12 @@ def test_stripped_leading_blanks_and_designations():
     r = read_mpc80_text(line.lstrip() + "\n" + rec(desig="00433       ") + "\n" + rec(desig="A0000       "))
     assert [o.object_id for o in r.observations] == ["2015 AB1", "433", "100000"]
     assert unpack_designation("     K07Tf8A") == "2007 TA418" and unpack_designation("  2015-007B") == "2015-007B"
+    assert unpack_designation("0001P       ") == "1P" and unpack_designation("    CJ95A010") == "C/1995 A1"
+    assert unpack_designation("    PJ94P01b") == "P/1994 P1-B"
+    # a stripped line whose temporary designation reads like a header keyword is still an observation
+    tel = rec(desig="TEL         ").lstrip()
+    r = read_mpc80_text("COD C95\n" + tel)
+    assert r.ignored == {"header_record": 1} and [o.object_id for o in r.observations] == ["TEL"]
 
 
 def test_explicit_sigma_overrides_the_scheme():

@@ -237,10 +237,17 @@ def _unpack_provisional(s: str) -> str | None:
 
 def unpack_designation(cols_1_12: str) -> str:
     """The object of columns 1-12: an unpacked number (``00433`` -> ``433``), else an unpacked
-    provisional designation (``K15A01B`` -> ``2015 AB1``), else the text as written (a temporary
-    designation, or one the packing rules do not cover)."""
+    provisional designation (``K15A01B`` -> ``2015 AB1``), a comet (``0001P`` -> ``1P``,
+    ``    CJ95A010`` -> ``C/1995 A1``), else the text as written (a temporary designation, or one the
+    packing rules do not cover)."""
     field = cols_1_12.ljust(12)[:12]
     number, prov = field[:5].strip(), field[5:12].strip()
+    if field[4] in "CPDXIA" and re.fullmatch(r"\d{4}| {4}", field[:4]):  # a comet: 0001P, or C/ + provisional
+        p = _unpack_provisional(prov) if prov else None
+        if field[:4].strip():
+            return f"{int(field[:4])}{field[4]}" + (f"/{p}" if p else "")
+        if p is not None:
+            return f"{field[4]}/{p}"
     if number and (not prov or _unpack_provisional(prov)) and len(field[:5].strip()) == 5:
         n = _unpack_number(field[:5].strip())
         if n is not None:
@@ -253,9 +260,26 @@ def unpack_designation(cols_1_12: str) -> str:
 
 
 # ---------------------------------------------------------------------------------- reader
+def _parses_as_record(line: str) -> bool:
+    """Columns 16-32 hold a date and 78-80 a code once the line is right-aligned to 80 columns."""
+    line = line.rstrip()
+    if not 40 <= len(line) <= 80:
+        return False
+    line = line.rjust(80)
+    if not _CODE.fullmatch(line[77:80]):
+        return False
+    try:
+        parse_mpc80_date(line[15:32])
+    except ValueError:
+        return False
+    return True
+
+
 def _is_skipped(line: str) -> bool:
+    """Blank, a ``#`` comment, or an MPC header record (``COD ...``) that is not itself an observation
+    (a stripped line whose temporary designation is ``TEL`` would look like a header)."""
     s = line.strip()
-    return not s or s.startswith("#") or bool(_HEADER.match(line))
+    return not s or s.startswith("#") or (bool(_HEADER.match(line)) and not _parses_as_record(line))
 
 
 def looks_like_mpc80(text: str, max_lines: int = 20) -> bool:
@@ -271,19 +295,9 @@ def looks_like_mpc80(text: str, max_lines: int = 20) -> bool:
         seen += 1
         if seen > max_lines:
             break
-        line = raw.rstrip()
-        if "|" in line:
+        if "|" in raw:
             return False
-        if found or len(line) > 80 or len(line) < 40:
-            continue
-        line = line.rjust(80)
-        if not _CODE.fullmatch(line[77:80]):
-            continue
-        try:
-            parse_mpc80_date(line[15:32])
-        except ValueError:
-            continue
-        found = True
+        found = found or _parses_as_record(raw)
     return found
 
 
