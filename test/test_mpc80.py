@@ -222,9 +222,11 @@ def test_obscodes_positions_against_erfa():
         assert math.hypot(xyz[0], xyz[1]) / a_m == pytest.approx(rc, abs=1e-12)
         assert xyz[2] / a_m == pytest.approx(rs, abs=1e-12)
         assert math.degrees(math.atan2(xyz[1], xyz[0])) % 360.0 == pytest.approx(lon, abs=1e-9)
-    # A published position: Haute-Provence (C95 SATINO) lies at ~43.93 N, 5.71 E, ~650 m.
-    c95 = table["C95"]
-    assert abs(c95.lat_deg - 43.93) < 0.02 and abs(c95.lon_deg - 5.712) < 1e-3 and 300 < c95.h_m < 1000
+    # Published positions: Observatoire de Haute-Provence (C95 SATINO is there) 43 55 51 N, 5 42 48 E,
+    # ~650 m; Siding Spring Observatory (413) 31 16 24 S, 149 03 52 E, 1165 m.
+    c95, sso = table["C95"], table["413"]
+    assert abs(c95.lat_deg - 43.9308) < 0.01 and abs(c95.lon_deg - 5.7133) < 0.01 and abs(c95.h_m - 650) < 100
+    assert abs(sso.lat_deg + 31.2733) < 0.01 and abs(sso.lon_deg - 149.0644) < 0.01 and abs(sso.h_m - 1165) < 50
 
 
 def test_load_obscodes_text_caps_and_refusals(tmp_path, monkeypatch):
