@@ -66,6 +66,28 @@ def test_change5t1_reads_whole(change):
     assert six.sigma_time_s == pytest.approx(0.0864 / math.sqrt(12.0), rel=1e-12)
 
 
+def test_change5t1_tracklets_are_smooth(change):
+    """Each station's observations of one night lie on a smooth track: a cubic in time fits RA cos(dec)
+    and Dec to < 1.5" (measured: <= 0.96"), in both line forms (J95's five high-precision lines
+    included). A misread column (a date running into the RA, degrees taken for hours) would leave
+    arcminutes."""
+    nights = {}
+    for o in change.observations:
+        nights.setdefault((o.station, o.epoch_utc.mjd), []).append(o)
+    checked = 0
+    for (station, _), obs in nights.items():
+        if len(obs) < 5:
+            continue
+        t = np.array([o.epoch_utc.seconds_since(obs[0].epoch_utc) for o in obs]) / 3600.0
+        ra = np.unwrap([o.z_rad[0] for o in obs])
+        dec = np.array([o.z_rad[1] for o in obs])
+        for y, scale in ((ra, math.cos(dec.mean())), (dec, 1.0)):
+            resid = (y - np.polyval(np.polyfit(t - t.mean(), y, 3), t - t.mean())) * scale / ARCSEC_RAD
+            assert np.max(np.abs(resid)) < 1.5, (station, resid)
+        checked += len(obs)
+    assert checked >= 95
+
+
 def test_change5t1_high_precision_lines(change):
     by_line = {o.line: o for o in change.observations}
     hp = by_line[50]  # 2015-007B KCK220117:190403   007.04752   -06.05120   ... 970
