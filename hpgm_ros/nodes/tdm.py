@@ -7,7 +7,7 @@ SIGMA`` so it reads back without a site table) and, with ``--truth-oem``, the tr
 epochs as an OEM, so ``track F.tdm --truth-oem T.oem`` closes the loop
 (:mod:`hpgm_ros.commands.tdm_write`; no rclpy).
 
-``tdm play FILE [--rate R] [--epoch ISO] [--frame-id ID] [--sites SITES] [--sigma-arcsec S]``
+``tdm play FILE [--rate R] [--epoch ISO] [--frame-id ID] [--sites SITES] [--obscodes F] [--sigma-arcsec S]``
 publishes a file's observations (any TDM, ADES or MPC 80-column file :func:`hpgm_ros.formats.read_observations`
 reads) on ``hpgm/observations`` as ``telescope_sim`` does: the AnglesObservation carrier, reliable +
 volatile, depth 5000 (:data:`hpgm_ros.nodes.common.OBSERVATION_QOS`), ``header.stamp`` = Unix time of
@@ -65,6 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="the tracker's epoch_utc (stamps = its Unix time + SI seconds from it)")
     p.add_argument("--frame-id", default="college_station_enu", help="header.frame_id (the tracker's site_frame_id)")
     p.add_argument("--sites", default=None, help="site table (JSON/YAML {station: {lat_deg, lon_deg, h_m}})")
+    p.add_argument("--obscodes", default=None, metavar="FILE",
+                   help="MPC observatory-code list (ObsCodes.html) replacing the built-in one")
     p.add_argument("--sigma-arcsec", type=float, default=None,
                    help="sigma where the file gives none, arcsec (default: MPC lines by the weighting scheme, "
                         "else 1.5; docs/FORMATS.md)")
@@ -161,12 +163,13 @@ class TdmPlayer:
 
 def _play(args) -> int:
     from hpgm_ros.astro.constants import ARCSEC_RAD
-    from hpgm_ros.formats import FormatError, read_observations
+    from hpgm_ros.formats import FormatError, load_obscodes, read_observations
     from hpgm_ros.commands.track import parse_epoch_arg
 
     try:
         sigma_rad = None if args.sigma_arcsec is None else args.sigma_arcsec * ARCSEC_RAD
-        res = read_observations(args.file, sites=args.sites, sigma_rad=sigma_rad)
+        codes = None if args.obscodes is None else load_obscodes(args.obscodes)
+        res = read_observations(args.file, sites=args.sites, obscodes=codes, sigma_rad=sigma_rad)
         obs = sorted(res.observations, key=lambda o: o.epoch_utc)
         messages = observation_messages(obs, parse_epoch_arg(args.epoch), args.frame_id)
     except FormatError as exc:
