@@ -40,6 +40,8 @@ directly instead (~100x slower for 10^5 distinct times; kept for checks).
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from .constants import EARTH_MOON
@@ -150,15 +152,29 @@ class EphemerisRHS(SoARHS):
         self.gm_km3_s2 = gm
         k = TIME_UNIT_S**2 / LENGTH_UNIT_KM**3
         self.gm_e, self.gm_m, self.gm_s = gm["earth"] * k, gm["moon"] * k, gm["sun"] * k
-        # SRP as a reduction of the Sun's direct GM: Cr (A/m) P AU^2, (m^2/kg)(N/m^2) = m/s^2 -> km/s^2.
-        srp = reflectivity_cr * area_to_mass_m2_kg * SOLAR_PRESSURE_1AU_N_M2 * 1e-3 * AU_KM**2
-        self.srp_km3_s2 = srp
-        self.gm_s_direct = (gm["sun"] - srp) * k
+        self.reflectivity_cr = float(reflectivity_cr)
+        self._set_area_to_mass(area_to_mass_m2_kg)
         self.j2 = bool(j2)
         self.j2_a = 0.5 * gm["earth"] * J2_EARTH * J2_EARTH_RADIUS_KM**2 * k / LENGTH_UNIT_KM**2
         self.bodies = bodies
         self.interp_tol_km = float(interp_tol_km)
         self.interp: SpanInterpolant | None = None
+
+    def _set_area_to_mass(self, area_to_mass_m2_kg) -> None:
+        amr = float(area_to_mass_m2_kg)
+        if not (amr >= 0.0 and np.isfinite(amr)):
+            raise ValueError(f"area_to_mass_m2_kg must be finite and >= 0, got {area_to_mass_m2_kg!r}")
+        self.area_to_mass_m2_kg = amr
+        # SRP as a reduction of the Sun's direct GM: Cr (A/m) P AU^2, (m^2/kg)(N/m^2) = m/s^2 -> km/s^2.
+        srp = self.reflectivity_cr * amr * SOLAR_PRESSURE_1AU_N_M2 * 1e-3 * AU_KM**2
+        self.srp_km3_s2 = srp
+        self.gm_s_direct = (self.gm_km3_s2["sun"] - srp) * TIME_UNIT_S**2 / LENGTH_UNIT_KM**3
+
+    def with_area_to_mass(self, area_to_mass_m2_kg) -> "EphemerisRHS":
+        """A copy with another area-to-mass ratio (m^2/kg); shares the ephemeris and the fits."""
+        new = copy.copy(self)
+        new._set_area_to_mass(area_to_mass_m2_kg)
+        return new
 
     # ---- SoARHS interface ----
     def prepare(self, t0: float, t_end: float) -> None:

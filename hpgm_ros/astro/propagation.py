@@ -14,6 +14,7 @@ either model object in place of a :class:`FrameModel`.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -222,6 +223,18 @@ class EphemerisModel:
                                      area_to_mass_m2_kg=area_to_mass_m2_kg,
                                      reflectivity_cr=reflectivity_cr, **kw)
         self.epoch_jd_tdb = self.rhs.epoch_jd_tdb
+
+    @property
+    def area_to_mass_m2_kg(self):
+        """The SRP area-to-mass ratio, m^2/kg (a float, or the (N,) array of one per particle)."""
+        return self.rhs.area_to_mass_m2_kg
+
+    def with_area_to_mass(self, area_to_mass_m2_kg) -> "EphemerisModel":
+        """A copy with another SRP area-to-mass ratio (m^2/kg; float or (N,) per particle); the
+        ephemeris and the Moon/Sun fits are shared, so this is cheap."""
+        new = copy.copy(self)
+        new.rhs = self.rhs.with_area_to_mass(area_to_mass_m2_kg)
+        return new
 
     @property
     def ephemeris_name(self) -> str:

@@ -64,7 +64,7 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.telescope import TWO_PI, Schedule, VisibilityConfig, find_passes, visibility_masks
 
 __all__ = ["REALSKY_VISIBILITY", "RealSkyScenario", "build_realsky_scenario", "parse_epoch_utc",
-           "de421_frame_model", "realsky_dynamics_model"]
+           "de421_frame_model", "realsky_dynamics_model", "FORCE_MODEL_NAMES", "force_model_options"]
 
 #: Real-sky visibility: the paper's conditions plus night only (Sun below -12 deg).
 REALSKY_VISIBILITY = replace(_paper.DEFAULT_VISIBILITY, night_only=True, sun_max_elevation_deg=-12.0)
@@ -113,12 +113,41 @@ def epoch_jd_tdb(epoch_utc: datetime) -> float:
     return float(np.asarray(a) + np.asarray(b))
 
 
-def realsky_dynamics_model(name: str, frame_model: IersFrameModel):
-    """``ephemeris`` (DE421 point masses, epoch = TDB of the frame model's epoch) or ``cr3bp``
-    (the CR3BP in the Moon's frame at each propagation start), for ``frames: iers``."""
+#: The named force models of the ``ephemeris`` dynamics (:func:`force_model_options`).
+FORCE_MODEL_NAMES = ("point-mass", "j2", "j2-srp")
+
+
+def force_model_options(force_model: str, *, amr_m2_per_kg: float | None = None,
+                        reflectivity_cr: float = 1.0) -> dict:
+    """The :class:`~hpgm_ros.astro.propagation.EphemerisModel` keywords of a named force model.
+
+    ``point-mass``: none (Earth, Moon, Sun on DE421); ``j2``: Earth's J2; ``j2-srp``: J2 and
+    cannonball SRP of area-to-mass ratio ``amr_m2_per_kg`` (m^2/kg, required) and coefficient
+    ``reflectivity_cr``.  docs/REALSKY.md "Force models".
+    """
+    if force_model not in FORCE_MODEL_NAMES:
+        raise ValueError(f"unknown force model {force_model!r}; choose from {', '.join(FORCE_MODEL_NAMES)}")
+    if force_model == "point-mass":
+        return {}
+    kw: dict = {"j2": True}
+    if force_model.endswith("-srp"):
+        if amr_m2_per_kg is None:
+            raise ValueError(f"force model {force_model!r} needs an area-to-mass ratio (amr_m2_per_kg)")
+        kw.update(area_to_mass_m2_kg=amr_m2_per_kg, reflectivity_cr=float(reflectivity_cr))
+    return kw
+
+
+def realsky_dynamics_model(name: str, frame_model: IersFrameModel, *, force_model: str = "point-mass",
+                           amr_m2_per_kg: float | None = None, reflectivity_cr: float = 1.0):
+    """``ephemeris`` (DE421 point masses, epoch = TDB of the frame model's epoch; other forces by
+    ``force_model``, :func:`force_model_options`) or ``cr3bp`` (the CR3BP in the Moon's frame at
+    each propagation start; point masses only), for ``frames: iers``."""
     if name == "ephemeris":
-        return EphemerisModel(epoch_jd_tdb(frame_model.epoch_utc))
+        kw = force_model_options(force_model, amr_m2_per_kg=amr_m2_per_kg, reflectivity_cr=reflectivity_cr)
+        return EphemerisModel(epoch_jd_tdb(frame_model.epoch_utc), **kw)
     if name == "cr3bp":
+        if force_model != "point-mass":
+            raise ValueError(f"force model {force_model!r} needs dynamics 'ephemeris'; the CR3BP has point masses only")
         return MoonFrameCR3BPModel(frame_model)
     raise ValueError(f"unknown dynamics {name!r}; choose from {', '.join(DYNAMICS)}")
 
