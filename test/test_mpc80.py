@@ -88,6 +88,29 @@ def test_change5t1_tracklets_are_smooth(change):
     assert checked >= 95
 
 
+def test_change5t1_against_astropy(change):
+    """Every sexagesimal line's RA/Dec and date, converted independently by astropy (Angle of the
+    printed text, Time of the calendar date plus the day fraction), equal ours."""
+    import astropy.units as u
+    from astropy.coordinates import Angle
+    from astropy.time import Time
+
+    lines = CHANGE.read_text().splitlines()
+    n = 0
+    for o in change.observations:
+        rec80 = lines[o.line - 1].rjust(80)
+        if rec80[15] not in "12":
+            continue  # the high-precision lines: checked by hand above
+        ra = Angle(rec80[32:44].strip(), unit="hourangle").rad
+        dec = Angle(rec80[44:56].strip().replace(" ", ":", 2), unit="deg").rad
+        assert o.z_rad[0] == pytest.approx(ra, abs=1e-14) and o.z_rad[1] == pytest.approx(dec, abs=1e-14)
+        y, m, d = rec80[15:19], rec80[20:22], rec80[23:32]
+        t = Time(f"{y}-{m}-{d[:2]}", scale="utc") + float("0" + d[2:]) * u.day  # no leap second on these days
+        assert abs((Time(o.epoch_utc.iso(), scale="utc") - t).to_value("s")) < 1e-6
+        n += 1
+    assert n == 111 - 11  # all but the 11 high-precision lines
+
+
 def test_change5t1_high_precision_lines(change):
     by_line = {o.line: o for o in change.observations}
     hp = by_line[50]  # 2015-007B KCK220117:190403   007.04752   -06.05120   ... 970
