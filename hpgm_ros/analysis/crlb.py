@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.protocols import AnglesModel
 from hpgm_ros.filters.metrics import enu_fixed_jacobian_6, enu_rotation_6, los_rotation_6, rotate_covariance
 from hpgm_ros.filters.priors import UniformBox
 from hpgm_ros.astro.propagation import propagate_eci
@@ -74,7 +74,7 @@ def _site_list(sites, n: int):
     return sites
 
 
-def measurement_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
+def measurement_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AnglesModel,
                             sites=None) -> np.ndarray:
     """``H_j^T R^-1 H_j`` at each epoch, (M, 6, 6), km^-2 in the position block.
 
@@ -95,7 +95,7 @@ def measurement_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzEl
     return np.einsum("mai,ab,mbj->mij", H, Rinv, H)
 
 
-def fisher_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel, prior_box: UniformBox | None,
+def fisher_information(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AnglesModel, prior_box: UniformBox | None,
                        phi: np.ndarray | None = None, sites=None, dynamics=None, **tol) -> tuple[np.ndarray, np.ndarray]:
     """Cumulative information referred to the first epoch, and the STMs.
 
@@ -133,7 +133,7 @@ def _inv_spd(M: np.ndarray) -> np.ndarray:
     return 0.5 * (P + P.T)
 
 
-def crlb_covariances(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
+def crlb_covariances(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AnglesModel,
                      prior_box: UniformBox | None, phi: np.ndarray | None = None, sites=None, dynamics=None,
                      **tol) -> np.ndarray:
     """Bound ``J_k^-1`` at each epoch t_k, ECI km, km/s, (M, 6, 6).
@@ -156,7 +156,7 @@ class CRLBResult(dict):
     across the line of sight to the truth, :func:`~hpgm_ros.filters.metrics.los_rotation_6`).  A dict of arrays."""
 
 
-def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AzElModel,
+def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AnglesModel,
                      prior_box: UniformBox | None, sites=None, dynamics=None, **tol) -> CRLBResult:
     """The CRLB of every prefix of the observations, ECI and site ENU.
 

@@ -297,7 +297,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "dynamics": dynamics,
         "truth_dynamics": truth_dynamics,
         "angles": angles,
-        "crlb_model": {"dynamics": filt.dynamics.name, "angles": getattr(sensor, "kind", "azel"),
+        "crlb_model": {"dynamics": filt.dynamics.name, "angles": sensor.kind,
                        "stm": "filter dynamics along the truth", "frames": frames},
         "n_observations": len(observations),
         "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",

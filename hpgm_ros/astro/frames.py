@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from hpgm_ros.astro.constants import EARTH_MOON, SystemConstants
+from hpgm_ros.astro.protocols import Frames
 
 __all__ = [
     "Site",
@@ -63,6 +64,9 @@ __all__ = [
     "site_state_eci",
     "moon_position_eci",
     "sun_direction_eci",
+    "as_times",
+    "as_states",
+    "broadcast_states",
 ]
 
 #: Authors' epoch for t_s = 0 (docs/REFERENCES.md, "Observer, epoch and frames").
@@ -144,6 +148,13 @@ class FrameModel:
     constants: SystemConstants = field(default=EARTH_MOON)
     moon_node_ra_rad: float = 0.0
 
+    #: The ``frames`` parameter value of this model (:class:`hpgm_ros.astro.protocols.Frames`).
+    name = "paper"
+    #: The Moon is the CR3BP primary on a circular orbit: the CR3BP is exact in the synodic frame.
+    circular_moon = True
+    #: No barycentric motion of the Earth (astrometric RA/Dec needs the ``iers`` model).
+    has_barycentric_motion = False
+
     def __post_init__(self) -> None:
         if not isinstance(self.epoch_utc, datetime):
             raise ValueError(f"FrameModel.epoch_utc must be a datetime, got {type(self.epoch_utc).__name__}")
@@ -198,6 +209,59 @@ class FrameModel:
             moon_node_ra_rad=float(data.get("moon_node_ra_rad", 0.0)),
         )
 
+    # ----- the Frames protocol (:mod:`hpgm_ros.astro.protocols`); the module functions call these
+    def synodic_to_eci(self, states_nd: Any, t_s: Any) -> np.ndarray:
+        """:func:`synodic_to_eci` in this model: ``r = L R (r_syn + mu e_x)``, ``v = V R (v_syn + e_z x (r_syn + mu e_x))``."""
+        x, t = broadcast_states(as_states(states_nd, name="states_nd"), as_times(t_s))
+        c = self.constants
+        rot = synodic_to_eci_rotation(t, self)
+        r_e = x[..., :3] + np.array([c.mu, 0.0, 0.0])  # Earth-centred, rotating axes
+        v_rot = x[..., 3:] + np.stack([-r_e[..., 1], r_e[..., 0], np.zeros_like(r_e[..., 0])], -1)
+        return np.concatenate([c.length_km * _apply(rot, r_e), c.velocity_km_s * _apply(rot, v_rot)], -1)
+
+    def eci_to_synodic(self, states_eci: Any, t_s: Any) -> np.ndarray:
+        """:func:`eci_to_synodic` in this model (the inverse of :meth:`synodic_to_eci`)."""
+        x, t = broadcast_states(as_states(states_eci, name="states_eci"), as_times(t_s))
+        c = self.constants
+        rot = synodic_to_eci_rotation(t, self)
+        r_e = _apply_t(rot, x[..., :3]) / c.length_km
+        v_in = _apply_t(rot, x[..., 3:]) / c.velocity_km_s
+        v_syn = v_in - np.stack([-r_e[..., 1], r_e[..., 0], np.zeros_like(r_e[..., 0])], -1)
+        return np.concatenate([r_e - np.array([c.mu, 0.0, 0.0]), v_syn], -1)
+
+    def eci_to_enu_matrix(self, site: Site, t_s: Any) -> np.ndarray:
+        """Rotation from ECI axes to the site's ENU axes, (3, 3) or (N, 3, 3)."""
+        return np.einsum("ij,...jk->...ik", enu_matrix(site), eci_to_ecef_rotation(t_s, self))
+
+    def site_state_eci(self, site: Site, t_s: Any) -> np.ndarray:
+        """Inertial state of the (Earth-fixed) site, km and km/s: (6,) or (N, 6) per ``t_s``."""
+        t = as_times(t_s)
+        fixed = np.concatenate([site_ecef_km(site, self.constants), np.zeros(3)])
+        return ecef_to_eci(np.broadcast_to(fixed, t.shape + (6,)), t, self)
+
+    def eci_to_earth_fixed(self, states_eci: Any, t_s: Any) -> np.ndarray:
+        """:func:`eci_to_ecef` in this model (km, km/s; Earth-fixed velocity)."""
+        return eci_to_ecef(states_eci, t_s, self)
+
+    def site_fixed_km(self, site: Site) -> np.ndarray:
+        """ECEF position of ``site``, km, (3,)."""
+        return site_ecef_km(site, self.constants)
+
+    def moon_position_eci(self, t_s: Any) -> np.ndarray:
+        """The model Moon (the CR3BP primary at (1 - mu, 0, 0)) in ECI, km: (3,) or (N, 3)."""
+        t = as_times(t_s)
+        moon_nd = np.array([1.0 - self.constants.mu, 0.0, 0.0, 0.0, 0.0, 0.0])
+        return self.synodic_to_eci(np.broadcast_to(moon_nd, t.shape + (6,)), t)[..., :3]
+
+    def sun_direction_eci(self, t_s: Any) -> np.ndarray:
+        """Unit vector Earth -> Sun in ECI axes (:func:`sun_direction_eci`), (3,) or (N, 3)."""
+        n = julian_centuries_j2000(self.epoch_utc, t_s) * 36525.0
+        lon_mean = np.radians(280.460 + 0.9856474 * n)
+        anomaly = np.radians(357.528 + 0.9856003 * n)
+        lam = lon_mean + np.radians(1.915 * np.sin(anomaly) + 0.020 * np.sin(2.0 * anomaly))
+        eps = np.radians(23.439 - 4.0e-7 * n)
+        return np.stack([np.cos(lam), np.cos(eps) * np.sin(lam), np.sin(eps) * np.sin(lam)], -1)
+
 
 # --------------------------------------------------------------------------------------------
 # Small helpers
@@ -218,7 +282,7 @@ def _rot_x(theta: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def _times(t_s: Any) -> np.ndarray:
+def as_times(t_s: Any) -> np.ndarray:
     """``t_s`` as a float array of shape () or (N,), validated finite."""
     t = np.asarray(t_s, dtype=float)
     if t.ndim > 1:
@@ -228,7 +292,7 @@ def _times(t_s: Any) -> np.ndarray:
     return t
 
 
-def _states(states: Any, width: int = 6, name: str = "states") -> np.ndarray:
+def as_states(states: Any, width: int = 6, name: str = "states") -> np.ndarray:
     """``states`` as a float array of shape (width,) or (N, width)."""
     x = np.asarray(states, dtype=float)
     if x.ndim not in (1, 2) or x.shape[-1] != width:
@@ -236,7 +300,7 @@ def _states(states: Any, width: int = 6, name: str = "states") -> np.ndarray:
     return x
 
 
-def _broadcast(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def broadcast_states(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Broadcast (…, k) rows against times (…): returns (x (M, k) or (k,), t matching)."""
     try:
         lead = np.broadcast_shapes(x.shape[:-1], t.shape)
@@ -258,6 +322,10 @@ def _apply_t(mat: np.ndarray, vec: np.ndarray) -> np.ndarray:
     return np.einsum("...ji,...j->...i", mat, vec)
 
 
+# The former private names, kept for code not yet moved to the public ones.
+_times, _states, _broadcast = as_times, as_states, broadcast_states
+
+
 # --------------------------------------------------------------------------------------------
 # Time: Julian centuries and GMST
 # --------------------------------------------------------------------------------------------
@@ -271,7 +339,7 @@ def julian_centuries_j2000(when_utc: datetime, t_s: Any = 0.0) -> np.ndarray:
     if when_utc.tzinfo is None:
         raise ValueError("when_utc must be timezone-aware")
     days = (when_utc - J2000_UTC).total_seconds() / _SECONDS_PER_DAY
-    return (days + _times(t_s) / _SECONDS_PER_DAY) / 36525.0
+    return (days + as_times(t_s) / _SECONDS_PER_DAY) / 36525.0
 
 
 def gmst_iau1982_rad(t_ut1_centuries: Any) -> np.ndarray:
@@ -298,7 +366,7 @@ def gmst_rad(t_s: Any, model: FrameModel) -> np.ndarray:
     -------
     ndarray, shape of ``t_s``
     """
-    t = _times(t_s)
+    t = as_times(t_s)
     return np.mod(model.gmst_epoch_rad + model.constants.earth_rotation_rad_s * t, 2.0 * math.pi)
 
 
@@ -307,7 +375,7 @@ def gmst_rad(t_s: Any, model: FrameModel) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 def synodic_to_eci_rotation(t_s: Any, model: FrameModel) -> np.ndarray:
     """Rotation ``R(t) = R_node Rz(t_s / T + phase)`` from synodic to ECI axes, (3, 3) or (N, 3, 3)."""
-    t = _times(t_s)
+    t = as_times(t_s)
     theta = t / model.constants.time_s + model.initial_phase_rad
     return np.einsum("ij,...jk->...ik", model.node_matrix, _rot_z(theta))
 
@@ -328,7 +396,7 @@ def synodic_to_eci_jacobian(t_s: Any, model: FrameModel) -> np.ndarray:
     return jac
 
 
-def synodic_to_eci(states_nd: Any, t_s: Any, model: FrameModel) -> np.ndarray:
+def synodic_to_eci(states_nd: Any, t_s: Any, model: Frames) -> np.ndarray:
     """Synodic nondimensional states -> ECI states in km, km/s.
 
     Parameters
@@ -348,18 +416,10 @@ def synodic_to_eci(states_nd: Any, t_s: Any, model: FrameModel) -> np.ndarray:
     With another frame model (``iers``) the synodic frame is the instantaneous rotating,
     pulsating frame of that model's Moon (:func:`hpgm_ros.astro.rotating_frame.pulsating_to_gcrs`).
     """
-    x, t = _broadcast(_states(states_nd, name="states_nd"), _times(t_s))
-    if not isinstance(model, FrameModel):
-        from hpgm_ros.astro.rotating_frame import pulsating_to_gcrs
-        return pulsating_to_gcrs(x, model.moon_state_gcrs(t), model.constants.mu)
-    c = model.constants
-    rot = synodic_to_eci_rotation(t, model)
-    r_e = x[..., :3] + np.array([c.mu, 0.0, 0.0])  # Earth-centred, rotating axes
-    v_rot = x[..., 3:] + np.stack([-r_e[..., 1], r_e[..., 0], np.zeros_like(r_e[..., 0])], -1)
-    return np.concatenate([c.length_km * _apply(rot, r_e), c.velocity_km_s * _apply(rot, v_rot)], -1)
+    return model.synodic_to_eci(states_nd, t_s)
 
 
-def eci_to_synodic(states_eci: Any, t_s: Any, model: FrameModel) -> np.ndarray:
+def eci_to_synodic(states_eci: Any, t_s: Any, model: Frames) -> np.ndarray:
     """ECI states (km, km/s) -> synodic nondimensional states; inverse of :func:`synodic_to_eci`.
 
     Returns
@@ -368,16 +428,7 @@ def eci_to_synodic(states_eci: Any, t_s: Any, model: FrameModel) -> np.ndarray:
 
     With another frame model (``iers``): the instantaneous pulsating frame of its Moon.
     """
-    x, t = _broadcast(_states(states_eci, name="states_eci"), _times(t_s))
-    if not isinstance(model, FrameModel):
-        from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating
-        return gcrs_to_pulsating(x, model.moon_state_gcrs(t), model.constants.mu)
-    c = model.constants
-    rot = synodic_to_eci_rotation(t, model)
-    r_e = _apply_t(rot, x[..., :3]) / c.length_km
-    v_in = _apply_t(rot, x[..., 3:]) / c.velocity_km_s
-    v_syn = v_in - np.stack([-r_e[..., 1], r_e[..., 0], np.zeros_like(r_e[..., 0])], -1)
-    return np.concatenate([r_e - np.array([c.mu, 0.0, 0.0]), v_syn], -1)
+    return model.eci_to_synodic(states_eci, t_s)
 
 
 # --------------------------------------------------------------------------------------------
@@ -401,7 +452,7 @@ def eci_to_ecef(states_eci: Any, t_s: Any, model: FrameModel) -> np.ndarray:
     -------
     ndarray, (6,) or (N, 6)
     """
-    x, t = _broadcast(_states(states_eci, name="states_eci"), _times(t_s))
+    x, t = broadcast_states(as_states(states_eci, name="states_eci"), as_times(t_s))
     w = model.constants.earth_rotation_rad_s
     rot = eci_to_ecef_rotation(t, model)
     r = _apply(rot, x[..., :3])
@@ -411,7 +462,7 @@ def eci_to_ecef(states_eci: Any, t_s: Any, model: FrameModel) -> np.ndarray:
 
 def ecef_to_eci(states_ecef: Any, t_s: Any, model: FrameModel) -> np.ndarray:
     """Earth-fixed states -> ECI states (km, km/s); inverse of :func:`eci_to_ecef`."""
-    x, t = _broadcast(_states(states_ecef, name="states_ecef"), _times(t_s))
+    x, t = broadcast_states(as_states(states_ecef, name="states_ecef"), as_times(t_s))
     w = model.constants.earth_rotation_rad_s
     rot = eci_to_ecef_rotation(t, model)
     r = x[..., :3]
@@ -457,44 +508,34 @@ def enu_matrix(site: Site) -> np.ndarray:
     return np.array([[-so, co, 0.0], [-sl * co, -sl * so, cl], [cl * co, cl * so, sl]])
 
 
-def eci_to_enu_matrix(site: Site, t_s: Any, model: FrameModel) -> np.ndarray:
+def eci_to_enu_matrix(site: Site, t_s: Any, model: Frames) -> np.ndarray:
     """Rotation from ECI axes to the site's ENU axes, (3, 3) or (N, 3, 3).
 
     ``model`` may also be another frame model (the ``iers`` one, GCRS axes): its own
     ``eci_to_enu_matrix(site, t_s)`` answers (the same holds for :func:`site_state_eci`,
     :func:`moon_position_eci` and :func:`sun_direction_eci`).
     """
-    if not isinstance(model, FrameModel):
-        return model.eci_to_enu_matrix(site, t_s)
-    return np.einsum("ij,...jk->...ik", enu_matrix(site), eci_to_ecef_rotation(t_s, model))
+    return model.eci_to_enu_matrix(site, t_s)
 
 
-def site_state_eci(site: Site, t_s: Any, model: FrameModel) -> np.ndarray:
+def site_state_eci(site: Site, t_s: Any, model: Frames) -> np.ndarray:
     """Inertial state of the (Earth-fixed) site, km and km/s: (6,) or (N, 6) per ``t_s``."""
-    if not isinstance(model, FrameModel):
-        return model.site_state_eci(site, t_s)
-    t = _times(t_s)
-    fixed = np.concatenate([site_ecef_km(site, model.constants), np.zeros(3)])
-    return ecef_to_eci(np.broadcast_to(fixed, t.shape + (6,)), t, model)
+    return model.site_state_eci(site, t_s)
 
 
 # --------------------------------------------------------------------------------------------
 # Moon and Sun
 # --------------------------------------------------------------------------------------------
-def moon_position_eci(t_s: Any, model: FrameModel) -> np.ndarray:
+def moon_position_eci(t_s: Any, model: Frames) -> np.ndarray:
     """ECI position (km) of the model Moon (the CR3BP primary at (1 - mu, 0, 0)), (3,) or (N, 3).
 
     This is the Moon consistent with the dynamics (circular orbit of radius L in the synodic
     plane), not an ephemeris.  Another frame model (``iers``) answers with its own Moon hook.
     """
-    if not isinstance(model, FrameModel):
-        return model.moon_position_eci(t_s)
-    t = _times(t_s)
-    moon_nd = np.array([1.0 - model.constants.mu, 0.0, 0.0, 0.0, 0.0, 0.0])
-    return synodic_to_eci(np.broadcast_to(moon_nd, t.shape + (6,)), t, model)[..., :3]
+    return model.moon_position_eci(t_s)
 
 
-def sun_direction_eci(t_s: Any, model: FrameModel) -> np.ndarray:
+def sun_direction_eci(t_s: Any, model: Frames) -> np.ndarray:
     """Unit vector Earth -> Sun in ECI axes, (3,) or (N, 3).
 
     Low-precision formula of the Astronomical Almanac (section C, "Sun"; about 0.01 deg
@@ -507,11 +548,4 @@ def sun_direction_eci(t_s: Any, model: FrameModel) -> np.ndarray:
     The axes are the mean equator and equinox of date, taken as the model's ECI axes (GMST is
     measured from the same equinox).  Another frame model (``iers``) answers with its own Sun hook.
     """
-    if not isinstance(model, FrameModel):
-        return model.sun_direction_eci(t_s)
-    n = julian_centuries_j2000(model.epoch_utc, t_s) * 36525.0
-    lon_mean = np.radians(280.460 + 0.9856474 * n)
-    anomaly = np.radians(357.528 + 0.9856003 * n)
-    lam = lon_mean + np.radians(1.915 * np.sin(anomaly) + 0.020 * np.sin(2.0 * anomaly))
-    eps = np.radians(23.439 - 4.0e-7 * n)
-    return np.stack([np.cos(lam), np.cos(eps) * np.sin(lam), np.sin(eps) * np.sin(lam)], -1)
+    return model.sun_direction_eci(t_s)

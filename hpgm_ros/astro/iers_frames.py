@@ -39,7 +39,9 @@ from hpgm_ros.astro.earth_orientation import (
     itrs_to_gcrs_state,
     site_itrs_km,
 )
-from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel, Site, _times, enu_matrix
+from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel, Site, as_times, broadcast_states, as_states, enu_matrix
+from hpgm_ros.astro.protocols import Frames
+from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating, pulsating_to_gcrs
 from hpgm_ros.astro.timescales import SECONDS_PER_DAY, Epochs
 
 __all__ = [
@@ -108,8 +110,12 @@ class IersFrameModel:
     moon_gcrs_km: EphemerisHook | None = field(default=None, compare=False, repr=False)
     earth_velocity_bcrs_km_s: EphemerisHook | None = field(default=None, compare=False, repr=False)
 
-    #: The ``frames`` parameter value of this model.
+    #: The ``frames`` parameter value of this model (:class:`hpgm_ros.astro.protocols.Frames`).
     name = "iers"
+    #: A real Moon (eccentric, inclined, perturbed): the CR3BP is a model error here.
+    circular_moon = False
+    #: The Earth's barycentric velocity is known (:meth:`earth_velocity_bcrs`).
+    has_barycentric_motion = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.epoch_utc, datetime):
@@ -129,7 +135,7 @@ class IersFrameModel:
     # ----- time
     def epochs(self, t_s: Any) -> Epochs:
         """The instants ``epoch_utc + t_s`` SI seconds, () or (M,)."""
-        t = _times(t_s)
+        t = as_times(t_s)
         e0 = self._epoch0
         return Epochs(np.broadcast_to(e0.tai_jd1, t.shape), e0.tai_jd2 + t / SECONDS_PER_DAY)
 
@@ -148,7 +154,7 @@ class IersFrameModel:
     # ----- Earth orientation
     def rotation(self, t_s: Any) -> EarthRotation:
         """GCRS -> ITRS rotation and its rate at ``t_s`` (scalar epochs are cached, 256 entries)."""
-        t = _times(t_s)
+        t = as_times(t_s)
         if t.ndim == 0:
             key = float(t)
             cache = self._rotation_cache
@@ -166,12 +172,12 @@ class IersFrameModel:
 
     def gcrs_to_itrs(self, states_gcrs: Any, t_s: Any) -> np.ndarray:
         """GCRS states (km, km/s) -> ITRS states (Earth-fixed velocity)."""
-        t = _times(t_s)
+        t = as_times(t_s)
         return gcrs_to_itrs_state(states_gcrs, self.epochs(t), self.rotation(t))
 
     def itrs_to_gcrs(self, states_itrs: Any, t_s: Any) -> np.ndarray:
         """ITRS states (km, km/s) -> GCRS states."""
-        t = _times(t_s)
+        t = as_times(t_s)
         return itrs_to_gcrs_state(states_itrs, self.epochs(t), self.rotation(t))
 
     # ----- observer
@@ -181,7 +187,7 @@ class IersFrameModel:
 
     def site_state_gcrs(self, site: Site, t_s: Any) -> np.ndarray:
         """Inertial state of the Earth-fixed site, GCRS axes, km and km/s: (6,) or (M, 6)."""
-        t = _times(t_s)
+        t = as_times(t_s)
         fixed = np.concatenate([site_itrs_km(site), np.zeros(3)])
         return self.itrs_to_gcrs(np.broadcast_to(fixed, t.shape + (6,)), t)
 
@@ -192,6 +198,20 @@ class IersFrameModel:
     # Aliases with the paper model's vocabulary ("ECI" = GCRS here).
     site_state_eci = site_state_gcrs
     eci_to_enu_matrix = gcrs_to_enu_matrix
+    eci_to_earth_fixed = gcrs_to_itrs
+    site_fixed_km = site_itrs_km
+
+    # ----- the synodic frame: the instantaneous rotating, pulsating frame of this model's Moon
+    def synodic_to_eci(self, states_nd: Any, t_s: Any) -> np.ndarray:
+        """Pulsating synodic nondimensional states -> GCRS km, km/s
+        (:func:`hpgm_ros.astro.rotating_frame.pulsating_to_gcrs`)."""
+        x, t = broadcast_states(as_states(states_nd, name="states_nd"), as_times(t_s))
+        return pulsating_to_gcrs(x, self.moon_state_gcrs(t), self.constants.mu)
+
+    def eci_to_synodic(self, states_eci: Any, t_s: Any) -> np.ndarray:
+        """GCRS km, km/s -> pulsating synodic nondimensional states (the inverse of :meth:`synodic_to_eci`)."""
+        x, t = broadcast_states(as_states(states_eci, name="states_eci"), as_times(t_s))
+        return gcrs_to_pulsating(x, self.moon_state_gcrs(t), self.constants.mu)
 
     # ----- Sun, Moon, Earth motion
     def _hook(self, hook: EphemerisHook | None, default: EphemerisHook, t_s: Any) -> np.ndarray:
@@ -269,9 +289,7 @@ def make_frame_model(frames: str, epoch_utc: datetime | None = None, **kwargs: A
 
 
 def frame_model_name(model: Any) -> str:
-    """``"paper"`` or ``"iers"`` for a frame model instance."""
-    if isinstance(model, IersFrameModel):
-        return "iers"
-    if isinstance(model, FrameModel):
-        return "paper"
-    raise ValueError(f"not a frame model: {type(model).__name__}")
+    """``"paper"`` or ``"iers"`` for a frame model instance (its ``name``)."""
+    if not isinstance(model, Frames):
+        raise ValueError(f"not a frame model: {type(model).__name__}")
+    return model.name

@@ -21,6 +21,7 @@ import numpy as np
 
 from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.dynamics import STATUS_OK, propagate
+from hpgm_ros.astro.protocols import DynamicsModel, Frames
 from hpgm_ros.astro.frames import FrameModel, eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
 
 __all__ = ["PropagatedParticles", "propagate_eci", "CR3BPModel", "MoonFrameCR3BPModel", "EphemerisModel", "DYNAMICS",
@@ -69,7 +70,7 @@ def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model, *,
     applies ``J`` as one (N, 6) x (6, 6) product (~1e-16 relative difference, 20-50x cheaper
     than the per-particle rotations at 10^5 particles).
     """
-    if not isinstance(model, FrameModel):
+    if isinstance(model, DynamicsModel):  # a dynamics model object, else a frame model (the paper's CR3BP)
         return model.propagate_eci(states_eci, t0_s, t1_s, rtol=rtol, atol=atol, stm=stm, backend=backend)
     x = np.atleast_2d(np.asarray(states_eci, dtype=float))
     if t1_s == t0_s:
@@ -181,9 +182,9 @@ class CR3BPModel:
 
     name = "cr3bp"
 
-    def __init__(self, frame_model: FrameModel):
+    def __init__(self, frame_model: Frames):
         self.frame_model = frame_model
-        self._real = None if isinstance(frame_model, FrameModel) else MoonFrameCR3BPModel(frame_model)
+        self._real = None if frame_model.circular_moon else MoonFrameCR3BPModel(frame_model)
 
     def propagate_eci(self, states_km, t0_s: float, t_out_s, *, stm: bool = False,
                       rtol: float = 1e-10, atol: float = 1e-12,

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hpgm_ros.astro.frames import Site
-from hpgm_ros.sensors.measurements import AzElModel, wrap_angle
+from hpgm_ros.sensors.protocols import AnglesModel
+from hpgm_ros.sensors.measurements import wrap_angle
 from hpgm_ros.filters.mixture import GaussianMixture
 
 __all__ = ["GateResult", "gate_threshold", "predicted_measurements", "innovation_d2", "innovation_test"]
@@ -74,7 +75,7 @@ class GateResult:
         return self.d2_min <= threshold
 
 
-def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.ndarray, sensor: AzElModel,
+def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.ndarray, sensor: AnglesModel,
                            particles: np.ndarray | None = None,
                            labels: np.ndarray | None = None, *,
                            site: Site | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -118,7 +119,7 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
 
 
 def innovation_test(mixture: GaussianMixture, t_s: float, z: np.ndarray, sigma_rad: np.ndarray,
-                    sensor: AzElModel, particles: np.ndarray | None = None,
+                    sensor: AnglesModel, particles: np.ndarray | None = None,
                     labels: np.ndarray | None = None, *, site: Site | None = None) -> GateResult:
     """Squared Mahalanobis distance of the measurement ``z`` (az, el rad) to every component.
 

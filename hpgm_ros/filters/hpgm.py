@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from hpgm_ros.astro.dynamics import BACKENDS
+from hpgm_ros.astro.protocols import DynamicsModel
 from hpgm_ros.astro.propagation import CR3BPModel
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1Config, kalman_variant, transform_particles
@@ -68,7 +69,7 @@ from hpgm_ros.filters.stages import (
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.angles import make_angles_model
-from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["METHODS", "DEFAULT_METHOD", "PGM1_POSTERIORS", "FilterConfig", "FilterState", "StepInfo", "Filter", "schedule_for",
            "kinematic_fit_iod", "transform_particles"]
@@ -315,8 +316,8 @@ class Filter:
     CRLB of :mod:`hpgm_ros.analysis.experiment` call it.
     """
 
-    def __init__(self, config: FilterConfig, sensor: AzElModel, bounds: UniformCharacteristics | None = None,
-                 dynamics=None):
+    def __init__(self, config: FilterConfig, sensor: AnglesModel, bounds: UniformCharacteristics | None = None,
+                 dynamics: DynamicsModel | None = None):
         self.config = config
         self.sensor = sensor
         self.bounds = bounds
@@ -327,7 +328,7 @@ class Filter:
         if config.fuse and bounds is not None:
             bounds.subset(config.fuse)  # validates that every requested bound exists
 
-    def sensor_for(self, measurement: AnglesMeasurement):
+    def sensor_for(self, measurement: AnglesMeasurement) -> AnglesModel:
         """The measurement model of ``measurement``: its angle pair (``kind``, "azel" | "radec") seen
         from its ``site`` (None = the filter's own site), in the filter's frame model and with the
         own sensor's sigma and light-time options; cached per (kind, site).
@@ -335,7 +336,7 @@ class Filter:
         The own sensor itself answers observations of its own kind and site (so the paper runs
         stay bit-identical).
         """
-        own_kind = getattr(self.sensor, "kind", "azel")
+        own_kind = self.sensor.kind
         site = self.sensor.site if measurement.site is None else measurement.site
         kind = measurement.kind
         if kind == own_kind and site == self.sensor.site:

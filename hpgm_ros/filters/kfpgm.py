@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["KFPGMConfig", "kinematic_fit_iod"]
 
@@ -43,7 +43,7 @@ class KFPGMConfig:
         object.__setattr__(self, "range_km", tuple(self.range_km))
 
 
-def kinematic_fit_iod(observations, sensor: AzElModel, n_particles: int, rng: np.random.Generator,
+def kinematic_fit_iod(observations, sensor: AnglesModel, n_particles: int, rng: np.random.Generator,
                       degree: int = 4, range_km: tuple[float, float] = (2 * 42164.0, 550000.0)) -> np.ndarray:
     """KF-PGM's kinematic-fit IOD (docs/REFERENCES.md, "KF-PGM baseline"), vectorised over particles.
 

@@ -26,7 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hpgm_ros.filters.faults import CustodyLost
-from hpgm_ros.sensors.measurements import AzElModel, wrap_angle
+from hpgm_ros.sensors.protocols import AnglesModel
+from hpgm_ros.sensors.measurements import wrap_angle
 from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points
@@ -138,7 +139,7 @@ def kalman_variant(variant) -> "EnKF | EKF | UKF":
         raise ValueError(f"unknown PGM-I variant {variant!r}; choose one of {PGM1_VARIANTS}") from None
 
 
-def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasurement, sensor: AzElModel,
+def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasurement, sensor: AnglesModel,
                            variant="ukf", particles: np.ndarray | None = None,
                            particle_weights: np.ndarray | None = None,
                            ukf_params: tuple[float, float, float] | None = None):
@@ -179,7 +180,7 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
     return mean_post, cov_post, _log_gauss2(nu, Pzz), nu, Pzz
 
 
-def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AzElModel, *, variant="enkf",
+def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesModel, *, variant="enkf",
                 particles: np.ndarray | None = None, labels: np.ndarray | None = None,
                 particle_weights: np.ndarray | None = None) -> tuple[GaussianMixture, np.ndarray]:
     """Update every component of ``prior`` (Eq. 11) and the weights (Eq. 10a).

@@ -36,10 +36,9 @@ from scipy.special import logsumexp
 
 from hpgm_ros.filters.clustering import cluster_particles, unique_rows
 from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFault
-from hpgm_ros.astro.frames import eci_to_enu_matrix
 from hpgm_ros.filters.los import LineOfSight, box_los_proposal, gaussian_los_proposal
 from hpgm_ros.filters.mcmc import run_chains
-from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.protocols import AnglesModel
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.mixture import GaussianMixture, gaussian_logpdf
 from hpgm_ros.filters.priors import UniformBox
@@ -116,7 +115,7 @@ class PGM2Config:
             raise ValueError("PGM2Config: components_per_ensemble >= 1, min_points >= 2 required")
 
 
-def angles_log_likelihood(x_eci: np.ndarray, meas: AnglesMeasurement, sensor: AzElModel) -> np.ndarray:
+def angles_log_likelihood(x_eci: np.ndarray, meas: AnglesMeasurement, sensor: AnglesModel) -> np.ndarray:
     """log N(z; h(x), diag(sigma^2)) with the azimuth residual wrapped; (N,) for (N, 6) ECI states.
 
     ``h`` is ``sensor`` seen from ``meas.site`` when that is set (:meth:`AzElModel.for_site`).
@@ -127,25 +126,20 @@ def angles_log_likelihood(x_eci: np.ndarray, meas: AnglesMeasurement, sensor: Az
     return -0.5 * np.sum(r * r, axis=-1) - _LOG_2PI - float(np.sum(np.log(meas.sigma_rad)))
 
 
-def line_of_sight(meas: AnglesMeasurement, sensor: AzElModel) -> LineOfSight:
+def line_of_sight(meas: AnglesMeasurement, sensor: AnglesModel) -> LineOfSight:
     """The measured line of sight of ``meas`` from its site (``meas.site``, else ``sensor``'s), in ECI
     (GCRS for ``iers``).
 
-    A sensor with ``line_of_sight_args`` (:mod:`hpgm_ros.sensors.angles`: topocentric az/el,
-    astrometric RA/Dec) supplies the proposal's arguments itself (for RA/Dec the line on GCRS
-    axes with the known retardation, docs/REALSKY.md); the paper's ``AzElModel`` gives the
-    az/el line in its ENU axes, as always.
+    The sensor supplies the proposal's arguments (``AnglesModel.line_of_sight_args``): the az/el
+    line in its ENU axes, or for RA/Dec the line on GCRS axes with the known retardation
+    (docs/REALSKY.md).
     """
     sensor = sensor.for_site(meas.site)
     if math.cos(meas.z[1]) < 100.0 * float(meas.sigma_rad[0]):
         raise ValueError(f"elevation/declination {math.degrees(meas.z[1]):.5f} deg is too close to the zenith "
                          "(pole) for the line-of-sight proposal (the first angle is undefined there); its cosine "
                          "must exceed 100 sigma")
-    if hasattr(sensor, "line_of_sight_args"):
-        return LineOfSight.from_measurement(*sensor.line_of_sight_args(meas.z, meas.sigma_rad, meas.t_s))
-    rot = eci_to_enu_matrix(sensor.site, meas.t_s, sensor.model)
-    return LineOfSight.from_measurement(meas.z[0], meas.z[1], meas.sigma_rad[0], meas.sigma_rad[1],
-                                        sensor.site_eci(meas.t_s), rot)
+    return LineOfSight.from_measurement(*sensor.line_of_sight_args(meas.z, meas.sigma_rad, meas.t_s))
 
 
 @dataclass(frozen=True)
@@ -179,7 +173,7 @@ def _harmonic_log_evidence(log_lik: np.ndarray) -> float:
 def sample_component_posterior(
     prior,
     meas: AnglesMeasurement,
-    sensor: AzElModel,
+    sensor: AnglesModel,
     n_samples: int,
     rng: np.random.Generator,
     cfg: PGM2Config = PGM2Config(),
@@ -308,7 +302,7 @@ def _allocate(n_total: int, log_w: np.ndarray, floor: int) -> np.ndarray:
 def pgm2_update(
     prior,
     meas: AnglesMeasurement,
-    sensor: AzElModel,
+    sensor: AnglesModel,
     n_particles: int,
     rng: np.random.Generator,
     cfg: PGM2Config = PGM2Config(),

@@ -36,8 +36,8 @@ import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
 from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.sensors.protocols import AnglesModel
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.sensors.measurements import AzElModel
 
 __all__ = ["RefineConfig", "HistoryFit", "history_residuals", "fit_history", "RefinedMixture", "refine_mixture"]
 
@@ -93,7 +93,7 @@ class RefineConfig:
             raise ValueError("refine linearity_tol, sigma_scale, lambda0 must be positive, merge_d2 >= 0")
 
 
-def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElModel, *, rtol: float,
+def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AnglesModel, *, rtol: float,
                       atol: float, jacobian: bool = True, dynamics=None, model_for=None):
     """Whitened residuals of every observation in ``history`` for ECI states (S, 6) at ``t_s``.
 
@@ -159,7 +159,7 @@ class HistoryFit:
     iterations: int
 
 
-def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, config: RefineConfig, *,
+def fit_history(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig, *,
                 rtol: float, atol: float, dynamics=None, model_for=None) -> HistoryFit:
     """Levenberg-Marquardt from every start (S, 6) (ECI km, km/s at ``t_s``); module docstring."""
     x = np.array(starts, dtype=float, ndmin=2)
@@ -208,7 +208,7 @@ def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, conf
     return HistoryFit(x, covs, chi2, chi2_start, converged, accepted, threshold, it)
 
 
-def _gaussian_fits(fit: HistoryFit, t_s: float, history, sensor: AzElModel, config: RefineConfig,
+def _gaussian_fits(fit: HistoryFit, t_s: float, history, sensor: AnglesModel, config: RefineConfig,
                    hr: dict) -> np.ndarray:
     """The starts whose fit is accepted *and* whose chi2 surface is quadratic at its sigma points
     (a bool mask over all starts; ``hr``: the keywords of :func:`history_residuals`)."""
@@ -250,7 +250,7 @@ class RefinedMixture:
     iterations: int
 
 
-def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AzElModel,
+def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AnglesModel,
                    config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
                    model_for=None, particles: np.ndarray | None = None, labels: np.ndarray | None = None,
                    covs: np.ndarray | None = None) -> RefinedMixture:
@@ -296,7 +296,7 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
                           fit.iterations)
 
 
-def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sensor: AzElModel,
+def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sensor: AnglesModel,
                      config: RefineConfig, hr: dict, particles, labels, covs) -> dict[int, np.ndarray]:
     """For the starts ``bad`` (component indices) whose mean hits a body: the lowest-chi2 feasible
     particle among the component's ``config.fallback_starts`` nearest its mean (Mahalanobis in the
@@ -328,7 +328,7 @@ def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sens
     return out
 
 
-def _resolve_undecided(fit: HistoryFit, acc: np.ndarray, t_s: float, history, sensor: AzElModel,
+def _resolve_undecided(fit: HistoryFit, acc: np.ndarray, t_s: float, history, sensor: AnglesModel,
                        config: RefineConfig, hr: dict, particles, labels, covs) -> tuple[HistoryFit, np.ndarray]:
     """Iterate the undecided starts (not converged, or lost on a body: those restart from a
     fallback particle) on to ``max_iterations_undecided`` iterations in all; merge them back."""

@@ -43,6 +43,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.astro.protocols import DynamicsModel
 from hpgm_ros.filters.clustering import cluster_particles
 from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost
 from hpgm_ros.filters.gating import gate_threshold, innovation_test
@@ -61,8 +62,8 @@ from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.refine import RefineConfig, refine_mixture
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
+from hpgm_ros.sensors.protocols import AnglesModel
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.sensors.measurements import AzElModel
 
 __all__ = [
     "FilterState", "StepInfo", "EnsembleSettings", "StepContext", "Stage", "Schedule",
@@ -197,11 +198,11 @@ class StepContext:
     """
 
     index: int
-    sensor: AzElModel
+    sensor: AnglesModel
     ensemble: EnsembleSettings
     bounds: UniformCharacteristics | None = None
-    dynamics: object = None
-    sensor_for: Callable[[AnglesMeasurement], object] | None = None
+    dynamics: DynamicsModel | None = None
+    sensor_for: Callable[[AnglesMeasurement], AnglesModel] | None = None
 
     @property
     def propagator(self):
@@ -254,7 +255,7 @@ def gate_refusal(state: FilterState, t_s: float, ctx: StepContext, stage: str, d
     return state, StepInfo(t_s, ctx.index, stage, n_comp, 0.0, n_lost=n_lost, gate_d2=d2, gated=True)
 
 
-def fuse_characteristics(state: FilterState, bounds: UniformCharacteristics, sensor: AzElModel,
+def fuse_characteristics(state: FilterState, bounds: UniformCharacteristics, sensor: AnglesModel,
                          ensemble: EnsembleSettings, rng: np.random.Generator) -> tuple[FilterState, float]:
     """Fuse uniform characteristic bounds into the posterior ensemble (Eqs. 24-25).
 

@@ -48,23 +48,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import (
     COLLEGE_STATION,
-    FrameModel,
     Site,
-    _broadcast,
-    _states,
-    _times,
-    eci_to_enu_matrix,
-    site_state_eci,
+    broadcast_states,
+    as_states,
+    as_times,
 )
 from hpgm_ros.astro.iers_frames import IersFrameModel
-from hpgm_ros.sensors.measurements import AzElModel, _azel_and_gradient, azel_from_enu, enu_from_azel
+from hpgm_ros.astro.protocols import Frames
+from hpgm_ros.sensors.measurements import AzElModel, azel_and_gradient, azel_from_enu, enu_from_azel
 
 __all__ = [
     "SPEED_OF_LIGHT_KM_S",
@@ -76,6 +74,7 @@ __all__ = [
     "TopocentricAzElModel",
     "AstrometricRaDecModel",
     "make_angles_model",
+    "AZEL_MODELS",
 ]
 
 #: Speed of light, km/s (exact).
@@ -84,7 +83,7 @@ SPEED_OF_LIGHT_KM_S = 299792.458
 ANGLE_MODEL_NAMES = ("azel", "radec")
 _TWO_PI = 2.0 * math.pi
 
-AnyFrameModel = Union[FrameModel, IersFrameModel]
+AnyFrameModel = Frames  # the former Union[FrameModel, IersFrameModel]: any frame model
 
 
 # --------------------------------------------------------------------------------------------
@@ -108,10 +107,10 @@ def radec_and_gradient(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     ``d ra = (x dy - y dx) / s^2``, ``d dec = (s^2 dz - z (x dx + y dy)) / (rho^2 s)`` with
     ``s = sqrt(x^2 + y^2)`` (floored at 1e-12 rho at the celestial poles, where RA is undefined):
-    the az/el formulas of :func:`~hpgm_ros.sensors.measurements._azel_and_gradient` with
+    the az/el formulas of :func:`~hpgm_ros.sensors.measurements.azel_and_gradient` with
     (E, N, U) = (y, x, z).
     """
-    angles, grad = _azel_and_gradient(np.asarray(p, dtype=float)[..., _XYZ_AS_ENU])
+    angles, grad = azel_and_gradient(np.asarray(p, dtype=float)[..., _XYZ_AS_ENU])
     return angles, grad[..., _XYZ_AS_ENU]
 
 
@@ -152,16 +151,12 @@ def light_time_solution(rel_km: np.ndarray, w_km_s: np.ndarray, c_km_s: float = 
     return tau, p, np.eye(3) - w[..., :, None] * k[..., None, :]
 
 
-def _site_state(model: AnyFrameModel, site: Site, t: np.ndarray) -> np.ndarray:
-    if isinstance(model, IersFrameModel):
-        return model.site_state_gcrs(site, t)
-    return site_state_eci(site, t, model)
+def _site_state(model: Frames, site: Site, t: np.ndarray) -> np.ndarray:
+    return model.site_state_eci(site, t)
 
 
-def _to_enu(model: AnyFrameModel, site: Site, t: np.ndarray) -> np.ndarray:
-    if isinstance(model, IersFrameModel):
-        return model.gcrs_to_enu_matrix(site, t)
-    return eci_to_enu_matrix(site, t, model)
+def _to_enu(model: Frames, site: Site, t: np.ndarray) -> np.ndarray:
+    return model.eci_to_enu_matrix(site, t)
 
 
 # --------------------------------------------------------------------------------------------
@@ -182,8 +177,8 @@ class _AnglesModelBase:
         cls = type(self).__name__
         if not isinstance(self.site, Site):
             raise ValueError(f"{cls}.site must be a Site")
-        if not isinstance(self.model, (FrameModel, IersFrameModel)):
-            raise ValueError(f"{cls}.model must be a FrameModel or an IersFrameModel")
+        if not isinstance(self.model, Frames):
+            raise ValueError(f"{cls}.model must be a frame model (FrameModel, IersFrameModel: astro.protocols.Frames)")
         if not (isinstance(self.sigma_rad, (int, float)) and math.isfinite(self.sigma_rad) and self.sigma_rad > 0.0):
             raise ValueError(f"{cls}.sigma_rad must be a positive finite angle (rad), got {self.sigma_rad}")
         object.__setattr__(self, "sigma_rad", float(self.sigma_rad))
@@ -201,9 +196,13 @@ class _AnglesModelBase:
             return self
         return replace(self, site=site)
 
+    def for_measurement(self, meas):
+        """:meth:`for_site` of ``meas.site`` (an :class:`AnglesMeasurement`; None = own site)."""
+        return self.for_site(getattr(meas, "site", None))
+
     def site_state(self, t_s: Any) -> np.ndarray:
         """Site state in the inertial frame (GCRS for ``iers``), km and km/s: (6,) or (N, 6)."""
-        return _site_state(self.model, self.site, _times(t_s))
+        return _site_state(self.model, self.site, as_times(t_s))
 
     def site_eci(self, t_s: Any) -> np.ndarray:
         """Site position in the inertial frame (GCRS for ``iers``), km: (3,) or (N, 3)."""
@@ -226,9 +225,9 @@ class _AnglesModelBase:
 
     def _los_vectors(self, states_eci: Any, t_s: Any):
         """(p (…, 3), tau (…) or None, w (…, 3) or None, t): the modelled line-of-sight vectors."""
-        x, t = _states(states_eci, name="states_eci"), _times(t_s)
+        x, t = as_states(states_eci, name="states_eci"), as_times(t_s)
         if t.ndim != 0:
-            x, t = _broadcast(x, t)
+            x, t = broadcast_states(x, t)
         rel = x[..., :3] - self.site_state(t)[..., :3]
         if not self.light_time:
             return rel, None, None, t
@@ -244,7 +243,7 @@ class _AnglesModelBase:
         time on, the object at t lies at ``s + p + (|p|/c) (v + this)``: the line-of-sight
         proposal's line should be sheared by ``(rho/c) * this`` (docs/REALSKY.md).
         """
-        t = _times(t_s)
+        t = as_times(t_s)
         offset = self._retardation_velocity_offset(t) if self.light_time else None
         return np.zeros(t.shape + (3,)) if offset is None else np.asarray(offset, dtype=float)
 
@@ -298,7 +297,7 @@ class _AnglesModelBase:
         rho = np.asarray(range_km, dtype=float)
         if rho.ndim > 1 or not np.all(np.isfinite(rho)) or np.any(rho <= 0.0):
             raise ValueError("range_km must be positive finite kilometres, scalar or (N,)")
-        t = _times(t_s)
+        t = as_times(t_s)
         los = self.los_eci(z, t)
         lead = np.broadcast_shapes(los.shape[:-1], rho.shape, t.shape)
         p = np.broadcast_to(rho[..., None] * los, lead + (3,))
@@ -348,14 +347,14 @@ class TopocentricAzElModel(_AnglesModelBase):
 
     def _angles_and_gradient(self, p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         enu, rot = self._enu(p, t)
-        angles, g = _azel_and_gradient(enu)
+        angles, g = azel_and_gradient(enu)
         if rot.ndim == 2:
             return angles, (g.reshape(-1, 3) @ rot).reshape(g.shape)
         return angles, g @ rot
 
     def los_eci(self, z: Any, t_s: Any) -> np.ndarray:
         """Unit inertial line-of-sight vectors of measured ``[az, el]``: (3,) or (N, 3)."""
-        u, t = _broadcast(enu_from_azel(z), _times(t_s))
+        u, t = broadcast_states(enu_from_azel(z), as_times(t_s))
         rot = _to_enu(self.model, self.site, t)
         return np.einsum("...ji,...j->...i", rot, u)
 
@@ -398,7 +397,7 @@ class AstrometricRaDecModel(_AnglesModelBase):
     def __post_init__(self) -> None:
         super().__post_init__()
         object.__setattr__(self, "astrometric", bool(self.astrometric))
-        if self.astrometric and not isinstance(self.model, IersFrameModel):
+        if self.astrometric and not self.model.has_barycentric_motion:
             raise ValueError("astrometric RA/Dec needs the Earth's barycentric motion: use an IersFrameModel "
                              "(frames: iers), or astrometric=False with the paper frames")
         if self.astrometric and not self.light_time:
@@ -417,7 +416,7 @@ class AstrometricRaDecModel(_AnglesModelBase):
 
     def los_eci(self, z: Any, t_s: Any) -> np.ndarray:
         """Unit vectors of measured ``[ra, dec]`` on GCRS axes, (3,) or (N, 3) (the retarded direction)."""
-        u, _ = _broadcast(vector_from_radec(z), _times(t_s))
+        u, _ = broadcast_states(vector_from_radec(z), as_times(t_s))
         return np.array(u)
 
     def line_of_sight_args(self, z: Any, sigma_rad: Any, t_s: float) -> tuple:
@@ -445,6 +444,11 @@ class AstrometricRaDecModel(_AnglesModelBase):
     eci_from_range_azel = eci_from_range_radec
 
 
+#: The az/el model of each frame model (by its ``name``): the paper's :class:`AzElModel` in the
+#: paper frames (bit-identical to the paper runs), :class:`TopocentricAzElModel` otherwise.
+AZEL_MODELS: dict[str, type] = {"paper": AzElModel, "iers": TopocentricAzElModel}
+
+
 def make_angles_model(angles: str, site: Site = COLLEGE_STATION, model: AnyFrameModel | None = None,
                       sigma_rad: float = 1.5 * ARCSEC_RAD, **kwargs: Any):
     """The measurement model named by the ``angles`` parameter (``azel`` | ``radec``).
@@ -457,8 +461,7 @@ def make_angles_model(angles: str, site: Site = COLLEGE_STATION, model: AnyFrame
         raise ValueError(f"angles must be one of {ANGLE_MODEL_NAMES}, got {angles!r}")
     model = model if model is not None else IersFrameModel()
     if angles == "azel":
-        if isinstance(model, FrameModel) and not kwargs:
-            return AzElModel(site=site, model=model, sigma_rad=sigma_rad)
-        return TopocentricAzElModel(site=site, model=model, sigma_rad=sigma_rad, **kwargs)
-    kwargs.setdefault("astrometric", isinstance(model, IersFrameModel))
+        cls = AZEL_MODELS.get(model.name, TopocentricAzElModel) if not kwargs else TopocentricAzElModel
+        return cls(site=site, model=model, sigma_rad=sigma_rad, **kwargs)
+    kwargs.setdefault("astrometric", model.has_barycentric_motion)
     return AstrometricRaDecModel(site=site, model=model, sigma_rad=sigma_rad, **kwargs)

@@ -24,17 +24,16 @@ from typing import Any
 import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.astro.protocols import Frames
 from hpgm_ros.astro.frames import (
     COLLEGE_STATION,
     FrameModel,
     Site,
-    _broadcast,
-    _states,
-    _times,
-    eci_to_ecef,
+    broadcast_states,
+    as_states,
+    as_times,
     eci_to_enu_matrix,
     enu_matrix,
-    site_ecef_km,
     site_state_eci,
 )
 
@@ -42,6 +41,7 @@ __all__ = [
     "wrap_angle",
     "azel_from_enu",
     "enu_from_azel",
+    "azel_and_gradient",
     "AzElModel",
     "angular_rates",
     "pseudo_potential",
@@ -69,7 +69,7 @@ def azel_from_enu(enu_km: Any) -> np.ndarray:
         ``[az, el]`` rad: az from North toward East in [0, 2 pi) (0 at the zenith),
         el in [-pi/2, pi/2].
     """
-    v = _states(enu_km, width=3, name="enu_km")
+    v = as_states(enu_km, width=3, name="enu_km")
     e, n, u = v[..., 0], v[..., 1], v[..., 2]
     az = np.mod(np.arctan2(e, n), _TWO_PI)
     az = np.where(az >= _TWO_PI, az - _TWO_PI, az)  # mod can round a tiny negative up to 2 pi
@@ -79,13 +79,13 @@ def azel_from_enu(enu_km: Any) -> np.ndarray:
 
 def enu_from_azel(z: Any) -> np.ndarray:
     """Unit ENU vectors of az/el pairs (rad), (2,) or (N, 2) -> (3,) or (N, 3)."""
-    zz = _states(z, width=2, name="z")
+    zz = as_states(z, width=2, name="z")
     az, el = zz[..., 0], zz[..., 1]
     ce = np.cos(el)
     return np.stack([ce * np.sin(az), ce * np.cos(az), np.sin(el)], -1)
 
 
-def _azel_and_gradient(enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def azel_and_gradient(enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Az/el (…, 2) and d(az, el)/d(E, N, U) (…, 2, 3) of ENU vectors.
 
     ``d az = (N dE - E dN) / s^2``, ``d el = (s^2 dU - U (E dE + N dN)) / (rho^2 s)`` with
@@ -126,6 +126,9 @@ class AzElModel:
     model: FrameModel = field(default_factory=FrameModel)
     sigma_rad: float = 1.5 * ARCSEC_RAD
 
+    #: The angle pair measured (:class:`hpgm_ros.sensors.protocols.AnglesModel`).
+    kind = "azel"
+
     def __post_init__(self) -> None:
         if not isinstance(self.site, Site):
             raise ValueError("AzElModel.site must be a Site")
@@ -160,11 +163,11 @@ class AzElModel:
         return site_state_eci(self.site, t_s, self.model)[..., :3]
 
     def _enu(self, states_eci: Any, t_s: Any) -> tuple[np.ndarray, np.ndarray]:
-        x, t = _states(states_eci, name="states_eci"), _times(t_s)
+        x, t = as_states(states_eci, name="states_eci"), as_times(t_s)
         if t.ndim == 0:  # one epoch for every state (the filter's case): one rotation, one site
             rot, site = _site_frame(self.site, self.model, float(t))
             return (x[..., :3] - site) @ rot.T, rot
-        x, t = _broadcast(x, t)
+        x, t = broadcast_states(x, t)
         rot = eci_to_enu_matrix(self.site, t, self.model)
         rel = x[..., :3] - self.site_eci(t)
         return np.einsum("...ij,...j->...i", rot, rel), rot
@@ -188,7 +191,7 @@ class AzElModel:
         ``dh/dr_eci = d(az, el)/d(enu) @ C_enu<-eci``; the velocity columns are zero.
         """
         enu, rot = self._enu(states_eci, t_s)
-        _, grad = _azel_and_gradient(enu)
+        _, grad = azel_and_gradient(enu)
         jac = np.zeros(enu.shape[:-1] + (2, 6))
         jac[..., :3] = grad @ rot
         return jac
@@ -208,9 +211,15 @@ class AzElModel:
         The inverse direction map of :meth:`predict`:
         ``predict(site_eci + rho * los_eci(z)) == z`` for any rho > 0.
         """
-        u, t = _broadcast(enu_from_azel(z), _times(t_s))
+        u, t = broadcast_states(enu_from_azel(z), as_times(t_s))
         rot = eci_to_enu_matrix(self.site, t, self.model)
         return np.einsum("...ji,...j->...i", rot, u)
+
+    def line_of_sight_args(self, z: Any, sigma_rad: Any, t_s: float) -> tuple:
+        """Arguments of ``filters.los.LineOfSight.from_measurement`` for a measured ``[az, el]``:
+        ``(az, el, sigma_az, sigma_el, site_eci (3,), eci_to_enu (3, 3))`` in this model's ENU axes."""
+        rot = eci_to_enu_matrix(self.site, t_s, self.model)
+        return z[0], z[1], sigma_rad[0], sigma_rad[1], self.site_eci(t_s), rot
 
     def eci_from_range_azel(self, range_km: Any, z: Any, t_s: Any) -> np.ndarray:
         """ECI positions (km) at ``range_km`` from the site along the lines of sight of ``z``.
@@ -230,7 +239,7 @@ class AzElModel:
         rho = np.asarray(range_km, dtype=float)
         if rho.ndim > 1 or not np.all(np.isfinite(rho)) or np.any(rho <= 0.0):
             raise ValueError("range_km must be positive finite kilometres, scalar or (N,)")
-        t = _times(t_s)
+        t = as_times(t_s)
         los = self.los_eci(z, t)
         lead = np.broadcast_shapes(los.shape[:-1], rho.shape, t.shape)
         return np.broadcast_to(self.site_eci(t), lead + (3,)) + rho[..., None] * los
@@ -244,7 +253,7 @@ def _site_frame(site: Site, model: FrameModel, t_s: float) -> tuple[np.ndarray, 
     MCMC step of PGM-II), and these two small products cost more than the prediction itself.
     The values are exactly those of ``eci_to_enu_matrix`` / ``site_state_eci`` (same calls).
     """
-    t = _times(t_s)
+    t = as_times(t_s)
     rot = eci_to_enu_matrix(site, t, model)
     pos = site_state_eci(site, t, model)[..., :3]
     rot.setflags(write=False)
@@ -260,7 +269,7 @@ def _model_at_site(model: AzElModel, site: Site) -> AzElModel:
     return replace(model, site=site)
 
 
-def angular_rates(states_eci: Any, t_s: Any, site: Site, model: FrameModel) -> np.ndarray:
+def angular_rates(states_eci: Any, t_s: Any, site: Site, model: Frames) -> np.ndarray:
     """Time derivatives of the measured az/el, rad/s: (2,) or (N, 2) as ``[d az/dt, d el/dt]``.
 
     What a telescope tracking in its own rotating frame sees: the relative position and
@@ -274,13 +283,9 @@ def angular_rates(states_eci: Any, t_s: Any, site: Site, model: FrameModel) -> n
     left-handed frame; here d el/dt is exactly the time derivative of the measured elevation.)
     Both rates are undefined exactly at the zenith/nadir (E = N = 0) and come out inf/nan there.
     """
-    x, t = _broadcast(_states(states_eci, name="states_eci"), _times(t_s))
-    if isinstance(model, FrameModel):
-        fixed = eci_to_ecef(x, t, model)
-        site_fixed = site_ecef_km(site, model.constants)
-    else:  # the iers model: ITRS (Earth-fixed velocity), WGS-84 site
-        fixed = model.gcrs_to_itrs(x, t)
-        site_fixed = model.site_itrs_km(site)
+    x, t = broadcast_states(as_states(states_eci, name="states_eci"), as_times(t_s))
+    fixed = model.eci_to_earth_fixed(x, t)  # ECEF (paper) or ITRS (iers), Earth-fixed velocity
+    site_fixed = model.site_fixed_km(site)
     rot = enu_matrix(site)
     rel = (fixed[..., :3] - site_fixed) @ rot.T
     vel = fixed[..., 3:] @ rot.T

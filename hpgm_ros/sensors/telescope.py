@@ -35,9 +35,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
-from hpgm_ros.astro.frames import FrameModel, eci_to_enu_matrix, moon_position_eci, site_state_eci, sun_direction_eci
-from hpgm_ros.sensors.angles import TopocentricAzElModel
-from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.astro.frames import eci_to_enu_matrix, moon_position_eci, site_state_eci, sun_direction_eci
+from hpgm_ros.sensors.angles import make_angles_model
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = [
@@ -165,7 +164,7 @@ def _angle_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 def _azel_pairs(site, model, states_eci: np.ndarray, t_s: np.ndarray) -> np.ndarray:
     """az/el (M, 2) of state i at time i, through the shared measurement model (``AzElModel`` with the
     paper frames, the geometric :class:`~hpgm_ros.sensors.angles.TopocentricAzElModel` with ``iers``)."""
-    sensor = AzElModel(site, model) if isinstance(model, FrameModel) else TopocentricAzElModel(site, model)
+    sensor = make_angles_model("azel", site, model)
     return np.asarray(sensor.predict(states_eci, t_s), dtype=float).reshape(-1, 2)
 
 
