@@ -25,7 +25,7 @@ from hpgm_ros.astro.protocols import DynamicsModel, Frames
 from hpgm_ros.astro.frames import FrameModel, eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
 
 __all__ = ["PropagatedParticles", "propagate_eci", "CR3BPModel", "MoonFrameCR3BPModel", "EphemerisModel", "DYNAMICS",
-           "dynamics_model"]
+           "dynamics_model", "moon_frame_matrices"]
 
 #: Names of the dynamics models (``dynamics:`` parameter values).
 DYNAMICS = ("cr3bp", "ephemeris")
@@ -97,7 +97,7 @@ def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model, *,
     return PropagatedParticles(out, status == STATUS_OK, status, phi, int(getattr(res, "n_rhs_evals", 0)))
 
 
-def _moon_frame_matrices(moon_state_gcrs_km, dt_s: np.ndarray):
+def moon_frame_matrices(moon_state_gcrs_km, dt_s: np.ndarray):
     """``(J (M, 6, 6), l_km, w_rad_s)``: synodic nondimensional -> GCRS Jacobians of the frame that
     rotates rigidly at the Moon's instantaneous rate about its orbit pole, ``dt_s`` after the
     Moon state (whose direction is the x axis at dt = 0; length unit ``l = |r_M|``, time unit
@@ -150,8 +150,8 @@ class MoonFrameCR3BPModel:
         scalar = np.ndim(t_out_s) == 0
         t_out = np.atleast_1d(np.asarray(t_out_s, dtype=float))
         moon = np.asarray(self.frame_model.moon_state_gcrs(float(t0_s)), dtype=float).reshape(6)
-        J0 = _moon_frame_matrices(moon, np.zeros(1))[0][0]
-        J, _, w = _moon_frame_matrices(moon, t_out - float(t0_s))
+        J0 = moon_frame_matrices(moon, np.zeros(1))[0][0]
+        J, _, w = moon_frame_matrices(moon, t_out - float(t0_s))
         J0inv = np.linalg.inv(J0)
         syn = x @ J0inv.T - np.array([self.mu, 0.0, 0.0, 0.0, 0.0, 0.0])
         states, phis, status, n_rhs = [], [], None, 0
@@ -283,3 +283,6 @@ def dynamics_model(name: str, *, frame_model: FrameModel | None = None,
             raise ValueError("dynamics 'ephemeris' needs epoch_jd_tdb (Julian date, TDB)")
         return EphemerisModel(epoch_jd_tdb, **kw)
     raise ValueError(f"unknown dynamics {name!r}; choose from {', '.join(DYNAMICS)}")
+
+
+_moon_frame_matrices = moon_frame_matrices  # the former private name

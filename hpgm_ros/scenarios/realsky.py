@@ -55,10 +55,10 @@ from hpgm_ros.astro.ephemeris import de421
 from hpgm_ros.astro.frames import COLLEGE_STATION, Site
 from hpgm_ros.astro.iers_frames import IersFrameModel
 from hpgm_ros.astro import ephemeris_dynamics as _eph
-from hpgm_ros.astro.propagation import DYNAMICS, EphemerisModel, MoonFrameCR3BPModel, _moon_frame_matrices
+from hpgm_ros.astro.propagation import DYNAMICS, EphemerisModel, MoonFrameCR3BPModel, moon_frame_matrices
 from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating, pulsating_to_gcrs
 from hpgm_ros.astro.timescales import Epochs
-from hpgm_ros.scenarios import paper as _paper
+from hpgm_ros.scenarios import trajectories as _traj
 from hpgm_ros.sensors.angles import ANGLE_MODEL_NAMES, AstrometricRaDecModel, TopocentricAzElModel
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.telescope import TWO_PI, Schedule, VisibilityConfig, find_passes, visibility_masks
@@ -67,7 +67,7 @@ __all__ = ["REALSKY_VISIBILITY", "RealSkyScenario", "build_realsky_scenario", "p
            "de421_frame_model", "realsky_dynamics_model", "FORCE_MODEL_NAMES", "force_model_options"]
 
 #: Real-sky visibility: the paper's conditions plus night only (Sun below -12 deg).
-REALSKY_VISIBILITY = replace(_paper.DEFAULT_VISIBILITY, night_only=True, sun_max_elevation_deg=-12.0)
+REALSKY_VISIBILITY = replace(_traj.DEFAULT_VISIBILITY, night_only=True, sun_max_elevation_deg=-12.0)
 
 _GRID_STEP_S = 60.0
 _DAY_S = 86400.0
@@ -283,7 +283,7 @@ class RealSkyScenario:
             "epoch_utc": self.model.epoch_utc.isoformat(),
             "site": {"lat_deg": float(self.site.lat_deg), "lon_deg": float(self.site.lon_deg),
                      "h_m": float(self.site.h_m)},
-            "frame_model": _paper._frame_model_dict(self.model),
+            "frame_model": _traj.frame_model_dict(self.model),
             "visibility": self.visibility.as_dict(),
             "seed": int(self.seed),
             "noise_arcsec": float(self.noise_arcsec),
@@ -325,18 +325,18 @@ class _TruthSolution:
                 raise RuntimeError(f"real-sky truth propagation failed: {sol.message}")
             self._sol, self._T, self._moon = sol.sol, T, None
         else:
-            J0 = _moon_frame_matrices(moon0, np.zeros(1))[0][0]
-            _, _, w = _moon_frame_matrices(moon0, np.zeros(1))
+            J0 = moon_frame_matrices(moon0, np.zeros(1))[0][0]
+            _, _, w = moon_frame_matrices(moon0, np.zeros(1))
             self._syn0 = np.linalg.solve(J0, x0) - np.array([model.mu, 0, 0, 0, 0, 0])
             self._w, self._moon = w, moon0
-            self._sol = _paper.propagate_truth(self._syn0, self.span_s * w, mu=model.mu)
+            self._sol = _traj.propagate_truth(self._syn0, self.span_s * w, mu=model.mu)
 
     def __call__(self, t_s) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t_s, dtype=float))
         if self._moon is None:
             return np.asarray(self._sol(t / self._T), dtype=float).reshape(6, -1).T * self._unit
         syn = np.asarray(self._sol(t * self._w), dtype=float).reshape(6, -1).T
-        J = _moon_frame_matrices(self._moon, t)[0]
+        J = moon_frame_matrices(self._moon, t)[0]
         rho = syn + np.array([self.model.mu, 0, 0, 0, 0, 0])
         return np.einsum("mij,mj->mi", J, rho)
 
@@ -356,8 +356,8 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
     angles : 'azel' or 'radec': the pair held in ``observations``.
     visibility : default :data:`REALSKY_VISIBILITY` (night only).
     """
-    if name not in _paper.SCENARIO_NAMES:
-        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(_paper.SCENARIO_NAMES)}")
+    if name not in _traj.SCENARIO_NAMES:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(_traj.SCENARIO_NAMES)}")
     if angles not in ANGLE_MODEL_NAMES:
         raise ValueError(f"angles must be one of {ANGLE_MODEL_NAMES}, got {angles!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -370,13 +370,13 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
     cfg = REALSKY_VISIBILITY if visibility is None else visibility
     mu, tu = EARTH_MOON.mu, EARTH_MOON.time_s
 
-    state0, period_nd = _paper._orbit_for(name)
+    state0, period_nd = _traj.orbit_for(name)
     moon0 = np.asarray(model.moon_state_gcrs(0.0), dtype=float)
     x0 = pulsating_to_gcrs(state0, moon0, mu)
-    span_s, search_end_s, events = _paper._spans(name, state0, period_nd, mu, tu)  # t_l2_s: the CR3BP's
+    span_s, search_end_s, events = _traj.spans(name, state0, period_nd, mu, tu)  # t_l2_s: the CR3BP's
     truth_interp = _TruthSolution(truth_model, x0, span_s, moon0)
     try:
-        times, first_pass, horizon_s, blackouts, noise_rng = _paper._schedule(
+        times, first_pass, horizon_s, blackouts, noise_rng = _traj.schedule_times(
             name, truth_interp, site, model, cfg, search_end_s, events, schedule, seed)
     except RuntimeError as exc:
         raise RuntimeError(f"{exc} (real sky at {epoch.isoformat()})") from None
