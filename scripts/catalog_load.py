@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-from hpgm_ros.analysis.experiment import _build_config
+from hpgm_ros.analysis.experiment import build_config
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import FrameModel
 from hpgm_ros.astro.propagation import propagate_eci
@@ -82,7 +82,7 @@ def replay_latency(arrivals: np.ndarray, costs: np.ndarray) -> np.ndarray:
 
 def run_one(particles: int, batches, model, seed: int, warmup_min: float, predict_particles: int,
             method: str = "hpgm-refine") -> dict:
-    cfg = _build_config(method, particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    cfg = build_config(method, particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
     sites = {name: SITES[name] for name in SITE_OFFSETS_S}
     ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0), predict_particles=predict_particles)
     cat = Catalog(cfg, model, sites, config=ccfg, seed=np.random.SeedSequence(seed).spawn(3)[0])

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from hpgm_ros.analysis.experiment import _build_config
+from hpgm_ros.analysis.experiment import build_config
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.scenarios.multi import SITES, build_multi_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
@@ -26,7 +26,7 @@ def scenario():
 
 @pytest.fixture(scope="module")
 def cfg():
-    return _build_config("hpgm", 300, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    return build_config("hpgm", 300, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
 
 
 def _sites(sc):

@@ -140,3 +140,145 @@ def test_the_guards_catch_what_they_claim(tmp_path):
         assert imported_hpgm_packages(fake) == {"filters"}
     finally:
         fake.unlink()
+
+
+# --------------------------------------------------------------------------------------------
+# The module graph: no import cycle, no private name imported across modules
+# --------------------------------------------------------------------------------------------
+def module_name(path: pathlib.Path) -> str:
+    parts = path.relative_to(REPO).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _resolve(name: str) -> str | None:
+    """The hpgm_ros module ``name`` is (a module file or a package), else None."""
+    rel = pathlib.Path(*name.split("."))
+    if (REPO / rel).with_suffix(".py").is_file() or (REPO / rel / "__init__.py").is_file():
+        return name
+    return None
+
+
+def module_imports(path: pathlib.Path) -> list[tuple[str, str | None, int]]:
+    """``(imported module, imported name or None, line)`` of every hpgm_ros import in a file (anywhere
+    in it, function bodies included: a lazy import closes a cycle as surely as a top-level one;
+    ``if TYPE_CHECKING:`` blocks left out, they never run).  ``from pkg import mod`` names the
+    module ``pkg.mod`` when that is a module."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    here = module_name(path)
+    package = here if path.name == "__init__.py" else here.rpartition(".")[0]
+    typing_only = {id(n) for block in ast.walk(tree)
+                   if isinstance(block, ast.If) and "TYPE_CHECKING" in ast.unparse(block.test)
+                   for stmt in block.body for n in ast.walk(stmt)}
+    out = []
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
+        if isinstance(node, ast.Import):
+            out += [(a.name, None, node.lineno) for a in node.names if a.name.split(".")[0] == "hpgm_ros"]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            if base.split(".")[0] != "hpgm_ros":
+                continue
+            for a in node.names:
+                sub = _resolve(f"{base}.{a.name}")
+                out.append((sub, None, node.lineno) if sub else (base, a.name, node.lineno))
+    return out
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Edges module -> hpgm_ros modules it imports (the package's own ``__init__`` chain left out)."""
+    graph: dict[str, set[str]] = {}
+    for path in sorted(PKG.rglob("*.py")):
+        here = module_name(path)
+        targets = {_resolve(m) or m for m, _, _ in module_imports(path)}
+        graph[here] = {t for t in targets if t != here and not here.startswith(t + ".")}
+    return graph
+
+
+def strongly_connected(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Tarjan's strongly connected components with more than one module (the import cycles)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def private_imports(path: pathlib.Path) -> list[str]:
+    """``from x import _name`` and ``x._name`` (x an hpgm_ros module alias) across modules."""
+    here = module_name(path)
+    out = []
+    for mod, name, line in module_imports(path):
+        if name and name.startswith("_") and not name.startswith("__") and mod != here:
+            out.append(f"{path.relative_to(REPO)}:{line}: from {mod} import {name}")
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    aliases = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            aliases.update({a.asname: a.name for a in node.names if a.asname and a.name.startswith("hpgm_ros.")})
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("hpgm_ros"):
+            for a in node.names:
+                sub = _resolve(f"{node.module}.{a.name}")
+                if sub:
+                    aliases[a.asname or a.name] = sub
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+                and node.attr.startswith("_") and not node.attr.startswith("__")
+                and aliases[node.value.id] != here):
+            out.append(f"{path.relative_to(REPO)}:{node.lineno}: {aliases[node.value.id]}.{node.attr}")
+    return out
+
+
+def test_no_import_cycle_between_modules():
+    cycles = strongly_connected(import_graph())
+    assert cycles == [], "modules that import each other (directly or round a loop):\n" + "\n".join(
+        " <-> ".join(c) for c in cycles)
+
+
+def test_no_private_name_imported_across_modules():
+    offenders = [o for path in sorted(PKG.rglob("*.py")) for o in private_imports(path)]
+    assert offenders == [], ("a name another module uses is public in the module that owns it "
+                             "(or in a small shared module):\n" + "\n".join(offenders))
+
+
+def test_the_graph_guards_catch_what_they_claim():
+    assert strongly_connected({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert strongly_connected({"a": {"b"}, "b": set()}) == []
+    fake = PKG / "astro" / "_probe_private_import.py"
+    try:
+        fake.write_text("from hpgm_ros.astro.frames import _rot_z\nfrom hpgm_ros.astro import frames as fr\n"
+                        "def f():\n    return fr._rot_x, fr.as_times\n")
+        found = private_imports(fake)
+        assert len(found) == 2 and "_rot_z" in found[0] and "_rot_x" in found[1], found
+        assert ("hpgm_ros.astro.frames", "_rot_z", 1) in module_imports(fake)
+    finally:
+        fake.unlink()

@@ -45,8 +45,8 @@ from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 _QUIET = logging.getLogger("hpgm_ros.experiment.session")
 _QUIET.setLevel(logging.ERROR)
 
-__all__ = ["STEP_KEYS", "bounds_from_orbit", "lost_custody_from", "run_experiment", "summarize_final",
-           "summarize_runs"]
+__all__ = ["STEP_KEYS", "build_config", "config_dict", "jsonable", "bounds_from_orbit", "lost_custody_from",
+           "run_experiment", "summarize_final", "summarize_runs"]
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
 STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
@@ -62,7 +62,7 @@ STEP_KEYS += ("std_los", "crlb_std_los", "refined")
 STEP_KEYS += ("refine_reason", "refine_chi2")
 
 # --------------------------------------------------------------------------------------------
-def _build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
+def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
     kw = dict(overrides or {})
     pgm2_kw = kw.pop("pgm2", None)
     names = set(FilterConfig.keyword_names())
@@ -190,7 +190,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         raise ValueError(f"dynamics {dynamics!r} needs the real sky (frames 'iers')")
     if sc.name != scenario_name:
         raise ValueError(f"scenario {sc.name!r} given for {scenario_name!r}")
-    cfg = _build_config(method, particles, fuse, config_overrides)
+    cfg = build_config(method, particles, fuse, config_overrides)
     observations = list(sc.observations[:max_observations] if max_observations else sc.observations)
     sigma0 = float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad
     if realsky:  # the scenario's own measurement models (geometric az/el, astrometric RA/Dec)
@@ -303,7 +303,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",
                   "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U",
                   "std_enu_fixed": "site East-North-Up axes; velocity = Earth-fixed v - w_E x r on E, N, U"},
-        "config": _config_dict(cfg),
+        "config": config_dict(cfg),
         "bounds": bounds.as_dict() if bounds is not None else None,
         "steps": steps,
         "snapshots": snapshots,
@@ -354,23 +354,23 @@ def _snapshot(state, prior_cloud, truth_k, t_s: float, sensor: AzElModel, rng: n
             "weights": _floats(state.mixture.weights) if state.mixture is not None else None}
 
 
-def _config_dict(cfg: FilterConfig) -> dict:
-    return _jsonable(cfg.as_flat_dict())  # the flat keys of the JSON ("pgm1_variant", ...)
+def config_dict(cfg: FilterConfig) -> dict:
+    return jsonable(cfg.as_flat_dict())  # the flat keys of the JSON ("pgm1_variant", ...)
 
 
-def _jsonable(v):
+def jsonable(v):
     if is_dataclass(v) and not isinstance(v, type):
-        return {f.name: _jsonable(getattr(v, f.name)) for f in fields(v)}
+        return {f.name: jsonable(getattr(v, f.name)) for f in fields(v)}
     if isinstance(v, dict):
-        return {str(k): _jsonable(a) for k, a in v.items()}
+        return {str(k): jsonable(a) for k, a in v.items()}
     if isinstance(v, (bool, int, str)) or v is None:
         return v
     if isinstance(v, float):
         return v if math.isfinite(v) else None
     if isinstance(v, (tuple, list)):
-        return [_jsonable(a) for a in v]
+        return [jsonable(a) for a in v]
     if isinstance(v, np.generic):
-        return _jsonable(v.item())
+        return jsonable(v.item())
     return str(v)
 
 

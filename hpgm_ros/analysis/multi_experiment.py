@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 
 from hpgm_ros.astro.random import stream_seed_sequences
-from hpgm_ros.analysis.experiment import _build_config, _config_dict, _jsonable
+from hpgm_ros.analysis.experiment import build_config, config_dict, jsonable
 from hpgm_ros.analysis.multitarget import DEFAULT_GOSPA_C_KM, DEFAULT_GOSPA_P, count_swaps, gospa, track_purity
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import COLLEGE_STATION
@@ -165,7 +165,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     overrides = dict(config_overrides or {})
     overrides.setdefault("prior_velocity_km_s", float(prior_velocity_km_s))
     overrides.setdefault("gate_probability", 0.0)
-    cfg = _build_config(method, particles, (), overrides)
+    cfg = build_config(method, particles, (), overrides)
     sensor = AzElModel(COLLEGE_STATION, sc.model, sigma_rad=sc.noise_arcsec * ARCSEC_RAD)
     ss = stream_seed_sequences(int(seed))  # one parent for the scenario's and the tracker's streams
     tracker_ss, metrics_ss, reference_ss = ss["tracker"], ss["metrics"], ss["reference"]
@@ -287,7 +287,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     n_obs = sum(len(b.measurements) for b in batches)
     return {
         "scenario": "multi", "method": method, "particles": int(particles), "seed": int(seed), "fuse": [],
-        "n_observations": n_obs, "config": _config_dict(cfg), "bounds": None, "steps": steps,
+        "n_observations": n_obs, "config": config_dict(cfg), "bounds": None, "steps": steps,
         "final": steps[-1] if steps else None, "failed_at_step": failed_at, "error": error,
         "first_inconsistent_step": None,
         "tracks": tracks_out, "false_tracks": len(false_ids), "false_track_ids": false_ids,
@@ -297,6 +297,6 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         "gospa": gospa_list, "gospa_params": {"c_km": float(gospa_c_km), "p": float(gospa_p), "alpha": 2.0},
         "n_tracks_started": len(mgr.tracks), "deleted": deleted,
         "clutter_rate": float(sc.clutter_rate), "objects": list(sc.labels), "sites": list(sc.sites),
-        "manager_config": _jsonable(mcfg), "single_target": single,
+        "manager_config": jsonable(mcfg), "single_target": single,
         "total_runtime_s": time.perf_counter() - t_total,
     }

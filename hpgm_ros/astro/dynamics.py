@@ -878,3 +878,7 @@ def _advance(act, bufs, ctx, min_active=0):
     act.t, act.h, act.idx, act.jn = t, h, idx, jn
     act.steps, act.nrej, act.rejected_last = steps, nrej, rejected_last
     return n_rhs, n_iter
+
+
+# Public names of the kernels the ephemeris dynamics and the benchmarks share with this module.
+as_batch, Workspace, rhs_soa, stm_gradient_rows = _as_batch, _Workspace, _rhs_soa, _stm_gradient_rows

@@ -38,7 +38,7 @@ from typing import Any
 import erfa
 import numpy as np
 
-from hpgm_ros.astro.frames import Site, _apply, _apply_t, _states
+from hpgm_ros.astro.frames import Site, apply_matrix, apply_matrix_t, as_states
 from hpgm_ros.astro.timescales import SECONDS_PER_DAY, Epochs, leap_second_table, warn_once
 
 __all__ = [
@@ -258,7 +258,7 @@ def gcrs_to_itrs_matrix(epochs: Epochs, table: EopTable | None = None) -> np.nda
 
 
 def _rows(states: Any, epochs: Epochs, name: str) -> np.ndarray:
-    x = _states(states, name=name)
+    x = as_states(states, name=name)
     try:
         lead = np.broadcast_shapes(x.shape[:-1], epochs.shape)
     except ValueError:
@@ -274,8 +274,8 @@ def gcrs_to_itrs_state(states_gcrs_km: Any, epochs: Epochs, rotation: EarthRotat
     """
     x = _rows(states_gcrs_km, epochs, "states_gcrs_km")
     rot = rotation or earth_rotation(epochs)
-    r = _apply(rot.matrix, x[..., :3])
-    v = _apply(rot.matrix, x[..., 3:]) + _apply(rot.rate, x[..., :3])
+    r = apply_matrix(rot.matrix, x[..., :3])
+    v = apply_matrix(rot.matrix, x[..., 3:]) + apply_matrix(rot.rate, x[..., :3])
     return np.concatenate([r, v], -1)
 
 
@@ -286,8 +286,8 @@ def itrs_to_gcrs_state(states_itrs_km: Any, epochs: Epochs, rotation: EarthRotat
     """
     x = _rows(states_itrs_km, epochs, "states_itrs_km")
     rot = rotation or earth_rotation(epochs)
-    r = _apply_t(rot.matrix, x[..., :3])
-    v = _apply_t(rot.matrix, x[..., 3:] - _apply(rot.rate, r))
+    r = apply_matrix_t(rot.matrix, x[..., :3])
+    v = apply_matrix_t(rot.matrix, x[..., 3:] - apply_matrix(rot.rate, r))
     return np.concatenate([r, v], -1)
 
 

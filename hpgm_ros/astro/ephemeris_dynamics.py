@@ -50,8 +50,8 @@ from .dynamics import (
     MOON_RADIUS_ND,
     PropagationResult,
     SoARHS,
-    _as_batch,
-    _stm_gradient_rows,
+    as_batch as _as_batch,
+    stm_gradient_rows as _stm_gradient_rows,
     propagate_with,
 )
 from .ephemeris import DE421_GM_KM3_S2, SECONDS_PER_DAY, Ephemeris, SpanInterpolant, de421

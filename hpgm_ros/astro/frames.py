@@ -67,6 +67,8 @@ __all__ = [
     "as_times",
     "as_states",
     "broadcast_states",
+    "apply_matrix",
+    "apply_matrix_t",
 ]
 
 #: Authors' epoch for t_s = 0 (docs/REFERENCES.md, "Observer, epoch and frames").
@@ -217,15 +219,15 @@ class FrameModel:
         rot = synodic_to_eci_rotation(t, self)
         r_e = x[..., :3] + np.array([c.mu, 0.0, 0.0])  # Earth-centred, rotating axes
         v_rot = x[..., 3:] + np.stack([-r_e[..., 1], r_e[..., 0], np.zeros_like(r_e[..., 0])], -1)
-        return np.concatenate([c.length_km * _apply(rot, r_e), c.velocity_km_s * _apply(rot, v_rot)], -1)
+        return np.concatenate([c.length_km * apply_matrix(rot, r_e), c.velocity_km_s * apply_matrix(rot, v_rot)], -1)
 
     def eci_to_synodic(self, states_eci: Any, t_s: Any) -> np.ndarray:
         """:func:`eci_to_synodic` in this model (the inverse of :meth:`synodic_to_eci`)."""
         x, t = broadcast_states(as_states(states_eci, name="states_eci"), as_times(t_s))
         c = self.constants
         rot = synodic_to_eci_rotation(t, self)
-        r_e = _apply_t(rot, x[..., :3]) / c.length_km
-        v_in = _apply_t(rot, x[..., 3:]) / c.velocity_km_s
+        r_e = apply_matrix_t(rot, x[..., :3]) / c.length_km
+        v_in = apply_matrix_t(rot, x[..., 3:]) / c.velocity_km_s
         v_syn = v_in - np.stack([-r_e[..., 1], r_e[..., 0], np.zeros_like(r_e[..., 0])], -1)
         return np.concatenate([r_e - np.array([c.mu, 0.0, 0.0]), v_syn], -1)
 
@@ -312,18 +314,19 @@ def broadcast_states(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.broadcast_to(x, lead + x.shape[-1:]), np.broadcast_to(t, lead)
 
 
-def _apply(mat: np.ndarray, vec: np.ndarray) -> np.ndarray:
+def apply_matrix(mat: np.ndarray, vec: np.ndarray) -> np.ndarray:
     """``mat @ vec`` over leading axes: mat (3, 3) or (N, 3, 3), vec (3,) or (N, 3)."""
     return np.einsum("...ij,...j->...i", mat, vec)
 
 
-def _apply_t(mat: np.ndarray, vec: np.ndarray) -> np.ndarray:
+def apply_matrix_t(mat: np.ndarray, vec: np.ndarray) -> np.ndarray:
     """``mat.T @ vec`` over leading axes."""
     return np.einsum("...ji,...j->...i", mat, vec)
 
 
 # The former private names, kept for code not yet moved to the public ones.
 _times, _states, _broadcast = as_times, as_states, broadcast_states
+_apply, _apply_t = apply_matrix, apply_matrix_t
 
 
 # --------------------------------------------------------------------------------------------
@@ -455,8 +458,8 @@ def eci_to_ecef(states_eci: Any, t_s: Any, model: FrameModel) -> np.ndarray:
     x, t = broadcast_states(as_states(states_eci, name="states_eci"), as_times(t_s))
     w = model.constants.earth_rotation_rad_s
     rot = eci_to_ecef_rotation(t, model)
-    r = _apply(rot, x[..., :3])
-    v = _apply(rot, x[..., 3:]) - w * np.stack([-r[..., 1], r[..., 0], np.zeros_like(r[..., 0])], -1)
+    r = apply_matrix(rot, x[..., :3])
+    v = apply_matrix(rot, x[..., 3:]) - w * np.stack([-r[..., 1], r[..., 0], np.zeros_like(r[..., 0])], -1)
     return np.concatenate([r, v], -1)
 
 
@@ -467,7 +470,7 @@ def ecef_to_eci(states_ecef: Any, t_s: Any, model: FrameModel) -> np.ndarray:
     rot = eci_to_ecef_rotation(t, model)
     r = x[..., :3]
     v_in_fixed_axes = x[..., 3:] + w * np.stack([-r[..., 1], r[..., 0], np.zeros_like(r[..., 0])], -1)
-    return np.concatenate([_apply_t(rot, r), _apply_t(rot, v_in_fixed_axes)], -1)
+    return np.concatenate([apply_matrix_t(rot, r), apply_matrix_t(rot, v_in_fixed_axes)], -1)
 
 
 # --------------------------------------------------------------------------------------------

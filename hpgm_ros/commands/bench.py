@@ -173,13 +173,13 @@ def _rhs_kernel_rate(n: int = 100_000, reps: int = 20) -> float:
     rng = np.random.default_rng(0)
     Y = np.ascontiguousarray(rng.uniform(-1.5, 1.5, (6, n)))
     out = np.empty_like(Y)
-    ws = dyn._Workspace(n, stm=False)
+    ws = dyn.Workspace(n, stm=False)
     ws.r1min[:] = np.inf
     ws.r2min[:] = np.inf
-    dyn._rhs_soa(Y, out, dyn.EARTH_MOON.mu, ws, n, False)
+    dyn.rhs_soa(Y, out, dyn.EARTH_MOON.mu, ws, n, False)
     t0 = time.perf_counter()
     for _ in range(reps):
-        dyn._rhs_soa(Y, out, dyn.EARTH_MOON.mu, ws, n, False)
+        dyn.rhs_soa(Y, out, dyn.EARTH_MOON.mu, ws, n, False)
     return n * reps / (time.perf_counter() - t0)
 
 

@@ -46,7 +46,7 @@ from hpgm_ros.msg.types import (
     PosteriorSummary,
     TrackList,
     TrackSummary,
-    _check_covariances,
+    check_covariances,
     cov_from_upper,
     cov_upper,
 )
@@ -675,7 +675,7 @@ def decode_posterior_odometry(msg) -> tuple[float, str, np.ndarray, np.ndarray]:
     cov[3:, 3:] = twist_cov.reshape(6, 6)[:3, :3] * 1e-6
     if not np.isfinite(mean).all():
         raise MessageError(f"{what}: mean position/velocity is not finite")
-    _check_covariances(what, "covariance", cov[None], indexed=False)
+    check_covariances(what, "covariance", cov[None], indexed=False)
     return stamp, frame_id, mean, cov
 
 

@@ -131,7 +131,7 @@ def _array(owner: str, name: str, value, shape: tuple, *, allow_nan: bool = Fals
     return arr
 
 
-def _check_covariances(owner: str, name: str, covs: np.ndarray, *, indexed: bool) -> None:
+def check_covariances(owner: str, name: str, covs: np.ndarray, *, indexed: bool) -> None:
     """Symmetric and positive semi-definite, tested scale-free on correlation matrices.
 
     ``covs`` (K, n, n). Position (km^2) and velocity (km^2/s^2) variances differ by ~1e10, so
@@ -375,7 +375,7 @@ class PosteriorSummary:
         _set(self, "mean_position_km", _array(o, "mean_position_km", self.mean_position_km, (3,)))
         _set(self, "mean_velocity_km_s", _array(o, "mean_velocity_km_s", self.mean_velocity_km_s, (3,)))
         cov = _array(o, "covariance", self.covariance, (6, 6))
-        _check_covariances(o, "covariance", cov[None], indexed=False)
+        check_covariances(o, "covariance", cov[None], indexed=False)
         _set(self, "covariance", cov)
         _set(self, "enu_frame_id", _str(o, "enu_frame_id", self.enu_frame_id))
         for name, block, to_km in (("sigma_position_enu_km", slice(0, 3), 1.0),
@@ -433,7 +433,7 @@ class MixtureMsg:
         _set(self, "weights", w)
         _set(self, "means", _array(o, "means", self.means, (k, 6)))
         covs = _array(o, "covs", self.covs, (k, 6, 6))
-        _check_covariances(o, "covs", covs, indexed=True)
+        check_covariances(o, "covs", covs, indexed=True)
         _set(self, "covs", covs)
 
     @property

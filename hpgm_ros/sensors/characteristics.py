@@ -30,7 +30,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from hpgm_ros.astro.frames import FrameModel, Site, _broadcast, _states, _times, eci_to_synodic, site_state_eci
+from hpgm_ros.astro.frames import FrameModel, Site, as_states, as_times, broadcast_states, eci_to_synodic, site_state_eci
 from hpgm_ros.sensors.measurements import angular_rates, pseudo_potential
 
 __all__ = ["Characteristic", "CHARACTERISTICS", "SITE_FRAME_QUANTITIES", "characteristic", "UniformCharacteristics"]
@@ -123,7 +123,7 @@ def characteristic(name: str, states_eci: Any, t_s: Any, site: Site, model: Fram
     """
     if name not in CHARACTERISTICS:
         raise ValueError(f"unknown characteristic {name!r}; choose one of {', '.join(CHARACTERISTICS)}")
-    x, t = _broadcast(_states(states_eci, name="states_eci"), _times(t_s))
+    x, t = broadcast_states(as_states(states_eci, name="states_eci"), as_times(t_s))
     return CHARACTERISTICS[name].evaluate(x, t, site, model)
 
 
