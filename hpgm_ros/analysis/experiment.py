@@ -29,10 +29,9 @@ import numpy as np
 
 from hpgm_ros.analysis.crlb import crlb_along_truth
 from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
-from hpgm_ros.sensors.angles import TopocentricAzElModel, make_angles_model
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.astro.propagation import DYNAMICS
-from hpgm_ros.scenarios.realsky import realsky_dynamics_model
+from hpgm_ros.scenarios.factory import build_models
 from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.scenarios.bounds import DEFAULT_MARGIN, DEFAULT_REL_FLOOR, bounds_from_orbit  # noqa: F401
@@ -193,13 +192,10 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     cfg = build_config(method, particles, fuse, config_overrides)
     observations = list(sc.observations[:max_observations] if max_observations else sc.observations)
     sigma0 = float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad
-    if realsky:  # the scenario's own measurement models (geometric az/el, astrometric RA/Dec)
-        sensor = (TopocentricAzElModel(sc.site, sc.model, sigma_rad=sigma0) if angles == "azel"
-                  else make_angles_model(angles, sc.site, sc.model, sigma_rad=sigma0))
-        filter_dynamics = realsky_dynamics_model(dynamics, sc.model)
-    else:
-        sensor = AzElModel(sc.site, sc.model, sigma_rad=sigma0)
-        filter_dynamics = None
+    # the scenario's own frame model and measurement models (the paper's az/el; geometric az/el or
+    # astrometric RA/Dec in the real sky) and the filter's dynamics, from the one factory
+    chosen = build_models(frame_model=sc.model, site=sc.site, sigma_rad=sigma0, angles=angles, dynamics=dynamics)
+    sensor, filter_dynamics = chosen.sensor, chosen.dynamics
     if isinstance(fuse_at_update, bool) or not isinstance(fuse_at_update, (int, np.integer)) or fuse_at_update < 1:
         raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
     bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None

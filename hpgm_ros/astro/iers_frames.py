@@ -279,13 +279,17 @@ class IersFrameModel:
         return cls(epoch_utc=epoch)
 
 
+#: The frame model class of each ``frames`` value.
+FRAME_MODEL_CLASSES: dict[str, type] = {"paper": FrameModel, "iers": IersFrameModel}
+
+
 def make_frame_model(frames: str, epoch_utc: datetime | None = None, **kwargs: Any):
     """The frame model named by the ``frames`` parameter: ``"paper"`` -> FrameModel, ``"iers"`` -> IersFrameModel."""
     if frames not in FRAME_MODEL_NAMES:
         raise ValueError(f"frames must be one of {FRAME_MODEL_NAMES}, got {frames!r}")
     if epoch_utc is not None:
         kwargs["epoch_utc"] = epoch_utc
-    return FrameModel(**kwargs) if frames == "paper" else IersFrameModel(**kwargs)
+    return FRAME_MODEL_CLASSES[frames](**kwargs)
 
 
 def frame_model_name(model: Any) -> str:

@@ -24,8 +24,8 @@ from rclpy.node import Node
 
 from hpgm_ros.msg import carrier_type, encode_characteristic_bounds
 from hpgm_ros.msg.convert import bounds_from_message, message_from_bounds
-from hpgm_ros.astro.frames import FrameModel
 from hpgm_ros.scenarios.bounds import bounds_from_orbit
+from hpgm_ros.scenarios.factory import scenario_args
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS, UniformCharacteristics
 from hpgm_ros.nodes.common import (
@@ -102,11 +102,9 @@ def derive_bounds(params: dict, site, model, cache: dict | None = None) -> Unifo
         key = (scenario_name, site, model)
         cache = {} if cache is None else cache
         if key not in cache:
-            if isinstance(model, FrameModel):
-                cache[key] = build_scenario(scenario_name, seed=0, site=site, model=model)
-            else:  # the real sky: the orbit carried to the epoch, with the parameters' dynamics
-                cache[key] = build_scenario(scenario_name, seed=0, site=site, epoch_utc=model.epoch_utc,
-                                            frames="iers", dynamics=params.get("dynamics", "ephemeris"))
+            # the paper model itself, or the real sky: the orbit carried to the epoch, the parameters' dynamics
+            cache[key] = build_scenario(scenario_name, seed=0, site=site,
+                                        **scenario_args(model, params.get("dynamics", "ephemeris")))
         derived = bounds_from_orbit(cache[key], names, margin=params["margin"], rel_floor=params["rel_floor"],
                                     step_s=params["step_s"]).bounds
     out = {}

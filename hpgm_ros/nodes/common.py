@@ -258,12 +258,13 @@ def parse_epoch_utc(text: str) -> datetime:
 
 def frame_model_from(params: dict):
     """The frame model of the parameters: ``FrameModel`` (``frames: paper``, default) or the ``iers`` model
-    with the DE421 Sun and Moon (``frames: iers``; the tilt is then the real Moon's own)."""
+    with the DE421 Sun and Moon (``frames: iers``; the tilt is then the real Moon's own);
+    :func:`hpgm_ros.scenarios.factory.frame_model_for`."""
+    from hpgm_ros.scenarios.factory import frame_model_for
+
     when = parse_epoch_utc(params["epoch_utc"])
-    if params.get("frames", "paper") == "iers":
-        from hpgm_ros.scenarios.realsky import de421_frame_model
-        return de421_frame_model(when)
-    return FrameModel(epoch_utc=when, moon_plane_tilt_rad=math.radians(params["moon_plane_tilt_deg"]))
+    return frame_model_for(params.get("frames", "paper"), when,
+                           moon_plane_tilt_rad=math.radians(params["moon_plane_tilt_deg"]))
 
 
 def check_realsky_params(params: dict) -> None:
@@ -276,24 +277,20 @@ def check_realsky_params(params: dict) -> None:
 
 
 def sensor_and_dynamics_from(params: dict, site, model, sigma_rad: float | None = None):
-    """``(measurement model, dynamics model or None)`` of the parameters ``angles`` / ``dynamics``.
+    """``(measurement model, dynamics model or None)`` of the parameters ``angles`` / ``dynamics``
+    in the frame model ``model`` (:func:`hpgm_ros.scenarios.factory.build_models`).
 
     Paper frames: the paper's ``AzElModel`` and None (the filter's default CR3BP, bit-identical to
     before). ``iers``: the scenario's own models (geometric topocentric az/el or astrometric RA/Dec,
     :mod:`hpgm_ros.sensors.angles`) and ``ephemeris`` or the Moon-frame CR3BP.
     """
-    from hpgm_ros.sensors.angles import TopocentricAzElModel, make_angles_model
-    from hpgm_ros.sensors.measurements import AzElModel
+    from hpgm_ros.scenarios.factory import build_models
 
     check_realsky_params(params)
     kw = {} if sigma_rad is None else {"sigma_rad": sigma_rad}
-    if isinstance(model, FrameModel):
-        return AzElModel(site, model, **kw), None
-    from hpgm_ros.scenarios.realsky import realsky_dynamics_model
-    angles = params.get("angles", "azel")
-    sensor = (TopocentricAzElModel(site, model, **kw) if angles == "azel"
-              else make_angles_model(angles, site, model, **kw))
-    return sensor, realsky_dynamics_model(params.get("dynamics", "cr3bp"), model)
+    chosen = build_models(frame_model=model, site=site, angles=params.get("angles", "azel"),
+                          dynamics=params.get("dynamics", "cr3bp"), **kw)
+    return chosen.sensor, chosen.dynamics
 
 
 def site_from(params: dict, prefix: str = "site_") -> Site:
