@@ -7,7 +7,7 @@ uint8 SCHEMA_VERSION=1
 # stamp: epoch of the update (s). frame_id: filter frame ("eci").
 std_msgs/Header header
 
-string stage              # filter stage: pgm2 | pgm1 | prior | predict | kfpgm | ...
+string stage              # filter stage: prior | pgm2 | pgm1 | enkf | ukf | kf_buffer | kf_iod | ...
 uint32 update_index       # measurement updates so far
 uint32 n_components       # Gaussian-mixture components K, >= 1
 float64 entropy           # differential entropy, nats (state in km, km/s)

@@ -8,7 +8,7 @@ uint8 SCHEMA_VERSION=1
 #        inertial, "eci" (axes of hpgm_ros.core.frames).
 std_msgs/Header header
 
-string stage                      # filter stage: pgm2 | pgm1 | prior | predict | kfpgm | ...
+string stage                      # filter stage: prior | pgm2 | pgm1 | enkf | ukf | kf_buffer | kf_iod | ...
 uint32 update_index               # measurement updates so far (0 = prior, before any update)
 uint32 n_components               # number of Gaussian-mixture components K, >= 1
 float64 entropy                   # differential entropy of the posterior, nats (state in km, km/s)

@@ -73,7 +73,7 @@ def test_kf_buffer_steps_are_null(scenario):
     r = run_experiment("nrho", "kfpgm", 1000, 3, scenario=scenario, config_overrides={"kf_fit_observations": 2,
                                                                                      "kf_poly_degree": 1}, **SMALL)
     stages = [s["stage"] for s in r["steps"]]
-    assert stages == ["kf-buffer", "kf-iod", "pgm1"]
+    assert stages == ["kf_buffer", "kf_iod", "pgm1"]
     buf = r["steps"][0]
     for key in ("n_components", "entropy", "std_inertial", "std_enu", "nees", "truth_hpd", "accept_rate", "ess"):
         assert buf[key] is None

@@ -74,3 +74,16 @@ def test_scenario_args_put_a_scenario_in_the_frame_model():
     assert factory.scenario_args(paper, "ephemeris") == {"model": paper}
     iers = factory.frame_model_for("iers", EPOCH)
     assert factory.scenario_args(iers, "cr3bp") == {"epoch_utc": iers.epoch_utc, "frames": "iers", "dynamics": "cr3bp"}
+
+
+def test_known_stages_are_the_stages_the_methods_run():
+    from hpgm_ros.filters.hpgm import METHODS, FilterConfig, schedule_for
+    from hpgm_ros.msg.convert import message_stage
+    from hpgm_ros.msg.types import KNOWN_STAGES
+
+    emitted = {"prior"}
+    for method in METHODS:
+        cfg = FilterConfig(method=method, n_particles=100)
+        emitted |= {schedule_for(cfg).stage(k).name for k in range(1, 40)}
+    assert emitted == set(KNOWN_STAGES)
+    assert all(message_stage(s) == s for s in KNOWN_STAGES)  # one spelling: no conversion needed

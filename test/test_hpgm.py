@@ -32,7 +32,7 @@ def test_stage_sequences():
     assert FilterConfig(method="pgm1").stage_for(1) == "pgm1"
     assert FilterConfig(method="pgm2").stage_for(9) == "pgm2"
     kf = FilterConfig(method="kfpgm")
-    assert [kf.stage_for(k) for k in (7, 8, 9)] == ["kf-buffer", "kf-iod", "pgm1"]
+    assert [kf.stage_for(k) for k in (7, 8, 9)] == ["kf_buffer", "kf_iod", "pgm1"]
 
 
 def _run(sc, sensor, cfg, n_obs, seed, bounds=None):

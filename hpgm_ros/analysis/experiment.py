@@ -137,7 +137,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``scenario, method, particles, seed, fuse, n_observations, config, bounds, steps,
         final, failed_at_step, error, first_inconsistent_step, total_runtime_s``.
         Each step (keys :data:`STEP_KEYS`): ``index`` (1-based update), ``t_s``, ``stage``
-        (``pgm2``, ``pgm1``, ``ukf``, ``enkf``, ``kf-buffer``, ``kf-iod``), ``n_components``,
+        (``pgm2``, ``pgm1``, ``ukf``, ``enkf``, ``kf_buffer``, ``kf_iod``), ``n_components``,
         ``entropy`` (nats; closed form for one component, Monte Carlo Eq. 28 otherwise),
         ``std_inertial`` (6, ECI), ``std_enu`` (6, site ENU axes, inertial velocity),
         ``std_enu_fixed`` (6, site ENU axes, Earth-fixed velocity v - w_E x r: the paper's

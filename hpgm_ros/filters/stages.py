@@ -15,8 +15,8 @@ class                  ``name``   what it does
                                   (:mod:`hpgm_ros.filters.pgm1`); ``enkf`` = one component
 :class:`UKFStage`      ukf        one Gaussian, sigma points propagated through the CR3BP (the
                                   PGM-II + UKF baseline)
-:class:`KFBufferStage` kf-buffer  KF-PGM: holds an observation until the IOD has enough of them
-:class:`KFIODStage`    kf-iod     KF-PGM's kinematic-fit IOD (:mod:`hpgm_ros.filters.kfpgm`)
+:class:`KFBufferStage` kf_buffer  KF-PGM: holds an observation until the IOD has enough of them
+:class:`KFIODStage`    kf_iod     KF-PGM's kinematic-fit IOD (:mod:`hpgm_ros.filters.kfpgm`)
 :class:`RefineStage`   (inner's)  another stage, then a multi-start Levenberg-Marquardt fit of its
                                   posterior over the whole observation history
                                   (:mod:`hpgm_ros.filters.refine`)
@@ -437,7 +437,7 @@ class KFBufferStage:
     """KF-PGM before its IOD: the observation is kept (``FilterState.pending``), no estimate yet."""
 
     config: KFPGMConfig = field(default_factory=KFPGMConfig)
-    name = "kf-buffer"
+    name = "kf_buffer"
 
     def update(self, state, measurement, rng, ctx):
         new = replace(state, n_updates=ctx.index, pending=state.pending + (measurement,), t_s=measurement.t_s)
@@ -450,7 +450,7 @@ class KFIODStage:
     first mixture.  Characteristic bounds are left for the next (PGM-I) update."""
 
     config: KFPGMConfig = field(default_factory=KFPGMConfig)
-    name = "kf-iod"
+    name = "kf_iod"
 
     def update(self, state, measurement, rng, ctx):
         meas, ens = measurement, ctx.ensemble

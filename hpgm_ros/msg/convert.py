@@ -51,7 +51,9 @@ def observation_from_measurement(meas, epoch_unix_s: float, *, frame_id: str, se
 
 
 def message_stage(stage: str) -> str:
-    """A filter stage name as the messages spell it (``kf-iod`` -> ``kf_iod``)."""
+    """A filter stage name as the messages spell it: the stages' own names are already identifiers
+    (:data:`hpgm_ros.msg.types.KNOWN_STAGES`); a hyphen (a name from before they were, ``kf-iod`` in an
+    old saved state) becomes ``_``."""
     return stage.replace("-", "_")
 
 

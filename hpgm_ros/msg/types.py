@@ -47,9 +47,10 @@ __all__ = [
 QUANTITY_UNITS: dict[str, str] = {n: c.unit for n, c in CHARACTERISTICS.items()}
 #: Characteristic quantity -> number of components of its lower/upper arrays (from the registry).
 QUANTITY_SIZES: dict[str, int] = {n: c.size for n, c in CHARACTERISTICS.items()}
-#: Filter stages the tracker is expected to report. Any lower-case identifier is accepted
-#: (``[a-z][a-z0-9_]*``), so a new baseline needs no schema change.
-KNOWN_STAGES: tuple[str, ...] = ("prior", "pgm2", "pgm1", "kfpgm", "enkf", "ukf", "predict")
+#: Filter stages the tracker reports: ``prior`` before the first update, then the ``name`` of each
+#: stage of :mod:`hpgm_ros.filters.stages` the methods run (test_factory checks the two agree).  Any
+#: lower-case identifier is accepted (``[a-z][a-z0-9_]*``), so a new stage needs no schema change.
+KNOWN_STAGES: tuple[str, ...] = ("prior", "pgm2", "pgm1", "enkf", "ukf", "kf_buffer", "kf_iod")
 
 _STAGE_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 _IU = np.triu_indices(6)
