@@ -66,15 +66,23 @@ def test_jacobian_matches_central_differences(states, kw):
     np.testing.assert_array_equal(A[:, :3, 3:], np.broadcast_to(np.eye(3), (4, 3, 3)))
 
 
-def test_j2_closed_form_on_the_equator_and_the_pole():
-    m = ed.EphemerisRHS(JD, j2=True, gm_km3_s2={"moon": 0.0, "sun": 0.0})
+@pytest.mark.parametrize("pole", ["gcrs-z", "cip"])
+def test_j2_closed_form_on_the_equator_and_the_pole(pole):
+    m = ed.EphemerisRHS(JD, j2=True, gm_km3_s2={"moon": 0.0, "sun": 0.0}, pole=pole)
     r = 7000.0
     k = ed.J2_EARTH * MU_E * ed.J2_EARTH_RADIUS_KM**2 / r**4
-    a_eq = ed.ephemeris_rhs([r / L, 0, 0, 0, 0, 0], 0.0, m)[3:] * L / T**2
-    a_pole = ed.ephemeris_rhs([0, 0, r / L, 0, 0, 0], 0.0, m)[3:] * L / T**2
+    p = m.pole                                         # the zonal axis (GCRS z or the CIP)
+    q = np.cross(p, [0.0, 1.0, 0.0])
+    q /= np.linalg.norm(q)                             # a direction in its equator
+    a_eq = ed.ephemeris_rhs([*(r * q / L), 0, 0, 0], 0.0, m)[3:] * L / T**2
+    a_pole = ed.ephemeris_rhs([*(r * p / L), 0, 0, 0], 0.0, m)[3:] * L / T**2
     # U = mu / r [1 - J2 (R/r)^2 P2(sin phi)]: radial a = -mu/r^2 - 1.5 k (equator), + 3 k (pole).
-    np.testing.assert_allclose(a_eq, [-MU_E / r**2 - 1.5 * k, 0, 0], rtol=1e-13, atol=1e-18)
-    np.testing.assert_allclose(a_pole, [0, 0, -MU_E / r**2 + 3.0 * k], rtol=1e-13, atol=1e-18)
+    np.testing.assert_allclose(a_eq, (-MU_E / r**2 - 1.5 * k) * q, rtol=1e-13, atol=1e-18)
+    np.testing.assert_allclose(a_pole, (-MU_E / r**2 + 3.0 * k) * p, rtol=1e-13, atol=1e-18)
+    if pole == "gcrs-z":
+        np.testing.assert_array_equal(p, [0.0, 0.0, 1.0])
+    else:   # the CIP of 2025: ~0.139 deg from the GCRS pole (precession-nutation since J2000)
+        assert 0.13 < np.degrees(np.arccos(p[2])) < 0.15
 
 
 def test_srp_is_cannonball_away_from_the_sun(states):

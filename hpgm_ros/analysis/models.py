@@ -14,7 +14,7 @@ the real-sky frame model with the DE421 Moon comes from :mod:`hpgm_ros.scenarios
 * ``force_model`` (:data:`FORCE_MODELS`, ``ephemeris`` only; docs/REALSKY.md "Force models"):
   ``point-mass`` (Earth, Moon, Sun on DE421: the ephemeris dynamics as they always were),
   ``j2`` (+ Earth's J2 about the true pole), ``j2-srp`` (+ cannonball solar radiation pressure
-  with the Earth's and the Moon's conical shadows).  The SRP
+  with the Earth's and the Moon's conical shadows), ``j2-j3-j4-srp`` (+ J3 and J4).  The SRP
   presets take ``amr_m2_per_kg`` (area-to-mass ratio, m^2/kg; None = :data:`DEFAULT_AMR_M2_PER_KG`,
   a starting value, reported by :meth:`TrackingModels.describe`) and ``reflectivity_cr``.
 
@@ -39,7 +39,7 @@ FRAMES = ("paper", "iers")
 ANGLES = ("azel", "radec")
 DYNAMICS_NAMES = ("cr3bp", "ephemeris")
 #: Named force models of the ``ephemeris`` dynamics (:func:`hpgm_ros.scenarios.realsky.force_model_options`).
-FORCE_MODELS = ("point-mass", "j2", "j2-srp")
+FORCE_MODELS = ("point-mass", "j2", "j2-srp", "j2-j3-j4-srp")
 #: Area-to-mass ratio (m^2/kg) the SRP presets use when none is given: a starting value of the
 #: order of spent upper stages and small spacecraft (0.005-0.03 m^2/kg), to be estimated or given.
 DEFAULT_AMR_M2_PER_KG = 0.01

@@ -227,6 +227,16 @@ class SoARHS:
     #: True when the derivative depends on time: the integrator then passes each particle's
     #: stage time; False lets it pass ``None`` (and skip computing stage times).
     time_dependent: bool = False
+    #: Constant per-particle parameter rows carried at the end of the block (derivative 0, not in
+    #: the error norm; :meth:`param_rows` gives their values), e.g. an area-to-mass ratio.
+    n_param_rows: int = 0
+    #: Parameter-sensitivity columns the right-hand side can add to the STM (d x / d p, written
+    #: after the six state columns: the block's STM rows are then a 6 x (6 + k) matrix).
+    n_sensitivities: int = 0
+
+    def param_rows(self, n_particles: int) -> np.ndarray:
+        """The ``(n_param_rows, n_particles)`` parameter rows of the particles (when any)."""
+        return np.empty((0, n_particles))
 
     def prepare(self, t0: float, t_end: float) -> None:
         """Called once before integrating from ``t0`` to ``t_end`` (integration time units)."""
@@ -263,17 +273,19 @@ class CR3BPRHS(SoARHS):
         return KIND_CR3BP, np.array([self.mu]), np.zeros((1, 1, 1))
 
 
-def _stm_gradient_rows(Y, out, g, tmp, n):
+def _stm_gradient_rows(Y, out, g, tmp, n, ncol=6):
     """Variational rows of a second-order system: ``Phi_r' = Phi_v`` and ``Phi_v' = G Phi_r``.
 
     ``G`` is the symmetric 3x3 gravity gradient per particle, given as its six distinct rows
     ``g = (gxx, gyy, gzz, gxy, gxz, gyz)`` of shape (n,); ``Y``/``out`` are (42, n) blocks
-    (STM rows 6..41).  Returns the (3, 6, n) view of ``Phi_v'`` for velocity-dependent terms.
+    (STM rows 6..41; with ``ncol`` > 6 columns, rows 6 .. 6 + 6 ncol of a 6 x ncol matrix).
+    Returns the (3, ncol, n) view of ``Phi_v'`` for velocity-dependent and forcing terms.
     """
     gxx, gyy, gzz, gxy, gxz, gyz = g
-    P = Y[6:24].reshape(3, 6, n)
-    dQ = out[24:42].reshape(3, 6, n)
-    np.copyto(out[6:24], Y[24:42])
+    h = 6 + 3 * ncol
+    P = Y[6:h].reshape(3, ncol, n)
+    dQ = out[h:h + 3 * ncol].reshape(3, ncol, n)
+    np.copyto(out[6:h], Y[h:h + 3 * ncol])
     for i, (ga, gb, gc) in enumerate(((gxx, gxy, gxz), (gxy, gyy, gyz), (gxz, gyz, gzz))):
         row = dQ[i]
         np.multiply(P[0], ga, out=row)
@@ -398,6 +410,8 @@ class PropagationResult:
         includes the 36 variational equations).
     n_iterations : int
         Vectorised sweeps (batch steps) the propagator made.
+    sensitivity : ndarray or None, shape (N, 6, k) or (M, N, 6, k)
+        Parameter sensitivities d x(t) / d p (``propagate_with(..., sensitivities=k)``), or None.
     """
 
     t_nd: object
@@ -409,6 +423,7 @@ class PropagationResult:
     n_rejected: np.ndarray
     n_rhs_evals: int
     n_iterations: int
+    sensitivity: np.ndarray | None = None
 
 
 _compiled_threads = 1
@@ -488,16 +503,26 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
                    atol: float = 1e-12, stm: bool = False, earth_min_radius_nd: float = 0.0,
                    moon_min_radius_nd: float = 0.0, max_steps: int = 100_000,
                    first_step_nd: float | None = None,
-                   chunk_size: int | None = None, backend: str = "numpy") -> PropagationResult:
+                   chunk_size: int | None = None, backend: str = "numpy",
+                   sensitivities: int = 0) -> PropagationResult:
     """The generic batch DOP853 core: :func:`propagate` with any :class:`SoARHS`.
 
     Same parameters, semantics and result as :func:`propagate`, in the units of ``rhs`` (its
     states, times and impact radii); ``rhs.prepare(t0, t_end)`` is called first.  With
     ``backend="numba"`` the right-hand side must have a compiled twin (``rhs.compiled()`` ->
     ``(kind, params, coef)``, :mod:`hpgm_ros.astro.dynamics_jit`); ``n_iterations`` is then 0.
+    ``sensitivities`` (with ``stm``; at most ``rhs.n_sensitivities``): also integrate that many
+    parameter columns d x / d p (zero at ``t0``), returned as ``PropagationResult.sensitivity``.
+    The right-hand side's per-particle parameter rows (``rhs.n_param_rows``) ride along.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+    sensitivities = int(sensitivities)
+    if sensitivities and not stm:
+        raise ValueError("parameter sensitivities need stm=True")
+    if not 0 <= sensitivities <= int(getattr(rhs, "n_sensitivities", 0)):
+        raise ValueError(f"this right-hand side has {getattr(rhs, 'n_sensitivities', 0)} parameter "
+                         f"sensitivities, {sensitivities} asked")
     arr, single = _as_batch(states_nd)
     if not np.all(np.isfinite(arr)):
         raise ValueError("states_nd contains non-finite values")
@@ -522,7 +547,10 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
 
     N = arr.shape[0]
     M = t_out.size
-    D = 42 if stm else 6
+    ncol = 6 + sensitivities                            # STM columns: state, then parameters
+    n_par = int(getattr(rhs, "n_param_rows", 0))
+    par = rhs.param_rows(N) if n_par else None          # (n_par, N) per-particle parameter rows
+    D = (6 + 6 * ncol if stm else 6) + n_par
     # Distinct targets beyond t0 in integration order; outputs are expanded at the end.
     beyond = t_out[t_out != t0]
     targets = np.unique(beyond)
@@ -532,7 +560,7 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
     rhs.prepare(t0, float(targets[-1]) if L else t0)
 
     out_states = np.empty((L, N, 6))
-    out_stm = np.empty((L, N, 6, 6)) if stm else None
+    out_stm = np.empty((L, N, 6, ncol)) if stm else None
     status = np.zeros(N, dtype=np.int8)
     t_stop = np.full(N, t0)
     n_steps_all = np.zeros(N, dtype=np.int64)
@@ -553,17 +581,19 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
         from . import dynamics_jit
 
         kind, params, coef = rhs.compiled()
+        X = arr if par is None else np.concatenate([arr, par.T], axis=1)
         (out_states, out_stm, status, t_stop, n_steps_all, n_rej_all,
          n_rhs) = dynamics_jit.propagate_compiled(
-            kind, params, coef, arr, t0, targets, direction, rtol=rtol, atol=atol, stm=stm,
-            re2=re2, rm2=rm2, max_steps=max_steps, first_step=first_step_nd, n_threads=_compiled_threads)
+            kind, params, coef, X, t0, targets, direction, rtol=rtol, atol=atol, stm=stm,
+            re2=re2, rm2=rm2, max_steps=max_steps, first_step=first_step_nd, n_threads=_compiled_threads,
+            ncol=ncol, n_par=n_par)
         N = 0                                           # skip the numpy core below
     nmax = min(N, chunk_size)
-    bufs = _Buffers(nmax, D, stm, rhs) if N > 0 else None
+    bufs = _Buffers(nmax, D, stm, rhs, ncol) if N > 0 else None
     ctx = dict(rhs=rhs, rtol=float(rtol), atol=float(atol), stm=stm, re2=re2, rm2=rm2,
                max_steps=max_steps, first_step=first_step_nd, t0=t0, targets=targets,
                direction=direction, out_states=out_states, out_stm=out_stm, status=status,
-               t_stop=t_stop, n_steps=n_steps_all, n_rej=n_rej_all)
+               t_stop=t_stop, n_steps=n_steps_all, n_rej=n_rej_all, ncol=ncol, par=par)
     # Blocks run one after the other until only stragglers (slow particles: close passes,
     # tight orbits) are left; the stragglers of all blocks are then pooled and finished
     # together, so the per-iteration overhead of a long tail is paid once, not per block.
@@ -600,10 +630,10 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
         states_out, stm_out = out_states, out_stm      # already in order: no copy
     else:
         states_out = np.empty((M, N, 6))
-        stm_out = np.empty((M, N, 6, 6)) if stm else None
+        stm_out = np.empty((M, N, 6, ncol)) if stm else None
         states_out[at_t0] = arr
         if stm:
-            stm_out[at_t0] = np.eye(6)
+            stm_out[at_t0] = np.eye(6, ncol)
         if L > 0:
             states_out[~at_t0] = out_states[pos]
             if stm:
@@ -616,10 +646,13 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
         if stm:
             stm_out = stm_out[..., 0, :, :]
         status, t_stop, n_steps_all, n_rej_all = status[0], t_stop[0], n_steps_all[0], n_rej_all[0]
+    sens = None
+    if sensitivities:
+        stm_out, sens = np.ascontiguousarray(stm_out[..., :6]), np.ascontiguousarray(stm_out[..., 6:])
     t_report = float(t_out[0]) if scalar_out else t_out.copy()
     return PropagationResult(t_nd=t_report, states=states_out, stm=stm_out, status=status,
                              t_stop_nd=t_stop, n_steps=n_steps_all, n_rejected=n_rej_all,
-                             n_rhs_evals=int(n_rhs), n_iterations=int(n_iter))
+                             n_rhs_evals=int(n_rhs), n_iterations=int(n_iter), sensitivity=sens)
 
 
 def _fill_stopped(out_states, out_stm, jn, gidx, Y, L):
@@ -633,7 +666,8 @@ def _fill_stopped(out_states, out_stm, jn, gidx, Y, L):
         return
     out_states[jj, gidx[ii]] = Y[:6, ii].T
     if out_stm is not None:
-        out_stm[jj, gidx[ii]] = Y[6:, ii].T.reshape(-1, 6, 6)
+        ncol = out_stm.shape[-1]
+        out_stm[jj, gidx[ii]] = Y[6:6 + 6 * ncol, ii].T.reshape(-1, 6, ncol)
 
 
 # Particles per vectorised block: small enough that the 13 stage rows stay in cache and that
@@ -647,8 +681,8 @@ _STRAGGLER_FRACTION = 8
 class _Buffers:
     """Buffers of one block of up to ``nmax`` particles, reused for every block and step."""
 
-    def __init__(self, nmax: int, D: int, stm: bool, rhs: SoARHS):
-        self.ws = rhs.workspace(nmax, stm)
+    def __init__(self, nmax: int, D: int, stm: bool, rhs: SoARHS, ncol: int = 6):
+        self.ws = rhs.workspace(nmax, stm) if ncol == 6 else rhs.workspace(nmax, stm, ncol=ncol)
         self.ts = np.empty(nmax) if rhs.time_dependent else None   # stage times
         self.k = np.empty(13 * D * nmax)      # stage derivatives K, (13, D, n) prefix views
         self.tmp = np.empty(D * nmax)         # stage state
@@ -698,8 +732,11 @@ def _start_chunk(arr, c0, bufs, ctx):
 
     y = np.empty((D, n))
     y[:6] = arr.T
+    ncol = ctx["ncol"]
     if stm:
-        y[6:] = np.eye(6).reshape(36, 1)
+        y[6:6 + 6 * ncol] = np.eye(6, ncol).reshape(6 * ncol, 1)
+    if ctx["par"] is not None:
+        y[D - ctx["par"].shape[0]:] = ctx["par"][:, c0:c0 + n]
     idx = np.arange(c0, c0 + n)
 
     # Initial derivative (also tells whether a particle starts inside a body).
@@ -848,7 +885,8 @@ def _advance(act, bufs, ctx, min_active=0):
             ri = np.flatnonzero(reached)
             out_states[jn[ri], idx[ri]] = y[:6, ri].T
             if stm:
-                out_stm[jn[ri], idx[ri]] = y[6:, ri].T.reshape(-1, 6, 6)
+                ncol = out_stm.shape[-1]
+                out_stm[jn[ri], idx[ri]] = y[6:6 + 6 * ncol, ri].T.reshape(-1, 6, ncol)
             jn[ri] += 1
         done = reached & (jn == L)
         with np.errstate(invalid="ignore"):

@@ -85,15 +85,33 @@ def available() -> bool:
     return _HAVE_NUMBA
 
 
+#: Layout of the ephemeris ``params`` vector (:func:`ephemeris_params`).
+_P_GM_E, _P_GM_M, _P_GM_S_DIRECT, _P_ZONAL, _P_SRP, _P_SHADOW, _P_GM_S, _P_SRP_UNIT, _P_AMR = range(9)
+_P_T_LO, _P_PIECE, _P_NPC, _P_NROWS = 9, 10, 11, 12
+_P_POLE = 13               # 3 values
+_P_RADII = 16              # Sun, Earth, Moon shadow radii (nondim)
+_P_ZCOEF = 19              # (3, 5, 5) zonal polynomial coefficients, degrees 2-4
+_P_LEN = _P_ZCOEF + 75
+
+
 def ephemeris_params(rhs) -> tuple[np.ndarray, np.ndarray]:
     """``(params, coef)`` of an :class:`~hpgm_ros.astro.ephemeris_dynamics.EphemerisRHS` whose
-    ``prepare`` has run: params = [gm_e, gm_m, gm_s_direct, j2 (0/1), j2_a, t_lo, piece,
-    n_pieces, n_rows] (nondim), coef = (pieces, rows, degree + 1) Chebyshev coefficients."""
+    ``prepare`` has run: params = [gm_e, gm_m, gm_s_direct, zonal (0/1), srp mode (0 none or
+    folded into gm_s_direct, 1 per-particle coefficient), shadow (0/1), gm_s, srp per unit AMR,
+    scalar AMR, t_lo, piece, n_pieces, n_rows, pole (3), shadow radii (3), zonal coefficients
+    (75)] (nondim), coef = (pieces, rows, degree + 1) Chebyshev coefficients."""
     if rhs.bodies != "interpolant" or rhs.interp is None:
         raise ValueError("the numba backend needs the interpolant bodies (bodies='interpolant')")
     it = rhs.interp
-    params = np.array([rhs.gm_e, rhs.gm_m, rhs.gm_s_direct, 1.0 if rhs.j2 else 0.0, rhs.j2_a,
-                       it.t_lo, it.piece, float(it.n_pieces), float(it.n_rows)])
+    params = np.zeros(_P_LEN)
+    srp_mode = 1.0 if (rhs.srp and (rhs.shadow or rhs.per_particle_amr)) else 0.0
+    params[:_P_POLE] = [rhs.gm_e, rhs.gm_m, rhs.gm_s_direct, 1.0 if rhs.zonal_degrees else 0.0, srp_mode,
+                        1.0 if rhs.shadow else 0.0, rhs.gm_s, rhs.srp_unit_nd,
+                        0.0 if rhs.per_particle_amr else rhs.area_to_mass_m2_kg,
+                        it.t_lo, it.piece, float(it.n_pieces), float(it.n_rows)]
+    params[_P_POLE:_P_POLE + 3] = rhs.pole
+    params[_P_RADII:_P_RADII + 3] = rhs.shadow_radii_nd
+    params[_P_ZCOEF:] = rhs.zonal_coef.reshape(-1)
     return params, np.ascontiguousarray(it.coef, dtype=np.float64)
 
 
@@ -111,19 +129,20 @@ A, B, E3, E5, C = _A, _B, _E3, _E5, _C   # frozen into the machine code as const
 W = LANES
 
 @njit
-def stm_rows(Y, F, g, coriolis):
-    """Phi_r' = Phi_v, Phi_v' = G Phi_r (+ W Phi_v for the rotating frame), lane-wise."""
-    for j in range(6):
+def stm_rows(Y, F, g, coriolis, nc):
+    """Phi_r' = Phi_v, Phi_v' = G Phi_r (+ W Phi_v for the rotating frame), lane-wise; the STM
+    is 6 x ``nc`` (row-major from row 6; columns beyond 6 are parameter sensitivities)."""
+    for j in range(nc):
         for w in range(W):
             p0 = Y[6 + j, w]
-            p1 = Y[12 + j, w]
-            p2 = Y[18 + j, w]
-            F[6 + j, w] = Y[24 + j, w]
-            F[12 + j, w] = Y[30 + j, w]
-            F[18 + j, w] = Y[36 + j, w]
-            F[24 + j, w] = g[0, w] * p0 + g[3, w] * p1 + g[4, w] * p2
-            F[30 + j, w] = g[3, w] * p0 + g[1, w] * p1 + g[5, w] * p2
-            F[36 + j, w] = g[4, w] * p0 + g[5, w] * p1 + g[2, w] * p2
+            p1 = Y[6 + nc + j, w]
+            p2 = Y[6 + 2 * nc + j, w]
+            F[6 + j, w] = Y[6 + 3 * nc + j, w]
+            F[6 + nc + j, w] = Y[6 + 4 * nc + j, w]
+            F[6 + 2 * nc + j, w] = Y[6 + 5 * nc + j, w]
+            F[6 + 3 * nc + j, w] = g[0, w] * p0 + g[3, w] * p1 + g[4, w] * p2
+            F[6 + 4 * nc + j, w] = g[3, w] * p0 + g[1, w] * p1 + g[5, w] * p2
+            F[6 + 5 * nc + j, w] = g[4, w] * p0 + g[5, w] * p1 + g[2, w] * p2
     if coriolis:
         for j in range(6):
             for w in range(W):
@@ -131,7 +150,7 @@ def stm_rows(Y, F, g, coriolis):
                 F[30 + j, w] -= 2.0 * Y[24 + j, w]
 
 @njit
-def cr3bp(t, Y, F, params, coef, stm, dist, scr, basis):
+def cr3bp(t, Y, F, params, coef, stm, dist, scr, basis, nc, poff, npar):
     mu = params[0]
     g = scr[9:15]
     for w in range(W):
@@ -176,13 +195,51 @@ def cr3bp(t, Y, F, params, coef, stm, dist, scr, basis):
         g[3, w] = tt * yy
         g[4, w] = tt * z
         g[5, w] = ds * yy * z
-    stm_rows(Y, F, g, True)
+    stm_rows(Y, F, g, True, 6)
 
 @njit
-def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
-    gm_e, gm_m, gm_s = params[0], params[1], params[2]
-    has_j2, j2_a = params[3] != 0.0, params[4]
-    t_lo, piece, npc = params[5], params[6], int(params[7])
+def lit(sx, sy, sz, s2, ex, ey, ez, e2, rsun, rbody):
+    """Lit fraction of the Sun's disc past one sphere (conical model, Montenbruck & Gill 3.4.2):
+    ``s`` body -> object, ``e`` Sun -> object (squared norms ``s2``, ``e2``)."""
+    sn = math.sqrt(s2)
+    en = math.sqrt(e2)
+    cosc = (sx * ex + sy * ey + sz * ez) / (sn * en)
+    a = math.asin(min(rsun / en, 1.0))
+    b = math.asin(min(rbody / sn, 1.0))
+    if cosc <= 0.0 and a + b < 0.5 * math.pi:
+        return 1.0                       # the body is on the Sun's side: no occultation
+    c = math.acos(min(max(cosc, -1.0), 1.0))
+    if c >= a + b:
+        return 1.0
+    if c <= b - a:
+        return 0.0
+    if c <= a - b:
+        return 1.0 - (b / a) ** 2
+    x = (c * c + a * a - b * b) / (2.0 * c)
+    y = math.sqrt(max(a * a - x * x, 0.0))
+    area = (a * a * math.acos(min(max(x / a, -1.0), 1.0))
+            + b * b * math.acos(min(max((c - x) / b, -1.0), 1.0)) - c * y)
+    return min(max(1.0 - area / (math.pi * a * a), 0.0), 1.0)
+
+@njit
+def zpoly(params, n, q, u):
+    """Zonal polynomial ``q`` of degree ``n`` at ``u`` (coefficients at params[_P_ZCOEF:])."""
+    base = _P_ZCOEF + (n - 2) * 25 + q * 5
+    acc = params[base + 4]
+    for j in range(3, -1, -1):
+        acc = acc * u + params[base + j]
+    return acc
+
+@njit
+def ephem(t, Y, F, params, coef, stm, dist, scr, basis, nc, poff, npar):
+    gm_e, gm_m, gm_s_direct = params[_P_GM_E], params[_P_GM_M], params[_P_GM_S_DIRECT]
+    has_z, srp_mode, has_shadow = params[_P_ZONAL] != 0.0, params[_P_SRP] != 0.0, params[_P_SHADOW] != 0.0
+    gm_s, srp_unit, amr0 = params[_P_GM_S], params[_P_SRP_UNIT], params[_P_AMR]
+    t_lo, piece, npc = params[_P_T_LO], params[_P_PIECE], int(params[_P_NPC])
+    px, py, pz = params[_P_POLE], params[_P_POLE + 1], params[_P_POLE + 2]
+    r_sun, r_earth, r_moon = params[_P_RADII], params[_P_RADII + 1], params[_P_RADII + 2]
+    sens = stm and nc > 6
+    per_coef = srp_mode or sens
     nb = coef.shape[2]
     bd = scr[0:9]
     g = scr[9:15]
@@ -218,7 +275,18 @@ def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
         ds2 = ex * ex + ey * ey + ez * ez
         ce = gm_e / (math.sqrt(r2) * r2)
         cm = gm_m / (math.sqrt(dm2) * dm2)
-        cs = gm_s / (math.sqrt(ds2) * ds2)
+        e3 = math.sqrt(ds2) * ds2
+        if per_coef:
+            nu = 1.0
+            if has_shadow:
+                nu = (lit(rx, ry, rz, r2, ex, ey, ez, ds2, r_sun, r_earth)
+                      * lit(dx, dy, dz, dm2, ex, ey, ez, ds2, r_sun, r_moon))
+            amr = Y[poff, w] if npar > 0 else amr0
+            unit = nu * srp_unit
+            cs = (gm_s - unit * amr) / e3
+            scr[23, w] = unit / e3
+        else:
+            cs = gm_s_direct / e3
         F[0, w] = Y[3, w]
         F[1, w] = Y[4, w]
         F[2, w] = Y[5, w]
@@ -227,18 +295,24 @@ def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
         az = -(ce * rz + cm * dz + cs * ez + bd[8, w])
         dist[0, w] = r2
         dist[1, w] = dm2
-        if has_j2:
-            p5 = j2_a / (math.sqrt(r2) * r2 * r2)
-            wz = 15.0 * rz * rz / r2
-            t1 = (wz - 3.0) * p5
-            ax += t1 * rx
-            ay += t1 * ry
-            az += (t1 - 6.0 * p5) * rz
-            scr[21, w] = p5
-            scr[22, w] = wz
+        if has_z:
+            s = 1.0 / math.sqrt(r2)
+            u = (px * rx + py * ry + pz * rz) * s
+            gA = 0.0
+            gB = 0.0
+            for n in range(2, 5):
+                sp = s ** (n + 2)
+                gB += sp * zpoly(params, n, 1, u)
+                gA += sp * s * zpoly(params, n, 0, u)
+            ax += gB * px - gA * rx
+            ay += gB * py - gA * ry
+            az += gB * pz - gA * rz
+            scr[21, w] = gA
         F[3, w] = ax
         F[4, w] = ay
         F[5, w] = az
+        for k in range(npar):
+            F[poff + k, w] = 0.0
         scr[17, w] = ce
         scr[18, w] = cm
         scr[19, w] = cs
@@ -261,24 +335,38 @@ def ephem(t, Y, F, params, coef, stm, dist, scr, basis):
         g[3, w] = fe * rx * ry + fm * dx * dy + fs * ex * ey
         g[4, w] = fe * rx * rz + fm * dx * dz + fs * ex * ez
         g[5, w] = fe * ry * rz + fm * dy * dz + fs * ey * ez
-        if has_j2:
-            p5, wz = scr[21, w], scr[22, w]
-            q = (15.0 - 7.0 * wz) / r2
-            h30 = 30.0 / r2
-            g[0, w] += p5 * ((wz - 3.0) + q * rx * rx)
-            g[1, w] += p5 * ((wz - 3.0) + q * ry * ry)
-            g[2, w] += p5 * ((5.0 * wz - 9.0) + q * rz * rz)
-            g[3, w] += p5 * q * rx * ry
-            g[4, w] += p5 * rx * rz * (q + h30)
-            g[5, w] += p5 * ry * rz * (q + h30)
-    stm_rows(Y, F, g, False)
+        if has_z:
+            s = 1.0 / math.sqrt(r2)
+            u = (px * rx + py * ry + pz * rz) * s
+            gA = scr[21, w]
+            hD = 0.0
+            hE = 0.0
+            hF = 0.0
+            for n in range(2, 5):
+                sp3 = s ** (n + 3)
+                hF += sp3 * zpoly(params, n, 4, u)
+                hE += sp3 * s * zpoly(params, n, 3, u)
+                hD += sp3 * s * s * zpoly(params, n, 2, u)
+            g[0, w] += hD * rx * rx - 2.0 * hE * px * rx + hF * px * px - gA
+            g[1, w] += hD * ry * ry - 2.0 * hE * py * ry + hF * py * py - gA
+            g[2, w] += hD * rz * rz - 2.0 * hE * pz * rz + hF * pz * pz - gA
+            g[3, w] += hD * rx * ry - hE * (px * ry + rx * py) + hF * px * py
+            g[4, w] += hD * rx * rz - hE * (px * rz + rx * pz) + hF * px * pz
+            g[5, w] += hD * ry * rz - hE * (py * rz + ry * pz) + hF * py * pz
+    stm_rows(Y, F, g, False, nc)
+    if sens:   # d/dt (d v / d AMR) += d a_SRP / d AMR = nu k e / |e|^3
+        for w in range(W):
+            f = scr[23, w]
+            F[6 + 3 * nc + 6, w] += f * (Y[0, w] - bd[3, w])
+            F[6 + 4 * nc + 6, w] += f * (Y[1, w] - bd[4, w])
+            F[6 + 5 * nc + 6, w] += f * (Y[2, w] - bd[5, w])
 
 @njit
-def rhs(kind, t, Y, F, params, coef, stm, dist, scr, basis):
+def rhs(kind, t, Y, F, params, coef, stm, dist, scr, basis, nc, poff, npar):
     if kind == 0:
-        cr3bp(t, Y, F, params, coef, stm, dist, scr, basis)
+        cr3bp(t, Y, F, params, coef, stm, dist, scr, basis, nc, poff, npar)
     else:
-        ephem(t, Y, F, params, coef, stm, dist, scr, basis)
+        ephem(t, Y, F, params, coef, stm, dist, scr, basis, nc, poff, npar)
 
 @njit
 def spacing(t):
@@ -289,19 +377,31 @@ def spacing(t):
     return math.ldexp(1.0, e - 53)
 
 @njit
-def write_out(out_states, out_stm, stm, j0, j1, p, Y, w):
+def write_out(out_states, out_stm, stm, j0, j1, p, Y, w, nc):
     for j in range(j0, j1):
         for i in range(6):
             out_states[j, p, i] = Y[i, w]
         if stm:
-            for i in range(36):
-                out_stm[j, p, i // 6, i % 6] = Y[6 + i, w]
+            for i in range(6 * nc):
+                out_stm[j, p, i // nc, i % nc] = Y[6 + i, w]
+
+@njit
+def load(Y, X, p, w, stm, nc, poff, npar):
+    """Lane ``w`` of ``Y`` <- particle ``p``: state, identity STM (zero sensitivities), parameters."""
+    for i in range(6):
+        Y[i, w] = X[p, i]
+    if stm:
+        for i in range(6 * nc):
+            Y[6 + i, w] = 1.0 if i // nc == i % nc else 0.0
+    for k in range(npar):
+        Y[poff + k, w] = X[p, 6 + k]
 
 @njit
 def init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm, re2, rm2, first_step,
-               params, coef, out_states, out_stm, status, t_stop, F0, H0, dist, scr, basis):
+               params, coef, out_states, out_stm, status, t_stop, F0, H0, dist, scr, basis, nc, npar):
     """Initial derivative (impact-at-start check) and first step of particles c0..c1-1."""
-    D = 42 if stm else 6
+    poff = (6 + 6 * nc if stm else 6)
+    D = poff + npar
     Yi = np.empty((D, W))
     Fi = np.empty((D, W))
     Ti = np.empty((D, W))
@@ -311,13 +411,11 @@ def init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm, re2, rm
     for b in range(c0, c1, W):
         for w in range(W):
             p = min(b + w, c1 - 1)
-            for i in range(6):
-                Yi[i, w] = X[p, i]
-            if stm:
-                for i in range(36):
-                    Yi[6 + i, w] = 1.0 if i % 7 == 0 else 0.0
+            load(Yi, X, p, w, stm, nc, poff, npar)
+            for k in range(npar):
+                Ti[poff + k, w] = Yi[poff + k, w]
             tv[w] = t0
-        rhs(kind, tv, Yi, Fi, params, coef, stm, dist, scr, basis)
+        rhs(kind, tv, Yi, Fi, params, coef, stm, dist, scr, basis, nc, poff, npar)
         nv = min(W, c1 - b)
         n_rhs += nv
         if first_step <= 0.0 and L > 0:
@@ -337,7 +435,7 @@ def init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm, re2, rm
                 for i in range(6):
                     Ti[i, w] = Yi[i, w] + (h0 * direction) * Fi[i, w]
                 tv[w] = t0 + h0 * direction
-            rhs(kind, tv, Ti, F1, params, coef, False, dist[2:4], scr, basis)
+            rhs(kind, tv, Ti, F1, params, coef, False, dist[2:4], scr, basis, nc, poff, npar)
             n_rhs += nv
         for w in range(nv):
             p = b + w
@@ -353,7 +451,7 @@ def init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm, re2, rm
             if L == 0:
                 continue
             if st != 0:
-                write_out(out_states, out_stm, stm, 0, L, p, Yi, w)
+                write_out(out_states, out_stm, stm, 0, L, p, Yi, w, nc)
                 continue
             if first_step > 0.0:
                 H0[p - c0] = direction * min(first_step, span)
@@ -371,10 +469,11 @@ def init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm, re2, rm
 
 @njit
 def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps, first_step,
-          params, coef, out_states, out_stm, status, t_stop, n_steps, n_rej, n_rhs, chunk):
+          params, coef, out_states, out_stm, status, t_stop, n_steps, n_rej, n_rhs, chunk, nc, npar):
     N = X.shape[0]
     L = targets.shape[0]
-    D = 42 if stm else 6
+    poff = (6 + 6 * nc if stm else 6)
+    D = poff + npar
     span = abs(targets[L - 1] - t0) if L > 0 else 0.0
     dist = np.empty((4, W))
     scr = np.zeros((24, W))   # rows 0-8 bodies, 9-14 G, 15-16 first step, 17-22 RHS terms
@@ -421,16 +520,12 @@ def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps,
                     c1 = min(N, c0 + chunk)
                     total += init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm,
                                         re2, rm2, first_step, params, coef, out_states, out_stm,
-                                        status, t_stop, F0, H0, dist, scr, basis)
+                                        status, t_stop, F0, H0, dist, scr, basis, nc, npar)
                 p = q
                 q += 1
                 if status[p] == 0:
                     pid[w] = p
-                    for i in range(6):
-                        y[i, w] = X[p, i]
-                    if stm:
-                        for i in range(36):
-                            y[6 + i, w] = 1.0 if i % 7 == 0 else 0.0
+                    load(y, X, p, w, stm, nc, poff, npar)
                     for i in range(D):
                         f[i, w] = F0[p - c0, i]
                     t[w] = t0
@@ -446,7 +541,7 @@ def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps,
                 c1 = min(N, c0 + chunk)
                 total += init_chunk(kind, X, c0, c1, t0, L, span, direction, rtol, atol, stm,
                                     re2, rm2, first_step, params, coef, out_states, out_stm,
-                                    status, t_stop, F0, H0, dist, scr, basis)
+                                    status, t_stop, F0, H0, dist, scr, basis, nc, npar)
                 q = c1
         n_act = 0
         for w in range(W):
@@ -487,7 +582,7 @@ def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps,
                     tmp[i, w] = y[i, w] + hs[w] * tmp[i, w]
             for w in range(W):
                 ts[w] = t[w] + C[s] * hs[w]
-            rhs(kind, ts, tmp, K[s], params, coef, stm, dist, scr, basis)
+            rhs(kind, ts, tmp, K[s], params, coef, stm, dist, scr, basis, nc, poff, npar)
             for w in range(W):
                 r1min[w] = min(r1min[w], dist[0, w])
                 r2min[w] = min(r2min[w], dist[1, w])
@@ -501,7 +596,7 @@ def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps,
                         ynew[i, w] += bj * K[j, i, w]
             for w in range(W):
                 ynew[i, w] = y[i, w] + hs[w] * ynew[i, w]
-        rhs(kind, tn, ynew, K[12], params, coef, stm, dist, scr, basis)
+        rhs(kind, tn, ynew, K[12], params, coef, stm, dist, scr, basis, nc, poff, npar)
         total += 12 * n_act
         for w in range(W):
             r1min[w] = min(r1min[w], dist[0, w])
@@ -560,7 +655,7 @@ def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps,
                 elif r2min[w] < rm2:
                     hit = 2
                 if clip[w] and hit == 0:
-                    write_out(out_states, out_stm, stm, jn[w], jn[w] + 1, p, y, w)
+                    write_out(out_states, out_stm, stm, jn[w], jn[w] + 1, p, y, w, nc)
                     jn[w] += 1
                     done = jn[w] == L
             h[w] = h_next
@@ -577,7 +672,7 @@ def drive(kind, X, t0, targets, direction, rtol, atol, stm, re2, rm2, max_steps,
                 n_steps[p] = steps[w]
                 n_rej[p] = nrej[w]
                 if not done:
-                    write_out(out_states, out_stm, stm, jn[w], L, p, y, w)
+                    write_out(out_states, out_stm, stm, jn[w], L, p, y, w, nc)
                 pid[w] = -1
                 h[w] = 0.0
                 jn[w] = 0
@@ -593,13 +688,16 @@ def kernel():
 
 
 def propagate_compiled(kind: int, params, coef, arr, t0, targets, direction, *, rtol, atol, stm,
-                       re2, rm2, max_steps, first_step, n_threads: int | None = None):
-    """Carry ``arr`` (N, 6) nondim states to each of ``targets`` (L,), in integration order.
+                       re2, rm2, max_steps, first_step, n_threads: int | None = None,
+                       ncol: int = 6, n_par: int = 0):
+    """Carry ``arr`` (N, 6 + n_par) nondim states (and per-particle parameter columns) to each
+    of ``targets`` (L,), in integration order.
 
     ``n_threads``: threads (default 1); with more than one, blocks of at least :data:`MIN_BLOCK`
-    particles run concurrently (results identical to one thread).
+    particles run concurrently (results identical to one thread).  ``ncol``: STM columns (6, or
+    more with parameter sensitivities).
 
-    Returns ``(states (L, N, 6), stm (L, N, 6, 6) or None, status, t_stop, n_steps, n_rej,
+    Returns ``(states (L, N, 6), stm (L, N, 6, ncol) or None, status, t_stop, n_steps, n_rej,
     n_rhs_evals)`` with the meaning of :class:`hpgm_ros.astro.dynamics.PropagationResult`.
     """
     drive = kernel()
@@ -621,10 +719,10 @@ def propagate_compiled(kind: int, params, coef, arr, t0, targets, direction, *, 
     def block(a: int, b: int):
         """Particles a..b-1 on their own (contiguous views of the per-particle outputs)."""
         out_states = np.empty((L, b - a, 6))
-        out_stm = np.empty((L, b - a, 6, 6)) if stm else np.empty((0, 0, 6, 6))
+        out_stm = np.empty((L, b - a, 6, ncol)) if stm else np.empty((0, 0, 6, ncol))
         n_rhs = np.zeros(1, dtype=np.int64)
         drive(int(kind), arr[a:b], *fixed, out_states, out_stm, status[a:b], t_stop[a:b], n_steps[a:b],
-              n_rej[a:b], n_rhs, _INIT_CHUNK)
+              n_rej[a:b], n_rhs, _INIT_CHUNK, int(ncol), int(n_par))
         return out_states, out_stm, int(n_rhs[0])
 
     T = 1 if n_threads is None else int(n_threads)

@@ -1,4 +1,4 @@
-"""Ephemeris dynamics: point-mass Earth, Moon and Sun in GCRS axes, for the batch propagator.
+"""Ephemeris dynamics: Earth, Moon and Sun (+ Earth zonals, + SRP) in GCRS axes, for the batch propagator.
 
 Frame: geocentric, non-rotating, GCRS axes (ICRF-aligned), Earth's centre at the origin.
 The Moon and the Sun move on JPL DE421 (:mod:`hpgm_ros.astro.ephemeris`); since the origin
@@ -8,30 +8,48 @@ Moon and the Sun, subtracted):
     r'' = - GM_E r / |r|^3
           - GM_M [ (r - r_M) / |r - r_M|^3 + r_M / |r_M|^3 ]
           - GM_S [ (r - r_S) / |r - r_S|^3 + r_S / |r_S|^3 ]
-          + a_J2 (optional) + a_SRP (optional)
+          + a_zonal (J2, J3, J4; optional) + a_SRP (optional)
 
 * GM values (km^3/s^2) are DE421's own (Folkner, Williams & Boggs 2008, IPN Progress Report
   42-178, Table 2): Earth 398600.436233, Moon 4902.800076, Sun 132712440040.944
   (:data:`hpgm_ros.astro.ephemeris.DE421_GM_KM3_S2`), consistent with the file's orbits.
-* Earth J2 (``j2=True``): J2 = 1.0826359e-3 with a_E = 6378.1366 km (IERS Conventions 2010,
-  Table 1.1), zonal axis = GCRS z.  The true axis is the CIP, which is off the GCRS pole by
-  precession-nutation: ~20 arcsec per year since J2000 plus <= ~20 arcsec of nutation, i.e.
-  ~0.14 deg in 2025 and ~0.2 deg in 2035, so the J2 acceleration's direction is wrong by that
-  angle (relative error of the J2 term ~2.5e-3 .. 3.5e-3; the J2 term itself is ~1e-3 of
-  central gravity at 1 Earth radius and falls as r^-4, ~1e-9 of it at lunar distance).
-* Solar radiation pressure (``area_to_mass_m2_kg`` > 0): cannonball model, no shadow (the
-  object is always lit; Earth and Moon eclipses are ignored), acceleration
-  ``Cr (A/m) P_1AU (1 AU / |r - r_S|)^2`` away from the Sun with P_1AU = 1361 W m^-2 / c
-  (IAU 2015 Resolution B3 nominal solar irradiance).  It has the form of the Sun's direct term,
-  so it is applied as a reduced direct GM of the Sun (GM_S - Cr (A/m) P_1AU AU^2) and enters
-  the STM exactly.
+* Earth's zonal harmonics (``j2``, ``j3``, ``j4``): J2 = 1.0826359e-3 with a_E = 6378.1366 km
+  (IERS Conventions 2010, Table 1.1); J3 = -2.5324e-6, J4 = -1.6199e-6 from EGM2008
+  (:data:`J3_EARTH`, :data:`J4_EARTH`).  Potential ``-GM/r sum_n J_n (a_E/r)^n P_n(sin phi)``
+  with ``sin phi = p . r / |r|`` about the pole ``p`` (:func:`zonal_coefficients`).  Default
+  ``pole="cip"``: the Celestial Intermediate Pole in GCRS at the model's epoch (IAU 2006/2000A,
+  ``erfa.xy06``), held fixed.  Its error: the pole moves by precession (~0.055 arcsec/day) and
+  nutation (the 13.7-day and 183-day terms, <= ~0.6 arcsec; the 18.6-year term ~9 arcsec over
+  9 years), so over a month from the epoch the axis is off by ~2 arcsec (~1e-5 rad: relative
+  error ~1e-5 of the zonal terms); polar motion (ITRS pole vs CIP, <= ~0.5 arcsec) is ignored.
+  ``pole="gcrs-z"`` takes the GCRS z axis (off the CIP by ~0.14 deg in 2025, ~0.2 deg in 2035).
+  The J2 term is ~1e-3 of central gravity at 1 Earth radius and falls as r^-4 (~1e-9 of it at
+  lunar distance); J3 and J4 are ~1e-3 of J2 and fall faster still.
+* Solar radiation pressure (``area_to_mass_m2_kg`` > 0, a float or one per particle):
+  cannonball model ``nu Cr (A/m) P_1AU (1 AU / |r - r_S|)^2`` along ``(r - r_S) / |r - r_S|``
+  (away from the Sun) with P_1AU = 1361 W m^-2 / c (IAU 2015 Resolution B3 nominal solar
+  irradiance; 4.54e-6 N/m^2; for A/m = 0.027 m^2/kg and Cr = 1, 1.226e-10 km/s^2 at 1 AU).
+  ``nu`` is the lit fraction of the Sun's disc (``shadow=True``): the conical shadow model of
+  Montenbruck & Gill, *Satellite Orbits* (2000), sec. 3.4.2 (umbra, penumbra as the overlap of
+  the two discs, annular phase), for the Earth (sphere of 6378.1366 km) and the Moon (1737.4 km)
+  with the Sun of 695700 km (IAU 2015 B3); the two fractions multiply (exact unless both bodies
+  cover the Sun at once).  The Sun's position is geometric (no light time: < 20 arcsec of
+  direction).  SRP has the form of the Sun's direct term, so it enters as a per-particle direct
+  coefficient ``GM_S - nu Cr (A/m) P AU^2``; without shadow and with one ratio this is the
+  reduced GM of the Sun, as before.
 * Time: TDB.  Integration time is nondimensional seconds-from-``epoch_jd_tdb`` / T, lengths
   over L (the CR3BP units of :data:`hpgm_ros.astro.constants.EARTH_MOON`: L = 384400 km,
   T = 375190.26 s), so rtol/atol mean the same as for the CR3BP propagator.
 
 Variational equations: Phi' = [[0, I], [G, 0]] Phi with the analytic gravity gradient
 ``G = sum_b GM_b (3 d_b d_b^T / |d_b|^5 - I / |d_b|^3)`` (d_b = r - r_b; the indirect terms
-do not depend on r) plus the J2 Hessian.
+do not depend on r) plus the zonal Hessian and the SRP term's gradient at fixed lit fraction
+(``nu`` times the cannonball gradient: the shadow function is not differentiable at the
+shadow edges, and its slope across the penumbra, which a particle crosses in minutes, is left
+out of the STM).  ``amr_partial=True`` adds the column ``S = d x / d (A/m)`` (per m^2/kg):
+``S' = [[0, I], [G, 0]] S + [0, d a_SRP / d (A/m)]``, ``S(t0) = 0``.  A per-particle ratio
+rides through the integrator as a constant row of the state block
+(:attr:`hpgm_ros.astro.dynamics.SoARHS.n_param_rows`).
 
 The Moon and Sun positions inside the right-hand side come from a per-span Chebyshev fit
 (:class:`hpgm_ros.astro.ephemeris.SpanInterpolant`, checked against the file to 1 m by
@@ -62,6 +80,14 @@ __all__ = [
     "VELOCITY_UNIT_KM_S",
     "J2_EARTH",
     "J2_EARTH_RADIUS_KM",
+    "J3_EARTH",
+    "J4_EARTH",
+    "POLES",
+    "SUN_RADIUS_KM",
+    "lit_fraction",
+    "zonal_coefficients",
+    "zonal_potential",
+    "cip_pole_gcrs",
     "SOLAR_PRESSURE_1AU_N_M2",
     "AU_KM",
     "EphemerisRHS",
@@ -77,10 +103,67 @@ VELOCITY_UNIT_KM_S = EARTH_MOON.velocity_km_s
 #: Earth's dynamical form factor and its reference radius (IERS Conventions 2010, Table 1.1).
 J2_EARTH = 1.0826359e-3
 J2_EARTH_RADIUS_KM = 6378.1366
+#: Earth's J3 and J4 from the EGM2008 normalised coefficients (Pavlis et al. 2012, J. Geophys.
+#: Res. 117, B04406; the model of IERS Conventions 2010, sec. 6.1): C30 = 9.57161207093473e-7,
+#: C40 = 5.39965866638991e-7; J_n = -sqrt(2 n + 1) C_n0 (unnormalised, reference radius
+#: 6378.1363 km, used here with :data:`J2_EARTH_RADIUS_KM`: 0.3 m apart, ~1e-7 relative).
+J3_EARTH = -np.sqrt(7.0) * 9.57161207093473e-7
+J4_EARTH = -3.0 * 5.39965866638991e-7
 #: Astronomical unit, km (IAU 2012 Resolution B2).
 AU_KM = 149597870.7
 #: Solar radiation pressure at 1 AU, N/m^2: 1361 W/m^2 (IAU 2015 B3) / c.
 SOLAR_PRESSURE_1AU_N_M2 = 1361.0 / 299792458.0
+#: Radii of the shadow model, km: the nominal solar radius (IAU 2015 Resolution B3), the
+#: Earth's equatorial radius (IERS 2010, as :data:`J2_EARTH_RADIUS_KM`; a sphere: the polar
+#: flattening moves the shadow edge by < 21 km) and the Moon's mean radius (IAU WGCCRE).
+SUN_RADIUS_KM = 695700.0
+EARTH_SHADOW_RADIUS_KM = J2_EARTH_RADIUS_KM
+MOON_SHADOW_RADIUS_KM = 1737.4
+#: Zonal axis choices (``pole=``): the CIP at the model's epoch or the GCRS z axis.
+POLES = ("cip", "gcrs-z")
+
+_ZONAL_J = {2: J2_EARTH, 3: J3_EARTH, 4: J4_EARTH}
+# Legendre polynomials P_n(u) = sum_k c_k u^k, as {k: c_k}.
+_LEGENDRE = {2: {0: -0.5, 2: 1.5}, 3: {1: -1.5, 3: 2.5}, 4: {0: 3.0 / 8.0, 2: -30.0 / 8.0, 4: 35.0 / 8.0}}
+
+
+def zonal_coefficients(degrees, gm_nd: float, radius_nd: float) -> np.ndarray:
+    """Polynomial coefficients ``(3, 5, 5)`` of the zonal terms of degrees 2-4 (rows 0-2; zero
+    when absent), in powers ``u^0 .. u^4`` of ``u = z_b / r`` (``z_b`` along the pole).
+
+    The potential of degree n is ``U_n = -GM J_n R^n r^-(n+1) P_n(z_b / r) = sum_k K_k z_b^k r^-m``
+    with ``K_k = -GM J_n R^n c_k``, ``m = n + 1 + k``; its gradient and Hessian are, with
+    ``s = 1 / r`` and the five polynomials ``qA = sum K m u^k``, ``qB = sum K k u^(k-1)``,
+    ``qD = sum K m (m + 2) u^k``, ``qE = sum K k m u^(k-1)``, ``qF = sum K k (k - 1) u^(k-2)``
+    (rows 0-4 of each degree's block):
+
+        grad U_n = s^(n+2) qB p - s^(n+3) qA r
+        hess U_n = -s^(n+3) qA I + s^(n+5) qD r r^T - s^(n+4) qE (p r^T + r p^T) + s^(n+3) qF p p^T
+    """
+    c = np.zeros((3, 5, 5))
+    for n in degrees:
+        if n not in _LEGENDRE:
+            raise ValueError(f"zonal degrees are 2, 3 and 4, got {n}")
+        for k, ck in _LEGENDRE[n].items():
+            K = -gm_nd * _ZONAL_J[n] * radius_nd**n * ck
+            m = n + 1 + k
+            c[n - 2, 0, k] += K * m
+            c[n - 2, 2, k] += K * m * (m + 2)
+            if k >= 1:
+                c[n - 2, 1, k - 1] += K * k
+                c[n - 2, 3, k - 1] += K * k * m
+            if k >= 2:
+                c[n - 2, 4, k - 2] += K * k * (k - 1)
+    return c
+
+
+def cip_pole_gcrs(jd_tt: float) -> np.ndarray:
+    """Unit vector (3,) of the Celestial Intermediate Pole in GCRS axes at ``jd_tt`` (IAU
+    2006/2000A precession-nutation, ``erfa.xy06``; TDB may be given for TT: < 2 ms apart)."""
+    import erfa
+
+    x, y = erfa.xy06(float(jd_tt), 0.0)
+    return np.array([x, y, np.sqrt(1.0 - x * x - y * y)])
 
 
 class _EphWorkspace:
@@ -92,7 +175,7 @@ class _EphWorkspace:
     _VEC = ("r2", "dm2", "ds2", "ce", "cm", "cs", "t0", "t1")
     _STM = ("g0", "g1", "g2", "g3", "g4", "g5", "p5", "w", "q")
 
-    def __init__(self, nmax: int, stm: bool, n_basis: int):
+    def __init__(self, nmax: int, stm: bool, n_basis: int, ncol: int = 6):
         for name in self._VEC + (self._STM if stm else ()):
             setattr(self, name, np.empty(nmax))
         self.r1min = np.empty(nmax)
@@ -100,7 +183,10 @@ class _EphWorkspace:
         self._flat = {name: np.empty(rows * nmax) for name, rows in
                       (("bodies", 9), ("basis", max(n_basis, 2)), ("D", 3), ("E", 3), ("T3", 3))}
         self._rows = {"bodies": 9, "basis": max(n_basis, 2), "D": 3, "E": 3, "T3": 3}
-        self.stm_tmp = np.empty((6, nmax)) if stm else None
+        self.stm_tmp = np.empty((ncol, nmax)) if stm else None
+        self.ncol = ncol
+        self.zonal = None                                # (B, A) or (B, A, D, E, F) of the last call
+        self.srp_unit = np.empty(nmax)                   # lit fraction x d(coefficient)/d(AMR), per particle
 
     def block(self, name: str, n: int) -> np.ndarray:
         rows = self._rows[name]
@@ -108,7 +194,7 @@ class _EphWorkspace:
 
 
 class EphemerisRHS(SoARHS):
-    """Earth + Moon + Sun point masses (+ J2, + SRP) as a :class:`SoARHS`, nondim GCRS.
+    """Earth + Moon + Sun point masses (+ zonal harmonics, + SRP) as a :class:`SoARHS`, nondim GCRS.
 
     Parameters
     ----------
@@ -116,12 +202,17 @@ class EphemerisRHS(SoARHS):
         Julian date (TDB) of integration time 0.
     ephemeris : Ephemeris, optional
         Default: the shared DE421 reader.
-    j2 : bool
-        Add Earth's J2 (zonal axis GCRS z; see the module docstring for the error).
-    area_to_mass_m2_kg : float
-        Cannonball SRP area-to-mass ratio, m^2/kg (0: no SRP).
+    j2, j3, j4 : bool
+        Add Earth's zonal harmonics J2, J3, J4 (module docstring).
+    pole : {"cip", "gcrs-z"} or array (3,)
+        Zonal axis: the CIP at ``epoch_jd_tdb`` (default), the GCRS z axis, or a given unit vector.
+    area_to_mass_m2_kg : float or array (N,)
+        Cannonball SRP area-to-mass ratio, m^2/kg (0: no SRP); an (N,) array gives one per
+        particle (then every propagation must carry exactly N particles).
     reflectivity_cr : float
         Radiation pressure coefficient Cr (1 = absorbing, 2 = perfect mirror).
+    shadow : bool
+        SRP scaled by the lit fraction of the Sun's disc (conical Earth and Moon shadows).
     gm_km3_s2 : dict, optional
         Override of the GM values (keys ``earth``, ``moon``, ``sun``), e.g. to switch bodies off.
     bodies : {"interpolant", "jplephem"}
@@ -131,14 +222,16 @@ class EphemerisRHS(SoARHS):
     """
 
     time_dependent = True
+    n_sensitivities = 1          # d x / d (area-to-mass ratio)
 
     def __init__(self, epoch_jd_tdb: float, *, ephemeris: Ephemeris | None = None, j2: bool = False,
-                 area_to_mass_m2_kg: float = 0.0, reflectivity_cr: float = 1.0,
+                 j3: bool = False, j4: bool = False, pole="cip",
+                 area_to_mass_m2_kg=0.0, reflectivity_cr: float = 1.0, shadow: bool = True,
                  gm_km3_s2: dict | None = None, bodies: str = "interpolant",
                  interp_tol_km: float = 1e-3):
         if bodies not in ("interpolant", "jplephem"):
             raise ValueError(f"bodies must be 'interpolant' or 'jplephem', got {bodies!r}")
-        if area_to_mass_m2_kg < 0 or reflectivity_cr < 0:
+        if not (float(reflectivity_cr) >= 0 and np.isfinite(reflectivity_cr)):
             raise ValueError("area_to_mass_m2_kg and reflectivity_cr must be >= 0")
         self.epoch_jd_tdb = float(epoch_jd_tdb)
         self.ephemeris = ephemeris or de421()
@@ -153,28 +246,76 @@ class EphemerisRHS(SoARHS):
         k = TIME_UNIT_S**2 / LENGTH_UNIT_KM**3
         self.gm_e, self.gm_m, self.gm_s = gm["earth"] * k, gm["moon"] * k, gm["sun"] * k
         self.reflectivity_cr = float(reflectivity_cr)
+        # SRP per unit area-to-mass ratio, as a (negative) GM of the Sun's direct term:
+        # Cr P AU^2 (m^2/kg x N/m^2 = m/s^2, x 1e-3 -> km/s^2), nondim.
+        self.srp_unit_nd = self.reflectivity_cr * SOLAR_PRESSURE_1AU_N_M2 * 1e-3 * AU_KM**2 * k
+        self.shadow = bool(shadow)
+        self.shadow_radii_nd = (SUN_RADIUS_KM / LENGTH_UNIT_KM, EARTH_SHADOW_RADIUS_KM / LENGTH_UNIT_KM,
+                                MOON_SHADOW_RADIUS_KM / LENGTH_UNIT_KM)
         self._set_area_to_mass(area_to_mass_m2_kg)
         self.j2 = bool(j2)
-        self.j2_a = 0.5 * gm["earth"] * J2_EARTH * J2_EARTH_RADIUS_KM**2 * k / LENGTH_UNIT_KM**2
+        self.zonal_degrees = tuple(n for n, on in ((2, j2), (3, j3), (4, j4)) if on)
+        if isinstance(pole, str):
+            if pole not in POLES:
+                raise ValueError(f"pole must be one of {POLES} or a unit vector, got {pole!r}")
+            p = cip_pole_gcrs(self.epoch_jd_tdb) if pole == "cip" else np.array([0.0, 0.0, 1.0])
+            self.pole_name = pole
+        else:
+            p = np.asarray(pole, dtype=float).reshape(3)
+            if not abs(np.linalg.norm(p) - 1.0) < 1e-9:
+                raise ValueError("a pole vector must be a unit vector")
+            self.pole_name = "given"
+        self.pole = p
+        self.zonal_coef = zonal_coefficients(self.zonal_degrees, self.gm_e,
+                                             J2_EARTH_RADIUS_KM / LENGTH_UNIT_KM)
         self.bodies = bodies
         self.interp_tol_km = float(interp_tol_km)
         self.interp: SpanInterpolant | None = None
 
     def _set_area_to_mass(self, area_to_mass_m2_kg) -> None:
-        amr = float(area_to_mass_m2_kg)
-        if not (amr >= 0.0 and np.isfinite(amr)):
-            raise ValueError(f"area_to_mass_m2_kg must be finite and >= 0, got {area_to_mass_m2_kg!r}")
+        if np.ndim(area_to_mass_m2_kg) == 0:
+            amr = float(area_to_mass_m2_kg)
+            per_particle = False
+        else:
+            amr = np.array(area_to_mass_m2_kg, dtype=float)
+            if amr.ndim != 1 or amr.size == 0:
+                raise ValueError(f"area_to_mass_m2_kg must be a float or an (N,) array, got shape {amr.shape}")
+            per_particle = True
+        if not (np.all(np.asarray(amr) >= 0.0) and np.all(np.isfinite(amr))):
+            raise ValueError("area_to_mass_m2_kg and reflectivity_cr must be >= 0 (and finite)")
         self.area_to_mass_m2_kg = amr
-        # SRP as a reduction of the Sun's direct GM: Cr (A/m) P AU^2, (m^2/kg)(N/m^2) = m/s^2 -> km/s^2.
-        srp = self.reflectivity_cr * amr * SOLAR_PRESSURE_1AU_N_M2 * 1e-3 * AU_KM**2
+        self.per_particle_amr = per_particle
+        self.n_param_rows = 1 if per_particle else 0
+        # SRP on when any particle has area: per-particle ratios always run the SRP terms.
+        self.srp = per_particle or amr > 0.0
+        # The scalar case without shadow folds SRP into the Sun's direct GM (as it always did).
+        srp = self.reflectivity_cr * (0.0 if per_particle else amr) * SOLAR_PRESSURE_1AU_N_M2 * 1e-3 * AU_KM**2
         self.srp_km3_s2 = srp
         self.gm_s_direct = (self.gm_km3_s2["sun"] - srp) * TIME_UNIT_S**2 / LENGTH_UNIT_KM**3
 
     def with_area_to_mass(self, area_to_mass_m2_kg) -> "EphemerisRHS":
-        """A copy with another area-to-mass ratio (m^2/kg); shares the ephemeris and the fits."""
+        """A copy with another area-to-mass ratio (m^2/kg, float or (N,)); shares the ephemeris
+        and the fits."""
         new = copy.copy(self)
         new._set_area_to_mass(area_to_mass_m2_kg)
         return new
+
+    def param_rows(self, n_particles: int) -> np.ndarray:
+        """The per-particle area-to-mass row (1, N) (m^2/kg) carried through the integrator."""
+        if not self.per_particle_amr:
+            return np.empty((0, n_particles))
+        if self.area_to_mass_m2_kg.size != n_particles:
+            raise ValueError(f"the model has {self.area_to_mass_m2_kg.size} per-particle area-to-mass "
+                             f"ratios for {n_particles} particles")
+        return self.area_to_mass_m2_kg[None, :]
+
+    def describe(self) -> dict:
+        """The forces as a JSON-able dict (zonal degrees, pole, SRP)."""
+        amr = self.area_to_mass_m2_kg
+        return {"zonal_degrees": list(self.zonal_degrees), "pole": self.pole_name,
+                "area_to_mass_m2_kg": (float(np.mean(amr)) if self.per_particle_amr else amr),
+                "per_particle_area_to_mass": self.per_particle_amr,
+                "reflectivity_cr": self.reflectivity_cr, "shadow": "conical Earth+Moon" if self.shadow else "none"}
 
     # ---- SoARHS interface ----
     def prepare(self, t0: float, t_end: float) -> None:
@@ -192,9 +333,9 @@ class EphemerisRHS(SoARHS):
                     length_unit_km=LENGTH_UNIT_KM, tol_km=self.interp_tol_km,
                     derived=(lambda v: self.earth_acceleration(v / LENGTH_UNIT_KM), 1e-13))
 
-    def workspace(self, nmax: int, stm: bool):
+    def workspace(self, nmax: int, stm: bool, ncol: int = 6):
         deg = self.interp.degree + 1 if self.interp is not None else 2
-        return _EphWorkspace(nmax, stm, deg)
+        return _EphWorkspace(nmax, stm, deg, ncol)
 
     def earth_acceleration(self, bodies_nd):
         """The Earth's acceleration by the Moon and the Sun, nondim, (3, m), from the (6, m)
@@ -213,6 +354,18 @@ class EphemerisRHS(SoARHS):
         out[6:9] = self.earth_acceleration(out[:6])
         return out
 
+    def lit_fraction(self, states_nd, t_nd) -> np.ndarray:
+        """Fraction (N,) of the solar disc seen from nondim GCRS positions at nondim TDB times
+        (1 = full Sun; Earth and Moon conical shadows, :func:`lit_fraction`)."""
+        arr = np.atleast_2d(np.asarray(states_nd, dtype=float))
+        n = arr.shape[0]
+        t = np.broadcast_to(np.asarray(t_nd, dtype=float), (n,)).copy()
+        self.prepare(float(t.min()), float(t.max()))
+        B = self.body_positions(t, np.empty((9, n)), np.empty((max(self.interp.degree + 1, 2), n))
+                                if self.interp is not None else None)
+        R = arr[:, :3].T
+        return _lit_fraction_bodies(self, R, R - B[0:3], R - B[3:6])
+
     def __call__(self, t, Y, out, ws, n, stm):
         _eph_rhs_soa(self, t, Y, out, ws, n, stm)
 
@@ -220,6 +373,45 @@ class EphemerisRHS(SoARHS):
         """``(kind, params, coef)`` of the compiled twin (backend ``numba``; after ``prepare``)."""
         from .dynamics_jit import KIND_EPHEMERIS, ephemeris_params
         return (KIND_EPHEMERIS, *ephemeris_params(self))
+
+
+def lit_fraction(s, e, body_radius, sun_radius):
+    """Fraction of the Sun's disc visible past one spherical body (the conical shadow model of
+    Montenbruck & Gill, *Satellite Orbits*, 2000, sec. 3.4.2), vectorised.
+
+    ``s`` (3, n): body -> object, ``e`` (3, n): Sun -> object (any one length unit, also for the
+    radii).  With the apparent radii ``a = asin(R_sun / |e|)`` (Sun), ``b = asin(R_body / |s|)``
+    and the angle ``c`` between the directions to their centres: 1 when ``c >= a + b``, 0 in the
+    umbra (``c <= b - a``), ``1 - b^2 / a^2`` when the body is inside the disc (annular), else
+    ``1 - A / (pi a^2)`` with ``A`` the area of the overlap of the two discs.
+    """
+    s = np.asarray(s, dtype=float)
+    e = np.asarray(e, dtype=float)
+    sn = np.sqrt(np.einsum("ij,ij->j", s, s))
+    en = np.sqrt(np.einsum("ij,ij->j", e, e))
+    a = np.arcsin(np.minimum(sun_radius / en, 1.0))
+    b = np.arcsin(np.minimum(body_radius / sn, 1.0))
+    c = np.arccos(np.clip(np.einsum("ij,ij->j", s, e) / (sn * en), -1.0, 1.0))
+    nu = np.ones(s.shape[1])
+    umbra = c <= b - a
+    annular = (c <= a - b) & ~umbra
+    partial = (c < a + b) & ~umbra & ~annular
+    nu[umbra] = 0.0
+    nu[annular] = 1.0 - (b[annular] / a[annular]) ** 2
+    if partial.any():
+        aa, bb, cc = a[partial], b[partial], c[partial]
+        x = (cc * cc + aa * aa - bb * bb) / (2.0 * cc)
+        y = np.sqrt(np.maximum(aa * aa - x * x, 0.0))
+        area = (aa * aa * np.arccos(np.clip(x / aa, -1.0, 1.0))
+                + bb * bb * np.arccos(np.clip((cc - x) / bb, -1.0, 1.0)) - cc * y)
+        nu[partial] = np.clip(1.0 - area / (np.pi * aa * aa), 0.0, 1.0)
+    return nu
+
+
+def _lit_fraction_bodies(m, R, D, E):
+    """Lit fraction past the Earth and the Moon (their product; nondim vectors (3, n))."""
+    r_sun, r_earth, r_moon = m.shadow_radii_nd
+    return lit_fraction(R, E, r_earth, r_sun) * lit_fraction(D, E, r_moon, r_sun)
 
 
 def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
@@ -236,7 +428,22 @@ def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
     ds2 = _norm2(E, ws.ds2[:n], t0)
     ce = _inv_cube(r2, m.gm_e, ws.ce[:n])                # GM_E / r^3
     cm = _inv_cube(dm2, m.gm_m, ws.cm[:n])
-    cs = _inv_cube(ds2, m.gm_s_direct, ws.cs[:n])
+    sens = stm and ws.ncol > 6                           # d x / d AMR column wanted
+    if m.srp and (m.shadow or m.per_particle_amr) or sens:
+        # a_SRP = nu Cr (A/m) P AU^2 (r - r_S) / |r - r_S|^3: the Sun's direct coefficient becomes
+        # (GM_S - nu k AMR) / |e|^3 per particle (nu: lit fraction, k: srp_unit_nd).
+        nu = _lit_fraction_bodies(m, R, D, E) if m.shadow else np.ones(n)
+        amr = Y[-1] if m.per_particle_amr else m.area_to_mass_m2_kg
+        unit = ws.srp_unit[:n]
+        np.multiply(nu, m.srp_unit_nd, out=unit)        # nu k
+        cs = np.multiply(unit, amr, out=ws.cs[:n])
+        np.subtract(m.gm_s, cs, out=cs)
+        e3 = np.sqrt(ds2)
+        e3 *= ds2
+        cs /= e3
+        unit /= e3                                       # nu k / |e|^3 = d(a_SRP)/d(AMR) per unit e
+    else:
+        cs = _inv_cube(ds2, m.gm_s_direct, ws.cs[:n])
     np.copyto(out[0:3], Y[3:6])
     A = out[3:6]
     T3 = ws.block("T3", n)
@@ -248,8 +455,10 @@ def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
     A += T3
     A += B[6:9]
     np.negative(A, out=A)
-    if m.j2:
-        _j2_accel(m, R[0], R[1], R[2], r2, out, ws, n, stm)
+    if m.zonal_degrees:
+        _zonal_accel(m, R, r2, A, ws, n, stm)
+    if m.per_particle_amr:
+        out[-1] = 0.0                                    # the parameter row is constant
     if not stm:
         return
     pos, d, e = R, D, E
@@ -276,9 +485,15 @@ def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
         gk += t1
         if i == j:
             gk -= csum
-    if m.j2:
-        _j2_gradient(m, pos[0], pos[1], pos[2], ws, n, g)
-    _stm_gradient_rows(Y, out, g, ws.stm_tmp[:, :n], n)   # Phi' = [[0, I], [G, 0]] Phi
+    if m.zonal_degrees:
+        _zonal_gradient(m, pos, ws, g)
+    ncol = ws.ncol
+    dQ = _stm_gradient_rows(Y, out, g, ws.stm_tmp[:, :n], n, ncol)   # Phi' = [[0, I], [G, 0]] Phi
+    if sens:
+        # d/dt (d v / d AMR) += d a_SRP / d AMR = nu k e / |e|^3 (the forcing term).
+        unit = ws.srp_unit[:n]
+        for i in range(3):
+            dQ[i, 6] += unit * e[i]
 
 
 def _norm2(v, out, tmp):
@@ -298,44 +513,68 @@ def _inv_cube(s2, gm, out):
     return out
 
 
-def _j2_accel(m, x, y, z, r2, out, ws, n, stm):
-    """Add a_J2 = A r^-5 [x (w - 3), y (w - 3), z (w - 9)], w = 15 z^2 / r^2, A = GM J2 R^2 / 2.
-
-    Leaves ``ws.p5 = A r^-5`` and ``ws.w = w`` for the gradient when ``stm``.
-    """
-    # r2 still holds |r|^2 here (the gradient block overwrites it later).
-    p5 = np.sqrt(r2)
-    p5 *= r2
-    p5 *= r2
-    np.divide(m.j2_a, p5, out=p5)                        # A / r^5
-    w = np.multiply(z, z)
-    w /= r2
-    w *= 15.0
-    t1 = ws.t1[:n]
-    np.subtract(w, 3.0, out=t1)
-    t1 *= p5
-    out[3] += t1 * x
-    out[4] += t1 * y
-    t1 -= 6.0 * p5
-    out[5] += t1 * z
-    if stm:
-        ws.p5[:n] = p5
-        ws.w[:n] = w
-        np.divide(15.0 - 7.0 * w, r2, out=ws.q[:n])      # q = (15 - 105 z^2 / r^2) / r^2
+def _poly(c, u):
+    """sum_j c[j] u^j (Horner), c of length 5."""
+    acc = np.full_like(u, c[4])
+    for j in (3, 2, 1, 0):
+        acc *= u
+        acc += c[j]
+    return acc
 
 
-def _j2_gradient(m, x, y, z, ws, n, g):
-    """Add the J2 Hessian: p5 [delta (w - 3) + q x_i x_j - 6 dz dz + 30 z (dz x_j + dz x_i) / r^2]."""
-    p5, w, q = ws.p5[:n], ws.w[:n], ws.q[:n]
-    r2 = x * x + y * y + z * z                           # (ws.r2 was reused by the caller)
-    h30 = 30.0 / r2
-    gxx, gyy, gzz, gxy, gxz, gyz = g
-    gxx += p5 * ((w - 3.0) + q * x * x)
-    gyy += p5 * ((w - 3.0) + q * y * y)
-    gzz += p5 * ((5.0 * w - 9.0) + q * z * z)
-    gxy += p5 * q * x * y
-    gxz += p5 * x * z * (q + h30)
-    gyz += p5 * y * z * (q + h30)
+def _zonal_terms(m, R, r2, stm):
+    """``(gB, gA[, hD, hE, hF])``: grad U = gB p - gA r; hess U = -gA I + hD r r^T
+    - hE (p r^T + r p^T) + hF p p^T (sums over the degrees, :func:`zonal_coefficients`)."""
+    p = m.pole
+    s = 1.0 / np.sqrt(r2)
+    u = (p[0] * R[0] + p[1] * R[1] + p[2] * R[2]) * s
+    gA = gB = hD = hE = hF = 0.0
+    for n in m.zonal_degrees:
+        c = m.zonal_coef[n - 2]
+        sp = s ** (n + 2)
+        gB = gB + sp * _poly(c[1], u)
+        sp3 = sp * s
+        gA = gA + sp3 * _poly(c[0], u)
+        if stm:
+            hF = hF + sp3 * _poly(c[4], u)
+            hE = hE + sp3 * s * _poly(c[3], u)
+            hD = hD + sp3 * s * s * _poly(c[2], u)
+    return (gB, gA, hD, hE, hF) if stm else (gB, gA)
+
+
+def _zonal_accel(m, R, r2, A, ws, n, stm):
+    """Add the zonal acceleration gB p - gA r to ``A``; keep the terms in ``ws.zonal`` for the STM."""
+    terms = _zonal_terms(m, R, r2, stm)
+    gB, gA = terms[0], terms[1]
+    p = m.pole
+    for i in range(3):
+        A[i] += gB * p[i] - gA * R[i]
+    ws.zonal = terms
+
+
+def _zonal_gradient(m, R, ws, g):
+    """Add the zonal Hessian -gA I + hD r r^T - hE (p r^T + r p^T) + hF p p^T to ``g``."""
+    _, gA, hD, hE, hF = ws.zonal
+    p = m.pole
+    pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+    for gk, (i, j) in zip(g, pairs):
+        gk += hD * R[i] * R[j] - hE * (p[i] * R[j] + R[i] * p[j]) + hF * (p[i] * p[j])
+        if i == j:
+            gk -= gA
+
+
+def zonal_potential(m, states_nd) -> np.ndarray:
+    """The zonal part of the Earth's potential (nondim, (N,)) at nondim GCRS positions: for
+    checks of the acceleration, ``sum_n -GM J_n R^n r^-(n+1) P_n(z_b / r)``."""
+    R = np.atleast_2d(np.asarray(states_nd, dtype=float))[:, :3].T
+    r = np.sqrt(np.sum(R * R, axis=0))
+    u = (m.pole @ R) / r
+    Re = J2_EARTH_RADIUS_KM / LENGTH_UNIT_KM
+    out = np.zeros(R.shape[1])
+    for n in m.zonal_degrees:
+        P = sum(ck * u**k for k, ck in _LEGENDRE[n].items())
+        out += -m.gm_e * _ZONAL_J[n] * Re**n * P / r ** (n + 1)
+    return out
 
 
 # ---- array-of-structures helpers (tests, one-by-one baselines) ------------------------------
@@ -347,11 +586,13 @@ def _aos_eval(model: EphemerisRHS, states_nd, t_nd, stm: bool):
     ws = model.workspace(n, stm)
     ws.r1min[:] = np.inf
     ws.r2min[:] = np.inf
-    D = 42 if stm else 6
+    D = (42 if stm else 6) + model.n_param_rows
     Y = np.empty((D, n))
     Y[:6] = arr.T
     if stm:
-        Y[6:] = np.eye(6).reshape(36, 1)
+        Y[6:42] = np.eye(6).reshape(36, 1)
+    if model.n_param_rows:
+        Y[D - model.n_param_rows:] = model.param_rows(n)
     out = np.empty_like(Y)
     _eph_rhs_soa(model, t, Y, out, ws, n, stm)
     return out, single
@@ -360,14 +601,14 @@ def _aos_eval(model: EphemerisRHS, states_nd, t_nd, stm: bool):
 def ephemeris_rhs(states_nd, t_nd, model: EphemerisRHS):
     """State derivative (N, 6) or (6,) of nondim GCRS states at nondim TDB times ``t_nd``."""
     out, single = _aos_eval(model, states_nd, t_nd, False)
-    res = out.T.copy()
+    res = out[:6].T.copy()
     return res[0] if single else res
 
 
 def ephemeris_jacobian(states_nd, t_nd, model: EphemerisRHS):
     """Analytic Jacobian d(rhs)/d(state), (N, 6, 6) or (6, 6), nondim."""
     out, single = _aos_eval(model, states_nd, t_nd, True)
-    A = out[6:].T.reshape(-1, 6, 6)                      # Phi' at Phi = I is A
+    A = out[6:42].T.reshape(-1, 6, 6)                    # Phi' at Phi = I is A
     return A[0] if single else A
 
 
@@ -384,7 +625,7 @@ def propagate(states_nd, t0_nd, t_out_nd, *, epoch_jd_tdb: float | None = None,
               stm: bool = False, earth_min_radius_nd: float = EARTH_RADIUS_ND,
               moon_min_radius_nd: float = MOON_RADIUS_ND, max_steps: int = 100_000,
               first_step_nd: float | None = None, chunk_size: int | None = None,
-              backend: str = "numpy", **model_kw) -> PropagationResult:
+              backend: str = "numpy", amr_partial: bool = False, **model_kw) -> PropagationResult:
     """Propagate nondim GCRS states with ephemeris dynamics; the interface of
     :func:`hpgm_ros.astro.dynamics.propagate`.
 
@@ -393,6 +634,8 @@ def propagate(states_nd, t0_nd, t_out_nd, *, epoch_jd_tdb: float | None = None,
     in ``model_kw``) or a ready ``model``.  The Moon impact radius is checked against the
     DE421 Moon.  Raises ValueError if the span leaves the ephemeris' coverage.
     ``backend="numba"``: the compiled per-particle DOP853 (:mod:`hpgm_ros.astro.dynamics_jit`).
+    ``amr_partial`` (with ``stm``): also d state / d (area-to-mass ratio), nondim per m^2/kg, as
+    ``result.sensitivity[..., 0]`` (the variational equations forced by the SRP acceleration).
     """
     if model is None:
         if epoch_jd_tdb is None:
@@ -405,4 +648,5 @@ def propagate(states_nd, t0_nd, t_out_nd, *, epoch_jd_tdb: float | None = None,
     return propagate_with(model, states_nd, t0_nd, t_out_nd, rtol=rtol, atol=atol, stm=stm,
                           earth_min_radius_nd=earth_min_radius_nd,
                           moon_min_radius_nd=moon_min_radius_nd, max_steps=max_steps,
-                          first_step_nd=first_step_nd, chunk_size=chunk_size, backend=backend)
+                          first_step_nd=first_step_nd, chunk_size=chunk_size, backend=backend,
+                          sensitivities=1 if amr_partial else 0)

@@ -42,6 +42,8 @@ class PropagatedParticles:
     status : (N,) int8 status codes of :mod:`hpgm_ros.astro.dynamics`.
     stm_eci : (N, 6, 6) (or (M, N, 6, 6)) ECI state-transition matrices, or None.
     n_rhs_evals : particle right-hand-side evaluations spent.
+    amr_partial : (N, 6) (or (M, N, 6)) d state (km, km/s) / d area-to-mass ratio (m^2/kg), or
+        None (``EphemerisModel.propagate_eci(..., amr_partial=True)``).
     """
 
     states_eci: np.ndarray
@@ -49,6 +51,7 @@ class PropagatedParticles:
     status: np.ndarray
     stm_eci: np.ndarray | None
     n_rhs_evals: int
+    amr_partial: np.ndarray | None = None
 
 
 def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model, *,
@@ -208,16 +211,18 @@ def _stack(parts, stm, last):
 
 
 class EphemerisModel:
-    """Ephemeris dynamics (Earth, Moon, Sun point masses on DE421; optional J2, SRP).
+    """Ephemeris dynamics (Earth, Moon, Sun point masses on DE421; optional J2-J4, SRP with shadow).
 
     ECI here is the GCRS (Earth centre, ICRF axes); times ``t_s`` are TDB seconds from
     ``epoch_jd_tdb`` (the caller converts UTC -> TDB).  Keywords as
-    :class:`hpgm_ros.astro.ephemeris_dynamics.EphemerisRHS`.
+    :class:`hpgm_ros.astro.ephemeris_dynamics.EphemerisRHS` (``j3``, ``j4``, ``pole``,
+    ``shadow``, ...); ``area_to_mass_m2_kg`` is a float or an (N,) array, one per particle (then
+    every call carries exactly those N particles, in that order).
     """
 
     name = "ephemeris"
 
-    def __init__(self, epoch_jd_tdb: float, *, j2: bool = False, area_to_mass_m2_kg: float = 0.0,
+    def __init__(self, epoch_jd_tdb: float, *, j2: bool = False, area_to_mass_m2_kg=0.0,
                  reflectivity_cr: float = 1.0, ephemeris=None, **kw):
         self.rhs = _eph.EphemerisRHS(epoch_jd_tdb, ephemeris=ephemeris, j2=j2,
                                      area_to_mass_m2_kg=area_to_mass_m2_kg,
@@ -250,20 +255,30 @@ class EphemerisModel:
         return self.rhs.ephemeris.sun_gcrs(self.epoch_jd_tdb, np.asarray(t_s, float) / 86400.0)
 
     def propagate_eci(self, states_km, t0_s: float, t_out_s, *, stm: bool = False,
-                      rtol: float = 1e-10, atol: float = 1e-12, **kw) -> PropagatedParticles:
+                      rtol: float = 1e-10, atol: float = 1e-12, amr_partial: bool = False,
+                      **kw) -> PropagatedParticles:
         """GCRS (N, 6) km, km/s at ``t0_s`` -> ``t_out_s`` (scalar -> (N, 6), (M,) -> (M, N, 6)).
 
         ``rtol``/``atol`` apply to the nondimensional states (L = 384400 km, V = L / T), as
         for the CR3BP; other keywords go to :func:`hpgm_ros.astro.ephemeris_dynamics.propagate`.
+        ``amr_partial=True`` (implies ``stm``): also ``amr_partial``, d state / d area-to-mass
+        ratio (km and km/s per m^2/kg) from the variational equations forced by the SRP term.
         """
         L, T, V = _eph.LENGTH_UNIT_KM, _eph.TIME_UNIT_S, _eph.VELOCITY_UNIT_KM_S
         x = np.atleast_2d(np.asarray(states_km, dtype=float))
         unit = np.array([L, L, L, V, V, V])
+        stm = bool(stm or amr_partial)
         res = _eph.propagate(x / unit, float(t0_s) / T, np.asarray(t_out_s, dtype=float) / T,
-                             model=self.rhs, rtol=rtol, atol=atol, stm=stm, **kw)
+                             model=self.rhs, rtol=rtol, atol=atol, stm=stm, amr_partial=amr_partial, **kw)
         phi = res.stm * (unit[:, None] / unit[None, :]) if stm else None
+        dx_da = res.sensitivity[..., 0] * unit if amr_partial else None
         status = np.asarray(res.status)
-        return PropagatedParticles(res.states * unit, status == STATUS_OK, status, phi, int(res.n_rhs_evals))
+        return PropagatedParticles(res.states * unit, status == STATUS_OK, status, phi, int(res.n_rhs_evals),
+                                   dx_da)
+
+    def describe(self) -> dict:
+        """The forces of this model (zonal degrees, pole, SRP area-to-mass ratio, Cr, shadow)."""
+        return {"model": "ephemeris", "ephemeris": self.ephemeris_name, **self.rhs.describe()}
 
 
 def dynamics_model(name: str, *, frame_model: FrameModel | None = None,

@@ -114,22 +114,25 @@ def epoch_jd_tdb(epoch_utc: datetime) -> float:
 
 
 #: The named force models of the ``ephemeris`` dynamics (:func:`force_model_options`).
-FORCE_MODEL_NAMES = ("point-mass", "j2", "j2-srp")
+FORCE_MODEL_NAMES = ("point-mass", "j2", "j2-srp", "j2-j3-j4-srp")
 
 
 def force_model_options(force_model: str, *, amr_m2_per_kg: float | None = None,
                         reflectivity_cr: float = 1.0) -> dict:
     """The :class:`~hpgm_ros.astro.propagation.EphemerisModel` keywords of a named force model.
 
-    ``point-mass``: none (Earth, Moon, Sun on DE421); ``j2``: Earth's J2; ``j2-srp``: J2 and
-    cannonball SRP of area-to-mass ratio ``amr_m2_per_kg`` (m^2/kg, required) and coefficient
-    ``reflectivity_cr``.  docs/REALSKY.md "Force models".
+    ``point-mass``: none (Earth, Moon, Sun on DE421); ``j2``: Earth's J2 about the CIP;
+    ``j2-srp``: J2 and cannonball SRP (Earth and Moon conical shadows) of area-to-mass ratio
+    ``amr_m2_per_kg`` (m^2/kg, required; a float or one per particle) and coefficient
+    ``reflectivity_cr``; ``j2-j3-j4-srp``: also J3 and J4.  docs/REALSKY.md "Force models".
     """
     if force_model not in FORCE_MODEL_NAMES:
         raise ValueError(f"unknown force model {force_model!r}; choose from {', '.join(FORCE_MODEL_NAMES)}")
     if force_model == "point-mass":
         return {}
     kw: dict = {"j2": True}
+    if force_model.startswith("j2-j3-j4"):
+        kw.update(j3=True, j4=True)
     if force_model.endswith("-srp"):
         if amr_m2_per_kg is None:
             raise ValueError(f"force model {force_model!r} needs an area-to-mass ratio (amr_m2_per_kg)")
