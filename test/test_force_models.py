@@ -346,3 +346,26 @@ def test_numba_backend_has_the_same_forces():
     a0 = ed.propagate(x / UNIT, 0.0, t, model=pm)
     b0 = ed.propagate(x / UNIT, 0.0, t, model=pm, backend="numba")
     assert np.all(np.linalg.norm(b0.states - a0.states, axis=-1) <= 1e-9)
+
+
+def test_experiment_and_scenario_take_the_force_models():
+    from hpgm_ros.analysis.experiment import run_experiment
+    from hpgm_ros.scenarios.paper import build_scenario
+
+    kw = dict(epoch_utc="2027-01-21T22:00:00Z", frames="iers", dynamics="ephemeris")
+    plain = build_scenario("nrho", **kw)
+    srp = build_scenario("nrho", force_model="j2-srp", amr_m2_per_kg=0.05, **kw)
+    assert srp.truth_model.area_to_mass_m2_kg == 0.05 and srp.truth_model.rhs.j2
+    np.testing.assert_array_equal(srp.truth_initial_gcrs, plain.truth_initial_gcrs)
+    t = np.array([0.0, plain.horizon_s])
+    d = np.linalg.norm(srp.truth_eci(t)[:, :3] - plain.truth_eci(t)[:, :3], axis=1)
+    # SRP ~2.3e-10 km/s^2 over the 5 h pass: ~ 1/2 a t^2 ~ 0.04 km (the NRHO is far from J2).
+    assert d[0] == 0.0 and 0.005 < d[1] < 0.5, d
+    with pytest.raises(ValueError, match="real sky"):
+        build_scenario("nrho", force_model="j2")
+    r = run_experiment("nrho", "hpgm", 300, 1, max_observations=3, metric_samples=400,
+                       force_model="j2-srp", truth_force_model="j2-srp", amr_m2_per_kg=0.05, scenario=srp, **kw)
+    assert (r["force_model"], r["truth_force_model"], r["amr_m2_per_kg"]) == ("j2-srp", "j2-srp", 0.05)
+    assert r["failed_at_step"] is None and len(r["steps"]) == 3
+    with pytest.raises(ValueError, match="needs dynamics 'ephemeris'"):
+        run_experiment("nrho", "hpgm", 300, 1, max_observations=1, force_model="j2")

@@ -32,6 +32,7 @@ from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
 from hpgm_ros.sensors.angles import TopocentricAzElModel, make_angles_model
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.astro.propagation import DYNAMICS
+from hpgm_ros.analysis.models import DEFAULT_AMR_M2_PER_KG, FORCE_MODELS
 from hpgm_ros.scenarios.realsky import realsky_dynamics_model
 from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance
 from hpgm_ros.filters.pgm2 import PGM2Config
@@ -96,7 +97,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
                    snapshot_steps: Iterable[int] = (), snapshot_particles: int = 1000,
                    snapshot_keep_particles: bool = True, fuse_at_update: int = 1,
                    session_config: SessionConfig | None = None, epoch_utc=None, frames: str = "paper",
-                   dynamics: str = "cr3bp", truth_dynamics: str | None = None, angles: str = "azel") -> dict:
+                   dynamics: str = "cr3bp", truth_dynamics: str | None = None, angles: str = "azel",
+                   force_model: str = "point-mass", truth_force_model: str | None = None,
+                   amr_m2_per_kg: float | None = None) -> dict:
     """Run one filter method over a scenario and record every update.
 
     Parameters
@@ -131,6 +134,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     dynamics : the filter's dynamics (``cr3bp`` | ``ephemeris``); the CRLB uses the same model
         (STMs of the filter's dynamics along the truth, Jacobians of the chosen angles).
     truth_dynamics : the truth's dynamics (default: ``dynamics``).
+    force_model, truth_force_model, amr_m2_per_kg : the forces of the filter's and of the truth's
+        ``ephemeris`` dynamics (:data:`hpgm_ros.analysis.models.FORCE_MODELS`; the truth's default is
+        the filter's) and the SRP area-to-mass ratio of both (m^2/kg; None = the presets' default).
 
     Returns
     -------
@@ -177,11 +183,21 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         raise ValueError("max_observations must be >= 1")
     t_total = time.perf_counter()
     truth_dynamics = dynamics if truth_dynamics is None else truth_dynamics
+    truth_force_model = force_model if truth_force_model is None else truth_force_model
+    for name, dyn, fm in (("force_model", dynamics, force_model), ("truth_force_model", truth_dynamics,
+                                                                    truth_force_model)):
+        if fm not in FORCE_MODELS:
+            raise ValueError(f"{name} must be one of {FORCE_MODELS}, got {fm!r}")
+        if fm != "point-mass" and dyn != "ephemeris":
+            raise ValueError(f"{name} {fm!r} needs dynamics 'ephemeris' (frames 'iers')")
+    amr_of = {fm: ((DEFAULT_AMR_M2_PER_KG if amr_m2_per_kg is None else float(amr_m2_per_kg))
+                   if fm.endswith("-srp") else None) for fm in (force_model, truth_force_model)}
     realsky = frames != "paper"
     if realsky or epoch_utc is not None or angles != "azel" or dynamics != "cr3bp" or truth_dynamics != "cr3bp":
         sc = scenario if scenario is not None else build_scenario(
             scenario_name, seed=int(seed), epoch_utc=epoch_utc, frames=frames, dynamics=truth_dynamics,
-            angles=angles)
+            angles=angles, **({} if truth_force_model == "point-mass" else
+                              {"force_model": truth_force_model, "amr_m2_per_kg": amr_of[truth_force_model]}))
     else:
         sc = scenario if scenario is not None else build_scenario(scenario_name, seed=int(seed))
     if realsky and dynamics not in DYNAMICS:
@@ -196,7 +212,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     if realsky:  # the scenario's own measurement models (geometric az/el, astrometric RA/Dec)
         sensor = (TopocentricAzElModel(sc.site, sc.model, sigma_rad=sigma0) if angles == "azel"
                   else make_angles_model(angles, sc.site, sc.model, sigma_rad=sigma0))
-        filter_dynamics = realsky_dynamics_model(dynamics, sc.model)
+        filter_dynamics = (realsky_dynamics_model(dynamics, sc.model) if force_model == "point-mass" else
+                           realsky_dynamics_model(dynamics, sc.model, force_model=force_model,
+                                                  amr_m2_per_kg=amr_of[force_model]))
     else:
         sensor = AzElModel(sc.site, sc.model, sigma_rad=sigma0)
         filter_dynamics = None
@@ -296,6 +314,10 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "frames": frames,
         "dynamics": dynamics,
         "truth_dynamics": truth_dynamics,
+        "force_model": force_model,
+        "truth_force_model": truth_force_model,
+        "amr_m2_per_kg": amr_of[force_model],
+        "truth_amr_m2_per_kg": amr_of[truth_force_model],
         "angles": angles,
         "crlb_model": {"dynamics": filt.dynamics.name, "angles": getattr(sensor, "kind", "azel"),
                        "stm": "filter dynamics along the truth", "frames": frames},

@@ -22,6 +22,7 @@ import math
 import sys
 
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
+from hpgm_ros.analysis.models import DEFAULT_AMR_M2_PER_KG, FORCE_MODELS
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
@@ -67,6 +68,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-dynamics", choices=("cr3bp", "ephemeris"), default=None,
                         help="the truth's dynamics; default = --dynamics (give e.g. --dynamics cr3bp "
                              "--truth-dynamics ephemeris to see the model error)")
+    parser.add_argument("--force-model", choices=FORCE_MODELS, default="point-mass",
+                        help="forces of the filter's ephemeris dynamics (default point-mass; docs/REALSKY.md)")
+    parser.add_argument("--truth-force-model", choices=FORCE_MODELS, default=None,
+                        help="forces of the truth's ephemeris dynamics (default = --force-model)")
+    parser.add_argument("--amr", type=float, default=None, metavar="M2_PER_KG",
+                        help="SRP area-to-mass ratio of the *-srp force models, m^2/kg (default "
+                             f"{DEFAULT_AMR_M2_PER_KG})")
     parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
                         help="instead of running: aggregate JSON files of earlier runs per method and print "
                              "the acceptance table (markdown); --json FILE writes the aggregate")
@@ -192,7 +200,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.method} on {args.scenario}, {args.particles} particles, seed {args.seed}"
               + (f", fusing {','.join(args.fuse)}" if args.fuse else "")
               + (f"; frames {args.frames}, epoch {args.epoch}, filter dynamics {args.dynamics}, truth dynamics "
-                 f"{args.truth_dynamics or args.dynamics}, angles {args.angles}" if args.frames != "paper" else ""))
+                 f"{args.truth_dynamics or args.dynamics}, angles {args.angles}" if args.frames != "paper" else "")
+              + (f"; forces {args.force_model} (truth {args.truth_force_model or args.force_model})"
+                 if (args.truth_force_model or args.force_model) != "point-mass" or args.force_model != "point-mass"
+                 else ""))
         print(table_header(), flush=True)
     try:
         result = run_experiment(args.scenario, args.method, args.particles, args.seed, fuse=args.fuse,
@@ -200,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
                                 max_observations=args.max_observations, metric_samples=args.metric_samples,
                                 bounds_margin=args.margin, epoch_utc=args.epoch, frames=args.frames,
                                 dynamics=args.dynamics, truth_dynamics=args.truth_dynamics,
-                                angles=args.angles)
+                                angles=args.angles, force_model=args.force_model,
+                                truth_force_model=args.truth_force_model, amr_m2_per_kg=args.amr)
     except (ValueError, RuntimeError) as exc:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2

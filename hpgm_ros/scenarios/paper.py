@@ -465,7 +465,8 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
                    site: Site = COLLEGE_STATION, model: FrameModel | None = None,
                    visibility: VisibilityConfig | None = None,
                    schedule: Schedule | None = None, epoch_utc=None, frames: str = "paper",
-                   dynamics: str = "cr3bp", angles: str = "azel"):
+                   dynamics: str = "cr3bp", angles: str = "azel", force_model: str = "point-mass",
+                   amr_m2_per_kg: float | None = None):
     """Build one of the paper's scenarios (truth, schedule, noisy observations).
 
     Parameters
@@ -494,6 +495,8 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
         carried to the DE421 Moon's frame at the epoch, night-only visibility by default).
     dynamics : 'cr3bp' (default) or 'ephemeris' (the truth's; 'ephemeris' needs 'iers').
     angles : 'azel' (default) or 'radec' (the pair in ``observations``; 'radec' needs 'iers').
+    force_model, amr_m2_per_kg : the truth's forces with ``dynamics='ephemeris'``
+        (:func:`hpgm_ros.scenarios.realsky.force_model_options`; 'point-mass' default).
 
     Returns
     -------
@@ -508,12 +511,15 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
             raise ValueError("frames='iers' builds its own frame model: do not pass model")
         return build_realsky_scenario(name, epoch_utc=AUTHORS_EPOCH_UTC if epoch_utc is None else epoch_utc,
                                       seed=seed, noise_arcsec=noise_arcsec, site=site, dynamics=dynamics,
-                                      angles=angles, visibility=visibility, schedule=schedule)
+                                      angles=angles, visibility=visibility, schedule=schedule,
+                                      force_model=force_model, amr_m2_per_kg=amr_m2_per_kg)
     if frames != "paper":
         raise ValueError(f"frames must be 'paper' or 'iers', got {frames!r}")
     if dynamics != "cr3bp":
         raise ValueError(f"dynamics {dynamics!r} needs the real sky: use frames='iers' (the paper frames "
                          "are the CR3BP's own)")
+    if force_model != "point-mass" or amr_m2_per_kg is not None:
+        raise ValueError(f"force model {force_model!r} needs the real sky (frames='iers', dynamics='ephemeris')")
     if angles != "azel":
         raise ValueError(f"angles {angles!r} needs the real sky: use frames='iers'")
     if epoch_utc is not None:

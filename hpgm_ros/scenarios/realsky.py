@@ -347,7 +347,8 @@ class _TruthSolution:
 def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec: float = 1.5,
                            site: Site = COLLEGE_STATION, dynamics: str = "ephemeris", angles: str = "azel",
                            visibility: VisibilityConfig | None = None,
-                           schedule: Schedule | None = None) -> RealSkyScenario:
+                           schedule: Schedule | None = None, force_model: str = "point-mass",
+                           amr_m2_per_kg: float | None = None) -> RealSkyScenario:
     """Carry the paper trajectory ``name`` into the real sky at ``epoch_utc`` (module docstring).
 
     Parameters
@@ -358,6 +359,8 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
     dynamics : 'ephemeris' (default) or 'cr3bp': the truth's dynamics.
     angles : 'azel' or 'radec': the pair held in ``observations``.
     visibility : default :data:`REALSKY_VISIBILITY` (night only).
+    force_model, amr_m2_per_kg : the truth's forces (``ephemeris`` only; :func:`force_model_options`,
+        default ``point-mass``).
     """
     if name not in _paper.SCENARIO_NAMES:
         raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(_paper.SCENARIO_NAMES)}")
@@ -369,7 +372,7 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
         raise ValueError(f"noise_arcsec must be finite and >= 0, got {noise_arcsec!r}")
     epoch = parse_epoch_utc(epoch_utc)
     model = de421_frame_model(epoch)
-    truth_model = realsky_dynamics_model(dynamics, model)
+    truth_model = realsky_dynamics_model(dynamics, model, force_model=force_model, amr_m2_per_kg=amr_m2_per_kg)
     cfg = REALSKY_VISIBILITY if visibility is None else visibility
     mu, tu = EARTH_MOON.mu, EARTH_MOON.time_s
 
