@@ -236,6 +236,7 @@ def test_j2_secular_node_rate_about_the_true_pole():
     n = np.sqrt(MU_E / a**3)
     expect = -1.5 * n * ed.J2_EARTH * (ed.J2_EARTH_RADIUS_KM / (a * (1 - e * e))) ** 2 * np.cos(inc)
     assert abs(rate / expect - 1.0) < 0.02, (rate, expect)
+    print(f"node rate {rate:.6e} rad/s, secular formula {expect:.6e} ({rate / expect - 1:+.2%})")
     assert abs(raan[-1]) > np.radians(2.0)            # ~3 deg in 3 days: a measurable drift
 
 
