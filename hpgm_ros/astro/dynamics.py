@@ -249,7 +249,9 @@ class SoARHS:
 
     def __call__(self, t, Y, out, ws, n: int, stm: bool) -> None:
         """Write dY/dt of the ``(6, n)`` or ``(42, n)`` block ``Y`` into ``out`` and lower
-        ``ws.r1min[:n]``/``ws.r2min[:n]``; ``t`` is the (n,) time of each column, or None."""
+        ``ws.r1min[:n]``/``ws.r2min[:n]``; ``t`` is the (n,) time of each column, or None.
+        With sensitivities the STM rows are a 6 x ``ws.ncol`` matrix (``workspace(..., ncol=)``);
+        the :attr:`n_param_rows` parameter rows are the block's last rows (their derivative 0)."""
         raise NotImplementedError
 
 

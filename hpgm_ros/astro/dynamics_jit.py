@@ -22,9 +22,11 @@ studies scale out over processes; :func:`hpgm_ros.threads.limit_threads` sets it
 the states are bit-identical for any thread count (``test/test_dynamics_jit.py``).
 
 Right-hand sides (``kind``): 0 = CR3BP (synodic nondim; ``params[0] = mu``), 1 = ephemeris
-(Earth, Moon, Sun point masses, optional J2, nondim GCRS; ``params`` and the Chebyshev
-coefficients of :class:`hpgm_ros.astro.ephemeris.SpanInterpolant`, see
-:func:`ephemeris_params`).  Both with the variational equations (42 rows) on request.
+(Earth, Moon, Sun point masses, optional zonals J2-J4 and SRP with the conical shadows, nondim
+GCRS; ``params`` and the Chebyshev coefficients of :class:`hpgm_ros.astro.ephemeris.SpanInterpolant`,
+see :func:`ephemeris_params`; the physics of :mod:`hpgm_ros.astro.ephemeris_dynamics`).  Both
+with the variational equations (42 rows) on request; the ephemeris one also with the AMR
+sensitivity column (a 6 x 7 STM block) and a per-particle area-to-mass row after it.
 
 First call: numba compiles the kernels (30-55 s measured at load average 8-14 on the 2-core
 development machine) and caches the machine code beside this file (``__pycache__``,
