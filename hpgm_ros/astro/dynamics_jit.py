@@ -206,10 +206,12 @@ def lit(sx, sy, sz, s2, ex, ey, ez, e2, rsun, rbody):
     sn = math.sqrt(s2)
     en = math.sqrt(e2)
     cosc = (sx * ex + sy * ey + sz * ez) / (sn * en)
-    a = math.asin(min(rsun / en, 1.0))
-    b = math.asin(min(rbody / sn, 1.0))
-    if cosc <= 0.0 and a + b < 0.5 * math.pi:
-        return 1.0                       # the body is on the Sun's side: no occultation
+    sa = min(rsun / en, 1.0)
+    sb = min(rbody / sn, 1.0)
+    if cosc <= math.sqrt((1.0 - sa * sa) * (1.0 - sb * sb)) - sa * sb:
+        return 1.0                       # c >= a + b (cos c <= cos(a + b)): no occultation
+    a = math.asin(sa)
+    b = math.asin(sb)
     c = math.acos(min(max(cosc, -1.0), 1.0))
     if c >= a + b:
         return 1.0

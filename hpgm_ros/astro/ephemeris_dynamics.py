@@ -375,43 +375,59 @@ class EphemerisRHS(SoARHS):
         return (KIND_EPHEMERIS, *ephemeris_params(self))
 
 
-def lit_fraction(s, e, body_radius, sun_radius):
+def lit_fraction(s, e, body_radius, sun_radius, s2=None, e2=None):
     """Fraction of the Sun's disc visible past one spherical body (the conical shadow model of
     Montenbruck & Gill, *Satellite Orbits*, 2000, sec. 3.4.2), vectorised.
 
     ``s`` (3, n): body -> object, ``e`` (3, n): Sun -> object (any one length unit, also for the
-    radii).  With the apparent radii ``a = asin(R_sun / |e|)`` (Sun), ``b = asin(R_body / |s|)``
-    and the angle ``c`` between the directions to their centres: 1 when ``c >= a + b``, 0 in the
-    umbra (``c <= b - a``), ``1 - b^2 / a^2`` when the body is inside the disc (annular), else
-    ``1 - A / (pi a^2)`` with ``A`` the area of the overlap of the two discs.
+    radii; ``s2``/``e2`` their squared norms when known).  With the apparent radii
+    ``a = asin(R_sun / |e|)`` (Sun), ``b = asin(R_body / |s|)`` and the angle ``c`` between the
+    directions to their centres: 1 when ``c >= a + b``, 0 in the umbra (``c <= b - a``),
+    ``1 - b^2 / a^2`` when the body is inside the disc (annular), else ``1 - A / (pi a^2)`` with
+    ``A`` the area of the overlap of the two discs.  The lit test ``cos c <= cos(a + b)`` needs
+    no trigonometry, so only objects near a shadow pay for it.
     """
     s = np.asarray(s, dtype=float)
     e = np.asarray(e, dtype=float)
-    sn = np.sqrt(np.einsum("ij,ij->j", s, s))
-    en = np.sqrt(np.einsum("ij,ij->j", e, e))
-    a = np.arcsin(np.minimum(sun_radius / en, 1.0))
-    b = np.arcsin(np.minimum(body_radius / sn, 1.0))
-    c = np.arccos(np.clip(np.einsum("ij,ij->j", s, e) / (sn * en), -1.0, 1.0))
+    s2 = s[0] * s[0] + s[1] * s[1] + s[2] * s[2] if s2 is None else s2
+    e2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2] if e2 is None else e2
+    sn = np.sqrt(s2)
+    en = np.sqrt(e2)
+    cosc = s[0] * e[0] + s[1] * e[1] + s[2] * e[2]
+    cosc /= sn * en
+    sa = np.minimum(sun_radius / en, 1.0)
+    sb = np.minimum(body_radius / sn, 1.0)
+    # cos(a + b) = cos a cos b - sin a sin b; c < a + b  <=>  cos c > cos(a + b).
+    near = cosc > np.sqrt((1.0 - sa * sa) * (1.0 - sb * sb)) - sa * sb
     nu = np.ones(s.shape[1])
+    if not near.any():
+        return nu
+    a = np.arcsin(sa[near])
+    b = np.arcsin(sb[near])
+    c = np.arccos(np.clip(cosc[near], -1.0, 1.0))
+    v = np.ones(a.size)
     umbra = c <= b - a
     annular = (c <= a - b) & ~umbra
     partial = (c < a + b) & ~umbra & ~annular
-    nu[umbra] = 0.0
-    nu[annular] = 1.0 - (b[annular] / a[annular]) ** 2
+    v[umbra] = 0.0
+    v[annular] = 1.0 - (b[annular] / a[annular]) ** 2
     if partial.any():
         aa, bb, cc = a[partial], b[partial], c[partial]
         x = (cc * cc + aa * aa - bb * bb) / (2.0 * cc)
         y = np.sqrt(np.maximum(aa * aa - x * x, 0.0))
         area = (aa * aa * np.arccos(np.clip(x / aa, -1.0, 1.0))
                 + bb * bb * np.arccos(np.clip((cc - x) / bb, -1.0, 1.0)) - cc * y)
-        nu[partial] = np.clip(1.0 - area / (np.pi * aa * aa), 0.0, 1.0)
+        v[partial] = np.clip(1.0 - area / (np.pi * aa * aa), 0.0, 1.0)
+    nu[near] = v
     return nu
 
 
-def _lit_fraction_bodies(m, R, D, E):
+def _lit_fraction_bodies(m, R, D, E, r2=None, dm2=None, ds2=None):
     """Lit fraction past the Earth and the Moon (their product; nondim vectors (3, n))."""
     r_sun, r_earth, r_moon = m.shadow_radii_nd
-    return lit_fraction(R, E, r_earth, r_sun) * lit_fraction(D, E, r_moon, r_sun)
+    nu = lit_fraction(R, E, r_earth, r_sun, r2, ds2)
+    nu *= lit_fraction(D, E, r_moon, r_sun, dm2, ds2)
+    return nu
 
 
 def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
@@ -432,7 +448,7 @@ def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
     if m.srp and (m.shadow or m.per_particle_amr) or sens:
         # a_SRP = nu Cr (A/m) P AU^2 (r - r_S) / |r - r_S|^3: the Sun's direct coefficient becomes
         # (GM_S - nu k AMR) / |e|^3 per particle (nu: lit fraction, k: srp_unit_nd).
-        nu = _lit_fraction_bodies(m, R, D, E) if m.shadow else np.ones(n)
+        nu = _lit_fraction_bodies(m, R, D, E, r2, dm2, ds2) if m.shadow else np.ones(n)
         amr = Y[-1] if m.per_particle_amr else m.area_to_mass_m2_kg
         unit = ws.srp_unit[:n]
         np.multiply(nu, m.srp_unit_nd, out=unit)        # nu k
