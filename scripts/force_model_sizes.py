@@ -16,7 +16,9 @@ model of ``analysis.models.FORCE_MODELS`` (SRP with ``--amr`` m^2/kg, Cr = 1) an
 
 Usage (docs/REALSKY.md, "Force models"; ~10 s)::
 
-    python scripts/force_model_sizes.py [--days 5] [--amr 0.027] [--elements reference.json] [--json]
+    python scripts/force_model_sizes.py [--days 5] [--amr 0.027] [--elements reference.json] [--points 480] [--json]
+
+(negative ``--days``: backward, over the observation arc of 2022 Jan 16-21.)
 
 ``--elements`` reads the ``find_orb_elements_jan_arc`` block of a JSON file shaped like
 ``/work/shared/data/real/change5t1/reference.json``; the default uses the same values, written
@@ -92,6 +94,7 @@ def main(argv=None) -> int:
     ap.add_argument("--days", type=float, default=5.0, help="propagation span, days (default 5)")
     ap.add_argument("--amr", type=float, default=0.027, help="area-to-mass ratio of the SRP models, m^2/kg")
     ap.add_argument("--elements", help="JSON with a find_orb_elements_jan_arc block (default: built-in values)")
+    ap.add_argument("--points", type=int, default=480, help="output times along the span (default 480)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     args = ap.parse_args(argv)
     el = dict(CHANGE5T1_ELEMENTS)
@@ -103,7 +106,7 @@ def main(argv=None) -> int:
     x0 = kepler_to_state(el["a_km"], el["e"], *np.radians([el["i_deg"], el["raan_deg"], el["argp_deg"],
                                                              el["mean_anomaly_deg"]]), mu)
     jd = el["epoch_jd_tt"]
-    ts = np.linspace(0.0, args.days * 86400.0, 481)[1:]
+    ts = np.linspace(0.0, args.days * 86400.0, max(args.points, 1) + 1)[1:]
     runs = {}
     for fm in FORCE_MODELS:
         kw = force_model_options(fm, amr_m2_per_kg=args.amr if fm.endswith("-srp") else None)

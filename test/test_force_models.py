@@ -370,3 +370,27 @@ def test_experiment_and_scenario_take_the_force_models():
     assert r["failed_at_step"] is None and len(r["steps"]) == 3
     with pytest.raises(ValueError, match="needs dynamics 'ephemeris'"):
         run_experiment("nrho", "hpgm", 300, 1, max_observations=1, force_model="j2")
+
+
+def test_force_size_script_runs_and_orders_the_forces(capsys):
+    """scripts/force_model_sizes.py (docs/REALSKY.md) on a short span: J2 and SRP both move the
+    Chang'e 5-T1 stage near perigee, J3/J4 far less than J2."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "force_model_sizes.py"
+    spec = importlib.util.spec_from_file_location("force_model_sizes", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--days", "0.5", "--points", "12", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    v = doc["vs_point_mass"]
+    assert set(v) == {"j2", "j2-srp", "j2-j3-j4-srp"}
+    assert v["j2"]["end_km"] > 1.0 and doc["srp_alone"]["end_km"] > 0.01
+    acc = doc["accelerations"]
+    assert acc["J3+J4"]["max_km_s2"] < 0.01 * acc["J2"]["max_km_s2"]
+    srp = next(x for k, x in acc.items() if k.startswith("SRP"))
+    # ~1.2e-10 km/s^2 x (1 AU / r_sun)^2 for A/m = 0.027 (January: 0.983 AU -> +3.4 %).
+    assert 1.20e-10 < srp["max_km_s2"] < 1.30e-10
+    assert 32600.0 < doc["perigee_km"] < 40000.0        # sampled from 1 h after the 32,602 km perigee
