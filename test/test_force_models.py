@@ -394,3 +394,24 @@ def test_force_size_script_runs_and_orders_the_forces(capsys):
     # ~1.2e-10 km/s^2 x (1 AU / r_sun)^2 for A/m = 0.027 (January: 0.983 AU -> +3.4 %).
     assert 1.20e-10 < srp["max_km_s2"] < 1.30e-10
     assert 32600.0 < doc["perigee_km"] < 40000.0        # sampled from 1 h after the 32,602 km perigee
+
+
+def test_node_parameters_choose_the_force_model():
+    pytest.importorskip("rclpy")
+    from hpgm_ros.nodes.common import FORCE_MODEL_CHOICES, check_realsky_params, frame_model_from, \
+        sensor_and_dynamics_from
+    from hpgm_ros.nodes.tracker_parameters import PARAMETERS
+
+    assert FORCE_MODEL_CHOICES == FORCE_MODELS
+    p = {s.name: s.default for s in PARAMETERS}
+    assert (p["force_model"], p["amr_m2_per_kg"]) == ("point-mass", 0.0)
+    p.update(epoch_utc=EPOCH.isoformat(), frames="iers", dynamics="ephemeris", angles="radec")
+    model = frame_model_from(p)
+    _, dyn = sensor_and_dynamics_from(p, COLLEGE_STATION, model)
+    assert not dyn.rhs.j2 and dyn.area_to_mass_m2_kg == 0.0
+    _, dyn = sensor_and_dynamics_from({**p, "force_model": "j2-srp", "amr_m2_per_kg": 0.027}, COLLEGE_STATION, model)
+    assert dyn.rhs.j2 and dyn.area_to_mass_m2_kg == 0.027
+    _, dyn = sensor_and_dynamics_from({**p, "force_model": "j2-srp"}, COLLEGE_STATION, model)
+    assert dyn.area_to_mass_m2_kg == DEFAULT_AMR_M2_PER_KG
+    with pytest.raises(ValueError, match="needs dynamics: ephemeris"):
+        check_realsky_params({**p, "dynamics": "cr3bp", "force_model": "j2"})

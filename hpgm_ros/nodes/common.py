@@ -225,6 +225,22 @@ def site_params(prefix: str = "site_") -> list[ParamSpec]:
     ]
 
 
+#: ``force_model`` values (:data:`hpgm_ros.analysis.models.FORCE_MODELS`, kept equal by the tests).
+FORCE_MODEL_CHOICES = ("point-mass", "j2", "j2-srp", "j2-j3-j4-srp")
+
+
+def force_options(params: dict) -> dict:
+    """``realsky_dynamics_model`` keywords of the ``force_model`` / ``amr_m2_per_kg`` parameters."""
+    fm = params.get("force_model", "point-mass")
+    if fm == "point-mass":
+        return {}
+    amr = float(params.get("amr_m2_per_kg", 0.0))
+    if fm.endswith("-srp"):
+        from hpgm_ros.analysis.models import DEFAULT_AMR_M2_PER_KG
+        return {"force_model": fm, "amr_m2_per_kg": amr if amr > 0.0 else DEFAULT_AMR_M2_PER_KG}
+    return {"force_model": fm}
+
+
 def frame_params() -> list[ParamSpec]:
     """Epoch and synodic-plane tilt of the frame model (must agree between nodes)."""
     return [
@@ -239,6 +255,12 @@ def frame_params() -> list[ParamSpec]:
         ParamSpec("dynamics", "cr3bp", "Dynamics: cr3bp (the paper's; with frames iers the CR3BP of the DE421 "
                   "Moon at each propagation) or ephemeris (Earth, Moon, Sun point masses on DE421; frames iers).",
                   read_only=True, choices=("cr3bp", "ephemeris")),
+        ParamSpec("force_model", "point-mass", "Forces of the ephemeris dynamics (truth for telescope_sim, the "
+                  "filter's for the tracker): point-mass (default), j2, j2-srp, j2-j3-j4-srp (Earth J2-J4 about the "
+                  "CIP, cannonball SRP with Earth/Moon shadows; docs/REALSKY.md); dynamics ephemeris, frames iers.",
+                  read_only=True, choices=FORCE_MODEL_CHOICES),
+        ParamSpec("amr_m2_per_kg", 0.0, "SRP area-to-mass ratio of the *-srp force models, m^2/kg (0 = the presets' "
+                  "default, 0.01).", 0.0, 10.0, True),
         ParamSpec("angles", "azel", "Angle pair observed: azel (topocentric, refraction removed) or radec "
                   "(astrometric, light-time corrected, ICRF; frames iers). Observations say their own pair "
                   "(AnglesObservation.angles); this one is the simulator's output and the tracker's own sensor.",
@@ -268,6 +290,9 @@ def frame_model_from(params: dict):
 
 def check_realsky_params(params: dict) -> None:
     """ValueError for choices that need the real sky under ``frames: paper``."""
+    if params.get("force_model", "point-mass") != "point-mass" and params.get("dynamics", "cr3bp") != "ephemeris":
+        raise ValueError(f"force_model: {params['force_model']!r} needs dynamics: ephemeris (and frames: iers); "
+                         "the CR3BP has point masses only")
     if params.get("frames", "paper") == "paper":
         for name, paper_value in (("dynamics", "cr3bp"), ("angles", "azel")):
             if params.get(name, paper_value) != paper_value:
@@ -293,7 +318,7 @@ def sensor_and_dynamics_from(params: dict, site, model, sigma_rad: float | None 
     angles = params.get("angles", "azel")
     sensor = (TopocentricAzElModel(site, model, **kw) if angles == "azel"
               else make_angles_model(angles, site, model, **kw))
-    return sensor, realsky_dynamics_model(params.get("dynamics", "cr3bp"), model)
+    return sensor, realsky_dynamics_model(params.get("dynamics", "cr3bp"), model, **force_options(params))
 
 
 def site_from(params: dict, prefix: str = "site_") -> Site:

@@ -38,6 +38,7 @@ from hpgm_ros.nodes.common import (
     epoch_unix_s,
     check_realsky_params,
     frame_model_from,
+    force_options,
     frame_params,
     run_node,
     site_frame_id,
@@ -93,7 +94,7 @@ class TelescopeSimNode(Node):
         if p["frames"] == "iers":  # the real sky at epoch_utc (scenarios/realsky.py)
             self.scenario = build_scenario(p["scenario"], seed=p["seed"], noise_arcsec=p["noise_arcsec"],
                                            site=self.site, epoch_utc=self.model.epoch_utc, frames="iers",
-                                           dynamics=p["dynamics"], angles=p["angles"])
+                                           dynamics=p["dynamics"], angles=p["angles"], **force_options(p))
             self.model = self.scenario.model
         else:
             self.scenario = build_scenario(p["scenario"], seed=p["seed"], noise_arcsec=p["noise_arcsec"],
