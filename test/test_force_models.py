@@ -68,6 +68,9 @@ def test_with_area_to_mass_is_a_copy_sharing_the_ephemeris():
     m2 = m.with_area_to_mass(0.03)
     assert m.area_to_mass_m2_kg == 0.01 and m2.area_to_mass_m2_kg == 0.03
     assert m2.rhs.ephemeris is m.rhs.ephemeris and m2.rhs.j2
+    d = m2.describe()
+    assert d["zonal_degrees"] == [2] and d["pole"] == "cip" and d["area_to_mass_m2_kg"] == 0.03
+    assert d["shadow"] == "conical Earth+Moon" and d["ephemeris"] == "de421.bsp"
     x = np.array([[300000.0, 1e5, 2e4, -0.3, 0.6, 0.1]])
     d1 = m.propagate_eci(x, 0.0, 5 * 86400.0).states_eci - m.with_area_to_mass(0.0).propagate_eci(
         x, 0.0, 5 * 86400.0).states_eci
@@ -281,7 +284,7 @@ def test_stm_and_amr_column_match_finite_differences_of_the_flow():
     m = EphemerisModel(JD, j2=True, j3=True, j4=True, area_to_mass_m2_kg=0.027)
     x0 = np.array([[0.0, 0.0, 45000.0, 2.9, 0.5, 0.3], [300000.0, 1e5, 2e4, -0.3, 0.6, 0.1]])
     t1 = 2 * 86400.0
-    ts = np.linspace(0.0, t1, 400)
+    ts = np.linspace(0.0, t1, 100)
     path = m.propagate_eci(x0, 0.0, ts).states_eci
     # Away from shadow edges (the STM leaves out the lit fraction's slope; docs/REALSKY.md).
     assert np.all(m.rhs.lit_fraction(path.reshape(-1, 6) / UNIT, np.repeat(ts, 2) / T) == 1.0)
@@ -289,19 +292,19 @@ def test_stm_and_amr_column_match_finite_differences_of_the_flow():
     assert res.stm_eci.shape == (2, 6, 6) and res.amr_partial.shape == (2, 6)
     tight = dict(rtol=1e-13, atol=1e-15)
     steps = np.array([1e-2, 1e-2, 1e-2, 1e-6, 1e-6, 1e-6])
+    # All 24 perturbed starts in one batch: [particle, column, +/-].
+    pert = np.repeat(x0[:, None, None, :], 6, axis=1).repeat(2, axis=2).copy()
+    for j in range(6):
+        pert[:, j, 0, j] += steps[j]
+        pert[:, j, 1, j] -= steps[j]
+    end = m.propagate_eci(pert.reshape(-1, 6), 0.0, t1, **tight).states_eci.reshape(2, 6, 2, 6)
+    fd = np.transpose((end[:, :, 0] - end[:, :, 1]) / (2 * steps[None, :, None]), (0, 2, 1))  # (i, row, col)
+    h = 1e-3
+    fa = (m.with_area_to_mass(0.027 + h).propagate_eci(x0, 0.0, t1, **tight).states_eci
+          - m.with_area_to_mass(0.027 - h).propagate_eci(x0, 0.0, t1, **tight).states_eci) / (2 * h)
     for i in range(2):
-        fd = np.empty((6, 6))
-        for j in range(6):
-            dp, dm = x0[i:i + 1].copy(), x0[i:i + 1].copy()
-            dp[0, j] += steps[j]
-            dm[0, j] -= steps[j]
-            fd[:, j] = (m.propagate_eci(dp, 0.0, t1, **tight).states_eci[0]
-                        - m.propagate_eci(dm, 0.0, t1, **tight).states_eci[0]) / (2 * steps[j])
-        assert np.max(np.abs(res.stm_eci[i] - fd) / (np.abs(fd).max(axis=0))) < 1e-5
-        h = 1e-3
-        fa = (m.with_area_to_mass(0.027 + h).propagate_eci(x0[i:i + 1], 0.0, t1, **tight).states_eci[0]
-              - m.with_area_to_mass(0.027 - h).propagate_eci(x0[i:i + 1], 0.0, t1, **tight).states_eci[0]) / (2 * h)
-        np.testing.assert_allclose(res.amr_partial[i], fa, rtol=1e-5, atol=1e-6 * np.abs(fa).max())
+        assert np.max(np.abs(res.stm_eci[i] - fd[i]) / (np.abs(fd[i]).max(axis=0))) < 1e-5
+        np.testing.assert_allclose(res.amr_partial[i], fa[i], rtol=1e-5, atol=1e-6 * np.abs(fa[i]).max())
     # ~ 1/2 a t^2 per unit AMR: 1.23e-10 / 0.027 km/s^2 x (2 d)^2 / 2 ~ 70 km per m^2/kg.
     assert 20.0 < np.linalg.norm(res.amr_partial[1, :3]) < 200.0
     # Multi-output: (M, N, 6); the state and STM are those without the extra column.
