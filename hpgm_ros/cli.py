@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("hpgm_ros.commands.reproduce", "reproduce the paper's section 5"),
     "study": ("hpgm_ros.commands.study", "scenario x method x particles x seeds grid on Dask (local cluster or scheduler)"),
     "track": ("hpgm_ros.commands.track", "track one object offline over TDM/ADES files; write OEM (+ OPM, mixture JSON)"),
+    "report": ("hpgm_ros.commands.report", "a self-contained HTML report (plotly) of experiment / track / study JSON"),
     "tdm": ("hpgm_ros.nodes.tdm", "tdm write: a scenario as a CCSDS TDM; tdm play: publish a file's observations (ROS)"),
     "demo": ("hpgm_ros.nodes.demo", "run the three ROS 2 nodes on a scenario and print each update"),
     "echo": ("hpgm_ros.nodes.echo", "print posterior summaries like 'ros2 topic echo'"),

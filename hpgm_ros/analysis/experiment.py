@@ -60,6 +60,9 @@ STEP_KEYS += ("std_los", "crlb_std_los", "refined")
 #: The full-history refinement (``hpgm-refine``): why it was refused ("" when accepted or not
 #: tried) and the best chi2 of its fit (null when not tried).
 STEP_KEYS += ("refine_reason", "refine_chi2")
+#: The posterior mean (moment-matched mixture; null without a posterior) and the truth at the
+#: update epoch, ECI km and km/s (the report's trajectories, hpgm_ros/analysis/report.py).
+STEP_KEYS += ("mean_inertial", "truth_inertial")
 
 # --------------------------------------------------------------------------------------------
 def _build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -147,6 +150,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``consistent`` (NEES <= 22.46 and HPD <= 0.999), ``accept_rate`` and ``ess`` (PGM-II
         MCMC only), ``log_evidence``, ``n_particles``, ``n_lost``, ``fused``,
         ``fused_fraction``, ``error_inertial`` / ``error_enu`` (mean - truth, 6),
+        ``mean_inertial`` / ``truth_inertial`` (6, ECI: the posterior mean and the truth),
         ``runtime_s`` (filter update), ``metrics_runtime_s`` and ``n_eff_components`` (1 / sum w^2 of
         the mixture weights); ``gate_d2`` (smallest innovation d2 over the predicted components,
         PGM-I/UKF/EnKF stages, else null) and ``gated`` (the gate of
@@ -154,7 +158,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``snapshots`` maps the update index (a string) to
         ``{"t_s", "truth" (6), "posterior" (M, 6) | None, "posterior_std_inertial",
         "posterior_std_enu", "prior" (M, 6) | None, "prior_std_inertial", "prior_std_enu",
-        "weights"}`` (ECI km, km/s).  ``final`` is the last
+        "weights", "means" (K, 6), "covs" (K, 6, 6)}`` (ECI km, km/s; the posterior mixture).  ``final`` is the last
         step's record (None if there is none); ``failed_at_step`` / ``error`` record an update
         that raised an error the custody policy does not handle (it stops the run) instead of
         propagating it.  Numerical faults (ValueError, LinAlgError, ...) and custody losses are
@@ -261,6 +265,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
             "fused_fraction": _num(info.fused_fraction), "error_inertial": None, "error_enu": None,
             "runtime_s": float(info.runtime_s),
             "gate_d2": _num(info.gate_d2), "gated": bool(info.gated),
+            "mean_inertial": _floats(r.record.mean) if r.record is not None else None,
+            "truth_inertial": _floats(truth[k]),
         }
         t_m = time.perf_counter()
         m = r.metrics  # None for a gated step (the previous estimate is kept) and without a posterior
@@ -351,7 +357,9 @@ def _snapshot(state, prior_cloud, truth_k, t_s: float, sensor: AzElModel, rng: n
             "posterior_std_inertial": ps_i, "posterior_std_enu": ps_e,
             "prior": prior_cloud.tolist() if keep and prior_cloud is not None else None,
             "prior_std_inertial": pr_i, "prior_std_enu": pr_e,
-            "weights": _floats(state.mixture.weights) if state.mixture is not None else None}
+            "weights": _floats(state.mixture.weights) if state.mixture is not None else None,
+            "means": state.mixture.means.tolist() if state.mixture is not None else None,
+            "covs": state.mixture.covs.tolist() if state.mixture is not None else None}
 
 
 def _config_dict(cfg: FilterConfig) -> dict:

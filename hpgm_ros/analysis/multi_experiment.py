@@ -59,6 +59,27 @@ def _mean_position(tr, t_s: float, model, cfg) -> np.ndarray | None:
     return prop.states_eci[0, :3] if prop.ok[0] else None
 
 
+def _record_history(mgr: TrackManager, t_s: float, history: dict[str, list]) -> None:
+    """Append each confirmed track updated at ``t_s`` to its ``history``: ``t_s``, the posterior
+    ``mean_inertial`` (6, ECI km, km/s; moment-matched mixture) and ``std_inertial`` (6)."""
+    for tr in mgr.live("confirmed"):
+        st = tr.estimator.state
+        if st.mixture is not None and st.t_s == t_s:
+            m, P = st.mixture.moment_match()
+            history.setdefault(tr.id, []).append(
+                {"t_s": float(t_s), "mean_inertial": [float(v) for v in m],
+                 "std_inertial": [float(v) for v in np.sqrt(np.clip(np.diag(P), 0.0, None))]})
+
+
+def _truth_trajectories(sc: MultiScenario, times: list[float], labels: list[str]) -> dict:
+    """``{label: {"t_s": [...], "states_inertial": [[6], ...]}}`` at the batch epochs (ECI km, km/s)."""
+    t = np.asarray(times, dtype=float)
+    if t.size == 0:
+        return {}
+    return {lab: {"t_s": t.tolist(), "states_inertial": np.asarray(sc.truth_eci(lab, t)).reshape(-1, 6).tolist()}
+            for lab in labels}
+
+
 def _epoch_gospa(mgr: TrackManager, sc: MultiScenario, t_s: float, known: list[str], c: float, p: float, cfg):
     tracks, est = [], []
     for tr in mgr.live("confirmed"):
@@ -153,7 +174,10 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         ``{update, t_s, distance, localisation, missed, false, n_missed, n_false, c, p,
         alpha}``, the truth set being the objects detected so far), ``gospa_params``
         (``{c_km, p, alpha}``), ``n_tracks_started``, ``deleted`` (reason -> count),
-        ``clutter_rate``, ``objects``, ``sites``.
+        ``clutter_rate``, ``objects``, ``sites``; per track ``history`` (one record per batch
+        that updated it once confirmed: ``t_s``, ``mean_inertial`` (6), ``std_inertial`` (6), ECI km,
+        km/s) and ``truth_trajectories`` (label -> ``t_s``, ``states_inertial`` at the batch epochs of
+        the objects detected).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -185,6 +209,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     known: list[str] = []
     confirm_t: dict[str, float] = {}
     first_det = {}
+    history: dict[str, list] = {}
     failed_at, error = None, None
     for b in batches:
         t0 = time.perf_counter()
@@ -206,6 +231,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         obs_label_epochs.append(step_lab)
         for tid in rep.confirmed:
             confirm_t[tid] = b.t_s
+        _record_history(mgr, b.t_s, history)
         g, match = _epoch_gospa(mgr, sc, b.t_s, known, gospa_c_km, gospa_p, cfg)
         gospa_matches.append(match)
         grec = {"update": rep.update, "t_s": b.t_s, **g.as_dict()}
@@ -249,7 +275,8 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         tracks_out.append({"id": tr.id, "truth_label": lab, "majority_label": maj, "purity": purity,
                            "created_at_update": tr.created_at_update, "confirmed_at_update": tr.confirmed_at_update,
                            "confirmed_at_t_s": confirm_t.get(tr.id), "n_associated": tr.n_associated,
-                           "swaps": obs_swaps_per.get(tr.id, 0), "final": final})
+                           "swaps": obs_swaps_per.get(tr.id, 0), "final": final,
+                           "history": history.get(tr.id, [])})
     # time to confirm: first confirmed track that any epoch's GOSPA matched to the object
     ttc: dict = {lab: None for lab in sc.labels}
     for lab in sc.labels:
@@ -298,5 +325,6 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         "n_tracks_started": len(mgr.tracks), "deleted": deleted,
         "clutter_rate": float(sc.clutter_rate), "objects": list(sc.labels), "sites": list(sc.sites),
         "manager_config": _jsonable(mcfg), "single_target": single,
+        "truth_trajectories": _truth_trajectories(sc, [b.t_s for b in batches[:len(steps)]], known),
         "total_runtime_s": time.perf_counter() - t_total,
     }

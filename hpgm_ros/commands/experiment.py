@@ -26,7 +26,8 @@ from hpgm_ros.analysis.multi_experiment import run_multi_experiment
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.commands.scenario import add_realsky_arguments
-from hpgm_ros.scenarios.paper import SCENARIO_NAMES
+from hpgm_ros.commands.report import report_to
+from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
 from hpgm_ros.threads import add_blas_threads_argument
 
 
@@ -60,6 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clutter-rate", type=float, default=0.0,
                         help="--scenario multi: mean false detections per true detection (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no table")
+    parser.add_argument("--report", metavar="OUT.html", default=None,
+                        help="also write the HTML report of the run (docs/REPORT.md); records particle snapshots "
+                             "at the first, middle and last update")
     add_blas_threads_argument(parser)
     add_realsky_arguments(parser, epoch_example="2027-01-21T22:00:00Z",
                           dynamics_help="the FILTER's dynamics (and the CRLB's STMs): cr3bp (default) or "
@@ -152,6 +156,8 @@ def _run_multi(args: argparse.Namespace, show: bool, to_stdout: bool) -> int:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2
     _write_json(result, args.json, to_stdout)
+    if args.report and report_to(args.report, [("experiment --scenario multi", result)], what="experiment"):
+        return 2
     if show:
         for t in result["tracks"]:
             f = t["final"] or {}
@@ -175,6 +181,16 @@ def _write_json(result: dict, path: str | None, to_stdout: bool) -> None:
         with open(path, "w", encoding="utf-8") as fh:
             fh.write(text + "\n")
 
+
+def _report_snapshots(args: argparse.Namespace) -> dict:
+    """``run_experiment`` keywords recording the first, middle and last update's particles (for
+    ``--report``): the scenario is built here once and handed over."""
+    sc = build_scenario(args.scenario, seed=int(args.seed), epoch_utc=args.epoch, frames=args.frames,
+                        dynamics=args.truth_dynamics or args.dynamics, angles=args.angles)
+    n = len(sc.observations) if args.max_observations is None else min(len(sc.observations), args.max_observations)
+    return {"scenario": sc, "snapshot_steps": sorted({1, (n + 1) // 2, n}) if n else ()}
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the experiment, write the JSON, print the table; returns the exit code."""
     if args.summarize:
@@ -195,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
                  f"{args.truth_dynamics or args.dynamics}, angles {args.angles}" if args.frames != "paper" else ""))
         print(table_header(), flush=True)
     try:
-        result = run_experiment(args.scenario, args.method, args.particles, args.seed, fuse=args.fuse,
+        snap = _report_snapshots(args) if args.report else {}
+        result = run_experiment(args.scenario, args.method, args.particles, args.seed, fuse=args.fuse, **snap,
                                 progress=(lambda s: print(table_row(s), flush=True)) if show else None,
                                 max_observations=args.max_observations, metric_samples=args.metric_samples,
                                 bounds_margin=args.margin, epoch_utc=args.epoch, frames=args.frames,
@@ -205,6 +222,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2
     _write_json(result, args.json, to_stdout)
+    if args.report and report_to(args.report, [(args.json or "experiment", result)], what="experiment"):
+        return 2
     if show:
         if result["failed_at_step"] is not None:
             print(f"FAILED at update {result['failed_at_step']}: {result['error']}")

@@ -59,6 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run on the workers of this Dask scheduler instead of a local cluster")
     parser.add_argument("--json", metavar="FILE", default=None, help="write per-run final blocks and the summary ('-' = stdout)")
     parser.add_argument("--fresh", action="store_true", help="ignore runs already in DIR/runs")
+    parser.add_argument("--report", metavar="OUT.html", default=None,
+                        help="also write the HTML report of the study (docs/REPORT.md)")
     add_blas_threads_argument(parser)
 
 
@@ -164,5 +166,9 @@ def run(args: argparse.Namespace) -> int:
         with open(args.json, "w", encoding="utf-8") as fh:
             fh.write(text + "\n")
     print(summary_table(summary), file=sys.stderr if args.json == "-" else sys.stdout)
+    if args.report:
+        from hpgm_ros.commands.report import report_to
+        if report_to(args.report, [("study", doc)], what="study"):
+            return 2
     print(f"study: {len(entries)}/{len(plan)} runs, {doc['meta']['wall_s']:.1f} s wall", file=sys.stderr)
     return 1 if errors else 0

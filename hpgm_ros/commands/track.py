@@ -200,6 +200,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-oem", default=None, metavar="TRUTH.oem",
                         help="truth OEM (EARTH centre, same frame): NEES and HPD level at the final epoch")
     parser.add_argument("--json", action="store_true", help="print one JSON line at the end")
+    parser.add_argument("--report", metavar="OUT.html", default=None,
+                        help="also write the HTML report of the track (docs/REPORT.md)")
 
 
 def _fail(text: str, code: int = 2) -> int:
@@ -317,6 +319,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"  rejected: {doc['n_rejected']}")
         if doc["consistent_with"] is not None:
             print(f"  truth: {doc['consistent_with']}")
+    if args.report:
+        from hpgm_ros.commands.report import report_to
+        return report_to(args.report, [("track", doc)], what="track")
     return 0
 
 
