@@ -6,6 +6,7 @@ import json
 import uuid
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from hpgm_ros.analysis.multi_experiment import MULTI_STEP_KEYS, run_multi_experiment
@@ -94,3 +95,19 @@ def test_paired_reference_equals_a_track_that_took_every_detection():
         assert paired["std_enu"] == pytest.approx(t["final"]["std_enu"], rel=1e-6)
         checked += 1
     assert checked >= 1
+
+
+def test_track_history_and_truth_trajectories(result, scenario):
+    """Each confirmed track's history (the report's trajectories): batch epochs in order, the mean
+    and sigma of its posterior; the truth trajectories are the scenario's truth at the batch epochs."""
+    batch_t = [s["t_s"] for s in result["steps"]]
+    for tr in result["tracks"]:
+        h = tr["history"]
+        assert h, tr["id"]
+        ts = [r["t_s"] for r in h]
+        assert ts == sorted(set(ts)) and set(ts) <= set(batch_t)
+        assert all(len(r["mean_inertial"]) == 6 and min(r["std_inertial"]) > 0 for r in h)
+        if tr["final"] and tr["final"].get("std_inertial") and ts[-1] == tr["final"]["t_s"]:
+            np.testing.assert_allclose(h[-1]["std_inertial"], tr["final"]["std_inertial"], rtol=1e-9)
+    for lab, tt in result["truth_trajectories"].items():
+        np.testing.assert_allclose(tt["states_inertial"], scenario.truth_eci(lab, np.array(tt["t_s"])), rtol=1e-12)

@@ -498,38 +498,62 @@ def _scene_figure(sec: Section):
             marker=dict(size=3, color=color), name=ln.name,
             hovertext=[f"{ln.name}<br>t = {t / 3600:.3f} h" for t in ln.t_s[ok]], hoverinfo="text"))
     _add_snapshots(fig, sec.snapshots, origin=None)
+    # one scale on the three axes, a box around the Earth, the Moon's orbit and the trajectories
+    # (the first updates' clouds, ~1e6 km along the line of sight, are clipped by it)
+    pts = [np.zeros((1, 3))] + ([orbit] if orbit is not None else [])
+    pts += [ln.states[np.all(np.isfinite(ln.states[:, :3]), axis=1), :3] for ln in sec.lines]
+    pts = np.concatenate([p for p in pts if p.size])
+    centre, half = 0.5 * (pts.max(0) + pts.min(0)), 0.55 * float(np.max(pts.max(0) - pts.min(0))) + 1e4
+    axes = {f"{a}axis": dict(title=f"{a} km", range=[centre[i] - half, centre[i] + half]) for i, a in enumerate("xyz")}
     fig.update_layout(title=f"Earth-Moon system, {'GCRS' if sec.frames == 'iers' else 'ECI (paper frames)'} km",
-                      scene=dict(aspectmode="data", xaxis_title="x km", yaxis_title="y km", zaxis_title="z km"),
+                      scene=dict(aspectmode="cube", camera=dict(eye=dict(x=0.9, y=-1.3, z=0.9)), **axes),
                       height=640, margin=dict(l=0, r=0, t=40, b=0), legend=dict(itemsizing="constant"))
     return fig
 
 
-def _add_snapshots(fig, snaps: list[Snapshot], origin, scene: str = "scene") -> None:
+def _add_snapshots(fig, snaps: list[Snapshot], origin, scene: str = "scene", rotation=None, first_color: int = 0) -> None:
+    """Particles, the heaviest components' 3-sigma ellipsoids and the truth of each snapshot, drawn
+    as ``R (x - origin)`` (``rotation`` R per snapshot, default the identity; origin default 0)."""
     go, _ = _go()
     for j, sn in enumerate(snaps):
-        color = _COLORS[(j + 3) % len(_COLORS)]
+        color = _COLORS[(j + first_color + 3) % len(_COLORS)]
         o = np.zeros(3) if origin is None else np.asarray(origin[j], float)[:3]
+        R = np.eye(3) if rotation is None else np.asarray(rotation[j], float)
         if sn.particles is not None and sn.particles.size:
-            p = sn.particles[:MAX_PARTICLES] - o
+            p = (sn.particles[:MAX_PARTICLES] - o) @ R.T
             fig.add_trace(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", scene=scene,
                                        marker=dict(size=1.5, color=color, opacity=0.6),
                                        name=f"{sn.label}: particles", hoverinfo="name"))
         for n, k in enumerate(_heaviest(sn)):
-            x, y, z = _ellipsoid(sn.means[k, :3] - o, sn.covs[k, :3, :3])
+            x, y, z = _ellipsoid(R @ (sn.means[k, :3] - o), R @ sn.covs[k, :3, :3] @ R.T)
             fig.add_trace(go.Surface(x=x, y=y, z=z, opacity=0.25, showscale=False, scene=scene,
                                      colorscale=[[0, color], [1, color]], legendgroup=f"ell{j}{scene}",
                                      showlegend=n == 0, name=f"{sn.label}: 3-sigma ellipsoids (heaviest components)",
                                      hovertext=f"{sn.label}: component {k}, weight {sn.weights[k]:.3g}",
                                      hoverinfo="text"))
         if sn.truth is not None:
-            t = sn.truth[:3] - o
+            t = R @ (sn.truth[:3] - o)
             fig.add_trace(go.Scatter3d(x=[t[0]], y=[t[1]], z=[t[2]], mode="markers", scene=scene,
                                        marker=dict(size=5, color="#000000", symbol="diamond"),
                                        name=f"{sn.label}: truth", hoverinfo="name"))
 
 
+def _principal_axes(sn: Snapshot, origin: np.ndarray) -> np.ndarray:
+    """Rows: the principal directions (largest spread first) of the snapshot's positions about
+    ``origin`` (its particles, else its mixture's moment-matched covariance)."""
+    if sn.particles is not None and sn.particles.shape[0] >= 3:
+        d = sn.particles[:, :3] - origin
+        C = d.T @ d / d.shape[0]
+    else:
+        C = _moments(sn.weights, sn.means, sn.covs)[1][:3, :3]
+    vals, vecs = np.linalg.eigh(0.5 * (C + C.T))
+    return vecs[:, ::-1].T
+
+
 def _clouds_figure(sec: Section):
-    """The chosen updates' clouds and ellipsoids around the truth (else the mixture mean), one scene each."""
+    """The chosen updates' clouds and ellipsoids around the truth (else the mixture mean), one scene
+    each, on the cloud's principal axes (an angles-only cloud is ~100x longer along the line of sight
+    than across it: on the ECI axes it is a line)."""
     go, make_subplots = _go()
     snaps = [sn for sn in sec.snapshots if sn.particles is not None or sn.means is not None]
     if not snaps:
@@ -545,15 +569,17 @@ def _clouds_figure(sec: Section):
         else:
             origins.append(np.mean(sn.particles, axis=0))
             what.append("cloud mean")
+    rot = [_principal_axes(sn, o) for sn, o in zip(snaps, origins)]
     fig = make_subplots(rows=1, cols=len(snaps), specs=[[{"type": "scene"}] * len(snaps)],
-                        subplot_titles=[f"{sn.label}, {sn.t_s / 3600:.2f} h: km from the {w}"
-                                        for sn, w in zip(snaps, what)])
+                        subplot_titles=[f"{sn.label} ({sn.t_s / 3600:.2f} h)" for sn in snaps])
     for j, sn in enumerate(snaps):
-        _add_snapshots(fig, [sn], [origins[j]], scene="scene" if j == 0 else f"scene{j + 1}")
+        _add_snapshots(fig, [sn], [origins[j]], scene="scene" if j == 0 else f"scene{j + 1}", rotation=[rot[j]],
+                       first_color=j)
     for j in range(len(snaps)):
-        fig.layout["scene" if j == 0 else f"scene{j + 1}"].update(aspectmode="data", xaxis_title="dx km",
-                                                                   yaxis_title="dy km", zaxis_title="dz km")
-    fig.update_layout(title="Particle clouds and mixture ellipsoids at the chosen updates (ECI axes)", height=460,
+        fig.layout["scene" if j == 0 else f"scene{j + 1}"].update(aspectmode="cube", xaxis_title="major km",
+                                                                   yaxis_title="middle km", zaxis_title="minor km")
+    fig.update_layout(title=f"Clouds and 3-sigma mixture ellipsoids: km from the {what[0]} on the cloud's principal "
+                            "axes (each scaled to its spread)", height=480,
                       margin=dict(l=0, r=0, t=60, b=0), showlegend=True)
     return fig
 

@@ -23,6 +23,10 @@ changes nothing in the estimate: a bag replayed at any rate gives the estimate o
 Replaying a bag twice into one tracker makes the epochs jump back: set the tracker's
 ``reset_on_time_jump_s``.
 
+``record --mcap OUT.mcap`` records the same into one MCAP file instead (:class:`McapFileWriter`,
+the ``mcap`` library: profile ``ros2``, ``ros2msg`` schemas with the full message definitions, ``cdr``
+messages): a file Foxglove opens as it is (docs/REPORT.md, "Foxglove").
+
 ``info FILE`` prints the duration, and per topic its type, count and offered durability.
 
 Exit codes: ``record`` 0 when at least one message was recorded, else 1; ``play`` 0 when every
@@ -41,7 +45,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["DEFAULT_TOPICS", "BagMessage", "Recorder", "Player", "read_bag", "write_bag", "add_arguments", "run"]
+__all__ = ["DEFAULT_TOPICS", "BagMessage", "McapFileWriter", "Recorder", "Player", "read_bag", "write_bag", "write_mcap",
+           "add_arguments", "run"]
 
 #: Topics recorded by default (relative: resolved under --namespace).
 DEFAULT_TOPICS = ("hpgm/observations", "hpgm/truth", "hpgm/characteristics")
@@ -179,6 +184,72 @@ class _BagWriter:
             self._writer = None
 
 
+class McapFileWriter:
+    """One MCAP file (not a rosbag2 directory) written with the ``mcap`` library: profile ``ros2``,
+    one ``ros2msg`` schema per type (the full message definition with its dependencies, from the
+    rosbags type store: what Foxglove and ``ros2 bag`` decode CDR with), one ``cdr`` channel per
+    topic with its offered QoS in the channel metadata, each message at its receive time."""
+
+    def __init__(self, path: str | Path):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        if self.path.exists():
+            raise FileExistsError(f"{self.path} exists")
+        self._fh = open(self.path, "wb")
+        self._writer = Writer(self._fh, compression=CompressionType.ZSTD if _has_zstd() else CompressionType.NONE)
+        self._writer.start(profile="ros2", library="hpgm_ros bag record --mcap")
+        self._store = _typestore()
+        self._schemas: dict[str, int] = {}
+        self._conns: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+
+    def add(self, topic: str, type_name: str, latched: bool, best_effort: bool = False) -> None:
+        if topic in self._conns:
+            return
+        if type_name not in self._schemas:
+            text, _ = self._store.generate_msgdef(type_name, ros_version=2)
+            self._schemas[type_name] = self._writer.register_schema(name=type_name, encoding="ros2msg",
+                                                                    data=text.encode("utf-8"))
+        qos = ("- history: 1\n  depth: 1\n  reliability: " + ("2" if best_effort else "1") + "\n  durability: "
+               + ("1" if latched else "2") + "\n")
+        self._conns[topic] = self._writer.register_channel(topic=topic, message_encoding="cdr",
+                                                           schema_id=self._schemas[type_name],
+                                                           metadata={"offered_qos_profiles": qos})
+        self.counts[topic] = 0
+
+    def write(self, topic: str, t_ns: int, data: bytes) -> None:
+        self._writer.add_message(self._conns[topic], log_time=int(t_ns), data=bytes(data), publish_time=int(t_ns),
+                                 sequence=self.counts[topic])
+        self.counts[topic] += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.finish()
+            self._fh.close()
+            self._writer = None
+
+
+def _has_zstd() -> bool:
+    try:
+        import zstandard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def write_mcap(path: str | Path, messages) -> dict[str, int]:
+    """Write :class:`BagMessage` items to a new MCAP file (:class:`McapFileWriter`); counts per topic."""
+    w = McapFileWriter(path)
+    try:
+        for m in messages:
+            w.add(m.topic, m.type_name, m.latched)
+            w.write(m.topic, m.t_ns, m.data)
+    finally:
+        w.close()
+    return dict(w.counts)
+
+
 def write_bag(path: str | Path, messages, storage: str = "sqlite3") -> dict[str, int]:
     """Write ``messages`` to a new rosbag2 at ``path``; return the count per topic.
 
@@ -231,7 +302,7 @@ class Recorder:
     def __init__(self, node, path: str | Path, topics=DEFAULT_TOPICS, namespace: str = "/", storage: str = "sqlite3"):
         self.node = node
         self.topics = [resolve(t, namespace) for t in topics]
-        self._bag = _BagWriter(path, storage)
+        self._bag = McapFileWriter(path) if storage == "mcap-file" else _BagWriter(path, storage)
         self._subs: dict[str, object] = {}
         #: topics not recorded because their type is outside ALLOWED_TYPES: {topic: type name}
         self.skipped: dict[str, str] = {}
@@ -374,7 +445,9 @@ class Player:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     rec = sub.add_parser("record", help="record topics into a new rosbag2")
-    rec.add_argument("file", help="bag directory to create (must not exist)")
+    rec.add_argument("file", nargs="?", default=None, help="bag directory to create (must not exist)")
+    rec.add_argument("--mcap", metavar="OUT.mcap", default=None,
+                     help="record into one MCAP file instead (ros2msg schemas, CDR; opens in Foxglove)")
     rec.add_argument("--topics", nargs="+", default=list(DEFAULT_TOPICS),
                      help=f"topics (default: {' '.join(DEFAULT_TOPICS)}; relative names resolve under --namespace)")
     rec.add_argument("--namespace", default="/", help="namespace of relative topics (default /)")
@@ -420,6 +493,10 @@ def _info(path: str) -> int:
 def run(args) -> int:
     if args.action == "info":
         return _info(args.file)
+    if args.action == "record" and (args.file is None) == (getattr(args, "mcap", None) is None):
+        print("python -m hpgm_ros bag record: give FILE (a rosbag2 directory) or --mcap OUT.mcap (one MCAP file)",
+              file=sys.stderr)
+        return 2
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -441,10 +518,11 @@ def run(args) -> int:
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         if args.action == "record":
-            rec = Recorder(node, args.file, args.topics, args.namespace, args.storage)
+            rec = Recorder(node, args.mcap or args.file, args.topics, args.namespace,
+                           "mcap-file" if args.mcap else args.storage)
             first = rec.topics[0]
             t_end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
-            print(f"bag record: {args.file} <- {', '.join(rec.topics)} (ROS_DOMAIN_ID="
+            print(f"bag record: {args.mcap or args.file} <- {', '.join(rec.topics)} (ROS_DOMAIN_ID="
                   f"{os.environ.get('ROS_DOMAIN_ID', '0')})", file=sys.stderr, flush=True)
             try:
                 while not stop["flag"] and time.monotonic() < t_end and not (args.count and rec.counts[first] >= args.count):

@@ -50,6 +50,7 @@ from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, m
 from hpgm_ros.nodes import tracker_diagnostics as diag, tracker_products as products
 from hpgm_ros.msg.convert import bounds_from_message
 from hpgm_ros.msg.errors import clip
+from hpgm_ros.nodes.foxglove import FoxgloveLive
 from hpgm_ros.nodes.markers import ellipsoid_markers
 from hpgm_ros.nodes.tracker_parameters import (  # noqa: F401  (re-exported: the table lives there)
     PARAMETERS, PERSISTENCE_PARAMETERS, filter_config_from, session_config_from)
@@ -127,6 +128,8 @@ class TrackerNode(Node):
             epoch_unix_s=self._epoch_unix)
         self.custody_config = self.session.config.custody
         self.products = products.OemProducts(p, self.model, self.get_logger())  # oem_file (tracker_products)
+        self.foxglove = FoxgloveLive.from_params(p, self.model, self.site, self._epoch_unix, self.eci_frame,
+                                                 self.get_logger())  # foxglove_port (nodes/foxglove.py)
         self._lock = self.session.lock  # one lock: the session's state, the truth table, the worker's wait
         self._truth: dict[int, np.ndarray] = {}
         self._warn_limit = WarningLimiter()  # truth warnings (the session limits its own)
@@ -334,6 +337,8 @@ class TrackerNode(Node):
         if r.record is None:
             return
         self.products.write(r)
+        if self.foxglove is not None:
+            self.foxglove.write(r)
         st, info, rec = r.state, r.info, r.record
         mix = st.mixture
         finfo = filter_info_of(info, mix.n_components, rec.entropy, rec.nees, rec.truth_hpd, r.stamp_unix_s,
@@ -395,6 +400,8 @@ class TrackerNode(Node):
         if first and self._worker.is_alive() and self._worker is not threading.current_thread():
             self._worker.join(timeout=CLOSE_JOIN_S)
         self.session.close()
+        if getattr(self, "foxglove", None) is not None:
+            self.foxglove.close()
 
     def destroy_node(self):
         self.close()

@@ -17,6 +17,7 @@ from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig
 from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, frame_params, site_params
+from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS
 from hpgm_ros.nodes.tracker_products import OEM_PARAMETERS
 
 __all__ = ["PARAMETERS", "PERSISTENCE_PARAMETERS", "filter_config_from", "session_config_from"]
@@ -121,6 +122,7 @@ PERSISTENCE_PARAMETERS = [
 ]
 PARAMETERS.extend(PERSISTENCE_PARAMETERS)
 PARAMETERS.extend(OEM_PARAMETERS)  # orbit products (nodes/tracker_products.py, docs/NODES.md "Orbit products")
+PARAMETERS.extend(FOXGLOVE_PARAMETERS)  # live Foxglove view (nodes/foxglove.py, docs/REPORT.md "Foxglove")
 
 
 def session_config_from(p: dict) -> SessionConfig:
