@@ -59,6 +59,13 @@ def test_scene_entities_and_quaternions():
                        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
         np.testing.assert_allclose(Rq, R, atol=1e-9)
     assert fx.scene_update(st.mixture, st.t_s, 1.7e9, FrameModel(), COLLEGE_STATION) is not None
+    # a catalog: every site of its table, one mixture/mean pair per track
+    from hpgm_ros.astro.frames import Site
+
+    sites = {"college_station": COLLEGE_STATION, "teide": Site(28.3, -16.5, 2390.0)}
+    ids = [e["id"] for e in fx.scene_entities(st.mixture, st.t_s, FrameModel(), sites, prefix="track/ab12cd34/")]
+    assert ids == ["earth", "moon", "site/college_station", "site/teide", "track/ab12cd34/mixture",
+                   "track/ab12cd34/mean"]
 
 
 async def _client(port: int, view, state, n_expected: int):
@@ -165,3 +172,62 @@ def test_bag_mcap_file_reads_back_with_schemas(tmp_path):
     assert "diagnostic_msgs/msg/DiagnosticArray" in get_types_from_msg(defs[0], schema.name)
     back = ts.deserialize_cdr(out[2][2].data, "diagnostic_msgs/msg/DiagnosticArray")
     assert back.header.stamp.sec == 102 and back.status[0].values[0].value == "2"
+
+
+def test_tracker_process_serves_its_scene(tmp_path_factory, tmp_path):
+    """The wiring in the node: a tracker process with ``foxglove_port`` fed by ``tdm play``; a
+    WebSocket client subscribed before the replay receives the scene of an update."""
+    pytest.importorskip("rclpy")
+    import subprocess
+    import sys
+    import threading
+
+    from test_tdm_play import REPO, _env, _stop, write_nrho_tdm
+
+    tdm = write_nrho_tdm(tmp_path_factory)
+    port = _free_port()
+    log = open(tmp_path / "tracker.log", "w+")
+    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "particles:=600",
+                               "-p", f"foxglove_port:={port}", "-p", "foxglove_particles:=100", "-p", "seed:=2"],
+                              env=_env(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT)]
+    got, ready = {}, threading.Event()
+
+    async def client():
+        conn = None
+        for _ in range(600):
+            try:
+                conn = await websocket.websocket_connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
+                break
+            except (ConnectionRefusedError, OSError):
+                await asyncio.sleep(0.1)
+        assert conn is not None
+        channels = {}
+        while fx.SCENE_TOPIC not in channels:
+            op = json.loads(await asyncio.wait_for(conn.read_message(), 60))
+            if op["op"] == "advertise":
+                channels.update({c["topic"]: c["id"] for c in op["channels"]})
+        await conn.write_message(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": 7, "channelId": channels[fx.SCENE_TOPIC]}]}))
+        await asyncio.sleep(0.3)
+        ready.set()
+        while True:
+            msg = await asyncio.wait_for(conn.read_message(), 120)
+            if isinstance(msg, bytes) and msg[0] == 1 and struct.unpack_from("<I", msg, 1)[0] == 7:
+                got["scene"] = msg[13:]
+                break
+        conn.close()
+
+    th = threading.Thread(target=lambda: asyncio.run(client()), daemon=True)
+    th.start()
+    try:
+        assert ready.wait(90), (tmp_path / "tracker.log").read_text()[-2000:]
+        play = subprocess.run([sys.executable, "-m", "hpgm_ros", "tdm", "play", str(tdm), "--rate", "0",
+                               "--wait-timeout", "30"], env=_env(), cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert play.returncode == 0, play.stderr
+        th.join(180)
+    finally:
+        _stop(procs)
+        log.close()
+    assert "scene" in got, (tmp_path / "tracker.log").read_text()[-3000:]
+    for name in (b"earth", b"moon", b"site", b"mixture"):
+        assert name in got["scene"]

@@ -57,6 +57,7 @@ from hpgm_ros.nodes.common import (
     run_node,
     steady_clock,
 )
+from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS, FoxgloveLive
 from hpgm_ros.nodes.tracker import PARAMETERS as TRACKER_PARAMETERS
 from hpgm_ros.nodes.tracker import filter_config_from, session_config_from
 from hpgm_ros.nodes.validation import check_observation, observation_reason
@@ -90,6 +91,7 @@ PARAMETERS = [
     ParamSpec("sites", DEFAULT_SITES, "Site table (JSON or YAML): name -> {lat_deg, lon_deg, h_m[, frame_id]} "
               "(WGS-84 deg, deg, m; frame_id default <name>_enu). An observation from a site not in it is refused "
               "(site).", read_only=True),
+    *FOXGLOVE_PARAMETERS,   # live Foxglove scene (nodes/foxglove.py): every site, each confirmed track
     ParamSpec("enu_site", "", "Site whose ENU axes the tracks' sigmas use (default: the table's first).",
               read_only=True),
     ParamSpec("batch_delay_s", 0.5, "Wall seconds a batch waits for the rest of its sensor epoch before it is "
@@ -159,6 +161,8 @@ class CatalogNode(Node):
         self.catalog = Catalog(fc, self.model, self.sites, config=ccfg, seed=tracker_ss,
                                state_dir=p["state_dir"] or None, on_mismatch=p["state_on_mismatch"],
                                log=self.get_logger())
+        self.foxglove = FoxgloveLive.from_params(p, self.model, self.sites, self._epoch_unix, self.eci_frame,
+                                                 self.get_logger(), name="hpgm_ros catalog")
         self._lock = threading.Condition()
         self._stop = False
         self.published = 0
@@ -266,6 +270,8 @@ class CatalogNode(Node):
             pub_m.publish(encode_mixture(mixture_msg_of(st.mixture, stamp, self.eci_frame)))
             pub_p.publish(encode_posterior_summary(summary))
             self._published_at[tid] = st.t_s
+            if self.foxglove is not None:
+                self.foxglove.show(st, stamp, f"track {tid[:8]}", prefix=f"track/{tid[:8]}/", particles=False)
         self.pub_tracks.publish(encode_track_list(tl))
         self.published += 1
 
@@ -311,6 +317,8 @@ class CatalogNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=120.0)
         self.catalog.close()
+        if getattr(self, "foxglove", None) is not None:
+            self.foxglove.close()
 
     def destroy_node(self):
         self.close()

@@ -13,6 +13,9 @@ protobuf encoded by the SDK; the scene's unit is the km, frame ``eci_frame_id``)
 * ``/hpgm/particles`` (``foxglove.PointCloud``): ``foxglove_particles`` particles of the
   ensemble (a seeded subsample, float32 x, y, z km).
 
+The ``catalog`` node takes the same parameters: every site of its table, and per confirmed track
+``track/<id8>/mixture`` and ``track/<id8>/mean`` (no particle cloud).
+
 Open it in Foxglove with "Open connection" -> ``ws://127.0.0.1:PORT`` and a 3D panel (docs/REPORT.md,
 "Foxglove").  The same class writes an MCAP file (``mcap_path``: the SDK's MCAP writer, the
 schemas inside) when asked.  The tracker calls only :meth:`FoxgloveLive.from_params`,
@@ -42,7 +45,7 @@ FOXGLOVE_PARAMETERS = [
               read_only=True),
     ParamSpec("foxglove_particles", 500, "Particles sent per update on /hpgm/particles (a subsample).",
               lo=0, hi=100000, read_only=True),
-    ParamSpec("foxglove_site_km", 500.0, "Diameter of the site's marker sphere in the scene, km.", lo=0.0,
+    ParamSpec("foxglove_site_km", 500.0, "Diameter of the site's marker sphere in the scene, km.", lo=0.0, hi=1e6,
               read_only=True),
 ]
 
@@ -83,10 +86,12 @@ def _text(center, text: str):
 
 
 def scene_entities(mixture, t_s: float, model, site, *, label: str = "", site_km: float = 500.0,
-                   sigma: float = 3.0) -> list[dict]:
+                   sigma: float = 3.0, prefix: str = "") -> list[dict]:
     """The scene of one estimate as plain data (km, ECI): per entity ``id``, ``spheres`` (``center``
     (3), ``size`` (3) diameters, ``rgba``, ``R`` (3, 3) rotation: columns = the sphere's axes) and
-    ``texts`` (``center``, ``text``): Earth, Moon, site, the mixture's 3-sigma ellipsoids, the mean."""
+    ``texts`` (``center``, ``text``): Earth, Moon, the site(s) (``site``: a Site, ``{name: Site}`` or
+    None), the mixture's 3-sigma ellipsoids and the mean (ids ``prefix + "mixture"``, ``prefix +
+    "mean"``: one pair per track of a catalog)."""
     c = EARTH_MOON
     moon = np.asarray(moon_position_eci(float(t_s), model), float).reshape(3)
     I3 = np.eye(3)
@@ -94,9 +99,11 @@ def scene_entities(mixture, t_s: float, model, site, *, label: str = "", site_km
              "texts": [((0.0, 0.0, 1.2 * c.earth_radius_km), "Earth")]},
             {"id": "moon", "spheres": [(moon, [2 * c.moon_radius_km] * 3, (0.6, 0.6, 0.6, 1.0), I3)],
              "texts": [(moon + [0.0, 0.0, 1.5 * c.moon_radius_km], "Moon")]}]
-    if site is not None:
-        r = np.asarray(site_state_eci(site, float(t_s), model), float).reshape(6)[:3]
-        ents.append({"id": "site", "spheres": [(r, [site_km] * 3, (1.0, 0.85, 0.1, 1.0), I3)], "texts": [(r, "site")]})
+    sites = {} if site is None else dict(site) if isinstance(site, dict) else {"site": site}
+    for name, st in sites.items():
+        r = np.asarray(site_state_eci(st, float(t_s), model), float).reshape(6)[:3]
+        ents.append({"id": "site" if name == "site" else f"site/{name}",
+                     "spheres": [(r, [site_km] * 3, (1.0, 0.85, 0.1, 1.0), I3)], "texts": [(r, name)]})
     if mixture is not None:
         w = np.asarray(mixture.weights, float)
         spheres = []
@@ -108,14 +115,14 @@ def scene_entities(mixture, t_s: float, model, site, *, label: str = "", site_km
             spheres.append((np.asarray(mixture.means[k][:3], float), 2 * sigma * np.sqrt(np.clip(vals, 0.0, None)),
                             (0.85, 0.2, 0.2, float(0.15 + 0.5 * w[k] / w.max())), vecs))
         m, _ = mixture.moment_match()
-        ents.append({"id": "mixture", "spheres": spheres, "texts": []})
-        ents.append({"id": "mean", "spheres": [(m[:3], [site_km] * 3, (1.0, 1.0, 1.0, 1.0), I3)],
+        ents.append({"id": prefix + "mixture", "spheres": spheres, "texts": []})
+        ents.append({"id": prefix + "mean", "spheres": [(m[:3], [site_km] * 3, (1.0, 1.0, 1.0, 1.0), I3)],
                      "texts": [(m[:3], f"estimate {label}".strip())]})
     return ents
 
 
 def scene_update(mixture, t_s: float, stamp_unix_s: float, model, site, *, frame_id: str = "eci",
-                 label: str = "", site_km: float = 500.0, sigma: float = 3.0):
+                 label: str = "", site_km: float = 500.0, sigma: float = 3.0, prefix: str = ""):
     """The ``foxglove.SceneUpdate`` of :func:`scene_entities`."""
     from foxglove.messages import SceneEntity, SceneUpdate
 
@@ -124,7 +131,7 @@ def scene_update(mixture, t_s: float, stamp_unix_s: float, model, site, *, frame
         SceneEntity(timestamp=ts, frame_id=frame_id, id=e["id"],
                     spheres=[_sphere(cen, size, rgba, R) for cen, size, rgba, R in e["spheres"]],
                     texts=[_text(cen, t) for cen, t in e["texts"]])
-        for e in scene_entities(mixture, t_s, model, site, label=label, site_km=site_km, sigma=sigma)])
+        for e in scene_entities(mixture, t_s, model, site, label=label, site_km=site_km, sigma=sigma, prefix=prefix)])
 
 
 def particle_cloud(particles: np.ndarray, stamp_unix_s: float, *, frame_id: str = "eci"):
@@ -166,23 +173,36 @@ class FoxgloveLive:
         return None if self.server is None else int(self.server.port)
 
     @classmethod
-    def from_params(cls, params: dict, model, site, epoch_unix_s: float, frame_id: str, log=None):
-        """The tracker's view, or None when ``foxglove_port`` is 0 (the default)."""
+    def from_params(cls, params: dict, model, site, epoch_unix_s: float, frame_id: str, log=None,
+                    name: str = "hpgm_ros tracker"):
+        """The node's view (``site``: a Site or ``{name: Site}``), or None when ``foxglove_port`` is 0 (the default)."""
         port = int(params.get("foxglove_port", 0))
         if port <= 0:
             return None
         return cls(port=port, host=params.get("foxglove_host", "127.0.0.1"), model=model, site=site,
                    frame_id=frame_id, particles=params.get("foxglove_particles", 500),
                    site_km=params.get("foxglove_site_km", 500.0), epoch_unix_s=epoch_unix_s,
-                   seed=int(params.get("seed", 0)), log=log)
+                   seed=int(params.get("seed", 0)), log=log, name=name)
 
-    def show(self, state, stamp_unix_s: float, label: str = "") -> None:
-        """Log the scene and the particle subsample of a filter state (``mixture``, ``particles``, ``t_s``)."""
+    def show(self, state, stamp_unix_s: float, label: str = "", *, prefix: str = "", particles: bool = True) -> None:
+        """:meth:`log_state`, a failure logged as a warning (a view must never stop a node)."""
+        try:
+            self.log_state(state, stamp_unix_s, label, prefix=prefix, particles=particles)
+        except Exception as exc:
+            if self.log is None:
+                raise
+            self.log.warning(f"Foxglove view: {type(exc).__name__}: {exc}")
+
+    def log_state(self, state, stamp_unix_s: float, label: str = "", *, prefix: str = "",
+                  particles: bool = True) -> None:
+        """Log the scene and the particle subsample of a filter state (``mixture``, ``particles``, ``t_s``);
+        ``prefix`` names its mixture and mean entities (a catalog's tracks: one pair each)."""
         ns = int(round(stamp_unix_s * 1e9))
         self.scene.log(scene_update(state.mixture, state.t_s, stamp_unix_s, self.model, self.site,
-                                    frame_id=self.frame_id, label=label, site_km=self.site_km), log_time=ns)
+                                    frame_id=self.frame_id, label=label, site_km=self.site_km, prefix=prefix),
+                       log_time=ns)
         p = getattr(state, "particles", None)
-        if p is not None and self.n_particles > 0 and len(p):
+        if particles and p is not None and self.n_particles > 0 and len(p):
             idx = self._rng.choice(len(p), size=min(self.n_particles, len(p)), replace=False)
             self.cloud.log(particle_cloud(np.asarray(p)[np.sort(idx)], stamp_unix_s, frame_id=self.frame_id), log_time=ns)
         self.n_logged += 1
@@ -191,11 +211,7 @@ class FoxgloveLive:
         """Log the update of a :class:`~hpgm_ros.tracking.session.StepResult` with a record."""
         if result.record is None or result.state.mixture is None:
             return
-        try:
-            self.show(result.state, float(result.stamp_unix_s), f"update {result.info.index}" if result.info else "")
-        except Exception as exc:  # a view must never stop the tracker
-            if self.log is not None:
-                self.log.warning(f"Foxglove view: {type(exc).__name__}: {exc}")
+        self.show(result.state, float(result.stamp_unix_s), f"update {result.info.index}" if result.info else "")
 
     def close(self) -> None:
         if self.writer is not None:
