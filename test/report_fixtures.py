@@ -15,10 +15,10 @@ _RUN = {}
 
 
 def small_run() -> dict:
-    """``experiment`` on the NRHO pass, 4 observations, 600 particles, snapshots 1, 2, 4 (~2-4 s)."""
+    """``experiment`` on the NRHO pass, 3 observations, 400 particles, snapshots 1, 2, 3 (~2 s)."""
     if "run" not in _RUN:
         _RUN["run"] = json.loads(json.dumps(run_experiment(
-            "nrho", "hpgm-refine", 600, 3, max_observations=4, metric_samples=2000, snapshot_steps=(1, 2, -1),
+            "nrho", "hpgm-refine", 400, 3, max_observations=3, metric_samples=1000, snapshot_steps=(1, 2, -1),
             snapshot_particles=300)))
     return _RUN["run"]
 

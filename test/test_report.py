@@ -32,18 +32,18 @@ def test_classify_each_document():
 def test_experiment_section_draws_truth_mean_clouds_and_bounds():
     run = small_run()
     n = len(run["steps"])
-    assert n == 4 and set(run["snapshots"]) == {"1", "2", "4"}
+    assert n == 3 and set(run["snapshots"]) == {"1", "2", "3"}
     # the run file now carries the mean and the truth per update, and the mixture per snapshot
     for st in run["steps"]:
         assert np.allclose(np.subtract(st["mean_inertial"], st["truth_inertial"]), st["error_inertial"], atol=1e-6)
-    snap = run["snapshots"]["4"]
+    snap = run["snapshots"]["3"]
     assert np.asarray(snap["means"]).shape == (len(snap["weights"]), 6)
     assert np.asarray(snap["covs"]).shape == (len(snap["weights"]), 6, 6)
     (sec,) = rp.sections_of([("run.json", run)])
     figs = rp._figures(sec)
     scene = _traces(figs[0])
     assert "truth" in scene and "posterior mean per update" in scene
-    assert {"update 1: particles", "update 2: particles", "update 4: particles"} <= set(scene)
+    assert {"update 1: particles", "update 2: particles", "update 3: particles"} <= set(scene)
     assert any(t.endswith("3-sigma ellipsoids (heaviest components)") for t in scene if t)
     sigma = next(f for f in figs if "Cramer-Rao" in f.layout.title.text)
     assert _traces(sigma).count("CRLB") == 6
@@ -159,6 +159,12 @@ def test_report_option_of_experiment_track_and_study(tmp_path, capsys):
     assert main(["experiment", "--scenario", "nrho", "--particles", "300", "--max-observations", "3",
                  "--metric-samples", "500", "--quiet", "--json", str(run), "--report", str(page)]) == 0
     assert set(json.loads(run.read_text())["snapshots"]) == {"1", "2", "3"}
+    # the snapshots draw from their own stream: the run's numbers are those of a run without --report
+    plain = tmp_path / "plain.json"
+    assert main(["experiment", "--scenario", "nrho", "--particles", "300", "--max-observations", "3",
+                 "--metric-samples", "500", "--quiet", "--json", str(plain)]) == 0
+    for a, b in zip(json.loads(plain.read_text())["steps"], json.loads(run.read_text())["steps"]):
+        assert all(a[k] == b[k] for k in ("std_inertial", "nees", "truth_hpd", "mean_inertial", "entropy"))
     assert "update 2: particles" in page.read_text()
     tdm, oem = tmp_path / "o.tdm", tmp_path / "o.oem"
     assert main(["tdm", "write", "--scenario", "nrho", "--kind", "azel", "--out", str(tdm), "--seed", "2",
