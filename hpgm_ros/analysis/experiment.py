@@ -31,6 +31,7 @@ from hpgm_ros.analysis.crlb import crlb_along_truth
 from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.astro.propagation import DYNAMICS
+from hpgm_ros.analysis.models import DEFAULT_AMR_M2_PER_KG, FORCE_MODELS
 from hpgm_ros.scenarios.factory import build_models
 from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance
 from hpgm_ros.filters.pgm2 import PGM2Config
@@ -59,6 +60,9 @@ STEP_KEYS += ("std_los", "crlb_std_los", "refined")
 #: The full-history refinement (``hpgm-refine``): why it was refused ("" when accepted or not
 #: tried) and the best chi2 of its fit (null when not tried).
 STEP_KEYS += ("refine_reason", "refine_chi2")
+#: The posterior mean (moment-matched mixture; null without a posterior) and the truth at the
+#: update epoch, ECI km and km/s (the report's trajectories, hpgm_ros/analysis/report.py).
+STEP_KEYS += ("mean_inertial", "truth_inertial")
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -95,7 +99,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
                    snapshot_steps: Iterable[int] = (), snapshot_particles: int = 1000,
                    snapshot_keep_particles: bool = True, fuse_at_update: int = 1,
                    session_config: SessionConfig | None = None, epoch_utc=None, frames: str = "paper",
-                   dynamics: str = "cr3bp", truth_dynamics: str | None = None, angles: str = "azel") -> dict:
+                   dynamics: str = "cr3bp", truth_dynamics: str | None = None, angles: str = "azel",
+                   force_model: str = "point-mass", truth_force_model: str | None = None,
+                   amr_m2_per_kg: float | None = None) -> dict:
     """Run one filter method over a scenario and record every update.
 
     Parameters
@@ -130,6 +136,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     dynamics : the filter's dynamics (``cr3bp`` | ``ephemeris``); the CRLB uses the same model
         (STMs of the filter's dynamics along the truth, Jacobians of the chosen angles).
     truth_dynamics : the truth's dynamics (default: ``dynamics``).
+    force_model, truth_force_model, amr_m2_per_kg : the forces of the filter's and of the truth's
+        ``ephemeris`` dynamics (:data:`hpgm_ros.analysis.models.FORCE_MODELS`; the truth's default is
+        the filter's) and the SRP area-to-mass ratio of both (m^2/kg; None = the presets' default).
 
     Returns
     -------
@@ -146,6 +155,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``consistent`` (NEES <= 22.46 and HPD <= 0.999), ``accept_rate`` and ``ess`` (PGM-II
         MCMC only), ``log_evidence``, ``n_particles``, ``n_lost``, ``fused``,
         ``fused_fraction``, ``error_inertial`` / ``error_enu`` (mean - truth, 6),
+        ``mean_inertial`` / ``truth_inertial`` (6, ECI: the posterior mean and the truth),
         ``runtime_s`` (filter update), ``metrics_runtime_s`` and ``n_eff_components`` (1 / sum w^2 of
         the mixture weights); ``gate_d2`` (smallest innovation d2 over the predicted components,
         PGM-I/UKF/EnKF stages, else null) and ``gated`` (the gate of
@@ -153,7 +163,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``snapshots`` maps the update index (a string) to
         ``{"t_s", "truth" (6), "posterior" (M, 6) | None, "posterior_std_inertial",
         "posterior_std_enu", "prior" (M, 6) | None, "prior_std_inertial", "prior_std_enu",
-        "weights"}`` (ECI km, km/s).  ``final`` is the last
+        "weights", "means" (K, 6), "covs" (K, 6, 6)}`` (ECI km, km/s; the posterior mixture).  ``final`` is the last
         step's record (None if there is none); ``failed_at_step`` / ``error`` record an update
         that raised an error the custody policy does not handle (it stops the run) instead of
         propagating it.  Numerical faults (ValueError, LinAlgError, ...) and custody losses are
@@ -176,11 +186,21 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         raise ValueError("max_observations must be >= 1")
     t_total = time.perf_counter()
     truth_dynamics = dynamics if truth_dynamics is None else truth_dynamics
+    truth_force_model = force_model if truth_force_model is None else truth_force_model
+    for name, dyn, fm in (("force_model", dynamics, force_model), ("truth_force_model", truth_dynamics,
+                                                                    truth_force_model)):
+        if fm not in FORCE_MODELS:
+            raise ValueError(f"{name} must be one of {FORCE_MODELS}, got {fm!r}")
+        if fm != "point-mass" and dyn != "ephemeris":
+            raise ValueError(f"{name} {fm!r} needs dynamics 'ephemeris' (frames 'iers')")
+    amr_of = {fm: ((DEFAULT_AMR_M2_PER_KG if amr_m2_per_kg is None else float(amr_m2_per_kg))
+                   if fm.endswith("-srp") else None) for fm in (force_model, truth_force_model)}
     realsky = frames != "paper"
     if realsky or epoch_utc is not None or angles != "azel" or dynamics != "cr3bp" or truth_dynamics != "cr3bp":
         sc = scenario if scenario is not None else build_scenario(
             scenario_name, seed=int(seed), epoch_utc=epoch_utc, frames=frames, dynamics=truth_dynamics,
-            angles=angles)
+            angles=angles, **({} if truth_force_model == "point-mass" else
+                              {"force_model": truth_force_model, "amr_m2_per_kg": amr_of[truth_force_model]}))
     else:
         sc = scenario if scenario is not None else build_scenario(scenario_name, seed=int(seed))
     if realsky and dynamics not in DYNAMICS:
@@ -193,8 +213,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     observations = list(sc.observations[:max_observations] if max_observations else sc.observations)
     sigma0 = float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad
     # the scenario's own frame model and measurement models (the paper's az/el; geometric az/el or
-    # astrometric RA/Dec in the real sky) and the filter's dynamics, from the one factory
-    chosen = build_models(frame_model=sc.model, site=sc.site, sigma_rad=sigma0, angles=angles, dynamics=dynamics)
+    # astrometric RA/Dec in the real sky) and the filter's dynamics and forces, from the one factory
+    chosen = build_models(frame_model=sc.model, site=sc.site, sigma_rad=sigma0, angles=angles, dynamics=dynamics,
+                          force_model=force_model, amr_m2_per_kg=amr_of[force_model])
     sensor, filter_dynamics = chosen.sensor, chosen.dynamics
     if isinstance(fuse_at_update, bool) or not isinstance(fuse_at_update, (int, np.integer)) or fuse_at_update < 1:
         raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
@@ -257,6 +278,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
             "fused_fraction": _num(info.fused_fraction), "error_inertial": None, "error_enu": None,
             "runtime_s": float(info.runtime_s),
             "gate_d2": _num(info.gate_d2), "gated": bool(info.gated),
+            "mean_inertial": _floats(r.record.mean) if r.record is not None else None,
+            "truth_inertial": _floats(truth[k]),
         }
         t_m = time.perf_counter()
         m = r.metrics  # None for a gated step (the previous estimate is kept) and without a posterior
@@ -292,6 +315,10 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "frames": frames,
         "dynamics": dynamics,
         "truth_dynamics": truth_dynamics,
+        "force_model": force_model,
+        "truth_force_model": truth_force_model,
+        "amr_m2_per_kg": amr_of[force_model],
+        "truth_amr_m2_per_kg": amr_of[truth_force_model],
         "angles": angles,
         "crlb_model": {"dynamics": filt.dynamics.name, "angles": sensor.kind,
                        "stm": "filter dynamics along the truth", "frames": frames},
@@ -347,7 +374,9 @@ def _snapshot(state, prior_cloud, truth_k, t_s: float, sensor: AzElModel, rng: n
             "posterior_std_inertial": ps_i, "posterior_std_enu": ps_e,
             "prior": prior_cloud.tolist() if keep and prior_cloud is not None else None,
             "prior_std_inertial": pr_i, "prior_std_enu": pr_e,
-            "weights": _floats(state.mixture.weights) if state.mixture is not None else None}
+            "weights": _floats(state.mixture.weights) if state.mixture is not None else None,
+            "means": state.mixture.means.tolist() if state.mixture is not None else None,
+            "covs": state.mixture.covs.tolist() if state.mixture is not None else None}
 
 
 def config_dict(cfg: FilterConfig) -> dict:
