@@ -44,7 +44,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m hpgm_ros", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module_name, help_text) in COMMANDS.items():
+    for name, (_module_name, help_text) in COMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
     for name in NODE_EXECUTABLES:
         sub.add_parser(name, help=f"ROS 2 node (same as 'ros2 run hpgm_ros {name}')", add_help=False)

@@ -74,7 +74,7 @@ def replay_latency(arrivals: np.ndarray, costs: np.ndarray) -> np.ndarray:
     """Latency of each batch (s) with one worker: start = max(arrival, previous end)."""
     end = -math.inf
     lat = np.empty_like(costs)
-    for k, (a, c) in enumerate(zip(arrivals, costs)):
+    for k, (a, c) in enumerate(zip(arrivals, costs, strict=False)):
         end = max(a, end) + c
         lat[k] = end - a
     return lat
@@ -87,7 +87,7 @@ def run_one(particles: int, batches, model, seed: int, warmup_min: float, predic
     ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0), predict_particles=predict_particles)
     cat = Catalog(cfg, model, sites, config=ccfg, seed=np.random.SeedSequence(seed).spawn(3)[0])
     t_cpu, t_wall, arrivals = [], [], []
-    for t_s, name, ms in batches:
+    for t_s, _name, ms in batches:
         c0, w0 = time.process_time(), time.perf_counter()
         for m in ms:
             cat.submit(m)

@@ -34,7 +34,7 @@ def main() -> int:
           "| median sigma E, N, U (km); vE, vN, vU (m/s) | median CRLB E, N, U (km); vE, vN, vU (m/s) "
           "| Earth-fixed: median sigma/CRLB, worst axis | truth consistent | refined at the end | median run time |")
     print("|---" * 12 + "|")
-    for (sc, method, n), runs in sorted(by.items()):
+    for (sc, method, _n), runs in sorted(by.items()):
         runs.sort(key=lambda r: r["seed"])
         ok = [r for r in runs if r["failed_at_step"] is None and r["final"] and r["final"]["std_enu"]]
         fin = [r["final"] for r in ok]

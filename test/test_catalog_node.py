@@ -61,7 +61,7 @@ def run(ros_context, tmp_path_factory):
             pub.publish(encode_angles_observation(observation_from_measurement(
                 m, epoch, frame_id=frames[b.site_name], sensor_id=b.site_name)))
         want = b.index + 1
-        assert spin_until(ex, lambda: node.catalog.manager.n_updates >= want and not node.catalog.pending, 60.0)
+        assert spin_until(ex, lambda want=want: node.catalog.manager.n_updates >= want and not node.catalog.pending, 60.0)
     m0 = sc.batches[N_BATCHES].measurements[0]
     stray = AnglesMeasurement(m0.t_s, m0.z, m0.sigma_rad, site=Site(-31.27, 149.06, 1165.0))   # not in the table
     pub.publish(encode_angles_observation(observation_from_measurement(stray, epoch, frame_id="siding_spring_enu")))

@@ -50,7 +50,7 @@ def test_scene_entities_and_quaternions():
     np.testing.assert_allclose(ents["moon"]["spheres"][0][0], moon_position_eci(st.t_s, FrameModel()), rtol=1e-12)
     # each component's sphere is its 3-sigma ellipsoid: rotation R and diameters 6 sqrt(eig), and the
     # quaternion sent for R gives R back
-    for k, (cen, size, rgba, R) in enumerate(ents["mixture"]["spheres"]):
+    for k, (_cen, size, _rgba, R) in enumerate(ents["mixture"]["spheres"]):
         half = np.asarray(size) / 6.0
         np.testing.assert_allclose(R @ np.diag(half ** 2) @ R.T, st.mixture.covs[k][:3, :3], rtol=1e-6, atol=1e-6)
         x, y, z, w = fx._quaternion(R)

@@ -495,7 +495,7 @@ def odometries(draw):
         elif what == "frame_id":
             msg.header.frame_id = draw(st.sampled_from(["eci", "ECI", "", "map"]))
         else:
-            cov = np.array(getattr(msg.pose if what == "pose_cov" else msg.twist, "covariance"), dtype=float)
+            cov = np.array((msg.pose if what == "pose_cov" else msg.twist).covariance, dtype=float)
             i = draw(st.integers(0, 35))
             cov[i] = value
             if draw(st.booleans()):  # keep it symmetric

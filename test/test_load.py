@@ -61,7 +61,7 @@ def dense_observations(n: int, seed: int = 11, sensor_id: str = "load") -> tuple
                              az_rad=float(np.mod(zi[0], 2 * math.pi)), el_rad=float(zi[1]),
                              sigma_az_rad=NOISE_RAD, sigma_el_rad=NOISE_RAD, site_lat_deg=sc.site.lat_deg,
                              site_lon_deg=sc.site.lon_deg, site_height_m=sc.site.h_m)
-           for ti, zi in zip(t, z)]
+           for ti, zi in zip(t, z, strict=False)]
     return out, sc
 
 
@@ -202,7 +202,7 @@ def test_burst_beyond_the_depth_loses_the_oldest(ros_context):
         try:
             for o in obs:
                 rig.pubs[0].publish(encode_angles_observation(o))
-            spin_until(rig.ex, lambda: rig.tracker.n_received >= len(expect), 20.0)
+            spin_until(rig.ex, lambda rig=rig, expect=expect: rig.tracker.n_received >= len(expect), 20.0)
             spin_until(rig.ex, lambda: False, 0.5)
             assert rig.tracker.n_received == len(expect)
             assert _queued_t_s(rig.tracker) == pytest.approx(expect, abs=1e-6)
@@ -272,7 +272,7 @@ def test_steady_10hz_from_two_sensors_all_used_in_epoch_order(ros_context):
                          90.0, every=sample)
         wall = time.monotonic() - t0
         assert ok, f"{len(tr.history)} of {2 * n_ticks} updates ({len(sent['a'])}+{len(sent['b'])} sent) in {wall:.0f} s"
-        inversions = sum(1 for x, y in zip(arrival, arrival[1:]) if y < x)
+        inversions = sum(1 for x, y in zip(arrival, arrival[1:], strict=False) if y < x)
         assert inversions >= n_ticks - 2  # the stream really was out of order across the sensors
         rates = {}
         for name in ("a", "b"):  # the timers held about 10 Hz (a check that the test did what it says)

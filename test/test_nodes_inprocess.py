@@ -125,7 +125,7 @@ def test_characteristics_fused_exactly_once(nrho_run):
 def test_final_estimate_contains_the_truth(nrho_run):
     rec, sim = nrho_run["rec"], nrho_run["sim"]
     scenario = build_scenario("nrho", seed=1)  # the simulator's scenario, rebuilt independently
-    for mix, ob, info in zip(rec.mixtures, sim.observations, rec.infos):
+    for mix, ob, info in zip(rec.mixtures, sim.observations, rec.infos, strict=False):
         gm = GaussianMixture(mix.weights, mix.means, mix.covs)
         value = _nees(gm, scenario.truth_eci(ob.t_s))
         # the tracker's published NEES (truth from hpgm/truth) agrees with ours

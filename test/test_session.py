@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -224,7 +225,7 @@ def test_refusals_before_the_session_are_counted_by_reason():
     s.refuse("site", "another site")
     st = s.status()
     assert st.n_received == 1 and st.rejected["site"] == 1 and st.last_reject == "site: another site"
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         st.n_received = 2  # frozen
 
 

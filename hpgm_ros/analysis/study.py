@@ -124,7 +124,7 @@ def summarize_study(entries: Iterable[dict]) -> list[dict]:
         finals = [e["final"] for e in runs if e["final"] is not None]
         ok = [bool(e["final"] and e["final"].get("consistent")) and e["failed_at_step"] is None for e in runs]
 
-        def med(key):
+        def med(key, finals=finals):
             rows = [f[key] for f in finals if f.get(key) is not None and None not in f[key]]
             return np.median(np.array(rows, float), axis=0).tolist() if rows else None
 
@@ -133,7 +133,7 @@ def summarize_study(entries: Iterable[dict]) -> list[dict]:
             "seeds": [e["seed"] for e in runs],
             "n_failed": sum(e["failed_at_step"] is not None for e in runs),
             "n_consistent": int(sum(ok)),
-            "seeds_inconsistent": [e["seed"] for e, c in zip(runs, ok) if not c],
+            "seeds_inconsistent": [e["seed"] for e, c in zip(runs, ok, strict=False) if not c],
             "median_ratio_std_enu_to_crlb": _median_ratio(finals, "std_enu", "crlb_std_enu"),
             "median_ratio_std_enu_fixed_to_crlb": _median_ratio(finals, "std_enu_fixed", "crlb_std_enu_fixed"),
             "median_final_std_enu": med("std_enu"), "median_final_crlb_std_enu": med("crlb_std_enu"),

@@ -261,15 +261,15 @@ def bench_propagate(args: argparse.Namespace) -> dict:
         for label, horizon_s in HORIZONS_S.items():
             T = horizon_s / C.time_s
             if dyn == "cr3bp":
-                def run_batch(b):
+                def run_batch(b, X=X, T=T):
                     return propagate(X, 0.0, T, rtol=rtol, atol=atol, backend=b)
                 fun = ref_fun = None
             else:
-                def run_batch(b):
+                def run_batch(b, X=X, T=T):
                     return ed.propagate(X, 0.0, T, model=eph_model, rtol=rtol, atol=atol, backend=b)
                 fun, ref_fun = eph_fun, eph_ref_fun
             # every backend on the same cloud, one after the other (same load, same run)
-            timed = {b: _timed(lambda: run_batch(b), args.repeats) + (_peak_rss_mb(),) for b in backends}
+            timed = {b: _timed(lambda b=b: run_batch(b), args.repeats) + (_peak_rss_mb(),) for b in backends}
             wall, cpu, res, rss = timed[backends[0]]
             if ref_sub is None:
                 # Subsample among particles that finished (no impacts), same for both horizons.
@@ -277,7 +277,8 @@ def bench_propagate(args: argparse.Namespace) -> dict:
                 sub = np.sort(rng.choice(ok, size=min(args.subsample, ok.size), replace=False))
                 ref_sub = {}
             m = sub.size
-            w_ivp, c_ivp, ivp = _timed(lambda: _solve_ivp_each(X[sub], T, args.ivp_method, rtol, atol, fun=fun), 1)
+            w_ivp, c_ivp, ivp = _timed(lambda X=X, sub=sub, T=T, fun=fun: _solve_ivp_each(X[sub], T, args.ivp_method, rtol, atol,
+                                                                           fun=fun), 1)
             # max_step forces a step sequence unlike the tested runs' (which may be one step).
             ref = _solve_ivp_each(X[sub], T, "DOP853", 1e-13, 1e-13, max_step=T / 32, fun=ref_fun)
             ref_sub[label] = ref
@@ -394,27 +395,28 @@ def bench_filter(args: argparse.Namespace) -> dict:
                                    **({} if args.large_n_threshold is None else
                                       {"large_n_threshold": args.large_n_threshold})), sensor)
 
-        def rng(k):
+        def rng(k, n=n):
             return np.random.default_rng([args.seed, n, k])
 
-        def first():
+        def first(filt=filt):
             return filt.update(filt.initial_state(), obs[0], rng(1))[0]
 
         wall, cpu, s1 = _timed(first, args.repeats)
         results.append({"name": "pgm2_first_update", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb()})
-        wall, cpu, s2 = _timed(lambda: filt.update(s1, obs[1], rng(2))[0], args.repeats)
+        wall, cpu, s2 = _timed(lambda filt=filt, s1=s1: filt.update(s1, obs[1], rng(2))[0], args.repeats)
         results.append({"name": "pgm2_second_update", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb()})
         prop = propagate_eci(s2.particles, s2.t_s, obs[2].t_s, sc.model).states_eci
-        wall, cpu, _ = _timed(lambda: cluster_particles(prop, rng(3), n_components=6, min_points=20), args.repeats)
+        wall, cpu, _ = _timed(lambda prop=prop: cluster_particles(prop, rng(3), n_components=6, min_points=20),
+                              args.repeats)
         results.append({"name": "cluster", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb()})
-        wall, cpu, _ = _timed(lambda: filt.update(s2, obs[2], rng(4))[0], args.repeats)
+        wall, cpu, _ = _timed(lambda filt=filt, s2=s2: filt.update(s2, obs[2], rng(4))[0], args.repeats)
         results.append({"name": "pgm1_update", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb()})
 
-        def whole_pass():  # the tracking loop the node and the studies run (no metrics)
+        def whole_pass(filt=filt):  # the tracking loop the node and the studies run (no metrics)
             session = TrackingSession(filt, rng(5))
             session.run(obs)
             session.close()
@@ -556,10 +558,10 @@ def bench_persist(args: argparse.Namespace) -> dict:
             ids = tuple(f"{k:016x}" for k in range(4096))  # the tracker's full window of processed ids
             snap = P.Snapshot(st, rng.bit_generator.state, "0" * 64, {"n_received": 4096}, time.time(), ids)
             path = os.path.join(work, f"state-{n}")
-            wall, cpu, size = _timed(lambda: P.save_snapshot(path, snap), max(args.repeats, 5))
+            wall, cpu, size = _timed(lambda path=path, snap=snap: P.save_snapshot(path, snap), max(args.repeats, 5))
             results.append({"name": "persist_save", "particles": n, "wall_s": wall, "cpu_s": cpu, "bytes": size,
                             "peak_rss_mb": _peak_rss_mb()})
-            wall, cpu, _ = _timed(lambda: P.load_snapshot(path), max(args.repeats, 5))
+            wall, cpu, _ = _timed(lambda path=path: P.load_snapshot(path), max(args.repeats, 5))
             results.append({"name": "persist_load", "particles": n, "wall_s": wall, "cpu_s": cpu, "bytes": size,
                             "peak_rss_mb": _peak_rss_mb()})
         journal = P.ObservationJournal(os.path.join(work, "journal"), "0" * 64)

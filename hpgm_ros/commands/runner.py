@@ -88,7 +88,7 @@ def run_tasks(fn: Callable[[Any], Any], items: Sequence[Any], on_result: Callabl
     client = Client(cluster if cluster is not None else scheduler)
     try:
         futures = {client.submit(_call, fn, item, blas_threads, key=key, pure=False, priority=len(items) - i): i
-                   for i, (item, key) in enumerate(zip(items, keys))}
+                   for i, (item, key) in enumerate(zip(items, keys, strict=False))}
         for fut in as_completed(futures):
             i = futures[fut]
             try:

@@ -94,7 +94,7 @@ class TrackRun:
 def truth_table(path) -> tuple[list[UtcEpoch], np.ndarray, str]:
     """Epochs, states (M, 6) km, km/s and REF_FRAME of a truth OEM (all segments, epoch order)."""
     segs = read_oem(path)
-    rows = sorted(((e, s) for seg in segs for e, s in zip(seg.epochs, seg.states_km)), key=lambda r: r[0])
+    rows = sorted(((e, s) for seg in segs for e, s in zip(seg.epochs, seg.states_km, strict=False)), key=lambda r: r[0])
     for seg in segs:
         if seg.metadata.get("CENTER_NAME", "").upper() != "EARTH":
             raise ValueError(f"{path}: truth CENTER_NAME {seg.metadata.get('CENTER_NAME')!r} is not EARTH")
@@ -136,7 +136,7 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
     frame_epoch = epoch_of(models.epoch_utc)
     ms = to_measurements(obs, frame_epoch)
     epoch_at = {}  # stamp (Unix s, as submitted) -> the observation's exact UTC epoch
-    for o, m in zip(obs, ms):
+    for o, m in zip(obs, ms, strict=False):
         epoch_at.setdefault(session.epoch_unix_s + m.t_s, o.epoch_utc)
     out = TrackRun(models=models.describe())
 

@@ -174,7 +174,8 @@ def fit_history(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, co
     converged = np.zeros(S, bool)
     active = ok.copy()
     it = 0
-    for it in range(1, config.max_iterations + 1):   # LM iterations, vectorised over the starts
+    for _ in range(config.max_iterations):   # LM iterations, vectorised over the starts
+        it += 1
         if not active.any():
             break
         idx = np.flatnonzero(active)

@@ -61,7 +61,7 @@ def _states_covs(epochs, means_km, covs):
     x = np.asarray(means_km, dtype=float).reshape(len(eps), 6)
     if not np.all(np.isfinite(x)):
         raise ValueError("states must be finite")
-    if any(b <= a for a, b in zip(eps, eps[1:])):
+    if any(b <= a for a, b in zip(eps, eps[1:], strict=False)):
         raise ValueError("OEM epochs must increase strictly")
     if covs is None:
         cs = [None] * len(eps)
@@ -115,10 +115,10 @@ def write_oem(epochs, means_km, covs=None, path=None, *, object_name: str = "UNK
             f"OBJECT_ID = {_check_name('OBJECT_ID', object_id)}", "CENTER_NAME = EARTH", f"REF_FRAME = {ref_frame}",
             "TIME_SYSTEM = UTC", f"START_TIME = {eps[0].iso(decimals)}", f"STOP_TIME = {eps[-1].iso(decimals)}",
             "META_STOP", ""]
-    out += [f"{e.iso(decimals)} " + " ".join(_f(v) for v in row) for e, row in zip(eps, x)]
+    out += [f"{e.iso(decimals)} " + " ".join(_f(v) for v in row) for e, row in zip(eps, x, strict=False)]
     if any(c is not None for c in cs):
         out += ["", "COVARIANCE_START"]
-        for e, c in zip(eps, cs):
+        for e, c in zip(eps, cs, strict=False):
             if c is None:
                 continue
             out += [f"EPOCH = {e.iso(decimals)}", f"COV_REF_FRAME = {ref_frame}"] + _cov_lines(c)
@@ -190,7 +190,7 @@ def write_opm(epoch, mean_km, cov=None, path=None, *, object_name: str = "UNKNOW
             f"OBJECT_ID = {_check_name('OBJECT_ID', object_id)}", "CENTER_NAME = EARTH", f"REF_FRAME = {ref_frame}",
             "TIME_SYSTEM = UTC", "", f"EPOCH = {e.iso(decimals)}"]
     units = ["km"] * 3 + ["km/s"] * 3
-    out += [f"{n} = {_f(v)} [{u}]" for n, v, u in zip(_COV_NAMES, s, units)]
+    out += [f"{n} = {_f(v)} [{u}]" for n, v, u in zip(_COV_NAMES, s, units, strict=False)]
     if c is not None:
         out += ["", f"COV_REF_FRAME = {ref_frame}"]
         for i in range(6):
@@ -217,7 +217,7 @@ def write_mixture_json(epochs, mixtures, path=None, *, object_name: str = "UNKNO
     if len(mix) != len(eps):
         raise ValueError(f"{len(mix)} mixtures for {len(eps)} epochs")
     records = []
-    for e, m in zip(eps, mix):
+    for e, m in zip(eps, mix, strict=False):
         w, mu, P = (m.weights, m.means, m.covs) if hasattr(m, "weights") else m
         w = np.asarray(w, dtype=float).reshape(-1)
         k = w.size

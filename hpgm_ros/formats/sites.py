@@ -156,7 +156,7 @@ def parse_site_table(text) -> tuple[dict[str, Site], dict[str, str]]:
         if isinstance(entry, (list, tuple)):
             if len(entry) not in (2, 3):
                 raise ValueError(f"site table: station {name!r}: expected [lat_deg, lon_deg, h_m], got {entry!r}")
-            entry = dict(zip(("lat_deg", "lon_deg", "h_m"), entry))
+            entry = dict(zip(("lat_deg", "lon_deg", "h_m"), entry, strict=False))
         elif isinstance(entry, Mapping):
             entry = dict(entry)
         else:
