@@ -72,3 +72,14 @@ def test_dynamics_models_are_dynamics_models():
         assert isinstance(m, DynamicsModel), type(m).__name__
     assert not isinstance(FrameModel(), DynamicsModel)  # propagate_eci tells the two apart by this
     assert CR3BPModel(FrameModel())._real is None and CR3BPModel(IersFrameModel())._real is not None
+
+
+def test_propagate_eci_takes_a_dynamics_model_or_the_paper_frames():
+    from hpgm_ros.astro.propagation import propagate_eci
+
+    x = np.array([[3.0e5, 1.0e5, 5.0e4, 0.1, 0.5, 0.0]])
+    a = propagate_eci(x, 0.0, 600.0, FrameModel())
+    b = propagate_eci(x, 0.0, 600.0, CR3BPModel(FrameModel()))
+    assert np.array_equal(a.states_eci, b.states_eci)
+    with pytest.raises(ValueError, match="no CR3BP ECI"):
+        propagate_eci(x, 0.0, 600.0, IersFrameModel())

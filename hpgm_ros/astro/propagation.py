@@ -22,7 +22,7 @@ import numpy as np
 from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.dynamics import STATUS_OK, propagate
 from hpgm_ros.astro.protocols import DynamicsModel, Frames
-from hpgm_ros.astro.frames import FrameModel, eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
+from hpgm_ros.astro.frames import eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
 
 __all__ = ["PropagatedParticles", "propagate_eci", "CR3BPModel", "MoonFrameCR3BPModel", "EphemerisModel", "DYNAMICS",
            "dynamics_model", "moon_frame_matrices"]
@@ -55,7 +55,7 @@ class PropagatedParticles:
     amr_partial: np.ndarray | None = None
 
 
-def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model, *,
+def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model: Frames | DynamicsModel, *,
                   rtol: float = 1e-10, atol: float = 1e-12, stm: bool = False,
                   backend: str = "numpy") -> PropagatedParticles:
     """Carry ECI states (N, 6) km, km/s from ``t0_s`` to ``t1_s`` (seconds from the epoch).
@@ -75,6 +75,9 @@ def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model, *,
     """
     if isinstance(model, DynamicsModel):  # a dynamics model object, else a frame model (the paper's CR3BP)
         return model.propagate_eci(states_eci, t0_s, t1_s, rtol=rtol, atol=atol, stm=stm, backend=backend)
+    if not model.circular_moon:
+        raise ValueError(f"the {model.name!r} frame model has no CR3BP ECI of its own: pass a dynamics model "
+                         "(CR3BPModel(frame_model), EphemerisModel)")
     x = np.atleast_2d(np.asarray(states_eci, dtype=float))
     if t1_s == t0_s:
         return PropagatedParticles(x.copy(), np.ones(x.shape[0], bool), np.zeros(x.shape[0], np.int8),
@@ -141,7 +144,7 @@ class MoonFrameCR3BPModel:
 
     name = "cr3bp"
 
-    def __init__(self, frame_model, mu: float | None = None):
+    def __init__(self, frame_model: Frames, mu: float | None = None):
         self.frame_model = frame_model
         self.mu = float(frame_model.constants.mu if mu is None else mu)
 
@@ -282,7 +285,7 @@ class EphemerisModel:
         return {"model": "ephemeris", "ephemeris": self.ephemeris_name, **self.rhs.describe()}
 
 
-def dynamics_model(name: str, *, frame_model: FrameModel | None = None,
+def dynamics_model(name: str, *, frame_model: Frames | None = None,
                    epoch_jd_tdb: float | None = None, **kw):
     """Build the dynamics model ``name`` (one of :data:`DYNAMICS`).
 
