@@ -198,11 +198,13 @@ def test_a_planted_temporary_symlink_is_never_written_through(tmp_path):
     P.atomic_write(str(path), b"new content")
     assert path.read_bytes() == b"new content" and victim.read_bytes() == b"precious"
     assert not path.is_symlink()
-    # a symlink at the target itself is replaced (the directory entry), its target untouched
+    # a symlink at the target itself is refused (the one safe writer, hpgm_ros.fileio): neither
+    # followed nor replaced, its target untouched
     os.unlink(path)
     path.symlink_to(victim)
-    P.atomic_write(str(path), b"newer")
-    assert not path.is_symlink() and path.read_bytes() == b"newer" and victim.read_bytes() == b"precious"
+    with pytest.raises(P.ForeignFileError, match="symbolic link"):
+        P.atomic_write(str(path), b"newer")
+    assert path.is_symlink() and victim.read_bytes() == b"precious"
     assert P.remove_stale_temporaries(str(path)) == [planted.name] and victim.read_bytes() == b"precious"
     with pytest.raises(P.ForeignFileError, match="symbolic link"):
         lock = tmp_path / "l.lock"

@@ -18,13 +18,14 @@ PKG = REPO / "hpgm_ros"
 
 #: Core layers, bottom up, and the hpgm_ros packages each may import (besides itself).
 ALLOWED = {
-    "astro": set(),
-    "sensors": {"astro"},
-    "filters": {"astro", "sensors"},
-    "scenarios": {"astro", "sensors"},
-    "tracking": {"astro", "sensors", "filters"},
-    "analysis": {"astro", "sensors", "filters", "scenarios", "tracking"},
-    "formats": {"astro", "sensors", "filters"},
+    "fileio": set(),
+    "astro": {"fileio"},
+    "sensors": {"fileio", "astro"},
+    "filters": {"fileio", "astro", "sensors"},
+    "scenarios": {"fileio", "astro", "sensors"},
+    "tracking": {"fileio", "astro", "sensors", "filters"},
+    "analysis": {"fileio", "astro", "sensors", "filters", "scenarios", "tracking"},
+    "formats": {"fileio", "astro", "sensors", "filters"},
 }
 #: Packages that may import rclpy (the adapters); everything else must not.
 RCLPY_ALLOWED = {"nodes", "msg"}

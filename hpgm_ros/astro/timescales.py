@@ -120,7 +120,7 @@ class LeapSecondTable:
         expires = math.inf
         for line in text.splitlines():
             if line.lstrip().startswith("#"):
-                m = re.search(r"expires on\s+(\d{1,2})\s+(\w+)\s+(\d{4})", line, re.IGNORECASE)
+                m = re.search(r"expires on\s+(\d{1,2})\s+(\w+)\s+(\d{4})", line, re.IGNORECASE | re.ASCII)
                 if m:
                     when = datetime.strptime(" ".join(m.groups()), "%d %B %Y").replace(tzinfo=timezone.utc)
                     expires = float(_mjd(*utc_datetime_to_jd(when)))

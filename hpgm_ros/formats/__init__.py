@@ -9,7 +9,8 @@ project's :class:`~hpgm_ros.sensors.measurement.AnglesMeasurement` from them for
 import pathlib
 import re
 
-from hpgm_ros.formats.records import FormatError, Observation, ReadResult, merge, to_measurements
+from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
+                                      check_observation_count, merge, read_source_text, split_lines, to_measurements)
 from hpgm_ros.formats.sites import MPC_SITES, load_sites, site_table
 from hpgm_ros.formats.utc import UtcEpoch, parse_epoch
 from hpgm_ros.formats.tdm import read_tdm, read_tdm_text, write_tdm
@@ -22,22 +23,27 @@ __all__ = ["FormatError", "Observation", "ReadResult", "merge", "to_measurements
            "write_oem", "write_opm"]
 
 
-def read_observations(path, **kw) -> ReadResult:
+def read_observations(path, *, max_bytes: int = DEFAULT_MAX_BYTES, max_observations: int | None = DEFAULT_MAX_OBSERVATIONS,
+                      **kw) -> ReadResult:
     """Read any supported observation file, chosen by content: TDM (KVN or XML) or ADES (PSV or XML).
 
     Keywords are those of :func:`hpgm_ros.formats.tdm.read_tdm_text` (``sites``, ``sigma_rad``,
-    ``strict``, ``require``).
+    ``strict``, ``require``). The file is read by :func:`~hpgm_ros.formats.records.read_source_text`
+    (a regular file of at most ``max_bytes`` bytes, else :class:`FormatError` ``not_regular_file`` /
+    ``too_large``); more than ``max_observations`` observations (None: no cap) raise
+    ``too_many_observations``.
     """
     p = pathlib.Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError("not_text", f"not UTF-8 text: {exc}", None, str(p)) from None
+    text = read_source_text(p, max_bytes)
+    return check_observation_count(_read_text(text, p, **kw), max_observations)
+
+
+def _read_text(text: str, p: pathlib.Path, **kw) -> ReadResult:
     head = text.lstrip()[:4096]
-    first = head.splitlines()[0] if head else ""
-    if first.startswith("CCSDS_TDM_VERS") or (head.startswith("<") and re.search(r"<(\w+:)?tdm\b", head)):
+    first = split_lines(head)[0] if head else ""
+    if first.startswith("CCSDS_TDM_VERS") or (head.startswith("<") and re.search(r"<(\w+:)?tdm\b", head, re.ASCII)):
         return read_tdm_text(text, source=str(p), **kw)
-    if first.startswith(("#", "!")) or "|" in first or (head.startswith("<") and re.search(r"<(\w+:)?ades\b", head)):
+    if first.startswith(("#", "!")) or "|" in first or (head.startswith("<") and re.search(r"<(\w+:)?ades\b", head, re.ASCII)):
         return read_ades_text(text, source=str(p), **kw)
     raise FormatError("unknown_format", "neither a TDM (CCSDS_TDM_VERS / <tdm>) nor an ADES file (PSV or <ades>)",
                       1, str(p))

@@ -28,7 +28,9 @@ import pathlib
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
-from hpgm_ros.formats.records import FormatError, Observation, ReadResult, parse_real as _number
+from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
+                                      check_observation_count, check_sigma_rad, read_source_text, split_lines,
+                                      parse_real as _number)
 from hpgm_ros.formats.sites import site_table
 from hpgm_ros.formats.utc import parse_epoch
 from hpgm_ros.formats.xmltree import XmlError, parse_xml
@@ -66,6 +68,8 @@ def _observation(fields: dict, line: int, result: ReadResult, sites: dict, sigma
         return refuse("bad_number", f"ra/dec: {exc}")
     if not (0.0 <= ra < 360.0 and -90.0 <= dec <= 90.0):
         return refuse("angle_out_of_range", f"ra = {ra}, dec = {dec} deg outside [0, 360) x [-90, 90]")
+    if abs(dec) == 90.0:
+        return refuse("pole", f"dec = {dec} deg: at a pole the right ascension is undefined")
     site = sites.get(f["stn"])
     if site is None:
         return refuse("unknown_station", f"observatory code {f['stn'][:10]!r} is in no site table")
@@ -84,8 +88,9 @@ def _observation(fields: dict, line: int, result: ReadResult, sites: dict, sigma
             from_file = True
     except ValueError as exc:
         return refuse("bad_uncertainty", f"rmsRA/rmsDec: {exc}")
-    if not (sig[0] > 0.0 and sig[1] > 0.0 and math.isfinite(sig[0])):
-        return refuse("bad_uncertainty", "rmsRA and rmsDec must be > 0")
+    why = check_sigma_rad(sig[0], "RA sigma (rmsRA / cos dec)") or check_sigma_rad(sig[1], "rmsDec")
+    if why is not None:
+        return refuse("bad_uncertainty", why)
     if "rmsCorr" in f:
         result.ignored["rmsCorr"] += 1
     obj = f.get("permID") or f.get("provID") or f.get("trkSub") or f.get("obsID") or ""
@@ -97,7 +102,7 @@ def _observation(fields: dict, line: int, result: ReadResult, sites: dict, sigma
 def _read_psv(text: str, result: ReadResult, sites: dict, sigma_rad: float, strict: bool) -> None:
     columns: list[str] | None = None
     saw_header = False
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    for lineno, raw in enumerate(split_lines(text), start=1):
         line = raw.strip()
         if not line:
             continue
@@ -152,8 +157,11 @@ def read_ades_text(text: str, *, sites=None, sigma_rad: float = DEFAULT_SIGMA_RA
                    source: str = "<string>", require: bool = True) -> ReadResult:
     """Read ADES (PSV, or XML if it starts with '<') from a string; keywords as
     :func:`hpgm_ros.formats.tdm.read_tdm_text`."""
-    if not (isinstance(sigma_rad, (int, float)) and math.isfinite(sigma_rad) and sigma_rad > 0):
-        raise ValueError(f"sigma_rad must be a finite number > 0, got {sigma_rad!r}")
+    why = check_sigma_rad(sigma_rad)
+    if why is not None:
+        raise ValueError(why)
+    if text.startswith("\ufeff"):  # a UTF-8 byte-order mark is not content
+        text = text[1:]
     table = site_table(sites)
     is_xml = text.lstrip().startswith("<")
     result = ReadResult(source=source, format="ades-xml" if is_xml else "ades-psv")
@@ -164,8 +172,6 @@ def read_ades_text(text: str, *, sites=None, sigma_rad: float = DEFAULT_SIGMA_RA
 def read_ades(path, **kw) -> ReadResult:
     """Read an ADES file (PSV or XML); keywords as :func:`read_ades_text`."""
     p = pathlib.Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError("not_text", f"not UTF-8 text: {exc}", None, str(p)) from None
-    return read_ades_text(text, source=str(p), **kw)
+    max_observations = kw.pop("max_observations", DEFAULT_MAX_OBSERVATIONS)
+    text = read_source_text(p, kw.pop("max_bytes", DEFAULT_MAX_BYTES))
+    return check_observation_count(read_ades_text(text, source=str(p), **kw), max_observations)

@@ -33,7 +33,8 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-from hpgm_ros.formats.records import FormatError, parse_real
+from hpgm_ros.fileio import DEFAULT_MAX_BYTES, open_append, read_text_capped, safe_write_text
+from hpgm_ros.formats.records import FormatError, parse_real, split_lines
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of, parse_epoch
 
 __all__ = ["OEM_FRAMES", "OemAppender", "write_oem", "write_opm", "write_mixture_json", "read_mixture_json", "read_oem",
@@ -125,7 +126,7 @@ def write_oem(epochs, means_km, covs=None, path=None, *, object_name: str = "UNK
         out += ["COVARIANCE_STOP"]
     text = "\n".join(out) + "\n"
     if path is not None:
-        pathlib.Path(path).write_text(text, encoding="utf-8")
+        safe_write_text(path, text)
     return text
 
 
@@ -147,6 +148,9 @@ class OemAppender:
 
     The header is written when the file is new or empty; an existing OEM is continued (epochs must
     keep increasing across appends of one appender; a resumed tracker passes ``last_epoch``).
+    Each append opens the file with :func:`hpgm_ros.fileio.open_append` (never through a symbolic
+    link, never a FIFO, device or hard-linked file: :class:`~hpgm_ros.fileio.NotRegularFileError`)
+    and writes the segment with ``os.write``; a failed write is cut back (no partial segment).
     """
 
     def __init__(self, path, *, object_name: str = "UNKNOWN", object_id: str = "UNKNOWN", ref_frame: str = "GCRF",
@@ -165,15 +169,27 @@ class OemAppender:
         eps, x, cs = _states_covs([epoch], mean_km, None if cov is None else [cov])
         if self.last_epoch is not None and eps[0] <= self.last_epoch:
             raise ValueError(f"OEM epochs must increase: {eps[0]} after {self.last_epoch}")
-        lines = []
-        if not self.path.exists() or self.path.stat().st_size == 0:
-            lines += _header("OEM", self.originator, None, ()) + [""]
-        lines += _oem_segment(eps[0], x[0], cs[0], object_name=self.object_name, object_id=self.object_id,
+        lines = _oem_segment(eps[0], x[0], cs[0], object_name=self.object_name, object_id=self.object_id,
                               ref_frame=self.ref_frame, decimals=self.decimals)
-        with open(self.path, "a", encoding="utf-8") as fh:
-            fh.write("\n".join(lines) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+        fd = open_append(self.path)  # never through a link, never a FIFO or a hard-linked file
+        try:
+            start = os.lseek(fd, 0, os.SEEK_END)
+            if start == 0:  # a new or empty file: the header first
+                lines = _header("OEM", self.originator, None, ()) + [""] + lines
+            data = ("\n".join(lines) + "\n").encode("utf-8")
+            try:
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(fd, view):]
+                os.fsync(fd)
+            except OSError:
+                try:  # no partial segment left behind (a full disk)
+                    os.ftruncate(fd, start)
+                except OSError:
+                    pass
+                raise
+        finally:
+            os.close(fd)
         self.last_epoch = eps[0]
 
 
@@ -199,7 +215,7 @@ def write_opm(epoch, mean_km, cov=None, path=None, *, object_name: str = "UNKNOW
                 out.append(f"C{_COV_NAMES[i]}_{_COV_NAMES[j]} = {_f(c[i, j])} [{unit}]")
     text = "\n".join(out) + "\n"
     if path is not None:
-        pathlib.Path(path).write_text(text, encoding="utf-8")
+        safe_write_text(path, text)
     return text
 
 
@@ -234,14 +250,14 @@ def write_mixture_json(epochs, mixtures, path=None, *, object_name: str = "UNKNO
            "epochs": records}
     text = json.dumps(doc, indent=1) + "\n"  # json writes floats with repr: exact round trip
     if path is not None:
-        pathlib.Path(path).write_text(text, encoding="utf-8")
+        safe_write_text(path, text)
     return text
 
 
 def read_mixture_json(path) -> dict:
     """Read :func:`write_mixture_json` output: the document with ``epochs[i]`` holding ``epoch``
     (UtcEpoch), ``weights (K,)``, ``means (K, 6)``, ``covs (K, 6, 6)`` arrays."""
-    doc = json.loads(pathlib.Path(path).read_text(encoding="utf-8"))
+    doc = json.loads(read_text_capped(path))
     if not isinstance(doc, dict) or doc.get("schema") != MIXTURE_SCHEMA:
         raise ValueError(f"{path}: not a {MIXTURE_SCHEMA} document")
     for r in doc["epochs"]:
@@ -275,14 +291,16 @@ class OemSegment:
         return self.states_km[self.epochs.index(e)]
 
 
-def read_oem(path=None, *, text: str | None = None) -> list[OemSegment]:
+def read_oem(path=None, *, text: str | None = None, max_bytes: int = DEFAULT_MAX_BYTES) -> list[OemSegment]:
     """Read a KVN OEM (versions 1.0-3.0) in a UTC, TAI, TT or GPS time system: its segments.
 
-    Accelerations (9-column lines) are dropped. Raises :class:`FormatError` with the line.
+    Accelerations (9-column lines) are dropped. Raises :class:`FormatError` with the line. A file
+    is read with :func:`hpgm_ros.fileio.read_text_capped` (a regular file of at most ``max_bytes``:
+    :class:`~hpgm_ros.fileio.UnsafeFileError`, an ``OSError``, otherwise).
     """
     source = "<string>" if path is None else str(path)
     if text is None:
-        text = pathlib.Path(path).read_text(encoding="utf-8")
+        text = read_text_capped(path, max_bytes)
     segments: list[OemSegment] = []
     state = "start"
     meta: dict = {}
@@ -294,7 +312,7 @@ def read_oem(path=None, *, text: str | None = None) -> list[OemSegment]:
             segments.append(OemSegment(dict(meta), tuple(epochs), np.array(rows, dtype=float).reshape(-1, 6),
                                        dict(covs), dict(cov_frames)))
 
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    for lineno, raw in enumerate(split_lines(text), start=1):
         line = raw.strip()
         if not line or line.startswith("COMMENT"):
             continue

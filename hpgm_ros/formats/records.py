@@ -19,13 +19,18 @@ from typing import Iterable
 
 import numpy as np
 
+from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
+from hpgm_ros.fileio import DEFAULT_MAX_BYTES, FileTooLargeError, NotRegularFileError, read_bytes_capped, safe_text
 from hpgm_ros.sensors.measurement import ANGLE_KINDS, AnglesMeasurement
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 
-__all__ = ["FormatError", "Observation", "ReadResult", "to_measurements", "merge", "parse_real"]
+__all__ = ["FormatError", "Observation", "ReadResult", "to_measurements", "merge", "parse_real", "read_source_text",
+           "split_lines", "check_observation_count", "check_sigma_rad", "DEFAULT_MAX_OBSERVATIONS", "SIGMA_MIN_RAD",
+           "SIGMA_MAX_RAD", "DEFAULT_MAX_BYTES"]
 
-_REAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+#: re.ASCII: ``\d`` is [0-9] only (Python's ``float`` reads Arabic-Indic or fullwidth digits too).
+_REAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
 
 
 def parse_real(text: str) -> float:
@@ -41,6 +46,65 @@ def parse_real(text: str) -> float:
 
 #: How many problems a ReadResult keeps verbatim (all are counted).
 MAX_PROBLEMS = 50
+#: Default cap of the observations one file may give (``max_observations`` of the readers raises it).
+DEFAULT_MAX_OBSERVATIONS = 100_000
+#: Bounds of an observation's one-sigma angle noise, rad, that the readers accept (file values and
+#: the default ``sigma_rad``): 1e-4 arcsec (0.1 mas, below the best single-epoch astrometry,
+#: Gaia's) to 10 deg (an angles observation noisier than that carries no usable direction).
+#: Outside them a sigma is refused (reason ``bad_uncertainty``): 1e-300 rad would make one
+#: observation outweigh every other by 1e590, 1e300 rad makes it weightless but counted as used.
+SIGMA_MIN_RAD = 1e-4 * ARCSEC_RAD
+SIGMA_MAX_RAD = math.radians(10.0)
+
+
+def check_sigma_rad(value, what: str = "sigma_rad") -> str | None:
+    """Why ``value`` (rad) is not an acceptable one-sigma angle noise, None if it is."""
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)):
+        return f"{what} must be a finite number, got {safe_text(value)}"
+    if not SIGMA_MIN_RAD <= value <= SIGMA_MAX_RAD:
+        return (f"{what} = {value:.6g} rad ({value / ARCSEC_RAD:.6g} arcsec) is outside "
+                f"[{SIGMA_MIN_RAD / ARCSEC_RAD:g} arcsec, {math.degrees(SIGMA_MAX_RAD):g} deg]")
+    return None
+
+
+def split_lines(text: str) -> list[str]:
+    """Lines of a text file: split at LF, CR LF or CR only.
+
+    Not :meth:`str.splitlines`, which also splits at U+2028/U+2029, NEL, VT, FF and the
+    information separators: in a comment they are text, not line ends.
+    """
+    return re.split(r"\r\n|\r|\n", text)
+
+
+def read_source_text(path, max_bytes: int = DEFAULT_MAX_BYTES) -> str:
+    """The UTF-8 text of an observation or product file, read safely (:mod:`hpgm_ros.fileio`).
+
+    A FIFO, device, directory or socket raises :class:`FormatError` ``not_regular_file`` (the
+    open never blocks), more than ``max_bytes`` bytes ``too_large`` (no more than that is read),
+    invalid UTF-8 ``not_text``. A UTF-8 byte-order mark at the start is dropped. ``OSError``
+    (missing file, permissions) passes through.
+    """
+    source = safe_text(str(path), 200, quote=False)
+    try:
+        data = read_bytes_capped(path, max_bytes)
+    except FileTooLargeError as exc:
+        raise FormatError("too_large", exc.strerror, None, source) from None
+    except NotRegularFileError as exc:
+        raise FormatError("not_regular_file", exc.strerror, None, source) from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FormatError("not_text", f"not UTF-8 text: {exc}", None, source) from None
+    return text[1:] if text.startswith("\ufeff") else text
+
+
+def check_observation_count(result: "ReadResult", max_observations: int | None) -> "ReadResult":
+    """Refuse a file that gives more than ``max_observations`` observations (``too_many_observations``)."""
+    if max_observations is not None and len(result.observations) > max_observations:
+        raise FormatError("too_many_observations", f"{len(result.observations)} observations, more than the cap of "
+                          f"{max_observations} (raise max_observations / --max-observations to read them)",
+                          None, result.source)
+    return result
 
 
 class FormatError(ValueError):

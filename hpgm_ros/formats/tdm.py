@@ -20,7 +20,11 @@ Refusals: a file that is not a TDM, or whose block structure is broken (``META_S
 ``META_STOP``, data outside a segment, a bad header), raises :class:`FormatError` with the line.
 A segment whose metadata we cannot use (unknown station, unsupported frame or time system)
 refuses its observations; a data line we cannot use (bad epoch, bad number, angle out of range,
-unpaired angle, duplicate) refuses that observation. Both are counted by reason.
+unpaired angle, duplicate) refuses that observation. Both are counted by reason. An elevation or
+declination of exactly +-90 deg is refused (the other angle is undefined there), as are sigmas
+outside :data:`~hpgm_ros.formats.records.SIGMA_MIN_RAD` .. ``SIGMA_MAX_RAD`` and a
+``CORRECTION_ANGLE`` larger than :data:`MAX_CORRECTION_DEG`. A UTF-8 byte-order mark is skipped;
+lines end at LF, CR LF or CR only (a U+2028 in a comment is text).
 """
 from __future__ import annotations
 
@@ -32,14 +36,20 @@ from datetime import datetime, timezone
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
+from hpgm_ros.fileio import safe_write_text
 from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
-from hpgm_ros.formats.records import FormatError, Observation, ReadResult, parse_real as _number
+from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
+                                      check_observation_count, check_sigma_rad, read_source_text, split_lines,
+                                      parse_real as _number)
 from hpgm_ros.formats.sites import site_table
 from hpgm_ros.formats.utc import TIME_SYSTEMS, UtcEpoch, parse_epoch
 from hpgm_ros.formats.xmltree import XmlError, parse_xml
 
-__all__ = ["read_tdm", "read_tdm_text", "write_tdm", "RADEC_FRAMES"]
+__all__ = ["read_tdm", "read_tdm_text", "write_tdm", "RADEC_FRAMES", "MAX_CORRECTION_DEG"]
 
+#: Largest |CORRECTION_ANGLE_1/2| accepted, deg (a full turn: a correction is a small bias; a huge
+#: one would swamp the angle's digits).
+MAX_CORRECTION_DEG = 360.0
 #: RA/Dec reference frames we accept (the inertial ones, equal to ~20 mas frame bias).
 RADEC_FRAMES = ("EME2000", "ICRF", "GCRF")
 
@@ -77,7 +87,7 @@ def _kvn_segments(text: str, source: str) -> list[_Segment]:
     segments: list[_Segment] = []
     state = "start"  # start -> header -> meta -> after_meta -> data -> header (between segments)
     seg: _Segment | None = None
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    for lineno, raw in enumerate(split_lines(text), start=1):
         line = raw.strip()
         if not line:
             continue
@@ -245,8 +255,9 @@ def _interpret_meta(seg: _Segment, sites: dict, sigma_rad: float) -> dict:
                 s1, s2 = _number(m.group(1)) * ARCSEC_RAD, _number(m.group(2)) * ARCSEC_RAD
             except ValueError as exc:
                 raise _SegmentRefused("bad_uncertainty", f"COMMENT SIGMA: {exc}", cline) from None
-            if not (s1 > 0 and s2 > 0):
-                raise _SegmentRefused("bad_uncertainty", "COMMENT SIGMA needs sigmas > 0", cline)
+            why = check_sigma_rad(s1, "angle_1 sigma") or check_sigma_rad(s2, "angle_2 sigma")
+            if why is not None:
+                raise _SegmentRefused("bad_uncertainty", f"COMMENT SIGMA: {why}", cline)
             sigmas, from_file = (s1, s2), True
     if site is None:
         raise _SegmentRefused("unknown_station", f"station {station[:40]!r} (PARTICIPANT_1) is in no site table "
@@ -260,6 +271,9 @@ def _interpret_meta(seg: _Segment, sites: dict, sigma_rad: float) -> dict:
                 corrections[i - 1] = _number(value.split("[")[0])
             except ValueError as exc:
                 raise _SegmentRefused("bad_number", f"CORRECTION_ANGLE_{i}: {exc}", cline) from None
+            if abs(corrections[i - 1]) > MAX_CORRECTION_DEG:  # 1e300 would wipe the angles out
+                raise _SegmentRefused("bad_correction", f"CORRECTION_ANGLE_{i} = {corrections[i - 1]:.6g} deg: "
+                                      f"|correction| must be <= {MAX_CORRECTION_DEG:g} deg", cline)
     if applied is not None and applied.upper() == "YES":
         corrections = [0.0, 0.0]
     obj, _ = get("PARTICIPANT_2", required=False)
@@ -312,11 +326,15 @@ def _read_segments(segments: list[_Segment], result: ReadResult, sites: dict, si
                 spoiled.add(epoch)
                 continue
             i = int(key[-1])
-            lo, hi = (-180.0, 360.0) if i == 1 else (-90.0, 90.0)
             if i == 2:  # the elevation / declination must stay in range once corrected
                 value += meta["corrections"][1]
-            if not (lo <= value < hi or (i == 2 and value == hi)):
-                refuse("angle_out_of_range", f"{key} = {value} deg is outside [{lo}, {hi}]", line)
+            if i == 1 and not -180.0 <= value < 360.0:
+                refuse("angle_out_of_range", f"{key} = {value} deg is outside [-180, 360)", line)
+                spoiled.add(epoch)
+                continue
+            if i == 2 and not -90.0 < value < 90.0:  # at +-90 deg the azimuth / RA is undefined
+                refuse("angle_out_of_range", f"{key} = {value} deg is outside (-90, 90) (at the zenith or a "
+                       "pole the other angle is undefined)", line)
                 spoiled.add(epoch)
                 continue
             if i == 1:  # azimuth / RA: corrected, then wrapped into [0, 360)
@@ -358,8 +376,11 @@ def read_tdm_text(text: str, *, sites=None, sigma_rad: float = DEFAULT_SIGMA_RAD
     require : bool
         Raise if no observation is usable.
     """
-    if not (isinstance(sigma_rad, (int, float)) and math.isfinite(sigma_rad) and sigma_rad > 0):
-        raise ValueError(f"sigma_rad must be a finite number > 0, got {sigma_rad!r}")
+    why = check_sigma_rad(sigma_rad)
+    if why is not None:
+        raise ValueError(why)
+    if text.startswith("\ufeff"):  # a UTF-8 byte-order mark is not content
+        text = text[1:]
     table = site_table(sites)
     is_xml = text.lstrip().startswith("<")
     result = ReadResult(source=source, format="tdm-xml" if is_xml else "tdm-kvn")
@@ -370,11 +391,9 @@ def read_tdm_text(text: str, *, sites=None, sigma_rad: float = DEFAULT_SIGMA_RAD
 def read_tdm(path, **kw) -> ReadResult:
     """Read a TDM file (KVN or XML); keywords as :func:`read_tdm_text`."""
     p = pathlib.Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError("not_text", f"not UTF-8 text: {exc}", None, str(p)) from None
-    return read_tdm_text(text, source=str(p), **kw)
+    max_observations = kw.pop("max_observations", DEFAULT_MAX_OBSERVATIONS)
+    text = read_source_text(p, kw.pop("max_bytes", DEFAULT_MAX_BYTES))
+    return check_observation_count(read_tdm_text(text, source=str(p), **kw), max_observations)
 
 
 # ---------------------------------------------------------------------------------- writer
@@ -451,5 +470,5 @@ def write_tdm(observations, path=None, *, object_name: str | None = None, origin
         out += ["DATA_STOP", ""]
     text = "\n".join(out)
     if path is not None:
-        pathlib.Path(path).write_text(text, encoding="utf-8")
+        safe_write_text(path, text)
     return text

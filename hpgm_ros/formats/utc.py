@@ -30,8 +30,8 @@ MJD_UNIX = 40587
 TIME_SYSTEMS = {"UTC": None, "TAI": 0, "TT": 32_184_000_000, "GPS": -19 * NS_PER_S}
 
 # CCSDS 301.0 ASCII time code A (calendar) or B (day of year); 'Z' allowed; up to any digits.
-_CAL = re.compile(r"(\d{4})-(\d{2})-(\d{2})T(\d{2}):(\d{2}):(\d{2})(?:\.(\d+))?Z?")
-_DOY = re.compile(r"(\d{4})-(\d{3})T(\d{2}):(\d{2}):(\d{2})(?:\.(\d+))?Z?")
+_CAL = re.compile(r"(\d{4})-(\d{2})-(\d{2})T(\d{2}):(\d{2}):(\d{2})(?:\.(\d+))?Z?", re.ASCII)
+_DOY = re.compile(r"(\d{4})-(\d{3})T(\d{2}):(\d{2}):(\d{2})(?:\.(\d+))?Z?", re.ASCII)
 
 
 def _mjd_from_ymd(y: int, m: int, d: int) -> int:

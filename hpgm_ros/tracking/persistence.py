@@ -41,7 +41,6 @@ import math
 import os
 import stat
 import struct
-import tempfile
 import threading
 import time
 import zlib
@@ -50,6 +49,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+import hpgm_ros.fileio as fileio
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.filters.hpgm import FilterConfig, FilterState
 from hpgm_ros.sensors.measurements import AzElModel
@@ -68,7 +68,7 @@ FORMAT_VERSION = 1
 MAGIC = b"HPGMSTATE\x00"
 JOURNAL_VERSION = 1
 #: Marker in the names of temporary files (``<name>.<TMP_MARK>.<pid>``), removed on start.
-TMP_MARK = "tmp-hpgm"
+TMP_MARK = fileio.TMP_MARK
 _DIGEST = 32
 _PREFIX = struct.Struct("<IQ")
 _DTYPES = {"<f8", "<i8", "<i4", "<u8"}
@@ -135,81 +135,35 @@ def observation_id(stamp_unix_s: float, z_rad: Iterable[float], sigma_rad: Itera
 
 
 # ------------------------------------------------------------------------------- atomic write
-def _fsync_dir(directory: str) -> None:
-    try:
-        fd = os.open(directory or ".", os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
+_fsync_dir = fileio.fsync_dir
+_kind = fileio.file_kind
 
 
 def atomic_write(path: str, data: bytes, keep_previous: str | None = None) -> None:
     """Write ``data`` to ``path`` so that a crash leaves the old or the new file, never a mix.
 
-    Temporary file ``<path>.<TMP_MARK>.<pid>.<random>`` in the same directory, created by
-    :func:`tempfile.mkstemp` (``O_CREAT | O_EXCL``, mode 0600: a file or symbolic link planted
-    under that name is never opened or followed), write, flush, fsync, then (``keep_previous``: the
-    old ``path`` is first renamed to it) ``os.replace`` and an fsync of the directory. ``os.replace``
-    swaps directory entries: a symbolic link at ``path`` is replaced, its target never written.
-    On an exception the temporary file is removed and the old file is intact.
+    :func:`hpgm_ros.fileio.safe_write_bytes` (the one safe writer: ``mkstemp`` in the same
+    directory, fsync, ``os.replace``, fsync of the directory), mode 0600 for a new file. A
+    symbolic link or other non-regular file at ``path`` is refused (:class:`ForeignFileError`),
+    never replaced or followed. On an exception the temporary file is removed and the old file is intact.
     """
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=f"{os.path.basename(path)}.{TMP_MARK}.{os.getpid()}.", dir=directory)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if keep_previous is not None and os.path.lexists(path):
-            os.replace(path, keep_previous)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    _fsync_dir(directory)
-
-
-def _kind(mode: int) -> str | None:
-    """What a non-regular file is ("a FIFO", ...), None for a regular file."""
-    for test, name in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"),
-                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-                       (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return name
-    return None if stat.S_ISREG(mode) else "not a regular file"
+        fileio.safe_write_bytes(path, data, mode=0o600, keep_previous=keep_previous)
+    except fileio.NotRegularFileError as exc:
+        raise ForeignFileError(str(exc.strerror or exc)) from None
 
 
 def open_regular(path: str, flags: int = os.O_RDONLY, mode: int = 0o600) -> int:
     """``os.open`` that never blocks and never follows a symbolic link; the fd of a regular file.
 
-    ``O_NOFOLLOW | O_NONBLOCK | O_CLOEXEC`` are added (``O_NONBLOCK``: opening a FIFO does not
-    wait for a writer; it has no effect on a regular file), then ``fstat`` checks what was opened.
-    Raises :class:`ForeignFileError` for anything but a regular file (``FileNotFoundError`` when
+    :func:`hpgm_ros.fileio.open_regular` (``O_NOFOLLOW | O_NONBLOCK | O_CLOEXEC``, then ``fstat``);
+    raises :class:`ForeignFileError` for anything but a regular file (``FileNotFoundError`` when
     absent and ``O_CREAT`` is not given).
     """
     try:
-        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, mode)
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise ForeignFileError(f"{path} is a symbolic link: not followed") from None
-        if exc.errno in (errno.EISDIR, errno.ENXIO):
-            kind = "a directory" if exc.errno == errno.EISDIR else "a FIFO or socket"
-            raise ForeignFileError(f"{path} is {kind}, not a regular file") from None
-        raise
-    kind = _kind(os.fstat(fd).st_mode)
-    if kind is not None:
-        os.close(fd)
-        raise ForeignFileError(f"{path} is {kind}, not a regular file")
-    return fd
+        return fileio.open_regular(path, flags, mode)
+    except fileio.NotRegularFileError as exc:
+        raise ForeignFileError(str(exc.strerror or exc)) from None
 
 
 def _foreign(path: str, magic: bytes | None) -> str | None:
