@@ -24,6 +24,17 @@ class PlotsUnavailable(RuntimeError):
     """matplotlib is not installed."""
 
 
+
+def _save(fig, path, dpi) -> None:
+    """The figure as PNG through the one safe writer (:func:`hpgm_ros.fileio.safe_write_bytes`)."""
+    import io
+
+    from hpgm_ros.fileio import safe_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, pil_kwargs={"optimize": True})
+    safe_write_bytes(path, buf.getvalue())
+
 def _plt():
     try:
         import matplotlib
@@ -67,7 +78,7 @@ def _projection_rows(plt, rows: list[tuple[str, np.ndarray | None, np.ndarray]],
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     # many rows: fewer dots per inch, so every figure stays < ~150 KB for docs/figures
-    fig.savefig(path, dpi=_DPI if len(rows) <= 3 else 66, pil_kwargs={"optimize": True})
+    _save(fig, path, dpi=_DPI if len(rows) <= 3 else 66)
     plt.close(fig)
     return path
 
@@ -113,7 +124,7 @@ def _save_curves(plt, fig, ax, xlabel: str, ylabel: str, title: str, path: str) 
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=_DPI, pil_kwargs={"optimize": True})
+    _save(fig, path, dpi=_DPI)
     plt.close(fig)
     return path
 

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from hpgm_ros.astro.constants import EARTH_MOON, SystemConstants
+from hpgm_ros.fileio import safe_text
 
 __all__ = [
     "Site",
@@ -98,7 +99,7 @@ class Site:
         for name in ("lat_deg", "lon_deg", "h_m"):
             value = getattr(self, name)
             if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
-                raise ValueError(f"Site.{name} must be a finite number, got {value!r}")
+                raise ValueError(f"Site.{name} must be a finite number, got {safe_text(value)}")
             object.__setattr__(self, name, float(value))
         if not -90.0 <= self.lat_deg <= 90.0:
             raise ValueError(f"Site.lat_deg must be in [-90, 90] deg, got {self.lat_deg}")

@@ -695,8 +695,8 @@ def run(args: argparse.Namespace) -> int:
         print(table, file=sys.stderr)
     else:
         if args.json:
-            with open(args.json, "w", encoding="utf-8") as fh:
-                json.dump(doc, fh, indent=2)
-                fh.write("\n")
+            from hpgm_ros.fileio import safe_write_text
+
+            safe_write_text(args.json, json.dumps(doc, indent=2) + "\n")
         print(table)
     return 0

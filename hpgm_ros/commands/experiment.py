@@ -23,6 +23,7 @@ import sys
 
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
+from hpgm_ros.fileio import safe_write_text
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.commands.scenario import add_realsky_arguments
@@ -126,8 +127,7 @@ def _summarize(args: argparse.Namespace) -> int:
     summary = summarize_runs(results)
     print(summary_markdown(summary))
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(summary, fh, indent=1)
+        safe_write_text(args.json, json.dumps(summary, indent=1))
     return 0
 
 
@@ -172,8 +172,7 @@ def _write_json(result: dict, path: str | None, to_stdout: bool) -> None:
     if to_stdout:
         print(text)
     elif path:
-        with open(path, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
+        safe_write_text(path, text + "\n")
 
 def run(args: argparse.Namespace) -> int:
     """Run the experiment, write the JSON, print the table; returns the exit code."""

@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import platform
-import shutil
 import subprocess
 import sys
 import time
@@ -179,10 +178,10 @@ def _spec_defaults() -> dict:
 
 
 def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, allow_nan=False)
-    os.replace(tmp, path)
+    """``obj`` as JSON through the one safe writer (:func:`hpgm_ros.fileio.safe_write_text`)."""
+    from hpgm_ros.fileio import safe_write_text
+
+    safe_write_text(path, json.dumps(obj, allow_nan=False))
 
 
 def _replace_block(path: str, block: str) -> None:
@@ -197,8 +196,9 @@ def _replace_block(path: str, block: str) -> None:
         text = a + new + b
     else:
         text = (text.rstrip() + "\n\n" if text else "# Results\n\n") + new + "\n"
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(text)
+    from hpgm_ros.fileio import safe_write_text
+
+    safe_write_text(path, text)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -307,8 +307,9 @@ def run(args: argparse.Namespace) -> int:
     _write_json(os.path.join(out, "results.json"), results)
     rel = {k: os.path.relpath(p, out) for k, p in figures.items()}
     md = render_markdown(results, rel)
-    with open(os.path.join(out, "RESULTS.md"), "w", encoding="utf-8") as fh:
-        fh.write(md)
+    from hpgm_ros.fileio import safe_write_bytes, safe_write_text
+
+    safe_write_text(os.path.join(out, "RESULTS.md"), md)
     if args.doc:
         doc_dir = os.path.dirname(os.path.abspath(args.doc))
         dst = os.path.join(doc_dir, "figures")
@@ -316,7 +317,8 @@ def run(args: argparse.Namespace) -> int:
         if figures:
             os.makedirs(dst, exist_ok=True)
             for k, p in figures.items():
-                shutil.copy2(p, os.path.join(dst, os.path.basename(p)))
+                with open(p, "rb") as fh:  # our own figure, copied through the safe writer
+                    safe_write_bytes(os.path.join(dst, os.path.basename(p)), fh.read())
                 doc_rel[k] = "figures/" + os.path.basename(p)
         _replace_block(args.doc, render_markdown(results, doc_rel))
     m = results["meta"]

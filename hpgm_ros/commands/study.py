@@ -63,13 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def write_json_atomic(path: str, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file in the same directory + rename."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, allow_nan=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    """Write ``obj`` as JSON to ``path`` with the one safe writer (:func:`hpgm_ros.fileio.safe_write_text`:
+    ``mkstemp`` beside it, fsync, rename; a link or non-regular ``path`` is refused)."""
+    from hpgm_ros.fileio import safe_write_text
+
+    safe_write_text(path, json.dumps(obj, allow_nan=False))
 
 
 def load_done(run_dir: str, plan) -> dict:
@@ -161,8 +159,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json == "-":
         print(text)
     elif args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
+        from hpgm_ros.fileio import safe_write_text
+
+        safe_write_text(args.json, text + "\n")
     print(summary_table(summary), file=sys.stderr if args.json == "-" else sys.stdout)
     print(f"study: {len(entries)}/{len(plan)} runs, {doc['meta']['wall_s']:.1f} s wall", file=sys.stderr)
     return 1 if errors else 0

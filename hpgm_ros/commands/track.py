@@ -59,6 +59,7 @@ from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS, FilterConfig
 from hpgm_ros.filters.metrics import is_consistent
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
+from hpgm_ros.formats.limits import add_input_limit_arguments, input_limits
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
@@ -200,6 +201,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-oem", default=None, metavar="TRUTH.oem",
                         help="truth OEM (EARTH centre, same frame): NEES and HPD level at the final epoch")
     parser.add_argument("--json", action="store_true", help="print one JSON line at the end")
+    add_input_limit_arguments(parser)
 
 
 def _fail(text: str, code: int = 2) -> int:
@@ -234,7 +236,8 @@ def run(args: argparse.Namespace) -> int:
     results = []
     for f in args.files:
         try:
-            results.append(read_observations(f, sites=sites, sigma_rad=sigma_rad, require=False))
+            results.append(read_observations(f, sites=sites, sigma_rad=sigma_rad, require=False,
+                                             **input_limits(args)))
         except FormatError as exc:
             print(str(exc), file=sys.stderr)
             return 2
@@ -327,7 +330,7 @@ def parse_epoch_arg(text: str):
 
     t = str(text).strip()
     try:
-        return epoch_of(t).to_datetime()
+        return epoch_of(t).to_datetime(leap_second="floor")
     except ValueError:
         pass
     try:
@@ -345,4 +348,4 @@ def _epoch(args, obs):
         return AUTHORS_EPOCH_UTC
     if not obs:
         return AUTHORS_EPOCH_UTC
-    return obs[0].epoch_utc.to_datetime()  # floored to 1 us
+    return obs[0].epoch_utc.to_datetime(leap_second="floor")  # floored to 1 us (23:59:60.x -> 23:59:59.999999)

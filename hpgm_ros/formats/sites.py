@@ -18,6 +18,7 @@ from typing import Mapping
 
 from hpgm_ros.astro.constants import EARTH_MOON
 from hpgm_ros.astro.frames import Site
+from hpgm_ros.fileio import load_yaml_no_aliases, safe_text
 
 __all__ = ["MPC_PARALLAX", "MPC_SITES", "geodetic_from_parallax", "load_sites", "site_table", "sites_from_mapping",
            "parse_site_table"]
@@ -70,36 +71,49 @@ def sites_from_mapping(data: Mapping, source: str = "site table") -> dict[str, S
     out = {}
     for name, entry in data.items():
         if not isinstance(name, str) or not name.strip():
-            raise ValueError(f"{source}: station names must be non-empty strings, got {name!r}")
+            raise ValueError(f"{source}: station names must be non-empty strings, got {safe_text(name)}")
         if not isinstance(entry, Mapping) or not {"lat_deg", "lon_deg"} <= set(entry):
-            raise ValueError(f"{source}: station {name!r} needs lat_deg and lon_deg (and h_m), got {entry!r}")
+            raise ValueError(f"{source}: station {safe_text(name)} needs lat_deg and lon_deg (and h_m), got "
+                             f"{safe_text(entry)}")
         extra = set(entry) - {"lat_deg", "lon_deg", "h_m", "name", "comment"}
         if extra:
-            raise ValueError(f"{source}: station {name!r} has unknown keys {sorted(extra)}")
+            raise ValueError(f"{source}: station {safe_text(name)} has unknown keys {safe_text(sorted(map(str, extra)))}")
         try:
             out[name.strip()] = Site(entry["lat_deg"], entry["lon_deg"], entry.get("h_m", 0.0))
         except ValueError as exc:
-            raise ValueError(f"{source}: station {name!r}: {exc}") from None
+            raise ValueError(f"{source}: station {safe_text(name)}: {safe_text(str(exc), 200, quote=False)}") from None
     return out
 
 
-def load_sites(path) -> dict[str, Site]:
-    """Read a site table from a JSON file (``.json``) or a YAML file (anything else)."""
+#: Largest site table file read, bytes (a table of thousands of stations is far smaller).
+MAX_SITE_TABLE_BYTES = 4 * 1024 * 1024
+
+
+def load_sites(path, *, max_bytes: int = MAX_SITE_TABLE_BYTES) -> dict[str, Site]:
+    """Read a site table from a JSON file (``.json``) or a YAML file (anything else).
+
+    The file must be a regular file of at most ``max_bytes`` (:func:`hpgm_ros.fileio.read_text_capped`:
+    ``OSError`` otherwise); YAML anchors and aliases are refused (ValueError), and messages show
+    entries bounded (:func:`hpgm_ros.fileio.safe_text`).
+    """
+    from hpgm_ros.fileio import read_text_capped
+
     p = pathlib.Path(path)
-    text = p.read_text(encoding="utf-8")
+    source = safe_text(str(p), 200, quote=False)
+    try:
+        text = read_text_capped(p, max_bytes)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{source}: not UTF-8 text: {exc}") from None
+    if text.startswith("\ufeff"):
+        text = text[1:]
     if p.suffix.lower() == ".json":
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{p}: not JSON: {exc}") from None
+            raise ValueError(f"{source}: not JSON: {exc}") from None
     else:
-        import yaml
-
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise ValueError(f"{p}: not YAML: {exc}") from None
-    return sites_from_mapping(data, str(p))
+        data = load_yaml_no_aliases(text, source)
+    return sites_from_mapping(data, source)
 
 
 def site_table(user=None, *, builtin: bool = True) -> dict[str, Site]:
@@ -129,24 +143,21 @@ def parse_site_table(text) -> tuple[dict[str, Site], dict[str, str]]:
         try:
             data = json.loads(text)
         except json.JSONDecodeError:
-            import yaml
-
-            try:
-                data = yaml.safe_load(text)
-            except yaml.YAMLError as exc:
-                raise ValueError(f"site table is neither JSON nor YAML: {exc}") from None
+            data = load_yaml_no_aliases(text, "site table (neither JSON nor YAML without aliases)")
     if not isinstance(data, Mapping) or not data:
         raise ValueError("site table must be a non-empty mapping name -> {lat_deg, lon_deg, h_m}")
     entries, frames = {}, {}
     for name, entry in data.items():
         if isinstance(entry, (list, tuple)):
             if len(entry) not in (2, 3):
-                raise ValueError(f"site table: station {name!r}: expected [lat_deg, lon_deg, h_m], got {entry!r}")
+                raise ValueError(f"site table: station {safe_text(name)}: expected [lat_deg, lon_deg, h_m], got "
+                                 f"{safe_text(entry)}")
             entry = dict(zip(("lat_deg", "lon_deg", "h_m"), entry))
         elif isinstance(entry, Mapping):
             entry = dict(entry)
         else:
-            raise ValueError(f"site table: station {name!r} needs {{lat_deg, lon_deg, h_m}}, got {entry!r}")
+            raise ValueError(f"site table: station {safe_text(name)} needs {{lat_deg, lon_deg, h_m}}, got "
+                             f"{safe_text(entry)}")
         frames[str(name).strip() if isinstance(name, str) else name] = str(entry.pop("frame_id", "") or f"{name}_enu")
         entries[name] = entry
     return sites_from_mapping(entries), frames

@@ -193,11 +193,21 @@ class UtcEpoch:
             text += "." + f"{ns:09d}"[:decimals]
         return text
 
-    def to_datetime(self) -> datetime:
-        """Aware UTC datetime, truncated to 1 us (a leap second is refused: datetime cannot hold it)."""
+    def to_datetime(self, *, leap_second: str = "raise") -> datetime:
+        """Aware UTC datetime, truncated to 1 us.
+
+        A leap second (23:59:60.x) cannot be held by ``datetime``: ``leap_second="raise"`` (default)
+        refuses it with ValueError; ``"floor"`` gives the last representable instant before it,
+        23:59:59.999999 (at most 1 s + 1 us earlier: the floor of a frame epoch, whose observations
+        then count their SI seconds from that instant, exactly).
+        """
+        if leap_second not in ("raise", "floor"):
+            raise ValueError(f"leap_second must be 'raise' or 'floor', got {leap_second!r}")
         y, mo, d, h, mi, s, ns = self.calendar()
         if s == 60:
-            raise ValueError(f"{self.iso()} is a leap second; datetime cannot represent it")
+            if leap_second == "raise":
+                raise ValueError(f"{self.iso()} is a leap second; datetime cannot represent it")
+            return datetime(y, mo, d, h, mi, 59, 999999, tzinfo=timezone.utc)
         return datetime(y, mo, d, h, mi, s, ns // 1000, tzinfo=timezone.utc)
 
     def jd_utc(self) -> tuple[float, float]:

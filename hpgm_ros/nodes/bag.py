@@ -200,11 +200,53 @@ def write_bag(path: str | Path, messages, storage: str = "sqlite3") -> dict[str,
     return dict(w.counts)
 
 
-def read_bag(path: str | Path, topics=None) -> list[BagMessage]:
-    """Every message of the rosbag2 at ``path`` (optionally only ``topics``), in time order."""
+#: Largest bag ``bag play`` / :func:`read_bag` reads, bytes (all files of the bag together; the
+#: messages are held in memory). ``--max-bytes`` raises it.
+DEFAULT_BAG_MAX_BYTES = 1 << 30
+
+
+def check_bag_path(path: str | Path, max_bytes: int = DEFAULT_BAG_MAX_BYTES) -> None:
+    """Refuse a bag that is not regular files of at most ``max_bytes`` in all (ValueError, nothing opened).
+
+    ``path`` is a bag directory or one ``.db3``/``.mcap`` file; every entry of the directory must
+    be a regular file or a directory (a FIFO, device or socket would block or never end the
+    read), ``metadata.yaml`` at most 1 MiB and without YAML anchors/aliases.
+    """
+    from hpgm_ros.fileio import file_kind, load_yaml_no_aliases, read_text_capped, safe_text
+
+    p = Path(path)
+    st = os.stat(p)  # the bag itself may be a link (the user's choice); its entries are looked at unfollowed
+    entries = [p] if not os.path.isdir(p) else [p / n for n in sorted(os.listdir(p))]
+    total = 0
+    for e in entries:
+        est = os.lstat(e) if e != p else st
+        kind = file_kind(est.st_mode)
+        if kind == "a directory" and e != p:
+            continue
+        if kind is not None:
+            raise ValueError(f"bag {safe_text(str(p), 200, quote=False)}: {safe_text(e.name, 80, quote=False)} is "
+                             f"{kind}, not a regular file: refused")
+        total += est.st_size
+    if total > max_bytes:
+        raise ValueError(f"bag {safe_text(str(p), 200, quote=False)} holds {total} bytes, more than the cap of {max_bytes} "
+                         "(raise it with --max-bytes)")
+    meta = p / "metadata.yaml"
+    if os.path.isdir(p) and os.path.lexists(meta):
+        try:
+            load_yaml_no_aliases(read_text_capped(meta, 1 << 20), "bag metadata.yaml")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ValueError(f"bag metadata.yaml: {getattr(exc, 'strerror', None) or exc}") from None
+
+
+def read_bag(path: str | Path, topics=None, *, max_bytes: int = DEFAULT_BAG_MAX_BYTES) -> list[BagMessage]:
+    """Every message of the rosbag2 at ``path`` (optionally only ``topics``), in time order.
+
+    :func:`check_bag_path` first (regular files, at most ``max_bytes`` in all).
+    """
     from rosbags.interfaces import QosDurability
     from rosbags.rosbag2 import Reader
 
+    check_bag_path(path, max_bytes)
     out = []
     with Reader(Path(path)) as reader:
         conns = [c for c in reader.connections if topics is None or c.topic in topics]
@@ -297,7 +339,8 @@ class Player:
     :attr:`finished`. ``remap``: ``{old_prefix: new_prefix}`` applied to topic names.
     """
 
-    def __init__(self, node, path: str | Path, topics=None, remap: dict[str, str] | None = None, rate: float = 1.0):
+    def __init__(self, node, path: str | Path, topics=None, remap: dict[str, str] | None = None, rate: float = 1.0,
+                 max_bytes: int = DEFAULT_BAG_MAX_BYTES):
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         from hpgm_ros.nodes.common import Pacer
@@ -309,7 +352,7 @@ class Player:
         #: messages of a type outside ALLOWED_TYPES, per type name: skipped, never decoded or imported
         self.skipped: dict[str, int] = {}
         self.messages = []
-        for m in read_bag(path, topics):
+        for m in read_bag(path, topics, max_bytes=max_bytes):
             if canonical_type(m.type_name) in ALLOWED_TYPES:
                 self.messages.append(m)
             else:
@@ -383,6 +426,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rec.add_argument("--count", type=int, default=0, help="stop after N messages on the first topic (default 0: no limit)")
     play = sub.add_parser("play", help="publish a rosbag2's messages")
     play.add_argument("file", help="bag directory (or .db3/.mcap file)")
+    play.add_argument("--max-bytes", type=int, default=DEFAULT_BAG_MAX_BYTES, metavar="B",
+                      help=f"refuse a bag larger than B bytes in all (default {DEFAULT_BAG_MAX_BYTES})")
     play.add_argument("--rate", type=float, default=1.0, help="speed factor of the recorded timing (0: all at once)")
     play.add_argument("--topics", nargs="+", default=None, help="play only these (recorded, absolute) topics")
     play.add_argument("--remap", action="append", default=[], metavar="OLD:=NEW",
@@ -458,7 +503,11 @@ def run(args) -> int:
             print("bag record: " + ", ".join(f"{t} {n}" for t, n in counts.items()), file=sys.stderr)
             return 0 if any(counts.values()) else 1
         # play
-        player = Player(node, args.file, args.topics, _remaps(args.remap), args.rate)
+        try:
+            player = Player(node, args.file, args.topics, _remaps(args.remap), args.rate, args.max_bytes)
+        except (ValueError, OSError) as exc:
+            print(f"bag play: {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
+            return 2
         if not player.messages:
             print(f"bag play: {args.file} holds no message{' on ' + ', '.join(args.topics) if args.topics else ''}",
                   file=sys.stderr)

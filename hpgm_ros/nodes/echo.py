@@ -8,12 +8,14 @@ each message is decoded with :func:`hpgm_ros.msg.decode` and printed with
 hpgm_ros carriers (``/diagnostics``, markers, the truth Odometry) are printed as rclpy prints
 them. Uses ``ROS_DOMAIN_ID`` and (default ``LOCALHOST``) ``ROS_AUTOMATIC_DISCOVERY_RANGE``.
 
+Only the message types of the bag's allow-list (:data:`hpgm_ros.nodes.bag.ALLOWED_TYPES`) are
+subscribed: a topic of any other type is refused (exit code 2) without importing its package.
+
 Exit code 0 after ``--count`` messages, 1 when nothing (or too little) arrived in ``--timeout``.
 """
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import sys
 import time
@@ -30,8 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _message_class(type_name: str):
-    pkg, cls = type_name.split("/")[0], type_name.split("/")[-1]
-    return getattr(importlib.import_module(f"{pkg}.msg"), cls)
+    """The class of a type in the bag's allow-list (:data:`hpgm_ros.nodes.bag.ALLOWED_TYPES`); any
+    other name a publisher announces raises :class:`~hpgm_ros.nodes.bag.UnknownTypeError` before
+    anything is imported (``import_module`` of a publisher's package name would run a module
+    planted in the current directory)."""
+    from hpgm_ros.nodes.bag import message_class
+
+    return message_class(type_name)
 
 
 def _diagnostics_text(msg) -> str:
@@ -92,7 +99,11 @@ def run(args) -> int:
         if type_name is None:
             print(f"echo: no publisher on {topic} within {args.timeout:g} s", file=sys.stderr)
             return 1
-        cls = _message_class(type_name)
+        try:
+            cls = _message_class(type_name)
+        except ValueError as exc:  # UnknownTypeError: a type outside the allow-list, not imported
+            print(f"echo: {exc}", file=sys.stderr)
+            return 2
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                          durability=durability)
 

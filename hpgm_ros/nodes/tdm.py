@@ -36,6 +36,8 @@ import signal
 import sys
 import time
 
+from hpgm_ros.formats.limits import add_input_limit_arguments, input_limits
+
 __all__ = ["add_arguments", "run", "observation_messages", "TdmPlayer"]
 
 
@@ -69,6 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--topic", default="hpgm/observations", help="topic (default hpgm/observations, relative)")
     p.add_argument("--wait-subscribers", type=int, default=1, help="wait for N subscribers (default 1; 0: no wait)")
     p.add_argument("--wait-timeout", type=float, default=10.0, help="give up waiting after S s and play (default 10)")
+    add_input_limit_arguments(p)
 
 
 # ------------------------------------------------------------------------------------ write
@@ -163,7 +166,8 @@ def _play(args) -> int:
     from hpgm_ros.commands.track import parse_epoch_arg
 
     try:
-        res = read_observations(args.file, sites=args.sites, sigma_rad=args.sigma_arcsec * ARCSEC_RAD)
+        res = read_observations(args.file, sites=args.sites, sigma_rad=args.sigma_arcsec * ARCSEC_RAD,
+                                **input_limits(args))
         obs = sorted(res.observations, key=lambda o: o.epoch_utc)
         messages = observation_messages(obs, parse_epoch_arg(args.epoch), args.frame_id)
     except FormatError as exc:

@@ -365,7 +365,7 @@ class TrackerNode(Node):
             self.get_fully_qualified_name(), s, n_publishers=self.count_publishers(self.sub_obs.topic_name),
             topic=self.sub_obs.topic_name, method=self.config.method, particles=self.config.n_particles, age_s=age,
             stale_after_s=self.params["stale_after_s"], fuse=self.config.fuse, n_truth=n_truth,
-            gate_probability=self.params["gate_probability"], n_lost=self.n_lost)
+            gate_probability=self.params["gate_probability"], n_lost=self.n_lost, products=self.products.status())
         self.pub_diag.publish(diagnostic_array(self, statuses))
 
     # ---------------------------------------------------------------------- shutdown

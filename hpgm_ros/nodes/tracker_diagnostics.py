@@ -2,7 +2,7 @@
 
 Names (``"<node>: <task>"``), keys and levels are the documented ones (docs/NODES.md): tasks
 "observations", "filter", "characteristics" (with ``fuse`` only), "truth", "persistence",
-"custody". Input: a :class:`~hpgm_ros.tracking.session.SessionStatus` plus what only the node
+"custody", "products" (with ``oem_file`` only). Input: a :class:`~hpgm_ros.tracking.session.SessionStatus` plus what only the node
 knows (publisher count, truth epochs received, wall clock).
 """
 from __future__ import annotations
@@ -108,11 +108,13 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
 
 def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: str, method: str, particles: int,
                      age_s: float, stale_after_s: float, fuse: tuple[str, ...], n_truth: int,
-                     gate_probability: float, n_lost: int = 0) -> list:
+                     gate_probability: float, n_lost: int = 0, products: dict | None = None) -> list:
     """Every status of one ``/diagnostics`` message, in the published order."""
     out = [observations_status(name, s, n_publishers, topic, n_lost),
            filter_status(name, s, method, particles, age_s, stale_after_s)]
     if fuse:
         out.append(characteristics_status(name, s, fuse))
     out += [truth_status(name, s, n_truth), persistence_status(name, s), custody_status(name, s, gate_probability)]
+    if products is not None:  # oem_file set: can it be written?
+        out.append(diagnostic_status(name, "products", products["level"], products["message"], products["values"]))
     return out
