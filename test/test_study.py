@@ -39,10 +39,22 @@ def test_tiny_study_on_a_two_worker_local_cluster_is_bit_identical_to_the_serial
     distributed = pytest.importorskip("distributed")
     serial = tmp_path / "serial"
     assert cmd.run(_args(serial, jobs=0, json=tmp_path / "serial.json")) == 0
+    pytest.importorskip("cryptography")
+    from distributed.security import Security
+
+    # a running TLS scheduler, reached with CA, certificate and key files (the --tls-* options)
+    sec = Security.temporary()
+    pems = {}
+    for name, text in (("ca", sec.tls_ca_file), ("cert", sec.tls_client_cert), ("key", sec.tls_client_key)):
+        pems[name] = tmp_path / f"{name}.pem"
+        pems[name].write_text(text)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None, silence_logs=logging.ERROR) as cluster:
+                                  dashboard_address=None, silence_logs=logging.ERROR, security=sec,
+                                  protocol="tls://") as cluster:
         dask_out = tmp_path / "dask"
-        assert cmd.run(_args(dask_out, scheduler=cluster.scheduler_address, json=tmp_path / "dask.json")) == 0
+        assert cluster.scheduler_address.startswith("tls://")
+        assert cmd.run(_args(dask_out, scheduler=cluster.scheduler_address, json=tmp_path / "dask.json",
+                             tls_ca=pems["ca"], tls_cert=pems["cert"], tls_key=pems["key"])) == 0
     a, b = _runs(serial), _runs(dask_out)
     assert sorted(a) == ["nrho__hpgm__N300__s1__M3.json", "nrho__hpgm__N300__s2__M3.json"]
     assert sorted(b) == sorted(a)

@@ -16,13 +16,15 @@ change its numbers.
 from __future__ import annotations
 
 import functools
+import json
+import math
 from dataclasses import asdict, dataclass
 from typing import Iterable
 
 import numpy as np
 
 __all__ = ["StudyRun", "build_study_plan", "cached_scenario", "execute_study_run", "study_entry", "summarize_study",
-           "RUNTIME_KEYS"]
+           "RUNTIME_KEYS", "validate_study_record"]
 
 #: Keys that hold wall-clock times (the only values that differ between two runs of one grid point).
 RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "total_runtime_s")
@@ -90,6 +92,44 @@ def execute_study_run(run: StudyRun) -> dict:
                        scenario=cached_scenario(run.scenario, run.seed))
     r["run"] = run.as_dict()
     return r
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate_study_record(run: StudyRun, record) -> str | None:
+    """Why ``record`` is not the result of ``run`` (None if it is): the type and schema that
+    :func:`study_entry` and the run file rely on, the grid point it claims to be, JSON without NaN.
+
+    A worker is trusted only after TLS authentication (docs/RELIABILITY.md, "Dask"); this check
+    keeps a malformed or mislabelled result from crashing the study or landing under another run.
+    """
+    if not isinstance(record, dict):
+        return f"a {type(record).__name__}, not a dict"
+    if record.get("run") != run.as_dict():
+        return "its 'run' is not the grid point submitted"
+    for key, want in (("scenario", run.scenario), ("method", run.method), ("particles", run.particles),
+                      ("seed", run.seed)):
+        if record.get(key) != want or type(record.get(key)) is not type(want):
+            return f"{key} is not {want!r}"
+    checks = (("final", lambda v: v is None or isinstance(v, dict)), ("n_observations", lambda v: _is_int(v) and v >= 0),
+              ("failed_at_step", lambda v: v is None or _is_int(v)), ("error", lambda v: v is None or isinstance(v, str)),
+              ("total_runtime_s", lambda v: _is_number(v) and v >= 0))
+    for key, ok in checks:
+        if key not in record:
+            return f"no {key!r}"
+        if not ok(record[key]):
+            return f"{key!r} has an unexpected type or value ({type(record[key]).__name__})"
+    try:
+        json.dumps(record, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        return f"not plain JSON ({str(exc)[:100]})"
+    return None
 
 
 def study_entry(record: dict) -> dict:

@@ -49,8 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="subset of studies: example1,example2,example3,limitations,fig13,fig14")
     parser.add_argument("--jobs", type=int, default=2,
                         help="local Dask cluster of J worker processes, 1 thread each (default 2; 1 = serial in-process)")
-    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                        help="run on the workers of this Dask scheduler instead of a local cluster")
+    parser.add_argument("--scheduler", default=None, metavar="tls://HOST:PORT",
+                        help="run on the workers of this Dask scheduler instead of a local cluster (tls:// with "
+                             "--tls-ca/--tls-cert/--tls-key; tcp:// only with --insecure)")
+    from hpgm_ros.commands.runner import add_security_arguments
+
+    add_security_arguments(parser)
     add_blas_threads_argument(parser)
     parser.add_argument("--no-plots", action="store_true", help="do not make PNG plots")
     parser.add_argument("--fresh", action="store_true", help="ignore runs already in DIR/runs")
@@ -67,6 +71,34 @@ def _execute(spec_dict: dict) -> dict:
     from hpgm_ros.analysis.study import cached_scenario
     spec = RunSpec(**{**spec_dict, "fuse": tuple(spec_dict["fuse"]), "snapshots": tuple(spec_dict["snapshots"])})
     return execute(spec, cached_scenario(spec.scenario, spec.seed))
+
+
+def validate_record(spec_dict: dict, rec) -> str | None:
+    """Why ``rec`` is not the record of the run ``spec_dict`` (None if it is): a dict with the
+    run's own ``run_id``, ``spec``, a finite ``total_runtime_s``, ``failed_at_step`` None or an
+    int, plain JSON (docs/RELIABILITY.md, "Dask")."""
+    import math
+
+    from hpgm_ros.analysis.reproduce import RunSpec
+
+    if not isinstance(rec, dict):
+        return f"a {type(rec).__name__}, not a dict"
+    rid = RunSpec(**{**spec_dict, "fuse": tuple(spec_dict["fuse"]), "snapshots": tuple(spec_dict["snapshots"])}).run_id
+    if rec.get("run_id") != rid:
+        return "its run_id is not the run submitted"
+    if not isinstance(rec.get("spec"), dict):
+        return "no 'spec' dict"
+    t = rec.get("total_runtime_s")
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
+        return "'total_runtime_s' is not a finite number >= 0"
+    f = rec.get("failed_at_step", "missing")
+    if not (f is None or (isinstance(f, int) and not isinstance(f, bool))):
+        return "'failed_at_step' is not None or an int"
+    try:
+        json.dumps(rec, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        return f"not plain JSON ({str(exc)[:100]})"
+    return None
 
 
 class _Progress:
@@ -252,11 +284,16 @@ def run(args: argparse.Namespace) -> int:
                 rid = RunSpec(**{**spec_d, "fuse": tuple(spec_d["fuse"]), "snapshots": tuple(spec_d["snapshots"])}).run_id
                 finish((spec_d, rid, None, err))
 
-        from hpgm_ros.commands.runner import run_tasks
+        from hpgm_ros.commands.runner import InsecureSchedulerError, run_tasks, security_from_args
         ordered = [sd for b in _batches(todo) for sd in b]
-        run_tasks(_execute, ordered, on_result, jobs=0 if (args.jobs == 1 and not args.scheduler) else args.jobs,
-                  scheduler=args.scheduler, blas_threads=args.blas_threads,
-                  keys=[f"reproduce-{i}-{sd['group']}-{sd['seed']}" for i, sd in enumerate(ordered)])
+        try:
+            run_tasks(_execute, ordered, on_result, jobs=0 if (args.jobs == 1 and not args.scheduler) else args.jobs,
+                      scheduler=args.scheduler, blas_threads=args.blas_threads,
+                      keys=[f"reproduce-{i}-{sd['group']}-{sd['seed']}" for i, sd in enumerate(ordered)],
+                      validate=validate_record, security=security_from_args(args), insecure=args.insecure)
+        except InsecureSchedulerError as exc:
+            print(f"reproduce: {exc}", file=sys.stderr)
+            return 2
         done.update(_load_done(run_dir, [s for s in todo]))
     runs = [done[s.run_id] for s in plan if s.run_id in done]
     prof = PROFILES[profile]

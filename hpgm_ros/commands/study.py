@@ -1,10 +1,12 @@
 """``python -m hpgm_ros study --out DIR [--scenario S,..] [--method M,..] [--particles N,..]
-[--seeds K | --seed-list A,B,..] [--jobs J | --scheduler tcp://HOST:PORT] [--json F]``.
+[--seeds K | --seed-list A,B,..] [--jobs J | --scheduler tls://HOST:PORT --tls-ca CA --tls-cert C --tls-key K]
+[--json F]``.
 
 Runs a scenario x method x particles x seeds grid of offline experiments
 (:func:`hpgm_ros.analysis.experiment.run_experiment`, :mod:`hpgm_ros.analysis.study`) on Dask
 distributed (:mod:`hpgm_ros.commands.runner`): by default a local cluster of ``--jobs`` worker
-processes (one thread each), or the workers of a running scheduler (``--scheduler``);
+processes (one thread each; mutual TLS with credentials made for the run, on 127.0.0.1), or the
+workers of a running scheduler (``--scheduler tls://...``; plain ``tcp://`` only with ``--insecure``);
 ``--jobs 0`` runs serially in this process.  The results are bit-identical whichever way they
 ran (only the wall-clock ``*runtime_s`` values differ).
 
@@ -55,10 +57,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="posterior draws per update for Monte Carlo entropy and HPD (default 20000)")
     parser.add_argument("--jobs", type=int, default=2,
                         help="local Dask cluster of J worker processes, 1 thread each (default 2; 0 = serial in-process)")
-    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                        help="run on the workers of this Dask scheduler instead of a local cluster")
+    parser.add_argument("--scheduler", default=None, metavar="tls://HOST:PORT",
+                        help="run on the workers of this Dask scheduler instead of a local cluster (tls:// with "
+                             "--tls-ca/--tls-cert/--tls-key; tcp:// only with --insecure)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write per-run final blocks and the summary ('-' = stdout)")
     parser.add_argument("--fresh", action="store_true", help="ignore runs already in DIR/runs")
+    from hpgm_ros.commands.runner import add_security_arguments
+
+    add_security_arguments(parser)
     add_blas_threads_argument(parser)
 
 
@@ -71,7 +77,9 @@ def write_json_atomic(path: str, obj) -> None:
 
 
 def load_done(run_dir: str, plan) -> dict:
-    """Records in ``run_dir`` of the runs of ``plan`` (matching grid point), by run_id."""
+    """Records in ``run_dir`` of the runs of ``plan`` (matching grid point and schema), by run_id."""
+    from hpgm_ros.analysis.study import validate_study_record
+
     done = {}
     for run in plan:
         path = os.path.join(run_dir, run.run_id + ".json")
@@ -80,7 +88,7 @@ def load_done(run_dir: str, plan) -> dict:
                 rec = json.load(fh)
         except (OSError, ValueError):
             continue
-        if rec.get("run") == run.as_dict():
+        if validate_study_record(run, rec) is None:  # a file that is not this run's whole record is re-run
             done[run.run_id] = rec
     return done
 
@@ -106,11 +114,19 @@ def summary_table(summary: list[dict]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the grid, write the files, print the summary; returns the exit code (1 if a run raised)."""
-    from hpgm_ros.analysis.study import build_study_plan, execute_study_run, study_entry, summarize_study
-    from hpgm_ros.commands.runner import run_tasks
+    from hpgm_ros.analysis.study import (build_study_plan, execute_study_run, study_entry, summarize_study,
+                                         validate_study_record)
+    from hpgm_ros.commands.runner import InsecureSchedulerError, check_scheduler, run_tasks, security_from_args
 
     if args.jobs < 0:
         print("python -m hpgm_ros study: --jobs must be >= 0", file=sys.stderr)
+        return 2
+    try:
+        security = security_from_args(args)
+        if args.scheduler:
+            check_scheduler(args.scheduler, security, args.insecure)
+    except InsecureSchedulerError as exc:
+        print(f"python -m hpgm_ros study: {exc}", file=sys.stderr)
         return 2
     seeds = args.seed_list if args.seed_list else list(range(args.first_seed, args.first_seed + args.seeds))
     try:
@@ -144,7 +160,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         run_tasks(execute_study_run, todo, on_result, jobs=args.jobs, scheduler=args.scheduler,
-                  blas_threads=args.blas_threads, keys=[f"study-{r.run_id}" for r in todo])
+                  blas_threads=args.blas_threads, keys=[f"study-{r.run_id}" for r in todo],
+                  validate=validate_study_record, security=security, insecure=args.insecure)
     except KeyboardInterrupt:
         print("study: interrupted; finished runs are kept in " + run_dir, file=sys.stderr)
         return 130
