@@ -608,9 +608,11 @@ class ObservationJournal:
         """Record ``entry`` durably (write, flush, fsync). False (nothing written) if its id is already held.
 
         True means the line is on disk. A write that fails raises :class:`JournalWriteError` and
-        leaves neither the entry nor a partial line (the file is cut back to its previous length;
-        if even that fails the file is closed and the next append first rewrites it whole from
-        memory). A journal with a file that is not open (never opened, or closed) raises too:
+        leaves neither the entry nor a partial line: the file is unbuffered, so what reached it is
+        exactly what ``os.write`` took, and it is cut back (``ftruncate``) to its previous length
+        (a disk that fills in the middle of a line leaves no torn line); if even that fails the
+        file is closed and the next append first rewrites it whole from memory (a crash between
+        the write and the cut can still leave a torn last line, which :meth:`load` drops). A journal with a file that is not open (never opened, or closed) raises too:
         never "accepted but not stored".
         """
         with self._lock:
@@ -620,14 +622,18 @@ class ObservationJournal:
                 try:
                     if self._fh is None:  # a failed write or rewrite closed it: start over from memory
                         self._rewrite_locked()
-                    fh = self._fh
-                    start = fh.tell()
+                    fh = self._fh  # unbuffered (FileIO): each write is one os.write, nothing held back
+                    start = fh.seek(0, os.SEEK_END)
                     try:
-                        fh.write(_line(entry.to_json()))
-                        fh.flush()
+                        view = memoryview(_line(entry.to_json()))
+                        while view:
+                            n = fh.write(view)
+                            if not n:
+                                raise OSError(errno.EIO, "short write")
+                            view = view[n:]
                         os.fsync(fh.fileno())
                     except BaseException:
-                        self._cut_back_locked(start)
+                        self._cut_back_locked(start)  # a partial line (a disk full mid-entry) is cut off
                         raise
                 except OSError as exc:
                     self.n_write_failures += 1
@@ -688,7 +694,7 @@ class ObservationJournal:
         data += b"".join(_line(e.to_json()) for e in self._entries.values())
         try:
             atomic_write(self.path, data)
-            fh = os.fdopen(open_regular(self.path, os.O_WRONLY | os.O_APPEND), "ab")
+            fh = os.fdopen(open_regular(self.path, os.O_WRONLY | os.O_APPEND), "ab", buffering=0)
         except OSError:
             self.n_write_failures += 1
             self._stale = True
