@@ -10,7 +10,8 @@ import pathlib
 import re
 
 from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
-                                      check_observation_count, merge, read_source_text, split_lines, to_measurements)
+                                      check_observation_count, merge, precheck_observation_count, read_source_text,
+                                      split_lines, to_measurements)
 from hpgm_ros.formats.sites import MPC_SITES, load_sites, site_table
 from hpgm_ros.formats.utc import UtcEpoch, parse_epoch
 from hpgm_ros.formats.tdm import read_tdm, read_tdm_text, write_tdm
@@ -35,6 +36,7 @@ def read_observations(path, *, max_bytes: int = DEFAULT_MAX_BYTES, max_observati
     """
     p = pathlib.Path(path)
     text = read_source_text(p, max_bytes)
+    precheck_observation_count(text, max_observations, str(p))
     return check_observation_count(_read_text(text, p, **kw), max_observations)
 
 

@@ -26,8 +26,8 @@ from hpgm_ros.sensors.measurement import ANGLE_KINDS, AnglesMeasurement
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 
 __all__ = ["FormatError", "Observation", "ReadResult", "to_measurements", "merge", "parse_real", "read_source_text",
-           "split_lines", "check_observation_count", "check_sigma_rad", "DEFAULT_MAX_OBSERVATIONS", "SIGMA_MIN_RAD",
-           "SIGMA_MAX_RAD", "DEFAULT_MAX_BYTES"]
+           "split_lines", "check_observation_count", "precheck_observation_count", "check_sigma_rad",
+           "DEFAULT_MAX_OBSERVATIONS", "SIGMA_MIN_RAD", "SIGMA_MAX_RAD", "DEFAULT_MAX_BYTES"]
 
 #: re.ASCII: ``\d`` is [0-9] only (Python's ``float`` reads Arabic-Indic or fullwidth digits too).
 _REAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
@@ -98,11 +98,31 @@ def read_source_text(path, max_bytes: int = DEFAULT_MAX_BYTES) -> str:
     return text[1:] if text.startswith("\ufeff") else text
 
 
+def precheck_observation_count(text: str, max_observations: int | None, source: str = "<string>") -> None:
+    """Refuse, before parsing, a text that must hold more than ``2 * max_observations`` records.
+
+    A cheap upper bound of the records: XML ``<observation``/``<optical`` elements, else lines (a
+    TDM KVN observation takes two lines, an ADES PSV or MPC one). Parsing a million lines takes
+    minutes and a gigabyte before :func:`check_observation_count` could refuse them; within the
+    factor 2 the exact count decides after parsing.
+    """
+    if max_observations is None:
+        return
+    limit = 2 * max_observations + 1000
+    if text.lstrip()[:1] == "<":
+        n, what = text.count("<observation") + text.count("<optical"), "observation elements"
+    else:
+        n, what = text.count("\n") + 1, "lines"
+    if n > limit:
+        raise FormatError("too_many_observations", f"{n} {what}, more than {limit} for the cap of {max_observations} "
+                          "observations (raise max_observations / --max-input-observations to read them)", None, source)
+
+
 def check_observation_count(result: "ReadResult", max_observations: int | None) -> "ReadResult":
     """Refuse a file that gives more than ``max_observations`` observations (``too_many_observations``)."""
     if max_observations is not None and len(result.observations) > max_observations:
         raise FormatError("too_many_observations", f"{len(result.observations)} observations, more than the cap of "
-                          f"{max_observations} (raise max_observations / --max-observations to read them)",
+                          f"{max_observations} (raise max_observations / --max-input-observations to read them)",
                           None, result.source)
     return result
 

@@ -39,8 +39,8 @@ from hpgm_ros.astro.frames import Site
 from hpgm_ros.fileio import safe_write_text
 from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
 from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
-                                      check_observation_count, check_sigma_rad, read_source_text, split_lines,
-                                      parse_real as _number)
+                                      check_observation_count, check_sigma_rad, precheck_observation_count,
+                                      read_source_text, split_lines, parse_real as _number)
 from hpgm_ros.formats.sites import site_table
 from hpgm_ros.formats.utc import TIME_SYSTEMS, UtcEpoch, parse_epoch
 from hpgm_ros.formats.xmltree import XmlError, parse_xml
@@ -393,6 +393,7 @@ def read_tdm(path, **kw) -> ReadResult:
     p = pathlib.Path(path)
     max_observations = kw.pop("max_observations", DEFAULT_MAX_OBSERVATIONS)
     text = read_source_text(p, kw.pop("max_bytes", DEFAULT_MAX_BYTES))
+    precheck_observation_count(text, max_observations, str(p))
     return check_observation_count(read_tdm_text(text, source=str(p), **kw), max_observations)
 
 

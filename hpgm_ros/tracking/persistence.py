@@ -612,8 +612,9 @@ class ObservationJournal:
         exactly what ``os.write`` took, and it is cut back (``ftruncate``) to its previous length
         (a disk that fills in the middle of a line leaves no torn line); if even that fails the
         file is closed and the next append first rewrites it whole from memory (a crash between
-        the write and the cut can still leave a torn last line, which :meth:`load` drops). A journal with a file that is not open (never opened, or closed) raises too:
-        never "accepted but not stored".
+        the write and the cut can still leave a torn last line, which :meth:`load` drops). A
+        journal with a file that is not open (never opened, or closed) raises too: never
+        "accepted but not stored".
         """
         with self._lock:
             if entry.obs_id in self._entries:
