@@ -1,7 +1,9 @@
 """Re-run the file, format and Dask reproductions of docs/RELIABILITY.md; one line per case.
 
     .venv/bin/python scripts/repro_files.py [CASE ...]        # this checkout
-    PYTHONPATH=/path/to/old/checkout .venv/bin/python scripts/repro_files.py   # an older one
+    cd /tmp && PYTHONPATH=/path/to/old/checkout /path/to/.venv/bin/python /path/to/scripts/repro_files.py
+    # an older checkout: run it from a directory without an hpgm_ros package (python -m puts the
+    # current directory first on sys.path, before PYTHONPATH)
 
 Each case runs in a fresh temporary directory and prints ``<case>: <outcome>``; a case that the
 code under test does not support prints the exception it raised. Costly cases (the YAML bomb,
@@ -39,11 +41,19 @@ def sh(code: str, *args, timeout=60, mem_mb=1536):
     return p.returncode, lines[-1][:200], time.perf_counter() - t0
 
 
-def cli(*argv, timeout=120):
+def _cap(mem_mb):
+    def pre():
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_AS, (mem_mb << 20, mem_mb << 20))
+    return pre
+
+
+def cli(*argv, timeout=120, mem_mb=3072):
     t0 = time.perf_counter()
     try:
         p = subprocess.run([PY, "-m", "hpgm_ros", *map(str, argv)], capture_output=True, text=True, timeout=timeout,
-                           env=ENV)
+                           env=ENV, preexec_fn=_cap(mem_mb))
     except subprocess.TimeoutExpired:
         return "timeout", f"still running after {timeout} s", time.perf_counter() - t0
     lines = (p.stdout + p.stderr).strip().splitlines() or [""]
@@ -118,13 +128,15 @@ def _result(t_s):
 
 @case
 def oem_file_symlink(d):
-    v = victim(d)
+    v = os.path.join(d, "victim")
+    open(v, "w").close()  # an empty file of someone else's: the link is not renamed, it is appended through
     link = os.path.join(d, "p.oem")
     os.symlink(v, link)
     p, _ = _products(link)
     p.write(_result(100.0))
     st = p.status() if hasattr(p, "status") else None
-    return f"victim {'intact' if intact(v) else 'APPENDED TO'}; /diagnostics products: {st and st['level']}"
+    n = os.path.getsize(v)
+    return f"victim {'APPENDED TO (' + str(n) + ' bytes)' if n else 'intact'}; /diagnostics products: {st and st['level']}"
 
 
 @case
@@ -153,7 +165,7 @@ def oem_file_fifo(d):
 @case
 def read_dev_zero(d):
     rc, last, s = cli("track", "/dev/zero", "--oem", os.path.join(d, "o.oem"), timeout=120)
-    return f"exit {rc} in {s:.1f} s: {last}"
+    return f"exit {rc} in {s:.1f} s (3 GiB cap): {last}"
 
 
 @case

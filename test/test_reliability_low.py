@@ -187,3 +187,16 @@ def test_echo_never_imports_a_package_named_by_a_publisher(tmp_path, monkeypatch
         echo._message_class("evilpkg/msg/X")
     assert not marker.exists() and "evilpkg" not in sys.modules
     assert echo._message_class("diagnostic_msgs/msg/DiagnosticArray").__name__ == "DiagnosticArray"
+
+
+# ------------------------------------------------------------------------------------ numba cache
+def test_the_numba_cache_can_be_turned_off():
+    pytest.importorskip("numba")
+    code = ("from hpgm_ros.astro import dynamics_jit as d\n"
+            "print(d.CACHE, type(d.cr3bp._cache).__name__)\n")
+    env = {**os.environ, "HPGM_NUMBA_CACHE": "0"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env, cwd=REPO)
+    assert out.stdout.split() == ["False", "NullCache"], out.stderr[-500:]
+    env["HPGM_NUMBA_CACHE"] = "1"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env, cwd=REPO)
+    assert out.stdout.split() == ["True", "FunctionCache"], out.stderr[-500:]

@@ -30,10 +30,19 @@ First call: numba compiles the kernels (30-55 s measured at load average 8-14 on
 development machine) and caches the machine code beside this file (``__pycache__``,
 ``cache=True``), so later processes load it in ~0.5 s.  numba is optional: :func:`available`
 says whether it imports.
+
+Trust of the cache (docs/RELIABILITY.md, "numba cache"): numba loads its cache files (an index
+and the compiled code, read with ``pickle``) from ``hpgm_ros/astro/__pycache__``, or, where that
+is not writable, from a per-user directory (``~/.cache/numba``, or ``NUMBA_CACHE_DIR``). Anyone
+who can write there can run code in every process that uses the numba backend, so the directory
+must be writable only by the user running hpgm_ros (a venv of one's own is; a shared writable
+install is not). ``HPGM_NUMBA_CACHE=0`` compiles without any cache (nothing read or written;
+every process then compiles on first use).
 """
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 from scipy.integrate._ivp import dop853_coefficients as _dop853
@@ -50,10 +59,13 @@ _E3 = np.ascontiguousarray(_dop853.E3, dtype=np.float64)
 _E5 = np.ascontiguousarray(_dop853.E5, dtype=np.float64)
 _C = np.ascontiguousarray(_dop853.C[:_NS], dtype=np.float64)
 
+#: Whether numba's on-disk cache is used (``HPGM_NUMBA_CACHE=0`` turns it off; module docstring).
+CACHE = os.environ.get("HPGM_NUMBA_CACHE", "1").strip() != "0"
+
 try:  # pragma: no cover - exercised where numba is installed
     import numba as _nb
     _HAVE_NUMBA = True
-    njit = _nb.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")
+    njit = _nb.njit(cache=CACHE, fastmath=False, nogil=True, error_model="numpy")
 except ImportError:  # pragma: no cover
     _nb = None
     _HAVE_NUMBA = False

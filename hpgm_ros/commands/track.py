@@ -58,6 +58,7 @@ from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
 from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS, FilterConfig
 from hpgm_ros.filters.metrics import is_consistent
+from hpgm_ros.fileio import check_target
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
 from hpgm_ros.formats.limits import add_input_limit_arguments, input_limits
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
@@ -227,6 +228,13 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"--particles must be >= 100, got {args.particles}")
     if args.seed < 0:
         return _fail(f"--seed must be >= 0, got {args.seed}")
+    mixture_out = args.mixture or str(pathlib.Path(args.oem).with_suffix(".mixture.json"))
+    try:  # the products are written through hpgm_ros.fileio: refuse a link or FIFO there now, not after the run
+        for out in (args.oem, mixture_out, args.opm):
+            if out:
+                check_target(out)
+    except OSError as exc:
+        return _fail(f"output: {exc}")
     dynamics = args.dynamics or ("ephemeris" if args.frames == "iers" else "cr3bp")
     try:
         sites = load_sites(args.sites) if args.sites else None

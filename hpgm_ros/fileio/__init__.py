@@ -42,7 +42,7 @@ import stat
 import tempfile
 
 __all__ = ["DEFAULT_MAX_BYTES", "UnsafeFileError", "NotRegularFileError", "FileTooLargeError", "file_kind",
-           "open_regular", "open_append", "read_bytes_capped", "read_text_capped", "safe_write_bytes",
+           "open_regular", "open_append", "check_target", "read_bytes_capped", "read_text_capped", "safe_write_bytes",
            "safe_write_text", "fsync_dir", "safe_text", "load_yaml_no_aliases", "TMP_MARK"]
 
 #: Default cap of an input file, bytes (64 MiB; readers take ``max_bytes`` to raise it).
@@ -52,7 +52,13 @@ TMP_MARK = "tmp-hpgm"
 
 
 class UnsafeFileError(OSError):
-    """A path that is not what the caller may read or write (a link, a FIFO, ...): refused."""
+    """A path that is not what the caller may read or write (a link, a FIFO, ...): refused.
+
+    ``str()`` is the message alone (it names the path), without the ``[Errno N]`` prefix.
+    """
+
+    def __str__(self) -> str:
+        return self.strerror or super().__str__()
 
 
 class NotRegularFileError(UnsafeFileError):
@@ -178,6 +184,20 @@ def _umask() -> int:
     return 0o022
 
 
+def check_target(path) -> None:
+    """Raise :class:`NotRegularFileError` now if :func:`safe_write_bytes` would refuse ``path``
+    (it exists and is a symbolic link or not a regular file): a command checks its outputs before
+    hours of work rather than after."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    kind = file_kind(st.st_mode)
+    if kind is not None:
+        raise NotRegularFileError(errno.EEXIST, f"{_name(path)} is {kind}: refusing to replace or follow it "
+                                  "(remove it or choose another name)")
+
+
 def safe_write_bytes(path, data: bytes, *, mode: int | None = None, keep_previous: str | None = None) -> None:
     """Write ``data`` to ``path`` atomically and never through a link (module docstring).
 
@@ -193,10 +213,7 @@ def safe_write_bytes(path, data: bytes, *, mode: int | None = None, keep_previou
     except FileNotFoundError:
         st = None
     if st is not None:
-        kind = file_kind(st.st_mode)
-        if kind is not None:
-            raise NotRegularFileError(errno.EEXIST, f"{_name(path)} is {kind}: refusing to replace or follow it "
-                                      "(remove it or choose another name)")
+        check_target(path)
         mode = stat.S_IMODE(st.st_mode)
     elif mode is None:
         mode = 0o666 & ~_umask()
