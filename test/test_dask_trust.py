@@ -50,6 +50,15 @@ def test_the_local_cluster_refuses_peers_without_its_credentials():
         assert addr.startswith("tls://127.0.0.1:"), addr
         with Client(cluster, security=security) as own:  # the study itself
             assert own.submit(int, "41").result(timeout=60) == 41
+        # the scheduler's plain-HTTP server (distributed starts one even without a dashboard) serves nothing
+        import urllib.error
+        import urllib.request
+
+        server = cluster.scheduler.http_server
+        port = next(iter(server._sockets.values())).getsockname()[1]
+        for path in ("/json/counts.json", "/info/main/workers.html", "/metrics", "/health"):
+            with pytest.raises(urllib.error.HTTPError, match="404"):
+                urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=5)
         # another local user: plain TCP to the port, or TLS with a certificate of its own
         for who, kw in (("plain", {"address": addr.replace("tls://", "tcp://")}),
                         ("foreign cert", {"address": addr, "security": Security.temporary()})):

@@ -96,14 +96,18 @@ def check_scheduler(scheduler: str, security, insecure: bool) -> None:
 
 def local_cluster(n_workers: int):
     """``(cluster, security)``: a LocalCluster of ``n_workers`` single-threaded processes on 127.0.0.1
-    with mutual TLS from :meth:`Security.temporary` (module docstring), no dashboard, no memory limit."""
+    with mutual TLS from :meth:`Security.temporary` (module docstring), no memory limit, no
+    dashboard, and no HTTP routes (the scheduler's and workers' plain-HTTP servers, which
+    distributed starts anyway, answer 404 instead of the task, worker and metric pages)."""
+    import dask
     from distributed import LocalCluster
     from distributed.security import Security
 
     security = Security.temporary()
-    cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, memory_limit=0, silence_logs=logging.ERROR,
-                           security=security, protocol="tls://")
+    with dask.config.set({"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}):
+        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, memory_limit=0, silence_logs=logging.ERROR,
+                               security=security, protocol="tls://")
     return cluster, security
 
 
