@@ -261,3 +261,30 @@ def test_oem_file_write_failure_is_reported_in_diagnostics_status(tmp_path):
     q.write(_result(200.0, 2))
     st = q.status()
     assert st["level"] == "ERROR" and st["values"]["n_failed"] == 1 and q.n_written == 1
+
+
+def test_a_huge_epoch_token_gives_a_bounded_message():
+    from hpgm_ros.formats import parse_epoch
+
+    with pytest.raises(ValueError) as err:
+        parse_epoch("2027-" + "9" * 10**6, "UTC")
+    assert len(str(err.value)) < 300
+
+
+def test_bag_play_inputs_are_checked_before_reading(tmp_path):
+    from hpgm_ros.nodes.bag import check_bag_path
+
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 9}\n")
+    (bag / "bag_0.db3").write_bytes(b"x" * 1000)
+    check_bag_path(bag)
+    with pytest.raises(ValueError, match="more than the cap"):
+        check_bag_path(bag, max_bytes=500)
+    os.mkfifo(bag / "bag_1.db3")
+    with pytest.raises(ValueError, match="FIFO"):
+        check_bag_path(bag)
+    os.unlink(bag / "bag_1.db3")
+    (bag / "metadata.yaml").write_text("a: &a [1, 2]\nb: [*a, *a]\n")
+    with pytest.raises(ValueError, match="aliases"):
+        check_bag_path(bag)

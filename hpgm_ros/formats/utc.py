@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from functools import lru_cache
 
+from hpgm_ros.fileio import safe_text
+
 __all__ = ["UtcEpoch", "TIME_SYSTEMS", "parse_epoch", "epoch_of", "tai_minus_utc_s", "NS_PER_DAY", "NS_PER_S"]
 
 NS_PER_S = 1_000_000_000
@@ -228,46 +230,46 @@ def parse_epoch(text: str, time_system: str = "UTC") -> UtcEpoch:
     s = text.strip()
     system = time_system.strip().upper()
     if system not in TIME_SYSTEMS:
-        raise ValueError(f"time system {time_system!r} is not one of {sorted(TIME_SYSTEMS)}")
+        raise ValueError(f"time system {safe_text(time_system)} is not one of {sorted(TIME_SYSTEMS)}")
     m = _CAL.fullmatch(s)
     if m:
         y, mo, d, h, mi, sec = (int(g) for g in m.groups()[:6])
         frac = m.group(7)
         if not (1 <= mo <= 12):
-            raise ValueError(f"month {mo} out of range in {text!r}")
+            raise ValueError(f"month {mo} out of range in {safe_text(text)}")
         mjd = _mjd_from_ymd(y, mo, d)
         if _ymd_from_mjd(mjd) != (y, mo, d):
-            raise ValueError(f"no such date in {text!r}")
+            raise ValueError(f"no such date in {safe_text(text)}")
     else:
         m = _DOY.fullmatch(s)
         if not m:
-            raise ValueError(f"{text!r} is not a CCSDS epoch (YYYY-MM-DDThh:mm:ss[.f] or YYYY-DDDThh:mm:ss[.f])")
+            raise ValueError(f"{safe_text(text)} is not a CCSDS epoch (YYYY-MM-DDThh:mm:ss[.f] or YYYY-DDDThh:mm:ss[.f])")
         y, doy, h, mi, sec = (int(g) for g in m.groups()[:5])
         frac = m.group(6)
         mjd = _mjd_from_ymd(y, 1, 1) + doy - 1
         if not 1 <= doy <= _mjd_from_ymd(y + 1, 1, 1) - _mjd_from_ymd(y, 1, 1):
-            raise ValueError(f"day of year {doy} out of range in {text!r}")
+            raise ValueError(f"day of year {doy} out of range in {safe_text(text)}")
     if not (h <= 23 and mi <= 59 and sec <= 60):
-        raise ValueError(f"time of day out of range in {text!r}")
+        raise ValueError(f"time of day out of range in {safe_text(text)}")
     if mjd < MJD_1972 or mjd > 2_973_483:
-        raise ValueError(f"{text!r} is outside 1972-01-01 .. 9999-12-31")
+        raise ValueError(f"{safe_text(text)} is outside 1972-01-01 .. 9999-12-31")
     ns_of_day = ((h * 60 + mi) * 60 + sec) * NS_PER_S + _fraction_ns(frac)
     offset = TIME_SYSTEMS[system]
     if offset is None:  # UTC: the digits are the instant
         if sec == 60 and not (h == 23 and mi == 59):
-            raise ValueError(f"a leap second can only be 23:59:60, got {text!r}")
+            raise ValueError(f"a leap second can only be 23:59:60, got {safe_text(text)}")
         if ns_of_day >= _day_length_ns(mjd):
             if sec == 60:
-                raise ValueError(f"{text!r}: no leap second at the end of that UTC day")
+                raise ValueError(f"{safe_text(text)}: no leap second at the end of that UTC day")
             # a fraction rounded up to the next day (59.9999999995 s): carry
             return UtcEpoch.from_tai_ns(UtcEpoch._day_start_tai_ns(mjd) + ns_of_day)
         return UtcEpoch(mjd, ns_of_day)
     if sec == 60:
-        raise ValueError(f"{system} has no leap seconds: {text!r}")
+        raise ValueError(f"{system} has no leap seconds: {safe_text(text)}")
     # A uniform scale: its calendar counts 86400 s per day. TAI ns since MJD 0 TAI:
     tai_ns = mjd * NS_PER_DAY + ns_of_day - offset
     if tai_ns < UtcEpoch._day_start_tai_ns(MJD_1972):
-        raise ValueError(f"{text!r} ({system}) is before 1972-01-01 UTC")
+        raise ValueError(f"{safe_text(text)} ({system}) is before 1972-01-01 UTC")
     return UtcEpoch.from_tai_ns(tai_ns)
 
 
