@@ -65,6 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from hpgm_ros.commands.runner import add_security_arguments
 
     add_security_arguments(parser)
+    parser.add_argument("--report", metavar="OUT.html", default=None,
+                        help="also write the HTML report of the study (docs/REPORT.md)")
     add_blas_threads_argument(parser)
 
 
@@ -180,5 +182,9 @@ def run(args: argparse.Namespace) -> int:
 
         safe_write_text(args.json, text + "\n")
     print(summary_table(summary), file=sys.stderr if args.json == "-" else sys.stdout)
+    if args.report:
+        from hpgm_ros.commands.report import report_to
+        if report_to(args.report, [("study", doc)], what="study"):
+            return 2
     print(f"study: {len(entries)}/{len(plan)} runs, {doc['meta']['wall_s']:.1f} s wall", file=sys.stderr)
     return 1 if errors else 0
