@@ -103,7 +103,12 @@ def local_cluster(n_workers: int):
     from distributed import LocalCluster
     from distributed.security import Security
 
-    security = Security.temporary()
+    try:
+        security = Security.temporary()
+    except ImportError:
+        raise InsecureSchedulerError("the local Dask cluster runs over TLS and needs the `cryptography` package for its "
+                                     "temporary credentials (pip install -r requirements.txt); or run with --jobs 0"
+                                     ) from None
     with dask.config.set({"distributed.scheduler.http.routes": [], "distributed.worker.http.routes": []}):
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address=None, memory_limit=0, silence_logs=logging.ERROR,

@@ -164,6 +164,9 @@ def run(args: argparse.Namespace) -> int:
         run_tasks(execute_study_run, todo, on_result, jobs=args.jobs, scheduler=args.scheduler,
                   blas_threads=args.blas_threads, keys=[f"study-{r.run_id}" for r in todo],
                   validate=validate_study_record, security=security, insecure=args.insecure)
+    except InsecureSchedulerError as exc:
+        print(f"python -m hpgm_ros study: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("study: interrupted; finished runs are kept in " + run_dir, file=sys.stderr)
         return 130
