@@ -87,3 +87,17 @@ def test_known_stages_are_the_stages_the_methods_run():
         emitted |= {schedule_for(cfg).stage(k).name for k in range(1, 40)}
     assert emitted == set(KNOWN_STAGES)
     assert all(message_stage(s) == s for s in KNOWN_STAGES)  # one spelling: no conversion needed
+
+
+def test_the_method_registry_keeps_each_schedule():
+    from hpgm_ros.filters.hpgm import METHOD_DEFINITIONS, METHODS, FilterConfig
+
+    assert METHODS == ("hpgm", "hpgm-refine", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpgm") == tuple(METHOD_DEFINITIONS)
+    want = {"hpgm": ["pgm2", "pgm2", "pgm1"], "hpgm-refine": ["pgm2", "pgm2", "pgm1"], "pgm1": ["pgm1"] * 3,
+            "pgm2": ["pgm2"] * 3, "pgm2-ukf": ["pgm2", "pgm2", "ukf"], "pgm2-enkf": ["pgm2", "pgm2", "enkf"]}
+    for method, stages in want.items():
+        cfg = FilterConfig(method=method, n_particles=100)
+        assert [cfg.stage_for(k) for k in (1, 2, 3)] == stages, method
+    kf = FilterConfig(method="kfpgm", n_particles=100)
+    n = kf.kf.fit_observations
+    assert [kf.stage_for(k) for k in (n - 1, n, n + 1)] == ["kf_buffer", "kf_iod", "pgm1"]

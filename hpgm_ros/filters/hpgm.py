@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -71,10 +71,47 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.angles import make_angles_model
 from hpgm_ros.sensors.protocols import AnglesModel
 
-__all__ = ["METHODS", "DEFAULT_METHOD", "PGM1_POSTERIORS", "FilterConfig", "FilterState", "StepInfo", "Filter", "schedule_for",
-           "kinematic_fit_iod", "transform_particles"]
+__all__ = ["METHODS", "METHOD_DEFINITIONS", "MethodDefinition", "DEFAULT_METHOD", "PGM1_POSTERIORS", "FilterConfig",
+           "FilterState", "StepInfo", "Filter", "schedule_for", "kinematic_fit_iod", "transform_particles"]
 
-METHODS = ("hpgm", "hpgm-refine", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpgm")
+@dataclass(frozen=True)
+class MethodDefinition:
+    """One filter method: its ``name`` (``FilterConfig.method``) and how its stage schedule is made,
+    ``schedule(config, pgm2_stage, kalman_variant) -> Schedule`` (module docstring; the PGM-II stage
+    and the PGM-I variant are made once by :func:`schedule_for`, which validates them for every method)."""
+
+    name: str
+    schedule: Callable[..., Schedule]
+
+
+def _hpgm_schedule(config, pgm2, variant) -> Schedule:
+    return Schedule(((config.n_pgm2, pgm2), (None, PGM1Stage(variant, config.pgm1.posterior))))
+
+
+def _hpgm_refine_schedule(config, pgm2, variant) -> Schedule:
+    return Schedule(((config.n_pgm2, pgm2), (None, RefineStage(PGM1Stage(variant, config.pgm1.posterior),
+                                                                config.refine))))
+
+
+def _kfpgm_schedule(config, pgm2, variant) -> Schedule:
+    n = config.kf.fit_observations
+    return Schedule(((n - 1, KFBufferStage(config.kf)), (1, KFIODStage(config.kf)),
+                     (None, PGM1Stage(variant, "resample"))))
+
+
+#: The methods by name, in the order the CLIs list them (a new method is one more definition).
+METHOD_DEFINITIONS: dict[str, MethodDefinition] = {d.name: d for d in (
+    MethodDefinition("hpgm", _hpgm_schedule),
+    MethodDefinition("hpgm-refine", _hpgm_refine_schedule),
+    MethodDefinition("pgm1", lambda config, pgm2, variant: Schedule(((None, PGM1Stage(variant, "resample")),))),
+    MethodDefinition("pgm2", lambda config, pgm2, variant: Schedule(((None, pgm2),))),
+    MethodDefinition("pgm2-ukf", lambda config, pgm2, variant: Schedule(((config.n_pgm2, pgm2),
+                                                                         (None, UKFStage(config.ukf))))),
+    MethodDefinition("pgm2-enkf", lambda config, pgm2, variant: Schedule((
+        (config.n_pgm2, pgm2), (None, PGM1Stage("enkf", "resample", n_components=1, name="enkf"))))),
+    MethodDefinition("kfpgm", _kfpgm_schedule),
+)}
+METHODS = tuple(METHOD_DEFINITIONS)
 #: The method a user gets by default (FilterConfig, the tracker node, the experiment / track / demo
 #: CLIs): H-PGM refined over the observation history, at the CRLB (issue 14). The paper's own
 #: H-PGM is ``"hpgm"``.
@@ -275,23 +312,10 @@ class FilterConfig:
 
 
 def schedule_for(config: FilterConfig) -> Schedule:
-    """The stages of ``config.method`` in order (module docstring)."""
-    m = config.method
+    """The stages of ``config.method`` in order (module docstring; :data:`METHOD_DEFINITIONS`)."""
     pgm2 = PGM2Stage(config.pgm2, config.fuse_order)
     variant = kalman_variant(config.pgm1.variant)
-    if m == "pgm2":
-        return Schedule(((None, pgm2),))
-    if m == "pgm1":
-        return Schedule(((None, PGM1Stage(variant, "resample")),))
-    if m == "kfpgm":
-        n = config.kf.fit_observations
-        return Schedule(((n - 1, KFBufferStage(config.kf)), (1, KFIODStage(config.kf)),
-                         (None, PGM1Stage(variant, "resample"))))
-    after = {"hpgm": PGM1Stage(variant, config.pgm1.posterior),
-             "hpgm-refine": RefineStage(PGM1Stage(variant, config.pgm1.posterior), config.refine),
-             "pgm2-ukf": UKFStage(config.ukf),
-             "pgm2-enkf": PGM1Stage("enkf", "resample", n_components=1, name="enkf")}[m]
-    return Schedule(((config.n_pgm2, pgm2), (None, after)))
+    return METHOD_DEFINITIONS[config.method].schedule(config, pgm2, variant)
 
 
 class Filter:
