@@ -7,7 +7,7 @@ import logging
 
 import pytest
 
-from hpgm_ros.analysis.study import RUNTIME_KEYS, build_study_plan, summarize_study
+from hpgm_ros.analysis.study import RUNTIME_KEYS, build_study_plan, per_update_consistency, summarize_study
 from hpgm_ros.commands import study as cmd
 
 TINY = dict(seeds=2, particles="300", max_observations=3, metric_samples=300, method="hpgm")  # the paper's, named
@@ -60,6 +60,13 @@ def test_tiny_study_on_a_two_worker_local_cluster_is_bit_identical_to_the_serial
     assert {"std_enu", "crlb_std_enu", "std_enu_fixed", "crlb_std_enu_fixed", "nees", "truth_hpd"} <= set(run["final"])
     (g,) = ja["summary"]
     assert g["n_runs"] == 2 and 0 <= g["n_consistent"] <= 2 and len(g["median_ratio_std_enu_to_crlb"]) == 6
+    # the per-update consistency: per run and, over the (run, update) pairs, in the summary
+    steps = a["nrho__hpgm__N300__s1__M3.json"]["steps"]
+    assert run["hpd_max_after_update_2"] == steps[2]["truth_hpd"]
+    assert run["n_updates_hpd_above_0999"] == sum(s["truth_hpd"] > 0.999 for s in steps)
+    assert run["min_cov_ratio_to_batch"] == min(s["cov_ratio_to_batch_min"] for s in steps) > 0.0
+    n_bad = sum(r["n_updates_hpd_above_0999"] for r in ja["runs"])
+    assert g["fraction_updates_hpd_above_0999"] == pytest.approx(n_bad / 6) and g["n_run_updates_with_hpd"] == 6
     capsys.readouterr()
     # resumable: a second invocation (here on the default local cluster) finds both runs and runs nothing
     assert cmd.run(_args(dask_out, jobs=2)) == 0
@@ -92,6 +99,22 @@ def test_summary_median_ratio_and_consistency_count():
     assert g["n_consistent"] == 2 and g["seeds_inconsistent"] == [2, 4]
     assert g["median_ratio_std_enu_to_crlb"] == pytest.approx([1.15] * 6)
     assert g["median_ratio_std_enu_fixed_to_crlb"] == pytest.approx([2.3] * 6)
+
+
+def test_per_update_consistency_counts_hpd_and_the_smallest_covariance_ratio():
+    def step(i, hpd, ratio, status="ok"):
+        return {"index": i, "truth_hpd": hpd, "cov_ratio_to_batch_min": ratio, "monitor": {"status": status}}
+
+    steps = [step(1, 0.9999, 30.0), step(2, 0.5, 3.0), step(3, 0.99995, 0.4, "model_mismatch"),
+             step(4, 0.2, None), step(5, 0.9, 0.9)]
+    p = per_update_consistency(steps)
+    assert p == {"n_updates_with_hpd": 5, "hpd_max_after_update_2": 0.99995, "n_updates_hpd_above_0999": 2,
+                 "min_cov_ratio_to_batch": 0.4, "n_monitor_alarms": 1}
+    e = [dict(_entry(1, 1.0), **p), dict(_entry(2, 1.0), **per_update_consistency(steps[1:2]))]
+    (g,) = summarize_study(e)
+    assert g["fraction_updates_hpd_above_0999"] == pytest.approx(2 / 6) and g["n_run_updates_with_hpd"] == 6
+    assert g["min_cov_ratio_to_batch"] == 0.4 and g["n_runs_with_monitor_alarm"] == 1
+    assert per_update_consistency([])["hpd_max_after_update_2"] is None
 
 
 def test_plan_is_the_full_grid_and_refuses_nonsense():

@@ -26,6 +26,7 @@ from dataclasses import fields, is_dataclass, replace
 from typing import Callable, Iterable, Mapping
 
 import numpy as np
+import scipy.linalg
 
 from hpgm_ros.analysis.crlb import crlb_along_truth
 from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
@@ -38,6 +39,7 @@ from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.scenarios.bounds import DEFAULT_MARGIN, DEFAULT_REL_FLOOR, bounds_from_orbit  # noqa: F401
 from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.astro.random import run_streams
+from hpgm_ros.scenarios.maneuver import ImpulsiveManeuver
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, Scenario, build_scenario
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
@@ -45,7 +47,7 @@ from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 _QUIET = logging.getLogger("hpgm_ros.experiment.session")
 _QUIET.setLevel(logging.ERROR)
 
-__all__ = ["STEP_KEYS", "bounds_from_orbit", "lost_custody_from", "run_experiment", "summarize_final",
+__all__ = ["STEP_KEYS", "bounds_from_orbit", "cov_ratio_to_batch", "lost_custody_from", "run_experiment", "summarize_final",
            "summarize_runs"]
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
@@ -60,6 +62,10 @@ STEP_KEYS += ("std_los", "crlb_std_los", "refined")
 #: The full-history refinement (``hpgm-refine``): why it was refused ("" when accepted or not
 #: tried) and the best chi2 of its fit (null when not tried).
 STEP_KEYS += ("refine_reason", "refine_chi2")
+#: The model-adequacy monitor's verdict (:mod:`hpgm_ros.tracking.monitor`: ``status``, ``statistic``,
+#: ``p_value``, ...) and the smallest generalised eigenvalue of the reported covariance against the
+#: batch posterior of the observations so far (:func:`cov_ratio_to_batch`).
+STEP_KEYS += ("monitor", "cov_ratio_to_batch_min")
 
 # --------------------------------------------------------------------------------------------
 def _build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -96,7 +102,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
                    snapshot_steps: Iterable[int] = (), snapshot_particles: int = 1000,
                    snapshot_keep_particles: bool = True, fuse_at_update: int = 1,
                    session_config: SessionConfig | None = None, epoch_utc=None, frames: str = "paper",
-                   dynamics: str = "cr3bp", truth_dynamics: str | None = None, angles: str = "azel") -> dict:
+                   dynamics: str = "cr3bp", truth_dynamics: str | None = None, angles: str = "azel",
+                   maneuver_at_s: float | None = None, maneuver_dv_mps=None) -> dict:
     """Run one filter method over a scenario and record every update.
 
     Parameters
@@ -131,6 +138,10 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     dynamics : the filter's dynamics (``cr3bp`` | ``ephemeris``); the CRLB uses the same model
         (STMs of the filter's dynamics along the truth, Jacobians of the chosen angles).
     truth_dynamics : the truth's dynamics (default: ``dynamics``).
+    maneuver_at_s, maneuver_dv_mps : an impulsive delta-v (3,) m/s added to the truth's velocity
+        at t = ``maneuver_at_s`` s (the inertial frame the truth is expressed in: the paper's ECI,
+        GCRS with ``frames="iers"``; :mod:`hpgm_ros.scenarios.maneuver`); the filter is not told.
+        Both or neither.
 
     Returns
     -------
@@ -163,6 +174,13 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         counts them: ``outcomes`` (per :class:`~hpgm_ros.tracking.session.StepResult` outcome),
         ``rejected`` / ``bounds_rejected`` (non-zero reasons), ``duplicates``,
         ``custody_resets``, ``last_custody_loss``.
+        Every step also has ``monitor`` (the model-adequacy verdict: ``status`` ``ok`` |
+        ``model_mismatch`` | ``maneuver``, ``statistic`` (windowed sum of innovation d2), ``p_value``,
+        ``window_n``, ``dof``, ``innovation_d2``, ``innovation_p_value``, ``action``, ``q_km2_s3``;
+        :mod:`hpgm_ros.tracking.monitor`) and ``cov_ratio_to_batch_min`` (:func:`cov_ratio_to_batch`
+        of the reported covariance against the CRLB of the observations so far, null without a
+        covariance); the document has ``maneuver`` (null or ``{t_s, dv_mps, dv_km_s, frame}``) and
+        ``monitor`` (``n_model_mismatch``, ``n_maneuver``, ``first_alarm_step``, ``first_alarm_status``).
     """
     if scenario_name not in SCENARIO_NAMES:
         raise ValueError(f"unknown scenario {scenario_name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
@@ -178,10 +196,16 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     t_total = time.perf_counter()
     truth_dynamics = dynamics if truth_dynamics is None else truth_dynamics
     realsky = frames != "paper"
-    if realsky or epoch_utc is not None or angles != "azel" or dynamics != "cr3bp" or truth_dynamics != "cr3bp":
+    if (maneuver_at_s is None) != (maneuver_dv_mps is None):
+        raise ValueError("give both maneuver_at_s and maneuver_dv_mps, or neither")
+    maneuver = None if maneuver_at_s is None else ImpulsiveManeuver.from_mps(float(maneuver_at_s), maneuver_dv_mps)
+    if maneuver is not None and scenario is not None:
+        raise ValueError("a manoeuvre is built into the scenario: do not pass a prebuilt scenario with it")
+    if (realsky or epoch_utc is not None or angles != "azel" or dynamics != "cr3bp" or truth_dynamics != "cr3bp"
+            or maneuver is not None):
         sc = scenario if scenario is not None else build_scenario(
             scenario_name, seed=int(seed), epoch_utc=epoch_utc, frames=frames, dynamics=truth_dynamics,
-            angles=angles)
+            angles=angles, maneuver=maneuver)
     else:
         sc = scenario if scenario is not None else build_scenario(scenario_name, seed=int(seed))
     if realsky and dynamics not in DYNAMICS:
@@ -270,6 +294,10 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
             for key, val in m.as_json().items():
                 rec[key] = _floats(val) if isinstance(val, list) else (_num(val) if isinstance(val, float) else val)
             rec["consistent"] = is_consistent(rec["nees"], rec["truth_hpd"]) if rec["nees"] is not None else None
+        verdict = r.monitor if r.monitor is not None else session.monitor.assess(None)
+        rec["monitor"] = verdict.as_json()
+        rec["cov_ratio_to_batch_min"] = (_num(cov_ratio_to_batch(r.record.cov, crlb["cov_inertial"][k]))
+                                         if r.record is not None else None)
         state = r.state
         rec["n_eff_components"] = (float(1.0 / np.sum(np.asarray(state.mixture.weights) ** 2))
                                    if state.mixture is not None else None)
@@ -285,6 +313,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     session.close()
 
     first_bad = next((s["index"] for s in steps if s["consistent"] is False), None)
+    alarms = [s for s in steps if s["monitor"]["status"] != "ok"]
     return {
         "scenario": scenario_name,
         "method": method,
@@ -311,12 +340,45 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         "failed_at_step": failed_at,
         "error": error,
         "first_inconsistent_step": first_bad,
+        "maneuver": maneuver.as_dict("GCRS" if realsky else "paper ECI") if maneuver is not None else None,
+        "monitor": {"n_model_mismatch": sum(s["monitor"]["status"] == "model_mismatch" for s in steps),
+                    "n_maneuver": sum(s["monitor"]["status"] == "maneuver" for s in steps),
+                    "first_alarm_step": alarms[0]["index"] if alarms else None,
+                    "first_alarm_status": alarms[0]["monitor"]["status"] if alarms else None,
+                    "q_km2_s3": float(session.monitor.q_km2_s3)},
         "session": {"outcomes": outcomes, "rejected": {k: v for k, v in status.rejected.items() if v},
                     "bounds_rejected": {k: v for k, v in status.bounds_rejected.items() if v},
                     "duplicates": status.n_duplicates, "custody_resets": status.custody.resets,
                     "last_custody_loss": status.last_custody_loss},
         "total_runtime_s": float(time.perf_counter() - t_total),
     }
+
+
+def cov_ratio_to_batch(P_filter: np.ndarray, P_batch: np.ndarray) -> float:
+    """Smallest generalised eigenvalue ``lambda_min(P_b^-1/2 P_f P_b^-1/2)`` of a reported
+    covariance ``P_f`` against a batch posterior ``P_b`` (6, 6 each, ECI km, km/s): >= 1 when the
+    reported covariance covers the batch one along every direction, 0.25 when it is half as wide
+    (in sigma) along the worst one.  Both are first scaled by ``sqrt(diag(P_b))`` (the pencil is
+    invariant to it; their entries span ~20 orders of magnitude).  NaN when either is not finite
+    or ``P_b`` is not positive definite.
+
+    In :func:`run_experiment` ``P_b`` is the CRLB of the observations so far (the inverse Fisher
+    information at the truth plus the prior box, :func:`hpgm_ros.analysis.crlb.crlb_along_truth`:
+    additive information, so one pass gives every prefix): the Laplace posterior's large-sample
+    limit, evaluated at the truth rather than at a fit.
+    """
+    A, B = np.asarray(P_filter, dtype=float), np.asarray(P_batch, dtype=float)
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        return math.nan
+    d = np.sqrt(np.clip(np.diag(B), 0.0, None))
+    if np.any(d <= 0.0):
+        return math.nan
+    A, B = A / np.outer(d, d), B / np.outer(d, d)
+    try:
+        w = scipy.linalg.eigh(0.5 * (A + A.T), 0.5 * (B + B.T), eigvals_only=True)
+    except (np.linalg.LinAlgError, ValueError):
+        return math.nan
+    return float(w[0])
 
 
 def _propagated_cloud(state, t1_s: float, dynamics, cfg: FilterConfig, rng: np.random.Generator,

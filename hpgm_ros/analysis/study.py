@@ -22,7 +22,7 @@ from typing import Iterable
 import numpy as np
 
 __all__ = ["StudyRun", "build_study_plan", "cached_scenario", "execute_study_run", "study_entry", "summarize_study",
-           "RUNTIME_KEYS"]
+           "RUNTIME_KEYS", "HPD_GATE", "per_update_consistency"]
 
 #: Keys that hold wall-clock times (the only values that differ between two runs of one grid point).
 RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "total_runtime_s")
@@ -92,14 +92,40 @@ def execute_study_run(run: StudyRun) -> dict:
     return r
 
 
+#: The truth's HPD level above which an update counts as inconsistent in the per-update metrics.
+HPD_GATE = 0.999
+
+
+def per_update_consistency(steps: list[dict]) -> dict:
+    """Per-update consistency of one run (its ``experiment --json`` steps).
+
+    ``n_updates_with_hpd``: updates with a truth HPD level; ``hpd_max_after_update_2``: the
+    largest HPD level at updates 3 and later (after the paper's two PGM-II updates; null when
+    there is none); ``n_updates_hpd_above_0999``: updates (all of them) whose HPD level exceeds
+    0.999; ``min_cov_ratio_to_batch``: the smallest ``cov_ratio_to_batch_min`` over the updates
+    (the reported covariance against the CRLB of the observations so far; null when no update
+    has one); ``n_monitor_alarms``: updates whose monitor status is not ``ok``.
+    """
+    hpd = [(s["index"], s["truth_hpd"]) for s in steps if s.get("truth_hpd") is not None]
+    late = [h for i, h in hpd if i > 2]
+    ratios = [s["cov_ratio_to_batch_min"] for s in steps if s.get("cov_ratio_to_batch_min") is not None]
+    return {"n_updates_with_hpd": len(hpd),
+            "hpd_max_after_update_2": max(late) if late else None,
+            "n_updates_hpd_above_0999": int(sum(h > HPD_GATE for _, h in hpd)),
+            "min_cov_ratio_to_batch": min(ratios) if ratios else None,
+            "n_monitor_alarms": int(sum((s.get("monitor") or {}).get("status", "ok") != "ok" for s in steps))}
+
+
 def study_entry(record: dict) -> dict:
     """The per-run entry of ``study --json``: ``scenario, method, particles, seed, final`` (the
     ``experiment --json`` final block), plus ``n_observations, failed_at_step, error,
-    total_runtime_s``."""
+    total_runtime_s`` and the per-update consistency of :func:`per_update_consistency`
+    (``hpd_max_after_update_2``, ``n_updates_hpd_above_0999``, ``min_cov_ratio_to_batch``,
+    ``n_updates_with_hpd``, ``n_monitor_alarms``)."""
     return {"scenario": record["scenario"], "method": record["method"], "particles": record["particles"],
             "seed": record["seed"], "final": record["final"], "n_observations": record["n_observations"],
             "failed_at_step": record["failed_at_step"], "error": record["error"],
-            "total_runtime_s": record["total_runtime_s"]}
+            "total_runtime_s": record["total_runtime_s"], **per_update_consistency(record.get("steps") or [])}
 
 
 def _median_ratio(finals: list[dict], key: str, bound_key: str) -> list | None:
@@ -114,7 +140,10 @@ def summarize_study(entries: Iterable[dict]) -> list[dict]:
     ``median_ratio_std_enu_to_crlb`` (6: E, N, U, vE, vN, vU; inertial velocity),
     ``median_ratio_std_enu_fixed_to_crlb`` (6; Earth-fixed velocity), ``median_final_std_enu``,
     ``median_final_crlb_std_enu``, ``median_final_std_enu_fixed``, ``median_final_crlb_std_enu_fixed``
-    (6 each, km and km/s) and ``median_runtime_s``."""
+    (6 each, km and km/s), ``median_runtime_s``, and per update (:func:`_update_fractions`):
+    ``fraction_updates_hpd_above_0999`` (the fraction of (run, update) pairs whose truth HPD
+    level exceeds 0.999), ``n_run_updates_with_hpd``, ``min_cov_ratio_to_batch``,
+    ``n_runs_with_monitor_alarm``."""
     groups: dict[tuple, list[dict]] = {}
     for e in entries:
         groups.setdefault((e["scenario"], e["method"], int(e["particles"])), []).append(e)
@@ -140,5 +169,18 @@ def summarize_study(entries: Iterable[dict]) -> list[dict]:
             "median_final_std_enu_fixed": med("std_enu_fixed"),
             "median_final_crlb_std_enu_fixed": med("crlb_std_enu_fixed"),
             "median_runtime_s": float(np.median([e["total_runtime_s"] for e in runs])),
+            **_update_fractions(runs),
         })
     return out
+
+
+def _update_fractions(runs: list[dict]) -> dict:
+    """Over the (run, update) pairs of a group: ``n_run_updates_with_hpd`` and
+    ``fraction_updates_hpd_above_0999`` (null without any), ``min_cov_ratio_to_batch`` (the
+    smallest over the runs), ``n_runs_with_monitor_alarm``."""
+    n = sum(int(e.get("n_updates_with_hpd") or 0) for e in runs)
+    bad = sum(int(e.get("n_updates_hpd_above_0999") or 0) for e in runs)
+    ratios = [e["min_cov_ratio_to_batch"] for e in runs if e.get("min_cov_ratio_to_batch") is not None]
+    return {"n_run_updates_with_hpd": n, "fraction_updates_hpd_above_0999": bad / n if n else None,
+            "min_cov_ratio_to_batch": min(ratios) if ratios else None,
+            "n_runs_with_monitor_alarm": int(sum(bool(e.get("n_monitor_alarms")) for e in runs))}

@@ -26,6 +26,7 @@ from hpgm_ros.analysis.multi_experiment import run_multi_experiment
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.commands.scenario import add_realsky_arguments
+from hpgm_ros.scenarios.maneuver import parse_dv_mps
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES
 from hpgm_ros.threads import add_blas_threads_argument
 
@@ -36,6 +37,13 @@ def _fuse_list(text: str) -> tuple[str, ...]:
     if bad:
         raise argparse.ArgumentTypeError(f"unknown characteristics {bad}; choose from {', '.join(CHARACTERISTICS)}")
     return names
+
+
+def _dv(text: str) -> tuple[float, float, float]:
+    try:
+        return parse_dv_mps(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,6 +75,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-dynamics", choices=("cr3bp", "ephemeris"), default=None,
                         help="the truth's dynamics; default = --dynamics (give e.g. --dynamics cr3bp "
                              "--truth-dynamics ephemeris to see the model error)")
+    parser.add_argument("--maneuver-at-s", type=float, default=None, metavar="T",
+                        help="give the truth an impulsive delta-v at t = T s from the epoch (the filter is not told; "
+                             "needs --maneuver-dv-mps)")
+    parser.add_argument("--maneuver-dv-mps", type=_dv, default=None, metavar="DX,DY,DZ",
+                        help="the manoeuvre's delta-v, m/s, in the inertial frame of the truth (the paper's ECI; "
+                             "GCRS with --frames iers)")
     parser.add_argument("--summarize", nargs="+", metavar="RUN_JSON",
                         help="instead of running: aggregate JSON files of earlier runs per method and print "
                              "the acceptance table (markdown); --json FILE writes the aggregate")
@@ -84,7 +98,7 @@ def _fmt(v, spec: str) -> str:
 
 def table_header() -> str:
     return (f"{'step':>4} {'stage':<9} {'K':>3} {'pos sig km':>10} {'vel sig m/s':>11} {'crlb pos km':>11} "
-            f"{'NEES':>8} {'HPD':>6} {'accept':>6} {'time s':>7}")
+            f"{'NEES':>8} {'HPD':>6} {'accept':>6} {'time s':>7} monitor")
 
 
 def table_row(s: dict) -> str:
@@ -92,7 +106,16 @@ def table_row(s: dict) -> str:
     return (f"{s['index']:>4} {s['stage']:<9} {_fmt(s['n_components'], 'd'):>3} {_rss(s['std_enu'], 0, 3):>10} "
             f"{_rss(s['std_enu'], 3, 6, 1000.0):>11} {_rss(s['crlb_std_enu'], 0, 3):>11} "
             f"{_fmt(s['nees'], '.2f'):>8} {_fmt(s['truth_hpd'], '.3f'):>6} {_fmt(s['accept_rate'], '.3f'):>6} "
-            f"{s['runtime_s']:7.2f}")
+            f"{s['runtime_s']:7.2f} {_monitor_cell(s.get('monitor'))}")
+
+
+def _monitor_cell(mon: dict | None) -> str:
+    """The monitor's status, with the window p-value and this update's d2 when there was a prediction."""
+    if not mon:
+        return "-"
+    if mon.get("innovation_d2") is None:
+        return mon["status"]
+    return f"{mon['status']} (d2 {mon['innovation_d2']:.3g}, p {mon['p_value']:.2g})"
 
 
 #: Row order of the summary table.
@@ -186,13 +209,21 @@ def run(args: argparse.Namespace) -> int:
     show = not args.quiet and not to_stdout
     if args.method is None:  # the multi-target tracker's tracks too (README, "Many objects, several sites")
         args.method = DEFAULT_METHOD
+    if (args.maneuver_at_s is None) != (args.maneuver_dv_mps is None):
+        print("python -m hpgm_ros experiment: give --maneuver-at-s and --maneuver-dv-mps together", file=sys.stderr)
+        return 2
     if args.scenario == "multi":
+        if args.maneuver_at_s is not None:
+            print("python -m hpgm_ros experiment: --maneuver-* is for the single-object scenarios", file=sys.stderr)
+            return 2
         return _run_multi(args, show, to_stdout)
     if show:
         print(f"{args.method} on {args.scenario}, {args.particles} particles, seed {args.seed}"
               + (f", fusing {','.join(args.fuse)}" if args.fuse else "")
               + (f"; frames {args.frames}, epoch {args.epoch}, filter dynamics {args.dynamics}, truth dynamics "
-                 f"{args.truth_dynamics or args.dynamics}, angles {args.angles}" if args.frames != "paper" else ""))
+                 f"{args.truth_dynamics or args.dynamics}, angles {args.angles}" if args.frames != "paper" else "")
+              + (f"; truth manoeuvre {args.maneuver_dv_mps} m/s at t = {args.maneuver_at_s:g} s"
+                 if args.maneuver_at_s is not None else ""))
         print(table_header(), flush=True)
     try:
         result = run_experiment(args.scenario, args.method, args.particles, args.seed, fuse=args.fuse,
@@ -200,7 +231,8 @@ def run(args: argparse.Namespace) -> int:
                                 max_observations=args.max_observations, metric_samples=args.metric_samples,
                                 bounds_margin=args.margin, epoch_utc=args.epoch, frames=args.frames,
                                 dynamics=args.dynamics, truth_dynamics=args.truth_dynamics,
-                                angles=args.angles)
+                                angles=args.angles, maneuver_at_s=args.maneuver_at_s,
+                                maneuver_dv_mps=args.maneuver_dv_mps)
     except (ValueError, RuntimeError) as exc:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2

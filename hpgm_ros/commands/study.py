@@ -12,8 +12,9 @@ ran (only the wall-clock ``*runtime_s`` values differ).
   under ``"run"``), written atomically as the run finishes; a later invocation skips the runs
   already there (resumable; ``--fresh`` re-runs them);
 * ``--json F`` (``-`` = stdout): ``{"meta", "runs": [per run: scenario, method, particles, seed,
-  final (the experiment --json final block), ...], "summary": [per scenario/method/particles:
-  median sigma/CRLB ratio per axis, consistency count, ...]}``.
+  final (the experiment --json final block), hpd_max_after_update_2, n_updates_hpd_above_0999,
+  min_cov_ratio_to_batch, ...], "summary": [per scenario/method/particles: median sigma/CRLB ratio
+  per axis, consistency count, fraction_updates_hpd_above_0999 (of the (run, update) pairs), ...]}``.
 
 A table of the summary is printed (stderr when ``--json -``); progress goes to stderr.
 """
@@ -91,10 +92,16 @@ def _f(v, spec=".3g") -> str:
     return "-" if v is None else format(v, spec)
 
 
+def _fraction(g: dict) -> str:
+    f, n = g.get("fraction_updates_hpd_above_0999"), g.get("n_run_updates_with_hpd") or 0
+    return "-" if f is None else f"{f:.3f} of {n}"
+
+
 def summary_table(summary: list[dict]) -> str:
     """Markdown table: sigma / CRLB median ratios (ENU, inertial and Earth-fixed velocity), consistency."""
     lines = ["| scenario | method | N | runs | sigma/CRLB E, N, U | vE, vN, vU (inertial) | vE, vN, vU (Earth-fixed) "
-             "| consistent | median runtime (s) |", "|---|---|---|---|---|---|---|---|---|"]
+             "| consistent | updates with HPD > 0.999 | min cov/batch | median runtime (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for g in summary:
         r, rf = g["median_ratio_std_enu_to_crlb"], g["median_ratio_std_enu_fixed_to_crlb"]
         pos = ", ".join(_f(v) for v in r[:3]) if r else "-"
@@ -102,7 +109,8 @@ def summary_table(summary: list[dict]) -> str:
         velf = ", ".join(_f(v) for v in rf[3:]) if rf else "-"
         fail = f" ({g['n_failed']} failed)" if g["n_failed"] else ""
         lines.append(f"| {g['scenario']} | {g['method']} | {g['particles']} | {g['n_runs']}{fail} | {pos} | {vel} | "
-                     f"{velf} | {g['n_consistent']}/{g['n_runs']} | {g['median_runtime_s']:.1f} |")
+                     f"{velf} | {g['n_consistent']}/{g['n_runs']} | {_fraction(g)} | "
+                     f"{_f(g.get('min_cov_ratio_to_batch'))} | {g['median_runtime_s']:.1f} |")
     return "\n".join(lines)
 
 

@@ -2,8 +2,8 @@
 
 Names (``"<node>: <task>"``), keys and levels are the documented ones (docs/NODES.md): tasks
 "observations", "filter", "characteristics" (with ``fuse`` only), "truth", "persistence",
-"custody". Input: a :class:`~hpgm_ros.tracking.session.SessionStatus` plus what only the node
-knows (publisher count, truth epochs received, wall clock).
+"custody", "model" (the model-adequacy monitor, :mod:`hpgm_ros.tracking.monitor`). Input: a
+:class:`~hpgm_ros.tracking.session.SessionStatus` plus what only the node knows (publisher count, truth epochs received, wall clock).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from hpgm_ros.nodes.common import TOPIC_CHARACTERISTICS, diagnostic_status
 from hpgm_ros.tracking.session import SessionStatus
 
 __all__ = ["rejection_values", "observations_status", "filter_status", "characteristics_status", "truth_status",
-           "persistence_status", "custody_status", "tracker_statuses"]
+           "persistence_status", "custody_status", "model_status", "tracker_statuses"]
 
 
 def rejection_values(s: SessionStatus) -> dict:
@@ -106,6 +106,33 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
         "last_gate_d2": s.last_gate_d2, "last_loss": c.last_loss, "jump_pending": s.jump_pending})
 
 
+def model_status(name: str, s: SessionStatus):
+    """The monitor's last verdict: WARN with its statistic when it is not ``ok`` (``model_mismatch``:
+    the dynamics do not explain the innovations, process noise added; ``maneuver``: an abrupt
+    innovation, the estimate re-acquired), else OK (saying so when the model has been widened)."""
+    v = s.monitor
+    if v is None:
+        level, msg = "OK", "no update yet"
+    elif v.status != "ok":
+        level, msg = "WARN", (f"{v.status}: window statistic {v.statistic:.4g} over {v.window_n} update(s) "
+                              f"(chi2 {v.dof} dof, p = {v.p_value:.3g}), innovation d2 "
+                              + (f"{v.innovation_d2:.4g}" if v.innovation_d2 is not None else "n/a")
+                              + (f"; {v.action}" if v.action else ""))
+    elif v.q_km2_s3 > 0.0:
+        level, msg = "OK", (f"consistent with the widened model (process noise q = {v.q_km2_s3:.3g} km^2/s^3): "
+                            f"p = {v.p_value:.3g} over {v.window_n} update(s)")
+    else:
+        level, msg = "OK", f"consistent: p = {v.p_value:.3g} over {v.window_n} update(s)"
+    return diagnostic_status(name, "model", level, msg, {
+        "status": v.status if v is not None else "ok",
+        "statistic": v.statistic if v is not None else math.nan,
+        "p_value": v.p_value if v is not None else math.nan,
+        "window_updates": v.window_n if v is not None else 0,
+        "innovation_d2": v.innovation_d2 if v is not None and v.innovation_d2 is not None else math.nan,
+        "process_noise_km2_s3": v.q_km2_s3 if v is not None else 0.0,
+        "action": v.action if v is not None else ""})
+
+
 def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: str, method: str, particles: int,
                      age_s: float, stale_after_s: float, fuse: tuple[str, ...], n_truth: int,
                      gate_probability: float, n_lost: int = 0) -> list:
@@ -114,5 +141,6 @@ def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: s
            filter_status(name, s, method, particles, age_s, stale_after_s)]
     if fuse:
         out.append(characteristics_status(name, s, fuse))
-    out += [truth_status(name, s, n_truth), persistence_status(name, s), custody_status(name, s, gate_probability)]
+    out += [truth_status(name, s, n_truth), persistence_status(name, s), custody_status(name, s, gate_probability),
+            model_status(name, s)]
     return out

@@ -65,7 +65,7 @@ from scipy.optimize import brentq, minimize_scalar
 from hpgm_ros.astro import orbits
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.dynamics import jacobi_constant
-from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, Site, synodic_to_eci
+from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, Site, eci_to_synodic, synodic_to_eci
 from hpgm_ros.astro.random import run_streams
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.telescope import (
@@ -461,11 +461,33 @@ def _schedule(name: str, truth_eci: Callable[[np.ndarray], np.ndarray], site: Si
     return times, first_pass, horizon_s, blackouts, streams["noise"]
 
 
+def _maneuvered_solution(sol, maneuver, model: FrameModel, span_s: float):
+    """The dense synodic solution ``sol`` (nondimensional time) with ``maneuver``'s delta-v added
+    in the frame model's ECI at its epoch (:mod:`hpgm_ros.scenarios.maneuver`)."""
+    from hpgm_ros.scenarios.maneuver import PiecewiseTruth
+
+    tu, mu, t_b = model.constants.time_s, model.constants.mu, float(maneuver.t_s)
+    if not 0.0 <= t_b < span_s:
+        raise ValueError(f"the manoeuvre epoch {t_b} s lies outside the truth span [0, {span_s:.1f}) s")
+    x_eci = np.asarray(synodic_to_eci(np.asarray(sol(t_b / tu), dtype=float).reshape(1, 6), np.array([t_b]), model),
+                       dtype=float).reshape(6)
+    syn = np.asarray(eci_to_synodic(maneuver.applied_to(x_eci)[None], np.array([t_b]), model), dtype=float).reshape(6)
+    after = propagate_truth(syn, (span_s - t_b) / tu, mu=mu)
+    return PiecewiseTruth(sol, lambda t_nd: after(t_nd - t_b / tu), t_b / tu, layout="columns")
+
+
+def _maneuver_events(maneuver) -> dict:
+    """The manoeuvre in ``Scenario.events`` (floats): its epoch and delta-v components, m/s."""
+    dv = maneuver.dv_mps
+    return {"maneuver_t_s": float(maneuver.t_s), "maneuver_dv_x_mps": dv[0], "maneuver_dv_y_mps": dv[1],
+            "maneuver_dv_z_mps": dv[2]}
+
+
 def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
                    site: Site = COLLEGE_STATION, model: FrameModel | None = None,
                    visibility: VisibilityConfig | None = None,
                    schedule: Schedule | None = None, epoch_utc=None, frames: str = "paper",
-                   dynamics: str = "cr3bp", angles: str = "azel"):
+                   dynamics: str = "cr3bp", angles: str = "azel", maneuver=None):
     """Build one of the paper's scenarios (truth, schedule, noisy observations).
 
     Parameters
@@ -494,6 +516,8 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
         carried to the DE421 Moon's frame at the epoch, night-only visibility by default).
     dynamics : 'cr3bp' (default) or 'ephemeris' (the truth's; 'ephemeris' needs 'iers').
     angles : 'azel' (default) or 'radec' (the pair in ``observations``; 'radec' needs 'iers').
+    maneuver : an :class:`~hpgm_ros.scenarios.maneuver.ImpulsiveManeuver` of the truth (the
+        delta-v in the paper's ECI, GCRS with 'iers'), or None (:mod:`hpgm_ros.scenarios.maneuver`).
 
     Returns
     -------
@@ -508,7 +532,8 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
             raise ValueError("frames='iers' builds its own frame model: do not pass model")
         return build_realsky_scenario(name, epoch_utc=AUTHORS_EPOCH_UTC if epoch_utc is None else epoch_utc,
                                       seed=seed, noise_arcsec=noise_arcsec, site=site, dynamics=dynamics,
-                                      angles=angles, visibility=visibility, schedule=schedule)
+                                      angles=angles, visibility=visibility, schedule=schedule,
+                                      maneuver=maneuver)
     if frames != "paper":
         raise ValueError(f"frames must be 'paper' or 'iers', got {frames!r}")
     if dynamics != "cr3bp":
@@ -540,6 +565,9 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
     state0, period_nd = _orbit_for(name)
     span_s, search_end_s, events = _spans(name, state0, period_nd, mu, tu)
     sol = propagate_truth(state0, span_s / tu, mu=mu)
+    if maneuver is not None:
+        sol = _maneuvered_solution(sol, maneuver, model, span_s)
+        events.update(_maneuver_events(maneuver))
 
     def truth_eci(t: np.ndarray) -> np.ndarray:
         return np.asarray(synodic_to_eci(np.asarray(sol(t / tu)).reshape(6, -1).T, t, model),

@@ -282,31 +282,32 @@ class _TruthSolution:
     the epoch (:class:`~hpgm_ros.astro.propagation.MoonFrameCR3BPModel` at t = 0), mapped out.
     """
 
-    def __init__(self, model, x0: np.ndarray, span_s: float, moon0: np.ndarray):
+    def __init__(self, model, x0: np.ndarray, span_s: float, moon0: np.ndarray, t0_s: float = 0.0):
         self.model = model
         self.span_s = float(span_s)
+        self.t0_s = float(t0_s)  # the solution starts from x0 at t0_s (> 0: after a manoeuvre)
         if isinstance(model, EphemerisModel):
             L, T, V = _eph.LENGTH_UNIT_KM, _eph.TIME_UNIT_S, _eph.VELOCITY_UNIT_KM_S
             self._unit = np.array([L, L, L, V, V, V])
             rhs = model.rhs
-            rhs.prepare(0.0, self.span_s / T)
-            sol = solve_ivp(lambda t, y: _eph.ephemeris_rhs(y, t, rhs), (0.0, self.span_s / T), x0 / self._unit,
-                            method="DOP853", rtol=_TRUTH_RTOL, atol=_TRUTH_ATOL, dense_output=True)
+            rhs.prepare(self.t0_s / T, self.span_s / T)
+            sol = solve_ivp(lambda t, y: _eph.ephemeris_rhs(y, t, rhs), (self.t0_s / T, self.span_s / T),
+                            x0 / self._unit, method="DOP853", rtol=_TRUTH_RTOL, atol=_TRUTH_ATOL, dense_output=True)
             if sol.status != 0:
                 raise RuntimeError(f"real-sky truth propagation failed: {sol.message}")
             self._sol, self._T, self._moon = sol.sol, T, None
         else:
-            J0 = _moon_frame_matrices(moon0, np.zeros(1))[0][0]
+            J0 = _moon_frame_matrices(moon0, np.array([self.t0_s]))[0][0]
             _, _, w = _moon_frame_matrices(moon0, np.zeros(1))
             self._syn0 = np.linalg.solve(J0, x0) - np.array([model.mu, 0, 0, 0, 0, 0])
             self._w, self._moon = w, moon0
-            self._sol = _paper.propagate_truth(self._syn0, self.span_s * w, mu=model.mu)
+            self._sol = _paper.propagate_truth(self._syn0, (self.span_s - self.t0_s) * w, mu=model.mu)
 
     def __call__(self, t_s) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t_s, dtype=float))
         if self._moon is None:
             return np.asarray(self._sol(t / self._T), dtype=float).reshape(6, -1).T * self._unit
-        syn = np.asarray(self._sol(t * self._w), dtype=float).reshape(6, -1).T
+        syn = np.asarray(self._sol((t - self.t0_s) * self._w), dtype=float).reshape(6, -1).T
         J = _moon_frame_matrices(self._moon, t)[0]
         rho = syn + np.array([self.model.mu, 0, 0, 0, 0, 0])
         return np.einsum("mij,mj->mi", J, rho)
@@ -315,7 +316,7 @@ class _TruthSolution:
 def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec: float = 1.5,
                            site: Site = COLLEGE_STATION, dynamics: str = "ephemeris", angles: str = "azel",
                            visibility: VisibilityConfig | None = None,
-                           schedule: Schedule | None = None) -> RealSkyScenario:
+                           schedule: Schedule | None = None, maneuver=None) -> RealSkyScenario:
     """Carry the paper trajectory ``name`` into the real sky at ``epoch_utc`` (module docstring).
 
     Parameters
@@ -326,6 +327,7 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
     dynamics : 'ephemeris' (default) or 'cr3bp': the truth's dynamics.
     angles : 'azel' or 'radec': the pair held in ``observations``.
     visibility : default :data:`REALSKY_VISIBILITY` (night only).
+    maneuver : an :class:`~hpgm_ros.scenarios.maneuver.ImpulsiveManeuver` (delta-v in GCRS), or None.
     """
     if name not in _paper.SCENARIO_NAMES:
         raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(_paper.SCENARIO_NAMES)}")
@@ -346,6 +348,14 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
     x0 = pulsating_to_gcrs(state0, moon0, mu)
     span_s, search_end_s, events = _paper._spans(name, state0, period_nd, mu, tu)  # t_l2_s: the CR3BP's
     truth_interp = _TruthSolution(truth_model, x0, span_s, moon0)
+    if maneuver is not None:
+        from hpgm_ros.scenarios.maneuver import PiecewiseTruth
+        t_b = float(maneuver.t_s)
+        if not 0.0 <= t_b < span_s:
+            raise ValueError(f"the manoeuvre epoch {t_b} s lies outside the truth span [0, {span_s:.1f}) s")
+        after = _TruthSolution(truth_model, maneuver.applied_to(truth_interp(t_b)[0]), span_s, moon0, t0_s=t_b)
+        truth_interp = PiecewiseTruth(truth_interp, after, t_b)
+        events.update(_paper._maneuver_events(maneuver))
     try:
         times, first_pass, horizon_s, blackouts, noise_rng = _paper._schedule(
             name, truth_interp, site, model, cfg, search_end_s, events, schedule, seed)

@@ -77,6 +77,14 @@ from hpgm_ros.tracking.persistence import (
     observation_id,
     rng_from_state,
 )
+from hpgm_ros.tracking.monitor import (
+    MonitorConfig,
+    MonitorVerdict,
+    ModelMonitor,
+    snc_start_covariance,
+    velocity_covariance,
+    widen_state,
+)
 from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS, WarningLimiter
 from hpgm_ros.tracking.store import MemoryStore, Store
 
@@ -95,7 +103,8 @@ class SessionConfig:
     restart from the prior for an observation this much older than the estimate, s (0 = never).
     ``custody``: streak and gap limits of :func:`guarded_update`. ``metrics_samples``: posterior
     draws for the Monte Carlo entropy and the truth's HPD level. ``max_queue``: observations held
-    in the queue at most; one more is refused as ``overflow`` (not journaled).
+    in the queue at most; one more is refused as ``overflow`` (not journaled). ``monitor``: the
+    model-adequacy monitor's settings (:mod:`hpgm_ros.tracking.monitor`).
     """
 
     duplicate_tolerance_s: float = 1e-3
@@ -103,6 +112,7 @@ class SessionConfig:
     custody: CustodyConfig = CustodyConfig()
     metrics_samples: int = 5000
     max_queue: int = 10000
+    monitor: MonitorConfig = MonitorConfig()
 
     def __post_init__(self) -> None:
         if not self.duplicate_tolerance_s >= 0.0 or not self.reset_on_time_jump_s >= 0.0:
@@ -139,6 +149,8 @@ class UpdateRecord:
     entropy: float
     nees: float
     truth_hpd: float
+    #: the model-adequacy monitor's verdict at this update (:mod:`hpgm_ros.tracking.monitor`)
+    monitor: MonitorVerdict | None = None
 
 
 @dataclass(frozen=True)
@@ -150,7 +162,8 @@ class StepResult:
     "failed" (the update raised) or "interrupted" (it raised while shutting down).
     ``state``: the session's estimate after the step; ``info`` the update's StepInfo (None when no
     update ran); ``metrics`` (None without a posterior); ``record``: set when there is something
-    to publish; ``n_obs_accepted`` / ``n_obs_rejected``: counts for the published FilterInfo.
+    to publish; ``n_obs_accepted`` / ``n_obs_rejected``: counts for the published FilterInfo;
+    ``monitor``: the model-adequacy verdict of a committed update (None otherwise).
     """
 
     outcome: str
@@ -165,6 +178,7 @@ class StepResult:
     n_obs_accepted: int = 0
     n_obs_rejected: int = 0
     metrics_runtime_s: float = math.nan
+    monitor: MonitorVerdict | None = None
 
     @property
     def publish(self) -> bool:
@@ -204,6 +218,8 @@ class SessionStatus:
     persist_error: str
     journal_pending: int
     jump_pending: str = ""
+    #: the model-adequacy monitor's last verdict (None before the first update)
+    monitor: MonitorVerdict | None = None
 
 
 class TrackingSession:
@@ -271,6 +287,7 @@ class TrackingSession:
         self.last_save: dict | None = None
         self.resumed_from: dict | None = None
         self.persist_error = ""
+        self.monitor = ModelMonitor(config.monitor)
         self._resume()
 
     # ------------------------------------------------------------------ properties
@@ -608,10 +625,14 @@ class TrackingSession:
         """One guarded update of ``st`` with ``meas``, committed (snapshot, history) when it succeeds."""
         with self.lock:
             bounds = self.bounds if self.fuse and self.fused_at is None else None
-        step = self._guarded(st, meas, bounds)
+        prior, drawn_from = self._monitor_prior(st, meas)
+        step = self._guarded(prior, meas, bounds)
         if not step.committed:
+            if drawn_from is not None:  # the process-noise draws are part of the refused step: undone too
+                self.rng.bit_generator.state = drawn_from
             return StepResult(step.outcome, t_s, stamp, self.state, step.info, reason=step.reason,
                               message=step.message)
+        step, verdict = self._monitor_review(st, step, meas, bounds)
         new, info = step.state, step.info
         if st.t_s is not None and new.t_s is not None and new.t_s > st.t_s:
             with self.lock:
@@ -627,7 +648,8 @@ class TrackingSession:
         self.last_update_monotonic = time.monotonic()
         if new.mixture is None:
             self.log.info(f"update {info.index} ({info.stage}): buffering, no estimate yet")
-            return StepResult(step.outcome, t_s, stamp, new, info, reason=step.reason, message=step.message)
+            return StepResult(step.outcome, t_s, stamp, new, info, reason=step.reason, message=step.message,
+                              monitor=verdict)
         t_m = time.perf_counter()
         truth = truth_at(stamp) if truth_at is not None else None
         m = self.metrics_of(new, truth)
@@ -638,12 +660,77 @@ class TrackingSession:
                            std_enu=m.std_enu if m is not None else nan6,
                            entropy=m.entropy if m is not None else math.nan,
                            nees=m.nees if m is not None else math.nan,
-                           truth_hpd=m.truth_hpd if m is not None else math.nan)
+                           truth_hpd=m.truth_hpd if m is not None else math.nan, monitor=verdict)
         with self.lock:
             accepted, rejected = self._resumed_updates + len(self.history) + 1, self.n_rejected
             self.history.append(rec)
         return StepResult(step.outcome, t_s, stamp, new, info, m, rec, step.reason, step.message, accepted, rejected,
-                          time.perf_counter() - t_m)
+                          time.perf_counter() - t_m, monitor=verdict)
+
+    # ------------------------------------------------------------------ model-adequacy monitor
+    def _monitor_prior(self, st: FilterState, meas: AnglesMeasurement) -> tuple[FilterState, dict | None]:
+        """The estimate the next update starts from and the filter generator's state before any draw.
+
+        ``st`` itself (and None) unless the monitor has widened the model (process noise ``q > 0``,
+        :mod:`hpgm_ros.tracking.monitor`): then ``Q0(q, dt)`` is added to every component and
+        particle and the refinement history is dropped (the full-history fit assumes the
+        deterministic model the monitor rejected).
+        """
+        mon = self.monitor
+        q = mon.q_km2_s3
+        if q <= 0.0 or not mon.config.react or st.mixture is None or st.t_s is None:
+            return st, None
+        drawn_from = self.rng.bit_generator.state
+        dt = float(meas.t_s) - float(st.t_s)
+        widened = widen_state(st, snc_start_covariance(q, dt), self.rng) if dt > 0.0 else st
+        return replace(widened, history=()), drawn_from
+
+    def _monitor_review(self, st: FilterState, step: GuardedStep, meas: AnglesMeasurement,
+                        bounds) -> tuple[GuardedStep, MonitorVerdict]:
+        """The monitor's verdict on a committed update of ``st`` (before it) and its reaction.
+
+        ``model_mismatch``: the process noise is raised, and the update is run again from ``st``
+        with it (and from then on at every prediction). ``maneuver``: the update is run again from
+        ``st`` with its velocity covariance widened by the delta-v that explains the innovation
+        (re-acquisition). Either way the refinement history is dropped and the new step replaces
+        the first when it commits. Returns the step to commit and the recorded verdict.
+        """
+        mon = self.monitor
+        info = step.info
+        if step.outcome == "reinitialised" or (info is not None and info.index <= 1):
+            mon.reset()  # a new estimate from the prior: a new track for the monitor
+        verdict = mon.assess(info.gate_d2 if info is not None else None)
+        if verdict.ok or not mon.config.react or step.state.mixture is None or st.mixture is None:
+            return step, mon.record(verdict)
+        dt = float(step.state.t_s) - float(st.t_s)
+        mean = step.state.mixture.moment_match()[0]
+        sensor = self.filter.sensor_for(meas)
+        range_km = float(np.linalg.norm(mean[:3] - np.asarray(sensor.site_eci(float(meas.t_s)))[:3]))
+        miss_km = range_km * mon.excess_miss_rad(verdict, float(np.max(meas.sigma_rad)))
+        if verdict.status == "maneuver" and dt > 0.0 and math.isfinite(miss_km):
+            sigma_v = mon.config.maneuver_sigma_factor * miss_km / dt
+            prior, _ = self._monitor_prior(widen_state(st, velocity_covariance(sigma_v), self.rng), meas)
+            what = (f"re-acquired: velocity sigma widened by {sigma_v * 1e3:.3g} m/s per axis "
+                    f"({mon.config.maneuver_sigma_factor:g} x the {miss_km / dt * 1e3:.3g} m/s that explain the "
+                    f"{miss_km:.3g} km miss in {dt:.0f} s), history dropped")
+            prior = replace(prior, history=())
+        else:
+            q = mon.raise_process_noise(miss_km, dt)
+            prior, _ = self._monitor_prior(st, meas)
+            what = (f"process noise q = {q:.3g} km^2/s^3 from this update on (a {miss_km:.3g} km miss in {dt:.0f} s), "
+                    "full-history refinement suspended")
+        redo = self._guarded(prior, meas, bounds)
+        if redo.committed:
+            step = redo
+            action = what + ", update run again" + (f" (d2 {redo.info.gate_d2:.3g})" if redo.info is not None
+                                                     and redo.info.gate_d2 is not None else "")
+        else:
+            action = what + f"; the update run again was refused ({redo.message}): the first one stands"
+        verdict = mon.record(replace(verdict, action=action), reacted=True)
+        self.log.warning(f"update {info.index if info is not None else '?'}: {verdict.status} "
+                         f"(innovation d2 {verdict.innovation_d2:.4g}, window statistic {verdict.statistic:.4g} "
+                         f"over {verdict.window_n} updates, p = {verdict.p_value:.3g}): {action}")
+        return step, verdict
 
     # ------------------------------------------------------------------ policies
     def _reject(self, why: str, reason: str = "contract") -> None:
@@ -726,7 +813,7 @@ class TrackingSession:
                 last_update_monotonic=self.last_update_monotonic, state_file=self.state_file,
                 resumed_from=self.resumed_from, last_save=self.last_save, n_save_failed=self.n_save_failed,
                 n_journal_failed=self.n_journal_failed, persist_error=self.persist_error,
-                journal_pending=len(self.journal), jump_pending=self.jump_pending)
+                journal_pending=len(self.journal), jump_pending=self.jump_pending, monitor=self.monitor.last)
 
     # ------------------------------------------------------------------ persistence
     def _remember(self, obs_id: str) -> None:
@@ -755,7 +842,7 @@ class TrackingSession:
         return {"rejected": dict(self.rejected), "bounds_rejected": dict(self.bounds_rejected),
                 "custody": {"streak": c.streak, "resets": c.resets, "last_loss": c.last_loss},
                 "reacquiring": self.reacquiring, "last_custody_loss": self.last_custody_loss,
-                "fused_gaps": list(self._fused_gaps),
+                "fused_gaps": list(self._fused_gaps), "monitor": self.monitor.as_dict(),
                 "last_refused": None if self._last_refused is None else
                 [self._last_refused[0], [float(v) for v in self._last_refused[1]]]}
 
@@ -770,6 +857,7 @@ class TrackingSession:
         self.reacquiring = bool(extra.get("reacquiring", False))
         self.last_custody_loss = str(extra.get("last_custody_loss", ""))
         self._fused_gaps.extend(float(g) for g in extra.get("fused_gaps", []))
+        self.monitor.restore(extra.get("monitor"))
         self._gaps_seen += len(self._fused_gaps)
         last = extra.get("last_refused")
         self._last_refused = None if not last else (float(last[0]), np.array(last[1], dtype=float))

@@ -1,0 +1,289 @@
+"""Model-adequacy monitor: a windowed chi-square test of the normalised innovations of each update.
+
+The statistic. At every update with a predicted mixture (PGM-I, UKF and EnKF stages) the filter
+reports the innovation's squared Mahalanobis distance ``d2`` of the observation under the
+propagated mixture *before* fusing it (:attr:`~hpgm_ros.filters.stages.StepInfo.gate_d2`:
+``nu^T S^-1 nu`` with ``S = Pzz + R``, ``Pzz`` the spread of the propagated particles' predicted
+angles, i.e. ``H P H^T`` without the linearisation; :mod:`hpgm_ros.filters.gating`).  Under a
+correct model each ``d2`` is chi-square with 2 degrees of freedom and successive ones are
+independent (the innovations of a consistent filter are a martingale-difference sequence), so
+the sum over the last ``n <= W`` updates,
+
+    ``statistic = sum_{j = k-n+1..k} d2_j  ~  chi2(2 n)``,
+
+has the upper-tail probability ``p_value = chi2.sf(statistic, 2 n)``.  ``d2`` is the smallest
+over the predicted components (the mixture gate's), so with several components it is at most
+the d2 of the component that holds the truth: the test is conservative there (a lower false
+alarm rate than nominal, measured in docs/RESULTS.md, "Model-adequacy monitor").
+
+Verdicts (:data:`MONITOR_STATUSES`), with the defaults of :class:`MonitorConfig`:
+
+* ``maneuver``: one innovation alone is improbable (``exp(-d2 / 2) < maneuver_p``, 1e-7: d2 > 32.2)
+  after a window that was consistent: an abrupt change (an impulsive delta-v).
+* ``model_mismatch``: the window's ``p_value < false_alarm`` (1e-3), or one innovation with
+  ``exp(-d2 / 2) < single_false_alarm`` (1e-3: d2 > 13.8) that is not a manoeuvre (the window
+  before it already drifted, or it is not that large): the dynamics do not explain the data.
+* ``ok`` otherwise (also at updates without a prediction: PGM-II, KF-PGM's buffer; there
+  ``statistic``/``p_value`` are those of the window so far, 0 and 1 when it is empty).
+
+Nominal false-alarm rate: the two tests reject a consistent update with probability at most
+``false_alarm + single_false_alarm`` = 2e-3 each.
+
+Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.session.TrackingSession`):
+
+* ``model_mismatch``: **state-noise compensation**.  A white-acceleration process noise of
+  spectral density ``q`` (km^2/s^3) is added at every following prediction, as the equivalent
+  perturbation at the start of the interval ``dt`` that, carried by free motion, gives the
+  white-acceleration covariance at its end: ``Q0 = q [[dt^3/3 I, -dt^2/2 I], [-dt^2/2 I, dt I]]``
+  (:func:`snc_start_covariance`; exact for the free-particle part of the dynamics).  Every
+  component covariance gains ``Q0`` and every particle a draw of ``N(0, Q0)`` (the filter's
+  generator).  ``q`` comes from the innovation excess: the angular miss beyond the noise,
+  ``dtheta = sigma sqrt(max(d2 - 2, 0))`` (the larger of the last ``d2`` and the window mean),
+  times the range gives a position miss ``dr``; the acceleration that makes it in ``dt`` is
+  ``a = 2 dr / dt^2`` and ``q = a^2 dt`` (so ``Q0`` adds ``4/3 dr^2`` of position variance per
+  axis over the interval).  The update that raised the alarm is run again from the previous
+  posterior with that process noise.  A later mismatch only raises ``q``.  While ``q > 0`` the
+  full-history refinement (``hpgm-refine``) is suspended (it fits the deterministic model the
+  monitor has just rejected); the recursive update with process noise carries the estimate.
+* ``maneuver``: **re-acquisition**.  The delta-v that explains the innovation, ``dv = dr / dt``
+  (``dt`` since the previous update), is used to widen the *previous* posterior's velocity
+  covariance by ``(maneuver_sigma_factor dv)^2`` per axis (particles jittered likewise), its
+  refinement history is dropped (the observations before the burn belong to another
+  trajectory), and the update is run again from there; the new posterior replaces the first.
+
+After a reaction the window restarts, so the following verdicts say whether the widened model
+explains the new observations.  Pure numpy/scipy.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.stats import chi2
+
+__all__ = ["MONITOR_STATUSES", "MonitorConfig", "MonitorVerdict", "ModelMonitor", "snc_start_covariance",
+           "velocity_covariance", "widen_state", "chi2_sf_even"]
+
+MONITOR_STATUSES = ("ok", "model_mismatch", "maneuver")
+#: degrees of freedom of one angles innovation
+DOF_PER_UPDATE = 2
+
+
+@dataclass(frozen=True)
+class MonitorConfig:
+    """Settings of the :class:`ModelMonitor` (module docstring).
+
+    ``window``: W, updates in the windowed test. ``false_alarm``: its per-update level.
+    ``single_false_alarm``: level of the one-innovation test. ``maneuver_p``: one innovation this
+    improbable after a consistent window is a manoeuvre. ``react``: apply the reactions (False:
+    report only). ``maneuver_sigma_factor``: the re-acquisition's velocity sigma per axis in units
+    of the delta-v that explains the innovation. ``max_q_km2_s3``: cap of the process noise.
+    """
+
+    enabled: bool = True
+    window: int = 4
+    false_alarm: float = 1e-3
+    single_false_alarm: float = 1e-3
+    maneuver_p: float = 1e-7
+    react: bool = True
+    maneuver_sigma_factor: float = 3.0
+    max_q_km2_s3: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if int(self.window) != self.window or self.window < 1:
+            raise ValueError(f"monitor window must be an int >= 1, got {self.window}")
+        for name in ("false_alarm", "single_false_alarm", "maneuver_p"):
+            v = getattr(self, name)
+            if not 0.0 < v < 1.0:
+                raise ValueError(f"monitor {name} must lie in (0, 1), got {v}")
+        if not self.maneuver_sigma_factor > 0.0 or not self.max_q_km2_s3 > 0.0:
+            raise ValueError("maneuver_sigma_factor and max_q_km2_s3 must be > 0")
+
+
+@dataclass(frozen=True)
+class MonitorVerdict:
+    """The monitor's verdict at one update.
+
+    ``status``: one of :data:`MONITOR_STATUSES`; ``statistic``: the windowed sum of d2 over the
+    last ``window_n`` updates (chi2(``dof``) under the model); ``p_value`` its upper tail;
+    ``innovation_d2`` / ``innovation_p_value``: this update's own (None without a prediction);
+    ``action``: what the session did about it ("" = nothing); ``q_km2_s3``: the process noise in
+    force after this update (0 = the deterministic model).
+    """
+
+    status: str
+    statistic: float
+    p_value: float
+    window_n: int
+    innovation_d2: float | None = None
+    innovation_p_value: float | None = None
+    action: str = ""
+    q_km2_s3: float = 0.0
+
+    @property
+    def dof(self) -> int:
+        return DOF_PER_UPDATE * self.window_n
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def as_json(self) -> dict:
+        """``status, statistic, p_value`` (the contract) plus ``window_n, dof, innovation_d2,
+        innovation_p_value, action, q_km2_s3``; None where a number is not finite."""
+        def num(v):
+            return None if v is None or not math.isfinite(float(v)) else float(v)
+
+        return {"status": self.status, "statistic": num(self.statistic), "p_value": num(self.p_value),
+                "window_n": int(self.window_n), "dof": int(self.dof), "innovation_d2": num(self.innovation_d2),
+                "innovation_p_value": num(self.innovation_p_value), "action": self.action,
+                "q_km2_s3": float(self.q_km2_s3)}
+
+
+def chi2_sf_even(x: float, dof: int) -> float:
+    """Upper tail of chi-square with an even ``dof = 2 n``: ``exp(-x/2) sum_{k<n} (x/2)^k / k!``
+    (exact; scipy's ``chi2.sf`` agrees, test_monitor), 1 for ``x <= 0``, 0 for ``x = inf``."""
+    if not x > 0.0:
+        return 1.0
+    if not math.isfinite(x):
+        return 0.0
+    n, h = dof // 2, 0.5 * x
+    if h > 700.0:  # exp underflows; the tail is below 1e-300 anyway for the windows used here
+        return float(chi2.sf(x, dof))
+    term, total = 1.0, 1.0
+    for k in range(1, n):
+        term *= h / k
+        total += term
+    return min(1.0, math.exp(-h) * total)
+
+
+def _window_test(values) -> tuple[float, float]:
+    vals = [float(v) for v in values]
+    if not vals:
+        return 0.0, 1.0
+    s = float(sum(vals))
+    return s, chi2_sf_even(s, DOF_PER_UPDATE * len(vals)) if math.isfinite(s) else 0.0
+
+
+class ModelMonitor:
+    """The windowed innovation test (module docstring); one per tracking session.
+
+    :meth:`assess` classifies an update's innovation d2 without changing anything;
+    :meth:`record` commits a verdict (the window grows, or restarts after a reaction).
+    """
+
+    def __init__(self, config: MonitorConfig = MonitorConfig()):
+        self.config = config
+        self._window: deque[float] = deque(maxlen=int(config.window))
+        self.q_km2_s3 = 0.0
+        self.last: MonitorVerdict | None = None
+        self.n_mismatch = 0
+        self.n_maneuver = 0
+
+    def reset(self) -> None:
+        """Forget the window and the process noise (a new estimate from the prior)."""
+        self._window.clear()
+        self.q_km2_s3 = 0.0
+
+    # ------------------------------------------------------------------ test
+    def assess(self, d2: float | None) -> MonitorVerdict:
+        """The verdict for an update whose innovation d2 is ``d2`` (None: no prediction)."""
+        cfg = self.config
+        prev = list(self._window)
+        if d2 is None or not cfg.enabled:
+            s, p = _window_test(prev)
+            return MonitorVerdict("ok", s, p, len(prev), q_km2_s3=self.q_km2_s3)
+        d2 = float(d2) if math.isfinite(float(d2)) else math.inf
+        window = (prev + [d2])[-int(cfg.window):]
+        s, p = _window_test(window)
+        p1 = math.exp(-0.5 * d2) if math.isfinite(d2) else 0.0
+        _, p_prev = _window_test(prev)
+        if p1 < cfg.maneuver_p and p_prev >= cfg.false_alarm:
+            status = "maneuver"
+        elif p < cfg.false_alarm or p1 < cfg.single_false_alarm:
+            status = "model_mismatch"
+        else:
+            status = "ok"
+        return MonitorVerdict(status, s, p, len(window), d2, p1, q_km2_s3=self.q_km2_s3)
+
+    def record(self, verdict: MonitorVerdict, *, reacted: bool = False) -> MonitorVerdict:
+        """Commit ``verdict`` (the one returned, with the process noise now in force)."""
+        if verdict.innovation_d2 is not None:
+            if reacted:
+                self._window.clear()
+            else:
+                self._window.append(float(verdict.innovation_d2))
+        self.n_mismatch += verdict.status == "model_mismatch"
+        self.n_maneuver += verdict.status == "maneuver"
+        verdict = replace(verdict, q_km2_s3=self.q_km2_s3)
+        self.last = verdict
+        return verdict
+
+    # ------------------------------------------------------------------ reactions
+    def excess_miss_rad(self, verdict: MonitorVerdict, sigma_rad: float) -> float:
+        """Angular miss beyond the noise, rad: ``sigma sqrt(max(d2 - 2, 0))`` (the larger of the
+        update's d2 and the window mean)."""
+        d2 = verdict.innovation_d2 if verdict.innovation_d2 is not None else 0.0
+        mean = verdict.statistic / verdict.window_n if verdict.window_n else 0.0
+        ex = max(d2, mean) - DOF_PER_UPDATE
+        return float(sigma_rad) * math.sqrt(max(ex, 0.0)) if math.isfinite(ex) else math.inf
+
+    def raise_process_noise(self, miss_km: float, dt_s: float) -> float:
+        """``q = a^2 dt`` with ``a = 2 miss / dt^2`` (module docstring); only ever raised; capped."""
+        if not (dt_s > 0.0 and math.isfinite(miss_km)):
+            q = self.config.max_q_km2_s3 if not math.isfinite(miss_km) else 0.0
+        else:
+            a = 2.0 * miss_km / dt_s**2
+            q = a * a * dt_s
+        self.q_km2_s3 = float(min(max(self.q_km2_s3, q), self.config.max_q_km2_s3))
+        return self.q_km2_s3
+
+    # ------------------------------------------------------------------ persistence
+    def as_dict(self) -> dict:
+        return {"window": list(self._window), "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
+                "n_maneuver": self.n_maneuver}
+
+    def restore(self, d: dict | None) -> None:
+        if not d:
+            return
+        self._window.extend(float(v) for v in d.get("window", []))
+        self.q_km2_s3 = float(d.get("q_km2_s3", 0.0))
+        self.n_mismatch = int(d.get("n_mismatch", 0))
+        self.n_maneuver = int(d.get("n_maneuver", 0))
+
+
+# ---------------------------------------------------------------------------------- covariances
+def snc_start_covariance(q_km2_s3: float, dt_s: float) -> np.ndarray:
+    """``Q0 = q [[dt^3/3 I, -dt^2/2 I], [-dt^2/2 I, dt I]]`` (6, 6), ECI km, km/s: the perturbation
+    at the start of an interval ``dt`` whose free propagation ``[[I, dt I], [0, I]]`` is the
+    white-acceleration covariance ``q [[dt^3/3, dt^2/2], [dt^2/2, dt]]`` at its end."""
+    dt = abs(float(dt_s))
+    q = float(q_km2_s3)
+    blk = q * np.array([[dt**3 / 3.0, -dt**2 / 2.0], [-dt**2 / 2.0, dt]])
+    return np.kron(blk, np.eye(3))
+
+
+def velocity_covariance(sigma_km_s: float) -> np.ndarray:
+    """``diag(0, 0, 0, s^2, s^2, s^2)`` (6, 6): an unknown impulsive delta-v of sigma ``s`` per axis."""
+    Q = np.zeros((6, 6))
+    Q[3:, 3:] = float(sigma_km_s) ** 2 * np.eye(3)
+    return Q
+
+
+def widen_state(state, Q: np.ndarray, rng: np.random.Generator):
+    """``state`` (a :class:`~hpgm_ros.filters.stages.FilterState`) with ``Q`` (6, 6, symmetric
+    positive semi-definite) added to every component covariance and a draw of ``N(0, Q)`` to
+    every particle (one ``(N, 6)`` standard-normal array from ``rng``)."""
+    from hpgm_ros.filters.mixture import GaussianMixture
+
+    Q = 0.5 * (np.asarray(Q, dtype=float) + np.asarray(Q, dtype=float).T)
+    w, V = np.linalg.eigh(Q)
+    L = V * np.sqrt(np.clip(w, 0.0, None))
+    mix = state.mixture
+    new_mix = GaussianMixture.from_components(mix.weights, mix.means, mix.covs + Q[None], regularize=True)
+    particles = state.particles
+    if particles is not None:
+        particles = particles + rng.standard_normal(particles.shape) @ L.T
+    return replace(state, mixture=new_mix, particles=particles)
