@@ -64,7 +64,9 @@ def test_tiny_study_on_a_two_worker_local_cluster_is_bit_identical_to_the_serial
     steps = a["nrho__hpgm__N300__s1__M3.json"]["steps"]
     assert run["hpd_max_after_update_2"] == steps[2]["truth_hpd"]
     assert run["n_updates_hpd_above_0999"] == sum(s["truth_hpd"] > 0.999 for s in steps)
-    assert run["min_cov_ratio_to_batch"] == min(s["cov_ratio_to_batch_min"] for s in steps) > 0.0
+    assert run["min_cov_ratio_to_batch"] == min((s["cov_ratio_to_batch_min"] for s in steps if s["n_components"] == 1),
+                                                default=None)
+    assert run["min_cov_ratio_to_batch_all_updates"] == min(s["cov_ratio_to_batch_min"] for s in steps) > 0.0
     n_bad = sum(r["n_updates_hpd_above_0999"] for r in ja["runs"])
     assert g["fraction_updates_hpd_above_0999"] == pytest.approx(n_bad / 6) and g["n_run_updates_with_hpd"] == 6
     capsys.readouterr()
@@ -102,14 +104,15 @@ def test_summary_median_ratio_and_consistency_count():
 
 
 def test_per_update_consistency_counts_hpd_and_the_smallest_covariance_ratio():
-    def step(i, hpd, ratio, status="ok"):
-        return {"index": i, "truth_hpd": hpd, "cov_ratio_to_batch_min": ratio, "monitor": {"status": status}}
+    def step(i, hpd, ratio, status="ok", k=1):
+        return {"index": i, "truth_hpd": hpd, "cov_ratio_to_batch_min": ratio, "monitor": {"status": status},
+                "n_components": k}
 
-    steps = [step(1, 0.9999, 30.0), step(2, 0.5, 3.0), step(3, 0.99995, 0.4, "model_mismatch"),
+    steps = [step(1, 0.9999, 0.1, k=6), step(2, 0.5, 3.0), step(3, 0.99995, 0.4, "model_mismatch"),
              step(4, 0.2, None), step(5, 0.9, 0.9)]
     p = per_update_consistency(steps)
     assert p == {"n_updates_with_hpd": 5, "hpd_max_after_update_2": 0.99995, "n_updates_hpd_above_0999": 2,
-                 "min_cov_ratio_to_batch": 0.4, "n_monitor_alarms": 1}
+                 "min_cov_ratio_to_batch": 0.4, "min_cov_ratio_to_batch_all_updates": 0.1, "n_monitor_alarms": 1}
     e = [dict(_entry(1, 1.0), **p), dict(_entry(2, 1.0), **per_update_consistency(steps[1:2]))]
     (g,) = summarize_study(e)
     assert g["fraction_updates_hpd_above_0999"] == pytest.approx(2 / 6) and g["n_run_updates_with_hpd"] == 6

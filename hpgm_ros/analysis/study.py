@@ -102,17 +102,23 @@ def per_update_consistency(steps: list[dict]) -> dict:
     ``n_updates_with_hpd``: updates with a truth HPD level; ``hpd_max_after_update_2``: the
     largest HPD level at updates 3 and later (after the paper's two PGM-II updates; null when
     there is none); ``n_updates_hpd_above_0999``: updates (all of them) whose HPD level exceeds
-    0.999; ``min_cov_ratio_to_batch``: the smallest ``cov_ratio_to_batch_min`` over the updates
-    (the reported covariance against the CRLB of the observations so far; null when no update
-    has one); ``n_monitor_alarms``: updates whose monitor status is not ``ok``.
+    0.999; ``min_cov_ratio_to_batch``: the smallest ``cov_ratio_to_batch_min`` (the reported
+    covariance against the CRLB of the observations so far) over the updates whose posterior is
+    one Gaussian (where the batch posterior is the comparison: with several components, early in
+    a pass, the linearised bound with the prior box as Gaussian information is no lower bound of
+    the uniform-prior problem, and the filter's PGM-II posteriors sit at 0.05-0.4 of it; null
+    when no such update); ``min_cov_ratio_to_batch_all_updates``: the same over every update;
+    ``n_monitor_alarms``: updates whose monitor status is not ``ok``.
     """
     hpd = [(s["index"], s["truth_hpd"]) for s in steps if s.get("truth_hpd") is not None]
     late = [h for i, h in hpd if i > 2]
-    ratios = [s["cov_ratio_to_batch_min"] for s in steps if s.get("cov_ratio_to_batch_min") is not None]
+    every = [s for s in steps if s.get("cov_ratio_to_batch_min") is not None]
+    gauss = [s["cov_ratio_to_batch_min"] for s in every if s.get("n_components") == 1]
     return {"n_updates_with_hpd": len(hpd),
             "hpd_max_after_update_2": max(late) if late else None,
             "n_updates_hpd_above_0999": int(sum(h > HPD_GATE for _, h in hpd)),
-            "min_cov_ratio_to_batch": min(ratios) if ratios else None,
+            "min_cov_ratio_to_batch": min(gauss) if gauss else None,
+            "min_cov_ratio_to_batch_all_updates": min(s["cov_ratio_to_batch_min"] for s in every) if every else None,
             "n_monitor_alarms": int(sum((s.get("monitor") or {}).get("status", "ok") != "ok" for s in steps))}
 
 

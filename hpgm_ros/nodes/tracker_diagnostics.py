@@ -3,7 +3,8 @@
 Names (``"<node>: <task>"``), keys and levels are the documented ones (docs/NODES.md): tasks
 "observations", "filter", "characteristics" (with ``fuse`` only), "truth", "persistence",
 "custody", "model" (the model-adequacy monitor, :mod:`hpgm_ros.tracking.monitor`). Input: a
-:class:`~hpgm_ros.tracking.session.SessionStatus` plus what only the node knows (publisher count, truth epochs received, wall clock).
+:class:`~hpgm_ros.tracking.session.SessionStatus` plus what only the node knows
+(publisher count, truth epochs received, wall clock).
 """
 from __future__ import annotations
 
