@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     to_stdout = args.json == "-"
     show = not args.quiet and not to_stdout
-    if args.method is None:  # the multi-target tracker's tracks too (README, "Many objects, several sites")
+    if args.method is None:  # the multi-target tracker's tracks too (docs/CATALOG.md)
         args.method = DEFAULT_METHOD
     if (args.maneuver_at_s is None) != (args.maneuver_dv_mps is None):
         print("python -m hpgm_ros experiment: give --maneuver-at-s and --maneuver-dv-mps together", file=sys.stderr)
