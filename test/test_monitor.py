@@ -56,6 +56,13 @@ def test_a_bias_is_a_model_mismatch_within_the_window_and_a_jump_is_a_maneuver()
     # ... but not after a window that had already drifted: that is the model
     v = _feed(ModelMonitor(), [9.0, 10.0, 11.0, 80.0])[-1]
     assert v.status == "model_mismatch"
+    # ... nor right after a reaction (the window restarted: no run of consistent ones yet)
+    m = ModelMonitor()
+    _feed(m, ok)
+    m.record(m.assess(20.0), reacted=True)
+    assert m.assess(80.0).status == "model_mismatch"
+    _feed(m, [1.0, 2.0, 1.5])
+    assert m.assess(80.0).status == "maneuver"
     # no prediction (PGM-II): ok, the window so far
     m = ModelMonitor()
     assert m.assess(None).as_json() == {"status": "ok", "statistic": 0.0, "p_value": 1.0, "window_n": 0, "dof": 0,
@@ -74,8 +81,13 @@ def test_process_noise_from_the_innovation_excess_only_grows_and_a_reaction_rest
     assert m.raise_process_noise(miss / 10, 2400.0) == q          # a smaller excess never lowers it
     m.record(v, reacted=True)
     assert m.assess(1.0).window_n == 1 and m.last.q_km2_s3 == q
+    m.refinement_suspended = True
+    saved = m.as_dict()
+    back = ModelMonitor()
+    back.restore(saved)
+    assert back.as_dict() == saved and back.q_km2_s3 == q and back.refinement_suspended
     m.reset()
-    assert m.q_km2_s3 == 0.0 and m.assess(1.0).window_n == 1
+    assert m.q_km2_s3 == 0.0 and not m.refinement_suspended and m.assess(1.0).window_n == 1
 
 
 def test_even_dof_chi2_tail_matches_scipy():

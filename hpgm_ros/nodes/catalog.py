@@ -288,10 +288,13 @@ class CatalogNode(Node):
         for t in self.catalog.summaries(self.enu_site):
             tr = self.catalog.manager.get(t.id)
             ss = tr.estimator.session.status()
-            lvl = "OK" if t.status == "confirmed" else "WARN"
+            mon = ss.monitor.status if ss.monitor is not None else "ok"  # the track session's model monitor
+            lvl = "OK" if t.status == "confirmed" and mon == "ok" else "WARN"
             statuses.append(diagnostic_status(
-                name, f"track {t.id}", lvl, f"{t.status}, {t.n_associated} observation(s), {t.stage}",
-                {"status": t.status, "n_associated": t.n_associated, "n_updates": t.n_updates, "score": t.score,
+                name, f"track {t.id}", lvl, f"{t.status}, {t.n_associated} observation(s), {t.stage}"
+                + ("" if mon == "ok" else f"; model monitor: {mon} (p = {ss.monitor.p_value:.3g})"),
+                {"status": t.status, "model_status": mon, "n_associated": t.n_associated, "n_updates": t.n_updates,
+                 "score": t.score,
                  "consecutive_misses": tr.consecutive_misses, "sigma_position_enu_km": list(np.round(t.sigma_position_km, 3)),
                  "n_rejected": ss.n_rejected, "n_duplicates": ss.n_duplicates, "custody_resets": ss.custody.resets,
                  "state_file": ss.state_file or "", "last_save_bytes": (ss.last_save or {}).get("bytes", 0),

@@ -42,14 +42,24 @@ Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.sessi
   times the range gives a position miss ``dr``; the acceleration that makes it in ``dt`` is
   ``a = 2 dr / dt^2`` and ``q = a^2 dt`` (so ``Q0`` adds ``4/3 dr^2`` of position variance per
   axis over the interval).  The update that raised the alarm is run again from the previous
-  posterior with that process noise.  A later mismatch only raises ``q``.  While ``q > 0`` the
-  full-history refinement (``hpgm-refine``) is suspended (it fits the deterministic model the
-  monitor has just rejected); the recursive update with process noise carries the estimate.
-* ``maneuver``: **re-acquisition**.  The delta-v that explains the innovation, ``dv = dr / dt``
-  (``dt`` since the previous update), is used to widen the *previous* posterior's velocity
-  covariance by ``(maneuver_sigma_factor dv)^2`` per axis (particles jittered likewise), its
-  refinement history is dropped (the observations before the burn belong to another
-  trajectory), and the update is run again from there; the new posterior replaces the first.
+  posterior with that process noise.  A later mismatch only raises ``q``.  The full-history
+  refinement (``hpgm-refine``) goes on over the whole history (its own chi-square test refuses a
+  history the deterministic model cannot fit; where the alarm came from the filter rather than
+  the dynamics it is what recovers, docs/RESULTS.md) unless the alarm is raised by the prediction
+  of a *refined* posterior: then the deterministic fit of the whole history is what failed to
+  predict, and its history is dropped while ``q > 0`` (``refinement_suspended``; always with
+  ``suspend_refinement``).
+* ``maneuver``: **re-acquisition**.  The delta-v that explains the innovation is
+  ``dv = 2 dr / dt`` (``dt`` since the previous update; a burn at an unknown, uniformly
+  distributed time in the interval displaces the object by ``dv dt / 2`` on average).  The
+  *previous* posterior is widened by the covariance of such a burn, ``sigma_v = maneuver_sigma_factor
+  dv`` per axis: for a burn time uniform in the interval the (position, velocity) change at its
+  end has exactly the white-acceleration covariance with ``q = sigma_v^2 / dt``, so
+  ``Q0(sigma_v^2 / dt, dt)`` is added (particles jittered likewise); its refinement history is
+  dropped (the observations before the burn belong to another trajectory), and the update is
+  run again from there; the new posterior replaces the first.  A manoeuvre needs ``window - 1``
+  consistent updates since the last reaction (a run of consistent ones): otherwise a large
+  innovation is a ``model_mismatch``.
 
 After a reaction the window restarts, so the following verdicts say whether the widened model
 explains the new observations.  Pure numpy/scipy.
@@ -80,6 +90,7 @@ class MonitorConfig:
     improbable after a consistent window is a manoeuvre. ``react``: apply the reactions (False:
     report only). ``maneuver_sigma_factor``: the re-acquisition's velocity sigma per axis in units
     of the delta-v that explains the innovation. ``max_q_km2_s3``: cap of the process noise.
+    ``suspend_refinement``: drop the refinement history while the process noise is on.
     """
 
     enabled: bool = True
@@ -88,8 +99,9 @@ class MonitorConfig:
     single_false_alarm: float = 1e-3
     maneuver_p: float = 1e-7
     react: bool = True
-    maneuver_sigma_factor: float = 3.0
+    maneuver_sigma_factor: float = 2.0
     max_q_km2_s3: float = 1e-3
+    suspend_refinement: bool = False
 
     def __post_init__(self) -> None:
         if int(self.window) != self.window or self.window < 1:
@@ -178,6 +190,8 @@ class ModelMonitor:
         self.config = config
         self._window: deque[float] = deque(maxlen=int(config.window))
         self.q_km2_s3 = 0.0
+        #: the refinement history is dropped while the process noise is on (see the module docstring)
+        self.refinement_suspended = False
         self.last: MonitorVerdict | None = None
         self.n_mismatch = 0
         self.n_maneuver = 0
@@ -186,6 +200,7 @@ class ModelMonitor:
         """Forget the window and the process noise (a new estimate from the prior)."""
         self._window.clear()
         self.q_km2_s3 = 0.0
+        self.refinement_suspended = False
 
     # ------------------------------------------------------------------ test
     def assess(self, d2: float | None) -> MonitorVerdict:
@@ -200,7 +215,7 @@ class ModelMonitor:
         s, p = _window_test(window)
         p1 = math.exp(-0.5 * d2) if math.isfinite(d2) else 0.0
         _, p_prev = _window_test(prev)
-        if p1 < cfg.maneuver_p and p_prev >= cfg.false_alarm:
+        if p1 < cfg.maneuver_p and len(prev) >= cfg.window - 1 and p_prev >= cfg.false_alarm:
             status = "maneuver"
         elif p < cfg.false_alarm or p1 < cfg.single_false_alarm:
             status = "model_mismatch"
@@ -243,7 +258,7 @@ class ModelMonitor:
     # ------------------------------------------------------------------ persistence
     def as_dict(self) -> dict:
         return {"window": list(self._window), "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
-                "n_maneuver": self.n_maneuver}
+                "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended}
 
     def restore(self, d: dict | None) -> None:
         if not d:
@@ -252,6 +267,7 @@ class ModelMonitor:
         self.q_km2_s3 = float(d.get("q_km2_s3", 0.0))
         self.n_mismatch = int(d.get("n_mismatch", 0))
         self.n_maneuver = int(d.get("n_maneuver", 0))
+        self.refinement_suspended = bool(d.get("refinement_suspended", False))
 
 
 # ---------------------------------------------------------------------------------- covariances

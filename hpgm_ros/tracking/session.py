@@ -82,7 +82,6 @@ from hpgm_ros.tracking.monitor import (
     MonitorVerdict,
     ModelMonitor,
     snc_start_covariance,
-    velocity_covariance,
     widen_state,
 )
 from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS, WarningLimiter
@@ -673,8 +672,7 @@ class TrackingSession:
 
         ``st`` itself (and None) unless the monitor has widened the model (process noise ``q > 0``,
         :mod:`hpgm_ros.tracking.monitor`): then ``Q0(q, dt)`` is added to every component and
-        particle and the refinement history is dropped (the full-history fit assumes the
-        deterministic model the monitor rejected).
+        particle (and, while the monitor suspends the refinement, its history dropped).
         """
         mon = self.monitor
         q = mon.q_km2_s3
@@ -683,7 +681,8 @@ class TrackingSession:
         drawn_from = self.rng.bit_generator.state
         dt = float(meas.t_s) - float(st.t_s)
         widened = widen_state(st, snc_start_covariance(q, dt), self.rng) if dt > 0.0 else st
-        return replace(widened, history=()), drawn_from
+        suspend = mon.config.suspend_refinement or mon.refinement_suspended
+        return (replace(widened, history=()) if suspend else widened), drawn_from
 
     def _monitor_review(self, st: FilterState, step: GuardedStep, meas: AnglesMeasurement,
                         bounds) -> tuple[GuardedStep, MonitorVerdict]:
@@ -691,9 +690,8 @@ class TrackingSession:
 
         ``model_mismatch``: the process noise is raised, and the update is run again from ``st``
         with it (and from then on at every prediction). ``maneuver``: the update is run again from
-        ``st`` with its velocity covariance widened by the delta-v that explains the innovation
-        (re-acquisition). Either way the refinement history is dropped and the new step replaces
-        the first when it commits. Returns the step to commit and the recorded verdict.
+        ``st`` widened by the burn that explains the innovation, its refinement history dropped
+        (re-acquisition). The new step replaces the first when it commits. Returns the step to commit and the recorded verdict.
         """
         mon = self.monitor
         info = step.info
@@ -708,17 +706,24 @@ class TrackingSession:
         range_km = float(np.linalg.norm(mean[:3] - np.asarray(sensor.site_eci(float(meas.t_s)))[:3]))
         miss_km = range_km * mon.excess_miss_rad(verdict, float(np.max(meas.sigma_rad)))
         if verdict.status == "maneuver" and dt > 0.0 and math.isfinite(miss_km):
-            sigma_v = mon.config.maneuver_sigma_factor * miss_km / dt
-            prior, _ = self._monitor_prior(widen_state(st, velocity_covariance(sigma_v), self.rng), meas)
-            what = (f"re-acquired: velocity sigma widened by {sigma_v * 1e3:.3g} m/s per axis "
-                    f"({mon.config.maneuver_sigma_factor:g} x the {miss_km / dt * 1e3:.3g} m/s that explain the "
+            dv = 2.0 * miss_km / dt  # a burn at an unknown time in the interval: the miss is dv dt / 2 on average
+            sigma_v = mon.config.maneuver_sigma_factor * dv
+            burn = snc_start_covariance(sigma_v**2 / dt, dt)  # (dr, dv) of a burn uniform in time: white accel.
+            prior, _ = self._monitor_prior(widen_state(st, burn, self.rng), meas)
+            what = (f"re-acquired: a burn of {sigma_v * 1e3:.3g} m/s sigma per axis at an unknown time since the last "
+                    f"update ({mon.config.maneuver_sigma_factor:g} x the {dv * 1e3:.3g} m/s that explain the "
                     f"{miss_km:.3g} km miss in {dt:.0f} s), history dropped")
             prior = replace(prior, history=())
         else:
             q = mon.raise_process_noise(miss_km, dt)
+            with self.lock:
+                prev_refined = bool(self.history and self.history[-1].info.refined)
+            # the refined (deterministic, full-history) posterior failed to predict: suspend the fit
+            mon.refinement_suspended = mon.refinement_suspended or prev_refined
             prior, _ = self._monitor_prior(st, meas)
-            what = (f"process noise q = {q:.3g} km^2/s^3 from this update on (a {miss_km:.3g} km miss in {dt:.0f} s), "
-                    "full-history refinement suspended")
+            what = (f"process noise q = {q:.3g} km^2/s^3 from this update on (a {miss_km:.3g} km miss in {dt:.0f} s)"
+                    + (", full-history refinement suspended" if mon.config.suspend_refinement
+                       or mon.refinement_suspended else ""))
         redo = self._guarded(prior, meas, bounds)
         if redo.committed:
             step = redo
