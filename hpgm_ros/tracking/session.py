@@ -55,6 +55,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
 from hpgm_ros.filters.metrics import StepMetrics, step_metrics
 from hpgm_ros.filters.priors import UniformCharacteristics
@@ -706,6 +707,8 @@ class TrackingSession:
         range_km = float(np.linalg.norm(mean[:3] - np.asarray(sensor.site_eci(float(meas.t_s)))[:3]))
         miss_km = range_km * mon.excess_miss_rad(verdict, float(np.max(meas.sigma_rad)))
         if verdict.status == "maneuver" and dt > 0.0 and math.isfinite(miss_km):
+            # the miss of the predicted mean itself (when the prediction is wide, d2 alone understates it)
+            miss_km = max(miss_km, range_km * self._mean_miss_rad(st, meas, sensor))
             dv = 2.0 * miss_km / dt  # a burn at an unknown time in the interval: the miss is dv dt / 2 on average
             sigma_v = mon.config.maneuver_sigma_factor * dv
             burn = snc_start_covariance(sigma_v**2 / dt, dt)  # (dr, dv) of a burn uniform in time: white accel.
@@ -736,6 +739,23 @@ class TrackingSession:
                          f"(innovation d2 {verdict.innovation_d2:.4g}, window statistic {verdict.statistic:.4g} "
                          f"over {verdict.window_n} updates, p = {verdict.p_value:.3g}): {action}")
         return step, verdict
+
+    def _mean_miss_rad(self, st: FilterState, meas: AnglesMeasurement, sensor) -> float:
+        """Angle (rad) between the observation and the prediction of ``st``'s mean carried to its
+        epoch (one state propagated with the filter's dynamics); 0 when that fails."""
+        cfg = self.filter.config
+        m0 = st.mixture.moment_match()[0]
+        try:
+            prop = propagate_eci(m0[None], float(st.t_s), float(meas.t_s), self.filter.dynamics, rtol=cfg.rtol,
+                                 atol=cfg.atol)
+            if not prop.ok[0]:
+                return 0.0
+            z_hat = np.asarray(sensor.predict(prop.states_eci[0], float(meas.t_s))).reshape(-1)
+            nu = np.asarray(sensor.residual(np.asarray(meas.z, dtype=float), z_hat)).reshape(-1)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            return 0.0
+        ang = math.hypot(float(nu[0]) * math.cos(float(z_hat[1])), float(nu[1]))  # (az cos el, el) or (ra cos dec, dec)
+        return ang if math.isfinite(ang) else 0.0
 
     # ------------------------------------------------------------------ policies
     def _reject(self, why: str, reason: str = "contract") -> None:
