@@ -51,7 +51,10 @@ Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.sessi
   ``suspend_refinement``).
 * ``maneuver``: **re-acquisition**.  The delta-v that explains the innovation is
   ``dv = 2 dr / dt`` (``dt`` since the previous update; a burn at an unknown, uniformly
-  distributed time in the interval displaces the object by ``dv dt / 2`` on average).  The
+  distributed time in the interval displaces the object by ``dv dt / 2`` on average; ``dr`` the
+  larger of the d2-based miss above and the range times the angle between the observation and
+  the prediction of the previous mean carried to its epoch: with a wide prediction, d2 alone
+  understates the miss).  The
   *previous* posterior is widened by the covariance of such a burn, ``sigma_v = maneuver_sigma_factor
   dv`` per axis: for a burn time uniform in the interval the (position, velocity) change at its
   end has exactly the white-acceleration covariance with ``q = sigma_v^2 / dt``, so
