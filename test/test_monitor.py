@@ -224,3 +224,18 @@ def test_tracker_diagnostics_warn_when_the_monitor_is_not_ok():
     st, _ = model(dataclasses.replace(session.status(), monitor=MonitorVerdict("ok", 3.0, 0.9, 4, q_km2_s3=1e-9)))
     assert st.level == DiagnosticStatus.OK and "widened" in st.message
     session.close()
+
+
+def test_experiment_command_line_takes_a_negative_delta_v_and_refuses_half_a_manoeuvre(capsys):
+    import argparse
+
+    from hpgm_ros.commands import experiment as cmd
+
+    p = argparse.ArgumentParser()
+    cmd.add_arguments(p)
+    args = p.parse_args(["--maneuver-at-s", "48400", "--maneuver-dv-mps", "-1,0,2.5e-1", "--quiet"])
+    assert args.maneuver_at_s == 48400.0 and args.maneuver_dv_mps == (-1.0, 0.0, 0.25)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--maneuver-dv-mps", "1,2"])
+    assert cmd.run(p.parse_args(["--maneuver-at-s", "5", "--quiet"])) == 2
+    assert "together" in capsys.readouterr().err

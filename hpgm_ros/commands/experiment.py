@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
@@ -46,8 +47,15 @@ def _dv(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+#: argparse takes an argument that starts with "-" for an option unless it looks like a negative
+#: number; a delta-v such as "-1,0,0" is one too (argparse's own pattern, plus comma lists).
+_NEGATIVE_NUMBERS = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.]+(?:[eE][-+]?\d+)?(?:,\s*-?[\d.]+(?:[eE][-+]?\d+)?)+$")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
+    if hasattr(parser, "_negative_number_matcher"):  # "--maneuver-dv-mps -1,0,0" (not an option)
+        parser._negative_number_matcher = _NEGATIVE_NUMBERS
     parser.add_argument("--scenario", choices=SCENARIO_NAMES + ("multi",), default="nrho",
                         help="paper scenario (default nrho), or multi (3 objects, 2 sites, multi-target tracker)")
     parser.add_argument("--method", choices=METHODS, default=None,
