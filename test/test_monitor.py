@@ -162,6 +162,20 @@ def test_a_maneuver_changes_the_truth_after_its_epoch_only():
         build_scenario("nrho", seed=1, maneuver=ImpulsiveManeuver(1e9, (0.0, 0.0, 0.0)))
 
 
+def test_a_maneuver_in_the_real_sky_is_a_gcrs_delta_v_on_the_ephemeris_truth():
+    kw = dict(seed=1, frames="iers", epoch_utc="2027-01-21T22:00:00Z", dynamics="ephemeris")
+    base = build_scenario("nrho", **kw)
+    t_b = 0.5 * (base.observations[3].t_s + base.observations[4].t_s)
+    sc = build_scenario("nrho", maneuver=ImpulsiveManeuver.from_mps(t_b, (0.0, 0.0, 5.0)), **kw)
+    t = np.linspace(0.0, t_b, 20)
+    assert np.array_equal(sc.truth_eci(t), base.truth_eci(t))
+    jump = sc.truth_eci(t_b + 1e-3) - base.truth_eci(t_b + 1e-3)
+    assert np.allclose(jump[3:], [0.0, 0.0, 5e-3], atol=1e-9)
+    assert np.linalg.norm((sc.truth_eci(t_b + 600.0) - base.truth_eci(t_b + 600.0))[:3]) == pytest.approx(3.0, rel=1e-3)
+    k = sum(o.t_s <= t_b for o in base.observations)
+    assert sc.observations[:k] == base.observations[:k] and sc.observations[k:] != base.observations[k:]
+
+
 # ------------------------------------------------------------------------------ experiment + session
 def test_experiment_steps_carry_the_monitor_and_an_ok_monitor_changes_nothing():
     kw = dict(max_observations=4, metric_samples=200)
