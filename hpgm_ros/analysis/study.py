@@ -16,13 +16,15 @@ change its numbers.
 from __future__ import annotations
 
 import functools
+import json
+import math
 from dataclasses import asdict, dataclass
 from typing import Iterable
 
 import numpy as np
 
 __all__ = ["StudyRun", "build_study_plan", "cached_scenario", "execute_study_run", "study_entry", "summarize_study",
-           "RUNTIME_KEYS", "HPD_GATE", "per_update_consistency"]
+           "RUNTIME_KEYS", "HPD_GATE", "per_update_consistency", "validate_study_record"]
 
 #: Keys that hold wall-clock times (the only values that differ between two runs of one grid point).
 RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "total_runtime_s")
@@ -110,16 +112,60 @@ def per_update_consistency(steps: list[dict]) -> dict:
     when no such update); ``min_cov_ratio_to_batch_all_updates``: the same over every update;
     ``n_monitor_alarms``: updates whose monitor status is not ``ok``.
     """
-    hpd = [(s["index"], s["truth_hpd"]) for s in steps if s.get("truth_hpd") is not None]
-    late = [h for i, h in hpd if i > 2]
-    every = [s for s in steps if s.get("cov_ratio_to_batch_min") is not None]
+    steps = [s for s in steps if isinstance(s, dict)] if isinstance(steps, list) else []
+
+    def num(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    hpd = [(s.get("index"), s["truth_hpd"]) for s in steps if num(s.get("truth_hpd"))]
+    late = [h for i, h in hpd if num(i) and i > 2]
+    every = [s for s in steps if num(s.get("cov_ratio_to_batch_min"))]
     gauss = [s["cov_ratio_to_batch_min"] for s in every if s.get("n_components") == 1]
     return {"n_updates_with_hpd": len(hpd),
             "hpd_max_after_update_2": max(late) if late else None,
             "n_updates_hpd_above_0999": int(sum(h > HPD_GATE for _, h in hpd)),
             "min_cov_ratio_to_batch": min(gauss) if gauss else None,
             "min_cov_ratio_to_batch_all_updates": min(s["cov_ratio_to_batch_min"] for s in every) if every else None,
-            "n_monitor_alarms": int(sum((s.get("monitor") or {}).get("status", "ok") != "ok" for s in steps))}
+            "n_monitor_alarms": int(sum(isinstance(s.get("monitor"), dict) and s["monitor"].get("status", "ok") != "ok"
+                                        for s in steps))}
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate_study_record(run: StudyRun, record) -> str | None:
+    """Why ``record`` is not the result of ``run`` (None if it is): the type and schema that
+    :func:`study_entry` and the run file rely on, the grid point it claims to be, JSON without NaN.
+
+    A worker is trusted only after TLS authentication (docs/RELIABILITY.md, "Dask"); this check
+    keeps a malformed or mislabelled result from crashing the study or landing under another run.
+    """
+    if not isinstance(record, dict):
+        return f"a {type(record).__name__}, not a dict"
+    if record.get("run") != run.as_dict():
+        return "its 'run' is not the grid point submitted"
+    for key, want in (("scenario", run.scenario), ("method", run.method), ("particles", run.particles),
+                      ("seed", run.seed)):
+        if record.get(key) != want or type(record.get(key)) is not type(want):
+            return f"{key} is not {want!r}"
+    checks = (("final", lambda v: v is None or isinstance(v, dict)), ("n_observations", lambda v: _is_int(v) and v >= 0),
+              ("failed_at_step", lambda v: v is None or _is_int(v)), ("error", lambda v: v is None or isinstance(v, str)),
+              ("total_runtime_s", lambda v: _is_number(v) and v >= 0))
+    for key, ok in checks:
+        if key not in record:
+            return f"no {key!r}"
+        if not ok(record[key]):
+            return f"{key!r} has an unexpected type or value ({type(record[key]).__name__})"
+    try:
+        json.dumps(record, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        return f"not plain JSON ({str(exc)[:100]})"
+    return None
 
 
 def study_entry(record: dict) -> dict:

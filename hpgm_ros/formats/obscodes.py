@@ -29,6 +29,7 @@ from functools import lru_cache
 
 from hpgm_ros.astro.constants import EARTH_MOON
 from hpgm_ros.astro.frames import Site
+from hpgm_ros.formats.records import parse_real
 
 __all__ = ["ObsCodes", "builtin_obscodes", "load_obscodes", "parse_obscodes", "geodetic_from_parallax",
            "geodetic_from_ecef", "BUILTIN_PATH", "MAX_OBSCODES_BYTES"]
@@ -140,7 +141,7 @@ def parse_obscodes(text: str, source: str = "<string>") -> ObsCodes:
             no_site[code] = name
             continue
         try:
-            lon, rc, rs = (float(f) for f in fields)
+            lon, rc, rs = (parse_real(f) for f in fields)  # ASCII decimals only (float() reads other digits too)
         except ValueError:
             raise ValueError(f"{source}:{lineno}: code {code}: longitude / parallax constants "
                              f"{line[4:30]!r} are not numbers") from None

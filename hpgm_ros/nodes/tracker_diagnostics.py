@@ -2,9 +2,9 @@
 
 Names (``"<node>: <task>"``), keys and levels are the documented ones (docs/NODES.md): tasks
 "observations", "filter", "characteristics" (with ``fuse`` only), "truth", "persistence",
-"custody", "model" (the model-adequacy monitor, :mod:`hpgm_ros.tracking.monitor`). Input: a
-:class:`~hpgm_ros.tracking.session.SessionStatus` plus what only the node knows
-(publisher count, truth epochs received, wall clock).
+"custody", "products" (with ``oem_file`` only), "model" (the model-adequacy monitor,
+:mod:`hpgm_ros.tracking.monitor`). Input: a :class:`~hpgm_ros.tracking.session.SessionStatus` plus
+what only the node knows (publisher count, truth epochs received, wall clock).
 """
 from __future__ import annotations
 
@@ -136,7 +136,7 @@ def model_status(name: str, s: SessionStatus):
 
 def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: str, method: str, particles: int,
                      age_s: float, stale_after_s: float, fuse: tuple[str, ...], n_truth: int,
-                     gate_probability: float, n_lost: int = 0) -> list:
+                     gate_probability: float, n_lost: int = 0, products: dict | None = None) -> list:
     """Every status of one ``/diagnostics`` message, in the published order."""
     out = [observations_status(name, s, n_publishers, topic, n_lost),
            filter_status(name, s, method, particles, age_s, stale_after_s)]
@@ -144,4 +144,6 @@ def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: s
         out.append(characteristics_status(name, s, fuse))
     out += [truth_status(name, s, n_truth), persistence_status(name, s), custody_status(name, s, gate_probability),
             model_status(name, s)]
+    if products is not None:  # oem_file set: can it be written?
+        out.append(diagnostic_status(name, "products", products["level"], products["message"], products["values"]))
     return out
