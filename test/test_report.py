@@ -177,3 +177,17 @@ def test_report_option_of_experiment_track_and_study(tmp_path, capsys):
                  "2", "--metric-samples", "300", "--jobs", "0", "--report", str(tmp_path / "s.html")]) == 0
     assert "Final consistency per run with the gates" in (tmp_path / "s.html").read_text()
     assert capsys.readouterr().err.count("report: wrote") == 3
+
+
+def test_residual_rms_per_site_shows_both_axes_of_the_used_observations(tmp_path):
+    """The 'RMS per site' panel draws the RA cos Dec and the Dec RMS of each site's used
+    observations (the outlier left out), each equal to the RMS computed here from the document."""
+    track, mix = track_documents(tmp_path)
+    (sec,) = rp.sections_of(rp.load_documents([track, mix]))
+    res = next(f for f in rp._figures(sec) if "Residuals" in f.layout.title.text)
+    bars = {t.name: float(t.y[0]) for t in res.data if t.type == "bar" and "RMS" in t.name}
+    for stn in ("F51", "G96"):
+        used = [r for r in sec.residuals if r["stn"] == stn and r["used"]]
+        for key, axis in (("dra_cosdec_arcsec", "RA cos Dec"), ("ddec_arcsec", "Dec")):
+            want = float(np.sqrt(np.mean([r[key] ** 2 for r in used])))
+            assert bars[f"{stn} RMS {axis}"] == pytest.approx(want, rel=1e-12)

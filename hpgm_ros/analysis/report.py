@@ -640,7 +640,8 @@ def _residuals_figure(sec: Section):
     if not sec.residuals:
         return None
     fig = make_subplots(rows=2, cols=2, column_widths=[0.75, 0.25], shared_xaxes="columns",
-                        subplot_titles=["RA cos Dec residual (arcsec)", "RMS per site (arcsec, used)",
+                        subplot_titles=["RA cos Dec residual (arcsec)",
+                                        "RMS per site, used (arcsec): RA cos Dec | Dec (hatched)",
                                         "Dec residual (arcsec)", "observations per site"])
     stations = list(dict.fromkeys(str(r.get("stn")) for r in sec.residuals))
     for i, stn in enumerate(stations):
@@ -659,13 +660,14 @@ def _residuals_figure(sec: Section):
                                          name=label, legendgroup=label, showlegend=row == 1,
                                          hovertext=[f"{stn} {u}" for u in t], hoverinfo="text+y"), row=row, col=1)
         used_rows = [r for r in rows if r.get("used", True)]
-        for row, key in ((1, "dra_cosdec_arcsec"), (2, "ddec_arcsec")):
+        for key, axis, pattern in (("dra_cosdec_arcsec", "RA cos Dec", ""), ("ddec_arcsec", "Dec", "/")):
             v = _vec([r.get(key) for r in used_rows])
             v = v[np.isfinite(v)]
             rms = float(np.sqrt(np.mean(v ** 2))) if v.size else np.nan
-            if row == 1:
-                fig.add_trace(go.Bar(x=[stn], y=[rms], marker_color=color, showlegend=False, name=f"{stn} RMS RA"),
-                              row=1, col=2)
+            fig.add_trace(go.Bar(x=[stn], y=[rms], marker_color=color, marker_pattern_shape=pattern, showlegend=False,
+                                 name=f"{stn} RMS {axis}", offsetgroup=axis,
+                                 hovertext=f"{stn}: RMS {axis} {rms:.3f} arcsec ({v.size} used)", hoverinfo="text"),
+                          row=1, col=2)
         fig.add_trace(go.Bar(x=[stn], y=[len(rows)], marker_color=color, showlegend=False, name=f"{stn} count"),
                       row=2, col=2)
     n_out = sum(not r.get("used", True) for r in sec.residuals)
