@@ -42,7 +42,7 @@ MPC_PARALLAX: dict[str, tuple[float, float, float, str]] = {
 
 
 #: The built-in MPC observatories as geodetic sites: the whole packaged MPC list
-#: (:func:`hpgm_ros.formats.obscodes.builtin_obscodes`, 2685 codes with a ground position),
+#: (:func:`hpgm_ros.formats.obscodes.builtin_obscodes`, 2683 codes with a ground position),
 #: which includes the codes of :data:`MPC_PARALLAX` with the same constants.
 MPC_SITES: ObsCodes = builtin_obscodes()
 
