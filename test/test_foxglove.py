@@ -231,3 +231,23 @@ def test_tracker_process_serves_its_scene(tmp_path_factory, tmp_path):
     assert "scene" in got, (tmp_path / "tracker.log").read_text()[-3000:]
     for name in (b"earth", b"moon", b"site", b"mixture"):
         assert name in got["scene"]
+
+
+def test_a_dropped_track_is_deleted_from_the_scene(tmp_path):
+    """forget(prefix) logs a SceneUpdate that deletes the track's mixture and mean entities (at the
+    track's last stamp), so a catalog's dropped track does not stay drawn with its last estimate."""
+    st = _state()
+    view = fx.FoxgloveLive(model=FrameModel(), site=COLLEGE_STATION, mcap_path=str(tmp_path / "cat.mcap"))
+    try:
+        view.show(st, 1.7e9 + st.t_s, "track abc", prefix="track/abcdef12/", particles=False)
+        view.forget("track/abcdef12/", 1.7e9 + st.t_s)
+    finally:
+        view.close()
+    with open(tmp_path / "cat.mcap", "rb") as fh:
+        scenes = [(m.log_time, m.data) for _, ch, m in make_reader(fh).iter_messages() if ch.topic == fx.SCENE_TOPIC]
+    assert len(scenes) == 2
+    (t_show, shown), (t_gone, gone) = scenes
+    assert b"track/abcdef12/mixture" in shown and b"earth" in shown
+    assert t_gone == t_show == int(round((1.7e9 + st.t_s) * 1e9))
+    assert b"track/abcdef12/mixture" in gone and b"track/abcdef12/mean" in gone
+    assert b"earth" not in gone and b"moon" not in gone            # deletions only, no entity redrawn

@@ -248,7 +248,9 @@ class CatalogNode(Node):
         for tid in [t for t in self._track_pubs if t not in confirmed]:
             for pub in self._track_pubs.pop(tid):
                 self.destroy_publisher(pub)
-            self._published_at.pop(tid, None)
+            last = self._published_at.pop(tid, None)
+            if self.foxglove is not None and last is not None:   # its ellipsoids leave the scene too
+                self.foxglove.forget(f"track/{tid[:8]}/", self._epoch_unix + last)
         for tid, tr in confirmed.items():
             st = tr.estimator.state
             if st.mixture is None:

@@ -14,7 +14,8 @@ protobuf encoded by the SDK; the scene's unit is the km, frame ``eci_frame_id``)
   ensemble (a seeded subsample, float32 x, y, z km).
 
 The ``catalog`` node takes the same parameters: every site of its table, and per confirmed track
-``track/<id8>/mixture`` and ``track/<id8>/mean`` (no particle cloud).
+``track/<id8>/mixture`` and ``track/<id8>/mean`` (no particle cloud), deleted from the scene
+(:meth:`FoxgloveLive.forget`) when the track is no longer confirmed.
 
 Open it in Foxglove with "Open connection" -> ``ws://127.0.0.1:PORT`` and a 3D panel (docs/REPORT.md,
 "Foxglove").  The same class writes an MCAP file (``mcap_path``: the SDK's MCAP writer, the
@@ -206,6 +207,21 @@ class FoxgloveLive:
             idx = self._rng.choice(len(p), size=min(self.n_particles, len(p)), replace=False)
             self.cloud.log(particle_cloud(np.asarray(p)[np.sort(idx)], stamp_unix_s, frame_id=self.frame_id), log_time=ns)
         self.n_logged += 1
+
+    def forget(self, prefix: str, stamp_unix_s: float) -> None:
+        """Delete the ``prefix + "mixture"`` and ``prefix + "mean"`` entities (a catalog's dropped
+        track) from the scene, as of ``stamp_unix_s`` (the track's last stamp); failures logged."""
+        try:
+            from foxglove.messages import SceneEntityDeletion, SceneEntityDeletionType, SceneUpdate
+
+            ts = _stamp(stamp_unix_s)
+            self.scene.log(SceneUpdate(deletions=[
+                SceneEntityDeletion(timestamp=ts, type=SceneEntityDeletionType.MatchingId, id=prefix + name)
+                for name in ("mixture", "mean")]), log_time=int(round(stamp_unix_s * 1e9)))
+        except Exception as exc:
+            if self.log is None:
+                raise
+            self.log.warning(f"Foxglove view: {type(exc).__name__}: {exc}")
 
     def write(self, result) -> None:
         """Log the update of a :class:`~hpgm_ros.tracking.session.StepResult` with a record."""
