@@ -39,6 +39,15 @@ def test_a_second_column_line_is_read_as_a_new_header():
     assert (b.line, c.line) == (7, 8)
 
 
+def test_a_second_column_line_with_trailing_bars_is_a_new_header_too():
+    """The same with a '|' closing every line (an empty last cell): the second column line is still
+    a column line, not a refused row followed by rows read in the first order."""
+    text = "\n".join(ln + "|" if ln and not ln.startswith(("#", "!")) else ln for ln in TWO_GROUPS.splitlines())
+    r = read_ades_text(text)
+    assert r.rejected == {} and len(r.observations) == 3
+    assert np.allclose(np.degrees(r.observations[1].z_rad), [45.125, 30.75], rtol=0, atol=1e-12)
+
+
 def test_ades_weights_from_rms_fields():
     a, b, _ = read_ades_text(TWO_GROUPS).observations
     # rmsRA is of RA cos(dec): the sigma of the RA angle itself is rmsRA / cos(dec)

@@ -144,8 +144,8 @@ def _read_psv(text: str, result: ReadResult, sites, sigma_rad: float, strict: bo
             columns = None  # a new header block: a new column line follows
             continue
         cells = [c.strip() for c in raw.split("|")]
-        if columns is not None and "obsTime" in cells and all(_FIELD_NAME.fullmatch(c) for c in cells):
-            columns = None  # a new column line (no '#' block before it): it replaces the previous one
+        if columns is not None and "obsTime" in cells and all(_FIELD_NAME.fullmatch(c) for c in cells if c):
+            columns = None  # a new column line (no '#' block before it; a closing '|' allowed): it replaces the last
         if columns is None:
             if "obsTime" not in cells:
                 raise FormatError("not_ades", f"expected an ADES PSV column line (with obsTime), got {line[:60]!r}",
