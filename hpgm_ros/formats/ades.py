@@ -38,7 +38,9 @@ import re
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
-from hpgm_ros.formats.records import FormatError, Observation, ReadResult, parse_real as _number
+from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
+                                      check_observation_count, check_sigma_rad, precheck_observation_count,
+                                      read_source_text, split_lines, parse_real as _number)
 from hpgm_ros.formats.obscodes import geodetic_from_ecef
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.formats.sites import site_lookup
@@ -100,6 +102,8 @@ def _observation(fields: dict, line: int, result: ReadResult, sites, sigma_rad: 
         return refuse("bad_number", f"ra/dec: {exc}")
     if not (0.0 <= ra < 360.0 and -90.0 <= dec <= 90.0):
         return refuse("angle_out_of_range", f"ra = {ra}, dec = {dec} deg outside [0, 360) x [-90, 90]")
+    if abs(dec) == 90.0:
+        return refuse("pole", f"dec = {dec} deg: at a pole the right ascension is undefined")
     site, why = sites(f["stn"], file_site)
     if site is None:
         return refuse(*why)
@@ -119,8 +123,9 @@ def _observation(fields: dict, line: int, result: ReadResult, sites, sigma_rad: 
         sigma_time = _number(f["rmsTime"]) if "rmsTime" in f else 0.0
     except ValueError as exc:
         return refuse("bad_uncertainty", f"rmsRA/rmsDec/rmsTime: {exc}")
-    if not (sig[0] > 0.0 and sig[1] > 0.0 and math.isfinite(sig[0])):
-        return refuse("bad_uncertainty", "rmsRA and rmsDec must be > 0")
+    why = check_sigma_rad(sig[0], "RA sigma (rmsRA / cos dec)") or check_sigma_rad(sig[1], "rmsDec")
+    if why is not None:
+        return refuse("bad_uncertainty", why)
     if not (sigma_time >= 0.0 and math.isfinite(sigma_time)):
         return refuse("bad_uncertainty", "rmsTime must be >= 0")
     if "rmsCorr" in f:
@@ -135,7 +140,7 @@ def _observation(fields: dict, line: int, result: ReadResult, sites, sigma_rad: 
 def _read_psv(text: str, result: ReadResult, sites, sigma_rad: float, strict: bool) -> None:
     columns: list[str] | None = None
     saw_header = False
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    for lineno, raw in enumerate(split_lines(text), start=1):
         line = raw.strip()
         if not line:
             continue
@@ -194,8 +199,11 @@ def read_ades_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | N
     :func:`hpgm_ros.formats.tdm.read_tdm_text` (``sigma_rad`` None: 1.5")."""
     if sigma_rad is None:
         sigma_rad = DEFAULT_SIGMA_RAD
-    if not (isinstance(sigma_rad, (int, float)) and math.isfinite(sigma_rad) and sigma_rad > 0):
-        raise ValueError(f"sigma_rad must be a finite number > 0, got {sigma_rad!r}")
+    why = check_sigma_rad(sigma_rad)
+    if why is not None:
+        raise ValueError(why)
+    if text.startswith("\ufeff"):  # a UTF-8 byte-order mark is not content
+        text = text[1:]
     table = site_lookup(sites, obscodes)
     is_xml = text.lstrip().startswith("<")
     result = ReadResult(source=source, format="ades-xml" if is_xml else "ades-psv")
@@ -206,8 +214,7 @@ def read_ades_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | N
 def read_ades(path, **kw) -> ReadResult:
     """Read an ADES file (PSV or XML); keywords as :func:`read_ades_text`."""
     p = pathlib.Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError("not_text", f"not UTF-8 text: {exc}", None, str(p)) from None
-    return read_ades_text(text, source=str(p), **kw)
+    max_observations = kw.pop("max_observations", DEFAULT_MAX_OBSERVATIONS)
+    text = read_source_text(p, kw.pop("max_bytes", DEFAULT_MAX_BYTES))
+    precheck_observation_count(text, max_observations, str(p))
+    return check_observation_count(read_ades_text(text, source=str(p), **kw), max_observations)
