@@ -4,7 +4,10 @@ A thin adapter around :class:`hpgm_ros.tracking.catalog.Catalog` (batching per s
 association, track initiation / confirmation / deletion, one tracking session per track,
 persistence per track; the logic and its documentation live there):
 
-* ``hpgm/observations``: each observation is decoded, its site looked up in the ``sites`` table
+* ``hpgm/observations`` (raw, :mod:`hpgm_ros.nodes.raw_input`: more than ``max_message_bytes`` is
+  refused as ``size`` before deserialising, malformed CDR as ``contract``, gaps in a sensor's
+  publication sequence numbers counted as ``lost``; a stamp more than ``max_future_s`` ahead of the
+  node's clock as ``future``): each observation is decoded, its site looked up in the ``sites`` table
   by position (an unknown site is refused as ``site``, as by the tracker), checked against that
   site's frame, the sigma range and the epoch window (:func:`hpgm_ros.nodes.validation.
   check_observation`), and queued in its (site, epoch) batch. The subscription never runs a filter.
@@ -14,8 +17,9 @@ persistence per track; the logic and its documentation live there):
 Publishes (relative names): ``hpgm/tracks`` (TrackList: every live track, latched), per confirmed
 track ``hpgm/tracks/t<uuid hex>/posterior`` (PosteriorSummary, latched) and
 ``hpgm/tracks/t<uuid hex>/mixture`` (GaussianMixture, latched), created at confirmation and
-destroyed at deletion; ``/diagnostics`` (about 1 Hz): the catalog's counters and latencies, one
-status per live track.
+destroyed at deletion; ``/diagnostics`` (about 1 Hz): the catalog's counters and latencies (WARN
+when births were refused in the last 10 batches, or observations lost), one status per live track
+up to ``diagnostics_max_tracks`` (confirmed first), the others counted in one more status.
 
 Seeds: ``seed`` K gives the tracks of ``experiment --scenario multi --seed K`` (the manager's
 SeedSequence is the run's ``tracker`` stream, :func:`hpgm_ros.astro.random.stream_seed_sequences`).
@@ -59,6 +63,8 @@ from hpgm_ros.nodes.common import (
 )
 from hpgm_ros.nodes.tracker import PARAMETERS as TRACKER_PARAMETERS
 from hpgm_ros.nodes.tracker import filter_config_from, session_config_from
+from hpgm_ros.nodes.raw_input import LossCounter, RawGuard, max_message_bytes_param
+from hpgm_ros.nodes.tracker_parameters import future_reference_of
 from hpgm_ros.nodes.validation import check_observation, observation_reason
 from hpgm_ros.tracking.association import AssociationConfig
 from hpgm_ros.formats.sites import parse_site_table
@@ -76,7 +82,7 @@ _FROM_TRACKER = ("method", "particles", "n_pgm2", "components", "min_points", "c
                  "pgm1_posterior", "prior_position_km", "prior_velocity_km_s", "seed", "epoch_utc",
                  "moon_plane_tilt_deg", "observation_depth", "sigma_min_arcsec", "sigma_max_arcsec", "epoch_window_s",
                  "site_tolerance_deg", "custody_loss_streak", "duplicate_tolerance_s", "max_gap_s", "eci_frame_id",
-                 "state_on_mismatch")
+                 "state_on_mismatch", "max_future_s", "future_reference")
 _T = {s.name: s for s in TRACKER_PARAMETERS}
 _M, _A = TrackManagerConfig(), AssociationConfig()
 #: the catalog's own defaults of tracker parameters (the multi-object acceptance, README)
@@ -93,7 +99,15 @@ PARAMETERS = [
     ParamSpec("enu_site", "", "Site whose ENU axes the tracks' sigmas use (default: the table's first).",
               read_only=True),
     ParamSpec("batch_delay_s", 0.5, "Wall seconds a batch waits for the rest of its sensor epoch before it is "
-              "associated.", 0.0, 3600.0),
+              "associated.", 0.0, 3600.0, safety=True),
+    ParamSpec("max_births_per_batch", _M.max_births_per_batch, "New tracks one batch (one site's sensor epoch) may "
+              "start at most; its other unassociated observations are refused births (counted, WARN).", 0, 100000, True),
+    ParamSpec("max_tentative_tracks", _M.max_tentative_tracks, "Live tentative tracks at most; an observation that "
+              "would start one more is a refused birth (counted, WARN). Bounds the tentative tracks' files in "
+              "state_dir too.", 0, 100000, True),
+    ParamSpec("diagnostics_max_tracks", 32, "Tracks with a status of their own on /diagnostics at most (confirmed "
+              "first); the others are counted in one status.", 0, 100000, True),
+    max_message_bytes_param(),
     ParamSpec("batch_tolerance_s", 1e-3, "Epochs of one site this close are one batch, s.", 0.0, 3600.0, True),
     ParamSpec("predict_particles", 1000, "Particles per track propagated for its predicted measurement density.",
               50, 10_000_000, True),
@@ -147,7 +161,8 @@ class CatalogNode(Node):
         mcfg = TrackManagerConfig(
             confirm_m=p["confirm_m"], confirm_n=p["confirm_n"], confirm_score=p["confirm_score"],
             max_tentative=p["max_tentative"], max_misses=p["max_misses"], min_elevation_deg=p["min_elevation_deg"],
-            new_site_inflation=p["new_site_inflation"],
+            new_site_inflation=p["new_site_inflation"], max_births_per_batch=p["max_births_per_batch"],
+            max_tentative_tracks=p["max_tentative_tracks"],
             association=AssociationConfig(gate_probability=p["gate_probability"],
                                           detection_probability=p["detection_probability"],
                                           birth_density=p["birth_density"]))
@@ -156,9 +171,12 @@ class CatalogNode(Node):
                              batch_tolerance_s=p["batch_tolerance_s"], clutter_density=p["clutter_density"],
                              site_tolerance_deg=p["site_tolerance_deg"])
         tracker_ss = stream_seed_sequences(int(p["seed"]))["tracker"]   # as run_multi_experiment
+        self.future_reference = future_reference_of(dict(p, use_sim_time=self.get_parameter("use_sim_time").value),
+                                                    self._epoch_unix, time.time())
         self.catalog = Catalog(fc, self.model, self.sites, config=ccfg, seed=tracker_ss,
                                state_dir=p["state_dir"] or None, on_mismatch=p["state_on_mismatch"],
-                               log=self.get_logger())
+                               log=self.get_logger(),
+                               clock=self._clock_unix_s if self.future_reference == "clock" else None)
         self._lock = threading.Condition()
         self._stop = False
         self.published = 0
@@ -168,8 +186,14 @@ class CatalogNode(Node):
         from diagnostic_msgs.msg import DiagnosticArray
 
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
-        self.sub_obs = self.create_subscription(carrier_type("AnglesObservation"), TOPIC_OBSERVATIONS,
-                                                self._on_observation, observation_qos(p["observation_depth"]))
+        # raw, as the tracker's: a byte limit before deserialising, malformed CDR and DDS losses counted
+        self.losses = LossCounter(self._log_loss)
+        obs_type = carrier_type("AnglesObservation")
+        self._obs_guard = RawGuard(obs_type, p["max_message_bytes"], self._on_observation, self.catalog.refuse,
+                                   "observation")
+        self.sub_obs = self.create_subscription(obs_type, TOPIC_OBSERVATIONS, self._obs_guard,
+                                                observation_qos(p["observation_depth"]), raw=True)
+        self.catalog.on_tracks_updated = self._publish  # confirmed tracks out before the births run
         self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
         if self.catalog.resumed_from:
             self._publish()
@@ -179,12 +203,21 @@ class CatalogNode(Node):
                                f"{', '.join(self.sites)}; {len(self.catalog.manager.live())} track(s) at start")
 
     # ---------------------------------------------------------------------- input
-    def _on_observation(self, msg) -> None:
+    def _clock_unix_s(self) -> float | None:
+        ns = self.get_clock().now().nanoseconds
+        return ns * 1e-9 if ns > 0 else None
+
+    def _log_loss(self, sensor_id: str, n: int) -> None:
+        self.get_logger().warning(f"{n} observation(s) of {sensor_id!r} lost before reaching the catalog "
+                                  "(DDS history full: raise observation_depth)", throttle_duration_sec=10.0)
+
+    def _on_observation(self, msg, seq: int | None = None) -> None:
         try:
             ob = decode_angles_observation(msg)
         except MessageError as exc:
             self.catalog.refuse(observation_reason(exc), str(exc))
             return
+        self.losses.count(ob.sensor_id, seq)
         p = self.params
         name = match_site(self.sites, site_of(ob), p["site_tolerance_deg"])
         if name is None:
@@ -271,21 +304,42 @@ class CatalogNode(Node):
 
     # ---------------------------------------------------------------------- diagnostics
     def publish_diagnostics(self) -> None:
+        self.pub_diag.publish(diagnostic_array(self, self.diagnostic_statuses()))
+
+    def diagnostic_statuses(self) -> list:
+        """The ``/diagnostics`` statuses: ``catalog``, then one per live track up to
+        ``diagnostics_max_tracks`` (confirmed first, then tentative, creation order), then, when
+        tracks were left out, ``tracks not listed`` with their counts by status."""
         name = self.get_fully_qualified_name()
         s = self.catalog.status()
         refused = {f"refused_{k}": v for k, v in sorted(s["refused"].items())}
-        level = "ERROR" if s["persist_error"] else "OK"
-        statuses = [diagnostic_status(name, "catalog", level,
-                                      f"{s['n_confirmed']} confirmed, {s['n_tentative']} tentative track(s); "
-                                      f"{s['pending_observations']} observation(s) pending",
+        lost = self.losses.n_lost
+        msg = (f"{s['n_confirmed']} confirmed, {s['n_tentative']} tentative track(s); "
+               f"{s['pending_observations']} observation(s) pending")
+        level = "OK"
+        if s["births_refused_recent"] or lost:
+            level = "WARN"
+            msg += (f"; {s['births_refused']} birth(s) refused ({s['births_refused_rate']} over max_births_per_batch, "
+                    f"{s['births_refused_cap']} over max_tentative_tracks), {lost} observation(s) lost in DDS")
+        if s["persist_error"]:
+            level = "ERROR"
+        statuses = [diagnostic_status(name, "catalog", level, msg,
                                       {"n_received": s["n_received"], "n_refused": s["n_refused"],
                                        "n_duplicates": s["n_duplicates"], **refused, "last_refusal": s["last_refusal"],
-                                       "pending_batches": s["pending_batches"], "n_batches": s["n_batches"],
-                                       "n_confirmed": s["n_confirmed"], "n_tentative": s["n_tentative"],
-                                       "n_deleted": s["n_deleted"], "latency_mean_s": s["latency_mean_s"],
-                                       "latency_max_s": s["latency_max_s"], "state_dir": self.params["state_dir"],
-                                       "persist_error": s["persist_error"]})]
-        for t in self.catalog.summaries(self.enu_site):
+                                       "lost": lost, "pending_batches": s["pending_batches"],
+                                       "n_batches": s["n_batches"], "n_confirmed": s["n_confirmed"],
+                                       "n_tentative": s["n_tentative"], "n_deleted": s["n_deleted"],
+                                       "births": s["births"], "births_refused": s["births_refused"],
+                                       "births_refused_rate": s["births_refused_rate"],
+                                       "births_refused_cap": s["births_refused_cap"],
+                                       "births_refused_last_batch": s["births_refused_last_batch"],
+                                       "latency_mean_s": s["latency_mean_s"], "latency_max_s": s["latency_max_s"],
+                                       "confirmed_latency_max_s": s["confirmed_latency_max_s"],
+                                       "state_dir": self.params["state_dir"], "persist_error": s["persist_error"]})]
+        summaries = self.catalog.summaries(self.enu_site)
+        summaries = [t for t in summaries if t.status == "confirmed"] + [t for t in summaries if t.status != "confirmed"]
+        cap = self.params["diagnostics_max_tracks"]
+        for t in summaries[:cap]:
             tr = self.catalog.manager.get(t.id)
             ss = tr.estimator.session.status()
             lvl = "OK" if t.status == "confirmed" else "WARN"
@@ -296,7 +350,15 @@ class CatalogNode(Node):
                  "n_rejected": ss.n_rejected, "n_duplicates": ss.n_duplicates, "custody_resets": ss.custody.resets,
                  "state_file": ss.state_file or "", "last_save_bytes": (ss.last_save or {}).get("bytes", 0),
                  "persist_error": ss.persist_error}, hardware_id=t.id))
-        self.pub_diag.publish(diagnostic_array(self, statuses))
+        rest = summaries[cap:]
+        if rest:
+            n_conf = sum(1 for t in rest if t.status == "confirmed")
+            statuses.append(diagnostic_status(
+                name, "tracks not listed", "WARN" if n_conf else "OK",
+                f"{len(rest)} more live track(s) ({n_conf} confirmed, {len(rest) - n_conf} tentative) beyond "
+                f"diagnostics_max_tracks = {cap}", {"confirmed": n_conf, "tentative": len(rest) - n_conf,
+                                                    "diagnostics_max_tracks": cap}))
+        return statuses
 
     # ---------------------------------------------------------------------- shutdown
     def close(self) -> None:

@@ -130,7 +130,8 @@ class ParamSpec:
 RECONFIGURE_PARAM = ParamSpec(
     "allow_runtime_reconfigure", False,
     "Start-up only. false (default): the safety-relevant parameters (site tolerance, sigma limits, duplicate "
-    "tolerance, epoch window, metrics samples) are read-only once the node runs, so nobody on the graph can "
+    "tolerance, epoch window, metrics samples, reorder delay, time-jump reset, truth wait, future limit, "
+    "the catalog's batch delay) are read-only once the node runs, so nobody on the graph can "
     "widen what is believed; true: they can be changed at run time through the parameter service.",
     read_only=True)
 

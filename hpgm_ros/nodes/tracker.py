@@ -30,7 +30,6 @@ import time
 
 import numpy as np
 from rclpy.node import Node
-from rclpy.serialization import deserialize_message
 
 from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import Filter
@@ -49,10 +48,11 @@ from hpgm_ros.msg import (
 from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
 from hpgm_ros.nodes import tracker_diagnostics as diag, tracker_products as products
 from hpgm_ros.msg.convert import bounds_from_message
-from hpgm_ros.msg.errors import clip
 from hpgm_ros.nodes.markers import ellipsoid_markers
+from hpgm_ros.nodes.raw_input import LossCounter, RawGuard
 from hpgm_ros.nodes.tracker_parameters import (  # noqa: F401  (re-exported: the table lives there)
-    PARAMETERS, PERSISTENCE_PARAMETERS, filter_config_from, session_config_from)
+    PARAMETERS, PERSISTENCE_PARAMETERS, check_runtime_bounds, filter_config_from, future_reference_of,
+    session_config_from)
 from hpgm_ros.nodes.validation import (WarningLimiter, bounds_reason, check_bounds_frames, check_observation,
                                        observation_reason)
 from hpgm_ros.nodes.common import (
@@ -108,6 +108,7 @@ class TrackerNode(Node):
         super().__init__(node_name, **kwargs)
         p = self.params = declare_parameters(self, PARAMETERS)
         self._check_sigma_range(p)
+        check_runtime_bounds(p)
         self.config = filter_config_from(p)
         self.model = frame_model_from(p)
         self.site = site_from(p)
@@ -116,6 +117,9 @@ class TrackerNode(Node):
         sensor, dynamics = sensor_and_dynamics_from(p, self.site, self.model)
         self.filter = Filter(self.config, sensor, dynamics=dynamics)
         self._epoch_unix = epoch_unix_s(self.model)
+        #: "clock" (stamps checked against this node's clock, max_future_s) or "stream" (docs/NODES.md)
+        self.future_reference = future_reference_of(dict(p, use_sim_time=self.get_parameter("use_sim_time").value),
+                                                    self._epoch_unix, time.time())
         store = (FileStore(p["state_file"], p["state_on_mismatch"], p["state_replace_foreign"]) if p["state_file"]
                  else MemoryStore())
         self._stop_event = threading.Event()  # set by close(); the worker polls it
@@ -124,7 +128,7 @@ class TrackerNode(Node):
             self.filter, streams["filter"], config=session_config_from(p),
             metrics_rng=streams["metrics"],  # never touches the filter's stream
             store=store, log=self.get_logger(), is_alive=lambda: not self._stop and self.context.ok(),
-            epoch_unix_s=self._epoch_unix)
+            epoch_unix_s=self._epoch_unix, clock=self._clock_unix_s if self.future_reference == "clock" else None)
         self.custody_config = self.session.config.custody
         self.products = products.OemProducts(p, self.model, self.get_logger())  # oem_file (tracker_products)
         self._lock = self.session.lock  # one lock: the session's state, the truth table, the worker's wait
@@ -142,18 +146,25 @@ class TrackerNode(Node):
         self.pub_markers = self.create_publisher(MarkerArray, TOPIC_MARKERS, MARKER_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
         obs_qos = observation_qos(p["observation_depth"])
-        # raw: malformed CDR reaches us (and is counted) instead of being dropped by the middleware;
-        # the MessageInfo's publication sequence numbers show what KEEP_LAST overwrote
+        # raw (hpgm_ros.nodes.raw_input): a byte limit before deserialising; malformed CDR reaches us
+        # (and is counted) instead of being dropped by the middleware; the MessageInfo's publication
+        # sequence numbers show what KEEP_LAST overwrote
         self._obs_type = carrier_type("AnglesObservation")
-        self.n_lost = 0  # observations the middleware dropped (gaps in a sensor's publication sequence)
-        self._last_seq: dict[str, int] = {}
-        self.sub_obs = self.create_subscription(self._obs_type, TOPIC_OBSERVATIONS, self._on_observation_raw, obs_qos,
-                                                raw=True)
+        self.losses = LossCounter(self._log_loss)
+        self.truth_refused: dict[str, int] = {"size": 0, "contract": 0}
+        limit = p["max_message_bytes"]
+        self._obs_guard = RawGuard(self._obs_type, limit, self._on_observation, self.session.refuse, "observation")
+        self.sub_obs = self.create_subscription(self._obs_type, TOPIC_OBSERVATIONS, self._obs_guard, obs_qos, raw=True)
         # Volatile subscriptions are compatible with latched and volatile publishers alike, but
         # only a transient_local one receives bounds published before the tracker started.
-        self.sub_bounds = self.create_subscription(carrier_type("CharacteristicBounds"), TOPIC_CHARACTERISTICS,
-                                                   self._on_bounds, LATCHED_QOS)
-        self.sub_truth = self.create_subscription(Odometry, TOPIC_TRUTH, self._on_truth, obs_qos)
+        bounds_type = carrier_type("CharacteristicBounds")
+        self.sub_bounds = self.create_subscription(
+            bounds_type, TOPIC_CHARACTERISTICS,
+            RawGuard(bounds_type, limit, lambda m, _seq: self._on_bounds(m), self.session.refuse_bounds, "bounds"),
+            LATCHED_QOS, raw=True)
+        self.sub_truth = self.create_subscription(
+            Odometry, TOPIC_TRUTH, RawGuard(Odometry, limit, lambda m, _seq: self._on_truth(m), self._refuse_truth,
+                                            "truth"), obs_qos, raw=True)
         self._diag_timer = self.create_timer(1.0, self.publish_diagnostics, clock=steady_clock())
         self.add_on_set_parameters_callback(self._on_set)
         self.add_on_set_parameters_callback(self._on_set_validation)  # runs before _on_set (rclpy prepends)
@@ -183,7 +194,7 @@ class TrackerNode(Node):
         # the worker may be waiting out the old reorder_delay_s: configure() notifies it to re-read
         self.session.configure(duplicate_tolerance_s=p["duplicate_tolerance_s"],
                                reset_on_time_jump_s=p["reset_on_time_jump_s"], metrics_samples=p["metrics_samples"],
-                               max_queue=p["max_queue"])
+                               max_queue=p["max_queue"], max_future_s=p["max_future_s"])
         return SetParametersResult(successful=True)
 
     @staticmethod
@@ -199,33 +210,38 @@ class TrackerNode(Node):
         trial = dict(self.params, **{prm.name: prm.value for prm in params})
         try:
             self._check_sigma_range(trial)
+            check_runtime_bounds(trial)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------------- subscriptions
     def _on_observation_raw(self, data: bytes, info) -> None:
-        """The subscription's callback: deserialise (malformed CDR is refused as ``contract``), then
-        count the gaps in the publisher's sequence numbers per sensor_id (DDS history overflow)."""
-        try:
-            msg = deserialize_message(data, self._obs_type)
-        except Exception as exc:  # noqa: BLE001 - whatever the deserialiser raises for garbage
-            self.session.refuse("contract", f"malformed CDR ({len(data)} bytes): {type(exc).__name__}")
-            return
-        self._on_observation(msg, info.get("publication_sequence_number") if info else None)
+        """The observation subscription's callback (:class:`RawGuard`): the byte limit, then
+        deserialise (malformed CDR is refused as ``contract``), then :meth:`_on_observation`."""
+        self._obs_guard(data, info)
 
-    def _count_lost(self, sensor_id: str, seq: int | None) -> None:
-        last = self._last_seq.get(sensor_id)
-        if seq is None:
-            return
-        if last is not None and seq > last + 1:
-            with self._lock:
-                self.n_lost += seq - last - 1
-            if self._warn_limit.allow("lost")[0]:
-                self.get_logger().warning(f"{seq - last - 1} observation(s) of {clip(sensor_id)!r} lost before "
-                                          f"reaching the tracker (DDS history full: raise observation_depth)")
-        if len(self._last_seq) < 1024 or sensor_id in self._last_seq:
-            self._last_seq[sensor_id] = seq
+    def _clock_unix_s(self) -> float | None:
+        """This node's clock (ROS time: the system clock, or ``/clock`` with ``use_sim_time``), Unix s;
+        None while a simulated clock has not started (time 0)."""
+        ns = self.get_clock().now().nanoseconds
+        return ns * 1e-9 if ns > 0 else None
+
+    def _log_loss(self, sensor_id: str, n: int) -> None:
+        if self._warn_limit.allow("lost")[0]:
+            self.get_logger().warning(f"{n} observation(s) of {sensor_id!r} lost before reaching the tracker "
+                                      "(DDS history full: raise observation_depth)")
+
+    @property
+    def n_lost(self) -> int:
+        """Observations the middleware dropped (gaps in a sensor's publication sequence numbers)."""
+        return self.losses.n_lost
+
+    def _refuse_truth(self, reason: str, why: str) -> None:
+        with self._lock:
+            self.truth_refused[reason] = self.truth_refused.get(reason, 0) + 1
+        if self._warn_limit.allow("truth_" + reason)[0]:
+            self.get_logger().warning(f"truth refused ({reason}): {why}")
 
     def _on_observation(self, msg, seq: int | None = None) -> None:
         try:
@@ -233,7 +249,7 @@ class TrackerNode(Node):
         except MessageError as exc:
             self.session.refuse(observation_reason(exc), str(exc))
             return
-        self._count_lost(ob.sensor_id, seq)
+        self.losses.count(ob.sensor_id, seq)
         p = self.params
         bad = check_observation(ob, site_frame=self.site_frame, site=self.site, site_tolerance_deg=p["site_tolerance_deg"],
                                 sigma_min_arcsec=p["sigma_min_arcsec"], sigma_max_arcsec=p["sigma_max_arcsec"],
@@ -247,8 +263,7 @@ class TrackerNode(Node):
         try:
             stamp, x = decode_truth_odometry(msg)
         except MessageError as exc:
-            if self._warn_limit.allow("truth")[0]:
-                self.get_logger().warning(f"truth ignored: {exc}")
+            self._refuse_truth("contract", str(exc))
             return
         with self._lock:
             self._truth[round(stamp * 1e6)] = x
@@ -365,7 +380,8 @@ class TrackerNode(Node):
             self.get_fully_qualified_name(), s, n_publishers=self.count_publishers(self.sub_obs.topic_name),
             topic=self.sub_obs.topic_name, method=self.config.method, particles=self.config.n_particles, age_s=age,
             stale_after_s=self.params["stale_after_s"], fuse=self.config.fuse, n_truth=n_truth,
-            gate_probability=self.params["gate_probability"], n_lost=self.n_lost)
+            gate_probability=self.params["gate_probability"], n_lost=self.n_lost,
+            n_truth_refused=sum(self.truth_refused.values()))
         self.pub_diag.publish(diagnostic_array(self, statuses))
 
     # ---------------------------------------------------------------------- shutdown

@@ -65,10 +65,12 @@ def characteristics_status(name: str, s: SessionStatus, fuse: tuple[str, ...]):
         "fused_at_update": -1 if s.fused_at is None else s.fused_at})
 
 
-def truth_status(name: str, s: SessionStatus, n_truth: int):
+def truth_status(name: str, s: SessionStatus, n_truth: int, n_refused: int = 0):
     last = s.last
-    return diagnostic_status(name, "truth", "OK", f"{n_truth} truth epoch(s) received", {
-        "received": n_truth, "last_nees": last.nees if last else math.nan,
+    level, msg = ("WARN", f"{n_refused} truth message(s) refused (size or contract)") if n_refused else \
+        ("OK", f"{n_truth} truth epoch(s) received")
+    return diagnostic_status(name, "truth", level, msg, {
+        "received": n_truth, "refused": n_refused, "last_nees": last.nees if last else math.nan,
         "last_truth_hpd": last.truth_hpd if last else math.nan})
 
 
@@ -95,6 +97,8 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
         level, text = "ERROR", f"custody lost, re-acquiring from the uniform prior: {s.last_custody_loss}"
     elif s.jump_pending:
         level, text = "WARN", f"forward jump pending: {s.jump_pending}"
+    elif s.jump_probation:
+        level, text = "WARN", f"forward jump on probation: {s.jump_probation}"
     elif c.streak:
         level, text = "WARN", f"{c.streak} unusable observation(s) in a row (custody lost at {max_streak})"
     else:
@@ -103,16 +107,18 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
     return diagnostic_status(name, "custody", level, text, {
         "custody_resets": c.resets, "unusable_streak": c.streak, "custody_loss_streak": max_streak,
         "gate_probability": p, "gate_threshold_d2": gate_threshold(p) if p > 0 else math.inf,
-        "last_gate_d2": s.last_gate_d2, "last_loss": c.last_loss, "jump_pending": s.jump_pending})
+        "last_gate_d2": s.last_gate_d2, "last_loss": c.last_loss, "jump_pending": s.jump_pending,
+        "jump_probation": s.jump_probation, "jump_rollbacks": s.n_rollbacks})
 
 
 def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: str, method: str, particles: int,
                      age_s: float, stale_after_s: float, fuse: tuple[str, ...], n_truth: int,
-                     gate_probability: float, n_lost: int = 0) -> list:
+                     gate_probability: float, n_lost: int = 0, n_truth_refused: int = 0) -> list:
     """Every status of one ``/diagnostics`` message, in the published order."""
     out = [observations_status(name, s, n_publishers, topic, n_lost),
            filter_status(name, s, method, particles, age_s, stale_after_s)]
     if fuse:
         out.append(characteristics_status(name, s, fuse))
-    out += [truth_status(name, s, n_truth), persistence_status(name, s), custody_status(name, s, gate_probability)]
+    out += [truth_status(name, s, n_truth, n_truth_refused), persistence_status(name, s),
+            custody_status(name, s, gate_probability)]
     return out

@@ -5,7 +5,11 @@
 :func:`session_config_from` turn the values into the filter's and the session's configurations
 (the offline studies build the same ones). ``safety=True`` marks the parameters that decide which
 observations are believed or what an update costs: read-only at run time unless
-``allow_runtime_reconfigure`` is set at start-up (issue 15, item 9).
+``allow_runtime_reconfigure`` is set at start-up (issue 15, item 9); since the third review
+``reorder_delay_s``, ``reset_on_time_jump_s``, ``truth_wait_s`` and ``max_future_s`` are safety
+parameters too (one could park every observation for an hour, or make one old observation
+discard the estimate), and :func:`check_runtime_bounds` keeps ``reset_on_time_jump_s`` at 0 or at
+least :data:`MIN_TIME_JUMP_S`, at start-up and at run time alike.
 """
 from __future__ import annotations
 
@@ -17,9 +21,16 @@ from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig
 from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, frame_params, site_params
+from hpgm_ros.nodes.raw_input import max_message_bytes_param
 from hpgm_ros.nodes.tracker_products import OEM_PARAMETERS
 
-__all__ = ["PARAMETERS", "PERSISTENCE_PARAMETERS", "filter_config_from", "session_config_from"]
+__all__ = ["PARAMETERS", "PERSISTENCE_PARAMETERS", "filter_config_from", "session_config_from", "MIN_TIME_JUMP_S",
+           "FUTURE_REFERENCES", "check_runtime_bounds", "future_reference_of"]
+
+#: Smallest non-zero ``reset_on_time_jump_s``, s: below it one late observation restarts the filter.
+MIN_TIME_JUMP_S = 60.0
+#: Values of ``future_reference`` (what ``max_future_s`` is measured against; docs/NODES.md).
+FUTURE_REFERENCES = ("auto", "clock", "stream")
 
 _D = FilterConfig()
 PARAMETERS = [
@@ -52,10 +63,19 @@ PARAMETERS = [
     *frame_params(),
     ParamSpec("reorder_delay_s", 0.0,
               "Wall seconds an observation waits in the queue before it is used (lets late earlier epochs in).",
-              0.0, 3600.0),
+              0.0, 3600.0, safety=True),
     ParamSpec("reset_on_time_jump_s", 0.0,
-              "Restart from the prior when an observation is this much older than the estimate, s (0 = never).",
-              0.0, 1e9),
+              "Restart from the prior (a custody reset) when an observation is this much older than the estimate, s "
+              f"(0 = never; otherwise at least {MIN_TIME_JUMP_S:g} s).", 0.0, 1e9, safety=True),
+    ParamSpec("max_future_s", 300.0,
+              "An observation stamped more than this after the reference (future_reference) is refused as future "
+              "before it is journaled, s (0 = no limit).", 0.0, 1e10, safety=True),
+    ParamSpec("future_reference", "auto",
+              "What max_future_s is measured against: clock (this node's clock: the system clock, or /clock with "
+              "use_sim_time), stream (no clock check: playback of simulated epochs ahead of the clock; reversible "
+              "jumps and max_gap_s hold the stream), auto (clock, unless epoch_utc lies more than max_future_s "
+              "ahead of the system clock at start-up and use_sim_time is false).",
+              read_only=True, choices=FUTURE_REFERENCES),
     ParamSpec("observation_depth", OBSERVATION_DEPTH,
               "History depth of the hpgm/observations and hpgm/truth subscriptions, messages: the largest burst "
               "held before the oldest unread ones are dropped (Fast DDS holds at most 5000 without an XML profile).",
@@ -63,7 +83,8 @@ PARAMETERS = [
     ParamSpec("max_queue", 10000,
               "Observations held in the queue at most (accepted, not yet used); one more is refused as overflow "
               "before it is journaled. The truth cache holds at most as many epochs.", 1, 10_000_000, True),
-    ParamSpec("truth_wait_s", 0.5, "Wall seconds to wait for the truth of an epoch before NEES = NaN.", 0.0, 60.0),
+    ParamSpec("truth_wait_s", 0.5, "Wall seconds to wait for the truth of an epoch before NEES = NaN.", 0.0, 60.0,
+              safety=True),
     ParamSpec("metrics_samples", 5000, "Posterior samples for the entropy and the truth's HPD level.", 100, 10_000_000,
               safety=True),
     ParamSpec("site_tolerance_deg", 1e-6, "Largest site lat/lon difference accepted from an observation, deg.",
@@ -120,6 +141,7 @@ PERSISTENCE_PARAMETERS = [
               "aside as <name>.foreign-<time> and start fresh.", read_only=True),
 ]
 PARAMETERS.extend(PERSISTENCE_PARAMETERS)
+PARAMETERS.append(max_message_bytes_param())  # byte limit of every input topic (nodes/raw_input.py)
 PARAMETERS.extend(OEM_PARAMETERS)  # orbit products (nodes/tracker_products.py, docs/NODES.md "Orbit products")
 
 
@@ -128,4 +150,27 @@ def session_config_from(p: dict) -> SessionConfig:
     custody = CustodyConfig(max_streak=p["custody_loss_streak"], max_gap_s=p["max_gap_s"] or math.inf)
     return SessionConfig(duplicate_tolerance_s=p["duplicate_tolerance_s"],
                          reset_on_time_jump_s=p["reset_on_time_jump_s"], custody=custody,
-                         metrics_samples=p["metrics_samples"], max_queue=p.get("max_queue", 10000))
+                         metrics_samples=p["metrics_samples"], max_queue=p.get("max_queue", 10000),
+                         max_future_s=p.get("max_future_s", 0.0))
+
+
+def check_runtime_bounds(p: dict) -> None:
+    """ValueError when ``reset_on_time_jump_s`` is neither 0 nor at least :data:`MIN_TIME_JUMP_S` (start-up
+    and runtime alike: an operator who allows runtime changes still cannot make every late observation
+    restart the filter)."""
+    jump = p.get("reset_on_time_jump_s", 0.0)
+    if 0.0 < jump < MIN_TIME_JUMP_S:
+        raise ValueError(f"reset_on_time_jump_s = {jump:g} s: 0 (never restart) or at least {MIN_TIME_JUMP_S:g} s "
+                         "(below that one late observation discards the estimate)")
+
+
+def future_reference_of(p: dict, epoch_unix_s: float, now_unix_s: float) -> str:
+    """``clock`` or ``stream``: ``future_reference`` with ``auto`` resolved (parameter table). ``auto`` is
+    ``stream`` only for a simulated pass whose ``epoch_utc`` (``epoch_unix_s``) lies more than
+    ``max_future_s`` after the system clock (``now_unix_s``) without ``use_sim_time``: every one of
+    its observations would otherwise be "future"."""
+    ref = p.get("future_reference", "auto")
+    if ref != "auto":
+        return ref
+    sim = bool(p.get("use_sim_time", False))
+    return "stream" if not sim and epoch_unix_s - now_unix_s > p.get("max_future_s", 0.0) else "clock"

@@ -17,6 +17,11 @@
   starts tentative tracks from the uniform prior, confirms (M of N + track score) and deletes;
   every track's estimator is a :class:`~hpgm_ros.tracking.tracks.SessionTrack`: one tracking
   session per track, the loop the single-target tracker runs.
+* **Floods.** Births are capped per batch and in total (``TrackManagerConfig.max_births_per_batch``,
+  ``max_tentative_tracks``; the refused ones counted in :meth:`Catalog.status`), so the files of
+  tentative tracks under ``state_dir`` are bounded too (~100 kB each); confirmed tracks are updated
+  before the births and ``on_tracks_updated`` (if set) is called then (``confirmed_latency_s``); a
+  stamp more than ``session.max_future_s`` ahead of ``clock`` is refused as ``future``.
 * **Persistence** under ``state_dir`` (None: in memory only)::
 
       state_dir/catalog.json        manager bookkeeping after every batch (atomic write)
@@ -131,6 +136,7 @@ class BatchResult:
     report: BatchReport
     runtime_s: float
     latency_s: float      # from the batch's first arrival to the end of its processing, wall s
+    confirmed_latency_s: float = math.nan  # from its first arrival until the confirmed tracks were updated, wall s
 
 
 @dataclass(frozen=True)
@@ -174,7 +180,8 @@ class Catalog:
 
     def __init__(self, filter_config: FilterConfig, model: FrameModel, sites: dict[str, Site], *,
                  config: CatalogConfig = CatalogConfig(), seed: np.random.SeedSequence | int = 0,
-                 state_dir: str | None = None, on_mismatch: str = "refuse", log=None, sigma_rad=None):
+                 state_dir: str | None = None, on_mismatch: str = "refuse", log=None, sigma_rad=None,
+                 clock=None):
         if not sites:
             raise ValueError("the catalog needs at least one site")
         if on_mismatch not in ("refuse", "fresh"):
@@ -184,6 +191,10 @@ class Catalog:
         self.sites = dict(sites)
         self.config = config
         self.log = log if log is not None else logging.getLogger("hpgm_ros.catalog")
+        self.clock = clock  # () -> Unix s or None: the receiving clock of the future check (None: none)
+        #: called from the worker after a batch's existing tracks are updated, before its births
+        self.on_tracks_updated = None
+        self._refusals_logged: dict[str, float] = {}
         first = next(iter(self.sites.values()))
         self.sensor = AzElModel(first, model) if sigma_rad is None else AzElModel(first, model, sigma_rad=sigma_rad)
         self.epoch_unix_s = float(model.epoch_utc.timestamp())
@@ -236,7 +247,12 @@ class Catalog:
             self.n_refused += 1
             self.refused[reason] = self.refused.get(reason, 0) + 1
             self.last_refusal = f"{reason}: {why}"
-        self.log.warning(f"observation refused ({reason}): {why}")
+            now = time.monotonic()
+            quiet = now - self._refusals_logged.get(reason, -math.inf) < 1.0  # one line per reason and second
+            if not quiet:
+                self._refusals_logged[reason] = now
+        if not quiet:
+            self.log.warning(f"observation refused ({reason}): {why}")
         return Receipt("refused", reason, why)
 
     def submit(self, meas: AnglesMeasurement, stamp_unix_s: float | None = None,
@@ -247,6 +263,11 @@ class Catalog:
             where = "none" if meas.site is None else f"({meas.site.lat_deg:.6f}, {meas.site.lon_deg:.6f}, {meas.site.h_m:.1f} m)"
             return self.refuse("site", f"site {where} is not in the site table {sorted(self.sites)}")
         stamp = self.epoch_unix_s + float(meas.t_s) if stamp_unix_s is None else float(stamp_unix_s)
+        limit = self.config.session.max_future_s
+        now = self.clock() if self.clock is not None and limit > 0 else None
+        if now is not None and stamp - now > limit:
+            return self.refuse("future", f"t = {meas.t_s:.3f} s: stamped {stamp - now:.4g} s after the receiving "
+                                         f"clock, more than max_future_s = {limit:g} s")
         with self.lock:
             if self.last_processed_t_s is not None and meas.t_s < self.last_processed_t_s - self.config.batch_tolerance_s:
                 pass
@@ -311,7 +332,17 @@ class Catalog:
         # one epoch per batch: epochs within batch_tolerance_s of the batch's first are set to it
         ms = [AnglesMeasurement(b.t_s, m.z, m.sigma_rad, site=m.site) for m in ms]
         site = self.sites[b.site_name]
-        rep = self.manager.process(ms, b.t_s, site, clutter_density=self.config.clutter_density)
+        served = []
+
+        def updated():  # the existing tracks (confirmed first) are updated; the births come next
+            served.append(time.monotonic() - b.arrived_monotonic)
+            if self.on_tracks_updated is not None:
+                try:
+                    self.on_tracks_updated()
+                except Exception as exc:  # noqa: BLE001 - a publisher's failure must not lose the batch
+                    self.log.error(f"publishing before the births failed: {type(exc).__name__}: {exc}")
+
+        rep = self.manager.process(ms, b.t_s, site, clutter_density=self.config.clutter_density, on_updated=updated)
         with self.lock:
             self.last_processed_t_s = b.t_s if self.last_processed_t_s is None else max(self.last_processed_t_s, b.t_s)
         for tid in rep.confirmed:
@@ -320,7 +351,13 @@ class Catalog:
             self.log.info(f"track {tid} deleted at batch {rep.update} ({self.manager.get(tid).deleted_reason})")
         self._save(b)
         dt = time.perf_counter() - t0
-        res = BatchResult(b.site_name, b.stamp_unix_s, rep, dt, time.monotonic() - b.arrived_monotonic)
+        if rep.births_refused:
+            self.log.warning(f"batch {rep.update} ({b.site_name}, t = {b.t_s:.3f} s): {rep.births_refused} birth(s) "
+                             f"refused ({rep.births_refused_rate} over max_births_per_batch = "
+                             f"{self.config.manager.max_births_per_batch}, {rep.births_refused_cap} with "
+                             f"max_tentative_tracks = {self.config.manager.max_tentative_tracks} live)")
+        res = BatchResult(b.site_name, b.stamp_unix_s, rep, dt, time.monotonic() - b.arrived_monotonic,
+                          served[0] if served else math.nan)
         with self.lock:
             self.results.append(res)
             del self.results[:-1000]
@@ -371,6 +408,15 @@ class Catalog:
         lat = [r.latency_s for r in res]
         d["latency_mean_s"] = float(np.mean(lat)) if lat else math.nan
         d["latency_max_s"] = float(np.max(lat)) if lat else math.nan
+        served = [r.confirmed_latency_s for r in res if not math.isnan(r.confirmed_latency_s)]
+        d["confirmed_latency_max_s"] = float(np.max(served)) if served else math.nan
+        mgr = self.manager
+        d["births"] = mgr.n_births
+        d["births_refused_rate"] = mgr.n_births_refused_rate
+        d["births_refused_cap"] = mgr.n_births_refused_cap
+        d["births_refused"] = mgr.n_births_refused_rate + mgr.n_births_refused_cap
+        d["births_refused_last_batch"] = res[-1].report.births_refused if res else 0
+        d["births_refused_recent"] = sum(r.report.births_refused for r in res[-10:])
         return d
 
     # ------------------------------------------------------------------ persistence

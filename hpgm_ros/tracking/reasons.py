@@ -18,7 +18,7 @@ import time
 __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "WarningLimiter"]
 
 OBSERVATION_REASONS = ("nonfinite", "elevation", "azimuth", "sigma", "frame", "site", "epoch", "contract", "old",
-                       "gap", "gated", "numerical", "size", "journal", "jump", "overflow")
+                       "gap", "gated", "numerical", "size", "journal", "jump", "overflow", "future")
 BOUNDS_REASONS = ("order", "quantity", "units", "frame", "missing", "inconsistent", "size", "contract")
 
 

@@ -17,8 +17,14 @@ A :class:`TrackingSession` owns everything around :meth:`hpgm_ros.filters.hpgm.F
   their epochs. A forward jump beyond :func:`~hpgm_ros.tracking.custody.jump_threshold_s` (20 x the
   cadence, at least 1 h) is *held* until the next observation confirms it (both fused in epoch
   order) or not (refused as ``jump``) (docs/NODES.md, "Forward jumps and old runs").
-* **Cheap checks at receipt** (before the journal's fsync): ``overflow`` (``max_queue``), exact
+* **Cheap checks at receipt** (before the journal's fsync): ``overflow`` (``max_queue``), a stamp
+  more than ``max_future_s`` ahead of the receiving clock (``future``; only with a ``clock``), exact
   copies and the fused epoch (duplicates), certainly-old and certainly-gap epochs.
+* **Reversible jumps.** A confirmed forward jump keeps the pre-jump estimate (state, random state,
+  custody, cadence); while the stream after the jump spans no more than the jump threshold, an
+  observation between the pre-jump epoch and the jump that the pre-jump estimate accepts (the true
+  stream returning) rolls the jump back: the jumped observations are refused as ``jump`` and this
+  one is fused on the pre-jump estimate (docs/NODES.md, "Forward jumps and old runs").
 * **Refusals draw nothing**: a step that is not committed restores the filter generator's state.
 * **Gating and custody**: :func:`~hpgm_ros.tracking.custody.guarded_update`; after a custody loss
   the session is ``reacquiring`` until it leaves PGM-II again.
@@ -95,7 +101,9 @@ class SessionConfig:
     restart from the prior for an observation this much older than the estimate, s (0 = never).
     ``custody``: streak and gap limits of :func:`guarded_update`. ``metrics_samples``: posterior
     draws for the Monte Carlo entropy and the truth's HPD level. ``max_queue``: observations held
-    in the queue at most; one more is refused as ``overflow`` (not journaled).
+    in the queue at most; one more is refused as ``overflow`` (not journaled). ``max_future_s``: an
+    observation stamped more than this after the session's ``clock`` is refused as ``future`` before
+    it is journaled, s (0, or no clock: no limit).
     """
 
     duplicate_tolerance_s: float = 1e-3
@@ -103,8 +111,11 @@ class SessionConfig:
     custody: CustodyConfig = CustodyConfig()
     metrics_samples: int = 5000
     max_queue: int = 10000
+    max_future_s: float = 0.0
 
     def __post_init__(self) -> None:
+        if not self.max_future_s >= 0.0:
+            raise ValueError(f"max_future_s must be >= 0 (0 = no limit), got {self.max_future_s}")
         if not self.duplicate_tolerance_s >= 0.0 or not self.reset_on_time_jump_s >= 0.0:
             raise ValueError("duplicate_tolerance_s and reset_on_time_jump_s must be >= 0")
         if int(self.metrics_samples) != self.metrics_samples or self.metrics_samples < 2:
@@ -204,6 +215,25 @@ class SessionStatus:
     persist_error: str
     journal_pending: int
     jump_pending: str = ""
+    n_rollbacks: int = 0
+    jump_probation: str = ""
+
+
+@dataclass
+class _PreJump:
+    """What a confirmed forward jump replaced (kept while the jump is on probation)."""
+
+    state: FilterState
+    rng_state: dict
+    custody: CustodyState
+    fused_gaps: list
+    gaps_seen: int
+    fused_at: int | None
+    last_refused: tuple | None
+    t_jump: float  # epoch of the first jumped observation, s
+    t_last_jump: float  # epoch of the last confirmed jump while on probation, s
+    threshold_s: float  # the jump threshold when it was confirmed, s
+    n_fused: int = 0  # observations fused since (the jumped ones included)
 
 
 class TrackingSession:
@@ -221,17 +251,23 @@ class TrackingSession:
         its observation stays journaled); default always True.
     epoch_unix_s : Unix time (UTC) of the frame model's t = 0 (default: the sensor model's
         ``epoch_utc``); stamps are this + t_s.
+    clock : the receiving clock, ``clock() -> Unix s (UTC) or None`` (None: not started), against which
+        ``config.max_future_s`` refuses future stamps; None = no clock check (offline, playback).
     """
 
     def __init__(self, filt: Filter, rng: np.random.Generator, *, config: SessionConfig = SessionConfig(),
                  metrics_rng: np.random.Generator | None = None, store: Store | None = None, log=None,
-                 is_alive: Callable[[], bool] | None = None, epoch_unix_s: float | None = None):
+                 is_alive: Callable[[], bool] | None = None, epoch_unix_s: float | None = None,
+                 clock: Callable[[], float | None] | None = None):
         self.filter = filt
         self.rng = rng
         self.metrics_rng = metrics_rng
         self.config = config
         self.log = log if log is not None else logging.getLogger("hpgm_ros.session")
         self._alive = is_alive if is_alive is not None else (lambda: True)
+        self._clock = clock
+        self._pre_jump: _PreJump | None = None  # the estimate before a confirmed forward jump (reversible)
+        self.n_rollbacks = 0  # confirmed jumps rolled back
         self.epoch_unix_s = float(filt.sensor.model.epoch_utc.timestamp() if epoch_unix_s is None else epoch_unix_s)
         self.store = store if store is not None else MemoryStore()
         self.fingerprint = config_fingerprint(filt.config, filt.sensor)
@@ -319,7 +355,9 @@ class TrackingSession:
             self.n_received += 1
         t_s = float(meas.t_s)
         entry = JournalEntry.of(t_s, stamp_unix_s, meas)
-        cheap = self._refused_at_receipt(t_s, meas, entry.obs_id)  # before any fsync (issue 15, item 5)
+        cheap = self._refused_in_future(t_s, float(stamp_unix_s))
+        if cheap is None:
+            cheap = self._refused_at_receipt(t_s, meas, entry.obs_id)  # before any fsync (issue 15, item 5)
         if cheap is not None:
             return cheap
         with self._accept_lock:
@@ -374,7 +412,7 @@ class TrackingSession:
             jump = cfg.reset_on_time_jump_s
             ahead = max(st_t, self._max_queued_t, self._pending[0] if self._pending else -math.inf)
             if t_s < st_t and st_t - t_s <= min(c.jump_min_s if thr is None else thr, c.max_gap_s) and not (
-                    jump > 0 and st_t - t_s > jump):
+                    jump > 0 and st_t - t_s > jump) and not self._in_rollback_window(t_s):
                 reason, why = "old", f"epoch t = {t_s:.3f} s is older than the estimate ({st_t:.3f} s)"
             elif t_s - ahead > c.max_gap_s and not (c.max_streak and streak + 1 >= c.max_streak):
                 reason, why = "gap", (f"t = {t_s:.3f} s: epoch {t_s - ahead:.4g} s after the estimate (and the queue), "
@@ -512,17 +550,13 @@ class TrackingSession:
         if dup is not None:
             return [StepResult("duplicate", t_s, stamp, st, message=dup.message)]
         if st.t_s is not None and t_s < st.t_s:
+            rolled = self._try_rollback(t_s, stamp, meas, truth_at)
+            if rolled is not None:
+                return rolled
             jump = self.config.reset_on_time_jump_s
             if not (jump > 0 and st.t_s - t_s > jump):
                 return self._old(st, t_s, stamp, meas, truth_at)
-            self.log.warning(f"time jumped back {st.t_s - t_s:.1f} s: restarting from the prior")
-            self._drop_pending("the time jumped back: restarting from the prior")
-            with self.lock:
-                self.fused_at = None
-                self.custody = CustodyState(resets=self.custody.resets, last_loss=self.custody.last_loss)
-                self.reacquiring = False
-                self._last_refused = None
-            st = self.filter.initial_state()
+            st = self._time_jump_reset(st.t_s - t_s)
         self._old_run = []
         pending, thr = self._pending, self._jump_threshold()
         ahead = thr is not None and st.t_s is not None and thr < t_s - st.t_s <= self.config.custody.max_gap_s
@@ -532,6 +566,7 @@ class TrackingSession:
                     self._pending, self.jump_pending = None, ""
                 self.log.warning(f"forward jump to t = {pending[0]:.3f} s confirmed by t = {t_s:.3f} s: fusing both")
                 first, second = sorted([pending, (t_s, stamp, meas)], key=lambda e: e[0])
+                self._keep_pre_jump(first[0], thr)
                 out = [self._step(self.state, *first, truth_at)]
                 return out + [self._step(self.state, *second, truth_at)]
             self._drop_pending(f"the next observation (t = {t_s:.3f} s) is "
@@ -590,6 +625,7 @@ class TrackingSession:
                "re-initialising from the uniform prior at their epochs")
         self.log.error(msg)
         self._drop_pending("custody was lost")
+        self._pre_jump = None
         with self.lock:
             self.custody = CustodyState(0, self.custody.resets + 1, msg)
             self.fused_at = None
@@ -618,6 +654,7 @@ class TrackingSession:
                 self._fused_gaps.append(new.t_s - st.t_s)
                 self._gaps_seen += 1
         self.state = new
+        self._probation_step(new)
         if info.fused:
             with self.lock:
                 self.fused_at = info.index
@@ -644,6 +681,109 @@ class TrackingSession:
             self.history.append(rec)
         return StepResult(step.outcome, t_s, stamp, new, info, m, rec, step.reason, step.message, accepted, rejected,
                           time.perf_counter() - t_m)
+
+    # ------------------------------------------------------------------ future stamps, time jumps, reversible jumps
+    def _refused_in_future(self, t_s: float, stamp_unix_s: float) -> Receipt | None:
+        """``future``: stamped more than ``max_future_s`` after the receiving clock (before the journal)."""
+        limit = self.config.max_future_s
+        if self._clock is None or not limit > 0:
+            return None
+        now = self._clock()
+        if now is None or not stamp_unix_s - now > limit:
+            return None
+        why = (f"t = {t_s:.3f} s: stamped {stamp_unix_s - now:.4g} s after the receiving clock, more than "
+               f"max_future_s = {limit:g} s")
+        self._reject(why, "future")
+        return Receipt("refused", "future", why)
+
+    def _time_jump_reset(self, back_s: float) -> FilterState:
+        """An observation more than ``reset_on_time_jump_s`` older than the estimate: restart from the
+        prior, counted as a custody reset (``custody_resets`` + 1, ERROR until past PGM-II again)."""
+        msg = (f"time jumped back {back_s:.1f} s (more than reset_on_time_jump_s = "
+               f"{self.config.reset_on_time_jump_s:g} s): restarting from the uniform prior")
+        self.log.error(f"custody reset: {msg}")
+        self._drop_pending("the time jumped back: restarting from the prior")
+        with self.lock:
+            self.fused_at = None
+            self.custody = CustodyState(0, self.custody.resets + 1, msg)
+            self.reacquiring = True
+            self.last_custody_loss = msg
+            self._last_refused = None
+            self._pre_jump = None
+        return self.filter.initial_state()
+
+    def _keep_pre_jump(self, t_jump: float, threshold_s: float) -> None:
+        """A forward jump to ``t_jump`` is confirmed: keep the estimate before it (reversible), unless an
+        earlier jump is still on probation (then that one's pre-jump estimate stays, its last jump moves)."""
+        with self.lock:
+            if self._pre_jump is not None:
+                self._pre_jump.t_last_jump = t_jump
+                return
+            self._pre_jump = _PreJump(self.state, self.rng.bit_generator.state, self.custody, list(self._fused_gaps),
+                                      self._gaps_seen, self.fused_at, self._last_refused, t_jump, t_jump, threshold_s)
+
+    def _in_rollback_window(self, t_s: float) -> bool:
+        pre = self._pre_jump
+        return pre is not None and pre.state.t_s is not None and pre.state.t_s < t_s < pre.t_jump
+
+    def _probation_step(self, new: FilterState) -> None:
+        """After a committed update: count it on the probation of a kept jump; a stream that went on
+        for more than the jump threshold after the (last) jump is taken as a real gap (the pre-jump
+        estimate is dropped)."""
+        pre = self._pre_jump
+        if pre is None:
+            return
+        pre.n_fused += 1
+        if new.t_s is not None and new.t_s - pre.t_last_jump > pre.threshold_s:
+            self.log.info(f"forward jump to t = {pre.t_jump:.3f} s kept: the stream went on for "
+                          f"{new.t_s - pre.t_last_jump:.4g} s after it (more than {pre.threshold_s:.4g} s)")
+            self._pre_jump = None
+
+    def _probation_text(self) -> str:
+        pre = self._pre_jump
+        if pre is None:
+            return ""
+        return (f"jump to t = {pre.t_jump:.3f} s on probation: {pre.n_fused} observation(s) fused since; rolled "
+                f"back if the stream returns between t = {pre.state.t_s:.3f} s and the jump")
+
+    def _try_rollback(self, t_s: float, stamp: float, meas: AnglesMeasurement, truth_at) -> list[StepResult] | None:
+        """The true stream returns: ``meas`` lies between the pre-jump estimate and the jump it skipped, and
+        the pre-jump estimate accepts it (its update is "updated": inside the gate, no fault). Then
+        the jump is rolled back (estimate, random state, custody and cadence of before the jump; the
+        observations fused since are counted refused as ``jump``) and ``meas`` is fused on it. None
+        when there is nothing to roll back or the pre-jump estimate refuses ``meas``."""
+        pre = self._pre_jump
+        if not self._in_rollback_window(t_s):
+            return None
+        trial_rng = np.random.Generator(type(self.rng.bit_generator)())
+        trial_rng.bit_generator.state = pre.rng_state
+        with self.lock:
+            bounds = self.bounds if self.fuse and pre.fused_at is None else None
+        trial = guarded_update(self.filter, pre.state, meas, trial_rng, pre.custody, self.config.custody,
+                               bounds=bounds, reinit_bounds=None)
+        if trial.outcome != "updated":
+            return None
+        n = pre.n_fused
+        why = (f"the stream returned at t = {t_s:.3f} s, consistent with the estimate before the jump to "
+               f"t = {pre.t_jump:.3f} s: rolled back ({n} observation(s) fused since it refused as jump)")
+        self.log.warning(f"forward jump rolled back: {why}")
+        self._drop_pending("a jump was rolled back")
+        with self.lock:
+            self._pre_jump = None
+            self.n_rollbacks += 1
+            self.n_rejected += n
+            self.rejected["jump"] = self.rejected.get("jump", 0) + n
+            self.last_reject = f"jump: {why}"
+            self.custody = pre.custody
+            self._fused_gaps.clear()
+            self._fused_gaps.extend(pre.fused_gaps)
+            self._gaps_seen += 1  # the threshold cache's key changes
+            self.fused_at = pre.fused_at
+            self._last_refused = pre.last_refused
+            self._old_run = []
+        self.rng.bit_generator.state = pre.rng_state
+        self.state = pre.state
+        return [self._step(pre.state, t_s, stamp, meas, truth_at)]
 
     # ------------------------------------------------------------------ policies
     def _reject(self, why: str, reason: str = "contract") -> None:
@@ -701,6 +841,7 @@ class TrackingSession:
             return step
         if step.reason == "custody":
             self.log.error(step.message)
+            self._pre_jump = None
             with self.lock:
                 self.fused_at = None
                 self.last_custody_loss = step.message
@@ -726,7 +867,8 @@ class TrackingSession:
                 last_update_monotonic=self.last_update_monotonic, state_file=self.state_file,
                 resumed_from=self.resumed_from, last_save=self.last_save, n_save_failed=self.n_save_failed,
                 n_journal_failed=self.n_journal_failed, persist_error=self.persist_error,
-                journal_pending=len(self.journal), jump_pending=self.jump_pending)
+                journal_pending=len(self.journal), jump_pending=self.jump_pending, n_rollbacks=self.n_rollbacks,
+                jump_probation=self._probation_text())
 
     # ------------------------------------------------------------------ persistence
     def _remember(self, obs_id: str) -> None:
@@ -755,7 +897,7 @@ class TrackingSession:
         return {"rejected": dict(self.rejected), "bounds_rejected": dict(self.bounds_rejected),
                 "custody": {"streak": c.streak, "resets": c.resets, "last_loss": c.last_loss},
                 "reacquiring": self.reacquiring, "last_custody_loss": self.last_custody_loss,
-                "fused_gaps": list(self._fused_gaps),
+                "fused_gaps": list(self._fused_gaps), "rollbacks": self.n_rollbacks,
                 "last_refused": None if self._last_refused is None else
                 [self._last_refused[0], [float(v) for v in self._last_refused[1]]]}
 
@@ -770,6 +912,7 @@ class TrackingSession:
         self.reacquiring = bool(extra.get("reacquiring", False))
         self.last_custody_loss = str(extra.get("last_custody_loss", ""))
         self._fused_gaps.extend(float(g) for g in extra.get("fused_gaps", []))
+        self.n_rollbacks = int(extra.get("rollbacks", 0))
         self._gaps_seen += len(self._fused_gaps)
         last = extra.get("last_refused")
         self._last_refused = None if not last else (float(last[0]), np.array(last[1], dtype=float))

@@ -39,6 +39,15 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   (d2 21-47 > 18.4), the track missed it, a second track started and the first died after 4
   misses (hpgm-refine, 20,000 particles, no clutter: seeds 2 and 4 of 10, 24 and 21 of 34
   detections).  With 9 both took all 34 (README, "Many objects, several sites").
+* Births are bounded: at most ``max_births_per_batch`` new tracks per batch (one site's sensor
+  epoch; the rest of its unassociated observations are refused births, ``n_births_refused_rate``)
+  and at most ``max_tentative_tracks`` live tentative tracks (``n_births_refused_cap``), in the
+  batch's observation order.  Without them 500 random (az, el) per epoch x 3 epochs made 786 live
+  tentative tracks, each propagated at every batch: a true track's batch took 93.5 s instead of
+  0.2 s (docs/RELIABILITY.md, "Catalog births").  Confirmed tracks are updated first, tentative
+  ones next, births last; ``on_updated`` (an argument of :meth:`TrackManager.process`) is called
+  between the existing tracks' updates and the births, so a caller can publish the confirmed
+  tracks before the births' PGM-II updates run.
 * Deletion of a confirmed track after ``max_misses`` consecutive missed opportunities; of any
   track when its update raises (custody lost: :class:`~hpgm_ros.filters.faults.CustodyLost`,
   or a degenerate estimate: ``RuntimeError`` / ``ValueError`` / ``LinAlgError``).
@@ -94,8 +103,13 @@ class TrackManagerConfig:
     min_elevation_deg: float = 5.0
     association: AssociationConfig = field(default_factory=AssociationConfig)
     new_site_inflation: float = 9.0
+    max_births_per_batch: int = 16
+    max_tentative_tracks: int = 64
 
     def __post_init__(self) -> None:
+        if self.max_births_per_batch < 0 or self.max_tentative_tracks < 0:
+            raise ValueError(f"max_births_per_batch and max_tentative_tracks must be >= 0, got "
+                             f"{self.max_births_per_batch}, {self.max_tentative_tracks}")
         if not 1 <= self.confirm_m <= self.confirm_n:
             raise ValueError(f"need 1 <= confirm_m <= confirm_n, got {self.confirm_m}, {self.confirm_n}")
         if self.max_tentative < self.confirm_n:
@@ -169,6 +183,12 @@ class BatchReport:
     confirmed: tuple
     deleted: tuple
     assignment: Assignment
+    births_refused_rate: int = 0
+    births_refused_cap: int = 0
+
+    @property
+    def births_refused(self) -> int:
+        return self.births_refused_rate + self.births_refused_cap
 
 
 Factory = Callable[[str, np.random.SeedSequence], TrackEstimator]
@@ -196,6 +216,9 @@ class TrackManager:
         self._id_rng = np.random.default_rng(id_ss)
         self.tracks: list[Track] = []
         self.n_updates = 0
+        self.n_births = 0
+        self.n_births_refused_rate = 0  # refused: max_births_per_batch reached in their batch
+        self.n_births_refused_cap = 0  # refused: max_tentative_tracks live
 
     # ------------------------------------------------------------------------------------
     def _new_id(self) -> tuple[str, bytes]:
@@ -244,7 +267,8 @@ class TrackManager:
         return None
 
     # ------------------------------------------------------------------------------------
-    def process(self, measurements, t_s: float, site: Site | None = None, clutter_density=0.0) -> BatchReport:
+    def process(self, measurements, t_s: float, site: Site | None = None, clutter_density=0.0,
+                on_updated: Callable[[], None] | None = None) -> BatchReport:
         """Associate one batch (one sensor epoch) and update, start, confirm and delete tracks.
 
         Parameters
@@ -253,6 +277,7 @@ class TrackManager:
         t_s : the batch epoch, s.
         site : the observing site (None: the estimators' own).
         clutter_density : false-detection density per rad^2 of (az, el), scalar or one per observation.
+        on_updated : called once the existing tracks are updated (confirmed first), before the births.
         """
         ms = tuple(measurements)
         if any(abs(m.t_s - t_s) > 1e-9 for m in ms):
@@ -261,7 +286,8 @@ class TrackManager:
         k = self.n_updates
         mask = math.radians(self.config.min_elevation_deg)
         expected, preds = [], []
-        for tr in self.live():
+        live = self.live()
+        for tr in [t for t in live if t.status == "confirmed"] + [t for t in live if t.status != "confirmed"]:
             try:
                 pm = tr.estimator.predict_measurement(t_s, site)
             except self._FAILURES:
@@ -294,7 +320,19 @@ class TrackManager:
             p_d = self.config.association.detection_probability
             change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit else math.log1p(-p_d))
             (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
+        if on_updated is not None:
+            on_updated()
+        cfg = self.config
+        n_born = n_rate = n_cap = 0
+        n_tentative = len(self.live("tentative"))
         for i in np.flatnonzero(a.obs_to_track < 0):
+            if n_born >= cfg.max_births_per_batch:
+                n_rate += 1
+                continue
+            if n_tentative >= cfg.max_tentative_tracks:
+                n_cap += 1
+                continue
+            n_born += 1
             tid, ub = self._new_id()
             tr = Track(tid, ub, self.factory(tid, self._track_ss.spawn(1)[0]), created_at_update=k)
             try:
@@ -313,8 +351,13 @@ class TrackManager:
             obs_track[i] = tid
             if self._score(tr, True) == "confirmed":   # confirm_m == 1
                 confirmed.append(tid)
+            else:
+                n_tentative += 1
+        self.n_births += len(started)
+        self.n_births_refused_rate += n_rate
+        self.n_births_refused_cap += n_cap
         return BatchReport(k, float(t_s), tuple(obs_track), tuple(t.id for t in expected), tuple(started),
-                           tuple(confirmed), tuple(deleted), a)
+                           tuple(confirmed), tuple(deleted), a, n_rate, n_cap)
 
 
 def _key(site: Site) -> tuple[float, float, float]:
