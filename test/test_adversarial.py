@@ -375,7 +375,7 @@ def test_safety_parameters_are_read_only_at_run_time(ros_context):
             res = node.set_parameters([Parameter(name, value=value)])[0]
             assert not res.successful, name
             assert node.get_parameter(name).value != value
-        assert node.set_parameters([Parameter("reorder_delay_s", value=1.0)])[0].successful  # not safety
+        assert node.set_parameters([Parameter("marker_sigma", value=2.0)])[0].successful  # not safety (display)
         assert not node.set_parameters([Parameter("allow_runtime_reconfigure", value=True)])[0].successful
         ob = decode_angles_observation(_observation_msgs(1)[0])
         node._on_observation(encode_angles_observation(replace(ob, site_lat_deg=0.0, site_lon_deg=0.0)))

@@ -140,14 +140,17 @@ def test_a_run_of_far_old_observations_reinitialises_at_their_epochs():
     """Every old one counts in the streak; custody_loss_streak consecutive far old ones with
     consistent epochs lose custody and re-initialise with PGM-II at their epochs."""
     s = _scripted(max_streak=3)
-    s.run([_m(100.0 * k) for k in range(1, 5)] + [_m(DAY), _m(DAY + 100.0)])  # a confirmed gap (forged pair)
-    assert s.state.t_s == DAY + 100.0
+    # a confirmed gap (a forged pair), then a stream for longer than the jump threshold (3600 s) after
+    # it: the jump is no longer reversible (a returning stream inside the threshold rolls it back:
+    # test_adversarial_graph.py), so the old-run rule is what recovers
+    s.run([_m(100.0 * k) for k in range(1, 5)] + [_m(DAY + 100.0 * k) for k in range(38)])
+    assert s.state.t_s == DAY + 3700.0 and s._pre_jump is None
     out = s.run([_m(500.0)])
     assert out[0].outcome == "old" and s.custody.streak == 1
     out = s.run([_m(600.0), _m(700.0)])
     assert [(r.outcome, r.t_s) for r in out] == [("old", 600.0), ("updated", 500.0), ("updated", 600.0),
                                                  ("updated", 700.0)]
-    assert s.custody.resets == 1 and s.state.n_updates == 3 and s.state.t_s == 700.0
+    assert s.custody.resets == 1 and s.state.n_updates == 3 and s.state.t_s == 700.0 and s.n_rollbacks == 0
     # refused as old when they came, used at the re-initialisation: the refusals are taken back, so
     # every observation is counted once (received == refused + duplicates + used)
     assert s.rejected["old"] == 0 and s.n_rejected == 0

@@ -134,7 +134,8 @@ def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_conte
     obs, sc = dense_observations(1000)
     base = sc.model.epoch_utc.timestamp()
     rig = _Rig(ros_context, "/burst1000", reorder_delay_s=3600.0,  # hold everything in the queue
-               gate_probability=0.0, custody_loss_streak=0)
+               gate_probability=0.0, custody_loss_streak=0,
+               allow_runtime_reconfigure=True)  # reorder_delay_s is locked at run time otherwise
     tr = rig.tracker
     try:
         rss0 = rss_mb()

@@ -281,8 +281,9 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     assert obs["rejected_gated"] == str(tr.rejected["gated"]) and obs["duplicates"] == str(tr.n_duplicates)
     assert obs["rejected"] == str(tr.n_rejected) and obs["rejected_old"] == str(tr.rejected["old"])
     cust = diag["/validation/tracker: custody"]
-    assert cust["custody_resets"] == "1" and float(cust["gate_threshold_d2"]) == pytest.approx(18.4207, abs=1e-3)
-    assert "3 consecutive gated" in cust["last_loss"]
+    # the restart from the prior on the time jump is a custody reset too (it discards the estimate)
+    assert cust["custody_resets"] == "2" and float(cust["gate_threshold_d2"]) == pytest.approx(18.4207, abs=1e-3)
+    assert "time jumped back" in cust["last_loss"] and cust["_level"] == "ERROR"
 
 
 def _diagnostics(tr, ros_context) -> dict:
@@ -514,7 +515,11 @@ def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ro
 
     sc = scenario
     tr = TrackerNode(node_name="tracker", namespace="/validation_future", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=500), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100)])
+        Parameter("particles", value=500), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100),
+        # stamps 10 years ahead are in the future of the system clock too: refused as "future" before
+        # the journal with the default future_reference (test_adversarial_graph.py); this test is about
+        # the custody rules behind that check, so it compares with the stream (playback)
+        Parameter("future_reference", value="stream")])
     ten_years = 10 * 365.25 * 86400.0
     try:
         def feed(msg):
