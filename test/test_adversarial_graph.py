@@ -384,4 +384,4 @@ def test_catalog_serves_confirmed_tracks_before_births():
                        AnglesMeasurement(10.0, (1.0, 0.5), (1e-5, 1e-5))], 10.0,
                       on_updated=lambda: order.append(len(calls)))
     assert [c[2] for c in calls] == [1.0, 3.0]  # the confirmed track first, then the birth
-    assert order == [1] and len(rep.started) == 1
+    assert order == [1] and len(rep.started) == 1  # after the confirmed track, before the birth

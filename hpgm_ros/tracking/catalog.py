@@ -192,7 +192,7 @@ class Catalog:
         self.config = config
         self.log = log if log is not None else logging.getLogger("hpgm_ros.catalog")
         self.clock = clock  # () -> Unix s or None: the receiving clock of the future check (None: none)
-        #: called from the worker after a batch's existing tracks are updated, before its births
+        #: called from the worker once a batch's confirmed tracks are updated (before tentative ones and births)
         self.on_tracks_updated = None
         self._refusals_logged: dict[str, float] = {}
         first = next(iter(self.sites.values()))
@@ -334,7 +334,7 @@ class Catalog:
         site = self.sites[b.site_name]
         served = []
 
-        def updated():  # the existing tracks (confirmed first) are updated; the births come next
+        def updated():  # the confirmed tracks are updated; the tentative ones and the births come next
             served.append(time.monotonic() - b.arrived_monotonic)
             if self.on_tracks_updated is not None:
                 try:

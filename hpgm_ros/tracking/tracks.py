@@ -46,8 +46,9 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   tentative tracks, each propagated at every batch: a true track's batch took 93.5 s instead of
   0.2 s (docs/RELIABILITY.md, "Catalog births").  Confirmed tracks are updated first, tentative
   ones next, births last; ``on_updated`` (an argument of :meth:`TrackManager.process`) is called
-  between the existing tracks' updates and the births, so a caller can publish the confirmed
-  tracks before the births' PGM-II updates run.
+  once the confirmed tracks are updated, before the tentative tracks' updates and the births, so
+  a caller can publish the confirmed tracks before their PGM-II updates run (the association
+  itself still predicts every expected track: one global assignment).
 * Deletion of a confirmed track after ``max_misses`` consecutive missed opportunities; of any
   track when its update raises (custody lost: :class:`~hpgm_ros.filters.faults.CustodyLost`,
   or a degenerate estimate: ``RuntimeError`` / ``ValueError`` / ``LinAlgError``).
@@ -277,7 +278,7 @@ class TrackManager:
         t_s : the batch epoch, s.
         site : the observing site (None: the estimators' own).
         clutter_density : false-detection density per rad^2 of (az, el), scalar or one per observation.
-        on_updated : called once the existing tracks are updated (confirmed first), before the births.
+        on_updated : called once the confirmed tracks are updated, before the tentative ones and the births.
         """
         ms = tuple(measurements)
         if any(abs(m.t_s - t_s) > 1e-9 for m in ms):
@@ -301,7 +302,11 @@ class TrackManager:
         a = associate(preds, ms, clutter_density, self.config.association)
         obs_track: list = [None] * len(ms)
         confirmed, deleted, started = [], [], []
+        served = on_updated is None
         for j, tr in enumerate(expected):
+            if not served and tr.status != "confirmed":  # the confirmed ones are updated: out they go
+                served = True
+                on_updated()
             i = int(a.track_to_obs[j])
             hit = False
             if i >= 0:
@@ -320,7 +325,7 @@ class TrackManager:
             p_d = self.config.association.detection_probability
             change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit else math.log1p(-p_d))
             (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
-        if on_updated is not None:
+        if not served:
             on_updated()
         cfg = self.config
         n_born = n_rate = n_cap = 0
