@@ -158,13 +158,17 @@ def future(args, context) -> None:
     from hpgm_ros.msg import decode_angles_observation, encode_angles_observation
     from hpgm_ros.scenarios.paper import build_scenario
 
-    # (a) live: the pass ends now (epoch_utc = now - its length): stamps are the receiving clock's
-    sc0 = build_scenario("nrho", seed=1)
-    start = time.time() - sc0.observations[6].t_s - 60.0
+    # (a) live: a pass whose 7th observation was a minute ago: stamps are the receiving clock's. The
+    # paper frames' sky turns with the epoch: take the latest whole-hour epoch with 7 visible ones.
     from datetime import datetime, timezone
 
-    epoch = datetime.fromtimestamp(math.floor(start), tz=timezone.utc)
-    sc = build_scenario("nrho", seed=1, model=FrameModel(epoch_utc=epoch))
+    sc0 = build_scenario("nrho", seed=1)
+    now = time.time()
+    for hours in range(0, 96):
+        epoch = datetime.fromtimestamp(math.floor(now / 3600.0 - hours) * 3600.0, tz=timezone.utc)
+        sc = build_scenario("nrho", seed=1, model=FrameModel(epoch_utc=epoch))
+        if len(sc.observations) >= 7 and epoch.timestamp() + sc.observations[6].t_s < now - 60.0:
+            break
     good = _carriers(sc)
     tmp = tempfile.mkdtemp(prefix="hpgm-future-")
     for label, params, base_stamp in (

@@ -21,7 +21,8 @@ A :class:`TrackingSession` owns everything around :meth:`hpgm_ros.filters.hpgm.F
   more than ``max_future_s`` ahead of the receiving clock (``future``; only with a ``clock``), exact
   copies and the fused epoch (duplicates), certainly-old and certainly-gap epochs.
 * **Reversible jumps.** A confirmed forward jump keeps the pre-jump estimate (state, random state,
-  custody, cadence); while the stream after the jump spans no more than the jump threshold, an
+  custody, cadence); while the stream after the jump spans no more than the jump threshold (a
+  custody loss meanwhile keeps it), an
   observation between the pre-jump epoch and the jump that the pre-jump estimate accepts (the true
   stream returning) rolls the jump back: the jumped observations are refused as ``jump`` and this
   one is fused on the pre-jump estimate (docs/NODES.md, "Forward jumps and old runs").
@@ -625,7 +626,6 @@ class TrackingSession:
                "re-initialising from the uniform prior at their epochs")
         self.log.error(msg)
         self._drop_pending("custody was lost")
-        self._pre_jump = None
         with self.lock:
             self.custody = CustodyState(0, self.custody.resets + 1, msg)
             self.fused_at = None
@@ -774,7 +774,10 @@ class TrackingSession:
             self.n_rejected += n
             self.rejected["jump"] = self.rejected.get("jump", 0) + n
             self.last_reject = f"jump: {why}"
-            self.custody = pre.custody
+            # the custody losses since the jump stay counted (a custody loss on probation keeps the
+            # pre-jump estimate: the jump is the likelier cause); the streak is the pre-jump one
+            self.custody = replace(pre.custody, resets=self.custody.resets)
+            self.reacquiring = False
             self._fused_gaps.clear()
             self._fused_gaps.extend(pre.fused_gaps)
             self._gaps_seen += 1  # the threshold cache's key changes
@@ -841,7 +844,6 @@ class TrackingSession:
             return step
         if step.reason == "custody":
             self.log.error(step.message)
-            self._pre_jump = None
             with self.lock:
                 self.fused_at = None
                 self.last_custody_loss = step.message
