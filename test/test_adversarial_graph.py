@@ -154,7 +154,8 @@ def test_the_catalog_subscription_is_raw_with_a_byte_limit_and_counts_losses(ros
     from hpgm_ros.nodes.catalog import CatalogNode
 
     node = CatalogNode(context=ros_context, namespace="/graph_cat",
-                       parameter_overrides=[Parameter("particles", value=200), Parameter("batch_delay_s", value=60.0)])
+                       parameter_overrides=[Parameter("particles", value=200), Parameter("batch_delay_s", value=60.0),
+                                            Parameter("diagnostics_max_tracks", value=2)])
     try:
         assert node.sub_obs.raw
         good = _obs_carriers(3, sensor_id="scope")
@@ -169,6 +170,18 @@ def test_the_catalog_subscription_is_raw_with_a_byte_limit_and_counts_losses(ros
         assert node.losses.n_lost == 4 and s["pending_observations"] == 3
         values = {kv.key: kv.value for kv in node.diagnostic_statuses()[0].values}
         assert values["lost"] == "4"
+        # /diagnostics is bounded: 2 tracks listed, the others counted in one status
+        from hpgm_ros.msg import decode_angles_observation, encode_angles_observation
+
+        ob = decode_angles_observation(good[0])
+        for k in range(1, 5):  # four more detections in the first batch: five tentative tracks in all
+            node._on_observation(encode_angles_observation(replace(ob, az_rad=ob.az_rad + 0.2 * k)))
+        node.catalog.flush()
+        assert len(node.catalog.manager.live()) >= 5
+        statuses = node.diagnostic_statuses()
+        assert len(statuses) == 1 + 2 + 1 and statuses[-1].name.endswith("tracks not listed")
+        rest = {kv.key: kv.value for kv in statuses[-1].values}
+        assert int(rest["confirmed"]) + int(rest["tentative"]) == len(node.catalog.manager.live()) - 2
     finally:
         node.destroy_node()
 
