@@ -38,7 +38,7 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   refused as "not quadratic"); College Station's first observation then lay outside the gate
   (d2 21-47 > 18.4), the track missed it, a second track started and the first died after 4
   misses (hpgm-refine, 20,000 particles, no clutter: seeds 2 and 4 of 10, 24 and 21 of 34
-  detections).  With 9 both took all 34 (README, "Many objects, several sites").
+  detections).  With 9 both took all 34 (docs/CATALOG.md).
 * Births are bounded: at most ``max_births_per_batch`` new tracks per batch (one site's sensor
   epoch; the rest of its unassociated observations are refused births, ``n_births_refused_rate``)
   and at most ``max_tentative_tracks`` live tentative tracks (``n_births_refused_cap``), in the
