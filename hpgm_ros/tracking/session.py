@@ -692,7 +692,8 @@ class TrackingSession:
         if now is None or not stamp_unix_s - now > limit:
             return None
         why = (f"t = {t_s:.3f} s: stamped {stamp_unix_s - now:.4g} s after the receiving clock, more than "
-               f"max_future_s = {limit:g} s")
+               f"max_future_s = {limit:g} s (playing back a simulated pass ahead of the clock? future_reference: "
+               "stream)")
         self._reject(why, "future")
         return Receipt("refused", "future", why)
 
