@@ -14,7 +14,8 @@ and ``uncapped`` with both at 10^9 (the behaviour before the caps), for J up to 
 
 Printed per configuration: live tentative tracks after the flood, births and refused births, the
 true track's latency per flood batch (wall s from the batch's arrival until the confirmed tracks
-were updated, and until the whole batch was done), the statuses one ``/diagnostics`` message would
+were updated, and until the whole batch was done: the figure draws the latter for ``uncapped``,
+the node publishing only after the whole batch before the caps), the statuses one ``/diagnostics`` message would
 carry (``diagnostics_max_tracks`` 32 when capped), the peak RSS (MB, ``ru_maxrss``) and, with
 ``--state-dir``, the bytes under ``state_dir``.  Wall times are measured under whatever else runs.
 """
@@ -120,8 +121,13 @@ def main() -> int:
     ap.add_argument("--state-dir", action="store_true", help="persist to a temporary state_dir")
     ap.add_argument("--json")
     ap.add_argument("--figure")
+    ap.add_argument("--replot", metavar="JSON", help="only draw --figure from the JSON of an earlier run")
     ap.add_argument("--one", nargs=2, metavar=("MODE", "J"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.replot:
+        with open(args.replot) as fh:
+            _figure(json.load(fh)["runs"], args.figure, args)
+        return 0
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if args.one:
         print(json.dumps(run_one(args.one[0], int(args.one[1]), args)))
@@ -162,11 +168,14 @@ def _figure(runs, path, args) -> None:
     for mode, style in (("uncapped", "o--"), ("capped", "s-")):
         rs = sorted((r for r in runs if r["mode"] == mode), key=lambda r: r["junk_per_epoch"])
         j = [r["junk_per_epoch"] for r in rs]
-        label = "no caps (before)" if mode == "uncapped" else "default caps (after)"
+        label = ("no caps, published after the batch (before)" if mode == "uncapped"
+                 else "default caps, confirmed first (after)")
         axes[0].plot(j, [r["live_tentative"] for r in rs], style, label=label)
-        axes[1].plot(j, [r["true_latency_max_s"] for r in rs], style, label=label)
+        # before the fix the node published a batch's tracks once the whole batch was done
+        key = "batch_latency_max_s" if mode == "uncapped" else "true_latency_max_s"
+        axes[1].plot(j, [r[key] for r in rs], style, label=label)
         axes[2].plot(j, [r["rss_max_mb"] for r in rs], style, label=label)
-    for ax, title in zip(axes, ("live tentative tracks after 3 flood epochs", "true track latency, max (s)",
+    for ax, title in zip(axes, ("live tentative tracks after 3 flood epochs", "true track published after, max (s)",
                                 "peak RSS (MB)")):
         ax.set_xlabel("junk detections per epoch")
         ax.set_title(title, fontsize=10)
