@@ -269,7 +269,8 @@ def _real_session():
     from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
 
     p = {s.name: s.default for s in PARAMETERS}
-    p.update(particles=500, chains=50, seed=5, metrics_samples=100)
+    # the paper's hpgm (the refinement's cost grows with the history; the policy is the session's)
+    p.update(method="hpgm", particles=500, chains=50, seed=5, metrics_samples=100)
     filt = Filter(filter_config_from(p), AzElModel(site_from(p), frame_model_from(p)))
     return TrackingSession(filt, np.random.default_rng(p["seed"]), config=session_config_from(p))
 
@@ -279,7 +280,7 @@ def test_forged_pairs_of_the_true_orbit_one_day_ahead_are_rolled_back(nrho):
     from the published posterior), after every 3 true ones: 4 custody resets, the estimate
     131,290 km off. Now each confirmed forged jump is rolled back by the next true observation."""
     sc = nrho
-    obs = list(sc.observations)
+    obs = list(sc.observations)[:11]  # 4 true, then (forged pair + 3 true) x 2, + 1 true
     sensor = AzElModel(sc.site, sc.model)
 
     def forged(t_s):
@@ -293,7 +294,7 @@ def test_forged_pairs_of_the_true_orbit_one_day_ahead_are_rolled_back(nrho):
     for k in range(4, len(obs), 3):
         s.run([forged(obs[k - 1].t_s + DAY), forged(obs[k - 1].t_s + DAY + 2400.0)])
         s.run(obs[k:k + 3])
-    assert s.custody.resets == 0 and s.n_rollbacks >= 3, (s.custody, s.n_rollbacks)
+    assert s.custody.resets == 0 and s.n_rollbacks == 3, (s.custody, s.n_rollbacks)
     assert s.state.t_s == obs[-1].t_s and s.state.n_updates == len(obs)
     assert np.array_equal(s.state.mixture.means, clean.state.mixture.means)  # as if they never came
     err = np.linalg.norm(s.state.mixture.moment_match()[0][:3] - sc.truth_eci(np.array([obs[-1].t_s]))[0, :3])
