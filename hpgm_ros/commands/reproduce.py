@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import platform
-import shutil
 import subprocess
 import sys
 import time
@@ -50,8 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="subset of studies: example1,example2,example3,limitations,fig13,fig14")
     parser.add_argument("--jobs", type=int, default=2,
                         help="local Dask cluster of J worker processes, 1 thread each (default 2; 1 = serial in-process)")
-    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                        help="run on the workers of this Dask scheduler instead of a local cluster")
+    parser.add_argument("--scheduler", default=None, metavar="tls://HOST:PORT",
+                        help="run on the workers of this Dask scheduler instead of a local cluster (tls:// with "
+                             "--tls-ca/--tls-cert/--tls-key; tcp:// only with --insecure)")
+    from hpgm_ros.commands.runner import add_security_arguments
+
+    add_security_arguments(parser)
     add_blas_threads_argument(parser)
     parser.add_argument("--no-plots", action="store_true", help="do not make PNG plots")
     parser.add_argument("--fresh", action="store_true", help="ignore runs already in DIR/runs")
@@ -68,6 +71,34 @@ def _execute(spec_dict: dict) -> dict:
     from hpgm_ros.analysis.study import cached_scenario
     spec = RunSpec(**{**spec_dict, "fuse": tuple(spec_dict["fuse"]), "snapshots": tuple(spec_dict["snapshots"])})
     return execute(spec, cached_scenario(spec.scenario, spec.seed))
+
+
+def validate_record(spec_dict: dict, rec) -> str | None:
+    """Why ``rec`` is not the record of the run ``spec_dict`` (None if it is): a dict with the
+    run's own ``run_id``, ``spec``, a finite ``total_runtime_s``, ``failed_at_step`` None or an
+    int, plain JSON (docs/RELIABILITY.md, "Dask")."""
+    import math
+
+    from hpgm_ros.analysis.reproduce import RunSpec
+
+    if not isinstance(rec, dict):
+        return f"a {type(rec).__name__}, not a dict"
+    rid = RunSpec(**{**spec_dict, "fuse": tuple(spec_dict["fuse"]), "snapshots": tuple(spec_dict["snapshots"])}).run_id
+    if rec.get("run_id") != rid:
+        return "its run_id is not the run submitted"
+    if not isinstance(rec.get("spec"), dict):
+        return "no 'spec' dict"
+    t = rec.get("total_runtime_s")
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
+        return "'total_runtime_s' is not a finite number >= 0"
+    f = rec.get("failed_at_step", "missing")
+    if not (f is None or (isinstance(f, int) and not isinstance(f, bool))):
+        return "'failed_at_step' is not None or an int"
+    try:
+        json.dumps(rec, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        return f"not plain JSON ({str(exc)[:100]})"
+    return None
 
 
 class _Progress:
@@ -179,10 +210,10 @@ def _spec_defaults() -> dict:
 
 
 def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, allow_nan=False)
-    os.replace(tmp, path)
+    """``obj`` as JSON through the one safe writer (:func:`hpgm_ros.fileio.safe_write_text`)."""
+    from hpgm_ros.fileio import safe_write_text
+
+    safe_write_text(path, json.dumps(obj, allow_nan=False))
 
 
 def _replace_block(path: str, block: str) -> None:
@@ -197,8 +228,9 @@ def _replace_block(path: str, block: str) -> None:
         text = a + new + b
     else:
         text = (text.rstrip() + "\n\n" if text else "# Results\n\n") + new + "\n"
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(text)
+    from hpgm_ros.fileio import safe_write_text
+
+    safe_write_text(path, text)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -252,11 +284,16 @@ def run(args: argparse.Namespace) -> int:
                 rid = RunSpec(**{**spec_d, "fuse": tuple(spec_d["fuse"]), "snapshots": tuple(spec_d["snapshots"])}).run_id
                 finish((spec_d, rid, None, err))
 
-        from hpgm_ros.commands.runner import run_tasks
+        from hpgm_ros.commands.runner import InsecureSchedulerError, run_tasks, security_from_args
         ordered = [sd for b in _batches(todo) for sd in b]
-        run_tasks(_execute, ordered, on_result, jobs=0 if (args.jobs == 1 and not args.scheduler) else args.jobs,
-                  scheduler=args.scheduler, blas_threads=args.blas_threads,
-                  keys=[f"reproduce-{i}-{sd['group']}-{sd['seed']}" for i, sd in enumerate(ordered)])
+        try:
+            run_tasks(_execute, ordered, on_result, jobs=0 if (args.jobs == 1 and not args.scheduler) else args.jobs,
+                      scheduler=args.scheduler, blas_threads=args.blas_threads,
+                      keys=[f"reproduce-{i}-{sd['group']}-{sd['seed']}" for i, sd in enumerate(ordered)],
+                      validate=validate_record, security=security_from_args(args), insecure=args.insecure)
+        except InsecureSchedulerError as exc:
+            print(f"reproduce: {exc}", file=sys.stderr)
+            return 2
         done.update(_load_done(run_dir, [s for s in todo]))
     runs = [done[s.run_id] for s in plan if s.run_id in done]
     prof = PROFILES[profile]
@@ -307,8 +344,9 @@ def run(args: argparse.Namespace) -> int:
     _write_json(os.path.join(out, "results.json"), results)
     rel = {k: os.path.relpath(p, out) for k, p in figures.items()}
     md = render_markdown(results, rel)
-    with open(os.path.join(out, "RESULTS.md"), "w", encoding="utf-8") as fh:
-        fh.write(md)
+    from hpgm_ros.fileio import safe_write_bytes, safe_write_text
+
+    safe_write_text(os.path.join(out, "RESULTS.md"), md)
     if args.doc:
         doc_dir = os.path.dirname(os.path.abspath(args.doc))
         dst = os.path.join(doc_dir, "figures")
@@ -316,7 +354,8 @@ def run(args: argparse.Namespace) -> int:
         if figures:
             os.makedirs(dst, exist_ok=True)
             for k, p in figures.items():
-                shutil.copy2(p, os.path.join(dst, os.path.basename(p)))
+                with open(p, "rb") as fh:  # our own figure, copied through the safe writer
+                    safe_write_bytes(os.path.join(dst, os.path.basename(p)), fh.read())
                 doc_rel[k] = "figures/" + os.path.basename(p)
         _replace_block(args.doc, render_markdown(results, doc_rel))
     m = results["meta"]

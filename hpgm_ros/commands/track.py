@@ -58,7 +58,9 @@ from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
 from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS, FilterConfig
 from hpgm_ros.filters.metrics import is_consistent
+from hpgm_ros.fileio import check_target
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
+from hpgm_ros.formats.limits import add_input_limit_arguments, input_limits
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
@@ -200,6 +202,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-oem", default=None, metavar="TRUTH.oem",
                         help="truth OEM (EARTH centre, same frame): NEES and HPD level at the final epoch")
     parser.add_argument("--json", action="store_true", help="print one JSON line at the end")
+    add_input_limit_arguments(parser)
+    parser.add_argument("--report", metavar="OUT.html", default=None,
+                        help="also write the HTML report of the track (docs/REPORT.md)")
 
 
 def _fail(text: str, code: int = 2) -> int:
@@ -225,6 +230,13 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"--particles must be >= 100, got {args.particles}")
     if args.seed < 0:
         return _fail(f"--seed must be >= 0, got {args.seed}")
+    mixture_out = args.mixture or str(pathlib.Path(args.oem).with_suffix(".mixture.json"))
+    try:  # the products are written through hpgm_ros.fileio: refuse a link or FIFO there now, not after the run
+        for out in (args.oem, mixture_out, args.opm):
+            if out:
+                check_target(out)
+    except OSError as exc:
+        return _fail(f"output: {exc}")
     dynamics = args.dynamics or ("ephemeris" if args.frames == "iers" else "cr3bp")
     try:
         sites = load_sites(args.sites) if args.sites else None
@@ -234,7 +246,8 @@ def run(args: argparse.Namespace) -> int:
     results = []
     for f in args.files:
         try:
-            results.append(read_observations(f, sites=sites, sigma_rad=sigma_rad, require=False))
+            results.append(read_observations(f, sites=sites, sigma_rad=sigma_rad, require=False,
+                                             **input_limits(args)))
         except FormatError as exc:
             print(str(exc), file=sys.stderr)
             return 2
@@ -317,6 +330,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"  rejected: {doc['n_rejected']}")
         if doc["consistent_with"] is not None:
             print(f"  truth: {doc['consistent_with']}")
+    if args.report:
+        from hpgm_ros.commands.report import report_to
+        return report_to(args.report, [("track", doc)], what="track")
     return 0
 
 
@@ -327,7 +343,7 @@ def parse_epoch_arg(text: str):
 
     t = str(text).strip()
     try:
-        return epoch_of(t).to_datetime()
+        return epoch_of(t).to_datetime(leap_second="floor")
     except ValueError:
         pass
     try:
@@ -345,4 +361,4 @@ def _epoch(args, obs):
         return AUTHORS_EPOCH_UTC
     if not obs:
         return AUTHORS_EPOCH_UTC
-    return obs[0].epoch_utc.to_datetime()  # floored to 1 us
+    return obs[0].epoch_utc.to_datetime(leap_second="floor")  # floored to 1 us (23:59:60.x -> 23:59:59.999999)

@@ -66,7 +66,9 @@ import re
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
 from hpgm_ros.formats import weights as _weights
-from hpgm_ros.formats.records import FormatError, Observation, ReadResult
+from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
+                                      check_observation_count, check_sigma_rad, precheck_observation_count,
+                                      read_source_text, split_lines)
 from hpgm_ros.formats.sites import site_lookup
 from hpgm_ros.formats.utc import NS_PER_DAY, NS_PER_S, UtcEpoch
 
@@ -97,19 +99,19 @@ _HEADER = re.compile(r"(COD|CON|OBS|MEA|TEL|NET|BND|COM|NUM|ACK|AC2)(\s|$)")
 _CODE = re.compile(r"[0-9A-Z][0-9A-Za-z]{2}")
 
 # Dates, columns 16-32 (17 characters).
-_D_STD = re.compile(r"(\d{4}) ([ \d]\d) ([ \d]\d)\.(\d{0,6}) *")
-_D_HMS = re.compile(r"([H-K])(\d{2})(\d{2})(\d{2}):(\d{2})(\d{2})(\d{2})(\d{0,9}) *")
-_D_CYMD = re.compile(r"([H-K])(\d{2})(\d{2})(\d{2})\.(\d{0,9}) *")
-_D_MJD = re.compile(r"M(\d{6})\.(\d{0,9}) *")
-_D_JD = re.compile(r"(\d{7})\.(\d{0,9}) *")
+_D_STD = re.compile(r"(\d{4}) ([ \d]\d) ([ \d]\d)\.(\d{0,6}) *", re.ASCII)
+_D_HMS = re.compile(r"([H-K])(\d{2})(\d{2})(\d{2}):(\d{2})(\d{2})(\d{2})(\d{0,9}) *", re.ASCII)
+_D_CYMD = re.compile(r"([H-K])(\d{2})(\d{2})(\d{2})\.(\d{0,9}) *", re.ASCII)
+_D_MJD = re.compile(r"M(\d{6})\.(\d{0,9}) *", re.ASCII)
+_D_JD = re.compile(r"(\d{7})\.(\d{0,9}) *", re.ASCII)
 # Angles, columns 33-44 / 45-56 (12 characters).
-_A_HMS = re.compile(r"(\d{2}) (\d{2}) (\d{2}(?:\.\d*)?) *")
-_A_HM = re.compile(r"(\d{2}) (\d{2}\.\d*) *")
-_RA_DEG = re.compile(r"(\d{3}\.\d*) *")
-_RA_HOURS = re.compile(r"(\d{2}\.\d*) *")
-_DEC_DMS = re.compile(r"([+-])(\d{2}) (\d{2}) (\d{2}(?:\.\d*)?) *")
-_DEC_DM = re.compile(r"([+-])(\d{2}) (\d{2}\.\d*) *")
-_DEC_DEG = re.compile(r"([+-])(\d{2}\.\d*) *")
+_A_HMS = re.compile(r"(\d{2}) (\d{2}) (\d{2}(?:\.\d*)?) *", re.ASCII)
+_A_HM = re.compile(r"(\d{2}) (\d{2}\.\d*) *", re.ASCII)
+_RA_DEG = re.compile(r"(\d{3}\.\d*) *", re.ASCII)
+_RA_HOURS = re.compile(r"(\d{2}\.\d*) *", re.ASCII)
+_DEC_DMS = re.compile(r"([+-])(\d{2}) (\d{2}) (\d{2}(?:\.\d*)?) *", re.ASCII)
+_DEC_DM = re.compile(r"([+-])(\d{2}) (\d{2}\.\d*) *", re.ASCII)
+_DEC_DEG = re.compile(r"([+-])(\d{2}\.\d*) *", re.ASCII)
 
 
 def _frac_ns(digits: str, unit_ns: int) -> int:
@@ -208,9 +210,9 @@ _B62 = "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz"
 
 
 def _unpack_number(s: str) -> str | None:
-    if re.fullmatch(r"\d{5}", s):
+    if re.fullmatch(r"\d{5}", s, re.ASCII):
         return str(int(s))
-    if re.fullmatch(r"[A-Za-z]\d{4}", s):
+    if re.fullmatch(r"[A-Za-z]\d{4}", s, re.ASCII):
         return str(_B62.index(s[0]) * 10000 + int(s[1:]))
     if re.fullmatch(r"~[0-9A-Za-z]{4}", s):
         n = 0
@@ -221,12 +223,12 @@ def _unpack_number(s: str) -> str | None:
 
 
 def _unpack_provisional(s: str) -> str | None:
-    m = re.fullmatch(r"([I-L])(\d{2})([A-Z])([0-9A-Za-z])(\d)([A-Z])", s)  # minor planet: K15A01B = 2015 AB1
+    m = re.fullmatch(r"([I-L])(\d{2})([A-Z])([0-9A-Za-z])(\d)([A-Z])", s, re.ASCII)  # minor planet: K15A01B = 2015 AB1
     if m:
         year = _century(m.group(1)) + int(m.group(2))
         cycle = _B62.index(m.group(4)) * 10 + int(m.group(5))
         return f"{year} {m.group(3)}{m.group(6)}{cycle if cycle else ''}"
-    m = re.fullmatch(r"([I-L])(\d{2})([A-Z])([0-9A-Za-z])(\d)([0a-z])", s)  # comet: J95A010 = 1995 A1
+    m = re.fullmatch(r"([I-L])(\d{2})([A-Z])([0-9A-Za-z])(\d)([0a-z])", s, re.ASCII)  # comet: J95A010 = 1995 A1
     if m:
         year = _century(m.group(1)) + int(m.group(2))
         n = _B62.index(m.group(4)) * 10 + int(m.group(5))
@@ -242,7 +244,7 @@ def unpack_designation(cols_1_12: str) -> str:
     packing rules do not cover)."""
     field = cols_1_12.ljust(12)[:12]
     number, prov = field[:5].strip(), field[5:12].strip()
-    if field[4] in "CPDXIA" and re.fullmatch(r"\d{4}| {4}", field[:4]):  # a comet: 0001P, or C/ + provisional
+    if field[4] in "CPDXIA" and re.fullmatch(r"\d{4}| {4}", field[:4], re.ASCII):  # a comet: 0001P, or C/ + provisional
         p = _unpack_provisional(prov) if prov else None
         if field[:4].strip():
             return f"{int(field[:4])}{field[4]}" + (f"/{p}" if p else "")
@@ -289,7 +291,7 @@ def looks_like_mpc80(text: str, max_lines: int = 20) -> bool:
     right-alignment)."""
     seen = 0
     found = False
-    for raw in text.splitlines():
+    for raw in split_lines(text):
         if _is_skipped(raw):
             continue
         seen += 1
@@ -334,9 +336,10 @@ def read_mpc80_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | 
     require : bool
         Raise if no observation could be read.
     """
-    if sigma_rad is not None and not (isinstance(sigma_rad, (int, float)) and math.isfinite(sigma_rad)
-                                      and sigma_rad > 0):
-        raise ValueError(f"sigma_rad must be a finite number > 0 or None, got {sigma_rad!r}")
+    if sigma_rad is not None and check_sigma_rad(sigma_rad) is not None:
+        raise ValueError(check_sigma_rad(sigma_rad))
+    if text.startswith("\ufeff"):  # a UTF-8 byte-order mark is not content
+        text = text[1:]
     if weighting not in (None, _weights.SCHEME):
         raise ValueError(f"weighting must be {_weights.SCHEME!r} or None, got {weighting!r}")
     lookup = site_lookup(sites, obscodes)
@@ -348,7 +351,7 @@ def read_mpc80_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | 
         result.refuse(reason, detail, line)
 
     records: list[tuple[int, str]] = []
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    for lineno, raw in enumerate(split_lines(text), start=1):
         if _is_skipped(raw):
             if raw.strip() and not raw.strip().startswith("#"):
                 result.ignored["header_record"] += 1
@@ -425,8 +428,7 @@ def read_mpc80_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | 
 def read_mpc80(path, **kw) -> ReadResult:
     """Read an MPC 80-column file; keywords as :func:`read_mpc80_text`."""
     p = pathlib.Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise FormatError("not_text", f"not UTF-8 text: {exc}", None, str(p)) from None
-    return read_mpc80_text(text, source=str(p), **kw)
+    max_observations = kw.pop("max_observations", DEFAULT_MAX_OBSERVATIONS)
+    text = read_source_text(p, kw.pop("max_bytes", DEFAULT_MAX_BYTES))
+    precheck_observation_count(text, max_observations, str(p))
+    return check_observation_count(read_mpc80_text(text, source=str(p), **kw), max_observations)
