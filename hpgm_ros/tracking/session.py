@@ -50,6 +50,8 @@ Pure numpy (no rclpy, no message types): logging goes to any object with ``debug
 """
 from __future__ import annotations
 
+import copy
+
 import heapq
 from collections import deque
 import itertools
@@ -251,6 +253,7 @@ class _PreJump:
     t_last_jump: float  # epoch of the last confirmed jump while on probation, s
     threshold_s: float  # the jump threshold when it was confirmed, s
     n_fused: int = 0  # observations fused since (the jumped ones included)
+    monitor: ModelMonitor | None = None  # the model-adequacy monitor as it was (a copy)
 
 
 class TrackingSession:
@@ -833,7 +836,8 @@ class TrackingSession:
                 self._pre_jump.t_last_jump = t_jump
                 return
             self._pre_jump = _PreJump(self.state, self.rng.bit_generator.state, self.custody, list(self._fused_gaps),
-                                      self._gaps_seen, self.fused_at, self._last_refused, t_jump, t_jump, threshold_s)
+                                      self._gaps_seen, self.fused_at, self._last_refused, t_jump, t_jump, threshold_s,
+                                      monitor=copy.deepcopy(self.monitor))
 
     def _in_rollback_window(self, t_s: float) -> bool:
         pre = self._pre_jump
@@ -897,6 +901,8 @@ class TrackingSession:
             self.fused_at = pre.fused_at
             self._last_refused = pre.last_refused
             self._old_run = []
+            if pre.monitor is not None:  # the jumped updates' innovations leave the monitor's window too
+                self.monitor = pre.monitor
         self.rng.bit_generator.state = pre.rng_state
         self.state = pre.state
         return [self._step(pre.state, t_s, stamp, meas, truth_at)]
