@@ -288,3 +288,26 @@ def test_bag_play_inputs_are_checked_before_reading(tmp_path):
     (bag / "metadata.yaml").write_text("a: &a [1, 2]\nb: [*a, *a]\n")
     with pytest.raises(ValueError, match="aliases"):
         check_bag_path(bag)
+
+
+def test_bag_mcap_writer_never_writes_through_a_planted_link(tmp_path):
+    # A dangling link passes Path.exists() (False) and open("wb") created its target; a link to a
+    # file truncated nothing only because exists() followed it. The writer creates with O_EXCL.
+    pytest.importorskip("mcap")
+    from hpgm_ros.nodes.bag import McapFileWriter
+
+    target = tmp_path / "elsewhere.mcap"
+    link = tmp_path / "out.mcap"
+    link.symlink_to(target)
+    with pytest.raises(OSError):
+        McapFileWriter(link)
+    assert not target.exists()
+    v = _victim(tmp_path)
+    link2 = tmp_path / "out2.mcap"
+    link2.symlink_to(v)
+    with pytest.raises(OSError):
+        McapFileWriter(link2)
+    assert v.read_bytes() == b"precious"
+    w = McapFileWriter(tmp_path / "fresh.mcap")     # a new regular file still works
+    w.close()
+    assert (tmp_path / "fresh.mcap").stat().st_size > 0

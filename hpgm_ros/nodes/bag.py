@@ -194,9 +194,10 @@ class McapFileWriter:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
-        if self.path.exists():
-            raise FileExistsError(f"{self.path} exists")
-        self._fh = open(self.path, "wb")
+        # O_EXCL (with O_CREAT it also refuses any link, dangling or not) and O_NOFOLLOW: an
+        # exists() check then open("wb") wrote through a planted dangling link.
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        self._fh = os.fdopen(fd, "wb")
         self._writer = Writer(self._fh, compression=CompressionType.ZSTD if _has_zstd() else CompressionType.NONE)
         self._writer.start(profile="ros2", library="hpgm_ros bag record --mcap")
         self._store = _typestore()
