@@ -311,3 +311,31 @@ def test_bag_mcap_writer_never_writes_through_a_planted_link(tmp_path):
     w = McapFileWriter(tmp_path / "fresh.mcap")     # a new regular file still works
     w.close()
     assert (tmp_path / "fresh.mcap").stat().st_size > 0
+
+
+def test_study_and_reproduce_resume_skip_a_planted_fifo_without_blocking(tmp_path):
+    # Resuming read each <run_id>.json with open(): a FIFO planted under a run's name blocked
+    # the whole study for ever. A non-regular record is not a finished run (it is re-run, and the
+    # safe writer then refuses the FIFO as a target).
+    from hpgm_ros.commands.reproduce import _load_done as reproduce_done
+    from hpgm_ros.commands.study import load_done as study_done
+
+    os.mkfifo(tmp_path / "r1.json")
+    plan = [SimpleNamespace(run_id="r1")]
+    out = {}
+
+    def resume():
+        out["study"] = study_done(str(tmp_path), plan)
+        out["reproduce"] = reproduce_done(str(tmp_path), plan)
+
+    th = threading.Thread(target=resume, daemon=True)
+    th.start()
+    th.join(10.0)
+    if th.is_alive():                 # unblock the reader so the thread ends, then fail
+        for _ in range(2):
+            try:
+                os.close(os.open(tmp_path / "r1.json", os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:
+                pass
+        pytest.fail("resuming blocked on a FIFO")
+    assert out == {"study": {}, "reproduce": {}}

@@ -186,14 +186,15 @@ def _machine() -> str:
 
 
 def _load_done(run_dir: str, plan) -> dict:
+    from hpgm_ros.fileio import read_text_capped
+
     done = {}
     for spec in plan:
         path = os.path.join(run_dir, spec.run_id + ".json")
         if not os.path.exists(path):
             continue
-        try:
-            with open(path, encoding="utf-8") as fh:
-                rec = json.load(fh)
+        try:   # capped, and a FIFO or device under a run's name is refused without blocking
+            rec = json.loads(read_text_capped(path))
         except (OSError, ValueError):
             continue
         want = json.loads(json.dumps(spec.as_dict()))
@@ -219,8 +220,9 @@ def _write_json(path: str, obj) -> None:
 def _replace_block(path: str, block: str) -> None:
     text = ""
     if os.path.exists(path):
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
+        from hpgm_ros.fileio import read_text_capped
+
+        text = read_text_capped(path)   # a FIFO or device is refused, not waited on
     new = f"{BEGIN}\n{block}\n{END}"
     if BEGIN in text and END in text:
         a, rest = text.split(BEGIN, 1)
@@ -316,8 +318,9 @@ def run(args: argparse.Namespace) -> int:
     if args.report_only and os.path.exists(old_path):
         # keep the timing and command of the invocation that ran the runs
         try:
-            with open(old_path, encoding="utf-8") as fh:
-                old = json.load(fh)["meta"]
+            from hpgm_ros.fileio import read_text_capped
+
+            old = json.loads(read_text_capped(old_path))["meta"]
             keys = ["command", "jobs", "wall_s", "n_skipped", "finished_utc"]
             if old.get("versions_recorded") == "at the start of the run":
                 results["meta"]["report_versions"] = results["meta"]["versions"]

@@ -81,13 +81,13 @@ def write_json_atomic(path: str, obj) -> None:
 def load_done(run_dir: str, plan) -> dict:
     """Records in ``run_dir`` of the runs of ``plan`` (matching grid point and schema), by run_id."""
     from hpgm_ros.analysis.study import validate_study_record
+    from hpgm_ros.fileio import read_text_capped
 
     done = {}
     for run in plan:
         path = os.path.join(run_dir, run.run_id + ".json")
-        try:
-            with open(path, encoding="utf-8") as fh:
-                rec = json.load(fh)
+        try:   # capped, and a FIFO or device under a run's name is refused without blocking
+            rec = json.loads(read_text_capped(path))
         except (OSError, ValueError):
             continue
         if validate_study_record(run, rec) is None:  # a file that is not this run's whole record is re-run
