@@ -339,3 +339,25 @@ def test_study_and_reproduce_resume_skip_a_planted_fifo_without_blocking(tmp_pat
                 pass
         pytest.fail("resuming blocked on a FIFO")
     assert out == {"study": {}, "reproduce": {}}
+
+
+def test_experiment_summarize_refuses_a_fifo_without_blocking(tmp_path, capsys):
+    # --summarize opened its inputs with open(): a FIFO blocked for ever, /dev/zero was read
+    # without end. Now a bounded refusal, exit status 2.
+    from hpgm_ros.commands.experiment import _summarize
+
+    fifo = tmp_path / "run.json"
+    os.mkfifo(fifo)
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault(
+        "rc", _summarize(SimpleNamespace(summarize=[str(fifo)], json=None))), daemon=True)
+    th.start()
+    th.join(10.0)
+    if th.is_alive():
+        try:
+            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+        except OSError:
+            pass
+        pytest.fail("experiment --summarize blocked on a FIFO")
+    assert out["rc"] == 2
+    assert "not a regular file" in capsys.readouterr().err

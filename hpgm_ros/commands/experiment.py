@@ -24,7 +24,7 @@ import sys
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
 from hpgm_ros.analysis.models import DEFAULT_AMR_M2_PER_KG, FORCE_MODELS
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
-from hpgm_ros.fileio import safe_write_text
+from hpgm_ros.fileio import read_text_capped, safe_text, safe_write_text
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.commands.scenario import add_realsky_arguments
@@ -134,8 +134,12 @@ def summary_markdown(summary: dict) -> str:
 def _summarize(args: argparse.Namespace) -> int:
     results = []
     for path in args.summarize:
-        with open(path, encoding="utf-8") as fh:
-            results.append(json.load(fh))
+        try:   # capped; a FIFO or device is refused, not waited on or read without end
+            results.append(json.loads(read_text_capped(path)))
+        except (OSError, ValueError) as exc:
+            print(f"python -m hpgm_ros experiment: --summarize {safe_text(str(path))}: {safe_text(str(exc), 200, quote=False)}",
+                  file=sys.stderr)
+            return 2
     summary = summarize_runs(results)
     print(summary_markdown(summary))
     if args.json:
