@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
@@ -29,6 +30,7 @@ from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.commands.scenario import add_realsky_arguments
 from hpgm_ros.commands.report import report_to
+from hpgm_ros.scenarios.maneuver import ImpulsiveManeuver, parse_dv_mps
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
 from hpgm_ros.threads import add_blas_threads_argument
 
@@ -41,8 +43,22 @@ def _fuse_list(text: str) -> tuple[str, ...]:
     return names
 
 
+def _dv(text: str) -> tuple[float, float, float]:
+    try:
+        return parse_dv_mps(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+#: argparse takes an argument that starts with "-" for an option unless it looks like a negative
+#: number; a delta-v such as "-1,0,0" is one too (argparse's own pattern, plus comma lists).
+_NEGATIVE_NUMBERS = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.]+(?:[eE][-+]?\d+)?(?:,\s*-?[\d.]+(?:[eE][-+]?\d+)?)+$")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
+    if hasattr(parser, "_negative_number_matcher"):  # "--maneuver-dv-mps -1,0,0" (not an option)
+        parser._negative_number_matcher = _NEGATIVE_NUMBERS
     parser.add_argument("--scenario", choices=SCENARIO_NAMES + ("multi",), default="nrho",
                         help="paper scenario (default nrho), or multi (3 objects, 2 sites, multi-target tracker)")
     parser.add_argument("--method", choices=METHODS, default=None,
@@ -73,6 +89,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth-dynamics", choices=("cr3bp", "ephemeris"), default=None,
                         help="the truth's dynamics; default = --dynamics (give e.g. --dynamics cr3bp "
                              "--truth-dynamics ephemeris to see the model error)")
+    parser.add_argument("--maneuver-at-s", type=float, default=None, metavar="T",
+                        help="give the truth an impulsive delta-v at t = T s from the epoch (the filter is not told; "
+                             "needs --maneuver-dv-mps)")
+    parser.add_argument("--maneuver-dv-mps", type=_dv, default=None, metavar="DX,DY,DZ",
+                        help="the manoeuvre's delta-v, m/s, in the inertial frame of the truth (the paper's ECI; "
+                             "GCRS with --frames iers)")
     parser.add_argument("--force-model", choices=FORCE_MODELS, default="point-mass",
                         help="forces of the filter's ephemeris dynamics (default point-mass; docs/REALSKY.md)")
     parser.add_argument("--truth-force-model", choices=FORCE_MODELS, default=None,
@@ -97,7 +119,7 @@ def _fmt(v, spec: str) -> str:
 
 def table_header() -> str:
     return (f"{'step':>4} {'stage':<9} {'K':>3} {'pos sig km':>10} {'vel sig m/s':>11} {'crlb pos km':>11} "
-            f"{'NEES':>8} {'HPD':>6} {'accept':>6} {'time s':>7}")
+            f"{'NEES':>8} {'HPD':>6} {'accept':>6} {'time s':>7} monitor")
 
 
 def table_row(s: dict) -> str:
@@ -105,7 +127,16 @@ def table_row(s: dict) -> str:
     return (f"{s['index']:>4} {s['stage']:<9} {_fmt(s['n_components'], 'd'):>3} {_rss(s['std_enu'], 0, 3):>10} "
             f"{_rss(s['std_enu'], 3, 6, 1000.0):>11} {_rss(s['crlb_std_enu'], 0, 3):>11} "
             f"{_fmt(s['nees'], '.2f'):>8} {_fmt(s['truth_hpd'], '.3f'):>6} {_fmt(s['accept_rate'], '.3f'):>6} "
-            f"{s['runtime_s']:7.2f}")
+            f"{s['runtime_s']:7.2f} {_monitor_cell(s.get('monitor'))}")
+
+
+def _monitor_cell(mon: dict | None) -> str:
+    """The monitor's status, with the window p-value and this update's d2 when there was a prediction."""
+    if not mon:
+        return "-"
+    if mon.get("innovation_d2") is None:
+        return mon["status"]
+    return f"{mon['status']} (d2 {mon['innovation_d2']:.3g}, p {mon['p_value']:.2g})"
 
 
 #: Row order of the summary table.
@@ -196,8 +227,10 @@ def _write_json(result: dict, path: str | None, to_stdout: bool) -> None:
 def _report_snapshots(args: argparse.Namespace) -> dict:
     """``run_experiment`` keywords recording the first, middle and last update's particles (for
     ``--report``): the scenario is built here once and handed over."""
+    man = (None if args.maneuver_at_s is None else
+           ImpulsiveManeuver.from_mps(args.maneuver_at_s, args.maneuver_dv_mps))
     sc = build_scenario(args.scenario, seed=int(args.seed), epoch_utc=args.epoch, frames=args.frames,
-                        dynamics=args.truth_dynamics or args.dynamics, angles=args.angles)
+                        dynamics=args.truth_dynamics or args.dynamics, angles=args.angles, maneuver=man)
     n = len(sc.observations) if args.max_observations is None else min(len(sc.observations), args.max_observations)
     return {"scenario": sc, "snapshot_steps": sorted({1, (n + 1) // 2, n}) if n else ()}
 
@@ -213,7 +246,13 @@ def run(args: argparse.Namespace) -> int:
     show = not args.quiet and not to_stdout
     if args.method is None:  # the multi-target tracker's tracks too (docs/CATALOG.md)
         args.method = DEFAULT_METHOD
+    if (args.maneuver_at_s is None) != (args.maneuver_dv_mps is None):
+        print("python -m hpgm_ros experiment: give --maneuver-at-s and --maneuver-dv-mps together", file=sys.stderr)
+        return 2
     if args.scenario == "multi":
+        if args.maneuver_at_s is not None:
+            print("python -m hpgm_ros experiment: --maneuver-* is for the single-object scenarios", file=sys.stderr)
+            return 2
         return _run_multi(args, show, to_stdout)
     if show:
         print(f"{args.method} on {args.scenario}, {args.particles} particles, seed {args.seed}"
@@ -222,7 +261,9 @@ def run(args: argparse.Namespace) -> int:
                  f"{args.truth_dynamics or args.dynamics}, angles {args.angles}" if args.frames != "paper" else "")
               + (f"; forces {args.force_model} (truth {args.truth_force_model or args.force_model})"
                  if (args.truth_force_model or args.force_model) != "point-mass" or args.force_model != "point-mass"
-                 else ""))
+                 else "")
+              + (f"; truth manoeuvre {args.maneuver_dv_mps} m/s at t = {args.maneuver_at_s:g} s"
+                 if args.maneuver_at_s is not None else ""))
         print(table_header(), flush=True)
     try:
         snap = _report_snapshots(args) if args.report else {}
@@ -232,7 +273,8 @@ def run(args: argparse.Namespace) -> int:
                                 bounds_margin=args.margin, epoch_utc=args.epoch, frames=args.frames,
                                 dynamics=args.dynamics, truth_dynamics=args.truth_dynamics,
                                 angles=args.angles, force_model=args.force_model,
-                                truth_force_model=args.truth_force_model, amr_m2_per_kg=args.amr)
+                                truth_force_model=args.truth_force_model, amr_m2_per_kg=args.amr,
+                                maneuver_at_s=args.maneuver_at_s, maneuver_dv_mps=args.maneuver_dv_mps)
     except (ValueError, RuntimeError) as exc:
         print(f"python -m hpgm_ros experiment: {exc}", file=sys.stderr)
         return 2
