@@ -288,3 +288,76 @@ def test_bag_play_inputs_are_checked_before_reading(tmp_path):
     (bag / "metadata.yaml").write_text("a: &a [1, 2]\nb: [*a, *a]\n")
     with pytest.raises(ValueError, match="aliases"):
         check_bag_path(bag)
+
+
+def test_bag_mcap_writer_never_writes_through_a_planted_link(tmp_path):
+    # A dangling link passes Path.exists() (False) and open("wb") created its target; a link to a
+    # file truncated nothing only because exists() followed it. The writer creates with O_EXCL.
+    pytest.importorskip("mcap")
+    from hpgm_ros.nodes.bag import McapFileWriter
+
+    target = tmp_path / "elsewhere.mcap"
+    link = tmp_path / "out.mcap"
+    link.symlink_to(target)
+    with pytest.raises(OSError):
+        McapFileWriter(link)
+    assert not target.exists()
+    v = _victim(tmp_path)
+    link2 = tmp_path / "out2.mcap"
+    link2.symlink_to(v)
+    with pytest.raises(OSError):
+        McapFileWriter(link2)
+    assert v.read_bytes() == b"precious"
+    w = McapFileWriter(tmp_path / "fresh.mcap")     # a new regular file still works
+    w.close()
+    assert (tmp_path / "fresh.mcap").stat().st_size > 0
+
+
+def test_study_and_reproduce_resume_skip_a_planted_fifo_without_blocking(tmp_path):
+    # Resuming read each <run_id>.json with open(): a FIFO planted under a run's name blocked
+    # the whole study for ever. A non-regular record is not a finished run (it is re-run, and the
+    # safe writer then refuses the FIFO as a target).
+    from hpgm_ros.commands.reproduce import _load_done as reproduce_done
+    from hpgm_ros.commands.study import load_done as study_done
+
+    os.mkfifo(tmp_path / "r1.json")
+    plan = [SimpleNamespace(run_id="r1")]
+    out = {}
+
+    def resume():
+        out["study"] = study_done(str(tmp_path), plan)
+        out["reproduce"] = reproduce_done(str(tmp_path), plan)
+
+    th = threading.Thread(target=resume, daemon=True)
+    th.start()
+    th.join(10.0)
+    if th.is_alive():                 # unblock the reader so the thread ends, then fail
+        for _ in range(2):
+            try:
+                os.close(os.open(tmp_path / "r1.json", os.O_WRONLY | os.O_NONBLOCK))
+            except OSError:
+                pass
+        pytest.fail("resuming blocked on a FIFO")
+    assert out == {"study": {}, "reproduce": {}}
+
+
+def test_experiment_summarize_refuses_a_fifo_without_blocking(tmp_path, capsys):
+    # --summarize opened its inputs with open(): a FIFO blocked for ever, /dev/zero was read
+    # without end. Now a bounded refusal, exit status 2.
+    from hpgm_ros.commands.experiment import _summarize
+
+    fifo = tmp_path / "run.json"
+    os.mkfifo(fifo)
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault(
+        "rc", _summarize(SimpleNamespace(summarize=[str(fifo)], json=None))), daemon=True)
+    th.start()
+    th.join(10.0)
+    if th.is_alive():
+        try:
+            os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+        except OSError:
+            pass
+        pytest.fail("experiment --summarize blocked on a FIFO")
+    assert out["rc"] == 2
+    assert "not a regular file" in capsys.readouterr().err
