@@ -253,3 +253,23 @@ def test_experiment_command_line_takes_a_negative_delta_v_and_refuses_half_a_man
         p.parse_args(["--maneuver-dv-mps", "1,2"])
     assert cmd.run(p.parse_args(["--maneuver-at-s", "5", "--quiet"])) == 2
     assert "together" in capsys.readouterr().err
+
+
+def test_a_restored_monitor_keeps_its_last_verdict():
+    # a tracker resumed after a model_mismatch still reports it (and the widened model) on
+    # /diagnostics until its next update, instead of "no update yet"
+    m = ModelMonitor()
+    _feed(m, [1.0, 0.5])
+    v = m.assess(40.0)
+    assert v.status == "model_mismatch"
+    m.raise_process_noise(4e5 * m.excess_miss_rad(v, 7.27e-6), 2400.0)
+    m.record(dataclasses.replace(v, action="process noise"), reacted=True)
+    back = ModelMonitor()
+    back.restore(m.as_dict())
+    assert back.last == m.last and back.last.status == "model_mismatch" and back.last.q_km2_s3 > 0.0
+    assert back.assess(1.0) == m.assess(1.0)                             # the window continues identically
+    fresh = ModelMonitor()
+    fresh.restore({"window": [1.0], "q_km2_s3": 0.0})                   # a snapshot written before the verdict was kept
+    assert fresh.last is None and fresh.assess(1.0).window_n == 2
+    fresh.restore({"window": [], "last": {"status": "bogus"}})          # a malformed verdict is not restored
+    assert fresh.last is None

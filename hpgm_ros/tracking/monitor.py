@@ -71,7 +71,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy.stats import chi2
@@ -260,8 +260,11 @@ class ModelMonitor:
 
     # ------------------------------------------------------------------ persistence
     def as_dict(self) -> dict:
+        """The state a resumed session continues from, with the last verdict (what /diagnostics
+        reports until the next update)."""
+        last = None if self.last is None else asdict(self.last)
         return {"window": list(self._window), "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
-                "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended}
+                "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended, "last": last}
 
     def restore(self, d: dict | None) -> None:
         if not d:
@@ -271,6 +274,21 @@ class ModelMonitor:
         self.n_mismatch = int(d.get("n_mismatch", 0))
         self.n_maneuver = int(d.get("n_maneuver", 0))
         self.refinement_suspended = bool(d.get("refinement_suspended", False))
+        self.last = _verdict_from(d.get("last"))
+
+
+def _verdict_from(d) -> MonitorVerdict | None:
+    """A :class:`MonitorVerdict` from its :func:`dataclasses.asdict` (None if absent or malformed)."""
+    if not isinstance(d, dict) or d.get("status") not in MONITOR_STATUSES:
+        return None
+    try:
+        return MonitorVerdict(
+            str(d["status"]), float(d["statistic"]), float(d["p_value"]), int(d["window_n"]),
+            None if d.get("innovation_d2") is None else float(d["innovation_d2"]),
+            None if d.get("innovation_p_value") is None else float(d["innovation_p_value"]),
+            str(d.get("action", "")), float(d.get("q_km2_s3", 0.0)))
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 # ---------------------------------------------------------------------------------- covariances
