@@ -273,3 +273,48 @@ def test_a_restored_monitor_keeps_its_last_verdict():
     assert fresh.last is None and fresh.assess(1.0).window_n == 2
     fresh.restore({"window": [], "last": {"status": "bogus"}})          # a malformed verdict is not restored
     assert fresh.last is None
+
+
+def test_the_update_run_again_after_an_alarm_draws_what_the_first_attempt_drew():
+    # the reaction re-runs the update from the previous posterior, generator included: the stream
+    # is consumed once per committed update (as by a session whose model was widened beforehand),
+    # not once for the discarded attempt and again for the one kept
+    from hpgm_ros.astro.frames import FrameModel, Site
+    from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.sensors.measurements import AzElModel
+    from hpgm_ros.tracking.session import TrackingSession
+
+    class Scripted(Filter):
+        """One Gaussian whose mean is the number drawn; the scripted innovation d2 per call."""
+
+        def __init__(self, d2s):
+            super().__init__(FilterConfig(method="hpgm", n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
+            self.d2s, self.draws = list(d2s), []
+
+        def update(self, state, meas, rng, bounds=None, *, use_bounds=True):
+            u = float(rng.random())
+            self.draws.append(u)
+            k = state.n_updates + 1
+            mix = GaussianMixture(np.ones(1), np.full((1, 6), 4e5 * (1.0 + u)), np.eye(6)[None] * 1e2)
+            return (FilterState(meas.t_s, k, None, None, mix, False),
+                    StepInfo(meas.t_s, k, "pgm1", 1, 0.0, gate_d2=self.d2s.pop(0)))
+
+    def run(d2s):
+        filt = Scripted(d2s)
+        s = TrackingSession(filt, np.random.default_rng(5), metrics_rng=np.random.default_rng(6))
+        for t in (100.0, 2500.0, 4900.0):
+            s.submit(AnglesMeasurement(t, (0.5, 0.3), (1e-5, 1e-5)), 1.0e9 + t)
+        out = []
+        while (r := s.process_next(float("inf"))) is not None:
+            out.append(r)
+        s.close()
+        return s, filt, out
+
+    alarm, fa, ra = run([None, 1.0, 50.0, 1.0])     # update 3 alarms, its run again is consistent
+    quiet, fq, rq = run([None, 1.0, 1.0])
+    assert ra[-1].monitor.status == "model_mismatch" and "run again" in ra[-1].monitor.action
+    assert rq[-1].monitor.status == "ok"
+    assert len(fa.draws) == 4 and fa.draws[3] == fa.draws[2] == fq.draws[2]
+    assert alarm.rng.bit_generator.state == quiet.rng.bit_generator.state

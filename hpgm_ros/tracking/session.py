@@ -625,6 +625,7 @@ class TrackingSession:
         """One guarded update of ``st`` with ``meas``, committed (snapshot, history) when it succeeds."""
         with self.lock:
             bounds = self.bounds if self.fuse and self.fused_at is None else None
+        rng_before = self.rng.bit_generator.state
         prior, drawn_from = self._monitor_prior(st, meas)
         step = self._guarded(prior, meas, bounds)
         if not step.committed:
@@ -632,7 +633,7 @@ class TrackingSession:
                 self.rng.bit_generator.state = drawn_from
             return StepResult(step.outcome, t_s, stamp, self.state, step.info, reason=step.reason,
                               message=step.message)
-        step, verdict = self._monitor_review(st, step, meas, bounds)
+        step, verdict = self._monitor_review(st, step, meas, bounds, rng_before)
         new, info = step.state, step.info
         if st.t_s is not None and new.t_s is not None and new.t_s > st.t_s:
             with self.lock:
@@ -686,13 +687,16 @@ class TrackingSession:
         return (replace(widened, history=()) if suspend else widened), drawn_from
 
     def _monitor_review(self, st: FilterState, step: GuardedStep, meas: AnglesMeasurement,
-                        bounds) -> tuple[GuardedStep, MonitorVerdict]:
+                        bounds, rng_before: dict) -> tuple[GuardedStep, MonitorVerdict]:
         """The monitor's verdict on a committed update of ``st`` (before it) and its reaction.
 
         ``model_mismatch``: the process noise is raised, and the update is run again from ``st``
         with it (and from then on at every prediction). ``maneuver``: the update is run again from
         ``st`` widened by the burn that explains the innovation, its refinement history dropped
         (re-acquisition). The new step replaces the first when it commits. Returns the step to commit and the recorded verdict.
+        ``rng_before``: the filter generator's state before the first attempt; the update run again
+        starts from it (the previous posterior, generator included: the stream is consumed once per
+        committed update), and the state after the first attempt is put back when the first one stands.
         """
         mon = self.monitor
         info = step.info
@@ -702,6 +706,8 @@ class TrackingSession:
         if verdict.ok or not mon.config.react or step.state.mixture is None or st.mixture is None:
             return step, mon.record(verdict)
         dt = float(step.state.t_s) - float(st.t_s)
+        rng_after = self.rng.bit_generator.state
+        self.rng.bit_generator.state = rng_before
         mean = step.state.mixture.moment_match()[0]
         sensor = self.filter.sensor_for(meas)
         range_km = float(np.linalg.norm(mean[:3] - np.asarray(sensor.site_eci(float(meas.t_s)))[:3]))
@@ -733,6 +739,7 @@ class TrackingSession:
             action = what + ", update run again" + (f" (d2 {redo.info.gate_d2:.3g})" if redo.info is not None
                                                      and redo.info.gate_d2 is not None else "")
         else:
+            self.rng.bit_generator.state = rng_after   # the first attempt stands, with the generator it left
             action = what + f"; the update run again was refused ({redo.message}): the first one stands"
         verdict = mon.record(replace(verdict, action=action), reacted=True)
         self.log.warning(f"update {info.index if info is not None else '?'}: {verdict.status} "
