@@ -37,6 +37,7 @@ next update, on the posterior ensemble of that update (see :meth:`Filter.fuse_ch
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from typing import Any
@@ -46,7 +47,13 @@ import numpy as np
 from hpgm_ros.astro.dynamics import BACKENDS
 from hpgm_ros.astro.propagation import CR3BPModel
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
-from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1Config, kalman_variant, transform_particles
+from hpgm_ros.filters.pgm1 import (
+    DEFAULT_MAX_LINEARIZATION_ERROR,
+    PGM1_POSTERIORS,
+    PGM1Config,
+    kalman_variant,
+    transform_particles,
+)
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.refine import RefineConfig
@@ -84,6 +91,7 @@ DEFAULT_METHOD = "hpgm-refine"
 FLAT_ALIASES: dict[str, tuple[str, str]] = {
     "pgm1_variant": ("pgm1", "variant"),
     "pgm1_posterior": ("pgm1", "posterior"),
+    "pgm1_max_linearization_error": ("pgm1", "max_linearization_error"),
     "kf_fit_observations": ("kf", "fit_observations"),
     "kf_poly_degree": ("kf", "poly_degree"),
     "kf_range_km": ("kf", "range_km"),
@@ -119,8 +127,10 @@ class FilterConfig:
     n_components : components of the prior mixture from clustering propagated particles.
     min_points : smallest cluster allowed by the clustering rule.
     pgm1 : PGM-I settings (:class:`~hpgm_ros.filters.pgm1.PGM1Config`): ``variant`` ("enkf",
-        "ekf", "ukf") and ``posterior`` ("transform" or "resample"; H-PGM only, the baselines
-        resample).  Flat keywords ``pgm1_variant``, ``pgm1_posterior``.
+        "ekf", "ukf"), ``posterior`` ("transform" or "resample"; H-PGM only, the baselines
+        resample) and the PGM-II fallback of nonlinear updates (``max_linearization_error``,
+        measurement sigmas; on by default for ``hpgm-refine`` only, :attr:`max_linearization_error`).
+        Flat keywords ``pgm1_variant``, ``pgm1_posterior``.
     pgm2 : PGM-II settings (chains, burn-in, thinning, evidence estimator, ...).
     kf : KF-PGM IOD settings (:class:`~hpgm_ros.filters.kfpgm.KFPGMConfig`); flat keywords
         ``kf_fit_observations``, ``kf_poly_degree``, ``kf_range_km``.
@@ -234,6 +244,7 @@ class FilterConfig:
 
     pgm1_variant = _alias("pgm1_variant")
     pgm1_posterior = _alias("pgm1_posterior")
+    pgm1_max_linearization_error = _alias("pgm1_max_linearization_error")
     kf_fit_observations = _alias("kf_fit_observations")
     kf_poly_degree = _alias("kf_poly_degree")
     kf_range_km = _alias("kf_range_km")
@@ -256,7 +267,22 @@ class FilterConfig:
         flat = {name: asdict(self.pgm2) if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
         if self.method == "hpgm-refine":  # the only method that uses it (older fingerprints unchanged otherwise)
             flat["refine"] = asdict(self.refine)
+        tol = self.max_linearization_error
+        if math.isfinite(tol):  # the PGM-II fallback of nonlinear PGM-I updates (H-PGM methods only)
+            flat["pgm1_nonlinear"] = {"max_linearization_error": tol, "nonlinear_weight": self.pgm1.nonlinear_weight}
         return flat
+
+    @property
+    def max_linearization_error(self) -> float:
+        """The PGM-I stage's nonlinearity limit in measurement sigmas (``pgm1.max_linearization_error``,
+        its ``None`` resolved: :data:`~hpgm_ros.filters.pgm1.DEFAULT_MAX_LINEARIZATION_ERROR` for
+        ``hpgm-refine``, ``inf`` = off otherwise; always off outside ``hpgm`` / ``hpgm-refine``)."""
+        if self.method not in ("hpgm", "hpgm-refine"):
+            return math.inf
+        tol = self.pgm1.max_linearization_error
+        if tol is None:
+            return DEFAULT_MAX_LINEARIZATION_ERROR if self.method == "hpgm-refine" else math.inf
+        return float(tol)
 
     @property
     def prior_box(self) -> UniformBox:
@@ -286,8 +312,12 @@ def schedule_for(config: FilterConfig) -> Schedule:
         n = config.kf.fit_observations
         return Schedule(((n - 1, KFBufferStage(config.kf)), (1, KFIODStage(config.kf)),
                          (None, PGM1Stage(variant, "resample"))))
-    after = {"hpgm": PGM1Stage(variant, config.pgm1.posterior),
-             "hpgm-refine": RefineStage(PGM1Stage(variant, config.pgm1.posterior), config.refine),
+    pgm1 = PGM1Stage(variant, config.pgm1.posterior)
+    if math.isfinite(config.max_linearization_error):  # nonlinear PGM-I updates fall back to PGM-II
+        pgm1 = replace(pgm1, fallback=pgm2, max_linearization_error=config.max_linearization_error,
+                       nonlinear_weight=config.pgm1.nonlinear_weight)
+    after = {"hpgm": pgm1,
+             "hpgm-refine": RefineStage(pgm1, config.refine),
              "pgm2-ukf": UKFStage(config.ukf),
              "pgm2-enkf": PGM1Stage("enkf", "resample", n_components=1, name="enkf")}[m]
     return Schedule(((config.n_pgm2, pgm2), (None, after)))

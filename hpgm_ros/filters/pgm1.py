@@ -32,9 +32,14 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points
 
 __all__ = ["PGM1_VARIANTS", "PGM1_POSTERIORS", "PGM1Config", "EnKF", "EKF", "UKF", "VARIANTS", "kalman_variant",
-           "pgm1_update", "kalman_update_gaussian", "transform_particles"]
+           "pgm1_update", "kalman_update_gaussian", "transform_particles", "linearization_error",
+           "DEFAULT_MAX_LINEARIZATION_ERROR"]
 
 PGM1_VARIANTS = ("enkf", "ekf", "ukf")
+#: :attr:`PGM1Config.max_linearization_error` of the default method (measurement sigmas): a
+#: component whose angles depart from their best linear fit by more than one measurement sigma
+#: over its particles is not updated by a Kalman gain (docs/RESULTS.md, "Honest mid-pass").
+DEFAULT_MAX_LINEARIZATION_ERROR = 1.0
 PGM1_POSTERIORS = ("transform", "resample")
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -59,6 +64,18 @@ class PGM1Config:
     ----------
     variant : Kalman-type update of each component: ``"enkf"`` (default), ``"ekf"``, ``"ukf"``
         (the classes :class:`EnKF`, :class:`EKF`, :class:`UKF`).
+    max_linearization_error : measurement sigmas (dimensionless).  A Kalman-type update is valid
+        across a component only if the angles are nearly linear in the state over the
+        component's particles; :func:`linearization_error` measures the departure (the std of
+        the residual of the least-squares linear fit of the whitened predicted angles on the
+        particles).  When the components whose error exceeds this carry more than
+        ``nonlinear_weight`` of the posterior weight, the update is done by PGM-II instead (the
+        component posteriors sampled by MCMC, exact for each Gaussian component prior), and
+        :attr:`~hpgm_ros.filters.stages.StepInfo.stage` says ``pgm2``.  None = the method's
+        default (:data:`DEFAULT_MAX_LINEARIZATION_ERROR` for ``hpgm-refine``; off, i.e. the
+        paper's H-PGM, for every other method); ``math.inf`` = off.
+    nonlinear_weight : share of the posterior weight (0-1) the nonlinear components may carry
+        before the PGM-II fallback applies.
     posterior : posterior particles of H-PGM's PGM-I updates: ``"transform"`` (default; map each
         component's own propagated particles onto its Kalman posterior, :func:`transform_particles`)
         or ``"resample"`` (draw them afresh from the posterior mixture).  The baselines (pgm1,
@@ -67,8 +84,15 @@ class PGM1Config:
 
     variant: str = "enkf"
     posterior: str = "transform"
+    max_linearization_error: float | None = None
+    nonlinear_weight: float = 0.01
 
     def __post_init__(self) -> None:
+        tol = self.max_linearization_error
+        if tol is not None and (isinstance(tol, bool) or not float(tol) > 0.0):
+            raise ValueError(f"pgm1 max_linearization_error must be > 0 (math.inf = off) or None, got {tol!r}")
+        if not 0.0 <= self.nonlinear_weight < 1.0:
+            raise ValueError(f"pgm1 nonlinear_weight must lie in [0, 1), got {self.nonlinear_weight!r}")
         if self.variant not in PGM1_VARIANTS:
             raise ValueError(f"pgm1_variant must be one of {PGM1_VARIANTS}, got {self.variant!r}")
         if self.posterior not in PGM1_POSTERIORS:
@@ -255,3 +279,34 @@ def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles
         out_x.append(Y)
         out_l.append(np.full(c, i, dtype=np.intp))
     return np.concatenate(out_x), np.concatenate(out_l)
+
+
+def linearization_error(mixture: GaussianMixture, particles: np.ndarray, labels: np.ndarray,
+                        meas: AnglesMeasurement, sensor: AzElModel, min_particles: int = 8) -> np.ndarray:
+    """How far the angles are from linear in the state across each component, in measurement sigmas.
+
+    For component i with particles ``X`` (``labels == i``, ECI km, km/s), the whitened predicted
+    angles ``Z = h(X) / sigma`` (azimuth or RA unwrapped about the component mean's) are fitted by
+    least squares with ``a + B (X - mean X)``; the result is the square root of the largest
+    eigenvalue of the covariance of the fit's residual (2 x 2).  0 for an exactly linear ``h``;
+    above ~1 a Kalman gain (EnKF, EKF or UKF alike) misplaces the component's posterior by more
+    than the measurement noise (the mapped particles then miss the observation by many sigma).
+    NaN for a component with fewer than ``min_particles`` particles.  Returns (K,).
+    """
+    sensor = sensor.for_site(meas.site)
+    out = np.full(mixture.n_components, np.nan)
+    Zall = sensor.predict(particles, meas.t_s)
+    for i in range(mixture.n_components):   # a handful of components; vectorised over their particles
+        sel = labels == i
+        if np.count_nonzero(sel) < max(min_particles, 8):
+            continue
+        X = particles[sel]
+        ref = float(sensor.predict(mixture.means[i], meas.t_s)[0])
+        Z = _unwrap_about(Zall[sel], ref) / meas.sigma_rad
+        dX = X - X.mean(axis=0)
+        dZ = Z - Z.mean(axis=0)
+        s = np.sqrt(np.clip(np.einsum("na,na->a", dX, dX), 1e-300, None))   # column scaling: km vs km/s
+        B, *_ = np.linalg.lstsq(dX / s, dZ, rcond=None)
+        e = dZ - (dX / s) @ B
+        out[i] = math.sqrt(max(float(np.linalg.eigvalsh(e.T @ e / X.shape[0])[-1]), 0.0))
+    return out

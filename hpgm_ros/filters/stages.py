@@ -54,6 +54,7 @@ from hpgm_ros.filters.pgm1 import (
     EnKF,
     kalman_update_gaussian,
     kalman_variant,
+    linearization_error,
     pgm1_update,
     transform_particles,
 )
@@ -122,6 +123,11 @@ class StepInfo:
     refined: bool | None = None
     refine_reason: str = ""
     refine_chi2: float | None = None
+    #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
+    #: sigmas) over the components with posterior weight, and the share of the posterior weight on
+    #: components above the stage's ``max_linearization_error`` (None where not measured)
+    linearization_error: float | None = None
+    nonlinear_share: float | None = None
 
 
 #: Large-ensemble shortcuts (on when ``n_particles > EnsembleSettings.large_n_threshold``, i.e.
@@ -323,9 +329,14 @@ class PGM2Stage:
     name = "pgm2"
 
     def update(self, state, measurement, rng, ctx):
+        particles, n_lost = propagate_particles(state, measurement.t_s, ctx)
+        prior = ctx.ensemble.prior_box if particles is None else ctx.ensemble.cluster(particles, rng).mixture
+        return self.update_from(prior, state, measurement, rng, ctx, n_lost)
+
+    def update_from(self, prior, state, measurement, rng, ctx, n_lost: int = 0, **info_fields):
+        """The PGM-II update of ``prior`` (a mixture at the measurement epoch, or the prior box);
+        ``info_fields`` are added to the :class:`StepInfo`."""
         meas, ens, bounds = measurement, ctx.ensemble, ctx.bounds
-        particles, n_lost = propagate_particles(state, meas.t_s, ctx)
-        prior = ens.prior_box if particles is None else ens.cluster(particles, rng).mixture
         indicator = None
         if bounds is not None:
             site, model, t_s = ctx.sensor.site, ctx.sensor.model, meas.t_s
@@ -339,7 +350,7 @@ class PGM2Stage:
                         accept_rate=res.acceptance_rate, ess=res.ess, log_evidence=res.log_evidence,
                         n_particles=int(new.particles.shape[0]), n_lost=n_lost,
                         fused=bounds.names if bounds is not None else (),
-                        fused_fraction=res.indicator_fraction if bounds is not None else None)
+                        fused_fraction=res.indicator_fraction if bounds is not None else None, **info_fields)
         return new, info
 
 
@@ -348,14 +359,29 @@ class PGM1Stage:
     """PGM-I: cluster the propagated particles (the prior box sampled at a first update), gate the
     innovation, update every component with ``variant`` (:class:`~hpgm_ros.filters.pgm1.EnKF`,
     ``EKF``, ``UKF``), then map (``posterior="transform"``) or redraw (``"resample"``) the
-    particles.  ``n_components`` overrides the shared clustering (1: the pgm2-enkf baseline)."""
+    particles.  ``n_components`` overrides the shared clustering (1: the pgm2-enkf baseline).
+
+    ``fallback`` (a :class:`PGM2Stage`, None = none): when the components whose angles are not
+    linear across their particles (:func:`~hpgm_ros.filters.pgm1.linearization_error` above
+    ``max_linearization_error`` measurement sigmas) carry more than ``nonlinear_weight`` of the
+    Kalman posterior's weight, the Kalman update is discarded and the same clustered prior is
+    updated by the fallback PGM-II instead (reported as its stage, ``pgm2``).  A Kalman gain
+    across such a component maps its particles onto a Gaussian that misses the observation by
+    many sigma (measured: median 16 sigma on the real-sky NRHO's first PGM-I update), and the
+    later, nearly linear updates only narrow that wrong posterior (docs/RESULTS.md, "Honest
+    mid-pass")."""
 
     variant: object = field(default_factory=EnKF)
     posterior: str = "resample"
     n_components: int | None = None
     name: str = "pgm1"
+    fallback: "PGM2Stage | None" = None
+    max_linearization_error: float = math.inf
+    nonlinear_weight: float = 0.01
 
     def __post_init__(self) -> None:
+        if not self.max_linearization_error > 0.0 or not 0.0 <= self.nonlinear_weight < 1.0:
+            raise ValueError("PGM1Stage: max_linearization_error > 0 and nonlinear_weight in [0, 1) required")
         object.__setattr__(self, "variant", kalman_variant(self.variant))
         if self.posterior not in PGM1_POSTERIORS:
             raise ValueError(f"pgm1_posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
@@ -376,6 +402,15 @@ class PGM1Stage:
             gate_d2 = gate.d2_min
         post, log_l = pgm1_update(cr.mixture, meas, sensor, variant=self.variant, particles=particles,
                                   labels=cr.labels)
+        lin = {}
+        if self.fallback is not None and math.isfinite(self.max_linearization_error):
+            err = linearization_error(cr.mixture, particles, cr.labels, meas, sensor)
+            w = post.weights[: err.size]
+            bad = np.nan_to_num(err, nan=0.0) > self.max_linearization_error
+            lin = dict(linearization_error=float(np.nanmax(np.where(w > 0, err, np.nan), initial=0.0)),
+                       nonlinear_share=float(w[bad].sum()))
+            if lin["nonlinear_share"] > self.nonlinear_weight:
+                return self.fallback.update_from(cr.mixture, state, meas, rng, ctx, n_lost, gate_d2=gate_d2, **lin)
         if self.posterior == "transform":
             new_particles, labels = transform_particles(cr.mixture, post, particles, cr.labels,
                                                         ens.n_particles, rng)
@@ -385,7 +420,7 @@ class PGM1Stage:
             log_ev = float(logsumexp(np.log(cr.mixture.weights) + log_l))
         new = FilterState(meas.t_s, ctx.index, new_particles, labels, post, state.characteristics_fused)
         info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0, log_evidence=log_ev,
-                        n_particles=int(new.particles.shape[0]), n_lost=n_lost, gate_d2=gate_d2)
+                        n_particles=int(new.particles.shape[0]), n_lost=n_lost, gate_d2=gate_d2, **lin)
         return _fuse_after(new, info, rng, ctx)
 
 
