@@ -143,30 +143,52 @@ def test_undecided_starts_iterate_on_before_they_veto():
     assert e @ np.linalg.solve(fb.covs[0], e) < 22.46
 
 
-def test_refinement_stops_once_the_history_is_full():
-    """A refit over only the latest max_history observations would drop the older ones' information (the
-    prior box is flat), so RefineStage stops refitting when the history is full and PGM-I carries on:
-    still at the bound of *all* the observations, and consistent."""
+def test_full_history_keeps_the_dropped_information_as_a_prior():
+    """Once the history is full, each observation pushed out of it is folded into a square-root
+    information prior (fixed-lag form), so RefineStage keeps refitting over the latest max_history
+    observations plus that prior: the same posterior as a refit over all of them (the older
+    behaviour, no refit once full, left the recursive PGM-I estimate, 1.08-1.24x the bound after 637
+    observations).  A state whose history was cut without the prior refuses the refit."""
     from dataclasses import replace
 
     sc, obs, t, truth, sensor = _nrho()
-    cfg = FilterConfig(method="hpgm-refine", n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)),
-                       refine=replace(FilterConfig().refine, max_history=8))
-    filt, rng = Filter(cfg, sensor), np.random.default_rng(5)
+    base = dict(method="hpgm-refine", n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)))
+    cut = FilterConfig(**base, refine=replace(FilterConfig().refine, max_history=8))
+    filt, rng = Filter(cut, sensor), np.random.default_rng(5)
     st, infos = filt.initial_state(), []
     for o in obs[:11]:
         st, info = filt.update(st, o, rng)
         infos.append(info)
     assert len(st.history) == 8 and st.history[-1] == obs[10]
-    assert any(i.refined for i in infos[6:8])                        # refitted while the history held all
-    assert all(i.refined is False and i.refine_reason.startswith("history full") for i in infos[8:])
-    assert not any(i.refine_reason.startswith("history full") for i in infos[:8])
-    crlb = crlb_along_truth(truth[:11], t[:11], sensor, cfg.prior_box, **TOL)
+    assert st.history_prior is not None and st.history_prior.n_observations == 3
+    assert st.history_prior.t_s == obs[2].t_s and st.history_prior.rows == 6
+    assert all(i.refined for i in infos[8:]), [i.refine_reason for i in infos[8:]]
+    # the same fit over all 11 observations (no cut): the covariances agree
+    full = FilterConfig(**base)
+    m_full = st.mixture.moment_match()[0]
+    res_full = refine_mixture(np.ones(1), m_full[None], obs[10].t_s, tuple(obs[:11]), sensor, full.refine, **TOL)
+    res_cut = refine_mixture(np.ones(1), m_full[None], obs[10].t_s, st.history, sensor, full.refine,
+                             prior=st.history_prior, **TOL)
+    assert res_full.reason == "" and res_cut.reason == ""
+    s_full, s_cut = np.sqrt(np.diag(res_full.covs[0])), np.sqrt(np.diag(res_cut.covs[0]))
+    np.testing.assert_allclose(s_cut, s_full, rtol=0.02)
+    d = res_cut.means[0] - res_full.means[0]
+    assert d @ np.linalg.solve(res_full.covs[0], d) < 0.01
+    # without the prior the window alone is far wider: the prior is what holds the dropped information
+    alone = refine_mixture(np.ones(1), m_full[None], obs[10].t_s, st.history, sensor, full.refine, **TOL)
+    if alone.covs is not None:
+        assert np.max(np.sqrt(np.diag(alone.covs[0])) / s_full) > 1.2
+    crlb = crlb_along_truth(truth[:11], t[:11], sensor, cut.prior_box, **TOL)
     m, P = st.mixture.moment_match()
     ratio = np.sqrt(np.diag(P)) / crlb["std_inertial"][-1]
     assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
     e = m - truth[10]
     assert e @ np.linalg.solve(P, e) < 22.46
+    # a state cut without its prior (e.g. restored by a store that did not keep it): no refit
+    bare = replace(st, history_prior=None)
+    st2, info2 = filt.update(bare, obs[11], rng)
+    assert info2.refined is False and info2.refine_reason.startswith("history full")
+    assert st2.history_prior is None
 
 
 def test_default_bounds_leave_the_paper_scenarios_alone():

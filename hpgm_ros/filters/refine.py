@@ -27,6 +27,14 @@ likelihood; the uniform prior box is flat), and it is *accepted* only if
 
 Accepted solutions that coincide (Mahalanobis d2 below ``merge_d2``) are merged, and the rest
 weighted by their Laplace evidence ``exp(-chi2 / 2) sqrt(det A^-1)``.  Pure numpy/scipy.
+
+A history of bounded length (``max_history``) drops its oldest observations; their information is
+kept as a :class:`HistoryPrior` (square-root information form, the fixed-lag smoother's prior): the
+dropped observations linearised at the estimate of the time they were dropped and compressed by a
+QR factorisation into at most six whitened pseudo-residuals ``d - R (x(t_p) - x_ref)`` at the
+epoch ``t_p`` of the last one dropped (:func:`fold_into_prior`).  The fit then minimises
+``chi2 + |d - R (f(x_k; t_p, t_k) - x_ref)|^2``, and its Laplace covariance holds the information of
+every observation so far, not only of those still in the window.
 """
 from __future__ import annotations
 
@@ -39,7 +47,8 @@ from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
 
-__all__ = ["RefineConfig", "HistoryFit", "history_residuals", "fit_history", "RefinedMixture", "refine_mixture"]
+__all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
+           "refine_mixture", "fold_into_prior"]
 
 
 @dataclass(frozen=True)
@@ -93,8 +102,30 @@ class RefineConfig:
             raise ValueError("refine linearity_tol, sigma_scale, lambda0 must be positive, merge_d2 >= 0")
 
 
+@dataclass(frozen=True)
+class HistoryPrior:
+    """The information of observations dropped from the history, as whitened pseudo-residuals.
+
+    ``r(x) = d - R (x(t_s) - x_ref)`` with ``x(t_s)`` the state at the prior's epoch ``t_s`` (s, the
+    epoch of the last observation dropped), ``x_ref`` (6,) ECI km, km/s the linearisation point
+    there, ``R`` (q, 6) (q <= 6) its square-root information (per km, per km/s) and ``d`` (q,) the
+    whitened residual at ``x_ref``.  ``n_observations`` counts the observations folded in.
+    """
+
+    t_s: float
+    x_ref: np.ndarray
+    R: np.ndarray
+    d: np.ndarray
+    n_observations: int
+
+    @property
+    def rows(self) -> int:
+        return int(self.d.size)
+
+
 def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElModel, *, rtol: float,
-                      atol: float, jacobian: bool = True, dynamics=None, model_for=None):
+                      atol: float, jacobian: bool = True, dynamics=None, model_for=None,
+                      prior: HistoryPrior | None = None):
     """Whitened residuals of every observation in ``history`` for ECI states (S, 6) at ``t_s``.
 
     Returns ``(r, J, ok)``: ``r`` (S, 2M) = (z_j - h_j(x_j)) / sigma_j, ``J`` (S, 2M, 6) =
@@ -103,7 +134,8 @@ def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElM
     ``t_s`` through the history (ascending epochs, the last <= ``t_s``).  ``dynamics``: the
     filter's dynamics model (None: the CR3BP of ``sensor.model``); ``model_for(measurement)``: the
     measurement model of an observation (None: ``sensor.for_measurement``), as the filter's
-    :meth:`~hpgm_ros.filters.hpgm.Filter.sensor_for`.
+    :meth:`~hpgm_ros.filters.hpgm.Filter.sensor_for`.  ``prior`` (a :class:`HistoryPrior` at or
+    before the first epoch): its ``q`` pseudo-residuals are appended (``r`` (S, 2M + q)).
     """
     dyn = sensor.model if dynamics is None else dynamics
     model_for = sensor.for_measurement if model_for is None else model_for
@@ -127,8 +159,19 @@ def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElM
         r[:, j] = m.residual(obs.z, m.predict(x, t)) / obs.sigma_rad
         if jacobian:
             J[:, j] = (m.jacobian(x, t) @ phi) / obs.sigma_rad[:, None]
-    ok &= np.all(np.isfinite(r.reshape(S, -1)), axis=1)
-    return r.reshape(S, 2 * M), (J.reshape(S, 2 * M, 6) if jacobian else None), ok
+    r, J = r.reshape(S, 2 * M), (J.reshape(S, 2 * M, 6) if jacobian else None)
+    if prior is not None:
+        if prior.t_s != t:
+            p = propagate_eci(x, t, prior.t_s, dyn, rtol=rtol, atol=atol, stm=jacobian)
+            ok &= p.ok
+            x = p.states_eci
+            if jacobian:
+                phi = p.stm_eci @ phi
+        r = np.concatenate([r, prior.d - (x - prior.x_ref) @ prior.R.T], axis=1)
+        if jacobian:
+            J = np.concatenate([J, prior.R @ phi], axis=1)
+    ok &= np.all(np.isfinite(r), axis=1)
+    return r, J, ok
 
 
 def _scaled_solve(A: np.ndarray, b: np.ndarray, lam: np.ndarray) -> np.ndarray:
@@ -160,13 +203,15 @@ class HistoryFit:
 
 
 def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, config: RefineConfig, *,
-                rtol: float, atol: float, dynamics=None, model_for=None) -> HistoryFit:
-    """Levenberg-Marquardt from every start (S, 6) (ECI km, km/s at ``t_s``); module docstring."""
+                rtol: float, atol: float, dynamics=None, model_for=None,
+                prior: HistoryPrior | None = None) -> HistoryFit:
+    """Levenberg-Marquardt from every start (S, 6) (ECI km, km/s at ``t_s``); module docstring.
+    With a ``prior`` its rows are part of chi2 and of the residual test's degrees of freedom."""
     x = np.array(starts, dtype=float, ndmin=2)
     S, M = x.shape[0], len(history)
-    dof = 2 * M - 6
+    dof = 2 * M + (prior.rows if prior is not None else 0) - 6
     threshold = float(chi2_dist.ppf(config.accept_probability, dof)) if dof > 0 else -np.inf
-    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for, prior=prior)
     r, J, ok = history_residuals(x, t_s, history, sensor, **hr)
     chi2 = np.where(ok, np.einsum("si,si->s", r, r), np.inf)
     chi2_start = chi2.copy()
@@ -206,6 +251,37 @@ def fit_history(starts: np.ndarray, t_s: float, history, sensor: AzElModel, conf
             covs[fin] = np.linalg.pinv(A[fin], hermitian=True)
     accepted = converged & (chi2 <= threshold) & (chi2 <= chi2_start) & np.isfinite(chi2)
     return HistoryFit(x, covs, chi2, chi2_start, converged, accepted, threshold, it)
+
+
+def fold_into_prior(prior: HistoryPrior | None, dropped, x_ref: np.ndarray, t_ref: float, sensor: AzElModel, *,
+                    rtol: float, atol: float, dynamics=None, model_for=None) -> HistoryPrior:
+    """The prior with the observations ``dropped`` (ascending epochs, after ``prior.t_s``) folded in.
+
+    Each is linearised at the estimate ``x_ref`` (6,) ECI at ``t_ref`` propagated to its epoch (the
+    estimate of the time it is dropped); the stacked whitened system of the old prior (mapped to
+    the new epoch by the STM) and the new observations' rows is compressed by a QR factorisation
+    (square-root information filter), so the result has at most six rows at the epoch of the last
+    dropped observation.  The constant residual the QR leaves out does not depend on the state.
+    """
+    dyn = sensor.model if dynamics is None else dynamics
+    model_for = sensor.for_measurement if model_for is None else model_for
+    dropped = list(dropped)
+    t_new = float(dropped[-1].t_s)
+    x_new = np.atleast_2d(np.asarray(x_ref, dtype=float))
+    if float(t_ref) != t_new:
+        x_new = propagate_eci(x_new, float(t_ref), t_new, dyn, rtol=rtol, atol=atol).states_eci
+    rows_r, rows_j = [], []
+    # residual rows of the dropped observations (and the old prior) about x_new at t_new
+    r, J, ok = history_residuals(x_new, t_new, dropped, sensor, rtol=rtol, atol=atol, dynamics=dyn,
+                                 model_for=model_for, prior=prior)
+    if not ok[0]:
+        raise np.linalg.LinAlgError("the estimate hits a body on the way back to the dropped observations")
+    rows_r.append(r[0])
+    rows_j.append(J[0])
+    Q, R = np.linalg.qr(np.concatenate(rows_j), mode="reduced")
+    d = Q.T @ np.concatenate(rows_r)
+    n_prev = prior.n_observations if prior is not None else 0
+    return HistoryPrior(t_new, x_new[0].copy(), R, d, n_prev + len(dropped))
 
 
 def _gaussian_fits(fit: HistoryFit, t_s: float, history, sensor: AzElModel, config: RefineConfig,
@@ -253,18 +329,19 @@ class RefinedMixture:
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AzElModel,
                    config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
                    model_for=None, particles: np.ndarray | None = None, labels: np.ndarray | None = None,
-                   covs: np.ndarray | None = None) -> RefinedMixture:
+                   covs: np.ndarray | None = None, prior: HistoryPrior | None = None) -> RefinedMixture:
     """Refine a mixture (weights (K,), means (K, 6), ECI at ``t_s``) over ``history``
     (``dynamics``, ``model_for``: as :func:`history_residuals`).
 
     ``particles`` (N, 6, ECI at ``t_s``) with their component ``labels`` (N,) and the component
     ``covs`` (K, 6, 6), when given, supply the fallback starts of components whose mean hits a
-    body (:class:`RefineConfig` ``fallback_starts``)."""
+    body (:class:`RefineConfig` ``fallback_starts``).  ``prior``: the information of observations
+    dropped from ``history`` (:class:`HistoryPrior`), part of every fit."""
     if len(history) < config.min_observations:
         return RefinedMixture(None, None, None, "too few observations", 0.0, np.nan, np.nan, 0)
     w = np.asarray(weights, dtype=float)
     w = w / w.sum()
-    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for, prior=prior)
     fit = fit_history(means, t_s, history, sensor, config, **hr)
     acc = _gaussian_fits(fit, t_s, history, sensor, config, hr)
     # starts the data reject (converged to a chi2 above the test) are decided: only the weight of the

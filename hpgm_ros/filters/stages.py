@@ -60,7 +60,7 @@ from hpgm_ros.filters.pgm1 import (
 )
 from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
-from hpgm_ros.filters.refine import RefineConfig, refine_mixture
+from hpgm_ros.filters.refine import HistoryPrior, RefineConfig, fold_into_prior, refine_mixture
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
@@ -91,6 +91,9 @@ class FilterState:
     #: the observations fused so far (most recent last), kept only when the schedule has a
     #: :class:`RefineStage` (``Filter.update`` appends them)
     history: tuple = ()
+    #: the information of the observations dropped from ``history`` (the refinement's fixed-lag
+    #: prior, :class:`~hpgm_ros.filters.refine.HistoryPrior`); None while none was dropped
+    history_prior: HistoryPrior | None = None
 
     @property
     def has_estimate(self) -> bool:
@@ -516,14 +519,20 @@ class RefineStage:
       when M is a multiple of ``M // refit_span`` (``refine_reason`` "thinned"; the inner stage's
       posterior stands in between), so its cost averaged over updates stays that of about
       ``refit_span`` observations however long the history;
-    * *history full*: once the history holds ``config.max_history`` observations (the next one
-      would push the oldest out) the fit is no longer tried: over a truncated history, with the
-      flat prior box, it would ignore the information of the dropped observations that the inner
-      stage's posterior still carries (measured: 3-15x the bound), so the per-update cost is at
-      most that of ``max_history`` observations.  From then on the inner stage's dense, nearly
-      linear updates carry the estimate.  A fit that fails numerically (``LinAlgError``,
-    e.g. an ill-conditioned ``J^T J`` over a short arc at a dense cadence) is refused the same way:
-    the observation the inner stage fused is never lost to the refinement.
+    * *history full*: once the history holds ``config.max_history`` observations, each observation
+      pushed out of it is folded into ``FilterState.history_prior``
+      (:func:`~hpgm_ros.filters.refine.fold_into_prior`: linearised at the estimate of the time it
+      is dropped, square-root information form), which every later fit includes as a Gaussian
+      prior term, so the fit keeps the information of every observation so far while its cost
+      stays that of ``max_history`` observations (the thinning counts every observation seen).
+      A state whose history was cut without that prior (restored from a store that did not keep
+      it) refuses the fit instead (``refine_reason`` "history full"): over a truncated history
+      with the flat prior box it would ignore the dropped observations' information (measured:
+      3-15x the bound).
+
+    A fit that fails numerically (``LinAlgError``, e.g. an ill-conditioned ``J^T J`` over a short
+    arc at a dense cadence) is refused the same way: the observation the inner stage fused is never
+    lost to the refinement.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -539,15 +548,36 @@ class RefineStage:
     def name(self) -> str:
         return self.inner.name
 
+    def _prior_after(self, state, measurement, ctx) -> tuple[HistoryPrior | None, str]:
+        """The history prior once ``measurement`` is appended (the observations pushed out of the
+        history folded in), and "" or why no fit can use it."""
+        prior = state.history_prior
+        n_drop = len(state.history) + 1 - self.config.max_history
+        if state.n_updates > len(state.history) + (prior.n_observations if prior is not None else 0):
+            return prior, (f"history full ({self.config.max_history} observations) and the information of "
+                           "the observations dropped from it was not kept: a fit over fewer would discard it")
+        if n_drop <= 0:
+            return prior, ""
+        mean, _ = state.mixture.moment_match()
+        ens = ctx.ensemble
+        try:
+            prior = fold_into_prior(prior, state.history[:n_drop], mean, state.t_s, ctx.sensor, rtol=ens.rtol,
+                                    atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
+        except np.linalg.LinAlgError as exc:
+            return None, f"history full and its dropped observations could not be folded into a prior ({exc})"
+        return prior, ""
+
     def update(self, state, measurement, rng, ctx):
         new, info = self.inner.update(state, measurement, rng, ctx)
         if info.gated or new.mixture is None:
             return new, info
-        if len(state.history) >= self.config.max_history:
-            return new, replace(info, refined=False, refine_reason=f"history full ({self.config.max_history} "
-                                "observations): a fit over fewer would discard information")
-        history = state.history + (measurement,)
-        m = len(history)
+        prior, why = self._prior_after(state, measurement, ctx)
+        # a prior that could not be formed: the dropped information is lost, no later fit may run
+        new = replace(new, history_prior=prior)
+        if why:
+            return new, replace(info, refined=False, refine_reason=why)
+        history = (state.history + (measurement,))[-self.config.max_history:]
+        m = len(history) + (prior.n_observations if prior is not None else 0)   # every observation seen
         every = m // self.refit_span if m >= 2 * self.refit_span else 1
         if m % every:
             return new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: refit every "
@@ -557,7 +587,7 @@ class RefineStage:
             res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
                                  rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
-                                 covs=mix.covs)
+                                 covs=mix.covs, prior=prior)
         except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
             return new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})")
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
