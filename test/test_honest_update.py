@@ -91,3 +91,17 @@ def test_fallback_is_the_default_of_hpgm_refine_only():
     assert schedule_for(FilterConfig(method="hpgm")).stage(3).fallback is None
     with pytest.raises(ValueError):
         FilterConfig(pgm1_max_linearization_error=0.0)
+
+
+def test_history_prior_survives_a_snapshot():
+    from hpgm_ros.filters.refine import HistoryPrior
+    from hpgm_ros.tracking.persistence import Snapshot, decode_snapshot, encode_snapshot
+
+    rng = np.random.default_rng(2)
+    hp = HistoryPrior(123.5, TRUTH.copy(), np.triu(rng.normal(size=(6, 6))), rng.normal(size=6), 7)
+    st = FilterState(T_S, 9, history=(AnglesMeasurement(T_S, np.zeros(2), SIG),), history_prior=hp)
+    back = decode_snapshot(encode_snapshot(Snapshot(st, {}, "fp", {}, 0.0))).state
+    got = back.history_prior
+    assert (got.t_s, got.n_observations) == (123.5, 7)
+    assert np.array_equal(got.x_ref, hp.x_ref) and np.array_equal(got.R, hp.R) and np.array_equal(got.d, hp.d)
+    assert decode_snapshot(encode_snapshot(Snapshot(FilterState(T_S, 1), {}, "fp", {}, 0.0))).state.history_prior is None

@@ -264,7 +264,10 @@ class FilterConfig:
         :func:`hpgm_ros.tracking.persistence.config_fingerprint` hashes this, so a saved state's
         fingerprint does not change with the nesting.
         """
-        flat = {name: asdict(self.pgm2) if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
+        pgm2 = asdict(self.pgm2)
+        if pgm2.get("prior_components") is None:   # the default: older fingerprints unchanged
+            pgm2.pop("prior_components", None)
+        flat = {name: pgm2 if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
         if self.method == "hpgm-refine":  # the only method that uses it (older fingerprints unchanged otherwise)
             flat["refine"] = asdict(self.refine)
         tol = self.max_linearization_error

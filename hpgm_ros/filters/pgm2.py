@@ -97,6 +97,8 @@ class PGM2Config:
     min_samples_per_component : floor of the ensemble size for low-weight prior components.
     rho_max_km : largest site-target range considered by the LOS proposal, km.
     resample_from : ``"ensembles"`` (Algorithm 2, step 5) or ``"mixture"`` (draw from Eq. 21).
+    prior_components : components of the prior mixture clustered from the propagated particles
+        before a PGM-II update (None = ``FilterConfig.n_components``, as the PGM-I stage).
     """
 
     mcmc: MCMCConfig = field(default_factory=MCMCConfig)
@@ -106,8 +108,11 @@ class PGM2Config:
     min_samples_per_component: int = 200
     rho_max_km: float = 3.0e6
     resample_from: str = "ensembles"
+    prior_components: int | None = None
 
     def __post_init__(self) -> None:
+        if self.prior_components is not None and self.prior_components < 1:
+            raise ValueError(f"PGM2Config.prior_components must be >= 1 or None, got {self.prior_components}")
         if self.evidence not in ("is", "harmonic"):
             raise ValueError(f"PGM2Config.evidence must be 'is' or 'harmonic', got {self.evidence!r}")
         if self.resample_from not in ("ensembles", "mixture"):

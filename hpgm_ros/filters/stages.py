@@ -333,7 +333,8 @@ class PGM2Stage:
 
     def update(self, state, measurement, rng, ctx):
         particles, n_lost = propagate_particles(state, measurement.t_s, ctx)
-        prior = ctx.ensemble.prior_box if particles is None else ctx.ensemble.cluster(particles, rng).mixture
+        prior = ctx.ensemble.prior_box if particles is None else ctx.ensemble.cluster(
+            particles, rng, self.config.prior_components).mixture
         return self.update_from(prior, state, measurement, rng, ctx, n_lost)
 
     def update_from(self, prior, state, measurement, rng, ctx, n_lost: int = 0, **info_fields):

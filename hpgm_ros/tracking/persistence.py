@@ -52,6 +52,7 @@ import numpy as np
 
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.filters.hpgm import FilterConfig, FilterState
+from hpgm_ros.filters.refine import HistoryPrior
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurement import AnglesMeasurement
@@ -367,6 +368,10 @@ def encode_snapshot(snap: Snapshot) -> bytes:
     if mix is not None:
         for name in ("weights", "means", "covs", "chol", "chol_inv", "log_dets"):
             arrays[f"mixture.{name}"] = np.ascontiguousarray(getattr(mix, name), dtype="<f8")
+    hp = st.history_prior
+    if hp is not None:   # the refinement's prior of the observations dropped from the history
+        for name in ("x_ref", "R", "d"):
+            arrays[f"history_prior.{name}"] = np.ascontiguousarray(getattr(hp, name), dtype="<f8")
     if snap.processed_ids:
         arrays["processed_ids"] = np.array([int(i, 16) for i in snap.processed_ids], dtype="<u8")
     table, blobs, offset = [], [], 0
@@ -383,7 +388,9 @@ def encode_snapshot(snap: Snapshot) -> bytes:
         "state": {"t_s": None if st.t_s is None else float(st.t_s), "n_updates": int(st.n_updates),
                   "characteristics_fused": bool(st.characteristics_fused),
                   "pending": [_meas_to_json(m) for m in st.pending],
-                  "history": [_meas_to_json(m) for m in st.history]},
+                  "history": [_meas_to_json(m) for m in st.history],
+                  "history_prior": None if hp is None else {"t_s": float(hp.t_s),
+                                                            "n_observations": int(hp.n_observations)}},
         "extra": _canonical(snap.extra), "arrays": table,
     }
     hbytes = json.dumps(header, sort_keys=True).encode()
@@ -422,10 +429,14 @@ def decode_snapshot(data: bytes, source: str = "snapshot") -> Snapshot:
         pending = tuple(AnglesMeasurement(p["t_s"], np.array(p["z"]), np.array(p["sigma"])) for p in s["pending"])
         history = tuple(AnglesMeasurement(p["t_s"], np.array(p["z"]), np.array(p["sigma"]))
                         for p in s.get("history", ()))
+        hp = s.get("history_prior")
+        history_prior = None if hp is None else HistoryPrior(
+            float(hp["t_s"]), arrays["history_prior.x_ref"], arrays["history_prior.R"], arrays["history_prior.d"],
+            int(hp["n_observations"]))
         state = FilterState(t_s=s["t_s"], n_updates=int(s["n_updates"]), particles=arrays.get("particles"),
                             labels=arrays.get("labels"), mixture=mixture,
                             characteristics_fused=bool(s["characteristics_fused"]), pending=pending,
-                            history=history)
+                            history=history, history_prior=history_prior)
         ids = tuple(f"{int(v):016x}" for v in arrays.get("processed_ids", ()))
         return Snapshot(state=state, rng_state=header["rng"], fingerprint=str(header["fingerprint"]),
                         extra=dict(header.get("extra", {})), saved_unix_s=float(header["saved_unix_s"]),
