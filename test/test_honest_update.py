@@ -105,3 +105,20 @@ def test_history_prior_survives_a_snapshot():
     assert (got.t_s, got.n_observations) == (123.5, 7)
     assert np.array_equal(got.x_ref, hp.x_ref) and np.array_equal(got.R, hp.R) and np.array_equal(got.d, hp.d)
     assert decode_snapshot(encode_snapshot(Snapshot(FilterState(T_S, 1), {}, "fp", {}, 0.0))).state.history_prior is None
+
+
+def test_pgm2_prior_components_default_of_hpgm_refine_only():
+    from hpgm_ros.filters.pgm2 import PGM2Config
+    from hpgm_ros.tracking.persistence import config_fingerprint
+
+    assert FilterConfig().pgm2_prior_components == 24
+    assert FilterConfig(n_components=4).pgm2_prior_components == 16
+    assert FilterConfig(method="hpgm").pgm2_prior_components == 6
+    assert FilterConfig(pgm2=PGM2Config(prior_components=6)).pgm2_prior_components == 6
+    assert schedule_for(FilterConfig()).stage(2).config.prior_components == 24
+    assert schedule_for(FilterConfig(method="hpgm")).stage(2).config.prior_components == 6
+    # the setting is part of the persistence fingerprint of the default, not of the paper's method
+    assert FilterConfig().as_flat_dict()["pgm2_prior_components"] == 24
+    assert "pgm2_prior_components" not in FilterConfig(method="hpgm").as_flat_dict()
+    assert config_fingerprint(FilterConfig(), SENSOR) != config_fingerprint(FilterConfig(pgm2=PGM2Config(prior_components=6)),
+                                                                   SENSOR)

@@ -233,7 +233,10 @@ def test_a_numerically_failing_fit_keeps_the_inner_posterior(monkeypatch):
     kw = dict(n_particles=500, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=30)))
 
     def run(method):
-        filt, rng = Filter(FilterConfig(method=method, **kw), sensor), np.random.default_rng(9)
+        # hpgm with hpgm-refine's inner stage (its PGM-II fallback of nonlinear PGM-I updates included)
+        lin = FilterConfig().max_linearization_error
+        filt = Filter(FilterConfig(method=method, pgm1_max_linearization_error=lin, **kw), sensor)
+        rng = np.random.default_rng(9)
         st = filt.initial_state()
         for o in obs[:4]:
             st, info = filt.update(st, o, rng)

@@ -86,6 +86,13 @@ METHODS = ("hpgm", "hpgm-refine", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpg
 #: H-PGM is ``"hpgm"``.
 DEFAULT_METHOD = "hpgm-refine"
 
+#: ``hpgm-refine``'s PGM-II prior (the propagated particles before a PGM-II update after the first)
+#: is clustered into this many times ``n_components`` Gaussians (:attr:`FilterConfig.pgm2_prior_components`):
+#: after the L2's one-day gap the 6 Gaussians of the default clustering put the posterior of update 2
+#: 1.8e6 km from the truth (NEES 48-60 on 5 of 5 seeds), 24 did not (NEES 9-11; docs/RESULTS.md,
+#: "Honest mid-pass").
+PGM2_PRIOR_COMPONENTS_PER_COMPONENT = 4
+
 #: the flat keyword names of the nested settings (accepted by :class:`FilterConfig` and readable
 #: as attributes, as before the settings were nested): name -> (nested field, its attribute)
 FLAT_ALIASES: dict[str, tuple[str, str]] = {
@@ -270,10 +277,23 @@ class FilterConfig:
         flat = {name: pgm2 if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
         if self.method == "hpgm-refine":  # the only method that uses it (older fingerprints unchanged otherwise)
             flat["refine"] = asdict(self.refine)
+        if self.pgm2_prior_components != self.n_components:   # (older fingerprints unchanged otherwise)
+            flat["pgm2_prior_components"] = self.pgm2_prior_components
         tol = self.max_linearization_error
         if math.isfinite(tol):  # the PGM-II fallback of nonlinear PGM-I updates (H-PGM methods only)
             flat["pgm1_nonlinear"] = {"max_linearization_error": tol, "nonlinear_weight": self.pgm1.nonlinear_weight}
         return flat
+
+    @property
+    def pgm2_prior_components(self) -> int:
+        """Components of the prior mixture of a PGM-II update from propagated particles
+        (``pgm2.prior_components``, its ``None`` resolved: ``PGM2_PRIOR_COMPONENTS_PER_COMPONENT x
+        n_components`` for ``hpgm-refine``, ``n_components`` otherwise)."""
+        if self.pgm2.prior_components is not None:
+            return int(self.pgm2.prior_components)
+        if self.method == "hpgm-refine":
+            return PGM2_PRIOR_COMPONENTS_PER_COMPONENT * self.n_components
+        return self.n_components
 
     @property
     def max_linearization_error(self) -> float:
@@ -305,7 +325,7 @@ class FilterConfig:
 def schedule_for(config: FilterConfig) -> Schedule:
     """The stages of ``config.method`` in order (module docstring)."""
     m = config.method
-    pgm2 = PGM2Stage(config.pgm2, config.fuse_order)
+    pgm2 = PGM2Stage(replace(config.pgm2, prior_components=config.pgm2_prior_components), config.fuse_order)
     variant = kalman_variant(config.pgm1.variant)
     if m == "pgm2":
         return Schedule(((None, pgm2),))
