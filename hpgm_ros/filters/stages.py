@@ -369,10 +369,9 @@ class PGM1Stage:
     linear across their particles (:func:`~hpgm_ros.filters.pgm1.linearization_error` above
     ``max_linearization_error`` measurement sigmas) carry more than ``nonlinear_weight`` of the
     Kalman posterior's weight, the Kalman update is discarded and the same clustered prior is
-    updated by the fallback PGM-II instead (reported as its stage, ``pgm2``; its posterior
-    particles clustered into the stage's ``n_components``, so that a refinement after it starts
-    from as many means as after a PGM-I update: from PGM-II's own 24-36 components the L2
-    refit at update 4 took 691 s instead of 25).  A Kalman gain
+    updated by the fallback PGM-II instead (reported as its stage, ``pgm2``; its posterior keeps
+    PGM-II's components: clustered back into ``n_components`` the L2 refit after it was refused at
+    updates 4-5 instead of accepted at 4, at the same cost).  A Kalman gain
     across such a component maps its particles onto a Gaussian that misses the observation by
     many sigma (measured: median 16 sigma on the real-sky NRHO's first PGM-I update), and the
     later, nearly linear updates only narrow that wrong posterior (docs/RESULTS.md, "Honest
@@ -417,14 +416,7 @@ class PGM1Stage:
             lin = dict(linearization_error=float(np.nanmax(np.where(w > 0, err, np.nan), initial=0.0)),
                        nonlinear_share=float(w[bad].sum()))
             if lin["nonlinear_share"] > self.nonlinear_weight:
-                new, info = self.fallback.update_from(cr.mixture, state, meas, rng, ctx, n_lost, gate_d2=gate_d2,
-                                                      **lin)
-                k = self.n_components or ens.n_components
-                if new.mixture.n_components > k:   # PGM-I's size: the refinement starts from each mean
-                    post = ens.cluster(new.particles, rng, k)
-                    new = replace(new, labels=post.labels, mixture=post.mixture)
-                    info = replace(info, n_components=post.mixture.n_components)
-                return new, info
+                return self.fallback.update_from(cr.mixture, state, meas, rng, ctx, n_lost, gate_d2=gate_d2, **lin)
         if self.posterior == "transform":
             new_particles, labels = transform_particles(cr.mixture, post, particles, cr.labels,
                                                         ens.n_particles, rng)
