@@ -17,7 +17,10 @@ Methods (``FilterConfig.method``):
               the whole observation history (:class:`~hpgm_ros.filters.stages.RefineStage`): at
               the Cramer-Rao bound, docs/RESULTS.md "Where the information goes"; its cost at a
               dense cadence is bounded (:class:`~hpgm_ros.filters.stages.RefineStage`: thinned
-              above 64 observations, stopped at ``refine.max_history``; ``scripts/refine_cost.py``).
+              above 64 observations, over the latest ``refine.max_history`` plus a prior of the
+              dropped ones; ``scripts/refine_cost.py``).  Its nonlinear PGM-I updates fall back to
+              PGM-II (``pgm1.max_linearization_error``) and its PGM-II prior after the first update
+              has 4 x ``n_components`` Gaussians (:attr:`FilterConfig.pgm2_prior_components`).
 ``pgm2``      extended PGM-II at every update.
 ``pgm1``      PGM-I at every update, starting from the uniform prior box clustered into a mixture
               (the paper's "purely recursive PGM-I", section 5, Fig. 12).
@@ -143,8 +146,8 @@ class FilterConfig:
         ``kf_fit_observations``, ``kf_poly_degree``, ``kf_range_km``.
     refine : the full-history refinement of ``hpgm``'s PGM-I updates
         (:class:`~hpgm_ros.filters.refine.RefineConfig`; only ``hpgm-refine`` uses it; the refit
-        stops once the history holds ``max_history`` = 256 observations and is thinned above 64,
-        :class:`~hpgm_ros.filters.stages.RefineStage`).
+        runs over the latest ``max_history`` = 256 observations plus a square-root information
+        prior of the dropped ones and is thinned above 64, :class:`~hpgm_ros.filters.stages.RefineStage`).
     ukf : sigma-point parameters of the pgm2-ukf baseline
         (:class:`~hpgm_ros.filters.sigma_points.UnscentedParams`); flat ``ukf_alpha``,
         ``ukf_beta``, ``ukf_kappa``.
