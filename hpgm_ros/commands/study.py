@@ -1,10 +1,12 @@
 """``python -m hpgm_ros study --out DIR [--scenario S,..] [--method M,..] [--particles N,..]
-[--seeds K | --seed-list A,B,..] [--jobs J | --scheduler tcp://HOST:PORT] [--json F]``.
+[--seeds K | --seed-list A,B,..] [--jobs J | --scheduler tls://HOST:PORT --tls-ca CA --tls-cert C --tls-key K]
+[--json F]``.
 
 Runs a scenario x method x particles x seeds grid of offline experiments
 (:func:`hpgm_ros.analysis.experiment.run_experiment`, :mod:`hpgm_ros.analysis.study`) on Dask
 distributed (:mod:`hpgm_ros.commands.runner`): by default a local cluster of ``--jobs`` worker
-processes (one thread each), or the workers of a running scheduler (``--scheduler``);
+processes (one thread each; mutual TLS with credentials made for the run, on 127.0.0.1), or the
+workers of a running scheduler (``--scheduler tls://...``; plain ``tcp://`` only with ``--insecure``);
 ``--jobs 0`` runs serially in this process.  The results are bit-identical whichever way they
 ran (only the wall-clock ``*runtime_s`` values differ).
 
@@ -55,25 +57,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="posterior draws per update for Monte Carlo entropy and HPD (default 20000)")
     parser.add_argument("--jobs", type=int, default=2,
                         help="local Dask cluster of J worker processes, 1 thread each (default 2; 0 = serial in-process)")
-    parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                        help="run on the workers of this Dask scheduler instead of a local cluster")
+    parser.add_argument("--scheduler", default=None, metavar="tls://HOST:PORT",
+                        help="run on the workers of this Dask scheduler instead of a local cluster (tls:// with "
+                             "--tls-ca/--tls-cert/--tls-key; tcp:// only with --insecure)")
     parser.add_argument("--json", metavar="FILE", default=None, help="write per-run final blocks and the summary ('-' = stdout)")
     parser.add_argument("--fresh", action="store_true", help="ignore runs already in DIR/runs")
+    from hpgm_ros.commands.runner import add_security_arguments
+
+    add_security_arguments(parser)
+    parser.add_argument("--report", metavar="OUT.html", default=None,
+                        help="also write the HTML report of the study (docs/REPORT.md)")
     add_blas_threads_argument(parser)
 
 
 def write_json_atomic(path: str, obj) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file in the same directory + rename."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, allow_nan=False)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    """Write ``obj`` as JSON to ``path`` with the one safe writer (:func:`hpgm_ros.fileio.safe_write_text`:
+    ``mkstemp`` beside it, fsync, rename; a link or non-regular ``path`` is refused)."""
+    from hpgm_ros.fileio import safe_write_text
+
+    safe_write_text(path, json.dumps(obj, allow_nan=False))
 
 
 def load_done(run_dir: str, plan) -> dict:
-    """Records in ``run_dir`` of the runs of ``plan`` (matching grid point), by run_id."""
+    """Records in ``run_dir`` of the runs of ``plan`` (matching grid point and schema), by run_id."""
+    from hpgm_ros.analysis.study import validate_study_record
+
     done = {}
     for run in plan:
         path = os.path.join(run_dir, run.run_id + ".json")
@@ -82,7 +90,7 @@ def load_done(run_dir: str, plan) -> dict:
                 rec = json.load(fh)
         except (OSError, ValueError):
             continue
-        if rec.get("run") == run.as_dict():
+        if validate_study_record(run, rec) is None:  # a file that is not this run's whole record is re-run
             done[run.run_id] = rec
     return done
 
@@ -108,11 +116,19 @@ def summary_table(summary: list[dict]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the grid, write the files, print the summary; returns the exit code (1 if a run raised)."""
-    from hpgm_ros.analysis.study import build_study_plan, execute_study_run, study_entry, summarize_study
-    from hpgm_ros.commands.runner import run_tasks
+    from hpgm_ros.analysis.study import (build_study_plan, execute_study_run, study_entry, summarize_study,
+                                         validate_study_record)
+    from hpgm_ros.commands.runner import InsecureSchedulerError, check_scheduler, run_tasks, security_from_args
 
     if args.jobs < 0:
         print("python -m hpgm_ros study: --jobs must be >= 0", file=sys.stderr)
+        return 2
+    try:
+        security = security_from_args(args)
+        if args.scheduler:
+            check_scheduler(args.scheduler, security, args.insecure)
+    except InsecureSchedulerError as exc:
+        print(f"python -m hpgm_ros study: {exc}", file=sys.stderr)
         return 2
     seeds = args.seed_list if args.seed_list else list(range(args.first_seed, args.first_seed + args.seeds))
     try:
@@ -146,7 +162,11 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         run_tasks(execute_study_run, todo, on_result, jobs=args.jobs, scheduler=args.scheduler,
-                  blas_threads=args.blas_threads, keys=[f"study-{r.run_id}" for r in todo])
+                  blas_threads=args.blas_threads, keys=[f"study-{r.run_id}" for r in todo],
+                  validate=validate_study_record, security=security, insecure=args.insecure)
+    except InsecureSchedulerError as exc:
+        print(f"python -m hpgm_ros study: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("study: interrupted; finished runs are kept in " + run_dir, file=sys.stderr)
         return 130
@@ -161,8 +181,13 @@ def run(args: argparse.Namespace) -> int:
     if args.json == "-":
         print(text)
     elif args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            fh.write(text + "\n")
+        from hpgm_ros.fileio import safe_write_text
+
+        safe_write_text(args.json, text + "\n")
     print(summary_table(summary), file=sys.stderr if args.json == "-" else sys.stdout)
+    if args.report:
+        from hpgm_ros.commands.report import report_to
+        if report_to(args.report, [("study", doc)], what="study"):
+            return 2
     print(f"study: {len(entries)}/{len(plan)} runs, {doc['meta']['wall_s']:.1f} s wall", file=sys.stderr)
     return 1 if errors else 0
