@@ -233,9 +233,12 @@ def test_a_numerically_failing_fit_keeps_the_inner_posterior(monkeypatch):
     kw = dict(n_particles=500, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=30)))
 
     def run(method):
-        # hpgm with hpgm-refine's inner stage (its PGM-II fallback of nonlinear PGM-I updates included)
-        lin = FilterConfig().max_linearization_error
-        filt = Filter(FilterConfig(method=method, pgm1_max_linearization_error=lin, **kw), sensor)
+        # hpgm with hpgm-refine's inner stages (its PGM-II fallback of nonlinear PGM-I updates and its
+        # PGM-II prior's component count included)
+        d = FilterConfig()
+        filt = Filter(FilterConfig(method=method, pgm1_max_linearization_error=d.max_linearization_error,
+                                   **{**kw, "pgm2": replace(kw["pgm2"], prior_components=d.pgm2_prior_components)}),
+                      sensor)
         rng = np.random.default_rng(9)
         st = filt.initial_state()
         for o in obs[:4]:
