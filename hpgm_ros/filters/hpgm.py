@@ -17,7 +17,10 @@ Methods (``FilterConfig.method``):
               the whole observation history (:class:`~hpgm_ros.filters.stages.RefineStage`): at
               the Cramer-Rao bound, docs/RESULTS.md "Where the information goes"; its cost at a
               dense cadence is bounded (:class:`~hpgm_ros.filters.stages.RefineStage`: thinned
-              above 64 observations, stopped at ``refine.max_history``; ``scripts/refine_cost.py``).
+              above 64 observations, over the latest ``refine.max_history`` plus a prior of the
+              dropped ones; ``scripts/refine_cost.py``).  Its nonlinear PGM-I updates fall back to
+              PGM-II (``pgm1.max_linearization_error``) and its PGM-II prior after the first update
+              has 4 x ``n_components`` Gaussians (:attr:`FilterConfig.pgm2_prior_components`).
 ``pgm2``      extended PGM-II at every update.
 ``pgm1``      PGM-I at every update, starting from the uniform prior box clustered into a mixture
               (the paper's "purely recursive PGM-I", section 5, Fig. 12).
@@ -37,6 +40,7 @@ next update, on the posterior ensemble of that update (see :meth:`Filter.fuse_ch
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from typing import Any
@@ -46,7 +50,13 @@ import numpy as np
 from hpgm_ros.astro.dynamics import BACKENDS
 from hpgm_ros.astro.propagation import CR3BPModel
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
-from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1Config, kalman_variant, transform_particles
+from hpgm_ros.filters.pgm1 import (
+    DEFAULT_MAX_LINEARIZATION_ERROR,
+    PGM1_POSTERIORS,
+    PGM1Config,
+    kalman_variant,
+    transform_particles,
+)
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.refine import RefineConfig
@@ -79,11 +89,19 @@ METHODS = ("hpgm", "hpgm-refine", "pgm1", "pgm2", "pgm2-ukf", "pgm2-enkf", "kfpg
 #: H-PGM is ``"hpgm"``.
 DEFAULT_METHOD = "hpgm-refine"
 
+#: ``hpgm-refine``'s PGM-II prior (the propagated particles before a PGM-II update after the first)
+#: is clustered into this many times ``n_components`` Gaussians (:attr:`FilterConfig.pgm2_prior_components`):
+#: after the L2's one-day gap the 6 Gaussians of the default clustering put the posterior of update 2
+#: 1.8e6 km from the truth (NEES 48-60 on 5 of 5 seeds), 24 did not (NEES 9-11; docs/RESULTS.md,
+#: "Honest mid-pass").
+PGM2_PRIOR_COMPONENTS_PER_COMPONENT = 4
+
 #: the flat keyword names of the nested settings (accepted by :class:`FilterConfig` and readable
 #: as attributes, as before the settings were nested): name -> (nested field, its attribute)
 FLAT_ALIASES: dict[str, tuple[str, str]] = {
     "pgm1_variant": ("pgm1", "variant"),
     "pgm1_posterior": ("pgm1", "posterior"),
+    "pgm1_max_linearization_error": ("pgm1", "max_linearization_error"),
     "kf_fit_observations": ("kf", "fit_observations"),
     "kf_poly_degree": ("kf", "poly_degree"),
     "kf_range_km": ("kf", "range_km"),
@@ -119,15 +137,17 @@ class FilterConfig:
     n_components : components of the prior mixture from clustering propagated particles.
     min_points : smallest cluster allowed by the clustering rule.
     pgm1 : PGM-I settings (:class:`~hpgm_ros.filters.pgm1.PGM1Config`): ``variant`` ("enkf",
-        "ekf", "ukf") and ``posterior`` ("transform" or "resample"; H-PGM only, the baselines
-        resample).  Flat keywords ``pgm1_variant``, ``pgm1_posterior``.
+        "ekf", "ukf"), ``posterior`` ("transform" or "resample"; H-PGM only, the baselines
+        resample) and the PGM-II fallback of nonlinear updates (``max_linearization_error``,
+        measurement sigmas; on by default for ``hpgm-refine`` only, :attr:`max_linearization_error`).
+        Flat keywords ``pgm1_variant``, ``pgm1_posterior``.
     pgm2 : PGM-II settings (chains, burn-in, thinning, evidence estimator, ...).
     kf : KF-PGM IOD settings (:class:`~hpgm_ros.filters.kfpgm.KFPGMConfig`); flat keywords
         ``kf_fit_observations``, ``kf_poly_degree``, ``kf_range_km``.
     refine : the full-history refinement of ``hpgm``'s PGM-I updates
         (:class:`~hpgm_ros.filters.refine.RefineConfig`; only ``hpgm-refine`` uses it; the refit
-        stops once the history holds ``max_history`` = 256 observations and is thinned above 64,
-        :class:`~hpgm_ros.filters.stages.RefineStage`).
+        runs over the latest ``max_history`` = 256 observations plus a square-root information
+        prior of the dropped ones and is thinned above 64, :class:`~hpgm_ros.filters.stages.RefineStage`).
     ukf : sigma-point parameters of the pgm2-ukf baseline
         (:class:`~hpgm_ros.filters.sigma_points.UnscentedParams`); flat ``ukf_alpha``,
         ``ukf_beta``, ``ukf_kappa``.
@@ -234,6 +254,7 @@ class FilterConfig:
 
     pgm1_variant = _alias("pgm1_variant")
     pgm1_posterior = _alias("pgm1_posterior")
+    pgm1_max_linearization_error = _alias("pgm1_max_linearization_error")
     kf_fit_observations = _alias("kf_fit_observations")
     kf_poly_degree = _alias("kf_poly_degree")
     kf_range_km = _alias("kf_range_km")
@@ -253,10 +274,41 @@ class FilterConfig:
         :func:`hpgm_ros.tracking.persistence.config_fingerprint` hashes this, so a saved state's
         fingerprint does not change with the nesting.
         """
-        flat = {name: asdict(self.pgm2) if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
+        pgm2 = asdict(self.pgm2)
+        if pgm2.get("prior_components") is None:   # the default: older fingerprints unchanged
+            pgm2.pop("prior_components", None)
+        flat = {name: pgm2 if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
         if self.method == "hpgm-refine":  # the only method that uses it (older fingerprints unchanged otherwise)
             flat["refine"] = asdict(self.refine)
+        if self.pgm2_prior_components != self.n_components:   # (older fingerprints unchanged otherwise)
+            flat["pgm2_prior_components"] = self.pgm2_prior_components
+        tol = self.max_linearization_error
+        if math.isfinite(tol):  # the PGM-II fallback of nonlinear PGM-I updates (H-PGM methods only)
+            flat["pgm1_nonlinear"] = {"max_linearization_error": tol, "nonlinear_weight": self.pgm1.nonlinear_weight}
         return flat
+
+    @property
+    def pgm2_prior_components(self) -> int:
+        """Components of the prior mixture of a PGM-II update from propagated particles
+        (``pgm2.prior_components``, its ``None`` resolved: ``PGM2_PRIOR_COMPONENTS_PER_COMPONENT x
+        n_components`` for ``hpgm-refine``, ``n_components`` otherwise)."""
+        if self.pgm2.prior_components is not None:
+            return int(self.pgm2.prior_components)
+        if self.method == "hpgm-refine":
+            return PGM2_PRIOR_COMPONENTS_PER_COMPONENT * self.n_components
+        return self.n_components
+
+    @property
+    def max_linearization_error(self) -> float:
+        """The PGM-I stage's nonlinearity limit in measurement sigmas (``pgm1.max_linearization_error``,
+        its ``None`` resolved: :data:`~hpgm_ros.filters.pgm1.DEFAULT_MAX_LINEARIZATION_ERROR` for
+        ``hpgm-refine``, ``inf`` = off otherwise; always off outside ``hpgm`` / ``hpgm-refine``)."""
+        if self.method not in ("hpgm", "hpgm-refine"):
+            return math.inf
+        tol = self.pgm1.max_linearization_error
+        if tol is None:
+            return DEFAULT_MAX_LINEARIZATION_ERROR if self.method == "hpgm-refine" else math.inf
+        return float(tol)
 
     @property
     def prior_box(self) -> UniformBox:
@@ -276,7 +328,7 @@ class FilterConfig:
 def schedule_for(config: FilterConfig) -> Schedule:
     """The stages of ``config.method`` in order (module docstring)."""
     m = config.method
-    pgm2 = PGM2Stage(config.pgm2, config.fuse_order)
+    pgm2 = PGM2Stage(replace(config.pgm2, prior_components=config.pgm2_prior_components), config.fuse_order)
     variant = kalman_variant(config.pgm1.variant)
     if m == "pgm2":
         return Schedule(((None, pgm2),))
@@ -286,8 +338,12 @@ def schedule_for(config: FilterConfig) -> Schedule:
         n = config.kf.fit_observations
         return Schedule(((n - 1, KFBufferStage(config.kf)), (1, KFIODStage(config.kf)),
                          (None, PGM1Stage(variant, "resample"))))
-    after = {"hpgm": PGM1Stage(variant, config.pgm1.posterior),
-             "hpgm-refine": RefineStage(PGM1Stage(variant, config.pgm1.posterior), config.refine),
+    pgm1 = PGM1Stage(variant, config.pgm1.posterior)
+    if math.isfinite(config.max_linearization_error):  # nonlinear PGM-I updates fall back to PGM-II
+        pgm1 = replace(pgm1, fallback=pgm2, max_linearization_error=config.max_linearization_error,
+                       nonlinear_weight=config.pgm1.nonlinear_weight)
+    after = {"hpgm": pgm1,
+             "hpgm-refine": RefineStage(pgm1, config.refine),
              "pgm2-ukf": UKFStage(config.ukf),
              "pgm2-enkf": PGM1Stage("enkf", "resample", n_components=1, name="enkf")}[m]
     return Schedule(((config.n_pgm2, pgm2), (None, after)))

@@ -54,12 +54,13 @@ from hpgm_ros.filters.pgm1 import (
     EnKF,
     kalman_update_gaussian,
     kalman_variant,
+    linearization_error,
     pgm1_update,
     transform_particles,
 )
 from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
-from hpgm_ros.filters.refine import RefineConfig, refine_mixture
+from hpgm_ros.filters.refine import HistoryPrior, RefineConfig, fold_into_prior, refine_mixture
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
@@ -90,6 +91,9 @@ class FilterState:
     #: the observations fused so far (most recent last), kept only when the schedule has a
     #: :class:`RefineStage` (``Filter.update`` appends them)
     history: tuple = ()
+    #: the information of the observations dropped from ``history`` (the refinement's fixed-lag
+    #: prior, :class:`~hpgm_ros.filters.refine.HistoryPrior`); None while none was dropped
+    history_prior: HistoryPrior | None = None
 
     @property
     def has_estimate(self) -> bool:
@@ -122,6 +126,11 @@ class StepInfo:
     refined: bool | None = None
     refine_reason: str = ""
     refine_chi2: float | None = None
+    #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
+    #: sigmas) over the components with posterior weight, and the share of the posterior weight on
+    #: components above the stage's ``max_linearization_error`` (None where not measured)
+    linearization_error: float | None = None
+    nonlinear_share: float | None = None
 
 
 #: Large-ensemble shortcuts (on when ``n_particles > EnsembleSettings.large_n_threshold``, i.e.
@@ -323,9 +332,15 @@ class PGM2Stage:
     name = "pgm2"
 
     def update(self, state, measurement, rng, ctx):
+        particles, n_lost = propagate_particles(state, measurement.t_s, ctx)
+        prior = ctx.ensemble.prior_box if particles is None else ctx.ensemble.cluster(
+            particles, rng, self.config.prior_components).mixture
+        return self.update_from(prior, state, measurement, rng, ctx, n_lost)
+
+    def update_from(self, prior, state, measurement, rng, ctx, n_lost: int = 0, **info_fields):
+        """The PGM-II update of ``prior`` (a mixture at the measurement epoch, or the prior box);
+        ``info_fields`` are added to the :class:`StepInfo`."""
         meas, ens, bounds = measurement, ctx.ensemble, ctx.bounds
-        particles, n_lost = propagate_particles(state, meas.t_s, ctx)
-        prior = ens.prior_box if particles is None else ens.cluster(particles, rng).mixture
         indicator = None
         if bounds is not None:
             site, model, t_s = ctx.sensor.site, ctx.sensor.model, meas.t_s
@@ -339,7 +354,7 @@ class PGM2Stage:
                         accept_rate=res.acceptance_rate, ess=res.ess, log_evidence=res.log_evidence,
                         n_particles=int(new.particles.shape[0]), n_lost=n_lost,
                         fused=bounds.names if bounds is not None else (),
-                        fused_fraction=res.indicator_fraction if bounds is not None else None)
+                        fused_fraction=res.indicator_fraction if bounds is not None else None, **info_fields)
         return new, info
 
 
@@ -348,14 +363,31 @@ class PGM1Stage:
     """PGM-I: cluster the propagated particles (the prior box sampled at a first update), gate the
     innovation, update every component with ``variant`` (:class:`~hpgm_ros.filters.pgm1.EnKF`,
     ``EKF``, ``UKF``), then map (``posterior="transform"``) or redraw (``"resample"``) the
-    particles.  ``n_components`` overrides the shared clustering (1: the pgm2-enkf baseline)."""
+    particles.  ``n_components`` overrides the shared clustering (1: the pgm2-enkf baseline).
+
+    ``fallback`` (a :class:`PGM2Stage`, None = none): when the components whose angles are not
+    linear across their particles (:func:`~hpgm_ros.filters.pgm1.linearization_error` above
+    ``max_linearization_error`` measurement sigmas) carry more than ``nonlinear_weight`` of the
+    Kalman posterior's weight, the Kalman update is discarded and the same clustered prior is
+    updated by the fallback PGM-II instead (reported as its stage, ``pgm2``; its posterior keeps
+    PGM-II's components: clustered back into ``n_components`` the L2 refit after it was refused at
+    updates 4-5 instead of accepted at 4, at the same cost).  A Kalman gain
+    across such a component maps its particles onto a Gaussian that misses the observation by
+    many sigma (measured: median 16 sigma on the real-sky NRHO's first PGM-I update), and the
+    later, nearly linear updates only narrow that wrong posterior (docs/RESULTS.md, "Honest
+    mid-pass")."""
 
     variant: object = field(default_factory=EnKF)
     posterior: str = "resample"
     n_components: int | None = None
     name: str = "pgm1"
+    fallback: "PGM2Stage | None" = None
+    max_linearization_error: float = math.inf
+    nonlinear_weight: float = 0.01
 
     def __post_init__(self) -> None:
+        if not self.max_linearization_error > 0.0 or not 0.0 <= self.nonlinear_weight < 1.0:
+            raise ValueError("PGM1Stage: max_linearization_error > 0 and nonlinear_weight in [0, 1) required")
         object.__setattr__(self, "variant", kalman_variant(self.variant))
         if self.posterior not in PGM1_POSTERIORS:
             raise ValueError(f"pgm1_posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
@@ -376,6 +408,15 @@ class PGM1Stage:
             gate_d2 = gate.d2_min
         post, log_l = pgm1_update(cr.mixture, meas, sensor, variant=self.variant, particles=particles,
                                   labels=cr.labels)
+        lin = {}
+        if self.fallback is not None and math.isfinite(self.max_linearization_error):
+            err = linearization_error(cr.mixture, particles, cr.labels, meas, sensor)
+            w = post.weights[: err.size]
+            bad = np.nan_to_num(err, nan=0.0) > self.max_linearization_error
+            lin = dict(linearization_error=float(np.nanmax(np.where(w > 0, err, np.nan), initial=0.0)),
+                       nonlinear_share=float(w[bad].sum()))
+            if lin["nonlinear_share"] > self.nonlinear_weight:
+                return self.fallback.update_from(cr.mixture, state, meas, rng, ctx, n_lost, gate_d2=gate_d2, **lin)
         if self.posterior == "transform":
             new_particles, labels = transform_particles(cr.mixture, post, particles, cr.labels,
                                                         ens.n_particles, rng)
@@ -385,7 +426,7 @@ class PGM1Stage:
             log_ev = float(logsumexp(np.log(cr.mixture.weights) + log_l))
         new = FilterState(meas.t_s, ctx.index, new_particles, labels, post, state.characteristics_fused)
         info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0, log_evidence=log_ev,
-                        n_particles=int(new.particles.shape[0]), n_lost=n_lost, gate_d2=gate_d2)
+                        n_particles=int(new.particles.shape[0]), n_lost=n_lost, gate_d2=gate_d2, **lin)
         return _fuse_after(new, info, rng, ctx)
 
 
@@ -481,14 +522,20 @@ class RefineStage:
       when M is a multiple of ``M // refit_span`` (``refine_reason`` "thinned"; the inner stage's
       posterior stands in between), so its cost averaged over updates stays that of about
       ``refit_span`` observations however long the history;
-    * *history full*: once the history holds ``config.max_history`` observations (the next one
-      would push the oldest out) the fit is no longer tried: over a truncated history, with the
-      flat prior box, it would ignore the information of the dropped observations that the inner
-      stage's posterior still carries (measured: 3-15x the bound), so the per-update cost is at
-      most that of ``max_history`` observations.  From then on the inner stage's dense, nearly
-      linear updates carry the estimate.  A fit that fails numerically (``LinAlgError``,
-    e.g. an ill-conditioned ``J^T J`` over a short arc at a dense cadence) is refused the same way:
-    the observation the inner stage fused is never lost to the refinement.
+    * *history full*: once the history holds ``config.max_history`` observations, each observation
+      pushed out of it is folded into ``FilterState.history_prior``
+      (:func:`~hpgm_ros.filters.refine.fold_into_prior`: linearised at the estimate of the time it
+      is dropped, square-root information form), which every later fit includes as a Gaussian
+      prior term, so the fit keeps the information of every observation so far while its cost
+      stays that of ``max_history`` observations (the thinning counts every observation seen).
+      A state whose history was cut without that prior (restored from a store that did not keep
+      it) refuses the fit instead (``refine_reason`` "history full"): over a truncated history
+      with the flat prior box it would ignore the dropped observations' information (measured:
+      3-15x the bound).
+
+    A fit that fails numerically (``LinAlgError``, e.g. an ill-conditioned ``J^T J`` over a short
+    arc at a dense cadence) is refused the same way: the observation the inner stage fused is never
+    lost to the refinement.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -504,15 +551,36 @@ class RefineStage:
     def name(self) -> str:
         return self.inner.name
 
+    def _prior_after(self, state, measurement, ctx) -> tuple[HistoryPrior | None, str]:
+        """The history prior once ``measurement`` is appended (the observations pushed out of the
+        history folded in), and "" or why no fit can use it."""
+        prior = state.history_prior
+        n_drop = len(state.history) + 1 - self.config.max_history
+        if state.n_updates > len(state.history) + (prior.n_observations if prior is not None else 0):
+            return prior, (f"history full ({self.config.max_history} observations) and the information of "
+                           "the observations dropped from it was not kept: a fit over fewer would discard it")
+        if n_drop <= 0:
+            return prior, ""
+        mean, _ = state.mixture.moment_match()
+        ens = ctx.ensemble
+        try:
+            prior = fold_into_prior(prior, state.history[:n_drop], mean, state.t_s, ctx.sensor, rtol=ens.rtol,
+                                    atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
+        except np.linalg.LinAlgError as exc:
+            return None, f"history full and its dropped observations could not be folded into a prior ({exc})"
+        return prior, ""
+
     def update(self, state, measurement, rng, ctx):
         new, info = self.inner.update(state, measurement, rng, ctx)
         if info.gated or new.mixture is None:
             return new, info
-        if len(state.history) >= self.config.max_history:
-            return new, replace(info, refined=False, refine_reason=f"history full ({self.config.max_history} "
-                                "observations): a fit over fewer would discard information")
-        history = state.history + (measurement,)
-        m = len(history)
+        prior, why = self._prior_after(state, measurement, ctx)
+        # a prior that could not be formed: the dropped information is lost, no later fit may run
+        new = replace(new, history_prior=prior)
+        if why:
+            return new, replace(info, refined=False, refine_reason=why)
+        history = (state.history + (measurement,))[-self.config.max_history:]
+        m = len(history) + (prior.n_observations if prior is not None else 0)   # every observation seen
         every = m // self.refit_span if m >= 2 * self.refit_span else 1
         if m % every:
             return new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: refit every "
@@ -522,7 +590,7 @@ class RefineStage:
             res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
                                  rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
-                                 covs=mix.covs)
+                                 covs=mix.covs, prior=prior)
         except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
             return new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})")
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
