@@ -17,7 +17,10 @@ Methods (``FilterConfig.method``):
               the whole observation history (:class:`~hpgm_ros.filters.stages.RefineStage`): at
               the Cramer-Rao bound, docs/RESULTS.md "Where the information goes"; its cost at a
               dense cadence is bounded (:class:`~hpgm_ros.filters.stages.RefineStage`: thinned
-              above 64 observations, stopped at ``refine.max_history``; ``scripts/refine_cost.py``).
+              above 64 observations, over the latest ``refine.max_history`` plus a prior of the
+              dropped ones; ``scripts/refine_cost.py``).  Its nonlinear PGM-I updates fall back to
+              PGM-II (``pgm1.max_linearization_error``) and its PGM-II prior after the first update
+              has 4 x ``n_components`` Gaussians (:attr:`FilterConfig.pgm2_prior_components`).
 ``pgm2``      extended PGM-II at every update.
 ``pgm1``      PGM-I at every update, starting from the uniform prior box clustered into a mixture
               (the paper's "purely recursive PGM-I", section 5, Fig. 12).
@@ -37,6 +40,7 @@ next update, on the posterior ensemble of that update (see :meth:`Filter.fuse_ch
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from typing import Any, Callable
@@ -47,7 +51,13 @@ from hpgm_ros.astro.dynamics import BACKENDS
 from hpgm_ros.astro.protocols import DynamicsModel
 from hpgm_ros.astro.propagation import CR3BPModel
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
-from hpgm_ros.filters.pgm1 import PGM1_POSTERIORS, PGM1Config, kalman_variant, transform_particles
+from hpgm_ros.filters.pgm1 import (
+    DEFAULT_MAX_LINEARIZATION_ERROR,
+    PGM1_POSTERIORS,
+    PGM1Config,
+    kalman_variant,
+    transform_particles,
+)
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.refine import RefineConfig
@@ -84,13 +94,22 @@ class MethodDefinition:
     schedule: Callable[..., Schedule]
 
 
+def _hpgm_pgm1(config, pgm2, variant) -> PGM1Stage:
+    """H-PGM's PGM-I stage; its nonlinear updates fall back to PGM-II when ``max_linearization_error``
+    is finite."""
+    pgm1 = PGM1Stage(variant, config.pgm1.posterior)
+    if math.isfinite(config.max_linearization_error):
+        pgm1 = replace(pgm1, fallback=pgm2, max_linearization_error=config.max_linearization_error,
+                       nonlinear_weight=config.pgm1.nonlinear_weight)
+    return pgm1
+
+
 def _hpgm_schedule(config, pgm2, variant) -> Schedule:
-    return Schedule(((config.n_pgm2, pgm2), (None, PGM1Stage(variant, config.pgm1.posterior))))
+    return Schedule(((config.n_pgm2, pgm2), (None, _hpgm_pgm1(config, pgm2, variant))))
 
 
 def _hpgm_refine_schedule(config, pgm2, variant) -> Schedule:
-    return Schedule(((config.n_pgm2, pgm2), (None, RefineStage(PGM1Stage(variant, config.pgm1.posterior),
-                                                                config.refine))))
+    return Schedule(((config.n_pgm2, pgm2), (None, RefineStage(_hpgm_pgm1(config, pgm2, variant), config.refine))))
 
 
 def _kfpgm_schedule(config, pgm2, variant) -> Schedule:
@@ -117,11 +136,19 @@ METHODS = tuple(METHOD_DEFINITIONS)
 #: H-PGM is ``"hpgm"``.
 DEFAULT_METHOD = "hpgm-refine"
 
+#: ``hpgm-refine``'s PGM-II prior (the propagated particles before a PGM-II update after the first)
+#: is clustered into this many times ``n_components`` Gaussians (:attr:`FilterConfig.pgm2_prior_components`):
+#: after the L2's one-day gap the 6 Gaussians of the default clustering put the posterior of update 2
+#: 1.8e6 km from the truth (NEES 48-60 on 5 of 5 seeds), 24 did not (NEES 9-11; docs/RESULTS.md,
+#: "Honest mid-pass").
+PGM2_PRIOR_COMPONENTS_PER_COMPONENT = 4
+
 #: the flat keyword names of the nested settings (accepted by :class:`FilterConfig` and readable
 #: as attributes, as before the settings were nested): name -> (nested field, its attribute)
 FLAT_ALIASES: dict[str, tuple[str, str]] = {
     "pgm1_variant": ("pgm1", "variant"),
     "pgm1_posterior": ("pgm1", "posterior"),
+    "pgm1_max_linearization_error": ("pgm1", "max_linearization_error"),
     "kf_fit_observations": ("kf", "fit_observations"),
     "kf_poly_degree": ("kf", "poly_degree"),
     "kf_range_km": ("kf", "range_km"),
@@ -157,15 +184,17 @@ class FilterConfig:
     n_components : components of the prior mixture from clustering propagated particles.
     min_points : smallest cluster allowed by the clustering rule.
     pgm1 : PGM-I settings (:class:`~hpgm_ros.filters.pgm1.PGM1Config`): ``variant`` ("enkf",
-        "ekf", "ukf") and ``posterior`` ("transform" or "resample"; H-PGM only, the baselines
-        resample).  Flat keywords ``pgm1_variant``, ``pgm1_posterior``.
+        "ekf", "ukf"), ``posterior`` ("transform" or "resample"; H-PGM only, the baselines
+        resample) and the PGM-II fallback of nonlinear updates (``max_linearization_error``,
+        measurement sigmas; on by default for ``hpgm-refine`` only, :attr:`max_linearization_error`).
+        Flat keywords ``pgm1_variant``, ``pgm1_posterior``.
     pgm2 : PGM-II settings (chains, burn-in, thinning, evidence estimator, ...).
     kf : KF-PGM IOD settings (:class:`~hpgm_ros.filters.kfpgm.KFPGMConfig`); flat keywords
         ``kf_fit_observations``, ``kf_poly_degree``, ``kf_range_km``.
     refine : the full-history refinement of ``hpgm``'s PGM-I updates
         (:class:`~hpgm_ros.filters.refine.RefineConfig`; only ``hpgm-refine`` uses it; the refit
-        stops once the history holds ``max_history`` = 256 observations and is thinned above 64,
-        :class:`~hpgm_ros.filters.stages.RefineStage`).
+        runs over the latest ``max_history`` = 256 observations plus a square-root information
+        prior of the dropped ones and is thinned above 64, :class:`~hpgm_ros.filters.stages.RefineStage`).
     ukf : sigma-point parameters of the pgm2-ukf baseline
         (:class:`~hpgm_ros.filters.sigma_points.UnscentedParams`); flat ``ukf_alpha``,
         ``ukf_beta``, ``ukf_kappa``.
@@ -272,6 +301,7 @@ class FilterConfig:
 
     pgm1_variant = _alias("pgm1_variant")
     pgm1_posterior = _alias("pgm1_posterior")
+    pgm1_max_linearization_error = _alias("pgm1_max_linearization_error")
     kf_fit_observations = _alias("kf_fit_observations")
     kf_poly_degree = _alias("kf_poly_degree")
     kf_range_km = _alias("kf_range_km")
@@ -291,10 +321,41 @@ class FilterConfig:
         :func:`hpgm_ros.tracking.persistence.config_fingerprint` hashes this, so a saved state's
         fingerprint does not change with the nesting.
         """
-        flat = {name: asdict(self.pgm2) if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
+        pgm2 = asdict(self.pgm2)
+        if pgm2.get("prior_components") is None:   # the default: older fingerprints unchanged
+            pgm2.pop("prior_components", None)
+        flat = {name: pgm2 if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
         if self.method == "hpgm-refine":  # the only method that uses it (older fingerprints unchanged otherwise)
             flat["refine"] = asdict(self.refine)
+        if self.pgm2_prior_components != self.n_components:   # (older fingerprints unchanged otherwise)
+            flat["pgm2_prior_components"] = self.pgm2_prior_components
+        tol = self.max_linearization_error
+        if math.isfinite(tol):  # the PGM-II fallback of nonlinear PGM-I updates (H-PGM methods only)
+            flat["pgm1_nonlinear"] = {"max_linearization_error": tol, "nonlinear_weight": self.pgm1.nonlinear_weight}
         return flat
+
+    @property
+    def pgm2_prior_components(self) -> int:
+        """Components of the prior mixture of a PGM-II update from propagated particles
+        (``pgm2.prior_components``, its ``None`` resolved: ``PGM2_PRIOR_COMPONENTS_PER_COMPONENT x
+        n_components`` for ``hpgm-refine``, ``n_components`` otherwise)."""
+        if self.pgm2.prior_components is not None:
+            return int(self.pgm2.prior_components)
+        if self.method == "hpgm-refine":
+            return PGM2_PRIOR_COMPONENTS_PER_COMPONENT * self.n_components
+        return self.n_components
+
+    @property
+    def max_linearization_error(self) -> float:
+        """The PGM-I stage's nonlinearity limit in measurement sigmas (``pgm1.max_linearization_error``,
+        its ``None`` resolved: :data:`~hpgm_ros.filters.pgm1.DEFAULT_MAX_LINEARIZATION_ERROR` for
+        ``hpgm-refine``, ``inf`` = off otherwise; always off outside ``hpgm`` / ``hpgm-refine``)."""
+        if self.method not in ("hpgm", "hpgm-refine"):
+            return math.inf
+        tol = self.pgm1.max_linearization_error
+        if tol is None:
+            return DEFAULT_MAX_LINEARIZATION_ERROR if self.method == "hpgm-refine" else math.inf
+        return float(tol)
 
     @property
     def prior_box(self) -> UniformBox:
@@ -313,7 +374,7 @@ class FilterConfig:
 
 def schedule_for(config: FilterConfig) -> Schedule:
     """The stages of ``config.method`` in order (module docstring; :data:`METHOD_DEFINITIONS`)."""
-    pgm2 = PGM2Stage(config.pgm2, config.fuse_order)
+    pgm2 = PGM2Stage(replace(config.pgm2, prior_components=config.pgm2_prior_components), config.fuse_order)
     variant = kalman_variant(config.pgm1.variant)
     return METHOD_DEFINITIONS[config.method].schedule(config, pgm2, variant)
 

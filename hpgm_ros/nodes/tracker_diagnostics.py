@@ -2,8 +2,9 @@
 
 Names (``"<node>: <task>"``), keys and levels are the documented ones (docs/NODES.md): tasks
 "observations", "filter", "characteristics" (with ``fuse`` only), "truth", "persistence",
-"custody", "products" (with ``oem_file`` only). Input: a :class:`~hpgm_ros.tracking.session.SessionStatus` plus what only the node
-knows (publisher count, truth epochs received, wall clock).
+"custody", "products" (with ``oem_file`` only), "model" (the model-adequacy monitor,
+:mod:`hpgm_ros.tracking.monitor`). Input: a :class:`~hpgm_ros.tracking.session.SessionStatus` plus
+what only the node knows (publisher count, truth epochs received, wall clock).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from hpgm_ros.nodes.common import TOPIC_CHARACTERISTICS, diagnostic_status
 from hpgm_ros.tracking.session import SessionStatus
 
 __all__ = ["rejection_values", "observations_status", "filter_status", "characteristics_status", "truth_status",
-           "persistence_status", "custody_status", "tracker_statuses"]
+           "persistence_status", "custody_status", "model_status", "tracker_statuses"]
 
 
 def rejection_values(s: SessionStatus) -> dict:
@@ -65,10 +66,12 @@ def characteristics_status(name: str, s: SessionStatus, fuse: tuple[str, ...]):
         "fused_at_update": -1 if s.fused_at is None else s.fused_at})
 
 
-def truth_status(name: str, s: SessionStatus, n_truth: int):
+def truth_status(name: str, s: SessionStatus, n_truth: int, n_refused: int = 0):
     last = s.last
-    return diagnostic_status(name, "truth", "OK", f"{n_truth} truth epoch(s) received", {
-        "received": n_truth, "last_nees": last.nees if last else math.nan,
+    level, msg = ("WARN", f"{n_refused} truth message(s) refused (size or contract)") if n_refused else \
+        ("OK", f"{n_truth} truth epoch(s) received")
+    return diagnostic_status(name, "truth", level, msg, {
+        "received": n_truth, "refused": n_refused, "last_nees": last.nees if last else math.nan,
         "last_truth_hpd": last.truth_hpd if last else math.nan})
 
 
@@ -95,6 +98,8 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
         level, text = "ERROR", f"custody lost, re-acquiring from the uniform prior: {s.last_custody_loss}"
     elif s.jump_pending:
         level, text = "WARN", f"forward jump pending: {s.jump_pending}"
+    elif s.jump_probation:
+        level, text = "WARN", f"forward jump on probation: {s.jump_probation}"
     elif c.streak:
         level, text = "WARN", f"{c.streak} unusable observation(s) in a row (custody lost at {max_streak})"
     else:
@@ -103,18 +108,48 @@ def custody_status(name: str, s: SessionStatus, gate_probability: float):
     return diagnostic_status(name, "custody", level, text, {
         "custody_resets": c.resets, "unusable_streak": c.streak, "custody_loss_streak": max_streak,
         "gate_probability": p, "gate_threshold_d2": gate_threshold(p) if p > 0 else math.inf,
-        "last_gate_d2": s.last_gate_d2, "last_loss": c.last_loss, "jump_pending": s.jump_pending})
+        "last_gate_d2": s.last_gate_d2, "last_loss": c.last_loss, "jump_pending": s.jump_pending,
+        "jump_probation": s.jump_probation, "jump_rollbacks": s.n_rollbacks})
+
+
+def model_status(name: str, s: SessionStatus):
+    """The monitor's last verdict: WARN with its statistic when it is not ``ok`` (``model_mismatch``:
+    the dynamics do not explain the innovations, process noise added; ``maneuver``: an abrupt
+    innovation, the estimate re-acquired), else OK (saying so when the model has been widened)."""
+    v = s.monitor
+    if v is None:
+        level, msg = "OK", "no update yet"
+    elif v.status != "ok":
+        level, msg = "WARN", (f"{v.status}: window statistic {v.statistic:.4g} over {v.window_n} update(s) "
+                              f"(chi2 {v.dof} dof, p = {v.p_value:.3g}), innovation d2 "
+                              + (f"{v.innovation_d2:.4g}" if v.innovation_d2 is not None else "n/a")
+                              + (f"; {v.action}" if v.action else ""))
+    elif v.q_km2_s3 > 0.0:
+        level, msg = "OK", (f"consistent with the widened model (process noise q = {v.q_km2_s3:.3g} km^2/s^3): "
+                            f"p = {v.p_value:.3g} over {v.window_n} update(s)")
+    else:
+        level, msg = "OK", f"consistent: p = {v.p_value:.3g} over {v.window_n} update(s)"
+    return diagnostic_status(name, "model", level, msg, {
+        "status": v.status if v is not None else "ok",
+        "statistic": v.statistic if v is not None else math.nan,
+        "p_value": v.p_value if v is not None else math.nan,
+        "window_updates": v.window_n if v is not None else 0,
+        "innovation_d2": v.innovation_d2 if v is not None and v.innovation_d2 is not None else math.nan,
+        "process_noise_km2_s3": v.q_km2_s3 if v is not None else 0.0,
+        "action": v.action if v is not None else ""})
 
 
 def tracker_statuses(name: str, s: SessionStatus, *, n_publishers: int, topic: str, method: str, particles: int,
                      age_s: float, stale_after_s: float, fuse: tuple[str, ...], n_truth: int,
-                     gate_probability: float, n_lost: int = 0, products: dict | None = None) -> list:
+                     gate_probability: float, n_lost: int = 0, n_truth_refused: int = 0,
+                     products: dict | None = None) -> list:
     """Every status of one ``/diagnostics`` message, in the published order."""
     out = [observations_status(name, s, n_publishers, topic, n_lost),
            filter_status(name, s, method, particles, age_s, stale_after_s)]
     if fuse:
         out.append(characteristics_status(name, s, fuse))
-    out += [truth_status(name, s, n_truth), persistence_status(name, s), custody_status(name, s, gate_probability)]
+    out += [truth_status(name, s, n_truth, n_truth_refused), persistence_status(name, s),
+            custody_status(name, s, gate_probability), model_status(name, s)]
     if products is not None:  # oem_file set: can it be written?
         out.append(diagnostic_status(name, "products", products["level"], products["message"], products["values"]))
     return out

@@ -52,6 +52,7 @@ __all__ = [
     "truth_rhs",
     "l2_x_nd",
     "frame_model_dict",
+    "maneuver_events",
 ]
 
 #: Default visibility of all three scenarios; see the module docstring for the reasons.
@@ -309,3 +310,10 @@ def schedule_times(name: str, truth_eci: Callable[[np.ndarray], np.ndarray], sit
 
 #: Grid step used to find passes and to evaluate summaries, s (public name of the constant above).
 GRID_STEP_S = _GRID_STEP_S
+
+
+def maneuver_events(maneuver) -> dict:
+    """The manoeuvre in ``Scenario.events`` (floats): its epoch and delta-v components, m/s."""
+    dv = maneuver.dv_mps
+    return {"maneuver_t_s": float(maneuver.t_s), "maneuver_dv_x_mps": dv[0], "maneuver_dv_y_mps": dv[1],
+            "maneuver_dv_z_mps": dv[2]}
