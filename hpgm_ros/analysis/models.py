@@ -3,8 +3,9 @@
 and the frame-model registry) plus :meth:`TrackingModels.make_filter`.
 
 ``track`` (offline, :mod:`hpgm_ros.commands.track`) and the tests build the filter of a run
-here; ``experiment`` and the nodes call the same factory (the choices, their defaults and the
-wording of the rule are made in one place).  The parameters and units are those of
+here; ``experiment`` and the nodes call the same factory, so the models a choice gives are
+made in one place (``experiment`` and the nodes still check their own arguments and parameters
+first, in their own words).  The parameters and units are those of
 :func:`hpgm_ros.scenarios.factory.build_models`.
 """
 from __future__ import annotations
