@@ -1,47 +1,79 @@
-"""``python -m hpgm_ros track FILE... --oem OUT.oem [--opm OUT.opm] [--truth-oem TRUTH.oem] [--json]``.
+"""``python -m hpgm_ros track FILE... [--oem OUT.oem] [--opm OUT.opm] [--predict FILE...] [--json]``.
 
 Tracks one object offline over the observations of one or more files (CCSDS TDM, KVN or XML; MPC
-ADES, PSV or XML; chosen by content, :func:`hpgm_ros.formats.read_observations`), merged in epoch
-order (several sites allowed), through **one** :class:`~hpgm_ros.tracking.session.TrackingSession`,
-the loop the ``tracker`` node runs (epoch order, duplicates, the gate and custody policy), with the
-filter of :func:`hpgm_ros.analysis.models.build_models` (frames, angles and dynamics from one
-factory). No rclpy.
+ADES, PSV or XML; the MPC 80-column format where the readers have it; chosen by content,
+:func:`hpgm_ros.formats.read_observations`), merged in epoch order (several sites allowed), through
+**one** :class:`~hpgm_ros.tracking.session.TrackingSession`, the loop the ``tracker`` node runs
+(epoch order, duplicates, the gate and custody policy, with the node's defaults: gate probability
+0.9999, ``custody_loss_streak`` 3, ``max_gap_s`` 30 days), with the filter of
+:func:`hpgm_ros.analysis.models.build_models` (frames, angles, dynamics and force model from one
+factory); then a batch least-squares fit over the whole arc from the filter's final posterior
+(:func:`hpgm_ros.analysis.orbit_fit.fit_orbit`: differential correction with outlier rejection and
+re-admission, the fit's own residual and consistency checks). No rclpy. docs/TRACKING_REAL.md
+shows it on real astrometry.
 
 Steps:
 
 1. Read every file with the site table ``--sites`` (a JSON or YAML object mapping a station name as
-   it appears in ``PARTICIPANT_1`` / ``stn`` to ``{lat_deg, lon_deg, h_m}``, WGS-84) and
-   ``--sigma-arcsec`` where the file gives no uncertainty. A malformed file prints
-   ``file:line: reason`` and exits 2; refused observations of a half-good file are counted by reason.
+   it appears in ``PARTICIPANT_1`` / ``stn`` to ``{lat_deg, lon_deg, h_m}``, WGS-84; MPC codes of the
+   built-in table need none) and ``--sigma-arcsec`` where the file gives no uncertainty. A
+   malformed file prints ``file:line: reason`` and exits 2; refused observations of a half-good
+   file are counted by reason.
 2. The frame epoch (``t_s = 0``, UTC): ``--epoch``, else for ``--frames iers`` the first observation's
    epoch floored to 1 us, for ``--frames paper`` the authors' epoch (the paper frames' geometry
    depends on it: a file simulated in them must be tracked with the epoch it was simulated with).
 3. The measurements (``t_s`` = SI seconds from the frame epoch) go through the session; every
    update with a posterior is recorded: epoch (the observation's exact UTC epoch), the moment-matched
    mean (km, km/s) and covariance (km**2, km**2/s, km**2/s**2), the full mixture.
-4. Products: ``--oem`` (a state and a ``COVARIANCE`` block at every update epoch; ``REF_FRAME``
-   ``GCRF`` (``--ref-frame``), ``CENTER_NAME = EARTH``, ``TIME_SYSTEM = UTC``), the mixture JSON beside
-   it (``--mixture``, default ``OUT.mixture.json``, schema ``hpgm_ros.mixture/1``) and with ``--opm``
-   an OPM of the last update.
+4. The batch fit over the arc of the filter's last update (arcs split at gaps longer than
+   ``--max-gap-s``; the observations of other arcs are refused as ``gap``, never integrated across),
+   at the epoch of the arc's last observation, started from every component of the filter's final
+   mixture; its residuals for every observation; ``--predict`` files: the predicted angles of each
+   of their observations, with 1-sigma from the fit's covariance, and observed minus predicted.
+5. Products (each optional): ``--oem`` (the filter's state and a ``COVARIANCE`` block at every update
+   epoch; ``REF_FRAME`` ``GCRF`` (``--ref-frame``), ``CENTER_NAME = EARTH``, ``TIME_SYSTEM = UTC``), the
+   mixture JSON beside it (``--mixture``, default ``OUT.mixture.json``, schema ``hpgm_ros.mixture/1``),
+   ``--opm`` an OPM of the last update. Each goes through the writers of
+   :mod:`hpgm_ros.formats.odm`; without ``--oem`` nothing is written.
 
-``--json`` prints one JSON line at the end (:data:`JSON_KEYS`): ``n_observations`` (in the files,
-read + refused), ``n_used`` (observations fused into an estimate), ``n_rejected`` (by reason: the
-files' reasons and the session's: gate, old, numerical, duplicate, ...), ``final_epoch_utc``,
-``final_mean_gcrs_km`` (6), ``final_std_gcrs`` (6, square roots of the covariance diagonal),
-``consistent_with`` (null unless ``--truth-oem``: then ``{"nees", "hpd_level", "consistent", ...}``
-of that truth at the final epoch; ``consistent`` = NEES <= 22.46 and HPD level <= 0.999).
+``--json`` prints one JSON object on one line at the end (:data:`JSON_KEYS` and :data:`FIT_KEYS`):
+
+* the filter's account: ``n_observations`` (in the files, read + refused), ``n_rejected`` (by reason:
+  the files' reasons and the session's: gate, old, numerical, duplicate, ...), ``n_updates``,
+  ``final_epoch_utc``, ``final_mean_gcrs_km`` (6), ``final_std_gcrs`` (6) of the last update (the
+  OEM's last state), ``consistent_with`` (null unless ``--truth-oem``: ``{"nees", "hpd_level",
+  "consistent", ...}`` of that truth at the last update; ``consistent`` = NEES <= 22.46 and HPD
+  level <= 0.999);
+* the batch fit's: ``n_used`` (observations used by the final fit; the filter's updates when no
+  batch fit ran), ``n_refused`` (the observations it did not use, by reason: the files' reasons,
+  ``duplicate``, ``gap``, ``outlier``), ``rms_arcsec`` ``{ra_cosdec, dec}`` of the used residuals,
+  ``residuals`` (every observation read, epoch order: ``utc``, ``stn``, ``kind``,
+  ``dra_cosdec_arcsec`` and ``ddec_arcsec`` (observed minus computed; for az/el observations the
+  same keys hold ``daz cos(el)`` and ``del``), ``sigma_ra_cosdec_arcsec``, ``sigma_dec_arcsec`` (the
+  weights used), ``d2`` (normalised, two angles), ``used``, ``reason``), ``final`` ``{utc,
+  state_gcrs_km (6), cov_gcrs (6x6, km and km/s), std_gcrs}`` (``utc`` the fit epoch),
+  ``amr`` ``{value_m2_per_kg, sigma}`` with ``--estimate-amr``, ``fit`` (chi2, dof, threshold,
+  passes, ...), ``fit_ok`` and ``fit_problems`` (the failed checks, in words),
+  ``final_consistent_with`` (with ``--truth-oem``: the truth's NEES under the batch fit, when the
+  truth OEM has the fit epoch), ``predictions`` (``--predict``: ``utc``, ``stn``, ``kind``,
+  ``ra_deg``, ``dec_deg`` (predicted; az/el for az/el observations), ``sigma_ra_cosdec_arcsec``,
+  ``sigma_dec_arcsec`` (1-sigma of the prediction, from the fit's covariance only),
+  ``dra_cosdec_arcsec``, ``ddec_arcsec`` (observed minus predicted), ``d2`` (normalised with the
+  prediction's and the observation's covariance)).
 
 Randomness: ``--seed K`` is the one parent of the run's streams
 (:func:`hpgm_ros.astro.random.run_streams`): the filter draws from ``filter``, the truth metrics
 from ``metrics``; the same file, options and seed give the same products bit for bit.
 
 Exit codes: 0 done; 1 no usable observation (nothing written, the JSON still printed); 2 bad input
-(unreadable or malformed file, bad site table, unsupported options).
+(unreadable or malformed file, bad site table, unsupported options); 3 the fit failed its own
+checks (``fit_ok`` false; the products are written, the JSON printed, the reasons on stderr).
 """
 from __future__ import annotations
 
 import argparse
 import bisect
+import inspect
 import json
 import logging
 import math
@@ -49,7 +81,7 @@ import pathlib
 import re
 import sys
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -61,14 +93,30 @@ from hpgm_ros.filters.metrics import is_consistent
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
+from hpgm_ros.analysis import models as _models
 from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
+from hpgm_ros.analysis.orbit_fit import OrbitFit, arc_of, fit_orbit, predict_angles
+from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
-__all__ = ["JSON_KEYS", "TrackRun", "track_observations", "truth_table", "parse_epoch_arg", "add_arguments", "run"]
+__all__ = ["JSON_KEYS", "FIT_KEYS", "TrackRun", "track_observations", "truth_table", "parse_epoch_arg",
+           "add_arguments", "run", "GATE_PROBABILITY", "CUSTODY_LOSS_STREAK", "MAX_GAP_S", "FORCE_MODELS"]
 
-#: Keys of the ``--json`` line (the contract; more may follow them).
+#: Keys of the ``--json`` object (the filter's contract; more follow them).
 JSON_KEYS = ("n_observations", "n_used", "n_rejected", "final_epoch_utc", "final_mean_gcrs_km", "final_std_gcrs",
              "consistent_with")
+#: Keys of the batch fit in the ``--json`` object (``amr`` only with ``--estimate-amr``, ``predictions``
+#: only with ``--predict``).
+FIT_KEYS = ("n_refused", "rms_arcsec", "residuals", "final", "fit_ok", "fit_problems", "fit")
+#: The ``tracker`` node's defaults (nodes/tracker_parameters.py: ``gate_probability``,
+#: ``custody_loss_streak``, ``max_gap_s``), so an offline run refuses what the node refuses;
+#: test_track_fit.py checks they agree.
+GATE_PROBABILITY = 0.9999
+CUSTODY_LOSS_STREAK = 3
+MAX_GAP_S = 2.592e6
+#: Force models (``build_models(force_model=...)``; point-mass = the DE421 Earth, Moon and Sun).
+FORCE_MODELS = getattr(_models, "FORCE_MODELS", ("point-mass", "j2", "j2-srp"))
 #: Largest distance between an update epoch and the truth OEM epoch used for it, s.
 TRUTH_MATCH_S = 1e-3
 _QUIET = logging.getLogger("hpgm_ros.track.session")
@@ -78,7 +126,9 @@ _QUIET = logging.getLogger("hpgm_ros.track.session")
 class TrackRun:
     """What :func:`track_observations` produced: per update with a posterior, its exact UTC
     ``epochs``, ``means`` (M, 6) km, km/s, ``covs`` (M, 6, 6), ``mixtures``, ``nees`` / ``hpd``
-    (NaN without a truth); ``n_used``; the session's refusals by reason; the models' description."""
+    (NaN without a truth); ``n_used``; the session's refusals by reason; the models' description;
+    ``filter`` (the filter that ran: its dynamics and measurement models serve the batch fit) and
+    ``frame_epoch`` (UtcEpoch of ``t_s = 0``)."""
 
     epochs: list = field(default_factory=list)
     means: list = field(default_factory=list)
@@ -89,6 +139,8 @@ class TrackRun:
     n_used: int = 0
     rejected: Counter = field(default_factory=Counter)
     models: dict = field(default_factory=dict)
+    filter: object = None
+    frame_epoch: object = None
 
 
 def truth_table(path) -> tuple[list[UtcEpoch], np.ndarray, str]:
@@ -114,22 +166,46 @@ def _truth_lookup(epochs: list[UtcEpoch], states: np.ndarray):
     return at
 
 
+def _build(frames, epoch_utc, site, sigma_rad, angles, dynamics, force_model, amr):
+    """:func:`build_models` with the force model (``force_model``, ``amr_m2_per_kg``) where the
+    factory takes them; else the point-mass models, with J2 / SRP set on their ephemeris dynamics."""
+    kw = dict(frames=frames, epoch_utc=epoch_utc, site=site, sigma_rad=sigma_rad, angles=angles, dynamics=dynamics)
+    if "force_model" in inspect.signature(build_models).parameters:
+        return build_models(**kw, force_model=force_model, amr_m2_per_kg=amr)
+    models = build_models(**kw)
+    if force_model == "point-mass" and amr is None:
+        return models
+    if dynamics != "ephemeris":
+        raise ValueError(f"force model {force_model!r} / an area-to-mass ratio needs --dynamics ephemeris")
+    from hpgm_ros.astro.propagation import EphemerisModel
+
+    if force_model == "j2-srp" and amr is None:
+        raise ValueError("force model 'j2-srp' needs --amr X or --estimate-amr")
+    dyn = EphemerisModel(models.dynamics.epoch_jd_tdb, j2=force_model in ("j2", "j2-srp"),
+                         area_to_mass_m2_kg=float(amr or 0.0))
+    return replace(models, dynamics=dyn)
+
+
 def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, particles: int, seed: int,
                        method: str = DEFAULT_METHOD, sigma_rad: float = 1.5 * ARCSEC_RAD, truth_at=None,
-                       session_config: SessionConfig | None = None, log=None) -> TrackRun:
+                       session_config: SessionConfig | None = None, log=None,
+                       gate_probability: float = GATE_PROBABILITY, force_model: str = "point-mass",
+                       amr_m2_per_kg: float | None = None) -> TrackRun:
     """Run one :class:`TrackingSession` over ``observations`` (:class:`~hpgm_ros.formats.records.Observation`,
     epoch order) with the filter of :func:`build_models`; ``truth_at(UtcEpoch) -> (6,) | None`` adds
-    NEES and HPD per update. ``epoch_utc``: aware datetime of ``t_s = 0``."""
+    NEES and HPD per update. ``epoch_utc``: aware datetime of ``t_s = 0``. The session's policies
+    default to the tracker node's (:data:`GATE_PROBABILITY`, :data:`CUSTODY_LOSS_STREAK`,
+    :data:`MAX_GAP_S`)."""
     obs = list(observations)
     if not obs:
         return TrackRun()
     if frames == "paper" and any(o.kind != "azel" for o in obs):
         raise ValueError("RA/Dec observations need --frames iers (the paper frames track az/el)")
-    models = build_models(frames=frames, epoch_utc=epoch_utc, site=obs[0].site, sigma_rad=sigma_rad,
-                          angles=obs[0].kind, dynamics=dynamics)
-    filt = models.make_filter(FilterConfig(method=method, n_particles=int(particles)))
+    models = _build(frames, epoch_utc, obs[0].site, sigma_rad, obs[0].kind, dynamics, force_model, amr_m2_per_kg)
+    filt = models.make_filter(FilterConfig(method=method, n_particles=int(particles),
+                                           gate_probability=float(gate_probability)))
     streams = run_streams(int(seed))
-    cfg = session_config or SessionConfig()
+    cfg = session_config or SessionConfig(custody=CustodyConfig(max_streak=CUSTODY_LOSS_STREAK, max_gap_s=MAX_GAP_S))
     session = TrackingSession(filt, streams["filter"], config=cfg,
                               metrics_rng=streams["metrics"] if truth_at is not None else None,
                               log=log if log is not None else _QUIET, epoch_unix_s=models.epoch_utc.timestamp())
@@ -138,7 +214,10 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
     epoch_at = {}  # stamp (Unix s, as submitted) -> the observation's exact UTC epoch
     for o, m in zip(obs, ms):
         epoch_at.setdefault(session.epoch_unix_s + m.t_s, o.epoch_utc)
-    out = TrackRun(models=models.describe())
+    described = models.describe()
+    described.setdefault("force_model", force_model)
+    described.setdefault("amr_m2_per_kg", amr_m2_per_kg)
+    out = TrackRun(models=described, filter=filt, frame_epoch=frame_epoch)
 
     def truth_of(stamp: float):
         return None if truth_at is None else truth_at(epoch_at[stamp])
@@ -170,17 +249,172 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
     return out
 
 
+# ------------------------------------------------------------------------------------ batch fit
+def _duplicates(obs) -> np.ndarray:
+    """bool (M,): an observation repeating an earlier one (same epoch, station, kind and angles)."""
+    seen, out = set(), np.zeros(len(obs), bool)
+    for i, o in enumerate(obs):
+        key = (o.epoch_utc, o.station, o.kind, o.z_rad.tobytes())
+        out[i] = key in seen
+        seen.add(key)
+    return out
+
+
+def batch_fit(run_: TrackRun, obs, *, max_gap_s: float, estimate_amr: bool = False, amr: float | None = None):
+    """The batch fit of the arc of the filter's last update (module docstring, step 4).
+
+    Returns ``(fit, ms, reasons)``: the :class:`OrbitFit` (None when the filter has no posterior),
+    the measurements of ``obs`` and per observation why it was not eligible ("" eligible,
+    "duplicate", "gap")."""
+    filt = run_.filter
+    ms = to_measurements(obs, run_.frame_epoch)
+    t = np.array([m.t_s for m in ms])
+    t_last = run_.epochs[-1].seconds_since(run_.frame_epoch)
+    dup = _duplicates(obs)
+    in_arc = arc_of(t, t_last, max_gap_s)
+    reasons = ["duplicate" if d else ("" if a else "gap") for d, a in zip(dup, in_arc)]
+    eligible = ~dup & in_arc
+    t_fit = float(t[eligible].max())
+    mix = run_.mixtures[-1]
+    starts = np.asarray(mix.means, dtype=float).reshape(-1, 6)
+    dyn = filt.dynamics
+    rtol, atol = filt.config.rtol, filt.config.atol
+    if t_fit != t_last:
+        p = propagate_eci(starts, t_last, t_fit, dyn, rtol=rtol, atol=atol)
+        starts = p.states_eci[p.ok] if p.ok.any() else starts
+    # every observation up to the fit epoch (the eligible ones are fitted; the rest get residuals)
+    upto = t <= t_fit
+    sigma_time = np.array([float(getattr(o, "sigma_time_s", 0.0) or 0.0) for o in obs])
+    order = np.flatnonzero(upto)
+    fit = fit_orbit(starts, t_fit, [ms[i] for i in order], filt.sensor, dynamics=dyn, model_for=filt.sensor_for,
+                    rtol=rtol, atol=atol, sigma_time_s=sigma_time[order], eligible=eligible[order],
+                    amr=amr, estimate_amr=estimate_amr)
+    return fit, ms, reasons, order
+
+
+def _arcsec(v) -> float | None:
+    v = float(v)
+    return v / ARCSEC_RAD if math.isfinite(v) else None
+
+
+def _fit_document(run_: TrackRun, obs, fit: OrbitFit, ms, reasons, order, file_rejected: Counter,
+                  max_gap_s: float):
+    """The batch fit's keys of the JSON object (module docstring) and the final estimate
+    ``(UtcEpoch, state (6,), cov (6, 6))``."""
+    filt = run_.filter
+    M = len(obs)
+    res = np.full((M, 2), np.nan)
+    sig = np.array([o.sigma_rad for o in obs], dtype=float).reshape(M, 2)
+    d2 = np.full(M, np.nan)
+    used = np.zeros(M, bool)
+    why = list(reasons)
+    res[order], sig[order], d2[order], used[order] = fit.residual_rad, fit.sigma_rad, fit.d2, fit.used
+    for k, i in enumerate(order):
+        if fit.reason[k] == "outlier":
+            why[i] = "outlier"
+    later = np.setdiff1d(np.arange(M), order)   # after the fit epoch: other arcs, residuals by prediction
+    if later.size:
+        z, _, ok = predict_angles(fit, [ms[i] for i in later], dynamics=fit.dynamics, model_for=filt.sensor_for,
+                                  rtol=filt.config.rtol, atol=filt.config.atol)
+        for k, i in enumerate(later):
+            if ok[k]:
+                res[i] = filt.sensor.residual(ms[i].z, z[k])
+                d2[i] = float(np.sum((res[i] / sig[i]) ** 2))
+    cos2 = np.cos(np.array([o.z_rad[1] for o in obs]))
+    rows = []
+    for i, o in enumerate(obs):
+        rows.append({"utc": str(o.epoch_utc), "stn": o.station, "kind": o.kind,
+                     "dra_cosdec_arcsec": _arcsec(res[i, 0] * cos2[i]), "ddec_arcsec": _arcsec(res[i, 1]),
+                     "sigma_ra_cosdec_arcsec": _arcsec(sig[i, 0] * cos2[i]), "sigma_dec_arcsec": _arcsec(sig[i, 1]),
+                     "d2": float(d2[i]) if math.isfinite(d2[i]) else None, "used": bool(used[i]),
+                     "reason": "" if used[i] else (why[i] or "excluded")})
+    refused = Counter(file_rejected)
+    refused.update(r["reason"] for r in rows if not r["used"])
+    u = used & np.all(np.isfinite(res), axis=1)
+    rms = ({"ra_cosdec": _arcsec(math.sqrt(np.mean((res[u, 0] * cos2[u]) ** 2))),
+            "dec": _arcsec(math.sqrt(np.mean(res[u, 1] ** 2)))} if u.any() else {"ra_cosdec": None, "dec": None})
+    e_fit = run_.frame_epoch.plus_seconds(fit.t_s)
+    warnings = []
+    if fit.ok and not fit.linear:
+        # the residuals fit, but N(x*, A^-1) does not describe the uncertainty (a short arc): the
+        # filter's mixture posterior is the final estimate
+        e_fit, state, cov = run_.epochs[-1], np.asarray(run_.means[-1], float), np.asarray(run_.covs[-1], float)
+        source = ("filter posterior at the last update (moment-matched mixture): the batch fit's chi2 is not "
+                  "quadratic at its covariance's 3-sigma points on this arc")
+        warnings.append("nonlinear: the batch covariance does not describe this arc's uncertainty (final = the "
+                        "filter's posterior; prediction sigmas are the batch fit's linear ones, indicative only)")
+    else:
+        state, cov = fit.state, fit.cov
+        source = "batch least squares over the arc (formal covariance: inverse normal matrix, unscaled)"
+    final = {"utc": str(e_fit), "state_gcrs_km": _floats(state), "cov_gcrs": [_floats(row) for row in cov],
+             "std_gcrs": _floats(np.sqrt(np.clip(np.diag(cov), 0.0, None))), "ref_frame": "GCRS", "source": source}
+    doc = {"n_used": fit.n_used, "n_refused": dict(sorted(refused.items())), "rms_arcsec": rms,
+           "residuals": rows, "final": final, "fit_ok": fit.ok, "fit_problems": list(fit.problems),
+           "fit_warnings": warnings,
+           "fit": {"chi2": fit.chi2, "dof": fit.dof, "chi2_per_dof": fit.chi2_per_dof if fit.dof > 0 else None,
+                   "threshold": fit.threshold if math.isfinite(fit.threshold) else None,
+                   "fit_probability": 0.999, "outlier_d2": 15.2, "readmit_d2": 9.21, "passes": fit.passes,
+                   "iterations": fit.iterations, "converged": fit.converged, "n_outliers": fit.n_outliers,
+                   "max_gap_s": max_gap_s, "n_arc": int(sum(1 for r in reasons if r == "")),
+                   "linear": fit.linear, "fit_epoch_utc": str(run_.frame_epoch.plus_seconds(fit.t_s)),
+}}
+    if fit.estimate_amr:
+        doc["amr"] = {"value_m2_per_kg": fit.amr, "sigma": fit.amr_sigma}
+    # the filter's last posterior against the fit, where they share the epoch (information only)
+    if abs(run_.epochs[-1].seconds_since(run_.frame_epoch) - fit.t_s) < 1e-6:
+        P = np.asarray(run_.covs[-1], dtype=float)
+        e = fit.state - np.asarray(run_.means[-1], dtype=float)
+        try:
+            doc["fit"]["filter_d2"] = float(e @ np.linalg.solve(P, e))
+        except np.linalg.LinAlgError:
+            doc["fit"]["filter_d2"] = None
+    return doc, (e_fit, state, cov)
+
+
+def _predictions(fit: OrbitFit, run_: TrackRun, pobs) -> list:
+    filt = run_.filter
+    ms = to_measurements(pobs, run_.frame_epoch)
+    z, P, ok = predict_angles(fit, ms, dynamics=fit.dynamics, model_for=filt.sensor_for, rtol=filt.config.rtol,
+                              atol=filt.config.atol)
+    out = []
+    for k, (o, m) in enumerate(zip(pobs, ms)):
+        row = {"utc": str(o.epoch_utc), "stn": o.station, "kind": o.kind, "ra_deg": None, "dec_deg": None,
+               "sigma_ra_cosdec_arcsec": None, "sigma_dec_arcsec": None, "dra_cosdec_arcsec": None,
+               "ddec_arcsec": None, "d2": None}
+        if ok[k]:
+            c = math.cos(z[k, 1])
+            r = filt.sensor.residual(m.z, z[k])
+            S = P[k] + np.diag(np.asarray(m.sigma_rad, float) ** 2)
+            row.update(ra_deg=math.degrees(z[k, 0]) % 360.0, dec_deg=math.degrees(z[k, 1]),
+                       sigma_ra_cosdec_arcsec=_arcsec(math.sqrt(max(P[k, 0, 0], 0.0)) * c),
+                       sigma_dec_arcsec=_arcsec(math.sqrt(max(P[k, 1, 1], 0.0))),
+                       dra_cosdec_arcsec=_arcsec(r[0] * math.cos(m.z[1])), ddec_arcsec=_arcsec(r[1]),
+                       d2=float(r @ np.linalg.solve(S, r)))
+        out.append(row)
+    return out
+
+
 # ------------------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
-    parser.add_argument("files", nargs="+", metavar="FILE", help="observation files (TDM KVN/XML, ADES PSV/XML)")
+    parser.add_argument("files", nargs="+", metavar="FILE",
+                        help="observation files (TDM KVN/XML, ADES PSV/XML, MPC 80-column where supported)")
     parser.add_argument("--sites", default=None, metavar="SITES",
                         help="site table: JSON or YAML object {station: {lat_deg, lon_deg, h_m}} (WGS-84); "
                              "overlays the built-in MPC codes")
+    parser.add_argument("--obscodes", default=None, metavar="FILE",
+                        help="MPC observatory-code list (ObsCodes.html or plain text) replacing the built-in one")
     parser.add_argument("--sigma-arcsec", type=float, default=1.5, metavar="S",
                         help="one-sigma noise per angle where the file gives none, arcsec (default 1.5)")
     parser.add_argument("--dynamics", choices=DYNAMICS_NAMES, default=None,
                         help="filter dynamics (default: ephemeris with --frames iers, cr3bp with paper)")
+    parser.add_argument("--force-model", choices=FORCE_MODELS, default="point-mass",
+                        help="forces of the ephemeris dynamics (default point-mass: DE421 Earth, Moon, Sun)")
+    amr = parser.add_mutually_exclusive_group()
+    amr.add_argument("--amr", type=float, default=None, metavar="X",
+                     help="area-to-mass ratio for solar radiation pressure, m^2/kg")
+    amr.add_argument("--estimate-amr", action="store_true",
+                     help="estimate the area-to-mass ratio as a 7th parameter of the batch fit (SRP on)")
     parser.add_argument("--frames", choices=FRAMES, default="iers",
                         help="frame model: iers (the real sky, default) or paper (the paper's simulation)")
     parser.add_argument("--epoch", default=None, metavar="ISO",
@@ -191,15 +425,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, metavar="K", help="the run's seed (default 0)")
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
                         help=f"filter method (default {DEFAULT_METHOD}; the paper's H-PGM is hpgm)")
-    parser.add_argument("--oem", required=True, metavar="OUT.oem", help="OEM to write (state + covariance per update)")
+    parser.add_argument("--gate-probability", type=float, default=GATE_PROBABILITY, metavar="P",
+                        help=f"innovation gate of the filter (default {GATE_PROBABILITY}, the tracker node's; 0 = off)")
+    parser.add_argument("--max-gap-s", type=float, default=MAX_GAP_S, metavar="S",
+                        help=f"largest gap crossed, s (default {MAX_GAP_S:g} = 30 days, the tracker node's): the filter "
+                             "refuses / restarts after a longer one, the batch fit keeps to one arc")
+    parser.add_argument("--oem", default=None, metavar="OUT.oem",
+                        help="OEM to write (the filter's state + covariance per update)")
     parser.add_argument("--opm", default=None, metavar="OUT.opm", help="also write an OPM of the last update")
     parser.add_argument("--mixture", default=None, metavar="OUT.json",
-                        help="mixture JSON to write (default: the OEM's name with .mixture.json)")
+                        help="mixture JSON to write (default with --oem: the OEM's name with .mixture.json)")
     parser.add_argument("--ref-frame", choices=("GCRF", "EME2000", "ICRF"), default="GCRF",
                         help="REF_FRAME written in the OEM/OPM (default GCRF)")
     parser.add_argument("--truth-oem", default=None, metavar="TRUTH.oem",
                         help="truth OEM (EARTH centre, same frame): NEES and HPD level at the final epoch")
-    parser.add_argument("--json", action="store_true", help="print one JSON line at the end")
+    parser.add_argument("--predict", nargs="+", default=None, metavar="FILE",
+                        help="observation files to predict from the final fit (angles, 1-sigma, observed - predicted)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object (one line) at the end")
 
 
 def _fail(text: str, code: int = 2) -> int:
@@ -217,33 +459,64 @@ def _object_name(obs) -> str:
     return name or "UNKNOWN"
 
 
+def _read_all(files, sites, obscodes, sigma_rad):
+    """ReadResults of ``files`` (FormatError / OSError propagate)."""
+    kw = {}
+    if obscodes is not None:
+        kw["obscodes"] = obscodes
+    return [read_observations(f, sites=sites, sigma_rad=sigma_rad, require=False, **kw) for f in files]
+
+
+def _load_obscodes(path):
+    try:
+        from hpgm_ros.formats.obscodes import load_obscodes
+    except ImportError:
+        raise ValueError("--obscodes needs the MPC observatory-code reader (hpgm_ros.formats.obscodes), "
+                         "not in this version") from None
+    return load_obscodes(path)
+
+
 def run(args: argparse.Namespace) -> int:
-    """Read, track, write; returns the exit code (module docstring)."""
+    """Read, track, fit, write; returns the exit code (module docstring)."""
     if not (math.isfinite(args.sigma_arcsec) and args.sigma_arcsec > 0):
         return _fail(f"--sigma-arcsec must be > 0, got {args.sigma_arcsec}")
     if args.particles < 100:
         return _fail(f"--particles must be >= 100, got {args.particles}")
     if args.seed < 0:
         return _fail(f"--seed must be >= 0, got {args.seed}")
+    if not 0.0 <= args.gate_probability < 1.0:
+        return _fail(f"--gate-probability must lie in [0, 1), got {args.gate_probability}")
+    if not (args.max_gap_s > 0):
+        return _fail(f"--max-gap-s must be > 0, got {args.max_gap_s}")
+    if args.amr is not None and not (math.isfinite(args.amr) and args.amr >= 0):
+        return _fail(f"--amr must be >= 0 m^2/kg, got {args.amr}")
     dynamics = args.dynamics or ("ephemeris" if args.frames == "iers" else "cr3bp")
+    if (args.estimate_amr or args.amr is not None or args.force_model != "point-mass") and dynamics != "ephemeris":
+        return _fail("--force-model / --amr / --estimate-amr need the ephemeris dynamics (--frames iers)")
     try:
         sites = load_sites(args.sites) if args.sites else None
     except (OSError, ValueError) as exc:
         return _fail(f"--sites: {exc}")
+    try:
+        obscodes = _load_obscodes(args.obscodes) if args.obscodes else None
+    except (OSError, ValueError) as exc:
+        return _fail(f"--obscodes: {exc}")
     sigma_rad = args.sigma_arcsec * ARCSEC_RAD
-    results = []
-    for f in args.files:
-        try:
-            results.append(read_observations(f, sites=sites, sigma_rad=sigma_rad, require=False))
-        except FormatError as exc:
-            print(str(exc), file=sys.stderr)
-            return 2
-        except OSError as exc:
-            return _fail(f"{f}: {exc.strerror or exc}")
+    results, predict_results = [], []
+    for group, files in ((results, args.files), (predict_results, args.predict or [])):
+        for f in files:
+            try:
+                group.extend(_read_all([f], sites, obscodes, sigma_rad))
+            except FormatError as exc:
+                print(str(exc), file=sys.stderr)
+                return 2
+            except OSError as exc:
+                return _fail(f"{f}: {exc.strerror or exc}")
     obs = merge(*results)
     rejected: Counter = Counter()
     for r in results:
         rejected.update(r.rejected)
+    file_rejected = Counter(rejected)
     n_obs = sum(r.summary()["n_observations"] for r in results)
     truth_at, truth_frame = None, None
     if args.truth_oem:
@@ -256,35 +529,65 @@ def run(args: argparse.Namespace) -> int:
         epoch = _epoch(args, obs)
     except ValueError as exc:
         return _fail(str(exc))
+    # the filter runs with the given AMR, or the estimate's starting value
+    amr = args.amr
+    if args.estimate_amr:
+        from hpgm_ros.analysis.orbit_fit import DEFAULT_AMR_START_M2_KG
+
+        amr = DEFAULT_AMR_START_M2_KG
+    force_model = args.force_model
     run_ = TrackRun()
     if obs:
         try:
             run_ = track_observations(obs, frames=args.frames, epoch_utc=epoch, dynamics=dynamics,
                                       particles=args.particles, seed=args.seed, method=args.method,
-                                      sigma_rad=sigma_rad, truth_at=truth_at)
+                                      sigma_rad=sigma_rad, truth_at=truth_at, gate_probability=args.gate_probability,
+                                      session_config=SessionConfig(custody=CustodyConfig(
+                                          max_streak=CUSTODY_LOSS_STREAK, max_gap_s=args.max_gap_s)),
+                                      force_model=force_model, amr_m2_per_kg=amr)
         except ValueError as exc:
             return _fail(str(exc))
     rejected.update(run_.rejected)
     doc = {"n_observations": int(n_obs), "n_used": int(run_.n_used), "n_rejected": dict(sorted(rejected.items())),
            "final_epoch_utc": None, "final_mean_gcrs_km": None, "final_std_gcrs": None, "consistent_with": None,
            "files": [r.summary() for r in results], "models": run_.models, "n_updates": len(run_.epochs),
-           "oem": None, "mixture": None, "opm": None}
+           "oem": None, "mixture": None, "opm": None,
+           "n_refused": dict(sorted(file_rejected.items())), "rms_arcsec": {"ra_cosdec": None, "dec": None},
+           "residuals": [], "final": None, "fit_ok": False, "fit_problems": [], "fit": None}
+    if args.predict:
+        doc["predictions"] = []
     if not run_.epochs:
+        doc["fit_problems"] = ["no usable observation"]
         if args.json:
             print(json.dumps(doc))
         return _fail("no usable observation (nothing written)", 1) if not args.json else 1
+    # ---- the batch fit over the arc, its residuals and predictions
+    try:
+        fit, ms, reasons, order = batch_fit(run_, obs, max_gap_s=args.max_gap_s, estimate_amr=args.estimate_amr,
+                                            amr=amr)
+    except ValueError as exc:
+        return _fail(f"batch fit: {exc}")
+    fit_doc, (f_epoch, f_state, f_cov) = _fit_document(run_, obs, fit, ms, reasons, order, file_rejected,
+                                                       args.max_gap_s)
+    doc.update(fit_doc)
+    if args.predict:
+        doc["predictions"] = _predictions(fit, run_, merge(*predict_results))
     name = _object_name(obs)
     comments = [f"hpgm_ros track: {args.method}, {args.particles} particles, seed {args.seed}, frames "
-                f"{args.frames}, dynamics {dynamics}", "state and covariance: moment-matched mixture posterior "
+                f"{args.frames}, dynamics {dynamics}, force model {force_model}"
+                + (f", AMR {amr:g} m^2/kg" if amr is not None else ""),
+                "state and covariance: moment-matched mixture posterior "
                 "at each update epoch; full mixture in the hpgm_ros.mixture/1 JSON beside this file"]
     if args.frames == "paper":
         comments.append("frames paper: the paper's GMST-only ECI (no precession/nutation), not a realised GCRF")
-    mixture_path = args.mixture or str(pathlib.Path(args.oem).with_suffix(".mixture.json"))
+    mixture_path = args.mixture or (str(pathlib.Path(args.oem).with_suffix(".mixture.json")) if args.oem else None)
     try:
-        write_oem(run_.epochs, np.array(run_.means), run_.covs, args.oem, object_name=name, object_id=name,
-                  ref_frame=args.ref_frame, comments=comments)
-        write_mixture_json(run_.epochs, run_.mixtures, mixture_path, object_name=name, object_id=name,
-                           ref_frame=args.ref_frame)
+        if args.oem:
+            write_oem(run_.epochs, np.array(run_.means), run_.covs, args.oem, object_name=name, object_id=name,
+                      ref_frame=args.ref_frame, comments=comments)
+        if mixture_path:
+            write_mixture_json(run_.epochs, run_.mixtures, mixture_path, object_name=name, object_id=name,
+                               ref_frame=args.ref_frame)
         if args.opm:
             write_opm(run_.epochs[-1], run_.means[-1], run_.covs[-1], args.opm, object_name=name, object_id=name,
                       ref_frame=args.ref_frame, comments=comments)
@@ -305,19 +608,51 @@ def run(args: argparse.Namespace) -> int:
                                   "n_epochs_nees_le_22.46": int(sum(v <= 22.46 for v in run_.nees if math.isfinite(v)))}
         if not have:
             doc["consistent_with"]["error"] = f"the truth OEM has no state within {TRUTH_MATCH_S} s of the final epoch"
+        truth = truth_at(f_epoch)
+        if truth is not None and np.all(np.isfinite(f_cov)):
+            e = np.asarray(truth, float) - f_state
+            try:
+                nees_fit = float(e @ np.linalg.solve(f_cov, e))
+            except np.linalg.LinAlgError:
+                nees_fit = math.nan
+            doc["final_consistent_with"] = {"epoch_utc": doc["final"]["utc"],
+                                            "nees": nees_fit if math.isfinite(nees_fit) else None,
+                                            "consistent": bool(nees_fit <= 22.46) if math.isfinite(nees_fit) else None}
+    code = 0
+    if not doc["fit_ok"]:
+        code = 3
+        print("python -m hpgm_ros track: THE FIT FAILED ITS OWN CHECKS (fit_ok false, exit 3): "
+              + "; ".join(doc["fit_problems"]), file=sys.stderr)
     if args.json:
         print(json.dumps(doc))
     else:
-        std = doc["final_std_gcrs"]
-        print(f"track: {doc['n_used']} of {n_obs} observation(s) used, {len(run_.epochs)} update(s); final "
-              f"{doc['final_epoch_utc']}: sigma pos [{', '.join(f'{v:.4g}' for v in std[:3])}] km, vel "
-              f"[{', '.join(f'{v:.4g}' for v in std[3:])}] km/s; wrote {args.oem}, {mixture_path}"
-              + (f", {args.opm}" if args.opm else ""))
-        if doc["n_rejected"]:
-            print(f"  rejected: {doc['n_rejected']}")
-        if doc["consistent_with"] is not None:
-            print(f"  truth: {doc['consistent_with']}")
-    return 0
+        _print_text(doc, n_obs, args, mixture_path)
+    return code
+
+
+def _print_text(doc: dict, n_obs: int, args, mixture_path) -> None:
+    std = doc["final_std_gcrs"]
+    wrote = [p for p in (args.oem, mixture_path, args.opm) if p]
+    print(f"track: filter {doc['n_updates']} update(s) of {n_obs} observation(s); last update "
+          f"{doc['final_epoch_utc']}: sigma pos [{', '.join(f'{v:.4g}' for v in std[:3])}] km, vel "
+          f"[{', '.join(f'{v:.4g}' for v in std[3:])}] km/s" + (f"; wrote {', '.join(wrote)}" if wrote else ""))
+    if doc["n_rejected"]:
+        print(f"  filter rejected: {doc['n_rejected']}")
+    f, rms = doc["final"], doc["rms_arcsec"]
+    if f is not None:
+        fs = f["std_gcrs"]
+        print(f"  batch fit at {f['utc']}: {doc['n_used']} used, refused {doc['n_refused']}, RMS RA*cos(Dec) "
+              f"{rms['ra_cosdec'] if rms['ra_cosdec'] is None else round(rms['ra_cosdec'], 3)}\" Dec "
+              f"{rms['dec'] if rms['dec'] is None else round(rms['dec'], 3)}\"; sigma pos "
+              f"[{', '.join(f'{v:.4g}' for v in fs[:3])}] km; fit_ok {doc['fit_ok']}")
+        print(f"  state GCRS km, km/s: [{', '.join(f'{v:.6f}' for v in f['state_gcrs_km'])}]")
+    if "amr" in doc:
+        print(f"  AMR {doc['amr']['value_m2_per_kg']} +- {doc['amr']['sigma']} m^2/kg")
+    for p in doc.get("predictions", []):
+        print(f"  predict {p['utc']} {p['stn']}: O-C {p['dra_cosdec_arcsec']}\" {p['ddec_arcsec']}\" "
+              f"sigma {p['sigma_ra_cosdec_arcsec']}\" {p['sigma_dec_arcsec']}\"")
+    if doc["consistent_with"] is not None:
+        print(f"  truth: {doc['consistent_with']}")
 
 
 def parse_epoch_arg(text: str):

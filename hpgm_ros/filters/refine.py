@@ -39,7 +39,32 @@ from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
 
-__all__ = ["RefineConfig", "HistoryFit", "history_residuals", "fit_history", "RefinedMixture", "refine_mixture"]
+__all__ = ["RefineConfig", "HistoryFit", "history_residuals", "fit_history", "RefinedMixture", "refine_mixture",
+           "MAX_RADIUS_KM", "MAX_SPEED_KM_S"]
+
+#: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
+#: (26 lunar distances, ~7x the radius of the Earth's Hill sphere, 1.5e6 km): it is not propagated
+#: or modelled, and its residuals count as not finite (a Levenberg-Marquardt step to it is rejected).
+MAX_RADIUS_KM = 1e7
+#: Likewise a trial speed above this, km/s (0.1 c; the light-time solution needs |v + V_E| < c).
+MAX_SPEED_KM_S = 0.1 * 299792.458
+#: Where an unphysical row is parked while the rows beside it are evaluated (any valid state).
+_PARKED_STATE = np.array([4.0e5, 0.0, 0.0, 0.0, 1.0, 0.0])
+
+
+def _park_unphysical(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(x', bad)``: ``bad`` (S,) True for the rows of ``x`` (S, 6) that are not finite, beyond
+    :data:`MAX_RADIUS_KM` or faster than :data:`MAX_SPEED_KM_S`; ``x'`` is ``x`` itself when none
+    is, else a copy with those rows parked at a valid state (so the vectorised propagation and
+    light-time model of the other rows run; their results are unchanged)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        bad = ~np.all(np.isfinite(x), axis=1)
+        bad |= np.einsum("si,si->s", x[:, :3], x[:, :3]) > MAX_RADIUS_KM**2
+        bad |= np.einsum("si,si->s", x[:, 3:], x[:, 3:]) > MAX_SPEED_KM_S**2
+    if bad.any():
+        x = x.copy()
+        x[bad] = _PARKED_STATE
+    return x, bad
 
 
 @dataclass(frozen=True)
@@ -112,7 +137,11 @@ def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElM
     r = np.empty((S, M, 2))
     J = np.empty((S, M, 2, 6)) if jacobian else None
     phi = np.broadcast_to(np.eye(6), (S, 6, 6)).copy() if jacobian else None
-    ok = np.ones(S, bool)
+    # an unphysical trial state (non-finite, escaped, faster than light allows) is not evaluated: its
+    # row is parked at a valid state and reported not ok, so a Levenberg-Marquardt step to it is a
+    # rejected step, not an exception that loses the whole fit (and the observation with it)
+    x, bad = _park_unphysical(x)
+    ok = ~bad
     t = float(t_s)
     for j in range(M - 1, -1, -1):   # loop over observation epochs (tens), vectorised over starts
         obs: AnglesMeasurement = history[j]
@@ -123,6 +152,8 @@ def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: AzElM
             if jacobian:
                 phi = p.stm_eci @ phi
             t = obs.t_s
+            x, bad = _park_unphysical(x)
+            ok &= ~bad
         m = model_for(obs)
         r[:, j] = m.residual(obs.z, m.predict(x, t)) / obs.sigma_rad
         if jacobian:
