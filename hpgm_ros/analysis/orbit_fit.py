@@ -72,7 +72,8 @@ from hpgm_ros.filters.refine import RefineConfig, fit_history, history_residuals
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = ["OrbitFitConfig", "OrbitFit", "fit_orbit", "with_area_to_mass", "predict_angles", "angle_rates",
-           "effective_sigmas", "arc_of", "DEFAULT_AMR_START_M2_KG"]
+           "effective_sigmas", "arc_of", "DEFAULT_AMR_START_M2_KG", "osculating_elements",
+           "elements_with_sigmas", "GM_EARTH_KM3_S2"]
 
 #: Where the AMR estimate starts, m^2/kg (a rocket body or a small spacecraft: 0.005-0.03).
 DEFAULT_AMR_START_M2_KG = 0.01
@@ -476,3 +477,53 @@ def arc_of(t_s, t_ref_s: float, max_gap_s: float) -> np.ndarray:
     arc = np.concatenate([[0], np.cumsum(np.diff(t) > max_gap_s)])
     k = arc[int(np.argmin(np.abs(t - t_ref_s)))]
     return arc == k
+
+
+#: DE421's GM of the Earth, km^3/s^2 (the dynamics' own; Folkner et al. 2008).
+GM_EARTH_KM3_S2 = 398600.436233
+
+
+def osculating_elements(state_km, gm_km3_s2: float = GM_EARTH_KM3_S2) -> dict:
+    """Osculating Keplerian elements of a geocentric state (6,) km, km/s in its own axes (GCRS here;
+    the J2000 mean equator differs from them by the 23 mas frame bias): ``a_km``, ``e``, ``i_deg``,
+    ``raan_deg``, ``argp_deg``, ``mean_anomaly_deg`` (elliptic orbits; ``e`` < 1)."""
+    x = np.asarray(state_km, dtype=float).reshape(6)
+    r, v = x[:3], x[3:]
+    rn, v2 = np.linalg.norm(r), float(v @ v)
+    h = np.cross(r, v)
+    hn = np.linalg.norm(h)
+    node = np.cross([0.0, 0.0, 1.0], h)
+    nn = np.linalg.norm(node)
+    evec = np.cross(v, h) / gm_km3_s2 - r / rn
+    e = float(np.linalg.norm(evec))
+    a = 1.0 / (2.0 / rn - v2 / gm_km3_s2)
+    i = math.acos(np.clip(h[2] / hn, -1.0, 1.0))
+    raan = math.atan2(node[1], node[0]) % (2 * math.pi)
+    argp = math.atan2(np.cross(node, evec) @ h / hn, node @ evec) % (2 * math.pi) if nn > 0 else 0.0
+    nu = math.atan2(np.cross(evec, r) @ h / hn, evec @ r)
+    E = 2.0 * math.atan2(math.sqrt(1 - e) * math.sin(nu / 2), math.sqrt(1 + e) * math.cos(nu / 2))
+    M = (E - e * math.sin(E)) % (2 * math.pi)
+    return {"a_km": float(a), "e": e, "i_deg": math.degrees(i), "raan_deg": math.degrees(raan),
+            "argp_deg": math.degrees(argp), "mean_anomaly_deg": math.degrees(M)}
+
+
+def elements_with_sigmas(state_km, cov, gm_km3_s2: float = GM_EARTH_KM3_S2) -> tuple[dict, dict]:
+    """:func:`osculating_elements` and their 1-sigma from the state covariance (6, 6), linear (the
+    Jacobian by central differences, steps 1e-3 of each state sigma)."""
+    x = np.asarray(state_km, dtype=float).reshape(6)
+    P = np.asarray(cov, dtype=float).reshape(6, 6)
+    el = osculating_elements(x, gm_km3_s2)
+    keys = list(el)
+    J = np.zeros((len(keys), 6))
+    for k in range(6):
+        h = 1e-3 * math.sqrt(max(P[k, k], 1e-30))
+        d = np.zeros(6)
+        d[k] = h
+        hi, lo = osculating_elements(x + d, gm_km3_s2), osculating_elements(x - d, gm_km3_s2)
+        for j, key in enumerate(keys):
+            diff = hi[key] - lo[key]
+            if key.endswith("_deg"):
+                diff = (diff + 180.0) % 360.0 - 180.0
+            J[j, k] = diff / (2 * h)
+    S = J @ P @ J.T
+    return el, {k: float(math.sqrt(max(S[j, j], 0.0))) for j, k in enumerate(keys)}

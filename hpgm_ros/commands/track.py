@@ -73,7 +73,6 @@ from __future__ import annotations
 
 import argparse
 import bisect
-import inspect
 import json
 import logging
 import math
@@ -81,7 +80,7 @@ import pathlib
 import re
 import sys
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -116,7 +115,9 @@ GATE_PROBABILITY = 0.9999
 CUSTODY_LOSS_STREAK = 3
 MAX_GAP_S = 2.592e6
 #: Force models (``build_models(force_model=...)``; point-mass = the DE421 Earth, Moon and Sun).
-FORCE_MODELS = getattr(_models, "FORCE_MODELS", ("point-mass", "j2", "j2-srp"))
+FORCE_MODELS = _models.FORCE_MODELS
+#: The filter's own default sigma (its sensor's), rad, where no --sigma-arcsec is given.
+FILTER_SIGMA_RAD = 1.5 * ARCSEC_RAD
 #: Largest distance between an update epoch and the truth OEM epoch used for it, s.
 TRUTH_MATCH_S = 1e-3
 _QUIET = logging.getLogger("hpgm_ros.track.session")
@@ -167,23 +168,9 @@ def _truth_lookup(epochs: list[UtcEpoch], states: np.ndarray):
 
 
 def _build(frames, epoch_utc, site, sigma_rad, angles, dynamics, force_model, amr):
-    """:func:`build_models` with the force model (``force_model``, ``amr_m2_per_kg``) where the
-    factory takes them; else the point-mass models, with J2 / SRP set on their ephemeris dynamics."""
-    kw = dict(frames=frames, epoch_utc=epoch_utc, site=site, sigma_rad=sigma_rad, angles=angles, dynamics=dynamics)
-    if "force_model" in inspect.signature(build_models).parameters:
-        return build_models(**kw, force_model=force_model, amr_m2_per_kg=amr)
-    models = build_models(**kw)
-    if force_model == "point-mass" and amr is None:
-        return models
-    if dynamics != "ephemeris":
-        raise ValueError(f"force model {force_model!r} / an area-to-mass ratio needs --dynamics ephemeris")
-    from hpgm_ros.astro.propagation import EphemerisModel
-
-    if force_model == "j2-srp" and amr is None:
-        raise ValueError("force model 'j2-srp' needs --amr X or --estimate-amr")
-    dyn = EphemerisModel(models.dynamics.epoch_jd_tdb, j2=force_model in ("j2", "j2-srp"),
-                         area_to_mass_m2_kg=float(amr or 0.0))
-    return replace(models, dynamics=dyn)
+    """:func:`build_models` with the force model (an AMR only for a preset with SRP)."""
+    return build_models(frames=frames, epoch_utc=epoch_utc, site=site, sigma_rad=sigma_rad, angles=angles,
+                        dynamics=dynamics, force_model=force_model, amr_m2_per_kg=amr)
 
 
 def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, particles: int, seed: int,
@@ -214,10 +201,7 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
     epoch_at = {}  # stamp (Unix s, as submitted) -> the observation's exact UTC epoch
     for o, m in zip(obs, ms):
         epoch_at.setdefault(session.epoch_unix_s + m.t_s, o.epoch_utc)
-    described = models.describe()
-    described.setdefault("force_model", force_model)
-    described.setdefault("amr_m2_per_kg", amr_m2_per_kg)
-    out = TrackRun(models=described, filter=filt, frame_epoch=frame_epoch)
+    out = TrackRun(models=models.describe(), filter=filt, frame_epoch=frame_epoch)
 
     def truth_of(stamp: float):
         return None if truth_at is None else truth_at(epoch_at[stamp])
@@ -404,12 +388,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "overlays the built-in MPC codes")
     parser.add_argument("--obscodes", default=None, metavar="FILE",
                         help="MPC observatory-code list (ObsCodes.html or plain text) replacing the built-in one")
-    parser.add_argument("--sigma-arcsec", type=float, default=1.5, metavar="S",
-                        help="one-sigma noise per angle where the file gives none, arcsec (default 1.5)")
+    parser.add_argument("--sigma-arcsec", type=float, default=None, metavar="S",
+                        help="one-sigma noise per angle where the file gives none, arcsec (default: MPC lines the "
+                             "veres2017 weighting scheme, other files 1.5)")
     parser.add_argument("--dynamics", choices=DYNAMICS_NAMES, default=None,
                         help="filter dynamics (default: ephemeris with --frames iers, cr3bp with paper)")
-    parser.add_argument("--force-model", choices=FORCE_MODELS, default="point-mass",
-                        help="forces of the ephemeris dynamics (default point-mass: DE421 Earth, Moon, Sun)")
+    parser.add_argument("--force-model", choices=FORCE_MODELS, default=None,
+                        help="forces of the ephemeris dynamics (default point-mass: DE421 Earth, Moon, Sun; j2-srp "
+                             "with --amr or --estimate-amr)")
     amr = parser.add_mutually_exclusive_group()
     amr.add_argument("--amr", type=float, default=None, metavar="X",
                      help="area-to-mass ratio for solar radiation pressure, m^2/kg")
@@ -478,7 +464,7 @@ def _load_obscodes(path):
 
 def run(args: argparse.Namespace) -> int:
     """Read, track, fit, write; returns the exit code (module docstring)."""
-    if not (math.isfinite(args.sigma_arcsec) and args.sigma_arcsec > 0):
+    if args.sigma_arcsec is not None and not (math.isfinite(args.sigma_arcsec) and args.sigma_arcsec > 0):
         return _fail(f"--sigma-arcsec must be > 0, got {args.sigma_arcsec}")
     if args.particles < 100:
         return _fail(f"--particles must be >= 100, got {args.particles}")
@@ -491,8 +477,13 @@ def run(args: argparse.Namespace) -> int:
     if args.amr is not None and not (math.isfinite(args.amr) and args.amr >= 0):
         return _fail(f"--amr must be >= 0 m^2/kg, got {args.amr}")
     dynamics = args.dynamics or ("ephemeris" if args.frames == "iers" else "cr3bp")
-    if (args.estimate_amr or args.amr is not None or args.force_model != "point-mass") and dynamics != "ephemeris":
+    wants_srp = args.estimate_amr or args.amr is not None
+    force_model = args.force_model or ("j2-srp" if wants_srp else "point-mass")
+    if (wants_srp or force_model != "point-mass") and dynamics != "ephemeris":
         return _fail("--force-model / --amr / --estimate-amr need the ephemeris dynamics (--frames iers)")
+    if wants_srp and not force_model.endswith("-srp"):
+        return _fail(f"--amr / --estimate-amr need a force model with solar radiation pressure (j2-srp), not "
+                     f"{force_model!r}")
     try:
         sites = load_sites(args.sites) if args.sites else None
     except (OSError, ValueError) as exc:
@@ -501,7 +492,8 @@ def run(args: argparse.Namespace) -> int:
         obscodes = _load_obscodes(args.obscodes) if args.obscodes else None
     except (OSError, ValueError) as exc:
         return _fail(f"--obscodes: {exc}")
-    sigma_rad = args.sigma_arcsec * ARCSEC_RAD
+    # None: the files' own sigmas, else the MPC weighting scheme, else 1.5" (the readers' rule)
+    sigma_rad = None if args.sigma_arcsec is None else args.sigma_arcsec * ARCSEC_RAD
     results, predict_results = [], []
     for group, files in ((results, args.files), (predict_results, args.predict or [])):
         for f in files:
@@ -529,19 +521,16 @@ def run(args: argparse.Namespace) -> int:
         epoch = _epoch(args, obs)
     except ValueError as exc:
         return _fail(str(exc))
-    # the filter runs with the given AMR, or the estimate's starting value
+    # the filter runs with the force model (a *-srp preset with --amr, else its default AMR);
+    # --estimate-amr fits the AMR in the batch fit from there
     amr = args.amr
-    if args.estimate_amr:
-        from hpgm_ros.analysis.orbit_fit import DEFAULT_AMR_START_M2_KG
-
-        amr = DEFAULT_AMR_START_M2_KG
-    force_model = args.force_model
     run_ = TrackRun()
     if obs:
         try:
             run_ = track_observations(obs, frames=args.frames, epoch_utc=epoch, dynamics=dynamics,
                                       particles=args.particles, seed=args.seed, method=args.method,
-                                      sigma_rad=sigma_rad, truth_at=truth_at, gate_probability=args.gate_probability,
+                                      sigma_rad=FILTER_SIGMA_RAD if sigma_rad is None else sigma_rad,
+                                      truth_at=truth_at, gate_probability=args.gate_probability,
                                       session_config=SessionConfig(custody=CustodyConfig(
                                           max_streak=CUSTODY_LOSS_STREAK, max_gap_s=args.max_gap_s)),
                                       force_model=force_model, amr_m2_per_kg=amr)
@@ -562,9 +551,10 @@ def run(args: argparse.Namespace) -> int:
             print(json.dumps(doc))
         return _fail("no usable observation (nothing written)", 1) if not args.json else 1
     # ---- the batch fit over the arc, its residuals and predictions
+    amr_start = run_.models.get("amr_m2_per_kg")
     try:
         fit, ms, reasons, order = batch_fit(run_, obs, max_gap_s=args.max_gap_s, estimate_amr=args.estimate_amr,
-                                            amr=amr)
+                                            amr=amr_start)
     except ValueError as exc:
         return _fail(f"batch fit: {exc}")
     fit_doc, (f_epoch, f_state, f_cov) = _fit_document(run_, obs, fit, ms, reasons, order, file_rejected,
@@ -575,7 +565,7 @@ def run(args: argparse.Namespace) -> int:
     name = _object_name(obs)
     comments = [f"hpgm_ros track: {args.method}, {args.particles} particles, seed {args.seed}, frames "
                 f"{args.frames}, dynamics {dynamics}, force model {force_model}"
-                + (f", AMR {amr:g} m^2/kg" if amr is not None else ""),
+                + (f", AMR {run_.models['amr_m2_per_kg']:g} m^2/kg" if run_.models.get("amr_m2_per_kg") else ""),
                 "state and covariance: moment-matched mixture posterior "
                 "at each update epoch; full mixture in the hpgm_ros.mixture/1 JSON beside this file"]
     if args.frames == "paper":
