@@ -214,3 +214,19 @@ def test_an_unphysical_step_is_rejected_not_raised(filt, monkeypatch):
     assert calls["n"] > 2 and fit.converged[0]
     assert math.isfinite(fit.chi2[0]) and abs(fit.chi2[0] - ref.chi2[0]) < 1e-3
     assert _nees(fit.means[0] - ref.means[0], ref.covs[0]) < 1e-3
+
+
+@pytest.mark.slow
+def test_estimated_area_to_mass_ratio(filt):
+    """Truth with J2 and SRP (AMR 0.05 m^2/kg) over 12 days; the fit with J2 and the AMR as a 7th
+    parameter (starting at 0.01) passes its checks, the AMR within 3 sigma of the truth's and the
+    truth's state NEES (marginal covariance) below the chi-square(6) 0.999 quantile."""
+    truth_dyn = EphemerisModel(filt.dynamics.epoch_jd_tdb, j2=True, area_to_mass_m2_kg=0.05)
+    rng = np.random.default_rng(7)
+    ms, truth = _simulate(filt, rng, _epochs((0, 4, 8, 12), 3), dynamics=truth_dyn)
+    j2 = EphemerisModel(filt.dynamics.epoch_jd_tdb, j2=True, area_to_mass_m2_kg=0.01)
+    fit = _fit(filt, ms, truth[-1], dynamics=j2, estimate_amr=True, amr=0.01)
+    assert fit.ok, fit.problems
+    assert fit.amr_sigma is not None and abs(fit.amr - 0.05) < 3 * fit.amr_sigma, (fit.amr, fit.amr_sigma)
+    assert fit.amr_sigma < 0.01
+    assert _nees(fit.state - truth[-1], fit.cov) < chi2_dist.ppf(0.999, 6)

@@ -7,7 +7,9 @@ per night, the mean observed-minus-predicted vector against the predicted covari
 (the prediction's own variance, ~the same for every observation of a night, plus the observations'
 noise / n) gives a chi-square(2) value; their sum over the nights must lie below the chi-square(8)
 0.999 quantile (approximate: the nights share the one estimation error). The fit itself passes its
-checks with every observation used.
+checks with every observation used. The follow-up ephemeris (``--ephemeris-for``) for the station of
+the first observation of Jan 18, at its epoch, repeats that prediction and has the object above the
+horizon.
 """
 from __future__ import annotations
 
@@ -38,10 +40,13 @@ def _split(tmp_path, before: str):
 
 def test_first_two_nights_predict_the_later_ones(tmp_path):
     first, rest = _split(tmp_path, "2022-01-17")
+    target = min((o for o in read_observations(rest).observations if str(o.epoch_utc) >= "2022-01-18"),
+                 key=lambda o: o.epoch_utc)
+    when = str(target.epoch_utc)
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         code = cli.main(["track", str(first), "--particles", "2000", "--seed", "0", "--predict", str(rest),
-                         "--json"])
+                         "--ephemeris-for", target.station, "--from", when, "--to", when, "--json"])
     doc = json.loads(out.getvalue().strip().splitlines()[-1])
     assert code == 0 and doc["fit_ok"], doc["fit_problems"]
     assert doc["n_used"] == 23 and doc["n_refused"] == {}
@@ -59,3 +64,10 @@ def test_first_two_nights_predict_the_later_ones(tmp_path):
         var = pred.mean(axis=0) + noise.mean(axis=0) / len(ps)
         total += float(np.sum(m**2 / var))
     assert total <= chi2_dist.ppf(0.999, 2 * len(nights)), total
+    # the follow-up ephemeris for that station at that observation's epoch is the same prediction, and
+    # the object was above the observer's horizon
+    (row,) = doc["ephemeris"]["rows"]
+    (pred,) = [p for p in doc["predictions"] if p["utc"] == when and p["stn"] == target.station]
+    assert row["utc"] == when
+    assert abs(row["ra_deg"] - pred["ra_deg"]) < 1e-9 and abs(row["dec_deg"] - pred["dec_deg"]) < 1e-9
+    assert row["sigma_dec_arcsec"] == pred["sigma_dec_arcsec"] and row["elevation_deg"] > 0.0

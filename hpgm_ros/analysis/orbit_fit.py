@@ -414,10 +414,12 @@ def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, d
 
 
 # ------------------------------------------------------------------------------------------ predictions
-def predict_angles(fit: OrbitFit, measurements, *, dynamics, model_for, rtol: float, atol: float):
+def predict_angles(fit: OrbitFit, measurements, *, dynamics, model_for, rtol: float, atol: float,
+                   return_states: bool = False):
     """Predicted angles (K, 2) rad, their covariance (K, 2, 2) rad^2 from the fit's covariance
     (linear: ``G P G^T``, ``G = H Phi(t_k, t_s)`` and, with an estimated AMR, its finite-difference
-    column) and ``ok`` (K,) for ``measurements`` at any epochs (before or after the fit epoch).
+    column) and ``ok`` (K,) for ``measurements`` at any epochs (before or after the fit epoch);
+    with ``return_states`` also the propagated states (K, 6) km, km/s.
 
     ``dynamics``: the dynamics of the fit (``fit.dynamics``, the AMR applied); ``dynamics`` without
     the AMR is not needed: the AMR column uses :func:`with_area_to_mass` of it."""
@@ -426,6 +428,7 @@ def predict_angles(fit: OrbitFit, measurements, *, dynamics, model_for, rtol: fl
     z = np.full((K, 2), np.nan)
     P = np.full((K, 2, 2), np.nan)
     ok = np.zeros(K, bool)
+    states = np.full((K, 6), np.nan)
     order = np.argsort([m.t_s for m in ms], kind="stable")
     ahead = [int(k) for k in order if ms[k].t_s >= fit.t_s]
     behind = [int(k) for k in order[::-1] if ms[k].t_s < fit.t_s]
@@ -450,8 +453,8 @@ def predict_angles(fit: OrbitFit, measurements, *, dynamics, model_for, rtol: fl
                 G = np.concatenate([G, _amr_sensitivity(fit, m, model, dynamics, rtol, atol)[:, None]], axis=1)
             else:
                 cov = fit.cov
-            z[k], P[k], ok[k] = zk, G @ cov @ G.T, True
-    return z, P, ok
+            z[k], P[k], ok[k], states[k] = zk, G @ cov @ G.T, True, x[0]
+    return (z, P, ok, states) if return_states else (z, P, ok)
 
 
 def _amr_sensitivity(fit: OrbitFit, m: AnglesMeasurement, model, dynamics, rtol, atol) -> np.ndarray:

@@ -378,6 +378,66 @@ def _predictions(fit: OrbitFit, run_: TrackRun, pobs) -> list:
     return out
 
 
+#: Most rows of a follow-up ephemeris.
+MAX_EPHEMERIS_ROWS = 20000
+
+
+def _ephemeris(fit: OrbitFit, run_: TrackRun, station: str, site, start, end, step_s: float) -> dict:
+    """The follow-up ephemeris (``--ephemeris-for``): per epoch, the predicted astrometric RA/Dec, their
+    rates (RA*cos(Dec), Dec; arcsec/s, a 1 s difference), 1-sigma (RA*cos(Dec), Dec) from the fit's
+    covariance, the elevation and the Sun's, and ``visible`` (elevation > 0, Sun below -12 deg, not
+    behind the Moon: :func:`hpgm_ros.sensors.telescope.visibility_masks`)."""
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.sensors.telescope import VisibilityConfig, visibility_masks
+
+    filt = run_.filter
+    t0, t1 = start.seconds_since(run_.frame_epoch), end.seconds_since(run_.frame_epoch)
+    times = np.arange(t0, t1 + 1e-9, step_s)
+    ms = [AnglesMeasurement(float(t), np.zeros(2), np.full(2, FILTER_SIGMA_RAD), kind="radec", site=site)
+          for t in times]
+    kw = dict(dynamics=fit.dynamics, model_for=filt.sensor_for, rtol=filt.config.rtol, atol=filt.config.atol)
+    z, P, ok, states = predict_angles(fit, ms, return_states=True, **kw)
+    z1, _, ok1 = predict_angles(fit, [AnglesMeasurement(m.t_s + 1.0, m.z, m.sigma_rad, kind="radec", site=site)
+                                      for m in ms], **kw)
+    good = ok & ok1
+    vis = None
+    if good.any():
+        vis = visibility_masks(times[good], states[good], site, filt.sensor.model,
+                               VisibilityConfig(elevation_mask_deg=0.0, night_only=True, sun_max_elevation_deg=-12.0))
+    rows, g = [], 0
+    for k, t in enumerate(times):
+        row = {"utc": str(run_.frame_epoch.plus_seconds(float(t))), "ra_deg": None, "dec_deg": None,
+               "rate_ra_cosdec_arcsec_s": None, "rate_dec_arcsec_s": None, "sigma_ra_cosdec_arcsec": None,
+               "sigma_dec_arcsec": None, "elevation_deg": None, "sun_elevation_deg": None, "visible": False}
+        if good[k]:
+            c = math.cos(z[k, 1])
+            d = np.angle(np.exp(1j * (z1[k] - z[k])))
+            row.update(ra_deg=math.degrees(z[k, 0]) % 360.0, dec_deg=math.degrees(z[k, 1]),
+                       rate_ra_cosdec_arcsec_s=_arcsec(d[0] * c), rate_dec_arcsec_s=_arcsec(d[1]),
+                       sigma_ra_cosdec_arcsec=_arcsec(math.sqrt(max(P[k, 0, 0], 0.0)) * c),
+                       sigma_dec_arcsec=_arcsec(math.sqrt(max(P[k, 1, 1], 0.0))),
+                       elevation_deg=math.degrees(vis.el_rad[g]),
+                       sun_elevation_deg=math.degrees(vis.sun_el_rad[g]) if vis.sun_el_rad is not None else None,
+                       visible=bool(vis.visible[g]))
+            g += 1
+        rows.append(row)
+    return {"station": station, "site": site.as_dict(), "step_s": step_s, "rows": rows,
+            "visible_if": "elevation > 0 deg, Sun elevation < -12 deg, not occulted by the Moon"}
+
+
+def _print_ephemeris(eph: dict) -> None:
+    print(f"ephemeris for {eph['station']} (RA/Dec astrometric ICRF; rates and sigmas RA*cos(Dec), Dec):")
+    head = ("UTC", "RA deg", "Dec deg", "RA rate\"/s", "Dec rate\"/s", "sRA\"", "sDec\"", "El deg", "Sun deg")
+    print("{:<24} {:>11} {:>10} {:>11} {:>11} {:>9} {:>9} {:>7} {:>7} vis".format(*head))
+    for r in eph["rows"]:
+        if r["ra_deg"] is None:
+            print(f"{r['utc'][:23]:<24} (propagation failed)")
+            continue
+        print(f"{r['utc'][:23]:<24} {r['ra_deg']:11.6f} {r['dec_deg']:10.6f} {r['rate_ra_cosdec_arcsec_s']:11.4f} "
+              f"{r['rate_dec_arcsec_s']:11.4f} {r['sigma_ra_cosdec_arcsec']:9.2f} {r['sigma_dec_arcsec']:9.2f} "
+              f"{r['elevation_deg']:7.2f} {r['sun_elevation_deg']:7.2f} {'yes' if r['visible'] else 'no'}")
+
+
 # ------------------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options on ``parser``."""
@@ -427,6 +487,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="truth OEM (EARTH centre, same frame): NEES and HPD level at the final epoch")
     parser.add_argument("--predict", nargs="+", default=None, metavar="FILE",
                         help="observation files to predict from the final fit (angles, 1-sigma, observed - predicted)")
+    parser.add_argument("--ephemeris-for", default=None, metavar="STN",
+                        help="follow-up ephemeris from the final fit for this station (MPC code or --sites name)")
+    parser.add_argument("--from", dest="eph_from", default=None, metavar="ISO", help="ephemeris start, UTC")
+    parser.add_argument("--to", dest="eph_to", default=None, metavar="ISO", help="ephemeris end, UTC")
+    parser.add_argument("--step", dest="eph_step", type=float, default=600.0, metavar="S",
+                        help="ephemeris step, s (default 600)")
     parser.add_argument("--json", action="store_true", help="print one JSON object (one line) at the end")
 
 
@@ -484,6 +550,19 @@ def run(args: argparse.Namespace) -> int:
     if wants_srp and not force_model.endswith("-srp"):
         return _fail(f"--amr / --estimate-amr need a force model with solar radiation pressure (j2-srp), not "
                      f"{force_model!r}")
+    eph_range = None
+    if args.ephemeris_for is not None:
+        if not (args.eph_from and args.eph_to):
+            return _fail("--ephemeris-for needs --from ISO and --to ISO")
+        if not (math.isfinite(args.eph_step) and args.eph_step > 0):
+            return _fail(f"--step must be > 0 s, got {args.eph_step}")
+        try:
+            eph_range = (epoch_of(parse_epoch_arg(args.eph_from)), epoch_of(parse_epoch_arg(args.eph_to)))
+        except ValueError as exc:
+            return _fail(f"--from/--to: {exc}")
+        span = eph_range[1].seconds_since(eph_range[0])
+        if span < 0 or span / args.eph_step + 1 > MAX_EPHEMERIS_ROWS:
+            return _fail(f"--from/--to/--step: need --to after --from and at most {MAX_EPHEMERIS_ROWS} rows")
     try:
         sites = load_sites(args.sites) if args.sites else None
     except (OSError, ValueError) as exc:
@@ -562,6 +641,13 @@ def run(args: argparse.Namespace) -> int:
     doc.update(fit_doc)
     if args.predict:
         doc["predictions"] = _predictions(fit, run_, merge(*predict_results))
+    if eph_range is not None:
+        from hpgm_ros.formats.sites import site_lookup
+
+        site, why = site_lookup(sites, obscodes)(args.ephemeris_for)
+        if site is None:
+            return _fail(f"--ephemeris-for: {why[1]}")
+        doc["ephemeris"] = _ephemeris(fit, run_, args.ephemeris_for, site, *eph_range, args.eph_step)
     name = _object_name(obs)
     comments = [f"hpgm_ros track: {args.method}, {args.particles} particles, seed {args.seed}, frames "
                 f"{args.frames}, dynamics {dynamics}, force model {force_model}"
@@ -617,6 +703,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(doc))
     else:
         _print_text(doc, n_obs, args, mixture_path)
+        if "ephemeris" in doc:
+            _print_ephemeris(doc["ephemeris"])
     return code
 
 
