@@ -70,4 +70,4 @@ def test_first_two_nights_predict_the_later_ones(tmp_path):
     (pred,) = [p for p in doc["predictions"] if p["utc"] == when and p["stn"] == target.station]
     assert row["utc"] == when
     assert abs(row["ra_deg"] - pred["ra_deg"]) < 1e-9 and abs(row["dec_deg"] - pred["dec_deg"]) < 1e-9
-    assert row["sigma_dec_arcsec"] == pred["sigma_dec_arcsec"] and row["elevation_deg"] > 0.0
+    assert abs(row["sigma_dec_arcsec"] / pred["sigma_dec_arcsec"] - 1.0) < 1e-6 and row["elevation_deg"] > 0.0

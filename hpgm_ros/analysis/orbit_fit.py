@@ -259,7 +259,10 @@ def _fit_state(starts, t_s, hist, sensor, dynamics, cfg: OrbitFitConfig, hr):
     """fit_history from every start; the lowest-chi2 solution: (x, cov, chi2, converged, iterations)."""
     rc = RefineConfig(max_iterations=cfg.max_iterations, max_iterations_undecided=cfg.max_iterations,
                       accept_probability=cfg.fit_probability)
-    fit = fit_history(starts, t_s, hist, sensor, rc, dynamics=dynamics, **hr)
+    try:
+        fit = fit_history(starts, t_s, hist, sensor, rc, dynamics=dynamics, **hr)
+    except np.linalg.LinAlgError:     # a singular damped normal matrix: no fit from these starts
+        return np.asarray(starts, float)[0].copy(), None, math.inf, False, 0
     chi2 = np.where(np.isfinite(fit.chi2), fit.chi2, np.inf)
     i = int(np.argmin(chi2))
     return fit.means[i].copy(), fit.covs[i].copy(), float(chi2[i]), bool(fit.converged[i]), int(fit.iterations)
@@ -273,8 +276,10 @@ def _fit_state_and_amr(starts, t_s, hist, sensor, dynamics, amr, cfg: OrbitFitCo
     for _ in range(cfg.amr_max_iterations):
         a = a_next
         dyn = with_area_to_mass(dynamics, a)
-        x, _, chi2, conv, it = _fit_state(x0, t_s, hist, sensor, dyn, cfg, hr)
+        x, cov6, chi2, conv, it = _fit_state(x0, t_s, hist, sensor, dyn, cfg, hr)
         total += it
+        if cov6 is None:
+            return x, a, None, chi2, False, total
         r, J, ok = history_residuals(x[None], t_s, hist, sensor, dynamics=dyn, **hr)
         col = _amr_column(x, t_s, hist, sensor, dynamics, a, cfg, hr) if ok[0] else None
         if col is None or not conv:
@@ -402,8 +407,11 @@ def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, d
     if not problems:
         hist = _with_sigmas([ms[i] for i in np.flatnonzero(used)], sig[used])
         # the state block conditional on the AMR (the AMR is not varied at the sigma points)
-        cond = np.linalg.inv(np.linalg.inv(cov_full)[:6, :6]) if estimate_amr else cov
-        linear = _linear_enough(x, cond, chi2, t_s, hist, sensor, dyn, cfg, hr)
+        try:
+            cond = np.linalg.inv(np.linalg.inv(cov_full)[:6, :6]) if estimate_amr else cov
+            linear = _linear_enough(x, cond, chi2, t_s, hist, sensor, dyn, cfg, hr)
+        except np.linalg.LinAlgError:
+            linear = False
     reason = ["" if u else ("outlier" if e else "excluded") for u, e in zip(used, elig)]
     amr_sigma = float(math.sqrt(cov_full[6, 6])) if estimate_amr and np.isfinite(cov_full[6, 6]) else None
     return OrbitFit(state=x, cov=0.5 * (cov + cov.T), cov_full=cov_full, t_s=float(t_s), used=used.copy(),

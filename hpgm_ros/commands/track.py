@@ -496,6 +496,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object (one line) at the end")
 
 
+def _finite(v):
+    """The JSON document with every non-finite float as null (strict JSON has no NaN/Infinity)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    return v
+
+
 def _fail(text: str, code: int = 2) -> int:
     print(f"python -m hpgm_ros track: {text}", file=sys.stderr)
     return code
@@ -627,14 +638,14 @@ def run(args: argparse.Namespace) -> int:
     if not run_.epochs:
         doc["fit_problems"] = ["no usable observation"]
         if args.json:
-            print(json.dumps(doc))
+            print(json.dumps(_finite(doc), allow_nan=False))
         return _fail("no usable observation (nothing written)", 1) if not args.json else 1
     # ---- the batch fit over the arc, its residuals and predictions
     amr_start = run_.models.get("amr_m2_per_kg")
     try:
         fit, ms, reasons, order = batch_fit(run_, obs, max_gap_s=args.max_gap_s, estimate_amr=args.estimate_amr,
                                             amr=amr_start)
-    except ValueError as exc:
+    except (ValueError, np.linalg.LinAlgError) as exc:
         return _fail(f"batch fit: {exc}")
     fit_doc, (f_epoch, f_state, f_cov) = _fit_document(run_, obs, fit, ms, reasons, order, file_rejected,
                                                        args.max_gap_s)
@@ -700,7 +711,7 @@ def run(args: argparse.Namespace) -> int:
         print("python -m hpgm_ros track: THE FIT FAILED ITS OWN CHECKS (fit_ok false, exit 3): "
               + "; ".join(doc["fit_problems"]), file=sys.stderr)
     if args.json:
-        print(json.dumps(doc))
+        print(json.dumps(_finite(doc), allow_nan=False))
     else:
         _print_text(doc, n_obs, args, mixture_path)
         if "ephemeris" in doc:
