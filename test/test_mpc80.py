@@ -66,6 +66,51 @@ def test_change5t1_reads_whole(change):
     assert six.sigma_time_s == pytest.approx(0.0864 / math.sqrt(12.0), rel=1e-12)
 
 
+def test_change5t1_tracklets_are_smooth(change):
+    """Each station's observations of one night lie on a smooth track: a cubic in time fits RA cos(dec)
+    and Dec to < 1.5" (measured: <= 0.96"), in both line forms (J95's five high-precision lines
+    included). A misread column (a date running into the RA, degrees taken for hours) would leave
+    arcminutes."""
+    nights = {}
+    for o in change.observations:
+        nights.setdefault((o.station, o.epoch_utc.mjd), []).append(o)
+    checked = 0
+    for (station, _), obs in nights.items():
+        if len(obs) < 5:
+            continue
+        t = np.array([o.epoch_utc.seconds_since(obs[0].epoch_utc) for o in obs]) / 3600.0
+        ra = np.unwrap([o.z_rad[0] for o in obs])
+        dec = np.array([o.z_rad[1] for o in obs])
+        for y, scale in ((ra, math.cos(dec.mean())), (dec, 1.0)):
+            resid = (y - np.polyval(np.polyfit(t - t.mean(), y, 3), t - t.mean())) * scale / ARCSEC_RAD
+            assert np.max(np.abs(resid)) < 1.5, (station, resid)
+        checked += len(obs)
+    assert checked >= 95
+
+
+def test_change5t1_against_astropy(change):
+    """Every sexagesimal line's RA/Dec and date, converted independently by astropy (Angle of the
+    printed text, Time of the calendar date plus the day fraction), equal ours."""
+    import astropy.units as u
+    from astropy.coordinates import Angle
+    from astropy.time import Time
+
+    lines = CHANGE.read_text().splitlines()
+    n = 0
+    for o in change.observations:
+        rec80 = lines[o.line - 1].rjust(80)
+        if rec80[15] not in "12":
+            continue  # the high-precision lines: checked by hand above
+        ra = Angle(rec80[32:44].strip(), unit="hourangle").rad
+        dec = Angle(rec80[44:56].strip().replace(" ", ":", 2), unit="deg").rad
+        assert o.z_rad[0] == pytest.approx(ra, abs=1e-14) and o.z_rad[1] == pytest.approx(dec, abs=1e-14)
+        y, m, d = rec80[15:19], rec80[20:22], rec80[23:32]
+        t = Time(f"{y}-{m}-{d[:2]}", scale="utc") + float("0" + d[2:]) * u.day  # no leap second on these days
+        assert abs((Time(o.epoch_utc.iso(), scale="utc") - t).to_value("s")) < 1e-6
+        n += 1
+    assert n == 111 - 11  # all but the 11 high-precision lines
+
+
 def test_change5t1_high_precision_lines(change):
     by_line = {o.line: o for o in change.observations}
     hp = by_line[50]  # 2015-007B KCK220117:190403   007.04752   -06.05120   ... 970
@@ -143,6 +188,12 @@ def test_stripped_leading_blanks_and_designations():
     r = read_mpc80_text(line.lstrip() + "\n" + rec(desig="00433       ") + "\n" + rec(desig="A0000       "))
     assert [o.object_id for o in r.observations] == ["2015 AB1", "433", "100000"]
     assert unpack_designation("     K07Tf8A") == "2007 TA418" and unpack_designation("  2015-007B") == "2015-007B"
+    assert unpack_designation("0001P       ") == "1P" and unpack_designation("    CJ95A010") == "C/1995 A1"
+    assert unpack_designation("    PJ94P01b") == "P/1994 P1-B"
+    # a stripped line whose temporary designation reads like a header keyword is still an observation
+    tel = rec(desig="TEL         ").lstrip()
+    r = read_mpc80_text("COD C95\n" + tel)
+    assert r.ignored == {"header_record": 1} and [o.object_id for o in r.observations] == ["TEL"]
 
 
 def test_explicit_sigma_overrides_the_scheme():
@@ -216,9 +267,11 @@ def test_obscodes_positions_against_erfa():
         assert math.hypot(xyz[0], xyz[1]) / a_m == pytest.approx(rc, abs=1e-12)
         assert xyz[2] / a_m == pytest.approx(rs, abs=1e-12)
         assert math.degrees(math.atan2(xyz[1], xyz[0])) % 360.0 == pytest.approx(lon, abs=1e-9)
-    # A published position: Haute-Provence (C95 SATINO) lies at ~43.93 N, 5.71 E, ~650 m.
-    c95 = table["C95"]
-    assert abs(c95.lat_deg - 43.93) < 0.02 and abs(c95.lon_deg - 5.712) < 1e-3 and 300 < c95.h_m < 1000
+    # Published positions: Observatoire de Haute-Provence (C95 SATINO is there) 43 55 51 N, 5 42 48 E,
+    # ~650 m; Siding Spring Observatory (413) 31 16 24 S, 149 03 52 E, 1165 m.
+    c95, sso = table["C95"], table["413"]
+    assert abs(c95.lat_deg - 43.9308) < 0.01 and abs(c95.lon_deg - 5.7133) < 0.01 and abs(c95.h_m - 650) < 100
+    assert abs(sso.lat_deg + 31.2733) < 0.01 and abs(sso.lon_deg - 149.0644) < 0.01 and abs(sso.h_m - 1165) < 50
 
 
 def test_load_obscodes_text_caps_and_refusals(tmp_path, monkeypatch):

@@ -48,7 +48,9 @@ The fit's own checks (``problems``; :attr:`OrbitFit.ok` is True only without any
 * ``outliers``: more than ``max_outlier_fraction`` (20%) of the observations rejected (a fit that
   only fits by discarding its data);
 * ``covariance``: ``A`` is singular or not positive definite;
-* ``too few observations``: fewer than 4 used (dof <= 1 with 6 parameters).
+* (not a problem but a ``warnings`` entry: 3 observations or fewer leave no degree of freedom for
+  the residual test; 2 or fewer make the normal matrix singular, which is the ``covariance``
+  problem).
 
 Besides, :attr:`OrbitFit.linear` says whether the chi2 surface is quadratic at the covariance's
 own 3-sigma points (``x* +- 3 L e_i``, ``A^-1 = L L^T``: the exact chi2 must rise by 9 within 30%),
@@ -154,6 +156,7 @@ class OrbitFit:
     problems: list = field(default_factory=list)
     dynamics: object = None
     linear: bool = False
+    warnings: list = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -385,8 +388,10 @@ def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, d
     n_used = int(np.count_nonzero(used))
     dof = 2 * n_used - n_par
     threshold = float(chi2_dist.ppf(cfg.fit_probability, dof)) if dof > 0 else math.nan
-    if n_used < 4:
-        problems.append(f"too few observations: {n_used} used (4 needed for a checkable fit of {n_par} parameters)")
+    warnings = []
+    if 2 * n_used <= n_par:
+        warnings.append(f"not checkable: {n_used} observations leave {dof} degrees of freedom for {n_par} "
+                        "parameters (no residual test)")
     if cov_full is None or not np.all(np.isfinite(cov_full)):
         problems.append("covariance: the normal matrix is singular (the arc does not determine the orbit)")
         cov_full = np.full((n_par, n_par), np.nan)
@@ -418,7 +423,7 @@ def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, d
                     reason=reason, residual_rad=res, sigma_rad=sig, d2=d2, chi2=float(chi2), dof=int(dof),
                     threshold=threshold, converged=bool(converged), passes=int(passes), iterations=int(iterations),
                     amr=None if amr is None else float(amr), amr_sigma=amr_sigma, estimate_amr=bool(estimate_amr),
-                    problems=problems, dynamics=dyn, linear=bool(linear))
+                    problems=problems, dynamics=dyn, linear=bool(linear), warnings=warnings)
 
 
 # ------------------------------------------------------------------------------------------ predictions

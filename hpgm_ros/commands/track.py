@@ -318,7 +318,7 @@ def _fit_document(run_: TrackRun, obs, fit: OrbitFit, ms, reasons, order, file_r
     rms = ({"ra_cosdec": _arcsec(math.sqrt(np.mean((res[u, 0] * cos2[u]) ** 2))),
             "dec": _arcsec(math.sqrt(np.mean(res[u, 1] ** 2)))} if u.any() else {"ra_cosdec": None, "dec": None})
     e_fit = run_.frame_epoch.plus_seconds(fit.t_s)
-    warnings = []
+    warnings = list(fit.warnings)
     if fit.ok and not fit.linear:
         # the residuals fit, but N(x*, A^-1) does not describe the uncertainty (a short arc): the
         # filter's mixture posterior is the final estimate
@@ -494,6 +494,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--step", dest="eph_step", type=float, default=600.0, metavar="S",
                         help="ephemeris step, s (default 600)")
     parser.add_argument("--json", action="store_true", help="print one JSON object (one line) at the end")
+    parser.add_argument("--report", metavar="OUT.html", default=None,
+                        help="also write the HTML report of the track (docs/REPORT.md)")
 
 
 def _finite(v):
@@ -716,6 +718,11 @@ def run(args: argparse.Namespace) -> int:
         _print_text(doc, n_obs, args, mixture_path)
         if "ephemeris" in doc:
             _print_ephemeris(doc["ephemeris"])
+    if args.report:
+        from hpgm_ros.commands.report import report_to
+
+        rc = report_to(args.report, [("track", _finite(doc))], what="track")
+        return rc if rc else code
     return code
 
 
