@@ -74,7 +74,7 @@ from hpgm_ros.filters.refine import RefineConfig, fit_history, history_residuals
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = ["OrbitFitConfig", "OrbitFit", "fit_orbit", "with_area_to_mass", "predict_angles", "angle_rates",
-           "effective_sigmas", "arc_of", "DEFAULT_AMR_START_M2_KG", "osculating_elements",
+           "effective_sigmas", "arc_of", "residuals_of", "DEFAULT_AMR_START_M2_KG", "osculating_elements",
            "elements_with_sigmas", "GM_EARTH_KM3_S2"]
 
 #: Where the AMR estimate starts, m^2/kg (a rocket body or a small spacecraft: 0.005-0.03).
@@ -224,6 +224,14 @@ def effective_sigmas(state, t_s, history, sensor, sigma_time_s, **kw) -> np.ndar
 
 def _with_sigmas(history, sig: np.ndarray) -> list:
     return [replace(m, sigma_rad=np.asarray(s, dtype=float)) for m, s in zip(history, sig)]
+
+
+def residuals_of(state, t_s: float, measurements, sensor, *, dynamics, model_for, rtol: float, atol: float):
+    """Wrapped residuals z - h (M, 2) rad of ``measurements`` (ascending) for one state (6,) at ``t_s``
+    (any epoch; NaN rows where the propagation failed)."""
+    out, _ = _residuals_rad(state, t_s, list(measurements), sensor, dynamics=dynamics, model_for=model_for,
+                            rtol=rtol, atol=atol)
+    return out
 
 
 def _residuals_rad(state, t_s, history, sensor, *, split: int = 0, **kw):

@@ -94,7 +94,7 @@ from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 from hpgm_ros.analysis import models as _models
 from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
-from hpgm_ros.analysis.orbit_fit import OrbitFit, arc_of, fit_orbit, predict_angles
+from hpgm_ros.analysis.orbit_fit import OrbitFit, arc_of, fit_orbit, predict_angles, residuals_of
 from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
@@ -304,6 +304,33 @@ def _fit_document(run_: TrackRun, obs, fit: OrbitFit, ms, reasons, order, file_r
             if ok[k]:
                 res[i] = filt.sensor.residual(ms[i].z, z[k])
                 d2[i] = float(np.sum((res[i] / sig[i]) ** 2))
+    e_fit = run_.frame_epoch.plus_seconds(fit.t_s)
+    warnings = list(fit.warnings)
+    problems = list(fit.problems)
+    fit_ok = fit.ok
+    if fit.dof <= 0:
+        # too few observations for a least-squares check (the initial-orbit regime): the filter's
+        # particle posterior is the estimate; what the batch fit could not do is a warning
+        warnings += [f"batch fit: {p}" for p in problems]
+        problems, fit_ok = [], True
+        e_fit, state, cov = run_.epochs[-1], np.asarray(run_.means[-1], float), np.asarray(run_.covs[-1], float)
+        source = "filter posterior at the last update (moment-matched mixture): too few observations for a batch fit"
+    elif fit.ok and not fit.linear:
+        # the residuals fit, but N(x*, A^-1) does not describe the uncertainty (a short arc): the
+        # filter's mixture posterior is the final estimate
+        e_fit, state, cov = run_.epochs[-1], np.asarray(run_.means[-1], float), np.asarray(run_.covs[-1], float)
+        source = ("filter posterior at the last update (moment-matched mixture): the batch fit's chi2 is not "
+                  "quadratic at its covariance's 3-sigma points on this arc")
+        warnings.append("nonlinear: the batch covariance does not describe this arc's uncertainty (final = the "
+                        "filter's posterior; prediction sigmas are the batch fit's linear ones, indicative only)")
+    else:
+        state, cov = fit.state, fit.cov
+        source = "batch least squares over the arc (formal covariance: inverse normal matrix, unscaled)"
+    if state is not fit.state:   # the residuals of the final estimate (the fit's used / outlier flags kept)
+        kw = dict(dynamics=filt.dynamics, model_for=filt.sensor_for, rtol=filt.config.rtol, atol=filt.config.atol)
+        t_final = e_fit.seconds_since(run_.frame_epoch)
+        res[order] = residuals_of(state, t_final, [ms[i] for i in order], filt.sensor, **kw)
+        d2[order] = np.sum((res[order] / sig[order]) ** 2, axis=1)
     cos2 = np.cos(np.array([o.z_rad[1] for o in obs]))
     rows = []
     for i, o in enumerate(obs):
@@ -317,23 +344,10 @@ def _fit_document(run_: TrackRun, obs, fit: OrbitFit, ms, reasons, order, file_r
     u = used & np.all(np.isfinite(res), axis=1)
     rms = ({"ra_cosdec": _arcsec(math.sqrt(np.mean((res[u, 0] * cos2[u]) ** 2))),
             "dec": _arcsec(math.sqrt(np.mean(res[u, 1] ** 2)))} if u.any() else {"ra_cosdec": None, "dec": None})
-    e_fit = run_.frame_epoch.plus_seconds(fit.t_s)
-    warnings = list(fit.warnings)
-    if fit.ok and not fit.linear:
-        # the residuals fit, but N(x*, A^-1) does not describe the uncertainty (a short arc): the
-        # filter's mixture posterior is the final estimate
-        e_fit, state, cov = run_.epochs[-1], np.asarray(run_.means[-1], float), np.asarray(run_.covs[-1], float)
-        source = ("filter posterior at the last update (moment-matched mixture): the batch fit's chi2 is not "
-                  "quadratic at its covariance's 3-sigma points on this arc")
-        warnings.append("nonlinear: the batch covariance does not describe this arc's uncertainty (final = the "
-                        "filter's posterior; prediction sigmas are the batch fit's linear ones, indicative only)")
-    else:
-        state, cov = fit.state, fit.cov
-        source = "batch least squares over the arc (formal covariance: inverse normal matrix, unscaled)"
     final = {"utc": str(e_fit), "state_gcrs_km": _floats(state), "cov_gcrs": [_floats(row) for row in cov],
              "std_gcrs": _floats(np.sqrt(np.clip(np.diag(cov), 0.0, None))), "ref_frame": "GCRS", "source": source}
     doc = {"n_used": fit.n_used, "n_refused": dict(sorted(refused.items())), "rms_arcsec": rms,
-           "residuals": rows, "final": final, "fit_ok": fit.ok, "fit_problems": list(fit.problems),
+           "residuals": rows, "final": final, "fit_ok": fit_ok, "fit_problems": problems,
            "fit_warnings": warnings,
            "fit": {"chi2": fit.chi2, "dof": fit.dof, "chi2_per_dof": fit.chi2_per_dof if fit.dof > 0 else None,
                    "threshold": fit.threshold if math.isfinite(fit.threshold) else None,
@@ -726,22 +740,27 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
+def _g(v, fmt: str = ".4g") -> str:
+    return "null" if v is None else format(v, fmt)
+
+
 def _print_text(doc: dict, n_obs: int, args, mixture_path) -> None:
     std = doc["final_std_gcrs"]
     wrote = [p for p in (args.oem, mixture_path, args.opm) if p]
     print(f"track: filter {doc['n_updates']} update(s) of {n_obs} observation(s); last update "
-          f"{doc['final_epoch_utc']}: sigma pos [{', '.join(f'{v:.4g}' for v in std[:3])}] km, vel "
-          f"[{', '.join(f'{v:.4g}' for v in std[3:])}] km/s" + (f"; wrote {', '.join(wrote)}" if wrote else ""))
+          f"{doc['final_epoch_utc']}: sigma pos [{', '.join(_g(v) for v in std[:3])}] km, vel "
+          f"[{', '.join(_g(v) for v in std[3:])}] km/s" + (f"; wrote {', '.join(wrote)}" if wrote else ""))
     if doc["n_rejected"]:
         print(f"  filter rejected: {doc['n_rejected']}")
     f, rms = doc["final"], doc["rms_arcsec"]
     if f is not None:
         fs = f["std_gcrs"]
-        print(f"  batch fit at {f['utc']}: {doc['n_used']} used, refused {doc['n_refused']}, RMS RA*cos(Dec) "
+        label = f["source"].split(" (")[0]
+        print(f"  final ({label}) at {f['utc']}: {doc['n_used']} used, refused {doc['n_refused']}, RMS RA*cos(Dec) "
               f"{rms['ra_cosdec'] if rms['ra_cosdec'] is None else round(rms['ra_cosdec'], 3)}\" Dec "
               f"{rms['dec'] if rms['dec'] is None else round(rms['dec'], 3)}\"; sigma pos "
-              f"[{', '.join(f'{v:.4g}' for v in fs[:3])}] km; fit_ok {doc['fit_ok']}")
-        print(f"  state GCRS km, km/s: [{', '.join(f'{v:.6f}' for v in f['state_gcrs_km'])}]")
+              f"[{', '.join(_g(v) for v in fs[:3])}] km; fit_ok {doc['fit_ok']}")
+        print(f"  state GCRS km, km/s: [{', '.join(_g(v, '.6f') for v in f['state_gcrs_km'])}]")
     if "amr" in doc:
         print(f"  AMR {doc['amr']['value_m2_per_kg']} +- {doc['amr']['sigma']} m^2/kg")
     for p in doc.get("predictions", []):
