@@ -80,7 +80,9 @@ def load_documents(paths: Iterable[str]) -> list[tuple[str, dict]]:
     """``(path, document)`` per JSON file; ValueError naming the file that is not a known document."""
     out = []
     for p in paths:
-        text = pathlib.Path(p).read_text(encoding="utf-8")
+        from hpgm_ros.fileio import read_text_capped
+
+        text = read_text_capped(p)  # a regular file of at most 64 MiB (a FIFO or /dev/zero is refused)
         try:
             doc = json.loads(text)
         except json.JSONDecodeError:
@@ -834,8 +836,8 @@ def write_report(inputs: Iterable, out_path: str, *, title: str | None = None, u
     stats: dict = {}
     page = render_html(secs, title=title or "hpgm_ros track report", command=command, stats=stats)
     out = pathlib.Path(out_path)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(page, encoding="utf-8")
-    tmp.replace(out)
+    from hpgm_ros.fileio import safe_write_text
+
+    safe_write_text(out, page)  # mkstemp beside it, fsync, rename; a link or non-regular target is refused
     return {"path": str(out), "sections": [s.kind for s in secs], "figures": stats["figures"],
             "scenes": stats["scenes"], "bytes": len(page.encode("utf-8"))}

@@ -89,7 +89,9 @@ from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
 from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS, FilterConfig
 from hpgm_ros.filters.metrics import is_consistent
+from hpgm_ros.fileio import check_target
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
+from hpgm_ros.formats.limits import add_input_limit_arguments, input_limits
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 from hpgm_ros.analysis import models as _models
@@ -508,6 +510,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--step", dest="eph_step", type=float, default=600.0, metavar="S",
                         help="ephemeris step, s (default 600)")
     parser.add_argument("--json", action="store_true", help="print one JSON object (one line) at the end")
+    add_input_limit_arguments(parser)
     parser.add_argument("--report", metavar="OUT.html", default=None,
                         help="also write the HTML report of the track (docs/REPORT.md)")
 
@@ -538,9 +541,9 @@ def _object_name(obs) -> str:
     return name or "UNKNOWN"
 
 
-def _read_all(files, sites, obscodes, sigma_rad):
-    """ReadResults of ``files`` (FormatError / OSError propagate)."""
-    kw = {}
+def _read_all(files, sites, obscodes, sigma_rad, limits=None):
+    """ReadResults of ``files`` (FormatError / OSError propagate); ``limits``: the readers' input caps."""
+    kw = dict(limits or {})
     if obscodes is not None:
         kw["obscodes"] = obscodes
     return [read_observations(f, sites=sites, sigma_rad=sigma_rad, require=False, **kw) for f in files]
@@ -569,6 +572,13 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"--max-gap-s must be > 0, got {args.max_gap_s}")
     if args.amr is not None and not (math.isfinite(args.amr) and args.amr >= 0):
         return _fail(f"--amr must be >= 0 m^2/kg, got {args.amr}")
+    mixture_out = args.mixture or (str(pathlib.Path(args.oem).with_suffix(".mixture.json")) if args.oem else None)
+    try:  # the products are written through hpgm_ros.fileio: refuse a link or FIFO there now, not after the run
+        for out in (args.oem, mixture_out, args.opm):
+            if out:
+                check_target(out)
+    except OSError as exc:
+        return _fail(f"output: {exc}")
     dynamics = args.dynamics or ("ephemeris" if args.frames == "iers" else "cr3bp")
     wants_srp = args.estimate_amr or args.amr is not None
     force_model = args.force_model or ("j2-srp" if wants_srp else "point-mass")
@@ -604,7 +614,7 @@ def run(args: argparse.Namespace) -> int:
     for group, files in ((results, args.files), (predict_results, args.predict or [])):
         for f in files:
             try:
-                group.extend(_read_all([f], sites, obscodes, sigma_rad))
+                group.extend(_read_all([f], sites, obscodes, sigma_rad, input_limits(args)))
             except FormatError as exc:
                 print(str(exc), file=sys.stderr)
                 return 2
@@ -777,7 +787,7 @@ def parse_epoch_arg(text: str):
 
     t = str(text).strip()
     try:
-        return epoch_of(t).to_datetime()
+        return epoch_of(t).to_datetime(leap_second="floor")
     except ValueError:
         pass
     try:
@@ -795,4 +805,4 @@ def _epoch(args, obs):
         return AUTHORS_EPOCH_UTC
     if not obs:
         return AUTHORS_EPOCH_UTC
-    return obs[0].epoch_utc.to_datetime()  # floored to 1 us
+    return obs[0].epoch_utc.to_datetime(leap_second="floor")  # floored to 1 us (23:59:60.x -> 23:59:59.999999)
