@@ -14,7 +14,9 @@ filter's final posterior:
    light allows, not finite) is a rejected step there, not an exception.
 2. **Outliers, with re-admission.** After each fit every observation's normalised residual
    ``d2_j = |(z_j - h_j) / sigma_j|^2`` (two angles) is tested against the chi-square(2) quantile of
-   ``outlier_probability`` (0.9995: d2 > 15.2 is an outlier); a rejected observation is re-admitted
+   ``outlier_probability`` (0.9995: d2 > 15.2 is an outlier; the threshold is multiplied by
+   ``median(d2) / (2 ln 2)`` of the used observations when that exceeds 1, so that a fit pulled by
+   gross outliers rejects those first instead of every observation); a rejected one is re-admitted
    when its d2 falls below the ``readmit_probability`` quantile (0.99: 9.21; the gap between the
    two keeps the set from oscillating). Fit and test alternate until the set is stable (at most
    ``max_passes``), as orbit-determination programs do. ``d2`` uses the plain measurement sigma
@@ -77,6 +79,8 @@ __all__ = ["OrbitFitConfig", "OrbitFit", "fit_orbit", "with_area_to_mass", "pred
            "effective_sigmas", "arc_of", "residuals_of", "DEFAULT_AMR_START_M2_KG", "osculating_elements",
            "elements_with_sigmas", "GM_EARTH_KM3_S2"]
 
+#: Median of the chi-square(2) distribution, 2 ln 2.
+_CHI2_2_MEDIAN = 2.0 * math.log(2.0)
 #: Where the AMR estimate starts, m^2/kg (a rocket body or a small spacecraft: 0.005-0.03).
 DEFAULT_AMR_START_M2_KG = 0.01
 
@@ -102,7 +106,7 @@ class OrbitFitConfig:
     max_iterations: int = 60
     outlier_probability: float = 0.9995
     readmit_probability: float = 0.99
-    max_passes: int = 8
+    max_passes: int = 10
     fit_probability: float = 0.999
     max_outlier_fraction: float = 0.2
     linearity_scale: float = 3.0
@@ -380,7 +384,11 @@ def fit_orbit(starts: np.ndarray, t_s: float, measurements, sensor, *, dynamics,
         if not ok:
             break
         d2 = np.sum((res / sig) ** 2, axis=1)
-        new = elig & np.where(used, d2 <= reject_d2, d2 <= readmit_d2)
+        # robust: a fit pulled by gross outliers inflates every residual, so the rejection threshold
+        # scales with the used residuals' median d2 (its chi-square(2) value is 2 ln 2) when that is above 1
+        med = float(np.median(d2[used])) if used.any() else 0.0
+        scale = max(1.0, med / _CHI2_2_MEDIAN) if np.isfinite(med) else 1.0
+        new = elig & np.where(used, d2 <= reject_d2 * scale, d2 <= readmit_d2)
         if np.count_nonzero(new) * 2 <= n_par + 1 or np.array_equal(new, used):
             break
         used = new
