@@ -145,8 +145,10 @@ def test_outliers_rejected_by_name_and_readmitted(filt):
     assert fit.ok, fit.problems
     assert [i for i, r in enumerate(fit.reason) if r == "outlier"] == [2, 13]
     assert fit.n_used == len(ms) - 2 and fit.passes >= 2
-    d = fit.state - clean.state
-    assert _nees(d, clean.cov) < 1.0          # the two outliers no longer pull the fit
+    # the two outliers no longer pull the fit: it is the fit of the other 18 observations
+    rest = _fit(filt, [m for i, m in enumerate(ms) if i not in (2, 13)], truth[-1])
+    assert _nees(fit.state - rest.state, rest.cov) < 1e-4
+    assert _nees(fit.state - clean.state, clean.cov) < chi2_dist.ppf(0.99, 6)
     assert np.all(fit.d2[[2, 13]] > 100.0)
 
 
@@ -162,7 +164,8 @@ def test_timing_sigma_uses_the_angular_rate(filt):
         zs = [model.predict(propagate_eci(x[None], m.t_s, m.t_s + h, filt.dynamics, rtol=RTOL,
                                           atol=ATOL).states_eci, m.t_s + h)[0] for h in (-5.0, 5.0)]
         fd = np.angle(np.exp(1j * (zs[1] - zs[0]))) / 10.0
-        np.testing.assert_allclose(rate, fd, rtol=1e-3, atol=1e-12)
+        # a 1 s one-sided difference against a 10 s central one: agree to 1e-3 of the rate's size
+        np.testing.assert_allclose(rate, fd, rtol=0, atol=1e-3 * np.linalg.norm(fd))
     sig = effective_sigmas(truth[-1], ms[-1].t_s, ms, filt.sensor, np.full(len(ms), 2.0), **kw)
     np.testing.assert_allclose(sig, np.sqrt(SIGMA**2 + (2.0 * rates) ** 2), rtol=1e-12)
 
@@ -184,8 +187,9 @@ def test_unphysical_rows_are_not_evaluated_and_do_not_raise(filt):
     r, J, ok = history_residuals(states, ms[-1].t_s, ms, filt.sensor, **kw)
     np.testing.assert_array_equal(ok, [True, False, False, False, True])
     r1, J1, ok1 = history_residuals(good[None], ms[-1].t_s, ms, filt.sensor, **kw)
-    np.testing.assert_array_equal(r[0], r1[0])
-    np.testing.assert_array_equal(J[4], J1[0])
+    # the good rows as evaluated alone (to the last bits: the batch size changes the BLAS path)
+    np.testing.assert_allclose(r[0], r1[0], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(J[4], J1[0], rtol=1e-10, atol=1e-12 * np.abs(J1[0]).max())
 
 
 def test_an_unphysical_step_is_rejected_not_raised(filt, monkeypatch):

@@ -56,7 +56,7 @@ def _park_unphysical(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(x', bad)``: ``bad`` (S,) True for the rows of ``x`` (S, 6) that are not finite, beyond
     :data:`MAX_RADIUS_KM` or faster than :data:`MAX_SPEED_KM_S`; ``x'`` is ``x`` itself when none
     is, else a copy with those rows parked at a valid state (so the vectorised propagation and
-    light-time model of the other rows run; their results are unchanged)."""
+    light-time model of the other rows run; their results are those of a valid row there)."""
     with np.errstate(invalid="ignore", over="ignore"):
         bad = ~np.all(np.isfinite(x), axis=1)
         bad |= np.einsum("si,si->s", x[:, :3], x[:, :3]) > MAX_RADIUS_KM**2
