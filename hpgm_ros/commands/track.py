@@ -94,6 +94,7 @@ from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, 
 from hpgm_ros.formats.limits import add_input_limit_arguments, input_limits
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
+from hpgm_ros.scenarios.factory import FRAMES_DEFINITIONS, FramesName
 from hpgm_ros.analysis import models as _models
 from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
 from hpgm_ros.analysis.orbit_fit import OrbitFit, arc_of, fit_orbit, predict_angles, residuals_of
@@ -579,7 +580,7 @@ def run(args: argparse.Namespace) -> int:
                 check_target(out)
     except OSError as exc:
         return _fail(f"output: {exc}")
-    dynamics = args.dynamics or ("ephemeris" if args.frames == "iers" else "cr3bp")
+    dynamics = args.dynamics or FRAMES_DEFINITIONS[FramesName.parse(args.frames, "frames")].default_dynamics.value
     wants_srp = args.estimate_amr or args.amr is not None
     force_model = args.force_model or ("j2-srp" if wants_srp else "point-mass")
     if (wants_srp or force_model != "point-mass") and dynamics != "ephemeris":
