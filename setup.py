@@ -5,8 +5,8 @@ into ``<prefix>/lib/hpgm_ros/`` where ``ros2 run hpgm_ros <exe>`` looks. ``pip i
 those ``setup.cfg`` options and puts the same scripts into ``<venv>/bin``; the ``data_files`` land
 under ``<prefix>/share/`` in both cases (pip: ``<venv>/share/...``).
 """
-from glob import glob
 import os
+from glob import glob
 
 from setuptools import find_packages, setup
 

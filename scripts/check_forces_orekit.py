@@ -101,8 +101,8 @@ class OrekitWorld:
         from org.orekit.frames import FramesFactory
         from org.orekit.time import AbsoluteDate, TimeScalesFactory
         from org.orekit.utils import IERSConventions
-        from hpgm_ros.astro.ephemeris_dynamics import (EARTH_SHADOW_RADIUS_KM, MOON_SHADOW_RADIUS_KM,
-                                                       SUN_RADIUS_KM)
+
+        from hpgm_ros.astro.ephemeris_dynamics import EARTH_SHADOW_RADIUS_KM, MOON_SHADOW_RADIUS_KM, SUN_RADIUS_KM
         self.gcrf = FramesFactory.getGCRF()
         self.cirf = FramesFactory.getCIRF(IERSConventions.IERS_2010, True)
         self.itrf = FramesFactory.getITRF(IERSConventions.IERS_2010, True)
@@ -126,6 +126,7 @@ class OrekitWorld:
         from org.orekit.orbits import CartesianOrbit
         from org.orekit.propagation import SpacecraftState
         from org.orekit.utils import PVCoordinates
+
         from hpgm_ros.astro.ephemeris import DE421_GM_KM3_S2
         pv = PVCoordinates(Vector3D(*(float(v) * 1e3 for v in x0_km[:3])),
                            Vector3D(*(float(v) * 1e3 for v in x0_km[3:])))
@@ -153,6 +154,7 @@ class OrekitWorld:
 
     def runs(self, x0, t_s, p_ref):
         from org.orekit.forces.gravity import J2OnlyPerturbation, ThirdBodyAttraction
+
         from hpgm_ros.astro.ephemeris import DE421_GM_KM3_S2
         from hpgm_ros.astro.ephemeris_dynamics import J2_EARTH, J2_EARTH_RADIUS_KM
         tb = [ThirdBodyAttraction(self.moon), ThirdBodyAttraction(self.sun)]

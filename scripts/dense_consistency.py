@@ -61,10 +61,10 @@ import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
 
 REPORT_AT = (2, 5, 10, 16, 30, 50, 100, 150, 200, 300, 500, 700, 1000)
 

@@ -152,15 +152,15 @@ def forged(args, _context) -> None:
 
 
 def future(args, context) -> None:
+    # (a) live: a pass whose 7th observation was a minute ago: stamps are the receiving clock's. The
+    # paper frames' sky turns with the epoch: take the latest whole-hour epoch with 7 visible ones.
+    from datetime import datetime, timezone
+
     from rclpy.serialization import serialize_message
 
     from hpgm_ros.astro.frames import FrameModel
     from hpgm_ros.msg import decode_angles_observation, encode_angles_observation
     from hpgm_ros.scenarios.paper import build_scenario
-
-    # (a) live: a pass whose 7th observation was a minute ago: stamps are the receiving clock's. The
-    # paper frames' sky turns with the epoch: take the latest whole-hour epoch with 7 visible ones.
-    from datetime import datetime, timezone
 
     sc0 = build_scenario("nrho", seed=1)
     now = time.time()
@@ -215,8 +215,8 @@ def params(args, context) -> None:
     from rclpy.parameter import Parameter
     from rclpy.serialization import serialize_message
 
-    from hpgm_ros.nodes.tracker_diagnostics import custody_status
     from hpgm_ros.nodes.common import level_name
+    from hpgm_ros.nodes.tracker_diagnostics import custody_status
     from hpgm_ros.scenarios.paper import build_scenario
 
     sc = build_scenario("nrho", seed=1)

@@ -119,8 +119,9 @@ def _products(path):
 
 
 def _result(t_s):
-    import numpy as np
     from types import SimpleNamespace
+
+    import numpy as np
 
     rec = SimpleNamespace(mean=np.arange(6.0) * 1e4, cov=np.eye(6), info=SimpleNamespace(index=1))
     return SimpleNamespace(record=rec, state=SimpleNamespace(t_s=t_s))

@@ -61,8 +61,8 @@ def ros_context(ros_domain_id: int):
 def nrho():
     """(scenario, AzElModel) of the NRHO scenario, seed 1. Modules that need another NRHO set-up
     define their own ``nrho`` fixture, which takes precedence."""
-    from hpgm_ros.sensors.measurements import AzElModel
     from hpgm_ros.scenarios.paper import build_scenario
+    from hpgm_ros.sensors.measurements import AzElModel
 
     sc = build_scenario("nrho", seed=1)
     return sc, AzElModel(sc.site, sc.model)

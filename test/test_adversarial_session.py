@@ -32,8 +32,8 @@ DAY = 86400.0
 
 
 def _real_session(**session_changes):
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
     from hpgm_ros.nodes.common import frame_model_from, site_from
+    from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
 
     p = {s.name: s.default for s in PARAMETERS}
     p.update(PARTICLES)

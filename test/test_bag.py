@@ -20,9 +20,10 @@ import pytest
 pytest.importorskip("rclpy")
 pytest.importorskip("rosbags")
 
-from hpgm_ros.nodes.bag import Player, Recorder, read_bag, write_bag  # noqa: E402
-from hpgm_ros.msg import decode_angles_observation  # noqa: E402
 from ros_helpers import spin_until  # noqa: E402
+
+from hpgm_ros.msg import decode_angles_observation  # noqa: E402
+from hpgm_ros.nodes.bag import Player, Recorder, read_bag, write_bag  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 N_OBS = 4

@@ -9,9 +9,9 @@ import pytest
 
 from hpgm_ros.analysis.experiment import build_config
 from hpgm_ros.astro.frames import Site
+from hpgm_ros.formats.sites import parse_site_table
 from hpgm_ros.scenarios.multi import SITES, build_multi_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.formats.sites import parse_site_table
 from hpgm_ros.tracking.catalog import Catalog, match_site
 from hpgm_ros.tracking.persistence import JournalEntry, PersistenceError
 from hpgm_ros.tracking.tracks import SessionTrack

@@ -7,12 +7,14 @@ unknown site; restarted on its state_dir it republishes the same tracks.
 """
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
 
+from ros_helpers import spin_until  # noqa: E402
+
+from hpgm_ros.astro.frames import Site  # noqa: E402
 from hpgm_ros.msg import (  # noqa: E402
     carrier_type,
     decode,
@@ -24,8 +26,6 @@ from hpgm_ros.msg import (  # noqa: E402
 from hpgm_ros.msg.convert import observation_from_measurement  # noqa: E402
 from hpgm_ros.scenarios.multi import build_multi_scenario  # noqa: E402
 from hpgm_ros.sensors.measurement import AnglesMeasurement  # noqa: E402
-from hpgm_ros.astro.frames import Site  # noqa: E402
-from ros_helpers import spin_until  # noqa: E402
 
 N_BATCHES = 8
 

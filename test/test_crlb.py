@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from hpgm_ros.analysis import crlb
-from hpgm_ros.sensors.measurements import AzElModel
-from hpgm_ros.filters.priors import PAPER_PRIOR, UniformBox
 from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.filters.priors import PAPER_PRIOR, UniformBox
 from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurements import AzElModel
 
 
 @pytest.fixture(scope="module")

@@ -5,18 +5,18 @@ import numpy as np
 import pytest
 
 from hpgm_ros.filters.clustering import cluster_particles
-from hpgm_ros.tracking.custody import CustodyConfig, CustodyState, guarded_update
 from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFault
 from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState
 from hpgm_ros.filters.mcmc import run_chains
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.metrics import NEES_999_6DOF
 from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
 from hpgm_ros.filters.pgm1 import pgm1_update
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.priors import UniformCharacteristics
 from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.tracking.custody import CustodyConfig, CustodyState, guarded_update
 
 GATE_P = 0.9999
 

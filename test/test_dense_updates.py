@@ -9,10 +9,10 @@ import pytest
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.filters.hpgm import Filter, FilterConfig, transform_particles
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
 
 CHI2_6_999 = 22.46
 

@@ -143,8 +143,8 @@ def test_cr3bp_stm_matches_finite_differences_and_numpy():
 
 @pytest.mark.parametrize("j2", [False, True])
 def test_ephemeris_matches_numpy_and_stm_matches_finite_differences(j2):
-    from hpgm_ros.commands.bench import synodic_to_gcrs_nd
     from hpgm_ros.astro.ephemeris import de421
+    from hpgm_ros.commands.bench import synodic_to_gcrs_nd
 
     moon = de421().moon_gcrs(EPOCH_JD_TDB)
     X = synodic_to_gcrs_nd(_cloud(200, seed=2), *moon)

@@ -10,6 +10,8 @@ from hpgm_ros.astro.dynamics import (
     STATUS_EARTH_IMPACT,
     STATUS_MOON_IMPACT,
     STATUS_OK,
+)
+from hpgm_ros.astro.dynamics import (
     propagate as cr3bp_propagate,
 )
 from hpgm_ros.astro.ephemeris import DE421_END_JD_TDB, DE421_GM_KM3_S2, de421

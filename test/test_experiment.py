@@ -4,11 +4,11 @@ import math
 
 import pytest
 
-from hpgm_ros.cli import main
 from hpgm_ros.analysis import experiment
 from hpgm_ros.analysis.experiment import STEP_KEYS, bounds_from_orbit, run_experiment
-from hpgm_ros.sensors.characteristics import characteristic
+from hpgm_ros.cli import main
 from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.characteristics import characteristic
 
 SMALL = dict(max_observations=3, metric_samples=1000)
 RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s")

@@ -36,7 +36,8 @@ def _victim(tmp_path):
 # ------------------------------------------------------------------------------------ writers
 @pytest.mark.parametrize("writer", ["oem", "opm", "mixture", "tdm"])
 def test_products_refuse_a_symlink_target_and_leave_its_target_alone(tmp_path, writer):
-    from hpgm_ros.formats import read_observations as ro, write_tdm
+    from hpgm_ros.formats import read_observations as ro
+    from hpgm_ros.formats import write_tdm
 
     victim = _victim(tmp_path)
     out = tmp_path / "out"

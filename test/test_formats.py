@@ -15,7 +15,7 @@ import pytest
 
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.frames import Site, geodetic_to_ecef_km
-from hpgm_ros.formats import FormatError, MPC_SITES, UtcEpoch, load_sites, merge, parse_epoch, read_observations
+from hpgm_ros.formats import MPC_SITES, FormatError, UtcEpoch, load_sites, merge, parse_epoch, read_observations
 from hpgm_ros.formats.ades import read_ades_text
 from hpgm_ros.formats.sites import MPC_PARALLAX
 from hpgm_ros.formats.tdm import read_tdm_text, write_tdm

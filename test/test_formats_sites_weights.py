@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.astro.frames import Site
+from hpgm_ros.astro.frames import Site, geodetic_to_ecef_km
 from hpgm_ros.formats import MPC_SITES, parse_epoch, read_observations
 from hpgm_ros.formats.ades import read_ades_text
 from hpgm_ros.formats.obscodes import geodetic_from_ecef
-from hpgm_ros.astro.frames import geodetic_to_ecef_km
 from hpgm_ros.formats.tdm import read_tdm_text, write_tdm
 
 TWO_GROUPS = """# version=2022

@@ -543,9 +543,9 @@ def tracker_with_estimate(ros_context):
     """A tracker (fuse range) that has made 3 updates from NRHO observations; not spun."""
     from rclpy.parameter import Parameter
 
-    from hpgm_ros.scenarios.paper import build_scenario
     from hpgm_ros.nodes.telescope_sim import TelescopeSimNode
     from hpgm_ros.nodes.tracker import TrackerNode
+    from hpgm_ros.scenarios.paper import build_scenario
 
     sc = build_scenario("nrho", seed=1)
     tracker = TrackerNode(node_name="fuzz_tracker", namespace="/fuzz", context=ros_context, parameter_overrides=[

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from hpgm_ros.filters.clustering import cluster_particles
 from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.filters.clustering import cluster_particles
 from hpgm_ros.filters.gating import gate_threshold, innovation_test, predicted_measurements
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.filters.metrics import NEES_999_6DOF
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 GATE_P = 0.9999
 

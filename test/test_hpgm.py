@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig, kinematic_fit_iod
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.priors import UniformCharacteristics
 from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurements import AzElModel
 
 CHI2_6_999 = 22.46
 

@@ -1,5 +1,5 @@
 """Lint: ``ruff check`` (settings in ruff.toml: pycodestyle E/W, pyflakes F, bugbear B, the C901
-complexity ratchet, 130 columns) is clean.
+complexity ratchet, import sorting I, 130 columns) is clean.
 
 ruff is pinned in requirements.txt, so ./scripts/test runs this on every clone; a finding fails the
 suite with ruff's own report (file:line:column code message).
@@ -22,5 +22,5 @@ def test_ruff_check_is_clean():
 
 def test_the_lint_settings_are_the_ones_documented():
     text = (REPO / "ruff.toml").read_text()
-    assert "line-length = 130" in text and 'select = ["E", "F", "W", "B", "C901"' in text
+    assert "line-length = 130" in text and 'select = ["E", "F", "W", "B", "C901", "I"]' in text
     assert "max-complexity = " in text

@@ -23,11 +23,12 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from hpgm_ros.astro.constants import ARCSEC_RAD  # noqa: E402
-from hpgm_ros.sensors.measurements import AzElModel  # noqa: E402
-from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
-from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation  # noqa: E402
 from ros_helpers import spin_until  # noqa: E402
+
+from hpgm_ros.astro.constants import ARCSEC_RAD  # noqa: E402
+from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation  # noqa: E402
+from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
+from hpgm_ros.sensors.measurements import AzElModel  # noqa: E402
 
 NOISE_RAD = 1.5 * ARCSEC_RAD
 #: Small, fast tracker: every load test uses it (PGM-II twice, then PGM-I). The paper's hpgm, named: these

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from hpgm_ros.filters import metrics
 from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, eci_to_enu_matrix
+from hpgm_ros.filters import metrics
 from hpgm_ros.filters.mixture import GaussianMixture
 
 MODEL = FrameModel()

@@ -12,9 +12,9 @@ from hpgm_ros.scenarios.maneuver import ImpulsiveManeuver, parse_dv_mps
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.tracking.monitor import (
     MONITOR_STATUSES,
+    ModelMonitor,
     MonitorConfig,
     MonitorVerdict,
-    ModelMonitor,
     snc_start_covariance,
     velocity_covariance,
     widen_state,

@@ -16,10 +16,10 @@ import pytest
 
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.frames import Site
-from hpgm_ros.formats import FormatError, MPC_SITES, UtcEpoch, parse_epoch, read_observations
+from hpgm_ros.formats import MPC_SITES, FormatError, UtcEpoch, parse_epoch, read_observations
 from hpgm_ros.formats import obscodes as oc
-from hpgm_ros.formats.tdm import write_tdm
 from hpgm_ros.formats.mpc80 import looks_like_mpc80, parse_mpc80_date, read_mpc80_text, unpack_designation
+from hpgm_ros.formats.tdm import write_tdm
 from hpgm_ros.formats.weights import mpc_sigma_arcsec
 
 REPO = pathlib.Path(__file__).resolve().parents[1]

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.commands import scenario as scenario_cmd
 from hpgm_ros.astro.frames import COLLEGE_STATION
+from hpgm_ros.commands import scenario as scenario_cmd
 from hpgm_ros.scenarios.multi import SITES, TEIDE, build_multi_scenario
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurements import AzElModel

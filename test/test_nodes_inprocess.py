@@ -13,11 +13,10 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from ros_helpers import spin_until  # noqa: E402
+
 from hpgm_ros.filters.metrics import NEES_999_6DOF  # noqa: E402
 from hpgm_ros.filters.mixture import GaussianMixture  # noqa: E402
-from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
-from hpgm_ros.sensors.measurement import AnglesMeasurement  # noqa: E402
-from hpgm_ros.msg.convert import observation_from_measurement  # noqa: E402
 from hpgm_ros.msg import (  # noqa: E402
     carrier_type,
     decode_characteristic_bounds,
@@ -26,7 +25,9 @@ from hpgm_ros.msg import (  # noqa: E402
     decode_posterior_summary,
     encode_angles_observation,
 )
-from ros_helpers import spin_until  # noqa: E402
+from hpgm_ros.msg.convert import observation_from_measurement  # noqa: E402
+from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
+from hpgm_ros.sensors.measurement import AnglesMeasurement  # noqa: E402
 
 N_OBS = 4
 

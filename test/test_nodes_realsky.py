@@ -4,16 +4,16 @@ range band from the same real-sky orbit, and the tracker (ephemeris dynamics, RA
 the carriers say their angle pair (schema version 2). Short: 4 observations, 2000 particles."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
 
+from ros_helpers import spin_until  # noqa: E402
+
 from hpgm_ros.filters.metrics import NEES_999_6DOF  # noqa: E402
 from hpgm_ros.filters.mixture import GaussianMixture  # noqa: E402
 from hpgm_ros.msg import carrier_type, decode_angles_observation, decode_mixture  # noqa: E402
-from ros_helpers import spin_until  # noqa: E402
 
 N_OBS = 4
 EPOCH = "2027-01-21T22:00:00+00:00"

@@ -26,7 +26,7 @@ import pytest
 from scipy.stats import chi2 as chi2_dist
 
 from hpgm_ros.analysis.models import build_models
-from hpgm_ros.analysis.orbit_fit import arc_of, angle_rates, effective_sigmas, fit_orbit, predict_angles
+from hpgm_ros.analysis.orbit_fit import angle_rates, arc_of, effective_sigmas, fit_orbit, predict_angles
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.astro.propagation import EphemerisModel, propagate_eci

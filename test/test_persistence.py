@@ -24,12 +24,12 @@ import time
 import numpy as np
 import pytest
 
-from hpgm_ros.tracking import persistence as P
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.tracking import persistence as P
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N_OBS = 5
@@ -874,8 +874,8 @@ def test_processed_ids_round_trip(reference):
 
 
 def _bounds_msg(sc):
-    from hpgm_ros.scenarios.bounds import bounds_from_orbit
     from hpgm_ros.msg import CharacteristicBound, CharacteristicBounds, encode_characteristic_bounds
+    from hpgm_ros.scenarios.bounds import bounds_from_orbit
 
     b = bounds_from_orbit(sc, ("range",))
     lo, hi = b.bounds["range"]

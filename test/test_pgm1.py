@@ -4,10 +4,10 @@ import pytest
 from scipy.special import logsumexp
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm1 import kalman_update_gaussian, pgm1_update
 from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
 
 SENSOR = AzElModel()
 T_S = 7200.0

@@ -6,13 +6,13 @@ import pytest
 from scipy.special import logsumexp
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.sensors.measurements import AzElModel
-from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.mcmc import effective_sample_size, run_chains
+from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm1 import kalman_update_gaussian
 from hpgm_ros.filters.pgm2 import PGM2Config, angles_log_likelihood, pgm2_update, sample_component_posterior
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.priors import PAPER_PRIOR, UniformCharacteristics
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
 
 SENSOR = AzElModel()
 T_S = 3600.0

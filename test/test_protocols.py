@@ -17,7 +17,6 @@ from hpgm_ros.sensors.angles import AstrometricRaDecModel, TopocentricAzElModel,
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.sensors.protocols import AnglesModel
 
-
 FRAMES = [FrameModel(), IersFrameModel()]
 
 

@@ -10,9 +10,10 @@ import pytest
 
 pytest.importorskip("plotly")
 
+from report_fixtures import small_run, track_documents  # noqa: E402
+
 from hpgm_ros.analysis import report as rp  # noqa: E402
 from hpgm_ros.cli import main  # noqa: E402
-from report_fixtures import small_run, track_documents  # noqa: E402
 
 
 def _traces(fig) -> list[str]:

@@ -21,8 +21,9 @@ import pytest
 
 pytest.importorskip("plotly")
 
-from hpgm_ros.analysis.report import write_report  # noqa: E402
 from report_fixtures import small_run, track_documents  # noqa: E402
+
+from hpgm_ros.analysis.report import write_report  # noqa: E402
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 ARTIFACTS = pathlib.Path(os.environ.get("HPGM_TEST_ARTIFACTS", REPO / "test-artifacts"))

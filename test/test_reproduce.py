@@ -8,10 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from hpgm_ros.commands import reproduce as cmd
 from hpgm_ros.analysis.experiment import run_experiment
-from hpgm_ros.analysis.reproduce import (GROUPS, PROFILES, STUDIES, STUDY_GROUPS, _stat, analyze, build_plan,
-                                     render_markdown)
+from hpgm_ros.analysis.reproduce import GROUPS, PROFILES, STUDIES, STUDY_GROUPS, _stat, analyze, build_plan, render_markdown
+from hpgm_ros.commands import reproduce as cmd
 
 
 def _args(out, **kw):

@@ -19,8 +19,8 @@ from hpgm_ros import cli
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.dynamics import cr3bp_rhs, propagate
 from hpgm_ros.astro.frames import synodic_to_eci
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.scenarios.paper import DEFAULT_VISIBILITY, Scenario, _rhs, build_scenario, l2_x_nd
+from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.sensors.telescope import VisibilityConfig, find_passes
 
 DAY = 86400.0

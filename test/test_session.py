@@ -17,8 +17,8 @@ import time
 import numpy as np
 import pytest
 
-from hpgm_ros.astro.random import run_streams
 from hpgm_ros.astro.frames import FrameModel, Site
+from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.faults import BoundsInconsistent
 from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
 from hpgm_ros.filters.mixture import GaussianMixture

@@ -22,13 +22,14 @@ import pytest
 
 pytest.importorskip("rclpy")
 
+from test_nodes_processes import _stop  # noqa: E402,F401  (also used by test_tracker_oem_file*)
+
 from hpgm_ros import cli  # noqa: E402
 from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel  # noqa: E402
 from hpgm_ros.formats import read_observations  # noqa: E402
 from hpgm_ros.formats.odm import read_oem  # noqa: E402
 from hpgm_ros.formats.utc import UtcEpoch  # noqa: E402
 from hpgm_ros.nodes.tdm import observation_messages  # noqa: E402
-from test_nodes_processes import _stop  # noqa: E402,F401  (also used by test_tracker_oem_file*)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N_OBS = 3

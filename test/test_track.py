@@ -19,6 +19,7 @@ import pytest
 from hpgm_ros import cli
 from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel
 from hpgm_ros.astro.random import run_streams
+from hpgm_ros.commands.track import JSON_KEYS
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.formats import read_observations
 from hpgm_ros.formats.odm import read_mixture_json, read_oem
@@ -27,7 +28,6 @@ from hpgm_ros.formats.utc import UtcEpoch
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
-from hpgm_ros.commands.track import JSON_KEYS
 from hpgm_ros.tracking.session import TrackingSession
 
 N_OBS = 5

@@ -13,8 +13,9 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from hpgm_ros.formats import read_observations  # noqa: E402
 from test_tdm_play import N_OBS, REPO, _env, _stop, wait_for_segments, write_nrho_tdm  # noqa: E402
+
+from hpgm_ros.formats import read_observations  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -21,10 +21,11 @@ import pytest
 pytest.importorskip("rclpy")
 pytest.importorskip("hpgm_ros.scenarios.realsky")
 
+from test_tdm_play import REPO, _env, _stop, wait_for_segments  # noqa: E402
+
 from hpgm_ros import cli  # noqa: E402
 from hpgm_ros.formats import read_observations  # noqa: E402
 from hpgm_ros.formats.odm import read_oem  # noqa: E402
-from test_tdm_play import REPO, _env, _stop, wait_for_segments  # noqa: E402
 
 EPOCH = "2027-03-01T00:00:00Z"
 EXAMPLE = os.path.join(REPO, "examples", "nrho_radec.tdm")

@@ -16,7 +16,6 @@ import pytest
 pytest.importorskip("rclpy")
 
 from hpgm_ros.astro.constants import ARCSEC_RAD  # noqa: E402
-from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
 from hpgm_ros.msg import (  # noqa: E402
     AnglesObservation,
     CharacteristicBound,
@@ -25,6 +24,7 @@ from hpgm_ros.msg import (  # noqa: E402
     encode_characteristic_bounds,
 )
 from hpgm_ros.nodes.validation import BOUNDS_REASONS, OBSERVATION_REASONS  # noqa: E402
+from hpgm_ros.scenarios.paper import build_scenario  # noqa: E402
 
 SITE_FRAME = "college_station_enu"
 

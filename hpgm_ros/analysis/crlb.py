@@ -26,10 +26,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from hpgm_ros.sensors.protocols import AnglesModel
+from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.filters.metrics import enu_fixed_jacobian_6, enu_rotation_6, los_rotation_6, rotate_covariance
 from hpgm_ros.filters.priors import UniformBox
-from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["CRLBResult", "stms_along_truth", "measurement_information", "fisher_information", "crlb_covariances",
            "crlb_along_truth"]

@@ -29,18 +29,17 @@ import numpy as np
 import scipy.linalg
 
 from hpgm_ros.analysis.crlb import crlb_along_truth
-from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
-from hpgm_ros.sensors.measurements import AzElModel
-from hpgm_ros.astro.propagation import DYNAMICS
 from hpgm_ros.analysis.models import DEFAULT_AMR_M2_PER_KG, FORCE_MODELS
-from hpgm_ros.scenarios.factory import build_models
+from hpgm_ros.astro.propagation import DYNAMICS, propagate_eci
+from hpgm_ros.astro.random import run_streams
+from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
 from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.scenarios.bounds import DEFAULT_MARGIN, DEFAULT_REL_FLOOR, bounds_from_orbit  # noqa: F401
-from hpgm_ros.astro.propagation import propagate_eci
-from hpgm_ros.astro.random import run_streams
+from hpgm_ros.scenarios.factory import build_models
 from hpgm_ros.scenarios.maneuver import ImpulsiveManeuver
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, Scenario, build_scenario
+from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
 #: The session's log lines are the node's; an offline run keeps them below WARNING.

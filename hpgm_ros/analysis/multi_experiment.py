@@ -27,12 +27,12 @@ from typing import Callable
 
 import numpy as np
 
-from hpgm_ros.astro.random import stream_seed_sequences
 from hpgm_ros.analysis.experiment import build_config, config_dict, jsonable
 from hpgm_ros.analysis.multitarget import DEFAULT_GOSPA_C_KM, DEFAULT_GOSPA_P, count_swaps, gospa, track_purity
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import COLLEGE_STATION
 from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.astro.random import stream_seed_sequences
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS, Filter
 from hpgm_ros.filters.metrics import is_consistent, step_metrics
 from hpgm_ros.scenarios.multi import MultiScenario, build_multi_scenario

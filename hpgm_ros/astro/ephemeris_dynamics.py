@@ -68,9 +68,13 @@ from .dynamics import (
     MOON_RADIUS_ND,
     PropagationResult,
     SoARHS,
-    as_batch as _as_batch,
-    stm_gradient_rows as _stm_gradient_rows,
     propagate_with,
+)
+from .dynamics import (
+    as_batch as _as_batch,
+)
+from .dynamics import (
+    stm_gradient_rows as _stm_gradient_rows,
 )
 from .ephemeris import DE421_GM_KM3_S2, SECONDS_PER_DAY, Ephemeris, SpanInterpolant, de421
 

@@ -39,7 +39,7 @@ from hpgm_ros.astro.earth_orientation import (
     itrs_to_gcrs_state,
     site_itrs_km,
 )
-from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel, Site, as_times, broadcast_states, as_states, enu_matrix
+from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel, Site, as_states, as_times, broadcast_states, enu_matrix
 from hpgm_ros.astro.protocols import Frames
 from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating, pulsating_to_gcrs
 from hpgm_ros.astro.timescales import SECONDS_PER_DAY, Epochs

@@ -21,8 +21,8 @@ import numpy as np
 
 from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.dynamics import STATUS_OK, propagate
-from hpgm_ros.astro.protocols import DynamicsModel, Frames
 from hpgm_ros.astro.frames import eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
+from hpgm_ros.astro.protocols import DynamicsModel, Frames
 
 __all__ = ["PropagatedParticles", "propagate_eci", "CR3BPModel", "MoonFrameCR3BPModel", "EphemerisModel", "DYNAMICS",
            "dynamics_model", "moon_frame_matrices"]

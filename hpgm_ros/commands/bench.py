@@ -132,8 +132,8 @@ def synodic_to_gcrs_nd(X: np.ndarray, moon_pos_km: np.ndarray, moon_vel_km_s: np
     w = |r_M x v_M| / l^2; ``r = l R (rho + mu x_hat)``,
     ``v = R (l w (rho' + z_hat x (rho + mu x_hat)) + l' (rho + mu x_hat))``.
     """
-    from hpgm_ros.astro.constants import EARTH_MOON as C
     from hpgm_ros.astro import ephemeris_dynamics as ed
+    from hpgm_ros.astro.constants import EARTH_MOON as C
 
     l = float(np.linalg.norm(moon_pos_km))
     h = np.cross(moon_pos_km, moon_vel_km_s)
@@ -228,10 +228,8 @@ def bench_propagate(args: argparse.Namespace) -> dict:
     ephemeris dynamics)."""
     from hpgm_ros.astro import ephemeris_dynamics as ed
     from hpgm_ros.astro.constants import EARTH_MOON as C
-    from hpgm_ros.astro.dynamics import STATUS_NAMES, STATUS_OK, propagate
+    from hpgm_ros.astro.dynamics import STATUS_NAMES, STATUS_OK, backend_available, propagate
     from hpgm_ros.astro.ephemeris import de421
-
-    from hpgm_ros.astro.dynamics import backend_available
 
     sizes = [args.particles] if args.particles else sorted(args.sizes)
     rtol, atol = 1e-10, 1e-12
@@ -378,11 +376,11 @@ def bench_filter(args: argparse.Namespace) -> dict:
     Sizes run in increasing order, so each row's ``peak_rss_mb`` (the process's peak so far) is
     the peak of the largest run up to that row.
     """
+    from hpgm_ros.astro.propagation import propagate_eci
     from hpgm_ros.filters.clustering import cluster_particles
     from hpgm_ros.filters.hpgm import Filter, FilterConfig
-    from hpgm_ros.sensors.measurements import AzElModel
-    from hpgm_ros.astro.propagation import propagate_eci
     from hpgm_ros.scenarios.paper import build_scenario
+    from hpgm_ros.sensors.measurements import AzElModel
     from hpgm_ros.tracking.session import TrackingSession
 
     sc = build_scenario("nrho", seed=max(args.seed, 1))
@@ -542,10 +540,10 @@ def bench_persist(args: argparse.Namespace) -> dict:
     import shutil
     import tempfile
 
-    from hpgm_ros.tracking import persistence as P
     from hpgm_ros.filters.hpgm import FilterState
     from hpgm_ros.filters.mixture import GaussianMixture
     from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.tracking import persistence as P
 
     work = tempfile.mkdtemp(prefix="bench-persist-", dir=args.persist_dir)
     results = []

@@ -25,13 +25,13 @@ import sys
 from hpgm_ros.analysis.experiment import run_experiment, summarize_runs
 from hpgm_ros.analysis.models import DEFAULT_AMR_M2_PER_KG, FORCE_MODELS
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
+from hpgm_ros.commands.report import report_to
+from hpgm_ros.commands.scenario import add_realsky_arguments
 from hpgm_ros.fileio import read_text_capped, safe_text, safe_write_text
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS
-from hpgm_ros.sensors.characteristics import CHARACTERISTICS
-from hpgm_ros.commands.scenario import add_realsky_arguments
-from hpgm_ros.commands.report import report_to
 from hpgm_ros.scenarios.maneuver import ImpulsiveManeuver, parse_dv_mps
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.threads import add_blas_threads_argument
 
 

@@ -206,6 +206,7 @@ def _load_done(run_dir: str, plan) -> dict:
 
 def _spec_defaults() -> dict:
     from dataclasses import MISSING, fields
+
     from hpgm_ros.analysis.reproduce import RunSpec
     return {f.name: f.default for f in fields(RunSpec) if f.default is not MISSING}
 
@@ -237,7 +238,7 @@ def _replace_block(path: str, block: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the study; returns the exit code (0 also when some filter runs lost custody)."""
-    from hpgm_ros.analysis.reproduce import STUDIES, analyze, build_plan, render_markdown, PROFILES
+    from hpgm_ros.analysis.reproduce import PROFILES, STUDIES, analyze, build_plan, render_markdown
 
     profile = args.profile or ("quick" if args.quick else "full")
     studies = STUDIES if not args.only else tuple(s.strip() for s in args.only.split(",") if s.strip())

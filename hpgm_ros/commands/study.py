@@ -124,8 +124,7 @@ def summary_table(summary: list[dict]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the grid, write the files, print the summary; returns the exit code (1 if a run raised)."""
-    from hpgm_ros.analysis.study import (build_study_plan, execute_study_run, study_entry, summarize_study,
-                                         validate_study_record)
+    from hpgm_ros.analysis.study import build_study_plan, execute_study_run, study_entry, summarize_study, validate_study_record
     from hpgm_ros.commands.runner import InsecureSchedulerError, check_scheduler, run_tasks, security_from_args
 
     if args.jobs < 0:

@@ -84,21 +84,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hpgm_ros.analysis import models as _models
+from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
+from hpgm_ros.analysis.orbit_fit import OrbitFit, arc_of, fit_orbit, predict_angles, residuals_of
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
+from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.astro.random import run_streams
+from hpgm_ros.fileio import check_target
 from hpgm_ros.filters.hpgm import DEFAULT_METHOD, METHODS, FilterConfig
 from hpgm_ros.filters.metrics import is_consistent
-from hpgm_ros.fileio import check_target
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
 from hpgm_ros.formats.limits import add_input_limit_arguments, input_limits
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 from hpgm_ros.scenarios.factory import FRAMES_DEFINITIONS, FramesName
-from hpgm_ros.analysis import models as _models
-from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
-from hpgm_ros.analysis.orbit_fit import OrbitFit, arc_of, fit_orbit, predict_angles, residuals_of
-from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 

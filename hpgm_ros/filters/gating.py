@@ -27,9 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from hpgm_ros.astro.frames import Site
-from hpgm_ros.sensors.protocols import AnglesModel
-from hpgm_ros.sensors.measurements import wrap_angle
 from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.sensors.measurements import wrap_angle
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["GateResult", "gate_threshold", "predicted_measurements", "innovation_d2", "innovation_test"]
 

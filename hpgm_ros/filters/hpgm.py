@@ -48,8 +48,8 @@ from typing import Any, Callable
 import numpy as np
 
 from hpgm_ros.astro.dynamics import BACKENDS
-from hpgm_ros.astro.protocols import DynamicsModel
 from hpgm_ros.astro.propagation import CR3BPModel
+from hpgm_ros.astro.protocols import DynamicsModel
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.pgm1 import (
     DEFAULT_MAX_LINEARIZATION_ERROR,
@@ -76,9 +76,9 @@ from hpgm_ros.filters.stages import (
     UKFStage,
     fuse_characteristics,
 )
+from hpgm_ros.sensors.angles import make_angles_model
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.sensors.angles import make_angles_model
 from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["METHODS", "METHOD_DEFINITIONS", "MethodDefinition", "DEFAULT_METHOD", "PGM1_POSTERIORS", "FilterConfig",

@@ -26,11 +26,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from hpgm_ros.filters.faults import CustodyLost
-from hpgm_ros.sensors.protocols import AnglesModel
-from hpgm_ros.sensors.measurements import wrap_angle
 from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import wrap_angle
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["PGM1_VARIANTS", "PGM1_POSTERIORS", "PGM1Config", "EnKF", "EKF", "UKF", "VARIANTS", "kalman_variant",
            "pgm1_update", "kalman_update_gaussian", "transform_particles", "linearization_error",

@@ -38,10 +38,10 @@ from hpgm_ros.filters.clustering import cluster_particles, unique_rows
 from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost, NumericalFault
 from hpgm_ros.filters.los import LineOfSight, box_los_proposal, gaussian_los_proposal
 from hpgm_ros.filters.mcmc import run_chains
-from hpgm_ros.sensors.protocols import AnglesModel
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.filters.mixture import GaussianMixture, gaussian_logpdf
 from hpgm_ros.filters.priors import UniformBox
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = [
     "MCMCConfig",

@@ -44,8 +44,8 @@ import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
 from hpgm_ros.astro.propagation import propagate_eci
-from hpgm_ros.sensors.protocols import AnglesModel
 from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
            "refine_mixture", "fold_into_prior", "MAX_RADIUS_KM", "MAX_SPEED_KM_S"]

@@ -63,8 +63,8 @@ from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.refine import HistoryPrior, RefineConfig, fold_into_prior, refine_mixture
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
-from hpgm_ros.sensors.protocols import AnglesModel
 from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = [
     "FilterState", "StepInfo", "EnsembleSettings", "StepContext", "Stage", "Schedule",

@@ -9,16 +9,26 @@ project's :class:`~hpgm_ros.sensors.measurement.AnglesMeasurement` from them for
 import pathlib
 import re
 
-from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
-                                      check_observation_count, merge, precheck_observation_count, read_source_text,
-                                      split_lines, to_measurements)
-from hpgm_ros.formats.sites import MPC_SITES, load_sites, site_table
-from hpgm_ros.formats.utc import UtcEpoch, parse_epoch
-from hpgm_ros.formats.tdm import read_tdm, read_tdm_text, write_tdm
 from hpgm_ros.formats.ades import read_ades, read_ades_text
 from hpgm_ros.formats.mpc80 import looks_like_mpc80, read_mpc80, read_mpc80_text
 from hpgm_ros.formats.obscodes import ObsCodes, builtin_obscodes, load_obscodes
 from hpgm_ros.formats.odm import OemAppender, read_mixture_json, read_oem, write_mixture_json, write_oem, write_opm
+from hpgm_ros.formats.records import (
+    DEFAULT_MAX_BYTES,
+    DEFAULT_MAX_OBSERVATIONS,
+    FormatError,
+    Observation,
+    ReadResult,
+    check_observation_count,
+    merge,
+    precheck_observation_count,
+    read_source_text,
+    split_lines,
+    to_measurements,
+)
+from hpgm_ros.formats.sites import MPC_SITES, load_sites, site_table
+from hpgm_ros.formats.tdm import read_tdm, read_tdm_text, write_tdm
+from hpgm_ros.formats.utc import UtcEpoch, parse_epoch
 
 __all__ = ["FormatError", "Observation", "ReadResult", "merge", "to_measurements", "MPC_SITES", "load_sites",
            "site_table", "UtcEpoch", "parse_epoch", "read_observations", "read_tdm", "read_tdm_text", "write_tdm",

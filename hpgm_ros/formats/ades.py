@@ -37,15 +37,25 @@ import pathlib
 import re
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
-from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
-                                      check_observation_count, check_sigma_rad, precheck_observation_count,
-                                      read_source_text, split_lines, parse_real as _number)
-from hpgm_ros.formats.obscodes import geodetic_from_ecef
 from hpgm_ros.astro.frames import Site
+from hpgm_ros.formats.obscodes import geodetic_from_ecef
+from hpgm_ros.formats.records import (
+    DEFAULT_MAX_BYTES,
+    DEFAULT_MAX_OBSERVATIONS,
+    FormatError,
+    Observation,
+    ReadResult,
+    check_observation_count,
+    check_sigma_rad,
+    precheck_observation_count,
+    read_source_text,
+    split_lines,
+)
+from hpgm_ros.formats.records import parse_real as _number
 from hpgm_ros.formats.sites import site_lookup
 from hpgm_ros.formats.utc import parse_epoch
 from hpgm_ros.formats.xmltree import XmlError, parse_xml
+from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
 
 __all__ = ["read_ades", "read_ades_text"]
 

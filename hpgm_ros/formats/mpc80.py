@@ -64,13 +64,22 @@ import pathlib
 import re
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
 from hpgm_ros.formats import weights as _weights
-from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
-                                      check_observation_count, check_sigma_rad, precheck_observation_count,
-                                      read_source_text, split_lines)
+from hpgm_ros.formats.records import (
+    DEFAULT_MAX_BYTES,
+    DEFAULT_MAX_OBSERVATIONS,
+    FormatError,
+    Observation,
+    ReadResult,
+    check_observation_count,
+    check_sigma_rad,
+    precheck_observation_count,
+    read_source_text,
+    split_lines,
+)
 from hpgm_ros.formats.sites import site_lookup
 from hpgm_ros.formats.utc import NS_PER_DAY, NS_PER_S, UtcEpoch
+from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
 
 __all__ = ["read_mpc80", "read_mpc80_text", "looks_like_mpc80", "parse_mpc80_date", "unpack_designation",
            "NOTE2_ACCEPTED", "NOTE2_REFUSED"]

@@ -22,8 +22,8 @@ import numpy as np
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.fileio import DEFAULT_MAX_BYTES, FileTooLargeError, NotRegularFileError, read_bytes_capped, safe_text
-from hpgm_ros.sensors.measurement import ANGLE_KINDS, AnglesMeasurement
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
+from hpgm_ros.sensors.measurement import ANGLE_KINDS, AnglesMeasurement
 
 __all__ = ["FormatError", "Observation", "ReadResult", "to_measurements", "merge", "parse_real", "read_source_text",
            "split_lines", "check_observation_count", "precheck_observation_count", "check_sigma_rad",

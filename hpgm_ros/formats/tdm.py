@@ -39,13 +39,23 @@ from datetime import datetime, timezone
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.fileio import safe_write_text
-from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
-from hpgm_ros.formats.records import (DEFAULT_MAX_BYTES, DEFAULT_MAX_OBSERVATIONS, FormatError, Observation, ReadResult,
-                                      check_observation_count, check_sigma_rad, precheck_observation_count,
-                                      read_source_text, split_lines, parse_real as _number)
+from hpgm_ros.formats.records import (
+    DEFAULT_MAX_BYTES,
+    DEFAULT_MAX_OBSERVATIONS,
+    FormatError,
+    Observation,
+    ReadResult,
+    check_observation_count,
+    check_sigma_rad,
+    precheck_observation_count,
+    read_source_text,
+    split_lines,
+)
+from hpgm_ros.formats.records import parse_real as _number
 from hpgm_ros.formats.sites import site_lookup
 from hpgm_ros.formats.utc import TIME_SYSTEMS, UtcEpoch, parse_epoch
 from hpgm_ros.formats.xmltree import XmlError, parse_xml
+from hpgm_ros.sensors.telescope import DEFAULT_SIGMA_RAD
 
 __all__ = ["read_tdm", "read_tdm_text", "write_tdm", "RADEC_FRAMES", "MAX_CORRECTION_DEG"]
 

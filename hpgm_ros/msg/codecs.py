@@ -35,6 +35,7 @@ from dataclasses import fields
 
 import numpy as np
 
+from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg.errors import MessageError, clip
 from hpgm_ros.msg.stamps import seconds_to_time, time_to_seconds
 from hpgm_ros.msg.types import (
@@ -50,7 +51,6 @@ from hpgm_ros.msg.types import (
     cov_from_upper,
     cov_upper,
 )
-from hpgm_ros.astro.constants import ARCSEC_RAD
 
 __all__ = [
     "CARRIERS",

@@ -15,8 +15,15 @@ import math
 import numpy as np
 
 from hpgm_ros.astro.frames import FrameModel, Site, eci_to_enu_matrix
-from hpgm_ros.msg.types import (AnglesObservation, CharacteristicBound, CharacteristicBounds, FilterInfo, MixtureMsg,
-                                PosteriorSummary, enu_sigmas)
+from hpgm_ros.msg.types import (
+    AnglesObservation,
+    CharacteristicBound,
+    CharacteristicBounds,
+    FilterInfo,
+    MixtureMsg,
+    PosteriorSummary,
+    enu_sigmas,
+)
 from hpgm_ros.sensors.characteristics import CHARACTERISTICS, UniformCharacteristics
 
 __all__ = ["measurement_from_observation", "observation_from_measurement", "site_of", "posterior_summary_of",

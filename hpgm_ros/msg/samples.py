@@ -9,7 +9,6 @@ import math
 import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 from hpgm_ros.msg.types import (
     QUANTITY_SIZES,
     QUANTITY_UNITS,
@@ -23,6 +22,7 @@ from hpgm_ros.msg.types import (
     TrackSummary,
     enu_sigmas,
 )
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS
 
 __all__ = ["random_stamp", "random_covariance", "random_rotation", "random_message", "random_messages"]
 

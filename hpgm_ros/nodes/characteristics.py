@@ -18,16 +18,11 @@ frame model's epoch (t = 0).
 """
 from __future__ import annotations
 
-
 import numpy as np
 from rclpy.node import Node
 
 from hpgm_ros.msg import carrier_type, encode_characteristic_bounds
 from hpgm_ros.msg.convert import bounds_from_message, message_from_bounds
-from hpgm_ros.scenarios.bounds import bounds_from_orbit
-from hpgm_ros.scenarios.factory import scenario_args
-from hpgm_ros.scenarios.paper import build_scenario
-from hpgm_ros.sensors.characteristics import CHARACTERISTICS, UniformCharacteristics
 from hpgm_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     LATCHED_QOS,
@@ -46,6 +41,10 @@ from hpgm_ros.nodes.common import (
     site_params,
     steady_clock,
 )
+from hpgm_ros.scenarios.bounds import bounds_from_orbit
+from hpgm_ros.scenarios.factory import scenario_args
+from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.characteristics import CHARACTERISTICS, UniformCharacteristics
 
 __all__ = ["CharacteristicsNode", "REGIMES", "PARAMETERS", "derive_bounds", "to_message", "from_message", "main"]
 

@@ -38,7 +38,6 @@ from datetime import datetime
 from typing import Any, Callable, Sequence
 
 import numpy as np
-
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC, FrameModel, Site

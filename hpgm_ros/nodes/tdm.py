@@ -42,8 +42,8 @@ __all__ = ["add_arguments", "run", "observation_messages", "TdmPlayer"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
     from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES
+    from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
 
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     w = sub.add_parser("write", help="write a scenario's observations as a TDM")
@@ -81,9 +81,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # ------------------------------------------------------------------------------------ write
 def _write(args) -> int:
     from hpgm_ros.commands.tdm_write import scenario_observations
+    from hpgm_ros.commands.track import parse_epoch_arg
     from hpgm_ros.formats import write_tdm
     from hpgm_ros.formats.odm import write_oem
-    from hpgm_ros.commands.track import parse_epoch_arg
 
     try:
         epoch = parse_epoch_arg(args.epoch) if args.epoch else None
@@ -166,8 +166,8 @@ class TdmPlayer:
 
 def _play(args) -> int:
     from hpgm_ros.astro.constants import ARCSEC_RAD
-    from hpgm_ros.formats import FormatError, load_obscodes, read_observations
     from hpgm_ros.commands.track import parse_epoch_arg
+    from hpgm_ros.formats import FormatError, load_obscodes, read_observations
 
     try:
         sigma_rad = None if args.sigma_arcsec is None else args.sigma_arcsec * ARCSEC_RAD

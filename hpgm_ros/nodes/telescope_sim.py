@@ -20,7 +20,6 @@ import time
 from rclpy.node import Node
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
 from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation
 from hpgm_ros.msg.convert import observation_from_measurement
 from hpgm_ros.nodes.common import (
@@ -31,14 +30,14 @@ from hpgm_ros.nodes.common import (
     TOPIC_TRUTH,
     TRUTH_QOS,
     ParamSpec,
+    check_realsky_params,
     declare_parameters,
     diagnostic_array,
     diagnostic_status,
     encode_truth_odometry,
     epoch_unix_s,
-    check_realsky_params,
-    frame_model_from,
     force_options,
+    frame_model_from,
     frame_params,
     run_node,
     site_frame_id,
@@ -46,6 +45,7 @@ from hpgm_ros.nodes.common import (
     site_params,
     steady_clock,
 )
+from hpgm_ros.scenarios.paper import SCENARIO_NAMES, build_scenario
 
 __all__ = ["TelescopeSimNode", "PARAMETERS", "main"]
 
@@ -105,8 +105,8 @@ class TelescopeSimNode(Node):
         self.observations = tuple(obs)
         self._epoch_unix = epoch_unix_s(self.model)
         self.obs_pub = self.create_publisher(carrier_type("AnglesObservation"), TOPIC_OBSERVATIONS, OBSERVATION_QOS)
-        from nav_msgs.msg import Odometry
         from diagnostic_msgs.msg import DiagnosticArray
+        from nav_msgs.msg import Odometry
 
         self.truth_pub = self.create_publisher(Odometry, TOPIC_TRUTH, TRUTH_QOS)
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)

@@ -33,8 +33,6 @@ from rclpy.node import Node
 
 from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import Filter
-from hpgm_ros.tracking.session import StepResult, TrackingSession, UpdateRecord
-from hpgm_ros.tracking.store import FileStore, MemoryStore
 from hpgm_ros.msg import (
     MessageError,
     carrier_type,
@@ -45,17 +43,15 @@ from hpgm_ros.msg import (
     encode_posterior_odometry,
     encode_posterior_summary,
 )
-from hpgm_ros.msg.convert import filter_info_of, measurement_from_observation, mixture_msg_of, posterior_summary_of
-from hpgm_ros.nodes import tracker_diagnostics as diag, tracker_products as products
-from hpgm_ros.msg.convert import bounds_from_message
-from hpgm_ros.nodes.foxglove import FoxgloveLive
-from hpgm_ros.nodes.markers import ellipsoid_markers
-from hpgm_ros.nodes.raw_input import LossCounter, RawGuard
-from hpgm_ros.nodes.tracker_parameters import (  # noqa: F401  (re-exported: the table lives there)
-    PARAMETERS, PERSISTENCE_PARAMETERS, check_runtime_bounds, filter_config_from, future_reference_of,
-    session_config_from)
-from hpgm_ros.nodes.validation import (WarningLimiter, bounds_reason, check_bounds_frames, check_observation,
-                                       observation_reason)
+from hpgm_ros.msg.convert import (
+    bounds_from_message,
+    filter_info_of,
+    measurement_from_observation,
+    mixture_msg_of,
+    posterior_summary_of,
+)
+from hpgm_ros.nodes import tracker_diagnostics as diag
+from hpgm_ros.nodes import tracker_products as products
 from hpgm_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     LATCHED_QOS,
@@ -74,13 +70,27 @@ from hpgm_ros.nodes.common import (
     diagnostic_array,
     epoch_unix_s,
     frame_model_from,
-    sensor_and_dynamics_from,
     observation_qos,
     run_node,
+    sensor_and_dynamics_from,
     site_frame_id,
     site_from,
     steady_clock,
 )
+from hpgm_ros.nodes.foxglove import FoxgloveLive
+from hpgm_ros.nodes.markers import ellipsoid_markers
+from hpgm_ros.nodes.raw_input import LossCounter, RawGuard
+from hpgm_ros.nodes.tracker_parameters import (  # noqa: F401  (re-exported: the table lives there)
+    PARAMETERS,
+    PERSISTENCE_PARAMETERS,
+    check_runtime_bounds,
+    filter_config_from,
+    future_reference_of,
+    session_config_from,
+)
+from hpgm_ros.nodes.validation import WarningLimiter, bounds_reason, check_bounds_frames, check_observation, observation_reason
+from hpgm_ros.tracking.session import StepResult, TrackingSession, UpdateRecord
+from hpgm_ros.tracking.store import FileStore, MemoryStore
 
 __all__ = ["TrackerNode", "UpdateRecord", "PARAMETERS", "filter_config_from", "session_config_from", "ellipsoid_markers",
            "main"]

@@ -18,12 +18,12 @@ import math
 from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, FilterConfig
 from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, frame_params, site_params
+from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS
+from hpgm_ros.nodes.raw_input import max_message_bytes_param
+from hpgm_ros.nodes.tracker_products import OEM_PARAMETERS
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig
-from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, frame_params, site_params
-from hpgm_ros.nodes.raw_input import max_message_bytes_param
-from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS
-from hpgm_ros.nodes.tracker_products import OEM_PARAMETERS
 
 __all__ = ["PARAMETERS", "PERSISTENCE_PARAMETERS", "filter_config_from", "session_config_from", "MIN_TIME_JUMP_S",
            "FUTURE_REFERENCES", "check_runtime_bounds", "future_reference_of"]

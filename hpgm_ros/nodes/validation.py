@@ -69,8 +69,8 @@ import math
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.msg import MessageError
 from hpgm_ros.msg.errors import clip
-from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS, WarningLimiter
 from hpgm_ros.sensors.characteristics import SITE_FRAME_QUANTITIES
+from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS, WarningLimiter
 
 __all__ = ["OBSERVATION_REASONS", "BOUNDS_REASONS", "observation_reason", "bounds_reason", "check_observation",
            "check_bounds_frames", "clip", "WarningLimiter"]

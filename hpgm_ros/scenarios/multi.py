@@ -43,9 +43,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hpgm_ros.astro.random import stream_seed_sequences
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, Site
+from hpgm_ros.astro.random import stream_seed_sequences
 from hpgm_ros.scenarios.paper import DEFAULT_VISIBILITY, Scenario, build_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel

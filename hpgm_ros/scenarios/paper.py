@@ -332,8 +332,8 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
         ``butterfly``: horizon = one period.
     """
     if frames == "iers":
-        from hpgm_ros.scenarios.realsky import build_realsky_scenario
         from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
+        from hpgm_ros.scenarios.realsky import build_realsky_scenario
         if model is not None:
             raise ValueError("frames='iers' builds its own frame model: do not pass model")
         return build_realsky_scenario(name, epoch_utc=AUTHORS_EPOCH_UTC if epoch_utc is None else epoch_utc,

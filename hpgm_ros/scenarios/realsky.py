@@ -49,12 +49,12 @@ from datetime import datetime, timezone
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
 from hpgm_ros.astro.dynamics import jacobi_constant
 from hpgm_ros.astro.ephemeris import de421
 from hpgm_ros.astro.frames import COLLEGE_STATION, Site
 from hpgm_ros.astro.iers_frames import IersFrameModel
-from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.propagation import DYNAMICS, EphemerisModel, MoonFrameCR3BPModel, moon_frame_matrices
 from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating, pulsating_to_gcrs
 from hpgm_ros.astro.timescales import Epochs

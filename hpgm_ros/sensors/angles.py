@@ -56,9 +56,9 @@ from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import (
     COLLEGE_STATION,
     Site,
-    broadcast_states,
     as_states,
     as_times,
+    broadcast_states,
 )
 from hpgm_ros.astro.iers_frames import IersFrameModel
 from hpgm_ros.astro.protocols import Frames

@@ -24,18 +24,18 @@ from typing import Any
 import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.astro.protocols import Frames
 from hpgm_ros.astro.frames import (
     COLLEGE_STATION,
     FrameModel,
     Site,
-    broadcast_states,
     as_states,
     as_times,
+    broadcast_states,
     eci_to_enu_matrix,
     enu_matrix,
     site_state_eci,
 )
+from hpgm_ros.astro.protocols import Frames
 
 __all__ = [
     "wrap_angle",

@@ -41,9 +41,8 @@ Pure Python/numpy; the state objects are immutable, so the caller simply keeps t
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-
 import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 

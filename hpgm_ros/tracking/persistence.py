@@ -52,10 +52,10 @@ import numpy as np
 import hpgm_ros.fileio as fileio
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.filters.hpgm import FilterConfig, FilterState
-from hpgm_ros.filters.refine import HistoryPrior
-from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.refine import HistoryPrior
 from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
 
 __all__ = [
     "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError", "JournalWriteError",

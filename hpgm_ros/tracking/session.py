@@ -51,14 +51,13 @@ Pure numpy (no rclpy, no message types): logging goes to any object with ``debug
 from __future__ import annotations
 
 import copy
-
 import heapq
-from collections import deque
 import itertools
 import logging
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Callable, Iterable
 
@@ -70,14 +69,21 @@ from hpgm_ros.filters.metrics import StepMetrics, step_metrics
 from hpgm_ros.filters.priors import UniformCharacteristics
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.tracking.custody import (
+    CADENCE_GAPS,
     CustodyConfig,
     CustodyState,
     GuardedStep,
-    guarded_update,
-    CADENCE_GAPS,
     consistent_epochs,
+    guarded_update,
     jump_threshold_s,
     still_reacquiring,
+)
+from hpgm_ros.tracking.monitor import (
+    ModelMonitor,
+    MonitorConfig,
+    MonitorVerdict,
+    snc_start_covariance,
+    widen_state,
 )
 from hpgm_ros.tracking.persistence import (
     JournalEntry,
@@ -86,13 +92,6 @@ from hpgm_ros.tracking.persistence import (
     describe_epoch,
     observation_id,
     rng_from_state,
-)
-from hpgm_ros.tracking.monitor import (
-    MonitorConfig,
-    MonitorVerdict,
-    ModelMonitor,
-    snc_start_covariance,
-    widen_state,
 )
 from hpgm_ros.tracking.reasons import BOUNDS_REASONS, OBSERVATION_REASONS, WarningLimiter
 from hpgm_ros.tracking.store import MemoryStore, Store

@@ -70,12 +70,12 @@ import numpy as np
 
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.filters.faults import CustodyLost
 from hpgm_ros.filters.gating import predicted_measurements
 from hpgm_ros.filters.hpgm import Filter, FilterState
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.filters.faults import CustodyLost
-from hpgm_ros.tracking.association import AssociationConfig, Assignment, PredictedMeasurement, associate
+from hpgm_ros.tracking.association import Assignment, AssociationConfig, PredictedMeasurement, associate
 from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession
 
 __all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "TrackManager",
