@@ -49,7 +49,7 @@ def _dir_bytes(path: str) -> int:
 
 
 def run_one(mode: str, junk: int, args) -> dict:
-    from hpgm_ros.analysis.experiment import _build_config
+    from hpgm_ros.analysis.experiment import build_config
     from hpgm_ros.astro.constants import ARCSEC_RAD
     from hpgm_ros.scenarios.paper import build_scenario
     from hpgm_ros.sensors.measurement import AnglesMeasurement
@@ -58,7 +58,7 @@ def run_one(mode: str, junk: int, args) -> dict:
 
     sc = build_scenario("nrho", seed=1)
     site = sc.site
-    cfg = _build_config(args.method, args.particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    cfg = build_config(args.method, args.particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
     caps = CAPPED if mode == "capped" else UNCAPPED
     ccfg = CatalogConfig(manager=TrackManagerConfig(**caps), predict_particles=args.predict_particles)
     state_dir = tempfile.mkdtemp(prefix="hpgm-flood-") if args.state_dir else None

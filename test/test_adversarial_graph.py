@@ -333,12 +333,12 @@ def test_future_dated_observations_are_refused_before_the_journal(ros_context, t
 
 # ------------------------------------------------------------------ catalog births
 def _catalog(**manager):
-    from hpgm_ros.analysis.experiment import _build_config
+    from hpgm_ros.analysis.experiment import build_config
     from hpgm_ros.scenarios.multi import SITES
     from hpgm_ros.tracking.catalog import Catalog, CatalogConfig
     from hpgm_ros.tracking.tracks import TrackManagerConfig
 
-    cfg = _build_config("hpgm", 200, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    cfg = build_config("hpgm", 200, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
     ccfg = CatalogConfig(manager=TrackManagerConfig(**manager), predict_particles=50)
     return Catalog(cfg, FrameModel(), {"college_station": SITES["college_station"]}, config=ccfg, seed=3)
 
