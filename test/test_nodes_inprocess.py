@@ -107,11 +107,16 @@ def test_one_posterior_summary_per_observation(nrho_run):
 
 def test_stage_switches_after_n_pgm2_updates(nrho_run):
     stages = [s.stage for s in nrho_run["rec"].summaries]
-    assert stages == ["pgm2", "pgm2", "pgm1", "pgm1"]
+    # PGM-II for the first n_pgm2 = 2 updates, PGM-I after; hpgm-refine runs a PGM-I update whose
+    # angles are nonlinear across its components as PGM-II (the fallback: its nonlinear share is said)
+    assert stages[:2] == ["pgm2", "pgm2"] and stages[-1] == "pgm1"
+    infos = [r.info for r in nrho_run["tracker"].history]
+    for stage, info in zip(stages[2:], infos[2:]):
+        assert stage == "pgm1" or (info.nonlinear_share is not None and info.nonlinear_share > 0.01), info
     assert [i.stage for i in nrho_run["rec"].infos] == stages
     # MCMC acceptance is reported for PGM-II only
     acc = [i.mcmc_acceptance for i in nrho_run["rec"].infos]
-    assert all(np.isfinite(acc[:2])) and all(np.isnan(acc[2:]))
+    assert all(np.isfinite(a) == (s == "pgm2") for a, s in zip(acc, stages))
 
 
 def test_characteristics_fused_exactly_once(nrho_run):

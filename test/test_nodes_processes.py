@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import subprocess
 import sys
 import time
@@ -83,7 +84,9 @@ def test_three_node_processes_publish_a_posterior(tmp_path):
             assert all(p.poll() is None for p in procs), "a node process exited early"
             time.sleep(0.5)
         assert "PosteriorSummary:" in text and f"update_index: {n_obs}" in text, text
-        assert "stage: pgm1" in text  # n_pgm2 = 2, so update 3 is PGM-I
+        # n_pgm2 = 2, so update 3 is PGM-I, or PGM-II where hpgm-refine finds the angles nonlinear
+        # across a component (the NRHO's update 3 often is: docs/RESULTS.md, "Honest mid-pass")
+        assert re.search(r"^\s*stage: pgm[12]\s*$", text, re.M), text
         assert "frame_id: eci" in text and "sigma_position_enu_km" in text
         # the info topic too (latched), with the truth's NEES from hpgm/truth
         out = subprocess.run([sys.executable, "-m", "hpgm_ros", "echo", "/hpgm/posterior/info", "--count", "1",
@@ -116,7 +119,7 @@ def test_demo_command_runs_a_short_slice():
     assert out.returncode == 0, out.stdout + out.stderr
     lines = [ln.split() for ln in out.stdout.splitlines()]
     updates = [ln for ln in lines if ln and ln[0] in ("1", "2", "3") and ln[1].startswith("2024-05-03T")]
-    assert [u[2] for u in updates] == ["pgm2", "pgm2", "pgm1"]
+    assert [u[2] for u in updates][:2] == ["pgm2", "pgm2"] and updates[2][2] in ("pgm1", "pgm2")
     assert "406.47" in out.stdout and "consistent; 3/3 observations used" in out.stdout
     # the default filter (hpgm-refine) and the bound its final sigmas are printed beside
     assert "hpgm-refine" in out.stdout and "sigma / CRLB (ENU)" in out.stdout

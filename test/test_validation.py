@@ -29,6 +29,15 @@ from hpgm_ros.nodes.validation import BOUNDS_REASONS, OBSERVATION_REASONS  # noq
 SITE_FRAME = "college_station_enu"
 
 
+def _h_pgm_stages(history, n_pgm2: int = 2) -> bool:
+    """PGM-II for the first ``n_pgm2`` updates and PGM-I after, except where hpgm-refine ran a PGM-I
+    update whose angles are nonlinear across its components as PGM-II (its nonlinear share said)."""
+    infos = [r.info for r in history]
+    return (all(i.stage == "pgm2" for i in infos[:n_pgm2])
+            and all(i.stage == "pgm1" or (i.stage == "pgm2" and (i.nonlinear_share or 0.0) > 0.01)
+                    for i in infos[n_pgm2:]))
+
+
 @pytest.fixture(scope="module")
 def scenario():
     return build_scenario("nrho", seed=1)
@@ -240,7 +249,7 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
 
     for k in range(3):
         feed(_carrier(sc, k), k + 1)
-    assert [r.info.stage for r in tr.history] == ["pgm2", "pgm2", "pgm1"]
+    assert len(tr.history) == 3 and _h_pgm_stages(tr.history)
     assert delta() == {}
     feed(_carrier(sc, 2))                                   # the same observation again (exact copy)
     feed(_carrier(sc, 2, stamp=_obs(sc, 2).stamp + 2e-4))   # same epoch within duplicate_tolerance_s
@@ -540,7 +549,7 @@ def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ro
         assert tr.rejected["old"] == 0 and tr.custody.resets == 2 and not tr.reacquiring
         assert "before the estimate" in tr.custody.last_loss
         assert tr.state.t_s == pytest.approx(sc.observations[8].t_s) and tr.state.n_updates == 3
-        assert [r.info.stage for r in tr.history[-3:]] == ["pgm2", "pgm2", "pgm1"]
+        assert _h_pgm_stages(tr.history[-3:])
         feed(_carrier(sc, 9))
         assert tr.state.n_updates == 4 and tr.history[-1].info.stage == "pgm1"
         assert tr.n_rejected == sum(tr.rejected.values()) == 2 and tr.n_failed == 0
