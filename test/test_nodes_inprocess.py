@@ -112,12 +112,12 @@ def test_stage_switches_after_n_pgm2_updates(nrho_run):
     # angles are nonlinear across its components as PGM-II (the fallback: its nonlinear share is said)
     assert stages[:2] == ["pgm2", "pgm2"] and stages[-1] == "pgm1"
     infos = [r.info for r in nrho_run["tracker"].history]
-    for stage, info in zip(stages[2:], infos[2:]):
+    for stage, info in zip(stages[2:], infos[2:], strict=False):
         assert stage == "pgm1" or (info.nonlinear_share is not None and info.nonlinear_share > 0.01), info
     assert [i.stage for i in nrho_run["rec"].infos] == stages
     # MCMC acceptance is reported for PGM-II only
     acc = [i.mcmc_acceptance for i in nrho_run["rec"].infos]
-    assert all(np.isfinite(a) == (s == "pgm2") for a, s in zip(acc, stages))
+    assert all(np.isfinite(a) == (s == "pgm2") for a, s in zip(acc, stages, strict=False))
 
 
 def test_characteristics_fused_exactly_once(nrho_run):
