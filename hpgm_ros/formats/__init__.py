@@ -6,7 +6,6 @@ only; no rclpy. Readers return :class:`~hpgm_ros.formats.records.ReadResult` (ob
 exact UTC epochs, plus the refused ones counted by reason); :func:`to_measurements` makes the
 project's :class:`~hpgm_ros.sensors.measurement.AnglesMeasurement` from them for a frame epoch.
 """
-import pathlib
 import re
 
 from hpgm_ros.formats.ades import read_ades, read_ades_text
@@ -19,10 +18,8 @@ from hpgm_ros.formats.records import (
     FormatError,
     Observation,
     ReadResult,
-    check_observation_count,
     merge,
-    precheck_observation_count,
-    read_source_text,
+    read_capped_file,
     split_lines,
     to_measurements,
 )
@@ -56,23 +53,20 @@ def read_observations(path, *, max_bytes: int = DEFAULT_MAX_BYTES, max_observati
     most ``max_bytes`` bytes, else :class:`FormatError` ``not_regular_file`` / ``too_large``); more
     than ``max_observations`` observations (None: no cap) raise ``too_many_observations``.
     """
-    p = pathlib.Path(path)
-    text = read_source_text(p, max_bytes)
-    precheck_observation_count(text, max_observations, str(p))
-    return check_observation_count(_read_text(text, p, **kw), max_observations)
+    return read_capped_file(path, _read_text, max_bytes=max_bytes, max_observations=max_observations, **kw)
 
 
-def _read_text(text: str, p: pathlib.Path, **kw) -> ReadResult:
+def _read_text(text: str, *, source: str, **kw) -> ReadResult:
     head = text.lstrip()[:4096]
     first = split_lines(head)[0] if head else ""
     mpc_only = {k: kw.pop(k) for k in ("weighting",) if k in kw}  # a keyword of the MPC reader only
     if first.startswith("CCSDS_TDM_VERS") or (head.startswith("<") and re.search(r"<(\w+:)?tdm\b", head, re.ASCII)):
-        return read_tdm_text(text, source=str(p), **kw)
+        return read_tdm_text(text, source=source, **kw)
     if head.startswith("<") and re.search(r"<(\w+:)?ades\b", head, re.ASCII):
-        return read_ades_text(text, source=str(p), **kw)
+        return read_ades_text(text, source=source, **kw)
     if looks_like_mpc80(text):
-        return read_mpc80_text(text, source=str(p), **kw, **mpc_only)
+        return read_mpc80_text(text, source=source, **kw, **mpc_only)
     if first.startswith(("#", "!")) or "|" in first:
-        return read_ades_text(text, source=str(p), **kw)
+        return read_ades_text(text, source=source, **kw)
     raise FormatError("unknown_format", "neither a TDM (CCSDS_TDM_VERS / <tdm>), an ADES file (PSV or <ades>) nor "
-                      "MPC 80-column observations", 1, str(p))
+                      "MPC 80-column observations", 1, source)

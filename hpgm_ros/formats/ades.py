@@ -33,22 +33,17 @@ XML: every ``<optical>`` element.
 from __future__ import annotations
 
 import math
-import pathlib
 import re
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.formats.obscodes import geodetic_from_ecef
 from hpgm_ros.formats.records import (
-    DEFAULT_MAX_BYTES,
-    DEFAULT_MAX_OBSERVATIONS,
     FormatError,
     Observation,
     ReadResult,
-    check_observation_count,
     check_sigma_rad,
-    precheck_observation_count,
-    read_source_text,
+    read_capped_file,
     split_lines,
 )
 from hpgm_ros.formats.records import parse_real as _number
@@ -223,8 +218,4 @@ def read_ades_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | N
 
 def read_ades(path, **kw) -> ReadResult:
     """Read an ADES file (PSV or XML); keywords as :func:`read_ades_text`."""
-    p = pathlib.Path(path)
-    max_observations = kw.pop("max_observations", DEFAULT_MAX_OBSERVATIONS)
-    text = read_source_text(p, kw.pop("max_bytes", DEFAULT_MAX_BYTES))
-    precheck_observation_count(text, max_observations, str(p))
-    return check_observation_count(read_ades_text(text, source=str(p), **kw), max_observations)
+    return read_capped_file(path, read_ades_text, **kw)

@@ -60,21 +60,16 @@ for every line instead (``sigma_source = "default"``), and so is ``weighting=Non
 from __future__ import annotations
 
 import math
-import pathlib
 import re
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.formats import weights as _weights
 from hpgm_ros.formats.records import (
-    DEFAULT_MAX_BYTES,
-    DEFAULT_MAX_OBSERVATIONS,
     FormatError,
     Observation,
     ReadResult,
-    check_observation_count,
     check_sigma_rad,
-    precheck_observation_count,
-    read_source_text,
+    read_capped_file,
     split_lines,
 )
 from hpgm_ros.formats.sites import site_lookup
@@ -436,8 +431,4 @@ def read_mpc80_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | 
 
 def read_mpc80(path, **kw) -> ReadResult:
     """Read an MPC 80-column file; keywords as :func:`read_mpc80_text`."""
-    p = pathlib.Path(path)
-    max_observations = kw.pop("max_observations", DEFAULT_MAX_OBSERVATIONS)
-    text = read_source_text(p, kw.pop("max_bytes", DEFAULT_MAX_BYTES))
-    precheck_observation_count(text, max_observations, str(p))
-    return check_observation_count(read_mpc80_text(text, source=str(p), **kw), max_observations)
+    return read_capped_file(path, read_mpc80_text, **kw)

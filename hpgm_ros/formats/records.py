@@ -12,6 +12,7 @@ ones by reason (``rejected``), with the first few problems kept for the message 
 from __future__ import annotations
 
 import math
+import pathlib
 import re
 from collections import Counter
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 from hpgm_ros.sensors.measurement import ANGLE_KINDS, AnglesMeasurement
 
 __all__ = ["FormatError", "Observation", "ReadResult", "to_measurements", "merge", "parse_real", "read_source_text",
-           "split_lines", "check_observation_count", "precheck_observation_count", "check_sigma_rad",
+           "split_lines", "read_capped_file", "check_observation_count", "precheck_observation_count", "check_sigma_rad",
            "DEFAULT_MAX_OBSERVATIONS", "SIGMA_MIN_RAD", "SIGMA_MAX_RAD", "DEFAULT_MAX_BYTES"]
 
 #: re.ASCII: ``\d`` is [0-9] only (Python's ``float`` reads Arabic-Indic or fullwidth digits too).
@@ -125,6 +126,17 @@ def check_observation_count(result: "ReadResult", max_observations: int | None) 
                           f"{max_observations} (raise max_observations / --max-input-observations to read them)",
                           None, result.source)
     return result
+
+
+def read_capped_file(path, parse_text, *, max_bytes: int = DEFAULT_MAX_BYTES,
+                     max_observations: int | None = DEFAULT_MAX_OBSERVATIONS, **kw) -> "ReadResult":
+    """``parse_text(text, source=str(path), **kw)`` of a file read by :func:`read_source_text` (a regular
+    file of at most ``max_bytes`` bytes), with more than ``max_observations`` observations refused
+    before parsing (:func:`precheck_observation_count`) and after it (:func:`check_observation_count`)."""
+    p = pathlib.Path(path)
+    text = read_source_text(p, max_bytes)
+    precheck_observation_count(text, max_observations, str(p))
+    return check_observation_count(parse_text(text, source=str(p), **kw), max_observations)
 
 
 class FormatError(ValueError):

@@ -31,7 +31,6 @@ lines end at LF, CR LF or CR only (a U+2028 in a comment is text).
 from __future__ import annotations
 
 import math
-import pathlib
 import re
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -40,15 +39,11 @@ from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.fileio import safe_write_text
 from hpgm_ros.formats.records import (
-    DEFAULT_MAX_BYTES,
-    DEFAULT_MAX_OBSERVATIONS,
     FormatError,
     Observation,
     ReadResult,
-    check_observation_count,
     check_sigma_rad,
-    precheck_observation_count,
-    read_source_text,
+    read_capped_file,
     split_lines,
 )
 from hpgm_ros.formats.records import parse_real as _number
@@ -409,11 +404,7 @@ def read_tdm_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | No
 
 def read_tdm(path, **kw) -> ReadResult:
     """Read a TDM file (KVN or XML); keywords as :func:`read_tdm_text`."""
-    p = pathlib.Path(path)
-    max_observations = kw.pop("max_observations", DEFAULT_MAX_OBSERVATIONS)
-    text = read_source_text(p, kw.pop("max_bytes", DEFAULT_MAX_BYTES))
-    precheck_observation_count(text, max_observations, str(p))
-    return check_observation_count(read_tdm_text(text, source=str(p), **kw), max_observations)
+    return read_capped_file(path, read_tdm_text, **kw)
 
 
 # ---------------------------------------------------------------------------------- writer
