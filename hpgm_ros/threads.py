@@ -8,7 +8,7 @@ several processes (``study``, ``reproduce``) wants one thread per process anyway
 
 Measured on the 2-core development machine (``docs/RESULTS.md``, "Thread pools"): the NRHO
 first pass of ``python -m hpgm_ros bench filter`` at 10^4 particles took 2.9 s with the default
-pools and 1.14 s with one thread (issue 14); the re-measurement, alternating 1 and 2 threads
+pools and 1.14 s with one thread; the re-measurement, alternating 1 and 2 threads
 under the same load, is in ``docs/RESULTS.md``.  Hence :data:`DEFAULT_BLAS_THREADS` = 1.
 
 Every entry point calls :func:`limit_threads` at start-up: the offline commands through their

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Issue 15, item 5: how a tracker with ``state_file`` takes a flood of well-formed junk.
+"""How a tracker with ``state_file`` takes a flood of well-formed junk.
 
 Starts ``python -m hpgm_ros tracker`` (300 particles, a fresh ``state_file``), publishes 4 true NRHO
 observations, waits for their updates, then publishes ``--junk`` (12,000) well-formed junk

@@ -1,9 +1,10 @@
-"""Adversarial reproductions of issue 15 (reliability and security, round two), in-process.
+"""Adversarial reproductions of the reliability and security review, in-process.
 
 Each test reproduces what the review did (to a tracker node, the journal, the decoders, ``bag
 play``) and asserts the behaviour after the fix; each failed on the commit before it (41245b2).
 The cases that need separate processes (SIGTERM at any moment, a FIFO as ``state_file``) are in
-``test_adversarial_processes.py``.
+``test_adversarial_processes.py``. Items are the rows "#" of the table in docs/RELIABILITY.md,
+"Adversarial cases".
 
 * Item 3: a journal that cannot be written is loud (refused as ``journal``, ERROR), never
   "accepted but not stored".

@@ -1,4 +1,6 @@
-"""Adversarial reproductions of issue 15 that need separate processes (see test_adversarial.py).
+"""Adversarial reproductions of the reliability and security review that need separate processes
+(see test_adversarial.py).
+Items are the rows "#" of the table in docs/RELIABILITY.md, "Adversarial cases".
 
 * Item 2, clean shutdown: SIGTERM (or SIGINT) to a tracker process idle, mid-update (10
   observations published at once, SIGTERM 0.3 s later: 121 s before the fix), mid-burst with a
@@ -27,7 +29,7 @@ pytest.importorskip("rclpy")
 from hpgm_ros.tracking import persistence as P  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-#: Limit issue 15 sets for a SIGTERM at any moment, s.
+#: Limit the review sets for a SIGTERM at any moment, s.
 SIGTERM_LIMIT_S = 5.0
 
 

@@ -1,4 +1,5 @@
-"""Adversarial reproductions of issue 15 that live in the tracking session (items 1, 5, 8).
+"""Adversarial reproductions of the reliability and security review that live in the tracking session.
+Items are the rows "#" of the table in docs/RELIABILITY.md, "Adversarial cases".
 
 Offline, through :class:`hpgm_ros.tracking.session.TrackingSession` with the real H-PGM filter on
 the NRHO scenario (500 particles), so the node and the studies share the behaviour (the node ==

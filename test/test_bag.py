@@ -1,4 +1,4 @@
-"""Record/replay with rosbag2 files (``rosbags``) and ``python -m hpgm_ros bag`` (issue 7).
+"""Record/replay with rosbag2 files (``rosbags``) and ``python -m hpgm_ros bag``.
 
 A live chain (telescope_sim -> tracker, NRHO, 4 observations) is recorded into a sqlite3 bag;
 the bag is read back and replayed into a second tracker with the same parameters and seed,

@@ -1,4 +1,4 @@
-"""Data formats (issue 12): exact UTC epochs, site tables, TDM and ADES readers, TDM writer.
+"""Data formats: exact UTC epochs, site tables, TDM and ADES readers, TDM writer.
 
 Independent checks: ERFA's own float time-scale chain for the TAI/TT -> UTC conversion, the
 project's geodetic -> ECEF conversion for the MPC parallax constants, and the angles of the CCSDS

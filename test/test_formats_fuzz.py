@@ -1,4 +1,4 @@
-"""Property-based fuzzing of the file readers (hypothesis; issue 12), as test_fuzz.py fuzzes the decoders.
+"""Property-based fuzzing of the file readers (hypothesis), as test_fuzz.py fuzzes the decoders.
 
 Property: on valid files mutated line by line (lines dropped, doubled, swapped, cut, tokens replaced
 by nasty text: NaN, huge exponents, unicode digits, '=' and '|' inside values, control characters),

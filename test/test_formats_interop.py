@@ -1,4 +1,4 @@
-"""Interoperability of the data formats with independent libraries (issue 12).
+"""Interoperability of the data formats with independent libraries.
 
 * What we write (TDM, OEM, OPM) is parsed by ``ccsds-ndm`` (CCSDS NDM/XML schema bindings) and the
   OEM also by ``oem``; the values they read equal what we printed (to the printed 17 significant

@@ -1,4 +1,4 @@
-"""Property-based fuzzing of every decoder and every tracker callback (hypothesis; issue 7).
+"""Property-based fuzzing of every decoder and every tracker callback (hypothesis).
 
 Properties
 ----------

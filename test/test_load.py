@@ -1,4 +1,4 @@
-"""Load on the tracker (issue 7): bursts and a steady stream, all in one process.
+"""Load on the tracker: bursts and a steady stream, all in one process.
 
 * A burst of 1000 observations published at once (shuffled epochs, nothing spun while
   publishing, so the whole burst waits in the DDS reader history): all received, none rejected,

@@ -1,5 +1,5 @@
 """Observations from several sites: the measurement model, PGM-II, PGM-I, the gate and the CRLB
-take the site each measurement carries (issue 13), bit-identically when it is the sensor's own."""
+take the site each measurement carries, bit-identically when it is the sensor's own."""
 from __future__ import annotations
 
 from dataclasses import replace

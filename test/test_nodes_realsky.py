@@ -1,4 +1,4 @@
-"""The nodes in the real sky (issue 11, item 6): telescope_sim publishes astrometric RA/Dec
+"""The nodes in the real sky: telescope_sim publishes astrometric RA/Dec
 carriers of the NRHO at a 2027 epoch (frames iers, ephemeris truth), characteristics derives its
 range band from the same real-sky orbit, and the tracker (ephemeris dynamics, RA/Dec) follows it;
 the carriers say their angle pair (schema version 2). Short: 4 observations, 2000 particles."""

@@ -454,7 +454,7 @@ def test_node_counts_duplicates_and_fuses_once(ros_context, nrho, tmp_path):
         while time.monotonic() < deadline and not (node.n_duplicates == 3 and node.idle and node.state.n_updates == 2):
             ex.spin_once(timeout_sec=0.05)
         assert node.state.n_updates == 2 and node.n_duplicates == 3 and node.n_rejected == 0
-        # in memory only: no snapshot needs a processed entry, so it leaves at once (issue 15, item 5)
+        # in memory only: no snapshot needs a processed entry, so it leaves at once
         assert node.state_file is None and node.journal.path is None and len(node.journal) == 0
         status = node._persistence_status("t")
         assert "3 duplicate(s)" in status.message

@@ -176,7 +176,7 @@ def test_moon_frame_cr3bp_stm_matches_finite_differences():
     fd = dyn.propagate_eci(X, 100.0, 100.0 + 6 * 3600.0, rtol=1e-12, atol=1e-12).states_eci
     num = ((fd[:6] - fd[6:]) / (2 * h[:, None])).T
     np.testing.assert_allclose(res.stm_eci[0], num, rtol=2e-5, atol=1e-6 * np.abs(num).max())
-    # the ephemeris truth and the CR3BP drift apart over hours (the model error of issue 11)
+    # the ephemeris truth and the CR3BP drift apart over hours (the CR3BP's model error)
     eph = EphemerisModel(epoch_jd_tdb(parse_epoch_utc(EPOCH)))
     e = eph.propagate_eci(x0[None], 100.0, 100.0 + 12 * 3600.0, rtol=1e-12, atol=1e-12).states_eci[0]
     c = dyn.propagate_eci(x0[None], 100.0, 100.0 + 12 * 3600.0, rtol=1e-12, atol=1e-12).states_eci[0]
@@ -214,7 +214,7 @@ def test_hpgm_refine_in_the_real_sky_reaches_the_bound():
     """The full-history refinement uses the filter's dynamics (ephemeris) and each observation's
     measurement model (az/el in the IERS frames): at 2000 particles over the 2027 pass (18
     observations) it ends within 10 % of the CRLB on every axis and consistent (the acceptance
-    of issue 11 is at the final epoch; mid-pass, before the fits are linear enough, it is not
+    of the real-sky acceptance is at the final epoch; mid-pass, before the fits are linear enough, it is not
     always consistent: NEES 27 at update 9 of this seed, docs/REALSKY.md)."""
     import numpy as np
 

@@ -105,7 +105,7 @@ def test_duplicates_exact_copy_same_epoch_and_repeat_of_a_refused_one():
     assert s.submit(_meas(100.0), 100.0).status == "duplicate"  # exact copy, still queued
     _drain(s)
     assert s.submit(_meas(100.0), 100.0).status == "duplicate"  # exact copy, already processed
-    # another message at the fused epoch: a duplicate at receipt (before the journal, issue 15 item 5)
+    # another message at the fused epoch: a duplicate at receipt (before the journal)
     assert s.submit(_meas(100.0005, az=0.6), 100.0005).status == "duplicate"
     s.submit(_meas(300.0, az=GATED_AZ + 0.1), 300.0)             # gated
     s.submit(_meas(300.0, az=GATED_AZ + 0.1), 300.0 + 1e-9)      # same epoch and angles as the gated one
@@ -118,7 +118,7 @@ def test_duplicates_exact_copy_same_epoch_and_repeat_of_a_refused_one():
 def test_old_observations_and_time_jumps():
     s, _ = _session()
     s.run([_meas(100.0), _meas(200.0)])
-    r = s.submit(_meas(150.0), 150.0)  # refused at receipt, before the journal (issue 15, item 5)
+    r = s.submit(_meas(150.0), 150.0)  # refused at receipt, before the journal
     assert r.reason == "old" and s.queue_depth == 0 and len(s.journal) == 0
     assert s.rejected["old"] == 1 and s.state.t_s == 200.0 and s.custody.streak == 1
     s.configure(reset_on_time_jump_s=50.0)
@@ -153,7 +153,7 @@ def test_numerical_faults_are_refused_then_lose_custody():
 def test_far_too_old_observations_count_toward_custody_loss():
     """After a re-initialisation at a corrupted epoch far ahead, true observations are all "old":
     custody_loss_streak of them, with consistent epochs, far before the estimate (more than
-    min(jump threshold, max_gap_s)) re-initialise from the prior at their epochs (issue 15, item 1)."""
+    min(jump threshold, max_gap_s)) re-initialise from the prior at their epochs."""
     s, _ = _session(custody=CustodyConfig(max_streak=2, max_gap_s=1000.0))
     s.run([_meas(1e6)])
     out = s.run([_meas(100.0), _meas(110.0)])

@@ -1,4 +1,4 @@
-"""``tdm play`` (a process) into a ROS graph, and the tracker's ``oem_file`` (issue 12).
+"""``tdm play`` (a process) into a ROS graph, and the tracker's ``oem_file``.
 
 Processes run under ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and this session's
 ``ROS_DOMAIN_ID``; every process is terminated in ``finally``.

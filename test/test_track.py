@@ -1,4 +1,4 @@
-"""``track`` and ``tdm write`` (issue 12): files in, one TrackingSession, OEM/OPM/mixture out.
+"""``track`` and ``tdm write``: files in, one TrackingSession, OEM/OPM/mixture out.
 
 * The loop closes: ``tdm write`` of a paper scenario (TDM + truth OEM) -> ``track --json``; the JSON
   keys of the contract; the OEM parses with the independent ``oem`` library and ccsds-ndm; the truth

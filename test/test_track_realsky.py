@@ -1,4 +1,4 @@
-"""Issue 12 acceptance in the real sky: TDMs of the real-sky NRHO pass (AZEL here, RADEC in
+"""Files-in/files-out acceptance in the real sky: TDMs of the real-sky NRHO pass (AZEL here, RADEC in
 test_track_realsky_radec.py, both from ``tdm write``) through ``track --dynamics ephemeris``.
 
 * ``track`` gives the estimate of an in-process :class:`TrackingSession` built by hand from the

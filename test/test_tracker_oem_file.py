@@ -1,4 +1,4 @@
-"""The tracker's ``oem_file`` end to end (issue 12): a tracker process fed by ``tdm play`` appends
+"""The tracker's ``oem_file`` end to end: a tracker process fed by ``tdm play`` appends
 one OEM segment per update, at the file's epochs (read back with ``read_oem``; the float stamps
 carry the epochs to < 1 us). Processes under ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and this
 session's ``ROS_DOMAIN_ID``, terminated in ``finally``.

@@ -88,7 +88,7 @@ def tracker(ros_context):
     node = TrackerNode(node_name="tracker", namespace="/validation", context=ros_context, parameter_overrides=[
         Parameter("particles", value=600), Parameter("truth_wait_s", value=0.0),
         Parameter("metrics_samples", value=200), Parameter("seed", value=2),
-        # the sigma range is changed at run time below (read-only without this: issue 15, item 9)
+        # the sigma range is changed at run time below (read-only without this)
         Parameter("allow_runtime_reconfigure", value=True)])
     yield node
     node.destroy_node()
@@ -260,7 +260,7 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     st = tr.state
     other = _carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi))
     feed(other)
-    # every old one counts in the streak (issue 15, item 1): old + gated = 2
+    # every old one counts in the streak: old + gated = 2
     assert delta()["gated"] == 1 and tr.state is st and len(tr.history) == 3 and tr.custody.streak == 2
     assert tr.last_gate_d2 > 18.42
     feed(_carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi),
@@ -516,7 +516,7 @@ def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ro
     """Three observations stamped 10 years ahead (a broken clock; inside epoch_window_s) are a gap streak:
     two refused (gap), the third re-initialises there. The true observations that follow are then more
     than max_gap_s *before* the estimate: they are a streak too (refused as old), and the third
-    re-initialises from the prior at the three true epochs (issue 15, item 1), instead of every true
+    re-initialises from the prior at the three true epochs, instead of every true
     observation being refused for ever."""
     from rclpy.parameter import Parameter
 

@@ -132,7 +132,7 @@ METHOD_DEFINITIONS: dict[str, MethodDefinition] = {d.name: d for d in (
 )}
 METHODS = tuple(METHOD_DEFINITIONS)
 #: The method a user gets by default (FilterConfig, the tracker node, the experiment / track / demo
-#: CLIs): H-PGM refined over the observation history, at the CRLB (issue 14). The paper's own
+#: CLIs): H-PGM refined over the observation history, at the CRLB. The paper's own
 #: H-PGM is ``"hpgm"``.
 DEFAULT_METHOD = "hpgm-refine"
 

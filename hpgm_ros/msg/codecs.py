@@ -203,7 +203,7 @@ def _items(obj, keys: tuple[str, ...]) -> list[tuple[str, str]]:
     ]
 
 
-#: Size bounds of a carrier, checked before anything is parsed (issue 15, item 4): a message above
+#: Size bounds of a carrier, checked before anything is parsed: a message above
 #: one is refused as a whole (``MessageError`` of kind ``"size"``; the tracker's reason ``size``),
 #: so no decoder, log line or ``/diagnostics`` value ever handles megabytes of attacker text.
 #: Generous next to what hpgm_ros writes (an observation: 1 status, 8 keys, values < 30

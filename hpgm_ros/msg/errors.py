@@ -3,7 +3,7 @@ from __future__ import annotations
 
 __all__ = ["MessageError", "clip", "ECHO_CHARS", "ERROR_CHARS"]
 
-#: Longest piece of received text echoed into a log line or ``/diagnostics`` (issue 15, item 4).
+#: Longest piece of received text echoed into a log line or ``/diagnostics``.
 ECHO_CHARS = 200
 #: Longest MessageError text: a few clipped values plus the explanation.
 ERROR_CHARS = 1000

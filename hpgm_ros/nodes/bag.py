@@ -79,7 +79,7 @@ def _allowed_types() -> frozenset[str]:
                       "visualization_msgs/msg/MarkerArray", "diagnostic_msgs/msg/DiagnosticArray"})
 
 
-#: The only message types ``bag record`` subscribes to and ``bag play`` decodes (issue 15, item 7):
+#: The only message types ``bag record`` subscribes to and ``bag play`` decodes:
 #: the carriers of the logical messages (:data:`hpgm_ros.msg.CARRIERS`) and the Odometry, Marker,
 #: MarkerArray and DiagnosticArray types the nodes publish. Any other type name (a bag's, or a
 #: publisher's in the graph) is never imported: ``message_class("this/msg/X")`` would have run

@@ -1,4 +1,4 @@
-"""``catalog``: many objects from several sites as a ROS 2 node (issue 13).
+"""``catalog``: many objects from several sites as a ROS 2 node.
 
 A thin adapter around :class:`hpgm_ros.tracking.catalog.Catalog` (batching per sensor epoch,
 association, track initiation / confirmation / deletion, one tracking session per track,

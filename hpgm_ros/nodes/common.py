@@ -112,7 +112,7 @@ class ParamSpec:
     an inclusive ``floating_point_range`` (float) or ``integer_range`` (int); ``read_only``
     parameters can only be set at start-up (params file, ``-p``). ``safety`` parameters (what
     decides which observations are believed, or what an update costs) are read-only at run time
-    too, unless the start-up parameter ``allow_runtime_reconfigure`` is true (issue 15, item 9).
+    too, unless the start-up parameter ``allow_runtime_reconfigure`` is true.
     """
 
     name: str
@@ -353,7 +353,7 @@ def diagnostic_status(node_name: str, task: str, level: str, message: str, value
             return "nan" if math.isnan(v) else f"{v:.6g}"
         return str(v)
 
-    # a backstop (issue 15, item 4): received text is clipped where it is quoted; nothing longer
+    # a backstop: received text is clipped where it is quoted; nothing longer
     # than DIAGNOSTIC_CHARS ever reaches /diagnostics
     return DiagnosticStatus(level=_LEVELS[level], name=f"{node_name}: {task}", message=clip(message, DIAGNOSTIC_CHARS),
                             hardware_id=hardware_id,
@@ -476,7 +476,7 @@ def run_node(factory: Callable[..., Any], argv: Sequence[str] | None = None) -> 
     ``--params-file``, remaps (``-r __ns:=/target_7``) and ``--log-level`` all work. Returns the
     exit code: 0 after Ctrl-C or SIGTERM, 1 when the node failed to start (bad parameters).
 
-    Shutdown (issue 15, item 2): the SIGINT/SIGTERM handler only sets a flag. It runs in the main
+    Shutdown: the SIGINT/SIGTERM handler only sets a flag. It runs in the main
     thread between two bytecodes, possibly inside a subscription callback that holds a lock (the
     tracker's journal append), so it must neither block nor take a lock; rclpy's own handlers
     (which shut the context down from the signal) are not installed. The main loop spins in

@@ -405,7 +405,7 @@ class TrackerNode(Node):
         return self._stop_event.is_set()
 
     def close(self) -> None:
-        """Stop the worker thread, then close the session; idempotent and lock-free (issue 15, item 2).
+        """Stop the worker thread, then close the session; idempotent and lock-free.
 
         Sets the worker's stop event (its waits last at most ``_POLL_S``), waits up to
         ``CLOSE_JOIN_S`` for a running update to end, then closes the session's store. An update

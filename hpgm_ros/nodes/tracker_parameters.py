@@ -5,7 +5,7 @@
 :func:`session_config_from` turn the values into the filter's and the session's configurations
 (the offline studies build the same ones). ``safety=True`` marks the parameters that decide which
 observations are believed or what an update costs: read-only at run time unless
-``allow_runtime_reconfigure`` is set at start-up (issue 15, item 9); since the third review
+``allow_runtime_reconfigure`` is set at start-up; since the third review
 ``reorder_delay_s``, ``reset_on_time_jump_s``, ``truth_wait_s`` and ``max_future_s`` are safety
 parameters too (one could park every observation for an hour, or make one old observation
 discard the estimate), and :func:`check_runtime_bounds` keeps ``reset_on_time_jump_s`` at 0 or at

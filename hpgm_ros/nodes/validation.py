@@ -41,9 +41,9 @@ reason                    refused when
                           I/O error), so the observation is not accepted (it would not survive a
                           restart); ``tracker: persistence`` is ERROR
 ``jump``                  held as a forward jump (more than max(20 x cadence, 1 h) after the
-                          estimate) and not confirmed by the next observation (issue 15, item 1)
+                          estimate) and not confirmed by the next observation
 ``overflow``              the queue already held ``max_queue`` observations (refused before the
-                          journal; issue 15, item 5)
+                          journal)
 ========================  ==========================================================================
 
 Duplicates are not refusals but ignored copies, counted apart (``duplicates``): an exact copy of
@@ -57,7 +57,7 @@ rates, is not the tracker's site frame), ``missing`` (lacks a quantity named in 
 satisfies them), ``size`` (above a size bound, refused before decoding), ``contract`` (anything
 else the decoder refuses).
 
-Echoes and floods (issue 15, item 4): every received value quoted in a refusal text goes through
+Echoes and floods: every received value quoted in a refusal text goes through
 :func:`~hpgm_ros.msg.errors.clip` (200 characters, control characters escaped), and
 :class:`WarningLimiter` lets the tracker log at most a few warnings per reason and interval,
 then one line with the number suppressed (the counters count every refusal).

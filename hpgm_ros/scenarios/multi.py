@@ -1,4 +1,4 @@
-"""A multi-object, multi-site scenario (issue 13): three cislunar objects, two telescopes, clutter.
+"""A multi-object, multi-site scenario: three cislunar objects, two telescopes, clutter.
 
 Objects: the three paper trajectories of :mod:`hpgm_ros.scenarios.paper` flown at the same time
 (same epoch and frame model; each paper scenario serves for its truth only, its own schedule

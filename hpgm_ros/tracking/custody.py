@@ -242,7 +242,7 @@ def jump_threshold_s(fused_gaps, jump_factor: float, jump_min_s: float) -> float
     A forged epoch days ahead, inside ``max_gap_s``, used to be fused: the long propagation
     inflates the predicted covariance so much that the gate passes arbitrary angles, and every
     true observation after it is "old". An observation beyond this threshold is therefore held
-    until the next one confirms it (issue 15, item 1). With the paper's schedules (NRHO every
+    until the next one confirms it. With the paper's schedules (NRHO every
     40 min, L2 and butterfly day-long gaps after 3 h or 1 day spacing) nothing is ever held.
     """
     gaps = list(fused_gaps)[-CADENCE_GAPS:]

@@ -7,7 +7,7 @@ these codes) and docs/NODES.md, "Validation, gating and custody". The session it
 ``old``, ``gap``, ``gated``, ``numerical`` (observations), ``missing`` and ``inconsistent``
 (bounds).
 
-:class:`WarningLimiter` throttles the warning lines of refusals per reason (issue 15, item 4): a
+:class:`WarningLimiter` throttles the warning lines of refusals per reason: a
 flood under one reason logs a few lines, then says how many it did not; the counters count all.
 """
 from __future__ import annotations

@@ -377,7 +377,7 @@ class TrackingSession:
         entry = JournalEntry.of(t_s, stamp_unix_s, meas)
         cheap = self._refused_in_future(t_s, float(stamp_unix_s))
         if cheap is None:
-            cheap = self._refused_at_receipt(t_s, meas, entry.obs_id)  # before any fsync (issue 15, item 5)
+            cheap = self._refused_at_receipt(t_s, meas, entry.obs_id)  # before any fsync
         if cheap is not None:
             return cheap
         with self._accept_lock:
@@ -387,7 +387,7 @@ class TrackingSession:
                 return self._duplicate(f"already processed (epoch t = {t_s:.3f} s)")
             try:
                 fresh = self.journal.append(entry)
-            except OSError as exc:  # disk full, ...: refused, never "accepted but not stored" (issue 15)
+            except OSError as exc:  # disk full, ...: refused, never "accepted but not stored"
                 with self.lock:
                     self.n_journal_failed += 1
                     self.persist_error = f"journal write failed: {exc}"
@@ -919,7 +919,7 @@ class TrackingSession:
             self.n_rejected += 1
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             self.last_reject = f"{reason}: {why}"
-        log_it, quiet = self._warn_limit.allow(reason)  # a few lines per reason and 10 s (issue 15, item 4)
+        log_it, quiet = self._warn_limit.allow(reason)  # a few lines per reason and 10 s
         if log_it:
             self.log.warning(f"observation rejected ({reason}): {why}" + (f" ({quiet} more not logged)" if quiet else ""))
 
@@ -951,7 +951,7 @@ class TrackingSession:
         drawn_from = self.rng.bit_generator.state
         step = guarded_update(self.filter, st, meas, self.rng, custody, self.config.custody,
                               bounds=bounds, reinit_bounds=reinit_bounds)
-        if not step.committed:  # a refusal never consumes the filter's stream (issue 15, item 8): replay
+        if not step.committed:  # a refusal never consumes the filter's stream: replay
             self.rng.bit_generator.state = drawn_from  # with junk added stays bit-identical to replay without
         with self.lock:
             self.custody = step.custody
