@@ -36,24 +36,28 @@ characteristics:
     moon_plane_tilt_deg: 0.0
 tracker:
   ros__parameters:
-    method: hpgm-refine          # H-PGM refined over the observation history (at the CRLB); hpgm = the paper's
-    particles: 20000
-    n_pgm2: 2                     # n_k: PGM-II updates, then PGM-I
-    components: 20                # 6 (the authors) loses custody after the day-long gaps here (README)
-    min_points: 20
-    chains: 200                   # MCMC chains per PGM-II component
-    burn_in: 5
-    pgm1_variant: enkf
-    pgm1_posterior: transform     # PGM-I posterior particles: transform (default) or resample
-    prior_position_km: 550000.0   # uniform prior box half-widths (ECI)
-    prior_velocity_km_s: 100.0
-    fuse: [range]                 # fused once after the first update; [] = none
-    fuse_order: after
+    filter:                       # every FilterConfig setting (docs/NODES.md, "Filter parameters")
+      method: hpgm-refine          # H-PGM refined over the observation history (at the CRLB); hpgm = the paper's
+      n_particles: 20000
+      n_pgm2: 2                     # n_k: PGM-II updates, then PGM-I
+      n_components: 20                # 6 (the authors) loses custody after the day-long gaps here (README)
+      min_points: 20
+      pgm1:
+        variant: enkf
+        posterior: transform     # PGM-I posterior particles: transform (default) or resample
+      pgm2:
+        mcmc:
+          n_chains: 200                   # MCMC chains per PGM-II component
+          burn_in: 5
+      prior_position_km: 550000.0   # uniform prior box half-widths (ECI)
+      prior_velocity_km_s: 100.0
+      fuse: [range]                 # fused once after the first update; [] = none
+      fuse_order: after
+      gate_probability: 0.9999      # innovation gate of PGM-I: chi2(2) d2 > 18.42 refused; 0 = off
     seed: 1
     reorder_delay_s: 0.0          # wall s an observation waits for earlier epochs
     observation_depth: 5000       # history of hpgm/observations + hpgm/truth: the largest burst held (Fast DDS max 5000)
     reset_on_time_jump_s: 0.0     # 0 = reject older observations; > 0: restart on a jump back (exact repeats are duplicates)
-    gate_probability: 0.9999      # innovation gate of PGM-I: chi2(2) d2 > 18.42 refused; 0 = off
     custody_loss_streak: 3        # consecutive gated/faulty observations -> custody lost, re-init (0 = never)
     duplicate_tolerance_s: 0.001  # an epoch already fused (or a refused one repeated) is a duplicate, s
     sigma_min_arcsec: 0.001       # accepted observation sigmas, arcsec

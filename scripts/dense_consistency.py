@@ -8,7 +8,7 @@ the position error (ECI axes, km).
 
 Measured 2026-12-16 (NEES of the final update; filter seed 1 unless said; the chi-square(6)
 99.9 % point is 22.5).  ``transform`` is the default PGM-I posterior (``FilterConfig.
-pgm1_posterior``: each component's own particles mapped onto its Kalman posterior),
+pgm1.posterior``: each component's own particles mapped onto its Kalman posterior),
 ``resample`` the earlier one (every particle redrawn from the posterior Gaussians):
 
 =========  =====  ==============================  ==========================================
@@ -61,7 +61,7 @@ import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, Filter, FilterConfig
-from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
+from hpgm_ros.filters.pgm1 import PGM1_VARIANTS, PGM1Config
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
@@ -76,7 +76,7 @@ def main() -> int:
     ap.add_argument("--n-pgm2", type=int, default=2, help="PGM-II updates before PGM-I")
     ap.add_argument("--method", default="hpgm", choices=METHODS)
     ap.add_argument("--pgm1-variant", default="enkf", choices=PGM1_VARIANTS)
-    ap.add_argument("--pgm1-posterior", default=FilterConfig().pgm1_posterior, choices=PGM1_POSTERIORS,
+    ap.add_argument("--pgm1-posterior", default=FilterConfig().pgm1.posterior, choices=PGM1_POSTERIORS,
                     help="PGM-I posterior particles: transform (map each component's own) or resample")
     ap.add_argument("--seed", type=int, default=1, help="filter seed")
     ap.add_argument("--noise-seed", type=int, default=11, help="measurement noise seed")
@@ -88,7 +88,7 @@ def main() -> int:
     sig = 1.5 * ARCSEC_RAD
     z = sensor.predict(sc.truth_eci(t), t) + np.random.default_rng(a.noise_seed).standard_normal((len(t), 2)) * sig
     filt = Filter(FilterConfig(n_particles=a.particles, n_pgm2=a.n_pgm2, method=a.method,
-                               pgm1_variant=a.pgm1_variant, pgm1_posterior=a.pgm1_posterior), sensor)
+                               pgm1=PGM1Config(variant=a.pgm1_variant, posterior=a.pgm1_posterior)), sensor)
     st, rng, t0 = filt.initial_state(), np.random.default_rng(a.seed), time.perf_counter()
     print(f"{a.observations} observations, one every {np.diff(t).mean():.0f} s; {a.method} ({a.pgm1_posterior}), "
           f"{a.particles} particles, n_pgm2 = {a.n_pgm2}, seed {a.seed}")

@@ -66,7 +66,7 @@ def in_process(args, obs) -> int:
     from hpgm_ros.nodes.tracker import TrackerNode
 
     rclpy.init()
-    over = [Parameter("particles", value=300), Parameter("truth_wait_s", value=0.0),
+    over = [Parameter("filter.n_particles", value=300), Parameter("truth_wait_s", value=0.0),
             Parameter("metrics_samples", value=100)]
     if not args.no_state:
         over.append(Parameter("state_file", value=tempfile.mkdtemp(prefix="hpgm-intake-") + "/s.state"))
@@ -105,7 +105,7 @@ def flood(args, obs) -> int:
 
     tmp = tempfile.mkdtemp(prefix="hpgm-flood-")
     ns = "/flood"
-    params = ["particles:=300", "truth_wait_s:=0.0", "metrics_samples:=100"]
+    params = ["filter.n_particles:=300", "truth_wait_s:=0.0", "metrics_samples:=100"]
     if not args.no_state:
         params.append(f"state_file:={tmp}/s.state")
     log = open(os.path.join(tmp, "tracker.log"), "w")

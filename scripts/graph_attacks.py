@@ -43,7 +43,7 @@ def _tracker(context, ns, **params):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    base = dict(particles=300, truth_wait_s=0.0, metrics_samples=100)
+    base = {"filter.n_particles": 300, "truth_wait_s": 0.0, "metrics_samples": 100}
     base.update(params)
     return TrackerNode(context=context, namespace=ns, parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
 
@@ -127,7 +127,7 @@ def forged(args, _context) -> None:
 
     def session():
         p = {s.name: s.default for s in PARAMETERS}
-        p.update(particles=args.particles, seed=1)
+        p.update({"filter.n_particles": args.particles, "seed": 1})
         filt = Filter(filter_config_from(p), AzElModel(site_from(p), frame_model_from(p)))
         return TrackingSession(filt, np.random.default_rng(1), config=session_config_from(p))
 

@@ -10,7 +10,7 @@ far: < 1 means narrower than the bound along some direction), and the refinement
 
 To see the covariances the run wraps ``Filter.update`` and the CRLB call of the experiment module
 (measurement only: the filter's numbers are those of ``experiment``).  ``--override`` passes
-``config_overrides`` (JSON, e.g. ``'{"pgm1_max_linearization_error": Infinity}'`` for the
+``config_overrides`` (JSON, e.g. ``'{"pgm1": {"max_linearization_error": Infinity}}'`` for the
 previous default's PGM-I, ``'{"pgm2": {"prior_components": 6}}'`` for its PGM-II prior).
 
 Usage::

@@ -122,7 +122,7 @@ def run_node(method: str, sc, particles: int, seed: int, updates: int | None, do
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain_id, args=[])
     tracker = TrackerNode(context=ctx, parameter_overrides=[
-        Parameter("method", value=method), Parameter("particles", value=particles), Parameter("seed", value=seed),
+        Parameter("filter.method", value=method), Parameter("filter.n_particles", value=particles), Parameter("seed", value=seed),
         Parameter("truth_wait_s", value=0.0)])
     feeder = rclpy.create_node("cost_feeder", context=ctx)
     pub = feeder.create_publisher(carrier_type("AnglesObservation"), "hpgm/observations", OBSERVATION_QOS)

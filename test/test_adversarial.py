@@ -94,7 +94,7 @@ def _tracker(ros_context, namespace, **params):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    base = {"particles": 1000, "chains": 50, "seed": 3}
+    base = {"filter.n_particles": 1000, "filter.pgm2.mcmc.n_chains": 50, "seed": 3}
     base.update(params)
     return TrackerNode(context=ros_context, namespace=namespace,
                        parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])

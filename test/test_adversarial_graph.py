@@ -64,7 +64,7 @@ def _tracker(ros_context, ns, **params):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    base = dict(particles=300, truth_wait_s=0.0, metrics_samples=100)
+    base = {"filter.n_particles": 300, "truth_wait_s": 0.0, "metrics_samples": 100}
     base.update(params)
     return TrackerNode(context=ros_context, namespace=ns,
                        parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
@@ -154,7 +154,7 @@ def test_the_catalog_subscription_is_raw_with_a_byte_limit_and_counts_losses(ros
     from hpgm_ros.nodes.catalog import CatalogNode
 
     node = CatalogNode(context=ros_context, namespace="/graph_cat",
-                       parameter_overrides=[Parameter("particles", value=200), Parameter("batch_delay_s", value=60.0),
+                       parameter_overrides=[Parameter("filter.n_particles", value=200), Parameter("batch_delay_s", value=60.0),
                                             Parameter("diagnostics_max_tracks", value=2)])
     try:
         assert node.sub_obs.raw
@@ -270,7 +270,8 @@ def _real_session():
 
     p = {s.name: s.default for s in PARAMETERS}
     # the paper's hpgm (the refinement's cost grows with the history; the policy is the session's)
-    p.update(method="hpgm", particles=500, chains=50, seed=5, metrics_samples=100)
+    p.update({"filter.method": "hpgm", "filter.n_particles": 500, "filter.pgm2.mcmc.n_chains": 50, "seed": 5,
+              "metrics_samples": 100})
     filt = Filter(filter_config_from(p), AzElModel(site_from(p), frame_model_from(p)))
     return TrackingSession(filt, np.random.default_rng(p["seed"]), config=session_config_from(p))
 

@@ -130,7 +130,8 @@ def _journal_intact(state_file) -> int:
 def test_sigterm_exits_0_within_5_s_at_any_moment(feeder, ros_domain_id, tmp_path, moment):
     state = tmp_path / "t.state"
     # mid_long_update: one PGM-II update far longer than the 5 s limit (abandoned, stays journaled)
-    size = ["particles:=20000", "burn_in:=60000"] if moment == "mid_long_update" else ["particles:=2000"]
+    size = ["filter.n_particles:=20000",
+            "filter.pgm2.mcmc.burn_in:=60000"] if moment == "mid_long_update" else ["filter.n_particles:=2000"]
     proc = _start_tracker(feeder.node.get_namespace(), tmp_path / "tracker.log", ros_domain_id,
                           *size, "seed:=3", f"state_file:={state}")
     try:

@@ -28,7 +28,7 @@ from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.custody import CustodyConfig, jump_threshold_s
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
-PARTICLES = dict(particles=500, chains=50, seed=5, metrics_samples=100)
+PARTICLES = {"filter.n_particles": 500, "filter.pgm2.mcmc.n_chains": 50, "seed": 5, "metrics_samples": 100}
 DAY = 86400.0
 
 
@@ -218,7 +218,7 @@ def _node(ros_context, ns, **params):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    base = dict(particles=300, truth_wait_s=0.0, metrics_samples=100)
+    base = {"filter.n_particles": 300, "truth_wait_s": 0.0, "metrics_samples": 100}
     base.update(params)
     return TrackerNode(context=ros_context, namespace=ns,
                        parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])

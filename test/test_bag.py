@@ -27,7 +27,8 @@ from hpgm_ros.nodes.bag import Player, Recorder, read_bag, write_bag  # noqa: E4
 
 REPO = Path(__file__).resolve().parents[1]
 N_OBS = 4
-TRACKER = dict(particles=1000, components=3, chains=50, metrics_samples=200, truth_wait_s=0.5, seed=3)
+TRACKER = {"filter.n_particles": 1000, "filter.n_components": 3, "filter.pgm2.mcmc.n_chains": 50, "metrics_samples": 200,
+           "truth_wait_s": 0.5, "seed": 3}
 
 
 def _tracker(ros_context, namespace: str):
@@ -297,7 +298,7 @@ def test_latched_bounds_are_recorded_late_and_replayed_latched(ros_context, tmp_
         player.step()
         assert player.finished
         tracker = TrackerNode(namespace="/bag_latched_play", context=ros_context, parameter_overrides=[
-            Parameter("particles", value=300), Parameter("fuse", value=["range"])])
+            Parameter("filter.n_particles", value=300), Parameter("filter.fuse", value=["range"])])
         ex.add_node(tracker)
         nodes.append(tracker)
         assert spin_until(ex, lambda: tracker.bounds is not None, 10.0)

@@ -42,7 +42,7 @@ def run(ros_context, tmp_path_factory):
 
     sc = build_multi_scenario(seed=2)
     state_dir = str(tmp_path_factory.mktemp("catalog"))
-    params = [Parameter("particles", value=300), Parameter("seed", value=2), Parameter("batch_delay_s", value=0.2),
+    params = [Parameter("filter.n_particles", value=300), Parameter("seed", value=2), Parameter("batch_delay_s", value=0.2),
               Parameter("state_dir", value=state_dir)]
     node = CatalogNode(context=ros_context, parameter_overrides=params)
     io = rclpy.create_node("catalog_io", context=ros_context)

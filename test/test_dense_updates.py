@@ -10,6 +10,7 @@ import pytest
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.filters.hpgm import Filter, FilterConfig, transform_particles
 from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm1 import PGM1Config
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
@@ -64,8 +65,8 @@ def test_transform_tops_up_a_component_that_needs_more_particles():
 
 
 def test_config_rejects_unknown_posterior_mode():
-    with pytest.raises(ValueError, match="pgm1_posterior"):
-        FilterConfig(pgm1_posterior="gaussian")
+    with pytest.raises(ValueError, match="pgm1.posterior"):
+        FilterConfig(pgm1=PGM1Config(posterior="gaussian"))
 
 
 def _dense_final_nees(posterior: str, seed: int, n_obs: int = 40, n_particles: int = 2000) -> float:
@@ -74,7 +75,7 @@ def _dense_final_nees(posterior: str, seed: int, n_obs: int = 40, n_particles: i
     sensor = AzElModel(sc.site, sc.model)
     sig = 1.5 * ARCSEC_RAD
     z = sensor.predict(sc.truth_eci(t), t) + np.random.default_rng(11).standard_normal((n_obs, 2)) * sig
-    filt = Filter(FilterConfig(method="hpgm", n_particles=n_particles, pgm1_posterior=posterior), sensor)
+    filt = Filter(FilterConfig(method="hpgm", n_particles=n_particles, pgm1=PGM1Config(posterior=posterior)), sensor)
     st, rng = filt.initial_state(), np.random.default_rng(seed)
     for k in range(n_obs):
         st, _ = filt.update(st, AnglesMeasurement(float(t[k]), z[k], np.array([sig, sig])), rng)

@@ -179,7 +179,7 @@ def test_filter_frame_and_config_carry_the_backend():
     assert np.allclose(b.states_eci, a.states_eci, rtol=1e-8, atol=1e-4)
     assert np.allclose(b.stm_eci, a.stm_eci, rtol=1e-6, atol=1e-9)
     assert FilterConfig(propagator="numba").ensemble().backend == "numba"
-    assert "propagator" not in FilterConfig().as_flat_dict()
+    assert "propagator" not in FilterConfig().fingerprint_dict()
     with pytest.raises(ValueError, match="propagator"):
         FilterConfig(propagator="heyoka")
     with pytest.raises(ValueError, match="backend"):

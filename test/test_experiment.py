@@ -70,8 +70,8 @@ def test_metrics_do_not_touch_the_filter_stream(tiny, scenario):
 
 
 def test_kf_buffer_steps_are_null(scenario):
-    r = run_experiment("nrho", "kfpgm", 1000, 3, scenario=scenario, config_overrides={"kf_fit_observations": 2,
-                                                                                     "kf_poly_degree": 1}, **SMALL)
+    r = run_experiment("nrho", "kfpgm", 1000, 3, scenario=scenario, config_overrides={"kf": {"fit_observations": 2,
+                                                                                            "poly_degree": 1}}, **SMALL)
     stages = [s["stage"] for s in r["steps"]]
     assert stages == ["kf_buffer", "kf_iod", "pgm1"]
     buf = r["steps"][0]

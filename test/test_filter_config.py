@@ -1,26 +1,28 @@
-"""FilterConfig: nested per-stage settings, the flat keywords of before, errors naming the parameter,
-and a persistence fingerprint that the nesting did not change."""
-from dataclasses import replace
+"""FilterConfig: nested per-stage settings (one name per knob), errors naming the parameter, and a
+versioned persistence fingerprint of every setting that gives an estimate its meaning."""
+from dataclasses import fields, replace
 
 import pytest
 
-from hpgm_ros.filters.hpgm import FLAT_ALIASES, Filter, FilterConfig, schedule_for
+from hpgm_ros.filters.hpgm import FINGERPRINT_VERSION, RUNTIME_ONLY_SETTINGS, Filter, FilterConfig, schedule_for
 from hpgm_ros.filters.kfpgm import KFPGMConfig
 from hpgm_ros.filters.pgm1 import EKF, PGM1Config
+from hpgm_ros.filters.refine import RefineConfig
 from hpgm_ros.filters.sigma_points import UnscentedParams
 from hpgm_ros.filters.stages import KFBufferStage, KFIODStage, PGM1Stage, PGM2Stage, UKFStage
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.persistence import config_fingerprint
 
-#: fingerprints written by the flat FilterConfig of commit 41245b2 (before the nesting)
+#: v2 fingerprints (nested layout) of three configurations: a change here means every state file
+#: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "d706d47ea34e31903f348df2422a7bd99323600d9fde422d975b7f1e34c40181",
-    "custom": "58683a379a9f725506a7412b5bcc2266a58ad08b7ce477ba1e7d49f3815ab6c5",
-    "node-defaults": "01c3372db7ca68ff48a19e48b28a880e12b2d2922106a52367fed74ea37fbff9",
+    "default": "v2:a45842dc5c110801eae570fe3a28d1c5bd0df34cd7492c127bbd06cce46e291e",
+    "custom": "v2:f43cecd3a60e0db3e034a7dbd29ee910ad711a0385578ed3870b3059ffa6c46f",
+    "node-defaults": "v2:bc38b2c1d6d34c6b1d92f51fe92f008d322d87482c25f7a4b598124157dde40b",
 }
-CUSTOM = dict(method="kfpgm", kf_fit_observations=5, kf_poly_degree=3, kf_range_km=(1e5, 4e5), ukf_alpha=0.5,
-              pgm1_variant="ekf", pgm1_posterior="resample", fuse=("range", "jacobi"))
+CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
+              pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
 
 
 @pytest.fixture(scope="module")
@@ -29,12 +31,24 @@ def sensor():
     return AzElModel(sc.site, sc.model)
 
 
-def test_fingerprint_is_stable_across_the_nesting(sensor):
+def test_fingerprints_are_versioned_and_pinned(sensor):
     from hpgm_ros.nodes.tracker import PARAMETERS, filter_config_from
-    # the fingerprints of 41245b2 are of its default method, the paper's hpgm (the default is now hpgm-refine)
-    node = filter_config_from({**{p.name: p.default for p in PARAMETERS}, "method": "hpgm"})
+    node = filter_config_from({**{p.name: p.default for p in PARAMETERS}, "filter.method": "hpgm"})
     got = {"default": FilterConfig(method="hpgm"), "custom": FilterConfig(**CUSTOM), "node-defaults": node}
-    assert {k: config_fingerprint(c, sensor) for k, c in got.items()} == FINGERPRINTS
+    prints = {k: config_fingerprint(c, sensor) for k, c in got.items()}
+    assert all(p.startswith(FINGERPRINT_VERSION + ":") and len(p) == 3 + 64 for p in prints.values())
+    assert prints == FINGERPRINTS
+
+
+def test_the_fingerprint_covers_every_setting_but_the_runtime_ones(sensor):
+    base = config_fingerprint(FilterConfig(), sensor)
+    for changed in (dict(pgm1=PGM1Config(variant="ekf")), dict(kf=KFPGMConfig(poly_degree=2)),
+                    dict(refine=RefineConfig(max_history=100)), dict(ukf=UnscentedParams(kappa=1.0)),
+                    dict(n_particles=20001), dict(gate_probability=0.5)):
+        assert config_fingerprint(FilterConfig(**changed), sensor) != base, changed
+    assert set(FilterConfig().fingerprint_dict()) == {f.name for f in fields(FilterConfig)} - set(RUNTIME_ONLY_SETTINGS)
+    for changed in (dict(propagator="numba"), dict(large_n_threshold=10)):
+        assert config_fingerprint(FilterConfig(**changed), sensor) == base, changed
 
 
 def test_the_default_method_is_hpgm_refine_with_its_own_fingerprint(sensor):
@@ -42,38 +56,42 @@ def test_the_default_method_is_hpgm_refine_with_its_own_fingerprint(sensor):
     from hpgm_ros.nodes.tracker import PARAMETERS, filter_config_from
     node = filter_config_from({p.name: p.default for p in PARAMETERS})
     assert DEFAULT_METHOD == "hpgm-refine" == FilterConfig().method == node.method
-    assert "refine" in FilterConfig().as_flat_dict() and "refine" not in FilterConfig(method="hpgm").as_flat_dict()
     # a state saved by the paper's hpgm is not resumed by the default filter (nor the reverse)
     assert config_fingerprint(FilterConfig(), sensor) != FINGERPRINTS["default"]
 
 
-def test_flat_and_nested_construction_agree():
-    nested = FilterConfig(method="kfpgm", pgm1=PGM1Config("ekf", "resample"), kf=KFPGMConfig(5, 3, (1e5, 4e5)),
-                          ukf=UnscentedParams(alpha=0.5), fuse=("range", "jacobi"))
-    flat = FilterConfig(**CUSTOM)
-    assert nested == flat and hash(nested) == hash(flat)
-    for name, (outer, inner) in FLAT_ALIASES.items():  # the flat names stay readable
-        assert getattr(flat, name) == getattr(getattr(flat, outer), inner)
-    assert flat.as_flat_dict()["kf_poly_degree"] == 3 and len(flat.as_flat_dict()) == 21
+def test_from_dict_takes_nested_mappings_and_names_unknown_keys():
+    cfg = FilterConfig.from_dict({"method": "kfpgm", "kf": {"fit_observations": 5, "poly_degree": 3,
+                                                            "range_km": [1e5, 4e5]},
+                                  "ukf": {"alpha": 0.5}, "pgm1": {"variant": "ekf", "posterior": "resample"},
+                                  "fuse": ["range", "jacobi"]})
+    assert cfg == FilterConfig(**CUSTOM) and hash(cfg) == hash(FilterConfig(**CUSTOM))
+    deep = FilterConfig.from_dict({"pgm2": {"mcmc": {"n_chains": 51}}}, base=cfg)
+    assert deep.pgm2.mcmc.n_chains == 51 and deep.kf == cfg.kf and deep.pgm2.evidence == cfg.pgm2.evidence
+    assert FilterConfig.from_dict({"pgm1": PGM1Config("ukf")}).pgm1.variant == "ukf"
+    with pytest.raises(ValueError, match=r"pgm2\.mcmc\.n_chain.*choose from.*pgm2\.mcmc\.n_chains"):
+        FilterConfig.from_dict({"pgm2": {"mcmc": {"n_chain": 5}}})
+    with pytest.raises(ValueError, match="kf_poly_degree"):  # the flat names of before are gone
+        FilterConfig.from_dict({"kf_poly_degree": 1})
+    with pytest.raises(ValueError, match="kf.poly_degree"):  # the nested class validates
+        FilterConfig.from_dict({"kf": {"poly_degree": 9}})
 
 
-def test_replace_takes_flat_and_nested_names():
-    cfg = FilterConfig(pgm1_variant="ukf")
-    assert replace(cfg, kf_poly_degree=2).kf == KFPGMConfig(poly_degree=2)
-    assert replace(cfg, kf_poly_degree=2).pgm1.variant == "ukf"
-    assert replace(cfg, pgm1=PGM1Config(posterior="resample")).pgm1_variant == "enkf"
-    # a flat keyword overrides the same setting of a nested object given with it
-    assert FilterConfig(pgm1=PGM1Config("ekf"), pgm1_variant="ukf").pgm1 == PGM1Config("ukf")
+def test_replace_takes_the_nested_settings():
+    cfg = FilterConfig(pgm1=PGM1Config(variant="ukf"))
+    assert replace(cfg, kf=KFPGMConfig(poly_degree=2)).pgm1.variant == "ukf"
+    with pytest.raises(TypeError):
+        replace(cfg, kf_poly_degree=2)
 
 
 @pytest.mark.parametrize("kw, name", [
-    (dict(pgm1_variant="kalman"), "pgm1_variant"),
-    (dict(pgm1_posterior="gaussian"), "pgm1_posterior"),
-    (dict(kf_fit_observations=1, kf_poly_degree=1), "kf_fit_observations"),
-    (dict(kf_poly_degree=8), "kf_poly_degree"),
-    (dict(kf_range_km=(5e5, 1e5)), "kf_range_km"),
-    (dict(ukf_alpha=0.0), "ukf_alpha"),
-    (dict(ukf_beta=float("nan")), "ukf_beta"),
+    (dict(pgm1={"variant": "kalman"}), "pgm1.variant"),
+    (dict(pgm1={"posterior": "gaussian"}), "pgm1.posterior"),
+    (dict(kf={"fit_observations": 1, "poly_degree": 1}), "kf.fit_observations"),
+    (dict(kf={"poly_degree": 8}), "kf.poly_degree"),
+    (dict(kf={"range_km": (5e5, 1e5)}), "kf.range_km"),
+    (dict(ukf={"alpha": 0.0}), "ukf.alpha"),
+    (dict(ukf={"beta": float("nan")}), "ukf.beta"),
     (dict(n_pgm2=0), "n_pgm2"),
     (dict(min_points=1), "min_points"),
     (dict(prior_velocity_km_s=-1.0), "prior_velocity_km_s"),
@@ -82,25 +100,27 @@ def test_replace_takes_flat_and_nested_names():
 ])
 def test_errors_name_the_parameter(kw, name):
     with pytest.raises(ValueError, match=name):
-        FilterConfig(**kw)
+        FilterConfig.from_dict(kw)
 
 
 def test_unknown_and_mistyped_keywords_are_refused():
     with pytest.raises(TypeError, match="no_such_knob"):
         FilterConfig(no_such_knob=1)
+    with pytest.raises(ValueError, match="no_such_knob"):
+        FilterConfig.from_dict({"no_such_knob": 1})
     with pytest.raises(TypeError, match="PGM1Config"):
         FilterConfig(pgm1="ekf")
 
 
 def test_each_method_is_a_schedule_of_stages(sensor):
-    sched = schedule_for(FilterConfig(method="hpgm", n_pgm2=3, pgm1_variant="ekf"))
+    sched = schedule_for(FilterConfig(method="hpgm", n_pgm2=3, pgm1=PGM1Config(variant="ekf")))
     assert isinstance(sched.stage(3), PGM2Stage) and isinstance(sched.stage(4), PGM1Stage)
     assert isinstance(sched.stage(4).variant, EKF) and sched.stage(4).posterior == "transform"
-    assert isinstance(schedule_for(FilterConfig(method="pgm2-ukf", ukf_kappa=1.0)).stage(3), UKFStage)
-    assert schedule_for(FilterConfig(method="pgm2-ukf", ukf_kappa=1.0)).stage(3).params.kappa == 1.0
-    enkf = schedule_for(FilterConfig(method="pgm2-enkf", pgm1_variant="ukf")).stage(3)
+    assert isinstance(schedule_for(FilterConfig(method="pgm2-ukf", ukf=UnscentedParams(kappa=1.0))).stage(3), UKFStage)
+    assert schedule_for(FilterConfig(method="pgm2-ukf", ukf=UnscentedParams(kappa=1.0))).stage(3).params.kappa == 1.0
+    enkf = schedule_for(FilterConfig(method="pgm2-enkf", pgm1=PGM1Config(variant="ukf"))).stage(3)
     assert (enkf.name, enkf.n_components, enkf.posterior, enkf.variant.name) == ("enkf", 1, "resample", "enkf")
-    kf = schedule_for(FilterConfig(method="kfpgm", kf_fit_observations=3, kf_poly_degree=2))
+    kf = schedule_for(FilterConfig(method="kfpgm", kf=KFPGMConfig(3, 2)))
     assert [type(kf.stage(k)) for k in (1, 2, 3, 4, 50)] == [KFBufferStage, KFBufferStage, KFIODStage,
                                                               PGM1Stage, PGM1Stage]
     assert kf.stage(4).posterior == "resample"  # the baselines resample (docs/ACCEPTANCE.md)

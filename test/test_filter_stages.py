@@ -20,7 +20,10 @@ import numpy as np
 import pytest
 
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.filters.kfpgm import KFPGMConfig
+from hpgm_ros.filters.pgm1 import PGM1Config
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.filters.sigma_points import UnscentedParams
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurements import AzElModel
 
@@ -37,21 +40,21 @@ _FAST = dict(n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)))
 #: name -> (FilterConfig keywords, characteristics to bound or None)
 CASES = {
     "hpgm": (dict(method="hpgm"), None),
-    "hpgm-ekf": (dict(method="hpgm", pgm1_variant="ekf"), None),
-    "hpgm-ukf": (dict(method="hpgm", pgm1_variant="ukf"), None),
-    "hpgm-resample": (dict(method="hpgm", pgm1_posterior="resample"), None),
+    "hpgm-ekf": (dict(method="hpgm", pgm1=PGM1Config(variant="ekf")), None),
+    "hpgm-ukf": (dict(method="hpgm", pgm1=PGM1Config(variant="ukf")), None),
+    "hpgm-resample": (dict(method="hpgm", pgm1=PGM1Config(posterior="resample")), None),
     "hpgm-fuse-after": (dict(method="hpgm", fuse=("range",)), ("range",)),
     "hpgm-fuse-before": (dict(method="hpgm", fuse=("range", "rates"), fuse_order="before"), ("range", "rates")),
     "hpgm-gate": (dict(method="hpgm", gate_probability=0.9999), None),
     "hpgm-gate-refuses": (dict(method="hpgm", gate_probability=0.05), None),
     "pgm1": (dict(method="pgm1"), None),
-    "pgm1-ukf": (dict(method="pgm1", pgm1_variant="ukf", n_components=3), None),
+    "pgm1-ukf": (dict(method="pgm1", pgm1=PGM1Config(variant="ukf"), n_components=3), None),
     "pgm2": (dict(method="pgm2"), None),
-    "pgm2-ukf": (dict(method="pgm2-ukf", ukf_alpha=0.9, ukf_kappa=0.5), None),
+    "pgm2-ukf": (dict(method="pgm2-ukf", ukf=UnscentedParams(alpha=0.9, kappa=0.5)), None),
     "pgm2-ukf-gate-refuses": (dict(method="pgm2-ukf", gate_probability=0.05), None),
     "pgm2-enkf": (dict(method="pgm2-enkf", n_pgm2=1), None),
-    "kfpgm": (dict(method="kfpgm", kf_fit_observations=3, kf_poly_degree=2, kf_range_km=(9.0e4, 5.0e5)), None),
-    "kfpgm-fuse": (dict(method="kfpgm", kf_fit_observations=2, kf_poly_degree=1, fuse=("range",)), ("range",)),
+    "kfpgm": (dict(method="kfpgm", kf=KFPGMConfig(3, 2, (9.0e4, 5.0e5))), None),
+    "kfpgm-fuse": (dict(method="kfpgm", kf=KFPGMConfig(2, 1), fuse=("range",)), ("range",)),
 }
 
 

@@ -187,7 +187,7 @@ def test_tracker_process_serves_its_scene(tmp_path_factory, tmp_path):
     tdm = write_nrho_tdm(tmp_path_factory)
     port = _free_port()
     log = open(tmp_path / "tracker.log", "w+")
-    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "particles:=600",
+    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "filter.n_particles:=600",
                                "-p", f"foxglove_port:={port}", "-p", "foxglove_particles:=100", "-p", "seed:=2"],
                               env=_env(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT)]
     got, ready = {}, threading.Event()

@@ -549,8 +549,9 @@ def tracker_with_estimate(ros_context):
 
     sc = build_scenario("nrho", seed=1)
     tracker = TrackerNode(node_name="fuzz_tracker", namespace="/fuzz", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=300), Parameter("components", value=2), Parameter("chains", value=50),
-        Parameter("metrics_samples", value=100), Parameter("truth_wait_s", value=0.0), Parameter("fuse", value=["range"])])
+        Parameter("filter.n_particles", value=300), Parameter("filter.n_components",
+                                                              value=2), Parameter("filter.pgm2.mcmc.n_chains", value=50),
+        Parameter("metrics_samples", value=100), Parameter("truth_wait_s", value=0.0), Parameter("filter.fuse", value=["range"])])
     sim = TelescopeSimNode(node_name="fuzz_sim_helper", namespace="/fuzz_helper", context=ros_context,
                            parameter_overrides=[Parameter("max_observations", value=4), Parameter("min_subscribers", value=0)])
     try:

@@ -14,7 +14,7 @@ from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.filters.clustering import cluster_particles
 from hpgm_ros.filters.hpgm import FilterConfig, schedule_for
 from hpgm_ros.filters.metrics import truth_hpd
-from hpgm_ros.filters.pgm1 import EnKF, linearization_error
+from hpgm_ros.filters.pgm1 import EnKF, PGM1Config, linearization_error
 from hpgm_ros.filters.stages import FilterState, PGM1Stage, PGM2Stage, StepContext
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
@@ -85,12 +85,12 @@ def test_linear_component_keeps_the_kalman_update_bit_for_bit():
 def test_fallback_is_the_default_of_hpgm_refine_only():
     assert FilterConfig().max_linearization_error == 1.0
     assert FilterConfig(method="hpgm").max_linearization_error == math.inf
-    assert FilterConfig(method="hpgm", pgm1_max_linearization_error=2.0).max_linearization_error == 2.0
-    assert FilterConfig(pgm1_max_linearization_error=math.inf).max_linearization_error == math.inf
+    assert FilterConfig(method="hpgm", pgm1=PGM1Config(max_linearization_error=2.0)).max_linearization_error == 2.0
+    assert FilterConfig(pgm1=PGM1Config(max_linearization_error=math.inf)).max_linearization_error == math.inf
     assert schedule_for(FilterConfig()).stage(3).inner.fallback is not None
     assert schedule_for(FilterConfig(method="hpgm")).stage(3).fallback is None
     with pytest.raises(ValueError):
-        FilterConfig(pgm1_max_linearization_error=0.0)
+        FilterConfig(pgm1=PGM1Config(max_linearization_error=0.0))
 
 
 def test_history_prior_survives_a_snapshot():
@@ -117,8 +117,6 @@ def test_pgm2_prior_components_default_of_hpgm_refine_only():
     assert FilterConfig(pgm2=PGM2Config(prior_components=6)).pgm2_prior_components == 6
     assert schedule_for(FilterConfig()).stage(2).config.prior_components == 24
     assert schedule_for(FilterConfig(method="hpgm")).stage(2).config.prior_components == 6
-    # the setting is part of the persistence fingerprint of the default, not of the paper's method
-    assert FilterConfig().as_flat_dict()["pgm2_prior_components"] == 24
-    assert "pgm2_prior_components" not in FilterConfig(method="hpgm").as_flat_dict()
+    # the setting is part of the persistence fingerprint
     assert config_fingerprint(FilterConfig(), SENSOR) != config_fingerprint(FilterConfig(pgm2=PGM2Config(prior_components=6)),
                                                                    SENSOR)

@@ -34,8 +34,8 @@ NOISE_RAD = 1.5 * ARCSEC_RAD
 #: Small, fast tracker: every load test uses it (PGM-II twice, then PGM-I). The paper's hpgm, named: these
 #: tests measure transport and queueing, not the refinement of the default hpgm-refine (whose cost per
 #: update grows with the history, scripts/refine_cost.py).
-SMALL_TRACKER = dict(method="hpgm", particles=300, components=2, chains=50, metrics_samples=100, truth_wait_s=0.0,
-                     seed=4)
+SMALL_TRACKER = {"filter.method": "hpgm", "filter.n_particles": 300, "filter.n_components": 2,
+                 "filter.pgm2.mcmc.n_chains": 50, "metrics_samples": 100, "truth_wait_s": 0.0, "seed": 4}
 
 
 def rss_mb() -> float:
@@ -135,7 +135,7 @@ def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_conte
     obs, sc = dense_observations(1000)
     base = sc.model.epoch_utc.timestamp()
     rig = _Rig(ros_context, "/burst1000", reorder_delay_s=3600.0,  # hold everything in the queue
-               gate_probability=0.0, custody_loss_streak=0,
+               **{"filter.gate_probability": 0.0}, custody_loss_streak=0,
                allow_runtime_reconfigure=True)  # reorder_delay_s is locked at run time otherwise
     tr = rig.tracker
     try:

@@ -74,7 +74,8 @@ def nrho_run(ros_context):
     rec = _Recorder(ros_context)
     chars = CharacteristicsNode(context=ros_context, parameter_overrides=[Parameter("quantities", value=["range"])])
     tracker = TrackerNode(context=ros_context, parameter_overrides=[
-        Parameter("particles", value=3000), Parameter("n_pgm2", value=2), Parameter("fuse", value=["range"]),
+        Parameter("filter.n_particles", value=3000), Parameter("filter.n_pgm2", value=2),
+        Parameter("filter.fuse", value=["range"]),
         Parameter("seed", value=3)])
     sim = TelescopeSimNode(context=ros_context, parameter_overrides=[
         Parameter("max_observations", value=N_OBS), Parameter("time_scale", value=1e6),
@@ -209,7 +210,8 @@ def test_observations_are_used_in_epoch_order_not_arrival(ros_context):
 
     scenario = build_scenario("nrho", seed=2)
     tracker = TrackerNode(namespace="/reorder", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=500), Parameter("reorder_delay_s", value=0.5), Parameter("truth_wait_s", value=0.0)])
+        Parameter("filter.n_particles", value=500), Parameter("reorder_delay_s", value=0.5),
+        Parameter("truth_wait_s", value=0.0)])
     pub_node = rclpy.create_node("feeder", namespace="/reorder", context=ros_context)
     pub = pub_node.create_publisher(carrier_type("AnglesObservation"), "hpgm/observations", OBSERVATION_QOS)
     ex = SingleThreadedExecutor(context=ros_context)
@@ -259,7 +261,7 @@ def test_two_targets_under_namespaces_do_not_cross_talk(ros_context):
         recs[ns] = _Recorder(ros_context, namespace=ns)
         nodes += [recs[ns].node,
                   TrackerNode(namespace=ns, context=ros_context, parameter_overrides=[
-                      Parameter("particles", value=3000), Parameter("seed", value=5)]),
+                      Parameter("filter.n_particles", value=3000), Parameter("seed", value=5)]),
                   TelescopeSimNode(namespace=ns, context=ros_context, parameter_overrides=[
                       Parameter("scenario", value=scen), Parameter("max_observations", value=n_obs),
                       Parameter("time_scale", value=1e6), Parameter("start_delay_s", value=0.1)])]
@@ -298,13 +300,13 @@ def test_parameters_are_declared_with_ranges_and_units(ros_context):
 
     with pytest.raises(InvalidParameterValueException):
         TrackerNode(node_name="bad_tracker", context=ros_context,
-                    parameter_overrides=[Parameter("particles", value=10)]).destroy_node()
+                    parameter_overrides=[Parameter("filter.n_particles", value=10)]).destroy_node()
     node = TrackerNode(node_name="described_tracker", context=ros_context)
     try:
-        d = node.describe_parameter("prior_position_km")
+        d = node.describe_parameter("filter.prior_position_km")
         assert "km" in d.description and d.floating_point_range[0].to_value == pytest.approx(1e8) and d.read_only
-        assert node.get_parameter("fuse").value == [] or list(node.get_parameter("fuse").value) == []
-        res = node.set_parameters([Parameter("fuse", value=["range"])])
+        assert node.get_parameter("filter.fuse").value == [] or list(node.get_parameter("filter.fuse").value) == []
+        res = node.set_parameters([Parameter("filter.fuse", value=["range"])])
         assert not res[0].successful  # start-up only
     finally:
         node.destroy_node()

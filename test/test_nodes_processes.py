@@ -58,7 +58,8 @@ def test_three_node_processes_publish_a_posterior(tmp_path):
     logs = {name: open(tmp_path / f"{name}.log", "w+") for name in ("characteristics", "tracker", "telescope_sim")}
     params = tmp_path / "tracker.yaml"
     # a params file keyed by node name, as config/*.yaml are
-    params.write_text("tracker:\n  ros__parameters:\n    particles: 2000\n    fuse: [range]\n    seed: 4\n")
+    params.write_text("tracker:\n  ros__parameters:\n    filter:\n      n_particles: 2000\n      fuse: [range]\n"
+                      "    seed: 4\n")
     try:
         procs.append(_start(["characteristics", "--ros-args", "-p", "quantities:=[range]"], env, logs["characteristics"]))
         procs.append(_start(["tracker", "--ros-args", "--params-file", str(params), "--log-level", "tracker:=info"],
@@ -104,10 +105,10 @@ def test_three_node_processes_publish_a_posterior(tmp_path):
 
 def test_bad_parameter_fails_at_start_up():
     env = _env(_own_domain_id())
-    out = subprocess.run([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "particles:=5"],
+    out = subprocess.run([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "filter.n_particles:=5"],
                          env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 1
-    assert "particles" in out.stderr
+    assert "filter.n_particles" in out.stderr
 
 
 def test_demo_command_runs_a_short_slice():

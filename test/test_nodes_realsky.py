@@ -41,7 +41,8 @@ def test_realsky_pipeline_tracks_radec(ros_context):
     chars = CharacteristicsNode(context=ros_context, parameter_overrides=common + [
         Parameter("quantities", value=["range"])])
     tracker = TrackerNode(context=ros_context, parameter_overrides=common + [
-        Parameter("particles", value=2000), Parameter("n_pgm2", value=2), Parameter("fuse", value=["range"]),
+        Parameter("filter.n_particles", value=2000), Parameter("filter.n_pgm2", value=2), Parameter("filter.fuse",
+                                                                                                    value=["range"]),
         Parameter("seed", value=3)])
     sim = TelescopeSimNode(context=ros_context, parameter_overrides=common + [
         Parameter("max_observations", value=N_OBS), Parameter("time_scale", value=1e6),

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.filters.kfpgm import KFPGMConfig
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurement import AnglesMeasurement
@@ -111,7 +112,7 @@ def test_resume_keeps_fused_characteristics(nrho, tmp_path):
 
 def test_resume_keeps_the_kfpgm_buffer(nrho, tmp_path):
     _, sensor, meas = nrho
-    cfg = _config(method="kfpgm", kf_fit_observations=3, kf_poly_degree=2)
+    cfg = _config(method="kfpgm", kf=KFPGMConfig(3, 2))
     ref, _ = _run(cfg, sensor, meas[:4])
     got, _ = _run(cfg, sensor, meas[:4], cut=2, tmp_path=tmp_path)  # 2 observations buffered, no estimate
     _assert_same(got, ref)
@@ -188,6 +189,26 @@ def test_fingerprint_detects_configuration_changes(nrho, reference, tmp_path):
     assert P.load_snapshot(path, fp).state.n_updates == N_OBS
     with pytest.raises(P.ConfigMismatchError, match="another configuration"):
         P.load_snapshot(path, others[0])
+
+
+def test_a_file_of_the_unversioned_fingerprints_is_refused_as_older(reference, nrho, tmp_path):
+    """Before the v2 layout the fingerprint was a bare SHA-256 of the flat settings: such a snapshot or
+    journal never matches, and the refusal says it is from an older version (not "settings changed")."""
+    _, sensor, _ = nrho
+    fp = P.config_fingerprint(_config(), sensor)
+    assert fp.startswith("v2:")
+    old = "d706d47ea34e31903f348df2422a7bd99323600d9fde422d975b7f1e34c40181"  # the flat default's, 41245b2
+    st, rng = reference
+    path = str(tmp_path / "old.state")
+    P.save_snapshot(path, P.Snapshot(st, rng.bit_generator.state, old))
+    with pytest.raises(P.ConfigMismatchError, match="older hpgm_ros .*unversioned.*cannot be resumed"):
+        P.load_snapshot(path, fp)
+    journal = P.ObservationJournal(str(tmp_path / "old.journal"), old)
+    journal.open()
+    journal.append(_entry(1))
+    journal.close()
+    with pytest.raises(P.ConfigMismatchError, match="older hpgm_ros"):
+        P.ObservationJournal(str(tmp_path / "old.journal"), fp).load()
 
 
 # ------------------------------------------------------------------------- core: atomic writes
@@ -325,7 +346,7 @@ def _tracker(ros_context, state_file, namespace="/persist_test", **params):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    base = {"particles": 1000, "chains": 50, "seed": 3, "state_file": str(state_file)}
+    base = {"filter.n_particles": 1000, "filter.pgm2.mcmc.n_chains": 50, "seed": 3, "state_file": str(state_file)}
     base.update(params)
     return TrackerNode(context=ros_context, namespace=namespace,
                        parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
@@ -339,7 +360,7 @@ def saved_run(nrho, tmp_path):
 
     sc, sensor, meas = nrho
     p = {s.name: s.default for s in PARAMETERS}
-    p.update(particles=1000, chains=50)
+    p.update({"filter.n_particles": 1000, "filter.pgm2.mcmc.n_chains": 50})
     cfg = filter_config_from(p)
     fp = P.config_fingerprint(cfg, sensor)
     filt, rng = Filter(cfg, sensor), np.random.default_rng(3)
@@ -418,9 +439,9 @@ def test_node_refuses_another_configuration(ros_context, saved_run):
 
     path, _ = saved_run
     with pytest.raises(PersistenceError, match="refusing to resume.*state_on_mismatch:=fresh"):
-        _tracker(ros_context, path, particles=1200)
+        _tracker(ros_context, path, **{"filter.n_particles": 1200})
     assert os.path.exists(path)  # untouched
-    node = _tracker(ros_context, path, particles=1200, state_on_mismatch="fresh")
+    node = _tracker(ros_context, path, **{"filter.n_particles": 1200}, state_on_mismatch="fresh")
     try:
         assert node.resumed_from is None and node.state.n_updates == 0
         names = os.listdir(os.path.dirname(path))
@@ -474,7 +495,7 @@ def _obs_message(sc, ob):
 # ---------------------------------------------------------------- node, processes, SIGKILL
 PROC_NS = "/persist_proc"
 #: Small but slow enough to be killed inside update 2 (a PGM-II update, ~1-3 s with burn_in 150).
-PROC_PARAMS = ["-p", "particles:=1000", "-p", "burn_in:=150", "-p", "seed:=3"]
+PROC_PARAMS = ["-p", "filter.n_particles:=1000", "-p", "filter.pgm2.mcmc.burn_in:=150", "-p", "seed:=3"]
 
 
 class _Feeder:
@@ -771,7 +792,7 @@ def test_process_refuses_a_state_file_of_another_configuration(uninterrupted, ro
     state = tmp_path / "s.state"
     state.write_bytes(P.encode_snapshot(uninterrupted))
     out = subprocess.run([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-r", f"__ns:={PROC_NS}",
-                          "-p", f"state_file:={state}", *PROC_PARAMS, "-p", "particles:=1200"],
+                          "-p", f"state_file:={state}", *PROC_PARAMS, "-p", "filter.n_particles:=1200"],
                          env=_proc_env(ros_domain_id), cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "another configuration" in out.stderr and "state_on_mismatch:=fresh" in out.stderr, out.stderr
@@ -786,7 +807,7 @@ def test_node_replays_the_journal_skipping_fused_and_torn_entries(ros_context, n
     path, st2 = saved_run
     base = __import__("hpgm_ros.nodes.common", fromlist=["epoch_unix_s"]).epoch_unix_s(sc.model)
     p = {s.name: s.default for s in PARAMETERS}
-    p.update(particles=1000, chains=50)
+    p.update({"filter.n_particles": 1000, "filter.pgm2.mcmc.n_chains": 50})
     fp = P.config_fingerprint(filter_config_from(p), sensor)
     entries = [P.JournalEntry.of(m.t_s, base + m.t_s, m) for m in meas[1:4]]
     # the snapshot's processed ids must contain observation 2 (as the tracker writes them)
@@ -897,7 +918,7 @@ def test_resume_replays_the_first_update_with_the_bounds_received_before_the_cra
     uninterrupted run does (bounds saved in ``state_file.bounds``), not at update 2. Also the resumed
     tracker keeps the bounds after fusing them (used again by a custody re-initialisation)."""
     sc, _, _ = nrho
-    common = dict(fuse=["range"], particles=500, truth_wait_s=0.0, metrics_samples=100)
+    common = {"filter.fuse": ["range"], "filter.n_particles": 500, "truth_wait_s": 0.0, "metrics_samples": 100}
     obs = [encode_angles(sc, k) for k in range(2)]
     ref = _tracker(ros_context, tmp_path / "ref" / "s.state", namespace="/bounds_ref", **common)
     try:
@@ -949,7 +970,7 @@ def test_a_gated_observation_is_replayed_after_a_restart_and_the_run_stays_bit_i
     import math as _math
 
     sc, _, _ = nrho
-    common = dict(particles=500, truth_wait_s=0.0, metrics_samples=100)
+    common = {"filter.n_particles": 500, "truth_wait_s": 0.0, "metrics_samples": 100}
     other = encode_angles_other(sc, 3, _math.radians(1.0))
     obs = [encode_angles(sc, k) for k in range(4)]
     ref = _tracker(ros_context, tmp_path / "ref" / "s.state", namespace="/gated_ref", **common)

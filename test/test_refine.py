@@ -14,6 +14,7 @@ import pytest
 
 from hpgm_ros.analysis.crlb import crlb_along_truth
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.filters.pgm1 import PGM1Config
 from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
 from hpgm_ros.filters.refine import RefineConfig, fit_history, history_residuals, refine_mixture
 from hpgm_ros.filters.stages import RefineStage
@@ -236,7 +237,7 @@ def test_a_numerically_failing_fit_keeps_the_inner_posterior(monkeypatch):
         # hpgm with hpgm-refine's inner stages (its PGM-II fallback of nonlinear PGM-I updates and its
         # PGM-II prior's component count included)
         d = FilterConfig()
-        filt = Filter(FilterConfig(method=method, pgm1_max_linearization_error=d.max_linearization_error,
+        filt = Filter(FilterConfig(method=method, pgm1=PGM1Config(max_linearization_error=d.max_linearization_error),
                                    **{**kw, "pgm2": replace(kw["pgm2"], prior_components=d.pgm2_prior_components)}),
                       sensor)
         rng = np.random.default_rng(9)

@@ -34,7 +34,7 @@ def test_plan_covers_every_study_once_per_group_and_seed():
     assert {s.seed for s in plan if s.keep_particles} == {1}
     # the limitation case is the linear two-observation fit
     lin = next(s for s in plan if s.group == "nrho:kfpgm-linear")
-    assert lin.overrides == {"kf_fit_observations": 2, "kf_poly_degree": 1}
+    assert lin.overrides == {"kf": {"fit_observations": 2, "poly_degree": 1}}
     sub = build_plan(["example2"], "quick", seeds=2)
     assert {s.group for s in sub} == set(STUDY_GROUPS["example2"]) and {s.seed for s in sub} == {1, 2}
     with pytest.raises(ValueError, match="unknown studies"):

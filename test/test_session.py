@@ -255,7 +255,8 @@ def test_file_store_resume_replays_the_journal_and_keeps_the_counters(tmp_path):
 
 
 # ------------------------------------------------------------------------ one loop: node == offline
-N_PART = dict(particles=500, chains=50, seed=5, truth_wait_s=0.0, metrics_samples=100, reorder_delay_s=1.0)
+N_PART = {"filter.n_particles": 500, "filter.pgm2.mcmc.n_chains": 50, "seed": 5, "truth_wait_s": 0.0, "metrics_samples": 100,
+          "reorder_delay_s": 1.0}
 
 
 def _stream(sc, epoch_unix):

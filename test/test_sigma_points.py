@@ -60,7 +60,7 @@ def test_scalar_square_variance_is_exact(params):
 def test_invalid_parameters_are_refused():
     with pytest.raises(ValueError, match="n \\+ lambda"):
         sigma_points(np.zeros(6), np.eye(6), UnscentedParams(1.0, 2.0, -6.0))
-    with pytest.raises(ValueError, match="ukf_alpha"):
+    with pytest.raises(ValueError, match="ukf.alpha"):
         UnscentedParams(alpha=0.0)
     with pytest.raises(ValueError, match="cov"):
         sigma_points(np.zeros(3), np.eye(4))

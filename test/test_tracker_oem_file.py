@@ -27,7 +27,7 @@ def test_tracker_process_writes_oem_file_from_tdm_play(tdm_file, tmp_path):
     oem = tmp_path / "live.oem"
     env = _env()
     log = open(tmp_path / "tracker.log", "w+")
-    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "particles:=800",
+    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "filter.n_particles:=800",
                                "-p", f"oem_file:={oem}", "-p", "oem_object_name:=NRHO-1", "-p", "seed:=2"],
                               env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)]
     try:

@@ -37,9 +37,9 @@ def test_live_real_sky_oem_equals_offline_track(tmp_path):
     n_obs = len(read_observations(EXAMPLE).observations)
     env = _env()
     log = open(tmp_path / "tracker.log", "w+")
-    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "particles:=800",
+    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "filter.n_particles:=800",
                                "-p", "seed:=2", "-p", f"epoch_utc:={EPOCH}", "-p", "frames:=iers", "-p", "angles:=radec",
-                               "-p", "dynamics:=ephemeris", "-p", "gate_probability:=0.0", "-p", f"oem_file:={oem}"],
+                               "-p", "dynamics:=ephemeris", "-p", "filter.gate_probability:=0.0", "-p", f"oem_file:={oem}"],
                               env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)]
     try:
         play = subprocess.run([sys.executable, "-m", "hpgm_ros", "tdm", "play", EXAMPLE, "--rate", "0", "--epoch", EPOCH,

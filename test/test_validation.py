@@ -86,7 +86,7 @@ def tracker(ros_context):
     from hpgm_ros.nodes.tracker import TrackerNode
 
     node = TrackerNode(node_name="tracker", namespace="/validation", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=600), Parameter("truth_wait_s", value=0.0),
+        Parameter("filter.n_particles", value=600), Parameter("truth_wait_s", value=0.0),
         Parameter("metrics_samples", value=200), Parameter("seed", value=2),
         # the sigma range is changed at run time below (read-only without this)
         Parameter("allow_runtime_reconfigure", value=True)])
@@ -382,7 +382,8 @@ def fusing_tracker(ros_context):
     from hpgm_ros.nodes.tracker import TrackerNode
 
     node = TrackerNode(node_name="tracker", namespace="/validation_bounds", context=ros_context,
-                       parameter_overrides=[Parameter("particles", value=500), Parameter("fuse", value=["range"])])
+                       parameter_overrides=[Parameter("filter.n_particles", value=500), Parameter("filter.fuse",
+                                                                                                  value=["range"])])
     yield node
     node.destroy_node()
 
@@ -413,7 +414,7 @@ def test_inconsistent_bounds_are_refused_at_the_update_and_the_angles_fused(ros_
     from hpgm_ros.nodes.tracker import TrackerNode
 
     tr = TrackerNode(node_name="tracker", namespace="/validation_inconsistent", context=ros_context,
-                     parameter_overrides=[Parameter("particles", value=500), Parameter("fuse", value=["range"]),
+                     parameter_overrides=[Parameter("filter.n_particles", value=500), Parameter("filter.fuse", value=["range"]),
                                           Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=200)])
     try:
         tr._on_bounds(_bounds_carrier([_range(1.0, 2.0)]))
@@ -437,8 +438,10 @@ def test_random_carrier_mutations_are_each_counted_once(ros_context, scenario):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    tr = TrackerNode(node_name="tracker", namespace="/validation_fuzz", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=200), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100)])
+    tr = TrackerNode(node_name="tracker", namespace="/validation_fuzz", context=ros_context,
+                     parameter_overrides=[
+        Parameter("filter.n_particles", value=200), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples",
+                                                                                                    value=100)])
     from rclpy.logging import LoggingSeverity
 
     tr.get_logger().set_level(LoggingSeverity.ERROR)  # keep the 400 warnings out of the log
@@ -486,7 +489,7 @@ def test_counters_and_custody_survive_a_restart(ros_context, scenario, tmp_path)
     from hpgm_ros.nodes.tracker import TrackerNode
 
     sc = scenario
-    params = [Parameter("particles", value=500), Parameter("truth_wait_s", value=0.0),
+    params = [Parameter("filter.n_particles", value=500), Parameter("truth_wait_s", value=0.0),
               Parameter("metrics_samples", value=100), Parameter("custody_loss_streak", value=1),
               Parameter("state_file", value=str(tmp_path / "t.state"))]
     tr = TrackerNode(node_name="tracker", namespace="/validation_restart", context=ros_context,
@@ -524,7 +527,7 @@ def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ro
 
     sc = scenario
     tr = TrackerNode(node_name="tracker", namespace="/validation_future", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=500), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100),
+        Parameter("filter.n_particles", value=500), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100),
         # stamps 10 years ahead are in the future of the system clock too: refused as "future" before
         # the journal with the default future_reference (test_adversarial_graph.py); this test is about
         # the custody rules behind that check, so it compares with the stream (playback)

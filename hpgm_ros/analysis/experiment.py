@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import fields, is_dataclass, replace
+from dataclasses import asdict, fields, is_dataclass, replace
 from typing import Callable, Iterable, Mapping
 
 import numpy as np
@@ -34,7 +34,6 @@ from hpgm_ros.astro.propagation import DYNAMICS, propagate_eci
 from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import METHODS, Filter, FilterConfig
 from hpgm_ros.filters.metrics import enu_rotation_6, is_consistent, rotate_covariance
-from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.scenarios.bounds import DEFAULT_MARGIN, DEFAULT_REL_FLOOR, bounds_from_orbit  # noqa: F401
 from hpgm_ros.scenarios.factory import build_models
 from hpgm_ros.scenarios.maneuver import ImpulsiveManeuver
@@ -71,17 +70,10 @@ STEP_KEYS += ("mean_inertial", "truth_inertial")
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
-    kw = dict(overrides or {})
-    pgm2_kw = kw.pop("pgm2", None)
-    names = set(FilterConfig.keyword_names())
-    bad = [k for k in kw if k not in names]
-    if bad:
-        raise ValueError(f"unknown FilterConfig fields {bad}")
-    cfg = FilterConfig(method=method, n_particles=int(particles), fuse=tuple(fuse), **kw)
-    if pgm2_kw:
-        p2 = pgm2_kw if isinstance(pgm2_kw, PGM2Config) else replace(cfg.pgm2, **dict(pgm2_kw))
-        cfg = replace(cfg, pgm2=p2)
-    return cfg
+    """The filter of a run: ``method``, ``particles`` and ``fuse``, then ``overrides`` (nested as
+    :class:`FilterConfig` is, :meth:`FilterConfig.from_dict`; ``ValueError`` naming unknown keys)."""
+    base = FilterConfig(method=method, n_particles=int(particles), fuse=tuple(fuse))
+    return FilterConfig.from_dict(dict(overrides or {}), base)
 
 
 def _floats(a) -> list | None:
@@ -118,7 +110,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     seed : scenario seed and root of the filter/metrics generators (module docstring)
     fuse : characteristics fused once after the first update (bounds from
         :func:`bounds_from_orbit` with ``bounds_margin``)
-    config_overrides : extra :class:`FilterConfig` fields (``{"pgm2": {...}}`` for PGM-II ones)
+    config_overrides : :class:`FilterConfig` settings, nested as it is (``{"kf": {"poly_degree": 1},
+        "pgm2": {"mcmc": {"n_chains": 50}}}``; :meth:`FilterConfig.from_dict`)
     progress : called with each step record as it is made
     max_observations : use only the first observations (tests, quick looks)
     metric_samples : posterior draws per step for the Monte Carlo entropy and HPD
@@ -444,7 +437,8 @@ def _snapshot(state, prior_cloud, truth_k, t_s: float, sensor: AzElModel, rng: n
 
 
 def config_dict(cfg: FilterConfig) -> dict:
-    return jsonable(cfg.as_flat_dict())  # the flat keys of the JSON ("pgm1_variant", ...)
+    """Every setting of ``cfg``, nested as the dataclasses are (the JSON's ``config``)."""
+    return jsonable(asdict(cfg))
 
 
 def jsonable(v):

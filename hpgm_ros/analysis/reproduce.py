@@ -56,7 +56,7 @@ def _groups() -> dict[str, dict]:
     g["nrho:kfpgm"]["snapshots"] = (8, -1)            # Fig. 5a (IOD cloud), 5b (end of pass)
     g["nrho:pgm1"]["snapshots"] = (1, 4)              # Fig. 12 (clustered uniform prior, after 4 updates)
     g["nrho:kfpgm-linear"] = {"scenario": "nrho", "method": "kfpgm", "fuse": (),
-                              "overrides": {"kf_fit_observations": 2, "kf_poly_degree": 1},
+                              "overrides": {"kf": {"fit_observations": 2, "poly_degree": 1}},
                               "snapshots": (2, 3), "title": "KF-PGM, linear fit through 2 obs"}   # Fig. 11
     for name, fuse in FUSIONS.items():
         g[f"nrho:hpgm+{name}"] = {"scenario": "nrho", "method": PAPER_HPGM, "overrides": {}, "fuse": fuse,
@@ -344,7 +344,7 @@ def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
 
     if "example1" in studies and {"nrho:hpgm", "nrho:kfpgm"} <= groups.keys():
         h, kf = by["nrho:hpgm"], by["nrho:kfpgm"]
-        kf_iod = GROUPS["nrho:kfpgm"]["overrides"].get("kf_fit_observations", 8)
+        kf_iod = GROUPS["nrho:kfpgm"]["overrides"].get("kf", {}).get("fit_observations", 8)
         table = {
             "hpgm_start": _vec_stat([(_step(r, 1) or {}).get("std_inertial") for r in h]),
             "hpgm_end": groups["nrho:hpgm"]["final_std_inertial"],

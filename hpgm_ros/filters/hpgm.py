@@ -28,9 +28,9 @@ Methods (``FilterConfig.method``):
               points are propagated through the CR3BP.
 ``pgm2-enkf`` PGM-II for ``n_pgm2`` updates, then PGM-I with a single component (an EnKF-type
               update of one Gaussian).
-``kfpgm``     the authors' KF-PGM: kinematic-fit IOD through the first ``kf_fit_observations``
-              observations (range drawn uniformly in ``kf_range_km`` along each noisy line of
-              sight, polynomial fits of x, y, z in time of degree ``kf_poly_degree``, velocity from
+``kfpgm``     the authors' KF-PGM: kinematic-fit IOD through the first ``kf.fit_observations``
+              observations (range drawn uniformly in ``kf.range_km`` along each noisy line of
+              sight, polynomial fits of x, y, z in time of degree ``kf.poly_degree``, velocity from
               the derivative, at the last fitted epoch), then PGM-I.
 
 Characteristic bounds (section 4.3) named in ``FilterConfig.fuse`` are fused once, right after
@@ -42,7 +42,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -82,6 +83,7 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["METHODS", "METHOD_DEFINITIONS", "MethodDefinition", "DEFAULT_METHOD", "PGM1_POSTERIORS", "FilterConfig",
+           "NESTED_SETTINGS", "RUNTIME_ONLY_SETTINGS", "FINGERPRINT_VERSION",
            "FilterState", "StepInfo", "Filter", "schedule_for", "kinematic_fit_iod", "transform_particles"]
 
 @dataclass(frozen=True)
@@ -143,42 +145,26 @@ DEFAULT_METHOD = "hpgm-refine"
 #: "Honest mid-pass").
 PGM2_PRIOR_COMPONENTS_PER_COMPONENT = 4
 
-#: the flat keyword names of the nested settings (accepted by :class:`FilterConfig` and readable
-#: as attributes, as before the settings were nested): name -> (nested field, its attribute)
-FLAT_ALIASES: dict[str, tuple[str, str]] = {
-    "pgm1_variant": ("pgm1", "variant"),
-    "pgm1_posterior": ("pgm1", "posterior"),
-    "pgm1_max_linearization_error": ("pgm1", "max_linearization_error"),
-    "kf_fit_observations": ("kf", "fit_observations"),
-    "kf_poly_degree": ("kf", "poly_degree"),
-    "kf_range_km": ("kf", "range_km"),
-    "ukf_alpha": ("ukf", "alpha"),
-    "ukf_beta": ("ukf", "beta"),
-    "ukf_kappa": ("ukf", "kappa"),
-}
-_NESTED = {"pgm1": PGM1Config, "pgm2": PGM2Config, "kf": KFPGMConfig, "ukf": UnscentedParams,
-           "refine": RefineConfig}
-#: the field order of the flat configuration before nesting (the persistence fingerprint's layout)
-_FLAT_ORDER = ("method", "n_particles", "n_pgm2", "n_components", "min_points", "pgm1_variant", "pgm2",
-               "prior_position_km", "prior_velocity_km_s", "fuse", "fuse_order", "rtol", "atol",
-               "kf_fit_observations", "kf_poly_degree", "kf_range_km", "ukf_alpha", "ukf_beta", "ukf_kappa",
-               "gate_probability", "pgm1_posterior")
+#: The nested settings of :class:`FilterConfig`: field name -> its dataclass.
+NESTED_SETTINGS = {"pgm1": PGM1Config, "pgm2": PGM2Config, "kf": KFPGMConfig, "ukf": UnscentedParams,
+                   "refine": RefineConfig}
+#: Settings that change how fast an estimate is computed, not what it means (like a thread count):
+#: left out of :meth:`FilterConfig.fingerprint_dict`, so a saved state resumes under another backend.
+RUNTIME_ONLY_SETTINGS = ("propagator", "large_n_threshold")
+#: Layout version of :meth:`FilterConfig.fingerprint_dict` (the prefix of
+#: :func:`hpgm_ros.tracking.persistence.config_fingerprint`): ``v2`` is the nested dataclass fields.
+#: The unversioned fingerprints before it hashed a flat 21-key layout of the same settings.
+FINGERPRINT_VERSION = "v2"
 
 
-def _alias(name: str) -> property:
-    outer, inner = FLAT_ALIASES[name]
-    return property(lambda self: getattr(getattr(self, outer), inner),
-                    doc=f"``{outer}.{inner}`` (the flat name of the settings before they were nested).")
-
-
-@dataclass(frozen=True, init=False)
+@dataclass(frozen=True)
 class FilterConfig:
     """Every knob of the filter, validated at construction (each error names its parameter).
 
     Attributes
     ----------
-    method : one of :data:`METHODS` (default :data:`DEFAULT_METHOD`, ``hpgm-refine``; the paper's
-        H-PGM is ``hpgm``).
+    method : the filter method, one of :data:`METHODS` (default ``hpgm-refine``, H-PGM refined over
+        the observation history; the paper's H-PGM is ``hpgm``).
     n_particles : particles propagated between updates.
     n_pgm2 : n_k, PGM-II updates before switching (hpgm, pgm2-ukf, pgm2-enkf).
     n_components : components of the prior mixture from clustering propagated particles.
@@ -187,40 +173,39 @@ class FilterConfig:
         "ekf", "ukf"), ``posterior`` ("transform" or "resample"; H-PGM only, the baselines
         resample) and the PGM-II fallback of nonlinear updates (``max_linearization_error``,
         measurement sigmas; on by default for ``hpgm-refine`` only, :attr:`max_linearization_error`).
-        Flat keywords ``pgm1_variant``, ``pgm1_posterior``.
     pgm2 : PGM-II settings (chains, burn-in, thinning, evidence estimator, ...).
-    kf : KF-PGM IOD settings (:class:`~hpgm_ros.filters.kfpgm.KFPGMConfig`); flat keywords
-        ``kf_fit_observations``, ``kf_poly_degree``, ``kf_range_km``.
+    kf : KF-PGM IOD settings (:class:`~hpgm_ros.filters.kfpgm.KFPGMConfig`: ``fit_observations``,
+        ``poly_degree``, ``range_km``).
     refine : the full-history refinement of ``hpgm``'s PGM-I updates
         (:class:`~hpgm_ros.filters.refine.RefineConfig`; only ``hpgm-refine`` uses it; the refit
         runs over the latest ``max_history`` = 256 observations plus a square-root information
         prior of the dropped ones and is thinned above 64, :class:`~hpgm_ros.filters.stages.RefineStage`).
     ukf : sigma-point parameters of the pgm2-ukf baseline
-        (:class:`~hpgm_ros.filters.sigma_points.UnscentedParams`); flat ``ukf_alpha``,
-        ``ukf_beta``, ``ukf_kappa``.
-    prior_position_km, prior_velocity_km_s : half-widths of the uniform prior box (ECI).
+        (:class:`~hpgm_ros.filters.sigma_points.UnscentedParams`: ``alpha``, ``beta``, ``kappa``).
+    prior_position_km, prior_velocity_km_s : half-widths of the uniform prior box (ECI position, km;
+        velocity, km/s).
     fuse : characteristic names (range, rates, energy, jacobi) fused after the first update.
     fuse_order : "after" (angles, then bounds) or "before".
     rtol, atol : propagator tolerances (nondimensional states).
     propagator : integrator backend of the propagator, ``numpy`` (default: the vectorised DOP853)
         or ``numba`` (the same DOP853 compiled per particle, ~2x faster; results agree to the
         tolerance, not to the bit; :mod:`hpgm_ros.astro.dynamics_jit`).  Not part of
-        :meth:`as_flat_dict` (the persistence fingerprint), like a thread count.
+        :meth:`fingerprint_dict` (the persistence fingerprint), like a thread count.
     large_n_threshold : particle count above which the large-ensemble shortcuts apply (default
         50,000; :class:`~hpgm_ros.filters.stages.EnsembleSettings`): every clustering fits k-means
         to 20,000 distinct particles and assigns all of them to the nearest centre, and PGM-II
         runs enough MCMC chains that none keeps more than 25 samples.  At or below the
         threshold the filter runs exactly as before (bit for bit; ``test_filter_stages``).
         Measured effect at 10^5 particles: docs/RESULTS.md "Speed at 10^5 particles".  Not part
-        of :meth:`as_flat_dict` (the persistence fingerprint), like ``propagator``.
+        of :meth:`fingerprint_dict` (the persistence fingerprint), like ``propagator``.
     gate_probability : innovation gate of the PGM-I / UKF / EnKF stages (:mod:`hpgm_ros.filters.gating`):
         an observation whose smallest component d2 exceeds the chi-square(2) quantile of this
         probability is not fused (the state is returned unchanged, ``StepInfo.gated``); 0 = no
         gate (d2 is still computed and reported as ``StepInfo.gate_d2``).
 
-    Construction takes the nested settings (``pgm1=PGM1Config(...)``) or their flat keywords
-    (:data:`FLAT_ALIASES`; a flat keyword overrides the same setting of a nested one), and the
-    flat names stay readable (``config.kf_poly_degree``).  H-PGM's ``pgm1.posterior``
+    Each stage's settings are its own dataclass (``pgm1=PGM1Config(variant="ekf")``), one name per
+    knob; :meth:`from_dict` builds a configuration from nested mappings (JSON overrides, the
+    node's dotted parameters).  H-PGM's ``pgm1.posterior``
     "transform" (default) maps each component's own propagated particles onto its Kalman
     posterior (keeps the cloud's non-Gaussian shape); "resample" draws all particles afresh
     from the posterior mixture (loses custody over many closely spaced updates:
@@ -249,27 +234,10 @@ class FilterConfig:
     propagator: str = "numpy"
     large_n_threshold: int = 50_000
 
-    def __init__(self, **kw: Any) -> None:
-        own = {f.name: f for f in fields(self)}
-        bad = [k for k in kw if k not in own and k not in FLAT_ALIASES]
-        if bad:
-            raise TypeError(f"FilterConfig got unknown parameter(s) {bad}; "
-                            f"choose from {sorted(own) + sorted(FLAT_ALIASES)}")
-        for name, f in own.items():
-            if name in kw:
-                value = kw[name]
-            else:
-                value = f.default if f.default_factory is MISSING else f.default_factory()
-            if name in _NESTED and not isinstance(value, _NESTED[name]):
-                raise TypeError(f"FilterConfig.{name} must be a {_NESTED[name].__name__}, got {type(value).__name__}")
-            object.__setattr__(self, name, value)
-        flat: dict[str, dict[str, Any]] = {}
-        for k, v in kw.items():
-            if k in FLAT_ALIASES:
-                outer, inner = FLAT_ALIASES[k]
-                flat.setdefault(outer, {})[inner] = v
-        for outer, changes in flat.items():  # the nested class validates the flat values
-            object.__setattr__(self, outer, replace(getattr(self, outer), **changes))
+    def __post_init__(self) -> None:
+        for name, cls in NESTED_SETTINGS.items():
+            if not isinstance(getattr(self, name), cls):
+                raise TypeError(f"FilterConfig.{name} must be a {cls.__name__}, got {type(getattr(self, name)).__name__}")
         self._validate()
 
     def _validate(self) -> None:
@@ -299,40 +267,21 @@ class FilterConfig:
         if not 0.0 <= self.gate_probability < 1.0:
             raise ValueError(f"gate_probability must lie in [0, 1) (0 = no gate), got {self.gate_probability}")
 
-    pgm1_variant = _alias("pgm1_variant")
-    pgm1_posterior = _alias("pgm1_posterior")
-    pgm1_max_linearization_error = _alias("pgm1_max_linearization_error")
-    kf_fit_observations = _alias("kf_fit_observations")
-    kf_poly_degree = _alias("kf_poly_degree")
-    kf_range_km = _alias("kf_range_km")
-    ukf_alpha = _alias("ukf_alpha")
-    ukf_beta = _alias("ukf_beta")
-    ukf_kappa = _alias("ukf_kappa")
-
     @classmethod
-    def keyword_names(cls) -> tuple[str, ...]:
-        """Every keyword the constructor takes: the fields and their flat aliases."""
-        return tuple(f.name for f in fields(cls)) + tuple(FLAT_ALIASES)
+    def from_dict(cls, values: Mapping[str, Any], base: FilterConfig | None = None) -> FilterConfig:
+        """``base`` (default: the defaults) with the settings of ``values`` replaced; a nested
+        setting takes a mapping of its own fields (``{"kf": {"poly_degree": 1}}``, nested as deep as
+        the dataclasses: ``{"pgm2": {"mcmc": {"n_chains": 50}}}``) or an instance of its class.
+        Unknown names raise ``ValueError`` naming them and the known ones."""
+        return _replace_nested(base or cls(), values, "")
 
-    def as_flat_dict(self) -> dict:
-        """The configuration in the flat layout of before the nesting (21 keys, ``pgm2`` nested;
-        plus ``refine`` for the ``hpgm-refine`` method).
-
-        :func:`hpgm_ros.tracking.persistence.config_fingerprint` hashes this, so a saved state's
-        fingerprint does not change with the nesting.
-        """
-        pgm2 = asdict(self.pgm2)
-        if pgm2.get("prior_components") is None:   # the default: older fingerprints unchanged
-            pgm2.pop("prior_components", None)
-        flat = {name: pgm2 if name == "pgm2" else getattr(self, name) for name in _FLAT_ORDER}
-        if self.method == "hpgm-refine":  # the only method that uses it (older fingerprints unchanged otherwise)
-            flat["refine"] = asdict(self.refine)
-        if self.pgm2_prior_components != self.n_components:   # (older fingerprints unchanged otherwise)
-            flat["pgm2_prior_components"] = self.pgm2_prior_components
-        tol = self.max_linearization_error
-        if math.isfinite(tol):  # the PGM-II fallback of nonlinear PGM-I updates (H-PGM methods only)
-            flat["pgm1_nonlinear"] = {"max_linearization_error": tol, "nonlinear_weight": self.pgm1.nonlinear_weight}
-        return flat
+    def fingerprint_dict(self) -> dict[str, Any]:
+        """What the persistence fingerprint hashes: every field, nested as the dataclasses are,
+        except :data:`RUNTIME_ONLY_SETTINGS` (layout :data:`FINGERPRINT_VERSION`)."""
+        out = asdict(self)
+        for name in RUNTIME_ONLY_SETTINGS:
+            out.pop(name)
+        return out
 
     @property
     def pgm2_prior_components(self) -> int:
@@ -370,6 +319,24 @@ class FilterConfig:
     def stage_for(self, k: int) -> str:
         """Stage name of the k-th update (1-based)."""
         return schedule_for(self).stage(k).name
+
+
+def _replace_nested(obj: Any, values: Mapping[str, Any], prefix: str) -> Any:
+    """``obj`` (a dataclass) with ``values`` replaced, recursing into dataclass-valued fields."""
+    own = {f.name for f in fields(obj)}
+    bad = sorted(set(values) - own)
+    if bad:
+        raise ValueError(f"unknown {type(obj).__name__} setting(s) {[prefix + b for b in bad]}; "
+                         f"choose from {sorted(prefix + n for n in own)}")
+    changes = {}
+    for name, value in values.items():
+        current = getattr(obj, name)
+        if is_dataclass(current) and isinstance(value, Mapping):
+            value = _replace_nested(current, value, f"{prefix}{name}.")
+        elif isinstance(value, list) and isinstance(current, tuple):
+            value = tuple(value)
+        changes[name] = value
+    return replace(obj, **changes)
 
 
 def schedule_for(config: FilterConfig) -> Schedule:

@@ -33,13 +33,13 @@ class KFPGMConfig:
 
     def __post_init__(self) -> None:
         if self.fit_observations < 2:
-            raise ValueError(f"kf_fit_observations must be >= 2, got {self.fit_observations}")
+            raise ValueError(f"kf.fit_observations must be >= 2, got {self.fit_observations}")
         if not 1 <= self.poly_degree < self.fit_observations:
-            raise ValueError(f"kf_poly_degree must satisfy 1 <= degree < kf_fit_observations "
+            raise ValueError(f"kf.poly_degree must satisfy 1 <= degree < kf.fit_observations "
                              f"({self.fit_observations}), got {self.poly_degree}")
         rng_km = tuple(float(v) for v in self.range_km)
         if len(rng_km) != 2 or not 0 < rng_km[0] < rng_km[1]:
-            raise ValueError(f"kf_range_km must satisfy 0 < lower < upper, got {self.range_km}")
+            raise ValueError(f"kf.range_km must satisfy 0 < lower < upper, got {self.range_km}")
         object.__setattr__(self, "range_km", tuple(self.range_km))
 
 

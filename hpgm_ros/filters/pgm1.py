@@ -91,13 +91,13 @@ class PGM1Config:
     def __post_init__(self) -> None:
         tol = self.max_linearization_error
         if tol is not None and (isinstance(tol, bool) or not float(tol) > 0.0):
-            raise ValueError(f"pgm1 max_linearization_error must be > 0 (math.inf = off) or None, got {tol!r}")
+            raise ValueError(f"pgm1.max_linearization_error must be > 0 (math.inf = off) or None, got {tol!r}")
         if not 0.0 <= self.nonlinear_weight < 1.0:
-            raise ValueError(f"pgm1 nonlinear_weight must lie in [0, 1), got {self.nonlinear_weight!r}")
+            raise ValueError(f"pgm1.nonlinear_weight must lie in [0, 1), got {self.nonlinear_weight!r}")
         if self.variant not in PGM1_VARIANTS:
-            raise ValueError(f"pgm1_variant must be one of {PGM1_VARIANTS}, got {self.variant!r}")
+            raise ValueError(f"pgm1.variant must be one of {PGM1_VARIANTS}, got {self.variant!r}")
         if self.posterior not in PGM1_POSTERIORS:
-            raise ValueError(f"pgm1_posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
+            raise ValueError(f"pgm1.posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
 
 
 @dataclass(frozen=True)
@@ -256,7 +256,7 @@ def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles
     component keeps a random subset (without replacement) of its mapped particles and is topped
     up with draws from its posterior Gaussian only when it needs more than it has.
 
-    Redrawing all ``n`` particles from the posterior Gaussians instead (``pgm1_posterior =
+    Redrawing all ``n`` particles from the posterior Gaussians instead (``pgm1.posterior =
     "resample"``) throws the non-Gaussian shape away at every update; while the estimate is
     still ~1e5 km long along the line of sight that error compounds over many closely spaced
     updates into a collapsed, wrong estimate (``scripts/dense_consistency.py``).

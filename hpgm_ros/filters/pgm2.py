@@ -63,8 +63,13 @@ _LOG_2PI = math.log(2.0 * math.pi)
 class MCMCConfig:
     """Chains per component, burn-in, thinning and the optional random-walk kernel.
 
-    ``rw_fraction`` > 0 mixes in adaptive random-walk moves (scale adapted during burn-in to
-    ``target_acceptance``).  Defaults: 200 chains, 5 burn-in steps, thinning 2.
+    Attributes
+    ----------
+    n_chains : MCMC chains per PGM-II component.
+    burn_in : burn-in steps per chain.
+    thin : keep every ``thin``-th sample of a chain after the burn-in.
+    rw_fraction : share (0-1) of adaptive random-walk moves mixed into the proposal (0 = none).
+    target_acceptance : acceptance rate the random-walk scale is adapted to during the burn-in.
     """
 
     n_chains: int = 200

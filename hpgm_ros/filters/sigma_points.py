@@ -45,9 +45,9 @@ class UnscentedParams:
         for name in ("alpha", "beta", "kappa"):
             v = getattr(self, name)
             if not np.isfinite(v):
-                raise ValueError(f"ukf_{name} must be finite, got {v}")
+                raise ValueError(f"ukf.{name} must be finite, got {v}")
         if not self.alpha > 0.0:
-            raise ValueError(f"ukf_alpha must be positive, got {self.alpha}")
+            raise ValueError(f"ukf.alpha must be positive, got {self.alpha}")
 
     def lam(self, n: int) -> float:
         """lambda = alpha^2 (n + kappa) - n for dimension ``n``; raises unless n + lambda > 0."""

@@ -391,7 +391,7 @@ class PGM1Stage:
             raise ValueError("PGM1Stage: max_linearization_error > 0 and nonlinear_weight in [0, 1) required")
         object.__setattr__(self, "variant", kalman_variant(self.variant))
         if self.posterior not in PGM1_POSTERIORS:
-            raise ValueError(f"pgm1_posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
+            raise ValueError(f"pgm1.posterior must be one of {PGM1_POSTERIORS}, got {self.posterior!r}")
 
     def update(self, state, measurement, rng, ctx):
         meas, ens, sensor = measurement, ctx.ensemble, ctx.measurement_model(measurement)

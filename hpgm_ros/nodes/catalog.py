@@ -62,6 +62,7 @@ from hpgm_ros.nodes.common import (
     run_node,
     steady_clock,
 )
+from hpgm_ros.nodes.filter_parameters import filter_parameters
 from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS, FoxgloveLive
 from hpgm_ros.nodes.raw_input import LossCounter, RawGuard, max_message_bytes_param
 from hpgm_ros.nodes.tracker import PARAMETERS as TRACKER_PARAMETERS
@@ -79,8 +80,10 @@ TOPIC_TRACKS = "hpgm/tracks"
 DEFAULT_SITES = ('{"college_station": {"lat_deg": 30.618963, "lon_deg": -96.339214, "h_m": 103.8}, '
                  '"teide": {"lat_deg": 28.3, "lon_deg": -16.51, "h_m": 2390.0}}')
 
-_FROM_TRACKER = ("method", "particles", "n_pgm2", "components", "min_points", "chains", "burn_in", "pgm1_variant",
-                 "pgm1_posterior", "prior_position_km", "prior_velocity_km_s", "seed", "epoch_utc",
+#: The filter settings a track's filter never uses: it fuses no characteristics and does not gate
+#: (the association gates, ``gate_probability`` below).
+_FIXED_FILTER = {"filter.fuse": [], "filter.fuse_order": "after", "filter.gate_probability": 0.0}
+_FROM_TRACKER = (*(s.name for s in filter_parameters() if s.name not in _FIXED_FILTER), "seed", "epoch_utc",
                  "moon_plane_tilt_deg", "observation_depth", "sigma_min_arcsec", "sigma_max_arcsec", "epoch_window_s",
                  "site_tolerance_deg", "custody_loss_streak", "duplicate_tolerance_s", "max_gap_s", "eci_frame_id",
                  "state_on_mismatch", "max_future_s", "future_reference")
@@ -88,7 +91,7 @@ _T = {s.name: s for s in TRACKER_PARAMETERS}
 _M, _A = TrackManagerConfig(), AssociationConfig()
 #: the catalog's own defaults of tracker parameters (the multi-object acceptance, docs/CATALOG.md)
 _CATALOG_DEFAULTS = {
-    "prior_velocity_km_s": (3.0, " Catalog default 3 km/s: cislunar objects move < 2.5 km/s in ECI; wider and a "
+    "filter.prior_velocity_km_s": (3.0, " Catalog default 3 km/s: cislunar objects move < 2.5 km/s in ECI; wider and a "
                                  "one-observation track cannot claim its second observation."),
 }
 PARAMETERS = [
@@ -159,7 +162,7 @@ class CatalogNode(Node):
         self.model = frame_model_from(p)
         self._epoch_unix = epoch_unix_s(self.model)
         self.eci_frame = p["eci_frame_id"]
-        fc = filter_config_from(dict(p, fuse=[], fuse_order="after", gate_probability=0.0))  # the association gates
+        fc = filter_config_from({**p, **_FIXED_FILTER})  # the association gates
         mcfg = TrackManagerConfig(
             confirm_m=p["confirm_m"], confirm_n=p["confirm_n"], confirm_score=p["confirm_score"],
             max_tentative=p["max_tentative"], max_misses=p["max_misses"], min_elevation_deg=p["min_elevation_deg"],
@@ -203,7 +206,7 @@ class CatalogNode(Node):
             self._publish()
         self._worker = threading.Thread(target=self._work, name=f"{node_name}-catalog", daemon=True)
         self._worker.start()
-        self.get_logger().info(f"catalog: {p['method']} with {p['particles']} particles per track, sites "
+        self.get_logger().info(f"catalog: {fc.method} with {fc.n_particles} particles per track, sites "
                                f"{', '.join(self.sites)}; {len(self.catalog.manager.live())} track(s) at start")
 
     # ---------------------------------------------------------------------- input

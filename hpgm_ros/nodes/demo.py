@@ -121,10 +121,11 @@ def run(args) -> int:
         if fuse:
             nodes.append(CharacteristicsNode(context=context, parameter_overrides=[
                 Parameter("regime", value=_REGIME[args.scenario]), Parameter("quantities", value=fuse), threads]))
-        tracker_params = [Parameter("method", value=args.method), Parameter("particles", value=args.particles),
-                          Parameter("n_pgm2", value=args.n_pgm2), Parameter("seed", value=args.seed), threads]
+        tracker_params = [Parameter("filter.method", value=args.method),
+                          Parameter("filter.n_particles", value=args.particles),
+                          Parameter("filter.n_pgm2", value=args.n_pgm2), Parameter("seed", value=args.seed), threads]
         if fuse:
-            tracker_params.append(Parameter("fuse", value=fuse))
+            tracker_params.append(Parameter("filter.fuse", value=fuse))
         tracker = TrackerNode(context=context, parameter_overrides=tracker_params)
         nodes.append(tracker)
         sim_params = [Parameter("scenario", value=args.scenario), Parameter("seed", value=args.seed),

@@ -77,6 +77,7 @@ from hpgm_ros.nodes.common import (
     site_from,
     steady_clock,
 )
+from hpgm_ros.nodes.filter_parameters import PREFIX as FILTER_PREFIX
 from hpgm_ros.nodes.foxglove import FoxgloveLive
 from hpgm_ros.nodes.markers import ellipsoid_markers
 from hpgm_ros.nodes.raw_input import LossCounter, RawGuard
@@ -185,7 +186,8 @@ class TrackerNode(Node):
         self._worker = threading.Thread(target=self._work, name=f"{node_name}-filter", daemon=True)
         self._worker.start()
         self.get_logger().info(
-            f"{p['method']} with {p['particles']} particles, n_pgm2 = {p['n_pgm2']}, fuse = {list(p['fuse']) or 'none'}; "
+            f"{self.config.method} with {self.config.n_particles} particles, n_pgm2 = {self.config.n_pgm2}, "
+            f"fuse = {list(self.config.fuse) or 'none'}; "
             f"site ({self.site.lat_deg:.6f}, {self.site.lon_deg:.6f}, {self.site.h_m:.1f} m), "
             f"epoch {self.model.epoch_utc.isoformat()}")
 
@@ -198,8 +200,8 @@ class TrackerNode(Node):
         from rcl_interfaces.msg import SetParametersResult
 
         for prm in params:
-            if prm.name == "fuse":
-                return SetParametersResult(successful=False, reason="fuse is set at start-up only")
+            if prm.name.startswith(FILTER_PREFIX + "."):  # the read-only ones are refused by rclpy already
+                return SetParametersResult(successful=False, reason=f"{prm.name} is set at start-up only")
         for prm in params:
             if prm.name in self.params:
                 self.params[prm.name] = prm.value
@@ -384,7 +386,7 @@ class TrackerNode(Node):
         return diag.persistence_status(name, self.session.status())
 
     def _custody_status(self, name: str):
-        return diag.custody_status(name, self.session.status(), self.params["gate_probability"])
+        return diag.custody_status(name, self.session.status(), self.config.gate_probability)
 
     def publish_diagnostics(self) -> None:
         s = self.session.status()
@@ -395,7 +397,7 @@ class TrackerNode(Node):
             self.get_fully_qualified_name(), s, n_publishers=self.count_publishers(self.sub_obs.topic_name),
             topic=self.sub_obs.topic_name, method=self.config.method, particles=self.config.n_particles, age_s=age,
             stale_after_s=self.params["stale_after_s"], fuse=self.config.fuse, n_truth=n_truth,
-            gate_probability=self.params["gate_probability"], n_lost=self.n_lost,
+            gate_probability=self.config.gate_probability, n_lost=self.n_lost,
             n_truth_refused=sum(self.truth_refused.values()), products=self.products.status())
         self.pub_diag.publish(diagnostic_array(self, statuses))
 

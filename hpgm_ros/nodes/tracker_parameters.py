@@ -1,7 +1,8 @@
 """The ``tracker`` node's parameter table and what is built from it (docs/NODES.md, "tracker").
 
 :data:`PARAMETERS` (with :data:`PERSISTENCE_PARAMETERS`) is declared by
-:class:`hpgm_ros.nodes.tracker.TrackerNode`; :func:`filter_config_from` and
+:class:`hpgm_ros.nodes.tracker.TrackerNode`; the filter's settings are the generated ``filter.*``
+parameters (:mod:`hpgm_ros.nodes.filter_parameters`); :func:`filter_config_from` and
 :func:`session_config_from` turn the values into the filter's and the session's configurations
 (the offline studies build the same ones). ``safety=True`` marks the parameters that decide which
 observations are believed or what an update costs: read-only at run time unless
@@ -15,10 +16,8 @@ from __future__ import annotations
 
 import math
 
-from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, FilterConfig
-from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
-from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
 from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, frame_params, site_params
+from hpgm_ros.nodes.filter_parameters import filter_config_from, filter_parameters
 from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS
 from hpgm_ros.nodes.raw_input import max_message_bytes_param
 from hpgm_ros.nodes.tracker_products import OEM_PARAMETERS
@@ -33,32 +32,8 @@ MIN_TIME_JUMP_S = 60.0
 #: Values of ``future_reference`` (what ``max_future_s`` is measured against; docs/NODES.md).
 FUTURE_REFERENCES = ("auto", "clock", "stream")
 
-_D = FilterConfig()
 PARAMETERS = [
-    ParamSpec("method", _D.method, "Filter: hpgm (the paper: PGM-II for n_pgm2 updates, then PGM-I), hpgm-refine (PGM-I "
-              "refined over the whole observation history: at the CRLB) or a baseline.",
-              read_only=True, choices=METHODS),
-    ParamSpec("particles", _D.n_particles, "Particles propagated between updates.", 100, 10_000_000, True),
-    ParamSpec("n_pgm2", _D.n_pgm2, "n_k: PGM-II updates before switching to PGM-I (paper: 2).", 1, 1000, True),
-    ParamSpec("components", _D.n_components, "Mixture components from clustering the propagated particles.",
-              1, 1000, True),
-    ParamSpec("min_points", _D.min_points, "Smallest cluster the clustering rule allows, particles.", 2, 100000, True),
-    ParamSpec("chains", _D.pgm2.mcmc.n_chains, "MCMC chains per PGM-II component.", 1, 1_000_000, True),
-    ParamSpec("burn_in", _D.pgm2.mcmc.burn_in, "MCMC burn-in steps per chain.", 0, 100000, True),
-    ParamSpec("pgm1_variant", _D.pgm1_variant, "Kalman-type update of PGM-I.", read_only=True,
-              choices=PGM1_VARIANTS),
-    ParamSpec("pgm1_posterior", _D.pgm1_posterior,
-              "H-PGM's PGM-I posterior particles: transform (map each component's own particles onto its "
-              "Kalman posterior; keeps custody over many dense updates) or resample (redraw from the Gaussians).",
-              read_only=True, choices=PGM1_POSTERIORS),
-    ParamSpec("prior_position_km", _D.prior_position_km, "Half-width of the uniform prior box, ECI position, km.",
-              1.0, 1e8, True),
-    ParamSpec("prior_velocity_km_s", _D.prior_velocity_km_s, "Half-width of the uniform prior box, ECI velocity, km/s.",
-              1e-3, 1e4, True),
-    ParamSpec("fuse", [], "Characteristics to fuse once (range, rates, energy, jacobi); empty = none. "
-              "Start-up only (runtime changes are refused)."),
-    ParamSpec("fuse_order", _D.fuse_order, "Fuse the bounds after or before the angles at that update.",
-              read_only=True, choices=("after", "before")),
+    *filter_parameters(),   # filter.<setting>: every FilterConfig field (nodes/filter_parameters.py)
     ParamSpec("seed", 1, "Seed of the filter's random generator.", 0, 2**31 - 1, True),
     *site_params(),
     *frame_params(),
@@ -97,11 +72,8 @@ PARAMETERS = [
               0.1, 100.0),
     ParamSpec("stale_after_s", 0.0, "Diagnostics report STALE when no update for this long, wall s (0 = off).",
               0.0, 1e6),
-    # ---- validation, gating and custody (docs/NODES.md, "Validation, gating and custody")
-    ParamSpec("gate_probability", 0.9999,
-              "Innovation gate of the PGM-I stage: refuse an observation whose smallest component d2 exceeds the "
-              "chi-square(2) quantile of this probability (0.9999 -> d2 > 18.4); 0 = no gate.",
-              0.0, 0.999999999, True),
+    # ---- validation, gating and custody (docs/NODES.md, "Validation, gating and custody"; the
+    # innovation gate is filter.gate_probability)
     ParamSpec("custody_loss_streak", 3,
               "Consecutive unusable observations (gated or numerical fault) that declare custody lost and "
               "re-initialise from the uniform prior with the last one; 0 = never.", 0, 1000, True),
@@ -119,16 +91,6 @@ PARAMETERS = [
               "Largest |epoch - epoch_utc| accepted, s (refuses unset stamps, e.g. 1970).", 1.0, 1e10,
               safety=True),
 ]
-
-
-def filter_config_from(p: dict) -> FilterConfig:
-    """FilterConfig from the node's parameters (the names are documented in NODES.md)."""
-    return FilterConfig(
-        method=p["method"], n_particles=p["particles"], n_pgm2=p["n_pgm2"], n_components=p["components"],
-        min_points=p["min_points"], pgm1_variant=p["pgm1_variant"], pgm1_posterior=p["pgm1_posterior"],
-        pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=p["chains"], burn_in=p["burn_in"]), min_points=p["min_points"]),
-        prior_position_km=p["prior_position_km"], prior_velocity_km_s=p["prior_velocity_km_s"],
-        fuse=tuple(p["fuse"]), fuse_order=p["fuse_order"], gate_probability=p.get("gate_probability", 0.0))
 
 
 #: Persistence parameters (docs/NODES.md, "Persistence and restarts").

@@ -68,6 +68,7 @@ from hpgm_ros.tracking.persistence import (
     acquire_lock,
     atomic_write,
     config_fingerprint,
+    fingerprint_mismatch,
 )
 from hpgm_ros.tracking.session import Receipt, SessionConfig
 from hpgm_ros.tracking.store import FileStore
@@ -474,8 +475,8 @@ class Catalog:
             if doc.get("fingerprint") != self.fingerprint:
                 if self.on_mismatch != "fresh":
                     self._close_lock()
-                    raise PersistenceError(f"{self.state_dir} was written by another configuration; refusing to "
-                                           "resume (move it away or set state_on_mismatch:=fresh)")
+                    why = fingerprint_mismatch(str(self.state_dir), doc.get("fingerprint"), self.fingerprint)
+                    raise PersistenceError(f"{why}; refusing to resume (move it away or set state_on_mismatch:=fresh)")
                 stamp = time.strftime("%Y%m%dT%H%M%S")
                 for name in ("catalog.json", "catalog.journal", "tracks"):
                     p = os.path.join(self.state_dir, name)

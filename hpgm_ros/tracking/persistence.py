@@ -51,7 +51,7 @@ import numpy as np
 
 import hpgm_ros.fileio as fileio
 from hpgm_ros.astro.frames import Site
-from hpgm_ros.filters.hpgm import FilterConfig, FilterState
+from hpgm_ros.filters.hpgm import FINGERPRINT_VERSION, FilterConfig, FilterState
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.refine import HistoryPrior
 from hpgm_ros.sensors.measurement import AnglesMeasurement
@@ -60,7 +60,7 @@ from hpgm_ros.sensors.measurements import AzElModel
 __all__ = [
     "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError", "JournalWriteError",
     "ForeignFileError", "Snapshot", "JournalEntry", "check_state_paths", "open_regular", "ObservationJournal",
-    "config_fingerprint", "observation_id",
+    "config_fingerprint", "fingerprint_mismatch", "observation_id",
     "encode_snapshot", "decode_snapshot", "save_snapshot", "load_snapshot", "load_latest",
     "rng_from_state", "atomic_write", "quarantine", "remove_stale_temporaries", "describe_epoch", "acquire_lock", "TMP_MARK",
 ]
@@ -111,18 +111,33 @@ def _canonical(obj: Any) -> Any:
 
 
 def config_fingerprint(config: FilterConfig, sensor: AzElModel) -> str:
-    """SHA-256 (hex) of everything that gives a saved estimate its meaning.
+    """``"v2:"`` + SHA-256 (hex) of everything that gives a saved estimate its meaning.
 
-    Covers every :class:`FilterConfig` setting in its flat layout (:meth:`FilterConfig.as_flat_dict`,
-    nested PGM-II/MCMC settings included; stable across the nesting of the settings), the site
-    (deg, deg, m), the frame model (epoch, tilt, phase, node, constants) and the sensor's default
-    sigma (rad), plus :data:`FORMAT_VERSION`. Not covered: the node's ``seed`` (a resumed run
-    continues the saved random stream) and the runtime parameters (delays, markers, ...).
+    Covers every :class:`FilterConfig` setting as its nested dataclasses hold it
+    (:meth:`FilterConfig.fingerprint_dict`; the prefix is its layout,
+    :data:`~hpgm_ros.filters.hpgm.FINGERPRINT_VERSION`), the site (deg, deg, m), the frame model
+    (epoch, tilt, phase, node, constants) and the sensor's default sigma (rad), plus
+    :data:`FORMAT_VERSION`. Not covered: the node's ``seed`` (a resumed run continues the saved
+    random stream), the runtime parameters (delays, markers, ...) and the filter's
+    :data:`~hpgm_ros.filters.hpgm.RUNTIME_ONLY_SETTINGS`.
     """
-    payload = {"format": FORMAT_VERSION, "filter": config.as_flat_dict(), "site": sensor.site.as_dict(),
+    payload = {"format": FORMAT_VERSION, "filter": config.fingerprint_dict(), "site": sensor.site.as_dict(),
                "frame": sensor.model.as_dict(), "sensor_sigma_rad": sensor.sigma_rad}
     text = json.dumps(_canonical(payload), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()
+    return f"{FINGERPRINT_VERSION}:" + hashlib.sha256(text.encode()).hexdigest()
+
+
+def fingerprint_mismatch(what: str, stored: Any, current: str) -> str:
+    """The message of a file written under another fingerprint than ``current``: an unversioned one
+    (written before the ``v2`` layout, by an older hpgm_ros) is named as such, since no setting of
+    this version resumes it."""
+    stored = str(stored)
+    if ":" not in stored and ":" in current:
+        return (f"{what} was written by an older hpgm_ros (an unversioned configuration fingerprint "
+                f"{stored[:12]}, before the {FINGERPRINT_VERSION} layout of this run's {current[:15]}): it cannot "
+                "be resumed by this version")
+    return (f"{what} was written by another configuration (fingerprint {stored[:15]}, this run "
+            f"{current[:15]}): filter, site or frame parameters changed")
 
 
 def observation_id(stamp_unix_s: float, z_rad: Iterable[float], sigma_rad: Iterable[float]) -> str:
@@ -446,9 +461,7 @@ def load_snapshot(path: str, fingerprint: str | None = None) -> Snapshot:
         data = fh.read()
     snap = decode_snapshot(data, source=str(path))
     if fingerprint is not None and snap.fingerprint != fingerprint:
-        raise ConfigMismatchError(
-            f"{path} was written by another configuration (fingerprint {snap.fingerprint[:12]}, this run "
-            f"{fingerprint[:12]}): filter, site or frame parameters changed")
+        raise ConfigMismatchError(fingerprint_mismatch(str(path), snap.fingerprint, fingerprint))
     return snap
 
 
@@ -574,8 +587,7 @@ class ObservationJournal:
         except (ValueError, UnicodeDecodeError) as exc:
             raise CorruptStateError(f"{self.path}: not an hpgm_ros journal ({exc})") from None
         if head.get("fingerprint") != self.fingerprint:
-            raise ConfigMismatchError(f"{self.path} was written by another configuration "
-                                      f"(fingerprint {str(head.get('fingerprint'))[:12]}, this run {self.fingerprint[:12]})")
+            raise ConfigMismatchError(fingerprint_mismatch(str(self.path), head.get("fingerprint"), self.fingerprint))
         out = []
         for i, raw in enumerate(lines[1:], start=1):
             last = i == len(lines) - 1

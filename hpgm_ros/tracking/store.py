@@ -27,6 +27,7 @@ from hpgm_ros.tracking.persistence import (
     acquire_lock,
     atomic_write,
     check_state_paths,
+    fingerprint_mismatch,
     load_latest,
     quarantine,
     remove_stale_temporaries,
@@ -184,7 +185,7 @@ class FileStore:
             with open(path, "rb") as fh:
                 doc = json.loads(fh.read().decode())
             if doc.get("fingerprint") != fingerprint:
-                raise ValueError("written by another configuration")
+                raise ValueError(fingerprint_mismatch("the file", doc.get("fingerprint"), fingerprint))
             b = priors.UniformCharacteristics({n: (v["lower"], v["upper"]) for n, v in doc["bounds"].items()})
             bounds = b.subset(fuse)
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:

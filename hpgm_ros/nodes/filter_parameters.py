@@ -1,0 +1,135 @@
+"""The ``filter.*`` parameters of the tracker and catalog nodes, generated from :class:`FilterConfig`.
+
+Every setting of :class:`~hpgm_ros.filters.hpgm.FilterConfig` is one start-up parameter named by its
+dotted path below ``filter`` (``filter.n_particles``, ``filter.pgm1.variant``,
+``filter.pgm2.mcmc.n_chains``, ``filter.refine.max_history``, ``filter.propagator``), with the
+dataclass default (or the node's own, :data:`NODE_DEFAULTS`) and the description of the
+dataclass's docstring; :func:`filter_config_from` builds the configuration back. A new field of a
+settings dataclass is a new parameter without an edit here (``docs/NODES.md`` lists them:
+:func:`markdown_table`, checked by ``test/test_node_parameters.py``).
+
+ROS parameters have no "unset": a setting whose default is ``None`` ("the method's choice") is
+declared with the sentinel of :data:`UNSET` (0), which never is a valid value of it.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import MISSING, fields, is_dataclass
+from typing import Any, Iterator
+
+from hpgm_ros.astro.dynamics import BACKENDS
+from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, FilterConfig
+from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
+from hpgm_ros.nodes.common import ParamSpec
+
+__all__ = ["PREFIX", "NODE_DEFAULTS", "UNSET", "RANGES", "CHOICES", "filter_settings", "filter_parameters",
+           "filter_config_from", "markdown_table"]
+
+#: Prefix of every filter parameter.
+PREFIX = "filter"
+#: Where the node's default differs from the dataclass's, and why (the description says so too).
+NODE_DEFAULTS: dict[str, tuple[Any, str]] = {
+    "gate_probability": (0.9999, "Node default 0.9999 (d2 > 18.4 refused; the offline default 0 = no gate)."),
+}
+#: Settings whose dataclass default is None, and the value that stands for it as a parameter.
+UNSET: dict[str, Any] = {"pgm1.max_linearization_error": 0.0, "pgm2.prior_components": 0}
+#: Inclusive ranges declared with the parameters (an out-of-range value is refused at start-up by
+#: rclpy itself; :class:`FilterConfig` validates every setting again).
+RANGES: dict[str, tuple[float, float]] = {
+    "n_particles": (100, 10_000_000), "n_pgm2": (1, 1000), "n_components": (1, 1000), "min_points": (2, 100_000),
+    "pgm2.mcmc.n_chains": (1, 1_000_000), "pgm2.mcmc.burn_in": (0, 100_000), "prior_position_km": (1.0, 1e8),
+    "prior_velocity_km_s": (1e-3, 1e4), "gate_probability": (0.0, 0.999999999),
+}
+#: The values a string setting takes.
+CHOICES: dict[str, tuple[str, ...]] = {
+    "method": METHODS, "pgm1.variant": PGM1_VARIANTS, "pgm1.posterior": PGM1_POSTERIORS,
+    "fuse_order": ("after", "before"), "propagator": BACKENDS, "pgm2.evidence": ("is", "harmonic"),
+    "pgm2.resample_from": ("ensembles", "mixture"),
+}
+_ROLE = re.compile(r":[a-z]+:`~?(?:[\w.]*\.)?([^`]+)`")
+
+
+def _docstring_fields(cls: type) -> dict[str, str]:
+    """``name : text`` entries of the numpy-style Attributes section of ``cls`` (names joined by
+    commas share the text), as one line of plain text each."""
+    out: dict[str, str] = {}
+    lines = (cls.__doc__ or "").splitlines()
+    names: list[str] = []
+    for line in lines:
+        m = re.match(r"^    ([a-z_0-9]+(?:, [a-z_0-9]+)*) : (.*)$", line)
+        if m:
+            names = m.group(1).split(", ")
+            for n in names:
+                out[n] = m.group(2)
+        elif names and line.startswith("        "):
+            for n in names:
+                out[n] += " " + line.strip()
+        else:
+            names = []
+    return {n: " ".join(_ROLE.sub(r"\1", t).replace("``", "").split()) for n, t in out.items()}
+
+
+def filter_settings(cls: type = FilterConfig, instance: Any = None, path: str = "") -> Iterator[tuple[str, Any, str]]:
+    """(dotted path, default, description) of every leaf setting of ``cls``, in field order."""
+    instance = cls() if instance is None else instance
+    docs = _docstring_fields(cls)
+    for f in fields(cls):
+        value = getattr(instance, f.name)
+        if is_dataclass(value):
+            yield from filter_settings(type(value), value, f"{path}{f.name}.")
+        else:
+            if f.default is MISSING and f.default_factory is MISSING:  # pragma: no cover - every field has one
+                raise TypeError(f"{cls.__name__}.{f.name} has no default")
+            yield f"{path}{f.name}", value, docs.get(f.name, "")
+
+
+def _parameter_value(path: str, value: Any) -> Any:
+    if value is None:
+        return UNSET[path]
+    if isinstance(value, tuple):
+        return [float(v) if isinstance(v, (int, float)) else v for v in value]
+    return value
+
+
+def filter_parameters() -> list[ParamSpec]:
+    """One read-only (start-up) :class:`ParamSpec` per setting, named ``filter.<path>``."""
+    out = []
+    for path, value, text in filter_settings():
+        default = _parameter_value(path, value)
+        if path in NODE_DEFAULTS:
+            default, why = NODE_DEFAULTS[path]
+            text = f"{text} {why}"
+        if path in UNSET:
+            text += f" {UNSET[path]!r} = the method's default (None in FilterConfig)."
+        lo, hi = RANGES.get(path, (None, None))
+        out.append(ParamSpec(f"{PREFIX}.{path}", default, text or path, lo, hi, read_only=True,
+                             choices=CHOICES.get(path, ())))
+    return out
+
+
+def filter_config_from(p: dict) -> FilterConfig:
+    """The :class:`FilterConfig` of the node's ``filter.*`` parameters (``p``: name -> value; a
+    missing one keeps the node default); ``ValueError`` naming the setting when one is invalid."""
+    nested: dict[str, Any] = {}
+    for spec in filter_parameters():
+        path = spec.name[len(PREFIX) + 1:]
+        value = p.get(spec.name, spec.default)
+        if path in UNSET and value == UNSET[path]:
+            value = None
+        elif isinstance(value, (list, tuple)):
+            value = tuple(value)
+        node = nested
+        *outer, leaf = path.split(".")
+        for name in outer:
+            node = node.setdefault(name, {})
+        node[leaf] = value
+    return FilterConfig.from_dict(nested)
+
+
+def markdown_table() -> str:
+    """The filter parameters as the Markdown table of docs/NODES.md ("Filter parameters")."""
+    rows = ["| parameter | default | meaning |", "|---|---|---|"]
+    for spec in filter_parameters():
+        text = spec.description + (f" One of: {', '.join(spec.choices)}." if spec.choices else "")
+        rows.append(f"| `{spec.name}` | `{spec.default!r}` | {text.replace('|', '/')} |")
+    return "\n".join(rows) + "\n"
