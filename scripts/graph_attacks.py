@@ -115,7 +115,7 @@ def oversized(args, context) -> None:
 def forged(args, _context) -> None:
     from hpgm_ros.filters.hpgm import Filter
     from hpgm_ros.nodes.common import frame_model_from, site_from
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS, filter_config_from, session_config_from
     from hpgm_ros.scenarios.paper import build_scenario
     from hpgm_ros.sensors.measurement import AnglesMeasurement
     from hpgm_ros.sensors.measurements import AzElModel
@@ -216,7 +216,7 @@ def params(args, context) -> None:
     from rclpy.serialization import serialize_message
 
     from hpgm_ros.nodes.common import level_name
-    from hpgm_ros.nodes.tracker_diagnostics import custody_status
+    from hpgm_ros.nodes.tracker.diagnostics import custody_status
     from hpgm_ros.scenarios.paper import build_scenario
 
     sc = build_scenario("nrho", seed=1)

@@ -103,7 +103,7 @@ def study_and_reproduce_planted_tmp_link(d):
 
 def _products(path):
     from hpgm_ros.astro.frames import FrameModel
-    from hpgm_ros.nodes.tracker_products import OemProducts
+    from hpgm_ros.nodes.tracker.products import OemProducts
 
     class Log:
         def __init__(self):

@@ -52,7 +52,7 @@ def test_a_failed_journal_rewrite_does_not_end_journaling(tmp_path, monkeypatch)
     j.open()
     assert j.append(_entry(1)) and j.append(_entry(2))
     with monkeypatch.context() as m:
-        m.setattr(P, "atomic_write", _enospc)
+        m.setattr(P.journal, "atomic_write", _enospc)
         with pytest.raises(OSError):
             j.remove([_entry(1).obs_id])
     stored = []
@@ -74,7 +74,7 @@ def test_a_failed_append_raises_and_leaves_no_partial_line(tmp_path, monkeypatch
     j.open()
     assert j.append(_entry(1))
     with monkeypatch.context() as m:  # written, but the fsync fails (EIO/ENOSPC on a full disk)
-        m.setattr(P.os, "fsync", _enospc)
+        m.setattr(os, "fsync", _enospc)
         with pytest.raises(P.JournalWriteError):
             j.append(_entry(2))
     assert _entry(2).obs_id not in j and len(j) == 1
@@ -85,7 +85,7 @@ def test_a_failed_append_raises_and_leaves_no_partial_line(tmp_path, monkeypatch
     j.close()
     with pytest.raises(P.JournalWriteError):  # a closed journal whose file cannot be rewritten: loud too
         with monkeypatch.context() as m:
-            m.setattr(P, "atomic_write", _enospc)
+            m.setattr(P.journal, "atomic_write", _enospc)
             j.append(_entry(4))
 
 
@@ -134,7 +134,7 @@ def test_tracker_refuses_an_observation_it_cannot_journal(ros_context, tmp_path,
         msgs = _observation_msgs(3)
         real = node.journal._fh
         node.journal._fh = _FullDisk(real)
-        monkeypatch.setattr(P, "atomic_write", _enospc)  # nor can it be rewritten
+        monkeypatch.setattr(P.journal, "atomic_write", _enospc)  # nor can it be rewritten
         node._on_observation(msgs[0])
         name = node.get_fully_qualified_name()
         assert node.rejected["journal"] == 1 and node.n_rejected == 1

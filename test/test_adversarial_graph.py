@@ -213,8 +213,8 @@ def test_runtime_safety_parameters_are_locked_and_bounded(ros_context):
 
 def test_a_restart_from_the_prior_on_a_time_jump_is_a_custody_reset():
     pytest.importorskip("rclpy")
-    from hpgm_ros.nodes import tracker_diagnostics as diag
     from hpgm_ros.nodes.common import level_name
+    from hpgm_ros.nodes.tracker import diagnostics as diag
 
     s = _scripted(reset_on_time_jump_s=60.0)
     s.run([_m(100.0 * k) for k in range(1, 9)])
@@ -266,7 +266,7 @@ def nrho():
 
 def _real_session():
     from hpgm_ros.nodes.common import frame_model_from, site_from
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS, filter_config_from, session_config_from
 
     p = {s.name: s.default for s in PARAMETERS}
     # the paper's hpgm (the refinement's cost grows with the history; the policy is the session's)

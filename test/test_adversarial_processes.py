@@ -120,7 +120,7 @@ def _journal_intact(state_file) -> int:
     lines = raw.split(b"\n")
     assert lines[-1] == b"", "the journal ends inside a line"
     for ln in lines[:-1]:
-        P._parse_line(ln + b"\n")
+        P.parse_journal_line(ln + b"\n")
     return len(lines) - 2
 
 # ------------------------------------------------------------------------- item 2: SIGTERM

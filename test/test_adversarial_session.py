@@ -34,7 +34,7 @@ DAY = 86400.0
 
 def _real_session(**session_changes):
     from hpgm_ros.nodes.common import frame_model_from, site_from
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS, filter_config_from, session_config_from
 
     p = {s.name: s.default for s in PARAMETERS}
     p.update(PARTICLES)
@@ -80,8 +80,8 @@ def test_a_forged_future_epoch_no_longer_blinds_the_tracker(nrho_obs):
 
 def _diag_custody(s):
     pytest.importorskip("rclpy")
-    from hpgm_ros.nodes import tracker_diagnostics as diag
     from hpgm_ros.nodes.common import level_name
+    from hpgm_ros.nodes.tracker import diagnostics as diag
 
     st = diag.custody_status("t", s.status(), 0.9999)
     return level_name(st.level), st.message
@@ -247,7 +247,7 @@ def test_truth_cache_is_capped_and_pruned_and_dds_losses_are_counted(ros_context
         for data, seq in zip(raw, (1, 2, 7), strict=False):
             node._on_observation_raw(data, {"publication_sequence_number": seq})
         assert node.n_lost == 4 and node.n_received == 4
-        from hpgm_ros.nodes import tracker_diagnostics as diag
+        from hpgm_ros.nodes.tracker import diagnostics as diag
 
         st = diag.observations_status("t", node.session.status(), 1, "hpgm/observations", node.n_lost)
         assert {kv.key: kv.value for kv in st.values}["lost"] == "4"

@@ -194,7 +194,7 @@ def _result(t_s: float, k: int):
 
 
 def _products(path, log=None):
-    from hpgm_ros.nodes.tracker_products import OemProducts
+    from hpgm_ros.nodes.tracker.products import OemProducts
 
     return OemProducts({"oem_file": str(path), "oem_object_name": "OBJ"}, FrameModel(), log or _Log())
 

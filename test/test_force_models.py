@@ -402,7 +402,7 @@ def test_force_size_script_runs_and_orders_the_forces(capsys):
 def test_node_parameters_choose_the_force_model():
     pytest.importorskip("rclpy")
     from hpgm_ros.nodes.common import FORCE_MODEL_CHOICES, check_realsky_params, frame_model_from, sensor_and_dynamics_from
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS
 
     assert FORCE_MODEL_CHOICES == FORCE_MODELS
     p = {s.name: s.default for s in PARAMETERS}

@@ -136,7 +136,7 @@ def test_off_by_default():
     assert fx.FoxgloveLive.from_params({"foxglove_port": 0}, FrameModel(), COLLEGE_STATION, 0.0, "eci") is None
     names = {p.name: p for p in fx.FOXGLOVE_PARAMETERS}
     assert names["foxglove_port"].default == 0 and names["foxglove_host"].default == "127.0.0.1"
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS
 
     assert {"foxglove_port", "foxglove_host"} <= {p.name for p in PARAMETERS}
 

@@ -573,7 +573,7 @@ def _snapshot(tr):
     with tr._lock:
         return dict(state=st_, t_s=st_.t_s, n=st_.n_updates, means=st_.mixture.means.copy(),
                     weights=st_.mixture.weights.copy(), particles=st_.particles.copy(), history=len(tr.history),
-                    last=tr.history[-1], queue=len(tr._queue), bounds=tr.bounds, truth=dict(tr._truth),
+                    last=tr.history[-1], queue=tr.queue_depth, bounds=tr.bounds, truth=dict(tr._truth),
                     rejected=tr.n_rejected, received=tr.n_received, failed=tr.n_failed,
                     duplicates=getattr(tr, "n_duplicates", 0))
 

@@ -102,8 +102,7 @@ class _Rig:
 
 def _queued_t_s(tracker) -> list[float]:
     """Epochs (scenario s) waiting in the tracker's queue, in the order the worker takes them."""
-    with tracker._lock:
-        return [entry[0] for entry in sorted(tracker._queue)]
+    return tracker.session.queued_epochs()
 
 
 def _publish_burst(pub, obs, rng) -> tuple[list[float], float]:

@@ -217,7 +217,7 @@ def test_tracker_diagnostics_warn_when_the_monitor_is_not_ok():
     from diagnostic_msgs.msg import DiagnosticStatus
 
     from hpgm_ros.filters.hpgm import Filter, FilterConfig
-    from hpgm_ros.nodes.tracker_diagnostics import tracker_statuses
+    from hpgm_ros.nodes.tracker.diagnostics import tracker_statuses
     from hpgm_ros.sensors.measurements import AzElModel
     from hpgm_ros.tracking.session import TrackingSession
 

@@ -820,7 +820,7 @@ def test_node_replays_the_journal_skipping_fused_and_torn_entries(ros_context, n
     j.append(entries[1])
     j.close()
     with open(path + ".journal", "ab") as fh:  # a crash in the middle of appending observation 4
-        fh.write(P._line(entries[2].to_json())[:-30])
+        fh.write(P.journal_line(entries[2].to_json())[:-30])
     node = _tracker(ros_context, path)
     try:
         deadline = time.monotonic() + 30

@@ -142,7 +142,7 @@ def _result(t_s: float, k: int):
 
 
 def test_oem_products_continue_and_recover(tmp_path):
-    from hpgm_ros.nodes.tracker_products import OemProducts
+    from hpgm_ros.nodes.tracker.products import OemProducts
 
     path = tmp_path / "p.oem"
     params = {"oem_file": str(path), "oem_ref_frame": "EME2000", "oem_object_name": "OBJ"}

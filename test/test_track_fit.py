@@ -85,10 +85,10 @@ def test_corrupted_observations_fail_loudly_with_exit_3(tdm):
 
 def test_defaults_are_the_tracker_nodes():
     pytest.importorskip("rclpy")
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS
 
     spec = {p.name: p.default for p in PARAMETERS}
-    assert track.GATE_PROBABILITY == spec["gate_probability"]
+    assert track.GATE_PROBABILITY == spec["filter.gate_probability"]
     assert track.CUSTODY_LOSS_STREAK == spec["custody_loss_streak"]
     assert track.MAX_GAP_S == spec["max_gap_s"]
 

@@ -111,7 +111,7 @@ JSON_KEYS = ("n_observations", "n_used", "n_rejected", "final_epoch_utc", "final
 #: Keys of the batch fit in the ``--json`` object (``amr`` only with ``--estimate-amr``, ``predictions``
 #: only with ``--predict``).
 FIT_KEYS = ("n_refused", "rms_arcsec", "residuals", "final", "fit_ok", "fit_problems", "fit")
-#: The ``tracker`` node's defaults (nodes/tracker_parameters.py: ``gate_probability``,
+#: The ``tracker`` node's defaults (nodes/tracker/parameters.py: ``filter.gate_probability``,
 #: ``custody_loss_streak``, ``max_gap_s``), so an offline run refuses what the node refuses;
 #: test_track_fit.py checks they agree.
 GATE_PROBABILITY = 0.9999

@@ -67,7 +67,7 @@ from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS, FoxgloveLive
 from hpgm_ros.nodes.raw_input import LossCounter, RawGuard, max_message_bytes_param
 from hpgm_ros.nodes.tracker import PARAMETERS as TRACKER_PARAMETERS
 from hpgm_ros.nodes.tracker import filter_config_from, session_config_from
-from hpgm_ros.nodes.tracker_parameters import future_reference_of
+from hpgm_ros.nodes.tracker.parameters import future_reference_of
 from hpgm_ros.nodes.validation import check_observation, observation_reason
 from hpgm_ros.tracking.association import AssociationConfig
 from hpgm_ros.tracking.catalog import Catalog, CatalogConfig, match_site

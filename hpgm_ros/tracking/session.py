@@ -347,6 +347,11 @@ class TrackingSession:
         with self.lock:
             return len(self._queue)
 
+    def queued_epochs(self) -> list[float]:
+        """Epochs of the queued observations (s from the frame epoch), in the order they will be used."""
+        with self.lock:
+            return [entry[0] for entry in sorted(self._queue)]
+
     @property
     def idle(self) -> bool:
         """No queued observation and no update running."""

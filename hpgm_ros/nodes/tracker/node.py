@@ -1,26 +1,8 @@
-"""``tracker``: the H-PGM filter (default ``hpgm-refine``) or a section-5 baseline as a ROS 2 node.
+"""The ``tracker`` node: an adapter around one :class:`~hpgm_ros.tracking.session.TrackingSession`.
 
-The node is an adapter around one :class:`hpgm_ros.tracking.session.TrackingSession`, the loop
-the offline studies run too (ordering by epoch, duplicates, time jumps, gating, custody, the
-fuse-once characteristic bounds, counters by reason, persistence; docs/NODES.md). Here:
-
-* An observation on ``hpgm/observations``: the subscription callback decodes it, checks it
-  against this tracker (site, frame, sigmas, epoch window: :mod:`hpgm_ros.nodes.validation`) and
-  hands it to :meth:`TrackingSession.submit`, which journals it (``state_file``) and queues it by
-  epoch. The executor thread never runs the filter, so nothing is dropped while an update runs.
-* A worker thread calls :meth:`TrackingSession.process_next` once the earliest observation has
-  waited ``reorder_delay_s`` (late earlier epochs overtake) and publishes the posterior.
-* Characteristic bounds (latched, ``hpgm/characteristics``) go to
-  :meth:`TrackingSession.submit_bounds`; refusals are counted by reason in ``/diagnostics``.
-* The truth (``hpgm/truth``, evaluation only) is matched to an update by its epoch; with it
-  ``hpgm/posterior/info`` carries NEES and the truth's HPD level, otherwise NaN.
-
-Publishes (relative names; QoS in :mod:`hpgm_ros.nodes.common`): ``hpgm/posterior``
-(PosteriorSummary, latched), ``hpgm/posterior/mixture`` (GaussianMixture, latched),
-``hpgm/posterior/info`` (FilterInfo, latched), ``hpgm/posterior/odometry`` (nav_msgs/Odometry
-view in m, m/s, latched), ``hpgm/posterior/markers`` (one ellipsoid per component,
-:mod:`hpgm_ros.nodes.markers`), ``/diagnostics`` (about 1 Hz, steady clock, so it ticks with
-``use_sim_time`` too; :mod:`hpgm_ros.nodes.tracker_diagnostics`).
+Its callbacks check what arrives and hand it to the session; a worker thread runs the filter and
+publishes each update (:mod:`.publishing`); the package docstring (:mod:`hpgm_ros.nodes.tracker`)
+says what goes where.
 """
 from __future__ import annotations
 
@@ -38,32 +20,15 @@ from hpgm_ros.msg import (
     carrier_type,
     decode_angles_observation,
     decode_characteristic_bounds,
-    encode_filter_info,
-    encode_mixture,
-    encode_posterior_odometry,
-    encode_posterior_summary,
 )
-from hpgm_ros.msg.convert import (
-    bounds_from_message,
-    filter_info_of,
-    measurement_from_observation,
-    mixture_msg_of,
-    posterior_summary_of,
-)
-from hpgm_ros.nodes import tracker_diagnostics as diag
-from hpgm_ros.nodes import tracker_products as products
+from hpgm_ros.msg.convert import bounds_from_message, measurement_from_observation
 from hpgm_ros.nodes.common import (
     DIAGNOSTICS_QOS,
     LATCHED_QOS,
-    MARKER_QOS,
     TOPIC_CHARACTERISTICS,
     TOPIC_DIAGNOSTICS,
-    TOPIC_MARKERS,
-    TOPIC_MIXTURE,
     TOPIC_OBSERVATIONS,
-    TOPIC_ODOMETRY,
     TOPIC_POSTERIOR,
-    TOPIC_POSTERIOR_INFO,
     TOPIC_TRUTH,
     declare_parameters,
     decode_truth_odometry,
@@ -79,41 +44,36 @@ from hpgm_ros.nodes.common import (
 )
 from hpgm_ros.nodes.filter_parameters import PREFIX as FILTER_PREFIX
 from hpgm_ros.nodes.foxglove import FoxgloveLive
-from hpgm_ros.nodes.markers import ellipsoid_markers
 from hpgm_ros.nodes.raw_input import LossCounter, RawGuard
-from hpgm_ros.nodes.tracker_parameters import (  # noqa: F401  (re-exported: the table lives there)
+from hpgm_ros.nodes.tracker import diagnostics as diag
+from hpgm_ros.nodes.tracker import products
+from hpgm_ros.nodes.tracker.parameters import (
     PARAMETERS,
-    PERSISTENCE_PARAMETERS,
     check_runtime_bounds,
     filter_config_from,
     future_reference_of,
     session_config_from,
 )
+from hpgm_ros.nodes.tracker.publishing import EstimatePublisher
+from hpgm_ros.nodes.tracker.session_view import SessionView
 from hpgm_ros.nodes.validation import WarningLimiter, bounds_reason, check_bounds_frames, check_observation, observation_reason
-from hpgm_ros.tracking.session import StepResult, TrackingSession, UpdateRecord
+from hpgm_ros.tracking.session import StepResult, TrackingSession
 from hpgm_ros.tracking.store import FileStore, MemoryStore
 
-__all__ = ["TrackerNode", "UpdateRecord", "PARAMETERS", "filter_config_from", "session_config_from", "ellipsoid_markers",
-           "main"]
+__all__ = ["TrackerNode", "main", "CLOSE_JOIN_S"]
 
-#: Session attributes the node exposes as its own (tests, the demo and tools read them).
-_SESSION_ATTRS = ("state", "history", "n_received", "n_rejected", "n_failed", "n_duplicates", "n_bounds_received",
-                  "fused_at", "bounds", "last_reject", "rejected", "bounds_rejected", "last_bounds_reject", "custody",
-                  "reacquiring", "last_custody_loss", "last_gate_d2", "journal", "state_file", "resumed_from",
-                  "persist_error", "last_save", "n_save_failed", "n_journal_failed", "rng", "fingerprint",
-                  "queue_depth", "idle")
 #: Longest wait of the worker thread before it looks at its stop event again, s.
 _POLL_S = 0.25
 #: Longest close() waits for a running update, s (SIGTERM must end the process within 5 s).
 CLOSE_JOIN_S = 2.0
 
 
-class TrackerNode(Node):
-    """H-PGM tracker (see the module docstring).
+class TrackerNode(SessionView, Node):
+    """H-PGM tracker (see the package docstring).
 
     Attributes read by tests and the demo: ``session`` (the :class:`TrackingSession`) and, delegated
-    to it, ``history`` (list of :class:`UpdateRecord`), ``n_received``, ``n_rejected``, ``fused_at``
-    (update index the bounds were fused at, or None), ``state`` (the current FilterState), ...
+    to it (:class:`~hpgm_ros.nodes.tracker.session_view.SessionView`), ``history``, ``n_received``,
+    ``n_rejected``, ``fused_at``, ``state``, ...
     """
 
     def __init__(self, node_name: str = "tracker", **kwargs):
@@ -142,22 +102,18 @@ class TrackerNode(Node):
             store=store, log=self.get_logger(), is_alive=lambda: not self._stop and self.context.ok(),
             epoch_unix_s=self._epoch_unix, clock=self._clock_unix_s if self.future_reference == "clock" else None)
         self.custody_config = self.session.config.custody
-        self.products = products.OemProducts(p, self.model, self.get_logger())  # oem_file (tracker_products)
+        self.products = products.OemProducts(p, self.model, self.get_logger())  # oem_file (nodes/tracker/products.py)
         self.foxglove = FoxgloveLive.from_params(p, self.model, self.site, self._epoch_unix, self.eci_frame,
                                                  self.get_logger())  # foxglove_port (nodes/foxglove.py)
         self._lock = self.session.lock  # one lock: the session's state, the truth table, the worker's wait
         self._truth: dict[int, np.ndarray] = {}
         self._warn_limit = WarningLimiter()  # truth warnings (the session limits its own)
 
-        self.pub_summary = self.create_publisher(carrier_type("PosteriorSummary"), TOPIC_POSTERIOR, LATCHED_QOS)
-        self.pub_mixture = self.create_publisher(carrier_type("GaussianMixture"), TOPIC_MIXTURE, LATCHED_QOS)
-        self.pub_info = self.create_publisher(carrier_type("FilterInfo"), TOPIC_POSTERIOR_INFO, LATCHED_QOS)
+        self.estimates = EstimatePublisher(self, self.eci_frame, self.site, self.site_frame, self.model,
+                                         lambda: (self.params["marker_km_per_unit"], self.params["marker_sigma"]))
         from diagnostic_msgs.msg import DiagnosticArray
         from nav_msgs.msg import Odometry
-        from visualization_msgs.msg import MarkerArray
 
-        self.pub_odom = self.create_publisher(Odometry, TOPIC_ODOMETRY, LATCHED_QOS)
-        self.pub_markers = self.create_publisher(MarkerArray, TOPIC_MARKERS, MARKER_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
         obs_qos = observation_qos(p["observation_depth"])
         # raw (hpgm_ros.nodes.raw_input): a byte limit before deserialising; malformed CDR reaches us
@@ -190,10 +146,6 @@ class TrackerNode(Node):
             f"fuse = {list(self.config.fuse) or 'none'}; "
             f"site ({self.site.lat_deg:.6f}, {self.site.lon_deg:.6f}, {self.site.h_m:.1f} m), "
             f"epoch {self.model.epoch_utc.isoformat()}")
-
-    @property
-    def _queue(self) -> list:
-        return self.session._queue
 
     # ---------------------------------------------------------------------- parameters
     def _on_set(self, params):
@@ -333,31 +285,16 @@ class TrackerNode(Node):
             return x
 
     # ---------------------------------------------------------------------- publishing
-    def _publish_estimate(self, st, stage: str, index: int, stamp: float, entropy: float):
-        """Publish the mixture, odometry and markers of ``st``; return (summary carrier, sigma ENU
-        position km, sigma ENU velocity m/s). The caller publishes the summary last."""
-        mix = st.mixture
-        summary = posterior_summary_of(mix, st.t_s, stamp, frame_id=self.eci_frame, stage=stage, update_index=index,
-                                       entropy=entropy, site=self.site, model=self.model, enu_frame_id=self.site_frame)
-        summary_carrier = encode_posterior_summary(summary)
-        self.pub_mixture.publish(encode_mixture(mixture_msg_of(mix, stamp, self.eci_frame)))
-        self.pub_odom.publish(encode_posterior_odometry(summary, child_frame_id=self.get_namespace().strip("/") or "hpgm_target"))
-        self.pub_markers.publish(ellipsoid_markers(mix, summary_carrier.header.stamp, self.eci_frame,
-                                                   self.params["marker_km_per_unit"], self.params["marker_sigma"]))
-        return summary_carrier, summary.sigma_position_enu_km, summary.sigma_velocity_enu_m_s
-
     def _republish_resumed(self) -> None:
-        """After a resume, publish the saved estimate on the latched ``hpgm/posterior``, mixture,
-        odometry and marker topics, so subscribers have it before the next observation (which may
-        be hours away). ``hpgm/posterior/info`` and :attr:`history` are left to this process's
-        own updates."""
+        """After a resume, publish the saved estimate on the latched topics, so subscribers have it
+        before the next observation (which may be hours away); ``hpgm/posterior/info`` and
+        :attr:`history` are left to this process's own updates."""
         st = self.state
         if not self.resumed_from or st.mixture is None:
             return
         m = self.session.metrics_of(st, None)
         stage = self.config.stage_for(max(st.n_updates, 1))
-        carrier, _, _ = self._publish_estimate(st, stage, st.n_updates, self._epoch_unix + st.t_s, float(m.entropy))
-        self.pub_summary.publish(carrier)
+        self.estimates.resumed(st, stage, self._epoch_unix + st.t_s, float(m.entropy))
         self.get_logger().info(f"republished the resumed estimate of update {st.n_updates} on {TOPIC_POSTERIOR}")
 
     def _publish(self, r: StepResult) -> None:
@@ -366,17 +303,12 @@ class TrackerNode(Node):
         self.products.write(r)
         if self.foxglove is not None:
             self.foxglove.write(r)
-        st, info, rec = r.state, r.info, r.record
-        mix = st.mixture
-        finfo = filter_info_of(info, mix.n_components, rec.entropy, rec.nees, rec.truth_hpd, r.stamp_unix_s,
-                               frame_id=self.eci_frame, n_obs_accepted=r.n_obs_accepted, n_obs_rejected=r.n_obs_rejected)
-        summary_carrier, sig_p, sig_v = self._publish_estimate(st, info.stage, info.index, r.stamp_unix_s, rec.entropy)
-        self.pub_info.publish(encode_filter_info(finfo))
-        self.pub_summary.publish(summary_carrier)
+        finfo, sig_p, sig_v = self.estimates.step(r)
+        st, info = r.state, r.info
         self.get_logger().info(
-            f"update {info.index} ({finfo.stage}) t = {st.t_s / 3600:.3f} h: K = {mix.n_components}, sigma ENU "
+            f"update {info.index} ({finfo.stage}) t = {st.t_s / 3600:.3f} h: K = {st.mixture.n_components}, sigma ENU "
             f"[{', '.join(f'{v:.4g}' for v in sig_p)}] km, [{', '.join(f'{v:.4g}' for v in sig_v)}] m/s, "
-            f"NEES {rec.nees:.3g}, {info.runtime_s:.2f} s")
+            f"NEES {r.record.nees:.3g}, {info.runtime_s:.2f} s")
 
     # ---------------------------------------------------------------------- diagnostics
     def _rejection_values(self) -> dict:
@@ -434,10 +366,6 @@ class TrackerNode(Node):
     def destroy_node(self):
         self.close()
         return super().destroy_node()
-
-
-for _name in _SESSION_ATTRS:
-    setattr(TrackerNode, _name, property(lambda self, n=_name: getattr(self.session, n), doc=f"The session's {_name}."))
 
 
 def main(argv=None) -> int:

@@ -20,7 +20,7 @@ from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, fr
 from hpgm_ros.nodes.filter_parameters import filter_config_from, filter_parameters
 from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS
 from hpgm_ros.nodes.raw_input import max_message_bytes_param
-from hpgm_ros.nodes.tracker_products import OEM_PARAMETERS
+from hpgm_ros.nodes.tracker.products import OEM_PARAMETERS
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig
 
@@ -105,7 +105,7 @@ PERSISTENCE_PARAMETERS = [
 ]
 PARAMETERS.extend(PERSISTENCE_PARAMETERS)
 PARAMETERS.append(max_message_bytes_param())  # byte limit of every input topic (nodes/raw_input.py)
-PARAMETERS.extend(OEM_PARAMETERS)  # orbit products (nodes/tracker_products.py, docs/NODES.md "Orbit products")
+PARAMETERS.extend(OEM_PARAMETERS)  # orbit products (nodes/tracker/products.py, docs/NODES.md "Orbit products")
 PARAMETERS.extend(FOXGLOVE_PARAMETERS)  # live Foxglove view (nodes/foxglove.py, docs/REPORT.md "Foxglove")
 
 
