@@ -22,8 +22,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, fields, is_dataclass, replace
-from typing import Callable, Iterable, Mapping
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 import scipy.linalg
@@ -45,7 +45,8 @@ from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 _QUIET = logging.getLogger("hpgm_ros.experiment.session")
 _QUIET.setLevel(logging.ERROR)
 
-__all__ = ["STEP_KEYS", "build_config", "config_dict", "jsonable", "bounds_from_orbit", "cov_ratio_to_batch",
+__all__ = ["STEP_KEYS", "ExperimentSpec", "StepRecord", "run_spec",
+           "build_config", "config_dict", "jsonable", "bounds_from_orbit", "cov_ratio_to_batch",
            "lost_custody_from", "run_experiment", "summarize_final", "summarize_runs"]
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
@@ -89,17 +90,289 @@ def _num(v) -> float | None:
     return v if math.isfinite(v) else None
 
 
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """What one experiment runs (the arguments of :func:`run_experiment`, which documents each),
+    validated and resolved at construction: ``fuse`` a tuple of unique names, ``truth_dynamics`` /
+    ``truth_force_model`` the filter's when None."""
+
+    scenario: str
+    method: str
+    particles: int
+    seed: int
+    fuse: tuple[str, ...] = ()
+    config_overrides: Mapping | None = None
+    max_observations: int | None = None
+    metric_samples: int = 20000
+    bounds_margin: float = DEFAULT_MARGIN
+    snapshot_steps: tuple[int, ...] = ()
+    snapshot_particles: int = 1000
+    snapshot_keep_particles: bool = True
+    fuse_at_update: int = 1
+    epoch_utc: Any = None
+    frames: str = "paper"
+    dynamics: str = "cr3bp"
+    truth_dynamics: str | None = None
+    angles: str = "azel"
+    maneuver_at_s: float | None = None
+    maneuver_dv_mps: Any = None
+    force_model: str = "point-mass"
+    truth_force_model: str | None = None
+    amr_m2_per_kg: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIO_NAMES:
+            raise ValueError(f"unknown scenario {self.scenario!r}; choose one of {', '.join(SCENARIO_NAMES)}")
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+        fuse = self.fuse
+        if isinstance(fuse, str):
+            fuse = [n.strip() for n in fuse.split(",") if n.strip()]
+        object.__setattr__(self, "fuse", tuple(dict.fromkeys(fuse)))
+        object.__setattr__(self, "snapshot_steps", tuple(self.snapshot_steps))
+        if self.max_observations is not None and self.max_observations < 1:
+            raise ValueError("max_observations must be >= 1")
+        if self.truth_dynamics is None:
+            object.__setattr__(self, "truth_dynamics", self.dynamics)
+        if self.truth_force_model is None:
+            object.__setattr__(self, "truth_force_model", self.force_model)
+        for name, dyn, fm in (("force_model", self.dynamics, self.force_model),
+                              ("truth_force_model", self.truth_dynamics, self.truth_force_model)):
+            if fm not in FORCE_MODELS:
+                raise ValueError(f"{name} must be one of {FORCE_MODELS}, got {fm!r}")
+            if fm != "point-mass" and dyn != "ephemeris":
+                raise ValueError(f"{name} {fm!r} needs dynamics 'ephemeris' (frames 'iers')")
+        if (self.maneuver_at_s is None) != (self.maneuver_dv_mps is None):
+            raise ValueError("give both maneuver_at_s and maneuver_dv_mps, or neither")
+        if self.realsky and self.dynamics not in DYNAMICS:
+            raise ValueError(f"unknown dynamics {self.dynamics!r}; choose from {', '.join(DYNAMICS)}")
+        if not self.realsky and self.dynamics != "cr3bp":
+            raise ValueError(f"dynamics {self.dynamics!r} needs the real sky (frames 'iers')")
+        f_at = self.fuse_at_update
+        if isinstance(f_at, bool) or not isinstance(f_at, (int, np.integer)) or f_at < 1:
+            raise ValueError(f"fuse_at_update must be an int >= 1, got {f_at!r}")
+
+    @property
+    def realsky(self) -> bool:
+        return self.frames != "paper"
+
+    def amr_of(self, force_model: str) -> float | None:
+        """The SRP area-to-mass ratio of ``force_model``, m^2/kg (None without SRP)."""
+        if not force_model.endswith("-srp"):
+            return None
+        return DEFAULT_AMR_M2_PER_KG if self.amr_m2_per_kg is None else float(self.amr_m2_per_kg)
+
+    def maneuver(self) -> ImpulsiveManeuver | None:
+        if self.maneuver_at_s is None:
+            return None
+        return ImpulsiveManeuver.from_mps(float(self.maneuver_at_s), self.maneuver_dv_mps)
+
+    def build_scenario(self, prebuilt: Scenario | None = None) -> Scenario:
+        """The scenario of the run (``prebuilt`` when given: it must be this one)."""
+        maneuver = self.maneuver()
+        if maneuver is not None and prebuilt is not None and (
+                prebuilt.events.get("maneuver_t_s") != maneuver.t_s
+                or [prebuilt.events.get(f"maneuver_dv_{a}_mps") for a in "xyz"] != maneuver.dv_mps):
+            raise ValueError("a manoeuvre is built into the scenario: a prebuilt scenario must carry the same one")
+        if prebuilt is not None:
+            sc = prebuilt
+        elif (self.realsky or self.epoch_utc is not None or self.angles != "azel" or self.dynamics != "cr3bp"
+              or self.truth_dynamics != "cr3bp" or maneuver is not None):
+            fm = self.truth_force_model
+            sc = build_scenario(self.scenario, seed=int(self.seed), epoch_utc=self.epoch_utc, frames=self.frames,
+                                dynamics=self.truth_dynamics, angles=self.angles, maneuver=maneuver,
+                                **({} if fm == "point-mass" else {"force_model": fm, "amr_m2_per_kg": self.amr_of(fm)}))
+        else:
+            sc = build_scenario(self.scenario, seed=int(self.seed))
+        if sc.name != self.scenario:
+            raise ValueError(f"scenario {sc.name!r} given for {self.scenario!r}")
+        return sc
+
+
+@dataclass
+class StepRecord:
+    """One update of an experiment (:data:`STEP_KEYS`; units and meanings in :func:`run_experiment`).
+    :meth:`as_json` is the ``steps`` entry of the JSON, its keys in this order (``metrics_error``
+    only when the metrics failed)."""
+
+    index: int
+    t_s: float
+    stage: str
+    n_components: int | None = None
+    entropy: float | None = None
+    entropy_method: str | None = None
+    std_inertial: list | None = None
+    std_enu: list | None = None
+    std_enu_fixed: list | None = None
+    crlb_std_inertial: list | None = None
+    crlb_std_enu: list | None = None
+    crlb_std_enu_fixed: list | None = None
+    std_los: list | None = None
+    crlb_std_los: list | None = None
+    refined: bool = False
+    refine_reason: str = ""
+    refine_chi2: float | None = None
+    nees: float | None = None
+    truth_hpd: float | None = None
+    consistent: bool | None = None
+    accept_rate: float | None = None
+    ess: float | None = None
+    log_evidence: float | None = None
+    n_particles: int = 0
+    n_lost: int = 0
+    fused: list = field(default_factory=list)
+    fused_fraction: float | None = None
+    error_inertial: list | None = None
+    error_enu: list | None = None
+    runtime_s: float = 0.0
+    gate_d2: float | None = None
+    gated: bool = False
+    mean_inertial: list | None = None
+    truth_inertial: list | None = None
+    metrics_error: str | None = None
+    monitor: dict | None = None
+    cov_ratio_to_batch_min: float | None = None
+    n_eff_components: float | None = None
+    metrics_runtime_s: float = 0.0
+
+    def as_json(self) -> dict:
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        if out["metrics_error"] is None:
+            del out["metrics_error"]
+        return out
+
+    def add_metrics(self, m) -> None:
+        """The session's :class:`~hpgm_ros.filters.metrics.StepMetrics` of this update (None: gated or
+        no posterior; with ``m.error``: a degenerate covariance, recorded, the run goes on)."""
+        if m is not None and m.error:
+            self.metrics_error = m.error
+        elif m is not None:
+            for key, val in m.as_json().items():
+                setattr(self, key, _floats(val) if isinstance(val, list) else (_num(val) if isinstance(val, float) else val))
+            self.consistent = is_consistent(self.nees, self.truth_hpd) if self.nees is not None else None
+
+
+def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
+    """The record of the update ``r`` (a :class:`~hpgm_ros.tracking.session.StepResult` with its
+    ``info``), observation ``k`` (the row of ``truth`` and of the CRLB), before the metrics."""
+    info = r.info
+    return StepRecord(
+        index=int(info.index), t_s=float(info.t_s), stage=info.stage,
+        crlb_std_inertial=_floats(crlb["std_inertial"][k]), crlb_std_enu=_floats(crlb["std_enu"][k]),
+        crlb_std_enu_fixed=_floats(crlb["std_enu_fixed"][k]), crlb_std_los=_floats(crlb["std_los"][k]),
+        refined=info.refined, refine_reason=info.refine_reason, refine_chi2=_num(info.refine_chi2),
+        accept_rate=_num(info.accept_rate), ess=_num(info.ess), log_evidence=_num(info.log_evidence),
+        n_particles=int(info.n_particles), n_lost=int(info.n_lost), fused=list(info.fused),
+        fused_fraction=_num(info.fused_fraction), runtime_s=float(info.runtime_s),
+        gate_d2=_num(info.gate_d2), gated=bool(info.gated),
+        mean_inertial=_floats(r.record.mean) if r.record is not None else None,
+        truth_inertial=_floats(truth[k]))
+
+
+def _close_record(rec: StepRecord, r, k: int, crlb: dict, monitor) -> None:
+    """What follows the metrics: the monitor's verdict, the covariance against the batch bound, the
+    mixture's effective component count."""
+    verdict = r.monitor if r.monitor is not None else monitor.assess(None)
+    rec.monitor = verdict.as_json()
+    rec.cov_ratio_to_batch_min = (_num(cov_ratio_to_batch(r.record.cov, crlb["cov_inertial"][k]))
+                                  if r.record is not None else None)
+    state = r.state
+    rec.n_eff_components = (float(1.0 / np.sum(np.asarray(state.mixture.weights) ** 2))
+                            if state.mixture is not None else None)
+
+
+@dataclass
+class _Run:
+    """The pieces of one run built from its spec (:func:`_prepare`)."""
+
+    scenario: Scenario
+    config: FilterConfig
+    observations: list
+    sensor: Any
+    filt: Filter
+    bounds: Any
+    truth: np.ndarray
+    crlb: dict | None
+
+
+def _prepare(spec: ExperimentSpec, prebuilt: Scenario | None) -> _Run:
+    """Scenario, filter configuration, observations, the models of the one factory, bounds, truth, CRLB."""
+    sc = spec.build_scenario(prebuilt)
+    cfg = build_config(spec.method, spec.particles, spec.fuse, spec.config_overrides)
+    mo = spec.max_observations
+    observations = list(sc.observations[:mo] if mo else sc.observations)
+    sigma0 = float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad
+    # the scenario's own frame model and measurement models (the paper's az/el; geometric az/el or
+    # astrometric RA/Dec in the real sky) and the filter's dynamics and forces, from the one factory
+    chosen = build_models(frame_model=sc.model, site=sc.site, sigma_rad=sigma0, angles=spec.angles,
+                          dynamics=spec.dynamics, force_model=spec.force_model,
+                          amr_m2_per_kg=spec.amr_of(spec.force_model))
+    sensor = chosen.sensor
+    bounds = bounds_from_orbit(sc, spec.fuse, spec.bounds_margin) if spec.fuse else None
+    filt = Filter(cfg, sensor, dynamics=chosen.dynamics)
+    t_obs = np.array([o.t_s for o in observations], dtype=float)
+    truth = sc.truth_eci(t_obs) if t_obs.size else np.empty((0, 6))
+    crlb = (crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, dynamics=filt.dynamics, rtol=cfg.rtol,
+                             atol=cfg.atol) if t_obs.size else None)
+    return _Run(sc, cfg, observations, sensor, filt, bounds, truth, crlb)
+
+
+def _document(spec: ExperimentSpec, run: _Run, steps: list[dict], snapshots: dict, outcomes: dict,
+              failed_at, error, session: TrackingSession, status, t_total: float) -> dict:
+    """The JSON document of a finished run (the ``experiment --json`` contract)."""
+    first_bad = next((s["index"] for s in steps if s["consistent"] is False), None)
+    alarms = [s for s in steps if s["monitor"]["status"] != "ok"]
+    maneuver = spec.maneuver()
+    return {
+        "scenario": spec.scenario,
+        "method": spec.method,
+        "particles": int(spec.particles),
+        "seed": int(spec.seed),
+        "fuse": list(spec.fuse),
+        "fuse_at_update": int(spec.fuse_at_update),
+        "epoch_utc": run.scenario.model.epoch_utc.isoformat(),
+        "frames": spec.frames,
+        "dynamics": spec.dynamics,
+        "truth_dynamics": spec.truth_dynamics,
+        "force_model": spec.force_model,
+        "truth_force_model": spec.truth_force_model,
+        "amr_m2_per_kg": spec.amr_of(spec.force_model),
+        "truth_amr_m2_per_kg": spec.amr_of(spec.truth_force_model),
+        "angles": spec.angles,
+        "crlb_model": {"dynamics": run.filt.dynamics.name, "angles": run.sensor.kind,
+                       "stm": "filter dynamics along the truth", "frames": spec.frames},
+        "n_observations": len(run.observations),
+        "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",
+                  "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U",
+                  "std_enu_fixed": "site East-North-Up axes; velocity = Earth-fixed v - w_E x r on E, N, U"},
+        "config": config_dict(run.config),
+        "bounds": run.bounds.as_dict() if run.bounds is not None else None,
+        "steps": steps,
+        "snapshots": snapshots,
+        "final": dict(steps[-1]) if steps else None,
+        "failed_at_step": failed_at,
+        "error": error,
+        "first_inconsistent_step": first_bad,
+        "maneuver": maneuver.as_dict("GCRS" if spec.realsky else "paper ECI") if maneuver is not None else None,
+        "monitor": {"n_model_mismatch": sum(s["monitor"]["status"] == "model_mismatch" for s in steps),
+                    "n_maneuver": sum(s["monitor"]["status"] == "maneuver" for s in steps),
+                    "first_alarm_step": alarms[0]["index"] if alarms else None,
+                    "first_alarm_status": alarms[0]["monitor"]["status"] if alarms else None,
+                    "q_km2_s3": float(session.monitor.q_km2_s3)},
+        "session": {"outcomes": outcomes, "rejected": {k: v for k, v in status.rejected.items() if v},
+                    "bounds_rejected": {k: v for k, v in status.bounds_rejected.items() if v},
+                    "duplicates": status.n_duplicates, "custody_resets": status.custody.resets,
+                    "last_custody_loss": status.last_custody_loss},
+        "total_runtime_s": float(time.perf_counter() - t_total),
+    }
+
+
 def run_experiment(scenario_name: str, method: str, particles: int, seed: int, fuse: Iterable[str] = (),
                    config_overrides: Mapping | None = None, progress: Callable[[dict], None] | None = None, *,
-                   max_observations: int | None = None, metric_samples: int = 20000,
-                   bounds_margin: float = DEFAULT_MARGIN, scenario: Scenario | None = None,
-                   snapshot_steps: Iterable[int] = (), snapshot_particles: int = 1000,
-                   snapshot_keep_particles: bool = True, fuse_at_update: int = 1,
-                   session_config: SessionConfig | None = None, epoch_utc=None, frames: str = "paper",
-                   dynamics: str = "cr3bp", truth_dynamics: str | None = None, angles: str = "azel",
-                   maneuver_at_s: float | None = None, maneuver_dv_mps=None,
-                   force_model: str = "point-mass", truth_force_model: str | None = None,
-                   amr_m2_per_kg: float | None = None) -> dict:
+                   scenario: Scenario | None = None, session_config: SessionConfig | None = None,
+                   **options: Any) -> dict:
     """Run one filter method over a scenario and record every update.
 
     Parameters
@@ -183,83 +456,32 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         covariance); the document has ``maneuver`` (null or ``{t_s, dv_mps, dv_km_s, frame}``) and
         ``monitor`` (``n_model_mismatch``, ``n_maneuver``, ``first_alarm_step``, ``first_alarm_status``).
     """
-    if scenario_name not in SCENARIO_NAMES:
-        raise ValueError(f"unknown scenario {scenario_name!r}; choose one of {', '.join(SCENARIO_NAMES)}")
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    if isinstance(fuse, str):
-        fuse = [n.strip() for n in fuse.split(",") if n.strip()]
-    fuse = tuple(dict.fromkeys(fuse))
-    if max_observations is not None and max_observations < 1:
-        raise ValueError("max_observations must be >= 1")
-    t_total = time.perf_counter()
-    truth_dynamics = dynamics if truth_dynamics is None else truth_dynamics
-    truth_force_model = force_model if truth_force_model is None else truth_force_model
-    for name, dyn, fm in (("force_model", dynamics, force_model), ("truth_force_model", truth_dynamics,
-                                                                    truth_force_model)):
-        if fm not in FORCE_MODELS:
-            raise ValueError(f"{name} must be one of {FORCE_MODELS}, got {fm!r}")
-        if fm != "point-mass" and dyn != "ephemeris":
-            raise ValueError(f"{name} {fm!r} needs dynamics 'ephemeris' (frames 'iers')")
-    amr_of = {fm: ((DEFAULT_AMR_M2_PER_KG if amr_m2_per_kg is None else float(amr_m2_per_kg))
-                   if fm.endswith("-srp") else None) for fm in (force_model, truth_force_model)}
-    realsky = frames != "paper"
-    if (maneuver_at_s is None) != (maneuver_dv_mps is None):
-        raise ValueError("give both maneuver_at_s and maneuver_dv_mps, or neither")
-    maneuver = None if maneuver_at_s is None else ImpulsiveManeuver.from_mps(float(maneuver_at_s), maneuver_dv_mps)
-    if maneuver is not None and scenario is not None and (
-            scenario.events.get("maneuver_t_s") != maneuver.t_s
-            or [scenario.events.get(f"maneuver_dv_{a}_mps") for a in "xyz"] != maneuver.dv_mps):
-        raise ValueError("a manoeuvre is built into the scenario: a prebuilt scenario must carry the same one")
-    if (realsky or epoch_utc is not None or angles != "azel" or dynamics != "cr3bp" or truth_dynamics != "cr3bp"
-            or maneuver is not None):
-        sc = scenario if scenario is not None else build_scenario(
-            scenario_name, seed=int(seed), epoch_utc=epoch_utc, frames=frames, dynamics=truth_dynamics,
-            angles=angles, maneuver=maneuver,
-            **({} if truth_force_model == "point-mass" else
-               {"force_model": truth_force_model, "amr_m2_per_kg": amr_of[truth_force_model]}))
-    else:
-        sc = scenario if scenario is not None else build_scenario(scenario_name, seed=int(seed))
-    if realsky and dynamics not in DYNAMICS:
-        raise ValueError(f"unknown dynamics {dynamics!r}; choose from {', '.join(DYNAMICS)}")
-    if not realsky and dynamics != "cr3bp":
-        raise ValueError(f"dynamics {dynamics!r} needs the real sky (frames 'iers')")
-    if sc.name != scenario_name:
-        raise ValueError(f"scenario {sc.name!r} given for {scenario_name!r}")
-    cfg = build_config(method, particles, fuse, config_overrides)
-    observations = list(sc.observations[:max_observations] if max_observations else sc.observations)
-    sigma0 = float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad
-    # the scenario's own frame model and measurement models (the paper's az/el; geometric az/el or
-    # astrometric RA/Dec in the real sky) and the filter's dynamics and forces, from the one factory
-    chosen = build_models(frame_model=sc.model, site=sc.site, sigma_rad=sigma0, angles=angles, dynamics=dynamics,
-                          force_model=force_model, amr_m2_per_kg=amr_of[force_model])
-    sensor, filter_dynamics = chosen.sensor, chosen.dynamics
-    if isinstance(fuse_at_update, bool) or not isinstance(fuse_at_update, (int, np.integer)) or fuse_at_update < 1:
-        raise ValueError(f"fuse_at_update must be an int >= 1, got {fuse_at_update!r}")
-    bounds = bounds_from_orbit(sc, fuse, bounds_margin) if fuse else None
-    filt = Filter(cfg, sensor, dynamics=filter_dynamics)
-    streams = run_streams(int(seed))
-    rng, metrics_rng, snap_rng = streams["filter"], streams["metrics"], streams["snapshots"]
-    n_obs = len(observations)
-    snap_at = {int(k) + n_obs + 1 if int(k) < 0 else int(k) for k in snapshot_steps}
-    snapshots: dict[str, dict] = {}
+    spec = ExperimentSpec(scenario_name, method, particles, seed, fuse=fuse, config_overrides=config_overrides,
+                          **options)
+    return run_spec(spec, scenario=scenario, progress=progress, session_config=session_config)
 
-    t_obs = np.array([o.t_s for o in observations], dtype=float)
-    truth = sc.truth_eci(t_obs) if t_obs.size else np.empty((0, 6))
-    crlb = (crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, dynamics=filt.dynamics, rtol=cfg.rtol,
-                             atol=cfg.atol) if t_obs.size else None)
+
+def run_spec(spec: ExperimentSpec, *, scenario: Scenario | None = None, progress: Callable[[dict], None] | None = None,
+             session_config: SessionConfig | None = None) -> dict:
+    """Run ``spec`` (:func:`run_experiment` documents the result); ``scenario``: an already built one."""
+    t_total = time.perf_counter()
+    run = _prepare(spec, scenario)
+    filt, cfg, truth, crlb = run.filt, run.config, run.truth, run.crlb
+    streams = run_streams(int(spec.seed))
+    rng, metrics_rng, snap_rng = streams["filter"], streams["metrics"], streams["snapshots"]
+    n_obs = len(run.observations)
+    snap_at = {int(k) + n_obs + 1 if int(k) < 0 else int(k) for k in spec.snapshot_steps}
+    snapshots: dict[str, dict] = {}
 
     # the tracking session: epoch queue, duplicates, gating + custody, the fuse-once bounds policy
     session = TrackingSession(filt, rng, config=replace(session_config or SessionConfig(),
-                                                        metrics_samples=int(metric_samples)),
+                                                        metrics_samples=int(spec.metric_samples)),
                               metrics_rng=metrics_rng, log=_QUIET)
-    stamps = [session.epoch_unix_s + float(o.t_s) for o in observations]
+    stamps = [session.epoch_unix_s + float(o.t_s) for o in run.observations]
     index_of = {s: k for k, s in enumerate(stamps)}
-    if bounds is not None and fuse_at_update == 1:
-        session.submit_bounds(bounds)
-    for obs, stamp in zip(observations, stamps, strict=False):
+    if run.bounds is not None and spec.fuse_at_update == 1:
+        session.submit_bounds(run.bounds)
+    for obs, stamp in zip(run.observations, stamps, strict=False):
         session.submit(obs, stamp, now_monotonic=-math.inf)
 
     steps: list[dict] = []
@@ -269,107 +491,35 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         nxt = session.peek()
         if nxt is None:
             break
-        if bounds is not None and n == fuse_at_update > 1:
-            session.submit_bounds(bounds)  # handed over before this update (fused at it, or at the next)
+        if run.bounds is not None and n == spec.fuse_at_update > 1:
+            session.submit_bounds(run.bounds)  # handed over before this update (fused at it, or at the next)
         prior_cloud = None
         if n in snap_at and session.state.particles is not None:
-            prior_cloud = _propagated_cloud(session.state, nxt.t_s, filt.dynamics, cfg, snap_rng, snapshot_particles)
+            prior_cloud = _propagated_cloud(session.state, nxt.t_s, filt.dynamics, cfg, snap_rng,
+                                            spec.snapshot_particles)
         r = session.process_next(math.inf, truth_at=lambda stamp: truth[index_of[stamp]])
         outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
         if r.outcome == "failed":
             failed_at, error = n, r.message.removeprefix("update failed: ")
             break
-        info = r.info
-        if info is None:  # refused before or without an update (old, duplicate, numerical fault, gap)
+        if r.info is None:  # refused before or without an update (old, duplicate, numerical fault, gap)
             continue
         k = index_of[r.stamp_unix_s]
-        rec = {
-            "index": int(info.index), "t_s": float(info.t_s), "stage": info.stage,
-            "n_components": None, "entropy": None, "entropy_method": None, "std_inertial": None, "std_enu": None,
-            "std_enu_fixed": None,
-            "crlb_std_inertial": _floats(crlb["std_inertial"][k]), "crlb_std_enu": _floats(crlb["std_enu"][k]),
-            "crlb_std_enu_fixed": _floats(crlb["std_enu_fixed"][k]),
-            "std_los": None, "crlb_std_los": _floats(crlb["std_los"][k]), "refined": info.refined,
-            "refine_reason": info.refine_reason, "refine_chi2": _num(info.refine_chi2),
-            "nees": None, "truth_hpd": None, "consistent": None,
-            "accept_rate": _num(info.accept_rate), "ess": _num(info.ess), "log_evidence": _num(info.log_evidence),
-            "n_particles": int(info.n_particles), "n_lost": int(info.n_lost), "fused": list(info.fused),
-            "fused_fraction": _num(info.fused_fraction), "error_inertial": None, "error_enu": None,
-            "runtime_s": float(info.runtime_s),
-            "gate_d2": _num(info.gate_d2), "gated": bool(info.gated),
-            "mean_inertial": _floats(r.record.mean) if r.record is not None else None,
-            "truth_inertial": _floats(truth[k]),
-        }
+        rec = _step_record(r, k, crlb, truth)
         t_m = time.perf_counter()
-        m = r.metrics  # None for a gated step (the previous estimate is kept) and without a posterior
-        if m is not None and m.error:  # a degenerate covariance: record, keep the run going
-            rec["metrics_error"] = m.error
-        elif m is not None:
-            for key, val in m.as_json().items():
-                rec[key] = _floats(val) if isinstance(val, list) else (_num(val) if isinstance(val, float) else val)
-            rec["consistent"] = is_consistent(rec["nees"], rec["truth_hpd"]) if rec["nees"] is not None else None
-        verdict = r.monitor if r.monitor is not None else session.monitor.assess(None)
-        rec["monitor"] = verdict.as_json()
-        rec["cov_ratio_to_batch_min"] = (_num(cov_ratio_to_batch(r.record.cov, crlb["cov_inertial"][k]))
-                                         if r.record is not None else None)
-        state = r.state
-        rec["n_eff_components"] = (float(1.0 / np.sum(np.asarray(state.mixture.weights) ** 2))
-                                   if state.mixture is not None else None)
+        rec.add_metrics(r.metrics)
+        _close_record(rec, r, k, crlb, session.monitor)
         if n in snap_at:
-            snapshots[str(n)] = _snapshot(state, prior_cloud, truth[k], info.t_s, sensor, snap_rng,
-                                          snapshot_particles, snapshot_keep_particles)
+            snapshots[str(n)] = _snapshot(r.state, prior_cloud, truth[k], r.info.t_s, run.sensor, snap_rng,
+                                          spec.snapshot_particles, spec.snapshot_keep_particles)
         metrics_s = r.metrics_runtime_s if math.isfinite(r.metrics_runtime_s) else 0.0
-        rec["metrics_runtime_s"] = float(metrics_s + time.perf_counter() - t_m)
-        steps.append(rec)
+        rec.metrics_runtime_s = float(metrics_s + time.perf_counter() - t_m)
+        steps.append(rec.as_json())
         if progress is not None:
-            progress(rec)
+            progress(steps[-1])
     status = session.status()
     session.close()
-
-    first_bad = next((s["index"] for s in steps if s["consistent"] is False), None)
-    alarms = [s for s in steps if s["monitor"]["status"] != "ok"]
-    return {
-        "scenario": scenario_name,
-        "method": method,
-        "particles": int(particles),
-        "seed": int(seed),
-        "fuse": list(fuse),
-        "fuse_at_update": int(fuse_at_update),
-        "epoch_utc": sc.model.epoch_utc.isoformat(),
-        "frames": frames,
-        "dynamics": dynamics,
-        "truth_dynamics": truth_dynamics,
-        "force_model": force_model,
-        "truth_force_model": truth_force_model,
-        "amr_m2_per_kg": amr_of[force_model],
-        "truth_amr_m2_per_kg": amr_of[truth_force_model],
-        "angles": angles,
-        "crlb_model": {"dynamics": filt.dynamics.name, "angles": sensor.kind,
-                       "stm": "filter dynamics along the truth", "frames": frames},
-        "n_observations": len(observations),
-        "units": {"position": "km", "velocity": "km/s", "time": "s", "entropy": "nats",
-                  "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U",
-                  "std_enu_fixed": "site East-North-Up axes; velocity = Earth-fixed v - w_E x r on E, N, U"},
-        "config": config_dict(cfg),
-        "bounds": bounds.as_dict() if bounds is not None else None,
-        "steps": steps,
-        "snapshots": snapshots,
-        "final": dict(steps[-1]) if steps else None,
-        "failed_at_step": failed_at,
-        "error": error,
-        "first_inconsistent_step": first_bad,
-        "maneuver": maneuver.as_dict("GCRS" if realsky else "paper ECI") if maneuver is not None else None,
-        "monitor": {"n_model_mismatch": sum(s["monitor"]["status"] == "model_mismatch" for s in steps),
-                    "n_maneuver": sum(s["monitor"]["status"] == "maneuver" for s in steps),
-                    "first_alarm_step": alarms[0]["index"] if alarms else None,
-                    "first_alarm_status": alarms[0]["monitor"]["status"] if alarms else None,
-                    "q_km2_s3": float(session.monitor.q_km2_s3)},
-        "session": {"outcomes": outcomes, "rejected": {k: v for k, v in status.rejected.items() if v},
-                    "bounds_rejected": {k: v for k, v in status.bounds_rejected.items() if v},
-                    "duplicates": status.n_duplicates, "custody_resets": status.custody.resets,
-                    "last_custody_loss": status.last_custody_loss},
-        "total_runtime_s": float(time.perf_counter() - t_total),
-    }
+    return _document(spec, run, steps, snapshots, outcomes, failed_at, error, session, status, t_total)
 
 
 def cov_ratio_to_batch(P_filter: np.ndarray, P_batch: np.ndarray) -> float:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -331,130 +331,160 @@ def _ratio(a, b):
     return [None if (x is None or y is None or y == 0) else x / y for x, y in zip(a, b, strict=False)]
 
 
+def _example1(by: dict[str, list[dict]], groups: dict) -> dict | None:
+    """Table 2 of the paper (NRHO: H-PGM against KF-PGM at their first and last updates)."""
+    if not {"nrho:hpgm", "nrho:kfpgm"} <= groups.keys():
+        return None
+    h, kf = by["nrho:hpgm"], by["nrho:kfpgm"]
+    kf_iod = GROUPS["nrho:kfpgm"]["overrides"].get("kf", {}).get("fit_observations", 8)
+    table = {
+        "hpgm_start": _vec_stat([(_step(r, 1) or {}).get("std_inertial") for r in h]),
+        "hpgm_end": groups["nrho:hpgm"]["final_std_inertial"],
+        "kfpgm_start": _vec_stat([(_step(r, kf_iod) or {}).get("std_inertial") for r in kf]),
+        "kfpgm_end": groups["nrho:kfpgm"]["final_std_inertial"],
+        "hpgm_start_enu": _vec_stat([(_step(r, 1) or {}).get("std_enu") for r in h]),
+        "hpgm_end_enu": groups["nrho:hpgm"]["final_std_enu"],
+        "kfpgm_start_enu": _vec_stat([(_step(r, kf_iod) or {}).get("std_enu") for r in kf]),
+        "kfpgm_end_enu": groups["nrho:kfpgm"]["final_std_enu"],
+    }
+    ratio_seed = []
+    for a in h:
+        b = next((r for r in kf if r["spec"]["seed"] == a["spec"]["seed"]), None)
+        if b and a["steps"] and b["steps"] and a["steps"][-1]["std_enu"] and b["steps"][-1]["std_enu"]:
+            ratio_seed.append(_ratio(b["steps"][-1]["std_enu"], a["steps"][-1]["std_enu"]))
+    return {
+        "table2": table, "kfpgm_iod_update": kf_iod,
+        "prior_box_sigma": _box_sigma(h[0]["config"]) if h and h[0].get("config") else None,
+        "kfpgm_over_hpgm_final_enu": _vec_stat(ratio_seed),
+        "paper_kfpgm_over_hpgm_final": _ratio(PAPER["table2"]["kfpgm_end"], PAPER["table2"]["hpgm_end"]),
+        "hpgm_over_crlb_final_enu": _ratio(_med(groups["nrho:hpgm"]["final_std_enu"]),
+                                           _med(groups["nrho:hpgm"]["final_crlb_std_enu"])),
+    }
+
+
+def _trajectory_example(name: str, by: dict[str, list[dict]], groups: dict) -> dict | None:
+    """Examples 2 (L2, with the gap) and 3 (butterfly): per group, the final state and, for the L2,
+    the updates either side of the gap."""
+    sc = "l2" if name == "example2" else "butterfly"
+    labels = [g for g in STUDY_GROUPS[name] if g in by]
+    if not labels:
+        return None
+    res = {}
+    for g in labels:
+        rs = by[g]
+        d = {"final_std_enu": groups[g]["final_std_enu"], "final_n_eff_components": groups[g]["final_n_eff_components"],
+             "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
+             "lost_from_step": groups[g]["lost_from_step"], "failed_at_step": groups[g]["failed_at_step"],
+             "final_entropy": groups[g]["final_entropy"],
+             "n_updates": max((len(r["steps"]) for r in rs), default=0)}
+        if sc == "l2":
+            for mk in ("before_gap", "after_gap"):
+                ks = [r["snapshot_steps"].get(mk) for r in rs]
+                recs = [_step(r, k) if k else None for r, k in zip(rs, ks, strict=False)]
+                snaps = [r["snapshots"].get(str(k)) if k else None for r, k in zip(rs, ks, strict=False)]
+                d[mk] = {
+                    "update": _stat(ks),
+                    "t_h": _stat([s["t_s"] / 3600.0 if s else None for s in recs]),
+                    "std_enu": _vec_stat([s["std_enu"] if s else None for s in recs]),
+                    "n_eff_components": _stat([s["n_eff_components"] if s else None for s in recs]),
+                    "fraction_consistent": (float(np.mean([bool(s and s["consistent"]) for s in recs]))
+                                            if recs else None),
+                    "prior_std_enu": _vec_stat([s["prior_std_enu"] if s else None for s in snaps]),
+                }
+            d["t_l2_h"] = _stat([r["events_s"].get("t_l2_s", float("nan")) / 3600.0 for r in rs])
+            d["final_t_h"] = _stat([r["steps"][-1]["t_s"] / 3600.0 if r["steps"] else None for r in rs])
+        res[g] = d
+    return res
+
+
+def _example2(by: dict[str, list[dict]], groups: dict) -> dict | None:
+    return _trajectory_example("example2", by, groups)
+
+
+def _example3(by: dict[str, list[dict]], groups: dict) -> dict | None:
+    return _trajectory_example("example3", by, groups)
+
+
+def _limitations(by: dict[str, list[dict]], groups: dict) -> dict:
+    """Figs. 11-12: where the linear KF-PGM and the purely recursive PGM-I lose the target."""
+    res = {}
+    for g in ("nrho:kfpgm-linear", "nrho:pgm1"):
+        if g in by:
+            res[g] = {"lost_from_step": groups[g]["lost_from_step"],
+                      "first_inconsistent_step": groups[g]["first_inconsistent_step"],
+                      "failed_at_step": groups[g]["failed_at_step"],
+                      "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
+                      "lost_from": _stat(groups[g]["lost_from_step"]),
+                      "final_nees": groups[g]["final_nees"]}
+    return res
+
+
+def _fig13(by: dict[str, list[dict]], groups: dict) -> dict:
+    """Fig. 13: the entropy of every method along the NRHO pass."""
+    res = {}
+    for m in FIG13_METHODS:
+        g = f"nrho:{m}"
+        if g not in by:
+            continue
+        ent = groups[g]["per_step"]
+        res[m] = {"entropy": [s["entropy"] for s in ent],
+                  "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
+                  "lost_from_step": groups[g]["lost_from_step"],
+                  "final_std_enu": groups[g]["final_std_enu"],
+                  "uptick_1_to_2": _stat([_d(r, 2, 1) for r in by[g]]),
+                  "runtime_s": groups[g]["runtime_s"]}
+    return res
+
+
+def _fig14(by: dict[str, list[dict]], groups: dict) -> dict | None:
+    """Fig. 14: the entropy difference each fused characteristic makes against plain H-PGM."""
+    if "nrho:hpgm" not in by:
+        return None
+    base = {r["spec"]["seed"]: r for r in by["nrho:hpgm"]}
+    res = {}
+    for g in STUDY_GROUPS["fig14"][1:]:
+        name = g.split("+", 1)[1]
+        if g not in by:
+            continue
+        rs = by[g]
+        at = GROUPS[g]["fuse_at_update"]
+        n = max((r["n_observations"] for r in rs), default=0)
+        diffs = []
+        for k in range(1, n + 1):
+            vals = []
+            for r in rs:
+                b = base.get(r["spec"]["seed"])
+                a, c = _step(r, k), _step(b, k) if b else None
+                if a and c and a["entropy"] is not None and c["entropy"] is not None:
+                    vals.append(a["entropy"] - c["entropy"])
+            diffs.append(_stat(vals))
+        fused = [(_step(r, at) or {}).get("fused_fraction") for r in rs]
+        res[name] = {"entropy_diff": diffs, "fuse_at_update": at, "failed_at_step": groups[g]["failed_at_step"],
+                     "errors": groups[g]["errors"], "n_failed": groups[g]["n_failed"],
+                     "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
+                     "fused_fraction": _stat(fused),
+                     "final_std_enu": groups[g]["final_std_enu"]}
+    return res
+
+
+#: Each study's analysis, in the order of the result: (runs by group, group summaries) -> its
+#: section of ``studies``, or None when its groups did not run.
+STUDY_ANALYSES: dict[str, Callable[[dict, dict], dict | None]] = {
+    "example1": _example1, "example2": _example2, "example3": _example3, "limitations": _limitations,
+    "fig13": _fig13, "fig14": _fig14,
+}
+
+
 def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
     """Study results from run records (:func:`execute`); every number a median over seeds with
-    its spread, plus the per-seed verdicts."""
+    its spread, plus the per-seed verdicts (one function per study, :data:`STUDY_ANALYSES`)."""
     by: dict[str, list[dict]] = {}
     for r in runs:
         by.setdefault(r["spec"]["group"], []).append(r)
     groups = {label: summarize_group(rs) for label, rs in by.items()}
-    out: dict = {"groups": groups, "studies": {}}
-    st = out["studies"]
-    studies = list(studies)
-
-    if "example1" in studies and {"nrho:hpgm", "nrho:kfpgm"} <= groups.keys():
-        h, kf = by["nrho:hpgm"], by["nrho:kfpgm"]
-        kf_iod = GROUPS["nrho:kfpgm"]["overrides"].get("kf", {}).get("fit_observations", 8)
-        table = {
-            "hpgm_start": _vec_stat([(_step(r, 1) or {}).get("std_inertial") for r in h]),
-            "hpgm_end": groups["nrho:hpgm"]["final_std_inertial"],
-            "kfpgm_start": _vec_stat([(_step(r, kf_iod) or {}).get("std_inertial") for r in kf]),
-            "kfpgm_end": groups["nrho:kfpgm"]["final_std_inertial"],
-            "hpgm_start_enu": _vec_stat([(_step(r, 1) or {}).get("std_enu") for r in h]),
-            "hpgm_end_enu": groups["nrho:hpgm"]["final_std_enu"],
-            "kfpgm_start_enu": _vec_stat([(_step(r, kf_iod) or {}).get("std_enu") for r in kf]),
-            "kfpgm_end_enu": groups["nrho:kfpgm"]["final_std_enu"],
-        }
-        ratio_seed = []
-        for a in h:
-            b = next((r for r in kf if r["spec"]["seed"] == a["spec"]["seed"]), None)
-            if b and a["steps"] and b["steps"] and a["steps"][-1]["std_enu"] and b["steps"][-1]["std_enu"]:
-                ratio_seed.append(_ratio(b["steps"][-1]["std_enu"], a["steps"][-1]["std_enu"]))
-        st["example1"] = {
-            "table2": table, "kfpgm_iod_update": kf_iod,
-            "prior_box_sigma": _box_sigma(h[0]["config"]) if h and h[0].get("config") else None,
-            "kfpgm_over_hpgm_final_enu": _vec_stat(ratio_seed),
-            "paper_kfpgm_over_hpgm_final": _ratio(PAPER["table2"]["kfpgm_end"], PAPER["table2"]["hpgm_end"]),
-            "hpgm_over_crlb_final_enu": _ratio(_med(groups["nrho:hpgm"]["final_std_enu"]),
-                                               _med(groups["nrho:hpgm"]["final_crlb_std_enu"])),
-        }
-
-    for name in ("example2", "example3"):
-        sc = "l2" if name == "example2" else "butterfly"
-        labels = [g for g in STUDY_GROUPS[name] if g in by]
-        if name not in studies or not labels:
-            continue
-        res = {}
-        for g in labels:
-            rs = by[g]
-            d = {"final_std_enu": groups[g]["final_std_enu"], "final_n_eff_components": groups[g]["final_n_eff_components"],
-                 "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
-                 "lost_from_step": groups[g]["lost_from_step"], "failed_at_step": groups[g]["failed_at_step"],
-                 "final_entropy": groups[g]["final_entropy"],
-                 "n_updates": max((len(r["steps"]) for r in rs), default=0)}
-            if sc == "l2":
-                for mk in ("before_gap", "after_gap"):
-                    ks = [r["snapshot_steps"].get(mk) for r in rs]
-                    recs = [_step(r, k) if k else None for r, k in zip(rs, ks, strict=False)]
-                    snaps = [r["snapshots"].get(str(k)) if k else None for r, k in zip(rs, ks, strict=False)]
-                    d[mk] = {
-                        "update": _stat(ks),
-                        "t_h": _stat([s["t_s"] / 3600.0 if s else None for s in recs]),
-                        "std_enu": _vec_stat([s["std_enu"] if s else None for s in recs]),
-                        "n_eff_components": _stat([s["n_eff_components"] if s else None for s in recs]),
-                        "fraction_consistent": (float(np.mean([bool(s and s["consistent"]) for s in recs]))
-                                                if recs else None),
-                        "prior_std_enu": _vec_stat([s["prior_std_enu"] if s else None for s in snaps]),
-                    }
-                d["t_l2_h"] = _stat([r["events_s"].get("t_l2_s", float("nan")) / 3600.0 for r in rs])
-                d["final_t_h"] = _stat([r["steps"][-1]["t_s"] / 3600.0 if r["steps"] else None for r in rs])
-            res[g] = d
-        st[name] = res
-
-    if "limitations" in studies:
-        res = {}
-        for g in ("nrho:kfpgm-linear", "nrho:pgm1"):
-            if g in by:
-                res[g] = {"lost_from_step": groups[g]["lost_from_step"],
-                          "first_inconsistent_step": groups[g]["first_inconsistent_step"],
-                          "failed_at_step": groups[g]["failed_at_step"],
-                          "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
-                          "lost_from": _stat(groups[g]["lost_from_step"]),
-                          "final_nees": groups[g]["final_nees"]}
-        st["limitations"] = res
-
-    if "fig13" in studies:
-        res = {}
-        for m in FIG13_METHODS:
-            g = f"nrho:{m}"
-            if g not in by:
-                continue
-            ent = groups[g]["per_step"]
-            res[m] = {"entropy": [s["entropy"] for s in ent],
-                      "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
-                      "lost_from_step": groups[g]["lost_from_step"],
-                      "final_std_enu": groups[g]["final_std_enu"],
-                      "uptick_1_to_2": _stat([_d(r, 2, 1) for r in by[g]]),
-                      "runtime_s": groups[g]["runtime_s"]}
-        st["fig13"] = res
-
-    if "fig14" in studies and "nrho:hpgm" in by:
-        base = {r["spec"]["seed"]: r for r in by["nrho:hpgm"]}
-        res = {}
-        for g in STUDY_GROUPS["fig14"][1:]:
-            name = g.split("+", 1)[1]
-            if g not in by:
-                continue
-            rs = by[g]
-            at = GROUPS[g]["fuse_at_update"]
-            n = max((r["n_observations"] for r in rs), default=0)
-            diffs = []
-            for k in range(1, n + 1):
-                vals = []
-                for r in rs:
-                    b = base.get(r["spec"]["seed"])
-                    a, c = _step(r, k), _step(b, k) if b else None
-                    if a and c and a["entropy"] is not None and c["entropy"] is not None:
-                        vals.append(a["entropy"] - c["entropy"])
-                diffs.append(_stat(vals))
-            fused = [(_step(r, at) or {}).get("fused_fraction") for r in rs]
-            res[name] = {"entropy_diff": diffs, "fuse_at_update": at, "failed_at_step": groups[g]["failed_at_step"],
-                         "errors": groups[g]["errors"], "n_failed": groups[g]["n_failed"],
-                         "n_final_consistent": groups[g]["n_final_consistent"], "n_runs": groups[g]["n_runs"],
-                         "fused_fraction": _stat(fused),
-                         "final_std_enu": groups[g]["final_std_enu"]}
-        st["fig14"] = res
-    return out
+    wanted = set(studies)
+    results = {name: fn(by, groups) for name, fn in STUDY_ANALYSES.items() if name in wanted}
+    return {"groups": groups, "studies": {k: v for k, v in results.items() if v is not None}}
 
 
 def _box_sigma(config: dict) -> list[float]:
