@@ -100,7 +100,7 @@ class ExperimentSpec:
     method: str
     particles: int
     seed: int
-    fuse: tuple[str, ...] = ()
+    fuse: Iterable[str] = ()
     config_overrides: Mapping | None = None
     max_observations: int | None = None
     metric_samples: int = 20000
@@ -139,7 +139,7 @@ class ExperimentSpec:
         if self.truth_force_model is None:
             object.__setattr__(self, "truth_force_model", self.force_model)
         for name, dyn, fm in (("force_model", self.dynamics, self.force_model),
-                              ("truth_force_model", self.truth_dynamics, self.truth_force_model)):
+                              ("truth_force_model", self.truth_dynamics_name, self.truth_force_model_name)):
             if fm not in FORCE_MODELS:
                 raise ValueError(f"{name} must be one of {FORCE_MODELS}, got {fm!r}")
             if fm != "point-mass" and dyn != "ephemeris":
@@ -157,6 +157,16 @@ class ExperimentSpec:
     @property
     def realsky(self) -> bool:
         return self.frames != "paper"
+
+    @property
+    def truth_dynamics_name(self) -> str:
+        """The truth's dynamics (``truth_dynamics``, the filter's when None)."""
+        return self.dynamics if self.truth_dynamics is None else self.truth_dynamics
+
+    @property
+    def truth_force_model_name(self) -> str:
+        """The truth's force model (``truth_force_model``, the filter's when None)."""
+        return self.force_model if self.truth_force_model is None else self.truth_force_model
 
     def amr_of(self, force_model: str) -> float | None:
         """The SRP area-to-mass ratio of ``force_model``, m^2/kg (None without SRP)."""
@@ -179,11 +189,12 @@ class ExperimentSpec:
         if prebuilt is not None:
             sc = prebuilt
         elif (self.realsky or self.epoch_utc is not None or self.angles != "azel" or self.dynamics != "cr3bp"
-              or self.truth_dynamics != "cr3bp" or maneuver is not None):
-            fm = self.truth_force_model
+              or self.truth_dynamics_name != "cr3bp" or maneuver is not None):
+            fm = self.truth_force_model_name
+            truth_forces: dict[str, Any] = ({} if fm == "point-mass" else
+                                            {"force_model": fm, "amr_m2_per_kg": self.amr_of(fm)})
             sc = build_scenario(self.scenario, seed=int(self.seed), epoch_utc=self.epoch_utc, frames=self.frames,
-                                dynamics=self.truth_dynamics, angles=self.angles, maneuver=maneuver,
-                                **({} if fm == "point-mass" else {"force_model": fm, "amr_m2_per_kg": self.amr_of(fm)}))
+                                dynamics=self.truth_dynamics_name, angles=self.angles, maneuver=maneuver, **truth_forces)
         else:
             sc = build_scenario(self.scenario, seed=int(self.seed))
         if sc.name != self.scenario:
@@ -300,7 +311,7 @@ class _Run:
 def _prepare(spec: ExperimentSpec, prebuilt: Scenario | None) -> _Run:
     """Scenario, filter configuration, observations, the models of the one factory, bounds, truth, CRLB."""
     sc = spec.build_scenario(prebuilt)
-    cfg = build_config(spec.method, spec.particles, spec.fuse, spec.config_overrides)
+    cfg = build_config(spec.method, spec.particles, tuple(spec.fuse), spec.config_overrides)
     mo = spec.max_observations
     observations = list(sc.observations[:mo] if mo else sc.observations)
     sigma0 = float(observations[0].sigma_rad[0]) if observations else AzElModel().sigma_rad
@@ -339,7 +350,7 @@ def _document(spec: ExperimentSpec, run: _Run, steps: list[dict], snapshots: dic
         "force_model": spec.force_model,
         "truth_force_model": spec.truth_force_model,
         "amr_m2_per_kg": spec.amr_of(spec.force_model),
-        "truth_amr_m2_per_kg": spec.amr_of(spec.truth_force_model),
+        "truth_amr_m2_per_kg": spec.amr_of(spec.truth_force_model_name),
         "angles": spec.angles,
         "crlb_model": {"dynamics": run.filt.dynamics.name, "angles": run.sensor.kind,
                        "stm": "filter dynamics along the truth", "frames": spec.frames},
@@ -481,7 +492,7 @@ def run_spec(spec: ExperimentSpec, *, scenario: Scenario | None = None, progress
     index_of = {s: k for k, s in enumerate(stamps)}
     if run.bounds is not None and spec.fuse_at_update == 1:
         session.submit_bounds(run.bounds)
-    for obs, stamp in zip(run.observations, stamps, strict=False):
+    for obs, stamp in zip(run.observations, stamps, strict=True):
         session.submit(obs, stamp, now_monotonic=-math.inf)
 
     steps: list[dict] = []
@@ -498,6 +509,7 @@ def run_spec(spec: ExperimentSpec, *, scenario: Scenario | None = None, progress
             prior_cloud = _propagated_cloud(session.state, nxt.t_s, filt.dynamics, cfg, snap_rng,
                                             spec.snapshot_particles)
         r = session.process_next(math.inf, truth_at=lambda stamp: truth[index_of[stamp]])
+        assert r is not None and crlb is not None  # peek() saw an observation (so there are some)
         outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
         if r.outcome == "failed":
             failed_at, error = n, r.message.removeprefix("update failed: ")

@@ -380,8 +380,8 @@ def _trajectory_example(name: str, by: dict[str, list[dict]], groups: dict) -> d
         if sc == "l2":
             for mk in ("before_gap", "after_gap"):
                 ks = [r["snapshot_steps"].get(mk) for r in rs]
-                recs = [_step(r, k) if k else None for r, k in zip(rs, ks, strict=False)]
-                snaps = [r["snapshots"].get(str(k)) if k else None for r, k in zip(rs, ks, strict=False)]
+                recs = [_step(r, k) if k else None for r, k in zip(rs, ks, strict=True)]
+                snaps = [r["snapshots"].get(str(k)) if k else None for r, k in zip(rs, ks, strict=True)]
                 d[mk] = {
                     "update": _stat(ks),
                     "t_h": _stat([s["t_s"] / 3600.0 if s else None for s in recs]),
@@ -454,9 +454,9 @@ def _fig14(by: dict[str, list[dict]], groups: dict) -> dict | None:
             vals = []
             for r in rs:
                 b = base.get(r["spec"]["seed"])
-                a, c = _step(r, k), _step(b, k) if b else None
-                if a and c and a["entropy"] is not None and c["entropy"] is not None:
-                    vals.append(a["entropy"] - c["entropy"])
+                s, c = _step(r, k), _step(b, k) if b else None
+                if s and c and s["entropy"] is not None and c["entropy"] is not None:
+                    vals.append(s["entropy"] - c["entropy"])
             diffs.append(_stat(vals))
         fused = [(_step(r, at) or {}).get("fused_fraction") for r in rs]
         res[name] = {"entropy_diff": diffs, "fuse_at_update": at, "failed_at_step": groups[g]["failed_at_step"],

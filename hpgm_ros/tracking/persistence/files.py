@@ -100,7 +100,7 @@ def remove_stale_temporaries(path: str) -> list[str]:
     """Delete ``<path>*.<TMP_MARK>.*`` left by a crash during a write; returns the removed names."""
     path = os.path.abspath(os.fspath(path))
     directory, base = os.path.split(path)
-    removed = []
+    removed: list[str] = []
     try:
         names = os.listdir(directory)
     except OSError:

@@ -12,7 +12,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from hpgm_ros.filters.hpgm import FINGERPRINT_VERSION, FilterConfig
-from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.protocols import AnglesModel
 from hpgm_ros.tracking.persistence.common import FORMAT_VERSION
 
 
@@ -29,7 +29,7 @@ def canonical(obj: Any) -> Any:
     return obj
 
 
-def config_fingerprint(config: FilterConfig, sensor: AzElModel) -> str:
+def config_fingerprint(config: FilterConfig, sensor: AnglesModel) -> str:
     """``"v2:"`` + SHA-256 (hex) of everything that gives a saved estimate its meaning.
 
     Covers every :class:`FilterConfig` setting as its nested dataclasses hold it

@@ -9,7 +9,7 @@ import os
 import threading
 import zlib
 from dataclasses import dataclass
-from typing import Iterable
+from typing import BinaryIO, Iterable
 
 import numpy as np
 
@@ -95,7 +95,7 @@ class ObservationJournal:
         self.fingerprint = fingerprint
         self._lock = threading.Lock()
         self._entries: dict[str, JournalEntry] = {}
-        self._fh = None
+        self._fh: BinaryIO | None = None  # unbuffered (FileIO) append handle, None when closed
         self._stale = False  # the file holds entries already removed (a rewrite failed): rewrite again
         self.n_bad_lines = 0
         self.torn_tail = False
@@ -185,6 +185,7 @@ class ObservationJournal:
                     if self._fh is None:  # a failed write or rewrite closed it: start over from memory
                         self._rewrite_locked()
                     fh = self._fh  # unbuffered (FileIO): each write is one os.write, nothing held back
+                    assert fh is not None  # _rewrite_locked opened it (or raised)
                     start = fh.seek(0, os.SEEK_END)
                     try:
                         view = memoryview(journal_line(entry.to_json()))
@@ -206,6 +207,7 @@ class ObservationJournal:
 
     def _cut_back_locked(self, length: int) -> None:
         """After a failed append: remove the partial line (or close the file if that fails too)."""
+        assert self._fh is not None  # the file the append wrote to
         try:
             self._fh.truncate(length)
             self._fh.seek(length)

@@ -8,6 +8,7 @@ import json
 import os
 import struct
 from dataclasses import dataclass, field
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -41,7 +42,7 @@ class Snapshot:
     """
 
     state: FilterState
-    rng_state: dict
+    rng_state: Mapping[str, Any]
     fingerprint: str
     extra: dict = field(default_factory=dict)
     saved_unix_s: float = 0.0
@@ -161,7 +162,7 @@ def _restore_mixture(arrays: dict) -> GaussianMixture:
     return mix
 
 
-def rng_from_state(rng_state: dict) -> np.random.Generator:
+def rng_from_state(rng_state: Mapping[str, Any]) -> np.random.Generator:
     """A ``numpy.random.Generator`` in exactly the saved ``bit_generator.state``."""
     name = rng_state.get("bit_generator")
     bitgen_cls = getattr(np.random, str(name), None)
@@ -193,7 +194,7 @@ def load_snapshot(path: str, fingerprint: str | None = None) -> Snapshot:
     return snap
 
 
-def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | None, str | None, list[str]]:
+def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | None, str | None, list[tuple[str, str]]]:
     """The newest usable snapshot: ``path``, else ``path + ".prev"``.
 
     Returns ``(snapshot or None, file it came from, problems)`` where ``problems`` holds one
@@ -201,7 +202,7 @@ def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | N
     :class:`ConfigMismatchError` is raised, not skipped: resuming an older snapshot of another
     configuration would be wrong too.
     """
-    problems = []
+    problems: list[tuple[str, str]] = []
     for candidate in (path, f"{path}.prev"):
         try:
             return load_snapshot(candidate, fingerprint), candidate, problems
