@@ -67,7 +67,7 @@ def test_a_bias_is_a_model_mismatch_within_the_window_and_a_jump_is_a_maneuver()
     m = ModelMonitor()
     assert m.assess(None).as_json() == {"status": "ok", "statistic": 0.0, "p_value": 1.0, "window_n": 0, "dof": 0,
                                         "innovation_d2": None, "innovation_p_value": None, "action": "",
-                                        "q_km2_s3": 0.0}
+                                        "q_km2_s3": 0.0, "innovation_sigma_arcsec": None, "maneuver_test": None}
     assert set(MONITOR_STATUSES) == {"ok", "model_mismatch", "maneuver"}
 
 
@@ -318,3 +318,101 @@ def test_the_update_run_again_after_an_alarm_draws_what_the_first_attempt_drew()
     assert rq[-1].monitor.status == "ok"
     assert len(fa.draws) == 4 and fa.draws[3] == fa.draws[2] == fq.draws[2]
     assert alarm.rng.bit_generator.state == quiet.rng.bit_generator.state
+    st = alarm.monitor_status()   # what track, the catalog and the nodes report
+    assert st["status"] == "model_mismatch" and st["n_model_mismatch"] == 1 and st["q_km2_s3"] > 0.0
+    assert {k: st[k] for k in ("status", "statistic", "p_value")} == {
+        k: ra[-1].monitor.as_json()[k] for k in ("status", "statistic", "p_value")}
+    assert quiet.monitor_status()["status"] == "ok" and quiet.monitor_status()["n_model_mismatch"] == 0
+
+
+def test_the_excess_miss_is_measured_in_the_innovation_sigma_not_the_measurement_sigma():
+    # d2 is nu^T S^-1 nu with S = Pzz + R: a d2 of 38 with sqrt(S) = 3 sigma is a miss 3x larger
+    m = ModelMonitor()
+    sigma = 7.27e-6
+    narrow = m.assess(38.0)                          # no innovation sigma known: the measurement sigma
+    wide = m.assess(38.0, sigma_rad=3.0 * sigma)
+    assert m.excess_miss_rad(narrow, sigma) == pytest.approx(sigma * 6.0)
+    assert m.excess_miss_rad(wide, sigma) == pytest.approx(3.0 * sigma * 6.0)
+    assert wide.as_json()["innovation_sigma_arcsec"] == pytest.approx(3.0 * sigma * 206264.806, rel=1e-6)
+
+
+# ------------------------------------------------------------------------------ the impulsive-manoeuvre GLR
+_RANGE_KM, _DT_S = 398_000.0, 2283.0           # the paper NRHO mid-pass: range and cadence
+_SIGMA_RAD = 1.5 / 206264.806                   # its 1.5 arcsec noise
+
+
+def _geometry_innovations(rng, n, dv_km_s=None, t_burn=None, sigma=_SIGMA_RAD):
+    """``n`` updates every ``_DT_S`` of an object at ``_RANGE_KM`` along x seen from the origin
+    (the sky axes y, z): white innovations of covariance sigma^2 I plus, after ``t_burn``, the
+    free-motion angular offset of ``dv_km_s``."""
+    from hpgm_ros.tracking.monitor import Innovation
+
+    H = np.zeros((2, 6))
+    H[0, 1] = H[1, 2] = 1.0 / _RANGE_KM
+    S = sigma**2 * np.eye(2)
+    out = []
+    for i in range(1, n + 1):
+        t0, t1 = (i - 1) * _DT_S, i * _DT_S
+        nu = sigma * rng.standard_normal(2)
+        if dv_km_s is not None and t1 > t_burn:
+            nu = nu + H[:, :3] @ (np.asarray(dv_km_s) * (t1 - t_burn))
+        out.append(Innovation(t0, t1, tuple(nu), tuple(map(tuple, S)), tuple(map(tuple, H))))
+    return out
+
+
+def _feed_innovations(monitor, innovations):
+    out = []
+    for inn in innovations:
+        nu, S = np.asarray(inn.nu), np.asarray(inn.S)
+        d2 = float(nu @ np.linalg.solve(S, nu))
+        out.append(monitor.record(monitor.assess(d2, float(np.sqrt(S[0, 0])), inn), innovation=inn))
+    return out
+
+
+def test_impulse_glr_is_chi2_under_no_burn_and_equals_d2_for_one_update():
+    from scipy.stats import chi2 as chi2_dist
+
+    from hpgm_ros.tracking.monitor import impulse_glr
+
+    rng = np.random.default_rng(7)
+    inns = _geometry_innovations(rng, 3 * 4000)
+    stats = []
+    for k in range(0, len(inns), 3):
+        stat, dof, _ = impulse_glr(inns[k:k + 3], inns[k].t_prev_s + 0.5 * _DT_S)
+        assert dof == 2   # a fixed line of sight: the delta-v along it is not seen
+        stats.append(stat)
+    stats = np.array(stats)
+    for q in (0.9, 0.99):   # the GLR over three updates is chi-square(rank) without a burn
+        assert abs(np.mean(stats > chi2_dist.ppf(q, 2)) - (1 - q)) < 4 * np.sqrt(q * (1 - q) / stats.size)
+    one = inns[0]
+    stat, dof, _ = impulse_glr([one], 0.5 * _DT_S)
+    nu, S = np.asarray(one.nu), np.asarray(one.S)
+    assert dof == 2 and stat == pytest.approx(float(nu @ np.linalg.solve(S, nu)))
+
+
+def test_the_glr_finds_a_burn_the_single_innovation_cannot_and_not_one_that_is_not_there():
+    from hpgm_ros.tracking.monitor import impulse_glr
+
+    cfg = MonitorConfig(react=False)
+    # no burn: no manoeuvre verdict in 1500 consistent updates (nominal rate <= 2e-7 per update)
+    out = _feed_innovations(ModelMonitor(cfg), _geometry_innovations(np.random.default_rng(8), 1500))
+    assert sum(v.status == "maneuver" for v in out) == 0
+    assert np.mean([v.status != "ok" for v in out]) < 3 * (cfg.false_alarm + cfg.single_false_alarm)
+    # 3 m/s across the line of sight, 117 s after update 4: 1.6 arcsec (1.1 sigma) at the next
+    # observation, too small for one innovation; the GLR has it within three updates
+    t_b = 4 * _DT_S + 117.0
+    dv = np.array([0.0, 3e-3, 0.0])
+    hits = []
+    for seed in range(20):
+        out = _feed_innovations(ModelMonitor(cfg), _geometry_innovations(np.random.default_rng(100 + seed), 8, dv, t_b))
+        assert all(v.status == "ok" for v in out[:4])
+        first = next((i for i, v in enumerate(out) if v.status == "maneuver"), None)
+        hits.append(first)
+        if first is not None:
+            assert out[first].glr_fired or out[first].innovation_d2 > 32.2
+    assert sum(h is not None and h <= 6 for h in hits) >= 18, hits   # updates 5-7: within 3 of the burn
+    assert sum(h == 4 for h in hits) <= 2, hits                       # the first one alone rarely sees it
+    # the delta-v estimate: the burn itself, within its noise (the candidate burn at mid-interval)
+    inns = _geometry_innovations(np.random.default_rng(0), 8, dv, t_b)
+    stat, dof, dv_hat = impulse_glr(inns[4:7], 4.5 * _DT_S)
+    assert dof == 2 and abs(dv_hat[1] - 3e-3) < 1e-3 and abs(dv_hat[0]) == 0.0

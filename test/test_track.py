@@ -74,6 +74,15 @@ def test_json_contract(tracked):
     assert doc["final_epoch_utc"] == c["epoch_utc"]
 
 
+def test_json_reports_the_model_monitor(tracked):
+    mon = tracked["monitor"]
+    assert mon["status"] in ("ok", "model_mismatch", "maneuver")
+    assert mon["statistic"] >= 0.0 and 0.0 <= mon["p_value"] <= 1.0
+    # the correct model (the scenario's own dynamics): no alarm, and every alarm would be an event
+    assert mon["events"] == [] and mon["n_model_mismatch"] == mon["n_maneuver"] == 0 and mon["q_km2_s3"] == 0.0
+    assert mon["status"] == "ok"
+
+
 def test_oem_epochs_covariances_and_truth_inside(loop, tracked):
     d, tdm, truth, oem, opm = loop
     (seg,) = read_oem(oem)

@@ -276,6 +276,8 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
                            "created_at_update": tr.created_at_update, "confirmed_at_update": tr.confirmed_at_update,
                            "confirmed_at_t_s": confirm_t.get(tr.id), "n_associated": tr.n_associated,
                            "swaps": obs_swaps_per.get(tr.id, 0), "final": final,
+                           "monitor": (tr.estimator.session.monitor_status()
+                                       if getattr(tr.estimator, "session", None) is not None else None),
                            "history": history.get(tr.id, [])})
     # time to confirm: first confirmed track that any epoch's GOSPA matched to the object
     ttc: dict = {lab: None for lab in sc.labels}

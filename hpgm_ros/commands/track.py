@@ -59,7 +59,12 @@ Steps:
   ``ra_deg``, ``dec_deg`` (predicted; az/el for az/el observations), ``sigma_ra_cosdec_arcsec``,
   ``sigma_dec_arcsec`` (1-sigma of the prediction, from the fit's covariance only),
   ``dra_cosdec_arcsec``, ``ddec_arcsec`` (observed minus predicted), ``d2`` (normalised with the
-  prediction's and the observation's covariance)).
+  prediction's and the observation's covariance));
+* the filter's model-adequacy monitor (:mod:`hpgm_ros.tracking.monitor`): ``monitor`` ``{status``
+  (``ok`` | ``model_mismatch`` | ``maneuver``, at the last monitored update), ``statistic``,
+  ``p_value``, ``n_model_mismatch``, ``n_maneuver``, ``q_km2_s3``, ``events`` (one per update whose
+  verdict was not ``ok``: ``utc``, ``update``, ``status``, ``statistic``, ``p_value``,
+  ``innovation_d2``, ``action``)``}``.
 
 Randomness: ``--seed K`` is the one parent of the run's streams
 (:func:`hpgm_ros.astro.random.run_streams`): the filter draws from ``filter``, the truth metrics
@@ -145,6 +150,10 @@ class TrackRun:
     models: dict = field(default_factory=dict)
     filter: object = None
     frame_epoch: object = None
+    #: the session's model-adequacy monitor at the end (``TrackingSession.monitor_status``) and its
+    #: alarms: one ``{utc, update, status, statistic, p_value, innovation_d2, action}`` per update not ``ok``
+    monitor: dict | None = None
+    monitor_events: list = field(default_factory=list)
 
 
 def truth_table(path) -> tuple[list[UtcEpoch], np.ndarray, str]:
@@ -220,6 +229,11 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
                 out.rejected["not_increasing"] += 1
                 continue
             rec = r.record
+            if r.monitor is not None and r.monitor.status != "ok":
+                mj = r.monitor.as_json()
+                out.monitor_events.append({"utc": str(e), "update": int(r.info.index) if r.info is not None else None,
+                                           **{k: mj[k] for k in ("status", "statistic", "p_value", "innovation_d2",
+                                                                 "action")}})
             out.epochs.append(e)
             out.means.append(np.asarray(rec.mean, dtype=float))
             out.covs.append(np.asarray(rec.cov, dtype=float))
@@ -227,6 +241,7 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
             out.nees.append(float(rec.nees))
             out.hpd.append(float(rec.truth_hpd))
         status = session.status()
+        out.monitor = session.monitor_status()
     finally:
         session.close()
     out.n_used = int(status.n_updates)
@@ -659,7 +674,8 @@ def run(args: argparse.Namespace) -> int:
            "files": [r.summary() for r in results], "models": run_.models, "n_updates": len(run_.epochs),
            "oem": None, "mixture": None, "opm": None,
            "n_refused": dict(sorted(file_rejected.items())), "rms_arcsec": {"ra_cosdec": None, "dec": None},
-           "residuals": [], "final": None, "fit_ok": False, "fit_problems": [], "fit": None}
+           "residuals": [], "final": None, "fit_ok": False, "fit_problems": [], "fit": None,
+           "monitor": None if run_.monitor is None else {**run_.monitor, "events": run_.monitor_events}}
     if args.predict:
         doc["predictions"] = []
     if not run_.epochs:

@@ -55,11 +55,13 @@ class GateResult:
         the prediction is not finite).
     z_hat : (K, 2) predicted [az, el], rad.
     S : (K, 2, 2) innovation covariances Pzz + R, rad^2.
+    nu : (K, 2) wrapped innovations z - z_hat, rad (None when not kept).
     """
 
     d2: np.ndarray
     z_hat: np.ndarray
     S: np.ndarray
+    nu: np.ndarray | None = None
 
     @property
     def d2_min(self) -> float:
@@ -73,6 +75,27 @@ class GateResult:
 
     def passes(self, threshold: float) -> bool:
         return self.d2_min <= threshold
+
+    @property
+    def sky_sigma_rad(self) -> float:
+        """RMS standard deviation per axis of the innovation of the :attr:`best` component on the
+        sky, rad: ``sqrt((S_00 cos^2(lat) + S_11) / 2)`` (``lat`` its predicted elevation or
+        declination; the first angle is a longitude), the scale of an innovation of squared
+        Mahalanobis distance d2: ``|nu| ~ sigma sqrt(d2)``; NaN where undefined."""
+        if not self.d2.size:
+            return math.nan
+        i = self.best
+        c = math.cos(float(self.z_hat[i, 1]))
+        v = 0.5 * (float(self.S[i, 0, 0]) * c * c + float(self.S[i, 1, 1]))
+        return math.sqrt(v) if math.isfinite(v) and v > 0.0 else math.nan
+
+    def best_innovation(self) -> tuple[tuple[float, float], tuple[tuple[float, float], tuple[float, float]]] | None:
+        """``(nu, S)`` of the :attr:`best` component as plain tuples (rad, rad^2), or None."""
+        if self.nu is None or not self.d2.size:
+            return None
+        i = self.best
+        nu, S = np.asarray(self.nu[i], dtype=float), np.asarray(self.S[i], dtype=float)
+        return (float(nu[0]), float(nu[1])), ((float(S[0, 0]), float(S[0, 1])), (float(S[1, 0]), float(S[1, 1])))
 
 
 def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.ndarray, sensor: AnglesModel,
@@ -130,7 +153,7 @@ def innovation_test(mixture: GaussianMixture, t_s: float, z: np.ndarray, sigma_r
     sensor = sensor.for_site(site)
     z_hat, S = predicted_measurements(mixture, t_s, sigma_rad, sensor, particles, labels)
     nu = np.atleast_2d(sensor.residual(np.asarray(z, dtype=float), z_hat))   # wrapped azimuth
-    return GateResult(d2=innovation_d2(nu, S), z_hat=z_hat, S=S)
+    return GateResult(d2=innovation_d2(nu, S), z_hat=z_hat, S=S, nu=nu)
 
 
 def innovation_d2(nu: np.ndarray, S: np.ndarray) -> np.ndarray:

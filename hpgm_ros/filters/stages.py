@@ -120,6 +120,13 @@ class StepInfo:
     #: smallest squared Mahalanobis distance of the innovation over the predicted components
     #: (PGM-I, UKF and EnKF stages; None where no predicted mixture exists, e.g. PGM-II)
     gate_d2: float | None = None
+    #: the innovation's RMS on-sky standard deviation per axis, rad, of the component behind
+    #: ``gate_d2`` (:attr:`~hpgm_ros.filters.gating.GateResult.sky_sigma_rad`: ``S = Pzz + R``, not
+    #: the measurement sigma alone); None where not computed
+    gate_sigma_rad: float | None = None
+    #: that component's innovation ``(nu, S)``: the wrapped ``z - z_hat`` (2,) rad and ``Pzz + R``
+    #: (2, 2) rad^2 as tuples (the monitor's impulsive-manoeuvre test); None where not computed
+    gate_innovation: tuple | None = None
     #: True when the gate refused the observation: the returned state is the input state
     gated: bool = False
     #: :class:`RefineStage`: True when the full-history fit replaced the posterior, False when it
@@ -399,14 +406,14 @@ class PGM1Stage:
         if particles is None:  # pure PGM-I: cluster the uniform prior box (Fig. 12a)
             particles = ens.prior_box.sample(ens.n_particles, rng)
         cr = ens.cluster(particles, rng, self.n_components)
-        gate_d2 = None
+        gate_d2 = gate_sig = gate_inn = None
         if state.particles is not None:  # a predicted mixture exists: innovation gate
             gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, sensor, particles, cr.labels,
                                    site=meas.site)
             refused = gate_refusal(state, meas.t_s, ctx, self.name, gate.d2_min, n_lost)
             if refused is not None:
                 return refused
-            gate_d2 = gate.d2_min
+            gate_d2, gate_sig, gate_inn = gate.d2_min, gate.sky_sigma_rad, gate.best_innovation()
         post, log_l = pgm1_update(cr.mixture, meas, sensor, variant=self.variant, particles=particles,
                                   labels=cr.labels)
         lin = {}
@@ -417,7 +424,8 @@ class PGM1Stage:
             lin = dict(linearization_error=float(np.nanmax(np.where(w > 0, err, np.nan), initial=0.0)),
                        nonlinear_share=float(w[bad].sum()))
             if lin["nonlinear_share"] > self.nonlinear_weight:
-                return self.fallback.update_from(cr.mixture, state, meas, rng, ctx, n_lost, gate_d2=gate_d2, **lin)
+                return self.fallback.update_from(cr.mixture, state, meas, rng, ctx, n_lost, gate_d2=gate_d2,
+                                                 gate_sigma_rad=gate_sig, gate_innovation=gate_inn, **lin)
         if self.posterior == "transform":
             new_particles, labels = transform_particles(cr.mixture, post, particles, cr.labels,
                                                         ens.n_particles, rng)
@@ -427,7 +435,8 @@ class PGM1Stage:
             log_ev = float(logsumexp(np.log(cr.mixture.weights) + log_l))
         new = FilterState(meas.t_s, ctx.index, new_particles, labels, post, state.characteristics_fused)
         info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0, log_evidence=log_ev,
-                        n_particles=int(new.particles.shape[0]), n_lost=n_lost, gate_d2=gate_d2, **lin)
+                        n_particles=int(new.particles.shape[0]), n_lost=n_lost, gate_d2=gate_d2,
+                        gate_sigma_rad=gate_sig, gate_innovation=gate_inn, **lin)
         return _fuse_after(new, info, rng, ctx)
 
 

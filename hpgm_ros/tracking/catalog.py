@@ -158,6 +158,9 @@ class TrackSummary:
     sigma_velocity_m_s: np.ndarray
     covariance: np.ndarray | None
     mixture: object | None
+    #: the track session's model-adequacy monitor (``TrackingSession.monitor_status``: ``status``,
+    #: ``statistic``, ``p_value``, alarm counts); None for an estimator without a session
+    monitor: dict | None = None
 
 
 class Catalog:
@@ -389,8 +392,10 @@ class Catalog:
                 stage = self.filter_config.stage_for(max(st.n_updates, 1))
             epoch = math.nan if st.t_s is None else self.epoch_unix_s + st.t_s
             last = math.nan if tr.last_update_t_s is None else self.epoch_unix_s + tr.last_update_t_s
+            session = getattr(tr.estimator, "session", None)
+            mon = session.monitor_status() if session is not None else None
             out.append(TrackSummary(tr.id, tr.status, epoch, last, tr.n_associated, int(st.n_updates), float(tr.score),
-                                    stage, mean_p, mean_v, sig_p, sig_v, cov, mix))
+                                    stage, mean_p, mean_v, sig_p, sig_v, cov, mix, mon))
         return out
 
     def status(self) -> dict:

@@ -19,7 +19,16 @@ alarm rate than nominal, measured in docs/RESULTS.md, "Model-adequacy monitor").
 Verdicts (:data:`MONITOR_STATUSES`), with the defaults of :class:`MonitorConfig`:
 
 * ``maneuver``: one innovation alone is improbable (``exp(-d2 / 2) < maneuver_p``, 1e-7: d2 > 32.2)
-  after a window that was consistent: an abrupt change (an impulsive delta-v).
+  after a window that was consistent: an abrupt change (an impulsive delta-v).  That is the
+  generalized likelihood ratio (GLR) test of a burn since the previous update: with one
+  observation the GLR maximised over an unknown delta-v is exactly d2 (two angles, three unknowns).
+  Beside it, the GLR of a burn before each of the last ``m = 2..M`` updates (``glr_updates`` M, 3)
+  from their innovations together (:func:`impulse_glr`: the free-motion signature of a delta-v,
+  chi-square(rank) without a burn), Bonferroni-corrected over the ``M - 1`` candidates, is a
+  ``maneuver`` too when its p-value is below ``maneuver_p`` and the ``window - 1`` updates before
+  that candidate's burn were consistent: a burn too small for one innovation that grows into the
+  next ones (the position offset of a delta-v grows as ``dv (t - t_burn)``).  Reported in every
+  verdict (``maneuver_test``) with its delta-v estimate.
 * ``model_mismatch``: the window's ``p_value < false_alarm`` (1e-3), or one innovation with
   ``exp(-d2 / 2) < single_false_alarm`` (1e-3: d2 > 13.8) that is not a manoeuvre (the window
   before it already drifted, or it is not that large): the dynamics do not explain the data.
@@ -37,8 +46,11 @@ Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.sessi
   white-acceleration covariance at its end: ``Q0 = q [[dt^3/3 I, -dt^2/2 I], [-dt^2/2 I, dt I]]``
   (:func:`snc_start_covariance`; exact for the free-particle part of the dynamics).  Every
   component covariance gains ``Q0`` and every particle a draw of ``N(0, Q0)`` (the filter's
-  generator).  ``q`` comes from the innovation excess: the angular miss beyond the noise,
-  ``dtheta = sigma sqrt(max(d2 - 2, 0))`` (the larger of the last ``d2`` and the window mean),
+  generator).  ``q`` comes from the innovation excess: the angular miss beyond the expected
+  spread, ``dtheta = s sqrt(max(d2 - 2, 0))`` with ``s`` the innovation's own RMS sigma per axis
+  (``sqrt`` of ``S = Pzz + R``, ``StepInfo.gate_sigma_rad``; d2 is measured in units of S, so the
+  miss is: the measurement sigma alone understates it wherever the prediction is wider than the
+  noise) (the larger of the last ``d2`` and the window mean),
   times the range gives a position miss ``dr``; the acceleration that makes it in ``dt`` is
   ``a = 2 dr / dt^2`` and ``q = a^2 dt`` (so ``Q0`` adds ``4/3 dr^2`` of position variance per
   axis over the interval).  The update that raised the alarm is run again from the previous
@@ -62,7 +74,16 @@ Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.sessi
   dropped (the observations before the burn belong to another trajectory), and the update is
   run again from there; the new posterior replaces the first.  A manoeuvre needs ``window - 1``
   consistent updates since the last reaction (a run of consistent ones): otherwise a large
-  innovation is a ``model_mismatch``.
+  innovation is a ``model_mismatch``.  A burn found by the GLR over ``m >= 2`` updates widens the
+  previous posterior by the covariance of a delta-v of sigma ``maneuver_sigma_factor |dv_hat|``
+  per axis at the candidate's burn epoch, carried freely to the posterior's epoch
+  (:func:`burn_covariance`), history dropped likewise.
+
+Detectability (docs/RESULTS.md, "Model-adequacy monitor"): a delta-v ``dv`` across the line of
+sight at range ``rho`` offsets the next observation, ``dt`` after the burn, by ``dv dt / rho``
+rad; against an innovation sigma ``s`` per axis its d2 has the non-centrality ``(dv dt / (rho
+s))^2``.  No test can flag a burn whose offset is below the noise at the first observation after
+it; a delta-v along the line of sight is seen only through the dynamics, much later.
 
 After a reaction the window restarts, so the following verdicts say whether the widened model
 explains the new observations.  Pure numpy/scipy.
@@ -76,10 +97,11 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 from scipy.stats import chi2
 
-__all__ = ["MONITOR_STATUSES", "MonitorConfig", "MonitorVerdict", "ModelMonitor", "snc_start_covariance",
-           "velocity_covariance", "widen_state", "chi2_sf_even"]
+__all__ = ["MONITOR_STATUSES", "MonitorConfig", "MonitorVerdict", "ModelMonitor", "Innovation", "impulse_glr",
+           "burn_covariance", "snc_start_covariance", "velocity_covariance", "widen_state", "chi2_sf_even"]
 
 MONITOR_STATUSES = ("ok", "model_mismatch", "maneuver")
+_ARCSEC_RAD = math.pi / (180.0 * 3600.0)
 #: degrees of freedom of one angles innovation
 DOF_PER_UPDATE = 2
 
@@ -94,6 +116,8 @@ class MonitorConfig:
     report only). ``maneuver_sigma_factor``: the re-acquisition's velocity sigma per axis in units
     of the delta-v that explains the innovation. ``max_q_km2_s3``: cap of the process noise.
     ``suspend_refinement``: drop the refinement history while the process noise is on.
+    ``glr_updates``: M, the impulsive-manoeuvre GLR looks for a burn before each of the last M
+    updates (1: the one-innovation test only).
     """
 
     enabled: bool = True
@@ -105,6 +129,7 @@ class MonitorConfig:
     maneuver_sigma_factor: float = 2.0
     max_q_km2_s3: float = 1e-3
     suspend_refinement: bool = False
+    glr_updates: int = 3
 
     def __post_init__(self) -> None:
         if int(self.window) != self.window or self.window < 1:
@@ -113,6 +138,8 @@ class MonitorConfig:
             v = getattr(self, name)
             if not 0.0 < v < 1.0:
                 raise ValueError(f"monitor {name} must lie in (0, 1), got {v}")
+        if int(self.glr_updates) != self.glr_updates or self.glr_updates < 1:
+            raise ValueError(f"monitor glr_updates must be an int >= 1, got {self.glr_updates}")
         if not self.maneuver_sigma_factor > 0.0 or not self.max_q_km2_s3 > 0.0:
             raise ValueError("maneuver_sigma_factor and max_q_km2_s3 must be > 0")
 
@@ -136,6 +163,20 @@ class MonitorVerdict:
     innovation_p_value: float | None = None
     action: str = ""
     q_km2_s3: float = 0.0
+    #: the innovation's RMS on-sky sigma per axis, rad (``sqrt(S)``; None: unknown)
+    innovation_sigma_rad: float | None = None
+    #: the impulsive-manoeuvre GLR (:func:`impulse_glr`) over the last ``glr_updates`` updates:
+    #: its statistic, dof and Bonferroni p-value over the candidate burn intervals, and the
+    #: delta-v estimate (km/s, inertial) and burn epoch (s) of the best candidate; None without it
+    glr_statistic: float | None = None
+    glr_dof: int | None = None
+    glr_p_value: float | None = None
+    glr_updates: int | None = None
+    glr_dv_km_s: tuple | None = None
+    glr_t_burn_s: float | None = None
+    #: True when the verdict ``maneuver`` came from the GLR over several updates (the burn was
+    #: before an earlier update), False when from this update's innovation alone
+    glr_fired: bool = False
 
     @property
     def dof(self) -> int:
@@ -147,14 +188,22 @@ class MonitorVerdict:
 
     def as_json(self) -> dict:
         """``status, statistic, p_value`` (the contract) plus ``window_n, dof, innovation_d2,
-        innovation_p_value, action, q_km2_s3``; None where a number is not finite."""
+        innovation_p_value, innovation_sigma_arcsec, action, q_km2_s3`` and ``maneuver_test``
+        (the impulsive-manoeuvre GLR: ``statistic, dof, p_value, updates, dv_mps, t_burn_s``;
+        None without it); None where a number is not finite."""
         def num(v):
             return None if v is None or not math.isfinite(float(v)) else float(v)
 
+        glr = None
+        if self.glr_statistic is not None:
+            glr = {"statistic": num(self.glr_statistic), "dof": self.glr_dof, "p_value": num(self.glr_p_value),
+                   "updates": self.glr_updates, "fired": bool(self.glr_fired), "t_burn_s": num(self.glr_t_burn_s),
+                   "dv_mps": None if self.glr_dv_km_s is None else [num(1e3 * v) for v in self.glr_dv_km_s]}
+        sig = None if self.innovation_sigma_rad is None else num(self.innovation_sigma_rad / _ARCSEC_RAD)
         return {"status": self.status, "statistic": num(self.statistic), "p_value": num(self.p_value),
                 "window_n": int(self.window_n), "dof": int(self.dof), "innovation_d2": num(self.innovation_d2),
-                "innovation_p_value": num(self.innovation_p_value), "action": self.action,
-                "q_km2_s3": float(self.q_km2_s3)}
+                "innovation_p_value": num(self.innovation_p_value), "innovation_sigma_arcsec": sig,
+                "action": self.action, "q_km2_s3": float(self.q_km2_s3), "maneuver_test": glr}
 
 
 def chi2_sf_even(x: float, dof: int) -> float:
@@ -172,6 +221,63 @@ def chi2_sf_even(x: float, dof: int) -> float:
         term *= h / k
         total += term
     return min(1.0, math.exp(-h) * total)
+
+
+@dataclass(frozen=True)
+class Innovation:
+    """One update's innovation for the impulsive-manoeuvre test: the update at ``t_s`` (s) after
+    one at ``t_prev_s``; ``nu`` (2,) the wrapped ``z - z_hat`` (rad), ``S`` (2, 2) its covariance
+    ``Pzz + R`` (rad^2), ``H`` (2, 6) d(angles)/d(state) at the estimate (rad/km, rad/(km/s))."""
+
+    t_prev_s: float
+    t_s: float
+    nu: tuple
+    S: tuple
+    H: tuple
+
+    def as_list(self) -> list:
+        return [self.t_prev_s, self.t_s, list(self.nu), [list(r) for r in self.S], [list(r) for r in self.H]]
+
+    @classmethod
+    def from_list(cls, v) -> "Innovation":
+        return cls(float(v[0]), float(v[1]), tuple(float(x) for x in v[2]),
+                   tuple(tuple(float(x) for x in r) for r in v[3]), tuple(tuple(float(x) for x in r) for r in v[4]))
+
+
+def impulse_glr(innovations, t_burn_s: float) -> tuple[float, int, np.ndarray]:
+    """Generalized likelihood ratio of an impulsive delta-v at ``t_burn_s`` in ``innovations``
+    (:class:`Innovation`, the updates after the burn, oldest first).
+
+    Model: ``nu_i = H_i Phi_i dv + e_i``, ``e_i ~ N(0, S_i)`` independent, ``Phi_i = [(t_i - t_b) I;
+    I]`` (6, 3) the free-motion effect at ``t_i`` of a velocity change at ``t_b``.  With the
+    whitened ``y_i = L_i^-1 nu_i`` and ``G_i = L_i^-1 H_i Phi_i`` (``S_i = L_i L_i^T``) stacked,
+    the GLR (twice the log-likelihood ratio maximised over ``dv``) is the squared norm of the
+    projection of ``y`` onto the columns of ``G``: under no manoeuvre it is chi-square with
+    ``rank G`` dof (2 for one update, where it equals that update's d2; 3 from two on) for *any*
+    signature ``G`` fixed before the noise, so the free-motion approximation costs power, not the
+    false-alarm rate.  The filter absorbs part of the burn's effect at every update it fuses, so
+    the later innovations carry less of it than ``G`` says (power again).  Returns ``(statistic,
+    dof, dv_hat)``: ``dof`` the rank of ``G`` (singular values above 1e-6 of the largest: 2 while
+    the line of sight has not turned); ``dv_hat`` (3,) km/s the least-squares delta-v in the
+    directions seen at least 0.1x as well as the best one (the others left at 0)."""
+    ys, Gs = [], []
+    eye = np.eye(3)
+    for inn in innovations:
+        S = np.asarray(inn.S, dtype=float)
+        L = np.linalg.cholesky(0.5 * (S + S.T))
+        H = np.asarray(inn.H, dtype=float)
+        Phi = np.vstack(((float(inn.t_s) - float(t_burn_s)) * eye, eye))
+        ys.append(np.linalg.solve(L, np.asarray(inn.nu, dtype=float)))
+        Gs.append(np.linalg.solve(L, H @ Phi))
+    y, G = np.concatenate(ys), np.vstack(Gs)
+    U, sv, Vt = np.linalg.svd(G, full_matrices=False)
+    r = int(np.count_nonzero(sv > sv[0] * 1e-6)) if sv.size and sv[0] > 0.0 else 0
+    c = U[:, :r].T @ y
+    # the delta-v from the well-observed directions only (a direction seen 10x weaker than the best,
+    # e.g. along the line of sight, would turn noise into a large dv)
+    k = int(np.count_nonzero(sv[:r] > 0.1 * sv[0])) if r else 0
+    dv = Vt[:k].T @ (c[:k] / sv[:k])
+    return float(c @ c), r, dv
 
 
 def _window_test(values) -> tuple[float, float]:
@@ -192,6 +298,9 @@ class ModelMonitor:
     def __init__(self, config: MonitorConfig = MonitorConfig()):
         self.config = config
         self._window: deque[float] = deque(maxlen=int(config.window))
+        #: (Innovation | None, d2) of the recent monitored updates, oldest first: the manoeuvre GLR
+        #: looks at the last ``glr_updates`` and checks the ``window - 1`` before them
+        self._recent: deque[tuple] = deque(maxlen=int(config.glr_updates) + int(config.window) - 1)
         self.q_km2_s3 = 0.0
         #: the refinement history is dropped while the process noise is on (see the module docstring)
         self.refinement_suspended = False
@@ -202,37 +311,88 @@ class ModelMonitor:
     def reset(self) -> None:
         """Forget the window and the process noise (a new estimate from the prior)."""
         self._window.clear()
+        self._recent.clear()
         self.q_km2_s3 = 0.0
         self.refinement_suspended = False
 
     # ------------------------------------------------------------------ test
-    def assess(self, d2: float | None) -> MonitorVerdict:
-        """The verdict for an update whose innovation d2 is ``d2`` (None: no prediction)."""
+    def assess(self, d2: float | None, sigma_rad: float | None = None,
+               innovation: Innovation | None = None) -> MonitorVerdict:
+        """The verdict for an update whose innovation d2 is ``d2`` (None: no prediction);
+        ``sigma_rad``: its RMS on-sky sigma per axis (``sqrt(S)``); ``innovation``: its full
+        innovation, for the impulsive-manoeuvre GLR over several updates (None: the one-innovation
+        test only)."""
         cfg = self.config
         prev = list(self._window)
         if d2 is None or not cfg.enabled:
             s, p = _window_test(prev)
             return MonitorVerdict("ok", s, p, len(prev), q_km2_s3=self.q_km2_s3)
         d2 = float(d2) if math.isfinite(float(d2)) else math.inf
+        sig = None if sigma_rad is None or not math.isfinite(float(sigma_rad)) else float(sigma_rad)
         window = (prev + [d2])[-int(cfg.window):]
         s, p = _window_test(window)
         p1 = math.exp(-0.5 * d2) if math.isfinite(d2) else 0.0
         _, p_prev = _window_test(prev)
+        glr = self._glr(innovation, d2)
+        fired = False
         if p1 < cfg.maneuver_p and len(prev) >= cfg.window - 1 and p_prev >= cfg.false_alarm:
             status = "maneuver"
+        elif glr is not None and glr["p"] < cfg.maneuver_p and glr["before_ok"]:
+            status, fired = "maneuver", True
         elif p < cfg.false_alarm or p1 < cfg.single_false_alarm:
             status = "model_mismatch"
         else:
             status = "ok"
-        return MonitorVerdict(status, s, p, len(window), d2, p1, q_km2_s3=self.q_km2_s3)
+        extra = {} if glr is None else dict(glr_statistic=glr["stat"], glr_dof=glr["dof"], glr_p_value=glr["p"],
+                                            glr_updates=glr["m"], glr_dv_km_s=tuple(float(v) for v in glr["dv"]),
+                                            glr_t_burn_s=glr["t_burn"], glr_fired=fired)
+        return MonitorVerdict(status, s, p, len(window), d2, p1, q_km2_s3=self.q_km2_s3, innovation_sigma_rad=sig,
+                              **extra)
 
-    def record(self, verdict: MonitorVerdict, *, reacted: bool = False) -> MonitorVerdict:
-        """Commit ``verdict`` (the one returned, with the process noise now in force)."""
+    def _glr(self, innovation: Innovation | None, d2: float) -> dict | None:
+        """The manoeuvre GLR over a burn before each of the last m = 2..M updates (the m = 1 case
+        is the one-innovation test), the best candidate with its Bonferroni p-value
+        ``(M - 1) min_m p_m``; ``before_ok``: the ``window - 1`` updates before that candidate's
+        burn were consistent (a drift that grew over them is a model mismatch, not a burn)."""
+        cfg = self.config
+        M = int(cfg.glr_updates)
+        if M < 2 or innovation is None:
+            return None
+        recent = list(self._recent) + [(innovation, d2)]
+        best, n = None, 0
+        for m in range(2, min(M, len(recent)) + 1):
+            cand = [e[0] for e in recent[-m:]]
+            if any(c is None for c in cand):
+                break
+            t_b = 0.5 * (cand[0].t_prev_s + cand[0].t_s)  # a burn at an unknown time in that interval
+            try:
+                stat, dof, dv = impulse_glr(cand, t_b)
+            except np.linalg.LinAlgError:
+                break
+            n += 1
+            p_m = float(chi2.sf(stat, dof)) if dof else 1.0
+            if best is None or p_m < best["p_m"]:
+                before = [e[1] for e in recent[:-m]][-(int(cfg.window) - 1):] if cfg.window > 1 else []
+                ok = len(before) >= cfg.window - 1 and _window_test(before)[1] >= cfg.false_alarm
+                best = dict(stat=stat, dof=dof, dv=dv, m=m, t_burn=t_b, p_m=p_m, before_ok=ok)
+        if best is None:
+            return None
+        best["p"] = min(1.0, max(M - 1, 1) * best["p_m"])
+        return best
+
+    def record(self, verdict: MonitorVerdict, *, reacted: bool = False,
+               innovation: Innovation | None = None) -> MonitorVerdict:
+        """Commit ``verdict`` (the one returned, with the process noise now in force);
+        ``innovation``: the one it was assessed with (kept for the manoeuvre GLR)."""
         if verdict.innovation_d2 is not None:
             if reacted:
                 self._window.clear()
             else:
                 self._window.append(float(verdict.innovation_d2))
+            if reacted and verdict.status == "maneuver":
+                self._recent.clear()  # a new trajectory: the innovations before it no longer apply
+            else:
+                self._recent.append((innovation, float(verdict.innovation_d2)))
         self.n_mismatch += verdict.status == "model_mismatch"
         self.n_maneuver += verdict.status == "maneuver"
         verdict = replace(verdict, q_km2_s3=self.q_km2_s3)
@@ -241,12 +401,17 @@ class ModelMonitor:
 
     # ------------------------------------------------------------------ reactions
     def excess_miss_rad(self, verdict: MonitorVerdict, sigma_rad: float) -> float:
-        """Angular miss beyond the noise, rad: ``sigma sqrt(max(d2 - 2, 0))`` (the larger of the
-        update's d2 and the window mean)."""
+        """Angular miss beyond the expected spread, rad: ``s sqrt(max(d2 - 2, 0))`` (the larger of
+        the update's d2 and the window mean), ``s`` the innovation's own RMS sigma per axis
+        (``verdict.innovation_sigma_rad``, ``sqrt`` of ``S = Pzz + R``: d2 is measured in units
+        of S, so the miss is too); ``sigma_rad`` (the measurement sigma, a lower bound of ``s``)
+        only where that is unknown."""
         d2 = verdict.innovation_d2 if verdict.innovation_d2 is not None else 0.0
         mean = verdict.statistic / verdict.window_n if verdict.window_n else 0.0
         ex = max(d2, mean) - DOF_PER_UPDATE
-        return float(sigma_rad) * math.sqrt(max(ex, 0.0)) if math.isfinite(ex) else math.inf
+        s = verdict.innovation_sigma_rad
+        s = float(sigma_rad) if s is None or not math.isfinite(float(s)) or s <= 0.0 else max(float(s), 0.0)
+        return s * math.sqrt(max(ex, 0.0)) if math.isfinite(ex) else math.inf
 
     def raise_process_noise(self, miss_km: float, dt_s: float) -> float:
         """``q = a^2 dt`` with ``a = 2 miss / dt^2`` (module docstring); only ever raised; capped."""
@@ -263,13 +428,19 @@ class ModelMonitor:
         """The state a resumed session continues from, with the last verdict (what /diagnostics
         reports until the next update)."""
         last = None if self.last is None else asdict(self.last)
-        return {"window": list(self._window), "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
+        recent = [[None if inn is None else inn.as_list(), d2] for inn, d2 in self._recent]
+        return {"window": list(self._window), "recent": recent, "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
                 "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended, "last": last}
 
     def restore(self, d: dict | None) -> None:
         if not d:
             return
         self._window.extend(float(v) for v in d.get("window", []))
+        for inn, d2 in d.get("recent", []) or []:
+            try:
+                self._recent.append((None if inn is None else Innovation.from_list(inn), float(d2)))
+            except (TypeError, ValueError, IndexError):
+                self._recent.append((None, float(d2)))
         self.q_km2_s3 = float(d.get("q_km2_s3", 0.0))
         self.n_mismatch = int(d.get("n_mismatch", 0))
         self.n_maneuver = int(d.get("n_maneuver", 0))
@@ -286,7 +457,8 @@ def _verdict_from(d) -> MonitorVerdict | None:
             str(d["status"]), float(d["statistic"]), float(d["p_value"]), int(d["window_n"]),
             None if d.get("innovation_d2") is None else float(d["innovation_d2"]),
             None if d.get("innovation_p_value") is None else float(d["innovation_p_value"]),
-            str(d.get("action", "")), float(d.get("q_km2_s3", 0.0)))
+            str(d.get("action", "")), float(d.get("q_km2_s3", 0.0)),
+            None if d.get("innovation_sigma_rad") is None else float(d["innovation_sigma_rad"]))
     except (KeyError, TypeError, ValueError):
         return None
 
@@ -299,6 +471,16 @@ def snc_start_covariance(q_km2_s3: float, dt_s: float) -> np.ndarray:
     dt = abs(float(dt_s))
     q = float(q_km2_s3)
     blk = q * np.array([[dt**3 / 3.0, -dt**2 / 2.0], [-dt**2 / 2.0, dt]])
+    return np.kron(blk, np.eye(3))
+
+
+def burn_covariance(sigma_v_km_s: float, lever_s: float, interval_s: float = 0.0) -> np.ndarray:
+    """(6, 6) covariance of the (position, velocity) change, at an epoch ``lever_s`` s after an
+    impulsive delta-v of sigma ``sigma_v`` km/s per axis (free motion: ``dr = lever dv``), the burn
+    time uniform in an interval of ``interval_s`` s around it (its variance ``interval^2 / 12``
+    adds to the lever's): ``sigma_v^2 [[(T^2 + D^2/12) I, T I], [T I, I]]``."""
+    T, D = float(lever_s), float(interval_s)
+    blk = float(sigma_v_km_s) ** 2 * np.array([[T * T + D * D / 12.0, T], [T, 1.0]])
     return np.kron(blk, np.eye(3))
 
 

@@ -79,9 +79,11 @@ from hpgm_ros.tracking.custody import (
     still_reacquiring,
 )
 from hpgm_ros.tracking.monitor import (
+    Innovation,
     ModelMonitor,
     MonitorConfig,
     MonitorVerdict,
+    burn_covariance,
     snc_start_covariance,
     widen_state,
 )
@@ -741,9 +743,11 @@ class TrackingSession:
         info = step.info
         if step.outcome == "reinitialised" or (info is not None and info.index <= 1):
             mon.reset()  # a new estimate from the prior: a new track for the monitor
-        verdict = mon.assess(info.gate_d2 if info is not None else None)
+        inn = self._innovation_of(st, step, meas)
+        verdict = mon.assess(info.gate_d2 if info is not None else None,
+                             info.gate_sigma_rad if info is not None else None, inn)
         if verdict.ok or not mon.config.react or step.state.mixture is None or st.mixture is None:
-            return step, mon.record(verdict)
+            return step, mon.record(verdict, innovation=inn)
         dt = float(step.state.t_s) - float(st.t_s)
         rng_after = self.rng.bit_generator.state
         self.rng.bit_generator.state = rng_before
@@ -751,7 +755,21 @@ class TrackingSession:
         sensor = self.filter.sensor_for(meas)
         range_km = float(np.linalg.norm(mean[:3] - np.asarray(sensor.site_eci(float(meas.t_s)))[:3]))
         miss_km = range_km * mon.excess_miss_rad(verdict, float(np.max(meas.sigma_rad)))
-        if verdict.status == "maneuver" and dt > 0.0 and math.isfinite(miss_km):
+        if verdict.status == "maneuver" and verdict.glr_fired and verdict.glr_dv_km_s is not None:
+            # the GLR found the burn before an earlier update: widen the previous posterior by that
+            # burn's effect carried to its epoch (free motion, the burn time uniform in its interval)
+            dv = float(np.linalg.norm(verdict.glr_dv_km_s))
+            sigma_v = mon.config.maneuver_sigma_factor * dv
+            i0 = len(mon._recent) - verdict.glr_updates + 1  # the update after which the burn came
+            first = mon._recent[i0][0] if 0 <= i0 < len(mon._recent) else None
+            width = 0.0 if first is None else first.t_s - first.t_prev_s
+            lever = max(float(st.t_s) - float(verdict.glr_t_burn_s), 0.0)
+            prior, _ = self._monitor_prior(widen_state(st, burn_covariance(sigma_v, lever, width), self.rng), meas)
+            what = (f"re-acquired: a burn of {dv * 1e3:.3g} m/s (GLR over the last {verdict.glr_updates} updates, "
+                    f"p = {verdict.glr_p_value:.3g}) about {lever:.0f} s before the last update; the estimate widened "
+                    f"by {sigma_v * 1e3:.3g} m/s sigma per axis, history dropped")
+            prior = replace(prior, history=())
+        elif verdict.status == "maneuver" and dt > 0.0 and math.isfinite(miss_km):
             # the miss of the predicted mean itself (when the prediction is wide, d2 alone understates it)
             miss_km = max(miss_km, range_km * self._mean_miss_rad(st, meas, sensor))
             dv = 2.0 * miss_km / dt  # a burn at an unknown time in the interval: the miss is dv dt / 2 on average
@@ -780,11 +798,28 @@ class TrackingSession:
         else:
             self.rng.bit_generator.state = rng_after   # the first attempt stands, with the generator it left
             action = what + f"; the update run again was refused ({redo.message}): the first one stands"
-        verdict = mon.record(replace(verdict, action=action), reacted=True)
+        verdict = mon.record(replace(verdict, action=action), reacted=True, innovation=inn)
         self.log.warning(f"update {info.index if info is not None else '?'}: {verdict.status} "
                          f"(innovation d2 {verdict.innovation_d2:.4g}, window statistic {verdict.statistic:.4g} "
                          f"over {verdict.window_n} updates, p = {verdict.p_value:.3g}): {action}")
         return step, verdict
+
+    def _innovation_of(self, st: FilterState, step: GuardedStep, meas: AnglesMeasurement) -> Innovation | None:
+        """The update's innovation for the monitor's manoeuvre GLR (``StepInfo.gate_innovation`` with
+        the angles' Jacobian at the new estimate's mean), or None where there is none."""
+        info = step.info
+        if (info is None or info.gate_innovation is None or st.t_s is None or step.state.mixture is None
+                or step.state.t_s is None):
+            return None
+        try:
+            sensor = self.filter.sensor_for(meas)
+            H = np.asarray(sensor.jacobian(step.state.mixture.moment_match()[0], float(meas.t_s)), dtype=float)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            return None
+        if H.shape != (2, 6) or not np.all(np.isfinite(H)):
+            return None
+        nu, S = info.gate_innovation
+        return Innovation(float(st.t_s), float(step.state.t_s), tuple(nu), tuple(S), tuple(tuple(r) for r in H))
 
     def _mean_miss_rad(self, st: FilterState, meas: AnglesMeasurement, sensor) -> float:
         """Angle (rad) between the observation and the prediction of ``st``'s mean carried to its
@@ -980,6 +1015,18 @@ class TrackingSession:
         return step
 
     # ------------------------------------------------------------------ status
+    def monitor_status(self) -> dict:
+        """The model-adequacy monitor's last verdict as ``{"status", "statistic", "p_value"}``
+        (:mod:`hpgm_ros.tracking.monitor`; ``ok``, 0, 1 before the first monitored update), plus
+        ``n_model_mismatch``, ``n_maneuver`` (alarms so far) and ``q_km2_s3`` (process noise in force)."""
+        with self.lock:
+            v, mon = self.monitor.last, self.monitor
+            out = {"status": "ok", "statistic": 0.0, "p_value": 1.0} if v is None else {
+                k: v.as_json()[k] for k in ("status", "statistic", "p_value")}
+            out.update(n_model_mismatch=int(mon.n_mismatch), n_maneuver=int(mon.n_maneuver),
+                       q_km2_s3=float(mon.q_km2_s3))
+            return out
+
     def status(self) -> SessionStatus:
         with self.lock:
             return SessionStatus(
