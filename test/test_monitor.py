@@ -395,11 +395,19 @@ def test_the_glr_finds_a_burn_the_single_innovation_cannot_and_not_one_that_is_n
 
     cfg = MonitorConfig(react=False)
     # no burn: no manoeuvre verdict in 1500 consistent updates (nominal rate <= 2e-7 per update)
-    out = _feed_innovations(ModelMonitor(cfg), _geometry_innovations(np.random.default_rng(8), 1500))
+    mon = ModelMonitor(cfg)
+    out = _feed_innovations(mon, _geometry_innovations(np.random.default_rng(8), 1500))
     assert sum(v.status == "maneuver" for v in out) == 0
+    import json
+
+    back = ModelMonitor(cfg)   # a resumed session keeps the innovations the GLR looks back over
+    back.restore(json.loads(json.dumps(mon.as_dict())))
+    assert list(back._recent) == list(mon._recent) and len(mon._recent) == cfg.glr_updates + cfg.window - 1
     assert np.mean([v.status != "ok" for v in out]) < 3 * (cfg.false_alarm + cfg.single_false_alarm)
-    # 3 m/s across the line of sight, 117 s after update 4: 1.6 arcsec (1.1 sigma) at the next
-    # observation, too small for one innovation; the GLR has it within three updates
+    # 3 m/s across the line of sight, 117 s after update 4: 3.4 arcsec (2.2 sigma) at the next
+    # observation, too small for one innovation; then 4.6 sigma (a model_mismatch alone), 6.9 sigma:
+    # the one-innovation manoeuvre test is blocked by the window that drifted, the GLR (whose
+    # updates before the burn were consistent) has it within three updates
     t_b = 4 * _DT_S + 117.0
     dv = np.array([0.0, 3e-3, 0.0])
     hits = []
@@ -416,3 +424,67 @@ def test_the_glr_finds_a_burn_the_single_innovation_cannot_and_not_one_that_is_n
     inns = _geometry_innovations(np.random.default_rng(0), 8, dv, t_b)
     stat, dof, dv_hat = impulse_glr(inns[4:7], 4.5 * _DT_S)
     assert dof == 2 and abs(dv_hat[1] - 3e-3) < 1e-3 and abs(dv_hat[0]) == 0.0
+
+
+def test_a_burn_the_glr_finds_over_several_updates_is_reacquired_by_the_session():
+    from hpgm_ros.astro.frames import FrameModel, Site
+    from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.sensors.measurements import AzElModel
+    from hpgm_ros.tracking.session import TrackingSession
+
+    sigma, t_b = 1e-5, 8000.0
+    times = (100.0, 2500.0, 4900.0, 7300.0, 9700.0, 12100.0, 14500.0)
+    mean = np.array([3.0e5, 2.0e5, 1.0e5, 0.0, 0.0, 0.0])
+    direction = np.array([0.0, 0.6, -0.8])
+
+    class Scripted(Filter):
+        """One fixed Gaussian; innovations: white-free before t_b, the exact free-motion signature of a
+        burn after it, scaled so that the first one after the burn has d2 = 5 (then 29, 73)."""
+
+        def __init__(self):
+            super().__init__(FilterConfig(method="hpgm", n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
+            self.widened = []
+
+        def update(self, state, meas, rng, bounds=None, *, use_bounds=True):
+            rng.random()
+            k = state.n_updates + 1
+            self.widened.append(float(np.trace(state.mixture.covs[0])) if state.mixture is not None else None)
+            mix = GaussianMixture(np.ones(1), mean[None], np.eye(6)[None] * 1e2)
+            H = np.asarray(self.sensor_for(meas).jacobian(mean, meas.t_s))
+            H1 = H @ np.vstack((1700.0 * np.eye(3), np.eye(3))) @ direction
+            scale = np.sqrt(5.0) * sigma / np.linalg.norm(H1)        # km/s: d2 = 5 at the first update after
+            if meas.t_s > t_b:
+                nu = H @ np.concatenate(((meas.t_s - t_b) * direction, direction)) * scale
+            else:
+                nu = np.array([sigma, 0.0])
+            S = sigma**2 * np.eye(2)
+            d2 = None if k == 1 else float(nu @ nu) / sigma**2
+            inn = None if k == 1 else (tuple(nu), tuple(map(tuple, S)))
+            return (FilterState(meas.t_s, k, None, None, mix, False),
+                    StepInfo(meas.t_s, k, "pgm1", 1, 0.0, gate_d2=d2, gate_sigma_rad=sigma, gate_innovation=inn))
+
+    filt = Scripted()
+    s = TrackingSession(filt, np.random.default_rng(5), metrics_rng=np.random.default_rng(6))
+    for t in times:
+        s.submit(AnglesMeasurement(t, (0.5, 0.3), (sigma, sigma)), 1.0e9 + t)
+    out = []
+    while (r := s.process_next(float("inf"))) is not None:
+        out.append(r)
+    s.close()
+    v = [r.monitor for r in out]
+    assert [x.status for x in v[:5]] == ["ok"] * 5
+    assert v[4].innovation_d2 == pytest.approx(5.0) and v[5].innovation_d2 == pytest.approx(5 * (4100 / 1700) ** 2)
+    assert v[5].status == "model_mismatch" and not v[5].glr_fired             # 29: a mismatch alone
+    assert v[6].status == "maneuver" and v[6].glr_fired and "GLR" in v[6].action and "run again" in v[6].action
+    assert v[6].glr_updates == 3 and v[6].glr_t_burn_s == pytest.approx(0.5 * (7300.0 + 9700.0))
+    dv_true = direction * np.sqrt(5.0) * sigma / np.linalg.norm(
+        np.asarray(filt.sensor_for(AnglesMeasurement(9700.0, (0.5, 0.3), (sigma, sigma))).jacobian(mean, 9700.0))
+        @ np.vstack((1700.0 * np.eye(3), np.eye(3))) @ direction)
+    assert np.linalg.norm(v[6].glr_dv_km_s) == pytest.approx(np.linalg.norm(dv_true), rel=0.35)
+    # the update run again started from the prior widened by that burn (sigma 2 |dv| per axis), carried
+    # freely from 8500 s to the previous update (12100 s), the burn time uniform over its 2400 s
+    sv = 2.0 * np.linalg.norm(v[6].glr_dv_km_s)
+    assert filt.widened[-1] - filt.widened[-2] == pytest.approx(3 * sv**2 * (3600.0**2 + 2400.0**2 / 12 + 1), rel=1e-6)
+    assert s.monitor_status()["status"] == "maneuver" and s.monitor_status()["n_maneuver"] == 1
