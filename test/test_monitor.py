@@ -488,3 +488,18 @@ def test_a_burn_the_glr_finds_over_several_updates_is_reacquired_by_the_session(
     sv = 2.0 * np.linalg.norm(v[6].glr_dv_km_s)
     assert filt.widened[-1] - filt.widened[-2] == pytest.approx(3 * sv**2 * (3600.0**2 + 2400.0**2 / 12 + 1), rel=1e-6)
     assert s.monitor_status()["status"] == "maneuver" and s.monitor_status()["n_maneuver"] == 1
+
+
+@pytest.mark.slow
+def test_a_10_mps_mid_pass_burn_is_a_maneuver_at_the_next_observation_and_1_mps_is_not_seen():
+    # docs/RESULTS.md, "Manoeuvres": 117 s after update 9 of the paper NRHO, across the line of sight
+    kw = dict(max_observations=12, metric_samples=2000, maneuver_at_s=48400.0)
+    big = run_experiment("nrho", "hpgm-refine", 2000, 1, maneuver_dv_mps=(1.16, -9.93, 0.0), **kw)
+    mon = [s["monitor"] for s in big["steps"]]
+    assert [m["status"] for m in mon[:9]] == ["ok"] * 9                         # no false alarm before it
+    assert mon[9]["status"] == "maneuver" and "re-acquired" in mon[9]["action"]  # the first observation after
+    assert all(m["status"] == "ok" for m in mon[10:]) and all(s["consistent"] for s in big["steps"][9:])
+    assert big["session"]["custody_resets"] == 0
+    # 1 m/s: 1.2 arcsec at the next observation against sqrt(S) ~ 1.8 arcsec (lambda ~ 0.4): no test sees it
+    small = run_experiment("nrho", "hpgm-refine", 2000, 1, maneuver_dv_mps=(0.116, -0.993, 0.0), **kw)
+    assert all(s["monitor"]["status"] == "ok" for s in small["steps"])

@@ -184,8 +184,9 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         ``custody_resets``, ``last_custody_loss``.
         Every step also has ``monitor`` (the model-adequacy verdict: ``status`` ``ok`` |
         ``model_mismatch`` | ``maneuver``, ``statistic`` (windowed sum of innovation d2), ``p_value``,
-        ``window_n``, ``dof``, ``innovation_d2``, ``innovation_p_value``, ``action``, ``q_km2_s3``;
-        :mod:`hpgm_ros.tracking.monitor`) and ``cov_ratio_to_batch_min`` (:func:`cov_ratio_to_batch`
+        ``window_n``, ``dof``, ``innovation_d2``, ``innovation_p_value``, ``innovation_sigma_arcsec``,
+        ``action``, ``q_km2_s3``, ``maneuver_test`` (the impulsive-manoeuvre GLR over several updates or
+        null); :mod:`hpgm_ros.tracking.monitor`) and ``cov_ratio_to_batch_min`` (:func:`cov_ratio_to_batch`
         of the reported covariance against the CRLB of the observations so far, null without a
         covariance); the document has ``maneuver`` (null or ``{t_s, dv_mps, dv_km_s, frame}``) and
         ``monitor`` (``n_model_mismatch``, ``n_maneuver``, ``first_alarm_step``, ``first_alarm_status``).

@@ -400,6 +400,16 @@ class ModelMonitor:
         return verdict
 
     # ------------------------------------------------------------------ reactions
+    def glr_interval_s(self, verdict: MonitorVerdict) -> float:
+        """Length (s) of the interval the GLR of ``verdict`` (assessed, not yet recorded) put its
+        burn in: the one before the first of its ``glr_updates`` updates; 0 when unknown."""
+        m = verdict.glr_updates
+        if not m or m < 2:
+            return 0.0
+        i0 = len(self._recent) - m + 1   # the current update is not in the look-back yet
+        first = self._recent[i0][0] if 0 <= i0 < len(self._recent) else None
+        return 0.0 if first is None else float(first.t_s - first.t_prev_s)
+
     def excess_miss_rad(self, verdict: MonitorVerdict, sigma_rad: float) -> float:
         """Angular miss beyond the expected spread, rad: ``s sqrt(max(d2 - 2, 0))`` (the larger of
         the update's d2 and the window mean), ``s`` the innovation's own RMS sigma per axis

@@ -755,14 +755,13 @@ class TrackingSession:
         sensor = self.filter.sensor_for(meas)
         range_km = float(np.linalg.norm(mean[:3] - np.asarray(sensor.site_eci(float(meas.t_s)))[:3]))
         miss_km = range_km * mon.excess_miss_rad(verdict, float(np.max(meas.sigma_rad)))
-        if verdict.status == "maneuver" and verdict.glr_fired and verdict.glr_dv_km_s is not None:
+        glr_dv = float(np.linalg.norm(verdict.glr_dv_km_s)) if verdict.glr_dv_km_s is not None else 0.0
+        if verdict.status == "maneuver" and verdict.glr_fired and glr_dv > 0.0 and math.isfinite(glr_dv):
             # the GLR found the burn before an earlier update: widen the previous posterior by that
             # burn's effect carried to its epoch (free motion, the burn time uniform in its interval)
-            dv = float(np.linalg.norm(verdict.glr_dv_km_s))
+            dv = glr_dv
             sigma_v = mon.config.maneuver_sigma_factor * dv
-            i0 = len(mon._recent) - verdict.glr_updates + 1  # the update after which the burn came
-            first = mon._recent[i0][0] if 0 <= i0 < len(mon._recent) else None
-            width = 0.0 if first is None else first.t_s - first.t_prev_s
+            width = mon.glr_interval_s(verdict)
             lever = max(float(st.t_s) - float(verdict.glr_t_burn_s), 0.0)
             prior, _ = self._monitor_prior(widen_state(st, burn_covariance(sigma_v, lever, width), self.rng), meas)
             what = (f"re-acquired: a burn of {dv * 1e3:.3g} m/s (GLR over the last {verdict.glr_updates} updates, "
