@@ -69,6 +69,10 @@ def test_unknown_site_and_old_batches_are_refused(scenario, cfg):
     assert cat.submit(m).reason == "old"
     assert cat.submit(scenario.batches[3].measurements[0]).accepted
     assert cat.submit(scenario.batches[3].measurements[0]).status == "duplicate"
+    for s in cat.summaries():   # every track says what its session's model monitor says
+        assert s.monitor is not None and s.monitor["status"] in ("ok", "model_mismatch", "maneuver")
+        assert s.monitor == cat.manager.get(s.id).estimator.session.monitor_status()
+    assert cat.summaries()
     cat.close()
 
 
