@@ -503,3 +503,69 @@ def test_a_10_mps_mid_pass_burn_is_a_maneuver_at_the_next_observation_and_1_mps_
     # 1 m/s: 1.2 arcsec at the next observation against sqrt(S) ~ 1.8 arcsec (lambda ~ 0.4): no test sees it
     small = run_experiment("nrho", "hpgm-refine", 2000, 1, maneuver_dv_mps=(0.116, -0.993, 0.0), **kw)
     assert all(s["monitor"]["status"] == "ok" for s in small["steps"])
+
+
+def test_inflate_state_scales_components_and_particles_about_their_means_without_draws():
+    from hpgm_ros.filters.hpgm import FilterState
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.tracking.monitor import inflate_state
+
+    rng = np.random.default_rng(4)
+    means = np.array([[1e5, 0, 0, 0, 0, 0], [2e5, 0, 0, 0, 0, 0]], dtype=float)
+    covs = np.stack([np.eye(6) * 4.0, np.eye(6) * 9.0])
+    mix = GaussianMixture.from_components([0.3, 0.7], means, covs)
+    labels = rng.integers(0, 2, 500)
+    particles = means[labels] + rng.standard_normal((500, 6)) * np.sqrt(np.array([4.0, 9.0]))[labels, None]
+    st = FilterState(10.0, 3, particles, labels, mix, False)
+    state = rng.bit_generator.state
+    out = inflate_state(st, 8.0)
+    assert rng.bit_generator.state == state
+    np.testing.assert_allclose(out.mixture.covs, 8.0 * covs, rtol=1e-9)
+    np.testing.assert_allclose(out.mixture.means, means)
+    np.testing.assert_allclose(out.particles - means[labels], np.sqrt(8.0) * (particles - means[labels]), atol=1e-6)
+
+
+def test_a_mismatch_where_the_prediction_dominates_inflates_once_instead_of_adding_process_noise():
+    from hpgm_ros.astro.frames import FrameModel, Site
+    from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.sensors.measurements import AzElModel
+    from hpgm_ros.tracking.session import TrackingSession
+
+    sigma = 1e-5
+
+    class Scripted(Filter):
+        def __init__(self, script):
+            super().__init__(FilterConfig(method="hpgm", n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
+            self.script, self.priors = list(script), []
+
+        def update(self, state, meas, rng, bounds=None, *, use_bounds=True):
+            rng.random()
+            k = state.n_updates + 1
+            self.priors.append(None if state.mixture is None else float(np.trace(state.mixture.covs[0])))
+            d2, s = self.script.pop(0)
+            mix = GaussianMixture(np.ones(1), np.full((1, 6), 4e5), np.eye(6)[None] * 1e2)
+            return (FilterState(meas.t_s, k, None, None, mix, False),
+                    StepInfo(meas.t_s, k, "pgm1", 1, 0.0, gate_d2=d2, gate_sigma_rad=s))
+
+    def run(script):
+        filt = Scripted(script)
+        s = TrackingSession(filt, np.random.default_rng(5), metrics_rng=np.random.default_rng(6))
+        for t in (100.0, 2500.0, 4900.0, 7300.0):
+            s.submit(AnglesMeasurement(t, (0.5, 0.3), (sigma, sigma)), 1.0e9 + t)
+        out = []
+        while (r := s.process_next(float("inf"))) is not None:
+            out.append(r)
+        s.close()
+        return s, filt, out
+
+    # sqrt(S) = 10 sigma: the prediction's spread dominates; d2 = 20 -> the prior inflated x 10, once
+    s, filt, out = run([(None, None), (1.0, 10 * sigma), (20.0, 10 * sigma), (1.0, 10 * sigma), (1.0, 10 * sigma)])
+    v = out[2].monitor
+    assert v.status == "model_mismatch" and "inflated x 10" in v.action and "run again" in v.action
+    assert filt.priors[3] == pytest.approx(10.0 * filt.priors[2])     # the run again started from 10 x the prior
+    assert s.monitor.q_km2_s3 == 0.0 and filt.priors[4] == pytest.approx(filt.priors[2])   # no lasting noise
+    # sqrt(S) near the noise: the same d2 is lasting process noise (the dynamics miss)
+    s2, filt2, out2 = run([(None, None), (1.0, 1.2 * sigma), (20.0, 1.2 * sigma), (1.0, 1.2 * sigma), (1.0, sigma)])
+    assert "process noise" in out2[2].monitor.action and s2.monitor.q_km2_s3 > 0.0

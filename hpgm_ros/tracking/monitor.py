@@ -61,6 +61,14 @@ Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.sessi
   of a *refined* posterior: then the deterministic fit of the whole history is what failed to
   predict, and its history is dropped while ``q > 0`` (``refinement_suspended``; always with
   ``suspend_refinement``).
+  Where the innovation's sigma ``s`` exceeds ``inflate_above`` (3) measurement sigmas, the
+  prediction's own spread dominates ``S``: a miss there says the filter's spread is too small (a
+  non-Gaussian cloud early in a pass) more than that the dynamics are wrong, and lasting process
+  noise sized from that wide miss would be carried, undiminished, into every later and narrower
+  prediction.  There the reaction is a **wider mixture** instead: the previous posterior's
+  component covariances are inflated once by ``d2 / 2`` (so the prediction's spread would explain
+  the miss; particles moved away from their component means by the square root,
+  :func:`inflate_state`, no draws), ``q`` is left as it is.
 * ``maneuver``: **re-acquisition**.  The delta-v that explains the innovation is
   ``dv = 2 dr / dt`` (``dt`` since the previous update; a burn at an unknown, uniformly
   distributed time in the interval displaces the object by ``dv dt / 2`` on average; ``dr`` the
@@ -98,7 +106,7 @@ import numpy as np
 from scipy.stats import chi2
 
 __all__ = ["MONITOR_STATUSES", "MonitorConfig", "MonitorVerdict", "ModelMonitor", "Innovation", "impulse_glr",
-           "burn_covariance", "snc_start_covariance", "velocity_covariance", "widen_state", "chi2_sf_even"]
+           "burn_covariance", "inflate_state", "snc_start_covariance", "velocity_covariance", "widen_state", "chi2_sf_even"]
 
 MONITOR_STATUSES = ("ok", "model_mismatch", "maneuver")
 _ARCSEC_RAD = math.pi / (180.0 * 3600.0)
@@ -117,7 +125,9 @@ class MonitorConfig:
     of the delta-v that explains the innovation. ``max_q_km2_s3``: cap of the process noise.
     ``suspend_refinement``: drop the refinement history while the process noise is on.
     ``glr_updates``: M, the impulsive-manoeuvre GLR looks for a burn before each of the last M
-    updates (1: the one-innovation test only).
+    updates (1: the one-innovation test only). ``inflate_above``: a ``model_mismatch`` whose
+    innovation sigma ``sqrt(S)`` exceeds this many measurement sigmas (the prediction's own spread
+    dominates) inflates the previous posterior once instead of adding lasting process noise.
     """
 
     enabled: bool = True
@@ -130,6 +140,7 @@ class MonitorConfig:
     max_q_km2_s3: float = 1e-3
     suspend_refinement: bool = False
     glr_updates: int = 3
+    inflate_above: float = 3.0
 
     def __post_init__(self) -> None:
         if int(self.window) != self.window or self.window < 1:
@@ -140,6 +151,8 @@ class MonitorConfig:
                 raise ValueError(f"monitor {name} must lie in (0, 1), got {v}")
         if int(self.glr_updates) != self.glr_updates or self.glr_updates < 1:
             raise ValueError(f"monitor glr_updates must be an int >= 1, got {self.glr_updates}")
+        if not self.inflate_above >= 1.0:
+            raise ValueError(f"monitor inflate_above must be >= 1, got {self.inflate_above}")
         if not self.maneuver_sigma_factor > 0.0 or not self.max_q_km2_s3 > 0.0:
             raise ValueError("maneuver_sigma_factor and max_q_km2_s3 must be > 0")
 
@@ -499,6 +512,27 @@ def velocity_covariance(sigma_km_s: float) -> np.ndarray:
     Q = np.zeros((6, 6))
     Q[3:, 3:] = float(sigma_km_s) ** 2 * np.eye(3)
     return Q
+
+
+def inflate_state(state, factor: float):
+    """``state`` with every component covariance times ``factor`` (>= 1) and every particle moved
+    away from its component's mean by ``sqrt(factor)`` (deterministic: no draws; about the
+    mixture's mean where the particles' labels do not index its components)."""
+    from hpgm_ros.filters.mixture import GaussianMixture
+
+    f = float(factor)
+    mix = state.mixture
+    new_mix = GaussianMixture.from_components(mix.weights, mix.means, mix.covs * f, regularize=True)
+    particles, labels = state.particles, state.labels
+    if particles is not None:
+        r = math.sqrt(f)
+        if labels is not None and labels.shape[0] == particles.shape[0] and labels.size and \
+                int(labels.min()) >= 0 and int(labels.max()) < mix.n_components:
+            centre = mix.means[labels]
+        else:
+            centre = mix.moment_match()[0][None]
+        particles = centre + r * (particles - centre)
+    return replace(state, mixture=new_mix, particles=particles)
 
 
 def widen_state(state, Q: np.ndarray, rng: np.random.Generator):

@@ -79,11 +79,13 @@ from hpgm_ros.tracking.custody import (
     still_reacquiring,
 )
 from hpgm_ros.tracking.monitor import (
+    DOF_PER_UPDATE,
     Innovation,
     ModelMonitor,
     MonitorConfig,
     MonitorVerdict,
     burn_covariance,
+    inflate_state,
     snc_start_covariance,
     widen_state,
 )
@@ -779,6 +781,17 @@ class TrackingSession:
                     f"update ({mon.config.maneuver_sigma_factor:g} x the {dv * 1e3:.3g} m/s that explain the "
                     f"{miss_km:.3g} km miss in {dt:.0f} s), history dropped")
             prior = replace(prior, history=())
+        elif (verdict.status == "model_mismatch" and verdict.innovation_sigma_rad is not None
+              and verdict.innovation_sigma_rad > mon.config.inflate_above * float(np.max(meas.sigma_rad))):
+            # the prediction's own spread dominates the innovation (sqrt(S) >> the noise): the filter's
+            # spread is too small there, which lasting process noise sized from that wide miss would
+            # carry into every later, narrower prediction; inflate this prior once (a wider mixture)
+            d2_eff = max(float(verdict.innovation_d2 or 0.0), verdict.statistic / max(verdict.window_n, 1))
+            factor = max(d2_eff / DOF_PER_UPDATE, 1.0)
+            prior, _ = self._monitor_prior(inflate_state(st, factor), meas)
+            what = (f"the previous estimate's covariance inflated x {factor:.3g} once (sqrt(S) = "
+                    f"{verdict.innovation_sigma_rad / float(np.max(meas.sigma_rad)):.3g} x the noise: the prediction's "
+                    "spread, not the dynamics, dominates)")
         else:
             q = mon.raise_process_noise(miss_km, dt)
             with self.lock:
