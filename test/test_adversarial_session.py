@@ -1,4 +1,5 @@
-"""Adversarial reproductions of issue 15 that live in the tracking session (items 1, 5, 8).
+"""Adversarial reproductions of the reliability and security review that live in the tracking session.
+Items are the rows "#" of the table in docs/RELIABILITY.md, "Adversarial cases".
 
 Offline, through :class:`hpgm_ros.tracking.session.TrackingSession` with the real H-PGM filter on
 the NRHO scenario (500 particles), so the node and the studies share the behaviour (the node ==
@@ -27,13 +28,13 @@ from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.custody import CustodyConfig, jump_threshold_s
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
-PARTICLES = dict(particles=500, chains=50, seed=5, metrics_samples=100)
+PARTICLES = {"filter.n_particles": 500, "filter.pgm2.mcmc.n_chains": 50, "seed": 5, "metrics_samples": 100}
 DAY = 86400.0
 
 
 def _real_session(**session_changes):
     from hpgm_ros.nodes.common import frame_model_from, site_from
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS, filter_config_from, session_config_from
 
     p = {s.name: s.default for s in PARAMETERS}
     p.update(PARTICLES)
@@ -79,8 +80,8 @@ def test_a_forged_future_epoch_no_longer_blinds_the_tracker(nrho_obs):
 
 def _diag_custody(s):
     pytest.importorskip("rclpy")
-    from hpgm_ros.nodes import tracker_diagnostics as diag
     from hpgm_ros.nodes.common import level_name
+    from hpgm_ros.nodes.tracker import diagnostics as diag
 
     st = diag.custody_status("t", s.status(), 0.9999)
     return level_name(st.level), st.message
@@ -217,7 +218,7 @@ def _node(ros_context, ns, **params):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    base = dict(particles=300, truth_wait_s=0.0, metrics_samples=100)
+    base = {"filter.n_particles": 300, "truth_wait_s": 0.0, "metrics_samples": 100}
     base.update(params)
     return TrackerNode(context=ros_context, namespace=ns,
                        parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
@@ -246,7 +247,7 @@ def test_truth_cache_is_capped_and_pruned_and_dds_losses_are_counted(ros_context
         for data, seq in zip(raw, (1, 2, 7), strict=False):
             node._on_observation_raw(data, {"publication_sequence_number": seq})
         assert node.n_lost == 4 and node.n_received == 4
-        from hpgm_ros.nodes import tracker_diagnostics as diag
+        from hpgm_ros.nodes.tracker import diagnostics as diag
 
         st = diag.observations_status("t", node.session.status(), 1, "hpgm/observations", node.n_lost)
         assert {kv.key: kv.value for kv in st.values}["lost"] == "4"

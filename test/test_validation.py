@@ -86,9 +86,9 @@ def tracker(ros_context):
     from hpgm_ros.nodes.tracker import TrackerNode
 
     node = TrackerNode(node_name="tracker", namespace="/validation", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=600), Parameter("truth_wait_s", value=0.0),
+        Parameter("filter.n_particles", value=600), Parameter("truth_wait_s", value=0.0),
         Parameter("metrics_samples", value=200), Parameter("seed", value=2),
-        # the sigma range is changed at run time below (read-only without this: issue 15, item 9)
+        # the sigma range is changed at run time below (read-only without this)
         Parameter("allow_runtime_reconfigure", value=True)])
     yield node
     node.destroy_node()
@@ -260,7 +260,7 @@ def test_ordering_duplicates_gating_custody_and_time_jump(tracker, scenario, ros
     st = tr.state
     other = _carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi))
     feed(other)
-    # every old one counts in the streak (issue 15, item 1): old + gated = 2
+    # every old one counts in the streak: old + gated = 2
     assert delta()["gated"] == 1 and tr.state is st and len(tr.history) == 3 and tr.custody.streak == 2
     assert tr.last_gate_d2 > 18.42
     feed(_carrier(sc, 3, az_rad=(sc.observations[3].az_rad + math.radians(1.0)) % (2 * math.pi),
@@ -382,7 +382,8 @@ def fusing_tracker(ros_context):
     from hpgm_ros.nodes.tracker import TrackerNode
 
     node = TrackerNode(node_name="tracker", namespace="/validation_bounds", context=ros_context,
-                       parameter_overrides=[Parameter("particles", value=500), Parameter("fuse", value=["range"])])
+                       parameter_overrides=[Parameter("filter.n_particles", value=500), Parameter("filter.fuse",
+                                                                                                  value=["range"])])
     yield node
     node.destroy_node()
 
@@ -413,7 +414,7 @@ def test_inconsistent_bounds_are_refused_at_the_update_and_the_angles_fused(ros_
     from hpgm_ros.nodes.tracker import TrackerNode
 
     tr = TrackerNode(node_name="tracker", namespace="/validation_inconsistent", context=ros_context,
-                     parameter_overrides=[Parameter("particles", value=500), Parameter("fuse", value=["range"]),
+                     parameter_overrides=[Parameter("filter.n_particles", value=500), Parameter("filter.fuse", value=["range"]),
                                           Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=200)])
     try:
         tr._on_bounds(_bounds_carrier([_range(1.0, 2.0)]))
@@ -437,8 +438,10 @@ def test_random_carrier_mutations_are_each_counted_once(ros_context, scenario):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    tr = TrackerNode(node_name="tracker", namespace="/validation_fuzz", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=200), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100)])
+    tr = TrackerNode(node_name="tracker", namespace="/validation_fuzz", context=ros_context,
+                     parameter_overrides=[
+        Parameter("filter.n_particles", value=200), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples",
+                                                                                                    value=100)])
     from rclpy.logging import LoggingSeverity
 
     tr.get_logger().set_level(LoggingSeverity.ERROR)  # keep the 400 warnings out of the log
@@ -486,7 +489,7 @@ def test_counters_and_custody_survive_a_restart(ros_context, scenario, tmp_path)
     from hpgm_ros.nodes.tracker import TrackerNode
 
     sc = scenario
-    params = [Parameter("particles", value=500), Parameter("truth_wait_s", value=0.0),
+    params = [Parameter("filter.n_particles", value=500), Parameter("truth_wait_s", value=0.0),
               Parameter("metrics_samples", value=100), Parameter("custody_loss_streak", value=1),
               Parameter("state_file", value=str(tmp_path / "t.state"))]
     tr = TrackerNode(node_name="tracker", namespace="/validation_restart", context=ros_context,
@@ -516,7 +519,7 @@ def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ro
     """Three observations stamped 10 years ahead (a broken clock; inside epoch_window_s) are a gap streak:
     two refused (gap), the third re-initialises there. The true observations that follow are then more
     than max_gap_s *before* the estimate: they are a streak too (refused as old), and the third
-    re-initialises from the prior at the three true epochs (issue 15, item 1), instead of every true
+    re-initialises from the prior at the three true epochs, instead of every true
     observation being refused for ever."""
     from rclpy.parameter import Parameter
 
@@ -524,7 +527,7 @@ def test_custody_recovers_from_a_reinitialisation_at_a_corrupted_future_epoch(ro
 
     sc = scenario
     tr = TrackerNode(node_name="tracker", namespace="/validation_future", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=500), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100),
+        Parameter("filter.n_particles", value=500), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples", value=100),
         # stamps 10 years ahead are in the future of the system clock too: refused as "future" before
         # the journal with the default future_reference (test_adversarial_graph.py); this test is about
         # the custody rules behind that check, so it compares with the stream (playback)

@@ -1,0 +1,108 @@
+"""The nodes' ``filter.*`` parameters are generated from FilterConfig: every setting reachable, one
+name per knob, the node defaults equal to the offline ones (but the documented exceptions), and
+docs/NODES.md's table and config/*.yaml in step with the dataclasses."""
+from __future__ import annotations
+
+import pathlib
+from dataclasses import replace
+
+import pytest
+import yaml
+
+from hpgm_ros.filters.hpgm import FilterConfig
+from hpgm_ros.filters.pgm2 import MCMCConfig
+from hpgm_ros.filters.refine import RefineConfig
+from hpgm_ros.nodes import filter_parameters as fp
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _tracker_specs():
+    from hpgm_ros.nodes.tracker import PARAMETERS
+    return {s.name: s for s in PARAMETERS}
+
+
+def test_every_setting_is_a_parameter_with_a_description():
+    paths = [p for p, _v, _t in fp.filter_settings()]
+    assert len(paths) == len(set(paths)) > 40
+    for must in ("n_particles", "pgm1.variant", "pgm2.mcmc.n_chains", "refine.max_history", "propagator",
+                 "kf.range_km", "ukf.kappa", "large_n_threshold"):
+        assert must in paths, must
+    specs = _tracker_specs()
+    for path in paths:
+        spec = specs[f"filter.{path}"]
+        assert spec.read_only and len(spec.description) > 10, spec
+    # one name per knob: the flat names of before are not declared
+    for old in ("particles", "components", "chains", "burn_in", "pgm1_variant", "pgm1_posterior", "method", "fuse",
+                "gate_probability", "n_particles", "min_points"):
+        assert old not in specs, old
+
+
+def test_node_defaults_are_the_offline_defaults_but_the_gate():
+    specs = _tracker_specs()
+    node = fp.filter_config_from({n: s.default for n, s in specs.items()})
+    assert set(fp.NODE_DEFAULTS) == {"gate_probability"}
+    assert node == FilterConfig(gate_probability=0.9999)
+    assert fp.filter_config_from({}) == node
+
+
+def test_nested_and_unset_settings_reach_the_filter():
+    p = {"filter.refine.max_history": 100, "filter.propagator": "numba", "filter.pgm2.mcmc.n_chains": 51,
+         "filter.kf.range_km": [1.0e5, 4.0e5], "filter.pgm2.prior_components": 12, "filter.method": "hpgm",
+         "filter.pgm1.max_linearization_error": 2.5, "filter.fuse": ["range"]}
+    cfg = fp.filter_config_from(p)
+    assert cfg == replace(FilterConfig(method="hpgm", gate_probability=0.9999, fuse=("range",), propagator="numba"),
+                          refine=RefineConfig(max_history=100),
+                          pgm2=replace(FilterConfig().pgm2, mcmc=MCMCConfig(n_chains=51), prior_components=12),
+                          kf=replace(FilterConfig().kf, range_km=(1.0e5, 4.0e5)),
+                          pgm1=replace(FilterConfig().pgm1, max_linearization_error=2.5))
+    # the sentinel 0 stands for None ("the method's default")
+    unset = fp.filter_config_from({"filter.pgm2.prior_components": 0, "filter.pgm1.max_linearization_error": 0.0})
+    assert unset.pgm2.prior_components is None and unset.pgm1.max_linearization_error is None
+    with pytest.raises(ValueError, match="kf.poly_degree"):
+        fp.filter_config_from({"filter.kf.poly_degree": 99})
+
+
+def test_the_catalog_declares_the_filter_settings_its_tracks_use():
+    from hpgm_ros.nodes.catalog import PARAMETERS
+    names = {s.name for s in PARAMETERS}
+    filt = {f"filter.{p}" for p, _v, _t in fp.filter_settings()}
+    assert filt - names == {"filter.fuse", "filter.fuse_order", "filter.gate_probability"}
+    assert {s.name: s.default for s in PARAMETERS}["filter.prior_velocity_km_s"] == 3.0
+
+
+def test_docs_table_is_the_generated_one():
+    text = (REPO / "docs" / "NODES.md").read_text(encoding="utf-8")
+    assert fp.DOC_BEGIN in text, "docs/NODES.md lost its generated filter table"
+    got = text.split(fp.DOC_BEGIN, 1)[1].split(fp.DOC_END, 1)[0]
+    assert got == fp.markdown_table(), ("docs/NODES.md's filter table is stale: regenerate it with "
+                                        "python -m hpgm_ros.nodes.filter_parameters docs/NODES.md")
+
+
+def test_update_docs_rewrites_only_the_table(tmp_path):
+    doc = tmp_path / "N.md"
+    doc.write_text("# head\n" + fp.DOC_BEGIN + "| stale |\n" + fp.DOC_END + "\n\n## next\n", encoding="utf-8")
+    assert fp.update_docs(str(doc)) and not fp.update_docs(str(doc))
+    text = doc.read_text(encoding="utf-8")
+    assert text.startswith("# head\n") and text.endswith(fp.DOC_END + "\n\n## next\n") and "| stale |" not in text
+    assert "`filter.refine.max_history`" in text
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+@pytest.mark.parametrize("name", ["nrho", "l2", "butterfly"])
+def test_the_shipped_params_files_name_declared_parameters(name):
+    doc = yaml.safe_load((REPO / "config" / f"{name}.yaml").read_text(encoding="utf-8"))
+    params = _flatten(doc["tracker"]["ros__parameters"])
+    unknown = sorted(set(params) - set(_tracker_specs()) - {"use_sim_time"})
+    assert unknown == [], f"config/{name}.yaml sets parameters the tracker does not declare: {unknown}"
+    cfg = fp.filter_config_from(params)
+    assert cfg.fuse == ("range",) and cfg.n_particles == 20000
