@@ -178,3 +178,23 @@ def test_summarize_runs_medians_and_custody(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| hpgm | 3 | 300, 300, 300 |" in out and "| pgm1 | 2 (1 raised) |" in out
     assert json.loads((tmp_path / "sum.json").read_text())["hpgm"]["n_runs"] == 3
+
+
+def test_the_step_record_is_the_json_contract():
+    """A typed record per update: its fields cover STEP_KEYS and its JSON keeps the field order."""
+    from dataclasses import fields
+
+    from hpgm_ros.analysis.experiment import ExperimentSpec, StepRecord
+
+    names = [f.name for f in fields(StepRecord)]
+    assert set(STEP_KEYS) <= set(names)
+    rec = StepRecord(index=1, t_s=0.0, stage="pgm2")
+    assert list(rec.as_json()) == [n for n in names if n != "metrics_error"]
+    rec.metrics_error = "singular"
+    assert rec.as_json()["metrics_error"] == "singular"
+    spec = ExperimentSpec("nrho", "hpgm", 100, 1, fuse="range, rates,range")
+    assert spec.fuse == ("range", "rates") and spec.truth_dynamics == "cr3bp" and spec.amr_of("j2-srp") > 0
+    with pytest.raises(ValueError, match="needs dynamics 'ephemeris'"):
+        ExperimentSpec("nrho", "hpgm", 100, 1, force_model="j2")
+    with pytest.raises(ValueError, match="unknown scenario"):
+        ExperimentSpec("mars", "hpgm", 100, 1)
