@@ -16,6 +16,7 @@ from typing import Sequence
 COMMANDS: dict[str, tuple[str, str]] = {
     "scenario": ("hpgm_ros.commands.scenario", "build a paper scenario (truth + observations) and print it"),
     "bench": ("hpgm_ros.commands.bench", "benchmarks (propagation, clustering, updates, full pass)"),
+    "warmup": ("hpgm_ros.commands.warmup", "compile (or load) the default propagator's numba kernel; the install step runs it"),
     "experiment": ("hpgm_ros.commands.experiment", "run one filter method on one scenario offline"),
     "reproduce": ("hpgm_ros.commands.reproduce", "reproduce the paper's section 5"),
     "study": ("hpgm_ros.commands.study", "scenario x method x particles x seeds grid on Dask (local cluster or scheduler)"),

@@ -5,7 +5,8 @@
 # After sourcing: HPGM_REPO (repo root), HPGM_VENV (venv dir), HPGM_PY (the venv's python), and
 # AMENT_PREFIX_PATH starts with HPGM_VENV (so get_package_share_directory('hpgm_ros') works).
 # Environment knobs: PYTHON (interpreter used to create the venv, default python3),
-# HPGM_VENV (venv location, default <repo>/.venv), HPGM_FORCE_INSTALL=1 (reinstall anyway).
+# HPGM_VENV (venv location, default <repo>/.venv), HPGM_FORCE_INSTALL=1 (reinstall anyway),
+# HPGM_SKIP_WARMUP=1 (do not compile the numba propagator kernel here).
 
 hpgm_die() {
     printf 'hpgm_ros setup: %s\n' "$*" >&2
@@ -118,6 +119,39 @@ if [ "${HPGM_FORCE_INSTALL:-0}" = 1 ] || [ "$(cat "$hpgm_stamp" 2>/dev/null)" !=
     fi
 fi
 [ -e "$HPGM_VENV/share/hpgm_ros/config" ] || hpgm_link_share
+
+# ---- the default propagator's compiled kernel ---------------------------------------------------
+# Where numba imports, the filter's default propagator is the numba DOP853; its kernel is compiled
+# here (`python -m hpgm_ros warmup`, ~30 s of CPU once) into numba's on-disk cache, so no test and
+# no first update pays for it. Redone when the requirements, the kernel's source (numba keys its
+# cache on the file's mtime and size) or the CPU change, or the cache files are gone.
+hpgm_jit_src="$HPGM_REPO/hpgm_ros/astro/dynamics_jit.py"
+hpgm_jit_stamp="$HPGM_VENV/.hpgm_ros-warmup.stamp"
+hpgm_jit_key="$hpgm_hash $(stat -c '%Y.%s' "$hpgm_jit_src" 2>/dev/null) $(grep -m1 '^model name' /proc/cpuinfo 2>/dev/null)"
+hpgm_jit_ready() {
+    [ "$(cat "$hpgm_jit_stamp" 2>/dev/null)" = "$hpgm_jit_key" ] || return 1
+    # the cache sits beside the module when that directory is writable (an editable install)
+    if [ -w "$HPGM_REPO/hpgm_ros/astro" ] && "$HPGM_PY" -c 'import numba' >/dev/null 2>&1; then
+        compgen -G "$HPGM_REPO/hpgm_ros/astro/__pycache__/dynamics_jit.drive-*.nbi" >/dev/null || return 1
+    fi
+}
+hpgm_warmup() {
+    echo "hpgm_ros setup: preparing the default propagator (numba compiles its kernel once: ~30 s of CPU)" >&2
+    "$HPGM_PY" -m hpgm_ros warmup >&2 \
+        || hpgm_die "'python -m hpgm_ros warmup' failed: the numba propagator does not build (see above)."
+    printf '%s\n' "$hpgm_jit_key" >"$hpgm_jit_stamp"
+}
+if [ "${HPGM_SKIP_WARMUP:-0}" != 1 ] && ! hpgm_jit_ready; then
+    if command -v flock >/dev/null 2>&1; then
+        exec 9>"$HPGM_VENV/.hpgm_ros-install.lock"
+        flock 9
+        hpgm_jit_ready || hpgm_warmup
+        flock -u 9
+        exec 9>&-
+    else
+        hpgm_warmup
+    fi
+fi
 
 # The venv is an ament prefix (the ROS wheels install their share/ there too).
 case ":${AMENT_PREFIX_PATH:-}:" in

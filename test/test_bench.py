@@ -36,9 +36,15 @@ def test_bench_filter_and_propagate_json(tmp_path):
         assert {f"propagate_40min_{b}", f"propagate_24h_prior_{b}", f"propagate_24h_ephemeris_{b}"} <= names
         assert doc["propagation_speedup_min_by_backend"][b] > 0
     assert doc["propagation_speedup_min_all_cases"] <= doc["propagation_speedup_vs_solve_ivp"]
+    # the default backend is named, and is what the filter benchmark ran with
+    from hpgm_ros.astro.dynamics import default_backend
+    assert doc["default_backend"] == default_backend() in backends and doc["default_backend_reason"]
+    assert doc["propagation_speedup_min_default_backend"] == \
+        doc["propagation_speedup_min_by_backend"][doc["default_backend"]]
     prof = doc["filter_profile_s"]["nrho_pass_hpgm@300"]
     assert {"propagation", "clustering", "mcmc", "pgm2_update", "pgm1_update", "metrics", "other"} <= set(prof)
     assert prof["propagation"] > 0 and prof["mcmc"] > 0 and prof["metrics_per_update"] > 0
     passes = [r for r in doc["results"] if r["name"] == "nrho_pass_hpgm"]
+    assert passes[0]["propagator"] == doc["default_backend"]
     assert sum(v for k, v in passes[0]["profile_s"].items() if k != "metrics_per_update") \
         == pytest.approx(passes[0]["wall_s"])

@@ -32,7 +32,9 @@ except ImportError:  # the pre-refactor layout, used to record the reference
 REFERENCE = Path(__file__).parent / "data" / "filter_stages_reference.json"
 N_OBS = 4
 SEED = 3
-_FAST = dict(n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)))
+# propagator="numpy": the reference was recorded with the numpy propagator (the default then);
+# the default numba one agrees with it to the integration tolerance, not to the bit
+_FAST = dict(n_particles=2000, pgm2=PGM2Config(mcmc=MCMCConfig(n_chains=60)), propagator="numpy")
 
 #: name -> (FilterConfig keywords, characteristics to bound or None)
 CASES = {

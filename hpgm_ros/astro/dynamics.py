@@ -28,6 +28,8 @@ ephemeris (Earth, Moon, Sun point masses) one.
 """
 from __future__ import annotations
 
+import logging
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,12 +55,23 @@ __all__ = [
     "CR3BPRHS",
     "BACKENDS",
     "backend_available",
+    "BACKEND_ENV",
+    "default_backend",
+    "default_backend_reason",
+    "warm_up",
     "set_compiled_threads",
     "compiled_threads",
 ]
 
-#: Integrator backends: the vectorised numpy core (default) and the compiled per-particle twin.
+#: Integrator backends: the vectorised numpy core and the compiled per-particle twin (numba).
+#: The filter's default is :func:`default_backend` (numba where it imports, else numpy); the
+#: functions of this module keep ``backend="numpy"`` as their own default.
 BACKENDS = ("numpy", "numba")
+#: Environment variable that overrides :func:`default_backend` (``numpy`` or ``numba``).
+BACKEND_ENV = "HPGM_PROPAGATOR"
+
+_log = logging.getLogger("hpgm_ros.propagator")
+_fallback_said = False
 
 
 def backend_available(backend: str) -> bool:
@@ -69,6 +82,60 @@ def backend_available(backend: str) -> bool:
         from .dynamics_jit import available
         return available()
     return False
+
+
+def default_backend_reason() -> str:
+    """Why :func:`default_backend` answers what it does (one sentence, for logs and ``bench --json``)."""
+    forced = os.environ.get(BACKEND_ENV, "").strip()
+    if forced:
+        return f"{BACKEND_ENV}={forced}"
+    if backend_available("numba"):
+        return "numba imports: the compiled DOP853 (hpgm_ros/astro/dynamics_jit.py)"
+    return "numba does not import here: the numpy DOP853 runs instead (about 2x slower)"
+
+
+def default_backend() -> str:
+    """The propagator backend a filter uses unless told otherwise (``FilterConfig.propagator``).
+
+    ``numba`` where numba imports (its kernel is compiled once, at install time, by
+    ``python -m hpgm_ros warmup``, and loaded from numba's cache after), ``numpy`` where it does
+    not (said once in the log, logger ``hpgm_ros.propagator``).  ``HPGM_PROPAGATOR=numpy|numba``
+    overrides the choice (``numba`` without numba installed is an error).  The two agree to the
+    integration tolerance, not to the bit (docs/BENCHMARKS.md, "Propagator backends").
+    """
+    global _fallback_said
+    forced = os.environ.get(BACKEND_ENV, "").strip()
+    if forced:
+        if forced not in BACKENDS:
+            raise ValueError(f"{BACKEND_ENV}={forced!r}: choose one of {', '.join(BACKENDS)}")
+        if not backend_available(forced):
+            raise RuntimeError(f"{BACKEND_ENV}={forced} but numba does not import here "
+                               "(pip install -r requirements.txt, or unset it)")
+        return forced
+    if backend_available("numba"):
+        return "numba"
+    if not _fallback_said:
+        _fallback_said = True
+        _log.warning("propagator: %s", default_backend_reason())
+    return "numpy"
+
+
+def warm_up(backend: str | None = None) -> dict:
+    """Make ``backend`` (default :func:`default_backend`) ready to run: for numba, compile its
+    kernel or load it from numba's on-disk cache (once per process; later calls return at once).
+
+    Returns ``{"backend", "seconds", "compiled"}``: ``compiled`` True when this call compiled
+    the kernel (no usable cache: it was missing, stale, or for another CPU), False when it was
+    loaded from the cache, None for numpy (nothing to prepare) or when already warm.
+    ``python -m hpgm_ros warmup`` (run by the install step) calls it; :class:`Filter
+    <hpgm_ros.filters.hpgm.Filter>` calls it when built, so a tracker pays the load (~0.5 s)
+    at start-up rather than in its first update.
+    """
+    b = default_backend() if backend is None else backend
+    if b == "numpy":
+        return {"backend": b, "seconds": 0.0, "compiled": None}
+    from . import dynamics_jit
+    return {"backend": b, **dynamics_jit.warm_up()}
 
 #: Particle reached every output time.
 STATUS_OK = 0

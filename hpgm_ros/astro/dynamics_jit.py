@@ -49,7 +49,7 @@ import os
 import numpy as np
 from scipy.integrate._ivp import dop853_coefficients as _dop853
 
-__all__ = ["available", "propagate_compiled", "ephemeris_params", "KIND_CR3BP", "KIND_EPHEMERIS"]
+__all__ = ["available", "warm_up", "cache_dir", "propagate_compiled", "ephemeris_params", "KIND_CR3BP", "KIND_EPHEMERIS"]
 
 KIND_CR3BP = 0
 KIND_EPHEMERIS = 1
@@ -701,6 +701,41 @@ def kernel():
     if not _HAVE_NUMBA:
         raise RuntimeError("backend 'numba' needs the numba package (pip install -r requirements.txt)")
     return drive
+
+
+_warm = False
+
+
+def cache_dir() -> str | None:
+    """Where numba reads and writes this module's compiled kernels (None without numba)."""
+    return drive.stats.cache_path if _HAVE_NUMBA else None
+
+
+def warm_up() -> dict:
+    """Compile the kernel, or load it from numba's cache, by carrying one CR3BP particle a short
+    way (the one signature every call of :func:`propagate_compiled` uses); once per process.
+
+    Returns ``{"seconds": wall s, "compiled": True (no usable cache: compiled now, and cached
+    for later processes) | False (loaded from the cache) | None (already warm), "cache_dir"}``.
+    """
+    global _warm
+    if _warm:
+        return {"seconds": 0.0, "compiled": None, "cache_dir": cache_dir()}
+    d = kernel()
+    import time
+
+    from .constants import EARTH_MOON
+
+    misses = sum(d.stats.cache_misses.values())
+    w0 = time.perf_counter()
+    x = np.array([[1.02, 0.0, -0.18, 0.0, -0.1, 0.0]])   # near the 9:2 NRHO (synodic nondim)
+    params = np.zeros(_P_LEN)
+    params[0] = EARTH_MOON.mu
+    propagate_compiled(KIND_CR3BP, params, np.zeros((1, 1, 1)), x, 0.0, np.array([1e-3]), 1.0, rtol=1e-10,
+                       atol=1e-12, stm=True, re2=0.0, rm2=0.0, max_steps=1000, first_step=None)
+    _warm = True
+    compiled = sum(d.stats.cache_misses.values()) > misses or not CACHE
+    return {"seconds": time.perf_counter() - w0, "compiled": bool(compiled), "cache_dir": cache_dir()}
 
 
 def propagate_compiled(kind: int, params, coef, arr, t0, targets, direction, *, rtol, atol, stm,

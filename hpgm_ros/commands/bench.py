@@ -49,7 +49,12 @@ the fastest backend per case; ``propagation_speedup_min_all_cases`` includes the
 cases; ``propagation_speedup_min_by_backend`` / ``..._cpu_min_by_backend`` per backend;
 ``backend_first_call_s`` the first call (numba: compilation or loading its cache).
 
-``filter --propagator numba`` runs the filter with that backend; its ``nrho_pass_hpgm`` row has
+``default_backend`` (top level): the backend a filter uses unless told otherwise
+(:func:`hpgm_ros.astro.dynamics.default_backend`: ``numba`` where it imports, else ``numpy``;
+``default_backend_reason`` says which and why); ``propagation_speedup_min_default_backend`` is
+the minimum per-particle speed-up over every case at the largest size with it.
+
+``filter`` runs the filter with the default backend (``--propagator`` picks another); its ``nrho_pass_hpgm`` row has
 ``profile_s`` / ``profile_cpu_s`` (seconds per stage, :class:`StageProfile`), also collected in
 ``filter_profile_s``, and ``large_n_threshold`` / ``large_n_shortcuts`` (whether the
 large-ensemble shortcuts of ``FilterConfig.large_n_threshold`` were on; ``--large-n-threshold``).
@@ -228,7 +233,7 @@ def bench_propagate(args: argparse.Namespace) -> dict:
     ephemeris dynamics)."""
     from hpgm_ros.astro import ephemeris_dynamics as ed
     from hpgm_ros.astro.constants import EARTH_MOON as C
-    from hpgm_ros.astro.dynamics import STATUS_NAMES, STATUS_OK, backend_available, propagate
+    from hpgm_ros.astro.dynamics import STATUS_NAMES, STATUS_OK, backend_available, default_backend, propagate
     from hpgm_ros.astro.ephemeris import de421
 
     sizes = [args.particles] if args.particles else sorted(args.sizes)
@@ -345,6 +350,7 @@ def bench_propagate(args: argparse.Namespace) -> dict:
         # ... over every case (CR3BP and ephemeris), fastest backend per case; per backend.
         "propagation_speedup_min_all_cases": float(min(best.values())),
         "propagation_speedup_min_by_backend": by_backend,
+        "propagation_speedup_min_default_backend": by_backend.get(default_backend()),
         "propagation_speedup_cpu_min_by_backend": {
             b: float(min(r["speedup_per_particle_cpu"] for r in top if r["backend"] == b)) for b in backends},
         "backends": backends,
@@ -389,7 +395,7 @@ def bench_filter(args: argparse.Namespace) -> dict:
     results = []
     for n in sorted(args.sizes):
         # the paper's H-PGM pass (the timings the issues quote), not the default hpgm-refine
-        filt = Filter(FilterConfig(method="hpgm", n_particles=n, propagator=args.propagator,
+        filt = Filter(FilterConfig(method="hpgm", n_particles=n, propagator=_filter_backend(args),
                                    **({} if args.large_n_threshold is None else
                                       {"large_n_threshold": args.large_n_threshold})), sensor)
 
@@ -435,7 +441,7 @@ def bench_filter(args: argparse.Namespace) -> dict:
         profile["metrics_per_update"] = time.perf_counter() - w0
         results.append({"name": "nrho_pass_hpgm", "particles": n, "wall_s": wall, "cpu_s": cpu,
                         "peak_rss_mb": _peak_rss_mb(), "n_observations": len(obs),
-                        "propagator": args.propagator,
+                        "propagator": filt.config.propagator,
                         "large_n_threshold": filt.config.large_n_threshold,
                         "large_n_shortcuts": filt.config.ensemble().large,
                         "profile_s": profile, "profile_cpu_s": prof.exclusive_s(cpu, cpu=True),
@@ -600,8 +606,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS,
                         help="integrator backends 'propagate' times on the same clouds in one run "
                              "(numpy always; numba where installed; default: all)")
-    parser.add_argument("--propagator", default="numpy", choices=BACKENDS,
-                        help="integrator backend of the filter in 'filter' (FilterConfig.propagator)")
+    parser.add_argument("--propagator", default=None, choices=BACKENDS,
+                        help="integrator backend of the filter in 'filter' (FilterConfig.propagator; "
+                             "default: the default backend, numba where it imports)")
     parser.add_argument("--large-n-threshold", type=int, default=None, metavar="N",
                         help="FilterConfig.large_n_threshold of 'filter' (default: the FilterConfig default, "
                              "50000; above it the large-ensemble shortcuts are on)")
@@ -611,6 +618,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_blas_threads_argument(parser)
     parser.add_argument("--persist-dir", default=".",
                         help="directory for the 'persist' benchmark's files (default: current directory)")
+
+
+def _filter_backend(args: argparse.Namespace) -> str:
+    """The filter's propagator in 'filter': ``--propagator``, else the default backend."""
+    from hpgm_ros.astro.dynamics import default_backend
+    return args.propagator or default_backend()
 
 
 def _propagator_threads() -> int:
@@ -670,8 +683,14 @@ def run(args: argparse.Namespace) -> int:
             or any(n < 100 for n in args.sizes):
         print("bench: --particles, --subsample and --repeats must be >= 1 and --sizes >= 100", file=sys.stderr)
         return 2
+    from hpgm_ros.astro.dynamics import default_backend, default_backend_reason
+
     doc: dict = {
         "benchmarks": names,
+        # the propagator a filter uses unless told otherwise (numba where it imports; numpy is
+        # the fallback, and the reason says so)
+        "default_backend": default_backend(),
+        "default_backend_reason": default_backend_reason(),
         "machine": {
             "python": platform.python_version(),
             "numpy": np.__version__,

@@ -47,7 +47,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from hpgm_ros.astro.dynamics import BACKENDS
+from hpgm_ros.astro.dynamics import BACKENDS, default_backend, warm_up
 from hpgm_ros.astro.propagation import CR3BPModel
 from hpgm_ros.astro.protocols import DynamicsModel
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
@@ -202,10 +202,13 @@ class FilterConfig:
     fuse : characteristic names (range, rates, energy, jacobi) fused after the first update.
     fuse_order : "after" (angles, then bounds) or "before".
     rtol, atol : propagator tolerances (nondimensional states).
-    propagator : integrator backend of the propagator, ``numpy`` (default: the vectorised DOP853)
-        or ``numba`` (the same DOP853 compiled per particle, ~2x faster; results agree to the
-        tolerance, not to the bit; :mod:`hpgm_ros.astro.dynamics_jit`).  Not part of
-        :meth:`as_flat_dict` (the persistence fingerprint), like a thread count.
+    propagator : integrator backend of the propagator, ``numba`` (the default where numba
+        imports: the DOP853 compiled per particle, 1.3-4x faster than numpy;
+        :mod:`hpgm_ros.astro.dynamics_jit`) or ``numpy`` (the vectorised DOP853; the default
+        where numba is missing); :func:`hpgm_ros.astro.dynamics.default_backend` picks it
+        (``HPGM_PROPAGATOR`` overrides).  The two agree to the integration tolerance, not to
+        the bit, so a run's numbers depend on it (docs/BENCHMARKS.md, "Propagator backends").
+        Not part of :meth:`as_flat_dict` (the persistence fingerprint), like a thread count.
     large_n_threshold : particle count above which the large-ensemble shortcuts apply (default
         50,000; :class:`~hpgm_ros.filters.stages.EnsembleSettings`): every clustering fits k-means
         to 20,000 distinct particles and assigns all of them to the nearest centre, and PGM-II
@@ -246,7 +249,7 @@ class FilterConfig:
     rtol: float = 1e-10
     atol: float = 1e-12
     gate_probability: float = 0.0
-    propagator: str = "numpy"
+    propagator: str = field(default_factory=default_backend)
     large_n_threshold: int = 50_000
 
     def __init__(self, **kw: Any) -> None:
@@ -409,6 +412,8 @@ class Filter:
         self.dynamics = CR3BPModel(sensor.model) if dynamics is None else dynamics
         self.schedule = schedule_for(config)
         self._ensemble = config.ensemble()
+        # the compiled propagator's kernel is loaded (or compiled) now, not in the first update
+        warm_up(config.propagator)
         self._sensors: dict = {}
         if config.fuse and bounds is not None:
             bounds.subset(config.fuse)  # validates that every requested bound exists
