@@ -19,8 +19,10 @@ ROS nodes through the read-only ``blas_threads`` parameter that
 The compiled propagator (``propagator: numba``, :mod:`hpgm_ros.astro.dynamics_jit`) has its own
 threads: particles are independent there (no synchronisation inside a step), so a second
 thread pays off where a BLAS thread does not.  :func:`limit_threads` sets them too
-(``propagator_threads``, default: the same ``n``; the commands' ``--propagator-threads M``).
-Its results do not depend on the thread count (bit for bit).
+(``propagator_threads``, default :func:`default_propagator_threads`: the cores this process may
+run on, at most :data:`MAX_DEFAULT_PROPAGATOR_THREADS` = 2; the commands' ``--propagator-threads
+M``).  Its results do not depend on the thread count (bit for bit).  Processes that are one of
+several workers (``study``'s Dask workers) pass their own count (one thread each).
 """
 from __future__ import annotations
 
@@ -28,10 +30,26 @@ import importlib
 import os
 
 __all__ = ["DEFAULT_BLAS_THREADS", "THREAD_ENV_VARS", "limit_threads", "thread_pools", "propagator_threads",
-           "add_blas_threads_argument"]
+           "add_blas_threads_argument", "MAX_DEFAULT_PROPAGATOR_THREADS", "default_propagator_threads"]
 
 #: Threads per BLAS / OpenMP pool unless told otherwise (the fast setting, module docstring).
 DEFAULT_BLAS_THREADS = 1
+
+#: At most this many compiled-propagator threads unless told otherwise: the NRHO pass at 10^5
+#: particles on the 2-core development machine (docs/BENCHMARKS.md, "Propagator backends") is
+#: the measurement behind it; more cores are not measured, so not taken by default.
+MAX_DEFAULT_PROPAGATOR_THREADS = 2
+
+
+def default_propagator_threads() -> int:
+    """Threads of the compiled propagator unless told otherwise: the CPUs this process may run on
+    (its affinity mask), at most :data:`MAX_DEFAULT_PROPAGATOR_THREADS`."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):   # pragma: no cover - not Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(MAX_DEFAULT_PROPAGATOR_THREADS, cpus))
+
 
 #: Variables read by OpenBLAS, MKL, OpenMP, numexpr, Accelerate when they load: set too, so a
 #: library loaded later and every child process start with the same limit.
@@ -52,8 +70,8 @@ def limit_threads(n: int | None = None, propagator_threads: int | None = None) -
     Sets :data:`THREAD_ENV_VARS` to ``n``, imports numpy, scipy.linalg and sklearn.cluster (so
     their OpenBLAS / OpenMP libraries are loaded) and applies ``threadpoolctl.threadpool_limits(n)``
     for the rest of the process.  The compiled propagator gets ``propagator_threads`` threads
-    (default ``n``; :func:`hpgm_ros.astro.dynamics.set_compiled_threads`).  Calling it again replaces
-    the limits.
+    (default :func:`default_propagator_threads`; :func:`hpgm_ros.astro.dynamics.set_compiled_threads`).
+    Calling it again replaces the limits.
     """
     global _limiter
     n = DEFAULT_BLAS_THREADS if n is None else n
@@ -61,7 +79,7 @@ def limit_threads(n: int | None = None, propagator_threads: int | None = None) -
         raise ValueError(f"blas threads must be an int >= 1, got {n!r}")
     from hpgm_ros.astro.dynamics import set_compiled_threads
 
-    set_compiled_threads(n if propagator_threads is None else propagator_threads)
+    set_compiled_threads(default_propagator_threads() if propagator_threads is None else propagator_threads)
     for var in THREAD_ENV_VARS:
         os.environ[var] = str(n)
     for name in _POOL_MODULES:
@@ -104,4 +122,5 @@ def add_blas_threads_argument(parser) -> None:
                              f"see docs/RESULTS.md)")
     parser.add_argument("--propagator-threads", type=_positive, default=None, metavar="M",
                         help="threads of the compiled propagator (propagator: numba), which splits the "
-                             "particles into blocks (results identical for any M; default: --blas-threads)")
+                             "particles into blocks (results identical for any M; default: the cores "
+                             f"this process may use, at most {MAX_DEFAULT_PROPAGATOR_THREADS})")

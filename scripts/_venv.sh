@@ -124,10 +124,10 @@ fi
 # Where numba imports, the filter's default propagator is the numba DOP853; its kernel is compiled
 # here (`python -m hpgm_ros warmup`, ~30 s of CPU once) into numba's on-disk cache, so no test and
 # no first update pays for it. Redone when the requirements, the kernel's source (numba keys its
-# cache on the file's mtime and size) or the CPU change, or the cache files are gone.
+# cache on the file's content hash, and on the CPU) or the CPU change, or the cache files are gone.
 hpgm_jit_src="$HPGM_REPO/hpgm_ros/astro/dynamics_jit.py"
 hpgm_jit_stamp="$HPGM_VENV/.hpgm_ros-warmup.stamp"
-hpgm_jit_key="$hpgm_hash $(stat -c '%Y.%s' "$hpgm_jit_src" 2>/dev/null) $(grep -m1 '^model name' /proc/cpuinfo 2>/dev/null)"
+hpgm_jit_key="$hpgm_hash $(sha256sum "$hpgm_jit_src" 2>/dev/null | cut -d' ' -f1) $(grep -m1 '^model name' /proc/cpuinfo 2>/dev/null)"
 hpgm_jit_ready() {
     [ "$(cat "$hpgm_jit_stamp" 2>/dev/null)" = "$hpgm_jit_key" ] || return 1
     # the cache sits beside the module when that directory is writable (an editable install)

@@ -9,7 +9,7 @@ import sys
 import pytest
 from threadpoolctl import threadpool_info
 
-from hpgm_ros.threads import DEFAULT_BLAS_THREADS, THREAD_ENV_VARS, limit_threads, propagator_threads
+from hpgm_ros.threads import DEFAULT_BLAS_THREADS, THREAD_ENV_VARS, default_propagator_threads, limit_threads, propagator_threads
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -32,10 +32,12 @@ def test_limit_threads_sets_every_loaded_pool_and_the_environment(restore_defaul
     assert all(os.environ[v] == "2" for v in THREAD_ENV_VARS)
     limit_threads(1)
     assert _pools_threads() == {1}
-    assert propagator_threads() == 1                   # the compiled propagator follows n ...
-    limit_threads(1, propagator_threads=2)             # ... unless told otherwise
-    assert _pools_threads() == {1} and propagator_threads() == 2
-    limit_threads(1)
+    # the compiled propagator: the usable cores, at most two (it does not follow n) ...
+    cores = len(os.sched_getaffinity(0))
+    assert propagator_threads() == default_propagator_threads() == min(2, cores)
+    limit_threads(1, propagator_threads=3)             # ... unless told otherwise
+    assert _pools_threads() == {1} and propagator_threads() == 3
+    limit_threads(1, propagator_threads=1)
     assert propagator_threads() == 1
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError):

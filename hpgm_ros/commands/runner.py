@@ -117,7 +117,8 @@ def local_cluster(n_workers: int):
 
 
 def _call(fn: Callable[[Any], Any], item: Any, blas_threads: int) -> Any:
-    limit_threads(blas_threads)
+    # one of several worker processes: the compiled propagator gets blas_threads threads too
+    limit_threads(blas_threads, blas_threads)
     return fn(item)
 
 

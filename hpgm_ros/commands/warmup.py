@@ -6,8 +6,9 @@ do): where numba imports, the filter's default propagator is the compiled DOP853
 time on a loaded 2-core machine, ~30 s of CPU) and caches on disk (``hpgm_ros/astro/__pycache__``,
 or numba's per-user cache where that is not writable).  Compiling it here keeps that cost out of
 a user's first update and out of every test's timing; a later process loads the cached kernel
-(about 0.5-3 s, by load).  An edit of ``dynamics_jit.py`` (a new mtime) or another CPU makes
-numba compile anew, which the next ``warmup`` does.
+(about 0.5-3 s, by load).  numba keys the cache on the content hash of ``dynamics_jit.py``, its
+own version and the CPU, so a fresh clone of the same source reuses nothing stale: an edit of
+the kernel, a numba upgrade or another CPU makes it compile anew, which the next ``warmup`` does.
 
 Prints one line (backend, compiled or loaded, seconds, cache directory); ``--json`` writes the
 same as JSON.  Exit status 0 also where numba is missing (the numpy fallback needs no warm-up:
