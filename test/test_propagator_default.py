@@ -90,3 +90,16 @@ def test_warmup_command_with_the_numpy_fallback():
                          timeout=300, env=env, cwd=REPO)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "propagator numpy" in out.stdout and "nothing to prepare" in out.stdout
+
+
+def test_heyoka_comparison_skips_cleanly_without_heyoka(capsys):
+    """heyoka is optional (not in requirements.txt): the comparison script says so and exits 0."""
+    import importlib.util
+
+    if importlib.util.find_spec("heyoka") is not None:
+        pytest.skip("heyoka is installed here: the script would run the whole measurement")
+    spec = importlib.util.spec_from_file_location("heyoka_compare", REPO / "scripts" / "heyoka_compare.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--particles", "100"]) == 0
+    assert "heyoka is not installed" in capsys.readouterr().out
