@@ -41,6 +41,8 @@ def test_json_contract_keys_and_types(tiny):
     assert (r["scenario"], r["method"], r["particles"], r["seed"]) == ("nrho", "hpgm", 1000, 3)
     assert [s["stage"] for s in r["steps"]] == ["pgm2", "pgm2", "pgm1"]
     assert r["failed_at_step"] is None and r["error"] is None
+    from hpgm_ros.astro.dynamics import default_backend
+    assert r["propagator"] == default_backend()          # the backend the run's numbers came from
     for s in r["steps"]:
         assert set(STEP_KEYS) <= set(s)
         for key in ("std_inertial", "std_enu", "crlb_std_inertial", "crlb_std_enu"):

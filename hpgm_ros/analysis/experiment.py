@@ -358,6 +358,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
                   "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U",
                   "std_enu_fixed": "site East-North-Up axes; velocity = Earth-fixed v - w_E x r on E, N, U"},
         "config": config_dict(cfg),
+        # the integrator backend (numba by default where it imports): numbers differ in the last digits
+        "propagator": cfg.propagator,
         "bounds": bounds.as_dict() if bounds is not None else None,
         "steps": steps,
         "snapshots": snapshots,
