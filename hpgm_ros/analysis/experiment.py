@@ -359,6 +359,8 @@ def _document(spec: ExperimentSpec, run: _Run, steps: list[dict], snapshots: dic
                   "std_enu": "site East-North-Up axes; velocity = inertial velocity resolved on E, N, U",
                   "std_enu_fixed": "site East-North-Up axes; velocity = Earth-fixed v - w_E x r on E, N, U"},
         "config": config_dict(run.config),
+        # the integrator backend (numba by default where it imports): numbers differ in the last digits
+        "propagator": run.config.propagator,
         "bounds": run.bounds.as_dict() if run.bounds is not None else None,
         "steps": steps,
         "snapshots": snapshots,
