@@ -32,10 +32,11 @@ def test_every_setting_is_a_parameter_with_a_description():
     for path in paths:
         spec = specs[f"filter.{path}"]
         assert spec.read_only and len(spec.description) > 10, spec
-    # one name per knob: the flat names of before are not declared
+    # one name per knob: the flat names of earlier releases are declared only as deprecated aliases
+    assert "n_particles" not in specs
     for old in ("particles", "components", "chains", "burn_in", "pgm1_variant", "pgm1_posterior", "method", "fuse",
-                "gate_probability", "n_particles", "min_points"):
-        assert old not in specs, old
+                "gate_probability", "min_points"):
+        assert specs[old].description.startswith("Deprecated name of filter."), old
 
 
 def test_node_defaults_are_the_offline_defaults_but_the_gate():
@@ -61,6 +62,21 @@ def test_nested_and_unset_settings_reach_the_filter():
     assert unset.pgm2.prior_components is None and unset.pgm1.max_linearization_error is None
     with pytest.raises(ValueError, match="kf.poly_degree"):
         fp.filter_config_from({"filter.kf.poly_degree": 99})
+
+
+def test_the_earlier_parameter_names_still_work_and_conflicts_are_refused(caplog):
+    specs = _tracker_specs()
+    p = {n: s.default for n, s in specs.items()}
+    cfg = fp.filter_config_from({**p, "particles": 5000, "chains": 40, "min_points": 30, "pgm1_variant": "ukf"})
+    assert (cfg.n_particles, cfg.pgm2.mcmc.n_chains, cfg.min_points, cfg.pgm2.min_points) == (5000, 40, 30, 30)
+    assert cfg.pgm1.variant == "ukf"
+    assert "'particles' is deprecated: use filter.n_particles" in caplog.text
+    # the same value under both names is fine; different values are refused, naming both
+    assert fp.filter_config_from({**p, "particles": 5000, "filter.n_particles": 5000}).n_particles == 5000
+    with pytest.raises(ValueError, match="'particles'.*'filter.n_particles'"):
+        fp.filter_config_from({**p, "particles": 5000, "filter.n_particles": 7000})
+    # a legacy name left at its default changes nothing
+    assert fp.filter_config_from({**p, "filter.n_particles": 7000}).n_particles == 7000
 
 
 def test_the_catalog_declares_the_filter_settings_its_tracks_use():

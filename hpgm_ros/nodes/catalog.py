@@ -62,7 +62,7 @@ from hpgm_ros.nodes.common import (
     run_node,
     steady_clock,
 )
-from hpgm_ros.nodes.filter_parameters import filter_parameters
+from hpgm_ros.nodes.filter_parameters import filter_parameters, legacy_parameters
 from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS, FoxgloveLive
 from hpgm_ros.nodes.raw_input import LossCounter, RawGuard, max_message_bytes_param
 from hpgm_ros.nodes.tracker import PARAMETERS as TRACKER_PARAMETERS
@@ -83,7 +83,8 @@ DEFAULT_SITES = ('{"college_station": {"lat_deg": 30.618963, "lon_deg": -96.3392
 #: The filter settings a track's filter never uses: it fuses no characteristics and does not gate
 #: (the association gates, ``gate_probability`` below).
 _FIXED_FILTER = {"filter.fuse": [], "filter.fuse_order": "after", "filter.gate_probability": 0.0}
-_FROM_TRACKER = (*(s.name for s in filter_parameters() if s.name not in _FIXED_FILTER), "seed", "epoch_utc",
+_FROM_TRACKER = (*(s.name for s in filter_parameters() if s.name not in _FIXED_FILTER),
+                 *(s.name for s in legacy_parameters() if f"filter.{s.name}" not in _FIXED_FILTER), "seed", "epoch_utc",
                  "moon_plane_tilt_deg", "observation_depth", "sigma_min_arcsec", "sigma_max_arcsec", "epoch_window_s",
                  "site_tolerance_deg", "custody_loss_streak", "duplicate_tolerance_s", "max_gap_s", "eci_frame_id",
                  "state_on_mismatch", "max_future_s", "future_reference")
@@ -162,7 +163,8 @@ class CatalogNode(Node):
         self.model = frame_model_from(p)
         self._epoch_unix = epoch_unix_s(self.model)
         self.eci_frame = p["eci_frame_id"]
-        fc = filter_config_from({**p, **_FIXED_FILTER})  # the association gates
+        # the association gates; the catalog's own prior box is the default the legacy names are checked against
+        fc = filter_config_from({**p, **_FIXED_FILTER}, {n: v for n, (v, _) in _CATALOG_DEFAULTS.items()})
         mcfg = TrackManagerConfig(
             confirm_m=p["confirm_m"], confirm_n=p["confirm_n"], confirm_score=p["confirm_score"],
             max_tentative=p["max_tentative"], max_misses=p["max_misses"], min_elevation_deg=p["min_elevation_deg"],

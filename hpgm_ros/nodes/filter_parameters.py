@@ -13,6 +13,8 @@ declared with the sentinel of :data:`UNSET` (0), which never is a valid value of
 """
 from __future__ import annotations
 
+import dataclasses
+import logging
 import re
 from dataclasses import MISSING, fields, is_dataclass
 from typing import Any, Iterator
@@ -22,8 +24,10 @@ from hpgm_ros.filters.hpgm import METHODS, PGM1_POSTERIORS, FilterConfig
 from hpgm_ros.filters.pgm1 import PGM1_VARIANTS
 from hpgm_ros.nodes.common import ParamSpec
 
-__all__ = ["PREFIX", "NODE_DEFAULTS", "UNSET", "RANGES", "CHOICES", "filter_settings", "filter_parameters",
-           "filter_config_from", "computed_defaults", "markdown_table"]
+__all__ = ["PREFIX", "NODE_DEFAULTS", "UNSET", "RANGES", "CHOICES", "LEGACY_NAMES", "filter_settings",
+           "filter_parameters", "legacy_parameters", "filter_config_from", "computed_defaults", "markdown_table"]
+
+_log = logging.getLogger("hpgm_ros.nodes")
 
 #: Prefix of every filter parameter.
 PREFIX = "filter"
@@ -45,6 +49,18 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "method": METHODS, "pgm1.variant": PGM1_VARIANTS, "pgm1.posterior": PGM1_POSTERIORS,
     "fuse_order": ("after", "before"), "propagator": BACKENDS, "pgm2.evidence": ("is", "harmonic"),
     "pgm2.resample_from": ("ensembles", "mixture"),
+}
+#: The parameter names of earlier releases (``-p particles:=5000``, params files written for them)
+#: -> the setting they stand for. They are still declared and still work; a value that differs
+#: from the default is taken (with a deprecation warning in the log) unless the ``filter.*`` name
+#: says otherwise, which is refused as a conflict. ``min_points`` set the clustering's and PGM-II's
+#: smallest cluster together, as it did.
+LEGACY_NAMES: dict[str, tuple[str, ...]] = {
+    "method": ("method",), "particles": ("n_particles",), "n_pgm2": ("n_pgm2",), "components": ("n_components",),
+    "min_points": ("min_points", "pgm2.min_points"), "chains": ("pgm2.mcmc.n_chains",),
+    "burn_in": ("pgm2.mcmc.burn_in",), "pgm1_variant": ("pgm1.variant",), "pgm1_posterior": ("pgm1.posterior",),
+    "prior_position_km": ("prior_position_km",), "prior_velocity_km_s": ("prior_velocity_km_s",),
+    "fuse": ("fuse",), "fuse_order": ("fuse_order",), "gate_probability": ("gate_probability",),
 }
 _ROLE = re.compile(r":[a-z]+:`~?(?:[\w.]*\.)?([^`]+)`")
 
@@ -121,9 +137,53 @@ def filter_parameters() -> list[ParamSpec]:
     return out
 
 
-def filter_config_from(p: dict) -> FilterConfig:
+def legacy_parameters(names: tuple[str, ...] | None = None) -> list[ParamSpec]:
+    """The earlier releases' parameter names (:data:`LEGACY_NAMES`; ``names``: a subset), declared
+    with the same default, range and choices as the ``filter.*`` parameter they stand for."""
+    specs = {s.name[len(PREFIX) + 1:]: s for s in filter_parameters()}
+    out = []
+    for old, paths in LEGACY_NAMES.items():
+        if names is not None and old not in names:
+            continue
+        spec = specs[paths[0]]
+        out.append(dataclasses.replace(spec, name=old, description=f"Deprecated name of {spec.name} "
+                                       f"(taken when it differs from the default): {spec.description}"))
+    return out
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+        return list(a) == list(b)
+    return bool(a == b)
+
+
+def _with_legacy(p: dict, node_defaults: dict | None = None) -> dict:
+    """``p`` with each legacy name that differs from its default moved onto its ``filter.*`` name(s);
+    ``ValueError`` when both are set to different values (``node_defaults``: a node's own defaults
+    of ``filter.*`` names, e.g. the catalog's prior box)."""
+    defaults = {s.name: s.default for s in filter_parameters()}
+    legacy_defaults = dict(defaults)
+    defaults.update(node_defaults or {})
+    out = dict(p)
+    for old, paths in LEGACY_NAMES.items():
+        if old not in p or _same(p[old], legacy_defaults[f"{PREFIX}.{paths[0]}"]):
+            continue
+        for path in paths:
+            new = f"{PREFIX}.{path}"
+            if new in p and not _same(p[new], defaults[new]) and not _same(p[new], p[old]):
+                raise ValueError(f"parameters {old!r} (deprecated) = {p[old]!r} and {new!r} = {p[new]!r} disagree: "
+                                 f"set only {new!r}")
+            out[new] = p[old]
+        _log.warning("parameter %r is deprecated: use %s", old, " and ".join(f"{PREFIX}.{x}" for x in paths))
+    return out
+
+
+def filter_config_from(p: dict, node_defaults: dict | None = None) -> FilterConfig:
     """The :class:`FilterConfig` of the node's ``filter.*`` parameters (``p``: name -> value; a
-    missing one keeps the node default); ``ValueError`` naming the setting when one is invalid."""
+    missing one keeps the node default; the earlier releases' names, :data:`LEGACY_NAMES`, still
+    count; ``node_defaults``: the node's own defaults of ``filter.*`` names, where they differ from
+    these); ``ValueError`` naming the setting when one is invalid."""
+    p = _with_legacy(p, node_defaults)
     nested: dict[str, Any] = {}
     for spec in filter_parameters():
         path = spec.name[len(PREFIX) + 1:]

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 
 from hpgm_ros.nodes.common import ECI_FRAME_ID, OBSERVATION_DEPTH, ParamSpec, frame_params, site_params
-from hpgm_ros.nodes.filter_parameters import filter_config_from, filter_parameters
+from hpgm_ros.nodes.filter_parameters import filter_config_from, filter_parameters, legacy_parameters
 from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS
 from hpgm_ros.nodes.raw_input import max_message_bytes_param
 from hpgm_ros.nodes.tracker.products import OEM_PARAMETERS
@@ -34,6 +34,7 @@ FUTURE_REFERENCES = ("auto", "clock", "stream")
 
 PARAMETERS = [
     *filter_parameters(),   # filter.<setting>: every FilterConfig field (nodes/filter_parameters.py)
+    *legacy_parameters(),   # the earlier releases' names of some of them (particles, components, ...)
     ParamSpec("seed", 1, "Seed of the filter's random generator.", 0, 2**31 - 1, True),
     *site_params(),
     *frame_params(),
