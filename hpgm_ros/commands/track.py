@@ -284,29 +284,22 @@ def _arcsec(v) -> float | None:
     return v / ARCSEC_RAD if math.isfinite(v) else None
 
 
-def _fit_document(run_: TrackRun, obs, fit: OrbitFit, ms, reasons, order, file_rejected: Counter,
-                  max_gap_s: float):
-    """The batch fit's keys of the JSON object (module docstring) and the final estimate
-    ``(UtcEpoch, state (6,), cov (6, 6))``."""
-    filt = run_.filter
-    M = len(obs)
-    res = np.full((M, 2), np.nan)
-    sig = np.array([o.sigma_rad for o in obs], dtype=float).reshape(M, 2)
-    d2 = np.full(M, np.nan)
-    used = np.zeros(M, bool)
-    why = list(reasons)
-    res[order], sig[order], d2[order], used[order] = fit.residual_rad, fit.sigma_rad, fit.d2, fit.used
-    for k, i in enumerate(order):
-        if fit.reason[k] == "outlier":
-            why[i] = "outlier"
-    later = np.setdiff1d(np.arange(M), order)   # after the fit epoch: other arcs, residuals by prediction
-    if later.size:
-        z, _, ok = predict_angles(fit, [ms[i] for i in later], dynamics=fit.dynamics, model_for=filt.sensor_for,
-                                  rtol=filt.config.rtol, atol=filt.config.atol)
-        for k, i in enumerate(later):
-            if ok[k]:
-                res[i] = filt.sensor.residual(ms[i].z, z[k])
-                d2[i] = float(np.sum((res[i] / sig[i]) ** 2))
+def _later_residuals(fit: OrbitFit, filt, ms, later, res, sig, d2) -> None:
+    """Residuals (into ``res``, ``d2``) of the observations after the fit epoch (other arcs), by prediction."""
+    if not later.size:
+        return
+    z, _, ok = predict_angles(fit, [ms[i] for i in later], dynamics=fit.dynamics, model_for=filt.sensor_for,
+                              rtol=filt.config.rtol, atol=filt.config.atol)
+    for k, i in enumerate(later):
+        if ok[k]:
+            res[i] = filt.sensor.residual(ms[i].z, z[k])
+            d2[i] = float(np.sum((res[i] / sig[i]) ** 2))
+
+
+def _final_estimate(run_: TrackRun, fit: OrbitFit):
+    """Which estimate is final: the batch fit's, or the filter's last posterior where the batch fit has
+    no degree of freedom or a chi2 not quadratic at its covariance's 3-sigma points. Returns
+    ``(UtcEpoch, state, cov, source, fit_ok, problems, warnings)``."""
     e_fit = run_.frame_epoch.plus_seconds(fit.t_s)
     warnings = list(fit.warnings)
     problems = list(fit.problems)
@@ -329,6 +322,26 @@ def _fit_document(run_: TrackRun, obs, fit: OrbitFit, ms, reasons, order, file_r
     else:
         state, cov = fit.state, fit.cov
         source = "batch least squares over the arc (formal covariance: inverse normal matrix, unscaled)"
+    return e_fit, state, cov, source, fit_ok, problems, warnings
+
+
+def _fit_document(run_: TrackRun, obs, fit: OrbitFit, ms, reasons, order, file_rejected: Counter,
+                  max_gap_s: float):
+    """The batch fit's keys of the JSON object (module docstring) and the final estimate
+    ``(UtcEpoch, state (6,), cov (6, 6))``."""
+    filt = run_.filter
+    M = len(obs)
+    res = np.full((M, 2), np.nan)
+    sig = np.array([o.sigma_rad for o in obs], dtype=float).reshape(M, 2)
+    d2 = np.full(M, np.nan)
+    used = np.zeros(M, bool)
+    why = list(reasons)
+    res[order], sig[order], d2[order], used[order] = fit.residual_rad, fit.sigma_rad, fit.d2, fit.used
+    for k, i in enumerate(order):
+        if fit.reason[k] == "outlier":
+            why[i] = "outlier"
+    _later_residuals(fit, filt, ms, np.setdiff1d(np.arange(M), order), res, sig, d2)
+    e_fit, state, cov, source, fit_ok, problems, warnings = _final_estimate(run_, fit)
     if state is not fit.state:   # the residuals of the final estimate (the fit's used / outlier flags kept)
         kw = dict(dynamics=filt.dynamics, model_for=filt.sensor_for, rtol=filt.config.rtol, atol=filt.config.atol)
         t_final = e_fit.seconds_since(run_.frame_epoch)
@@ -559,101 +572,158 @@ def _load_obscodes(path):
     return load_obscodes(path)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Read, track, fit, write; returns the exit code (module docstring)."""
+class _Refused(Exception):
+    """A run that cannot go on: ``text`` on stderr, exit ``code`` (2 bad input, 1 nothing usable)."""
+
+    def __init__(self, text: str, code: int = 2):
+        super().__init__(text)
+        self.text, self.code = text, code
+
+
+@dataclass
+class _Plan:
+    """The checked options of one run: outputs, dynamics and force model, ephemeris range, site tables."""
+
+    mixture_out: str | None
+    dynamics: str
+    force_model: str
+    eph_range: tuple | None
+    sites: object
+    obscodes: object
+    sigma_rad: float | None
+
+
+def _check_numbers(args) -> None:
+    """The numeric options' ranges (_Refused with the option's name)."""
     if args.sigma_arcsec is not None and not (math.isfinite(args.sigma_arcsec) and args.sigma_arcsec > 0):
-        return _fail(f"--sigma-arcsec must be > 0, got {args.sigma_arcsec}")
+        raise _Refused(f"--sigma-arcsec must be > 0, got {args.sigma_arcsec}")
     if args.particles < 100:
-        return _fail(f"--particles must be >= 100, got {args.particles}")
+        raise _Refused(f"--particles must be >= 100, got {args.particles}")
     if args.seed < 0:
-        return _fail(f"--seed must be >= 0, got {args.seed}")
+        raise _Refused(f"--seed must be >= 0, got {args.seed}")
     if not 0.0 <= args.gate_probability < 1.0:
-        return _fail(f"--gate-probability must lie in [0, 1), got {args.gate_probability}")
+        raise _Refused(f"--gate-probability must lie in [0, 1), got {args.gate_probability}")
     if not (args.max_gap_s > 0):
-        return _fail(f"--max-gap-s must be > 0, got {args.max_gap_s}")
+        raise _Refused(f"--max-gap-s must be > 0, got {args.max_gap_s}")
     if args.amr is not None and not (math.isfinite(args.amr) and args.amr >= 0):
-        return _fail(f"--amr must be >= 0 m^2/kg, got {args.amr}")
+        raise _Refused(f"--amr must be >= 0 m^2/kg, got {args.amr}")
+
+
+def _outputs(args) -> list:
+    """Every product path of the run (None where not asked)."""
     mixture_out = args.mixture or (str(pathlib.Path(args.oem).with_suffix(".mixture.json")) if args.oem else None)
-    try:  # the products are written through hpgm_ros.fileio: refuse a link or FIFO there now, not after the run
-        for out in (args.oem, mixture_out, args.opm):
+    return [args.oem, mixture_out, args.opm, getattr(args, "residuals_ades", None), getattr(args, "residuals_mpc", None)]
+
+
+def _check_outputs(args) -> None:
+    """The products are written through hpgm_ros.fileio: refuse a link or FIFO there now, not after the run."""
+    try:
+        for out in _outputs(args):
             if out:
                 check_target(out)
     except OSError as exc:
-        return _fail(f"output: {exc}")
+        raise _Refused(f"output: {exc}") from None
+
+
+def _forces(args) -> tuple[str, str]:
+    """(dynamics, force model) of the options: SRP options need the ephemeris dynamics and a -srp preset."""
     dynamics = args.dynamics or FRAMES_DEFINITIONS[FramesName.parse(args.frames, "frames")].default_dynamics.value
     wants_srp = args.estimate_amr or args.amr is not None
     force_model = args.force_model or ("j2-srp" if wants_srp else "point-mass")
     if (wants_srp or force_model != "point-mass") and dynamics != "ephemeris":
-        return _fail("--force-model / --amr / --estimate-amr need the ephemeris dynamics (--frames iers)")
+        raise _Refused("--force-model / --amr / --estimate-amr need the ephemeris dynamics (--frames iers)")
     if wants_srp and not force_model.endswith("-srp"):
-        return _fail(f"--amr / --estimate-amr need a force model with solar radiation pressure (j2-srp), not "
-                     f"{force_model!r}")
-    eph_range = None
-    if args.ephemeris_for is not None:
-        if not (args.eph_from and args.eph_to):
-            return _fail("--ephemeris-for needs --from ISO and --to ISO")
-        if not (math.isfinite(args.eph_step) and args.eph_step > 0):
-            return _fail(f"--step must be > 0 s, got {args.eph_step}")
-        try:
-            eph_range = (epoch_of(parse_epoch_arg(args.eph_from)), epoch_of(parse_epoch_arg(args.eph_to)))
-        except ValueError as exc:
-            return _fail(f"--from/--to: {exc}")
-        span = eph_range[1].seconds_since(eph_range[0])
-        if span < 0 or span / args.eph_step + 1 > MAX_EPHEMERIS_ROWS:
-            return _fail(f"--from/--to/--step: need --to after --from and at most {MAX_EPHEMERIS_ROWS} rows")
+        raise _Refused(f"--amr / --estimate-amr need a force model with solar radiation pressure (j2-srp), not "
+                       f"{force_model!r}")
+    return dynamics, force_model
+
+
+def _ephemeris_range(args) -> tuple | None:
+    """(start, end) UtcEpoch of ``--ephemeris-for``'s ``--from`` / ``--to`` (None without it)."""
+    if args.ephemeris_for is None:
+        return None
+    if not (args.eph_from and args.eph_to):
+        raise _Refused("--ephemeris-for needs --from ISO and --to ISO")
+    if not (math.isfinite(args.eph_step) and args.eph_step > 0):
+        raise _Refused(f"--step must be > 0 s, got {args.eph_step}")
+    try:
+        eph_range = (epoch_of(parse_epoch_arg(args.eph_from)), epoch_of(parse_epoch_arg(args.eph_to)))
+    except ValueError as exc:
+        raise _Refused(f"--from/--to: {exc}") from None
+    span = eph_range[1].seconds_since(eph_range[0])
+    if span < 0 or span / args.eph_step + 1 > MAX_EPHEMERIS_ROWS:
+        raise _Refused(f"--from/--to/--step: need --to after --from and at most {MAX_EPHEMERIS_ROWS} rows")
+    return eph_range
+
+
+def _plan(args) -> _Plan:
+    """Check every option before anything runs (module docstring, exit 2)."""
+    _check_numbers(args)
+    _check_outputs(args)
+    dynamics, force_model = _forces(args)
+    eph_range = _ephemeris_range(args)
     try:
         sites = load_sites(args.sites) if args.sites else None
     except (OSError, ValueError) as exc:
-        return _fail(f"--sites: {exc}")
+        raise _Refused(f"--sites: {exc}") from None
     try:
         obscodes = _load_obscodes(args.obscodes) if args.obscodes else None
     except (OSError, ValueError) as exc:
-        return _fail(f"--obscodes: {exc}")
+        raise _Refused(f"--obscodes: {exc}") from None
     # None: the files' own sigmas, else the MPC weighting scheme, else 1.5" (the readers' rule)
     sigma_rad = None if args.sigma_arcsec is None else args.sigma_arcsec * ARCSEC_RAD
+    return _Plan(mixture_out=_outputs(args)[1], dynamics=dynamics, force_model=force_model, eph_range=eph_range,
+                 sites=sites, obscodes=obscodes, sigma_rad=sigma_rad)
+
+
+class _BadFile(Exception):
+    """A malformed input file: its FormatError text goes to stderr as it is (exit 2)."""
+
+
+def _read_inputs(args, plan: _Plan):
+    """ReadResults of the files to track and of the ``--predict`` files."""
     results, predict_results = [], []
     for group, files in ((results, args.files), (predict_results, args.predict or [])):
         for f in files:
             try:
-                group.extend(_read_all([f], sites, obscodes, sigma_rad, input_limits(args)))
+                group.extend(_read_all([f], plan.sites, plan.obscodes, plan.sigma_rad, input_limits(args)))
             except FormatError as exc:
-                print(str(exc), file=sys.stderr)
-                return 2
+                raise _BadFile(str(exc)) from None
             except OSError as exc:
-                return _fail(f"{f}: {exc.strerror or exc}")
-    obs = merge(*results)
-    rejected: Counter = Counter()
-    for r in results:
-        rejected.update(r.rejected)
-    file_rejected = Counter(rejected)
-    n_obs = sum(r.summary()["n_observations"] for r in results)
-    truth_at, truth_frame = None, None
-    if args.truth_oem:
-        try:
-            t_epochs, t_states, truth_frame = truth_table(args.truth_oem)
-        except (OSError, ValueError) as exc:  # FormatError is a ValueError
-            return _fail(f"--truth-oem: {exc}")
-        truth_at = _truth_lookup(t_epochs, t_states)
+                raise _Refused(f"{f}: {exc.strerror or exc}") from None
+    return results, predict_results
+
+
+def _truth(args):
+    """(truth_at, REF_FRAME) of ``--truth-oem`` ((None, None) without it)."""
+    if not args.truth_oem:
+        return None, None
     try:
-        epoch = _epoch(args, obs)
+        t_epochs, t_states, truth_frame = truth_table(args.truth_oem)
+    except (OSError, ValueError) as exc:  # FormatError is a ValueError
+        raise _Refused(f"--truth-oem: {exc}") from None
+    return _truth_lookup(t_epochs, t_states), truth_frame
+
+
+def _filter_run(args, plan: _Plan, obs, epoch, truth_at) -> TrackRun:
+    """The filter over ``obs`` (an empty TrackRun without observations). The filter runs with the force
+    model (a *-srp preset with --amr, else its default AMR); --estimate-amr fits the AMR in the batch fit."""
+    if not obs:
+        return TrackRun()
+    try:
+        return track_observations(obs, frames=args.frames, epoch_utc=epoch, dynamics=plan.dynamics,
+                                  particles=args.particles, seed=args.seed, method=args.method,
+                                  sigma_rad=FILTER_SIGMA_RAD if plan.sigma_rad is None else plan.sigma_rad,
+                                  truth_at=truth_at, gate_probability=args.gate_probability,
+                                  session_config=SessionConfig(custody=CustodyConfig(
+                                      max_streak=CUSTODY_LOSS_STREAK, max_gap_s=args.max_gap_s)),
+                                  force_model=plan.force_model, amr_m2_per_kg=args.amr)
     except ValueError as exc:
-        return _fail(str(exc))
-    # the filter runs with the force model (a *-srp preset with --amr, else its default AMR);
-    # --estimate-amr fits the AMR in the batch fit from there
-    amr = args.amr
-    run_ = TrackRun()
-    if obs:
-        try:
-            run_ = track_observations(obs, frames=args.frames, epoch_utc=epoch, dynamics=dynamics,
-                                      particles=args.particles, seed=args.seed, method=args.method,
-                                      sigma_rad=FILTER_SIGMA_RAD if sigma_rad is None else sigma_rad,
-                                      truth_at=truth_at, gate_probability=args.gate_probability,
-                                      session_config=SessionConfig(custody=CustodyConfig(
-                                          max_streak=CUSTODY_LOSS_STREAK, max_gap_s=args.max_gap_s)),
-                                      force_model=force_model, amr_m2_per_kg=amr)
-        except ValueError as exc:
-            return _fail(str(exc))
-    rejected.update(run_.rejected)
+        raise _Refused(str(exc)) from None
+
+
+def _base_document(args, results, run_: TrackRun, rejected: Counter, file_rejected: Counter, n_obs: int) -> dict:
+    """The JSON object before the batch fit (module docstring; the fit's keys at their empty values)."""
     doc = {"n_observations": int(n_obs), "n_used": int(run_.n_used), "n_rejected": dict(sorted(rejected.items())),
            "final_epoch_utc": None, "final_mean_gcrs_km": None, "final_std_gcrs": None, "consistent_with": None,
            "files": [r.summary() for r in results], "models": run_.models, "n_updates": len(run_.epochs),
@@ -662,85 +732,95 @@ def run(args: argparse.Namespace) -> int:
            "residuals": [], "final": None, "fit_ok": False, "fit_problems": [], "fit": None}
     if args.predict:
         doc["predictions"] = []
-    if not run_.epochs:
-        doc["fit_problems"] = ["no usable observation"]
-        if args.json:
-            print(json.dumps(_finite(doc), allow_nan=False))
-        return _fail("no usable observation (nothing written)", 1) if not args.json else 1
-    # ---- the batch fit over the arc, its residuals and predictions
-    amr_start = run_.models.get("amr_m2_per_kg")
+    return doc
+
+
+def _add_fit(doc: dict, args, plan: _Plan, run_: TrackRun, obs, predict_obs, file_rejected: Counter):
+    """The batch fit over the arc, its residuals, predictions and ephemeris into ``doc``; returns the
+    final estimate ``(UtcEpoch, state (6,), cov (6, 6))``."""
     try:
         fit, ms, reasons, order = batch_fit(run_, obs, max_gap_s=args.max_gap_s, estimate_amr=args.estimate_amr,
-                                            amr=amr_start)
+                                            amr=run_.models.get("amr_m2_per_kg"))
     except (ValueError, np.linalg.LinAlgError) as exc:
-        return _fail(f"batch fit: {exc}")
-    fit_doc, (f_epoch, f_state, f_cov) = _fit_document(run_, obs, fit, ms, reasons, order, file_rejected,
-                                                       args.max_gap_s)
+        raise _Refused(f"batch fit: {exc}") from None
+    fit_doc, final = _fit_document(run_, obs, fit, ms, reasons, order, file_rejected, args.max_gap_s)
     doc.update(fit_doc)
     if args.predict:
-        doc["predictions"] = _predictions(fit, run_, merge(*predict_results))
-    if eph_range is not None:
+        doc["predictions"] = _predictions(fit, run_, predict_obs)
+    if plan.eph_range is not None:
         from hpgm_ros.formats.sites import site_lookup
 
-        site, why = site_lookup(sites, obscodes)(args.ephemeris_for)
+        site, why = site_lookup(plan.sites, plan.obscodes)(args.ephemeris_for)
         if site is None:
-            return _fail(f"--ephemeris-for: {why[1]}")
-        doc["ephemeris"] = _ephemeris(fit, run_, args.ephemeris_for, site, *eph_range, args.eph_step)
+            raise _Refused(f"--ephemeris-for: {why[1]}")
+        doc["ephemeris"] = _ephemeris(fit, run_, args.ephemeris_for, site, *plan.eph_range, args.eph_step)
+    return final
+
+
+def _write_products(args, plan: _Plan, run_: TrackRun, obs) -> None:
+    """``--oem``, the mixture JSON and ``--opm`` of the filter's updates (module docstring, step 5)."""
     name = _object_name(obs)
     comments = [f"hpgm_ros track: {args.method}, {args.particles} particles, seed {args.seed}, frames "
-                f"{args.frames}, dynamics {dynamics}, force model {force_model}"
+                f"{args.frames}, dynamics {plan.dynamics}, force model {plan.force_model}"
                 + (f", AMR {run_.models['amr_m2_per_kg']:g} m^2/kg" if run_.models.get("amr_m2_per_kg") else ""),
                 "state and covariance: moment-matched mixture posterior "
                 "at each update epoch; full mixture in the hpgm_ros.mixture/1 JSON beside this file"]
     if args.frames == "paper":
         comments.append("frames paper: the paper's GMST-only ECI (no precession/nutation), not a realised GCRF")
-    mixture_path = args.mixture or (str(pathlib.Path(args.oem).with_suffix(".mixture.json")) if args.oem else None)
     try:
         if args.oem:
             write_oem(run_.epochs, np.array(run_.means), run_.covs, args.oem, object_name=name, object_id=name,
                       ref_frame=args.ref_frame, comments=comments)
-        if mixture_path:
-            write_mixture_json(run_.epochs, run_.mixtures, mixture_path, object_name=name, object_id=name,
+        if plan.mixture_out:
+            write_mixture_json(run_.epochs, run_.mixtures, plan.mixture_out, object_name=name, object_id=name,
                                ref_frame=args.ref_frame)
         if args.opm:
             write_opm(run_.epochs[-1], run_.means[-1], run_.covs[-1], args.opm, object_name=name, object_id=name,
                       ref_frame=args.ref_frame, comments=comments)
     except OSError as exc:
-        return _fail(f"writing the products: {exc}")
+        raise _Refused(f"writing the products: {exc}") from None
+
+
+def _add_filter_final(doc: dict, args, plan: _Plan, run_: TrackRun) -> None:
+    """The filter's last update and the products written, into ``doc``."""
     final_cov = run_.covs[-1]
     doc.update(final_epoch_utc=str(run_.epochs[-1]), final_mean_gcrs_km=_floats(run_.means[-1]),
                final_std_gcrs=_floats(np.sqrt(np.clip(np.diag(final_cov), 0.0, None))),
-               oem=args.oem, mixture=mixture_path, opm=args.opm)
-    if truth_at is not None:
-        nees, hpd = run_.nees[-1], run_.hpd[-1]
-        have = math.isfinite(nees)
-        doc["consistent_with"] = {"truth_oem": args.truth_oem, "truth_ref_frame": truth_frame,
-                                  "epoch_utc": str(run_.epochs[-1]), "nees": nees if have else None,
-                                  "hpd_level": hpd if math.isfinite(hpd) else None,
-                                  "consistent": bool(is_consistent(nees, hpd)) if have else None,
-                                  "n_epochs_with_truth": int(sum(math.isfinite(v) for v in run_.nees)),
-                                  "n_epochs_nees_le_22.46": int(sum(v <= 22.46 for v in run_.nees if math.isfinite(v)))}
-        if not have:
-            doc["consistent_with"]["error"] = f"the truth OEM has no state within {TRUTH_MATCH_S} s of the final epoch"
-        truth = truth_at(f_epoch)
-        if truth is not None and np.all(np.isfinite(f_cov)):
-            e = np.asarray(truth, float) - f_state
-            try:
-                nees_fit = float(e @ np.linalg.solve(f_cov, e))
-            except np.linalg.LinAlgError:
-                nees_fit = math.nan
-            doc["final_consistent_with"] = {"epoch_utc": doc["final"]["utc"],
-                                            "nees": nees_fit if math.isfinite(nees_fit) else None,
-                                            "consistent": bool(nees_fit <= 22.46) if math.isfinite(nees_fit) else None}
-    code = 0
-    if not doc["fit_ok"]:
-        code = 3
-        print("python -m hpgm_ros track: THE FIT FAILED ITS OWN CHECKS (fit_ok false, exit 3): "
-              + "; ".join(doc["fit_problems"]), file=sys.stderr)
+               oem=args.oem, mixture=plan.mixture_out, opm=args.opm)
+
+
+def _add_truth(doc: dict, args, run_: TrackRun, truth_at, truth_frame, final) -> None:
+    """``consistent_with`` (the filter's last update) and ``final_consistent_with`` (the batch fit)."""
+    nees, hpd = run_.nees[-1], run_.hpd[-1]
+    have = math.isfinite(nees)
+    doc["consistent_with"] = {"truth_oem": args.truth_oem, "truth_ref_frame": truth_frame,
+                              "epoch_utc": str(run_.epochs[-1]), "nees": nees if have else None,
+                              "hpd_level": hpd if math.isfinite(hpd) else None,
+                              "consistent": bool(is_consistent(nees, hpd)) if have else None,
+                              "n_epochs_with_truth": int(sum(math.isfinite(v) for v in run_.nees)),
+                              "n_epochs_nees_le_22.46": int(sum(v <= 22.46 for v in run_.nees if math.isfinite(v)))}
+    if not have:
+        doc["consistent_with"]["error"] = f"the truth OEM has no state within {TRUTH_MATCH_S} s of the final epoch"
+    f_epoch, f_state, f_cov = final
+    truth = truth_at(f_epoch)
+    if truth is None or not np.all(np.isfinite(f_cov)):
+        return
+    e = np.asarray(truth, float) - f_state
+    try:
+        nees_fit = float(e @ np.linalg.solve(f_cov, e))
+    except np.linalg.LinAlgError:
+        nees_fit = math.nan
+    doc["final_consistent_with"] = {"epoch_utc": doc["final"]["utc"],
+                                    "nees": nees_fit if math.isfinite(nees_fit) else None,
+                                    "consistent": bool(nees_fit <= 22.46) if math.isfinite(nees_fit) else None}
+
+
+def _emit(doc: dict, args, code: int, n_obs: int) -> int:
+    """Print the JSON object or the text summary, write the report; the exit code."""
     if args.json:
         print(json.dumps(_finite(doc), allow_nan=False))
     else:
-        _print_text(doc, n_obs, args, mixture_path)
+        _print_text(doc, n_obs, args, doc.get("mixture"))
         if "ephemeris" in doc:
             _print_ephemeris(doc["ephemeris"])
     if args.report:
@@ -749,6 +829,52 @@ def run(args: argparse.Namespace) -> int:
         rc = report_to(args.report, [("track", _finite(doc))], what="track")
         return rc if rc else code
     return code
+
+
+def run(args: argparse.Namespace) -> int:
+    """Read, track, fit, write; returns the exit code (module docstring)."""
+    try:
+        return _run(args)
+    except _BadFile as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    except _Refused as exc:
+        return _fail(exc.text, exc.code)
+
+
+def _run(args: argparse.Namespace) -> int:
+    plan = _plan(args)
+    results, predict_results = _read_inputs(args, plan)
+    obs = merge(*results)
+    file_rejected: Counter = Counter()
+    for r in results:
+        file_rejected.update(r.rejected)
+    n_obs = sum(r.summary()["n_observations"] for r in results)
+    truth_at, truth_frame = _truth(args)
+    try:
+        epoch = _epoch(args, obs)
+    except ValueError as exc:
+        raise _Refused(str(exc)) from None
+    run_ = _filter_run(args, plan, obs, epoch, truth_at)
+    rejected = file_rejected + run_.rejected
+    doc = _base_document(args, results, run_, rejected, file_rejected, n_obs)
+    if not run_.epochs:
+        doc["fit_problems"] = ["no usable observation"]
+        if args.json:
+            print(json.dumps(_finite(doc), allow_nan=False))
+            return 1
+        raise _Refused("no usable observation (nothing written)", 1)
+    final = _add_fit(doc, args, plan, run_, obs, merge(*predict_results), file_rejected)
+    _write_products(args, plan, run_, obs)
+    _add_filter_final(doc, args, plan, run_)
+    if truth_at is not None:
+        _add_truth(doc, args, run_, truth_at, truth_frame, final)
+    code = 0
+    if not doc["fit_ok"]:
+        code = 3
+        print("python -m hpgm_ros track: THE FIT FAILED ITS OWN CHECKS (fit_ok false, exit 3): "
+              + "; ".join(doc["fit_problems"]), file=sys.stderr)
+    return _emit(doc, args, code, n_obs)
 
 
 def _g(v, fmt: str = ".4g") -> str:
