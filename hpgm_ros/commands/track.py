@@ -97,6 +97,7 @@ from hpgm_ros.filters.metrics import is_consistent
 from hpgm_ros.formats import FormatError, load_sites, merge, read_observations, to_measurements
 from hpgm_ros.formats.limits import add_input_limit_arguments, input_limits
 from hpgm_ros.formats.odm import read_oem, write_mixture_json, write_oem, write_opm
+from hpgm_ros.formats.residuals import write_residuals_ades, write_residuals_mpc
 from hpgm_ros.formats.utc import UtcEpoch, epoch_of
 from hpgm_ros.scenarios.factory import FRAMES_DEFINITIONS, FramesName
 from hpgm_ros.tracking.custody import CustodyConfig
@@ -513,6 +514,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="mixture JSON to write (default with --oem: the OEM's name with .mixture.json)")
     parser.add_argument("--ref-frame", choices=("GCRF", "EME2000", "ICRF"), default="GCRF",
                         help="REF_FRAME written in the OEM/OPM (default GCRF)")
+    parser.add_argument("--residuals-ades", default=None, metavar="OUT.psv",
+                        help="write the final fit's residuals as ADES PSV (resRA, resDec, selAst, sigRA, sigDec)")
+    parser.add_argument("--residuals-mpc", default=None, metavar="OUT.txt",
+                        help="write the final fit's residuals as an MPC-style listing (date, code, residuals)")
     parser.add_argument("--truth-oem", default=None, metavar="TRUTH.oem",
                         help="truth OEM (EARTH centre, same frame): NEES and HPD level at the final epoch")
     parser.add_argument("--predict", nargs="+", default=None, metavar="FILE",
@@ -612,7 +617,7 @@ def _check_numbers(args) -> None:
 def _outputs(args) -> list:
     """Every product path of the run (None where not asked)."""
     mixture_out = args.mixture or (str(pathlib.Path(args.oem).with_suffix(".mixture.json")) if args.oem else None)
-    return [args.oem, mixture_out, args.opm, getattr(args, "residuals_ades", None), getattr(args, "residuals_mpc", None)]
+    return [args.oem, mixture_out, args.opm, args.residuals_ades, args.residuals_mpc]
 
 
 def _check_outputs(args) -> None:
@@ -727,7 +732,7 @@ def _base_document(args, results, run_: TrackRun, rejected: Counter, file_reject
     doc = {"n_observations": int(n_obs), "n_used": int(run_.n_used), "n_rejected": dict(sorted(rejected.items())),
            "final_epoch_utc": None, "final_mean_gcrs_km": None, "final_std_gcrs": None, "consistent_with": None,
            "files": [r.summary() for r in results], "models": run_.models, "n_updates": len(run_.epochs),
-           "oem": None, "mixture": None, "opm": None,
+           "oem": None, "mixture": None, "opm": None, "residuals_ades": None, "residuals_mpc": None,
            "n_refused": dict(sorted(file_rejected.items())), "rms_arcsec": {"ra_cosdec": None, "dec": None},
            "residuals": [], "final": None, "fit_ok": False, "fit_problems": [], "fit": None}
     if args.predict:
@@ -779,6 +784,19 @@ def _write_products(args, plan: _Plan, run_: TrackRun, obs) -> None:
                       ref_frame=args.ref_frame, comments=comments)
     except OSError as exc:
         raise _Refused(f"writing the products: {exc}") from None
+
+
+def _write_residuals(doc: dict, args, plan: _Plan, obs) -> None:
+    """``--residuals-ades`` / ``--residuals-mpc``: the final estimate's residuals (RA/Dec observations)."""
+    label = f"{plan.force_model} fit at {doc['final']['utc']}" if doc.get("final") else plan.force_model
+    try:
+        if args.residuals_ades:
+            write_residuals_ades(args.residuals_ades, obs, doc["residuals"], orb_id=label)
+        if args.residuals_mpc:
+            write_residuals_mpc(args.residuals_mpc, obs, doc["residuals"], title=f"{_object_name(obs)}, {label}")
+    except OSError as exc:
+        raise _Refused(f"writing the residuals: {exc}") from None
+    doc.update(residuals_ades=args.residuals_ades, residuals_mpc=args.residuals_mpc)
 
 
 def _add_filter_final(doc: dict, args, plan: _Plan, run_: TrackRun) -> None:
@@ -866,6 +884,7 @@ def _run(args: argparse.Namespace) -> int:
         raise _Refused("no usable observation (nothing written)", 1)
     final = _add_fit(doc, args, plan, run_, obs, merge(*predict_results), file_rejected)
     _write_products(args, plan, run_, obs)
+    _write_residuals(doc, args, plan, obs)
     _add_filter_final(doc, args, plan, run_)
     if truth_at is not None:
         _add_truth(doc, args, run_, truth_at, truth_frame, final)
