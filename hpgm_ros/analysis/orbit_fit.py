@@ -101,6 +101,10 @@ class OrbitFitConfig:
         ``linearity_tol`` relative.
     amr_max_iterations : 7-parameter Gauss-Newton steps at most (``estimate_amr``).
     amr_rel_step, amr_min_step : finite-difference step of the AMR column, relative / absolute m^2/kg.
+    consider_amr_sigma : m^2/kg, the 1-sigma of an area-to-mass ratio the fit does not estimate, as a
+        consider parameter (module docstring, step 6; 0 = none); ``fit_orbit(consider_amr_sigma=...)``
+        overrides it (``track`` passes 0 with a given ``--amr``).
+    consider_j2 : dynamics without Earth's J2 consider it (1-sigma = the whole J2 term).
     """
 
     max_iterations: int = 60
@@ -114,6 +118,8 @@ class OrbitFitConfig:
     amr_max_iterations: int = 12
     amr_rel_step: float = 0.1
     amr_min_step: float = 2e-3
+    consider_amr_sigma: float = 0.03
+    consider_j2: bool = True
 
     def __post_init__(self) -> None:
         if not 0.0 < self.readmit_probability <= self.outlier_probability < 1.0:
@@ -137,7 +143,9 @@ class OrbitFit:
     used residuals, ``dof``, ``threshold`` (chi-square quantile), ``converged``, ``passes``,
     ``iterations``, ``problems`` (the failed checks, module docstring), ``linear`` (the chi2 surface
     is quadratic at the covariance's sigma points: ``N(state, cov)`` describes the uncertainty;
-    evaluated only when there is no problem)."""
+    evaluated only when there is no problem). ``cov`` and ``cov_full`` include the consider
+    parameters (``consider``: one :class:`Consider` each); ``cov_formal`` (6, 6) is the state block of
+    ``A^-1`` alone."""
 
     state: np.ndarray
     cov: np.ndarray
@@ -161,6 +169,8 @@ class OrbitFit:
     dynamics: object = None
     linear: bool = False
     warnings: list = field(default_factory=list)
+    cov_formal: np.ndarray | None = None
+    consider: list = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -270,6 +280,66 @@ def _amr_column(x, t_s, hist, sensor, dynamics, amr, cfg: OrbitFitConfig, hr) ->
     return -(rs[1] - rs[0]) / (hi - lo)
 
 
+@dataclass(frozen=True)
+class Consider:
+    """A force-model parameter the fit does not estimate but whose uncertainty it carries (module
+    docstring, step 6): ``name`` ("area_to_mass_m2_kg" or "j2"), ``sigma`` (its 1-sigma: m^2/kg, or
+    1 = the whole J2 term), ``sensitivity`` (n,) d(estimate)/d(parameter) of the fit, ``dynamics``
+    (the fit's dynamics with the parameter moved by ``step``) and ``step``."""
+
+    name: str
+    sigma: float
+    sensitivity: np.ndarray
+    dynamics: object
+    step: float
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "sigma": float(self.sigma),
+                "units": "m^2/kg" if self.name == "area_to_mass_m2_kg" else "the whole J2 term"}
+
+
+def _consider_models(dyn, amr, cfg: OrbitFitConfig, amr_sigma: float, estimate_amr: bool) -> list:
+    """(name, sigma, dynamics moved by step, step) of every consider parameter of ``dyn``: the AMR
+    when not estimated (dynamics with SRP), J2 when the dynamics omit it (ephemeris dynamics only)."""
+    out = []
+    if not isinstance(dyn, EphemerisModel) and getattr(dyn, "with_area_to_mass", None) is None:
+        return out
+    if amr_sigma > 0 and not estimate_amr:
+        a = float(amr or 0.0)
+        h = max(cfg.amr_rel_step * abs(a), cfg.amr_min_step)
+        out.append(("area_to_mass_m2_kg", float(amr_sigma), with_area_to_mass(dyn, a + h), h))
+    rhs = getattr(dyn, "rhs", None)
+    if cfg.consider_j2 and rhs is not None and hasattr(dyn, "with_zonal_degrees") and 2 not in rhs.zonal_degrees:
+        out.append(("j2", 1.0, dyn.with_zonal_degrees(tuple(rhs.zonal_degrees) + (2,)), 1.0))
+    return out
+
+
+def _consider(x, t_s, hist, sensor, dyn, cov_full, amr, cfg, hr, amr_sigma, estimate_amr, amr_base) -> list:
+    """The consider parameters' sensitivities ``S = A^-1 G^T c`` (``c`` = d h / d parameter of the
+    whitened predictions, ``G`` the Jacobian of the fitted parameters): data made with the parameter
+    off by ``dp`` move the estimate by ``S dp``."""
+    models = _consider_models(dyn, amr, cfg, amr_sigma, estimate_amr)
+    if not models:
+        return []
+    r0, J, ok = history_residuals(x[None], t_s, hist, sensor, dynamics=dyn, **hr)
+    if not ok[0]:
+        return []
+    G = J[0]
+    if estimate_amr:
+        col = _amr_column(x, t_s, hist, sensor, amr_base, amr, cfg, hr)
+        if col is None:
+            return []
+        G = np.concatenate([G, col[:, None]], axis=1)
+    out = []
+    for name, sigma, moved, step in models:
+        r1, _, ok1 = history_residuals(x[None], t_s, hist, sensor, jacobian=False, dynamics=moved, **hr)
+        if not ok1[0]:
+            continue
+        c = -(r1[0] - r0[0]) / step                              # d h / d parameter, whitened
+        out.append(Consider(name, sigma, cov_full @ (G.T @ c), moved, step))
+    return out
+
+
 def _fit_state(starts, t_s, hist, sensor, dynamics, cfg: OrbitFitConfig, hr):
     """fit_history from every start; the lowest-chi2 solution: (x, cov, chi2, converged, iterations)."""
     rc = RefineConfig(max_iterations=cfg.max_iterations, max_iterations_undecided=cfg.max_iterations,
@@ -331,7 +401,7 @@ def _linear_enough(x, cov, chi2_min, t_s, hist, sensor, dynamics, cfg: OrbitFitC
 # ------------------------------------------------------------------------------------------ the fit
 def fit_orbit(starts: np.ndarray, t_s: float, measurements, sensor, *, dynamics, model_for, rtol: float,
               atol: float, sigma_time_s=None, eligible=None, amr: float | None = None, estimate_amr: bool = False,
-              config: OrbitFitConfig = OrbitFitConfig()) -> OrbitFit:
+              consider_amr_sigma: float | None = None, config: OrbitFitConfig = OrbitFitConfig()) -> OrbitFit:
     """Batch least squares over ``measurements`` (AnglesMeasurement, ascending ``t_s``, the last
     <= ``t_s``) from ``starts`` (S, 6) km, km/s at ``t_s`` (module docstring).
 
@@ -339,7 +409,8 @@ def fit_orbit(starts: np.ndarray, t_s: float, measurements, sensor, *, dynamics,
     ``model_for(measurement)``: its measurement model (the filter's ``sensor_for``);
     ``sigma_time_s``: (M,) timing sigmas, s (None = 0); ``eligible``: (M,) bool, the observations
     the fit may use (the others get residuals and ``reason`` "excluded"); ``estimate_amr``: AMR
-    as a 7th parameter, starting at ``amr`` (default :data:`DEFAULT_AMR_START_M2_KG`).
+    as a 7th parameter, starting at ``amr`` (default :data:`DEFAULT_AMR_START_M2_KG`);
+    ``consider_amr_sigma``: m^2/kg, the consider sigma of an AMR not estimated (None: the config's).
     """
     cfg = config
     ms = list(measurements)
@@ -393,12 +464,13 @@ def fit_orbit(starts: np.ndarray, t_s: float, measurements, sensor, *, dynamics,
         if np.count_nonzero(new) * 2 <= n_par + 1 or np.array_equal(new, used):
             break
         used = new
+    amr_sigma = cfg.consider_amr_sigma if consider_amr_sigma is None else float(consider_amr_sigma)
     return _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, dyn, hr, cfg, used, elig,
-                   sig, n_par, a, estimate_amr, split)
+                   sig, n_par, a, estimate_amr, split, amr_sigma=amr_sigma, amr_base=dynamics)
 
 
 def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, dyn, hr, cfg, used, elig, sig,
-            n_par, amr, estimate_amr, split) -> OrbitFit:
+            n_par, amr, estimate_amr, split, *, amr_sigma: float = 0.0, amr_base=None) -> OrbitFit:
     problems = []
     res, _ = _residuals_rad(x, t_s, ms, sensor, split=split, dynamics=dyn, **hr)
     d2 = np.sum((res / sig) ** 2, axis=1)
@@ -434,13 +506,23 @@ def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, d
             linear = _linear_enough(x, cond, chi2, t_s, hist, sensor, dyn, cfg, hr)
         except np.linalg.LinAlgError:
             linear = False
+    cov_formal = 0.5 * (cov + cov.T)
+    consider = []
+    if not any(p.startswith("covariance") for p in problems):
+        hist = _with_sigmas([ms[i] for i in np.flatnonzero(used)], sig[used])
+        consider = _consider(x, t_s, hist, sensor, dyn, cov_full, amr, cfg, hr, amr_sigma, estimate_amr,
+                             amr_base if amr_base is not None else dyn)
+        for c in consider:
+            cov_full = cov_full + c.sigma**2 * np.outer(c.sensitivity, c.sensitivity)
+        cov = cov_full[:6, :6]
     reason = ["" if u else ("outlier" if e else "excluded") for u, e in zip(used, elig, strict=False)]
     amr_sigma = float(math.sqrt(cov_full[6, 6])) if estimate_amr and np.isfinite(cov_full[6, 6]) else None
     return OrbitFit(state=x, cov=0.5 * (cov + cov.T), cov_full=cov_full, t_s=float(t_s), used=used.copy(),
                     reason=reason, residual_rad=res, sigma_rad=sig, d2=d2, chi2=float(chi2), dof=int(dof),
                     threshold=threshold, converged=bool(converged), passes=int(passes), iterations=int(iterations),
                     amr=None if amr is None else float(amr), amr_sigma=amr_sigma, estimate_amr=bool(estimate_amr),
-                    problems=problems, dynamics=dyn, linear=bool(linear), warnings=warnings)
+                    problems=problems, dynamics=dyn, linear=bool(linear), warnings=warnings, cov_formal=cov_formal,
+                    consider=consider)
 
 
 # ------------------------------------------------------------------------------------------ predictions
@@ -478,13 +560,30 @@ def predict_angles(fit: OrbitFit, measurements, *, dynamics, model_for, rtol: fl
             model = model_for(m)
             zk = model.predict(x, t)[0]
             G = model.jacobian(x, t)[0] @ phi[0]
-            cov = fit.cov_full
             if amr_col:
                 G = np.concatenate([G, _amr_sensitivity(fit, m, model, dynamics, rtol, atol)[:, None]], axis=1)
-            else:
-                cov = fit.cov
-            z[k], P[k], ok[k], states[k] = zk, G @ cov @ G.T, True, x[0]
+            z[k], P[k], ok[k], states[k] = zk, _prediction_cov(fit, G, zk, m, model, rtol, atol), True, x[0]
     return (z, P, ok, states) if return_states else (z, P, ok)
+
+
+def _prediction_cov(fit: OrbitFit, G, zk, m, model, rtol, atol) -> np.ndarray:
+    """``G P G^T`` of one prediction with the formal covariance, plus each consider parameter's
+    ``sigma^2 d d^T``, ``d = G S - dz/dp``: a parameter off by ``dp`` moves the estimate by ``S dp`` and
+    the prediction by ``G S dp``, the object by ``dz/dp dp`` (the dynamics' direct effect)."""
+    if not fit.consider:
+        cov = fit.cov_full if G.shape[1] > 6 else fit.cov
+        return G @ cov @ G.T
+    formal = fit.cov_full.copy()
+    for c in fit.consider:
+        formal = formal - c.sigma**2 * np.outer(c.sensitivity, c.sensitivity)
+    n = G.shape[1]
+    P = G @ formal[:n, :n] @ G.T
+    for c in fit.consider:
+        p = propagate_eci(fit.state[None], fit.t_s, m.t_s, c.dynamics, rtol=rtol, atol=atol)
+        direct = np.angle(np.exp(1j * (model.predict(p.states_eci, m.t_s)[0] - zk))) / c.step
+        d = G @ c.sensitivity[:n] - direct
+        P = P + c.sigma**2 * np.outer(d, d)
+    return P
 
 
 def _amr_sensitivity(fit: OrbitFit, m: AnglesMeasurement, model, dynamics, rtol, atol) -> np.ndarray:

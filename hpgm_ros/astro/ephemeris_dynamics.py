@@ -304,6 +304,16 @@ class EphemerisRHS(SoARHS):
         new._set_area_to_mass(area_to_mass_m2_kg)
         return new
 
+    def with_zonal_degrees(self, degrees) -> "EphemerisRHS":
+        """A copy with other Earth zonal harmonics (degrees among 2, 3, 4; empty for none); shares
+        the ephemeris and the fits (the orbit fit's consider analysis of an omitted J2)."""
+        degrees = tuple(sorted(set(int(n) for n in degrees)))
+        new = copy.copy(self)
+        new.zonal_coef = zonal_coefficients(degrees, self.gm_e, J2_EARTH_RADIUS_KM / LENGTH_UNIT_KM)
+        new.zonal_degrees = degrees
+        new.j2 = 2 in degrees
+        return new
+
     def param_rows(self, n_particles: int) -> np.ndarray:
         """The per-particle area-to-mass row (1, N) (m^2/kg) carried through the integrator."""
         if not self.per_particle_amr:

@@ -245,6 +245,13 @@ class EphemerisModel:
         new.rhs = self.rhs.with_area_to_mass(area_to_mass_m2_kg)
         return new
 
+    def with_zonal_degrees(self, degrees) -> "EphemerisModel":
+        """A copy with other Earth zonal harmonics (degrees among 2, 3, 4); cheap, as
+        :meth:`with_area_to_mass`."""
+        new = copy.copy(self)
+        new.rhs = self.rhs.with_zonal_degrees(degrees)
+        return new
+
     @property
     def ephemeris_name(self) -> str:
         """File name of the ephemeris (``de421.bsp``)."""

@@ -248,7 +248,8 @@ def _duplicates(obs) -> np.ndarray:
     return out
 
 
-def batch_fit(run_: TrackRun, obs, *, max_gap_s: float, estimate_amr: bool = False, amr: float | None = None):
+def batch_fit(run_: TrackRun, obs, *, max_gap_s: float, estimate_amr: bool = False, amr: float | None = None,
+              consider_amr_sigma: float | None = None):
     """The batch fit of the arc of the filter's last update (module docstring, step 4).
 
     Returns ``(fit, ms, reasons)``: the :class:`OrbitFit` (None when the filter has no posterior),
@@ -276,7 +277,7 @@ def batch_fit(run_: TrackRun, obs, *, max_gap_s: float, estimate_amr: bool = Fal
     order = np.flatnonzero(upto)
     fit = fit_orbit(starts, t_fit, [ms[i] for i in order], filt.sensor, dynamics=dyn, model_for=filt.sensor_for,
                     rtol=rtol, atol=atol, sigma_time_s=sigma_time[order], eligible=eligible[order],
-                    amr=amr, estimate_amr=estimate_amr)
+                    amr=amr, estimate_amr=estimate_amr, consider_amr_sigma=consider_amr_sigma)
     return fit, ms, reasons, order
 
 
@@ -372,7 +373,7 @@ def _fit_document(run_: TrackRun, obs, fit: OrbitFit, ms, reasons, order, file_r
                    "iterations": fit.iterations, "converged": fit.converged, "n_outliers": fit.n_outliers,
                    "max_gap_s": max_gap_s, "n_arc": int(sum(1 for r in reasons if r == "")),
                    "linear": fit.linear, "fit_epoch_utc": str(run_.frame_epoch.plus_seconds(fit.t_s)),
-}}
+                   "consider": [c.as_dict() for c in fit.consider]}}
     if fit.estimate_amr:
         doc["amr"] = {"value_m2_per_kg": fit.amr, "sigma": fit.amr_sigma}
     # the filter's last posterior against the fit, where they share the epoch (information only)
@@ -744,8 +745,10 @@ def _add_fit(doc: dict, args, plan: _Plan, run_: TrackRun, obs, predict_obs, fil
     """The batch fit over the arc, its residuals, predictions and ephemeris into ``doc``; returns the
     final estimate ``(UtcEpoch, state (6,), cov (6, 6))``."""
     try:
+        # a given --amr is the user's knowledge: no consider uncertainty on it
         fit, ms, reasons, order = batch_fit(run_, obs, max_gap_s=args.max_gap_s, estimate_amr=args.estimate_amr,
-                                            amr=run_.models.get("amr_m2_per_kg"))
+                                            amr=run_.models.get("amr_m2_per_kg"),
+                                            consider_amr_sigma=0.0 if args.amr is not None else None)
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise _Refused(f"batch fit: {exc}") from None
     fit_doc, final = _fit_document(run_, obs, fit, ms, reasons, order, file_rejected, args.max_gap_s)
