@@ -40,6 +40,20 @@ filter's final posterior:
    hide a model error, scaled-down ones would claim more than the data hold; ``chi2_per_dof`` is
    reported). With ``estimate_amr`` the state block is the marginal covariance (AMR uncertainty
    included).
+6. **Consider parameters** (Tapley, Schutz and Born, *Statistical Orbit Determination*, 2004,
+   section 6.3: consider covariance analysis). A force the dynamics omit still moves the object: a
+   fit that ignores it can fit the residuals well and still be off by more than ``A^-1`` says (a
+   point-mass fit of 3 nights of an object with J2 and SRP: chi2/dof 0.77, the truth's NEES 32.6).
+   So the covariance carries the uncertainty of each force-model parameter the fit neither
+   estimates nor was told: the area-to-mass ratio when not estimated (1-sigma
+   ``consider_amr_sigma`` 0.03 m^2/kg about the value used: rocket bodies and spacecraft lie at
+   0.005-0.03; ``track`` sets it to 0 for a given ``--amr``), and Earth's J2 when the dynamics omit it
+   (1-sigma the whole J2 term). With ``c`` = d h / d p of the whitened predictions (a difference
+   of the residuals with the parameter moved), the estimate moves by ``S dp``, ``S = A^-1 G^T c``
+   (``G`` the fitted parameters' Jacobian), and ``cov = A^-1 + sigma_p^2 S S^T``; a prediction's
+   covariance adds ``sigma_p^2 d d^T``, ``d = G_k S - dz_k/dp`` (the parameter acts through the
+   estimate and directly through the dynamics). The chi-square test and the linearity check use
+   the formal ``A^-1``; ``OrbitFit.cov_formal`` keeps it.
 
 The fit's own checks (``problems``; :attr:`OrbitFit.ok` is True only without any):
 

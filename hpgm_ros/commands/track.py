@@ -34,7 +34,9 @@ Steps:
    epoch; ``REF_FRAME`` ``GCRF`` (``--ref-frame``), ``CENTER_NAME = EARTH``, ``TIME_SYSTEM = UTC``), the
    mixture JSON beside it (``--mixture``, default ``OUT.mixture.json``, schema ``hpgm_ros.mixture/1``),
    ``--opm`` an OPM of the last update. Each goes through the writers of
-   :mod:`hpgm_ros.formats.odm`; without ``--oem`` nothing is written.
+   :mod:`hpgm_ros.formats.odm`; without ``--oem`` nothing is written. The final estimate's
+   residuals: ``--residuals-ades`` (ADES PSV: ``resRA``, ``resDec``, ``selAst``, ``sigRA``,
+   ``sigDec``) and ``--residuals-mpc`` (an MPEC-style listing), :mod:`hpgm_ros.formats.residuals`.
 
 ``--json`` prints one JSON object on one line at the end (:data:`JSON_KEYS` and :data:`FIT_KEYS`):
 
@@ -53,7 +55,9 @@ Steps:
   weights used), ``d2`` (normalised, two angles), ``used``, ``reason``), ``final`` ``{utc,
   state_gcrs_km (6), cov_gcrs (6x6, km and km/s), std_gcrs}`` (``utc`` the fit epoch),
   ``amr`` ``{value_m2_per_kg, sigma}`` with ``--estimate-amr``, ``fit`` (chi2, dof, threshold,
-  passes, ...), ``fit_ok`` and ``fit_problems`` (the failed checks, in words),
+  passes, ``consider``: the force-model parameters whose uncertainty ``cov_gcrs`` carries, each
+  ``{name, sigma, units}``, ...), ``fit_ok`` and ``fit_problems`` (the failed checks, in words),
+  ``residuals_ades`` / ``residuals_mpc`` (the paths written, or null),
   ``final_consistent_with`` (with ``--truth-oem``: the truth's NEES under the batch fit, when the
   truth OEM has the fit epoch), ``predictions`` (``--predict``: ``utc``, ``stn``, ``kind``,
   ``ra_deg``, ``dec_deg`` (predicted; az/el for az/el observations), ``sigma_ra_cosdec_arcsec``,
