@@ -108,7 +108,7 @@ from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
 __all__ = ["JSON_KEYS", "FIT_KEYS", "TrackRun", "track_observations", "truth_table", "parse_epoch_arg",
-           "add_arguments", "run", "GATE_PROBABILITY", "CUSTODY_LOSS_STREAK", "MAX_GAP_S", "FORCE_MODELS"]
+           "add_arguments", "run", "TRACK_PARTICLES", "GATE_PROBABILITY", "CUSTODY_LOSS_STREAK", "MAX_GAP_S", "FORCE_MODELS"]
 
 #: Keys of the ``--json`` object (the filter's contract; more follow them).
 JSON_KEYS = ("n_observations", "n_used", "n_rejected", "final_epoch_utc", "final_mean_gcrs_km", "final_std_gcrs",
@@ -122,6 +122,11 @@ FIT_KEYS = ("n_refused", "rms_arcsec", "residuals", "final", "fit_ok", "fit_prob
 GATE_PROBABILITY = 0.9999
 CUSTODY_LOSS_STREAK = 3
 MAX_GAP_S = 2.592e6
+#: Default particles of ``track`` (the node's default is FilterConfig's 20,000): the batch fit over
+#: the arc decides the final estimate and starts from the filter's mixture, and most of the run's
+#: time is the refinement of that mixture over the history, which does not depend on the particles
+#: (docs/TRACKING_REAL.md, "Run time": the Chang'e 5-T1 fit is the same at 1000 and 5000 particles).
+TRACK_PARTICLES = 5000
 #: Force models (``build_models(force_model=...)``; point-mass = the DE421 Earth, Moon and Sun).
 FORCE_MODELS = _models.FORCE_MODELS
 #: The filter's own default sigma (its sensor's), rad, where no --sigma-arcsec is given.
@@ -502,8 +507,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epoch", default=None, metavar="ISO",
                         help="UTC of t = 0 (default: iers the first observation floored to 1 us; paper the "
                              "authors' 2024-05-03T02:41:15Z)")
-    parser.add_argument("--particles", type=int, default=FilterConfig().n_particles, metavar="N",
-                        help=f"filter particles (default {FilterConfig().n_particles})")
+    parser.add_argument("--particles", type=int, default=TRACK_PARTICLES, metavar="N",
+                        help=f"filter particles (default {TRACK_PARTICLES}: the batch fit decides the final estimate; "
+                             f"the tracker node's {FilterConfig().n_particles} for the filter alone)")
     parser.add_argument("--seed", type=int, default=0, metavar="K", help="the run's seed (default 0)")
     parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
                         help=f"filter method (default {DEFAULT_METHOD}; the paper's H-PGM is hpgm)")
