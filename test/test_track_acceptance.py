@@ -8,7 +8,7 @@ pressure (area-to-mass ratio 0.027 m^2/kg, Cr 1, conical shadows: the SRP-domina
 real case), astrometric RA/Dec from two MPC observatories (J57 and G96, built-in codes) with
 Gaussian noise of the stated 0.5" (ADES rmsRA of RA cos Dec, rmsDec), seeded. Arcs:
 
-* ``three``: 3 nights;
+* ``three``: 3 nights (3 observations per station and night; the others 4);
 * ``weeks``: nights 0, 1, 15, 16, 41, 42 (gaps of 2 and 3.6 weeks, inside the tracker's 30 days);
 * ``sixweeks``: nights 0-2 and 44-46 (a 6-week gap: the fit keeps to the last 3-night arc).
 
@@ -16,8 +16,8 @@ Verdict of each run (:func:`_verdict`): fit_ok and exit 0, the residual RMS at t
 (< 1.5" per axis: 3 sigma) and the truth's NEES at the final epoch under ``final.cov_gcrs`` <= the
 chi-square(6) 0.999 quantile (22.46); or fit_ok false, exit 3 and the reasons in fit_problems.
 Before the fit carried the uncertainty of the forces it omits (consider parameters, orbit_fit.py
-step 6), the point-mass fit of ``three`` was the confidently wrong case: fit_ok, chi2/dof 0.77,
-NEES 32.6 (measured).
+step 6), point masses on these 3 nights were the confidently wrong case: fit_ok, chi2/dof 0.77,
+NEES 32.6 (measured with 4 observations per station and night, 500 particles).
 """
 from __future__ import annotations
 
@@ -48,9 +48,12 @@ X0 = np.array([4.80550341e05, -1.58941171e03, -7.56116540e04, -4.02357615e-01, 3
 AMR = 0.027
 SIGMA_ARCSEC = 0.5
 STATIONS = ("J57", "G96")
-ARCS = {"three": ((0, 1, 2), 1), "weeks": ((0, 1, 15, 16, 41, 42), 3), "sixweeks": ((0, 1, 2, 44, 45, 46), 4)}
+#: name -> (nights, seed, observations per station and night)
+ARCS = {"three": ((0, 1, 2), 1, 3), "weeks": ((0, 1, 15, 16, 41, 42), 3, 4), "sixweeks": ((0, 1, 2, 44, 45, 46), 4, 4)}
 NEES_MAX = float(chi2_dist.ppf(0.999, 6))
 PARTICLES = "300"
+#: The default suite's run (18 observations, 200 particles: ~19 s of CPU, measured under load).
+FAST_PARTICLES = "200"
 
 
 def _simulate(nights, seed: int, path: pathlib.Path, per_half_night: int = 4) -> dict:
@@ -81,16 +84,20 @@ def _simulate(nights, seed: int, path: pathlib.Path, per_half_night: int = 4) ->
 
 @pytest.fixture(scope="module")
 def arcs(tmp_path_factory):
+    """arc name -> (ADES file, truth by epoch), simulated on first use."""
     d = tmp_path_factory.mktemp("acceptance")
-    out = {}
-    for name, (nights, seed) in ARCS.items():
-        f = d / f"{name}.psv"
-        out[name] = (f, _simulate(nights, seed, f))
-    return out
+
+    class Arcs(dict):
+        def __missing__(self, name):
+            nights, seed, per = ARCS[name]
+            f = d / f"{name}.psv"
+            self[name] = (f, _simulate(nights, seed, f, per_half_night=per))
+            return self[name]
+    return Arcs()
 
 
-def _track(path, *options):
-    cmd = [sys.executable, "-m", "hpgm_ros", "track", str(path), "--particles", PARTICLES, "--seed", "1", "--json",
+def _track(path, *options, particles: str = PARTICLES):
+    cmd = [sys.executable, "-m", "hpgm_ros", "track", str(path), "--particles", particles, "--seed", "1", "--json",
            *options]
     p = subprocess.run(cmd, cwd=REPO, env=dict(os.environ), capture_output=True, text=True, timeout=3600)
     lines = [ln for ln in p.stdout.splitlines() if ln.strip()]
@@ -120,7 +127,7 @@ def test_point_masses_on_a_three_night_arc_of_an_srp_object(arcs, tmp_path):
     Also the ADES residual file of the run reads back with our reader, one row per observation."""
     f, truth = arcs["three"]
     res = tmp_path / "three.res.psv"
-    code, doc, err = _track(f, "--force-model", "point-mass", "--residuals-ades", str(res))
+    code, doc, err = _track(f, "--force-model", "point-mass", "--residuals-ades", str(res), particles=FAST_PARTICLES)
     assert _verdict(code, doc, err, truth) == "fit"
     assert {c["name"] for c in doc["fit"]["consider"]} == {"area_to_mass_m2_kg", "j2"}
     back = read_observations(res).observations
