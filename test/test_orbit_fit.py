@@ -234,3 +234,21 @@ def test_estimated_area_to_mass_ratio(filt):
     assert fit.amr_sigma is not None and abs(fit.amr - 0.05) < 3 * fit.amr_sigma, (fit.amr, fit.amr_sigma)
     assert fit.amr_sigma < 0.01
     assert _nees(fit.state - truth[-1], fit.cov) < chi2_dist.ppf(0.999, 6)
+
+
+def test_with_zonal_degrees_is_the_model_built_with_them(filt):
+    """The consider analysis moves J2 with EphemerisModel.with_zonal_degrees: a point-mass model with
+    J2 added propagates as the model built with j2=True (to the last bits but the integrator's
+    order of sums), and removing it gives the point-mass model back."""
+    pm = EphemerisModel(filt.dynamics.epoch_jd_tdb)
+    built = EphemerisModel(filt.dynamics.epoch_jd_tdb, j2=True)
+    added = pm.with_zonal_degrees((2,))
+    x = X0[None]
+    a = propagate_eci(x, 0.0, 2 * 86400.0, added, rtol=RTOL, atol=ATOL).states_eci
+    b = propagate_eci(x, 0.0, 2 * 86400.0, built, rtol=RTOL, atol=ATOL).states_eci
+    c = propagate_eci(x, 0.0, 2 * 86400.0, pm, rtol=RTOL, atol=ATOL).states_eci
+    d = propagate_eci(x, 0.0, 2 * 86400.0, added.with_zonal_degrees(()), rtol=RTOL, atol=ATOL).states_eci
+    np.testing.assert_allclose(a[0, :3], b[0, :3], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(d[0, :3], c[0, :3], rtol=0, atol=1e-6)
+    assert np.linalg.norm(a[0, :3] - c[0, :3]) > 1e-3     # J2 moves it (near apogee) by 9 m in 2 days, measured
+    assert added.rhs.zonal_degrees == (2,) and pm.rhs.zonal_degrees == ()
