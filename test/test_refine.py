@@ -272,3 +272,34 @@ def test_a_covariance_that_is_not_positive_definite_is_not_linear_enough():
     both = _gaussian_fits(bad, t[-1], obs, sensor, RefineConfig(), hr)
     alone = _gaussian_fits(replace(fit, accepted=np.array([True, False])), t[-1], obs, sensor, RefineConfig(), hr)
     assert both.tolist() == [bool(alone[0]), False] and alone[0]
+
+
+def test_refined_gaussian_covers_the_information_at_its_own_sigma_points():
+    """The paper's NRHO, seed 3, first 8 observations (the filter's first accepted refit there): the
+    information J^T J falls by a third between the fit and the truth (2.6 sigma away), so the plain
+    Laplace covariance is 0.67x the CRLB at the truth along one direction.  Widened to cover the
+    inverse information at its own one-sigma points it is >= 0.8x; over the whole pass (16
+    observations, nearly linear) the widening is below its threshold and the fit is unchanged."""
+    from hpgm_ros.analysis.experiment import cov_ratio_to_batch
+
+    sc = build_scenario("nrho", seed=3)
+    obs = list(sc.observations)
+    t = np.array([o.t_s for o in obs])
+    truth = sc.truth_eci(t)
+    sensor = AzElModel(sc.site, sc.model)
+    B = crlb_along_truth(truth, t, sensor, FilterConfig().prior_box, **TOL)["cov_inertial"]
+    plain = refine_mixture(np.ones(1), truth[7][None], t[7], obs[:8], sensor, RefineConfig(cover_sigma=0.0), **TOL)
+    cover = refine_mixture(np.ones(1), truth[7][None], t[7], obs[:8], sensor, RefineConfig(), **TOL)
+    assert plain.reason == "" and cover.reason == "" and plain.inflation == 1.0
+    np.testing.assert_array_equal(plain.means, cover.means)
+    assert cov_ratio_to_batch(plain.covs[0], B[7]) < 0.75
+    assert cov_ratio_to_batch(cover.covs[0], B[7]) >= 0.8
+    # only widened: every direction's variance grows, by at most the reported factor
+    g = np.linalg.eigvals(np.linalg.solve(plain.covs[0], cover.covs[0])).real
+    assert g.min() > 1.0 - 1e-6 and g.max() == pytest.approx(cover.inflation, rel=1e-6) and cover.inflation > 1.1
+    e = cover.means[0] - truth[7]
+    assert e @ np.linalg.solve(cover.covs[0], e) < e @ np.linalg.solve(plain.covs[0], e) < 22.46
+    whole = refine_mixture(np.ones(1), truth[-1][None], t[-1], obs, sensor, RefineConfig(), **TOL)
+    off = refine_mixture(np.ones(1), truth[-1][None], t[-1], obs, sensor, RefineConfig(cover_sigma=0.0), **TOL)
+    assert whole.inflation == 1.0
+    np.testing.assert_array_equal(whole.covs, off.covs)

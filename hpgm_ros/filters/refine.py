@@ -26,7 +26,11 @@ likelihood; the uniform prior box is flat), and it is *accepted* only if
    posterior is kept).
 
 Accepted solutions that coincide (Mahalanobis d2 below ``merge_d2``) are merged, and the rest
-weighted by their Laplace evidence ``exp(-chi2 / 2) sqrt(det A^-1)``.  Pure numpy/scipy.
+weighted by their Laplace evidence ``exp(-chi2 / 2) sqrt(det A^-1)``.  Each kept Gaussian is then
+widened where the information ``J^T J`` at its own one-sigma points is smaller than at ``x*``
+(:func:`cover_information`; measured on the paper's NRHO, seed 3, the first accepted fit: the
+Laplace covariance was 0.67x the bound at the truth along one direction, 0.84x after).
+Pure numpy/scipy.
 
 A history of bounded length (``max_history``) drops its oldest observations; their information is
 kept as a :class:`HistoryPrior` (square-root information form, the fixed-lag smoother's prior): the
@@ -48,7 +52,7 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
-           "refine_mixture", "fold_into_prior", "MAX_RADIUS_KM", "MAX_SPEED_KM_S"]
+           "refine_mixture", "fold_into_prior", "cover_information", "MAX_RADIUS_KM", "MAX_SPEED_KM_S"]
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
 #: (26 lunar distances, ~7x the radius of the Earth's Hill sphere, 1.5e6 km): it is not propagated
@@ -99,6 +103,13 @@ class RefineConfig:
     fallback_starts : in that case, a start whose component mean hits a body on the way through
         the history is replaced by the best (lowest chi2) of this many of the component's
         particles nearest its mean (Mahalanobis), when the caller provides particles.
+    cover_sigma : the accepted Gaussian ``N(x*, A^-1)`` is widened until it covers the inverse
+        Gauss-Newton information ``(J^T J)^-1`` at each of its own ``x* +- cover_sigma L e_i``
+        (:func:`cover_information`): where the information varies across the posterior (early
+        in a pass, the angles' sensitivity changes with the range) the Laplace covariance at the
+        fit is narrower than the bound at a state a sigma away, where the truth may be.  0 = off.
+    cover_min_inflation : the widening is applied only when it grows the variance along some
+        direction by more than this factor (nearly linear fits stay the plain Laplace fit).
     """
 
     min_observations: int = 4
@@ -112,8 +123,12 @@ class RefineConfig:
     max_history: int = 256
     max_iterations_undecided: int = 100
     fallback_starts: int = 16
+    cover_sigma: float = 1.0
+    cover_min_inflation: float = 1.1
 
     def __post_init__(self) -> None:
+        if not (self.cover_sigma >= 0.0 and self.cover_min_inflation >= 1.0):
+            raise ValueError("refine cover_sigma must be >= 0 and cover_min_inflation >= 1")
         if self.min_observations < 4:
             raise ValueError(f"refine min_observations must be >= 4, got {self.min_observations}")
         if self.max_iterations < 1 or self.max_history < self.min_observations:
@@ -345,7 +360,8 @@ def _gaussian_fits(fit: HistoryFit, t_s: float, history, sensor: AnglesModel, co
 class RefinedMixture:
     """Outcome of :func:`refine_mixture`: ``weights`` / ``means`` / ``covs`` of the refined
     components (None when refused), ``reason`` (why refused, "" when accepted), ``coverage`` (the
-    share of the filter's weight whose starts were decided), the best chi2 and its threshold."""
+    share of the filter's weight whose starts were decided), the best chi2 and its threshold;
+    ``covs`` are the Laplace covariances widened by :func:`cover_information` (``inflation``)."""
 
     weights: np.ndarray | None
     means: np.ndarray | None
@@ -355,6 +371,8 @@ class RefinedMixture:
     chi2: float
     threshold: float
     iterations: int
+    #: the largest variance factor :func:`cover_information` applied to a returned component (1 = none)
+    inflation: float = 1.0
 
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AnglesModel,
@@ -398,10 +416,51 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
             kept.append(int(i))
     k = np.array(kept)
     logdet = np.linalg.slogdet(fit.covs[k])[1]
-    logw = -0.5 * fit.chi2[k] + 0.5 * logdet
+    logw = -0.5 * fit.chi2[k] + 0.5 * logdet          # the Laplace evidence of each fit
     wk = np.exp(logw - logw.max())
-    return RefinedMixture(wk / wk.sum(), fit.means[k], fit.covs[k], "", coverage, best, fit.threshold,
-                          fit.iterations)
+    covs_k = fit.covs[k].copy()
+    inflation = np.ones(k.size)
+    for j, i in enumerate(k):   # the few kept solutions (usually one)
+        covs_k[j], inflation[j] = cover_information(fit.means[i], fit.covs[i], t_s, history, sensor, config, hr)
+    return RefinedMixture(wk / wk.sum(), fit.means[k], covs_k, "", coverage, best, fit.threshold,
+                          fit.iterations, float(inflation.max()))
+
+
+def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, sensor: AnglesModel,
+                      config: RefineConfig, hr: dict) -> tuple[np.ndarray, float]:
+    """``(cov', inflation)``: ``cov`` (6, 6) of a fitted Gaussian at ``mean`` (ECI km, km/s at
+    ``t_s``) widened to cover the inverse Gauss-Newton information of the history (``hr``: the
+    keywords of :func:`history_residuals`, the prior included) at each of its points
+    ``mean +- c L e_i`` (``cov = L L^T``, ``c = config.cover_sigma``), and the largest factor by
+    which a direction's variance grew.
+
+    In the coordinates whitened by ``L`` the covariance ``W`` starts at the identity; for each
+    point the information ``G = L^T J^T J L`` there is compared with ``W^-1`` (``W = K K^T``,
+    eigen-decomposition ``K^T G K = U diag(mu) U^T``) and every direction with ``mu < 1`` (less
+    information than the covariance claims) is widened to ``1 / mu``: ``W <- K U diag(max(1,
+    1 / mu)) U^T K^T``, which only grows ``W``, so the result covers every point's ``(J^T J)^-1``
+    and ``cov``.  ``cov`` itself is returned (factor 1) when the largest factor does not exceed
+    ``config.cover_min_inflation``, when ``c`` is 0, or when a point hits a body (no information
+    there to compare)."""
+    c = config.cover_sigma
+    if c <= 0.0:
+        return cov, 1.0
+    L = np.linalg.cholesky(cov)
+    pts = mean[None, :] + c * np.concatenate([L.T, -L.T])          # (12, 6): rows are +- c L e_i
+    _, J, ok = history_residuals(pts, t_s, history, sensor, **hr)
+    if not ok.all():
+        return cov, 1.0
+    W = np.eye(6)
+    for Jp in J:   # 12 points, sequential covering (each step only widens W)
+        K = np.linalg.cholesky(W)
+        mu, U = np.linalg.eigh(K.T @ (L.T @ (Jp.T @ Jp) @ L) @ K)
+        W = (K @ U) @ np.diag(np.maximum(1.0, 1.0 / np.clip(mu, 1e-300, None))) @ (K @ U).T
+        W = 0.5 * (W + W.T)
+    inflation = float(np.linalg.eigvalsh(W)[-1])
+    if not inflation > config.cover_min_inflation:
+        return cov, 1.0
+    out = L @ W @ L.T
+    return 0.5 * (out + out.T), inflation
 
 
 def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sensor: AnglesModel,

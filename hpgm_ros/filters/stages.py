@@ -127,6 +127,10 @@ class StepInfo:
     refined: bool | None = None
     refine_reason: str = ""
     refine_chi2: float | None = None
+    #: :class:`RefineStage`, accepted fit: the largest variance factor by which the fitted Gaussian
+    #: was widened to cover the information at its own sigma points (1.0 = the Laplace fit itself;
+    #: :func:`~hpgm_ros.filters.refine.cover_information`)
+    refine_inflation: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
     #: components above the stage's ``max_linearization_error`` (None where not measured)
@@ -601,7 +605,7 @@ class RefineStage:
         particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
         new = replace(new, particles=particles, labels=labels, mixture=post)
         return new, replace(info, n_components=post.n_components, n_particles=int(particles.shape[0]),
-                            refined=True, refine_chi2=chi2)
+                            refined=True, refine_chi2=chi2, refine_inflation=res.inflation)
 
 
 @dataclass(frozen=True)
