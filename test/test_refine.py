@@ -303,3 +303,53 @@ def test_refined_gaussian_covers_the_information_at_its_own_sigma_points():
     off = refine_mixture(np.ones(1), truth[-1][None], t[-1], obs, sensor, RefineConfig(cover_sigma=0.0), **TOL)
     assert whole.inflation == 1.0
     np.testing.assert_array_equal(whole.covs, off.covs)
+
+
+def test_no_undecided_extension_after_a_fallback_update(monkeypatch):
+    """Cost bound: after an update its PGM-I stage handed to the PGM-II fallback (reported under the
+    fallback's name) the refit runs at most ``max_iterations`` Levenberg-Marquardt iterations; the
+    undecided-start extension (``max_iterations_undecided``) runs only after the inner stage's own
+    update.  Same posterior, same history: with a slow start the extension decides it (accepted),
+    without it the slow start vetoes the fit and the inner posterior stands."""
+    from dataclasses import dataclass
+
+    import hpgm_ros.filters.stages as stages
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.filters.stages import EnsembleSettings, FilterState, StepContext, StepInfo
+
+    sc, obs, t, truth, sensor = _nrho()
+    crlb = crlb_along_truth(truth, t, sensor, FilterConfig().prior_box, **TOL)
+    sig = np.sqrt(np.diag(crlb["cov_inertial"][-1]))
+    means = np.stack([truth[-1] + 0.5 * sig, truth[-1] + np.r_[20000.0, -15000.0, 10000.0, 0.0, 0.0, 0.0]])
+    mix = GaussianMixture.from_components(np.full(2, 0.5), means, np.stack([np.diag(sig ** 2)] * 2))
+    rng = np.random.default_rng(0)
+    particles, labels = mix.sample(100, rng, return_labels=True)
+
+    @dataclass(frozen=True)
+    class Inner:
+        reported: str
+        name: str = "pgm1"
+
+        def update(self, state, measurement, rng, ctx):
+            new = FilterState(measurement.t_s, ctx.index, particles, labels, mix)
+            return new, StepInfo(measurement.t_s, ctx.index, self.reported, 2, 0.0)
+
+    iterations = []
+    real = stages.refine_mixture
+
+    def counting(*a, **k):
+        res = real(*a, **k)
+        iterations.append(res.iterations)
+        return res
+
+    monkeypatch.setattr(stages, "refine_mixture", counting)
+    ens = EnsembleSettings(n_particles=100, n_components=6, min_points=20, prior_box=FilterConfig().prior_box, **TOL)
+    ctx = StepContext(index=len(obs), sensor=sensor, ensemble=ens)
+    before = FilterState(t[-2], len(obs) - 1, particles, labels, mix, history=tuple(obs[:-1]))
+    cfg = RefineConfig(max_iterations=5, max_iterations_undecided=60)
+    _, own = RefineStage(Inner("pgm1"), cfg).update(before, obs[-1], rng, ctx)
+    st, fell_back = RefineStage(Inner("pgm2"), cfg).update(before, obs[-1], rng, ctx)
+    assert own.refined is True and iterations[0] > cfg.max_iterations
+    assert fell_back.refined is False and fell_back.refine_reason.startswith("undecided starts carry 0.500")
+    assert iterations[1] <= cfg.max_iterations
+    assert st.mixture is mix

@@ -541,6 +541,15 @@ class RefineStage:
     A fit that fails numerically (``LinAlgError``, e.g. an ill-conditioned ``J^T J`` over a short
     arc at a dense cadence) is refused the same way: the observation the inner stage fused is never
     lost to the refinement.
+
+    After an update the inner stage handed to its fallback (a nonlinear PGM-I update done by
+    PGM-II, reported under the fallback's name) the fit gets ``config.max_iterations`` and no
+    undecided-start extension (``RefineConfig.max_iterations_undecided``): the posterior is then
+    PGM-II's, 25-36 components spread along the nonlinear direction, and the extension (made for
+    one slow start or one lost on a body) iterated ~20 far starts 80 more times through the
+    history's gaps: on the L2 (seed 1, 5,000 particles) 113 of the 145 s of CPU of such an update,
+    and its refit was still refused at updates 4-5 (docs/RESULTS.md, "Cost of the refit after a
+    fallback").  The fallback's posterior (consistent) stands instead.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -591,8 +600,11 @@ class RefineStage:
             return new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: refit every "
                                 f"{every}th)")
         ens, mix = ctx.ensemble, new.mixture
+        config = self.config
+        if info.stage != self.inner.name:   # the inner stage fell back (PGM-I -> PGM-II): no undecided extension
+            config = replace(config, max_iterations_undecided=config.max_iterations)
         try:
-            res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
+            res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, config,
                                  rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
                                  covs=mix.covs, prior=prior)
