@@ -99,7 +99,9 @@ class RefineConfig:
     max_history : observations kept (the most recent ones) in the filter state.
     max_iterations_undecided : when the undecided starts would veto an otherwise accepted fit
         (coverage below ``min_coverage``), they are iterated on to this many iterations in all
-        before the veto stands (only that case: a fit that was not vetoed is unchanged).
+        before the veto stands (only that case: a fit that was not vetoed is unchanged; and not
+        after an update the PGM-I stage handed to its PGM-II fallback, see
+        :class:`~hpgm_ros.filters.stages.RefineStage`).
     fallback_starts : in that case, a start whose component mean hits a body on the way through
         the history is replaced by the best (lowest chi2) of this many of the component's
         particles nearest its mean (Mahalanobis), when the caller provides particles.
