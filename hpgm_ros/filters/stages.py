@@ -557,8 +557,8 @@ class RefineStage:
     PGM-II's, 25-36 components spread along the nonlinear direction, and the extension (made for
     one slow start or one lost on a body) iterated ~20 far starts 80 more times through the
     history's gaps: on the L2 (seed 1, 5,000 particles) 113 of the 145 s of CPU of such an update,
-    and its refit was still refused at updates 4-5 (docs/RESULTS.md, "Cost of the refit after a
-    fallback").  The fallback's posterior (consistent) stands instead.
+    and its refit was still refused at updates 4-5 (docs/RESULTS.md, "Honest mid-pass", Fix 4).
+    The fallback's posterior (consistent) stands instead.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
