@@ -134,6 +134,10 @@ class StepInfo:
     refined: bool | None = None
     refine_reason: str = ""
     refine_chi2: float | None = None
+    #: :class:`RefineStage`, accepted fit: the largest variance factor by which the fitted Gaussian
+    #: was widened to cover the information at its own sigma points (1.0 = the Laplace fit itself;
+    #: :func:`~hpgm_ros.filters.refine.cover_information`)
+    refine_inflation: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
     #: components above the stage's ``max_linearization_error`` (None where not measured)
@@ -546,6 +550,15 @@ class RefineStage:
     A fit that fails numerically (``LinAlgError``, e.g. an ill-conditioned ``J^T J`` over a short
     arc at a dense cadence) is refused the same way: the observation the inner stage fused is never
     lost to the refinement.
+
+    After an update the inner stage handed to its fallback (a nonlinear PGM-I update done by
+    PGM-II, reported under the fallback's name) the fit gets ``config.max_iterations`` and no
+    undecided-start extension (``RefineConfig.max_iterations_undecided``): the posterior is then
+    PGM-II's, 25-36 components spread along the nonlinear direction, and the extension (made for
+    one slow start or one lost on a body) iterated ~20 far starts 80 more times through the
+    history's gaps: on the L2 (seed 1, 5,000 particles) 113 of the 145 s of CPU of such an update,
+    and its refit was still refused at updates 4-5 (docs/RESULTS.md, "Honest mid-pass", Fix 4).
+    The fallback's posterior (consistent) stands instead.
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -596,8 +609,11 @@ class RefineStage:
             return new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: refit every "
                                 f"{every}th)")
         ens, mix = ctx.ensemble, new.mixture
+        config = self.config
+        if info.stage != self.inner.name:   # the inner stage fell back (PGM-I -> PGM-II): no undecided extension
+            config = replace(config, max_iterations_undecided=config.max_iterations)
         try:
-            res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, self.config,
+            res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, config,
                                  rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
                                  covs=mix.covs, prior=prior)
@@ -610,7 +626,7 @@ class RefineStage:
         particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
         new = replace(new, particles=particles, labels=labels, mixture=post)
         return new, replace(info, n_components=post.n_components, n_particles=int(particles.shape[0]),
-                            refined=True, refine_chi2=chi2)
+                            refined=True, refine_chi2=chi2, refine_inflation=res.inflation)
 
 
 @dataclass(frozen=True)
