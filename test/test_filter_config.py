@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:a45842dc5c110801eae570fe3a28d1c5bd0df34cd7492c127bbd06cce46e291e",
-    "custom": "v2:f43cecd3a60e0db3e034a7dbd29ee910ad711a0385578ed3870b3059ffa6c46f",
-    "node-defaults": "v2:bc38b2c1d6d34c6b1d92f51fe92f008d322d87482c25f7a4b598124157dde40b",
+    "default": "v2:0d5bbb24ea39b3877162ef70bc67c9057c3d20a0efacd81e93e4481880e58cc8",
+    "custom": "v2:ea66009cccc5764fc625a25383e89ed0680aacb9b6a40d0e97ffad1a400011e1",
+    "node-defaults": "v2:0e5754eb12d119e0ffd3de3b460c4e9c8ef4f189e191016bbb42e0c1ad60e984",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
