@@ -29,6 +29,7 @@ ephemeris (Earth, Moon, Sun point masses) one.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -241,7 +242,7 @@ class SoARHS:
     def prepare(self, t0: float, t_end: float) -> None:
         """Called once before integrating from ``t0`` to ``t_end`` (integration time units)."""
 
-    def workspace(self, nmax: int, stm: bool):
+    def workspace(self, nmax: int, stm: bool, ncol: int = 6):
         """Scratch space for blocks of up to ``nmax`` particles; must expose ``r1min`` and
         ``r2min`` (length ``nmax``), the running minima of the squared distances to the
         Earth's and the Moon's centres that the impact checks read."""
@@ -254,6 +255,11 @@ class SoARHS:
         the :attr:`n_param_rows` parameter rows are the block's last rows (their derivative 0)."""
         raise NotImplementedError
 
+    def compiled(self) -> tuple:
+        """``(kind, params, coef)`` of the compiled kernel (``backend="numba"``), for the models
+        that have one."""
+        raise NotImplementedError(f"{type(self).__name__} has no compiled kernel")
+
 
 class CR3BPRHS(SoARHS):
     """The CR3BP (+ variational equations) as a :class:`SoARHS`, synodic nondim units."""
@@ -263,7 +269,7 @@ class CR3BPRHS(SoARHS):
     def __init__(self, mu: float = EARTH_MOON.mu):
         self.mu = float(mu)
 
-    def workspace(self, nmax: int, stm: bool):
+    def workspace(self, nmax: int, stm: bool, ncol: int = 6):  # six STM columns only (no sensitivities)
         return _Workspace(nmax, stm)
 
     def __call__(self, t, Y, out, ws, n, stm):
@@ -562,7 +568,7 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
     rhs.prepare(t0, float(targets[-1]) if L else t0)
 
     out_states = np.empty((L, N, 6))
-    out_stm = np.empty((L, N, 6, ncol)) if stm else None
+    out_stm: Any = np.empty((L, N, 6, ncol)) if stm else None  # (None without stm)
     status = np.zeros(N, dtype=np.int8)
     t_stop = np.full(N, t0)
     n_steps_all = np.zeros(N, dtype=np.int64)
@@ -623,11 +629,12 @@ def propagate_with(rhs: SoARHS, states_nd, t0_nd, t_out_nd, *, rtol: float = 1e-
     N = arr.shape[0]
     # ---- assemble outputs in the requested order ----
     at_t0 = t_out == t0
-    pos = None
+    pos: Any = None  # the output slots of the targets (None without targets)
     if L > 0:
         pos = np.searchsorted(targets[::-1] if direction < 0 else targets, t_out[~at_t0])
         if direction < 0:
             pos = L - 1 - pos
+    stm_out: Any  # (None without stm)
     if not at_t0.any() and np.array_equal(pos, np.arange(L)):
         states_out, stm_out = out_states, out_stm      # already in order: no copy
     else:
@@ -696,6 +703,13 @@ class _Active:
     """Per-particle integration state of a set of active particles (structure of arrays)."""
 
     FIELDS = ("t", "h", "idx", "jn", "steps", "nrej", "rejected_last")
+    t: np.ndarray
+    h: np.ndarray
+    idx: np.ndarray
+    jn: np.ndarray
+    steps: np.ndarray
+    nrej: np.ndarray
+    rejected_last: np.ndarray
 
     def __init__(self, y, f, **fields):
         self.y, self.f = y, f

@@ -69,7 +69,7 @@ try:  # pragma: no cover - exercised where numba is installed
     _HAVE_NUMBA = True
     njit = _nb.njit(cache=CACHE, fastmath=False, nogil=True, error_model="numpy")
 except ImportError:  # pragma: no cover
-    _nb = None
+    _nb = None  # type: ignore[assignment]  # numba is optional: the module stays importable without it
     _HAVE_NUMBA = False
 
     def njit(fn):

@@ -30,6 +30,7 @@ from __future__ import annotations
 import functools
 import math
 from importlib import resources
+from typing import Any
 
 import numpy as np
 
@@ -121,7 +122,8 @@ class Ephemeris:
 
     # ---- geocentric vectors ----
     def _vec(self, segs_signs, jd1, jd2, rates: bool):
-        pos = vel = 0.0
+        pos: Any = 0.0  # sums of the segments' arrays
+        vel: Any = 0.0
         for seg, sign in segs_signs:
             if rates:
                 p, v = seg.compute_and_differentiate(jd1, jd2)

@@ -59,6 +59,7 @@ directly instead (~100x slower for 10^5 distinct times; kept for checks).
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import numpy as np
 
@@ -277,6 +278,7 @@ class EphemerisRHS(SoARHS):
         self.interp: SpanInterpolant | None = None
 
     def _set_area_to_mass(self, area_to_mass_m2_kg) -> None:
+        amr: Any  # float, or an (N,) array per particle
         if np.ndim(area_to_mass_m2_kg) == 0:
             amr = float(area_to_mass_m2_kg)
             per_particle = False

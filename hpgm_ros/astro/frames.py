@@ -265,6 +265,11 @@ class FrameModel:
         eps = np.radians(23.439 - 4.0e-7 * n)
         return np.stack([np.cos(lam), np.cos(eps) * np.sin(lam), np.sin(eps) * np.sin(lam)], -1)
 
+    def earth_velocity_bcrs(self, t_s: Any) -> np.ndarray:
+        """Not known in these frames (``has_barycentric_motion`` is False): raises ValueError."""
+        raise ValueError("the paper frames have no barycentric motion of the Earth: use an IersFrameModel "
+                         "(frames: iers)")
+
 
 # --------------------------------------------------------------------------------------------
 # Small helpers

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, ClassVar
 
 import erfa
 import numpy as np
@@ -116,6 +116,9 @@ class IersFrameModel:
     circular_moon = False
     #: The Earth's barycentric velocity is known (:meth:`earth_velocity_bcrs`).
     has_barycentric_motion = True
+    if TYPE_CHECKING:  # set once by __post_init__ (not dataclass fields: they stay out of eq/repr)
+        _epoch0: ClassVar[Epochs]
+        _rotation_cache: ClassVar[dict[float, EarthRotation]]
 
     def __post_init__(self) -> None:
         if not isinstance(self.epoch_utc, datetime):

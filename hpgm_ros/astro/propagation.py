@@ -16,13 +16,17 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.dynamics import STATUS_OK, propagate
-from hpgm_ros.astro.frames import eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
+from hpgm_ros.astro.frames import FrameModel, eci_to_synodic, synodic_to_eci, synodic_to_eci_jacobian
 from hpgm_ros.astro.protocols import DynamicsModel, Frames
+
+if TYPE_CHECKING:  # annotations only (iers_frames imports this layer's frames)
+    from hpgm_ros.astro.iers_frames import IersFrameModel
 
 __all__ = ["PropagatedParticles", "propagate_eci", "CR3BPModel", "MoonFrameCR3BPModel", "EphemerisModel", "DYNAMICS",
            "dynamics_model", "moon_frame_matrices"]
@@ -78,6 +82,7 @@ def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model: Frame
     if not model.circular_moon:
         raise ValueError(f"the {model.name!r} frame model has no CR3BP ECI of its own: pass a dynamics model "
                          "(CR3BPModel(frame_model), EphemerisModel)")
+    model = cast(FrameModel, model)  # the circular-Moon frame model: the paper's (its node and phase below)
     x = np.atleast_2d(np.asarray(states_eci, dtype=float))
     if t1_s == t0_s:
         return PropagatedParticles(x.copy(), np.ones(x.shape[0], bool), np.zeros(x.shape[0], np.int8),
@@ -98,6 +103,7 @@ def propagate_eci(states_eci: np.ndarray, t0_s: float, t1_s: float, model: Frame
     if stm:
         J1 = synodic_to_eci_jacobian(t1_s, model)
         J0inv = np.linalg.inv(synodic_to_eci_jacobian(t0_s, model))
+        assert res.stm is not None  # requested
         phi = np.einsum("ij,njk,kl->nil", J1, res.stm, J0inv)
     status = np.asarray(res.status)
     return PropagatedParticles(out, status == STATUS_OK, status, phi, int(getattr(res, "n_rhs_evals", 0)))
@@ -144,7 +150,7 @@ class MoonFrameCR3BPModel:
 
     name = "cr3bp"
 
-    def __init__(self, frame_model: Frames, mu: float | None = None):
+    def __init__(self, frame_model: IersFrameModel, mu: float | None = None):
         self.frame_model = frame_model
         self.mu = float(frame_model.constants.mu if mu is None else mu)
 
@@ -160,7 +166,11 @@ class MoonFrameCR3BPModel:
         J, _, w = moon_frame_matrices(moon, t_out - float(t0_s))
         J0inv = np.linalg.inv(J0)
         syn = x @ J0inv.T - np.array([self.mu, 0.0, 0.0, 0.0, 0.0, 0.0])
-        states, phis, status, n_rhs = [], [], None, 0
+        states: list[np.ndarray] = []
+        phis: list[np.ndarray] = []
+        status: Any = None
+        n_rhs = 0
+        phi_nd: Any  # (None without stm)
         far = int(np.argmax(np.abs(t_out - t0_s)))
         for k, t1 in enumerate(t_out):     # loop over output times (one or a few), not particles
             if t1 == t0_s:
@@ -190,7 +200,8 @@ class CR3BPModel:
 
     def __init__(self, frame_model: Frames):
         self.frame_model = frame_model
-        self._real = None if frame_model.circular_moon else MoonFrameCR3BPModel(frame_model)
+        # a real Moon: the frame model knows its state (IersFrameModel.moon_state_gcrs)
+        self._real = None if frame_model.circular_moon else MoonFrameCR3BPModel(cast("IersFrameModel", frame_model))
 
     def propagate_eci(self, states_km, t0_s: float, t_out_s, *, stm: bool = False,
                       rtol: float = 1e-10, atol: float = 1e-12,
@@ -275,7 +286,7 @@ class EphemerisModel:
         res = _eph.propagate(x / unit, float(t0_s) / T, np.asarray(t_out_s, dtype=float) / T,
                              model=self.rhs, rtol=rtol, atol=atol, stm=stm, amr_partial=amr_partial, **kw)
         phi = res.stm * (unit[:, None] / unit[None, :]) if stm else None
-        dx_da = res.sensitivity[..., 0] * unit if amr_partial else None
+        dx_da = res.sensitivity[..., 0] * unit if res.sensitivity is not None and amr_partial else None
         status = np.asarray(res.status)
         return PropagatedParticles(res.states * unit, status == STATUS_OK, status, phi, int(res.n_rhs_evals),
                                    dx_da)

@@ -44,11 +44,21 @@ class Frames(Protocol):
         (``earth_velocity_bcrs(t_s)``, needed for astrometric RA/Dec).
     """
 
-    name: str
-    epoch_utc: datetime
-    constants: "SystemConstants"
-    circular_moon: bool
-    has_barycentric_motion: bool
+    # Read-only members (properties), so frozen dataclasses and class attributes implement them.
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def epoch_utc(self) -> datetime: ...
+
+    @property
+    def constants(self) -> "SystemConstants": ...
+
+    @property
+    def circular_moon(self) -> bool: ...
+
+    @property
+    def has_barycentric_motion(self) -> bool: ...
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready parameters of the model."""
@@ -86,6 +96,11 @@ class Frames(Protocol):
         """Unit vector Earth -> Sun, inertial axes: (3,) or (N, 3)."""
         ...
 
+    def earth_velocity_bcrs(self, t_s: Any) -> np.ndarray:
+        """Barycentric velocity of the geocentre, km/s, inertial axes: (3,) or (N, 3); raises
+        ValueError when ``has_barycentric_motion`` is False."""
+        ...
+
 
 @runtime_checkable
 class DynamicsModel(Protocol):
@@ -95,11 +110,12 @@ class DynamicsModel(Protocol):
     ``propagate_eci(states_km (N, 6), t0_s, t_out_s, *, stm=False, rtol, atol, ...)`` carries
     inertial states from ``t0_s`` to ``t_out_s`` (scalar -> (N, 6); (M,) -> (M, N, 6)) and
     returns a :class:`~hpgm_ros.astro.propagation.PropagatedParticles`; ``rtol``/``atol`` apply
-    to nondimensional states; other keywords (``backend``) go to the integrator.
+    to nondimensional states; ``backend`` chooses the integrator (a model may take more keywords).
     """
 
-    name: str
+    @property
+    def name(self) -> str: ...
 
     def propagate_eci(self, states_km: Any, t0_s: float, t_out_s: Any, *, stm: bool = False,
-                      rtol: float = 1e-10, atol: float = 1e-12, **kw: Any) -> "PropagatedParticles":
+                      rtol: float = 1e-10, atol: float = 1e-12, backend: str = "numpy") -> "PropagatedParticles":
         ...

@@ -38,7 +38,7 @@ import warnings
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import erfa
 import numpy as np
@@ -85,7 +85,10 @@ def _as_pair(jd1: Any, jd2: Any) -> tuple[np.ndarray, np.ndarray]:
     return a.astype(float, copy=True), b.astype(float, copy=True)
 
 
-def _mjd(jd1: np.ndarray, jd2: np.ndarray) -> np.ndarray:
+_JD = TypeVar("_JD", float, np.ndarray)
+
+
+def _mjd(jd1: _JD, jd2: _JD) -> _JD:
     """MJD of a two-part JD, computed so that ``jd1 = 2400000.5 + k`` loses nothing."""
     return (jd1 - MJD_ZERO_JD) + jd2
 

@@ -99,7 +99,7 @@ def open_regular(path, flags: int = os.O_RDONLY, mode: int = 0o600, *, follow: b
         if exc.errno == errno.ELOOP and not follow:
             raise NotRegularFileError(errno.ELOOP, f"{_name(path)} is a symbolic link: not followed") from None
         if exc.errno in (errno.EISDIR, errno.ENXIO):
-            kind = "a directory" if exc.errno == errno.EISDIR else "a FIFO or socket"
+            kind: str | None = "a directory" if exc.errno == errno.EISDIR else "a FIFO or socket"
             raise NotRegularFileError(exc.errno, f"{_name(path)} is {kind}, not a regular file") from None
         raise
     kind = file_kind(os.fstat(fd).st_mode)

@@ -104,7 +104,7 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
         Zp = np.atleast_2d(sensor.predict(particles, t_s))            # (N, 2), one vectorised call
     for i in range(K):
         sel = None if Zp is None else np.flatnonzero(labels == i)
-        if sel is not None and sel.size >= 3:
+        if Zp is not None and sel is not None and sel.size >= 3:
             Z = Zp[sel].copy()
             Z[:, 0] = z_mu[i, 0] + wrap_angle(Z[:, 0] - z_mu[i, 0])   # unwrap about the mean's azimuth
             z_hat[i] = Z.mean(axis=0)

@@ -471,7 +471,7 @@ class Filter:
         k = state.n_updates + 1
         bounds = bounds if bounds is not None else self.bounds
         fuse_now = use_bounds and bool(cfg.fuse) and bounds is not None and not state.characteristics_fused
-        ctx = StepContext(k, self.sensor, self._ensemble, bounds.subset(cfg.fuse) if fuse_now else None,
+        ctx = StepContext(k, self.sensor, self._ensemble, bounds.subset(cfg.fuse) if fuse_now and bounds is not None else None,
                           dynamics=self.dynamics, sensor_for=self.sensor_for)
         new, info = self.schedule.stage(k).update(state, meas, rng, ctx)
         if self.schedule.keeps_history and not info.gated:

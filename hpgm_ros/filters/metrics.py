@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2
 
-from hpgm_ros.astro.frames import FrameModel, Site, eci_to_enu_matrix, site_state_eci
+from hpgm_ros.astro.frames import Site, eci_to_enu_matrix, site_state_eci
+from hpgm_ros.astro.protocols import Frames
 from hpgm_ros.filters.mixture import GaussianMixture, cholesky_correlation, gaussian_entropy
 
 __all__ = [
@@ -124,7 +125,7 @@ def std_inertial(mixture: GaussianMixture) -> np.ndarray:
     return np.sqrt(np.diag(P))
 
 
-def enu_rotation_6(site: Site, t_s: float, model: FrameModel) -> np.ndarray:
+def enu_rotation_6(site: Site, t_s: float, model: Frames) -> np.ndarray:
     """(6, 6) ``blockdiag(C, C)`` with ``C`` the ECI -> site ENU rotation at ``t_s``.
 
     Position and inertial velocity are rotated alike (module docstring).
@@ -136,7 +137,7 @@ def enu_rotation_6(site: Site, t_s: float, model: FrameModel) -> np.ndarray:
     return T
 
 
-def los_rotation_6(site: Site, t_s: float, model: FrameModel, position_eci: np.ndarray) -> np.ndarray:
+def los_rotation_6(site: Site, t_s: float, model: Frames, position_eci: np.ndarray) -> np.ndarray:
     """(6, 6) ``blockdiag(L, L)``: ECI -> line-of-sight axes of ``position_eci`` (km) seen from the site.
 
     Rows of ``L``: along the line of sight (site -> object), across it horizontally
@@ -155,7 +156,7 @@ def los_rotation_6(site: Site, t_s: float, model: FrameModel, position_eci: np.n
     return T
 
 
-def enu_fixed_jacobian_6(site: Site, t_s: float, model: FrameModel) -> np.ndarray:
+def enu_fixed_jacobian_6(site: Site, t_s: float, model: Frames) -> np.ndarray:
     """(6, 6) ``J``: ECI state -> Earth-fixed topocentric state in the site's ENU axes at ``t_s``.
 
     ``[C r; C (v - w_E x r)]`` with ``C`` the ECI -> ENU rotation and ``w_E`` the Earth's
@@ -180,7 +181,7 @@ def rotate_covariance(P: np.ndarray, T: np.ndarray) -> np.ndarray:
     return 0.5 * (Q + np.swapaxes(Q, -1, -2))
 
 
-def std_enu(mixture: GaussianMixture, site: Site, t_s: float, model: FrameModel) -> np.ndarray:
+def std_enu(mixture: GaussianMixture, site: Site, t_s: float, model: Frames) -> np.ndarray:
     """(6,) standard deviations in the site's ENU axes at ``t_s``: E, N, U (km), vE, vN, vU (km/s).
 
     The velocity is the inertial velocity resolved along E, N, U (module docstring).
@@ -236,6 +237,7 @@ def truth_hpd(mixture: GaussianMixture, truth_eci: np.ndarray, rng: np.random.Ge
     if mixture.n_components == 1:
         return float(chi2.cdf(_mahalanobis2(x - mixture.means[0], mixture.covs[0]), mixture.dim))
     if samples is None:
+        assert rng is not None  # _check_rng above
         samples = mixture.sample(int(n_samples), rng)
     lp = mixture.logpdf(samples)
     return float(np.mean(lp > mixture.logpdf(x)))
@@ -320,7 +322,7 @@ class StepMetrics:
         }
 
 
-def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: FrameModel,
+def step_metrics(mixture: GaussianMixture, t_s: float, site: Site, model: Frames,
                  rng: np.random.Generator, truth_eci: np.ndarray | None = None,
                  n_samples: int = DEFAULT_SAMPLES) -> StepMetrics:
     """All metrics of one posterior (:class:`StepMetrics`; ``.as_json()`` for the JSON form).

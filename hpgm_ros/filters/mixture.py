@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any, Literal, Mapping, Sequence, overload
 
 import numpy as np
 from scipy.linalg import solve_triangular
@@ -150,6 +150,16 @@ def cholesky_correlation(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     C = P / (D[:, :, None] * D[:, None, :])
     Lc, ok = _try_cholesky(C)
     return D[:, :, None] * Lc, ok, D, C
+
+
+@overload
+def regularize_covariance(P: np.ndarray, rel_eps: float = ..., max_tries: int = ..., *, min_rel_eig: float = ...,
+                          return_eps: Literal[False] = False) -> np.ndarray: ...
+
+
+@overload
+def regularize_covariance(P: np.ndarray, rel_eps: float = ..., max_tries: int = ..., *, min_rel_eig: float = ...,
+                          return_eps: Literal[True]) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 def regularize_covariance(
@@ -317,7 +327,7 @@ def gaussian_entropy(cov: np.ndarray) -> np.ndarray | float:
     return float(h[0]) if single else h
 
 
-def gaussian_logpdf(x: np.ndarray, mean: np.ndarray, chol: np.ndarray) -> np.ndarray:
+def gaussian_logpdf(x: np.ndarray, mean: np.ndarray, chol: np.ndarray) -> np.ndarray | float:
     """Log density of ``N(mean, L L^T)`` at points, through a triangular solve.
 
     Parameters
@@ -563,7 +573,7 @@ class GaussianMixture:
             out[s:s + step] = self._component_logpdf_block(X[s:s + step])
         return out[0] if single else out
 
-    def logpdf(self, x: np.ndarray) -> np.ndarray:
+    def logpdf(self, x: np.ndarray) -> np.ndarray | float:
         """Mixture log density ``log sum_k w_k N(x; mu_k, P_k)`` (Eq. 6) by logsumexp.
 
         Parameters
@@ -600,6 +610,12 @@ class GaussianMixture:
         return r[0] if single else r
 
     # ---- sampling, moments -----------------------------------------------------------------
+    @overload
+    def sample(self, n: int, rng: np.random.Generator, *, return_labels: Literal[False] = False) -> np.ndarray: ...
+
+    @overload
+    def sample(self, n: int, rng: np.random.Generator, *, return_labels: Literal[True]) -> tuple[np.ndarray, np.ndarray]: ...
+
     def sample(
         self, n: int, rng: np.random.Generator, *, return_labels: bool = False
     ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
@@ -704,6 +720,14 @@ class GaussianMixture:
         return GaussianMixture(w / w.sum(), self.means[keep], self.covs[keep])
 
     # ---- entropy ---------------------------------------------------------------------------
+    @overload
+    def entropy_mc(self, rng: np.random.Generator | None = ..., n: int = ..., samples: np.ndarray | None = ..., *,
+                   return_stderr: Literal[False] = False) -> float: ...
+
+    @overload
+    def entropy_mc(self, rng: np.random.Generator | None = ..., n: int = ..., samples: np.ndarray | None = ..., *,
+                   return_stderr: Literal[True]) -> tuple[float, float]: ...
+
     def entropy_mc(
         self,
         rng: np.random.Generator | None = None,

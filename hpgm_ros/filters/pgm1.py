@@ -150,7 +150,7 @@ class EnKF:
 
 
 #: the Kalman-type component updates by name
-VARIANTS = {"enkf": EnKF(), "ekf": EKF(), "ukf": UKF()}
+VARIANTS: dict[str, "EnKF | EKF | UKF"] = {"enkf": EnKF(), "ekf": EKF(), "ukf": UKF()}
 
 
 def kalman_variant(variant) -> "EnKF | EKF | UKF":

@@ -39,6 +39,7 @@ every observation so far, not only of those still in the window.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
@@ -165,9 +166,9 @@ def history_residuals(states_eci: np.ndarray, t_s: float, history, sensor: Angle
     model_for = sensor.for_measurement if model_for is None else model_for
     x = np.atleast_2d(np.asarray(states_eci, dtype=float)).copy()
     S, M = x.shape[0], len(history)
-    r = np.empty((S, M, 2))
-    J = np.empty((S, M, 2, 6)) if jacobian else None
-    phi = np.broadcast_to(np.eye(6), (S, 6, 6)).copy() if jacobian else None
+    r: np.ndarray = np.empty((S, M, 2))
+    J: Any = np.empty((S, M, 2, 6)) if jacobian else None  # (None without the Jacobian)
+    phi: Any = np.broadcast_to(np.eye(6), (S, 6, 6)).copy() if jacobian else None
     # an unphysical trial state (non-finite, escaped, faster than light allows) is not evaluated: its
     # row is parked at a valid state and reported not ok, so a Levenberg-Marquardt step to it is a
     # rejected step, not an exception that loses the whole fit (and the observation with it)
@@ -411,7 +412,8 @@ def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sens
     component covariance).  Returns {component: start (6,)}; components with none feasible are absent."""
     if particles is None or labels is None or covs is None or config.fallback_starts == 0 or bad.size == 0:
         return {}
-    cands, owner = [], []
+    cands: list[np.ndarray] = []
+    owner_parts: list[np.ndarray] = []
     for i in bad:   # a handful of components; each selection is one vectorised expression over its particles
         sel = np.flatnonzero(labels == i)
         if sel.size == 0:
@@ -421,10 +423,10 @@ def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sens
         n = min(config.fallback_starts, sel.size)
         near = sel[np.argpartition(d2, n - 1)[:n]] if n < sel.size else sel
         cands.append(particles[near])
-        owner.append(np.full(near.size, i))
+        owner_parts.append(np.full(near.size, i))
     if not cands:
         return {}
-    cand, owner = np.concatenate(cands), np.concatenate(owner)
+    cand, owner = np.concatenate(cands), np.concatenate(owner_parts)
     r, _, ok = history_residuals(cand, t_s, history, sensor, jacobian=False, **hr)
     chi2 = np.where(ok, np.einsum("si,si->s", r, r), np.inf)
     out = {}

@@ -226,7 +226,8 @@ class StepContext:
 class Stage(Protocol):
     """One update variant; ``name`` is what :attr:`StepInfo.stage` reports."""
 
-    name: str
+    @property
+    def name(self) -> str: ...  # read-only: a class attribute or a frozen field implements it
 
     def update(self, state: FilterState, measurement: AnglesMeasurement, rng: np.random.Generator,
                ctx: StepContext) -> tuple[FilterState, StepInfo]:
@@ -244,6 +245,7 @@ def propagate_particles(state: FilterState, t_s: float, ctx: StepContext) -> tup
     particles = state.particles
     if particles is None or t_s == state.t_s:
         return particles, 0
+    assert state.t_s is not None  # a state with particles has an epoch
     ens = ctx.ensemble
     prop = propagate_eci(particles, state.t_s, t_s, ctx.propagator, rtol=ens.rtol, atol=ens.atol,
                          backend=ens.backend)
@@ -275,6 +277,7 @@ def fuse_characteristics(state: FilterState, bounds: UniformCharacteristics, sen
     """
     if state.particles is None or state.labels is None:
         raise ValueError("no posterior ensemble to fuse characteristics into")
+    assert state.t_s is not None and state.mixture is not None  # a posterior ensemble has both
     inside = bounds.indicator(state.particles, state.t_s, sensor.site, sensor.model)
     frac_total = float(inside.mean())
     if not inside.any():
@@ -318,6 +321,7 @@ def _fuse_after(new: FilterState, info: StepInfo, rng: np.random.Generator,
     if ctx.bounds is None:
         return new, info
     new, frac = fuse_characteristics(new, ctx.bounds, ctx.sensor, ctx.ensemble, rng)
+    assert new.mixture is not None  # the fused posterior
     return new, replace(info, fused=ctx.bounds.names, fused_fraction=frac, n_components=new.mixture.n_components)
 
 
@@ -351,6 +355,7 @@ class PGM2Stage:
                           max_samples_per_chain=LARGE_N_SAMPLES_PER_CHAIN if ens.large else None)
         new = FilterState(meas.t_s, ctx.index, res.particles, res.labels, res.posterior,
                           state.characteristics_fused or bounds is not None)
+        assert new.mixture is not None and new.particles is not None  # PGM-II's posterior ensemble
         info = StepInfo(meas.t_s, ctx.index, self.name, new.mixture.n_components, 0.0,
                         accept_rate=res.acceptance_rate, ess=res.ess, log_evidence=res.log_evidence,
                         n_particles=int(new.particles.shape[0]), n_lost=n_lost,

@@ -35,6 +35,8 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
+
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.formats.obscodes import geodetic_from_ecef
@@ -137,7 +139,7 @@ def _observation(fields: dict, line: int, result: ReadResult, sites, sigma_rad: 
         result.ignored["rmsCorr"] += 1
     obj = f.get("permID") or f.get("provID") or f.get("trkSub") or f.get("obsID") or ""
     result.observations.append(Observation(
-        epoch_utc=epoch, kind="radec", z_rad=(math.radians(ra), dec_rad), sigma_rad=sig, site=site,
+        epoch_utc=epoch, kind="radec", z_rad=np.array([math.radians(ra), dec_rad]), sigma_rad=np.array(sig), site=site,
         station=f["stn"], frame="ICRF", object_id=obj, line=line, sigma_from_file=from_file,
         sigma_time_s=sigma_time, sigma_source="file" if from_file else "default"))
 

@@ -62,6 +62,8 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
+
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.formats import weights as _weights
 from hpgm_ros.formats.records import (
@@ -423,7 +425,7 @@ def read_mpc80_text(text: str, *, sites=None, obscodes=None, sigma_rad: float | 
             s = _weights.mpc_sigma_arcsec(code, epoch, note2, rec[71], rec[13]) * ARCSEC_RAD
             sig, src = (s / cos_dec, s), weighting
         result.observations.append(Observation(
-            epoch_utc=epoch, kind="radec", z_rad=(math.radians(ra), dec_rad), sigma_rad=sig, site=site,
+            epoch_utc=epoch, kind="radec", z_rad=np.array([math.radians(ra), dec_rad]), sigma_rad=np.array(sig), site=site,
             station=code, frame="ICRF", object_id=unpack_designation(rec[:12]), line=lineno,
             sigma_from_file=False, sigma_time_s=_weights.time_sigma_s(unit_s), sigma_source=src))
     return result.finish(require)

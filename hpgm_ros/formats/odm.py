@@ -283,7 +283,7 @@ class OemSegment:
     epochs: tuple
     states_km: np.ndarray
     covs: dict  # UtcEpoch -> (6, 6) array
-    cov_frames: dict = None  # UtcEpoch -> frame name
+    cov_frames: dict | None = None  # UtcEpoch -> frame name
 
     def state_at(self, epoch) -> np.ndarray:
         """The state at exactly this epoch (KeyError if the segment has none there)."""
@@ -304,8 +304,12 @@ def read_oem(path=None, *, text: str | None = None, max_bytes: int = DEFAULT_MAX
     segments: list[OemSegment] = []
     state = "start"
     meta: dict = {}
-    epochs, rows, covs, cov_frames = [], [], {}, {}
-    cov_epoch, cov_rows, cov_frame = None, [], None
+    epochs: list = []
+    rows: list = []
+    covs: dict = {}
+    cov_frames: dict = {}
+    cov_epoch, cov_frame = None, None
+    cov_rows: list = []
 
     def flush():
         if meta or epochs:

@@ -89,9 +89,9 @@ def read_source_text(path, max_bytes: int = DEFAULT_MAX_BYTES) -> str:
     try:
         data = read_bytes_capped(path, max_bytes)
     except FileTooLargeError as exc:
-        raise FormatError("too_large", exc.strerror, None, source) from None
+        raise FormatError("too_large", str(exc.strerror), None, source) from None
     except NotRegularFileError as exc:
-        raise FormatError("not_regular_file", exc.strerror, None, source) from None
+        raise FormatError("not_regular_file", str(exc.strerror), None, source) from None
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as exc:

@@ -34,6 +34,9 @@ import math
 import re
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from typing import Any
+
+import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
@@ -93,7 +96,7 @@ def _kvn_segments(text: str, source: str) -> list[_Segment]:
     """Split a KVN TDM into segments; FormatError on a broken structure (not on bad values)."""
     segments: list[_Segment] = []
     state = "start"  # start -> header -> meta -> after_meta -> data -> header (between segments)
-    seg: _Segment | None = None
+    seg: Any = None  # the open _Segment: META_START opens it, DATA_STOP closes it (the states guarantee it)
     for lineno, raw in enumerate(split_lines(text), start=1):
         line = raw.strip()
         if not line:
@@ -362,7 +365,7 @@ def _read_segments(segments: list[_Segment], result: ReadResult, sites, sigma_ra
                 continue
             a1, a2 = slot[1][0], slot[2][0]
             result.observations.append(Observation(
-                epoch_utc=epoch, kind=meta["kind"], z_rad=(math.radians(a1), math.radians(a2)),
+                epoch_utc=epoch, kind=meta["kind"], z_rad=np.array([math.radians(a1), math.radians(a2)]),
                 sigma_rad=meta["sigmas"], site=meta["site"], station=meta["station"], frame=meta["frame"],
                 object_id=meta["object"], line=min(slot[1][1], slot[2][1]), sigma_from_file=meta["sigma_from_file"]))
     result.observations.sort(key=lambda o: o.line)

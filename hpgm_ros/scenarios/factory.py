@@ -29,7 +29,12 @@ import math
 from dataclasses import dataclass
 from datetime import datetime
 from enum import Enum
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, TypeVar, cast
+
+if TYPE_CHECKING:
+    from hpgm_ros.astro.iers_frames import IersFrameModel
+
+_E = TypeVar("_E", bound="_NameEnum")
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import FrameModel, Site
@@ -49,14 +54,15 @@ class _NameEnum(str, Enum):
     def __str__(self) -> str:
         return str(self.value)
 
-    __format__ = str.__format__
+    def __format__(self, format_spec: str) -> str:
+        return str.__format__(self, format_spec)
 
     @classmethod
     def values(cls) -> tuple[str, ...]:
         return tuple(m.value for m in cls)
 
     @classmethod
-    def parse(cls, value: Any, what: str) -> "_NameEnum":
+    def parse(cls: type[_E], value: Any, what: str) -> _E:
         """The member of ``value``; ValueError ``"<what> must be one of (...), got ..."``."""
         try:
             return cls(value)
@@ -129,6 +135,7 @@ def _iers_frame_model(epoch_utc: datetime, moon_plane_tilt_rad: float = 0.0) -> 
 
 def _iers_dynamics(name: str, model: Frames, *, force_model: str = "point-mass", amr_m2_per_kg: float | None = None,
                    reflectivity_cr: float = 1.0) -> DynamicsModel:
+    model = cast("IersFrameModel", model)  # the iers world's frame model (_iers_frame_model)
     if force_model == "point-mass":
         return realsky_dynamics_model(name, model)
     return realsky_dynamics_model(name, model, force_model=force_model, amr_m2_per_kg=amr_m2_per_kg,
@@ -220,7 +227,7 @@ def build_models(*, frames: str | None = None, epoch_utc: datetime | None = None
     ``iers``; the CR3BP has point masses only).
     """
     amr = _check_forces(force_model, dynamics, amr_m2_per_kg, reflectivity_cr)
-    forces = dict(force_model=force_model, amr_m2_per_kg=amr, reflectivity_cr=float(reflectivity_cr))
+    forces: dict[str, Any] = dict(force_model=force_model, amr_m2_per_kg=amr, reflectivity_cr=float(reflectivity_cr))
     frames_name = FramesName.parse(frame_model.name if frames is None and frame_model is not None else frames,
                                    "frames")
     angles_name = AnglesName.parse(angles, "angles")

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, cast
 
 import numpy as np
 
@@ -41,7 +41,8 @@ class ImpulsiveManeuver:
     @classmethod
     def from_mps(cls, t_s: float, dv_mps) -> "ImpulsiveManeuver":
         """From a delta-v in m/s (the command line's unit)."""
-        return cls(t_s, tuple(float(v) / 1000.0 for v in np.asarray(dv_mps, dtype=float).reshape(-1)))
+        dv = tuple(float(v) / 1000.0 for v in np.asarray(dv_mps, dtype=float).reshape(-1))
+        return cls(t_s, cast("tuple[float, float, float]", dv))  # __post_init__ checks the length
 
     @property
     def dv_mps(self) -> list[float]:
@@ -62,7 +63,7 @@ def parse_dv_mps(text: str) -> tuple[float, float, float]:
     parts = [p.strip() for p in str(text).split(",")]
     if len(parts) != 3:
         raise ValueError(f"a delta-v is DX,DY,DZ (three numbers, m/s), got {text!r}")
-    vals = tuple(float(p) for p in parts)
+    vals = (float(parts[0]), float(parts[1]), float(parts[2]))
     if not all(math.isfinite(v) for v in vals):
         raise ValueError(f"a delta-v must be finite, got {text!r}")
     return vals

@@ -253,23 +253,23 @@ def build_multi_scenario(*, seed: int = 0, objects=MULTI_OBJECTS, sites=("colleg
     w = math.radians(w_deg)
 
     # sensor epochs of every site, merged in epoch order (ties: site order)
-    epochs = []
+    epochs: list[tuple[float, int, str]] = []
     for si, s in enumerate(sites):
-        t = np.arange(offsets[s], horizon_s + 1e-6, cadence_s)
-        epochs.extend((float(tk), si, s) for tk in t)
+        grid = np.arange(offsets[s], horizon_s + 1e-6, cadence_s)
+        epochs.extend((float(tk), si, s) for tk in grid)
     epochs.sort()
     per_site_t = {s: np.array([e[0] for e in epochs if e[2] == s]) for s in sites}
     # visibility and noise-free directions, one vectorised call per (site, object)
     vis_of, z_of = {}, {}
     for s in sites:
-        t = per_site_t[s]
+        ts = per_site_t[s]
         sensor = AzElModel(table[s], model, sigma_rad=sigma)
         for name, sc in scs.items():
-            x = sc.truth_eci(t) if t.size else np.empty((0, 6))
-            vis_of[s, name] = visibility_masks(t, x, table[s], model, vis).visible if t.size else np.zeros(0, bool)
-            z_of[s, name] = np.atleast_2d(sensor.predict(x, t)) if t.size else np.empty((0, 2))
+            x = sc.truth_eci(ts) if ts.size else np.empty((0, 6))
+            vis_of[s, name] = visibility_masks(ts, x, table[s], model, vis).visible if ts.size else np.zeros(0, bool)
+            z_of[s, name] = np.atleast_2d(sensor.predict(x, ts)) if ts.size else np.empty((0, 2))
 
-    batches = []
+    batches: list[ObservationBatch] = []
     counter = {s: 0 for s in sites}
     for t, _, s in epochs:
         j = counter[s]
@@ -296,7 +296,7 @@ def build_multi_scenario(*, seed: int = 0, objects=MULTI_OBJECTS, sites=("colleg
             az = float(np.mod(zs[k][0], 2.0 * math.pi))
             az = 0.0 if az >= 2.0 * math.pi else az
             el = float(np.clip(zs[k][1], -math.pi / 2, math.pi / 2))
-            meas.append(AnglesMeasurement(t, (az, el), sigma, "azel", table[s]))
+            meas.append(AnglesMeasurement(t, np.array([az, el]), np.array(sigma), "azel", table[s]))
         batches.append(ObservationBatch(len(batches), t, s, table[s], tuple(meas), tuple(labels[k] for k in order)))
     return MultiScenario(objects=scs, sites={s: table[s] for s in sites}, model=model, batches=tuple(batches),
                          horizon_s=horizon_s, cadence_s=cadence_s, site_offsets_s=offsets,

@@ -55,6 +55,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from datetime import timedelta
+from typing import Any
 
 import numpy as np
 
@@ -158,7 +159,7 @@ class Scenario:
     truth_span_s: float
     events: dict = field(default_factory=dict)
     blackouts_s: tuple[tuple[float, float], ...] = ()
-    _solution: object = field(default=None, repr=False)
+    _solution: Any = field(default=None, repr=False)  # the dense truth: t (M,) nondimensional -> (6, M)
 
     # ---- truth --------------------------------------------------------------------------
     def _times(self, t_s) -> tuple[np.ndarray, bool]:

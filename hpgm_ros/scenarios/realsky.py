@@ -45,6 +45,7 @@ import functools
 import math
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
+from typing import Any, Callable
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -189,7 +190,7 @@ class RealSkyScenario:
     true_radec: np.ndarray
     events: dict = field(default_factory=dict)
     blackouts_s: tuple[tuple[float, float], ...] = ()
-    _grid: object = field(default=None, repr=False)
+    _grid: Any = field(default=None, repr=False)  # the dense truth: t_s (M,) -> GCRS (M, 6)
 
     # ---- truth --------------------------------------------------------------------------
     def truth_eci(self, t_s) -> np.ndarray:
@@ -382,7 +383,7 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
     moon0 = np.asarray(model.moon_state_gcrs(0.0), dtype=float)
     x0 = pulsating_to_gcrs(state0, moon0, mu)
     span_s, search_end_s, events = _traj.spans(name, state0, period_nd, mu, tu)  # t_l2_s: the CR3BP's
-    truth_interp = _TruthSolution(truth_model, x0, span_s, moon0)
+    truth_interp: Callable[[Any], np.ndarray] = _TruthSolution(truth_model, x0, span_s, moon0)
     if maneuver is not None:
         from hpgm_ros.scenarios.maneuver import PiecewiseTruth
         t_b = float(maneuver.t_s)
@@ -408,7 +409,7 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
         z[:, 0] = np.mod(z[:, 0], TWO_PI)
         z[:, 0] = np.where(z[:, 0] >= TWO_PI, 0.0, z[:, 0])
     chosen = obs_azel if angles == "azel" else obs_radec
-    obs = tuple(AnglesMeasurement(float(t), (float(a), float(b)), float(sigma), angles, site)
+    obs = tuple(AnglesMeasurement(float(t), np.array([a, b], dtype=float), np.array(float(sigma)), angles, site)
                 for t, (a, b) in zip(times, chosen, strict=False))
 
     s0 = np.array(state0, dtype=float)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -138,7 +138,7 @@ def l2_x_nd(mu: float = EARTH_MOON.mu) -> float:
 
 def frame_model_dict(model) -> dict:
     d = dict(model.as_dict()) if hasattr(model, "as_dict") else {}
-    out = {}
+    out: dict[str, Any] = {}
     for k, v in d.items():  # make it JSON-safe whatever as_dict returns
         if isinstance(v, (bool, int, float, str)) or v is None:
             out[k] = v

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -172,6 +172,9 @@ class _AnglesModelBase:
     light_time: bool = False
 
     kind = ""
+
+    if TYPE_CHECKING:  # each subclass defines it
+        def los_eci(self, z: Any, t_s: Any) -> np.ndarray: ...
 
     def __post_init__(self) -> None:
         cls = type(self).__name__

@@ -30,7 +30,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from hpgm_ros.astro.frames import FrameModel, Site, as_states, as_times, broadcast_states, eci_to_synodic, site_state_eci
+from hpgm_ros.astro.frames import Site, as_states, as_times, broadcast_states, eci_to_synodic, site_state_eci
+from hpgm_ros.astro.protocols import Frames
 from hpgm_ros.sensors.measurements import angular_rates, pseudo_potential
 
 __all__ = ["Characteristic", "CHARACTERISTICS", "SITE_FRAME_QUANTITIES", "characteristic", "UniformCharacteristics"]
@@ -39,15 +40,15 @@ __all__ = ["Characteristic", "CHARACTERISTICS", "SITE_FRAME_QUANTITIES", "charac
 FRAMES = ("site", "synodic")
 
 
-def _range_km(x: np.ndarray, t: np.ndarray, site: Site, model: FrameModel) -> np.ndarray:
+def _range_km(x: np.ndarray, t: np.ndarray, site: Site, model: Frames) -> np.ndarray:
     return np.linalg.norm(x[..., :3] - site_state_eci(site, t, model)[..., :3], axis=-1)
 
 
-def _energy(x: np.ndarray, t: np.ndarray, site: Site, model: FrameModel) -> np.ndarray:
+def _energy(x: np.ndarray, t: np.ndarray, site: Site, model: Frames) -> np.ndarray:
     return pseudo_potential(eci_to_synodic(x, t, model), model.constants.mu)
 
 
-def _jacobi(x: np.ndarray, t: np.ndarray, site: Site, model: FrameModel) -> np.ndarray:
+def _jacobi(x: np.ndarray, t: np.ndarray, site: Site, model: Frames) -> np.ndarray:
     syn = eci_to_synodic(x, t, model)
     return 2.0 * pseudo_potential(syn, model.constants.mu) - np.sum(syn[..., 3:] ** 2, axis=-1)
 
@@ -76,7 +77,7 @@ class Characteristic:
     frame: str
     description: str
     label: str
-    evaluate: Callable[[np.ndarray, np.ndarray, Site, FrameModel], np.ndarray] = field(repr=False, compare=False)
+    evaluate: Callable[[np.ndarray, np.ndarray, Site, Frames], np.ndarray] = field(repr=False, compare=False)
 
     @property
     def columns(self) -> int:
@@ -102,7 +103,7 @@ CHARACTERISTICS: dict[str, Characteristic] = {c.name: c for c in (
 SITE_FRAME_QUANTITIES: tuple[str, ...] = tuple(n for n, c in CHARACTERISTICS.items() if c.frame == "site")
 
 
-def characteristic(name: str, states_eci: Any, t_s: Any, site: Site, model: FrameModel) -> np.ndarray:
+def characteristic(name: str, states_eci: Any, t_s: Any, site: Site, model: Frames) -> np.ndarray:
     """Evaluate a paper Table-1 characteristic ``theta(x)`` of ECI states.
 
     Parameters
@@ -114,7 +115,7 @@ def characteristic(name: str, states_eci: Any, t_s: Any, site: Site, model: Fram
     t_s : float or (N,) array
         Seconds from the epoch.
     site : Site
-    model : FrameModel
+    model : Frames (frame model)
 
     Returns
     -------
@@ -172,7 +173,7 @@ class UniformCharacteristics:
             raise ValueError(f"no bounds for {missing}; have {list(self.bounds)}")
         return UniformCharacteristics({n: self.bounds[n] for n in names})
 
-    def indicator(self, states_eci: np.ndarray, t_s: float, site: Site, model: FrameModel) -> np.ndarray:
+    def indicator(self, states_eci: np.ndarray, t_s: float, site: Site, model: Frames) -> np.ndarray:
         """I_F(x) of paper Eq. 24: (N,) bool, True where every bounded characteristic is inside."""
         x = np.atleast_2d(states_eci)
         ok = np.ones(x.shape[0], dtype=bool)

@@ -36,10 +36,18 @@ class AnglesModel(Protocol):
     sigma_rad : the default one-sigma noise per angle, rad.
     """
 
-    kind: str
-    site: Site
-    model: Frames
-    sigma_rad: float
+    # Read-only members (properties), so frozen dataclasses and class attributes implement them.
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def site(self) -> Site: ...
+
+    @property
+    def model(self) -> Frames: ...
+
+    @property
+    def sigma_rad(self) -> float: ...
 
     @property
     def R(self) -> np.ndarray:

@@ -57,7 +57,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hpgm_ros.astro.frames import FrameModel, Site
+from hpgm_ros.astro.frames import Site
+from hpgm_ros.astro.protocols import Frames
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
@@ -178,7 +179,7 @@ class Catalog:
     sigma_rad : the sensors' default noise sigma, rad (only the filters' fingerprint uses it).
     """
 
-    def __init__(self, filter_config: FilterConfig, model: FrameModel, sites: dict[str, Site], *,
+    def __init__(self, filter_config: FilterConfig, model: Frames, sites: dict[str, Site], *,
                  config: CatalogConfig = CatalogConfig(), seed: np.random.SeedSequence | int = 0,
                  state_dir: str | None = None, on_mismatch: str = "refuse", log=None, sigma_rad=None,
                  clock=None):
