@@ -31,17 +31,17 @@ from datetime import datetime
 from enum import Enum
 from typing import TYPE_CHECKING, Any, Callable, TypeVar, cast
 
-if TYPE_CHECKING:
-    from hpgm_ros.astro.iers_frames import IersFrameModel
-
-_E = TypeVar("_E", bound="_NameEnum")
-
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import FrameModel, Site
 from hpgm_ros.astro.protocols import DynamicsModel, Frames
 from hpgm_ros.scenarios.realsky import FORCE_MODEL_NAMES, de421_frame_model, realsky_dynamics_model
 from hpgm_ros.sensors.angles import make_angles_model
 from hpgm_ros.sensors.protocols import AnglesModel
+
+if TYPE_CHECKING:
+    from hpgm_ros.astro.iers_frames import IersFrameModel
+
+_E = TypeVar("_E", bound="_NameEnum")
 
 __all__ = ["FramesName", "AnglesName", "DynamicsName", "FORCE_MODELS", "DEFAULT_AMR_M2_PER_KG",
            "FramesDefinition", "FRAMES_DEFINITIONS", "ModelSet", "frame_model_for", "scenario_args",
