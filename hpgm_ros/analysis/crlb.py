@@ -61,6 +61,7 @@ def stms_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, model, *, rtol: flo
         step = propagate_eci(x[j - 1][None], float(t[j - 1]), float(t[j]), model, rtol=rtol, atol=atol, stm=True)
         if not step.ok[0]:
             raise RuntimeError(f"truth propagation stopped between {t[j - 1]} s and {t[j]} s")
+        assert step.stm_eci is not None  # stm=True
         phi[j] = step.stm_eci[0] @ phi[j - 1]
     return phi
 

@@ -49,8 +49,8 @@ MULTI_STEP_KEYS = ("index", "t_s", "site", "n_observations", "n_false_observatio
 
 def _mean_position(tr, t_s: float, model, cfg) -> np.ndarray | None:
     """A track's posterior mean position (ECI km) propagated to ``t_s``."""
-    st = tr.estimator.state
-    if st.mixture is None:
+    st = SessionTrack.of(tr).state
+    if st.mixture is None or st.t_s is None:  # (a posterior has an epoch)
         return None
     m, _ = st.mixture.moment_match()
     if st.t_s == t_s:
@@ -63,7 +63,7 @@ def _record_history(mgr: TrackManager, t_s: float, history: dict[str, list]) -> 
     """Append each confirmed track updated at ``t_s`` to its ``history``: ``t_s``, the posterior
     ``mean_inertial`` (6, ECI km, km/s; moment-matched mixture) and ``std_inertial`` (6)."""
     for tr in mgr.live("confirmed"):
-        st = tr.estimator.state
+        st = SessionTrack.of(tr).state
         if st.mixture is not None and st.t_s == t_s:
             m, P = st.mixture.moment_match()
             history.setdefault(tr.id, []).append(
@@ -257,10 +257,12 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     for tr in mgr.live("confirmed"):
         lab = final_match.get(tr.id)
         maj, purity = track_purity(obs_labels.get(tr.id, []))
-        st = tr.estimator.state
+        st = SessionTrack.of(tr).state
         final = None
         if lab is not None:
             matched_labels.add(lab)
+            # a confirmed track has a posterior: its hits needed predictions (FilterState.mixture)
+            assert st.mixture is not None and st.t_s is not None
             truth = sc.truth_eci(lab, st.t_s)
             try:
                 m = step_metrics(st.mixture, st.t_s, sensor.site, sc.model, metrics_rng, truth,
@@ -291,17 +293,17 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         for tr in mgr.live("confirmed"):
             lab = final_match.get(tr.id)
             if lab is not None:
-                sd = tr.estimator.seed
+                sd = SessionTrack.of(tr).seed
                 paired[lab] = (tr, np.random.SeedSequence(sd.entropy, spawn_key=sd.spawn_key, pool_size=sd.pool_size))
         single = {}
-        for lab, ss in zip(sc.labels, reference_ss.spawn(len(sc.labels)), strict=False):
-            single[lab] = _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles)
+        for lab, lab_ss in zip(sc.labels, reference_ss.spawn(len(sc.labels)), strict=True):
+            single[lab] = _reference(lab, lab_ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles)
             if lab in paired and single[lab] is not None and "error" not in single[lab]:
                 tr, pss = paired[lab]
                 ref = _reference(lab, pss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles,
                                  keep_state=True)
                 if ref is not None and "error" not in ref:
-                    mine = tr.estimator.state
+                    mine = SessionTrack.of(tr).state
                     rst = ref.pop("state")
                     ref["identical_to_track"] = bool(
                         mine.mixture is not None and rst.t_s == mine.t_s

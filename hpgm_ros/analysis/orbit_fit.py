@@ -474,6 +474,7 @@ def predict_angles(fit: OrbitFit, measurements, *, dynamics, model_for, rtol: fl
                 if not p.ok[0] or not np.all(np.isfinite(p.states_eci)):
                     alive = False
                     break
+                assert p.stm_eci is not None  # stm=True
                 x, phi, t = p.states_eci, p.stm_eci @ phi, m.t_s
             model = model_for(m)
             zk = model.predict(x, t)[0]
@@ -490,6 +491,7 @@ def predict_angles(fit: OrbitFit, measurements, *, dynamics, model_for, rtol: fl
 def _amr_sensitivity(fit: OrbitFit, m: AnglesMeasurement, model, dynamics, rtol, atol) -> np.ndarray:
     """d h / d AMR (2,) rad per m^2/kg at one epoch (central difference, as the fit's column)."""
     cfg = OrbitFitConfig()
+    assert fit.amr is not None  # called for a fit that estimated the AMR
     h = max(cfg.amr_rel_step * abs(fit.amr), cfg.amr_min_step)
     lo = fit.amr - h if fit.amr - h >= 0.0 else fit.amr
     out = []

@@ -91,7 +91,7 @@ def _snap(run: dict | None, key) -> dict | None:
 
 
 def _rows_for(run: dict | None, title: str, markers, prior_for=()) -> list:
-    rows = []
+    rows: list = []
     if run is None:
         return rows
     for m in markers:

@@ -300,7 +300,9 @@ def _track_section(path: str, doc: dict, mixture: dict | None, updates: Sequence
     if epoch is None and recs:
         epoch = _parse_epoch(recs[0]["epoch"])
         s.epoch_utc = epoch
-    s.t_s = np.array([_utc_seconds(r["epoch"], epoch) for r in recs], dtype=float)
+    t0 = epoch
+    assert t0 is not None or not recs  # the first update's epoch (the mixture file's)
+    s.t_s = np.array([_utc_seconds(r["epoch"], t0) for r in recs if t0 is not None], dtype=float)
     s.labels = [f"update {i + 1} ({r['epoch']})" for i, r in enumerate(recs)]
     means, stds = [], []
     for r in recs:
@@ -477,7 +479,7 @@ def _scene_figure(sec: Section):
                              name="Earth (to scale)", hoverinfo="name", showlegend=True))
     fig.add_trace(go.Scatter3d(x=[0], y=[0], z=[0], mode="markers+text", text=["Earth"], textposition="top center",
                                marker=dict(size=5, color="#2a6fdb"), name="Earth (marker)"))
-    if orbit is not None:
+    if orbit is not None and moon_now is not None:  # both or neither (_moon_positions)
         fig.add_trace(go.Scatter3d(x=orbit[:, 0], y=orbit[:, 1], z=orbit[:, 2], mode="lines",
                                    line=dict(color="#999999", dash="dot", width=2),
                                    name=f"{moon_name}: one sidereal month from the first update"))
@@ -502,9 +504,9 @@ def _scene_figure(sec: Section):
     _add_snapshots(fig, sec.snapshots, origin=None)
     # one scale on the three axes, a box around the Earth, the Moon's orbit and the trajectories
     # (the first updates' clouds, ~1e6 km along the line of sight, are clipped by it)
-    pts = [np.zeros((1, 3))] + ([orbit] if orbit is not None else [])
-    pts += [ln.states[np.all(np.isfinite(ln.states[:, :3]), axis=1), :3] for ln in sec.lines]
-    pts = np.concatenate([p for p in pts if p.size])
+    parts = [np.zeros((1, 3))] + ([orbit] if orbit is not None else [])
+    parts += [ln.states[np.all(np.isfinite(ln.states[:, :3]), axis=1), :3] for ln in sec.lines]
+    pts = np.concatenate([p for p in parts if p.size])
     centre, half = 0.5 * (pts.max(0) + pts.min(0)), 0.55 * float(np.max(pts.max(0) - pts.min(0))) + 1e4
     axes = {f"{a}axis": dict(title=f"{a} km", range=[centre[i] - half, centre[i] + half]) for i, a in enumerate("xyz")}
     fig.update_layout(title=f"Earth-Moon system, {'GCRS' if sec.frames == 'iers' else 'ECI (paper frames)'} km",
@@ -527,6 +529,7 @@ def _add_snapshots(fig, snaps: list[Snapshot], origin, scene: str = "scene", rot
                                        marker=dict(size=1.5, color=color, opacity=0.6),
                                        name=f"{sn.label}: particles", hoverinfo="name"))
         for n, k in enumerate(_heaviest(sn)):
+            assert sn.means is not None and sn.covs is not None and sn.weights is not None  # _heaviest
             x, y, z = _ellipsoid(R @ (sn.means[k, :3] - o), R @ sn.covs[k, :3, :3] @ R.T)
             fig.add_trace(go.Surface(x=x, y=y, z=z, opacity=0.25, showscale=False, scene=scene,
                                      colorscale=[[0, color], [1, color]], legendgroup=f"ell{j}{scene}",
@@ -616,7 +619,7 @@ def _sigma_figure(sec: Section):
 
 def _consistency_figure(sec: Section):
     go, make_subplots = _go()
-    if sec.nees is None or not np.any(np.isfinite(sec.nees)):
+    if sec.nees is None or sec.hpd is None or not np.any(np.isfinite(sec.nees)):  # (both or neither)
         return None
     x = np.arange(1, sec.nees.size + 1)
     fig = make_subplots(rows=1, cols=2, subplot_titles=["NEES of the truth (6 dof)", "HPD level of the truth"])

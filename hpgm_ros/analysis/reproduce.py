@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -94,7 +94,7 @@ STUDY_GROUPS: dict[str, tuple[str, ...]] = {
 }
 
 #: The paper's numbers (Table 2; docs/REFERENCES.md), axes x, y, z, vx, vy, vz, km and km/s.
-PAPER = {
+PAPER: dict[str, Any] = {
     "table2": {
         "kfpgm_start": [15370, 82919, 95764, 54.047, 78.993, 88.644],
         "kfpgm_end": [29869, 9902.4, 5791.4, 0.32216, 1.2984, 1.9414],
@@ -281,8 +281,7 @@ def summarize_group(runs: list[dict]) -> dict:
     n_steps = max((r["n_observations"] for r in runs), default=0)
     per_step = []
     for k in range(1, n_steps + 1):
-        recs = [_step(r, k) for r in runs]
-        recs = [s for s in recs if s is not None]
+        recs = [s for s in (_step(r, k) for r in runs) if s is not None]
         per_step.append({
             "index": k,
             "n_runs": len(recs),
@@ -443,9 +442,9 @@ def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
                 vals = []
                 for r in rs:
                     b = base.get(r["spec"]["seed"])
-                    a, c = _step(r, k), _step(b, k) if b else None
-                    if a and c and a["entropy"] is not None and c["entropy"] is not None:
-                        vals.append(a["entropy"] - c["entropy"])
+                    s, c = _step(r, k), _step(b, k) if b else None
+                    if s and c and s["entropy"] is not None and c["entropy"] is not None:
+                        vals.append(s["entropy"] - c["entropy"])
                 diffs.append(_stat(vals))
             fused = [(_step(r, at) or {}).get("fused_fraction") for r in rs]
             res[name] = {"entropy_diff": diffs, "fuse_at_update": at, "failed_at_step": groups[g]["failed_at_step"],

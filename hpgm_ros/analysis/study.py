@@ -19,7 +19,7 @@ import functools
 import json
 import math
 from dataclasses import asdict, dataclass
-from typing import Iterable
+from typing import Iterable, TypeGuard
 
 import numpy as np
 
@@ -114,7 +114,7 @@ def per_update_consistency(steps: list[dict]) -> dict:
     """
     steps = [s for s in steps if isinstance(s, dict)] if isinstance(steps, list) else []
 
-    def num(v) -> bool:
+    def num(v) -> TypeGuard[float]:
         return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
     hpd = [(s.get("index"), s["truth_hpd"]) for s in steps if num(s.get("truth_hpd"))]

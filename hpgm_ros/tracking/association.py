@@ -181,6 +181,7 @@ class Assignment:
         i = int(self.track_to_obs[track])
         if i < 0:
             return math.log1p(-p_d)
+        assert self.log_new is not None  # assign() always gives it
         return math.log(p_d) + float(self.log_likelihood[track, i]) - float(self.log_new[i])
 
 

@@ -57,8 +57,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hpgm_ros.astro.frames import Site
-from hpgm_ros.astro.protocols import Frames
+from hpgm_ros.astro.frames import FrameModel, Site
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
@@ -179,7 +178,7 @@ class Catalog:
     sigma_rad : the sensors' default noise sigma, rad (only the filters' fingerprint uses it).
     """
 
-    def __init__(self, filter_config: FilterConfig, model: Frames, sites: dict[str, Site], *,
+    def __init__(self, filter_config: FilterConfig, model: FrameModel, sites: dict[str, Site], *,
                  config: CatalogConfig = CatalogConfig(), seed: np.random.SeedSequence | int = 0,
                  state_dir: str | None = None, on_mismatch: str = "refuse", log=None, sigma_rad=None,
                  clock=None):
@@ -312,7 +311,7 @@ class Catalog:
     def process_ready(self, now_monotonic: float | None = None, batch_delay_s: float = 0.0) -> list[BatchResult]:
         """Process every batch that has waited ``batch_delay_s``, earliest epoch first."""
         now = time.monotonic() if now_monotonic is None else now_monotonic
-        out = []
+        out: list[BatchResult] = []
         with self._work_lock:
             while True:
                 with self.lock:
@@ -373,7 +372,7 @@ class Catalog:
         site = self.sites[site_name] if site_name else next(iter(self.sites.values()))
         out = []
         for tr in self.manager.live():
-            st = tr.estimator.state
+            st = SessionTrack.of(tr).state
             nan3 = np.full(3, np.nan)
             mean_p = mean_v = sig_p = sig_v = nan3
             cov, mix, stage = None, None, "prior"
@@ -427,13 +426,13 @@ class Catalog:
         for tr in mgr.tracks:
             if not tr.alive:
                 continue
-            tracks.append({"id": tr.id, "uuid": tr.uuid_bytes.hex(), "spawn": int(tr.estimator.seed.spawn_key[-1]),
+            tracks.append({"id": tr.id, "uuid": tr.uuid_bytes.hex(), "spawn": int(SessionTrack.of(tr).seed.spawn_key[-1]),
                            "created_at_update": tr.created_at_update,
                            "status": tr.status, "confirmed_at_update": tr.confirmed_at_update,
                            "hits": [bool(h) for h in tr.hits], "observations": [list(o) for o in tr.observations],
                            "consecutive_misses": tr.consecutive_misses, "last_update_t_s": tr.last_update_t_s,
                            "score": tr.score, "sites": [list(k) for k in tr.sites],
-                           "predict_rng": tr.estimator._predict_rng.bit_generator.state})
+                           "predict_rng": SessionTrack.of(tr)._predict_rng.bit_generator.state})
         return {"format": CATALOG_FORMAT, "fingerprint": self.fingerprint, "n_updates": mgr.n_updates,
                 "id_rng": mgr._id_rng.bit_generator.state, "tracks_spawned": mgr._track_ss.n_children_spawned,
                 "n_tracks_ever": len(mgr.tracks), "last_processed_t_s": self.last_processed_t_s,
@@ -459,6 +458,7 @@ class Catalog:
             self.log.error(f"rewriting the catalog journal failed ({exc}); entries kept")
 
     def _resume(self) -> None:
+        assert self.state_dir is not None and self.journal.path is not None  # called with a state directory
         os.makedirs(os.path.join(self.state_dir, "tracks"), exist_ok=True)
         self._lock_file = acquire_lock(os.path.join(self.state_dir, "catalog.lock"))
         path = os.path.join(self.state_dir, "catalog.json")
@@ -490,18 +490,19 @@ class Catalog:
             entries = self.journal.load()
         except (PersistenceError, ValueError) as exc:
             self.log.error(f"catalog journal unusable ({exc}); its observations are lost")
-            self.journal = ObservationJournal(self.journal.path, self.fingerprint)
-            if os.path.exists(self.journal.path):
-                os.replace(self.journal.path, self.journal.path + f".corrupt-{time.strftime('%Y%m%dT%H%M%S')}")
+            journal_path = self.journal.path
+            self.journal = ObservationJournal(journal_path, self.fingerprint)
+            if os.path.exists(journal_path):
+                os.replace(journal_path, journal_path + f".corrupt-{time.strftime('%Y%m%dT%H%M%S')}")
         self.journal.open()
         if doc is not None:
             self._restore(doc)
         now = time.monotonic()
         with self.lock:
             for e in entries:
-                name = match_site(self.sites, e.measurement().site, self.config.site_tolerance_deg)
-                if name is not None:
-                    self._add(e, name, now, journal=False)
+                site_name = match_site(self.sites, e.measurement().site, self.config.site_tolerance_deg)
+                if site_name is not None:
+                    self._add(e, site_name, now, journal=False)
         # track directories no manifest entry names are left-overs of a crash: remove them
         live = {t.id for t in self.manager.tracks}
         tdir = os.path.join(self.state_dir, "tracks")
@@ -544,6 +545,6 @@ class Catalog:
     def close(self) -> None:
         """Close every live track's session and the journal; release the lock."""
         for tr in self.manager.live():
-            tr.estimator.session.close()
+            SessionTrack.of(tr).session.close()
         self.journal.close()
         self._close_lock()

@@ -59,7 +59,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -242,7 +242,7 @@ class _PreJump:
     """What a confirmed forward jump replaced (kept while the jump is on probation)."""
 
     state: FilterState
-    rng_state: dict
+    rng_state: Mapping[str, Any]
     custody: CustodyState
     fused_gaps: list
     gaps_seen: int
@@ -312,9 +312,10 @@ class TrackingSession:
         self._fused_gaps: deque[float] = deque(maxlen=CADENCE_GAPS)  # s between successive fused epochs
         self._gaps_seen = 0  # gaps appended so far (the threshold cache's key)
         self._thr_cache: tuple = (None, None)
-        self._pending: tuple | None = None  # (t_s, stamp, meas) of a held forward jump
+        self._pending: tuple[float, float, AnglesMeasurement] | None = None  # (t_s, stamp, meas) of a held forward jump
         self.jump_pending = ""  # why it is held ("" = none)
-        self._old_run: list[tuple] = []  # consecutive observations refused as old, far before the estimate
+        # consecutive observations refused as old, far before the estimate: (t_s, stamp, meas)
+        self._old_run: list[tuple[float, float, AnglesMeasurement]] = []
         self._max_queued_t = -math.inf  # latest epoch ever queued (an upper bound of the estimate's next epochs)
         self.last_update_monotonic: float | None = None
         self._busy = False
@@ -557,6 +558,7 @@ class TrackingSession:
         posterior or a metrics generator); a degenerate covariance gives NaNs and ``error``."""
         if st.mixture is None or self.metrics_rng is None:
             return None
+        assert st.t_s is not None  # a posterior has an epoch
         sensor = self.filter.sensor
         try:
             return step_metrics(st.mixture, st.t_s, sensor.site, sensor.model, self.metrics_rng, truth_eci=truth,
@@ -581,7 +583,7 @@ class TrackingSession:
         pending, thr = self._pending, self._jump_threshold()
         ahead = thr is not None and st.t_s is not None and thr < t_s - st.t_s <= self.config.custody.max_gap_s
         if pending is not None:
-            if ahead and abs(t_s - pending[0]) <= thr:  # consistent far epochs: a real gap, fuse both in order
+            if ahead and thr is not None and abs(t_s - pending[0]) <= thr:  # consistent far epochs: a real gap, fuse both
                 with self.lock:
                     self._pending, self.jump_pending = None, ""
                 self.log.warning(f"forward jump to t = {pending[0]:.3f} s confirmed by t = {t_s:.3f} s: fusing both")
@@ -592,6 +594,7 @@ class TrackingSession:
             self._drop_pending(f"the next observation (t = {t_s:.3f} s) is "
                                + ("another, inconsistent jump" if ahead else "consistent with the estimate"))
         if ahead:  # tentative: held until the next observation confirms or contradicts it
+            assert st.t_s is not None and thr is not None  # ahead
             why = (f"epoch t = {t_s:.3f} s is {t_s - st.t_s:.4g} s after the estimate, more than {thr:.4g} s "
                    f"(max({self.config.custody.jump_factor:g} x cadence, {self.config.custody.jump_min_s:g} s)): "
                    "held until the next observation confirms it")
@@ -627,6 +630,7 @@ class TrackingSession:
         cfg = self.config.custody
         thr = self._jump_threshold()
         tol = cfg.jump_min_s if thr is None else thr
+        assert st.t_s is not None  # older than the estimate: there is one
         far = st.t_s - t_s > min(tol, cfg.max_gap_s)
         self._old_run = (self._old_run + [(t_s, stamp, meas)])[-max(cfg.max_streak, 1):] if far else []
         run = self._old_run if cfg.max_streak else []
@@ -673,6 +677,7 @@ class TrackingSession:
                               message=step.message)
         step, verdict = self._monitor_review(st, step, meas, bounds, rng_before)
         new, info = step.state, step.info
+        assert info is not None  # a committed step has its record
         if st.t_s is not None and new.t_s is not None and new.t_s > st.t_s:
             with self.lock:
                 self._fused_gaps.append(new.t_s - st.t_s)
@@ -708,7 +713,7 @@ class TrackingSession:
                           time.perf_counter() - t_m, monitor=verdict)
 
     # ------------------------------------------------------------------ model-adequacy monitor
-    def _monitor_prior(self, st: FilterState, meas: AnglesMeasurement) -> tuple[FilterState, dict | None]:
+    def _monitor_prior(self, st: FilterState, meas: AnglesMeasurement) -> tuple[FilterState, Mapping[str, Any] | None]:
         """The estimate the next update starts from and the filter generator's state before any draw.
 
         ``st`` itself (and None) unless the monitor has widened the model (process noise ``q > 0``,
@@ -726,7 +731,7 @@ class TrackingSession:
         return (replace(widened, history=()) if suspend else widened), drawn_from
 
     def _monitor_review(self, st: FilterState, step: GuardedStep, meas: AnglesMeasurement,
-                        bounds, rng_before: dict) -> tuple[GuardedStep, MonitorVerdict]:
+                        bounds, rng_before: Mapping[str, Any]) -> tuple[GuardedStep, MonitorVerdict]:
         """The monitor's verdict on a committed update of ``st`` (before it) and its reaction.
 
         ``model_mismatch``: the process noise is raised, and the update is run again from ``st``
@@ -744,6 +749,7 @@ class TrackingSession:
         verdict = mon.assess(info.gate_d2 if info is not None else None)
         if verdict.ok or not mon.config.react or step.state.mixture is None or st.mixture is None:
             return step, mon.record(verdict)
+        assert step.state.t_s is not None and st.t_s is not None  # both have a posterior
         dt = float(step.state.t_s) - float(st.t_s)
         rng_after = self.rng.bit_generator.state
         self.rng.bit_generator.state = rng_before
@@ -790,6 +796,7 @@ class TrackingSession:
         """Angle (rad) between the observation and the prediction of ``st``'s mean carried to its
         epoch (one state propagated with the filter's dynamics); 0 when that fails."""
         cfg = self.filter.config
+        assert st.mixture is not None and st.t_s is not None  # called with a posterior
         m0 = st.mixture.moment_match()[0]
         try:
             prop = propagate_eci(m0[None], float(st.t_s), float(meas.t_s), self.filter.dynamics, rtol=cfg.rtol,
@@ -878,6 +885,7 @@ class TrackingSession:
         pre = self._pre_jump
         if not self._in_rollback_window(t_s):
             return None
+        assert pre is not None  # in the window
         trial_rng = np.random.Generator(type(self.rng.bit_generator)())
         trial_rng.bit_generator.state = pre.rng_state
         with self.lock:

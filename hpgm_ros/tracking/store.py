@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import IO, Any, Protocol
 
 from hpgm_ros.filters import priors
 from hpgm_ros.tracking.persistence import (
@@ -119,7 +119,7 @@ class FileStore:
         self.journal_path = self.state_file + ".journal"
         self.bounds_path = self.state_file + ".bounds"
         self.journal = ObservationJournal(self.journal_path, "")
-        self._lock = None
+        self._lock: IO[Any] | None = None  # the state file's flock (persistence.acquire_lock)
 
     def open(self, fingerprint: str, fuse: tuple[str, ...], log) -> Resumed:
         self.journal = ObservationJournal(self.journal_path, fingerprint)

@@ -64,7 +64,7 @@ import logging
 import math
 import uuid
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Callable, Protocol, cast
 
 import numpy as np
 
@@ -87,7 +87,7 @@ TRACK_STATUSES = ("tentative", "confirmed", "deleted")
 class TrackEstimator(Protocol):
     """What :class:`TrackManager` needs of a per-track filter."""
 
-    def update(self, measurement: AnglesMeasurement) -> None: ...
+    def update(self, measurement: AnglesMeasurement) -> object: ...  # False: not used (a miss)
 
     def predict_measurement(self, t_s: float, site: Site | None) -> PredictedMeasurement | None: ...
 
@@ -136,7 +136,7 @@ class Track:
 
     id: str
     uuid_bytes: bytes
-    estimator: object
+    estimator: TrackEstimator
     created_at_update: int
     status: str = "tentative"
     confirmed_at_update: int | None = None
@@ -301,10 +301,12 @@ class TrackManager:
                 preds.append(pm)
         a = associate(preds, ms, clutter_density, self.config.association)
         obs_track: list = [None] * len(ms)
-        confirmed, deleted, started = [], [], []
+        confirmed: list[str] = []  # track ids
+        deleted: list[str] = []
+        started: list[str] = []
         served = on_updated is None
         for j, tr in enumerate(expected):
-            if not served and tr.status != "confirmed":  # the confirmed ones are updated: out they go
+            if not served and on_updated is not None and tr.status != "confirmed":  # the confirmed ones are updated: out they go
                 served = True
                 on_updated()
             i = int(a.track_to_obs[j])
@@ -325,12 +327,12 @@ class TrackManager:
             p_d = self.config.association.detection_probability
             change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit else math.log1p(-p_d))
             (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
-        if not served:
+        if not served and on_updated is not None:
             on_updated()
         cfg = self.config
         n_born = n_rate = n_cap = 0
         n_tentative = len(self.live("tentative"))
-        for i in np.flatnonzero(a.obs_to_track < 0):
+        for i in np.flatnonzero(a.obs_to_track < 0).tolist():
             if n_born >= cfg.max_births_per_batch:
                 n_rate += 1
                 continue
@@ -384,7 +386,7 @@ def predicted_measurement_of(filt: Filter, st: FilterState, t_s: float, site: Si
     idx = rng.choice(n, size=min(n, int(n_particles)), replace=False)
     X, lab = st.particles[idx], st.labels[idx]
     cfg, sensor = filt.config, filt.sensor
-    if t_s != st.t_s:
+    if st.t_s is not None and t_s != st.t_s:
         prop = propagate_eci(X, st.t_s, t_s, filt.dynamics, rtol=cfg.rtol, atol=cfg.atol, backend=cfg.propagator)
         X, lab = prop.states_eci[prop.ok], lab[prop.ok]
     comps, counts = np.unique(lab, return_counts=True)
@@ -433,6 +435,12 @@ class SessionTrack:
         self.predict_particles = int(predict_particles)
         self.last: StepResult | None = None
         self._on_close = on_close
+
+    @staticmethod
+    def of(track: Track) -> "SessionTrack":
+        """``track.estimator`` of a manager whose factory makes SessionTracks (the catalog's, the
+        multi-target experiment's)."""
+        return cast(SessionTrack, track.estimator)
 
     @property
     def filter(self) -> Filter:
