@@ -23,7 +23,7 @@ import logging
 import math
 import time
 from dataclasses import fields, is_dataclass, replace
-from typing import Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 import scipy.linalg
@@ -40,6 +40,7 @@ from hpgm_ros.scenarios.factory import build_models
 from hpgm_ros.scenarios.maneuver import ImpulsiveManeuver
 from hpgm_ros.scenarios.paper import SCENARIO_NAMES, Scenario, build_scenario
 from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.protocols import AnglesModel
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
 #: The session's log lines are the node's; an offline run keeps them below WARNING.
@@ -50,7 +51,7 @@ __all__ = ["STEP_KEYS", "build_config", "config_dict", "jsonable", "bounds_from_
            "lost_custody_from", "run_experiment", "summarize_final", "summarize_runs"]
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
-STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
+STEP_KEYS: tuple[str, ...] = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
              "crlb_std_inertial", "crlb_std_enu", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
              "log_evidence", "n_particles", "n_lost", "fused", "fused_fraction", "error_inertial",
              "error_enu", "runtime_s", "metrics_runtime_s", "gate_d2", "gated")
@@ -222,11 +223,11 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         raise ValueError("a manoeuvre is built into the scenario: a prebuilt scenario must carry the same one")
     if (realsky or epoch_utc is not None or angles != "azel" or dynamics != "cr3bp" or truth_dynamics != "cr3bp"
             or maneuver is not None):
+        truth_forces: dict[str, Any] = ({} if truth_force_model == "point-mass" else
+                                        {"force_model": truth_force_model, "amr_m2_per_kg": amr_of[truth_force_model]})
         sc = scenario if scenario is not None else build_scenario(
             scenario_name, seed=int(seed), epoch_utc=epoch_utc, frames=frames, dynamics=truth_dynamics,
-            angles=angles, maneuver=maneuver,
-            **({} if truth_force_model == "point-mass" else
-               {"force_model": truth_force_model, "amr_m2_per_kg": amr_of[truth_force_model]}))
+            angles=angles, maneuver=maneuver, **truth_forces)
     else:
         sc = scenario if scenario is not None else build_scenario(scenario_name, seed=int(seed))
     if realsky and dynamics not in DYNAMICS:
@@ -282,6 +283,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         if n in snap_at and session.state.particles is not None:
             prior_cloud = _propagated_cloud(session.state, nxt.t_s, filt.dynamics, cfg, snap_rng, snapshot_particles)
         r = session.process_next(math.inf, truth_at=lambda stamp: truth[index_of[stamp]])
+        assert r is not None and crlb is not None  # peek() saw an observation (so there are some)
         outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
         if r.outcome == "failed":
             failed_at, error = n, r.message.removeprefix("update failed: ")
@@ -290,7 +292,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         if info is None:  # refused before or without an update (old, duplicate, numerical fault, gap)
             continue
         k = index_of[r.stamp_unix_s]
-        rec = {
+        rec: dict[str, Any] = {
             "index": int(info.index), "t_s": float(info.t_s), "stage": info.stage,
             "n_components": None, "entropy": None, "entropy_method": None, "std_inertial": None, "std_enu": None,
             "std_enu_fixed": None,
@@ -417,7 +419,7 @@ def _propagated_cloud(state, t1_s: float, dynamics, cfg: FilterConfig, rng: np.r
     return prop.states_eci[prop.ok]
 
 
-def _cloud_stats(x: np.ndarray | None, t_s: float, sensor: AzElModel) -> tuple[list | None, list | None]:
+def _cloud_stats(x: np.ndarray | None, t_s: float, sensor: AnglesModel) -> tuple[list | None, list | None]:
     if x is None or x.shape[0] < 2:
         return None, None
     P = np.cov(x, rowvar=False)
@@ -425,7 +427,7 @@ def _cloud_stats(x: np.ndarray | None, t_s: float, sensor: AzElModel) -> tuple[l
     return _floats(np.sqrt(np.diag(P))), _floats(np.sqrt(np.clip(np.diag(P_enu), 0.0, None)))
 
 
-def _snapshot(state, prior_cloud, truth_k, t_s: float, sensor: AzElModel, rng: np.random.Generator, m: int,
+def _snapshot(state, prior_cloud, truth_k, t_s: float, sensor: AnglesModel, rng: np.random.Generator, m: int,
               keep: bool) -> dict:
     post = None
     if state.particles is not None:

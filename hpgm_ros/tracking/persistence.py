@@ -45,7 +45,7 @@ import threading
 import time
 import zlib
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, BinaryIO, Iterable, Mapping
 
 import numpy as np
 
@@ -55,7 +55,7 @@ from hpgm_ros.filters.hpgm import FilterConfig, FilterState
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.refine import HistoryPrior
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = [
     "FORMAT_VERSION", "MAGIC", "PersistenceError", "CorruptStateError", "ConfigMismatchError", "JournalWriteError",
@@ -110,7 +110,7 @@ def _canonical(obj: Any) -> Any:
     return obj
 
 
-def config_fingerprint(config: FilterConfig, sensor: AzElModel) -> str:
+def config_fingerprint(config: FilterConfig, sensor: AnglesModel) -> str:
     """SHA-256 (hex) of everything that gives a saved estimate its meaning.
 
     Covers every :class:`FilterConfig` setting in its flat layout (:meth:`FilterConfig.as_flat_dict`,
@@ -225,7 +225,7 @@ def remove_stale_temporaries(path: str) -> list[str]:
     """Delete ``<path>*.<TMP_MARK>.*`` left by a crash during a write; returns the removed names."""
     path = os.path.abspath(os.fspath(path))
     directory, base = os.path.split(path)
-    removed = []
+    removed: list[str] = []
     try:
         names = os.listdir(directory)
     except OSError:
@@ -298,7 +298,7 @@ class Snapshot:
     """
 
     state: FilterState
-    rng_state: dict
+    rng_state: Mapping[str, Any]
     fingerprint: str
     extra: dict = field(default_factory=dict)
     saved_unix_s: float = 0.0
@@ -418,7 +418,7 @@ def _restore_mixture(arrays: dict) -> GaussianMixture:
     return mix
 
 
-def rng_from_state(rng_state: dict) -> np.random.Generator:
+def rng_from_state(rng_state: Mapping[str, Any]) -> np.random.Generator:
     """A ``numpy.random.Generator`` in exactly the saved ``bit_generator.state``."""
     name = rng_state.get("bit_generator")
     bitgen_cls = getattr(np.random, str(name), None)
@@ -452,7 +452,7 @@ def load_snapshot(path: str, fingerprint: str | None = None) -> Snapshot:
     return snap
 
 
-def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | None, str | None, list[str]]:
+def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | None, str | None, list[tuple[str, str]]]:
     """The newest usable snapshot: ``path``, else ``path + ".prev"``.
 
     Returns ``(snapshot or None, file it came from, problems)`` where ``problems`` holds one
@@ -460,7 +460,7 @@ def load_latest(path: str, fingerprint: str | None = None) -> tuple[Snapshot | N
     :class:`ConfigMismatchError` is raised, not skipped: resuming an older snapshot of another
     configuration would be wrong too.
     """
-    problems = []
+    problems: list[tuple[str, str]] = []
     for candidate in (path, f"{path}.prev"):
         try:
             return load_snapshot(candidate, fingerprint), candidate, problems
@@ -544,7 +544,7 @@ class ObservationJournal:
         self.fingerprint = fingerprint
         self._lock = threading.Lock()
         self._entries: dict[str, JournalEntry] = {}
-        self._fh = None
+        self._fh: BinaryIO | None = None  # unbuffered (FileIO) append handle, None when closed
         self._stale = False  # the file holds entries already removed (a rewrite failed): rewrite again
         self.n_bad_lines = 0
         self.torn_tail = False
@@ -635,6 +635,7 @@ class ObservationJournal:
                     if self._fh is None:  # a failed write or rewrite closed it: start over from memory
                         self._rewrite_locked()
                     fh = self._fh  # unbuffered (FileIO): each write is one os.write, nothing held back
+                    assert fh is not None  # _rewrite_locked opened it (or raised)
                     start = fh.seek(0, os.SEEK_END)
                     try:
                         view = memoryview(_line(entry.to_json()))
@@ -656,6 +657,7 @@ class ObservationJournal:
 
     def _cut_back_locked(self, length: int) -> None:
         """After a failed append: remove the partial line (or close the file if that fails too)."""
+        assert self._fh is not None  # the file the append wrote to
         try:
             self._fh.truncate(length)
             self._fh.seek(length)

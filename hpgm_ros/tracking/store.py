@@ -164,7 +164,7 @@ class FileStore:
             out.persist_error = problem
             moved = quarantine(bad, "corrupt") if os.path.exists(bad) else bad
             log.error(f"state file unusable: {problem}; kept as {moved}; "
-                      f"{'resuming from ' + source if snap else 'starting from the prior'}")
+                      f"{f'resuming from {source}' if snap else 'starting from the prior'}")
         if self.journal.torn_tail or self.journal.n_bad_lines:
             log.warning(f"journal {self.journal_path}: dropped "
                         f"{'a torn last line' if self.journal.torn_tail else 'no torn line'}"
