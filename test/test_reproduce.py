@@ -9,7 +9,17 @@ import numpy as np
 import pytest
 
 from hpgm_ros.analysis.experiment import run_experiment
-from hpgm_ros.analysis.reproduce import GROUPS, PROFILES, STUDIES, STUDY_GROUPS, _stat, analyze, build_plan, render_markdown
+from hpgm_ros.analysis.reproduce import (
+    GROUPS,
+    PROFILES,
+    STUDIES,
+    STUDY_GROUPS,
+    _snapshot_marks,
+    _stat,
+    analyze,
+    build_plan,
+    render_markdown,
+)
 from hpgm_ros.commands import reproduce as cmd
 
 
@@ -48,6 +58,18 @@ def test_stat_is_median_and_interquartile_range_of_finite_values():
     assert s["n"] == 5 and s["median"] == 3.0 and s["p25"] == 2.0 and s["p75"] == 4.0
     assert s["min"] == 1.0 and s["max"] == 100.0
     assert _stat([None]) is None
+
+
+def test_a_snapshot_marker_past_the_run_keeps_the_others_on_their_updates():
+    from hpgm_ros.scenarios.paper import build_scenario
+    sc = build_scenario("l2", seed=1)
+    t = np.array([o.t_s for o in sc.observations])
+    gap = int(np.argmax(np.diff(t)))  # the blackout: between updates gap + 1 and gap + 2
+    assert gap + 2 <= 5  # (the markers below resolve inside a 5-update run)
+    # 8 names no update of a 5-update run: dropped alone (the markers after it once shifted onto its neighbours')
+    assert _snapshot_marks((1, 8, "before_gap", "after_gap", -1), sc, 5) == [
+        (1, 1), ("before_gap", gap + 1), ("after_gap", gap + 2), (-1, 5)]
+    assert _snapshot_marks((1, "before_gap", -1), sc, len(t)) == [(1, 1), ("before_gap", gap + 1), (-1, len(t))]
 
 
 def test_snapshots_do_not_change_the_filter_or_metrics_streams():

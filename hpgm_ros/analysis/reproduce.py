@@ -212,6 +212,14 @@ def _resolve_markers(markers: Sequence, scenario) -> list[int]:
     return out
 
 
+def _snapshot_marks(markers: Sequence, scenario, n_obs: int) -> list[tuple]:
+    """``(marker, update)`` of the snapshot markers that name one of the run's ``n_obs`` updates
+    (negative: from the end).  A marker that names none is dropped with its update, so the others
+    keep theirs."""
+    marked = [(m, k if k > 0 else k + n_obs + 1) for m in markers for k in _resolve_markers([m], scenario)]
+    return [(m, k) for m, k in marked if 1 <= k <= n_obs]
+
+
 def execute(spec: RunSpec, scenario=None) -> dict:
     """Run one spec; returns the compact run record stored in ``runs/<run_id>.json``."""
     from hpgm_ros.analysis.experiment import run_experiment
@@ -219,8 +227,8 @@ def execute(spec: RunSpec, scenario=None) -> dict:
 
     sc = scenario if scenario is not None else build_scenario(spec.scenario, seed=spec.seed)
     n_obs = len(sc.observations[:spec.max_observations] if spec.max_observations else sc.observations)
-    steps = [k if k > 0 else k + n_obs + 1 for k in _resolve_markers(spec.snapshots, sc)]
-    steps = [k for k in steps if 1 <= k <= n_obs]
+    marked = _snapshot_marks(spec.snapshots, sc, n_obs)
+    steps = [k for _, k in marked]
     r = run_experiment(spec.scenario, spec.method, spec.particles, spec.seed, fuse=spec.fuse,
                        config_overrides=spec.overrides or None, max_observations=spec.max_observations,
                        metric_samples=spec.metric_samples, scenario=sc, snapshot_steps=steps,
@@ -233,7 +241,7 @@ def execute(spec: RunSpec, scenario=None) -> dict:
         "n_observations": r["n_observations"],
         "events_s": {k: float(v) for k, v in sc.events.items()},
         "longest_gap_s": float(gaps.max()) if gaps.size else None,
-        "snapshot_steps": {str(m): k for m, k in zip(spec.snapshots, steps, strict=False)},
+        "snapshot_steps": {str(m): k for m, k in marked},
         "steps": [{k: s.get(k) for k in KEEP_STEP_KEYS} for s in r["steps"]],
         "snapshots": r["snapshots"],
         "failed_at_step": r["failed_at_step"],
