@@ -74,7 +74,7 @@ def run_one(mode: str, junk: int, args) -> dict:
         if k >= args.clean:
             az = rng.uniform(0.0, 2 * math.pi, junk)
             el = rng.uniform(math.radians(10.0), math.radians(80.0), junk)
-            ms += [AnglesMeasurement(obs[k].t_s, (a, e), (sig, sig), site=site) for a, e in zip(az, el, strict=False)]
+            ms += [AnglesMeasurement(obs[k].t_s, (a, e), (sig, sig), site=site) for a, e in zip(az, el, strict=True)]
             ms = [ms[i] for i in rng.permutation(len(ms))]  # the true one anywhere in the batch
         for m in ms:
             cat.submit(m)
@@ -176,7 +176,7 @@ def _figure(runs, path, args) -> None:
         axes[1].plot(j, [r[key] for r in rs], style, label=label)
         axes[2].plot(j, [r["rss_max_mb"] for r in rs], style, label=label)
     for ax, title in zip(axes, ("live tentative tracks after 3 flood epochs", "true track published after, max (s)",
-                                "peak RSS (MB)"), strict=False):
+                                "peak RSS (MB)"), strict=True):
         ax.set_xlabel("junk detections per epoch")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)

@@ -74,7 +74,7 @@ def replay_latency(arrivals: np.ndarray, costs: np.ndarray) -> np.ndarray:
     """Latency of each batch (s) with one worker: start = max(arrival, previous end)."""
     end = -math.inf
     lat = np.empty_like(costs)
-    for k, (a, c) in enumerate(zip(arrivals, costs, strict=False)):
+    for k, (a, c) in enumerate(zip(arrivals, costs, strict=True)):
         end = max(a, end) + c
         lat[k] = end - a
     return lat

@@ -178,7 +178,7 @@ def lit_check(world, x0, period_s=86164.0, step_s=10.0):
     nu_h = m.rhs.lit_fraction(nd, t / TIME_UNIT_S)
     srp = world.srp(1361.0 / C_LIGHT)
     nu_o = np.array([float(srp.getLightingRatio(world.state(x, world.epoch.shiftedBy(float(tt)))))
-                     for tt, x in zip(t, xs, strict=False)])
+                     for tt, x in zip(t, xs, strict=True)])
     def crossings(nu):
         pen = np.flatnonzero(np.diff((nu < 1.0).astype(int)))
         umb = np.flatnonzero(np.diff((nu <= 0.0).astype(int)))

@@ -163,7 +163,7 @@ def test_the_catalog_subscription_is_raw_with_a_byte_limit_and_counts_losses(ros
         node.sub_obs.callback(serialize_message(_inflate(good[0])), {"publication_sequence_number": 1})
         node.sub_obs.callback(b"\x00\x01\x00\x00garbage", {"publication_sequence_number": 2})
         assert not [n for n in sizes if n > 65536]
-        for msg, seq in zip(good, (3, 4, 9), strict=False):
+        for msg, seq in zip(good, (3, 4, 9), strict=True):
             node.sub_obs.callback(serialize_message(msg), {"publication_sequence_number": seq})
         s = node.catalog.status()
         assert s["refused"] == {"size": 1, "contract": 1}, s["refused"]
@@ -346,7 +346,7 @@ def _catalog(**manager):
 def _junk(rng, t_s, n, site):
     az = rng.uniform(0.0, 2 * math.pi, n)
     el = rng.uniform(math.radians(10.0), math.radians(80.0), n)
-    return [AnglesMeasurement(t_s, (a, e), (7e-6, 7e-6), site=site) for a, e in zip(az, el, strict=False)]
+    return [AnglesMeasurement(t_s, (a, e), (7e-6, 7e-6), site=site) for a, e in zip(az, el, strict=True)]
 
 
 def test_catalog_births_are_capped_per_batch_and_in_total():

@@ -243,7 +243,7 @@ def test_truth_cache_is_capped_and_pruned_and_dds_losses_are_counted(ros_context
         epoch = node._epoch_unix
         raw = [serialize_message(encode_angles_observation(observation_from_measurement(
             o, epoch, frame_id="college_station_enu", sensor_id="cam"))) for o in nrho_obs[:3]]
-        for data, seq in zip(raw, (1, 2, 7), strict=False):
+        for data, seq in zip(raw, (1, 2, 7), strict=True):
             node._on_observation_raw(data, {"publication_sequence_number": seq})
         assert node.n_lost == 4 and node.n_received == 4
         from hpgm_ros.nodes import tracker_diagnostics as diag

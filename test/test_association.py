@@ -29,7 +29,7 @@ def test_predicted_density_matches_scipy_including_azimuth_wrap():
     ll, d2 = pm.evaluate(z, sig)
     for i in range(2):
         dens, d2s = 0.0, []
-        for w, zh, P in zip(pm.weights, pm.z_hat, pm.Pzz, strict=False):
+        for w, zh, P in zip(pm.weights, pm.z_hat, pm.Pzz, strict=True):
             S = P + np.diag(sig[i] ** 2)
             nu = z[i] - zh
             nu[0] = (nu[0] + math.pi) % (2 * math.pi) - math.pi
@@ -58,13 +58,13 @@ def _brute_best(ll, gated, lam, cfg):
     for k in range(min(T, M) + 1):
         for ts in itertools.combinations(range(T), k):
             for os_ in itertools.permutations(range(M), k):
-                if not all(gated[t, o] for t, o in zip(ts, os_, strict=False)):
+                if not all(gated[t, o] for t, o in zip(ts, os_, strict=True)):
                     continue
                 s = sum(math.log(cfg.detection_probability / (1 - cfg.detection_probability)) + ll[t, o]
-                        for t, o in zip(ts, os_, strict=False))
+                        for t, o in zip(ts, os_, strict=True))
                 s += sum(math.log(lam[o] + cfg.birth_density) for o in range(M) if o not in os_)
                 if s > best + 1e-12:
-                    best, best_map = s, dict(zip(ts, os_, strict=False))
+                    best, best_map = s, dict(zip(ts, os_, strict=True))
     return best, best_map
 
 

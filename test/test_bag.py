@@ -52,7 +52,7 @@ def _sim(ros_context, namespace: str, min_subscribers: int):
 def _assert_same_estimate(a, b) -> None:
     """Two trackers' histories are identical: epochs, stages, means, covariances (bit for bit)."""
     assert len(a.history) == len(b.history) == N_OBS
-    for ra, rb in zip(a.history, b.history, strict=False):
+    for ra, rb in zip(a.history, b.history, strict=True):
         assert ra.info.t_s == rb.info.t_s and ra.info.stage == rb.info.stage
         np.testing.assert_array_equal(ra.mean, rb.mean)
         np.testing.assert_array_equal(ra.cov, rb.cov)
@@ -103,14 +103,14 @@ def test_recorded_bag_holds_every_observation_as_sent(live):
     assert all(b.t_ns >= a.t_ns for a, b in zip(msgs, msgs[1:], strict=False))  # receive-time order
     sim = live["sim"]
     decoded = [decode_angles_observation(m.deserialize()) for m in obs]
-    for d, ob in zip(decoded, sim.observations, strict=False):
+    for d, ob in zip(decoded, sim.observations, strict=True):
         want = sim.to_message(ob)
         assert (d.stamp, d.az_rad, d.el_rad, d.sigma_az_rad) == (want.stamp, want.az_rad, want.el_rad, want.sigma_az_rad)
     # rosbags' own CDR deserializer reads what rclpy serialized
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_KILTED)
-    for m, d in zip(obs, decoded, strict=False):
+    for m, d in zip(obs, decoded, strict=True):
         rb = ts.deserialize_cdr(m.data, m.type_name)
         values = {kv.key: kv.value for kv in rb.status[0].values}
         assert float(values["az_rad"]) == d.az_rad and rb.status[0].name == "hpgm/AnglesObservation"

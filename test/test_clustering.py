@@ -258,7 +258,7 @@ def test_fit_points_subset_recovers_the_blobs_and_uses_every_particle():
     for k in range(3):
         assert np.unique(res.labels[lab == k]).size == 1
     full = cluster_particles(x, np.random.default_rng(13), n_components=3)
-    for a, b in zip(_sorted_by_first(res.mixture), _sorted_by_first(full.mixture), strict=False):
+    for a, b in zip(_sorted_by_first(res.mixture), _sorted_by_first(full.mixture), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9)          # same partition -> same moments
     assert res.n_distinct.sum() == 6000
     again = cluster_particles(x, np.random.default_rng(13), n_components=3, fit_points=1000)

@@ -65,7 +65,7 @@ def test_same_seed_same_numbers(tiny, scenario):
 
 def test_metrics_do_not_touch_the_filter_stream(tiny, scenario):
     other = run_experiment("nrho", "hpgm", 1000, 3, scenario=scenario, max_observations=3, metric_samples=300)
-    for a, b in zip(other["steps"], tiny["steps"], strict=False):
+    for a, b in zip(other["steps"], tiny["steps"], strict=True):
         assert a["std_inertial"] == b["std_inertial"] and a["nees"] == b["nees"]
 
 
@@ -109,7 +109,7 @@ def test_bounds_from_orbit_contain_the_truth(scenario):
     assert b.names == ("range", "rates", "energy", "jacobi")
     t = scenario.observation_times_s
     x = scenario.truth_eci(t)
-    for tk, xk in zip(t, x, strict=False):
+    for tk, xk in zip(t, x, strict=True):
         assert b.indicator(xk[None], tk, scenario.site, scenario.model)[0]
     lo, hi = b.bounds["range"]
     r = characteristic("range", x, t, scenario.site, scenario.model)

@@ -289,7 +289,7 @@ def test_write_tdm_round_trip_azel_and_radec(tmp_path):
     assert text.count("META_START") == 2
     back = read_observations(path)  # no site table needed: COMMENT SITE
     assert [o.epoch_utc for o in back.observations] == [o.epoch_utc for o in obs]
-    for a, b in zip(obs, back.observations, strict=False):
+    for a, b in zip(obs, back.observations, strict=True):
         assert a.kind == b.kind and a.frame == b.frame and a.site == b.site
         assert np.allclose(a.z_rad, b.z_rad, rtol=4e-16, atol=4e-16)  # deg <-> rad, to the printed digits
         assert np.allclose(a.sigma_rad, b.sigma_rad, rtol=1e-15) and b.sigma_from_file
@@ -406,7 +406,7 @@ def test_the_ades_projects_own_example_reads_alike_in_psv_and_xml():
     psv = read_ades_text(ADES_MASTER_PSV, sites=t12).observations
     xml = read_ades_text(ADES_MASTER_XML, sites=t12).observations
     assert [o.object_id for o in psv] == ["2022 KW", "2015 LQ20"] == [o.object_id for o in xml]
-    for a, b in zip(psv, xml, strict=False):
+    for a, b in zip(psv, xml, strict=True):
         assert a.epoch_utc == b.epoch_utc and np.array_equal(a.z_rad, b.z_rad) and np.array_equal(a.sigma_rad, b.sigma_rad)
     kw = psv[0]
     assert kw.epoch_utc == parse_epoch("2023-06-15T13:44:30.180") and kw.z_rad[1] == math.radians(0.560433)

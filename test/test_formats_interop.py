@@ -61,7 +61,7 @@ def test_our_tdm_parses_with_ccsds_ndm_and_its_renderings_read_back(ndm):
     assert len(segs) == 8  # kind alternates: one segment each
     printed = [float(line.split()[-1]) for line in text.splitlines() if line.startswith(("ANGLE_1 ", "ANGLE_2 "))]
     theirs = []
-    for seg, o in zip(segs, obs, strict=False):
+    for seg, o in zip(segs, obs, strict=True):
         assert seg.metadata.participant_1 == "COLLEGE_STATION"
         assert seg.metadata.angle_type.value == o.kind.upper()
         a1, a2 = (ob for ob in seg.data.observation)
@@ -73,7 +73,7 @@ def test_our_tdm_parses_with_ccsds_ndm_and_its_renderings_read_back(ndm):
     for fmt in (ndm.NDMFileFormats.KVN, ndm.NDMFileFormats.XML):
         theirs = read_tdm_text(ndm.NdmIo().to_string(tdm, fmt)).observations
         assert [o.epoch_utc for o in theirs] == [o.epoch_utc for o in ours]
-        for a, b in zip(ours, theirs, strict=False):
+        for a, b in zip(ours, theirs, strict=True):
             assert a.kind == b.kind and a.frame == b.frame and a.site == b.site
             assert np.array_equal(a.z_rad, b.z_rad) and np.array_equal(a.sigma_rad, b.sigma_rad)
 
@@ -104,7 +104,7 @@ def test_our_oem_parses_with_ccsds_ndm_and_oem(tmp_path, ndm):
     (mine,) = read_oem(back)
     assert np.allclose(mine.states_km, x, rtol=5e-15, atol=0.0)
     assert len(mine.covs) == 3 and np.allclose(mine.covs[mine.epochs[2]], covs[1].matrix, rtol=5e-15, atol=0.0)
-    assert [abs(a.tai_ns - b.tai_ns) < 1000 for a, b in zip(mine.epochs, eps, strict=False)] == [True] * 4  # oem keeps 1 us
+    assert [abs(a.tai_ns - b.tai_ns) < 1000 for a, b in zip(mine.epochs, eps, strict=True)] == [True] * 4  # oem keeps 1 us
 
 
 def test_ccsds_ndm_renderings_of_our_oem_read_back(tmp_path, ndm):
@@ -114,7 +114,7 @@ def test_ccsds_ndm_renderings_of_our_oem_read_back(tmp_path, ndm):
     kvn = ndm.NdmIo().to_string(doc, ndm.NDMFileFormats.KVN)
     (seg,) = read_oem(text=kvn)
     assert seg.epochs == tuple(eps) and np.array_equal(seg.states_km, x)
-    for e, p in zip(eps, P, strict=False):
+    for e, p in zip(eps, P, strict=True):
         assert np.array_equal(seg.covs[e], 0.5 * (p + p.T))
 
 
@@ -136,7 +136,7 @@ def test_the_mixture_json_round_trips_exactly(tmp_path):
     path = tmp_path / "est.mixture.json"
     write_mixture_json(eps, mixes, path, object_name="NRHO")
     doc = read_mixture_json(path)
-    for r, m, e in zip(doc["epochs"], mixes, eps, strict=False):
+    for r, m, e in zip(doc["epochs"], mixes, eps, strict=True):
         assert r["epoch"] == e
         assert np.array_equal(r["weights"], m.weights) and np.array_equal(r["means"], m.means)
         assert np.array_equal(r["covs"], m.covs)
@@ -163,7 +163,7 @@ def test_an_appended_oem_is_one_valid_oem_per_update(tmp_path, ndm):
     eps, x, P = _states(3)
     path = tmp_path / "live.oem"
     app = OemAppender(path, object_name="NRHO")
-    for e, s, c in zip(eps, x, [P[0], None, P[2]], strict=False):
+    for e, s, c in zip(eps, x, [P[0], None, P[2]], strict=True):
         app.append(e, s, c)
     with pytest.raises(ValueError):
         app.append(eps[1], x[1], P[1])  # epochs must increase

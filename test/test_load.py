@@ -62,7 +62,7 @@ def dense_observations(n: int, seed: int = 11, sensor_id: str = "load") -> tuple
                              az_rad=float(np.mod(zi[0], 2 * math.pi)), el_rad=float(zi[1]),
                              sigma_az_rad=NOISE_RAD, sigma_el_rad=NOISE_RAD, site_lat_deg=sc.site.lat_deg,
                              site_lon_deg=sc.site.lon_deg, site_height_m=sc.site.h_m)
-           for ti, zi in zip(t, z, strict=False)]
+           for ti, zi in zip(t, z, strict=True)]
     return out, sc
 
 

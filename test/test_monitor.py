@@ -153,7 +153,7 @@ def test_a_maneuver_changes_the_truth_after_its_epoch_only():
     k = sum(o.t_s <= t_b for o in base.observations)
     assert sc.observations[:k] == base.observations[:k]
     assert len(sc.observations) == len(base.observations)
-    assert all(not np.array_equal(a.z, b.z) for a, b in zip(sc.observations[k:], base.observations[k:], strict=False))
+    assert all(not np.array_equal(a.z, b.z) for a, b in zip(sc.observations[k:], base.observations[k:], strict=True))
     assert sc.events["maneuver_t_s"] == t_b and sc.events["maneuver_dv_y_mps"] == -10.0
     assert parse_dv_mps("1, -10,0") == (1.0, -10.0, 0.0)
     with pytest.raises(ValueError):

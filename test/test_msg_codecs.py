@@ -48,7 +48,7 @@ def assert_same(a, b) -> None:
         x, y = getattr(a, name), getattr(b, name)
         if name == "bounds":
             assert len(x) == len(y)
-            for bx, by in zip(x, y, strict=False):
+            for bx, by in zip(x, y, strict=True):
                 assert_same(bx, by)
         elif isinstance(x, np.ndarray):
             assert x.shape == y.shape and x.dtype == y.dtype == np.float64, name

@@ -153,7 +153,7 @@ def test_diagnostic_keys_are_the_idl_fields():
         # header -> header; sensor_id -> hardware_id; everything else one key in IDL order
         expected = [f.name for f in IDLS[stem].fields if f.name not in ("header", "sensor_id")]
         assert keys == ["schema_version"] + expected, stem
-    for status, bound in zip(hm.encode(objs["CharacteristicBounds"]).status, objs["CharacteristicBounds"].bounds, strict=False):
+    for status, bound in zip(hm.encode(objs["CharacteristicBounds"]).status, objs["CharacteristicBounds"].bounds, strict=True):
         assert [kv.key for kv in status.values] == ["schema_version"] + [f.name for f in IDLS["CharacteristicBound"].fields]
         assert status.name == f"hpgm/CharacteristicBounds/{bound.quantity}"
     tl = samples.random_message("TrackList", np.random.default_rng(3))
@@ -162,7 +162,7 @@ def test_diagnostic_keys_are_the_idl_fields():
     head, *rest = hm.encode(tl).status
     assert head.name == "hpgm/TrackList" and [kv.key for kv in head.values] == ["schema_version"]
     assert len(rest) == len(tl.tracks)
-    for status, t in zip(rest, tl.tracks, strict=False):
+    for status, t in zip(rest, tl.tracks, strict=True):
         assert [kv.key for kv in status.values] == ["schema_version"] + [f.name for f in IDLS["TrackSummary"].fields]
         assert status.name == f"hpgm/TrackList/{t.track_id}"
 

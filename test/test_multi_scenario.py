@@ -47,7 +47,7 @@ def test_true_detections_fit_the_truth_from_their_own_site(clean):
     res = []
     for b in clean.batches:
         sensor = AzElModel(b.site, clean.model)
-        for m, lab in zip(b.measurements, b.labels, strict=False):
+        for m, lab in zip(b.measurements, b.labels, strict=True):
             res.append(sensor.residual(m.z, sensor.predict(clean.truth_eci(lab, b.t_s), b.t_s)) / m.sigma_rad)
     res = np.array(res)
     assert np.all(np.abs(res) < 6.0)
@@ -64,14 +64,14 @@ def test_clutter_rate_and_field_of_view(cluttered):
     for b in cluttered.batches:
         sensor = AzElModel(b.site, cluttered.model)
         centres = np.array([sensor.predict(cluttered.truth_eci(lab, b.t_s), b.t_s) for lab in set(b.labels) - {None}])
-        for m, lab in zip(b.measurements, b.labels, strict=False):
+        for m, lab in zip(b.measurements, b.labels, strict=True):
             if lab is None:   # inside the field of view of one of the batch's objects
                 d = sensor.residual(m.z, centres)
                 assert np.any((np.abs(d[:, 0] * np.cos(centres[:, 1])) <= w * 1.0001) & (np.abs(d[:, 1]) <= w))
     # the same seed draws the same true detections whatever the clutter (independent streams)
     clean = build_multi_scenario(seed=1)
-    z_clean = {(b.t_s, lab): m.z for b in clean.batches for m, lab in zip(b.measurements, b.labels, strict=False)}
-    z_clut = {(b.t_s, lab): m.z for b in cluttered.batches for m, lab in zip(b.measurements, b.labels, strict=False) if lab}
+    z_clean = {(b.t_s, lab): m.z for b in clean.batches for m, lab in zip(b.measurements, b.labels, strict=True)}
+    z_clut = {(b.t_s, lab): m.z for b in cluttered.batches for m, lab in zip(b.measurements, b.labels, strict=True) if lab}
     assert z_clean.keys() == z_clut.keys()
     assert all(np.array_equal(z_clean[k], z_clut[k]) for k in z_clean)
     d = cluttered.clutter_density(np.array([0.0, math.pi / 3]))

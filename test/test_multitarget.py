@@ -18,7 +18,7 @@ def _brute_gospa(X, Y, c, p):
     for k in range(min(n, m) + 1):
         for xs in itertools.combinations(range(n), k):
             for ys in itertools.permutations(range(m), k):
-                d = [float(np.linalg.norm(np.subtract(X[i], Y[j]))) for i, j in zip(xs, ys, strict=False)]
+                d = [float(np.linalg.norm(np.subtract(X[i], Y[j]))) for i, j in zip(xs, ys, strict=True)]
                 if any(v >= c for v in d):   # a pair at or beyond c is no better than two unassigned
                     continue
                 best = min(best, sum(v**p for v in d) + c**p / 2.0 * (n + m - 2 * k))

@@ -112,12 +112,12 @@ def test_stage_switches_after_n_pgm2_updates(nrho_run):
     # angles are nonlinear across its components as PGM-II (the fallback: its nonlinear share is said)
     assert stages[:2] == ["pgm2", "pgm2"] and stages[-1] == "pgm1"
     infos = [r.info for r in nrho_run["tracker"].history]
-    for stage, info in zip(stages[2:], infos[2:], strict=False):
+    for stage, info in zip(stages[2:], infos[2:], strict=True):
         assert stage == "pgm1" or (info.nonlinear_share is not None and info.nonlinear_share > 0.01), info
     assert [i.stage for i in nrho_run["rec"].infos] == stages
     # MCMC acceptance is reported for PGM-II only
     acc = [i.mcmc_acceptance for i in nrho_run["rec"].infos]
-    assert all(np.isfinite(a) == (s == "pgm2") for a, s in zip(acc, stages, strict=False))
+    assert all(np.isfinite(a) == (s == "pgm2") for a, s in zip(acc, stages, strict=True))
 
 
 def test_characteristics_fused_exactly_once(nrho_run):
@@ -131,7 +131,7 @@ def test_characteristics_fused_exactly_once(nrho_run):
 def test_final_estimate_contains_the_truth(nrho_run):
     rec, sim = nrho_run["rec"], nrho_run["sim"]
     scenario = build_scenario("nrho", seed=1)  # the simulator's scenario, rebuilt independently
-    for mix, ob, info in zip(rec.mixtures, sim.observations, rec.infos, strict=False):
+    for mix, ob, info in zip(rec.mixtures, sim.observations, rec.infos, strict=True):
         gm = GaussianMixture(mix.weights, mix.means, mix.covs)
         value = _nees(gm, scenario.truth_eci(ob.t_s))
         # the tracker's published NEES (truth from hpgm/truth) agrees with ours

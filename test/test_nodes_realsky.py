@@ -57,7 +57,7 @@ def test_realsky_pipeline_tracks_radec(ros_context):
         assert tracker.filter.dynamics.name == "ephemeris"
         assert [o.angles for o in obs] == ["radec"] * N_OBS
         # a carrier's stamp is the UTC instant of its observation
-        for o, m in zip(obs, sim.observations, strict=False):
+        for o, m in zip(obs, sim.observations, strict=True):
             assert o.stamp == pytest.approx(sim.scenario.model.epoch_utc.timestamp() + m.t_s, abs=1e-6)
             assert (o.az_rad, o.el_rad) == pytest.approx(tuple(m.z), abs=1e-15)
         assert tracker.n_rejected == 0 and tracker.n_failed == 0

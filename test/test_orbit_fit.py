@@ -73,7 +73,7 @@ def _simulate(filt, rng, epochs, dynamics=None, sigma=SIGMA):
     times = [t for t, _ in epochs]
     truth = _truth_states(times, dyn)
     ms = []
-    for (t, site), x in zip(epochs, truth, strict=False):
+    for (t, site), x in zip(epochs, truth, strict=True):
         m = AnglesMeasurement(t, np.zeros(2), np.full(2, sigma), kind="radec", site=site)
         z = filt.sensor_for(m).predict(x[None], t)[0] + rng.normal(0.0, sigma, 2)
         ms.append(AnglesMeasurement(t, z, np.full(2, sigma), kind="radec", site=site))
@@ -159,7 +159,7 @@ def test_timing_sigma_uses_the_angular_rate(filt):
     ms, truth = _simulate(filt, rng, _epochs((0,), 3))
     kw = dict(dynamics=filt.dynamics, model_for=filt.sensor_for, rtol=RTOL, atol=ATOL)
     rates = angle_rates(truth[-1], ms[-1].t_s, ms, filt.sensor, **kw)
-    for m, x, rate in zip(ms, truth, rates, strict=False):
+    for m, x, rate in zip(ms, truth, rates, strict=True):
         model = filt.sensor_for(m)
         zs = [model.predict(propagate_eci(x[None], m.t_s, m.t_s + h, filt.dynamics, rtol=RTOL,
                                           atol=ATOL).states_eci, m.t_s + h)[0] for h in (-5.0, 5.0)]

@@ -75,7 +75,7 @@ def _assert_same(a, b):
         for name in ("weights", "means", "covs", "chol", "log_dets"):
             assert np.array_equal(getattr(a.mixture, name), getattr(b.mixture, name)), name
     assert len(a.pending) == len(b.pending)
-    for p, q in zip(a.pending, b.pending, strict=False):
+    for p, q in zip(a.pending, b.pending, strict=True):
         assert p.t_s == q.t_s and np.array_equal(p.z, q.z) and np.array_equal(p.sigma_rad, q.sigma_rad)
 
 

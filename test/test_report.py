@@ -164,7 +164,7 @@ def test_report_option_of_experiment_track_and_study(tmp_path, capsys):
     plain = tmp_path / "plain.json"
     assert main(["experiment", "--scenario", "nrho", "--particles", "300", "--max-observations", "3",
                  "--metric-samples", "500", "--quiet", "--json", str(plain)]) == 0
-    for a, b in zip(json.loads(plain.read_text())["steps"], json.loads(run.read_text())["steps"], strict=False):
+    for a, b in zip(json.loads(plain.read_text())["steps"], json.loads(run.read_text())["steps"], strict=True):
         assert all(a[k] == b[k] for k in ("std_inertial", "nees", "truth_hpd", "mean_inertial", "entropy"))
     assert "update 2: particles" in page.read_text()
     tdm, oem = tmp_path / "o.tdm", tmp_path / "o.oem"

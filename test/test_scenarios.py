@@ -105,7 +105,7 @@ def test_l2_gap_and_daily_slots(scenarios):
     starts = np.concatenate([[0.0], t[:-1] + DAY])
     assert np.all(t >= starts - 1e-6)
     (b0, b1), = sc.blackouts_s
-    for s0, ti in zip(starts, t, strict=False):
+    for s0, ti in zip(starts, t, strict=True):
         grid = np.arange(s0, ti - 120.0, 60.0)
         if grid.size:
             ok = sc.visible(grid) & ~((grid >= b0) & (grid < b1))
@@ -146,7 +146,7 @@ def test_butterfly_schedule(scenarios):
     passes = find_passes(sc.visible, 0.0, sc.horizon_s, step_s=60.0)
     later = t[t > b]
     assert later.size == passes.shape[0] - 1 >= 8
-    for (pa, pb), tk in zip(passes[1:], later, strict=False):  # one per later pass, inside it
+    for (pa, pb), tk in zip(passes[1:], later, strict=True):  # one per later pass, inside it
         assert pa - 1.0 <= tk <= pb + 1.0
 
 

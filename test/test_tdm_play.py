@@ -77,7 +77,7 @@ def test_stamps_are_the_trackers_epoch_plus_si_seconds(tdm_file):
     msgs = observation_messages(obs, UtcEpoch.from_datetime(AUTHORS_EPOCH_UTC), "college_station_enu")
     base = AUTHORS_EPOCH_UTC.timestamp()
     e0 = UtcEpoch.from_datetime(AUTHORS_EPOCH_UTC)
-    for o, (off, m) in zip(obs, msgs, strict=False):
+    for o, (off, m) in zip(obs, msgs, strict=True):
         assert m.stamp - base == pytest.approx(o.epoch_utc.seconds_since(e0), abs=5e-7)
         assert off == o.epoch_utc.seconds_since(obs[0].epoch_utc)
         assert (m.az_rad, m.el_rad) == (o.z_rad[0], o.z_rad[1])
@@ -116,7 +116,7 @@ def test_play_publishes_the_file_paced_by_rate(tdm_file, ros_context):
     assert len(got) == N_OBS, out
     base = AUTHORS_EPOCH_UTC.timestamp()
     e0 = UtcEpoch.from_datetime(AUTHORS_EPOCH_UTC)
-    for (_, m), o in zip(got, obs, strict=False):
+    for (_, m), o in zip(got, obs, strict=True):
         assert (m.az_rad, m.el_rad, m.sigma_az_rad) == (o.z_rad[0], o.z_rad[1], o.sigma_rad[0])
         assert m.stamp - base == pytest.approx(o.epoch_utc.seconds_since(e0), abs=5e-7)
         assert m.sensor_id == "COLLEGE_STATION" and m.frame_id == "college_station_enu"
@@ -173,7 +173,7 @@ def test_radec_observations_say_their_pair_on_the_carrier():
     obs = read_observations(example).observations
     msgs = observation_messages(obs, UtcEpoch.from_datetime(AUTHORS_EPOCH_UTC), "college_station_enu")
     base = AUTHORS_EPOCH_UTC.timestamp()
-    for o, (_, m) in zip(obs, msgs, strict=False):
+    for o, (_, m) in zip(obs, msgs, strict=True):
         back = decode_angles_observation(encode_angles_observation(m))
         meas = measurement_from_observation(back, base)
         assert back.angles == "radec" and meas.kind == "radec"

@@ -24,7 +24,7 @@ def test_mpc_observations_on_the_carrier():
     msgs = observation_messages(obs, obs[0].epoch_utc, "site_enu")
     assert len(msgs) == 111
     base = obs[0].epoch_utc.to_datetime().timestamp()
-    for o, (_, m) in zip(obs[:5], msgs[:5], strict=False):
+    for o, (_, m) in zip(obs[:5], msgs[:5], strict=True):
         meas = measurement_from_observation(decode_angles_observation(encode_angles_observation(m)), base)
         assert meas.kind == "radec" and tuple(meas.z) == tuple(o.z_rad) and tuple(meas.sigma_rad) == tuple(o.sigma_rad)
 

@@ -245,7 +245,7 @@ def test_first_pass_then_random_is_seeded_and_in_pass():
     assert first.size == int(math.floor((b - a) / (3 * 3600.0))) + 1
     later = t1[t1 > b + 1.0]
     assert later.size == 5  # exactly one per later pass
-    for (pa, pb), tk in zip(passes[1:], later, strict=False):
+    for (pa, pb), tk in zip(passes[1:], later, strict=True):
         assert pa - 1.0 <= tk <= pb + 1.0
     assert _sinusoid_visible(t1).all()
     with pytest.raises(ValueError):

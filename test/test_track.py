@@ -82,7 +82,7 @@ def test_oem_epochs_covariances_and_truth_inside(loop, tracked):
     assert list(seg.epochs) == [o.epoch_utc for o in obs]  # one state per update, at the observation epochs
     assert set(seg.covs) == set(seg.epochs)
     (tseg,) = read_oem(truth)
-    for e, x in zip(seg.epochs, seg.states_km, strict=False):
+    for e, x in zip(seg.epochs, seg.states_km, strict=True):
         err = x - tseg.state_at(e)
         nees = float(err @ np.linalg.solve(seg.covs[e], err))
         assert nees <= CHI2_6_0999, (str(e), nees)
@@ -90,7 +90,7 @@ def test_oem_epochs_covariances_and_truth_inside(loop, tracked):
     np.testing.assert_array_equal(seg.states_km[-1], tracked["final_mean_gcrs_km"])
     mix = read_mixture_json(d / "est.mixture.json")
     assert [r["epoch"] for r in mix["epochs"]] == list(seg.epochs)
-    for r, x in zip(mix["epochs"], seg.states_km, strict=False):  # the OEM state is the mixture's moment-matched mean
+    for r, x in zip(mix["epochs"], seg.states_km, strict=True):  # the OEM state is the mixture's moment-matched mean
         np.testing.assert_allclose(r["weights"] @ r["means"], x, rtol=1e-12, atol=1e-9)
     text = opm.read_text()
     assert "CCSDS_OPM_VERS" in text and f"EPOCH = {seg.epochs[-1].iso()}" in text and "CX_DOT_X_DOT" in text
@@ -103,11 +103,11 @@ def test_oem_parses_with_independent_libraries(loop):
     theirs = oem_lib.OrbitEphemerisMessage.open(str(oem))
     states = [s for seg in theirs for s in seg.states]
     assert len(states) == len(ours.epochs)
-    for s, x in zip(states, ours.states_km, strict=False):
+    for s, x in zip(states, ours.states_km, strict=True):
         np.testing.assert_array_equal(np.concatenate([s.position, s.velocity]), x)
     covs = [c for seg in theirs for c in seg.covariances]
     assert len(covs) == len(ours.epochs)
-    for c, e in zip(covs, ours.epochs, strict=False):
+    for c, e in zip(covs, ours.epochs, strict=True):
         np.testing.assert_array_equal(np.asarray(c.matrix, dtype=float), ours.covs[e])
     ndm = pytest.importorskip("ccsds_ndm.ndm_io")
     seg = ndm.NdmIo().from_path(str(oem)).body.segment[0]
@@ -138,7 +138,7 @@ def test_track_equals_an_in_process_session(loop, tracked):
     e0 = UtcEpoch.from_datetime(AUTHORS_EPOCH_UTC)
     read_back = read_observations(tdm).observations
     scenario_ms, file_ms = [], []
-    for m, o in zip(sc.observations[:N_OBS], read_back, strict=False):
+    for m, o in zip(sc.observations[:N_OBS], read_back, strict=True):
         t = Observation.from_measurement(m, e0, site=sc.site).epoch_utc.seconds_since(e0)
         assert t == o.epoch_utc.seconds_since(e0)
         scenario_ms.append(AnglesMeasurement(t, m.z, m.sigma_rad, "azel", sc.site))
@@ -146,10 +146,10 @@ def test_track_equals_an_in_process_session(loop, tracked):
     (seg,) = read_oem(oem)
     exact = _session_history(file_ms, sc.site)
     assert len(exact) == len(seg.epochs) == N_OBS
-    for rec, x, e in zip(exact, seg.states_km, seg.epochs, strict=False):
+    for rec, x, e in zip(exact, seg.states_km, seg.epochs, strict=True):
         np.testing.assert_array_equal(rec.mean, x)
         np.testing.assert_array_equal(rec.cov, seg.covs[e])
-    for rec, x, e in zip(_session_history(scenario_ms, sc.site), seg.states_km, seg.epochs, strict=False):
+    for rec, x, e in zip(_session_history(scenario_ms, sc.site), seg.states_km, seg.epochs, strict=True):
         sig = np.sqrt(np.diag(seg.covs[e]))
         assert np.max(np.abs(rec.mean - x) / sig) < 1e-8
         np.testing.assert_allclose(rec.cov, seg.covs[e], rtol=1e-8, atol=0)

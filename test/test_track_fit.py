@@ -121,7 +121,7 @@ def test_osculating_elements_invert_the_perifocal_construction():
         x = _state_from_elements(el[0], el[1], *[math.radians(v) for v in el[2:]])
         got = osculating_elements(x)
         assert got["a_km"] == pytest.approx(el[0], rel=1e-10) and got["e"] == pytest.approx(el[1], abs=1e-12)
-        for key, want in zip(("i_deg", "raan_deg", "argp_deg", "mean_anomaly_deg"), el[2:], strict=False):
+        for key, want in zip(("i_deg", "raan_deg", "argp_deg", "mean_anomaly_deg"), el[2:], strict=True):
             assert (got[key] - want + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-8), key
     P = np.diag([1.0, 1.0, 1.0, 1e-8, 1e-8, 1e-8])
     el, sig = elements_with_sigmas(_state_from_elements(295911.94, 0.8898, 0.47, 0.31, 2.6, 0.4), P)

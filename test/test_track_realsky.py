@@ -81,7 +81,7 @@ def test_truth_inside_at_every_oem_epoch(run):
     assert doc["n_used"] == len(seg.epochs) >= 2 and set(seg.covs) == set(seg.epochs)
     assert seg.metadata["REF_FRAME"] == "GCRF" and seg.metadata["CENTER_NAME"] == "EARTH"
     (tseg,) = read_oem(truth)
-    for e, x in zip(seg.epochs, seg.states_km, strict=False):
+    for e, x in zip(seg.epochs, seg.states_km, strict=True):
         err = x - tseg.state_at(e)
         nees = float(err @ np.linalg.solve(seg.covs[e], err))
         assert nees <= CHI2_6_0999, (kind, str(e), nees)
@@ -97,7 +97,7 @@ def test_oem_parses_with_oem_and_ccsds_ndm(run):
     states = [s for seg in theirs for s in seg.states]
     np.testing.assert_array_equal(np.array([np.r_[s.position, s.velocity] for s in states]), ours.states_km)
     covs = [c for seg in theirs for c in seg.covariances]
-    for c, e in zip(covs, ours.epochs, strict=False):
+    for c, e in zip(covs, ours.epochs, strict=True):
         np.testing.assert_array_equal(np.asarray(c.matrix, dtype=float), ours.covs[e])
     ndm = pytest.importorskip("ccsds_ndm.ndm_io")
     seg = ndm.NdmIo().from_path(str(oem)).body.segment[0]
@@ -133,7 +133,7 @@ def _measurements(run):
                                 angles=kind)
     s0 = UtcEpoch.from_datetime(sc.model.epoch_utc)
     file_ms, scenario_ms = [], []
-    for m, o in zip(sc.observations, read_back, strict=False):
+    for m, o in zip(sc.observations, read_back, strict=True):
         assert Observation.from_measurement(m, s0, site=sc.site).epoch_utc == o.epoch_utc
         t = o.epoch_utc.seconds_since(e0)
         file_ms.append(AnglesMeasurement(t, o.z_rad, o.sigma_rad, kind, o.site))
@@ -147,7 +147,7 @@ def test_track_equals_an_in_process_session(run):
     (seg,) = read_oem(oem)
     exact = _history(kind, file_ms, e0_dt)
     assert len(exact) == len(seg.epochs)
-    for rec, x, e in zip(exact, seg.states_km, seg.epochs, strict=False):
+    for rec, x, e in zip(exact, seg.states_km, seg.epochs, strict=True):
         np.testing.assert_array_equal(rec.mean, x)
         np.testing.assert_array_equal(rec.cov, seg.covs[e])
 
@@ -157,8 +157,8 @@ def test_track_is_close_to_a_session_on_the_scenarios_own_angles(run):
     kind, tdm, truth, oem, doc = run
     e0_dt, file_ms, scenario_ms = _measurements(run)
     (seg,) = read_oem(oem)
-    same = [bool(np.array_equal(a.z, b.z)) for a, b in zip(scenario_ms, file_ms, strict=False)]
+    same = [bool(np.array_equal(a.z, b.z)) for a, b in zip(scenario_ms, file_ms, strict=True)]
     dev = [float(np.max(np.abs(rec.mean - x) / np.sqrt(np.diag(seg.covs[e]))))
-           for rec, x, e in zip(_history(kind, scenario_ms, e0_dt), seg.states_km, seg.epochs, strict=False)]
+           for rec, x, e in zip(_history(kind, scenario_ms, e0_dt), seg.states_km, seg.epochs, strict=True)]
     assert not all(same) or max(dev) == 0.0
     assert max(dev) < 1e-6, (same, dev)  # measured: azel 2e-8, radec 1e-11 (seed 1 pass, 1500 particles)

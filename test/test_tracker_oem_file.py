@@ -40,7 +40,7 @@ def test_tracker_process_writes_oem_file_from_tdm_play(tdm_file, tmp_path):
         log.close()
     assert len(segs) == N_OBS, (tmp_path / "tracker.log").read_text()[-3000:]
     obs = read_observations(tdm_file).observations
-    for s, o in zip(segs, obs, strict=False):
+    for s, o in zip(segs, obs, strict=True):
         assert s.metadata["CENTER_NAME"] == "EARTH" and s.metadata["OBJECT_NAME"] == "NRHO-1"
         assert abs(s.epochs[0].tai_ns - o.epoch_utc.tai_ns) < 1000  # float stamps: < 1 us
         assert len(s.covs) == 1 and np.all(np.linalg.eigvalsh(s.covs[s.epochs[0]]) > 0)

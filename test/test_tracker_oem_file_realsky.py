@@ -57,7 +57,7 @@ def test_live_real_sky_oem_equals_offline_track(tmp_path):
     assert json.loads(buf.getvalue().strip().splitlines()[-1])["n_used"] == n_obs
     (offline,) = read_oem(tmp_path / "offline.oem")
     (truth,) = read_oem(TRUTH)
-    for s, e_off, x_off in zip(segs, offline.epochs, offline.states_km, strict=False):
+    for s, e_off, x_off in zip(segs, offline.epochs, offline.states_km, strict=True):
         (e,) = s.epochs
         assert abs(e.tai_ns - e_off.tai_ns) < 1000
         P = s.covs[e]

@@ -182,7 +182,7 @@ def crlb_along_truth(truth_eci: np.ndarray, t_s: np.ndarray, sensor: AnglesModel
     P_enu = rotate_covariance(P, T)
     P_fix = rotate_covariance(P, np.stack([enu_fixed_jacobian_6(sensor.site, tk, sensor.model) for tk in t]))
     P_los = rotate_covariance(P, np.stack([los_rotation_6(sensor.site, tk, sensor.model, xk)
-                                           for tk, xk in zip(t, x, strict=False)]))
+                                           for tk, xk in zip(t, x, strict=True)]))
     return CRLBResult(t_s=t, cov_inertial=P, std_inertial=np.sqrt(np.diagonal(P, axis1=1, axis2=2)),
                       std_los=np.sqrt(np.diagonal(P_los, axis1=1, axis2=2)),
                       cov_enu=P_enu, std_enu=np.sqrt(np.diagonal(P_enu, axis1=1, axis2=2)),

@@ -267,7 +267,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
     index_of = {s: k for k, s in enumerate(stamps)}
     if bounds is not None and fuse_at_update == 1:
         session.submit_bounds(bounds)
-    for obs, stamp in zip(observations, stamps, strict=False):
+    for obs, stamp in zip(observations, stamps, strict=True):
         session.submit(obs, stamp, now_monotonic=-math.inf)
 
     steps: list[dict] = []
@@ -509,10 +509,10 @@ def summarize_runs(results: Iterable[dict], *, pos_limit_km: float = 1000.0,
         enu = [f["std_enu"] for f in finals if f is not None and f.get("std_enu") is not None]
         crlb_enu = [f["crlb_std_enu"] for f in finals if f is not None and f.get("crlb_std_enu") is not None]
         eci = [f["std_inertial"] for f in finals if f is not None and f.get("std_inertial") is not None]
-        cons = [bool(f and f.get("consistent")) and r["failed_at_step"] is None for r, f in zip(runs, finals, strict=False)]
+        cons = [bool(f and f.get("consistent")) and r["failed_at_step"] is None for r, f in zip(runs, finals, strict=True)]
         meets = [c and f is not None and f.get("std_enu") is not None
                  and max(f["std_enu"][:3]) <= pos_limit_km and max(f["std_enu"][3:]) <= vel_limit_km_s
-                 for c, f in zip(cons, finals, strict=False)]
+                 for c, f in zip(cons, finals, strict=True)]
         out[method] = {
             "seeds": [r["seed"] for r in runs],
             "n_runs": len(runs),

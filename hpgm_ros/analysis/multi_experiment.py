@@ -89,7 +89,7 @@ def _epoch_gospa(mgr: TrackManager, sc: MultiScenario, t_s: float, known: list[s
             est.append(x)
     truths = np.array([sc.truth_eci(lab, t_s)[:3] for lab in known]).reshape(-1, 3)
     g = gospa(np.array(est).reshape(-1, 3), truths, c=c, p=p)
-    match = {tr.id: (known[int(j)] if j >= 0 else None) for tr, j in zip(tracks, g.assignment, strict=False)}
+    match = {tr.id: (known[int(j)] if j >= 0 else None) for tr, j in zip(tracks, g.assignment, strict=True)}
     return g, match
 
 
@@ -98,7 +98,7 @@ def _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, p
     est = SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
     try:
         for b in batches:
-            for m, l2 in zip(b.measurements, b.labels, strict=False):
+            for m, l2 in zip(b.measurements, b.labels, strict=True):
                 if l2 == lab:
                     est.update(m)
     except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:

@@ -101,7 +101,7 @@ def gospa(estimates, truths, c: float = DEFAULT_GOSPA_C_KM, p: float = DEFAULT_G
         D = np.linalg.norm(X[:, None, :] - Y[None, :, :], axis=-1)
         cost = np.minimum(D, c) ** p
         rows, cols = linear_sum_assignment(cost)
-        for r, col in zip(rows, cols, strict=False):
+        for r, col in zip(rows, cols, strict=True):
             if D[r, col] < c:
                 assignment[r] = col
                 loc += float(D[r, col] ** p)

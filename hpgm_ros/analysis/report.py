@@ -574,7 +574,7 @@ def _clouds_figure(sec: Section):
         else:
             origins.append(np.mean(sn.particles, axis=0))
             what.append("cloud mean")
-    rot = [_principal_axes(sn, o) for sn, o in zip(snaps, origins, strict=False)]
+    rot = [_principal_axes(sn, o) for sn, o in zip(snaps, origins, strict=True)]
     fig = make_subplots(rows=1, cols=len(snaps), specs=[[{"type": "scene"}] * len(snaps)],
                         subplot_titles=[f"{sn.label} ({sn.t_s / 3600:.2f} h)" for sn in snaps])
     for j, sn in enumerate(snaps):

@@ -335,7 +335,7 @@ def _med(v):
 def _ratio(a, b):
     if a is None or b is None:
         return None
-    return [None if (x is None or y is None or y == 0) else x / y for x, y in zip(a, b, strict=False)]
+    return [None if (x is None or y is None or y == 0) else x / y for x, y in zip(a, b, strict=True)]
 
 
 def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
@@ -392,8 +392,8 @@ def analyze(runs: Iterable[dict], studies: Iterable[str] = STUDIES) -> dict:
             if sc == "l2":
                 for mk in ("before_gap", "after_gap"):
                     ks = [r["snapshot_steps"].get(mk) for r in rs]
-                    recs = [_step(r, k) if k else None for r, k in zip(rs, ks, strict=False)]
-                    snaps = [r["snapshots"].get(str(k)) if k else None for r, k in zip(rs, ks, strict=False)]
+                    recs = [_step(r, k) if k else None for r, k in zip(rs, ks, strict=True)]
+                    snaps = [r["snapshots"].get(str(k)) if k else None for r, k in zip(rs, ks, strict=True)]
                     d[mk] = {
                         "update": _stat(ks),
                         "t_h": _stat([s["t_s"] / 3600.0 if s else None for s in recs]),
@@ -578,8 +578,8 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
         pr = e1.get("paper_kfpgm_over_hpgm_final")
         if r:
             add("\nKF-PGM / H-PGM final sigma ratio per axis (per-seed ratios, ENU): "
-                + ", ".join(f"{a} {_ms(s, '.3g')}" for a, s in zip(_AX_ENU, r, strict=False))
-                + "; paper (its frame): " + ", ".join(f"{a} {x:.3g}" for a, x in zip(_AX, pr, strict=False)) + ".")
+                + ", ".join(f"{a} {_ms(s, '.3g')}" for a, s in zip(_AX_ENU, r, strict=True))
+                + "; paper (its frame): " + ", ".join(f"{a} {x:.3g}" for a, x in zip(_AX, pr, strict=True)) + ".")
         for g in STUDY_GROUPS["example1"]:
             if g in groups:
                 d = groups[g]

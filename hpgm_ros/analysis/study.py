@@ -214,7 +214,7 @@ def summarize_study(entries: Iterable[dict]) -> list[dict]:
             "seeds": [e["seed"] for e in runs],
             "n_failed": sum(e["failed_at_step"] is not None for e in runs),
             "n_consistent": int(sum(ok)),
-            "seeds_inconsistent": [e["seed"] for e, c in zip(runs, ok, strict=False) if not c],
+            "seeds_inconsistent": [e["seed"] for e, c in zip(runs, ok, strict=True) if not c],
             "median_ratio_std_enu_to_crlb": _median_ratio(finals, "std_enu", "crlb_std_enu"),
             "median_ratio_std_enu_fixed_to_crlb": _median_ratio(finals, "std_enu_fixed", "crlb_std_enu_fixed"),
             "median_final_std_enu": med("std_enu"), "median_final_crlb_std_enu": med("crlb_std_enu"),

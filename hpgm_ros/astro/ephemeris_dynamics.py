@@ -496,7 +496,7 @@ def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
     fe, fm, fs = r2, dm2, ds2
     g = (ws.g0[:n], ws.g1[:n], ws.g2[:n], ws.g3[:n], ws.g4[:n], ws.g5[:n])
     pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-    for gk, (i, j) in zip(g, pairs, strict=False):
+    for gk, (i, j) in zip(g, pairs, strict=True):
         np.multiply(pos[i], pos[j], out=gk)
         gk *= fe
         np.multiply(d[i], d[j], out=t1)
@@ -579,7 +579,7 @@ def _zonal_gradient(m, R, ws, g):
     _, gA, hD, hE, hF = ws.zonal
     p = m.pole
     pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-    for gk, (i, j) in zip(g, pairs, strict=False):
+    for gk, (i, j) in zip(g, pairs, strict=True):
         gk += hD * R[i] * R[j] - hE * (p[i] * R[j] + R[i] * p[j]) + hF * (p[i] * p[j])
         if i == j:
             gk -= gA

@@ -46,7 +46,7 @@ def _check_seed(seed) -> int:
 def stream_seed_sequences(seed: int) -> dict[str, np.random.SeedSequence]:
     """``{name: SeedSequence}``: the children of ``SeedSequence(seed)``, spawned once, by name."""
     children = np.random.SeedSequence(_check_seed(seed)).spawn(len(STREAMS))
-    return dict(zip(STREAMS, children, strict=False))
+    return dict(zip(STREAMS, children, strict=True))
 
 
 def run_streams(seed: int) -> dict[str, np.random.Generator]:

@@ -318,4 +318,4 @@ class Epochs:
     def utc_datetimes(self) -> list[datetime]:
         """The instants as UTC datetimes (a list, one per epoch; microsecond resolution)."""
         a, b = self.utc_jd()
-        return [utc_jd_to_datetime(x, y) for x, y in zip(np.atleast_1d(a), np.atleast_1d(b), strict=False)]
+        return [utc_jd_to_datetime(x, y) for x, y in zip(np.atleast_1d(a), np.atleast_1d(b), strict=True)]

@@ -188,7 +188,7 @@ def run_tasks(fn: Callable[[Any], Any], items: Sequence[Any], on_result: Callabl
     client = Client(cluster if cluster is not None else scheduler, security=security)
     try:
         futures = {client.submit(_call, fn, item, blas_threads, key=key, pure=False, priority=len(items) - i): i
-                   for i, (item, key) in enumerate(zip(items, keys, strict=False))}
+                   for i, (item, key) in enumerate(zip(items, keys, strict=True))}
         for fut in as_completed(futures):
             i = futures[fut]
             try:

@@ -355,7 +355,7 @@ def pgm2_update(
 
     posts = [sample_component_posterior(c, meas, sensor, int(s), rng, cfg, indicator, order,
                                         max_samples_per_chain=max_samples_per_chain)
-             for c, s in zip(components, sizes, strict=False)]
+             for c, s in zip(components, sizes, strict=True)]
     log_l_is = np.array([p.log_l("is") for p in posts])
     log_l_h = np.array([p.log_l("harmonic") for p in posts])
     log_l = log_l_is if cfg.evidence == "is" else log_l_h
@@ -402,7 +402,7 @@ def pgm2_update(
         counts = rng.multinomial(n_particles, w_ens / w_ens.sum())
         parts, labs = [], []
         offset = 0
-        for (i, lab), c in zip(ens_of, counts, strict=False):
+        for (i, lab), c in zip(ens_of, counts, strict=True):
             A = posts[i].samples
             if c > 0:
                 idx = rng.choice(A.shape[0], size=c, replace=c > A.shape[0])

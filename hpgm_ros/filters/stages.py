@@ -304,7 +304,7 @@ def fuse_characteristics(state: FilterState, bounds: UniformCharacteristics, sen
     w = np.array([p[0] for p in parts])
     counts = rng.multinomial(ensemble.n_particles, w / w.sum())
     new_p, new_l, off = [], [], 0
-    for (_wi, A, lab), c in zip(parts, counts, strict=False):
+    for (_wi, A, lab), c in zip(parts, counts, strict=True):
         if c:
             idx = rng.choice(A.shape[0], size=c, replace=c > A.shape[0])
             new_p.append(A[idx])

@@ -171,7 +171,7 @@ def _read_psv(text: str, result: ReadResult, sites, sigma_rad: float, strict: bo
                 raise FormatError("bad_row", f"{len(cells)} fields for {len(columns)} columns", lineno, result.source)
             result.refuse("bad_row", f"{len(cells)} fields for {len(columns)} columns", lineno)
             continue
-        _observation(dict(zip(columns, cells, strict=False)), lineno, result, sites, sigma_rad, strict)
+        _observation(dict(zip(columns, cells, strict=True)), lineno, result, sites, sigma_rad, strict)
     if columns is None and not saw_header:
         raise FormatError("not_ades", "no ADES PSV column line", None, result.source)
 

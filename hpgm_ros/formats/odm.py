@@ -116,10 +116,10 @@ def write_oem(epochs, means_km, covs=None, path=None, *, object_name: str = "UNK
             f"OBJECT_ID = {_check_name('OBJECT_ID', object_id)}", "CENTER_NAME = EARTH", f"REF_FRAME = {ref_frame}",
             "TIME_SYSTEM = UTC", f"START_TIME = {eps[0].iso(decimals)}", f"STOP_TIME = {eps[-1].iso(decimals)}",
             "META_STOP", ""]
-    out += [f"{e.iso(decimals)} " + " ".join(_f(v) for v in row) for e, row in zip(eps, x, strict=False)]
+    out += [f"{e.iso(decimals)} " + " ".join(_f(v) for v in row) for e, row in zip(eps, x, strict=True)]
     if any(c is not None for c in cs):
         out += ["", "COVARIANCE_START"]
-        for e, c in zip(eps, cs, strict=False):
+        for e, c in zip(eps, cs, strict=True):
             if c is None:
                 continue
             out += [f"EPOCH = {e.iso(decimals)}", f"COV_REF_FRAME = {ref_frame}"] + _cov_lines(c)
@@ -206,7 +206,7 @@ def write_opm(epoch, mean_km, cov=None, path=None, *, object_name: str = "UNKNOW
             f"OBJECT_ID = {_check_name('OBJECT_ID', object_id)}", "CENTER_NAME = EARTH", f"REF_FRAME = {ref_frame}",
             "TIME_SYSTEM = UTC", "", f"EPOCH = {e.iso(decimals)}"]
     units = ["km"] * 3 + ["km/s"] * 3
-    out += [f"{n} = {_f(v)} [{u}]" for n, v, u in zip(_COV_NAMES, s, units, strict=False)]
+    out += [f"{n} = {_f(v)} [{u}]" for n, v, u in zip(_COV_NAMES, s, units, strict=True)]
     if c is not None:
         out += ["", f"COV_REF_FRAME = {ref_frame}"]
         for i in range(6):
@@ -233,7 +233,7 @@ def write_mixture_json(epochs, mixtures, path=None, *, object_name: str = "UNKNO
     if len(mix) != len(eps):
         raise ValueError(f"{len(mix)} mixtures for {len(eps)} epochs")
     records = []
-    for e, m in zip(eps, mix, strict=False):
+    for e, m in zip(eps, mix, strict=True):
         w, mu, P = (m.weights, m.means, m.covs) if hasattr(m, "weights") else m
         w = np.asarray(w, dtype=float).reshape(-1)
         k = w.size

@@ -424,7 +424,7 @@ def encode_characteristic_bounds(cb: CharacteristicBounds):
         raise MessageError(f"{what}: cannot encode {type(cb).__name__}")
     statuses = []
     for b in cb.bounds:
-        span = ", ".join(f"[{lo:.6g}, {hi:.6g}]" for lo, hi in zip(b.lower, b.upper, strict=False))
+        span = ", ".join(f"[{lo:.6g}, {hi:.6g}]" for lo, hi in zip(b.lower, b.upper, strict=True))
         statuses.append(_status(_BOUNDS_PREFIX + b.quantity, f"{b.quantity} in {span} {b.unit} ({b.frame})",
                                 "", _items(b, _BOUND_KEYS)))
     return _array_msg(cb.stamp, cb.frame_id, statuses, what)
@@ -593,7 +593,7 @@ def decode_mixture(msg) -> MixtureMsg:
     if row_step != point_step * width or len(data) != row_step * height:
         raise MessageError(f"{what}: PointCloud2 sizes disagree (point_step {point_step}, width {width}, "
                            f"row_step {row_step}, {len(data)} data bytes)")
-    spans = sorted((off, off + np.dtype(fmt).itemsize, name) for name, fmt, off in zip(names, formats, offsets, strict=False))
+    spans = sorted((off, off + np.dtype(fmt).itemsize, name) for name, fmt, off in zip(names, formats, offsets, strict=True))
     for (_, end_a, a), (start_b, _, b) in zip(spans, spans[1:], strict=False):
         if start_b < end_a:  # numpy would happily alias them
             raise MessageError(f"{what}: PointCloud2 fields {a!r} and {b!r} overlap")

@@ -121,7 +121,7 @@ def _array(owner: str, name: str, value, shape: tuple, *, allow_nan: bool = Fals
         arr = np.array(value, dtype=np.float64, copy=True)
     except (TypeError, ValueError):
         raise _err(owner, name, "is not an array of numbers") from None
-    if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape, strict=False)):
+    if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape, strict=True)):
         want = "(" + ", ".join("K" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
         raise _err(owner, name, f"has shape {arr.shape}, expected {want}")
     if not allow_nan and np.isnan(arr).any():

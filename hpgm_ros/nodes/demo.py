@@ -183,10 +183,10 @@ def run(args) -> int:
         paper_head = "paper Table 2, H-PGM end" if args.scenario == "nrho" else "(Table 2: NRHO only)"
         print(f"  {'component':10} {'this run (ENU)':>16} {'CRLB':>10} {'Earth-fixed':>12} {'CRLB':>10} "
               f"{paper_head:>26}")
-        for j, (ax, key) in enumerate(zip("ENU", ("x", "y", "z"), strict=False)):
+        for j, (ax, key) in enumerate(zip("ENU", ("x", "y", "z"), strict=True)):
             print(f"  {ax + ' (km)':10} {sd[j]:16.5g} {crlb[j]:10.5g} {sd_fixed[j]:12.5g} {crlb_fixed[j]:10.5g} "
                   f"{key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
-        for j, (ax, key) in enumerate(zip("ENU", ("vx", "vy", "vz"), strict=False)):
+        for j, (ax, key) in enumerate(zip("ENU", ("vx", "vy", "vz"), strict=True)):
             print(f"  {'v' + ax + ' (km/s)':10} {sd[3 + j]:16.5g} {crlb[3 + j]:10.5g} {sd_fixed[3 + j]:12.5g} "
                   f"{crlb_fixed[3 + j]:10.5g} {key + ' ' + format(PAPER_TABLE2_END[key], '.5g'):>26}")
         print("  (velocity: inertial on E, N, U, or Earth-fixed v - w_E x r: the paper's Table 2 frame; CRLB: the "

@@ -178,7 +178,7 @@ class MultiScenario:
             "n_false": n_false,
             "batches": [{"index": b.index, "t_s": b.t_s, "site": b.site_name,
                          "observations": [{"az_rad": m.az_rad, "el_rad": m.el_rad, "label": lab}
-                                          for m, lab in zip(b.measurements, b.labels, strict=False)]}
+                                          for m, lab in zip(b.measurements, b.labels, strict=True)]}
                         for b in self.batches],
         }
 

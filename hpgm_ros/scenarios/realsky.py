@@ -410,7 +410,7 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
         z[:, 0] = np.where(z[:, 0] >= TWO_PI, 0.0, z[:, 0])
     chosen = obs_azel if angles == "azel" else obs_radec
     obs = tuple(AnglesMeasurement(float(t), np.array([a, b], dtype=float), np.array(float(sigma)), angles, site)
-                for t, (a, b) in zip(times, chosen, strict=False))
+                for t, (a, b) in zip(times, chosen, strict=True))
 
     s0 = np.array(state0, dtype=float)
     s0.setflags(write=False)

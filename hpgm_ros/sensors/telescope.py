@@ -503,4 +503,4 @@ def simulate_observations(t_s, truth_eci, site, model, rng: np.random.Generator,
     az = np.mod(z[:, 0], TWO_PI)
     az = np.where(az >= TWO_PI, 0.0, az)  # mod can round up to exactly 2 pi
     return tuple(AnglesMeasurement(float(ti), np.array([a, e], dtype=float), np.array(float(sigma_rad)), "azel", site)
-                 for ti, a, e in zip(t, az, z[:, 1], strict=False))
+                 for ti, a, e in zip(t, az, z[:, 1], strict=True))

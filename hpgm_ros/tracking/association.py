@@ -227,7 +227,7 @@ def assign(log_likelihood: np.ndarray, d2: np.ndarray, clutter_density, cfg: Ass
     track_to_obs = np.full(T, -1, dtype=np.intp)
     obs_to_track = np.full(M, -1, dtype=np.intp)
     score = 0.0
-    for r, c in zip(rows, cols, strict=False):
+    for r, c in zip(rows, cols, strict=True):
         if r < M and c < T:
             if not gated[c, r]:  # pragma: no cover - the dummies always beat a forbidden cell
                 raise RuntimeError("assignment chose a pair outside the gate")
