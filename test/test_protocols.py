@@ -37,6 +37,11 @@ def test_paper_and_real_sky_differ_where_they_should():
     paper, iers = FRAMES
     assert (paper.circular_moon, paper.has_barycentric_motion) == (True, False)
     assert (iers.circular_moon, iers.has_barycentric_motion) == (False, True)
+    assert (paper.inertial_frame, iers.inertial_frame) == ("ECI", "GCRS")
+    t = np.array([0.0, 60.0])
+    with pytest.raises(ValueError, match="barycentric"):  # the paper frames do not know it: refused, not guessed
+        paper.earth_velocity_bcrs(t)
+    assert iers.earth_velocity_bcrs(t).shape == (2, 3)
 
 
 @pytest.mark.parametrize("sensor", [

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import configparser
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -21,6 +22,19 @@ def test_mypy_finds_no_error_in_the_core():
                            "--hide-error-context", "--no-pretty"],
                           cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, f"mypy found problems:\n{proc.stdout}{proc.stderr}"
+
+
+def test_every_type_ignore_names_its_code_and_says_why():
+    """``# type: ignore[code]  # reason``: mypy checks the code (and that the ignore is still needed);
+    this checks the reason beside it."""
+    bare = []
+    for pkg in CORE:
+        for path in sorted((REPO / "hpgm_ros" / pkg).rglob("*.py")):
+            for n, line in enumerate(path.read_text().splitlines(), start=1):
+                m = re.search(r"#\s*type:\s*ignore(\[[^\]]*\])?(.*)$", line)
+                if m and not (m.group(1) and re.match(r"\s*#\s*\S", m.group(2))):
+                    bare.append(f"{path.relative_to(REPO)}:{n}: {line.strip()}")
+    assert not bare, "type: ignore without a code and a reason:\n" + "\n".join(bare)
 
 
 def test_the_checked_packages_are_the_core():

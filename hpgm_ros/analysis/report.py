@@ -42,6 +42,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from hpgm_ros.astro.constants import EARTH_MOON
+from hpgm_ros.astro.protocols import Frames
 from hpgm_ros.filters.metrics import NEES_999_6DOF
 
 __all__ = ["NEES_GATE", "HPD_GATE", "Section", "classify", "load_documents", "sections_of", "render_html",
@@ -413,20 +414,25 @@ def sections_of(docs: list[tuple[str, dict]], *, updates: Sequence[int] | None =
 
 
 # ------------------------------------------------------------------------------------------ geometry
+def _frame_model(sec: Section) -> Frames:
+    """The section's frame model: its ``frames`` at its epoch (:func:`~hpgm_ros.scenarios.factory.frame_model_for`:
+    the DE421 Sun and Moon for ``iers``); the paper's, at its default epoch without one."""
+    from hpgm_ros.astro.frames import FrameModel
+    from hpgm_ros.scenarios.factory import frame_model_for
+
+    if sec.epoch_utc is None:
+        return FrameModel()
+    try:
+        return frame_model_for(sec.frames, sec.epoch_utc)
+    except ValueError:  # a frames value this version does not know: the paper's frames at the epoch
+        return FrameModel(epoch_utc=sec.epoch_utc)
+
+
 def _moon_positions(sec: Section, t_s: np.ndarray) -> np.ndarray | None:
     """The Moon of the section's frame model at ``t_s`` (ECI / GCRS km), or None."""
     if t_s.size == 0:
         return None
-    if sec.frames == "iers" and sec.epoch_utc is not None:
-        from hpgm_ros.astro.ephemeris import de421
-        from hpgm_ros.astro.iers_frames import IersFrameModel
-
-        jd1, jd2 = IersFrameModel(epoch_utc=sec.epoch_utc).epochs(t_s).tdb_jd()
-        return np.asarray(de421().moon_gcrs(jd1, jd2, velocity=False), float).reshape(-1, 3)
-    from hpgm_ros.astro.frames import FrameModel, moon_position_eci
-
-    model = FrameModel(epoch_utc=sec.epoch_utc) if sec.epoch_utc is not None else FrameModel()
-    return np.asarray(moon_position_eci(t_s, model), float).reshape(-1, 3)
+    return np.asarray(_frame_model(sec).moon_position_eci(t_s), float).reshape(-1, 3)
 
 
 def _sphere(center, radius: float, n: int = 24):
@@ -469,7 +475,8 @@ def _scene_figure(sec: Section):
     t_all = np.concatenate([t for t in ts if t.size]) if any(t.size for t in ts) else np.array([0.0])
     t_all = t_all[np.isfinite(t_all)]
     t0, t1 = (float(t_all.min()), float(t_all.max())) if t_all.size else (0.0, 0.0)
-    moon_name = "DE421 Moon" if sec.frames == "iers" else "model Moon (CR3BP, circular)"
+    model = _frame_model(sec)
+    moon_name = "model Moon (CR3BP, circular)" if model.circular_moon else "DE421 Moon"
     month = 27.321661 * 86400.0
     t_orbit = np.linspace(t0, t0 + month, 181)
     orbit = _moon_positions(sec, t_orbit)
@@ -509,7 +516,7 @@ def _scene_figure(sec: Section):
     pts = np.concatenate([p for p in parts if p.size])
     centre, half = 0.5 * (pts.max(0) + pts.min(0)), 0.55 * float(np.max(pts.max(0) - pts.min(0))) + 1e4
     axes = {f"{a}axis": dict(title=f"{a} km", range=[centre[i] - half, centre[i] + half]) for i, a in enumerate("xyz")}
-    fig.update_layout(title=f"Earth-Moon system, {'GCRS' if sec.frames == 'iers' else 'ECI (paper frames)'} km",
+    fig.update_layout(title=f"Earth-Moon system, {model.inertial_frame} ({model.name} frames) km",
                       scene=dict(aspectmode="cube", camera=dict(eye=dict(x=0.9, y=-1.3, z=0.9)), **axes),
                       height=640, margin=dict(l=0, r=0, t=40, b=0), legend=dict(itemsizing="constant"))
     return fig

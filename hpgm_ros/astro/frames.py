@@ -157,6 +157,8 @@ class FrameModel:
     circular_moon = True
     #: No barycentric motion of the Earth (astrometric RA/Dec needs the ``iers`` model).
     has_barycentric_motion = False
+    #: The inertial frame of the states: the GMST-only ECI of the paper (module docstring).
+    inertial_frame = "ECI"
 
     def __post_init__(self) -> None:
         if not isinstance(self.epoch_utc, datetime):

@@ -116,6 +116,8 @@ class IersFrameModel:
     circular_moon = False
     #: The Earth's barycentric velocity is known (:meth:`earth_velocity_bcrs`).
     has_barycentric_motion = True
+    #: The inertial frame of the states.
+    inertial_frame = "GCRS"
     if TYPE_CHECKING:  # set once by __post_init__ (not dataclass fields: they stay out of eq/repr)
         _epoch0: ClassVar[Epochs]
         _rotation_cache: ClassVar[dict[float, EarthRotation]]

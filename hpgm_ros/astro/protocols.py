@@ -42,6 +42,8 @@ class Frames(Protocol):
         (the synodic frame is rigid, so the CR3BP is exact in it); False for a real Moon.
     has_barycentric_motion : True when the model knows the Earth's barycentric velocity
         (``earth_velocity_bcrs(t_s)``, needed for astrometric RA/Dec).
+    inertial_frame : the name of the inertial frame of its states (``ECI``: the paper's GMST-only
+        ECI; ``GCRS``).
     """
 
     # Read-only members (properties), so frozen dataclasses and class attributes implement them.
@@ -59,6 +61,9 @@ class Frames(Protocol):
 
     @property
     def has_barycentric_motion(self) -> bool: ...
+
+    @property
+    def inertial_frame(self) -> str: ...
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready parameters of the model."""
