@@ -23,7 +23,7 @@ import logging
 import math
 import time
 from dataclasses import fields, is_dataclass, replace
-from typing import Any, Callable, Iterable, Mapping
+from typing import Callable, Iterable, Mapping
 
 import numpy as np
 import scipy.linalg
@@ -223,8 +223,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         raise ValueError("a manoeuvre is built into the scenario: a prebuilt scenario must carry the same one")
     if (realsky or epoch_utc is not None or angles != "azel" or dynamics != "cr3bp" or truth_dynamics != "cr3bp"
             or maneuver is not None):
-        truth_forces: dict[str, Any] = ({} if truth_force_model == "point-mass" else
-                                        {"force_model": truth_force_model, "amr_m2_per_kg": amr_of[truth_force_model]})
+        truth_forces: dict = ({} if truth_force_model == "point-mass" else
+                              {"force_model": truth_force_model, "amr_m2_per_kg": amr_of[truth_force_model]})
         sc = scenario if scenario is not None else build_scenario(
             scenario_name, seed=int(seed), epoch_utc=epoch_utc, frames=frames, dynamics=truth_dynamics,
             angles=angles, maneuver=maneuver, **truth_forces)
@@ -292,7 +292,7 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         if info is None:  # refused before or without an update (old, duplicate, numerical fault, gap)
             continue
         k = index_of[r.stamp_unix_s]
-        rec: dict[str, Any] = {
+        rec: dict = {
             "index": int(info.index), "t_s": float(info.t_s), "stage": info.stage,
             "n_components": None, "entropy": None, "entropy_method": None, "std_inertial": None, "std_enu": None,
             "std_enu_fixed": None,

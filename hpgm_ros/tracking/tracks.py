@@ -309,7 +309,7 @@ class TrackManager:
             if not served and on_updated is not None and tr.status != "confirmed":  # the confirmed ones are updated: out they go
                 served = True
                 on_updated()
-            i = int(a.track_to_obs[j])
+            i: int | np.integer = int(a.track_to_obs[j])  # (then the births' numpy indices)
             hit = False
             if i >= 0:
                 try:
@@ -332,7 +332,7 @@ class TrackManager:
         cfg = self.config
         n_born = n_rate = n_cap = 0
         n_tentative = len(self.live("tentative"))
-        for i in np.flatnonzero(a.obs_to_track < 0).tolist():
+        for i in np.flatnonzero(a.obs_to_track < 0):
             if n_born >= cfg.max_births_per_batch:
                 n_rate += 1
                 continue
