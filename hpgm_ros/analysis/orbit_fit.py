@@ -434,7 +434,7 @@ def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, d
             linear = _linear_enough(x, cond, chi2, t_s, hist, sensor, dyn, cfg, hr)
         except np.linalg.LinAlgError:
             linear = False
-    reason = ["" if u else ("outlier" if e else "excluded") for u, e in zip(used, elig, strict=True)]
+    reason = ["" if u else ("outlier" if e else "excluded") for u, e in zip(used, elig, strict=False)]
     amr_sigma = float(math.sqrt(cov_full[6, 6])) if estimate_amr and np.isfinite(cov_full[6, 6]) else None
     return OrbitFit(state=x, cov=0.5 * (cov + cov.T), cov_full=cov_full, t_s=float(t_s), used=used.copy(),
                     reason=reason, residual_rad=res, sigma_rad=sig, d2=d2, chi2=float(chi2), dof=int(dof),

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -94,7 +94,7 @@ STUDY_GROUPS: dict[str, tuple[str, ...]] = {
 }
 
 #: The paper's numbers (Table 2; docs/REFERENCES.md), axes x, y, z, vx, vy, vz, km and km/s.
-PAPER: dict[str, Any] = {
+PAPER: dict = {
     "table2": {
         "kfpgm_start": [15370, 82919, 95764, 54.047, 78.993, 88.644],
         "kfpgm_end": [29869, 9902.4, 5791.4, 0.32216, 1.2984, 1.9414],
