@@ -67,7 +67,7 @@ def test_a_bias_is_a_model_mismatch_within_the_window_and_a_jump_is_a_maneuver()
     m = ModelMonitor()
     assert m.assess(None).as_json() == {"status": "ok", "statistic": 0.0, "p_value": 1.0, "window_n": 0, "dof": 0,
                                         "innovation_d2": None, "innovation_p_value": None, "action": "",
-                                        "q_km2_s3": 0.0}
+                                        "q_km2_s3": 0.0, "innovation_sigma_arcsec": None, "maneuver_test": None}
     assert set(MONITOR_STATUSES) == {"ok", "model_mismatch", "maneuver"}
 
 
@@ -318,3 +318,254 @@ def test_the_update_run_again_after_an_alarm_draws_what_the_first_attempt_drew()
     assert rq[-1].monitor.status == "ok"
     assert len(fa.draws) == 4 and fa.draws[3] == fa.draws[2] == fq.draws[2]
     assert alarm.rng.bit_generator.state == quiet.rng.bit_generator.state
+    st = alarm.monitor_status()   # what track, the catalog and the nodes report
+    assert st["status"] == "model_mismatch" and st["n_model_mismatch"] == 1 and st["q_km2_s3"] > 0.0
+    assert {k: st[k] for k in ("status", "statistic", "p_value")} == {
+        k: ra[-1].monitor.as_json()[k] for k in ("status", "statistic", "p_value")}
+    assert quiet.monitor_status()["status"] == "ok" and quiet.monitor_status()["n_model_mismatch"] == 0
+
+
+def test_the_excess_miss_is_measured_in_the_innovation_sigma_not_the_measurement_sigma():
+    # d2 is nu^T S^-1 nu with S = Pzz + R: a d2 of 38 with sqrt(S) = 3 sigma is a miss 3x larger
+    m = ModelMonitor()
+    sigma = 7.27e-6
+    narrow = m.assess(38.0)                          # no innovation sigma known: the measurement sigma
+    wide = m.assess(38.0, sigma_rad=3.0 * sigma)
+    assert m.excess_miss_rad(narrow, sigma) == pytest.approx(sigma * 6.0)
+    assert m.excess_miss_rad(wide, sigma) == pytest.approx(3.0 * sigma * 6.0)
+    assert wide.as_json()["innovation_sigma_arcsec"] == pytest.approx(3.0 * sigma * 206264.806, rel=1e-6)
+
+
+# ------------------------------------------------------------------------------ the impulsive-manoeuvre GLR
+_RANGE_KM, _DT_S = 398_000.0, 2283.0           # the paper NRHO mid-pass: range and cadence
+_SIGMA_RAD = 1.5 / 206264.806                   # its 1.5 arcsec noise
+
+
+def _geometry_innovations(rng, n, dv_km_s=None, t_burn=None, sigma=_SIGMA_RAD):
+    """``n`` updates every ``_DT_S`` of an object at ``_RANGE_KM`` along x seen from the origin
+    (the sky axes y, z): white innovations of covariance sigma^2 I plus, after ``t_burn``, the
+    free-motion angular offset of ``dv_km_s``."""
+    from hpgm_ros.tracking.monitor import Innovation
+
+    H = np.zeros((2, 6))
+    H[0, 1] = H[1, 2] = 1.0 / _RANGE_KM
+    S = sigma**2 * np.eye(2)
+    out = []
+    for i in range(1, n + 1):
+        t0, t1 = (i - 1) * _DT_S, i * _DT_S
+        nu = sigma * rng.standard_normal(2)
+        if dv_km_s is not None and t1 > t_burn:
+            nu = nu + H[:, :3] @ (np.asarray(dv_km_s) * (t1 - t_burn))
+        out.append(Innovation(t0, t1, tuple(nu), tuple(map(tuple, S)), tuple(map(tuple, H))))
+    return out
+
+
+def _feed_innovations(monitor, innovations):
+    out = []
+    for inn in innovations:
+        nu, S = np.asarray(inn.nu), np.asarray(inn.S)
+        d2 = float(nu @ np.linalg.solve(S, nu))
+        out.append(monitor.record(monitor.assess(d2, float(np.sqrt(S[0, 0])), inn), innovation=inn))
+    return out
+
+
+def test_impulse_glr_is_chi2_under_no_burn_and_equals_d2_for_one_update():
+    from scipy.stats import chi2 as chi2_dist
+
+    from hpgm_ros.tracking.monitor import impulse_glr
+
+    rng = np.random.default_rng(7)
+    inns = _geometry_innovations(rng, 3 * 4000)
+    stats = []
+    for k in range(0, len(inns), 3):
+        stat, dof, _ = impulse_glr(inns[k:k + 3], inns[k].t_prev_s + 0.5 * _DT_S)
+        assert dof == 2   # a fixed line of sight: the delta-v along it is not seen
+        stats.append(stat)
+    stats = np.array(stats)
+    for q in (0.9, 0.99):   # the GLR over three updates is chi-square(rank) without a burn
+        assert abs(np.mean(stats > chi2_dist.ppf(q, 2)) - (1 - q)) < 4 * np.sqrt(q * (1 - q) / stats.size)
+    one = inns[0]
+    stat, dof, _ = impulse_glr([one], 0.5 * _DT_S)
+    nu, S = np.asarray(one.nu), np.asarray(one.S)
+    assert dof == 2 and stat == pytest.approx(float(nu @ np.linalg.solve(S, nu)))
+
+
+def test_the_glr_finds_a_burn_the_single_innovation_cannot_and_not_one_that_is_not_there():
+    from hpgm_ros.tracking.monitor import impulse_glr
+
+    cfg = MonitorConfig(react=False)
+    # no burn: no manoeuvre verdict in 1500 consistent updates (nominal rate <= 2e-7 per update)
+    mon = ModelMonitor(cfg)
+    out = _feed_innovations(mon, _geometry_innovations(np.random.default_rng(8), 1500))
+    assert sum(v.status == "maneuver" for v in out) == 0
+    import json
+
+    back = ModelMonitor(cfg)   # a resumed session keeps the innovations the GLR looks back over
+    back.restore(json.loads(json.dumps(mon.as_dict())))
+    assert list(back._recent) == list(mon._recent) and len(mon._recent) == cfg.glr_updates + cfg.window - 1
+    assert np.mean([v.status != "ok" for v in out]) < 3 * (cfg.false_alarm + cfg.single_false_alarm)
+    # 3 m/s across the line of sight, 117 s after update 4: 3.4 arcsec (2.2 sigma) at the next
+    # observation, too small for one innovation; then 4.6 sigma (a model_mismatch alone), 6.9 sigma:
+    # the one-innovation manoeuvre test is blocked by the window that drifted, the GLR (whose
+    # updates before the burn were consistent) has it within three updates
+    t_b = 4 * _DT_S + 117.0
+    dv = np.array([0.0, 3e-3, 0.0])
+    hits = []
+    for seed in range(20):
+        out = _feed_innovations(ModelMonitor(cfg), _geometry_innovations(np.random.default_rng(100 + seed), 8, dv, t_b))
+        assert all(v.status == "ok" for v in out[:4])
+        first = next((i for i, v in enumerate(out) if v.status == "maneuver"), None)
+        hits.append(first)
+        if first is not None:
+            assert out[first].glr_fired or out[first].innovation_d2 > 32.2
+    assert sum(h is not None and h <= 6 for h in hits) >= 18, hits   # updates 5-7: within 3 of the burn
+    assert sum(h == 4 for h in hits) <= 2, hits                       # the first one alone rarely sees it
+    # the delta-v estimate: the burn itself, within its noise (the candidate burn at mid-interval)
+    inns = _geometry_innovations(np.random.default_rng(0), 8, dv, t_b)
+    stat, dof, dv_hat = impulse_glr(inns[4:7], 4.5 * _DT_S)
+    assert dof == 2 and abs(dv_hat[1] - 3e-3) < 1e-3 and abs(dv_hat[0]) == 0.0
+
+
+def test_a_burn_the_glr_finds_over_several_updates_is_reacquired_by_the_session():
+    from hpgm_ros.astro.frames import FrameModel, Site
+    from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.sensors.measurements import AzElModel
+    from hpgm_ros.tracking.session import TrackingSession
+
+    sigma, t_b = 1e-5, 8000.0
+    times = (100.0, 2500.0, 4900.0, 7300.0, 9700.0, 12100.0, 14500.0)
+    mean = np.array([3.0e5, 2.0e5, 1.0e5, 0.0, 0.0, 0.0])
+    direction = np.array([0.0, 0.6, -0.8])
+
+    class Scripted(Filter):
+        """One fixed Gaussian; innovations: white-free before t_b, the exact free-motion signature of a
+        burn after it, scaled so that the first one after the burn has d2 = 5 (then 29, 73)."""
+
+        def __init__(self):
+            super().__init__(FilterConfig(method="hpgm", n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
+            self.widened = []
+
+        def update(self, state, meas, rng, bounds=None, *, use_bounds=True):
+            rng.random()
+            k = state.n_updates + 1
+            self.widened.append(float(np.trace(state.mixture.covs[0])) if state.mixture is not None else None)
+            mix = GaussianMixture(np.ones(1), mean[None], np.eye(6)[None] * 1e2)
+            H = np.asarray(self.sensor_for(meas).jacobian(mean, meas.t_s))
+            H1 = H @ np.vstack((1700.0 * np.eye(3), np.eye(3))) @ direction
+            scale = np.sqrt(5.0) * sigma / np.linalg.norm(H1)        # km/s: d2 = 5 at the first update after
+            if meas.t_s > t_b:
+                nu = H @ np.concatenate(((meas.t_s - t_b) * direction, direction)) * scale
+            else:
+                nu = np.array([sigma, 0.0])
+            S = sigma**2 * np.eye(2)
+            d2 = None if k == 1 else float(nu @ nu) / sigma**2
+            inn = None if k == 1 else (tuple(nu), tuple(map(tuple, S)))
+            return (FilterState(meas.t_s, k, None, None, mix, False),
+                    StepInfo(meas.t_s, k, "pgm1", 1, 0.0, gate_d2=d2, gate_sigma_rad=sigma, gate_innovation=inn))
+
+    filt = Scripted()
+    s = TrackingSession(filt, np.random.default_rng(5), metrics_rng=np.random.default_rng(6))
+    for t in times:
+        s.submit(AnglesMeasurement(t, (0.5, 0.3), (sigma, sigma)), 1.0e9 + t)
+    out = []
+    while (r := s.process_next(float("inf"))) is not None:
+        out.append(r)
+    s.close()
+    v = [r.monitor for r in out]
+    assert [x.status for x in v[:5]] == ["ok"] * 5
+    assert v[4].innovation_d2 == pytest.approx(5.0) and v[5].innovation_d2 == pytest.approx(5 * (4100 / 1700) ** 2)
+    assert v[5].status == "model_mismatch" and not v[5].glr_fired             # 29: a mismatch alone
+    assert v[6].status == "maneuver" and v[6].glr_fired and "GLR" in v[6].action and "run again" in v[6].action
+    assert v[6].glr_updates == 3 and v[6].glr_t_burn_s == pytest.approx(0.5 * (7300.0 + 9700.0))
+    dv_true = direction * np.sqrt(5.0) * sigma / np.linalg.norm(
+        np.asarray(filt.sensor_for(AnglesMeasurement(9700.0, (0.5, 0.3), (sigma, sigma))).jacobian(mean, 9700.0))
+        @ np.vstack((1700.0 * np.eye(3), np.eye(3))) @ direction)
+    assert np.linalg.norm(v[6].glr_dv_km_s) == pytest.approx(np.linalg.norm(dv_true), rel=0.35)
+    # the update run again started from the prior widened by that burn (sigma 2 |dv| per axis), carried
+    # freely from 8500 s to the previous update (12100 s), the burn time uniform over its 2400 s
+    sv = 2.0 * np.linalg.norm(v[6].glr_dv_km_s)
+    assert filt.widened[-1] - filt.widened[-2] == pytest.approx(3 * sv**2 * (3600.0**2 + 2400.0**2 / 12 + 1), rel=1e-6)
+    assert s.monitor_status()["status"] == "maneuver" and s.monitor_status()["n_maneuver"] == 1
+
+
+@pytest.mark.slow
+def test_a_10_mps_mid_pass_burn_is_a_maneuver_at_the_next_observation_and_1_mps_is_not_seen():
+    # docs/RESULTS.md, "Manoeuvres": 117 s after update 9 of the paper NRHO, across the line of sight
+    kw = dict(max_observations=12, metric_samples=2000, maneuver_at_s=48400.0)
+    big = run_experiment("nrho", "hpgm-refine", 2000, 1, maneuver_dv_mps=(1.16, -9.93, 0.0), **kw)
+    mon = [s["monitor"] for s in big["steps"]]
+    assert [m["status"] for m in mon[:9]] == ["ok"] * 9                         # no false alarm before it
+    assert mon[9]["status"] == "maneuver" and "re-acquired" in mon[9]["action"]  # the first observation after
+    assert all(m["status"] == "ok" for m in mon[10:]) and all(s["consistent"] for s in big["steps"][9:])
+    assert big["session"]["custody_resets"] == 0
+    # 1 m/s: 1.2 arcsec at the next observation against sqrt(S) ~ 1.8 arcsec (lambda ~ 0.4): no test sees it
+    small = run_experiment("nrho", "hpgm-refine", 2000, 1, maneuver_dv_mps=(0.116, -0.993, 0.0), **kw)
+    assert all(s["monitor"]["status"] == "ok" for s in small["steps"])
+
+
+def test_inflate_state_scales_components_and_particles_about_their_means_without_draws():
+    from hpgm_ros.filters.hpgm import FilterState
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.tracking.monitor import inflate_state
+
+    rng = np.random.default_rng(4)
+    means = np.array([[1e5, 0, 0, 0, 0, 0], [2e5, 0, 0, 0, 0, 0]], dtype=float)
+    covs = np.stack([np.eye(6) * 4.0, np.eye(6) * 9.0])
+    mix = GaussianMixture.from_components([0.3, 0.7], means, covs)
+    labels = rng.integers(0, 2, 500)
+    particles = means[labels] + rng.standard_normal((500, 6)) * np.sqrt(np.array([4.0, 9.0]))[labels, None]
+    st = FilterState(10.0, 3, particles, labels, mix, False)
+    state = rng.bit_generator.state
+    out = inflate_state(st, 8.0)
+    assert rng.bit_generator.state == state
+    np.testing.assert_allclose(out.mixture.covs, 8.0 * covs, rtol=1e-9)
+    np.testing.assert_allclose(out.mixture.means, means)
+    np.testing.assert_allclose(out.particles - means[labels], np.sqrt(8.0) * (particles - means[labels]), atol=1e-6)
+
+
+def test_a_mismatch_where_the_prediction_dominates_inflates_once_instead_of_adding_process_noise():
+    from hpgm_ros.astro.frames import FrameModel, Site
+    from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
+    from hpgm_ros.filters.mixture import GaussianMixture
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.sensors.measurements import AzElModel
+    from hpgm_ros.tracking.session import TrackingSession
+
+    sigma = 1e-5
+
+    class Scripted(Filter):
+        def __init__(self, script):
+            super().__init__(FilterConfig(method="hpgm", n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
+            self.script, self.priors = list(script), []
+
+        def update(self, state, meas, rng, bounds=None, *, use_bounds=True):
+            rng.random()
+            k = state.n_updates + 1
+            self.priors.append(None if state.mixture is None else float(np.trace(state.mixture.covs[0])))
+            d2, s = self.script.pop(0)
+            mix = GaussianMixture(np.ones(1), np.full((1, 6), 4e5), np.eye(6)[None] * 1e2)
+            return (FilterState(meas.t_s, k, None, None, mix, False),
+                    StepInfo(meas.t_s, k, "pgm1", 1, 0.0, gate_d2=d2, gate_sigma_rad=s))
+
+    def run(script):
+        filt = Scripted(script)
+        s = TrackingSession(filt, np.random.default_rng(5), metrics_rng=np.random.default_rng(6))
+        for t in (100.0, 2500.0, 4900.0, 7300.0):
+            s.submit(AnglesMeasurement(t, (0.5, 0.3), (sigma, sigma)), 1.0e9 + t)
+        out = []
+        while (r := s.process_next(float("inf"))) is not None:
+            out.append(r)
+        s.close()
+        return s, filt, out
+
+    # sqrt(S) = 10 sigma: the prediction's spread dominates; d2 = 20 -> the prior inflated x 10, once
+    s, filt, out = run([(None, None), (1.0, 10 * sigma), (20.0, 10 * sigma), (1.0, 10 * sigma), (1.0, 10 * sigma)])
+    v = out[2].monitor
+    assert v.status == "model_mismatch" and "inflated x 10" in v.action and "run again" in v.action
+    assert filt.priors[3] == pytest.approx(10.0 * filt.priors[2])     # the run again started from 10 x the prior
+    assert s.monitor.q_km2_s3 == 0.0 and filt.priors[4] == pytest.approx(filt.priors[2])   # no lasting noise
+    # sqrt(S) near the noise: the same d2 is lasting process noise (the dynamics miss)
+    s2, filt2, out2 = run([(None, None), (1.0, 1.2 * sigma), (20.0, 1.2 * sigma), (1.0, 1.2 * sigma), (1.0, sigma)])
+    assert "process noise" in out2[2].monitor.action and s2.monitor.q_km2_s3 > 0.0
