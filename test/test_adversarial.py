@@ -1,9 +1,10 @@
-"""Adversarial reproductions of issue 15 (reliability and security, round two), in-process.
+"""Adversarial reproductions of the reliability and security review, in-process.
 
 Each test reproduces what the review did (to a tracker node, the journal, the decoders, ``bag
 play``) and asserts the behaviour after the fix; each failed on the commit before it (41245b2).
 The cases that need separate processes (SIGTERM at any moment, a FIFO as ``state_file``) are in
-``test_adversarial_processes.py``.
+``test_adversarial_processes.py``. Items are the rows "#" of the table in docs/RELIABILITY.md,
+"Adversarial cases".
 
 * Item 3: a journal that cannot be written is loud (refused as ``journal``, ERROR), never
   "accepted but not stored".
@@ -51,7 +52,7 @@ def test_a_failed_journal_rewrite_does_not_end_journaling(tmp_path, monkeypatch)
     j.open()
     assert j.append(_entry(1)) and j.append(_entry(2))
     with monkeypatch.context() as m:
-        m.setattr(P, "atomic_write", _enospc)
+        m.setattr(P.journal, "atomic_write", _enospc)
         with pytest.raises(OSError):
             j.remove([_entry(1).obs_id])
     stored = []
@@ -73,7 +74,7 @@ def test_a_failed_append_raises_and_leaves_no_partial_line(tmp_path, monkeypatch
     j.open()
     assert j.append(_entry(1))
     with monkeypatch.context() as m:  # written, but the fsync fails (EIO/ENOSPC on a full disk)
-        m.setattr(P.os, "fsync", _enospc)
+        m.setattr(os, "fsync", _enospc)
         with pytest.raises(P.JournalWriteError):
             j.append(_entry(2))
     assert _entry(2).obs_id not in j and len(j) == 1
@@ -84,7 +85,7 @@ def test_a_failed_append_raises_and_leaves_no_partial_line(tmp_path, monkeypatch
     j.close()
     with pytest.raises(P.JournalWriteError):  # a closed journal whose file cannot be rewritten: loud too
         with monkeypatch.context() as m:
-            m.setattr(P, "atomic_write", _enospc)
+            m.setattr(P.journal, "atomic_write", _enospc)
             j.append(_entry(4))
 
 
@@ -93,7 +94,7 @@ def _tracker(ros_context, namespace, **params):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    base = {"particles": 1000, "chains": 50, "seed": 3}
+    base = {"filter.n_particles": 1000, "filter.pgm2.mcmc.n_chains": 50, "seed": 3}
     base.update(params)
     return TrackerNode(context=ros_context, namespace=namespace,
                        parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
@@ -133,7 +134,7 @@ def test_tracker_refuses_an_observation_it_cannot_journal(ros_context, tmp_path,
         msgs = _observation_msgs(3)
         real = node.journal._fh
         node.journal._fh = _FullDisk(real)
-        monkeypatch.setattr(P, "atomic_write", _enospc)  # nor can it be rewritten
+        monkeypatch.setattr(P.journal, "atomic_write", _enospc)  # nor can it be rewritten
         node._on_observation(msgs[0])
         name = node.get_fully_qualified_name()
         assert node.rejected["journal"] == 1 and node.n_rejected == 1

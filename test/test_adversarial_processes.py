@@ -1,4 +1,6 @@
-"""Adversarial reproductions of issue 15 that need separate processes (see test_adversarial.py).
+"""Adversarial reproductions of the reliability and security review that need separate processes
+(see test_adversarial.py).
+Items are the rows "#" of the table in docs/RELIABILITY.md, "Adversarial cases".
 
 * Item 2, clean shutdown: SIGTERM (or SIGINT) to a tracker process idle, mid-update (10
   observations published at once, SIGTERM 0.3 s later: 121 s before the fix), mid-burst with a
@@ -27,7 +29,7 @@ pytest.importorskip("rclpy")
 from hpgm_ros.tracking import persistence as P  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-#: Limit issue 15 sets for a SIGTERM at any moment, s.
+#: Limit the review sets for a SIGTERM at any moment, s.
 SIGTERM_LIMIT_S = 5.0
 
 
@@ -118,7 +120,7 @@ def _journal_intact(state_file) -> int:
     lines = raw.split(b"\n")
     assert lines[-1] == b"", "the journal ends inside a line"
     for ln in lines[:-1]:
-        P._parse_line(ln + b"\n")
+        P.parse_journal_line(ln + b"\n")
     return len(lines) - 2
 
 # ------------------------------------------------------------------------- item 2: SIGTERM
@@ -128,7 +130,8 @@ def _journal_intact(state_file) -> int:
 def test_sigterm_exits_0_within_5_s_at_any_moment(feeder, ros_domain_id, tmp_path, moment):
     state = tmp_path / "t.state"
     # mid_long_update: one PGM-II update far longer than the 5 s limit (abandoned, stays journaled)
-    size = ["particles:=20000", "burn_in:=60000"] if moment == "mid_long_update" else ["particles:=2000"]
+    size = ["filter.n_particles:=20000",
+            "filter.pgm2.mcmc.burn_in:=60000"] if moment == "mid_long_update" else ["filter.n_particles:=2000"]
     proc = _start_tracker(feeder.node.get_namespace(), tmp_path / "tracker.log", ros_domain_id,
                           *size, "seed:=3", f"state_file:={state}")
     try:

@@ -136,7 +136,7 @@ def test_off_by_default():
     assert fx.FoxgloveLive.from_params({"foxglove_port": 0}, FrameModel(), COLLEGE_STATION, 0.0, "eci") is None
     names = {p.name: p for p in fx.FOXGLOVE_PARAMETERS}
     assert names["foxglove_port"].default == 0 and names["foxglove_host"].default == "127.0.0.1"
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS
 
     assert {"foxglove_port", "foxglove_host"} <= {p.name for p in PARAMETERS}
 
@@ -187,7 +187,7 @@ def test_tracker_process_serves_its_scene(tmp_path_factory, tmp_path):
     tdm = write_nrho_tdm(tmp_path_factory)
     port = _free_port()
     log = open(tmp_path / "tracker.log", "w+")
-    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "particles:=600",
+    procs = [subprocess.Popen([sys.executable, "-m", "hpgm_ros", "tracker", "--ros-args", "-p", "filter.n_particles:=600",
                                "-p", f"foxglove_port:={port}", "-p", "foxglove_particles:=100", "-p", "seed:=2"],
                               env=_env(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT)]
     got, ready = {}, threading.Event()

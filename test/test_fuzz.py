@@ -1,4 +1,4 @@
-"""Property-based fuzzing of every decoder and every tracker callback (hypothesis; issue 7).
+"""Property-based fuzzing of every decoder and every tracker callback (hypothesis).
 
 Properties
 ----------
@@ -549,8 +549,9 @@ def tracker_with_estimate(ros_context):
 
     sc = build_scenario("nrho", seed=1)
     tracker = TrackerNode(node_name="fuzz_tracker", namespace="/fuzz", context=ros_context, parameter_overrides=[
-        Parameter("particles", value=300), Parameter("components", value=2), Parameter("chains", value=50),
-        Parameter("metrics_samples", value=100), Parameter("truth_wait_s", value=0.0), Parameter("fuse", value=["range"])])
+        Parameter("filter.n_particles", value=300), Parameter("filter.n_components",
+                                                              value=2), Parameter("filter.pgm2.mcmc.n_chains", value=50),
+        Parameter("metrics_samples", value=100), Parameter("truth_wait_s", value=0.0), Parameter("filter.fuse", value=["range"])])
     sim = TelescopeSimNode(node_name="fuzz_sim_helper", namespace="/fuzz_helper", context=ros_context,
                            parameter_overrides=[Parameter("max_observations", value=4), Parameter("min_subscribers", value=0)])
     try:
@@ -572,7 +573,7 @@ def _snapshot(tr):
     with tr._lock:
         return dict(state=st_, t_s=st_.t_s, n=st_.n_updates, means=st_.mixture.means.copy(),
                     weights=st_.mixture.weights.copy(), particles=st_.particles.copy(), history=len(tr.history),
-                    last=tr.history[-1], queue=len(tr._queue), bounds=tr.bounds, truth=dict(tr._truth),
+                    last=tr.history[-1], queue=tr.queue_depth, bounds=tr.bounds, truth=dict(tr._truth),
                     rejected=tr.n_rejected, received=tr.n_received, failed=tr.n_failed,
                     duplicates=getattr(tr, "n_duplicates", 0))
 

@@ -1,4 +1,4 @@
-"""Load on the tracker (issue 7): bursts and a steady stream, all in one process.
+"""Load on the tracker: bursts and a steady stream, all in one process.
 
 * A burst of 1000 observations published at once (shuffled epochs, nothing spun while
   publishing, so the whole burst waits in the DDS reader history): all received, none rejected,
@@ -34,8 +34,8 @@ NOISE_RAD = 1.5 * ARCSEC_RAD
 #: Small, fast tracker: every load test uses it (PGM-II twice, then PGM-I). The paper's hpgm, named: these
 #: tests measure transport and queueing, not the refinement of the default hpgm-refine (whose cost per
 #: update grows with the history, scripts/refine_cost.py).
-SMALL_TRACKER = dict(method="hpgm", particles=300, components=2, chains=50, metrics_samples=100, truth_wait_s=0.0,
-                     seed=4)
+SMALL_TRACKER = {"filter.method": "hpgm", "filter.n_particles": 300, "filter.n_components": 2,
+                 "filter.pgm2.mcmc.n_chains": 50, "metrics_samples": 100, "truth_wait_s": 0.0, "seed": 4}
 
 
 def rss_mb() -> float:
@@ -102,8 +102,7 @@ class _Rig:
 
 def _queued_t_s(tracker) -> list[float]:
     """Epochs (scenario s) waiting in the tracker's queue, in the order the worker takes them."""
-    with tracker._lock:
-        return [entry[0] for entry in sorted(tracker._queue)]
+    return tracker.session.queued_epochs()
 
 
 def _publish_burst(pub, obs, rng) -> tuple[list[float], float]:
@@ -135,7 +134,7 @@ def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_conte
     obs, sc = dense_observations(1000)
     base = sc.model.epoch_utc.timestamp()
     rig = _Rig(ros_context, "/burst1000", reorder_delay_s=3600.0,  # hold everything in the queue
-               gate_probability=0.0, custody_loss_streak=0,
+               **{"filter.gate_probability": 0.0}, custody_loss_streak=0,
                allow_runtime_reconfigure=True)  # reorder_delay_s is locked at run time otherwise
     tr = rig.tracker
     try:

@@ -1,4 +1,4 @@
-"""The nodes in the real sky (issue 11, item 6): telescope_sim publishes astrometric RA/Dec
+"""The nodes in the real sky: telescope_sim publishes astrometric RA/Dec
 carriers of the NRHO at a 2027 epoch (frames iers, ephemeris truth), characteristics derives its
 range band from the same real-sky orbit, and the tracker (ephemeris dynamics, RA/Dec) follows it;
 the carriers say their angle pair (schema version 2). Short: 4 observations, 2000 particles."""
@@ -41,7 +41,8 @@ def test_realsky_pipeline_tracks_radec(ros_context):
     chars = CharacteristicsNode(context=ros_context, parameter_overrides=common + [
         Parameter("quantities", value=["range"])])
     tracker = TrackerNode(context=ros_context, parameter_overrides=common + [
-        Parameter("particles", value=2000), Parameter("n_pgm2", value=2), Parameter("fuse", value=["range"]),
+        Parameter("filter.n_particles", value=2000), Parameter("filter.n_pgm2", value=2), Parameter("filter.fuse",
+                                                                                                    value=["range"]),
         Parameter("seed", value=3)])
     sim = TelescopeSimNode(context=ros_context, parameter_overrides=common + [
         Parameter("max_observations", value=N_OBS), Parameter("time_scale", value=1e6),
