@@ -315,7 +315,7 @@ class Consider:
 def _consider_models(dyn, amr, cfg: OrbitFitConfig, amr_sigma: float, estimate_amr: bool) -> list:
     """(name, sigma, dynamics moved by step, step) of every consider parameter of ``dyn``: the AMR
     when not estimated (dynamics with SRP), J2 when the dynamics omit it (ephemeris dynamics only)."""
-    out = []
+    out: list = []
     if not isinstance(dyn, EphemerisModel) and getattr(dyn, "with_area_to_mass", None) is None:
         return out
     if amr_sigma > 0 and not estimate_amr:
@@ -529,12 +529,12 @@ def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, d
         for c in consider:
             cov_full = cov_full + c.sigma**2 * np.outer(c.sensitivity, c.sensitivity)
         cov = cov_full[:6, :6]
-    reason = ["" if u else ("outlier" if e else "excluded") for u, e in zip(used, elig, strict=False)]
-    amr_sigma = float(math.sqrt(cov_full[6, 6])) if estimate_amr and np.isfinite(cov_full[6, 6]) else None
+    reason = ["" if u else ("outlier" if e else "excluded") for u, e in zip(used, elig, strict=True)]
+    amr_sd = float(math.sqrt(cov_full[6, 6])) if estimate_amr and np.isfinite(cov_full[6, 6]) else None
     return OrbitFit(state=x, cov=0.5 * (cov + cov.T), cov_full=cov_full, t_s=float(t_s), used=used.copy(),
                     reason=reason, residual_rad=res, sigma_rad=sig, d2=d2, chi2=float(chi2), dof=int(dof),
                     threshold=threshold, converged=bool(converged), passes=int(passes), iterations=int(iterations),
-                    amr=None if amr is None else float(amr), amr_sigma=amr_sigma, estimate_amr=bool(estimate_amr),
+                    amr=None if amr is None else float(amr), amr_sigma=amr_sd, estimate_amr=bool(estimate_amr),
                     problems=problems, dynamics=dyn, linear=bool(linear), warnings=warnings, cov_formal=cov_formal,
                     consider=consider)
 
