@@ -50,7 +50,7 @@ __all__ = ["STEP_KEYS", "ExperimentSpec", "StepRecord", "run_spec",
            "lost_custody_from", "run_experiment", "summarize_final", "summarize_runs"]
 
 #: Keys of every record in ``result["steps"]`` (the JSON contract; more may be added).
-STEP_KEYS = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
+STEP_KEYS: tuple[str, ...] = ("index", "t_s", "stage", "n_components", "entropy", "entropy_method", "std_inertial", "std_enu",
              "crlb_std_inertial", "crlb_std_enu", "nees", "truth_hpd", "consistent", "accept_rate", "ess",
              "log_evidence", "n_particles", "n_lost", "fused", "fused_fraction", "error_inertial",
              "error_enu", "runtime_s", "metrics_runtime_s", "gate_d2", "gated")
@@ -666,10 +666,10 @@ def summarize_runs(results: Iterable[dict], *, pos_limit_km: float = 1000.0,
         enu = [f["std_enu"] for f in finals if f is not None and f.get("std_enu") is not None]
         crlb_enu = [f["crlb_std_enu"] for f in finals if f is not None and f.get("crlb_std_enu") is not None]
         eci = [f["std_inertial"] for f in finals if f is not None and f.get("std_inertial") is not None]
-        cons = [bool(f and f.get("consistent")) and r["failed_at_step"] is None for r, f in zip(runs, finals, strict=False)]
+        cons = [bool(f and f.get("consistent")) and r["failed_at_step"] is None for r, f in zip(runs, finals, strict=True)]
         meets = [c and f is not None and f.get("std_enu") is not None
                  and max(f["std_enu"][:3]) <= pos_limit_km and max(f["std_enu"][3:]) <= vel_limit_km_s
-                 for c, f in zip(cons, finals, strict=False)]
+                 for c, f in zip(cons, finals, strict=True)]
         out[method] = {
             "seeds": [r["seed"] for r in runs],
             "n_runs": len(runs),

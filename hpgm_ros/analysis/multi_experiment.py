@@ -49,8 +49,8 @@ MULTI_STEP_KEYS = ("index", "t_s", "site", "n_observations", "n_false_observatio
 
 def _mean_position(tr, t_s: float, model, cfg) -> np.ndarray | None:
     """A track's posterior mean position (ECI km) propagated to ``t_s``."""
-    st = tr.estimator.state
-    if st.mixture is None:
+    st = SessionTrack.of(tr).state
+    if st.mixture is None or st.t_s is None:  # (a posterior has an epoch)
         return None
     m, _ = st.mixture.moment_match()
     if st.t_s == t_s:
@@ -63,7 +63,7 @@ def _record_history(mgr: TrackManager, t_s: float, history: dict[str, list]) -> 
     """Append each confirmed track updated at ``t_s`` to its ``history``: ``t_s``, the posterior
     ``mean_inertial`` (6, ECI km, km/s; moment-matched mixture) and ``std_inertial`` (6)."""
     for tr in mgr.live("confirmed"):
-        st = tr.estimator.state
+        st = SessionTrack.of(tr).state
         if st.mixture is not None and st.t_s == t_s:
             m, P = st.mixture.moment_match()
             history.setdefault(tr.id, []).append(
@@ -89,7 +89,7 @@ def _epoch_gospa(mgr: TrackManager, sc: MultiScenario, t_s: float, known: list[s
             est.append(x)
     truths = np.array([sc.truth_eci(lab, t_s)[:3] for lab in known]).reshape(-1, 3)
     g = gospa(np.array(est).reshape(-1, 3), truths, c=c, p=p)
-    match = {tr.id: (known[int(j)] if j >= 0 else None) for tr, j in zip(tracks, g.assignment, strict=False)}
+    match = {tr.id: (known[int(j)] if j >= 0 else None) for tr, j in zip(tracks, g.assignment, strict=True)}
     return g, match
 
 
@@ -98,7 +98,7 @@ def _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, p
     est = SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
     try:
         for b in batches:
-            for m, l2 in zip(b.measurements, b.labels, strict=False):
+            for m, l2 in zip(b.measurements, b.labels, strict=True):
                 if l2 == lab:
                     est.update(m)
     except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:
@@ -257,10 +257,12 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     for tr in mgr.live("confirmed"):
         lab = final_match.get(tr.id)
         maj, purity = track_purity(obs_labels.get(tr.id, []))
-        st = tr.estimator.state
+        st = SessionTrack.of(tr).state
         final = None
         if lab is not None:
             matched_labels.add(lab)
+            # a confirmed track has a posterior: its hits needed predictions (FilterState.mixture)
+            assert st.mixture is not None and st.t_s is not None
             truth = sc.truth_eci(lab, st.t_s)
             try:
                 m = step_metrics(st.mixture, st.t_s, sensor.site, sc.model, metrics_rng, truth,
@@ -276,7 +278,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
                            "created_at_update": tr.created_at_update, "confirmed_at_update": tr.confirmed_at_update,
                            "confirmed_at_t_s": confirm_t.get(tr.id), "n_associated": tr.n_associated,
                            "swaps": obs_swaps_per.get(tr.id, 0), "final": final,
-                           "monitor": (tr.estimator.session.monitor_status()
+                           "monitor": (SessionTrack.of(tr).session.monitor_status()
                                        if getattr(tr.estimator, "session", None) is not None else None),
                            "history": history.get(tr.id, [])})
     # time to confirm: first confirmed track that any epoch's GOSPA matched to the object
@@ -293,17 +295,17 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         for tr in mgr.live("confirmed"):
             lab = final_match.get(tr.id)
             if lab is not None:
-                sd = tr.estimator.seed
+                sd = SessionTrack.of(tr).seed
                 paired[lab] = (tr, np.random.SeedSequence(sd.entropy, spawn_key=sd.spawn_key, pool_size=sd.pool_size))
         single = {}
-        for lab, ss in zip(sc.labels, reference_ss.spawn(len(sc.labels)), strict=False):
-            single[lab] = _reference(lab, ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles)
+        for lab, lab_ss in zip(sc.labels, reference_ss.spawn(len(sc.labels)), strict=True):
+            single[lab] = _reference(lab, lab_ss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles)
             if lab in paired and single[lab] is not None and "error" not in single[lab]:
                 tr, pss = paired[lab]
                 ref = _reference(lab, pss, batches, cfg, sensor, sc, metrics_rng, metric_samples, predict_particles,
                                  keep_state=True)
                 if ref is not None and "error" not in ref:
-                    mine = tr.estimator.state
+                    mine = SessionTrack.of(tr).state
                     rst = ref.pop("state")
                     ref["identical_to_track"] = bool(
                         mine.mixture is not None and rst.t_s == mine.t_s

@@ -251,7 +251,7 @@ def effective_sigmas(state, t_s, history, sensor, sigma_time_s, **kw) -> np.ndar
 
 
 def _with_sigmas(history, sig: np.ndarray) -> list:
-    return [replace(m, sigma_rad=np.asarray(s, dtype=float)) for m, s in zip(history, sig, strict=False)]
+    return [replace(m, sigma_rad=np.asarray(s, dtype=float)) for m, s in zip(history, sig, strict=True)]
 
 
 def residuals_of(state, t_s: float, measurements, sensor, *, dynamics, model_for, rtol: float, atol: float):
@@ -315,7 +315,7 @@ class Consider:
 def _consider_models(dyn, amr, cfg: OrbitFitConfig, amr_sigma: float, estimate_amr: bool) -> list:
     """(name, sigma, dynamics moved by step, step) of every consider parameter of ``dyn``: the AMR
     when not estimated (dynamics with SRP), J2 when the dynamics omit it (ephemeris dynamics only)."""
-    out = []
+    out: list = []
     if not isinstance(dyn, EphemerisModel) and getattr(dyn, "with_area_to_mass", None) is None:
         return out
     if amr_sigma > 0 and not estimate_amr:
@@ -529,12 +529,12 @@ def _finish(x, cov_full, chi2, converged, passes, iterations, t_s, ms, sensor, d
         for c in consider:
             cov_full = cov_full + c.sigma**2 * np.outer(c.sensitivity, c.sensitivity)
         cov = cov_full[:6, :6]
-    reason = ["" if u else ("outlier" if e else "excluded") for u, e in zip(used, elig, strict=False)]
-    amr_sigma = float(math.sqrt(cov_full[6, 6])) if estimate_amr and np.isfinite(cov_full[6, 6]) else None
+    reason = ["" if u else ("outlier" if e else "excluded") for u, e in zip(used, elig, strict=True)]
+    amr_sd = float(math.sqrt(cov_full[6, 6])) if estimate_amr and np.isfinite(cov_full[6, 6]) else None
     return OrbitFit(state=x, cov=0.5 * (cov + cov.T), cov_full=cov_full, t_s=float(t_s), used=used.copy(),
                     reason=reason, residual_rad=res, sigma_rad=sig, d2=d2, chi2=float(chi2), dof=int(dof),
                     threshold=threshold, converged=bool(converged), passes=int(passes), iterations=int(iterations),
-                    amr=None if amr is None else float(amr), amr_sigma=amr_sigma, estimate_amr=bool(estimate_amr),
+                    amr=None if amr is None else float(amr), amr_sigma=amr_sd, estimate_amr=bool(estimate_amr),
                     problems=problems, dynamics=dyn, linear=bool(linear), warnings=warnings, cov_formal=cov_formal,
                     consider=consider)
 
@@ -570,6 +570,7 @@ def predict_angles(fit: OrbitFit, measurements, *, dynamics, model_for, rtol: fl
                 if not p.ok[0] or not np.all(np.isfinite(p.states_eci)):
                     alive = False
                     break
+                assert p.stm_eci is not None  # stm=True
                 x, phi, t = p.states_eci, p.stm_eci @ phi, m.t_s
             model = model_for(m)
             zk = model.predict(x, t)[0]
@@ -603,6 +604,7 @@ def _prediction_cov(fit: OrbitFit, G, zk, m, model, rtol, atol) -> np.ndarray:
 def _amr_sensitivity(fit: OrbitFit, m: AnglesMeasurement, model, dynamics, rtol, atol) -> np.ndarray:
     """d h / d AMR (2,) rad per m^2/kg at one epoch (central difference, as the fit's column)."""
     cfg = OrbitFitConfig()
+    assert fit.amr is not None  # called for a fit that estimated the AMR
     h = max(cfg.amr_rel_step * abs(fit.amr), cfg.amr_min_step)
     lo = fit.amr - h if fit.amr - h >= 0.0 else fit.amr
     out = []

@@ -42,6 +42,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from hpgm_ros.astro.constants import EARTH_MOON
+from hpgm_ros.astro.protocols import Frames
 from hpgm_ros.filters.metrics import NEES_999_6DOF
 
 __all__ = ["NEES_GATE", "HPD_GATE", "Section", "classify", "load_documents", "sections_of", "render_html",
@@ -300,7 +301,9 @@ def _track_section(path: str, doc: dict, mixture: dict | None, updates: Sequence
     if epoch is None and recs:
         epoch = _parse_epoch(recs[0]["epoch"])
         s.epoch_utc = epoch
-    s.t_s = np.array([_utc_seconds(r["epoch"], epoch) for r in recs], dtype=float)
+    t0 = epoch
+    assert t0 is not None or not recs  # the first update's epoch (the mixture file's)
+    s.t_s = np.array([_utc_seconds(r["epoch"], t0) for r in recs if t0 is not None], dtype=float)
     s.labels = [f"update {i + 1} ({r['epoch']})" for i, r in enumerate(recs)]
     means, stds = [], []
     for r in recs:
@@ -411,20 +414,25 @@ def sections_of(docs: list[tuple[str, dict]], *, updates: Sequence[int] | None =
 
 
 # ------------------------------------------------------------------------------------------ geometry
+def _frame_model(sec: Section) -> Frames:
+    """The section's frame model: its ``frames`` at its epoch (:func:`~hpgm_ros.scenarios.factory.frame_model_for`:
+    the DE421 Sun and Moon for ``iers``); the paper's, at its default epoch without one."""
+    from hpgm_ros.astro.frames import FrameModel
+    from hpgm_ros.scenarios.factory import frame_model_for
+
+    if sec.epoch_utc is None:
+        return FrameModel()
+    try:
+        return frame_model_for(sec.frames, sec.epoch_utc)
+    except ValueError:  # a frames value this version does not know: the paper's frames at the epoch
+        return FrameModel(epoch_utc=sec.epoch_utc)
+
+
 def _moon_positions(sec: Section, t_s: np.ndarray) -> np.ndarray | None:
     """The Moon of the section's frame model at ``t_s`` (ECI / GCRS km), or None."""
     if t_s.size == 0:
         return None
-    if sec.frames == "iers" and sec.epoch_utc is not None:
-        from hpgm_ros.astro.ephemeris import de421
-        from hpgm_ros.astro.iers_frames import IersFrameModel
-
-        jd1, jd2 = IersFrameModel(epoch_utc=sec.epoch_utc).epochs(t_s).tdb_jd()
-        return np.asarray(de421().moon_gcrs(jd1, jd2, velocity=False), float).reshape(-1, 3)
-    from hpgm_ros.astro.frames import FrameModel, moon_position_eci
-
-    model = FrameModel(epoch_utc=sec.epoch_utc) if sec.epoch_utc is not None else FrameModel()
-    return np.asarray(moon_position_eci(t_s, model), float).reshape(-1, 3)
+    return np.asarray(_frame_model(sec).moon_position_eci(t_s), float).reshape(-1, 3)
 
 
 def _sphere(center, radius: float, n: int = 24):
@@ -467,7 +475,8 @@ def _scene_figure(sec: Section):
     t_all = np.concatenate([t for t in ts if t.size]) if any(t.size for t in ts) else np.array([0.0])
     t_all = t_all[np.isfinite(t_all)]
     t0, t1 = (float(t_all.min()), float(t_all.max())) if t_all.size else (0.0, 0.0)
-    moon_name = "DE421 Moon" if sec.frames == "iers" else "model Moon (CR3BP, circular)"
+    model = _frame_model(sec)
+    moon_name = "model Moon (CR3BP, circular)" if model.circular_moon else "DE421 Moon"
     month = 27.321661 * 86400.0
     t_orbit = np.linspace(t0, t0 + month, 181)
     orbit = _moon_positions(sec, t_orbit)
@@ -477,7 +486,7 @@ def _scene_figure(sec: Section):
                              name="Earth (to scale)", hoverinfo="name", showlegend=True))
     fig.add_trace(go.Scatter3d(x=[0], y=[0], z=[0], mode="markers+text", text=["Earth"], textposition="top center",
                                marker=dict(size=5, color="#2a6fdb"), name="Earth (marker)"))
-    if orbit is not None:
+    if orbit is not None and moon_now is not None:  # both or neither (_moon_positions)
         fig.add_trace(go.Scatter3d(x=orbit[:, 0], y=orbit[:, 1], z=orbit[:, 2], mode="lines",
                                    line=dict(color="#999999", dash="dot", width=2),
                                    name=f"{moon_name}: one sidereal month from the first update"))
@@ -502,12 +511,12 @@ def _scene_figure(sec: Section):
     _add_snapshots(fig, sec.snapshots, origin=None)
     # one scale on the three axes, a box around the Earth, the Moon's orbit and the trajectories
     # (the first updates' clouds, ~1e6 km along the line of sight, are clipped by it)
-    pts = [np.zeros((1, 3))] + ([orbit] if orbit is not None else [])
-    pts += [ln.states[np.all(np.isfinite(ln.states[:, :3]), axis=1), :3] for ln in sec.lines]
-    pts = np.concatenate([p for p in pts if p.size])
+    parts = [np.zeros((1, 3))] + ([orbit] if orbit is not None else [])
+    parts += [ln.states[np.all(np.isfinite(ln.states[:, :3]), axis=1), :3] for ln in sec.lines]
+    pts = np.concatenate([p for p in parts if p.size])
     centre, half = 0.5 * (pts.max(0) + pts.min(0)), 0.55 * float(np.max(pts.max(0) - pts.min(0))) + 1e4
     axes = {f"{a}axis": dict(title=f"{a} km", range=[centre[i] - half, centre[i] + half]) for i, a in enumerate("xyz")}
-    fig.update_layout(title=f"Earth-Moon system, {'GCRS' if sec.frames == 'iers' else 'ECI (paper frames)'} km",
+    fig.update_layout(title=f"Earth-Moon system, {model.inertial_frame} ({model.name} frames) km",
                       scene=dict(aspectmode="cube", camera=dict(eye=dict(x=0.9, y=-1.3, z=0.9)), **axes),
                       height=640, margin=dict(l=0, r=0, t=40, b=0), legend=dict(itemsizing="constant"))
     return fig
@@ -527,6 +536,7 @@ def _add_snapshots(fig, snaps: list[Snapshot], origin, scene: str = "scene", rot
                                        marker=dict(size=1.5, color=color, opacity=0.6),
                                        name=f"{sn.label}: particles", hoverinfo="name"))
         for n, k in enumerate(_heaviest(sn)):
+            assert sn.means is not None and sn.covs is not None and sn.weights is not None  # _heaviest
             x, y, z = _ellipsoid(R @ (sn.means[k, :3] - o), R @ sn.covs[k, :3, :3] @ R.T)
             fig.add_trace(go.Surface(x=x, y=y, z=z, opacity=0.25, showscale=False, scene=scene,
                                      colorscale=[[0, color], [1, color]], legendgroup=f"ell{j}{scene}",
@@ -571,7 +581,7 @@ def _clouds_figure(sec: Section):
         else:
             origins.append(np.mean(sn.particles, axis=0))
             what.append("cloud mean")
-    rot = [_principal_axes(sn, o) for sn, o in zip(snaps, origins, strict=False)]
+    rot = [_principal_axes(sn, o) for sn, o in zip(snaps, origins, strict=True)]
     fig = make_subplots(rows=1, cols=len(snaps), specs=[[{"type": "scene"}] * len(snaps)],
                         subplot_titles=[f"{sn.label} ({sn.t_s / 3600:.2f} h)" for sn in snaps])
     for j, sn in enumerate(snaps):
@@ -616,7 +626,7 @@ def _sigma_figure(sec: Section):
 
 def _consistency_figure(sec: Section):
     go, make_subplots = _go()
-    if sec.nees is None or not np.any(np.isfinite(sec.nees)):
+    if sec.nees is None or sec.hpd is None or not np.any(np.isfinite(sec.nees)):  # (both or neither)
         return None
     x = np.arange(1, sec.nees.size + 1)
     fig = make_subplots(rows=1, cols=2, subplot_titles=["NEES of the truth (6 dof)", "HPD level of the truth"])

@@ -94,7 +94,7 @@ STUDY_GROUPS: dict[str, tuple[str, ...]] = {
 }
 
 #: The paper's numbers (Table 2; docs/REFERENCES.md), axes x, y, z, vx, vy, vz, km and km/s.
-PAPER = {
+PAPER: dict = {
     "table2": {
         "kfpgm_start": [15370, 82919, 95764, 54.047, 78.993, 88.644],
         "kfpgm_end": [29869, 9902.4, 5791.4, 0.32216, 1.2984, 1.9414],
@@ -212,6 +212,14 @@ def _resolve_markers(markers: Sequence, scenario) -> list[int]:
     return out
 
 
+def _snapshot_marks(markers: Sequence, scenario, n_obs: int) -> list[tuple]:
+    """``(marker, update)`` of the snapshot markers that name one of the run's ``n_obs`` updates
+    (negative: from the end).  A marker that names none is dropped with its update, so the others
+    keep theirs."""
+    marked = [(m, k if k > 0 else k + n_obs + 1) for m in markers for k in _resolve_markers([m], scenario)]
+    return [(m, k) for m, k in marked if 1 <= k <= n_obs]
+
+
 def execute(spec: RunSpec, scenario=None) -> dict:
     """Run one spec; returns the compact run record stored in ``runs/<run_id>.json``."""
     from hpgm_ros.analysis.experiment import run_experiment
@@ -219,8 +227,8 @@ def execute(spec: RunSpec, scenario=None) -> dict:
 
     sc = scenario if scenario is not None else build_scenario(spec.scenario, seed=spec.seed)
     n_obs = len(sc.observations[:spec.max_observations] if spec.max_observations else sc.observations)
-    steps = [k if k > 0 else k + n_obs + 1 for k in _resolve_markers(spec.snapshots, sc)]
-    steps = [k for k in steps if 1 <= k <= n_obs]
+    marked = _snapshot_marks(spec.snapshots, sc, n_obs)
+    steps = [k for _, k in marked]
     r = run_experiment(spec.scenario, spec.method, spec.particles, spec.seed, fuse=spec.fuse,
                        config_overrides=spec.overrides or None, max_observations=spec.max_observations,
                        metric_samples=spec.metric_samples, scenario=sc, snapshot_steps=steps,
@@ -233,7 +241,7 @@ def execute(spec: RunSpec, scenario=None) -> dict:
         "n_observations": r["n_observations"],
         "events_s": {k: float(v) for k, v in sc.events.items()},
         "longest_gap_s": float(gaps.max()) if gaps.size else None,
-        "snapshot_steps": {str(m): k for m, k in zip(spec.snapshots, steps, strict=False)},
+        "snapshot_steps": {str(m): k for m, k in marked},
         "steps": [{k: s.get(k) for k in KEEP_STEP_KEYS} for s in r["steps"]],
         "snapshots": r["snapshots"],
         "failed_at_step": r["failed_at_step"],
@@ -281,8 +289,7 @@ def summarize_group(runs: list[dict]) -> dict:
     n_steps = max((r["n_observations"] for r in runs), default=0)
     per_step = []
     for k in range(1, n_steps + 1):
-        recs = [_step(r, k) for r in runs]
-        recs = [s for s in recs if s is not None]
+        recs = [s for s in (_step(r, k) for r in runs) if s is not None]
         per_step.append({
             "index": k,
             "n_runs": len(recs),
@@ -328,7 +335,7 @@ def _med(v):
 def _ratio(a, b):
     if a is None or b is None:
         return None
-    return [None if (x is None or y is None or y == 0) else x / y for x, y in zip(a, b, strict=False)]
+    return [None if (x is None or y is None or y == 0) else x / y for x, y in zip(a, b, strict=True)]
 
 
 def _example1(by: dict[str, list[dict]], groups: dict) -> dict | None:
@@ -601,8 +608,8 @@ def render_markdown(results: dict, figures: Mapping[str, str] | None = None) -> 
         pr = e1.get("paper_kfpgm_over_hpgm_final")
         if r:
             add("\nKF-PGM / H-PGM final sigma ratio per axis (per-seed ratios, ENU): "
-                + ", ".join(f"{a} {_ms(s, '.3g')}" for a, s in zip(_AX_ENU, r, strict=False))
-                + "; paper (its frame): " + ", ".join(f"{a} {x:.3g}" for a, x in zip(_AX, pr, strict=False)) + ".")
+                + ", ".join(f"{a} {_ms(s, '.3g')}" for a, s in zip(_AX_ENU, r, strict=True))
+                + "; paper (its frame): " + ", ".join(f"{a} {x:.3g}" for a, x in zip(_AX, pr, strict=True)) + ".")
         for g in STUDY_GROUPS["example1"]:
             if g in groups:
                 d = groups[g]

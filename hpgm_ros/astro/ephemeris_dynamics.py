@@ -59,6 +59,7 @@ directly instead (~100x slower for 10^5 distinct times; kept for checks).
 from __future__ import annotations
 
 import copy
+from typing import Any
 
 import numpy as np
 
@@ -277,6 +278,7 @@ class EphemerisRHS(SoARHS):
         self.interp: SpanInterpolant | None = None
 
     def _set_area_to_mass(self, area_to_mass_m2_kg) -> None:
+        amr: Any  # float, or an (N,) array per particle
         if np.ndim(area_to_mass_m2_kg) == 0:
             amr = float(area_to_mass_m2_kg)
             per_particle = False
@@ -504,7 +506,7 @@ def _eph_rhs_soa(m, t, Y, out, ws, n, stm):
     fe, fm, fs = r2, dm2, ds2
     g = (ws.g0[:n], ws.g1[:n], ws.g2[:n], ws.g3[:n], ws.g4[:n], ws.g5[:n])
     pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-    for gk, (i, j) in zip(g, pairs, strict=False):
+    for gk, (i, j) in zip(g, pairs, strict=True):
         np.multiply(pos[i], pos[j], out=gk)
         gk *= fe
         np.multiply(d[i], d[j], out=t1)
@@ -587,7 +589,7 @@ def _zonal_gradient(m, R, ws, g):
     _, gA, hD, hE, hF = ws.zonal
     p = m.pole
     pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-    for gk, (i, j) in zip(g, pairs, strict=False):
+    for gk, (i, j) in zip(g, pairs, strict=True):
         gk += hD * R[i] * R[j] - hE * (p[i] * R[j] + R[i] * p[j]) + hF * (p[i] * p[j])
         if i == j:
             gk -= gA

@@ -157,6 +157,8 @@ class FrameModel:
     circular_moon = True
     #: No barycentric motion of the Earth (astrometric RA/Dec needs the ``iers`` model).
     has_barycentric_motion = False
+    #: The inertial frame of the states: the GMST-only ECI of the paper (module docstring).
+    inertial_frame = "ECI"
 
     def __post_init__(self) -> None:
         if not isinstance(self.epoch_utc, datetime):
@@ -264,6 +266,11 @@ class FrameModel:
         lam = lon_mean + np.radians(1.915 * np.sin(anomaly) + 0.020 * np.sin(2.0 * anomaly))
         eps = np.radians(23.439 - 4.0e-7 * n)
         return np.stack([np.cos(lam), np.cos(eps) * np.sin(lam), np.sin(eps) * np.sin(lam)], -1)
+
+    def earth_velocity_bcrs(self, t_s: Any) -> np.ndarray:
+        """Not known in these frames (``has_barycentric_motion`` is False): raises ValueError."""
+        raise ValueError("the paper frames have no barycentric motion of the Earth: use an IersFrameModel "
+                         "(frames: iers)")
 
 
 # --------------------------------------------------------------------------------------------

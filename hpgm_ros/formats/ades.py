@@ -35,6 +35,8 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
+
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import Site
 from hpgm_ros.formats.obscodes import geodetic_from_ecef
@@ -137,7 +139,7 @@ def _observation(fields: dict, line: int, result: ReadResult, sites, sigma_rad: 
         result.ignored["rmsCorr"] += 1
     obj = f.get("permID") or f.get("provID") or f.get("trkSub") or f.get("obsID") or ""
     result.observations.append(Observation(
-        epoch_utc=epoch, kind="radec", z_rad=(math.radians(ra), dec_rad), sigma_rad=sig, site=site,
+        epoch_utc=epoch, kind="radec", z_rad=np.array([math.radians(ra), dec_rad]), sigma_rad=np.array(sig), site=site,
         station=f["stn"], frame="ICRF", object_id=obj, line=line, sigma_from_file=from_file,
         sigma_time_s=sigma_time, sigma_source="file" if from_file else "default"))
 
@@ -169,7 +171,7 @@ def _read_psv(text: str, result: ReadResult, sites, sigma_rad: float, strict: bo
                 raise FormatError("bad_row", f"{len(cells)} fields for {len(columns)} columns", lineno, result.source)
             result.refuse("bad_row", f"{len(cells)} fields for {len(columns)} columns", lineno)
             continue
-        _observation(dict(zip(columns, cells, strict=False)), lineno, result, sites, sigma_rad, strict)
+        _observation(dict(zip(columns, cells, strict=True)), lineno, result, sites, sigma_rad, strict)
     if columns is None and not saw_header:
         raise FormatError("not_ades", "no ADES PSV column line", None, result.source)
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import IO, Any, Protocol
 
 from hpgm_ros.filters import priors
 from hpgm_ros.tracking.persistence import (
@@ -120,7 +120,7 @@ class FileStore:
         self.journal_path = self.state_file + ".journal"
         self.bounds_path = self.state_file + ".bounds"
         self.journal = ObservationJournal(self.journal_path, "")
-        self._lock = None
+        self._lock: IO[Any] | None = None  # the state file's flock (persistence.acquire_lock)
 
     def open(self, fingerprint: str, fuse: tuple[str, ...], log) -> Resumed:
         self.journal = ObservationJournal(self.journal_path, fingerprint)
@@ -165,7 +165,7 @@ class FileStore:
             out.persist_error = problem
             moved = quarantine(bad, "corrupt") if os.path.exists(bad) else bad
             log.error(f"state file unusable: {problem}; kept as {moved}; "
-                      f"{'resuming from ' + source if snap else 'starting from the prior'}")
+                      f"{f'resuming from {source}' if snap else 'starting from the prior'}")
         if self.journal.torn_tail or self.journal.n_bad_lines:
             log.warning(f"journal {self.journal_path}: dropped "
                         f"{'a torn last line' if self.journal.torn_tail else 'no torn line'}"
