@@ -38,6 +38,7 @@ from hpgm_ros.filters.metrics import is_consistent, step_metrics
 from hpgm_ros.scenarios.multi import MultiScenario, build_multi_scenario
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.association import AssociationConfig
+from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig, GaussianModeFilter
 from hpgm_ros.tracking.tracks import SessionTrack, TrackManager, TrackManagerConfig
 
 __all__ = ["MULTI_STEP_KEYS", "run_multi_experiment"]
@@ -121,7 +122,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
                          gospa_c_km: float = DEFAULT_GOSPA_C_KM, gospa_p: float = DEFAULT_GOSPA_P,
                          metric_samples: int = 5000, predict_particles: int = 1000,
                          max_batches: int | None = None, scenario: MultiScenario | None = None,
-                         single_target_reference: bool = False,
+                         single_target_reference: bool = False, gaussian: GaussianModeConfig | None = None,
                          progress: Callable[[dict], None] | None = None, **scenario_kw) -> dict:
     """Run the multi-target tracker over the multi-object scenario and score it.
 
@@ -149,6 +150,10 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         ``paired``: the same run on the random streams of the track matched to the object (it
         differs from that track only through the association; ``identical_to_track``: the final
         means are bit-identical).
+    gaussian : every track's Gaussian mode (:mod:`hpgm_ros.tracking.gaussian_mode`; None or
+        ``enabled=False``: particles throughout); the single-target reference runs never use it
+        (particles throughout: the precision the Gaussian mode must keep). ``n_gaussian_updates``
+        counts the Gaussian-mode updates over every track.
 
     Returns
     -------
@@ -196,8 +201,15 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     metrics_rng = np.random.default_rng(metrics_ss)
     mcfg = manager_config or TrackManagerConfig(association=AssociationConfig())
 
+    made: list = []
+
     def factory(track_id, ss):
-        return SessionTrack(Filter(cfg, sensor), ss, predict_particles=predict_particles)
+        if gaussian is not None and gaussian.enabled:
+            filt = GaussianModeFilter(cfg, sensor, gaussian=gaussian)
+            made.append(filt)
+        else:
+            filt = Filter(cfg, sensor)
+        return SessionTrack(filt, ss, predict_particles=predict_particles)
 
     mgr = TrackManager(factory, mcfg, tracker_ss)
     batches = sc.batches[:max_batches] if max_batches else sc.batches
@@ -326,5 +338,6 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         "clutter_rate": float(sc.clutter_rate), "objects": list(sc.labels), "sites": list(sc.sites),
         "manager_config": jsonable(mcfg), "single_target": single,
         "truth_trajectories": _truth_trajectories(sc, [b.t_s for b in batches[:len(steps)]], known),
+        "n_gaussian_updates": int(sum(f.n_gaussian for f in made)),
         "total_runtime_s": time.perf_counter() - t_total,
     }

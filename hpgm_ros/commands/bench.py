@@ -7,6 +7,9 @@ to FILE.  Put NAMEs before ``--json`` (``bench propagate --json``).
 
 ``persist``: snapshot write/load and journal append costs (see :func:`bench_persist`).
 
+``catalog`` (run alone, not by a bare ``bench``): the catalog under load, with its own options and
+JSON contract (:mod:`hpgm_ros.commands.bench_catalog`).
+
 ``propagate``: the batch CR3BP propagator (:func:`hpgm_ros.astro.dynamics.propagate`, DOP853,
 rtol 1e-10, atol 1e-12) against the same particles carried one by one with
 ``scipy.integrate.solve_ivp`` (the authors' way), for two clouds:
@@ -611,6 +614,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_blas_threads_argument(parser)
     parser.add_argument("--persist-dir", default=".",
                         help="directory for the 'persist' benchmark's files (default: current directory)")
+    from hpgm_ros.commands.bench_catalog import add_catalog_arguments
+    add_catalog_arguments(parser)
 
 
 def _propagator_threads() -> int:
@@ -660,6 +665,12 @@ def _table(doc: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.names and args.names[0] == "catalog":   # its own contract (hpgm_ros.commands.bench_catalog)
+        if len(args.names) > 1:
+            print("bench: 'catalog' runs alone", file=sys.stderr)
+            return 2
+        from hpgm_ros.commands.bench_catalog import run_catalog
+        return run_catalog(args)
     names = args.names or list(BENCHMARKS)
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:

@@ -58,9 +58,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hpgm_ros.astro.frames import FrameModel, Site
-from hpgm_ros.filters.hpgm import Filter, FilterConfig
+from hpgm_ros.filters.hpgm import FilterConfig
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig, GaussianModeFilter
 from hpgm_ros.tracking.persistence import (
     JournalEntry,
     ObservationJournal,
@@ -101,7 +102,10 @@ class CatalogConfig:
     policies; ``predict_particles``: particles propagated per track for its predicted
     measurement density; ``batch_tolerance_s``: epochs of one site this close are one batch, s;
     ``clutter_density``: false detections per rad^2 of (az, el) the association assumes;
-    ``site_tolerance_deg``: largest lat/lon difference from a table entry, deg.
+    ``site_tolerance_deg``: largest lat/lon difference from a table entry, deg;
+    ``gaussian``: every track's Gaussian mode (:mod:`hpgm_ros.tracking.gaussian_mode`; on by
+    default: a confirmed track whose refined posterior is one adequate Gaussian runs a UKF
+    update instead of its particles, docs/CATALOG.md "Gaussian mode").
     """
 
     manager: TrackManagerConfig = field(default_factory=TrackManagerConfig)
@@ -110,6 +114,7 @@ class CatalogConfig:
     batch_tolerance_s: float = 1e-3
     clutter_density: float = 0.0
     site_tolerance_deg: float = 1e-6
+    gaussian: GaussianModeConfig = field(default_factory=GaussianModeConfig)
 
     def __post_init__(self) -> None:
         if not self.batch_tolerance_s >= 0.0 or not self.clutter_density >= 0.0 or not self.site_tolerance_deg >= 0:
@@ -176,12 +181,16 @@ class Catalog:
         (moved aside).
     log : logger (default the ``hpgm_ros.catalog`` logging logger).
     sigma_rad : the sensors' default noise sigma, rad (only the filters' fingerprint uses it).
+    executor : computes each batch's per-track predictions and updates elsewhere (a Dask cluster:
+        :class:`hpgm_ros.commands.catalog_dask.DaskExecutor`; :mod:`hpgm_ros.tracking.parallel`);
+        None: in this process.  Results are those of the serial run; this object stays the one
+        writer of the catalog's state and files.
     """
 
     def __init__(self, filter_config: FilterConfig, model: FrameModel, sites: dict[str, Site], *,
                  config: CatalogConfig = CatalogConfig(), seed: np.random.SeedSequence | int = 0,
                  state_dir: str | None = None, on_mismatch: str = "refuse", log=None, sigma_rad=None,
-                 clock=None):
+                 clock=None, executor=None):
         if not sites:
             raise ValueError("the catalog needs at least one site")
         if on_mismatch not in ("refuse", "fresh"):
@@ -213,7 +222,7 @@ class Catalog:
         self._lock_file = None
         self.resumed_from: dict | None = None
         self.persist_error = ""
-        self.manager = TrackManager(self._factory, config.manager, self.seed)
+        self.manager = TrackManager(self._factory, config.manager, self.seed, executor=executor)
         jpath = None if self.state_dir is None else os.path.join(self.state_dir, "catalog.journal")
         self.journal = ObservationJournal(jpath, self.fingerprint)
         if self.state_dir is not None:
@@ -229,7 +238,9 @@ class Catalog:
         d = self._track_dir(track_id)
         store = None if d is None else FileStore(os.path.join(d, "state"), self.on_mismatch)
         on_close = None if d is None else (lambda d=d: self._remove_track_dir(d))
-        return SessionTrack(Filter(self.filter_config, self.sensor), ss, self.config.predict_particles, store=store,
+        # with gaussian.enabled False the filter is the method's (and still primeable for an executor)
+        filt = GaussianModeFilter(self.filter_config, self.sensor, gaussian=self.config.gaussian)
+        return SessionTrack(filt, ss, self.config.predict_particles, store=store,
                             config=self.config.session, epoch_unix_s=self.epoch_unix_s, on_close=on_close)
 
     def _remove_track_dir(self, d: str) -> None:

@@ -76,10 +76,12 @@ from hpgm_ros.filters.hpgm import Filter, FilterState
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.tracking.association import Assignment, AssociationConfig, PredictedMeasurement, associate
+from hpgm_ros.tracking.gaussian_mode import GaussianModeFilter, gaussian_eligible, predict_gaussian_measurement
+from hpgm_ros.tracking.parallel import SerialExecutor, generator_at
 from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession
 
 __all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "TrackManager",
-           "SessionTrack", "predicted_measurement_of"]
+           "SessionTrack", "predicted_measurement_of", "compute_prediction", "compute_update"]
 
 TRACK_STATUSES = ("tentative", "confirmed", "deleted")
 
@@ -204,13 +206,18 @@ class TrackManager:
     config : :class:`TrackManagerConfig`.
     seed : ``numpy.random.SeedSequence`` (or int) of the run: UUIDs come from a generator on
         its first child, each track's estimator gets a further child.
+    executor : computes the batch's per-track predictions, updates and first updates of the
+        births elsewhere (:mod:`hpgm_ros.tracking.parallel`; estimators with ``prediction_item`` /
+        ``update_item``, i.e. :class:`SessionTrack`); None: in the loop, in this process.  The
+        results are those of the serial run; the loop below still commits every one in order.
     """
 
     _FAILURES = (RuntimeError, ValueError, np.linalg.LinAlgError)
 
     def __init__(self, factory: Factory, config: TrackManagerConfig = TrackManagerConfig(),
-                 seed: np.random.SeedSequence | int = 0):
+                 seed: np.random.SeedSequence | int = 0, executor=None):
         self.factory = factory
+        self.executor = executor
         self.config = config
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
         id_ss, self._track_ss = ss.spawn(2)
@@ -288,7 +295,13 @@ class TrackManager:
         mask = math.radians(self.config.min_elevation_deg)
         expected, preds = [], []
         live = self.live()
-        for tr in [t for t in live if t.status == "confirmed"] + [t for t in live if t.status != "confirmed"]:
+        order = [t for t in live if t.status == "confirmed"] + [t for t in live if t.status != "confirmed"]
+        ex = None if self.executor is None or isinstance(self.executor, SerialExecutor) else self.executor
+        if ex is not None:
+            self._farm(ex, compute_prediction, [(tr, tr.estimator.prediction_item(t_s, site)) for tr in order
+                                                if hasattr(tr.estimator, "prediction_item")],
+                       lambda tr, item, res: tr.estimator.prime_prediction(t_s, site, res))
+        for tr in order:
             try:
                 pm = tr.estimator.predict_measurement(t_s, site)
             except self._FAILURES:
@@ -300,6 +313,10 @@ class TrackManager:
                 expected.append(tr)
                 preds.append(pm)
         a = associate(preds, ms, clutter_density, self.config.association)
+        if ex is not None:
+            work = [(tr, tr.estimator.update_item(ms[int(a.track_to_obs[j])])) for j, tr in enumerate(expected)
+                    if a.track_to_obs[j] >= 0 and hasattr(tr.estimator, "update_item")]
+            self._farm(ex, compute_update, work, lambda tr, item, res: tr.estimator.prime_update(item, res))
         obs_track: list = [None] * len(ms)
         confirmed, deleted, started = [], [], []
         served = on_updated is None
@@ -330,7 +347,18 @@ class TrackManager:
         cfg = self.config
         n_born = n_rate = n_cap = 0
         n_tentative = len(self.live("tentative"))
-        for i in np.flatnonzero(a.obs_to_track < 0):
+        cands = np.flatnonzero(a.obs_to_track < 0)
+        made = {}
+        n_try = min(cands.size, cfg.max_births_per_batch)
+        if ex is not None and n_try and n_tentative + n_try <= cfg.max_tentative_tracks:
+            # every one of the first n_try is attempted whatever the others' outcome: make them in the
+            # serial order (the same id and stream draws), compute their first updates, commit below
+            for i in cands[:n_try]:
+                tid, ub = self._new_id()
+                made[int(i)] = (tid, ub, self.factory(tid, self._track_ss.spawn(1)[0]))
+            work = [((i, est), est.update_item(ms[i])) for i, (_, _, est) in made.items() if hasattr(est, "update_item")]
+            self._farm(ex, compute_update, work, lambda key, item, res: key[1].prime_update(item, res))
+        for i in cands:
             if n_born >= cfg.max_births_per_batch:
                 n_rate += 1
                 continue
@@ -338,8 +366,12 @@ class TrackManager:
                 n_cap += 1
                 continue
             n_born += 1
-            tid, ub = self._new_id()
-            tr = Track(tid, ub, self.factory(tid, self._track_ss.spawn(1)[0]), created_at_update=k)
+            if int(i) in made:
+                tid, ub, est = made[int(i)]
+            else:
+                tid, ub = self._new_id()
+                est = self.factory(tid, self._track_ss.spawn(1)[0])
+            tr = Track(tid, ub, est, created_at_update=k)
             try:
                 if tr.estimator.update(ms[i]) is False:
                     self._discard(tr)
@@ -363,6 +395,16 @@ class TrackManager:
         self.n_births_refused_cap += n_cap
         return BatchReport(k, float(t_s), tuple(obs_track), tuple(t.id for t in expected), tuple(started),
                            tuple(confirmed), tuple(deleted), a, n_rate, n_cap)
+
+
+    @staticmethod
+    def _farm(ex, fn, work, prime) -> None:
+        """``fn`` on every item of ``work`` ((key, item | None) pairs) by ``ex``; ``prime(key, item, result)``."""
+        work = [(key, item) for key, item in work if item is not None]
+        if not work:
+            return
+        for (key, item), res in zip(work, ex.map(fn, [item for _, item in work]), strict=True):
+            prime(key, item, res)
 
 
 def _key(site: Site) -> tuple[float, float, float]:
@@ -401,6 +443,40 @@ def predicted_measurement_of(filt: Filter, st: FilterState, t_s: float, site: Si
     return PredictedMeasurement(mix.weights, z_hat, Pzz)
 
 
+_TASK_FAILURES = (RuntimeError, ValueError, ArithmeticError, np.linalg.LinAlgError)
+
+
+def compute_prediction(item) -> tuple:
+    """``item`` = (filter, state, predict generator state, t_s, site, n_particles, gaussian):
+    ``("ok", PredictedMeasurement | None, generator state after)`` or ``("error", exception)``."""
+    filt, st, rng_state, t_s, site, n, gaussian = item
+    rng = generator_at(rng_state)
+    try:
+        if gaussian:
+            pm = predict_gaussian_measurement(filt, st, t_s, site)
+        else:
+            pm = predicted_measurement_of(filt, st, t_s, site, rng, n)
+    except _TASK_FAILURES as exc:
+        return ("error", exc)
+    return ("ok", pm, rng.bit_generator.state)
+
+
+def compute_update(item) -> tuple:
+    """``item`` = (filter, state, measurement, filter generator state): ``("ok", new state, StepInfo,
+    generator state after, Gaussian updates, returns to particles)`` of ``filter.update`` (the
+    counters of a :class:`~hpgm_ros.tracking.gaussian_mode.GaussianModeFilter`, else 0), or
+    ``("error", exception)`` (the local re-run raises it again)."""
+    filt, st, meas, rng_state = item
+    rng = generator_at(rng_state)
+    g0, r0 = getattr(filt, "n_gaussian", 0), getattr(filt, "n_returns", 0)
+    try:
+        new, info = filt.update(st, meas, rng)
+    except Exception as exc:  # noqa: BLE001 - re-raised by the local run, under the session's custody policy
+        return ("error", exc)
+    return ("ok", new, info, rng.bit_generator.state, getattr(filt, "n_gaussian", 0) - g0,
+            getattr(filt, "n_returns", 0) - r0)
+
+
 class SessionTrack:
     """A :class:`TrackEstimator` over one :class:`~hpgm_ros.tracking.session.TrackingSession`.
 
@@ -417,6 +493,11 @@ class SessionTrack:
 
     Streams: ``seed.spawn(2)``: the filter's generator (the session's; replaced by the saved one
     on a resume) and the prediction's.
+
+    Gaussian mode (``filt`` a :class:`~hpgm_ros.tracking.gaussian_mode.GaussianModeFilter`): before
+    each update the filter is told whether the session's committed records allow a Gaussian update
+    (:func:`~hpgm_ros.tracking.gaussian_mode.gaussian_eligible`) and reads the session's monitor;
+    a Gaussian-mode estimate predicts its measurement from its sigma points (no particles drawn).
     """
 
     def __init__(self, filt: Filter, seed: np.random.SeedSequence, predict_particles: int = 1000, *,
@@ -433,6 +514,9 @@ class SessionTrack:
         self.predict_particles = int(predict_particles)
         self.last: StepResult | None = None
         self._on_close = on_close
+        self._primed_prediction: tuple | None = None
+        if isinstance(filt, GaussianModeFilter):
+            filt.monitor = self.session.monitor
 
     @property
     def filter(self) -> Filter:
@@ -447,7 +531,10 @@ class SessionTrack:
         stamp = s.epoch_unix_s + float(measurement.t_s) if stamp_unix_s is None else float(stamp_unix_s)
         receipt = s.submit(measurement, stamp, now_monotonic=-math.inf)
         used = False
+        filt = s.filter
         while True:
+            if isinstance(filt, GaussianModeFilter):
+                filt.allow_gaussian = gaussian_eligible(s.history[-64:], filt.gaussian)
             r = s.process_next(math.inf)
             if r is None:
                 break
@@ -457,7 +544,48 @@ class SessionTrack:
             used = r.outcome == "updated" and abs(r.t_s - float(measurement.t_s)) <= 1e-9
         return receipt.accepted and used
 
+    # ---------------------------------------------------------------- parallel seam (tracking/parallel.py)
+    def prediction_item(self, t_s: float, site: Site | None) -> tuple:
+        """The argument of :func:`~hpgm_ros.tracking.parallel.compute_prediction` for this track now."""
+        filt, st = self.session.filter, self.session.state
+        g = isinstance(filt, GaussianModeFilter) and filt.is_gaussian_state(st)
+        return (filt, st, self._predict_rng.bit_generator.state, float(t_s), site, self.predict_particles, g)
+
+    def prime_prediction(self, t_s: float, site: Site | None, result: tuple) -> None:
+        """The next :meth:`predict_measurement` at ``t_s`` from ``site`` of the current estimate returns
+        ``result`` (of :func:`~hpgm_ros.tracking.parallel.compute_prediction`)."""
+        self._primed_prediction = (float(t_s), site, self.session.state, self._predict_rng.bit_generator.state, result)
+
+    def update_item(self, measurement: AnglesMeasurement) -> tuple | None:
+        """The argument of :func:`~hpgm_ros.tracking.parallel.compute_update` for the filter update
+        ``update(measurement)`` will ask for (None when the session has other work queued or its
+        filter cannot be primed: then it is computed in place)."""
+        s = self.session
+        filt = s.filter
+        if not isinstance(filt, GaussianModeFilter) or s.queue_depth:
+            return None
+        filt.allow_gaussian = gaussian_eligible(s.history[-64:], filt.gaussian)
+        return (filt, s.state, measurement, s.rng.bit_generator.state)
+
+    def prime_update(self, item: tuple, result: tuple) -> None:
+        """Prime the filter with ``result`` of :func:`~hpgm_ros.tracking.parallel.compute_update` on ``item``."""
+        if result[0] != "ok":
+            return
+        filt, st, meas, rng_before = item
+        filt.prime(st, meas, rng_before, (result[1], result[2]), result[3], result[4], result[5])
+
     def predict_measurement(self, t_s: float, site: Site | None) -> PredictedMeasurement | None:
+        filt, st = self.session.filter, self.session.state
+        p, self._primed_prediction = self._primed_prediction, None
+        if (p is not None and p[0] == float(t_s) and p[1] == site and p[2] is st
+                and p[3] == self._predict_rng.bit_generator.state):
+            res = p[4]
+            if res[0] != "ok":
+                raise res[1]
+            self._predict_rng.bit_generator.state = res[2]
+            return res[1]
+        if isinstance(filt, GaussianModeFilter) and filt.is_gaussian_state(st):
+            return predict_gaussian_measurement(filt, st, t_s, site)
         return predicted_measurement_of(self.session.filter, self.session.state, t_s, site, self._predict_rng,
                                         self.predict_particles)
 

@@ -1,0 +1,234 @@
+"""The catalog under load: N objects seen from S sites every C seconds, cost, latency and accuracy.
+
+:func:`load_batches` makes the observations: object i is the NRHO, the butterfly or the L2
+approach (i mod 3) at t = 0 displaced by N(0, 3000 km) per position axis and N(0, 5 m/s) per
+velocity axis, propagated with the CR3BP of the default frame model; the sites are College
+Station, Teide, Siding Spring and then further sites spread in longitude (:func:`load_sites`);
+every site observes every object once per cadence ``C`` (site k at the offset ``k C / S``; 1.5
+arcsec noise), so each batch is one site's epoch with N shuffled detections.  Visibility is
+ignored (every object from every site at every epoch, the elevation mask off): a load test, the
+worst case.
+
+:func:`run_catalog_load` runs them through :class:`~hpgm_ros.tracking.catalog.Catalog` (the
+catalog node's core: association, initiation, one tracking session per track, the Gaussian mode
+of its config), back to back, optionally with an executor (Dask, :mod:`hpgm_ros.tracking.parallel`).
+Per batch it measures the wall time and the CPU time of this process plus, with an executor that
+reports it (``cpu_s()``), of its workers.  Real time is replayed from the wall times with one
+committing process: batch k arrives at its sensor epoch, starts when it has arrived and the
+previous batch is done, and its *latency* is its end minus its arrival.  Figures of the steady
+state leave out the first ``warmup_min`` minutes (the initiation: every track's PGM-II updates;
+the latencies of the steady state still carry any backlog the start left).
+
+Accuracy: for the first ``reference_objects`` objects the same filter (particles throughout, no
+Gaussian mode, no association) runs once over that object's own labelled detections; each
+confirmed track is matched to the object whose detections it took most often, and
+``sigma_ratio_to_single_median`` is the median over the referenced objects of the track's final
+position sigma (sqrt of the trace of its position covariance, km) over the reference's.
+``consistent_tracks`` counts the confirmed matched tracks whose truth passes NEES <= 22.46 and
+HPD <= 0.999 (:func:`~hpgm_ros.filters.metrics.is_consistent`).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import Counter
+
+import numpy as np
+
+from hpgm_ros.analysis.experiment import build_config
+from hpgm_ros.astro.constants import ARCSEC_RAD
+from hpgm_ros.astro.frames import FrameModel, Site
+from hpgm_ros.astro.propagation import propagate_eci
+from hpgm_ros.filters.hpgm import Filter
+from hpgm_ros.filters.metrics import is_consistent, step_metrics
+from hpgm_ros.scenarios.multi import SITES
+from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.tracking.catalog import Catalog, CatalogConfig
+from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
+from hpgm_ros.tracking.tracks import SessionTrack, TrackManagerConfig
+
+__all__ = ["CATALOG_BENCH_KEYS", "load_sites", "load_batches", "replay_latency", "run_catalog_load"]
+
+#: The keys of ``bench catalog --json`` (its contract), in this order.
+CATALOG_BENCH_KEYS = ("objects", "sites", "cadence_s", "particles", "workers", "cpu_s_per_min", "wall_s_per_min",
+                      "latency_p50_s", "latency_p99_s", "keeps_up", "sigma_ratio_to_single_median",
+                      "consistent_tracks", "confirmed_tracks")
+
+
+def load_sites(n: int) -> dict[str, Site]:
+    """``n`` sites: College Station, Teide, Siding Spring, then ``site_k`` at latitude +-30 deg,
+    longitudes spread evenly from 0 deg E (height 1000 m)."""
+    if n < 1:
+        raise ValueError(f"need at least one site, got {n}")
+    out = dict(list(SITES.items())[:n])
+    for k in range(len(out), n):
+        out[f"site_{k}"] = Site(30.0 if k % 2 else -30.0, -180.0 + 360.0 * k / n, 1000.0)
+    return out
+
+
+def load_batches(n_objects: int, sites: dict[str, Site], cadence_s: float, minutes: float, seed: int,
+                 model: FrameModel, sigma_arcsec: float = 1.5):
+    """``(batches, x0)``: batches ``[(t_s, site_name, [AnglesMeasurement], labels)]`` in epoch order
+    (``labels[j]``: the object index of measurement j) and the truths (n_objects, 6) ECI at t = 0."""
+    if n_objects < 1 or not cadence_s > 0.0 or not minutes > 0.0:
+        raise ValueError("need objects >= 1, cadence_s > 0 and minutes > 0")
+    rng = np.random.default_rng(seed)
+    base = [build_scenario(name, model=model).truth_eci(0.0) for name in ("nrho", "butterfly", "l2")]
+    x0 = np.array([base[i % 3] for i in range(n_objects)], dtype=float)
+    x0[:, :3] += rng.normal(0.0, 3000.0, (n_objects, 3))
+    x0[:, 3:] += rng.normal(0.0, 0.005, (n_objects, 3))
+    n_epochs = max(1, int(math.floor(60.0 * minutes / cadence_s + 1e-9)))
+    names = list(sites)
+    epochs = sorted((cadence_s * k + cadence_s * j / len(names), name)
+                    for k in range(n_epochs) for j, name in enumerate(names))
+    sig = sigma_arcsec * ARCSEC_RAD
+    out, x, t = [], x0.copy(), 0.0
+    for t_s, name in epochs:
+        if t_s != t:
+            x, t = propagate_eci(x, t, t_s, model).states_eci, t_s
+        site = sites[name]
+        z = AzElModel(site, model).predict(x, t_s) + rng.normal(0.0, sig, (n_objects, 2))
+        z[:, 0] %= 2.0 * math.pi
+        perm = rng.permutation(n_objects)
+        ms = [AnglesMeasurement(t_s, z[i], (sig, sig), site=site) for i in perm]
+        out.append((t_s, name, ms, [int(i) for i in perm]))
+    return out, x0
+
+
+def replay_latency(arrivals: np.ndarray, costs: np.ndarray) -> np.ndarray:
+    """Latency of each batch (s) with one worker: start = max(arrival, previous end)."""
+    end = -math.inf
+    lat = np.empty(len(costs))
+    for k, (a, c) in enumerate(zip(arrivals, costs, strict=True)):
+        end = max(a, end) + c
+        lat[k] = end - a
+    return lat
+
+
+def _truth_at(x0: np.ndarray, t_s: float, model) -> np.ndarray:
+    return x0 if t_s == 0.0 else propagate_eci(x0, 0.0, t_s, model).states_eci
+
+
+def _sigma_km(st) -> float:
+    _, cov = st.mixture.moment_match()
+    return float(math.sqrt(max(float(np.trace(cov[:3, :3])), 0.0)))
+
+
+def _load_average() -> list[float] | None:
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: float, *, particles: int,
+                     method: str = "hpgm-refine", seed: int = 1, executor=None,
+                     gaussian: GaussianModeConfig | None = None, warmup_min: float | None = None,
+                     reference_objects: int = 10, predict_particles: int = 1000,
+                     metric_samples: int = 2000, progress=None) -> dict:
+    """Run the load (module docstring); returns the :data:`CATALOG_BENCH_KEYS` and ``details``.
+
+    ``gaussian``: the tracks' Gaussian mode (None: the catalog's default); ``warmup_min``: minutes
+    left out of the steady state (None: a third of ``minutes``, at most 10); ``reference_objects``:
+    objects run single-target for the accuracy ratio (0: none, the ratio is NaN; -1: all).
+    """
+    model = FrameModel()
+    sites = load_sites(n_sites)
+    batches, x0 = load_batches(n_objects, sites, cadence_s, minutes, seed, model)
+    cfg = build_config(method, particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    g = GaussianModeConfig() if gaussian is None else gaussian
+    ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0), predict_particles=predict_particles,
+                         gaussian=g)
+    cat = Catalog(cfg, model, sites, config=ccfg, seed=np.random.SeedSequence(seed).spawn(3)[0], executor=executor)
+    workers = int(getattr(executor, "workers", 1)) if executor is not None else 1
+    remote_cpu = getattr(executor, "cpu_s", None)
+    cpu, wall, arrivals = [], [], []
+    track_labels: dict[str, Counter] = {}
+    load_before = _load_average()
+    for t_s, _name, ms, labels in batches:
+        r0 = remote_cpu() if remote_cpu is not None else 0.0
+        c0, w0 = time.process_time(), time.perf_counter()
+        for m in ms:
+            cat.submit(m)
+        res = cat.flush()
+        w = time.perf_counter() - w0
+        c = time.process_time() - c0 + ((remote_cpu() - r0) if remote_cpu is not None else 0.0)
+        cpu.append(c)
+        wall.append(w)
+        arrivals.append(t_s)
+        for r in res:
+            for j, tid in enumerate(r.report.obs_track):
+                if tid is not None:
+                    track_labels.setdefault(tid, Counter())[labels[j]] += 1
+        if progress is not None:
+            progress({"t_s": t_s, "cpu_s": c, "wall_s": w, "confirmed": len(cat.manager.live("confirmed"))})
+    load_after = _load_average()
+    arr, cpu_a, wall_a = np.array(arrivals), np.array(cpu), np.array(wall)
+    warm = min(10.0, minutes / 3.0) if warmup_min is None else float(warmup_min)
+    steady = arr >= 60.0 * warm
+    if not steady.any():
+        steady = np.ones_like(arr, dtype=bool)
+    span_min = (arr[steady].max() - arr[steady].min() + cadence_s) / 60.0
+    lat = replay_latency(arr, wall_a)
+    cpu_per_min = float(cpu_a[steady].sum() / span_min)
+    wall_per_min = float(wall_a[steady].sum() / span_min)
+
+    # ---- accuracy: confirmed tracks against the truth and against single-target runs
+    confirmed = cat.manager.live("confirmed")
+    first_site = next(iter(sites.values()))
+    sensor = AzElModel(first_site, model)
+    metrics_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[1])
+    n_ref = n_objects if reference_objects < 0 else min(int(reference_objects), n_objects)
+    by_label: dict[int, object] = {}
+    n_consistent, n_gauss = 0, 0
+    for tr in confirmed:
+        st = tr.estimator.state
+        n_gauss += int(getattr(tr.estimator.filter, "n_gaussian", 0))
+        cnt = track_labels.get(tr.id)
+        if st.mixture is None or not cnt:
+            continue
+        lab = cnt.most_common(1)[0][0]
+        truth = _truth_at(x0[lab:lab + 1], st.t_s, model)[0]
+        try:
+            m = step_metrics(st.mixture, st.t_s, first_site, model, metrics_rng, truth_eci=truth,
+                             n_samples=metric_samples)
+            n_consistent += bool(is_consistent(m.nees, m.truth_hpd))
+        except ValueError:
+            pass
+        if lab < n_ref and lab not in by_label:
+            by_label[lab] = st
+    ratios = []
+    ref_ss = np.random.SeedSequence(seed).spawn(3)[2]
+    for lab, child in zip(range(n_ref), ref_ss.spawn(n_ref), strict=True):
+        if lab not in by_label:
+            continue
+        est = SessionTrack(Filter(cfg, sensor), child, predict_particles=predict_particles)
+        try:
+            for _t, _n, ms, labels in batches:
+                est.update(ms[labels.index(lab)])
+        except (RuntimeError, ValueError, np.linalg.LinAlgError):
+            continue
+        if est.state.mixture is not None:
+            ratios.append(_sigma_km(by_label[lab]) / _sigma_km(est.state))
+    cat.close()
+    doc = {"objects": int(n_objects), "sites": int(n_sites), "cadence_s": float(cadence_s), "particles": int(particles),
+           "workers": workers, "cpu_s_per_min": cpu_per_min, "wall_s_per_min": wall_per_min,
+           "latency_p50_s": float(np.percentile(lat[steady], 50)), "latency_p99_s": float(np.percentile(lat[steady], 99)),
+           "keeps_up": bool(wall_per_min <= 60.0),
+           "sigma_ratio_to_single_median": float(np.median(ratios)) if ratios else math.nan,
+           "consistent_tracks": int(n_consistent), "confirmed_tracks": len(confirmed)}
+    doc["details"] = {
+        "method": method, "minutes": float(minutes), "warmup_min": warm, "batches": len(batches),
+        "observations": int(sum(len(b[2]) for b in batches)), "tracks_started": cat.manager.n_births,
+        "gaussian_mode": bool(g.enabled), "gaussian_updates": n_gauss,
+        "cpu_total_s": float(cpu_a.sum()), "wall_total_s": float(wall_a.sum()),
+        "batch_wall_max_s": float(wall_a.max()), "batch_wall_steady_max_s": float(wall_a[steady].max()),
+        "latency_max_s": float(lat.max()), "latency_last_s": float(lat[-1]),
+        "cpu_per_observation_steady_s": float(cpu_a[steady].sum() / max(1, sum(len(b[2]) for b, s in
+                                                                                zip(batches, steady, strict=True) if s))),
+        "sigma_ratios": [float(r) for r in ratios], "reference_objects": n_ref,
+        "load_average_before": load_before, "load_average_after": load_after, "cpus": os.cpu_count()}
+    return doc
