@@ -18,9 +18,11 @@ import argparse
 import json
 import math
 import statistics
+import time
 
 from hpgm_ros.analysis.multi_experiment import run_multi_experiment
 from hpgm_ros.filters.hpgm import METHODS
+from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
 from hpgm_ros.tracking.tracks import TrackManagerConfig
 
 
@@ -47,15 +49,20 @@ def main() -> int:
     ap.add_argument("--new-site-inflation", type=float, default=TrackManagerConfig().new_site_inflation,
                     help="TrackManagerConfig.new_site_inflation (default %(default)g; 1 = off)")
     ap.add_argument("--n-pgm2", type=int, default=None, help="PGM-II updates per track (default the filter's)")
+    ap.add_argument("--gaussian", choices=("on", "off"), default="off",
+                    help="the Gaussian mode of every track (hpgm_ros/tracking/gaussian_mode.py; the reference runs "
+                         "never use it; default off, the multi-target run's default)")
     ap.add_argument("--no-reference", action="store_true",
                     help="skip the single-target reference runs (false-track counts only)")
     args = ap.parse_args()
     rows = []
     for seed in args.seeds:
+        cpu0 = time.process_time()
         r = run_multi_experiment(args.particles, seed, args.clutter_rate, method=args.method, metric_samples=5000,
                                  manager_config=TrackManagerConfig(new_site_inflation=args.new_site_inflation),
                                  config_overrides={"n_pgm2": args.n_pgm2} if args.n_pgm2 else None,
-                                 single_target_reference=not args.no_reference)
+                                 single_target_reference=not args.no_reference,
+                                 gaussian=GaussianModeConfig() if args.gaussian == "on" else None)
         row = {"seed": seed, "tracks": [(t["truth_label"], t["confirmed_at_update"], t["n_associated"],
                                          (t["final"] or {}).get("std_enu"), (t["final"] or {}).get("consistent"),
                                          (t["final"] or {}).get("nees"), (t["final"] or {}).get("truth_hpd"))
@@ -67,6 +74,8 @@ def main() -> int:
                "single_consistent": {k: (v or {}).get("consistent") for k, v in (r["single_target"] or {}).items()},
                "false_tracks": r["false_tracks"], "swaps": r["swaps"], "missed": r["missed_objects"],
                "time_to_confirm_s": r["time_to_confirm_s"], "runtime_s": r["total_runtime_s"],
+               "cpu_s": time.process_time() - cpu0, "tracker_cpu_s": r["tracker_cpu_s"],
+               "gaussian_updates": r["n_gaussian_updates"],
                "max_batch_s": max(s["runtime_s"] for s in r["steps"])}
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -89,6 +98,9 @@ def main() -> int:
               f"time to confirm median {statistics.median(ttc) / 60 if ttc else float('nan'):.0f} min")
     print(f"  false tracks per seed {[r['false_tracks'] for r in rows]}, swaps {[r['swaps'] for r in rows]}, "
           f"missed objects {sum(len(r['missed']) for r in rows)}")
+    print(f"  Gaussian-mode updates per seed {[r['gaussian_updates'] for r in rows]}, tracker CPU per seed "
+          f"{[round(r['tracker_cpu_s'], 1) for r in rows]} s (with the references and scoring "
+          f"{[round(r['cpu_s']) for r in rows]} s)")
     print(f"  run time median {statistics.median(r['runtime_s'] for r in rows):.0f} s, "
           f"max {max(r['runtime_s'] for r in rows):.0f} s, slowest batch {max(r['max_batch_s'] for r in rows):.1f} s")
     return 0

@@ -38,12 +38,12 @@ import numpy as np
 
 from hpgm_ros.analysis.experiment import build_config
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.astro.frames import FrameModel, Site
+from hpgm_ros.astro.frames import FrameModel, Site, synodic_to_eci
 from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.filters.hpgm import Filter
 from hpgm_ros.filters.metrics import is_consistent, step_metrics
 from hpgm_ros.scenarios.multi import SITES
-from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.scenarios.trajectories import SCENARIOS
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.tracking.catalog import Catalog, CatalogConfig
@@ -76,7 +76,9 @@ def load_batches(n_objects: int, sites: dict[str, Site], cadence_s: float, minut
     if n_objects < 1 or not cadence_s > 0.0 or not minutes > 0.0:
         raise ValueError("need objects >= 1, cadence_s > 0 and minutes > 0")
     rng = np.random.default_rng(seed)
-    base = [build_scenario(name, model=model).truth_eci(0.0) for name in ("nrho", "butterfly", "l2")]
+    # the scenarios' synodic states at t = 0 in the model's ECI (what build_scenario(...).truth_eci(0) is)
+    base = [np.asarray(synodic_to_eci(SCENARIOS[name].orbit()[0][None], 0.0, model), dtype=float).reshape(6)
+            for name in ("nrho", "butterfly", "l2")]
     x0 = np.array([base[i % 3] for i in range(n_objects)], dtype=float)
     x0[:, :3] += rng.normal(0.0, 3000.0, (n_objects, 3))
     x0[:, 3:] += rng.normal(0.0, 0.005, (n_objects, 3))

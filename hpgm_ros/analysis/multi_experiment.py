@@ -153,7 +153,8 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     gaussian : every track's Gaussian mode (:mod:`hpgm_ros.tracking.gaussian_mode`; None or
         ``enabled=False``: particles throughout); the single-target reference runs never use it
         (particles throughout: the precision the Gaussian mode must keep). ``n_gaussian_updates``
-        counts the Gaussian-mode updates over every track.
+        counts the Gaussian-mode updates over every track; ``tracker_cpu_s`` is the CPU time (this
+        process) of the tracker's batches (association and track updates, not the scoring).
 
     Returns
     -------
@@ -223,6 +224,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     first_det = {}
     history: dict[str, list] = {}
     failed_at, error = None, None
+    tracker_cpu = 0.0
     for b in batches:
         t0 = time.perf_counter()
         for lab in b.labels:
@@ -230,11 +232,13 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
                 known.append(lab)
                 first_det[lab] = b.t_s
         dens = sc.clutter_density(np.array([m.el_rad for m in b.measurements]))
+        c0 = time.process_time()
         try:
             rep = mgr.process(b.measurements, b.t_s, b.site, clutter_density=dens)
         except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:   # a bug, not a lost track
             failed_at, error = b.index + 1, f"{type(exc).__name__}: {exc}"
             break
+        tracker_cpu += time.process_time() - c0
         step_lab = {}
         for i, tid in enumerate(rep.obs_track):
             if tid is not None:
@@ -338,6 +342,6 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
         "clutter_rate": float(sc.clutter_rate), "objects": list(sc.labels), "sites": list(sc.sites),
         "manager_config": jsonable(mcfg), "single_target": single,
         "truth_trajectories": _truth_trajectories(sc, [b.t_s for b in batches[:len(steps)]], known),
-        "n_gaussian_updates": int(sum(f.n_gaussian for f in made)),
+        "n_gaussian_updates": int(sum(f.n_gaussian for f in made)), "tracker_cpu_s": tracker_cpu,
         "total_runtime_s": time.perf_counter() - t_total,
     }
