@@ -72,7 +72,7 @@ from hpgm_ros.astro.frames import Site
 from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.filters.faults import CustodyLost
 from hpgm_ros.filters.gating import predicted_measurements
-from hpgm_ros.filters.hpgm import Filter, FilterState
+from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.tracking.association import Assignment, AssociationConfig, PredictedMeasurement, associate
@@ -296,6 +296,9 @@ class TrackManager:
         expected, preds = [], []
         live = self.live()
         order = [t for t in live if t.status == "confirmed"] + [t for t in live if t.status != "confirmed"]
+        for tr in order:   # a confirmed track's estimator may take cheaper updates (Gaussian mode)
+            if hasattr(tr.estimator, "confirmed"):
+                tr.estimator.confirmed = tr.status == "confirmed"
         ex = None if self.executor is None or isinstance(self.executor, SerialExecutor) else self.executor
         if ex is not None:
             self._farm(ex, compute_prediction, [(tr, tr.estimator.prediction_item(t_s, site)) for tr in order
@@ -498,6 +501,8 @@ class SessionTrack:
     each update the filter is told whether the session's committed records allow a Gaussian update
     (:func:`~hpgm_ros.tracking.gaussian_mode.gaussian_eligible`) and reads the session's monitor;
     a Gaussian-mode estimate predicts its measurement from its sigma points (no particles drawn).
+    Only a track the manager has confirmed (``confirmed``, set by :meth:`TrackManager.process`)
+    takes Gaussian-mode updates.
     """
 
     def __init__(self, filt: Filter, seed: np.random.SeedSequence, predict_particles: int = 1000, *,
@@ -515,6 +520,8 @@ class SessionTrack:
         self.last: StepResult | None = None
         self._on_close = on_close
         self._primed_prediction: tuple | None = None
+        #: set by the manager: only a confirmed track may run Gaussian-mode updates
+        self.confirmed = False
         if isinstance(filt, GaussianModeFilter):
             filt.monitor = self.session.monitor
 
@@ -534,7 +541,7 @@ class SessionTrack:
         filt = s.filter
         while True:
             if isinstance(filt, GaussianModeFilter):
-                filt.allow_gaussian = gaussian_eligible(s.history[-64:], filt.gaussian)
+                filt.allow_gaussian = self.confirmed and gaussian_eligible(s.history[-64:], filt.gaussian)
             r = s.process_next(math.inf)
             if r is None:
                 break
@@ -554,6 +561,12 @@ class SessionTrack:
     def prime_prediction(self, t_s: float, site: Site | None, result: tuple) -> None:
         """The next :meth:`predict_measurement` at ``t_s`` from ``site`` of the current estimate returns
         ``result`` (of :func:`~hpgm_ros.tracking.parallel.compute_prediction`)."""
+        ok = isinstance(result, tuple) and (
+            (len(result) == 3 and result[0] == "ok" and isinstance(result[2], dict)
+             and (result[1] is None or isinstance(result[1], PredictedMeasurement)))
+            or (len(result) == 2 and result[0] == "error" and isinstance(result[1], Exception)))
+        if not ok:   # malformed: computed in place
+            return
         self._primed_prediction = (float(t_s), site, self.session.state, self._predict_rng.bit_generator.state, result)
 
     def update_item(self, measurement: AnglesMeasurement) -> tuple | None:
@@ -564,13 +577,15 @@ class SessionTrack:
         filt = s.filter
         if not isinstance(filt, GaussianModeFilter) or s.queue_depth:
             return None
-        filt.allow_gaussian = gaussian_eligible(s.history[-64:], filt.gaussian)
+        filt.allow_gaussian = self.confirmed and gaussian_eligible(s.history[-64:], filt.gaussian)
         return (filt, s.state, measurement, s.rng.bit_generator.state)
 
     def prime_update(self, item: tuple, result: tuple) -> None:
         """Prime the filter with ``result`` of :func:`~hpgm_ros.tracking.parallel.compute_update` on ``item``."""
-        if result[0] != "ok":
-            return
+        if not (isinstance(result, tuple) and len(result) == 6 and result[0] == "ok"
+                and isinstance(result[1], FilterState) and isinstance(result[2], StepInfo)
+                and isinstance(result[3], dict)):
+            return   # an error (the local run raises it again) or a malformed result: computed in place
         filt, st, meas, rng_before = item
         filt.prime(st, meas, rng_before, (result[1], result[2]), result[3], result[4], result[5])
 
