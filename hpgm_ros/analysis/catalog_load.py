@@ -147,7 +147,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     cat = Catalog(cfg, model, sites, config=ccfg, seed=np.random.SeedSequence(seed).spawn(3)[0], executor=executor)
     workers = int(getattr(executor, "workers", 1)) if executor is not None else 1
     remote_cpu = getattr(executor, "cpu_s", None)
-    cpu, wall, arrivals = [], [], []
+    cpu, wall, arrivals, local_cpu = [], [], [], []
     track_labels: dict[str, Counter] = {}
     load_before = _load_average()
     for t_s, _name, ms, labels in batches:
@@ -157,7 +157,9 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             cat.submit(m)
         res = cat.flush()
         w = time.perf_counter() - w0
-        c = time.process_time() - c0 + ((remote_cpu() - r0) if remote_cpu is not None else 0.0)
+        lc = time.process_time() - c0
+        c = lc + ((remote_cpu() - r0) if remote_cpu is not None else 0.0)
+        local_cpu.append(lc)
         cpu.append(c)
         wall.append(w)
         arrivals.append(t_s)
@@ -175,6 +177,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         steady = np.ones_like(arr, dtype=bool)
     span_min = (arr[steady].max() - arr[steady].min() + cadence_s) / 60.0
     lat = replay_latency(arr, wall_a)
+    lat_cpu = replay_latency(arr, cpu_a)
     cpu_per_min = float(cpu_a[steady].sum() / span_min)
     wall_per_min = float(wall_a[steady].sum() / span_min)
 
@@ -227,8 +230,14 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "observations": int(sum(len(b[2]) for b in batches)), "tracks_started": cat.manager.n_births,
         "gaussian_mode": bool(g.enabled), "gaussian_updates": n_gauss,
         "cpu_total_s": float(cpu_a.sum()), "wall_total_s": float(wall_a.sum()),
+        "local_cpu_total_s": float(sum(local_cpu)),   # this (committing) process alone
         "batch_wall_max_s": float(wall_a.max()), "batch_wall_steady_max_s": float(wall_a[steady].max()),
         "latency_max_s": float(lat.max()), "latency_last_s": float(lat[-1]),
+        # the same replay from the CPU times: what an otherwise idle machine would see (one committing process)
+        "latency_cpu_p50_s": float(np.percentile(lat_cpu[steady], 50)),
+        "latency_cpu_p99_s": float(np.percentile(lat_cpu[steady], 99)), "latency_cpu_max_s": float(lat_cpu.max()),
+        "keeps_up_cpu": bool(cpu_per_min <= 60.0 * workers),
+        "batch_t_s": arr.tolist(), "batch_cpu_s": cpu_a.tolist(), "batch_wall_s": wall_a.tolist(),
         "cpu_per_observation_steady_s": float(cpu_a[steady].sum() / max(1, sum(len(b[2]) for b, s in
                                                                                 zip(batches, steady, strict=True) if s))),
         "sigma_ratios": [float(r) for r in ratios], "reference_objects": n_ref,
