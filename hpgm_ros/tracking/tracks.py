@@ -552,11 +552,13 @@ class SessionTrack:
         return receipt.accepted and used
 
     # ---------------------------------------------------------------- parallel seam (tracking/parallel.py)
-    def prediction_item(self, t_s: float, site: Site | None) -> tuple:
-        """The argument of :func:`~hpgm_ros.tracking.parallel.compute_prediction` for this track now."""
+    def prediction_item(self, t_s: float, site: Site | None) -> tuple | None:
+        """The argument of :func:`compute_prediction` for this track now (None for a Gaussian-mode
+        estimate: its prediction is computed in place)."""
         filt, st = self.session.filter, self.session.state
-        g = isinstance(filt, GaussianModeFilter) and filt.is_gaussian_state(st)
-        return (filt, st, self._predict_rng.bit_generator.state, float(t_s), site, self.predict_particles, g)
+        if isinstance(filt, GaussianModeFilter) and filt.is_gaussian_state(st):
+            return None   # a few milliseconds of sigma points: cheaper here than a round trip to a worker
+        return (filt, st, self._predict_rng.bit_generator.state, float(t_s), site, self.predict_particles, False)
 
     def prime_prediction(self, t_s: float, site: Site | None, result: tuple) -> None:
         """The next :meth:`predict_measurement` at ``t_s`` from ``site`` of the current estimate returns
@@ -571,13 +573,15 @@ class SessionTrack:
 
     def update_item(self, measurement: AnglesMeasurement) -> tuple | None:
         """The argument of :func:`~hpgm_ros.tracking.parallel.compute_update` for the filter update
-        ``update(measurement)`` will ask for (None when the session has other work queued or its
-        filter cannot be primed: then it is computed in place)."""
+        ``update(measurement)`` will ask for (None when the session has other work queued, its
+        filter cannot be primed or the update is a Gaussian-mode one: then it is computed in place)."""
         s = self.session
         filt = s.filter
         if not isinstance(filt, GaussianModeFilter) or s.queue_depth:
             return None
         filt.allow_gaussian = self.confirmed and gaussian_eligible(s.history[-64:], filt.gaussian)
+        if filt.allow_gaussian and filt.is_gaussian_state(s.state):
+            return None   # a Gaussian-mode update: cheaper here (measured: 5 ms of work against ~70 ms of Dask overhead)
         return (filt, s.state, measurement, s.rng.bit_generator.state)
 
     def prime_update(self, item: tuple, result: tuple) -> None:
