@@ -50,6 +50,7 @@ from hpgm_ros.filters.pgm1 import UKF, kalman_update_gaussian
 from hpgm_ros.filters.refine import fold_into_prior
 from hpgm_ros.filters.sigma_points import UnscentedParams
 from hpgm_ros.filters.stages import StepContext, ukf_predict
+from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.tracking.association import PredictedMeasurement
 
 __all__ = ["GaussianModeConfig", "GaussianModeFilter", "GAUSSIAN_REASON", "gaussian_eligible",
@@ -186,7 +187,8 @@ class GaussianModeFilter(Filter):
         cfg = self.config
         fuse = use_bounds and bool(cfg.fuse) and (bounds if bounds is not None else self.bounds) is not None \
             and not state.characteristics_fused
-        if self._gaussian_allowed(state, fuse) and observation.t_s >= state.t_s:
+        if (self._gaussian_allowed(state, fuse) and isinstance(observation, AnglesMeasurement)
+                and np.all(observation.sigma_rad > 0.0) and observation.t_s >= state.t_s):  # else Filter.update refuses
             out = self._gaussian_update(state, observation, rng)
             if out is not None:
                 self.n_gaussian += 1
