@@ -18,7 +18,9 @@ at this update, the refinement included) when
 * the monitor's last verdict is not ``ok``, or it has raised the process noise or suspended the
   refinement (``model_mismatch``, ``maneuver``): the session's reaction re-runs the update with a
   widened prior, and that re-run is a particle update;
-* the state has no history (the maneuver reaction drops it) or characteristic bounds are to be fused.
+* the filter is asked for the same observation a second time (the session's reaction to the first
+  attempt: the monitor widened or inflated the prior), the state has no history (the maneuver
+  reaction drops it) or characteristic bounds are to be fused.
 
 and it enters Gaussian mode only after ``enter_after`` consecutive committed updates with one
 component, a monitor ``ok``, and the last refinement attempt among them accepted (a thinned
@@ -43,7 +45,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from hpgm_ros.astro.frames import Site
-from hpgm_ros.filters.gating import gate_threshold, predicted_measurements
+from hpgm_ros.filters.gating import GateResult, gate_threshold, predicted_measurements
 from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm1 import UKF, kalman_update_gaussian
@@ -125,6 +127,7 @@ class GaussianModeFilter(Filter):
         self.n_returns = 0
         self._pred_cache: tuple | None = None
         self._primed: tuple | None = None
+        self._last_obs: tuple | None = None
 
     def __getstate__(self) -> dict:
         d = dict(self.__dict__)
@@ -181,13 +184,17 @@ class GaussianModeFilter(Filter):
 
     def update(self, state, observation, rng, bounds=None, *, use_bounds=True):
         """:meth:`Filter.update`, by the Gaussian update when allowed and its innovation test passes."""
+        # a second attempt at the same observation is the session's reaction to the first (the monitor
+        # widened or inflated the prior): the Gaussian did not predict it, so particles
+        key = (float(getattr(observation, "t_s", math.nan)), np.asarray(getattr(observation, "z", ()), dtype=float).tobytes())
+        repeat, self._last_obs = key == self._last_obs, key
         primed = self._take_primed(state, observation, rng, bounds, use_bounds)
         if primed is not None:
             return primed
         cfg = self.config
         fuse = use_bounds and bool(cfg.fuse) and (bounds if bounds is not None else self.bounds) is not None \
             and not state.characteristics_fused
-        if (self._gaussian_allowed(state, fuse) and isinstance(observation, AnglesMeasurement)
+        if (not repeat and self._gaussian_allowed(state, fuse) and isinstance(observation, AnglesMeasurement)
                 and np.all(observation.sigma_rad > 0.0) and observation.t_s >= state.t_s):  # else Filter.update refuses
             out = self._gaussian_update(state, observation, rng)
             if out is not None:
@@ -242,9 +249,10 @@ class GaussianModeFilter(Filter):
         particles, labels = post.sample(self.gaussian.particles, rng, return_labels=True)
         history = (state.history + (meas,))[-cfg.refine.max_history:]
         new = FilterState(meas.t_s, k, particles, labels, post, state.characteristics_fused, (), history, prior)
+        gr = GateResult(np.array([d2]), (np.asarray(meas.z, dtype=float) - nu)[None], Pzz[None], np.asarray(nu)[None])
         info = StepInfo(meas.t_s, k, "ukf", 1, time.perf_counter() - t0, log_evidence=float(log_l),
-                        n_particles=int(particles.shape[0]), gate_d2=d2, refined=False,
-                        refine_reason=GAUSSIAN_REASON)
+                        n_particles=int(particles.shape[0]), gate_d2=d2, gate_sigma_rad=gr.sky_sigma_rad,
+                        gate_innovation=gr.best_innovation(), refined=False, refine_reason=GAUSSIAN_REASON)
         return new, info
 
 
