@@ -541,7 +541,7 @@ class SessionTrack:
         filt = s.filter
         while True:
             if isinstance(filt, GaussianModeFilter):
-                filt.allow_gaussian = self.confirmed and gaussian_eligible(s.history[-64:], filt.gaussian)
+                filt.allow_gaussian = self._gaussian_allowed(filt)
             r = s.process_next(math.inf)
             if r is None:
                 break
@@ -550,6 +550,13 @@ class SessionTrack:
                 raise CustodyLost(f"track session: {r.outcome}: {r.message}")
             used = r.outcome == "updated" and abs(r.t_s - float(measurement.t_s)) <= 1e-9
         return receipt.accepted and used
+
+    def _gaussian_allowed(self, filt: GaussianModeFilter) -> bool:
+        """Confirmed, and the session's records allow it or the estimate is a Gaussian-mode one (its
+        previous update was: a resumed session, whose records are not persisted, continues the same
+        way; the monitor's last verdict, which is persisted, still decides in the filter)."""
+        s = self.session
+        return self.confirmed and (filt.is_gaussian_state(s.state) or gaussian_eligible(s.history[-64:], filt.gaussian))
 
     # ---------------------------------------------------------------- parallel seam (tracking/parallel.py)
     def prediction_item(self, t_s: float, site: Site | None) -> tuple | None:
@@ -579,7 +586,7 @@ class SessionTrack:
         filt = s.filter
         if not isinstance(filt, GaussianModeFilter) or s.queue_depth:
             return None
-        filt.allow_gaussian = self.confirmed and gaussian_eligible(s.history[-64:], filt.gaussian)
+        filt.allow_gaussian = self._gaussian_allowed(filt)
         if filt.allow_gaussian and filt.is_gaussian_state(s.state):
             return None   # a Gaussian-mode update: cheaper here (measured: 5 ms of work against ~70 ms of Dask overhead)
         return (filt, s.state, measurement, s.rng.bit_generator.state)
