@@ -126,6 +126,12 @@ def test_a_gaussian_mode_track_returns_to_particles_when_the_gaussian_misses_the
     new, info = filt.update(st, on, rng)
     assert info.stage == "pgm1" and filt.n_returns == returns + 2
     session.monitor.q_km2_s3 = 0.0
+    # a second attempt at the same observation (the session's reaction to the first) is a particle update
+    new, info = filt.update(st, on, rng)
+    assert info.stage == "pgm1" and filt.n_returns == returns + 3
+    other = replace(on, z=np.asarray(z_hat) + np.array([0.0, 1.0 / 206264.8]))
+    new, info = filt.update(st, other, rng)
+    assert info.stage == "ukf" and info.gate_innovation is not None and info.gate_sigma_rad > 0.0
 
 
 def test_catalog_load_keeps_the_single_target_precision_and_consistency():
