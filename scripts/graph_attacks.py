@@ -43,7 +43,7 @@ def _tracker(context, ns, **params):
 
     from hpgm_ros.nodes.tracker import TrackerNode
 
-    base = dict(particles=300, truth_wait_s=0.0, metrics_samples=100)
+    base = {"filter.n_particles": 300, "truth_wait_s": 0.0, "metrics_samples": 100}
     base.update(params)
     return TrackerNode(context=context, namespace=ns, parameter_overrides=[Parameter(k, value=v) for k, v in base.items()])
 
@@ -115,7 +115,7 @@ def oversized(args, context) -> None:
 def forged(args, _context) -> None:
     from hpgm_ros.filters.hpgm import Filter
     from hpgm_ros.nodes.common import frame_model_from, site_from
-    from hpgm_ros.nodes.tracker_parameters import PARAMETERS, filter_config_from, session_config_from
+    from hpgm_ros.nodes.tracker.parameters import PARAMETERS, filter_config_from, session_config_from
     from hpgm_ros.scenarios.paper import build_scenario
     from hpgm_ros.sensors.measurement import AnglesMeasurement
     from hpgm_ros.sensors.measurements import AzElModel
@@ -127,7 +127,7 @@ def forged(args, _context) -> None:
 
     def session():
         p = {s.name: s.default for s in PARAMETERS}
-        p.update(particles=args.particles, seed=1)
+        p.update({"filter.n_particles": args.particles, "seed": 1})
         filt = Filter(filter_config_from(p), AzElModel(site_from(p), frame_model_from(p)))
         return TrackingSession(filt, np.random.default_rng(1), config=session_config_from(p))
 
@@ -216,7 +216,7 @@ def params(args, context) -> None:
     from rclpy.serialization import serialize_message
 
     from hpgm_ros.nodes.common import level_name
-    from hpgm_ros.nodes.tracker_diagnostics import custody_status
+    from hpgm_ros.nodes.tracker.diagnostics import custody_status
     from hpgm_ros.scenarios.paper import build_scenario
 
     sc = build_scenario("nrho", seed=1)
