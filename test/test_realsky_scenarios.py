@@ -129,6 +129,25 @@ def test_other_trajectories_and_radec_contract():
         np.testing.assert_array_equal(sc.z, sc.obs_radec)
 
 
+def test_one_scenario_type_with_an_optional_real_sky_part():
+    from hpgm_ros.scenarios.realsky import RealSkyScenario
+    from hpgm_ros.scenarios.scenario import RealSkyPart, Scenario
+    paper = build_scenario("nrho", seed=2)
+    sky = build_scenario("nrho", seed=2, epoch_utc="2027-01-21T22:00:00Z", frames="iers", dynamics="cr3bp")
+    assert type(paper) is type(sky) is Scenario and RealSkyScenario is Scenario
+    assert paper.realsky is None and isinstance(sky.realsky, RealSkyPart)
+    for attribute in ("obs_radec", "truth_obs_gcrs", "truth_model", "frames", "angles"):
+        with pytest.raises(AttributeError):
+            getattr(paper, attribute)
+    assert sky.frames == "iers" and sky.dynamics == "cr3bp" and sky.angles == "azel"
+    assert sky.obs_radec is sky.realsky.obs_radec and sky.truth_obs_gcrs.shape == (len(sky.observations), 6)
+    t = sky.observation_times_s
+    np.testing.assert_array_equal(sky.truth_eci(t), sky.truth_obs_gcrs)
+    np.testing.assert_array_equal(sky.truth_gcrs(t), sky.truth_interpolated(t))
+    np.testing.assert_array_equal(sky.z, sky.obs_azel)
+    assert sky.utc(3600.0) == sky.model.utc_datetime(3600.0)
+
+
 def test_paper_json_unchanged_without_the_flags():
     plain = _cli_json("scenario", "nrho", "--json")
     explicit = _cli_json("scenario", "nrho", "--frames", "paper", "--dynamics", "cr3bp", "--json")

@@ -53,22 +53,15 @@ filter or the metrics of an experiment with the same seed draw from.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from datetime import timedelta
-from typing import Any
 
 import numpy as np
 
 from hpgm_ros.astro.constants import ARCSEC_RAD
-from hpgm_ros.astro.dynamics import jacobi_constant
 from hpgm_ros.astro.frames import COLLEGE_STATION, FrameModel, Site, eci_to_synodic, synodic_to_eci
-from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.telescope import (
     Schedule,
     VisibilityConfig,
-    find_passes,
     simulate_observations,
-    visibility_masks,
 )
 
 __all__ = [
@@ -83,14 +76,13 @@ __all__ = [
     "SCENARIOS",
 ]
 
+from hpgm_ros.scenarios.scenario import Scenario  # the one scenario type (the real sky's too)
 from hpgm_ros.scenarios.trajectories import (  # the registry and builders shared with the real sky
     DEFAULT_VISIBILITY,
-    GRID_STEP_S,
     L2_BLACKOUT_MOON_CONE_DEG,
     L2_BLACKOUT_START_S,
     SCENARIO_NAMES,
     SCENARIOS,
-    frame_model_dict,
     l2_x_nd,
     maneuver_events,
     orbit_for,
@@ -100,176 +92,7 @@ from hpgm_ros.scenarios.trajectories import (  # the registry and builders share
     truth_rhs,
 )
 
-_DAY_S = 86400.0
-_HOUR_S = 3600.0
-_GRID_STEP_S = GRID_STEP_S
 _rhs = truth_rhs  # the former private name (test_scenarios checks it against dynamics.cr3bp_rhs)
-
-
-# --------------------------------------------------------------------------------------------
-# Scenario
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class Scenario:
-    """A paper scenario: truth trajectory, site, frame model and observations.
-
-    Attributes
-    ----------
-    name : str
-        ``'nrho'``, ``'l2'`` or ``'butterfly'``.
-    model : FrameModel
-        Synodic <-> ECI model (epoch = t 0).
-    site : Site
-        Observer.
-    truth_initial_nd : numpy.ndarray, shape (6,)
-        Synodic nondimensional truth at t = 0 (read-only).
-    period_nd : float or None
-        Orbit period, nondimensional (None for the non-periodic L2 trajectory).
-    horizon_s : float
-        End of the scenario, s from the epoch.
-    observations : tuple of AnglesMeasurement
-        Noisy az/el measurements, in time order, all within [0, horizon_s].
-    first_pass : tuple of float
-        (start, end) of the first visible pass, s.
-    visibility : VisibilityConfig
-        Conditions used for the schedule.
-    seed : int
-        Seed of the schedule and noise streams.
-    noise_arcsec : float
-        One-sigma measurement noise per angle, arcsec.
-    truth_span_s : float
-        The truth is defined on [0, truth_span_s] (>= horizon_s).
-    events : dict
-        Extra named times, s (``'t_l2_s'`` for the L2 trajectory).
-    blackouts_s : tuple of (float, float)
-        Tasking blackouts [start, end) s of the schedule (Example 2's gap), else empty.
-    """
-
-    name: str
-    model: FrameModel
-    site: Site
-    truth_initial_nd: np.ndarray
-    period_nd: float | None
-    horizon_s: float
-    observations: tuple[AnglesMeasurement, ...]
-    first_pass: tuple[float, float]
-    visibility: VisibilityConfig
-    seed: int
-    noise_arcsec: float
-    truth_span_s: float
-    events: dict = field(default_factory=dict)
-    blackouts_s: tuple[tuple[float, float], ...] = ()
-    _solution: Any = field(default=None, repr=False)  # the dense truth: t (M,) nondimensional -> (6, M)
-
-    # ---- truth --------------------------------------------------------------------------
-    def _times(self, t_s) -> tuple[np.ndarray, bool]:
-        t = np.asarray(t_s, dtype=float)
-        scalar = t.ndim == 0
-        t = np.atleast_1d(t)
-        if t.ndim != 1:
-            raise ValueError(f"t_s must be a scalar or 1-D, got shape {t.shape}")
-        if not np.all(np.isfinite(t)):
-            raise ValueError("t_s must be finite")
-        if t.size and (t.min() < -1e-6 or t.max() > self.truth_span_s + 1e-6):
-            raise ValueError(f"t_s outside the truth span [0, {self.truth_span_s:.1f}] s: "
-                             f"[{t.min():.1f}, {t.max():.1f}]")
-        return t, scalar
-
-    def truth_nd(self, t_s) -> np.ndarray:
-        """Synodic nondimensional truth at ``t_s`` (scalar -> (6,), (M,) -> (M, 6))."""
-        t, scalar = self._times(t_s)
-        if t.size == 0:
-            return np.empty((0, 6))
-        x = np.asarray(self._solution(t / self.model.constants.time_s), dtype=float).reshape(6, -1).T
-        return x[0] if scalar else x
-
-    def truth_eci(self, t_s) -> np.ndarray:
-        """ECI truth (km, km/s) at ``t_s`` (scalar -> (6,), (M,) -> (M, 6))."""
-        t, scalar = self._times(t_s)
-        x = np.asarray(synodic_to_eci(self.truth_nd(t), t, self.model), dtype=float).reshape(-1, 6)
-        return x[0] if scalar else x
-
-    # ---- observations -------------------------------------------------------------------
-    @property
-    def observation_times_s(self) -> np.ndarray:
-        """Observation times, s (M,)."""
-        return np.array([o.t_s for o in self.observations], dtype=float)
-
-    @property
-    def z(self) -> np.ndarray:
-        """Observations [az, el], rad (M, 2)."""
-        return np.array([[o.az_rad, o.el_rad] for o in self.observations], dtype=float).reshape(-1, 2)
-
-    def visibility_masks(self, t_s):
-        """Per-reason visibility (:class:`~hpgm_ros.sensors.telescope.VisibilityMasks`) of the truth."""
-        t, _ = self._times(t_s)
-        return visibility_masks(t, self.truth_eci(t), self.site, self.model, self.visibility)
-
-    def visible(self, t_s) -> np.ndarray:
-        """bool (M,): is the truth visible at ``t_s`` under this scenario's visibility?"""
-        return self.visibility_masks(t_s).visible
-
-    # ---- summary ------------------------------------------------------------------------
-    def summary(self) -> dict:
-        """JSON-ready description (the ``python -m hpgm_ros scenario NAME --json`` contract).
-
-        Keys: ``name, mu, period_days, jacobi_initial, jacobi_max_drift, closure_error,
-        n_observations, first_pass_hours, max_gap_hours, epoch_utc, site, frame_model,
-        truth_initial_synodic, observations`` plus ``horizon_s, horizon_days, first_pass_s,
-        period_nd, noise_arcsec, sigma_rad, seed, visibility, events, blackouts_s, n_passes``.
-        ``jacobi_max_drift`` is max |C(t) - C(0)| of the truth over [0, horizon] (1-min grid);
-        ``closure_error`` is max |x(T) - x(0)| (nondimensional) of the truth for periodic
-        orbits, else None; ``max_gap_hours`` is the largest spacing of consecutive
-        observations.
-        """
-        mu = self.model.constants.mu
-        grid = np.unique(np.concatenate([np.arange(0.0, self.horizon_s, _GRID_STEP_S),
-                                         [self.horizon_s], self.observation_times_s]))
-        c = np.asarray(jacobi_constant(self.truth_nd(grid), mu), dtype=float)
-        c0 = float(np.asarray(jacobi_constant(self.truth_initial_nd[None, :], mu)).reshape(-1)[0])
-        closure = None
-        if self.period_nd is not None:
-            x_t = self.truth_nd(self.period_nd * self.model.constants.time_s)
-            closure = float(np.max(np.abs(x_t - self.truth_initial_nd)))
-        t_obs = self.observation_times_s
-        gaps = np.diff(t_obs)
-        passes = find_passes(self.visible, 0.0, self.horizon_s, step_s=_GRID_STEP_S)
-        site = {"lat_deg": float(self.site.lat_deg), "lon_deg": float(self.site.lon_deg),
-                "h_m": float(self.site.h_m)}
-        sigma = self.noise_arcsec * ARCSEC_RAD
-        return {
-            "name": self.name,
-            "mu": float(mu),
-            "period_days": None if self.period_nd is None else float(self.period_nd * self.model.constants.time_s / _DAY_S),
-            "period_nd": None if self.period_nd is None else float(self.period_nd),
-            "jacobi_initial": c0,
-            "jacobi_max_drift": float(np.max(np.abs(c - c0))),
-            "closure_error": closure,
-            "n_observations": len(self.observations),
-            "first_pass_hours": float((self.first_pass[1] - self.first_pass[0]) / _HOUR_S),
-            "first_pass_s": [float(self.first_pass[0]), float(self.first_pass[1])],
-            "n_passes": int(passes.shape[0]),
-            "max_gap_hours": float(gaps.max() / _HOUR_S) if gaps.size else 0.0,
-            "horizon_s": float(self.horizon_s),
-            "horizon_days": float(self.horizon_s / _DAY_S),
-            "epoch_utc": self.model.epoch_utc.isoformat(),
-            "site": site,
-            "frame_model": frame_model_dict(self.model),
-            "visibility": self.visibility.as_dict(),
-            "seed": int(self.seed),
-            "noise_arcsec": float(self.noise_arcsec),
-            "sigma_rad": float(sigma),
-            "events": {k: float(v) for k, v in self.events.items()},
-            "blackouts_s": [[float(a), float(b)] for a, b in self.blackouts_s],
-            "truth_initial_synodic": [float(v) for v in self.truth_initial_nd],
-            "observations": [{"t_s": o.t_s, "az_rad": o.az_rad, "el_rad": o.el_rad}
-                             for o in self.observations],
-        }
-
-    def utc(self, t_s: float):
-        """UTC datetime of ``t_s`` seconds after the epoch."""
-        return self.model.epoch_utc + timedelta(seconds=float(t_s))
-
 
 
 def _maneuvered_solution(sol, maneuver, model: FrameModel, span_s: float):
@@ -328,7 +151,7 @@ def build_scenario(name: str, *, seed: int = 0, noise_arcsec: float = 1.5,
 
     Returns
     -------
-    Scenario (paper frames) or RealSkyScenario ('iers')
+    Scenario (with its real-sky part ``realsky`` when ``frames='iers'``)
         ``nrho``: horizon = end of the first pass; ``l2``: horizon = L2 passage + 12 days;
         ``butterfly``: horizon = one period.
     """

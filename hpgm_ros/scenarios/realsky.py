@@ -33,7 +33,7 @@ reached as ``paper.build_scenario(name, epoch_utc=..., frames="iers", ...)`` and
    astrometric, light-time corrected RA/Dec (ICRF axes,
    :class:`~hpgm_ros.sensors.angles.AstrometricRaDecModel`), each with its own independent
    noise (noise stream: az/el first, then RA/Dec, (M, 2) each).  ``observations`` holds the pair
-   named by ``angles``; :meth:`RealSkyScenario.summary` reports both, noisy and noiseless.
+   named by ``angles``; :meth:`Scenario.summary <hpgm_ros.scenarios.scenario.Scenario.summary>` reports both, noisy and noiseless.
 
 Epochs: anything inside DE421 (1899-07-29 .. 2053-10-09 TDB) and the IERS tables (from 1973;
 predictions, then held values with a warning, beyond the bundled table: docs/REALSKY.md); the
@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from datetime import datetime, timezone
 from typing import Any, Callable
 
@@ -52,17 +52,17 @@ from scipy.integrate import solve_ivp
 
 from hpgm_ros.astro import ephemeris_dynamics as _eph
 from hpgm_ros.astro.constants import ARCSEC_RAD, EARTH_MOON
-from hpgm_ros.astro.dynamics import jacobi_constant
 from hpgm_ros.astro.ephemeris import de421
 from hpgm_ros.astro.frames import COLLEGE_STATION, Site
 from hpgm_ros.astro.iers_frames import IersFrameModel
 from hpgm_ros.astro.propagation import DYNAMICS, EphemerisModel, MoonFrameCR3BPModel, moon_frame_matrices
-from hpgm_ros.astro.rotating_frame import gcrs_to_pulsating, pulsating_to_gcrs
+from hpgm_ros.astro.rotating_frame import pulsating_to_gcrs
 from hpgm_ros.astro.timescales import Epochs
 from hpgm_ros.scenarios import trajectories as _traj
+from hpgm_ros.scenarios.scenario import RealSkyPart, Scenario
 from hpgm_ros.sensors.angles import ANGLE_MODEL_NAMES, AstrometricRaDecModel, TopocentricAzElModel
 from hpgm_ros.sensors.measurement import AnglesMeasurement
-from hpgm_ros.sensors.telescope import TWO_PI, Schedule, VisibilityConfig, find_passes, visibility_masks
+from hpgm_ros.sensors.telescope import TWO_PI, Schedule, VisibilityConfig
 
 __all__ = ["REALSKY_VISIBILITY", "RealSkyScenario", "build_realsky_scenario", "parse_epoch_utc",
            "de421_frame_model", "realsky_dynamics_model", "FORCE_MODEL_NAMES", "force_model_options"]
@@ -70,8 +70,6 @@ __all__ = ["REALSKY_VISIBILITY", "RealSkyScenario", "build_realsky_scenario", "p
 #: Real-sky visibility: the paper's conditions plus night only (Sun below -12 deg).
 REALSKY_VISIBILITY = replace(_traj.DEFAULT_VISIBILITY, night_only=True, sun_max_elevation_deg=-12.0)
 
-_GRID_STEP_S = 60.0
-_DAY_S = 86400.0
 _TRUTH_RTOL = 1e-12
 _TRUTH_ATOL = 1e-12
 
@@ -156,154 +154,9 @@ def realsky_dynamics_model(name: str, frame_model: IersFrameModel, *, force_mode
     raise ValueError(f"unknown dynamics {name!r}; choose from {', '.join(DYNAMICS)}")
 
 
-@dataclass(frozen=True, eq=False)
-class RealSkyScenario:
-    """A paper trajectory in the real sky (module docstring); the attributes of
-    :class:`~hpgm_ros.scenarios.paper.Scenario` plus the choices and the other angle pair.
-
-    ``observations`` are of kind ``angles``; ``obs_azel`` / ``obs_radec`` (M, 2) the noisy pairs
-    and ``true_azel`` / ``true_radec`` (M, 2) the noiseless ones, ``truth_obs_gcrs`` (M, 6) the
-    truth at the observation times (GCRS km, km/s).
-    """
-
-    name: str
-    model: IersFrameModel
-    site: Site
-    truth_initial_nd: np.ndarray
-    period_nd: float | None
-    horizon_s: float
-    observations: tuple[AnglesMeasurement, ...]
-    first_pass: tuple[float, float]
-    visibility: VisibilityConfig
-    seed: int
-    noise_arcsec: float
-    truth_span_s: float
-    frames: str
-    dynamics: str
-    angles: str
-    truth_model: object
-    truth_initial_gcrs: np.ndarray
-    truth_obs_gcrs: np.ndarray
-    obs_azel: np.ndarray
-    obs_radec: np.ndarray
-    true_azel: np.ndarray
-    true_radec: np.ndarray
-    events: dict = field(default_factory=dict)
-    blackouts_s: tuple[tuple[float, float], ...] = ()
-    _grid: Any = field(default=None, repr=False)  # the dense truth: t_s (M,) -> GCRS (M, 6)
-
-    # ---- truth --------------------------------------------------------------------------
-    def truth_eci(self, t_s) -> np.ndarray:
-        """GCRS truth (km, km/s) at ``t_s`` (scalar -> (6,), (M,) -> (M, 6)): the dense solution from t = 0."""
-        t = np.asarray(t_s, dtype=float)
-        scalar = t.ndim == 0
-        t = np.atleast_1d(t)
-        if t.size == 0:
-            return np.empty((0, 6))
-        if t.min() < -1e-6 or t.max() > self.truth_span_s + 1e-6:
-            raise ValueError(f"t_s outside the truth span [0, {self.truth_span_s:.1f}] s")
-        x = self._grid(t)
-        return x[0] if scalar else x
-
-    truth_gcrs = truth_eci
-
-    def truth_interpolated(self, t_s) -> np.ndarray:
-        """The dense truth (M, 6) (the same as :meth:`truth_eci`, always 2-D)."""
-        return self._grid(np.atleast_1d(np.asarray(t_s, dtype=float)))
-
-    @property
-    def observation_times_s(self) -> np.ndarray:
-        return np.array([o.t_s for o in self.observations], dtype=float)
-
-    @property
-    def z(self) -> np.ndarray:
-        return np.array([o.z for o in self.observations], dtype=float).reshape(-1, 2)
-
-    def visibility_masks(self, t_s):
-        t = np.atleast_1d(np.asarray(t_s, dtype=float))
-        return visibility_masks(t, self.truth_interpolated(t), self.site, self.model, self.visibility)
-
-    def visible(self, t_s) -> np.ndarray:
-        return self.visibility_masks(t_s).visible
-
-    def utc(self, t_s: float) -> datetime:
-        """UTC datetime of ``t_s`` SI seconds after the epoch."""
-        return self.model.utc_datetime(t_s)
-
-    def utc_iso(self, t_s: float) -> str:
-        return self.model.utc_iso(t_s)
-
-    # ---- summary ------------------------------------------------------------------------
-    def summary(self) -> dict:
-        """The paper scenario's JSON keys plus the real-sky ones (docs/REALSKY.md, "Scenarios").
-
-        Jacobi constant and closure are evaluated in the instantaneous pulsating frame of the
-        DE421 Moon at each time (they are not conserved in the real sky; their drift says how far
-        the truth is from the CR3BP orbit).
-        """
-        mu = EARTH_MOON.mu
-        grid = np.unique(np.concatenate([np.arange(0.0, self.horizon_s, _GRID_STEP_S),
-                                         [self.horizon_s], self.observation_times_s]))
-        moon = self.model.moon_state_gcrs(grid)
-        syn = gcrs_to_pulsating(self.truth_interpolated(grid), moon, mu)
-        c = np.asarray(jacobi_constant(syn, mu), dtype=float)
-        c0 = float(np.asarray(jacobi_constant(self.truth_initial_nd[None, :], mu)).reshape(-1)[0])
-        closure = None
-        if self.period_nd is not None:
-            t_p = self.period_nd * EARTH_MOON.time_s
-            if t_p <= self.truth_span_s:
-                x_t = gcrs_to_pulsating(self.truth_interpolated([t_p])[0], self.model.moon_state_gcrs(t_p), mu)
-                closure = float(np.max(np.abs(x_t - self.truth_initial_nd)))
-        t_obs = self.observation_times_s
-        gaps = np.diff(t_obs)
-        passes = find_passes(self.visible, 0.0, self.horizon_s, step_s=_GRID_STEP_S)
-        sigma = self.noise_arcsec * ARCSEC_RAD
-        first = float(t_obs[0]) if t_obs.size else 0.0
-        obs = []
-        for k, o in enumerate(self.observations):
-            obs.append({
-                "t_s": o.t_s, "utc": self.utc_iso(o.t_s),
-                "az_rad": float(self.obs_azel[k, 0]), "el_rad": float(self.obs_azel[k, 1]),
-                "ra_rad": float(self.obs_radec[k, 0]), "dec_rad": float(self.obs_radec[k, 1]),
-                "az_true_rad": float(self.true_azel[k, 0]), "el_true_rad": float(self.true_azel[k, 1]),
-                "ra_true_rad": float(self.true_radec[k, 0]), "dec_true_rad": float(self.true_radec[k, 1]),
-                "truth_gcrs_km": [float(v) for v in self.truth_obs_gcrs[k]],
-            })
-        return {
-            "name": self.name,
-            "mu": float(mu),
-            "period_days": None if self.period_nd is None else float(self.period_nd * EARTH_MOON.time_s / _DAY_S),
-            "period_nd": None if self.period_nd is None else float(self.period_nd),
-            "jacobi_initial": c0,
-            "jacobi_max_drift": float(np.max(np.abs(c - c0))),
-            "closure_error": closure,
-            "n_observations": len(self.observations),
-            "first_pass_hours": float((self.first_pass[1] - self.first_pass[0]) / 3600.0),
-            "first_pass_s": [float(self.first_pass[0]), float(self.first_pass[1])],
-            "n_passes": int(passes.shape[0]),
-            "max_gap_hours": float(gaps.max() / 3600.0) if gaps.size else 0.0,
-            "horizon_s": float(self.horizon_s),
-            "horizon_days": float(self.horizon_s / _DAY_S),
-            "epoch_utc": self.model.epoch_utc.isoformat(),
-            "site": {"lat_deg": float(self.site.lat_deg), "lon_deg": float(self.site.lon_deg),
-                     "h_m": float(self.site.h_m)},
-            "frame_model": _traj.frame_model_dict(self.model),
-            "visibility": self.visibility.as_dict(),
-            "seed": int(self.seed),
-            "noise_arcsec": float(self.noise_arcsec),
-            "sigma_rad": float(sigma),
-            "events": {k: float(v) for k, v in self.events.items()},
-            "blackouts_s": [[float(a), float(b)] for a, b in self.blackouts_s],
-            "truth_initial_synodic": [float(v) for v in self.truth_initial_nd],
-            "observations": obs,
-            "frames": self.frames,
-            "dynamics": self.dynamics,
-            "angles": self.angles,
-            "ephemeris": de421().name,
-            "moon_gcrs_km": [float(v) for v in self.model.moon_state_gcrs(first)],
-            "truth_initial_gcrs_km": [float(v) for v in self.truth_initial_gcrs],
-            "time_scale_of_t_s": "TAI (SI seconds from epoch_utc)",
-        }
+#: The former name of a real-sky scenario: the one :class:`~hpgm_ros.scenarios.scenario.Scenario`
+#: type, whose ``realsky`` part (:class:`~hpgm_ros.scenarios.scenario.RealSkyPart`) is set.
+RealSkyScenario = Scenario
 
 
 class _TruthSolution:
@@ -350,7 +203,7 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
                            site: Site = COLLEGE_STATION, dynamics: str = "ephemeris", angles: str = "azel",
                            visibility: VisibilityConfig | None = None,
                            schedule: Schedule | None = None, force_model: str = "point-mass",
-                           amr_m2_per_kg: float | None = None, maneuver=None) -> RealSkyScenario:
+                           amr_m2_per_kg: float | None = None, maneuver=None) -> Scenario:
     """Carry the paper trajectory ``name`` into the real sky at ``epoch_utc`` (module docstring).
 
     Parameters
@@ -414,10 +267,10 @@ def build_realsky_scenario(name: str, *, epoch_utc, seed: int = 0, noise_arcsec:
 
     s0 = np.array(state0, dtype=float)
     s0.setflags(write=False)
-    return RealSkyScenario(name=name, model=model, site=site, truth_initial_nd=s0, period_nd=period_nd,
-                           horizon_s=float(horizon_s), observations=obs, first_pass=first_pass, visibility=cfg,
-                           seed=int(seed), noise_arcsec=float(noise_arcsec), truth_span_s=float(span_s),
-                           frames="iers", dynamics=dynamics, angles=angles, truth_model=truth_model,
-                           truth_initial_gcrs=x0, truth_obs_gcrs=truth_obs, obs_azel=obs_azel,
-                           obs_radec=obs_radec, true_azel=true_azel, true_radec=true_radec, events=events,
-                           blackouts_s=blackouts, _grid=truth_interp)
+    part = RealSkyPart(frames="iers", dynamics=dynamics, angles=angles, truth_model=truth_model,
+                       truth_initial_gcrs=x0, truth_obs_gcrs=truth_obs, obs_azel=obs_azel, obs_radec=obs_radec,
+                       true_azel=true_azel, true_radec=true_radec, truth=truth_interp)
+    return Scenario(name=name, model=model, site=site, truth_initial_nd=s0, period_nd=period_nd,
+                    horizon_s=float(horizon_s), observations=obs, first_pass=first_pass, visibility=cfg,
+                    seed=int(seed), noise_arcsec=float(noise_arcsec), truth_span_s=float(span_s), events=events,
+                    blackouts_s=blackouts, realsky=part)
