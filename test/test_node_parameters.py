@@ -87,6 +87,18 @@ def test_the_catalog_declares_the_filter_settings_its_tracks_use():
     assert {s.name: s.default for s in PARAMETERS}["filter.prior_velocity_km_s"] == 3.0
 
 
+def test_the_catalogs_legacy_prior_velocity_follows_the_catalog_default():
+    """The catalog's prior box default (3 km/s) differs from the tracker's (100): its earlier name
+    ``prior_velocity_km_s`` set explicitly to 100 must give 100, and left alone the catalog's 3."""
+    from hpgm_ros.nodes.catalog import _CATALOG_DEFAULTS, _FIXED_FILTER, PARAMETERS
+    p = {s.name: s.default for s in PARAMETERS}
+    node = {n: v for n, (v, _) in _CATALOG_DEFAULTS.items() if n.startswith("filter.")}
+    assert p["prior_velocity_km_s"] == 3.0
+    assert fp.filter_config_from({**p, **_FIXED_FILTER}, node).prior_velocity_km_s == 3.0
+    wide = fp.filter_config_from({**p, **_FIXED_FILTER, "prior_velocity_km_s": 100.0}, node)
+    assert wide.prior_velocity_km_s == 100.0
+
+
 def test_docs_table_is_the_generated_one():
     text = (REPO / "docs" / "NODES.md").read_text(encoding="utf-8")
     assert fp.DOC_BEGIN in text, "docs/NODES.md lost its generated filter table"

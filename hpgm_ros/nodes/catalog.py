@@ -62,7 +62,7 @@ from hpgm_ros.nodes.common import (
     run_node,
     steady_clock,
 )
-from hpgm_ros.nodes.filter_parameters import filter_parameters, legacy_parameters
+from hpgm_ros.nodes.filter_parameters import LEGACY_NAMES, filter_parameters, legacy_parameters
 from hpgm_ros.nodes.foxglove import FOXGLOVE_PARAMETERS, FoxgloveLive
 from hpgm_ros.nodes.raw_input import LossCounter, RawGuard, max_message_bytes_param
 from hpgm_ros.nodes.tracker import PARAMETERS as TRACKER_PARAMETERS
@@ -95,6 +95,10 @@ _CATALOG_DEFAULTS = {
     "filter.prior_velocity_km_s": (3.0, " Catalog default 3 km/s: cislunar objects move < 2.5 km/s in ECI; wider and a "
                                  "one-observation track cannot claim its second observation."),
 }
+#: the same defaults under the earlier releases' names (a legacy name is taken when it differs from
+#: the default it is declared with, so it must be declared with the catalog's)
+_CATALOG_DEFAULTS.update({old: _CATALOG_DEFAULTS[f"filter.{paths[0]}"] for old, paths in LEGACY_NAMES.items()
+                          if f"filter.{paths[0]}" in _CATALOG_DEFAULTS})
 PARAMETERS = [
     *(dataclasses.replace(_T[n], default=_CATALOG_DEFAULTS[n][0], description=_T[n].description
                           + _CATALOG_DEFAULTS[n][1]) if n in _CATALOG_DEFAULTS else _T[n] for n in _FROM_TRACKER),
@@ -164,7 +168,8 @@ class CatalogNode(Node):
         self._epoch_unix = epoch_unix_s(self.model)
         self.eci_frame = p["eci_frame_id"]
         # the association gates; the catalog's own prior box is the default the legacy names are checked against
-        fc = filter_config_from({**p, **_FIXED_FILTER}, {n: v for n, (v, _) in _CATALOG_DEFAULTS.items()})
+        fc = filter_config_from({**p, **_FIXED_FILTER},
+                                {n: v for n, (v, _) in _CATALOG_DEFAULTS.items() if n.startswith("filter.")})
         mcfg = TrackManagerConfig(
             confirm_m=p["confirm_m"], confirm_n=p["confirm_n"], confirm_score=p["confirm_score"],
             max_tentative=p["max_tentative"], max_misses=p["max_misses"], min_elevation_deg=p["min_elevation_deg"],

@@ -162,8 +162,8 @@ def _with_legacy(p: dict, node_defaults: dict | None = None) -> dict:
     ``ValueError`` when both are set to different values (``node_defaults``: a node's own defaults
     of ``filter.*`` names, e.g. the catalog's prior box)."""
     defaults = {s.name: s.default for s in filter_parameters()}
-    legacy_defaults = dict(defaults)
     defaults.update(node_defaults or {})
+    legacy_defaults = dict(defaults)   # a node declares the legacy names with its own defaults too
     out = dict(p)
     for old, paths in LEGACY_NAMES.items():
         if old not in p or _same(p[old], legacy_defaults[f"{PREFIX}.{paths[0]}"]):
