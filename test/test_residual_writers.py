@@ -80,3 +80,19 @@ def test_rows_must_match(arc, tmp_path):
     with pytest.raises(ValueError, match="residual rows"):
         write_residuals_ades(tmp_path / "x.psv", obs, rows[:-1])
     assert not (tmp_path / "x.psv").exists()
+
+
+
+def test_ades_ra_just_below_360_deg_is_written_inside_0_360(arc, tmp_path):
+    """ADES ra lies in [0, 360): a value that rounds to 360.000000000 at 9 decimals is written as 0,
+    and reads back as the same direction."""
+    import dataclasses
+
+    obs, rows = arc
+    o = dataclasses.replace(obs[0], z_rad=np.array([math.radians(360.0 - 1e-11), obs[0].z_rad[1]]))
+    out = tmp_path / "wrap.psv"
+    assert write_residuals_ades(out, [o], rows[:1]) == 1
+    text = out.read_text()
+    assert "360.000000000" not in text and "0.000000000" in text
+    back = read_observations(out).observations[0]
+    assert abs(math.remainder(float(back.z_rad[0]) - float(o.z_rad[0]), 2 * math.pi)) < 1e-12
