@@ -87,7 +87,8 @@ def residuals_ades_text(observations: Sequence, residuals: Sequence[Mapping], *,
         cos_dec = math.cos(float(o.z_rad[1]))
         values = {
             "trkSub": _clean(o.object_id, "UNKNOWN"), "stn": _clean(o.station), "obsTime": _obs_time(o.epoch_utc),
-            "ra": f"{round(math.degrees(float(o.z_rad[0])) % 360.0, 9) % 360.0:.9f}", "dec": f"{math.degrees(float(o.z_rad[1])):.9f}",
+            "ra": f"{round(math.degrees(float(o.z_rad[0])) % 360.0, 9) % 360.0:.9f}",  # [0, 360) once printed
+            "dec": f"{math.degrees(float(o.z_rad[1])):.9f}",
             "rmsRA": _num(float(o.sigma_rad[0]) * cos_dec / ARCSEC_RAD, ".6g"),
             "rmsDec": _num(float(o.sigma_rad[1]) / ARCSEC_RAD, ".6g"),
             "rmsTime": _num(o.sigma_time_s, ".6g") if o.sigma_time_s else "",
