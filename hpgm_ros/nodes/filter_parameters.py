@@ -137,14 +137,12 @@ def filter_parameters() -> list[ParamSpec]:
     return out
 
 
-def legacy_parameters(names: tuple[str, ...] | None = None) -> list[ParamSpec]:
-    """The earlier releases' parameter names (:data:`LEGACY_NAMES`; ``names``: a subset), declared
-    with the same default, range and choices as the ``filter.*`` parameter they stand for."""
+def legacy_parameters() -> list[ParamSpec]:
+    """The earlier releases' parameter names (:data:`LEGACY_NAMES`), declared with the same
+    default, range and choices as the ``filter.*`` parameter they stand for."""
     specs = {s.name[len(PREFIX) + 1:]: s for s in filter_parameters()}
     out = []
     for old, paths in LEGACY_NAMES.items():
-        if names is not None and old not in names:
-            continue
         spec = specs[paths[0]]
         out.append(dataclasses.replace(spec, name=old, description=f"Deprecated name of {spec.name} "
                                        f"(taken when it differs from the default): {spec.description}"))
@@ -162,11 +160,10 @@ def _with_legacy(p: dict, node_defaults: dict | None = None) -> dict:
     ``ValueError`` when both are set to different values (``node_defaults``: a node's own defaults
     of ``filter.*`` names, e.g. the catalog's prior box)."""
     defaults = {s.name: s.default for s in filter_parameters()}
-    defaults.update(node_defaults or {})
-    legacy_defaults = dict(defaults)   # a node declares the legacy names with its own defaults too
+    defaults.update(node_defaults or {})   # a node declares the legacy names with its own defaults too
     out = dict(p)
     for old, paths in LEGACY_NAMES.items():
-        if old not in p or _same(p[old], legacy_defaults[f"{PREFIX}.{paths[0]}"]):
+        if old not in p or _same(p[old], defaults[f"{PREFIX}.{paths[0]}"]):
             continue
         for path in paths:
             new = f"{PREFIX}.{path}"
