@@ -306,6 +306,68 @@ def test_refined_gaussian_covers_the_information_at_its_own_sigma_points():
     np.testing.assert_array_equal(whole.covs, off.covs)
 
 
+def test_cover_information_is_capped_and_refuses_beyond_the_cap(monkeypatch):
+    """The widening has an upper bound (``cover_max_inflation``, default sigma_scale^2 = 9): with
+    the information at one sigma point 1/4 of what the covariance claims along a direction the
+    variance there grows by exactly 4 (accepted); with 1/100, or none at all (a nearly singular
+    or singular Gauss-Newton information), the fit is refused (None) instead of being handed an
+    enormous covariance, unless the cap is raised above the factor."""
+    import hpgm_ros.filters.refine as refine
+
+    cov = np.diag([4.0, 1.0, 9.0, 1e-6, 4e-6, 1e-6])
+    L = np.linalg.cholesky(cov)
+    Linv = np.linalg.inv(L)
+    u = np.array([1.0, 2.0, 0.0, -1.0, 0.5, 0.0]) / np.linalg.norm([1.0, 2.0, 0.0, -1.0, 0.5, 0.0])
+
+    def fake(scale):   # whitened information I everywhere, ``scale`` along u at the first point
+        def residuals(pts, *args, **kwargs):
+            G = np.eye(6) + (scale - 1.0) * np.outer(u, u)            # whitened: L^T J^T J L = G
+            J_ok = np.linalg.cholesky(np.eye(6)).T @ Linv              # J^T J = L^-T L^-1 = cov^-1
+            J_low = np.linalg.cholesky(G).T @ Linv if scale > 0 else (np.eye(6) - np.outer(u, u)) @ Linv
+            J = np.stack([J_low] + [J_ok] * (pts.shape[0] - 1))
+            return np.zeros((pts.shape[0], 6)), J, np.ones(pts.shape[0], bool)
+        return residuals
+
+    hr = dict(TOL, dynamics=None, model_for=None)
+    mean = np.array([3.8e5, 1e4, 2e4, 0.1, 0.9, 0.1])
+    assert RefineConfig().cover_max_inflation == RefineConfig().sigma_scale ** 2 == 9.0
+    monkeypatch.setattr(refine, "history_residuals", fake(0.25))
+    out, f = refine.cover_information(mean, cov, 0.0, [], None, RefineConfig(), hr)
+    assert f == pytest.approx(4.0, rel=1e-9)
+    g = np.linalg.eigvals(np.linalg.solve(cov, out)).real
+    assert np.sort(g)[-1] == pytest.approx(4.0, rel=1e-9) and np.sort(g)[0] == pytest.approx(1.0, rel=1e-9)
+    assert refine.cover_information(mean, cov, 0.0, [], None, RefineConfig(cover_max_inflation=3.9), hr)[0] is None
+    monkeypatch.setattr(refine, "history_residuals", fake(0.01))
+    out, f = refine.cover_information(mean, cov, 0.0, [], None, RefineConfig(), hr)
+    assert out is None and f == pytest.approx(100.0, rel=1e-6)
+    out, f = refine.cover_information(mean, cov, 0.0, [], None, RefineConfig(cover_max_inflation=200.0), hr)
+    assert out is not None and f == pytest.approx(100.0, rel=1e-6)
+    monkeypatch.setattr(refine, "history_residuals", fake(0.0))   # no information along u at all
+    out, f = refine.cover_information(mean, cov, 0.0, [], None, RefineConfig(), hr)
+    assert out is None and f > 1e12   # inf, or 1/eps where rounding leaves a sliver of information
+    with pytest.raises(ValueError):
+        RefineConfig(cover_max_inflation=1.05)   # below cover_min_inflation
+    with pytest.raises(ValueError):
+        RefineConfig(cover_max_inflation=float("nan"))
+
+
+def test_refit_needing_more_widening_than_the_cap_is_refused():
+    """The paper's NRHO, seed 3, first 8 observations: the accepted fit is widened by ~1.45 in
+    variance (test above); with the cap below that the refinement is refused with its reason and
+    the factor it would have needed (the filter then keeps its particle posterior)."""
+    sc = build_scenario("nrho", seed=3)
+    obs = list(sc.observations)
+    t = np.array([o.t_s for o in obs])
+    truth = sc.truth_eci(t)
+    sensor = AzElModel(sc.site, sc.model)
+    ok = refine_mixture(np.ones(1), truth[7][None], t[7], obs[:8], sensor, RefineConfig(), **TOL)
+    assert ok.reason == "" and 1.1 < ok.inflation < 9.0
+    capped = refine_mixture(np.ones(1), truth[7][None], t[7], obs[:8], sensor,
+                            RefineConfig(cover_max_inflation=1.2), **TOL)
+    assert capped.weights is None and capped.means is None and capped.covs is None
+    assert capped.reason.startswith("information varies across the fit") and capped.inflation > 1.2
+
+
 def test_no_undecided_extension_after_a_fallback_update(monkeypatch):
     """Cost bound: after an update its PGM-I stage handed to the PGM-II fallback (reported under the
     fallback's name) the refit runs at most ``max_iterations`` Levenberg-Marquardt iterations; the

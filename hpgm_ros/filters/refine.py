@@ -113,6 +113,15 @@ class RefineConfig:
         fit is narrower than the bound at a state a sigma away, where the truth may be.  0 = off.
     cover_min_inflation : the widening is applied only when it grows the variance along some
         direction by more than this factor (nearly linear fits stay the plain Laplace fit).
+    cover_max_inflation : the largest variance factor the widening may apply; a fit that would
+        need more is refused ("information varies across the fit") and the filter's PGM-I/PGM-II
+        posterior is kept.  Default 9 = ``sigma_scale``^2: the widened Gaussian's one-sigma
+        ellipsoid then stays inside the +- ``sigma_scale`` Laplace sigmas where the chi2 surface
+        was checked to be quadratic; a larger factor means the information changes by more than
+        that within one sigma of the fit (nearly singular information at a sigma point: a range
+        still unresolved along the line of sight), so no Gaussian at ``x*`` describes the
+        posterior and the widened covariance would be a guess larger than any the data were
+        checked against.  (Measured factors on the paper's scenarios: 1.1-1.45.)
     """
 
     min_observations: int = 4
@@ -128,10 +137,13 @@ class RefineConfig:
     fallback_starts: int = 16
     cover_sigma: float = 1.0
     cover_min_inflation: float = 1.1
+    cover_max_inflation: float = 9.0
 
     def __post_init__(self) -> None:
         if not (self.cover_sigma >= 0.0 and self.cover_min_inflation >= 1.0):
             raise ValueError("refine cover_sigma must be >= 0 and cover_min_inflation >= 1")
+        if not self.cover_max_inflation >= self.cover_min_inflation:   # NaN refused too
+            raise ValueError("refine cover_max_inflation must be >= cover_min_inflation")
         if self.min_observations < 4:
             raise ValueError(f"refine min_observations must be >= 4, got {self.min_observations}")
         if self.max_iterations < 1 or self.max_history < self.min_observations:
@@ -424,13 +436,18 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
     covs_k = fit.covs[k].copy()
     inflation = np.ones(k.size)
     for j, i in enumerate(k):   # the few kept solutions (usually one)
-        covs_k[j], inflation[j] = cover_information(fit.means[i], fit.covs[i], t_s, history, sensor, config, hr)
+        cov_j, inflation[j] = cover_information(fit.means[i], fit.covs[i], t_s, history, sensor, config, hr)
+        if cov_j is None:   # the information varies too much across this fit for any Gaussian at x*
+            return RefinedMixture(None, None, None, f"information varies across the fit (widening "
+                                  f"{inflation[j]:.3g} > {config.cover_max_inflation:g} in variance)",
+                                  coverage, best, fit.threshold, fit.iterations, float(inflation[j]))
+        covs_k[j] = cov_j
     return RefinedMixture(wk / wk.sum(), fit.means[k], covs_k, "", coverage, best, fit.threshold,
                           fit.iterations, float(inflation.max()))
 
 
 def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, sensor: AnglesModel,
-                      config: RefineConfig, hr: dict) -> tuple[np.ndarray, float]:
+                      config: RefineConfig, hr: dict) -> tuple[np.ndarray | None, float]:
     """``(cov', inflation)``: ``cov`` (6, 6) of a fitted Gaussian at ``mean`` (ECI km, km/s at
     ``t_s``) widened to cover the inverse Gauss-Newton information of the history (``hr``: the
     keywords of :func:`history_residuals`, the prior included) at each of its points
@@ -444,7 +461,10 @@ def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, se
     1 / mu)) U^T K^T``, which only grows ``W``, so the result covers every point's ``(J^T J)^-1``
     and ``cov``.  ``cov`` itself is returned (factor 1) when the largest factor does not exceed
     ``config.cover_min_inflation``, when ``c`` is 0, or when a point hits a body (no information
-    there to compare)."""
+    there to compare).  ``(None, factor)`` when the widening would exceed
+    ``config.cover_max_inflation`` (``factor`` a lower bound of it, inf when a point's information
+    is singular along a direction): the caller refuses the fit rather than accept an unbounded
+    covariance."""
     c = config.cover_sigma
     if c <= 0.0:
         return cov, 1.0
@@ -454,12 +474,20 @@ def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, se
     if not ok.all():
         return cov, 1.0
     W = np.eye(6)
+    cap = config.cover_max_inflation
     for Jp in J:   # 12 points, sequential covering (each step only widens W)
         K = np.linalg.cholesky(W)
         mu, U = np.linalg.eigh(K.T @ (L.T @ (Jp.T @ Jp) @ L) @ K)
-        W = (K @ U) @ np.diag(np.maximum(1.0, 1.0 / np.clip(mu, 1e-300, None))) @ (K @ U).T
+        with np.errstate(divide="ignore"):
+            grow = np.maximum(1.0, 1.0 / np.clip(mu, 0.0, None))     # inf where a direction has no information
+        # W >= I throughout, so its largest eigenvalue after this step is >= max(grow): past the cap already
+        if not grow.max() <= cap:
+            return None, float(grow.max())
+        W = (K @ U) @ np.diag(grow) @ (K @ U).T
         W = 0.5 * (W + W.T)
     inflation = float(np.linalg.eigvalsh(W)[-1])
+    if not inflation <= cap:
+        return None, inflation
     if not inflation > config.cover_min_inflation:
         return cov, 1.0
     out = L @ W @ L.T
