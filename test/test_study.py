@@ -124,11 +124,13 @@ def test_per_update_consistency_counts_hpd_and_the_smallest_covariance_ratio():
              step(4, 0.2, None), step(5, 0.9, 0.9)]
     p = per_update_consistency(steps)
     assert p == {"n_updates_with_hpd": 5, "hpd_max_after_update_2": 0.99995, "n_updates_hpd_above_0999": 2,
+                 "updates_hpd_above_0999": [1, 3],
                  "min_cov_ratio_to_batch": 0.4, "min_cov_ratio_to_batch_all_updates": 0.1, "n_monitor_alarms": 1}
     e = [dict(_entry(1, 1.0), **p), dict(_entry(2, 1.0), **per_update_consistency(steps[1:2]))]
     (g,) = summarize_study(e)
     assert g["fraction_updates_hpd_above_0999"] == pytest.approx(2 / 6) and g["n_run_updates_with_hpd"] == 6
     assert g["min_cov_ratio_to_batch"] == 0.4 and g["n_runs_with_monitor_alarm"] == 1
+    assert g["runs_hpd_above_0999"] == {"1": [1, 3]}
     assert per_update_consistency([])["hpd_max_after_update_2"] is None
 
 
@@ -140,3 +142,44 @@ def test_plan_is_the_full_grid_and_refuses_nonsense():
     with pytest.raises(ValueError, match="particles"):
         build_study_plan(["nrho"], ["hpgm"], [10], [1])
     assert cmd.run(_args("unused", jobs=-1)) == 2
+
+
+def test_real_sky_study_passes_its_sky_through_and_keeps_paper_ids(tmp_path):
+    """``--epoch --frames iers --dynamics ephemeris --angles radec`` reach the experiment: the run
+    id names the sky (never the paper run's file), the records carry it, and the per-run and
+    summary contract keys are there; a paper plan keeps its ids and ``run`` records."""
+    from hpgm_ros.analysis.study import StudyRun
+
+    out = tmp_path / "sky"
+    args = _args(out, jobs=0, seeds=1, json=tmp_path / "sky.json", epoch="2027-01-21T22:00:00Z", frames="iers",
+                 dynamics="ephemeris", angles="radec")
+    assert cmd.run(args) == 0
+    (name, rec), = _runs(out).items()
+    assert name == "nrho__hpgm__N300__s1__iers_radec_ephemeris_E20270121T220000Z__M3.json"
+    assert rec["frames"] == "iers" and rec["angles"] == "radec" and rec["dynamics"] == rec["truth_dynamics"] == "ephemeris"
+    assert rec["epoch_utc"].startswith("2027-01-21T22:00:00") and rec["n_observations"] == 3
+    assert rec["run"]["epoch_utc"] == "2027-01-21T22:00:00Z" and rec["run"]["frames"] == "iers"
+    doc = json.loads((tmp_path / "sky.json").read_text())
+    (run,) = doc["runs"]
+    assert {k: run[k] for k in ("epoch_utc", "frames", "dynamics", "truth_dynamics", "angles")} == {
+        "epoch_utc": "2027-01-21T22:00:00Z", "frames": "iers", "dynamics": "ephemeris",
+        "truth_dynamics": "ephemeris", "angles": "radec"}
+    steps = rec["steps"]
+    assert run["hpd_max_after_update_2"] == steps[2]["truth_hpd"]
+    assert run["n_updates_hpd_above_0999"] == sum(s["truth_hpd"] > 0.999 for s in steps)
+    assert "min_cov_ratio_to_batch" in run
+    (g,) = doc["summary"]
+    assert g["frames"] == "iers" and g["angles"] == "radec" and g["epoch_utc"] == "2027-01-21T22:00:00Z"
+    assert g["n_run_updates_with_hpd"] == 3
+    assert g["fraction_updates_hpd_above_0999"] == pytest.approx(run["n_updates_hpd_above_0999"] / 3)
+    # another spelling of the same instant is the same run (resumed, nothing re-run)
+    assert cmd.run(_args(out, jobs=0, seeds=1, epoch="2027-01-21T22:00:00+00:00", frames="iers",
+                         dynamics="ephemeris", angles="radec")) == 0
+    assert list(_runs(out)) == [name]
+    # paper runs: the ids and records of before (no sky keys)
+    (paper,) = build_study_plan(["nrho"], ["hpgm"], [300], [1], max_observations=3, metric_samples=300)
+    assert paper.run_id == "nrho__hpgm__N300__s1__M3" and paper == StudyRun("nrho", "hpgm", 300, 1, 3, 300)
+    assert paper.as_dict() == {"scenario": "nrho", "method": "hpgm", "particles": 300, "seed": 1,
+                               "max_observations": 3, "metric_samples": 300}
+    with pytest.raises(ValueError, match="real sky"):
+        build_study_plan(["nrho"], ["hpgm"], [300], [1], dynamics="ephemeris")

@@ -19,20 +19,30 @@ import functools
 import json
 import math
 from dataclasses import asdict, dataclass
-from typing import Iterable, TypeGuard
+from typing import Any, Iterable, TypeGuard
 
 import numpy as np
 
 __all__ = ["StudyRun", "build_study_plan", "cached_scenario", "execute_study_run", "study_entry", "summarize_study",
-           "RUNTIME_KEYS", "HPD_GATE", "per_update_consistency", "validate_study_record"]
+           "RUNTIME_KEYS", "HPD_GATE", "SKY_DEFAULTS", "canonical_epoch", "per_update_consistency",
+           "validate_study_record"]
 
 #: Keys that hold wall-clock times (the only values that differ between two runs of one grid point).
 RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "total_runtime_s")
 
 
+#: The sky of a run (:class:`~hpgm_ros.analysis.experiment.ExperimentSpec`'s names) and its default
+#: (the paper's simulated sky); a run at the defaults keeps the run id and record of before.
+SKY_DEFAULTS: dict[str, Any] = {"epoch_utc": None, "frames": "paper", "dynamics": "cr3bp",
+                                "truth_dynamics": None, "angles": "azel"}
+
+
 @dataclass(frozen=True)
 class StudyRun:
-    """One grid point: a filter method on a scenario with N particles and one seed."""
+    """One grid point: a filter method on a scenario with N particles and one seed, in a sky
+    (:data:`SKY_DEFAULTS`: ``epoch_utc`` an ISO 8601 UTC string, canonical ``YYYY-MM-DDTHH:MM:SSZ``;
+    ``frames`` paper | iers; the filter's ``dynamics`` and the truth's ``truth_dynamics`` (None =
+    the filter's); ``angles`` azel | radec; :func:`hpgm_ros.analysis.experiment.run_experiment`)."""
 
     scenario: str
     method: str
@@ -40,20 +50,62 @@ class StudyRun:
     seed: int
     max_observations: int | None = None
     metric_samples: int = 20000
+    epoch_utc: str | None = None
+    frames: str = "paper"
+    dynamics: str = "cr3bp"
+    truth_dynamics: str | None = None
+    angles: str = "azel"
+
+    def sky(self) -> dict:
+        """The sky settings that differ from :data:`SKY_DEFAULTS` (empty for the paper's sky)."""
+        return {k: getattr(self, k) for k, d in SKY_DEFAULTS.items() if getattr(self, k) != d}
 
     @property
     def run_id(self) -> str:
         tail = f"__M{self.max_observations}" if self.max_observations else ""
+        sky = self.sky()
+        if sky:   # one file name per sky: runs in different skies never collide
+            parts = [sky.get("frames", "paper"), sky.get("angles", "azel"), self.dynamics]
+            if self.truth_dynamics is not None:
+                parts.append("truth-" + self.truth_dynamics)
+            if self.epoch_utc is not None:
+                parts.append("E" + self.epoch_utc.replace("-", "").replace(":", ""))
+            tail = "__" + "_".join(parts) + tail
         return f"{self.scenario}__{self.method}__N{self.particles}__s{self.seed}{tail}"
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        """The grid point as recorded under ``"run"`` (sky keys only where they differ from the
+        paper's, so records of paper runs are those of before)."""
+        d = asdict(self)
+        for k, default in SKY_DEFAULTS.items():
+            if d[k] == default:
+                del d[k]
+        return d
+
+    def experiment_options(self) -> dict:
+        """The sky keywords of :func:`~hpgm_ros.analysis.experiment.run_experiment` (empty for the paper's)."""
+        return self.sky()
+
+
+def canonical_epoch(epoch) -> str | None:
+    """``epoch`` (datetime or ISO 8601 string, ``Z`` accepted) as ``YYYY-MM-DDTHH:MM:SS[.ffffff]Z``
+    UTC (None stays None), so two spellings of one instant are one run."""
+    if epoch is None:
+        return None
+    from hpgm_ros.scenarios.realsky import parse_epoch_utc
+
+    when = parse_epoch_utc(epoch)
+    return when.strftime("%Y-%m-%dT%H:%M:%S") + (f".{when.microsecond:06d}" if when.microsecond else "") + "Z"
 
 
 def build_study_plan(scenarios: Iterable[str], methods: Iterable[str], particles: Iterable[int],
                      seeds: Iterable[int], *, max_observations: int | None = None,
-                     metric_samples: int = 20000) -> list[StudyRun]:
-    """Every (scenario, method, particles, seed), scenario-major then seed (duplicates dropped)."""
+                     metric_samples: int = 20000, epoch_utc=None, frames: str = "paper", dynamics: str = "cr3bp",
+                     truth_dynamics: str | None = None, angles: str = "azel") -> list[StudyRun]:
+    """Every (scenario, method, particles, seed), scenario-major then seed (duplicates dropped),
+    all in one sky (``epoch_utc, frames, dynamics, truth_dynamics, angles``: as
+    :func:`~hpgm_ros.analysis.experiment.run_experiment`; checked here by building the
+    :class:`~hpgm_ros.analysis.experiment.ExperimentSpec` of the first run)."""
     from hpgm_ros.filters.hpgm import METHODS
     from hpgm_ros.scenarios.paper import SCENARIO_NAMES
 
@@ -71,14 +123,29 @@ def build_study_plan(scenarios: Iterable[str], methods: Iterable[str], particles
         raise ValueError("seeds must be >= 0")
     if max_observations is not None and max_observations < 1:
         raise ValueError("max_observations must be >= 1")
-    return [StudyRun(sc, m, n, s, max_observations, int(metric_samples))
+    if truth_dynamics == dynamics:
+        truth_dynamics = None   # the filter's: one run, one id
+    sky = dict(epoch_utc=canonical_epoch(epoch_utc), frames=frames, dynamics=dynamics,
+               truth_dynamics=truth_dynamics, angles=angles)
+    plan = [StudyRun(sc, m, n, s, max_observations, int(metric_samples), **sky)
             for sc in scenarios for m in methods for n in particles for s in seeds]
+    if plan[0].sky():
+        from hpgm_ros.analysis.experiment import ExperimentSpec
+
+        r = plan[0]
+        ExperimentSpec(r.scenario, r.method, r.particles, r.seed, **r.experiment_options())   # raises if inconsistent
+    return plan
 
 
 @functools.lru_cache(maxsize=4)
-def cached_scenario(name: str, seed: int):
-    """``build_scenario(name, seed=seed)``, built once per process for the last few (name, seed)
+def cached_scenario(name: str, seed: int, sky: tuple = ()):
+    """``build_scenario(name, seed=seed)`` (in the sky ``sky``, sorted (key, value) pairs of
+    :meth:`StudyRun.sky`; the paper's when empty), built once per process for the last few
     (a worker runs many methods and particle counts on one scenario)."""
+    if sky:
+        from hpgm_ros.analysis.experiment import ExperimentSpec
+
+        return ExperimentSpec(name, "hpgm", 100, int(seed), **dict(sky)).build_scenario()
     from hpgm_ros.scenarios.paper import build_scenario
     return build_scenario(name, seed=seed)
 
@@ -87,9 +154,10 @@ def execute_study_run(run: StudyRun) -> dict:
     """Run one grid point; returns the ``experiment --json`` document plus ``"run": run.as_dict()``."""
     from hpgm_ros.analysis.experiment import run_experiment
 
+    sky = run.experiment_options()
     r = run_experiment(run.scenario, run.method, run.particles, run.seed,
                        max_observations=run.max_observations, metric_samples=run.metric_samples,
-                       scenario=cached_scenario(run.scenario, run.seed))
+                       scenario=cached_scenario(run.scenario, run.seed, tuple(sorted(sky.items()))), **sky)
     r["run"] = run.as_dict()
     return r
 
@@ -104,7 +172,8 @@ def per_update_consistency(steps: list[dict]) -> dict:
     ``n_updates_with_hpd``: updates with a truth HPD level; ``hpd_max_after_update_2``: the
     largest HPD level at updates 3 and later (after the paper's two PGM-II updates; null when
     there is none); ``n_updates_hpd_above_0999``: updates (all of them) whose HPD level exceeds
-    0.999; ``min_cov_ratio_to_batch``: the smallest ``cov_ratio_to_batch_min`` (the reported
+    0.999, ``updates_hpd_above_0999`` their indices; ``min_cov_ratio_to_batch``: the smallest
+    ``cov_ratio_to_batch_min`` (the reported
     covariance against the CRLB of the observations so far) over the updates whose posterior is
     one Gaussian (where the batch posterior is the comparison: with several components, early in
     a pass, the linearised bound with the prior box as Gaussian information is no lower bound of
@@ -124,6 +193,7 @@ def per_update_consistency(steps: list[dict]) -> dict:
     return {"n_updates_with_hpd": len(hpd),
             "hpd_max_after_update_2": max(late) if late else None,
             "n_updates_hpd_above_0999": int(sum(h > HPD_GATE for _, h in hpd)),
+            "updates_hpd_above_0999": [i for i, h in hpd if h > HPD_GATE],
             "min_cov_ratio_to_batch": min(gauss) if gauss else None,
             "min_cov_ratio_to_batch_all_updates": min(s["cov_ratio_to_batch_min"] for s in every) if every else None,
             "n_monitor_alarms": int(sum(isinstance(s.get("monitor"), dict) and s["monitor"].get("status", "ok") != "ok"
@@ -174,8 +244,13 @@ def study_entry(record: dict) -> dict:
     total_runtime_s`` and the per-update consistency of :func:`per_update_consistency`
     (``hpd_max_after_update_2``, ``n_updates_hpd_above_0999``, ``min_cov_ratio_to_batch``,
     ``n_updates_with_hpd``, ``n_monitor_alarms``)."""
+    sky = {k: record["run"][k] for k in SKY_DEFAULTS if isinstance(record.get("run"), dict) and k in record["run"]}
+    if sky:   # a real-sky run says which sky (all five settings, the defaults filled in)
+        sky = {k: sky.get(k, d) for k, d in SKY_DEFAULTS.items()}
+        if sky["truth_dynamics"] is None:
+            sky["truth_dynamics"] = sky["dynamics"]
     return {"scenario": record["scenario"], "method": record["method"], "particles": record["particles"],
-            "seed": record["seed"], "final": record["final"], "n_observations": record["n_observations"],
+            "seed": record["seed"], **sky, "final": record["final"], "n_observations": record["n_observations"],
             "failed_at_step": record["failed_at_step"], "error": record["error"],
             "total_runtime_s": record["total_runtime_s"], **per_update_consistency(record.get("steps") or [])}
 
@@ -187,7 +262,8 @@ def _median_ratio(finals: list[dict], key: str, bound_key: str) -> list | None:
 
 
 def summarize_study(entries: Iterable[dict]) -> list[dict]:
-    """Per (scenario, method, particles), over seeds: ``n_runs``, ``n_failed``, ``n_consistent``
+    """Per (scenario, sky, method, particles), over seeds (a real-sky group carries its sky: the
+    keys of :data:`SKY_DEFAULTS`, as :func:`study_entry`): ``n_runs``, ``n_failed``, ``n_consistent``
     (final NEES <= 22.46 and HPD <= 0.999, no failure), ``seeds_inconsistent``,
     ``median_ratio_std_enu_to_crlb`` (6: E, N, U, vE, vN, vU; inertial velocity),
     ``median_ratio_std_enu_fixed_to_crlb`` (6; Earth-fixed velocity), ``median_final_std_enu``,
@@ -195,12 +271,13 @@ def summarize_study(entries: Iterable[dict]) -> list[dict]:
     (6 each, km and km/s), ``median_runtime_s``, and per update (:func:`_update_fractions`):
     ``fraction_updates_hpd_above_0999`` (the fraction of (run, update) pairs whose truth HPD
     level exceeds 0.999), ``n_run_updates_with_hpd``, ``min_cov_ratio_to_batch``,
-    ``n_runs_with_monitor_alarm``."""
+    ``n_runs_with_monitor_alarm``, ``runs_hpd_above_0999`` ({seed: [updates]} of the runs with any)."""
     groups: dict[tuple, list[dict]] = {}
     for e in entries:
-        groups.setdefault((e["scenario"], e["method"], int(e["particles"])), []).append(e)
+        sky = tuple((k, e[k]) for k in SKY_DEFAULTS if k in e)
+        groups.setdefault((e["scenario"], e["method"], int(e["particles"]), sky), []).append(e)
     out = []
-    for (sc, m, n), runs in sorted(groups.items()):
+    for (sc, m, n, sky), runs in sorted(groups.items(), key=lambda kv: (kv[0][:3], repr(kv[0][3]))):
         runs = sorted(runs, key=lambda e: e["seed"])
         finals = [e["final"] for e in runs if e["final"] is not None]
         ok = [bool(e["final"] and e["final"].get("consistent")) and e["failed_at_step"] is None for e in runs]
@@ -210,7 +287,7 @@ def summarize_study(entries: Iterable[dict]) -> list[dict]:
             return np.median(np.array(rows, float), axis=0).tolist() if rows else None
 
         out.append({
-            "scenario": sc, "method": m, "particles": n, "n_runs": len(runs),
+            "scenario": sc, **dict(sky), "method": m, "particles": n, "n_runs": len(runs),
             "seeds": [e["seed"] for e in runs],
             "n_failed": sum(e["failed_at_step"] is not None for e in runs),
             "n_consistent": int(sum(ok)),
@@ -235,4 +312,6 @@ def _update_fractions(runs: list[dict]) -> dict:
     ratios = [e["min_cov_ratio_to_batch"] for e in runs if e.get("min_cov_ratio_to_batch") is not None]
     return {"n_run_updates_with_hpd": n, "fraction_updates_hpd_above_0999": bad / n if n else None,
             "min_cov_ratio_to_batch": min(ratios) if ratios else None,
-            "n_runs_with_monitor_alarm": int(sum(bool(e.get("n_monitor_alarms")) for e in runs))}
+            "n_runs_with_monitor_alarm": int(sum(bool(e.get("n_monitor_alarms")) for e in runs)),
+            "runs_hpd_above_0999": {str(e["seed"]): list(e.get("updates_hpd_above_0999") or [])
+                                    for e in runs if e.get("n_updates_hpd_above_0999")}}

@@ -1,5 +1,6 @@
 """``python -m hpgm_ros study --out DIR [--scenario S,..] [--method M,..] [--particles N,..]
-[--seeds K | --seed-list A,B,..] [--jobs J | --scheduler tls://HOST:PORT --tls-ca CA --tls-cert C --tls-key K]
+[--seeds K | --seed-list A,B,..] [--epoch E --frames iers --dynamics D --truth-dynamics D --angles A]
+[--jobs J | --scheduler tls://HOST:PORT --tls-ca CA --tls-cert C --tls-key K]
 [--json F]``.
 
 Runs a scenario x method x particles x seeds grid of offline experiments
@@ -17,6 +18,11 @@ ran (only the wall-clock ``*runtime_s`` values differ).
   final (the experiment --json final block), hpd_max_after_update_2, n_updates_hpd_above_0999,
   min_cov_ratio_to_batch, ...], "summary": [per scenario/method/particles: median sigma/CRLB ratio
   per axis, consistency count, fraction_updates_hpd_above_0999 (of the (run, update) pairs), ...]}``.
+
+``--epoch --frames --dynamics --truth-dynamics --angles`` put every run in one sky (as
+``experiment``; default the paper's); a run in another sky has its own run id (its sky in the
+name), its record ``"run"`` and its ``--json`` entries and summary group carry the sky
+(``epoch_utc, frames, dynamics, truth_dynamics, angles``); paper runs keep the ids and keys of before.
 
 A table of the summary is printed (stderr when ``--json -``); progress goes to stderr.
 """
@@ -61,6 +67,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", default=None, metavar="tls://HOST:PORT",
                         help="run on the workers of this Dask scheduler instead of a local cluster (tls:// with "
                              "--tls-ca/--tls-cert/--tls-key; tcp:// only with --insecure)")
+    from hpgm_ros.commands.scenario import add_realsky_arguments
+
+    add_realsky_arguments(parser, epoch_example="2027-01-21T22:00:00Z",
+                          dynamics_help="the FILTER's dynamics (and the CRLB's STMs): cr3bp (default) or "
+                                        "ephemeris (needs --frames iers); the truth uses --truth-dynamics")
+    parser.add_argument("--truth-dynamics", choices=("cr3bp", "ephemeris"), default=None,
+                        help="the truth's dynamics; default = --dynamics")
     parser.add_argument("--json", metavar="FILE", default=None, help="write per-run final blocks and the summary ('-' = stdout)")
     parser.add_argument("--fresh", action="store_true", help="ignore runs already in DIR/runs")
     from hpgm_ros.commands.runner import add_security_arguments
@@ -112,11 +125,16 @@ def summary_table(summary: list[dict]) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for g in summary:
         r, rf = g["median_ratio_std_enu_to_crlb"], g["median_ratio_std_enu_fixed_to_crlb"]
+        name = g["scenario"]
+        if "frames" in g:   # a real-sky group: its sky
+            name += (f" ({g['frames']} {g['angles']}, {g['dynamics']}"
+                     + ("" if g["truth_dynamics"] == g["dynamics"] else f" on {g['truth_dynamics']} truth")
+                     + (f", {g['epoch_utc']}" if g["epoch_utc"] else "") + ")")
         pos = ", ".join(_f(v) for v in r[:3]) if r else "-"
         vel = ", ".join(_f(v) for v in r[3:]) if r else "-"
         velf = ", ".join(_f(v) for v in rf[3:]) if rf else "-"
         fail = f" ({g['n_failed']} failed)" if g["n_failed"] else ""
-        lines.append(f"| {g['scenario']} | {g['method']} | {g['particles']} | {g['n_runs']}{fail} | {pos} | {vel} | "
+        lines.append(f"| {name} | {g['method']} | {g['particles']} | {g['n_runs']}{fail} | {pos} | {vel} | "
                      f"{velf} | {g['n_consistent']}/{g['n_runs']} | {_fraction(g)} | "
                      f"{_f(g.get('min_cov_ratio_to_batch'))} | {g['median_runtime_s']:.1f} |")
     return "\n".join(lines)
@@ -140,7 +158,9 @@ def run(args: argparse.Namespace) -> int:
     seeds = args.seed_list if args.seed_list else list(range(args.first_seed, args.first_seed + args.seeds))
     try:
         plan = build_study_plan(args.scenario, args.method, args.particles, seeds,
-                                max_observations=args.max_observations, metric_samples=args.metric_samples)
+                                max_observations=args.max_observations, metric_samples=args.metric_samples,
+                                epoch_utc=args.epoch, frames=args.frames, dynamics=args.dynamics,
+                                truth_dynamics=args.truth_dynamics, angles=args.angles)
     except ValueError as exc:
         print(f"python -m hpgm_ros study: {exc}", file=sys.stderr)
         return 2
