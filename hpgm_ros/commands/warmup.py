@@ -41,7 +41,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"warmup: the {backend} propagator failed to compile or run: {type(exc).__name__}: {exc}",
               file=sys.stderr)
         return 1
+    from hpgm_ros.filters import clustering_jit
+    try:
+        clu = clustering_jit.warm_up()   # the clustering's large-ensemble kernels (numba, where it imports)
+    except Exception as exc:
+        print(f"warmup: the clustering kernels failed to compile or run: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
+        return 1
     doc = {"default_backend": backend, "reason": default_backend_reason(), **out,
+           "clustering_kernels": clu,
            "process_wall_s": time.perf_counter() - w0, "process_cpu_s": time.process_time() - c0}
     if out["compiled"] is None:
         what = "nothing to prepare" if backend == "numpy" else "already warm"

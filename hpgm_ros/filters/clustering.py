@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 from sklearn.cluster import KMeans
 
+from . import clustering_jit
 from .mixture import GaussianMixture, regularize_covariance
 
 __all__ = ["ClusterResult", "cluster_particles", "scale_factors", "unique_rows", "POSITION_VELOCITY_BLOCKS"]
@@ -176,6 +177,12 @@ def scale_factors(
     wn = w / np.sum(w)
     m = wn @ x
     var = wn @ (x - m) ** 2                                    # (d,) weighted ML variances
+    return _scales_from_var(var, scaling, blocks)
+
+
+def _scales_from_var(var: np.ndarray, scaling: str, blocks: Sequence[Sequence[int]] | None) -> np.ndarray:
+    """:func:`scale_factors` from the weighted ML variances ``var`` (d,) ("block" or "diagonal")."""
+    d = var.size
     if scaling == "diagonal":
         s = np.sqrt(var)
     else:
@@ -311,9 +318,18 @@ def cluster_particles(
     n_components, min_points = int(n_components), int(min_points)
     need = max(min_points, d + 1)
 
+    # The large-ensemble path runs the compiled kernels where numba imports (clustering_jit: the
+    # same quantities to rounding, one pass over the rows each); otherwise, and always without
+    # the shortcut, the numpy path below (bit-identical to before the kernels existed).
+    jit = fit_points is not None and clustering_jit.available()
+
     # Distinct rows with summed weights (Duplicates, see Notes); in lexicographic order unless the
-    # large-ensemble shortcut is on (k-means then fits a random subset: any fixed order will do).
-    uniq, inverse = unique_rows(X, lexicographic=fit_points is None)
+    # large-ensemble shortcut is on (k-means then fits a random subset: any fixed order will do;
+    # the kernel gives the order of first occurrence).
+    if jit:
+        uniq, inverse, _ = clustering_jit.unique_first(X)
+    else:
+        uniq, inverse = unique_rows(X, lexicographic=fit_points is None)
     uw = np.bincount(inverse, weights=w, minlength=uniq.shape[0])        # sum w per row
     uw2 = np.bincount(inverse, weights=w * w, minlength=uniq.shape[0])   # sum w^2 per row
     pos = uw > 0.0
@@ -325,15 +341,27 @@ def cluster_particles(
 
     all_pos = n_distinct_total == uniq.shape[0]       # the usual case: no zero weights, no copies
     up, wp = (uniq, uw) if all_pos else (uniq[pos], uw[pos])
-    scales = scale_factors(up, wp, scaling, blocks)
-    center = (wp / wp.sum()) @ up
-    Z = (uniq - center) / scales                                        # (U, d) scaled
+    if jit:
+        center, var = clustering_jit.weighted_mean_var(up, wp)
+        if scaling not in _SCALINGS:
+            raise ValueError(f"scaling must be one of {_SCALINGS}, got {scaling!r}")
+        scales = np.ones(d) if scaling == "none" else _scales_from_var(var, scaling, blocks)
+    else:
+        scales = scale_factors(up, wp, scaling, blocks)
+        center = (wp / wp.sum()) @ up
     seed = int(rng.integers(0, 2**31 - 1))
 
-    Zp = Z if all_pos else Z[pos]
     sub = None                                   # large-ensemble shortcut: fit on a subset
     if fit_points is not None and n_distinct_total > fit_points:
         sub = np.sort(np.random.default_rng(seed).choice(n_distinct_total, size=int(fit_points), replace=False))
+    if jit:                                      # scaled rows only where k-means needs them
+        Z = None
+        Zfit = (up - center) / scales if sub is None else (up[sub] - center) / scales
+    else:
+        Z = (uniq - center) / scales                                    # (U, d) scaled
+        Zp = Z if all_pos else Z[pos]
+        Zfit = Zp if sub is None else Zp[sub]
+    wfit = wp if sub is None else wp[sub]
 
     tried: list[int] = []
     lab_u = np.zeros(uniq.shape[0], dtype=np.intp)
@@ -347,39 +375,50 @@ def cluster_particles(
         tried.append(K)
         km = KMeans(n_clusters=K, init="k-means++", n_init=n_init, max_iter=max_iter, tol=tol,
                     random_state=seed, algorithm="lloyd")
+        km.fit(Zfit, sample_weight=wfit)
+        if jit and sub is not None:              # every row to its nearest fitted centre
+            lab_all = clustering_jit.nearest_centre(uniq, center, scales, km.cluster_centers_)
+            counts = np.bincount(lab_all if all_pos else lab_all[pos], minlength=K)
+            if np.all(counts >= need):
+                lab_u = lab_all
+                break
+            continue
         if sub is None:
-            km.fit(Zp, sample_weight=wp)
             lab_pos = km.labels_
         else:
-            km.fit(Zp[sub], sample_weight=wp[sub])
+            assert Z is not None
             lab_pos = km.predict(Zp)             # every point to its nearest fitted centre
         counts = np.bincount(lab_pos, minlength=K)
         if np.all(counts >= need):
             lab_u = np.empty(uniq.shape[0], dtype=np.intp)
             lab_u[pos] = lab_pos
             if not np.all(pos):
-                lab_u[~pos] = km.predict(Z[~pos])
+                lab_u[~pos] = (clustering_jit.nearest_centre(uniq[~pos], center, scales, km.cluster_centers_)
+                               if jit else km.predict(Z[~pos]))
             break
 
     # Cluster moments from expanded-set sums (identical to clustering every row).
-    wsum = np.bincount(lab_u, weights=uw, minlength=K)
-    w2sum = np.bincount(lab_u, weights=uw2, minlength=K)
-    means = np.empty((K, d))
-    covs = np.empty((K, d, d))
     n_distinct = np.bincount(lab_u[pos], minlength=K)
-    # the positive-weight rows of each cluster in their original order (a stable sort by label:
-    # the same rows, in the same order, as the mask ``(lab_u == k) & pos``)
-    members = np.flatnonzero(pos)
-    members = members[np.argsort(lab_u[members].astype(np.uint16 if K < 2**16 else np.intp), kind="stable")]
-    bounds = np.concatenate([[0], np.cumsum(n_distinct)])
-    for k in range(K):                     # loop over clusters, vectorised over particles
-        sel = members[bounds[k]:bounds[k + 1]]
-        xk, wk = uniq[sel], uw[sel] / wsum[k]
-        means[k] = wk @ xk
-        dx = xk - means[k]
-        denom = 1.0 - w2sum[k] / wsum[k] ** 2
-        S = (dx * wk[:, None]).T @ dx / denom
-        covs[k] = 0.5 * (S + S.T)
+    if jit:
+        wsum, w2sum, means, covs = clustering_jit.cluster_moments(uniq, uw, uw2, lab_u, K)
+    else:
+        wsum = np.bincount(lab_u, weights=uw, minlength=K)
+        w2sum = np.bincount(lab_u, weights=uw2, minlength=K)
+        means = np.empty((K, d))
+        covs = np.empty((K, d, d))
+        # the positive-weight rows of each cluster in their original order (a stable sort by label:
+        # the same rows, in the same order, as the mask ``(lab_u == k) & pos``)
+        members = np.flatnonzero(pos)
+        members = members[np.argsort(lab_u[members].astype(np.uint16 if K < 2**16 else np.intp), kind="stable")]
+        bounds = np.concatenate([[0], np.cumsum(n_distinct)])
+        for k in range(K):                     # loop over clusters, vectorised over particles
+            sel = members[bounds[k]:bounds[k + 1]]
+            xk, wk = uniq[sel], uw[sel] / wsum[k]
+            means[k] = wk @ xk
+            dx = xk - means[k]
+            denom = 1.0 - w2sum[k] / wsum[k] ** 2
+            S = (dx * wk[:, None]).T @ dx / denom
+            covs[k] = 0.5 * (S + S.T)
     covs, reg_eps = regularize_covariance(covs, rel_eps=reg_rel_eps, return_eps=True)
 
     order = np.argsort(-wsum, kind="stable")                  # decreasing weight

@@ -51,6 +51,7 @@ import numpy as np
 from hpgm_ros.astro.dynamics import BACKENDS, default_backend, warm_up
 from hpgm_ros.astro.propagation import CR3BPModel
 from hpgm_ros.astro.protocols import DynamicsModel
+from hpgm_ros.filters import clustering_jit
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
 from hpgm_ros.filters.pgm1 import (
     DEFAULT_MAX_LINEARIZATION_ERROR,
@@ -381,6 +382,8 @@ class Filter:
         self._ensemble = config.ensemble()
         # the compiled propagator's kernel is loaded (or compiled) now, not in the first update
         warm_up(config.propagator)
+        if self._ensemble.large:   # ... and so are the clustering's large-ensemble kernels
+            clustering_jit.warm_up()
         self._sensors: dict = {}
         if config.fuse and bounds is not None:
             bounds.subset(config.fuse)  # validates that every requested bound exists
