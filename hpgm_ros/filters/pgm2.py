@@ -190,6 +190,7 @@ def sample_component_posterior(
     indicator: Indicator | None = None,
     order: str = "after",
     max_samples_per_chain: int | None = None,
+    thin: int | None = None,
 ) -> ComponentPosterior:
     """Sample one component's posterior (Eq. 14) and estimate its likelihood l_i (Eqs. 8, 20, 25).
 
@@ -205,6 +206,8 @@ def sample_component_posterior(
         (the large-ensemble shortcut: fewer lock-step moves of more chains, the same number of
         target evaluations; the proposal is nearly the exact posterior, so the chains start
         near stationarity and the burn-in stays ``cfg.mcmc.burn_in`` moves).
+    thin : None (default) = ``cfg.mcmc.thin``; else the thinning of the chains (the large-ensemble
+        shortcut keeps every state: see ``pgm2_update``).
     """
     if order not in ("after", "before"):
         raise ValueError("order must be 'after' or 'before'")
@@ -246,7 +249,7 @@ def sample_component_posterior(
     if max_samples_per_chain is not None:
         n_chains = max(n_chains, -(-n_samples // int(max_samples_per_chain)))
     res = run_chains(log_target, propose, log_q, n_chains=n_chains, n_keep=n_samples,
-                     rng=rng, burn_in=m.burn_in, thin=m.thin, rw_fraction=m.rw_fraction,
+                     rng=rng, burn_in=m.burn_in, thin=m.thin if thin is None else int(thin), rw_fraction=m.rw_fraction,
                      target_acceptance=m.target_acceptance)
     samples = res.samples[:n_samples]
     lw = res.is_log_weights
@@ -321,6 +324,7 @@ def pgm2_update(
     *,
     cluster_fit_points: int | None = None,
     max_samples_per_chain: int | None = None,
+    thin: int | None = None,
 ) -> PGM2Result:
     """One extended PGM-II update of a prior mixture (or the uniform box) with an angles measurement.
 
@@ -334,6 +338,13 @@ def pgm2_update(
         default): ``fit_points`` of the clustering of each ensemble
         (:func:`~hpgm_ros.filters.clustering.cluster_particles`) and the cap on samples per MCMC
         chain (:func:`sample_component_posterior`).
+    thin : None (default) = ``cfg.mcmc.thin``; else the chains' thinning (the large-ensemble
+        shortcut: 1).  The moves are independence Metropolis-Hastings moves from the
+        line-of-sight proposal, which is nearly the exact component posterior (acceptance
+        0.99-1.00 measured at 10^5 particles), so a kept state repeats the previous one with
+        probability 1 - acceptance and consecutive states are as good as independent: thinning
+        by 2 doubles the target evaluations for no gain in effective samples
+        (docs/RESULTS.md, "Speed at 10^5 particles").
     """
     if isinstance(prior, UniformBox):
         components: Sequence = [prior]
@@ -359,7 +370,7 @@ def pgm2_update(
         sizes = np.ceil(sizes / max(frac, 0.05)).astype(int)
 
     posts = [sample_component_posterior(c, meas, sensor, int(s), rng, cfg, indicator, order,
-                                        max_samples_per_chain=max_samples_per_chain)
+                                        max_samples_per_chain=max_samples_per_chain, thin=thin)
              for c, s in zip(components, sizes, strict=True)]
     log_l_is = np.array([p.log_l("is") for p in posts])
     log_l_h = np.array([p.log_l("harmonic") for p in posts])

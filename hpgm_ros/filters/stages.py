@@ -155,6 +155,11 @@ LARGE_N_CLUSTER_FIT_POINTS = 20_000
 #: (each a few dozen small numpy calls whatever the chain count) of more chains, the same number
 #: of target evaluations plus 5 burn-in moves per chain (``MCMCConfig.burn_in``).
 LARGE_N_SAMPLES_PER_CHAIN = 25
+#: ... and keeps every state of its chains (``thin``; the default keeps every
+#: ``MCMCConfig.thin``-th): independence moves from a proposal that is nearly the posterior are
+#: accepted 99-100 % of the time, so consecutive states are as good as independent and thinning
+#: only doubles the target evaluations (:func:`~hpgm_ros.filters.pgm2.pgm2_update` ``thin``).
+LARGE_N_MCMC_THIN = 1
 
 
 @dataclass(frozen=True)
@@ -172,7 +177,7 @@ class EnsembleSettings:
     gate_probability : innovation gate (0 = none; :mod:`hpgm_ros.filters.gating`).
     fuse_components : clusters per component when fusing characteristic bounds.
     large_n_threshold : above this many particles the large-ensemble shortcuts are on
-        (:attr:`large`; :data:`LARGE_N_CLUSTER_FIT_POINTS`, :data:`LARGE_N_SAMPLES_PER_CHAIN`); at
+        (:attr:`large`; :data:`LARGE_N_CLUSTER_FIT_POINTS`, :data:`LARGE_N_SAMPLES_PER_CHAIN`, :data:`LARGE_N_MCMC_THIN`); at
         or below it every stage runs exactly as without them.
     """
 
@@ -363,7 +368,8 @@ class PGM2Stage:
             indicator = lambda x: bounds.indicator(x, t_s, site, model)  # noqa: E731
         res = pgm2_update(prior, meas, ctx.measurement_model(meas), ens.n_particles, rng, self.config, indicator=indicator,
                           order=self.fuse_order, cluster_fit_points=ens.cluster_fit_points,
-                          max_samples_per_chain=LARGE_N_SAMPLES_PER_CHAIN if ens.large else None)
+                          max_samples_per_chain=LARGE_N_SAMPLES_PER_CHAIN if ens.large else None,
+                          thin=LARGE_N_MCMC_THIN if ens.large else None)
         new = FilterState(meas.t_s, ctx.index, res.particles, res.labels, res.posterior,
                           state.characteristics_fused or bounds is not None)
         assert new.mixture is not None and new.particles is not None  # PGM-II's posterior ensemble
