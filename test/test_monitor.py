@@ -67,7 +67,8 @@ def test_a_bias_is_a_model_mismatch_within_the_window_and_a_jump_is_a_maneuver()
     m = ModelMonitor()
     assert m.assess(None).as_json() == {"status": "ok", "statistic": 0.0, "p_value": 1.0, "window_n": 0, "dof": 0,
                                         "innovation_d2": None, "innovation_p_value": None, "action": "",
-                                        "q_km2_s3": 0.0, "innovation_sigma_arcsec": None, "maneuver_test": None}
+                                        "q_km2_s3": 0.0, "innovation_sigma_arcsec": None, "maneuver_test": None,
+                                        "innovation_white": None, "trend_test": None}
     assert set(MONITOR_STATUSES) == {"ok", "model_mismatch", "maneuver"}
 
 
@@ -441,7 +442,8 @@ def test_a_burn_the_glr_finds_over_several_updates_is_reacquired_by_the_session(
 
     class Scripted(Filter):
         """One fixed Gaussian; innovations: white-free before t_b, the exact free-motion signature of a
-        burn after it, scaled so that the first one after the burn has d2 = 5 (then 29, 73)."""
+        burn after it, scaled so that the first one after the burn has d2 = 2 (then 11.6, 29.2: no
+        single one is an alarm before the third, so no reaction clears the GLR's look-back)."""
 
         def __init__(self):
             super().__init__(FilterConfig(method="hpgm", n_particles=100), AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
@@ -454,7 +456,7 @@ def test_a_burn_the_glr_finds_over_several_updates_is_reacquired_by_the_session(
             mix = GaussianMixture(np.ones(1), mean[None], np.eye(6)[None] * 1e2)
             H = np.asarray(self.sensor_for(meas).jacobian(mean, meas.t_s))
             H1 = H @ np.vstack((1700.0 * np.eye(3), np.eye(3))) @ direction
-            scale = np.sqrt(5.0) * sigma / np.linalg.norm(H1)        # km/s: d2 = 5 at the first update after
+            scale = np.sqrt(2.0) * sigma / np.linalg.norm(H1)        # km/s: d2 = 2 at the first update after
             if meas.t_s > t_b:
                 nu = H @ np.concatenate(((meas.t_s - t_b) * direction, direction)) * scale
             else:
@@ -474,12 +476,12 @@ def test_a_burn_the_glr_finds_over_several_updates_is_reacquired_by_the_session(
         out.append(r)
     s.close()
     v = [r.monitor for r in out]
-    assert [x.status for x in v[:5]] == ["ok"] * 5
-    assert v[4].innovation_d2 == pytest.approx(5.0) and v[5].innovation_d2 == pytest.approx(5 * (4100 / 1700) ** 2)
-    assert v[5].status == "model_mismatch" and not v[5].glr_fired             # 29: a mismatch alone
+    assert [x.status for x in v[:6]] == ["ok"] * 6
+    assert v[4].innovation_d2 == pytest.approx(2.0) and v[5].innovation_d2 == pytest.approx(2 * (4100 / 1700) ** 2)
+    assert v[6].innovation_d2 == pytest.approx(2 * (6500 / 1700) ** 2)        # 29.2 < 32.2: not one alone
     assert v[6].status == "maneuver" and v[6].glr_fired and "GLR" in v[6].action and "run again" in v[6].action
     assert v[6].glr_updates == 3 and v[6].glr_t_burn_s == pytest.approx(0.5 * (7300.0 + 9700.0))
-    dv_true = direction * np.sqrt(5.0) * sigma / np.linalg.norm(
+    dv_true = direction * np.sqrt(2.0) * sigma / np.linalg.norm(
         np.asarray(filt.sensor_for(AnglesMeasurement(9700.0, (0.5, 0.3), (sigma, sigma))).jacobian(mean, 9700.0))
         @ np.vstack((1700.0 * np.eye(3), np.eye(3))) @ direction)
     assert np.linalg.norm(v[6].glr_dv_km_s) == pytest.approx(np.linalg.norm(dv_true), rel=0.35)
@@ -569,3 +571,140 @@ def test_a_mismatch_where_the_prediction_dominates_inflates_once_instead_of_addi
     # sqrt(S) near the noise: the same d2 is lasting process noise (the dynamics miss)
     s2, filt2, out2 = run([(None, None), (1.0, 1.2 * sigma), (20.0, 1.2 * sigma), (1.0, 1.2 * sigma), (1.0, sigma)])
     assert "process noise" in out2[2].monitor.action and s2.monitor.q_km2_s3 > 0.0
+
+
+# ------------------------------------------------------------------------------ the smooth-drift test
+def _drift_innovations(rng, n, drift_sigmas=None, sigma=_SIGMA_RAD):
+    """``n`` updates of :func:`_geometry_innovations` (white, sigma^2 I) plus a smooth drift
+    ``drift_sigmas(k)`` (2,) in units of sigma at the k-th update (0-based)."""
+    from hpgm_ros.tracking.monitor import Innovation
+
+    out = []
+    for k, inn in enumerate(_geometry_innovations(rng, n, sigma=sigma)):
+        nu = np.asarray(inn.nu)
+        if drift_sigmas is not None:
+            nu = nu + sigma * np.asarray(drift_sigmas(k), dtype=float)
+        out.append(Innovation(inn.t_prev_s, inn.t_s, tuple(nu), inn.S, inn.H))
+    return out
+
+
+def test_the_drift_test_is_exactly_chi2_on_white_innovations_at_any_epochs():
+    from scipy.stats import chi2 as chi2_dist
+
+    from hpgm_ros.tracking.monitor import trend_test
+
+    rng = np.random.default_rng(31)
+    for order in (1, 2, 3):
+        stats = []
+        for _ in range(4000):
+            t = np.sort(rng.uniform(0.0, 1e6, 8))        # irregular epochs (passes, gaps)
+            stat, dof, fitted = trend_test(t, rng.standard_normal((8, 2)), order)
+            assert dof == 2 * order and fitted.shape == (2,)
+            stats.append(stat)
+        stats = np.array(stats)
+        for q in (0.5, 0.9, 0.99):
+            tail = np.mean(stats > chi2_dist.ppf(q, 2 * order))
+            assert abs(tail - (1 - q)) < 4 * np.sqrt(q * (1 - q) / stats.size), (order, q, tail)
+    # a bias alone is all in the first function: the statistic is n |mean|^2 per axis
+    y = np.tile([[1.0, -2.0]], (5, 1))
+    assert trend_test(np.arange(5.0), y, 2)[0] == pytest.approx(5 * (1.0 + 4.0))
+    # as many functions as points: the projection is the identity, the sum of squares (the window chi2)
+    y = rng.standard_normal((3, 2))
+    stat, dof, fitted = trend_test([0.0, 1.0, 5.0], y, 3)
+    assert dof == 6 and stat == pytest.approx(float(np.sum(y * y))) and fitted == pytest.approx(y[-1])
+
+
+def test_the_monitor_false_alarm_rate_with_the_drift_test_is_within_its_binomial_band():
+    from scipy.stats import binom
+
+    cfg = MonitorConfig(react=False, glr_updates=1)   # the GLR has its own test (and costs time here)
+    out = _feed_innovations(ModelMonitor(cfg), _geometry_innovations(np.random.default_rng(32), 10000))
+    p_trend = np.array([v.trend_p_value for v in out if v.trend_p_value is not None])
+    assert p_trend.size > 9900
+    # the drift test alone at its own level (its p-values are uniform)
+    n_fa = int(np.sum(p_trend < cfg.trend_false_alarm))
+    lo, hi = binom.ppf([0.0005, 0.9995], p_trend.size, cfg.trend_false_alarm)
+    assert lo <= n_fa <= hi, n_fa
+    assert abs(np.mean(p_trend < 0.1) - 0.1) < 0.01
+    # the union of the three model_mismatch tests: at most the sum of their levels (Bonferroni)
+    n_alarm = sum(v.status != "ok" for v in out)
+    nominal = cfg.false_alarm + cfg.single_false_alarm + cfg.trend_false_alarm
+    assert n_alarm <= binom.ppf(0.9995, len(out), nominal), n_alarm
+    assert n_alarm >= binom.ppf(0.0005, len(out), max(cfg.false_alarm, cfg.single_false_alarm, cfg.trend_false_alarm))
+    assert not any(v.status == "maneuver" for v in out)
+
+
+def _first_alarm(cfg, y):
+    """The 0-based update of the first alarm of a monitor fed the whitened innovations ``y`` (n, 2)."""
+    from hpgm_ros.tracking.monitor import Innovation
+
+    H, S = tuple(map(tuple, np.zeros((2, 6)))), ((1.0, 0.0), (0.0, 1.0))
+    mon = ModelMonitor(cfg)
+    for k, yk in enumerate(y):
+        inn = Innovation(k - 1.0, float(k), tuple(yk), S, H)
+        v = mon.assess(float(yk @ yk), 1.0, inn)
+        if v.status != "ok":
+            return k
+        mon.record(v, innovation=inn)
+    return len(y)
+
+
+@pytest.mark.parametrize("drift, min_gain", [
+    (lambda j: 1.0, 10),              # a lasting 1-sigma bias (a filter lagging a model error)
+    (lambda j: 0.15 * j, 1),          # a linear drift, 0.15 sigma per update
+    (lambda j: (j / 10.0) ** 2, 1),   # a quadratic one (an unmodelled constant acceleration)
+])
+def test_a_smooth_drift_is_found_earlier_with_the_drift_test_at_the_same_total_false_alarm_rate(drift, min_gain):
+    # the monitor as it is (window chi2 5e-4 + drift test 5e-4 + one innovation 1e-3) against the
+    # same monitor before the drift test (window chi2 1e-3 + one innovation 1e-3): both 2e-3 in all
+    new = MonitorConfig(react=False, glr_updates=1)
+    old = MonitorConfig(react=False, glr_updates=1, trend_window=0, false_alarm=1e-3)
+    assert new.false_alarm + new.trend_false_alarm + new.single_false_alarm == pytest.approx(
+        old.false_alarm + old.single_false_alarm)
+    onset, d_new, d_old = 6, [], []
+    for seed in range(40):
+        y = np.random.default_rng(300 + seed).standard_normal((60, 2))
+        y[onset:, 0] += [drift(j + 1) for j in range(60 - onset)]   # along one sky axis, after update 6
+        d_new.append(_first_alarm(new, y) - onset)
+        d_old.append(_first_alarm(old, y) - onset)
+    d_new, d_old = np.array(d_new), np.array(d_old)
+    assert np.median(d_new) + min_gain <= np.median(d_old), (d_new, d_old)
+    assert np.mean(d_new < d_old) >= 0.4 and np.mean(d_new > d_old) <= 0.05, (d_new, d_old)
+
+
+class _NoNoise:
+    """A generator stand-in whose normal draws are zeros (noise-free innovations)."""
+
+    @staticmethod
+    def standard_normal(shape):
+        return np.zeros(shape)
+
+
+def test_after_any_reaction_the_glr_does_not_look_back_over_the_innovation_reacted_to():
+    # a 3 m/s burn across the line of sight after update 4: 2.2, 4.6, 6.9 sigma at updates 5-7.
+    # Update 6 (d2 21) is a model_mismatch; the session reacts to it (its model is widened). At
+    # update 7 the GLR over updates 5-7 would call it a burn before update 5, with the 3 updates
+    # before it consistent, on an innovation (6) that was already reacted to: after the reaction
+    # every test starts again, so update 7 (alone, no run of consistent updates before it) is a
+    # model_mismatch, not a manoeuvre.
+    inns = _geometry_innovations(_NoNoise(), 7, np.array([0.0, 3e-3, 0.0]), 4 * _DT_S + 117.0)
+
+    def d2(inn):
+        nu, S = np.asarray(inn.nu), np.asarray(inn.S)
+        return float(nu @ np.linalg.solve(S, nu)), float(np.sqrt(S[0, 0]))
+
+    mon = ModelMonitor(MonitorConfig())
+    out = []
+    for inn in inns[:6]:
+        v = mon.assess(*d2(inn), inn)
+        out.append(mon.record(v, reacted=v.status != "ok", innovation=inn))
+    assert [v.status for v in out[:5]] == ["ok"] * 5 and out[5].status == "model_mismatch"
+    assert len(mon._recent) == len(mon._trend) == len(mon._window) == 0
+    v7 = mon.assess(*d2(inns[6]), inns[6])
+    assert v7.status == "model_mismatch" and v7.glr_statistic is None and v7.trend_statistic is None
+    # what the look-back held before this fix (updates 2-6, the reacted one included): the GLR over
+    # 5-7 fires on it
+    for inn in inns[1:6]:
+        mon._recent.append((inn, d2(inn)[0]))
+    old = mon.assess(*d2(inns[6]), inns[6])
+    assert old.status == "maneuver" and old.glr_fired and old.glr_updates == 3

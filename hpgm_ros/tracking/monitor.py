@@ -29,14 +29,26 @@ Verdicts (:data:`MONITOR_STATUSES`), with the defaults of :class:`MonitorConfig`
   that candidate's burn were consistent: a burn too small for one innovation that grows into the
   next ones (the position offset of a delta-v grows as ``dv (t - t_burn)``).  Reported in every
   verdict (``maneuver_test``) with its delta-v estimate.
-* ``model_mismatch``: the window's ``p_value < false_alarm`` (1e-3), or one innovation with
+* ``model_mismatch``: the window's ``p_value < false_alarm`` (5e-4), or the smooth-drift test's
+  ``trend_p_value < trend_false_alarm`` (5e-4, below), or one innovation with
   ``exp(-d2 / 2) < single_false_alarm`` (1e-3: d2 > 13.8) that is not a manoeuvre (the window
   before it already drifted, or it is not that large): the dynamics do not explain the data.
 * ``ok`` otherwise (also at updates without a prediction: PGM-II, KF-PGM's buffer; there
   ``statistic``/``p_value`` are those of the window so far, 0 and 1 when it is empty).
 
-Nominal false-alarm rate: the two tests reject a consistent update with probability at most
-``false_alarm + single_false_alarm`` = 2e-3 each.
+The smooth-drift test (:func:`trend_test`).  A wrong force model leaves a smooth, systematic
+signature in the innovations (the prediction of a trajectory that obeys other forces drifts
+off the observations, and a filter that absorbs part of it at every update lags behind it: a
+lasting bias with a slow trend), while an adequate model leaves white noise.  The chi-square sum
+spreads such a signal over all ``2 n`` dof of its window; the drift test projects each angle's
+whitened innovations ``S^-1/2 nu`` (:func:`whiten`) over the last ``trend_window`` (8) updates on
+the polynomials of degree ``< trend_order`` (2: a bias and a linear trend) in time, and sums the
+squares of the ``2 K`` coefficients: exactly chi-square(``2 K``) under the model, whatever the
+epochs (the basis depends on them only), with almost all of a smooth signal's non-centrality.
+
+Nominal false-alarm rate (Bonferroni): the three tests reject a consistent update with
+probability at most ``false_alarm + trend_false_alarm + single_false_alarm`` = 2e-3 each (as
+before the drift test: the window chi-square's 1e-3 is shared by the two windowed tests).
 
 Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.session.TrackingSession`):
 
@@ -93,8 +105,10 @@ rad; against an innovation sigma ``s`` per axis its d2 has the non-centrality ``
 s))^2``.  No test can flag a burn whose offset is below the noise at the first observation after
 it; a delta-v along the line of sight is seen only through the dynamics, much later.
 
-After a reaction the window restarts, so the following verdicts say whether the widened model
-explains the new observations.  Pure numpy/scipy.
+After any reaction every test restarts (the chi-square window, the drift test's window and the
+GLR's look-back: no later verdict rests, even partly, on an innovation that was already reacted
+to), so the following verdicts say whether the widened model explains the new observations.
+Pure numpy/scipy.
 """
 from __future__ import annotations
 
@@ -106,7 +120,8 @@ import numpy as np
 from scipy.stats import chi2
 
 __all__ = ["MONITOR_STATUSES", "MonitorConfig", "MonitorVerdict", "ModelMonitor", "Innovation", "impulse_glr",
-           "burn_covariance", "inflate_state", "snc_start_covariance", "velocity_covariance", "widen_state", "chi2_sf_even"]
+           "burn_covariance", "inflate_state", "snc_start_covariance", "velocity_covariance", "widen_state", "chi2_sf_even",
+           "trend_test", "whiten"]
 
 MONITOR_STATUSES = ("ok", "model_mismatch", "maneuver")
 _ARCSEC_RAD = math.pi / (180.0 * 3600.0)
@@ -128,11 +143,13 @@ class MonitorConfig:
     updates (1: the one-innovation test only). ``inflate_above``: a ``model_mismatch`` whose
     innovation sigma ``sqrt(S)`` exceeds this many measurement sigmas (the prediction's own spread
     dominates) inflates the previous posterior once instead of adding lasting process noise.
+    ``trend_window``: updates in the smooth-drift test (0: off); ``trend_order``: its polynomials
+    of degree ``< trend_order`` in time; ``trend_false_alarm``: its per-update level.
     """
 
     enabled: bool = True
     window: int = 4
-    false_alarm: float = 1e-3
+    false_alarm: float = 5e-4
     single_false_alarm: float = 1e-3
     maneuver_p: float = 1e-7
     react: bool = True
@@ -141,14 +158,21 @@ class MonitorConfig:
     suspend_refinement: bool = False
     glr_updates: int = 3
     inflate_above: float = 3.0
+    trend_window: int = 8
+    trend_order: int = 2
+    trend_false_alarm: float = 5e-4
 
     def __post_init__(self) -> None:
         if int(self.window) != self.window or self.window < 1:
             raise ValueError(f"monitor window must be an int >= 1, got {self.window}")
-        for name in ("false_alarm", "single_false_alarm", "maneuver_p"):
+        for name in ("false_alarm", "single_false_alarm", "maneuver_p", "trend_false_alarm"):
             v = getattr(self, name)
             if not 0.0 < v < 1.0:
                 raise ValueError(f"monitor {name} must lie in (0, 1), got {v}")
+        if int(self.trend_window) != self.trend_window or self.trend_window < 0:
+            raise ValueError(f"monitor trend_window must be an int >= 0 (0: off), got {self.trend_window}")
+        if int(self.trend_order) != self.trend_order or self.trend_order < 1:
+            raise ValueError(f"monitor trend_order must be an int >= 1, got {self.trend_order}")
         if int(self.glr_updates) != self.glr_updates or self.glr_updates < 1:
             raise ValueError(f"monitor glr_updates must be an int >= 1, got {self.glr_updates}")
         if not self.inflate_above >= 1.0:
@@ -190,6 +214,19 @@ class MonitorVerdict:
     #: True when the verdict ``maneuver`` came from the GLR over several updates (the burn was
     #: before an earlier update), False when from this update's innovation alone
     glr_fired: bool = False
+    #: this update's innovation whitened by its own covariance, ``S^-1/2 nu`` (2,) (dimensionless,
+    #: the symmetric square root: its axes are the sensor's two angles); None without an innovation
+    innovation_white: tuple | None = None
+    #: the update's epoch (s; None without an innovation)
+    innovation_t_s: float | None = None
+    #: the smooth-drift test (:func:`trend_test`) over the last ``trend_n`` innovations: its
+    #: statistic, dof (chi-square under the model), p-value and the fitted drift at this update
+    #: (units of sqrt(S), per angle); None without it
+    trend_statistic: float | None = None
+    trend_dof: int | None = None
+    trend_p_value: float | None = None
+    trend_n: int | None = None
+    trend_fitted: tuple | None = None
 
     @property
     def dof(self) -> int:
@@ -203,7 +240,9 @@ class MonitorVerdict:
         """``status, statistic, p_value`` (the contract) plus ``window_n, dof, innovation_d2,
         innovation_p_value, innovation_sigma_arcsec, action, q_km2_s3`` and ``maneuver_test``
         (the impulsive-manoeuvre GLR: ``statistic, dof, p_value, updates, dv_mps, t_burn_s``;
-        None without it); None where a number is not finite."""
+        None without it), ``innovation_white`` (this update's ``S^-1/2 nu``, 2) and ``trend_test``
+        (the smooth-drift test: ``statistic, dof, p_value, window_n, fitted``; None without it);
+        None where a number is not finite."""
         def num(v):
             return None if v is None or not math.isfinite(float(v)) else float(v)
 
@@ -213,10 +252,17 @@ class MonitorVerdict:
                    "updates": self.glr_updates, "fired": bool(self.glr_fired), "t_burn_s": num(self.glr_t_burn_s),
                    "dv_mps": None if self.glr_dv_km_s is None else [num(1e3 * v) for v in self.glr_dv_km_s]}
         sig = None if self.innovation_sigma_rad is None else num(self.innovation_sigma_rad / _ARCSEC_RAD)
+        trend = None
+        if self.trend_statistic is not None:
+            trend = {"statistic": num(self.trend_statistic), "dof": self.trend_dof, "p_value": num(self.trend_p_value),
+                     "window_n": self.trend_n,
+                     "fitted": None if self.trend_fitted is None else [num(v) for v in self.trend_fitted]}
         return {"status": self.status, "statistic": num(self.statistic), "p_value": num(self.p_value),
                 "window_n": int(self.window_n), "dof": int(self.dof), "innovation_d2": num(self.innovation_d2),
                 "innovation_p_value": num(self.innovation_p_value), "innovation_sigma_arcsec": sig,
-                "action": self.action, "q_km2_s3": float(self.q_km2_s3), "maneuver_test": glr}
+                "action": self.action, "q_km2_s3": float(self.q_km2_s3), "maneuver_test": glr,
+                "innovation_white": None if self.innovation_white is None else [num(v) for v in self.innovation_white],
+                "trend_test": trend}
 
 
 def chi2_sf_even(x: float, dof: int) -> float:
@@ -255,6 +301,45 @@ class Innovation:
     def from_list(cls, v) -> "Innovation":
         return cls(float(v[0]), float(v[1]), tuple(float(x) for x in v[2]),
                    tuple(tuple(float(x) for x in r) for r in v[3]), tuple(tuple(float(x) for x in r) for r in v[4]))
+
+
+def whiten(innovation: Innovation) -> np.ndarray:
+    """``S^-1/2 nu`` (2,): the innovation in units of its own covariance (the symmetric square root,
+    so each component stays attached to one of the sensor's angles); N(0, I) under a correct model."""
+    S = np.asarray(innovation.S, dtype=float)
+    w, V = np.linalg.eigh(0.5 * (S + S.T))
+    return V @ ((V.T @ np.asarray(innovation.nu, dtype=float)) / np.sqrt(np.clip(w, 1e-300, None)))
+
+
+def trend_test(t_s, white, order: int) -> tuple[float, int, np.ndarray]:
+    """Projection of whitened innovations on low-order polynomials of time: the smooth-drift test.
+
+    ``t_s`` (n,) the updates' epochs (s), ``white`` (n, 2) their whitened innovations
+    (:func:`whiten`), ``order`` K: the polynomials of degree ``< K`` in time over the window (1: a
+    bias, 2: + a linear trend, 3: + a quadratic).  ``B`` (n, r) an orthonormal basis of those
+    columns (the left singular vectors of the Vandermonde matrix of the window's times, scaled to
+    [-1, 1]; ``r = min(K, rank)``), the statistic is ``sum_axes |B^T y_axis|^2``.  Under a correct
+    model the ``y`` are independent N(0, I2) (a consistent filter's innovations are a
+    martingale-difference sequence, whitened by their own conditional covariance), and ``B``
+    depends on the epochs only, so the statistic is exactly chi-square with ``2 r`` dof.  A force
+    model that is wrong adds a smooth, systematic signal ``m(t)``; its non-centrality ``|P_B m|^2``
+    is almost all of ``|m|^2`` when ``m`` is smooth, but is spread over ``2 K`` dof instead of
+    the window chi-square's ``2 n``: the same signal, far more power.  Returns ``(statistic, dof,
+    fitted)``, ``fitted`` (2,) the smooth part ``B B^T y`` at the last epoch (units of sqrt(S)).
+    """
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    Y = np.asarray(white, dtype=float).reshape(t.size, 2)
+    if t.size == 0:
+        return 0.0, 0, np.zeros(2)
+    x = t - t.mean()
+    half = 0.5 * float(np.ptp(x))
+    x = x / half if half > 0.0 else np.zeros_like(x)
+    V = np.vander(x, max(int(order), 1), increasing=True)
+    U, sv, _ = np.linalg.svd(V, full_matrices=False)
+    r = int(np.count_nonzero(sv > sv[0] * 1e-8))
+    B = U[:, :r]
+    C = B.T @ Y
+    return float(np.sum(C * C)), 2 * r, B[-1] @ C
 
 
 def impulse_glr(innovations, t_burn_s: float) -> tuple[float, int, np.ndarray]:
@@ -314,6 +399,8 @@ class ModelMonitor:
         #: (Innovation | None, d2) of the recent monitored updates, oldest first: the manoeuvre GLR
         #: looks at the last ``glr_updates`` and checks the ``window - 1`` before them
         self._recent: deque[tuple] = deque(maxlen=int(config.glr_updates) + int(config.window) - 1)
+        #: (t_s, y_1, y_2) of the recent whitened innovations, oldest first: the smooth-drift test's window
+        self._trend: deque[tuple] = deque(maxlen=max(int(config.trend_window), 1))
         self.q_km2_s3 = 0.0
         #: the refinement history is dropped while the process noise is on (see the module docstring)
         self.refinement_suspended = False
@@ -325,6 +412,7 @@ class ModelMonitor:
         """Forget the window and the process noise (a new estimate from the prior)."""
         self._window.clear()
         self._recent.clear()
+        self._trend.clear()
         self.q_km2_s3 = 0.0
         self.refinement_suspended = False
 
@@ -347,20 +435,42 @@ class ModelMonitor:
         p1 = math.exp(-0.5 * d2) if math.isfinite(d2) else 0.0
         _, p_prev = _window_test(prev)
         glr = self._glr(innovation, d2)
+        white = None if innovation is None else tuple(float(v) for v in whiten(innovation))
+        trend = self._trend_of(innovation, white)
+        p_trend = trend[2] if trend is not None else 1.0
         fired = False
         if p1 < cfg.maneuver_p and len(prev) >= cfg.window - 1 and p_prev >= cfg.false_alarm:
             status = "maneuver"
         elif glr is not None and glr["p"] < cfg.maneuver_p and glr["before_ok"]:
             status, fired = "maneuver", True
-        elif p < cfg.false_alarm or p1 < cfg.single_false_alarm:
+        elif p < cfg.false_alarm or p1 < cfg.single_false_alarm or p_trend < cfg.trend_false_alarm:
             status = "model_mismatch"
         else:
             status = "ok"
         extra = {} if glr is None else dict(glr_statistic=glr["stat"], glr_dof=glr["dof"], glr_p_value=glr["p"],
                                             glr_updates=glr["m"], glr_dv_km_s=tuple(float(v) for v in glr["dv"]),
                                             glr_t_burn_s=glr["t_burn"], glr_fired=fired)
+        if trend is not None:
+            extra.update(trend_statistic=trend[0], trend_dof=trend[1], trend_p_value=trend[2], trend_n=trend[3],
+                         trend_fitted=trend[4])
         return MonitorVerdict(status, s, p, len(window), d2, p1, q_km2_s3=self.q_km2_s3, innovation_sigma_rad=sig,
+                              innovation_white=white, innovation_t_s=None if innovation is None else float(innovation.t_s),
                               **extra)
+
+    def _trend_of(self, innovation: Innovation | None, white: tuple | None) -> tuple | None:
+        """The smooth-drift test (:func:`trend_test`) over the last ``trend_window`` whitened
+        innovations, this one included: ``(statistic, dof, p_value, n, fitted)``; None when it is
+        off, without this update's innovation, or with no more innovations than the basis has
+        functions (then it would be the window chi-square again)."""
+        cfg = self.config
+        if cfg.trend_window < 1 or innovation is None or white is None or not all(map(math.isfinite, white)):
+            return None
+        pts = (list(self._trend) + [(float(innovation.t_s), white[0], white[1])])[-int(cfg.trend_window):]
+        if len(pts) <= cfg.trend_order:
+            return None
+        arr = np.asarray(pts, dtype=float)
+        stat, dof, fitted = trend_test(arr[:, 0], arr[:, 1:], int(cfg.trend_order))
+        return stat, dof, chi2_sf_even(stat, dof), len(pts), (float(fitted[0]), float(fitted[1]))
 
     def _glr(self, innovation: Innovation | None, d2: float) -> dict | None:
         """The manoeuvre GLR over a burn before each of the last m = 2..M updates (the m = 1 case
@@ -399,13 +509,18 @@ class ModelMonitor:
         ``innovation``: the one it was assessed with (kept for the manoeuvre GLR)."""
         if verdict.innovation_d2 is not None:
             if reacted:
+                # The model was widened (or the trajectory re-acquired) on this innovation: every
+                # test starts again, so that none fires later, partly, on an innovation that was
+                # already reacted to (the GLR's look-back and the drift test's window included).
                 self._window.clear()
+                self._recent.clear()
+                self._trend.clear()
             else:
                 self._window.append(float(verdict.innovation_d2))
-            if reacted and verdict.status == "maneuver":
-                self._recent.clear()  # a new trajectory: the innovations before it no longer apply
-            else:
                 self._recent.append((innovation, float(verdict.innovation_d2)))
+                w = verdict.innovation_white
+                if innovation is not None and w is not None and all(map(math.isfinite, w)):
+                    self._trend.append((float(innovation.t_s), float(w[0]), float(w[1])))
         self.n_mismatch += verdict.status == "model_mismatch"
         self.n_maneuver += verdict.status == "maneuver"
         verdict = replace(verdict, q_km2_s3=self.q_km2_s3)
@@ -423,15 +538,26 @@ class ModelMonitor:
         first = self._recent[i0][0] if 0 <= i0 < len(self._recent) else None
         return 0.0 if first is None else float(first.t_s - first.t_prev_s)
 
+    def effective_d2(self, verdict: MonitorVerdict) -> float:
+        """The d2 a reaction is sized from: the larger of the update's d2 and the window mean, and,
+        where the smooth-drift test raised the alarm, ``2 + |fitted|^2`` (the drift it fitted at
+        this update, in units of sqrt(S): a drift found over many updates whose single d2 are
+        unremarkable)."""
+        d2 = verdict.innovation_d2 if verdict.innovation_d2 is not None else 0.0
+        mean = verdict.statistic / verdict.window_n if verdict.window_n else 0.0
+        out = max(d2, mean)
+        if (verdict.trend_p_value is not None and verdict.trend_p_value < self.config.trend_false_alarm
+                and verdict.trend_fitted is not None):
+            out = max(out, DOF_PER_UPDATE + float(np.sum(np.square(verdict.trend_fitted))))
+        return out
+
     def excess_miss_rad(self, verdict: MonitorVerdict, sigma_rad: float) -> float:
         """Angular miss beyond the expected spread, rad: ``s sqrt(max(d2 - 2, 0))`` (the larger of
         the update's d2 and the window mean), ``s`` the innovation's own RMS sigma per axis
         (``verdict.innovation_sigma_rad``, ``sqrt`` of ``S = Pzz + R``: d2 is measured in units
         of S, so the miss is too); ``sigma_rad`` (the measurement sigma, a lower bound of ``s``)
         only where that is unknown."""
-        d2 = verdict.innovation_d2 if verdict.innovation_d2 is not None else 0.0
-        mean = verdict.statistic / verdict.window_n if verdict.window_n else 0.0
-        ex = max(d2, mean) - DOF_PER_UPDATE
+        ex = self.effective_d2(verdict) - DOF_PER_UPDATE
         s = verdict.innovation_sigma_rad
         s = float(sigma_rad) if s is None or not math.isfinite(float(s)) or s <= 0.0 else max(float(s), 0.0)
         return s * math.sqrt(max(ex, 0.0)) if math.isfinite(ex) else math.inf
@@ -452,7 +578,8 @@ class ModelMonitor:
         reports until the next update)."""
         last = None if self.last is None else asdict(self.last)
         recent = [[None if inn is None else inn.as_list(), d2] for inn, d2 in self._recent]
-        return {"window": list(self._window), "recent": recent, "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
+        return {"window": list(self._window), "recent": recent, "trend": [list(e) for e in self._trend],
+                "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
                 "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended, "last": last}
 
     def restore(self, d: dict | None) -> None:
@@ -464,6 +591,11 @@ class ModelMonitor:
                 self._recent.append((None if inn is None else Innovation.from_list(inn), float(d2)))
             except (TypeError, ValueError, IndexError):
                 self._recent.append((None, float(d2)))
+        for e in d.get("trend", []) or []:
+            try:
+                self._trend.append((float(e[0]), float(e[1]), float(e[2])))
+            except (TypeError, ValueError, IndexError):
+                continue
         self.q_km2_s3 = float(d.get("q_km2_s3", 0.0))
         self.n_mismatch = int(d.get("n_mismatch", 0))
         self.n_maneuver = int(d.get("n_maneuver", 0))

@@ -798,7 +798,7 @@ class TrackingSession:
             # the prediction's own spread dominates the innovation (sqrt(S) >> the noise): the filter's
             # spread is too small there, which lasting process noise sized from that wide miss would
             # carry into every later, narrower prediction; inflate this prior once (a wider mixture)
-            d2_eff = max(float(verdict.innovation_d2 or 0.0), verdict.statistic / max(verdict.window_n, 1))
+            d2_eff = mon.effective_d2(verdict)
             factor = max(d2_eff / DOF_PER_UPDATE, 1.0)
             prior, _ = self._monitor_prior(inflate_state(st, factor), meas)
             what = (f"the previous estimate's covariance inflated x {factor:.3g} once (sqrt(S) = "
