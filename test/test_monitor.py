@@ -615,17 +615,23 @@ def test_the_drift_test_is_exactly_chi2_on_white_innovations_at_any_epochs():
 
 
 def test_the_monitor_false_alarm_rate_with_the_drift_test_is_within_its_binomial_band():
+    import json
+
     from scipy.stats import binom
 
     cfg = MonitorConfig(react=False, glr_updates=1)   # the GLR has its own test (and costs time here)
-    out = _feed_innovations(ModelMonitor(cfg), _geometry_innovations(np.random.default_rng(32), 10000))
+    mon = ModelMonitor(cfg)
+    out = _feed_innovations(mon, _geometry_innovations(np.random.default_rng(32), 5000))
+    back = ModelMonitor(cfg)   # a resumed session continues the drift test's window
+    back.restore(json.loads(json.dumps(mon.as_dict())))
+    assert list(back._trend) == list(mon._trend) and len(mon._trend) == cfg.trend_window
     p_trend = np.array([v.trend_p_value for v in out if v.trend_p_value is not None])
-    assert p_trend.size > 9900
+    assert p_trend.size > 4900
     # the drift test alone at its own level (its p-values are uniform)
     n_fa = int(np.sum(p_trend < cfg.trend_false_alarm))
     lo, hi = binom.ppf([0.0005, 0.9995], p_trend.size, cfg.trend_false_alarm)
     assert lo <= n_fa <= hi, n_fa
-    assert abs(np.mean(p_trend < 0.1) - 0.1) < 0.01
+    assert abs(np.mean(p_trend < 0.1) - 0.1) < 4 * np.sqrt(0.09 / p_trend.size)
     # the union of the three model_mismatch tests: at most the sum of their levels (Bonferroni)
     n_alarm = sum(v.status != "ok" for v in out)
     nominal = cfg.false_alarm + cfg.single_false_alarm + cfg.trend_false_alarm

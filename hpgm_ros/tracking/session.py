@@ -825,7 +825,9 @@ class TrackingSession:
         verdict = mon.record(replace(verdict, action=action), reacted=True, innovation=inn)
         self.log.warning(f"update {info.index if info is not None else '?'}: {verdict.status} "
                          f"(innovation d2 {verdict.innovation_d2:.4g}, window statistic {verdict.statistic:.4g} "
-                         f"over {verdict.window_n} updates, p = {verdict.p_value:.3g}): {action}")
+                         f"over {verdict.window_n} updates, p = {verdict.p_value:.3g}"
+                         + (f"; drift test p = {verdict.trend_p_value:.3g}" if verdict.trend_p_value is not None else "")
+                         + f"): {action}")
         return step, verdict
 
     def _innovation_of(self, st: FilterState, step: GuardedStep, meas: AnglesMeasurement) -> Innovation | None:

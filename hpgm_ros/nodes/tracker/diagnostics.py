@@ -123,6 +123,7 @@ def model_status(name: str, s: SessionStatus):
         level, msg = "WARN", (f"{v.status}: window statistic {v.statistic:.4g} over {v.window_n} update(s) "
                               f"(chi2 {v.dof} dof, p = {v.p_value:.3g}), innovation d2 "
                               + (f"{v.innovation_d2:.4g}" if v.innovation_d2 is not None else "n/a")
+                              + (f", drift test p = {v.trend_p_value:.3g}" if v.trend_p_value is not None else "")
                               + (f"; {v.action}" if v.action else ""))
     elif v.q_km2_s3 > 0.0:
         level, msg = "OK", (f"consistent with the widened model (process noise q = {v.q_km2_s3:.3g} km^2/s^3): "
