@@ -189,6 +189,11 @@ def test_experiment_steps_carry_the_monitor_and_an_ok_monitor_changes_nothing():
         assert s["cov_ratio_to_batch_min"] > 0.0
     assert on["monitor"]["n_model_mismatch"] == on["monitor"]["n_maneuver"] == 0   # a correct model, this seed
     assert [s["monitor"]["innovation_d2"] is None for s in on["steps"]] == [True, True, False, False]
+    # the whitened innovation of every monitored update, the drift test's key in every step (None
+    # until the window has more innovations than the drift basis has functions)
+    assert [s["monitor"]["innovation_white"] is None for s in on["steps"]] == [True, True, False, False]
+    assert all(len(s["monitor"]["innovation_white"]) == 2 for s in on["steps"][2:])
+    assert all("trend_test" in s["monitor"] for s in on["steps"])
 
     def strip(steps):
         return [{k: v for k, v in s.items() if k not in ("runtime_s", "metrics_runtime_s")} for s in steps]
