@@ -393,8 +393,11 @@ def cluster_particles(
             lab_u = np.empty(uniq.shape[0], dtype=np.intp)
             lab_u[pos] = lab_pos
             if not np.all(pos):
-                lab_u[~pos] = (clustering_jit.nearest_centre(uniq[~pos], center, scales, km.cluster_centers_)
-                               if jit else km.predict(Z[~pos]))
+                if jit:
+                    lab_u[~pos] = clustering_jit.nearest_centre(uniq[~pos], center, scales, km.cluster_centers_)
+                else:
+                    assert Z is not None  # the numpy path keeps the scaled copy
+                    lab_u[~pos] = km.predict(Z[~pos])
             break
 
     # Cluster moments from expanded-set sums (identical to clustering every row).
