@@ -24,11 +24,17 @@ Chebyshev series (error-checked against the file at build time, default bound 1 
 Moon and the Sun) and evaluates them for arrays of distinct per-particle times.  It is the
 fast path inside the propagator's right-hand side: 10^5 distinct epochs cost ~100x less
 than ``jplephem`` directly (numbers in docs/REALSKY.md, "Ephemeris and dynamics").
+:func:`cached_span_interpolant` keeps the fits of the spans already asked for (keyed by kernel,
+epoch, span and settings; a hit is the same fit, bit for bit): a filter re-propagates the same
+spans between observations many times.
 """
 from __future__ import annotations
 
 import functools
 import math
+import os
+import threading
+from collections import OrderedDict
 from importlib import resources
 from typing import Any
 
@@ -43,6 +49,9 @@ __all__ = [
     "Ephemeris",
     "de421",
     "SpanInterpolant",
+    "cached_span_interpolant",
+    "span_cache_info",
+    "span_cache_clear",
 ]
 
 #: File name of the ephemeris inside the skyfield-data wheel (``skyfield_data/data/``).
@@ -101,6 +110,10 @@ class Ephemeris:
         self.start_jd_tdb = max(s.start_jd for s in used)
         self.end_jd_tdb = min(s.end_jd for s in used)
         self.name = self.path.rsplit("/", 1)[-1]
+        st = os.stat(self.path)
+        #: Identity of the kernel for :func:`cached_span_interpolant`: its real path, size and
+        #: modification time (another file, or this one rewritten, is another key).
+        self.cache_key = (os.path.realpath(self.path), st.st_size, st.st_mtime_ns)
 
     def close(self) -> None:
         self._kernel.close()
@@ -338,3 +351,61 @@ class SpanInterpolant:
             np.multiply(x, basis[j - 1], out=row)
             row *= 2.0
             row -= basis[j - 2]
+
+
+# ---- the span cache ----
+#: Largest number of span fits kept (least recently used first out). One fit is (pieces, rows,
+#: degree + 1) doubles: ~1-20 kB for the spans of a tracking run.
+SPAN_CACHE_SIZE = 512
+_SPAN_CACHE: OrderedDict = OrderedDict()
+_SPAN_LOCK = threading.Lock()
+_SPAN_STATS = {"hits": 0, "misses": 0}
+
+
+def cached_span_interpolant(ephemeris: Ephemeris, epoch_jd_tdb: float, t_a: float, t_b: float, *,
+                            derived_key=None, **kw) -> SpanInterpolant:
+    """:class:`SpanInterpolant` of exactly this span, fitted once per process and reused.
+
+    A filter re-propagates the same spans many times (the refinement of every posterior refits the
+    whole history, segment by segment between the same observation epochs), and each fit costs
+    ~50 ``jplephem`` evaluations per check degree. The cache key is everything the fit depends on:
+    the kernel (:attr:`Ephemeris.cache_key`: real path, size, modification time), the epoch, the
+    span's two ends, the keywords (units, tolerance, piece length, degrees) and ``derived_key``,
+    which names the ``derived`` rows' function and its constants (required with ``derived``: a
+    function has no value identity). The fit of a key is a pure function of it, so a hit returns
+    the very numbers a new fit would (bit for bit); another span or kernel is another fit.
+    An ephemeris without ``cache_key`` is fitted every time.
+    """
+    kernel = getattr(ephemeris, "cache_key", None)
+    if kw.get("derived") is not None and derived_key is None:
+        kernel = None                      # an anonymous derived function: never shared
+    if kernel is None:
+        return SpanInterpolant(ephemeris, epoch_jd_tdb, t_a, t_b, **kw)
+    key = (kernel, float(epoch_jd_tdb), float(t_a), float(t_b), derived_key,
+           tuple(sorted((k, v) for k, v in kw.items() if k != "derived")))
+    with _SPAN_LOCK:
+        fit = _SPAN_CACHE.get(key)
+        if fit is not None:
+            _SPAN_CACHE.move_to_end(key)
+            _SPAN_STATS["hits"] += 1
+            return fit
+    fit = SpanInterpolant(ephemeris, epoch_jd_tdb, t_a, t_b, **kw)
+    with _SPAN_LOCK:
+        _SPAN_STATS["misses"] += 1
+        _SPAN_CACHE[key] = fit
+        while len(_SPAN_CACHE) > SPAN_CACHE_SIZE:
+            _SPAN_CACHE.popitem(last=False)
+    return fit
+
+
+def span_cache_info() -> dict:
+    """``{"hits", "misses", "size", "max_size"}`` of :func:`cached_span_interpolant`'s cache."""
+    with _SPAN_LOCK:
+        return {**_SPAN_STATS, "size": len(_SPAN_CACHE), "max_size": SPAN_CACHE_SIZE}
+
+
+def span_cache_clear() -> None:
+    """Empty the span cache and zero its counters."""
+    with _SPAN_LOCK:
+        _SPAN_CACHE.clear()
+        _SPAN_STATS.update(hits=0, misses=0)

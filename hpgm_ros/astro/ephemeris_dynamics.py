@@ -77,7 +77,7 @@ from .dynamics import (
 from .dynamics import (
     stm_gradient_rows as _stm_gradient_rows,
 )
-from .ephemeris import DE421_GM_KM3_S2, SECONDS_PER_DAY, Ephemeris, SpanInterpolant, de421
+from .ephemeris import DE421_GM_KM3_S2, SECONDS_PER_DAY, Ephemeris, SpanInterpolant, cached_span_interpolant, de421
 
 __all__ = [
     "LENGTH_UNIT_KM",
@@ -343,11 +343,16 @@ class EphemerisRHS(SoARHS):
             lo, hi = min(t0, t_end), max(t0, t_end)
             if it is None or lo < it.t_lo or hi > it.t_hi:
                 # The indirect term is fitted with the bodies, to 1e-13 (nondim acceleration,
-                # ~4e-16 km/s^2; the Sun's term is ~2.2, so that is ~5e-14 relative).
-                self.interp = SpanInterpolant(
+                # ~4e-16 km/s^2; the Sun's term is ~2.2, so that is ~5e-14 relative). The fit of
+                # a span is shared by every model of the same kernel, epoch and GMs (a filter
+                # re-propagates the same spans between observations many times): the same
+                # numbers as a new fit, bit for bit (ephemeris.cached_span_interpolant).
+                gm_m, gm_s = self.gm_m, self.gm_s
+                self.interp = cached_span_interpolant(
                     self.ephemeris, self.epoch_jd_tdb, lo, hi, time_unit_s=TIME_UNIT_S,
                     length_unit_km=LENGTH_UNIT_KM, tol_km=self.interp_tol_km,
-                    derived=(lambda v: self.earth_acceleration(v / LENGTH_UNIT_KM), 1e-13))
+                    derived=(lambda v: _earth_acceleration(v / LENGTH_UNIT_KM, gm_m, gm_s), 1e-13),
+                    derived_key=("earth_acceleration", gm_m, gm_s, 1e-13))
 
     def workspace(self, nmax: int, stm: bool, ncol: int = 6):
         deg = self.interp.degree + 1 if self.interp is not None else 2
@@ -356,9 +361,7 @@ class EphemerisRHS(SoARHS):
     def earth_acceleration(self, bodies_nd):
         """The Earth's acceleration by the Moon and the Sun, nondim, (3, m), from the (6, m)
         nondim Moon/Sun positions: GM_M r_M / |r_M|^3 + GM_S r_S / |r_S|^3 (the indirect term)."""
-        m, s = bodies_nd[0:3], bodies_nd[3:6]
-        return (self.gm_m * m / np.sum(m * m, axis=0) ** 1.5
-                + self.gm_s * s / np.sum(s * s, axis=0) ** 1.5)
+        return _earth_acceleration(bodies_nd, self.gm_m, self.gm_s)
 
     def body_positions(self, t, out, basis=None):
         """Rows 0-2 Moon, 3-5 Sun (nondim positions), 6-8 the Earth's acceleration by them
@@ -389,6 +392,13 @@ class EphemerisRHS(SoARHS):
         """``(kind, params, coef)`` of the compiled twin (backend ``numba``; after ``prepare``)."""
         from .dynamics_jit import KIND_EPHEMERIS, ephemeris_params
         return (KIND_EPHEMERIS, *ephemeris_params(self))
+
+
+def _earth_acceleration(bodies_nd, gm_m: float, gm_s: float):
+    """:meth:`EphemerisRHS.earth_acceleration` of given nondim GMs (a function of its arguments
+    only, so a cached span fit cannot depend on a model it was not keyed on)."""
+    m, s = bodies_nd[0:3], bodies_nd[3:6]
+    return gm_m * m / np.sum(m * m, axis=0) ** 1.5 + gm_s * s / np.sum(s * s, axis=0) ** 1.5
 
 
 def lit_fraction(s, e, body_radius, sun_radius, s2=None, e2=None):
