@@ -146,3 +146,38 @@ def test_every_force_model_fits_or_says_it_cannot(arcs, arc):
         code, doc, err = _track(f, "--force-model", *options)
         verdicts[" ".join(options)] = _verdict(code, doc, err, truth)
     assert verdicts[f"j2-srp --amr {AMR}"] == "fit", verdicts
+
+
+@pytest.mark.slow
+def test_the_filter_posterior_that_answers_carries_the_omitted_forces(arcs, monkeypatch, capsys):
+    """Where the batch fit is not quadratic at its 3-sigma points (short nonlinear arcs), ``final`` is the
+    filter's posterior, built on the same point-mass dynamics as the fit: it must carry the consider
+    parameters' share too. Forced here on the 3-night arc of the J2+SRP truth (the linearity check
+    answers no): the truth's NEES under ``final.cov_gcrs`` within the chi-square(6) 0.999 quantile."""
+    from hpgm_ros import cli
+    from hpgm_ros.analysis import orbit_fit
+    from hpgm_ros.commands import track as track_cmd
+
+    monkeypatch.setattr(orbit_fit, "_linear_enough", lambda *a, **k: False)
+    shares = []
+    real = track_cmd.consider_covariance
+
+    def recorded(*a, **k):
+        shares.append(real(*a, **k))
+        return shares[-1]
+    monkeypatch.setattr(track_cmd, "consider_covariance", recorded)
+    f, truth = arcs["three"]
+    code = cli.main(["track", str(f), "--force-model", "point-mass", "--particles", FAST_PARTICLES, "--seed", "1",
+                     "--json"])
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert code == 0 and doc["fit_ok"], doc["fit_problems"]
+    fin = doc["final"]
+    assert fin["source"].startswith("filter posterior") and "consider" in fin["source"], fin["source"]
+    assert {c["name"] for c in doc["fit"]["consider"]} == {"area_to_mass_m2_kg", "j2"}
+    e = truth[fin["utc"]] - np.array(fin["state_gcrs_km"])
+    P = np.array(fin["cov_gcrs"])
+    assert len(shares) == 1 and np.all(np.linalg.eigvalsh(shares[0]) > -1e-12 * np.abs(shares[0]).max())
+    nees = float(e @ np.linalg.solve(P, e))
+    without = float(e @ np.linalg.solve(P - shares[0], e))
+    print(f"truth NEES of the filter posterior: {nees:.2f} with the consider share, {without:.2f} without")
+    assert nees <= NEES_MAX, (nees, without)

@@ -112,7 +112,7 @@ from hpgm_ros.scenarios.factory import FRAMES_DEFINITIONS, FramesName
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
-__all__ = ["JSON_KEYS", "FIT_KEYS", "TrackRun", "track_observations", "truth_table", "parse_epoch_arg",
+__all__ = ["JSON_KEYS", "FIT_KEYS", "TrackRun", "track_observations", "consider_covariance", "truth_table", "parse_epoch_arg",
            "add_arguments", "run", "TRACK_PARTICLES", "GATE_PROBABILITY", "CUSTODY_LOSS_STREAK", "MAX_GAP_S", "FORCE_MODELS"]
 
 #: Keys of the ``--json`` object (the filter's contract; more follow them).
@@ -322,10 +322,38 @@ def _later_residuals(fit: OrbitFit, filt, ms, later, res, sig, d2) -> None:
             d2[i] = float(np.sum((res[i] / sig[i]) ** 2))
 
 
+def consider_covariance(fit: OrbitFit, t_s: float, *, rtol: float, atol: float) -> np.ndarray | None:
+    """The consider parameters' share of a state covariance at ``t_s`` (6, 6), km and km/s: the
+    uncertainty of the forces the fit neither estimates nor was given (orbit_fit.py step 6) that
+    ``A^-1`` and a filter posterior built on the same dynamics both lack. ``sum sigma^2 d d^T`` with
+    ``d = Phi(t_s, t_fit) S - dx/dp`` (the estimate moved by ``S dp`` at the fit epoch, mapped by the
+    STM, against the object moved directly by the dynamics; ``d = S`` at the fit epoch). Zeros
+    without consider parameters; None when the mapping propagation fails."""
+    out = np.zeros((6, 6))
+    if not fit.consider:
+        return out
+    if abs(t_s - fit.t_s) < 1e-6:
+        for c in fit.consider:
+            out += c.sigma**2 * np.outer(c.sensitivity[:6], c.sensitivity[:6])
+        return out
+    base = propagate_eci(fit.state[None], fit.t_s, t_s, fit.dynamics, rtol=rtol, atol=atol, stm=True)
+    if not base.ok[0]:
+        return None
+    for c in fit.consider:
+        moved = propagate_eci(fit.state[None], fit.t_s, t_s, c.dynamics, rtol=rtol, atol=atol)
+        if not moved.ok[0]:
+            return None
+        d = base.stm_eci[0] @ c.sensitivity[:6] - (moved.states_eci[0] - base.states_eci[0]) / c.step
+        out += c.sigma**2 * np.outer(d, d)
+    return out
+
+
 def _final_estimate(run_: TrackRun, fit: OrbitFit):
     """Which estimate is final: the batch fit's, or the filter's last posterior where the batch fit has
-    no degree of freedom or a chi2 not quadratic at its covariance's 3-sigma points. Returns
-    ``(UtcEpoch, state, cov, source, fit_ok, problems, warnings)``."""
+    no degree of freedom or a chi2 not quadratic at its covariance's 3-sigma points (then with the
+    consider parameters' share added, :func:`consider_covariance`: the filter ran the same dynamics
+    and lacks it as ``A^-1`` does). Returns ``(UtcEpoch, state, cov, source, fit_ok, problems,
+    warnings)``."""
     e_fit = run_.frame_epoch.plus_seconds(fit.t_s)
     warnings = list(fit.warnings)
     problems = list(fit.problems)
@@ -348,6 +376,16 @@ def _final_estimate(run_: TrackRun, fit: OrbitFit):
     else:
         state, cov = fit.state, fit.cov
         source = "batch least squares over the arc (formal covariance: inverse normal matrix, unscaled)"
+        return e_fit, state, cov, source, fit_ok, problems, warnings
+    if fit.consider:
+        cfg = run_.filter.config
+        extra = consider_covariance(fit, e_fit.seconds_since(run_.frame_epoch), rtol=cfg.rtol, atol=cfg.atol)
+        if extra is None:
+            warnings.append("consider parameters: the propagation from the fit epoch failed; the filter's "
+                            "posterior lacks the omitted forces' uncertainty")
+        else:
+            cov = cov + extra
+            source += "; plus the consider parameters' share (" + ", ".join(c.name for c in fit.consider) + ")"
     return e_fit, state, cov, source, fit_ok, problems, warnings
 
 
