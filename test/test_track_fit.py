@@ -126,3 +126,31 @@ def test_osculating_elements_invert_the_perifocal_construction():
     P = np.diag([1.0, 1.0, 1.0, 1e-8, 1e-8, 1e-8])
     el, sig = elements_with_sigmas(_state_from_elements(295911.94, 0.8898, 0.47, 0.31, 2.6, 0.4), P)
     assert set(sig) == set(el) and all(v > 0 for v in sig.values())
+
+
+def test_consider_covariance_maps_the_share_with_the_stm_and_the_direct_effect():
+    """At the fit epoch the share is sum sigma^2 S S^T; an hour later it is sigma^2 d d^T with
+    d = Phi S - dx/dp: Phi S alone when the moved dynamics are the same (dx/dp = 0), and the J2
+    term's own push on the object when they add J2 (a difference of two propagations)."""
+    from types import SimpleNamespace
+
+    from hpgm_ros.analysis.orbit_fit import Consider
+    from hpgm_ros.astro.propagation import EphemerisModel, propagate_eci
+
+    dyn = EphemerisModel(2459595.25)
+    x = np.array([3.3e4, 1.2e4, -5.0e3, 1.0, 4.2, 1.9])
+    S = np.array([2.0, -1.0, 0.5, 1e-4, 2e-4, -1e-4])
+    same = SimpleNamespace(state=x, t_s=0.0, dynamics=dyn, consider=[Consider("p", 3.0, S, dyn, 1.0)])
+    kw = dict(rtol=1e-10, atol=1e-12)
+    assert np.allclose(track.consider_covariance(same, 0.0, **kw), 9.0 * np.outer(S, S), rtol=0, atol=0)
+    phi = propagate_eci(x[None], 0.0, 3600.0, dyn, stm=True, **kw).stm_eci[0]
+    d = phi @ S
+    assert np.allclose(track.consider_covariance(same, 3600.0, **kw), 9.0 * np.outer(d, d), rtol=1e-9, atol=0)
+    j2 = dyn.with_zonal_degrees((2,))
+    fit = SimpleNamespace(state=x, t_s=0.0, dynamics=dyn, consider=[Consider("j2", 1.0, S, j2, 1.0)])
+    push = (propagate_eci(x[None], 0.0, 3600.0, j2, **kw).states_eci[0]
+            - propagate_eci(x[None], 0.0, 3600.0, dyn, **kw).states_eci[0])
+    assert np.linalg.norm(push[:3]) > 1e-3                           # J2 at 36,000 km moves it (km)
+    d = phi @ S - push
+    assert np.allclose(track.consider_covariance(fit, 3600.0, **kw), np.outer(d, d), rtol=1e-9, atol=0)
+    assert not np.any(track.consider_covariance(SimpleNamespace(consider=[]), 5.0, **kw))
