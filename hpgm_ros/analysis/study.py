@@ -125,9 +125,9 @@ def build_study_plan(scenarios: Iterable[str], methods: Iterable[str], particles
         raise ValueError("max_observations must be >= 1")
     if truth_dynamics == dynamics:
         truth_dynamics = None   # the filter's: one run, one id
-    sky = dict(epoch_utc=canonical_epoch(epoch_utc), frames=frames, dynamics=dynamics,
-               truth_dynamics=truth_dynamics, angles=angles)
-    plan = [StudyRun(sc, m, n, s, max_observations, int(metric_samples), **sky)
+    epoch = canonical_epoch(epoch_utc)
+    plan = [StudyRun(sc, m, n, s, max_observations, int(metric_samples), epoch_utc=epoch, frames=frames,
+                     dynamics=dynamics, truth_dynamics=truth_dynamics, angles=angles)
             for sc in scenarios for m in methods for n in particles for s in seeds]
     if plan[0].sky():
         from hpgm_ros.analysis.experiment import ExperimentSpec
