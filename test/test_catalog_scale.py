@@ -154,6 +154,66 @@ def test_per_track_work_through_pickles_gives_the_serial_catalog_bit_for_bit(ser
         assert np.array_equal(a[2][0], b[2][0]) and np.array_equal(a[2][1], b[2][1])
 
 
+def _same(par, serial_run):
+    assert [(a[0], a[1], a[3], a[4]) for a in par] == [(a[0], a[1], a[3], a[4]) for a in serial_run]
+    for a, b in zip(par, serial_run, strict=True):
+        assert np.array_equal(a[2][0], b[2][0]) and np.array_equal(a[2][1], b[2][1])
+
+
+def test_resident_per_track_state_gives_the_serial_catalog_bit_for_bit_and_sends_only_summaries(serial_run):
+    from hpgm_ros.tracking.resident import InProcessResidentExecutor, ResidentState
+
+    ex = InProcessResidentExecutor(2)
+    par, live, batches = _catalog_run(ex, keep=True)
+    _same(par, serial_run)
+    assert any(a[3] > 0 for a in par)                      # Gaussian-mode updates ran on the workers too
+    states = [tr.estimator.state for tr in live]
+    assert all(isinstance(st, ResidentState) and st.resident for st in states)   # clouds never came back here
+    assert ex.n_fetches == 0
+    # whole estimates sent: the births' priors (and a re-run's), not one per observation as before
+    n_obs = sum(len(b[2]) for b in batches)
+    assert 0 < ex.n_puts <= n_obs // 3
+    assert ex.bytes_back / n_obs < 0.25 * PARTICLES * 6 * 8 + 20000   # far below one cloud per observation
+    # every track on one worker, both workers used; held estimates bounded by what this process holds
+    assert len({a for _k, a in ex._slots.values()}) == 2
+    assert ex.held() <= 3 * len(live) + 4
+    # reading a resident estimate fetches it once, and it is the worker's cloud
+    st = states[0]
+    n = st.n_particles
+    assert st.particles.shape == (n, 6) and ex.n_fetches == 1 and not st.resident
+    assert len(st.history) == st.n_history
+
+
+def test_resident_state_with_snapshots_resumes_like_the_serial_catalog(tmp_path):
+    from hpgm_ros.tracking.resident import InProcessResidentExecutor
+
+    model = FrameModel()
+    table = load_sites(1)
+    batches, _ = load_batches(1, table, 60.0, 4, 1, model)
+    cfg = build_config("hpgm-refine", PARTICLES, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0))
+
+    def run(d, ex, part):
+        cat = Catalog(cfg, model, table, config=ccfg, seed=3, state_dir=str(d), executor=ex)
+        for _t, _n, ms, _lab in part:
+            for m in ms:
+                cat.submit(m)
+            cat.flush()
+        out = [(tr.id, tr.estimator.state.n_updates, tr.estimator.state.mixture.moment_match()[1])
+               for tr in cat.manager.live()]
+        cat.close()
+        return out
+
+    ex = InProcessResidentExecutor(2)
+    half = len(batches) // 2
+    run(tmp_path / "r", ex, batches[:half])
+    assert ex.full_states and ex.n_fetches == 0          # the snapshots got their clouds with the updates
+    par = run(tmp_path / "r", InProcessResidentExecutor(2), batches[half:])   # resumed from the snapshots
+    ser = run(tmp_path / "s", None, batches[:half]) and run(tmp_path / "s", None, batches[half:])
+    assert [(a, b) for a, b, _ in par] == [(a, b) for a, b, _ in ser] and par
+    assert all(np.array_equal(x[2], y[2]) for x, y in zip(par, ser, strict=True))
+
+
 def test_per_track_work_on_a_two_worker_local_dask_cluster_gives_the_serial_catalog(serial_run):
     pytest.importorskip("distributed")
     from hpgm_ros.commands.catalog_dask import DaskExecutor

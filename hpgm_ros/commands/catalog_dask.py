@@ -1,12 +1,14 @@
 """The catalog's per-track work on Dask: :class:`DaskExecutor` (``--jobs N`` or a TLS scheduler).
 
-An executor for :class:`hpgm_ros.tracking.catalog.Catalog` (:mod:`hpgm_ros.tracking.parallel`):
-each batch's per-track predictions and updates are submitted to the cluster and gathered in
-order; the catalog's process commits them (it stays the one writer of state, files and topics).
-The cluster is the one of :mod:`hpgm_ros.commands.runner`: a local one of ``jobs`` single-threaded
-worker processes on 127.0.0.1 with mutual TLS from temporary in-memory credentials, or a running
-scheduler reached over ``tls://`` with the given :class:`distributed.security.Security` (plain
-``tcp://`` only with ``insecure``).  Trust: docs/RELIABILITY.md, "Dask" (a result is a pickle).
+A :class:`~hpgm_ros.tracking.resident.ResidentExecutor` for :class:`hpgm_ros.tracking.catalog.Catalog`:
+each track's filter and estimates stay on one worker (a :class:`~hpgm_ros.tracking.resident.ResidentStore`
+per worker process), each batch sends one task per worker with its tracks' observations and
+gets back the small summaries; the catalog's process commits them (it stays the one writer of
+state, files and topics).  The cluster is the one of :mod:`hpgm_ros.commands.runner`: a local one
+of ``jobs`` single-threaded worker processes on 127.0.0.1 with mutual TLS from temporary in-memory
+credentials, or a running scheduler reached over ``tls://`` with the given
+:class:`distributed.security.Security` (plain ``tcp://`` only with ``insecure``).  Trust:
+docs/RELIABILITY.md, "Dask" (a result is a pickle).
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import time
 
 from hpgm_ros.commands.runner import check_scheduler, local_cluster
 from hpgm_ros.threads import DEFAULT_BLAS_THREADS, limit_threads
+from hpgm_ros.tracking.resident import ResidentExecutor, ResidentStore
 
 __all__ = ["DaskExecutor"]
 
@@ -22,21 +25,32 @@ def _cpu_s() -> float:
     return time.process_time()
 
 
-def _call(fn, item, blas_threads):
+#: the resident stores of the workers of this process, by worker address
+_STORES: dict = {}
+
+
+def _run_ops(ops, blas_threads):
+    from distributed import get_worker
+
     limit_threads(blas_threads)
-    return fn(item)
+    store = _STORES.get(get_worker().address)
+    if store is None:
+        store = _STORES[get_worker().address] = ResidentStore()
+    return store.run(ops)
 
 
-class DaskExecutor:
-    """``map(fn, items)`` on Dask workers, results in order (module docstring).
+class DaskExecutor(ResidentExecutor):
+    """The catalog's executor on Dask workers (module docstring).
 
     ``jobs``: workers of a local cluster (>= 1) when ``scheduler`` is None; ``scheduler``: a
-    running scheduler's address (``tls://HOST:PORT``). Use as a context manager or call
-    :meth:`close`.  :meth:`cpu_s` is the sum of the workers' process CPU times (s).
+    running scheduler's address (``tls://HOST:PORT``); ``farm_gaussian``: farm Gaussian-mode
+    work too (default True).  Use as a context manager or call :meth:`close`.  :meth:`cpu_s` is
+    the sum of the workers' process CPU times (s).  The workers present at the start are the ones
+    used (a track stays on its worker).
     """
 
     def __init__(self, jobs: int = 2, scheduler: str | None = None, *, security=None, insecure: bool = False,
-                 blas_threads: int = DEFAULT_BLAS_THREADS):
+                 blas_threads: int = DEFAULT_BLAS_THREADS, farm_gaussian: bool = True):
         from distributed import Client
 
         if scheduler is None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
@@ -47,21 +61,26 @@ class DaskExecutor:
         else:
             check_scheduler(scheduler, security, insecure)
         self.client = Client(self.cluster if self.cluster is not None else scheduler, security=security)
-        if scheduler is not None:
+        if scheduler is None:
+            self.client.wait_for_workers(jobs)
+        else:
             self.client.wait_for_workers(1)
-        self.workers = len(self.client.scheduler_info()["workers"])
+        super().__init__(sorted(self.client.scheduler_info()["workers"]))
         self.blas_threads = blas_threads
+        self.farm_gaussian = bool(farm_gaussian)
 
-    def map(self, fn, items):
-        items = list(items)
-        if not items:
-            return []
-        futures = self.client.map(_call, [fn] * len(items), items, [self.blas_threads] * len(items), pure=False)
+    def _run(self, batches: dict) -> dict:
+        futures = {a: self.client.submit(_run_ops, ops, self.blas_threads, workers=[a], allow_other_workers=False,
+                                          pure=False) for a, ops in batches.items()}
         try:
-            return self.client.gather(futures)
+            got = self.client.gather(list(futures.values()))
         finally:
-            for f in futures:
+            for f in futures.values():
                 f.release()
+        return dict(zip(futures, got, strict=True))
+
+    def _fetch_one(self, address, op):
+        return self._run({address: [op]})[address][0]
 
     def cpu_s(self) -> float:
         return float(sum(self.client.run(_cpu_s).values()))

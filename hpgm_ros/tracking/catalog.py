@@ -227,6 +227,8 @@ class Catalog:
         self.resumed_from: dict | None = None
         self.persist_error = ""
         self.manager = TrackManager(self._factory, config.manager, self.seed, executor=executor)
+        if executor is not None and self.state_dir is not None and hasattr(executor, "full_states"):
+            executor.full_states = True   # every update's snapshot reads the whole estimate: bring it back with it
         jpath = None if self.state_dir is None else os.path.join(self.state_dir, "catalog.journal")
         self.journal = ObservationJournal(jpath, self.fingerprint)
         if self.state_dir is not None:

@@ -55,6 +55,7 @@ from hpgm_ros.filters.stages import StepContext, ukf_predict
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.tracking.association import PredictedMeasurement
 from hpgm_ros.tracking.monitor import ModelMonitor
+from hpgm_ros.tracking.resident import particle_count
 
 __all__ = ["GaussianModeConfig", "GaussianModeFilter", "GAUSSIAN_REASON", "gaussian_eligible",
            "predict_gaussian_measurement"]
@@ -160,8 +161,8 @@ class GaussianModeFilter(Filter):
     # ------------------------------------------------------------------------------------
     def is_gaussian_state(self, st: FilterState) -> bool:
         """True for a state a Gaussian-mode update made (one component, ``gaussian.particles`` draws)."""
-        return (self.gaussian.enabled and st.mixture is not None and st.mixture.n_components == 1 and st.particles is not None
-                and st.particles.shape[0] == self.gaussian.particles != self.config.n_particles)
+        return (self.gaussian.enabled and st.mixture is not None and st.mixture.n_components == 1
+                and particle_count(st) == self.gaussian.particles != self.config.n_particles)
 
     def _monitor_quiet(self) -> bool:
         mon = self.monitor

@@ -296,10 +296,12 @@ class TrackManager:
         expected, preds = [], []
         live = self.live()
         order = [t for t in live if t.status == "confirmed"] + [t for t in live if t.status != "confirmed"]
+        ex = None if self.executor is None or isinstance(self.executor, SerialExecutor) else self.executor
+        farm_gaussian = bool(getattr(ex, "farm_gaussian", False))
         for tr in order:   # a confirmed track's estimator may take cheaper updates (Gaussian mode)
             if hasattr(tr.estimator, "confirmed"):
                 tr.estimator.confirmed = tr.status == "confirmed"
-        ex = None if self.executor is None or isinstance(self.executor, SerialExecutor) else self.executor
+                tr.estimator.farm_gaussian = farm_gaussian
         if ex is not None:
             self._farm(ex, compute_prediction, [(tr, tr.estimator.prediction_item(t_s, site)) for tr in order
                                                 if hasattr(tr.estimator, "prediction_item")],
@@ -525,6 +527,8 @@ class SessionTrack:
         self._primed_prediction: tuple | None = None
         #: set by the manager: only a confirmed track may run Gaussian-mode updates
         self.confirmed = False
+        #: set by the manager: its executor takes Gaussian-mode work too (``ResidentExecutor.farm_gaussian``)
+        self.farm_gaussian = False
         if isinstance(filt, GaussianModeFilter):
             filt.monitor = self.session.monitor
 
@@ -572,9 +576,10 @@ class SessionTrack:
         """The argument of :func:`compute_prediction` for this track now (None for a Gaussian-mode
         estimate: its prediction is computed in place)."""
         filt, st = self.session.filter, self.session.state
-        if isinstance(filt, GaussianModeFilter) and filt.is_gaussian_state(st):
+        gaussian = isinstance(filt, GaussianModeFilter) and filt.is_gaussian_state(st)
+        if gaussian and not self.farm_gaussian:
             return None   # a few milliseconds of sigma points: cheaper here than a round trip to a worker
-        return (filt, st, self._predict_rng.bit_generator.state, float(t_s), site, self.predict_particles, False)
+        return (filt, st, self._predict_rng.bit_generator.state, float(t_s), site, self.predict_particles, gaussian)
 
     def prime_prediction(self, t_s: float, site: Site | None, result: tuple) -> None:
         """The next :meth:`predict_measurement` at ``t_s`` from ``site`` of the current estimate returns
@@ -596,8 +601,8 @@ class SessionTrack:
         if not isinstance(filt, GaussianModeFilter) or s.queue_depth:
             return None
         filt.allow_gaussian = self._gaussian_allowed(filt)
-        if filt.allow_gaussian and filt.is_gaussian_state(s.state):
-            return None   # a Gaussian-mode update: cheaper here (measured: 5 ms of work against ~70 ms of Dask overhead)
+        if not self.farm_gaussian and filt.allow_gaussian and filt.is_gaussian_state(s.state):
+            return None   # a Gaussian-mode update: cheaper here unless the executor keeps estimates resident
         return (filt, s.state, measurement, s.rng.bit_generator.state)
 
     def prime_update(self, item: tuple, result: tuple) -> None:
