@@ -158,3 +158,30 @@ def test_a_deleted_track_leaves_no_files(scenario, cfg, tmp_path):
     assert tid not in {t.id for t in cat.manager.live()}
     assert tid not in os.listdir(os.path.join(d, "tracks"))
     cat.close()
+
+
+def test_a_state_dir_written_with_other_gaussian_mode_settings_is_refused_or_set_aside(scenario, cfg, tmp_path):
+    from hpgm_ros.tracking.catalog import CatalogConfig, catalog_fingerprint
+    from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
+
+    d = str(tmp_path / "cat")
+    base = CatalogConfig()
+    a = Catalog(cfg, scenario.model, _sites(scenario), config=base, seed=5, state_dir=d)
+    _feed(a, scenario.batches[:1])
+    fp = a.fingerprint
+    a.close()
+    assert fp == catalog_fingerprint(cfg, a.sensor, GaussianModeConfig()) and fp.startswith("v2:")
+    changed = [GaussianModeConfig(enabled=False), GaussianModeConfig(enter_after=3),
+               GaussianModeConfig(gate_probability=0.999), GaussianModeConfig(particles=500)]
+    assert len({catalog_fingerprint(cfg, a.sensor, g) for g in changed} | {fp}) == 5
+    for g in changed:
+        with pytest.raises(PersistenceError, match="Gaussian-mode"):
+            Catalog(cfg, scenario.model, _sites(scenario), config=CatalogConfig(gaussian=g), seed=5, state_dir=d)
+    b = Catalog(cfg, scenario.model, _sites(scenario), config=base, seed=5, state_dir=d)   # the same settings resume
+    assert b.resumed_from is not None and b.resumed_from["batches"] == 1
+    b.close()
+    c = Catalog(cfg, scenario.model, _sites(scenario), config=CatalogConfig(gaussian=changed[3]), seed=5,
+                state_dir=d, on_mismatch="fresh")
+    assert c.resumed_from is None and not c.manager.tracks
+    assert any(n.startswith("catalog.json.mismatch-") for n in os.listdir(d))
+    c.close()

@@ -109,8 +109,11 @@ def test_catalog_defaults_refine_and_new_site_inflation(run):
     site (the multi-object acceptance, docs/CATALOG.md)."""
     from hpgm_ros.tracking.tracks import TrackManagerConfig
 
+    from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
+
     cat = run["node"].catalog
     assert cat.filter_config.method == "hpgm-refine"
+    assert cat.config.gaussian == GaussianModeConfig() and run["node"].executor is None   # gaussian.*, dask.* defaults
     assert cat.config.manager.new_site_inflation == TrackManagerConfig().new_site_inflation > 1.0
 
 

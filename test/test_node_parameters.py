@@ -134,3 +134,24 @@ def test_the_shipped_params_files_name_declared_parameters(name):
     assert unknown == [], f"config/{name}.yaml sets parameters the tracker does not declare: {unknown}"
     cfg = fp.filter_config_from(params)
     assert cfg.fuse == ("range",) and cfg.n_particles == 20000
+
+
+def test_the_catalogs_gaussian_mode_and_dask_parameters():
+    from hpgm_ros.commands.runner import InsecureSchedulerError
+    from hpgm_ros.nodes.catalog import PARAMETERS, executor_from, gaussian_config_from
+    from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
+
+    specs = {s.name: s for s in PARAMETERS}
+    p = {s.name: s.default for s in PARAMETERS}
+    assert gaussian_config_from(p) == GaussianModeConfig()          # the defaults are the catalog's
+    for name in ("gaussian.enabled", "gaussian.enter_after", "gaussian.gate_probability", "gaussian.particles",
+                 "dask.jobs", "dask.scheduler", "dask.tls_ca", "dask.tls_cert", "dask.tls_key"):
+        assert specs[name].read_only, name                           # start-up only: they build the catalog
+    g = gaussian_config_from({**p, "gaussian.enabled": False, "gaussian.enter_after": 4,
+                              "gaussian.gate_probability": 0.999, "gaussian.particles": 200})
+    assert g == GaussianModeConfig(enabled=False, enter_after=4, gate_probability=0.999, particles=200)
+    assert specs["dask.jobs"].default == 0 and executor_from(p) is None   # in this process by default
+    with pytest.raises(InsecureSchedulerError):                      # never a plain-TCP scheduler from the node
+        executor_from({**p, "dask.scheduler": "tcp://127.0.0.1:8786"})
+    with pytest.raises(InsecureSchedulerError):                      # TLS needs its credentials
+        executor_from({**p, "dask.scheduler": "tls://127.0.0.1:8786"})

@@ -21,6 +21,11 @@ destroyed at deletion; ``/diagnostics`` (about 1 Hz): the catalog's counters and
 when births were refused in the last 10 batches, or observations lost), one status per live track
 up to ``diagnostics_max_tracks`` (confirmed first), the others counted in one more status.
 
+Cost: ``gaussian.*`` (the tracks' Gaussian mode, :mod:`hpgm_ros.tracking.gaussian_mode`; part of
+``state_dir``'s fingerprint) and ``dask.*`` (each batch's per-track work on a Dask cluster,
+:class:`hpgm_ros.commands.catalog_dask.DaskExecutor`: results are the serial run's, and this node
+stays the one writer of its topics and state).
+
 Seeds: ``seed`` K gives the tracks of ``experiment --scenario multi --seed K`` (the manager's
 SeedSequence is the run's ``tracker`` stream, :func:`hpgm_ros.astro.random.stream_seed_sequences`).
 """
@@ -71,9 +76,11 @@ from hpgm_ros.nodes.tracker.parameters import future_reference_of
 from hpgm_ros.nodes.validation import check_observation, observation_reason
 from hpgm_ros.tracking.association import AssociationConfig
 from hpgm_ros.tracking.catalog import Catalog, CatalogConfig, match_site
+from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
 from hpgm_ros.tracking.tracks import TrackManagerConfig
 
-__all__ = ["CatalogNode", "PARAMETERS", "TOPIC_TRACKS", "DEFAULT_SITES", "track_topic", "main"]
+__all__ = ["CatalogNode", "PARAMETERS", "TOPIC_TRACKS", "DEFAULT_SITES", "track_topic", "main", "gaussian_config_from",
+           "executor_from"]
 
 TOPIC_TRACKS = "hpgm/tracks"
 #: The default site table: College Station and Teide (JSON).
@@ -89,7 +96,7 @@ _FROM_TRACKER = (*(s.name for s in filter_parameters() if s.name not in _FIXED_F
                  "site_tolerance_deg", "custody_loss_streak", "duplicate_tolerance_s", "max_gap_s", "eci_frame_id",
                  "state_on_mismatch", "max_future_s", "future_reference")
 _T = {s.name: s for s in TRACKER_PARAMETERS}
-_M, _A = TrackManagerConfig(), AssociationConfig()
+_M, _A, _G = TrackManagerConfig(), AssociationConfig(), GaussianModeConfig()
 #: the catalog's own defaults of tracker parameters (the multi-object acceptance, docs/CATALOG.md)
 _CATALOG_DEFAULTS = {
     "filter.prior_velocity_km_s": (3.0, " Catalog default 3 km/s: cislunar objects move < 2.5 km/s in ECI; wider and a "
@@ -141,9 +148,53 @@ PARAMETERS = [
               1e-12, 1e12, True),
     ParamSpec("clutter_density", 0.0, "False detections per rad^2 of (az, el) the association assumes.",
               0.0, 1e12, True),
+    ParamSpec("gaussian.enabled", _G.enabled, "Gaussian mode: a confirmed track whose refined posterior is one "
+              "adequate Gaussian (monitor ok) runs a UKF update instead of its particles (docs/CATALOG.md, \"Gaussian "
+              "mode\"). The gaussian.* settings are part of state_dir's fingerprint.", read_only=True),
+    ParamSpec("gaussian.enter_after", _G.enter_after, "Consecutive adequate one-Gaussian updates (refined, monitor "
+              "ok) before a confirmed track enters Gaussian mode.", 1, 1000, read_only=True),
+    ParamSpec("gaussian.gate_probability", _G.gate_probability, "Innovation test of a Gaussian-mode update: d2 above "
+              "this chi-square(2) quantile (0.9999 -> 18.4) sends the track back to particles for that observation.",
+              1e-6, 0.999999999, read_only=True),
+    ParamSpec("gaussian.particles", _G.particles, "Draws of the Gaussian kept in a Gaussian-mode track's state (for "
+              "the record and the monitor's widening; the association predicts from the Gaussian).", 50, 10_000_000,
+              read_only=True),
+    ParamSpec("dask.jobs", 0, "Each batch's per-track work on a local Dask cluster of this many single-threaded "
+              "processes (loopback, mutual TLS); each track's filter and estimate stay on one worker. 0 = in this "
+              "process. Results are the serial run's; this node stays the one writer of topics and state_dir.",
+              0, 4096, read_only=True),
+    ParamSpec("dask.scheduler", "", "A running Dask scheduler (tls://HOST:PORT) instead of the local cluster; needs "
+              "dask.tls_ca and dask.tls_cert (plain tcp:// is refused).", read_only=True),
+    ParamSpec("dask.tls_ca", "", "CA certificate (PEM file) of the dask.scheduler's cluster.", read_only=True),
+    ParamSpec("dask.tls_cert", "", "This node's client certificate (PEM file) for dask.scheduler.", read_only=True),
+    ParamSpec("dask.tls_key", "", "This node's private key (PEM file; empty: in dask.tls_cert).", read_only=True),
     ParamSpec("state_dir", "", "Directory of the catalog's state (catalog.json, catalog.journal, one session's "
               "files per track under tracks/); resumed at start; empty = no persistence.", read_only=True),
 ]
+
+
+def gaussian_config_from(p) -> GaussianModeConfig:
+    """The tracks' :class:`GaussianModeConfig` from the ``gaussian.*`` parameters."""
+    return GaussianModeConfig(enabled=bool(p["gaussian.enabled"]), enter_after=int(p["gaussian.enter_after"]),
+                              gate_probability=float(p["gaussian.gate_probability"]),
+                              particles=int(p["gaussian.particles"]))
+
+
+def executor_from(p):
+    """The catalog's executor from the ``dask.*`` parameters: None (in this process), a local
+    cluster of ``dask.jobs`` processes, or ``dask.scheduler`` over TLS
+    (:class:`hpgm_ros.commands.catalog_dask.DaskExecutor`)."""
+    jobs, scheduler = int(p["dask.jobs"]), str(p["dask.scheduler"])
+    if not jobs and not scheduler:
+        return None
+    from types import SimpleNamespace
+
+    from hpgm_ros.commands.catalog_dask import DaskExecutor
+    from hpgm_ros.commands.runner import security_from_args
+
+    security = security_from_args(SimpleNamespace(tls_ca=p["dask.tls_ca"] or None, tls_cert=p["dask.tls_cert"] or None,
+                                                  tls_key=p["dask.tls_key"] or None))
+    return DaskExecutor(jobs or 1, scheduler or None, security=security, insecure=False)
 
 
 def track_topic(track_id: str, leaf: str) -> str:
@@ -181,14 +232,21 @@ class CatalogNode(Node):
         scfg = session_config_from(dict(p, reset_on_time_jump_s=0.0, metrics_samples=100))
         ccfg = CatalogConfig(manager=mcfg, session=scfg, predict_particles=p["predict_particles"],
                              batch_tolerance_s=p["batch_tolerance_s"], clutter_density=p["clutter_density"],
-                             site_tolerance_deg=p["site_tolerance_deg"])
+                             site_tolerance_deg=p["site_tolerance_deg"], gaussian=gaussian_config_from(p))
         tracker_ss = stream_seed_sequences(int(p["seed"]))["tracker"]   # as run_multi_experiment
         self.future_reference = future_reference_of(dict(p, use_sim_time=self.get_parameter("use_sim_time").value),
                                                     self._epoch_unix, time.time())
-        self.catalog = Catalog(fc, self.model, self.sites, config=ccfg, seed=tracker_ss,
-                               state_dir=p["state_dir"] or None, on_mismatch=p["state_on_mismatch"],
-                               log=self.get_logger(),
-                               clock=self._clock_unix_s if self.future_reference == "clock" else None)
+        self.executor = executor_from(p)
+        try:
+            self.catalog = Catalog(fc, self.model, self.sites, config=ccfg, seed=tracker_ss,
+                                   state_dir=p["state_dir"] or None, on_mismatch=p["state_on_mismatch"],
+                                   log=self.get_logger(),
+                                   clock=self._clock_unix_s if self.future_reference == "clock" else None,
+                                   executor=self.executor)
+        except BaseException:
+            if self.executor is not None:
+                self.executor.close()
+            raise
         self.foxglove = FoxgloveLive.from_params(p, self.model, self.sites, self._epoch_unix, self.eci_frame,
                                                  self.get_logger(), name="hpgm_ros catalog")
         self._lock = threading.Condition()
@@ -387,6 +445,9 @@ class CatalogNode(Node):
         if not hasattr(self, "_worker"):
             if hasattr(self, "catalog"):
                 self.catalog.close()
+            if getattr(self, "executor", None) is not None:
+                self.executor.close()
+                self.executor = None
             return
         with self._lock:
             self._stop = True
@@ -394,6 +455,9 @@ class CatalogNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=120.0)
         self.catalog.close()
+        if getattr(self, "executor", None) is not None:
+            self.executor.close()
+            self.executor = None
         if getattr(self, "foxglove", None) is not None:
             self.foxglove.close()
 

@@ -46,6 +46,8 @@ Pure numpy/scipy (no rclpy): logging to any ``debug/info/warning/error`` object.
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -68,6 +70,7 @@ from hpgm_ros.tracking.persistence import (
     PersistenceError,
     acquire_lock,
     atomic_write,
+    canonical,
     config_fingerprint,
     fingerprint_mismatch,
 )
@@ -76,9 +79,20 @@ from hpgm_ros.tracking.store import FileStore
 from hpgm_ros.tracking.tracks import BatchReport, SessionTrack, Track, TrackManager, TrackManagerConfig
 
 __all__ = ["CatalogConfig", "Batch", "BatchResult", "TrackSummary", "Catalog", "match_site",
-           "CATALOG_FORMAT"]
+           "CATALOG_FORMAT", "catalog_fingerprint"]
 
 CATALOG_FORMAT = 1
+
+
+def catalog_fingerprint(filter_config: FilterConfig, sensor, gaussian: GaussianModeConfig) -> str:
+    """The catalog's configuration fingerprint (``catalog.json``, ``catalog.journal``): the filters'
+    (:func:`~hpgm_ros.tracking.persistence.config_fingerprint`) and every Gaussian-mode setting (a
+    Gaussian-mode estimate is only recognised as one with the ``particles`` it was written with,
+    and the mode's entry and exit rules shape every saved track). Same layout prefix."""
+    base = config_fingerprint(filter_config, sensor)
+    g = json.dumps(canonical(dataclasses.asdict(gaussian)), sort_keys=True, separators=(",", ":"))
+    prefix = base.split(":", 1)[0]
+    return f"{prefix}:" + hashlib.sha256(f"{base}|gaussian:{g}".encode()).hexdigest()
 
 
 def match_site(sites: dict[str, Site], site: Site | None, tolerance_deg: float) -> str | None:
@@ -212,7 +226,7 @@ class Catalog:
         self.sensor = AzElModel(first, model) if sigma_rad is None else AzElModel(first, model, sigma_rad=sigma_rad)
         self.epoch_unix_s = float(model.epoch_utc.timestamp())
         self.seed = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
-        self.fingerprint = config_fingerprint(filter_config, self.sensor)
+        self.fingerprint = catalog_fingerprint(filter_config, self.sensor, config.gaussian)
         self.lock = threading.Condition()
         self._work_lock = threading.Lock()          # one batch at a time
         self.pending: list[Batch] = []
@@ -495,6 +509,7 @@ class Catalog:
                 if self.on_mismatch != "fresh":
                     self._close_lock()
                     why = fingerprint_mismatch(str(self.state_dir), doc.get("fingerprint"), self.fingerprint)
+                    why += " (the catalog's fingerprint covers its Gaussian-mode settings too)"
                     raise PersistenceError(f"{why}; refusing to resume (move it away or set state_on_mismatch:=fresh)")
                 stamp = time.strftime("%Y%m%dT%H%M%S")
                 for name in ("catalog.json", "catalog.journal", "tracks"):
