@@ -214,17 +214,22 @@ def test_resident_state_with_snapshots_resumes_like_the_serial_catalog(tmp_path)
     assert all(np.array_equal(x[2], y[2]) for x, y in zip(par, ser, strict=True))
 
 
-def test_per_track_work_on_a_two_worker_local_dask_cluster_gives_the_serial_catalog(serial_run):
+def test_per_track_work_on_a_two_worker_local_dask_cluster_gives_the_serial_catalog():
+    """The Dask transport of the resident executor (kept short: 2 objects, 1 site, 3 minutes; the
+    Gaussian-mode work through the same operations is the in-process test's above)."""
     pytest.importorskip("distributed")
     from hpgm_ros.commands.catalog_dask import DaskExecutor
+    from hpgm_ros.tracking.resident import ResidentState
 
+    serial = _catalog_run(None, sites=1, minutes=3)
     with DaskExecutor(2) as ex:
         assert ex.workers == 2
-        par = _catalog_run(ex)
-        assert ex.cpu_s() > 0.0
-    assert [(a[0], a[1], a[3]) for a in par] == [(a[0], a[1], a[3]) for a in serial_run]
-    for a, b in zip(par, serial_run, strict=True):
-        assert np.array_equal(a[2][0], b[2][0]) and np.array_equal(a[2][1], b[2][1])
+        par, live, _ = _catalog_run(ex, sites=1, minutes=3, keep=True)
+        assert ex.cpu_s() > 0.0 and len(ex.cpu_by_worker()) == 2
+        assert all(isinstance(tr.estimator.state, ResidentState) for tr in live) and ex.n_fetches == 0
+        st = live[0].estimator.state
+        assert st.particles.shape == (st.n_particles, 6) and ex.n_fetches == 1   # fetched from its worker
+    _same(par, serial)
 
 
 # ------------------------------------------------------------------------------------------ the command

@@ -148,11 +148,20 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     cat = Catalog(cfg, model, sites, config=ccfg, seed=np.random.SeedSequence(seed).spawn(3)[0], executor=executor)
     workers = int(getattr(executor, "workers", 1)) if executor is not None else 1
     remote_cpu = getattr(executor, "cpu_s", None)
-    cpu, wall, arrivals, local_cpu = [], [], [], []
+    by_worker = getattr(executor, "cpu_by_worker", None)
+    if by_worker is not None:
+        def remote_cpu() -> float:   # noqa: F811 - the sum, remembering each worker's share
+            nonlocal worker_last
+            worker_last = by_worker()
+            return float(sum(worker_last.values()))
+    worker_last: dict = {}
+    worker_total: dict = {}
+    cpu, wall, arrivals, local_cpu, critical = [], [], [], [], []
     track_labels: dict[str, Counter] = {}
     load_before = _load_average()
     for t_s, _name, ms, labels in batches:
         r0 = remote_cpu() if remote_cpu is not None else 0.0
+        before = dict(worker_last)
         c0, w0 = time.process_time(), time.perf_counter()
         for m in ms:
             cat.submit(m)
@@ -160,6 +169,11 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         w = time.perf_counter() - w0
         lc = time.process_time() - c0
         c = lc + ((remote_cpu() - r0) if remote_cpu is not None else 0.0)
+        shares = {a: v - before.get(a, 0.0) for a, v in worker_last.items()}
+        for a, v in shares.items():
+            worker_total[a] = worker_total.get(a, 0.0) + v
+        # this process then the busiest worker: the batch's cost with one core per process
+        critical.append(lc + (max(shares.values()) if shares else c - lc))
         local_cpu.append(lc)
         cpu.append(c)
         wall.append(w)
@@ -235,6 +249,11 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "gaussian_mode": bool(g.enabled), "gaussian_updates": n_gauss,
         "cpu_total_s": float(cpu_a.sum()), "wall_total_s": float(wall_a.sum()),
         "local_cpu_total_s": float(sum(local_cpu)),   # this (committing) process alone
+        "worker_cpu_total_s": [float(v) for _a, v in sorted(worker_total.items())],
+        # per batch this process's CPU plus its busiest worker's: the cost per minute of data on an otherwise
+        # idle machine with a core per process (the batch's work on the workers runs side by side)
+        "cpu_critical_path_s_per_min": float(np.array(critical)[steady].sum() / span_min),
+        "executor_puts": int(getattr(executor, "n_puts", 0)), "executor_fetches": int(getattr(executor, "n_fetches", 0)),
         "batch_wall_max_s": float(wall_a.max()), "batch_wall_steady_max_s": float(wall_a[steady].max()),
         "latency_max_s": float(lat.max()), "latency_last_s": float(lat[-1]),
         # the same replay from the CPU times: what an otherwise idle machine would see (one committing process)

@@ -32,10 +32,13 @@ _STORES: dict = {}
 def _run_ops(ops, blas_threads):
     from distributed import get_worker
 
-    limit_threads(blas_threads)
-    store = _STORES.get(get_worker().address)
+    address = get_worker().address
+    store = _STORES.get(address)
     if store is None:
-        store = _STORES[get_worker().address] = ResidentStore()
+        # once per worker (threadpoolctl costs milliseconds a call): one thread for BLAS and the
+        # compiled propagator, each worker process being one core's worth of the cluster
+        limit_threads(blas_threads, blas_threads)
+        store = _STORES[address] = ResidentStore()
     return store.run(ops)
 
 
@@ -57,7 +60,12 @@ class DaskExecutor(ResidentExecutor):
             raise ValueError(f"jobs must be an int >= 1 for a local cluster, got {jobs!r}")
         self.cluster = None
         if scheduler is None:
-            self.cluster, security = local_cluster(jobs)
+            import dask
+
+            # no statistical profiler on the workers: it samples the running task every 10 ms, CPU the
+            # catalog's updates would pay (measured: the workers spent ~1.7x the serial CPU with it)
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                self.cluster, security = local_cluster(jobs)
         else:
             check_scheduler(scheduler, security, insecure)
         self.client = Client(self.cluster if self.cluster is not None else scheduler, security=security)
@@ -83,7 +91,11 @@ class DaskExecutor(ResidentExecutor):
         return self._run({address: [op]})[address][0]
 
     def cpu_s(self) -> float:
-        return float(sum(self.client.run(_cpu_s).values()))
+        return float(sum(self.cpu_by_worker().values()))
+
+    def cpu_by_worker(self) -> dict:
+        """Process CPU time (s) of each worker, by address."""
+        return {a: float(v) for a, v in self.client.run(_cpu_s).items()}
 
     def close(self) -> None:
         self.client.close()

@@ -15,6 +15,11 @@ to the serial run (same functions, same inputs; on workers of another CPU type t
 floating point may differ), and the process that owns the catalog stays the single writer of
 its state, files and topics: a worker returns values and writes nothing.
 
+Shipping the filter and the estimate with every item costs more than a Gaussian-mode update and
+leaves the worker's caches cold; :class:`hpgm_ros.tracking.resident.ResidentExecutor` (the Dask
+executor's base) keeps each track's filter and estimates on one worker instead, so only the
+observation goes out and a small summary comes back (docs/CATALOG.md, "The catalog on Dask").
+
 Pure numpy (no Dask here).
 """
 from __future__ import annotations
