@@ -107,13 +107,12 @@ def test_three_tracks_confirmed_and_summarised(run):
 def test_catalog_defaults_refine_and_new_site_inflation(run):
     """The catalog's tracks default to hpgm-refine and widen the association's prediction at a new
     site (the multi-object acceptance, docs/CATALOG.md)."""
-    from hpgm_ros.tracking.tracks import TrackManagerConfig
-
     from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
+    from hpgm_ros.tracking.tracks import TrackManagerConfig
 
     cat = run["node"].catalog
     assert cat.filter_config.method == "hpgm-refine"
-    assert cat.config.gaussian == GaussianModeConfig() and run["node"].executor is None   # gaussian.*, dask.* defaults
+    assert cat.config.gaussian == GaussianModeConfig() and run["node"].dask_executor is None   # gaussian.*, dask.* defaults
     assert cat.config.manager.new_site_inflation == TrackManagerConfig().new_site_inflation > 1.0
 
 

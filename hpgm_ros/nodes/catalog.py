@@ -236,16 +236,16 @@ class CatalogNode(Node):
         tracker_ss = stream_seed_sequences(int(p["seed"]))["tracker"]   # as run_multi_experiment
         self.future_reference = future_reference_of(dict(p, use_sim_time=self.get_parameter("use_sim_time").value),
                                                     self._epoch_unix, time.time())
-        self.executor = executor_from(p)
+        self.dask_executor = executor_from(p)
         try:
             self.catalog = Catalog(fc, self.model, self.sites, config=ccfg, seed=tracker_ss,
                                    state_dir=p["state_dir"] or None, on_mismatch=p["state_on_mismatch"],
                                    log=self.get_logger(),
                                    clock=self._clock_unix_s if self.future_reference == "clock" else None,
-                                   executor=self.executor)
+                                   executor=self.dask_executor)
         except BaseException:
-            if self.executor is not None:
-                self.executor.close()
+            if self.dask_executor is not None:
+                self.dask_executor.close()
             raise
         self.foxglove = FoxgloveLive.from_params(p, self.model, self.sites, self._epoch_unix, self.eci_frame,
                                                  self.get_logger(), name="hpgm_ros catalog")
@@ -445,9 +445,9 @@ class CatalogNode(Node):
         if not hasattr(self, "_worker"):
             if hasattr(self, "catalog"):
                 self.catalog.close()
-            if getattr(self, "executor", None) is not None:
-                self.executor.close()
-                self.executor = None
+            if getattr(self, "dask_executor", None) is not None:
+                self.dask_executor.close()
+                self.dask_executor = None
             return
         with self._lock:
             self._stop = True
@@ -455,9 +455,9 @@ class CatalogNode(Node):
         if self._worker.is_alive():
             self._worker.join(timeout=120.0)
         self.catalog.close()
-        if getattr(self, "executor", None) is not None:
-            self.executor.close()
-            self.executor = None
+        if getattr(self, "dask_executor", None) is not None:
+            self.dask_executor.close()
+            self.dask_executor = None
         if getattr(self, "foxglove", None) is not None:
             self.foxglove.close()
 

@@ -55,10 +55,9 @@ from hpgm_ros.filters.stages import StepContext, ukf_predict
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.tracking.association import PredictedMeasurement
 from hpgm_ros.tracking.monitor import ModelMonitor
-from hpgm_ros.tracking.resident import particle_count
 
 __all__ = ["GaussianModeConfig", "GaussianModeFilter", "GAUSSIAN_REASON", "gaussian_eligible",
-           "predict_gaussian_measurement"]
+           "predict_gaussian_measurement", "particle_count"]
 
 #: ``StepInfo.refine_reason`` of a Gaussian-mode update (its ``stage`` is ``ukf``)
 GAUSSIAN_REASON = "gaussian mode"
@@ -87,6 +86,14 @@ class GaussianModeConfig:
         if self.particles < 50:
             raise ValueError(f"gaussian particles must be >= 50, got {self.particles}")
         gate_threshold(self.gate_probability)  # validates (0, 1)
+
+
+def particle_count(st: FilterState) -> int | None:
+    """Particles of ``st`` (None without), without fetching those of an estimate resident on a worker
+    (:class:`hpgm_ros.tracking.resident.ResidentState`: its ``n_particles``)."""
+    if getattr(st, "resident", False):
+        return st.n_particles
+    return None if st.particles is None else int(st.particles.shape[0])
 
 
 def gaussian_eligible(records, config: GaussianModeConfig) -> bool:

@@ -47,6 +47,7 @@ from dataclasses import fields
 from typing import Any, Callable
 
 from hpgm_ros.filters.stages import FilterState
+from hpgm_ros.tracking.gaussian_mode import particle_count
 
 __all__ = ["ResidentState", "ResidentStore", "ResidentExecutor", "InProcessResidentExecutor", "particle_count",
            "plain_state"]
@@ -127,13 +128,6 @@ def plain_state(st: FilterState) -> FilterState:
     if type(st) is FilterState:
         return st
     return FilterState(*(getattr(st, name) for name in _FIELD_NAMES))
-
-
-def particle_count(st: FilterState) -> int | None:
-    """Particles of ``st`` (None without), without fetching a resident estimate's."""
-    if isinstance(st, ResidentState) and st.resident:
-        return st.n_particles
-    return None if st.particles is None else int(st.particles.shape[0])
 
 
 def _summary(st: FilterState) -> tuple:
