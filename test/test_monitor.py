@@ -719,3 +719,19 @@ def test_after_any_reaction_the_glr_does_not_look_back_over_the_innovation_react
         mon._recent.append((inn, d2(inn)[0]))
     old = mon.assess(*d2(inns[6]), inns[6])
     assert old.status == "maneuver" and old.glr_fired and old.glr_updates == 3
+
+
+def test_an_isolated_miss_is_told_from_a_windowed_mismatch():
+    """One surprising innovation after consistent ones (the one-innovation test alone) is an
+    isolated miss, which does not suspend the full-history refit (tracking/session.py); a miss that
+    the window or the drift test confirms is not."""
+    v = _feed(ModelMonitor(MonitorConfig(react=False)), [1.0, 1.2, 0.8, 15.0])[-1]
+    assert v.status == "model_mismatch" and v.p_value >= MonitorConfig().false_alarm
+    assert ModelMonitor().isolated(v)
+    v = _feed(ModelMonitor(MonitorConfig(react=False)), [9.0, 10.0, 11.0, 15.0])[-1]
+    assert v.status == "model_mismatch" and v.p_value < MonitorConfig().false_alarm
+    assert not ModelMonitor().isolated(v)
+    v = _feed(ModelMonitor(MonitorConfig(react=False)), [1.0, 1.2, 0.8, 2.0])[-1]
+    assert v.status == "ok" and not ModelMonitor().isolated(v)
+    drift = dataclasses.replace(v, status="model_mismatch", trend_p_value=1e-6)
+    assert not ModelMonitor().isolated(drift)

@@ -72,7 +72,11 @@ Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.sessi
   the dynamics it is what recovers, docs/RESULTS.md) unless the alarm is raised by the prediction
   of a *refined* posterior: then the deterministic fit of the whole history is what failed to
   predict, and its history is dropped while ``q > 0`` (``refinement_suspended``; always with
-  ``suspend_refinement``).
+  ``suspend_refinement``).  Not after an *isolated* miss (:meth:`ModelMonitor.isolated`: the
+  one-innovation test alone, the window and the drift test quiet; one update in
+  ``1 / single_false_alarm`` of an adequate model raises it): there the fit over the whole
+  history, the surprising observation included, goes on and its own chi-square test decides (a
+  correct model's refit puts the estimate back on the bound at the next update).
   Where the innovation's sigma ``s`` exceeds ``inflate_above`` (3) measurement sigmas, the
   prediction's own spread dominates ``S``: a miss there says the filter's spread is too small (a
   non-Gaussian cloud early in a pass) more than that the dynamics are wrong, and lasting process
@@ -456,6 +460,13 @@ class ModelMonitor:
         return MonitorVerdict(status, s, p, len(window), d2, p1, q_km2_s3=self.q_km2_s3, innovation_sigma_rad=sig,
                               innovation_white=white, innovation_t_s=None if innovation is None else float(innovation.t_s),
                               **extra)
+
+    def isolated(self, verdict: MonitorVerdict) -> bool:
+        """True when a ``model_mismatch`` comes from the one-innovation test alone: the window's
+        chi-square (this innovation included) and the smooth-drift test are both above their levels."""
+        cfg = self.config
+        return (verdict.status == "model_mismatch" and verdict.p_value >= cfg.false_alarm
+                and (verdict.trend_p_value is None or verdict.trend_p_value >= cfg.trend_false_alarm))
 
     def _trend_of(self, innovation: Innovation | None, white: tuple | None) -> tuple | None:
         """The smooth-drift test (:func:`trend_test`) over the last ``trend_window`` whitened

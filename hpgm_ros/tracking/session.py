@@ -808,8 +808,11 @@ class TrackingSession:
             q = mon.raise_process_noise(miss_km, dt)
             with self.lock:
                 prev_refined = bool(self.history and self.history[-1].info.refined)
-            # the refined (deterministic, full-history) posterior failed to predict: suspend the fit
-            mon.refinement_suspended = mon.refinement_suspended or prev_refined
+            # the refined (deterministic, full-history) posterior failed to predict: suspend the fit;
+            # not for an isolated miss (the one-innovation test alone, the windowed tests quiet: one
+            # in 1/single_false_alarm updates of an adequate model), after which the fit's own
+            # chi-square test over the whole history, the surprising observation included, decides
+            mon.refinement_suspended = mon.refinement_suspended or (prev_refined and not mon.isolated(verdict))
             prior, _ = self._monitor_prior(st, meas)
             what = (f"process noise q = {q:.3g} km^2/s^3 from this update on (a {miss_km:.3g} km miss in {dt:.0f} s)"
                     + (", full-history refinement suspended" if mon.config.suspend_refinement
