@@ -354,3 +354,57 @@ def test_no_undecided_extension_after_a_fallback_update(monkeypatch):
     assert fell_back.refined is False and fell_back.refine_reason.startswith("undecided starts carry 0.500")
     assert iterations[1] <= cfg.max_iterations
     assert st.mixture is mix
+
+
+def test_sliding_window_with_the_prior_matches_the_whole_batch():
+    """A refit over a sliding window of 12 observations plus the square-root information prior of
+    every observation dropped from it (folded one at a time, each linearised at the window fit of
+    the time it is dropped, as RefineStage does), run sequentially over 30 observations of a dense
+    pass: its Laplace covariance at the end is that of the batch fit over all 30 (the exact
+    Gauss-Newton information (J^T J)^-1 of every observation at the batch minimum) and the CRLB of
+    all 30 along the truth, within a few per cent per axis and in every direction (generalized
+    eigenvalues); the window alone is far wider.  (The prior's rows keep the linearisation of the
+    time they were folded: with a window of 8, a 2.3 h arc whose first fits are ~10^4 km wide, the
+    smallest eigenvalue was 0.89; linearised at the truth instead, 0.99: docs/RESULTS.md, "Dense
+    pass".)"""
+    from hpgm_ros.astro.propagation import propagate_eci
+    from hpgm_ros.filters.refine import fold_into_prior
+    from hpgm_ros.sensors.telescope import every_during_first_pass
+
+    sc = build_scenario("nrho", seed=3, schedule=every_during_first_pass(1200.0, step_s=60.0))
+    obs = list(sc.observations[:30])
+    assert len(obs) == 30
+    t = np.array([o.t_s for o in obs])
+    truth = sc.truth_eci(t)
+    sensor = AzElModel(sc.site, sc.model)
+    cfg, W = RefineConfig(), 12          # a window of 12 observations: a 3.7 h arc
+    crlb = crlb_along_truth(truth, t, sensor, FilterConfig().prior_box, **TOL)["cov_inertial"]
+    x = truth[W - 1] + 0.5 * np.sqrt(np.diag(crlb[W - 1]))      # the first start half a sigma off per axis
+    prior = None
+    for k in range(W, len(obs) + 1):   # k observations seen: fit the latest W plus the prior of the rest
+        fit = fit_history(x[None], t[k - 1], obs[k - W:k], sensor, cfg, prior=prior, **TOL)
+        assert fit.converged[0] and fit.accepted[0], k
+        assert fit.chi2[0] <= fit.chi2_start[0] + 1e-9
+        if k == len(obs):
+            break
+        # the next observation pushes obs[k - W] out of the window: fold it in at this fit
+        prior = fold_into_prior(prior, [obs[k - W]], fit.means[0], t[k - 1], sensor, **TOL)
+        x = propagate_eci(fit.means[0][None], t[k - 1], t[k], sensor.model, **TOL).states_eci[0]
+    assert prior.n_observations == len(obs) - W and prior.rows == 6 and prior.t_s == t[len(obs) - W - 1]
+    P_win = fit.covs[0]
+    batch = fit_history(fit.means[0][None], t[-1], obs, sensor, cfg, **TOL)
+    assert batch.converged[0] and batch.accepted[0]
+    P_all = batch.covs[0]
+    for P_ref in (P_all, crlb[-1]):
+        np.testing.assert_allclose(np.sqrt(np.diag(P_win)), np.sqrt(np.diag(P_ref)), rtol=0.03)
+        L = np.linalg.cholesky(P_ref)
+        Li = np.linalg.inv(L)
+        g = np.linalg.eigvalsh(Li @ P_win @ Li.T)      # P_win in P_ref's metric: all 1 when equal
+        assert np.all((g > 0.94) & (g < 1.06)), g
+    d = fit.means[0] - batch.means[0]
+    assert d @ np.linalg.solve(P_all, d) < 0.05          # the same minimum, well inside a sigma
+    e = fit.means[0] - truth[-1]
+    assert e @ np.linalg.solve(P_win, e) < 22.46
+    # without the prior the window is the information of 8 observations only: far wider
+    alone = fit_history(fit.means[0][None], t[-1], obs[-W:], sensor, cfg, **TOL)
+    assert np.max(np.sqrt(np.diag(alone.covs[0]) / np.diag(P_all))) > 3.0
