@@ -12,8 +12,13 @@ whether it was accepted; it prints the median and largest per-update time per hi
 bucket, and the final sigma / CRLB (site ENU) of each method.
 
 The refinement settings are the default filter's (``FilterConfig().refine``: ``max_history`` 256;
-:class:`~hpgm_ros.filters.stages.RefineStage` thins the refit from 64 observations and stops it
-once the history is full). ``--warmup M`` (hpgm-refine only) sets
+:class:`~hpgm_ros.filters.stages.RefineStage` thins the refit from 64 observations and, once the
+history is full, refits the latest 256 plus the square-root information prior of the observations
+dropped from it, ``refine.HistoryPrior``). The per-update table is by update k (observations seen;
+the fitted history is min(k, max_history)); "fits" is the CPU of the updates whose refit was tried
+(not thinned). The final ratio is against the CRLB of all k observations (``crlb_along_truth``,
+the information summed over every observation along the truth). ``--refit-span`` sets
+``RefineStage.refit_span``; ``--progress`` prints one line per update. ``--warmup M`` (hpgm-refine only) sets
 ``min_observations = M`` so the first refinement is tried with M observations in the history: a
 quick way to reach long histories (the earlier updates are plain H-PGM ones); ``--max-history``
 overrides ``max_history``. Run under ``nice`` on a shared machine::
@@ -44,7 +49,8 @@ cadence    particles  updates (history M)    hpgm                       hpgm-ref
 Final sigma/CRLB (ENU, worst axis; position, velocity): 600 s: hpgm 1.17, 1.17, hpgm-refine
 1.000, 1.000; 60 s: hpgm 1.03, 1.15, hpgm-refine 1.08, 1.24 (381 PGM-I updates after the last
 refit at M = 256); 120 s: hpgm-refine 0.97, 1.09.  Before the "history full" rule a refit over the
-latest 32 of 64 observations ended 8x (position) and 15x (velocity) above the bound.
+latest 32 of 64 observations ended 8x (position) and 15x (velocity) above the bound.  These were
+measured before the history prior; with it: docs/RESULTS.md, "Dense pass with the history prior".
 """
 from __future__ import annotations
 
@@ -60,19 +66,24 @@ from hpgm_ros.analysis.crlb import crlb_along_truth
 from hpgm_ros.astro.random import run_streams
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.filters.refine import RefineConfig
+from hpgm_ros.filters.stages import RefineStage, Schedule
 from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurements import AzElModel
 from hpgm_ros.sensors.telescope import every_during_first_pass
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
-BUCKETS = ((1, 16), (17, 64), (65, 128), (129, 255), (256, 10**9))
+BUCKETS = ((1, 16), (17, 64), (65, 128), (129, 256), (257, 10**9))
 
 
-def run(method: str, sc, particles: int, seed: int, updates: int | None, refine: RefineConfig) -> dict:
+def run(method: str, sc, particles: int, seed: int, updates: int | None, refine: RefineConfig,
+        refit_span: int | None = None, progress: bool = False) -> dict:
     sigma = float(sc.observations[0].sigma_rad[0])
     sensor = AzElModel(sc.site, sc.model, sigma_rad=sigma)
     cfg = FilterConfig(method=method, n_particles=particles, gate_probability=0.9999, refine=refine)
     filt = Filter(cfg, sensor)
+    if refit_span is not None:   # RefineStage.refit_span (not a FilterConfig field): rebuild the schedule
+        filt.schedule = Schedule(tuple((c, replace(st, refit_span=refit_span) if isinstance(st, RefineStage) else st)
+                                       for c, st in filt.schedule.phases))
     streams = run_streams(seed)
     session = TrackingSession(filt, streams["filter"], config=SessionConfig(), metrics_rng=streams["metrics"])
     obs = list(sc.observations[:updates] if updates else sc.observations)
@@ -95,6 +106,10 @@ def run(method: str, sc, particles: int, seed: int, updates: int | None, refine:
                      "stage": info.stage if info else None, "refined": info.refined if info else None,
                      "reason": info.refine_reason if info else "", "nees": r.record.nees if r.record else None,
                      "std_enu": r.record.std_enu.tolist() if r.record else None})
+        if progress:
+            x = rows[-1]
+            print(f"  k {x['k']:4d} M {hist:4d} cpu {cpu:6.2f} s {x['stage']} refined {x['refined']} "
+                  f"{x['reason'][:40]!r} NEES {x['nees'] if x['nees'] is None else round(x['nees'], 2)}", flush=True)
     crlb = crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, rtol=cfg.rtol, atol=cfg.atol)
     last = next(x for x in reversed(rows) if x["std_enu"] is not None)
     ratio = (np.asarray(last["std_enu"]) / crlb["std_enu"][last["k"] - 1]).tolist()
@@ -167,18 +182,23 @@ def summarize_node(res: dict) -> None:
 def summarize(res: dict) -> None:
     rows = res["rows"]
     print(f"\n{res['method']}, {res['particles']} particles, {res['n_obs']} observations")
-    print("  history     n  wall med  wall max   cpu med   cpu max  refined/tried")
+    # phases by update k (= observations seen; the history the refit fits is min(k, max_history));
+    # "fits": the updates whose refit was tried (not thinned), their CPU median (max)
+    print("  updates k     n  wall med  wall max   cpu med   cpu max  refined/tried  fits: cpu med (max)")
     for lo, hi in BUCKETS:
-        sel = [r for r in rows if lo <= r["history"] <= hi and r["stage"] is not None]
+        sel = [r for r in rows if lo <= r["k"] <= hi and r["stage"] is not None]
         if not sel:
             continue
         w = np.array([r["wall_s"] for r in sel])
         c = np.array([r["cpu_s"] for r in sel])
-        tried = [r for r in sel if r["refined"] is not None and r["reason"] != "too few observations"]
+        tried = [r for r in sel if r["refined"] is not None and r["reason"] != "too few observations"
+                 and not r["reason"].startswith("thinned")]
         acc = sum(1 for r in tried if r["refined"])
+        ct = np.array([r["cpu_s"] for r in tried])
+        fits = f"{np.median(ct):.2f} ({ct.max():.2f})" if ct.size else "-"
         label = f"{lo}-{hi}" if hi < 10**9 else f">={lo}"
         print(f"  {label:>9} {len(sel):5d} {np.median(w):9.2f} {w.max():9.2f} {np.median(c):9.2f} {c.max():9.2f}"
-              f"  {acc}/{len(tried)}")
+              f"  {acc:5d}/{len(tried):<5d}  {fits}")
     tot_w = sum(r["wall_s"] for r in rows)
     tot_c = sum(r["cpu_s"] for r in rows)
     reasons: dict[str, int] = {}
@@ -202,6 +222,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1, help="scenario and filter seed")
     ap.add_argument("--warmup", type=int, default=None, help="RefineConfig.min_observations (hpgm-refine)")
     ap.add_argument("--max-history", type=int, default=None, help="RefineConfig.max_history")
+    ap.add_argument("--refit-span", type=int, default=None, help="RefineStage.refit_span (default 32)")
+    ap.add_argument("--progress", action="store_true", help="print one line per update as it is processed")
     ap.add_argument("--json", default=None, help="write every per-update row here")
     ap.add_argument("--node", action="store_true",
                     help="run an in-process tracker node (its default parameters) instead of the session loop")
@@ -223,7 +245,7 @@ def main() -> int:
             res = run_node(m, sc, a.particles, a.seed, a.updates, a.domain_id)
             summarize_node(res)
         else:
-            res = run(m, sc, a.particles, a.seed, a.updates, refine)
+            res = run(m, sc, a.particles, a.seed, a.updates, refine, a.refit_span, a.progress)
             summarize(res)
         out.append(res)
     if a.json:
