@@ -366,7 +366,7 @@ def test_sliding_window_with_the_prior_matches_the_whole_batch():
     eigenvalues); the window alone is far wider.  (The prior's rows keep the linearisation of the
     time they were folded: with a window of 8, a 2.3 h arc whose first fits are ~10^4 km wide, the
     smallest eigenvalue was 0.89; linearised at the truth instead, 0.99: docs/RESULTS.md, "Dense
-    pass".)"""
+    pass with the history prior".)"""
     from hpgm_ros.astro.propagation import propagate_eci
     from hpgm_ros.filters.refine import fold_into_prior
     from hpgm_ros.sensors.telescope import every_during_first_pass
