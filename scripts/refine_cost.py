@@ -204,7 +204,8 @@ def summarize(res: dict) -> None:
     reasons: dict[str, int] = {}
     for r in rows:
         if r["refined"] is False:
-            reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+            why = "thinned" if r["reason"].startswith("thinned") else r["reason"]   # one count, not one per M
+            reasons[why] = reasons.get(why, 0) + 1
     print(f"  total wall {tot_w:.1f} s, cpu {tot_c:.1f} s; outcomes "
           f"{dict((o, sum(1 for r in rows if r['outcome'] == o)) for o in {r['outcome'] for r in rows})}")
     if reasons:
