@@ -7,8 +7,17 @@ child processes inherit them:
 - ``ROS_DOMAIN_ID``: one per test session (40-99, derived from the PID) so parallel sessions on
   one machine do not see each other.
 
-Both are left alone when already set (``.ci/run`` and ``scripts/test`` set them). rclpy itself
-is imported only inside the fixtures, so the core tests never load it.
+Both are left alone when already set (``.ci/run`` and ``scripts/test`` set them), except in a
+pytest-xdist worker (``scripts/test`` runs two): each worker takes its own domain id (102-232,
+from the session's id and the worker's index), so one worker's nodes and ``/diagnostics`` never
+reach another's tests. rclpy itself is imported only inside the fixtures, so the core tests
+never load it.
+
+The BLAS / OpenMP pools are set once here to the program's own default
+(:func:`hpgm_ros.threads.limit_threads`, what every CLI command and node does at start-up), so a
+test computes with the same pools whichever test ran before it in the process; an xdist worker
+also gives the compiled propagator one thread (one per worker, as ``study``'s workers do; its
+results do not depend on the count).
 """
 from __future__ import annotations
 
@@ -18,6 +27,29 @@ import pytest
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(40 + os.getpid() % 60))
+
+
+def _xdist_worker_domain_id(base: int, worker: str, count: int) -> int:
+    """ROS domain id of xdist worker ``worker`` ("gw<k>") of ``count``: 102-232, distinct per worker."""
+    k = int(worker.removeprefix("gw"))
+    return 102 + (base * max(count, 1) + k) % 131
+
+
+if os.environ.get("PYTEST_XDIST_WORKER", "").startswith("gw"):
+    os.environ["ROS_DOMAIN_ID"] = str(_xdist_worker_domain_id(
+        int(os.environ["ROS_DOMAIN_ID"]), os.environ["PYTEST_XDIST_WORKER"],
+        int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
+    _PROPAGATOR_THREADS = 1
+else:
+    _PROPAGATOR_THREADS = None
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _program_thread_pools():
+    """The program's BLAS / OpenMP thread pools for the whole session (module docstring)."""
+    from hpgm_ros.threads import DEFAULT_BLAS_THREADS, limit_threads
+
+    limit_threads(DEFAULT_BLAS_THREADS, _PROPAGATOR_THREADS)
 
 
 def pytest_configure(config: pytest.Config) -> None:
