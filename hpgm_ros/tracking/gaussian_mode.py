@@ -57,7 +57,7 @@ from hpgm_ros.tracking.association import PredictedMeasurement
 from hpgm_ros.tracking.monitor import ModelMonitor
 
 __all__ = ["GaussianModeConfig", "GaussianModeFilter", "GAUSSIAN_REASON", "gaussian_eligible",
-           "predict_gaussian_measurement"]
+           "predict_gaussian_measurement", "particle_count"]
 
 #: ``StepInfo.refine_reason`` of a Gaussian-mode update (its ``stage`` is ``ukf``)
 GAUSSIAN_REASON = "gaussian mode"
@@ -86,6 +86,14 @@ class GaussianModeConfig:
         if self.particles < 50:
             raise ValueError(f"gaussian particles must be >= 50, got {self.particles}")
         gate_threshold(self.gate_probability)  # validates (0, 1)
+
+
+def particle_count(st: FilterState) -> int | None:
+    """Particles of ``st`` (None without), without fetching those of an estimate resident on a worker
+    (:class:`hpgm_ros.tracking.resident.ResidentState`: its ``n_particles``)."""
+    if getattr(st, "resident", False):
+        return st.n_particles
+    return None if st.particles is None else int(st.particles.shape[0])
 
 
 def gaussian_eligible(records, config: GaussianModeConfig) -> bool:
@@ -160,8 +168,8 @@ class GaussianModeFilter(Filter):
     # ------------------------------------------------------------------------------------
     def is_gaussian_state(self, st: FilterState) -> bool:
         """True for a state a Gaussian-mode update made (one component, ``gaussian.particles`` draws)."""
-        return (self.gaussian.enabled and st.mixture is not None and st.mixture.n_components == 1 and st.particles is not None
-                and st.particles.shape[0] == self.gaussian.particles != self.config.n_particles)
+        return (self.gaussian.enabled and st.mixture is not None and st.mixture.n_components == 1
+                and particle_count(st) == self.gaussian.particles != self.config.n_particles)
 
     def _monitor_quiet(self) -> bool:
         mon = self.monitor
