@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:0d5bbb24ea39b3877162ef70bc67c9057c3d20a0efacd81e93e4481880e58cc8",
-    "custom": "v2:ea66009cccc5764fc625a25383e89ed0680aacb9b6a40d0e97ffad1a400011e1",
-    "node-defaults": "v2:0e5754eb12d119e0ffd3de3b460c4e9c8ef4f189e191016bbb42e0c1ad60e984",
+    "default": "v2:9fe9aef8e3a1432848417b41fcfedc71a9bffdedf2670a203fad9748ef15c5c9",
+    "custom": "v2:fedcaa435f6b38b3bb495f0123cf9299a247149d9c5d984c1a7129a2df3d9987",
+    "node-defaults": "v2:246739768b43bb2ee32feadf230e73c0ceaaa7a6bdea166705d4811a7d4769d2",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -149,12 +149,12 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     workers = int(getattr(executor, "workers", 1)) if executor is not None else 1
     remote_cpu = getattr(executor, "cpu_s", None)
     by_worker = getattr(executor, "cpu_by_worker", None)
+    worker_last: dict = {}
     if by_worker is not None:
         def remote_cpu() -> float:   # noqa: F811 - the sum, remembering each worker's share
             nonlocal worker_last
             worker_last = by_worker()
             return float(sum(worker_last.values()))
-    worker_last: dict = {}
     worker_total: dict = {}
     cpu, wall, arrivals, local_cpu, critical = [], [], [], [], []
     track_labels: dict[str, Counter] = {}

@@ -92,7 +92,8 @@ def particle_count(st: FilterState) -> int | None:
     """Particles of ``st`` (None without), without fetching those of an estimate resident on a worker
     (:class:`hpgm_ros.tracking.resident.ResidentState`: its ``n_particles``)."""
     if getattr(st, "resident", False):
-        return st.n_particles
+        n = getattr(st, "n_particles", None)   # ResidentState's (FilterState does not declare it)
+        return None if n is None else int(n)
     return None if st.particles is None else int(st.particles.shape[0])
 
 

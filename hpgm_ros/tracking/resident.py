@@ -81,9 +81,9 @@ class ResidentState(FilterState):
     Pickled or copied with :func:`dataclasses.replace` it becomes a plain, local estimate.
     """
 
-    particles = _lazy_property("particles")   # type: ignore[assignment]
-    labels = _lazy_property("labels")         # type: ignore[assignment]
-    history = _lazy_property("history")       # type: ignore[assignment]
+    particles = _lazy_property("particles")
+    labels = _lazy_property("labels")
+    history = _lazy_property("history")
 
     @classmethod
     def of(cls, summary: FilterState, n_particles: int | None, n_history: int,

@@ -301,6 +301,7 @@ class TrackManager:
         for tr in order:   # a confirmed track's estimator may take cheaper updates (Gaussian mode)
             if hasattr(tr.estimator, "confirmed"):
                 tr.estimator.confirmed = tr.status == "confirmed"
+            if hasattr(tr.estimator, "farm_gaussian"):
                 tr.estimator.farm_gaussian = farm_gaussian
         if ex is not None:
             self._farm(ex, compute_prediction, [(tr, tr.estimator.prediction_item(t_s, site)) for tr in order
