@@ -30,9 +30,12 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(40 + os.getpid() % 60))
 
 
 def _xdist_worker_domain_id(base: int, worker: str, count: int) -> int:
-    """ROS domain id of xdist worker ``worker`` ("gw<k>") of ``count``: 102-232, distinct per worker."""
+    """ROS domain id of xdist worker ``worker`` ("gw<k>") of ``count`` (<= 18): 215-232, distinct per
+    worker. On Linux those and 0-101 are the domains whose RTPS ports (7400 + 250 id + ...) stay
+    below the ephemeral port range (32768-60999); 0-101 is taken by single sessions (40-99) and
+    .ci/run (1-101)."""
     k = int(worker.removeprefix("gw"))
-    return 102 + (base * max(count, 1) + k) % 131
+    return 215 + (base * max(count, 1) + k) % 18
 
 
 if os.environ.get("PYTEST_XDIST_WORKER", "").startswith("gw"):

@@ -727,7 +727,18 @@ def test_an_isolated_miss_is_told_from_a_windowed_mismatch():
     the window or the drift test confirms is not."""
     v = _feed(ModelMonitor(MonitorConfig(react=False)), [1.0, 1.2, 0.8, 15.0])[-1]
     assert v.status == "model_mismatch" and v.p_value >= MonitorConfig().false_alarm
-    assert ModelMonitor().isolated(v)
+    assert not ModelMonitor().isolated(v)      # the drift test did not run (no innovation): not quiet
+    assert ModelMonitor().isolated(dataclasses.replace(v, trend_p_value=0.5))
+    assert ModelMonitor(MonitorConfig(trend_window=0)).isolated(v)   # the drift test off
+    # right after a reaction the window holds the new innovation alone: never isolated, however often
+    m = ModelMonitor(MonitorConfig(react=False))
+    _feed(m, [1.0, 1.2, 0.8])
+    m.record(m.assess(20.0), reacted=True)
+    v = m.assess(14.5)
+    assert v.status == "model_mismatch" and v.window_n == 1 and v.p_value >= MonitorConfig().false_alarm
+    assert not m.isolated(dataclasses.replace(v, trend_p_value=0.5))
+    with pytest.raises(ValueError, match="trend_window"):
+        MonitorConfig(trend_window=2, trend_order=2)
     v = _feed(ModelMonitor(MonitorConfig(react=False)), [9.0, 10.0, 11.0, 15.0])[-1]
     assert v.status == "model_mismatch" and v.p_value < MonitorConfig().false_alarm
     assert not ModelMonitor().isolated(v)

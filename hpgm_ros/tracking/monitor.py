@@ -177,6 +177,9 @@ class MonitorConfig:
             raise ValueError(f"monitor trend_window must be an int >= 0 (0: off), got {self.trend_window}")
         if int(self.trend_order) != self.trend_order or self.trend_order < 1:
             raise ValueError(f"monitor trend_order must be an int >= 1, got {self.trend_order}")
+        if 0 < self.trend_window <= self.trend_order:
+            raise ValueError(f"monitor trend_window ({self.trend_window}) must exceed trend_order "
+                             f"({self.trend_order}), or be 0 (off): the drift test would never run")
         if int(self.glr_updates) != self.glr_updates or self.glr_updates < 1:
             raise ValueError(f"monitor glr_updates must be an int >= 1, got {self.glr_updates}")
         if not self.inflate_above >= 1.0:
@@ -463,10 +466,14 @@ class ModelMonitor:
 
     def isolated(self, verdict: MonitorVerdict) -> bool:
         """True when a ``model_mismatch`` comes from the one-innovation test alone: the window's
-        chi-square (this innovation included) and the smooth-drift test are both above their levels."""
+        chi-square (this innovation included) over a full ``window`` since the last reaction and the
+        smooth-drift test (where on, it must have run) are both above their levels. Right after a
+        reaction the window holds this innovation alone, and a miss there is never isolated."""
         cfg = self.config
-        return (verdict.status == "model_mismatch" and verdict.p_value >= cfg.false_alarm
-                and (verdict.trend_p_value is None or verdict.trend_p_value >= cfg.trend_false_alarm))
+        drift_quiet = (verdict.trend_p_value >= cfg.trend_false_alarm if verdict.trend_p_value is not None
+                       else cfg.trend_window < 1)   # the drift test off, or it did not run: not quiet
+        return (verdict.status == "model_mismatch" and verdict.window_n >= cfg.window
+                and verdict.p_value >= cfg.false_alarm and drift_quiet)
 
     def _trend_of(self, innovation: Innovation | None, white: tuple | None) -> tuple | None:
         """The smooth-drift test (:func:`trend_test`) over the last ``trend_window`` whitened
