@@ -184,13 +184,14 @@ class ResidentStore:
             self.states.get(key, {}).pop(op[2], None)
             self._gc(key)
             return None
-        try:
-            st = self.states[key][op[2]]
-            filt = self.filters[key]
-        except KeyError:
+        st = self.states.get(key, {}).get(op[2])
+        if st is None:
             return ("error", RuntimeError(f"track {key} version {op[2]} is not held by this worker"))
-        if kind == "fetch":
+        if kind == "fetch":   # needs no filter: a dropped track's estimates stay readable until released
             return (st.particles, st.labels, st.history)
+        filt = self.filters.get(key)
+        if filt is None:
+            return ("error", RuntimeError(f"track {key}'s filter is not held by this worker"))
         if kind == "predict":
             return compute_prediction((filt, st, *op[3:8]))
         if kind == "update":
