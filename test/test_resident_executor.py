@@ -1,22 +1,49 @@
 """The resident-state executor's bookkeeping (fast: toy filters and states, no orbit work)."""
 from __future__ import annotations
 
+import gc
+
 import numpy as np
+import pytest
 
 from hpgm_ros.filters.stages import FilterState
-from hpgm_ros.tracking.resident import ResidentStore
+from hpgm_ros.tracking.resident import InProcessResidentExecutor, ResidentState, ResidentStore
+from hpgm_ros.tracking.tracks import compute_update
 
 
-def _toy_state(n: int = 4) -> FilterState:
-    from dataclasses import fields
+def _toy_state(n: int = 4, t_s: float = 0.0) -> FilterState:
+    return FilterState(t_s=t_s, particles=np.arange(n * 6, dtype=float).reshape(n, 6) + t_s,
+                       labels=np.zeros(n, dtype=int))
 
-    st = FilterState.__new__(FilterState)
-    for f in fields(FilterState):
-        st.__dict__[f.name] = None
-    st.__dict__["particles"] = np.arange(n * 6, dtype=float).reshape(n, 6)
-    st.__dict__["labels"] = np.zeros(n, dtype=int)
-    st.__dict__["history"] = ()
-    return st
+
+class _ToyFilter:
+    """``update`` moves every particle by a draw of the generator: deterministic given its state."""
+
+    def update(self, st, meas, rng):
+        shift = rng.normal(size=6)
+        return FilterState(t_s=float(meas), n_updates=st.n_updates + 1, particles=st.particles + shift,
+                           labels=st.labels), "info"
+
+
+class _FlakyExecutor(InProcessResidentExecutor):
+    """Its next ``_run`` raises once: before any worker ran (``after=False``) or after all did."""
+
+    def __init__(self, workers=2):
+        super().__init__(workers)
+        self.fail = None
+
+    def _run(self, batches):
+        mode, self.fail = self.fail, None
+        if mode == "before":
+            raise ConnectionError("lost the scheduler")
+        out = super()._run(batches)
+        if mode == "after":
+            raise ConnectionError("lost the results")
+        return out
+
+
+def _rng_state(seed):
+    return np.random.default_rng(seed).bit_generator.state
 
 
 def test_a_dropped_tracks_held_estimates_can_still_be_fetched_until_released():
@@ -33,3 +60,30 @@ def test_a_dropped_tracks_held_estimates_can_still_be_fetched_until_released():
     assert store.states == {} and store.filters == {}
     err = store.run([("fetch", 0, 1)])[0]
     assert err[0] == "error" and "not held" in str(err[1])
+
+
+@pytest.mark.parametrize("mode", ["before", "after"])
+def test_a_failed_batch_is_rolled_back_the_next_one_works_and_no_release_is_lost(mode):
+    filters = [_ToyFilter(), _ToyFilter()]
+    ref = InProcessResidentExecutor(2)
+    want = ref.map(compute_update, [(f, _toy_state(), 1.0, _rng_state(k)) for k, f in enumerate(filters)])
+
+    ex = _FlakyExecutor(2)
+    first = ex.map(compute_update, [(filters[0], _toy_state(), 0.5, _rng_state(9))])
+    del first
+    gc.collect()                                     # its estimate released: queued for the next batch
+    assert sum(len(p) for p in ex._pending.values()) == 2   # its put and its new version
+    ex.fail = mode
+    items = [(f, _toy_state(), 1.0, _rng_state(k)) for k, f in enumerate(filters)]
+    with pytest.raises(ConnectionError):
+        ex.map(compute_update, items)
+    got = ex.map(compute_update, items)              # installs and sends again: no "not held"
+    assert [r[0] for r in got] == ["ok", "ok"]
+    for a, b in zip(got, want, strict=True):
+        assert isinstance(a[1], ResidentState) and a[1].t_s == 1.0
+        assert np.array_equal(a[1].particles, b[1].particles)
+    # the releases queued before the failure, and of whatever the failed batch left on the workers,
+    # went with this batch: the workers hold exactly the 2 puts (``items``) and the 2 new estimates
+    assert not any(ex._pending.values())
+    assert ex.held() == 4 and sum(len(s.filters) for s in ex.stores.values()) == 2
+    assert sorted(ex._load.values()) == [1, 1]

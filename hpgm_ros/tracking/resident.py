@@ -253,11 +253,11 @@ class ResidentExecutor:
             self._load[address] -= 1
             self._pending[address].append(("drop", key))
 
-    def _register(self, st: FilterState, key: int, version: int, address) -> None:
+    def _register(self, st: FilterState, key: int, version: int, address) -> weakref.finalize:
         self._known[id(st)] = (key, version)
-        weakref.finalize(st, self._forget_state, id(st), address, key, version)
+        return weakref.finalize(st, self._forget_state, id(st), address, key, version)
 
-    def _slot(self, filt, ops: dict) -> tuple[int, Any]:
+    def _slot(self, filt, ops: dict, undo: list) -> tuple[int, Any]:
         slot = self._slots.get(id(filt))
         if slot is not None:
             return slot
@@ -265,19 +265,49 @@ class ResidentExecutor:
         key = next(self._keys)
         self._load[address] += 1
         self._slots[id(filt)] = slot = (key, address)
-        weakref.finalize(filt, self._forget_filter, id(filt), address, key)
+        fin = weakref.finalize(filt, self._forget_filter, id(filt), address, key)
+        undo.append(("filter", id(filt), address, key, fin))
         ops[address].append(("filter", key, filt))
         return slot
 
-    def _version_of(self, st: FilterState, key: int, address, ops: dict) -> int:
+    def _version_of(self, st: FilterState, key: int, address, ops: dict, undo: list) -> int:
         held = self._known.get(id(st))
         if held is not None and held[0] == key:
             return held[1]
         version = next(self._versions)
         ops[address].append(("put", key, version, plain_state(st)))
         self.n_puts += 1
-        self._register(st, key, version, address)
+        fin = self._register(st, key, version, address)
+        undo.append(("put", id(st), address, key, version, fin))
         return version
+
+    def _roll_back(self, ops: dict, undo: list, new_versions: list) -> None:
+        """A batch that failed (the transport raised): forget what it would have made held (so the
+        next batch installs and sends them again instead of meeting "not held"), and queue again
+        the releases it carried, plus releases of whatever it may have left on a worker that did
+        run its part (both are no-ops on a worker that holds nothing of them)."""
+        with self._lock:
+            for entry in reversed(undo):
+                if entry[0] == "filter":
+                    _, fid, address, key, fin = entry
+                    if fin.detach() is None:   # it ran already: its own release is queued
+                        continue
+                    if self._slots.get(fid, (None,))[0] == key:
+                        del self._slots[fid]
+                    self._load[address] -= 1
+                    self._pending[address].append(("drop", key))
+                else:
+                    _, sid, address, key, version, fin = entry
+                    if fin.detach() is None:   # it ran already: its own release is queued
+                        continue
+                    if self._known.get(sid) == (key, version):
+                        del self._known[sid]
+                    self._pending[address].append(("release", key, version))
+            for address, key, version in new_versions:
+                self._pending[address].append(("release", key, version))
+            for address, batch in ops.items():
+                carried = [op for op in batch if op[0] in ("release", "drop")]
+                self._pending[address][:0] = carried
 
     # ------------------------------------------------------------------ the executor
     def map(self, fn, items):
@@ -288,29 +318,22 @@ class ResidentExecutor:
             return [fn(x) for x in items]
         if not items:
             return []
+        undo: list = []           # what this batch made held, undone if it fails
+        new_versions: list = []   # (address, key, version) the updates would create
         with self._lock:
             ops: dict[Any, list] = {a: list(p) for a, p in self._pending.items()}
             for p in self._pending.values():
                 p.clear()
-            where = []   # per item: (address, index of its op, key, new version or None)
-            for item in items:
-                filt, st = item[0], item[1]
-                key, address = self._slot(filt, ops)
-                version = self._version_of(st, key, address, ops)
-                if fn is compute_prediction:
-                    op = ("predict", key, version, *item[2:7])
-                    new_version = None
-                else:
-                    meas, rng_state = item[2], item[3]
-                    allow = bool(getattr(filt, "allow_gaussian", False))
-                    if allow and hasattr(filt, "_monitor_quiet"):
-                        allow = filt._monitor_quiet()   # the worker's filter has no monitor: decided here
-                    new_version = next(self._versions)
-                    op = ("update", key, version, new_version, meas, rng_state, allow,
-                          getattr(filt, "_last_obs", None), self.full_states)
-                where.append((address, len(ops[address]), key, new_version))
-                ops[address].append(op)
-        results = self._run({a: o for a, o in ops.items() if o})
+            try:
+                where = self._ops_of(fn, items, ops, undo, new_versions)
+            except BaseException:
+                self._roll_back(ops, undo, new_versions)
+                raise
+        try:
+            results = self._run({a: o for a, o in ops.items() if o})
+        except BaseException:
+            self._roll_back(ops, undo, new_versions)
+            raise
         out = []
         for address, i, key, new_version in where:
             res = results[address][i]
@@ -323,6 +346,32 @@ class ResidentExecutor:
                 res = ("ok", rs, *res[2:])
             out.append(res)
         return out
+
+    def _ops_of(self, fn, items: list, ops: dict, undo: list, new_versions: list) -> list:
+        """Append each item's operation to its worker's list; per item (address, index of its op,
+        key, new version or None)."""
+        from hpgm_ros.tracking.tracks import compute_prediction
+
+        where = []
+        for item in items:
+            filt, st = item[0], item[1]
+            key, address = self._slot(filt, ops, undo)
+            version = self._version_of(st, key, address, ops, undo)
+            if fn is compute_prediction:
+                op = ("predict", key, version, *item[2:7])
+                new_version = None
+            else:
+                meas, rng_state = item[2], item[3]
+                allow = bool(getattr(filt, "allow_gaussian", False))
+                if allow and hasattr(filt, "_monitor_quiet"):
+                    allow = filt._monitor_quiet()   # the worker's filter has no monitor: decided here
+                new_version = next(self._versions)
+                new_versions.append((address, key, new_version))
+                op = ("update", key, version, new_version, meas, rng_state, allow,
+                      getattr(filt, "_last_obs", None), self.full_states)
+            where.append((address, len(ops[address]), key, new_version))
+            ops[address].append(op)
+        return where
 
     def fetch(self, address, key: int, version: int) -> tuple:
         """The lazy fields of one held estimate (:class:`ResidentState` calls it)."""
