@@ -87,3 +87,25 @@ def test_a_failed_batch_is_rolled_back_the_next_one_works_and_no_release_is_lost
     assert not any(ex._pending.values())
     assert ex.held() == 4 and sum(len(s.filters) for s in ex.stores.values()) == 2
     assert sorted(ex._load.values()) == [1, 1]
+
+
+def test_two_dask_executors_sharing_a_scheduler_keep_their_own_stores_and_close_forgets_only_its_own():
+    pytest.importorskip("distributed")
+    from hpgm_ros.commands.catalog_dask import DaskExecutor, _held_by_executor
+
+    with DaskExecutor(1) as ex1:
+        ex2 = DaskExecutor(scheduler=ex1.cluster.scheduler_address, security=ex1.client.security)
+        try:
+            assert ex2.addresses == ex1.addresses and ex1.executor_id != ex2.executor_id
+            (a,) = ex1.addresses
+            st1, st2 = _toy_state(3, t_s=1.0), _toy_state(5, t_s=2.0)
+            ex1._run({a: [("put", 0, 1, st1)]})            # both number their first track 0, version 1
+            ex2._run({a: [("put", 0, 1, st2)]})
+            assert np.array_equal(ex1.fetch(a, 0, 1)[0], st1.particles)
+            assert np.array_equal(ex2.fetch(a, 0, 1)[0], st2.particles)
+            held = ex1.client.run(_held_by_executor)[a]
+            assert held == {ex1.executor_id: 1, ex2.executor_id: 1}
+        finally:
+            ex2.close()
+        assert ex1.client.run(_held_by_executor)[a] == {ex1.executor_id: 1}   # ex2's store went with it
+        assert np.array_equal(ex1.fetch(a, 0, 1)[0], st1.particles)

@@ -13,6 +13,7 @@ docs/RELIABILITY.md, "Dask" (a result is a pickle).
 from __future__ import annotations
 
 import time
+import uuid
 
 from hpgm_ros.commands.runner import check_scheduler, local_cluster
 from hpgm_ros.threads import DEFAULT_BLAS_THREADS, limit_threads
@@ -25,21 +26,43 @@ def _cpu_s() -> float:
     return time.process_time()
 
 
-#: the resident stores of the workers of this process, by worker address
+#: the resident stores of the workers of this process, by (worker address, executor id): every
+#: executor numbers its tracks from 0 and its versions from 1, so two executors sharing a
+#: scheduler (and so workers) each need their own store
 _STORES: dict = {}
+#: the worker addresses of this process whose threads were limited
+_LIMITED: set = set()
 
 
-def _run_ops(ops, blas_threads):
+def _run_ops(ops, blas_threads, executor_id):
     from distributed import get_worker
 
     address = get_worker().address
-    store = _STORES.get(address)
+    store = _STORES.get((address, executor_id))
     if store is None:
-        # once per worker (threadpoolctl costs milliseconds a call): one thread for BLAS and the
-        # compiled propagator, each worker process being one core's worth of the cluster
-        limit_threads(blas_threads, blas_threads)
-        store = _STORES[address] = ResidentStore()
+        if address not in _LIMITED:
+            # once per worker (threadpoolctl costs milliseconds a call): one thread for BLAS and the
+            # compiled propagator, each worker process being one core's worth of the cluster
+            limit_threads(blas_threads, blas_threads)
+            _LIMITED.add(address)
+        store = _STORES[(address, executor_id)] = ResidentStore()
     return store.run(ops)
+
+
+def _drop_stores(executor_id) -> int:
+    """Forget the stores of executor ``executor_id`` in this process; how many there were."""
+    keys = [k for k in _STORES if k[1] == executor_id]
+    for k in keys:
+        del _STORES[k]
+    return len(keys)
+
+
+def _held_by_executor() -> dict:
+    """``{executor id: estimates held}`` over the stores of this process (diagnostics, tests)."""
+    out: dict = {}
+    for (_a, eid), store in _STORES.items():
+        out[eid] = out.get(eid, 0) + sum(len(v) for v in store.states.values())
+    return out
 
 
 class DaskExecutor(ResidentExecutor):
@@ -74,12 +97,13 @@ class DaskExecutor(ResidentExecutor):
         else:
             self.client.wait_for_workers(1)
         super().__init__(sorted(self.client.scheduler_info()["workers"]))
+        self.executor_id = uuid.uuid4().hex   # this executor's stores on the workers
         self.blas_threads = blas_threads
         self.farm_gaussian = bool(farm_gaussian)
 
     def _run(self, batches: dict) -> dict:
-        futures = {a: self.client.submit(_run_ops, ops, self.blas_threads, workers=[a], allow_other_workers=False,
-                                          pure=False) for a, ops in batches.items()}
+        futures = {a: self.client.submit(_run_ops, ops, self.blas_threads, self.executor_id, workers=[a],
+                                          allow_other_workers=False, pure=False) for a, ops in batches.items()}
         try:
             got = self.client.gather(list(futures.values()))
         finally:
@@ -98,7 +122,13 @@ class DaskExecutor(ResidentExecutor):
         return {a: float(v) for a, v in self.client.run(_cpu_s).items()}
 
     def close(self) -> None:
-        self.client.close()
+        """Forget this executor's filters and estimates on the workers (other executors sharing the
+        scheduler keep theirs), then close the client and the local cluster, if any."""
+        try:
+            if self.cluster is None and self.client.status == "running":
+                self.client.run(_drop_stores, self.executor_id)
+        finally:
+            self.client.close()
         if self.cluster is not None:
             self.cluster.close()
 
