@@ -91,7 +91,7 @@ def test_a_failed_batch_is_rolled_back_the_next_one_works_and_no_release_is_lost
 
 def test_two_dask_executors_sharing_a_scheduler_keep_their_own_stores_and_close_forgets_only_its_own():
     pytest.importorskip("distributed")
-    from hpgm_ros.commands.catalog_dask import DaskExecutor, _held_by_executor
+    from hpgm_ros.commands.catalog_dask import DaskExecutor, WorkerLost, _held_by_executor
 
     with DaskExecutor(1) as ex1:
         ex2 = DaskExecutor(scheduler=ex1.cluster.scheduler_address, security=ex1.client.security)
@@ -109,3 +109,8 @@ def test_two_dask_executors_sharing_a_scheduler_keep_their_own_stores_and_close_
             ex2.close()
         assert ex1.client.run(_held_by_executor)[a] == {ex1.executor_id: 1}   # ex2's store went with it
         assert np.array_equal(ex1.fetch(a, 0, 1)[0], st1.particles)
+        # work for a worker not in the cluster (one that died) is refused at once, naming it, and not
+        # as a filter's failure (a RuntimeError would delete the tracks as diverged)
+        with pytest.raises(WorkerLost, match="tls://127.0.0.1:9") as err:
+            ex1._run({"tls://127.0.0.1:9": [("fetch", 0, 1)]})
+        assert not isinstance(err.value, RuntimeError)

@@ -19,7 +19,12 @@ from hpgm_ros.commands.runner import check_scheduler, local_cluster
 from hpgm_ros.threads import DEFAULT_BLAS_THREADS, limit_threads
 from hpgm_ros.tracking.resident import ResidentExecutor, ResidentStore
 
-__all__ = ["DaskExecutor"]
+__all__ = ["DaskExecutor", "WorkerLost"]
+
+
+class WorkerLost(ConnectionError):
+    """A worker holding tracks of a :class:`DaskExecutor` left the cluster: its filters and
+    estimates are lost (a transport failure, not a filter's: not a ``RuntimeError``)."""
 
 
 def _cpu_s() -> float:
@@ -72,7 +77,8 @@ class DaskExecutor(ResidentExecutor):
     running scheduler's address (``tls://HOST:PORT``); ``farm_gaussian``: farm Gaussian-mode
     work too (default True).  Use as a context manager or call :meth:`close`.  :meth:`cpu_s` is
     the sum of the workers' process CPU times (s).  The workers present at the start are the ones
-    used (a track stays on its worker).
+    used (a track stays on its worker); work for one that left the cluster raises :class:`WorkerLost`
+    (checked before each batch and every :attr:`poll_s` while it runs) instead of waiting forever.
     """
 
     def __init__(self, jobs: int = 2, scheduler: str | None = None, *, security=None, insecure: bool = False,
@@ -101,10 +107,29 @@ class DaskExecutor(ResidentExecutor):
         self.blas_threads = blas_threads
         self.farm_gaussian = bool(farm_gaussian)
 
+    #: seconds between checks, while a batch runs, that its workers are still in the cluster
+    poll_s = 5.0
+
+    def _check_workers(self, addresses) -> None:
+        live = self.client.scheduler_info()["workers"]
+        gone = sorted(a for a in addresses if a not in live)
+        if gone:
+            raise WorkerLost(f"Dask worker(s) {', '.join(gone)} left the cluster: the tracks they held are lost")
+
     def _run(self, batches: dict) -> dict:
+        from distributed import wait
+
+        # a task pinned to a worker that is gone would wait for it forever: checked before and while
+        self._check_workers(batches)
         futures = {a: self.client.submit(_run_ops, ops, self.blas_threads, self.executor_id, workers=[a],
                                           allow_other_workers=False, pure=False) for a, ops in batches.items()}
         try:
+            while True:
+                try:
+                    wait(list(futures.values()), timeout=self.poll_s)
+                    break
+                except TimeoutError:
+                    self._check_workers(batches)
             got = self.client.gather(list(futures.values()))
         finally:
             for f in futures.values():
