@@ -155,7 +155,7 @@ class ResidentStore:
     * ``("fetch", key, version)``: ``(particles, labels, history)`` of a held estimate.
     """
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.filters: dict[int, Any] = {}
         self.states: dict[int, dict[int, FilterState]] = {}
 
@@ -310,7 +310,7 @@ class ResidentExecutor:
                 self._pending[address][:0] = carried
 
     # ------------------------------------------------------------------ the executor
-    def map(self, fn, items):
+    def map(self, fn: Callable, items) -> list:
         from hpgm_ros.tracking.tracks import compute_prediction, compute_update
 
         items = list(items)
