@@ -28,24 +28,17 @@ numpy path runs.  Compiled on first use and cached on disk (``cache=True``, like
 """
 from __future__ import annotations
 
-import os
-
 import numpy as np
+
+from hpgm_ros.astro import dynamics_jit as _dynamics_jit
 
 __all__ = ["available", "warm_up", "unique_first", "weighted_mean_var", "nearest_centre", "cluster_moments"]
 
-_CACHE = os.environ.get("HPGM_NUMBA_CACHE", "1").strip() != "0"
-
-try:  # pragma: no cover - exercised where numba is installed
-    import numba as _nb
-    _HAVE_NUMBA = True
-    _njit = _nb.njit(cache=_CACHE, fastmath=False, nogil=True, error_model="numpy")
-except ImportError:  # pragma: no cover
-    _nb = None  # type: ignore[assignment]  # numba is optional: the module stays importable without it
-    _HAVE_NUMBA = False
-
-    def _njit(fn):
-        return fn
+# numba's decorator, its on-disk cache switch (HPGM_NUMBA_CACHE) and its presence: the propagator's,
+# so both compiled modules follow one configuration
+_CACHE = _dynamics_jit.CACHE
+_HAVE_NUMBA = _dynamics_jit.available()
+_njit = _dynamics_jit.njit
 
 #: odd 64-bit multipliers of the row hash (splitmix / murmur finalisers)
 _MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0xD6E8FEB86659FD93,
