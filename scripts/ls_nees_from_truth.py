@@ -60,8 +60,10 @@ def main() -> int:
                                          rtol=cfg.rtol, atol=cfg.atol, dynamics=filt.dynamics,
                                          model_for=filt.sensor_for)
             r0, J0 = r[0], J[0].reshape(-1, 6)
-            g = J0.T @ r0
-            nees = float(g @ np.linalg.lstsq(J0.T @ J0, g, rcond=None)[0]) if ok[0] else float("nan")
+            # r^T J (J^T J)^-1 J^T r = |J dx|^2 with dx the least-squares step (QR of J, not the
+            # normal equations, whose conditioning is J's squared)
+            q, _ = np.linalg.qr(J0)
+            nees = float(np.sum((q.T @ r0) ** 2)) if ok[0] else float("nan")
             rows.append((k, round(nees, 2), round(float(r0 @ r0), 1), 2 * k))
         print(seed, rows, flush=True)
     return 0
