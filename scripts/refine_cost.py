@@ -75,8 +75,28 @@ from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 BUCKETS = ((1, 16), (17, 64), (65, 128), (129, 256), (257, 10**9))
 
 
+def inject_window_alarm(session: TrackingSession, epochs_s, k_alarm: int, d2: float) -> None:
+    """A false window alarm forced at update ``k_alarm`` (1-based observation index): the monitor
+    sees the innovation d2 of updates ``k_alarm - window + 1 .. k_alarm`` as ``d2`` (the filter's
+    own numbers, the innovation's sigma and whitened vector, are left alone), so its window test
+    fires at ``k_alarm`` as a false alarm of a correct model would, and the reaction is the
+    session's own."""
+    mon = session.monitor
+    orig = mon.assess
+    k_of = {float(t): k + 1 for k, t in enumerate(epochs_s)}
+    lo = k_alarm - int(mon.config.window) + 1
+
+    def assess(d2_in, sigma_rad=None, innovation=None):
+        k = k_of.get(float(innovation.t_s)) if innovation is not None else None
+        if d2_in is not None and k is not None and lo <= k <= k_alarm:
+            d2_in = float(d2)
+        return orig(d2_in, sigma_rad, innovation)
+
+    mon.assess = assess
+
+
 def run(method: str, sc, particles: int, seed: int, updates: int | None, refine: RefineConfig,
-        refit_span: int | None = None, progress: bool = False) -> dict:
+        refit_span: int | None = None, progress: bool = False, inject: tuple | None = None) -> dict:
     sigma = float(sc.observations[0].sigma_rad[0])
     sensor = AzElModel(sc.site, sc.model, sigma_rad=sigma)
     cfg = FilterConfig(method=method, n_particles=particles, gate_probability=0.9999, refine=refine)
@@ -89,6 +109,8 @@ def run(method: str, sc, particles: int, seed: int, updates: int | None, refine:
     obs = list(sc.observations[:updates] if updates else sc.observations)
     t_obs = np.array([o.t_s for o in obs])
     truth = sc.truth_eci(t_obs)
+    if inject is not None:
+        inject_window_alarm(session, t_obs, *inject)
     for o in obs:
         session.submit(o, session.epoch_unix_s + o.t_s, now_monotonic=-math.inf)
     index_of = {session.epoch_unix_s + o.t_s: k for k, o in enumerate(obs)}
@@ -105,12 +127,17 @@ def run(method: str, sc, particles: int, seed: int, updates: int | None, refine:
                      "cpu_s": cpu, "filter_s": info.runtime_s if info else None,
                      "stage": info.stage if info else None, "refined": info.refined if info else None,
                      "reason": info.refine_reason if info else "", "nees": r.record.nees if r.record else None,
-                     "std_enu": r.record.std_enu.tolist() if r.record else None})
+                     "std_enu": r.record.std_enu.tolist() if r.record else None,
+                     "monitor": r.monitor.as_json() if r.monitor is not None else None})
         if progress:
             x = rows[-1]
+            mj = x["monitor"] or {}
             print(f"  k {x['k']:4d} M {hist:4d} cpu {cpu:6.2f} s {x['stage']} refined {x['refined']} "
-                  f"{x['reason'][:40]!r} NEES {x['nees'] if x['nees'] is None else round(x['nees'], 2)}", flush=True)
+                  f"{x['reason'][:40]!r} NEES {x['nees'] if x['nees'] is None else round(x['nees'], 2)} "
+                  f"monitor {mj.get('status')} q {mj.get('q_km2_s3')} {mj.get('action', '')[:90]!r}", flush=True)
     crlb = crlb_along_truth(truth, t_obs, sensor, cfg.prior_box, rtol=cfg.rtol, atol=cfg.atol)
+    for x in rows:   # every update against the bound of the observations so far
+        x["ratio"] = None if x["std_enu"] is None else (np.asarray(x["std_enu"]) / crlb["std_enu"][x["k"] - 1]).tolist()
     last = next(x for x in reversed(rows) if x["std_enu"] is not None)
     ratio = (np.asarray(last["std_enu"]) / crlb["std_enu"][last["k"] - 1]).tolist()
     return {"method": method, "particles": particles, "n_obs": len(obs), "rows": rows, "final_ratio": ratio,
@@ -226,6 +253,11 @@ def main() -> int:
     ap.add_argument("--refit-span", type=int, default=None, help="RefineStage.refit_span (default 32)")
     ap.add_argument("--progress", action="store_true", help="print one line per update as it is processed")
     ap.add_argument("--json", default=None, help="write every per-update row here")
+    ap.add_argument("--inject-window-alarm", type=int, default=None, metavar="K",
+                    help="force a false window alarm of the monitor at update K (the monitor sees the d2 of "
+                         "updates K-W+1..K as --inject-d2)")
+    ap.add_argument("--inject-d2", type=float, default=7.0,
+                    help="d2 the monitor sees in the injected window (default 7: statistic 28 over 8 dof, p 4.8e-4)")
     ap.add_argument("--node", action="store_true",
                     help="run an in-process tracker node (its default parameters) instead of the session loop")
     ap.add_argument("--domain-id", type=int, default=62, help="ROS_DOMAIN_ID of --node (default 62)")
@@ -246,7 +278,8 @@ def main() -> int:
             res = run_node(m, sc, a.particles, a.seed, a.updates, a.domain_id)
             summarize_node(res)
         else:
-            res = run(m, sc, a.particles, a.seed, a.updates, refine, a.refit_span, a.progress)
+            inject = None if a.inject_window_alarm is None else (a.inject_window_alarm, a.inject_d2)
+            res = run(m, sc, a.particles, a.seed, a.updates, refine, a.refit_span, a.progress, inject)
             summarize(res)
         out.append(res)
     if a.json:

@@ -68,7 +68,8 @@ def test_a_bias_is_a_model_mismatch_within_the_window_and_a_jump_is_a_maneuver()
     assert m.assess(None).as_json() == {"status": "ok", "statistic": 0.0, "p_value": 1.0, "window_n": 0, "dof": 0,
                                         "innovation_d2": None, "innovation_p_value": None, "action": "",
                                         "q_km2_s3": 0.0, "innovation_sigma_arcsec": None, "maneuver_test": None,
-                                        "innovation_white": None, "trend_test": None}
+                                        "innovation_white": None, "trend_test": None, "nominal_trial": False,
+                                        "process_noise_withdrawn": False}
     assert set(MONITOR_STATUSES) == {"ok", "model_mismatch", "maneuver"}
 
 
@@ -78,8 +79,15 @@ def test_process_noise_from_the_innovation_excess_only_grows_and_a_reaction_rest
     miss = 4e5 * m.excess_miss_rad(v, 7.27e-6)
     assert miss == pytest.approx(4e5 * 7.27e-6 * 5.0)
     q = m.raise_process_noise(miss, 2400.0)
-    assert q == pytest.approx((2 * miss / 2400.0**2) ** 2 * 2400.0)
-    assert m.raise_process_noise(miss / 10, 2400.0) == q          # a smaller excess never lowers it
+    # the smallest white-acceleration q whose one-interval position variance q dt^3 / 3 per axis is
+    # the excess over both angles split between them, miss^2 / 2
+    assert q == pytest.approx(1.5 * miss**2 / 2400.0**3)
+    assert q * 2400.0**3 / 3.0 == pytest.approx(0.5 * miss**2)
+    # a later alarm predicted with q in force: its excess is on top of q; one predicted at the
+    # nominal model (a trial) is the whole need, which never lowers q
+    assert m.raise_process_noise(miss / 10, 2400.0) == pytest.approx(q * 1.01)
+    q = m.q_km2_s3
+    assert m.raise_process_noise(miss / 10, 2400.0, nominal=True) == q
     m.record(v, reacted=True)
     assert m.assess(1.0).window_n == 1 and m.last.q_km2_s3 == q
     m.refinement_suspended = True
@@ -746,3 +754,174 @@ def test_an_isolated_miss_is_told_from_a_windowed_mismatch():
     assert v.status == "ok" and not ModelMonitor().isolated(v)
     drift = dataclasses.replace(v, status="model_mismatch", trend_p_value=1e-6)
     assert not ModelMonitor().isolated(drift)
+
+
+# ------------------------------------------------------------------------------ process noise: size and lifetime
+@pytest.mark.parametrize("dt_s", [60.0, 2400.0])
+def test_process_noise_is_the_smallest_that_explains_the_innovation_excess_at_any_interval(dt_s):
+    """The q of a model_mismatch reaction, carried by free motion over the interval into the
+    predicted angles of the next observation, adds exactly the innovation's excess over S: the
+    same innovation is then at its expected d2 of 2, at a 60 s and a 2400 s cadence alike (the
+    former sizing, q = (2 miss / dt^2)^2 dt, added 8/3 of it: at 60 s with a converged estimate's
+    km-level miss, ~0.1 km/s of velocity sigma per step, near the 1e-3 cap)."""
+    rho, s = 398_000.0, 1.5 / 206264.806
+    m = ModelMonitor()
+    nu = s * np.sqrt(8.0) * np.array([1.0, -1.0])               # d2 = 16 under S = s^2 I
+    v = m.assess(float(nu @ nu) / s**2, sigma_rad=s)
+    assert v.status == "model_mismatch" and v.innovation_d2 == pytest.approx(16.0)
+    q = m.raise_process_noise(rho * m.excess_miss_rad(v, s), dt_s)
+    # the line of sight along x: the angles see the y, z position over the range
+    H = np.zeros((2, 6))
+    H[0, 1] = H[1, 2] = 1.0 / rho
+    Phi = np.block([[np.eye(3), dt_s * np.eye(3)], [np.zeros((3, 3)), np.eye(3)]])
+    Q_end = Phi @ snc_start_covariance(q, dt_s) @ Phi.T
+    S_new = s**2 * np.eye(2) + H @ Q_end @ H.T
+    assert float(nu @ np.linalg.solve(S_new, nu)) == pytest.approx(2.0, rel=1e-9)
+    assert q < MonitorConfig().max_q_km2_s3
+    old = (2.0 * rho * m.excess_miss_rad(v, s) / dt_s**2) ** 2 * dt_s
+    assert q == pytest.approx(3.0 / 8.0 * old)
+    if dt_s < 100.0:
+        assert old > MonitorConfig().max_q_km2_s3     # the former sizing was at the cap there
+    # the same excess over a 40x shorter interval needs 40^3 more density (the variance is q dt^3 / 3)
+    assert ModelMonitor.process_noise_for(1.0, 60.0) == pytest.approx(40.0**3 * ModelMonitor.process_noise_for(1.0, 2400.0))
+    assert ModelMonitor.process_noise_for(float("inf"), 60.0) == float("inf")
+    assert m.raise_process_noise(float("inf"), 60.0) == MonitorConfig().max_q_km2_s3   # capped
+
+
+class _ScriptedFilter:
+    """A one-Gaussian filter whose every call (first attempts and updates run again alike) pops the
+    next ``(d2, refined, refine_chi2)`` of its script; it records the trace of each prior's
+    covariance (grown by the process noise) and returns a fixed posterior."""
+
+    @staticmethod
+    def make(script, sigma=1e-5):
+        from hpgm_ros.astro.frames import FrameModel, Site
+        from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState, StepInfo
+        from hpgm_ros.filters.mixture import GaussianMixture
+        from hpgm_ros.sensors.measurements import AzElModel
+
+        class Scripted(Filter):
+            def __init__(self):
+                super().__init__(FilterConfig(method="hpgm", n_particles=100),
+                                 AzElModel(Site(30.6, -96.3, 100.0), FrameModel()))
+                self.script, self.priors = list(script), []
+
+            def update(self, state, meas, rng, bounds=None, *, use_bounds=True):
+                rng.random()
+                k = state.n_updates + 1
+                self.priors.append(None if state.mixture is None else float(np.trace(state.mixture.covs[0])))
+                d2, refined, chi2 = self.script.pop(0)
+                mix = GaussianMixture(np.ones(1), np.full((1, 6), 4e5), np.eye(6)[None] * 1e2)
+                return (FilterState(meas.t_s, k, None, None, mix, False),
+                        StepInfo(meas.t_s, k, "pgm1", 1, 0.0, gate_d2=d2, gate_sigma_rad=sigma, refined=refined,
+                                 refine_chi2=chi2))
+
+        return Scripted()
+
+
+def _run_scripted(script, n_obs, dt_s=2400.0, config=None, sigma=1e-5):
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.tracking.session import TrackingSession
+
+    filt = _ScriptedFilter.make(script, sigma)
+    cfg = SessionConfig() if config is None else config
+    s = TrackingSession(filt, np.random.default_rng(5), config=cfg, metrics_rng=np.random.default_rng(6))
+    for i in range(n_obs):
+        t = 100.0 + dt_s * i
+        s.submit(AnglesMeasurement(t, (0.5, 0.3), (sigma, sigma)), 1.0e9 + t)
+    out = []
+    while (r := s.process_next(float("inf"))) is not None:
+        out.append(r)
+    s.close()
+    assert not filt.script, "the script was not consumed as expected"
+    return s, filt, out
+
+
+_POST_TRACE = 6e2   # the scripted posterior's covariance trace: a prior with no process noise
+
+
+def test_the_process_noise_is_withdrawn_after_a_window_of_consistent_updates_under_it():
+    ok = (1.0, None, None)
+    # (every call pops one entry: the update run again after the alarm too)
+    # 1: PGM-II (no prediction); 2-4 consistent; 5 alarms (d2 30, one innovation after a quiet
+    # window: a model_mismatch, not a manoeuvre) and is run again; 6-9 consistent under the noise;
+    # 10 is predicted at the nominal model and is consistent: the noise is withdrawn
+    script = [(None, None, None), ok, ok, ok, (30.0, None, None), ok, ok, ok, ok, ok, ok, ok]
+    s, filt, out = _run_scripted(script, 11)
+    v = [r.monitor for r in out]
+    assert v[4].status == "model_mismatch" and "process noise" in v[4].action and v[4].q_km2_s3 > 0.0
+    q = v[4].q_km2_s3
+    assert all(x.status == "ok" and x.q_km2_s3 == q and not x.nominal_trial for x in v[5:9])
+    assert all(p > _POST_TRACE for p in filt.priors[6:10])          # the runs under the noise had it
+    assert v[9].nominal_trial and v[9].noise_withdrawn and "withdrawn" in v[9].action
+    assert v[9].q_km2_s3 == 0.0 and filt.priors[10] == pytest.approx(_POST_TRACE)   # the trial: no noise
+    assert v[10].status == "ok" and not v[10].nominal_trial and filt.priors[11] == pytest.approx(_POST_TRACE)
+    assert v[9].as_json()["process_noise_withdrawn"] is True and v[10].as_json()["process_noise_withdrawn"] is False
+    st = s.monitor_status()
+    assert st["q_km2_s3"] == 0.0 and st["n_noise_withdrawn"] == 1 and st["n_model_mismatch"] == 1
+    # without withdrawal the noise stays
+    from hpgm_ros.tracking.monitor import MonitorConfig as MC
+    s2, _, out2 = _run_scripted(script, 11, config=SessionConfig(monitor=MC(withdraw_noise=False)))
+    assert out2[-1].monitor.q_km2_s3 == q and s2.monitor_status()["n_noise_withdrawn"] == 0
+
+
+def test_a_trial_the_nominal_model_fails_keeps_the_process_noise_and_runs_the_update_again():
+    ok = (1.0, None, None)
+    # as above, but the trial at update 10 misses (d2 20 at the nominal model): a model_mismatch
+    # measured without the noise, so q becomes the larger of the two; the update is run again with it
+    script = [(None, None, None), ok, ok, ok, (30.0, None, None), ok, ok, ok, ok, ok, (20.0, None, None), ok, ok, ok]
+    s, filt, out = _run_scripted(script, 12)
+    v = [r.monitor for r in out]
+    q = v[4].q_km2_s3
+    assert v[9].nominal_trial and v[9].status == "model_mismatch" and not v[9].noise_withdrawn
+    assert filt.priors[10] == pytest.approx(_POST_TRACE) and filt.priors[11] > _POST_TRACE   # trial, then with q
+    assert v[9].q_km2_s3 == q            # the nominal miss (d2 20) needs less than the first one (d2 30)
+    assert not v[10].nominal_trial and v[10].q_km2_s3 == q and filt.priors[12] > _POST_TRACE
+
+
+def test_the_process_noise_is_withdrawn_after_an_accepted_full_history_fit_unless_the_next_fit_is_refused():
+    ok = (1.0, None, None)
+    fit = (1.0, True, 20.0)
+    # the update after the alarm is an accepted full-history fit (nominal model): the next one is a
+    # trial; its own fit is thinned (not tried) and its innovation consistent: withdrawn
+    script = [(None, None, None), ok, ok, ok, (30.0, None, None), ok, fit, ok]
+    s, filt, out = _run_scripted(script, 7)
+    v = [r.monitor for r in out]
+    assert v[5].status == "ok" and not v[5].nominal_trial and v[5].q_km2_s3 > 0.0
+    assert v[6].nominal_trial and v[6].noise_withdrawn and "accepted full-history fit" in v[6].action
+    assert filt.priors[7] == pytest.approx(_POST_TRACE) and s.monitor.q_km2_s3 == 0.0
+    # the trial's own full-history fit is refused by its test: the nominal model does not fit the
+    # history with this observation; the noise stays and the update is run again with it
+    script = [(None, None, None), ok, ok, ok, (30.0, None, None), ok, fit, (1.0, False, 80.0), ok, ok]
+    s, filt, out = _run_scripted(script, 8)
+    v = [r.monitor for r in out]
+    assert v[6].nominal_trial and not v[6].noise_withdrawn and v[6].status == "ok"
+    assert "refused" in v[6].action and "kept" in v[6].action and v[6].q_km2_s3 == v[5].q_km2_s3 > 0.0
+    assert filt.priors[7] == pytest.approx(_POST_TRACE) and filt.priors[8] > _POST_TRACE
+    assert not v[7].nominal_trial and v[7].q_km2_s3 > 0.0
+
+
+def test_a_restored_verdict_carries_every_field_of_the_live_one():
+    # a monitor restored from a snapshot (JSON) reports its last verdict with the drift test, the
+    # GLR and the whitened innovation, as the live one did, not only the first fields
+    import json
+
+    rng = np.random.default_rng(11)
+    m = ModelMonitor()
+    inns = _drift_innovations(rng, 9)
+    for inn in inns:
+        nu, S = np.asarray(inn.nu), np.asarray(inn.S)
+        v = m.record(m.assess(float(nu @ np.linalg.solve(S, nu)), float(np.sqrt(S[0, 0])), inn), innovation=inn)
+    assert v.trend_statistic is not None and v.glr_statistic is not None and v.innovation_white is not None
+    back = ModelMonitor()
+    back.restore(json.loads(json.dumps(m.as_dict())))
+    assert back.last == m.last
+    assert back.last.as_json() == m.last.as_json() and back.last.as_json()["trend_test"] is not None
+    assert back.as_dict() == m.as_dict()
+    # every field has a restore rule (a field added later without one would be dropped silently)
+    assert {f.name for f in dataclasses.fields(MonitorVerdict)} <= set(m.as_dict()["last"])
+    old = {k: m.as_dict()["last"][k] for k in ("status", "statistic", "p_value", "window_n")}
+    assert ModelMonitor().restore(None) is None
+    older = ModelMonitor()
+    older.restore({"last": old})                      # a snapshot of an older version: defaults for the rest
+    assert older.last is not None and older.last.trend_statistic is None and older.last.status == v.status

@@ -373,7 +373,8 @@ def _document(spec: ExperimentSpec, run: _Run, steps: list[dict], snapshots: dic
                     "n_maneuver": sum(s["monitor"]["status"] == "maneuver" for s in steps),
                     "first_alarm_step": alarms[0]["index"] if alarms else None,
                     "first_alarm_status": alarms[0]["monitor"]["status"] if alarms else None,
-                    "q_km2_s3": float(session.monitor.q_km2_s3)},
+                    "q_km2_s3": float(session.monitor.q_km2_s3),
+                    "n_noise_withdrawn": sum(bool(s["monitor"].get("process_noise_withdrawn")) for s in steps)},
         "session": {"outcomes": outcomes, "rejected": {k: v for k, v in status.rejected.items() if v},
                     "bounds_rejected": {k: v for k, v in status.bounds_rejected.items() if v},
                     "duplicates": status.n_duplicates, "custody_resets": status.custody.resets,
@@ -468,7 +469,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         null); :mod:`hpgm_ros.tracking.monitor`) and ``cov_ratio_to_batch_min`` (:func:`cov_ratio_to_batch`
         of the reported covariance against the CRLB of the observations so far, null without a
         covariance); the document has ``maneuver`` (null or ``{t_s, dv_mps, dv_km_s, frame}``) and
-        ``monitor`` (``n_model_mismatch``, ``n_maneuver``, ``first_alarm_step``, ``first_alarm_status``).
+        ``monitor`` (``n_model_mismatch``, ``n_maneuver``, ``first_alarm_step``, ``first_alarm_status``,
+        ``n_noise_withdrawn``).
     """
     spec = ExperimentSpec(scenario_name, method, particles, seed, fuse=fuse, config_overrides=config_overrides,
                           **options)

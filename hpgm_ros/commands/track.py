@@ -66,9 +66,9 @@ Steps:
   prediction's and the observation's covariance));
 * the filter's model-adequacy monitor (:mod:`hpgm_ros.tracking.monitor`): ``monitor`` ``{status``
   (``ok`` | ``model_mismatch`` | ``maneuver``, at the last monitored update), ``statistic``,
-  ``p_value``, ``n_model_mismatch``, ``n_maneuver``, ``q_km2_s3``, ``events`` (one per update whose
-  verdict was not ``ok``: ``utc``, ``update``, ``status``, ``statistic``, ``p_value``,
-  ``innovation_d2``, ``action``)``}``.
+  ``p_value``, ``n_model_mismatch``, ``n_maneuver``, ``q_km2_s3``, ``n_noise_withdrawn``, ``events``
+  (one per update whose verdict was not ``ok``, and one where the process noise was withdrawn:
+  ``utc``, ``update``, ``status``, ``statistic``, ``p_value``, ``innovation_d2``, ``action``)``}``.
 
 Randomness: ``--seed K`` is the one parent of the run's streams
 (:func:`hpgm_ros.astro.random.run_streams`): the filter draws from ``filter``, the truth metrics
@@ -239,7 +239,7 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
                 out.rejected["not_increasing"] += 1
                 continue
             rec = r.record
-            if r.monitor is not None and r.monitor.status != "ok":
+            if r.monitor is not None and (r.monitor.status != "ok" or r.monitor.noise_withdrawn):
                 mj = r.monitor.as_json()
                 out.monitor_events.append({"utc": str(e), "update": int(r.info.index) if r.info is not None else None,
                                            **{k: mj[k] for k in ("status", "statistic", "p_value", "innovation_d2",

@@ -58,15 +58,30 @@ Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.sessi
   white-acceleration covariance at its end: ``Q0 = q [[dt^3/3 I, -dt^2/2 I], [-dt^2/2 I, dt I]]``
   (:func:`snc_start_covariance`; exact for the free-particle part of the dynamics).  Every
   component covariance gains ``Q0`` and every particle a draw of ``N(0, Q0)`` (the filter's
-  generator).  ``q`` comes from the innovation excess: the angular miss beyond the expected
-  spread, ``dtheta = s sqrt(max(d2 - 2, 0))`` with ``s`` the innovation's own RMS sigma per axis
-  (``sqrt`` of ``S = Pzz + R``, ``StepInfo.gate_sigma_rad``; d2 is measured in units of S, so the
-  miss is: the measurement sigma alone understates it wherever the prediction is wider than the
-  noise) (the larger of the last ``d2`` and the window mean),
-  times the range gives a position miss ``dr``; the acceleration that makes it in ``dt`` is
-  ``a = 2 dr / dt^2`` and ``q = a^2 dt`` (so ``Q0`` adds ``4/3 dr^2`` of position variance per
-  axis over the interval).  The update that raised the alarm is run again from the previous
-  posterior with that process noise.  A later mismatch only raises ``q``.  The full-history
+  generator).  ``q`` is sized from the evidence, adaptive noise estimation from the innovations
+  (Mehra; Myers and Tapley): the smallest white-acceleration density whose added predicted
+  variance explains the innovation's excess over its predicted ``S``.  The angular excess is
+  ``dtheta = s sqrt(max(d2 - 2, 0))`` over both angles, ``s`` the innovation's own RMS sigma per
+  axis (``sqrt`` of ``S = Pzz + R``, ``StepInfo.gate_sigma_rad``; d2 is measured in units of S, so
+  the excess is: the measurement sigma alone understates it wherever the prediction is wider than
+  the noise; d2 the larger of the last one and the window mean, :meth:`ModelMonitor.effective_d2`),
+  times the range a position excess ``dr``, i.e. ``dr^2 / 2`` of missing predicted variance per
+  axis; ``Q0`` adds ``q dt^3 / 3`` per axis over the interval ``dt``, so ``q = 3 dr^2 / (2 dt^3)``
+  (:meth:`ModelMonitor.process_noise_for`; capped at ``max_q_km2_s3``).  The
+  update that raised the alarm is run again from the previous posterior with that process noise.
+  A later mismatch, predicted with the noise in force, adds its own excess on top (``q + dq``).
+  **Withdrawal** (``withdraw_noise``): process noise kept after its evidence is gone costs the
+  information of every later update (at a 60 s cadence ``Q0`` of a few km of position carries
+  ~0.1 km/s of velocity per step: a correct-model dense pass ended 1,900x its bound after one
+  false window alarm, docs/RESULTS.md).  Once the evidence has had its answer, an accepted
+  full-history fit of the nominal model at the last update (the fit has no process noise, and it
+  is accepted by its own chi-square test over the whole history, the alarm's observations
+  included) or ``window`` consistent updates under the noise (:meth:`ModelMonitor.trial_due`),
+  the next update is a *trial*: it is predicted at the nominal model.  When that verdict is
+  ``ok`` and its full-history fit, where one was tried, is not refused, the noise is withdrawn
+  (``q`` back to 0, the refinement no longer suspended; ``noise_withdrawn``, an action "process
+  noise ... withdrawn") and the nominal update stands.  Otherwise the update is run again with
+  the noise (a trial alarm is the whole need, measured without the noise: ``max(q, dq)``).  The full-history
   refinement (``hpgm-refine``) goes on over the whole history (its own chi-square test refuses a
   history the deterministic model cannot fit; where the alarm came from the filter rather than
   the dynamics it is what recovers, docs/RESULTS.md) unless the alarm is raised by the prediction
@@ -118,7 +133,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 from scipy.stats import chi2
@@ -147,6 +162,9 @@ class MonitorConfig:
     updates (1: the one-innovation test only). ``inflate_above``: a ``model_mismatch`` whose
     innovation sigma ``sqrt(S)`` exceeds this many measurement sigmas (the prediction's own spread
     dominates) inflates the previous posterior once instead of adding lasting process noise.
+    ``withdraw_noise``: try the nominal (no process noise) model again once the evidence for the
+    process noise is gone (after an accepted full-history fit, or a full window of consistent
+    updates under it) and withdraw the noise when it predicts the observation (module docstring).
     ``trend_window``: updates in the smooth-drift test (0: off); ``trend_order``: its polynomials
     of degree ``< trend_order`` in time; ``trend_false_alarm``: its per-update level.
     """
@@ -162,6 +180,7 @@ class MonitorConfig:
     suspend_refinement: bool = False
     glr_updates: int = 3
     inflate_above: float = 3.0
+    withdraw_noise: bool = True
     trend_window: int = 8
     trend_order: int = 2
     trend_false_alarm: float = 5e-4
@@ -234,6 +253,10 @@ class MonitorVerdict:
     trend_p_value: float | None = None
     trend_n: int | None = None
     trend_fitted: tuple | None = None
+    #: this update was a trial of the nominal model (predicted without the process noise in force)
+    nominal_trial: bool = False
+    #: the process noise was withdrawn at this update (the nominal model predicted it)
+    noise_withdrawn: bool = False
 
     @property
     def dof(self) -> int:
@@ -247,8 +270,10 @@ class MonitorVerdict:
         """``status, statistic, p_value`` (the contract) plus ``window_n, dof, innovation_d2,
         innovation_p_value, innovation_sigma_arcsec, action, q_km2_s3`` and ``maneuver_test``
         (the impulsive-manoeuvre GLR: ``statistic, dof, p_value, updates, dv_mps, t_burn_s``;
-        None without it), ``innovation_white`` (this update's ``S^-1/2 nu``, 2) and ``trend_test``
-        (the smooth-drift test: ``statistic, dof, p_value, window_n, fitted``; None without it);
+        None without it), ``innovation_white`` (this update's ``S^-1/2 nu``, 2), ``trend_test``
+        (the smooth-drift test: ``statistic, dof, p_value, window_n, fitted``; None without it),
+        ``nominal_trial`` (the update was predicted without the process noise in force, a trial of
+        the nominal model) and ``process_noise_withdrawn`` (it passed: the noise is off from here);
         None where a number is not finite."""
         def num(v):
             return None if v is None or not math.isfinite(float(v)) else float(v)
@@ -269,7 +294,8 @@ class MonitorVerdict:
                 "innovation_p_value": num(self.innovation_p_value), "innovation_sigma_arcsec": sig,
                 "action": self.action, "q_km2_s3": float(self.q_km2_s3), "maneuver_test": glr,
                 "innovation_white": None if self.innovation_white is None else [num(v) for v in self.innovation_white],
-                "trend_test": trend}
+                "trend_test": trend, "nominal_trial": bool(self.nominal_trial),
+                "process_noise_withdrawn": bool(self.noise_withdrawn)}
 
 
 def chi2_sf_even(x: float, dof: int) -> float:
@@ -414,6 +440,13 @@ class ModelMonitor:
         self.last: MonitorVerdict | None = None
         self.n_mismatch = 0
         self.n_maneuver = 0
+        #: times the process noise was withdrawn (the nominal model predicted again)
+        self.n_withdrawn = 0
+        #: consistent monitored updates under the process noise since it was last raised (or tried)
+        self.n_quiet = 0
+        #: the last committed update, under the process noise, was an accepted full-history fit of
+        #: the nominal (deterministic) model: its prediction is a trial of that model
+        self.nominal_fit = False
 
     def reset(self) -> None:
         """Forget the window and the process noise (a new estimate from the prior)."""
@@ -422,6 +455,28 @@ class ModelMonitor:
         self._trend.clear()
         self.q_km2_s3 = 0.0
         self.refinement_suspended = False
+        self.n_quiet = 0
+        self.nominal_fit = False
+
+    def trial_due(self) -> bool:
+        """True when the next update should first be predicted at the nominal model (no process
+        noise): the noise is on, withdrawal is enabled, and the evidence that raised it has had
+        its answer, an accepted full-history fit of the nominal model at the last update
+        (:attr:`nominal_fit`) or ``window`` consistent updates under the noise since it was raised."""
+        cfg = self.config
+        return (self.q_km2_s3 > 0.0 and cfg.react and cfg.withdraw_noise and cfg.enabled
+                and (self.nominal_fit or self.n_quiet >= cfg.window))
+
+    def withdraw(self) -> float:
+        """Withdraw the process noise (the nominal model predicted the trial update): ``q`` back to
+        0, the refinement no longer suspended; returns the ``q`` withdrawn."""
+        q = self.q_km2_s3
+        self.q_km2_s3 = 0.0
+        self.refinement_suspended = False
+        self.n_quiet = 0
+        self.nominal_fit = False
+        self.n_withdrawn += 1
+        return q
 
     # ------------------------------------------------------------------ test
     def assess(self, d2: float | None, sigma_rad: float | None = None,
@@ -522,9 +577,18 @@ class ModelMonitor:
         return best
 
     def record(self, verdict: MonitorVerdict, *, reacted: bool = False,
-               innovation: Innovation | None = None) -> MonitorVerdict:
+               innovation: Innovation | None = None, refined: bool = False,
+               tried: bool = False) -> MonitorVerdict:
         """Commit ``verdict`` (the one returned, with the process noise now in force);
-        ``innovation``: the one it was assessed with (kept for the manoeuvre GLR)."""
+        ``innovation``: the one it was assessed with (kept for the manoeuvre GLR); ``refined``: the
+        committed update is an accepted full-history fit (of the nominal model); ``tried``: the
+        update was a trial of the nominal model that did not withdraw the noise (the count of
+        consistent updates under the noise restarts)."""
+        if reacted or tried:
+            self.n_quiet = 0
+        elif self.q_km2_s3 > 0.0 and verdict.ok and verdict.innovation_d2 is not None:
+            self.n_quiet += 1
+        self.nominal_fit = bool(refined) and self.q_km2_s3 > 0.0
         if verdict.innovation_d2 is not None:
             if reacted:
                 # The model was widened (or the trajectory re-acquired) on this innovation: every
@@ -580,14 +644,28 @@ class ModelMonitor:
         s = float(sigma_rad) if s is None or not math.isfinite(float(s)) or s <= 0.0 else max(float(s), 0.0)
         return s * math.sqrt(max(ex, 0.0)) if math.isfinite(ex) else math.inf
 
-    def raise_process_noise(self, miss_km: float, dt_s: float) -> float:
-        """``q = a^2 dt`` with ``a = 2 miss / dt^2`` (module docstring); only ever raised; capped."""
-        if not (dt_s > 0.0 and math.isfinite(miss_km)):
-            q = self.config.max_q_km2_s3 if not math.isfinite(miss_km) else 0.0
-        else:
-            a = 2.0 * miss_km / dt_s**2
-            q = a * a * dt_s
-        self.q_km2_s3 = float(min(max(self.q_km2_s3, q), self.config.max_q_km2_s3))
+    @staticmethod
+    def process_noise_for(miss_km: float, dt_s: float) -> float:
+        """The smallest white-acceleration spectral density (km^2/s^3) whose added predicted
+        variance explains an innovation excess of ``miss_km`` over ``dt_s`` (module docstring):
+        ``miss = range s sqrt(d2 - 2)`` is the excess over both angles, so each axis needs
+        ``miss^2 / 2`` of position variance more than predicted, and ``Q0(q, dt)`` adds ``q dt^3 / 3``
+        per axis at the end of the interval: ``q = 3 miss^2 / (2 dt^3)``. Infinite for an infinite
+        miss, 0 without an interval."""
+        if not math.isfinite(miss_km):
+            return math.inf
+        if not dt_s > 0.0:
+            return 0.0
+        return 1.5 * miss_km * miss_km / dt_s**3
+
+    def raise_process_noise(self, miss_km: float, dt_s: float, *, nominal: bool = False) -> float:
+        """Raise ``q`` by the evidence of one alarm (:meth:`process_noise_for`), capped at
+        ``max_q_km2_s3``. ``nominal=False``: the innovation was predicted with the process noise in
+        force, so its excess is on top of it (``q + dq``); ``nominal=True``: predicted at the
+        nominal model (a trial, :meth:`trial_due`), so the excess is the whole need (``max(q, dq)``)."""
+        dq = self.process_noise_for(miss_km, dt_s)
+        q = max(self.q_km2_s3, dq) if nominal else self.q_km2_s3 + dq
+        self.q_km2_s3 = float(min(q, self.config.max_q_km2_s3))
         return self.q_km2_s3
 
     # ------------------------------------------------------------------ persistence
@@ -598,7 +676,9 @@ class ModelMonitor:
         recent = [[None if inn is None else inn.as_list(), d2] for inn, d2 in self._recent]
         return {"window": list(self._window), "recent": recent, "trend": [list(e) for e in self._trend],
                 "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
-                "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended, "last": last}
+                "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended,
+                "n_withdrawn": self.n_withdrawn, "n_quiet": self.n_quiet, "nominal_fit": self.nominal_fit,
+                "last": last}
 
     def restore(self, d: dict | None) -> None:
         if not d:
@@ -618,20 +698,38 @@ class ModelMonitor:
         self.n_mismatch = int(d.get("n_mismatch", 0))
         self.n_maneuver = int(d.get("n_maneuver", 0))
         self.refinement_suspended = bool(d.get("refinement_suspended", False))
+        self.n_withdrawn = int(d.get("n_withdrawn", 0))
+        self.n_quiet = int(d.get("n_quiet", 0))
+        self.nominal_fit = bool(d.get("nominal_fit", False))
         self.last = _verdict_from(d.get("last"))
 
 
 def _verdict_from(d) -> MonitorVerdict | None:
-    """A :class:`MonitorVerdict` from its :func:`dataclasses.asdict` (None if absent or malformed)."""
+    """A :class:`MonitorVerdict` from its :func:`dataclasses.asdict` (None if absent or malformed):
+    every field a live verdict has (the drift test's and the GLR's included, lists back to
+    tuples), so a restored monitor reports what it reported before; fields a snapshot written by
+    an older version lacks keep their defaults, unknown keys are ignored."""
     if not isinstance(d, dict) or d.get("status") not in MONITOR_STATUSES:
         return None
+
+    def opt(cast):
+        return lambda v: None if v is None else cast(v)
+
+    def vec(v):
+        return None if v is None else tuple(float(x) for x in v)
+
+    kinds = {"status": str, "statistic": float, "p_value": float, "window_n": int, "action": str,
+             "q_km2_s3": float, "glr_fired": bool, "nominal_trial": bool, "noise_withdrawn": bool,
+             "innovation_d2": opt(float), "innovation_p_value": opt(float), "innovation_sigma_rad": opt(float),
+             "glr_statistic": opt(float), "glr_dof": opt(int), "glr_p_value": opt(float), "glr_updates": opt(int),
+             "glr_dv_km_s": vec, "glr_t_burn_s": opt(float), "innovation_white": vec, "innovation_t_s": opt(float),
+             "trend_statistic": opt(float), "trend_dof": opt(int), "trend_p_value": opt(float),
+             "trend_n": opt(int), "trend_fitted": vec}
+    names = {f.name for f in fields(MonitorVerdict)}
+    assert set(kinds) == names, "every MonitorVerdict field needs its restore rule"  # kept in step by the tests
     try:
-        return MonitorVerdict(
-            str(d["status"]), float(d["statistic"]), float(d["p_value"]), int(d["window_n"]),
-            None if d.get("innovation_d2") is None else float(d["innovation_d2"]),
-            None if d.get("innovation_p_value") is None else float(d["innovation_p_value"]),
-            str(d.get("action", "")), float(d.get("q_km2_s3", 0.0)),
-            None if d.get("innovation_sigma_rad") is None else float(d["innovation_sigma_rad"]))
+        kw = {k: kinds[k](d[k]) for k in names if k in d}
+        return MonitorVerdict(**kw)
     except (KeyError, TypeError, ValueError):
         return None
 

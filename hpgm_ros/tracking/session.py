@@ -677,14 +677,22 @@ class TrackingSession:
         with self.lock:
             bounds = self.bounds if self.fuse and self.fused_at is None else None
         rng_before = self.rng.bit_generator.state
-        prior, drawn_from = self._monitor_prior(st, meas)
+        trial = self.monitor.trial_due() and st.mixture is not None and st.t_s is not None
+        prior, drawn_from = self._monitor_prior(st, meas, nominal=trial)
         step = self._guarded(prior, meas, bounds)
+        if trial and not step.committed:
+            # the nominal model's prediction refused the observation: no trial; the update as with
+            # the process noise in force (from the generator's state before the trial)
+            trial = False
+            self.rng.bit_generator.state = rng_before
+            prior, drawn_from = self._monitor_prior(st, meas)
+            step = self._guarded(prior, meas, bounds)
         if not step.committed:
             if drawn_from is not None:  # the process-noise draws are part of the refused step: undone too
                 self.rng.bit_generator.state = drawn_from
             return StepResult(step.outcome, t_s, stamp, self.state, step.info, reason=step.reason,
                               message=step.message)
-        step, verdict = self._monitor_review(st, step, meas, bounds, rng_before)
+        step, verdict = self._monitor_review(st, step, meas, bounds, rng_before, trial=trial)
         new, info = step.state, step.info
         assert info is not None  # a committed step has its record
         if st.t_s is not None and new.t_s is not None and new.t_s > st.t_s:
@@ -722,12 +730,15 @@ class TrackingSession:
                           time.perf_counter() - t_m, monitor=verdict)
 
     # ------------------------------------------------------------------ model-adequacy monitor
-    def _monitor_prior(self, st: FilterState, meas: AnglesMeasurement) -> tuple[FilterState, Mapping[str, Any] | None]:
+    def _monitor_prior(self, st: FilterState, meas: AnglesMeasurement,
+                       nominal: bool = False) -> tuple[FilterState, Mapping[str, Any] | None]:
         """The estimate the next update starts from and the filter generator's state before any draw.
 
         ``st`` itself (and None) unless the monitor has widened the model (process noise ``q > 0``,
         :mod:`hpgm_ros.tracking.monitor`): then ``Q0(q, dt)`` is added to every component and
         particle (and, while the monitor suspends the refinement, its history dropped).
+        ``nominal``: a trial of the nominal model (:meth:`ModelMonitor.trial_due`): no process
+        noise is added (the refinement's suspension still applies).
         """
         mon = self.monitor
         q = mon.q_km2_s3
@@ -735,12 +746,13 @@ class TrackingSession:
             return st, None
         drawn_from = self.rng.bit_generator.state
         dt = float(meas.t_s) - float(st.t_s)
-        widened = widen_state(st, snc_start_covariance(q, dt), self.rng) if dt > 0.0 else st
+        widened = widen_state(st, snc_start_covariance(q, dt), self.rng) if dt > 0.0 and not nominal else st
         suspend = mon.config.suspend_refinement or mon.refinement_suspended
         return (replace(widened, history=()) if suspend else widened), drawn_from
 
     def _monitor_review(self, st: FilterState, step: GuardedStep, meas: AnglesMeasurement,
-                        bounds, rng_before: Mapping[str, Any]) -> tuple[GuardedStep, MonitorVerdict]:
+                        bounds, rng_before: Mapping[str, Any],
+                        trial: bool = False) -> tuple[GuardedStep, MonitorVerdict]:
         """The monitor's verdict on a committed update of ``st`` (before it) and its reaction.
 
         ``model_mismatch``: the process noise is raised, and the update is run again from ``st``
@@ -750,20 +762,56 @@ class TrackingSession:
         ``rng_before``: the filter generator's state before the first attempt; the update run again
         starts from it (the previous posterior, generator included: the stream is consumed once per
         committed update), and the state after the first attempt is put back when the first one stands.
+        ``trial``: ``step`` was predicted at the nominal model although process noise is in force
+        (:meth:`ModelMonitor.trial_due`): an ``ok`` verdict whose full-history fit, where one was
+        tried, was not refused withdraws the noise (the nominal step stands); otherwise the update
+        is run again with the noise (raised first where the verdict is an alarm).
         """
         mon = self.monitor
         info = step.info
         if step.outcome == "reinitialised" or (info is not None and info.index <= 1):
             mon.reset()  # a new estimate from the prior: a new track for the monitor
+            trial = False
         inn = self._innovation_of(st, step, meas)
         verdict = mon.assess(info.gate_d2 if info is not None else None,
                              info.gate_sigma_rad if info is not None else None, inn)
-        if verdict.ok or not mon.config.react or step.state.mixture is None or st.mixture is None:
-            return step, mon.record(verdict, innovation=inn)
+        verdict = replace(verdict, nominal_trial=trial)
+        refused_fit = info is not None and info.refined is False and info.refine_chi2 is not None
+        if trial and verdict.ok and not refused_fit and verdict.innovation_d2 is not None:
+            why = ("the accepted full-history fit of the nominal model at the previous update" if mon.nominal_fit
+                   else f"the estimate after {mon.n_quiet} consistent updates under the process noise")
+            q = mon.withdraw()
+            action = (f"process noise q = {q:.3g} km^2/s^3 withdrawn: the nominal model (no process noise) predicted "
+                      f"this observation (d2 {verdict.innovation_d2:.3g}, window p {verdict.p_value:.3g}) from "
+                      f"{why}")
+            self.log.info(f"update {info.index if info is not None else '?'}: {action}")
+            return step, mon.record(replace(verdict, action=action, noise_withdrawn=True), innovation=inn,
+                                    refined=bool(info is not None and info.refined))
+        if (verdict.ok and not trial) or not mon.config.react or step.state.mixture is None or st.mixture is None:
+            return step, mon.record(verdict, innovation=inn, refined=bool(info is not None and info.refined),
+                                    tried=trial)
         assert step.state.t_s is not None and st.t_s is not None  # both have a posterior
         dt = float(step.state.t_s) - float(st.t_s)
         rng_after = self.rng.bit_generator.state
         self.rng.bit_generator.state = rng_before
+        if verdict.ok:
+            # a trial of the nominal model whose innovation passed but whose full-history fit was
+            # refused by its own test (or that had no innovation): the evidence stands, q is kept
+            prior, _ = self._monitor_prior(st, meas)
+            why = (f"its full-history fit was refused ({info.refine_reason})" if refused_fit and info is not None
+                   else "no innovation to test")
+            redo = self._guarded(prior, meas, bounds)
+            if redo.committed:
+                step = redo
+                action = (f"trial of the nominal model: {why}; process noise q = {mon.q_km2_s3:.3g} km^2/s^3 kept, "
+                          "update run again with it")
+            else:
+                self.rng.bit_generator.state = rng_after
+                action = (f"trial of the nominal model: {why}; the update run again with the process noise was "
+                          f"refused ({redo.message}): the nominal one stands")
+            rinfo = step.info
+            return step, mon.record(replace(verdict, action=action), innovation=inn, tried=True,
+                                    refined=bool(rinfo is not None and rinfo.refined))
         mean = step.state.mixture.moment_match()[0]
         sensor = self.filter.sensor_for(meas)
         range_km = float(np.linalg.norm(mean[:3] - np.asarray(sensor.site_eci(float(meas.t_s)))[:3]))
@@ -805,7 +853,7 @@ class TrackingSession:
                     f"{verdict.innovation_sigma_rad / float(np.max(meas.sigma_rad)):.3g} x the noise: the prediction's "
                     "spread, not the dynamics, dominates)")
         else:
-            q = mon.raise_process_noise(miss_km, dt)
+            q = mon.raise_process_noise(miss_km, dt, nominal=trial)
             with self.lock:
                 prev_refined = bool(self.history and self.history[-1].info.refined)
             # the refined (deterministic, full-history) posterior failed to predict: suspend the fit;
@@ -825,7 +873,8 @@ class TrackingSession:
         else:
             self.rng.bit_generator.state = rng_after   # the first attempt stands, with the generator it left
             action = what + f"; the update run again was refused ({redo.message}): the first one stands"
-        verdict = mon.record(replace(verdict, action=action), reacted=True, innovation=inn)
+        verdict = mon.record(replace(verdict, action=action), reacted=True, innovation=inn,
+                             refined=bool(step.info is not None and step.info.refined))
         self.log.warning(f"update {info.index if info is not None else '?'}: {verdict.status} "
                          f"(innovation d2 {verdict.innovation_d2:.4g}, window statistic {verdict.statistic:.4g} "
                          f"over {verdict.window_n} updates, p = {verdict.p_value:.3g}"
@@ -1049,13 +1098,14 @@ class TrackingSession:
     def monitor_status(self) -> dict:
         """The model-adequacy monitor's last verdict as ``{"status", "statistic", "p_value"}``
         (:mod:`hpgm_ros.tracking.monitor`; ``ok``, 0, 1 before the first monitored update), plus
-        ``n_model_mismatch``, ``n_maneuver`` (alarms so far) and ``q_km2_s3`` (process noise in force)."""
+        ``n_model_mismatch``, ``n_maneuver`` (alarms so far), ``q_km2_s3`` (process noise in force)
+        and ``n_noise_withdrawn`` (times the process noise was withdrawn)."""
         with self.lock:
             v, mon = self.monitor.last, self.monitor
             out = {"status": "ok", "statistic": 0.0, "p_value": 1.0} if v is None else {
                 k: v.as_json()[k] for k in ("status", "statistic", "p_value")}
             out.update(n_model_mismatch=int(mon.n_mismatch), n_maneuver=int(mon.n_maneuver),
-                       q_km2_s3=float(mon.q_km2_s3))
+                       q_km2_s3=float(mon.q_km2_s3), n_noise_withdrawn=int(mon.n_withdrawn))
             return out
 
     def status(self) -> SessionStatus:
