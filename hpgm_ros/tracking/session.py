@@ -802,15 +802,16 @@ class TrackingSession:
                    else "no innovation to test")
             redo = self._guarded(prior, meas, bounds)
             if redo.committed:
-                step = redo
+                kept = redo
                 action = (f"trial of the nominal model: {why}; process noise q = {mon.q_km2_s3:.3g} km^2/s^3 kept, "
                           "update run again with it")
             else:
+                kept = step
                 self.rng.bit_generator.state = rng_after
                 action = (f"trial of the nominal model: {why}; the update run again with the process noise was "
                           f"refused ({redo.message}): the nominal one stands")
-            rinfo = step.info
-            return step, mon.record(replace(verdict, action=action), innovation=inn, tried=True,
+            rinfo = kept.info
+            return kept, mon.record(replace(verdict, action=action), innovation=inn, tried=True,
                                     refined=bool(rinfo is not None and rinfo.refined))
         mean = step.state.mixture.moment_match()[0]
         sensor = self.filter.sensor_for(meas)
