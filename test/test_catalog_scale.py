@@ -247,3 +247,125 @@ def test_bench_catalog_writes_exactly_its_contract_keys(tmp_path, capsys):
     assert doc["cpu_s_per_min"] > 0 and doc["wall_s_per_min"] > 0 and math.isfinite(doc["latency_p99_s"])
     assert json.loads(det.read_text())["details"]["batches"] == 3
     assert main(["bench", "catalog", "--objects", "0", "--json", str(out)]) == 2
+
+
+# ------------------------------------------------------------------------------------------ a lost worker
+class _KillDuring:
+    """Mixin of an in-process resident executor: worker ``victim`` dies inside the ``at``-th batch that
+    carries updates (the other worker of that batch has run its part: a loss mid-batch)."""
+
+    def setup(self, victim: str, at: int):
+        self.victim, self.at, self.n_update_runs, self.killed_at = victim, at, 0, None
+        return self
+
+    def _run(self, batches):
+        if any(op[0] == "update" for ops in batches.values() for op in ops):
+            self.n_update_runs += 1
+            if self.n_update_runs == self.at:
+                self.killed_at = self.n_update_runs
+                self.kill(self.victim)
+                batches = dict(sorted(batches.items(), key=lambda kv: kv[0] == self.victim))   # victim last
+        return super()._run(batches)
+
+
+def _lossy(workers=2, victim="inproc-0", at=4, local_fallback=True):
+    from hpgm_ros.tracking.resident import InProcessResidentExecutor
+
+    cls = type("LossyExecutor", (_KillDuring, InProcessResidentExecutor), {})
+    return cls(workers, local_fallback=local_fallback).setup(victim, at)
+
+
+def _run_tracks(executor=None, state_dir=None, objects=2, sites=2, minutes=5):
+    model = FrameModel()
+    table = load_sites(sites)
+    batches, _ = load_batches(objects, table, 60.0, minutes, 1, model)
+    cfg = build_config("hpgm-refine", PARTICLES, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0))
+    cat = Catalog(cfg, model, table, config=ccfg, seed=3, executor=executor,
+                  state_dir=None if state_dir is None else str(state_dir))
+    for _t, _n, ms, _lab in batches:
+        for m in ms:
+            cat.submit(m)
+        cat.flush()
+    out = {tr.id: {"status": tr.status, "observations": list(tr.observations), "hits": list(tr.hits),
+                   "n_updates": tr.estimator.state.n_updates, "records": len(tr.estimator.session.history),
+                   "moments": tr.estimator.state.mixture.moment_match(), "events": list(tr.events),
+                   "stages": [r.info.stage for r in tr.estimator.session.history],
+                   "per_update": [(r.mean, r.cov) for r in tr.estimator.session.history]}
+           for tr in cat.manager.live()}
+    status = cat.status()
+    cat.close()
+    return out, status
+
+
+def _same_custody(got, want):
+    """Every track of ``want`` present once, with every observation applied exactly once."""
+    assert sorted(got) == sorted(want) and len(got) == len(set(got))
+    for tid, w in want.items():
+        g = got[tid]
+        assert (g["status"], g["observations"], g["hits"], g["n_updates"], g["records"]) == \
+            (w["status"], w["observations"], w["hits"], w["n_updates"], w["records"]), tid
+
+
+def test_a_worker_lost_mid_batch_loses_no_track_and_applies_each_observation_once():
+    ex = _lossy(at=3)    # inside the 3rd batch of updates: its tracks' estimates after their 2 PGM-II updates
+    got, status = _run_tracks(ex)
+    want, _ = _run_tracks(None)
+    assert ex.killed_at == 3 and ex.lost == ["inproc-0"] and ex.workers == 1 and ex.n_batches_redone == 1
+    _same_custody(got, want)
+    hit = [tid for tid, g in got.items() if g["events"]]
+    assert hit                                                     # the victim held tracks: they were rebuilt ...
+    for tid in hit:
+        (ev,) = got[tid]["events"]
+        assert ev["event"] == "worker_lost" and ev["worker"] == "inproc-0" and ev["rebuilt_from"] == "mixture"
+        assert "rebuilt from the last committed mixture" in ev["message"] and "approximation" in ev["message"]
+    assert status["workers_lost"] == 1 and status["workers"] == 1
+    assert status["tracks_rebuilt_mixture"] == len(hit) and status["tracks_rebuilt_full"] == 0
+    assert "inproc-0" in status["last_worker_loss"]
+    # ... from their mixture only: consistent with the uninterrupted run at every later update, not identical
+    for tid in hit:
+        k = got[tid]["events"][0]["estimate_update"]              # the estimate rebuilt: after update k
+        pairs = list(zip(got[tid]["per_update"], want[tid]["per_update"], strict=True))
+        assert all(np.array_equal(m, m0) for (m, _), (m0, _) in pairs[:k])   # before the loss: the serial run's
+        d2 = []
+        for (m, P), (m0, P0) in pairs[k:]:
+            d = m - m0
+            d2.append(float(d @ np.linalg.solve(P0, d)))
+            r = np.sqrt(np.diag(P) / np.diag(P0))
+            assert np.all((r > 0.5) & (r < 2.0)), r
+        assert d2[0] > 1e-6                                        # the update from the re-drawn cloud differs ...
+        assert max(d2) < 22.46, d2                                 # ... within the estimate's own spread (chi2(6) 0.999)
+    for tid in set(got) - set(hit):                                # the survivor's tracks: the serial run's
+        assert np.array_equal(got[tid]["moments"][0], want[tid]["moments"][0])
+    assert "inproc-0" not in ex.stores
+
+
+def test_a_worker_lost_with_snapshots_rebuilds_from_the_full_state_and_the_run_is_the_serial_one(tmp_path):
+    ex = _lossy(at=4)
+    got, status = _run_tracks(ex, state_dir=tmp_path / "lossy")
+    want, _ = _run_tracks(None, state_dir=tmp_path / "serial")
+    assert ex.full_states and ex.lost == ["inproc-0"]
+    _same_custody(got, want)
+    hit = [tid for tid, g in got.items() if g["events"]]
+    assert hit and status["tracks_rebuilt_full"] == len(hit) and status["tracks_rebuilt_mixture"] == 0
+    for tid in hit:
+        assert [e["rebuilt_from"] for e in got[tid]["events"]] == ["full state"]
+        assert "nothing lost" in got[tid]["events"][0]["message"]
+    for tid, w in want.items():                                    # bit for bit, the rebuilt tracks included
+        assert got[tid]["stages"] == w["stages"]
+        assert np.array_equal(got[tid]["moments"][0], w["moments"][0])
+        assert np.array_equal(got[tid]["moments"][1], w["moments"][1])
+
+
+def test_with_every_worker_lost_the_catalog_computes_here_or_fails_loudly(tmp_path):
+    from hpgm_ros.tracking.resident import WorkerLost
+
+    got, status = _run_tracks(_lossy(workers=1, at=4), state_dir=tmp_path / "fallback")
+    want, _ = _run_tracks(None, state_dir=tmp_path / "serial")
+    _same_custody(got, want)                                       # in this process from the 4th update batch on
+    assert status["workers"] == 0 and status["workers_lost"] == 1 and status["tracks_rebuilt_full"] >= 1
+    for tid, w in want.items():
+        assert np.array_equal(got[tid]["moments"][0], w["moments"][0])
+    with pytest.raises(WorkerLost, match="local_fallback is off") as err:
+        _run_tracks(_lossy(workers=1, at=4, local_fallback=False))
+    assert not isinstance(err.value, RuntimeError)                 # a transport failure, not a diverged filter

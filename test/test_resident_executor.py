@@ -51,8 +51,8 @@ def test_a_dropped_tracks_held_estimates_can_still_be_fetched_until_released():
     st = _toy_state()
     store.run([("filter", 0, object()), ("put", 0, 1, st)])
     res = store.run([("drop", 0), ("fetch", 0, 1)])
-    particles, labels, history = res[1]
-    assert np.array_equal(particles, st.particles) and np.array_equal(labels, st.labels) and history == ()
+    particles, labels = res[1]
+    assert np.array_equal(particles, st.particles) and np.array_equal(labels, st.labels)
     # work on it needs the filter: refused as not held, not crashed
     err = store.run([("predict", 0, 1, None, 0.0, None, 4, False)])[0]
     assert err[0] == "error" and isinstance(err[1], RuntimeError) and "filter" in str(err[1])
@@ -113,4 +113,43 @@ def test_two_dask_executors_sharing_a_scheduler_keep_their_own_stores_and_close_
         # as a filter's failure (a RuntimeError would delete the tracks as diverged)
         with pytest.raises(WorkerLost, match="tls://127.0.0.1:9") as err:
             ex1._run({"tls://127.0.0.1:9": [("fetch", 0, 1)]})
-        assert not isinstance(err.value, RuntimeError)
+        assert not isinstance(err.value, RuntimeError) and err.value.addresses == ("tls://127.0.0.1:9",)
+
+
+class _MixtureFilter(_ToyFilter):
+    """A toy filter whose estimates carry a one-component mixture, and a recovery stream."""
+
+    def __init__(self, seed):
+        self.recovery_seed = np.random.SeedSequence(seed)
+
+    def update(self, st, meas, rng):
+        from hpgm_ros.filters.mixture import GaussianMixture
+
+        new, info = super().update(st, meas, rng)
+        mix = GaussianMixture.from_components([1.0], new.particles.mean(axis=0)[None], np.eye(6)[None])
+        return FilterState(t_s=new.t_s, n_updates=new.n_updates, particles=new.particles, labels=new.labels,
+                           mixture=mix), info
+
+
+def test_an_estimate_whose_worker_is_found_gone_by_a_fetch_is_rebuilt_from_its_mixture_reproducibly():
+    def lost_read(seed):
+        ex = InProcessResidentExecutor(2)
+        f = _MixtureFilter(seed)
+        (res,) = ex.map(compute_update, [(f, _toy_state(50), 1.0, _rng_state(1))])
+        rs = res[1]
+        assert rs.resident and rs.rebuilt is None
+        ex.kill(rs.__dict__["_address"])
+        particles = rs.particles                       # the fetch meets the dead worker: rebuilt, not raised
+        assert particles.shape == (50, 6) and not rs.resident and ex.lost and ex.workers == 1
+        assert rs.rebuilt["from"] == "mixture" and rs.rebuilt["particles"] == 50
+        (entry,) = ex.take_rebuilt()
+        assert entry["filter_id"] == id(f) and entry["n_updates"] == 1 and not ex.take_rebuilt()
+        # the next work on it goes to the survivor, with the rebuilt estimate sent along
+        (nxt,) = ex.map(compute_update, [(f, rs, 2.0, _rng_state(2))])
+        assert nxt[0] == "ok" and nxt[1].__dict__["_address"] != entry["worker"] and ex.n_puts == 2
+        assert np.allclose(particles.mean(axis=0), rs.mixture.moment_match()[0], atol=0.7)   # drawn from its mixture
+        return particles
+
+    a = lost_read(5)
+    assert np.array_equal(a, lost_read(5))            # the track's own stream: the same rebuild twice
+    assert not np.array_equal(a, lost_read(6))

@@ -264,5 +264,8 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "cpu_per_observation_steady_s": float(cpu_a[steady].sum() / max(1, sum(len(b[2]) for b, s in
                                                                                 zip(batches, steady, strict=True) if s))),
         "sigma_ratios": [float(r) for r in ratios], "reference_objects": n_ref,
+        # a lost worker's tracks (docs/CATALOG.md, "A lost worker"): the workers lost, each track's events
+        "workers_lost": [str(a) for a in getattr(executor, "lost", ()) or ()],
+        "track_events": {tr.id: list(tr.events) for tr in cat.manager.tracks if tr.events},
         "load_average_before": load_before, "load_average_after": load_after, "cpus": os.cpu_count()}
     return doc

@@ -296,7 +296,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
                            "swaps": obs_swaps_per.get(tr.id, 0), "final": final,
                            "monitor": (SessionTrack.of(tr).session.monitor_status()
                                        if getattr(tr.estimator, "session", None) is not None else None),
-                           "history": history.get(tr.id, [])})
+                           "history": history.get(tr.id, []), "events": list(tr.events)})
     # time to confirm: first confirmed track that any epoch's GOSPA matched to the object
     ttc: dict = {lab: None for lab in sc.labels}
     for lab in sc.labels:

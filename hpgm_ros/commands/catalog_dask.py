@@ -17,14 +17,9 @@ import uuid
 
 from hpgm_ros.commands.runner import check_scheduler, local_cluster
 from hpgm_ros.threads import DEFAULT_BLAS_THREADS, limit_threads
-from hpgm_ros.tracking.resident import ResidentExecutor, ResidentStore
+from hpgm_ros.tracking.resident import ResidentExecutor, ResidentStore, WorkerLost
 
 __all__ = ["DaskExecutor", "WorkerLost"]
-
-
-class WorkerLost(ConnectionError):
-    """A worker holding tracks of a :class:`DaskExecutor` left the cluster: its filters and
-    estimates are lost (a transport failure, not a filter's: not a ``RuntimeError``)."""
 
 
 def _cpu_s() -> float:
@@ -77,12 +72,15 @@ class DaskExecutor(ResidentExecutor):
     running scheduler's address (``tls://HOST:PORT``); ``farm_gaussian``: farm Gaussian-mode
     work too (default True).  Use as a context manager or call :meth:`close`.  :meth:`cpu_s` is
     the sum of the workers' process CPU times (s).  The workers present at the start are the ones
-    used (a track stays on its worker); work for one that left the cluster raises :class:`WorkerLost`
-    (checked before each batch and every :attr:`poll_s` while it runs) instead of waiting forever.
+    used (a track stays on its worker); one that left the cluster (checked before each batch and
+    every :attr:`poll_s` while it runs, instead of waiting forever) is :class:`WorkerLost`: its
+    tracks are rebuilt and moved to the surviving workers, or computed in this process when none
+    survives and ``local_fallback`` is set (else the batch raises;
+    :class:`~hpgm_ros.tracking.resident.ResidentExecutor`, docs/CATALOG.md "A lost worker").
     """
 
     def __init__(self, jobs: int = 2, scheduler: str | None = None, *, security=None, insecure: bool = False,
-                 blas_threads: int = DEFAULT_BLAS_THREADS, farm_gaussian: bool = True):
+                 blas_threads: int = DEFAULT_BLAS_THREADS, farm_gaussian: bool = True, local_fallback: bool = True):
         from distributed import Client
 
         if scheduler is None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
@@ -102,7 +100,7 @@ class DaskExecutor(ResidentExecutor):
             self.client.wait_for_workers(jobs)
         else:
             self.client.wait_for_workers(1)
-        super().__init__(sorted(self.client.scheduler_info()["workers"]))
+        super().__init__(sorted(self.client.scheduler_info()["workers"]), local_fallback=local_fallback)
         self.executor_id = uuid.uuid4().hex   # this executor's stores on the workers
         self.blas_threads = blas_threads
         self.farm_gaussian = bool(farm_gaussian)
@@ -114,7 +112,8 @@ class DaskExecutor(ResidentExecutor):
         live = self.client.scheduler_info()["workers"]
         gone = sorted(a for a in addresses if a not in live)
         if gone:
-            raise WorkerLost(f"Dask worker(s) {', '.join(gone)} left the cluster: the tracks they held are lost")
+            raise WorkerLost(f"Dask worker(s) {', '.join(gone)} left the cluster: the estimates they held are lost",
+                             gone)
 
     def _run(self, batches: dict) -> dict:
         from distributed import wait
@@ -130,7 +129,11 @@ class DaskExecutor(ResidentExecutor):
                     break
                 except TimeoutError:
                     self._check_workers(batches)
-            got = self.client.gather(list(futures.values()))
+            try:
+                got = self.client.gather(list(futures.values()))
+            except Exception as exc:
+                self._check_workers(batches)   # a task lost with its worker (KilledWorker, cancelled): WorkerLost
+                raise exc
         finally:
             for f in futures.values():
                 f.release()

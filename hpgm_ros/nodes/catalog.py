@@ -397,6 +397,12 @@ class CatalogNode(Node):
             level = "WARN"
             msg += (f"; {s['births_refused']} birth(s) refused ({s['births_refused_rate']} over max_births_per_batch, "
                     f"{s['births_refused_cap']} over max_tentative_tracks), {lost} observation(s) lost in DDS")
+        if s["workers_lost"]:   # the cluster is smaller for the rest of the run; say what became of the tracks
+            level = "WARN"
+            msg += (f"; {s['workers_lost']} Dask worker(s) lost ({s['workers']} left), tracks rebuilt: "
+                    f"{s['tracks_rebuilt_full']} from their full estimate, {s['tracks_rebuilt_mixture']} from their "
+                    f"last mixture only (approximate)" + (f", {s['tracks_not_rebuilt']} not rebuilt"
+                                                          if s["tracks_not_rebuilt"] else ""))
         if s["persist_error"]:
             level = "ERROR"
         statuses = [diagnostic_status(name, "catalog", level, msg,
@@ -411,7 +417,11 @@ class CatalogNode(Node):
                                        "births_refused_last_batch": s["births_refused_last_batch"],
                                        "latency_mean_s": s["latency_mean_s"], "latency_max_s": s["latency_max_s"],
                                        "confirmed_latency_max_s": s["confirmed_latency_max_s"],
-                                       "state_dir": self.params["state_dir"], "persist_error": s["persist_error"]})]
+                                       "state_dir": self.params["state_dir"], "persist_error": s["persist_error"],
+                                       "workers": s["workers"], "workers_lost": s["workers_lost"],
+                                       "tracks_rebuilt_full": s["tracks_rebuilt_full"],
+                                       "tracks_rebuilt_mixture": s["tracks_rebuilt_mixture"],
+                                       "last_worker_loss": s["last_worker_loss"]})]
         summaries = self.catalog.summaries(self.enu_site)
         summaries = [t for t in summaries if t.status == "confirmed"] + [t for t in summaries if t.status != "confirmed"]
         cap = self.params["diagnostics_max_tracks"]

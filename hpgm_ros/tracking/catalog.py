@@ -450,6 +450,14 @@ class Catalog:
         d["births_refused"] = mgr.n_births_refused_rate + mgr.n_births_refused_cap
         d["births_refused_last_batch"] = res[-1].report.births_refused if res else 0
         d["births_refused_recent"] = sum(r.report.births_refused for r in res[-10:])
+        # the executor's workers lost and what became of their tracks (docs/CATALOG.md, "A lost worker")
+        ex = mgr.executor
+        d["workers"] = int(getattr(ex, "workers", 0)) if ex is not None else 0
+        d["workers_lost"] = len(getattr(ex, "lost", ()) or ())
+        d["tracks_rebuilt_full"] = mgr.n_rebuilt.get("full state", 0)
+        d["tracks_rebuilt_mixture"] = mgr.n_rebuilt.get("mixture", 0)
+        d["tracks_not_rebuilt"] = mgr.n_rebuilt.get("unrecoverable", 0)
+        d["last_worker_loss"] = mgr.last_worker_loss
         return d
 
     # ------------------------------------------------------------------ persistence
@@ -464,7 +472,7 @@ class Catalog:
                            "status": tr.status, "confirmed_at_update": tr.confirmed_at_update,
                            "hits": [bool(h) for h in tr.hits], "observations": [list(o) for o in tr.observations],
                            "consecutive_misses": tr.consecutive_misses, "last_update_t_s": tr.last_update_t_s,
-                           "score": tr.score, "sites": [list(k) for k in tr.sites],
+                           "score": tr.score, "sites": [list(k) for k in tr.sites], "events": list(tr.events),
                            "predict_rng": SessionTrack.of(tr)._predict_rng.bit_generator.state})
         return {"format": CATALOG_FORMAT, "fingerprint": self.fingerprint, "n_updates": mgr.n_updates,
                 "id_rng": mgr._id_rng.bit_generator.state, "tracks_spawned": mgr._track_ss.n_children_spawned,
@@ -568,7 +576,8 @@ class Catalog:
                        confirmed_at_update=t["confirmed_at_update"], hits=list(t["hits"]),
                        observations=[tuple(o) for o in t["observations"]],
                        consecutive_misses=int(t["consecutive_misses"]), last_update_t_s=t["last_update_t_s"],
-                       score=float(t["score"]), sites=[tuple(k) for k in t.get("sites", [])])
+                       score=float(t["score"]), sites=[tuple(k) for k in t.get("sites", [])],
+                       events=list(t.get("events", [])))
             mgr.tracks.append(tr)
 
     def _close_lock(self) -> None:

@@ -138,6 +138,9 @@ class GaussianModeFilter(Filter):
         self._pred_cache: tuple | None = None
         self._primed: tuple | None = None
         self._last_obs: tuple | None = None
+        #: the track's recovery stream (set by its SessionTrack): an estimate rebuilt from its mixture
+        #: after a lost worker draws from it (:mod:`hpgm_ros.tracking.resident`)
+        self.recovery_seed: np.random.SeedSequence | None = None
 
     def __getstate__(self) -> dict:
         d = dict(self.__dict__)

@@ -10,7 +10,8 @@ each result is then *primed* on its :class:`~hpgm_ros.tracking.tracks.SessionTra
 manager's loop runs exactly as in a serial run: when the session asks its filter for the update
 it was primed with (same estimate object, observation, generator state and no bounds) it gets
 the computed one and its generator is set to the state after it; anything else (the monitor
-widened the prior, a duplicate, a refusal) is computed on the spot.  So results are identical
+widened the prior, a duplicate, a refusal, an item the executor answered :data:`NOT_COMPUTED`)
+is computed on the spot.  So results are identical
 to the serial run (same functions, same inputs; on workers of another CPU type the last bits of
 floating point may differ), and the process that owns the catalog stays the single writer of
 its state, files and topics: a worker returns values and writes nothing.
@@ -28,7 +29,11 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-__all__ = ["Executor", "SerialExecutor", "generator_at"]
+__all__ = ["Executor", "SerialExecutor", "generator_at", "NOT_COMPUTED"]
+
+#: what an executor may return for an item it did not compute (every worker lost, the executor
+#: allowed to fall back): the item is not primed and the committing loop computes it in place
+NOT_COMPUTED = None
 
 
 class Executor(Protocol):

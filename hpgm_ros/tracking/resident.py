@@ -10,7 +10,8 @@ cloud to a worker and the new cloud back.  :class:`ResidentExecutor` instead
   track's first work is farmed) and installs the filter there once;
 * keeps every estimate a worker computed *on that worker*, under a version number the executor
   assigns, and returns to the committing process a :class:`ResidentState`: the estimate with its
-  mixture, epoch and counters, whose particles, labels and observation history stay on the worker
+  mixture, epoch, counters and observation history (sent back as "the parent's history plus this
+  observation" whenever it is that: a few bytes), whose particles and labels stay on the worker
   until something reads them (a snapshot being written, the monitor widening the prior, a local
   re-run): then they are fetched once, transparently;
 * sends an estimate the worker does not hold (one the committing process made itself: a birth's
@@ -34,8 +35,15 @@ topics: a worker only computes and keeps what it computed.
 pickle round trip (the tests' transport); the Dask transport is
 :class:`hpgm_ros.commands.catalog_dask.DaskExecutor`.
 
-A lost worker loses the clouds it held: the executor raises, as the non-resident one did for a
-failed task.  Pure numpy (no Dask here).
+A lost worker (:class:`WorkerLost` from the transport) does not lose its tracks: the failed batch
+is rolled back, every estimate the committing process holds of that worker's tracks is rebuilt in
+place (:meth:`ResidentExecutor._lose`: a full estimate already here, read or brought back with its
+update, stays as it is; one known only by its summary gets its particles re-drawn from the
+mixture it reported, from the track's own ``recovery`` stream, an approximation of the lost
+cloud, labelled so in :attr:`ResidentState.rebuilt`), their filters go to the surviving workers
+with the next work, and the batch is sent again.  With no worker left the executor returns
+:data:`~hpgm_ros.tracking.parallel.NOT_COMPUTED` for every item (the catalog computes in its
+own process) when ``local_fallback`` is set, and raises otherwise.  Pure numpy (no Dask here).
 """
 from __future__ import annotations
 
@@ -46,14 +54,39 @@ import weakref
 from dataclasses import fields
 from typing import Any, Callable
 
+import numpy as np
+
 from hpgm_ros.filters.stages import FilterState
 from hpgm_ros.tracking.gaussian_mode import particle_count
 
 __all__ = ["ResidentState", "ResidentStore", "ResidentExecutor", "InProcessResidentExecutor", "particle_count",
-           "plain_state"]
+           "plain_state", "WorkerLost", "rebuild_from_mixture", "REBUILT_FULL", "REBUILT_MIXTURE"]
 
 #: the fields of a :class:`FilterState` a :class:`ResidentState` leaves on its worker until read
-LAZY_FIELDS = ("particles", "labels", "history")
+LAZY_FIELDS = ("particles", "labels")
+#: :attr:`ResidentState.rebuilt` ``["from"]`` after its worker was lost: the whole estimate was here
+#: (nothing lost), or only its summary (particles re-drawn from its mixture)
+REBUILT_FULL, REBUILT_MIXTURE = "full state", "mixture"
+
+
+class WorkerLost(ConnectionError):
+    """Workers holding tracks of a :class:`ResidentExecutor` left (a transport failure, not a
+    filter's: not a ``RuntimeError``, which would delete the tracks as diverged); ``addresses``:
+    the workers lost."""
+
+    def __init__(self, message: str, addresses=()):
+        super().__init__(message)
+        self.addresses = tuple(addresses)
+
+
+def rebuild_from_mixture(st: FilterState, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` particles (ECI km, km/s) and their component labels drawn from ``st.mixture``: an
+    estimate whose cloud was lost, rebuilt from what it reported (the mixture fitted to that cloud,
+    so the shape inside each component beyond its mean and covariance is not recovered)."""
+    if st.mixture is None:
+        raise RuntimeError("an estimate without a mixture cannot be rebuilt")
+    particles, labels = st.mixture.sample(int(n), rng, return_labels=True)
+    return particles, labels
 _FIELD_NAMES = tuple(f.name for f in fields(FilterState))
 
 
@@ -73,31 +106,38 @@ def _lazy_property(name: str) -> property:
 
 
 class ResidentState(FilterState):
-    """A :class:`FilterState` whose ``particles``, ``labels`` and ``history`` live on a worker.
+    """A :class:`FilterState` whose ``particles`` and ``labels`` live on a worker.
 
-    Reading any of them fetches all three once (``fetch() -> (particles, labels, history)``);
-    everything else (epoch, counters, mixture, history prior, pending) is local.  ``n_particles``
-    and ``n_history`` answer the common questions without a fetch (:func:`particle_count`).
-    Pickled or copied with :func:`dataclasses.replace` it becomes a plain, local estimate.
+    Reading either fetches both once (``fetch() -> (particles, labels)``); everything else (epoch,
+    counters, mixture, observation history and its prior, pending) is local.  ``n_particles``
+    answers the common question without a fetch (:func:`particle_count`).  Pickled or copied with
+    :func:`dataclasses.replace` it becomes a plain, local estimate.  ``rebuilt``: None, or after its
+    worker was lost ``{"worker", "from"}`` (:data:`REBUILT_FULL` / :data:`REBUILT_MIXTURE`).
     """
 
     particles = _lazy_property("particles")
     labels = _lazy_property("labels")
-    history = _lazy_property("history")
 
     @classmethod
-    def of(cls, summary: FilterState, n_particles: int | None, n_history: int,
-           fetch: Callable[[], tuple] | None, full: tuple | None = None) -> "ResidentState":
-        """The resident estimate of ``summary`` (its lazy fields ignored); ``full``: the lazy fields
-        already at hand (no fetch needed, the estimate still resident for the next work)."""
+    def of(cls, summary: FilterState, n_particles: int | None, history: tuple,
+           fetch: Callable[[], tuple] | None, full: tuple | None = None, *, address=None,
+           recovery_seed: np.random.SeedSequence | None = None) -> "ResidentState":
+        """The resident estimate of ``summary`` (its lazy fields and history ignored) with the
+        observation ``history``; ``full``: the lazy fields already at hand (no fetch needed, the
+        estimate still resident for the next work); ``address``: its worker; ``recovery_seed``:
+        the track's stream for a rebuild from the mixture should that worker be lost."""
         obj = cls.__new__(cls)
         d = obj.__dict__
         for name in _FIELD_NAMES:
             if name not in LAZY_FIELDS:
                 d[name] = summary.__dict__[name]
+        d["history"] = tuple(history)
         d["n_particles"] = n_particles
-        d["n_history"] = int(n_history)
+        d["n_history"] = len(d["history"])
         d["_fetch"] = fetch
+        d["_address"] = address
+        d["_recovery_seed"] = recovery_seed
+        d["rebuilt"] = None
         if full is not None:
             obj._set_lazy(full)
         return obj
@@ -108,16 +148,46 @@ class ResidentState(FilterState):
         return "_lazy_particles" not in self.__dict__
 
     def _set_lazy(self, full: tuple) -> None:
-        particles, labels, history = full
+        particles, labels = full
         d = self.__dict__
-        d["_lazy_particles"], d["_lazy_labels"], d["_lazy_history"] = particles, labels, tuple(history)
+        d["_lazy_particles"], d["_lazy_labels"] = particles, labels
 
     def _materialize(self) -> None:
-        fetch = self.__dict__.get("_fetch")
+        d = self.__dict__
+        fetch = d.get("_fetch")
         if fetch is None:
-            raise RuntimeError("a resident estimate without its worker's copy (its executor is closed?)")
-        self._set_lazy(fetch())
-        self.__dict__["_fetch"] = None
+            where = f" (worker {d['_address']} lost)" if d.get("_lost") else " (its executor is closed?)"
+            raise RuntimeError("a resident estimate without its worker's copy" + where)
+        try:
+            full = fetch()
+        except WorkerLost:
+            if "_lazy_particles" in d:   # the executor rebuilt it in place when it found the worker gone
+                d["_fetch"] = None
+                return
+            raise
+        self._set_lazy(full)
+        d["_fetch"] = None
+
+    def _lose(self) -> dict | None:
+        """Its worker is gone: rebuild in place (module docstring); the new :attr:`rebuilt`, or None
+        when it cannot be rebuilt (no recovery stream or no mixture: reading it then raises)."""
+        d = self.__dict__
+        d["_fetch"] = None
+        d["_lost"] = True
+        if "_lazy_particles" in d:
+            d["rebuilt"] = {"worker": str(d["_address"]), "from": REBUILT_FULL}
+            return d["rebuilt"]
+        seed, n = d.get("_recovery_seed"), d.get("n_particles")
+        if seed is None or n is None or self.mixture is None:
+            return None
+        # the track's own recovery stream, one child per estimate (its update count): the same
+        # estimate rebuilt twice draws the same cloud, and no other stream of the track is touched
+        child = np.random.SeedSequence(seed.entropy, spawn_key=tuple(seed.spawn_key) + (int(self.n_updates),),
+                                       pool_size=seed.pool_size)
+        self._set_lazy(rebuild_from_mixture(self, int(n), np.random.default_rng(child)))
+        d["rebuilt"] = {"worker": str(d["_address"]), "from": REBUILT_MIXTURE,
+                        "components": int(self.mixture.n_components), "particles": int(n)}
+        return d["rebuilt"]
 
     def __reduce__(self):
         return (FilterState, tuple(getattr(self, name) for name in _FIELD_NAMES))
@@ -130,12 +200,41 @@ def plain_state(st: FilterState) -> FilterState:
     return FilterState(*(getattr(st, name) for name in _FIELD_NAMES))
 
 
-def _summary(st: FilterState) -> tuple:
-    """What goes back for a new estimate: the estimate without its lazy fields, and their sizes."""
+def _summary(st: FilterState, parent: FilterState, meas) -> tuple:
+    """What goes back for a new estimate: the estimate without its lazy fields and its history,
+    the number of particles, and the history encoded against the parent's (:func:`_history_of`)."""
     d = {name: st.__dict__[name] for name in _FIELD_NAMES if name not in LAZY_FIELDS}
+    d["history"] = ()
     light = FilterState(**d)
     n = None if st.particles is None else int(st.particles.shape[0])
-    return light, n, len(st.history)
+    return light, n, _history_code(st.history, parent.history, meas)
+
+
+def _tail_of(parent: tuple, m: int) -> tuple:
+    return parent[len(parent) - m:] if m > 0 else ()
+
+
+def _history_code(new: tuple, parent: tuple, meas) -> tuple:
+    """``new`` as ``("tail", n)`` when it is ``(parent + (meas,))[-n:]`` (what an update that fuses
+    ``meas`` appends; the same objects), ``("keep", n)`` when it is ``parent[-n:]``, else
+    ``("full", new)``."""
+    n = len(new)
+    if n and new[-1] is meas and len(parent) >= n - 1 and all(
+            a is b for a, b in zip(new[:-1], _tail_of(parent, n - 1), strict=True)):
+        return ("tail", n)
+    if len(parent) >= n and all(a is b for a, b in zip(new, _tail_of(parent, n), strict=True)):
+        return ("keep", n)
+    return ("full", tuple(new))
+
+
+def _history_of(code: tuple, parent: tuple, meas) -> tuple:
+    """The history :func:`_history_code` encoded, from this process's copies of ``parent`` and ``meas``."""
+    kind, arg = code
+    if kind == "tail":
+        return (tuple(parent) + (meas,))[len(parent) + 1 - arg:]
+    if kind == "keep":
+        return _tail_of(tuple(parent), arg)
+    return tuple(arg)
 
 
 class ResidentStore:
@@ -151,8 +250,9 @@ class ResidentStore:
       :func:`~hpgm_ros.tracking.tracks.compute_prediction` on the held filter and estimate;
     * ``("update", key, version, new_version, meas, rng_state, allow_gaussian, last_obs, full)``:
       :func:`~hpgm_ros.tracking.tracks.compute_update`; the new estimate is held as
-      ``new_version`` and returned as ``(summary, n_particles, n_history, lazy fields if full)``;
-    * ``("fetch", key, version)``: ``(particles, labels, history)`` of a held estimate.
+      ``new_version`` and returned as ``(summary, n_particles, history code, lazy fields if full)``
+      (:func:`_history_code`);
+    * ``("fetch", key, version)``: ``(particles, labels)`` of a held estimate.
     """
 
     def __init__(self) -> None:
@@ -188,7 +288,7 @@ class ResidentStore:
         if st is None:
             return ("error", RuntimeError(f"track {key} version {op[2]} is not held by this worker"))
         if kind == "fetch":   # needs no filter: a dropped track's estimates stay readable until released
-            return (st.particles, st.labels, st.history)
+            return (st.particles, st.labels)
         filt = self.filters.get(key)
         if filt is None:
             return ("error", RuntimeError(f"track {key}'s filter is not held by this worker"))
@@ -204,9 +304,9 @@ class ResidentStore:
                 return res
             new = res[1]
             self.states[key][new_version] = new
-            light, n, n_hist = _summary(new)
-            lazy = (new.particles, new.labels, new.history) if full else None
-            return ("ok", (light, n, n_hist, lazy), *res[2:])
+            light, n, hist = _summary(new, st, meas)
+            lazy = (new.particles, new.labels) if full else None
+            return ("ok", (light, n, hist, lazy), *res[2:])
         raise ValueError(f"unknown resident operation {kind!r}")
 
 
@@ -214,47 +314,61 @@ class ResidentExecutor:
     """The client side (module docstring): ``map(fn, items)`` for the catalog's two per-track
     functions, any other ``fn`` computed here.  A transport subclass provides ``addresses`` (one
     per worker) and ``_run(batches) -> results`` (``batches``: ``{address: ops}``; results
-    ``{address: list}``) and ``_fetch_one(address, op)``.
+    ``{address: list}``; :class:`WorkerLost` naming the workers that left) and ``_fetch_one(address, op)``.
 
     ``farm_gaussian``: farm Gaussian-mode predictions and updates too (with resident estimates a
     Gaussian-mode update costs its worker milliseconds and the transfer a few kB); ``full_states``:
     bring every new estimate's lazy fields back with it (the catalog sets it when it writes
-    snapshots: each update's snapshot reads them anyway).
+    snapshots: each update's snapshot reads them anyway); ``local_fallback``: with every worker
+    lost, answer :data:`~hpgm_ros.tracking.parallel.NOT_COMPUTED` (the catalog computes in its own
+    process) instead of raising :class:`WorkerLost`.  ``lost``: the workers lost so far, ``rebuilt``:
+    the estimates rebuilt after a loss, by how (:data:`REBUILT_FULL`, :data:`REBUILT_MIXTURE`,
+    ``"unrecoverable"``).
     """
 
     farm_gaussian = True
 
-    def __init__(self, addresses: list):
+    def __init__(self, addresses: list, *, local_fallback: bool = True):
         if not addresses:
             raise ValueError("a resident executor needs at least one worker")
         self.addresses = list(addresses)
         self.workers = len(self.addresses)
         self.full_states = False
+        self.local_fallback = bool(local_fallback)
         self._lock = threading.RLock()   # finalizers may run inside map (a gc pass)
         self._keys = itertools.count()
         self._versions = itertools.count(1)
         self._slots: dict[int, tuple[int, Any]] = {}     # id(filter) -> (key, address)
-        self._known: dict[int, tuple[int, int]] = {}     # id(state) -> (key, version) held by the track's worker
+        self._known: dict[int, tuple[int, int, Any]] = {}   # id(state) -> (key, version, address) held there
+        self._states: weakref.WeakValueDictionary = weakref.WeakValueDictionary()   # id -> ResidentState made here
         self._load = dict.fromkeys(self.addresses, 0)
         self._pending: dict[Any, list] = {a: [] for a in self.addresses}   # releases to send
         self.n_puts = self.n_fetches = 0
+        self.lost: list = []
+        self.rebuilt: dict[str, int] = {REBUILT_FULL: 0, REBUILT_MIXTURE: 0, "unrecoverable": 0}
+        self.n_batches_redone = 0
+        #: one entry per track and loss (its newest estimate rebuilt: ``filter_id``, ``n_updates``,
+        #: ``t_s``, ``worker``, ``from``); the catalog's manager takes them (:meth:`take_rebuilt`)
+        self.rebuild_log: list[dict] = []
 
     # ------------------------------------------------------------------ bookkeeping (finalizers)
     def _forget_state(self, sid: int, address, key: int, version: int) -> None:
         with self._lock:
-            if self._known.get(sid) == (key, version):
+            if self._known.get(sid) == (key, version, address):
                 del self._known[sid]
-            self._pending[address].append(("release", key, version))
+            if address in self._pending:   # not a lost worker's
+                self._pending[address].append(("release", key, version))
 
     def _forget_filter(self, fid: int, address, key: int) -> None:
         with self._lock:
             if self._slots.get(fid, (None,))[0] == key:
                 del self._slots[fid]
-            self._load[address] -= 1
-            self._pending[address].append(("drop", key))
+            if address in self._load:
+                self._load[address] -= 1
+                self._pending[address].append(("drop", key))
 
     def _register(self, st: FilterState, key: int, version: int, address) -> weakref.finalize:
-        self._known[id(st)] = (key, version)
+        self._known[id(st)] = (key, version, address)
         return weakref.finalize(st, self._forget_state, id(st), address, key, version)
 
     def _slot(self, filt, ops: dict, undo: list) -> tuple[int, Any]:
@@ -272,7 +386,7 @@ class ResidentExecutor:
 
     def _version_of(self, st: FilterState, key: int, address, ops: dict, undo: list) -> int:
         held = self._known.get(id(st))
-        if held is not None and held[0] == key:
+        if held is not None and held[0] == key and held[2] == address:
             return held[1]
         version = next(self._versions)
         ops[address].append(("put", key, version, plain_state(st)))
@@ -300,7 +414,7 @@ class ResidentExecutor:
                     _, sid, address, key, version, fin = entry
                     if fin.detach() is None:   # it ran already: its own release is queued
                         continue
-                    if self._known.get(sid) == (key, version):
+                    if self._known.get(sid) == (key, version, address):
                         del self._known[sid]
                     self._pending[address].append(("release", key, version))
             for address, key, version in new_versions:
@@ -309,8 +423,55 @@ class ResidentExecutor:
                 carried = [op for op in batch if op[0] in ("release", "drop")]
                 self._pending[address][:0] = carried
 
+    def _lose(self, addresses) -> list:
+        """Workers ``addresses`` are gone: take them out of the pool, forget what they held (their
+        tracks' filters are installed on a surviving worker with their next work, their estimates
+        sent again), and rebuild in place every estimate of this process that lived only there
+        (module docstring).  Returns the addresses newly lost."""
+        with self._lock:
+            gone = [a for a in addresses if a in self._load]
+            if not gone:
+                return []
+            for a in gone:
+                self.addresses.remove(a)
+                del self._load[a]
+                del self._pending[a]
+            self.workers = len(self.addresses)
+            self.lost.extend(gone)
+            for fid, (_key, a) in list(self._slots.items()):
+                if a in gone:
+                    del self._slots[fid]
+            for sid, held in list(self._known.items()):
+                if held[2] in gone:
+                    del self._known[sid]
+            newest: dict[int, dict] = {}   # per track (its filter), the newest estimate rebuilt
+            for st in list(self._states.values()):
+                if st.__dict__.get("_address") in gone and not st.__dict__.get("_lost"):
+                    how = st._lose()
+                    self.rebuilt["unrecoverable" if how is None else how["from"]] += 1
+                    fid = st.__dict__.get("_filter_id")
+                    entry = {"filter_id": fid, "n_updates": int(st.n_updates), "t_s": st.t_s,
+                             **(how or {"worker": str(st.__dict__.get("_address")), "from": "unrecoverable"})}
+                    if fid not in newest or entry["n_updates"] > newest[fid]["n_updates"]:
+                        newest[fid] = entry
+            self.rebuild_log.extend(newest.values())
+        return gone
+
+    def take_rebuilt(self) -> list[dict]:
+        """The :attr:`rebuild_log` entries since the last call."""
+        with self._lock:
+            out, self.rebuild_log = self.rebuild_log, []
+        return out
+
+    def _no_worker_left(self, why: BaseException | None = None) -> None:
+        if not self.local_fallback:
+            msg = (f"every worker of the catalog's executor is lost ({', '.join(map(str, self.lost))}) and "
+                   "local_fallback is off: the batch cannot be computed")
+            raise WorkerLost(msg, tuple(self.lost)) from why
+
     # ------------------------------------------------------------------ the executor
     def map(self, fn: Callable, items) -> list:
+        from hpgm_ros.tracking.parallel import NOT_COMPUTED
         from hpgm_ros.tracking.tracks import compute_prediction, compute_update
 
         items = list(items)
@@ -318,6 +479,20 @@ class ResidentExecutor:
             return [fn(x) for x in items]
         if not items:
             return []
+        while True:
+            if not self.addresses:
+                self._no_worker_left()
+                return [NOT_COMPUTED] * len(items)
+            try:
+                return self._map_once(fn, items)
+            except WorkerLost as exc:
+                # the batch was rolled back; its estimates on the lost workers are rebuilt here, so
+                # the same items, sent again, put them on the survivors: nothing lost, nothing twice
+                if not self._lose(exc.addresses):
+                    raise   # no worker of the pool named: nothing to recover from
+                self.n_batches_redone += 1
+
+    def _map_once(self, fn, items: list) -> list:
         undo: list = []           # what this batch made held, undone if it fails
         new_versions: list = []   # (address, key, version) the updates would create
         with self._lock:
@@ -335,14 +510,18 @@ class ResidentExecutor:
             self._roll_back(ops, undo, new_versions)
             raise
         out = []
-        for address, i, key, new_version in where:
+        for (address, i, key, new_version), item in zip(where, items, strict=True):
             res = results[address][i]
             if new_version is not None and isinstance(res, tuple) and len(res) == 6 and res[0] == "ok":
-                light, n, n_hist, lazy = res[1]
+                light, n, hist, lazy = res[1]
                 fetch = _Fetch(self, address, key, new_version)
-                rs = ResidentState.of(light, n, n_hist, fetch, lazy)
+                history = _history_of(hist, item[1].history, item[2])
+                rs = ResidentState.of(light, n, history, fetch, lazy, address=address,
+                                      recovery_seed=getattr(item[0], "recovery_seed", None))
+                rs.__dict__["_filter_id"] = id(item[0])
                 with self._lock:
                     self._register(rs, key, new_version, address)
+                    self._states[id(rs)] = rs
                 res = ("ok", rs, *res[2:])
             out.append(res)
         return out
@@ -374,10 +553,16 @@ class ResidentExecutor:
         return where
 
     def fetch(self, address, key: int, version: int) -> tuple:
-        """The lazy fields of one held estimate (:class:`ResidentState` calls it)."""
+        """The lazy fields of one held estimate (:class:`ResidentState` calls it).  A lost worker
+        is taken out of the pool and its estimates rebuilt (:meth:`_lose`) before this raises
+        :class:`WorkerLost`."""
         self.n_fetches += 1
-        res = self._fetch_one(address, ("fetch", key, version))
-        if isinstance(res, tuple) and len(res) == 2 and res[0] == "error":
+        try:
+            res = self._fetch_one(address, ("fetch", key, version))
+        except WorkerLost as exc:
+            self._lose(exc.addresses)
+            raise
+        if isinstance(res, tuple) and len(res) == 2 and isinstance(res[0], str) and res[0] == "error":
             raise res[1]
         return res
 
@@ -404,12 +589,19 @@ class InProcessResidentExecutor(ResidentExecutor):
     """``workers`` :class:`ResidentStore` objects in this process, every operation list and result
     through a pickle round trip (what a transport does): the reference transport of the tests."""
 
-    def __init__(self, workers: int = 2):
-        super().__init__([f"inproc-{k}" for k in range(int(workers))])
+    def __init__(self, workers: int = 2, *, local_fallback: bool = True):
+        super().__init__([f"inproc-{k}" for k in range(int(workers))], local_fallback=local_fallback)
         self.stores = {a: ResidentStore() for a in self.addresses}
         self.bytes_out = self.bytes_back = 0
 
+    def kill(self, address) -> None:
+        """Worker ``address`` dies: what it held is gone; work sent to it raises :class:`WorkerLost`
+        (the workers before it in a batch have run their part, as on a cluster)."""
+        self.stores.pop(address, None)
+
     def _call(self, address, ops: list) -> list:
+        if address not in self.stores:
+            raise WorkerLost(f"in-process worker {address} is gone", (address,))
         blob = pickle.dumps(ops, protocol=pickle.HIGHEST_PROTOCOL)
         self.bytes_out += len(blob)
         res = pickle.dumps(self.stores[address].run(pickle.loads(blob)), protocol=pickle.HIGHEST_PROTOCOL)

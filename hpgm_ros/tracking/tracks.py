@@ -84,6 +84,8 @@ __all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "B
            "SessionTrack", "predicted_measurement_of", "compute_prediction", "compute_update"]
 
 TRACK_STATUSES = ("tentative", "confirmed", "deleted")
+#: a track's seed children: 0 the filter's stream, 1 the prediction's, 2 the recovery stream
+RECOVERY_CHILD = 2
 
 
 class TrackEstimator(Protocol):
@@ -150,6 +152,9 @@ class Track:
     last_update_t_s: float | None = None
     score: float = 0.0
     sites: list = field(default_factory=list)   # (lat_deg, lon_deg, h_m) of every site it was seen from
+    #: what happened to the track beyond its updates, oldest first (JSON-ready dicts with ``event``,
+    #: ``update``, ``t_s``, ``message``; e.g. ``worker_lost``: its estimate rebuilt after a Dask worker was lost)
+    events: list = field(default_factory=list)
 
     @property
     def n_associated(self) -> int:
@@ -165,7 +170,7 @@ class Track:
                 "confirmed_at_update": self.confirmed_at_update, "deleted_at_update": self.deleted_at_update,
                 "deleted_reason": self.deleted_reason, "n_associated": self.n_associated,
                 "n_opportunities": len(self.hits), "last_update_t_s": self.last_update_t_s,
-                "score": self.score}
+                "score": self.score, "events": list(self.events)}
 
 
 @dataclass(frozen=True)
@@ -227,6 +232,10 @@ class TrackManager:
         self.n_births = 0
         self.n_births_refused_rate = 0  # refused: max_births_per_batch reached in their batch
         self.n_births_refused_cap = 0  # refused: max_tentative_tracks live
+        #: tracks whose estimate was rebuilt after their executor's worker was lost, by how
+        #: (``full state``, ``mixture``, ``unrecoverable``); ``last_worker_loss``: the last such event's text
+        self.n_rebuilt: dict[str, int] = {}
+        self.last_worker_loss = ""
 
     # ------------------------------------------------------------------------------------
     def _new_id(self) -> tuple[str, bytes]:
@@ -399,6 +408,8 @@ class TrackManager:
                 confirmed.append(tid)
             else:
                 n_tentative += 1
+        if ex is not None:
+            self._take_rebuilt(ex)   # a loss met by a fetch in the loop above
         self.n_births += len(started)
         self.n_births_refused_rate += n_rate
         self.n_births_refused_cap += n_cap
@@ -406,14 +417,41 @@ class TrackManager:
                            tuple(confirmed), tuple(deleted), a, n_rate, n_cap)
 
 
-    @staticmethod
-    def _farm(ex, fn, work, prime) -> None:
+    def _farm(self, ex, fn, work, prime) -> None:
         """``fn`` on every item of ``work`` ((key, item | None) pairs) by ``ex``; ``prime(key, item, result)``."""
         work = [(key, item) for key, item in work if item is not None]
         if not work:
             return
-        for (key, item), res in zip(work, ex.map(fn, [item for _, item in work]), strict=True):
+        results = ex.map(fn, [item for _, item in work])
+        self._take_rebuilt(ex)   # before any session commits past the estimates a lost worker held
+        for (key, item), res in zip(work, results, strict=True):
             prime(key, item, res)
+
+    def _take_rebuilt(self, ex) -> None:
+        """Record on each live track the rebuilds of its estimate the executor reports (a worker lost)."""
+        take = getattr(ex, "take_rebuilt", None)
+        entries = take() if take is not None else []
+        if not entries:
+            return
+        by_filter = {id(f): tr for tr in self.live() if (f := getattr(tr.estimator, "filter", None)) is not None}
+        for e in entries:
+            tr = by_filter.get(e["filter_id"])
+            if tr is None:
+                continue   # an estimate of a track no longer alive
+            how = e["from"]
+            if how == "mixture":
+                what = (f"rebuilt from the last committed mixture: {e.get('particles')} particles re-drawn from its "
+                        f"{e.get('components')} component(s) (an approximation of the lost cloud: from here on the "
+                        "track is consistent with, not identical to, an uninterrupted run)")
+            elif how == "full state":
+                what = "rebuilt from the full estimate this process held (its update's snapshot): nothing lost"
+            else:
+                what = "not rebuilt (no mixture or recovery stream): the track's next use of it fails"
+            msg = f"resident state lost with worker {e['worker']}; {what}"
+            tr.events.append({"event": "worker_lost", "update": self.n_updates, "estimate_update": e["n_updates"],
+                              "t_s": e["t_s"], "worker": e["worker"], "rebuilt_from": how, "message": msg})
+            self.n_rebuilt[how] = self.n_rebuilt.get(how, 0) + 1
+            self.last_worker_loss = f"track {tr.id}: {msg}"
 
 
 def _key(site: Site) -> tuple[float, float, float]:
@@ -501,7 +539,8 @@ class SessionTrack:
     :func:`predicted_measurement_of` on the session's estimate with a generator of its own.
 
     Streams: ``seed.spawn(2)``: the filter's generator (the session's; replaced by the saved one
-    on a resume) and the prediction's.
+    on a resume) and the prediction's; child :data:`RECOVERY_CHILD` of ``seed`` (the filter's
+    ``recovery_seed``) re-draws an estimate from its mixture if the worker holding it is lost.
 
     Gaussian mode (``filt`` a :class:`~hpgm_ros.tracking.gaussian_mode.GaussianModeFilter`): before
     each update the filter is told whether the session's committed records allow a Gaussian update
@@ -518,6 +557,11 @@ class SessionTrack:
             raise ValueError(f"predict_particles must be >= 50, got {predict_particles}")
         self.seed = seed
         f_ss, p_ss = seed.spawn(2)
+        if isinstance(filt, GaussianModeFilter):   # the filter an executor farms (update_item)
+            # the track's third stream (child 2 of its seed, never spawned from): draws of an estimate
+            # rebuilt from its mixture after the worker that held its particles was lost (tracking/resident.py)
+            filt.recovery_seed = np.random.SeedSequence(
+                seed.entropy, spawn_key=tuple(seed.spawn_key) + (RECOVERY_CHILD,), pool_size=seed.pool_size)
         self.session = TrackingSession(filt, np.random.default_rng(f_ss), config=config or SessionConfig(),
                                        store=store, log=log if log is not None else _QUIET,
                                        epoch_unix_s=epoch_unix_s)
