@@ -121,10 +121,11 @@ from collections import deque
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtrc
 
 __all__ = ["MONITOR_STATUSES", "MonitorConfig", "MonitorVerdict", "ModelMonitor", "Innovation", "impulse_glr",
            "burn_covariance", "inflate_state", "snc_start_covariance", "velocity_covariance", "widen_state", "chi2_sf_even",
+           "chi2_sf",
            "trend_test", "whiten"]
 
 MONITOR_STATUSES = ("ok", "model_mismatch", "maneuver")
@@ -272,6 +273,13 @@ class MonitorVerdict:
                 "trend_test": trend}
 
 
+def chi2_sf(x: float, dof: float) -> float:
+    """``scipy.stats.chi2.sf(x, dof)`` without the distribution object's per-call argument handling
+    (its ``_sf`` is this ufunc, and 1 below the support: the same number, bit for bit,
+    test_catalog_scale), ~50x cheaper a call."""
+    return 1.0 if x < 0.0 else float(chdtrc(dof, x))
+
+
 def chi2_sf_even(x: float, dof: int) -> float:
     """Upper tail of chi-square with an even ``dof = 2 n``: ``exp(-x/2) sum_{k<n} (x/2)^k / k!``
     (exact; scipy's ``chi2.sf`` agrees, test_monitor), 1 for ``x <= 0``, 0 for ``x = inf``."""
@@ -281,7 +289,7 @@ def chi2_sf_even(x: float, dof: int) -> float:
         return 0.0
     n, h = dof // 2, 0.5 * x
     if h > 700.0:  # exp underflows; the tail is below 1e-300 anyway for the windows used here
-        return float(chi2.sf(x, dof))
+        return chi2_sf(x, dof)
     term, total = 1.0, 1.0
     for k in range(1, n):
         term *= h / k
@@ -349,7 +357,15 @@ def trend_test(t_s, white, order: int) -> tuple[float, int, np.ndarray]:
     return float(np.sum(C * C)), 2 * r, B[-1] @ C
 
 
-def impulse_glr(innovations, t_burn_s: float) -> tuple[float, int, np.ndarray]:
+def _glr_terms(inn: Innovation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What :func:`impulse_glr` needs of one innovation whatever the burn time: ``L`` (2, 2) with
+    ``S = L L^T``, ``H`` (2, 6) and the whitened ``y = L^-1 nu`` (2,)."""
+    S = np.asarray(inn.S, dtype=float)
+    L = np.linalg.cholesky(0.5 * (S + S.T))
+    return L, np.asarray(inn.H, dtype=float), np.linalg.solve(L, np.asarray(inn.nu, dtype=float))
+
+
+def impulse_glr(innovations, t_burn_s: float, terms=None) -> tuple[float, int, np.ndarray]:
     """Generalized likelihood ratio of an impulsive delta-v at ``t_burn_s`` in ``innovations``
     (:class:`Innovation`, the updates after the burn, oldest first).
 
@@ -364,15 +380,14 @@ def impulse_glr(innovations, t_burn_s: float) -> tuple[float, int, np.ndarray]:
     the later innovations carry less of it than ``G`` says (power again).  Returns ``(statistic,
     dof, dv_hat)``: ``dof`` the rank of ``G`` (singular values above 1e-6 of the largest: 2 while
     the line of sight has not turned); ``dv_hat`` (3,) km/s the least-squares delta-v in the
-    directions seen at least 0.1x as well as the best one (the others left at 0)."""
+    directions seen at least 0.1x as well as the best one (the others left at 0).  ``terms``: each
+    innovation's :func:`_glr_terms`, if already computed (the same numbers)."""
     ys, Gs = [], []
     eye = np.eye(3)
-    for inn in innovations:
-        S = np.asarray(inn.S, dtype=float)
-        L = np.linalg.cholesky(0.5 * (S + S.T))
-        H = np.asarray(inn.H, dtype=float)
+    for i, inn in enumerate(innovations):
+        L, H, y = _glr_terms(inn) if terms is None else terms[i]
         Phi = np.vstack(((float(inn.t_s) - float(t_burn_s)) * eye, eye))
-        ys.append(np.linalg.solve(L, np.asarray(inn.nu, dtype=float)))
+        ys.append(y)
         Gs.append(np.linalg.solve(L, H @ Phi))
     y, G = np.concatenate(ys), np.vstack(Gs)
     U, sv, Vt = np.linalg.svd(G, full_matrices=False)
@@ -500,6 +515,10 @@ class ModelMonitor:
         if M < 2 or innovation is None:
             return None
         recent = list(self._recent) + [(innovation, d2)]
+        # each innovation's burn-independent terms, computed once (it is in up to M - 1 candidates of
+        # this update and of the next ones): by identity, the object kept with them
+        old = getattr(self, "_glr_cache", {})
+        cache = {}
         best, n = None, 0
         for m in range(2, min(M, len(recent)) + 1):
             cand = [e[0] for e in recent[-m:]]
@@ -507,15 +526,23 @@ class ModelMonitor:
                 break
             t_b = 0.5 * (cand[0].t_prev_s + cand[0].t_s)  # a burn at an unknown time in that interval
             try:
-                stat, dof, dv = impulse_glr(cand, t_b)
+                terms = []
+                for c in cand:
+                    hit = cache.get(id(c)) or old.get(id(c))
+                    if hit is None or hit[0] is not c:
+                        hit = (c, _glr_terms(c))
+                    cache[id(c)] = hit
+                    terms.append(hit[1])
+                stat, dof, dv = impulse_glr(cand, t_b, terms)
             except np.linalg.LinAlgError:
                 break
             n += 1
-            p_m = float(chi2.sf(stat, dof)) if dof else 1.0
+            p_m = chi2_sf(stat, dof) if dof else 1.0
             if best is None or p_m < best["p_m"]:
                 before = [e[1] for e in recent[:-m]][-(int(cfg.window) - 1):] if cfg.window > 1 else []
                 ok = len(before) >= cfg.window - 1 and _window_test(before)[1] >= cfg.false_alarm
                 best = dict(stat=stat, dof=dof, dv=dv, m=m, t_burn=t_b, p_m=p_m, before_ok=ok)
+        self._glr_cache = cache
         if best is None:
             return None
         best["p"] = min(1.0, max(M - 1, 1) * best["p_m"])
