@@ -369,3 +369,51 @@ def test_with_every_worker_lost_the_catalog_computes_here_or_fails_loudly(tmp_pa
     with pytest.raises(WorkerLost, match="local_fallback is off") as err:
         _run_tracks(_lossy(workers=1, at=4, local_fallback=False))
     assert not isinstance(err.value, RuntimeError)                 # a transport failure, not a diverged filter
+
+
+# ------------------------------------------------------------------------------------------ the monitor's cost
+def test_chi2_sf_is_scipys_chi2_sf_bit_for_bit():
+    from scipy.stats import chi2
+
+    from hpgm_ros.tracking.monitor import chi2_sf
+
+    xs = [0.0, -1.0, 1e-300, 1e-12, 0.3, 1.0, 2.0, 5.99, 18.42, 33.3, 99.0, 700.0, 1400.0, 1e4, math.inf]
+    for dof in (1, 2, 3, 4, 6, 8, 16, 17):
+        for x in xs:
+            assert chi2_sf(x, dof) == float(chi2.sf(x, dof)), (x, dof)
+    assert math.isnan(chi2_sf(math.nan, 3)) and math.isnan(float(chi2.sf(math.nan, 3)))
+
+
+def test_the_monitors_cheaper_review_gives_every_verdict_of_the_reference_computation(monkeypatch):
+    """The catalog run with the monitor's GLR terms cached and chi2.sf by its ufunc, against the same
+    run computing both as before (every innovation's terms for every candidate, scipy's chi2.sf):
+    every track's every verdict identical (statistics, p-values, statuses, actions)."""
+    from dataclasses import asdict
+
+    from scipy.stats import chi2
+
+    from hpgm_ros.tracking import monitor
+
+    def verdicts():
+        model = FrameModel()
+        table = load_sites(2)
+        batches, _ = load_batches(3, table, 60.0, 5, 1, model)
+        cfg = build_config("hpgm-refine", PARTICLES, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+        cat = Catalog(cfg, model, table, config=CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0)),
+                      seed=3)
+        for _t, _n, ms, _lab in batches:
+            for m in ms:
+                cat.submit(m)
+            cat.flush()
+        out = {tr.id: [repr(asdict(r.monitor)) for r in tr.estimator.session.history] for tr in cat.manager.live()}
+        cat.close()
+        return out
+
+    fast = verdicts()
+    n_glr = sum("'glr_statistic': None" not in v for vs in fast.values() for v in vs)
+    reference_glr = monitor.impulse_glr
+    monkeypatch.setattr(monitor, "impulse_glr", lambda inns, t_b, terms=None: reference_glr(inns, t_b))
+    monkeypatch.setattr(monitor, "chi2_sf", lambda x, dof: float(chi2.sf(x, dof)))
+    ref = verdicts()
+    assert len(fast) == 3 and n_glr >= 10      # the GLR ran: the cached terms were used
+    assert fast == ref
