@@ -518,7 +518,7 @@ class ModelMonitor:
         # each innovation's burn-independent terms, computed once (it is in up to M - 1 candidates of
         # this update and of the next ones): by identity, the object kept with them
         old = getattr(self, "_glr_cache", {})
-        cache = {}
+        cache: dict[int, tuple] = {}
         best, n = None, 0
         for m in range(2, min(M, len(recent)) + 1):
             cand = [e[0] for e in recent[-m:]]
