@@ -21,9 +21,12 @@ the latencies of the steady state still carry any backlog the start left).
 
 Accuracy: for the first ``reference_objects`` objects the same filter (particles throughout, no
 Gaussian mode, no association) runs once over that object's own labelled detections; each
-confirmed track is matched to the object whose detections it took most often, and
-``sigma_ratio_to_single_median`` is the median over the referenced objects of the track's final
-position sigma (sqrt of the trace of its position covariance, km) over the reference's.
+confirmed track is matched to the object whose detections it took most often; an object's *own*
+track is the confirmed track holding most of its detections (ties: the earliest), and
+``sigma_ratio_to_single_median`` is the median over the referenced objects of their own track's final
+position sigma (sqrt of the trace of its position covariance, km) over the reference's.  (The first
+confirmed track matched to an object in creation order, which this used to take, can be a duplicate
+or a mixed track; those are counted apart: ``details.duplicate_tracks``, ``mixed_tracks``.)
 ``consistent_tracks`` counts the confirmed matched tracks whose truth passes NEES <= 22.46 and
 HPD <= 0.999 (:func:`~hpgm_ros.filters.metrics.is_consistent`).
 """
@@ -51,7 +54,7 @@ from hpgm_ros.tracking.catalog import Catalog, CatalogConfig
 from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
 from hpgm_ros.tracking.tracks import SessionTrack, TrackManagerConfig
 
-__all__ = ["CATALOG_BENCH_KEYS", "load_sites", "load_batches", "replay_latency", "run_catalog_load"]
+__all__ = ["CATALOG_BENCH_KEYS", "load_sites", "load_batches", "replay_latency", "match_tracks", "run_catalog_load"]
 
 #: The keys of ``bench catalog --json`` (its contract), in this order.
 CATALOG_BENCH_KEYS = ("objects", "sites", "cadence_s", "particles", "workers", "cpu_s_per_min", "wall_s_per_min",
@@ -109,6 +112,34 @@ def replay_latency(arrivals: np.ndarray, costs: np.ndarray) -> np.ndarray:
         end = max(a, end) + c
         lat[k] = end - a
     return lat
+
+
+def match_tracks(track_ids, track_labels: dict) -> dict:
+    """Which confirmed track is each object's own, and how many are not.
+
+    ``track_ids``: the confirmed tracks in creation order; ``track_labels``: track id -> Counter of
+    the object labels of the detections it took.  Returns ``own`` (object -> the id of the track
+    holding most of its detections; ties: the earliest), ``duplicate_tracks`` (tracks that are not
+    their majority object's own track), ``mixed_tracks`` (tracks that took detections of more than
+    one object) and ``foreign_detections`` (detections a track took of objects other than its
+    majority object)."""
+    best: dict[int, tuple[int, str]] = {}
+    for tid in track_ids:
+        for lab, n in sorted(track_labels.get(tid, Counter()).items()):
+            if n > best.get(lab, (0, ""))[0]:
+                best[lab] = (n, tid)
+    own = {lab: tid for lab, (_n, tid) in best.items()}
+    dup = mixed = foreign = 0
+    for tid in track_ids:
+        cnt = track_labels.get(tid)
+        if not cnt:
+            continue
+        lab = cnt.most_common(1)[0][0]
+        f = sum(cnt.values()) - cnt[lab]
+        foreign += f
+        mixed += f > 0
+        dup += own.get(lab) != tid
+    return {"own": own, "duplicate_tracks": dup, "mixed_tracks": mixed, "foreign_detections": foreign}
 
 
 def _truth_at(x0: np.ndarray, t_s: float, model) -> np.ndarray:
@@ -204,10 +235,16 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     n_ref = n_objects if reference_objects < 0 else min(int(reference_objects), n_objects)
     by_label: dict[int, object] = {}
     n_consistent, n_gauss = 0, 0
+    n_particle_mode = n_noise = 0   # confirmed tracks ending in particle mode; with the monitor's process noise raised
+    match = match_tracks([tr.id for tr in confirmed], track_labels)
+    own = match["own"]
     for tr in confirmed:
         est_tr = SessionTrack.of(tr)
         st = est_tr.state
         n_gauss += int(getattr(est_tr.filter, "n_gaussian", 0))
+        is_gauss = getattr(est_tr.filter, "is_gaussian_state", None)
+        n_particle_mode += not (is_gauss is not None and st.mixture is not None and is_gauss(st))
+        n_noise += est_tr.session.monitor.q_km2_s3 > 0.0
         cnt = track_labels.get(tr.id)
         if st.mixture is None or st.t_s is None or not cnt:
             continue
@@ -219,7 +256,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             n_consistent += bool(is_consistent(m.nees, m.truth_hpd))
         except ValueError:
             pass
-        if lab < n_ref and lab not in by_label:
+        if lab < n_ref and own.get(lab) == tr.id:
             by_label[lab] = st
     ratios = []
     ref_ss = np.random.SeedSequence(seed).spawn(3)[2]
@@ -264,5 +301,10 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "cpu_per_observation_steady_s": float(cpu_a[steady].sum() / max(1, sum(len(b[2]) for b, s in
                                                                                 zip(batches, steady, strict=True) if s))),
         "sigma_ratios": [float(r) for r in ratios], "reference_objects": n_ref,
+        # confirmed tracks that are not their majority object's own track (another holds more of its
+        # detections), that took detections of more than one object, and those foreign detections
+        "duplicate_tracks": match["duplicate_tracks"], "mixed_tracks": match["mixed_tracks"],
+        "foreign_detections": match["foreign_detections"], "objects_tracked": len(own),
+        "particle_mode_tracks": int(n_particle_mode), "process_noise_tracks": int(n_noise),
         "load_average_before": load_before, "load_average_after": load_after, "cpus": os.cpu_count()}
     return doc
