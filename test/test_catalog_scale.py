@@ -4,12 +4,19 @@ from __future__ import annotations
 import json
 import math
 import pickle
+from collections import Counter
 from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
 
-from hpgm_ros.analysis.catalog_load import CATALOG_BENCH_KEYS, load_batches, load_sites, run_catalog_load
+from hpgm_ros.analysis.catalog_load import (
+    CATALOG_BENCH_KEYS,
+    load_batches,
+    load_sites,
+    match_tracks,
+    run_catalog_load,
+)
 from hpgm_ros.analysis.experiment import build_config
 from hpgm_ros.astro.frames import FrameModel
 from hpgm_ros.filters.stages import StepInfo
@@ -140,6 +147,8 @@ def test_catalog_load_keeps_the_single_target_precision_and_consistency():
     d = doc["details"]
     assert doc["confirmed_tracks"] == 2 and doc["consistent_tracks"] == 2
     assert d["gaussian_updates"] > 0 and len(d["sigma_ratios"]) == 2
+    assert d["objects_tracked"] == 2 and d["duplicate_tracks"] == 0 and d["mixed_tracks"] == 0
+    assert d["particle_mode_tracks"] == 0 and d["process_noise_tracks"] == 0   # both end in Gaussian mode
     assert all(0.95 <= r <= 1.05 for r in d["sigma_ratios"]), d["sigma_ratios"]
     assert doc["latency_p50_s"] <= doc["latency_p99_s"] and doc["keeps_up"] == (doc["wall_s_per_min"] <= 60.0)
 
@@ -247,3 +256,15 @@ def test_bench_catalog_writes_exactly_its_contract_keys(tmp_path, capsys):
     assert doc["cpu_s_per_min"] > 0 and doc["wall_s_per_min"] > 0 and math.isfinite(doc["latency_p99_s"])
     assert json.loads(det.read_text())["details"]["batches"] == 3
     assert main(["bench", "catalog", "--objects", "0", "--json", str(out)]) == 2
+
+
+def test_each_object_is_judged_by_its_own_track_and_duplicates_and_mixed_tracks_are_counted():
+    # "a" (created first) took 2 detections of object 0 and 5 of object 1; "b" took 9 of object 0:
+    # object 0's own track is "b" (not "a", the first matched to ... object 1); "c" duplicates object 1
+    labels = {"a": Counter({1: 5, 0: 2}), "b": Counter({0: 9}), "c": Counter({1: 3}), "d": Counter()}
+    m = match_tracks(["a", "b", "c", "d"], labels)
+    assert m["own"] == {0: "b", 1: "a"}
+    assert m["duplicate_tracks"] == 1 and m["mixed_tracks"] == 1 and m["foreign_detections"] == 2
+    # ties go to the earliest track; a track that is nobody's majority object's own is a duplicate
+    m = match_tracks(["x", "y"], {"x": Counter({2: 4}), "y": Counter({2: 4, 3: 1})})
+    assert m["own"] == {2: "x", 3: "y"} and m["duplicate_tracks"] == 1 and m["mixed_tracks"] == 1
