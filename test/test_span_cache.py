@@ -1,6 +1,8 @@
 """The Moon/Sun span fits are cached across propagations (hpgm_ros.astro.ephemeris.cached_span_interpolant):
 a hit is the fit a new build would make, bit for bit; the fit agrees with the DE421 file (skyfield-data's
-de421.bsp, read by jplephem) within its 1 m bound at random epochs; another span, kernel or GM is another fit."""
+de421.bsp, read by jplephem) within its 1 m bound at random epochs; another span, kernel or GM is another fit;
+the cache's weight stays within its byte bound under many distinct spans (least recently used out), and
+propagations are the same bit for bit with the cache, without it and through evictions."""
 from __future__ import annotations
 
 import shutil
@@ -48,7 +50,9 @@ def test_a_hit_is_the_uncached_fit_bit_for_bit():
     E.span_cache_clear()
     fresh = ed.propagate(x, lo, hi, model=ed.EphemerisRHS(EPOCH), stm=True)
     again = ed.propagate(x, lo, hi, model=ed.EphemerisRHS(EPOCH), stm=True)
-    assert E.span_cache_info() == {"hits": 1, "misses": 1, "size": 1, "max_size": E.SPAN_CACHE_SIZE}
+    nbytes = E.span_fit_nbytes(E._SPAN_CACHE[next(iter(E._SPAN_CACHE))])
+    assert E.span_cache_info() == {"hits": 1, "misses": 1, "evictions": 0, "not_stored": 0, "size": 1,
+                                   "max_size": E.SPAN_CACHE_SIZE, "bytes": nbytes, "max_bytes": E.SPAN_CACHE_MAX_BYTES}
     assert np.array_equal(first.states, fresh.states) and np.array_equal(fresh.states, again.states)
     assert np.array_equal(fresh.stm, again.stm)
 
@@ -112,3 +116,57 @@ def test_the_cache_is_bounded_and_an_anonymous_derived_fit_is_not_shared(monkeyp
     x = E.cached_span_interpolant(eph, EPOCH, 0.0, 3600.0, derived=fn)
     y = E.cached_span_interpolant(eph, EPOCH, 0.0, 3600.0, derived=fn)
     assert x is not y and np.array_equal(x.coef, y.coef)
+
+
+def test_the_byte_bound_holds_under_many_distinct_spans(monkeypatch):
+    """200 distinct spans (30 min to 3 days) through a cache bounded at ~12 typical fits: the kept
+    fits' weight never exceeds the bound and is the sum of their own weights; evictions are the
+    misses not kept; the least recently used goes first (a fit touched again survives); a fit heavier
+    than the whole bound is returned without being kept."""
+    eph = E.de421()
+    one_day = E.SpanInterpolant(eph, EPOCH, 0.0, 86400.0)
+    bound = 12 * E.span_fit_nbytes(one_day)
+    monkeypatch.setattr(E, "SPAN_CACHE_MAX_BYTES", bound)
+    rng = np.random.default_rng(3)
+    keep = E.cached_span_interpolant(eph, EPOCH, 0.0, 3600.0)
+    for k in range(200):
+        lo = float(k) * 900.0
+        E.cached_span_interpolant(eph, EPOCH, lo, lo + float(rng.uniform(1800.0, 3 * 86400.0)))
+        if k % 3 == 0:
+            assert E.cached_span_interpolant(eph, EPOCH, 0.0, 3600.0) is keep      # touched: stays
+        info = E.span_cache_info()
+        assert info["bytes"] <= bound
+        assert info["bytes"] == sum(E.span_fit_nbytes(f) for f in E._SPAN_CACHE.values())
+    info = E.span_cache_info()
+    assert info["misses"] == 201 and info["evictions"] == info["misses"] - info["size"] > 150, info
+    assert 3 <= info["size"] <= 60 and info["max_bytes"] == bound
+    monkeypatch.setattr(E, "SPAN_CACHE_MAX_BYTES", E.span_fit_nbytes(one_day) - 1)
+    E.span_cache_clear()
+    big = E.cached_span_interpolant(eph, EPOCH, 0.0, 86400.0)
+    assert np.array_equal(big.coef, one_day.coef)
+    assert E.span_cache_info()["size"] == 0 and E.span_cache_info()["not_stored"] == 1
+
+
+def test_propagations_are_the_same_with_without_and_through_evictions(monkeypatch):
+    """The same propagations (states and STM) with the cache, with it switched off
+    (``SPAN_CACHE_SIZE = 0``) and with a bound so small that every fit is evicted before it is asked
+    for again: bit for bit."""
+    x = X0_KM / np.array([ed.LENGTH_UNIT_KM] * 3 + [ed.VELOCITY_UNIT_KM_S] * 3)
+    spans = [(0.0, 0.3 * DAY), (0.3 * DAY, 1.1 * DAY), (0.0, 0.3 * DAY), (1.1 * DAY, 0.2 * DAY), (0.3 * DAY, 1.1 * DAY)]
+
+    def run():
+        return [ed.propagate(x, a, b, model=ed.EphemerisRHS(EPOCH), stm=True) for a, b in spans]
+    cached = run()
+    assert E.span_cache_info()["hits"] >= 2
+    monkeypatch.setattr(E, "SPAN_CACHE_SIZE", 0)
+    E.span_cache_clear()
+    off = run()
+    assert E.span_cache_info()["size"] == 0 and E.span_cache_info()["hits"] == 0
+    monkeypatch.setattr(E, "SPAN_CACHE_SIZE", 32768)
+    monkeypatch.setattr(E, "SPAN_CACHE_MAX_BYTES", E.SPAN_FIT_OVERHEAD_BYTES + 600)   # about one short fit
+    E.span_cache_clear()
+    churned = run()
+    assert E.span_cache_info()["evictions"] >= 1
+    for a, b, c in zip(cached, off, churned, strict=True):
+        assert np.array_equal(a.states, b.states) and np.array_equal(a.states, c.states)
+        assert np.array_equal(a.stm, b.stm) and np.array_equal(a.stm, c.stm)

@@ -25,8 +25,9 @@ Moon and the Sun) and evaluates them for arrays of distinct per-particle times. 
 fast path inside the propagator's right-hand side: 10^5 distinct epochs cost ~100x less
 than ``jplephem`` directly (numbers in docs/REALSKY.md, "Ephemeris and dynamics").
 :func:`cached_span_interpolant` keeps the fits of the spans already asked for (keyed by kernel,
-epoch, span and settings; a hit is the same fit, bit for bit): a filter re-propagates the same
-spans between observations many times.
+epoch, span and settings; a hit is the same fit, bit for bit; at most
+:data:`SPAN_CACHE_MAX_BYTES`, 64 MiB, least recently used out; :func:`span_cache_info` counts hits,
+misses, evictions and bytes): a filter re-propagates the same spans between observations many times.
 """
 from __future__ import annotations
 
@@ -52,6 +53,9 @@ __all__ = [
     "cached_span_interpolant",
     "span_cache_info",
     "span_cache_clear",
+    "span_fit_nbytes",
+    "SPAN_CACHE_MAX_BYTES",
+    "SPAN_CACHE_SIZE",
 ]
 
 #: File name of the ephemeris inside the skyfield-data wheel (``skyfield_data/data/``).
@@ -354,12 +358,27 @@ class SpanInterpolant:
 
 
 # ---- the span cache ----
-#: Largest number of span fits kept (least recently used first out). One fit is (pieces, rows,
-#: degree + 1) doubles: ~1-20 kB for the spans of a tracking run.
-SPAN_CACHE_SIZE = 512
+#: Largest total weight of the span fits kept, bytes (least recently used first out): 64 MiB. A fit
+#: weighs its coefficients, (pieces, rows, degree + 1) doubles, plus :data:`SPAN_FIT_OVERHEAD_BYTES`;
+#: measured (tracemalloc, the propagator's 9-row fits at 1 m): 1.8 kB for a 30-minute span, 2.0 kB
+#: for a day, 7.3 kB for 10 days, ~20 kB for 30 days; the whole Chang'e 5-T1 track asked for 221
+#: distinct spans, about 0.5 MiB. 64 MiB holds ~30,000 day-long fits (a catalog of hundreds of
+#: objects, each with its own spans) and caps a run that asks for long spans.
+SPAN_CACHE_MAX_BYTES = 64 * 1024 * 1024
+#: Largest number of span fits kept (a second bound; 0 switches the cache off).
+SPAN_CACHE_SIZE = 32768
+#: What a cached fit weighs besides its coefficient array, bytes (the SpanInterpolant object, its
+#: attribute and error dicts, the key tuple and the cache's entry): measured 1,516-1,520 B.
+SPAN_FIT_OVERHEAD_BYTES = 1536
 _SPAN_CACHE: OrderedDict = OrderedDict()
 _SPAN_LOCK = threading.Lock()
-_SPAN_STATS = {"hits": 0, "misses": 0}
+_SPAN_STATS = {"hits": 0, "misses": 0, "evictions": 0, "not_stored": 0}
+_SPAN_BYTES = [0]   # total weight of the fits in _SPAN_CACHE (a list: updated under the lock)
+
+
+def span_fit_nbytes(fit: SpanInterpolant) -> int:
+    """The weight of one cached fit, bytes (:data:`SPAN_CACHE_MAX_BYTES`)."""
+    return int(fit.coef.nbytes) + SPAN_FIT_OVERHEAD_BYTES
 
 
 def cached_span_interpolant(ephemeris: Ephemeris, epoch_jd_tdb: float, t_a: float, t_b: float, *,
@@ -375,6 +394,11 @@ def cached_span_interpolant(ephemeris: Ephemeris, epoch_jd_tdb: float, t_a: floa
     function has no value identity). The fit of a key is a pure function of it, so a hit returns
     the very numbers a new fit would (bit for bit); another span or kernel is another fit.
     An ephemeris without ``cache_key`` is fitted every time.
+
+    The cache holds at most :data:`SPAN_CACHE_MAX_BYTES` of fits (:func:`span_fit_nbytes`) and
+    :data:`SPAN_CACHE_SIZE` of them, the least recently used evicted first; a fit heavier than the
+    whole bound is returned without being kept. :func:`span_cache_info` reports hits, misses,
+    evictions and bytes.
     """
     kernel = getattr(ephemeris, "cache_key", None)
     if kw.get("derived") is not None and derived_key is None:
@@ -390,22 +414,38 @@ def cached_span_interpolant(ephemeris: Ephemeris, epoch_jd_tdb: float, t_a: floa
             _SPAN_STATS["hits"] += 1
             return fit
     fit = SpanInterpolant(ephemeris, epoch_jd_tdb, t_a, t_b, **kw)
+    size = span_fit_nbytes(fit)
     with _SPAN_LOCK:
         _SPAN_STATS["misses"] += 1
+        max_bytes, max_n = int(SPAN_CACHE_MAX_BYTES), int(SPAN_CACHE_SIZE)
+        if size > max_bytes or max_n <= 0:
+            _SPAN_STATS["not_stored"] += 1
+            return fit
+        old = _SPAN_CACHE.pop(key, None)   # another thread fitted the same key meanwhile
+        if old is not None:
+            _SPAN_BYTES[0] -= span_fit_nbytes(old)
         _SPAN_CACHE[key] = fit
-        while len(_SPAN_CACHE) > SPAN_CACHE_SIZE:
-            _SPAN_CACHE.popitem(last=False)
+        _SPAN_BYTES[0] += size
+        while len(_SPAN_CACHE) > max_n or _SPAN_BYTES[0] > max_bytes:
+            _, gone = _SPAN_CACHE.popitem(last=False)
+            _SPAN_BYTES[0] -= span_fit_nbytes(gone)
+            _SPAN_STATS["evictions"] += 1
     return fit
 
 
 def span_cache_info() -> dict:
-    """``{"hits", "misses", "size", "max_size"}`` of :func:`cached_span_interpolant`'s cache."""
+    """The span cache's account: ``hits``, ``misses`` (fits built), ``evictions`` (fits dropped for
+    the bounds), ``not_stored`` (fits heavier than the whole bound, or the cache off), ``size``
+    (fits kept) and ``max_size``, ``bytes`` (their weight, :func:`span_fit_nbytes`) and
+    ``max_bytes``."""
     with _SPAN_LOCK:
-        return {**_SPAN_STATS, "size": len(_SPAN_CACHE), "max_size": SPAN_CACHE_SIZE}
+        return {**_SPAN_STATS, "size": len(_SPAN_CACHE), "max_size": int(SPAN_CACHE_SIZE),
+                "bytes": int(_SPAN_BYTES[0]), "max_bytes": int(SPAN_CACHE_MAX_BYTES)}
 
 
 def span_cache_clear() -> None:
     """Empty the span cache and zero its counters."""
     with _SPAN_LOCK:
         _SPAN_CACHE.clear()
-        _SPAN_STATS.update(hits=0, misses=0)
+        _SPAN_BYTES[0] = 0
+        _SPAN_STATS.update(hits=0, misses=0, evictions=0, not_stored=0)
