@@ -91,7 +91,8 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 
 __all__ = ["OrbitFitConfig", "OrbitFit", "fit_orbit", "with_area_to_mass", "predict_angles", "angle_rates",
            "effective_sigmas", "arc_of", "residuals_of", "DEFAULT_AMR_START_M2_KG", "osculating_elements",
-           "elements_with_sigmas", "GM_EARTH_KM3_S2"]
+           "elements_with_sigmas", "GM_EARTH_KM3_S2",
+           "consider_models", "consider_share"]
 
 #: Median of the chi-square(2) distribution, 2 ln 2.
 _CHI2_2_MEDIAN = 2.0 * math.log(2.0)
@@ -326,6 +327,84 @@ def _consider_models(dyn, amr, cfg: OrbitFitConfig, amr_sigma: float, estimate_a
     if cfg.consider_j2 and rhs is not None and hasattr(dyn, "with_zonal_degrees") and 2 not in rhs.zonal_degrees:
         out.append(("j2", 1.0, dyn.with_zonal_degrees(tuple(rhs.zonal_degrees) + (2,)), 1.0))
     return out
+
+
+def consider_models(dynamics, *, amr: float | None, amr_sigma: float,
+                    config: OrbitFitConfig = OrbitFitConfig()) -> list:
+    """The consider parameters of an estimator that ran ``dynamics`` with the AMR ``amr`` (m^2/kg,
+    None = 0) and estimated none of them (a filter): ``(name, sigma, moved dynamics, step)`` each,
+    as the batch fit's (module docstring, step 6): the AMR with 1-sigma ``amr_sigma`` (0 = none, a
+    given AMR), J2 when ``dynamics`` omit it. Empty for dynamics without these forces (the CR3BP)."""
+    return _consider_models(dynamics, amr, config, float(amr_sigma), False)
+
+
+def consider_share(mean, cov, t_s: float, history, sensor, *, dynamics, model_for, rtol: float, atol: float,
+                   models) -> np.ndarray | None:
+    """The consider parameters' share (6, 6) km, km/s of the covariance ``cov`` of an estimate ``mean``
+    (6,) at ``t_s`` made from the observations ``history`` (AnglesMeasurement, ascending, the last <=
+    ``t_s``, with the sigmas the estimator used) under ``dynamics``: ``sum sigma^2 S S^T``,
+    ``S = cov G^T c`` (``G`` = d h / d x(t_s) of the whitened predictions through the STM, ``c`` = d h
+    / d p of them, a difference with the moved dynamics of ``models``, :func:`consider_models`).
+
+    For a linear estimator with a prior that does not depend on the parameter (a Kalman filter, or
+    the batch fit with ``cov = A^-1``), data made with the parameter off by ``dp`` move the estimate at
+    ``t_s`` by ``S dp`` while the object's state at ``t_s`` is the reference, so the error gains
+    ``S dp`` (Tapley, Schutz and Born 2004, section 6.3, the consider covariance of a sequential
+    estimator). ``cov^-1 = Lambda_0 + G^T G`` there (``Lambda_0`` the prior's information); a
+    covariance wider than the data allow along some direction (process noise, an inflated or
+    non-Gaussian posterior: ``cov^-1 - G^T G`` not positive semi-definite) has discounted its data
+    there, and ``cov G^T c`` would answer as if it had not (measured: 1e5 km on a real arc once the
+    model-adequacy monitor added process noise); so ``S = (G^T G + [cov^-1 - G^T G]_+)^-1 G^T c``,
+    the implied prior information clipped at zero: ``cov G^T c`` exactly when ``cov`` is a linear
+    estimator's, never more than the batch fit's response along a direction the filter claims to
+    know less than the data say (the computation in the basis scaled by ``sqrt(diag(cov))``).
+    Zeros without models; None when a propagation through the history fails."""
+    out = np.zeros((6, 6))
+    hist = list(history)
+    if not models or not hist:
+        return out
+    x = np.asarray(mean, dtype=float).reshape(1, 6)
+    P = np.asarray(cov, dtype=float).reshape(6, 6)
+    kw = dict(rtol=rtol, atol=atol, model_for=model_for)
+    r0, J, ok = history_residuals(x, t_s, hist, sensor, dynamics=dynamics, **kw)
+    if not ok[0] or not np.all(np.isfinite(J[0])):
+        return None
+    G = J[0]
+    response = _sensitivity_map(P, G)
+    if response is None:
+        return None
+    for _name, sigma, moved, step in models:
+        r1, _, ok1 = history_residuals(x, t_s, hist, sensor, jacobian=False, dynamics=moved, **kw)
+        if not ok1[0]:
+            return None
+        c = -(r1[0] - r0[0]) / step
+        S = response @ c
+        if not np.all(np.isfinite(S)):
+            return None
+        out += sigma**2 * np.outer(S, S)
+    return out
+
+
+def _sensitivity_map(P: np.ndarray, G: np.ndarray) -> np.ndarray | None:
+    """``(G^T G + [P^-1 - G^T G]_+)^-1 G^T`` (6, 2M) (:func:`consider_share`), in the basis scaled by
+    ``d = sqrt(diag(P))`` (the entries of ``P`` span ~20 orders of magnitude); None for a singular ``P``."""
+    d = np.sqrt(np.clip(np.diag(P), 0.0, None))
+    if not np.all(np.isfinite(d)) or np.any(d <= 0.0):
+        return None
+    Pn = P / np.outer(d, d)
+    Gn = G * d[None, :]
+    try:
+        info = np.linalg.inv(0.5 * (Pn + Pn.T))
+    except np.linalg.LinAlgError:
+        return None
+    data = Gn.T @ Gn
+    w, V = np.linalg.eigh(0.5 * ((info - data) + (info - data).T))
+    M = data + (V * np.clip(w, 0.0, None)) @ V.T
+    try:
+        Sn = np.linalg.solve(M, Gn.T)
+    except np.linalg.LinAlgError:
+        return None
+    return d[:, None] * Sn
 
 
 def _consider(x, t_s, hist, sensor, dyn, cov_full, amr, cfg, hr, amr_sigma, estimate_amr, amr_base) -> list:

@@ -31,9 +31,13 @@ Steps:
    mixture; its residuals for every observation; ``--predict`` files: the predicted angles of each
    of their observations, with 1-sigma from the fit's covariance, and observed minus predicted.
 5. Products (each optional): ``--oem`` (the filter's state and a ``COVARIANCE`` block at every update
-   epoch; ``REF_FRAME`` ``GCRF`` (``--ref-frame``), ``CENTER_NAME = EARTH``, ``TIME_SYSTEM = UTC``), the
-   mixture JSON beside it (``--mixture``, default ``OUT.mixture.json``, schema ``hpgm_ros.mixture/1``),
-   ``--opm`` an OPM of the last update. Each goes through the writers of
+   epoch: the filter's moment-matched posterior plus the consider parameters' share, the
+   uncertainty of the forces the filter's dynamics omit, through its own sensitivity at that
+   update (:func:`add_consider_shares`; a ``COMMENT`` says formal or formal+consider);
+   ``REF_FRAME`` ``GCRF`` (``--ref-frame``), ``CENTER_NAME = EARTH``, ``TIME_SYSTEM = UTC``), the
+   mixture JSON beside it (``--mixture``, default ``OUT.mixture.json``, schema ``hpgm_ros.mixture/1``;
+   each component's covariance with the same share added, ``consider_cov`` per epoch),
+   ``--opm`` an OPM of the last update (with the share). Each goes through the writers of
    :mod:`hpgm_ros.formats.odm`; without ``--oem`` nothing is written. The final estimate's
    residuals: ``--residuals-ades`` (ADES PSV: ``resRA``, ``resDec``, ``selAst``, ``sigRA``,
    ``sigDec``) and ``--residuals-mpc`` (an MPEC-style listing), :mod:`hpgm_ros.formats.residuals`.
@@ -43,9 +47,13 @@ Steps:
 * the filter's account: ``n_observations`` (in the files, read + refused), ``n_rejected`` (by reason:
   the files' reasons and the session's: gate, old, numerical, duplicate, ...), ``n_updates``,
   ``final_epoch_utc``, ``final_mean_gcrs_km`` (6), ``final_std_gcrs`` (6) of the last update (the
-  OEM's last state), ``consistent_with`` (null unless ``--truth-oem``: ``{"nees", "hpd_level",
-  "consistent", ...}`` of that truth at the last update; ``consistent`` = NEES <= 22.46 and HPD
-  level <= 0.999);
+  OEM's last state and covariance: with the consider share), ``final_std_gcrs_formal`` (the filter's
+  own), ``update_covariance`` (``{basis: "formal" | "formal+consider", consider: [{name, sigma,
+  units}], n_updates, n_with_consider, note}``: what every per-update covariance of the products
+  carries, :func:`add_consider_shares`), ``consistent_with`` (null unless ``--truth-oem``:
+  ``{"nees", "hpd_level", "consistent", "nees_with_consider", ...}`` of that truth at the last update;
+  ``nees`` and ``consistent`` (NEES <= 22.46 and HPD level <= 0.999) of the filter's own posterior,
+  ``nees_with_consider`` under the published covariance);
 * the batch fit's: ``n_used`` (observations used by the final fit; the filter's updates when no
   batch fit ran), ``n_refused`` (the observations it did not use, by reason: the files' reasons,
   ``duplicate``, ``gap``, ``outlier``), ``rms_arcsec`` ``{ra_cosdec, dec}`` of the used residuals,
@@ -64,6 +72,8 @@ Steps:
   ``sigma_dec_arcsec`` (1-sigma of the prediction, from the fit's covariance only),
   ``dra_cosdec_arcsec``, ``ddec_arcsec`` (observed minus predicted), ``d2`` (normalised with the
   prediction's and the observation's covariance));
+* ``span_cache``: the Moon/Sun span-fit cache of the process (:func:`hpgm_ros.astro.ephemeris.span_cache_info`:
+  ``hits``, ``misses``, ``evictions``, ``not_stored``, ``size``, ``max_size``, ``bytes``, ``max_bytes``);
 * the filter's model-adequacy monitor (:mod:`hpgm_ros.tracking.monitor`): ``monitor`` ``{status``
   (``ok`` | ``model_mismatch`` | ``maneuver``, at the last monitored update), ``statistic``,
   ``p_value``, ``n_model_mismatch``, ``n_maneuver``, ``q_km2_s3``, ``events`` (one per update whose
@@ -95,7 +105,7 @@ import numpy as np
 
 from hpgm_ros.analysis import models as _models
 from hpgm_ros.analysis.models import DYNAMICS_NAMES, FRAMES, build_models
-from hpgm_ros.analysis.orbit_fit import OrbitFit, arc_of, fit_orbit, predict_angles, residuals_of
+from hpgm_ros.analysis.orbit_fit import OrbitFit, OrbitFitConfig, arc_of, fit_orbit, predict_angles, residuals_of
 from hpgm_ros.astro.constants import ARCSEC_RAD
 from hpgm_ros.astro.frames import AUTHORS_EPOCH_UTC
 from hpgm_ros.astro.propagation import propagate_eci
@@ -112,7 +122,8 @@ from hpgm_ros.scenarios.factory import FRAMES_DEFINITIONS, FramesName
 from hpgm_ros.tracking.custody import CustodyConfig
 from hpgm_ros.tracking.session import SessionConfig, TrackingSession
 
-__all__ = ["JSON_KEYS", "FIT_KEYS", "TrackRun", "track_observations", "consider_covariance", "truth_table", "parse_epoch_arg",
+__all__ = ["JSON_KEYS", "FIT_KEYS", "TrackRun", "track_observations", "consider_covariance", "add_consider_shares",
+           "truth_table", "parse_epoch_arg",
            "add_arguments", "run", "TRACK_PARTICLES", "GATE_PROBABILITY", "CUSTODY_LOSS_STREAK", "MAX_GAP_S", "FORCE_MODELS"]
 
 #: Keys of the ``--json`` object (the filter's contract; more follow them).
@@ -164,6 +175,44 @@ class TrackRun:
     #: alarms: one ``{utc, update, status, statistic, p_value, innovation_d2, action}`` per update not ``ok``
     monitor: dict | None = None
     monitor_events: list = field(default_factory=list)
+    #: per update, the observations the filter had fused (``FilterState.history``: None when the
+    #: method keeps none) and whether older ones were folded into a prior (``history_prior``)
+    histories: list = field(default_factory=list)
+    history_folded: list = field(default_factory=list)
+    #: per update, the consider parameters' share (6, 6) of its covariance (:func:`add_consider_shares`;
+    #: None where it could not be computed) and the parameters (``{name, sigma, units}`` each)
+    consider_covs: list = field(default_factory=list)
+    consider: list = field(default_factory=list)
+    #: per update, :attr:`StepInfo.refined` (the history refit accepted / refused / None: not a refit
+    #: stage) and its ``refine_reason``
+    refined: list = field(default_factory=list)
+
+    def published_covs(self) -> list:
+        """Per update the covariance ``track`` publishes (OEM, OPM, ``final_std_gcrs``): the filter's
+        moment-matched posterior plus the consider share where there is one."""
+        if not self.consider_covs:
+            return list(self.covs)
+        return [c if s is None else c + s for c, s in zip(self.covs, self.consider_covs, strict=True)]
+
+    def basis(self) -> dict:
+        """The ``update_covariance`` JSON object: which covariance the per-update products carry."""
+        n = len(self.covs)
+        with_share = sum(1 for s in self.consider_covs if s is not None) if self.consider else 0
+        folded = sum(1 for f, s in zip(self.history_folded, self.consider_covs, strict=False) if f and s is not None)
+        if not self.consider:
+            basis, note = "formal", ("no consider parameter: the force model has J2 and the AMR is given (or the "
+                                     "dynamics have neither force, the CR3BP)")
+        elif with_share == n:
+            basis, note = "formal+consider", "every update carries the consider parameters' share"
+        else:
+            basis = "formal+consider" if with_share else "formal"
+            note = (f"{n - with_share} of {n} update(s) formal only (no observation history kept by the method, or "
+                    "the propagation through it failed): their covariance lacks the omitted forces' uncertainty")
+        if folded:
+            note += (f"; at {folded} update(s) the share is over the observations still in the filter's history "
+                     "(older ones were folded into its prior)")
+        return {"basis": basis, "consider": list(self.consider), "n_updates": n, "n_with_consider": int(with_share),
+                "note": note}
 
 
 def truth_table(path) -> tuple[list[UtcEpoch], np.ndarray, str]:
@@ -248,6 +297,10 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
             out.means.append(np.asarray(rec.mean, dtype=float))
             out.covs.append(np.asarray(rec.cov, dtype=float))
             out.mixtures.append(r.state.mixture)
+            keeps = bool(getattr(getattr(filt, "schedule", None), "keeps_history", False))
+            out.histories.append(tuple(r.state.history) if keeps else None)
+            out.history_folded.append(getattr(r.state, "history_prior", None) is not None)
+            out.refined.append((None, "") if r.info is None else (r.info.refined, r.info.refine_reason))
             out.nees.append(float(rec.nees))
             out.hpd.append(float(rec.truth_hpd))
         status = session.status()
@@ -320,6 +373,36 @@ def _later_residuals(fit: OrbitFit, filt, ms, later, res, sig, d2) -> None:
         if ok[k]:
             res[i] = filt.sensor.residual(ms[i].z, z[k])
             d2[i] = float(np.sum((res[i] / sig[i]) ** 2))
+
+
+def add_consider_shares(run_: TrackRun, *, amr_sigma: float) -> None:
+    """Fill ``run_.consider_covs`` and ``run_.consider``: the consider parameters' share of every
+    update's covariance (module docstring, step 5; docs/TRACKING_REAL.md). The parameters are those
+    of the filter's own dynamics (:func:`~hpgm_ros.analysis.orbit_fit.consider_models`: the AMR with
+    1-sigma ``amr_sigma`` m^2/kg, 0 for a given ``--amr``; J2 when the force model omits it; the
+    filter estimates neither, also with ``--estimate-amr``); each update's share is its own
+    sensitivity ``S = P G^T c`` over the observations it had fused, at its epoch, never above the
+    batch response of those observations where ``P`` is wider than their information
+    (:func:`~hpgm_ros.analysis.orbit_fit.consider_share`)."""
+    from hpgm_ros.analysis.orbit_fit import Consider, consider_models, consider_share
+
+    filt = run_.filter
+    run_.consider_covs, run_.consider = [], []
+    if filt is None or not run_.covs:
+        return
+    models = consider_models(filt.dynamics, amr=run_.models.get("amr_m2_per_kg"), amr_sigma=amr_sigma)
+    run_.consider = [Consider(name, sigma, np.zeros(6), moved, step).as_dict() for name, sigma, moved, step in models]
+    if not models:
+        run_.consider_covs = [None] * len(run_.covs)
+        return
+    cfg = filt.config
+    for e, mean, cov, hist in zip(run_.epochs, run_.means, run_.covs, run_.histories, strict=True):
+        share = None
+        if hist:
+            share = consider_share(mean, cov, e.seconds_since(run_.frame_epoch), hist, filt.sensor,
+                                   dynamics=filt.dynamics, model_for=filt.sensor_for, rtol=cfg.rtol, atol=cfg.atol,
+                                   models=models)
+        run_.consider_covs.append(None if share is None else 0.5 * (share + share.T))
 
 
 def consider_covariance(fit: OrbitFit, t_s: float, *, rtol: float, atol: float) -> np.ndarray | None:
@@ -836,21 +919,37 @@ def _write_products(args, plan: _Plan, run_: TrackRun, obs) -> None:
                 f"{args.frames}, dynamics {plan.dynamics}, force model {plan.force_model}"
                 + (f", AMR {run_.models['amr_m2_per_kg']:g} m^2/kg" if run_.models.get("amr_m2_per_kg") else ""),
                 "state and covariance: moment-matched mixture posterior "
-                "at each update epoch; full mixture in the hpgm_ros.mixture/1 JSON beside this file"]
+                "at each update epoch; full mixture in the hpgm_ros.mixture/1 JSON beside this file",
+                *_basis_comments(run_.basis())]
     if args.frames == "paper":
         comments.append("frames paper: the paper's GMST-only ECI (no precession/nutation), not a realised GCRF")
+    covs = run_.published_covs()
     try:
         if args.oem:
-            write_oem(run_.epochs, np.array(run_.means), run_.covs, args.oem, object_name=name, object_id=name,
+            write_oem(run_.epochs, np.array(run_.means), covs, args.oem, object_name=name, object_id=name,
                       ref_frame=args.ref_frame, comments=comments)
         if plan.mixture_out:
             write_mixture_json(run_.epochs, run_.mixtures, plan.mixture_out, object_name=name, object_id=name,
-                               ref_frame=args.ref_frame)
+                               ref_frame=args.ref_frame, consider_covs=run_.consider_covs or None,
+                               covariance_basis=run_.basis())
         if args.opm:
-            write_opm(run_.epochs[-1], run_.means[-1], run_.covs[-1], args.opm, object_name=name, object_id=name,
+            write_opm(run_.epochs[-1], run_.means[-1], covs[-1], args.opm, object_name=name, object_id=name,
                       ref_frame=args.ref_frame, comments=comments)
     except OSError as exc:
         raise _Refused(f"writing the products: {exc}") from None
+
+
+def _basis_comments(basis: dict) -> list[str]:
+    """The OEM/OPM COMMENT lines saying which covariance the blocks carry (formal or formal+consider)."""
+    if not basis["consider"]:
+        return [f"covariance basis: formal (the filter's own posterior; {basis['note']})"]
+    names = ", ".join(f"{c['name']} 1-sigma {c['sigma']:g} {c['units']}" for c in basis["consider"])
+    out = [f"covariance basis: {basis['basis']}: the filter's posterior plus the consider parameters' share "
+           f"({names}; Tapley, Schutz and Born 2004, 6.3), each update's own sensitivity over the observations "
+           "it had fused"]
+    if basis["n_with_consider"] != basis["n_updates"] or "folded" in basis["note"]:
+        out.append(f"covariance basis: {basis['note']}")
+    return out
 
 
 def _write_residuals(doc: dict, args, plan: _Plan, obs) -> None:
@@ -868,10 +967,11 @@ def _write_residuals(doc: dict, args, plan: _Plan, obs) -> None:
 
 def _add_filter_final(doc: dict, args, plan: _Plan, run_: TrackRun) -> None:
     """The filter's last update and the products written, into ``doc``."""
-    final_cov = run_.covs[-1]
+    final_cov = run_.published_covs()[-1]
     doc.update(final_epoch_utc=str(run_.epochs[-1]), final_mean_gcrs_km=_floats(run_.means[-1]),
                final_std_gcrs=_floats(np.sqrt(np.clip(np.diag(final_cov), 0.0, None))),
-               oem=args.oem, mixture=plan.mixture_out, opm=args.opm)
+               final_std_gcrs_formal=_floats(np.sqrt(np.clip(np.diag(run_.covs[-1]), 0.0, None))),
+               update_covariance=run_.basis(), oem=args.oem, mixture=plan.mixture_out, opm=args.opm)
 
 
 def _add_truth(doc: dict, args, run_: TrackRun, truth_at, truth_frame, final) -> None:
@@ -884,6 +984,14 @@ def _add_truth(doc: dict, args, run_: TrackRun, truth_at, truth_frame, final) ->
                               "consistent": bool(is_consistent(nees, hpd)) if have else None,
                               "n_epochs_with_truth": int(sum(math.isfinite(v) for v in run_.nees)),
                               "n_epochs_nees_le_22.46": int(sum(v <= 22.46 for v in run_.nees if math.isfinite(v)))}
+    t_last = truth_at(run_.epochs[-1])
+    if have and t_last is not None:   # the same truth under the covariance published (formal + consider)
+        e = np.asarray(t_last, float) - np.asarray(run_.means[-1], float)
+        try:
+            v = float(e @ np.linalg.solve(run_.published_covs()[-1], e))
+        except np.linalg.LinAlgError:
+            v = math.nan
+        doc["consistent_with"]["nees_with_consider"] = v if math.isfinite(v) else None
     if not have:
         doc["consistent_with"]["error"] = f"the truth OEM has no state within {TRUTH_MATCH_S} s of the final epoch"
     f_epoch, f_state, f_cov = final
@@ -941,6 +1049,8 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise _Refused(str(exc)) from None
     run_ = _filter_run(args, plan, obs, epoch, truth_at)
+    # a given --amr is the user's knowledge: no consider uncertainty on it
+    add_consider_shares(run_, amr_sigma=0.0 if args.amr is not None else OrbitFitConfig().consider_amr_sigma)
     rejected = file_rejected + run_.rejected
     doc = _base_document(args, results, run_, rejected, file_rejected, n_obs)
     if not run_.epochs:
@@ -955,6 +1065,9 @@ def _run(args: argparse.Namespace) -> int:
     _add_filter_final(doc, args, plan, run_)
     if truth_at is not None:
         _add_truth(doc, args, run_, truth_at, truth_frame, final)
+    from hpgm_ros.astro.ephemeris import span_cache_info
+
+    doc["span_cache"] = span_cache_info()   # the process's Moon/Sun span fits (astro/ephemeris.py)
     code = 0
     if not doc["fit_ok"]:
         code = 3

@@ -17,7 +17,9 @@ beside them as JSON; an OEM reader (for truth files and round trips).
   the OEM, and floats written with 17 significant digits (exact round trip). Schema
   ``hpgm_ros.mixture/1``:
   ``{"schema", "object_name", "object_id", "center_name", "ref_frame", "time_system": "UTC",
-  "units": {...}, "epochs": [{"epoch": ISO, "weights": [K], "means": [K][6], "covs": [K][6][6]}]}``.
+  "units": {...}, "epochs": [{"epoch": ISO, "weights": [K], "means": [K][6], "covs": [K][6][6]}]}``;
+  optionally ``"covariance_basis"`` (what the covariances carry) and per epoch ``"consider_cov"``
+  [6][6] (a share already added to every component's covariance: ``track``'s consider parameters).
 
 Numbers are written with 16 digits after the point in exponent form (17 significant digits), so
 a reader gets back the very float written.
@@ -220,11 +222,16 @@ def write_opm(epoch, mean_km, cov=None, path=None, *, object_name: str = "UNKNOW
 
 
 def write_mixture_json(epochs, mixtures, path=None, *, object_name: str = "UNKNOWN", object_id: str = "UNKNOWN",
-                       ref_frame: str = "GCRF", decimals: int = 9) -> str:
+                       ref_frame: str = "GCRF", decimals: int = 9, consider_covs=None,
+                       covariance_basis: dict | None = None) -> str:
     """The full mixture at each epoch as JSON (schema :data:`MIXTURE_SCHEMA`, see the module doc).
 
     ``mixtures[i]`` is a GaussianMixture (``weights (K,)``, ``means (K, 6)`` km, km/s,
-    ``covs (K, 6, 6)``) or a ``(weights, means, covs)`` tuple.
+    ``covs (K, 6, 6)``) or a ``(weights, means, covs)`` tuple. ``consider_covs[i]`` (6, 6) or None:
+    a covariance added to every component of epoch ``i`` (the mixture convolved with ``N(0, C)``:
+    its moment-matched covariance gains ``C``, the OEM's block), written as that epoch's
+    ``consider_cov`` (the components' own covariances are ``covs - consider_cov``);
+    ``covariance_basis``: a JSON object written as the document's ``covariance_basis``.
     """
     if ref_frame not in OEM_FRAMES:
         raise ValueError(f"ref_frame must be one of {OEM_FRAMES}, got {ref_frame!r}")
@@ -232,8 +239,11 @@ def write_mixture_json(epochs, mixtures, path=None, *, object_name: str = "UNKNO
     mix = list(mixtures)
     if len(mix) != len(eps):
         raise ValueError(f"{len(mix)} mixtures for {len(eps)} epochs")
+    extra = [None] * len(eps) if consider_covs is None else list(consider_covs)
+    if len(extra) != len(eps):
+        raise ValueError(f"{len(extra)} consider covariances for {len(eps)} epochs")
     records = []
-    for e, m in zip(eps, mix, strict=True):
+    for e, m, C in zip(eps, mix, extra, strict=True):
         w, mu, P = (m.weights, m.means, m.covs) if hasattr(m, "weights") else m
         w = np.asarray(w, dtype=float).reshape(-1)
         k = w.size
@@ -241,13 +251,22 @@ def write_mixture_json(epochs, mixtures, path=None, *, object_name: str = "UNKNO
         P = np.asarray(P, dtype=float).reshape(k, 6, 6)
         if not (np.all(np.isfinite(w)) and np.all(np.isfinite(mu)) and np.all(np.isfinite(P))):
             raise ValueError("mixture arrays must be finite")
-        records.append({"epoch": e.iso(decimals), "weights": [float(v) for v in w], "means": mu.tolist(),
-                        "covs": P.tolist()})
+        rec = {"epoch": e.iso(decimals), "weights": [float(v) for v in w], "means": mu.tolist()}
+        if C is not None:
+            C = np.asarray(C, dtype=float).reshape(6, 6)
+            if not np.all(np.isfinite(C)):
+                raise ValueError("consider covariances must be finite")
+            P = P + C[None]
+            rec["consider_cov"] = C.tolist()
+        rec["covs"] = P.tolist()
+        records.append(rec)
     doc = {"schema": MIXTURE_SCHEMA, "object_name": object_name, "object_id": object_id, "center_name": "EARTH",
            "ref_frame": ref_frame, "time_system": "UTC",
            "units": {"means": ["km", "km", "km", "km/s", "km/s", "km/s"],
                      "covs": "km**2, km**2/s, km**2/s**2 (as the OEM COVARIANCE blocks)"},
            "epochs": records}
+    if covariance_basis is not None:
+        doc["covariance_basis"] = covariance_basis
     text = json.dumps(doc, indent=1) + "\n"  # json writes floats with repr: exact round trip
     if path is not None:
         safe_write_text(path, text)
@@ -256,7 +275,8 @@ def write_mixture_json(epochs, mixtures, path=None, *, object_name: str = "UNKNO
 
 def read_mixture_json(path) -> dict:
     """Read :func:`write_mixture_json` output: the document with ``epochs[i]`` holding ``epoch``
-    (UtcEpoch), ``weights (K,)``, ``means (K, 6)``, ``covs (K, 6, 6)`` arrays."""
+    (UtcEpoch), ``weights (K,)``, ``means (K, 6)``, ``covs (K, 6, 6)`` arrays (and ``consider_cov``
+    (6, 6) where written)."""
     doc = json.loads(read_text_capped(path))
     if not isinstance(doc, dict) or doc.get("schema") != MIXTURE_SCHEMA:
         raise ValueError(f"{path}: not a {MIXTURE_SCHEMA} document")
@@ -266,6 +286,8 @@ def read_mixture_json(path) -> dict:
         k = r["weights"].size
         r["means"] = np.asarray(r["means"], dtype=float).reshape(k, 6)
         r["covs"] = np.asarray(r["covs"], dtype=float).reshape(k, 6, 6)
+        if r.get("consider_cov") is not None:
+            r["consider_cov"] = np.asarray(r["consider_cov"], dtype=float).reshape(6, 6)
     return doc
 
 
