@@ -112,6 +112,7 @@ def test_point_masses_publish_the_consider_share_at_every_update(arc, monkeypatc
     assert basis["basis"] == "formal+consider" and basis["n_with_consider"] == basis["n_updates"] == len(run_.covs)
     assert {c["name"] for c in basis["consider"]} == {"area_to_mass_m2_kg", "j2"}
     assert "covariance basis: formal+consider" in text
+    assert max(len(line) for line in text.splitlines()) <= 254     # KVN line length (CCSDS 502.0-B-3)
     assert len(seg.epochs) == len(run_.covs) and len(mix["epochs"]) == len(run_.covs)
     top = []
     for e, formal, rec in zip(seg.epochs, run_.covs, mix["epochs"], strict=True):

@@ -98,6 +98,7 @@ import math
 import pathlib
 import re
 import sys
+import textwrap
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -949,7 +950,8 @@ def _basis_comments(basis: dict) -> list[str]:
            "it had fused"]
     if basis["n_with_consider"] != basis["n_updates"] or "folded" in basis["note"]:
         out.append(f"covariance basis: {basis['note']}")
-    return out
+    # KVN lines stay short (CCSDS 502.0-B-3 caps them at 254 characters): one COMMENT per 100
+    return [part for line in out for part in textwrap.wrap(line, 100)]
 
 
 def _write_residuals(doc: dict, args, plan: _Plan, obs) -> None:
