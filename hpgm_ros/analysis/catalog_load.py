@@ -306,5 +306,8 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "duplicate_tracks": match["duplicate_tracks"], "mixed_tracks": match["mixed_tracks"],
         "foreign_detections": match["foreign_detections"], "objects_tracked": len(own),
         "particle_mode_tracks": int(n_particle_mode), "process_noise_tracks": int(n_noise),
+        # a lost worker's tracks (docs/CATALOG.md, "A lost worker"): the workers lost, each track's events
+        "workers_lost": [str(a) for a in getattr(executor, "lost", ()) or ()],
+        "track_events": {tr.id: list(tr.events) for tr in cat.manager.tracks if tr.events},
         "load_average_before": load_before, "load_average_after": load_after, "cpus": os.cpu_count()}
     return doc
