@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:9fe9aef8e3a1432848417b41fcfedc71a9bffdedf2670a203fad9748ef15c5c9",
-    "custom": "v2:fedcaa435f6b38b3bb495f0123cf9299a247149d9c5d984c1a7129a2df3d9987",
-    "node-defaults": "v2:246739768b43bb2ee32feadf230e73c0ceaaa7a6bdea166705d4811a7d4769d2",
+    "default": "v2:792df45c1475aade9888006405bd6836124884fe57763a1fd79d050e080f7ad7",
+    "custom": "v2:c786e689e335a211260d7467c1175345b7a343f7c562ac802ea34c90c348284b",
+    "node-defaults": "v2:cdd2129dbc172115d6c291c317c61281da2ce6e59c3ac3405608a94c1a9cd839",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -68,6 +68,11 @@ STEP_KEYS += ("monitor", "cov_ratio_to_batch_min")
 #: The posterior mean (moment-matched mixture; null without a posterior) and the truth at the
 #: update epoch, ECI km and km/s (the report's trajectories, hpgm_ros/analysis/report.py).
 STEP_KEYS += ("mean_inertial", "truth_inertial")
+#: The refinement's covering factors (null where not applied): ``refine_inflation`` the largest
+#: variance factor by which an accepted fit was widened at its own sigma points, ``refine_widening``
+#: that by which the kept posterior of a fit refused as not quadratic was widened to cover the
+#: fit's batch posterior (1.0: covered already).
+STEP_KEYS += ("refine_inflation", "refine_widening")
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -247,6 +252,8 @@ class StepRecord:
     cov_ratio_to_batch_min: float | None = None
     n_eff_components: float | None = None
     metrics_runtime_s: float = 0.0
+    refine_inflation: float | None = None
+    refine_widening: float | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -278,6 +285,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         n_particles=int(info.n_particles), n_lost=int(info.n_lost), fused=list(info.fused),
         fused_fraction=_num(info.fused_fraction), runtime_s=float(info.runtime_s),
         gate_d2=_num(info.gate_d2), gated=bool(info.gated),
+        refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 

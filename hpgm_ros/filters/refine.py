@@ -53,7 +53,8 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
-           "refine_mixture", "fold_into_prior", "cover_information", "MAX_RADIUS_KM", "MAX_SPEED_KM_S"]
+           "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "widen_to_cover",
+           "MAX_RADIUS_KM", "MAX_SPEED_KM_S"]
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
 #: (26 lunar distances, ~7x the radius of the Earth's Hill sphere, 1.5e6 km): it is not propagated
@@ -122,6 +123,25 @@ class RefineConfig:
         still unresolved along the line of sight), so no Gaussian at ``x*`` describes the
         posterior and the widened covariance would be a guess larger than any the data were
         checked against.  (Measured factors on the paper's scenarios: 1.1-1.45.)
+    cover_extend_sigma : when the covering at ``cover_sigma`` fires (a factor above
+        ``cover_min_inflation``: the information is not constant within that many sigmas), it
+        continues at the points ``x* +- cover_extend_sigma L e_i`` (in standard deviations of the
+        Laplace covariance): a draw of the posterior lies within +-1 sigma along a direction 68 %
+        of the time and within +-2 sigma 95 %, so information that falls across the first sigma
+        is covered where the truth can be (measured on the paper's NRHO seed 10, the first
+        accepted fit: 0.76x the bound at the truth at 1 sigma, 0.94x at 2; docs/RESULTS.md,
+        "Honest mid-pass", Fix 6).  If that would pass ``cover_max_inflation`` (or a point hits a
+        body) the ``cover_sigma`` covering stands.  Values <= ``cover_sigma`` turn it off.
+    floor_refused : when the fit is refused because its chi2 is not quadratic (a start passed the
+        chi-square test of the residuals but not the sigma-point check), the filter's posterior
+        that stands is widened (an affine map about its mean, :func:`widen_to_cover`) until its
+        covariance covers the batch posterior of that best accepted fit: the inverse of ``J^T J``
+        at the fit, the prior box's information (``diag(12 / width^2)`` at the first epoch)
+        included, widened as an accepted fit is (:func:`cover_information`).  A
+        recursive posterior narrower than the information the data hold along some direction
+        is a claim the data do not make (docs/RESULTS.md, "Honest mid-pass", Fix 6); widenings
+        below ``cover_min_inflation`` in variance are not applied.  False: the posterior stands
+        as the inner stage left it.
     """
 
     min_observations: int = 4
@@ -138,12 +158,16 @@ class RefineConfig:
     cover_sigma: float = 1.0
     cover_min_inflation: float = 1.1
     cover_max_inflation: float = 9.0
+    cover_extend_sigma: float = 2.0
+    floor_refused: bool = True
 
     def __post_init__(self) -> None:
         if not (self.cover_sigma >= 0.0 and self.cover_min_inflation >= 1.0):
             raise ValueError("refine cover_sigma must be >= 0 and cover_min_inflation >= 1")
         if not self.cover_max_inflation >= self.cover_min_inflation:   # NaN refused too
             raise ValueError("refine cover_max_inflation must be >= cover_min_inflation")
+        if not self.cover_extend_sigma >= 0.0:
+            raise ValueError(f"refine cover_extend_sigma must be >= 0, got {self.cover_extend_sigma}")
         if self.min_observations < 4:
             raise ValueError(f"refine min_observations must be >= 4, got {self.min_observations}")
         if self.max_iterations < 1 or self.max_history < self.min_observations:
@@ -388,19 +412,25 @@ class RefinedMixture:
     iterations: int
     #: the largest variance factor :func:`cover_information` applied to a returned component (1 = none)
     inflation: float = 1.0
+    #: refused as not quadratic with ``RefineConfig.floor_refused``: the batch posterior the kept
+    #: posterior must cover, ``(mean (6,), cov (6, 6))`` ECI km, km/s at ``t_s`` (None otherwise)
+    floor: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AnglesModel,
                    config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
                    model_for=None, particles: np.ndarray | None = None, labels: np.ndarray | None = None,
-                   covs: np.ndarray | None = None, prior: HistoryPrior | None = None) -> RefinedMixture:
+                   covs: np.ndarray | None = None, prior: HistoryPrior | None = None,
+                   box: HistoryPrior | None = None) -> RefinedMixture:
     """Refine a mixture (weights (K,), means (K, 6), ECI at ``t_s``) over ``history``
     (``dynamics``, ``model_for``: as :func:`history_residuals`).
 
     ``particles`` (N, 6, ECI at ``t_s``) with their component ``labels`` (N,) and the component
     ``covs`` (K, 6, 6), when given, supply the fallback starts of components whose mean hits a
     body (:class:`RefineConfig` ``fallback_starts``).  ``prior``: the information of observations
-    dropped from ``history`` (:class:`HistoryPrior`), part of every fit."""
+    dropped from ``history`` (:class:`HistoryPrior`), part of every fit.  ``box``: the prior box
+    as a pseudo-prior at the first epoch (:func:`box_prior`), used only for the ``floor`` of a fit
+    refused as not quadratic when there is no ``prior`` (never in the fit itself)."""
     if len(history) < config.min_observations:
         return RefinedMixture(None, None, None, "too few observations", 0.0, np.nan, np.nan, 0)
     w = np.asarray(weights, dtype=float)
@@ -418,8 +448,13 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
         coverage = float(w[acc | rejected].sum())
     best = float(np.min(fit.chi2))
     if not acc.any():
-        reason = "no start passed the chi-square test" if not fit.accepted.any() else "chi2 not quadratic (nonlinear)"
-        return RefinedMixture(None, None, None, reason, coverage, best, fit.threshold, fit.iterations)
+        if not fit.accepted.any():
+            return RefinedMixture(None, None, None, "no start passed the chi-square test", coverage, best,
+                                  fit.threshold, fit.iterations)
+        floor = (_refused_floor(fit, t_s, history, sensor, config, hr if prior is not None or box is None
+                                else {**hr, "prior": box}) if config.floor_refused else None)
+        return RefinedMixture(None, None, None, "chi2 not quadratic (nonlinear)", coverage, best, fit.threshold,
+                              fit.iterations, floor=floor)
     if coverage < config.min_coverage:
         return RefinedMixture(None, None, None, f"undecided starts carry {1.0 - coverage:.3f} of the weight "
                               f"({int(acc.sum())} accepted, {int(rejected.sum())} rejected of {acc.size})",
@@ -446,6 +481,8 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
                           fit.iterations, float(inflation.max()))
 
 
+
+
 def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, sensor: AnglesModel,
                       config: RefineConfig, hr: dict) -> tuple[np.ndarray | None, float]:
     """``(cov', inflation)``: ``cov`` (6, 6) of a fitted Gaussian at ``mean`` (ECI km, km/s at
@@ -464,17 +501,44 @@ def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, se
     there to compare).  ``(None, factor)`` when the widening would exceed
     ``config.cover_max_inflation`` (``factor`` a lower bound of it, inf when a point's information
     is singular along a direction): the caller refuses the fit rather than accept an unbounded
-    covariance."""
+    covariance.  When that first covering widened (a factor above ``config.cover_min_inflation``),
+    a second pass from its ``W`` covers the points ``mean +- config.cover_extend_sigma L e_i``
+    as well (kept only within the cap; the first covering stands otherwise)."""
     c = config.cover_sigma
     if c <= 0.0:
         return cov, 1.0
     L = np.linalg.cholesky(cov)
+    cap = config.cover_max_inflation
+    W = _cover_pass(np.eye(6), L, mean, c, t_s, history, sensor, hr, cap)
+    if W is None:
+        return cov, 1.0
+    inflation = float(np.linalg.eigvalsh(W)[-1])
+    if not inflation <= cap:
+        return None, inflation
+    if not inflation > config.cover_min_inflation:
+        return cov, 1.0
+    if config.cover_extend_sigma > c:
+        # the information is not constant within c sigma (the covering fired): cover it out to
+        # cover_extend_sigma too, where a draw of the posterior lies along a direction 95 % of the time
+        W2 = _cover_pass(W, L, mean, config.cover_extend_sigma, t_s, history, sensor, hr, cap)
+        if W2 is not None and float(np.linalg.eigvalsh(W2)[-1]) <= cap:   # else the c-sigma covering stands
+            W = W2
+            inflation = float(np.linalg.eigvalsh(W)[-1])
+    out = L @ W @ L.T
+    return 0.5 * (out + out.T), inflation
+
+
+def _cover_pass(W: np.ndarray, L: np.ndarray, mean: np.ndarray, c: float, t_s: float, history, sensor: AnglesModel,
+                hr: dict, cap: float) -> np.ndarray | None:
+    """One covering pass of :func:`cover_information`: ``W`` (6, 6, in the coordinates whitened
+    by ``L``) widened in turn to cover the inverse information at each of ``mean +- c L e_i``.
+    None when a point hits a body; a ``W`` with an eigenvalue above ``cap`` (at least that
+    direction's factor; ``inf`` on its diagonal where a point has no information along it) as soon
+    as one step passes it."""
     pts = mean[None, :] + c * np.concatenate([L.T, -L.T])          # (12, 6): rows are +- c L e_i
     _, J, ok = history_residuals(pts, t_s, history, sensor, **hr)
     if not ok.all():
-        return cov, 1.0
-    W = np.eye(6)
-    cap = config.cover_max_inflation
+        return None
     for Jp in J:   # 12 points, sequential covering (each step only widens W)
         K = np.linalg.cholesky(W)
         mu, U = np.linalg.eigh(K.T @ (L.T @ (Jp.T @ Jp) @ L) @ K)
@@ -482,16 +546,61 @@ def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, se
             grow = np.maximum(1.0, 1.0 / np.clip(mu, 0.0, None))     # inf where a direction has no information
         # W >= I throughout, so its largest eigenvalue after this step is >= max(grow): past the cap already
         if not grow.max() <= cap:
-            return None, float(grow.max())
+            return np.diag(np.full(6, float(grow.max())))
         W = (K @ U) @ np.diag(grow) @ (K @ U).T
         W = 0.5 * (W + W.T)
-    inflation = float(np.linalg.eigvalsh(W)[-1])
-    if not inflation <= cap:
-        return None, inflation
-    if not inflation > config.cover_min_inflation:
-        return cov, 1.0
-    out = L @ W @ L.T
-    return 0.5 * (out + out.T), inflation
+    return W
+
+
+def box_prior(box, t_s: float) -> HistoryPrior:
+    """The uniform prior box (``lo``, ``hi`` (6,) ECI km, km/s) at epoch ``t_s`` (s) as a Gaussian
+    pseudo-prior of its mean and covariance ``diag(width^2 / 12)`` (the information the CRLB of
+    :mod:`hpgm_ros.analysis.crlb` gives it)."""
+    lo, hi = np.asarray(box.lo, dtype=float), np.asarray(box.hi, dtype=float)
+    return HistoryPrior(float(t_s), 0.5 * (lo + hi), np.diag(np.sqrt(12.0) / (hi - lo)), np.zeros(6), 0)
+
+
+def _refused_floor(fit: HistoryFit, t_s: float, history, sensor: AnglesModel, config: RefineConfig,
+                   hr: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """The batch posterior of the best (lowest chi2) start that passed the chi-square test, for a
+    fit refused as not quadratic: ``(x*, cov)`` with ``cov`` the inverse of ``J^T J`` at ``x*``
+    (``hr``'s prior rows included) widened by :func:`cover_information` (the plain inverse when
+    the widening would pass its cap).  None when it is not a finite positive definite matrix."""
+    cand = np.flatnonzero(fit.accepted & np.isfinite(fit.chi2))
+    if cand.size == 0:
+        return None
+    i = int(cand[np.argmin(fit.chi2[cand])])
+    x = fit.means[i]
+    _, J, ok = history_residuals(x[None, :], t_s, history, sensor, **hr)
+    if not ok[0]:
+        return None
+    try:
+        cov = _scaled_inv((J[0].T @ J[0])[None])[0]
+        if not (np.all(np.isfinite(cov)) and np.linalg.eigvalsh(cov)[0] > 0.0):
+            return None
+        covered, _ = cover_information(x, cov, t_s, history, sensor, config, hr)
+    except np.linalg.LinAlgError:
+        return None
+    return x.copy(), (cov if covered is None else covered)
+
+
+def widen_to_cover(P: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(T, factor)``: the smallest symmetric widening ``T`` (6, 6) in the metric of ``P`` with
+    ``T P T^T >= F`` (covariances (6, 6), ECI km, km/s): in the coordinates whitened by ``P``
+    (``P = L L^T``, both first scaled by ``sqrt(diag(P))``) the eigen-directions of ``L^-1 F L^-T``
+    with eigenvalue ``g > 1`` are stretched by ``sqrt(g)`` and the others left alone, so
+    ``T P T^T = L U diag(max(1, g)) U^T L^T``.  ``factor`` is the largest ``g`` (the variance
+    factor along the widened direction; <= 1: ``F`` already covered, ``T`` the identity)."""
+    d = np.sqrt(np.diag(P))
+    Ps, Fs = P / np.outer(d, d), F / np.outer(d, d)
+    L = np.linalg.cholesky(0.5 * (Ps + Ps.T))
+    Li = np.linalg.inv(L)
+    g, U = np.linalg.eigh(Li @ (0.5 * (Fs + Fs.T)) @ Li.T)
+    factor = float(g[-1])
+    if not factor > 1.0:
+        return np.eye(P.shape[0]), factor
+    Ts = L @ U @ np.diag(np.sqrt(np.maximum(1.0, g))) @ U.T @ Li
+    return d[:, None] * Ts / d[None, :], factor
 
 
 def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sensor: AnglesModel,

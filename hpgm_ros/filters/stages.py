@@ -61,7 +61,14 @@ from hpgm_ros.filters.pgm1 import (
 )
 from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
-from hpgm_ros.filters.refine import HistoryPrior, RefineConfig, fold_into_prior, refine_mixture
+from hpgm_ros.filters.refine import (
+    HistoryPrior,
+    RefineConfig,
+    box_prior,
+    fold_into_prior,
+    refine_mixture,
+    widen_to_cover,
+)
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.protocols import AnglesModel
@@ -138,6 +145,10 @@ class StepInfo:
     #: was widened to cover the information at its own sigma points (1.0 = the Laplace fit itself;
     #: :func:`~hpgm_ros.filters.refine.cover_information`)
     refine_inflation: float | None = None
+    #: :class:`RefineStage`, fit refused as not quadratic (``RefineConfig.floor_refused``): the
+    #: largest variance factor by which the kept posterior was widened to cover that fit's batch
+    #: posterior (1.0 = it covered it already, or by less than ``cover_min_inflation``; None = no floor)
+    refine_widening: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
     #: components above the stage's ``max_linearization_error`` (None where not measured)
@@ -585,6 +596,23 @@ class RefineStage:
     def name(self) -> str:
         return self.inner.name
 
+    def _widened(self, state, floor_cov: np.ndarray):
+        """``(state', factor)``: the posterior (mixture and particles alike) mapped by
+        ``x -> m + T (x - m)`` about its mean ``m`` (:func:`~hpgm_ros.filters.refine.widen_to_cover`)
+        so that its covariance covers ``floor_cov``; unchanged when the largest variance factor is
+        at most ``config.cover_min_inflation`` (or the covariance is not positive definite)."""
+        mix = state.mixture
+        m, P = mix.moment_match()
+        try:
+            T, factor = widen_to_cover(P, floor_cov)
+        except np.linalg.LinAlgError:
+            return state, None
+        if not factor > self.config.cover_min_inflation:
+            return state, 1.0
+        post = mix.transform(T, m - T @ m)
+        particles = m + (state.particles - m) @ T.T
+        return replace(state, mixture=post, particles=particles), factor
+
     def _prior_after(self, state, measurement, ctx) -> tuple[HistoryPrior | None, str]:
         """The history prior once ``measurement`` is appended (the observations pushed out of the
         history folded in), and "" or why no fit can use it."""
@@ -624,15 +652,23 @@ class RefineStage:
         if info.stage != self.inner.name:   # the inner stage fell back (PGM-I -> PGM-II): no undecided extension
             config = replace(config, max_iterations_undecided=config.max_iterations)
         try:
+            # the prior box as a Gaussian at the first epoch (the floor of a refused fit only), while
+            # the history still starts at the first observation
+            box = (box_prior(ens.prior_box, history[0].t_s)
+                   if prior is None and state.n_updates == len(state.history) and config.floor_refused else None)
             res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, config,
                                  rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
-                                 covs=mix.covs, prior=prior)
+                                 covs=mix.covs, prior=prior, box=box)
         except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
             return new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})")
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
         if res.weights is None:
-            return new, replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
+            info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
+            if res.floor is not None:
+                new, factor = self._widened(new, res.floor[1])
+                info = replace(info, refine_widening=factor)
+            return new, info
         post = GaussianMixture.from_components(res.weights, res.means, res.covs, regularize=True)
         particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
         new = replace(new, particles=particles, labels=labels, mixture=post)
