@@ -29,7 +29,10 @@ Accepted solutions that coincide (Mahalanobis d2 below ``merge_d2``) are merged,
 weighted by their Laplace evidence ``exp(-chi2 / 2) sqrt(det A^-1)``.  Each kept Gaussian is then
 widened where the information ``J^T J`` at its own one-sigma points is smaller than at ``x*``
 (:func:`cover_information`; measured on the paper's NRHO, seed 3, the first accepted fit: the
-Laplace covariance was 0.67x the bound at the truth along one direction, 0.84x after).
+Laplace covariance was 0.67x the bound at the truth along one direction, 0.84x after), and out
+to two sigmas when that covering fired.  A fit refused only because its chi2 is not quadratic
+reports its batch posterior (``RefinedMixture.floor``), which the caller's posterior must cover
+(:func:`spread_to_cover`).
 Pure numpy/scipy.
 
 A history of bounded length (``max_history``) drops its oldest observations; their information is
@@ -53,7 +56,7 @@ from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
-           "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "widen_to_cover",
+           "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "spread_to_cover",
            "MAX_RADIUS_KM", "MAX_SPEED_KM_S"]
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
@@ -134,14 +137,17 @@ class RefineConfig:
         body) the ``cover_sigma`` covering stands.  Values <= ``cover_sigma`` turn it off.
     floor_refused : when the fit is refused because its chi2 is not quadratic (a start passed the
         chi-square test of the residuals but not the sigma-point check), the filter's posterior
-        that stands is widened (an affine map about its mean, :func:`widen_to_cover`) until its
-        covariance covers the batch posterior of that best accepted fit: the inverse of ``J^T J``
+        that stands is convolved with the Gaussian of the spread it lacks (:func:`spread_to_cover`:
+        each component's covariance grows by the same ``Q``, each particle by a draw of it) until
+        its covariance covers the batch posterior of that best accepted fit: the inverse of ``J^T J``
         at the fit, the prior box's information (``diag(12 / width^2)`` at the first epoch)
         included, widened as an accepted fit is (:func:`cover_information`).  A
         recursive posterior narrower than the information the data hold along some direction
-        is a claim the data do not make (docs/RESULTS.md, "Honest mid-pass", Fix 6); widenings
-        below ``cover_min_inflation`` in variance are not applied.  False: the posterior stands
-        as the inner stage left it.
+        is a claim the data do not make (docs/RESULTS.md, "Honest mid-pass", Fix 6).  Widenings
+        below ``cover_min_inflation`` or above ``cover_max_inflation`` in variance are not applied
+        (beyond the covering's bound the Laplace posterior of a fit that is not quadratic does not
+        describe the data: factors of 22-84 after 4-5 observations, which misplaced the next
+        PGM-I posteriors).  False: the posterior stands as the inner stage left it.
     """
 
     min_observations: int = 4
@@ -509,7 +515,9 @@ def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, se
         return cov, 1.0
     L = np.linalg.cholesky(cov)
     cap = config.cover_max_inflation
-    W = _cover_pass(np.eye(6), L, mean, c, t_s, history, sensor, hr, cap)
+    W, past = _cover_pass(np.eye(6), L, mean, c, t_s, history, sensor, hr, cap)
+    if past is not None:
+        return None, past
     if W is None:
         return cov, 1.0
     inflation = float(np.linalg.eigvalsh(W)[-1])
@@ -520,8 +528,8 @@ def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, se
     if config.cover_extend_sigma > c:
         # the information is not constant within c sigma (the covering fired): cover it out to
         # cover_extend_sigma too, where a draw of the posterior lies along a direction 95 % of the time
-        W2 = _cover_pass(W, L, mean, config.cover_extend_sigma, t_s, history, sensor, hr, cap)
-        if W2 is not None and float(np.linalg.eigvalsh(W2)[-1]) <= cap:   # else the c-sigma covering stands
+        W2, past = _cover_pass(W, L, mean, config.cover_extend_sigma, t_s, history, sensor, hr, cap)
+        if W2 is not None and past is None and float(np.linalg.eigvalsh(W2)[-1]) <= cap:   # else the c-sigma covering stands
             W = W2
             inflation = float(np.linalg.eigvalsh(W)[-1])
     out = L @ W @ L.T
@@ -529,16 +537,16 @@ def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, se
 
 
 def _cover_pass(W: np.ndarray, L: np.ndarray, mean: np.ndarray, c: float, t_s: float, history, sensor: AnglesModel,
-                hr: dict, cap: float) -> np.ndarray | None:
-    """One covering pass of :func:`cover_information`: ``W`` (6, 6, in the coordinates whitened
-    by ``L``) widened in turn to cover the inverse information at each of ``mean +- c L e_i``.
-    None when a point hits a body; a ``W`` with an eigenvalue above ``cap`` (at least that
-    direction's factor; ``inf`` on its diagonal where a point has no information along it) as soon
-    as one step passes it."""
+                hr: dict, cap: float) -> tuple[np.ndarray | None, float | None]:
+    """One covering pass of :func:`cover_information`: ``(W', None)`` with ``W`` (6, 6, in the
+    coordinates whitened by ``L``) widened in turn to cover the inverse information at each of
+    ``mean +- c L e_i``; ``(None, None)`` when a point hits a body; ``(None, factor)`` as soon as
+    one step's factor passes ``cap`` (a lower bound of the whole widening; inf where a point has
+    no information along a direction)."""
     pts = mean[None, :] + c * np.concatenate([L.T, -L.T])          # (12, 6): rows are +- c L e_i
     _, J, ok = history_residuals(pts, t_s, history, sensor, **hr)
     if not ok.all():
-        return None
+        return None, None
     for Jp in J:   # 12 points, sequential covering (each step only widens W)
         K = np.linalg.cholesky(W)
         mu, U = np.linalg.eigh(K.T @ (L.T @ (Jp.T @ Jp) @ L) @ K)
@@ -546,10 +554,10 @@ def _cover_pass(W: np.ndarray, L: np.ndarray, mean: np.ndarray, c: float, t_s: f
             grow = np.maximum(1.0, 1.0 / np.clip(mu, 0.0, None))     # inf where a direction has no information
         # W >= I throughout, so its largest eigenvalue after this step is >= max(grow): past the cap already
         if not grow.max() <= cap:
-            return np.diag(np.full(6, float(grow.max())))
+            return None, float(grow.max())
         W = (K @ U) @ np.diag(grow) @ (K @ U).T
         W = 0.5 * (W + W.T)
-    return W
+    return W, None
 
 
 def box_prior(box, t_s: float) -> HistoryPrior:
@@ -584,23 +592,20 @@ def _refused_floor(fit: HistoryFit, t_s: float, history, sensor: AnglesModel, co
     return x.copy(), (cov if covered is None else covered)
 
 
-def widen_to_cover(P: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, float]:
-    """``(T, factor)``: the smallest symmetric widening ``T`` (6, 6) in the metric of ``P`` with
-    ``T P T^T >= F`` (covariances (6, 6), ECI km, km/s): in the coordinates whitened by ``P``
+def spread_to_cover(P: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(S, factor)``: the smallest added covariance ``Q = S S^T`` (positive semi-definite) with
+    ``P + Q >= F`` (covariances (6, 6), ECI km, km/s): in the coordinates whitened by ``P``
     (``P = L L^T``, both first scaled by ``sqrt(diag(P))``) the eigen-directions of ``L^-1 F L^-T``
-    with eigenvalue ``g > 1`` are stretched by ``sqrt(g)`` and the others left alone, so
-    ``T P T^T = L U diag(max(1, g)) U^T L^T``.  ``factor`` is the largest ``g`` (the variance
-    factor along the widened direction; <= 1: ``F`` already covered, ``T`` the identity)."""
+    with eigenvalue ``g > 1`` get ``g - 1``, the others nothing, so ``P + Q = L U diag(max(1, g))
+    U^T L^T``.  ``factor`` is the largest ``g`` (the variance factor along the widened direction;
+    <= 1: ``F`` already covered, ``S`` zero)."""
     d = np.sqrt(np.diag(P))
     Ps, Fs = P / np.outer(d, d), F / np.outer(d, d)
     L = np.linalg.cholesky(0.5 * (Ps + Ps.T))
     Li = np.linalg.inv(L)
     g, U = np.linalg.eigh(Li @ (0.5 * (Fs + Fs.T)) @ Li.T)
-    factor = float(g[-1])
-    if not factor > 1.0:
-        return np.eye(P.shape[0]), factor
-    Ts = L @ U @ np.diag(np.sqrt(np.maximum(1.0, g))) @ U.T @ Li
-    return d[:, None] * Ts / d[None, :], factor
+    Ss = L @ U @ np.diag(np.sqrt(np.maximum(g, 1.0) - 1.0))
+    return d[:, None] * Ss, float(g[-1])
 
 
 def _fallback_starts(bad: np.ndarray, fit: HistoryFit, t_s: float, history, sensor: AnglesModel,

@@ -67,7 +67,7 @@ from hpgm_ros.filters.refine import (
     box_prior,
     fold_into_prior,
     refine_mixture,
-    widen_to_cover,
+    spread_to_cover,
 )
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
 from hpgm_ros.sensors.measurement import AnglesMeasurement
@@ -147,7 +147,8 @@ class StepInfo:
     refine_inflation: float | None = None
     #: :class:`RefineStage`, fit refused as not quadratic (``RefineConfig.floor_refused``): the
     #: largest variance factor by which the kept posterior was widened to cover that fit's batch
-    #: posterior (1.0 = it covered it already, or by less than ``cover_min_inflation``; None = no floor)
+    #: posterior (1.0 = not widened: it covered it already, by less than ``cover_min_inflation``, or
+    #: the factor needed exceeds ``cover_max_inflation``; None = no floor formed)
     refine_widening: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
@@ -581,6 +582,12 @@ class RefineStage:
     history's gaps: on the L2 (seed 1, 5,000 particles) 113 of the 145 s of CPU of such an update,
     and its refit was still refused at updates 4-5 (docs/RESULTS.md, "Honest mid-pass", Fix 4).
     The fallback's posterior (consistent) stands instead.
+
+    A fit refused because its chi2 is not quadratic (``RefineConfig.floor_refused``) still has a
+    start that passed the residual test; its batch posterior (the Laplace covariance with the prior
+    box's information while the history starts at the first observation, covered) is a floor: the
+    inner stage's posterior that stands is convolved with the Gaussian of the spread it lacks until
+    its covariance covers it (``StepInfo.refine_widening``; docs/RESULTS.md, "Honest mid-pass", Fix 6).
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -596,21 +603,29 @@ class RefineStage:
     def name(self) -> str:
         return self.inner.name
 
-    def _widened(self, state, floor_cov: np.ndarray):
-        """``(state', factor)``: the posterior (mixture and particles alike) mapped by
-        ``x -> m + T (x - m)`` about its mean ``m`` (:func:`~hpgm_ros.filters.refine.widen_to_cover`)
-        so that its covariance covers ``floor_cov``; unchanged when the largest variance factor is
-        at most ``config.cover_min_inflation`` (or the covariance is not positive definite)."""
+    def _widened(self, state, floor_cov: np.ndarray, rng: np.random.Generator):
+        """``(state', factor)``: the posterior convolved with the Gaussian ``N(0, Q)`` of the spread
+        it lacks, ``Q`` the smallest with ``P + Q >= floor_cov`` (``P`` its covariance;
+        :func:`~hpgm_ros.filters.refine.spread_to_cover`): every component's covariance grows by
+        ``Q`` (means, weights kept) and every particle moves by a draw of ``N(0, Q)`` from ``rng``.
+        Unchanged (no draw, factor 1.0) when the largest variance factor is at most
+        ``config.cover_min_inflation`` or above ``config.cover_max_inflation``, or (factor None)
+        when ``P`` is not positive definite."""
         mix = state.mixture
-        m, P = mix.moment_match()
+        _, P = mix.moment_match()
         try:
-            T, factor = widen_to_cover(P, floor_cov)
+            S, factor = spread_to_cover(P, floor_cov)
         except np.linalg.LinAlgError:
             return state, None
-        if not factor > self.config.cover_min_inflation:
+        if not self.config.cover_min_inflation < factor <= self.config.cover_max_inflation:
+            # beyond the covering's own bound the fit's Laplace posterior does not describe the
+            # data (a range still unresolved: measured 22-84 after 4-5 observations), and a PGM-I
+            # update across components that wide misplaced the next posteriors (NRHO seed 5: HPD
+            # 1.0000 at updates 6-7 after a widening of 84 at 4): the posterior stands
             return state, 1.0
-        post = mix.transform(T, m - T @ m)
-        particles = m + (state.particles - m) @ T.T
+        Q = S @ S.T
+        post = GaussianMixture(mix.weights, mix.means, mix.covs + 0.5 * (Q + Q.T)[None])
+        particles = state.particles + rng.standard_normal(state.particles.shape) @ S.T
         return replace(state, mixture=post, particles=particles), factor
 
     def _prior_after(self, state, measurement, ctx) -> tuple[HistoryPrior | None, str]:
@@ -666,7 +681,7 @@ class RefineStage:
         if res.weights is None:
             info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
             if res.floor is not None:
-                new, factor = self._widened(new, res.floor[1])
+                new, factor = self._widened(new, res.floor[1], rng)
                 info = replace(info, refine_widening=factor)
             return new, info
         post = GaussianMixture.from_components(res.weights, res.means, res.covs, regularize=True)
