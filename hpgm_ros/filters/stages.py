@@ -61,7 +61,14 @@ from hpgm_ros.filters.pgm1 import (
 )
 from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
-from hpgm_ros.filters.refine import HistoryPrior, RefineConfig, fold_into_prior, refine_mixture
+from hpgm_ros.filters.refine import (
+    HistoryPrior,
+    RefineConfig,
+    box_prior,
+    fold_into_prior,
+    refine_mixture,
+    spread_to_cover,
+)
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.protocols import AnglesModel
@@ -138,6 +145,11 @@ class StepInfo:
     #: was widened to cover the information at its own sigma points (1.0 = the Laplace fit itself;
     #: :func:`~hpgm_ros.filters.refine.cover_information`)
     refine_inflation: float | None = None
+    #: :class:`RefineStage`, fit refused as not quadratic (``RefineConfig.floor_refused``): the
+    #: largest variance factor by which the kept posterior was widened to cover that fit's batch
+    #: posterior (1.0 = not widened: it covered it already, by less than ``cover_min_inflation``, or
+    #: the factor needed exceeds ``cover_max_inflation``; None = no floor formed)
+    refine_widening: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
     #: components above the stage's ``max_linearization_error`` (None where not measured)
@@ -570,6 +582,12 @@ class RefineStage:
     history's gaps: on the L2 (seed 1, 5,000 particles) 113 of the 145 s of CPU of such an update,
     and its refit was still refused at updates 4-5 (docs/RESULTS.md, "Honest mid-pass", Fix 4).
     The fallback's posterior (consistent) stands instead.
+
+    A fit refused because its chi2 is not quadratic (``RefineConfig.floor_refused``) still has a
+    start that passed the residual test; its batch posterior (the Laplace covariance with the prior
+    box's information while the history starts at the first observation, covered) is a floor: the
+    inner stage's posterior that stands is convolved with the Gaussian of the spread it lacks until
+    its covariance covers it (``StepInfo.refine_widening``; docs/RESULTS.md, "Honest mid-pass", Fix 6).
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -584,6 +602,31 @@ class RefineStage:
     @property
     def name(self) -> str:
         return self.inner.name
+
+    def _widened(self, state, floor_cov: np.ndarray, rng: np.random.Generator):
+        """``(state', factor)``: the posterior convolved with the Gaussian ``N(0, Q)`` of the spread
+        it lacks, ``Q`` the smallest with ``P + Q >= floor_cov`` (``P`` its covariance;
+        :func:`~hpgm_ros.filters.refine.spread_to_cover`): every component's covariance grows by
+        ``Q`` (means, weights kept) and every particle moves by a draw of ``N(0, Q)`` from ``rng``.
+        Unchanged (no draw, factor 1.0) when the largest variance factor is at most
+        ``config.cover_min_inflation`` or above ``config.cover_max_inflation``, or (factor None)
+        when ``P`` is not positive definite."""
+        mix = state.mixture
+        _, P = mix.moment_match()
+        try:
+            S, factor = spread_to_cover(P, floor_cov)
+        except np.linalg.LinAlgError:
+            return state, None
+        if not self.config.cover_min_inflation < factor <= self.config.cover_max_inflation:
+            # beyond the covering's own bound the fit's Laplace posterior does not describe the
+            # data (a range still unresolved: measured 22-84 after 4-5 observations), and a PGM-I
+            # update across components that wide misplaced the next posteriors (NRHO seed 5: HPD
+            # 1.0000 at updates 6-7 after a widening of 84 at 4): the posterior stands
+            return state, 1.0
+        Q = S @ S.T
+        post = GaussianMixture(mix.weights, mix.means, mix.covs + 0.5 * (Q + Q.T)[None])
+        particles = state.particles + rng.standard_normal(state.particles.shape) @ S.T
+        return replace(state, mixture=post, particles=particles), factor
 
     def _prior_after(self, state, measurement, ctx) -> tuple[HistoryPrior | None, str]:
         """The history prior once ``measurement`` is appended (the observations pushed out of the
@@ -624,15 +667,23 @@ class RefineStage:
         if info.stage != self.inner.name:   # the inner stage fell back (PGM-I -> PGM-II): no undecided extension
             config = replace(config, max_iterations_undecided=config.max_iterations)
         try:
+            # the prior box as a Gaussian at the first epoch (the floor of a refused fit only), while
+            # the history still starts at the first observation
+            box = (box_prior(ens.prior_box, history[0].t_s)
+                   if prior is None and state.n_updates == len(state.history) and config.floor_refused else None)
             res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, config,
                                  rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
-                                 covs=mix.covs, prior=prior)
+                                 covs=mix.covs, prior=prior, box=box)
         except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
             return new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})")
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
         if res.weights is None:
-            return new, replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
+            info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
+            if res.floor is not None:
+                new, factor = self._widened(new, res.floor[1], rng)
+                info = replace(info, refine_widening=factor)
+            return new, info
         post = GaussianMixture.from_components(res.weights, res.means, res.covs, regularize=True)
         particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
         new = replace(new, particles=particles, labels=labels, mixture=post)
