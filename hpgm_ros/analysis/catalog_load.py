@@ -256,8 +256,13 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             n_consistent += bool(is_consistent(m.nees, m.truth_hpd))
         except ValueError:
             pass
-        if lab < n_ref and own.get(lab) == tr.id:
-            by_label[lab] = st
+    # each referenced object's own track, whichever object holds the majority of that track's detections
+    # (a track can be the own track of a minority object when that object's detections went mostly to it)
+    state_of = {tr.id: SessionTrack.of(tr).state for tr in confirmed}
+    for lab in range(n_ref):
+        st_own = state_of.get(own.get(lab))
+        if st_own is not None and st_own.mixture is not None and st_own.t_s is not None:
+            by_label[lab] = st_own
     ratios = []
     ref_ss = np.random.SeedSequence(seed).spawn(3)[2]
     for lab, child in zip(range(n_ref), ref_ss.spawn(n_ref), strict=True):
@@ -301,6 +306,8 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "cpu_per_observation_steady_s": float(cpu_a[steady].sum() / max(1, sum(len(b[2]) for b, s in
                                                                                 zip(batches, steady, strict=True) if s))),
         "sigma_ratios": [float(r) for r in ratios], "reference_objects": n_ref,
+        # referenced objects with no confirmed track of their own (left out of the median)
+        "reference_objects_untracked": n_ref - len(by_label),
         # confirmed tracks that are not their majority object's own track (another holds more of its
         # detections), that took detections of more than one object, and those foreign detections
         "duplicate_tracks": match["duplicate_tracks"], "mixed_tracks": match["mixed_tracks"],
