@@ -925,3 +925,37 @@ def test_a_restored_verdict_carries_every_field_of_the_live_one():
     older = ModelMonitor()
     older.restore({"last": old})                      # a snapshot of an older version: defaults for the rest
     assert older.last is not None and older.last.trend_statistic is None and older.last.status == v.status
+
+
+def test_a_trial_that_passes_the_alarm_level_but_not_the_strict_withdrawal_level_keeps_the_noise():
+    ok = (1.0, None, None)
+    # the trial at update 10 has d2 10 (p 0.0067): no alarm at the 1e-3 level, but below the
+    # withdrawal level p >= 0.05; under a persisting mismatch this is what a trial predicted from a
+    # posterior widened by the noise looks like, so the noise stays and the update is run again with it
+    script = [(None, None, None), ok, ok, ok, (30.0, None, None), ok, ok, ok, ok, ok, (10.0, None, None), ok, ok]
+    s, filt, out = _run_scripted(script, 11)
+    v = [r.monitor for r in out]
+    q = v[4].q_km2_s3
+    assert v[9].nominal_trial and v[9].status == "ok" and not v[9].noise_withdrawn
+    assert "withdrawal level" in v[9].action and "kept" in v[9].action and v[9].q_km2_s3 == q > 0.0
+    assert filt.priors[10] == pytest.approx(_POST_TRACE) and filt.priors[11] > _POST_TRACE   # trial, then with q
+    assert not v[10].nominal_trial and v[10].q_km2_s3 == q and s.monitor_status()["n_noise_withdrawn"] == 0
+
+
+def test_an_alarm_soon_after_a_withdrawal_doubles_the_quiet_updates_the_next_trial_needs():
+    ok = (1.0, None, None)
+    alarm = (30.0, None, None)
+    # 5 alarms; 6-9 quiet under the noise; 10 a trial that withdraws it; 12 alarms again (2 updates
+    # after the withdrawal: a relapse); the next trial needs 2 x 4 quiet updates (13-20) and comes at 21
+    script = ([(None, None, None), ok, ok, ok, alarm, ok] + [ok] * 4 + [ok, ok] + [alarm, ok] + [ok] * 8 + [ok])
+    s, filt, out = _run_scripted(script, 21)
+    v = [r.monitor for r in out]
+    assert v[9].noise_withdrawn and v[11].status == "model_mismatch" and v[11].q_km2_s3 > 0.0
+    assert s.monitor.n_relapse == 1 and s.monitor.quiet_needed() == 8
+    assert not any(x.nominal_trial for x in v[12:20])
+    assert v[20].nominal_trial and v[20].noise_withdrawn
+    # the relapse count survives a snapshot
+    from hpgm_ros.tracking.monitor import ModelMonitor
+    m2 = ModelMonitor(s.monitor.config)
+    m2.restore(s.monitor.as_dict())
+    assert m2.n_relapse == 1 and m2.since_withdrawal == s.monitor.since_withdrawal

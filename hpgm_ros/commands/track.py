@@ -77,8 +77,9 @@ Steps:
 * the filter's model-adequacy monitor (:mod:`hpgm_ros.tracking.monitor`): ``monitor`` ``{status``
   (``ok`` | ``model_mismatch`` | ``maneuver``, at the last monitored update), ``statistic``,
   ``p_value``, ``n_model_mismatch``, ``n_maneuver``, ``q_km2_s3``, ``n_noise_withdrawn``, ``events``
-  (one per update whose verdict was not ``ok``, and one where the process noise was withdrawn:
-  ``utc``, ``update``, ``status``, ``statistic``, ``p_value``, ``innovation_d2``, ``action``)``}``.
+  (one per update whose verdict was not ``ok``: ``utc``, ``update``, ``status``, ``statistic``,
+  ``p_value``, ``innovation_d2``, ``action``), ``withdrawals`` (the same fields, one per update where
+  the process noise was withdrawn)``}``.
 
 Randomness: ``--seed K`` is the one parent of the run's streams
 (:func:`hpgm_ros.astro.random.run_streams`): the filter draws from ``filter``, the truth metrics
@@ -176,6 +177,7 @@ class TrackRun:
     #: alarms: one ``{utc, update, status, statistic, p_value, innovation_d2, action}`` per update not ``ok``
     monitor: dict | None = None
     monitor_events: list = field(default_factory=list)
+    monitor_withdrawals: list = field(default_factory=list)
     #: per update, the observations the filter had fused (``FilterState.history``: None when the
     #: method keeps none) and whether older ones were folded into a prior (``history_prior``)
     histories: list = field(default_factory=list)
@@ -291,9 +293,10 @@ def track_observations(observations, *, frames: str, epoch_utc, dynamics: str, p
             rec = r.record
             if r.monitor is not None and (r.monitor.status != "ok" or r.monitor.noise_withdrawn):
                 mj = r.monitor.as_json()
-                out.monitor_events.append({"utc": str(e), "update": int(r.info.index) if r.info is not None else None,
-                                           **{k: mj[k] for k in ("status", "statistic", "p_value", "innovation_d2",
-                                                                 "action")}})
+                entry = {"utc": str(e), "update": int(r.info.index) if r.info is not None else None,
+                         **{k: mj[k] for k in ("status", "statistic", "p_value", "innovation_d2", "action")}}
+                # alarms only in events (as before); a withdrawal is not an alarm
+                (out.monitor_events if r.monitor.status != "ok" else out.monitor_withdrawals).append(entry)
             out.epochs.append(e)
             out.means.append(np.asarray(rec.mean, dtype=float))
             out.covs.append(np.asarray(rec.cov, dtype=float))
@@ -883,7 +886,8 @@ def _base_document(args, results, run_: TrackRun, rejected: Counter, file_reject
            "oem": None, "mixture": None, "opm": None, "residuals_ades": None, "residuals_mpc": None,
            "n_refused": dict(sorted(file_rejected.items())), "rms_arcsec": {"ra_cosdec": None, "dec": None},
            "residuals": [], "final": None, "fit_ok": False, "fit_problems": [], "fit": None,
-           "monitor": None if run_.monitor is None else {**run_.monitor, "events": run_.monitor_events}}
+           "monitor": None if run_.monitor is None else {**run_.monitor, "events": run_.monitor_events,
+                                                         "withdrawals": run_.monitor_withdrawals}}
     if args.predict:
         doc["predictions"] = []
     return doc

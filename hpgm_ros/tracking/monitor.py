@@ -166,6 +166,10 @@ class MonitorConfig:
     ``withdraw_noise``: try the nominal (no process noise) model again once the evidence for the
     process noise is gone (after an accepted full-history fit, or a full window of consistent
     updates under it) and withdraw the noise when it predicts the observation (module docstring).
+    ``withdraw_p``: the trial's own innovation must reach this p-value (a strict level: under a
+    persisting mismatch a trial predicted from a posterior widened by the noise still passes the
+    1e-3 alarm level); after a withdrawal that is followed by a new alarm within ``window`` updates
+    (a relapse) the consistent updates a trial needs double, and the accepted-fit shortcut is off.
     ``trend_window``: updates in the smooth-drift test (0: off); ``trend_order``: its polynomials
     of degree ``< trend_order`` in time; ``trend_false_alarm``: its per-update level.
     """
@@ -182,6 +186,7 @@ class MonitorConfig:
     glr_updates: int = 3
     inflate_above: float = 3.0
     withdraw_noise: bool = True
+    withdraw_p: float = 0.05
     trend_window: int = 8
     trend_order: int = 2
     trend_false_alarm: float = 5e-4
@@ -189,7 +194,7 @@ class MonitorConfig:
     def __post_init__(self) -> None:
         if int(self.window) != self.window or self.window < 1:
             raise ValueError(f"monitor window must be an int >= 1, got {self.window}")
-        for name in ("false_alarm", "single_false_alarm", "maneuver_p", "trend_false_alarm"):
+        for name in ("false_alarm", "single_false_alarm", "maneuver_p", "trend_false_alarm", "withdraw_p"):
             v = getattr(self, name)
             if not 0.0 < v < 1.0:
                 raise ValueError(f"monitor {name} must lie in (0, 1), got {v}")
@@ -462,6 +467,10 @@ class ModelMonitor:
         #: the last committed update, under the process noise, was an accepted full-history fit of
         #: the nominal (deterministic) model: its prediction is a trial of that model
         self.nominal_fit = False
+        #: withdrawals followed by a new alarm within ``window`` updates (each doubles the quiet
+        #: updates a trial needs); updates since the last withdrawal (None: none yet or long ago)
+        self.n_relapse = 0
+        self.since_withdrawal: int | None = None
 
     def reset(self) -> None:
         """Forget the window and the process noise (a new estimate from the prior)."""
@@ -472,15 +481,29 @@ class ModelMonitor:
         self.refinement_suspended = False
         self.n_quiet = 0
         self.nominal_fit = False
+        self.n_relapse = 0
+        self.since_withdrawal = None
+
+    def quiet_needed(self) -> int:
+        """Consistent updates under the noise a trial needs: ``window``, doubled per relapse."""
+        return int(self.config.window) * 2 ** min(int(self.n_relapse), 16)
 
     def trial_due(self) -> bool:
         """True when the next update should first be predicted at the nominal model (no process
         noise): the noise is on, withdrawal is enabled, and the evidence that raised it has had
         its answer, an accepted full-history fit of the nominal model at the last update
-        (:attr:`nominal_fit`) or ``window`` consistent updates under the noise since it was raised."""
+        (:attr:`nominal_fit`, not after a relapse) or :meth:`quiet_needed` consistent updates
+        under the noise since it was raised."""
         cfg = self.config
         return (self.q_km2_s3 > 0.0 and cfg.react and cfg.withdraw_noise and cfg.enabled
-                and (self.nominal_fit or self.n_quiet >= cfg.window))
+                and ((self.nominal_fit and self.n_relapse == 0) or self.n_quiet >= self.quiet_needed()))
+
+    def trial_passes(self, verdict: MonitorVerdict) -> bool:
+        """A trial withdraws the noise only when its verdict is ``ok`` and its own innovation's
+        p-value reaches ``withdraw_p``."""
+        p1 = verdict.innovation_p_value
+        return bool(verdict.ok and p1 is not None and math.isfinite(float(p1))
+                    and float(p1) >= self.config.withdraw_p)
 
     def withdraw(self) -> float:
         """Withdraw the process noise (the nominal model predicted the trial update): ``q`` back to
@@ -491,6 +514,7 @@ class ModelMonitor:
         self.n_quiet = 0
         self.nominal_fit = False
         self.n_withdrawn += 1
+        self.since_withdrawal = 0
         return q
 
     # ------------------------------------------------------------------ test
@@ -611,6 +635,12 @@ class ModelMonitor:
         committed update is an accepted full-history fit (of the nominal model); ``tried``: the
         update was a trial of the nominal model that did not withdraw the noise (the count of
         consistent updates under the noise restarts)."""
+        if self.since_withdrawal is not None:
+            self.since_withdrawal += 1
+            if reacted and self.since_withdrawal <= self.config.window:
+                self.n_relapse += 1   # the evidence came back soon after the noise was withdrawn
+            if reacted or self.since_withdrawal > self.config.window:
+                self.since_withdrawal = None
         if reacted or tried:
             self.n_quiet = 0
         elif self.q_km2_s3 > 0.0 and verdict.ok and verdict.innovation_d2 is not None:
@@ -705,6 +735,7 @@ class ModelMonitor:
                 "q_km2_s3": self.q_km2_s3, "n_mismatch": self.n_mismatch,
                 "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended,
                 "n_withdrawn": self.n_withdrawn, "n_quiet": self.n_quiet, "nominal_fit": self.nominal_fit,
+                "n_relapse": self.n_relapse, "since_withdrawal": self.since_withdrawal,
                 "last": last}
 
     def restore(self, d: dict | None) -> None:
@@ -728,6 +759,9 @@ class ModelMonitor:
         self.n_withdrawn = int(d.get("n_withdrawn", 0))
         self.n_quiet = int(d.get("n_quiet", 0))
         self.nominal_fit = bool(d.get("nominal_fit", False))
+        self.n_relapse = int(d.get("n_relapse", 0))
+        sw = d.get("since_withdrawal")
+        self.since_withdrawal = None if sw is None else int(sw)
         self.last = _verdict_from(d.get("last"))
 
 

@@ -777,7 +777,7 @@ class TrackingSession:
                              info.gate_sigma_rad if info is not None else None, inn)
         verdict = replace(verdict, nominal_trial=trial)
         refused_fit = info is not None and info.refined is False and info.refine_chi2 is not None
-        if trial and verdict.ok and not refused_fit and verdict.innovation_d2 is not None:
+        if trial and mon.trial_passes(verdict) and not refused_fit and verdict.innovation_d2 is not None:
             why = ("the accepted full-history fit of the nominal model at the previous update" if mon.nominal_fit
                    else f"the estimate after {mon.n_quiet} consistent updates under the process noise")
             q = mon.withdraw()
@@ -795,11 +795,18 @@ class TrackingSession:
         rng_after = self.rng.bit_generator.state
         self.rng.bit_generator.state = rng_before
         if verdict.ok:
-            # a trial of the nominal model whose innovation passed but whose full-history fit was
-            # refused by its own test (or that had no innovation): the evidence stands, q is kept
+            # a trial of the nominal model that raised no alarm but did not pass the strict level
+            # (its innovation's p below withdraw_p), whose full-history fit was refused by its own
+            # test, or that had no innovation: the evidence stands, q is kept
             prior, _ = self._monitor_prior(st, meas)
-            why = (f"its full-history fit was refused ({info.refine_reason})" if refused_fit and info is not None
-                   else "no innovation to test")
+            p1 = verdict.innovation_p_value
+            if refused_fit and info is not None:
+                why = f"its full-history fit was refused ({info.refine_reason})"
+            elif p1 is not None and verdict.innovation_d2 is not None:
+                why = (f"its innovation (d2 {verdict.innovation_d2:.3g}, p {float(p1):.3g}) is below the "
+                       f"withdrawal level p >= {mon.config.withdraw_p:g}")
+            else:
+                why = "no innovation to test"
             redo = self._guarded(prior, meas, bounds)
             if redo.committed:
                 kept = redo
