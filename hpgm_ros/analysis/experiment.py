@@ -68,6 +68,11 @@ STEP_KEYS += ("monitor", "cov_ratio_to_batch_min")
 #: The posterior mean (moment-matched mixture; null without a posterior) and the truth at the
 #: update epoch, ECI km and km/s (the report's trajectories, hpgm_ros/analysis/report.py).
 STEP_KEYS += ("mean_inertial", "truth_inertial")
+#: The refinement's covering factors (null where not applied): ``refine_inflation`` the largest
+#: variance factor by which an accepted fit was widened at its own sigma points, ``refine_widening``
+#: that by which the kept posterior of a fit refused as not quadratic was widened to cover the
+#: fit's batch posterior (1.0: covered already).
+STEP_KEYS += ("refine_inflation", "refine_widening")
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -247,6 +252,8 @@ class StepRecord:
     cov_ratio_to_batch_min: float | None = None
     n_eff_components: float | None = None
     metrics_runtime_s: float = 0.0
+    refine_inflation: float | None = None
+    refine_widening: float | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -278,6 +285,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         n_particles=int(info.n_particles), n_lost=int(info.n_lost), fused=list(info.fused),
         fused_fraction=_num(info.fused_fraction), runtime_s=float(info.runtime_s),
         gate_d2=_num(info.gate_d2), gated=bool(info.gated),
+        refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 
@@ -373,7 +381,8 @@ def _document(spec: ExperimentSpec, run: _Run, steps: list[dict], snapshots: dic
                     "n_maneuver": sum(s["monitor"]["status"] == "maneuver" for s in steps),
                     "first_alarm_step": alarms[0]["index"] if alarms else None,
                     "first_alarm_status": alarms[0]["monitor"]["status"] if alarms else None,
-                    "q_km2_s3": float(session.monitor.q_km2_s3)},
+                    "q_km2_s3": float(session.monitor.q_km2_s3),
+                    "n_noise_withdrawn": sum(bool(s["monitor"].get("process_noise_withdrawn")) for s in steps)},
         "session": {"outcomes": outcomes, "rejected": {k: v for k, v in status.rejected.items() if v},
                     "bounds_rejected": {k: v for k, v in status.bounds_rejected.items() if v},
                     "duplicates": status.n_duplicates, "custody_resets": status.custody.resets,
@@ -468,7 +477,8 @@ def run_experiment(scenario_name: str, method: str, particles: int, seed: int, f
         null); :mod:`hpgm_ros.tracking.monitor`) and ``cov_ratio_to_batch_min`` (:func:`cov_ratio_to_batch`
         of the reported covariance against the CRLB of the observations so far, null without a
         covariance); the document has ``maneuver`` (null or ``{t_s, dv_mps, dv_km_s, frame}``) and
-        ``monitor`` (``n_model_mismatch``, ``n_maneuver``, ``first_alarm_step``, ``first_alarm_status``).
+        ``monitor`` (``n_model_mismatch``, ``n_maneuver``, ``first_alarm_step``, ``first_alarm_status``,
+        ``n_noise_withdrawn``).
     """
     spec = ExperimentSpec(scenario_name, method, particles, seed, fuse=fuse, config_overrides=config_overrides,
                           **options)
