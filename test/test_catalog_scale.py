@@ -147,6 +147,8 @@ def test_catalog_load_keeps_the_single_target_precision_and_consistency():
     d = doc["details"]
     assert doc["confirmed_tracks"] == 2 and doc["consistent_tracks"] == 2
     assert d["gaussian_updates"] > 0 and len(d["sigma_ratios"]) == 2 and d["reference_objects_untracked"] == 0
+    assert [r["object"] for r in d["reference_details"]] == [0, 1]
+    assert all(0 < r["detections_taken"] <= r["object_detections"] for r in d["reference_details"])
     assert d["objects_tracked"] == 2 and d["duplicate_tracks"] == 0 and d["mixed_tracks"] == 0
     assert d["particle_mode_tracks"] == 0 and d["process_noise_tracks"] == 0   # both end in Gaussian mode
     assert all(0.95 <= r <= 1.05 for r in d["sigma_ratios"]), d["sigma_ratios"]

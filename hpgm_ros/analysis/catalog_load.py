@@ -189,6 +189,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     worker_total: dict = {}
     cpu, wall, arrivals, local_cpu, critical = [], [], [], [], []
     track_labels: dict[str, Counter] = {}
+    first_taken: dict[tuple, float] = {}   # (track id, object) -> epoch (s) of the first detection taken
     load_before = _load_average()
     for t_s, _name, ms, labels in batches:
         r0 = remote_cpu() if remote_cpu is not None else 0.0
@@ -213,6 +214,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             for j, tid in enumerate(r.report.obs_track):
                 if tid is not None:
                     track_labels.setdefault(tid, Counter())[labels[j]] += 1
+                    first_taken.setdefault((tid, labels[j]), float(t_s))
         if progress is not None:
             progress({"t_s": t_s, "cpu_s": c, "wall_s": w, "confirmed": len(cat.manager.live("confirmed"))})
     load_after = _load_average()
@@ -264,6 +266,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         if st_own is not None and st_own.mixture is not None and st_own.t_s is not None:
             by_label[lab] = st_own
     ratios = []
+    ref_details: list[dict] = []
     ref_ss = np.random.SeedSequence(seed).spawn(3)[2]
     for lab, child in zip(range(n_ref), ref_ss.spawn(n_ref), strict=True):
         if lab not in by_label:
@@ -276,6 +279,19 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             continue
         if est.state.mixture is not None:
             ratios.append(_sigma_km(by_label[lab]) / _sigma_km(est.state))
+            tid = own[lab]
+            own_tr = SessionTrack.of(next(tr for tr in confirmed if tr.id == tid))
+            is_g = getattr(own_tr.filter, "is_gaussian_state", None)
+            ref_details.append({
+                "object": lab, "track": tid, "ratio": ratios[-1],
+                "sigma_km": _sigma_km(by_label[lab]), "reference_sigma_km": _sigma_km(est.state),
+                # detections of this object its own track took, of all the object's detections
+                "detections_taken": int(track_labels[tid][lab]), "object_detections": len(batches),
+                "track_detections": int(sum(track_labels[tid].values())),
+                "first_taken_t_s": first_taken.get((tid, lab)),
+                "gaussian_mode": bool(is_g is not None and is_g(own_tr.state)),
+                "q_km2_s3": float(own_tr.session.monitor.q_km2_s3),
+                "n_alarms": int(own_tr.session.monitor.n_mismatch + own_tr.session.monitor.n_maneuver)})
     cat.close()
     doc: dict[str, Any] = {
         "objects": int(n_objects), "sites": int(n_sites), "cadence_s": float(cadence_s), "particles": int(particles),
@@ -308,6 +324,8 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "sigma_ratios": [float(r) for r in ratios], "reference_objects": n_ref,
         # referenced objects with no confirmed track of their own (left out of the median)
         "reference_objects_untracked": n_ref - len(by_label),
+        # per referenced object with a ratio: its own track, the detections it took, its mode
+        "reference_details": ref_details,
         # confirmed tracks that are not their majority object's own track (another holds more of its
         # detections), that took detections of more than one object, and those foreign detections
         "duplicate_tracks": match["duplicate_tracks"], "mixed_tracks": match["mixed_tracks"],
