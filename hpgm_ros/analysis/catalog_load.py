@@ -151,6 +151,13 @@ def _sigma_km(st) -> float:
     return float(math.sqrt(max(float(np.trace(cov[:3, :3])), 0.0)))
 
 
+def _in_gaussian_mode(est_tr) -> bool:
+    """The track's estimate is a Gaussian-mode one (its filter says so; False for a particle filter)."""
+    is_gauss = getattr(est_tr.filter, "is_gaussian_state", None)
+    st = est_tr.state
+    return bool(is_gauss is not None and st.mixture is not None and is_gauss(st))
+
+
 def _load_average() -> list[float] | None:
     try:
         return [round(v, 2) for v in os.getloadavg()]
@@ -235,17 +242,17 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     sensor = AzElModel(first_site, model)
     metrics_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[1])
     n_ref = n_objects if reference_objects < 0 else min(int(reference_objects), n_objects)
-    by_label: dict[int, object] = {}
+    by_label: dict[int, SessionTrack] = {}   # referenced object -> its own track
     n_consistent, n_gauss = 0, 0
     n_particle_mode = n_noise = 0   # confirmed tracks ending in particle mode; with the monitor's process noise raised
     match = match_tracks([tr.id for tr in confirmed], track_labels)
     own = match["own"]
+    session_of = {tr.id: SessionTrack.of(tr) for tr in confirmed}
     for tr in confirmed:
-        est_tr = SessionTrack.of(tr)
+        est_tr = session_of[tr.id]
         st = est_tr.state
         n_gauss += int(getattr(est_tr.filter, "n_gaussian", 0))
-        is_gauss = getattr(est_tr.filter, "is_gaussian_state", None)
-        n_particle_mode += not (is_gauss is not None and st.mixture is not None and is_gauss(st))
+        n_particle_mode += not _in_gaussian_mode(est_tr)
         n_noise += est_tr.session.monitor.q_km2_s3 > 0.0
         cnt = track_labels.get(tr.id)
         if st.mixture is None or st.t_s is None or not cnt:
@@ -260,11 +267,10 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             pass
     # each referenced object's own track, whichever object holds the majority of that track's detections
     # (a track can be the own track of a minority object when that object's detections went mostly to it)
-    state_of = {tr.id: SessionTrack.of(tr).state for tr in confirmed}
     for lab in range(n_ref):
-        st_own = state_of.get(own.get(lab))
-        if st_own is not None and st_own.mixture is not None and st_own.t_s is not None:
-            by_label[lab] = st_own
+        own_tr = session_of.get(own.get(lab))
+        if own_tr is not None and own_tr.state.mixture is not None and own_tr.state.t_s is not None:
+            by_label[lab] = own_tr
     ratios = []
     ref_details: list[dict] = []
     ref_ss = np.random.SeedSequence(seed).spawn(3)[2]
@@ -278,18 +284,17 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         except (RuntimeError, ValueError, np.linalg.LinAlgError):
             continue
         if est.state.mixture is not None:
-            ratios.append(_sigma_km(by_label[lab]) / _sigma_km(est.state))
-            tid = own[lab]
-            own_tr = SessionTrack.of(next(tr for tr in confirmed if tr.id == tid))
-            is_g = getattr(own_tr.filter, "is_gaussian_state", None)
+            own_tr, tid = by_label[lab], own[lab]
+            sigma_km, ref_sigma_km = _sigma_km(own_tr.state), _sigma_km(est.state)
+            ratios.append(sigma_km / ref_sigma_km)
             ref_details.append({
                 "object": lab, "track": tid, "ratio": ratios[-1],
-                "sigma_km": _sigma_km(by_label[lab]), "reference_sigma_km": _sigma_km(est.state),
+                "sigma_km": sigma_km, "reference_sigma_km": ref_sigma_km,
                 # detections of this object its own track took, of all the object's detections
                 "detections_taken": int(track_labels[tid][lab]), "object_detections": len(batches),
                 "track_detections": int(sum(track_labels[tid].values())),
                 "first_taken_t_s": first_taken.get((tid, lab)),
-                "gaussian_mode": bool(is_g is not None and is_g(own_tr.state)),
+                "gaussian_mode": _in_gaussian_mode(own_tr),
                 "q_km2_s3": float(own_tr.session.monitor.q_km2_s3),
                 "n_alarms": int(own_tr.session.monitor.n_mismatch + own_tr.session.monitor.n_maneuver)})
     cat.close()
