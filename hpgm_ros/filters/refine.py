@@ -487,8 +487,6 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
                           fit.iterations, float(inflation.max()))
 
 
-
-
 def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, sensor: AnglesModel,
                       config: RefineConfig, hr: dict) -> tuple[np.ndarray | None, float]:
     """``(cov', inflation)``: ``cov`` (6, 6) of a fitted Gaussian at ``mean`` (ECI km, km/s at
@@ -529,9 +527,9 @@ def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, se
         # the information is not constant within c sigma (the covering fired): cover it out to
         # cover_extend_sigma too, where a draw of the posterior lies along a direction 95 % of the time
         W2, past = _cover_pass(W, L, mean, config.cover_extend_sigma, t_s, history, sensor, hr, cap)
-        if W2 is not None and past is None and float(np.linalg.eigvalsh(W2)[-1]) <= cap:   # else the c-sigma covering stands
-            W = W2
-            inflation = float(np.linalg.eigvalsh(W)[-1])
+        inflation2 = float(np.linalg.eigvalsh(W2)[-1]) if W2 is not None and past is None else np.inf
+        if inflation2 <= cap:   # else the c-sigma covering stands
+            W, inflation = W2, inflation2
     out = L @ W @ L.T
     return 0.5 * (out + out.T), inflation
 
