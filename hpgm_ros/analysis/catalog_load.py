@@ -169,19 +169,22 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
                      method: str = "hpgm-refine", seed: int = 1, executor=None,
                      gaussian: GaussianModeConfig | None = None, warmup_min: float | None = None,
                      reference_objects: int = 10, predict_particles: int = 1000,
-                     metric_samples: int = 2000, progress=None) -> dict:
+                     metric_samples: int = 2000, progress=None, manager: dict | None = None) -> dict:
     """Run the load (module docstring); returns the :data:`CATALOG_BENCH_KEYS` and ``details``.
 
     ``gaussian``: the tracks' Gaussian mode (None: the catalog's default); ``warmup_min``: minutes
     left out of the steady state (None: a third of ``minutes``, at most 10); ``reference_objects``:
-    objects run single-target for the accuracy ratio (0: none, the ratio is NaN; -1: all).
+    objects run single-target for the accuracy ratio (0: none, the ratio is NaN; -1: all);
+    ``manager``: :class:`~hpgm_ros.tracking.tracks.TrackManagerConfig` fields other than the defaults
+    (e.g. ``{"pending_births": 0}``: refused births dropped, as before the pending-births queue).
     """
     model = FrameModel()
     sites = load_sites(n_sites)
     batches, x0 = load_batches(n_objects, sites, cadence_s, minutes, seed, model)
     cfg = build_config(method, particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
     g = GaussianModeConfig() if gaussian is None else gaussian
-    ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0), predict_particles=predict_particles,
+    ccfg = CatalogConfig(manager=TrackManagerConfig(**{"min_elevation_deg": -90.0, **(manager or {})}),
+                         predict_particles=predict_particles,
                          gaussian=g)
     cat = Catalog(cfg, model, sites, config=ccfg, seed=np.random.SeedSequence(seed).spawn(3)[0], executor=executor)
     workers = int(getattr(executor, "workers", 1)) if executor is not None else 1
@@ -198,6 +201,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     track_labels: dict[str, Counter] = {}
     first_taken: dict[tuple, float] = {}   # (track id, object) -> epoch (s) of the first detection taken
     load_before = _load_average()
+    labels_of: dict[int, tuple[float, list]] = {}   # manager batch number -> (epoch, labels)
     for t_s, _name, ms, labels in batches:
         r0 = remote_cpu() if remote_cpu is not None else 0.0
         before = dict(worker_last)
@@ -218,10 +222,16 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         wall.append(w)
         arrivals.append(t_s)
         for r in res:
+            labels_of[r.report.update] = (float(t_s), labels)
             for j, tid in enumerate(r.report.obs_track):
                 if tid is not None:
                     track_labels.setdefault(tid, Counter())[labels[j]] += 1
                     first_taken.setdefault((tid, labels[j]), float(t_s))
+            for kb, j, tid in r.report.late:   # earlier batches' detections: births from the queue, catch-up
+                t_b, lab_b = labels_of[kb]
+                track_labels.setdefault(tid, Counter())[lab_b[j]] += 1
+                key = (tid, lab_b[j])
+                first_taken[key] = min(first_taken.get(key, math.inf), t_b)
         if progress is not None:
             progress({"t_s": t_s, "cpu_s": c, "wall_s": w, "confirmed": len(cat.manager.live("confirmed"))})
     load_after = _load_average()
@@ -336,6 +346,12 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "duplicate_tracks": match["duplicate_tracks"], "mixed_tracks": match["mixed_tracks"],
         "foreign_detections": match["foreign_detections"], "objects_tracked": len(own),
         "particle_mode_tracks": int(n_particle_mode), "process_noise_tracks": int(n_noise),
+        # the pending-births queue (docs/CATALOG.md, "Births without loss"): births from it, earlier
+        # detections its births fused (those births included), detections it dropped, left at the end
+        "births_from_queue": cat.manager.n_births_from_queue, "late_detections": cat.manager.n_late_detections,
+        "births_dropped": cat.manager.n_births_dropped_age + cat.manager.n_births_dropped_full,
+        "births_pending_end": cat.manager.n_pending,
+        "births_refused": cat.manager.n_births_refused_rate + cat.manager.n_births_refused_cap,
         # a lost worker's tracks (docs/CATALOG.md, "A lost worker"): the workers lost, each track's events
         "workers_lost": [str(a) for a in getattr(executor, "lost", ()) or ()],
         "track_events": {tr.id: list(tr.events) for tr in cat.manager.tracks if tr.events},

@@ -18,13 +18,15 @@
   every track's estimator is a :class:`~hpgm_ros.tracking.tracks.SessionTrack`: one tracking
   session per track, the loop the single-target tracker runs.
 * **Floods.** Births are capped per batch and in total (``TrackManagerConfig.max_births_per_batch``,
-  ``max_tentative_tracks``; the refused ones counted in :meth:`Catalog.status`), so the files of
+  ``max_tentative_tracks``; the refused ones counted in :meth:`Catalog.status` and kept in the
+  bounded pending-births queue for the next batches' births, ``pending_births``), so the files of
   tentative tracks under ``state_dir`` are bounded too (~100 kB each); confirmed tracks are updated
   before the births and ``on_tracks_updated`` (if set) is called then (``confirmed_latency_s``); a
   stamp more than ``session.max_future_s`` ahead of ``clock`` is refused as ``future``.
 * **Persistence** under ``state_dir`` (None: in memory only)::
 
-      state_dir/catalog.json        manager bookkeeping after every batch (atomic write)
+      state_dir/catalog.json        manager bookkeeping after every batch (atomic write; with the
+                                    pending-births queue)
       state_dir/catalog.journal     accepted observations not yet in a processed batch
       state_dir/catalog.lock        one process per state_dir (flock)
       state_dir/tracks/<uuid>/state the track's session files (snapshot, .prev, .journal, .lock)
@@ -450,6 +452,13 @@ class Catalog:
         d["births_refused"] = mgr.n_births_refused_rate + mgr.n_births_refused_cap
         d["births_refused_last_batch"] = res[-1].report.births_refused if res else 0
         d["births_refused_recent"] = sum(r.report.births_refused for r in res[-10:])
+        # refused births wait in the pending-births queue (TrackManagerConfig.pending_births): its depth,
+        # births from it, earlier detections its births fused, detections it dropped (too old, full)
+        d["births_pending"] = mgr.n_pending
+        d["births_from_queue"] = mgr.n_births_from_queue
+        d["late_detections"] = mgr.n_late_detections
+        d["births_dropped_age"] = mgr.n_births_dropped_age
+        d["births_dropped_full"] = mgr.n_births_dropped_full
         # the executor's workers lost and what became of their tracks (docs/CATALOG.md, "A lost worker")
         ex = mgr.executor
         d["workers"] = int(getattr(ex, "workers", 0)) if ex is not None else 0
@@ -477,7 +486,8 @@ class Catalog:
         return {"format": CATALOG_FORMAT, "fingerprint": self.fingerprint, "n_updates": mgr.n_updates,
                 "id_rng": mgr._id_rng.bit_generator.state, "tracks_spawned": mgr._track_ss.n_children_spawned,
                 "n_tracks_ever": len(mgr.tracks), "last_processed_t_s": self.last_processed_t_s,
-                "sites": {k: v.as_dict() for k, v in self.sites.items()}, "tracks": tracks, "saved_unix_s": time.time()}
+                "sites": {k: v.as_dict() for k, v in self.sites.items()}, "tracks": tracks,
+                "pending_births": mgr.pending_as_json(), "saved_unix_s": time.time()}
 
     def _save(self, b: Batch) -> None:
         # forget dead tracks (their files are gone) so the list does not grow with clutter
@@ -565,6 +575,7 @@ class Catalog:
         mgr._track_ss = np.random.SeedSequence(ss.entropy, spawn_key=ss.spawn_key, pool_size=ss.pool_size,
                                                n_children_spawned=int(doc["tracks_spawned"]))
         self.last_processed_t_s = doc.get("last_processed_t_s")
+        mgr.restore_pending(doc.get("pending_births"))   # absent in a file written before the queue: empty
         # each track's streams: the manager's child number ``spawn`` (saved), re-derived
         for t in doc["tracks"]:
             child = np.random.SeedSequence(ss.entropy, spawn_key=tuple(ss.spawn_key) + (int(t["spawn"]),),

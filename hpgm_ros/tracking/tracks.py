@@ -80,7 +80,7 @@ from hpgm_ros.tracking.gaussian_mode import GaussianModeFilter, gaussian_eligibl
 from hpgm_ros.tracking.parallel import SerialExecutor, generator_at
 from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession
 
-__all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "TrackManager",
+__all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "PendingBatch", "TrackManager",
            "SessionTrack", "predicted_measurement_of", "compute_prediction", "compute_update"]
 
 TRACK_STATUSES = ("tentative", "confirmed", "deleted")
@@ -110,11 +110,16 @@ class TrackManagerConfig:
     new_site_inflation: float = 9.0
     max_births_per_batch: int = 16
     max_tentative_tracks: int = 64
+    pending_births: int = 4096
+    pending_births_age_s: float = 1800.0
 
     def __post_init__(self) -> None:
         if self.max_births_per_batch < 0 or self.max_tentative_tracks < 0:
             raise ValueError(f"max_births_per_batch and max_tentative_tracks must be >= 0, got "
                              f"{self.max_births_per_batch}, {self.max_tentative_tracks}")
+        if self.pending_births < 0 or not (math.isfinite(self.pending_births_age_s) and self.pending_births_age_s >= 0.0):
+            raise ValueError(f"pending_births must be >= 0 and pending_births_age_s finite and >= 0, got "
+                             f"{self.pending_births}, {self.pending_births_age_s}")
         if not 1 <= self.confirm_m <= self.confirm_n:
             raise ValueError(f"need 1 <= confirm_m <= confirm_n, got {self.confirm_m}, {self.confirm_n}")
         if self.max_tentative < self.confirm_n:
@@ -193,6 +198,14 @@ class BatchReport:
     assignment: Assignment
     births_refused_rate: int = 0
     births_refused_cap: int = 0
+    #: detections of earlier batches fused at this batch (births from the pending queue and their
+    #: catch-up): ``(batch number, index in that batch, track id)``, in the order they were fused
+    late: tuple = ()
+    #: births at this batch from the pending queue; detections the queue dropped at this batch (too
+    #: old or over its size); detections pending after it
+    births_from_queue: int = 0
+    births_dropped: int = 0
+    pending_births: int = 0
 
     @property
     def births_refused(self) -> int:
@@ -200,6 +213,32 @@ class BatchReport:
 
 
 Factory = Callable[[str, np.random.SeedSequence], TrackEstimator]
+
+
+@dataclass
+class PendingBatch:
+    """One processed batch in the pending-births queue: its detections no track took and none
+    started (``items``: (index in the batch, measurement, clutter density per rad^2)), kept for
+    the births of later batches; a batch with none left is kept too while an older one is
+    pending (an opportunity, hit or miss, of a track born from the older one)."""
+
+    update: int
+    t_s: float
+    site: Site | None
+    items: list = field(default_factory=list)
+
+    def as_json(self) -> dict:
+        return {"update": self.update, "t_s": self.t_s, "site": None if self.site is None else self.site.as_dict(),
+                "items": [[int(i), [float(v) for v in m.z], [float(v) for v in m.sigma_rad], m.kind, float(c)]
+                          for i, m, c in self.items]}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "PendingBatch":
+        site = None if d.get("site") is None else Site(**d["site"])
+        t = float(d["t_s"])
+        return cls(int(d["update"]), t, site, [(int(i), AnglesMeasurement(t, np.array(z), np.array(sg), kind=kind,
+                                                                         site=site), float(c))
+                                              for i, z, sg, kind, c in d["items"]])
 
 
 class TrackManager:
@@ -232,6 +271,14 @@ class TrackManager:
         self.n_births = 0
         self.n_births_refused_rate = 0  # refused: max_births_per_batch reached in their batch
         self.n_births_refused_cap = 0  # refused: max_tentative_tracks live
+        #: the pending-births queue (oldest batch first; module docstring) and what went through it:
+        #: births from it, earlier detections fused by its births' catch-up (the births included),
+        #: detections it dropped as older than ``pending_births_age_s`` or over ``pending_births``
+        self.pending: list[PendingBatch] = []
+        self.n_births_from_queue = 0
+        self.n_late_detections = 0
+        self.n_births_dropped_age = 0
+        self.n_births_dropped_full = 0
         #: tracks whose estimate was rebuilt after their executor's worker was lost, by how
         #: (``full state``, ``mixture``, ``unrecoverable``); ``last_worker_loss``: the last such event's text
         self.n_rebuilt: dict[str, int] = {}
@@ -301,6 +348,12 @@ class TrackManager:
             raise ValueError("every measurement of a batch must be at the batch epoch")
         self.n_updates += 1
         k = self.n_updates
+        confirmed: list[str] = []  # track ids
+        deleted: list[str] = []
+        started: list[str] = []
+        late: list[tuple] = []
+        n_dropped = self._expire_pending(float(t_s))
+        n_q_born = self._births_from_queue(late, started, confirmed, deleted) if self.pending else 0
         mask = math.radians(self.config.min_elevation_deg)
         expected, preds = [], []
         live = self.live()
@@ -333,9 +386,6 @@ class TrackManager:
                     if a.track_to_obs[j] >= 0 and hasattr(tr.estimator, "update_item")]
             self._farm(ex, compute_update, work, lambda tr, item, res: tr.estimator.prime_update(item, res))
         obs_track: list = [None] * len(ms)
-        confirmed: list[str] = []  # track ids
-        deleted: list[str] = []
-        started: list[str] = []
         served = on_updated is None
         for j, tr in enumerate(expected):
             if not served and on_updated is not None and tr.status != "confirmed":  # the confirmed ones are updated: out they go
@@ -362,11 +412,11 @@ class TrackManager:
         if not served and on_updated is not None:
             on_updated()
         cfg = self.config
-        n_born = n_rate = n_cap = 0
+        n_born, n_rate, n_cap = n_q_born, 0, 0   # the queue's births count against this batch's rate
         n_tentative = len(self.live("tentative"))
         cands = np.flatnonzero(a.obs_to_track < 0)
         made = {}
-        n_try = min(cands.size, cfg.max_births_per_batch)
+        n_try = max(0, min(cands.size, cfg.max_births_per_batch - n_born))
         if ex is not None and n_try and n_tentative + n_try <= cfg.max_tentative_tracks:
             # every one of the first n_try is attempted whatever the others' outcome: make them in the
             # serial order (the same id and stream draws), compute their first updates, commit below
@@ -376,12 +426,16 @@ class TrackManager:
             births: list[tuple[Any, Any]] = [((i, est), est.update_item(ms[i])) for i, (_, _, est) in made.items()
                                              if hasattr(est, "update_item")]
             self._farm(ex, compute_update, births, lambda key, item, res: key[1].prime_update(item, res))
+        clutter = np.broadcast_to(np.asarray(clutter_density, dtype=float), (len(ms),)) if ms else np.zeros(0)
+        refused: list[tuple] = []   # (index, measurement, clutter density): for the pending queue
         for i in cands:
             if n_born >= cfg.max_births_per_batch:
                 n_rate += 1
+                refused.append((int(i), ms[i], float(clutter[i])))
                 continue
             if n_tentative >= cfg.max_tentative_tracks:
                 n_cap += 1
+                refused.append((int(i), ms[i], float(clutter[i])))
                 continue
             n_born += 1
             if int(i) in made:
@@ -389,32 +443,180 @@ class TrackManager:
             else:
                 tid, ub = self._new_id()
                 est = self.factory(tid, self._track_ss.spawn(1)[0])
-            tr = Track(tid, ub, est, created_at_update=k)
-            try:
-                if tr.estimator.update(ms[i]) is False:
-                    self._discard(tr)
-                    continue
-            except self._FAILURES:
-                self._discard(tr)
+            tr, change = self._commit_birth(Track(tid, ub, est, created_at_update=k), ms[i], k, int(i), site)
+            if tr is None:
                 continue
-            tr.observations.append((k, int(i)))
-            tr.last_update_t_s = ms[i].t_s
-            if site is not None:
-                tr.sites.append(_key(site))
-            self.tracks.append(tr)
             started.append(tid)
             obs_track[i] = tid
-            if self._score(tr, True) == "confirmed":   # confirm_m == 1
+            if change == "confirmed":   # confirm_m == 1
                 confirmed.append(tid)
             else:
                 n_tentative += 1
         if ex is not None:
             self._take_rebuilt(ex)   # a loss met by a fetch in the loop above
+        if cfg.pending_births > 0 and (refused or self.pending):
+            self.pending.append(PendingBatch(k, float(t_s), site, refused))
+            n_dropped += self._bound_pending()
         self.n_births += len(started)
         self.n_births_refused_rate += n_rate
         self.n_births_refused_cap += n_cap
         return BatchReport(k, float(t_s), tuple(obs_track), tuple(t.id for t in expected), tuple(started),
-                           tuple(confirmed), tuple(deleted), a, n_rate, n_cap)
+                           tuple(confirmed), tuple(deleted), a, n_rate, n_cap, tuple(late), n_q_born, n_dropped,
+                           self.n_pending)
+
+    # ------------------------------------------------------------------------------------ pending births
+    @property
+    def n_pending(self) -> int:
+        """Detections in the pending-births queue."""
+        return sum(len(r.items) for r in self.pending)
+
+    def _commit_birth(self, tr: Track, m: AnglesMeasurement, batch: int, index: int,
+                      site: Site | None) -> tuple[Track | None, str | None]:
+        """First update of a new track with ``m`` (detection ``index`` of batch ``batch``): the track
+        and its status change, or (None, None) when the update did not take it."""
+        try:
+            if tr.estimator.update(m) is False:
+                self._discard(tr)
+                return None, None
+        except self._FAILURES:
+            self._discard(tr)
+            return None, None
+        tr.observations.append((batch, index))
+        tr.last_update_t_s = m.t_s
+        if site is not None:
+            tr.sites.append(_key(site))
+        self.tracks.append(tr)
+        return tr, self._score(tr, True)
+
+    def _expire_pending(self, t_s: float) -> int:
+        """Drop the queued batches older than ``pending_births_age_s`` before ``t_s``; the number of
+        detections dropped."""
+        limit = t_s - self.config.pending_births_age_s
+        n = 0
+        while self.pending and self.pending[0].t_s < limit:
+            n += len(self.pending.pop(0).items)
+        self.n_births_dropped_age += n
+        return n
+
+    def _bound_pending(self) -> int:
+        """Keep at most ``pending_births`` detections (the oldest dropped first) and no leading batch
+        without any; the number dropped."""
+        n, excess = 0, self.n_pending - self.config.pending_births
+        while excess > 0 and self.pending:
+            head = self.pending[0]
+            take = min(excess, len(head.items))
+            del head.items[:take]
+            n, excess = n + take, excess - take
+            if not head.items:
+                self.pending.pop(0)
+        while self.pending and not self.pending[0].items:
+            self.pending.pop(0)
+        self.n_births_dropped_full += n
+        return n
+
+    def _births_from_queue(self, late: list, started: list, confirmed: list, deleted: list) -> int:
+        """Births from the pending queue, oldest detection first, within this batch's caps; each new
+        track then takes its opportunities in the later queued batches (time order: one association of
+        the new tracks with each batch's detections still pending).  Returns the births attempted."""
+        cfg = self.config
+        newborn: list[Track] = []
+        n_born = 0
+        for rec in self.pending:
+            alive = [tr for tr in newborn if tr.alive]
+            if alive:
+                self._catch_up(alive, rec, late, confirmed, deleted)
+            n_tentative = len(self.live("tentative"))
+            while rec.items and n_born < cfg.max_births_per_batch and n_tentative < cfg.max_tentative_tracks:
+                i, m, _c = rec.items.pop(0)
+                n_born += 1
+                tid, ub = self._new_id()
+                est = self.factory(tid, self._track_ss.spawn(1)[0])
+                tr, change = self._commit_birth(Track(tid, ub, est, created_at_update=self.n_updates), m,
+                                                rec.update, i, rec.site)
+                if tr is None:
+                    continue
+                started.append(tid)
+                late.append((rec.update, i, tid))
+                self.n_births_from_queue += 1
+                self.n_late_detections += 1
+                newborn.append(tr)
+                if change == "confirmed":
+                    confirmed.append(tid)
+                else:
+                    n_tentative += 1
+            if ((n_born >= cfg.max_births_per_batch or n_tentative >= cfg.max_tentative_tracks)
+                    and not any(tr.alive for tr in newborn)):
+                break   # no birth left to make and no new track to carry forward
+        while self.pending and not self.pending[0].items:
+            self.pending.pop(0)
+        return n_born
+
+    def _catch_up(self, tracks: list[Track], rec: PendingBatch, late: list, confirmed: list, deleted: list) -> None:
+        """The opportunity of ``tracks`` (born from the queue at this batch) in the queued batch
+        ``rec``: predicted at its epoch and site, associated with its pending detections (the same
+        gate, scores and one global assignment as a batch's own), updated and scored."""
+        cfg = self.config
+        mask = math.radians(cfg.min_elevation_deg)
+        expected, preds = [], []
+        for tr in tracks:
+            if hasattr(tr.estimator, "confirmed"):
+                tr.estimator.confirmed = tr.status == "confirmed"
+            try:
+                pm = tr.estimator.predict_measurement(rec.t_s, rec.site)
+            except self._FAILURES:
+                self._delete(tr, "custody")
+                deleted.append(tr.id)
+                continue
+            if pm is not None and pm.mean_elevation_rad >= mask:
+                if cfg.new_site_inflation > 1.0 and rec.site is not None and tr.sites and _key(rec.site) not in tr.sites:
+                    pm = PredictedMeasurement(pm.weights, pm.z_hat, pm.Pzz * cfg.new_site_inflation)
+                expected.append(tr)
+                preds.append(pm)
+        if not expected:
+            return
+        p_d = cfg.association.detection_probability
+        a = None
+        if rec.items:
+            a = associate(preds, [m for _, m, _ in rec.items], np.array([c for _, _, c in rec.items]), cfg.association)
+        taken: set[int] = set()
+        for j, tr in enumerate(expected):
+            ii = int(a.track_to_obs[j]) if a is not None else -1
+            hit = False
+            if ii >= 0:
+                i, m, _c = rec.items[ii]
+                try:
+                    hit = tr.estimator.update(m) is not False
+                except self._FAILURES:
+                    self._delete(tr, "custody")
+                    deleted.append(tr.id)
+                    continue
+                if hit:
+                    taken.add(ii)
+                    tr.observations.append((rec.update, i))
+                    if rec.site is not None and _key(rec.site) not in tr.sites:
+                        tr.sites.append(_key(rec.site))
+                    tr.last_update_t_s = m.t_s
+                    late.append((rec.update, i, tr.id))
+                    self.n_late_detections += 1
+            change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit and a is not None else math.log1p(-p_d))
+            (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
+        if taken:
+            rec.items = [it for n, it in enumerate(rec.items) if n not in taken]
+
+    def pending_as_json(self) -> dict:
+        """The queue and its counters, JSON-ready (the catalog's ``catalog.json``)."""
+        return {"batches": [r.as_json() for r in self.pending], "from_queue": self.n_births_from_queue,
+                "late": self.n_late_detections, "dropped_age": self.n_births_dropped_age,
+                "dropped_full": self.n_births_dropped_full}
+
+    def restore_pending(self, d: dict | None) -> None:
+        """Inverse of :meth:`pending_as_json` (None: an empty queue)."""
+        d = d or {}
+        self.pending = [PendingBatch.from_json(r) for r in d.get("batches", [])]
+        self.n_births_from_queue = int(d.get("from_queue", 0))
+        self.n_late_detections = int(d.get("late", 0))
+        self.n_births_dropped_age = int(d.get("dropped_age", 0))
+        self.n_births_dropped_full = int(d.get("dropped_full", 0))
 
 
     def _farm(self, ex, fn, work, prime) -> None:
