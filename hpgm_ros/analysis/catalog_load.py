@@ -352,6 +352,11 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "births_dropped": cat.manager.n_births_dropped_age + cat.manager.n_births_dropped_full,
         "births_pending_end": cat.manager.n_pending,
         "births_refused": cat.manager.n_births_refused_rate + cat.manager.n_births_refused_cap,
+        # the audits of confirmed tracks: audits run, tracks rebuilt without the detections their own
+        # posterior refused, those detections, confirmed tracks deleted as another's duplicate
+        "audits": cat.manager.n_audits, "tracks_split": cat.manager.n_tracks_split,
+        "detections_released": cat.manager.n_detections_released,
+        "duplicates_deleted": cat.manager.n_duplicates_deleted,
         # a lost worker's tracks (docs/CATALOG.md, "A lost worker"): the workers lost, each track's events
         "workers_lost": [str(a) for a in getattr(executor, "lost", ()) or ()],
         "track_events": {tr.id: list(tr.events) for tr in cat.manager.tracks if tr.events},

@@ -112,6 +112,9 @@ class TrackManagerConfig:
     max_tentative_tracks: int = 64
     pending_births: int = 4096
     pending_births_age_s: float = 1800.0
+    audit_at: tuple = (6, 12, 24, 48)
+    audit_probability: float = 1e-6
+    duplicate_probability: float = 1e-4
 
     def __post_init__(self) -> None:
         if self.max_births_per_batch < 0 or self.max_tentative_tracks < 0:
@@ -126,6 +129,11 @@ class TrackManagerConfig:
             raise ValueError(f"max_tentative must be >= confirm_n, got {self.max_tentative}")
         if math.isnan(self.confirm_score):
             raise ValueError("confirm_score must be a number (-inf: M-of-N only)")
+        if any(int(a) < 3 for a in self.audit_at):
+            raise ValueError(f"audit_at counts must be >= 3 detections, got {self.audit_at}")
+        if not (0.0 < self.audit_probability < 1.0 and 0.0 <= self.duplicate_probability < 1.0):
+            raise ValueError(f"audit_probability must lie in (0, 1) and duplicate_probability in [0, 1), got "
+                             f"{self.audit_probability}, {self.duplicate_probability}")
         if self.max_misses < 1:
             raise ValueError(f"max_misses must be >= 1, got {self.max_misses}")
         if not (math.isfinite(self.new_site_inflation) and self.new_site_inflation >= 1.0):
@@ -160,6 +168,11 @@ class Track:
     #: what happened to the track beyond its updates, oldest first (JSON-ready dicts with ``event``,
     #: ``update``, ``t_s``, ``message``; e.g. ``worker_lost``: its estimate rebuilt after a Dask worker was lost)
     events: list = field(default_factory=list)
+    #: the measurement of every entry of ``observations`` (for the audit; not persisted: a track resumed
+    #: from ``catalog.json`` is audited no more)
+    measurements: list = field(default_factory=list)
+    #: detections held at the last audit (0: none yet)
+    audited: int = 0
 
     @property
     def n_associated(self) -> int:
@@ -279,6 +292,12 @@ class TrackManager:
         self.n_late_detections = 0
         self.n_births_dropped_age = 0
         self.n_births_dropped_full = 0
+        #: the audits of confirmed tracks (module docstring): tracks rebuilt without the detections their
+        #: own posterior refuses, those detections, confirmed tracks deleted as another's duplicate
+        self.n_audits = 0
+        self.n_tracks_split = 0
+        self.n_detections_released = 0
+        self.n_duplicates_deleted = 0
         #: tracks whose estimate was rebuilt after their executor's worker was lost, by how
         #: (``full state``, ``mixture``, ``unrecoverable``); ``last_worker_loss``: the last such event's text
         self.n_rebuilt: dict[str, int] = {}
@@ -399,6 +418,7 @@ class TrackManager:
                     if hit:
                         obs_track[i] = tr.id
                         tr.observations.append((k, i))
+                        tr.measurements.append(ms[i])
                         if site is not None and _key(site) not in tr.sites:
                             tr.sites.append(_key(site))
                         tr.last_update_t_s = ms[i].t_s
@@ -454,6 +474,7 @@ class TrackManager:
                 n_tentative += 1
         if ex is not None:
             self._take_rebuilt(ex)   # a loss met by a fetch in the loop above
+        self._audit_tracks(float(t_s), deleted)
         if cfg.pending_births > 0 and (refused or self.pending):
             self.pending.append(PendingBatch(k, float(t_s), site, refused))
             n_dropped += self._bound_pending()
@@ -482,6 +503,7 @@ class TrackManager:
             self._discard(tr)
             return None, None
         tr.observations.append((batch, index))
+        tr.measurements.append(m)
         tr.last_update_t_s = m.t_s
         if site is not None:
             tr.sites.append(_key(site))
@@ -593,6 +615,7 @@ class TrackManager:
                 if hit:
                     taken.add(ii)
                     tr.observations.append((rec.update, i))
+                    tr.measurements.append(m)
                     if rec.site is not None and _key(rec.site) not in tr.sites:
                         tr.sites.append(_key(rec.site))
                     tr.last_update_t_s = m.t_s
@@ -602,6 +625,125 @@ class TrackManager:
             (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
         if taken:
             rec.items = [it for n, it in enumerate(rec.items) if n not in taken]
+
+    # ------------------------------------------------------------------------------------ audits
+    def _audit_tracks(self, t_s: float, deleted: list) -> None:
+        """Audit every confirmed track whose detections passed a count of ``audit_at`` at this batch:
+        its detections its own posterior refuses are released and it is rebuilt without them; then
+        the audited tracks are compared with the other confirmed tracks (duplicates)."""
+        cfg = self.config
+        audited = []
+        for tr in self.live("confirmed"):
+            n = tr.n_associated
+            if not (any(tr.audited < int(a) <= n for a in cfg.audit_at) and len(tr.measurements) == n):
+                continue
+            tr.audited = n
+            d2_of = getattr(tr.estimator, "audit_d2", None)
+            if d2_of is None:
+                continue
+            self.n_audits += 1
+            try:
+                d2 = d2_of(tr.measurements)
+            except self._FAILURES:
+                d2 = None
+            if d2 is None:
+                continue
+            bad = np.flatnonzero(np.asarray(d2, dtype=float) > -2.0 * math.log(cfg.audit_probability))
+            # a minority refused: the track took other objects' detections (a wrong early pairing); most
+            # of them refused: its posterior does not fit its own object (the monitor's business), kept
+            if 0 < bad.size <= n // 3 and n - bad.size >= 3:
+                if not self._rebuild(tr, [j for j in range(n) if j not in set(bad.tolist())], t_s):
+                    deleted.append(tr.id)
+                    continue
+            audited.append(tr)
+        if cfg.duplicate_probability > 0.0 and audited:
+            self._delete_duplicates(audited, t_s, deleted)
+
+    def _rebuild(self, tr: Track, keep: list[int], t_s: float) -> bool:
+        """A fresh estimator for ``tr`` (same id, a new stream) over its detections ``keep`` (time
+        order); False (the track deleted) when that replay fails."""
+        n_before = tr.n_associated
+        dropped = [tr.observations[j] for j in range(n_before) if j not in set(keep)]
+        self._discard(tr)
+        est = self.factory(tr.id, self._track_ss.spawn(1)[0])
+        if hasattr(est, "confirmed"):
+            est.confirmed = tr.status == "confirmed"
+        obs, meas = [], []
+        try:
+            for j in keep:
+                if est.update(tr.measurements[j]) is not False:
+                    obs.append(tr.observations[j])
+                    meas.append(tr.measurements[j])
+        except self._FAILURES:
+            obs = []
+        tr.estimator = est
+        self.n_detections_released += len(dropped)
+        if len(obs) < 3:
+            self._delete(tr, "audit")
+            return False
+        tr.observations, tr.measurements, tr.audited = obs, meas, len(obs)
+        self.n_tracks_split += 1
+        msg = (f"{len(dropped)} of its {n_before} detections refused by its own posterior (residual d2 over the "
+               f"chi-square(2) quantile of 1 - {self.config.audit_probability:g}): another object's, taken in an "
+               f"ambiguous early association; rebuilt from its other {len(obs)}")
+        tr.events.append({"event": "split", "update": self.n_updates, "t_s": t_s, "released": [list(o) for o in dropped],
+                          "message": msg})
+        return True
+
+    def _delete_duplicates(self, audited: list[Track], t_s: float, deleted: list) -> None:
+        """Delete a confirmed track that is another's duplicate: their Gaussian states at ``t_s`` agree
+        within the chi-square(6) quantile of 1 - ``duplicate_probability`` of their summed covariances
+        (two estimates of one object from different detections); the one holding fewer detections
+        goes (ties: the younger)."""
+        from scipy.stats import chi2
+
+        limit = float(chi2.isf(self.config.duplicate_probability, 6))
+        others = [tr for tr in self.live("confirmed") if hasattr(tr.estimator, "gaussian_at")]
+        g: dict = {}
+        many = getattr(type(others[0].estimator), "gaussians_at", None) if others else None
+        if many is not None and all(type(tr.estimator) is type(others[0].estimator) for tr in others):
+            try:   # one propagation per epoch group
+                g = dict(zip([tr.id for tr in others], many([tr.estimator for tr in others], t_s), strict=True))
+            except self._FAILURES:
+                g = {}
+        for tr in others:
+            if tr.id in g:
+                continue
+            try:
+                g[tr.id] = tr.estimator.gaussian_at(t_s)
+            except self._FAILURES:
+                g[tr.id] = None
+        ok = [tr for tr in others if g[tr.id] is not None]
+        if len(ok) < 2:
+            return
+        X = np.stack([g[tr.id][0] for tr in ok])
+        P = np.stack([g[tr.id][1] for tr in ok])
+        index = {tr.id: n for n, tr in enumerate(ok)}
+        for tr in audited:
+            if not tr.alive or tr.id not in index:
+                continue
+            a = index[tr.id]
+            dx = X - X[a]
+            S = P + P[a]
+            with np.errstate(invalid="ignore"):
+                try:
+                    d2 = np.einsum("ni,ni->n", dx, np.linalg.solve(S, dx[..., None])[..., 0])
+                except np.linalg.LinAlgError:
+                    continue
+            d2[a] = np.inf
+            for b in np.flatnonzero(d2 <= limit):
+                other = ok[int(b)]
+                if not other.alive or not tr.alive:
+                    continue
+                loser, keeper = ((tr, other) if (tr.n_associated, -tr.created_at_update)
+                                 < (other.n_associated, -other.created_at_update) else (other, tr))
+                loser.events.append({"event": "duplicate", "update": self.n_updates, "t_s": t_s,
+                                     "message": f"duplicate of track {keeper.id} (state d2 {float(d2[b]):.3g} <= "
+                                                f"{limit:.3g}); {loser.n_associated} detections against "
+                                                f"{keeper.n_associated}"})
+                self._delete(loser, "duplicate")
+                deleted.append(loser.id)
+                self.n_duplicates_deleted += 1
 
     def pending_as_json(self) -> dict:
         """The queue and its counters, JSON-ready (the catalog's ``catalog.json``)."""
@@ -875,6 +1017,71 @@ class SessionTrack:
             return predict_gaussian_measurement(filt, st, t_s, site)
         return predicted_measurement_of(self.session.filter, self.session.state, t_s, site, self._predict_rng,
                                         self.predict_particles)
+
+    def audit_d2(self, measurements) -> np.ndarray | None:
+        """Per measurement (ascending epochs, none after the estimate's), the residual's d2 against the
+        current posterior carried back to its epoch: ``r^T (J P J^T + I)^-1 r`` of the whitened
+        residual ``r`` of the moment-matched mean and its Jacobian ``J`` (the refinement's
+        :func:`~hpgm_ros.filters.refine.history_residuals`); None without an estimate or when the
+        mean's propagation fails."""
+        from hpgm_ros.filters.refine import history_residuals
+
+        st, filt = self.session.state, self.session.filter
+        ms = list(measurements)
+        if st.mixture is None or st.t_s is None or not ms or any(m.t_s > st.t_s for m in ms):
+            return None
+        mean, cov = st.mixture.moment_match()
+        r, J, ok = history_residuals(mean[None], float(st.t_s), ms, filt.sensor, rtol=filt.config.rtol,
+                                     atol=filt.config.atol, dynamics=filt.dynamics, model_for=filt.sensor_for)
+        if not ok[0]:
+            return None
+        r2, J2 = r[0].reshape(-1, 2), J[0].reshape(-1, 2, 6)
+        S = J2 @ cov @ np.swapaxes(J2, 1, 2) + np.eye(2)
+        return np.einsum("ni,ni->n", r2, np.linalg.solve(S, r2[..., None])[..., 0])
+
+    def gaussian_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The moment-matched posterior carried to ``t_s`` (mean by the filter's dynamics, covariance
+        by its state transition matrix): ECI km, km/s; None without an estimate."""
+        st, filt = self.session.state, self.session.filter
+        if st.mixture is None or st.t_s is None:
+            return None
+        mean, cov = st.mixture.moment_match()
+        if float(t_s) == float(st.t_s):
+            return mean, cov
+        p = propagate_eci(mean[None], float(st.t_s), float(t_s), filt.dynamics, rtol=filt.config.rtol,
+                          atol=filt.config.atol, stm=True)
+        if not p.ok[0]:
+            return None
+        F = p.stm_eci[0]
+        return p.states_eci[0], F @ cov @ F.T
+
+    @staticmethod
+    def gaussians_at(tracks, t_s: float) -> list:
+        """:meth:`gaussian_at` of every one of ``tracks`` (SessionTracks of one filter configuration),
+        the means of one epoch propagated together."""
+        out: list = [None] * len(tracks)
+        groups: dict = {}
+        for n, est in enumerate(tracks):
+            st = est.session.state
+            if st.mixture is None or st.t_s is None:
+                continue
+            mean, cov = st.mixture.moment_match()
+            groups.setdefault(float(st.t_s), []).append((n, mean, cov))
+        if not tracks:
+            return out
+        filt = tracks[0].session.filter
+        for t0, items in groups.items():
+            if t0 == float(t_s):
+                for n, mean, cov in items:
+                    out[n] = (mean, cov)
+                continue
+            p = propagate_eci(np.stack([m for _, m, _ in items]), t0, float(t_s), filt.dynamics,
+                              rtol=filt.config.rtol, atol=filt.config.atol, stm=True)
+            for k, (n, _m, cov) in enumerate(items):
+                if p.ok[k]:
+                    F = p.stm_eci[k]
+                    out[n] = (p.states_eci[k], F @ cov @ F.T)
+        return out
 
     def close(self) -> None:
         """Close the session's store; then ``on_close`` (e.g. remove a deleted track's files)."""

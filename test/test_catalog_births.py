@@ -1,0 +1,205 @@
+"""Births over the caps: the pending-births queue (tracking.tracks.TrackManager), with fake estimators."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hpgm_ros.sensors.measurement import AnglesMeasurement
+from hpgm_ros.tracking.association import PredictedMeasurement
+from hpgm_ros.tracking.tracks import TrackManager, TrackManagerConfig
+
+SIG = 1e-5   # rad
+RATE = 1e-4  # rad/s in azimuth, every fake object's
+
+
+class Fake:
+    """Constant azimuth rate, a fixed 1e-4 rad spread; refuses an observation older than its last."""
+
+    def __init__(self, track_id, ss):
+        self.z, self.t, self.seen = None, None, []
+
+    def update(self, m):
+        if self.t is not None and m.t_s < self.t:
+            raise AssertionError("an update back in time")
+        self.z, self.t = np.array(m.z), m.t_s
+        self.seen.append(m.t_s)
+
+    def predict_measurement(self, t_s, site):
+        if self.z is None:
+            return None
+        zh = self.z + np.array([RATE * (t_s - self.t), 0.0])
+        return PredictedMeasurement([1.0], zh[None], (np.eye(2) * 1e-8)[None])
+
+    def audit_d2(self, ms):
+        return np.array([float(np.sum((m.z - self.z - np.array([RATE * (m.t_s - self.t), 0.0])) ** 2)) / SIG**2
+                         for m in ms])
+
+    def gaussian_at(self, t_s):
+        return np.r_[self.z + np.array([RATE * (t_s - self.t), 0.0]), np.zeros(4)], np.eye(6) * SIG**2
+
+
+class Robust:
+    """A median fit of its detections (azimuth less RATE t, elevation): wide (0.02 rad) with fewer
+    than 3 detections, then tight; its audit is the residual of each detection from the median."""
+
+    def __init__(self, track_id, ss):
+        self.ms = []
+
+    def update(self, m):
+        self.ms.append(m)
+
+    def _fit(self):
+        return np.median([[m.z[0] - RATE * m.t_s, m.z[1]] for m in self.ms], axis=0)
+
+    def predict_measurement(self, t_s, site):
+        if not self.ms:
+            return None
+        a, e = self._fit()
+        n = len(self.ms)
+        return PredictedMeasurement([1.0], [[a + RATE * t_s, e]], [np.eye(2) * ((0.02 / n) ** 2 if n < 3 else 1e-10)])
+
+    def audit_d2(self, ms):
+        a, e = self._fit()
+        return np.array([((m.z[0] - RATE * m.t_s - a) ** 2 + (m.z[1] - e) ** 2) / SIG**2 for m in ms])
+
+    def gaussian_at(self, t_s):
+        a, e = self._fit()
+        return np.array([a + RATE * t_s, e, 0.0, 0.0, 0.0, 0.0]), np.eye(6) * SIG**2 / len(self.ms)
+
+
+def _objects_batch(t_s, n, rng):
+    """One detection of each of ``n`` objects 0.01 rad apart in azimuth, shuffled: (measurements, labels)."""
+    perm = rng.permutation(n)
+    return [AnglesMeasurement(t_s, (0.5 + 0.01 * j + RATE * t_s, 0.5), SIG) for j in perm], [int(j) for j in perm]
+
+
+def _run(n_objects, n_batches, **cfg):
+    mgr = TrackManager(Fake, TrackManagerConfig(max_births_per_batch=3, **cfg), seed=5)
+    rng = np.random.default_rng(1)
+    labels_of, taken = {}, {}   # batch -> labels; track id -> object labels of what it took
+    for b in range(n_batches):
+        ms, labels = _objects_batch(10.0 * b, n_objects, rng)
+        rep = mgr.process(ms, 10.0 * b)
+        labels_of[rep.update] = labels
+        assert len(rep.started) <= 3   # the rate cap holds, queue births included
+        for j, tid in enumerate(rep.obs_track):
+            if tid is not None:
+                taken.setdefault(tid, []).append(labels[j])
+        for kb, j, tid in rep.late:
+            assert kb < rep.update
+            taken.setdefault(tid, []).append(labels_of[kb][j])
+    return mgr, taken
+
+
+def test_more_objects_than_the_births_cap_keep_all_their_detections():
+    n, nb = 12, 10   # 12 objects, 3 births per batch: the last three objects wait 3 batches for a track
+    mgr, taken = _run(n, nb)
+    live = mgr.live()
+    assert len(live) == n and all(t.status == "confirmed" for t in live)
+    for tr in live:
+        labs = taken[tr.id]
+        assert len(set(labs)) == 1, "a track took two objects' detections"
+        assert len(labs) == nb == len(tr.observations), "a detection was lost in the birth phase"
+        assert tr.estimator.seen == sorted(tr.estimator.seen)   # caught up in time order
+    assert mgr.n_births_from_queue == n - 3 and mgr.n_pending == 0 and mgr.pending == []
+    # every refused detection went to a track later: births from the queue plus their catch-up
+    assert mgr.n_births_refused_rate == mgr.n_late_detections == 9 + 6 + 3
+    assert mgr.n_births_dropped_age == mgr.n_births_dropped_full == 0
+
+
+def test_without_the_queue_refused_births_are_lost_and_counted():
+    n, nb = 12, 10
+    mgr, taken = _run(n, nb, pending_births=0)
+    lost = sum(nb - len(taken[t.id]) for t in mgr.live())
+    # objects born at batch 2, 3, 4 (three each) missed 1, 2, 3 detections: what the queue recovers
+    assert lost == 3 * (1 + 2 + 3) and mgr.n_births_from_queue == 0 and mgr.n_late_detections == 0
+    assert mgr.n_births_refused_rate == 9 + 6 + 3
+
+
+def test_pending_queue_is_bounded_under_a_flood():
+    """500 junk detections per batch (none gates with another): births stay at the cap, the queue
+    at its size and age, and every refused detection is accounted for."""
+    cfg = TrackManagerConfig(max_births_per_batch=5, max_tentative_tracks=12, pending_births=300,
+                             pending_births_age_s=45.0)
+    mgr = TrackManager(Fake, cfg, seed=2)
+    rng = np.random.default_rng(3)
+    for b in range(12):
+        t = 10.0 * b
+        ms = [AnglesMeasurement(t, (a, e), SIG) for a, e in zip(rng.uniform(0, 6.28, 500), rng.uniform(0.2, 1.3, 500),
+                                                               strict=True)]
+        rep = mgr.process(ms, t)
+        assert len(rep.started) <= 5 and len(mgr.live("tentative")) <= 12
+        assert rep.pending_births == mgr.n_pending <= 300
+        assert all(r.t_s >= t - 45.0 for r in mgr.pending)
+        assert not mgr.pending or mgr.pending[0].items   # no leading batch without detections
+    assert mgr.n_births_dropped_full > 0
+    refused = mgr.n_births_refused_rate + mgr.n_births_refused_cap
+    assert refused == (mgr.n_late_detections + mgr.n_births_dropped_age + mgr.n_births_dropped_full
+                       + mgr.n_pending)
+    assert mgr.n_late_detections == mgr.n_births_from_queue   # junk: no catch-up takes anything
+
+
+def test_pending_queue_round_trips_through_json():
+    mgr = TrackManager(Fake, TrackManagerConfig(max_births_per_batch=2), seed=1)
+    rng = np.random.default_rng(0)
+    for b in range(3):
+        mgr.process(_objects_batch(10.0 * b, 9, rng)[0], 10.0 * b)
+    doc = mgr.pending_as_json()
+    assert mgr.n_pending > 0
+    other = TrackManager(Fake, TrackManagerConfig(max_births_per_batch=2), seed=1)
+    other.restore_pending(json.loads(json.dumps(doc)))
+    assert other.pending_as_json() == doc and other.n_pending == mgr.n_pending
+    m0, m1 = mgr.pending[0].items[0][1], other.pending[0].items[0][1]
+    assert m0.t_s == m1.t_s and np.array_equal(m0.z, m1.z) and np.array_equal(m0.sigma_rad, m1.sigma_rad)
+
+
+def test_pending_config_is_checked():
+    with pytest.raises(ValueError):
+        TrackManagerConfig(pending_births=-1)
+    with pytest.raises(ValueError):
+        TrackManagerConfig(pending_births_age_s=float("nan"))
+
+
+def _az(t_s, az0):
+    return AnglesMeasurement(t_s, (az0 + RATE * t_s, 0.5), SIG)
+
+
+def test_a_track_that_took_another_objects_detection_is_rebuilt_without_it():
+    """Object A seen alone, then once only object B (inside the young track's degree-wide gate), then A
+    again: the audit at 6 detections finds B's refused by the track's own fit and rebuilds it from A's."""
+    mgr = TrackManager(Robust, TrackManagerConfig(), seed=4)
+    for b in range(9):
+        t = 10.0 * b
+        mgr.process([_az(t, 0.51 if b == 1 else 0.5)], t)
+    (tr,) = mgr.live()
+    assert tr.status == "confirmed" and mgr.n_tracks_split == 1 and mgr.n_detections_released == 1
+    assert (2, 0) not in tr.observations and len(tr.observations) == len(tr.measurements) == 8
+    assert all(abs(m.z[0] - RATE * m.t_s - 0.5) < 1e-12 for m in tr.estimator.ms)   # A's only, B's released
+    ev = [e for e in tr.events if e["event"] == "split"]
+    assert len(ev) == 1 and ev[0]["released"] == [[2, 0]]
+    assert mgr.n_duplicates_deleted == 0
+
+
+def test_a_duplicate_of_a_confirmed_track_is_deleted_and_distinct_objects_are_not():
+    """Object A reported twice per batch (1e-7 rad apart) in batches 2-6: a second track takes the
+    copies; when the older track's audit finds the two states agree, the one holding fewer goes.
+    Object C, 0.01 rad away, keeps its own track."""
+    mgr = TrackManager(Robust, TrackManagerConfig(), seed=4)
+    for b in range(9):
+        t = 10.0 * b
+        ms = [_az(t, 0.5), _az(t, 0.6)] + ([_az(t, 0.5 + 1e-7)] if 1 <= b <= 5 else [])
+        mgr.process(ms, t)
+    live = mgr.live()
+    assert len(live) == 2 and mgr.n_duplicates_deleted == 1
+    (dup,) = [t for t in mgr.tracks if t.deleted_reason == "duplicate"]
+    assert dup.created_at_update == 2 and any(e["event"] == "duplicate" for e in dup.events)
+    assert sorted(len(t.observations) for t in live) == [9, 9]
+
+
+def test_audit_config_is_checked():
+    with pytest.raises(ValueError):
+        TrackManagerConfig(audit_at=(2,))
+    with pytest.raises(ValueError):
+        TrackManagerConfig(audit_probability=0.0)
