@@ -255,13 +255,33 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     by_label: dict[int, SessionTrack] = {}   # referenced object -> its own track
     n_consistent, n_gauss = 0, 0
     n_particle_mode = n_noise = 0   # confirmed tracks ending in particle mode; with the monitor's process noise raised
+    # each confirmed track's detections as it holds them now (a track rebuilt by the audit released some)
+    for tr in confirmed:
+        if tr.observations and all(kb in labels_of for kb, _j in tr.observations):
+            track_labels[tr.id] = Counter(labels_of[kb][1][j] for kb, j in tr.observations)
+            for key in [key for key in first_taken if key[0] == tr.id]:
+                del first_taken[key]
+            for kb, j in tr.observations:
+                key = (tr.id, labels_of[kb][1][j])
+                first_taken[key] = min(first_taken.get(key, math.inf), labels_of[kb][0])
     match = match_tracks([tr.id for tr in confirmed], track_labels)
     own = match["own"]
     session_of = {tr.id: SessionTrack.of(tr) for tr in confirmed}
+    of_note: list[dict] = []   # confirmed tracks mixed, duplicate, in particle mode, with process noise or inconsistent
     for tr in confirmed:
         est_tr = session_of[tr.id]
         st = est_tr.state
         n_gauss += int(getattr(est_tr.filter, "n_gaussian", 0))
+        mon = est_tr.session.monitor
+        cnt0 = track_labels.get(tr.id) or Counter()
+        note = {"track": tr.id, "labels": {int(k): int(v) for k, v in cnt0.most_common()},
+                "own": bool(cnt0) and own.get(cnt0.most_common(1)[0][0]) == tr.id,
+                "gaussian_mode": _in_gaussian_mode(est_tr), "q_km2_s3": float(mon.q_km2_s3),
+                "n_alarms": int(mon.n_mismatch + mon.n_maneuver), "n_withdrawn": int(mon.n_withdrawn),
+                "n_quiet": int(mon.n_quiet), "n_relapse": int(mon.n_relapse),
+                "refinement_suspended": bool(mon.refinement_suspended), "history": len(st.history),
+                "last_verdict": None if mon.last is None else mon.last.status,
+                "events": [e["event"] for e in tr.events], "consistent": None}
         n_particle_mode += not _in_gaussian_mode(est_tr)
         n_noise += est_tr.session.monitor.q_km2_s3 > 0.0
         cnt = track_labels.get(tr.id)
@@ -273,8 +293,14 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             m = step_metrics(st.mixture, st.t_s, first_site, model, metrics_rng, truth_eci=truth,
                              n_samples=metric_samples)
             n_consistent += bool(is_consistent(m.nees, m.truth_hpd))
+            note["consistent"] = bool(is_consistent(m.nees, m.truth_hpd))
+            note["nees"] = float(m.nees)
         except ValueError:
             pass
+        if (len(note["labels"]) > 1 or not note["own"] or not note["gaussian_mode"] or note["q_km2_s3"] > 0.0
+                or note["consistent"] is False or note["events"]):
+            note["sigma_km"] = _sigma_km(st) if st.mixture is not None else None
+            of_note.append(note)
     # each referenced object's own track, whichever object holds the majority of that track's detections
     # (a track can be the own track of a minority object when that object's detections went mostly to it)
     for lab in range(n_ref):
@@ -357,6 +383,9 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "audits": cat.manager.n_audits, "tracks_split": cat.manager.n_tracks_split,
         "detections_released": cat.manager.n_detections_released,
         "duplicates_deleted": cat.manager.n_duplicates_deleted,
+        # per confirmed track that is mixed, not its object's own, in particle mode, with process noise,
+        # inconsistent or with events: its object labels, mode, monitor state, consistency
+        "tracks_of_note": of_note,
         # a lost worker's tracks (docs/CATALOG.md, "A lost worker"): the workers lost, each track's events
         "workers_lost": [str(a) for a in getattr(executor, "lost", ()) or ()],
         "track_events": {tr.id: list(tr.events) for tr in cat.manager.tracks if tr.events},

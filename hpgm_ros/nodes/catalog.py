@@ -122,6 +122,18 @@ PARAMETERS = [
     ParamSpec("max_tentative_tracks", _M.max_tentative_tracks, "Live tentative tracks at most; an observation that "
               "would start one more is a refused birth (counted, WARN). Bounds the tentative tracks' files in "
               "state_dir too.", 0, 100000, True),
+    ParamSpec("pending_births", _M.pending_births, "Refused births kept at most, oldest dropped first (counted): "
+              "the next batches start tracks from them, oldest first, each new track then taking its later "
+              "queued detections before the batch at hand. 0: refused births are dropped.", 0, 10_000_000, True),
+    ParamSpec("pending_births_age_s", _M.pending_births_age_s, "A refused birth older than this (s of sensor "
+              "epochs) is dropped from the pending-births queue (counted).", 0.0, 86400.0, True),
+    ParamSpec("audit_probability", _M.audit_probability, "Confirmed tracks are audited at 6, 12, 24 and 48 "
+              "detections: a detection whose residual against the track's own posterior has a chi-square(2) "
+              "tail probability below this is another object's; a minority of such detections is released and "
+              "the track rebuilt from the rest.", 1e-300, 0.5, True),
+    ParamSpec("duplicate_probability", _M.duplicate_probability, "An audited confirmed track whose state agrees "
+              "with another confirmed track's within the chi-square(6) quantile of 1 - this is a duplicate: the "
+              "one holding fewer detections is deleted. 0: off.", 0.0, 0.5, True),
     ParamSpec("diagnostics_max_tracks", 32, "Tracks with a status of their own on /diagnostics at most (confirmed "
               "first); the others are counted in one status.", 0, 100000, True),
     max_message_bytes_param(),
@@ -225,7 +237,9 @@ class CatalogNode(Node):
             confirm_m=p["confirm_m"], confirm_n=p["confirm_n"], confirm_score=p["confirm_score"],
             max_tentative=p["max_tentative"], max_misses=p["max_misses"], min_elevation_deg=p["min_elevation_deg"],
             new_site_inflation=p["new_site_inflation"], max_births_per_batch=p["max_births_per_batch"],
-            max_tentative_tracks=p["max_tentative_tracks"],
+            max_tentative_tracks=p["max_tentative_tracks"], pending_births=p["pending_births"],
+            pending_births_age_s=p["pending_births_age_s"], audit_probability=p["audit_probability"],
+            duplicate_probability=p["duplicate_probability"],
             association=AssociationConfig(gate_probability=p["gate_probability"],
                                           detection_probability=p["detection_probability"],
                                           birth_density=p["birth_density"]))
@@ -396,7 +410,9 @@ class CatalogNode(Node):
         if s["births_refused_recent"] or lost:
             level = "WARN"
             msg += (f"; {s['births_refused']} birth(s) refused ({s['births_refused_rate']} over max_births_per_batch, "
-                    f"{s['births_refused_cap']} over max_tentative_tracks), {lost} observation(s) lost in DDS")
+                    f"{s['births_refused_cap']} over max_tentative_tracks; {s['births_pending']} pending, "
+                    f"{s['births_dropped_age'] + s['births_dropped_full']} dropped from the pending queue), {lost} "
+                    "observation(s) lost in DDS")
         if s["workers_lost"]:   # the cluster is smaller for the rest of the run; say what became of the tracks
             level = "WARN"
             msg += (f"; {s['workers_lost']} Dask worker(s) lost ({s['workers']} left), tracks rebuilt: "
@@ -415,6 +431,12 @@ class CatalogNode(Node):
                                        "births_refused_rate": s["births_refused_rate"],
                                        "births_refused_cap": s["births_refused_cap"],
                                        "births_refused_last_batch": s["births_refused_last_batch"],
+                                       "births_pending": s["births_pending"],
+                                       "births_from_queue": s["births_from_queue"],
+                                       "late_detections": s["late_detections"],
+                                       "births_dropped_age": s["births_dropped_age"],
+                                       "births_dropped_full": s["births_dropped_full"],
+                                       "tracks_split": s["tracks_split"], "duplicates_deleted": s["duplicates_deleted"],
                                        "latency_mean_s": s["latency_mean_s"], "latency_max_s": s["latency_max_s"],
                                        "confirmed_latency_max_s": s["confirmed_latency_max_s"],
                                        "state_dir": self.params["state_dir"], "persist_error": s["persist_error"],

@@ -459,6 +459,10 @@ class Catalog:
         d["late_detections"] = mgr.n_late_detections
         d["births_dropped_age"] = mgr.n_births_dropped_age
         d["births_dropped_full"] = mgr.n_births_dropped_full
+        # the audits of confirmed tracks: rebuilt without another object's detections; deleted as duplicates
+        d["tracks_split"] = mgr.n_tracks_split
+        d["detections_released"] = mgr.n_detections_released
+        d["duplicates_deleted"] = mgr.n_duplicates_deleted
         # the executor's workers lost and what became of their tracks (docs/CATALOG.md, "A lost worker")
         ex = mgr.executor
         d["workers"] = int(getattr(ex, "workers", 0)) if ex is not None else 0
