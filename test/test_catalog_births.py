@@ -203,3 +203,21 @@ def test_audit_config_is_checked():
         TrackManagerConfig(audit_at=(2,))
     with pytest.raises(ValueError):
         TrackManagerConfig(audit_probability=0.0)
+
+
+def test_a_track_whose_history_was_dropped_is_rebuilt_from_its_detections():
+    class Lost(Robust):
+        lost_once = [True]
+
+        def history_lost(self, n):   # the first track audited reports a dropped history, once
+            out, self.lost_once[0] = self.lost_once[0], False
+            return out
+
+    mgr = TrackManager(Lost, TrackManagerConfig(), seed=4)
+    first = None
+    for b in range(7):
+        mgr.process([_az(10.0 * b, 0.5)], 10.0 * b)
+        first = first or mgr.live()[0].estimator
+    (tr,) = mgr.live()
+    assert mgr.n_history_rebuilt == 1 and tr.estimator is not first
+    assert len(tr.estimator.ms) == 7 and [e["event"] for e in tr.events] == ["history_rebuilt"]

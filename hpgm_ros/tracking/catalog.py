@@ -463,6 +463,7 @@ class Catalog:
         d["tracks_split"] = mgr.n_tracks_split
         d["detections_released"] = mgr.n_detections_released
         d["duplicates_deleted"] = mgr.n_duplicates_deleted
+        d["history_rebuilt"] = mgr.n_history_rebuilt
         # the executor's workers lost and what became of their tracks (docs/CATALOG.md, "A lost worker")
         ex = mgr.executor
         d["workers"] = int(getattr(ex, "workers", 0)) if ex is not None else 0

@@ -44,7 +44,37 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   and at most ``max_tentative_tracks`` live tentative tracks (``n_births_refused_cap``), in the
   batch's observation order.  Without them 500 random (az, el) per epoch x 3 epochs made 786 live
   tentative tracks, each propagated at every batch: a true track's batch took 93.5 s instead of
-  0.2 s (docs/RELIABILITY.md, "Catalog births").  Confirmed tracks are updated first, tentative
+  0.2 s (docs/RELIABILITY.md, "Catalog births").
+* A refused birth is not dropped: it waits in the **pending-births queue** (``pending``: one
+  :class:`PendingBatch` per processed batch from the oldest with a detection left), at most
+  ``pending_births`` detections (the oldest dropped first) none older than ``pending_births_age_s``
+  (both counted: ``n_births_dropped_full`` / ``_age``; ``pending_births = 0``: dropped as before).
+  Each batch first starts tracks from the queue, oldest detection first, within the same two caps
+  (its own births come after them); each new track then takes its opportunities in the later queued
+  batches in time order (one association of the new tracks with each queued batch's detections
+  still pending, scored as a batch's own) before the batch at hand, so an object whose birth waited
+  still gets all of its detections (``BatchReport.late``: the earlier detections fused at a batch).
+  Under a flood the cost stays bounded: at most ``max_births_per_batch`` births per batch, each
+  new track's catch-up ends when M-of-N deletes it (``max_tentative`` opportunities at most
+  unconfirmed), and the queue is bounded in size and age.
+* **Audits** (``audit_at``: at 6, 12, 24 and 48 detections of a confirmed track): each detection's
+  residual against the track's own posterior carried back to its epoch (``audit_d2`` of the
+  estimator: the moment-matched mean's whitened residual, the covariance mapped through its
+  Jacobian, plus the noise); a detection beyond the chi-square(2) quantile of 1 -
+  ``audit_probability`` (27.6 for 1e-6) is another object's.  When such detections are a minority
+  (at most a third, 3 others left) the track took them in an ambiguous early association (a
+  tentative track's gate is degrees wide): they are released and the track is rebuilt (same id, a
+  fresh estimator and stream) from its other detections in time order (event ``split``); when most
+  are refused the posterior does not fit its own object, which is the monitor's business (kept).
+  Then each audited track is compared with every other confirmed track (``gaussian_at``: the
+  posteriors carried to the batch epoch): two states within the chi-square(6) quantile of 1 -
+  ``duplicate_probability`` of their summed covariances estimate one object, and the track holding
+  fewer detections is deleted (``duplicate``; ties: the younger).  An audited track whose
+  refinement history was dropped (the monitor suspended the refinement) while its process noise
+  has been withdrawn since (``history_lost``) is rebuilt from all of its detections first (event
+  ``history_rebuilt``): its refinement, and so the Gaussian mode, can accept it again.  Estimators
+  without these methods (test fakes) are not audited.
+* Confirmed tracks are updated first, tentative
   ones next, births last; ``on_updated`` (an argument of :meth:`TrackManager.process`) is called
   once the confirmed tracks are updated, before the tentative tracks' updates and the births, so
   a caller can publish the confirmed tracks before their PGM-II updates run (the association
@@ -298,6 +328,7 @@ class TrackManager:
         self.n_tracks_split = 0
         self.n_detections_released = 0
         self.n_duplicates_deleted = 0
+        self.n_history_rebuilt = 0   # tracks rebuilt from their detections after their history was dropped
         #: tracks whose estimate was rebuilt after their executor's worker was lost, by how
         #: (``full state``, ``mixture``, ``unrecoverable``); ``last_worker_loss``: the last such event's text
         self.n_rebuilt: dict[str, int] = {}
@@ -638,6 +669,14 @@ class TrackManager:
             if not (any(tr.audited < int(a) <= n for a in cfg.audit_at) and len(tr.measurements) == n):
                 continue
             tr.audited = n
+            lost = getattr(tr.estimator, "history_lost", None)
+            if lost is not None and lost(n):
+                # its refinement history was dropped (the monitor suspended the refinement) and the
+                # noise has been withdrawn since: the catalog still holds every detection, so the track
+                # is rebuilt from them and can be refined (and enter Gaussian mode) again
+                if not self._rebuild(tr, list(range(n)), t_s, why="history"):
+                    deleted.append(tr.id)
+                    continue
             d2_of = getattr(tr.estimator, "audit_d2", None)
             if d2_of is None:
                 continue
@@ -659,7 +698,7 @@ class TrackManager:
         if cfg.duplicate_probability > 0.0 and audited:
             self._delete_duplicates(audited, t_s, deleted)
 
-    def _rebuild(self, tr: Track, keep: list[int], t_s: float) -> bool:
+    def _rebuild(self, tr: Track, keep: list[int], t_s: float, why: str = "split") -> bool:
         """A fresh estimator for ``tr`` (same id, a new stream) over its detections ``keep`` (time
         order); False (the track deleted) when that replay fails."""
         n_before = tr.n_associated
@@ -682,6 +721,12 @@ class TrackManager:
             self._delete(tr, "audit")
             return False
         tr.observations, tr.measurements, tr.audited = obs, meas, len(obs)
+        if why == "history":
+            self.n_history_rebuilt += 1
+            tr.events.append({"event": "history_rebuilt", "update": self.n_updates, "t_s": t_s,
+                              "message": f"refinement history dropped while the process noise was on, the noise "
+                                         f"withdrawn since: rebuilt from its {len(obs)} detections"})
+            return True
         self.n_tracks_split += 1
         msg = (f"{len(dropped)} of its {n_before} detections refused by its own posterior (residual d2 over the "
                f"chi-square(2) quantile of 1 - {self.config.audit_probability:g}): another object's, taken in an "
@@ -1054,6 +1099,16 @@ class SessionTrack:
             return None
         F = p.stm_eci[0]
         return p.states_eci[0], F @ cov @ F.T
+
+    def history_lost(self, n_detections: int) -> bool:
+        """The refinement history no longer holds the detections this track fused (the monitor dropped
+        it while it suspended the refinement) although the process noise is withdrawn and the
+        refinement no longer suspended: the refinement would refuse every fit from here on."""
+        s = self.session
+        filt, st, mon = s.filter, s.state, s.monitor
+        if not filt.schedule.keeps_history or st.mixture is None or mon.q_km2_s3 > 0.0 or mon.refinement_suspended:
+            return False
+        return len(st.history) < min(int(n_detections), filt.config.refine.max_history)
 
     @staticmethod
     def gaussians_at(tracks, t_s: float) -> list:
