@@ -221,3 +221,37 @@ def test_a_track_whose_history_was_dropped_is_rebuilt_from_its_detections():
     (tr,) = mgr.live()
     assert mgr.n_history_rebuilt == 1 and tr.estimator is not first
     assert len(tr.estimator.ms) == 7 and [e["event"] for e in tr.events] == ["history_rebuilt"]
+
+
+def test_catalog_keeps_its_pending_births_across_a_restart(tmp_path):
+    """A catalog with ``state_dir`` writes the queue to catalog.json; a restart resumes it."""
+    import math
+
+    from hpgm_ros.analysis.experiment import build_config
+    from hpgm_ros.astro.frames import FrameModel
+    from hpgm_ros.scenarios.multi import SITES
+    from hpgm_ros.tracking.catalog import Catalog, CatalogConfig
+
+    site = SITES["college_station"]
+    cfg = build_config("hpgm", 200, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    ccfg = CatalogConfig(manager=TrackManagerConfig(max_births_per_batch=2), predict_particles=50)
+    rng = np.random.default_rng(7)
+
+    def make():
+        return Catalog(cfg, FrameModel(), {"college_station": site}, config=ccfg, seed=3, state_dir=str(tmp_path))
+
+    cat = make()
+    try:
+        for a, e in zip(rng.uniform(0, 2 * math.pi, 6), rng.uniform(0.3, 1.2, 6), strict=True):
+            assert cat.submit(AnglesMeasurement(600.0, (a, e), (7e-6, 7e-6), site=site)).accepted
+        cat.flush()
+        s = cat.status()
+        assert (s["births"], s["births_refused_rate"], s["births_pending"]) == (2, 4, 4)
+        before = cat.manager.pending_as_json()
+    finally:
+        cat.close()
+    cat = make()
+    try:
+        assert cat.status()["births_pending"] == 4 and cat.manager.pending_as_json() == before
+    finally:
+        cat.close()

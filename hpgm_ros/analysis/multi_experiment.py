@@ -23,7 +23,7 @@ single-target reference; the scenario draws from other names of the same parent.
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -225,6 +225,7 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
     history: dict[str, list] = {}
     failed_at, error = None, None
     tracker_cpu = 0.0
+    labels_of: dict[int, Any] = {}   # manager batch number -> the batch's hidden labels
     for b in batches:
         t0 = time.perf_counter()
         for lab in b.labels:
@@ -240,10 +241,13 @@ def run_multi_experiment(particles: int, seed: int, clutter_rate: float = 0.0, *
             break
         tracker_cpu += time.process_time() - c0
         step_lab = {}
+        labels_of[rep.update] = b.labels
         for i, tid in enumerate(rep.obs_track):
             if tid is not None:
                 obs_labels.setdefault(tid, []).append(b.labels[i])
                 step_lab[tid] = b.labels[i]
+        for kb, i, tid in rep.late:   # earlier batches' detections taken now (the pending-births queue)
+            obs_labels.setdefault(tid, []).append(labels_of[kb][i])
         obs_label_epochs.append(step_lab)
         for tid in rep.confirmed:
             confirm_t[tid] = b.t_s
