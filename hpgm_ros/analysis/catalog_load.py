@@ -274,7 +274,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         n_gauss += int(getattr(est_tr.filter, "n_gaussian", 0))
         mon = est_tr.session.monitor
         cnt0 = track_labels.get(tr.id) or Counter()
-        note = {"track": tr.id, "labels": {int(k): int(v) for k, v in cnt0.most_common()},
+        note: dict[str, Any] = {"track": tr.id, "labels": {int(k): int(v) for k, v in cnt0.most_common()},
                 "own": bool(cnt0) and own.get(cnt0.most_common(1)[0][0]) == tr.id,
                 "gaussian_mode": _in_gaussian_mode(est_tr), "q_km2_s3": float(mon.q_km2_s3),
                 "n_alarms": int(mon.n_mismatch + mon.n_maneuver), "n_withdrawn": int(mon.n_withdrawn),

@@ -127,7 +127,7 @@ PARAMETERS = [
               "queued detections before the batch at hand. 0: refused births are dropped.", 0, 10_000_000, True),
     ParamSpec("pending_births_age_s", _M.pending_births_age_s, "A refused birth older than this (s of sensor "
               "epochs) is dropped from the pending-births queue (counted).", 0.0, 86400.0, True),
-    ParamSpec("audit_probability", _M.audit_probability, "Confirmed tracks are audited at 6, 12, 24 and 48 "
+    ParamSpec("audit_probability", _M.audit_probability, "Confirmed tracks are audited at 6 and 12 "
               "detections: a detection whose residual against the track's own posterior has a chi-square(2) "
               "tail probability below this is another object's; a minority of such detections is released and "
               "the track rebuilt from the rest.", 1e-300, 0.5, True),

@@ -57,7 +57,7 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   Under a flood the cost stays bounded: at most ``max_births_per_batch`` births per batch, each
   new track's catch-up ends when M-of-N deletes it (``max_tentative`` opportunities at most
   unconfirmed), and the queue is bounded in size and age.
-* **Audits** (``audit_at``: at 6, 12, 24 and 48 detections of a confirmed track): each detection's
+* **Audits** (``audit_at``: at 6 and 12 detections of a confirmed track): each detection's
   residual against the track's own posterior carried back to its epoch (``audit_d2`` of the
   estimator: the moment-matched mean's whitened residual, the covariance mapped through its
   Jacobian, plus the noise); a detection beyond the chi-square(2) quantile of 1 -
@@ -142,7 +142,7 @@ class TrackManagerConfig:
     max_tentative_tracks: int = 64
     pending_births: int = 4096
     pending_births_age_s: float = 1800.0
-    audit_at: tuple = (6, 12, 24, 48)
+    audit_at: tuple = (6, 12)
     audit_probability: float = 1e-6
     duplicate_probability: float = 1e-4
 
@@ -494,8 +494,8 @@ class TrackManager:
             else:
                 tid, ub = self._new_id()
                 est = self.factory(tid, self._track_ss.spawn(1)[0])
-            tr, change = self._commit_birth(Track(tid, ub, est, created_at_update=k), ms[i], k, int(i), site)
-            if tr is None:
+            born, change = self._commit_birth(Track(tid, ub, est, created_at_update=k), ms[i], k, int(i), site)
+            if born is None:
                 continue
             started.append(tid)
             obs_track[i] = tid
@@ -628,7 +628,7 @@ class TrackManager:
         if not expected:
             return
         p_d = cfg.association.detection_probability
-        a = None
+        a: Assignment | None = None
         if rec.items:
             a = associate(preds, [m for _, m, _ in rec.items], np.array([c for _, _, c in rec.items]), cfg.association)
         taken: set[int] = set()
@@ -755,7 +755,7 @@ class TrackManager:
             if tr.id in g:
                 continue
             try:
-                g[tr.id] = tr.estimator.gaussian_at(t_s)
+                g[tr.id] = cast(Any, tr.estimator).gaussian_at(t_s)
             except self._FAILURES:
                 g[tr.id] = None
         ok = [tr for tr in others if g[tr.id] is not None]
@@ -1095,7 +1095,7 @@ class SessionTrack:
             return mean, cov
         p = propagate_eci(mean[None], float(st.t_s), float(t_s), filt.dynamics, rtol=filt.config.rtol,
                           atol=filt.config.atol, stm=True)
-        if not p.ok[0]:
+        if not p.ok[0] or p.stm_eci is None:
             return None
         F = p.stm_eci[0]
         return p.states_eci[0], F @ cov @ F.T
@@ -1132,9 +1132,10 @@ class SessionTrack:
                 continue
             p = propagate_eci(np.stack([m for _, m, _ in items]), t0, float(t_s), filt.dynamics,
                               rtol=filt.config.rtol, atol=filt.config.atol, stm=True)
+            stm = p.stm_eci
             for k, (n, _m, cov) in enumerate(items):
-                if p.ok[k]:
-                    F = p.stm_eci[k]
+                if p.ok[k] and stm is not None:
+                    F = stm[k]
                     out[n] = (p.states_eci[k], F @ cov @ F.T)
         return out
 
