@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:792df45c1475aade9888006405bd6836124884fe57763a1fd79d050e080f7ad7",
-    "custom": "v2:c786e689e335a211260d7467c1175345b7a343f7c562ac802ea34c90c348284b",
-    "node-defaults": "v2:cdd2129dbc172115d6c291c317c61281da2ce6e59c3ac3405608a94c1a9cd839",
+    "default": "v2:3ec28ca73fbc0ccaa7e0257bda5c4dd098a8a62d6919d094436def76baf10326",
+    "custom": "v2:67b8572254b91a87559a5dda07861c21fee2e5272337ab9499a01b347d60384a",
+    "node-defaults": "v2:fa1d81f80258948148cafc902562530b5b47730548d7a1ddf0af9af9ca82c1c7",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

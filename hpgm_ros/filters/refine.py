@@ -57,7 +57,7 @@ from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
            "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "spread_to_cover",
-           "MAX_RADIUS_KM", "MAX_SPEED_KM_S"]
+           "MAX_RADIUS_KM", "MAX_SPEED_KM_S", "ROOT_CHI2", "RootPosterior", "find_root", "root_posterior"]
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
 #: (26 lunar distances, ~7x the radius of the Earth's Hill sphere, 1.5e6 km): it is not propagated
@@ -148,6 +148,12 @@ class RefineConfig:
         (beyond the covering's bound the Laplace posterior of a fit that is not quadratic does not
         describe the data: factors of 22-84 after 4-5 observations, which misplaced the next
         PGM-I posteriors).  False: the posterior stands as the inner stage left it.
+    root_hpd : with exactly three observations since the prior box (six angles, six unknowns: too
+        few for the fit's residual test) the data's own solution, the root ``x*`` of the angles
+        equations (:func:`find_root`), is found from the posterior's components; when it lies
+        above this highest-posterior-density level of the filter's posterior (measured with the
+        posterior's own particles), that posterior is replaced by the exact posterior of the
+        three observations under the box (:func:`root_posterior`).  >= 1 = off.
     """
 
     min_observations: int = 4
@@ -166,6 +172,7 @@ class RefineConfig:
     cover_max_inflation: float = 9.0
     cover_extend_sigma: float = 2.0
     floor_refused: bool = True
+    root_hpd: float = 0.99
 
     def __post_init__(self) -> None:
         if not (self.cover_sigma >= 0.0 and self.cover_min_inflation >= 1.0):
@@ -182,6 +189,8 @@ class RefineConfig:
             raise ValueError("refine max_iterations_undecided must be >= max_iterations, fallback_starts >= 0")
         if not 0.0 < self.accept_probability < 1.0 or not 0.0 < self.min_coverage <= 1.0:
             raise ValueError("refine accept_probability must lie in (0, 1) and min_coverage in (0, 1]")
+        if not 0.0 < self.root_hpd:   # NaN refused too
+            raise ValueError(f"refine root_hpd must be > 0 (>= 1: off), got {self.root_hpd}")
         if not (self.linearity_tol > 0.0 and self.sigma_scale > 0.0 and self.merge_d2 >= 0.0 and self.lambda0 > 0.0):
             raise ValueError("refine linearity_tol, sigma_scale, lambda0 must be positive, merge_d2 >= 0")
 
@@ -665,3 +674,169 @@ def _resolve_undecided(fit: HistoryFit, acc: np.ndarray, t_s: float, history, se
 
 def _d2(e: np.ndarray, P: np.ndarray) -> float:
     return float(e @ np.linalg.solve(P, e))
+
+
+#: chi2 below which a fit of six angles for six unknowns (three observations) is at a root of the
+#: angles equations (within 0.1 sigma of it: the fit stops once chi2 falls by less than 1e-3 per
+#: iteration, and the change-of-variables draws start from it with Gauss-Newton); a converged fit
+#: above it is a local minimum of chi2, not a solution
+ROOT_CHI2 = 1e-2
+#: Gauss-Newton iterations of each change-of-variables draw (:func:`root_posterior`); a draw not
+#: solved to ``_ROOT_SOLVED`` in whitened residual by then is dropped
+_ROOT_ITERATIONS = 15
+_ROOT_SOLVED = 1e-6
+#: the kept particles with the smallest chi2 that join the component means as root starts
+_ROOT_PARTICLE_STARTS = 8
+#: the exact posterior replaces the kept one only when at least this share of the draws was solved
+#: and the pool's importance weights keep an effective sample size of at least this share of them
+_ROOT_MIN_SHARE = 0.5
+
+
+@dataclass(frozen=True)
+class RootPosterior:
+    """:func:`root_posterior`: the data's root ``x*`` (None: no start reached one), its HPD level
+    under the kept mixture (measured on the kept particles; NaN without a root), and, when that
+    level exceeded ``RefineConfig.root_hpd`` and the draws were good, the weighted ``pool`` (P, 6)
+    ECI states at ``t_s`` with normalised ``weights`` (P,) of the exact posterior.  ``solved`` is
+    the share of the change-of-variables draws solved, ``ess`` the pool's effective sample size,
+    ``reason`` why no pool was formed ("" when formed or not asked for)."""
+
+    root: np.ndarray | None
+    root_hpd: float
+    pool: np.ndarray | None = None
+    weights: np.ndarray | None = None
+    solved: float = float("nan")
+    ess: float = float("nan")
+    reason: str = ""
+
+
+def find_root(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig, *,
+              rtol: float, atol: float, dynamics=None, model_for=None) -> np.ndarray | None:
+    """The root of the angles equations of exactly three observations (``history``; ECI km, km/s at
+    ``t_s``): Levenberg-Marquardt from every start (S, 6) as :func:`fit_history`, for
+    ``config.max_iterations_undecided`` iterations (over a long arc a start far along the line of
+    sight needs more than ``max_iterations``: measured on the L2, 1 of 26 component means reached the
+    root in 60), the converged state of lowest chi2 below :data:`ROOT_CHI2`; None when none
+    reached one."""
+    if 2 * len(history) != 6:
+        raise ValueError(f"a root needs exactly three two-angle observations, got {len(history)}")
+    fit = fit_history(starts, t_s, history, sensor, replace(config, max_iterations=config.max_iterations_undecided),
+                      rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    ok = np.isfinite(fit.chi2) & (fit.chi2 < ROOT_CHI2)
+    if not ok.any():
+        return None
+    return fit.means[np.flatnonzero(ok)[np.argmin(fit.chi2[ok])]].copy()
+
+
+def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig,
+                   box, rng: np.random.Generator, *, rtol: float, atol: float, dynamics=None,
+                   model_for=None) -> RootPosterior:
+    """The exact posterior of three observations under the uniform prior ``box`` (``lo``, ``hi`` at
+    the first observation's epoch), when the filter's posterior (``mixture`` and its ``particles``
+    (N, 6), ECI at ``t_s``) puts the data's own solution in its tail.
+
+    Six angles determine the six states: the posterior ``p(x | z_1..3) ~ exp(-|r(x)|^2 / 2)
+    1_box(x(t_1))`` (``r`` the whitened residuals, :func:`history_residuals`) has no prior shape left
+    to approximate.  A recursive filter's 2-observation posterior is a thin curved sheet in the
+    state space (four constraints on six states); its Gaussian components, fitted to the sheet's
+    particles, are fat across it, and the third observation's PGM-II update cut that fat prior
+    instead of the sheet: measured on the L2 (docs/RESULTS.md, "The L2's early PGM-II misses"), a
+    posterior 60x wider than the exact one in position and offset from it by up to 38 of its
+    sigmas, which the exact posterior's mass sat in the tail of.
+
+    1. The root ``x*`` (:func:`find_root`) from the particles of smallest chi2, else from the
+       component means.  Its HPD level under ``mixture`` is the share of ``particles`` of higher mixture
+       density; at or below ``config.root_hpd`` nothing else is done (no draw from ``rng``).
+    2. Change of variables: the map ``x -> r(x)`` is one-to-one near ``x*``, so ``x(n)`` solving
+       ``r(x) = -n`` for ``n ~ N(0, I_6)`` (Gauss-Newton from ``x* + J^-1 n``) has density
+       ``N(r(x); 0, I) |det J(x)|``, and ``1 / |det J|`` weights make it the exact posterior.
+    3. Those draws and the kept particles form one pool, weighted by the exact posterior over the
+       equal mixture of both proposals (the kept mixture's density for its particles: defensive
+       importance sampling, so a region of the posterior the filter found and the root's branch
+       misses keeps its mass, and no weight exceeds twice a draw's); outside the box: weight 0.
+
+    No pool is formed (``reason`` says why) when fewer than ``_ROOT_MIN_SHARE`` of the draws were
+    solved or the pool's effective sample size is below that share of the particle count; ``rng`` is
+    then restored to its state before the draws.
+    """
+    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    particles = np.asarray(particles, dtype=float)
+    # r = -x(t_1): the states at the box's epoch, read through a prior row (no extra propagation)
+    probe = HistoryPrior(float(history[0].t_s), np.zeros(6), np.eye(6), np.zeros(6), 0)
+    r_p, _, ok_p = history_residuals(particles, t_s, history, sensor, jacobian=False, prior=probe, **hr)
+    chi2_p = np.where(ok_p, np.einsum("si,si->s", r_p[:, :6], r_p[:, :6]), np.inf)
+    best = np.argsort(chi2_p)[:_ROOT_PARTICLE_STARTS]
+    # the particles closest to fitting all three observations first (a few starts, cheap); the means
+    # only when none of them reaches a root
+    root = find_root(particles[best], t_s, history, sensor, config, **hr)
+    if root is None:
+        root = find_root(mixture.means, t_s, history, sensor, config, **hr)
+    if root is None:
+        return RootPosterior(None, float("nan"))
+    level = float(np.mean(mixture.logpdf(particles) > mixture.logpdf(root[None, :])[0]))
+    if level <= config.root_hpd:
+        return RootPosterior(root, level)
+    # the generator is put back where it was when no pool is formed: a posterior that stands is the
+    # run without this check, bit for bit
+    rng_state = rng.bit_generator.state
+    try:
+        out = _root_pool(mixture, particles, root, level, t_s, history, sensor, box, rng, probe, hr)
+    except np.linalg.LinAlgError:
+        rng.bit_generator.state = rng_state
+        raise
+    if out.pool is None:
+        rng.bit_generator.state = rng_state
+    return out
+
+
+def _root_pool(mixture, particles: np.ndarray, root: np.ndarray, level: float, t_s: float, history,
+               sensor: AnglesModel, box, rng: np.random.Generator, probe: HistoryPrior, hr: dict) -> RootPosterior:
+    """Steps 2-3 of :func:`root_posterior`: the change-of-variables draws and the weighted pool."""
+    n = particles.shape[0]
+    noise = rng.standard_normal((n, 6))
+    _, J0, _ = history_residuals(root[None, :], t_s, history, sensor, **hr)
+    try:
+        x = root + np.linalg.solve(J0[0], noise.T).T
+    except np.linalg.LinAlgError:
+        return RootPosterior(root, level, reason="the root's Jacobian is singular")
+    active = np.ones(n, bool)
+    for _ in range(_ROOT_ITERATIONS):   # Gauss-Newton, vectorised over the draws still unsolved
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        r, J, ok = history_residuals(x[idx], t_s, history, sensor, **hr)
+        res = r + noise[idx]
+        solved = ok & (np.sqrt(np.einsum("si,si->s", res, res)) < _ROOT_SOLVED)
+        active[idx[~ok | solved]] = False
+        move = ok & ~solved
+        if not move.any():
+            break
+        good = np.linalg.slogdet(J[move])[0] != 0.0
+        step = np.zeros((int(move.sum()), 6))
+        step[good] = np.linalg.solve(J[move][good], res[move][good][..., None])[..., 0]
+        x[idx[move]] += step
+        active[idx[move][~good]] = False
+    pool = np.concatenate([x, particles])
+    r, J, ok = history_residuals(pool, t_s, history, sensor, prior=probe, **hr)
+    rz, x1 = r[:, :6], -r[:, 6:]
+    chi2 = np.einsum("si,si->s", rz, rz)
+    res = rz[:n] + noise
+    solved = ok[:n] & (np.sqrt(np.einsum("si,si->s", res, res)) < _ROOT_SOLVED)
+    share = float(solved.mean())
+    inside = ok & np.all((x1 >= np.asarray(box.lo)) & (x1 <= np.asarray(box.hi)), axis=1)
+    logdet = np.full(pool.shape[0], -np.inf)
+    fin = ok & np.all(np.isfinite(J.reshape(J.shape[0], -1)), axis=1)
+    logdet[fin] = np.linalg.slogdet(J[fin, :6, :])[1]
+    log_t = np.where(inside, -0.5 * chi2, -np.inf)
+    log_qc = -0.5 * chi2 - 3.0 * np.log(2.0 * np.pi) + logdet
+    log_q = np.logaddexp(log_qc, mixture.logpdf(pool)) - np.log(2.0)
+    keep = np.concatenate([solved, np.ones(n, bool)]) & np.isfinite(log_t) & np.isfinite(log_q)
+    lw = np.where(keep, log_t - np.where(keep, log_q, 0.0), -np.inf)
+    if share < _ROOT_MIN_SHARE or not np.any(np.isfinite(lw)):
+        return RootPosterior(root, level, solved=share, reason=f"only {share:.2f} of the root's draws solved")
+    w = np.exp(lw - lw.max())
+    w /= w.sum()
+    ess = float(1.0 / np.sum(w * w))
+    if ess < _ROOT_MIN_SHARE * n:
+        return RootPosterior(root, level, solved=share, ess=ess, reason=f"the root posterior's ESS is {ess:.0f}")
+    return RootPosterior(root, level, pool, w, share, ess)

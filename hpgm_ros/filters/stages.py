@@ -67,6 +67,7 @@ from hpgm_ros.filters.refine import (
     box_prior,
     fold_into_prior,
     refine_mixture,
+    root_posterior,
     spread_to_cover,
 )
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
@@ -666,6 +667,9 @@ class RefineStage:
         config = self.config
         if info.stage != self.inner.name:   # the inner stage fell back (PGM-I -> PGM-II): no undecided extension
             config = replace(config, max_iterations_undecided=config.max_iterations)
+        if (2 * len(history) == 6 and len(history) < config.min_observations and prior is None
+                and state.n_updates == len(state.history) and config.root_hpd < 1.0):
+            return self._root_checked(new, info, measurement, history, rng, ctx)
         try:
             # the prior box as a Gaussian at the first epoch (the floor of a refused fit only), while
             # the history still starts at the first observation
@@ -689,6 +693,33 @@ class RefineStage:
         new = replace(new, particles=particles, labels=labels, mixture=post)
         return new, replace(info, n_components=post.n_components, n_particles=int(particles.shape[0]),
                             refined=True, refine_chi2=chi2, refine_inflation=res.inflation)
+
+
+    def _root_checked(self, new: FilterState, info: StepInfo, measurement: AnglesMeasurement, history: tuple,
+                      rng: np.random.Generator, ctx: StepContext) -> tuple[FilterState, StepInfo]:
+        """Three observations since the prior box: too few for the fit, exactly enough for the data's
+        own solution; the inner stage's posterior stands unless it puts that root above
+        ``RefineConfig.root_hpd``, then the exact posterior of the three observations replaces it
+        (:func:`~hpgm_ros.filters.refine.root_posterior`; the particles resampled from its pool, the
+        mixture clustered from the weighted pool).  ``refine_reason`` says which."""
+        ens, mix = ctx.ensemble, new.mixture
+        assert mix is not None and new.particles is not None  # the inner stage's posterior ensemble
+        try:
+            rp = root_posterior(mix, new.particles, measurement.t_s, history, ctx.sensor, self.config,
+                                ens.prior_box, rng, rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
+                                model_for=ctx.measurement_model)
+        except np.linalg.LinAlgError:   # a singular Jacobian on the way: the generator is restored, nothing changes
+            return new, replace(info, refined=False, refine_reason="too few observations")
+        if rp.pool is None or rp.weights is None:   # the inner stage's posterior and step record, bit for bit
+            return new, replace(info, refined=False, refine_reason="too few observations")
+        cr = cluster_particles(rp.pool, rng, weights=rp.weights, n_components=ens.n_components,
+                               min_points=ens.min_points, fit_points=ens.cluster_fit_points)
+        idx = rng.choice(rp.pool.shape[0], size=ens.n_particles, p=rp.weights)
+        new = replace(new, particles=rp.pool[idx], labels=cr.labels[idx], mixture=cr.mixture)
+        return new, replace(info, n_components=cr.mixture.n_components, n_particles=ens.n_particles, refined=False,
+                            refine_reason=f"too few observations; the data's root at HPD {rp.root_hpd:.4f} of the "
+                            f"posterior: replaced by the exact posterior of the three observations (ESS "
+                            f"{rp.ess:.0f}, {rp.solved:.3f} of the draws solved)")
 
 
 @dataclass(frozen=True)
