@@ -169,19 +169,22 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
                      method: str = "hpgm-refine", seed: int = 1, executor=None,
                      gaussian: GaussianModeConfig | None = None, warmup_min: float | None = None,
                      reference_objects: int = 10, predict_particles: int = 1000,
-                     metric_samples: int = 2000, progress=None) -> dict:
+                     metric_samples: int = 2000, progress=None, manager: dict | None = None) -> dict:
     """Run the load (module docstring); returns the :data:`CATALOG_BENCH_KEYS` and ``details``.
 
     ``gaussian``: the tracks' Gaussian mode (None: the catalog's default); ``warmup_min``: minutes
     left out of the steady state (None: a third of ``minutes``, at most 10); ``reference_objects``:
-    objects run single-target for the accuracy ratio (0: none, the ratio is NaN; -1: all).
+    objects run single-target for the accuracy ratio (0: none, the ratio is NaN; -1: all);
+    ``manager``: :class:`~hpgm_ros.tracking.tracks.TrackManagerConfig` fields other than the defaults
+    (e.g. ``{"pending_births": 0}``: refused births dropped, as before the pending-births queue).
     """
     model = FrameModel()
     sites = load_sites(n_sites)
     batches, x0 = load_batches(n_objects, sites, cadence_s, minutes, seed, model)
     cfg = build_config(method, particles, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
     g = GaussianModeConfig() if gaussian is None else gaussian
-    ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0), predict_particles=predict_particles,
+    ccfg = CatalogConfig(manager=TrackManagerConfig(**{"min_elevation_deg": -90.0, **(manager or {})}),
+                         predict_particles=predict_particles,
                          gaussian=g)
     cat = Catalog(cfg, model, sites, config=ccfg, seed=np.random.SeedSequence(seed).spawn(3)[0], executor=executor)
     workers = int(getattr(executor, "workers", 1)) if executor is not None else 1
@@ -198,6 +201,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     track_labels: dict[str, Counter] = {}
     first_taken: dict[tuple, float] = {}   # (track id, object) -> epoch (s) of the first detection taken
     load_before = _load_average()
+    labels_of: dict[int, tuple[float, list]] = {}   # manager batch number -> (epoch, labels)
     for t_s, _name, ms, labels in batches:
         r0 = remote_cpu() if remote_cpu is not None else 0.0
         before = dict(worker_last)
@@ -218,10 +222,16 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         wall.append(w)
         arrivals.append(t_s)
         for r in res:
+            labels_of[r.report.update] = (float(t_s), labels)
             for j, tid in enumerate(r.report.obs_track):
                 if tid is not None:
                     track_labels.setdefault(tid, Counter())[labels[j]] += 1
                     first_taken.setdefault((tid, labels[j]), float(t_s))
+            for kb, j, tid in r.report.late:   # earlier batches' detections: births from the queue, catch-up
+                t_b, lab_b = labels_of[kb]
+                track_labels.setdefault(tid, Counter())[lab_b[j]] += 1
+                key = (tid, lab_b[j])
+                first_taken[key] = min(first_taken.get(key, math.inf), t_b)
         if progress is not None:
             progress({"t_s": t_s, "cpu_s": c, "wall_s": w, "confirmed": len(cat.manager.live("confirmed"))})
     load_after = _load_average()
@@ -245,13 +255,33 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
     by_label: dict[int, SessionTrack] = {}   # referenced object -> its own track
     n_consistent, n_gauss = 0, 0
     n_particle_mode = n_noise = 0   # confirmed tracks ending in particle mode; with the monitor's process noise raised
+    # each confirmed track's detections as it holds them now (a track rebuilt by the audit released some)
+    for tr in confirmed:
+        if tr.observations and all(kb in labels_of for kb, _j in tr.observations):
+            track_labels[tr.id] = Counter(labels_of[kb][1][j] for kb, j in tr.observations)
+            for key in [key for key in first_taken if key[0] == tr.id]:
+                del first_taken[key]
+            for kb, j in tr.observations:
+                key = (tr.id, labels_of[kb][1][j])
+                first_taken[key] = min(first_taken.get(key, math.inf), labels_of[kb][0])
     match = match_tracks([tr.id for tr in confirmed], track_labels)
     own = match["own"]
     session_of = {tr.id: SessionTrack.of(tr) for tr in confirmed}
+    of_note: list[dict] = []   # confirmed tracks mixed, duplicate, in particle mode, with process noise or inconsistent
     for tr in confirmed:
         est_tr = session_of[tr.id]
         st = est_tr.state
         n_gauss += int(getattr(est_tr.filter, "n_gaussian", 0))
+        mon = est_tr.session.monitor
+        cnt0 = track_labels.get(tr.id) or Counter()
+        note: dict[str, Any] = {"track": tr.id, "labels": {int(k): int(v) for k, v in cnt0.most_common()},
+                "own": bool(cnt0) and own.get(cnt0.most_common(1)[0][0]) == tr.id,
+                "gaussian_mode": _in_gaussian_mode(est_tr), "q_km2_s3": float(mon.q_km2_s3),
+                "n_alarms": int(mon.n_mismatch + mon.n_maneuver), "n_withdrawn": int(mon.n_withdrawn),
+                "n_quiet": int(mon.n_quiet), "n_relapse": int(mon.n_relapse),
+                "refinement_suspended": bool(mon.refinement_suspended), "history": len(st.history),
+                "last_verdict": None if mon.last is None else mon.last.status,
+                "events": [e["event"] for e in tr.events], "consistent": None}
         n_particle_mode += not _in_gaussian_mode(est_tr)
         n_noise += est_tr.session.monitor.q_km2_s3 > 0.0
         cnt = track_labels.get(tr.id)
@@ -263,8 +293,14 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             m = step_metrics(st.mixture, st.t_s, first_site, model, metrics_rng, truth_eci=truth,
                              n_samples=metric_samples)
             n_consistent += bool(is_consistent(m.nees, m.truth_hpd))
+            note["consistent"] = bool(is_consistent(m.nees, m.truth_hpd))
+            note["nees"] = float(m.nees)
         except ValueError:
             pass
+        if (len(note["labels"]) > 1 or not note["own"] or not note["gaussian_mode"] or note["q_km2_s3"] > 0.0
+                or note["consistent"] is False or note["events"]):
+            note["sigma_km"] = _sigma_km(st) if st.mixture is not None else None
+            of_note.append(note)
     # each referenced object's own track, whichever object holds the majority of that track's detections
     # (a track can be the own track of a minority object when that object's detections went mostly to it)
     for lab in range(n_ref):
@@ -336,6 +372,20 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "duplicate_tracks": match["duplicate_tracks"], "mixed_tracks": match["mixed_tracks"],
         "foreign_detections": match["foreign_detections"], "objects_tracked": len(own),
         "particle_mode_tracks": int(n_particle_mode), "process_noise_tracks": int(n_noise),
+        # the pending-births queue (docs/CATALOG.md, "Births without loss"): births from it, earlier
+        # detections its births fused (those births included), detections it dropped, left at the end
+        "births_from_queue": cat.manager.n_births_from_queue, "late_detections": cat.manager.n_late_detections,
+        "births_dropped": cat.manager.n_births_dropped_age + cat.manager.n_births_dropped_full,
+        "births_pending_end": cat.manager.n_pending,
+        "births_refused": cat.manager.n_births_refused_rate + cat.manager.n_births_refused_cap,
+        # the audits of confirmed tracks: audits run, tracks rebuilt without the detections their own
+        # posterior refused, those detections, confirmed tracks deleted as another's duplicate
+        "audits": cat.manager.n_audits, "tracks_split": cat.manager.n_tracks_split,
+        "detections_released": cat.manager.n_detections_released,
+        "duplicates_deleted": cat.manager.n_duplicates_deleted, "history_rebuilt": cat.manager.n_history_rebuilt,
+        # per confirmed track that is mixed, not its object's own, in particle mode, with process noise,
+        # inconsistent or with events: its object labels, mode, monitor state, consistency
+        "tracks_of_note": of_note,
         # a lost worker's tracks (docs/CATALOG.md, "A lost worker"): the workers lost, each track's events
         "workers_lost": [str(a) for a in getattr(executor, "lost", ()) or ()],
         "track_events": {tr.id: list(tr.events) for tr in cat.manager.tracks if tr.events},
