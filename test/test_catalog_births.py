@@ -255,3 +255,71 @@ def test_catalog_keeps_its_pending_births_across_a_restart(tmp_path):
         assert cat.status()["births_pending"] == 4 and cat.manager.pending_as_json() == before
     finally:
         cat.close()
+
+
+# ---------------------------------------------------------------------------------- dying tentatives, ghosts
+def test_detections_of_dying_tentative_tracks_are_requeued_and_each_born_once():
+    """One object, tentative tracks that can never confirm (score out of reach): each dies after
+    ``max_tentative`` opportunities and its detections (but the one it was born of) go back to the
+    queue, so later tracks are born of them.  No detection starts two tracks, none is lost while the
+    queue may hold it, and the births stay bounded by the detections."""
+    cfg = TrackManagerConfig(confirm_score=1e9, max_tentative=4, pending_births_age_s=1e6)
+    mgr = TrackManager(Fake, cfg, seed=3)
+    n_b = 14
+    births: dict = {}   # (batch, index) -> number of tracks born of it
+    for b in range(n_b):
+        t = 10.0 * b
+        rep = mgr.process([_az(t, 0.5)], t)
+        for tid in rep.started:
+            first = mgr.get(tid).observations[0]
+            births[first] = births.get(first, 0) + 1
+    assert max(births.values()) == 1   # each detection born at most once
+    assert mgr.n_detections_requeued > 0 and len(births) > n_b // cfg.max_tentative
+    dead = [t for t in mgr.tracks if t.deleted_reason == "not-confirmed"]
+    assert dead
+    held = {o for t in mgr.live() for o in t.observations}
+    queued = {(r.update, i) for r in mgr.pending for i, _m, _c in r.items}
+    for tr in dead:   # every detection of a dead track started a track, is held by a live one, or waits
+        for o in tr.observations[1:]:
+            assert o in births or o in held or o in queued, o
+    for tr in mgr.tracks:   # a reborn track caught up in time order
+        assert tr.estimator.seen == sorted(tr.estimator.seen)
+    # without the queue nothing comes back
+    mgr0 = TrackManager(Fake, TrackManagerConfig(confirm_score=1e9, max_tentative=4, pending_births=0), seed=3)
+    for b in range(n_b):
+        mgr0.process([_az(10.0 * b, 0.5)], 10.0 * b)
+    assert mgr0.n_detections_requeued == 0 and mgr0.n_births_from_queue == 0
+
+
+def _three_site_run(s3_seen_at, n_b=21):
+    """Batches cycling over three sites; sites 1 and 2 see object A, site 3 sees a far object (A not
+    where the track says) except at batches ``s3_seen_at``."""
+    from hpgm_ros.astro.frames import Site
+
+    sites = [Site(30.0, 0.0, 0.0), Site(-30.0, 120.0, 0.0), Site(20.0, -120.0, 0.0)]
+    mgr = TrackManager(Fake, TrackManagerConfig(), seed=2)
+    first = None
+    for b in range(n_b):
+        t = 10.0 * b
+        s = b % 3
+        az0 = 0.5 if s < 2 or b in s3_seen_at else 0.9 + 0.01 * b
+        mgr.process([AnglesMeasurement(t, (az0 + RATE * t, 0.5), SIG, site=sites[s])], t, site=sites[s])
+        first = first or mgr.tracks[0]
+    return mgr, first
+
+
+def test_a_confirmed_track_never_seen_from_a_site_in_view_is_deleted_as_a_ghost():
+    mgr, tr = _three_site_run(())
+    assert mgr.ghost_misses == 6   # (1 - 0.9)^6 <= 1e-6 < (1 - 0.9)^5
+    assert tr.confirmed_at_update is not None and tr.deleted_reason == "ghost"
+    # site 3's batches are 2, 5, ..., 17 (0-based): its 6th miss deletes the track at update 18
+    assert tr.deleted_at_update == 18 and mgr.n_ghosts_deleted >= 1
+    assert [e["event"] for e in tr.events] == ["ghost"]
+    assert mgr.n_detections_requeued >= tr.n_associated - 1   # all but its birth detection
+
+
+def test_a_track_seen_once_from_every_site_is_no_ghost_and_five_misses_are_not_enough():
+    mgr, tr = _three_site_run((2,))   # site 3 saw it once: later misses there are the detection model's
+    assert tr.alive and tr.status == "confirmed" and mgr.n_ghosts_deleted == 0
+    mgr, tr = _three_site_run((), n_b=17)   # five site-3 misses: (1 - 0.9)^5 = 1e-5 > 1e-6
+    assert tr.alive and tr.status == "confirmed" and mgr.n_ghosts_deleted == 0

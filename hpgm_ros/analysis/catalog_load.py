@@ -383,6 +383,7 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "audits": cat.manager.n_audits, "tracks_split": cat.manager.n_tracks_split,
         "detections_released": cat.manager.n_detections_released,
         "duplicates_deleted": cat.manager.n_duplicates_deleted, "history_rebuilt": cat.manager.n_history_rebuilt,
+        "ghosts_deleted": cat.manager.n_ghosts_deleted, "detections_requeued": cat.manager.n_detections_requeued,
         # per confirmed track that is mixed, not its object's own, in particle mode, with process noise,
         # inconsistent or with events: its object labels, mode, monitor state, consistency
         "tracks_of_note": of_note,

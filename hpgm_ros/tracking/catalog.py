@@ -464,6 +464,9 @@ class Catalog:
         d["detections_released"] = mgr.n_detections_released
         d["duplicates_deleted"] = mgr.n_duplicates_deleted
         d["history_rebuilt"] = mgr.n_history_rebuilt
+        # confirmed tracks deleted as triangulation ghosts; detections of dead tentatives and ghosts requeued
+        d["ghosts_deleted"] = mgr.n_ghosts_deleted
+        d["detections_requeued"] = mgr.n_detections_requeued
         # the executor's workers lost and what became of their tracks (docs/CATALOG.md, "A lost worker")
         ex = mgr.executor
         d["workers"] = int(getattr(ex, "workers", 0)) if ex is not None else 0

@@ -203,6 +203,8 @@ class Track:
     measurements: list = field(default_factory=list)
     #: detections held at the last audit (0: none yet)
     audited: int = 0
+    #: per site it was never seen from (``_key``): its consecutive in-view opportunities there, all missed
+    unseen_misses: dict = field(default_factory=dict)
 
     @property
     def n_associated(self) -> int:
@@ -329,6 +331,15 @@ class TrackManager:
         self.n_detections_released = 0
         self.n_duplicates_deleted = 0
         self.n_history_rebuilt = 0   # tracks rebuilt from their detections after their history was dropped
+        #: confirmed tracks deleted for missing a site in view that never saw them (triangulation ghosts);
+        #: detections of dead tentative tracks and of those ghosts returned to the pending queue
+        self.n_ghosts_deleted = 0
+        self.n_detections_requeued = 0
+        #: the recent batches (update -> (t_s, site, clutter density per detection)) and, per batch, the
+        #: indices of its detections that started a track (each detection is born at most once)
+        self._batches: dict[int, tuple] = {}
+        self._born: dict[int, set] = {}
+        self._dying: list[Track] = []   # tracks whose detections go back to the queue at the batch's end
         #: tracks whose estimate was rebuilt after their executor's worker was lost, by how
         #: (``full state``, ``mixture``, ``unrecoverable``); ``last_worker_loss``: the last such event's text
         self.n_rebuilt: dict[str, int] = {}
@@ -352,6 +363,8 @@ class TrackManager:
     def _delete(self, tr: Track, reason: str) -> None:
         tr.status, tr.deleted_at_update, tr.deleted_reason = "deleted", self.n_updates, reason
         self._discard(tr)
+        if reason in ("not-confirmed", "ghost"):
+            self._dying.append(tr)   # its detections (but the one it was born of) may start another track
 
     @staticmethod
     def _discard(tr: Track) -> None:
@@ -360,13 +373,30 @@ class TrackManager:
         if close is not None:
             close()
 
-    def _score(self, tr: Track, hit: bool, log_ratio: float = 0.0) -> str | None:
-        """Record an opportunity (and its track-score increment); returns "confirmed" / "deleted"
-        on a status change."""
+    @property
+    def ghost_misses(self) -> int:
+        """In-view opportunities, all missed, from a site that never saw a confirmed track (while others
+        do) that delete it: the least n with (1 - P_D)^n <= ``audit_probability`` (P_D the association's
+        detection probability): 6 for 0.9 and 1e-6."""
+        p_d = self.config.association.detection_probability
+        return max(1, math.ceil(math.log(self.config.audit_probability) / math.log1p(-p_d) - 1e-9))
+
+    def _score(self, tr: Track, hit: bool, log_ratio: float = 0.0, site: Site | None = None) -> str | None:
+        """Record an opportunity (and its track-score increment) from ``site``; returns "confirmed" /
+        "deleted" on a status change."""
         cfg = self.config
         tr.hits.append(bool(hit))
         tr.score += float(log_ratio)
         tr.consecutive_misses = 0 if hit else tr.consecutive_misses + 1
+        if site is not None:
+            key = _key(site)
+            if hit or key in tr.sites:
+                tr.unseen_misses.pop(key, None)
+            else:
+                tr.unseen_misses[key] = tr.unseen_misses.get(key, 0) + 1
+                if tr.status == "confirmed" and len(tr.sites) >= 2 and tr.unseen_misses[key] >= self.ghost_misses:
+                    self._delete_ghost(tr, key)
+                    return "deleted"
         if tr.status == "tentative":
             window = sum(tr.hits[-cfg.confirm_n:])
             if window >= cfg.confirm_m and tr.score >= cfg.confirm_score:
@@ -403,6 +433,7 @@ class TrackManager:
         started: list[str] = []
         late: list[tuple] = []
         n_dropped = self._expire_pending(float(t_s))
+        self._remember_batch(k, float(t_s), site, clutter_density, len(ms))
         n_q_born = self._births_from_queue(late, started, confirmed, deleted) if self.pending else 0
         mask = math.radians(self.config.min_elevation_deg)
         expected, preds = [], []
@@ -458,7 +489,7 @@ class TrackManager:
                     deleted.append(tr.id)
                     continue
             p_d = self.config.association.detection_probability
-            change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit else math.log1p(-p_d))
+            change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit else math.log1p(-p_d), site)
             (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
         if not served and on_updated is not None:
             on_updated()
@@ -495,6 +526,7 @@ class TrackManager:
                 tid, ub = self._new_id()
                 est = self.factory(tid, self._track_ss.spawn(1)[0])
             born, change = self._commit_birth(Track(tid, ub, est, created_at_update=k), ms[i], k, int(i), site)
+            self._born.setdefault(k, set()).add(int(i))
             if born is None:
                 continue
             started.append(tid)
@@ -508,6 +540,9 @@ class TrackManager:
         self._audit_tracks(float(t_s), deleted)
         if cfg.pending_births > 0 and (refused or self.pending):
             self.pending.append(PendingBatch(k, float(t_s), site, refused))
+        if self._dying:
+            self._requeue(float(t_s))
+        if cfg.pending_births > 0 and self.pending:
             n_dropped += self._bound_pending()
         self.n_births += len(started)
         self.n_births_refused_rate += n_rate
@@ -540,6 +575,66 @@ class TrackManager:
             tr.sites.append(_key(site))
         self.tracks.append(tr)
         return tr, self._score(tr, True)
+
+    def _remember_batch(self, k: int, t_s: float, site: Site | None, clutter_density, n: int) -> None:
+        """Keep batch ``k``'s epoch, site and clutter densities while its detections may still be queued
+        (``pending_births_age_s``), for :meth:`_requeue`; forget older batches and their births."""
+        limit = t_s - self.config.pending_births_age_s
+        for kb in [kb for kb, b in self._batches.items() if b[0] < limit]:
+            del self._batches[kb]
+            self._born.pop(kb, None)
+        if self.config.pending_births > 0:
+            c = np.broadcast_to(np.asarray(clutter_density, dtype=float), (n,)) if n else np.zeros(0)
+            self._batches[k] = (t_s, site, np.array(c))
+
+    def _requeue(self, t_s: float) -> None:
+        """Return to the pending-births queue the detections of the tracks deleted at this batch as
+        unconfirmed or as ghosts (``_dying``), but those that started a track (each detection is born at
+        most once, so a flood of births from the queue stays bounded by the detections themselves) and
+        those of batches no longer remembered (older than ``pending_births_age_s``, or before a restart:
+        the measurements are not persisted).  A requeued detection's batch and every later one rejoin
+        the queue (the opportunities of a track born from it)."""
+        dying, self._dying = self._dying, []
+        if self.config.pending_births <= 0:
+            return
+        back: dict[int, list] = {}
+        for tr in dying:
+            if len(tr.measurements) != len(tr.observations):
+                continue
+            for (kb, i), m in zip(tr.observations, tr.measurements, strict=True):
+                b = self._batches.get(int(kb))
+                if b is None or int(i) in self._born.get(int(kb), ()):
+                    continue
+                back.setdefault(int(kb), []).append((int(i), m, float(b[2][int(i)]) if int(i) < b[2].size else 0.0))
+        if not back:
+            return
+        first = min(back)
+        have = {r.update: r for r in self.pending}
+        for kb in sorted(self._batches):
+            if kb >= first and kb not in have:
+                bt, bsite, _c = self._batches[kb]
+                have[kb] = PendingBatch(kb, bt, bsite, [])
+        for kb, items in back.items():
+            rec = have[kb]
+            held = {i for i, _m, _c in rec.items}
+            rec.items = sorted(rec.items + [it for it in items if it[0] not in held], key=lambda it: it[0])
+            self.n_detections_requeued += sum(1 for it in items if it[0] not in held)
+        self.pending = [have[kb] for kb in sorted(have)]
+
+    def _delete_ghost(self, tr: Track, key: tuple) -> None:
+        """Delete confirmed ``tr``: ``ghost_misses`` in-view opportunities from site ``key`` all missed
+        while it was never seen from there.  The likely cause is a triangulation ghost: one site's
+        detections of one object and another site's of another fit one orbit over a short arc, and the
+        third site, seeing neither object where the ghost is, never confirms it.  Its detections go back
+        to the pending queue (:meth:`_requeue`)."""
+        n = tr.unseen_misses[key]
+        tr.events.append({"event": "ghost", "update": self.n_updates, "t_s": tr.last_update_t_s,
+                          "message": f"{n} in-view opportunities from site {list(key)} all missed, never seen from "
+                                     f"there though seen from {len(tr.sites)} others ((1 - P_D)^{n} <= "
+                                     f"{self.config.audit_probability:g}): a ghost of two objects' detections; "
+                                     f"its {tr.n_associated} detections requeued for births"})
+        self.n_ghosts_deleted += 1
+        self._delete(tr, "ghost")
 
     def _expire_pending(self, t_s: float) -> int:
         """Drop the queued batches older than ``pending_births_age_s`` before ``t_s``; the number of
@@ -586,6 +681,7 @@ class TrackManager:
                 est = self.factory(tid, self._track_ss.spawn(1)[0])
                 tr, change = self._commit_birth(Track(tid, ub, est, created_at_update=self.n_updates), m,
                                                 rec.update, i, rec.site)
+                self._born.setdefault(rec.update, set()).add(int(i))
                 if tr is None:
                     continue
                 started.append(tid)
@@ -652,7 +748,8 @@ class TrackManager:
                     tr.last_update_t_s = m.t_s
                     late.append((rec.update, i, tr.id))
                     self.n_late_detections += 1
-            change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit and a is not None else math.log1p(-p_d))
+            change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit and a is not None else math.log1p(-p_d),
+                                 rec.site)
             (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
         if taken:
             rec.items = [it for n, it in enumerate(rec.items) if n not in taken]
