@@ -149,6 +149,23 @@ def run_seed(seed: int, cadence_s: float, particles: int, method: str, max_obs: 
             "steps": [compact_step(s) for s in steps]}
 
 
+#: the columns of a summary's per-update rows
+UPDATE_COLUMNS = ("index", "stage", "n_components", "truth_hpd", "nees", "cov_ratio_to_batch_min",
+                  "ratio_enu_max", "refined", "refine_reason", "monitor_status")
+
+
+def _round(v, p: int):
+    return None if v is None else round(float(v), p)
+
+
+def _update_row(s: dict) -> list:
+    ratio = [v for v in (s.get("ratio_enu") or []) if v is not None]
+    why = s.get("refine_reason") or ""
+    return [s["index"], s.get("stage"), s.get("n_components"), _round(s.get("truth_hpd"), 5), _round(s.get("nees"), 2),
+            _round(s.get("cov_ratio_to_batch_min"), 4), _round(max(ratio), 3) if ratio else None, s.get("refined"),
+            "thinned" if why.startswith("thinned") else why[:40], (s.get("monitor") or {}).get("status")]
+
+
 def load_runs(run_dirs: list[str]) -> list[dict]:
     """Every run file of ``run_dirs``; a seed run in several (e.g. 64 and 637 observations) counts
     once, its longest run (a shorter run of a seed is a prefix of the longer one: the same updates)."""
@@ -184,6 +201,10 @@ def summarize(run_dirs: list[str], prefixes=(16, 64, 128, 200, 256, 400, 637)) -
         "n_updates_one_gaussian", "n_updates_nees_gaussian_above_gate", "n_monitor_alarms", "monitor_alarms",
         "final_index", "final_ratio_enu", "final_nees", "final_truth_hpd", "n_refits_accepted",
         "failed_at_step", "error", "cpu_s", "wall_s")} for r in runs]
+    for entry, r in zip(per_run, runs, strict=True):   # every update, one short row each
+        entry["components_at"] = r.get("components_at") or {}
+        entry["update_columns"] = list(UPDATE_COLUMNS)
+        entry["updates"] = [_update_row(s) for s in r["steps"]]
     return {"run_dirs": run_dirs, "n_runs": len(runs), "seeds": [r["seed"] for r in runs],
             "config": {key: sorted({r[key] for r in runs if r.get(key) is not None}) for key in (
                 "cadence_s", "method", "particles", "metric_samples", "max_observations")},
