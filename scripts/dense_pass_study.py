@@ -21,6 +21,10 @@ posterior is one Gaussian (``nees_gaussian``; ``nees`` is the moment-matched one
 ``cov_ratio_to_batch_min`` is the smallest generalized eigenvalue of the reported covariance against
 the CRLB of the observations so far (the batch posterior's large-sample limit, at the truth).
 
+Measured 2026-12-24 (paper NRHO at 60 s, 2,000 particles, seeds 1-10 to 64 observations and seed
+1 to 637): docs/RESULTS.md, "Dense pass at 60 s over ten seeds"; the summary is
+docs/data/per_update/dense60_nrho_N2000_10.json.
+
 Run serially under ``nice`` on a shared machine (one process, one BLAS thread, one propagator
 thread)::
 
