@@ -688,7 +688,10 @@ _ROOT_SOLVED = 1e-6
 #: the kept particles with the smallest chi2 that join the component means as root starts
 _ROOT_PARTICLE_STARTS = 8
 #: the exact posterior replaces the kept one only when at least this share of the draws was solved
-#: and the pool's importance weights keep an effective sample size of at least this share of them
+#: (the unsolved draws are the large-|n| ones: dropping many would truncate the proposal's tails and
+#: narrow the posterior, so nearly all must be solved; every firing measured on the L2 solved all)
+_ROOT_MIN_SOLVED = 0.95
+#: ... and the pool's importance weights keep an effective sample size of at least this share of them
 _ROOT_MIN_SHARE = 0.5
 
 
@@ -755,8 +758,8 @@ def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: 
        importance sampling, so a region of the posterior the filter found and the root's branch
        misses keeps its mass, and no weight exceeds twice a draw's); outside the box: weight 0.
 
-    No pool is formed (``reason`` says why) when fewer than ``_ROOT_MIN_SHARE`` of the draws were
-    solved or the pool's effective sample size is below that share of the particle count; ``rng`` is
+    No pool is formed (``reason`` says why) when fewer than ``_ROOT_MIN_SOLVED`` of the draws were
+    solved or the pool's effective sample size is below ``_ROOT_MIN_SHARE`` of the particle count; ``rng`` is
     then restored to its state before the draws.
     """
     hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
@@ -832,7 +835,7 @@ def _root_pool(mixture, particles: np.ndarray, root: np.ndarray, level: float, t
     log_q = np.logaddexp(log_qc, mixture.logpdf(pool)) - np.log(2.0)
     keep = np.concatenate([solved, np.ones(n, bool)]) & np.isfinite(log_t) & np.isfinite(log_q)
     lw = np.where(keep, log_t - np.where(keep, log_q, 0.0), -np.inf)
-    if share < _ROOT_MIN_SHARE or not np.any(np.isfinite(lw)):
+    if share < _ROOT_MIN_SOLVED or not np.any(np.isfinite(lw)):
         return RootPosterior(root, level, solved=share, reason=f"only {share:.2f} of the root's draws solved")
     w = np.exp(lw - lw.max())
     w /= w.sum()
