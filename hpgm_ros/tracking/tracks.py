@@ -44,7 +44,37 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   and at most ``max_tentative_tracks`` live tentative tracks (``n_births_refused_cap``), in the
   batch's observation order.  Without them 500 random (az, el) per epoch x 3 epochs made 786 live
   tentative tracks, each propagated at every batch: a true track's batch took 93.5 s instead of
-  0.2 s (docs/RELIABILITY.md, "Catalog births").  Confirmed tracks are updated first, tentative
+  0.2 s (docs/RELIABILITY.md, "Catalog births").
+* A refused birth is not dropped: it waits in the **pending-births queue** (``pending``: one
+  :class:`PendingBatch` per processed batch from the oldest with a detection left), at most
+  ``pending_births`` detections (the oldest dropped first) none older than ``pending_births_age_s``
+  (both counted: ``n_births_dropped_full`` / ``_age``; ``pending_births = 0``: dropped as before).
+  Each batch first starts tracks from the queue, oldest detection first, within the same two caps
+  (its own births come after them); each new track then takes its opportunities in the later queued
+  batches in time order (one association of the new tracks with each queued batch's detections
+  still pending, scored as a batch's own) before the batch at hand, so an object whose birth waited
+  still gets all of its detections (``BatchReport.late``: the earlier detections fused at a batch).
+  Under a flood the cost stays bounded: at most ``max_births_per_batch`` births per batch, each
+  new track's catch-up ends when M-of-N deletes it (``max_tentative`` opportunities at most
+  unconfirmed), and the queue is bounded in size and age.
+* **Audits** (``audit_at``: at 6 and 12 detections of a confirmed track): each detection's
+  residual against the track's own posterior carried back to its epoch (``audit_d2`` of the
+  estimator: the moment-matched mean's whitened residual, the covariance mapped through its
+  Jacobian, plus the noise); a detection beyond the chi-square(2) quantile of 1 -
+  ``audit_probability`` (27.6 for 1e-6) is another object's.  When such detections are a minority
+  (at most a third, 3 others left) the track took them in an ambiguous early association (a
+  tentative track's gate is degrees wide): they are released and the track is rebuilt (same id, a
+  fresh estimator and stream) from its other detections in time order (event ``split``); when most
+  are refused the posterior does not fit its own object, which is the monitor's business (kept).
+  Then each audited track is compared with every other confirmed track (``gaussian_at``: the
+  posteriors carried to the batch epoch): two states within the chi-square(6) quantile of 1 -
+  ``duplicate_probability`` of their summed covariances estimate one object, and the track holding
+  fewer detections is deleted (``duplicate``; ties: the younger).  An audited track whose
+  refinement history was dropped (the monitor suspended the refinement) while its process noise
+  has been withdrawn since (``history_lost``) is rebuilt from all of its detections first (event
+  ``history_rebuilt``): its refinement, and so the Gaussian mode, can accept it again.  Estimators
+  without these methods (test fakes) are not audited.
+* Confirmed tracks are updated first, tentative
   ones next, births last; ``on_updated`` (an argument of :meth:`TrackManager.process`) is called
   once the confirmed tracks are updated, before the tentative tracks' updates and the births, so
   a caller can publish the confirmed tracks before their PGM-II updates run (the association
@@ -80,7 +110,7 @@ from hpgm_ros.tracking.gaussian_mode import GaussianModeFilter, gaussian_eligibl
 from hpgm_ros.tracking.parallel import SerialExecutor, generator_at
 from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession
 
-__all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "TrackManager",
+__all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "PendingBatch", "TrackManager",
            "SessionTrack", "predicted_measurement_of", "compute_prediction", "compute_update"]
 
 TRACK_STATUSES = ("tentative", "confirmed", "deleted")
@@ -110,17 +140,30 @@ class TrackManagerConfig:
     new_site_inflation: float = 9.0
     max_births_per_batch: int = 16
     max_tentative_tracks: int = 64
+    pending_births: int = 4096
+    pending_births_age_s: float = 1800.0
+    audit_at: tuple = (6, 12)
+    audit_probability: float = 1e-6
+    duplicate_probability: float = 1e-4
 
     def __post_init__(self) -> None:
         if self.max_births_per_batch < 0 or self.max_tentative_tracks < 0:
             raise ValueError(f"max_births_per_batch and max_tentative_tracks must be >= 0, got "
                              f"{self.max_births_per_batch}, {self.max_tentative_tracks}")
+        if self.pending_births < 0 or not (math.isfinite(self.pending_births_age_s) and self.pending_births_age_s >= 0.0):
+            raise ValueError(f"pending_births must be >= 0 and pending_births_age_s finite and >= 0, got "
+                             f"{self.pending_births}, {self.pending_births_age_s}")
         if not 1 <= self.confirm_m <= self.confirm_n:
             raise ValueError(f"need 1 <= confirm_m <= confirm_n, got {self.confirm_m}, {self.confirm_n}")
         if self.max_tentative < self.confirm_n:
             raise ValueError(f"max_tentative must be >= confirm_n, got {self.max_tentative}")
         if math.isnan(self.confirm_score):
             raise ValueError("confirm_score must be a number (-inf: M-of-N only)")
+        if any(int(a) < 3 for a in self.audit_at):
+            raise ValueError(f"audit_at counts must be >= 3 detections, got {self.audit_at}")
+        if not (0.0 < self.audit_probability < 1.0 and 0.0 <= self.duplicate_probability < 1.0):
+            raise ValueError(f"audit_probability must lie in (0, 1) and duplicate_probability in [0, 1), got "
+                             f"{self.audit_probability}, {self.duplicate_probability}")
         if self.max_misses < 1:
             raise ValueError(f"max_misses must be >= 1, got {self.max_misses}")
         if not (math.isfinite(self.new_site_inflation) and self.new_site_inflation >= 1.0):
@@ -155,6 +198,11 @@ class Track:
     #: what happened to the track beyond its updates, oldest first (JSON-ready dicts with ``event``,
     #: ``update``, ``t_s``, ``message``; e.g. ``worker_lost``: its estimate rebuilt after a Dask worker was lost)
     events: list = field(default_factory=list)
+    #: the measurement of every entry of ``observations`` (for the audit; not persisted: a track resumed
+    #: from ``catalog.json`` is audited no more)
+    measurements: list = field(default_factory=list)
+    #: detections held at the last audit (0: none yet)
+    audited: int = 0
 
     @property
     def n_associated(self) -> int:
@@ -193,6 +241,14 @@ class BatchReport:
     assignment: Assignment
     births_refused_rate: int = 0
     births_refused_cap: int = 0
+    #: detections of earlier batches fused at this batch (births from the pending queue and their
+    #: catch-up): ``(batch number, index in that batch, track id)``, in the order they were fused
+    late: tuple = ()
+    #: births at this batch from the pending queue; detections the queue dropped at this batch (too
+    #: old or over its size); detections pending after it
+    births_from_queue: int = 0
+    births_dropped: int = 0
+    pending_births: int = 0
 
     @property
     def births_refused(self) -> int:
@@ -200,6 +256,32 @@ class BatchReport:
 
 
 Factory = Callable[[str, np.random.SeedSequence], TrackEstimator]
+
+
+@dataclass
+class PendingBatch:
+    """One processed batch in the pending-births queue: its detections no track took and none
+    started (``items``: (index in the batch, measurement, clutter density per rad^2)), kept for
+    the births of later batches; a batch with none left is kept too while an older one is
+    pending (an opportunity, hit or miss, of a track born from the older one)."""
+
+    update: int
+    t_s: float
+    site: Site | None
+    items: list = field(default_factory=list)
+
+    def as_json(self) -> dict:
+        return {"update": self.update, "t_s": self.t_s, "site": None if self.site is None else self.site.as_dict(),
+                "items": [[int(i), [float(v) for v in m.z], [float(v) for v in m.sigma_rad], m.kind, float(c)]
+                          for i, m, c in self.items]}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "PendingBatch":
+        site = None if d.get("site") is None else Site(**d["site"])
+        t = float(d["t_s"])
+        return cls(int(d["update"]), t, site, [(int(i), AnglesMeasurement(t, np.array(z), np.array(sg), kind=kind,
+                                                                         site=site), float(c))
+                                              for i, z, sg, kind, c in d["items"]])
 
 
 class TrackManager:
@@ -232,6 +314,21 @@ class TrackManager:
         self.n_births = 0
         self.n_births_refused_rate = 0  # refused: max_births_per_batch reached in their batch
         self.n_births_refused_cap = 0  # refused: max_tentative_tracks live
+        #: the pending-births queue (oldest batch first; module docstring) and what went through it:
+        #: births from it, earlier detections fused by its births' catch-up (the births included),
+        #: detections it dropped as older than ``pending_births_age_s`` or over ``pending_births``
+        self.pending: list[PendingBatch] = []
+        self.n_births_from_queue = 0
+        self.n_late_detections = 0
+        self.n_births_dropped_age = 0
+        self.n_births_dropped_full = 0
+        #: the audits of confirmed tracks (module docstring): tracks rebuilt without the detections their
+        #: own posterior refuses, those detections, confirmed tracks deleted as another's duplicate
+        self.n_audits = 0
+        self.n_tracks_split = 0
+        self.n_detections_released = 0
+        self.n_duplicates_deleted = 0
+        self.n_history_rebuilt = 0   # tracks rebuilt from their detections after their history was dropped
         #: tracks whose estimate was rebuilt after their executor's worker was lost, by how
         #: (``full state``, ``mixture``, ``unrecoverable``); ``last_worker_loss``: the last such event's text
         self.n_rebuilt: dict[str, int] = {}
@@ -301,6 +398,12 @@ class TrackManager:
             raise ValueError("every measurement of a batch must be at the batch epoch")
         self.n_updates += 1
         k = self.n_updates
+        confirmed: list[str] = []  # track ids
+        deleted: list[str] = []
+        started: list[str] = []
+        late: list[tuple] = []
+        n_dropped = self._expire_pending(float(t_s))
+        n_q_born = self._births_from_queue(late, started, confirmed, deleted) if self.pending else 0
         mask = math.radians(self.config.min_elevation_deg)
         expected, preds = [], []
         live = self.live()
@@ -333,9 +436,6 @@ class TrackManager:
                     if a.track_to_obs[j] >= 0 and hasattr(tr.estimator, "update_item")]
             self._farm(ex, compute_update, work, lambda tr, item, res: tr.estimator.prime_update(item, res))
         obs_track: list = [None] * len(ms)
-        confirmed: list[str] = []  # track ids
-        deleted: list[str] = []
-        started: list[str] = []
         served = on_updated is None
         for j, tr in enumerate(expected):
             if not served and on_updated is not None and tr.status != "confirmed":  # the confirmed ones are updated: out they go
@@ -349,6 +449,7 @@ class TrackManager:
                     if hit:
                         obs_track[i] = tr.id
                         tr.observations.append((k, i))
+                        tr.measurements.append(ms[i])
                         if site is not None and _key(site) not in tr.sites:
                             tr.sites.append(_key(site))
                         tr.last_update_t_s = ms[i].t_s
@@ -362,11 +463,11 @@ class TrackManager:
         if not served and on_updated is not None:
             on_updated()
         cfg = self.config
-        n_born = n_rate = n_cap = 0
+        n_born, n_rate, n_cap = n_q_born, 0, 0   # the queue's births count against this batch's rate
         n_tentative = len(self.live("tentative"))
         cands = np.flatnonzero(a.obs_to_track < 0)
         made = {}
-        n_try = min(cands.size, cfg.max_births_per_batch)
+        n_try = max(0, min(cands.size, cfg.max_births_per_batch - n_born))
         if ex is not None and n_try and n_tentative + n_try <= cfg.max_tentative_tracks:
             # every one of the first n_try is attempted whatever the others' outcome: make them in the
             # serial order (the same id and stream draws), compute their first updates, commit below
@@ -376,12 +477,16 @@ class TrackManager:
             births: list[tuple[Any, Any]] = [((i, est), est.update_item(ms[i])) for i, (_, _, est) in made.items()
                                              if hasattr(est, "update_item")]
             self._farm(ex, compute_update, births, lambda key, item, res: key[1].prime_update(item, res))
+        clutter = np.broadcast_to(np.asarray(clutter_density, dtype=float), (len(ms),)) if ms else np.zeros(0)
+        refused: list[tuple] = []   # (index, measurement, clutter density): for the pending queue
         for i in cands:
             if n_born >= cfg.max_births_per_batch:
                 n_rate += 1
+                refused.append((int(i), ms[i], float(clutter[i])))
                 continue
             if n_tentative >= cfg.max_tentative_tracks:
                 n_cap += 1
+                refused.append((int(i), ms[i], float(clutter[i])))
                 continue
             n_born += 1
             if int(i) in made:
@@ -389,32 +494,316 @@ class TrackManager:
             else:
                 tid, ub = self._new_id()
                 est = self.factory(tid, self._track_ss.spawn(1)[0])
-            tr = Track(tid, ub, est, created_at_update=k)
-            try:
-                if tr.estimator.update(ms[i]) is False:
-                    self._discard(tr)
-                    continue
-            except self._FAILURES:
-                self._discard(tr)
+            born, change = self._commit_birth(Track(tid, ub, est, created_at_update=k), ms[i], k, int(i), site)
+            if born is None:
                 continue
-            tr.observations.append((k, int(i)))
-            tr.last_update_t_s = ms[i].t_s
-            if site is not None:
-                tr.sites.append(_key(site))
-            self.tracks.append(tr)
             started.append(tid)
             obs_track[i] = tid
-            if self._score(tr, True) == "confirmed":   # confirm_m == 1
+            if change == "confirmed":   # confirm_m == 1
                 confirmed.append(tid)
             else:
                 n_tentative += 1
         if ex is not None:
             self._take_rebuilt(ex)   # a loss met by a fetch in the loop above
+        self._audit_tracks(float(t_s), deleted)
+        if cfg.pending_births > 0 and (refused or self.pending):
+            self.pending.append(PendingBatch(k, float(t_s), site, refused))
+            n_dropped += self._bound_pending()
         self.n_births += len(started)
         self.n_births_refused_rate += n_rate
         self.n_births_refused_cap += n_cap
         return BatchReport(k, float(t_s), tuple(obs_track), tuple(t.id for t in expected), tuple(started),
-                           tuple(confirmed), tuple(deleted), a, n_rate, n_cap)
+                           tuple(confirmed), tuple(deleted), a, n_rate, n_cap, tuple(late), n_q_born, n_dropped,
+                           self.n_pending)
+
+    # ------------------------------------------------------------------------------------ pending births
+    @property
+    def n_pending(self) -> int:
+        """Detections in the pending-births queue."""
+        return sum(len(r.items) for r in self.pending)
+
+    def _commit_birth(self, tr: Track, m: AnglesMeasurement, batch: int, index: int,
+                      site: Site | None) -> tuple[Track | None, str | None]:
+        """First update of a new track with ``m`` (detection ``index`` of batch ``batch``): the track
+        and its status change, or (None, None) when the update did not take it."""
+        try:
+            if tr.estimator.update(m) is False:
+                self._discard(tr)
+                return None, None
+        except self._FAILURES:
+            self._discard(tr)
+            return None, None
+        tr.observations.append((batch, index))
+        tr.measurements.append(m)
+        tr.last_update_t_s = m.t_s
+        if site is not None:
+            tr.sites.append(_key(site))
+        self.tracks.append(tr)
+        return tr, self._score(tr, True)
+
+    def _expire_pending(self, t_s: float) -> int:
+        """Drop the queued batches older than ``pending_births_age_s`` before ``t_s``; the number of
+        detections dropped."""
+        limit = t_s - self.config.pending_births_age_s
+        n = 0
+        while self.pending and self.pending[0].t_s < limit:
+            n += len(self.pending.pop(0).items)
+        self.n_births_dropped_age += n
+        return n
+
+    def _bound_pending(self) -> int:
+        """Keep at most ``pending_births`` detections (the oldest dropped first) and no leading batch
+        without any; the number dropped."""
+        n, excess = 0, self.n_pending - self.config.pending_births
+        while excess > 0 and self.pending:
+            head = self.pending[0]
+            take = min(excess, len(head.items))
+            del head.items[:take]
+            n, excess = n + take, excess - take
+            if not head.items:
+                self.pending.pop(0)
+        while self.pending and not self.pending[0].items:
+            self.pending.pop(0)
+        self.n_births_dropped_full += n
+        return n
+
+    def _births_from_queue(self, late: list, started: list, confirmed: list, deleted: list) -> int:
+        """Births from the pending queue, oldest detection first, within this batch's caps; each new
+        track then takes its opportunities in the later queued batches (time order: one association of
+        the new tracks with each batch's detections still pending).  Returns the births attempted."""
+        cfg = self.config
+        newborn: list[Track] = []
+        n_born = 0
+        for rec in self.pending:
+            alive = [tr for tr in newborn if tr.alive]
+            if alive:
+                self._catch_up(alive, rec, late, confirmed, deleted)
+            n_tentative = len(self.live("tentative"))
+            while rec.items and n_born < cfg.max_births_per_batch and n_tentative < cfg.max_tentative_tracks:
+                i, m, _c = rec.items.pop(0)
+                n_born += 1
+                tid, ub = self._new_id()
+                est = self.factory(tid, self._track_ss.spawn(1)[0])
+                tr, change = self._commit_birth(Track(tid, ub, est, created_at_update=self.n_updates), m,
+                                                rec.update, i, rec.site)
+                if tr is None:
+                    continue
+                started.append(tid)
+                late.append((rec.update, i, tid))
+                self.n_births_from_queue += 1
+                self.n_late_detections += 1
+                newborn.append(tr)
+                if change == "confirmed":
+                    confirmed.append(tid)
+                else:
+                    n_tentative += 1
+            if ((n_born >= cfg.max_births_per_batch or n_tentative >= cfg.max_tentative_tracks)
+                    and not any(tr.alive for tr in newborn)):
+                break   # no birth left to make and no new track to carry forward
+        while self.pending and not self.pending[0].items:
+            self.pending.pop(0)
+        return n_born
+
+    def _catch_up(self, tracks: list[Track], rec: PendingBatch, late: list, confirmed: list, deleted: list) -> None:
+        """The opportunity of ``tracks`` (born from the queue at this batch) in the queued batch
+        ``rec``: predicted at its epoch and site, associated with its pending detections (the same
+        gate, scores and one global assignment as a batch's own), updated and scored."""
+        cfg = self.config
+        mask = math.radians(cfg.min_elevation_deg)
+        expected, preds = [], []
+        for tr in tracks:
+            if hasattr(tr.estimator, "confirmed"):
+                tr.estimator.confirmed = tr.status == "confirmed"
+            try:
+                pm = tr.estimator.predict_measurement(rec.t_s, rec.site)
+            except self._FAILURES:
+                self._delete(tr, "custody")
+                deleted.append(tr.id)
+                continue
+            if pm is not None and pm.mean_elevation_rad >= mask:
+                if cfg.new_site_inflation > 1.0 and rec.site is not None and tr.sites and _key(rec.site) not in tr.sites:
+                    pm = PredictedMeasurement(pm.weights, pm.z_hat, pm.Pzz * cfg.new_site_inflation)
+                expected.append(tr)
+                preds.append(pm)
+        if not expected:
+            return
+        p_d = cfg.association.detection_probability
+        a: Assignment | None = None
+        if rec.items:
+            a = associate(preds, [m for _, m, _ in rec.items], np.array([c for _, _, c in rec.items]), cfg.association)
+        taken: set[int] = set()
+        for j, tr in enumerate(expected):
+            ii = int(a.track_to_obs[j]) if a is not None else -1
+            hit = False
+            if ii >= 0:
+                i, m, _c = rec.items[ii]
+                try:
+                    hit = tr.estimator.update(m) is not False
+                except self._FAILURES:
+                    self._delete(tr, "custody")
+                    deleted.append(tr.id)
+                    continue
+                if hit:
+                    taken.add(ii)
+                    tr.observations.append((rec.update, i))
+                    tr.measurements.append(m)
+                    if rec.site is not None and _key(rec.site) not in tr.sites:
+                        tr.sites.append(_key(rec.site))
+                    tr.last_update_t_s = m.t_s
+                    late.append((rec.update, i, tr.id))
+                    self.n_late_detections += 1
+            change = self._score(tr, hit, a.hit_log_ratio(j, p_d) if hit and a is not None else math.log1p(-p_d))
+            (confirmed if change == "confirmed" else deleted if change == "deleted" else []).append(tr.id)
+        if taken:
+            rec.items = [it for n, it in enumerate(rec.items) if n not in taken]
+
+    # ------------------------------------------------------------------------------------ audits
+    def _audit_tracks(self, t_s: float, deleted: list) -> None:
+        """Audit every confirmed track whose detections passed a count of ``audit_at`` at this batch:
+        its detections its own posterior refuses are released and it is rebuilt without them; then
+        the audited tracks are compared with the other confirmed tracks (duplicates)."""
+        cfg = self.config
+        audited = []
+        for tr in self.live("confirmed"):
+            n = tr.n_associated
+            if not (any(tr.audited < int(a) <= n for a in cfg.audit_at) and len(tr.measurements) == n):
+                continue
+            tr.audited = n
+            lost = getattr(tr.estimator, "history_lost", None)
+            if lost is not None and lost(n):
+                # its refinement history was dropped (the monitor suspended the refinement) and the
+                # noise has been withdrawn since: the catalog still holds every detection, so the track
+                # is rebuilt from them and can be refined (and enter Gaussian mode) again
+                if not self._rebuild(tr, list(range(n)), t_s, why="history"):
+                    deleted.append(tr.id)
+                    continue
+            d2_of = getattr(tr.estimator, "audit_d2", None)
+            if d2_of is None:
+                continue
+            self.n_audits += 1
+            try:
+                d2 = d2_of(tr.measurements)
+            except self._FAILURES:
+                d2 = None
+            if d2 is None:
+                continue
+            bad = np.flatnonzero(np.asarray(d2, dtype=float) > -2.0 * math.log(cfg.audit_probability))
+            # a minority refused: the track took other objects' detections (a wrong early pairing); most
+            # of them refused: its posterior does not fit its own object (the monitor's business), kept
+            if 0 < bad.size <= n // 3 and n - bad.size >= 3:
+                if not self._rebuild(tr, [j for j in range(n) if j not in set(bad.tolist())], t_s):
+                    deleted.append(tr.id)
+                    continue
+            audited.append(tr)
+        if cfg.duplicate_probability > 0.0 and audited:
+            self._delete_duplicates(audited, t_s, deleted)
+
+    def _rebuild(self, tr: Track, keep: list[int], t_s: float, why: str = "split") -> bool:
+        """A fresh estimator for ``tr`` (same id, a new stream) over its detections ``keep`` (time
+        order); False (the track deleted) when that replay fails."""
+        n_before = tr.n_associated
+        dropped = [tr.observations[j] for j in range(n_before) if j not in set(keep)]
+        self._discard(tr)
+        est = self.factory(tr.id, self._track_ss.spawn(1)[0])
+        if hasattr(est, "confirmed"):
+            est.confirmed = tr.status == "confirmed"
+        obs, meas = [], []
+        try:
+            for j in keep:
+                if est.update(tr.measurements[j]) is not False:
+                    obs.append(tr.observations[j])
+                    meas.append(tr.measurements[j])
+        except self._FAILURES:
+            obs = []
+        tr.estimator = est
+        self.n_detections_released += len(dropped)
+        if len(obs) < 3:
+            self._delete(tr, "audit")
+            return False
+        tr.observations, tr.measurements, tr.audited = obs, meas, len(obs)
+        if why == "history":
+            self.n_history_rebuilt += 1
+            tr.events.append({"event": "history_rebuilt", "update": self.n_updates, "t_s": t_s,
+                              "message": f"refinement history dropped while the process noise was on, the noise "
+                                         f"withdrawn since: rebuilt from its {len(obs)} detections"})
+            return True
+        self.n_tracks_split += 1
+        msg = (f"{len(dropped)} of its {n_before} detections refused by its own posterior (residual d2 over the "
+               f"chi-square(2) quantile of 1 - {self.config.audit_probability:g}): another object's, taken in an "
+               f"ambiguous early association; rebuilt from its other {len(obs)}")
+        tr.events.append({"event": "split", "update": self.n_updates, "t_s": t_s, "released": [list(o) for o in dropped],
+                          "message": msg})
+        return True
+
+    def _delete_duplicates(self, audited: list[Track], t_s: float, deleted: list) -> None:
+        """Delete a confirmed track that is another's duplicate: their Gaussian states at ``t_s`` agree
+        within the chi-square(6) quantile of 1 - ``duplicate_probability`` of their summed covariances
+        (two estimates of one object from different detections); the one holding fewer detections
+        goes (ties: the younger)."""
+        from scipy.stats import chi2
+
+        limit = float(chi2.isf(self.config.duplicate_probability, 6))
+        others = [tr for tr in self.live("confirmed") if hasattr(tr.estimator, "gaussian_at")]
+        g: dict = {}
+        many = getattr(type(others[0].estimator), "gaussians_at", None) if others else None
+        if many is not None and all(type(tr.estimator) is type(others[0].estimator) for tr in others):
+            try:   # one propagation per epoch group
+                g = dict(zip([tr.id for tr in others], many([tr.estimator for tr in others], t_s), strict=True))
+            except self._FAILURES:
+                g = {}
+        for tr in others:
+            if tr.id in g:
+                continue
+            try:
+                g[tr.id] = cast(Any, tr.estimator).gaussian_at(t_s)
+            except self._FAILURES:
+                g[tr.id] = None
+        ok = [tr for tr in others if g[tr.id] is not None]
+        if len(ok) < 2:
+            return
+        X = np.stack([g[tr.id][0] for tr in ok])
+        P = np.stack([g[tr.id][1] for tr in ok])
+        index = {tr.id: n for n, tr in enumerate(ok)}
+        for tr in audited:
+            if not tr.alive or tr.id not in index:
+                continue
+            a = index[tr.id]
+            dx = X - X[a]
+            S = P + P[a]
+            with np.errstate(invalid="ignore"):
+                try:
+                    d2 = np.einsum("ni,ni->n", dx, np.linalg.solve(S, dx[..., None])[..., 0])
+                except np.linalg.LinAlgError:
+                    continue
+            d2[a] = np.inf
+            for b in np.flatnonzero(d2 <= limit):
+                other = ok[int(b)]
+                if not other.alive or not tr.alive:
+                    continue
+                loser, keeper = ((tr, other) if (tr.n_associated, -tr.created_at_update)
+                                 < (other.n_associated, -other.created_at_update) else (other, tr))
+                loser.events.append({"event": "duplicate", "update": self.n_updates, "t_s": t_s,
+                                     "message": f"duplicate of track {keeper.id} (state d2 {float(d2[b]):.3g} <= "
+                                                f"{limit:.3g}); {loser.n_associated} detections against "
+                                                f"{keeper.n_associated}"})
+                self._delete(loser, "duplicate")
+                deleted.append(loser.id)
+                self.n_duplicates_deleted += 1
+
+    def pending_as_json(self) -> dict:
+        """The queue and its counters, JSON-ready (the catalog's ``catalog.json``)."""
+        return {"batches": [r.as_json() for r in self.pending], "from_queue": self.n_births_from_queue,
+                "late": self.n_late_detections, "dropped_age": self.n_births_dropped_age,
+                "dropped_full": self.n_births_dropped_full}
+
+    def restore_pending(self, d: dict | None) -> None:
+        """Inverse of :meth:`pending_as_json` (None: an empty queue)."""
+        d = d or {}
+        self.pending = [PendingBatch.from_json(r) for r in d.get("batches", [])]
+        self.n_births_from_queue = int(d.get("from_queue", 0))
+        self.n_late_detections = int(d.get("late", 0))
+        self.n_births_dropped_age = int(d.get("dropped_age", 0))
+        self.n_births_dropped_full = int(d.get("dropped_full", 0))
 
 
     def _farm(self, ex, fn, work, prime) -> None:
@@ -673,6 +1062,82 @@ class SessionTrack:
             return predict_gaussian_measurement(filt, st, t_s, site)
         return predicted_measurement_of(self.session.filter, self.session.state, t_s, site, self._predict_rng,
                                         self.predict_particles)
+
+    def audit_d2(self, measurements) -> np.ndarray | None:
+        """Per measurement (ascending epochs, none after the estimate's), the residual's d2 against the
+        current posterior carried back to its epoch: ``r^T (J P J^T + I)^-1 r`` of the whitened
+        residual ``r`` of the moment-matched mean and its Jacobian ``J`` (the refinement's
+        :func:`~hpgm_ros.filters.refine.history_residuals`); None without an estimate or when the
+        mean's propagation fails."""
+        from hpgm_ros.filters.refine import history_residuals
+
+        st, filt = self.session.state, self.session.filter
+        ms = list(measurements)
+        if st.mixture is None or st.t_s is None or not ms or any(m.t_s > st.t_s for m in ms):
+            return None
+        mean, cov = st.mixture.moment_match()
+        r, J, ok = history_residuals(mean[None], float(st.t_s), ms, filt.sensor, rtol=filt.config.rtol,
+                                     atol=filt.config.atol, dynamics=filt.dynamics, model_for=filt.sensor_for)
+        if not ok[0]:
+            return None
+        r2, J2 = r[0].reshape(-1, 2), J[0].reshape(-1, 2, 6)
+        S = J2 @ cov @ np.swapaxes(J2, 1, 2) + np.eye(2)
+        return np.einsum("ni,ni->n", r2, np.linalg.solve(S, r2[..., None])[..., 0])
+
+    def gaussian_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The moment-matched posterior carried to ``t_s`` (mean by the filter's dynamics, covariance
+        by its state transition matrix): ECI km, km/s; None without an estimate."""
+        st, filt = self.session.state, self.session.filter
+        if st.mixture is None or st.t_s is None:
+            return None
+        mean, cov = st.mixture.moment_match()
+        if float(t_s) == float(st.t_s):
+            return mean, cov
+        p = propagate_eci(mean[None], float(st.t_s), float(t_s), filt.dynamics, rtol=filt.config.rtol,
+                          atol=filt.config.atol, stm=True)
+        if not p.ok[0] or p.stm_eci is None:
+            return None
+        F = p.stm_eci[0]
+        return p.states_eci[0], F @ cov @ F.T
+
+    def history_lost(self, n_detections: int) -> bool:
+        """The refinement history no longer holds the detections this track fused (the monitor dropped
+        it while it suspended the refinement) although the process noise is withdrawn and the
+        refinement no longer suspended: the refinement would refuse every fit from here on."""
+        s = self.session
+        filt, st, mon = s.filter, s.state, s.monitor
+        if not filt.schedule.keeps_history or st.mixture is None or mon.q_km2_s3 > 0.0 or mon.refinement_suspended:
+            return False
+        return len(st.history) < min(int(n_detections), filt.config.refine.max_history)
+
+    @staticmethod
+    def gaussians_at(tracks, t_s: float) -> list:
+        """:meth:`gaussian_at` of every one of ``tracks`` (SessionTracks of one filter configuration),
+        the means of one epoch propagated together."""
+        out: list = [None] * len(tracks)
+        groups: dict = {}
+        for n, est in enumerate(tracks):
+            st = est.session.state
+            if st.mixture is None or st.t_s is None:
+                continue
+            mean, cov = st.mixture.moment_match()
+            groups.setdefault(float(st.t_s), []).append((n, mean, cov))
+        if not tracks:
+            return out
+        filt = tracks[0].session.filter
+        for t0, items in groups.items():
+            if t0 == float(t_s):
+                for n, mean, cov in items:
+                    out[n] = (mean, cov)
+                continue
+            p = propagate_eci(np.stack([m for _, m, _ in items]), t0, float(t_s), filt.dynamics,
+                              rtol=filt.config.rtol, atol=filt.config.atol, stm=True)
+            stm = p.stm_eci
+            for k, (n, _m, cov) in enumerate(items):
+                if p.ok[k] and stm is not None:
+                    F = stm[k]
+                    out[n] = (p.states_eci[k], F @ cov @ F.T)
+        return out
 
     def close(self) -> None:
         """Close the session's store; then ``on_close`` (e.g. remove a deleted track's files)."""
