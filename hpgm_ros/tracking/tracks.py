@@ -74,6 +74,21 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   has been withdrawn since (``history_lost``) is rebuilt from all of its detections first (event
   ``history_rebuilt``): its refinement, and so the Gaussian mode, can accept it again.  Estimators
   without these methods (test fakes) are not audited.
+* **Detections of tracks that die go back.** A tentative track deleted unconfirmed returns its
+  detections to their batches in the pending queue (``_requeue``; the batch and every later one
+  rejoin it), all but the one it was born of: each detection starts at most one track (``_born``),
+  so a flood's births stay bounded by its detections.  Only batches younger than
+  ``pending_births_age_s`` are remembered, in memory (not across a restart); ``pending_births = 0``:
+  none returned.  Counted: ``n_detections_requeued``.
+* **Ghosts.** A confirmed track seen from two or more sites but never from one whose batches expect
+  it (predicted above the mask) is deleted after :attr:`TrackManager.ghost_misses` such
+  opportunities in a row (the least n with (1 - P_D)^n <= ``audit_probability``: 6 for P_D 0.9 and
+  1e-6), event ``ghost``, and its detections are requeued as above.  A triangulation ghost is one
+  site's detections of one object and another site's of another that fit one orbit over a short
+  arc: it hits those two sites in turn (so never ``max_misses`` in a row, and the audit finds each
+  half consistent) but the third site sees neither object where it is.  A site that has seen the
+  track once is exempt (a real object missed there later, e.g. behind the Moon from that site only,
+  is the detection model's business).
 * Confirmed tracks are updated first, tentative
   ones next, births last; ``on_updated`` (an argument of :meth:`TrackManager.process`) is called
   once the confirmed tracks are updated, before the tentative tracks' updates and the births, so
