@@ -385,10 +385,14 @@ class Catalog:
         self._save(b)
         dt = time.perf_counter() - t0
         if rep.births_refused:
+            # with the pending-births queue on, a refused birth waits there (dropped only when the
+            # queue is full or too old: ``births_dropped``); without it, the detection is lost
+            fate = (f"deferred to the pending-births queue ({rep.pending_births} pending, {rep.births_dropped} "
+                    f"dropped by it at this batch)" if self.config.manager.pending_births else "dropped")
             self.log.warning(f"batch {rep.update} ({b.site_name}, t = {b.t_s:.3f} s): {rep.births_refused} birth(s) "
                              f"refused ({rep.births_refused_rate} over max_births_per_batch = "
                              f"{self.config.manager.max_births_per_batch}, {rep.births_refused_cap} with "
-                             f"max_tentative_tracks = {self.config.manager.max_tentative_tracks} live)")
+                             f"max_tentative_tracks = {self.config.manager.max_tentative_tracks} live), {fate}")
         res = BatchResult(b.site_name, b.stamp_unix_s, rep, dt, time.monotonic() - b.arrived_monotonic,
                           served[0] if served else math.nan)
         with self.lock:
