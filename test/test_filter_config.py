@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:3ec28ca73fbc0ccaa7e0257bda5c4dd098a8a62d6919d094436def76baf10326",
-    "custom": "v2:67b8572254b91a87559a5dda07861c21fee2e5272337ab9499a01b347d60384a",
-    "node-defaults": "v2:fa1d81f80258948148cafc902562530b5b47730548d7a1ddf0af9af9ca82c1c7",
+    "default": "v2:e4cb10cd0833c0c19af49915b1e156c4a2cd34e5a2ccbca861cb230c2f612273",
+    "custom": "v2:08cf89c288308ff462e5b4ebd1909a9353e8c3524bddae87e7c5540ab72c20d0",
+    "node-defaults": "v2:f374c535fb8df1e7a262b7b48013ed7b31f1c07d8714b977abcc5572355010ec",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -73,6 +73,9 @@ STEP_KEYS += ("mean_inertial", "truth_inertial")
 #: that by which the kept posterior of a fit refused as not quadratic was widened to cover the
 #: fit's batch posterior (1.0: covered already).
 STEP_KEYS += ("refine_inflation", "refine_widening")
+#: ``h^2`` of the kernel shrinkage of a PGM-I mixture that stood without an accepted refit
+#: (``pgm1.kernel_bandwidth``; null where not applied).
+STEP_KEYS += ("kernel_h2",)
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -254,6 +257,7 @@ class StepRecord:
     metrics_runtime_s: float = 0.0
     refine_inflation: float | None = None
     refine_widening: float | None = None
+    kernel_h2: float | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -286,7 +290,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         fused_fraction=_num(info.fused_fraction), runtime_s=float(info.runtime_s),
         gate_d2=_num(info.gate_d2), gated=bool(info.gated),
         refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
-        mean_inertial=_floats(r.record.mean) if r.record is not None else None,
+        kernel_h2=_num(info.kernel_h2), mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 
 

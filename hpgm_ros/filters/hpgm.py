@@ -112,7 +112,8 @@ def _hpgm_schedule(config, pgm2, variant) -> Schedule:
 
 
 def _hpgm_refine_schedule(config, pgm2, variant) -> Schedule:
-    return Schedule(((config.n_pgm2, pgm2), (None, RefineStage(_hpgm_pgm1(config, pgm2, variant), config.refine))))
+    return Schedule(((config.n_pgm2, pgm2), (None, RefineStage(_hpgm_pgm1(config, pgm2, variant), config.refine,
+                                                               kernel_bandwidth=float(config.pgm1.kernel_bandwidth)))))
 
 
 def _kfpgm_schedule(config, pgm2, variant) -> Schedule:

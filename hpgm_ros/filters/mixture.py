@@ -39,6 +39,8 @@ __all__ = [
     "regularize_covariance",
     "weighted_mean_cov",
     "cholesky_correlation",
+    "kernel_shrink",
+    "silverman_h2",
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -782,3 +784,50 @@ class GaussianMixture:
             return cls.from_components(data["weights"], data["means"], data["covs"])
         except KeyError as exc:
             raise ValueError(f"mixture dict is missing key {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# Kernel shrinkage (West 1993; Liu and West 2001)
+# --------------------------------------------------------------------------------------------
+def silverman_h2(n_eff: float, dim: int, bandwidth: float = 1.0) -> float:
+    """Squared kernel bandwidth ``h^2`` of Silverman's rule for ``n_eff`` kernels in ``dim``
+    dimensions, ``h = bandwidth * (4 / ((dim + 2) n_eff))^(1 / (dim + 4))`` (Silverman 1986,
+    Eq. 4.14), capped at 1.  ``dim = 6``: 0.64 at ``n_eff = 5``, 0.70 at 3.  0 when ``bandwidth``
+    is 0 or ``n_eff <= 1`` (one kernel: nothing to smooth)."""
+    if not bandwidth > 0.0 or not n_eff > 1.0:
+        return 0.0
+    h = float(bandwidth) * (4.0 / ((int(dim) + 2) * float(n_eff))) ** (1.0 / (int(dim) + 4))
+    return min(h * h, 1.0)
+
+
+def kernel_shrink(mixture: GaussianMixture, h2: float) -> GaussianMixture:
+    """The mixture smoothed by kernel shrinkage, its first two moments kept.
+
+    With ``m`` the mixture mean and ``B = sum_k w_k (mu_k - m)(mu_k - m)^T`` the spread of the
+    component means, each component becomes ``N(m + a (mu_k - m), P_k + h2 B)`` with
+    ``a = sqrt(1 - h2)`` (weights kept): the means move toward ``m`` and each covariance grows
+    along the directions in which the means are spread, so that the mean ``m`` and the
+    covariance ``sum_k w_k P_k + B`` are exactly those of the input (``a^2 B + h2 B = B``).  The
+    Gaussian-mixture form of West's kernel shrinkage (M. West, "Mixture models, Monte Carlo,
+    Bayesian updating and dynamic models", Computing Science and Statistics 24, 1993; J. Liu and
+    M. West, "Combined parameter and state estimation in simulation-based filtering", 2001):
+    ``h2 = 0`` returns ``mixture`` itself, ``h2 = 1`` gives every component the mean ``m``.
+
+    What it is for: components fitted to clusters of a cloud that is long along one direction
+    (k-means cuts it into slabs) are each narrow along it, and after many small Kalman updates
+    the slabs drift apart by many of their own widths; the mixture density then vanishes
+    between them where the particles and the moment-matched Gaussian do not (docs/RESULTS.md,
+    "Kernel shrinkage of a standing PGM-I mixture at 60 s").
+    """
+    h2 = float(h2)
+    if not 0.0 <= h2 <= 1.0:
+        raise ValueError(f"kernel_shrink: h2 must lie in [0, 1], got {h2!r}")
+    if h2 == 0.0 or mixture.n_components < 2:
+        return mixture
+    w = mixture.weights
+    m = w @ mixture.means
+    dm = mixture.means - m
+    B = (dm * w[:, None]).T @ dm
+    B = 0.5 * (B + B.T)
+    a = math.sqrt(1.0 - h2)
+    return GaussianMixture.from_components(w, m + a * dm, mixture.covs + h2 * B[None], regularize=True)

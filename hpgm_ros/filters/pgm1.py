@@ -81,12 +81,23 @@ class PGM1Config:
         component's own propagated particles onto its Kalman posterior, :func:`transform_particles`)
         or ``"resample"`` (draw them afresh from the posterior mixture).  The baselines (pgm1,
         kfpgm, pgm2-enkf) always resample (docs/ACCEPTANCE.md).
+    kernel_bandwidth : multiplier (dimensionless, >= 0) of Silverman's bandwidth of the kernel
+        shrinkage of a PGM-I mixture that stands without an accepted refit (``hpgm-refine``
+        only: the history fit refused, thinned or not possible; not after a PGM-II fallback):
+        the reported mixture is :func:`~hpgm_ros.filters.mixture.kernel_shrink` of the Kalman
+        posterior with ``h^2`` = :func:`~hpgm_ros.filters.mixture.silverman_h2` of its effective
+        component count in 6 dimensions times this squared (0.6-0.7 at 1.0), which keeps its mean
+        and covariance exactly and fills the gaps between components that many small updates
+        drift apart along the unresolved range (docs/RESULTS.md, "Kernel shrinkage of a standing
+        PGM-I mixture at 60 s").  The particles are not changed.  ``StepInfo.kernel_h2`` reports
+        the ``h^2`` applied.  0 = off (the posterior mixture as the Kalman update left it).
     """
 
     variant: str = "enkf"
     posterior: str = "transform"
     max_linearization_error: float | None = None
     nonlinear_weight: float = 0.01
+    kernel_bandwidth: float = 1.0
 
     def __post_init__(self) -> None:
         tol = self.max_linearization_error
@@ -94,6 +105,9 @@ class PGM1Config:
             raise ValueError(f"pgm1.max_linearization_error must be > 0 (math.inf = off) or None, got {tol!r}")
         if not 0.0 <= self.nonlinear_weight < 1.0:
             raise ValueError(f"pgm1.nonlinear_weight must lie in [0, 1), got {self.nonlinear_weight!r}")
+        kb = self.kernel_bandwidth
+        if isinstance(kb, bool) or not (isinstance(kb, (int, float)) and 0.0 <= float(kb) < math.inf):
+            raise ValueError(f"pgm1.kernel_bandwidth must be a finite number >= 0 (0 = off), got {kb!r}")
         if self.variant not in PGM1_VARIANTS:
             raise ValueError(f"pgm1.variant must be one of {PGM1_VARIANTS}, got {self.variant!r}")
         if self.posterior not in PGM1_POSTERIORS:

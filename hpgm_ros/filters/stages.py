@@ -48,7 +48,7 @@ from hpgm_ros.filters.clustering import cluster_particles
 from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost
 from hpgm_ros.filters.gating import gate_threshold, innovation_test
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
-from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.mixture import GaussianMixture, kernel_shrink, silverman_h2
 from hpgm_ros.filters.pgm1 import (
     PGM1_POSTERIORS,
     UKF,
@@ -156,6 +156,10 @@ class StepInfo:
     #: components above the stage's ``max_linearization_error`` (None where not measured)
     linearization_error: float | None = None
     nonlinear_share: float | None = None
+    #: :class:`RefineStage` with ``kernel_bandwidth`` > 0: the ``h^2`` of the kernel shrinkage
+    #: applied to the PGM-I mixture that stood without an accepted refit
+    #: (:func:`~hpgm_ros.filters.mixture.kernel_shrink`); None where not applied
+    kernel_h2: float | None = None
 
 
 #: Large-ensemble shortcuts (on when ``n_particles > EnsembleSettings.large_n_threshold``, i.e.
@@ -595,10 +599,37 @@ class RefineStage:
     config: RefineConfig = field(default_factory=RefineConfig)
     #: history length above which the fit is thinned (see above); >= 1
     refit_span: int = 32
+    #: ``pgm1.kernel_bandwidth``: kernel shrinkage of a PGM-I mixture that stands (see
+    #: :meth:`_standing`); 0 = off
+    kernel_bandwidth: float = 0.0
 
     def __post_init__(self) -> None:
         if self.refit_span < 1:
             raise ValueError(f"refit_span must be >= 1, got {self.refit_span}")
+        if not 0.0 <= self.kernel_bandwidth < math.inf:
+            raise ValueError(f"kernel_bandwidth must be finite and >= 0, got {self.kernel_bandwidth}")
+
+    def _standing(self, new: FilterState, info: StepInfo) -> tuple[FilterState, StepInfo]:
+        """The inner stage's PGM-I posterior stands (no accepted refit): its mixture smoothed by
+        :func:`~hpgm_ros.filters.mixture.kernel_shrink` with Silverman's ``h^2`` of its effective
+        component count (:func:`~hpgm_ros.filters.mixture.silverman_h2`, times
+        ``kernel_bandwidth`` squared).  Mean and covariance are kept, the particles are not
+        touched.  Why: at a 60 s cadence the components of the PGM-I mixture (k-means slabs of a
+        cloud ~1e5 km long along the range) drift apart over tens of small updates by 10-20 of
+        their own widths along the range while the truth stays inside the cloud's spread, between
+        them (measured: its d2 to every component 30-100 where the moment-matched NEES is 5-20;
+        docs/RESULTS.md, "Kernel shrinkage of a standing PGM-I mixture at 60 s").  Unchanged
+        (bit for bit) when off, after a PGM-II fallback (its own posterior), or for a
+        one-component mixture."""
+        mix = new.mixture
+        if (not self.kernel_bandwidth > 0.0 or mix is None or mix.n_components < 2
+                or info.stage != self.inner.name or not isinstance(self.inner, PGM1Stage)):
+            return new, info
+        w = mix.weights
+        h2 = silverman_h2(1.0 / float(w @ w), mix.dim, self.kernel_bandwidth)
+        if h2 <= 0.0:
+            return new, info
+        return replace(new, mixture=kernel_shrink(mix, h2)), replace(info, kernel_h2=h2)
 
     @property
     def name(self) -> str:
@@ -656,13 +687,13 @@ class RefineStage:
         # a prior that could not be formed: the dropped information is lost, no later fit may run
         new = replace(new, history_prior=prior)
         if why:
-            return new, replace(info, refined=False, refine_reason=why)
+            return self._standing(new, replace(info, refined=False, refine_reason=why))
         history = (state.history + (measurement,))[-self.config.max_history:]
         m = len(history) + (prior.n_observations if prior is not None else 0)   # every observation seen
         every = m // self.refit_span if m >= 2 * self.refit_span else 1
         if m % every:
-            return new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: refit every "
-                                f"{every}th)")
+            return self._standing(new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: "
+                                  f"refit every {every}th)"))
         ens, mix = ctx.ensemble, new.mixture
         config = self.config
         if info.stage != self.inner.name:   # the inner stage fell back (PGM-I -> PGM-II): no undecided extension
@@ -680,14 +711,14 @@ class RefineStage:
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
                                  covs=mix.covs, prior=prior, box=box)
         except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
-            return new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})")
+            return self._standing(new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})"))
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
         if res.weights is None:
             info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
             if res.floor is not None:
                 new, factor = self._widened(new, res.floor[1], rng)
                 info = replace(info, refine_widening=factor)
-            return new, info
+            return self._standing(new, info)
         post = GaussianMixture.from_components(res.weights, res.means, res.covs, regularize=True)
         particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
         new = replace(new, particles=particles, labels=labels, mixture=post)
