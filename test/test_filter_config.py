@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:3ec28ca73fbc0ccaa7e0257bda5c4dd098a8a62d6919d094436def76baf10326",
-    "custom": "v2:67b8572254b91a87559a5dda07861c21fee2e5272337ab9499a01b347d60384a",
-    "node-defaults": "v2:fa1d81f80258948148cafc902562530b5b47730548d7a1ddf0af9af9ca82c1c7",
+    "default": "v2:e385414438da99f707ec35258621b733cde98a0c41cc60f45a878d60437d39d8",
+    "custom": "v2:c3702413bf41481dfd6a673b51be0fc61765a3fbffb0af89a496afc7856a026b",
+    "node-defaults": "v2:49388c8e1d9605eabad77cef0dd0dcbc75dd2ac11e29126680b99b82b0533272",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -154,6 +154,12 @@ class RefineConfig:
         above this highest-posterior-density level of the filter's posterior (measured with the
         posterior's own particles), that posterior is replaced by the exact posterior of the
         three observations under the box (:func:`root_posterior`).  >= 1 = off.
+    root_search_bins : when that replacement fires, the filter's particles are binned by geocentric
+        distance into this many equally populated bins (the angles leave the range open, and three
+        observations can have several roots along it) and the particle of smallest chi2 of each bin
+        is one more root start (:func:`find_roots`); every distinct root inside the box (these and
+        the other roots the first starts reached) gets a branch of the exact posterior, weighted by
+        its mass.  0 = off: only the first root's branch.
     """
 
     min_observations: int = 4
@@ -173,6 +179,7 @@ class RefineConfig:
     cover_extend_sigma: float = 2.0
     floor_refused: bool = True
     root_hpd: float = 0.99
+    root_search_bins: int = 8
 
     def __post_init__(self) -> None:
         if not (self.cover_sigma >= 0.0 and self.cover_min_inflation >= 1.0):
@@ -191,6 +198,8 @@ class RefineConfig:
             raise ValueError("refine accept_probability must lie in (0, 1) and min_coverage in (0, 1]")
         if not 0.0 < self.root_hpd:   # NaN refused too
             raise ValueError(f"refine root_hpd must be > 0 (>= 1: off), got {self.root_hpd}")
+        if self.root_search_bins < 0:
+            raise ValueError(f"refine root_search_bins must be >= 0 (0: off), got {self.root_search_bins}")
         if not (self.linearity_tol > 0.0 and self.sigma_scale > 0.0 and self.merge_d2 >= 0.0 and self.lambda0 > 0.0):
             raise ValueError("refine linearity_tol, sigma_scale, lambda0 must be positive, merge_d2 >= 0")
 
@@ -702,7 +711,10 @@ class RootPosterior:
     level exceeded ``RefineConfig.root_hpd`` and the draws were good, the weighted ``pool`` (P, 6)
     ECI states at ``t_s`` with normalised ``weights`` (P,) of the exact posterior.  ``solved`` is
     the share of the change-of-variables draws solved, ``ess`` the pool's effective sample size,
-    ``reason`` why no pool was formed ("" when formed or not asked for)."""
+    ``reason`` why no pool was formed ("" when formed or not asked for).  ``roots`` (K, 6): the
+    roots whose branches the draws came from (the first is ``root``), ``shares`` (K,) the share of
+    the draws each got (None when no pool was attempted), ``branch_mass`` (K,) the pool's weight on
+    each branch (its draws and the kept particles nearest its root)."""
 
     root: np.ndarray | None
     root_hpd: float
@@ -711,6 +723,9 @@ class RootPosterior:
     solved: float = float("nan")
     ess: float = float("nan")
     reason: str = ""
+    roots: np.ndarray | None = None
+    shares: np.ndarray | None = None
+    branch_mass: np.ndarray | None = None
 
 
 def find_root(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig, *,
@@ -721,14 +736,8 @@ def find_root(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, conf
     sight needs more than ``max_iterations``: measured on the L2, 1 of 26 component means reached the
     root in 60), the converged state of lowest chi2 below :data:`ROOT_CHI2`; None when none
     reached one."""
-    if 2 * len(history) != 6:
-        raise ValueError(f"a root needs exactly three two-angle observations, got {len(history)}")
-    fit = fit_history(starts, t_s, history, sensor, replace(config, max_iterations=config.max_iterations_undecided),
-                      rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
-    ok = np.isfinite(fit.chi2) & (fit.chi2 < ROOT_CHI2)
-    if not ok.any():
-        return None
-    return fit.means[np.flatnonzero(ok)[np.argmin(fit.chi2[ok])]].copy()
+    return _root_fit(starts, t_s, history, sensor, config, rtol=rtol, atol=atol, dynamics=dynamics,
+                     model_for=model_for)[0]
 
 
 def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig,
@@ -758,6 +767,16 @@ def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: 
        importance sampling, so a region of the posterior the filter found and the root's branch
        misses keeps its mass, and no weight exceeds twice a draw's); outside the box: weight 0.
 
+    With ``config.root_search_bins`` > 0 the roots are first searched along the range
+    (:func:`find_roots`): three observations can have several, and the filter's particles of
+    smallest chi2 may all lead to one far from the mass (measured on the L2: a root 78,000 km from
+    the truth at level 1.0000 found, the one 1,900 km from it at level 0.22 not).  Each root ``x_k``
+    inside the box gets a branch: its share of the draws is its mass in the linearised posterior,
+    ``(2 pi)^3 / |det J(x_k)|`` (normalised), its draws start from ``x_k + J_k^-1 n``, and a
+    pool member's change-of-variables density carries the share of its branch (a kept particle:
+    the branch of the root nearest in ``|J_k (x - x_k)|``), so the weights stay those of the exact
+    posterior across branches.
+
     No pool is formed (``reason`` says why) when fewer than ``_ROOT_MIN_SOLVED`` of the draws were
     solved or the pool's effective sample size is below ``_ROOT_MIN_SHARE`` of the particle count; ``rng`` is
     then restored to its state before the draws.
@@ -771,19 +790,23 @@ def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: 
     best = np.argsort(chi2_p)[:_ROOT_PARTICLE_STARTS]
     # the particles closest to fitting all three observations first (a few starts, cheap); the means
     # only when none of them reaches a root
-    root = find_root(particles[best], t_s, history, sensor, config, **hr)
+    root, others = _root_fit(particles[best], t_s, history, sensor, config, **hr)
     if root is None:
-        root = find_root(mixture.means, t_s, history, sensor, config, **hr)
+        root, others = _root_fit(mixture.means, t_s, history, sensor, config, **hr)
     if root is None:
         return RootPosterior(None, float("nan"))
     level = float(np.mean(mixture.logpdf(particles) > mixture.logpdf(root[None, :])[0]))
     if level <= config.root_hpd:
         return RootPosterior(root, level)
+    roots = root[None, :]
+    if config.root_search_bins > 0:   # the range the angles leave open: more roots along it
+        roots = find_roots(np.concatenate([root[None, :], others]), particles, chi2_p, best, t_s, history, sensor,
+                           config, **hr)
     # the generator is put back where it was when no pool is formed: a posterior that stands is the
     # run without this check, bit for bit
     rng_state = rng.bit_generator.state
     try:
-        out = _root_pool(mixture, particles, root, level, t_s, history, sensor, box, rng, probe, hr)
+        out = _root_pool(mixture, particles, roots, level, t_s, history, sensor, box, rng, probe, hr)
     except np.linalg.LinAlgError:
         rng.bit_generator.state = rng_state
         raise
@@ -792,16 +815,34 @@ def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: 
     return out
 
 
-def _root_pool(mixture, particles: np.ndarray, root: np.ndarray, level: float, t_s: float, history,
+def _root_pool(mixture, particles: np.ndarray, roots: np.ndarray, level: float, t_s: float, history,
                sensor: AnglesModel, box, rng: np.random.Generator, probe: HistoryPrior, hr: dict) -> RootPosterior:
     """Steps 2-3 of :func:`root_posterior`: the change-of-variables draws and the weighted pool."""
     n = particles.shape[0]
     noise = rng.standard_normal((n, 6))
-    _, J0, _ = history_residuals(root[None, :], t_s, history, sensor, **hr)
-    try:
-        x = root + np.linalg.solve(J0[0], noise.T).T
-    except np.linalg.LinAlgError:
-        return RootPosterior(root, level, reason="the root's Jacobian is singular")
+    roots, Jr, counts = _root_branches(roots, n, t_s, history, sensor, box, probe, hr)
+    root = roots[0]
+    shares = counts / n
+    branch_log = None   # log share of each pool member's branch (one branch: none)
+    member = np.zeros(2 * n, int)
+    if roots.shape[0] == 1:
+        _, J0, _ = history_residuals(root[None, :], t_s, history, sensor, **hr)
+        try:
+            x = root + np.linalg.solve(J0[0], noise.T).T
+        except np.linalg.LinAlgError:
+            return RootPosterior(root, level, reason="the root's Jacobian is singular")
+    else:
+        assert Jr is not None   # several branches: their Jacobians
+        br = np.repeat(np.arange(roots.shape[0]), counts)
+        try:
+            x = roots[br] + np.linalg.solve(Jr[br], noise[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return RootPosterior(root, level, reason="a root's Jacobian is singular")
+        # a kept particle's branch: the root nearest in the whitened linearised residual
+        e = np.einsum("kij,knj->kni", Jr, particles[None, :, :] - roots[:, None, :])
+        near = np.argmin(np.einsum("kni,kni->kn", e, e), axis=0)
+        member = np.concatenate([br, near])
+        branch_log = np.log(shares)[member]
     active = np.ones(n, bool)
     for _ in range(_ROOT_ITERATIONS):   # Gauss-Newton, vectorised over the draws still unsolved
         idx = np.flatnonzero(active)
@@ -832,14 +873,105 @@ def _root_pool(mixture, particles: np.ndarray, root: np.ndarray, level: float, t
     logdet[fin] = np.linalg.slogdet(J[fin, :6, :])[1]
     log_t = np.where(inside, -0.5 * chi2, -np.inf)
     log_qc = -0.5 * chi2 - 3.0 * np.log(2.0 * np.pi) + logdet
+    if branch_log is not None:
+        log_qc = log_qc + branch_log
     log_q = np.logaddexp(log_qc, mixture.logpdf(pool)) - np.log(2.0)
     keep = np.concatenate([solved, np.ones(n, bool)]) & np.isfinite(log_t) & np.isfinite(log_q)
     lw = np.where(keep, log_t - np.where(keep, log_q, 0.0), -np.inf)
     if share < _ROOT_MIN_SOLVED or not np.any(np.isfinite(lw)):
-        return RootPosterior(root, level, solved=share, reason=f"only {share:.2f} of the root's draws solved")
+        return RootPosterior(root, level, solved=share, reason=f"only {share:.2f} of the root's draws solved",
+                             roots=roots, shares=shares)
     w = np.exp(lw - lw.max())
     w /= w.sum()
     ess = float(1.0 / np.sum(w * w))
     if ess < _ROOT_MIN_SHARE * n:
-        return RootPosterior(root, level, solved=share, ess=ess, reason=f"the root posterior's ESS is {ess:.0f}")
-    return RootPosterior(root, level, pool, w, share, ess)
+        return RootPosterior(root, level, solved=share, ess=ess, reason=f"the root posterior's ESS is {ess:.0f}",
+                             roots=roots, shares=shares)
+    mass = np.bincount(member, weights=w, minlength=roots.shape[0])
+    return RootPosterior(root, level, pool, w, share, ess, roots=roots, shares=shares, branch_mass=mass)
+
+
+#: two root estimates closer than this in ``|J (x - x')|^2`` (whitened residual units; a root is
+#: solved to chi2 < :data:`ROOT_CHI2`, so the same root's estimates differ by ~0.1) are one root
+_ROOT_SAME_D2 = 1.0
+
+
+def find_roots(first: np.ndarray, particles: np.ndarray, chi2: np.ndarray, tried: np.ndarray, t_s: float, history,
+               sensor: AnglesModel, config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
+               model_for=None) -> np.ndarray:
+    """Every distinct root of the three observations' angles equations that the filter's particles
+    (N, 6; ECI km, km/s at ``t_s``) lead to along the range: ``first`` (roots already found, (6,) or
+    (R0, 6), the first of them :func:`find_root`'s) and the roots Levenberg-Marquardt reaches from one more start per bin of
+    geocentric distance (``config.root_search_bins`` equally populated bins of the particles not in
+    ``tried``; in each the particle of smallest ``chi2``, the residual chi2 of the three
+    observations (N,)).  The angles fix the lines of sight and leave the range to the dynamics, so
+    several roots sit at different distances, and the particles of smallest chi2 may all lie near one
+    of them.  Returns (R, 6), ``first``'s first row as row 0, then the others (``first``'s, then the
+    search's by increasing chi2); estimates within ``|J (x - x')|^2 <`` :data:`_ROOT_SAME_D2` of a
+    kept root are that root."""
+    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    cand = np.array(first, dtype=float, ndmin=2)
+    bins = int(config.root_search_bins)
+    fin = np.isfinite(chi2)
+    fin[np.asarray(tried, dtype=int)] = False
+    idx = np.flatnonzero(fin)
+    if bins >= 1 and idx.size:
+        d = np.linalg.norm(particles[idx, :3], axis=1)
+        edges = np.quantile(d, np.linspace(0.0, 1.0, bins + 1))
+        b = np.clip(np.searchsorted(edges, d, side="right") - 1, 0, bins - 1)
+        starts = [idx[b == k][np.argmin(chi2[idx[b == k]])] for k in range(bins) if np.any(b == k)]
+        fit = fit_history(particles[np.asarray(starts)], t_s, history, sensor,
+                          replace(config, max_iterations=config.max_iterations_undecided), **hr)
+        ok = np.isfinite(fit.chi2) & (fit.chi2 < ROOT_CHI2)
+        cand = np.concatenate([cand, fit.means[np.flatnonzero(ok)[np.argsort(fit.chi2[ok])]]])
+    if cand.shape[0] == 1:
+        return cand
+    _, J, okJ = history_residuals(cand, t_s, history, sensor, **hr)
+    keep = [0]
+    for i in range(1, cand.shape[0]):
+        if not okJ[i]:
+            continue
+        e = np.einsum("kij,kj->ki", J[keep], cand[i][None, :] - cand[keep])
+        if np.all(np.einsum("ki,ki->k", e, e) >= _ROOT_SAME_D2):
+            keep.append(i)
+    return cand[keep]
+
+
+def _root_fit(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig, *, rtol: float,
+              atol: float, dynamics=None, model_for=None) -> tuple[np.ndarray | None, np.ndarray]:
+    """:func:`find_root`'s root (None: none reached) and the other starts' roots (R, 6), by chi2."""
+    if 2 * len(history) != 6:
+        raise ValueError(f"a root needs exactly three two-angle observations, got {len(history)}")
+    fit = fit_history(starts, t_s, history, sensor, replace(config, max_iterations=config.max_iterations_undecided),
+                      rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    ok = np.isfinite(fit.chi2) & (fit.chi2 < ROOT_CHI2)
+    if not ok.any():
+        return None, np.empty((0, 6))
+    i = np.flatnonzero(ok)[np.argsort(fit.chi2[ok], kind="stable")]
+    return fit.means[i[0]].copy(), fit.means[i[1:]].copy()
+
+
+def _root_branches(roots: np.ndarray, n: int, t_s: float, history, sensor: AnglesModel, box, probe: HistoryPrior,
+                   hr: dict) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """The branches of :func:`root_posterior`'s draws: the roots (K, 6) inside the box, their
+    whitened Jacobians (K, 6, 6) (None for one root) and draw counts (K,) summing to ``n``,
+    proportional to each root's linearised mass ``1 / |det J|`` (largest remainders; a root with no
+    draw is dropped).  One root (or none inside the box): the first, all ``n`` draws."""
+    if roots.shape[0] == 1:
+        return roots, None, np.array([n])
+    r, J, ok = history_residuals(roots, t_s, history, sensor, prior=probe, **hr)
+    x1 = -r[:, 6:]
+    inside = ok & np.all((x1 >= np.asarray(box.lo)) & (x1 <= np.asarray(box.hi)), axis=1)
+    if not inside.any():
+        return roots[:1], None, np.array([n])
+    J6 = J[inside, :6, :]
+    logdet = np.linalg.slogdet(J6)[1]
+    mass = np.exp(-(logdet - logdet.min()))
+    quota = n * mass / mass.sum()
+    counts = np.floor(quota).astype(int)
+    counts[np.argsort(counts - quota)[: n - int(counts.sum())]] += 1
+    sel = counts > 0
+    kept, J6, counts = roots[inside][sel], J6[sel], counts[sel]
+    if kept.shape[0] == 1:
+        return kept, None, np.array([n])
+    return kept, J6, counts

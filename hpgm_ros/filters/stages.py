@@ -716,10 +716,14 @@ class RefineStage:
                                min_points=ens.min_points, fit_points=ens.cluster_fit_points)
         idx = rng.choice(rp.pool.shape[0], size=ens.n_particles, p=rp.weights)
         new = replace(new, particles=rp.pool[idx], labels=cr.labels[idx], mixture=cr.mixture)
+        branches = ""
+        if rp.roots is not None and rp.shares is not None and rp.branch_mass is not None and rp.roots.shape[0] > 1:
+            branches = (f"; {rp.roots.shape[0]} roots, draws " + "/".join(f"{s:.3f}" for s in rp.shares)
+                        + ", pool mass " + "/".join(f"{m:.3f}" for m in rp.branch_mass))
         return new, replace(info, n_components=cr.mixture.n_components, n_particles=ens.n_particles, refined=False,
                             refine_reason=f"too few observations; the data's root at HPD {rp.root_hpd:.4f} of the "
                             f"posterior: replaced by the exact posterior of the three observations (ESS "
-                            f"{rp.ess:.0f}, {rp.solved:.3f} of the draws solved)")
+                            f"{rp.ess:.0f}, {rp.solved:.3f} of the draws solved{branches})")
 
 
 @dataclass(frozen=True)
