@@ -11,6 +11,8 @@ left to approximate.  It is sampled exactly by a change of variables: the root `
 smallest chi2), then ``x(n)`` solving ``r(x) = -n`` for ``n ~ N(0, I_6)`` by Gauss-Newton from
 ``x* + J^-1 n``, weighted by ``1 / |det J(x)|`` (the draws' density is ``N(r(x)) |det J|``).  The
 truth's exact HPD level is the weighted share of draws with a residual chi2 below the truth's.
+Where the filter's root search (refine.find_roots) finds several roots it prints them (their
+linearised masses ``1 / |det J|``); the draws are then of the first root's branch only.
 
 Per seed it runs ``experiment`` to three observations (the ``experiment`` runner; the filter's
 update 3 is that of the full run) and prints the filter's NEES / HPD of the truth, the HPD level
@@ -29,7 +31,7 @@ import numpy as np
 
 from hpgm_ros.analysis import experiment as E
 from hpgm_ros.filters import hpgm as H
-from hpgm_ros.filters.refine import RefineConfig, fit_history, history_residuals
+from hpgm_ros.filters.refine import RefineConfig, find_roots, fit_history, history_residuals
 
 
 def _root(starts, tk, obs, sensor, hr):
@@ -81,6 +83,21 @@ def main() -> int:
             print(head, "| no root reached", flush=True)
             continue
         level = float(np.mean(mix.logpdf(st.particles) > mix.logpdf(xs[None])[0]))
+        # more roots along the range (the filter's own search, refine.find_roots): the exact draws
+        # below are of the first root's branch only, so with several roots they are not the whole
+        # exact posterior (the filter's replacement weights every branch by its mass)
+        chi2_p = np.where(ok_p, np.sum(r_p * r_p, axis=1), np.inf)
+        roots = find_roots(xs, st.particles, chi2_p, best, tk, obs, f.sensor, RefineConfig(), **hr)
+        if roots.shape[0] > 1:
+            _, Jr, _ = history_residuals(roots, tk, obs, f.sensor, **hr)
+            ldr = np.linalg.slogdet(Jr)[1]
+            mr = np.exp(-(ldr - ldr.min()))
+            mr /= mr.sum()
+            lp_r = mix.logpdf(roots)
+            rows = "; ".join(f"{np.linalg.norm(x[:3] - truth[:3]):.0f}, {np.mean(mix.logpdf(st.particles) > v):.4f}, {m:.3f}"
+                             for x, v, m in zip(roots, lp_r, mr, strict=True))
+            print(f"{head} | {roots.shape[0]} roots (off the truth km, level, linearised mass): {rows} | the exact "
+                  "draws below: the first root's branch only", flush=True)
         rng = np.random.default_rng(seed)
         n = rng.standard_normal((a.draws, 6))
         _, J0, _ = history_residuals(xs[None], tk, obs, f.sensor, **hr)

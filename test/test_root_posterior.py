@@ -106,10 +106,11 @@ def test_three_observations_with_two_roots_get_a_branch_each():
     """L2 seed 53: the three observations have two roots, 78,000 km apart.  Asked to replace
     (root_hpd tiny), the exact posterior gets both branches, with draw shares proportional to each
     root's linearised mass 1 / |det J| (0.17 / 0.83, computed here from the Jacobians), the pool's
-    importance weights agree with those shares, and the truth's HPD level under the pool is the
-    chi-square(6) CDF of its residual chi2 (7.37 -> 0.71) within 0.03: the mass of both branches,
-    not of one (one branch would put the truth at level 1.0 or normalise the other away).  With the
-    search off, only one root's branch, as before."""
+    importance weights agree with those shares, the pool's weight within 10,000 km of the truth is
+    the share of the root near it (one branch would put 0 or 1 there), and the truth's HPD level
+    under the pool is the chi-square(6) CDF of its residual chi2 (7.37 -> 0.71) within 0.03 (the
+    weights are those of the exact posterior; that level alone does not tell the branches apart).
+    With the search off, only one root's branch, as before."""
     obs, t, truth, sensor = _l2(53)
     mix, particles = _two_root_mixture(truth)
     config = RefineConfig(root_hpd=1e-6, root_search_bins=2)
@@ -124,6 +125,10 @@ def test_three_observations_with_two_roots_get_a_branch_each():
     assert rp.shares == pytest.approx(mass / mass.sum(), abs=2.0 / N)
     assert min(rp.shares) == pytest.approx(0.17, abs=0.03)
     assert rp.branch_mass == pytest.approx(rp.shares, abs=0.03)
+    near = np.argmin(np.linalg.norm(rp.roots[:, :3] - truth[:3], axis=1))
+    close = np.linalg.norm(rp.pool[:, :3] - truth[:3], axis=1) < 1e4
+    assert float(rp.weights[close].sum()) == pytest.approx(float(rp.shares[near]), abs=0.03)
+    assert float(rp.shares[near]) == pytest.approx(0.83, abs=0.03)
     r, _, ok = history_residuals(rp.pool, t[-1], obs, sensor, jacobian=False, **TOL)
     chi2 = np.sum(r * r, axis=1)
     assert float(rp.weights @ chi2) == pytest.approx(6.0, abs=0.5)
