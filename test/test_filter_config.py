@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:3ec28ca73fbc0ccaa7e0257bda5c4dd098a8a62d6919d094436def76baf10326",
-    "custom": "v2:67b8572254b91a87559a5dda07861c21fee2e5272337ab9499a01b347d60384a",
-    "node-defaults": "v2:fa1d81f80258948148cafc902562530b5b47730548d7a1ddf0af9af9ca82c1c7",
+    "default": "v2:e938246cd67e7460e586b893c749c8198f00bed0bd759b9d889de9a62318d756",
+    "custom": "v2:d16d7a34ac6eb155e7c89789aa8fba1d7f21d2de44729d2218499ba84e5235e8",
+    "node-defaults": "v2:cda1e89206918b5d03eb8555fca661c3974a68b206afe10c2c3e16901fac8e0a",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -57,6 +57,7 @@ from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
            "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "spread_to_cover",
+           "particle_spread", "PARTICLE_CHECK_MIN_ESS",
            "MAX_RADIUS_KM", "MAX_SPEED_KM_S", "ROOT_CHI2", "RootPosterior", "find_root", "root_posterior"]
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
@@ -148,6 +149,22 @@ class RefineConfig:
         (beyond the covering's bound the Laplace posterior of a fit that is not quadratic does not
         describe the data: factors of 22-84 after 4-5 observations, which misplaced the next
         PGM-I posteriors).  False: the posterior stands as the inner stage left it.
+    particle_check : an accepted fit whose covering fired (a factor above ``cover_min_inflation``:
+        the information varies across it, so its chi2 may not be quadratic beyond the sigma points)
+        is checked against the filter's own posterior particles (at most this many, a fixed stride
+        of them: no random draw), weighted by the same batch likelihood over the filter's
+        posterior density as proposal (self-normalised importance sampling of the batch posterior,
+        :func:`particle_spread`).  0 = off.
+    particle_max_spread : the fit is refused ("the batch likelihood spreads beyond the fit") when
+        that importance-sampled batch posterior's second moment about the fit's mean exceeds the
+        fit's covariance by more than this variance factor along some direction, with an effective
+        sample size of at least :data:`PARTICLE_CHECK_MIN_ESS` (a fit that is the data's Gaussian
+        posterior has factors near 1: 1.0-3.1 at the 52 checked refits of 19 ordinary runs; the
+        chi2 of a range still unresolved along the line of sight is a curved valley whose mass
+        lies many Laplace sigmas from the fit where the sigma points do not look: 14.7 on the
+        real-sky az/el NRHO after four observations, docs/RESULTS.md "An accepted refit narrower
+        than its own likelihood").  The refusal is handled as one of a chi2 that is not quadratic
+        (the ``floor`` of ``floor_refused``).
     root_hpd : with exactly three observations since the prior box (six angles, six unknowns: too
         few for the fit's residual test) the data's own solution, the root ``x*`` of the angles
         equations (:func:`find_root`), is found from the posterior's components; when it lies
@@ -173,6 +190,8 @@ class RefineConfig:
     cover_extend_sigma: float = 2.0
     floor_refused: bool = True
     root_hpd: float = 0.99
+    particle_check: int = 2000
+    particle_max_spread: float = 9.0
 
     def __post_init__(self) -> None:
         if not (self.cover_sigma >= 0.0 and self.cover_min_inflation >= 1.0):
@@ -189,6 +208,8 @@ class RefineConfig:
             raise ValueError("refine max_iterations_undecided must be >= max_iterations, fallback_starts >= 0")
         if not 0.0 < self.accept_probability < 1.0 or not 0.0 < self.min_coverage <= 1.0:
             raise ValueError("refine accept_probability must lie in (0, 1) and min_coverage in (0, 1]")
+        if self.particle_check < 0 or not self.particle_max_spread >= 1.0:   # NaN refused too
+            raise ValueError("refine particle_check must be >= 0 and particle_max_spread >= 1")
         if not 0.0 < self.root_hpd:   # NaN refused too
             raise ValueError(f"refine root_hpd must be > 0 (>= 1: off), got {self.root_hpd}")
         if not (self.linearity_tol > 0.0 and self.sigma_scale > 0.0 and self.merge_d2 >= 0.0 and self.lambda0 > 0.0):
@@ -430,13 +451,15 @@ class RefinedMixture:
     #: refused as not quadratic with ``RefineConfig.floor_refused``: the batch posterior the kept
     #: posterior must cover, ``(mean (6,), cov (6, 6))`` ECI km, km/s at ``t_s`` (None otherwise)
     floor: tuple[np.ndarray, np.ndarray] | None = None
+    #: :func:`particle_spread`'s factor where the particle check ran (NaN where it did not)
+    spread: float = float("nan")
 
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AnglesModel,
                    config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
                    model_for=None, particles: np.ndarray | None = None, labels: np.ndarray | None = None,
                    covs: np.ndarray | None = None, prior: HistoryPrior | None = None,
-                   box: HistoryPrior | None = None) -> RefinedMixture:
+                   box: HistoryPrior | None = None, proposal=None) -> RefinedMixture:
     """Refine a mixture (weights (K,), means (K, 6), ECI at ``t_s``) over ``history``
     (``dynamics``, ``model_for``: as :func:`history_residuals`).
 
@@ -445,7 +468,10 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
     body (:class:`RefineConfig` ``fallback_starts``).  ``prior``: the information of observations
     dropped from ``history`` (:class:`HistoryPrior`), part of every fit.  ``box``: the prior box
     as a pseudo-prior at the first epoch (:func:`box_prior`), used only for the ``floor`` of a fit
-    refused as not quadratic when there is no ``prior`` (never in the fit itself)."""
+    refused as not quadratic when there is no ``prior`` (never in the fit itself), and for the box
+    of :func:`particle_spread`.  ``proposal``: the filter's posterior (``logpdf``) the ``particles``
+    were drawn from; with both, an accepted fit whose covering fired is checked against them
+    (:class:`RefineConfig` ``particle_check``)."""
     if len(history) < config.min_observations:
         return RefinedMixture(None, None, None, "too few observations", 0.0, np.nan, np.nan, 0)
     w = np.asarray(weights, dtype=float)
@@ -492,8 +518,25 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
                                   f"{inflation[j]:.3g} > {config.cover_max_inflation:g} in variance)",
                                   coverage, best, fit.threshold, fit.iterations, float(inflation[j]))
         covs_k[j] = cov_j
-    return RefinedMixture(wk / wk.sum(), fit.means[k], covs_k, "", coverage, best, fit.threshold,
-                          fit.iterations, float(inflation.max()))
+    wk = wk / wk.sum()
+    spread = float("nan")
+    if (config.particle_check > 0 and particles is not None and proposal is not None
+            and inflation.max() > config.cover_min_inflation):
+        # the information varies across the fit: is its Gaussian the batch posterior beyond the sigma points?
+        m_r = wk @ fit.means[k]
+        d_r = fit.means[k] - m_r
+        P_r = np.einsum("k,kab->ab", wk, covs_k) + d_r.T @ (d_r * wk[:, None])
+        spread, ess = particle_spread(m_r, P_r, particles, proposal, t_s, history, sensor, hr, box,
+                                      config.particle_check)
+        if spread > config.particle_max_spread and ess >= PARTICLE_CHECK_MIN_ESS:
+            floor = (_refused_floor(fit, t_s, history, sensor, config, hr if prior is not None or box is None
+                                    else {**hr, "prior": box}) if config.floor_refused else None)
+            return RefinedMixture(None, None, None, f"the batch likelihood spreads beyond the fit ({spread:.3g}x its "
+                                  f"covariance in variance over the filter's particles, ESS {ess:.0f})", coverage,
+                                  best, fit.threshold, fit.iterations, float(inflation.max()), floor=floor,
+                                  spread=spread)
+    return RefinedMixture(wk, fit.means[k], covs_k, "", coverage, best, fit.threshold,
+                          fit.iterations, float(inflation.max()), spread=spread)
 
 
 def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, sensor: AnglesModel,
@@ -597,6 +640,53 @@ def _refused_floor(fit: HistoryFit, t_s: float, history, sensor: AnglesModel, co
     except np.linalg.LinAlgError:
         return None
     return x.copy(), (cov if covered is None else covered)
+
+
+#: the smallest effective sample size of the importance weights with which :func:`particle_spread`
+#: may refuse a fit (fewer: the filter's particles say too little about the batch posterior)
+PARTICLE_CHECK_MIN_ESS = 50.0
+
+
+def particle_spread(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, proposal, t_s: float, history,
+                    sensor: AnglesModel, hr: dict, box: HistoryPrior | None = None,
+                    max_particles: int = 2000) -> tuple[float, float]:
+    """``(factor, ess)``: how far the batch posterior, importance-sampled on the filter's own
+    particles, spreads beyond a fitted Gaussian ``N(mean, cov)`` (ECI km, km/s at ``t_s``).
+
+    The particles (N, 6) are draws of the filter's posterior, whose density ``proposal.logpdf``
+    is the proposal ``q``; weighted by ``w ~ exp(-chi2(x) / 2) / q(x)`` (``chi2`` over ``history``
+    with ``hr``'s prior rows, :func:`history_residuals`; zero outside the prior ``box``, a
+    :func:`box_prior` pseudo-prior, when there is no history prior) they are a sample of the batch
+    posterior, likelihood times prior box, that does not assume it is Gaussian.  ``factor`` is the
+    largest generalised eigenvalue of their second moment about ``mean``, ``sum w (x - mean) (x -
+    mean)^T``, against ``cov``: ~1 when the fit is the batch posterior, >> 1 along a direction
+    where the likelihood's mass lies beyond the fit's sigmas (a curved chi2 valley the sigma
+    points do not see).  ``ess = 1 / sum w^2``.  At most ``max_particles`` particles are used, a
+    fixed stride of them (no random draw).  ``(nan, 0)`` when no particle has a finite weight.
+    """
+    x = np.asarray(particles, dtype=float)
+    x = x[::-(-x.shape[0] // max(1, int(max_particles)))]
+    use_box = hr.get("prior") is None and box is not None
+    r, _, ok = history_residuals(x, t_s, history, sensor, jacobian=False, **({**hr, "prior": box} if use_box else hr))
+    if use_box:
+        assert box is not None
+        # the box's rows are -sqrt(12) (x(t_1) - centre) / width: inside where each is within sqrt(3)
+        ok &= np.all(np.abs(r[:, -box.rows:]) <= np.sqrt(3.0) * (1.0 + 1e-12), axis=1)
+        r = r[:, :-box.rows]
+    with np.errstate(invalid="ignore", over="ignore"):
+        lw = np.where(ok, -0.5 * np.einsum("si,si->s", r, r) - proposal.logpdf(x), -np.inf)
+    fin = np.isfinite(lw)
+    if not fin.any():
+        return float("nan"), 0.0
+    w = np.where(fin, np.exp(lw - lw[fin].max()), 0.0)
+    w /= w.sum()
+    ess = float(1.0 / np.sum(w * w))
+    d = x[fin] - mean
+    S = d.T @ (d * w[fin, None])
+    sd = np.sqrt(np.diag(cov))
+    Li = np.linalg.inv(np.linalg.cholesky(cov / np.outer(sd, sd)))
+    g = np.linalg.eigvalsh(Li @ (S / np.outer(sd, sd)) @ Li.T)
+    return float(g[-1]), ess
 
 
 def spread_to_cover(P: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, float]:

@@ -674,11 +674,12 @@ class RefineStage:
             # the prior box as a Gaussian at the first epoch (the floor of a refused fit only), while
             # the history still starts at the first observation
             box = (box_prior(ens.prior_box, history[0].t_s)
-                   if prior is None and state.n_updates == len(state.history) and config.floor_refused else None)
+                   if prior is None and state.n_updates == len(state.history)
+                   and (config.floor_refused or config.particle_check > 0) else None)
             res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, config,
                                  rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
-                                 covs=mix.covs, prior=prior, box=box)
+                                 covs=mix.covs, prior=prior, box=box, proposal=mix)
         except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
             return new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})")
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
