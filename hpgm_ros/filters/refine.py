@@ -30,9 +30,13 @@ weighted by their Laplace evidence ``exp(-chi2 / 2) sqrt(det A^-1)``.  Each kept
 widened where the information ``J^T J`` at its own one-sigma points is smaller than at ``x*``
 (:func:`cover_information`; measured on the paper's NRHO, seed 3, the first accepted fit: the
 Laplace covariance was 0.67x the bound at the truth along one direction, 0.84x after), and out
-to two sigmas when that covering fired.  A fit refused only because its chi2 is not quadratic
-reports its batch posterior (``RefinedMixture.floor``), which the caller's posterior must cover
-(:func:`spread_to_cover`).
+to two sigmas when that covering fired.  Where it fired (the information varies across the fit,
+so its chi2 may not be quadratic beyond the sigma points) the fit is also checked against
+the filter's own posterior particles weighted by the batch likelihood over their density
+(:func:`particle_spread`, an importance-sampled batch posterior that assumes no Gaussian shape),
+and refused when that spreads far beyond the fit's covariance.  A fit refused because its chi2
+is not quadratic (at the sigma points or across the particles) reports its batch posterior
+(``RefinedMixture.floor``), which the caller's posterior must cover (:func:`spread_to_cover`).
 Pure numpy/scipy.
 
 A history of bounded length (``max_history``) drops its oldest observations; their information is

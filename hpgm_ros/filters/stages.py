@@ -589,6 +589,10 @@ class RefineStage:
     box's information while the history starts at the first observation, covered) is a floor: the
     inner stage's posterior that stands is convolved with the Gaussian of the spread it lacks until
     its covariance covers it (``StepInfo.refine_widening``; docs/RESULTS.md, "Honest mid-pass", Fix 6).
+    So does an accepted fit refused by the particle check (``RefineConfig.particle_check``: the
+    inner stage's posterior particles, weighted by the batch likelihood over that posterior's
+    density, spread far beyond the fit's covariance; docs/RESULTS.md, "An accepted refit narrower
+    than its own likelihood").
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
