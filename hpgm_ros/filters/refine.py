@@ -163,7 +163,7 @@ class RefineConfig:
         that importance-sampled batch posterior's second moment about the fit's mean exceeds the
         fit's covariance by more than this variance factor along some direction, with an effective
         sample size of at least :data:`PARTICLE_CHECK_MIN_ESS` (a fit that is the data's Gaussian
-        posterior has factors near 1: 1.0-3.1 at the 52 checked refits of 19 ordinary runs; the
+        posterior has factors near 1: 0.98-3.1 at the 166 checked refits of 72 ordinary runs; the
         chi2 of a range still unresolved along the line of sight is a curved valley whose mass
         lies many Laplace sigmas from the fit where the sigma points do not look: 14.7 on the
         real-sky az/el NRHO after four observations, docs/RESULTS.md "An accepted refit narrower
