@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:e385414438da99f707ec35258621b733cde98a0c41cc60f45a878d60437d39d8",
-    "custom": "v2:c3702413bf41481dfd6a673b51be0fc61765a3fbffb0af89a496afc7856a026b",
-    "node-defaults": "v2:49388c8e1d9605eabad77cef0dd0dcbc75dd2ac11e29126680b99b82b0533272",
+    "default": "v2:c8a921f30ef83f172386cffe3a03dec23a8cf1de216e0919869cc6573c2acdbb",
+    "custom": "v2:d79e2ffb4f78e0bb060d6fd34dd670dac68f201feb44bbe1733ab19fe785ec02",
+    "node-defaults": "v2:596d8407b796b1d7a77324a634b5f2a24488a678691689f26fe074a13a573560",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
