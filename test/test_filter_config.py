@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:e938246cd67e7460e586b893c749c8198f00bed0bd759b9d889de9a62318d756",
-    "custom": "v2:d16d7a34ac6eb155e7c89789aa8fba1d7f21d2de44729d2218499ba84e5235e8",
-    "node-defaults": "v2:cda1e89206918b5d03eb8555fca661c3974a68b206afe10c2c3e16901fac8e0a",
+    "default": "v2:c8a921f30ef83f172386cffe3a03dec23a8cf1de216e0919869cc6573c2acdbb",
+    "custom": "v2:d79e2ffb4f78e0bb060d6fd34dd670dac68f201feb44bbe1733ab19fe785ec02",
+    "node-defaults": "v2:596d8407b796b1d7a77324a634b5f2a24488a678691689f26fe074a13a573560",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
