@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:e4cb10cd0833c0c19af49915b1e156c4a2cd34e5a2ccbca861cb230c2f612273",
-    "custom": "v2:08cf89c288308ff462e5b4ebd1909a9353e8c3524bddae87e7c5540ab72c20d0",
-    "node-defaults": "v2:f374c535fb8df1e7a262b7b48013ed7b31f1c07d8714b977abcc5572355010ec",
+    "default": "v2:51f71c62b4bd957ed0d59828e02a959616271be146132e791c314c69d7b4e6ed",
+    "custom": "v2:25bd95efa12123aebd8ffc2b64fb4ff798d57cfbc0f142064d90d323a018764a",
+    "node-defaults": "v2:3883b3496a3ca1f4cffb204f6ee64c85ce69666d830c4c5fb9083d2bcb69b348",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

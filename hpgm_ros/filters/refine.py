@@ -30,9 +30,13 @@ weighted by their Laplace evidence ``exp(-chi2 / 2) sqrt(det A^-1)``.  Each kept
 widened where the information ``J^T J`` at its own one-sigma points is smaller than at ``x*``
 (:func:`cover_information`; measured on the paper's NRHO, seed 3, the first accepted fit: the
 Laplace covariance was 0.67x the bound at the truth along one direction, 0.84x after), and out
-to two sigmas when that covering fired.  A fit refused only because its chi2 is not quadratic
-reports its batch posterior (``RefinedMixture.floor``), which the caller's posterior must cover
-(:func:`spread_to_cover`).
+to two sigmas when that covering fired.  Where it fired (the information varies across the fit,
+so its chi2 may not be quadratic beyond the sigma points) the fit is also checked against
+the filter's own posterior particles weighted by the batch likelihood over their density
+(:func:`particle_spread`, an importance-sampled batch posterior that assumes no Gaussian shape),
+and refused when that spreads far beyond the fit's covariance.  A fit refused because its chi2
+is not quadratic (at the sigma points or across the particles) reports its batch posterior
+(``RefinedMixture.floor``), which the caller's posterior must cover (:func:`spread_to_cover`).
 Pure numpy/scipy.
 
 A history of bounded length (``max_history``) drops its oldest observations; their information is
@@ -57,6 +61,7 @@ from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
            "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "spread_to_cover",
+           "particle_spread", "PARTICLE_CHECK_MIN_ESS",
            "MAX_RADIUS_KM", "MAX_SPEED_KM_S", "ROOT_CHI2", "RootPosterior", "find_root", "root_posterior"]
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
@@ -148,12 +153,34 @@ class RefineConfig:
         (beyond the covering's bound the Laplace posterior of a fit that is not quadratic does not
         describe the data: factors of 22-84 after 4-5 observations, which misplaced the next
         PGM-I posteriors).  False: the posterior stands as the inner stage left it.
+    particle_check : an accepted fit whose covering fired (a factor above ``cover_min_inflation``:
+        the information varies across it, so its chi2 may not be quadratic beyond the sigma points)
+        is checked against the filter's own posterior particles (at most this many, a fixed stride
+        of them: no random draw), weighted by the same batch likelihood over the filter's
+        posterior density as proposal (self-normalised importance sampling of the batch posterior,
+        :func:`particle_spread`).  0 = off.
+    particle_max_spread : the fit is refused ("the batch likelihood spreads beyond the fit") when
+        that importance-sampled batch posterior's second moment about the fit's mean exceeds the
+        fit's covariance by more than this variance factor along some direction, with an effective
+        sample size of at least :data:`PARTICLE_CHECK_MIN_ESS` (a fit that is the data's Gaussian
+        posterior has factors near 1: 0.98-3.1 at the 166 checked refits of 72 ordinary runs; the
+        chi2 of a range still unresolved along the line of sight is a curved valley whose mass
+        lies many Laplace sigmas from the fit where the sigma points do not look: 14.7 on the
+        real-sky az/el NRHO after four observations, docs/RESULTS.md "An accepted refit narrower
+        than its own likelihood").  The refusal is handled as one of a chi2 that is not quadratic
+        (the ``floor`` of ``floor_refused``).
     root_hpd : with exactly three observations since the prior box (six angles, six unknowns: too
         few for the fit's residual test) the data's own solution, the root ``x*`` of the angles
         equations (:func:`find_root`), is found from the posterior's components; when it lies
         above this highest-posterior-density level of the filter's posterior (measured with the
         posterior's own particles), that posterior is replaced by the exact posterior of the
         three observations under the box (:func:`root_posterior`).  >= 1 = off.
+    root_search_bins : when that replacement fires, the filter's particles are binned by geocentric
+        distance into this many equally populated bins (the angles leave the range open, and three
+        observations can have several roots along it) and the particle of smallest chi2 of each bin
+        is one more root start (:func:`find_roots`); every distinct root inside the box (these and
+        the other roots the first starts reached) gets a branch of the exact posterior, weighted by
+        its mass.  0 = off: only the first root's branch.
     """
 
     min_observations: int = 4
@@ -173,6 +200,9 @@ class RefineConfig:
     cover_extend_sigma: float = 2.0
     floor_refused: bool = True
     root_hpd: float = 0.99
+    particle_check: int = 2000
+    particle_max_spread: float = 9.0
+    root_search_bins: int = 8
 
     def __post_init__(self) -> None:
         if not (self.cover_sigma >= 0.0 and self.cover_min_inflation >= 1.0):
@@ -189,8 +219,12 @@ class RefineConfig:
             raise ValueError("refine max_iterations_undecided must be >= max_iterations, fallback_starts >= 0")
         if not 0.0 < self.accept_probability < 1.0 or not 0.0 < self.min_coverage <= 1.0:
             raise ValueError("refine accept_probability must lie in (0, 1) and min_coverage in (0, 1]")
+        if self.particle_check < 0 or not self.particle_max_spread >= 1.0:   # NaN refused too
+            raise ValueError("refine particle_check must be >= 0 and particle_max_spread >= 1")
         if not 0.0 < self.root_hpd:   # NaN refused too
             raise ValueError(f"refine root_hpd must be > 0 (>= 1: off), got {self.root_hpd}")
+        if self.root_search_bins < 0:
+            raise ValueError(f"refine root_search_bins must be >= 0 (0: off), got {self.root_search_bins}")
         if not (self.linearity_tol > 0.0 and self.sigma_scale > 0.0 and self.merge_d2 >= 0.0 and self.lambda0 > 0.0):
             raise ValueError("refine linearity_tol, sigma_scale, lambda0 must be positive, merge_d2 >= 0")
 
@@ -430,13 +464,15 @@ class RefinedMixture:
     #: refused as not quadratic with ``RefineConfig.floor_refused``: the batch posterior the kept
     #: posterior must cover, ``(mean (6,), cov (6, 6))`` ECI km, km/s at ``t_s`` (None otherwise)
     floor: tuple[np.ndarray, np.ndarray] | None = None
+    #: :func:`particle_spread`'s factor where the particle check ran (NaN where it did not)
+    spread: float = float("nan")
 
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AnglesModel,
                    config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
                    model_for=None, particles: np.ndarray | None = None, labels: np.ndarray | None = None,
                    covs: np.ndarray | None = None, prior: HistoryPrior | None = None,
-                   box: HistoryPrior | None = None) -> RefinedMixture:
+                   box: HistoryPrior | None = None, proposal=None) -> RefinedMixture:
     """Refine a mixture (weights (K,), means (K, 6), ECI at ``t_s``) over ``history``
     (``dynamics``, ``model_for``: as :func:`history_residuals`).
 
@@ -445,7 +481,10 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
     body (:class:`RefineConfig` ``fallback_starts``).  ``prior``: the information of observations
     dropped from ``history`` (:class:`HistoryPrior`), part of every fit.  ``box``: the prior box
     as a pseudo-prior at the first epoch (:func:`box_prior`), used only for the ``floor`` of a fit
-    refused as not quadratic when there is no ``prior`` (never in the fit itself)."""
+    refused as not quadratic when there is no ``prior`` (never in the fit itself), and for the box
+    of :func:`particle_spread`.  ``proposal``: the filter's posterior (``logpdf``) the ``particles``
+    were drawn from; with both, an accepted fit whose covering fired is checked against them
+    (:class:`RefineConfig` ``particle_check``)."""
     if len(history) < config.min_observations:
         return RefinedMixture(None, None, None, "too few observations", 0.0, np.nan, np.nan, 0)
     w = np.asarray(weights, dtype=float)
@@ -492,8 +531,25 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
                                   f"{inflation[j]:.3g} > {config.cover_max_inflation:g} in variance)",
                                   coverage, best, fit.threshold, fit.iterations, float(inflation[j]))
         covs_k[j] = cov_j
-    return RefinedMixture(wk / wk.sum(), fit.means[k], covs_k, "", coverage, best, fit.threshold,
-                          fit.iterations, float(inflation.max()))
+    wk = wk / wk.sum()
+    spread = float("nan")
+    if (config.particle_check > 0 and particles is not None and proposal is not None
+            and inflation.max() > config.cover_min_inflation):
+        # the information varies across the fit: is its Gaussian the batch posterior beyond the sigma points?
+        m_r = wk @ fit.means[k]
+        d_r = fit.means[k] - m_r
+        P_r = np.einsum("k,kab->ab", wk, covs_k) + d_r.T @ (d_r * wk[:, None])
+        spread, ess = particle_spread(m_r, P_r, particles, proposal, t_s, history, sensor, hr, box,
+                                      config.particle_check)
+        if spread > config.particle_max_spread and ess >= PARTICLE_CHECK_MIN_ESS:
+            floor = (_refused_floor(fit, t_s, history, sensor, config, hr if prior is not None or box is None
+                                    else {**hr, "prior": box}) if config.floor_refused else None)
+            return RefinedMixture(None, None, None, f"the batch likelihood spreads beyond the fit ({spread:.3g}x its "
+                                  f"covariance in variance over the filter's particles, ESS {ess:.0f})", coverage,
+                                  best, fit.threshold, fit.iterations, float(inflation.max()), floor=floor,
+                                  spread=spread)
+    return RefinedMixture(wk, fit.means[k], covs_k, "", coverage, best, fit.threshold,
+                          fit.iterations, float(inflation.max()), spread=spread)
 
 
 def cover_information(mean: np.ndarray, cov: np.ndarray, t_s: float, history, sensor: AnglesModel,
@@ -599,6 +655,53 @@ def _refused_floor(fit: HistoryFit, t_s: float, history, sensor: AnglesModel, co
     return x.copy(), (cov if covered is None else covered)
 
 
+#: the smallest effective sample size of the importance weights with which :func:`particle_spread`
+#: may refuse a fit (fewer: the filter's particles say too little about the batch posterior)
+PARTICLE_CHECK_MIN_ESS = 50.0
+
+
+def particle_spread(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, proposal, t_s: float, history,
+                    sensor: AnglesModel, hr: dict, box: HistoryPrior | None = None,
+                    max_particles: int = 2000) -> tuple[float, float]:
+    """``(factor, ess)``: how far the batch posterior, importance-sampled on the filter's own
+    particles, spreads beyond a fitted Gaussian ``N(mean, cov)`` (ECI km, km/s at ``t_s``).
+
+    The particles (N, 6) are draws of the filter's posterior, whose density ``proposal.logpdf``
+    is the proposal ``q``; weighted by ``w ~ exp(-chi2(x) / 2) / q(x)`` (``chi2`` over ``history``
+    with ``hr``'s prior rows, :func:`history_residuals`; zero outside the prior ``box``, a
+    :func:`box_prior` pseudo-prior, when there is no history prior) they are a sample of the batch
+    posterior, likelihood times prior box, that does not assume it is Gaussian.  ``factor`` is the
+    largest generalised eigenvalue of their second moment about ``mean``, ``sum w (x - mean) (x -
+    mean)^T``, against ``cov``: ~1 when the fit is the batch posterior, >> 1 along a direction
+    where the likelihood's mass lies beyond the fit's sigmas (a curved chi2 valley the sigma
+    points do not see).  ``ess = 1 / sum w^2``.  At most ``max_particles`` particles are used, a
+    fixed stride of them (no random draw).  ``(nan, 0)`` when no particle has a finite weight.
+    """
+    x = np.asarray(particles, dtype=float)
+    x = x[::-(-x.shape[0] // max(1, int(max_particles)))]
+    use_box = hr.get("prior") is None and box is not None
+    r, _, ok = history_residuals(x, t_s, history, sensor, jacobian=False, **({**hr, "prior": box} if use_box else hr))
+    if use_box:
+        assert box is not None
+        # the box's rows are -sqrt(12) (x(t_1) - centre) / width: inside where each is within sqrt(3)
+        ok &= np.all(np.abs(r[:, -box.rows:]) <= np.sqrt(3.0) * (1.0 + 1e-12), axis=1)
+        r = r[:, :-box.rows]
+    with np.errstate(invalid="ignore", over="ignore"):
+        lw = np.where(ok, -0.5 * np.einsum("si,si->s", r, r) - proposal.logpdf(x), -np.inf)
+    fin = np.isfinite(lw)
+    if not fin.any():
+        return float("nan"), 0.0
+    w = np.where(fin, np.exp(lw - lw[fin].max()), 0.0)
+    w /= w.sum()
+    ess = float(1.0 / np.sum(w * w))
+    d = x[fin] - mean
+    S = d.T @ (d * w[fin, None])
+    sd = np.sqrt(np.diag(cov))
+    Li = np.linalg.inv(np.linalg.cholesky(cov / np.outer(sd, sd)))
+    g = np.linalg.eigvalsh(Li @ (S / np.outer(sd, sd)) @ Li.T)
+    return float(g[-1]), ess
+
+
 def spread_to_cover(P: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, float]:
     """``(S, factor)``: the smallest added covariance ``Q = S S^T`` (positive semi-definite) with
     ``P + Q >= F`` (covariances (6, 6), ECI km, km/s): in the coordinates whitened by ``P``
@@ -702,7 +805,10 @@ class RootPosterior:
     level exceeded ``RefineConfig.root_hpd`` and the draws were good, the weighted ``pool`` (P, 6)
     ECI states at ``t_s`` with normalised ``weights`` (P,) of the exact posterior.  ``solved`` is
     the share of the change-of-variables draws solved, ``ess`` the pool's effective sample size,
-    ``reason`` why no pool was formed ("" when formed or not asked for)."""
+    ``reason`` why no pool was formed ("" when formed or not asked for).  ``roots`` (K, 6): the
+    roots whose branches the draws came from (the first is ``root``), ``shares`` (K,) the share of
+    the draws each got (None when no pool was attempted), ``branch_mass`` (K,) the pool's weight on
+    each branch (its draws and the kept particles nearest its root)."""
 
     root: np.ndarray | None
     root_hpd: float
@@ -711,6 +817,9 @@ class RootPosterior:
     solved: float = float("nan")
     ess: float = float("nan")
     reason: str = ""
+    roots: np.ndarray | None = None
+    shares: np.ndarray | None = None
+    branch_mass: np.ndarray | None = None
 
 
 def find_root(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig, *,
@@ -721,14 +830,8 @@ def find_root(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, conf
     sight needs more than ``max_iterations``: measured on the L2, 1 of 26 component means reached the
     root in 60), the converged state of lowest chi2 below :data:`ROOT_CHI2`; None when none
     reached one."""
-    if 2 * len(history) != 6:
-        raise ValueError(f"a root needs exactly three two-angle observations, got {len(history)}")
-    fit = fit_history(starts, t_s, history, sensor, replace(config, max_iterations=config.max_iterations_undecided),
-                      rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
-    ok = np.isfinite(fit.chi2) & (fit.chi2 < ROOT_CHI2)
-    if not ok.any():
-        return None
-    return fit.means[np.flatnonzero(ok)[np.argmin(fit.chi2[ok])]].copy()
+    return _root_fit(starts, t_s, history, sensor, config, rtol=rtol, atol=atol, dynamics=dynamics,
+                     model_for=model_for)[0]
 
 
 def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig,
@@ -758,6 +861,16 @@ def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: 
        importance sampling, so a region of the posterior the filter found and the root's branch
        misses keeps its mass, and no weight exceeds twice a draw's); outside the box: weight 0.
 
+    With ``config.root_search_bins`` > 0 the roots are first searched along the range
+    (:func:`find_roots`): three observations can have several, and the filter's particles of
+    smallest chi2 may all lead to one far from the mass (measured on the L2: a root 78,000 km from
+    the truth at level 1.0000 found, the one 1,900 km from it at level 0.22 not).  Each root ``x_k``
+    inside the box gets a branch: its share of the draws is its mass in the linearised posterior,
+    ``(2 pi)^3 / |det J(x_k)|`` (normalised), its draws start from ``x_k + J_k^-1 n``, and a
+    pool member's change-of-variables density carries the share of its branch (a kept particle:
+    the branch of the root nearest in ``|J_k (x - x_k)|``), so the weights stay those of the exact
+    posterior across branches.
+
     No pool is formed (``reason`` says why) when fewer than ``_ROOT_MIN_SOLVED`` of the draws were
     solved or the pool's effective sample size is below ``_ROOT_MIN_SHARE`` of the particle count; ``rng`` is
     then restored to its state before the draws.
@@ -771,19 +884,23 @@ def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: 
     best = np.argsort(chi2_p)[:_ROOT_PARTICLE_STARTS]
     # the particles closest to fitting all three observations first (a few starts, cheap); the means
     # only when none of them reaches a root
-    root = find_root(particles[best], t_s, history, sensor, config, **hr)
+    root, others = _root_fit(particles[best], t_s, history, sensor, config, **hr)
     if root is None:
-        root = find_root(mixture.means, t_s, history, sensor, config, **hr)
+        root, others = _root_fit(mixture.means, t_s, history, sensor, config, **hr)
     if root is None:
         return RootPosterior(None, float("nan"))
     level = float(np.mean(mixture.logpdf(particles) > mixture.logpdf(root[None, :])[0]))
     if level <= config.root_hpd:
         return RootPosterior(root, level)
+    roots = root[None, :]
+    if config.root_search_bins > 0:   # the range the angles leave open: more roots along it
+        roots = find_roots(np.concatenate([root[None, :], others]), particles, chi2_p, best, t_s, history, sensor,
+                           config, **hr)
     # the generator is put back where it was when no pool is formed: a posterior that stands is the
     # run without this check, bit for bit
     rng_state = rng.bit_generator.state
     try:
-        out = _root_pool(mixture, particles, root, level, t_s, history, sensor, box, rng, probe, hr)
+        out = _root_pool(mixture, particles, roots, level, t_s, history, sensor, box, rng, probe, hr)
     except np.linalg.LinAlgError:
         rng.bit_generator.state = rng_state
         raise
@@ -792,16 +909,34 @@ def root_posterior(mixture, particles: np.ndarray, t_s: float, history, sensor: 
     return out
 
 
-def _root_pool(mixture, particles: np.ndarray, root: np.ndarray, level: float, t_s: float, history,
+def _root_pool(mixture, particles: np.ndarray, roots: np.ndarray, level: float, t_s: float, history,
                sensor: AnglesModel, box, rng: np.random.Generator, probe: HistoryPrior, hr: dict) -> RootPosterior:
     """Steps 2-3 of :func:`root_posterior`: the change-of-variables draws and the weighted pool."""
     n = particles.shape[0]
     noise = rng.standard_normal((n, 6))
-    _, J0, _ = history_residuals(root[None, :], t_s, history, sensor, **hr)
-    try:
-        x = root + np.linalg.solve(J0[0], noise.T).T
-    except np.linalg.LinAlgError:
-        return RootPosterior(root, level, reason="the root's Jacobian is singular")
+    roots, Jr, counts = _root_branches(roots, n, t_s, history, sensor, box, probe, hr)
+    root = roots[0]
+    shares = counts / n
+    branch_log = None   # log share of each pool member's branch (one branch: none)
+    member = np.zeros(2 * n, int)
+    if roots.shape[0] == 1:
+        _, J0, _ = history_residuals(root[None, :], t_s, history, sensor, **hr)
+        try:
+            x = root + np.linalg.solve(J0[0], noise.T).T
+        except np.linalg.LinAlgError:
+            return RootPosterior(root, level, reason="the root's Jacobian is singular")
+    else:
+        assert Jr is not None   # several branches: their Jacobians
+        br = np.repeat(np.arange(roots.shape[0]), counts)
+        try:
+            x = roots[br] + np.linalg.solve(Jr[br], noise[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return RootPosterior(root, level, reason="a root's Jacobian is singular")
+        # a kept particle's branch: the root nearest in the whitened linearised residual
+        e = np.einsum("kij,knj->kni", Jr, particles[None, :, :] - roots[:, None, :])
+        near = np.argmin(np.einsum("kni,kni->kn", e, e), axis=0)
+        member = np.concatenate([br, near])
+        branch_log = np.log(shares)[member]
     active = np.ones(n, bool)
     for _ in range(_ROOT_ITERATIONS):   # Gauss-Newton, vectorised over the draws still unsolved
         idx = np.flatnonzero(active)
@@ -832,14 +967,105 @@ def _root_pool(mixture, particles: np.ndarray, root: np.ndarray, level: float, t
     logdet[fin] = np.linalg.slogdet(J[fin, :6, :])[1]
     log_t = np.where(inside, -0.5 * chi2, -np.inf)
     log_qc = -0.5 * chi2 - 3.0 * np.log(2.0 * np.pi) + logdet
+    if branch_log is not None:
+        log_qc = log_qc + branch_log
     log_q = np.logaddexp(log_qc, mixture.logpdf(pool)) - np.log(2.0)
     keep = np.concatenate([solved, np.ones(n, bool)]) & np.isfinite(log_t) & np.isfinite(log_q)
     lw = np.where(keep, log_t - np.where(keep, log_q, 0.0), -np.inf)
     if share < _ROOT_MIN_SOLVED or not np.any(np.isfinite(lw)):
-        return RootPosterior(root, level, solved=share, reason=f"only {share:.2f} of the root's draws solved")
+        return RootPosterior(root, level, solved=share, reason=f"only {share:.2f} of the root's draws solved",
+                             roots=roots, shares=shares)
     w = np.exp(lw - lw.max())
     w /= w.sum()
     ess = float(1.0 / np.sum(w * w))
     if ess < _ROOT_MIN_SHARE * n:
-        return RootPosterior(root, level, solved=share, ess=ess, reason=f"the root posterior's ESS is {ess:.0f}")
-    return RootPosterior(root, level, pool, w, share, ess)
+        return RootPosterior(root, level, solved=share, ess=ess, reason=f"the root posterior's ESS is {ess:.0f}",
+                             roots=roots, shares=shares)
+    mass = np.bincount(member, weights=w, minlength=roots.shape[0])
+    return RootPosterior(root, level, pool, w, share, ess, roots=roots, shares=shares, branch_mass=mass)
+
+
+#: two root estimates closer than this in ``|J (x - x')|^2`` (whitened residual units; a root is
+#: solved to chi2 < :data:`ROOT_CHI2`, so the same root's estimates differ by ~0.1) are one root
+_ROOT_SAME_D2 = 1.0
+
+
+def find_roots(first: np.ndarray, particles: np.ndarray, chi2: np.ndarray, tried: np.ndarray, t_s: float, history,
+               sensor: AnglesModel, config: RefineConfig, *, rtol: float, atol: float, dynamics=None,
+               model_for=None) -> np.ndarray:
+    """Every distinct root of the three observations' angles equations that the filter's particles
+    (N, 6; ECI km, km/s at ``t_s``) lead to along the range: ``first`` (roots already found, (6,) or
+    (R0, 6), the first of them :func:`find_root`'s) and the roots Levenberg-Marquardt reaches from one more start per bin of
+    geocentric distance (``config.root_search_bins`` equally populated bins of the particles not in
+    ``tried``; in each the particle of smallest ``chi2``, the residual chi2 of the three
+    observations (N,)).  The angles fix the lines of sight and leave the range to the dynamics, so
+    several roots sit at different distances, and the particles of smallest chi2 may all lie near one
+    of them.  Returns (R, 6), ``first``'s first row as row 0, then the others (``first``'s, then the
+    search's by increasing chi2); estimates within ``|J (x - x')|^2 <`` :data:`_ROOT_SAME_D2` of a
+    kept root are that root."""
+    hr = dict(rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    cand = np.array(first, dtype=float, ndmin=2)
+    bins = int(config.root_search_bins)
+    fin = np.isfinite(chi2)
+    fin[np.asarray(tried, dtype=int)] = False
+    idx = np.flatnonzero(fin)
+    if bins >= 1 and idx.size:
+        d = np.linalg.norm(particles[idx, :3], axis=1)
+        edges = np.quantile(d, np.linspace(0.0, 1.0, bins + 1))
+        b = np.clip(np.searchsorted(edges, d, side="right") - 1, 0, bins - 1)
+        starts = [idx[b == k][np.argmin(chi2[idx[b == k]])] for k in range(bins) if np.any(b == k)]
+        fit = fit_history(particles[np.asarray(starts)], t_s, history, sensor,
+                          replace(config, max_iterations=config.max_iterations_undecided), **hr)
+        ok = np.isfinite(fit.chi2) & (fit.chi2 < ROOT_CHI2)
+        cand = np.concatenate([cand, fit.means[np.flatnonzero(ok)[np.argsort(fit.chi2[ok])]]])
+    if cand.shape[0] == 1:
+        return cand
+    _, J, okJ = history_residuals(cand, t_s, history, sensor, **hr)
+    keep = [0]
+    for i in range(1, cand.shape[0]):
+        if not okJ[i]:
+            continue
+        e = np.einsum("kij,kj->ki", J[keep], cand[i][None, :] - cand[keep])
+        if np.all(np.einsum("ki,ki->k", e, e) >= _ROOT_SAME_D2):
+            keep.append(i)
+    return cand[keep]
+
+
+def _root_fit(starts: np.ndarray, t_s: float, history, sensor: AnglesModel, config: RefineConfig, *, rtol: float,
+              atol: float, dynamics=None, model_for=None) -> tuple[np.ndarray | None, np.ndarray]:
+    """:func:`find_root`'s root (None: none reached) and the other starts' roots (R, 6), by chi2."""
+    if 2 * len(history) != 6:
+        raise ValueError(f"a root needs exactly three two-angle observations, got {len(history)}")
+    fit = fit_history(starts, t_s, history, sensor, replace(config, max_iterations=config.max_iterations_undecided),
+                      rtol=rtol, atol=atol, dynamics=dynamics, model_for=model_for)
+    ok = np.isfinite(fit.chi2) & (fit.chi2 < ROOT_CHI2)
+    if not ok.any():
+        return None, np.empty((0, 6))
+    i = np.flatnonzero(ok)[np.argsort(fit.chi2[ok], kind="stable")]
+    return fit.means[i[0]].copy(), fit.means[i[1:]].copy()
+
+
+def _root_branches(roots: np.ndarray, n: int, t_s: float, history, sensor: AnglesModel, box, probe: HistoryPrior,
+                   hr: dict) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """The branches of :func:`root_posterior`'s draws: the roots (K, 6) inside the box, their
+    whitened Jacobians (K, 6, 6) (None for one root) and draw counts (K,) summing to ``n``,
+    proportional to each root's linearised mass ``1 / |det J|`` (largest remainders; a root with no
+    draw is dropped).  One root (or none inside the box): the first, all ``n`` draws."""
+    if roots.shape[0] == 1:
+        return roots, None, np.array([n])
+    r, J, ok = history_residuals(roots, t_s, history, sensor, prior=probe, **hr)
+    x1 = -r[:, 6:]
+    inside = ok & np.all((x1 >= np.asarray(box.lo)) & (x1 <= np.asarray(box.hi)), axis=1)
+    if not inside.any():
+        return roots[:1], None, np.array([n])
+    J6 = J[inside, :6, :]
+    logdet = np.linalg.slogdet(J6)[1]
+    mass = np.exp(-(logdet - logdet.min()))
+    quota = n * mass / mass.sum()
+    counts = np.floor(quota).astype(int)
+    counts[np.argsort(counts - quota)[: n - int(counts.sum())]] += 1
+    sel = counts > 0
+    kept, J6, counts = roots[inside][sel], J6[sel], counts[sel]
+    if kept.shape[0] == 1:
+        return kept, None, np.array([n])
+    return kept, J6, counts

@@ -593,6 +593,10 @@ class RefineStage:
     box's information while the history starts at the first observation, covered) is a floor: the
     inner stage's posterior that stands is convolved with the Gaussian of the spread it lacks until
     its covariance covers it (``StepInfo.refine_widening``; docs/RESULTS.md, "Honest mid-pass", Fix 6).
+    So does an accepted fit refused by the particle check (``RefineConfig.particle_check``: the
+    inner stage's posterior particles, weighted by the batch likelihood over that posterior's
+    density, spread far beyond the fit's covariance; docs/RESULTS.md, "An accepted refit narrower
+    than its own likelihood").
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -705,11 +709,12 @@ class RefineStage:
             # the prior box as a Gaussian at the first epoch (the floor of a refused fit only), while
             # the history still starts at the first observation
             box = (box_prior(ens.prior_box, history[0].t_s)
-                   if prior is None and state.n_updates == len(state.history) and config.floor_refused else None)
+                   if prior is None and state.n_updates == len(state.history)
+                   and (config.floor_refused or config.particle_check > 0) else None)
             res = refine_mixture(mix.weights, mix.means, measurement.t_s, history, ctx.sensor, config,
                                  rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator,
                                  model_for=ctx.measurement_model, particles=new.particles, labels=new.labels,
-                                 covs=mix.covs, prior=prior, box=box)
+                                 covs=mix.covs, prior=prior, box=box, proposal=mix)
         except np.linalg.LinAlgError as exc:  # e.g. a fit's Laplace covariance not positive definite on a short arc
             return self._standing(new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})"))
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
@@ -747,10 +752,14 @@ class RefineStage:
                                min_points=ens.min_points, fit_points=ens.cluster_fit_points)
         idx = rng.choice(rp.pool.shape[0], size=ens.n_particles, p=rp.weights)
         new = replace(new, particles=rp.pool[idx], labels=cr.labels[idx], mixture=cr.mixture)
+        branches = ""
+        if rp.roots is not None and rp.shares is not None and rp.branch_mass is not None and rp.roots.shape[0] > 1:
+            branches = (f"; {rp.roots.shape[0]} roots, draws " + "/".join(f"{s:.3f}" for s in rp.shares)
+                        + ", pool mass " + "/".join(f"{m:.3f}" for m in rp.branch_mass))
         return new, replace(info, n_components=cr.mixture.n_components, n_particles=ens.n_particles, refined=False,
                             refine_reason=f"too few observations; the data's root at HPD {rp.root_hpd:.4f} of the "
                             f"posterior: replaced by the exact posterior of the three observations (ESS "
-                            f"{rp.ess:.0f}, {rp.solved:.3f} of the draws solved)")
+                            f"{rp.ess:.0f}, {rp.solved:.3f} of the draws solved{branches})")
 
 
 @dataclass(frozen=True)
