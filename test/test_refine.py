@@ -253,7 +253,11 @@ def test_a_numerically_failing_fit_keeps_the_inner_posterior(monkeypatch):
     monkeypatch.setattr(stages, "refine_mixture", singular)
     st, info = run("hpgm-refine")
     assert info.refined is False and info.refine_reason.startswith("fit numerically singular")
-    np.testing.assert_array_equal(st.mixture.means, plain.mixture.means)
+    # the PGM-I posterior that stands is reported kernel-shrunk (pgm1.kernel_bandwidth, on by
+    # default): exactly the plain posterior's mixture shrunk by the h^2 reported, the particles its own
+    from hpgm_ros.filters.mixture import kernel_shrink
+    assert plain.mixture.n_components > 1 and info.kernel_h2 is not None and 0.0 < info.kernel_h2 <= 1.0
+    np.testing.assert_array_equal(st.mixture.means, kernel_shrink(plain.mixture, info.kernel_h2).means)
     np.testing.assert_array_equal(st.particles, plain.particles)
     assert len(st.history) == 4
 
