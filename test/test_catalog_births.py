@@ -32,7 +32,7 @@ class Fake:
         zh = self.z + np.array([RATE * (t_s - self.t), 0.0])
         return PredictedMeasurement([1.0], zh[None], (np.eye(2) * 1e-8)[None])
 
-    def audit_d2(self, ms):
+    def audit_d2(self, ms, limit=None, max_out=0):
         return np.array([float(np.sum((m.z - self.z - np.array([RATE * (m.t_s - self.t), 0.0])) ** 2)) / SIG**2
                          for m in ms])
 
@@ -60,7 +60,7 @@ class Robust:
         n = len(self.ms)
         return PredictedMeasurement([1.0], [[a + RATE * t_s, e]], [np.eye(2) * ((0.02 / n) ** 2 if n < 3 else 1e-10)])
 
-    def audit_d2(self, ms):
+    def audit_d2(self, ms, limit=None, max_out=0):
         a, e = self._fit()
         return np.array([((m.z[0] - RATE * m.t_s - a) ** 2 + (m.z[1] - e) ** 2) / SIG**2 for m in ms])
 
@@ -323,3 +323,211 @@ def test_a_track_seen_once_from_every_site_is_no_ghost_and_five_misses_are_not_e
     assert tr.alive and tr.status == "confirmed" and mgr.n_ghosts_deleted == 0
     mgr, tr = _three_site_run((), n_b=17)   # five site-3 misses: (1 - 0.9)^5 = 1e-5 > 1e-6
     assert tr.alive and tr.status == "confirmed" and mgr.n_ghosts_deleted == 0
+
+
+# ---------------------------------------------------------------------------------- the executor's share
+class _Farmed:
+    """A fake whose every update and prediction must come from the executor (``prime_*``): ``served``
+    and ``in_place`` count the updates and predictions primed and those the loop computed itself."""
+
+    def _key(self, m):
+        return (len(self.seen_z), float(m.t_s), tuple(float(v) for v in m.z))
+
+    def update_item(self, m):
+        return ("update", self._key(m))
+
+    def prime_update(self, item, result):
+        self._primed = result
+
+    def prediction_item(self, t_s, site):
+        return ("predict", len(self.seen_z), float(t_s))
+
+    def prime_prediction(self, t_s, site, result):
+        self._primed_p = result
+
+    def _served(self, kind, key):
+        got = getattr(self, "_primed" if kind == "update" else "_primed_p", None)
+        setattr(self, "_primed" if kind == "update" else "_primed_p", None)
+        ok = got == ("done", kind, key)
+        self.served[kind] += ok
+        self.in_place[kind] += not ok
+
+
+class FarmedRobust(_Farmed, Robust):
+    def __init__(self, track_id, ss):
+        super().__init__(track_id, ss)
+        self.seen_z, self.served, self.in_place = self.ms, {"update": 0, "predict": 0}, {"update": 0, "predict": 0}
+
+    def update(self, m):
+        self._served("update", self._key(m))
+        return super().update(m)
+
+    def predict_measurement(self, t_s, site):
+        self._served("predict", (len(self.seen_z), float(t_s)))
+        return super().predict_measurement(t_s, site)
+
+
+class FarmedFake(_Farmed, Fake):
+    def __init__(self, track_id, ss):
+        super().__init__(track_id, ss)
+        self.seen_z, self.served, self.in_place = [], {"update": 0, "predict": 0}, {"update": 0, "predict": 0}
+
+    def update(self, m):
+        self._served("update", self._key(m))
+        self.seen_z.append(m)
+        return super().update(m)
+
+    def predict_measurement(self, t_s, site):
+        self._served("predict", (len(self.seen_z), float(t_s)))
+        return super().predict_measurement(t_s, site)
+
+
+class Recorder:
+    """An executor that answers every item (the fakes check it is the one they asked for)."""
+
+    workers = 2
+
+    def __init__(self):
+        self.n_items = 0
+
+    def map(self, fn, items):
+        self.n_items += len(items)
+        return [("done", "update", it[1]) if it[0] == "update" else ("done", "predict", (it[1], it[2])) for it in items]
+
+
+def _all_farmed(mgr):
+    ests = {id(t.estimator): t.estimator for t in mgr.tracks}
+    assert ests
+    for est in ests.values():
+        assert est.in_place == {"update": 0, "predict": 0}, est.in_place
+    return sum(e.served["update"] for e in ests.values())
+
+
+def test_births_from_the_queue_and_their_catch_up_are_computed_by_the_executor():
+    """The queue's births, their catch-up predictions and updates go to the executor like a batch's own
+    (so with a Dask executor that work leaves the committing process); the bookkeeping is the serial run's."""
+    ex = Recorder()
+    mgr = TrackManager(FarmedFake, TrackManagerConfig(max_births_per_batch=3), seed=5, executor=ex)
+    ref = TrackManager(Fake, TrackManagerConfig(max_births_per_batch=3), seed=5)
+    rng, rng0 = np.random.default_rng(1), np.random.default_rng(1)
+    for b in range(10):
+        ms, _ = _objects_batch(10.0 * b, 12, rng)
+        ms0, _ = _objects_batch(10.0 * b, 12, rng0)
+        rep, rep0 = mgr.process(ms, 10.0 * b), ref.process(ms0, 10.0 * b)
+        assert rep.obs_track == rep0.obs_track and rep.late == rep0.late and rep.started == rep0.started
+    assert mgr.n_late_detections == 18 and _all_farmed(mgr) == 12 * 10
+
+
+def test_an_audited_tracks_rebuild_is_computed_by_the_executor():
+    ex = Recorder()
+    mgr = TrackManager(FarmedRobust, TrackManagerConfig(), seed=4, executor=ex)
+    for b in range(9):
+        t = 10.0 * b
+        mgr.process([_az(t, 0.51 if b == 1 else 0.5)], t)
+    (tr,) = mgr.live()
+    assert mgr.n_tracks_split == 1 and len(tr.estimator.ms) == 8
+    _all_farmed(mgr)
+    assert tr.estimator.served["update"] == 8   # 5 replayed at the audit (6 detections less B's), 3 after
+
+
+# ---------------------------------------------------------------------------------- deleted residuals, alarms
+def test_deleted_residual_d2_is_the_leave_one_out_refit_of_a_linear_model():
+    """``residual_d2`` against an exact linear-Gaussian least-squares problem: each fused detection's
+    d2 is the one of the refit without it (brute force), a new one's the predictive d2; and a foreign
+    detection of high leverage that the in-sample test (against I + J P J^T) lets through is refused."""
+    from hpgm_ros.tracking.tracks import edited_d2, residual_d2
+
+    rng = np.random.default_rng(7)
+    n = 7
+    H = rng.normal(size=(n, 2, 6))
+    P0inv = np.eye(6) * 1e-6
+    x_true = rng.normal(size=6)
+    z = H @ x_true + rng.normal(size=(n, 2))
+    z[2] += np.array([9.0, -7.0])   # detection 2 another object's (11.4 sigma off)
+
+    def fit(idx):
+        A = P0inv + sum(H[j].T @ H[j] for j in idx)
+        P = np.linalg.inv(A)
+        return P @ sum(H[j].T @ z[j] for j in idx), P
+
+    x, P = fit(range(n - 1))   # the last one is new: not fused
+    r = z - H @ x
+    got = residual_d2(r, H, P, np.arange(n) < n - 1)
+    for j in range(n - 1):
+        xj, Pj = fit([k for k in range(n - 1) if k != j])
+        e = z[j] - H[j] @ xj
+        want = e @ np.linalg.solve(np.eye(2) + H[j] @ Pj @ H[j].T, e)
+        assert got[j] == pytest.approx(want, rel=1e-6)
+    e = z[-1] - H[-1] @ x
+    assert got[-1] == pytest.approx(e @ np.linalg.solve(np.eye(2) + H[-1] @ P @ H[-1].T, e), rel=1e-9)
+    in_sample = np.einsum("ni,ni->n", r, np.linalg.solve(np.eye(2) + H @ P @ np.swapaxes(H, 1, 2), r[..., None])[..., 0])
+    assert in_sample[2] < 27.6 < got[2]   # what the old statistic missed
+    # against the posterior that holds it, the foreign detection's pull makes own ones look refused
+    # too (6 detections for 6 unknowns); edited one at a time, only it is
+    assert np.sum(got > 27.6) > 1
+    ed = edited_d2(r, H, P, np.arange(n) < n - 1, 27.6, 3)
+    assert np.flatnonzero(ed > 27.6).tolist() == [2] and ed[2] == got[2]
+    xe, Pe = fit([k for k in range(n - 1) if k != 2])   # the others against the exact refit without it
+    for j in (0, 1, 3, 4):
+        if np.isfinite(ed[j]):
+            assert ed[j] == pytest.approx(residual_d2((z - H @ xe)[j:j + 1], H[j:j + 1], Pe, np.array([True]))[0],
+                                          rel=1e-6)
+    # a detection with no information of its own beyond the posterior's spread is not tested
+    wide = residual_d2(r[:1], H[:1], P * 1e6, np.array([True]))
+    assert np.isnan(wide[0])
+
+
+class Alarmed(Robust):
+    """Robust, whose 'monitor' raises process noise once when it holds ``at`` detections; its
+    alarm test is the median fit's residuals (the foreign one refused, the object's not)."""
+
+    at = 8
+    fired: list = []
+
+    def __init__(self, track_id, ss):
+        super().__init__(track_id, ss)
+        self._alarm = False
+
+    def update(self, m):
+        super().update(m)
+        if len(self.ms) == self.at and not self.fired:
+            self.fired.append(True)
+            self._alarm = True
+
+    def take_alarm(self):
+        return self._alarm
+
+    def alarm_d2(self, ms, limit=None, max_out=0):
+        self._alarm = False
+        return self.audit_d2(ms)
+
+    def forget_alarm(self):
+        self._alarm = False
+
+
+def test_an_alarm_explained_by_one_foreign_detection_releases_it_and_rebuilds_the_track():
+    Alarmed.fired = []
+    cfg = TrackManagerConfig(audit_at=(100,))   # no audit: the alarm is what finds the detection
+    mgr = TrackManager(Alarmed, cfg, seed=4)
+    first = None
+    for b in range(9):
+        t = 10.0 * b
+        mgr.process([_az(t, 0.51 if b == 1 else 0.5)], t)
+        first = first or mgr.live()[0].estimator
+    (tr,) = [t for t in mgr.live() if t.status == "confirmed"]
+    assert mgr.n_alarms_tested == 1 and mgr.n_alarms_explained == 1 and mgr.n_detections_released == 1
+    assert tr.estimator is not first and (2, 0) not in tr.observations and len(tr.estimator.ms) == 8
+    assert [e["event"] for e in tr.events] == ["alarm_explained"] and tr.events[0]["released"] == [[2, 0]]
+    # released, not lost: B's detection went back to the pending queue and started a track of its own
+    assert mgr.n_detections_requeued == 1
+    assert any(t.observations[0] == (2, 0) for t in mgr.tracks if t is not tr)
+
+
+def test_an_alarm_no_detection_explains_leaves_the_monitors_reaction():
+    Alarmed.fired = []
+    mgr = TrackManager(Alarmed, TrackManagerConfig(audit_at=(100,)), seed=4)
+    for b in range(9):
+        mgr.process([_az(10.0 * b, 0.5)], 10.0 * b)
+    (tr,) = mgr.live()
+    assert mgr.n_alarms_tested == 1 and mgr.n_alarms_explained == 0 and not tr.events
+    assert len(tr.estimator.ms) == 9 and mgr.n_detections_released == 0

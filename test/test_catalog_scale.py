@@ -41,17 +41,20 @@ class PickleExecutor:
         return [pickle.loads(pickle.dumps(fn(pickle.loads(pickle.dumps(x))))) for x in items]
 
 
-def _catalog_run(executor=None, objects=2, sites=2, minutes=5, gaussian=None, keep=False):
+def _catalog_run(executor=None, objects=2, sites=2, minutes=5, gaussian=None, keep=False, manager=None, counts=None):
     model = FrameModel()
     table = load_sites(sites)
     batches, _ = load_batches(objects, table, 60.0, minutes, 1, model)
     cfg = build_config("hpgm-refine", PARTICLES, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
-    ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0), gaussian=gaussian or GaussianModeConfig())
+    ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0, **(manager or {})),
+                         gaussian=gaussian or GaussianModeConfig())
     cat = Catalog(cfg, model, table, config=ccfg, seed=3, executor=executor)
     for _t, _n, ms, _lab in batches:
         for m in ms:
             cat.submit(m)
         cat.flush()
+    if counts is not None:   # the manager's counters
+        counts.update({k: v for k, v in vars(cat.manager).items() if k.startswith("n_") and isinstance(v, int)})
     out = [(tr.id, tr.status, tr.estimator.state.mixture.moment_match(), tr.estimator.filter.n_gaussian,
             [r.info.stage for r in tr.estimator.session.history]) for tr in cat.manager.live()]
     live = cat.manager.live()
@@ -223,6 +226,85 @@ def test_resident_state_with_snapshots_resumes_like_the_serial_catalog(tmp_path)
     ser = run(tmp_path / "s", None, batches[:half]) and run(tmp_path / "s", None, batches[half:])
     assert [(a, b) for a, b, _ in par] == [(a, b) for a, b, _ in ser] and par
     assert all(np.array_equal(x[2], y[2]) for x, y in zip(par, ser, strict=True))
+
+
+def test_births_from_the_queue_and_their_catch_up_on_workers_give_the_serial_catalog(monkeypatch):
+    """One birth per batch for 3 objects: two wait in the pending queue, are born from it and catch up
+    on the queued batches; that work (their first PGM-II updates, the catch-up's predictions and
+    updates) runs on the resident executor's workers as a batch's own does: the run is the serial
+    one bit for bit, no estimate comes back and each is sent once (its prior)."""
+    from hpgm_ros.tracking.gaussian_mode import GaussianModeFilter
+    from hpgm_ros.tracking.resident import InProcessResidentExecutor
+
+    kw = {"objects": 3, "sites": 1, "minutes": 4, "manager": {"max_births_per_batch": 1}}
+    c_ser: dict = {}
+    serial = _catalog_run(None, counts=c_ser, **kw)
+    calls: list = []   # every filter update asked for (here, or on a worker's copy): primed or not
+    take = GaussianModeFilter._take_primed
+
+    def counted(self, *a, **k):
+        out = take(self, *a, **k)
+        calls.append((id(self), out is not None))
+        return out
+
+    monkeypatch.setattr(GaussianModeFilter, "_take_primed", counted)
+    ex = InProcessResidentExecutor(2)
+    c_par: dict = {}
+    par, live, batches = _catalog_run(ex, keep=True, counts=c_par, **kw)
+    _same(par, serial)
+    assert c_par == c_ser and c_par["n_births_from_queue"] >= 2 and c_par["n_late_detections"] > c_par["n_births_from_queue"]
+    assert len(live) == 3 and ex.n_fetches == 0
+    assert ex.n_puts == c_par["n_births"]   # one whole estimate per track (its prior)
+    here = {id(tr.estimator.filter) for tr in live}   # this process's filters (the workers' are copies)
+    mine = [primed for fid, primed in calls if fid in here]
+    assert len(mine) == sum(len(b[2]) for b in batches) and all(mine)   # every update computed on a worker
+
+
+def test_a_real_tracks_alarm_and_audit_statistics_refuse_a_foreign_detection_only(tmp_path):
+    """One object seen from 3 sites (hpgm-refine, 300 particles): against its posterior, the deleted
+    residuals of its own detections and the predictive d2 of its next one stay below the chi-square(2)
+    quantile of 1 - 1e-6 (27.6), a next detection 30 arcsec off does not; the alarm's test is spent
+    once.  After a restart (``state_dir``) the confirmed track holds its detections again (its
+    session's refinement history), so its audits go on."""
+    model = FrameModel()
+    table = load_sites(3)
+    batches, _ = load_batches(1, table, 60.0, 4, 1, model)
+    cfg = build_config("hpgm-refine", PARTICLES, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0))
+
+    def make():
+        return Catalog(cfg, model, table, config=ccfg, seed=3, state_dir=str(tmp_path))
+
+    cat = make()
+    try:
+        for _t, _n, ms, _lab in batches[:-1]:
+            for m in ms:
+                cat.submit(m)
+            cat.flush()
+        (tr,) = cat.manager.live("confirmed")
+        est = tr.estimator
+        assert len(tr.measurements) == tr.n_associated >= 9
+        limit = -2.0 * math.log(1e-6)
+        d2 = est.audit_d2(tr.measurements, limit=limit, max_out=3)
+        assert d2 is not None and np.all(~(d2 > limit)) and np.isfinite(d2).sum() >= 6
+        nxt = batches[-1][2][0]
+        far = replace(nxt, z=nxt.z + np.array([0.0, 30.0 / 206264.806]))
+        for m, refused in ((nxt, False), (far, True)):
+            est._alarm_prior = est.state   # as after an update at which the monitor raised process noise
+            assert est.take_alarm()
+            d2 = est.alarm_d2(list(tr.measurements) + [m], limit=limit, max_out=3)
+            assert d2 is not None and bool(d2[-1] > limit) is refused and np.all(~(d2[:-1] > limit))
+            assert not est.take_alarm() and est.alarm_d2(tr.measurements) is None   # spent
+        epochs = [m.t_s for m in tr.measurements]
+        audited = tr.audited
+    finally:
+        cat.close()
+    cat = make()
+    try:
+        (tr,) = cat.manager.live("confirmed")
+        assert [m.t_s for m in tr.measurements] == epochs and tr.audited == audited
+    finally:
+        cat.close()
 
 
 def test_per_track_work_on_a_two_worker_local_dask_cluster_gives_the_serial_catalog():

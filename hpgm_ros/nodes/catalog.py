@@ -437,6 +437,7 @@ class CatalogNode(Node):
                                        "births_dropped_age": s["births_dropped_age"],
                                        "births_dropped_full": s["births_dropped_full"],
                                        "tracks_split": s["tracks_split"], "duplicates_deleted": s["duplicates_deleted"],
+                                       "alarms_explained": s["alarms_explained"],
                                        "latency_mean_s": s["latency_mean_s"], "latency_max_s": s["latency_max_s"],
                                        "confirmed_latency_max_s": s["confirmed_latency_max_s"],
                                        "state_dir": self.params["state_dir"], "persist_error": s["persist_error"],

@@ -468,6 +468,10 @@ class Catalog:
         d["detections_released"] = mgr.n_detections_released
         d["duplicates_deleted"] = mgr.n_duplicates_deleted
         d["history_rebuilt"] = mgr.n_history_rebuilt
+        # alarms of confirmed tracks (process noise raised) tested against their detections; those one or a
+        # few foreign detections explained (released, the track rebuilt without them and the noise)
+        d["alarms_tested"] = mgr.n_alarms_tested
+        d["alarms_explained"] = mgr.n_alarms_explained
         # confirmed tracks deleted as triangulation ghosts; detections of dead tentatives and ghosts requeued
         d["ghosts_deleted"] = mgr.n_ghosts_deleted
         d["detections_requeued"] = mgr.n_detections_requeued
@@ -494,6 +498,7 @@ class Catalog:
                            "hits": [bool(h) for h in tr.hits], "observations": [list(o) for o in tr.observations],
                            "consecutive_misses": tr.consecutive_misses, "last_update_t_s": tr.last_update_t_s,
                            "score": tr.score, "sites": [list(k) for k in tr.sites], "events": list(tr.events),
+                           "audited": tr.audited,
                            "predict_rng": SessionTrack.of(tr)._predict_rng.bit_generator.state})
         return {"format": CATALOG_FORMAT, "fingerprint": self.fingerprint, "n_updates": mgr.n_updates,
                 "id_rng": mgr._id_rng.bit_generator.state, "tracks_spawned": mgr._track_ss.n_children_spawned,
@@ -601,6 +606,12 @@ class Catalog:
                        consecutive_misses=int(t["consecutive_misses"]), last_update_t_s=t["last_update_t_s"],
                        score=float(t["score"]), sites=[tuple(k) for k in t.get("sites", [])],
                        events=list(t.get("events", [])))
+            # the audits go on after a restart: the detections a track fused are its session's refinement
+            # history when that holds exactly them (not when truncated at max_history or one update ahead)
+            tr.audited = int(t.get("audited", len(tr.observations)))
+            hist = tuple(getattr(est.state, "history", ()) or ())
+            if len(hist) == len(tr.observations) and all(isinstance(m, AnglesMeasurement) for m in hist):
+                tr.measurements = list(hist)
             mgr.tracks.append(tr)
 
     def _close_lock(self) -> None:

@@ -58,14 +58,21 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   new track's catch-up ends when M-of-N deletes it (``max_tentative`` opportunities at most
   unconfirmed), and the queue is bounded in size and age.
 * **Audits** (``audit_at``: at 6 and 12 detections of a confirmed track): each detection's
-  residual against the track's own posterior carried back to its epoch (``audit_d2`` of the
-  estimator: the moment-matched mean's whitened residual, the covariance mapped through its
-  Jacobian, plus the noise); a detection beyond the chi-square(2) quantile of 1 -
-  ``audit_probability`` (27.6 for 1e-6) is another object's.  When such detections are a minority
-  (at most a third, 3 others left) the track took them in an ambiguous early association (a
-  tentative track's gate is degrees wide): they are released and the track is rebuilt (same id, a
-  fresh estimator and stream) from its other detections in time order (event ``split``); when most
-  are refused the posterior does not fit its own object, which is the monitor's business (kept).
+  *deleted residual* against the track's own posterior carried back to its epoch (``audit_d2`` of
+  the estimator, :func:`residual_d2`: the moment-matched mean's whitened residual r against
+  I - J P J^T, i.e. what the posterior of the other detections predicts for it), edited one at a
+  time (:func:`edited_d2`: the worst removed from the posterior, the others tested again); a
+  detection beyond the chi-square(2) quantile of 1 - ``audit_probability`` (27.6 for 1e-6) is
+  another object's.  When such detections are a minority (at most a third, 3 others left) the track
+  took them in an ambiguous early association (a tentative track's gate is degrees wide): they are
+  released to the pending queue and the track is rebuilt (same id, a fresh estimator and stream)
+  from its other detections in time order (event ``split``); when most are refused the posterior
+  does not fit its own object, which is the monitor's business (kept).
+* **Alarms explained by a detection.** When the model-adequacy monitor raises process noise on a
+  confirmed track (``SessionTrack.take_alarm``), its detections are tested the same way against the
+  posterior *before* that update (``alarm_d2``: no noise in it; the new detection by its predictive
+  d2); a minority refused are released and the track rebuilt without them, so without the noise
+  (event ``alarm_explained``); otherwise the monitor's reaction stands.
   Then each audited track is compared with every other confirmed track (``gaussian_at``: the
   posteriors carried to the batch epoch): two states within the chi-square(6) quantile of 1 -
   ``duplicate_probability`` of their summed covariances estimate one object, and the track holding
@@ -74,6 +81,10 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
   has been withdrawn since (``history_lost``) is rebuilt from all of its detections first (event
   ``history_rebuilt``): its refinement, and so the Gaussian mode, can accept it again.  Estimators
   without these methods (test fakes) are not audited.
+* **The executor's share.** Births from the queue, their catch-up (predictions and updates) and the
+  replays of rebuilt tracks are farmed like a batch's own work (``_farm_updates``,
+  ``_farm_predictions``: one map per step, the commits in the serial order), so with a Dask executor
+  they run on the workers; the results are the serial run's.
 * **Detections of tracks that die go back.** A tentative track deleted unconfirmed returns its
   detections to their batches in the pending queue (``_requeue``; the batch and every later one
   rejoin it), all but the one it was born of: each detection starts at most one track (``_born``),
@@ -126,7 +137,7 @@ from hpgm_ros.tracking.parallel import SerialExecutor, generator_at
 from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession
 
 __all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "PendingBatch", "TrackManager",
-           "SessionTrack", "predicted_measurement_of", "compute_prediction", "compute_update"]
+           "SessionTrack", "predicted_measurement_of", "compute_prediction", "compute_update", "residual_d2"]
 
 TRACK_STATUSES = ("tentative", "confirmed", "deleted")
 #: a track's seed children: 0 the filter's stream, 1 the prediction's, 2 the recovery stream
@@ -355,6 +366,12 @@ class TrackManager:
         self._batches: dict[int, tuple] = {}
         self._born: dict[int, set] = {}
         self._dying: list[Track] = []   # tracks whose detections go back to the queue at the batch's end
+        #: detections an audit or an alarm's test released ((batch, index, measurement)): back to the queue too
+        self._released: list[tuple] = []
+        #: alarms of confirmed tracks tested (the monitor raised process noise) and those one or a few
+        #: detections explained (released, the track rebuilt without them and without the noise)
+        self.n_alarms_tested = 0
+        self.n_alarms_explained = 0
         #: tracks whose estimate was rebuilt after their executor's worker was lost, by how
         #: (``full state``, ``mixture``, ``unrecoverable``); ``last_worker_loss``: the last such event's text
         self.n_rebuilt: dict[str, int] = {}
@@ -387,6 +404,37 @@ class TrackManager:
         close = getattr(tr.estimator, "close", None)
         if close is not None:
             close()
+
+    def _parallel(self):
+        """The executor that farms per-track work (None: computed in the loop, in this process)."""
+        return None if self.executor is None or isinstance(self.executor, SerialExecutor) else self.executor
+
+    def _prepare(self, est, status: str) -> None:
+        """Tell a track's estimator its status (only a confirmed track runs Gaussian-mode updates) and
+        whether the executor takes Gaussian-mode work too."""
+        if hasattr(est, "confirmed"):
+            est.confirmed = status == "confirmed"
+        if hasattr(est, "farm_gaussian"):
+            est.farm_gaussian = bool(getattr(self._parallel(), "farm_gaussian", False))
+
+    def _farm_updates(self, pairs) -> None:
+        """Compute by the executor the filter updates ``est.update(m)`` will ask for, for every
+        ``(est, m)`` of ``pairs`` (one map: independent tracks), and prime them; nothing without an
+        executor.  The caller then calls ``update`` in its own order, exactly as in a serial run."""
+        ex = self._parallel()
+        if ex is None or not pairs:
+            return
+        work = [(est, est.update_item(m)) for est, m in pairs if hasattr(est, "update_item")]
+        self._farm(ex, compute_update, work, lambda est, item, res: est.prime_update(item, res))
+
+    def _farm_predictions(self, ests, t_s: float, site: Site | None) -> None:
+        """Compute by the executor the predicted measurements at ``t_s`` from ``site`` that
+        ``predict_measurement`` will ask for, and prime them; nothing without an executor."""
+        ex = self._parallel()
+        if ex is None or not ests:
+            return
+        work = [(est, est.prediction_item(t_s, site)) for est in ests if hasattr(est, "prediction_item")]
+        self._farm(ex, compute_prediction, work, lambda est, item, res: est.prime_prediction(t_s, site, res))
 
     @property
     def ghost_misses(self) -> int:
@@ -454,13 +502,9 @@ class TrackManager:
         expected, preds = [], []
         live = self.live()
         order = [t for t in live if t.status == "confirmed"] + [t for t in live if t.status != "confirmed"]
-        ex = None if self.executor is None or isinstance(self.executor, SerialExecutor) else self.executor
-        farm_gaussian = bool(getattr(ex, "farm_gaussian", False))
+        ex = self._parallel()
         for tr in order:   # a confirmed track's estimator may take cheaper updates (Gaussian mode)
-            if hasattr(tr.estimator, "confirmed"):
-                tr.estimator.confirmed = tr.status == "confirmed"
-            if hasattr(tr.estimator, "farm_gaussian"):
-                tr.estimator.farm_gaussian = farm_gaussian
+            self._prepare(tr.estimator, tr.status)
         if ex is not None:
             self._farm(ex, compute_prediction, [(tr, tr.estimator.prediction_item(t_s, site)) for tr in order
                                                 if hasattr(tr.estimator, "prediction_item")],
@@ -555,7 +599,7 @@ class TrackManager:
         self._audit_tracks(float(t_s), deleted)
         if cfg.pending_births > 0 and (refused or self.pending):
             self.pending.append(PendingBatch(k, float(t_s), site, refused))
-        if self._dying:
+        if self._dying or self._released:
             self._requeue(float(t_s))
         if cfg.pending_births > 0 and self.pending:
             n_dropped += self._bound_pending()
@@ -610,17 +654,19 @@ class TrackManager:
         the measurements are not persisted).  A requeued detection's batch and every later one rejoin
         the queue (the opportunities of a track born from it)."""
         dying, self._dying = self._dying, []
+        released, self._released = self._released, []
         if self.config.pending_births <= 0:
             return
-        back: dict[int, list] = {}
+        items = [(kb, i, m) for kb, i, m in released]
         for tr in dying:
-            if len(tr.measurements) != len(tr.observations):
+            if len(tr.measurements) == len(tr.observations):
+                items += [(kb, i, m) for (kb, i), m in zip(tr.observations, tr.measurements, strict=True)]
+        back: dict[int, list] = {}
+        for kb, i, m in items:
+            b = self._batches.get(int(kb))
+            if b is None or int(i) in self._born.get(int(kb), ()):
                 continue
-            for (kb, i), m in zip(tr.observations, tr.measurements, strict=True):
-                b = self._batches.get(int(kb))
-                if b is None or int(i) in self._born.get(int(kb), ()):
-                    continue
-                back.setdefault(int(kb), []).append((int(i), m, float(b[2][int(i)]) if int(i) < b[2].size else 0.0))
+            back.setdefault(int(kb), []).append((int(i), m, float(b[2][int(i)]) if int(i) < b[2].size else 0.0))
         if not back:
             return
         first = min(back)
@@ -672,10 +718,15 @@ class TrackManager:
             n, excess = n + take, excess - take
             if not head.items:
                 self.pending.pop(0)
-        while self.pending and not self.pending[0].items:
-            self.pending.pop(0)
+        self._drop_empty_head()
         self.n_births_dropped_full += n
         return n
+
+    def _drop_empty_head(self) -> None:
+        """Drop the queue's leading batches with no detection left (a batch is kept only while an
+        older one is pending: it is an opportunity of the tracks born from that one)."""
+        while self.pending and not self.pending[0].items:
+            self.pending.pop(0)
 
     def _births_from_queue(self, late: list, started: list, confirmed: list, deleted: list) -> int:
         """Births from the pending queue, oldest detection first, within this batch's caps; each new
@@ -689,11 +740,23 @@ class TrackManager:
             if alive:
                 self._catch_up(alive, rec, late, confirmed, deleted)
             n_tentative = len(self.live("tentative"))
+            # the first n_try are attempted whatever the others' outcome: made in the serial order (the
+            # same ids and streams) and their first updates computed together by the executor
+            n_try = max(0, min(len(rec.items), cfg.max_births_per_batch - n_born, cfg.max_tentative_tracks - n_tentative))
+            made: list[tuple] = []
+            if n_try and self._parallel() is not None:
+                for _ in range(n_try):
+                    tid, ub = self._new_id()
+                    made.append((tid, ub, self.factory(tid, self._track_ss.spawn(1)[0])))
+                self._farm_updates([(est, m) for (_t, _u, est), (_i, m, _c) in zip(made, rec.items, strict=False)])
             while rec.items and n_born < cfg.max_births_per_batch and n_tentative < cfg.max_tentative_tracks:
                 i, m, _c = rec.items.pop(0)
                 n_born += 1
-                tid, ub = self._new_id()
-                est = self.factory(tid, self._track_ss.spawn(1)[0])
+                if made:
+                    tid, ub, est = made.pop(0)
+                else:
+                    tid, ub = self._new_id()
+                    est = self.factory(tid, self._track_ss.spawn(1)[0])
                 tr, change = self._commit_birth(Track(tid, ub, est, created_at_update=self.n_updates), m,
                                                 rec.update, i, rec.site)
                 self._born.setdefault(rec.update, set()).add(int(i))
@@ -711,8 +774,7 @@ class TrackManager:
             if ((n_born >= cfg.max_births_per_batch or n_tentative >= cfg.max_tentative_tracks)
                     and not any(tr.alive for tr in newborn)):
                 break   # no birth left to make and no new track to carry forward
-        while self.pending and not self.pending[0].items:
-            self.pending.pop(0)
+        self._drop_empty_head()
         return n_born
 
     def _catch_up(self, tracks: list[Track], rec: PendingBatch, late: list, confirmed: list, deleted: list) -> None:
@@ -723,8 +785,9 @@ class TrackManager:
         mask = math.radians(cfg.min_elevation_deg)
         expected, preds = [], []
         for tr in tracks:
-            if hasattr(tr.estimator, "confirmed"):
-                tr.estimator.confirmed = tr.status == "confirmed"
+            self._prepare(tr.estimator, tr.status)
+        self._farm_predictions([tr.estimator for tr in tracks], rec.t_s, rec.site)
+        for tr in tracks:
             try:
                 pm = tr.estimator.predict_measurement(rec.t_s, rec.site)
             except self._FAILURES:
@@ -742,6 +805,8 @@ class TrackManager:
         a: Assignment | None = None
         if rec.items:
             a = associate(preds, [m for _, m, _ in rec.items], np.array([c for _, _, c in rec.items]), cfg.association)
+            self._farm_updates([(tr.estimator, rec.items[int(a.track_to_obs[j])][1]) for j, tr in enumerate(expected)
+                                if a.track_to_obs[j] >= 0])
         taken: set[int] = set()
         for j, tr in enumerate(expected):
             ii = int(a.track_to_obs[j]) if a is not None else -1
@@ -775,6 +840,11 @@ class TrackManager:
         its detections its own posterior refuses are released and it is rebuilt without them; then
         the audited tracks are compared with the other confirmed tracks (duplicates)."""
         cfg = self.config
+        limit = -2.0 * math.log(cfg.audit_probability)
+        for tr in self.live("confirmed"):
+            take = getattr(tr.estimator, "take_alarm", None)
+            if take is not None and take():
+                self._test_alarm(tr, t_s, limit, deleted)
         audited = []
         for tr in self.live("confirmed"):
             n = tr.n_associated
@@ -794,12 +864,12 @@ class TrackManager:
                 continue
             self.n_audits += 1
             try:
-                d2 = d2_of(tr.measurements)
+                d2 = d2_of(tr.measurements, limit=limit, max_out=n // 3 + 1)
             except self._FAILURES:
                 d2 = None
             if d2 is None:
                 continue
-            bad = np.flatnonzero(np.asarray(d2, dtype=float) > -2.0 * math.log(cfg.audit_probability))
+            bad = np.flatnonzero(np.asarray(d2, dtype=float) > limit)   # (NaN: not testable, kept)
             # a minority refused: the track took other objects' detections (a wrong early pairing); most
             # of them refused: its posterior does not fit its own object (the monitor's business), kept
             if 0 < bad.size <= n // 3 and n - bad.size >= 3:
@@ -810,24 +880,63 @@ class TrackManager:
         if cfg.duplicate_probability > 0.0 and audited:
             self._delete_duplicates(audited, t_s, deleted)
 
-    def _rebuild(self, tr: Track, keep: list[int], t_s: float, why: str = "split") -> bool:
+    def _test_alarm(self, tr: Track, t_s: float, limit: float, deleted: list) -> None:
+        """The monitor raised process noise on confirmed ``tr`` at this batch: before that reaction
+        stands, test whether one (or a few) of its detections explain the alarm, as an orbit
+        determination analyst would: every detection against the posterior *before* the alarm's update
+        (``alarm_d2``: the deleted residual of each detection it fused, the predictive d2 of the new
+        one).  Those beyond the chi-square(2) quantile of 1 - ``audit_probability`` are another
+        object's when they are a minority (the audit's rule): they are released to the pending queue
+        and the track is rebuilt from the others, without the process noise (event
+        ``alarm_explained``).  Otherwise (none refused, or most of them: the dynamics, not a detection)
+        the monitor's reaction stays."""
+        n = tr.n_associated
+        d2_of = getattr(tr.estimator, "alarm_d2", None)
+        if d2_of is None or len(tr.measurements) != n:
+            return
+        self.n_alarms_tested += 1
+        try:
+            d2 = d2_of(tr.measurements, limit=limit, max_out=n // 3 + 1)
+        except self._FAILURES:
+            d2 = None
+        if d2 is None:
+            return
+        bad = np.flatnonzero(np.asarray(d2, dtype=float) > limit)
+        if 0 < bad.size <= n // 3 and n - bad.size >= 3:
+            worst = float(np.nanmax(np.asarray(d2, dtype=float)[bad]))
+            why = (f"the monitor's alarm (process noise raised) explained by {bad.size} of its {n} detections: d2 "
+                   f"up to {worst:.3g} > {limit:.3g} against its posterior before the alarm (the chi-square(2) quantile "
+                   f"of 1 - {self.config.audit_probability:g}), another object's")
+            bad_set = set(bad.tolist())
+            if self._rebuild(tr, [j for j in range(n) if j not in bad_set], t_s, why="alarm", message=why):
+                self.n_alarms_explained += 1
+            else:
+                deleted.append(tr.id)
+
+    def _rebuild(self, tr: Track, keep: list[int], t_s: float, why: str = "split", message: str = "") -> bool:
         """A fresh estimator for ``tr`` (same id, a new stream) over its detections ``keep`` (time
         order); False (the track deleted) when that replay fails."""
         n_before = tr.n_associated
-        dropped = [tr.observations[j] for j in range(n_before) if j not in set(keep)]
+        keep_set = set(keep)
+        dropped = [tr.observations[j] for j in range(n_before) if j not in keep_set]
+        self._released += [(int(kb), int(i), tr.measurements[j]) for j, (kb, i) in enumerate(tr.observations)
+                           if j not in keep_set and j < len(tr.measurements)]
         self._discard(tr)
         est = self.factory(tr.id, self._track_ss.spawn(1)[0])
-        if hasattr(est, "confirmed"):
-            est.confirmed = tr.status == "confirmed"
+        self._prepare(est, tr.status)
         obs, meas = [], []
         try:
-            for j in keep:
+            for j in keep:   # one update after another (each starts from the last), each by the executor
+                self._farm_updates([(est, tr.measurements[j])])
                 if est.update(tr.measurements[j]) is not False:
                     obs.append(tr.observations[j])
                     meas.append(tr.measurements[j])
         except self._FAILURES:
             obs = []
         tr.estimator = est
+        forget = getattr(est, "forget_alarm", None)
+        if forget is not None:
+            forget()   # an alarm of the replay itself is the monitor's (tested once per batch)
         self.n_detections_released += len(dropped)
         if len(obs) < 3:
             self._delete(tr, "audit")
@@ -838,6 +947,12 @@ class TrackManager:
             tr.events.append({"event": "history_rebuilt", "update": self.n_updates, "t_s": t_s,
                               "message": f"refinement history dropped while the process noise was on, the noise "
                                          f"withdrawn since: rebuilt from its {len(obs)} detections"})
+            return True
+        if why == "alarm":
+            tr.events.append({"event": "alarm_explained", "update": self.n_updates, "t_s": t_s,
+                              "released": [list(o) for o in dropped],
+                              "message": f"{message}; released to the pending queue, rebuilt from its other {len(obs)} "
+                                         "without the process noise"})
             return True
         self.n_tracks_split += 1
         msg = (f"{len(dropped)} of its {n_before} detections refused by its own posterior (residual d2 over the "
@@ -959,6 +1074,78 @@ def _key(site: Site) -> tuple[float, float, float]:
     return (float(site.lat_deg), float(site.lon_deg), float(site.h_m))
 
 
+#: a detection whose leverage on the posterior exceeds this (an eigenvalue of J P J^T in whitened
+#: units) is not tested: its deleted residual would be the in-sample one amplified by more than 20x
+MAX_LEVERAGE = 0.95
+
+
+def residual_d2(r: np.ndarray, J: np.ndarray, P: np.ndarray, held_in: np.ndarray) -> np.ndarray:
+    """The d2 of each detection against a Gaussian posterior (mean x, covariance ``P``, ECI km, km/s).
+
+    ``r`` (n, 2): whitened residuals z - h(x) (over the noise sigma) of the posterior mean at each
+    detection's epoch; ``J`` (n, 2, 6) their whitened Jacobians with respect to the state at the
+    posterior's epoch; ``held_in`` (n,): the posterior fused that detection.  For a detection it fused,
+    the **deleted residual** d2 = r^T (I - J P J^T)^-1 r: the residual of the posterior of the other
+    detections, whose covariance is (I - J P J^T)^-1 in whitened units (for a linear model, exactly
+    the d2 of a refit without it: the leave-one-out identity of least squares), so an
+    own detection's d2 is chi-square(2) whatever its leverage.  (The in-sample residual against
+    I + J P J^T, what the audit tested before, shrinks exactly where a foreign detection pulls the fit
+    towards itself: a young track's few detections have leverage 0.4-0.9.)  NaN (not tested) where an
+    eigenvalue of J P J^T exceeds :data:`MAX_LEVERAGE` (the posterior wider than that detection's
+    own information: process noise, a non-Gaussian cloud).  For one it did not fuse, the predictive
+    d2 = r^T (I + J P J^T)^-1 r.
+    """
+    r = np.asarray(r, dtype=float)
+    J = np.asarray(J, dtype=float)
+    held = np.asarray(held_in, dtype=bool)
+    H = J @ P @ np.swapaxes(J, 1, 2)
+    H = 0.5 * (H + np.swapaxes(H, 1, 2))
+    eye = np.eye(2)
+    S = np.where(held[:, None, None], eye - H, eye + H)
+    out = np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
+    lev = np.linalg.eigvalsh(H)[:, -1]
+    out[held & ~(lev <= MAX_LEVERAGE)] = np.nan
+    return out
+
+
+def edited_d2(r: np.ndarray, J: np.ndarray, P: np.ndarray, held_in: np.ndarray, limit: float,
+              max_out: int) -> np.ndarray:
+    """:func:`residual_d2` with the orbit determination analyst's editing, one detection at a time: the
+    largest d2 beyond ``limit`` is removed from the posterior (linearised: the mean moves by
+    -P J_j^T (I - J_j P J_j^T)^-1 r_j, the covariance grows by P J_j^T (I - J_j P J_j^T)^-1 J_j P, the
+    exact downdate of a linear model) and the others are tested again against it, at most
+    ``max_out`` times.  Returns per detection its d2 when it was removed (> ``limit``), the others'
+    against the posterior without the removed ones.  Why one at a time: a foreign detection pulls
+    the fit towards itself, so against the posterior that holds it, own detections of a short arc
+    can look refused too (the deleted residuals of 6 detections for 6 unknowns share the pull)."""
+    r = np.array(r, dtype=float)
+    J = np.asarray(J, dtype=float)
+    P = np.array(P, dtype=float)
+    held = np.asarray(held_in, dtype=bool)
+    n = r.shape[0]
+    active = np.ones(n, dtype=bool)
+    removed = np.full(n, np.nan)
+    d2 = residual_d2(r, J, P, held)
+    for _ in range(max(0, int(max_out))):
+        d2 = residual_d2(r, J, P, held)
+        d2[~active] = np.nan
+        if not np.any(d2 > limit):
+            break
+        j = int(np.nanargmax(d2))
+        removed[j], active[j] = d2[j], False
+        if held[j]:
+            Jj = J[j]
+            G = np.linalg.solve((np.eye(2) - Jj @ P @ Jj.T).T, (P @ Jj.T).T).T   # P J^T (I - J P J^T)^-1
+            dx = -G @ r[j]
+            r = r - J @ dx
+            P = P + G @ Jj @ P
+            P = 0.5 * (P + P.T)
+    else:
+        d2 = residual_d2(r, J, P, held)
+    out = np.where(active, d2, removed)
+    return out
+
+
 def predicted_measurement_of(filt: Filter, st: FilterState, t_s: float, site: Site | None,
                              rng: np.random.Generator, n_particles: int = 1000) -> PredictedMeasurement | None:
     """A track's predicted measurement density at ``t_s`` (s) from ``site`` (None: the sensor's).
@@ -1071,6 +1258,8 @@ class SessionTrack:
         self.last: StepResult | None = None
         self._on_close = on_close
         self._primed_prediction: tuple | None = None
+        #: the estimate before an update at which the monitor raised process noise (``take_alarm``)
+        self._alarm_prior: FilterState | None = None
         #: set by the manager: only a confirmed track may run Gaussian-mode updates
         self.confirmed = False
         #: set by the manager: its executor takes Gaussian-mode work too (``ResidentExecutor.farm_gaussian``)
@@ -1095,6 +1284,7 @@ class SessionTrack:
     def update(self, measurement: AnglesMeasurement, stamp_unix_s: float | None = None) -> bool:
         s = self.session
         stamp = s.epoch_unix_s + float(measurement.t_s) if stamp_unix_s is None else float(stamp_unix_s)
+        before, quiet = s.state, s.monitor.q_km2_s3 <= 0.0
         receipt = s.submit(measurement, stamp, now_monotonic=-math.inf)
         used = False
         filt = s.filter
@@ -1108,6 +1298,8 @@ class SessionTrack:
             if r.outcome in ("reinitialised", "reset", "failed"):
                 raise CustodyLost(f"track session: {r.outcome}: {r.message}")
             used = r.outcome == "updated" and abs(r.t_s - float(measurement.t_s)) <= 1e-9
+        if used and quiet and s.monitor.q_km2_s3 > 0.0 and self.confirmed:
+            self._alarm_prior = before   # the monitor's alarm raised process noise at this update
         return receipt.accepted and used
 
     def _gaussian_allowed(self, filt: GaussianModeFilter) -> bool:
@@ -1175,26 +1367,63 @@ class SessionTrack:
         return predicted_measurement_of(self.session.filter, self.session.state, t_s, site, self._predict_rng,
                                         self.predict_particles)
 
-    def audit_d2(self, measurements) -> np.ndarray | None:
-        """Per measurement (ascending epochs, none after the estimate's), the residual's d2 against the
-        current posterior carried back to its epoch: ``r^T (J P J^T + I)^-1 r`` of the whitened
-        residual ``r`` of the moment-matched mean and its Jacobian ``J`` (the refinement's
-        :func:`~hpgm_ros.filters.refine.history_residuals`); None without an estimate or when the
-        mean's propagation fails."""
-        from hpgm_ros.filters.refine import history_residuals
-
-        st, filt = self.session.state, self.session.filter
+    def audit_d2(self, measurements, limit: float | None = None, max_out: int = 0) -> np.ndarray | None:
+        """Per measurement (ascending epochs, none after the estimate's, all fused into it), the
+        deleted residual's d2 against the current posterior carried back to its epoch
+        (:func:`residual_d2`: what the posterior of the *other* detections predicts for it, chi-square(2)
+        for a detection of this object); with ``limit``, edited one at a time (:func:`edited_d2`, at
+        most ``max_out`` removed).  None without an estimate or when the mean's propagation fails."""
+        st = self.session.state
         ms = list(measurements)
         if st.mixture is None or st.t_s is None or not ms or any(m.t_s > st.t_s for m in ms):
             return None
         mean, cov = st.mixture.moment_match()
-        r, J, ok = history_residuals(mean[None], float(st.t_s), ms, filt.sensor, rtol=filt.config.rtol,
-                                     atol=filt.config.atol, dynamics=filt.dynamics, model_for=filt.sensor_for)
-        if not ok[0]:
+        return self._d2_against(mean, cov, float(st.t_s), ms, np.ones(len(ms), dtype=bool), limit, max_out)
+
+    def _d2_against(self, mean, cov, t_s: float, ms: list, held_in: np.ndarray, limit: float | None,
+                    max_out: int) -> np.ndarray | None:
+        from hpgm_ros.filters.refine import history_residuals
+
+        filt = self.session.filter
+        r2s, J2s = [], []
+        for part in (ms[:int(np.sum(held_in))], ms[int(np.sum(held_in)):]):   # those fused, then those after t_s
+            if not part:
+                continue
+            r, J, ok = history_residuals(np.asarray(mean)[None], t_s, part, filt.sensor, rtol=filt.config.rtol,
+                                         atol=filt.config.atol, dynamics=filt.dynamics, model_for=filt.sensor_for)
+            if not ok[0]:
+                return None
+            r2s.append(r[0].reshape(-1, 2))
+            J2s.append(J[0].reshape(-1, 2, 6))
+        r2, J2 = np.concatenate(r2s), np.concatenate(J2s)
+        if limit is None:
+            return residual_d2(r2, J2, cov, held_in)
+        return edited_d2(r2, J2, cov, held_in, float(limit), max_out)
+
+    def take_alarm(self) -> bool:
+        """True once after an update at which the monitor's alarm raised process noise on an estimate
+        that had none (:meth:`alarm_d2` then tests the detections against the estimate before it)."""
+        return self._alarm_prior is not None
+
+    def forget_alarm(self) -> None:
+        self._alarm_prior = None
+
+    def alarm_d2(self, measurements, limit: float | None = None, max_out: int = 0) -> np.ndarray | None:
+        """Per measurement (ascending epochs, the last the one of the alarm's update), its d2 against the
+        posterior *before* the update at which the monitor raised process noise (no noise in it): the
+        deleted residual (:func:`residual_d2`) of every detection that posterior fused, the predictive
+        d2 of those after it (edited as in :meth:`audit_d2` with ``limit``).  None (and the alarm
+        forgotten) when there was no such alarm, the measurements are not the ones it fused, or a
+        propagation fails."""
+        st, self._alarm_prior = self._alarm_prior, None
+        ms = list(measurements)
+        if st is None or st.mixture is None or st.t_s is None or not ms:
             return None
-        r2, J2 = r[0].reshape(-1, 2), J[0].reshape(-1, 2, 6)
-        S = J2 @ cov @ np.swapaxes(J2, 1, 2) + np.eye(2)
-        return np.einsum("ni,ni->n", r2, np.linalg.solve(S, r2[..., None])[..., 0])
+        held_in = np.array([m.t_s <= st.t_s for m in ms])
+        if not held_in.any() or np.any(np.diff(held_in.astype(int)) > 0):
+            return None
+        mean, cov = st.mixture.moment_match()
+        return self._d2_against(mean, cov, float(st.t_s), ms, held_in, limit, max_out)
 
     def gaussian_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The moment-matched posterior carried to ``t_s`` (mean by the filter's dynamics, covariance
