@@ -893,6 +893,9 @@ class TrackManager:
         n = tr.n_associated
         d2_of = getattr(tr.estimator, "alarm_d2", None)
         if d2_of is None or len(tr.measurements) != n:
+            forget = getattr(tr.estimator, "forget_alarm", None)
+            if forget is not None:
+                forget()   # its detections are not all held here (resumed): the monitor's reaction stays
             return
         self.n_alarms_tested += 1
         try:
