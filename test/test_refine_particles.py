@@ -51,13 +51,30 @@ def test_the_batch_posterior_on_particles_is_the_laplace_gaussian_where_the_fit_
     x, P = plain.means[0], plain.covs[0]
     q = GaussianMixture.from_components([1.0], x[None], (2.0 * P)[None])
     parts = q.sample(2000, np.random.default_rng(5))
-    f, ess = particle_spread(x, P, parts, q, t[-1], obs, sensor, HR)
+    f, ess, control = particle_spread(x, P, parts, q, t[-1], obs, sensor, HR)
     assert ess == pytest.approx(2000 * (np.sqrt(3.0) / 2.0) ** 6, rel=0.2) and 0.8 < f < 1.25
-    f16, _ = particle_spread(x, P / 16.0, parts, q, t[-1], obs, sensor, HR)
+    assert 0.8 < control < 1.25     # q is the particles' density: the control is 1 up to sampling noise
+    f16, _, _ = particle_spread(x, P / 16.0, parts, q, t[-1], obs, sensor, HR)
     assert f16 == pytest.approx(16.0 * f, rel=1e-9)
     # a fixed stride of at most max_particles of them: 500 of 2000, no random draw
-    f500, ess500 = particle_spread(x, P, parts, q, t[-1], obs, sensor, HR, max_particles=500)
+    f500, ess500, _ = particle_spread(x, P, parts, q, t[-1], obs, sensor, HR, max_particles=500)
     assert f500 == particle_spread(x, P, parts[::4], q, t[-1], obs, sensor, HR)[0] and ess500 < ess
+
+
+def test_the_control_factor_measures_a_proposal_that_is_not_the_particles_density():
+    """Particles drawn 4x wider (in variance) than the mixture ``q`` that is said to be their
+    density: the control factor (the fit's own Gaussian as the target) rises above 1 as the factor
+    itself does (far more: a proposal that understates the cloud's tails biases the check toward
+    refusing), so the refusal bound scales with it; with the right ``q`` both are near 1."""
+    obs, t, sensor, plain, _ = _fits()
+    x, P = plain.means[0], plain.covs[0]
+    q = GaussianMixture.from_components([1.0], x[None], (2.0 * P)[None])
+    wide = GaussianMixture.from_components([1.0], x[None], (8.0 * P)[None]).sample(2000, np.random.default_rng(8))
+    f, _, control = particle_spread(x, P, wide, q, t[-1], obs, sensor, HR)
+    assert control > 1.5 and f > control   # both rise: the bound scales with the control
+    f_ok, _, c_ok = particle_spread(x, P, wide, GaussianMixture.from_components([1.0], x[None], (8.0 * P)[None]),
+                                    t[-1], obs, sensor, HR)
+    assert c_ok < 1.6 and f_ok < 2.0       # a 4x wider proposal: few effective particles, noisier
 
 
 def test_an_accepted_fit_consistent_with_the_particles_is_unchanged_bit_for_bit():
@@ -96,7 +113,7 @@ def test_a_fit_the_particles_spread_far_beyond_is_refused_with_its_floor(monkeyp
 
     monkeypatch.setattr(refine, "particle_spread", fake)
     cfg = RefineConfig()
-    got["ret"] = (cfg.particle_max_spread * 1.01, PARTICLE_CHECK_MIN_ESS)
+    got["ret"] = (cfg.particle_max_spread * 1.01, PARTICLE_CHECK_MIN_ESS, 0.9)
     res = refine_mixture(np.ones(1), plain.means, t[-1], obs, sensor, cfg, particles=parts, proposal=q, **TOL)
     assert res.weights is None and res.reason.startswith("the batch likelihood spreads beyond the fit")
     assert res.spread == got["ret"][0] and res.floor is not None
@@ -107,7 +124,9 @@ def test_a_fit_the_particles_spread_far_beyond_is_refused_with_its_floor(monkeyp
     no_floor = refine_mixture(np.ones(1), plain.means, t[-1], obs, sensor, RefineConfig(floor_refused=False),
                               particles=parts, proposal=q, **TOL)
     assert no_floor.weights is None and no_floor.floor is None
-    for ret in ((cfg.particle_max_spread * 1.01, PARTICLE_CHECK_MIN_ESS - 1.0), (cfg.particle_max_spread, 1e3)):
+    # too few effective particles; at the bound; above the bound but within bound x control
+    for ret in ((cfg.particle_max_spread * 1.01, PARTICLE_CHECK_MIN_ESS - 1.0, 1.0), (cfg.particle_max_spread, 1e3, 1.0),
+                (cfg.particle_max_spread * 1.9, 1e3, 2.0)):
         got["ret"] = ret
         kept = refine_mixture(np.ones(1), plain.means, t[-1], obs, sensor, cfg, particles=parts, proposal=q, **TOL)
         assert kept.reason == "" and kept.spread == ret[0]

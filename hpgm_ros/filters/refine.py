@@ -33,7 +33,8 @@ Laplace covariance was 0.67x the bound at the truth along one direction, 0.84x a
 to two sigmas when that covering fired.  Where it fired (the information varies across the fit,
 so its chi2 may not be quadratic beyond the sigma points) the fit is also checked against
 the filter's own posterior particles weighted by the batch likelihood over their density
-(:func:`particle_spread`, an importance-sampled batch posterior that assumes no Gaussian shape),
+(:func:`particle_spread`, an importance-sampled batch posterior that assumes no Gaussian shape
+for the likelihood, only that the particles' density is the mixture fitted to them),
 and refused when that spreads far beyond the fit's covariance.  A fit refused because its chi2
 is not quadratic (at the sigma points or across the particles) reports its batch posterior
 (``RefinedMixture.floor``), which the caller's posterior must cover (:func:`spread_to_cover`).
@@ -161,8 +162,10 @@ class RefineConfig:
         :func:`particle_spread`).  0 = off.
     particle_max_spread : the fit is refused ("the batch likelihood spreads beyond the fit") when
         that importance-sampled batch posterior's second moment about the fit's mean exceeds the
-        fit's covariance by more than this variance factor along some direction, with an effective
-        sample size of at least :data:`PARTICLE_CHECK_MIN_ESS` (a fit that is the data's Gaussian
+        fit's covariance by more than this variance factor along some direction (times the
+        check's own control factor when that is above 1: the same weighting with the fit's Gaussian
+        as the target, which measures how far the mixture fitted to the particles is from their
+        density), with an effective sample size of at least :data:`PARTICLE_CHECK_MIN_ESS` (a fit that is the data's Gaussian
         posterior has factors near 1: 0.98-3.1 at the 166 checked refits of 72 ordinary runs; the
         chi2 of a range still unresolved along the line of sight is a curved valley whose mass
         lies many Laplace sigmas from the fit where the sigma points do not look: 14.7 on the
@@ -539,9 +542,9 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
         m_r = wk @ fit.means[k]
         d_r = fit.means[k] - m_r
         P_r = np.einsum("k,kab->ab", wk, covs_k) + d_r.T @ (d_r * wk[:, None])
-        spread, ess = particle_spread(m_r, P_r, particles, proposal, t_s, history, sensor, hr, box,
-                                      config.particle_check)
-        if spread > config.particle_max_spread and ess >= PARTICLE_CHECK_MIN_ESS:
+        spread, ess, control = particle_spread(m_r, P_r, particles, proposal, t_s, history, sensor, hr, box,
+                                               config.particle_check)
+        if spread > config.particle_max_spread * max(1.0, control) and ess >= PARTICLE_CHECK_MIN_ESS:
             floor = (_refused_floor(fit, t_s, history, sensor, config, hr if prior is not None or box is None
                                     else {**hr, "prior": box}) if config.floor_refused else None)
             return RefinedMixture(None, None, None, f"the batch likelihood spreads beyond the fit ({spread:.3g}x its "
@@ -662,8 +665,8 @@ PARTICLE_CHECK_MIN_ESS = 50.0
 
 def particle_spread(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, proposal, t_s: float, history,
                     sensor: AnglesModel, hr: dict, box: HistoryPrior | None = None,
-                    max_particles: int = 2000) -> tuple[float, float]:
-    """``(factor, ess)``: how far the batch posterior, importance-sampled on the filter's own
+                    max_particles: int = 2000) -> tuple[float, float, float]:
+    """``(factor, ess, control)``: how far the batch posterior, importance-sampled on the filter's own
     particles, spreads beyond a fitted Gaussian ``N(mean, cov)`` (ECI km, km/s at ``t_s``).
 
     The particles (N, 6) are draws of the filter's posterior, whose density ``proposal.logpdf``
@@ -674,8 +677,15 @@ def particle_spread(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, pr
     largest generalised eigenvalue of their second moment about ``mean``, ``sum w (x - mean) (x -
     mean)^T``, against ``cov``: ~1 when the fit is the batch posterior, >> 1 along a direction
     where the likelihood's mass lies beyond the fit's sigmas (a curved chi2 valley the sigma
-    points do not see).  ``ess = 1 / sum w^2``.  At most ``max_particles`` particles are used, a
-    fixed stride of them (no random draw).  ``(nan, 0)`` when no particle has a finite weight.
+    points do not see).  ``ess = 1 / sum w^2``.  ``control`` is the same factor with the fit's own
+    Gaussian as the target (same particles, same ``q``): 1 when ``q`` is the particles' density,
+    above 1 by as much as the mixture fitted to a non-Gaussian cloud (and the sampling noise of a
+    small effective sample) can make the factor itself; the caller compares ``factor`` with its
+    bound times ``max(1, control)``.  The weights assume the particles' density is ``q`` (the
+    mixture fitted to them): a curved arm of the cloud is over-weighted (toward refusing), mass
+    the particles do not reach is invisible (toward accepting).  At most ``max_particles``
+    particles are used, a fixed stride of them (no random draw).  ``(nan, 0, nan)`` when no
+    particle has a finite weight or ``cov`` is not positive definite.
     """
     x = np.asarray(particles, dtype=float)
     x = x[::-(-x.shape[0] // max(1, int(max_particles)))]
@@ -690,16 +700,27 @@ def particle_spread(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, pr
         lw = np.where(ok, -0.5 * np.einsum("si,si->s", r, r) - proposal.logpdf(x), -np.inf)
     fin = np.isfinite(lw)
     if not fin.any():
-        return float("nan"), 0.0
-    w = np.where(fin, np.exp(lw - lw[fin].max()), 0.0)
-    w /= w.sum()
-    ess = float(1.0 / np.sum(w * w))
-    d = x[fin] - mean
-    S = d.T @ (d * w[fin, None])
+        return float("nan"), 0.0, float("nan")
     sd = np.sqrt(np.diag(cov))
-    Li = np.linalg.inv(np.linalg.cholesky(cov / np.outer(sd, sd)))
-    g = np.linalg.eigvalsh(Li @ (S / np.outer(sd, sd)) @ Li.T)
-    return float(g[-1]), ess
+    try:
+        Li = np.linalg.inv(np.linalg.cholesky(cov / np.outer(sd, sd)))
+    except np.linalg.LinAlgError:   # not a covariance: no verdict (the fit stands or falls on its own tests)
+        return float("nan"), 0.0, float("nan")
+    d = x[fin] - mean
+    y = (d / sd) @ Li.T                       # whitened by the fit's Gaussian
+    with np.errstate(invalid="ignore", over="ignore"):
+        lq = proposal.logpdf(x[fin])
+
+    def largest(lwi: np.ndarray) -> tuple[float, float]:
+        wi = np.exp(lwi - lwi.max())
+        wi /= wi.sum()
+        return float(np.linalg.eigvalsh(y.T @ (y * wi[:, None]))[-1]), float(1.0 / np.sum(wi * wi))
+
+    factor, ess = largest(lw[fin])
+    # the same particles and proposal with the fit's own Gaussian as the target: 1 up to the
+    # mismatch between ``proposal`` and the particles' real density and the sampling noise
+    control, _ = largest(-0.5 * np.einsum("si,si->s", y, y) - lq)
+    return factor, ess, control
 
 
 def spread_to_cover(P: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, float]:
@@ -1055,11 +1076,15 @@ def _root_branches(roots: np.ndarray, n: int, t_s: float, history, sensor: Angle
         return roots, None, np.array([n])
     r, J, ok = history_residuals(roots, t_s, history, sensor, prior=probe, **hr)
     x1 = -r[:, 6:]
-    inside = ok & np.all((x1 >= np.asarray(box.lo)) & (x1 <= np.asarray(box.hi)), axis=1)
+    with np.errstate(invalid="ignore"):
+        sign, logdet_all = np.linalg.slogdet(np.where(np.isfinite(J[:, :6, :]), J[:, :6, :], 0.0))
+    # a root whose Jacobian is singular (or not finite) has no linearised mass: treated as outside
+    inside = (ok & np.all((x1 >= np.asarray(box.lo)) & (x1 <= np.asarray(box.hi)), axis=1)
+              & (sign != 0) & np.isfinite(logdet_all))
     if not inside.any():
         return roots[:1], None, np.array([n])
     J6 = J[inside, :6, :]
-    logdet = np.linalg.slogdet(J6)[1]
+    logdet = logdet_all[inside]
     mass = np.exp(-(logdet - logdet.min()))
     quota = n * mass / mass.sum()
     counts = np.floor(quota).astype(int)
