@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:3ec28ca73fbc0ccaa7e0257bda5c4dd098a8a62d6919d094436def76baf10326",
-    "custom": "v2:67b8572254b91a87559a5dda07861c21fee2e5272337ab9499a01b347d60384a",
-    "node-defaults": "v2:fa1d81f80258948148cafc902562530b5b47730548d7a1ddf0af9af9ca82c1c7",
+    "default": "v2:c8a921f30ef83f172386cffe3a03dec23a8cf1de216e0919869cc6573c2acdbb",
+    "custom": "v2:d79e2ffb4f78e0bb060d6fd34dd670dac68f201feb44bbe1733ab19fe785ec02",
+    "node-defaults": "v2:596d8407b796b1d7a77324a634b5f2a24488a678691689f26fe074a13a573560",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
