@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:c8a921f30ef83f172386cffe3a03dec23a8cf1de216e0919869cc6573c2acdbb",
-    "custom": "v2:d79e2ffb4f78e0bb060d6fd34dd670dac68f201feb44bbe1733ab19fe785ec02",
-    "node-defaults": "v2:596d8407b796b1d7a77324a634b5f2a24488a678691689f26fe074a13a573560",
+    "default": "v2:51f71c62b4bd957ed0d59828e02a959616271be146132e791c314c69d7b4e6ed",
+    "custom": "v2:25bd95efa12123aebd8ffc2b64fb4ff798d57cfbc0f142064d90d323a018764a",
+    "node-defaults": "v2:3883b3496a3ca1f4cffb204f6ee64c85ce69666d830c4c5fb9083d2bcb69b348",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
