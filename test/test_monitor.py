@@ -520,7 +520,7 @@ def test_a_10_mps_mid_pass_burn_is_a_maneuver_at_the_next_observation_and_1_mps_
     assert all(s["monitor"]["status"] == "ok" for s in small["steps"])
 
 
-def test_inflate_state_scales_components_and_particles_about_their_means_without_draws():
+def test_inflate_state_scales_components_and_particle_groups_about_their_means_without_draws():
     from hpgm_ros.filters.hpgm import FilterState
     from hpgm_ros.filters.mixture import GaussianMixture
     from hpgm_ros.tracking.monitor import inflate_state
@@ -537,7 +537,16 @@ def test_inflate_state_scales_components_and_particles_about_their_means_without
     assert rng.bit_generator.state == state
     np.testing.assert_allclose(out.mixture.covs, 8.0 * covs, rtol=1e-9)
     np.testing.assert_allclose(out.mixture.means, means)
-    np.testing.assert_allclose(out.particles - means[labels], np.sqrt(8.0) * (particles - means[labels]), atol=1e-6)
+    g = np.stack([particles[labels == k].mean(axis=0) for k in range(2)])   # each label group's own mean
+    np.testing.assert_allclose(out.particles - g[labels], np.sqrt(8.0) * (particles - g[labels]), atol=1e-6)
+    for k in range(2):   # each group keeps its mean and widens: not moved about the mixture's means
+        np.testing.assert_allclose(out.particles[labels == k].mean(axis=0), g[k], rtol=1e-12, atol=1e-6)
+    # a reported mixture smoothed toward its mean (kernel shrinkage): the particles' groups are still
+    # widened about their own means, not pushed apart along the spread of the mixture's means
+    from hpgm_ros.filters.mixture import kernel_shrink
+
+    shrunk = inflate_state(FilterState(10.0, 3, particles, labels, kernel_shrink(mix, 0.64), False), 8.0)
+    np.testing.assert_allclose(shrunk.particles, out.particles, rtol=1e-12, atol=1e-6)
 
 
 def test_a_mismatch_where_the_prediction_dominates_inflates_once_instead_of_adding_process_noise():

@@ -1013,3 +1013,25 @@ def encode_angles_other(sc, k, daz_rad):
 
     m = _obs_message(sc, sc.observations[k])
     return encode_angles_observation(dataclasses.replace(m, az_rad=(m.az_rad + daz_rad) % (2 * _math.pi)))
+
+
+def test_history_keeps_each_measurements_site_and_kind(reference):
+    """A multi-site, RA/Dec history is refitted after a restart with the sites and the angle type
+    it was taken with: both survive the snapshot (a site-less measurement stays site-less)."""
+    from dataclasses import replace
+
+    from hpgm_ros.astro.frames import Site
+
+    st, rng = reference
+    a, b = Site(30.618963, -96.339214, 103.8), Site(-24.6272, -70.4042, 2635.0)
+    hist = (AnglesMeasurement(10.0, np.array([1.0, 0.2]), np.array([1e-5, 1e-5]), site=a),
+            AnglesMeasurement(20.0, np.array([1.1, -0.3]), np.array([2e-5, 3e-5]), kind="radec", site=b),
+            AnglesMeasurement(30.0, np.array([1.2, 0.1]), np.array([1e-5, 1e-5])))
+    got = P.decode_snapshot(P.encode_snapshot(P.Snapshot(replace(st, history=hist, pending=hist[1:]),
+                                                          rng.bit_generator.state, "fp"))).state
+    for before, after in zip(hist + hist[1:], got.history + got.pending):
+        assert after.site == before.site and after.kind == before.kind and after.t_s == before.t_s
+        np.testing.assert_array_equal(after.z, before.z)
+        np.testing.assert_array_equal(after.sigma_rad, before.sigma_rad)
+    assert got.history[0].site is a or got.history[0].site == a
+    assert got.history[2].site is None and got.history[1].kind == "radec"

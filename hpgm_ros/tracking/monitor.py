@@ -825,8 +825,13 @@ def velocity_covariance(sigma_km_s: float) -> np.ndarray:
 
 def inflate_state(state, factor: float):
     """``state`` with every component covariance times ``factor`` (>= 1) and every particle moved
-    away from its component's mean by ``sqrt(factor)`` (deterministic: no draws; about the
-    mixture's mean where the particles' labels do not index its components)."""
+    away from the mean of the particles that share its label by ``sqrt(factor)`` (deterministic:
+    no draws; about the particles' mean where the labels do not index the mixture's components).
+
+    The particles are scaled about their own group means, not the mixture's component means: a
+    reported mixture may be a smoothed copy of the one fitted to the particles (the kernel
+    shrinkage of a standing PGM-I mixture moves its means toward the mixture mean), and scaling
+    the groups about those would push them apart instead of widening each."""
     from hpgm_ros.filters.mixture import GaussianMixture
 
     f = float(factor)
@@ -837,9 +842,13 @@ def inflate_state(state, factor: float):
         r = math.sqrt(f)
         if labels is not None and labels.shape[0] == particles.shape[0] and labels.size and \
                 int(labels.min()) >= 0 and int(labels.max()) < mix.n_components:
-            centre = mix.means[labels]
+            lab = np.asarray(labels, dtype=np.intp)
+            sums = np.zeros((mix.n_components, particles.shape[1]))
+            np.add.at(sums, lab, particles)
+            counts = np.bincount(lab, minlength=mix.n_components)
+            centre = (sums[lab] / counts[lab][:, None])
         else:
-            centre = mix.moment_match()[0][None]
+            centre = particles.mean(axis=0)[None]
         particles = centre + r * (particles - centre)
     return replace(state, mixture=new_mix, particles=particles)
 

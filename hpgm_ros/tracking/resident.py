@@ -82,7 +82,9 @@ class WorkerLost(ConnectionError):
 def rebuild_from_mixture(st: FilterState, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """``n`` particles (ECI km, km/s) and their component labels drawn from ``st.mixture``: an
     estimate whose cloud was lost, rebuilt from what it reported (the mixture fitted to that cloud,
-    so the shape inside each component beyond its mean and covariance is not recovered)."""
+    or its kernel-smoothed copy where a PGM-I mixture stood without an accepted refit: same mean
+    and covariance, smoother; the shape inside each component beyond its mean and covariance is
+    not recovered)."""
     if st.mixture is None:
         raise RuntimeError("an estimate without a mixture cannot be rebuilt")
     particles, labels = st.mixture.sample(int(n), rng, return_labels=True)

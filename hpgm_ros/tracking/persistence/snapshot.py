@@ -12,6 +12,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from hpgm_ros.astro.frames import Site
 from hpgm_ros.filters.hpgm import FilterState
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.refine import HistoryPrior
@@ -50,7 +51,24 @@ class Snapshot:
 
 
 def _meas_to_json(m: AnglesMeasurement) -> dict:
-    return {"t_s": float(m.t_s), "z": [float(v) for v in m.z], "sigma": [float(v) for v in m.sigma_rad]}
+    """A measurement as JSON: epoch, angles, sigmas, and (when not the defaults) its kind and the
+    site it was observed from (deg, deg, m): a multi-site or RA/Dec history must be refitted
+    after a restart with the sites and the angle type it was taken with."""
+    out: dict = {"t_s": float(m.t_s), "z": [float(v) for v in m.z], "sigma": [float(v) for v in m.sigma_rad]}
+    if m.kind != "azel":
+        out["kind"] = str(m.kind)
+    if m.site is not None:
+        out["site"] = m.site.as_dict()
+    return out
+
+
+def _meas_from_json(p: Mapping[str, Any]) -> AnglesMeasurement:
+    """Inverse of :func:`_meas_to_json` (a snapshot written before kind and site were kept reads
+    as az/el from the sensor model's own site, as it did then)."""
+    site = p.get("site")
+    return AnglesMeasurement(p["t_s"], np.array(p["z"]), np.array(p["sigma"]), kind=str(p.get("kind", "azel")),
+                             site=None if site is None else Site(float(site["lat_deg"]), float(site["lon_deg"]),
+                                                                 float(site["h_m"])))
 
 
 def encode_snapshot(snap: Snapshot) -> bytes:
@@ -124,9 +142,8 @@ def decode_snapshot(data: bytes, source: str = "snapshot") -> Snapshot:
         mixture = None
         if "mixture.weights" in arrays:
             mixture = _restore_mixture(arrays)
-        pending = tuple(AnglesMeasurement(p["t_s"], np.array(p["z"]), np.array(p["sigma"])) for p in s["pending"])
-        history = tuple(AnglesMeasurement(p["t_s"], np.array(p["z"]), np.array(p["sigma"]))
-                        for p in s.get("history", ()))
+        pending = tuple(_meas_from_json(p) for p in s["pending"])
+        history = tuple(_meas_from_json(p) for p in s.get("history", ()))
         hp = s.get("history_prior")
         history_prior = None if hp is None else HistoryPrior(
             float(hp["t_s"]), arrays["history_prior.x_ref"], arrays["history_prior.R"], arrays["history_prior.d"],
