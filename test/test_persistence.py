@@ -1029,7 +1029,7 @@ def test_history_keeps_each_measurements_site_and_kind(reference):
             AnglesMeasurement(30.0, np.array([1.2, 0.1]), np.array([1e-5, 1e-5])))
     got = P.decode_snapshot(P.encode_snapshot(P.Snapshot(replace(st, history=hist, pending=hist[1:]),
                                                           rng.bit_generator.state, "fp"))).state
-    for before, after in zip(hist + hist[1:], got.history + got.pending):
+    for before, after in zip(hist + hist[1:], got.history + got.pending, strict=True):
         assert after.site == before.site and after.kind == before.kind and after.t_s == before.t_s
         np.testing.assert_array_equal(after.z, before.z)
         np.testing.assert_array_equal(after.sigma_rad, before.sigma_rad)
