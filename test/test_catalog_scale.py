@@ -296,13 +296,19 @@ def test_a_real_tracks_alarm_and_audit_statistics_refuse_a_foreign_detection_onl
             assert d2 is not None and bool(d2[-1] > limit) is refused and np.all(~(d2[:-1] > limit))
             assert not est.take_alarm() and est.alarm_d2(tr.measurements) is None   # spent
         epochs = [m.t_s for m in tr.measurements]
+        sites = [m.site for m in tr.measurements]
         audited = tr.audited
+        before = est.audit_d2(tr.measurements, limit=limit, max_out=3)
     finally:
         cat.close()
     cat = make()
     try:
         (tr,) = cat.manager.live("confirmed")
         assert [m.t_s for m in tr.measurements] == epochs and tr.audited == audited
+        # each detection comes back with the site it was taken from, so its audit is the same one
+        assert [m.site for m in tr.measurements] == sites and len(set(sites)) >= 2
+        after = tr.estimator.audit_d2(tr.measurements, limit=limit, max_out=3)
+        np.testing.assert_allclose(after, before, rtol=1e-6, atol=1e-9)
     finally:
         cat.close()
 
