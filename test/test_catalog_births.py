@@ -182,6 +182,29 @@ def test_a_track_that_took_another_objects_detection_is_rebuilt_without_it():
     assert mgr.n_duplicates_deleted == 0
 
 
+class Refusing(Robust):
+    """Refuses every detection (a replay that fails)."""
+
+    def update(self, m):
+        return False
+
+
+def test_a_rebuild_that_deletes_the_track_returns_its_kept_detections_to_the_queue():
+    """Nothing is lost: a rebuild whose replay keeps fewer than 3 detections deletes the track, and
+    the detections it was to keep go back to the pending queue with the released ones."""
+    mgr = TrackManager(Robust, TrackManagerConfig(), seed=4)
+    for b in range(5):
+        mgr.process([_az(10.0 * b, 0.5)], 10.0 * b)
+    (tr,) = mgr.live()
+    n = len(tr.observations)
+    assert n >= 4 and not mgr._released
+    mgr.factory = Refusing
+    assert mgr._rebuild(tr, list(range(1, n)), 50.0) is False
+    assert tr.status == "deleted"
+    back = sorted((kb, i) for kb, i, _ in mgr._released)
+    assert back == sorted(tuple(o) for o in tr.observations)   # the dropped one and every kept one
+
+
 def test_a_duplicate_of_a_confirmed_track_is_deleted_and_distinct_objects_are_not():
     """Object A reported twice per batch (1e-7 rad apart) in batches 2-6: a second track takes the
     copies; when the older track's audit finds the two states agree, the one holding fewer goes.

@@ -927,20 +927,28 @@ class TrackManager:
         self._discard(tr)
         est = self.factory(tr.id, self._track_ss.spawn(1)[0])
         self._prepare(est, tr.status)
-        obs, meas = [], []
+        obs, meas, used = [], [], []
         try:
             for j in keep:   # one update after another (each starts from the last), each by the executor
                 self._farm_updates([(est, tr.measurements[j])])
                 if est.update(tr.measurements[j]) is not False:
                     obs.append(tr.observations[j])
                     meas.append(tr.measurements[j])
+                    used.append(j)
         except self._FAILURES:
-            obs = []
+            obs, meas, used = [], [], []
         tr.estimator = est
         forget = getattr(est, "forget_alarm", None)
         if forget is not None:
             forget()   # an alarm of the replay itself is the monitor's (tested once per batch)
         self.n_detections_released += len(dropped)
+        if len(obs) < 3:
+            used = []
+        # nothing is lost: a kept detection the replay refused, or every kept one of a track the rebuild
+        # deletes, goes back to the pending queue like a released one (the one a track was born of excepted)
+        used_set = set(used)
+        self._released += [(int(tr.observations[j][0]), int(tr.observations[j][1]), tr.measurements[j])
+                           for j in keep if j not in used_set and j < len(tr.measurements)]
         if len(obs) < 3:
             self._delete(tr, "audit")
             return False
