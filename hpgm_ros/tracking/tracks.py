@@ -863,17 +863,9 @@ class TrackManager:
             if d2_of is None:
                 continue
             self.n_audits += 1
-            try:
-                d2 = d2_of(tr.measurements, limit=limit, max_out=n // 3 + 1)
-            except self._FAILURES:
-                d2 = None
-            if d2 is None:
-                continue
-            bad = np.flatnonzero(np.asarray(d2, dtype=float) > limit)   # (NaN: not testable, kept)
-            # a minority refused: the track took other objects' detections (a wrong early pairing); most
-            # of them refused: its posterior does not fit its own object (the monitor's business), kept
-            if 0 < bad.size <= n // 3 and n - bad.size >= 3:
-                if not self._rebuild(tr, [j for j in range(n) if j not in set(bad.tolist())], t_s):
+            refused = self._refused_minority(d2_of, tr.measurements, n, limit)
+            if refused is not None:
+                if not self._rebuild(tr, [j for j in range(n) if j not in set(refused[0].tolist())], t_s):
                     deleted.append(tr.id)
                     continue
             audited.append(tr)
@@ -898,15 +890,10 @@ class TrackManager:
                 forget()   # its detections are not all held here (resumed): the monitor's reaction stays
             return
         self.n_alarms_tested += 1
-        try:
-            d2 = d2_of(tr.measurements, limit=limit, max_out=n // 3 + 1)
-        except self._FAILURES:
-            d2 = None
-        if d2 is None:
-            return
-        bad = np.flatnonzero(np.asarray(d2, dtype=float) > limit)
-        if 0 < bad.size <= n // 3 and n - bad.size >= 3:
-            worst = float(np.nanmax(np.asarray(d2, dtype=float)[bad]))
+        refused = self._refused_minority(d2_of, tr.measurements, n, limit)
+        if refused is not None:
+            bad, d2 = refused
+            worst = float(np.nanmax(d2[bad]))
             why = (f"the monitor's alarm (process noise raised) explained by {bad.size} of its {n} detections: d2 "
                    f"up to {worst:.3g} > {limit:.3g} against its posterior before the alarm (the chi-square(2) quantile "
                    f"of 1 - {self.config.audit_probability:g}), another object's")
@@ -915,6 +902,23 @@ class TrackManager:
                 self.n_alarms_explained += 1
             else:
                 deleted.append(tr.id)
+
+    def _refused_minority(self, d2_of, ms: list, n: int, limit: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(bad, d2)``: the indices of the ``n`` detections ``ms`` that ``d2_of`` (an estimator's
+        ``audit_d2`` or ``alarm_d2``, edited up to ``n // 3 + 1``) puts beyond ``limit``, when they are a
+        minority that leaves at least 3 (the track took other objects' detections: a wrong early
+        pairing), with the d2 (n,); None otherwise (none refused; most of them refused: its
+        posterior does not fit its own object, the monitor's business; not testable).  NaN: not
+        testable, kept."""
+        try:
+            d2 = d2_of(ms, limit=limit, max_out=n // 3 + 1)
+        except self._FAILURES:
+            d2 = None
+        if d2 is None:
+            return None
+        d2 = np.asarray(d2, dtype=float)
+        bad = np.flatnonzero(d2 > limit)
+        return (bad, d2) if 0 < bad.size <= n // 3 and n - bad.size >= 3 else None
 
     def _rebuild(self, tr: Track, keep: list[int], t_s: float, why: str = "split", message: str = "") -> bool:
         """A fresh estimator for ``tr`` (same id, a new stream) over its detections ``keep`` (time
