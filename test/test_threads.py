@@ -103,3 +103,41 @@ def test_node_parameter_blas_threads_is_declared_read_only_and_applied(ros_conte
         assert _pools_threads() == {DEFAULT_BLAS_THREADS}
     finally:
         node.destroy_node()
+
+
+_HEAP_PROBE = r"""
+import json, resource, sys
+import numpy as np
+from hpgm_ros.threads import limit_threads
+limit_threads(1)
+from hpgm_ros import threads
+def round_trip():   # sixteen 3 MB arrays (below numpy's 4 MB huge-page advice), touched, then freed
+    blocks = [np.ones(393_216) for _ in range(16)]
+    del blocks
+round_trip(); round_trip()
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+round_trip()
+print(json.dumps({"kept": threads.keep_freed_memory(),
+                  "faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0}))
+"""
+
+
+def _heap_probe(defaults: bool) -> dict:
+    env = {**os.environ, "HPGM_MALLOC_DEFAULTS": "1" if defaults else "0"}
+    out = subprocess.run([sys.executable, "-c", _HEAP_PROBE], env=env, cwd=REPO, capture_output=True, text=True,
+                         check=True, timeout=120)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_limit_threads_makes_glibc_keep_freed_arrays_for_reuse():
+    """limit_threads sets glibc's malloc to keep freed multi-MB blocks (keep_freed_memory): a third
+    allocate-touch-free round of 48 MB then costs (almost) no fresh pages, where glibc's defaults
+    unmap or trim them and fault every page in again (~12,000 faults of 4 KiB)."""
+    import ctypes
+    try:
+        assert ctypes.CDLL(None).gnu_get_libc_version
+    except AttributeError:
+        pytest.skip("not glibc: keep_freed_memory leaves the allocator alone")
+    ours, glibc = _heap_probe(defaults=False), _heap_probe(defaults=True)
+    assert ours["kept"] is True and glibc["kept"] is False
+    assert ours["faults"] < 1000 and ours["faults"] < 0.1 * glibc["faults"], (ours, glibc)
