@@ -80,3 +80,33 @@ def test_unknown_variant_is_refused():
     prior = GaussianMixture.from_components([1.0], mean[None], cov[None])
     with pytest.raises(ValueError, match="variant"):
         pgm1_update(prior, _meas(), SENSOR, variant="magic")
+
+
+def test_enkf_and_gate_use_the_predicted_angles_they_are_given():
+    """The PGM-I stage computes h of every particle once and hands it to the gate, the EnKF and the
+    linearity check (``particle_z``): the same rows give the same update as computing h per
+    component, and the given angles are really the ones used (shifted ones move the update)."""
+    from hpgm_ros.filters.gating import innovation_test
+    from hpgm_ros.filters.pgm1 import linearization_error
+
+    rng = np.random.default_rng(5)
+    m1, P = _prior(rng)
+    m2 = m1 + np.array([80.0, 0.0, -40.0, 0.0, 0.0, 0.0])
+    prior = GaussianMixture.from_components([0.6, 0.4], np.stack([m1, m2]), np.stack([P, P]))
+    parts, labels = prior.sample(4000, rng, return_labels=True)
+    meas = _meas()
+    z = SENSOR.predict(parts, meas.t_s)
+    kw = dict(variant="enkf", particles=parts, labels=labels)
+    post, log_l = pgm1_update(prior, meas, SENSOR, **kw)
+    post_z, log_l_z = pgm1_update(prior, meas, SENSOR, **kw, particle_z=z)
+    assert np.allclose(post_z.means, post.means, rtol=1e-12, atol=0) and np.allclose(log_l_z, log_l, rtol=1e-12)
+    g = innovation_test(prior, meas.t_s, meas.z, meas.sigma_rad, SENSOR, parts, labels)
+    g_z = innovation_test(prior, meas.t_s, meas.z, meas.sigma_rad, SENSOR, parts, labels, particle_z=z)
+    assert np.allclose(g_z.d2, g.d2, rtol=1e-12)
+    lin = linearization_error(prior, parts, labels, meas, SENSOR)
+    assert np.allclose(linearization_error(prior, parts, labels, meas, SENSOR, particle_z=z), lin, rtol=1e-12)
+    shifted = z + np.array([0.0, 5.0 * SIG[1]])      # every particle 5 sigma higher in elevation
+    assert not np.allclose(pgm1_update(prior, meas, SENSOR, **kw, particle_z=shifted)[0].means, post.means,
+                           rtol=0, atol=1.0)
+    assert not np.allclose(innovation_test(prior, meas.t_s, meas.z, meas.sigma_rad, SENSOR, parts, labels,
+                                           particle_z=shifted).d2, g.d2, rtol=0.1)

@@ -101,7 +101,8 @@ class GateResult:
 def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.ndarray, sensor: AnglesModel,
                            particles: np.ndarray | None = None,
                            labels: np.ndarray | None = None, *,
-                           site: Site | None = None) -> tuple[np.ndarray, np.ndarray]:
+                           site: Site | None = None,
+                           particle_z: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Predicted measurement Gaussians of every component at ``t_s``.
 
     Parameters
@@ -111,6 +112,8 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
     sigma_rad : (2,) measurement noise of az and el, rad (R = diag(sigma^2)).
     particles, labels : optional (N, 6) propagated particles and their component index.
     site : observing site (None: ``sensor.site``; :meth:`AzElModel.for_site`).
+    particle_z : optional (N, 2) ``sensor.for_site(site).predict(particles, t_s)`` (rad), when the
+        caller has it (the PGM-I stage shares it with the Kalman update); None: computed here.
 
     Returns
     -------
@@ -124,7 +127,7 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
     S = np.empty((K, 2, 2))
     Zp = None
     if particles is not None and labels is not None:
-        Zp = np.atleast_2d(sensor.predict(particles, t_s))            # (N, 2), one vectorised call
+        Zp = np.atleast_2d(sensor.predict(particles, t_s) if particle_z is None else particle_z)   # (N, 2), one call
     for i in range(K):
         sel = None if Zp is None else np.flatnonzero(labels == i)
         if Zp is not None and sel is not None and sel.size >= 3:
@@ -143,15 +146,16 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
 
 def innovation_test(mixture: GaussianMixture, t_s: float, z: np.ndarray, sigma_rad: np.ndarray,
                     sensor: AnglesModel, particles: np.ndarray | None = None,
-                    labels: np.ndarray | None = None, *, site: Site | None = None) -> GateResult:
+                    labels: np.ndarray | None = None, *, site: Site | None = None,
+                    particle_z: np.ndarray | None = None) -> GateResult:
     """Squared Mahalanobis distance of the measurement ``z`` (az, el rad) to every component.
 
     See the module docstring; ``d2`` is inf where a component's prediction is not finite or its
     ``S`` is not positive definite (so such a component never lets an observation through).
-    ``site``: the observing site (None: ``sensor.site``).
+    ``site``: the observing site (None: ``sensor.site``); ``particle_z``: as :func:`predicted_measurements`.
     """
     sensor = sensor.for_site(site)
-    z_hat, S = predicted_measurements(mixture, t_s, sigma_rad, sensor, particles, labels)
+    z_hat, S = predicted_measurements(mixture, t_s, sigma_rad, sensor, particles, labels, particle_z=particle_z)
     nu = np.atleast_2d(sensor.residual(np.asarray(z, dtype=float), z_hat))   # wrapped azimuth
     return GateResult(d2=innovation_d2(nu, S), z_hat=z_hat, S=S, nu=nu)
 

@@ -120,14 +120,14 @@ class EKF:
 
     name = "ekf"
 
-    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None):
+    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None, particle_z=None):
         """(z_hat (2,), Pzz (2, 2) with R, Pxz (6, 2), H (2, 6) or None) of the predicted angles."""
         H = sensor.jacobian(mean, meas.t_s)
         return sensor.predict(mean, meas.t_s), H @ cov @ H.T + R, cov @ H.T, H
 
 
-def _sample_moments(pts, wm, wc, ref_az, xm, meas, sensor, R):
-    Z = _unwrap_about(sensor.predict(pts, meas.t_s), ref_az)
+def _sample_moments(pts, wm, wc, ref_az, xm, meas, sensor, R, Z=None):
+    Z = _unwrap_about(sensor.predict(pts, meas.t_s) if Z is None else Z, ref_az)
     z_hat = wm @ Z
     dz = Z - z_hat
     dx = pts - xm
@@ -141,7 +141,7 @@ class UKF:
     params: UnscentedParams = UnscentedParams()
     name = "ukf"
 
-    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None):
+    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None, particle_z=None):
         sp = sigma_points(mean, cov, self.params)
         ref = float(sensor.predict(mean, meas.t_s)[0])
         return (*_sample_moments(sp.points, sp.wm, sp.wc, ref, mean, meas, sensor, R), None)
@@ -153,14 +153,16 @@ class EnKF:
 
     name = "enkf"
 
-    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None):
+    def moments(self, mean, cov, meas, sensor, R, particles=None, particle_weights=None, particle_z=None):
+        """As :meth:`EKF.moments` from the particles; ``particle_z`` (n, 2): their predicted angles
+        ``sensor.predict(particles, meas.t_s)`` when the caller has them (None: computed here)."""
         if particles is None or particles.shape[0] < 2:
             raise ValueError("the EnKF variant needs the component's particles (>= 2)")
         pts = np.asarray(particles, dtype=float)
         wm = np.full(pts.shape[0], 1.0 / pts.shape[0]) if particle_weights is None else (
             np.asarray(particle_weights, float) / np.sum(particle_weights))
         ref = float(sensor.predict(mean, meas.t_s)[0])
-        return (*_sample_moments(pts, wm, wm, ref, wm @ pts, meas, sensor, R), None)
+        return (*_sample_moments(pts, wm, wm, ref, wm @ pts, meas, sensor, R, particle_z), None)
 
 
 #: the Kalman-type component updates by name
@@ -180,7 +182,8 @@ def kalman_variant(variant) -> "EnKF | EKF | UKF":
 def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasurement, sensor: AnglesModel,
                            variant="ukf", particles: np.ndarray | None = None,
                            particle_weights: np.ndarray | None = None,
-                           ukf_params: tuple[float, float, float] | None = None):
+                           ukf_params: tuple[float, float, float] | None = None,
+                           particle_z: np.ndarray | None = None):
     """Kalman-type update of one Gaussian (ECI km, km/s) with an az/el measurement.
 
     Parameters
@@ -192,6 +195,8 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
     particle_weights : optional (n,) weights of those particles.
     ukf_params : (alpha, beta, kappa) of the unscented transform (``variant="ukf"``; default
         (1, 2, 0)).
+    particle_z : optional (n, 2) predicted angles of ``particles`` (``h`` from ``meas.site`` at
+        ``meas.t_s``, rad; EnKF variant), when the caller has computed them already.
 
     Returns
     -------
@@ -204,7 +209,7 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
     if ukf_params is not None and isinstance(upd, UKF):
         upd = UKF(UnscentedParams(*ukf_params))
     R = np.diag(meas.sigma_rad**2)
-    z_hat, Pzz, Pxz, H = upd.moments(mean, cov, meas, sensor, R, particles, particle_weights)
+    z_hat, Pzz, Pxz, H = upd.moments(mean, cov, meas, sensor, R, particles, particle_weights, particle_z)
     Pzz = 0.5 * (Pzz + Pzz.T)
     nu = sensor.residual(meas.z, z_hat)
     K = np.linalg.solve(Pzz, Pxz.T).T
@@ -220,7 +225,8 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
 
 def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesModel, *, variant="enkf",
                 particles: np.ndarray | None = None, labels: np.ndarray | None = None,
-                particle_weights: np.ndarray | None = None) -> tuple[GaussianMixture, np.ndarray]:
+                particle_weights: np.ndarray | None = None,
+                particle_z: np.ndarray | None = None) -> tuple[GaussianMixture, np.ndarray]:
     """Update every component of ``prior`` (Eq. 11) and the weights (Eq. 10a).
 
     Parameters
@@ -228,6 +234,9 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesM
     prior : prior mixture (ECI km, km/s).
     variant : ``"enkf"`` | ``"ekf"`` | ``"ukf"`` or an :class:`EnKF` / :class:`EKF` / :class:`UKF`.
     particles, labels : (N, 6) propagated particles and their component index (EnKF variant).
+    particle_z : optional (N, 2) predicted angles of ``particles`` (``h`` from ``meas.site`` at
+        ``meas.t_s``, rad), when the caller has them (the innovation gate computes them): the same
+        values the EnKF would compute per component (``h`` is row by row), so the same result.
 
     Returns
     -------
@@ -239,15 +248,16 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesM
     covs = np.empty((K, prior.dim, prior.dim))
     log_l = np.empty(K)
     for i in range(K):
-        pts = pw = None
+        pts = pw = zs = None
         if isinstance(upd, EnKF):
             if particles is None or labels is None:
                 raise ValueError("the EnKF variant needs particles and labels")
             sel = labels == i
             pts = particles[sel]
             pw = None if particle_weights is None else particle_weights[sel]
+            zs = None if particle_z is None else particle_z[sel]
         means[i], covs[i], log_l[i], _, _ = kalman_update_gaussian(prior.means[i], prior.covs[i], meas, sensor,
-                                                                     upd, pts, pw)
+                                                                     upd, pts, pw, particle_z=zs)
     with np.errstate(divide="ignore"):
         log_w = np.log(prior.weights) + log_l  # a zero prior weight stays zero
     if not np.any(np.isfinite(log_w)):
@@ -297,7 +307,8 @@ def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles
 
 
 def linearization_error(mixture: GaussianMixture, particles: np.ndarray, labels: np.ndarray,
-                        meas: AnglesMeasurement, sensor: AnglesModel, min_particles: int = 8) -> np.ndarray:
+                        meas: AnglesMeasurement, sensor: AnglesModel, min_particles: int = 8,
+                        particle_z: np.ndarray | None = None) -> np.ndarray:
     """How far the angles are from linear in the state across each component, in measurement sigmas.
 
     For component i with particles ``X`` (``labels == i``, ECI km, km/s), the whitened predicted
@@ -307,10 +318,11 @@ def linearization_error(mixture: GaussianMixture, particles: np.ndarray, labels:
     above ~1 a Kalman gain (EnKF, EKF or UKF alike) misplaces the component's posterior by more
     than the measurement noise (the mapped particles then miss the observation by many sigma).
     NaN for a component with fewer than ``min_particles`` particles.  Returns (K,).
+    ``particle_z``: ``h(particles)`` (N, 2) when the caller has it (None: computed here).
     """
     sensor = sensor.for_site(meas.site)
     out = np.full(mixture.n_components, np.nan)
-    Zall = sensor.predict(particles, meas.t_s)
+    Zall = sensor.predict(particles, meas.t_s) if particle_z is None else particle_z
     for i in range(mixture.n_components):   # a handful of components; vectorised over their particles
         sel = labels == i
         if np.count_nonzero(sel) < max(min_particles, 8):

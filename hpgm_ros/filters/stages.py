@@ -438,19 +438,21 @@ class PGM1Stage:
         if particles is None:  # pure PGM-I: cluster the uniform prior box (Fig. 12a)
             particles = ens.prior_box.sample(ens.n_particles, rng)
         cr = ens.cluster(particles, rng, self.n_components)
-        gate_d2 = gate_sig = gate_inn = None
+        gate_d2 = gate_sig = gate_inn = zp = None
         if state.particles is not None:  # a predicted mixture exists: innovation gate
+            # h of every particle, once: the gate, the EnKF and the linearity check use the same rows
+            zp = sensor.for_site(meas.site).predict(particles, meas.t_s)
             gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, sensor, particles, cr.labels,
-                                   site=meas.site)
+                                   site=meas.site, particle_z=zp)
             refused = gate_refusal(state, meas.t_s, ctx, self.name, gate.d2_min, n_lost)
             if refused is not None:
                 return refused
             gate_d2, gate_sig, gate_inn = gate.d2_min, gate.sky_sigma_rad, gate.best_innovation()
         post, log_l = pgm1_update(cr.mixture, meas, sensor, variant=self.variant, particles=particles,
-                                  labels=cr.labels)
+                                  labels=cr.labels, particle_z=zp)
         lin = {}
         if self.fallback is not None and math.isfinite(self.max_linearization_error):
-            err = linearization_error(cr.mixture, particles, cr.labels, meas, sensor)
+            err = linearization_error(cr.mixture, particles, cr.labels, meas, sensor, particle_z=zp)
             w = post.weights[: err.size]
             bad = np.nan_to_num(err, nan=0.0) > self.max_linearization_error
             lin = dict(linearization_error=float(np.nanmax(np.where(w > 0, err, np.nan), initial=0.0)),
