@@ -283,7 +283,8 @@ def propagate_particles(state: FilterState, t_s: float, ctx: StepContext) -> tup
     prop = propagate_eci(particles, state.t_s, t_s, ctx.propagator, rtol=ens.rtol, atol=ens.atol,
                          backend=ens.backend)
     n_lost = int(np.count_nonzero(~prop.ok))
-    particles = prop.states_eci[prop.ok]
+    # no copy when none was lost (the same rows, C-contiguous as the copy was)
+    particles = prop.states_eci[prop.ok] if n_lost else np.ascontiguousarray(prop.states_eci)
     if particles.shape[0] < 2 * ens.min_points:
         raise CustodyLost(f"only {particles.shape[0]} particles survived propagation")
     return particles, n_lost
