@@ -23,19 +23,6 @@ thread pays off where a BLAS thread does not.  :func:`limit_threads` sets them t
 run on, at most :data:`MAX_DEFAULT_PROPAGATOR_THREADS` = 2; the commands' ``--propagator-threads
 M``).  Its results do not depend on the thread count (bit for bit).  Processes that are one of
 several workers (``study``'s Dask workers) pass their own count (one thread each).
-
-The C heap is the third process-wide setting :func:`limit_threads` makes (:func:`keep_freed_memory`):
-glibc's ``malloc`` serves every array above its mmap threshold (128 KiB at first, raised
-dynamically to the largest one freed) with a fresh ``mmap`` and gives it back on ``free``, and
-trims the heap's top above 128 KiB of free space; a 10^5-particle state is a 4.8 MB (N, 6) array,
-and the filter makes and drops dozens of them per update, so every update paid for tens of MB of
-fresh pages (page faults and the kernel zeroing them).  Measured on the NRHO pass at 10^5 particles
-(docs/RESULTS.md, "Speed at 10^5 particles: the C heap keeps its pages"): 22,000 page faults and
-0.17 s of system time per pass before, ~13,000 and 0.06 s after, ~0.3-0.4 s less CPU in all.
-Results are unchanged (where an array lives does not change what is computed: the pass's final
-state is bit-identical).  The cost is memory: the heap keeps up to
-:data:`HEAP_TRIM_THRESHOLD_BYTES` of freed space instead of returning it (the process's peak
-stays its peak, it is only not given back between updates).
 """
 from __future__ import annotations
 
@@ -43,8 +30,7 @@ import importlib
 import os
 
 __all__ = ["DEFAULT_BLAS_THREADS", "THREAD_ENV_VARS", "limit_threads", "thread_pools", "propagator_threads",
-           "add_blas_threads_argument", "MAX_DEFAULT_PROPAGATOR_THREADS", "default_propagator_threads",
-           "keep_freed_memory", "HEAP_MMAP_THRESHOLD_BYTES", "HEAP_TRIM_THRESHOLD_BYTES"]
+           "add_blas_threads_argument", "MAX_DEFAULT_PROPAGATOR_THREADS", "default_propagator_threads"]
 
 #: Threads per BLAS / OpenMP pool unless told otherwise (the fast setting, module docstring).
 DEFAULT_BLAS_THREADS = 1
@@ -76,44 +62,6 @@ _POOL_MODULES = ("numpy", "scipy.linalg", "sklearn.cluster")
 
 _limiter = None   # the threadpoolctl controller in force (kept alive for the process's life)
 
-#: glibc ``M_MMAP_THRESHOLD`` set by :func:`keep_freed_memory`: blocks up to this size come from the
-#: heap and are reused after ``free`` (32 MiB, glibc's largest; a 10^5 x 6 state is 4.8 MB).
-HEAP_MMAP_THRESHOLD_BYTES = 32 * 2**20
-#: glibc ``M_TRIM_THRESHOLD`` set by :func:`keep_freed_memory`: free space at the heap's top kept up
-#: to this size instead of being returned to the system (256 MiB).
-HEAP_TRIM_THRESHOLD_BYTES = 256 * 2**20
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3     # glibc's mallopt parameter numbers (malloc.h)
-_heap_kept: bool | None = None                    # keep_freed_memory's outcome (None: not tried)
-
-
-def keep_freed_memory() -> bool:
-    """Make glibc's ``malloc`` keep freed blocks for reuse instead of unmapping them (module
-    docstring): ``mallopt(M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD_BYTES)`` and ``mallopt(M_TRIM_THRESHOLD,
-    HEAP_TRIM_THRESHOLD_BYTES)``, once per process.
-
-    Returns True when both were set; False where the C library is not glibc (musl, macOS,
-    Windows: their allocators have other rules and are left alone) or refused a value.
-    ``HPGM_MALLOC_DEFAULTS=1`` leaves glibc's defaults (False; for measuring the difference).
-    """
-    global _heap_kept
-    if _heap_kept is not None:
-        return _heap_kept
-    _heap_kept = False
-    if os.environ.get("HPGM_MALLOC_DEFAULTS", "").strip() == "1":
-        return False
-    import ctypes
-    try:
-        libc = ctypes.CDLL(None)
-    except OSError:   # pragma: no cover - no C library to ask
-        return False
-    if not hasattr(libc, "gnu_get_libc_version"):   # pragma: no cover - not glibc
-        return False
-    mallopt = libc.mallopt
-    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    _heap_kept = (mallopt(_M_MMAP_THRESHOLD, HEAP_MMAP_THRESHOLD_BYTES) == 1
-                  and mallopt(_M_TRIM_THRESHOLD, HEAP_TRIM_THRESHOLD_BYTES) == 1)
-    return _heap_kept
-
 
 def limit_threads(n: int | None = None, propagator_threads: int | None = None) -> int:
     """Set every BLAS and OpenMP pool of this process (and of its future children) to ``n``
@@ -123,7 +71,7 @@ def limit_threads(n: int | None = None, propagator_threads: int | None = None) -
     their OpenBLAS / OpenMP libraries are loaded) and applies ``threadpoolctl.threadpool_limits(n)``
     for the rest of the process.  The compiled propagator gets ``propagator_threads`` threads
     (default :func:`default_propagator_threads`; :func:`hpgm_ros.astro.dynamics.set_compiled_threads`).
-    Calling it again replaces the limits.  Also :func:`keep_freed_memory` (the C heap, once).
+    Calling it again replaces the limits.
     """
     global _limiter
     n = DEFAULT_BLAS_THREADS if n is None else n
@@ -132,7 +80,6 @@ def limit_threads(n: int | None = None, propagator_threads: int | None = None) -
     from hpgm_ros.astro.dynamics import set_compiled_threads
 
     set_compiled_threads(default_propagator_threads() if propagator_threads is None else propagator_threads)
-    keep_freed_memory()
     for var in THREAD_ENV_VARS:
         os.environ[var] = str(n)
     for name in _POOL_MODULES:
