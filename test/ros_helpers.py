@@ -15,3 +15,21 @@ def spin_until(executor, predicate, timeout: float, step_s: float = 0.02, every=
         if every is not None:
             every()
     return predicate()
+
+
+def spin_until_cpu(executor, predicate, cpu_timeout_s: float, wall_cap_s: float, step_s: float = 0.02,
+                   every=None) -> bool:
+    """Like :func:`spin_until`, with the deadline in this process's CPU time (all threads,
+    ``time.process_time``): ``cpu_timeout_s`` of CPU or ``wall_cap_s`` of wall, whichever comes first.
+
+    For liveness limits on work done in-process (a tracker's worker thread): on a loaded machine the
+    process gets a fraction of a core, so a wall deadline measures the machine, not the code."""
+    cpu_deadline = time.process_time() + cpu_timeout_s
+    wall_deadline = time.monotonic() + wall_cap_s
+    while time.process_time() < cpu_deadline and time.monotonic() < wall_deadline:
+        if predicate():
+            return True
+        executor.spin_once(timeout_sec=step_s)
+        if every is not None:
+            every()
+    return predicate()

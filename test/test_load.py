@@ -23,7 +23,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from ros_helpers import spin_until  # noqa: E402
+from ros_helpers import spin_until, spin_until_cpu  # noqa: E402
 
 from hpgm_ros.astro.constants import ARCSEC_RAD  # noqa: E402
 from hpgm_ros.msg import AnglesObservation, carrier_type, encode_angles_observation  # noqa: E402
@@ -161,11 +161,13 @@ def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_conte
                 if len(tr.history) >= mark and mark not in rss_at:
                     rss_at[mark] = peak[-1]
 
-        t1 = time.monotonic()
-        ok = spin_until(rig.ex, lambda: len(tr.history) >= 1000 and tr.idle, 300.0, every=sample)
-        wall = time.monotonic() - t1
+        t1, c1 = time.monotonic(), time.process_time()
+        # the limit is the process's CPU (the worker runs in this process): ~25 s of it idle; a wall
+        # limit failed at load 5+ (953 of 1000 updates in 300 s of wall), which measured the machine
+        ok = spin_until_cpu(rig.ex, lambda: len(tr.history) >= 1000 and tr.idle, 300.0, 1800.0, every=sample)
+        wall, cpu = time.monotonic() - t1, time.process_time() - c1
         sample()
-        assert ok, f"{len(tr.history)} of 1000 updates in {wall:.0f} s"
+        assert ok, f"{len(tr.history)} of 1000 updates in {wall:.0f} s of wall, {cpu:.0f} s of CPU"
         t_s = np.array([r.info.t_s for r in tr.history])
         assert len(t_s) == 1000 and np.all(np.diff(t_s) > 0)
         np.testing.assert_allclose(t_s, want, rtol=0, atol=1e-6)
@@ -176,7 +178,7 @@ def test_burst_of_1000_is_received_queued_then_all_used_in_epoch_order(ros_conte
         e = sc.truth_eci(t_s[-1]) - tr.history[-1].mean
         nees = float(e @ np.linalg.solve(tr.history[-1].cov, e))
         print(f"\nburst 1000: publish {t_pub:.3f} s, all received and queued in {t_recv:.2f} s "
-              f"(RSS +{grow_queue:.1f} MB); 1000 updates in {wall:.1f} s, update runtime mean "
+              f"(RSS +{grow_queue:.1f} MB); 1000 updates in {wall:.1f} s ({cpu:.1f} s CPU), update runtime mean "
               f"{runtimes.mean():.4f} s (max {runtimes.max():.3f}), RSS {rss0:.0f} -> peak {max(peak):.0f} MB "
               f"(+{grow:.1f}), {slope:.1f} kB/update over updates 500-1000, final NEES {nees:.3g}, "
               f"rejected {tr.n_rejected}, failed {tr.n_failed}")
