@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:51f71c62b4bd957ed0d59828e02a959616271be146132e791c314c69d7b4e6ed",
-    "custom": "v2:25bd95efa12123aebd8ffc2b64fb4ff798d57cfbc0f142064d90d323a018764a",
-    "node-defaults": "v2:3883b3496a3ca1f4cffb204f6ee64c85ce69666d830c4c5fb9083d2bcb69b348",
+    "default": "v2:81296d57572f5cabca0d6bc6ea97c9791129e74e444b68cfd002e887a0946a1f",
+    "custom": "v2:40bc21517396c57ef66d5946cbf83a489782db5fb2a690508dbe45821307fc50",
+    "node-defaults": "v2:21d7fb5982380c560e60859d4ba0f7c6ddd0c28466075c5df48eb349623421da",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

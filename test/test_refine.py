@@ -220,6 +220,16 @@ def test_refits_are_thinned_on_a_long_history():
     thinned = [i.index for i in infos if i.refine_reason.startswith("thinned")]
     assert thinned == [5, 7, 9]              # M = 5, 7, 9: M // 2 = 2, 3, 4 does not divide M
     assert len(st.history) == 9
+    # the first observation after a gap longer than refit_after_gap_s is always tried (a new pass);
+    # the paper NRHO's observations are 2400 s apart: below the default 3 h, above 1800 s
+    assert stage.config.refit_after_gap_s == 10800.0 and np.all(np.diff([o.t_s for o in obs[:9]]) > 1800.0)
+    gap = replace(stage, refit_span=2, config=replace(stage.config, refit_after_gap_s=1800.0))
+    filt.schedule = Schedule((first, (None, gap)))
+    st, rng, infos = filt.initial_state(), np.random.default_rng(4), []
+    for o in obs[:9]:
+        st, info = filt.update(st, o, rng)
+        infos.append(info)
+    assert not [i.index for i in infos if i.refine_reason.startswith("thinned")]
     with pytest.raises(ValueError, match="refit_span"):
         RefineStage(refit_span=0)
 

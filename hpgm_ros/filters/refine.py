@@ -184,6 +184,13 @@ class RefineConfig:
         is one more root start (:func:`find_roots`); every distinct root inside the box (these and
         the other roots the first starts reached) gets a branch of the exact posterior, weighted by
         its mass.  0 = off: only the first root's branch.
+    refit_after_gap_s : a thinned history (:class:`~hpgm_ros.filters.stages.RefineStage`: with 64+
+        observations the fit is tried at every k-th) still tries the fit at the first observation
+        after a gap longer than this (s): the first observation of a new night or pass is the one
+        that adds the most information about the dynamics, and the PGM-I update that stands
+        instead propagated its components across the whole gap (measured on the real Chang'e 5-T1
+        arc: 0.73x the batch posterior after the 24 h gap before its 73rd observation, skipped by
+        the thinning).  One more fit per pass at most.  0 = off (the thinning alone).
     """
 
     min_observations: int = 4
@@ -206,6 +213,7 @@ class RefineConfig:
     particle_check: int = 2000
     particle_max_spread: float = 9.0
     root_search_bins: int = 8
+    refit_after_gap_s: float = 10800.0
 
     def __post_init__(self) -> None:
         if not (self.cover_sigma >= 0.0 and self.cover_min_inflation >= 1.0):
@@ -226,6 +234,8 @@ class RefineConfig:
             raise ValueError("refine particle_check must be >= 0 and particle_max_spread >= 1")
         if not 0.0 < self.root_hpd:   # NaN refused too
             raise ValueError(f"refine root_hpd must be > 0 (>= 1: off), got {self.root_hpd}")
+        if not self.refit_after_gap_s >= 0.0:   # NaN refused too
+            raise ValueError(f"refine refit_after_gap_s must be >= 0 (0: off), got {self.refit_after_gap_s}")
         if self.root_search_bins < 0:
             raise ValueError(f"refine root_search_bins must be >= 0 (0: off), got {self.root_search_bins}")
         if not (self.linearity_tol > 0.0 and self.sigma_scale > 0.0 and self.merge_d2 >= 0.0 and self.lambda0 > 0.0):

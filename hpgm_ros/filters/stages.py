@@ -563,7 +563,8 @@ class RefineStage:
     * *thinning*: with M >= 2 ``refit_span`` observations in the history the fit is tried only
       when M is a multiple of ``M // refit_span`` (``refine_reason`` "thinned"; the inner stage's
       posterior stands in between), so its cost averaged over updates stays that of about
-      ``refit_span`` observations however long the history;
+      ``refit_span`` observations however long the history; and at the first observation after a
+      gap longer than ``config.refit_after_gap_s`` (a new pass: one more fit per pass);
     * *history full*: once the history holds ``config.max_history`` observations, each observation
       pushed out of it is folded into ``FilterState.history_prior``
       (:func:`~hpgm_ros.filters.refine.fold_into_prior`: linearised at the estimate of the time it
@@ -695,7 +696,8 @@ class RefineStage:
         history = (state.history + (measurement,))[-self.config.max_history:]
         m = len(history) + (prior.n_observations if prior is not None else 0)   # every observation seen
         every = m // self.refit_span if m >= 2 * self.refit_span else 1
-        if m % every:
+        new_pass = 0.0 < self.config.refit_after_gap_s < measurement.t_s - state.t_s
+        if m % every and not new_pass:
             return self._standing(new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: "
                                   f"refit every {every}th)"))
         ens, mix = ctx.ensemble, new.mixture
