@@ -48,3 +48,18 @@ def test_bench_filter_and_propagate_json(tmp_path):
     assert passes[0]["propagator"] == doc["default_backend"]
     assert sum(v for k, v in passes[0]["profile_s"].items() if k != "metrics_per_update") \
         == pytest.approx(passes[0]["wall_s"])
+    assert passes[0]["repeats"] == 1 and passes[0]["wall_s_passes"] == [passes[0]["wall_s"]]
+    assert passes[0]["cpu_s_passes"] == [passes[0]["cpu_s"]] and passes[0]["passes_identical"]
+
+
+def test_bench_filter_pass_is_the_median_of_repeats(tmp_path):
+    """The NRHO pass row is the median of ``--repeats`` passes, each from the same generator."""
+    out = tmp_path / "bench.json"
+    rc = main(["bench", "filter", "--sizes", "300", "--repeats", "3", "--json", str(out)])
+    assert rc == 0
+    row = next(r for r in json.loads(out.read_text())["results"] if r["name"] == "nrho_pass_hpgm")
+    walls = row["wall_s_passes"]
+    assert row["repeats"] == 3 and len(walls) == 3 and len(row["cpu_s_passes"]) == 3
+    assert row["wall_s"] == sorted(walls)[1]
+    assert row["cpu_s"] == row["cpu_s_passes"][walls.index(row["wall_s"])]
+    assert row["passes_identical"]

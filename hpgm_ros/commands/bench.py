@@ -380,7 +380,11 @@ def bench_filter(args: argparse.Namespace) -> dict:
     * ``cluster``: k-means++ clustering of the propagated particles before observation 3;
     * ``pgm1_update``: propagation over 40 min + clustering + PGM-I (EnKF-type) update (observation 3);
     * ``nrho_pass_hpgm``: the whole 16-observation first pass with H-PGM through the tracking
-      session (:class:`~hpgm_ros.tracking.session.TrackingSession`, no metrics; one repeat).
+      session (:class:`~hpgm_ros.tracking.session.TrackingSession`, no metrics), run
+      ``--repeats`` times from the same generator: ``wall_s`` / ``cpu_s`` and the profiles are
+      those of the median pass by wall (the lower middle one for an even count),
+      ``wall_s_passes`` / ``cpu_s_passes`` every pass's, ``passes_identical`` whether every
+      pass ended on the same particles and mixture.
 
     Sizes run in increasing order, so each row's ``peak_rss_mb`` (the process's peak so far) is
     the peak of the largest run up to that row.
@@ -429,8 +433,16 @@ def bench_filter(args: argparse.Namespace) -> dict:
             session.close()
             return session
 
-        with StageProfile() as prof:
-            wall, cpu, session = _timed(whole_pass, 1)
+        # the pass ``--repeats`` times (each from the same generator, so the same result), each with
+        # its own stage profile; the row is the median pass by wall (the lower middle one when
+        # the count is even), with every pass's wall and CPU beside it
+        passes = []
+        for _ in range(args.repeats):
+            with StageProfile() as prof:
+                wall, cpu, session = _timed(whole_pass, 1)
+            passes.append((wall, cpu, prof, session))
+        order = sorted(range(len(passes)), key=lambda i: passes[i][0])
+        wall, cpu, prof, session = passes[order[(len(passes) - 1) // 2]]
         st = session.state
         m, P = st.mixture.moment_match()
         e = m - sc.truth_eci(st.t_s)
@@ -443,6 +455,9 @@ def bench_filter(args: argparse.Namespace) -> dict:
         profile = prof.exclusive_s(wall)
         profile["metrics_per_update"] = time.perf_counter() - w0
         results.append({"name": "nrho_pass_hpgm", "particles": n, "wall_s": wall, "cpu_s": cpu,
+                        "repeats": len(passes), "wall_s_passes": [p[0] for p in passes],
+                        "cpu_s_passes": [p[1] for p in passes],
+                        "passes_identical": all(_same_final(p[3].state, st) for p in passes),
                         "peak_rss_mb": _peak_rss_mb(), "n_observations": len(obs),
                         "propagator": filt.config.propagator,
                         "large_n_threshold": filt.config.large_n_threshold,
@@ -459,6 +474,14 @@ def bench_filter(args: argparse.Namespace) -> dict:
     return {"results": results, "time_ratio_1e5_vs_1e4": scaling,
             "filter_profile_s": {f'nrho_pass_hpgm@{r["particles"]}': r["profile_s"]
                                  for r in results if r["name"] == "nrho_pass_hpgm"}}
+
+
+def _same_final(a, b) -> bool:
+    """Whether two filter states hold the same particles, weights and mixture, bit for bit."""
+    if a.t_s != b.t_s or not np.array_equal(a.particles, b.particles):
+        return False
+    ma, mb = a.mixture, b.mixture
+    return all(np.array_equal(getattr(ma, k), getattr(mb, k)) for k in ("weights", "means", "covs"))
 
 
 class StageProfile:
