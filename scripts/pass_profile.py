@@ -19,7 +19,8 @@ To compare two trees under the same load, alternate them with ``PYTHONPATH`` (th
       PYTHONPATH=$PWD nice -n 15 python scripts/pass_profile.py --particles 100000
     done
 
-``--cprofile OUT`` also writes a cProfile of the pass (``python -m pstats OUT``).
+``--cprofile OUT`` also writes a cProfile of the pass (``python -m pstats OUT``); ``--seed S`` runs
+the NRHO scenario of seed S (the bench's is 1).
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--particles", type=int, default=100_000)
     ap.add_argument("--cprofile", metavar="OUT", help="write a cProfile of the pass to OUT")
+    ap.add_argument("--seed", type=int, default=1, help="the NRHO scenario's seed (the bench's: 1)")
     args = ap.parse_args(argv)
 
     from hpgm_ros.threads import limit_threads
@@ -47,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     from hpgm_ros.tracking.session import TrackingSession
 
     n = args.particles
-    sc = build_scenario("nrho", seed=1)
+    sc = build_scenario("nrho", seed=args.seed)
     sensor = AzElModel(sc.site, sc.model)
     obs = sc.observations
     filt = Filter(FilterConfig(method="hpgm", n_particles=n), sensor)
@@ -80,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     digest = hashlib.sha256(np.ascontiguousarray(st.particles).tobytes() + mix.weights.tobytes()
                             + mix.means.tobytes() + mix.covs.tobytes()).hexdigest()
     print(json.dumps({
-        "particles": n, "propagator": filt.config.propagator, "cpu_s": cpu, "wall_s": wall,
+        "particles": n, "seed": args.seed, "propagator": filt.config.propagator, "cpu_s": cpu, "wall_s": wall,
         "profile_cpu_s": stages.exclusive_s(cpu, cpu=True), "profile_s": stages.exclusive_s(wall),
         "calls": dict(stages.calls), "minflt": ru1.ru_minflt - ru0.ru_minflt,
         "stime_s": ru1.ru_stime - ru0.ru_stime,
