@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hpgm_ros.astro.frames import Site
+from hpgm_ros.filters.component_rows import ComponentRows
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurements import wrap_angle
 from hpgm_ros.sensors.protocols import AnglesModel
@@ -102,7 +103,8 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
                            particles: np.ndarray | None = None,
                            labels: np.ndarray | None = None, *,
                            site: Site | None = None,
-                           particle_z: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                           particle_z: np.ndarray | None = None,
+                           rows: ComponentRows | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Predicted measurement Gaussians of every component at ``t_s``.
 
     Parameters
@@ -114,6 +116,8 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
     site : observing site (None: ``sensor.site``; :meth:`AzElModel.for_site`).
     particle_z : optional (N, 2) ``sensor.for_site(site).predict(particles, t_s)`` (rad), when the
         caller has it (the PGM-I stage shares it with the Kalman update); None: computed here.
+    rows : optional :class:`~hpgm_ros.filters.component_rows.ComponentRows` of ``labels`` with
+        ``particle_z``: each component's predicted angles gathered by the caller (the same rows).
 
     Returns
     -------
@@ -126,16 +130,18 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
     z_hat = np.empty((K, 2))
     S = np.empty((K, 2, 2))
     Zp = None
-    if particles is not None and labels is not None:
-        Zp = np.atleast_2d(sensor.predict(particles, t_s) if particle_z is None else particle_z)   # (N, 2), one call
+    if rows is not None and rows.z is not None:
+        Zp = rows.z
+    elif particles is not None and labels is not None:
+        Zall = np.atleast_2d(sensor.predict(particles, t_s) if particle_z is None else particle_z)   # (N, 2), one call
+        Zp = tuple(Zall[np.flatnonzero(labels == i)] for i in range(K))
     for i in range(K):
-        sel = None if Zp is None else np.flatnonzero(labels == i)
-        if Zp is not None and sel is not None and sel.size >= 3:
-            Z = Zp[sel].copy()
+        if Zp is not None and Zp[i].shape[0] >= 3:
+            Z = Zp[i].copy()
             Z[:, 0] = z_mu[i, 0] + wrap_angle(Z[:, 0] - z_mu[i, 0])   # unwrap about the mean's azimuth
             z_hat[i] = Z.mean(axis=0)
             dz = Z - z_hat[i]
-            Pzz = dz.T @ dz / (sel.size - 1)
+            Pzz = dz.T @ dz / (Z.shape[0] - 1)
         else:
             H = sensor.jacobian(mixture.means[i], t_s)
             z_hat[i] = z_mu[i]
@@ -147,15 +153,17 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
 def innovation_test(mixture: GaussianMixture, t_s: float, z: np.ndarray, sigma_rad: np.ndarray,
                     sensor: AnglesModel, particles: np.ndarray | None = None,
                     labels: np.ndarray | None = None, *, site: Site | None = None,
-                    particle_z: np.ndarray | None = None) -> GateResult:
+                    particle_z: np.ndarray | None = None, rows: ComponentRows | None = None) -> GateResult:
     """Squared Mahalanobis distance of the measurement ``z`` (az, el rad) to every component.
 
     See the module docstring; ``d2`` is inf where a component's prediction is not finite or its
     ``S`` is not positive definite (so such a component never lets an observation through).
-    ``site``: the observing site (None: ``sensor.site``); ``particle_z``: as :func:`predicted_measurements`.
+    ``site``: the observing site (None: ``sensor.site``); ``particle_z``, ``rows``: as
+    :func:`predicted_measurements`.
     """
     sensor = sensor.for_site(site)
-    z_hat, S = predicted_measurements(mixture, t_s, sigma_rad, sensor, particles, labels, particle_z=particle_z)
+    z_hat, S = predicted_measurements(mixture, t_s, sigma_rad, sensor, particles, labels, particle_z=particle_z,
+                                      rows=rows)
     nu = np.atleast_2d(sensor.residual(np.asarray(z, dtype=float), z_hat))   # wrapped azimuth
     return GateResult(d2=innovation_d2(nu, S), z_hat=z_hat, S=S, nu=nu)
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hpgm_ros.filters.component_rows import ComponentRows
 from hpgm_ros.filters.faults import CustodyLost
 from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points
@@ -226,7 +227,8 @@ def kalman_update_gaussian(mean: np.ndarray, cov: np.ndarray, meas: AnglesMeasur
 def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesModel, *, variant="enkf",
                 particles: np.ndarray | None = None, labels: np.ndarray | None = None,
                 particle_weights: np.ndarray | None = None,
-                particle_z: np.ndarray | None = None) -> tuple[GaussianMixture, np.ndarray]:
+                particle_z: np.ndarray | None = None,
+                rows: ComponentRows | None = None) -> tuple[GaussianMixture, np.ndarray]:
     """Update every component of ``prior`` (Eq. 11) and the weights (Eq. 10a).
 
     Parameters
@@ -237,6 +239,8 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesM
     particle_z : optional (N, 2) predicted angles of ``particles`` (``h`` from ``meas.site`` at
         ``meas.t_s``, rad), when the caller has them (the innovation gate computes them): the same
         values the EnKF would compute per component (``h`` is row by row), so the same result.
+    rows : optional :class:`~hpgm_ros.filters.component_rows.ComponentRows` of ``labels`` (with
+        ``particle_z`` when that is given): each component's rows gathered by the caller once.
 
     Returns
     -------
@@ -252,10 +256,15 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesM
         if isinstance(upd, EnKF):
             if particles is None or labels is None:
                 raise ValueError("the EnKF variant needs particles and labels")
-            sel = labels == i
-            pts = particles[sel]
-            pw = None if particle_weights is None else particle_weights[sel]
-            zs = None if particle_z is None else particle_z[sel]
+            if rows is not None and (particle_z is None or rows.z is not None):
+                pts = rows.particles[i]
+                pw = None if particle_weights is None else particle_weights[rows.index[i]]
+                zs = None if particle_z is None or rows.z is None else rows.z[i]
+            else:
+                sel = labels == i
+                pts = particles[sel]
+                pw = None if particle_weights is None else particle_weights[sel]
+                zs = None if particle_z is None else particle_z[sel]
         means[i], covs[i], log_l[i], _, _ = kalman_update_gaussian(prior.means[i], prior.covs[i], meas, sensor,
                                                                      upd, pts, pw, particle_z=zs)
     with np.errstate(divide="ignore"):
@@ -269,7 +278,8 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesM
 
 
 def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles: np.ndarray,
-                        labels: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+                        labels: np.ndarray, n: int, rng: np.random.Generator,
+                        rows: ComponentRows | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Posterior particles of a PGM-I update by mapping each component's own particles.
 
     Component i's particles ``x`` (ECI km, km/s; ``labels == i``) are moved by the affine map
@@ -285,6 +295,9 @@ def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles
     still ~1e5 km long along the line of sight that error compounds over many closely spaced
     updates into a collapsed, wrong estimate (``scripts/dense_consistency.py``).
 
+    ``rows``: optional :class:`~hpgm_ros.filters.component_rows.ComponentRows` of ``labels``
+    (each component's particles gathered by the caller; the same rows, so the same result).
+
     Returns
     -------
     (n, 6) particles, (n,) int component labels.
@@ -294,7 +307,7 @@ def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles
     for i, c in enumerate(counts):
         if c == 0:
             continue
-        X = particles[labels == i]
+        X = particles[labels == i] if rows is None else rows.particles[i]
         Y = np.linalg.solve(prior.chol[i], (X - prior.means[i]).T).T @ post.chol[i].T + post.means[i]
         if c <= Y.shape[0]:
             Y = Y[rng.choice(Y.shape[0], size=c, replace=False)]
@@ -308,7 +321,8 @@ def transform_particles(prior: GaussianMixture, post: GaussianMixture, particles
 
 def linearization_error(mixture: GaussianMixture, particles: np.ndarray, labels: np.ndarray,
                         meas: AnglesMeasurement, sensor: AnglesModel, min_particles: int = 8,
-                        particle_z: np.ndarray | None = None) -> np.ndarray:
+                        particle_z: np.ndarray | None = None,
+                        rows: ComponentRows | None = None) -> np.ndarray:
     """How far the angles are from linear in the state across each component, in measurement sigmas.
 
     For component i with particles ``X`` (``labels == i``, ECI km, km/s), the whitened predicted
@@ -318,18 +332,26 @@ def linearization_error(mixture: GaussianMixture, particles: np.ndarray, labels:
     above ~1 a Kalman gain (EnKF, EKF or UKF alike) misplaces the component's posterior by more
     than the measurement noise (the mapped particles then miss the observation by many sigma).
     NaN for a component with fewer than ``min_particles`` particles.  Returns (K,).
-    ``particle_z``: ``h(particles)`` (N, 2) when the caller has it (None: computed here).
+    ``particle_z``: ``h(particles)`` (N, 2) when the caller has it (None: computed here);
+    ``rows``: optional :class:`~hpgm_ros.filters.component_rows.ComponentRows` of ``labels`` with
+    those angles (each component's rows gathered by the caller; the same rows, the same result).
     """
     sensor = sensor.for_site(meas.site)
     out = np.full(mixture.n_components, np.nan)
-    Zall = sensor.predict(particles, meas.t_s) if particle_z is None else particle_z
+    shared = rows is not None and rows.z is not None
+    Zall = None if shared else (sensor.predict(particles, meas.t_s) if particle_z is None else particle_z)
     for i in range(mixture.n_components):   # a handful of components; vectorised over their particles
-        sel = labels == i
-        if np.count_nonzero(sel) < max(min_particles, 8):
+        if shared:
+            assert rows is not None and rows.z is not None
+            X, Zi = rows.particles[i], rows.z[i]
+        else:
+            assert Zall is not None
+            sel = labels == i
+            X, Zi = particles[sel], Zall[sel]
+        if X.shape[0] < max(min_particles, 8):
             continue
-        X = particles[sel]
         ref = float(sensor.predict(mixture.means[i], meas.t_s)[0])
-        Z = _unwrap_about(Zall[sel], ref) / meas.sigma_rad
+        Z = _unwrap_about(Zi, ref) / meas.sigma_rad
         dX = X - X.mean(axis=0)
         dZ = Z - Z.mean(axis=0)
         s = np.sqrt(np.clip(np.einsum("na,na->a", dX, dX), 1e-300, None))   # column scaling: km vs km/s

@@ -45,6 +45,7 @@ from scipy.special import logsumexp
 from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.astro.protocols import DynamicsModel
 from hpgm_ros.filters.clustering import cluster_particles
+from hpgm_ros.filters.component_rows import ComponentRows
 from hpgm_ros.filters.faults import BoundsInconsistent, CustodyLost
 from hpgm_ros.filters.gating import gate_threshold, innovation_test
 from hpgm_ros.filters.kfpgm import KFPGMConfig, kinematic_fit_iod
@@ -443,17 +444,20 @@ class PGM1Stage:
         if state.particles is not None:  # a predicted mixture exists: innovation gate
             # h of every particle, once: the gate, the EnKF and the linearity check use the same rows
             zp = sensor.for_site(meas.site).predict(particles, meas.t_s)
+        # each component's particles (and angles) gathered once for the gate, EnKF, check, transform
+        rows = ComponentRows(cr.labels, cr.mixture.n_components, particles, zp)
+        if zp is not None:
             gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, sensor, particles, cr.labels,
-                                   site=meas.site, particle_z=zp)
+                                   site=meas.site, particle_z=zp, rows=rows)
             refused = gate_refusal(state, meas.t_s, ctx, self.name, gate.d2_min, n_lost)
             if refused is not None:
                 return refused
             gate_d2, gate_sig, gate_inn = gate.d2_min, gate.sky_sigma_rad, gate.best_innovation()
         post, log_l = pgm1_update(cr.mixture, meas, sensor, variant=self.variant, particles=particles,
-                                  labels=cr.labels, particle_z=zp)
+                                  labels=cr.labels, particle_z=zp, rows=rows)
         lin = {}
         if self.fallback is not None and math.isfinite(self.max_linearization_error):
-            err = linearization_error(cr.mixture, particles, cr.labels, meas, sensor, particle_z=zp)
+            err = linearization_error(cr.mixture, particles, cr.labels, meas, sensor, particle_z=zp, rows=rows)
             w = post.weights[: err.size]
             bad = np.nan_to_num(err, nan=0.0) > self.max_linearization_error
             lin = dict(linearization_error=float(np.nanmax(np.where(w > 0, err, np.nan), initial=0.0)),
@@ -463,7 +467,7 @@ class PGM1Stage:
                                                  gate_sigma_rad=gate_sig, gate_innovation=gate_inn, **lin)
         if self.posterior == "transform":
             new_particles, labels = transform_particles(cr.mixture, post, particles, cr.labels,
-                                                        ens.n_particles, rng)
+                                                        ens.n_particles, rng, rows=rows)
         else:
             new_particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
         with np.errstate(divide="ignore"):
