@@ -29,8 +29,8 @@ whichever is nearer).  The second range's is the equal mixture of ``~rho^2`` on 
 rho_max_km]`` and of the range whose mean speed ``|r_2 - r_1| / (t_2 - t_1)`` is log-uniform on
 ``speed_km_s``: the ``rho^2`` halves draw where the box's mass is (fast, far states: measured on the
 L2, a median speed of 22 km/s), the others every decade of range and of speed, the slow states a
-cislunar object is in (the truth of the paper's L2 at the 1e-3 quantile of the exact posterior's
-speed), with small weights.  A draw outside the ranges' limits gets no weight (the proposal's mass there is lost, the weights
+cislunar object is in (the truth of the paper's L2 at the 1.4e-4 - 7.4e-4 quantile of the exact
+posterior's speed), with small weights.  A draw outside the ranges' limits gets no weight (the proposal's mass there is lost, the weights
 stay those of the target where it is drawn).  A draw whose Gauss-Newton iteration hits a body or a
 singular step is dropped: on the L2 (seed 11, 3,000 draws) 21 % of the draws inside the limits,
 carrying 3 % of the pool's mass by the straight-line weight ``rho_1^2 rho_2^2 / q`` (half of them
