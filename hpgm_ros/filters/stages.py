@@ -283,7 +283,8 @@ def propagate_particles(state: FilterState, t_s: float, ctx: StepContext) -> tup
     prop = propagate_eci(particles, state.t_s, t_s, ctx.propagator, rtol=ens.rtol, atol=ens.atol,
                          backend=ens.backend)
     n_lost = int(np.count_nonzero(~prop.ok))
-    particles = prop.states_eci[prop.ok]
+    # no copy when none was lost (the same rows, C-contiguous as the copy was)
+    particles = prop.states_eci[prop.ok] if n_lost else np.ascontiguousarray(prop.states_eci)
     if particles.shape[0] < 2 * ens.min_points:
         raise CustodyLost(f"only {particles.shape[0]} particles survived propagation")
     return particles, n_lost
@@ -438,19 +439,21 @@ class PGM1Stage:
         if particles is None:  # pure PGM-I: cluster the uniform prior box (Fig. 12a)
             particles = ens.prior_box.sample(ens.n_particles, rng)
         cr = ens.cluster(particles, rng, self.n_components)
-        gate_d2 = gate_sig = gate_inn = None
+        gate_d2 = gate_sig = gate_inn = zp = None
         if state.particles is not None:  # a predicted mixture exists: innovation gate
+            # h of every particle, once: the gate, the EnKF and the linearity check use the same rows
+            zp = sensor.for_site(meas.site).predict(particles, meas.t_s)
             gate = innovation_test(cr.mixture, meas.t_s, meas.z, meas.sigma_rad, sensor, particles, cr.labels,
-                                   site=meas.site)
+                                   site=meas.site, particle_z=zp)
             refused = gate_refusal(state, meas.t_s, ctx, self.name, gate.d2_min, n_lost)
             if refused is not None:
                 return refused
             gate_d2, gate_sig, gate_inn = gate.d2_min, gate.sky_sigma_rad, gate.best_innovation()
         post, log_l = pgm1_update(cr.mixture, meas, sensor, variant=self.variant, particles=particles,
-                                  labels=cr.labels)
+                                  labels=cr.labels, particle_z=zp)
         lin = {}
         if self.fallback is not None and math.isfinite(self.max_linearization_error):
-            err = linearization_error(cr.mixture, particles, cr.labels, meas, sensor)
+            err = linearization_error(cr.mixture, particles, cr.labels, meas, sensor, particle_z=zp)
             w = post.weights[: err.size]
             bad = np.nan_to_num(err, nan=0.0) > self.max_linearization_error
             lin = dict(linearization_error=float(np.nanmax(np.where(w > 0, err, np.nan), initial=0.0)),
@@ -563,7 +566,8 @@ class RefineStage:
     * *thinning*: with M >= 2 ``refit_span`` observations in the history the fit is tried only
       when M is a multiple of ``M // refit_span`` (``refine_reason`` "thinned"; the inner stage's
       posterior stands in between), so its cost averaged over updates stays that of about
-      ``refit_span`` observations however long the history;
+      ``refit_span`` observations however long the history; and at the first observation after a
+      gap longer than ``config.refit_after_gap_s`` (a new pass: one more fit per pass);
     * *history full*: once the history holds ``config.max_history`` observations, each observation
       pushed out of it is folded into ``FilterState.history_prior``
       (:func:`~hpgm_ros.filters.refine.fold_into_prior`: linearised at the estimate of the time it
@@ -695,7 +699,8 @@ class RefineStage:
         history = (state.history + (measurement,))[-self.config.max_history:]
         m = len(history) + (prior.n_observations if prior is not None else 0)   # every observation seen
         every = m // self.refit_span if m >= 2 * self.refit_span else 1
-        if m % every:
+        new_pass = 0.0 < self.config.refit_after_gap_s < measurement.t_s - state.t_s
+        if m % every and not new_pass:
             return self._standing(new, replace(info, refined=False, refine_reason=f"thinned ({m} observations: "
                                   f"refit every {every}th)"))
         ens, mix = ctx.ensemble, new.mixture
