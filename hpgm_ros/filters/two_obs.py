@@ -25,19 +25,19 @@ is ``1_box |det dx(t_1)/dx_2| / (q(rho_1*) q(rho_2*) |det dg/dx_2|)`` (up to a c
 The first range's proposal is the equal mixture of a log-uniform density and one proportional to
 ``rho^2`` (the volume a uniform prior puts along a line of sight) on ``[rho_min_km, rho_max]``
 (``rho_max``: ``rho_max_km`` or where the first line of sight leaves the box's position range,
-whichever is nearer).  The second range's is the equal mixture of ``~rho^2`` on ``[rho_min_km,
+whichever is nearer). The second range's is the equal mixture of ``~rho^2`` on ``[rho_min_km,
 rho_max_km]`` and of the range whose mean speed ``|r_2 - r_1| / (t_2 - t_1)`` is log-uniform on
 ``speed_km_s``: the ``rho^2`` halves draw where the box's mass is (fast, far states: measured on the
 L2, a median speed of 22 km/s), the others every decade of range and of speed, the slow states a
 cislunar object is in (the truth of the paper's L2 at the 1.4e-4 - 7.4e-4 quantile of the exact
-posterior's speed), with small weights.  A draw outside the ranges' limits gets no weight (the proposal's mass there is lost, the weights
-stay those of the target where it is drawn).  A draw whose Gauss-Newton iteration hits a body or a
-singular step is dropped: on the L2 (seed 11, 3,000 draws) 21 % of the draws inside the limits,
-carrying 3 % of the pool's mass by the straight-line weight ``rho_1^2 rho_2^2 / q`` (half of them
-below 4,300 km of first range, slow draws whose straight-line start falls into the Earth), so the
-pool is exact up to that share (``solved``).  Each draw's proposal is
-evaluated at the ranges it aimed at; solved draws meet them and ``-n`` to ``_SOLVED`` (whitened
-residual, relative range).
+posterior's speed), with small weights. A draw outside the ranges' limits gets no weight (the
+proposal's mass there is lost, the weights stay those of the target where it is drawn). A draw whose
+Gauss-Newton iteration hits a body or a singular step is dropped: on the L2 (seed 11, 3,000 draws)
+21 % of the draws inside the limits, carrying 3 % of the pool's mass by the straight-line weight
+``rho_1^2 rho_2^2 / q`` (half of them below 4,300 km of first range, slow draws whose straight-line
+start falls into the Earth), so the pool is exact up to that share (``solved``). Each draw's
+proposal is evaluated at the ranges it aimed at; solved draws meet them and ``-n`` to ``_SOLVED``
+(whitened residual, relative range).
 """
 from __future__ import annotations
 
@@ -64,8 +64,9 @@ _SOLVED = 1e-6
 class SheetPosterior:
     """:func:`two_observation_posterior`: the weighted ``pool`` (P, 6) of ECI states (km, km/s) at
     the second observation's epoch with normalised ``weights`` (P,) (None: no pool, ``reason`` says
-    why), the share of the draws ``solved``, the pool's effective sample size ``ess`` and the
-    share of the draws whose state at the first epoch lies inside the box (``inside``)."""
+    why), the share ``solved`` of the draws inside the ranges' limits that were solved, the pool's
+    effective sample size ``ess`` and the share of those draws whose state at the first epoch lies
+    inside the box (``inside``)."""
 
     pool: np.ndarray | None
     weights: np.ndarray | None
