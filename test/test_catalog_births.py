@@ -554,3 +554,62 @@ def test_an_alarm_no_detection_explains_leaves_the_monitors_reaction():
     (tr,) = mgr.live()
     assert mgr.n_alarms_tested == 1 and mgr.n_alarms_explained == 0 and not tr.events
     assert len(tr.estimator.ms) == 9 and mgr.n_detections_released == 0
+
+
+def test_the_audit_posterior_is_the_detections_least_squares_fit_whatever_the_filters_covariance():
+    """``detections_posterior`` from a filter covariance 2x the exact least-squares one and a mean
+    off by that extra spread: the least-squares fit of the detections (mean and covariance, within
+    the weak prior's 1 %), so each deleted residual is the brute-force refit's; and on 400 random
+    linear audits of one object's 9 detections with that wider covariance, the filter's covariance
+    splits tracks (the over-correction) and the detections' own posterior splits none, while a
+    foreign detection 11.4 sigma off is still released (alone) in nearly every case."""
+    from hpgm_ros.tracking.tracks import detections_posterior, edited_d2, residual_d2
+
+    rng = np.random.default_rng(3)
+    n, c = 9, 2.0
+    H = rng.normal(size=(n, 2, 6))
+    z = H @ rng.normal(size=6) + rng.normal(size=(n, 2))
+
+    def fit(idx):
+        A = np.eye(6) * 1e-6 + sum(H[j].T @ H[j] for j in idx)
+        P = np.linalg.inv(A)
+        return P @ sum(H[j].T @ z[j] for j in idx), P
+
+    x_ls, P_ls = fit(range(n))
+    x_f = x_ls + rng.multivariate_normal(np.zeros(6), (c - 1.0) * P_ls)
+    held = np.ones(n, dtype=bool)
+    r2, P2 = detections_posterior(z - H @ x_f, H, c * P_ls, held)
+    np.testing.assert_allclose(r2, z - H @ x_ls, atol=0.02)
+    np.testing.assert_allclose(np.diag(P2) / np.diag(P_ls), 1.0, atol=0.011)
+    got = residual_d2(r2, H, P2, held)
+    r4, P4 = detections_posterior(z - H @ x_f, H, c * P_ls, held, prior_inflation=1e4)
+    exact = residual_d2(r4, H, P4, held)
+    for j in range(n):
+        xj, Pj = fit([k for k in range(n) if k != j])
+        e = z[j] - H[j] @ xj
+        want = e @ np.linalg.solve(np.eye(2) + H[j] @ Pj @ H[j].T, e)
+        assert got[j] == pytest.approx(want, rel=0.05, abs=0.01)   # the weak prior's share
+        assert exact[j] == pytest.approx(want, rel=1e-3, abs=1e-4)   # a weaker one: the identity
+
+    limit = -2.0 * np.log(1e-6)
+
+    def splits(exact, foreign):
+        out = []
+        for _ in range(400):
+            Hk = rng.normal(size=(n, 2, 6))
+            zk = Hk @ rng.normal(size=6) + rng.normal(size=(n, 2))
+            if foreign:
+                zk[0] += np.array([9.0, -7.0])
+            P = np.linalg.inv(np.eye(6) * 1e-6 + np.einsum("nai,naj->ij", Hk, Hk))
+            r, Pf = zk - Hk @ (P @ np.einsum("nai,na->i", Hk, zk)), c * P
+            if exact:
+                r, Pf = detections_posterior(r, Hk, Pf, held)
+            d2 = edited_d2(r, Hk, Pf, held, limit, n // 3 + 1)
+            bad = set(np.flatnonzero(d2 > limit).tolist())
+            out.append(bad if 0 < len(bad) <= n // 3 else set())
+        return out
+
+    assert sum(bool(b) for b in splits(False, False)) >= 5   # over-corrected: own detections released
+    assert sum(bool(b) for b in splits(True, False)) == 0
+    released = splits(True, True)
+    assert sum(b == {0} for b in released) >= 390 and not any(b - {0} for b in released)

@@ -260,15 +260,21 @@ def test_births_from_the_queue_and_their_catch_up_on_workers_give_the_serial_cat
     assert len(mine) == sum(len(b[2]) for b in batches) and all(mine)   # every update computed on a worker
 
 
-def test_a_real_tracks_alarm_and_audit_statistics_refuse_a_foreign_detection_only(tmp_path):
+def test_a_real_tracks_alarm_and_audit_statistics_refuse_a_foreign_detection_only(tmp_path, monkeypatch):
     """One object seen from 3 sites (hpgm-refine, 300 particles): against its posterior, the deleted
     residuals of its own detections and the predictive d2 of its next one stay below the chi-square(2)
     quantile of 1 - 1e-6 (27.6), a next detection 30 arcsec off does not; the alarm's test is spent
-    once.  After a restart (``state_dir``) the confirmed track holds its detections again (its
-    session's refinement history), so its audits go on."""
+    once.  A detection at the estimate's own epoch from another site, the alarm's (so not fused into
+    the posterior before it), is tested as a new one, not as held in.  After a restart (``state_dir``)
+    the confirmed track holds its detections again (its session's refinement history), so its audits
+    go on."""
+    from hpgm_ros.astro.propagation import propagate_eci
+    from hpgm_ros.sensors.measurement import AnglesMeasurement
+    from hpgm_ros.sensors.measurements import AzElModel
+
     model = FrameModel()
     table = load_sites(3)
-    batches, _ = load_batches(1, table, 60.0, 4, 1, model)
+    batches, x0 = load_batches(1, table, 60.0, 4, 1, model)
     cfg = build_config("hpgm-refine", PARTICLES, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
     ccfg = CatalogConfig(manager=TrackManagerConfig(min_elevation_deg=-90.0))
 
@@ -290,11 +296,36 @@ def test_a_real_tracks_alarm_and_audit_statistics_refuse_a_foreign_detection_onl
         nxt = batches[-1][2][0]
         far = replace(nxt, z=nxt.z + np.array([0.0, 30.0 / 206264.806]))
         for m, refused in ((nxt, False), (far, True)):
-            est._alarm_prior = est.state   # as after an update at which the monitor raised process noise
+            # as after an update with m at which the monitor raised process noise
+            est._alarm_prior, est._alarm_measurement = est.state, m
             assert est.take_alarm()
             d2 = est.alarm_d2(list(tr.measurements) + [m], limit=limit, max_out=3)
             assert d2 is not None and bool(d2[-1] > limit) is refused and np.all(~(d2[:-1] > limit))
             assert not est.take_alarm() and est.alarm_d2(tr.measurements) is None   # spent
+        # the alarm's detection at the estimate's epoch from another site: not held in (it was not fused)
+        last = tr.measurements[-1]
+        assert last.t_s == est.state.t_s
+        other = next(s for s in table.values() if s != last.site)
+        xt = propagate_eci(x0, 0.0, last.t_s, model).states_eci
+        z = AzElModel(other, model).predict(xt, last.t_s)[0]
+        same = AnglesMeasurement(last.t_s, z, last.sigma_rad, site=other)
+        seen = []
+        real = type(est)._d2_against
+
+        def spy(self, mean, cov, t_s, ms, held_in, *args):
+            seen.append(np.array(held_in))
+            return real(self, mean, cov, t_s, ms, held_in, *args)
+
+        monkeypatch.setattr(type(est), "_d2_against", spy)
+        got = []
+        for m in (same, replace(same, t_s=last.t_s + 1e-6)):   # the same, an instant after the estimate
+            est._alarm_prior, est._alarm_measurement = est.state, m
+            got.append(est.alarm_d2(list(tr.measurements) + [m], limit=limit, max_out=3))
+        monkeypatch.undo()
+        n = len(tr.measurements)
+        assert [h.tolist() for h in seen] == [[True] * n + [False]] * 2
+        assert got[0] is not None and got[1] is not None and np.all(~(got[0] > limit))
+        np.testing.assert_allclose(got[0], got[1], rtol=1e-3, atol=1e-3)
         epochs = [m.t_s for m in tr.measurements]
         sites = [m.site for m in tr.measurements]
         audited = tr.audited

@@ -60,7 +60,9 @@ first update is PGM-II from the prior box: the initiation no Kalman tracker can 
 * **Audits** (``audit_at``: at 6 and 12 detections of a confirmed track): each detection's
   *deleted residual* against the track's own posterior carried back to its epoch (``audit_d2`` of
   the estimator, :func:`residual_d2`: the moment-matched mean's whitened residual r against
-  I - J P J^T, i.e. what the posterior of the other detections predicts for it), edited one at a
+  I - J P J^T, i.e. what the posterior of the other detections predicts for it, with P and the mean
+  those of the detections' own least-squares fit, :func:`detections_posterior`, not the filter's
+  deliberately wider covariance, against which the identity over-corrects), edited one at a
   time (:func:`edited_d2`: the worst removed from the posterior, the others tested again); a
   detection beyond the chi-square(2) quantile of 1 - ``audit_probability`` (27.6 for 1e-6) is
   another object's.  When such detections are a minority (at most a third, 3 others left) the track
@@ -137,7 +139,8 @@ from hpgm_ros.tracking.parallel import SerialExecutor, generator_at
 from hpgm_ros.tracking.session import SessionConfig, StepResult, TrackingSession
 
 __all__ = ["TRACK_STATUSES", "TrackEstimator", "TrackManagerConfig", "Track", "BatchReport", "PendingBatch", "TrackManager",
-           "SessionTrack", "predicted_measurement_of", "compute_prediction", "compute_update", "residual_d2"]
+           "SessionTrack", "predicted_measurement_of", "compute_prediction", "compute_update", "residual_d2",
+           "edited_d2", "detections_posterior"]
 
 TRACK_STATUSES = ("tentative", "confirmed", "deleted")
 #: a track's seed children: 0 the filter's stream, 1 the prediction's, 2 the recovery stream
@@ -1123,6 +1126,46 @@ def residual_d2(r: np.ndarray, J: np.ndarray, P: np.ndarray, held_in: np.ndarray
     return out
 
 
+#: the audit's weak prior: the filter's own covariance times this (variance; 10x its sigma), centred on its
+#: mean.  It only regularises directions the detections do not observe; the detections' information
+#: counted twice (they are in the filter's covariance too) makes the audit's covariance at most
+#: 1 / AUDIT_PRIOR_INFLATION smaller than the exact least-squares one: the safe side (a smaller d2)
+AUDIT_PRIOR_INFLATION = 100.0
+
+
+def detections_posterior(r: np.ndarray, J: np.ndarray, P: np.ndarray, held_in: np.ndarray,
+                         prior_inflation: float = AUDIT_PRIOR_INFLATION) -> tuple[np.ndarray, np.ndarray]:
+    """The information posterior of the detections a track holds, for its audits: ``(r', P')``.
+
+    ``r`` (n, 2), ``J`` (n, 2, 6): whitened residuals and Jacobians of the filter's mean (as in
+    :func:`residual_d2`); ``P`` (6, 6): the filter's covariance (ECI km, km/s); ``held_in`` (n,): the
+    detections it fused.  The filter's ``P`` is deliberately wider than those detections' information
+    (the refinement's covering and widening), and :func:`residual_d2`'s leave-one-out identity holds
+    only for the exact least-squares posterior: with ``c`` P it over-corrects (false splits 0.1-0.3 %
+    per audit at c = 1.25, 1-6 % at c = 2 on a linear Monte Carlo, docs/CATALOG.md).  So the audit's
+    covariance is built from the held detections' own Jacobians, ``P' = (W^-1 + sum J^T J)^-1``
+    with the weak prior ``W = prior_inflation P`` about the filter's mean, and the mean is moved by
+    one Gauss-Newton step ``dx = P' sum J^T r`` (``r' = r - J dx`` for every detection): for a linear
+    model exactly the least-squares fit of the held detections (with that prior), so each held
+    detection's deleted residual against ``(r', P')`` is the refit without it.  Computed in the
+    coordinates ``x = L y`` (``P = L L^T``), where the prior is ``I / prior_inflation``: no inversion of
+    a covariance spanning km and mm/s."""
+    r = np.asarray(r, dtype=float)
+    J = np.asarray(J, dtype=float)
+    held = np.asarray(held_in, dtype=bool)
+    P = 0.5 * (np.asarray(P, dtype=float) + np.asarray(P, dtype=float).T)
+    w, V = np.linalg.eigh(P)
+    w = np.maximum(w, max(float(w[-1]), 0.0) * 1e-15)
+    L = V * np.sqrt(w)
+    Jy = J[held] @ L                                                   # (k, 2, 6)
+    A = np.eye(6) / float(prior_inflation) + np.einsum("kai,kaj->ij", Jy, Jy)
+    A = 0.5 * (A + A.T)
+    Ai = np.linalg.inv(A)
+    dy = Ai @ np.einsum("kai,ka->i", Jy, r[held])
+    P_a = L @ Ai @ L.T
+    return r - J @ (L @ dy), 0.5 * (P_a + P_a.T)
+
+
 def edited_d2(r: np.ndarray, J: np.ndarray, P: np.ndarray, held_in: np.ndarray, limit: float,
               max_out: int) -> np.ndarray:
     """:func:`residual_d2` with the orbit determination analyst's editing, one detection at a time: the
@@ -1159,6 +1202,10 @@ def edited_d2(r: np.ndarray, J: np.ndarray, P: np.ndarray, held_in: np.ndarray, 
         d2 = residual_d2(r, J, P, held)
     out = np.where(active, d2, removed)
     return out
+
+
+def _same_measurement(a: AnglesMeasurement, b: AnglesMeasurement) -> bool:
+    return a is b or (a.t_s == b.t_s and a.kind == b.kind and a.site == b.site and np.array_equal(a.z, b.z))
 
 
 def predicted_measurement_of(filt: Filter, st: FilterState, t_s: float, site: Site | None,
@@ -1275,6 +1322,11 @@ class SessionTrack:
         self._primed_prediction: tuple | None = None
         #: the estimate before an update at which the monitor raised process noise (``take_alarm``)
         self._alarm_prior: FilterState | None = None
+        #: the detection of that update (the first one ``_alarm_prior`` did not fuse)
+        self._alarm_measurement: AnglesMeasurement | None = None
+        #: audits against the detections' own least-squares posterior (:func:`detections_posterior`);
+        #: False: against the filter's covariance, as before
+        self.audit_exact = True
         #: set by the manager: only a confirmed track may run Gaussian-mode updates
         self.confirmed = False
         #: set by the manager: its executor takes Gaussian-mode work too (``ResidentExecutor.farm_gaussian``)
@@ -1315,6 +1367,7 @@ class SessionTrack:
             used = r.outcome == "updated" and abs(r.t_s - float(measurement.t_s)) <= 1e-9
         if used and quiet and s.monitor.q_km2_s3 > 0.0 and self.confirmed:
             self._alarm_prior = before   # the monitor's alarm raised process noise at this update
+            self._alarm_measurement = measurement
         return receipt.accepted and used
 
     def _gaussian_allowed(self, filt: GaussianModeFilter) -> bool:
@@ -1387,16 +1440,21 @@ class SessionTrack:
         deleted residual's d2 against the current posterior carried back to its epoch
         (:func:`residual_d2`: what the posterior of the *other* detections predicts for it, chi-square(2)
         for a detection of this object); with ``limit``, edited one at a time (:func:`edited_d2`, at
-        most ``max_out`` removed).  None without an estimate or when the mean's propagation fails."""
+        most ``max_out`` removed).  The posterior is the detections' own least-squares fit about the
+        moment-matched mean (:func:`detections_posterior`; ``audit_exact`` False, or the process noise
+        on: the filter's covariance).  None without an estimate or when the mean's propagation fails."""
         st = self.session.state
         ms = list(measurements)
         if st.mixture is None or st.t_s is None or not ms or any(m.t_s > st.t_s for m in ms):
             return None
         mean, cov = st.mixture.moment_match()
-        return self._d2_against(mean, cov, float(st.t_s), ms, np.ones(len(ms), dtype=bool), limit, max_out)
+        # with the process noise on, the deterministic least-squares fit is not the model: the filter's
+        # covariance, as before (its detections then mostly exceed MAX_LEVERAGE: not tested)
+        exact = self.audit_exact and self.session.monitor.q_km2_s3 <= 0.0
+        return self._d2_against(mean, cov, float(st.t_s), ms, np.ones(len(ms), dtype=bool), limit, max_out, exact)
 
     def _d2_against(self, mean, cov, t_s: float, ms: list, held_in: np.ndarray, limit: float | None,
-                    max_out: int) -> np.ndarray | None:
+                    max_out: int, exact: bool = False) -> np.ndarray | None:
         from hpgm_ros.filters.refine import history_residuals
 
         filt = self.session.filter
@@ -1411,6 +1469,8 @@ class SessionTrack:
             r2s.append(r[0].reshape(-1, 2))
             J2s.append(J[0].reshape(-1, 2, 6))
         r2, J2 = np.concatenate(r2s), np.concatenate(J2s)
+        if exact:   # the detections' own least-squares posterior, not the filter's wider covariance
+            r2, cov = detections_posterior(r2, J2, cov, held_in)
         if limit is None:
             return residual_d2(r2, J2, cov, held_in)
         return edited_d2(r2, J2, cov, held_in, float(limit), max_out)
@@ -1421,7 +1481,7 @@ class SessionTrack:
         return self._alarm_prior is not None
 
     def forget_alarm(self) -> None:
-        self._alarm_prior = None
+        self._alarm_prior, self._alarm_measurement = None, None
 
     def alarm_d2(self, measurements, limit: float | None = None, max_out: int = 0) -> np.ndarray | None:
         """Per measurement (ascending epochs, the last the one of the alarm's update), its d2 against the
@@ -1434,11 +1494,17 @@ class SessionTrack:
         ms = list(measurements)
         if st is None or st.mixture is None or st.t_s is None or not ms:
             return None
-        held_in = np.array([m.t_s <= st.t_s for m in ms])
-        if not held_in.any() or np.any(np.diff(held_in.astype(int)) > 0):
+        # held in: the detections before the alarm's own (fused in time order, all of them into st); a
+        # detection at the estimate's epoch from another site was not fused when it is the alarm's
+        at, self._alarm_measurement = self._alarm_measurement, None
+        k = next((j for j in range(len(ms) - 1, -1, -1) if at is not None and _same_measurement(ms[j], at)), None)
+        if k is None:
             return None
-        mean, cov = st.mixture.moment_match()
-        return self._d2_against(mean, cov, float(st.t_s), ms, held_in, limit, max_out)
+        held_in = np.arange(len(ms)) < k
+        if not held_in.any() or any(m.t_s > st.t_s for m in ms[:k]):
+            return None
+        mean, cov = st.mixture.moment_match()   # before the alarm: no process noise in it
+        return self._d2_against(mean, cov, float(st.t_s), ms, held_in, limit, max_out, self.audit_exact)
 
     def gaussian_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The moment-matched posterior carried to ``t_s`` (mean by the filter's dynamics, covariance
