@@ -155,7 +155,43 @@ def test_catalog_load_keeps_the_single_target_precision_and_consistency():
     assert d["objects_tracked"] == 2 and d["duplicate_tracks"] == 0 and d["mixed_tracks"] == 0
     assert d["particle_mode_tracks"] == 0 and d["process_noise_tracks"] == 0   # both end in Gaussian mode
     assert all(0.95 <= r <= 1.05 for r in d["sigma_ratios"]), d["sigma_ratios"]
+    # every confirmed track against the bound of its detections; on the referenced ones the figure is the
+    # reference's own times the ratio to it (both tracks hold all of their object's detections here)
+    a = d["all_tracks_summary"]
+    assert a["tracks"] == 2 and len(d["all_tracks"]) == 2 and a["nees_above_22_46"] == 0
+    assert 0.95 <= a["sigma_to_crlb"]["min"] <= a["sigma_to_crlb"]["max"] <= 1.15, a
+    for r in d["reference_details"]:
+        if r["detections_taken"] == r["object_detections"] == r["track_detections"]:
+            assert r["sigma_to_crlb"] == pytest.approx(r["ratio"] * r["reference_sigma_to_crlb"], rel=1e-9)
     assert doc["latency_p50_s"] <= doc["latency_p99_s"] and doc["keeps_up"] == (doc["wall_s_per_min"] <= 60.0)
+
+
+def test_the_all_track_bound_is_the_crlb_of_the_detections_along_the_truth():
+    """``detections_bound`` (all objects' truths and STMs propagated together, information referred to
+    t = 0) against :func:`~hpgm_ros.analysis.crlb.crlb_covariances` on the same detections (one
+    object, two sites, every other epoch; its own truth propagation per interval, the box at the
+    first detection's epoch)."""
+    from hpgm_ros.analysis.catalog_load import detections_bound, truth_grid
+    from hpgm_ros.analysis.crlb import crlb_covariances
+    from hpgm_ros.astro.propagation import propagate_eci
+    from hpgm_ros.sensors.measurements import AzElModel
+
+    model = FrameModel()
+    table = load_sites(2)
+    batches, x0 = load_batches(2, table, 60.0, 6, 4, model)
+    epochs = np.array([b[0] for b in batches])
+    X, PHI = truth_grid(x0, epochs, model)
+    lab = 1
+    idx = list(range(1, len(batches), 2))[:5] + [len(batches) - 2]   # a gap, then a later one
+    ms = [batches[k][2][batches[k][3].index(lab)] for k in idx]
+    assert len({m.site for m in ms}) == 2
+    cfg = build_config("hpgm-refine", PARTICLES, (), {"prior_velocity_km_s": 3.0, "gate_probability": 0.0})
+    sensor = AzElModel(next(iter(table.values())), model)   # 1.5 arcsec, the measurements' sigma
+    got = detections_bound(lab, idx, ms, idx[-1], X, PHI, epochs, sensor, cfg.prior_box)
+    truth = np.stack([propagate_eci(x0[lab:lab + 1], 0.0, float(epochs[k]), model).states_eci[0] for k in idx])
+    want = crlb_covariances(truth, epochs[idx], sensor, cfg.prior_box, sites=[m.site for m in ms], dynamics=model)[-1]
+    d = np.sqrt(np.diag(want))
+    np.testing.assert_allclose(got / np.outer(d, d), want / np.outer(d, d), atol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------ executors

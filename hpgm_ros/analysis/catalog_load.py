@@ -151,6 +151,71 @@ def _sigma_km(st) -> float:
     return float(math.sqrt(max(float(np.trace(cov[:3, :3])), 0.0)))
 
 
+def truth_grid(x0: np.ndarray, epochs, model) -> tuple[np.ndarray, np.ndarray]:
+    """``(X, PHI)``: every object's true state at each of ``epochs`` (ascending, s; X (E, N, 6), ECI km,
+    km/s) and its state transition matrix from t = 0 (PHI (E, N, 6, 6)), all objects propagated together
+    interval by interval along the truth."""
+    x = np.asarray(x0, dtype=float)
+    n = x.shape[0]
+    X, PHI = np.empty((len(epochs), n, 6)), np.empty((len(epochs), n, 6, 6))
+    phi, t = np.broadcast_to(np.eye(6), (n, 6, 6)).copy(), 0.0
+    for k, te in enumerate(epochs):
+        if float(te) != t:
+            p = propagate_eci(x, t, float(te), model, stm=True)
+            if not np.all(p.ok) or p.stm_eci is None:
+                raise RuntimeError(f"truth propagation failed between {t} s and {te} s")
+            x, phi, t = p.states_eci, p.stm_eci @ phi, float(te)
+        X[k], PHI[k] = x, phi
+    return X, PHI
+
+
+def detections_bound(lab: int, idx: list[int], ms: list, k_end: int, X: np.ndarray, PHI: np.ndarray,
+                     epochs: np.ndarray, sensor: AzElModel, prior_box) -> np.ndarray:
+    """The Cramer-Rao bound (ECI km, km/s, 6 x 6) at ``epochs[k_end]`` of object ``lab`` given the
+    detections ``ms`` (their epochs ``epochs[idx]``, sites and sigmas): the Fisher information of
+    each along the truth (``X``, ``PHI`` of :func:`truth_grid`), summed, plus ``prior_box``'s
+    ``diag(12 / width^2)`` at the first detection's epoch (:mod:`hpgm_ros.analysis.crlb`, as
+    ``experiment``'s bound).  The batch posterior of exactly those detections, evaluated at the truth."""
+    from hpgm_ros.analysis.crlb import _inv_spd
+
+    idx_a = np.asarray(idx, dtype=int)
+    M = np.zeros((6, 6))
+    sites = [m.site for m in ms]
+    for site in dict.fromkeys(sites):
+        sel = np.array([s == site for s in sites])
+        k = idx_a[sel]
+        H = sensor.for_site(site).jacobian(X[k, lab], epochs[k]).reshape(-1, 2, 6)
+        Rinv = np.stack([np.diag(1.0 / np.asarray(m.sigma_rad, dtype=float) ** 2)
+                         for m, s in zip(ms, sel, strict=True) if s])
+        HP = H @ PHI[k, lab]                                        # d(angles_j) / d x(0)
+        M += np.einsum("kai,kab,kbj->ij", HP, Rinv, HP)
+    if prior_box is not None:
+        F = PHI[int(idx_a.min()), lab]                              # x(t_first) = F x(0)
+        M += F.T @ np.diag(12.0 / (prior_box.hi - prior_box.lo) ** 2) @ F
+    F = PHI[k_end, lab]
+    P = F @ _inv_spd(0.5 * (M + M.T)) @ F.T
+    return 0.5 * (P + P.T)
+
+
+def _bound_figures(cov: np.ndarray, bound: np.ndarray) -> dict:
+    """A track's covariance against its detections' bound: position sigma ratio (sqrt of the traces),
+    the per-axis sigma ratios' range (6 ECI axes) and the smallest generalised eigenvalue."""
+    from hpgm_ros.analysis.experiment import cov_ratio_to_batch
+
+    axes = np.sqrt(np.diag(cov) / np.diag(bound))
+    return {"sigma_to_crlb": float(math.sqrt(np.trace(cov[:3, :3]) / np.trace(bound[:3, :3]))),
+            "axis_ratio_min": float(axes.min()), "axis_ratio_max": float(axes.max()),
+            "cov_ratio_to_batch_min": float(cov_ratio_to_batch(cov, bound))}
+
+
+def _summary(values, tol: float = 0.05) -> dict:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return {"n": 0}
+    return {"n": int(v.size), "median": float(np.median(v)), "min": float(v.min()), "max": float(v.max()),
+            "outside_5pct": int(np.sum(np.abs(v - 1.0) > tol))}
+
+
 def _in_gaussian_mode(est_tr) -> bool:
     """The track's estimate is a Gaussian-mode one (its filter says so; False for a particle filter)."""
     is_gauss = getattr(est_tr.filter, "is_gaussian_state", None)
@@ -264,6 +329,14 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             for kb, j in tr.observations:
                 key = (tr.id, labels_of[kb][1][j])
                 first_taken[key] = min(first_taken.get(key, math.inf), labels_of[kb][0])
+    # every confirmed track against the Cramer-Rao bound of the detections it holds (along its
+    # majority object's truth): a cheap independent check of each, beside the single-target references
+    c_check = time.process_time()
+    epochs = np.array(sorted({float(b[0]) for b in batches}))
+    epoch_index = {float(t): k for k, t in enumerate(epochs)}
+    X_truth, PHI_truth = truth_grid(x0, epochs, model)
+    check_cpu = time.process_time() - c_check   # the truths, then each bound (the references' runs apart)
+    all_tracks: list[dict] = []
     match = match_tracks([tr.id for tr in confirmed], track_labels)
     own = match["own"]
     session_of = {tr.id: SessionTrack.of(tr) for tr in confirmed}
@@ -297,6 +370,19 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             note["nees"] = float(m.nees)
         except ValueError:
             pass
+        if (tr.measurements and len(tr.measurements) == len(tr.observations) and float(st.t_s) in epoch_index
+                and all(float(mm.t_s) in epoch_index for mm in tr.measurements)):
+            c_check = time.process_time()
+            try:
+                bound = detections_bound(lab, [epoch_index[float(mm.t_s)] for mm in tr.measurements],
+                                         list(tr.measurements), epoch_index[float(st.t_s)], X_truth, PHI_truth,
+                                         epochs, sensor, cfg.prior_box)
+                _, cov = st.mixture.moment_match()
+                all_tracks.append({"track": tr.id, "object": int(lab), "detections": len(tr.measurements),
+                                   **_bound_figures(cov, bound), "nees": note.get("nees")})
+            except (ValueError, np.linalg.LinAlgError):
+                pass
+            check_cpu += time.process_time() - c_check
         if (len(note["labels"]) > 1 or not note["own"] or not note["gaussian_mode"] or note["q_km2_s3"] > 0.0
                 or note["consistent"] is False or note["events"]):
             note["sigma_km"] = _sigma_km(st) if st.mixture is not None else None
@@ -323,6 +409,16 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             own_tr, tid = by_label[lab], own[lab]
             sigma_km, ref_sigma_km = _sigma_km(own_tr.state), _sigma_km(est.state)
             ratios.append(sigma_km / ref_sigma_km)
+            by_track = next((a for a in all_tracks if a["track"] == tid), None)
+            ref_to_crlb = None
+            try:   # the reference against the bound of all of the object's detections (the ones it fused)
+                ref_ms = [b_ms[b_lab.index(lab)] for _t, _n, b_ms, b_lab in batches]
+                ref_bound = detections_bound(lab, [epoch_index[float(mm.t_s)] for mm in ref_ms], ref_ms,
+                                             epoch_index[float(est.state.t_s)], X_truth, PHI_truth, epochs,
+                                             sensor, cfg.prior_box)
+                ref_to_crlb = _bound_figures(est.state.mixture.moment_match()[1], ref_bound)["sigma_to_crlb"]
+            except (ValueError, KeyError, np.linalg.LinAlgError):
+                pass
             ref_details.append({
                 "object": lab, "track": tid, "ratio": ratios[-1],
                 "sigma_km": sigma_km, "reference_sigma_km": ref_sigma_km,
@@ -332,8 +428,30 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
                 "first_taken_t_s": first_taken.get((tid, lab)),
                 "gaussian_mode": _in_gaussian_mode(own_tr),
                 "q_km2_s3": float(own_tr.session.monitor.q_km2_s3),
-                "n_alarms": int(own_tr.session.monitor.n_mismatch + own_tr.session.monitor.n_maneuver)})
+                "n_alarms": int(own_tr.session.monitor.n_mismatch + own_tr.session.monitor.n_maneuver),
+                # the cheap all-track figure of its own track, and the reference against the bound of its detections
+                "sigma_to_crlb": None if by_track is None else by_track["sigma_to_crlb"],
+                "reference_sigma_to_crlb": ref_to_crlb})
     cat.close()
+    nees = [a["nees"] for a in all_tracks if a["nees"] is not None]
+    refs_both = [r for r in ref_details if r["sigma_to_crlb"] is not None and r["reference_sigma_to_crlb"] is not None]
+    all_summary = {
+        "tracks": len(all_tracks), "confirmed_tracks": len(confirmed),
+        "sigma_to_crlb": _summary([a["sigma_to_crlb"] for a in all_tracks]),
+        # per track its worst axis either way: how many tracks have an axis outside 1.00 +- 5 %
+        "axis_ratio_min": float(min(a["axis_ratio_min"] for a in all_tracks)) if all_tracks else None,
+        "axis_ratio_max": float(max(a["axis_ratio_max"] for a in all_tracks)) if all_tracks else None,
+        "tracks_with_an_axis_outside_5pct": int(sum(a["axis_ratio_min"] < 0.95 or a["axis_ratio_max"] > 1.05
+                                                    for a in all_tracks)),
+        "cov_ratio_to_batch_min": _summary([a["cov_ratio_to_batch_min"] for a in all_tracks]),
+        "nees_median": float(np.median(nees)) if nees else None, "nees_max": float(max(nees)) if nees else None,
+        "nees_above_22_46": int(sum(v > 22.46 for v in nees)),
+        # the yardstick: the single-target references against the bound of the object's detections (a
+        # single-target run's own ratio; the track's ratio to it is ``sigma_to_crlb`` over this when the
+        # track holds all of them), and the referenced tracks' own figure
+        "reference_sigma_to_crlb": _summary([r["reference_sigma_to_crlb"] for r in refs_both]),
+        "referenced_sigma_to_crlb": _summary([r["sigma_to_crlb"] for r in refs_both]),
+        "cpu_s": float(check_cpu)}
     doc: dict[str, Any] = {
         "objects": int(n_objects), "sites": int(n_sites), "cadence_s": float(cadence_s), "particles": int(particles),
         "workers": workers, "cpu_s_per_min": cpu_per_min, "wall_s_per_min": wall_per_min,
@@ -367,6 +485,8 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "reference_objects_untracked": n_ref - len(by_label),
         # per referenced object with a ratio: its own track, the detections it took, its mode
         "reference_details": ref_details,
+        # every confirmed track against the Cramer-Rao bound of the detections it holds (docs/CATALOG.md)
+        "all_tracks_summary": all_summary, "all_tracks": all_tracks,
         # confirmed tracks that are not their majority object's own track (another holds more of its
         # detections), that took detections of more than one object, and those foreign detections
         "duplicate_tracks": match["duplicate_tracks"], "mixed_tracks": match["mixed_tracks"],

@@ -53,6 +53,10 @@ def add_catalog_arguments(parser) -> None:
     add_security_arguments(parser)
 
 
+def _num(v) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
 def run_catalog(args) -> int:
     from hpgm_ros.analysis.catalog_load import CATALOG_BENCH_KEYS, run_catalog_load
     from hpgm_ros.tracking.gaussian_mode import GaussianModeConfig
@@ -103,4 +107,16 @@ def run_catalog(args) -> int:
           f"{details['sigma_ratios'] and out['sigma_ratio_to_single_median']}; {details['gaussian_updates']} "
           f"Gaussian-mode updates; load average {details['load_average_before']} -> {details['load_average_after']}",
           file=sys.stderr if args.json in (None, "-") else sys.stdout)
+    a = details.get("all_tracks_summary") or {}
+    sr, ref = a.get("sigma_to_crlb") or {}, a.get("reference_sigma_to_crlb") or {}
+    if sr.get("n"):
+        print(f"catalog: {sr['n']} of {a['confirmed_tracks']} confirmed tracks against the Cramer-Rao bound of the "
+              f"detections each holds: position sigma / bound median {sr['median']:.4f} ({sr['min']:.4f}-"
+              f"{sr['max']:.4f}), {sr['outside_5pct']} outside 1.00 +- 5 %; per axis {a['axis_ratio_min']:.4f}-"
+              f"{a['axis_ratio_max']:.4f} ({a['tracks_with_an_axis_outside_5pct']} tracks with an axis outside); "
+              f"truth NEES median {_num(a['nees_median'])}, max {_num(a['nees_max'])}, {a['nees_above_22_46']} above "
+              f"22.46; the single-target references' own: "
+              + (f"median {ref['median']:.4f} ({ref['min']:.4f}-{ref['max']:.4f})" if ref.get("n") else "none")
+              + f" ({a['cpu_s']:.1f} s of CPU)",
+              file=sys.stderr if args.json in (None, "-") else sys.stdout)
     return 0
