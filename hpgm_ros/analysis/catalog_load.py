@@ -400,9 +400,11 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         if lab not in by_label:
             continue
         est = SessionTrack(Filter(cfg, sensor), child, predict_particles=predict_particles)
+        ref_ms = []   # the object's detections the reference fused
         try:
             for _t, _n, ms, labels in batches:
-                est.update(ms[labels.index(lab)])
+                if est.update(ms[labels.index(lab)]):
+                    ref_ms.append(ms[labels.index(lab)])
         except (RuntimeError, ValueError, np.linalg.LinAlgError):
             continue
         if est.state.mixture is not None:
@@ -411,13 +413,13 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
             ratios.append(sigma_km / ref_sigma_km)
             by_track = next((a for a in all_tracks if a["track"] == tid), None)
             ref_to_crlb = None
-            try:   # the reference against the bound of all of the object's detections (the ones it fused)
-                ref_ms = [b_ms[b_lab.index(lab)] for _t, _n, b_ms, b_lab in batches]
+            t_ref = est.state.t_s
+            try:   # the reference against the bound of the object's detections it fused
                 ref_bound = detections_bound(lab, [epoch_index[float(mm.t_s)] for mm in ref_ms], ref_ms,
-                                             epoch_index[float(est.state.t_s)], X_truth, PHI_truth, epochs,
-                                             sensor, cfg.prior_box)
+                                             epoch_index[float(t_ref if t_ref is not None else math.nan)],
+                                             X_truth, PHI_truth, epochs, sensor, cfg.prior_box)
                 ref_to_crlb = _bound_figures(est.state.mixture.moment_match()[1], ref_bound)["sigma_to_crlb"]
-            except (ValueError, KeyError, np.linalg.LinAlgError):
+            except (ValueError, KeyError, IndexError, np.linalg.LinAlgError):
                 pass
             ref_details.append({
                 "object": lab, "track": tid, "ratio": ratios[-1],
