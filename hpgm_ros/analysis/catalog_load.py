@@ -28,7 +28,11 @@ position sigma (sqrt of the trace of its position covariance, km) over the refer
 confirmed track matched to an object in creation order, which this used to take, can be a duplicate
 or a mixed track; those are counted apart: ``details.duplicate_tracks``, ``mixed_tracks``.)
 ``consistent_tracks`` counts the confirmed matched tracks whose truth passes NEES <= 22.46 and
-HPD <= 0.999 (:func:`~hpgm_ros.filters.metrics.is_consistent`).
+HPD <= 0.999 (:func:`~hpgm_ros.filters.metrics.is_consistent`).  Every confirmed track (not only
+the referenced ones) is also held against the Cramer-Rao bound of exactly the detections it holds,
+along its majority object's truth (:func:`detections_bound`; ``details.all_tracks``,
+``details.all_tracks_summary``), and each reference against the bound of the detections it fused:
+the same yardstick for both.
 """
 from __future__ import annotations
 
