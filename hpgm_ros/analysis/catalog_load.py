@@ -180,8 +180,6 @@ def detections_bound(lab: int, idx: list[int], ms: list, k_end: int, X: np.ndarr
     each along the truth (``X``, ``PHI`` of :func:`truth_grid`), summed, plus ``prior_box``'s
     ``diag(12 / width^2)`` at the first detection's epoch (:mod:`hpgm_ros.analysis.crlb`, as
     ``experiment``'s bound).  The batch posterior of exactly those detections, evaluated at the truth."""
-    from hpgm_ros.analysis.crlb import _inv_spd
-
     idx_a = np.asarray(idx, dtype=int)
     M = np.zeros((6, 6))
     sites = [m.site for m in ms]
@@ -197,8 +195,19 @@ def detections_bound(lab: int, idx: list[int], ms: list, k_end: int, X: np.ndarr
         F = PHI[int(idx_a.min()), lab]                              # x(t_first) = F x(0)
         M += F.T @ np.diag(12.0 / (prior_box.hi - prior_box.lo) ** 2) @ F
     F = PHI[k_end, lab]
-    P = F @ _inv_spd(0.5 * (M + M.T)) @ F.T
+    P = F @ _inverse_information(0.5 * (M + M.T)) @ F.T
     return 0.5 * (P + P.T)
+
+
+def _inverse_information(M: np.ndarray) -> np.ndarray:
+    """Inverse of a 6 x 6 information matrix through its correlation scaling (its entries span
+    1e-11 km^-2 to 1e3 s^2/km^2); ValueError when it is not positive definite."""
+    d = np.sqrt(np.diag(M))
+    if not (np.all(np.isfinite(d)) and np.all(d > 0.0)):
+        raise ValueError("information matrix with a non-positive diagonal")
+    L = np.linalg.cholesky(M / np.outer(d, d))   # LinAlgError when not positive definite
+    Li = np.linalg.solve(L, np.eye(M.shape[0]))
+    return (Li.T @ Li) / np.outer(d, d)
 
 
 def _bound_figures(cov: np.ndarray, bound: np.ndarray) -> dict:
