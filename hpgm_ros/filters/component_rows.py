@@ -9,6 +9,8 @@ Read-only: the steps copy before they modify.
 """
 from __future__ import annotations
 
+from functools import cached_property
+
 import numpy as np
 
 __all__ = ["ComponentRows"]
@@ -32,6 +34,8 @@ class ComponentRows:
     index : tuple of K int arrays, the rows of each component (increasing).
     particles : tuple of K (n_i, d) arrays.
     z : tuple of K (n_i, 2) arrays, or None without ``particle_z``.
+
+    ``particles`` and ``z`` are gathered when first used (a step that needs neither pays nothing).
     """
 
     def __init__(self, labels: np.ndarray, n_components: int, particles: np.ndarray,
@@ -42,8 +46,17 @@ class ComponentRows:
         if particle_z is not None and particle_z.shape[0] != particles.shape[0]:
             raise ValueError("particle_z must have one row per particle")
         self.index = tuple(np.flatnonzero(labels == i) for i in range(int(n_components)))
-        self.particles = tuple(np.take(particles, j, axis=0) for j in self.index)
-        self.z = None if particle_z is None else tuple(np.take(particle_z, j, axis=0) for j in self.index)
+        self._x, self._zall = particles, particle_z
+
+    @cached_property
+    def particles(self) -> tuple[np.ndarray, ...]:
+        """Each component's particles (gathered on first use)."""
+        return tuple(np.take(self._x, j, axis=0) for j in self.index)
+
+    @cached_property
+    def z(self) -> tuple[np.ndarray, ...] | None:
+        """Each component's predicted angles (gathered on first use), None without ``particle_z``."""
+        return None if self._zall is None else tuple(np.take(self._zall, j, axis=0) for j in self.index)
 
     def count(self, i: int) -> int:
         """Number of particles of component ``i``."""
