@@ -556,6 +556,23 @@ def test_an_alarm_no_detection_explains_leaves_the_monitors_reaction():
     assert len(tr.estimator.ms) == 9 and mgr.n_detections_released == 0
 
 
+class Untestable(Alarmed):
+    """Alarmed, whose alarm test cannot run (its detection or prior not at hand: ``alarm_d2`` None)."""
+
+    def alarm_d2(self, ms, limit=None, max_out=0):
+        self._alarm = False
+        return None
+
+
+def test_an_alarm_that_cannot_be_tested_is_counted_untestable_not_tested():
+    Untestable.fired = []
+    mgr = TrackManager(Untestable, TrackManagerConfig(audit_at=(100,)), seed=4)
+    for b in range(9):
+        mgr.process([_az(10.0 * b, 0.51 if b == 1 else 0.5)], 10.0 * b)
+    assert (mgr.n_alarms_tested, mgr.n_alarms_untestable, mgr.n_alarms_explained) == (0, 1, 0)
+    assert mgr.n_detections_released == 0   # the monitor's reaction stands, nothing released untested
+
+
 def test_the_audit_posterior_is_the_detections_least_squares_fit_whatever_the_filters_covariance():
     """``detections_posterior`` from a filter covariance 2x the exact least-squares one and a mean
     off by that extra spread: the least-squares fit of the detections (mean and covariance, within

@@ -70,3 +70,15 @@ def test_shared_rows_give_the_same_update_and_are_used():
     moved = ComponentRows(labels, prior.n_components, parts + np.array([10.0, 0, 0, 0, 0, 0]), z)
     x_m, _ = transform_particles(prior, post, parts, labels, 3000, np.random.default_rng(3), rows=moved)
     assert not np.allclose(x_m, x, rtol=0, atol=1.0)
+
+
+def test_a_prediction_of_another_particle_set_is_refused():
+    from hpgm_ros.filters.component_rows import checked_z
+
+    x = np.zeros((5, 6))
+    assert checked_z(None, x) is None and checked_z(np.zeros((5, 2)), x).shape == (5, 2)
+    for bad in (np.zeros((4, 2)), np.zeros((5, 3)), np.zeros(10)):
+        with pytest.raises(ValueError, match="particle_z"):
+            checked_z(bad, x)
+        with pytest.raises(ValueError, match="particle_z"):
+            ComponentRows(np.zeros(5, dtype=int), 1, x, bad)

@@ -520,7 +520,8 @@ def run_catalog_load(n_objects: int, n_sites: int, cadence_s: float, minutes: fl
         "duplicates_deleted": cat.manager.n_duplicates_deleted, "history_rebuilt": cat.manager.n_history_rebuilt,
         "ghosts_deleted": cat.manager.n_ghosts_deleted, "detections_requeued": cat.manager.n_detections_requeued,
         # model-adequacy alarms of confirmed tracks tested against their detections / explained by one or a few
-        "alarms_tested": cat.manager.n_alarms_tested, "alarms_explained": cat.manager.n_alarms_explained,
+        "alarms_tested": cat.manager.n_alarms_tested, "alarms_untestable": cat.manager.n_alarms_untestable,
+        "alarms_explained": cat.manager.n_alarms_explained,
         # per confirmed track that is mixed, not its object's own, in particle mode, with process noise,
         # inconsistent or with events: its object labels, mode, monitor state, consistency
         "tracks_of_note": of_note,

@@ -13,7 +13,7 @@ from functools import cached_property
 
 import numpy as np
 
-__all__ = ["ComponentRows"]
+__all__ = ["ComponentRows", "checked_z"]
 
 
 class ComponentRows:
@@ -43,8 +43,7 @@ class ComponentRows:
         labels = np.asarray(labels)
         if labels.shape != (particles.shape[0],):
             raise ValueError(f"labels must have shape ({particles.shape[0]},), got {labels.shape}")
-        if particle_z is not None and particle_z.shape[0] != particles.shape[0]:
-            raise ValueError("particle_z must have one row per particle")
+        checked_z(particle_z, particles)
         self.index = tuple(np.flatnonzero(labels == i) for i in range(int(n_components)))
         self._x, self._zall = particles, particle_z
 
@@ -61,3 +60,11 @@ class ComponentRows:
     def count(self, i: int) -> int:
         """Number of particles of component ``i``."""
         return int(self.index[i].size)
+
+
+def checked_z(particle_z: np.ndarray | None, particles: np.ndarray | None) -> np.ndarray | None:
+    """``particle_z`` after checking it is (N, 2) for the (N, d) ``particles`` (a prediction of
+    another particle set, e.g. from before a resample, would be used silently otherwise)."""
+    if particle_z is not None and particles is not None and np.shape(particle_z) != (np.shape(particles)[0], 2):
+        raise ValueError(f"particle_z must have shape ({np.shape(particles)[0]}, 2), got {np.shape(particle_z)}")
+    return particle_z

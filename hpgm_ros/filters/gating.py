@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hpgm_ros.astro.frames import Site
-from hpgm_ros.filters.component_rows import ComponentRows
+from hpgm_ros.filters.component_rows import ComponentRows, checked_z
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.sensors.measurements import wrap_angle
 from hpgm_ros.sensors.protocols import AnglesModel
@@ -133,7 +133,8 @@ def predicted_measurements(mixture: GaussianMixture, t_s: float, sigma_rad: np.n
     if rows is not None and rows.z is not None:
         Zp = rows.z
     elif particles is not None and labels is not None:
-        Zall = np.atleast_2d(sensor.predict(particles, t_s) if particle_z is None else particle_z)   # (N, 2), one call
+        # (N, 2), one call
+        Zall = np.atleast_2d(sensor.predict(particles, t_s) if particle_z is None else checked_z(particle_z, particles))
         Zp = tuple(Zall[np.flatnonzero(labels == i)] for i in range(K))
     for i in range(K):
         if Zp is not None and Zp[i].shape[0] >= 3:

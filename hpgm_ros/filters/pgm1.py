@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hpgm_ros.filters.component_rows import ComponentRows
+from hpgm_ros.filters.component_rows import ComponentRows, checked_z
 from hpgm_ros.filters.faults import CustodyLost
 from hpgm_ros.filters.mixture import GaussianMixture, regularize_covariance
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points
@@ -251,6 +251,7 @@ def pgm1_update(prior: GaussianMixture, meas: AnglesMeasurement, sensor: AnglesM
     means = np.empty((K, prior.dim))
     covs = np.empty((K, prior.dim, prior.dim))
     log_l = np.empty(K)
+    checked_z(particle_z, particles)
     for i in range(K):
         pts = pw = zs = None
         if isinstance(upd, EnKF):
@@ -339,7 +340,8 @@ def linearization_error(mixture: GaussianMixture, particles: np.ndarray, labels:
     sensor = sensor.for_site(meas.site)
     out = np.full(mixture.n_components, np.nan)
     shared = rows is not None and rows.z is not None
-    Zall = None if shared else (sensor.predict(particles, meas.t_s) if particle_z is None else particle_z)
+    Zall = None if shared else (sensor.predict(particles, meas.t_s) if particle_z is None
+                                else checked_z(particle_z, particles))
     for i in range(mixture.n_components):   # a handful of components; vectorised over their particles
         if shared:
             assert rows is not None and rows.z is not None

@@ -16,8 +16,10 @@ the chi-square(4) CDF of its residual chi2, up to the box's edges.
 Change of variables: ``x_2 -> g(x_2) = (r(x_2), rho_1(x_2), rho_2(x_2))``, the four whitened
 residuals and the two ranges along the measured lines of sight (``rho_k = (r_k - s_k) . u_k``, site
 ``s_k`` and unit vector ``u_k`` of observation k, :func:`~hpgm_ros.filters.pgm2.line_of_sight`;
-``r_1`` the position at ``t_1``) is one-to-one away from the bodies.  A draw is ``g* = (-n, rho_1*,
-rho_2*)`` with ``n ~ N(0, I_4)`` and the ranges from a proposal ``q`` (below); ``x_2`` solves
+``r_1`` the position at ``t_1``) is one-to-one away from the bodies and from multi-revolution
+transfers (near the Earth, over a day, several states can share both ranges: a mass below 1e-4
+here).  A draw is ``g* = (-n, rho_1*, rho_2*)`` with ``n ~ N(0, I_4)`` and the ranges from a
+proposal ``q`` (below); ``x_2`` solves
 ``g(x_2) = g*`` (Gauss-Newton with the STM, from the straight line between the two points), so its
 density is ``N(n) q(rho_1*) q(rho_2*) |det dg / dx_2|``, and the exact posterior's importance weight
 is ``1_box |det dx(t_1)/dx_2| / (q(rho_1*) q(rho_2*) |det dg/dx_2|)`` (up to a constant).

@@ -471,6 +471,7 @@ class Catalog:
         # alarms of confirmed tracks (process noise raised) tested against their detections; those one or a
         # few foreign detections explained (released, the track rebuilt without them and the noise)
         d["alarms_tested"] = mgr.n_alarms_tested
+        d["alarms_untestable"] = mgr.n_alarms_untestable
         d["alarms_explained"] = mgr.n_alarms_explained
         # confirmed tracks deleted as triangulation ghosts; detections of dead tentatives and ghosts requeued
         d["ghosts_deleted"] = mgr.n_ghosts_deleted

@@ -375,6 +375,9 @@ class TrackManager:
         #: detections explained (released, the track rebuilt without them and without the noise)
         self.n_alarms_tested = 0
         self.n_alarms_explained = 0
+        #: alarms whose test could not run (the alarm's detection or the estimate before it not at hand,
+        #: a propagation failed): the monitor's reaction stands untested
+        self.n_alarms_untestable = 0
         #: tracks whose estimate was rebuilt after their executor's worker was lost, by how
         #: (``full state``, ``mixture``, ``unrecoverable``); ``last_worker_loss``: the last such event's text
         self.n_rebuilt: dict[str, int] = {}
@@ -892,8 +895,18 @@ class TrackManager:
             if forget is not None:
                 forget()   # its detections are not all held here (resumed): the monitor's reaction stays
             return
-        self.n_alarms_tested += 1
-        refused = self._refused_minority(d2_of, tr.measurements, n, limit)
+        ran: list[bool] = []
+
+        def tested(ms, **kw):   # counts the tests that ran (a None or a failure: not testable)
+            d2 = d2_of(ms, **kw)
+            ran.append(d2 is not None)
+            return d2
+
+        refused = self._refused_minority(tested, tr.measurements, n, limit)
+        if ran and ran[0]:
+            self.n_alarms_tested += 1
+        else:
+            self.n_alarms_untestable += 1
         if refused is not None:
             bad, d2 = refused
             worst = float(np.nanmax(d2[bad]))
@@ -1129,7 +1142,9 @@ def residual_d2(r: np.ndarray, J: np.ndarray, P: np.ndarray, held_in: np.ndarray
 #: the audit's weak prior: the filter's own covariance times this (variance; 10x its sigma), centred on its
 #: mean.  It only regularises directions the detections do not observe; the detections' information
 #: counted twice (they are in the filter's covariance too) makes the audit's covariance at most
-#: 1 / AUDIT_PRIOR_INFLATION smaller than the exact least-squares one: the safe side (a smaller d2)
+#: 1 / AUDIT_PRIOR_INFLATION smaller than the exact least-squares one: the safe side (a smaller d2).
+#: That assumes the filter's covariance is not narrower than the detections' own least-squares one; a
+#: collapsed covariance (a model mismatch the monitor has not caught) makes this prior strong.
 AUDIT_PRIOR_INFLATION = 100.0
 
 
