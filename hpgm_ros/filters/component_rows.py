@@ -10,6 +10,7 @@ Read-only: the steps copy before they modify.
 from __future__ import annotations
 
 from functools import cached_property
+from typing import overload
 
 import numpy as np
 
@@ -62,7 +63,11 @@ class ComponentRows:
         return int(self.index[i].size)
 
 
-def checked_z(particle_z: np.ndarray | None, particles: np.ndarray | None) -> np.ndarray | None:
+@overload
+def checked_z(particle_z: np.ndarray, particles: np.ndarray | None) -> np.ndarray: ...
+@overload
+def checked_z(particle_z: None, particles: np.ndarray | None) -> None: ...
+def checked_z(particle_z, particles):
     """``particle_z`` after checking it is (N, 2) for the (N, d) ``particles`` (a prediction of
     another particle set, e.g. from before a resample, would be used silently otherwise)."""
     if particle_z is not None and particles is not None and np.shape(particle_z) != (np.shape(particles)[0], 2):
