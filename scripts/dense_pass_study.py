@@ -89,7 +89,7 @@ def compact_step(s: dict) -> dict:
             "ratio_enu": _ratio(s.get("std_enu"), s.get("crlb_std_enu")),
             "refined": s.get("refined"), "refine_reason": s.get("refine_reason"),
             "refine_widening": s.get("refine_widening"), "refine_inflation": s.get("refine_inflation"),
-            "kernel_h2": s.get("kernel_h2"),
+            "kernel_h2": s.get("kernel_h2"), "cover_floor_factor": s.get("cover_floor_factor"),
             "gate_d2": s.get("gate_d2"),
             "gated": s.get("gated"), "runtime_s": s.get("runtime_s"),
             "monitor": {k: mon.get(k) for k in ("status", "statistic", "p_value", "innovation_d2", "q_km2_s3",

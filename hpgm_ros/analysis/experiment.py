@@ -76,6 +76,10 @@ STEP_KEYS += ("refine_inflation", "refine_widening")
 #: ``h^2`` of the kernel shrinkage of a PGM-I mixture that stood without an accepted refit
 #: (``pgm1.kernel_bandwidth``; null where not applied).
 STEP_KEYS += ("kernel_h2",)
+#: The variance factor of a refused fit's floor applied beyond the covering's cap
+#: (``refine.floor_beyond_cap_level``: the posterior excluded the fit's mean while the two passed the
+#: association test); null where that did not fire (``refine_widening`` then carries the same factor).
+STEP_KEYS += ("cover_floor_factor",)
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -258,6 +262,7 @@ class StepRecord:
     refine_inflation: float | None = None
     refine_widening: float | None = None
     kernel_h2: float | None = None
+    cover_floor_factor: float | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -290,7 +295,8 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         fused_fraction=_num(info.fused_fraction), runtime_s=float(info.runtime_s),
         gate_d2=_num(info.gate_d2), gated=bool(info.gated),
         refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
-        kernel_h2=_num(info.kernel_h2), mean_inertial=_floats(r.record.mean) if r.record is not None else None,
+        kernel_h2=_num(info.kernel_h2), cover_floor_factor=_num(info.cover_floor_factor),
+        mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 
 

@@ -154,6 +154,20 @@ class RefineConfig:
         (beyond the covering's bound the Laplace posterior of a fit that is not quadratic does not
         describe the data: factors of 22-84 after 4-5 observations, which misplaced the next
         PGM-I posteriors).  False: the posterior stands as the inner stage left it.
+    floor_beyond_cap_level : a floor whose factor exceeds ``cover_max_inflation`` is applied all the
+        same (no upper bound) when the standing posterior *excludes* the fit's mean at this level
+        while the fit *is the same solution* at it: with the posterior's moment-matched ``(m, P)``
+        and the floor ``(x*, F)``, ``(x* - m)^T P^-1 (x* - m)`` above the chi-square(6) quantile of
+        this level and ``(x* - m)^T (P + F)^-1 (x* - m)`` at or below it (the two-estimate
+        association test of track fusion).  The fit passed the residual chi-square test, so its
+        mean is a state the data accept; a posterior that rules it out while the two agree once
+        the fit's own covariance is counted is narrower than the data along the offset, not on
+        another branch of the range (a fit on another branch fails the association test: d2
+        200-800 on the 60 s NRHO pass before a good fit's 0.2-20).  Measured at a 60 s cadence, 50-64
+        observations: the recursive cloud 20-280x too narrow in variance along one direction,
+        the floor covering the truth (docs/RESULTS.md, "A refused fit's floor beyond the
+        covering's cap").  The widening is the same :func:`spread_to_cover` convolution (only the
+        directions where ``F`` exceeds ``P`` grow).  >= 1 = off (the cap always holds).
     particle_check : an accepted fit whose covering fired (a factor above ``cover_min_inflation``:
         the information varies across it, so its chi2 may not be quadratic beyond the sigma points)
         is checked against the filter's own posterior particles (at most this many, a fixed stride
@@ -202,6 +216,7 @@ class RefineConfig:
     cover_max_inflation: float = 9.0
     cover_extend_sigma: float = 2.0
     floor_refused: bool = True
+    floor_beyond_cap_level: float = 0.999
     root_hpd: float = 0.99
     particle_check: int = 2000
     particle_max_spread: float = 9.0
@@ -212,6 +227,8 @@ class RefineConfig:
             raise ValueError("refine cover_sigma must be >= 0 and cover_min_inflation >= 1")
         if not self.cover_max_inflation >= self.cover_min_inflation:   # NaN refused too
             raise ValueError("refine cover_max_inflation must be >= cover_min_inflation")
+        if not 0.0 < self.floor_beyond_cap_level:   # NaN refused too
+            raise ValueError(f"refine floor_beyond_cap_level must be > 0 (>= 1: off), got {self.floor_beyond_cap_level}")
         if not self.cover_extend_sigma >= 0.0:
             raise ValueError(f"refine cover_extend_sigma must be >= 0, got {self.cover_extend_sigma}")
         if self.min_observations < 4:

@@ -41,6 +41,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 from scipy.special import logsumexp
+from scipy.stats import chi2 as chi2_dist
 
 from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.astro.protocols import DynamicsModel
@@ -149,8 +150,13 @@ class StepInfo:
     #: :class:`RefineStage`, fit refused as not quadratic (``RefineConfig.floor_refused``): the
     #: largest variance factor by which the kept posterior was widened to cover that fit's batch
     #: posterior (1.0 = not widened: it covered it already, by less than ``cover_min_inflation``, or
-    #: the factor needed exceeds ``cover_max_inflation``; None = no floor formed)
+    #: the factor needed exceeds ``cover_max_inflation`` and :func:`floor_beyond_cap` does not hold;
+    #: None = no floor formed)
     refine_widening: float | None = None
+    #: :class:`RefineStage`: the variance factor of a refused fit's floor applied beyond
+    #: ``cover_max_inflation`` (``RefineConfig.floor_beyond_cap_level``: the posterior excluded the
+    #: fit's mean while the two passed the association test); None where that did not fire
+    cover_floor_factor: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
     #: components above the stage's ``max_linearization_error`` (None where not measured)
@@ -544,6 +550,30 @@ class KFIODStage:
                              n_particles=particles.shape[0])
 
 
+def floor_beyond_cap(mean: np.ndarray, cov: np.ndarray, floor_mean: np.ndarray, floor_cov: np.ndarray,
+                     level: float) -> bool:
+    """Whether a refused fit's floor ``(floor_mean, floor_cov)`` (ECI km, km/s) is applied beyond the
+    covering's cap to a posterior of moment-matched ``(mean, cov)``
+    (:class:`~hpgm_ros.filters.refine.RefineConfig` ``floor_beyond_cap_level``): the posterior
+    excludes the fit's mean (squared Mahalanobis distance under ``cov`` above the chi-square(6)
+    quantile of ``level``) while the two are the same solution (under ``cov + floor_cov`` at or
+    below it).  False for ``level`` >= 1 or a singular covariance."""
+    if not level < 1.0:
+        return False
+    q = float(chi2_dist.ppf(level, mean.shape[0]))
+    e = np.asarray(floor_mean, dtype=float) - mean
+    d = np.sqrt(np.diag(cov))
+
+    def d2(C: np.ndarray) -> float:   # scaled by the posterior's sigmas (entries 1e12 apart in km, km/s)
+        y = e / d
+        return float(y @ np.linalg.solve(C / np.outer(d, d), y))
+
+    try:
+        return d2(cov) > q >= d2(cov + floor_cov)
+    except np.linalg.LinAlgError:
+        return False
+
+
 @dataclass(frozen=True)
 class RefineStage:
     """Another stage's update, then a refinement of its posterior over the whole observation
@@ -592,7 +622,10 @@ class RefineStage:
     start that passed the residual test; its batch posterior (the Laplace covariance with the prior
     box's information while the history starts at the first observation, covered) is a floor: the
     inner stage's posterior that stands is convolved with the Gaussian of the spread it lacks until
-    its covariance covers it (``StepInfo.refine_widening``; docs/RESULTS.md, "Honest mid-pass", Fix 6).
+    its covariance covers it (``StepInfo.refine_widening``; docs/RESULTS.md, "Honest mid-pass", Fix 6),
+    by a factor of at most ``cover_max_inflation`` unless the posterior excludes the fit's mean while
+    the two are one solution (``RefineConfig.floor_beyond_cap_level``, :func:`floor_beyond_cap`;
+    ``StepInfo.cover_floor_factor``).
     So does an accepted fit refused by the particle check (``RefineConfig.particle_check``: the
     inner stage's posterior particles, weighted by the batch likelihood over that posterior's
     density, spread far beyond the fit's covariance; docs/RESULTS.md, "An accepted refit narrower
@@ -639,25 +672,30 @@ class RefineStage:
     def name(self) -> str:
         return self.inner.name
 
-    def _widened(self, state, floor_cov: np.ndarray, rng: np.random.Generator):
+    def _widened(self, state, floor_cov: np.ndarray, rng: np.random.Generator, floor_mean: np.ndarray | None = None):
         """``(state', factor)``: the posterior convolved with the Gaussian ``N(0, Q)`` of the spread
         it lacks, ``Q`` the smallest with ``P + Q >= floor_cov`` (``P`` its covariance;
         :func:`~hpgm_ros.filters.refine.spread_to_cover`): every component's covariance grows by
         ``Q`` (means, weights kept) and every particle moves by a draw of ``N(0, Q)`` from ``rng``.
         Unchanged (no draw, factor 1.0) when the largest variance factor is at most
-        ``config.cover_min_inflation`` or above ``config.cover_max_inflation``, or (factor None)
-        when ``P`` is not positive definite."""
+        ``config.cover_min_inflation`` or above ``config.cover_max_inflation`` (unless, given the
+        floor's ``floor_mean``, :func:`floor_beyond_cap` holds), or (factor None) when ``P`` is not
+        positive definite."""
         mix = state.mixture
-        _, P = mix.moment_match()
+        m, P = mix.moment_match()
         try:
             S, factor = spread_to_cover(P, floor_cov)
         except np.linalg.LinAlgError:
             return state, None
-        if not self.config.cover_min_inflation < factor <= self.config.cover_max_inflation:
+        cfg = self.config
+        if not cfg.cover_min_inflation < factor <= cfg.cover_max_inflation and not (
+                factor > cfg.cover_max_inflation and floor_mean is not None
+                and floor_beyond_cap(m, P, floor_mean, floor_cov, cfg.floor_beyond_cap_level)):
             # beyond the covering's own bound the fit's Laplace posterior does not describe the
             # data (a range still unresolved: measured 22-84 after 4-5 observations), and a PGM-I
             # update across components that wide misplaced the next posteriors (NRHO seed 5: HPD
-            # 1.0000 at updates 6-7 after a widening of 84 at 4): the posterior stands
+            # 1.0000 at updates 6-7 after a widening of 84 at 4): the posterior stands, unless it
+            # excludes the fit's mean while the two are one solution (floor_beyond_cap)
             return state, 1.0
         Q = S @ S.T
         post = GaussianMixture(mix.weights, mix.means, mix.covs + 0.5 * (Q + Q.T)[None])
@@ -721,8 +759,9 @@ class RefineStage:
         if res.weights is None:
             info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
             if res.floor is not None:
-                new, factor = self._widened(new, res.floor[1], rng)
-                info = replace(info, refine_widening=factor)
+                new, factor = self._widened(new, res.floor[1], rng, floor_mean=res.floor[0])
+                info = replace(info, refine_widening=factor, cover_floor_factor=(
+                    factor if factor is not None and factor > config.cover_max_inflation else None))
             return self._standing(new, info)
         post = GaussianMixture.from_components(res.weights, res.means, res.covs, regularize=True)
         particles, labels = post.sample(ens.n_particles, rng, return_labels=True)
