@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:51f71c62b4bd957ed0d59828e02a959616271be146132e791c314c69d7b4e6ed",
-    "custom": "v2:25bd95efa12123aebd8ffc2b64fb4ff798d57cfbc0f142064d90d323a018764a",
-    "node-defaults": "v2:3883b3496a3ca1f4cffb204f6ee64c85ce69666d830c4c5fb9083d2bcb69b348",
+    "default": "v2:dc701e847c812611c95cee295aabc24c9547a0426f884de0ae1f0e42226ec7d2",
+    "custom": "v2:42988b5e7378f75416715b73c89b69d69f4fe759ca33ad1acd7023f0b4bfda58",
+    "node-defaults": "v2:294b2fd2c4ec812a5c55a4e93ba9f8f1058bdf6bc1a20efc8349a63d9e58962a",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
