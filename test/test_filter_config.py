@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:dc701e847c812611c95cee295aabc24c9547a0426f884de0ae1f0e42226ec7d2",
-    "custom": "v2:42988b5e7378f75416715b73c89b69d69f4fe759ca33ad1acd7023f0b4bfda58",
-    "node-defaults": "v2:294b2fd2c4ec812a5c55a4e93ba9f8f1058bdf6bc1a20efc8349a63d9e58962a",
+    "default": "v2:2d371c31284920a4bca2f398d670f734022bc7d52ba59ecc80896bab2086f3c9",
+    "custom": "v2:e100a635bc4c49c563eae68cf26ecab53d2ba0a5e0ecad72f76557b8a1759601",
+    "node-defaults": "v2:4573b38c62f0283c6e23f06daa34c5ae0f9608c6b304de04e5825f87cb0c5cc9",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -18,7 +18,7 @@ from scipy.stats import chi2
 import hpgm_ros.filters.stages as stages
 from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.filters.pgm2 import MCMCConfig, PGM2Config
+from hpgm_ros.filters.pgm2 import MCMCConfig
 from hpgm_ros.filters.refine import RefineConfig, RefinedMixture
 from hpgm_ros.filters.stages import FilterState, RefineStage, floor_beyond_cap
 from hpgm_ros.scenarios.paper import build_scenario
@@ -100,10 +100,11 @@ def _nrho():
     return list(sc.observations), AzElModel(sc.site, sc.model)
 
 
-def _run(level, offset_sigmas, monkeypatch):
+def _run(level, offset_sigmas, monkeypatch, min_observations=0):
     """Four updates of the default filter (500 particles) with the refit at update 4 replaced by a
     refusal whose floor is 100x the inner posterior's variance along its narrowest direction and
-    whose mean lies ``offset_sigmas`` posterior sigmas out along it."""
+    whose mean lies ``offset_sigmas`` posterior sigmas out along it (the arc-length condition
+    ``floor_beyond_cap_min_observations`` at ``min_observations``: 0 lets four observations count)."""
     real = stages.refine_mixture
 
     def refused(weights, means, t_s, history, sensor, config, **kw):
@@ -123,7 +124,8 @@ def _run(level, offset_sigmas, monkeypatch):
     obs, sensor = _nrho()
     d = FilterConfig()
     cfg = replace(d, n_particles=500, pgm2=replace(d.pgm2, mcmc=MCMCConfig(n_chains=30)),
-                  refine=replace(d.refine, floor_beyond_cap_level=level))
+                  refine=replace(d.refine, floor_beyond_cap_level=level,
+                                 floor_beyond_cap_min_observations=min_observations))
     filt = Filter(cfg, sensor)
     rng = np.random.default_rng(9)
     st = filt.initial_state()
@@ -135,9 +137,10 @@ def _run(level, offset_sigmas, monkeypatch):
 def test_the_stage_reports_the_factor_it_applied_beyond_the_cap(monkeypatch):
     """Through RefineStage.update (real inner stages, the refit's verdict substituted): a floor 100x
     wider along one direction, its mean 8 posterior sigmas out, is applied (``cover_floor_factor`` =
-    ``refine_widening`` ~100, the reported covariance covering the floor); the same with the level off
-    or the mean 2 sigmas out: ``refine_widening`` 1.0, ``cover_floor_factor`` None, and the state
-    equals the run with the gate off bit for bit."""
+    ``refine_widening`` ~100, the reported covariance covering the floor); the same with the level off,
+    the mean 2 sigmas out, or the default arc-length condition (32 observations; this fit has 4):
+    ``refine_widening`` 1.0, ``cover_floor_factor`` None, and the state equals the run with the gate
+    off bit for bit."""
     st, info = _run(0.999, 8.0, monkeypatch)
     assert info.refined is False and info.cover_floor_factor is not None
     assert info.cover_floor_factor == pytest.approx(100.0, rel=1e-3) and info.refine_widening == info.cover_floor_factor
@@ -145,8 +148,12 @@ def test_the_stage_reports_the_factor_it_applied_beyond_the_cap(monkeypatch):
     assert info_off.refine_widening == 1.0 and info_off.cover_floor_factor is None
     st_in, info_in = _run(0.999, 2.0, monkeypatch)
     assert info_in.refine_widening == 1.0 and info_in.cover_floor_factor is None
-    np.testing.assert_array_equal(st_in.particles, st_off.particles)
-    np.testing.assert_array_equal(st_in.mixture.covs, st_off.mixture.covs)
+    st_short, info_short = _run(0.999, 8.0, monkeypatch, min_observations=RefineConfig().floor_beyond_cap_min_observations)
+    assert RefineConfig().floor_beyond_cap_min_observations == 32
+    assert info_short.refine_widening == 1.0 and info_short.cover_floor_factor is None
+    for other in (st_in, st_short):
+        np.testing.assert_array_equal(other.particles, st_off.particles)
+        np.testing.assert_array_equal(other.mixture.covs, st_off.mixture.covs)
     _, P_on = st.mixture.moment_match()
     _, P_off = st_off.mixture.moment_match()
     assert _geneig(P_on, P_off)[-1] == pytest.approx(100.0, rel=1e-3)   # kernel shrinkage keeps the moments
@@ -158,3 +165,5 @@ def test_config_validates_the_level():
         RefineConfig(floor_beyond_cap_level=float("nan"))
     with pytest.raises(ValueError):
         RefineConfig(floor_beyond_cap_level=0.0)
+    with pytest.raises(ValueError):
+        RefineConfig(floor_beyond_cap_min_observations=-1)

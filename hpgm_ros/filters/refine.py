@@ -168,6 +168,14 @@ class RefineConfig:
         the floor covering the truth (docs/RESULTS.md, "A refused fit's floor beyond the
         covering's cap").  The widening is the same :func:`spread_to_cover` convolution (only the
         directions where ``F`` exceeds ``P`` grow).  >= 1 = off (the cap always holds).
+    floor_beyond_cap_min_observations : ... and only when the fit holds at least this many
+        observations (the history and those folded into its prior): over a short arc the widened
+        posterior misplaced the next PGM-I updates (60 s cadence, factors 14-15 after 4-5
+        observations on two seeds: the truth at HPD 0.998-0.9995 and NEES 20-24 by update 40-64,
+        where it had been at 0.07-0.6 without; Fix 6 saw the same after 4-5 observations at the
+        paper's cadence), where a widening after 47 did not.  Default 32, the span this filter
+        treats as a long history (``RefineStage.refit_span``: the refit is thinned beyond two of
+        them); the paper's passes (<= 18 observations) never reach it.  0 = any length.
     particle_check : an accepted fit whose covering fired (a factor above ``cover_min_inflation``:
         the information varies across it, so its chi2 may not be quadratic beyond the sigma points)
         is checked against the filter's own posterior particles (at most this many, a fixed stride
@@ -217,6 +225,7 @@ class RefineConfig:
     cover_extend_sigma: float = 2.0
     floor_refused: bool = True
     floor_beyond_cap_level: float = 0.999
+    floor_beyond_cap_min_observations: int = 32
     root_hpd: float = 0.99
     particle_check: int = 2000
     particle_max_spread: float = 9.0
@@ -227,6 +236,9 @@ class RefineConfig:
             raise ValueError("refine cover_sigma must be >= 0 and cover_min_inflation >= 1")
         if not self.cover_max_inflation >= self.cover_min_inflation:   # NaN refused too
             raise ValueError("refine cover_max_inflation must be >= cover_min_inflation")
+        if self.floor_beyond_cap_min_observations < 0:
+            raise ValueError("refine floor_beyond_cap_min_observations must be >= 0, got "
+                             f"{self.floor_beyond_cap_min_observations}")
         if not 0.0 < self.floor_beyond_cap_level:   # NaN refused too
             raise ValueError(f"refine floor_beyond_cap_level must be > 0 (>= 1: off), got {self.floor_beyond_cap_level}")
         if not self.cover_extend_sigma >= 0.0:

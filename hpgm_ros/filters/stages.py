@@ -623,9 +623,10 @@ class RefineStage:
     box's information while the history starts at the first observation, covered) is a floor: the
     inner stage's posterior that stands is convolved with the Gaussian of the spread it lacks until
     its covariance covers it (``StepInfo.refine_widening``; docs/RESULTS.md, "Honest mid-pass", Fix 6),
-    by a factor of at most ``cover_max_inflation`` unless the posterior excludes the fit's mean while
-    the two are one solution (``RefineConfig.floor_beyond_cap_level``, :func:`floor_beyond_cap`;
-    ``StepInfo.cover_floor_factor``).
+    by a factor of at most ``cover_max_inflation`` unless, over a fit of at least
+    ``RefineConfig.floor_beyond_cap_min_observations`` observations, the posterior excludes the fit's
+    mean while the two are one solution (``RefineConfig.floor_beyond_cap_level``,
+    :func:`floor_beyond_cap`; ``StepInfo.cover_floor_factor``).
     So does an accepted fit refused by the particle check (``RefineConfig.particle_check``: the
     inner stage's posterior particles, weighted by the batch likelihood over that posterior's
     density, spread far beyond the fit's covariance; docs/RESULTS.md, "An accepted refit narrower
@@ -759,7 +760,9 @@ class RefineStage:
         if res.weights is None:
             info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
             if res.floor is not None:
-                new, factor = self._widened(new, res.floor[1], rng, floor_mean=res.floor[0])
+                # beyond the cap only over a long arc (floor_beyond_cap_min_observations)
+                beyond = m >= config.floor_beyond_cap_min_observations
+                new, factor = self._widened(new, res.floor[1], rng, floor_mean=res.floor[0] if beyond else None)
                 info = replace(info, refine_widening=factor, cover_floor_factor=(
                     factor if factor is not None and factor > config.cover_max_inflation else None))
             return self._standing(new, info)
