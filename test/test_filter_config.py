@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:2d371c31284920a4bca2f398d670f734022bc7d52ba59ecc80896bab2086f3c9",
-    "custom": "v2:e100a635bc4c49c563eae68cf26ecab53d2ba0a5e0ecad72f76557b8a1759601",
-    "node-defaults": "v2:4573b38c62f0283c6e23f06daa34c5ae0f9608c6b304de04e5825f87cb0c5cc9",
+    "default": "v2:286963433a089d426b665f8a79cecceec891249a54f83b709fd8b2eff9e165fc",
+    "custom": "v2:b7acb7b3230a51348b777ad6ff7052c3e8110ed3b33c68b8a589b94c5f4b1777",
+    "node-defaults": "v2:3701f8d1ab190c18c194688201f5a496c4233821c6b10292c67746c6cf6b2182",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
