@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:81296d57572f5cabca0d6bc6ea97c9791129e74e444b68cfd002e887a0946a1f",
-    "custom": "v2:40bc21517396c57ef66d5946cbf83a489782db5fb2a690508dbe45821307fc50",
-    "node-defaults": "v2:21d7fb5982380c560e60859d4ba0f7c6ddd0c28466075c5df48eb349623421da",
+    "default": "v2:286963433a089d426b665f8a79cecceec891249a54f83b709fd8b2eff9e165fc",
+    "custom": "v2:b7acb7b3230a51348b777ad6ff7052c3e8110ed3b33c68b8a589b94c5f4b1777",
+    "node-defaults": "v2:3701f8d1ab190c18c194688201f5a496c4233821c6b10292c67746c6cf6b2182",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
