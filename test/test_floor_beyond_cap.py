@@ -63,6 +63,31 @@ def test_the_gate_excludes_and_associates():
     assert not floor_beyond_cap(m, P, out, F, 1.0 - 1e-15)
 
 
+def test_the_gate_refuses_a_widening_that_would_not_reach_the_fits_mean():
+    """The offset (5 posterior sigmas) along a direction the floor does not widen (F = 0.5 P there,
+    100x P along another): excluded by P, associated under P + F (1.5 P along it), but the widening
+    (spread_to_cover) adds nothing along the offset, so the widened posterior would still exclude
+    the fit's mean: not applied (review). Along the widened direction it still fires."""
+    from hpgm_ros.filters.refine import spread_to_cover
+
+    m, P, F, step = _thin_posterior()
+    # a direction P-orthogonal to the wide one: whiten by P, take a unit vector orthogonal to the wide axis
+    L = np.linalg.cholesky(P)
+    w = np.linalg.solve(L, step)
+    v = np.random.default_rng(3).standard_normal(6)
+    v -= (v @ w) / (w @ w) * w
+    other = L @ (v / np.linalg.norm(v))                  # one posterior sigma, F = 0.5 P along it
+    x = m + 5.0 * other                                  # d2 25 under P, 16.7 under P + F
+    d2 = lambda y, C: float((y - m) @ np.linalg.solve(C, y - m))   # noqa: E731
+    S, factor = spread_to_cover(P, F)
+    Q = S @ S.T
+    assert factor > 9.0 and d2(x, P) > Q999 >= d2(x, P + F) and d2(x, P + Q) > Q999
+    assert floor_beyond_cap(m, P, x, F, 0.999)                  # without the widening's covariance
+    assert not floor_beyond_cap(m, P, x, F, 0.999, added=Q)     # with it: the widening would not reach x
+    out = m + 8.0 * step                                        # along the widened direction: still fires
+    assert floor_beyond_cap(m, P, out, F, 0.999, added=Q)
+
+
 def test_widening_beyond_the_cap_covers_the_floor_only_when_the_gate_holds():
     """A two-component posterior 100x narrower than the floor along one direction (factor > the cap
     of 9): with the fit's mean excluded and associated it is convolved until it covers the floor

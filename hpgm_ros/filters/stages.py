@@ -558,13 +558,15 @@ class KFIODStage:
 
 
 def floor_beyond_cap(mean: np.ndarray, cov: np.ndarray, floor_mean: np.ndarray, floor_cov: np.ndarray,
-                     level: float) -> bool:
+                     level: float, added: np.ndarray | None = None) -> bool:
     """Whether a refused fit's floor ``(floor_mean, floor_cov)`` (ECI km, km/s) is applied beyond the
     covering's cap to a posterior of moment-matched ``(mean, cov)``
     (:class:`~hpgm_ros.filters.refine.RefineConfig` ``floor_beyond_cap_level``): the posterior
     excludes the fit's mean (squared Mahalanobis distance under ``cov`` above the chi-square(6)
     quantile of ``level``) while the two are the same solution (under ``cov + floor_cov`` at or
-    below it).  False for ``level`` >= 1 or a singular covariance."""
+    below it), and, given the covariance ``added`` the widening would add, the widened posterior
+    ``cov + added`` no longer excludes it (the offset lies along the directions it widens, not
+    along others).  False for ``level`` >= 1 or a singular covariance."""
     if not level < 1.0:
         return False
     q = float(chi2_dist.ppf(level, mean.shape[0]))
@@ -576,7 +578,7 @@ def floor_beyond_cap(mean: np.ndarray, cov: np.ndarray, floor_mean: np.ndarray, 
         return float(y @ np.linalg.solve(C / np.outer(d, d), y))
 
     try:
-        return d2(cov) > q >= d2(cov + floor_cov)
+        return d2(cov) > q >= d2(cov + floor_cov) and (added is None or q >= d2(cov + added))
     except np.linalg.LinAlgError:
         return False
 
@@ -697,16 +699,16 @@ class RefineStage:
         except np.linalg.LinAlgError:
             return state, None
         cfg = self.config
+        Q = S @ S.T
         if not cfg.cover_min_inflation < factor <= cfg.cover_max_inflation and not (
                 factor > cfg.cover_max_inflation and floor_mean is not None
-                and floor_beyond_cap(m, P, floor_mean, floor_cov, cfg.floor_beyond_cap_level)):
+                and floor_beyond_cap(m, P, floor_mean, floor_cov, cfg.floor_beyond_cap_level, added=Q)):
             # beyond the covering's own bound the fit's Laplace posterior does not describe the
             # data (a range still unresolved: measured 22-84 after 4-5 observations), and a PGM-I
             # update across components that wide misplaced the next posteriors (NRHO seed 5: HPD
             # 1.0000 at updates 6-7 after a widening of 84 at 4): the posterior stands, unless it
             # excludes the fit's mean while the two are one solution (floor_beyond_cap)
             return state, 1.0
-        Q = S @ S.T
         post = GaussianMixture(mix.weights, mix.means, mix.covs + 0.5 * (Q + Q.T)[None])
         particles = state.particles + rng.standard_normal(state.particles.shape) @ S.T
         return replace(state, mixture=post, particles=particles), factor
