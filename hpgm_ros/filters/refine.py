@@ -165,9 +165,11 @@ class RefineConfig:
         another branch of the range (a fit on another branch fails the association test: d2
         200-800 on the 60 s NRHO pass before a good fit's 0.2-20).  Measured at a 60 s cadence, 50-64
         observations: the recursive cloud 20-280x too narrow in variance along one direction,
-        the floor covering the truth (docs/RESULTS.md, "A refused fit's floor beyond the
-        covering's cap").  The widening is the same :func:`spread_to_cover` convolution (only the
-        directions where ``F`` exceeds ``P`` grow).  >= 1 = off (the cap always holds).
+        the truth's NEES under the floor 8.4-62 (median 9.2) against 44-76 under the cloud
+        (docs/RESULTS.md, "A refused fit's floor beyond the covering's cap").  The widening is the
+        same :func:`spread_to_cover` convolution (only the directions where ``F`` exceeds ``P``
+        grow), applied only when the widened posterior no longer excludes the fit's mean (the
+        offset lies along the directions it widens).  >= 1 = off (the cap always holds).
     floor_beyond_cap_min_observations : ... and only when the fit holds at least this many
         observations (the history and those folded into its prior): over a short arc the widened
         posterior misplaced the next PGM-I updates (60 s cadence, factors 14-15 after 4-5
