@@ -40,6 +40,28 @@ def _root(starts, tk, obs, sensor, hr):
     return fit.means[np.flatnonzero(ok)[np.argmin(fit.chi2[ok])]] if ok.any() else None
 
 
+def run_capturing(scenario: str, particles: int, seed: int, max_observations: int, overrides: dict):
+    """``experiment``'s default run of ``scenario`` to ``max_observations``, keeping what it hides:
+    ``(filter, the state after every update, the experiment's result)``."""
+    states: list = []
+    ref: dict = {}
+    real = H.Filter.update
+
+    def update(self, state, obs, rng, *args, **kw):
+        ref["f"] = self
+        new, info = real(self, state, obs, rng, *args, **kw)
+        states.append(new)
+        return new, info
+
+    H.Filter.update = update
+    try:
+        res = E.run_experiment(scenario, method="hpgm-refine", particles=particles, seed=seed,
+                               max_observations=max_observations, metric_samples=2000, config_overrides=overrides)
+    finally:
+        H.Filter.update = real
+    return ref["f"], states, res
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenario", choices=("nrho", "l2", "butterfly"))
@@ -50,22 +72,8 @@ def main() -> int:
     a = ap.parse_args()
     for seed in map(int, a.seeds.split(",")):
         t0 = time.process_time()
-        states, ref = [], {}
-        real = H.Filter.update
-
-        def update(self, state, obs, rng, *args, _s=states, _r=ref, _real=real, **kw):
-            _r["f"] = self
-            new, info = _real(self, state, obs, rng, *args, **kw)
-            _s.append(new)
-            return new, info
-
-        H.Filter.update = update
-        try:
-            res = E.run_experiment(a.scenario, method="hpgm-refine", particles=a.particles, seed=seed,
-                                   max_observations=3, metric_samples=2000, config_overrides=json.loads(a.override))
-        finally:
-            H.Filter.update = real
-        f, st, step = ref["f"], states[2], res["steps"][2]
+        f, states, res = run_capturing(a.scenario, a.particles, seed, 3, json.loads(a.override))
+        st, step = states[2], res["steps"][2]
         mix = st.mixture
         sc = E.ExperimentSpec(a.scenario, "hpgm-refine", a.particles, seed).build_scenario()
         obs = list(sc.observations)[:3]

@@ -31,9 +31,9 @@ import time
 
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
+from three_obs_exact import run_capturing  # this directory: scripts run as files
 
 from hpgm_ros.analysis import experiment as E
-from hpgm_ros.filters import hpgm as H
 from hpgm_ros.filters.clustering import cluster_particles
 from hpgm_ros.filters.metrics import truth_hpd
 from hpgm_ros.filters.mixture import GaussianMixture
@@ -81,22 +81,8 @@ def main() -> int:
     a = ap.parse_args()
     for seed in map(int, a.seeds.split(",")):
         t0 = time.process_time()
-        states, ref = [], {}
-        real = H.Filter.update
-
-        def update(self, state, obs, rng, *args, _s=states, _r=ref, _real=real, **kw):
-            _r["f"] = self
-            new, info = _real(self, state, obs, rng, *args, **kw)
-            _s.append(new)
-            return new, info
-
-        H.Filter.update = update
-        try:
-            res = E.run_experiment(a.scenario, method="hpgm-refine", particles=a.particles, seed=seed,
-                                   max_observations=2, metric_samples=2000, config_overrides=json.loads(a.override))
-        finally:
-            H.Filter.update = real
-        f, st, step = ref["f"], states[1], res["steps"][1]
+        f, states, res = run_capturing(a.scenario, a.particles, seed, 2, json.loads(a.override))
+        st, step = states[1], res["steps"][1]
         sc = E.ExperimentSpec(a.scenario, "hpgm-refine", a.particles, seed).build_scenario()
         obs = tuple(sc.observations)[:2]
         truth = sc.truth_eci(np.array([o.t_s for o in obs]))[-1]
