@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:286963433a089d426b665f8a79cecceec891249a54f83b709fd8b2eff9e165fc",
-    "custom": "v2:b7acb7b3230a51348b777ad6ff7052c3e8110ed3b33c68b8a589b94c5f4b1777",
-    "node-defaults": "v2:3701f8d1ab190c18c194688201f5a496c4233821c6b10292c67746c6cf6b2182",
+    "default": "v2:36f82999679179e79e5e80024ad90657a98feceb7bccce90e094a10b02225a73",
+    "custom": "v2:e2deb0459c84ad2442abdbe87f1dc90184802190ef39accfbfe5da95eafd1072",
+    "node-defaults": "v2:7e82170a91a026c4ae28c762fe08f5f7817fb816a311b79dd9ecd66b0e41f357",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -80,6 +80,10 @@ STEP_KEYS += ("kernel_h2",)
 #: (``refine.floor_beyond_cap_level``: the posterior excluded the fit's mean while the two passed the
 #: association test); null where that did not fire (``refine_widening`` then carries the same factor).
 STEP_KEYS += ("cover_floor_factor",)
+#: The second update's check against the exact two-observation posterior
+#: (``pgm2.sheet_check_mass``): the share of that posterior's mass above the PGM-II mixture's own
+#: 0.999 level (null where not measured) and whether it replaced the mixture (null: not checked).
+STEP_KEYS += ("sheet_mass_above", "sheet_replaced")
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -263,6 +267,8 @@ class StepRecord:
     refine_widening: float | None = None
     kernel_h2: float | None = None
     cover_floor_factor: float | None = None
+    sheet_mass_above: float | None = None
+    sheet_replaced: bool | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -296,6 +302,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         gate_d2=_num(info.gate_d2), gated=bool(info.gated),
         refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
         kernel_h2=_num(info.kernel_h2), cover_floor_factor=_num(info.cover_floor_factor),
+        sheet_mass_above=_num(info.sheet_mass_above), sheet_replaced=info.sheet_replaced,
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 

@@ -103,6 +103,17 @@ class PGM2Config:
     resample_from : ``"ensembles"`` (Algorithm 2, step 5) or ``"mixture"`` (draw from Eq. 21).
     prior_components : components of the prior mixture clustered from the propagated particles
         before a PGM-II update (None = ``FilterConfig.n_components``, as the PGM-I stage).
+    sheet_check_mass : the second update since the prior box (hpgm-refine, which keeps the
+        observations: :class:`~hpgm_ros.filters.stages.PGM2Stage`): the exact posterior of the two
+        observations (:func:`~hpgm_ros.filters.two_obs.two_observation_posterior`, ``sheet_draws``
+        draws) is drawn and, when more than this share of its mass lies above the PGM-II mixture's
+        own 0.999 HPD level (measured with its particles; 0.001 for a calibrated mixture), the
+        update's mixture and particles are replaced by the exact posterior's
+        (:func:`~hpgm_ros.filters.two_obs.sheet_mixture`).  >= 1 = off (the default: no draw, no
+        check); 0.005 (five times a calibrated mixture's share) is the value measured on the paper's
+        L2 (docs/RESULTS.md, "The exact two-observation posterior at update 2"), ~9 s of CPU more at
+        update 2 there.
+    sheet_draws : draws of that exact posterior (~80 % solved, ESS ~30 % of them on the L2).
     """
 
     mcmc: MCMCConfig = field(default_factory=MCMCConfig)
@@ -113,8 +124,13 @@ class PGM2Config:
     rho_max_km: float = 3.0e6
     resample_from: str = "ensembles"
     prior_components: int | None = None
+    sheet_check_mass: float = 1.0
+    sheet_draws: int = 3000
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.sheet_check_mass or self.sheet_draws < 100:   # NaN refused too
+            raise ValueError(f"PGM2Config: sheet_check_mass > 0 (>= 1: off) and sheet_draws >= 100 required, got "
+                             f"{self.sheet_check_mass}, {self.sheet_draws}")
         if self.prior_components is not None and self.prior_components < 1:
             raise ValueError(f"PGM2Config.prior_components must be >= 1 or None, got {self.prior_components}")
         if self.evidence not in ("is", "harmonic"):

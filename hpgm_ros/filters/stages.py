@@ -73,6 +73,7 @@ from hpgm_ros.filters.refine import (
     spread_to_cover,
 )
 from hpgm_ros.filters.sigma_points import UnscentedParams, sigma_points, weighted_moments
+from hpgm_ros.filters.two_obs import mass_above_level, sheet_mixture, two_observation_posterior
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.sensors.protocols import AnglesModel
 
@@ -167,6 +168,12 @@ class StepInfo:
     #: applied to the PGM-I mixture that stood without an accepted refit
     #: (:func:`~hpgm_ros.filters.mixture.kernel_shrink`); None where not applied
     kernel_h2: float | None = None
+    #: :class:`PGM2Stage` at the second update since the prior box (``PGM2Config.sheet_check_mass``
+    #: < 1): the share of the exact two-observation posterior's mass above the PGM-II mixture's own
+    #: 0.999 HPD level (None where not measured), and whether the exact posterior replaced the
+    #: mixture and particles (None where not checked)
+    sheet_mass_above: float | None = None
+    sheet_replaced: bool | None = None
 
 
 #: Large-ensemble shortcuts (on when ``n_particles > EnsembleSettings.large_n_threshold``, i.e.
@@ -403,7 +410,41 @@ class PGM2Stage:
                         n_particles=int(new.particles.shape[0]), n_lost=n_lost,
                         fused=bounds.names if bounds is not None else (),
                         fused_fraction=res.indicator_fraction if bounds is not None else None, **info_fields)
+        if (self.config.sheet_check_mass < 1.0 and len(state.history) == 1 and state.n_updates == 1
+                and state.history_prior is None and not new.characteristics_fused):
+            return self._sheet_checked(new, info, state.history + (meas,), rng, ctx)
         return new, info
+
+    def _sheet_checked(self, new: FilterState, info: StepInfo, history: tuple, rng: np.random.Generator,
+                       ctx: StepContext) -> tuple[FilterState, StepInfo]:
+        """The second update since the prior box: the PGM-II mixture against the exact posterior of the
+        two observations (docs/RESULTS.md, "The exact two-observation posterior at update 2").  The
+        PGM-II prior (the first update's particles propagated and clustered) is fat across the first
+        observation's line of sight (its angles' chi2 ~1e4 over the step's particles on the L2), and the
+        mixture then puts too low a density where its components are fattest (the slow, near states).
+        The exact posterior's draws come from a generator jumped ahead of ``rng`` (2^127 steps; ``rng``
+        itself does not advance), so a run where the check keeps the mixture is the one without it.
+        Replaced when more than ``sheet_check_mass`` of the exact mass lies above the mixture's own
+        0.999 level and the pool is usable (>= half the draws solved, ESS >= 10 % of them)."""
+        mix, ens, cfg = new.mixture, ctx.ensemble, self.config
+        assert mix is not None and new.particles is not None  # PGM-II's posterior ensemble
+        side = np.random.Generator(rng.bit_generator.jumped())
+        hr = dict(rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
+        try:
+            sp = two_observation_posterior(history, ctx.sensor, ens.prior_box, cfg.sheet_draws, side,
+                                           rho_max_km=cfg.rho_max_km, **hr)
+        except np.linalg.LinAlgError:
+            return new, replace(info, sheet_replaced=False)
+        if sp.pool is None or sp.weights is None:
+            return new, replace(info, sheet_replaced=False)
+        above = mass_above_level(mix, new.particles, sp.pool, sp.weights)
+        if not (above > cfg.sheet_check_mass and sp.solved >= 0.5 and sp.ess >= 0.1 * cfg.sheet_draws):
+            return new, replace(info, sheet_mass_above=above, sheet_replaced=False)
+        post, labels = sheet_mixture(sp, history, ctx.sensor, side, **hr)
+        idx = side.choice(sp.pool.shape[0], size=ens.n_particles, p=sp.weights)
+        new = replace(new, particles=sp.pool[idx], labels=labels[idx], mixture=post)
+        return new, replace(info, n_components=post.n_components, n_particles=ens.n_particles,
+                            sheet_mass_above=above, sheet_replaced=True)
 
 
 @dataclass(frozen=True)

@@ -46,13 +46,22 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import nnls
 from scipy.special import logsumexp
 
+from hpgm_ros.filters.clustering import cluster_particles
+from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm2 import line_of_sight
 from hpgm_ros.filters.refine import HistoryPrior, history_residuals
 from hpgm_ros.sensors.protocols import AnglesModel
 
-__all__ = ["SheetPosterior", "two_observation_posterior", "range_limit_km"]
+__all__ = ["SheetPosterior", "two_observation_posterior", "range_limit_km", "density_matched_weights",
+           "sheet_mixture", "mass_above_level"]
+
+#: the pool mixture's clustering (:func:`sheet_mixture`): the starting k and the smallest cluster
+#: (measured on the L2: k-means from 60 keeps 60 of ~1,600 pool draws in 0.8 s of CPU, from 300 53-90 in 20-25 s)
+SHEET_COMPONENTS = 60
+SHEET_MIN_POINTS = 7
 
 #: Gauss-Newton iterations of a draw (the straight line between the two points is ~1 % off the
 #: trajectory over a day in cislunar space; measured: 4-6 iterations)
@@ -236,3 +245,57 @@ def two_observation_posterior(history, sensor: AnglesModel, box, n_draws: int, r
     return SheetPosterior(xs[keep], w[keep] / w[keep].sum(), share, ess, float(inside.sum()) / n_draws,
                           jacobians=G[keep], ranges=rho[keep])
 
+
+
+def density_matched_weights(mixture: GaussianMixture, x: np.ndarray, log_target: np.ndarray) -> np.ndarray:
+    """Weights (K,) summing to 1 of ``mixture``'s components (means and covariances kept) such that
+    ``sum_k w_k N(x_i; m_k, P_k)`` is proportional to ``exp(log_target_i)`` at the points ``x``
+    (N, 6): the non-negative least-squares solution of the relative residuals
+    ``sum_k w_k N_ik / target_i - 1`` (each point counts once).  A component fat across a thin
+    target puts little density on it per unit weight and gets the weight the target's density needs
+    there; the mass weights (each component its points' share) give it the mass of its points
+    instead, and so too low a density where the components are fat."""
+    la = mixture.component_logpdf(np.atleast_2d(x)) - np.asarray(log_target, dtype=float)[:, None]
+    w, _ = nnls(np.exp(la - la.max()), np.ones(la.shape[0]))
+    if not w.sum() > 0.0:
+        raise ValueError("density matching left no component with weight")
+    return w / w.sum()
+
+
+def sheet_mixture(sp: SheetPosterior, history, sensor: AnglesModel, rng: np.random.Generator, *, rtol: float,
+                  atol: float, dynamics=None, model_for=None) -> tuple[GaussianMixture, np.ndarray]:
+    """The Gaussian mixture of a two-observation pool ``sp`` (:func:`two_observation_posterior`) and
+    each pool member's component label: the draws clustered unweighted (:func:`cluster_particles`,
+    :data:`SHEET_COMPONENTS`, :data:`SHEET_MIN_POINTS`; one integer drawn from ``rng``), each
+    cluster's Gaussian its draws' moments, its weight the equal blend of the mass weight (the
+    cluster's share of the pool's weight) and the :func:`density_matched_weights` against the exact
+    density ``exp(-chi2 / 2)`` of the four residuals at the draws.  Why the blend: on the L2 (nine
+    seeds, docs/RESULTS.md "The exact two-observation posterior at update 2") the mass weights leave
+    0.0-0.7 % of the exact mass above the mixture's own 0.999 level and the truth at 0.96-1.00, the
+    density-matched ones the truth lower but up to 4.8 % above; the blend's density is at least half
+    of either's everywhere: 0.0-0.3 % above and the truth at 0.61-0.999."""
+    if sp.pool is None or sp.weights is None:
+        raise ValueError(f"no pool to represent ({sp.reason})")
+    cr = cluster_particles(sp.pool, rng, n_components=SHEET_COMPONENTS, min_points=SHEET_MIN_POINTS)
+    k = cr.mixture.n_components
+    w_mass = np.bincount(cr.labels, weights=sp.weights, minlength=k)
+    r, _, _ = history_residuals(sp.pool, float(history[-1].t_s), history, sensor, jacobian=False, rtol=rtol,
+                                atol=atol, dynamics=dynamics, model_for=model_for)
+    w_dens = density_matched_weights(cr.mixture, sp.pool, -0.5 * np.sum(r * r, axis=1))
+    w = 0.5 * (w_mass / w_mass.sum() + w_dens)
+    keep = w > 0.0
+    index = np.cumsum(keep) - 1      # the kept components' new indices
+    mix = GaussianMixture.from_components(w[keep] / w[keep].sum(), cr.mixture.means[keep], cr.mixture.covs[keep],
+                                          regularize=True)
+    return mix, np.where(keep[cr.labels], index[cr.labels], -1)
+
+
+def mass_above_level(mixture: GaussianMixture, own_draws: np.ndarray, x: np.ndarray, weights: np.ndarray,
+                     level: float = 0.999) -> float:
+    """The share of the weighted points ``x`` (P, 6), ``weights`` (P,) summing to 1, that lie above
+    ``mixture``'s own HPD ``level``, measured with ``own_draws`` (N, 6) of ``mixture`` (its
+    particles): a point's level is the share of the draws whose density exceeds its own.  For
+    points drawn from the mixture itself it is ``1 - level`` (0.1 % at 0.999)."""
+    ls = np.sort(mixture.logpdf(np.atleast_2d(own_draws)))
+    lvl = 1.0 - np.searchsorted(ls, mixture.logpdf(np.atleast_2d(x)), side="right") / ls.size
+    return float(np.sum(np.asarray(weights)[lvl > level]))

@@ -1,0 +1,86 @@
+"""The second update's check against the exact two-observation posterior (``pgm2.sheet_check_mass``,
+filters/two_obs.py: ``mass_above_level``, ``density_matched_weights``, ``sheet_mixture``).
+
+Independent references: a mixture's own draws lie above its level ``L`` with probability ``1 - L``
+(the definition of the HPD level); density matching reproduces a mixture's weights exactly when the
+target is that mixture's density; and a run where the check keeps the PGM-II mixture is the run
+without the check, step for step (the exact posterior's draws come from a generator jumped ahead of
+the filter's, which does not advance).
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from hpgm_ros.analysis.experiment import run_experiment
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm2 import PGM2Config
+from hpgm_ros.filters.two_obs import density_matched_weights, mass_above_level
+
+RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "sheet_mass_above", "sheet_replaced")
+
+
+def _mixture(weights=(0.3, 0.7)):
+    means = np.array([[0.0, 0.0], [4.0, 1.0]])
+    covs = np.array([np.diag([1.0, 0.25]), [[2.0, 0.5], [0.5, 1.0]]])
+    return GaussianMixture(np.asarray(weights, dtype=float), means, covs)
+
+
+def test_own_draws_lie_above_a_level_with_one_minus_its_probability():
+    mix = _mixture()
+    rng = np.random.default_rng(5)
+    own, x = mix.sample(20000, rng), mix.sample(20000, rng)
+    w = np.full(x.shape[0], 1.0 / x.shape[0])
+    for level in (0.9, 0.99):
+        assert mass_above_level(mix, own, x, w, level) == pytest.approx(1.0 - level, abs=4.0 * np.sqrt(level * (1 - level) / 20000) + 2e-3)
+    assert mass_above_level(mix, own, x + 40.0, w) == pytest.approx(1.0)
+
+
+def test_density_matching_recovers_a_mixtures_weights_and_weights_a_long_piece_up():
+    mix = _mixture()
+    x = mix.sample(500, np.random.default_rng(6))
+    flat = _mixture((0.5, 0.5))
+    np.testing.assert_allclose(density_matched_weights(flat, x, mix.logpdf(x)), [0.3, 0.7], atol=1e-6)
+    # a target flat along a line (x uniform on [-2, 2], sigma 0.1 across it) covered by two pieces as
+    # thin across it as the target, one short (x variance 0.3), one long (1.2): equal shares of the
+    # points, but the long piece spreads its weight thinner along the line and needs more of it for
+    # the same density there (symmetric pieces: equal weights)
+    rng = np.random.default_rng(7)
+    pts = np.column_stack([rng.uniform(-2.0, 2.0, 2000), 0.1 * rng.standard_normal(2000)])
+    log_target = -0.5 * (pts[:, 1] / 0.1) ** 2
+
+    def pieces(vx):
+        return GaussianMixture(np.array([0.5, 0.5]), np.array([[-1.0, 0.0], [1.0, 0.0]]),
+                               np.array([np.diag([vx[0], 0.01]), np.diag([vx[1], 0.01])]))
+
+    np.testing.assert_allclose(density_matched_weights(pieces((0.3, 0.3)), pts, log_target), [0.5, 0.5], atol=1e-3)
+    w = density_matched_weights(pieces((0.3, 1.2)), pts, log_target)
+    assert w[1] > 1.8 * w[0]
+
+
+@functools.lru_cache(maxsize=None)
+def _l2_update2(mass: float):
+    over = {"pgm2": {"sheet_check_mass": mass, "sheet_draws": 1000}}
+    return run_experiment("l2", method="hpgm-refine", particles=1000, seed=11, max_observations=2, metric_samples=2000,
+                          config_overrides=over)["steps"]
+
+
+def test_the_check_is_off_by_default_and_keeps_the_run_where_it_does_not_fire():
+    assert PGM2Config().sheet_check_mass >= 1.0
+    off, kept = _l2_update2(1.0), _l2_update2(0.99)
+    assert all(s["sheet_replaced"] is None and s["sheet_mass_above"] is None for s in off)
+    assert kept[1]["sheet_replaced"] is False and 0.0 <= kept[1]["sheet_mass_above"] < 0.99
+    for a, b in zip(off, kept, strict=True):
+        assert {k: v for k, v in a.items() if k not in RUNTIME_KEYS} == {k: v for k, v in b.items() if k not in RUNTIME_KEYS}
+
+
+def test_where_it_fires_the_exact_posterior_holds_the_truth():
+    """L2 seed 11: the PGM-II mixture puts the truth above HPD 0.999 and leaves more than 0.5 % of the
+    exact mass above its own 0.999 level; the replaced mixture holds the truth (level below 0.99)."""
+    off, on = _l2_update2(1.0), _l2_update2(0.005)
+    assert off[1]["truth_hpd"] > 0.999
+    assert on[1]["sheet_replaced"] is True and on[1]["sheet_mass_above"] > 0.005
+    assert on[1]["truth_hpd"] < 0.99 and on[1]["nees"] < off[1]["nees"]
+    assert on[0] == {**off[0], "runtime_s": on[0]["runtime_s"], "metrics_runtime_s": on[0]["metrics_runtime_s"]}
