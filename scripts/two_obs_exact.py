@@ -22,6 +22,17 @@ draws' moments, its weight their summed weight); and the sheet's curvature at th
 whitened residual (in measurement sigmas, RMS over the four angles) of the tangent-plane
 extrapolation from the pool draw nearest the truth by 1 %, 2 % and 5 % of either range, against the
 Gauss-Newton solution there.
+
+Where the update-2 representation loses the truth (docs/RESULTS.md, "Density-matched weights at
+update 2"), it also prints: the truth's HPD level under the PGM-II step's own target
+``prior(x) p(z_2 | x)`` (the step's particles as its draws: the clustered prior mixture of the
+propagated update-1 particles times the second observation's likelihood) and the median whitened
+chi2 of the first observation's two angles over the step's particles (the prior mixture's width
+across the first line of sight); and for the pool's mixture with weights refitted by density
+matching (:func:`density_matched_weights`: non-negative least squares so that the mixture's density
+at every pool draw is proportional to the exact density there, ``exp(-chi2 / 2)``) and for the
+equal blend of those weights with the mass weights: the truth's HPD and the exact mass above the
+mixture's own 0.99 / 0.999 levels (measured with 4,000 draws of that mixture).
 """
 from __future__ import annotations
 
@@ -30,13 +41,16 @@ import json
 import time
 
 import numpy as np
+from scipy.optimize import nnls
 from scipy.stats import chi2 as chi2_dist
 from three_obs_exact import run_capturing  # this directory: scripts run as files
 
 from hpgm_ros.analysis import experiment as E
+from hpgm_ros.filters import stages as S
 from hpgm_ros.filters.clustering import cluster_particles
 from hpgm_ros.filters.metrics import truth_hpd
 from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.filters.pgm2 import angles_log_likelihood
 from hpgm_ros.filters.refine import history_residuals
 from hpgm_ros.filters.two_obs import two_observation_posterior
 
@@ -47,6 +61,43 @@ def _pool_mixture(pool, w, rng, k, min_points):
     keep = wk > 0
     return GaussianMixture.from_components(wk[keep] / wk[keep].sum(), cr.mixture.means[keep], cr.mixture.covs[keep],
                                            regularize=True)
+
+
+def density_matched_weights(mix: GaussianMixture, x: np.ndarray, log_target: np.ndarray) -> np.ndarray:
+    """Weights (K,), summing to 1, of ``mix``'s components such that ``sum_k w_k N(x_i; m_k, P_k)`` is
+    proportional to ``exp(log_target_i)`` at the points ``x`` (N, 6): the non-negative least-squares
+    solution of the relative residuals ``sum_k w_k N_ik / target_i - 1`` (each point counts once)."""
+    la = mix.component_logpdf(x) - log_target[:, None]
+    w, _ = nnls(np.exp(la - la.max()), np.ones(x.shape[0]))
+    return w / w.sum()
+
+
+def _own_levels(mix: GaussianMixture, x: np.ndarray, rng: np.random.Generator, n: int = 4000) -> np.ndarray:
+    """HPD level of every point of ``x`` under ``mix``, from ``n`` draws of ``mix``."""
+    ls = np.sort(mix.logpdf(mix.sample(n, rng)))
+    return 1.0 - np.searchsorted(ls, mix.logpdf(x)) / n
+
+
+def _reweighted(mix: GaussianMixture, w: np.ndarray) -> GaussianMixture:
+    keep = w > 0
+    return GaussianMixture(w[keep] / w[keep].sum(), mix.means[keep], mix.covs[keep])
+
+
+def _run_capturing_prior(scenario, particles, seed, overrides):
+    """``run_capturing`` to two observations, also keeping the prior and measurement of every PGM-II
+    update (the last one is update 2's)."""
+    calls: list = []
+    real = S.pgm2_update
+
+    def wrapped(prior, meas, *args, **kw):
+        calls.append((prior, meas))
+        return real(prior, meas, *args, **kw)
+
+    S.pgm2_update = wrapped
+    try:
+        return (*run_capturing(scenario, particles, seed, 2, overrides), calls)
+    finally:
+        S.pgm2_update = real
 
 
 def _curvature(sp, truth, obs, sensor, hr, steps=(0.01, 0.02, 0.05)):
@@ -81,7 +132,7 @@ def main() -> int:
     a = ap.parse_args()
     for seed in map(int, a.seeds.split(",")):
         t0 = time.process_time()
-        f, states, res = run_capturing(a.scenario, a.particles, seed, 2, json.loads(a.override))
+        f, states, res, calls = _run_capturing_prior(a.scenario, a.particles, seed, json.loads(a.override))
         st, step = states[1], res["steps"][1]
         sc = E.ExperimentSpec(a.scenario, "hpgm-refine", a.particles, seed).build_scenario()
         obs = tuple(sc.observations)[:2]
@@ -117,6 +168,27 @@ def main() -> int:
         pm = _pool_mixture(P, w, np.random.default_rng(1), a.components, a.min_points)
         print(f"  mixture fitted to the exact pool: K={pm.n_components}, truth HPD "
               f"{truth_hpd(pm, truth, np.random.default_rng(2), n_samples=4000):.4f}")
+        prior, meas2 = calls[-1]
+        if not isinstance(prior, GaussianMixture):
+            print("  update 2 was not a PGM-II update of a prior mixture")
+        else:
+            s2 = f.sensor_for(meas2)
+            lq = prior.logpdf(st.particles) + angles_log_likelihood(st.particles, meas2, s2)
+            lq_t = float(prior.logpdf(truth[None])[0] + angles_log_likelihood(truth[None], meas2, s2)[0])
+            r_s, _, _ = history_residuals(st.particles, obs[1].t_s, obs, f.sensor, jacobian=False, **hr)
+            print(f"  the step's own target prior x likelihood: truth level {np.mean(lq > lq_t):.4f} (its particles); "
+                  f"first observation's chi2 over them: median {np.median(np.sum(r_s[:, :2] ** 2, axis=1)):.3g}, "
+                  f"truth {float(r_t[0, :2] @ r_t[0, :2]):.2f}")
+        w_dens = density_matched_weights(pm, P, -0.5 * c2_p)
+        for name, wk in (("density-matched", w_dens), ("half mass, half density", 0.5 * (pm.weights + w_dens))):
+            m2 = _reweighted(pm, wk)
+            lv2 = _own_levels(m2, P, np.random.default_rng(3))
+            print(f"  pool mixture, {name} weights: {np.count_nonzero(wk > 0)} of {pm.n_components} components kept, "
+                  f"truth HPD {truth_hpd(m2, truth, np.random.default_rng(2), n_samples=4000):.4f}; exact mass above "
+                  f"its own 0.99 / 0.999: {w[lv2 > 0.99].sum():.3f} / {w[lv2 > 0.999].sum():.3f}")
+        lv_m = _own_levels(pm, P, np.random.default_rng(3))
+        print(f"  pool mixture, mass weights: exact mass above its own 0.99 / 0.999: {w[lv_m > 0.99].sum():.3f} / "
+              f"{w[lv_m > 0.999].sum():.3f}")
         rho, curv = _curvature(sp, truth, obs, f.sensor, hr)
         print(f"  sheet curvature at the draw nearest the truth (ranges {rho[0]:.0f}, {rho[1]:.0f} km): tangent-plane "
               "error (sigmas, first/second range) at steps 1/2/5 %: "
