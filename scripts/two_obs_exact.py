@@ -29,7 +29,7 @@ update 2"), it also prints: the truth's HPD level under the PGM-II step's own ta
 propagated update-1 particles times the second observation's likelihood) and the median whitened
 chi2 of the first observation's two angles over the step's particles (the prior mixture's width
 across the first line of sight); and for the pool's mixture with weights refitted by density
-matching (:func:`density_matched_weights`: non-negative least squares so that the mixture's density
+matching (``filters/two_obs.density_matched_weights``: non-negative least squares so that the mixture's density
 at every pool draw is proportional to the exact density there, ``exp(-chi2 / 2)``) and for the
 equal blend of those weights with the mass weights: the truth's HPD and the exact mass above the
 mixture's own 0.99 / 0.999 levels (measured with 4,000 draws of that mixture).
@@ -41,7 +41,6 @@ import json
 import time
 
 import numpy as np
-from scipy.optimize import nnls
 from scipy.stats import chi2 as chi2_dist
 from three_obs_exact import run_capturing  # this directory: scripts run as files
 
@@ -52,7 +51,7 @@ from hpgm_ros.filters.metrics import truth_hpd
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm2 import angles_log_likelihood
 from hpgm_ros.filters.refine import history_residuals
-from hpgm_ros.filters.two_obs import two_observation_posterior
+from hpgm_ros.filters.two_obs import density_matched_weights, two_observation_posterior
 
 
 def _pool_mixture(pool, w, rng, k, min_points):
@@ -61,15 +60,6 @@ def _pool_mixture(pool, w, rng, k, min_points):
     keep = wk > 0
     return GaussianMixture.from_components(wk[keep] / wk[keep].sum(), cr.mixture.means[keep], cr.mixture.covs[keep],
                                            regularize=True)
-
-
-def density_matched_weights(mix: GaussianMixture, x: np.ndarray, log_target: np.ndarray) -> np.ndarray:
-    """Weights (K,), summing to 1, of ``mix``'s components such that ``sum_k w_k N(x_i; m_k, P_k)`` is
-    proportional to ``exp(log_target_i)`` at the points ``x`` (N, 6): the non-negative least-squares
-    solution of the relative residuals ``sum_k w_k N_ik / target_i - 1`` (each point counts once)."""
-    la = mix.component_logpdf(x) - log_target[:, None]
-    w, _ = nnls(np.exp(la - la.max()), np.ones(x.shape[0]))
-    return w / w.sum()
 
 
 def _own_levels(mix: GaussianMixture, x: np.ndarray, rng: np.random.Generator, n: int = 4000) -> np.ndarray:

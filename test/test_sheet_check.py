@@ -34,7 +34,8 @@ def test_own_draws_lie_above_a_level_with_one_minus_its_probability():
     own, x = mix.sample(20000, rng), mix.sample(20000, rng)
     w = np.full(x.shape[0], 1.0 / x.shape[0])
     for level in (0.9, 0.99):
-        assert mass_above_level(mix, own, x, w, level) == pytest.approx(1.0 - level, abs=4.0 * np.sqrt(level * (1 - level) / 20000) + 2e-3)
+        tol = 4.0 * np.sqrt(level * (1 - level) / 20000) + 2e-3   # both samples' binomial noise
+        assert mass_above_level(mix, own, x, w, level) == pytest.approx(1.0 - level, abs=tol)
     assert mass_above_level(mix, own, x + 40.0, w) == pytest.approx(1.0)
 
 
