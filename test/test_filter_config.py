@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:286963433a089d426b665f8a79cecceec891249a54f83b709fd8b2eff9e165fc",
-    "custom": "v2:b7acb7b3230a51348b777ad6ff7052c3e8110ed3b33c68b8a589b94c5f4b1777",
-    "node-defaults": "v2:3701f8d1ab190c18c194688201f5a496c4233821c6b10292c67746c6cf6b2182",
+    "default": "v2:046acc89bff58cad498952a290464d406733b8f8474fe534759ee56d2cd4a73e",
+    "custom": "v2:b2d04bdb0c1525e76dab454e221245cd108e0b0d96cf4832d2ac27b62da05d14",
+    "node-defaults": "v2:f92d3edb90287856aadf67da7b95c22685460faf536a6a1d0c6d131322880c4f",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -80,6 +80,10 @@ STEP_KEYS += ("kernel_h2",)
 #: (``refine.floor_beyond_cap_level``: the posterior excluded the fit's mean while the two passed the
 #: association test); null where that did not fire (``refine_widening`` then carries the same factor).
 STEP_KEYS += ("cover_floor_factor",)
+#: Where the refinement's tail check refused an accepted fit of few observations
+#: (``refine.tail_check_level``): the batch posterior's mass beyond the fit's ellipsoid, sampled on
+#: the filter's particles; null where it did not fire.
+STEP_KEYS += ("refine_tail",)
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -263,6 +267,7 @@ class StepRecord:
     refine_widening: float | None = None
     kernel_h2: float | None = None
     cover_floor_factor: float | None = None
+    refine_tail: float | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -296,6 +301,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         gate_d2=_num(info.gate_d2), gated=bool(info.gated),
         refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
         kernel_h2=_num(info.kernel_h2), cover_floor_factor=_num(info.cover_floor_factor),
+        refine_tail=_num(info.refine_tail),
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 

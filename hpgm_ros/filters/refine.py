@@ -62,7 +62,7 @@ from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
            "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "spread_to_cover",
-           "particle_spread", "PARTICLE_CHECK_MIN_ESS",
+           "particle_spread", "particle_tail", "PARTICLE_CHECK_MIN_ESS", "PARTICLE_TAIL_MIN_ESS",
            "MAX_RADIUS_KM", "MAX_SPEED_KM_S", "ROOT_CHI2", "RootPosterior", "find_root", "root_posterior"]
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
@@ -196,6 +196,25 @@ class RefineConfig:
         real-sky az/el NRHO after four observations, docs/RESULTS.md "An accepted refit narrower
         than its own likelihood").  The refusal is handled as one of a chi2 that is not quadratic
         (the ``floor`` of ``floor_refused``).
+    tail_check_level : a fit of few observations (``tail_check_max_observations``) that the
+        particle check let through is also refused ("the batch posterior's tail lies beyond the
+        fit") when that importance-sampled batch posterior holds more than ``tail_max_ratio`` times
+        the Gaussian's own ``1 - tail_check_level`` of its mass beyond the fit's ``tail_check_level``
+        ellipsoid (times the check's control mass when that is larger: the same mass with the fit's
+        Gaussian as the target), with an effective sample size of at least
+        :data:`PARTICLE_CHECK_MIN_ESS`, and of at least :data:`PARTICLE_TAIL_MIN_ESS` among the
+        particles beyond the ellipsoid (:func:`particle_tail`).  Why: over four observations the
+        chi2 test has 2 degrees of freedom and the sigma points look one to two sigmas out, so a
+        valley of the chi2 that curves away beyond them is invisible to both, and a second moment
+        can still match the fit's while the mass beyond its 0.999 ellipsoid is 15x the Gaussian's
+        (the real-sky RA/Dec NRHO after four observations, where the truth lay; accepted, the one
+        Gaussian's particles lost that tail and the truth stayed above HPD 0.999 for four more
+        updates: docs/RESULTS.md "Few observations: the tail check").  Handled as the particle
+        check's refusal (the ``floor``).  0 or 1 = off.
+    tail_max_ratio : that bound (>= 1).
+    tail_check_max_observations : the tail check runs only for a fit of at most this many
+        observations (the history and those folded into its prior): where the chi2 test has
+        ``2M - 6 <= 10`` degrees of freedom at the default 8.  0 = never.
     root_hpd : with exactly three observations since the prior box (six angles, six unknowns: too
         few for the fit's residual test) the data's own solution, the root ``x*`` of the angles
         equations (:func:`find_root`), is found from the posterior's components; when it lies
@@ -238,6 +257,9 @@ class RefineConfig:
     root_hpd: float = 0.99
     particle_check: int = 2000
     particle_max_spread: float = 9.0
+    tail_check_level: float = 0.999
+    tail_max_ratio: float = 5.0
+    tail_check_max_observations: int = 8
     root_search_bins: int = 8
     refit_after_gap_s: float = 10800.0
 
@@ -263,6 +285,10 @@ class RefineConfig:
             raise ValueError("refine accept_probability must lie in (0, 1) and min_coverage in (0, 1]")
         if self.particle_check < 0 or not self.particle_max_spread >= 1.0:   # NaN refused too
             raise ValueError("refine particle_check must be >= 0 and particle_max_spread >= 1")
+        if not (0.0 <= self.tail_check_level <= 1.0 and self.tail_max_ratio >= 1.0):   # NaN refused too
+            raise ValueError("refine tail_check_level must lie in [0, 1] (0 or 1: off) and tail_max_ratio be >= 1")
+        if self.tail_check_max_observations < 0:
+            raise ValueError(f"refine tail_check_max_observations must be >= 0, got {self.tail_check_max_observations}")
         if not 0.0 < self.root_hpd:   # NaN refused too
             raise ValueError(f"refine root_hpd must be > 0 (>= 1: off), got {self.root_hpd}")
         if not self.refit_after_gap_s >= 0.0:   # NaN refused too
@@ -510,6 +536,9 @@ class RefinedMixture:
     floor: tuple[np.ndarray, np.ndarray] | None = None
     #: :func:`particle_spread`'s factor where the particle check ran (NaN where it did not)
     spread: float = float("nan")
+    #: where the tail check refused the fit (``RefineConfig.tail_check_level``): the batch posterior's
+    #: mass beyond the fit's ellipsoid (:func:`particle_tail`; NaN elsewhere)
+    tail: float = float("nan")
 
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AnglesModel,
@@ -576,7 +605,7 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
                                   coverage, best, fit.threshold, fit.iterations, float(inflation[j]))
         covs_k[j] = cov_j
     wk = wk / wk.sum()
-    spread = float("nan")
+    spread = tail = float("nan")
     if (config.particle_check > 0 and particles is not None and proposal is not None
             and inflation.max() > config.cover_min_inflation):
         # the information varies across the fit: is its Gaussian the batch posterior beyond the sigma points?
@@ -585,13 +614,26 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
         P_r = np.einsum("k,kab->ab", wk, covs_k) + d_r.T @ (d_r * wk[:, None])
         spread, ess, control = particle_spread(m_r, P_r, particles, proposal, t_s, history, sensor, hr, box,
                                                config.particle_check)
+        why = ""
         if spread > config.particle_max_spread * max(1.0, control) and ess >= PARTICLE_CHECK_MIN_ESS:
+            why = (f"the batch likelihood spreads beyond the fit ({spread:.3g}x its covariance in variance over "
+                   f"the filter's particles, ESS {ess:.0f})")
+        elif (0.0 < config.tail_check_level < 1.0
+              and len(history) + (prior.n_observations if prior is not None else 0) <= config.tail_check_max_observations):
+            # few observations: the chi2 test (2M - 6 degrees of freedom) cannot see a valley that curves
+            # away beyond the sigma points; does the batch posterior hold its tail outside the fit?
+            mass, ess, c_mass, tail_ess = particle_tail(m_r, P_r, particles, proposal, t_s, history, sensor, hr, box,
+                                                        config.particle_check, config.tail_check_level)
+            if (mass > config.tail_max_ratio * max(1.0 - config.tail_check_level, c_mass)
+                    and ess >= PARTICLE_CHECK_MIN_ESS and tail_ess >= PARTICLE_TAIL_MIN_ESS):
+                tail = mass
+                why = (f"the batch posterior's tail lies beyond the fit ({mass:.3g} of its mass outside the fit's "
+                       f"{config.tail_check_level:g} ellipsoid over the filter's particles, ESS {ess:.0f})")
+        if why:
             floor = (_refused_floor(fit, t_s, history, sensor, config, hr if prior is not None or box is None
                                     else {**hr, "prior": box}) if config.floor_refused else None)
-            return RefinedMixture(None, None, None, f"the batch likelihood spreads beyond the fit ({spread:.3g}x its "
-                                  f"covariance in variance over the filter's particles, ESS {ess:.0f})", coverage,
-                                  best, fit.threshold, fit.iterations, float(inflation.max()), floor=floor,
-                                  spread=spread)
+            return RefinedMixture(None, None, None, why, coverage, best, fit.threshold, fit.iterations,
+                                  float(inflation.max()), floor=floor, spread=spread, tail=tail)
     return RefinedMixture(wk, fit.means[k], covs_k, "", coverage, best, fit.threshold,
                           fit.iterations, float(inflation.max()), spread=spread)
 
@@ -702,6 +744,54 @@ def _refused_floor(fit: HistoryFit, t_s: float, history, sensor: AnglesModel, co
 #: the smallest effective sample size of the importance weights with which :func:`particle_spread`
 #: may refuse a fit (fewer: the filter's particles say too little about the batch posterior)
 PARTICLE_CHECK_MIN_ESS = 50.0
+#: the smallest effective sample size of the weights beyond the fit's ellipsoid with which the tail
+#: check (:func:`particle_tail`) may refuse a fit: a tail one or two heavy particles carry is the
+#: sampler's noise, not the likelihood's (NRHO seed 34: 1.05, a false tail; the real sky's seed 23: 63)
+PARTICLE_TAIL_MIN_ESS = 10.0
+
+
+def _batch_weights(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, proposal, t_s: float, history,
+                   sensor: AnglesModel, hr: dict, box: HistoryPrior | None, max_particles: int):
+    """The particles of :func:`particle_spread` whitened by ``N(mean, cov)`` and their two sets of
+    log importance weights: ``(y (n, 6), lw (n,), lc (n,))`` with ``lw`` the batch likelihood over
+    the proposal and ``lc`` the control (the fit's Gaussian over the proposal), over the particles
+    with a finite ``lw``; None when there are none or ``cov`` is not positive definite."""
+    x = np.asarray(particles, dtype=float)
+    x = x[::-(-x.shape[0] // max(1, int(max_particles)))]
+    use_box = hr.get("prior") is None and box is not None
+    r, _, ok = history_residuals(x, t_s, history, sensor, jacobian=False, **({**hr, "prior": box} if use_box else hr))
+    if use_box:
+        assert box is not None
+        # the box's rows are -sqrt(12) (x(t_1) - centre) / width: inside where each is within sqrt(3)
+        ok &= np.all(np.abs(r[:, -box.rows:]) <= np.sqrt(3.0) * (1.0 + 1e-12), axis=1)
+        r = r[:, :-box.rows]
+    with np.errstate(invalid="ignore", over="ignore"):
+        lw = np.where(ok, -0.5 * np.einsum("si,si->s", r, r) - proposal.logpdf(x), -np.inf)
+    fin = np.isfinite(lw)
+    if not fin.any():
+        return None
+    sd = np.sqrt(np.diag(cov))
+    try:
+        Li = np.linalg.inv(np.linalg.cholesky(cov / np.outer(sd, sd)))
+    except np.linalg.LinAlgError:   # not a covariance: no verdict (the fit stands or falls on its own tests)
+        return None
+    d = x[fin] - mean
+    y = (d / sd) @ Li.T                       # whitened by the fit's Gaussian
+    with np.errstate(invalid="ignore", over="ignore"):
+        lq = proposal.logpdf(x[fin])
+    # the same particles and proposal with the fit's own Gaussian as the target: the control
+    return y, lw[fin], -0.5 * np.einsum("si,si->s", y, y) - lq
+
+
+def _normalised(lwi: np.ndarray) -> np.ndarray:
+    wi = np.exp(lwi - lwi.max())
+    wi /= wi.sum()
+    return wi
+
+
+def _largest_moment(y: np.ndarray, lwi: np.ndarray) -> tuple[float, float]:
+    wi = _normalised(lwi)
+    return float(np.linalg.eigvalsh(y.T @ (y * wi[:, None]))[-1]), float(1.0 / np.sum(wi * wi))
 
 
 def particle_spread(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, proposal, t_s: float, history,
@@ -728,40 +818,46 @@ def particle_spread(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, pr
     particles are used, a fixed stride of them (no random draw).  ``(nan, 0, nan)`` when no
     particle has a finite weight or ``cov`` is not positive definite.
     """
-    x = np.asarray(particles, dtype=float)
-    x = x[::-(-x.shape[0] // max(1, int(max_particles)))]
-    use_box = hr.get("prior") is None and box is not None
-    r, _, ok = history_residuals(x, t_s, history, sensor, jacobian=False, **({**hr, "prior": box} if use_box else hr))
-    if use_box:
-        assert box is not None
-        # the box's rows are -sqrt(12) (x(t_1) - centre) / width: inside where each is within sqrt(3)
-        ok &= np.all(np.abs(r[:, -box.rows:]) <= np.sqrt(3.0) * (1.0 + 1e-12), axis=1)
-        r = r[:, :-box.rows]
-    with np.errstate(invalid="ignore", over="ignore"):
-        lw = np.where(ok, -0.5 * np.einsum("si,si->s", r, r) - proposal.logpdf(x), -np.inf)
-    fin = np.isfinite(lw)
-    if not fin.any():
+    b = _batch_weights(mean, cov, particles, proposal, t_s, history, sensor, hr, box, max_particles)
+    if b is None:
         return float("nan"), 0.0, float("nan")
-    sd = np.sqrt(np.diag(cov))
-    try:
-        Li = np.linalg.inv(np.linalg.cholesky(cov / np.outer(sd, sd)))
-    except np.linalg.LinAlgError:   # not a covariance: no verdict (the fit stands or falls on its own tests)
-        return float("nan"), 0.0, float("nan")
-    d = x[fin] - mean
-    y = (d / sd) @ Li.T                       # whitened by the fit's Gaussian
-    with np.errstate(invalid="ignore", over="ignore"):
-        lq = proposal.logpdf(x[fin])
-
-    def largest(lwi: np.ndarray) -> tuple[float, float]:
-        wi = np.exp(lwi - lwi.max())
-        wi /= wi.sum()
-        return float(np.linalg.eigvalsh(y.T @ (y * wi[:, None]))[-1]), float(1.0 / np.sum(wi * wi))
-
-    factor, ess = largest(lw[fin])
-    # the same particles and proposal with the fit's own Gaussian as the target: 1 up to the
-    # mismatch between ``proposal`` and the particles' real density and the sampling noise
-    control, _ = largest(-0.5 * np.einsum("si,si->s", y, y) - lq)
+    y, lw, lc = b
+    factor, ess = _largest_moment(y, lw)
+    control, _ = _largest_moment(y, lc)
     return factor, ess, control
+
+
+def particle_tail(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, proposal, t_s: float, history,
+                  sensor: AnglesModel, hr: dict, box: HistoryPrior | None = None, max_particles: int = 2000,
+                  level: float = 0.999) -> tuple[float, float, float, float]:
+    """``(tail, ess, control, tail_ess)``: the mass of the batch posterior, importance-sampled on the
+    filter's own particles as in :func:`particle_spread` (same arguments), beyond the ``level``
+    ellipsoid of the fitted Gaussian ``N(mean, cov)`` (squared Mahalanobis distance above the
+    chi-square(6) quantile of ``level``).  A Gaussian posterior puts ``1 - level`` there; a chi2
+    valley that curves away from the fit beyond its sigma points puts more, even where the second
+    moment matches the fit (measured on the real-sky RA/Dec NRHO after four observations: 1.7 %
+    beyond the 0.999 ellipsoid, the truth among it; docs/RESULTS.md "Few observations: the tail
+    check").  ``control``: the same mass with the fit's own Gaussian as the target (``1 - level``
+    up to the mismatch between ``proposal`` and the particles' density and the sampling noise).
+    ``tail_ess``: the effective sample size of the weights beyond the ellipsoid, ``(sum w)^2 / sum
+    w^2`` over them (about 1 when one particle of large weight carries the whole tail: measured on
+    the paper's NRHO seed 34 after 8 observations, a 3.6 % tail of one particle where the batch
+    posterior sampled by 100,000 draws of a wide proposal was the fit's Gaussian).
+    ``(nan, 0, nan, 0)`` as :func:`particle_spread`."""
+    b = _batch_weights(mean, cov, particles, proposal, t_s, history, sensor, hr, box, max_particles)
+    if b is None:
+        return float("nan"), 0.0, float("nan"), 0.0
+    y, lw, lc = b
+    return _tail_masses(y, lw, lc, level)
+
+
+def _tail_masses(y: np.ndarray, lw: np.ndarray, lc: np.ndarray, level: float) -> tuple[float, float, float, float]:
+    out = np.einsum("si,si->s", y, y) > chi2_dist.ppf(level, 6)
+    w, wc = _normalised(lw), _normalised(lc)
+    wt = w[out]
+    mass = float(wt.sum())
+    tail_ess = mass * mass / float(np.sum(wt * wt)) if mass > 0.0 else 0.0
+    return mass, float(1.0 / np.sum(w * w)), float(wc[out].sum()), tail_ess
 
 
 def spread_to_cover(P: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, float]:

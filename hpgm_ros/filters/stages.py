@@ -158,6 +158,10 @@ class StepInfo:
     #: ``cover_max_inflation`` (``RefineConfig.floor_beyond_cap_level``: the posterior excluded the
     #: fit's mean while the two passed the association test); None where that did not fire
     cover_floor_factor: float | None = None
+    #: :class:`RefineStage`: where the tail check refused an accepted fit of few observations
+    #: (``RefineConfig.tail_check_level``), the batch posterior's mass beyond the fit's ellipsoid
+    #: importance-sampled on the inner stage's particles; None where it did not fire
+    refine_tail: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
     #: components above the stage's ``max_linearization_error`` (None where not measured)
@@ -640,7 +644,9 @@ class RefineStage:
     So does an accepted fit refused by the particle check (``RefineConfig.particle_check``: the
     inner stage's posterior particles, weighted by the batch likelihood over that posterior's
     density, spread far beyond the fit's covariance; docs/RESULTS.md, "An accepted refit narrower
-    than its own likelihood").
+    than its own likelihood"), and one of few observations refused by the tail check
+    (``RefineConfig.tail_check_level``: that weighted sample holds many times the Gaussian's mass
+    beyond the fit's ellipsoid; ``StepInfo.refine_tail``).
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -769,7 +775,8 @@ class RefineStage:
             return self._standing(new, replace(info, refined=False, refine_reason=f"fit numerically singular ({exc})"))
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
         if res.weights is None:
-            info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2)
+            info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2,
+                           refine_tail=res.tail if math.isfinite(res.tail) else None)
             if res.floor is not None:
                 # beyond the cap only over a long arc (floor_beyond_cap_min_observations)
                 beyond = m >= config.floor_beyond_cap_min_observations
