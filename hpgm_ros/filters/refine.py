@@ -35,7 +35,10 @@ so its chi2 may not be quadratic beyond the sigma points) the fit is also checke
 the filter's own posterior particles weighted by the batch likelihood over their density
 (:func:`particle_spread`, an importance-sampled batch posterior that assumes no Gaussian shape
 for the likelihood, only that the particles' density is the mixture fitted to them),
-and refused when that spreads far beyond the fit's covariance.  A fit refused because its chi2
+and refused when that spreads far beyond the fit's covariance, or, for a fit of few observations,
+when that sample holds many times the Gaussian's mass beyond the fit's 0.999 ellipsoid
+(:func:`particle_tail`: a valley that curves away beyond the sigma points, which a chi2 test of
+``2M - 6`` degrees of freedom cannot see).  A fit refused because its chi2
 is not quadratic (at the sigma points or across the particles) reports its batch posterior
 (``RefinedMixture.floor``), which the caller's posterior must cover (:func:`spread_to_cover`).
 Pure numpy/scipy.
