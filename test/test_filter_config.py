@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:046acc89bff58cad498952a290464d406733b8f8474fe534759ee56d2cd4a73e",
-    "custom": "v2:b2d04bdb0c1525e76dab454e221245cd108e0b0d96cf4832d2ac27b62da05d14",
-    "node-defaults": "v2:f92d3edb90287856aadf67da7b95c22685460faf536a6a1d0c6d131322880c4f",
+    "default": "v2:0c4fd469fe2f6fc39108a576dc4c961625ec43bb7aaac1f4f07129899c783394",
+    "custom": "v2:ae5d2a698c122054dc9ca2e20a67b658d987bee4d804761b12fbc2f5a708b15e",
+    "node-defaults": "v2:9fa1b88d84f95a28f21457f4bd66c3378a97f0e590ed8a9c738cbb65d6d56bdb",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

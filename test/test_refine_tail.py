@@ -155,3 +155,93 @@ def test_real_sky_four_observation_refusal_keeps_the_next_updates_consistent():
     assert [s["index"] for s in on["steps"] if s.get("refine_tail") is not None] == [4]
     for s in on["steps"][3:10]:
         assert s["truth_hpd"] <= 0.999
+
+
+# ---- the tail check's mode search (``RefineConfig.tail_mode_starts``, ``refine.particle_modes``) ----
+
+def test_a_linear_fit_has_no_other_minimum_among_the_particles():
+    """On the nearly linear NRHO seed-10 fit (8 observations) every start from the particles of
+    lowest chi2 returns to the fit: no other minimum, no mass outside."""
+    obs, t, sensor, plain, covered = _fits()
+    q = GaussianMixture.from_components([1.0], plain.means, 4.0 * plain.covs)
+    parts = q.sample(400, np.random.default_rng(11))
+    mass, n, best = refine.particle_modes(covered.means[0], covered.covs[0], plain.means, plain.covs,
+                                          np.array([plain.chi2]), parts, t[-1], obs, sensor, RefineConfig(), HR)
+    assert mass == 0.0 and n == 0 and np.isnan(best)
+
+
+def _wired_modes(monkeypatch, ret):
+    """As ``_wired`` with the tail check passing and ``particle_modes`` returning ``ret``."""
+    obs, t, sensor, covered, q, parts, _ = _wired(monkeypatch, (1e-4, 1e3, 2e-4, 50.0))
+    calls = []
+
+    def fake(*a, **k):
+        calls.append((a, k))
+        return ret
+
+    monkeypatch.setattr(refine, "particle_modes", fake)
+    return obs, t, sensor, covered, q, parts, calls
+
+
+def test_a_fit_with_another_minimum_beyond_it_is_refused_with_its_floor(monkeypatch):
+    """Another minimum holding more than ``tail_max_ratio`` x (1 - level) of the Laplace mass refuses
+    the fit of few observations (``RefinedMixture.modes`` says how much) and hands on its floor;
+    the search is made from the particles it was given, against the fit it would accept."""
+    cfg = RefineConfig()
+    obs, t, sensor, covered, q, parts, calls = _wired_modes(monkeypatch, (0.2, 1, 10.8))
+    res = refine_mixture(np.ones(1), q.means, t[-1], obs, sensor, cfg, particles=parts, proposal=q, **TOL)
+    assert res.weights is None and res.reason.startswith("the batch likelihood has another minimum beyond the fit")
+    assert res.modes == 0.2 and np.isnan(res.tail) and res.floor is not None
+    np.testing.assert_allclose(res.floor[1], covered.covs[0], rtol=1e-6)
+    (a, k), = calls
+    np.testing.assert_allclose(a[1], covered.covs[0], rtol=1e-6)
+    assert a[5] is parts and a[9] is cfg
+
+
+def test_a_fit_the_mode_search_does_not_refuse_is_unchanged_bit_for_bit(monkeypatch):
+    """At the bound (5 x 0.001), with the search off, or beyond the observation limit the fit stands
+    exactly as without it (off or beyond the limit: the search does not run)."""
+    obs, t, sensor, _, q, _, _ = _wired(monkeypatch, None)
+    ref = refine_mixture(np.ones(1), q.means, t[-1], obs, sensor, RefineConfig(), **TOL)
+    for ret, cfg, measured in (((0.005, 1, 10.0), RefineConfig(), True),
+                               ((0.0, 0, float("nan")), RefineConfig(), True),
+                               ((0.5, 1, 10.0), RefineConfig(tail_mode_starts=0), False),
+                               ((0.5, 1, 10.0), RefineConfig(tail_check_max_observations=7), False),
+                               ((0.5, 1, 10.0), RefineConfig(tail_check_level=0.0), False)):
+        obs, t, sensor, covered, q, parts, calls = _wired_modes(monkeypatch, ret)
+        kept = refine_mixture(np.ones(1), q.means, t[-1], obs, sensor, cfg, particles=parts, proposal=q, **TOL)
+        assert kept.reason == "" and np.isnan(kept.modes) and bool(calls) is measured
+        np.testing.assert_array_equal(kept.covs, ref.covs)
+        np.testing.assert_array_equal(kept.means, ref.means)
+
+
+def test_config_validates_the_mode_search():
+    with pytest.raises(ValueError):
+        RefineConfig(tail_mode_starts=-1)
+
+
+def _seed61(max_observations: int, **overrides):
+    from hpgm_ros.analysis.experiment import run_experiment
+
+    return run_experiment("nrho", "hpgm-refine", 2000, 61, config_overrides=overrides or None,
+                          max_observations=max_observations, metric_samples=2000, epoch_utc="2027-01-21T22:00:00Z",
+                          frames="iers", dynamics="ephemeris", angles="azel")
+
+
+@pytest.mark.slow
+def test_real_sky_four_observation_fit_beside_another_minimum_is_refused():
+    """The real sky (NRHO, IERS, ephemeris dynamics, az/el, 2027-01-21T22:00Z), seed 61, 2,000
+    particles: the refit after four observations (chi2 2.97) was accepted by both particle checks
+    (their weights' ESS 3: the filter's particles lie far from the fit) while the truth sat at NEES
+    42.9; the batch likelihood has a second minimum (chi2 10.8, the truth at d2 4.9 under its
+    Laplace covariance).  Accepted with the search off, the truth stays above HPD 0.999 at updates
+    4-8; refused (``refine_modes``: only update 4 fires), it stays below 0.999 at every update 4-9."""
+    on, off = _seed61(9), _seed61(9, refine={"tail_mode_starts": 0})
+    assert min(s["truth_hpd"] for s in off["steps"][3:8]) > 0.999      # the defect, as measured
+    s4 = on["steps"][3]
+    assert s4["refined"] is False and s4["refine_reason"].startswith("the batch likelihood has another minimum")
+    assert s4["refine_modes"] > 5 * (1 - 0.999) and s4["refine_tail"] is None
+    assert [s["index"] for s in on["steps"] if s.get("refine_modes") is not None] == [4]
+    for s in on["steps"][3:9]:
+        assert s["truth_hpd"] <= 0.999
+    assert s4["nees"] < 22.46

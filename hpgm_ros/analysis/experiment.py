@@ -84,6 +84,9 @@ STEP_KEYS += ("cover_floor_factor",)
 #: (``refine.tail_check_level``): the batch posterior's mass beyond the fit's ellipsoid, sampled on
 #: the filter's particles; null where it did not fire.
 STEP_KEYS += ("refine_tail",)
+#: Where the tail check's mode search refused such a fit (``refine.tail_mode_starts``): the Laplace
+#: mass of the batch likelihood's other minima beyond the fit's ellipsoid; null where it did not fire.
+STEP_KEYS += ("refine_modes",)
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -268,6 +271,7 @@ class StepRecord:
     kernel_h2: float | None = None
     cover_floor_factor: float | None = None
     refine_tail: float | None = None
+    refine_modes: float | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -301,7 +305,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         gate_d2=_num(info.gate_d2), gated=bool(info.gated),
         refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
         kernel_h2=_num(info.kernel_h2), cover_floor_factor=_num(info.cover_floor_factor),
-        refine_tail=_num(info.refine_tail),
+        refine_tail=_num(info.refine_tail), refine_modes=_num(info.refine_modes),
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 

@@ -38,7 +38,9 @@ for the likelihood, only that the particles' density is the mixture fitted to th
 and refused when that spreads far beyond the fit's covariance, or, for a fit of few observations,
 when that sample holds many times the Gaussian's mass beyond the fit's 0.999 ellipsoid
 (:func:`particle_tail`: a valley that curves away beyond the sigma points, which a chi2 test of
-``2M - 6`` degrees of freedom cannot see).  A fit refused because its chi2
+``2M - 6`` degrees of freedom cannot see), or when the batch likelihood has another minimum beyond
+the fit among those particles that holds more than that share of its Laplace mass
+(:func:`particle_modes`: for where the particles lie too far from the fit to weigh it).  A fit refused because its chi2
 is not quadratic (at the sigma points or across the particles) reports its batch posterior
 (``RefinedMixture.floor``), which the caller's posterior must cover (:func:`spread_to_cover`).
 Pure numpy/scipy.
@@ -65,7 +67,7 @@ from hpgm_ros.sensors.protocols import AnglesModel
 
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
            "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "spread_to_cover",
-           "particle_spread", "particle_tail", "PARTICLE_CHECK_MIN_ESS", "PARTICLE_TAIL_MIN_ESS",
+           "particle_spread", "particle_tail", "particle_modes", "PARTICLE_CHECK_MIN_ESS", "PARTICLE_TAIL_MIN_ESS",
            "MAX_RADIUS_KM", "MAX_SPEED_KM_S", "ROOT_CHI2", "RootPosterior", "find_root", "root_posterior"]
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
@@ -218,6 +220,18 @@ class RefineConfig:
     tail_check_max_observations : the tail check runs only for a fit of at most this many
         observations (the history and those folded into its prior): where the chi2 test has
         ``2M - 6 <= 10`` degrees of freedom at the default 8.  0 = never.
+    tail_mode_starts : the tail check's second measure of the same mass, for where the filter's
+        particles are too far from the fit to weigh it (the ESS bounds above unmet): the
+        Levenberg-Marquardt fit from this many of the filter's particles of lowest batch chi2
+        (``max_iterations_undecided`` iterations) finds the batch likelihood's other minima; the
+        Laplace mass (``exp(-chi2 / 2) sqrt(det A^-1)``, as the fit's own components are weighed)
+        of those that pass the residual test, lie beyond the fit's ``tail_check_level`` ellipsoid
+        (and inside the prior box) is compared with the same bound, ``tail_max_ratio`` times
+        ``1 - tail_check_level`` (:func:`particle_modes`).  Why: the real-sky az/el NRHO after four
+        observations, a fit at chi2 2.97 and a second minimum at chi2 10.8 where the truth lay
+        (its smallest generalized eigenvalue against the CRLB 0.07, the fit's 1e-4: half the
+        Laplace mass), with the filter's particles at an ESS of 3 for the fit (docs/RESULTS.md
+        "The tail check's mode search").  0 = off.
     root_hpd : with exactly three observations since the prior box (six angles, six unknowns: too
         few for the fit's residual test) the data's own solution, the root ``x*`` of the angles
         equations (:func:`find_root`), is found from the posterior's components; when it lies
@@ -263,6 +277,7 @@ class RefineConfig:
     tail_check_level: float = 0.999
     tail_max_ratio: float = 5.0
     tail_check_max_observations: int = 8
+    tail_mode_starts: int = 32
     root_search_bins: int = 8
     refit_after_gap_s: float = 10800.0
 
@@ -290,8 +305,9 @@ class RefineConfig:
             raise ValueError("refine particle_check must be >= 0 and particle_max_spread >= 1")
         if not (0.0 <= self.tail_check_level <= 1.0 and self.tail_max_ratio >= 1.0):   # NaN refused too
             raise ValueError("refine tail_check_level must lie in [0, 1] (0 or 1: off) and tail_max_ratio be >= 1")
-        if self.tail_check_max_observations < 0:
-            raise ValueError(f"refine tail_check_max_observations must be >= 0, got {self.tail_check_max_observations}")
+        if self.tail_check_max_observations < 0 or self.tail_mode_starts < 0:
+            raise ValueError("refine tail_check_max_observations and tail_mode_starts must be >= 0, got "
+                             f"{self.tail_check_max_observations}, {self.tail_mode_starts}")
         if not 0.0 < self.root_hpd:   # NaN refused too
             raise ValueError(f"refine root_hpd must be > 0 (>= 1: off), got {self.root_hpd}")
         if not self.refit_after_gap_s >= 0.0:   # NaN refused too
@@ -542,6 +558,10 @@ class RefinedMixture:
     #: where the tail check refused the fit (``RefineConfig.tail_check_level``): the batch posterior's
     #: mass beyond the fit's ellipsoid (:func:`particle_tail`; NaN elsewhere)
     tail: float = float("nan")
+    #: where the tail check's mode search refused the fit (``RefineConfig.tail_mode_starts``): the
+    #: Laplace mass of the batch likelihood's other minima beyond the fit's ellipsoid
+    #: (:func:`particle_modes`; NaN elsewhere)
+    modes: float = float("nan")
 
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AnglesModel,
@@ -608,7 +628,7 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
                                   coverage, best, fit.threshold, fit.iterations, float(inflation[j]))
         covs_k[j] = cov_j
     wk = wk / wk.sum()
-    spread = tail = float("nan")
+    spread = tail = modes = float("nan")
     if (config.particle_check > 0 and particles is not None and proposal is not None
             and inflation.max() > config.cover_min_inflation):
         # the information varies across the fit: is its Gaussian the batch posterior beyond the sigma points?
@@ -632,11 +652,21 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
                 tail = mass
                 why = (f"the batch posterior's tail lies beyond the fit ({mass:.3g} of its mass outside the fit's "
                        f"{config.tail_check_level:g} ellipsoid over the filter's particles, ESS {ess:.0f})")
+            elif config.tail_mode_starts > 0:
+                # the same mass, counted at the batch likelihood's other minima (found from the particles
+                # of lowest chi2) where the particles are too far from the fit to weigh it
+                mass, n_modes, chi2_mode = particle_modes(m_r, P_r, fit.means[k], fit.covs[k], fit.chi2[k], particles,
+                                                          t_s, history, sensor, config, hr, box)
+                if mass > config.tail_max_ratio * (1.0 - config.tail_check_level):
+                    modes = mass
+                    why = (f"the batch likelihood has another minimum beyond the fit ({mass:.3g} of its Laplace "
+                           f"mass at {n_modes} minima outside the fit's {config.tail_check_level:g} ellipsoid, "
+                           f"the best at chi2 {chi2_mode:.3g})")
         if why:
             floor = (_refused_floor(fit, t_s, history, sensor, config, hr if prior is not None or box is None
                                     else {**hr, "prior": box}) if config.floor_refused else None)
             return RefinedMixture(None, None, None, why, coverage, best, fit.threshold, fit.iterations,
-                                  float(inflation.max()), floor=floor, spread=spread, tail=tail)
+                                  float(inflation.max()), floor=floor, spread=spread, tail=tail, modes=modes)
     return RefinedMixture(wk, fit.means[k], covs_k, "", coverage, best, fit.threshold,
                           fit.iterations, float(inflation.max()), spread=spread)
 
@@ -852,6 +882,59 @@ def particle_tail(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, prop
         return float("nan"), 0.0, float("nan"), 0.0
     y, lw, lc = b
     return _tail_masses(y, lw, lc, level)
+
+
+def particle_modes(mean: np.ndarray, cov: np.ndarray, fit_means: np.ndarray, fit_covs: np.ndarray,
+                   fit_chi2: np.ndarray, particles: np.ndarray, t_s: float, history, sensor: AnglesModel,
+                   config: RefineConfig, hr: dict, box: HistoryPrior | None = None) -> tuple[float, int, float]:
+    """``(mass, n_modes, best_chi2)``: the batch likelihood's minima beyond an accepted fit, found
+    from the filter's own ``particles`` (N, 6, ECI km, km/s at ``t_s``) and weighed by Laplace.
+
+    The ``config.tail_mode_starts`` particles of lowest batch chi2 over ``history`` (``hr``: as
+    :func:`history_residuals`, with the fit's ``prior``), among at most ``config.particle_check``
+    of them (a fixed stride, as :func:`particle_spread`: no random draw), start a
+    Levenberg-Marquardt fit of ``config.max_iterations_undecided`` iterations.  A minimum counts
+    where it converged and passed the residual test, lies beyond the ``config.tail_check_level``
+    ellipsoid of the reported fit ``N(mean, cov)`` and farther than ``merge_d2`` from each of the
+    fit's solutions (``fit_means`` (K, 6), their ``A^-1`` ``fit_covs`` (K, 6, 6), ``fit_chi2``
+    (K,)), and, with no prior, inside the prior ``box`` (:func:`box_prior`: the batch posterior is
+    the likelihood times the box); coincident minima are one.  ``mass``: their Laplace evidence
+    ``exp(-chi2 / 2) sqrt(det A^-1)`` over that of all (the fit's solutions and them), the share of
+    the batch posterior a Gaussian at the fit leaves out (0 with none; ``best_chi2`` NaN then).
+    Over few observations the chi2 test cannot tell two such minima apart (measured: the real-sky
+    az/el NRHO after four observations, the fit at chi2 2.97 and another at 10.8 holding half the
+    Laplace mass, the truth beside it; docs/RESULTS.md "The tail check's mode search")."""
+    x = np.asarray(particles, dtype=float)
+    x = x[::-(-x.shape[0] // max(1, int(config.particle_check)))]   # the particle check's stride
+    r, _, ok = history_residuals(x, t_s, history, sensor, jacobian=False, **hr)
+    with np.errstate(invalid="ignore", over="ignore"):
+        chi = np.where(ok, np.einsum("si,si->s", r, r), np.inf)
+    idx = np.argsort(chi, kind="stable")[:max(0, int(config.tail_mode_starts))]
+    idx = idx[np.isfinite(chi[idx])]
+    if idx.size == 0:
+        return 0.0, 0, float("nan")
+    sub = fit_history(x[idx], t_s, history, sensor, replace(config, max_iterations=config.max_iterations_undecided),
+                      **hr)
+    cand = np.flatnonzero(sub.converged & sub.accepted & np.isfinite(sub.chi2))
+    q = float(chi2_dist.ppf(config.tail_check_level, 6))
+    cand = [int(i) for i in cand if _d2(sub.means[i] - mean, cov) > q
+            and all(_d2(sub.means[i] - fm, fc) > config.merge_d2 for fm, fc in zip(fit_means, fit_covs, strict=True))]
+    if cand and box is not None and hr.get("prior") is None:
+        rb, _, okb = history_residuals(sub.means[cand], t_s, history, sensor, jacobian=False, **{**hr, "prior": box})
+        # the box's rows are -sqrt(12) (x(t_1) - centre) / width: inside where each is within sqrt(3)
+        inside = okb & np.all(np.abs(rb[:, -box.rows:]) <= np.sqrt(3.0) * (1.0 + 1e-12), axis=1)
+        cand = [i for i, keep in zip(cand, inside, strict=True) if keep]
+    others: list[int] = []
+    for i in sorted(cand, key=lambda i: sub.chi2[i]):
+        if all(_d2(sub.means[i] - sub.means[j], sub.covs[j]) > config.merge_d2 for j in others):
+            others.append(i)
+    if not others:
+        return 0.0, 0, float("nan")
+    o = np.array(others)
+    logw = np.concatenate([-0.5 * np.asarray(fit_chi2, dtype=float) + 0.5 * np.linalg.slogdet(fit_covs)[1],
+                           -0.5 * sub.chi2[o] + 0.5 * np.linalg.slogdet(sub.covs[o])[1]])
+    w = np.exp(logw - logw.max())
+    return float(w[len(fit_chi2):].sum() / w.sum()), int(o.size), float(sub.chi2[o].min())
 
 
 def _tail_masses(y: np.ndarray, lw: np.ndarray, lc: np.ndarray, level: float) -> tuple[float, float, float, float]:

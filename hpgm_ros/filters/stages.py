@@ -162,6 +162,10 @@ class StepInfo:
     #: (``RefineConfig.tail_check_level``), the batch posterior's mass beyond the fit's ellipsoid
     #: importance-sampled on the inner stage's particles; None where it did not fire
     refine_tail: float | None = None
+    #: :class:`RefineStage`: where the tail check's mode search refused that fit
+    #: (``RefineConfig.tail_mode_starts``), the Laplace mass of the batch likelihood's other minima
+    #: beyond the fit's ellipsoid; None where it did not fire
+    refine_modes: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
     #: components above the stage's ``max_linearization_error`` (None where not measured)
@@ -646,7 +650,8 @@ class RefineStage:
     density, spread far beyond the fit's covariance; docs/RESULTS.md, "An accepted refit narrower
     than its own likelihood"), and one of few observations refused by the tail check
     (``RefineConfig.tail_check_level``: that weighted sample holds many times the Gaussian's mass
-    beyond the fit's ellipsoid; ``StepInfo.refine_tail``).
+    beyond the fit's ellipsoid; ``StepInfo.refine_tail``; or the batch likelihood's other minima
+    found from those particles do: ``StepInfo.refine_modes``).
     """
 
     inner: Stage = field(default_factory=lambda: PGM1Stage(posterior="transform"))
@@ -776,7 +781,8 @@ class RefineStage:
         chi2 = res.chi2 if math.isfinite(res.chi2) else None
         if res.weights is None:
             info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2,
-                           refine_tail=res.tail if math.isfinite(res.tail) else None)
+                           refine_tail=res.tail if math.isfinite(res.tail) else None,
+                           refine_modes=res.modes if math.isfinite(res.modes) else None)
             if res.floor is not None:
                 # beyond the cap only over a long arc (floor_beyond_cap_min_observations)
                 beyond = m >= config.floor_beyond_cap_min_observations
