@@ -69,7 +69,8 @@ def test_a_bias_is_a_model_mismatch_within_the_window_and_a_jump_is_a_maneuver()
                                         "innovation_d2": None, "innovation_p_value": None, "action": "",
                                         "q_km2_s3": 0.0, "innovation_sigma_arcsec": None, "maneuver_test": None,
                                         "innovation_white": None, "trend_test": None, "nominal_trial": False,
-                                        "process_noise_withdrawn": False}
+                                        "process_noise_withdrawn": False, "reacquired_at_update": None,
+                                        "refit_prior": None}
     assert set(MONITOR_STATUSES) == {"ok", "model_mismatch", "maneuver"}
 
 

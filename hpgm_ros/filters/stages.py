@@ -613,7 +613,9 @@ class RefineStage:
       A state whose history was cut without that prior (restored from a store that did not keep
       it) refuses the fit instead (``refine_reason`` "history full"): over a truncated history
       with the flat prior box it would ignore the dropped observations' information (measured:
-      3-15x the bound).
+      3-15x the bound).  A manoeuvre re-acquisition (the tracking session) drops the history and
+      puts a prior in its place that counts the updates it replaces (the re-acquired estimate, or
+      no rows: ``MonitorConfig.refit_after_maneuver``), so the check passes and the fit resumes.
 
     A fit that fails numerically (``LinAlgError``, e.g. an ill-conditioned ``J^T J`` over a short
     arc at a dense cadence) is refused the same way: the observation the inner stage fused is never

@@ -117,6 +117,19 @@ Reactions (``react``; the session applies them, :class:`~hpgm_ros.tracking.sessi
   previous posterior by the covariance of a delta-v of sigma ``maneuver_sigma_factor |dv_hat|``
   per axis at the candidate's burn epoch, carried freely to the posterior's epoch
   (:func:`burn_covariance`), history dropped likewise.
+  **The refit after it** (``refit_after_maneuver``).  The full-history refinement counts every
+  update since the prior box in its history or in the history's prior; a history dropped with
+  nothing in its place would refuse every later fit.  ``posterior`` (default): the re-acquired
+  estimate's moment-matched Gaussian at its epoch becomes the refinement's prior (square-root
+  information ``R^T R = P^-1``, counting the updates it summarises), so each later fit, from the
+  fourth post-burn observation, combines the pre-burn information widened by the burn with the
+  post-burn observations; when no start of a fit passes its chi-square test with that prior (the
+  estimate before the burn was already wrong, or the burn exceeded its widening) the prior gives
+  way, from the next update, to ``observations``: a prior of no rows with the same count, the fit
+  then over the post-burn observations alone.  ``off``: no prior (every later fit refused).  Not
+  while the refinement is suspended under process noise (above): that suspension stands.  The
+  verdicts report it (``reacquired_at``, ``refit_prior``); docs/RESULTS.md, "The refit after a
+  re-acquisition".
 
 Detectability (docs/RESULTS.md, "Model-adequacy monitor"): a delta-v ``dv`` across the line of
 sight at range ``rho`` offsets the next observation, ``dt`` after the burn, by ``dv dt / rho``
@@ -138,12 +151,15 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 from scipy.special import chdtrc
 
-__all__ = ["MONITOR_STATUSES", "MonitorConfig", "MonitorVerdict", "ModelMonitor", "Innovation", "impulse_glr",
+__all__ = ["MONITOR_STATUSES", "REFIT_AFTER_MANEUVER", "MonitorConfig", "MonitorVerdict", "ModelMonitor", "Innovation",
+           "impulse_glr",
            "burn_covariance", "inflate_state", "snc_start_covariance", "velocity_covariance", "widen_state", "chi2_sf_even",
            "chi2_sf",
            "trend_test", "whiten"]
 
 MONITOR_STATUSES = ("ok", "model_mismatch", "maneuver")
+#: :attr:`MonitorConfig.refit_after_maneuver` values
+REFIT_AFTER_MANEUVER = ("posterior", "observations", "off")
 _ARCSEC_RAD = math.pi / (180.0 * 3600.0)
 #: degrees of freedom of one angles innovation
 DOF_PER_UPDATE = 2
@@ -172,6 +188,10 @@ class MonitorConfig:
     (a relapse) the consistent updates a trial needs double, and the accepted-fit shortcut is off.
     ``trend_window``: updates in the smooth-drift test (0: off); ``trend_order``: its polynomials
     of degree ``< trend_order`` in time; ``trend_false_alarm``: its per-update level.
+    ``refit_after_maneuver``: what the full-history refinement stands on after a re-acquisition
+    (:data:`REFIT_AFTER_MANEUVER`; module docstring): ``posterior``, the re-acquired (burn-widened)
+    estimate as its prior; ``observations``, the observations after the burn alone; ``off``, no
+    prior (the refinement refuses every later fit: the behaviour before this setting).
     """
 
     enabled: bool = True
@@ -190,8 +210,12 @@ class MonitorConfig:
     trend_window: int = 8
     trend_order: int = 2
     trend_false_alarm: float = 5e-4
+    refit_after_maneuver: str = "posterior"
 
     def __post_init__(self) -> None:
+        if self.refit_after_maneuver not in REFIT_AFTER_MANEUVER:
+            raise ValueError(f"monitor refit_after_maneuver must be one of {REFIT_AFTER_MANEUVER}, "
+                             f"got {self.refit_after_maneuver!r}")
         if int(self.window) != self.window or self.window < 1:
             raise ValueError(f"monitor window must be an int >= 1, got {self.window}")
         for name in ("false_alarm", "single_false_alarm", "maneuver_p", "trend_false_alarm", "withdraw_p"):
@@ -263,6 +287,13 @@ class MonitorVerdict:
     nominal_trial: bool = False
     #: the process noise was withdrawn at this update (the nominal model predicted it)
     noise_withdrawn: bool = False
+    #: the update whose re-acquisition the refinement's history prior stands on (the re-acquired
+    #: estimate, or nothing but the observations after the burn: ``refit_after_maneuver``); None
+    #: when the track has not been re-acquired (or ``refit_after_maneuver`` is ``off``)
+    reacquired_at: int | None = None
+    #: what this update's refinement stood on since that re-acquisition: ``posterior`` (the
+    #: re-acquired estimate as its prior) or ``observations`` (the post-burn observations alone); None: none
+    refit_prior: str | None = None
 
     @property
     def dof(self) -> int:
@@ -279,7 +310,9 @@ class MonitorVerdict:
         None without it), ``innovation_white`` (this update's ``S^-1/2 nu``, 2), ``trend_test``
         (the smooth-drift test: ``statistic, dof, p_value, window_n, fitted``; None without it),
         ``nominal_trial`` (the update was predicted without the process noise in force, a trial of
-        the nominal model) and ``process_noise_withdrawn`` (it passed: the noise is off from here);
+        the nominal model), ``process_noise_withdrawn`` (it passed: the noise is off from here) and
+        ``reacquired_at_update`` (the re-acquisition the refinement's prior stands on, null: none)
+        with ``refit_prior`` (``posterior`` | ``observations``: what it stands on, null: none);
         None where a number is not finite."""
         def num(v):
             return None if v is None or not math.isfinite(float(v)) else float(v)
@@ -301,7 +334,8 @@ class MonitorVerdict:
                 "action": self.action, "q_km2_s3": float(self.q_km2_s3), "maneuver_test": glr,
                 "innovation_white": None if self.innovation_white is None else [num(v) for v in self.innovation_white],
                 "trend_test": trend, "nominal_trial": bool(self.nominal_trial),
-                "process_noise_withdrawn": bool(self.noise_withdrawn)}
+                "process_noise_withdrawn": bool(self.noise_withdrawn),
+                "reacquired_at_update": self.reacquired_at, "refit_prior": self.refit_prior}
 
 
 def chi2_sf(x: float, dof: float) -> float:
@@ -471,6 +505,12 @@ class ModelMonitor:
         #: updates a trial needs); updates since the last withdrawal (None: none yet or long ago)
         self.n_relapse = 0
         self.since_withdrawal: int | None = None
+        #: the update whose re-acquisition the refinement's history prior stands on (None: none);
+        #: set by the session, reported in every later verdict, with what the refinement stands on
+        #: (``MonitorVerdict.refit_prior``) and the epoch (s) of the re-acquired estimate (the prior's)
+        self.reacquired_at: int | None = None
+        self.refit_prior: str | None = None
+        self.reacquired_t_s: float | None = None
 
     def reset(self) -> None:
         """Forget the window and the process noise (a new estimate from the prior)."""
@@ -483,6 +523,9 @@ class ModelMonitor:
         self.nominal_fit = False
         self.n_relapse = 0
         self.since_withdrawal = None
+        self.reacquired_at = None
+        self.refit_prior = None
+        self.reacquired_t_s = None
 
     def quiet_needed(self) -> int:
         """Consistent updates under the noise a trial needs: ``window``, doubled per relapse."""
@@ -662,7 +705,8 @@ class ModelMonitor:
                     self._trend.append((float(innovation.t_s), float(w[0]), float(w[1])))
         self.n_mismatch += verdict.status == "model_mismatch"
         self.n_maneuver += verdict.status == "maneuver"
-        verdict = replace(verdict, q_km2_s3=self.q_km2_s3)
+        verdict = replace(verdict, q_km2_s3=self.q_km2_s3, reacquired_at=self.reacquired_at,
+                          refit_prior=self.refit_prior)
         self.last = verdict
         return verdict
 
@@ -736,7 +780,8 @@ class ModelMonitor:
                 "n_maneuver": self.n_maneuver, "refinement_suspended": self.refinement_suspended,
                 "n_withdrawn": self.n_withdrawn, "n_quiet": self.n_quiet, "nominal_fit": self.nominal_fit,
                 "n_relapse": self.n_relapse, "since_withdrawal": self.since_withdrawal,
-                "last": last}
+                "reacquired_at": self.reacquired_at, "refit_prior": self.refit_prior,
+                "reacquired_t_s": self.reacquired_t_s, "last": last}
 
     def restore(self, d: dict | None) -> None:
         if not d:
@@ -762,6 +807,12 @@ class ModelMonitor:
         self.n_relapse = int(d.get("n_relapse", 0))
         sw = d.get("since_withdrawal")
         self.since_withdrawal = None if sw is None else int(sw)
+        ra = d.get("reacquired_at")
+        self.reacquired_at = None if ra is None else int(ra)
+        rp = d.get("refit_prior")
+        self.refit_prior = rp if rp in REFIT_AFTER_MANEUVER[:2] else None
+        rt = d.get("reacquired_t_s")
+        self.reacquired_t_s = None if rt is None else float(rt)
         self.last = _verdict_from(d.get("last"))
 
 
@@ -785,7 +836,8 @@ def _verdict_from(d) -> MonitorVerdict | None:
              "glr_statistic": opt(float), "glr_dof": opt(int), "glr_p_value": opt(float), "glr_updates": opt(int),
              "glr_dv_km_s": vec, "glr_t_burn_s": opt(float), "innovation_white": vec, "innovation_t_s": opt(float),
              "trend_statistic": opt(float), "trend_dof": opt(int), "trend_p_value": opt(float),
-             "trend_n": opt(int), "trend_fitted": vec}
+             "trend_n": opt(int), "trend_fitted": vec, "reacquired_at": opt(int),
+             "refit_prior": opt(str)}
     names = {f.name for f in fields(MonitorVerdict)}
     assert set(kinds) == names, "every MonitorVerdict field needs its restore rule"  # kept in step by the tests
     try:

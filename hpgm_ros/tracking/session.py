@@ -67,6 +67,7 @@ from hpgm_ros.astro.propagation import propagate_eci
 from hpgm_ros.filters.hpgm import Filter, FilterState, StepInfo
 from hpgm_ros.filters.metrics import StepMetrics, step_metrics
 from hpgm_ros.filters.priors import UniformCharacteristics
+from hpgm_ros.filters.refine import HistoryPrior
 from hpgm_ros.sensors.measurement import AnglesMeasurement
 from hpgm_ros.tracking.custody import (
     CADENCE_GAPS,
@@ -105,6 +106,9 @@ __all__ = ["SessionConfig", "Receipt", "UpdateRecord", "StepResult", "SessionSta
 
 #: Processed observation ids remembered (and saved) to recognise duplicates.
 RECENT_IDS = 4096
+#: The start of ``StepInfo.refine_reason`` when every start of the fit failed its chi-square test
+#: (:func:`~hpgm_ros.filters.refine.refine_mixture`; test_reacquisition checks the wording).
+NO_START_PASSED = "no start passed the chi-square test"
 
 
 @dataclass(frozen=True)
@@ -695,6 +699,7 @@ class TrackingSession:
         step, verdict = self._monitor_review(st, step, meas, bounds, rng_before, trial=trial)
         new, info = step.state, step.info
         assert info is not None  # a committed step has its record
+        new = self._reacquisition_prior_refused(new, info)
         if st.t_s is not None and new.t_s is not None and new.t_s > st.t_s:
             with self.lock:
                 self._fused_gaps.append(new.t_s - st.t_s)
@@ -825,6 +830,7 @@ class TrackingSession:
         range_km = float(np.linalg.norm(mean[:3] - np.asarray(sensor.site_eci(float(meas.t_s)))[:3]))
         miss_km = range_km * mon.excess_miss_rad(verdict, float(np.max(meas.sigma_rad)))
         glr_dv = float(np.linalg.norm(verdict.glr_dv_km_s)) if verdict.glr_dv_km_s is not None else 0.0
+        restart = ""   # what the refinement stands on after a re-acquisition ("": no re-acquisition prior)
         if verdict.status == "maneuver" and verdict.glr_fired and glr_dv > 0.0 and math.isfinite(glr_dv):
             # the GLR found the burn before an earlier update: widen the previous posterior by that
             # burn's effect carried to its epoch (free motion, the burn time uniform in its interval)
@@ -837,7 +843,7 @@ class TrackingSession:
             what = (f"re-acquired: a burn of {dv * 1e3:.3g} m/s (GLR over the last {verdict.glr_updates} updates, "
                     f"p = {verdict.glr_p_value:.3g}) about {lever:.0f} s before the last update; the estimate widened "
                     f"by {sigma_v * 1e3:.3g} m/s sigma per axis, history dropped")
-            prior = replace(prior, history=())
+            prior, restart = self._reacquisition_prior(prior)
         elif verdict.status == "maneuver" and dt > 0.0 and math.isfinite(miss_km):
             # the miss of the predicted mean itself (when the prediction is wide, d2 alone understates it)
             miss_km = max(miss_km, range_km * self._mean_miss_rad(st, meas, sensor))
@@ -848,7 +854,7 @@ class TrackingSession:
             what = (f"re-acquired: a burn of {sigma_v * 1e3:.3g} m/s sigma per axis at an unknown time since the last "
                     f"update ({mon.config.maneuver_sigma_factor:g} x the {dv * 1e3:.3g} m/s that explain the "
                     f"{miss_km:.3g} km miss in {dt:.0f} s), history dropped")
-            prior = replace(prior, history=())
+            prior, restart = self._reacquisition_prior(prior)
         elif (verdict.status == "model_mismatch" and verdict.innovation_sigma_rad is not None
               and verdict.innovation_sigma_rad > mon.config.inflate_above * float(np.max(meas.sigma_rad))):
             # the prediction's own spread dominates the innovation (sqrt(S) >> the noise): the filter's
@@ -876,8 +882,11 @@ class TrackingSession:
         redo = self._guarded(prior, meas, bounds)
         if redo.committed:
             step = redo
-            action = what + ", update run again" + (f" (d2 {redo.info.gate_d2:.3g})" if redo.info is not None
-                                                     and redo.info.gate_d2 is not None else "")
+            action = what + restart + ", update run again" + (f" (d2 {redo.info.gate_d2:.3g})" if redo.info is not None
+                                                               and redo.info.gate_d2 is not None else "")
+            if restart and info is not None:   # the refinement stands on this re-acquisition from here
+                mon.reacquired_at, mon.reacquired_t_s = int(info.index), float(st.t_s)
+                mon.refit_prior = mon.config.refit_after_maneuver
         else:
             self.rng.bit_generator.state = rng_after   # the first attempt stands, with the generator it left
             action = what + f"; the update run again was refused ({redo.message}): the first one stands"
@@ -889,6 +898,67 @@ class TrackingSession:
                          + (f"; drift test p = {verdict.trend_p_value:.3g}" if verdict.trend_p_value is not None else "")
                          + f"): {action}")
         return step, verdict
+
+    def _reacquisition_prior(self, widened: FilterState) -> tuple[FilterState, str]:
+        """The re-acquired (burn-widened) estimate ``widened`` with its refinement history dropped, and
+        what the refinement stands on from here (``MonitorConfig.refit_after_maneuver``; "" = nothing).
+
+        The observations before the burn belong to another trajectory, so they leave the history.
+        Without a replacement the refinement's count check (every update since the prior box must be
+        in the history or folded into its prior, :meth:`~hpgm_ros.filters.stages.RefineStage._prior_after`)
+        refuses every later fit (``off``, the behaviour before this setting).  ``posterior``: the
+        widened estimate's moment-matched Gaussian ``N(m, P)`` at its epoch becomes the history prior
+        (:class:`~hpgm_ros.filters.refine.HistoryPrior`: ``R`` with ``R^T R = P^-1``, ``d = 0``,
+        ``x_ref = m``, counting the ``n_updates`` it summarises): every later fit uses the pre-burn
+        information widened by the burn plus the post-burn observations.  ``observations``: a prior
+        of no rows counting those updates: the fit uses the post-burn observations alone.  Nothing
+        changes while the monitor suspends the refinement (process noise in force with
+        ``suspend_refinement`` / ``refinement_suspended``): that suspension refuses the fit on purpose.
+        """
+        mon = self.monitor
+        mode = mon.config.refit_after_maneuver
+        out = replace(widened, history=())
+        suspended = mon.q_km2_s3 > 0.0 and (mon.config.suspend_refinement or mon.refinement_suspended)
+        if (mode == "off" or suspended or widened.mixture is None or widened.t_s is None
+                or not self.filter.schedule.keeps_history):
+            return out, ""
+        mean, cov = widened.mixture.moment_match()
+        n = int(widened.n_updates)
+        if mode == "observations":
+            hp = HistoryPrior(float(widened.t_s), mean.copy(), np.zeros((0, 6)), np.zeros(0), n)
+            return replace(out, history_prior=hp), "; the refinement restarts from the observations after the burn"
+        cov = 0.5 * (cov + cov.T)
+        scale = np.sqrt(np.diag(cov))
+        try:
+            if not (np.all(np.isfinite(cov)) and np.all(scale > 0.0)):
+                raise np.linalg.LinAlgError("covariance not finite or degenerate")
+            L = np.linalg.cholesky(cov / np.outer(scale, scale))   # correlation: well scaled (km vs km/s)
+            R = np.linalg.solve(L, np.diag(1.0 / scale))           # R^T R = P^-1
+        except np.linalg.LinAlgError:
+            return out, ""   # no Gaussian prior: as without the setting (the refinement refuses)
+        hp = HistoryPrior(float(widened.t_s), mean.copy(), R, np.zeros(6), n)
+        return (replace(out, history_prior=hp),
+                f"; the refinement's prior is the re-acquired estimate ({n} updates)")
+
+    def _reacquisition_prior_refused(self, new: FilterState, info: StepInfo) -> FilterState:
+        """``new`` itself, unless its refinement stood on the re-acquired estimate as its prior
+        (``refit_after_maneuver`` ``posterior``, that prior not yet changed by a fold) and no start
+        of the fit passed its chi-square test: the re-acquired estimate and the post-burn
+        observations contradict each other (the estimate before the burn was already wrong, or the
+        burn was larger than its widening), so from the next update the refinement stands on the
+        post-burn observations alone (the ``observations`` prior, same count; monitor
+        ``refit_prior``).  This update's posterior (the inner stage's) stands."""
+        mon = self.monitor
+        hp = new.history_prior
+        if (mon.refit_prior != "posterior" or hp is None or hp.rows == 0 or hp.t_s != mon.reacquired_t_s
+                or info.refined is not False or not info.refine_reason.startswith(NO_START_PASSED)):
+            return new
+        mon.refit_prior = "observations"
+        self.log.warning(f"update {info.index}: the re-acquired estimate (update {mon.reacquired_at}) and the "
+                         f"observations since fail the fit's chi-square test together ({info.refine_reason}): "
+                         "the refinement stands on the observations after the burn alone from here")
+        return replace(new, history_prior=HistoryPrior(hp.t_s, hp.x_ref, np.zeros((0, 6)), np.zeros(0),
+                                                       hp.n_observations))
 
     def _innovation_of(self, st: FilterState, step: GuardedStep, meas: AnglesMeasurement) -> Innovation | None:
         """The update's innovation for the monitor's manoeuvre GLR (``StepInfo.gate_innovation`` with

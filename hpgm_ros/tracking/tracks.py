@@ -1545,7 +1545,10 @@ class SessionTrack:
         filt, st, mon = s.filter, s.state, s.monitor
         if not filt.schedule.keeps_history or st.mixture is None or mon.q_km2_s3 > 0.0 or mon.refinement_suspended:
             return False
-        return len(st.history) < min(int(n_detections), filt.config.refine.max_history)
+        # a history prior that counts the updates missing from the history (a re-acquisition's) keeps the fit going
+        held = len(st.history) + (st.history_prior.n_observations if st.history_prior is not None else 0)
+        return (len(st.history) < min(int(n_detections), filt.config.refine.max_history)
+                and (st.history_prior is None or st.n_updates > held))
 
     @staticmethod
     def gaussians_at(tracks, t_s: float) -> list:

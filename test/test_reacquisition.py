@@ -1,0 +1,188 @@
+"""The full-history refinement after a manoeuvre re-acquisition (tracking/session.py
+``_reacquisition_prior``, ``MonitorConfig.refit_after_maneuver``): the re-acquired estimate drops
+the history of the pre-burn trajectory, and what the refit stands on from then on.
+
+The case: the paper NRHO (seed 2) re-acquired after its 6th update, the estimate a Gaussian about
+the truth (a burn-widened posterior: 150 km, 1.5 m/s per axis), the next observations fused by
+the default ``hpgm-refine`` filter."""
+from __future__ import annotations
+
+import functools
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from hpgm_ros.filters.hpgm import Filter, FilterConfig, FilterState
+from hpgm_ros.filters.mixture import GaussianMixture
+from hpgm_ros.scenarios.paper import build_scenario
+from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.tracking.monitor import REFIT_AFTER_MANEUVER, ModelMonitor, MonitorConfig
+from hpgm_ros.tracking.persistence import Snapshot, decode_snapshot, encode_snapshot
+from hpgm_ros.tracking.session import SessionConfig, TrackingSession
+
+K = 6   # updates before the re-acquisition
+SIGMA = np.array([150.0] * 3 + [1.5e-3] * 3)   # km, km/s per axis
+
+
+@functools.lru_cache(maxsize=1)
+def _case():
+    sc = build_scenario("nrho", seed=2)
+    obs = list(sc.observations)
+    t = np.array([o.t_s for o in obs])
+    return obs, sc.truth_eci(t), AzElModel(sc.site, sc.model)
+
+
+def _widened(filt: Filter, rng: np.random.Generator) -> FilterState:
+    """The re-acquired estimate at the K-th observation's epoch, history not yet dropped."""
+    obs, truth, _ = _case()
+    P = np.diag(SIGMA**2)
+    mean = truth[K - 1] + SIGMA * rng.standard_normal(6)   # the truth is a draw of the estimate
+    mix = GaussianMixture(np.ones(1), mean[None], P[None])
+    particles, labels = mix.sample(filt.config.n_particles, rng, return_labels=True)
+    return FilterState(obs[K - 1].t_s, K, particles, labels, mix, False, (), tuple(obs[:K]), None)
+
+
+def _session(mode: str, **monitor) -> TrackingSession:
+    _, _, sensor = _case()
+    filt = Filter(FilterConfig(n_particles=300), sensor)
+    cfg = SessionConfig(monitor=MonitorConfig(refit_after_maneuver=mode, **monitor))
+    return TrackingSession(filt, np.random.default_rng(3), config=cfg)
+
+
+def _fuse(session: TrackingSession, st: FilterState, n: int):
+    obs, truth, _ = _case()
+    rng, infos = np.random.default_rng(4), []
+    for o in obs[K:K + n]:
+        st, info = session.filter.update(st, o, rng)
+        infos.append(info)
+    m, P = st.mixture.moment_match()
+    e = m - truth[K + n - 1]
+    return st, infos, float(e @ np.linalg.solve(P, e))
+
+
+def test_the_setting_is_checked():
+    assert MonitorConfig().refit_after_maneuver in REFIT_AFTER_MANEUVER
+    with pytest.raises(ValueError, match="refit_after_maneuver"):
+        MonitorConfig(refit_after_maneuver="restart")
+
+
+def test_off_drops_the_history_and_every_later_fit_is_refused():
+    s = _session("off")
+    st, what = s._reacquisition_prior(_widened(s.filter, np.random.default_rng(1)))
+    assert st.history == () and st.history_prior is None and what == ""
+    _, infos, _ = _fuse(s, st, 4)
+    assert all(i.refined is False and i.refine_reason.startswith("history full") for i in infos)
+
+
+def test_the_reacquired_estimate_is_the_refit_prior_and_the_refit_resumes():
+    s = _session("posterior")
+    widened = _widened(s.filter, np.random.default_rng(1))
+    st, what = s._reacquisition_prior(widened)
+    hp = st.history_prior
+    assert st.history == () and "re-acquired estimate (6 updates)" in what
+    assert hp.n_observations == K and hp.t_s == widened.t_s and hp.rows == 6 and not np.any(hp.d)
+    # R^T R is the information of the widened estimate, about its mean
+    m, P = widened.mixture.moment_match()
+    np.testing.assert_allclose(hp.R.T @ hp.R @ P, np.eye(6), atol=1e-8)
+    np.testing.assert_array_equal(hp.x_ref, m)
+    st, infos, nees = _fuse(s, st, 4)
+    # three post-burn observations are too few for a fit; the fourth is fitted with the prior
+    assert [i.refine_reason for i in infos[:3]] == ["too few observations"] * 3
+    assert infos[3].refined is True, infos[3].refine_reason
+    assert st.history_prior is hp and len(st.history) == 4 and st.n_updates == K + 4
+    assert nees < 22.46   # chi2(6) at 0.9995: the truth inside
+
+
+def test_observations_mode_restarts_the_count_without_a_prior_term():
+    s = _session("observations")
+    widened = _widened(s.filter, np.random.default_rng(1))
+    st, what = s._reacquisition_prior(widened)
+    hp = st.history_prior
+    assert hp.rows == 0 and hp.R.shape == (0, 6) and hp.n_observations == K and "after the burn" in what
+    _, infos, _ = _fuse(s, st, 4)
+    # the count check passes: the fit is tried at the fourth post-burn observation (here refused on
+    # its own terms: four observations alone do not make its chi2 quadratic; the posterior stands)
+    assert not any(i.refine_reason.startswith("history full") for i in infos)
+    assert [i.refine_reason for i in infos[:3]] == ["too few observations"] * 3
+    assert infos[3].refine_chi2 is not None
+
+
+def test_the_suspension_under_process_noise_still_refuses_the_fit():
+    for kw, flag in (({}, True), ({"suspend_refinement": True}, False)):
+        s = _session("posterior", **kw)
+        s.monitor.q_km2_s3, s.monitor.refinement_suspended = 1e-9, flag
+        st, what = s._reacquisition_prior(_widened(s.filter, np.random.default_rng(1)))
+        assert st.history == () and st.history_prior is None and what == ""
+        _, infos, _ = _fuse(s, st, 4)
+        assert all(i.refined is False and i.refine_reason.startswith("history full") for i in infos)
+    # the process noise alone (no suspension) does not stop the re-acquisition prior
+    s = _session("posterior")
+    s.monitor.q_km2_s3 = 1e-9
+    assert s._reacquisition_prior(_widened(s.filter, np.random.default_rng(1)))[0].history_prior is not None
+
+
+def test_a_reacquisition_prior_survives_a_snapshot_and_the_monitor_says_where_it_came_from():
+    for mode in ("posterior", "observations"):
+        s = _session(mode)
+        st, _ = s._reacquisition_prior(_widened(s.filter, np.random.default_rng(1)))
+        back = decode_snapshot(encode_snapshot(Snapshot(st, {"x": 1}, "f" * 64, {}, 0.0))).state
+        hp, hq = st.history_prior, back.history_prior
+        assert (hq.t_s, hq.n_observations, hq.R.shape) == (hp.t_s, hp.n_observations, hp.R.shape)
+        np.testing.assert_array_equal(hq.R, hp.R)
+        np.testing.assert_array_equal(hq.d, hp.d)
+        np.testing.assert_array_equal(hq.x_ref, hp.x_ref)
+    m = ModelMonitor()
+    m.reacquired_at = 9
+    v = m.record(m.assess(1.0))
+    assert v.reacquired_at == 9 and v.as_json()["reacquired_at_update"] == 9
+    r = ModelMonitor()
+    r.restore(m.as_dict())
+    assert r.reacquired_at == 9 and r.last.reacquired_at == 9
+    old = {k: v for k, v in m.as_dict().items() if k != "reacquired_at"}   # a snapshot of an older version
+    r2 = ModelMonitor()
+    r2.restore(old)
+    assert r2.reacquired_at is None
+    m.reset()
+    assert m.reacquired_at is None and ModelMonitor().record(ModelMonitor().assess(1.0)).reacquired_at is None
+
+
+def test_no_reacquisition_without_a_history_keeping_schedule():
+    _, _, sensor = _case()
+    s = TrackingSession(Filter(FilterConfig(method="hpgm", n_particles=300), sensor), np.random.default_rng(3))
+    st, what = s._reacquisition_prior(replace(_widened(s.filter, np.random.default_rng(1)), history=()))
+    assert st.history_prior is None and what == ""
+
+
+def test_a_reacquired_estimate_the_post_burn_observations_contradict_gives_way_to_them():
+    """An estimate that was already wrong before the burn (the real sky's az/el 2027-02-19 seed 76):
+    its prior and the post-burn observations fail the chi-square test together, and from the next
+    update the refinement stands on the post-burn observations alone (same count)."""
+    from hpgm_ros.tracking.session import NO_START_PASSED
+
+    s = _session("posterior")
+    w = _widened(s.filter, np.random.default_rng(1))
+    shift = np.zeros(6)
+    shift[:3] = 8.0 * SIGMA[:3] / np.sqrt(3.0)     # 8 sigma off the truth
+    w = replace(w, mixture=GaussianMixture(np.ones(1), w.mixture.means + shift, w.mixture.covs),
+                particles=w.particles + shift)
+    st, _ = s._reacquisition_prior(w)
+    s.monitor.reacquired_at, s.monitor.reacquired_t_s, s.monitor.refit_prior = K, w.t_s, "posterior"
+    obs, _, _ = _case()
+    rng, infos, rows = np.random.default_rng(4), [], []
+    for o in obs[K:K + 5]:
+        st, info = s.filter.update(st, o, rng)
+        st = s._reacquisition_prior_refused(st, info)     # as the session does after every committed update
+        infos.append(info)
+        rows.append(st.history_prior.rows)
+    assert infos[3].refine_reason.startswith(NO_START_PASSED)      # the wording the session matches
+    assert rows == [6, 6, 6, 0, 0] and s.monitor.refit_prior == "observations"
+    assert st.history_prior.n_observations == K and st.history_prior.t_s == w.t_s
+    assert not infos[4].refine_reason.startswith(NO_START_PASSED) and infos[4].refine_chi2 is not None
+    # a prior the observations do not contradict is kept
+    s2 = _session("posterior")
+    w2 = _widened(s2.filter, np.random.default_rng(1))
+    st2, _ = s2._reacquisition_prior(w2)
+    s2.monitor.reacquired_t_s, s2.monitor.refit_prior = w2.t_s, "posterior"
+    st2, infos2, _ = _fuse(s2, st2, 4)
+    assert infos2[3].refined is True and s2._reacquisition_prior_refused(st2, infos2[3]) is st2
