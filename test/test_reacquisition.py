@@ -186,3 +186,20 @@ def test_a_reacquired_estimate_the_post_burn_observations_contradict_gives_way_t
     s2.monitor.reacquired_t_s, s2.monitor.refit_prior = w2.t_s, "posterior"
     st2, infos2, _ = _fuse(s2, st2, 4)
     assert infos2[3].refined is True and s2._reacquisition_prior_refused(st2, infos2[3]) is st2
+
+
+@pytest.mark.slow
+def test_a_session_refits_again_after_a_10_mps_burn_it_reacquired():
+    # docs/RESULTS.md, "The refit after a re-acquisition": the paper NRHO seed 1, 10 m/s across the
+    # line of sight 117 s after update 9 (~16 s of CPU, mostly the PGM-II updates)
+    from hpgm_ros.analysis.experiment import run_experiment
+
+    r = run_experiment("nrho", "hpgm-refine", 1000, 1, max_observations=13, metric_samples=1000,
+                       maneuver_at_s=48400.0, maneuver_dv_mps=(1.16, -9.93, 0.0))
+    st = r["steps"]
+    mon = [s["monitor"] for s in st]
+    assert mon[9]["status"] == "maneuver" and "the refinement's prior is the re-acquired estimate (9 updates)" in mon[9]["action"]
+    assert [m["reacquired_at_update"] for m in mon] == [None] * 9 + [10] * 4
+    assert [m["refit_prior"] for m in mon[9:]] == ["posterior"] * 4
+    assert [s["refine_reason"] for s in st[9:12]] == ["too few observations"] * 3
+    assert st[12]["refined"] is True and all(s["consistent"] for s in st[9:])
