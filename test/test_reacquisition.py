@@ -203,3 +203,20 @@ def test_a_session_refits_again_after_a_10_mps_burn_it_reacquired():
     assert [m["refit_prior"] for m in mon[9:]] == ["posterior"] * 4
     assert [s["refine_reason"] for s in st[9:12]] == ["too few observations"] * 3
     assert st[12]["refined"] is True and all(s["consistent"] for s in st[9:])
+
+
+def test_a_reacquisition_prior_takes_the_observations_pushed_out_of_a_full_history():
+    # the fixed-lag fold (RefineStage, max_history) on top of the prior of no rows: each dropped
+    # observation adds its two rows and its count; every update is still counted
+    _, _, sensor = _case()
+    cfg = FilterConfig(n_particles=300, refine=replace(FilterConfig().refine, max_history=4))
+    s = TrackingSession(Filter(cfg, sensor), np.random.default_rng(3),
+                        config=SessionConfig(monitor=MonitorConfig(refit_after_maneuver="observations")))
+    st, _ = s._reacquisition_prior(_widened(s.filter, np.random.default_rng(1)))
+    obs, _, _ = _case()
+    rng, rows = np.random.default_rng(4), []
+    for o in obs[K:K + 7]:
+        st, info = s.filter.update(st, o, rng)
+        rows.append((st.history_prior.rows, st.history_prior.n_observations, len(st.history)))
+        assert not info.refine_reason.startswith("history full")
+    assert rows == [(0, K, 1), (0, K, 2), (0, K, 3), (0, K, 4), (2, K + 1, 4), (4, K + 2, 4), (6, K + 3, 4)]
