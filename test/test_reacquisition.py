@@ -220,3 +220,17 @@ def test_a_reacquisition_prior_takes_the_observations_pushed_out_of_a_full_histo
         rows.append((st.history_prior.rows, st.history_prior.n_observations, len(st.history)))
         assert not info.refine_reason.startswith("history full")
     assert rows == [(0, K, 1), (0, K, 2), (0, K, 3), (0, K, 4), (2, K + 1, 4), (4, K + 2, 4), (6, K + 3, 4)]
+
+
+def test_the_catalog_rebuilds_a_track_only_when_no_prior_counts_its_missing_updates():
+    from hpgm_ros.tracking.tracks import SessionTrack
+
+    _, _, sensor = _case()
+    tr = SessionTrack(Filter(FilterConfig(n_particles=300), sensor), np.random.SeedSequence(1))
+    w = _widened(tr.session.filter, np.random.default_rng(1))
+    for mode, lost in (("off", True), ("posterior", False), ("observations", False)):
+        tr.session.monitor = ModelMonitor(MonitorConfig(refit_after_maneuver=mode))
+        tr.session.state = tr.session._reacquisition_prior(w)[0]
+        assert tr.history_lost(K) is lost, mode
+    tr.session.state = w        # the whole history: nothing lost
+    assert tr.history_lost(K) is False
