@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -234,3 +235,14 @@ def test_the_catalog_rebuilds_a_track_only_when_no_prior_counts_its_missing_upda
         assert tr.history_lost(K) is lost, mode
     tr.session.state = w        # the whole history: nothing lost
     assert tr.history_lost(K) is False
+
+
+def test_an_estimate_without_a_cholesky_factor_restarts_from_the_post_burn_observations():
+    s = _session("posterior")
+    w = _widened(s.filter, np.random.default_rng(1))
+    P = w.mixture.covs[0].copy()
+    P[5, :] = P[:, 5] = 0.0    # a degenerate axis (no GaussianMixture holds one: its moment match, stubbed)
+    m = w.mixture.means[0]
+    w = replace(w, mixture=SimpleNamespace(moment_match=lambda: (m, P)))
+    st, what = s._reacquisition_prior(w)
+    assert st.history_prior.rows == 0 and st.history_prior.n_observations == K and "after the burn" in what

@@ -885,8 +885,9 @@ class TrackingSession:
             action = what + restart + ", update run again" + (f" (d2 {redo.info.gate_d2:.3g})" if redo.info is not None
                                                                and redo.info.gate_d2 is not None else "")
             if restart and info is not None:   # the refinement stands on this re-acquisition from here
+                hp = prior.history_prior
                 mon.reacquired_at, mon.reacquired_t_s = int(info.index), float(st.t_s)
-                mon.refit_prior = mon.config.refit_after_maneuver
+                mon.refit_prior = "posterior" if hp is not None and hp.rows else "observations"
         else:
             self.rng.bit_generator.state = rng_after   # the first attempt stands, with the generator it left
             action = what + f"; the update run again was refused ({redo.message}): the first one stands"
@@ -911,7 +912,8 @@ class TrackingSession:
         (:class:`~hpgm_ros.filters.refine.HistoryPrior`: ``R`` with ``R^T R = P^-1``, ``d = 0``,
         ``x_ref = m``, counting the ``n_updates`` it summarises): every later fit uses the pre-burn
         information widened by the burn plus the post-burn observations.  ``observations``: a prior
-        of no rows counting those updates: the fit uses the post-burn observations alone.  Nothing
+        of no rows counting those updates: the fit uses the post-burn observations alone (also for
+        ``posterior`` when the estimate's covariance has no Cholesky factor).  Nothing
         changes while the monitor suspends the refinement (process noise in force with
         ``suspend_refinement`` / ``refinement_suspended``): that suspension refuses the fit on purpose.
         """
@@ -924,21 +926,22 @@ class TrackingSession:
             return out, ""
         mean, cov = widened.mixture.moment_match()
         n = int(widened.n_updates)
-        if mode == "observations":
-            hp = HistoryPrior(float(widened.t_s), mean.copy(), np.zeros((0, 6)), np.zeros(0), n)
-            return replace(out, history_prior=hp), "; the refinement restarts from the observations after the burn"
-        cov = 0.5 * (cov + cov.T)
-        scale = np.sqrt(np.diag(cov))
-        try:
-            if not (np.all(np.isfinite(cov)) and np.all(scale > 0.0)):
-                raise np.linalg.LinAlgError("covariance not finite or degenerate")
-            L = np.linalg.cholesky(cov / np.outer(scale, scale))   # correlation: well scaled (km vs km/s)
-            R = np.linalg.solve(L, np.diag(1.0 / scale))           # R^T R = P^-1
-        except np.linalg.LinAlgError:
-            return out, ""   # no Gaussian prior: as without the setting (the refinement refuses)
-        hp = HistoryPrior(float(widened.t_s), mean.copy(), R, np.zeros(6), n)
-        return (replace(out, history_prior=hp),
-                f"; the refinement's prior is the re-acquired estimate ({n} updates)")
+        if mode == "posterior":
+            cov = 0.5 * (cov + cov.T)
+            scale = np.sqrt(np.diag(cov))
+            try:
+                if not (np.all(np.isfinite(cov)) and np.all(scale > 0.0)):
+                    raise np.linalg.LinAlgError("covariance not finite or degenerate")
+                L = np.linalg.cholesky(cov / np.outer(scale, scale))   # correlation: well scaled (km vs km/s)
+                R = np.linalg.solve(L, np.diag(1.0 / scale))           # R^T R = P^-1
+            except np.linalg.LinAlgError:
+                pass   # no Gaussian prior from this estimate: the post-burn observations alone
+            else:
+                hp = HistoryPrior(float(widened.t_s), mean.copy(), R, np.zeros(6), n)
+                return (replace(out, history_prior=hp),
+                        f"; the refinement's prior is the re-acquired estimate ({n} updates)")
+        hp = HistoryPrior(float(widened.t_s), mean.copy(), np.zeros((0, 6)), np.zeros(0), n)
+        return replace(out, history_prior=hp), "; the refinement restarts from the observations after the burn"
 
     def _reacquisition_prior_refused(self, new: FilterState, info: StepInfo) -> FilterState:
         """``new`` itself, unless its refinement stood on the re-acquired estimate as its prior
