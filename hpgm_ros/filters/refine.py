@@ -915,10 +915,11 @@ def particle_modes(mean: np.ndarray, cov: np.ndarray, fit_means: np.ndarray, fit
         return 0.0, 0, float("nan")
     sub = fit_history(x[idx], t_s, history, sensor, replace(config, max_iterations=config.max_iterations_undecided),
                       **hr)
-    cand = np.flatnonzero(sub.converged & sub.accepted & np.isfinite(sub.chi2))
     q = float(chi2_dist.ppf(config.tail_check_level, 6))
-    cand = [int(i) for i in cand if _d2(sub.means[i] - mean, cov) > q
-            and all(_d2(sub.means[i] - fm, fc) > config.merge_d2 for fm, fc in zip(fit_means, fit_covs, strict=True))]
+    cand: list[int] = [int(i) for i in np.flatnonzero(sub.converged & sub.accepted & np.isfinite(sub.chi2))
+                       if _d2(sub.means[i] - mean, cov) > q
+                       and all(_d2(sub.means[i] - fm, fc) > config.merge_d2
+                               for fm, fc in zip(fit_means, fit_covs, strict=True))]
     if cand and box is not None and hr.get("prior") is None:
         rb, _, okb = history_residuals(sub.means[cand], t_s, history, sensor, jacobian=False, **{**hr, "prior": box})
         # the box's rows are -sqrt(12) (x(t_1) - centre) / width: inside where each is within sqrt(3)
