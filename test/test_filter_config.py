@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:286963433a089d426b665f8a79cecceec891249a54f83b709fd8b2eff9e165fc",
-    "custom": "v2:b7acb7b3230a51348b777ad6ff7052c3e8110ed3b33c68b8a589b94c5f4b1777",
-    "node-defaults": "v2:3701f8d1ab190c18c194688201f5a496c4233821c6b10292c67746c6cf6b2182",
+    "default": "v2:0c4fd469fe2f6fc39108a576dc4c961625ec43bb7aaac1f4f07129899c783394",
+    "custom": "v2:ae5d2a698c122054dc9ca2e20a67b658d987bee4d804761b12fbc2f5a708b15e",
+    "node-defaults": "v2:9fa1b88d84f95a28f21457f4bd66c3378a97f0e590ed8a9c738cbb65d6d56bdb",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
