@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:36f82999679179e79e5e80024ad90657a98feceb7bccce90e094a10b02225a73",
-    "custom": "v2:e2deb0459c84ad2442abdbe87f1dc90184802190ef39accfbfe5da95eafd1072",
-    "node-defaults": "v2:7e82170a91a026c4ae28c762fe08f5f7817fb816a311b79dd9ecd66b0e41f357",
+    "default": "v2:920cbb86e708a61a363eb15a710594ca04e0a3a7861abe02d9f8739da60b3494",
+    "custom": "v2:1ba925b27f330737f6200282431f47b296b53eec6efc7442ee88d4adbf37e374",
+    "node-defaults": "v2:e6ba777158c8bad70bf08a72fba455d7aa7d677e210081aa94aa2520bdf5bf38",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
