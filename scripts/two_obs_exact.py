@@ -23,8 +23,8 @@ whitened residual (in measurement sigmas, RMS over the four angles) of the tange
 extrapolation from the pool draw nearest the truth by 1 %, 2 % and 5 % of either range, against the
 Gauss-Newton solution there.
 
-Where the update-2 representation loses the truth (docs/RESULTS.md, "Density-matched weights at
-update 2"), it also prints: the truth's HPD level under the PGM-II step's own target
+Where the update-2 representation loses the truth (docs/RESULTS.md, "The exact two-observation
+posterior at update 2"), it also prints: the truth's HPD level under the PGM-II step's own target
 ``prior(x) p(z_2 | x)`` (the step's particles as its draws: the clustered prior mixture of the
 propagated update-1 particles times the second observation's likelihood) and the median whitened
 chi2 of the first observation's two angles over the step's particles (the prior mixture's width

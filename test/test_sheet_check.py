@@ -63,7 +63,7 @@ def test_density_matching_recovers_a_mixtures_weights_and_weights_a_long_piece_u
 
 @functools.lru_cache(maxsize=None)
 def _l2_update2(mass: float):
-    over = {"pgm2": {"sheet_check_mass": mass, "sheet_draws": 1000}}
+    over = {"pgm2": {"sheet_check_mass": mass}}
     return run_experiment("l2", method="hpgm-refine", particles=1000, seed=11, max_observations=2, metric_samples=2000,
                           config_overrides=over)["steps"]
 
@@ -78,8 +78,9 @@ def test_the_check_is_off_by_default_and_keeps_the_run_where_it_does_not_fire():
 
 
 def test_where_it_fires_the_exact_posterior_holds_the_truth():
-    """L2 seed 11: the PGM-II mixture puts the truth above HPD 0.999 and leaves more than 0.5 % of the
-    exact mass above its own 0.999 level; the replaced mixture holds the truth (level below 0.99)."""
+    """L2 seed 11, 1,000 particles: the PGM-II mixture puts the truth above HPD 0.999 and leaves more
+    than 0.5 % of the exact mass above its own 0.999 level; the replaced mixture holds the truth
+    (level below 0.99: 0.834 measured, NEES 31.6 -> 1.7)."""
     off, on = _l2_update2(1.0), _l2_update2(0.005)
     assert off[1]["truth_hpd"] > 0.999
     assert on[1]["sheet_replaced"] is True and on[1]["sheet_mass_above"] > 0.005

@@ -436,7 +436,10 @@ class PGM2Stage:
         0.999 level and the pool is usable (>= half the draws solved, ESS >= 10 % of them)."""
         mix, ens, cfg = new.mixture, ctx.ensemble, self.config
         assert mix is not None and new.particles is not None  # PGM-II's posterior ensemble
-        side = np.random.Generator(rng.bit_generator.jumped())
+        jumped = getattr(rng.bit_generator, "jumped", None)   # PCG64 (the run's streams), MT19937, Philox
+        if jumped is None:   # a bit generator that cannot jump: no side stream, no check
+            return new, info
+        side = np.random.Generator(jumped())
         hr = dict(rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
         try:
             sp = two_observation_posterior(history, ctx.sensor, ens.prior_box, cfg.sheet_draws, side,
