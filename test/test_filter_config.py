@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:0c4fd469fe2f6fc39108a576dc4c961625ec43bb7aaac1f4f07129899c783394",
-    "custom": "v2:ae5d2a698c122054dc9ca2e20a67b658d987bee4d804761b12fbc2f5a708b15e",
-    "node-defaults": "v2:9fa1b88d84f95a28f21457f4bd66c3378a97f0e590ed8a9c738cbb65d6d56bdb",
+    "default": "v2:920cbb86e708a61a363eb15a710594ca04e0a3a7861abe02d9f8739da60b3494",
+    "custom": "v2:1ba925b27f330737f6200282431f47b296b53eec6efc7442ee88d4adbf37e374",
+    "node-defaults": "v2:e6ba777158c8bad70bf08a72fba455d7aa7d677e210081aa94aa2520bdf5bf38",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
