@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:920cbb86e708a61a363eb15a710594ca04e0a3a7861abe02d9f8739da60b3494",
-    "custom": "v2:1ba925b27f330737f6200282431f47b296b53eec6efc7442ee88d4adbf37e374",
-    "node-defaults": "v2:e6ba777158c8bad70bf08a72fba455d7aa7d677e210081aa94aa2520bdf5bf38",
+    "default": "v2:efbd8b6d2e884b57e71400edd7d36c2373cbab7de8f9926b23dca7346488bfe8",
+    "custom": "v2:9679145ef8f1a11bd89c81eb70a314ee11ca23255213c8bdf3e5fac9d82c9458",
+    "node-defaults": "v2:a417955aa3d466ca97bed0403189bd8a3af55f08cdd8f31d2f63879bd3597860",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

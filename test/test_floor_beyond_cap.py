@@ -125,7 +125,7 @@ def _nrho():
     return list(sc.observations), AzElModel(sc.site, sc.model)
 
 
-def _run(level, offset_sigmas, monkeypatch, min_observations=0):
+def _run(level, offset_sigmas, monkeypatch, min_observations=0, always=False):
     """Four updates of the default filter (500 particles) with the refit at update 4 replaced by a
     refusal whose floor is 100x the inner posterior's variance along its narrowest direction and
     whose mean lies ``offset_sigmas`` posterior sigmas out along it (the arc-length condition
@@ -150,7 +150,8 @@ def _run(level, offset_sigmas, monkeypatch, min_observations=0):
     d = FilterConfig()
     cfg = replace(d, n_particles=500, pgm2=replace(d.pgm2, mcmc=MCMCConfig(n_chains=30)),
                   refine=replace(d.refine, floor_beyond_cap_level=level,
-                                 floor_beyond_cap_min_observations=min_observations))
+                                 floor_beyond_cap_min_observations=min_observations,
+                                 floor_beyond_cap_always=always))
     filt = Filter(cfg, sensor)
     rng = np.random.default_rng(9)
     st = filt.initial_state()
@@ -183,6 +184,25 @@ def test_the_stage_reports_the_factor_it_applied_beyond_the_cap(monkeypatch):
     _, P_off = st_off.mixture.moment_match()
     assert _geneig(P_on, P_off)[-1] == pytest.approx(100.0, rel=1e-3)   # kernel shrinkage keeps the moments
     assert _geneig(P_on, P_off)[0] >= 1.0 - 1e-8
+
+
+def test_the_floor_beyond_the_cap_over_a_long_arc_needs_no_exclusion_when_always(monkeypatch):
+    """``floor_beyond_cap_always``: the same refusal with the fit's mean 2 posterior sigmas out (inside
+    the posterior: the tested gate does not fire) or the level off is widened all the same to the
+    floor (factor ~100); below ``floor_beyond_cap_min_observations`` it is not (bit for bit the run
+    without it), and with the flag off the tested gate alone decides (the run above)."""
+    assert RefineConfig().floor_beyond_cap_always is False
+    st_off, _ = _run(0.999, 2.0, monkeypatch)
+    for level in (0.999, 1.0):
+        st, info = _run(level, 2.0, monkeypatch, always=True)
+        assert info.cover_floor_factor == pytest.approx(100.0, rel=1e-3) and info.refine_widening == info.cover_floor_factor
+        _, P_on = st.mixture.moment_match()
+        _, P_off = st_off.mixture.moment_match()
+        assert _geneig(P_on, P_off)[-1] == pytest.approx(100.0, rel=1e-3)
+    st_short, info_short = _run(0.999, 2.0, monkeypatch, min_observations=32, always=True)
+    assert info_short.refine_widening == 1.0 and info_short.cover_floor_factor is None
+    np.testing.assert_array_equal(st_short.particles, st_off.particles)
+    np.testing.assert_array_equal(st_short.mixture.covs, st_off.mixture.covs)
 
 
 def test_config_validates_the_level():

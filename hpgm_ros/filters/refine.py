@@ -183,6 +183,17 @@ class RefineConfig:
         paper's cadence), where a widening after 47 did not.  Default 32, the span this filter
         treats as a long history (``RefineStage.refit_span``: the refit is thinned beyond two of
         them); the paper's passes (<= 18 observations) never reach it.  0 = any length.
+    floor_beyond_cap_always : over such a long arc (``floor_beyond_cap_min_observations``) the
+        refused fit's floor is applied beyond the cap whatever the exclusion and association tests
+        of ``floor_beyond_cap_level`` say: a fit of 32+ observations that passed the residual test
+        is the data's posterior to within its non-quadratic shape, and a recursive posterior
+        narrower than it along a direction claims what the data do not.  Why: the tested gate
+        fires only once the posterior already excludes the fit's mean at 0.999, which at a 60 s
+        cadence comes after the truth has left (seeds 12, 14, 20 of the 60 s pass: the truth above
+        HPD 0.999 at 5-10 of updates 45-64 while the gate fired at 51-53 or never; with the floor
+        applied from update 32 on, none; docs/RESULTS.md "The floor beyond the cap over every long
+        arc").  The cost is the information the standing PGM-I mixture claimed beyond the data:
+        measured on the 60 s pass as sigma/CRLB at update 64.  False: the tested gate alone.
     particle_check : an accepted fit whose covering fired (a factor above ``cover_min_inflation``:
         the information varies across it, so its chi2 may not be quadratic beyond the sigma points)
         is checked against the filter's own posterior particles (at most this many, a fixed stride
@@ -271,6 +282,7 @@ class RefineConfig:
     floor_refused: bool = True
     floor_beyond_cap_level: float = 0.999
     floor_beyond_cap_min_observations: int = 32
+    floor_beyond_cap_always: bool = False
     root_hpd: float = 0.99
     particle_check: int = 2000
     particle_max_spread: float = 9.0

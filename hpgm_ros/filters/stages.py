@@ -759,7 +759,8 @@ class RefineStage:
         Q = S @ S.T
         if not cfg.cover_min_inflation < factor <= cfg.cover_max_inflation and not (
                 factor > cfg.cover_max_inflation and floor_mean is not None
-                and floor_beyond_cap(m, P, floor_mean, floor_cov, cfg.floor_beyond_cap_level, added=Q)):
+                and (cfg.floor_beyond_cap_always
+                     or floor_beyond_cap(m, P, floor_mean, floor_cov, cfg.floor_beyond_cap_level, added=Q))):
             # beyond the covering's own bound the fit's Laplace posterior does not describe the
             # data (a range still unresolved: measured 22-84 after 4-5 observations), and a PGM-I
             # update across components that wide misplaced the next posteriors (NRHO seed 5: HPD
