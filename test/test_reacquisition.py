@@ -129,7 +129,9 @@ def test_a_reacquisition_prior_survives_a_snapshot_and_the_monitor_says_where_it
         st, _ = s._reacquisition_prior(_widened(s.filter, np.random.default_rng(1)))
         back = decode_snapshot(encode_snapshot(Snapshot(st, {"x": 1}, "f" * 64, {}, 0.0))).state
         hp, hq = st.history_prior, back.history_prior
-        assert (hq.t_s, hq.n_observations, hq.R.shape) == (hp.t_s, hp.n_observations, hp.R.shape)
+        assert (hq.t_s, hq.n_observations, hq.R.shape, hq.check_level) == (hp.t_s, hp.n_observations, hp.R.shape,
+                                                                            hp.check_level)
+        assert hp.check_level == (0.999 if mode == "posterior" else 0.0)
         np.testing.assert_array_equal(hq.R, hp.R)
         np.testing.assert_array_equal(hq.d, hp.d)
         np.testing.assert_array_equal(hq.x_ref, hp.x_ref)
@@ -159,7 +161,7 @@ def test_a_reacquired_estimate_the_post_burn_observations_contradict_gives_way_t
     """An estimate that was already wrong before the burn (the real sky's az/el 2027-02-19 seed 76):
     its prior and the post-burn observations fail the chi-square test together, and from the next
     update the refinement stands on the post-burn observations alone (same count)."""
-    from hpgm_ros.tracking.session import NO_START_PASSED
+    from hpgm_ros.filters.refine import NO_START_PASSED
 
     s = _session("posterior")
     w = _widened(s.filter, np.random.default_rng(1))
@@ -176,7 +178,7 @@ def test_a_reacquired_estimate_the_post_burn_observations_contradict_gives_way_t
         st = s._reacquisition_prior_refused(st, info)     # as the session does after every committed update
         infos.append(info)
         rows.append(st.history_prior.rows)
-    assert infos[3].refine_reason.startswith(NO_START_PASSED)      # the wording the session matches
+    assert infos[3].refine_reason == NO_START_PASSED and infos[3].refine_all_rejected   # the flag the session reads
     assert rows == [6, 6, 6, 0, 0] and s.monitor.refit_prior == "observations"
     assert st.history_prior.n_observations == K and st.history_prior.t_s == w.t_s
     assert not infos[4].refine_reason.startswith(NO_START_PASSED) and infos[4].refine_chi2 is not None
@@ -246,3 +248,96 @@ def test_an_estimate_without_a_cholesky_factor_restarts_from_the_post_burn_obser
     w = replace(w, mixture=SimpleNamespace(moment_match=lambda: (m, P)))
     st, what = s._reacquisition_prior(w)
     assert st.history_prior.rows == 0 and st.history_prior.n_observations == K and "after the burn" in what
+
+
+def _shifted(s: TrackingSession, k_sigma: float) -> FilterState:
+    """The re-acquired estimate ``k_sigma`` sigma off the truth in position (its NEES about the truth
+    ~k_sigma^2), as the refinement's prior, the monitor's record set as the session sets it."""
+    w = _widened(s.filter, np.random.default_rng(1))
+    shift = np.zeros(6)
+    shift[:3] = k_sigma * SIGMA[:3] / np.sqrt(3.0)
+    w = replace(w, mixture=GaussianMixture(np.ones(1), w.mixture.means + shift, w.mixture.covs),
+                particles=w.particles + shift)
+    st, _ = s._reacquisition_prior(w)
+    s.monitor.reacquired_at, s.monitor.reacquired_t_s, s.monitor.refit_prior = K, w.t_s, "posterior"
+    return st
+
+
+def test_a_prior_the_pooled_test_would_pass_is_refused_on_its_own_rows():
+    """A re-acquired estimate 5 sigma off (prior NEES 37): its six rows dominate the pooled chi2 of
+    the fit with four post-burn observations (accepted before this check), while their own chi2
+    (26.7) fails chi2(6) at 0.999 (22.46): the fit is refused, the session falls back to the
+    post-burn observations; with the check off (0) the fit stands on the prior, as before."""
+    from hpgm_ros.filters.refine import PRIOR_REJECTED
+
+    for level, refused in ((0.999, True), (0.0, False)):
+        s = _session("posterior", refit_prior_level=level)
+        st = _shifted(s, 5.0)
+        assert st.history_prior.check_level == level
+        obs, _, _ = _case()
+        rng, infos, rows = np.random.default_rng(4), [], []
+        for o in obs[K:K + 4]:
+            st, info = s.filter.update(st, o, rng)
+            st = s._reacquisition_prior_refused(st, info)
+            infos.append(info)
+            rows.append(st.history_prior.rows)
+        last = infos[3]
+        if refused:
+            assert last.refined is False and last.refine_reason.startswith(PRIOR_REJECTED), last.refine_reason
+            assert last.refine_prior_chi2 > 22.46 and not last.refine_all_rejected
+            assert rows == [6, 6, 6, 0] and s.monitor.refit_prior == "observations"
+        else:
+            assert last.refined is True and last.refine_prior_chi2 is None and rows == [6] * 4
+    with pytest.raises(ValueError, match="refit_prior_level"):
+        MonitorConfig(refit_prior_level=1.0)
+
+
+def test_a_fit_that_did_not_converge_keeps_the_reacquisition_prior():
+    """Starts that merely did not converge are no evidence against the prior: the reason reads the
+    same, the structured flag says no start was rejected, and the session keeps the prior."""
+    from hpgm_ros.filters.refine import NO_START_PASSED
+
+    s = _session("posterior")
+    st = _shifted(s, 8.0)
+    info = SimpleNamespace(refined=False, refine_reason=NO_START_PASSED, refine_all_rejected=False,
+                           refine_prior_chi2=None, index=K + 4)
+    new = replace(st, history=tuple(_case()[0][K:K + 4]))
+    assert s._reacquisition_prior_refused(new, info) is new and s.monitor.refit_prior == "posterior"
+    # and the fit itself: one iteration from every start converges nowhere
+    cfg = FilterConfig(n_particles=300, refine=replace(FilterConfig().refine, max_iterations=1,
+                                                       max_iterations_undecided=1))
+    s1 = TrackingSession(Filter(cfg, s.filter.sensor), np.random.default_rng(3),
+                         config=SessionConfig(monitor=MonitorConfig()))
+    st1 = _shifted(s1, 8.0)
+    obs, _, _ = _case()
+    rng = np.random.default_rng(4)
+    for o in obs[K:K + 4]:
+        st1, info1 = s1.filter.update(st1, o, rng)
+        st1 = s1._reacquisition_prior_refused(st1, info1)
+    assert info1.refine_reason == NO_START_PASSED and not info1.refine_all_rejected
+    assert st1.history_prior is not None and st1.history_prior.rows == 6 and s1.monitor.refit_prior == "posterior"
+
+
+def test_a_prior_of_no_rows_does_not_count_in_the_thinning():
+    # 200 updates before the burn, the post-burn observations alone in the fit: no thinning (which
+    # counts the observations the fit sees) at its fourth observation
+    s = _session("observations")
+    w = replace(_widened(s.filter, np.random.default_rng(1)), n_updates=200)
+    st, _ = s._reacquisition_prior(w)
+    assert st.history_prior.rows == 0 and st.history_prior.n_observations == 200
+    obs, _, _ = _case()
+    rng, reasons = np.random.default_rng(4), []
+    for o in obs[K:K + 4]:
+        st, info = s.filter.update(st, o, rng)
+        reasons.append(info.refine_reason)
+    assert reasons[:3] == ["too few observations"] * 3 and not reasons[3].startswith("thinned"), reasons
+
+
+def test_a_reacquisition_with_nothing_to_stand_on_clears_the_record_of_an_earlier_one():
+    s = _session("off")
+    s.monitor.reacquired_at, s.monitor.reacquired_t_s, s.monitor.refit_prior = 5, 100.0, "posterior"
+    s._note_reacquisition("", SimpleNamespace(index=9), None, 200.0)
+    assert (s.monitor.reacquired_at, s.monitor.reacquired_t_s, s.monitor.refit_prior) == (None, None, None)
+    hp = SimpleNamespace(rows=6)
+    s._note_reacquisition("; the refinement's prior ...", SimpleNamespace(index=9), hp, 200.0)
+    assert (s.monitor.reacquired_at, s.monitor.reacquired_t_s, s.monitor.refit_prior) == (9, 200.0, "posterior")

@@ -87,6 +87,10 @@ STEP_KEYS += ("refine_tail",)
 #: Where the tail check's mode search refused such a fit (``refine.tail_mode_starts``): the Laplace
 #: mass of the batch likelihood's other minima beyond the fit's ellipsoid; null where it did not fire.
 STEP_KEYS += ("refine_modes",)
+#: Where every accepted fit standing on a re-acquired estimate as its prior failed the chi-square
+#: test of that prior's own rows (``MonitorConfig.refit_prior_level``): their smallest chi2; null
+#: where it did not fire.
+STEP_KEYS += ("refine_prior_chi2",)
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -272,6 +276,7 @@ class StepRecord:
     cover_floor_factor: float | None = None
     refine_tail: float | None = None
     refine_modes: float | None = None
+    refine_prior_chi2: float | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -306,6 +311,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
         kernel_h2=_num(info.kernel_h2), cover_floor_factor=_num(info.cover_floor_factor),
         refine_tail=_num(info.refine_tail), refine_modes=_num(info.refine_modes),
+        refine_prior_chi2=_num(info.refine_prior_chi2),
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 

@@ -68,7 +68,15 @@ from hpgm_ros.sensors.protocols import AnglesModel
 __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "fit_history", "RefinedMixture",
            "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "spread_to_cover",
            "particle_spread", "particle_tail", "particle_modes", "PARTICLE_CHECK_MIN_ESS", "PARTICLE_TAIL_MIN_ESS",
-           "MAX_RADIUS_KM", "MAX_SPEED_KM_S", "ROOT_CHI2", "RootPosterior", "find_root", "root_posterior"]
+           "MAX_RADIUS_KM", "MAX_SPEED_KM_S", "ROOT_CHI2", "RootPosterior", "find_root", "root_posterior",
+           "NO_START_PASSED", "PRIOR_REJECTED"]
+
+#: :attr:`RefinedMixture.reason` when no start of the fit passed its chi-square test (every start
+#: converged to a chi2 above it, ``RefinedMixture.all_rejected``, or none converged at all)
+NO_START_PASSED = "no start passed the chi-square test"
+#: The start of :attr:`RefinedMixture.reason` when every accepted fit fails the chi-square test of a
+#: checked prior's own rows (:attr:`HistoryPrior.check_level`; ``RefinedMixture.prior_chi2``)
+PRIOR_REJECTED = "the prior's own rows fail their chi-square test"
 
 #: A trial state farther than this from the Earth's centre, km, is unphysical for an orbit fit here
 #: (26 lunar distances, ~7x the radius of the Earth's Hill sphere, 1.5e6 km): it is not propagated
@@ -326,6 +334,11 @@ class HistoryPrior:
     epoch of the last observation dropped), ``x_ref`` (6,) ECI km, km/s the linearisation point
     there, ``R`` (q, 6) (q <= 6) its square-root information (per km, per km/s) and ``d`` (q,) the
     whitened residual at ``x_ref``.  ``n_observations`` counts the observations folded in.
+    ``check_level`` (0: none): a fit standing on this prior must also pass the chi-square test of
+    the prior's own rows, ``||R (x(t_s) - x_ref) - d||^2 <= chi2_q^-1(check_level)``, which the
+    pooled test of every row cannot see when the prior dominates it (a re-acquired estimate as the
+    prior: :class:`~hpgm_ros.tracking.monitor.MonitorConfig` ``refit_prior_level``).  A fold
+    (:func:`fold_into_prior`) returns an unchecked prior.
     """
 
     t_s: float
@@ -333,6 +346,7 @@ class HistoryPrior:
     R: np.ndarray
     d: np.ndarray
     n_observations: int
+    check_level: float = 0.0
 
     @property
     def rows(self) -> int:
@@ -562,6 +576,22 @@ class RefinedMixture:
     #: Laplace mass of the batch likelihood's other minima beyond the fit's ellipsoid
     #: (:func:`particle_modes`; NaN elsewhere)
     modes: float = float("nan")
+    #: refused with :data:`NO_START_PASSED` and some start converged: the data reject every
+    #: converged fit (False where starts merely did not converge, and elsewhere)
+    all_rejected: bool = False
+    #: refused with :data:`PRIOR_REJECTED`: the smallest chi2 of the checked prior's own rows over
+    #: the accepted fits (NaN elsewhere)
+    prior_chi2: float = float("nan")
+
+
+def prior_rows_chi2(means: np.ndarray, t_s: float, history, sensor: AnglesModel, hr: dict) -> np.ndarray:
+    """chi2 (S,) of the prior's own rows ``||d - R (x(t_prior) - x_ref)||^2`` at fits ``means`` (S, 6)
+    (ECI km, km/s at ``t_s``; ``hr``: the keywords of :func:`history_residuals`, its prior included);
+    inf where a propagation hit a body."""
+    q = hr["prior"].rows
+    r, _, ok = history_residuals(means, t_s, history, sensor, jacobian=False, **hr)
+    tail = r[:, r.shape[1] - q:]
+    return np.where(ok, np.einsum("si,si->s", tail, tail), np.inf)
 
 
 def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, sensor: AnglesModel,
@@ -597,10 +627,21 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
         rejected = fit.converged & ~fit.accepted
         coverage = float(w[acc | rejected].sum())
     best = float(np.min(fit.chi2))
+    if prior is not None and prior.rows and 0.0 < prior.check_level < 1.0 and fit.accepted.any():
+        # the prior's own rows, which the pooled test cannot see when the prior dominates it
+        cand = np.flatnonzero(fit.accepted)
+        chi2_p = prior_rows_chi2(fit.means[cand], t_s, history, sensor, hr)
+        limit = float(chi2_dist.ppf(prior.check_level, prior.rows))
+        fails = cand[~(chi2_p <= limit)]
+        if fails.size == cand.size:
+            return RefinedMixture(None, None, None, f"{PRIOR_REJECTED} (chi2 {float(np.min(chi2_p)):.3g} over "
+                                  f"{prior.rows} rows > {limit:.3g}, level {prior.check_level:g})", coverage, best,
+                                  fit.threshold, fit.iterations, prior_chi2=float(np.min(chi2_p)))
+        acc[fails] = False   # those fits contradict the prior: the others decide
     if not acc.any():
         if not fit.accepted.any():
-            return RefinedMixture(None, None, None, "no start passed the chi-square test", coverage, best,
-                                  fit.threshold, fit.iterations)
+            return RefinedMixture(None, None, None, NO_START_PASSED, coverage, best, fit.threshold, fit.iterations,
+                                  all_rejected=bool(fit.converged.any()))
         floor = (_refused_floor(fit, t_s, history, sensor, config, hr if prior is not None or box is None
                                 else {**hr, "prior": box}) if config.floor_refused else None)
         return RefinedMixture(None, None, None, "chi2 not quadratic (nonlinear)", coverage, best, fit.threshold,
@@ -642,7 +683,8 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
             why = (f"the batch likelihood spreads beyond the fit ({spread:.3g}x its covariance in variance over "
                    f"the filter's particles, ESS {ess:.0f})")
         elif (0.0 < config.tail_check_level < 1.0
-              and len(history) + (prior.n_observations if prior is not None else 0) <= config.tail_check_max_observations):
+              and len(history) + (prior.n_observations if prior is not None and prior.rows else 0)
+              <= config.tail_check_max_observations):
             # few observations: the chi2 test (2M - 6 degrees of freedom) cannot see a valley that curves
             # away beyond the sigma points; does the batch posterior hold its tail outside the fit?
             mass, ess, c_mass, tail_ess = particle_tail(m_r, P_r, particles, proposal, t_s, history, sensor, hr, box,

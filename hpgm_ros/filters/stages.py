@@ -166,6 +166,14 @@ class StepInfo:
     #: (``RefineConfig.tail_mode_starts``), the Laplace mass of the batch likelihood's other minima
     #: beyond the fit's ellipsoid; None where it did not fire
     refine_modes: float | None = None
+    #: :class:`RefineStage`: the fit was refused because the data reject every converged start
+    #: (:attr:`~hpgm_ros.filters.refine.RefinedMixture.all_rejected`; False elsewhere, also where no
+    #: start converged)
+    refine_all_rejected: bool = False
+    #: :class:`RefineStage`: where every accepted fit failed the chi-square test of a checked prior's
+    #: own rows (:attr:`~hpgm_ros.filters.refine.HistoryPrior.check_level`), their smallest chi2;
+    #: None where that did not fire
+    refine_prior_chi2: float | None = None
     #: PGM-I stages: the largest :func:`~hpgm_ros.filters.pgm1.linearization_error` (measurement
     #: sigmas) over the components with posterior weight, and the share of the posterior weight on
     #: components above the stage's ``max_linearization_error`` (None where not measured)
@@ -755,7 +763,8 @@ class RefineStage:
         if why:
             return self._standing(new, replace(info, refined=False, refine_reason=why))
         history = (state.history + (measurement,))[-self.config.max_history:]
-        m = len(history) + (prior.n_observations if prior is not None else 0)   # every observation seen
+        # every observation in the fit (a prior of no rows counts observations the fit does not see)
+        m = len(history) + (prior.n_observations if prior is not None and prior.rows else 0)
         every = m // self.refit_span if m >= 2 * self.refit_span else 1
         new_pass = 0.0 < self.config.refit_after_gap_s < measurement.t_s - state.t_s
         if m % every and not new_pass:
@@ -784,7 +793,9 @@ class RefineStage:
         if res.weights is None:
             info = replace(info, refined=False, refine_reason=res.reason, refine_chi2=chi2,
                            refine_tail=res.tail if math.isfinite(res.tail) else None,
-                           refine_modes=res.modes if math.isfinite(res.modes) else None)
+                           refine_modes=res.modes if math.isfinite(res.modes) else None,
+                           refine_all_rejected=res.all_rejected,
+                           refine_prior_chi2=res.prior_chi2 if math.isfinite(res.prior_chi2) else None)
             if res.floor is not None:
                 # beyond the cap only over a long arc (floor_beyond_cap_min_observations)
                 beyond = m >= config.floor_beyond_cap_min_observations

@@ -192,6 +192,11 @@ class MonitorConfig:
     (:data:`REFIT_AFTER_MANEUVER`; module docstring): ``posterior``, the re-acquired (burn-widened)
     estimate as its prior; ``observations``, the observations after the burn alone; ``off``, no
     prior (the refinement refuses every later fit: the behaviour before this setting).
+    ``refit_prior_level``: with ``posterior``, every fit standing on the re-acquired estimate must
+    also pass the chi-square test of that prior's own six rows at this level (its pooled test
+    with the post-burn observations cannot see a prior it is dominated by); on failure the fit is
+    refused and the refinement stands on the observations after the burn alone from the next
+    update (0: no such test, the behaviour before this setting).
     """
 
     enabled: bool = True
@@ -211,11 +216,14 @@ class MonitorConfig:
     trend_order: int = 2
     trend_false_alarm: float = 5e-4
     refit_after_maneuver: str = "posterior"
+    refit_prior_level: float = 0.999
 
     def __post_init__(self) -> None:
         if self.refit_after_maneuver not in REFIT_AFTER_MANEUVER:
             raise ValueError(f"monitor refit_after_maneuver must be one of {REFIT_AFTER_MANEUVER}, "
                              f"got {self.refit_after_maneuver!r}")
+        if not 0.0 <= self.refit_prior_level < 1.0:   # NaN refused too
+            raise ValueError(f"monitor refit_prior_level must lie in [0, 1) (0: off), got {self.refit_prior_level}")
         if int(self.window) != self.window or self.window < 1:
             raise ValueError(f"monitor window must be an int >= 1, got {self.window}")
         for name in ("false_alarm", "single_false_alarm", "maneuver_p", "trend_false_alarm", "withdraw_p"):

@@ -106,9 +106,6 @@ __all__ = ["SessionConfig", "Receipt", "UpdateRecord", "StepResult", "SessionSta
 
 #: Processed observation ids remembered (and saved) to recognise duplicates.
 RECENT_IDS = 4096
-#: The start of ``StepInfo.refine_reason`` when every start of the fit failed its chi-square test
-#: (:func:`~hpgm_ros.filters.refine.refine_mixture`; test_reacquisition checks the wording).
-NO_START_PASSED = "no start passed the chi-square test"
 
 
 @dataclass(frozen=True)
@@ -831,6 +828,7 @@ class TrackingSession:
         miss_km = range_km * mon.excess_miss_rad(verdict, float(np.max(meas.sigma_rad)))
         glr_dv = float(np.linalg.norm(verdict.glr_dv_km_s)) if verdict.glr_dv_km_s is not None else 0.0
         restart = ""   # what the refinement stands on after a re-acquisition ("": no re-acquisition prior)
+        dropped = False   # a re-acquisition: the history leaves the estimate
         if verdict.status == "maneuver" and verdict.glr_fired and glr_dv > 0.0 and math.isfinite(glr_dv):
             # the GLR found the burn before an earlier update: widen the previous posterior by that
             # burn's effect carried to its epoch (free motion, the burn time uniform in its interval)
@@ -844,6 +842,7 @@ class TrackingSession:
                     f"p = {verdict.glr_p_value:.3g}) about {lever:.0f} s before the last update; the estimate widened "
                     f"by {sigma_v * 1e3:.3g} m/s sigma per axis, history dropped")
             prior, restart = self._reacquisition_prior(prior)
+            dropped = True
         elif verdict.status == "maneuver" and dt > 0.0 and math.isfinite(miss_km):
             # the miss of the predicted mean itself (when the prediction is wide, d2 alone understates it)
             miss_km = max(miss_km, range_km * self._mean_miss_rad(st, meas, sensor))
@@ -855,6 +854,7 @@ class TrackingSession:
                     f"update ({mon.config.maneuver_sigma_factor:g} x the {dv * 1e3:.3g} m/s that explain the "
                     f"{miss_km:.3g} km miss in {dt:.0f} s), history dropped")
             prior, restart = self._reacquisition_prior(prior)
+            dropped = True
         elif (verdict.status == "model_mismatch" and verdict.innovation_sigma_rad is not None
               and verdict.innovation_sigma_rad > mon.config.inflate_above * float(np.max(meas.sigma_rad))):
             # the prediction's own spread dominates the innovation (sqrt(S) >> the noise): the filter's
@@ -884,10 +884,8 @@ class TrackingSession:
             step = redo
             action = what + restart + ", update run again" + (f" (d2 {redo.info.gate_d2:.3g})" if redo.info is not None
                                                                and redo.info.gate_d2 is not None else "")
-            if restart and info is not None:   # the refinement stands on this re-acquisition from here
-                hp = prior.history_prior
-                mon.reacquired_at, mon.reacquired_t_s = int(info.index), float(st.t_s)
-                mon.refit_prior = "posterior" if hp is not None and hp.rows else "observations"
+            if dropped:
+                self._note_reacquisition(restart, info, prior.history_prior, float(st.t_s))
         else:
             self.rng.bit_generator.state = rng_after   # the first attempt stands, with the generator it left
             action = what + f"; the update run again was refused ({redo.message}): the first one stands"
@@ -899,6 +897,18 @@ class TrackingSession:
                          + (f"; drift test p = {verdict.trend_p_value:.3g}" if verdict.trend_p_value is not None else "")
                          + f"): {action}")
         return step, verdict
+
+    def _note_reacquisition(self, restart: str, info: StepInfo | None, hp: HistoryPrior | None, t_s: float) -> None:
+        """The monitor's record of what the refinement stands on after a re-acquisition committed
+        at update ``info.index`` (the re-acquired estimate's epoch ``t_s``, s): ``restart`` (from
+        :meth:`_reacquisition_prior`) non-empty, the prior ``hp``; empty (``off``, or the refinement
+        suspended), no record, so a record of an earlier re-acquisition does not outlive its prior."""
+        mon = self.monitor
+        if restart and info is not None:   # the refinement stands on this re-acquisition from here
+            mon.reacquired_at, mon.reacquired_t_s = int(info.index), float(t_s)
+            mon.refit_prior = "posterior" if hp is not None and hp.rows else "observations"
+        else:
+            mon.reacquired_at = mon.reacquired_t_s = mon.refit_prior = None
 
     def _reacquisition_prior(self, widened: FilterState) -> tuple[FilterState, str]:
         """The re-acquired (burn-widened) estimate ``widened`` with its refinement history dropped, and
@@ -937,7 +947,8 @@ class TrackingSession:
             except np.linalg.LinAlgError:
                 pass   # no Gaussian prior from this estimate: the post-burn observations alone
             else:
-                hp = HistoryPrior(float(widened.t_s), mean.copy(), R, np.zeros(6), n)
+                hp = HistoryPrior(float(widened.t_s), mean.copy(), R, np.zeros(6), n,
+                                  check_level=mon.config.refit_prior_level)
                 return (replace(out, history_prior=hp),
                         f"; the refinement's prior is the re-acquired estimate ({n} updates)")
         hp = HistoryPrior(float(widened.t_s), mean.copy(), np.zeros((0, 6)), np.zeros(0), n)
@@ -945,8 +956,11 @@ class TrackingSession:
 
     def _reacquisition_prior_refused(self, new: FilterState, info: StepInfo) -> FilterState:
         """``new`` itself, unless its refinement stood on the re-acquired estimate as its prior
-        (``refit_after_maneuver`` ``posterior``, that prior not yet changed by a fold) and no start
-        of the fit passed its chi-square test: the re-acquired estimate and the post-burn
+        (``refit_after_maneuver`` ``posterior``, that prior not yet changed by a fold) and the fit
+        was refused on the evidence: the data rejected every converged start
+        (``StepInfo.refine_all_rejected``; not where starts merely did not converge) or every accepted
+        fit failed the test of the prior's own rows (``StepInfo.refine_prior_chi2``,
+        ``MonitorConfig.refit_prior_level``): the re-acquired estimate and the post-burn
         observations contradict each other (the estimate before the burn was already wrong, or the
         burn was larger than its widening), so from the next update the refinement stands on the
         post-burn observations alone (the ``observations`` prior, same count; monitor
@@ -954,11 +968,12 @@ class TrackingSession:
         mon = self.monitor
         hp = new.history_prior
         if (mon.refit_prior != "posterior" or hp is None or hp.rows == 0 or hp.t_s != mon.reacquired_t_s
-                or info.refined is not False or not info.refine_reason.startswith(NO_START_PASSED)):
+                or info.refined is not False
+                or not (info.refine_all_rejected or info.refine_prior_chi2 is not None)):
             return new
         mon.refit_prior = "observations"
         self.log.warning(f"update {info.index}: the re-acquired estimate (update {mon.reacquired_at}) and the "
-                         f"observations since fail the fit's chi-square test together ({info.refine_reason}): "
+                         f"observations since contradict each other ({info.refine_reason}): "
                          "the refinement stands on the observations after the burn alone from here")
         return replace(new, history_prior=HistoryPrior(hp.t_s, hp.x_ref, np.zeros((0, 6)), np.zeros(0),
                                                        hp.n_observations))

@@ -106,7 +106,8 @@ def encode_snapshot(snap: Snapshot) -> bytes:
                   "pending": [_meas_to_json(m) for m in st.pending],
                   "history": [_meas_to_json(m) for m in st.history],
                   "history_prior": None if hp is None else {"t_s": float(hp.t_s),
-                                                            "n_observations": int(hp.n_observations)}},
+                                                            "n_observations": int(hp.n_observations),
+                                                            "check_level": float(hp.check_level)}},
         "extra": canonical(snap.extra), "arrays": table,
     }
     hbytes = json.dumps(header, sort_keys=True).encode()
@@ -147,7 +148,7 @@ def decode_snapshot(data: bytes, source: str = "snapshot") -> Snapshot:
         hp = s.get("history_prior")
         history_prior = None if hp is None else HistoryPrior(
             float(hp["t_s"]), arrays["history_prior.x_ref"], arrays["history_prior.R"], arrays["history_prior.d"],
-            int(hp["n_observations"]))
+            int(hp["n_observations"]), float(hp.get("check_level", 0.0)))
         state = FilterState(t_s=s["t_s"], n_updates=int(s["n_updates"]), particles=arrays.get("particles"),
                             labels=arrays.get("labels"), mixture=mixture,
                             characteristics_fused=bool(s["characteristics_fused"]), pending=pending,
