@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:0c4fd469fe2f6fc39108a576dc4c961625ec43bb7aaac1f4f07129899c783394",
-    "custom": "v2:ae5d2a698c122054dc9ca2e20a67b658d987bee4d804761b12fbc2f5a708b15e",
-    "node-defaults": "v2:9fa1b88d84f95a28f21457f4bd66c3378a97f0e590ed8a9c738cbb65d6d56bdb",
+    "default": "v2:efbd8b6d2e884b57e71400edd7d36c2373cbab7de8f9926b23dca7346488bfe8",
+    "custom": "v2:9679145ef8f1a11bd89c81eb70a314ee11ca23255213c8bdf3e5fac9d82c9458",
+    "node-defaults": "v2:a417955aa3d466ca97bed0403189bd8a3af55f08cdd8f31d2f63879bd3597860",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

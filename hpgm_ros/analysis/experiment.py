@@ -91,6 +91,10 @@ STEP_KEYS += ("refine_modes",)
 #: test of that prior's own rows (``MonitorConfig.refit_prior_level``): their smallest chi2; null
 #: where it did not fire.
 STEP_KEYS += ("refine_prior_chi2",)
+#: The second update's check against the exact two-observation posterior
+#: (``pgm2.sheet_check_mass``): the share of that posterior's mass above the PGM-II mixture's own
+#: 0.999 level (null where not measured) and whether it replaced the mixture (null: not checked).
+STEP_KEYS += ("sheet_mass_above", "sheet_replaced")
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -277,6 +281,8 @@ class StepRecord:
     refine_tail: float | None = None
     refine_modes: float | None = None
     refine_prior_chi2: float | None = None
+    sheet_mass_above: float | None = None
+    sheet_replaced: bool | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -312,6 +318,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         kernel_h2=_num(info.kernel_h2), cover_floor_factor=_num(info.cover_floor_factor),
         refine_tail=_num(info.refine_tail), refine_modes=_num(info.refine_modes),
         refine_prior_chi2=_num(info.refine_prior_chi2),
+        sheet_mass_above=_num(info.sheet_mass_above), sheet_replaced=info.sheet_replaced,
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 
