@@ -87,6 +87,10 @@ STEP_KEYS += ("refine_tail",)
 #: Where the tail check's mode search refused such a fit (``refine.tail_mode_starts``): the Laplace
 #: mass of the batch likelihood's other minima beyond the fit's ellipsoid; null where it did not fire.
 STEP_KEYS += ("refine_modes",)
+#: Where every accepted fit standing on a re-acquired estimate as its prior failed the chi-square
+#: test of that prior's own rows (``MonitorConfig.refit_prior_level``): their smallest chi2; null
+#: where it did not fire.
+STEP_KEYS += ("refine_prior_chi2",)
 #: The second update's check against the exact two-observation posterior
 #: (``pgm2.sheet_check_mass``): the share of that posterior's mass above the PGM-II mixture's own
 #: 0.999 level (null where not measured) and whether it replaced the mixture (null: not checked).
@@ -276,6 +280,7 @@ class StepRecord:
     cover_floor_factor: float | None = None
     refine_tail: float | None = None
     refine_modes: float | None = None
+    refine_prior_chi2: float | None = None
     sheet_mass_above: float | None = None
     sheet_replaced: bool | None = None
 
@@ -312,6 +317,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
         kernel_h2=_num(info.kernel_h2), cover_floor_factor=_num(info.cover_floor_factor),
         refine_tail=_num(info.refine_tail), refine_modes=_num(info.refine_modes),
+        refine_prior_chi2=_num(info.refine_prior_chi2),
         sheet_mass_above=_num(info.sheet_mass_above), sheet_replaced=info.sheet_replaced,
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
