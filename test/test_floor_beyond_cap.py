@@ -102,7 +102,7 @@ def test_widening_beyond_the_cap_covers_the_floor_only_when_the_gate_holds():
     rng = np.random.default_rng(0)
     parts = mix.sample(4000, rng)
     state = FilterState(t_s=0.0, n_updates=50, particles=parts, mixture=mix)
-    stage = RefineStage()
+    stage = RefineStage(config=RefineConfig(floor_beyond_cap_always=False))   # the tested gate
     assert stage.config.floor_beyond_cap_level == 0.999
     new, factor = stage._widened(state, F, np.random.default_rng(1), floor_mean=m0 + 8.0 * step)
     assert factor == pytest.approx(100.0, rel=1e-6) and factor > stage.config.cover_max_inflation
@@ -111,7 +111,8 @@ def test_widening_beyond_the_cap_covers_the_floor_only_when_the_gate_holds():
     np.testing.assert_array_equal(new.mixture.means, mix.means)
     assert not np.array_equal(new.particles, parts)
     for kw, st in (({}, stage), ({"floor_mean": m0 + 8.0 * step},
-                                 RefineStage(config=RefineConfig(floor_beyond_cap_level=1.0))),
+                                 RefineStage(config=RefineConfig(floor_beyond_cap_level=1.0,
+                                                                 floor_beyond_cap_always=False))),
                    ({"floor_mean": m0 + 2.0 * step}, stage)):
         gen = np.random.default_rng(2)
         same, f = st._widened(state, F, gen, **kw)
@@ -191,7 +192,7 @@ def test_the_floor_beyond_the_cap_over_a_long_arc_needs_no_exclusion_when_always
     the posterior: the tested gate does not fire) or the level off is widened all the same to the
     floor (factor ~100); below ``floor_beyond_cap_min_observations`` it is not (bit for bit the run
     without it), and with the flag off the tested gate alone decides (the run above)."""
-    assert RefineConfig().floor_beyond_cap_always is False
+    assert RefineConfig().floor_beyond_cap_always is True
     st_off, _ = _run(0.999, 2.0, monkeypatch)
     for level in (0.999, 1.0):
         st, info = _run(level, 2.0, monkeypatch, always=True)

@@ -201,7 +201,8 @@ class RefineConfig:
         HPD 0.999 at 5-10 of updates 45-64 while the gate fired at 51-53 or never; with the floor
         applied from update 32 on, none; docs/RESULTS.md "The floor beyond the cap over every long
         arc").  The cost is the information the standing PGM-I mixture claimed beyond the data:
-        measured on the 60 s pass as sigma/CRLB at update 64.  False: the tested gate alone.
+        measured on the 60 s pass as sigma/CRLB at update 64 (~10-27x where the standing mixture
+        claimed 1.7-12x).  False: the tested gate alone.
     particle_check : an accepted fit whose covering fired (a factor above ``cover_min_inflation``:
         the information varies across it, so its chi2 may not be quadratic beyond the sigma points)
         is checked against the filter's own posterior particles (at most this many, a fixed stride
@@ -290,7 +291,7 @@ class RefineConfig:
     floor_refused: bool = True
     floor_beyond_cap_level: float = 0.999
     floor_beyond_cap_min_observations: int = 32
-    floor_beyond_cap_always: bool = False
+    floor_beyond_cap_always: bool = True
     root_hpd: float = 0.99
     particle_check: int = 2000
     particle_max_spread: float = 9.0
