@@ -188,22 +188,36 @@ def test_the_stage_reports_the_factor_it_applied_beyond_the_cap(monkeypatch):
 
 
 def test_the_floor_beyond_the_cap_over_a_long_arc_needs_no_exclusion_when_always(monkeypatch):
-    """``floor_beyond_cap_always``: the same refusal with the fit's mean 2 posterior sigmas out (inside
-    the posterior: the tested gate does not fire) or the level off is widened all the same to the
-    floor (factor ~100); below ``floor_beyond_cap_min_observations`` it is not (bit for bit the run
-    without it), and with the flag off the tested gate alone decides (the run above)."""
+    """``floor_beyond_cap_always`` (the default): the same refusal with the fit's mean 2 posterior
+    sigmas out (inside the posterior: the tested gate does not fire) is widened all the same to the
+    floor (factor ~100); not with the level off, not below ``floor_beyond_cap_min_observations``
+    (bit for bit the run without it there)."""
     assert RefineConfig().floor_beyond_cap_always is True
     st_off, _ = _run(0.999, 2.0, monkeypatch)
-    for level in (0.999, 1.0):
-        st, info = _run(level, 2.0, monkeypatch, always=True)
-        assert info.cover_floor_factor == pytest.approx(100.0, rel=1e-3) and info.refine_widening == info.cover_floor_factor
-        _, P_on = st.mixture.moment_match()
-        _, P_off = st_off.mixture.moment_match()
-        assert _geneig(P_on, P_off)[-1] == pytest.approx(100.0, rel=1e-3)
-    st_short, info_short = _run(0.999, 2.0, monkeypatch, min_observations=32, always=True)
-    assert info_short.refine_widening == 1.0 and info_short.cover_floor_factor is None
-    np.testing.assert_array_equal(st_short.particles, st_off.particles)
-    np.testing.assert_array_equal(st_short.mixture.covs, st_off.mixture.covs)
+    st, info = _run(0.999, 2.0, monkeypatch, always=True)
+    assert info.cover_floor_factor == pytest.approx(100.0, rel=1e-3) and info.refine_widening == info.cover_floor_factor
+    _, P_on = st.mixture.moment_match()
+    _, P_off = st_off.mixture.moment_match()
+    assert _geneig(P_on, P_off)[-1] == pytest.approx(100.0, rel=1e-3)
+    for level, mobs in ((1.0, 0), (0.999, 32)):
+        st_no, info_no = _run(level, 2.0, monkeypatch, min_observations=mobs, always=True)
+        assert info_no.refine_widening == 1.0 and info_no.cover_floor_factor is None
+        np.testing.assert_array_equal(st_no.particles, st_off.particles)
+        np.testing.assert_array_equal(st_no.mixture.covs, st_off.mixture.covs)
+
+
+def test_without_the_exclusion_the_association_still_decides():
+    """``exclusion=False``: a fit mean inside the posterior (3 sigmas) fires; one 300 sigmas out (another
+    solution: d2 ~900 under P + F) still does not, nor one the widening would not reach."""
+    from hpgm_ros.filters.refine import spread_to_cover
+
+    m, P, F, step = _thin_posterior()
+    assert not floor_beyond_cap(m, P, m + 3.0 * step, F, 0.999)
+    assert floor_beyond_cap(m, P, m + 3.0 * step, F, 0.999, exclusion=False)
+    assert not floor_beyond_cap(m, P, m + 300.0 * step, F, 0.999, exclusion=False)
+    assert not floor_beyond_cap(m, P, m + 3.0 * step, F, 1.0, exclusion=False)
+    S, _ = spread_to_cover(P, F)
+    assert floor_beyond_cap(m, P, m + 3.0 * step, F, 0.999, added=S @ S.T, exclusion=False)
 
 
 def test_config_validates_the_level():

@@ -192,10 +192,13 @@ class RefineConfig:
         treats as a long history (``RefineStage.refit_span``: the refit is thinned beyond two of
         them); the paper's passes (<= 18 observations) never reach it.  0 = any length.
     floor_beyond_cap_always : over such a long arc (``floor_beyond_cap_min_observations``) the
-        refused fit's floor is applied beyond the cap whatever the exclusion and association tests
-        of ``floor_beyond_cap_level`` say: a fit of 32+ observations that passed the residual test
-        is the data's posterior to within its non-quadratic shape, and a recursive posterior
-        narrower than it along a direction claims what the data do not.  Why: the tested gate
+        refused fit's floor is applied beyond the cap without the exclusion half of the test of
+        ``floor_beyond_cap_level`` (its association half and the widened posterior holding the
+        fit's mean still decide: a fit on another branch of the range is not widened toward): a fit
+        of 32+ observations that passed the residual test is the data's posterior to within its
+        non-quadratic shape, and a recursive posterior narrower than it along a direction claims
+        what the data do not.  The arc counts the history and the observations folded into its
+        prior, not the updates a re-acquisition prior summarises.  Why: the tested gate
         fires only once the posterior already excludes the fit's mean at 0.999, which at a 60 s
         cadence comes after the truth has left (seeds 12, 14, 20 of the 60 s pass: the truth above
         HPD 0.999 at 5-10 of updates 45-64 while the gate fired at 51-53 or never; with the floor
@@ -650,7 +653,10 @@ def refine_mixture(weights: np.ndarray, means: np.ndarray, t_s: float, history, 
             return RefinedMixture(None, None, None, f"{PRIOR_REJECTED} (chi2 {float(np.min(chi2_p)):.3g} over "
                                   f"{prior.rows} rows > {limit:.3g}, level {prior.check_level:g})", coverage, best,
                                   fit.threshold, fit.iterations, prior_chi2=float(np.min(chi2_p)))
-        acc[fails] = False   # those fits contradict the prior: the others decide
+        acc[fails] = False   # those fits contradict the prior: the others decide (the floor's too)
+        ok_prior = fit.accepted.copy()
+        ok_prior[fails] = False
+        fit = replace(fit, accepted=ok_prior)
     if not acc.any():
         if not fit.accepted.any():
             return RefinedMixture(None, None, None, NO_START_PASSED, coverage, best, fit.threshold, fit.iterations,

@@ -618,7 +618,7 @@ class KFIODStage:
 
 
 def floor_beyond_cap(mean: np.ndarray, cov: np.ndarray, floor_mean: np.ndarray, floor_cov: np.ndarray,
-                     level: float, added: np.ndarray | None = None) -> bool:
+                     level: float, added: np.ndarray | None = None, exclusion: bool = True) -> bool:
     """Whether a refused fit's floor ``(floor_mean, floor_cov)`` (ECI km, km/s) is applied beyond the
     covering's cap to a posterior of moment-matched ``(mean, cov)``
     (:class:`~hpgm_ros.filters.refine.RefineConfig` ``floor_beyond_cap_level``): the posterior
@@ -626,7 +626,9 @@ def floor_beyond_cap(mean: np.ndarray, cov: np.ndarray, floor_mean: np.ndarray, 
     quantile of ``level``) while the two are the same solution (under ``cov + floor_cov`` at or
     below it), and, given the covariance ``added`` the widening would add, the widened posterior
     ``cov + added`` no longer excludes it (the offset lies along the directions it widens, not
-    along others).  False for ``level`` >= 1 or a singular covariance."""
+    along others).  ``exclusion`` False (``RefineConfig.floor_beyond_cap_always``): the first
+    condition is dropped, the association and the widened posterior's hold on the fit's mean
+    remain.  False for ``level`` >= 1 or a singular covariance."""
     if not level < 1.0:
         return False
     q = float(chi2_dist.ppf(level, mean.shape[0]))
@@ -638,7 +640,8 @@ def floor_beyond_cap(mean: np.ndarray, cov: np.ndarray, floor_mean: np.ndarray, 
         return float(y @ np.linalg.solve(C / np.outer(d, d), y))
 
     try:
-        return d2(cov) > q >= d2(cov + floor_cov) and (added is None or q >= d2(cov + added))
+        return ((not exclusion or d2(cov) > q) and q >= d2(cov + floor_cov)
+                and (added is None or q >= d2(cov + added)))
     except np.linalg.LinAlgError:
         return False
 
@@ -767,8 +770,8 @@ class RefineStage:
         Q = S @ S.T
         if not cfg.cover_min_inflation < factor <= cfg.cover_max_inflation and not (
                 factor > cfg.cover_max_inflation and floor_mean is not None
-                and (cfg.floor_beyond_cap_always
-                     or floor_beyond_cap(m, P, floor_mean, floor_cov, cfg.floor_beyond_cap_level, added=Q))):
+                and floor_beyond_cap(m, P, floor_mean, floor_cov, cfg.floor_beyond_cap_level, added=Q,
+                                     exclusion=not cfg.floor_beyond_cap_always)):
             # beyond the covering's own bound the fit's Laplace posterior does not describe the
             # data (a range still unresolved: measured 22-84 after 4-5 observations), and a PGM-I
             # update across components that wide misplaced the next posteriors (NRHO seed 5: HPD
@@ -842,8 +845,11 @@ class RefineStage:
                            refine_all_rejected=res.all_rejected,
                            refine_prior_chi2=res.prior_chi2 if math.isfinite(res.prior_chi2) else None)
             if res.floor is not None:
-                # beyond the cap only over a long arc (floor_beyond_cap_min_observations)
-                beyond = m >= config.floor_beyond_cap_min_observations
+                # beyond the cap only over a long arc (floor_beyond_cap_min_observations): the history
+                # and the observations folded into its prior, not a re-acquisition prior's updates
+                arc = len(history) + (prior.n_observations if prior is not None and prior.rows
+                                      and prior.check_level == 0.0 else 0)
+                beyond = arc >= config.floor_beyond_cap_min_observations
                 new, factor = self._widened(new, res.floor[1], rng, floor_mean=res.floor[0] if beyond else None)
                 info = replace(info, refine_widening=factor, cover_floor_factor=(
                     factor if factor is not None and factor > config.cover_max_inflation else None))
