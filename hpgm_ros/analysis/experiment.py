@@ -77,8 +77,9 @@ STEP_KEYS += ("refine_inflation", "refine_widening")
 #: (``pgm1.kernel_bandwidth``; null where not applied).
 STEP_KEYS += ("kernel_h2",)
 #: The variance factor of a refused fit's floor applied beyond the covering's cap
-#: (``refine.floor_beyond_cap_level``: the posterior excluded the fit's mean while the two passed the
-#: association test); null where that did not fire (``refine_widening`` then carries the same factor).
+#: (``refine.floor_beyond_cap_level``: over a fit of 32+ observations the two passed the association
+#: test, and, with ``floor_beyond_cap_always`` off, the posterior excluded the fit's mean); null where
+#: that did not fire (``refine_widening`` then carries the same factor).
 STEP_KEYS += ("cover_floor_factor",)
 #: Where the refinement's tail check refused an accepted fit of few observations
 #: (``refine.tail_check_level``): the batch posterior's mass beyond the fit's ellipsoid, sampled on

@@ -156,8 +156,9 @@ class StepInfo:
     #: None = no floor formed)
     refine_widening: float | None = None
     #: :class:`RefineStage`: the variance factor of a refused fit's floor applied beyond
-    #: ``cover_max_inflation`` (``RefineConfig.floor_beyond_cap_level``: the posterior excluded the
-    #: fit's mean while the two passed the association test); None where that did not fire
+    #: ``cover_max_inflation`` (``RefineConfig.floor_beyond_cap_level``: over a long arc the two passed
+    #: the association test, and, with ``floor_beyond_cap_always`` off, the posterior excluded the
+    #: fit's mean); None where that did not fire
     cover_floor_factor: float | None = None
     #: :class:`RefineStage`: where the tail check refused an accepted fit of few observations
     #: (``RefineConfig.tail_check_level``), the batch posterior's mass beyond the fit's ellipsoid
@@ -775,8 +776,9 @@ class RefineStage:
             # beyond the covering's own bound the fit's Laplace posterior does not describe the
             # data (a range still unresolved: measured 22-84 after 4-5 observations), and a PGM-I
             # update across components that wide misplaced the next posteriors (NRHO seed 5: HPD
-            # 1.0000 at updates 6-7 after a widening of 84 at 4): the posterior stands, unless it
-            # excludes the fit's mean while the two are one solution (floor_beyond_cap)
+            # 1.0000 at updates 6-7 after a widening of 84 at 4): the posterior stands, unless over a
+            # long arc the two are one solution (and, with floor_beyond_cap_always off, it excludes
+            # the fit's mean: floor_beyond_cap)
             return state, 1.0
         post = GaussianMixture(mix.weights, mix.means, mix.covs + 0.5 * (Q + Q.T)[None])
         particles = state.particles + rng.standard_normal(state.particles.shape) @ S.T
