@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:8530e6f32b851b13064e9bc6685ec615ca2ecab4d4deba4d56feaa95309478f1",
-    "custom": "v2:62ce2ce670996ff9281005bf39988cb01fdb114532c4d5395ef461e470b46198",
-    "node-defaults": "v2:b9dd5504f01df1c15111bf72a2f975fbee5babe650829260cdbfedd2ad13230f",
+    "default": "v2:efbd8b6d2e884b57e71400edd7d36c2373cbab7de8f9926b23dca7346488bfe8",
+    "custom": "v2:9679145ef8f1a11bd89c81eb70a314ee11ca23255213c8bdf3e5fac9d82c9458",
+    "node-defaults": "v2:a417955aa3d466ca97bed0403189bd8a3af55f08cdd8f31d2f63879bd3597860",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

@@ -188,11 +188,11 @@ def test_the_stage_reports_the_factor_it_applied_beyond_the_cap(monkeypatch):
 
 
 def test_the_floor_beyond_the_cap_over_a_long_arc_needs_no_exclusion_when_always(monkeypatch):
-    """``floor_beyond_cap_always`` (the default): the same refusal with the fit's mean 2 posterior
+    """``floor_beyond_cap_always`` (off by default): the same refusal with the fit's mean 2 posterior
     sigmas out (inside the posterior: the tested gate does not fire) is widened all the same to the
     floor (factor ~100); not with the level off, not below ``floor_beyond_cap_min_observations``
     (bit for bit the run without it there)."""
-    assert RefineConfig().floor_beyond_cap_always is True
+    assert RefineConfig().floor_beyond_cap_always is False
     st_off, _ = _run(0.999, 2.0, monkeypatch)
     st, info = _run(0.999, 2.0, monkeypatch, always=True)
     assert info.cover_floor_factor == pytest.approx(100.0, rel=1e-3) and info.refine_widening == info.cover_floor_factor

@@ -198,14 +198,14 @@ class RefineConfig:
         of 32+ observations that passed the residual test is the data's posterior to within its
         non-quadratic shape, and a recursive posterior narrower than it along a direction claims
         what the data do not.  The arc counts the history and the observations folded into its
-        prior, not the updates a re-acquisition prior summarises.  Why: the tested gate
-        fires only once the posterior already excludes the fit's mean at 0.999, which at a 60 s
-        cadence comes after the truth has left (seeds 12, 14, 20 of the 60 s pass: the truth above
-        HPD 0.999 at 5-10 of updates 45-64 while the gate fired at 51-53 or never; with the floor
-        applied from update 32 on, none; docs/RESULTS.md "The floor beyond the cap over every long
-        arc").  The cost is the information the standing PGM-I mixture claimed beyond the data:
-        measured on the 60 s pass as sigma/CRLB at update 64 (~10-27x where the standing mixture
-        claimed 1.7-12x).  False: the tested gate alone.
+        prior, not the updates a re-acquisition prior summarises.  Off by default: on the 60 s
+        pass it removes the misses of updates 32-64 the tested gate leaves (fourteen seeds, 29 -> 3
+        of 896 pairs above HPD 0.999; the cost 11-16x the CRLB at update 64 where the standing
+        mixture claimed 1.7-15x), but over the whole pass (seed 2, 637 observations) it left the
+        truth above HPD 0.999 at 30 updates (109-139) where the tested gate, widening at 96, had
+        none, and ended at 1.06x the CRLB instead of 1.04x (docs/RESULTS.md "The 60 s pass beyond
+        ten seeds, and the floor beyond the cap over every long arc").  True: the floor over every
+        long arc.
     particle_check : an accepted fit whose covering fired (a factor above ``cover_min_inflation``:
         the information varies across it, so its chi2 may not be quadratic beyond the sigma points)
         is checked against the filter's own posterior particles (at most this many, a fixed stride
@@ -294,7 +294,7 @@ class RefineConfig:
     floor_refused: bool = True
     floor_beyond_cap_level: float = 0.999
     floor_beyond_cap_min_observations: int = 32
-    floor_beyond_cap_always: bool = True
+    floor_beyond_cap_always: bool = False
     root_hpd: float = 0.99
     particle_check: int = 2000
     particle_max_spread: float = 9.0
