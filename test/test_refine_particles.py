@@ -34,6 +34,7 @@ def _nrho10():
     return obs, t, sc.truth_eci(t), AzElModel(sc.site, sc.model)
 
 
+@functools.lru_cache(maxsize=1)
 def _fits():
     obs, t, truth, sensor = _nrho10()
     plain = refine_mixture(np.ones(1), truth[-1][None], t[-1], obs, sensor, RefineConfig(cover_sigma=0.0), **TOL)

@@ -12,36 +12,14 @@ accepted fit did not describe, must be refused.
 """
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
 from scipy.stats import chi2
+from test_refine_particles import HR, TOL, _fits  # the same NRHO seed-10 fits
 
 from hpgm_ros.filters import refine
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.refine import PARTICLE_CHECK_MIN_ESS, PARTICLE_TAIL_MIN_ESS, RefineConfig, particle_tail, refine_mixture
-from hpgm_ros.scenarios.paper import build_scenario
-from hpgm_ros.sensors.measurements import AzElModel
-
-TOL = dict(rtol=1e-10, atol=1e-12)
-HR = dict(TOL, dynamics=None, model_for=None, prior=None)
-
-
-@functools.lru_cache(maxsize=1)
-def _nrho10():
-    sc = build_scenario("nrho", seed=10)
-    obs = list(sc.observations)[:8]
-    t = np.array([o.t_s for o in obs])
-    return obs, t, sc.truth_eci(t), AzElModel(sc.site, sc.model)
-
-
-@functools.lru_cache(maxsize=1)
-def _fits():
-    obs, t, truth, sensor = _nrho10()
-    plain = refine_mixture(np.ones(1), truth[-1][None], t[-1], obs, sensor, RefineConfig(cover_sigma=0.0), **TOL)
-    covered = refine_mixture(np.ones(1), truth[-1][None], t[-1], obs, sensor, RefineConfig(), **TOL)
-    return obs, t, sensor, plain, covered
 
 
 def test_the_tail_of_a_linear_fit_is_the_gaussian_one():
@@ -125,12 +103,17 @@ def test_config_validates_the_tail_check():
             RefineConfig(**bad)
 
 
-def _seed23(max_observations: int, **overrides):
+def _real_sky(seed: int, epoch_utc: str, angles: str, max_observations: int, **overrides):
+    """One real-sky NRHO run (IERS frames, ephemeris dynamics, 2,000 particles) with refine overrides."""
     from hpgm_ros.analysis.experiment import run_experiment
 
-    return run_experiment("nrho", "hpgm-refine", 2000, 23, config_overrides=overrides or None,
-                          max_observations=max_observations, metric_samples=2000, epoch_utc="2027-02-19T23:00:00Z",
-                          frames="iers", dynamics="ephemeris", angles="radec")
+    return run_experiment("nrho", "hpgm-refine", 2000, seed, config_overrides=overrides or None,
+                          max_observations=max_observations, metric_samples=2000, epoch_utc=epoch_utc,
+                          frames="iers", dynamics="ephemeris", angles=angles)
+
+
+def _seed23(max_observations: int, **overrides):
+    return _real_sky(23, "2027-02-19T23:00:00Z", "radec", max_observations, **overrides)
 
 
 @pytest.mark.slow
@@ -221,11 +204,7 @@ def test_config_validates_the_mode_search():
 
 
 def _seed61(max_observations: int, **overrides):
-    from hpgm_ros.analysis.experiment import run_experiment
-
-    return run_experiment("nrho", "hpgm-refine", 2000, 61, config_overrides=overrides or None,
-                          max_observations=max_observations, metric_samples=2000, epoch_utc="2027-01-21T22:00:00Z",
-                          frames="iers", dynamics="ephemeris", angles="azel")
+    return _real_sky(61, "2027-01-21T22:00:00Z", "azel", max_observations, **overrides)
 
 
 @pytest.mark.slow
