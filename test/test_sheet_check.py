@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 
 from hpgm_ros.analysis.experiment import run_experiment
+from hpgm_ros.filters import stages
 from hpgm_ros.filters.mixture import GaussianMixture
 from hpgm_ros.filters.pgm2 import PGM2Config
 from hpgm_ros.filters.two_obs import density_matched_weights, mass_above_level
 
-RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "sheet_mass_above", "sheet_replaced")
+RUNTIME_KEYS = ("runtime_s", "metrics_runtime_s", "sheet_mass_above", "sheet_replaced", "sheet_skipped")
 
 
 def _mixture(weights=(0.3, 0.7)):
@@ -61,20 +62,30 @@ def test_density_matching_recovers_a_mixtures_weights_and_weights_a_long_piece_u
     assert w[1] > 1.8 * w[0]
 
 
-@functools.lru_cache(maxsize=None)
-def _l2_update2(mass: float):
+def _l2_run(mass: float) -> dict:
     over = {"pgm2": {"sheet_check_mass": mass}}
     return run_experiment("l2", method="hpgm-refine", particles=1000, seed=11, max_observations=2, metric_samples=2000,
-                          config_overrides=over)["steps"]
+                          config_overrides=over)
+
+
+@functools.lru_cache(maxsize=None)
+def _l2_update2(mass: float):
+    return _l2_run(mass)["steps"]
+
+
+def _without(step: dict, keys=RUNTIME_KEYS) -> dict:
+    return {k: v for k, v in step.items() if k not in keys}
 
 
 def test_the_check_is_off_by_default_and_keeps_the_run_where_it_does_not_fire():
     assert PGM2Config().sheet_check_mass >= 1.0
     off, kept = _l2_update2(1.0), _l2_update2(0.99)
-    assert all(s["sheet_replaced"] is None and s["sheet_mass_above"] is None for s in off)
+    assert all(s["sheet_replaced"] is None and s["sheet_mass_above"] is None and s["sheet_skipped"] is None
+               for s in off)
     assert kept[1]["sheet_replaced"] is False and 0.0 <= kept[1]["sheet_mass_above"] < 0.99
+    assert kept[1]["sheet_skipped"] is None   # a verdict: the share is below the threshold
     for a, b in zip(off, kept, strict=True):
-        assert {k: v for k, v in a.items() if k not in RUNTIME_KEYS} == {k: v for k, v in b.items() if k not in RUNTIME_KEYS}
+        assert _without(a) == _without(b)
 
 
 def test_where_it_fires_the_exact_posterior_holds_the_truth():
@@ -83,6 +94,34 @@ def test_where_it_fires_the_exact_posterior_holds_the_truth():
     (level below 0.99: 0.834 measured, NEES 31.6 -> 1.7)."""
     off, on = _l2_update2(1.0), _l2_update2(0.005)
     assert off[1]["truth_hpd"] > 0.999
-    assert on[1]["sheet_replaced"] is True and on[1]["sheet_mass_above"] > 0.005
+    assert on[1]["sheet_replaced"] is True and on[1]["sheet_mass_above"] > 0.005 and on[1]["sheet_skipped"] is None
     assert on[1]["truth_hpd"] < 0.99 and on[1]["nees"] < off[1]["nees"]
     assert on[0] == {**off[0], "runtime_s": on[0]["runtime_s"], "metrics_runtime_s": on[0]["metrics_runtime_s"]}
+
+
+def _raise(exc):
+    def fail(*args, **kwargs):
+        raise exc("injected")
+    return fail
+
+
+@pytest.mark.parametrize("name, fault, reason", [
+    ("two_observation_posterior", _raise(np.linalg.LinAlgError), "pool: LinAlgError"),
+    ("mass_above_level", _raise(FloatingPointError), "share: FloatingPointError"),
+    ("mass_above_level", lambda *a, **k: float("nan"), "share: non-finite"),
+    ("sheet_mixture", _raise(ZeroDivisionError), "mixture: ZeroDivisionError"),
+])
+def test_a_numerical_failure_of_the_check_keeps_the_run_without_it_and_says_why(monkeypatch, name, fault, reason):
+    """Seed 11 fires (previous test), so a failure at every stage of the check is reached; each keeps
+    the PGM-II mixture: every step equals the no-check run's, and update 2 names the failure."""
+    monkeypatch.setattr(stages, name, fault)
+    failed, off = _l2_run(0.005)["steps"], _l2_update2(1.0)
+    assert failed[1]["sheet_replaced"] is False and failed[1]["sheet_skipped"] == reason
+    assert [_without(s) for s in failed] == [_without(s) for s in off]
+    assert failed[0]["sheet_skipped"] is None
+
+
+def test_a_programming_error_in_the_check_is_not_swallowed(monkeypatch):
+    monkeypatch.setattr(stages, "sheet_mixture", _raise(TypeError))
+    res = _l2_run(0.005)
+    assert res["failed_at_step"] is not None and "TypeError" in res["error"]

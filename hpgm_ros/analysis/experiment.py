@@ -96,6 +96,9 @@ STEP_KEYS += ("refine_prior_chi2",)
 #: (``pgm2.sheet_check_mass``): the share of that posterior's mass above the PGM-II mixture's own
 #: 0.999 level (null where not measured) and whether it replaced the mixture (null: not checked).
 STEP_KEYS += ("sheet_mass_above", "sheet_replaced")
+#: Why that check reached no verdict and kept the PGM-II mixture (a numerical failure, no usable
+#: pool: a short reason); null where it did not run or reached one.
+STEP_KEYS += ("sheet_skipped",)
 
 # --------------------------------------------------------------------------------------------
 def build_config(method: str, particles: int, fuse: tuple[str, ...], overrides: Mapping | None) -> FilterConfig:
@@ -284,6 +287,7 @@ class StepRecord:
     refine_prior_chi2: float | None = None
     sheet_mass_above: float | None = None
     sheet_replaced: bool | None = None
+    sheet_skipped: str | None = None
 
     def as_json(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -320,6 +324,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         refine_tail=_num(info.refine_tail), refine_modes=_num(info.refine_modes),
         refine_prior_chi2=_num(info.refine_prior_chi2),
         sheet_mass_above=_num(info.sheet_mass_above), sheet_replaced=info.sheet_replaced,
+        sheet_skipped=info.sheet_skipped,
         mean_inertial=_floats(r.record.mean) if r.record is not None else None,
         truth_inertial=_floats(truth[k]))
 

@@ -191,6 +191,9 @@ class StepInfo:
     #: mixture and particles (None where not checked)
     sheet_mass_above: float | None = None
     sheet_replaced: bool | None = None
+    #: why that check reached no verdict and kept the mixture (a numerical failure, no usable pool;
+    #: ``sheet_replaced`` False); None where it did not run or reached one
+    sheet_skipped: str | None = None
 
 
 #: Large-ensemble shortcuts (on when ``n_particles > EnsembleSettings.large_n_threshold``, i.e.
@@ -442,26 +445,48 @@ class PGM2Stage:
         The exact posterior's draws come from a generator jumped ahead of ``rng`` (2^127 steps; ``rng``
         itself does not advance), so a run where the check keeps the mixture is the one without it.
         Replaced when more than ``sheet_check_mass`` of the exact mass lies above the mixture's own
-        0.999 level and the pool is usable (>= half the draws solved, ESS >= 10 % of them)."""
+        0.999 level and the pool is usable (>= half the draws solved, ESS >= 10 % of them).  A
+        numerical failure of the check (ValueError, LinAlgError, ArithmeticError, non-finite draws,
+        share or mixture) keeps the PGM-II mixture, the run without the check, and names itself in
+        ``sheet_skipped``, as does a share above the threshold on an unusable pool; programming
+        errors propagate."""
         mix, ens, cfg = new.mixture, ctx.ensemble, self.config
         assert mix is not None and new.particles is not None  # PGM-II's posterior ensemble
         jumped = getattr(rng.bit_generator, "jumped", None)   # PCG64 (the run's streams), MT19937, Philox
         if jumped is None:   # a bit generator that cannot jump: no side stream, no check
-            return new, info
+            return new, replace(info, sheet_replaced=False, sheet_skipped="the generator cannot jump")
         side = np.random.Generator(jumped())
         hr = dict(rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
-        try:
+
+        def kept(why: str, **fields) -> tuple[FilterState, StepInfo]:
+            return new, replace(info, sheet_replaced=False, sheet_skipped=why, **fields)
+
+        try:   # a numerical failure keeps the PGM-II mixture (``rng`` has not advanced): the run without it
             sp = two_observation_posterior(history, ctx.sensor, ens.prior_box, cfg.sheet_draws, side,
                                            rho_max_km=cfg.rho_max_km, **hr)
-        except np.linalg.LinAlgError:
-            return new, replace(info, sheet_replaced=False)
+        except (ValueError, ArithmeticError) as exc:   # LinAlgError is a ValueError
+            return kept(f"pool: {type(exc).__name__}")
         if sp.pool is None or sp.weights is None:
-            return new, replace(info, sheet_replaced=False)
-        above = mass_above_level(mix, new.particles, sp.pool, sp.weights)
-        if not (above > cfg.sheet_check_mass and sp.solved >= 0.5 and sp.ess >= 0.1 * cfg.sheet_draws):
+            return kept(f"no pool: {sp.reason}")
+        if not (np.isfinite(sp.pool).all() and np.isfinite(sp.weights).all()):
+            return kept("pool: non-finite draws or weights")
+        try:
+            above = mass_above_level(mix, new.particles, sp.pool, sp.weights)
+        except (ValueError, ArithmeticError) as exc:
+            return kept(f"share: {type(exc).__name__}")
+        if not np.isfinite(above):
+            return kept("share: non-finite")
+        if not above > cfg.sheet_check_mass:
             return new, replace(info, sheet_mass_above=above, sheet_replaced=False)
-        post, labels = sheet_mixture(sp, history, ctx.sensor, side, **hr)
-        idx = side.choice(sp.pool.shape[0], size=ens.n_particles, p=sp.weights)
+        if not (sp.solved >= 0.5 and sp.ess >= 0.1 * cfg.sheet_draws):
+            return kept(f"pool not usable: solved {sp.solved:.2f}, ESS {sp.ess:.0f}", sheet_mass_above=above)
+        try:
+            post, labels = sheet_mixture(sp, history, ctx.sensor, side, **hr)
+            idx = side.choice(sp.pool.shape[0], size=ens.n_particles, p=sp.weights)
+        except (ValueError, ArithmeticError) as exc:
+            return kept(f"mixture: {type(exc).__name__}", sheet_mass_above=above)
+        if not (np.isfinite(post.weights).all() and np.isfinite(post.means).all() and np.isfinite(post.covs).all()):
+            return kept("mixture: non-finite", sheet_mass_above=above)
         new = replace(new, particles=sp.pool[idx], labels=labels[idx], mixture=post)
         return new, replace(info, n_components=post.n_components, n_particles=ens.n_particles,
                             sheet_mass_above=above, sheet_replaced=True)
