@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:efbd8b6d2e884b57e71400edd7d36c2373cbab7de8f9926b23dca7346488bfe8",
-    "custom": "v2:9679145ef8f1a11bd89c81eb70a314ee11ca23255213c8bdf3e5fac9d82c9458",
-    "node-defaults": "v2:a417955aa3d466ca97bed0403189bd8a3af55f08cdd8f31d2f63879bd3597860",
+    "default": "v2:8ce6df6cb6696e43f667004a1b4a1fbe5e75c4bb72a2f14479c7e58c0d90fa31",
+    "custom": "v2:0d2e3db64129b36d9d9a8669dfec1a5133bad00485b9906a8198d30942c35e83",
+    "node-defaults": "v2:c1ff6f5570cafb6e7a55bae0627575839b46acbdfa7ada53efe5391db43250f9",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

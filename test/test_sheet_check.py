@@ -77,8 +77,8 @@ def _without(step: dict, keys=RUNTIME_KEYS) -> dict:
     return {k: v for k, v in step.items() if k not in keys}
 
 
-def test_the_check_is_off_by_default_and_keeps_the_run_where_it_does_not_fire():
-    assert PGM2Config().sheet_check_mass >= 1.0
+def test_the_check_is_on_by_default_and_keeps_the_run_where_it_does_not_fire():
+    assert PGM2Config().sheet_check_mass == 0.005
     off, kept = _l2_update2(1.0), _l2_update2(0.99)
     assert all(s["sheet_replaced"] is None and s["sheet_mass_above"] is None and s["sheet_skipped"] is None
                for s in off)

@@ -441,7 +441,11 @@ def test_random_carrier_mutations_are_each_counted_once(ros_context, scenario):
     tr = TrackerNode(node_name="tracker", namespace="/validation_fuzz", context=ros_context,
                      parameter_overrides=[
         Parameter("filter.n_particles", value=200), Parameter("truth_wait_s", value=0.0), Parameter("metrics_samples",
-                                                                                                    value=100)])
+                                                                                                    value=100),
+        # the update-2 sheet check off: its pool costs seconds of CPU whatever the particle count (when
+        # it fires: the clustering), which the 5 s bound below (a corrupted stamp must not make the worker
+        # propagate for years) is not about; test_sheet_check.py tests the check
+        Parameter("filter.pgm2.sheet_check_mass", value=1.0)])
     from rclpy.logging import LoggingSeverity
 
     tr.get_logger().set_level(LoggingSeverity.ERROR)  # keep the 400 warnings out of the log

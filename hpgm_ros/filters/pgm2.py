@@ -109,10 +109,11 @@ class PGM2Config:
         draws) is drawn and, when more than this share of its mass lies above the PGM-II mixture's
         own 0.999 HPD level (measured with its particles; 0.001 for a calibrated mixture), the
         update's mixture and particles are replaced by the exact posterior's
-        (:func:`~hpgm_ros.filters.two_obs.sheet_mixture`).  >= 1 = off (the default: no draw, no
-        check); 0.005 (five times a calibrated mixture's share) is the value measured on the paper's
-        L2 (docs/RESULTS.md, "The exact two-observation posterior at update 2"), ~9 s of CPU more at
-        update 2 there.
+        (:func:`~hpgm_ros.filters.two_obs.sheet_mixture`).  Default 0.005 (five times a calibrated
+        mixture's share), measured on the paper's L2 (docs/RESULTS.md, "The exact two-observation
+        posterior at update 2"; ~9 s of CPU more at update 2 there, ~1 s where it does not fire:
+        "The update-2 sheet check as the default"); >= 1 = off (no draw, no check: the filter
+        before it, bit for bit).
     sheet_draws : draws of that exact posterior (~80 % solved, ESS ~30 % of them on the L2).
     """
 
@@ -124,7 +125,7 @@ class PGM2Config:
     rho_max_km: float = 3.0e6
     resample_from: str = "ensembles"
     prior_components: int | None = None
-    sheet_check_mass: float = 1.0
+    sheet_check_mass: float = 0.005
     sheet_draws: int = 3000
 
     def __post_init__(self) -> None:
