@@ -114,6 +114,12 @@ class PGM2Config:
         L2 (docs/RESULTS.md, "The exact two-observation posterior at update 2"), ~9 s of CPU more at
         update 2 there.
     sheet_draws : draws of that exact posterior (~80 % solved, ESS ~30 % of them on the L2).
+    sheet_keep_share : where the check replaces, the share of the replacement's weight (and of its
+        particles) that stays with the PGM-II mixture (a defensive mixture: the replacement's
+        density is at least this share of the PGM-II one's and ``1 -`` it of the exact pool's
+        everywhere).  0 = the pool's mixture alone.  0.5 (the default) keeps the truth inside
+        where the pool's mixture alone put it above 0.999 (L2 seeds 7 and 20, docs/RESULTS.md, "The
+        update-2 replacement as a defensive mixture").
     """
 
     mcmc: MCMCConfig = field(default_factory=MCMCConfig)
@@ -126,11 +132,14 @@ class PGM2Config:
     prior_components: int | None = None
     sheet_check_mass: float = 1.0
     sheet_draws: int = 3000
+    sheet_keep_share: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 < self.sheet_check_mass or self.sheet_draws < 100:   # NaN refused too
             raise ValueError(f"PGM2Config: sheet_check_mass > 0 (>= 1: off) and sheet_draws >= 100 required, got "
                              f"{self.sheet_check_mass}, {self.sheet_draws}")
+        if not 0.0 <= self.sheet_keep_share < 1.0:
+            raise ValueError(f"PGM2Config.sheet_keep_share must be in [0, 1), got {self.sheet_keep_share}")
         if self.prior_components is not None and self.prior_components < 1:
             raise ValueError(f"PGM2Config.prior_components must be >= 1 or None, got {self.prior_components}")
         if self.evidence not in ("is", "harmonic"):

@@ -462,7 +462,19 @@ class PGM2Stage:
             return new, replace(info, sheet_mass_above=above, sheet_replaced=False)
         post, labels = sheet_mixture(sp, history, ctx.sensor, side, **hr)
         idx = side.choice(sp.pool.shape[0], size=ens.n_particles, p=sp.weights)
-        new = replace(new, particles=sp.pool[idx], labels=labels[idx], mixture=post)
+        particles, labels = sp.pool[idx], labels[idx]
+        a = cfg.sheet_keep_share
+        if a > 0.0:   # the defensive mixture: a share a of the weight and of the particles stays PGM-II's
+            n_old = min(int(round(a * ens.n_particles)), new.particles.shape[0])
+            keep = side.choice(new.particles.shape[0], size=n_old, replace=False)
+            old_labels = new.labels[keep] if new.labels is not None else np.full(n_old, -1)
+            post = GaussianMixture.from_components(np.concatenate([a * mix.weights, (1.0 - a) * post.weights]),
+                                                   np.concatenate([mix.means, post.means]),
+                                                   np.concatenate([mix.covs, post.covs]))
+            particles = np.concatenate([new.particles[keep], particles[: ens.n_particles - n_old]])
+            labels = np.concatenate([old_labels, np.where(labels >= 0, labels + mix.n_components, -1)
+                                     [: ens.n_particles - n_old]])
+        new = replace(new, particles=particles, labels=labels, mixture=post)
         return new, replace(info, n_components=post.n_components, n_particles=ens.n_particles,
                             sheet_mass_above=above, sheet_replaced=True)
 
