@@ -62,8 +62,8 @@ def test_density_matching_recovers_a_mixtures_weights_and_weights_a_long_piece_u
 
 
 @functools.lru_cache(maxsize=None)
-def _l2_update2(mass: float):
-    over = {"pgm2": {"sheet_check_mass": mass}}
+def _l2_update2(mass: float, keep: float = PGM2Config().sheet_keep_share):
+    over = {"pgm2": {"sheet_check_mass": mass, "sheet_keep_share": keep}}
     return run_experiment("l2", method="hpgm-refine", particles=1000, seed=11, max_observations=2, metric_samples=2000,
                           config_overrides=over)["steps"]
 
@@ -80,9 +80,25 @@ def test_the_check_is_off_by_default_and_keeps_the_run_where_it_does_not_fire():
 def test_where_it_fires_the_exact_posterior_holds_the_truth():
     """L2 seed 11, 1,000 particles: the PGM-II mixture puts the truth above HPD 0.999 and leaves more
     than 0.5 % of the exact mass above its own 0.999 level; the replaced mixture holds the truth
-    (level below 0.99: 0.834 measured, NEES 31.6 -> 1.7)."""
+    (level below 0.99: 0.454 measured, NEES 31.6 -> 3.4, with the default ``sheet_keep_share``; the
+    pool's mixture alone 0.834, 1.7)."""
     off, on = _l2_update2(1.0), _l2_update2(0.005)
     assert off[1]["truth_hpd"] > 0.999
     assert on[1]["sheet_replaced"] is True and on[1]["sheet_mass_above"] > 0.005
     assert on[1]["truth_hpd"] < 0.99 and on[1]["nees"] < off[1]["nees"]
     assert on[0] == {**off[0], "runtime_s": on[0]["runtime_s"], "metrics_runtime_s": on[0]["metrics_runtime_s"]}
+
+
+def test_the_replacement_keeps_a_share_of_the_pgm2_mixture():
+    """The defensive mixture (``sheet_keep_share``, 0.5 by default): where the check replaces, the
+    PGM-II mixture's components stay beside the pool's, so the replacement has more components than
+    the pool's mixture alone (its own clustering of the same pool: the same draws, so the same
+    pieces) by the PGM-II mixture's count, and it still holds the truth."""
+    assert 0.0 < PGM2Config().sheet_keep_share < 1.0
+    off, alone, kept = _l2_update2(1.0), _l2_update2(0.005, 0.0), _l2_update2(0.005, 0.5)
+    assert alone[1]["sheet_replaced"] is True and kept[1]["sheet_replaced"] is True
+    assert kept[1]["sheet_mass_above"] == alone[1]["sheet_mass_above"]   # the check itself is the same
+    assert kept[1]["n_components"] == alone[1]["n_components"] + off[1]["n_components"]
+    assert kept[1]["truth_hpd"] < 0.99 and kept[1]["nees"] < off[1]["nees"]
+    with pytest.raises(ValueError, match="sheet_keep_share"):
+        PGM2Config(sheet_keep_share=1.0)
