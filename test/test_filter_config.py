@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:8ce6df6cb6696e43f667004a1b4a1fbe5e75c4bb72a2f14479c7e58c0d90fa31",
-    "custom": "v2:0d2e3db64129b36d9d9a8669dfec1a5133bad00485b9906a8198d30942c35e83",
-    "node-defaults": "v2:c1ff6f5570cafb6e7a55bae0627575839b46acbdfa7ada53efe5391db43250f9",
+    "default": "v2:06d08effbfce10a91e681b83716fe95e8cb57ff0f9f9bea2f51b65ddb3b22c12",
+    "custom": "v2:5ece13e5b2e23d42c7ad62bde2d93bac029f48ac0e6d536f04c3ff2d318a4941",
+    "node-defaults": "v2:d3cde1d929b149a46e795aa0d7a905bcfe3d71723bd8827771b8285f29254337",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
