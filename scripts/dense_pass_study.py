@@ -90,6 +90,7 @@ def compact_step(s: dict) -> dict:
             "refined": s.get("refined"), "refine_reason": s.get("refine_reason"),
             "refine_widening": s.get("refine_widening"), "refine_inflation": s.get("refine_inflation"),
             "kernel_h2": s.get("kernel_h2"), "cover_floor_factor": s.get("cover_floor_factor"),
+            "floor_resampled_ess": s.get("floor_resampled_ess"),
             "gate_d2": s.get("gate_d2"),
             "gated": s.get("gated"), "runtime_s": s.get("runtime_s"),
             "monitor": {k: mon.get(k) for k in ("status", "statistic", "p_value", "innovation_d2", "q_km2_s3",
@@ -116,7 +117,7 @@ def component_diagnostic(snap: dict) -> dict:
 
 
 def run_seed(seed: int, cadence_s: float, particles: int, method: str, max_obs: int | None,
-             metric_samples: int, snapshot_steps: tuple[int, ...] = ()) -> dict:
+             metric_samples: int, snapshot_steps: tuple[int, ...] = (), config_overrides: dict | None = None) -> dict:
     from hpgm_ros.analysis.experiment import run_experiment
     from hpgm_ros.analysis.study import per_update_consistency
     from hpgm_ros.scenarios.paper import build_scenario
@@ -126,7 +127,7 @@ def run_seed(seed: int, cadence_s: float, particles: int, method: str, max_obs: 
     sc = build_scenario("nrho", seed=seed, schedule=every_during_first_pass(cadence_s, step_s=60.0))
     doc = run_experiment("nrho", method, particles, seed, scenario=sc, max_observations=max_obs,
                          metric_samples=metric_samples, snapshot_steps=snapshot_steps, snapshot_particles=10,
-                         snapshot_keep_particles=False)
+                         snapshot_keep_particles=False, config_overrides=config_overrides or None)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
     steps = doc["steps"]
     fin = doc.get("final") or {}
@@ -135,7 +136,8 @@ def run_seed(seed: int, cadence_s: float, particles: int, method: str, max_obs: 
               for s in steps if isinstance(s.get("monitor"), dict) and s["monitor"].get("status", "ok") != "ok"]
     one_g = [s for s in steps if s.get("n_components") == 1 and s.get("nees") is not None]
     return {"seed": seed, "scenario": "nrho", "cadence_s": cadence_s, "method": method, "particles": particles,
-            "metric_samples": metric_samples, "n_observations_scheduled": len(sc.observations),
+            "metric_samples": metric_samples, "config_overrides": config_overrides or None,
+            "n_observations_scheduled": len(sc.observations),
             "n_observations": doc["n_observations"], "max_observations": max_obs,
             "failed_at_step": doc["failed_at_step"], "error": doc["error"],
             "first_inconsistent_step": doc.get("first_inconsistent_step"),
@@ -258,6 +260,9 @@ def main() -> int:
                          "as the per-update study)")
     ap.add_argument("--snapshot-steps", default="",
                     help="updates (e.g. 20,45) at which to record where the truth sits in the mixture (components_at)")
+    ap.add_argument("--config-json", default=None, metavar="JSON",
+                    help='filter configuration overrides as nested JSON, e.g. \'{"refine": {"floor_resample_draws": 2000}}\' '
+                         '(FilterConfig.from_dict; recorded in each run file as config_overrides)')
     ap.add_argument("--force", action="store_true", help="rerun seeds whose run file exists")
     ap.add_argument("--summary", default=None, help="write the aggregate of every run file of --run-dir here")
     ap.add_argument("--also", nargs="*", default=[], metavar="DIR",
@@ -271,7 +276,8 @@ def main() -> int:
             print(f"seed {seed}: {path} exists, kept", flush=True)
             continue
         res = run_seed(seed, a.cadence, a.particles, a.method, a.max_observations, a.metric_samples,
-                       tuple(parse_seeds(a.snapshot_steps)))
+                       tuple(parse_seeds(a.snapshot_steps)),
+                       json.loads(a.config_json) if a.config_json else None)
         tmp = path + ".tmp"
         with open(tmp, "w") as fh:
             json.dump(res, fh, allow_nan=False)

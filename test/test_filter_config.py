@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:efbd8b6d2e884b57e71400edd7d36c2373cbab7de8f9926b23dca7346488bfe8",
-    "custom": "v2:9679145ef8f1a11bd89c81eb70a314ee11ca23255213c8bdf3e5fac9d82c9458",
-    "node-defaults": "v2:a417955aa3d466ca97bed0403189bd8a3af55f08cdd8f31d2f63879bd3597860",
+    "default": "v2:6d20ab4fadbde9a1091e412868a721c676e841119e4b4a25f1558183ed4e42fe",
+    "custom": "v2:61ded7a64a7bde0ebf84a826e8781538d823099157cf738548de534e5e8134bc",
+    "node-defaults": "v2:24cf4a25761dcadb2c93facdaa67e9ffd55325cc870dd314fe376d68a1811ddd",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))

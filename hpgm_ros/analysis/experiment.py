@@ -81,6 +81,10 @@ STEP_KEYS += ("kernel_h2",)
 #: test, and, with ``floor_beyond_cap_always`` off, the posterior excluded the fit's mean); null where
 #: that did not fire (``refine_widening`` then carries the same factor).
 STEP_KEYS += ("cover_floor_factor",)
+#: Where the batch posterior of the history replaced a standing posterior whose refused fit's floor
+#: exceeds it beyond the covering's cap over a fit of 32+ observations (``refine.floor_resample_draws``):
+#: the importance weights' effective sample size; null where that did not fire.
+STEP_KEYS += ("floor_resampled_ess",)
 #: Where the refinement's tail check refused an accepted fit of few observations
 #: (``refine.tail_check_level``): the batch posterior's mass beyond the fit's ellipsoid, sampled on
 #: the filter's particles; null where it did not fire.
@@ -279,6 +283,7 @@ class StepRecord:
     refine_widening: float | None = None
     kernel_h2: float | None = None
     cover_floor_factor: float | None = None
+    floor_resampled_ess: float | None = None
     refine_tail: float | None = None
     refine_modes: float | None = None
     refine_prior_chi2: float | None = None
@@ -317,6 +322,7 @@ def _step_record(r, k: int, crlb: dict, truth: np.ndarray) -> StepRecord:
         gate_d2=_num(info.gate_d2), gated=bool(info.gated),
         refine_inflation=_num(info.refine_inflation), refine_widening=_num(info.refine_widening),
         kernel_h2=_num(info.kernel_h2), cover_floor_factor=_num(info.cover_floor_factor),
+        floor_resampled_ess=_num(info.floor_resampled_ess),
         refine_tail=_num(info.refine_tail), refine_modes=_num(info.refine_modes),
         refine_prior_chi2=_num(info.refine_prior_chi2),
         sheet_mass_above=_num(info.sheet_mass_above), sheet_replaced=info.sheet_replaced,

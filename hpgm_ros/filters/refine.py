@@ -59,6 +59,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.stats import chi2 as chi2_dist
 
 from hpgm_ros.astro.propagation import propagate_eci
@@ -69,7 +70,7 @@ __all__ = ["RefineConfig", "HistoryFit", "HistoryPrior", "history_residuals", "f
            "refine_mixture", "fold_into_prior", "cover_information", "box_prior", "spread_to_cover",
            "particle_spread", "particle_tail", "particle_modes", "PARTICLE_CHECK_MIN_ESS", "PARTICLE_TAIL_MIN_ESS",
            "MAX_RADIUS_KM", "MAX_SPEED_KM_S", "ROOT_CHI2", "RootPosterior", "find_root", "root_posterior",
-           "NO_START_PASSED", "PRIOR_REJECTED"]
+           "NO_START_PASSED", "PRIOR_REJECTED", "floor_resample_pool"]
 
 #: :attr:`RefinedMixture.reason` when no start of the fit passed its chi-square test (every start
 #: converged to a chi2 above it, ``RefinedMixture.all_rejected``, or none converged at all)
@@ -206,6 +207,24 @@ class RefineConfig:
         none, and ended at 1.06x the CRLB instead of 1.04x (docs/RESULTS.md "The 60 s pass beyond
         ten seeds, and the floor beyond the cap over every long arc").  True: the floor over every
         long arc.
+    floor_resample_draws : over such a long arc (``floor_beyond_cap_min_observations``), where a
+        refused fit's floor ``(x*, F)`` needs a factor above ``cover_max_inflation`` and the two are
+        one solution (the association half of the test of ``floor_beyond_cap_level``, at 0.999
+        whatever that level), the standing
+        posterior is replaced by the batch posterior of the history itself (likelihood times the
+        prior box, or the history prior), importance-sampled on the filter's particles together with
+        this many draws of ``N(x*, F)`` (the defensive mixture of the two as the proposal,
+        :func:`floor_resample_pool`), resampled and clustered, instead of being widened about its
+        own mean: a widening beyond the cap covers the data's spread but leaves the posterior's mean
+        where the recursive updates drifted it (the 60 s NRHO pass, seed 2: the truth above HPD 0.999
+        at updates 109-139 with ``floor_beyond_cap_always``), where the batch posterior puts the
+        estimate where the data do.  Not applied (nothing drawn from the filter's stream: the draws
+        come from a generator jumped ahead of it) when the weights' effective sample size is below
+        :data:`PARTICLE_CHECK_MIN_ESS`.  Measured with 2000 on the 60 s pass to 64 observations
+        (eight seeds, 2,000 particles): 29 -> 6 of 512 (seed, update) pairs above HPD 0.999, the
+        worst axis at update 64 2.3-12.8x the CRLB where the standing mixture claimed 1.7-12.2x.
+        0 = off, the default (docs/RESULTS.md, "The batch posterior in place of a standing mixture
+        the data's floor exceeds beyond the cap").
     particle_check : an accepted fit whose covering fired (a factor above ``cover_min_inflation``:
         the information varies across it, so its chi2 may not be quadratic beyond the sigma points)
         is checked against the filter's own posterior particles (at most this many, a fixed stride
@@ -295,6 +314,7 @@ class RefineConfig:
     floor_beyond_cap_level: float = 0.999
     floor_beyond_cap_min_observations: int = 32
     floor_beyond_cap_always: bool = False
+    floor_resample_draws: int = 0
     root_hpd: float = 0.99
     particle_check: int = 2000
     particle_max_spread: float = 9.0
@@ -313,6 +333,8 @@ class RefineConfig:
         if self.floor_beyond_cap_min_observations < 0:
             raise ValueError("refine floor_beyond_cap_min_observations must be >= 0, got "
                              f"{self.floor_beyond_cap_min_observations}")
+        if self.floor_resample_draws < 0:
+            raise ValueError(f"refine floor_resample_draws must be >= 0 (0: off), got {self.floor_resample_draws}")
         if not 0.0 < self.floor_beyond_cap_level:   # NaN refused too
             raise ValueError(f"refine floor_beyond_cap_level must be > 0 (>= 1: off), got {self.floor_beyond_cap_level}")
         if not self.cover_extend_sigma >= 0.0:
@@ -875,6 +897,49 @@ def _batch_weights(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, pro
         lq = proposal.logpdf(x[fin])
     # the same particles and proposal with the fit's own Gaussian as the target: the control
     return y, lw[fin], -0.5 * np.einsum("si,si->s", y, y) - lq
+
+
+def floor_resample_pool(mixture, particles: np.ndarray, floor_mean: np.ndarray, floor_cov: np.ndarray, t_s: float,
+                        history, sensor: AnglesModel, hr: dict, box: HistoryPrior | None, n_draws: int,
+                        rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """The batch posterior of ``history`` as a weighted sample: ``(pool (N + M, 6), weights (N + M,),
+    ess)`` (ECI km, km/s at ``t_s``; weights summing to 1, ``ess = 1 / sum w^2``).
+
+    The pool is the filter's ``particles`` (N, draws of ``mixture``) and ``M = n_draws`` draws of a
+    refused fit's floor ``N(floor_mean, floor_cov)`` from ``rng``; as one sample it is a draw of the
+    defensive mixture ``q = (N p + M g) / (N + M)`` (``p`` the mixture's density, ``g`` the floor's;
+    T. Hesterberg, "Weighted average importance sampling and defensive mixture distributions",
+    Technometrics 37(2), 1995), weighted by ``exp(-chi2(x) / 2) / q(x)``: ``chi2`` over ``history``
+    with ``hr``'s prior rows (:func:`history_residuals`), zero outside the prior ``box`` (a
+    :func:`box_prior` pseudo-prior, when ``hr`` has no prior) as in :func:`particle_spread`.  The
+    floor's draws reach the mass the drifted particles do not; the particles keep whatever the
+    floor's Gaussian misses.  Raises ``LinAlgError`` when ``floor_cov`` is not positive definite;
+    ``ess`` 0 (weights all zero) when no state of the pool has a finite weight."""
+    x0 = np.asarray(particles, dtype=float)
+    n, m_draws = x0.shape[0], int(n_draws)
+    mu = np.asarray(floor_mean, dtype=float)
+    sd = np.sqrt(np.diag(floor_cov))
+    L = np.linalg.cholesky(floor_cov / np.outer(sd, sd))
+    pool = np.vstack([x0, mu + (rng.standard_normal((m_draws, mu.shape[0])) @ L.T) * sd])
+    y = solve_triangular(L, ((pool - mu) / sd).T, lower=True).T
+    lg = (-0.5 * np.einsum("si,si->s", y, y) - np.sum(np.log(np.diag(L))) - np.sum(np.log(sd))
+          - 0.5 * mu.shape[0] * np.log(2.0 * np.pi))
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        lq = np.logaddexp(np.log(n / (n + m_draws)) + mixture.logpdf(pool), np.log(m_draws / (n + m_draws)) + lg)
+    use_box = hr.get("prior") is None and box is not None
+    r, _, ok = history_residuals(pool, t_s, history, sensor, jacobian=False, **({**hr, "prior": box} if use_box else hr))
+    if use_box:
+        assert box is not None
+        ok &= np.all(np.abs(r[:, -box.rows:]) <= np.sqrt(3.0) * (1.0 + 1e-12), axis=1)
+        r = r[:, :-box.rows]
+    with np.errstate(invalid="ignore", over="ignore"):
+        lw = np.where(ok, -0.5 * np.einsum("si,si->s", r, r) - lq, -np.inf)
+    fin = np.isfinite(lw)
+    if not fin.any():
+        return pool, np.zeros(pool.shape[0]), 0.0
+    w = np.zeros(pool.shape[0])
+    w[fin] = _normalised(lw[fin])
+    return pool, w, float(1.0 / np.sum(w * w))
 
 
 def _normalised(lwi: np.ndarray) -> np.ndarray:

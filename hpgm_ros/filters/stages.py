@@ -64,9 +64,11 @@ from hpgm_ros.filters.pgm1 import (
 from hpgm_ros.filters.pgm2 import PGM2Config, pgm2_update
 from hpgm_ros.filters.priors import UniformBox, UniformCharacteristics
 from hpgm_ros.filters.refine import (
+    PARTICLE_CHECK_MIN_ESS,
     HistoryPrior,
     RefineConfig,
     box_prior,
+    floor_resample_pool,
     fold_into_prior,
     refine_mixture,
     root_posterior,
@@ -160,6 +162,11 @@ class StepInfo:
     #: the association test, and, with ``floor_beyond_cap_always`` off, the posterior excluded the
     #: fit's mean); None where that did not fire
     cover_floor_factor: float | None = None
+    #: :class:`RefineStage` (``RefineConfig.floor_resample_draws``): where the batch posterior of the
+    #: history replaced a standing posterior whose refused fit's floor exceeds it beyond
+    #: ``cover_max_inflation`` over a long arc, the importance weights' effective sample size; None
+    #: where that did not fire
+    floor_resampled_ess: float | None = None
     #: :class:`RefineStage`: where the tail check refused an accepted fit of few observations
     #: (``RefineConfig.tail_check_level``), the batch posterior's mass beyond the fit's ellipsoid
     #: importance-sampled on the inner stage's particles; None where it did not fire
@@ -852,6 +859,10 @@ class RefineStage:
                 arc = len(history) + (prior.n_observations if prior is not None and prior.rows
                                       and prior.check_level == 0.0 else 0)
                 beyond = arc >= config.floor_beyond_cap_min_observations
+                if beyond and config.floor_resample_draws > 0:
+                    done = self._floor_resampled(new, info, res.floor, history, prior, box, rng, ctx)
+                    if done is not None:
+                        return self._standing(*done)
                 new, factor = self._widened(new, res.floor[1], rng, floor_mean=res.floor[0] if beyond else None)
                 info = replace(info, refine_widening=factor, cover_floor_factor=(
                     factor if factor is not None and factor > config.cover_max_inflation else None))
@@ -862,6 +873,50 @@ class RefineStage:
         return new, replace(info, n_components=post.n_components, n_particles=int(particles.shape[0]),
                             refined=True, refine_chi2=chi2, refine_inflation=res.inflation)
 
+
+    def _floor_resampled(self, new: FilterState, info: StepInfo, floor: tuple[np.ndarray, np.ndarray], history: tuple,
+                         prior: HistoryPrior | None, box: HistoryPrior | None, rng: np.random.Generator,
+                         ctx: StepContext) -> tuple[FilterState, StepInfo] | None:
+        """A refused fit over a long arc whose floor ``(x*, F)`` the standing posterior lacks by more
+        than ``cover_max_inflation`` while the two are one solution (the association half of
+        :func:`floor_beyond_cap` at 0.999): the posterior becomes the batch posterior of the history,
+        importance-sampled on its particles and ``RefineConfig.floor_resample_draws`` draws of the
+        floor (:func:`~hpgm_ros.filters.refine.floor_resample_pool`), the particles resampled from the
+        weighted pool and the mixture clustered from it (as :meth:`_root_checked` does).  Over tens of
+        small PGM-I updates the recursive cloud drifts and contracts where the data have not resolved
+        the range; widening it about its own mean covers the data's spread but not its place
+        (docs/RESULTS.md, "The batch posterior in place of a standing mixture the data's floor exceeds
+        beyond the cap").  Every draw comes from a generator jumped ahead of ``rng`` (``rng`` does not
+        advance).  None (nothing changed) where the gate does not hold, the bit generator cannot
+        jump, or the weights' effective sample size is below :data:`PARTICLE_CHECK_MIN_ESS`."""
+        mix, ens, cfg = new.mixture, ctx.ensemble, self.config
+        assert mix is not None and new.particles is not None
+        m, P = mix.moment_match()
+        x_f, F = floor
+        try:
+            _, factor = spread_to_cover(P, F)
+        except np.linalg.LinAlgError:
+            return None
+        if not (factor > cfg.cover_max_inflation and floor_beyond_cap(m, P, x_f, F, 0.999, exclusion=False)):
+            return None
+        jumped = getattr(rng.bit_generator, "jumped", None)
+        if jumped is None:
+            return None
+        side = np.random.Generator(jumped())
+        hr = dict(rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model, prior=prior)
+        try:
+            pool, w, ess = floor_resample_pool(mix, new.particles, x_f, F, new.t_s, history, ctx.sensor, hr, box,
+                                               cfg.floor_resample_draws, side)
+        except np.linalg.LinAlgError:
+            return None
+        if not ess >= PARTICLE_CHECK_MIN_ESS:
+            return None
+        cr = cluster_particles(pool, side, weights=w, n_components=ens.n_components, min_points=ens.min_points,
+                               fit_points=ens.cluster_fit_points)
+        idx = side.choice(pool.shape[0], size=ens.n_particles, p=w)
+        new = replace(new, particles=pool[idx], labels=cr.labels[idx], mixture=cr.mixture)
+        return new, replace(info, n_components=cr.mixture.n_components, n_particles=ens.n_particles,
+                            refine_widening=1.0, floor_resampled_ess=ess)
 
     def _root_checked(self, new: FilterState, info: StepInfo, measurement: AnglesMeasurement, history: tuple,
                       rng: np.random.Generator, ctx: StepContext) -> tuple[FilterState, StepInfo]:
