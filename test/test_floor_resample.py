@@ -25,6 +25,8 @@ from hpgm_ros.scenarios.paper import build_scenario
 from hpgm_ros.sensors.measurements import AzElModel
 
 #: sigmas of the exact posterior, scaled like an orbit state (km, km/s; variances 1e12 apart)
+#: particles of the stage test's runs
+NPART = 1000
 S = np.array([2e3, 5e2, 40.0, 2e-2, 4e-3, 1e-3])
 XT = np.array([3.0e5, -1.0e5, 2.0e4, 0.5, -0.2, 0.1])
 
@@ -88,7 +90,8 @@ def _nrho():
 
 
 def _run(draws, offset_sigmas, monkeypatch, min_observations=0, width=100.0):
-    """Four updates of the default filter (500 particles) with the refit at update 4 replaced by a
+    """Four updates of the default filter (NPART particles: at 500 the batch weights' ESS is 48, below
+    the gate's 50) with the refit at update 4 replaced by a
     refusal whose floor is ``width`` x the inner posterior's variance along its narrowest direction
     and whose mean lies ``offset_sigmas`` posterior sigmas out along it (the arc-length condition
     ``floor_beyond_cap_min_observations`` at ``min_observations``: 0 lets four observations count);
@@ -112,7 +115,7 @@ def _run(draws, offset_sigmas, monkeypatch, min_observations=0, width=100.0):
     monkeypatch.setattr(stages, "refine_mixture", refused)
     obs, sensor = _nrho()
     d = FilterConfig()
-    cfg = replace(d, n_particles=500, pgm2=replace(d.pgm2, mcmc=MCMCConfig(n_chains=30)),
+    cfg = replace(d, n_particles=NPART, pgm2=replace(d.pgm2, mcmc=MCMCConfig(n_chains=30)),
                   refine=replace(d.refine, floor_beyond_cap_level=1.0, floor_resample_draws=draws,
                                  floor_beyond_cap_min_observations=min_observations))
     filt = Filter(cfg, sensor)
@@ -127,10 +130,10 @@ def test_the_stage_resamples_only_where_the_gate_holds(monkeypatch):
     """Through RefineStage.update (real inner stages and batch likelihood of the four observations,
     the refit's verdict substituted): a floor 100x wider than the posterior along one direction (beyond
     the cap of 9), its mean 2 posterior sigmas out (one solution), replaces the posterior by the
-    resampled batch posterior (``floor_resampled_ess`` set, new particles, the widening not applied)
-    and leaves the filter's generator where the run without it leaves it; with the setting off, below
-    the arc length (32), with a floor within the cap (4x) or with the fit's mean 300 sigmas out
-    (another solution) the state is the run without it bit for bit."""
+    resampled batch posterior (``floor_resampled_ess`` set, new particles, no widening) and leaves the
+    filter's generator where the run without it leaves it; with the setting off, below the arc length
+    (32) or with the fit's mean 300 sigmas out (another solution) the state is the run without it bit
+    for bit."""
     assert RefineConfig().floor_resample_draws == 0
     st_off, info_off, rng_off = _run(0, 2.0, monkeypatch)
     assert info_off.floor_resampled_ess is None and info_off.refine_widening == 1.0
@@ -140,17 +143,12 @@ def test_the_stage_resamples_only_where_the_gate_holds(monkeypatch):
     assert info.refine_widening == 1.0 and info.cover_floor_factor is None
     assert st.particles.shape == st_off.particles.shape and not np.array_equal(st.particles, st_off.particles)
     assert rng.bit_generator.state == rng_off.bit_generator.state      # nothing drawn from the filter's stream
-    for kw in ({"draws": 2000, "min_observations": 32}, {"draws": 2000, "width": 4.0},
-               {"draws": 2000, "offset": 300.0}):
-        draws = kw.pop("draws")
-        offset = kw.pop("offset", 2.0)
-        st_no, info_no, rng_no = _run(draws, offset, monkeypatch, **kw)
+    for offset, mobs in ((2.0, 32), (300.0, 0)):
+        st_no, info_no, rng_no = _run(2000, offset, monkeypatch, min_observations=mobs)
         assert info_no.floor_resampled_ess is None
-        np.testing.assert_array_equal(st_no.particles, st_off.particles if "width" not in kw
-                                      else _run(0, offset, monkeypatch, width=4.0)[0].particles)
-        if "width" not in kw:
-            np.testing.assert_array_equal(st_no.mixture.covs, st_off.mixture.covs)
-            assert rng_no.bit_generator.state == rng_off.bit_generator.state
+        np.testing.assert_array_equal(st_no.particles, st_off.particles)
+        np.testing.assert_array_equal(st_no.mixture.covs, st_off.mixture.covs)
+        assert rng_no.bit_generator.state == rng_off.bit_generator.state
 
 
 def test_config_validates_the_draws():

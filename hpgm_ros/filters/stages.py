@@ -905,7 +905,7 @@ class RefineStage:
         side = np.random.Generator(jumped())
         hr = dict(rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model, prior=prior)
         try:
-            pool, w, ess = floor_resample_pool(mix, new.particles, x_f, F, new.t_s, history, ctx.sensor, hr, box,
+            pool, w, ess = floor_resample_pool(mix, new.particles, x_f, F, history[-1].t_s, history, ctx.sensor, hr, box,
                                                cfg.floor_resample_draws, side)
         except np.linalg.LinAlgError:
             return None
