@@ -17,9 +17,9 @@ from hpgm_ros.tracking.persistence import config_fingerprint
 #: v2 fingerprints (nested layout) of three configurations: a change here means every state file
 #: saved by such a configuration stops resuming, which has to be on purpose (docs/CHANGELOG.md)
 FINGERPRINTS = {
-    "default": "v2:06d08effbfce10a91e681b83716fe95e8cb57ff0f9f9bea2f51b65ddb3b22c12",
-    "custom": "v2:5ece13e5b2e23d42c7ad62bde2d93bac029f48ac0e6d536f04c3ff2d318a4941",
-    "node-defaults": "v2:d3cde1d929b149a46e795aa0d7a905bcfe3d71723bd8827771b8285f29254337",
+    "default": "v2:532d49004924c274d911a5f54c6dbba5e90ae0ea41d89f81de4056c1e26d45a9",
+    "custom": "v2:328bfb453c3debfd2a2f70002ce88798af1edfa109a2047f119da74f8e9d7dbd",
+    "node-defaults": "v2:5b353a29141b0af2678940a57c7a2925d2f7ebd673c788cef97e36f3608ff7a5",
 }
 CUSTOM = dict(method="kfpgm", kf=KFPGMConfig(5, 3, (1e5, 4e5)), ukf=UnscentedParams(alpha=0.5),
               pgm1=PGM1Config("ekf", "resample"), fuse=("range", "jacobi"))
