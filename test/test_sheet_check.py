@@ -141,3 +141,16 @@ def test_the_replacement_keeps_a_share_of_the_pgm2_mixture():
     assert kept[1]["truth_hpd"] < 0.99 and kept[1]["nees"] < off[1]["nees"]
     with pytest.raises(ValueError, match="sheet_keep_share"):
         PGM2Config(sheet_keep_share=1.0)
+
+
+def test_below_a_thousand_particles_the_check_is_skipped_and_says_so():
+    """With N particles a calibrated mixture has 1/(N+1) of its mass above its own 0.999 level as
+    measured with them (0.005 at 200: the threshold), so the check needs N >= 1,000; below it the run
+    is the one without the check and update 2 says why."""
+    def run(mass):
+        return run_experiment("l2", method="hpgm-refine", particles=500, seed=11, max_observations=2,
+                              metric_samples=500, config_overrides={"pgm2": {"sheet_check_mass": mass}})["steps"]
+    on, off = run(0.005), run(1.0)
+    assert on[1]["sheet_replaced"] is False and "cannot resolve the 0.999 level" in on[1]["sheet_skipped"]
+    assert on[1]["sheet_mass_above"] is None
+    assert [_without(s) for s in on] == [_without(s) for s in off]

@@ -107,7 +107,8 @@ class PGM2Config:
         observations: :class:`~hpgm_ros.filters.stages.PGM2Stage`): the exact posterior of the two
         observations (:func:`~hpgm_ros.filters.two_obs.two_observation_posterior`, ``sheet_draws``
         draws) is drawn and, when more than this share of its mass lies above the PGM-II mixture's
-        own 0.999 HPD level (measured with its particles; 0.001 for a calibrated mixture), the
+        own 0.999 HPD level (measured with its particles; 0.001 for a calibrated mixture, skipped below
+        1,000 particles, which cannot resolve that level: ``stages.SHEET_MIN_PARTICLES``), the
         update's mixture and particles are replaced by the exact posterior's
         (:func:`~hpgm_ros.filters.two_obs.sheet_mixture`).  Default 0.005 (five times a calibrated
         mixture's share), measured on the paper's L2 (docs/RESULTS.md, "The exact two-observation

@@ -401,6 +401,12 @@ def _fuse_after(new: FilterState, info: StepInfo, rng: np.random.Generator,
 
 
 # ------------------------------------------------------------------------------------ stages
+#: the fewest particles with which :meth:`PGM2Stage._sheet_checked` measures a mixture's 0.999 level
+#: (with N particles the level's resolution is 1/(N+1): a calibrated mixture has 1/(N+1) of its own
+#: mass "above 0.999", 0.001 only from N = 1,000 on)
+SHEET_MIN_PARTICLES = 1000
+
+
 @dataclass(frozen=True)
 class PGM2Stage:
     """Extended PGM-II: from the prior box at the first update, else from the clustered
@@ -456,12 +462,19 @@ class PGM2Stage:
         numerical failure of the check (ValueError, LinAlgError, ArithmeticError, non-finite draws,
         share or mixture) keeps the PGM-II mixture, the run without the check, and names itself in
         ``sheet_skipped``, as does a share above the threshold on an unusable pool; programming
-        errors propagate."""
+        errors propagate.  Below :data:`SHEET_MIN_PARTICLES` particles the check is skipped (and says
+        so): the mixture's level is measured with its particles, and with N of them a point less dense
+        than every one is at level N/(N+1), so a calibrated mixture's share above 0.999 is 1/(N+1),
+        not 0.001 (0.005 at 200 particles: the threshold itself)."""
         mix, ens, cfg = new.mixture, ctx.ensemble, self.config
         assert mix is not None and new.particles is not None  # PGM-II's posterior ensemble
         jumped = getattr(rng.bit_generator, "jumped", None)   # PCG64 (the run's streams), MT19937, Philox
         if jumped is None:   # a bit generator that cannot jump: no side stream, no check
             return new, replace(info, sheet_replaced=False, sheet_skipped="the generator cannot jump")
+        if new.particles.shape[0] < SHEET_MIN_PARTICLES:   # the 0.999 level is not resolved by fewer draws
+            return new, replace(info, sheet_replaced=False,
+                                sheet_skipped=f"{new.particles.shape[0]} particles cannot resolve the 0.999 level "
+                                              f"(>= {SHEET_MIN_PARTICLES} needed)")
         side = np.random.Generator(jumped())
         hr = dict(rtol=ens.rtol, atol=ens.atol, dynamics=ctx.propagator, model_for=ctx.measurement_model)
 
@@ -944,13 +957,16 @@ class RefineStage:
         try:
             pool, w, ess = floor_resample_pool(mix, new.particles, x_f, F, history[-1].t_s, history, ctx.sensor, hr, box,
                                                cfg.floor_resample_draws, side)
-        except np.linalg.LinAlgError:
+        except (ValueError, ArithmeticError):   # LinAlgError is a ValueError: keep the widening
             return None
         if not ess >= PARTICLE_CHECK_MIN_ESS:
             return None
-        cr = cluster_particles(pool, side, weights=w, n_components=ens.n_components, min_points=ens.min_points,
-                               fit_points=ens.cluster_fit_points)
-        idx = side.choice(pool.shape[0], size=ens.n_particles, p=w)
+        try:
+            cr = cluster_particles(pool, side, weights=w, n_components=ens.n_components, min_points=ens.min_points,
+                                   fit_points=ens.cluster_fit_points)
+            idx = side.choice(pool.shape[0], size=ens.n_particles, p=w)
+        except (ValueError, ArithmeticError):
+            return None
         new = replace(new, particles=pool[idx], labels=cr.labels[idx], mixture=cr.mixture)
         return new, replace(info, n_components=cr.mixture.n_components, n_particles=ens.n_particles,
                             refine_widening=1.0, floor_resampled_ess=ess)
