@@ -866,14 +866,12 @@ PARTICLE_CHECK_MIN_ESS = 50.0
 PARTICLE_TAIL_MIN_ESS = 10.0
 
 
-def _batch_weights(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, proposal, t_s: float, history,
-                   sensor: AnglesModel, hr: dict, box: HistoryPrior | None, max_particles: int):
-    """The particles of :func:`particle_spread` whitened by ``N(mean, cov)`` and their two sets of
-    log importance weights: ``(y (n, 6), lw (n,), lc (n,))`` with ``lw`` the batch likelihood over
-    the proposal and ``lc`` the control (the fit's Gaussian over the proposal), over the particles
-    with a finite ``lw``; None when there are none or ``cov`` is not positive definite."""
-    x = np.asarray(particles, dtype=float)
-    x = x[::-(-x.shape[0] // max(1, int(max_particles)))]
+def _batch_loglik(x: np.ndarray, t_s: float, history, sensor: AnglesModel, hr: dict,
+                  box: HistoryPrior | None) -> np.ndarray:
+    """The batch log-likelihood ``-chi2 / 2`` (n,) of the states ``x`` (n, 6) over ``history`` with
+    ``hr``'s prior rows (:func:`history_residuals`); ``-inf`` where a state cannot be evaluated and,
+    when ``hr`` has no prior, outside the prior ``box`` (a :func:`box_prior` pseudo-prior whose rows
+    decide inside / outside and do not enter the chi2)."""
     use_box = hr.get("prior") is None and box is not None
     r, _, ok = history_residuals(x, t_s, history, sensor, jacobian=False, **({**hr, "prior": box} if use_box else hr))
     if use_box:
@@ -882,7 +880,19 @@ def _batch_weights(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, pro
         ok &= np.all(np.abs(r[:, -box.rows:]) <= np.sqrt(3.0) * (1.0 + 1e-12), axis=1)
         r = r[:, :-box.rows]
     with np.errstate(invalid="ignore", over="ignore"):
-        lw = np.where(ok, -0.5 * np.einsum("si,si->s", r, r) - proposal.logpdf(x), -np.inf)
+        return np.where(ok, -0.5 * np.einsum("si,si->s", r, r), -np.inf)
+
+
+def _batch_weights(mean: np.ndarray, cov: np.ndarray, particles: np.ndarray, proposal, t_s: float, history,
+                   sensor: AnglesModel, hr: dict, box: HistoryPrior | None, max_particles: int):
+    """The particles of :func:`particle_spread` whitened by ``N(mean, cov)`` and their two sets of
+    log importance weights: ``(y (n, 6), lw (n,), lc (n,))`` with ``lw`` the batch likelihood over
+    the proposal and ``lc`` the control (the fit's Gaussian over the proposal), over the particles
+    with a finite ``lw``; None when there are none or ``cov`` is not positive definite."""
+    x = np.asarray(particles, dtype=float)
+    x = x[::-(-x.shape[0] // max(1, int(max_particles)))]
+    with np.errstate(invalid="ignore", over="ignore"):
+        lw = _batch_loglik(x, t_s, history, sensor, hr, box) - proposal.logpdf(x)
     fin = np.isfinite(lw)
     if not fin.any():
         return None
@@ -926,14 +936,8 @@ def floor_resample_pool(mixture, particles: np.ndarray, floor_mean: np.ndarray, 
           - 0.5 * mu.shape[0] * np.log(2.0 * np.pi))
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
         lq = np.logaddexp(np.log(n / (n + m_draws)) + mixture.logpdf(pool), np.log(m_draws / (n + m_draws)) + lg)
-    use_box = hr.get("prior") is None and box is not None
-    r, _, ok = history_residuals(pool, t_s, history, sensor, jacobian=False, **({**hr, "prior": box} if use_box else hr))
-    if use_box:
-        assert box is not None
-        ok &= np.all(np.abs(r[:, -box.rows:]) <= np.sqrt(3.0) * (1.0 + 1e-12), axis=1)
-        r = r[:, :-box.rows]
     with np.errstate(invalid="ignore", over="ignore"):
-        lw = np.where(ok, -0.5 * np.einsum("si,si->s", r, r) - lq, -np.inf)
+        lw = _batch_loglik(pool, t_s, history, sensor, hr, box) - lq
     fin = np.isfinite(lw)
     if not fin.any():
         return pool, np.zeros(pool.shape[0]), 0.0
