@@ -126,11 +126,13 @@ def _nrho():
     return list(sc.observations), AzElModel(sc.site, sc.model)
 
 
-def _run(level, offset_sigmas, monkeypatch, min_observations=0, always=False):
-    """Four updates of the default filter (500 particles) with the refit at update 4 replaced by a
-    refusal whose floor is 100x the inner posterior's variance along its narrowest direction and
-    whose mean lies ``offset_sigmas`` posterior sigmas out along it (the arc-length condition
-    ``floor_beyond_cap_min_observations`` at ``min_observations``: 0 lets four observations count)."""
+def run_refused_at_update_4(monkeypatch, refine_settings: dict, offset_sigmas: float, *, n_particles: int = 500,
+                            width: float = 100.0):
+    """Four updates of the default filter (``n_particles``; the RefineConfig fields
+    ``refine_settings`` replaced) with the refit at update 4 replaced by a refusal whose floor is
+    ``width`` x the inner posterior's variance along its narrowest direction and whose mean lies
+    ``offset_sigmas`` posterior sigmas out along it.  Returns the state, the last step's info and
+    the filter's generator (shared with test_floor_resample)."""
     real = stages.refine_mixture
 
     def refused(weights, means, t_s, history, sensor, config, **kw):
@@ -142,22 +144,30 @@ def _run(level, offset_sigmas, monkeypatch, min_observations=0, always=False):
         w, V = np.linalg.eigh(P / np.outer(d, d))
         u = V[:, 0] / d                                  # P u: the narrowest scaled direction
         Pu = P @ u
-        F = P + 99.0 * np.outer(Pu, Pu) / (u @ Pu)
+        F = P + (width - 1.0) * np.outer(Pu, Pu) / (u @ Pu)
         x = m + offset_sigmas * Pu / np.sqrt(u @ Pu)
         return RefinedMixture(None, None, None, "chi2 not quadratic (nonlinear)", 1.0, 10.0, 20.0, 5, floor=(x, F))
 
     monkeypatch.setattr(stages, "refine_mixture", refused)
     obs, sensor = _nrho()
     d = FilterConfig()
-    cfg = replace(d, n_particles=500, pgm2=replace(d.pgm2, mcmc=MCMCConfig(n_chains=30)),
-                  refine=replace(d.refine, floor_beyond_cap_level=level,
-                                 floor_beyond_cap_min_observations=min_observations,
-                                 floor_beyond_cap_always=always))
+    cfg = replace(d, n_particles=n_particles, pgm2=replace(d.pgm2, mcmc=MCMCConfig(n_chains=30)),
+                  refine=replace(d.refine, **refine_settings))
     filt = Filter(cfg, sensor)
     rng = np.random.default_rng(9)
     st = filt.initial_state()
     for o in obs[:4]:
         st, info = filt.update(st, o, rng)
+    return st, info, rng
+
+
+def _run(level, offset_sigmas, monkeypatch, min_observations=0, always=False):
+    """:func:`run_refused_at_update_4` at 500 particles with the tested gate at ``level`` (the
+    arc-length condition ``floor_beyond_cap_min_observations`` at ``min_observations``: 0 lets four
+    observations count)."""
+    st, info, _ = run_refused_at_update_4(
+        monkeypatch, dict(floor_beyond_cap_level=level, floor_beyond_cap_min_observations=min_observations,
+                          floor_beyond_cap_always=always), offset_sigmas)
     return st, info
 
 

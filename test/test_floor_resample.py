@@ -9,20 +9,13 @@ Gaussian N(x_t, diag(s^2)) exactly.
 """
 from __future__ import annotations
 
-import functools
-from dataclasses import replace
-
 import numpy as np
 import pytest
+from test_floor_beyond_cap import run_refused_at_update_4  # the same refusal at update 4
 
 import hpgm_ros.filters.refine as refine
-import hpgm_ros.filters.stages as stages
-from hpgm_ros.filters.hpgm import Filter, FilterConfig
 from hpgm_ros.filters.mixture import GaussianMixture
-from hpgm_ros.filters.pgm2 import MCMCConfig
-from hpgm_ros.filters.refine import RefineConfig, RefinedMixture, floor_resample_pool
-from hpgm_ros.scenarios.paper import build_scenario
-from hpgm_ros.sensors.measurements import AzElModel
+from hpgm_ros.filters.refine import RefineConfig, floor_resample_pool
 
 #: sigmas of the exact posterior, scaled like an orbit state (km, km/s; variances 1e12 apart)
 #: particles of the stage test's runs
@@ -83,47 +76,18 @@ def test_the_pool_respects_the_prior_box(monkeypatch):
     assert np.all(w[~inside] == 0.0) and w[inside].sum() == pytest.approx(1.0)
 
 
-@functools.lru_cache(maxsize=1)
-def _nrho():
-    sc = build_scenario("nrho", seed=2)
-    return list(sc.observations), AzElModel(sc.site, sc.model)
-
-
 def _run(draws, offset_sigmas, monkeypatch, min_observations=0, width=100.0):
     """Four updates of the default filter (NPART particles: at 500 the batch weights' ESS is 48, below
-    the gate's 50) with the refit at update 4 replaced by a
-    refusal whose floor is ``width`` x the inner posterior's variance along its narrowest direction
-    and whose mean lies ``offset_sigmas`` posterior sigmas out along it (the arc-length condition
-    ``floor_beyond_cap_min_observations`` at ``min_observations``: 0 lets four observations count);
-    the tested gate (``floor_beyond_cap_level``) off, so only the resampling can change the step.
-    Returns the state, the last step's info and the filter's generator."""
-    real = stages.refine_mixture
-
-    def refused(weights, means, t_s, history, sensor, config, **kw):
-        if len(history) < config.min_observations:
-            return real(weights, means, t_s, history, sensor, config, **kw)
-        mix = GaussianMixture.from_components(weights, means, kw["covs"])
-        m, P = mix.moment_match()
-        d = np.sqrt(np.diag(P))
-        _, V = np.linalg.eigh(P / np.outer(d, d))
-        u = V[:, 0] / d
-        Pu = P @ u
-        F = P + (width - 1.0) * np.outer(Pu, Pu) / (u @ Pu)
-        x = m + offset_sigmas * Pu / np.sqrt(u @ Pu)
-        return RefinedMixture(None, None, None, "chi2 not quadratic (nonlinear)", 1.0, 10.0, 20.0, 5, floor=(x, F))
-
-    monkeypatch.setattr(stages, "refine_mixture", refused)
-    obs, sensor = _nrho()
-    d = FilterConfig()
-    cfg = replace(d, n_particles=NPART, pgm2=replace(d.pgm2, mcmc=MCMCConfig(n_chains=30)),
-                  refine=replace(d.refine, floor_beyond_cap_level=1.0, floor_resample_draws=draws,
-                                 floor_beyond_cap_min_observations=min_observations))
-    filt = Filter(cfg, sensor)
-    rng = np.random.default_rng(9)
-    st = filt.initial_state()
-    for o in obs[:4]:
-        st, info = filt.update(st, o, rng)
-    return st, info, rng
+    the gate's 50) with the refit at update 4 replaced by a refusal whose floor is ``width`` x the
+    inner posterior's variance along its narrowest direction and whose mean lies ``offset_sigmas``
+    posterior sigmas out along it (test_floor_beyond_cap's :func:`run_refused_at_update_4`; the
+    arc-length condition ``floor_beyond_cap_min_observations`` at ``min_observations``: 0 lets four
+    observations count); the tested gate (``floor_beyond_cap_level``) off, so only the resampling can
+    change the step.  Returns the state, the last step's info and the filter's generator."""
+    return run_refused_at_update_4(
+        monkeypatch, dict(floor_beyond_cap_level=1.0, floor_resample_draws=draws,
+                          floor_beyond_cap_min_observations=min_observations),
+        offset_sigmas, n_particles=NPART, width=width)
 
 
 def test_the_stage_resamples_only_where_the_gate_holds(monkeypatch):
