@@ -675,6 +675,17 @@ class KFIODStage:
                              n_particles=particles.shape[0])
 
 
+def _from_weighted_pool(new: FilterState, pool: np.ndarray, weights: np.ndarray, rng: np.random.Generator,
+                        ens: EnsembleSettings) -> FilterState:
+    """``new`` with a weighted pool (P, 6) (ECI km, km/s; ``weights`` summing to 1) as its posterior:
+    the mixture clustered from the weighted pool, then ``ens.n_particles`` particles resampled from
+    it with their clusters' labels (both from ``rng``, in that order)."""
+    cr = cluster_particles(pool, rng, weights=weights, n_components=ens.n_components, min_points=ens.min_points,
+                           fit_points=ens.cluster_fit_points)
+    idx = rng.choice(pool.shape[0], size=ens.n_particles, p=weights)
+    return replace(new, particles=pool[idx], labels=cr.labels[idx], mixture=cr.mixture)
+
+
 def floor_beyond_cap(mean: np.ndarray, cov: np.ndarray, floor_mean: np.ndarray, floor_cov: np.ndarray,
                      level: float, added: np.ndarray | None = None, exclusion: bool = True) -> bool:
     """Whether a refused fit's floor ``(floor_mean, floor_cov)`` (ECI km, km/s) is applied beyond the
@@ -962,13 +973,11 @@ class RefineStage:
         if not ess >= PARTICLE_CHECK_MIN_ESS:
             return None
         try:
-            cr = cluster_particles(pool, side, weights=w, n_components=ens.n_components, min_points=ens.min_points,
-                                   fit_points=ens.cluster_fit_points)
-            idx = side.choice(pool.shape[0], size=ens.n_particles, p=w)
+            new = _from_weighted_pool(new, pool, w, side, ens)
         except (ValueError, ArithmeticError):
             return None
-        new = replace(new, particles=pool[idx], labels=cr.labels[idx], mixture=cr.mixture)
-        return new, replace(info, n_components=cr.mixture.n_components, n_particles=ens.n_particles,
+        assert new.mixture is not None
+        return new, replace(info, n_components=new.mixture.n_components, n_particles=ens.n_particles,
                             refine_widening=1.0, floor_resampled_ess=ess)
 
     def _root_checked(self, new: FilterState, info: StepInfo, measurement: AnglesMeasurement, history: tuple,
@@ -988,15 +997,13 @@ class RefineStage:
             return new, replace(info, refined=False, refine_reason="too few observations")
         if rp.pool is None or rp.weights is None:   # the inner stage's posterior and step record, bit for bit
             return new, replace(info, refined=False, refine_reason="too few observations")
-        cr = cluster_particles(rp.pool, rng, weights=rp.weights, n_components=ens.n_components,
-                               min_points=ens.min_points, fit_points=ens.cluster_fit_points)
-        idx = rng.choice(rp.pool.shape[0], size=ens.n_particles, p=rp.weights)
-        new = replace(new, particles=rp.pool[idx], labels=cr.labels[idx], mixture=cr.mixture)
+        new = _from_weighted_pool(new, rp.pool, rp.weights, rng, ens)
+        assert new.mixture is not None
         branches = ""
         if rp.roots is not None and rp.shares is not None and rp.branch_mass is not None and rp.roots.shape[0] > 1:
             branches = (f"; {rp.roots.shape[0]} roots, draws " + "/".join(f"{s:.3f}" for s in rp.shares)
                         + ", pool mass " + "/".join(f"{m:.3f}" for m in rp.branch_mass))
-        return new, replace(info, n_components=cr.mixture.n_components, n_particles=ens.n_particles, refined=False,
+        return new, replace(info, n_components=new.mixture.n_components, n_particles=ens.n_particles, refined=False,
                             refine_reason=f"too few observations; the data's root at HPD {rp.root_hpd:.4f} of the "
                             f"posterior: replaced by the exact posterior of the three observations (ESS "
                             f"{rp.ess:.0f}, {rp.solved:.3f} of the draws solved{branches})")
