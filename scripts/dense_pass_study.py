@@ -40,6 +40,7 @@ import os
 import sys
 import time
 
+from hpgm_ros.fileio import read_text_capped, safe_write_text
 from hpgm_ros.threads import limit_threads
 
 HPD_GATE = 0.999
@@ -179,8 +180,7 @@ def load_runs(run_dirs: list[str]) -> list[dict]:
     best: dict[int, dict] = {}
     for d in run_dirs:
         for f in sorted(glob.glob(os.path.join(d, "seed_*.json"))):
-            with open(f) as fh:
-                r = json.load(fh)
+            r = json.loads(read_text_capped(f))
             if r["seed"] not in best or r["n_observations"] > best[r["seed"]]["n_observations"]:
                 best[r["seed"]] = r
     return [best[k] for k in sorted(best)]
@@ -278,10 +278,7 @@ def main() -> int:
         res = run_seed(seed, a.cadence, a.particles, a.method, a.max_observations, a.metric_samples,
                        tuple(parse_seeds(a.snapshot_steps)),
                        json.loads(a.config_json) if a.config_json else None)
-        tmp = path + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(res, fh, allow_nan=False)
-        os.replace(tmp, path)
+        safe_write_text(path, json.dumps(res, allow_nan=False))   # atomic, never through a link
         fr = res["final_ratio_enu"]
         print(f"seed {seed}: {res['n_observations']} obs, HPD > 0.999 at {res['n_updates_hpd_above_0999']} updates "
               f"{res['updates_hpd_above_0999'][:12]}, min cov/batch (1G) {_fmt(res['min_cov_ratio_to_batch'])}, "
@@ -292,8 +289,7 @@ def main() -> int:
     if sm["n_runs"]:
         print_summary(sm)
     if a.summary:
-        with open(a.summary, "w") as fh:
-            json.dump(sm, fh, indent=1, allow_nan=False)
+        safe_write_text(a.summary, json.dumps(sm, indent=1, allow_nan=False))
     return 0
 
 

@@ -27,6 +27,8 @@ import json
 import os
 import time
 
+from hpgm_ros.fileio import open_append, read_text_capped
+
 SKY_EPOCHS = ("2027-01-21T22:00:00Z", "2027-02-19T23:00:00Z", "2027-03-21T01:00:00Z")
 PARTICLES = 2000
 METRIC_SAMPLES = 2000
@@ -61,8 +63,7 @@ def run(args) -> int:
 
     done = set()
     if os.path.exists(args.out):
-        with open(args.out) as fh:
-            done = {(d["group"], d["seed"]) for d in map(json.loads, fh)}
+        done = {(d["group"], d["seed"]) for d in map(json.loads, read_text_capped(args.out).splitlines())}
     over = {"pgm2": {"sheet_check_mass": args.mass}}
     only = {(c.rpartition(":")[0], int(c.rpartition(":")[2])) for c in args.cases.split(",")} if args.cases else None
     for group, seed, opts in _cases(args.groups.split(","), _seeds(args.seeds), _seeds(args.sky_seeds)):
@@ -79,7 +80,7 @@ def run(args) -> int:
                    sheet_mass_above=st.get("sheet_mass_above"), sheet_replaced=st.get("sheet_replaced"),
                    sheet_skipped=st.get("sheet_skipped"), truth_hpd=st.get("truth_hpd"), nees=st.get("nees"),
                    runtime_s=st.get("runtime_s"), error=res.get("error"), **opts)
-        with open(args.out, "a") as fh:
+        with os.fdopen(open_append(args.out), "a") as fh:   # never through a link, never blocking on a FIFO
             fh.write(json.dumps(rec) + "\n")
         print(f"{group} seed {seed}: share {rec['sheet_mass_above']}, replaced {rec['sheet_replaced']}, "
               f"HPD {rec['truth_hpd']}, {cpu:.1f} s CPU", flush=True)
@@ -93,8 +94,7 @@ def _run_file(directory: str, scenario: str, seed: int) -> str | None:
 
 
 def table(args) -> int:
-    with open(args.out) as fh:
-        recs = [json.loads(line) for line in fh]
+    recs = [json.loads(line) for line in read_text_capped(args.out).splitlines()]
     compare = dict(c.split("=", 1) for c in args.compare)
     groups: dict[str, list[dict]] = {}
     for r in recs:
@@ -120,8 +120,7 @@ def table(args) -> int:
                 f = None if r["sheet_replaced"] else _run_file(compare[g], r["scenario"], r["seed"])
                 if f is None:
                     continue
-                with open(f) as fh:
-                    ref = json.load(fh)["steps"][1]
+                ref = json.loads(read_text_capped(f))["steps"][1]
                 n_cmp += 1
                 n_eq += ref["truth_hpd"] == r["truth_hpd"] and ref["nees"] == r["nees"]
             same = f"{n_eq} of {n_cmp}"
